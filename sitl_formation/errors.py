@@ -1,0 +1,30 @@
+"""The exceptions sitl-formation raises on purpose.
+
+::
+
+    SitlFormationError            (Exception)   base of everything below
+    ├── ScenarioError             (ValueError)  a scenario file or override is invalid
+    └── SolverError               (RuntimeError) a solver was misused or produced non-finite values
+
+Each subclasses a builtin too, so ``except ValueError`` still catches a bad scenario.
+"""
+
+from __future__ import annotations
+
+
+class SitlFormationError(Exception):
+    """Base class of all errors raised by sitl-formation."""
+
+
+class ScenarioError(SitlFormationError, ValueError):
+    """A scenario is invalid. ``str(err)`` is one line naming the file, the field and the problem."""
+
+    def __init__(self, source: str, field: str, problem: str) -> None:
+        self.source = source
+        self.field = field
+        self.problem = problem
+        super().__init__(f"{source}: {field}: {problem}")
+
+
+class SolverError(SitlFormationError, RuntimeError):
+    """A solver was given a problem it cannot solve (bad shapes, non-finite data)."""
