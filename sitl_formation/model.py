@@ -65,12 +65,24 @@ def jac_f_d(x: FloatArray, u: FloatArray, ts: float) -> tuple[FloatArray, FloatA
 
 
 def rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
-    """States ``x_0..x_N`` of the design model under inputs ``u`` (N, 2); shape (N+1, 4)."""
+    """States ``x_0..x_N`` of the design model f_d under inputs ``u`` (N, 2); shape (N+1, 4).
+
+    Vectorized by the structure of the Euler model: ``V`` is a cumulative sum of
+    ``u1``, then ``psi`` a cumulative sum of ``Ts u2 / V``, then the positions
+    cumulative sums of ``Ts V (cos psi, sin psi)``. Equal to iterating
+    :func:`f_d` up to rounding.
+    """
     n = u.shape[0]
     xs = np.empty((n + 1, NX))
-    xs[0] = x0
-    for k in range(n):
-        xs[k + 1] = f_d(xs[k], u[k], ts)
+    xs[:, IV] = x0[IV]
+    xs[1:, IV] += np.cumsum(ts * u[:, IU1])
+    xs[:, IPSI] = x0[IPSI]
+    xs[1:, IPSI] += np.cumsum(ts * u[:, IU2] / xs[:-1, IV])
+    v, psi = xs[:-1, IV], xs[:-1, IPSI]
+    xs[:, IX] = x0[IX]
+    xs[1:, IX] += np.cumsum(ts * v * np.cos(psi))
+    xs[:, IY] = x0[IY]
+    xs[1:, IY] += np.cumsum(ts * v * np.sin(psi))
     return xs
 
 

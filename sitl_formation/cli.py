@@ -1,0 +1,171 @@
+"""The ``sitl-formation`` command.
+
+::
+
+    sitl-formation simulate [SCENARIO] [--seed N] [--duration S] [--solver NAME] [--out DIR]
+    sitl-formation compare  [SCENARIO] --seeds K [--first-seed N] [--solver NAME] [--out DIR]
+    sitl-formation scenarios
+
+SCENARIO is a packaged name (``paper``) or a path to a TOML file. Exit codes: 0
+done, 2 bad input (an invalid scenario or option: one line on stderr naming the
+file, the field and the problem), 1 a failure while flying.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from .errors import ScenarioError
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sitl-formation", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def scenario_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("scenario", nargs="?", default="paper", help="packaged name or TOML path (default: paper)")
+        sp.add_argument("--duration", type=float, help="override duration_s")
+        sp.add_argument("--solver", choices=("newton", "costate"), help="override the scenario's solver")
+        sp.add_argument("--out", type=Path, help="run folder to write")
+        sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    s = sub.add_parser("simulate", help="fly every vehicle in one process over the in-memory link")
+    scenario_args(s)
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+
+    c = sub.add_parser("compare", help="Table I: communication- vs sensor-based over several seeds")
+    scenario_args(c)
+    c.add_argument("--seeds", type=int, required=True, help="number of seeds")
+    c.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
+
+    sub.add_parser("scenarios", help="list the packaged scenarios")
+    return p
+
+
+@contextmanager
+def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]:
+    if not enabled:
+        yield lambda k, n: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+        console=Console(stderr=True), transient=True,
+    ) as bar:
+        task = bar.add_task(label, total=1.0)
+
+        def update(k: int, n: int) -> None:
+            if k == n or k % 25 == 0:
+                bar.update(task, completed=k / n)
+
+        yield update
+
+
+def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
+    from .scenario import load_scenario
+
+    overrides: dict[str, Any] = dict(extra or {})
+    if args.duration is not None:
+        overrides["duration_s"] = args.duration
+    return load_scenario(args.scenario, overrides=overrides or None)
+
+
+def format_flight(summary: dict[str, Any]) -> str:
+    """A few lines on a flight, for the terminal."""
+    lines = [
+        f"{summary['scenario']}: seed {summary['seed']}, {summary['duration_s']:.1f} s, solver {summary['solver']}, "
+        f"wall {summary['wall_time_s']:.2f} s"
+    ]
+    for v in summary["vehicles"]:
+        st = v["solve_time_s"]
+        line = f"  {v['role']:7s} {v['sysid']:3d}: cost {v['total_cost']:12.1f}  solve median {st['median'] * 1e3:6.3f} ms"
+        if v["role"] == "wingman":
+            by = v["formation_error_rms_by_mode_m"]
+            fmt = lambda x: "  -  " if x is None else f"{x:5.2f}"  # noqa: E731
+            line += (
+                f"  formation rms {fmt(v['formation_error_rms_m'])} m (comm {fmt(by['comm'])}, radar {fmt(by['radar'])})"
+                f"  modes " + ", ".join(f"{m['mode']}@{m['t_s']:.1f}s" for m in v["mode_changes"])
+            )
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .experiment import comm_twin, fly, write_run_folder
+
+    sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
+    out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
+    with _progress(not args.no_progress, "flying") as prog:
+        record, summary = fly(sc, args.solver, prog)
+    twin = None
+    if sc.faults and not args.no_twin:
+        with _progress(not args.no_progress, "communication-based twin") as prog:
+            _, twin = fly(comm_twin(sc), args.solver, prog)
+    t1 = write_run_folder(out, record, summary, twin)
+    print(format_flight(summary))
+    if t1 is not None:
+        from .report import format_table1
+
+        print(format_table1(t1))
+    print(f"run folder: {out}")
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .experiment import compare, write_json
+    from .report import format_table1
+
+    if args.seeds < 1:
+        print("sitl-formation compare: --seeds: must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    sc = _load(args)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    with _progress(not args.no_progress, f"{2 * len(seeds)} flights") as prog:
+        try:
+            t1 = compare(sc, seeds, args.solver, prog)
+        except ValueError as e:
+            print(f"sitl-formation compare: {e}", file=sys.stderr)
+            return EXIT_USAGE
+    out = args.out or Path("runs") / f"compare-{sc.name}"
+    out.mkdir(parents=True, exist_ok=True)
+    text = format_table1(t1)
+    (out / "table1.md").write_text(text)
+    write_json(out / "table1.json", t1)
+    print(text)
+    print(f"written: {out / 'table1.md'}, {out / 'table1.json'}")
+    return EXIT_OK
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from .scenario import packaged_scenarios
+
+    for name in packaged_scenarios():
+        print(name)
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "scenarios": cmd_scenarios}
+    try:
+        return handlers[args.command](args)
+    except ScenarioError as e:
+        print(str(e), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("sitl-formation: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

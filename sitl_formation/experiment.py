@@ -1,0 +1,77 @@
+"""Flights as experiments: a flight and its communication-based twin, seeds compared, run folders.
+
+A run folder holds ``summary.json``, ``table1.md`` / ``table1.json`` and the
+figures. Its Table I pairs the flight with its twin: the same scenario and seed
+with every link fault removed (communication-based), flown in process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from .metrics import summarize
+from .report import format_table1, table1, write_figures
+from .scenario import Scenario
+from .simulate import FlightRecord, simulate
+
+Progress = Callable[[int, int], None]
+
+
+def comm_twin(scenario: Scenario) -> Scenario:
+    """The same flight with the link kept for the whole flight (no faults)."""
+    return scenario.with_faults(())
+
+
+def fly(scenario: Scenario, solver: str | None = None, progress: Progress | None = None) -> tuple[FlightRecord, dict[str, Any]]:
+    record = simulate(scenario, solver=solver, progress=progress)
+    return record, summarize(record)
+
+
+def write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def write_run_folder(
+    out: Path, record: FlightRecord, summary: dict[str, Any], twin_summary: dict[str, Any] | None
+) -> dict[str, Any] | None:
+    """Write summary.json, the figures, and Table I (when a twin is given). Returns Table I."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "summary.json", summary)
+    write_figures(record, out)
+    if twin_summary is None:
+        return None
+    t1 = table1([(twin_summary, summary)])
+    (out / "table1.md").write_text(format_table1(t1))
+    write_json(out / "table1.json", t1)
+    return t1
+
+
+def compare(
+    scenario: Scenario,
+    seeds: Sequence[int],
+    solver: str | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Table I over ``seeds``: each seed flown communication-based and sensor-based."""
+    if not scenario.faults:
+        raise ValueError(f"{scenario.source}: faults: the scenario has no link failure to compare against")
+    pairs = []
+    total = 2 * len(seeds)
+    done = 0
+    for seed in seeds:
+        sc = dataclasses.replace(scenario, seed=int(seed))
+        pair = []
+        for variant in (comm_twin(sc), sc):
+            def prog(k: int, n: int, base: int = done) -> None:
+                if progress is not None:
+                    progress(base * n + k, total * n)
+
+            _, summary = fly(variant, solver, prog)
+            pair.append(summary)
+            done += 1
+        pairs.append((pair[0], pair[1]))
+    return table1(pairs)

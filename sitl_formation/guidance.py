@@ -1,0 +1,130 @@
+"""Guidance: the leader's reference path, formation slots, desired outputs over the horizon.
+
+Everything here is a pure function of arrays (paper Sec. IV.A). Frames as in
+:mod:`sitl_formation.model`: positions [x north, y east] in metres, headings
+clockwise from north in radians.
+
+* The leader flies a reference path made of segments of constant speed and
+  constant turn rate (0 = level flight; the paper: level flight, a steady turn,
+  level flight). The last segment extends for ever.
+* A wingman's slot is ``(forward, right)`` metres in the leader's frame; its
+  desired output ``y_d`` over the horizon is the slot around the leader's
+  predicted trajectory.
+* A peer's predicted trajectory comes either from its shared estimate and plan
+  (communication-based, Sec. IV.B) or from the tracker's estimate flown on at
+  constant speed and heading (sensor-based, Sec. IV.C step 4).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .model import IPSI, IV, IX, IY, NU, NX, FloatArray, rollout
+
+
+def path_pose(
+    t_s: FloatArray,
+    speed_mps: float,
+    heading0_rad: float,
+    start_m: tuple[float, float],
+    segments: Sequence[tuple[float, float]],
+) -> tuple[FloatArray, FloatArray]:
+    """Position (n, 2) and heading (n,) of the reference path at times ``t_s`` (n,).
+
+    ``segments`` are ``(duration_s, turn_rate_rad_s)``; the path starts at
+    ``start_m`` with heading ``heading0_rad`` at t = 0 and flies at ``speed_mps``.
+    A steady turn at rate ``w`` follows the arc of radius ``speed / |w|``.
+    """
+    t = np.asarray(t_s, dtype=float)
+    pos = np.empty((t.size, 2))
+    hdg = np.empty(t.size)
+    # Pose at the start of each segment; the last segment is open-ended.
+    seg_t0 = 0.0
+    p0 = np.array(start_m, dtype=float)
+    h0 = heading0_rad
+    n_seg = len(segments)
+    remaining = np.ones(t.size, dtype=bool)
+    for i, (dur, rate) in enumerate(segments):
+        last = i == n_seg - 1
+        mask = remaining & ((t < seg_t0 + dur) | last)
+        tau = t[mask] - seg_t0
+        pm, hm = _arc(p0, h0, speed_mps, rate, tau)
+        pos[mask], hdg[mask] = pm, hm
+        remaining &= ~mask
+        p_end, h_end = _arc(p0, h0, speed_mps, rate, np.array([dur]))
+        p0, h0 = p_end[0], float(h_end[0])
+        seg_t0 += dur
+    return pos, hdg
+
+
+def _arc(p0: FloatArray, h0: float, v: float, rate: float, tau: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Pose after flying ``tau`` seconds from (p0, h0) at speed v and constant turn rate."""
+    h = h0 + rate * tau
+    if abs(rate) < 1e-12:
+        dx = v * tau * np.cos(h0)
+        dy = v * tau * np.sin(h0)
+    else:
+        r = v / rate
+        dx = r * (np.sin(h) - np.sin(h0))
+        dy = -r * (np.cos(h) - np.cos(h0))
+    return np.column_stack((p0[0] + dx, p0[1] + dy)), h
+
+
+def horizon_times(t0_s: float, horizon: int, ts: float) -> FloatArray:
+    """Times t0 + k Ts for k = 0..N, shape (N+1,)."""
+    return t0_s + ts * np.arange(horizon + 1)
+
+
+def slot_positions(leader_traj: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
+    """Desired wingman positions (n, 2) for a leader trajectory (n, 4) and slot (forward, right) m.
+
+    ``p_d = p_L + forward * [cos psi_L, sin psi_L] + right * [-sin psi_L, cos psi_L]``.
+    """
+    fwd, right = slot_m
+    c = np.cos(leader_traj[:, IPSI])
+    s = np.sin(leader_traj[:, IPSI])
+    out = np.empty((leader_traj.shape[0], 2))
+    out[:, 0] = leader_traj[:, IX] + fwd * c - right * s
+    out[:, 1] = leader_traj[:, IY] + fwd * s + right * c
+    return out
+
+
+def slot_position(leader_state: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
+    """The slot (2,) around one leader state (4,)."""
+    return slot_positions(leader_state[None, :], slot_m)[0]
+
+
+def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, horizon: int, ts: float) -> FloatArray:
+    """A peer's predicted states (N+1, 4) from now on, from its shared estimate and plan.
+
+    ``x_msg`` (4,) is the peer's estimate at the time it sent its message and
+    ``u_plan`` (M, 2) the inputs it planned from then on; ``age_steps`` >= 0 is
+    how many samples ago that was. The design model f_d is rolled forward from
+    the message; past the plan's end its last input is held, so a steady turn
+    stays a turn.
+    """
+    total = age_steps + horizon
+    m = u_plan.shape[0]
+    u = np.empty((total, NU))
+    take = min(m, total)
+    u[:take] = u_plan[:take]
+    u[take:] = u_plan[m - 1] if m else 0.0
+    return rollout(np.asarray(x_msg, dtype=float), u, ts)[age_steps:]
+
+
+def predict_constant(x_est: FloatArray, horizon: int, ts: float) -> FloatArray:
+    """A tracked target flown on at constant speed and heading (u = 0): (N+1, 4).
+
+    The paper's sensor-based step 4: "predict the future state behaviour" from the
+    current estimate. With u = 0 the Euler model is exact along a straight line.
+    """
+    k = np.arange(horizon + 1) * ts
+    v, psi = float(x_est[IV]), float(x_est[IPSI])
+    out = np.empty((horizon + 1, NX))
+    out[:, IV] = v
+    out[:, IPSI] = psi
+    out[:, IX] = x_est[IX] + v * np.cos(psi) * k
+    out[:, IY] = x_est[IY] + v * np.sin(psi) * k
+    return out

@@ -1,0 +1,192 @@
+"""Every vehicle of a scenario in one process, over the in-memory v2v bus.
+
+The same brain (:class:`~sitl_formation.vehicle.VehicleBrain`) and the same radio
+model the multi-process stack uses; the plant, the sensors and the radar live
+here instead of in a vehicle process. Each tick ``t_k = k Ts``:
+
+1. link faults due by ``t_k`` change the radio model;
+2. every vehicle reads its own sensors and its radar (true positions of the
+   others, the sim plane) and the reports the bus delivers by ``t_k``;
+3. every brain steps and broadcasts its report, stamped ``t_k``;
+4. every plant integrates one sample under the command it was given.
+
+Random streams are per vehicle and per purpose, ``default_rng([seed, purpose,
+sysid])`` (1 plant, 2 own sensors, 3 radar; the radio uses 4), so a vehicle's
+noise never depends on how many others fly or in which order they are stepped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .control import warmup
+from .guidance import path_pose, slot_positions
+from .messages import ModeChange, PeerReport
+from .model import IX, IY, FloatArray, plant_step
+from .scenario import Scenario, initial_state
+from .sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
+from .transport import MemoryBus, RadioModel
+from .vehicle import Readings, VehicleBrain, brain_config
+
+PLANT, OWN_SENSORS, RADAR = 1, 2, 3
+
+
+@dataclass
+class VehicleTrace:
+    """What one vehicle did, tick by tick (n ticks, n + 1 true states)."""
+
+    sysid: int
+    role: str
+    slot_m: tuple[float, float] | None
+    follows: int | None
+    x_true: FloatArray  # (n+1, 4)
+    x_est: FloatArray  # (n, 4)
+    u: FloatArray  # (n, 2) applied
+    u_solver: FloatArray  # (n, 2) the solver's first input, before clipping
+    solve_time_s: FloatArray  # (n,)
+    iterations: np.ndarray  # (n,) int
+    mode: list[str | None]  # (n,) toward its leader
+    mode_changes: list[ModeChange] = field(default_factory=list)
+
+
+@dataclass
+class LinkEvent:
+    time_ms: int
+    action: str
+    from_sysid: int | None
+    to_sysid: int | None
+    loss: float
+    latency_s: float
+
+
+@dataclass
+class FlightRecord:
+    """A whole flight: the scenario, the time base, every vehicle's trace, the v2v plane's counts."""
+
+    scenario: Scenario
+    solver: str
+    t_s: FloatArray  # (n,)
+    vehicles: dict[int, VehicleTrace]
+    v2v: dict[str, int]
+    link_events: list[LinkEvent]
+    wall_time_s: float = 0.0
+
+
+def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
+    """The leader's reference positions (n, 2) at times ``t_s``."""
+    lp = scenario.leader_path
+    segs = [(s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments]
+    pos, _ = path_pose(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, segs)
+    return pos
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    solver: str | None = None,
+    timer: Callable[[], float] = time.perf_counter,
+    progress: Callable[[int, int], None] | None = None,
+) -> FlightRecord:
+    """Fly ``scenario`` in process and return its record. ``progress(k, n)`` is called every tick."""
+    wall0 = time.perf_counter()
+    warmup()
+    ts = scenario.ts_s
+    tick_ms = int(round(ts * 1000.0))
+    n = scenario.n_steps
+    specs = scenario.vehicles
+    ids = np.array([v.sysid for v in specs], dtype=int)
+    seed = scenario.seed
+    noise = scenario.noise
+    own_noise = OwnSensorNoise(noise.gps_std_m, noise.speed_std_mps, noise.heading_std_rad)
+    radar_cfg = RadarConfig(noise.radar_std_m, noise.radar_range_m)
+    w_std = np.asarray(noise.process_std, dtype=float)
+
+    brains = {v.sysid: VehicleBrain(brain_config(scenario, v.sysid, solver), timer) for v in specs}
+    rngs = {
+        v.sysid: {p: np.random.default_rng([seed, p, v.sysid]) for p in (PLANT, OWN_SENSORS, RADAR)} for v in specs
+    }
+    radio = RadioModel(ids.tolist(), seed, scenario.link.loss, scenario.link.latency_s)
+    bus: MemoryBus[PeerReport] = MemoryBus(radio, tick_ms)
+    traces = {
+        v.sysid: VehicleTrace(
+            sysid=v.sysid,
+            role=v.role,
+            slot_m=v.slot_m,
+            follows=v.follows,
+            x_true=np.empty((n + 1, 4)),
+            x_est=np.empty((n, 4)),
+            u=np.empty((n, 2)),
+            u_solver=np.empty((n, 2)),
+            solve_time_s=np.empty(n),
+            iterations=np.empty(n, dtype=int),
+            mode=[None] * n,
+        )
+        for v in specs
+    }
+    x_true = np.stack([initial_state(scenario, int(s)) for s in ids])  # (M, 4), row i is ids[i]
+    for i, s in enumerate(ids):
+        traces[int(s)].x_true[0] = x_true[i]
+    faults = sorted(scenario.faults, key=lambda f: f.at_s)
+    next_fault = 0
+    events: list[LinkEvent] = []
+
+    for k in range(n):
+        t_ms = k * tick_ms
+        while next_fault < len(faults) and int(round(faults[next_fault].at_s * 1000.0)) <= t_ms:
+            f = faults[next_fault]
+            radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+            events.append(LinkEvent(t_ms, f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s))
+            next_fault += 1
+        inboxes = bus.deliver(t_ms)
+        commands = np.empty((len(ids), 2))
+        for i, s in enumerate(ids):
+            sid = int(s)
+            others = ids != s
+            z = own_measurement(x_true[i], own_noise, rngs[sid][OWN_SENSORS])
+            r_ids, r_z = radar_measurements(
+                x_true[i, IX : IY + 1], ids[others], x_true[others, IX : IY + 1], radar_cfg, rngs[sid][RADAR]
+            )
+            res = brains[sid].step(t_ms, Readings(z, r_ids, r_z), inboxes[sid])
+            for rep in res.outbox:
+                bus.broadcast(sid, rep, t_ms)
+            tr = traces[sid]
+            tr.x_est[k] = res.estimate
+            tr.u[k] = res.command
+            tr.u_solver[k] = res.solution.u[0]
+            tr.solve_time_s[k] = res.solve_time_s
+            tr.iterations[k] = res.solution.iterations
+            tr.mode[k] = res.mode
+            tr.mode_changes.extend(res.mode_changes)
+            commands[i] = res.command
+        for i, s in enumerate(ids):
+            x_true[i] = plant_step(x_true[i], commands[i], ts, w_std, rngs[int(s)][PLANT])
+            traces[int(s)].x_true[k + 1] = x_true[i]
+        if progress is not None:
+            progress(k + 1, n)
+
+    return FlightRecord(
+        scenario=scenario,
+        solver=solver or scenario.control.solver,
+        t_s=np.arange(n) * ts,
+        vehicles=traces,
+        v2v=bus.counts.as_dict(),
+        link_events=events,
+        wall_time_s=time.perf_counter() - wall0,
+    )
+
+
+def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
+    """Where ``sysid`` should have been (n, 2), judged on true states.
+
+    The leader: its reference path. A wingman: its slot around the true leader.
+    """
+    tr = record.vehicles[sysid]
+    n = record.t_s.size
+    if tr.role == "leader":
+        return leader_reference(record.scenario, record.t_s)
+    assert tr.follows is not None and tr.slot_m is not None
+    return slot_positions(record.vehicles[tr.follows].x_true[:n], tr.slot_m)

@@ -1,0 +1,92 @@
+"""The radio model of the v2v plane: per directed link, kill / restore / loss / latency.
+
+Deterministic for a seed: each directed link ``src -> dst`` draws from its own
+generator ``default_rng([seed, 4, src, dst])``, one uniform number per frame sent
+on it, so what one link drops never depends on traffic elsewhere or on the order
+in which a host hands frames over. Times are sim time in integer milliseconds.
+
+A frame is *admitted* when it is sent (the link must be up and the loss draw must
+pass) and *delivered* at the first tick strictly after its send time and no
+earlier than ``send + latency``; a link killed in between drops it in flight.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """The state of one directed link."""
+
+    up: bool = True
+    loss: float = 0.0
+    latency_s: float = 0.0
+
+
+class RadioModel:
+    """Per-directed-link radio state for a fleet of ``sysids`` and its seeded loss draws."""
+
+    def __init__(self, sysids: Iterable[int], seed: int, loss: float = 0.0, latency_s: float = 0.0) -> None:
+        self.sysids = tuple(sorted(int(s) for s in sysids))
+        self._state: dict[tuple[int, int], LinkState] = {}
+        self._rng: dict[tuple[int, int], np.random.Generator] = {}
+        for a in self.sysids:
+            for b in self.sysids:
+                if a != b:
+                    self._state[(a, b)] = LinkState(True, loss, latency_s)
+                    self._rng[(a, b)] = np.random.default_rng([seed, 4, a, b])
+
+    def links(self, src: int | None = None, dst: int | None = None) -> list[tuple[int, int]]:
+        """The directed links matching ``src`` and ``dst`` (None matches every vehicle)."""
+        return [k for k in self._state if (src is None or k[0] == src) and (dst is None or k[1] == dst)]
+
+    def state(self, src: int, dst: int) -> LinkState:
+        return self._state[(src, dst)]
+
+    def kill(self, src: int | None = None, dst: int | None = None) -> None:
+        for k in self.links(src, dst):
+            s = self._state[k]
+            self._state[k] = LinkState(False, s.loss, s.latency_s)
+
+    def restore(self, src: int | None = None, dst: int | None = None) -> None:
+        """Bring links back up; loss and latency return to none."""
+        for k in self.links(src, dst):
+            self._state[k] = LinkState(True, 0.0, 0.0)
+
+    def degrade(self, src: int | None, dst: int | None, loss: float, latency_s: float) -> None:
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError(f"loss must be in [0, 1], got {loss}")
+        if not latency_s >= 0.0:
+            raise ValueError(f"latency_s must be >= 0, got {latency_s}")
+        for k in self.links(src, dst):
+            self._state[k] = LinkState(self._state[k].up, loss, latency_s)
+
+    def apply(self, action: str, src: int | None, dst: int | None, loss: float = 0.0, latency_s: float = 0.0) -> None:
+        """Apply a link fault: ``action`` is "kill", "restore" or "degrade"."""
+        if action == "kill":
+            self.kill(src, dst)
+        elif action == "restore":
+            self.restore(src, dst)
+        elif action == "degrade":
+            self.degrade(src, dst, loss, latency_s)
+        else:
+            raise ValueError(f"unknown link action {action!r} (kill, restore, degrade)")
+
+    def admit(self, src: int, dst: int, send_ms: int, tick_ms: int) -> int | None:
+        """Delivery time (ms) of a frame sent now on ``src -> dst``, or None if the radio drops it."""
+        key = (src, dst)
+        s = self._state[key]
+        draw = float(self._rng[key].random())  # drawn for every frame: keeps the stream aligned
+        if not s.up or draw < s.loss:
+            return None
+        ready = send_ms + int(round(s.latency_s * 1000.0))
+        ticks = max(1, math.ceil((ready - send_ms) / tick_ms))
+        return send_ms + ticks * tick_ms
+
+    def is_up(self, src: int, dst: int) -> bool:
+        return self._state[(src, dst)].up
