@@ -1,0 +1,94 @@
+"""Closed-loop, seeded: the paper scenario flown in process (sitl_formation.simulate).
+
+Issue 2's acceptance: both wingmen hold formation within 5 m RMS while the link is
+up and 10 m on radar after the failure; commands never exceed u_max; each switches
+to radar within link_timeout_s + 0.1 s of the failure, and back after a restore.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sitl_formation.metrics import summarize
+from sitl_formation.scenario import LinkFault, load_scenario
+from sitl_formation.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def paper():
+    sc = load_scenario("paper")
+    record = simulate(sc)
+    return sc, record, summarize(record)
+
+
+def _first_change_after(v, t_s, mode):
+    return next(m["t_s"] for m in v["mode_changes"] if m["t_s"] >= t_s - 1e-9 and m["mode"] == mode)
+
+
+def test_paper_formation_holds_on_link_and_on_radar(paper):
+    sc, _, s = paper
+    wingmen = [v for v in s["vehicles"] if v["role"] == "wingman"]
+    assert len(wingmen) == 2
+    for v in wingmen:
+        by = v["formation_error_rms_by_mode_m"]
+        assert by["comm"] is not None and by["comm"] <= 5.0, v
+        assert by["radar"] is not None and by["radar"] <= 10.0, v
+
+
+def test_paper_commands_stay_within_u_max(paper):
+    _, record, s = paper
+    for v in s["vehicles"]:
+        assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"])), v
+        assert v["clipped_steps"] <= 0.01 * record.t_s.size  # clipping is rare
+    # the solver is really working: the lateral input reaches well into its range during the join-up
+    assert max(v["u_abs_max"][1] for v in s["vehicles"]) > 1.0
+
+
+def test_paper_switch_to_radar_within_timeout(paper):
+    sc, _, s = paper
+    kill_s = next(f.at_s for f in sc.faults if f.action == "kill")
+    for v in s["vehicles"]:
+        if v["role"] != "wingman":
+            continue
+        t_radar = _first_change_after(v, kill_s, "radar")
+        assert kill_s < t_radar <= kill_s + sc.estimation.link_timeout_s + 0.1 + 1e-9
+        # and it stays on radar: the link never comes back in the paper scenario
+        assert v["mode_changes"][-1]["mode"] == "radar"
+    assert s["messages"]["v2v"]["dropped"] > 0
+
+
+def test_no_v2v_report_used_after_the_kill(paper):
+    sc, record, _ = paper
+    kill_s = next(f.at_s for f in sc.faults if f.action == "kill")
+    late = record.t_s > kill_s + sc.estimation.link_timeout_s + 1e-9
+    for tr in record.vehicles.values():
+        if tr.role == "wingman":
+            assert {tr.mode[k] for k in np.flatnonzero(late)} == {"radar"}
+
+
+def test_restore_switches_back_to_comm():
+    sc = load_scenario("paper", overrides={"duration_s": 60.0})
+    sc = sc.with_faults(
+        (
+            LinkFault(at_s=30.0, action="kill", from_sysid=None, to_sysid=None, loss=0.0, latency_s=0.0),
+            LinkFault(at_s=45.0, action="restore", from_sysid=None, to_sysid=None, loss=0.0, latency_s=0.0),
+        )
+    )
+    s = summarize(simulate(sc))
+    for v in s["vehicles"]:
+        if v["role"] == "wingman":
+            t_radar = _first_change_after(v, 30.0, "radar")
+            t_back = _first_change_after(v, 45.0, "comm")
+            assert t_radar <= 30.6 + 1e-9
+            assert 45.0 < t_back <= 45.0 + 0.2 + 1e-9  # the first report after the restore arrives a tick later
+            assert v["mode_changes"][-1]["mode"] == "comm"
+
+
+def test_seeded_runs_repeat_exactly():
+    sc = load_scenario("paper", overrides={"duration_s": 10.0})
+    a, b = summarize(simulate(sc)), summarize(simulate(sc))
+    for va, vb in zip(a["vehicles"], b["vehicles"]):
+        assert va["total_cost"] == vb["total_cost"]
+    c = summarize(simulate(dataclasses.replace(sc, seed=sc.seed + 1)))
+    assert c["total_cost"] != a["total_cost"]
