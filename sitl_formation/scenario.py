@@ -1,0 +1,1010 @@
+"""The scenario: typed, frozen configuration of one formation flight, loaded from TOML.
+
+A scenario is read once at the entry point (file, then command-line overrides,
+then validation) and passed down as a :class:`Scenario`. Every field is
+type-checked and range-checked; the first problem found raises one
+:class:`~sitl_formation.errors.ScenarioError` whose ``str`` is one line,
+``SOURCE: FIELD: PROBLEM``, e.g.::
+
+    runs/x.toml: vehicles[1].slot_m: a wingman needs a slot_m = [forward, right]
+    runs/x.toml: control.horizn: unknown key 'horizn' (did you mean 'horizon'?)
+    runs/x.toml: toml: Expected '=' after a key in a key/value pair (at line 3, column 7)
+    packaged:paper (override): seed: expected an integer, got string 'abc'
+
+``FIELD`` is a dotted path through the TOML document; arrays of tables are
+indexed from 0 (``vehicles[1]`` is the second ``[[vehicles]]``). Integers are
+accepted where floats are expected; booleans are never numbers; NaN and
+infinities are rejected.
+
+Frames are those of :mod:`sitl_formation.model`: ``x`` north, ``y`` east, in
+metres from home; headings in degrees in the file (``*_deg``), clockwise from
+north; a positive turn rate turns right.
+
+TOML layout
+-----------
+``paper.toml`` in :mod:`sitl_formation.scenarios` is a commented example of
+every field. Keys marked (required) have no default; every other key defaults
+to the value shown, which is the paper's::
+
+    name = "paper"                 # (required) non-empty string
+    description = ""
+    seed = 1                       # integer >= 0 (default 0); seeds every random draw
+    duration_s = 150.0             # (required) > 0
+    ts_s = 0.1                     # (required) sample time, > 0 and <= duration_s
+
+    [home]                         # georeference of the local frame's origin
+    lat_deg = 36.3721              # [-90, 90]; (lat, lon) = (0, 0) is rejected:
+    lon_deg = 127.3604             # [-180, 180]  ground stations hide vehicles there
+    alt_m = 100.0                  # [-500, 20000]
+
+    [control]                      # NMPTC, eq. (3)-(6)
+    solver = "newton"              # "newton" | "costate"
+    horizon = 50                   # integer >= 1
+    q = [1.0, 1.0]                 # output weights (x, y), >= 0
+    r = [0.1, 0.1]                 # input weights (u1, u2), > 0
+    p = [10.0, 10.0]               # terminal weights (x, y), >= 0
+    u_max_mps2 = [5.0, 10.0]       # |u1|, |u2| bounds, > 0
+    v_bounds_mps = [15.0, 40.0]    # speed bounds, 0 < low < high
+    v_penalty = 100.0              # >= 0
+    tol = 1e-6                     # > 0
+    max_iter = 50                  # integer >= 1
+    costate_epsilon = 1e-9         # > 0
+    costate_max_iter = 5000        # integer >= 1
+
+    [estimation]
+    p0_lambda = 10.0               # P(0) = lambda I, > 0
+    link_timeout_s = 0.5           # > 0: a peer silent this long is tracked by radar
+    tracker_q_std = [1.0, 0.06, 0.5, 0.5]  # >= 0, [m/s^2, rad/s, m/s, m/s]
+    tracker_drop_after_s = 2.0     # > 0
+
+    [noise]
+    process_std = [0.2, 0.01, 0.5, 0.5]    # w(t), >= 0, [m/s^2, rad/s, m/s, m/s]
+    gps_std_m = 5.0                # all >= 0
+    speed_std_mps = 0.5
+    heading_std_rad = 0.02
+    radar_std_m = 10.0
+    radar_range_m = 1500.0         # > 0
+
+    [leader_path]                  # (required)
+    speed_mps = 25.0               # within control.v_bounds_mps
+    heading_deg = 0.0              # initial heading of the reference, [-360, 360]
+    start_m = [0.0, 0.0]           # [x north, y east]
+    [[leader_path.segments]]       # (required, at least one) flown in order;
+    duration_s = 40.0              # > 0          the last one extends for ever
+    turn_rate_deg_s = 0.0          # 0 = level, > 0 right; speed * rate <= u_max_mps2[1]
+
+    [[vehicles]]                   # (required, at least one) sysid unique, one leader
+    sysid = 1                      # (required) integer in [1, 250]
+    role = "leader"                # (required) "leader" | "wingman"
+    start = { kind = "fixed", x_m = 0.0, y_m = 0.0, speed_mps = 25.0, heading_deg = 0.0 }
+
+    [[vehicles]]
+    sysid = 2
+    role = "wingman"
+    slot_m = [-50.0, -50.0]        # (wingmen: required) [forward, right] in the leader's frame
+    follows = 1                    # wingmen only; default and only allowed value: the leader
+    [vehicles.start]               # (required) a sub-table or an inline table
+    kind = "random"                # "fixed" (x_m, y_m, speed_mps, heading_deg all required)
+    radius_m = 60.0                # | "random": (required) >= 0, around the slot at t = 0
+    speed_range_mps = [22.0, 28.0] #   low <= high, within control.v_bounds_mps
+    heading_range_deg = [-20.0, 20.0]  # relative to the leader's start heading, [-180, 180]
+
+    [link]                         # the v2v radio before any fault
+    loss = 0.0                     # [0, 1]
+    latency_s = 0.0                # >= 0
+
+    [[faults]]                     # v2v faults, applied in order of at_s
+    at_s = 30.0                    # (required) [0, duration_s]; a shorter duration_s
+                                   # override drops the faults after its end
+    action = "kill"                # (required) "kill" | "restore" | "degrade"
+    from = 2                       # sender sysid; absent = every vehicle
+    to = 1                         # receiver sysid; absent = every vehicle
+    loss = 0.5                     # degrade only, [0, 1]   (a degrade needs
+    latency_s = 0.2                # degrade only, >= 0      loss or latency_s)
+
+A random start is drawn from ``np.random.default_rng((seed, sysid))``, so each
+vehicle's start depends only on the seed and its own sysid (a wingman's also on
+the leader's start pose, around which its slot is placed).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import enum
+import math
+import os
+import re
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import date, time
+from importlib import resources
+from pathlib import Path
+from typing import Literal, cast
+
+import numpy as np
+
+from .errors import ScenarioError
+from .guidance import slot_position
+from .model import FloatArray, wrap_angle
+
+__all__ = [
+    "ControlConfig",
+    "EstimationConfig",
+    "FaultAction",
+    "Home",
+    "LeaderPath",
+    "LinkConfig",
+    "LinkFault",
+    "NoiseConfig",
+    "PathSegment",
+    "Role",
+    "Scenario",
+    "Solver",
+    "StartKind",
+    "StartSpec",
+    "VehicleSpec",
+    "initial_state",
+    "load_scenario",
+    "packaged_scenarios",
+    "parse_override",
+    "scenario_from_dict",
+]
+
+Solver = Literal["newton", "costate"]
+Role = Literal["leader", "wingman"]
+StartKind = Literal["fixed", "random"]
+FaultAction = Literal["kill", "restore", "degrade"]
+
+SOLVERS: tuple[Solver, ...] = ("newton", "costate")
+ROLES: tuple[Role, ...] = ("leader", "wingman")
+START_KINDS: tuple[StartKind, ...] = ("fixed", "random")
+FAULT_ACTIONS: tuple[FaultAction, ...] = ("kill", "restore", "degrade")
+SYSID_MIN, SYSID_MAX = 1, 250
+"""Vehicle sysids; 255 is the ground."""
+
+_PACKAGE = "sitl_formation.scenarios"
+
+
+# --------------------------------------------------------------------------- the schema
+
+
+@dataclass(frozen=True)
+class Home:
+    """Geodetic origin of the local frame (GLOBAL_POSITION_INT is georeferenced to it)."""
+
+    lat_deg: float = 36.3721
+    lon_deg: float = 127.3604
+    alt_m: float = 100.0
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The NMPTC problem of eq. (3)-(6) and its solver's settings (data only)."""
+
+    solver: Solver = "newton"
+    horizon: int = 50
+    q: tuple[float, float] = (1.0, 1.0)
+    r: tuple[float, float] = (0.1, 0.1)
+    p: tuple[float, float] = (10.0, 10.0)
+    u_max_mps2: tuple[float, float] = (5.0, 10.0)
+    v_bounds_mps: tuple[float, float] = (15.0, 40.0)
+    v_penalty: float = 100.0
+    tol: float = 1e-6
+    max_iter: int = 50
+    costate_epsilon: float = 1e-9
+    costate_max_iter: int = 5000
+
+
+@dataclass(frozen=True)
+class EstimationConfig:
+    """EKF start-up (P(0) = lambda I) and the radar target trackers."""
+
+    p0_lambda: float = 10.0
+    link_timeout_s: float = 0.5
+    tracker_q_std: tuple[float, float, float, float] = (1.0, 0.06, 0.5, 0.5)
+    tracker_drop_after_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Process noise w(t) of eq. (1) per state [m/s^2, rad/s, m/s, m/s] and sensor noise."""
+
+    process_std: tuple[float, float, float, float] = (0.2, 0.01, 0.5, 0.5)
+    gps_std_m: float = 5.0
+    speed_std_mps: float = 0.5
+    heading_std_rad: float = 0.02
+    radar_std_m: float = 10.0
+    radar_range_m: float = 1500.0
+
+
+@dataclass(frozen=True)
+class PathSegment:
+    """A piece of the leader's reference: constant turn rate (0 = level, > 0 = right)."""
+
+    duration_s: float
+    turn_rate_deg_s: float = 0.0
+
+
+def _paper_segments() -> tuple[PathSegment, ...]:
+    return (PathSegment(40.0, 0.0), PathSegment(40.0, 3.0), PathSegment(70.0, 0.0))
+
+
+@dataclass(frozen=True)
+class LeaderPath:
+    """The leader's reference path at constant speed; the last segment extends for ever."""
+
+    speed_mps: float = 25.0
+    heading_deg: float = 0.0
+    start_m: tuple[float, float] = (0.0, 0.0)
+    segments: tuple[PathSegment, ...] = dataclasses.field(default_factory=_paper_segments)
+
+
+@dataclass(frozen=True)
+class StartSpec:
+    """A vehicle's initial state: fixed, or drawn at random around its slot.
+
+    ``kind == "fixed"`` uses ``x_m, y_m, speed_mps, heading_deg`` (the others are
+    None); ``kind == "random"`` uses ``radius_m, speed_range_mps,
+    heading_range_deg`` (the fixed ones are None).
+    """
+
+    kind: StartKind
+    x_m: float | None = None
+    y_m: float | None = None
+    speed_mps: float | None = None
+    heading_deg: float | None = None
+    radius_m: float | None = None
+    speed_range_mps: tuple[float, float] = (22.0, 28.0)
+    heading_range_deg: tuple[float, float] = (-20.0, 20.0)
+
+    def resolve(
+        self,
+        seed: int,
+        sysid: int,
+        slot_position_m: tuple[float, float],
+        base_heading_deg: float = 0.0,
+    ) -> tuple[float, float, float, float]:
+        """The start ``(V, psi_rad, x, y)``; ``psi`` wrapped to (-pi, pi].
+
+        A random start lies uniformly in the disc of ``radius_m`` around
+        ``slot_position_m`` [x, y], with speed uniform in ``speed_range_mps`` and
+        heading ``base_heading_deg`` plus a uniform draw from ``heading_range_deg``.
+        It is drawn from ``np.random.default_rng((seed, sysid))`` alone, so it
+        does not depend on any other vehicle's draw. A fixed start ignores the
+        arguments.
+        """
+        if self.kind == "fixed":
+            if self.x_m is None or self.y_m is None or self.speed_mps is None or self.heading_deg is None:
+                raise ValueError("a fixed start needs x_m, y_m, speed_mps and heading_deg")
+            return self.speed_mps, wrap_angle(math.radians(self.heading_deg)), self.x_m, self.y_m
+        if self.radius_m is None:
+            raise ValueError("a random start needs radius_m")
+        rng = np.random.default_rng((seed, sysid))
+        rho = self.radius_m * math.sqrt(float(rng.uniform()))
+        theta = float(rng.uniform(0.0, 2.0 * math.pi))
+        speed = float(rng.uniform(*self.speed_range_mps))
+        dpsi = float(rng.uniform(*self.heading_range_deg))
+        x = slot_position_m[0] + rho * math.cos(theta)
+        y = slot_position_m[1] + rho * math.sin(theta)
+        return speed, wrap_angle(math.radians(base_heading_deg + dpsi)), x, y
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One UAV: its MAVLink sysid, role, formation slot and start."""
+
+    sysid: int
+    role: Role
+    start: StartSpec
+    slot_m: tuple[float, float] | None = None
+    """Wingmen only: (forward, right) metres in the leader's frame."""
+    follows: int | None = None
+    """Wingmen only: the leader's sysid."""
+
+
+@dataclass(frozen=True)
+class LinkFault:
+    """A change of the v2v radio at sim time ``at_s`` on the directed links from -> to.
+
+    ``None`` for ``from_sysid`` / ``to_sysid`` means every vehicle. ``loss`` and
+    ``latency_s`` are the new link properties of a ``degrade`` (0 otherwise).
+    """
+
+    at_s: float
+    action: FaultAction
+    from_sysid: int | None = None
+    to_sysid: int | None = None
+    loss: float = 0.0
+    latency_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """The v2v radio model's properties before any fault."""
+
+    loss: float = 0.0
+    latency_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One formation flight: timing, configuration of every component, vehicles, faults."""
+
+    name: str
+    description: str
+    source: str
+    """The file it came from, or ``packaged:NAME``."""
+    seed: int
+    duration_s: float
+    ts_s: float
+    home: Home
+    control: ControlConfig
+    estimation: EstimationConfig
+    noise: NoiseConfig
+    leader_path: LeaderPath
+    vehicles: tuple[VehicleSpec, ...]
+    faults: tuple[LinkFault, ...]
+    link: LinkConfig
+
+    @property
+    def leader(self) -> VehicleSpec:
+        """The vehicle whose role is leader."""
+        return next(v for v in self.vehicles if v.role == "leader")
+
+    @property
+    def wingmen(self) -> tuple[VehicleSpec, ...]:
+        """The wingmen, in file order."""
+        return tuple(v for v in self.vehicles if v.role == "wingman")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps, ``round(duration_s / ts_s)``."""
+        return round(self.duration_s / self.ts_s)
+
+    def vehicle(self, sysid: int) -> VehicleSpec:
+        """The vehicle with this sysid; KeyError if there is none."""
+        for v in self.vehicles:
+            if v.sysid == sysid:
+                return v
+        raise KeyError(f"{self.source}: no vehicle with sysid {sysid}")
+
+    def with_faults(self, faults: Iterable[LinkFault]) -> Scenario:
+        """A copy with these faults (sorted by ``at_s``), checked like a file's ``[[faults]]``."""
+        ordered = tuple(sorted(faults, key=lambda f: f.at_s))
+        sysids = {v.sysid for v in self.vehicles}
+        for i, f in enumerate(ordered):
+            _check_fault(self.source, f"faults[{i}]", f, self.duration_s, sysids)
+        return dataclasses.replace(self, faults=ordered)
+
+
+def initial_state(scenario: Scenario, sysid: int) -> FloatArray:
+    """The start state ``[V, psi, x, y]`` (4,) of vehicle ``sysid``.
+
+    The leader's random start is around ``leader_path.start_m`` relative to
+    ``leader_path.heading_deg``; a wingman's is around its slot placed about
+    the leader's start pose, relative to the leader's start heading.
+    """
+    v = scenario.vehicle(sysid)
+    if v.role == "leader":
+        path = scenario.leader_path
+        state = v.start.resolve(scenario.seed, sysid, path.start_m, path.heading_deg)
+    else:
+        if v.slot_m is None:
+            raise ValueError(f"{scenario.source}: wingman {sysid} has no slot_m")
+        lead = initial_state(scenario, scenario.leader.sysid)
+        slot = slot_position(lead, v.slot_m)
+        anchor = (float(slot[0]), float(slot[1]))
+        state = v.start.resolve(scenario.seed, sysid, anchor, math.degrees(float(lead[1])))
+    return np.array(state, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def packaged_scenarios() -> list[str]:
+    """Names of the scenarios shipped in :mod:`sitl_formation.scenarios`, sorted."""
+    root = resources.files(_PACKAGE)
+    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(
+    name_or_path: str | os.PathLike[str],
+    overrides: Mapping[str, object] | None = None,
+) -> Scenario:
+    """Load a packaged scenario by name, or a ``.toml`` file by path, then apply overrides.
+
+    ``overrides`` maps dotted keys (``"seed"``, ``"control.solver"``,
+    ``"vehicles[1].start.radius_m"``) to values, which replace the file's
+    before validation; a problem with one is reported with source
+    ``"SOURCE (override)"`` and the override's key as the field.
+    """
+    text, source = _read_source(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(source, "toml", str(e)) from None
+    return _from_dict_with_overrides(data, source, overrides or {})
+
+
+def scenario_from_dict(
+    data: Mapping[str, object],
+    source: str,
+    overrides: Mapping[str, object] | None = None,
+) -> Scenario:
+    """Validate a TOML-shaped mapping (as ``tomllib`` returns it) into a :class:`Scenario`."""
+    return _from_dict_with_overrides(data, source, overrides or {})
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """Split a command-line ``KEY=VALUE``; VALUE is read as a TOML value, else kept as a string.
+
+    ``"seed=3"`` -> ``("seed", 3)``; ``"control.solver=costate"`` ->
+    ``("control.solver", "costate")``; ``"control.q=[2, 2]"`` -> ``("control.q", [2, 2])``.
+    """
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ScenarioError("override", text, "expected KEY=VALUE")
+    try:
+        value: object = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _read_source(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
+    """The TOML text and the source label of a packaged name or a file path."""
+    as_text = os.fspath(name_or_path)
+    packaged = packaged_scenarios()
+    if isinstance(name_or_path, str) and as_text in packaged:
+        source = f"packaged:{as_text}"
+        return resources.files(_PACKAGE).joinpath(f"{as_text}.toml").read_text(encoding="utf-8"), source
+    path = Path(as_text)
+    looks_like_name = isinstance(name_or_path, str) and "/" not in as_text and os.sep not in as_text and not path.suffix
+    if looks_like_name and not path.exists():
+        hint = _did_you_mean(as_text, packaged)
+        raise ScenarioError(
+            as_text,
+            "scenario",
+            f"neither a packaged scenario ({', '.join(packaged)}) nor a file{hint}",
+        )
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ScenarioError(as_text, "file", "not found") from None
+    except IsADirectoryError:
+        raise ScenarioError(as_text, "file", "is a directory, not a .toml file") from None
+    except OSError as e:
+        raise ScenarioError(as_text, "file", f"cannot read: {e.strerror or e}") from None
+    try:
+        return raw.decode("utf-8"), as_text
+    except UnicodeDecodeError as e:
+        raise ScenarioError(as_text, "toml", f"not valid UTF-8 (byte {e.start})") from None
+
+
+# --------------------------------------------------------------------------- overrides
+
+_KEY_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
+
+
+def _from_dict_with_overrides(
+    data: Mapping[str, object], source: str, overrides: Mapping[str, object]
+) -> Scenario:
+    if not overrides:
+        return _build(data, source)
+    merged: dict[str, object] = copy.deepcopy(dict(data))
+    label = f"{source} (override)"
+    for key, value in overrides.items():
+        _apply_override(merged, key, value, label)
+    # A shorter duration_s flies the first part of the file's flight: the file's faults are
+    # checked against the file's own duration, and those after the new end are dropped.
+    file_duration = data.get("duration_s")
+    fault_horizon_s = None
+    if isinstance(file_duration, (int, float)) and not isinstance(file_duration, bool) and file_duration > 0:
+        fault_horizon_s = float(file_duration)
+    try:
+        return _build(merged, source, fault_horizon_s)
+    except ScenarioError as e:
+        for key in overrides:
+            if e.field == key or e.field.startswith((key + ".", key + "[")):
+                raise ScenarioError(label, e.field, e.problem) from None
+        raise
+
+
+def _apply_override(data: dict[str, object], key: str, value: object, label: str) -> None:
+    """Set ``data[key]`` for a dotted key with optional [i] indices, creating tables as needed."""
+    steps: list[str | int] = []
+    for part in key.split("."):
+        m = _KEY_PART.fullmatch(part)
+        if m is None:
+            raise ScenarioError(label, key, "not a key path like 'control.solver' or 'vehicles[1].slot_m'")
+        steps.append(m.group(1))
+        steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
+    node: object = data
+    where = ""
+    for step, nxt in zip(steps, steps[1:] + [None]):
+        last = nxt is None
+        if isinstance(step, int):
+            if not isinstance(node, list) or step >= len(node):
+                size = len(node) if isinstance(node, list) else 0
+                raise ScenarioError(label, key, f"{where} has no element [{step}] (it has {size})")
+            if last:
+                node[step] = value
+            else:
+                node = node[step]
+            where += f"[{step}]"
+            continue
+        if not isinstance(node, dict):
+            raise ScenarioError(label, key, f"{where} is not a table")
+        if last:
+            node[step] = value
+        else:
+            if step not in node:
+                node[step] = {} if isinstance(nxt, str) else []
+            node = node[step]
+        where = _join(where, step)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+class _Missing(enum.Enum):
+    MISSING = enum.auto()
+
+
+_MISSING = _Missing.MISSING
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _fmt(x: float) -> str:
+    """A number as short as it can be without changing it: 0.1, 200, 1e-06, 127.3604."""
+    if isinstance(x, int):
+        return str(x)
+    short = f"{x:g}"
+    return short if float(short) == x else repr(x)
+
+
+def _describe(v: object) -> str:
+    """A value as an error message shows it: its TOML type and, for scalars, the value."""
+    if isinstance(v, bool):
+        return f"boolean {'true' if v else 'false'}"
+    if isinstance(v, int):
+        return f"integer {v}"
+    if isinstance(v, float):
+        return f"float {v!r}"
+    if isinstance(v, str):
+        shown = v if len(v) <= 40 else v[:37] + "..."
+        return f"string {shown!r}"
+    if isinstance(v, Mapping):
+        return "a table"
+    if isinstance(v, (list, tuple)):
+        return f"an array of {len(v)}"
+    if isinstance(v, (date, time)):
+        return f"datetime {v.isoformat()}"
+    if v is None:
+        return "None"
+    return type(v).__name__
+
+
+def _did_you_mean(word: str, choices: Iterable[str]) -> str:
+    close = difflib.get_close_matches(word, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _bounds_text(gt: float | None, ge: float | None, lt: float | None, le: float | None) -> str:
+    lo = f"({_fmt(gt)}" if gt is not None else (f"[{_fmt(ge)}" if ge is not None else None)
+    hi = f"{_fmt(lt)})" if lt is not None else (f"{_fmt(le)}]" if le is not None else None)
+    if lo is not None and hi is not None:
+        return f"must be in {lo}, {hi}"
+    if gt is not None:
+        return f"must be > {_fmt(gt)}"
+    if ge is not None:
+        return f"must be >= {_fmt(ge)}"
+    if lt is not None:
+        return f"must be < {_fmt(lt)}"
+    assert le is not None
+    return f"must be <= {_fmt(le)}"
+
+
+class _Table:
+    """One TOML table being read: typed getters that raise ScenarioError with the field path."""
+
+    def __init__(self, source: str, path: str, data: object, allowed: Sequence[str]) -> None:
+        self.source = source
+        self.path = path
+        if not isinstance(data, Mapping):
+            raise ScenarioError(source, path or "scenario", f"expected a table, got {_describe(data)}")
+        self.data: Mapping[str, object] = data
+        for key in data:
+            if key not in allowed:
+                hint = _did_you_mean(key, allowed) or f" (expected one of: {', '.join(allowed)})"
+                raise ScenarioError(source, self.field(key), f"unknown key {key!r}{hint}")
+
+    def field(self, key: str) -> str:
+        return _join(self.path, key)
+
+    def error(self, key: str, problem: str) -> ScenarioError:
+        return ScenarioError(self.source, self.field(key), problem)
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def _raw(self, key: str, default: object) -> object:
+        if key in self.data:
+            return self.data[key]
+        if default is _MISSING:
+            raise self.error(key, "missing required key")
+        return default
+
+    # scalars ---------------------------------------------------------------
+
+    def number(
+        self,
+        key: str,
+        default: float | _Missing = _MISSING,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> float:
+        return self._number_at(self.field(key), self._raw(key, default), gt, ge, lt, le)
+
+    def _number_at(
+        self, field: str, v: object, gt: float | None, ge: float | None, lt: float | None, le: float | None
+    ) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ScenarioError(self.source, field, f"expected a number, got {_describe(v)}")
+        x = float(v)
+        if not math.isfinite(x):
+            raise ScenarioError(self.source, field, f"must be finite, got {_describe(v)}")
+        if (
+            (gt is not None and not x > gt)
+            or (ge is not None and not x >= ge)
+            or (lt is not None and not x < lt)
+            or (le is not None and not x <= le)
+        ):
+            raise ScenarioError(self.source, field, f"{_bounds_text(gt, ge, lt, le)}, got {_fmt(x)}")
+        return x
+
+    def integer(
+        self, key: str, default: int | _Missing = _MISSING, *, ge: int | None = None, le: int | None = None
+    ) -> int:
+        v = self._raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.error(key, f"expected an integer, got {_describe(v)}")
+        if (ge is not None and v < ge) or (le is not None and v > le):
+            raise self.error(key, f"{_bounds_text(None, ge, None, le)}, got {v}")
+        return v
+
+    def optional_integer(self, key: str, *, ge: int | None = None, le: int | None = None) -> int | None:
+        return self.integer(key, ge=ge, le=le) if self.has(key) else None
+
+    def string(self, key: str, default: str | _Missing = _MISSING, *, nonempty: bool = False) -> str:
+        v = self._raw(key, default)
+        if not isinstance(v, str):
+            raise self.error(key, f"expected a string, got {_describe(v)}")
+        if nonempty and not v.strip():
+            raise self.error(key, "must not be empty")
+        return v
+
+    def choice(self, key: str, choices: Sequence[str], default: str | _Missing = _MISSING) -> str:
+        v = self.string(key, default)
+        if v not in choices:
+            options = " | ".join(repr(c) for c in choices)
+            raise self.error(key, f"must be one of {options}, got {v!r}{_did_you_mean(v, choices)}")
+        return v
+
+    # arrays of numbers -------------------------------------------------------
+
+    def numbers(
+        self,
+        key: str,
+        n: int,
+        default: tuple[float, ...] | _Missing = _MISSING,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
+    ) -> tuple[float, ...]:
+        v = self._raw(key, default)
+        if not isinstance(v, (list, tuple)):
+            raise self.error(key, f"expected an array of {n} numbers, got {_describe(v)}")
+        if len(v) != n:
+            raise self.error(key, f"expected an array of {n} numbers, got an array of {len(v)}")
+        return tuple(self._number_at(f"{self.field(key)}[{i}]", x, gt, ge, lt, le) for i, x in enumerate(v))
+
+    def pair(self, key: str, default: tuple[float, float] | _Missing = _MISSING, **bounds: float) -> tuple[float, float]:
+        a, b = self.numbers(key, 2, default, **bounds)
+        return a, b
+
+    def quad(
+        self, key: str, default: tuple[float, float, float, float] | _Missing = _MISSING, **bounds: float
+    ) -> tuple[float, float, float, float]:
+        a, b, c, d = self.numbers(key, 4, default, **bounds)
+        return a, b, c, d
+
+    def ordered_pair(
+        self, key: str, default: tuple[float, float] | _Missing = _MISSING, *, strict: bool, **bounds: float
+    ) -> tuple[float, float]:
+        lo, hi = self.pair(key, default, **bounds)
+        if lo > hi or (strict and lo == hi):
+            relation = "less than" if strict else "at most"
+            raise self.error(key, f"the low value {_fmt(lo)} must be {relation} the high value {_fmt(hi)}")
+        return lo, hi
+
+    # sub-tables ----------------------------------------------------------------
+
+    def table(self, key: str, allowed: Sequence[str], *, required: bool = False) -> _Table:
+        if key not in self.data and required:
+            raise self.error(key, "missing required table")
+        return _Table(self.source, self.field(key), self.data.get(key, {}), allowed)
+
+    def tables(self, key: str, allowed: Sequence[str], *, required: bool = False) -> list[_Table]:
+        if key not in self.data:
+            if required:
+                raise self.error(key, "missing required array of tables")
+            return []
+        v = self.data[key]
+        if not isinstance(v, (list, tuple)):
+            raise self.error(key, f"expected an array of tables, got {_describe(v)}")
+        return [_Table(self.source, f"{self.field(key)}[{i}]", item, allowed) for i, item in enumerate(v)]
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+_TOP_KEYS = tuple(k for k in _field_names(Scenario) if k != "source")
+_VEHICLE_KEYS = _field_names(VehicleSpec)
+_FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
+_RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
+_FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
+
+
+def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | None = None) -> Scenario:
+    """Validate ``data``; faults may lie up to ``fault_horizon_s`` if later than duration_s, then are cut."""
+    top = _Table(source, "", data, _TOP_KEYS)
+    name = top.string("name", nonempty=True)
+    description = top.string("description", "")
+    seed = top.integer("seed", 0, ge=0, le=2**63 - 1)
+    duration_s = top.number("duration_s", gt=0.0)
+    ts_s = top.number("ts_s", gt=0.0, le=duration_s)
+    home = _home(top.table("home", _field_names(Home)))
+    control = _control(top.table("control", _field_names(ControlConfig)))
+    estimation = _estimation(top.table("estimation", _field_names(EstimationConfig)))
+    noise = _noise(top.table("noise", _field_names(NoiseConfig)))
+    link = _link(top.table("link", _field_names(LinkConfig)))
+    leader_path = _leader_path(top.table("leader_path", _field_names(LeaderPath), required=True), control)
+    vehicles = _vehicles(top, control)
+    horizon_s = max(duration_s, fault_horizon_s or 0.0)
+    faults = tuple(f for f in _faults(top, horizon_s, {v.sysid for v in vehicles}) if f.at_s <= duration_s)
+    return Scenario(
+        name=name,
+        description=description,
+        source=source,
+        seed=seed,
+        duration_s=duration_s,
+        ts_s=ts_s,
+        home=home,
+        control=control,
+        estimation=estimation,
+        noise=noise,
+        leader_path=leader_path,
+        vehicles=vehicles,
+        faults=faults,
+        link=link,
+    )
+
+
+def _home(t: _Table) -> Home:
+    d = Home()
+    lat = t.number("lat_deg", d.lat_deg, ge=-90.0, le=90.0)
+    lon = t.number("lon_deg", d.lon_deg, ge=-180.0, le=180.0)
+    alt = t.number("alt_m", d.alt_m, ge=-500.0, le=20000.0)
+    if lat == 0.0 and lon == 0.0:
+        raise t.error("lon_deg" if t.has("lon_deg") else "lat_deg", "home at (0, 0): ground stations hide vehicles there")
+    return Home(lat_deg=lat, lon_deg=lon, alt_m=alt)
+
+
+def _control(t: _Table) -> ControlConfig:
+    d = ControlConfig()
+    return ControlConfig(
+        solver=cast(Solver, t.choice("solver", SOLVERS, d.solver)),
+        horizon=t.integer("horizon", d.horizon, ge=1, le=10000),
+        q=t.pair("q", d.q, ge=0.0),
+        r=t.pair("r", d.r, gt=0.0),
+        p=t.pair("p", d.p, ge=0.0),
+        u_max_mps2=t.pair("u_max_mps2", d.u_max_mps2, gt=0.0),
+        v_bounds_mps=t.ordered_pair("v_bounds_mps", d.v_bounds_mps, strict=True, gt=0.0),
+        v_penalty=t.number("v_penalty", d.v_penalty, ge=0.0),
+        tol=t.number("tol", d.tol, gt=0.0),
+        max_iter=t.integer("max_iter", d.max_iter, ge=1),
+        costate_epsilon=t.number("costate_epsilon", d.costate_epsilon, gt=0.0),
+        costate_max_iter=t.integer("costate_max_iter", d.costate_max_iter, ge=1),
+    )
+
+
+def _estimation(t: _Table) -> EstimationConfig:
+    d = EstimationConfig()
+    return EstimationConfig(
+        p0_lambda=t.number("p0_lambda", d.p0_lambda, gt=0.0),
+        link_timeout_s=t.number("link_timeout_s", d.link_timeout_s, gt=0.0),
+        tracker_q_std=t.quad("tracker_q_std", d.tracker_q_std, ge=0.0),
+        tracker_drop_after_s=t.number("tracker_drop_after_s", d.tracker_drop_after_s, gt=0.0),
+    )
+
+
+def _noise(t: _Table) -> NoiseConfig:
+    d = NoiseConfig()
+    return NoiseConfig(
+        process_std=t.quad("process_std", d.process_std, ge=0.0),
+        gps_std_m=t.number("gps_std_m", d.gps_std_m, ge=0.0),
+        speed_std_mps=t.number("speed_std_mps", d.speed_std_mps, ge=0.0),
+        heading_std_rad=t.number("heading_std_rad", d.heading_std_rad, ge=0.0),
+        radar_std_m=t.number("radar_std_m", d.radar_std_m, ge=0.0),
+        radar_range_m=t.number("radar_range_m", d.radar_range_m, gt=0.0),
+    )
+
+
+def _link(t: _Table) -> LinkConfig:
+    d = LinkConfig()
+    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=1.0), latency_s=t.number("latency_s", d.latency_s, ge=0.0))
+
+
+def _check_speed(t: _Table, key: str, speeds: Sequence[float], control: ControlConfig) -> None:
+    lo, hi = control.v_bounds_mps
+    if any(not lo <= s <= hi for s in speeds):
+        shown = ", ".join(_fmt(s) for s in speeds)
+        raise t.error(key, f"{shown} m/s is outside control.v_bounds_mps [{_fmt(lo)}, {_fmt(hi)}]")
+
+
+def _leader_path(t: _Table, control: ControlConfig) -> LeaderPath:
+    d = LeaderPath()
+    speed = t.number("speed_mps", d.speed_mps, gt=0.0)
+    _check_speed(t, "speed_mps", [speed], control)
+    heading = t.number("heading_deg", d.heading_deg, ge=-360.0, le=360.0)
+    start = t.pair("start_m", d.start_m)
+    rows = t.tables("segments", _field_names(PathSegment), required=True)
+    if not rows:
+        raise t.error("segments", "needs at least one segment")
+    segments = []
+    u2_max = control.u_max_mps2[1]
+    for row in rows:
+        duration = row.number("duration_s", gt=0.0)
+        rate = row.number("turn_rate_deg_s", 0.0)
+        lateral = speed * math.radians(abs(rate))
+        if lateral > u2_max:
+            raise row.error(
+                "turn_rate_deg_s",
+                f"{_fmt(rate)} deg/s at {_fmt(speed)} m/s needs {lateral:.3g} m/s^2 of lateral acceleration, "
+                f"more than control.u_max_mps2[1] = {_fmt(u2_max)}",
+            )
+        segments.append(PathSegment(duration_s=duration, turn_rate_deg_s=rate))
+    return LeaderPath(speed_mps=speed, heading_deg=heading, start_m=start, segments=tuple(segments))
+
+
+def _start(t: _Table, control: ControlConfig) -> StartSpec:
+    kind = cast(StartKind, t.choice("kind", START_KINDS))
+    other = _RANDOM_KEYS if kind == "fixed" else _FIXED_KEYS
+    for key in other:
+        if t.has(key):
+            raise t.error(key, f"only used with kind = {'random' if kind == 'fixed' else 'fixed'!r}, not {kind!r}")
+    if kind == "fixed":
+        speed = t.number("speed_mps", gt=0.0)
+        _check_speed(t, "speed_mps", [speed], control)
+        return StartSpec(
+            kind="fixed",
+            x_m=t.number("x_m"),
+            y_m=t.number("y_m"),
+            speed_mps=speed,
+            heading_deg=t.number("heading_deg", ge=-360.0, le=360.0),
+        )
+    d = StartSpec(kind="random")
+    radius = t.number("radius_m", ge=0.0)
+    speeds = t.ordered_pair("speed_range_mps", d.speed_range_mps, strict=False, gt=0.0)
+    _check_speed(t, "speed_range_mps", speeds, control)
+    headings = t.ordered_pair("heading_range_deg", d.heading_range_deg, strict=False, ge=-180.0, le=180.0)
+    return StartSpec(kind="random", radius_m=radius, speed_range_mps=speeds, heading_range_deg=headings)
+
+
+def _vehicles(top: _Table, control: ControlConfig) -> tuple[VehicleSpec, ...]:
+    rows = top.tables("vehicles", _VEHICLE_KEYS, required=True)
+    if not rows:
+        raise top.error("vehicles", "needs at least one vehicle")
+    first_row: dict[int, str] = {}
+    leader: tuple[int, str] | None = None  # sysid, row
+    for row in rows:  # sysids and roles first, so that `follows` can be checked against them
+        sysid = row.integer("sysid", ge=SYSID_MIN, le=SYSID_MAX)
+        if sysid in first_row:
+            raise row.error("sysid", f"duplicate sysid {sysid} (also {first_row[sysid]})")
+        first_row[sysid] = row.path
+        if row.choice("role", ROLES) == "leader":
+            if leader is not None:
+                raise row.error("role", f"a second leader (the first is {leader[1]}); exactly one is allowed")
+            leader = (sysid, row.path)
+    if leader is None:
+        raise top.error("vehicles", "no vehicle has role = 'leader'; exactly one is needed")
+    leader_sysid = leader[0]
+
+    out: list[VehicleSpec] = []
+    slots: dict[tuple[float, float], str] = {}
+    for row in rows:
+        sysid = row.integer("sysid")
+        role = cast(Role, row.choice("role", ROLES))
+        slot: tuple[float, float] | None = None
+        follows: int | None = None
+        if role == "leader":
+            for key in ("slot_m", "follows"):
+                if row.has(key):
+                    raise row.error(key, "only wingmen have one; the leader flies the leader_path")
+        else:
+            if not row.has("slot_m"):
+                raise row.error("slot_m", "a wingman needs a slot_m = [forward, right] in the leader's frame")
+            slot = row.pair("slot_m")
+            if slot == (0.0, 0.0):
+                raise row.error("slot_m", "(0, 0) is the leader's own position")
+            if slot in slots:
+                raise row.error("slot_m", f"the same slot as {slots[slot]}")
+            slots[slot] = row.path
+            follows = row.integer("follows", leader_sysid)
+            if follows not in first_row:
+                raise row.error("follows", f"no vehicle has sysid {follows}")
+            if follows != leader_sysid:
+                raise row.error("follows", f"sysid {follows} is a wingman; wingmen follow the leader ({leader_sysid})")
+        if not row.has("start"):
+            raise row.error("start", "missing required table")
+        start = _start(row.table("start", ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)), control)
+        out.append(VehicleSpec(sysid=sysid, role=role, start=start, slot_m=slot, follows=follows))
+    return tuple(out)
+
+
+def _faults(top: _Table, duration_s: float, sysids: set[int]) -> tuple[LinkFault, ...]:
+    out: list[LinkFault] = []
+    for row in top.tables("faults", _FAULT_KEYS):
+        action = cast(FaultAction, row.choice("action", FAULT_ACTIONS))
+        if action != "degrade":
+            for key in ("loss", "latency_s"):
+                if row.has(key):
+                    raise row.error(key, f"only used with action = 'degrade', not {action!r}")
+        elif not (row.has("loss") or row.has("latency_s")):
+            raise row.error("action", "a 'degrade' needs loss or latency_s")
+        fault = LinkFault(
+            at_s=row.number("at_s"),
+            action=action,
+            from_sysid=row.optional_integer("from"),
+            to_sysid=row.optional_integer("to"),
+            loss=row.number("loss", 0.0),
+            latency_s=row.number("latency_s", 0.0),
+        )
+        _check_fault(top.source, row.path, fault, duration_s, sysids)
+        out.append(fault)
+    return tuple(sorted(out, key=lambda f: f.at_s))
+
+
+def _check_fault(source: str, path: str, f: LinkFault, duration_s: float, sysids: set[int]) -> None:
+    """Ranges and cross-references of one fault; shared by the loader and Scenario.with_faults."""
+
+    def fail(key: str, problem: str) -> ScenarioError:
+        return ScenarioError(source, _join(path, key), problem)
+
+    if not 0.0 <= f.at_s <= duration_s:
+        raise fail("at_s", f"must be in [0, duration_s = {_fmt(duration_s)}], got {_fmt(f.at_s)}")
+    if f.action not in FAULT_ACTIONS:
+        raise fail("action", f"must be one of {' | '.join(repr(a) for a in FAULT_ACTIONS)}, got {f.action!r}")
+    for key, sysid in (("from", f.from_sysid), ("to", f.to_sysid)):
+        if sysid is not None and sysid not in sysids:
+            raise fail(key, f"no vehicle has sysid {sysid}")
+    if f.from_sysid is not None and f.from_sysid == f.to_sysid:
+        raise fail("to", f"the link from {f.from_sysid} to itself")
+    if not 0.0 <= f.loss <= 1.0:
+        raise fail("loss", f"must be in [0, 1], got {_fmt(f.loss)}")
+    if not (f.latency_s >= 0.0 and math.isfinite(f.latency_s)):
+        raise fail("latency_s", f"must be >= 0, got {_fmt(f.latency_s)}")
