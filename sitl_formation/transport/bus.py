@@ -1,0 +1,44 @@
+"""The process-level bus: one small interface over Zenoh, UDP or memory.
+
+A *channel* is ``PLANE/SENDER`` where ``PLANE`` is one of :data:`PLANES` and
+``SENDER`` the publishing process's sysid (the ground is 255). Subscribers name
+a plane and receive every message published on it by anyone but themselves, as
+raw bytes; the bytes say who sent them (MAVLink frames carry their sysid, sim
+messages their own field).
+
+Planes (see the README's table):
+
+=============  ===========================  =====================================
+plane          carries                      who publishes -> who subscribes
+=============  ===========================  =====================================
+``v2v``        MAVLink 2 frames, one        vehicles -> vehicles (the radio: can
+               bundle a tick                be killed, lossy, delayed)
+``tlm``        MAVLink 2 frames             vehicles -> ground
+``cmd``        MAVLink 2 frames             ground -> vehicles
+``sim/tick``   JSON: the clock tick         ground -> vehicles (never faulted)
+``sim/done``   JSON: a vehicle's tick done  vehicles -> ground
+``sim/ready``  JSON: a process is up        vehicles -> ground
+``sim/ctl``    JSON: link faults, stop      CLI -> ground
+=============  ===========================  =====================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+PLANES = ("v2v", "tlm", "cmd", "sim/tick", "sim/done", "sim/ready", "sim/ctl")
+GROUND_SYSID = 255
+CLI_SYSID = 254
+
+Handler = Callable[[bytes], None]
+
+
+class Bus(Protocol):
+    """Publish bytes on a plane; receive a plane's bytes in a callback (called from any thread)."""
+
+    def publish(self, plane: str, data: bytes) -> None: ...
+
+    def subscribe(self, plane: str, handler: Handler) -> None: ...
+
+    def close(self) -> None: ...
