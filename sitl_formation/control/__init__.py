@@ -1,0 +1,28 @@
+"""NMPTC of Section III of the paper: the optimal control problem and its solvers.
+
+Problem (:class:`NMPTCProblem`): minimize the tracking cost of eq. (3) over the
+input sequence ``u_0..u_{N-1}``, the states following the Euler design model of
+eq. (2) (single shooting), subject to the input box of eq. (4) and to the
+paper's speed "state saturation" ``v_min <= V_k <= v_max`` (k = 1..N) as a soft
+quadratic penalty. Solvers (:func:`solve`):
+
+* ``"newton"`` (default): projected Newton with the exact Hessian by a Riccati
+  recursion; the box exactly.
+* ``"costate"``: the paper's gradient method with costates and the KKT penalty
+  of eq. (5)-(6) for the box.
+
+``reference.solve_reference`` (scipy L-BFGS-B, pure numpy) is an independent
+check for tests and benchmarks; it is not imported here.
+
+Usage::
+
+    problem = NMPTCProblem(horizon=50, ts=0.1, solver="newton")
+    warmup()                                # JIT compile at start-up
+    sol = solve(problem, x0, y_ref, warm)   # x0 (4,), y_ref (N+1, 2), warm (N, 2) | None
+    u_cmd = sol.u[0]; warm = shift_inputs(sol.u)
+"""
+
+from sitl_formation.control.problem import NMPTCProblem, Solution
+from sitl_formation.control.solver import shift_inputs, solve, warmup
+
+__all__ = ["NMPTCProblem", "Solution", "solve", "shift_inputs", "warmup"]

@@ -1,0 +1,668 @@
+"""numba kernels of the NMPTC solvers (plain float64 arrays, no Python objects).
+
+Notation (see :mod:`sitl_formation.control.problem`): states ``x = [V, psi, x, y]``,
+inputs ``u = [u1, u2]``, design model eq. (2) ``f_d(x, u) = x + Ts f_c(x, u)``,
+cost eq. (3), box eq. (4), the speed band as a soft penalty on ``V_k``, k=1..N,
+counted in the stage cost ``l_k(x_k)`` (k=1..N-1) and the terminal cost
+``phi(x_N)``.
+
+Costates (first-order adjoint)::
+
+    lambda_N = dphi/dx_N,   lambda_k = dl_k/dx_k + A_k' lambda_{k+1},
+    g_k = dJ/du_k = R u_k + B_k' lambda_{k+1},     A_k, B_k = df_d/dx, df_d/du at (x_k, u_k).
+
+Newton direction (second-order adjoint as a Riccati recursion): the Hessian of
+the reduced objective is that of the LQ problem with stage blocks
+
+    Qxx_k = d2 l_k/dx2 + sum_i lambda_{k+1,i} d2 f_d,i/dx2,
+    Qxu_k = sum_i lambda_{k+1,i} d2 f_d,i/dx du,   Quu_k = R,
+    dx_{k+1} = A_k dx_k + B_k du_k,  dx_0 = 0,  linear term g_k' du_k,
+
+solved by the backward DDP/LQR recursion restricted at each stage to the free
+inputs, then a forward pass on the linear dynamics. Gauss-Newton = the same
+with the lambda terms dropped (always positive definite since R > 0).
+
+All kernels are compiled lazily on first call (``cache=True`` when numba can
+find a writable cache directory, silently without a disk cache otherwise).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numba import njit  # type: ignore[import-untyped, unused-ignore]
+
+# Layout of the packed parameter array (see NMPTCProblem.params).
+P_TS = 0
+P_Q1 = 1
+P_Q2 = 2
+P_R1 = 3
+P_R2 = 4
+P_P1 = 5
+P_P2 = 6
+P_UMAX1 = 7
+P_UMAX2 = 8
+P_VMIN = 9
+P_VMAX = 10
+P_VPEN = 11
+P_TOL = 12
+P_MAXIT = 13
+P_EPS0 = 14
+P_EPSILON = 15
+P_MU0 = 16
+P_GROWTH = 17
+P_MUMAX = 18
+P_KKTTOL = 19
+P_CMAXIT = 20
+NPAR = 21
+
+# Layout of the info array the solver kernels fill.
+I_COST = 0
+I_PEN = 1
+I_OBJ = 2
+I_ITER = 3
+I_CONV = 4
+I_PGINF = 5
+I_VIOL = 6
+I_NGN = 7  # newton: iterations that fell back to Gauss-Newton; costate: outer (KKT) rounds
+I_MU1 = 8
+I_MU2 = 9
+NINFO = 10
+
+V_FLOOR = 1e-3  # a rollout with V_k below this is rejected (infinite objective)
+ARMIJO_SIGMA = 1e-4
+ARMIJO_BETA = 0.5
+MAX_BACKTRACK = 40
+
+
+def _make_jit() -> Callable[[Callable[..., Any]], Any]:
+    def deco(fn: Callable[..., Any]) -> Any:
+        try:
+            return njit(cache=True, nogil=True)(fn)
+        except RuntimeError:
+            # "cannot cache function ...: no locator available": no writable
+            # cache dir anywhere; compile in memory instead.
+            return njit(cache=False, nogil=True)(fn)
+
+    return deco
+
+
+_jit = _make_jit()
+
+
+@_jit
+def rollout(x0, u, ts, xs):  # type: ignore[no-untyped-def]
+    """States of f_d under u into xs (N+1, 4); False if some V_k < V_FLOOR (k < N)."""
+    n = u.shape[0]
+    v = x0[0]
+    psi = x0[1]
+    px = x0[2]
+    py = x0[3]
+    xs[0, 0] = v
+    xs[0, 1] = psi
+    xs[0, 2] = px
+    xs[0, 3] = py
+    ok = True
+    for k in range(n):
+        if v < V_FLOOR:
+            ok = False
+            v = V_FLOOR
+        c = math.cos(psi)
+        s = math.sin(psi)
+        vn = v + ts * u[k, 0]
+        psi = psi + ts * u[k, 1] / v
+        px = px + ts * v * c
+        py = py + ts * v * s
+        v = vn
+        xs[k + 1, 0] = v
+        xs[k + 1, 1] = psi
+        xs[k + 1, 2] = px
+        xs[k + 1, 3] = py
+    return ok
+
+
+@_jit
+def objective(xs, u, yref, par):  # type: ignore[no-untyped-def]
+    """(J of eq. (3), speed-band penalty) for states xs and inputs u."""
+    n = u.shape[0]
+    q1 = par[P_Q1]
+    q2 = par[P_Q2]
+    r1 = par[P_R1]
+    r2 = par[P_R2]
+    vmin = par[P_VMIN]
+    vmax = par[P_VMAX]
+    cost = 0.0
+    for k in range(n):
+        ex = yref[k, 0] - xs[k, 2]
+        ey = yref[k, 1] - xs[k, 3]
+        cost += q1 * ex * ex + q2 * ey * ey + r1 * u[k, 0] * u[k, 0] + r2 * u[k, 1] * u[k, 1]
+    ex = yref[n, 0] - xs[n, 2]
+    ey = yref[n, 1] - xs[n, 3]
+    cost += par[P_P1] * ex * ex + par[P_P2] * ey * ey
+    pen = 0.0
+    for k in range(1, n + 1):
+        v = xs[k, 0]
+        if v > vmax:
+            pen += (v - vmax) * (v - vmax)
+        elif v < vmin:
+            pen += (vmin - v) * (vmin - v)
+    return 0.5 * cost, 0.5 * par[P_VPEN] * pen
+
+
+@_jit
+def _dpen(v, vmin, vmax, vpen):  # type: ignore[no-untyped-def]
+    if v > vmax:
+        return vpen * (v - vmax)
+    if v < vmin:
+        return vpen * (v - vmin)
+    return 0.0
+
+
+@_jit
+def _d2pen(v, vmin, vmax, vpen):  # type: ignore[no-untyped-def]
+    if v > vmax or v < vmin:
+        return vpen
+    return 0.0
+
+
+@_jit
+def gradient(xs, u, yref, par, lam, g):  # type: ignore[no-untyped-def]
+    """Costates lam[k] = lambda_k (k = 1..N) and the gradient g (N, 2) of J + pen."""
+    n = u.shape[0]
+    ts = par[P_TS]
+    q1 = par[P_Q1]
+    q2 = par[P_Q2]
+    r1 = par[P_R1]
+    r2 = par[P_R2]
+    vmin = par[P_VMIN]
+    vmax = par[P_VMAX]
+    vpen = par[P_VPEN]
+    lv = _dpen(xs[n, 0], vmin, vmax, vpen)
+    lp = 0.0
+    lx = -par[P_P1] * (yref[n, 0] - xs[n, 2])
+    ly = -par[P_P2] * (yref[n, 1] - xs[n, 3])
+    lam[n, 0] = lv
+    lam[n, 1] = lp
+    lam[n, 2] = lx
+    lam[n, 3] = ly
+    for k in range(n - 1, -1, -1):
+        v = xs[k, 0]
+        g[k, 0] = r1 * u[k, 0] + ts * lv
+        g[k, 1] = r2 * u[k, 1] + ts / v * lp
+        if k == 0:
+            break
+        psi = xs[k, 1]
+        c = math.cos(psi)
+        s = math.sin(psi)
+        nv = lv - ts * u[k, 1] / (v * v) * lp + ts * c * lx + ts * s * ly + _dpen(v, vmin, vmax, vpen)
+        npsi = lp + ts * v * (c * ly - s * lx)
+        lx = lx - q1 * (yref[k, 0] - xs[k, 2])
+        ly = ly - q2 * (yref[k, 1] - xs[k, 3])
+        lv = nv
+        lp = npsi
+        lam[k, 0] = lv
+        lam[k, 1] = lp
+        lam[k, 2] = lx
+        lam[k, 3] = ly
+
+
+@_jit
+def newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d):  # type: ignore[no-untyped-def]
+    """Newton (exact=True) or Gauss-Newton direction on the free inputs into d (N, 2).
+
+    ``free`` (N, 2) bool; non-free components get d = 0 here. Returns False if a
+    stage's reduced Quu is not positive definite (only possible when exact).
+    """
+    n = u.shape[0]
+    ts = par[P_TS]
+    q1 = par[P_Q1]
+    q2 = par[P_Q2]
+    r1 = par[P_R1]
+    r2 = par[P_R2]
+    vmin = par[P_VMIN]
+    vmax = par[P_VMAX]
+    vpen = par[P_VPEN]
+    S = np.zeros((4, 4))
+    sv = np.zeros(4)
+    A = np.zeros((4, 4))
+    SA = np.empty((4, 4))
+    Qxx = np.empty((4, 4))
+    Qux = np.empty((2, 4))
+    qx = np.empty(4)
+    S[0, 0] = _d2pen(xs[n, 0], vmin, vmax, vpen)
+    S[2, 2] = par[P_P1]
+    S[3, 3] = par[P_P2]
+    for i in range(4):
+        A[i, i] = 1.0
+    for k in range(n - 1, -1, -1):
+        v = xs[k, 0]
+        psi = xs[k, 1]
+        c = math.cos(psi)
+        s = math.sin(psi)
+        u2 = u[k, 1]
+        A[1, 0] = -ts * u2 / (v * v)
+        A[2, 0] = ts * c
+        A[2, 1] = -ts * v * s
+        A[3, 0] = ts * s
+        A[3, 1] = ts * v * c
+        b0 = ts
+        b1 = ts / v
+        # SA = S A
+        for i in range(4):
+            for j in range(4):
+                acc = 0.0
+                for m in range(4):
+                    acc += S[i, m] * A[m, j]
+                SA[i, j] = acc
+        # Qxx = Lxx + A' S A
+        for i in range(4):
+            for j in range(i, 4):
+                acc = 0.0
+                for m in range(4):
+                    acc += A[m, i] * SA[m, j]
+                Qxx[i, j] = acc
+        Qxx[0, 0] += _d2pen(v, vmin, vmax, vpen)
+        Qxx[2, 2] += q1
+        Qxx[3, 3] += q2
+        for j in range(4):
+            Qux[0, j] = b0 * SA[0, j]
+            Qux[1, j] = b1 * SA[1, j]
+        quu00 = r1 + b0 * b0 * S[0, 0]
+        quu01 = b0 * b1 * S[0, 1]
+        quu11 = r2 + b1 * b1 * S[1, 1]
+        if exact:
+            l1 = lam[k + 1, 1]
+            l2 = lam[k + 1, 2]
+            l3 = lam[k + 1, 3]
+            Qxx[0, 0] += l1 * 2.0 * ts * u2 / (v * v * v)
+            Qxx[0, 1] += -ts * (l2 * s - l3 * c)
+            Qxx[1, 1] += -ts * v * (l2 * c + l3 * s)
+            Qux[1, 0] += -ts / (v * v) * l1
+        for i in range(4):
+            for j in range(i):
+                Qxx[i, j] = Qxx[j, i]
+        for i in range(4):
+            acc = 0.0
+            for m in range(4):
+                acc += A[m, i] * sv[m]
+            qx[i] = acc
+        qu0 = g[k, 0] + b0 * sv[0]
+        qu1 = g[k, 1] + b1 * sv[1]
+        f0 = free[k, 0]
+        f1 = free[k, 1]
+        for j in range(4):
+            kgain[k, 0, j] = 0.0
+            kgain[k, 1, j] = 0.0
+        kff[k, 0] = 0.0
+        kff[k, 1] = 0.0
+        if f0 and f1:
+            det = quu00 * quu11 - quu01 * quu01
+            if quu00 <= 0.0 or quu11 <= 0.0 or det <= 1e-13 * quu00 * quu11:
+                return False
+            i00 = quu11 / det
+            i01 = -quu01 / det
+            i11 = quu00 / det
+            for j in range(4):
+                kgain[k, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+                kgain[k, 1, j] = -(i01 * Qux[0, j] + i11 * Qux[1, j])
+            kff[k, 0] = -(i00 * qu0 + i01 * qu1)
+            kff[k, 1] = -(i01 * qu0 + i11 * qu1)
+        elif f0:
+            if quu00 <= 1e-13 * r1:
+                return False
+            for j in range(4):
+                kgain[k, 0, j] = -Qux[0, j] / quu00
+            kff[k, 0] = -qu0 / quu00
+        elif f1:
+            if quu11 <= 1e-13 * r2:
+                return False
+            for j in range(4):
+                kgain[k, 1, j] = -Qux[1, j] / quu11
+            kff[k, 1] = -qu1 / quu11
+        if k == 0:
+            break
+        # S = Qxx + Qux' K,  s = qx + Qux' kff
+        for i in range(4):
+            for j in range(i, 4):
+                val = Qxx[i, j] + Qux[0, i] * kgain[k, 0, j] + Qux[1, i] * kgain[k, 1, j]
+                S[i, j] = val
+            sv[i] = qx[i] + Qux[0, i] * kff[k, 0] + Qux[1, i] * kff[k, 1]
+        for i in range(4):
+            for j in range(i):
+                S[i, j] = S[j, i]
+    # forward pass on the linear dynamics, dx_0 = 0
+    dx0 = 0.0
+    dx1 = 0.0
+    dx2 = 0.0
+    dx3 = 0.0
+    for k in range(n):
+        du0 = kff[k, 0] + kgain[k, 0, 0] * dx0 + kgain[k, 0, 1] * dx1 + kgain[k, 0, 2] * dx2 + kgain[k, 0, 3] * dx3
+        du1 = kff[k, 1] + kgain[k, 1, 0] * dx0 + kgain[k, 1, 1] * dx1 + kgain[k, 1, 2] * dx2 + kgain[k, 1, 3] * dx3
+        d[k, 0] = du0
+        d[k, 1] = du1
+        v = xs[k, 0]
+        psi = xs[k, 1]
+        c = math.cos(psi)
+        s = math.sin(psi)
+        n0 = dx0 + ts * du0
+        n1 = dx1 - ts * u[k, 1] / (v * v) * dx0 + ts / v * du1
+        n2 = dx2 + ts * c * dx0 - ts * v * s * dx1
+        n3 = dx3 + ts * s * dx0 + ts * v * c * dx1
+        dx0 = n0
+        dx1 = n1
+        dx2 = n2
+        dx3 = n3
+    return True
+
+
+@_jit
+def _clip(val, lo, hi):  # type: ignore[no-untyped-def]
+    if val < lo:
+        return lo
+    if val > hi:
+        return hi
+    return val
+
+
+@_jit
+def projected_gradient(u, g, par):  # type: ignore[no-untyped-def]
+    """(||u - P(u - g)||_inf, ||u - P(u - g)||_2) on the box of eq. (4)."""
+    n = u.shape[0]
+    pinf = 0.0
+    p2 = 0.0
+    for k in range(n):
+        for j in range(2):
+            um = par[P_UMAX1 + j]
+            w = u[k, j] - _clip(u[k, j] - g[k, j], -um, um)
+            aw = abs(w)
+            if aw > pinf:
+                pinf = aw
+            p2 += w * w
+    return pinf, math.sqrt(p2)
+
+
+@_jit
+def box_violation(u, par):  # type: ignore[no-untyped-def]
+    n = u.shape[0]
+    viol = 0.0
+    for k in range(n):
+        for j in range(2):
+            q = abs(u[k, j]) - par[P_UMAX1 + j]
+            if q > viol:
+                viol = q
+    return viol
+
+
+@_jit
+def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
+    """Bertsekas' projected Newton on the 2N inputs; u (N, 2) in: start (in the box), out: solution.
+
+    Per iteration: gradient by costates; epsilon-active set I+ (eps = min(eps0,
+    ||u - P(u - g)||_2)); direction: exact-Hessian Newton (Riccati) on the free
+    inputs, Gauss-Newton if some stage's reduced Quu is not positive definite,
+    -g_i / r_j on I+; projected Armijo backtracking (Bertsekas 1982, eq. (30)).
+    Stops when ||u - P(u - g)||_inf <= tol. Fills xs (N+1, 4) and info.
+    """
+    n = u.shape[0]
+    ts = par[P_TS]
+    tol = par[P_TOL]
+    max_iter = int(par[P_MAXIT])
+    eps0 = par[P_EPS0]
+    r1 = par[P_R1]
+    r2 = par[P_R2]
+    xs_t = np.empty((n + 1, 4))
+    u_t = np.empty((n, 2))
+    lam = np.zeros((n + 1, 4))
+    g = np.empty((n, 2))
+    d = np.empty((n, 2))
+    free = np.empty((n, 2), dtype=np.bool_)
+    kgain = np.empty((n, 2, 4))
+    kff = np.empty((n, 2))
+    rollout(x0, u, ts, xs)
+    cost, pen = objective(xs, u, yref, par)
+    f = cost + pen
+    c_t = cost
+    p_t = pen
+    f_t = f
+    it = 0
+    n_gn = 0
+    converged = False
+    pinf = 0.0
+    while True:
+        gradient(xs, u, yref, par, lam, g)
+        pinf, p2 = projected_gradient(u, g, par)
+        if pinf <= tol:
+            converged = True
+            break
+        if it >= max_iter:
+            break
+        eps = min(eps0, p2)
+        for k in range(n):
+            for j in range(2):
+                um = par[P_UMAX1 + j]
+                act = (u[k, j] <= -um + eps and g[k, j] > 0.0) or (u[k, j] >= um - eps and g[k, j] < 0.0)
+                free[k, j] = not act
+        accepted = False
+        for mode in range(2):
+            exact = mode == 0
+            ok = newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d)
+            if not ok:
+                continue
+            if not exact:
+                n_gn += 1
+            for k in range(n):
+                if not free[k, 0]:
+                    d[k, 0] = -g[k, 0] / r1
+                if not free[k, 1]:
+                    d[k, 1] = -g[k, 1] / r2
+            alpha = 1.0
+            slack = 8.0 * 2.2e-16 * max(abs(f), 1.0)
+            for _ in range(MAX_BACKTRACK):
+                pred = 0.0
+                for k in range(n):
+                    for j in range(2):
+                        um = par[P_UMAX1 + j]
+                        ut = _clip(u[k, j] + alpha * d[k, j], -um, um)
+                        u_t[k, j] = ut
+                        if free[k, j]:
+                            pred -= alpha * g[k, j] * d[k, j]
+                        else:
+                            pred += g[k, j] * (u[k, j] - ut)
+                if rollout(x0, u_t, ts, xs_t):
+                    c_t, p_t = objective(xs_t, u_t, yref, par)
+                    f_t = c_t + p_t
+                    if f - f_t >= ARMIJO_SIGMA * pred - slack:
+                        accepted = True
+                        break
+                alpha *= ARMIJO_BETA
+            if accepted:
+                break
+        if not accepted:
+            break
+        for k in range(n):
+            u[k, 0] = u_t[k, 0]
+            u[k, 1] = u_t[k, 1]
+        for k in range(n + 1):
+            for i in range(4):
+                xs[k, i] = xs_t[k, i]
+        cost = c_t
+        pen = p_t
+        f = f_t
+        it += 1
+    info[I_COST] = cost
+    info[I_PEN] = pen
+    info[I_OBJ] = f
+    info[I_ITER] = it
+    info[I_CONV] = 1.0 if converged else 0.0
+    info[I_PGINF] = pinf
+    info[I_VIOL] = 0.0
+    info[I_NGN] = n_gn
+    info[I_MU1] = 0.0
+    info[I_MU2] = 0.0
+
+
+@_jit
+def _kkt_objective(u, mu1, mu2, par):  # type: ignore[no-untyped-def]
+    """sum_k sum_j mu_j Qc(q_j) q_j^2, q_j = |u_kj| - u_max_j (eq. (5)-(6))."""
+    n = u.shape[0]
+    um1 = par[P_UMAX1]
+    um2 = par[P_UMAX2]
+    acc = 0.0
+    for k in range(n):
+        q = abs(u[k, 0]) - um1
+        if q > 0.0:
+            acc += mu1 * q * q
+        q = abs(u[k, 1]) - um2
+        if q > 0.0:
+            acc += mu2 * q * q
+    return acc
+
+
+@_jit
+def _kkt_gradient(u, mu1, mu2, par, g):  # type: ignore[no-untyped-def]
+    """Add the gradient of the KKT penalty of eq. (5) to g."""
+    n = u.shape[0]
+    for j in range(2):
+        um = par[P_UMAX1 + j]
+        mu = mu1 if j == 0 else mu2
+        for k in range(n):
+            q = abs(u[k, j]) - um
+            if q > 0.0:
+                sgn = 1.0 if u[k, j] > 0.0 else -1.0
+                g[k, j] += 2.0 * mu * q * sgn
+
+
+@_jit
+def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
+    """The paper's costate gradient method (its Ref. 2) with the KKT penalty of eq. (5)-(6).
+
+    Minimizes J_a = J + pen + sum mu_j Qc q_j^2 by steepest descent on u with
+    the gradient from the costates, a Barzilai-Borwein (BB1) trial step and a
+    monotone Armijo backtracking on J_a. Inner stop: the decrease of J_a in one
+    iteration < epsilon * max(|J_a|, 1). Then, while some input exceeds its
+    bound by more than kkt_tol, mu_j *= kkt_growth (up to kkt_mu_max) and the
+    descent resumes from the current u. Fills xs, info; u in/out.
+    """
+    n = u.shape[0]
+    ts = par[P_TS]
+    epsilon = par[P_EPSILON]
+    growth = par[P_GROWTH]
+    mu_max = par[P_MUMAX]
+    kkt_tol = par[P_KKTTOL]
+    max_iter = int(par[P_CMAXIT])
+    mu1 = par[P_MU0]
+    mu2 = par[P_MU0]
+    xs_t = np.empty((n + 1, 4))
+    u_t = np.empty((n, 2))
+    u_prev = np.empty((n, 2))
+    lam = np.zeros((n + 1, 4))
+    g = np.empty((n, 2))
+    g_prev = np.empty((n, 2))
+    rollout(x0, u, ts, xs)
+    cost, pen = objective(xs, u, yref, par)
+    c_t = cost
+    p_t = pen
+    it = 0
+    rounds = 0
+    inner_done = False
+    alpha_min = 1e-10
+    alpha_max = 1e4
+    while True:
+        rounds += 1
+        f = cost + pen + _kkt_objective(u, mu1, mu2, par)
+        gradient(xs, u, yref, par, lam, g)
+        _kkt_gradient(u, mu1, mu2, par, g)
+        alpha = 1e-2
+        have_prev = False
+        inner_done = False
+        while it < max_iter:
+            if have_prev:
+                sy = 0.0
+                ss = 0.0
+                for k in range(n):
+                    for j in range(2):
+                        sk = u[k, j] - u_prev[k, j]
+                        yk = g[k, j] - g_prev[k, j]
+                        sy += sk * yk
+                        ss += sk * sk
+                if sy > 0.0:
+                    alpha = ss / sy
+                else:
+                    alpha = alpha * 2.0
+                alpha = min(max(alpha, alpha_min), alpha_max)
+            gg = 0.0
+            for k in range(n):
+                gg += g[k, 0] * g[k, 0] + g[k, 1] * g[k, 1]
+            if gg == 0.0:
+                inner_done = True
+                break
+            accepted = False
+            f_t = f
+            for _ in range(60):
+                for k in range(n):
+                    u_t[k, 0] = u[k, 0] - alpha * g[k, 0]
+                    u_t[k, 1] = u[k, 1] - alpha * g[k, 1]
+                if rollout(x0, u_t, ts, xs_t):
+                    c_t, p_t = objective(xs_t, u_t, yref, par)
+                    f_t = c_t + p_t + _kkt_objective(u_t, mu1, mu2, par)
+                    if f_t <= f - ARMIJO_SIGMA * alpha * gg:
+                        accepted = True
+                        break
+                alpha *= ARMIJO_BETA
+            it += 1
+            if not accepted:
+                inner_done = True  # no decrease possible at working precision
+                break
+            for k in range(n):
+                u_prev[k, 0] = u[k, 0]
+                u_prev[k, 1] = u[k, 1]
+                g_prev[k, 0] = g[k, 0]
+                g_prev[k, 1] = g[k, 1]
+                u[k, 0] = u_t[k, 0]
+                u[k, 1] = u_t[k, 1]
+            for k in range(n + 1):
+                for i in range(4):
+                    xs[k, i] = xs_t[k, i]
+            have_prev = True
+            decrease = f - f_t
+            f = f_t
+            cost = c_t
+            pen = p_t
+            gradient(xs, u, yref, par, lam, g)
+            _kkt_gradient(u, mu1, mu2, par, g)
+            if decrease < epsilon * max(abs(f), 1.0):
+                inner_done = True
+                break
+        # KKT weight growth while the box is still violated at convergence
+        grew = False
+        v1 = 0.0
+        v2 = 0.0
+        for k in range(n):
+            v1 = max(v1, abs(u[k, 0]) - par[P_UMAX1])
+            v2 = max(v2, abs(u[k, 1]) - par[P_UMAX2])
+        if v1 > kkt_tol and mu1 < mu_max:
+            mu1 = min(mu1 * growth, mu_max)
+            grew = True
+        if v2 > kkt_tol and mu2 < mu_max:
+            mu2 = min(mu2 * growth, mu_max)
+            grew = True
+        if not grew or it >= max_iter:
+            break
+    viol = box_violation(u, par)
+    # the box-KKT residual of the true problem (without the KKT penalty)
+    gradient(xs, u, yref, par, lam, g)
+    pinf, _p2 = projected_gradient(u, g, par)
+    kkt = _kkt_objective(u, mu1, mu2, par)
+    info[I_COST] = cost
+    info[I_PEN] = pen
+    info[I_OBJ] = cost + pen + kkt
+    info[I_ITER] = it
+    info[I_CONV] = 1.0 if (inner_done and viol <= kkt_tol) else 0.0
+    info[I_PGINF] = pinf
+    info[I_VIOL] = max(viol, 0.0)
+    info[I_NGN] = rounds
+    info[I_MU1] = mu1
+    info[I_MU2] = mu2

@@ -1,0 +1,233 @@
+"""The NMPTC problem of Section III of the paper, and the solution record.
+
+Problem (single shooting on the inputs only)
+--------------------------------------------
+Given the current state ``x_0`` and the desired positions ``y_d,k`` for
+``k = 0..N`` (``y_ref`` below), find ``u = [u_0 .. u_{N-1}]`` minimizing the cost
+of eq. (3)::
+
+    J(u) = 1/2 sum_{k=0}^{N-1} (ytil_k' Q ytil_k + u_k' R u_k) + 1/2 ytil_N' P ytil_N,
+    ytil_k = y_d,k - [x_k, y_k],
+
+where the states follow the Euler design model of eq. (2) without noise,
+``x_{k+1} = f_d(x_k, u_k)`` (``sitl_formation.model.f_d``), so that ``J`` is a
+function of ``u`` alone. ``Q, R, P`` are diagonal (``q, r, p``); ``P`` is the
+paper's ``P_0`` of eq. (3).
+
+Constraints
+    * the input box of eq. (4), ``|u_k,j| <= u_max_j``;
+    * the paper's "state saturation" of the speed, ``v_min <= V_k <= v_max`` for
+      ``k = 1..N``, as a soft quadratic penalty added to the objective::
+
+          pen(u) = 1/2 v_penalty sum_{k=1}^{N} (max(0, V_k - v_max)^2 + max(0, v_min - V_k)^2)
+
+      (``V_k = V_0 + Ts sum_{i<k} u1_i`` is linear in ``u``.)
+
+Both solvers minimize the same ``J + pen`` over the box: ``"newton"`` treats the
+box exactly (projection), ``"costate"`` with the KKT penalty of eq. (5)-(6).
+``Solution.cost`` is always ``J`` of eq. (3) alone; ``Solution.objective`` adds
+the speed penalty (and, for ``"costate"``, the KKT penalty with its final
+weights).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_formation.control import _kernels as kn
+
+FloatArray = NDArray[np.float64]
+
+SOLVERS = ("newton", "costate")
+
+
+def _pair(name: str, value: object) -> tuple[float, float]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+        raise ValueError(f"NMPTCProblem.{name}: must be a pair of numbers, got {value!r}")
+    seq = tuple(value)
+    if len(seq) != 2:
+        raise ValueError(f"NMPTCProblem.{name}: must be a pair of numbers, got {value!r}")
+    out: list[float] = []
+    for v in seq:
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"NMPTCProblem.{name}: must be a pair of numbers, got {value!r}")
+        fv = float(v)
+        if not math.isfinite(fv):
+            raise ValueError(f"NMPTCProblem.{name}: must be finite, got {value!r}")
+        out.append(fv)
+    return out[0], out[1]
+
+
+def _number(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"NMPTCProblem.{name}: must be a number, got {value!r}")
+    fv = float(value)
+    if not math.isfinite(fv):
+        raise ValueError(f"NMPTCProblem.{name}: must be finite, got {value!r}")
+    return fv
+
+
+def _integer(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"NMPTCProblem.{name}: must be an integer, got {value!r}")
+    iv = int(value)
+    if iv < minimum:
+        raise ValueError(f"NMPTCProblem.{name}: must be >= {minimum}, got {iv}")
+    return iv
+
+
+@dataclass(frozen=True)
+class NMPTCProblem:
+    """Data of the NMPTC problem (see the module docstring); validated on creation.
+
+    Solver settings:
+
+    ``newton`` (projected Newton, Bertsekas 1982)
+        ``tol``: stop when ``||u - P(u - g)||_inf <= tol`` (``g`` the gradient of
+        ``J + pen``, ``P`` the projection on the box); ``max_iter``: iteration cap;
+        ``active_eps``: ``eps0`` of the epsilon-active set.
+    ``costate`` (the paper's gradient method with the KKT penalty of eq. (5)-(6))
+        ``epsilon``: stop the gradient iterations when the cost decrease of one
+        iteration is below ``epsilon * max(|J_a|, 1)`` (relative to ``J_a`` when
+        ``|J_a| >= 1``, absolute below); ``kkt_mu0``: initial KKT weight
+        ``mu_j``; ``kkt_growth``: factor applied to ``mu_j`` while the box is
+        still violated by more than ``kkt_tol`` at convergence, up to
+        ``kkt_mu_max``; ``costate_max_iter``: cap on the total gradient
+        iterations.
+    """
+
+    horizon: int = 50
+    ts: float = 0.1
+    q: tuple[float, float] = (1.0, 1.0)
+    r: tuple[float, float] = (0.1, 0.1)
+    p: tuple[float, float] = (10.0, 10.0)
+    u_max: tuple[float, float] = (5.0, 10.0)
+    v_bounds: tuple[float, float] = (15.0, 40.0)
+    solver: str = "newton"
+    v_penalty: float = 100.0
+    # newton
+    tol: float = 1e-6
+    max_iter: int = 100
+    active_eps: float = 1e-2
+    # costate
+    epsilon: float = 1e-10
+    kkt_mu0: float = 1e3
+    kkt_growth: float = 10.0
+    kkt_mu_max: float = 1e7
+    kkt_tol: float = 1e-3
+    costate_max_iter: int = 20000
+    _params: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        s = object.__setattr__
+        s(self, "horizon", _integer("horizon", self.horizon, 1))
+        ts = _number("ts", self.ts)
+        if ts <= 0.0:
+            raise ValueError(f"NMPTCProblem.ts: must be > 0, got {ts}")
+        s(self, "ts", ts)
+        for name in ("q", "p"):
+            pair = _pair(name, getattr(self, name))
+            if min(pair) < 0.0:
+                raise ValueError(f"NMPTCProblem.{name}: weights must be >= 0, got {pair}")
+            s(self, name, pair)
+        r = _pair("r", self.r)
+        if min(r) <= 0.0:
+            raise ValueError(f"NMPTCProblem.r: weights must be > 0, got {r}")
+        s(self, "r", r)
+        u_max = _pair("u_max", self.u_max)
+        if min(u_max) <= 0.0:
+            raise ValueError(f"NMPTCProblem.u_max: must be > 0, got {u_max}")
+        s(self, "u_max", u_max)
+        vb = _pair("v_bounds", self.v_bounds)
+        if not 0.0 < vb[0] < vb[1]:
+            raise ValueError(f"NMPTCProblem.v_bounds: need 0 < v_min < v_max, got {vb}")
+        s(self, "v_bounds", vb)
+        if self.solver not in SOLVERS:
+            raise ValueError(f"NMPTCProblem.solver: must be one of {SOLVERS}, got {self.solver!r}")
+        vp = _number("v_penalty", self.v_penalty)
+        if vp < 0.0:
+            raise ValueError(f"NMPTCProblem.v_penalty: must be >= 0, got {vp}")
+        s(self, "v_penalty", vp)
+        for name in ("tol", "active_eps", "epsilon", "kkt_mu0", "kkt_tol"):
+            v = _number(name, getattr(self, name))
+            if v <= 0.0:
+                raise ValueError(f"NMPTCProblem.{name}: must be > 0, got {v}")
+            s(self, name, v)
+        g = _number("kkt_growth", self.kkt_growth)
+        if g <= 1.0:
+            raise ValueError(f"NMPTCProblem.kkt_growth: must be > 1, got {g}")
+        s(self, "kkt_growth", g)
+        mm = _number("kkt_mu_max", self.kkt_mu_max)
+        if mm < self.kkt_mu0:
+            raise ValueError(f"NMPTCProblem.kkt_mu_max: must be >= kkt_mu0, got {mm}")
+        s(self, "kkt_mu_max", mm)
+        s(self, "max_iter", _integer("max_iter", self.max_iter, 1))
+        s(self, "costate_max_iter", _integer("costate_max_iter", self.costate_max_iter, 1))
+        s(self, "_params", self._pack())
+
+    def _pack(self) -> FloatArray:
+        par = np.zeros(kn.NPAR)
+        par[kn.P_TS] = self.ts
+        par[kn.P_Q1], par[kn.P_Q2] = self.q
+        par[kn.P_R1], par[kn.P_R2] = self.r
+        par[kn.P_P1], par[kn.P_P2] = self.p
+        par[kn.P_UMAX1], par[kn.P_UMAX2] = self.u_max
+        par[kn.P_VMIN], par[kn.P_VMAX] = self.v_bounds
+        par[kn.P_VPEN] = self.v_penalty
+        par[kn.P_TOL] = self.tol
+        par[kn.P_MAXIT] = self.max_iter
+        par[kn.P_EPS0] = self.active_eps
+        par[kn.P_EPSILON] = self.epsilon
+        par[kn.P_MU0] = self.kkt_mu0
+        par[kn.P_GROWTH] = self.kkt_growth
+        par[kn.P_MUMAX] = self.kkt_mu_max
+        par[kn.P_KKTTOL] = self.kkt_tol
+        par[kn.P_CMAXIT] = self.costate_max_iter
+        par.setflags(write=False)
+        return par
+
+    @property
+    def params(self) -> FloatArray:
+        """The problem packed as the flat float64 array the numba kernels take (read-only)."""
+        return self._params
+
+    @property
+    def lower(self) -> FloatArray:
+        """Lower bounds of the box of eq. (4), shape (2,)."""
+        return -np.asarray(self.u_max, dtype=np.float64)
+
+    @property
+    def upper(self) -> FloatArray:
+        """Upper bounds of the box of eq. (4), shape (2,)."""
+        return np.asarray(self.u_max, dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """A solver's answer for one NMPTC problem (arrays are read-only).
+
+    ``u`` (N, 2) inputs; ``x`` (N+1, 4) states predicted by the design model
+    under ``u``; ``cost`` J of eq. (3); ``objective`` the minimized function:
+    ``J`` + speed-band penalty (+ the KKT penalty of eq. (5) with the final
+    weights for ``"costate"``); ``iterations``; ``converged`` whether the
+    solver's own stopping rule was met (``"costate"``: and the box is violated
+    by at most ``kkt_tol``); ``projected_gradient_inf`` = ``||u - P(u - g)||_inf``
+    with ``g`` the gradient of ``J`` + speed penalty (the box-KKT residual of the
+    problem, whichever solver); ``box_violation`` = ``max(0, max_kj |u_kj| -
+    u_max_j)`` (0 for ``"newton"``, may be > 0 for ``"costate"``: clip before use).
+    """
+
+    u: FloatArray
+    x: FloatArray
+    cost: float
+    objective: float
+    iterations: int
+    converged: bool
+    projected_gradient_inf: float
+    solver: str = "newton"
+    box_violation: float = 0.0

@@ -1,0 +1,147 @@
+"""Independent reference solver for the NMPTC problem: scipy L-BFGS-B, pure numpy.
+
+Same problem as :mod:`sitl_formation.control.problem` (eq. (3) + the speed-band
+penalty, dynamics eq. (2) by single shooting, the box of eq. (4) as L-BFGS-B
+bounds), with its own vectorized rollout and costate gradient (no numba, no
+code shared with the kernels). Slow (tens to hundreds of milliseconds); for
+tests and benchmarks only.
+
+The Euler model has a triangular structure that makes both passes cumulative
+sums: ``V`` is a cumulative sum of ``Ts u1``, ``psi`` of ``Ts u2 / V``, the
+positions of ``Ts V (cos psi, sin psi)``; backwards, ``lambda_x``, ``lambda_y``
+are reverse cumulative sums of ``dL/dx``, then ``lambda_psi`` and ``lambda_V``
+reverse cumulative sums of terms that only involve later costates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize  # type: ignore[import-untyped, unused-ignore]
+
+from sitl_formation.control.problem import FloatArray, NMPTCProblem, Solution
+from sitl_formation.errors import SolverError
+
+__all__ = ["solve_reference", "reference_objective_and_gradient"]
+
+
+def _rcumsum(a: FloatArray) -> FloatArray:
+    out: FloatArray = np.cumsum(a[::-1])[::-1]
+    return out
+
+
+def _rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
+    n = u.shape[0]
+    xs = np.empty((n + 1, 4))
+    xs[:, 0] = x0[0]
+    xs[1:, 0] += np.cumsum(ts * u[:, 0])
+    xs[:, 1] = x0[1]
+    xs[1:, 1] += np.cumsum(ts * u[:, 1] / xs[:-1, 0])
+    v, psi = xs[:-1, 0], xs[:-1, 1]
+    xs[:, 2] = x0[2]
+    xs[1:, 2] += np.cumsum(ts * v * np.cos(psi))
+    xs[:, 3] = x0[3]
+    xs[1:, 3] += np.cumsum(ts * v * np.sin(psi))
+    return xs
+
+
+def reference_objective_and_gradient(
+    problem: NMPTCProblem, x0: FloatArray, y_ref: FloatArray, u: FloatArray
+) -> tuple[float, float, FloatArray, FloatArray]:
+    """(J of eq. (3), speed penalty, gradient (N, 2) of J + penalty, states (N+1, 4)) at ``u``."""
+    ts = problem.ts
+    n = u.shape[0]
+    q = np.asarray(problem.q)
+    r = np.asarray(problem.r)
+    p = np.asarray(problem.p)
+    vmin, vmax = problem.v_bounds
+    xs = _rollout(x0, u, ts)
+    e = y_ref - xs[:, 2:4]  # ytil_k, k = 0..N
+    w = np.empty((n + 1, 2))
+    w[:n] = q
+    w[n] = p
+    cost = 0.5 * float(np.sum(w * e * e)) + 0.5 * float(np.sum(r * u * u))
+    v = xs[:, 0]
+    hi = np.maximum(0.0, v[1:] - vmax)
+    lo = np.maximum(0.0, vmin - v[1:])
+    pen = 0.5 * problem.v_penalty * float(np.sum(hi * hi + lo * lo))
+    dpen = problem.v_penalty * (hi - lo)  # dpen/dV_k, k = 1..N
+    # costates lambda_k, k = 1..N (index k of these arrays; index 0 unused)
+    h = -w * e  # dL/d(x, y) at k (and dphi at N)
+    lxy = np.zeros((n + 1, 2))
+    lxy[1:] = np.column_stack([_rcumsum(h[1:, 0]), _rcumsum(h[1:, 1])])
+    vk, pk, u2k = v[1:n], xs[1:n, 1], u[1:n, 1]  # k = 1..N-1
+    c, s = np.cos(pk), np.sin(pk)
+    lx1, ly1 = lxy[2:, 0], lxy[2:, 1]  # lambda_{k+1}
+    lpsi = np.zeros(n + 1)
+    lpsi[1:n] = _rcumsum(ts * vk * (c * ly1 - s * lx1))
+    tv = -ts * u2k / (vk * vk) * lpsi[2:] + ts * c * lx1 + ts * s * ly1
+    lv = np.zeros(n + 1)
+    lv[1:] = _rcumsum(dpen)
+    lv[1:n] += _rcumsum(tv)
+    g = np.empty((n, 2))
+    g[:, 0] = r[0] * u[:, 0] + ts * lv[1:]
+    g[:, 1] = r[1] * u[:, 1] + ts / v[:-1] * lpsi[1:]
+    return cost, pen, g, xs
+
+
+def solve_reference(
+    problem: NMPTCProblem,
+    x0: object,
+    y_ref: object,
+    warm: object | None = None,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 50000,
+) -> Solution:
+    """Minimize J + speed penalty over the box by L-BFGS-B (gtol = ``tol``, ftol = ``tol`` * 1e-3).
+
+    ``converged`` is the projected-gradient test ``||u - P(u - g)||_inf <= 1e3 tol``
+    (L-BFGS-B often ends on "abnormal termination in line search" once the
+    objective is flat to working precision; that is still an optimum).
+    """
+    n = problem.horizon
+    x0a = np.asarray(x0, dtype=np.float64)
+    yr = np.asarray(y_ref, dtype=np.float64)
+    if x0a.shape != (4,) or yr.shape != (n + 1, 2):
+        raise SolverError(f"x0 {x0a.shape} / y_ref {yr.shape}: expected (4,) / ({n + 1}, 2)")
+    if not (np.isfinite(x0a).all() and np.isfinite(yr).all()) or x0a[0] <= 0.0:
+        raise SolverError("x0 / y_ref: non-finite values or V <= 0")
+    umax = np.asarray(problem.u_max)
+    u0 = np.zeros((n, 2)) if warm is None else np.clip(np.asarray(warm, dtype=np.float64), -umax, umax)
+    if u0.shape != (n, 2) or not np.isfinite(u0).all():
+        raise SolverError(f"warm: shape {u0.shape}, expected ({n}, 2), finite")
+
+    def fun(z: FloatArray) -> tuple[float, FloatArray]:
+        u = z.reshape(n, 2)
+        # V_k > 0 over the horizon is needed by f_d; an infeasible trial is rejected
+        vmin_reach = x0a[0] + problem.ts * np.concatenate([[0.0], np.cumsum(u[:-1, 0])])
+        if np.min(vmin_reach) <= 1e-3:
+            return 1e30, np.zeros_like(z)
+        c, pn, g, _ = reference_objective_and_gradient(problem, x0a, yr, u)
+        return c + pn, g.ravel()
+
+    bounds = [(-umax[j], umax[j]) for _ in range(n) for j in range(2)]
+    res = minimize(
+        fun,
+        u0.ravel(),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=bounds,
+        options={"maxiter": max_iter, "maxfun": 4 * max_iter, "ftol": tol * 1e-3, "gtol": tol, "maxcor": 30},
+    )
+    u = np.clip(np.asarray(res.x, dtype=np.float64).reshape(n, 2), -umax, umax)
+    cost, pen, g, xs = reference_objective_and_gradient(problem, x0a, yr, u)
+    pg = float(np.max(np.abs(u - np.clip(u - g, -umax, umax))))
+    u.setflags(write=False)
+    xs.setflags(write=False)
+    return Solution(
+        u=u,
+        x=xs,
+        cost=cost,
+        objective=cost + pen,
+        iterations=int(res.nit),
+        converged=pg <= 1e3 * tol,
+        projected_gradient_inf=pg,
+        solver="reference",
+        box_violation=0.0,
+    )
