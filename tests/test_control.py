@@ -1,0 +1,470 @@
+"""Tests of sitl_formation.control: kernels, the two NMPTC solvers, the reference, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitl_formation import model
+from sitl_formation.control import NMPTCProblem, Solution, shift_inputs, solve, warmup
+from sitl_formation.control import _kernels as kn
+from sitl_formation.control.reference import reference_objective_and_gradient, solve_reference
+from sitl_formation.errors import SolverError
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 50
+TS = 0.1
+V_LEADER = 25.0
+TURN_RATE = math.radians(3.0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _jit_warm() -> None:
+    warmup()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def leader_track(t: np.ndarray, turn_from: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Leader flying north at 25 m/s, level until turn_from, then a right turn at 3 deg/s."""
+    tl = np.minimum(t, turn_from)
+    psi = TURN_RATE * np.maximum(t - turn_from, 0.0)
+    rad = V_LEADER / TURN_RATE
+    return V_LEADER * tl + rad * np.sin(psi), rad * (1.0 - np.cos(psi)), psi
+
+
+def slot_ref(t0: float, turn_from: float, n: int = N) -> np.ndarray:
+    """Slot 50 m behind, 50 m right of the leader over the horizon starting at t0, (n+1, 2)."""
+    x, y, psi = leader_track(t0 + TS * np.arange(n + 1), turn_from)
+    return np.column_stack([x - 50 * np.cos(psi) - 50 * np.sin(psi), y - 50 * np.sin(psi) + 50 * np.cos(psi)])
+
+
+def wingman_off_slot(y_ref: np.ndarray, psi_l: float, fwd: float, right: float, v: float, dpsi: float) -> np.ndarray:
+    c, s = math.cos(psi_l), math.sin(psi_l)
+    return np.array([v, psi_l + dpsi, y_ref[0, 0] + fwd * c - right * s, y_ref[0, 1] + fwd * s + right * c])
+
+
+def eq3_cost(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> tuple[float, float]:
+    """(eq. (3), speed-band penalty) computed from sitl_formation.model directly."""
+    xs = np.empty((u.shape[0] + 1, 4))
+    xs[0] = x0
+    for k in range(u.shape[0]):
+        xs[k + 1] = model.f_d(xs[k], u[k], prob.ts)
+    e = y_ref - xs[:, 2:4]
+    q, r, p = np.diag(prob.q), np.diag(prob.r), np.diag(prob.p)
+    j = 0.5 * sum(e[k] @ q @ e[k] + u[k] @ r @ u[k] for k in range(u.shape[0])) + 0.5 * e[-1] @ p @ e[-1]
+    vmin, vmax = prob.v_bounds
+    v = xs[1:, 0]
+    pen = 0.5 * prob.v_penalty * float(np.sum(np.maximum(0, v - vmax) ** 2 + np.maximum(0, vmin - v) ** 2))
+    return float(j), pen
+
+
+def kernel_grad(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray):  # type: ignore[no-untyped-def]
+    n = u.shape[0]
+    xs = np.empty((n + 1, 4))
+    kn.rollout(x0, u, prob.ts, xs)
+    lam = np.zeros((n + 1, 4))
+    g = np.empty((n, 2))
+    kn.gradient(xs, u, y_ref, prob.params, lam, g)
+    return g, xs, lam
+
+
+def kernel_f(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> float:
+    xs = np.empty((u.shape[0] + 1, 4))
+    kn.rollout(x0, u, prob.ts, xs)
+    c, p = kn.objective(xs, u, y_ref, prob.params)
+    return float(c + p)
+
+
+def random_interior_point(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x0, y_ref, u with the reference near the trajectory (a region where the exact Hessian is PD)."""
+    x0 = np.array([rng.uniform(20, 30), rng.uniform(-np.pi, np.pi), rng.uniform(-50, 50), rng.uniform(-50, 50)])
+    u_nom = rng.uniform(-1.0, 1.0, (n, 2))
+    xs = model.rollout(x0, u_nom, TS)
+    y_ref = xs[:, 2:4] + rng.normal(0.0, 2.0, (n + 1, 2))
+    u = u_nom + rng.normal(0.0, 0.3, (n, 2))
+    return x0, y_ref, u
+
+
+def dense_fd_hessian(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> np.ndarray:
+    n = u.shape[0]
+    h = 1e-5
+    hess = np.empty((2 * n, 2 * n))
+    for i in range(2 * n):
+        e = np.zeros(2 * n)
+        e[i] = h
+        gp = kernel_grad(prob, x0, y_ref, u + e.reshape(n, 2))[0]
+        gm = kernel_grad(prob, x0, y_ref, u - e.reshape(n, 2))[0]
+        hess[:, i] = ((gp - gm) / (2 * h)).ravel()
+    return 0.5 * (hess + hess.T)
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+def test_kernel_rollout_matches_model() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        x0 = np.array([rng.uniform(15, 40), rng.uniform(-3, 3), rng.uniform(-100, 100), rng.uniform(-100, 100)])
+        u = rng.uniform(-3, 3, (N, 2))
+        xs = np.empty((N + 1, 4))
+        assert kn.rollout(x0, u, TS, xs)
+        ref = np.empty_like(xs)
+        ref[0] = x0
+        for k in range(N):
+            ref[k + 1] = model.f_d(ref[k], u[k], TS)
+        np.testing.assert_allclose(xs, ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(xs, model.rollout(x0, u, TS), rtol=1e-12, atol=1e-9)
+
+
+def test_kernel_objective_is_eq3_plus_speed_penalty() -> None:
+    rng = np.random.default_rng(2)
+    prob = NMPTCProblem(horizon=N, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds=(24.0, 26.0))
+    x0 = np.array([25.0, 0.2, 0.0, 0.0])
+    y_ref = rng.normal(0, 30, (N + 1, 2))
+    u = rng.uniform(-2, 2, (N, 2))
+    xs = np.empty((N + 1, 4))
+    kn.rollout(x0, u, TS, xs)
+    c, p = kn.objective(xs, u, y_ref, prob.params)
+    c_ref, p_ref = eq3_cost(prob, x0, y_ref, u)
+    assert p_ref > 0.0  # the speed band is active somewhere
+    assert c == pytest.approx(c_ref, rel=1e-12)
+    assert p == pytest.approx(p_ref, rel=1e-12)
+
+
+def test_kernel_gradient_matches_reference_and_finite_differences() -> None:
+    rng = np.random.default_rng(3)
+    n = 20
+    prob = NMPTCProblem(horizon=n, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds=(24.0, 26.0))
+    for _ in range(3):
+        x0 = np.array([25.0, rng.uniform(-3, 3), 0.0, 0.0])
+        y_ref = rng.normal(0, 30, (n + 1, 2))
+        u = rng.uniform(-3, 3, (n, 2))
+        u[:, 0] += 1.5 * rng.choice([-1.0, 1.0])  # drift out of the speed band
+        g, xs, _ = kernel_grad(prob, x0, y_ref, u)
+        assert np.any(xs[1:, 0] > 26.0) or np.any(xs[1:, 0] < 24.0)
+        _, _, g_ref, _ = reference_objective_and_gradient(prob, x0, y_ref, u)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
+        h = 1e-6
+        g_fd = np.empty_like(u)
+        for k in range(n):
+            for j in range(2):
+                e = np.zeros_like(u)
+                e[k, j] = h
+                g_fd[k, j] = (eq3_total(prob, x0, y_ref, u + e) - eq3_total(prob, x0, y_ref, u - e)) / (2 * h)
+        scale = max(1.0, float(np.max(np.abs(g))))
+        np.testing.assert_allclose(g, g_fd, rtol=0, atol=1e-6 * scale)
+
+
+def eq3_total(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> float:
+    c, p = eq3_cost(prob, x0, y_ref, u)
+    return c + p
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13, 14])
+def test_riccati_newton_direction_equals_dense_exact_hessian_direction(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 15
+    prob = NMPTCProblem(horizon=n, v_bounds=(10.0, 60.0) if seed % 2 else (24.9, 25.1))
+    x0, y_ref, u = random_interior_point(rng, n)
+    g, xs, lam = kernel_grad(prob, x0, y_ref, u)
+    hess = dense_fd_hessian(prob, x0, y_ref, u)
+    assert np.linalg.eigvalsh(hess)[0] > 0.0
+    kgain, kff, d = np.empty((n, 2, 4)), np.empty((n, 2)), np.empty((n, 2))
+    for trial in range(2):
+        free = np.ones((n, 2), dtype=np.bool_)
+        if trial == 1:  # some components held: stage with one and with no free input
+            free[rng.integers(0, n, 4), rng.integers(0, 2, 4)] = False
+            free[rng.integers(0, n), :] = False
+        assert kn.newton_direction(xs, u, lam, g, free, prob.params, True, kgain, kff, d)
+        f = free.ravel()
+        d_dense = np.zeros(2 * n)
+        d_dense[f] = -np.linalg.solve(hess[np.ix_(f, f)], g.ravel()[f])
+        np.testing.assert_allclose(d.ravel(), d_dense, rtol=0, atol=1e-5 * max(1.0, float(np.max(np.abs(d_dense)))))
+
+
+def test_gauss_newton_direction_is_a_descent_direction_anywhere() -> None:
+    rng = np.random.default_rng(5)
+    n = 20
+    prob = NMPTCProblem(horizon=n)
+    for _ in range(5):
+        x0 = np.array([25.0, rng.uniform(-3, 3), 0.0, 0.0])
+        y_ref = rng.normal(0, 100, (n + 1, 2))
+        u = rng.uniform(-3, 3, (n, 2))
+        g, xs, lam = kernel_grad(prob, x0, y_ref, u)
+        free = np.ones((n, 2), dtype=np.bool_)
+        d = np.empty((n, 2))
+        assert kn.newton_direction(xs, u, lam, g, free, prob.params, False, np.empty((n, 2, 4)), np.empty((n, 2)), d)
+        assert float(np.sum(g * d)) < 0.0
+
+
+# --------------------------------------------------------------------------- solvers
+
+
+def _instances() -> list[tuple[str, NMPTCProblem, np.ndarray, np.ndarray]]:
+    out = []
+    base = NMPTCProblem(horizon=N, ts=TS)
+    # a wingman 70 m off its slot (-50 m forward, +50 m right), straight line and in the turn
+    y = slot_ref(0.0, turn_from=1e9)
+    out.append(("straight_70m", base, wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.0), y))
+    y = slot_ref(30.0, turn_from=0.0)
+    psi_l = TURN_RATE * 30.0
+    out.append(("turn_70m", base, wingman_off_slot(y, psi_l, -50, 50, 25.0, 0.0), y))
+    out.append(("turn_70m_ahead_left", base, wingman_off_slot(y, psi_l, 50, -50, 25.0, 0.1), y))
+    # random starts near the slot, moderate heading errors
+    rng = np.random.default_rng(7)
+    for i in range(4):
+        t0 = float(rng.uniform(0, 40))
+        y = slot_ref(t0, turn_from=20.0)
+        psi_l = TURN_RATE * max(t0 - 20.0, 0.0)
+        x0 = wingman_off_slot(
+            y, psi_l, rng.uniform(-60, 30), rng.uniform(-60, 60), rng.uniform(18, 32), rng.uniform(-0.5, 0.5)
+        )
+        out.append((f"random_{i}", base, x0, y))
+    # the box active: tight inputs, and a far start
+    tight = NMPTCProblem(horizon=N, ts=TS, u_max=(1.0, 2.0))
+    y = slot_ref(0.0, turn_from=1e9)
+    out.append(("tight_box", tight, wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.2), y))
+    y = slot_ref(25.0, turn_from=20.0)
+    out.append(("far_150m", base, wingman_off_slot(y, TURN_RATE * 5.0, -150, 120, 22.0, -0.3), y))
+    # the speed band active
+    band = NMPTCProblem(horizon=N, ts=TS, v_bounds=(22.0, 28.0))
+    y = slot_ref(0.0, turn_from=1e9)
+    out.append(("speed_band", band, wingman_off_slot(y, 0.0, -80, 20, 25.0, 0.0), y))
+    return out
+
+
+INSTANCES = _instances()
+
+
+@pytest.fixture(scope="module")
+def solved() -> dict[str, tuple[NMPTCProblem, np.ndarray, np.ndarray, Solution, Solution, Solution]]:
+    out = {}
+    for name, prob, x0, y in INSTANCES:
+        sn = solve(prob, x0, y)
+        sc = solve(dataclasses.replace(prob, solver="costate"), x0, y)
+        cold = solve_reference(prob, x0, y)  # independent, from zero inputs
+        polish = solve_reference(prob, x0, y, sn.u)  # L-BFGS-B started at newton's answer
+        best = cold if cold.objective <= polish.objective else polish
+        out[name] = (prob, x0, y, sn, sc, best)
+    return out
+
+
+@pytest.mark.parametrize("name", [i[0] for i in INSTANCES])
+def test_newton_reaches_the_box_kkt_point_and_the_reference_optimum(name: str, solved) -> None:  # type: ignore[no-untyped-def]
+    prob, x0, y, sn, _, ref = solved[name]
+    assert sn.converged
+    assert sn.projected_gradient_inf <= prob.tol
+    umax = np.asarray(prob.u_max)
+    assert np.all(np.abs(sn.u) <= umax)  # exactly, no tolerance
+    assert sn.box_violation == 0.0
+    gap = (sn.objective - ref.objective) / max(abs(ref.objective), 1.0)
+    assert abs(gap) <= 1e-3, gap
+    assert sn.objective <= ref.objective * (1 + 1e-3) + 1e-9
+    # the reported numbers are those of eq. (3) and the design model
+    c, p = eq3_cost(prob, x0, y, np.asarray(sn.u))
+    assert sn.cost == pytest.approx(c, rel=1e-10)
+    assert sn.objective == pytest.approx(c + p, rel=1e-10)
+    np.testing.assert_allclose(sn.x, model.rollout(x0, np.asarray(sn.u), prob.ts), rtol=1e-12, atol=1e-8)
+    # the KKT residual recomputed independently
+    _, _, g, _ = reference_objective_and_gradient(prob, x0, y, np.asarray(sn.u))
+    pg = np.max(np.abs(sn.u - np.clip(sn.u - g, -umax, umax)))
+    assert pg <= 10 * prob.tol
+
+
+def test_the_instances_cover_the_box_and_the_speed_band(solved) -> None:  # type: ignore[no-untyped-def]
+    active_box = [n for n, (pr, _, _, sn, _, _) in solved.items() if np.any(np.abs(sn.u) >= np.asarray(pr.u_max))]
+    active_band = [n for n, (pr, _, _, sn, _, _) in solved.items() if sn.objective > sn.cost]
+    assert {"tight_box", "far_150m", "straight_70m"} <= set(active_box)
+    assert "speed_band" in active_band
+
+
+@pytest.mark.parametrize("name", [i[0] for i in INSTANCES])
+def test_costate_within_one_percent_of_newton(name: str, solved) -> None:  # type: ignore[no-untyped-def]
+    prob, x0, y, sn, sc, _ = solved[name]
+    assert sc.solver == "costate"
+    assert abs(sc.cost - sn.cost) <= 0.01 * max(abs(sn.cost), 1.0), (sc.cost, sn.cost)
+    # honest reporting of the penalty method's box violation
+    viol = float(np.max(np.abs(sc.u) - np.asarray(prob.u_max)))
+    assert sc.box_violation == pytest.approx(max(viol, 0.0), abs=1e-15)
+    if sc.converged:
+        assert sc.box_violation <= prob.kkt_tol
+    c, p = eq3_cost(prob, x0, y, np.asarray(sc.u))
+    assert sc.cost == pytest.approx(c, rel=1e-10)
+    assert sc.objective >= c + p - 1e-9  # objective adds the KKT penalty
+
+
+def test_warm_start_from_shift_inputs_takes_fewer_iterations_than_cold() -> None:
+    prob = NMPTCProblem(horizon=N, ts=TS)
+    y = slot_ref(0.0, turn_from=3.0)
+    x = wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.0)
+    warm_it, cold_it = [], []
+    warm = None
+    for i in range(60):
+        y = slot_ref(i * TS, turn_from=3.0)
+        sw = solve(prob, x, y, warm)
+        sc = solve(prob, x, y)
+        assert sw.converged and sc.converged
+        assert sw.objective == pytest.approx(sc.objective, rel=1e-6)
+        warm_it.append(sw.iterations)
+        cold_it.append(sc.iterations)
+        warm = shift_inputs(sw.u)
+        x = model.f_d(x, sw.u[0], TS)
+    assert sum(warm_it[1:]) < sum(cold_it[1:])
+    assert np.median(warm_it[1:]) < np.median(cold_it[1:])
+    # and the costate method too
+    pc = dataclasses.replace(prob, solver="costate")
+    y = slot_ref(0.0, turn_from=3.0)
+    x = wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.0)
+    s_prev = solve(pc, x, y)
+    x1 = model.f_d(x, np.clip(s_prev.u[0], -5, 5), TS)
+    y1 = slot_ref(TS, turn_from=3.0)
+    assert solve(pc, x1, y1, shift_inputs(s_prev.u)).iterations < solve(pc, x1, y1).iterations
+
+
+def test_shift_inputs() -> None:
+    u = np.arange(10.0).reshape(5, 2)
+    s = shift_inputs(u)
+    np.testing.assert_array_equal(s, [[2, 3], [4, 5], [6, 7], [8, 9], [8, 9]])
+    assert s.shape == u.shape
+    np.testing.assert_array_equal(u, np.arange(10.0).reshape(5, 2))  # input untouched
+    with pytest.raises(SolverError):
+        shift_inputs(np.zeros((5, 3)))
+
+
+def test_warm_start_is_clipped_into_the_box() -> None:
+    prob = NMPTCProblem(horizon=10, max_iter=1)
+    y = slot_ref(0.0, 1e9, n=10)
+    x0 = np.array([25.0, 0.0, y[0, 0], y[0, 1]])
+    sol = solve(prob, x0, y, np.full((10, 2), 100.0))
+    assert np.all(np.abs(sol.u) <= np.asarray(prob.u_max))
+
+
+def test_solution_is_frozen_and_read_only() -> None:
+    prob = NMPTCProblem(horizon=5)
+    y = slot_ref(0.0, 1e9, n=5)
+    sol = solve(prob, np.array([25.0, 0.0, -60.0, 40.0]), y)
+    assert sol.u.shape == (5, 2) and sol.x.shape == (6, 4)
+    assert isinstance(sol.cost, float) and isinstance(sol.iterations, int) and isinstance(sol.converged, bool)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sol.cost = 0.0  # type: ignore[misc]
+    with pytest.raises(ValueError):
+        sol.u[0, 0] = 1.0
+
+
+# --------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize("solver", ["newton", "costate"])
+def test_bad_shapes_and_non_finite_inputs_raise_solver_error(solver: str) -> None:
+    prob = NMPTCProblem(horizon=5, solver=solver)
+    x0 = np.array([25.0, 0.0, 0.0, 0.0])
+    y = np.zeros((6, 2))
+    bad = [
+        (x0[:3], y, None),
+        (x0.reshape(2, 2), y, None),
+        (x0, np.zeros((5, 2)), None),
+        (x0, np.zeros((6, 3)), None),
+        (x0, y, np.zeros((4, 2))),
+        (x0, y, np.zeros(10)),
+        (np.array([25.0, np.nan, 0.0, 0.0]), y, None),
+        (np.array([np.inf, 0.0, 0.0, 0.0]), y, None),
+        (x0, np.where(np.arange(12).reshape(6, 2) == 3, np.nan, 0.0), None),
+        (x0, y, np.full((5, 2), np.inf)),
+        (np.array([0.0, 0.0, 0.0, 0.0]), y, None),  # V = 0: f_d divides by V
+        (np.array(["a", "b", "c", "d"]), y, None),
+    ]
+    for x_, y_, w_ in bad:
+        with pytest.raises(SolverError):
+            solve(prob, x_, y_, w_)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("horizon", 0),
+        ("horizon", 2.5),
+        ("horizon", True),
+        ("ts", 0.0),
+        ("ts", -0.1),
+        ("ts", float("nan")),
+        ("q", (-1.0, 1.0)),
+        ("q", (1.0,)),
+        ("p", (1.0, -0.5)),
+        ("r", (0.0, 0.1)),
+        ("r", "ab"),
+        ("u_max", (0.0, 1.0)),
+        ("u_max", (5.0, float("inf"))),
+        ("v_bounds", (0.0, 10.0)),
+        ("v_bounds", (30.0, 20.0)),
+        ("v_bounds", (20.0, 20.0)),
+        ("solver", "ipopt"),
+        ("v_penalty", -1.0),
+        ("tol", 0.0),
+        ("max_iter", 0),
+        ("active_eps", -1.0),
+        ("epsilon", 0.0),
+        ("kkt_mu0", 0.0),
+        ("kkt_growth", 1.0),
+        ("kkt_mu_max", 1.0),
+        ("kkt_tol", 0.0),
+        ("costate_max_iter", 0),
+    ],
+)
+def test_bad_problem_fields_raise_value_error_naming_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=rf"\b{field}\b"):
+        NMPTCProblem(**{field: value})  # type: ignore[arg-type]
+
+
+def test_problem_defaults_and_normalization() -> None:
+    prob = NMPTCProblem(horizon=np.int64(20), q=[1, 2], solver="costate")  # type: ignore[arg-type]
+    assert prob.horizon == 20 and isinstance(prob.horizon, int)
+    assert prob.q == (1.0, 2.0)
+    assert prob.params.flags.writeable is False
+    assert hash(prob) == hash(dataclasses.replace(prob))
+    assert prob == dataclasses.replace(prob)
+
+
+# --------------------------------------------------------------------------- numba cache
+
+
+def test_import_and_warmup_without_any_writable_numba_cache() -> None:
+    """No cache locator at all (as with a read-only install and HOME): no error, no warning escapes."""
+    env = dict(os.environ)
+    env["NUMBA_CACHE_LOCATOR_CLASSES"] = "ZipCacheLocator"  # never applies to a .py file
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    code = (
+        "import numpy as np\n"
+        "from sitl_formation.control import NMPTCProblem, solve, warmup, _kernels as kn\n"
+        "assert type(kn.newton_solve._cache).__name__ == 'NullCache'\n"
+        "warmup()\n"
+        "s = solve(NMPTCProblem(horizon=5), np.array([25.0, 0, 0, 0]), np.ones((6, 2)))\n"
+        "print('ok', s.converged)\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True, timeout=300, check=False
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "ok True"
+    assert "Warning" not in res.stderr
+
+
+def test_import_does_not_compile() -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    code = (
+        "import sitl_formation.control as c, sitl_formation.control._kernels as kn\n"
+        "print(len(kn.newton_solve.signatures), len(kn.costate_solve.signatures))\n"
+    )
+    res = subprocess.run([sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["0", "0"]
