@@ -1,0 +1,442 @@
+"""The MAVLink 2 codec: PeerReport round trips, pymavlink interoperability, plan assembly, garbage, georeference."""
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_formation.messages import PeerReport
+from sitl_formation.messages.codec import (
+    EARTH_RADIUS_M,
+    Decoder,
+    Encoder,
+    HeartbeatDecoded,
+    OtherDecoded,
+    ReportDecoded,
+    StatusDecoded,
+    global_to_local,
+    local_to_global,
+    plan_parts,
+)
+
+KEY = bytes(range(32))
+WALL = 1_750_000_000.0  # a fixed wall clock (Unix s) for signing timestamps
+
+
+class FakeClock:
+    def __init__(self, t=WALL):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def make_report(rng, n=50, sysid=2, time_ms=12_300):
+    x = np.array([rng.uniform(15, 30), rng.uniform(-math.pi, math.pi), rng.uniform(-5e3, 5e3), rng.uniform(-5e3, 5e3)])
+    return PeerReport.make(sysid, time_ms, x, rng.normal(scale=2.0, size=(n, 2)))
+
+
+def frames_of(data):
+    """Split well-formed MAVLink 2 frames (test helper; the Decoder has its own robust framer)."""
+    out, i = [], 0
+    while i < len(data):
+        assert data[i] == 0xFD
+        n = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        out.append(data[i : i + n])
+        i += n
+    assert i == len(data)
+    return out
+
+
+def reports(items):
+    return [it.report for it in items if isinstance(it, ReportDecoded)]
+
+
+def same_bits(a, b):
+    return a.sysid == b.sysid and a.time_ms == b.time_ms and a.x.tobytes() == b.x.tobytes() and a.u_plan.dtype == b.u_plan.dtype and a.u_plan.shape == b.u_plan.shape and a.u_plan.tobytes() == b.u_plan.tobytes()
+
+
+def pymavlink_parse(data, key=None):
+    mav = mavlink2.MAVLink(None)
+    if key is not None:
+        mav.signing.secret_key = key
+    msgs = mav.parse_buffer(data) or []
+    return msgs
+
+
+def with_crc(frame):
+    """``frame`` (unsigned) with its CRC recomputed, as a corrupting sender would."""
+    f = bytearray(frame)
+    msg_id = f[7] | (f[8] << 8) | (f[9] << 16)
+    end = 10 + f[1]
+    crc = mavlink2.x25crc(bytes(f[1:end]))
+    crc.accumulate(bytes((mavlink2.mavlink_map[msg_id].crc_extra,)))
+    f[end : end + 2] = crc.crc.to_bytes(2, "little")
+    return bytes(f)
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("n", [1, 2, 26, 27, 50, 55, 56, 100, 500])
+def test_report_round_trip_is_bit_exact(n, key):
+    rng = np.random.default_rng(n)
+    clock = FakeClock()
+    enc = Encoder(2, key=key, link_id=3, wall_clock=clock)
+    dec = Decoder(key=key, own_sysid=1, wall_clock=clock)
+    for k in range(3):
+        r = make_report(rng, n=n, time_ms=1000 + 100 * k)
+        data = enc.report(r)
+        assert len(frames_of(data)) == 2 + plan_parts(n)
+        got = dec.feed(data)
+        assert len(reports(got)) == 1 and same_bits(reports(got)[0], r)
+        assert reports(got)[0].u_plan.shape == (n, 2)
+    assert not dec.rejected
+    assert dec.pending_plans == 0
+
+
+def test_plan_part_boundaries():
+    assert [plan_parts(n) for n in (1, 26, 27, 55, 56, 500)] == [1, 1, 2, 2, 3, 18]
+
+
+def test_each_frame_decodes_with_pymavlinks_own_parser():
+    rng = np.random.default_rng(1)
+    r = make_report(rng, n=50)
+    for key in (None, KEY):
+        enc = Encoder(2, key=key, wall_clock=FakeClock())
+        msgs = pymavlink_parse(enc.report(r), key=key)
+        types = [m.get_type() for m in msgs]
+        assert types == ["LOCAL_POSITION_NED", "ATTITUDE"] + ["DEBUG_FLOAT_ARRAY"] * 2
+        assert all(m.get_srcSystem() == 2 and m.get_srcComponent() == 1 for m in msgs)
+        assert all(m.get_signed() == (key is not None) for m in msgs)
+        assert [m.get_seq() for m in msgs] == [0, 1, 2, 3]
+        v, psi, x, y = (float(c) for c in r.x)
+        lpn, att, p0, p1 = msgs
+        assert lpn.time_boot_ms == r.time_ms and (lpn.x, lpn.y, lpn.z) == (x, y, 0.0)
+        assert lpn.vx == pytest.approx(v * math.cos(psi), rel=1e-6) and lpn.vy == pytest.approx(v * math.sin(psi), rel=1e-6)
+        assert att.yaw == pytest.approx(psi, abs=1e-6) and att.pitch == 0.0
+        assert att.roll == pytest.approx(math.atan(float(r.u_plan[0, 1]) / 9.81), rel=1e-6)
+        assert (p0.name, p0.time_usec, p0.array_id, p1.array_id) == ("plan", r.time_ms * 1000, 0 | (2 << 8), 1 | (2 << 8))
+        floats = np.array(p0.data + p1.data, dtype=np.float32)
+        assert floats[:4].tobytes() == r.x.tobytes() and floats[4] == 50
+        assert floats[5:105].tobytes() == r.u_plan.tobytes() and not floats[105:].any()
+
+
+def test_attitude_yaw_is_wrapped_and_the_plan_keeps_psi():
+    r = PeerReport.make(2, 0, np.array([20.0, 3.5, 0.0, 0.0]), np.zeros((3, 2)))
+    msgs = pymavlink_parse(Encoder(2).report(r))
+    assert msgs[1].yaw == pytest.approx(3.5 - 2 * math.pi, abs=1e-6)
+    got = reports(Decoder().feed(Encoder(2).report(r)))
+    assert same_bits(got[0], r)
+
+
+def test_heartbeat_statustext_and_other_messages():
+    enc = Encoder(3, key=KEY, wall_clock=FakeClock())
+    dec = Decoder(key=KEY, wall_clock=FakeClock())
+    long_text = "x" * 60
+    data = enc.heartbeat(7) + enc.statustext("2: leader 1 -> radar") + enc.statustext(long_text, mavlink2.MAV_SEVERITY_WARNING)
+    data += enc.statustext("café")
+    data += enc.encode(mavlink2.MAVLink_system_time_message(1_700_000_000_000_000, 4_000))
+    got = dec.feed(data)
+    assert got[0] == HeartbeatDecoded(sysid=3, compid=1, mode_code=7, mav_type=mavlink2.MAV_TYPE_FIXED_WING)
+    assert got[1] == StatusDecoded(sysid=3, text="2: leader 1 -> radar", severity=mavlink2.MAV_SEVERITY_NOTICE)
+    assert got[2] == StatusDecoded(sysid=3, text="x" * 50, severity=mavlink2.MAV_SEVERITY_WARNING)
+    assert got[3].text == "caf?"
+    assert isinstance(got[4], OtherDecoded) and got[4].msg.get_type() == "SYSTEM_TIME" and got[4].msg.time_boot_ms == 4_000
+    hb = pymavlink_parse(enc.heartbeat(7), key=KEY)[0]
+    assert (hb.type, hb.autopilot, hb.custom_mode, hb.system_status) == (
+        mavlink2.MAV_TYPE_FIXED_WING,
+        mavlink2.MAV_AUTOPILOT_GENERIC,
+        7,
+        mavlink2.MAV_STATE_ACTIVE,
+    )
+    flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.base_mode == flags
+    assert not dec.rejected
+
+
+def test_global_position_is_georeferenced_to_home():
+    home = (36.3721, -94.2088, 380.0)
+    msg = pymavlink_parse(Encoder(2).global_position(5_000, 1000.0, -500.0, 120.0, 18.0, -6.0, math.radians(-30.0), *home))[0]
+    lat, lon = local_to_global(1000.0, -500.0, home[0], home[1])
+    assert (msg.time_boot_ms, msg.lat, msg.lon) == (5_000, round(lat * 1e7), round(lon * 1e7))
+    assert (msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz, msg.hdg) == (500_000, 120_000, 1800, -600, 0, 33_000)
+    with pytest.raises(ValueError, match="alt_m"):
+        Encoder(2).global_position(0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0, *home)
+
+
+def test_encoder_refuses_reports_it_cannot_represent():
+    enc = Encoder(2)
+    with pytest.raises(ValueError, match="u_plan"):
+        enc.report(PeerReport.make(2, 0, np.ones(4), np.ones((501, 2))))
+    with pytest.raises(ValueError, match="time_ms"):
+        enc.report(PeerReport.make(2, -1, np.ones(4), np.ones((3, 2))))
+    with pytest.raises(ValueError, match="sysid"):
+        Encoder(0)
+
+
+def test_importing_the_codec_leaves_environment_and_mavutil_alone():
+    code = (
+        "import os, sys; env = dict(os.environ); import sitl_formation.messages.codec, sitl_formation.messages.signing;"
+        "assert dict(os.environ) == env; assert 'pymavlink.mavutil' not in sys.modules; print('ok')"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")})
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "ok"
+    code = "import sys, sitl_formation.messages; assert not any(m.startswith('pymavlink') for m in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+# --------------------------------------------------------------------------- plan assembly
+
+
+def test_plan_parts_out_of_order_and_duplicated():
+    rng = np.random.default_rng(2)
+    r = make_report(rng, n=120)  # 245 floats: 5 parts
+    frames = frames_of(Encoder(2).report(r))
+    plan = frames[2:]
+    assert len(plan) == 5
+    dec = Decoder()
+    order = rng.permutation(len(plan))
+    got = []
+    for k in order:
+        got += dec.feed(plan[k])
+        got += dec.feed(plan[k])  # every part twice
+    assert len(reports(got)) == 1 and same_bits(reports(got)[0], r)
+    # the copy of the last part came after its report was delivered: stale, never a second report
+    assert dec.rejected == {("stale", 2): 1}
+    assert reports(dec.feed(b"".join(plan))) == []
+    assert dec.rejected == {("stale", 2): 6}
+
+
+def test_missing_part_holds_the_report_and_a_newer_one_evicts_it():
+    rng = np.random.default_rng(3)
+    enc = Encoder(2)
+    dec = Decoder()
+    old = frames_of(enc.report(make_report(rng, n=50, time_ms=100)))
+    assert reports(dec.feed(b"".join(old[:3]))) == []  # plan part 1 lost
+    assert dec.pending_plans == 1
+    new = make_report(rng, n=50, time_ms=200)
+    assert same_bits(reports(dec.feed(enc.report(new)))[0], new)
+    assert dec.pending_plans == 0
+    assert reports(dec.feed(old[3])) == [] and dec.rejected[("stale", 2)] == 1
+
+
+def test_partial_plans_per_sender_are_bounded():
+    rng = np.random.default_rng(4)
+    enc = Encoder(2)
+    dec = Decoder(max_pending_plans=4)
+    firsts = [frames_of(enc.report(make_report(rng, n=50, time_ms=100 * k)))[2] for k in range(1, 8)]
+    for f in firsts:
+        dec.feed(f)
+    assert dec.pending_plans == 4
+    assert reports(dec.feed(firsts[0])) == [] and dec.rejected[("stale", 2)] == 1  # older than every pending one
+
+
+def plan_frame(enc, time_usec, array_id, floats):
+    data = list(floats) + [0.0] * (58 - len(floats))
+    return enc.encode(mavlink2.MAVLink_debug_float_array_message(time_usec, b"plan", array_id, data))
+
+
+def test_inconsistent_parts_are_bad_values():
+    enc = Encoder(2)
+    header = [20.0, 0.1, 0.0, 0.0]
+    cases = {
+        "N says 1 part, array_id 2": plan_frame(enc, 1000, 0 | (2 << 8), header + [1.0, 0.0, 0.0]),
+        "part index >= count": plan_frame(enc, 1000, 2 | (2 << 8), [0.0]),
+        "zero parts": plan_frame(enc, 1000, 0, header + [1.0, 0.0, 0.0]),
+        "N = 0": plan_frame(enc, 1000, 0 | (1 << 8), header + [0.0]),
+        "N = 501": plan_frame(enc, 1000, 0 | (18 << 8), header + [501.0]),
+        "N not an integer": plan_frame(enc, 1000, 0 | (1 << 8), header + [1.5, 0.0, 0.0]),
+        "padding not zero": plan_frame(enc, 1000, 0 | (1 << 8), header + [1.0, 0.0, 0.0, 7.0]),
+        "time not whole ms": plan_frame(enc, 1001, 0 | (1 << 8), header + [1.0, 0.0, 0.0]),
+    }
+    for what, frame in cases.items():
+        dec = Decoder()
+        assert dec.feed(frame) == [], what
+        assert dec.rejected == {("bad_value", 2): 1}, what
+        assert dec.pending_plans == 0, what
+    # parts that disagree about the count, or a duplicate that differs
+    dec = Decoder()
+    dec.feed(plan_frame(enc, 1000, 1 | (2 << 8), [0.5] * 58))
+    dec.feed(plan_frame(enc, 1000, 1 | (3 << 8), [0.5] * 58))
+    dec.feed(plan_frame(enc, 1000, 1 | (2 << 8), [0.25] * 58))
+    assert dec.rejected == {("bad_value", 2): 2}
+    # part 0 whose N leaves non-zero padding in the last part already received
+    dec.feed(plan_frame(enc, 1000, 0 | (2 << 8), header + [27.0] + [0.0] * 53))  # 59 floats: part 1 carries 1
+    assert dec.rejected == {("bad_value", 2): 3}
+    assert dec.pending_plans == 1
+
+
+@pytest.mark.parametrize(
+    "x, u",
+    [
+        ([math.nan, 0.0, 0.0, 0.0], 0.0),
+        ([20.0, math.inf, 0.0, 0.0], 0.0),
+        ([20.0, 0.0, 1e9, 0.0], 0.0),
+        ([20.0, 0.0, 0.0, -1e9], 0.0),
+        ([0.0, 0.0, 0.0, 0.0], 0.0),
+        ([-5.0, 0.0, 0.0, 0.0], 0.0),
+        ([600.0, 0.0, 0.0, 0.0], 0.0),
+        ([20.0, 4.5, 0.0, 0.0], 0.0),
+        ([20.0, 0.0, 0.0, 0.0], math.nan),
+        ([20.0, 0.0, 0.0, 0.0], -math.inf),
+        ([20.0, 0.0, 0.0, 0.0], 2e3),
+    ],
+)
+def test_impossible_values_are_rejected(x, u):
+    up = np.zeros((60, 2))
+    up[-1, 1] = u  # in the second part
+    r = PeerReport.make(2, 500, np.array(x), up)
+    dec = Decoder()
+    got = dec.feed(Encoder(2).report(r))
+    assert reports(got) == []
+    assert dec.rejected[("bad_value", 2)] == 1
+    assert len(got) == 2  # LOCAL_POSITION_NED and ATTITUDE are passed on for the boundary to judge
+
+
+def test_own_sysid_is_refused():
+    dec = Decoder(own_sysid=2)
+    rng = np.random.default_rng(5)
+    assert dec.feed(Encoder(2).report(make_report(rng)) + Encoder(2).heartbeat(0)) == []
+    assert dec.rejected == {("own_sysid", 2): 5}
+
+
+# --------------------------------------------------------------------------- garbage
+
+
+def test_frames_behind_garbage_are_not_lost():
+    rng = np.random.default_rng(6)
+    enc = Encoder(2)
+    r = make_report(rng)
+    good = enc.report(r) + enc.heartbeat(1)
+    # stray headers claiming long frames, a truncated frame, a frame with a bad CRC, a MAVLink 1 start byte
+    hb = enc.heartbeat(1)
+    for junk in [b"\xfd\xff\x00", b"\xfd\x30\x00\x00\x00\x05", hb[:15], hb[:-1] + b"\x00", b"\xfe\x09", b"\x00" * 7, b"\xfd\x01\x02" + bytes(20)]:
+        dec = Decoder()
+        got = dec.feed(junk + good)
+        assert len(got) == 4, junk  # LOCAL_POSITION_NED, ATTITUDE, the report, HEARTBEAT
+        assert same_bits(reports(got)[0], r)
+        assert sum(dec.rejected.values()) >= 1
+        assert set(k[0] for k in dec.rejected) == {"malformed"}
+
+
+def test_stream_mode_reassembles_frames_cut_anywhere():
+    rng = np.random.default_rng(7)
+    enc = Encoder(2, key=KEY, wall_clock=FakeClock())
+    r = make_report(rng)
+    data = b"\x01\xfd\x05" + enc.report(r) + enc.heartbeat(1)
+    dec = Decoder(key=KEY, stream=True, wall_clock=FakeClock())
+    got = []
+    cuts = np.sort(rng.choice(len(data), size=40, replace=False))
+    for a, b in zip([0, *cuts], [*cuts, len(data)]):
+        got += dec.feed(data[a:b])
+    assert len(got) == 4 and same_bits(reports(got)[0], r)
+    # byte by byte too
+    dec = Decoder(stream=True)
+    got = [it for k in range(len(data)) for it in dec.feed(data[k : k + 1])]
+    assert len(got) == 4 and same_bits(reports(got)[0], r)
+
+
+def _mutations(rng, frames, count):
+    """``count`` hostile byte strings: random, truncated, bit-flipped, re-CRCed, huge lengths, concatenations."""
+    for k in range(count):
+        kind = k % 7
+        f = bytearray(frames[rng.integers(len(frames))])
+        if kind == 0:
+            yield rng.bytes(int(rng.integers(1, 600)))
+        elif kind == 1:
+            yield bytes(f[: rng.integers(1, len(f))])
+        elif kind == 2:
+            for bit in rng.choice(8 * len(f), size=int(rng.integers(1, 4)), replace=False):
+                f[bit // 8] ^= 1 << int(bit % 8)
+            yield bytes(f)
+        elif kind == 3:  # payload byte changed, CRC recomputed (signature now wrong)
+            plen = f[1]
+            i = 10 + int(rng.integers(plen))
+            f[i] ^= int(rng.integers(1, 256))
+            yield with_crc(f[: 12 + plen]) + bytes(f[12 + plen :])
+        elif kind == 4:  # huge / wrong lengths
+            f[1] = int(rng.choice([v for v in (255, 254, 0, f[1] + 1, f[1] - 1) if v != f[1] and 0 <= v <= 255]))
+            yield bytes(f) + rng.bytes(int(rng.integers(0, 300)))
+        elif kind == 5:  # random bytes sprinkled with magic bytes and plausible headers
+            b = bytearray(rng.bytes(int(rng.integers(1, 400))))
+            for i in rng.integers(0, len(b), size=int(rng.integers(1, 8))):
+                b[i] = 0xFD
+            yield bytes(b)
+        else:  # a valid frame with its signature block or header fields scrambled
+            i = int(rng.integers(len(f)))
+            f[i] ^= int(rng.integers(1, 256))
+            yield bytes(f)
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_twenty_thousand_hostile_inputs_raise_nothing_and_are_counted(key):
+    rng = np.random.default_rng(8)
+    clock = FakeClock()
+    enc = Encoder(2, key=KEY, wall_clock=clock)
+    frames = []
+    for k in range(10):
+        frames += frames_of(enc.report(make_report(rng, n=int(rng.integers(1, 150)), time_ms=100 * k)))
+        frames += frames_of(enc.heartbeat(k) + enc.statustext(f"text {k}"))
+    dec = Decoder(key=key, own_sysid=1, wall_clock=clock)
+    total = 0
+    decoded = 0
+    for data in _mutations(rng, frames, 20_000):
+        got = dec.feed(data)
+        decoded += len(got)
+        now = sum(dec.rejected.values())
+        if key is not None:
+            assert got == [] and now > total, data.hex()  # every hostile input refused and counted
+        total = now  # unsigned, a mutated frame with a good CRC is a valid frame (often a pending plan part)
+    reasons = {r for r, _ in dec.rejected}
+    assert "malformed" in reasons
+    assert reasons <= {"malformed", "bad_signature", "bad_value", "stale", "replay", "unsigned"}
+    if key is not None:
+        assert decoded == 0 and "bad_signature" in reasons
+    # and the decoder still works
+    good = make_report(rng, n=50, time_ms=10_000_000)
+    assert same_bits(reports(dec.feed(enc.report(good)))[0], good)
+
+
+def test_feed_swallows_its_own_bugs(monkeypatch):
+    dec = Decoder()
+    monkeypatch.setattr(dec, "_frame", lambda frame, out: 1 / 0)
+    assert dec.feed(Encoder(2).heartbeat(0)) == []
+    assert dec.rejected == {("malformed", 2): 1}
+
+
+# --------------------------------------------------------------------------- georeference
+
+
+def test_local_to_global_known_point():
+    lat, lon = local_to_global(1000.0, 0.0, 36.3721, -94.2088)
+    assert lat - 36.3721 == pytest.approx(0.0089932, abs=2e-7)
+    assert lon == pytest.approx(-94.2088, abs=1e-12)
+    lat, lon = local_to_global(0.0, 1000.0, 36.3721, -94.2088)
+    assert lat == pytest.approx(36.3721, abs=1e-12)
+    assert lon + 94.2088 == pytest.approx(0.0089932 / math.cos(math.radians(36.3721)), abs=2e-7)  # 0.011172 deg
+    # the haversine distance on the same sphere agrees over a few km
+    lat, lon = local_to_global(3000.0, 4000.0, 36.3721, -94.2088)
+    p1, p2, dl = math.radians(36.3721), math.radians(lat), math.radians(lon + 94.2088)
+    h = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    assert 2 * EARTH_RADIUS_M * math.asin(math.sqrt(h)) == pytest.approx(5000.0, abs=2.0)
+
+
+def test_local_global_round_trip():
+    rng = np.random.default_rng(9)
+    for _ in range(1000):
+        home = (rng.uniform(-80, 80), rng.uniform(-180, 180))
+        x, y = rng.uniform(-2e4, 2e4, size=2)
+        lat, lon = local_to_global(x, y, *home)
+        assert -180.0 <= lon < 180.0
+        assert global_to_local(lat, lon, *home) == pytest.approx((x, y), abs=1e-6)
+    lat, lon = local_to_global(0.0, 5000.0, 10.0, 179.99)  # across the antimeridian
+    assert lon < 0 and global_to_local(lat, lon, 10.0, 179.99) == pytest.approx((0.0, 5000.0), abs=1e-6)
+    with pytest.raises(ValueError, match="latitude"):
+        local_to_global(0.0, 0.0, 90.0, 0.0)
