@@ -330,6 +330,48 @@ def test_warm_start_from_shift_inputs_takes_fewer_iterations_than_cold() -> None
     assert solve(pc, x1, y1, shift_inputs(s_prev.u)).iterations < solve(pc, x1, y1).iterations
 
 
+def test_translation_invariance_far_from_home() -> None:
+    """The problem only depends on y_ref - position: 20 km away the answer is the same and still converges."""
+    prob = NMPTCProblem(horizon=N, ts=TS)
+    y = slot_ref(30.0, turn_from=0.0)
+    x0 = wingman_off_slot(y, TURN_RATE * 30.0, -50, 50, 25.0, 0.0)
+    shift = np.array([20_000.0, -15_000.0])
+    for solver in ("newton", "costate"):
+        pr = dataclasses.replace(prob, solver=solver)
+        a = solve(pr, x0, y)
+        xb = x0.copy()
+        xb[2:4] += shift
+        b = solve(pr, xb, y + shift)
+        if solver == "newton":
+            np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(b.x[:, 2:4], a.x[:, 2:4] + shift, rtol=0, atol=1e-6)
+            assert b.cost == pytest.approx(a.cost, rel=1e-12)
+            assert b.converged and a.converged
+        else:
+            # y + shift itself rounds at ~4e-12 m, and the cost-variation stop lands the
+            # gradient method at a different point of the flat valley; only the cost agrees
+            assert b.cost == pytest.approx(a.cost, rel=1e-4)
+
+
+def test_newton_converges_every_tick_of_a_noisy_closed_loop() -> None:
+    """Noisy state estimates make poor warm starts; the Newton solver still meets tol on every tick."""
+    rng = np.random.default_rng(21)
+    prob = NMPTCProblem(horizon=N, ts=TS)
+    y = slot_ref(0.0, turn_from=5.0)
+    x = wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.0)
+    warm = None
+    iters = []
+    for i in range(150):
+        y = slot_ref(i * TS, turn_from=5.0)
+        x_est = x + np.array([0.3, 0.01, 3.0, 3.0]) * rng.standard_normal(4)
+        sol = solve(prob, x_est, y, warm)
+        assert sol.converged, (i, sol.iterations, sol.projected_gradient_inf)
+        iters.append(sol.iterations)
+        warm = shift_inputs(sol.u)
+        x = model.plant_step(x, np.asarray(sol.u[0]), TS, np.array([0.5, 0.01, 0.5, 0.5]), rng)
+    assert max(iters) < prob.max_iter
+
+
 def test_shift_inputs() -> None:
     u = np.arange(10.0).reshape(5, 2)
     s = shift_inputs(u)
@@ -417,6 +459,7 @@ def test_bad_shapes_and_non_finite_inputs_raise_solver_error(solver: str) -> Non
         ("kkt_mu_max", 1.0),
         ("kkt_tol", 0.0),
         ("costate_max_iter", 0),
+        ("costate_memory", 0),
     ],
 )
 def test_bad_problem_fields_raise_value_error_naming_the_field(field: str, value: object) -> None:

@@ -57,7 +57,8 @@ P_GROWTH = 17
 P_MUMAX = 18
 P_KKTTOL = 19
 P_CMAXIT = 20
-NPAR = 21
+P_NMMEM = 21
+NPAR = 22
 
 # Layout of the info array the solver kernels fill.
 I_COST = 0
@@ -76,6 +77,7 @@ V_FLOOR = 1e-3  # a rollout with V_k below this is rejected (infinite objective)
 ARMIJO_SIGMA = 1e-4
 ARMIJO_BETA = 0.5
 MAX_BACKTRACK = 40
+MAX_FLAT = 3
 
 
 def _make_jit() -> Callable[[Callable[..., Any]], Any]:
@@ -403,8 +405,12 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     Per iteration: gradient by costates; epsilon-active set I+ (eps = min(eps0,
     ||u - P(u - g)||_2)); direction: exact-Hessian Newton (Riccati) on the free
     inputs, Gauss-Newton if some stage's reduced Quu is not positive definite,
-    -g_i / r_j on I+; projected Armijo backtracking (Bertsekas 1982, eq. (30)).
-    Stops when ||u - P(u - g)||_inf <= tol. Fills xs (N+1, 4) and info.
+    -g_i / r_j on I+; projected Armijo backtracking (Bertsekas 1982, eq. (30)),
+    with a slack of 8 eps_mach max(|f|, 1) for the rounding of f.
+    Stops when ||u - P(u - g)||_inf <= tol (converged), after max_iter, when
+    no step passes the line search, or after MAX_FLAT accepted steps in a row
+    that decreased f by no more than the rounding slack (tol below what f can
+    resolve; converged only if the tol test then holds). Fills xs (N+1, 4), info.
     """
     n = u.shape[0]
     ts = par[P_TS]
@@ -429,6 +435,8 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     f_t = f
     it = 0
     n_gn = 0
+    n_flat = 0
+    slack = 0.0
     converged = False
     pinf = 0.0
     while True:
@@ -482,6 +490,12 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
                 break
         if not accepted:
             break
+        # at the rounding floor of f no decrease is measurable any more: stop
+        # after MAX_FLAT such iterations instead of spinning to max_iter
+        if f - f_t <= slack:
+            n_flat += 1
+        else:
+            n_flat = 0
         for k in range(n):
             u[k, 0] = u_t[k, 0]
             u[k, 1] = u_t[k, 1]
@@ -492,6 +506,11 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
         pen = p_t
         f = f_t
         it += 1
+        if n_flat >= MAX_FLAT:
+            gradient(xs, u, yref, par, lam, g)
+            pinf, p2 = projected_gradient(u, g, par)
+            converged = pinf <= tol
+            break
     info[I_COST] = cost
     info[I_PEN] = pen
     info[I_OBJ] = f
@@ -540,9 +559,12 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     """The paper's costate gradient method (its Ref. 2) with the KKT penalty of eq. (5)-(6).
 
     Minimizes J_a = J + pen + sum mu_j Qc q_j^2 by steepest descent on u with
-    the gradient from the costates, a Barzilai-Borwein (BB1) trial step and a
-    monotone Armijo backtracking on J_a. Inner stop: the decrease of J_a in one
-    iteration < epsilon * max(|J_a|, 1). Then, while some input exceeds its
+    the gradient from the costates, a Barzilai-Borwein (BB1) trial step and an
+    Armijo backtracking on J_a against the largest J_a of the last
+    costate_memory iterates (GLL nonmonotone; 1 = monotone). Inner stop: J_a
+    decreased in one iteration by 0 <= dJ_a < epsilon * max(|J_a|, 1) (relative
+    for |J_a| >= 1, absolute below), or no step passes the line search, or the
+    iteration cap. Then, while some input exceeds its
     bound by more than kkt_tol, mu_j *= kkt_growth (up to kkt_mu_max) and the
     descent resumes from the current u. Fills xs, info; u in/out.
     """
@@ -555,6 +577,8 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     max_iter = int(par[P_CMAXIT])
     mu1 = par[P_MU0]
     mu2 = par[P_MU0]
+    nm_mem = max(1, int(par[P_NMMEM]))
+    fhist = np.empty(nm_mem)
     xs_t = np.empty((n + 1, 4))
     u_t = np.empty((n, 2))
     u_prev = np.empty((n, 2))
@@ -578,6 +602,9 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
         alpha = 1e-2
         have_prev = False
         inner_done = False
+        for i in range(nm_mem):
+            fhist[i] = f
+        ih = 0
         while it < max_iter:
             if have_prev:
                 sy = 0.0
@@ -601,6 +628,9 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
                 break
             accepted = False
             f_t = f
+            f_ref = fhist[0]
+            for i in range(1, nm_mem):
+                f_ref = max(f_ref, fhist[i])
             for _ in range(60):
                 for k in range(n):
                     u_t[k, 0] = u[k, 0] - alpha * g[k, 0]
@@ -608,7 +638,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
                 if rollout(x0, u_t, ts, xs_t):
                     c_t, p_t = objective(xs_t, u_t, yref, par)
                     f_t = c_t + p_t + _kkt_objective(u_t, mu1, mu2, par)
-                    if f_t <= f - ARMIJO_SIGMA * alpha * gg:
+                    if f_t <= f_ref - ARMIJO_SIGMA * alpha * gg:
                         accepted = True
                         break
                 alpha *= ARMIJO_BETA
@@ -629,11 +659,13 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
             have_prev = True
             decrease = f - f_t
             f = f_t
+            ih = (ih + 1) % nm_mem
+            fhist[ih] = f
             cost = c_t
             pen = p_t
             gradient(xs, u, yref, par, lam, g)
             _kkt_gradient(u, mu1, mu2, par, g)
-            if decrease < epsilon * max(abs(f), 1.0):
+            if 0.0 <= decrease < epsilon * max(abs(f), 1.0):
                 inner_done = True
                 break
         # KKT weight growth while the box is still violated at convergence

@@ -98,7 +98,11 @@ class NMPTCProblem:
         ``mu_j``; ``kkt_growth``: factor applied to ``mu_j`` while the box is
         still violated by more than ``kkt_tol`` at convergence, up to
         ``kkt_mu_max``; ``costate_max_iter``: cap on the total gradient
-        iterations.
+        iterations; ``costate_memory``: the Armijo test compares with the
+        largest ``J_a`` of the last ``costate_memory`` iterates (the
+        nonmonotone line search of Grippo, Lampariello and Lucidi, which lets
+        the Barzilai-Borwein steps through; 1 = monotone Armijo). The cost
+        variation in the stop test is that of one iteration.
     """
 
     horizon: int = 50
@@ -121,6 +125,7 @@ class NMPTCProblem:
     kkt_mu_max: float = 1e7
     kkt_tol: float = 1e-3
     costate_max_iter: int = 20000
+    costate_memory: int = 10
     _params: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -168,6 +173,7 @@ class NMPTCProblem:
         s(self, "kkt_mu_max", mm)
         s(self, "max_iter", _integer("max_iter", self.max_iter, 1))
         s(self, "costate_max_iter", _integer("costate_max_iter", self.costate_max_iter, 1))
+        s(self, "costate_memory", _integer("costate_memory", self.costate_memory, 1))
         s(self, "_params", self._pack())
 
     def _pack(self) -> FloatArray:
@@ -188,6 +194,7 @@ class NMPTCProblem:
         par[kn.P_MUMAX] = self.kkt_mu_max
         par[kn.P_KKTTOL] = self.kkt_tol
         par[kn.P_CMAXIT] = self.costate_max_iter
+        par[kn.P_NMMEM] = self.costate_memory
         par.setflags(write=False)
         return par
 

@@ -95,9 +95,11 @@ def solve_reference(
 ) -> Solution:
     """Minimize J + speed penalty over the box by L-BFGS-B (gtol = ``tol``, ftol = ``tol`` * 1e-3).
 
-    ``converged`` is the projected-gradient test ``||u - P(u - g)||_inf <= 1e3 tol``
-    (L-BFGS-B often ends on "abnormal termination in line search" once the
-    objective is flat to working precision; that is still an optimum).
+    ``converged``: L-BFGS-B reported success (usually its ftol test: the objective
+    is flat to working precision) or ``||u - P(u - g)||_inf <= 1e3 tol``. Its
+    ``projected_gradient_inf`` is typically 1e-6..1e-4 at the end (the gradient
+    is far less precise than the objective for L-BFGS-B's ftol test), the
+    objective exact to about 1e-13 relative.
     """
     n = problem.horizon
     x0a = np.asarray(x0, dtype=np.float64)
@@ -106,6 +108,11 @@ def solve_reference(
         raise SolverError(f"x0 {x0a.shape} / y_ref {yr.shape}: expected (4,) / ({n + 1}, 2)")
     if not (np.isfinite(x0a).all() and np.isfinite(yr).all()) or x0a[0] <= 0.0:
         raise SolverError("x0 / y_ref: non-finite values or V <= 0")
+    # translation invariance: work in coordinates centred on the current position (precision)
+    origin = x0a[2:4].copy()
+    x0a = x0a.copy()
+    x0a[2:4] = 0.0
+    yr = yr - origin
     umax = np.asarray(problem.u_max)
     u0 = np.zeros((n, 2)) if warm is None else np.clip(np.asarray(warm, dtype=np.float64), -umax, umax)
     if u0.shape != (n, 2) or not np.isfinite(u0).all():
@@ -132,6 +139,7 @@ def solve_reference(
     u = np.clip(np.asarray(res.x, dtype=np.float64).reshape(n, 2), -umax, umax)
     cost, pen, g, xs = reference_objective_and_gradient(problem, x0a, yr, u)
     pg = float(np.max(np.abs(u - np.clip(u - g, -umax, umax))))
+    xs[:, 2:4] += origin
     u.setflags(write=False)
     xs.setflags(write=False)
     return Solution(
@@ -140,7 +148,7 @@ def solve_reference(
         cost=cost,
         objective=cost + pen,
         iterations=int(res.nit),
-        converged=pg <= 1e3 * tol,
+        converged=bool(res.success) or pg <= 1e3 * tol,
         projected_gradient_inf=pg,
         solver="reference",
         box_violation=0.0,

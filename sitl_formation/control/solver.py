@@ -49,19 +49,27 @@ def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None 
     x0a = _as_array("x0", x0, (4,))
     if x0a[0] <= 0.0:
         raise SolverError(f"x0: speed V = {x0a[0]} must be > 0")
-    yr = np.ascontiguousarray(_as_array("y_ref", y_ref, (n + 1, 2)))
+    yr = _as_array("y_ref", y_ref, (n + 1, 2))
     umax = np.asarray(problem.u_max)
     if warm is None:
         u = np.zeros((n, 2))
     else:
         u = np.clip(_as_array("warm", warm, (n, 2)), -umax, umax)  # a fresh C-contiguous copy
-    x0c = np.ascontiguousarray(x0a)
+    # The problem is invariant under a translation of the plane: solve it in
+    # coordinates centred on the current position. Far from the origin (km)
+    # this keeps ytil = y_ref - y exact to ~1e-14 m instead of ~1e-12 m, which
+    # is what lets the Armijo test still see the last Newton decreases.
+    origin = x0a[2:4].copy()
+    x0c = x0a.copy()
+    x0c[2:4] = 0.0
+    yr = yr - origin
     xs = np.empty((n + 1, 4))
     info = np.empty(kn.NINFO)
     if problem.solver == "newton":
         kn.newton_solve(x0c, yr, u, problem.params, xs, info)
     else:
         kn.costate_solve(x0c, yr, u, problem.params, xs, info)
+    xs[:, 2:4] += origin
     if not (np.isfinite(info[: kn.I_VIOL + 1]).all() and np.isfinite(u).all() and np.isfinite(xs).all()):
         raise SolverError(f"{problem.solver}: non-finite result")
     u.setflags(write=False)
