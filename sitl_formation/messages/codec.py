@@ -443,7 +443,8 @@ class Decoder:
     UDP), so bytes left over at the end are garbage; True for a byte stream
     (serial, TCP), where a frame cut at the end of one call is completed by the
     next. Refusals are counted in :attr:`rejected` by (reason, sysid); sysid is
-    None for bytes that do not even look like a frame.
+    None for bytes that do not even look like a frame. ``on_frame`` is called
+    with the raw bytes of every frame that passed all checks (e.g. to log it).
     """
 
     def __init__(
@@ -455,8 +456,10 @@ class Decoder:
         max_age_s: float = 60.0,
         wall_clock: Callable[[], float] = time.time,
         max_pending_plans: int = MAX_PENDING_PLANS,
+        on_frame: Callable[[bytes], None] | None = None,
     ) -> None:
         self.rejected: Counter[tuple[Reason, int | None]] = Counter()
+        self.on_frame = on_frame
         self.own_sysid = own_sysid
         self._stream = stream
         self._verifier = Verifier(key, max_age_s=max_age_s, wall_clock=wall_clock) if key is not None else None
@@ -570,6 +573,8 @@ class Decoder:
             item = OtherDecoded(sysid, compid, msg)
         if stamp is not None and self._verifier is not None:
             self._verifier.commit(stamp)
+        if self.on_frame is not None:
+            self.on_frame(frame)
         if item is not None:
             out.append(item)
 
