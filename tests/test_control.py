@@ -511,3 +511,18 @@ def test_import_does_not_compile() -> None:
                          timeout=120, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["0", "0"]
+
+
+def test_bench_instances_are_importable() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_solver", ROOT / "bench" / "bench_solver.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    inst = mod.closed_loop_instances(3, 0)
+    assert len(inst) == 3
+    x0, y_ref = inst[0]
+    assert x0.shape == (4,) and y_ref.shape == (N + 1, 2)
+    slot = y_ref[0]
+    assert math.hypot(*(x0[2:4] - slot)) == pytest.approx(math.hypot(50.0, 50.0))
