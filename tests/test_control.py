@@ -474,6 +474,13 @@ def test_problem_defaults_and_normalization() -> None:
     assert prob.params.flags.writeable is False
     assert hash(prob) == hash(dataclasses.replace(prob))
     assert prob == dataclasses.replace(prob)
+    import pickle
+
+    back = pickle.loads(pickle.dumps(prob))
+    assert back == prob and back.params.flags.writeable is False
+    np.testing.assert_array_equal(back.params, prob.params)
+    d = dataclasses.asdict(prob)
+    assert "_params" not in d and d["q"] == (1.0, 2.0) and d["horizon"] == 20
 
 
 # --------------------------------------------------------------------------- numba cache

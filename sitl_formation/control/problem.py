@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -126,7 +126,6 @@ class NMPTCProblem:
     kkt_tol: float = 1e-3
     costate_max_iter: int = 20000
     costate_memory: int = 10
-    _params: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -174,7 +173,12 @@ class NMPTCProblem:
         s(self, "max_iter", _integer("max_iter", self.max_iter, 1))
         s(self, "costate_max_iter", _integer("costate_max_iter", self.costate_max_iter, 1))
         s(self, "costate_memory", _integer("costate_memory", self.costate_memory, 1))
+        # not a dataclass field: dataclasses.asdict/fields/replace see only the settings
         s(self, "_params", self._pack())
+
+    def __reduce__(self) -> tuple[type[NMPTCProblem], tuple[object, ...]]:
+        # pickle the settings only; the packed array is rebuilt (and read-only again)
+        return (type(self), tuple(getattr(self, f.name) for f in fields(self)))
 
     def _pack(self) -> FloatArray:
         par = np.zeros(kn.NPAR)
@@ -201,7 +205,8 @@ class NMPTCProblem:
     @property
     def params(self) -> FloatArray:
         """The problem packed as the flat float64 array the numba kernels take (read-only)."""
-        return self._params
+        par: FloatArray = self.__dict__["_params"]
+        return par
 
     @property
     def lower(self) -> FloatArray:
