@@ -11,8 +11,9 @@ clockwise from north in radians.
   desired output ``y_d`` over the horizon is the slot around the leader's
   predicted trajectory.
 * A peer's predicted trajectory comes either from its shared estimate and plan
-  (communication-based, Sec. IV.B) or from the tracker's estimate flown on at
-  constant speed and heading (sensor-based, Sec. IV.C step 4).
+  (communication-based, Sec. IV.B, :func:`predict_from_plan`) or from the
+  tracker's estimate flown on at constant speed and heading (sensor-based,
+  Sec. IV.C step 4, :func:`sitl_formation.estimation.predict_constant`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .model import IPSI, IV, IX, IY, NU, NX, FloatArray, rollout
+from .model import IPSI, IX, IY, NU, FloatArray, rollout
 
 
 def path_pose(
@@ -112,19 +113,3 @@ def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, hor
     u[:take] = u_plan[:take]
     u[take:] = u_plan[m - 1] if m else 0.0
     return rollout(np.asarray(x_msg, dtype=float), u, ts)[age_steps:]
-
-
-def predict_constant(x_est: FloatArray, horizon: int, ts: float) -> FloatArray:
-    """A tracked target flown on at constant speed and heading (u = 0): (N+1, 4).
-
-    The paper's sensor-based step 4: "predict the future state behaviour" from the
-    current estimate. With u = 0 the Euler model is exact along a straight line.
-    """
-    k = np.arange(horizon + 1) * ts
-    v, psi = float(x_est[IV]), float(x_est[IPSI])
-    out = np.empty((horizon + 1, NX))
-    out[:, IV] = v
-    out[:, IPSI] = psi
-    out[:, IX] = x_est[IX] + v * np.cos(psi) * k
-    out[:, IY] = x_est[IY] + v * np.sin(psi) * k
-    return out

@@ -54,12 +54,12 @@ to the value shown, which is the paper's::
     [estimation]
     p0_lambda = 10.0               # P(0) = lambda I, > 0
     link_timeout_s = 0.5           # > 0: a peer silent this long is tracked by radar
-    tracker_q_std = [1.0, 0.06, 0.5, 0.5]  # >= 0, [m/s^2, rad/s, m/s, m/s]
+    tracker_q_std = [3.0, 0.2, 0.5, 0.5]  # >= 0, [m/s^2, rad/s, m/s, m/s]
     tracker_drop_after_s = 2.0     # > 0
 
     [noise]
     process_std = [0.2, 0.01, 0.5, 0.5]    # w(t), >= 0, [m/s^2, rad/s, m/s, m/s]
-    gps_std_m = 5.0                # all >= 0
+    gps_std_m = 5.0                # all > 0
     speed_std_mps = 0.5
     heading_std_rad = 0.02
     radar_std_m = 10.0
@@ -204,7 +204,7 @@ class EstimationConfig:
 
     p0_lambda: float = 10.0
     link_timeout_s: float = 0.5
-    tracker_q_std: tuple[float, float, float, float] = (1.0, 0.06, 0.5, 0.5)
+    tracker_q_std: tuple[float, float, float, float] = (3.0, 0.2, 0.5, 0.5)
     tracker_drop_after_s: float = 2.0
 
 
@@ -846,10 +846,10 @@ def _noise(t: _Table) -> NoiseConfig:
     d = NoiseConfig()
     return NoiseConfig(
         process_std=t.quad("process_std", d.process_std, ge=0.0),
-        gps_std_m=t.number("gps_std_m", d.gps_std_m, ge=0.0),
-        speed_std_mps=t.number("speed_std_mps", d.speed_std_mps, ge=0.0),
-        heading_std_rad=t.number("heading_std_rad", d.heading_std_rad, ge=0.0),
-        radar_std_m=t.number("radar_std_m", d.radar_std_m, ge=0.0),
+        gps_std_m=t.number("gps_std_m", d.gps_std_m, gt=0.0),
+        speed_std_mps=t.number("speed_std_mps", d.speed_std_mps, gt=0.0),
+        heading_std_rad=t.number("heading_std_rad", d.heading_std_rad, gt=0.0),
+        radar_std_m=t.number("radar_std_m", d.radar_std_m, gt=0.0),
         radar_range_m=t.number("radar_range_m", d.radar_range_m, gt=0.0),
     )
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .control import NMPTCProblem, Solution, shift_inputs, solve
-from .estimation import OwnStateEKF, TrackerBank, process_noise_cov
-from .guidance import horizon_times, path_pose, predict_constant, predict_from_plan, slot_positions
+from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
+from .guidance import horizon_times, path_pose, predict_from_plan, slot_positions
 from .messages import ModeChange, PeerReport
 from .model import IV, IX, IY, FloatArray
 from .scenario import Scenario
@@ -152,7 +152,7 @@ class VehicleBrain:
             config.ts,
             np.asarray(config.tracker_q_std, dtype=float),
             config.radar_std_m,
-            config.p0_lambda,
+            None,  # the bank's own start-up covariance for a two-point radar start (see TrackerBank)
             config.tracker_drop_after_s,
         )
         self._reports: dict[int, PeerReport] = {}

@@ -48,9 +48,3 @@ def test_predict_from_plan_skips_the_age():
         p = guidance.predict_from_plan(x0, u, age, 50, 0.1)
         assert p.shape == (51, 4)
         np.testing.assert_allclose(p, full[age : age + 51], atol=1e-9)
-
-
-def test_predict_constant_is_straight():
-    p = guidance.predict_constant(np.array([20.0, np.pi / 2, 1.0, 2.0]), 10, 0.1)
-    np.testing.assert_allclose(p[-1, 2:], [1.0, 2.0 + 20.0], atol=1e-9)
-    np.testing.assert_allclose(p[:, 0], 20.0)
