@@ -372,6 +372,21 @@ def test_newton_converges_every_tick_of_a_noisy_closed_loop() -> None:
     assert max(iters) < prob.max_iter
 
 
+def test_any_memory_layout_reuses_the_compiled_kernels() -> None:
+    prob = NMPTCProblem(horizon=N, ts=TS)
+    y = slot_ref(0.0, turn_from=1e9)
+    x0 = wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.0)
+    ref = solve(prob, x0, y)
+    before = len(kn.newton_solve.signatures)
+    big = np.zeros((4, 3))
+    big[:, 1] = x0
+    sol = solve(prob, big[:, 1], np.asfortranarray(y), np.asfortranarray(ref.u)[::1])
+    assert len(kn.newton_solve.signatures) == before
+    np.testing.assert_allclose(sol.u, ref.u, rtol=0, atol=1e-9)
+    sol = solve(prob, list(x0), y.tolist(), np.asfortranarray(shift_inputs(ref.u)))
+    assert len(kn.newton_solve.signatures) == before
+
+
 def test_shift_inputs() -> None:
     u = np.arange(10.0).reshape(5, 2)
     s = shift_inputs(u)

@@ -54,7 +54,9 @@ def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None 
     if warm is None:
         u = np.zeros((n, 2))
     else:
-        u = np.clip(_as_array("warm", warm, (n, 2)), -umax, umax)  # a fresh C-contiguous copy
+        # a fresh C-contiguous copy: a Fortran-ordered or strided input would
+        # otherwise make numba compile another specialization mid-flight
+        u = np.ascontiguousarray(np.clip(_as_array("warm", warm, (n, 2)), -umax, umax))
     # The problem is invariant under a translation of the plane: solve it in
     # coordinates centred on the current position. Far from the origin (km)
     # this keeps ytil = y_ref - y exact to ~1e-14 m instead of ~1e-12 m, which
@@ -62,7 +64,7 @@ def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None 
     origin = x0a[2:4].copy()
     x0c = x0a.copy()
     x0c[2:4] = 0.0
-    yr = yr - origin
+    yr = np.ascontiguousarray(yr - origin)
     xs = np.empty((n + 1, 4))
     info = np.empty(kn.NINFO)
     if problem.solver == "newton":
