@@ -47,9 +47,9 @@ to the value shown, which is the paper's::
     v_bounds_mps = [15.0, 40.0]    # speed bounds, 0 < low < high
     v_penalty = 100.0              # >= 0
     tol = 1e-6                     # > 0
-    max_iter = 50                  # integer >= 1
-    costate_epsilon = 1e-9         # > 0
-    costate_max_iter = 5000        # integer >= 1
+    max_iter = 100                 # integer >= 1
+    costate_epsilon = 1e-10        # > 0
+    costate_max_iter = 20000       # integer >= 1
 
     [estimation]
     p0_lambda = 10.0               # P(0) = lambda I, > 0
@@ -193,9 +193,9 @@ class ControlConfig:
     v_bounds_mps: tuple[float, float] = (15.0, 40.0)
     v_penalty: float = 100.0
     tol: float = 1e-6
-    max_iter: int = 50
-    costate_epsilon: float = 1e-9
-    costate_max_iter: int = 5000
+    max_iter: int = 100
+    costate_epsilon: float = 1e-10
+    costate_max_iter: int = 20000
 
 
 @dataclass(frozen=True)

@@ -92,3 +92,14 @@ def test_seeded_runs_repeat_exactly():
         assert va["total_cost"] == vb["total_cost"]
     c = summarize(simulate(dataclasses.replace(sc, seed=sc.seed + 1)))
     assert c["total_cost"] != a["total_cost"]
+
+
+def test_scenario_control_defaults_are_the_solver_defaults():
+    from sitl_formation.control import NMPTCProblem
+    from sitl_formation.scenario import ControlConfig
+    from sitl_formation.vehicle import nmptc_problem
+
+    assert nmptc_problem(load_scenario("paper")) == NMPTCProblem()
+    c, p = ControlConfig(), NMPTCProblem()
+    assert (c.max_iter, c.costate_epsilon, c.costate_max_iter, c.tol, c.v_penalty) == (
+        p.max_iter, p.epsilon, p.costate_max_iter, p.tol, p.v_penalty)
