@@ -4,6 +4,8 @@
 
     sitl-formation simulate [SCENARIO] [--seed N] [--duration S] [--solver NAME] [--out DIR]
     sitl-formation compare  [SCENARIO] --seeds K [--first-seed N] [--solver NAME] [--out DIR]
+    sitl-formation run      [SCENARIO] [--clock lockstep|realtime] [--transport zenoh|udp] [--seed N] [--duration S] [--out DIR]
+    sitl-formation link     kill|restore|degrade [--from N] [--to M] [--loss P] [--latency S] [--hard] [--run-id ID]
     sitl-formation scenarios
 
 SCENARIO is a packaged name (``paper``) or a path to a TOML file. Exit codes: 0
@@ -45,6 +47,26 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(c)
     c.add_argument("--seeds", type=int, required=True, help="number of seeds")
     c.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
+
+    r = sub.add_parser("run", help="fly the scenario as real processes (ground + one per UAV) on localhost")
+    scenario_args(r)
+    r.add_argument("--seed", type=int, help="override the scenario's seed")
+    r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
+    r.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for each process to be ready")
+    r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process")
+    r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+
+    lk = sub.add_parser("link", help="kill, restore or degrade v2v links of a running flight")
+    lk.add_argument("action", choices=("kill", "restore", "degrade"))
+    lk.add_argument("--from", dest="src", type=int, help="sender sysid (default: every vehicle)")
+    lk.add_argument("--to", dest="dst", type=int, help="receiver sysid (default: every vehicle)")
+    lk.add_argument("--loss", type=float, default=0.0, help="degrade: loss probability 0..1")
+    lk.add_argument("--latency", type=float, default=0.0, help="degrade: latency, s")
+    lk.add_argument("--hard", action="store_true",
+                    help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened")
+    lk.add_argument("--run-id", help="the flight (default: the newest running)")
+    lk.add_argument("--timeout", type=float, default=5.0, help="s to wait for the ground to take the command")
 
     sub.add_parser("scenarios", help="list the packaged scenarios")
     return p
@@ -146,6 +168,66 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from .launch import LaunchConfig, LaunchError, Launcher
+
+    sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
+    out = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
+    cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
+                       duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
+                       zenoh_config=args.zenoh_config, twin=not args.no_twin)
+    with _progress(not args.no_progress, f"{args.clock} over {args.transport}") as prog:
+
+        def on_line(name: str, line: str) -> None:
+            if name == "ground" and line.startswith("PROGRESS "):
+                _, k, n, *_ = line.split()
+                prog(int(k), int(n))
+
+        launcher = Launcher(cfg, [v.sysid for v in sc.vehicles], on_line)
+        try:
+            rc = launcher.launch()
+        except LaunchError as e:
+            print(f"sitl-formation run: {e}", file=sys.stderr)
+            return EXIT_FAIL
+        except KeyboardInterrupt:
+            launcher.interrupt()
+            try:
+                launcher.children[0].proc.wait(timeout=30.0)
+            except Exception:
+                pass
+            print(f"sitl-formation run: interrupted; run folder: {out}", file=sys.stderr)
+            return 130
+        finally:
+            launcher.teardown()
+    summary_path = out / "summary.json"
+    if rc != 0 or not summary_path.exists():
+        print(f"sitl-formation run: the flight did not complete (ground exit {rc}); logs in {out / 'logs'}",
+              file=sys.stderr)
+        return EXIT_FAIL
+    import json
+
+    summary = json.loads(summary_path.read_text())
+    print(format_flight(summary))
+    t1 = out / "table1.md"
+    if t1.exists():
+        print(t1.read_text())
+    print(f"run folder: {out}")
+    return EXIT_OK if summary.get("completed") else EXIT_FAIL
+
+
+def cmd_link(args: argparse.Namespace) -> int:
+    from .control_link import send_link_command
+
+    try:
+        msg = send_link_command(args.run_id, args.action, args.src, args.dst, args.loss, args.latency, args.hard,
+                                args.timeout)
+    except (LookupError, TimeoutError, ValueError) as e:
+        print(f"sitl-formation link: {e}", file=sys.stderr)
+        return EXIT_FAIL if isinstance(e, TimeoutError) else EXIT_USAGE
+    print(msg)
+    return EXIT_OK
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from .scenario import packaged_scenarios
 
@@ -156,7 +238,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "scenarios": cmd_scenarios}
+    handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
+                "scenarios": cmd_scenarios}
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

@@ -1,0 +1,45 @@
+"""``python -m ground --scenario S --out DIR [--clock lockstep|realtime] [--transport zenoh|udp] [...]``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sitl_formation.errors import ScenarioError
+from sitl_formation.procs import add_common_args, bus_spec_from_args, key_from_args, scenario_from_args
+
+from .process import GroundConfig, main
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m ground", description="the ground process: clock, logger, run folder")
+    add_common_args(p)
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for every vehicle")
+    p.add_argument("--lost-after", type=float, default=10.0, help="lockstep: s to wait for a silent vehicle")
+    p.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+    return p.parse_args(argv)
+
+
+def entry(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    try:
+        sc = scenario_from_args(args)
+    except ScenarioError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    try:
+        key = key_from_args(args)
+        spec = bus_spec_from_args(args, [v.sysid for v in sc.vehicles])
+    except (OSError, ValueError) as e:
+        print(f"ground: {e}", file=sys.stderr)
+        return 2
+    cfg = GroundConfig(sc, spec, args.out, args.clock, key, args.solver, args.ready_timeout, args.lost_after,
+                       not args.no_twin)
+    return main(cfg)
+
+
+if __name__ == "__main__":
+    sys.exit(entry())

@@ -1,0 +1,369 @@
+"""The ground process: clock master, logger, and the run folder's author.
+
+It issues the ticks (lockstep: when every live vehicle finished the last one;
+real time: at 10 Hz of the wall clock), carries every vehicle's true state of
+``t_k`` in tick ``k`` (the sim plane: what the radars see), forwards link faults
+(the scenario's schedule is applied by the vehicles themselves; runtime faults
+from ``sitl-formation link`` go out in the next tick), records every telemetry
+frame and every vehicle's true state to ``flight.tlog``, link and mode events
+to ``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
+``simulate``'s), ``table1.md`` and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sitl_formation.clock import LockstepClock, RealTimeClock
+from sitl_formation.messages import ModeChange
+from sitl_formation.messages.codec import Decoder, Encoder
+from sitl_formation.procs import BusSpec, open_bus, ready_line
+from sitl_formation.scenario import Scenario, initial_state
+from sitl_formation.simulate import FlightRecord, LinkEvent, VehicleTrace
+from sitl_formation.tlog import TlogWriter
+from sitl_formation.transport.bus import GROUND_SYSID, Bus
+
+SIM_COMPID = 200
+"""Component id of the simulator's true-state frames in the tlog."""
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    scenario: Scenario
+    bus: BusSpec
+    out: Path
+    clock: str = "lockstep"  # "lockstep" | "realtime"
+    key: bytes | None = None
+    solver: str | None = None
+    ready_timeout_s: float = 30.0
+    lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
+    twin: bool = True  # fly the communication-based twin in process for table1.md
+
+
+@dataclass
+class _Shared:
+    lock: threading.Condition = field(default_factory=threading.Condition)
+    ready: set[int] = field(default_factory=set)
+    done: dict[int, dict[int, dict[str, Any]]] = field(default_factory=dict)  # sysid -> k -> done message
+    ctl: queue.Queue[dict[str, Any]] = field(default_factory=queue.Queue)
+    bad: int = 0
+
+
+def _truth_floats(values: list[float]) -> list[float]:
+    """Each float64 as a (hi, lo) float32 pair: hi + lo recovers it to ~1e-14 relative."""
+    out: list[float] = []
+    for v in values:
+        hi = float(np.float32(v))
+        out += [hi, float(np.float32(v - hi))]
+    return out
+
+
+class GroundProcess:
+    def __init__(self, cfg: GroundConfig) -> None:
+        self.cfg = cfg
+        sc = cfg.scenario
+        self.sc = sc
+        self.ids = [v.sysid for v in sc.vehicles]
+        self.n = sc.n_steps
+        self.tick_ms = int(round(sc.ts_s * 1000.0))
+        self.sh = _Shared()
+        self.stop = threading.Event()
+        self.bus: Bus | None = None
+        self.tlog: TlogWriter | None = None
+        self.events_f: Any = None
+        self.tlog_lock = threading.Lock()
+        self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
+        self.tlm_frames: dict[int, int] = {}
+        self.lost: set[int] = set()
+        self.runtime_events: list[LinkEvent] = []
+        self.ctl_seen: set[Any] = set()
+        self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
+
+    # --- handlers (transport threads) ---------------------------------------------------------
+    def on_ready(self, data: bytes) -> None:
+        try:
+            sysid = int(json.loads(data)["sysid"])
+        except (ValueError, KeyError, TypeError):
+            self.sh.bad += 1
+            return
+        with self.sh.lock:
+            if sysid in self.ids:
+                self.sh.ready.add(sysid)
+                self.sh.lock.notify_all()
+
+    def on_done(self, data: bytes) -> None:
+        try:
+            msg = json.loads(data)
+            sysid, k = int(msg["sysid"]), int(msg["k"])
+        except (ValueError, KeyError, TypeError):
+            self.sh.bad += 1
+            return
+        if sysid not in self.ids or not 0 <= k < self.n:
+            self.sh.bad += 1
+            return
+        with self.sh.lock:
+            self.sh.done.setdefault(sysid, {})[k] = msg
+            self.sh.lock.notify_all()
+        self._log_truth(sysid, k, msg)
+        for m in msg.get("mode_changes", []):
+            self.event("mode", t_s=m["time_ms"] / 1000.0, sysid=sysid, peer=m["peer"], mode=m["mode"])
+
+    def on_tlm(self, data: bytes) -> None:
+        with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
+            self.tlm_decoder.feed(data)  # every frame that passes its checks is logged by _log_frame
+
+    def _log_frame(self, frame: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write(frame)
+            self.tlm_frames[frame[5]] = self.tlm_frames.get(frame[5], 0) + 1
+
+    def on_ctl(self, data: bytes) -> None:
+        try:
+            msg = json.loads(data)
+            if not isinstance(msg, dict) or msg.get("action") not in ("kill", "restore", "degrade", "stop"):
+                raise ValueError("bad control message")
+        except ValueError:
+            self.sh.bad += 1
+            return
+        self.sh.ctl.put(msg)
+
+    # --- logging ----------------------------------------------------------------------------------
+    def event(self, kind: str, **fields: Any) -> None:
+        line = json.dumps({"event": kind, "wall_time": time.time(), **fields})
+        with self.tlog_lock:
+            if self.events_f is not None:
+                self.events_f.write(line + "\n")
+                self.events_f.flush()
+        if kind != "mode":
+            print(f"ground: {line}", file=sys.stderr, flush=True)
+        else:
+            print(f"ground: {fields['sysid']}: leader {fields['peer']} -> {fields['mode']} at {fields['t_s']:.1f} s",
+                  file=sys.stderr, flush=True)
+
+    def _log_truth(self, sysid: int, k: int, msg: dict[str, Any]) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        floats = _truth_floats([float(k)] + list(msg["x"]) + list(msg["u"]))
+        floats += [0.0] * (58 - len(floats))
+        m = mavlink2.MAVLink_debug_float_array_message(k * self.tick_ms * 1000, b"truth", 0, floats)
+        frame = self.truth_enc[sysid].encode(m)
+        with self.tlog_lock:
+            if self.tlog is not None:
+                self.tlog.write(frame)
+
+    # --- the flight ---------------------------------------------------------------------------------
+    def _wait_ready(self) -> bool:
+        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        with self.sh.lock:
+            while set(self.ids) - self.sh.ready:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.is_set():
+                    missing = sorted(set(self.ids) - self.sh.ready)
+                    print(f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}",
+                          file=sys.stderr, flush=True)
+                    return False
+                self.sh.lock.wait(min(left, 0.2))
+        return True
+
+    def _drain_ctl(self, t_ms: int) -> list[dict[str, Any]]:
+        out = []
+        while True:
+            try:
+                msg = self.sh.ctl.get_nowait()
+            except queue.Empty:
+                return out
+            if msg.get("id") in self.ctl_seen:
+                continue  # a repeat: the sender had not yet seen its acknowledgement
+            self.ctl_seen.add(msg.get("id"))
+            if msg["action"] == "stop":
+                self.stop.set()
+                continue
+            fault = {k: msg.get(k) for k in ("id", "action", "from", "to", "loss", "latency_s", "hard", "sysids")}
+            out.append(fault)
+            self.runtime_events.append(LinkEvent(t_ms, str(msg["action"]) + ("-hard" if msg.get("hard") else ""),
+                                                 fault["from"], fault["to"], float(fault["loss"] or 0.0),
+                                                 float(fault["latency_s"] or 0.0)))
+            self.event("link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in fault.items() if v is not None})
+
+    def _states(self, k: int, last: dict[int, list[float]]) -> dict[str, list[float]]:
+        return {str(s): last[s] for s in self.ids if s not in self.lost}
+
+    def fly(self) -> int:
+        sc = self.sc
+        lockstep = self.cfg.clock == "lockstep"
+        clock: LockstepClock | RealTimeClock
+        clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
+        last_state = {s: [float(v) for v in initial_state(sc, s)] for s in self.ids}
+        published = {str(s): False for s in self.ids}
+        for f in sc.faults:
+            self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
+                k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
+        wall0 = time.monotonic()
+        last_print = wall0
+        for k in range(self.n + 1):
+            # wait until tick k may go out (every live vehicle finished k - 1)
+            if k > 0:
+                deadline = time.monotonic() + self.cfg.lost_after_s
+                with self.sh.lock:
+                    while True:
+                        for s in list(clock.live):
+                            if k - 1 in self.sh.done.get(s, {}):
+                                clock.finished(s, k - 1)
+                        if lockstep:
+                            if not clock.pending() or self.stop.is_set():
+                                break
+                            left = deadline - time.monotonic()
+                            if left <= 0:
+                                for s in sorted(clock.pending()):
+                                    self.lost.add(s)
+                                    clock.forget(s)
+                                    self.event("vehicle_lost", t_s=(k - 1) * sc.ts_s, sysid=s)
+                                break
+                            self.sh.lock.wait(min(left, 0.5))
+                        else:
+                            left = clock.wait_s()
+                            if left <= 0 or self.stop.is_set():
+                                break
+                            self.sh.lock.wait(left)
+                    for s in self.ids:
+                        d = self.sh.done.get(s, {}).get(k - 1)
+                        if d is not None:
+                            last_state[s] = d["x_next"]
+                            published[str(s)] = bool(d["published"])
+            if self.stop.is_set() or k == self.n:
+                break
+            t_ms = k * self.tick_ms
+            tick = {"k": k, "t_ms": t_ms, "states": self._states(k, last_state), "published": published,
+                    "faults": self._drain_ctl(t_ms)}
+            assert self.bus is not None
+            self.bus.publish("sim/tick", json.dumps(tick).encode())
+            clock.issue()
+            now = time.monotonic()
+            if now - last_print >= 0.5:
+                rtf = (k * sc.ts_s) / max(now - wall0, 1e-9)
+                print(f"PROGRESS {k} {self.n} {k * sc.ts_s:.1f} {rtf:.2f}", flush=True)
+                last_print = now
+        self.wall_s = time.monotonic() - wall0
+        self.clock_obj = clock
+        return 0 if not self.stop.is_set() else 1
+
+    def record(self) -> FlightRecord:
+        """The flight as ``simulate`` would have recorded it, from the vehicles' done messages."""
+        sc = self.sc
+        n = self.n
+        traces = {}
+        for v in sc.vehicles:
+            done = self.sh.done.get(v.sysid, {})
+            ks = sorted(done)
+            m = len(ks)
+            if m == 0:
+                continue
+            x_true = np.array([done[k]["x"] for k in ks] + [done[ks[-1]]["x_next"]])
+            mode_changes = [ModeChange(c["time_ms"], v.sysid, c["peer"], c["mode"])
+                            for k in ks for c in done[k]["mode_changes"]]
+            traces[v.sysid] = VehicleTrace(
+                sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
+                x_true=x_true,
+                x_est=np.array([done[k]["x_est"] for k in ks]),
+                u=np.array([done[k]["u"] for k in ks]),
+                u_solver=np.array([done[k]["u_solver"] for k in ks]),
+                solve_time_s=np.array([done[k]["solve_time_s"] for k in ks]),
+                iterations=np.array([done[k]["iterations"] for k in ks], dtype=int),
+                mode=[done[k]["mode"] for k in ks],
+                mode_changes=mode_changes,
+            )
+        flown = min((len(self.sh.done.get(s, {})) for s in traces if s not in self.lost), default=0)
+        for tr in traces.values():  # a common time base: the ticks every surviving vehicle flew
+            if tr.x_est.shape[0] > flown:
+                _truncate(tr, flown, self.tick_ms)
+        events = sorted(
+            [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+             for f in sc.faults if f.at_s * 1000 < flown * self.tick_ms] + self.runtime_events,
+            key=lambda e: e.time_ms)
+        v2v = {"sent": 0, "delivered": 0, "dropped": 0}
+        for s in traces:
+            last = self.sh.done[s][max(self.sh.done[s])]
+            for key in v2v:
+                v2v[key] += int(last.get("v2v", {}).get(key, 0))
+        return FlightRecord(sc, self.cfg.solver or sc.control.solver, np.arange(flown) * sc.ts_s, traces, v2v, events,
+                            self.wall_s)
+
+    def run(self) -> int:
+        cfg = self.cfg
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        self.tlog = TlogWriter(cfg.out / "flight.tlog")
+        self.events_f = open(cfg.out / "events.jsonl", "a")
+        self.bus = open_bus(cfg.bus, GROUND_SYSID, planes=("sim/tick", "sim/done", "sim/ready", "sim/ctl", "tlm"))
+        self.bus.subscribe("sim/ready", self.on_ready)
+        self.bus.subscribe("sim/done", self.on_done)
+        self.bus.subscribe("tlm", self.on_tlm)
+        self.bus.subscribe("sim/ctl", self.on_ctl)
+        print(ready_line("ground", GROUND_SYSID), flush=True)
+        rc = 1
+        try:
+            if not self._wait_ready():
+                return 3
+            self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids, pid=os.getpid())
+            rc = self.fly()
+            for _ in range(3):
+                self.bus.publish("sim/tick", json.dumps({"k": -1, "stop": True}).encode())
+            self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0, lost=sorted(self.lost))
+            self.write_outputs()
+        finally:
+            self.bus.close()
+            with self.tlog_lock:
+                self.tlog.close()
+                self.tlog = None
+                self.events_f.close()
+                self.events_f = None
+        return rc
+
+    def write_outputs(self) -> None:
+        from sitl_formation.experiment import comm_twin, fly, write_run_folder
+        from sitl_formation.metrics import summarize
+
+        record = self.record()
+        summary = summarize(record)
+        clock = self.clock_obj
+        summary["clock"] = self.cfg.clock
+        summary["transport"] = self.cfg.bus.transport
+        summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n
+        summary["lost_vehicles"] = sorted(self.lost)
+        summary["ticks"] = {"issued": clock.ticks_issued, "overruns": clock.overruns,
+                            "overrun_share": clock.overruns / max(1, clock.ticks_issued)}
+        summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
+                               "sim": {"rejected": self.sh.bad}}
+        twin = None
+        if self.cfg.twin and self.sc.faults:
+            _, twin = fly(comm_twin(self.sc), self.cfg.solver)
+        write_run_folder(self.cfg.out, record, summary, twin)
+
+
+def _truncate(tr: VehicleTrace, m: int, tick_ms: int) -> None:
+    tr.x_true = tr.x_true[: m + 1]
+    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations"):
+        setattr(tr, name, getattr(tr, name)[:m])
+    tr.mode = tr.mode[:m]
+    tr.mode_changes = [c for c in tr.mode_changes if c.time_ms < m * tick_ms]
+
+
+def main(cfg: GroundConfig) -> int:
+    proc = GroundProcess(cfg)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        proc.stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return proc.run()

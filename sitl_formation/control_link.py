@@ -1,0 +1,84 @@
+"""``sitl-formation link``: send a link fault to a running flight over the sim plane.
+
+The command goes to the ground (``sim/ctl``), which puts it into its next tick,
+so every vehicle applies it at the same sim time. The sender repeats it until it
+sees it in a tick (the acknowledgement), so a command is never lost to a bus
+that was still connecting; the ground ignores repeats by the command's id.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import threading
+import time
+from typing import Any
+
+from .launch import find_run
+from .procs import BusSpec, open_bus
+from .transport.bus import CLI_SYSID
+
+
+def link_command(action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool) -> dict[str, Any]:
+    """The control message; raises ValueError naming a bad option."""
+    if action not in ("kill", "restore", "degrade"):
+        raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
+    if not 0.0 <= loss <= 1.0:
+        raise ValueError(f"--loss: must be in [0, 1], got {loss}")
+    if latency_s < 0.0:
+        raise ValueError(f"--latency: must be >= 0, got {latency_s}")
+    if action == "degrade" and loss == 0.0 and latency_s == 0.0:
+        raise ValueError("degrade: give --loss or --latency")
+    if hard and action == "degrade":
+        raise ValueError("--hard: only with kill or restore")
+    msg: dict[str, Any] = {"id": secrets.token_hex(6), "action": action, "from": src, "to": dst}
+    if action == "degrade":
+        msg.update(loss=loss, latency_s=latency_s)
+    if hard:
+        msg.update(hard=True, sysids=None if src is None else [src])
+    return msg
+
+
+def send_link_command(run_id: str | None, action: str, src: int | None, dst: int | None, loss: float,
+                      latency_s: float, hard: bool, timeout_s: float = 5.0) -> str:
+    msg = link_command(action, src, dst, loss, latency_s, hard)
+    info = find_run(run_id)
+    spec = BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
+                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0))
+    acked = threading.Event()
+    applied: dict[str, Any] = {}
+
+    def on_tick(data: bytes) -> None:
+        try:
+            tick = json.loads(data)
+            if any(f.get("id") == msg["id"] for f in tick.get("faults", [])):
+                applied["t_ms"] = tick.get("t_ms")
+                acked.set()
+        except (ValueError, AttributeError, TypeError):
+            pass
+
+    bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
+    if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
+        try:
+            for _ in range(3):
+                bus.publish("sim/ctl", json.dumps(msg).encode())
+                time.sleep(0.05)
+        finally:
+            bus.close()
+        return f"run {info['run_id']}: link {_what(msg)} sent to the ground (UDP: not acknowledged)"
+    try:
+        bus.subscribe("sim/tick", on_tick)
+        deadline = time.monotonic() + timeout_s
+        while not acked.is_set():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the ground of run {info['run_id']} did not take the command within {timeout_s:.0f} s")
+            bus.publish("sim/ctl", json.dumps(msg).encode())
+            acked.wait(0.2)
+    finally:
+        bus.close()
+    return f"run {info['run_id']}: link {_what(msg)} applied at t = {applied['t_ms'] / 1000.0:.1f} s"
+
+
+def _what(msg: dict[str, Any]) -> str:
+    hard = " (hard)" if msg.get("hard") else ""
+    return f"{msg['action']}{hard} from {msg['from'] or 'all'} to {msg['to'] or 'all'}"

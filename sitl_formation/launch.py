@@ -1,0 +1,270 @@
+"""``sitl-formation run``: the ground and one process per UAV on localhost.
+
+The launcher validates the scenario, makes a run id and (unless the environment
+names one) a random signing key that it hands to the children in their
+environment, never on a command line; picks free ports; starts the ground, then
+every vehicle in parallel, each in a process group of its own; waits for each to
+say it is ready (a line on stdout) with a timeout; shows progress; and at the
+end, or on Ctrl-C, or when anything fails, tears every group down, so nothing
+it started outlives it. Each process's output goes to ``DIR/logs/NAME.log``.
+
+A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
+run folder) lets ``sitl-formation link`` and the monitor find a flight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from .procs import KEY_ENV, READY
+
+
+class LaunchError(RuntimeError):
+    """A process did not come up, or died; the message names it and shows its last lines."""
+
+
+def runs_dir() -> Path:
+    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/sitl-formation-{os.getuid()}"
+    return Path(base) / "sitl-formation-runs"
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def udp_layout(base: int, sysids: Sequence[int]) -> list[int]:
+    """Every UDP port the layout of :class:`~sitl_formation.transport.udp_bus.UdpBus` uses."""
+    return [base, base + 1] + [p for s in sysids for p in (base + 10 + 2 * s, base + 11 + 2 * s)]
+
+
+def free_udp_base(sysids: Sequence[int], tries: int = 50) -> int:
+    """A base port whose whole UDP layout is free now."""
+    span = 12 + 2 * max(sysids)
+    for _ in range(tries):
+        base = secrets.randbelow(60000 - 20000 - span) + 20000
+        socks = []
+        try:
+            for p in udp_layout(base, sysids):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise LaunchError("no free range of UDP ports found on 127.0.0.1")
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[str]
+    log_path: Path
+    lines: deque[str] = field(default_factory=lambda: deque(maxlen=20))
+    ready: threading.Event = field(default_factory=threading.Event)
+
+    def tail(self) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()[-10:]
+        except OSError:
+            text = list(self.lines)
+        return "\n".join("    " + t for t in text) or "    (no output)"
+
+
+def _pump(child: Child, log: IO[str], on_line: Callable[[str, str], None]) -> None:
+    assert child.proc.stdout is not None
+    for line in child.proc.stdout:
+        log.write(line)
+        log.flush()
+        line = line.rstrip("\n")
+        child.lines.append(line)
+        if line.startswith(READY):
+            child.ready.set()
+        on_line(child.name, line)
+    log.close()
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    scenario: str
+    out: Path
+    clock: str = "lockstep"
+    transport: str = "zenoh"
+    seed: int | None = None
+    duration_s: float | None = None
+    solver: str | None = None
+    ready_timeout_s: float = 30.0
+    zenoh_config: str | None = None
+    twin: bool = True
+
+
+class Launcher:
+    def __init__(self, cfg: LaunchConfig, sysids: Sequence[int], on_line: Callable[[str, str], None]) -> None:
+        self.cfg = cfg
+        self.sysids = list(sysids)
+        self.on_line = on_line
+        self.children: list[Child] = []
+        self.run_id = secrets.token_hex(4)
+        self.registry: Path | None = None
+        self.env = dict(os.environ)
+        if not self.env.get(KEY_ENV):
+            self.env[KEY_ENV] = secrets.token_hex(32)
+        self.env["PYTHONUNBUFFERED"] = "1"
+
+    def common_args(self) -> list[str]:
+        c = self.cfg
+        a = ["--scenario", c.scenario, "--run-id", self.run_id, "--transport", c.transport]
+        if c.seed is not None:
+            a += ["--seed", str(c.seed)]
+        if c.duration_s is not None:
+            a += ["--duration", repr(c.duration_s)]
+        if c.solver:
+            a += ["--solver", c.solver]
+        if c.zenoh_config:
+            a += ["--zenoh-config", c.zenoh_config]
+        return a
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        logs = self.cfg.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        log_path = logs / f"{name}.log"
+        log = open(log_path, "w")
+        proc = subprocess.Popen(
+            [sys.executable, *argv], stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
+            env=self.env, start_new_session=True,
+        )
+        child = Child(name, proc, log_path)
+        self.children.append(child)
+        threading.Thread(target=_pump, args=(child, log, self.on_line), daemon=True).start()
+        return child
+
+    def wait_ready(self, children: Sequence[Child]) -> None:
+        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        for ch in children:
+            while not ch.ready.wait(0.05):
+                if ch.proc.poll() is not None:
+                    raise LaunchError(f"{ch.name} exited with code {ch.proc.returncode} before it was ready:\n{ch.tail()}")
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"{ch.name} was not ready after {self.cfg.ready_timeout_s:.0f} s:\n{ch.tail()}")
+
+    def launch(self) -> int:
+        """Start everything and fly; returns the ground's exit code."""
+        c = self.cfg
+        c.out.mkdir(parents=True, exist_ok=True)
+        bus_args: list[str]
+        endpoint = None
+        if c.transport == "zenoh":
+            endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+            ground_bus = ["--listen", endpoint]
+            bus_args = ["--connect", endpoint]
+        else:
+            base = free_udp_base(self.sysids)
+            ground_bus = bus_args = ["--udp-base-port", str(base)]
+        self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
+        ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
+                       "--ready-timeout", repr(c.ready_timeout_s)]
+        if not c.twin:
+            ground_argv.append("--no-twin")
+        ground = self.start("ground", ground_argv)
+        self.wait_ready([ground])
+        lockstep_wait = "2.0" if c.clock == "lockstep" else "0"
+        vehicles = [
+            self.start(f"vehicle-{s}", ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s),
+                                        "--lockstep-wait", lockstep_wait])
+            for s in self.sysids
+        ]
+        self.wait_ready(vehicles)
+        rc = ground.proc.wait()
+        for v in vehicles:  # they stop on the ground's last tick; give them a moment, then make sure
+            try:
+                v.proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
+        failed = [v for v in vehicles if v.proc.returncode not in (0, None)]
+        if rc == 0 and failed:
+            names = ", ".join(f"{v.name} (exit {v.proc.returncode})" for v in failed)
+            raise LaunchError(f"the flight ended but {names} failed:\n{failed[0].tail()}")
+        return rc
+
+    def _register(self, endpoint: str | None, udp_base: int | None) -> None:
+        d = runs_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        self.registry = d / f"{self.run_id}.json"
+        info: dict[str, Any] = {
+            "run_id": self.run_id, "transport": self.cfg.transport, "connect": [endpoint] if endpoint else [],
+            "udp_base_port": udp_base, "sysids": self.sysids, "out": str(self.cfg.out.resolve()),
+            "launcher_pid": os.getpid(), "started": time.time(), "clock": self.cfg.clock,
+        }
+        self.registry.write_text(json.dumps(info))
+
+    def interrupt(self) -> None:
+        """Ask the ground to end the flight (it still writes the run folder)."""
+        for ch in self.children:
+            if ch.name == "ground" and ch.proc.poll() is None:
+                ch.proc.send_signal(signal.SIGINT)
+
+    def teardown(self, grace_s: float = 3.0) -> None:
+        """Every process group this launcher started: SIGTERM, then SIGKILL after ``grace_s``."""
+        live = [ch for ch in self.children if ch.proc.poll() is None]
+        for ch in live:
+            _killpg(ch.proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for ch in live:
+            try:
+                ch.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for ch in self.children:  # the group too: anything a child started
+            _killpg(ch.proc.pid, signal.SIGKILL)
+            try:
+                ch.proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
+        if self.registry is not None:
+            self.registry.unlink(missing_ok=True)
+
+
+def _killpg(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def find_run(run_id: str | None) -> dict[str, Any]:
+    """The registry entry of a live run (the newest when ``run_id`` is None)."""
+    d = runs_dir()
+    entries = []
+    for p in d.glob("*.json") if d.exists() else []:
+        try:
+            info = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        try:
+            os.kill(int(info["launcher_pid"]), 0)
+        except (OSError, KeyError, ValueError):
+            continue  # its launcher is gone
+        entries.append(info)
+    if run_id is not None:
+        entries = [e for e in entries if e.get("run_id") == run_id]
+    if not entries:
+        which = f"with run id {run_id}" if run_id else "at all"
+        raise LookupError(f"no flight is running {which} (looked in {d})")
+    return max(entries, key=lambda e: float(e.get("started", 0)))

@@ -1,0 +1,104 @@
+"""What the processes share: how to open a bus, readiness lines, common arguments.
+
+Every process (ground, vehicle) is ``main(config) -> int`` apart from argument
+parsing; this module holds the parsing they have in common and builds the bus
+from a :class:`BusSpec`. The signing key never travels on a command line: it
+comes from the environment variable ``SITL_FORMATION_KEY`` (64 hex digits) or a
+key file (``--key-file``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .transport.bus import Bus
+
+READY = "READY"
+KEY_ENV = "SITL_FORMATION_KEY"
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    """How a process reaches the others: ``transport`` "zenoh" or "udp"."""
+
+    transport: str
+    run_id: str
+    sysids: tuple[int, ...]
+    connect: tuple[str, ...] = ()  # zenoh endpoints to connect to (the ground's rendezvous, or a router)
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)  # zenoh endpoints to listen on
+    udp_base_port: int = 0
+    zenoh_config: str | None = None
+
+
+def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
+    """A bus for ``sysid`` carrying ``planes``."""
+    if spec.transport == "zenoh":
+        from .transport.zenoh_bus import ZenohBus
+
+        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen, config_file=spec.zenoh_config)
+    if spec.transport == "udp":
+        from .transport.udp_bus import UdpBus
+
+        return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes))
+    raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
+
+
+def ready_line(role: str, sysid: int) -> str:
+    """The line a process prints on stdout when it is ready (the launcher waits for it)."""
+    return f"{READY} {role} {sysid}"
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper", help="packaged name or TOML path (default: paper)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--duration", type=float, help="override duration_s")
+    p.add_argument("--solver", choices=("newton", "costate"), help="override the scenario's solver")
+    p.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--udp-base-port", type=int, default=0, help="first port of the UDP layout")
+    p.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed through")
+    p.add_argument("--run-id", default="default", help="names this flight on the bus")
+    p.add_argument("--key-file", type=Path, help="signing key file (else $SITL_FORMATION_KEY; else unsigned)")
+
+
+def scenario_from_args(args: argparse.Namespace) -> Any:
+    from .scenario import load_scenario
+
+    overrides: dict[str, Any] = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.duration is not None:
+        overrides["duration_s"] = args.duration
+    return load_scenario(args.scenario, overrides=overrides or None)
+
+
+def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int]) -> BusSpec:
+    if args.transport == "udp" and not args.udp_base_port:
+        raise ValueError("--udp-base-port: required with --transport udp")
+    return BusSpec(
+        transport=args.transport,
+        run_id=args.run_id,
+        sysids=tuple(sysids),
+        connect=tuple(args.connect),
+        listen=tuple(args.listen) or ("tcp/127.0.0.1:0",),
+        udp_base_port=args.udp_base_port,
+        zenoh_config=args.zenoh_config,
+    )
+
+
+def key_from_args(args: argparse.Namespace) -> bytes | None:
+    """The fleet's signing key: ``--key-file``, else ``$SITL_FORMATION_KEY``, else None (unsigned)."""
+    import os
+
+    from .messages.signing import key_from_env, load_key
+
+    if args.key_file is not None:
+        return load_key(args.key_file)
+    if os.environ.get(KEY_ENV):
+        return key_from_env(KEY_ENV)
+    return None

@@ -1,0 +1,270 @@
+"""One UAV as an OS process: its plant, sensors, brain, links and clock.
+
+The process only wires library pieces together: the plant (:mod:`~sitl_formation.model`),
+the sensors, the same :class:`~sitl_formation.vehicle.VehicleBrain` that
+``simulate`` runs, the MAVLink codec, two buses (the v2v plane on its own, so a
+hard outage can close it; the sim and telemetry planes on the other) and the
+ground's ticks.
+
+Each tick ``k`` (a ``sim/tick`` message from the ground, carrying every vehicle's
+true state at ``t_k``, which is what the radar sees, and any runtime link faults):
+
+1. in lockstep, wait until the v2v bundles of tick ``k - 1`` from every peer that
+   sent one have arrived (bounded), and put them through this vehicle's side of
+   the radio model (the links ``peer -> self``) in the order they were sent;
+2. apply the link faults due at ``t_k``; hand the brain what the radio delivers;
+3. read the own sensors and the radar, step the brain, send the report on v2v
+   and telemetry (plus HEARTBEAT at 1 Hz of sim time and STATUSTEXT on a mode
+   change), step the plant, and tell the ground the tick is done.
+
+The random streams are those of ``simulate`` (``default_rng([seed, purpose,
+sysid])``) and the radio model is the same, so a lockstep flight is the same
+flight as ``simulate``'s, to the bit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sitl_formation.messages import PeerReport
+from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.model import IX, IY, plant_step
+from sitl_formation.procs import BusSpec, open_bus, ready_line
+from sitl_formation.scenario import Scenario, initial_state
+from sitl_formation.sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
+from sitl_formation.simulate import OWN_SENSORS, PLANT, RADAR
+from sitl_formation.transport import RadioModel
+from sitl_formation.transport.bus import Bus
+from sitl_formation.vehicle import Readings, VehicleBrain, brain_config
+
+MODE_CODES = {None: 0, "comm": 1, "radar": 2, "lost": 3}
+"""HEARTBEAT.custom_mode: how the vehicle follows its leader."""
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    scenario: Scenario
+    sysid: int
+    bus: BusSpec
+    key: bytes | None
+    solver: str | None = None
+    lockstep_wait_s: float = 2.0
+
+
+@dataclass
+class _Inbox:
+    """Reports received on v2v, kept until the tick that admits them to the radio model."""
+
+    lock: threading.Condition = field(default_factory=threading.Condition)
+    pending: list[PeerReport] = field(default_factory=list)
+    seen: set[tuple[int, int]] = field(default_factory=set)  # (sysid, time_ms)
+
+
+class VehicleProcess:
+    def __init__(self, cfg: VehicleConfig) -> None:
+        self.cfg = cfg
+        sc = cfg.scenario
+        self.sysid = cfg.sysid
+        self.ts = sc.ts_s
+        self.tick_ms = int(round(sc.ts_s * 1000.0))
+        self.ids = np.array([v.sysid for v in sc.vehicles], dtype=int)
+        self.peers = [int(s) for s in self.ids if s != cfg.sysid]
+        self.brain = VehicleBrain(brain_config(sc, cfg.sysid, cfg.solver), time.perf_counter)
+        self.rng = {p: np.random.default_rng([sc.seed, p, cfg.sysid]) for p in (PLANT, OWN_SENSORS, RADAR)}
+        n = sc.noise
+        self.own_noise = OwnSensorNoise(n.gps_std_m, n.speed_std_mps, n.heading_std_rad)
+        self.radar_cfg = RadarConfig(n.radar_std_m, n.radar_range_m)
+        self.w_std = np.asarray(n.process_std, dtype=float)
+        self.x = initial_state(sc, cfg.sysid)
+        self.radio = RadioModel(self.ids.tolist(), sc.seed, sc.link.loss, sc.link.latency_s)
+        self.faults = sorted(sc.faults, key=lambda f: f.at_s)
+        self.next_fault = 0
+        self.encoder = Encoder(cfg.sysid, 1, cfg.key, link_id=cfg.sysid % 256)
+        self.decoder = Decoder(cfg.key, own_sysid=cfg.sysid)
+        self.inbox = _Inbox()
+        self.in_flight: list[tuple[int, int, PeerReport]] = []  # (deliver_ms, seq, report)
+        self.seq = 0
+        self.ticks: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.v2v: Bus | None = None
+        self.bus: Bus | None = None
+        self.stop = threading.Event()
+        self.bad_ticks = 0
+        self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
+
+    # --- network handlers (transport threads) -------------------------------------------
+    def on_v2v(self, data: bytes) -> None:
+        got = [d.report for d in self.decoder.feed(data) if isinstance(d, ReportDecoded)]
+        if got:
+            with self.inbox.lock:
+                for r in got:
+                    if r.sysid in self.peers:
+                        self.inbox.pending.append(r)
+                        self.inbox.seen.add((r.sysid, r.time_ms))
+                self.inbox.lock.notify_all()
+
+    def on_tick(self, data: bytes) -> None:
+        try:
+            msg = json.loads(data)
+            if not isinstance(msg, dict) or not isinstance(msg.get("k"), int):
+                raise ValueError("not a tick")
+        except ValueError:
+            self.bad_ticks += 1
+            return
+        self.ticks.put(msg)
+
+    # --- v2v plane ------------------------------------------------------------------------
+    def open_v2v(self) -> None:
+        if self.v2v is None:
+            self.v2v = open_bus(self.cfg.bus, self.sysid, planes=("v2v",))
+            self.v2v.subscribe("v2v", self.on_v2v)
+
+    def close_v2v(self) -> None:
+        if self.v2v is not None:
+            self.v2v.close()
+            self.v2v = None
+
+    # --- one tick ---------------------------------------------------------------------------
+    def _admit_previous(self, k: int, published: dict[str, bool]) -> None:
+        """Wait (lockstep) for the bundles of tick k-1, then admit every report held, in send order."""
+        t_prev = (k - 1) * self.tick_ms
+        if k > 0 and self.v2v is not None and self.cfg.lockstep_wait_s > 0:
+            want = {p for p in self.peers if published.get(str(p), False)}
+            deadline = time.monotonic() + self.cfg.lockstep_wait_s
+            with self.inbox.lock:
+                while not all((p, t_prev) in self.inbox.seen for p in want):
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.inbox.lock.wait(left)
+        with self.inbox.lock:
+            held = sorted(self.inbox.pending, key=lambda r: (r.time_ms, r.sysid))
+            self.inbox.pending = []
+            self.inbox.seen = {s for s in self.inbox.seen if s[1] >= t_prev}
+        for r in held:
+            at = self.radio.admit(r.sysid, self.sysid, r.time_ms, self.tick_ms)
+            if at is None:
+                self.v2v_counts["dropped"] += 1
+            else:
+                self.seq += 1
+                self.in_flight.append((at, self.seq, r))
+
+    def _deliver(self, t_ms: int) -> list[PeerReport]:
+        due = sorted((f for f in self.in_flight if f[0] <= t_ms), key=lambda f: (f[0], f[1]))
+        self.in_flight = [f for f in self.in_flight if f[0] > t_ms]
+        out = [r for _, _, r in due if self.radio.is_up(r.sysid, self.sysid)]
+        self.v2v_counts["delivered"] += len(out)
+        self.v2v_counts["dropped"] += len(due) - len(out)
+        return out
+
+    def _apply_faults(self, t_ms: int, runtime: list[dict[str, Any]]) -> None:
+        while self.next_fault < len(self.faults) and int(round(self.faults[self.next_fault].at_s * 1000.0)) <= t_ms:
+            f = self.faults[self.next_fault]
+            self.radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+            self.next_fault += 1
+        for f in runtime:
+            if f.get("hard"):
+                targets = f.get("sysids")
+                if targets is None or self.sysid in targets:
+                    self.close_v2v() if f["action"] == "kill" else self.open_v2v()
+            else:
+                self.radio.apply(f["action"], f.get("from"), f.get("to"), float(f.get("loss", 0.0)),
+                                 float(f.get("latency_s", 0.0)))
+
+    def step(self, tick: dict[str, Any]) -> dict[str, Any]:
+        k = int(tick["k"])
+        t_ms = k * self.tick_ms
+        self._admit_previous(k, tick.get("published", {}))
+        self._apply_faults(t_ms, tick.get("faults", []))
+        inbox = self._deliver(t_ms)
+        states = tick["states"]
+        others = [p for p in self.peers if str(p) in states]
+        pos = np.array([states[str(p)][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
+        z = own_measurement(self.x, self.own_noise, self.rng[OWN_SENSORS])
+        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], np.array(others, dtype=int), pos, self.radar_cfg,
+                                        self.rng[RADAR])
+        res = self.brain.step(t_ms, Readings(z, r_ids, r_z), inbox)
+        frames = b"".join(self.encoder.report(rep) for rep in res.outbox)
+        if k % max(1, int(round(1.0 / self.ts))) == 0:
+            frames += self.encoder.heartbeat(MODE_CODES.get(res.mode, 0))
+        for m in res.mode_changes:
+            frames += self.encoder.statustext(m.text())
+        published = self.v2v is not None
+        if self.v2v is not None:
+            self.v2v.publish("v2v", frames)
+            self.v2v_counts["sent"] += len(self.peers)
+        assert self.bus is not None
+        self.bus.publish("tlm", frames)
+        x_before = self.x
+        self.x = plant_step(self.x, res.command, self.ts, self.w_std, self.rng[PLANT])
+        return {
+            "sysid": self.sysid,
+            "k": k,
+            "x": [float(v) for v in x_before],
+            "x_next": [float(v) for v in self.x],
+            "x_est": [float(v) for v in res.estimate],
+            "u": [float(v) for v in res.command],
+            "u_solver": [float(v) for v in res.solution.u[0]],
+            "solve_time_s": res.solve_time_s,
+            "iterations": int(res.solution.iterations),
+            "mode": res.mode,
+            "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in res.mode_changes],
+            "published": published,
+            "rejected": sum(self.decoder.rejected.values()),
+            "v2v": dict(self.v2v_counts),
+        }
+
+    def run(self) -> int:
+        from sitl_formation.control import warmup
+
+        warmup()
+        self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
+        self.bus.subscribe("sim/tick", self.on_tick)
+        self.open_v2v()
+        ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
+        self.bus.publish("sim/ready", ready)
+        print(ready_line("vehicle", self.sysid), flush=True)
+        last_ready = time.monotonic()
+        try:
+            while not self.stop.is_set():
+                try:
+                    tick = self.ticks.get(timeout=0.2)
+                except queue.Empty:
+                    if time.monotonic() - last_ready > 0.5:  # until the ground has heard us
+                        self.bus.publish("sim/ready", ready)
+                        last_ready = time.monotonic()
+                    continue
+                if tick.get("stop"):
+                    break
+                if str(self.sysid) not in tick.get("states", {}):
+                    continue  # not (or no longer) part of this flight
+                done = self.step(tick)
+                self.bus.publish("sim/done", json.dumps(done).encode())
+        finally:
+            self.close_v2v()
+            self.bus.close()
+        return 0
+
+
+def main(cfg: VehicleConfig) -> int:
+    proc = VehicleProcess(cfg)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        proc.stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        return proc.run()
+    except Exception as e:  # report, never a traceback storm
+        print(f"vehicle {cfg.sysid}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        raise
