@@ -281,6 +281,7 @@ class GroundProcess:
                 solve_time_s=np.array([done[k]["solve_time_s"] for k in ks]),
                 iterations=np.array([done[k]["iterations"] for k in ks], dtype=int),
                 mode=[done[k]["mode"] for k in ks],
+                delivered=np.array([done[k]["delivered"] for k in ks], dtype=int),
                 mode_changes=mode_changes,
             )
         flown = min((len(self.sh.done.get(s, {})) for s in traces if s not in self.lost), default=0)
@@ -352,7 +353,7 @@ class GroundProcess:
 
 def _truncate(tr: VehicleTrace, m: int, tick_ms: int) -> None:
     tr.x_true = tr.x_true[: m + 1]
-    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations"):
+    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations", "delivered"):
         setattr(tr, name, getattr(tr, name)[:m])
     tr.mode = tr.mode[:m]
     tr.mode_changes = [c for c in tr.mode_changes if c.time_ms < m * tick_ms]

@@ -152,6 +152,7 @@ class Launcher:
         )
         child = Child(name, proc, log_path)
         self.children.append(child)
+        (logs / "processes.json").write_text(json.dumps({ch.name: ch.proc.pid for ch in self.children}))
         threading.Thread(target=_pump, args=(child, log, self.on_line), daemon=True).start()
         return child
 

@@ -42,6 +42,26 @@ def formation_errors(record: FlightRecord, sysid: int) -> FloatArray:
     return out
 
 
+def all_links_killed(record: FlightRecord) -> np.ndarray:
+    """(n,) bool: ticks at which every v2v link was killed (by a kill of all links not yet restored)."""
+    n = record.t_s.size
+    tick_ms = int(round(record.scenario.ts_s * 1000.0))
+    out = np.zeros(n, dtype=bool)
+    killed = False
+    events = sorted((e for e in record.link_events if e.from_sysid is None and e.to_sysid is None),
+                    key=lambda e: e.time_ms)
+    i = 0
+    for k in range(n):
+        while i < len(events) and events[i].time_ms <= k * tick_ms:
+            if events[i].action.startswith("kill"):
+                killed = True
+            elif events[i].action.startswith("restore"):
+                killed = False
+            i += 1
+        out[k] = killed
+    return out
+
+
 def _rms(a: FloatArray) -> float | None:
     return float(np.sqrt(np.mean(a**2))) if a.size else None
 
@@ -68,6 +88,8 @@ def vehicle_summary(record: FlightRecord, sysid: int, join_up_s: float = JOIN_UP
             "p95": float(np.percentile(st, 95)),
         },
         "iterations_total": int(np.sum(tr.iterations)),
+        "v2v_delivered": int(np.sum(tr.delivered)),
+        "v2v_delivered_while_all_killed": int(np.sum(tr.delivered[all_links_killed(record)])),
         "mode_changes": [{"t_s": m.time_ms / 1000.0, "peer": m.peer, "mode": m.mode} for m in tr.mode_changes],
     }
     if tr.role == "wingman":

@@ -50,6 +50,7 @@ class VehicleTrace:
     solve_time_s: FloatArray  # (n,)
     iterations: np.ndarray  # (n,) int
     mode: list[str | None]  # (n,) toward its leader
+    delivered: np.ndarray  # (n,) int: v2v reports the radio delivered to the brain at each tick
     mode_changes: list[ModeChange] = field(default_factory=list)
 
 
@@ -124,6 +125,7 @@ def simulate(
             solve_time_s=np.empty(n),
             iterations=np.empty(n, dtype=int),
             mode=[None] * n,
+            delivered=np.zeros(n, dtype=int),
         )
         for v in specs
     }
@@ -160,6 +162,7 @@ def simulate(
             tr.solve_time_s[k] = res.solve_time_s
             tr.iterations[k] = res.solution.iterations
             tr.mode[k] = res.mode
+            tr.delivered[k] = len(inboxes[sid])
             tr.mode_changes.extend(res.mode_changes)
             commands[i] = res.command
         for i, s in enumerate(ids):

@@ -55,6 +55,7 @@ def test_paper_switch_to_radar_within_timeout(paper):
         assert kill_s < t_radar <= kill_s + sc.estimation.link_timeout_s + 0.1 + 1e-9
         # and it stays on radar: the link never comes back in the paper scenario
         assert v["mode_changes"][-1]["mode"] == "radar"
+        assert v["v2v_delivered_while_all_killed"] == 0 and v["v2v_delivered"] > 0
     assert s["messages"]["v2v"]["dropped"] > 0
 
 

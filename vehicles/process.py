@@ -135,8 +135,9 @@ class VehicleProcess:
 
     # --- one tick ---------------------------------------------------------------------------
     def _admit_previous(self, k: int, published: dict[str, bool]) -> None:
-        """Wait (lockstep) for the bundles of tick k-1, then admit every report held, in send order."""
-        t_prev = (k - 1) * self.tick_ms
+        """Wait (lockstep) for the bundles of tick k-1, then admit the reports sent before tick k, in send order."""
+        t_ms = k * self.tick_ms
+        t_prev = t_ms - self.tick_ms
         if k > 0 and self.v2v is not None and self.cfg.lockstep_wait_s > 0:
             want = {p for p in self.peers if published.get(str(p), False)}
             deadline = time.monotonic() + self.cfg.lockstep_wait_s
@@ -147,8 +148,10 @@ class VehicleProcess:
                         break
                     self.inbox.lock.wait(left)
         with self.inbox.lock:
-            held = sorted(self.inbox.pending, key=lambda r: (r.time_ms, r.sysid))
-            self.inbox.pending = []
+            # Only reports sent before this tick: a faster peer's report of tick k may already be here, and it
+            # must meet the radio as it is after this tick's faults, i.e. at the next tick.
+            held = sorted((r for r in self.inbox.pending if r.time_ms < t_ms), key=lambda r: (r.time_ms, r.sysid))
+            self.inbox.pending = [r for r in self.inbox.pending if r.time_ms >= t_ms]
             self.inbox.seen = {s for s in self.inbox.seen if s[1] >= t_prev}
         for r in held:
             at = self.radio.admit(r.sysid, self.sysid, r.time_ms, self.tick_ms)
@@ -219,6 +222,7 @@ class VehicleProcess:
             "mode": res.mode,
             "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in res.mode_changes],
             "published": published,
+            "delivered": len(inbox),
             "rejected": sum(self.decoder.rejected.values()),
             "v2v": dict(self.v2v_counts),
         }

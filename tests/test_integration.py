@@ -1,0 +1,215 @@
+"""Real processes over localhost: ``sitl-formation run`` with a ground and one process per UAV.
+
+Every test starts the launcher in a process group of its own, waits on real
+events (the launcher's exit, lines in its output), and kills the group whatever
+happens. The short scenario (tests/scenarios/short.toml) keeps the paper's
+join-up and puts a kill at 10 s and a restore at 16 s inside 24 s of flight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sitl_formation.metrics import summarize
+from sitl_formation.scenario import load_scenario
+from sitl_formation.simulate import simulate
+
+SHORT = Path(__file__).parent / "scenarios" / "short.toml"
+TIMEOUT_S = 120
+
+
+class Launcher:
+    """``sitl-formation run ...`` as a child in its own process group."""
+
+    def __init__(self, out: Path, *args: str) -> None:
+        self.out = out
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+            start_new_session=True,
+        )
+
+    def wait(self, timeout: float = TIMEOUT_S) -> tuple[int, str]:
+        out, _ = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, out
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+    def children(self) -> dict[str, int]:
+        p = self.out / "logs" / "processes.json"
+        return json.loads(p.read_text()) if p.exists() else {}
+
+
+@pytest.fixture
+def launch(tmp_path):
+    started: list[Launcher] = []
+
+    def start(*args: str, out: str = "run") -> Launcher:
+        ln = Launcher(tmp_path / out, *args)
+        started.append(ln)
+        return ln
+
+    yield start
+    for ln in started:  # torn down even when the test failed
+        ln.kill()
+        for pid in ln.children().values():
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie is dead
+        return f.read().split(")")[-1].split()[0] != "Z"
+
+
+def assert_all_gone(ln: Launcher) -> None:
+    kids = ln.children()
+    assert kids, "the launcher recorded no processes"
+    deadline = time.monotonic() + 5.0
+    while any(_alive(p) for p in kids.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [n for n, p in kids.items() if _alive(p)]
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    return summarize(simulate(load_scenario(str(SHORT))))
+
+
+def _first_change_after(v, t_s, mode):
+    return next(m["t_s"] for m in v["mode_changes"] if m["t_s"] >= t_s - 1e-9 and m["mode"] == mode)
+
+
+@pytest.mark.parametrize("transport", ["zenoh", "udp"])
+def test_lockstep_run_equals_simulate(launch, simulated, transport):
+    ln = launch(str(SHORT), "--transport", transport, "--no-twin")
+    rc, out = ln.wait()
+    assert rc == 0, out
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] and s["clock"] == "lockstep" and s["transport"] == transport
+    assert s["duration_s"] == simulated["duration_s"]
+    for a, b in zip(s["vehicles"], simulated["vehicles"]):
+        assert a["sysid"] == b["sysid"]
+        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
+        for key in ("formation_error_rms_m", "formation_error_max_m"):
+            assert (a.get(key) is None) == (b.get(key) is None)
+            if b.get(key) is not None:
+                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9)
+        assert a["iterations_total"] == b["iterations_total"]
+        assert a["mode_changes"] == b["mode_changes"]
+        assert a["v2v_delivered"] == b["v2v_delivered"]
+    # the kill and the restore, seen from stale data alone
+    for v in s["vehicles"]:
+        if v["role"] == "wingman":
+            assert 10.0 < _first_change_after(v, 10.0, "radar") <= 10.0 + 0.5 + 0.1 + 1e-9
+            assert 16.0 < _first_change_after(v, 16.0, "comm") <= 16.2 + 1e-9
+            assert v["v2v_delivered_while_all_killed"] == 0
+    assert s["messages"]["v2v"]["dropped"] > 0 and s["messages"]["v2v"]["delivered"] > 0
+    assert (ln.out / "flight.tlog").stat().st_size > 0
+    for name in ("events.jsonl", "fig1_relative_distance.png", "fig2_controls_wingman1.png",
+                 "fig3_controls_wingman2.png"):
+        assert (ln.out / name).exists(), name
+    assert_all_gone(ln)
+
+
+def test_tlog_reads_back_with_pymavlink(launch):
+    from pymavlink import mavutil
+
+    ln = launch(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "5")
+    rc, out = ln.wait()
+    assert rc == 0, out
+    log = mavutil.mavlink_connection(str(ln.out / "flight.tlog"))
+    counts: dict[tuple[int, int, str], int] = {}
+    while (m := log.recv_match()) is not None:
+        key = (m.get_srcSystem(), m.get_srcComponent(), m.get_type())
+        counts[key] = counts.get(key, 0) + 1
+    for s in (1, 2, 3):
+        assert counts[(s, 1, "LOCAL_POSITION_NED")] == 50
+        assert counts[(s, 1, "HEARTBEAT")] == 5
+        assert counts[(s, 200, "DEBUG_FLOAT_ARRAY")] == 50  # the simulator's true states
+    assert not any(k[2] == "BAD_DATA" for k in counts)
+
+
+def _wait_line(proc_out: Path, text: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc_out.exists() and text in proc_out.read_text():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} not in {proc_out} after {timeout} s")
+
+
+def _link(*args: str) -> str:
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "link", *args], capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
+    ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    ground_log = ln.out / "logs" / "ground.log"
+    _wait_line(ground_log, '"event": "start"', 60)
+    time.sleep(3.0)  # let the formation fly on the link for a while (real time: this is the flight)
+    killed = _link("kill", "--hard")
+    assert "applied at t =" in killed
+    t_kill = float(killed.rsplit("t =", 1)[1].split()[0])
+    time.sleep(2.0)
+    restored = _link("restore", "--hard")
+    t_restore = float(restored.rsplit("t =", 1)[1].split()[0])
+    rc, out = ln.wait()
+    assert rc == 0, out
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["clock"] == "realtime" and s["completed"]
+    assert s["ticks"]["issued"] == 120
+    for v in s["vehicles"]:
+        if v["role"] == "wingman":
+            assert t_kill < _first_change_after(v, t_kill, "radar") <= t_kill + 0.6 + 1e-9
+            assert t_restore < _first_change_after(v, t_restore, "comm") <= t_restore + 2.0
+    events = [json.loads(x) for x in (ln.out / "events.jsonl").read_text().splitlines()]
+    assert [e["action"] for e in events if e["event"] == "link" and e["source"] == "runtime"] == ["kill", "restore"]
+    assert_all_gone(ln)
+
+
+def test_ctrl_c_stops_everything(launch):
+    ln = launch("paper", "--clock", "realtime", "--duration", "60", "--no-twin")
+    _wait_line(ln.out / "logs" / "ground.log", '"event": "start"', 60)
+    os.kill(ln.proc.pid, signal.SIGINT)  # what Ctrl-C sends to the launcher
+    rc, out = ln.wait(60)
+    assert rc == 130, out
+    assert_all_gone(ln)
+
+
+def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(launch):
+    ln = launch("paper", "--ready-timeout", "0.01", "--no-twin")
+    rc, out = ln.wait(60)
+    assert rc == 1
+    assert "was not ready after" in out and ("vehicle-" in out or "ground" in out)
+    assert_all_gone(ln)
+
+
+def test_invalid_scenario_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nduration_s = "long"\nts_s = 0.1\n')
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", str(bad), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert str(bad) in r.stderr and "duration_s" in r.stderr
+    assert not (tmp_path / "o").exists()
