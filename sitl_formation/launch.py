@@ -168,6 +168,7 @@ class Launcher:
     def launch(self) -> int:
         """Start everything and fly; returns the ground's exit code."""
         c = self.cfg
+        t0 = time.monotonic()
         c.out.mkdir(parents=True, exist_ok=True)
         bus_args: list[str]
         endpoint = None
@@ -192,6 +193,8 @@ class Launcher:
             for s in self.sysids
         ]
         self.wait_ready(vehicles)
+        self.ready_s = time.monotonic() - t0
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id}))
         rc = ground.proc.wait()
         for v in vehicles:  # they stop on the ground's last tick; give them a moment, then make sure
             try:
