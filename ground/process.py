@@ -27,15 +27,13 @@ import numpy as np
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
 from sitl_formation.messages import ModeChange
+from sitl_formation.flightlog import SIM_COMPID, truth_values
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.simulate import FlightRecord, LinkEvent, VehicleTrace
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
-
-SIM_COMPID = 200
-"""Component id of the simulator's true-state frames in the tlog."""
 
 
 @dataclass(frozen=True)
@@ -58,15 +56,6 @@ class _Shared:
     done: dict[int, dict[int, dict[str, Any]]] = field(default_factory=dict)  # sysid -> k -> done message
     ctl: queue.Queue[dict[str, Any]] = field(default_factory=queue.Queue)
     bad: int = 0
-
-
-def _truth_floats(values: list[float]) -> list[float]:
-    """Each float64 as a (hi, lo) float32 pair: hi + lo recovers it to ~1e-14 relative."""
-    out: list[float] = []
-    for v in values:
-        hi = float(np.float32(v))
-        out += [hi, float(np.float32(v - hi))]
-    return out
 
 
 class GroundProcess:
@@ -152,12 +141,7 @@ class GroundProcess:
                   file=sys.stderr, flush=True)
 
     def _log_truth(self, sysid: int, k: int, msg: dict[str, Any]) -> None:
-        from pymavlink.dialects.v20 import common as mavlink2
-
-        floats = _truth_floats([float(k)] + list(msg["x"]) + list(msg["u"]))
-        floats += [0.0] * (58 - len(floats))
-        m = mavlink2.MAVLink_debug_float_array_message(k * self.tick_ms * 1000, b"truth", 0, floats)
-        frame = self.truth_enc[sysid].encode(m)
+        frame = self.truth_enc[sysid].truth(k * self.tick_ms, truth_values(msg))
         with self.tlog_lock:
             if self.tlog is not None:
                 self.tlog.write(frame)

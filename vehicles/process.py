@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.model import IX, IY, plant_step
@@ -46,9 +47,6 @@ from sitl_formation.simulate import OWN_SENSORS, PLANT, RADAR
 from sitl_formation.transport import RadioModel
 from sitl_formation.transport.bus import Bus
 from sitl_formation.vehicle import Readings, VehicleBrain, brain_config
-
-MODE_CODES = {None: 0, "comm": 1, "radar": 2, "lost": 3}
-"""HEARTBEAT.custom_mode: how the vehicle follows its leader."""
 
 
 @dataclass(frozen=True)

@@ -78,6 +78,12 @@ U_MAX = 1e3
 """Receiver-side limits: a report with 0 < V < V_MAX, |psi| <= PSI_MAX, |x|, |y| <= POS_MAX, |u| <= U_MAX."""
 
 MAX_PENDING_PLANS = 4
+
+TRUTH_NAME = "truth"
+TRUTH_MAX_VALUES = 29
+"""A simulator's true-state frame: DEBUG_FLOAT_ARRAY "truth", time_usec = sim time, array_id = the
+number of values; each float64 value travels as a (hi, lo) float32 pair (hi = float32(v), lo =
+float32(v - hi)), so hi + lo recovers it to about 1e-14 relative: 29 values fit in 58 floats."""
 """Partial plans kept per sender; a newer one evicts the oldest."""
 
 _FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
@@ -213,6 +219,20 @@ class Encoder:
             out.append(self.encode(mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, name, p | (parts << 8), data)))
         return b"".join(out)
 
+    def truth(self, time_ms: int, values: Sequence[float]) -> bytes:
+        """A true-state frame (see :data:`TRUTH_NAME`): float64 ``values`` at sim time ``time_ms``."""
+        if not 1 <= len(values) <= TRUTH_MAX_VALUES:
+            raise ValueError(f"a truth frame carries 1..{TRUTH_MAX_VALUES} values, got {len(values)}")
+        floats: list[float] = []
+        for v in values:
+            hi = np.float32(v)
+            floats += [float(hi), float(np.float32(float(v) - float(hi)))]
+        floats += [0.0] * (2 * TRUTH_MAX_VALUES - len(floats))
+        msg = mavlink2.MAVLink_debug_float_array_message(
+            _uint64("time_ms", time_ms) * 1000, TRUTH_NAME.encode(), len(values), floats
+        )
+        return self.encode(msg)
+
     def heartbeat(self, mode_code: int) -> bytes:
         """HEARTBEAT of an armed, guided fixed-wing in custom mode ``mode_code``."""
         base_mode = (
@@ -278,6 +298,13 @@ class Encoder:
         )
 
 
+def _uint64(name: str, value: int) -> int:
+    v = int(value)
+    if not 0 <= v < 2**64 // 1000:
+        raise ValueError(f"{name} must fit a uint64 in microseconds, got {value!r}")
+    return v
+
+
 def _uint32(name: str, value: int) -> int:
     if not 0 <= value < 2**32:
         raise ValueError(f"{name} must fit a uint32 (0 .. 2^32-1), got {value!r}")
@@ -315,6 +342,16 @@ class StatusDecoded:
 
 
 @dataclass(frozen=True)
+class TruthDecoded:
+    """A simulator's true-state frame: float64 ``values`` (see :meth:`Encoder.truth`) at ``time_ms``."""
+
+    sysid: int
+    compid: int
+    time_ms: int
+    values: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class OtherDecoded:
     """Any other valid message; ``msg`` is the pymavlink object, for the boundary to translate."""
 
@@ -323,7 +360,7 @@ class OtherDecoded:
     msg: Any
 
 
-Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | OtherDecoded
+Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | OtherDecoded
 
 
 # --------------------------------------------------------------------------- plan assembly
@@ -565,6 +602,14 @@ class Decoder:
                 self.rejected[(why, sysid)] += 1
                 return
             item = ReportDecoded(report) if report is not None else None
+        elif msg_id == mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY and msg.name == TRUTH_NAME:
+            n = int(msg.array_id)
+            data = list(msg.data) + [0.0] * (2 * TRUTH_MAX_VALUES - len(msg.data))
+            if not 1 <= n <= TRUTH_MAX_VALUES or not all(math.isfinite(v) for v in data[: 2 * n]):
+                self.rejected[("bad_value", sysid)] += 1
+                return
+            values = tuple(float(np.float64(data[2 * i]) + np.float64(data[2 * i + 1])) for i in range(n))
+            item = TruthDecoded(sysid, compid, int(msg.time_usec) // 1000, values)
         elif msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
             item = HeartbeatDecoded(sysid, compid, int(msg.custom_mode), int(msg.type))
         elif msg_id == mavlink2.MAVLINK_MSG_ID_STATUSTEXT:
