@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 from sitl_formation.errors import ScenarioError
-from sitl_formation.procs import add_common_args, bus_spec_from_args, key_from_args, scenario_from_args
+from sitl_formation.procs import add_common_args, bus_spec_from_args, key_from_args, overrides_from_args, scenario_from_args
+from sitl_formation.scenario import scenario_text
 
 from .process import GroundConfig, main
 
@@ -37,7 +38,7 @@ def entry(argv: list[str] | None = None) -> int:
         print(f"ground: {e}", file=sys.stderr)
         return 2
     cfg = GroundConfig(sc, spec, args.out, args.clock, key, args.solver, args.ready_timeout, args.lost_after,
-                       not args.no_twin)
+                       not args.no_twin, scenario_text(args.scenario)[0], overrides_from_args(args))
     return main(cfg)
 
 

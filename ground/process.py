@@ -47,6 +47,8 @@ class GroundConfig:
     ready_timeout_s: float = 30.0
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
+    scenario_toml: str = ""  # the scenario's text and overrides go into events.jsonl's start event,
+    overrides: dict[str, Any] = field(default_factory=dict)  # so a flight can be rebuilt from its logs
 
 
 @dataclass
@@ -135,7 +137,8 @@ class GroundProcess:
                 self.events_f.write(line + "\n")
                 self.events_f.flush()
         if kind != "mode":
-            print(f"ground: {line}", file=sys.stderr, flush=True)
+            brief = {k: v for k, v in fields.items() if k != "scenario_toml"}
+            print(f"ground: {kind} {json.dumps(brief)}", file=sys.stderr, flush=True)
         else:
             print(f"ground: {fields['sysid']}: leader {fields['peer']} -> {fields['mode']} at {fields['t_s']:.1f} s",
                   file=sys.stderr, flush=True)
@@ -299,7 +302,9 @@ class GroundProcess:
         try:
             if not self._wait_ready():
                 return 3
-            self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids, pid=os.getpid())
+            self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids, pid=os.getpid(),
+                       solver=cfg.solver or self.sc.control.solver, scenario_source=self.sc.source,
+                       scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             rc = self.fly()
             for _ in range(3):
                 self.bus.publish("sim/tick", json.dumps({"k": -1, "stop": True}).encode())

@@ -66,15 +66,19 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key-file", type=Path, help="signing key file (else $SITL_FORMATION_KEY; else unsigned)")
 
 
-def scenario_from_args(args: argparse.Namespace) -> Any:
-    from .scenario import load_scenario
-
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     overrides: dict[str, Any] = {}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.duration is not None:
         overrides["duration_s"] = args.duration
-    return load_scenario(args.scenario, overrides=overrides or None)
+    return overrides
+
+
+def scenario_from_args(args: argparse.Namespace) -> Any:
+    from .scenario import load_scenario
+
+    return load_scenario(args.scenario, overrides=overrides_from_args(args) or None)
 
 
 def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int]) -> BusSpec:

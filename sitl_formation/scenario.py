@@ -429,6 +429,11 @@ def load_scenario(
     return _from_dict_with_overrides(data, source, overrides or {})
 
 
+def scenario_text(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
+    """The TOML text of a packaged scenario or file, and its source name (as in error messages)."""
+    return _read_source(name_or_path)
+
+
 def scenario_from_dict(
     data: Mapping[str, object],
     source: str,

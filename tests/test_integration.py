@@ -166,7 +166,7 @@ def _link(*args: str) -> str:
 def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
     ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
     ground_log = ln.out / "logs" / "ground.log"
-    _wait_line(ground_log, '"event": "start"', 60)
+    _wait_line(ground_log, 'ground: start', 60)
     time.sleep(3.0)  # let the formation fly on the link for a while (real time: this is the flight)
     killed = _link("kill", "--hard")
     assert "applied at t =" in killed
@@ -190,7 +190,7 @@ def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
 
 def test_ctrl_c_stops_everything(launch):
     ln = launch("paper", "--clock", "realtime", "--duration", "60", "--no-twin")
-    _wait_line(ln.out / "logs" / "ground.log", '"event": "start"', 60)
+    _wait_line(ln.out / "logs" / "ground.log", 'ground: start', 60)
     os.kill(ln.proc.pid, signal.SIGINT)  # what Ctrl-C sends to the launcher
     rc, out = ln.wait(60)
     assert rc == 130, out
