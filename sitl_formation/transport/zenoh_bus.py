@@ -1,0 +1,405 @@
+"""The default process bus: Zenoh, peer mode, loopback, explicit endpoints.
+
+Key expressions: a bus publishes ``sitlf/{run_id}/{plane}/{sysid}`` (one publisher
+per plane, declared on first use) and subscribes ``sitlf/{run_id}/{plane}/*``,
+dropping the samples whose last chunk is its own sysid. Runs with different
+run ids share nothing even on the same Zenoh network.
+
+Topology: every bus listens on loopback (``tcp/127.0.0.1:0`` by default, never on
+all interfaces unless ``listen`` says so), multicast scouting is off, gossip is
+on. One session listens on a known port, a *rendezvous* (the ground's own bus or
+:meth:`ZenohBus.rendezvous`); the others ``connect`` to it, learn each other's
+locators by gossip and connect directly. Pointing every process at a Zenoh
+router instead (``connect=["tcp/HOST:7447"]``) spreads the run over machines.
+
+QoS, all planes RELIABLE (hop-by-hop, over TCP) and congestion control
+**BLOCK** by default; ``drop_planes`` switches chosen planes to DROP.
+
+* zenoh's default, DROP, is not loss-free on one host: when a link's transmit
+  queue (2 batches of 64 KiB) is full, ``put`` waits
+  ``transport/link/tx/queue/congestion_control/drop/wait_before_drop`` (1 ms) and
+  discards the message. Measured here with two test runs in parallel on the
+  2-core machine, a 1000-message v2v burst lost messages, and an end marker
+  behind a 60 KB frame was lost: whenever the CPU is busy (every process is
+  solving its NMPC problem) the transmit task can be late by more than 1 ms.
+* loss on v2v/tlm must come from the radio model only: a lockstep run must give
+  the same numbers as ``simulate`` for the same seed, and the ground's tlog and
+  metrics are built from tlm. The sim plane is physics: a lost tick or "done"
+  stalls or desynchronises the clock. So every plane BLOCKs: when the queue is
+  full ``publish`` waits for room, at most
+  ``.../block/wait_before_close`` (5 s), after which zenoh closes the stuck link.
+* what BLOCK costs: only a peer that is alive but not reading (stopped,
+  partitioned) can fill a queue, and at 10-100 Hz of a few KB it takes the
+  loopback TCP buffers (MBs) many seconds to fill first. A killed process closes
+  its sockets and the link goes away at once, without blocking anyone. Over a
+  real network (a router, other machines), pass ``drop_planes=("v2v", "tlm",
+  "cmd")`` so a vehicle never stalls on a bad link: those frames are then lost as
+  over a radio (MAVLink tolerates it; commands are retried by their sender).
+* ``BLOCK_FIRST`` exists but is unstable; ``express`` is off (it cuts throughput
+  and does not help latency here).
+* every plane uses the same priority, so one sender's messages arrive in send
+  order across planes (a ``cmd`` published before a ``sim/tick`` arrives first).
+  Messages from *different* senders have no mutual order: a vehicle may get the
+  next ``sim/tick`` from the ground before a peer's v2v frame of the last tick.
+
+Threads: zenoh calls back on its own network threads; those only copy the
+payload into a queue, and one dispatch thread per bus (started on the first
+``subscribe``) calls the handlers, in arrival order, across planes. So handlers
+run on that thread, never concurrently with each other on one bus.
+
+Zenoh pub/sub does not buffer: a message published before the subscriber's
+declaration has reached the publisher is not delivered. Use
+:meth:`ZenohBus.wait_matched` (or a ready/ack handshake) before relying on the
+first messages.
+
+**Fork:** never ``fork`` a process after it called ``zenoh.open`` (the child
+hangs). Start child processes with :mod:`subprocess` (or the ``spawn`` start
+method) only.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import queue
+import threading
+from collections.abc import Callable, Collection, Sequence
+from typing import Any
+
+import zenoh
+
+from .bus import Handler
+from .local_bus import BaseBus, check_plane, check_run_id
+
+log = logging.getLogger(__name__)
+
+KEY_PREFIX = "sitlf"
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+_IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+_OTHER_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial", "vsock"})
+
+
+def _json_list(items: Sequence[str]) -> str:
+    return json.dumps(list(items))
+
+
+def _check_endpoints(what: str, endpoints: Sequence[str]) -> tuple[str, ...]:
+    """Each endpoint must be ``<protocol>/<host>:<port>`` (or a non-IP zenoh locator); ``ValueError`` names the first bad one.
+
+    Zenoh itself accepts ``tcp/1.2.3.4`` or ``tcp/127.0.0.1:99999`` as a connect
+    endpoint and then retries it forever, silently; we refuse them up front.
+    """
+    if isinstance(endpoints, str):
+        raise TypeError(f"{what} must be a sequence of endpoint strings, not the string {endpoints!r}")
+    out = tuple(endpoints)
+    for ep in out:
+        if not isinstance(ep, str):
+            raise TypeError(f"{what} endpoint {ep!r} is not a string")
+        problem = _endpoint_problem(what, ep)
+        if problem is None:
+            try:
+                zenoh.Config().insert_json5(f"{what}/endpoints", _json_list([ep]))
+            except zenoh.ZError as exc:
+                problem = _first_line(exc)
+        if problem is not None:
+            raise ValueError(
+                f"invalid zenoh {what} endpoint {ep!r}: {problem} (expected <protocol>/<host>:<port>, "
+                "e.g. tcp/127.0.0.1:7447)"
+            )
+    return out
+
+
+def _endpoint_problem(what: str, ep: str) -> str | None:
+    proto, slash, rest = ep.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not slash or not proto or not address:
+        return "no protocol/address"
+    if proto in _OTHER_PROTOCOLS:
+        return None
+    if proto not in _IP_PROTOCOLS:
+        return f"unknown protocol {proto!r} (zenoh knows {', '.join(sorted(_IP_PROTOCOLS | _OTHER_PROTOCOLS))})"
+    host, colon, port = address.rpartition(":")
+    if not colon or not host:
+        return "no port"
+    if not port.isdigit() or int(port) > 65535:
+        return f"bad port {port!r}"
+    if what == "connect" and int(port) == 0:
+        return "cannot connect to port 0"
+    return None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    cut = text.find(" at /")  # zenoh appends the Rust source location
+    return (text[:cut] if cut > 0 else text).splitlines()[0] if text else type(exc).__name__
+
+
+def build_config(
+    *,
+    listen: Sequence[str],
+    connect: Sequence[str] = (),
+    config_file: str | None = None,
+    connect_timeout_s: float | None = None,
+) -> Any:
+    """The ``zenoh.Config`` a bus opens with.
+
+    ``config_file`` (JSON5) is loaded first; then each of our settings is applied
+    only where the file leaves the key at zenoh's default (a key the file sets to
+    exactly zenoh's default counts as unset). **The file wins** for every key it
+    sets: an explicit ``listen``/``connect`` argument the file overrides is ignored
+    with a warning. Our settings: ``mode`` = peer, ``scouting/multicast/enabled`` =
+    false, ``listen/endpoints``, ``connect/endpoints`` and, with
+    ``connect_timeout_s``, ``connect/timeout_ms`` and ``connect/exit_on_failure`` = true.
+    """
+    listen = _check_endpoints("listen", listen)
+    connect = _check_endpoints("connect", connect)
+    default = zenoh.Config()
+    if config_file is not None:
+        try:
+            config = zenoh.Config.from_file(config_file)
+        except zenoh.ZError as exc:
+            raise ValueError(f"zenoh config file {config_file}: {_first_line(exc)}") from None
+    else:
+        config = zenoh.Config()
+    ours: list[tuple[str, str, bool]] = [  # key, json5 value, did the caller choose it explicitly
+        ("mode", '"peer"', False),
+        ("scouting/multicast/enabled", "false", False),
+        ("listen/endpoints", _json_list(listen), listen != DEFAULT_LISTEN),
+    ]
+    if connect:
+        ours.append(("connect/endpoints", _json_list(connect), True))
+    if connect_timeout_s is not None:
+        if not connect_timeout_s > 0:
+            raise ValueError(f"connect_timeout_s must be > 0, got {connect_timeout_s!r}")
+        ours.append(("connect/timeout_ms", str(max(1, round(connect_timeout_s * 1000))), True))
+        ours.append(("connect/exit_on_failure", "true", True))
+    for key, value, explicit in ours:
+        if config.get_json(key) != default.get_json(key):
+            if explicit:
+                log.warning("zenoh config file %s sets %s; ignoring the argument %s", config_file, key, value)
+            continue
+        config.insert_json5(key, value)
+    return config
+
+
+def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s: float | None) -> Any:
+    """``zenoh.open`` with its errors turned into ``OSError`` s that name the endpoint."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" in text:
+            ep = next((e for e in listen if e.rsplit(":", 1)[-1] in text), ", ".join(listen))
+            raise OSError(errno.EADDRINUSE, f"zenoh listen endpoint {ep} already in use") from None
+        if "Unable to connect" in text:
+            raise TimeoutError(
+                errno.ETIMEDOUT,
+                f"zenoh: the connect endpoints {', '.join(connect)} did not all answer within {timeout_s} s "
+                "(is the rendezvous/router running?)",
+            ) from None
+        raise OSError(f"zenoh could not open a session (listen={list(listen)}, connect={list(connect)}): "
+                      f"{_first_line(exc)}") from None
+
+
+class ZenohRendezvous:
+    """A session that only listens on a known endpoint, so peers that connect to it find each other.
+
+    It publishes and subscribes nothing. Close it with :meth:`close` (idempotent) or ``with``.
+    """
+
+    def __init__(self, listen: str, *, config_file: str | None = None) -> None:
+        self.endpoint = listen
+        config = build_config(listen=(listen,), config_file=config_file)
+        self._session = _open(config, (listen,), (), None)
+
+    def close(self) -> None:
+        self._session.close()  # idempotent in zenoh
+
+    def __enter__(self) -> ZenohRendezvous:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ZenohBus(BaseBus):
+    """:class:`~sitl_formation.transport.bus.Bus` over a Zenoh peer session (see the module docstring).
+
+    Args:
+        run_id: names the run; a key chunk (letters, digits, ``_.-``).
+        sysid: this process's MAVLink sysid (ground 255, CLI 254).
+        connect: endpoints to connect to, e.g. a rendezvous ``tcp/127.0.0.1:PORT``
+            or a router ``tcp/HOST:7447``.
+        listen: endpoints to listen on; loopback with an ephemeral port by default.
+        config_file: a zenoh JSON5 configuration loaded first; it wins over our
+            settings for every key it sets (see :func:`build_config`).
+        connect_timeout_s: ``None`` keeps zenoh's behaviour for peers: the session
+            opens even if nothing answers (after about 0.5 s) and retries the
+            endpoints forever in the background, silently. With a number, opening
+            fails with ``TimeoutError`` unless *every* ``connect`` endpoint answered
+            in time (zenoh's ``connect/timeout_ms`` + ``connect/exit_on_failure``;
+            in peer mode it waits for all endpoints). Once open, the session still
+            reconnects by itself if a peer goes away.
+        drop_planes: planes published with congestion control DROP instead of
+            BLOCK (see the module docstring); none by default.
+
+    Raises:
+        ValueError: a bad run id, sysid, endpoint string or config file.
+        OSError: a listen endpoint already in use (``errno.EADDRINUSE``), or zenoh
+            could not open; ``TimeoutError`` (an ``OSError``) on the connect timeout.
+
+    Handlers run on this bus's dispatch thread. Do not fork after creating one.
+    """
+
+    def __init__(
+        self,
+        run_id: str,
+        sysid: int,
+        *,
+        connect: Sequence[str] = (),
+        listen: Sequence[str] = DEFAULT_LISTEN,
+        config_file: str | None = None,
+        connect_timeout_s: float | None = None,
+        drop_planes: Collection[str] = (),
+    ) -> None:
+        super().__init__(sysid)
+        self.run_id = check_run_id(run_id)
+        self.drop_planes = frozenset(check_plane(p) for p in drop_planes)
+        self._me = str(sysid)
+        config = build_config(
+            listen=listen, connect=connect, config_file=config_file, connect_timeout_s=connect_timeout_s
+        )
+        self._session = _open(config, tuple(listen), tuple(connect), connect_timeout_s)
+        self._lock = threading.Lock()  # publishers / subscribers tables
+        self._publishers: dict[str, Any] = {}
+        self._subscribers: list[Any] = []
+        self._inbox: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()  # None: stop
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def rendezvous(cls, listen: str, *, config_file: str | None = None) -> ZenohRendezvous:
+        """A listen-only session on ``listen`` (e.g. ``tcp/127.0.0.1:7447``) for others to ``connect`` to."""
+        return ZenohRendezvous(listen, config_file=config_file)
+
+    def key(self, plane: str) -> str:
+        """The key expression this bus publishes ``plane`` on."""
+        return f"{KEY_PREFIX}/{self.run_id}/{check_plane(plane)}/{self.sysid}"
+
+    # -- publishing ---------------------------------------------------------------
+
+    def _publisher(self, plane: str) -> Any:
+        pub = self._publishers.get(plane)
+        if pub is not None:
+            return pub
+        with self._lock:
+            pub = self._publishers.get(plane)
+            if pub is None:
+                cc = zenoh.CongestionControl.DROP if plane in self.drop_planes else zenoh.CongestionControl.BLOCK
+                pub = self._session.declare_publisher(
+                    self.key(plane), congestion_control=cc, reliability=zenoh.Reliability.RELIABLE
+                )
+                self._publishers[plane] = pub
+            return pub
+
+    def publish(self, plane: str, data: bytes) -> None:
+        """Send ``data`` to every other bus subscribed to ``plane``; a no-op after ``close()``."""
+        check_plane(plane)
+        if self._closed:
+            return
+        try:
+            self._publisher(plane).put(data)
+        except zenoh.ZError:
+            if self._closed:  # closed by another thread meanwhile
+                return
+            raise
+        self._count_sent(plane)
+
+    def wait_matched(self, plane: str, timeout_s: float) -> bool:
+        """Wait until some other session subscribes to ``plane`` (as seen by this publisher); False on timeout.
+
+        "Some": zenoh tells whether there is at least one matching subscriber, not
+        how many. Our own subscription on the plane counts too.
+        """
+        check_plane(plane)
+        if self._closed:
+            return False
+        pub = self._publisher(plane)
+        matched = threading.Event()
+
+        def on_status(status: Any) -> None:
+            if status.matching:
+                matched.set()
+
+        listener = pub.declare_matching_listener(zenoh.handlers.Callback(on_status, indirect=False))
+        try:
+            if pub.matching_status.matching:
+                return True
+            return matched.wait(timeout_s)
+        finally:
+            listener.undeclare()
+
+    # -- subscribing --------------------------------------------------------------
+
+    def subscribe(self, plane: str, handler: Handler) -> None:
+        """Call ``handler(data)`` (on this bus's dispatch thread) for each message others publish on ``plane``."""
+        if not self._add_handler(plane, handler):
+            return
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._dispatch, name=f"zenoh-bus-{self.run_id}-{self.sysid}", daemon=True
+                )
+                self._thread.start()
+            key = f"{KEY_PREFIX}/{self.run_id}/{plane}/*"
+            sub = self._session.declare_subscriber(
+                key, zenoh.handlers.Callback(self._on_sample_for(plane), indirect=False)
+            )
+            self._subscribers.append(sub)
+
+    def _on_sample_for(self, plane: str) -> Callable[[Any], None]:
+        me = self._me
+        put = self._inbox.put
+
+        def on_sample(sample: Any) -> None:  # on a zenoh network thread: copy and hand over, nothing else
+            try:
+                if str(sample.key_expr).rsplit("/", 1)[-1] != me:
+                    put((plane, sample.payload.to_bytes()))
+            except Exception:  # never let anything escape into zenoh
+                log.exception("sysid %d: bad sample on %s", self.sysid, plane)
+
+        return on_sample
+
+    def _dispatch(self) -> None:
+        get = self._inbox.get
+        while True:
+            item = get()
+            if item is None or self._closed:
+                return
+            self._deliver(*item)
+
+    # -- closing ------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare everything and close the session; idempotent; nothing is delivered after it returns."""
+        if not self._close_gate():
+            return
+        with self._lock:
+            subs, self._subscribers = self._subscribers, []
+            pubs, self._publishers = list(self._publishers.values()), {}
+            thread = self._thread
+        for entity in (*subs, *pubs):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self._session.close()
+        self._inbox.put(None)
+        if thread is not None and thread is not threading.current_thread():
+            thread.join()
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
