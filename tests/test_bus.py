@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from sitl_formation.launch import free_tcp_port, free_udp_base
 from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, PLANES
 from sitl_formation.transport.local_bus import BaseBus, LocalNetwork
 from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
@@ -41,36 +42,6 @@ RECEIVES = {  # what each role subscribes to (the UDP layout routes exactly thes
 
 
 # -- helpers -----------------------------------------------------------------------
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_udp_base(sysids=VEHICLES) -> int:
-    """A base port whose whole UDP layout is free right now (bind port 0, check the rest, close)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        ports = [*ground_ports(base).values(), *(p for v in sysids for p in vehicle_ports(base, v).values())]
-        if max(ports) > 65535:
-            continue
-        socks = []
-        try:
-            for p in ports:
-                u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(u)
-                u.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for u in socks:
-                u.close()
-        return base
-    pytest.fail("no free udp port block found")
 
 
 class Recorder:
@@ -186,7 +157,7 @@ class UdpWorld(World):
     def __init__(self) -> None:
         super().__init__()
         self.run_id = "t%d" % random.randrange(10**9)
-        self.base = free_udp_base()
+        self.base = free_udp_base(VEHICLES)
 
     def _make(self, sysid: int, **kw: object) -> BaseBus:
         return UdpBus(self.run_id, sysid, base_port=self.base, sysids=VEHICLES, **kw)  # type: ignore[arg-type]
