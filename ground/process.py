@@ -332,6 +332,8 @@ class GroundProcess:
         summary["lost_vehicles"] = sorted(self.lost)
         summary["ticks"] = {"issued": clock.ticks_issued, "overruns": clock.overruns,
                             "overrun_share": clock.overruns / max(1, clock.ticks_issued)}
+        if isinstance(clock, RealTimeClock):
+            summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
         summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
                                "sim": {"rejected": self.sh.bad}}
         twin = None
