@@ -180,6 +180,8 @@ class Launcher:
             base = free_udp_base(self.sysids)
             ground_bus = bus_args = ["--udp-base-port", str(base)]
         self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
+        (c.out / "logs").mkdir(parents=True, exist_ok=True)
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id}))
         ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
                        "--ready-timeout", repr(c.ready_timeout_s)]
         if not c.twin:

@@ -32,6 +32,7 @@ class BusSpec:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)  # zenoh endpoints to listen on
     udp_base_port: int = 0
     zenoh_config: str | None = None
+    connect_timeout_s: float | None = 10.0  # zenoh: an endpoint that does not answer is a clear error
 
 
 def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
@@ -39,7 +40,8 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
     if spec.transport == "zenoh":
         from .transport.zenoh_bus import ZenohBus
 
-        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen, config_file=spec.zenoh_config)
+        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen, config_file=spec.zenoh_config,
+                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None)
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 

@@ -165,14 +165,14 @@ def _link(*args: str) -> str:
 
 def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
     ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
-    ground_log = ln.out / "logs" / "ground.log"
-    _wait_line(ground_log, 'ground: start', 60)
+    _wait_line(ln.out / "logs" / "ground.log", 'ground: start', 60)
+    run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     time.sleep(3.0)  # let the formation fly on the link for a while (real time: this is the flight)
-    killed = _link("kill", "--hard")
+    killed = _link("kill", "--hard", "--run-id", run_id)
     assert "applied at t =" in killed
     t_kill = float(killed.rsplit("t =", 1)[1].split()[0])
     time.sleep(2.0)
-    restored = _link("restore", "--hard")
+    restored = _link("restore", "--hard", "--run-id", run_id)
     t_restore = float(restored.rsplit("t =", 1)[1].split()[0])
     rc, out = ln.wait()
     assert rc == 0, out
