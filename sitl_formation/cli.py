@@ -113,7 +113,10 @@ def format_flight(summary: dict[str, Any]) -> str:
         line = f"  {v['role']:7s} {v['sysid']:3d}: cost {v['total_cost']:12.1f}  solve median {st['median'] * 1e3:6.3f} ms"
         if v["role"] == "wingman":
             by = v["formation_error_rms_by_mode_m"]
-            fmt = lambda x: "  -  " if x is None else f"{x:5.2f}"  # noqa: E731
+
+            def fmt(x: float | None) -> str:
+                return "  -  " if x is None else f"{x:5.2f}"
+
             line += (
                 f"  formation rms {fmt(v['formation_error_rms_m'])} m (comm {fmt(by['comm'])}, radar {fmt(by['radar'])})"
                 f"  modes " + ", ".join(f"{m['mode']}@{m['t_s']:.1f}s" for m in v["mode_changes"])

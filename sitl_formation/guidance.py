@@ -75,7 +75,7 @@ def _arc(p0: FloatArray, h0: float, v: float, rate: float, tau: FloatArray) -> t
 
 def horizon_times(t0_s: float, horizon: int, ts: float) -> FloatArray:
     """Times t0 + k Ts for k = 0..N, shape (N+1,)."""
-    return t0_s + ts * np.arange(horizon + 1)
+    return t0_s + ts * np.arange(horizon + 1, dtype=np.float64)
 
 
 def slot_positions(leader_traj: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
@@ -94,7 +94,8 @@ def slot_positions(leader_traj: FloatArray, slot_m: tuple[float, float]) -> Floa
 
 def slot_position(leader_state: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
     """The slot (2,) around one leader state (4,)."""
-    return slot_positions(leader_state[None, :], slot_m)[0]
+    out: FloatArray = slot_positions(leader_state[None, :], slot_m)[0]
+    return out
 
 
 def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, horizon: int, ts: float) -> FloatArray:

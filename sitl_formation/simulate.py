@@ -174,7 +174,7 @@ def simulate(
     return FlightRecord(
         scenario=scenario,
         solver=solver or scenario.control.solver,
-        t_s=np.arange(n) * ts,
+        t_s=np.arange(n, dtype=np.float64) * ts,
         vehicles=traces,
         v2v=bus.counts.as_dict(),
         link_events=events,
