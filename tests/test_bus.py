@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from sitl_formation.launch import free_tcp_port, free_udp_base
-from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, PLANES
+from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES
 from sitl_formation.transport.local_bus import BaseBus, LocalNetwork
 from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
 from sitl_formation.transport.zenoh_bus import ZenohBus, build_config
@@ -38,6 +38,7 @@ VEHICLES = (1, 2, 3)
 RECEIVES = {  # what each role subscribes to (the UDP layout routes exactly these)
     "vehicle": ("v2v", "cmd", "sim/tick"),
     "ground": ("tlm", "sim/done", "sim/ready", "sim/ctl"),
+    "monitor": ("sim/status",),
 }
 
 
@@ -216,14 +217,15 @@ ROUTES = [  # publisher, plane, the subscribers it must reach
     (2, "sim/done", [GROUND_SYSID]),
     (3, "sim/ready", [GROUND_SYSID]),
     (CLI_SYSID, "sim/ctl", [GROUND_SYSID]),
+    (GROUND_SYSID, "sim/status", [MONITOR_SYSID]),
 ]
 
 
 def test_every_plane_reaches_its_subscribers_intact_and_not_the_sender(world: World) -> None:
-    buses = {s: world.bus(s) for s in (*VEHICLES, GROUND_SYSID, CLI_SYSID)}
+    buses = {s: world.bus(s) for s in (*VEHICLES, GROUND_SYSID, CLI_SYSID, MONITOR_SYSID)}
     rec: dict[tuple[int, str], Recorder] = {}
     for s, b in buses.items():
-        role = "ground" if s == GROUND_SYSID else "vehicle" if s in VEHICLES else None
+        role = {GROUND_SYSID: "ground", MONITOR_SYSID: "monitor"}.get(s, "vehicle" if s in VEHICLES else None)
         for plane in RECEIVES.get(role, ()):  # type: ignore[arg-type]
             rec[s, plane] = Recorder()
             b.subscribe(plane, rec[s, plane])

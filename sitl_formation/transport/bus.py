@@ -19,6 +19,7 @@ plane          carries                      who publishes -> who subscribes
 ``sim/done``   JSON: a vehicle's tick done  vehicles -> ground
 ``sim/ready``  JSON: a process is up        vehicles -> ground
 ``sim/ctl``    JSON: link faults, stop      CLI -> ground
+``sim/status`` JSON: the ground's snapshot  ground -> monitors (a few times a second)
 =============  ===========================  =====================================
 """
 
@@ -27,9 +28,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-PLANES = ("v2v", "tlm", "cmd", "sim/tick", "sim/done", "sim/ready", "sim/ctl")
+PLANES = ("v2v", "tlm", "cmd", "sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status")
 GROUND_SYSID = 255
 CLI_SYSID = 254
+MONITOR_SYSID = 253
 
 Handler = Callable[[bytes], None]
 

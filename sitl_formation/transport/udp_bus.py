@@ -9,13 +9,15 @@ sysids, so nobody has to talk to learn it (``B`` = ``base_port``)::
     vehicle s          B + 10 + 2s cmd, sim/tick                       headered
                        B + 11 + 2s v2v                                 raw MAVLink
     CLI (254)          ephemeral   nothing (it only sends sim/ctl)
+    monitor (253)      B + 2       sim/status                          headered (one UDP monitor at a time)
 
 Routing of ``publish(plane, data)``:
 
 * ``v2v``  -> every other vehicle's v2v port, sent from the sender's own v2v port;
 * ``tlm``  -> the ground's tlm port, sent from the vehicle's sim port;
 * ``cmd``, ``sim/tick`` -> every (other) vehicle's sim port;
-* ``sim/done``, ``sim/ready``, ``sim/ctl`` -> the ground's sim port.
+* ``sim/done``, ``sim/ready``, ``sim/ctl`` -> the ground's sim port;
+* ``sim/status`` (ground only) -> the monitor port ``B + 2``.
 
 ``v2v`` and ``tlm`` datagrams are the raw bytes (plain MAVLink 2: any MAVLink tool
 bound to those ports decodes them). Since they carry no run id, a receiver
@@ -57,7 +59,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .bus import CLI_SYSID, GROUND_SYSID, PLANES, Handler
+from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler
 from .local_bus import BaseBus, check_plane, check_run_id
 
 MAGIC = b"sitlf"
@@ -68,6 +70,11 @@ RAW_PLANES = frozenset({"v2v", "tlm"})
 TO_VEHICLES = frozenset({"cmd", "sim/tick"})
 TO_GROUND = frozenset({"sim/done", "sim/ready", "sim/ctl"})
 MAX_VEHICLE_SYSID = 253
+
+
+def monitor_port(base_port: int) -> int:
+    """The port a UDP monitor binds for the ground's ``sim/status``."""
+    return base_port + 2
 
 
 def ground_ports(base_port: int) -> dict[str, int]:
@@ -122,8 +129,10 @@ class UdpBus(BaseBus):
         self._run_b = self.run_id.encode()
         self.planes = frozenset(check_plane(p) for p in planes)
         self.vehicles = _check_sysids(sysids)
-        if sysid not in (GROUND_SYSID, CLI_SYSID) and sysid not in self.vehicles:
-            raise ValueError(f"sysid {sysid} is neither the ground (255), the CLI (254) nor one of {self.vehicles}")
+        if sysid not in (GROUND_SYSID, CLI_SYSID, MONITOR_SYSID) and sysid not in self.vehicles:
+            raise ValueError(
+                f"sysid {sysid} is neither the ground (255), the CLI (254), a monitor (253) nor one of {self.vehicles}"
+            )
         if not isinstance(base_port, int) or base_port < 1:
             raise ValueError(f"base_port must be a positive int, got {base_port!r}")
         top = vehicle_ports(base_port, max(self.vehicles))["v2v"]
@@ -168,6 +177,9 @@ class UdpBus(BaseBus):
         if me == CLI_SYSID:
             if "sim/ctl" in planes:
                 out["ctl"] = _Port("ctl", 0, frozenset(), frozenset())
+        elif me == MONITOR_SYSID:
+            if "sim/status" in planes:
+                out["status"] = _Port("status", monitor_port(b), frozenset({"sim/status"}), frozenset())
         elif me == GROUND_SYSID:
             if planes & (TO_VEHICLES | TO_GROUND):
                 out["sim"] = _Port("sim", ground_ports(b)["sim"], frozenset(planes & TO_GROUND), frozenset())
@@ -189,6 +201,8 @@ class UdpBus(BaseBus):
         for plane in self.planes:
             if me == CLI_SYSID and plane != "sim/ctl":
                 continue  # the CLI only sends link faults and stop to the ground
+            if me == MONITOR_SYSID or (plane == "sim/status" and me != GROUND_SYSID):
+                continue  # a monitor only listens; only the ground sends status
             if plane in RAW_PLANES:
                 if me in (GROUND_SYSID, CLI_SYSID):
                     continue  # raw planes are sent by vehicles only (receivers check the source port)
@@ -200,7 +214,9 @@ class UdpBus(BaseBus):
                 header = b""
             else:
                 role = "ctl" if me == CLI_SYSID else "sim"
-                if plane in TO_VEHICLES:
+                if plane == "sim/status":
+                    dests = [monitor_port(b)]
+                elif plane in TO_VEHICLES:
                     dests = [vehicle_ports(b, s)["sim"] for s in self.vehicles if s != me]
                 else:
                     dests = [] if me == GROUND_SYSID else [ground_ports(b)["sim"]]
