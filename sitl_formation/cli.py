@@ -68,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     lk.add_argument("--run-id", help="the flight (default: the newest running)")
     lk.add_argument("--timeout", type=float, default=5.0, help="s to wait for the ground to take the command")
 
+    rp = sub.add_parser("report", help="rebuild a run's summary, Table I and figures from its logs, or compare two runs")
+    rp.add_argument("run_dir", type=Path, help="a run folder (flight.tlog, events.jsonl)")
+    rp.add_argument("run_dir_b", type=Path, nargs="?",
+                    help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based")
+    rp.add_argument("--out", type=Path, help="folder to write (default RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
+
     sub.add_parser("scenarios", help="list the packaged scenarios")
     return p
 
@@ -231,6 +237,19 @@ def cmd_link(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from .logreport import LogError, report
+
+    dirs = [args.run_dir] + ([args.run_dir_b] if args.run_dir_b is not None else [])
+    try:
+        text = report(dirs, args.out)
+    except LogError as e:
+        print(f"sitl-formation report: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(text)
+    return EXIT_OK
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from .scenario import packaged_scenarios
 
@@ -242,7 +261,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
-                "scenarios": cmd_scenarios}
+                "report": cmd_report, "scenarios": cmd_scenarios}
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

@@ -1,0 +1,627 @@
+"""A flight rebuilt from its logs alone: summary, Table I and figures from ``flight.tlog`` + ``events.jsonl``.
+
+A run folder written by the ground (``sitl-formation run``) holds every telemetry
+frame and, per vehicle per tick, one simulator "truth" frame (component
+:data:`~sitl_formation.flightlog.SIM_COMPID`, the float64 values of
+:data:`~sitl_formation.flightlog.TRUTH_FIELDS`); ``events.jsonl``'s start event
+carries the scenario's full TOML text and the overrides it was flown with. From
+these :func:`record_from_log` rebuilds the :class:`~sitl_formation.simulate.FlightRecord`
+the ground built (``GroundProcess.record``), so the summary, Table I and the
+figures of any run can be made again, or made for two runs side by side.
+
+Trust: the report trusts its own log. Truth frames are decoded with
+``Decoder(key=None)``, so MAVLink 2 signatures are not verified (the key is not
+needed, and often not at hand, to read a log); a tlog is evidence of what the
+ground recorded, not of who sent it.
+
+What the log does not carry, and the rebuilt summary therefore leaves out
+(listed in its ``rebuilt_from_log.not_rebuilt``): the clock's tick counts
+(``ticks``: issued, overruns), the v2v plane's message counts
+(``messages.v2v``; a log written by :func:`write_flight_log` carries them in its
+end event) and the sim plane's rejected messages (``messages.sim``).
+``wall_time_s`` is the time between the start and end events' wall stamps,
+which brackets the ground's own measure (its flying loop) closely but not
+exactly. Values travel as hi/lo float32 pairs, so rebuilt floats equal the
+ground's to about 1e-14 relative; integers (ticks, iterations, delivered
+reports, modes) are exact.
+
+:func:`write_flight_log` writes such a log for an in-process record (the
+communication-based twin), with synthetic stamps, so that the same reader gives
+that record back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ScenarioError
+from .flightlog import MODES_BY_CODE, SIM_COMPID, TRUTH_FIELDS, truth_values
+from .messages import ModeChange
+from .messages.codec import Decoder, Encoder, TruthDecoded
+from .scenario import LinkFault, Scenario, scenario_from_dict
+from .simulate import FlightRecord, LinkEvent, VehicleTrace
+from .tlog import TlogWriter, read_tlog
+
+TLOG = "flight.tlog"
+EVENTS = "events.jsonl"
+TWIN = "twin"
+REPORT = "report"
+
+SYNTHETIC_EPOCH_US = 946_684_800_000_000
+"""Stamps of a log written by :func:`write_flight_log`: 2000-01-01T00:00:00Z plus sim time."""
+
+NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim")
+"""Summary keys the ground writes that a ground log cannot supply."""
+APPROXIMATE = ("wall_time_s",)
+
+_F = {name: i for i, name in enumerate(TRUTH_FIELDS)}
+
+
+class LogError(Exception):
+    """A run folder that cannot be read: ``str()`` is one line naming the file and the problem."""
+
+    def __init__(self, path: Path, problem: str) -> None:
+        super().__init__(f"{path}: {problem}")
+        self.path = path
+        self.problem = problem
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class FlightLog:
+    """What a run folder's two logs hold, parsed (not yet a record)."""
+
+    run_dir: Path
+    start: dict[str, Any]
+    events: list[dict[str, Any]]
+    truth: dict[int, dict[int, tuple[float, ...]]]  # sysid -> k -> TRUTH_FIELDS values (the last frame of a k wins)
+    tlm_frames: dict[int, int] = field(default_factory=dict)  # telemetry frames per sysid (not truth frames)
+
+    @property
+    def end(self) -> dict[str, Any] | None:
+        return next((e for e in reversed(self.events) if e.get("event") == "end"), None)
+
+
+def read_flight_log(run_dir: Path) -> FlightLog:
+    """Parse ``run_dir``'s ``events.jsonl`` and ``flight.tlog``; :class:`LogError` on anything unreadable."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        raise LogError(run_dir, "no such folder")
+    if not run_dir.is_dir():
+        raise LogError(run_dir, "not a folder (expected a run folder holding flight.tlog and events.jsonl)")
+    events = _read_events(run_dir / EVENTS)
+    start = next((e for e in events if e.get("event") == "start"), None)
+    if start is None:
+        raise LogError(run_dir / EVENTS, "corrupt: no start event")
+    if not isinstance(start.get("scenario_toml"), str) or not start["scenario_toml"].strip():
+        raise LogError(run_dir / EVENTS, "the start event carries no scenario_toml (a log from before logs "
+                                         "were self-contained cannot be rebuilt)")
+    if not isinstance(start.get("overrides", {}), dict):
+        raise LogError(run_dir / EVENTS, "corrupt: the start event's overrides is not a JSON object")
+    truth, tlm = _read_truth(run_dir / TLOG)
+    return FlightLog(run_dir, start, events, truth, tlm)
+
+
+def _read_events(path: Path) -> list[dict[str, Any]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise LogError(path, "missing") from None
+    except UnicodeDecodeError as e:
+        raise LogError(path, f"corrupt: not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise LogError(path, f"cannot read: {e.strerror or e}") from None
+    lines = text.split("\n")
+    out = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            ev = json.loads(line)
+            if not isinstance(ev, dict) or not isinstance(ev.get("event"), str):
+                raise ValueError("not an event object")
+        except ValueError as e:
+            if i == len(lines):  # an unterminated last line: the writer died mid-line; keep what is whole
+                break
+            raise LogError(path, f"corrupt: line {i}: {e}") from None
+        out.append(ev)
+    return out
+
+
+def _read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dict[int, int]]:
+    decoder = Decoder(key=None)
+    truth: dict[int, dict[int, tuple[float, ...]]] = {}
+    tlm: dict[int, int] = {}
+    bad = 0
+    first_bad = None
+    try:
+        for i, (_, frame) in enumerate(read_tlog(path)):
+            v2 = frame[0] == 0xFD
+            sysid, compid = (frame[5], frame[6]) if v2 else (frame[3], frame[4])
+            if compid != SIM_COMPID:
+                tlm[sysid] = tlm.get(sysid, 0) + 1
+                continue
+            got = [d for d in decoder.feed(frame) if isinstance(d, TruthDecoded)]
+            if len(got) != 1 or len(got[0].values) != len(TRUTH_FIELDS):
+                bad += 1
+                first_bad = i if first_bad is None else first_bad
+                continue
+            values = got[0].values
+            truth.setdefault(got[0].sysid, {})[int(round(values[_F["k"]]))] = values
+    except FileNotFoundError:
+        raise LogError(path, "missing") from None
+    except OSError as e:
+        raise LogError(path, f"cannot read: {e.strerror or e}") from None
+    except (ValueError, IndexError) as e:
+        raise LogError(path, f"corrupt: {str(e).removeprefix(f'{path}: ')}") from None
+    if bad:
+        raise LogError(path, f"corrupt: {bad} truth frame(s) do not decode (bad CRC or values), the first is record {first_bad}")
+    if not truth:
+        raise LogError(path, f"no truth frames (DEBUG_FLOAT_ARRAY 'truth' from component {SIM_COMPID}): "
+                             "not a log of the ground, or it stopped before the first tick")
+    return dict(sorted(truth.items())), dict(sorted(tlm.items()))
+
+
+# --------------------------------------------------------------------------- the record
+
+
+def _scenario(log: FlightLog) -> Scenario:
+    st = log.start
+    try:
+        data = tomllib.loads(st["scenario_toml"])
+        return scenario_from_dict(data, str(st.get("scenario_source", "events.jsonl")), st.get("overrides") or {})
+    except tomllib.TOMLDecodeError as e:
+        raise LogError(log.run_dir / EVENTS, f"the start event's scenario_toml is not TOML: {e}") from None
+    except ScenarioError as e:
+        raise LogError(log.run_dir / EVENTS, f"the start event's scenario does not validate: {e}") from None
+
+
+def _lost(log: FlightLog) -> set[int]:
+    lost = {int(e["sysid"]) for e in log.events if e.get("event") == "vehicle_lost" and "sysid" in e}
+    end = log.end
+    if end is not None:
+        lost |= {int(s) for s in end.get("lost", [])}
+    return lost
+
+
+def _record(log: FlightLog) -> FlightRecord:
+    """GroundProcess.record, on the truth frames instead of the vehicles' done messages."""
+    sc = _scenario(log)
+    n = sc.n_steps
+    tick_ms = int(round(sc.ts_s * 1000.0))
+    lost = _lost(log)
+    traces: dict[int, VehicleTrace] = {}
+    for v in sc.vehicles:
+        done = {k: vals for k, vals in log.truth.get(v.sysid, {}).items() if 0 <= k < n}
+        ks = sorted(done)
+        if not ks:
+            continue
+        rows = np.array([done[k] for k in ks], dtype=float)  # (m, len(TRUTH_FIELDS))
+
+        def cols(*names: str, rows: np.ndarray = rows) -> np.ndarray:
+            return rows[:, [_F[c] for c in names]]
+
+        x = cols("V", "psi", "x", "y")
+        modes = [MODES_BY_CODE.get(int(round(c))) for c in rows[:, _F["mode"]]]
+        changes = []
+        prev: str | None = None  # VehicleBrain starts with no mode and emits a change whenever it differs
+        for k, mode in zip(ks, modes):
+            if mode != prev and v.follows is not None:
+                changes.append(ModeChange(k * tick_ms, v.sysid, v.follows, mode))  # type: ignore[arg-type]
+            prev = mode
+        traces[v.sysid] = VehicleTrace(
+            sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
+            x_true=np.vstack([x, cols("V_next", "psi_next", "x_next", "y_next")[-1:]]),
+            x_est=cols("V_est", "psi_est", "x_est", "y_est"),
+            u=cols("u1", "u2"),
+            u_solver=cols("u1_solver", "u2_solver"),
+            solve_time_s=rows[:, _F["solve_time_s"]].copy(),
+            iterations=np.rint(rows[:, _F["iterations"]]).astype(int),
+            mode=modes,
+            delivered=np.rint(rows[:, _F["delivered"]]).astype(int),
+            mode_changes=changes,
+        )
+    flown = min((tr.x_est.shape[0] for s, tr in traces.items() if s not in lost), default=0)
+    for tr in traces.values():  # a common time base: the ticks every surviving vehicle flew
+        if tr.x_est.shape[0] > flown:
+            _truncate(tr, flown, tick_ms)
+    scenario_events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+                       for f in sc.faults if f.at_s * 1000 < flown * tick_ms]
+    runtime_events = [
+        LinkEvent(int(round(float(e["t_s"]) * 1000)), str(e["action"]) + ("-hard" if e.get("hard") else ""),
+                  e.get("from"), e.get("to"), float(e.get("loss") or 0.0), float(e.get("latency_s") or 0.0))
+        for e in log.events if e.get("event") == "link" and e.get("source") == "runtime"
+    ]
+    events = sorted(scenario_events + runtime_events, key=lambda e: e.time_ms)
+    end = log.end
+    v2v = {str(k): int(c) for k, c in (end or {}).get("v2v", {}).items()}  # only logs of write_flight_log
+    wall = 0.0
+    if end is not None and isinstance(end.get("wall_time_s"), (int, float)):
+        wall = float(end["wall_time_s"])
+    elif end is not None and isinstance(end.get("wall_time"), (int, float)) \
+            and isinstance(log.start.get("wall_time"), (int, float)):
+        wall = float(end["wall_time"]) - float(log.start["wall_time"])
+    solver = str(log.start.get("solver") or sc.control.solver)
+    return FlightRecord(sc, solver, np.arange(flown) * sc.ts_s, traces, v2v, events, wall)
+
+
+def _truncate(tr: VehicleTrace, m: int, tick_ms: int) -> None:
+    tr.x_true = tr.x_true[: m + 1]
+    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations", "delivered"):
+        setattr(tr, name, getattr(tr, name)[:m])
+    tr.mode = tr.mode[:m]
+    tr.mode_changes = [c for c in tr.mode_changes if c.time_ms < m * tick_ms]
+
+
+def record_from_log(run_dir: Path) -> FlightRecord:
+    """The :class:`FlightRecord` the ground built for this run, rebuilt from ``flight.tlog`` and ``events.jsonl``.
+
+    ``v2v`` is empty for a ground log (the log has no v2v counts); ``wall_time_s``
+    comes from the events' wall stamps (0 without an end event).
+    """
+    return _record(read_flight_log(Path(run_dir)))
+
+
+def _judged(record: FlightRecord) -> tuple[FlightRecord, int | None]:
+    """The record cut to the ticks every vehicle has, lost ones included, and that count (None if no cut).
+
+    A lost vehicle's trace ends before the survivors' time base (as in the
+    ground's record), and ``metrics.summarize`` and the figures need one length
+    for all: its figures, and a lost leader's wingmen's, are undefined after.
+    """
+    m = min((tr.x_est.shape[0] for tr in record.vehicles.values()), default=0)
+    if m >= record.t_s.size:
+        return record, None
+    tick_ms = int(round(record.scenario.ts_s * 1000.0))
+    traces = {}
+    for s, tr in record.vehicles.items():
+        traces[s] = dataclasses.replace(tr)
+        _truncate(traces[s], m, tick_ms)
+    events = [e for e in record.link_events if e.time_ms < m * tick_ms]
+    return dataclasses.replace(record, t_s=record.t_s[:m], vehicles=traces, link_events=events), m
+
+
+def _summary(log: FlightLog, record: FlightRecord) -> dict[str, Any]:
+    from .metrics import summarize
+
+    judged, cut = _judged(record)
+    summary = summarize(judged)
+    end = log.end
+    summary["clock"] = log.start.get("clock")
+    summary["transport"] = log.start.get("transport")
+    summary["completed"] = bool(end is not None and end.get("completed")) and record.t_s.size == record.scenario.n_steps
+    summary["lost_vehicles"] = sorted(_lost(log))
+    messages: dict[str, Any] = {}
+    not_rebuilt = list(NOT_REBUILT)
+    if record.v2v:
+        messages["v2v"] = summary["messages"]["v2v"]
+        not_rebuilt.remove("messages.v2v")
+    messages["tlm"] = {"frames_logged": dict(log.tlm_frames)}
+    summary["messages"] = messages
+    summary["rebuilt_from_log"] = {"run_dir": str(log.run_dir), "not_rebuilt": not_rebuilt,
+                                   "approximate": list(APPROXIMATE)}
+    if cut is not None:
+        summary["rebuilt_from_log"]["judged_ticks"] = cut
+        summary["rebuilt_from_log"]["note"] = (
+            f"a lost vehicle's log ends at tick {cut}: every figure is judged over the {cut} ticks all vehicles flew, "
+            f"not the {record.t_s.size} the survivors flew")
+    return summary
+
+
+def summary_from_log(run_dir: Path) -> dict[str, Any]:
+    """``summary.json`` rebuilt from the logs: ``metrics.summarize`` of :func:`record_from_log`, plus what
+    the ground adds that the log supplies (clock, transport, completed, lost_vehicles,
+    messages.tlm.frames_logged). ``rebuilt_from_log`` lists the keys left out (see the module's doc)."""
+    log = read_flight_log(Path(run_dir))
+    return _summary(log, _record(log))
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _fault_toml(f: LinkFault) -> dict[str, Any]:
+    out: dict[str, Any] = {"at_s": f.at_s, "action": f.action}
+    if f.from_sysid is not None:
+        out["from"] = f.from_sysid
+    if f.to_sysid is not None:
+        out["to"] = f.to_sysid
+    if f.action == "degrade":
+        out["loss"], out["latency_s"] = f.loss, f.latency_s
+    return out
+
+
+def _overrides_for(sc: Scenario, scenario_toml: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``overrides``, plus a ``faults`` override when the record flew other faults than the file's
+    (the communication-based twin: none), so that the log rebuilds exactly ``sc``."""
+    data = tomllib.loads(scenario_toml)
+    ov = dict(overrides)
+    if scenario_from_dict(data, sc.source, ov) == sc:
+        return ov
+    ov["faults"] = [_fault_toml(f) for f in sc.faults]
+    if scenario_from_dict(data, sc.source, ov) == sc:
+        return ov
+    raise ValueError(f"{sc.source}: the record's scenario is not the one scenario_toml and overrides give "
+                     "(not even with its faults put in): the log would not rebuild this flight")
+
+
+def _scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:
+    """Indices of ``record.link_events`` that the scenario's faults account for (the rest were runtime)."""
+    tick_ms = int(round(sc.ts_s * 1000.0))
+    left = list(sc.faults)
+    used = []
+    for i, e in enumerate(record.link_events):
+        for f in left:
+            at = int(round(f.at_s * 1000))
+            applied = -(-at // tick_ms) * tick_ms  # the first tick at or after at_s: when simulate applies it
+            if (f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s) == (
+                    e.action, e.from_sysid, e.to_sysid, e.loss, e.latency_s) and e.time_ms in (at, applied):
+                left.remove(f)
+                used.append(i)
+                break
+    return used
+
+
+def write_flight_log(
+    record: FlightRecord,
+    out_dir: Path,
+    scenario_toml: str,
+    overrides: Mapping[str, Any],
+    solver: str,
+    clock: str = "simulate",
+) -> None:
+    """Write ``out_dir/flight.tlog`` (truth frames only) and ``out_dir/events.jsonl`` for an in-process record.
+
+    Stamps are synthetic (:data:`SYNTHETIC_EPOCH_US` plus sim time); events are in
+    the ground's format (start, link, mode, end), the end event also carrying the
+    record's ``wall_time_s`` and ``v2v`` counts. Existing files are replaced.
+    ``record_from_log(out_dir)`` gives the record back (floats to ~1e-14 relative;
+    a scenario fault off the tick grid comes back at its own time, the ground's
+    convention, rather than at the tick ``simulate`` applied it). ValueError if
+    ``scenario_toml`` and ``overrides`` (with the record's faults) do not give the
+    record's scenario, or ``solver`` is not the record's.
+    """
+    sc = record.scenario
+    if solver != record.solver:
+        raise ValueError(f"solver {solver!r}: the record was flown with {record.solver!r}")
+    ov = _overrides_for(sc, scenario_toml, overrides)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tick_ms = int(round(sc.ts_s * 1000.0))
+    n = record.t_s.size
+    epoch_s = SYNTHETIC_EPOCH_US / 1e6
+    lines: list[dict[str, Any]] = [{
+        "event": "start", "wall_time": epoch_s, "clock": clock, "transport": "memory",
+        "vehicles": [v.sysid for v in sc.vehicles], "solver": solver, "scenario_source": sc.source,
+        "scenario_toml": scenario_toml, "overrides": ov,
+    }]
+    for f in sc.faults:
+        lines.append({"event": "link", "wall_time": epoch_s, "t_s": f.at_s, "source": "scenario", "action": f.action,
+                      **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None}})
+    timed: list[tuple[int, int, dict[str, Any]]] = []
+    from_scenario = set(_scenario_link_events(sc, record))
+    for i, e in enumerate(record.link_events):
+        if i in from_scenario:
+            continue
+        action, hard = (e.action[: -len("-hard")], True) if e.action.endswith("-hard") else (e.action, None)
+        fields = {"action": action, "from": e.from_sysid, "to": e.to_sysid, "loss": e.loss, "latency_s": e.latency_s,
+                  "hard": hard}
+        timed.append((e.time_ms, 0, {"event": "link", "t_s": e.time_ms / 1000.0, "source": "runtime",
+                                     **{k: v for k, v in fields.items() if v is not None}}))
+    for s in sorted(record.vehicles):
+        for c in record.vehicles[s].mode_changes:
+            timed.append((c.time_ms, 1, {"event": "mode", "t_s": c.time_ms / 1000.0, "sysid": c.sysid,
+                                         "peer": c.peer, "mode": c.mode}))
+    timed.sort(key=lambda t: (t[0], t[1]))
+    for t_ms, _, ev in timed:
+        lines.append({"event": ev.pop("event"), "wall_time": epoch_s + t_ms / 1000.0, **ev})
+    lost = sorted(v.sysid for v in sc.vehicles
+                  if v.sysid not in record.vehicles or record.vehicles[v.sysid].x_est.shape[0] < n)
+    lines.append({"event": "end", "wall_time": epoch_s + n * sc.ts_s, "ticks": n, "completed": n == sc.n_steps,
+                  "lost": lost, "wall_time_s": record.wall_time_s, "v2v": dict(record.v2v)})
+
+    for name in (TLOG, EVENTS):
+        (out_dir / name).unlink(missing_ok=True)
+    encoders = {s: Encoder(s, SIM_COMPID, None, link_id=s % 256) for s in record.vehicles}
+    with TlogWriter(out_dir / TLOG) as w:
+        for k in range(n):
+            for s in sorted(record.vehicles):
+                tr = record.vehicles[s]
+                if k >= tr.x_est.shape[0]:
+                    continue
+                done = {"k": k, "x": tr.x_true[k], "x_next": tr.x_true[k + 1], "u": tr.u[k], "u_solver": tr.u_solver[k],
+                        "x_est": tr.x_est[k], "solve_time_s": tr.solve_time_s[k], "iterations": tr.iterations[k],
+                        "delivered": tr.delivered[k], "mode": tr.mode[k]}
+                w.write(encoders[s].truth(k * tick_ms, truth_values(done)), SYNTHETIC_EPOCH_US + k * tick_ms * 1000)
+    with open(out_dir / EVENTS, "w", encoding="utf-8") as fh:
+        for ev in lines:
+            fh.write(json.dumps(ev) + "\n")
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def _vehicle_figures(v: dict[str, Any]) -> dict[str, float | int | None]:
+    wing = v["role"] == "wingman"
+    by = v.get("formation_error_rms_by_mode_m", {})
+    return {
+        "total cost": v["total_cost"],
+        "formation error RMS [m]": v.get("formation_error_rms_m") if wing else None,
+        "formation error RMS, comm [m]": by.get("comm") if wing else None,
+        "formation error RMS, radar [m]": by.get("radar") if wing else None,
+        "solve time median [ms]": v["solve_time_s"]["median"] * 1e3,
+        "iterations": v["iterations_total"],
+    }
+
+
+def _fmt(x: float | int | None) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, int):
+        return str(x)
+    return f"{x:.4g}" if abs(x) < 1e3 else f"{x:.1f}"
+
+
+def format_vehicles(summary: dict[str, Any]) -> str:
+    """The key figures of one flight, one row per vehicle, as Markdown."""
+    names = list(_vehicle_figures(summary["vehicles"][0]))
+    lines = ["| vehicle | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for v in summary["vehicles"]:
+        figs = _vehicle_figures(v)
+        lines.append(f"| {v['sysid']} {v['role']} | " + " | ".join(_fmt(figs[k]) for k in names) + " |")
+    lines.append(f"| fleet | {_fmt(summary['total_cost'])} | | | | "
+                 f"(total {summary['total_solve_time_s'] * 1e3:.1f} ms) | {summary['total_iterations']} |")
+    return "\n".join(lines)
+
+
+def _ratio(a: float | int | None, b: float | int | None) -> str:
+    if a is None or b is None or a == 0:
+        return "-"
+    return f"{b / a:.4f}"
+
+
+def format_side_by_side(a: dict[str, Any], b: dict[str, Any], label_a: str, label_b: str) -> str:
+    """The key figures per vehicle of two flights (A communication-based, B sensor-based) and B / A, as Markdown."""
+    va = {v["sysid"]: v for v in a["vehicles"]}
+    vb = {v["sysid"]: v for v in b["vehicles"]}
+    lines = [f"| vehicle | figure | A: {label_a} | B: {label_b} | B / A |", "|---|---|---|---|---|"]
+    for s in sorted(set(va) | set(vb)):
+        fa = _vehicle_figures(va[s]) if s in va else {}
+        fb = _vehicle_figures(vb[s]) if s in vb else {}
+        role = (va.get(s) or vb[s])["role"]
+        for name in (fa or fb):
+            x, y = fa.get(name), fb.get(name)
+            if x is None and y is None:
+                continue
+            lines.append(f"| {s} {role} | {name} | {_fmt(x)} | {_fmt(y)} | {_ratio(x, y)} |")
+    for name, key in (("total cost", "total_cost"), ("total solve time [s]", "total_solve_time_s"),
+                      ("iterations", "total_iterations")):
+        lines.append(f"| fleet | {name} | {_fmt(a[key])} | {_fmt(b[key])} | {_ratio(a[key], b[key])} |")
+    return "\n".join(lines)
+
+
+def _headline(summary: dict[str, Any], run_dir: Path) -> str:
+    sc_n = summary["duration_s"]
+    done = "complete" if summary.get("completed") else "NOT complete"
+    lost = f", lost vehicles {summary['lost_vehicles']}" if summary.get("lost_vehicles") else ""
+    line = (f"{run_dir}: {summary['scenario']}, seed {summary['seed']}, {sc_n:.1f} s flown ({done}{lost}), "
+            f"solver {summary['solver']}, {summary.get('clock')} over {summary.get('transport')}")
+    note = summary.get("rebuilt_from_log", {}).get("note")
+    return line + (f"\n  note: {note}" if note else "")
+
+
+def _rel(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(a), abs(b), 1e-300)
+
+
+def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | None) -> list[str]:
+    """Compare the rebuilt figures with the run's own summary.json / table1.json, if it has them."""
+    out = []
+    try:
+        own = json.loads((run_dir / "summary.json").read_text())
+        pairs = [("total_cost", own["total_cost"], summary["total_cost"])]
+        ov = {v["sysid"]: v for v in own["vehicles"]}
+        for v in summary["vehicles"]:
+            o = ov.get(v["sysid"], {})
+            for key in ("total_cost", "formation_error_rms_m", "formation_error_max_m"):
+                if o.get(key) is not None and v.get(key) is not None:
+                    pairs.append((f"{v['sysid']}.{key}", o[key], v[key]))
+        ints = [("total_iterations", own["total_iterations"], summary["total_iterations"])]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ["(the run folder has no readable summary.json to check against)"]
+    worst = max(pairs, key=lambda p: _rel(p[1], p[2]))
+    bad_ints = [name for name, x, y in ints if x != y]
+    ok = _rel(worst[1], worst[2]) <= 1e-9 and not bad_ints
+    out.append(f"check: {'agrees with' if ok else 'DIFFERS from'} the run's summary.json "
+               f"(largest relative difference {_rel(worst[1], worst[2]):.1e}, in {worst[0]}"
+               + (f"; differing: {', '.join(bad_ints)}" if bad_ints else "") + ")")
+    if t1 is not None:
+        try:
+            own_t1 = json.loads((run_dir / "table1.json").read_text())
+            keys = ("cost_ratio", "time_ratio", "wingmen_cost_ratio", "iterations_ratio")
+            diff = max(_rel(own_t1[k]["mean"], t1[k]["mean"]) for k in keys)
+            out.append(f"check: Table I {'agrees with' if diff <= 1e-9 else 'DIFFERS from'} the run's table1.json "
+                       f"(largest relative difference {diff:.1e})")
+        except (OSError, ValueError, KeyError, TypeError):
+            out.append("(the run folder has no readable table1.json to check Table I against)")
+    return out
+
+
+def _report_one(run_dir: Path, out: Path | None) -> str:
+    from .experiment import write_run_folder
+    from .report import format_table1
+
+    log = read_flight_log(run_dir)
+    record = _record(log)
+    summary = _summary(log, record)
+    record, _ = _judged(record)  # the figures need one length for every vehicle too
+    twin_dir = run_dir / TWIN
+    twin = summary_from_log(twin_dir) if twin_dir.exists() else None
+    out = out if out is not None else run_dir / REPORT
+    t1 = write_run_folder(out, record, summary, twin)
+    lines = [_headline(summary, run_dir), "", format_vehicles(summary), ""]
+    if t1 is not None:
+        lines += [format_table1(t1), f"(communication-based: the twin's log in {twin_dir})", ""]
+    else:
+        lines += [f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
+                  "instead: sitl-formation report COMM_RUN SENSOR_RUN", ""]
+    lines += _check_against(run_dir, summary, t1)
+    written = ["summary.json", *sorted(p.name for p in out.glob("fig*.png"))]
+    if t1 is not None:
+        written += ["table1.md", "table1.json"]
+    lines.append(f"written to {out}: {', '.join(written)}")
+    return "\n".join(lines)
+
+
+def _report_pair(a_dir: Path, b_dir: Path, out: Path | None) -> str:
+    from .experiment import write_json
+    from .report import format_table1, table1
+
+    a = summary_from_log(a_dir)
+    b = summary_from_log(b_dir)
+    out = out if out is not None else b_dir / f"report-vs-{a_dir.resolve().name}"
+    out.mkdir(parents=True, exist_ok=True)
+    t1 = table1([(a, b)])
+    notes = [f"{key}: A {a[key]!r}, B {b[key]!r}" for key in ("scenario", "seed", "duration_s", "solver")
+             if a[key] != b[key]]
+    if any(e["action"].startswith("kill") for e in a["link_events"]):
+        notes.append("A had links killed: it is not a communication-based flight")
+    side = format_side_by_side(a, b, str(a_dir), str(b_dir))
+    text_t1 = format_table1(t1)
+    (out / "table1.md").write_text(text_t1)
+    write_json(out / "table1.json", t1)
+    doc = "\n".join([f"# {b_dir} (B, sensor-based) against {a_dir} (A, communication-based)", "", side, ""])
+    (out / "compare.md").write_text(doc)
+    write_json(out / "compare.json", {"a": str(a_dir), "b": str(b_dir), "a_summary": a, "b_summary": b, "table1": t1})
+    lines = [f"A (communication-based): {_headline(a, a_dir)}", f"B (sensor-based):        {_headline(b, b_dir)}"]
+    lines += [f"note: A and B differ in {n}" for n in notes]
+    lines += ["", side, "", text_t1, f"written to {out}: table1.md, table1.json, compare.md, compare.json"]
+    return "\n".join(lines)
+
+
+def report(run_dirs: Sequence[Path], out: Path | None = None) -> str:
+    """Rebuild the report of one run (summary.json, figures, Table I against its ``twin/``) into ``out``
+    (default ``RUN_DIR/report/``), or compare two runs A (communication-based) and B (sensor-based)
+    into ``out`` (default ``B/report-vs-<A's name>/``). Returns the text to print; :class:`LogError`
+    if a run folder cannot be read."""
+    dirs = [Path(d) for d in run_dirs]
+    if len(dirs) == 1:
+        return _report_one(dirs[0], out)
+    if len(dirs) == 2:
+        return _report_pair(dirs[0], dirs[1], out)
+    raise ValueError(f"report takes one or two run folders, got {len(dirs)}")
+
+
+__all__ = [
+    "FlightLog", "LogError", "NOT_REBUILT", "format_side_by_side", "format_vehicles", "read_flight_log",
+    "record_from_log", "report", "summary_from_log", "write_flight_log",
+]
