@@ -1,0 +1,276 @@
+"""The live monitor of a running flight: rendering (pure) and the loop that feeds it.
+
+The ground publishes a status snapshot a few times a second (its JSON keys are
+documented in ``ground/supervisor.py``, the snapshot's author). Everything here
+is a pure function of one snapshot dict, apart from :func:`run_monitor`, which
+pulls snapshots from a callable and draws them:
+
+* :func:`format_text` -- plain text (tests, pipes, ``monitor --once``);
+* :func:`format_table` -- the same rows as a :class:`rich.table.Table` (``monitor``);
+* :func:`format_header`, :func:`format_rows`, :func:`format_link` -- their pieces.
+
+Per vehicle: sysid, role, alive / LOST, mode toward each peer, estimated
+position, speed and heading, formation error (wingmen), solver time (last and
+running median), when it was last heard (sim time), the state of each incoming
+v2v link (``up``, ``killed``, ``degraded 30% 0.2 s``, ``closed``) and the frames
+refused (by the ground, claiming its sysid; by its own decoder on v2v).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Mapping
+from typing import Any, TextIO
+
+from rich import box
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
+
+Snapshot = dict[str, Any]
+
+COLUMNS = ("id", "role", "status", "mode", "position m", "V m/s", "hdg deg", "form err m", "solve ms",
+           "heard", "links in", "rejected")
+"""The columns of :func:`format_text` and :func:`format_table`, in order."""
+
+NO_FLIGHT = "no flight is running"
+
+
+# --------------------------------------------------------------------------- cells
+
+
+def _f(x: Any, fmt: str = ".1f") -> str:
+    return "-" if x is None else format(float(x), fmt)
+
+
+def format_link(link: Mapping[str, Any]) -> str:
+    """One directed link's state: ``up``, ``killed``, ``closed``, ``degraded 30% 0.2 s``."""
+    state = str(link.get("state", "?"))
+    if state != "degraded":
+        return state
+    loss, latency = float(link.get("loss") or 0.0), float(link.get("latency_s") or 0.0)
+    parts = [state]
+    if loss > 0.0:
+        parts.append(f"{loss * 100.0:.0f}%")
+    if latency > 0.0:
+        parts.append(f"{latency:g} s")
+    return " ".join(parts)
+
+
+def _status(v: Mapping[str, Any]) -> str:
+    if v.get("alive", True):
+        return "alive"
+    since = v.get("lost_since_s")
+    return "LOST" if since is None else f"LOST since {since:.1f} s"
+
+
+def _mode(v: Mapping[str, Any], sep: str) -> str:
+    modes: Mapping[str, Any] = v.get("modes") or {}
+    if modes:
+        return sep.join(f"{peer}:{mode}" for peer, mode in modes.items())
+    return "-" if v.get("mode") is None else str(v["mode"])
+
+
+def _position(v: Mapping[str, Any]) -> str:
+    p = v.get("position_m")
+    return "-" if p is None else f"({p[0]:.1f}, {p[1]:.1f})"
+
+
+def _solve(v: Mapping[str, Any]) -> str:
+    last, med = v.get("solve_time_ms"), v.get("solve_time_ms_median")
+    if last is None:
+        return "-"
+    return f"{last:.1f}" if med is None else f"{last:.1f} (med {med:.1f})"
+
+
+def _heard(v: Mapping[str, Any]) -> str:
+    ago = v.get("last_heard_s_ago")
+    return "never" if ago is None else f"{ago:.1f} s ago"
+
+
+def _links(v: Mapping[str, Any], sep: str) -> str:
+    links: Mapping[str, Mapping[str, Any]] = v.get("links") or {}
+    return sep.join(f"{peer} {format_link(link)}" for peer, link in links.items()) or "-"
+
+
+def _rejected(v: Mapping[str, Any], sep: str) -> str:
+    rejected: Mapping[str, int] = v.get("rejected") or {}
+    cell = sep.join(f"{reason} {n}" for reason, n in rejected.items()) or "0"
+    refused = int(v.get("refused_v2v") or 0)
+    if not refused:
+        return cell
+    return cell + ("\n" if sep == "\n" else "; ") + f"v2v refused {refused}"
+
+
+def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[list[str]]:
+    """One row of cells (:data:`COLUMNS`) per vehicle of the snapshot.
+
+    ``multiline``: one line per peer's mode, per link and per refusal reason in their cells (for the table).
+    """
+    sep = "\n" if multiline else ", "
+    rows = []
+    for v in snapshot.get("vehicles", []):
+        rows.append([
+            str(v.get("sysid", "?")),
+            str(v.get("role", "?")),
+            _status(v),
+            _mode(v, "\n" if multiline else " "),
+            _position(v),
+            _f(v.get("speed_mps")),
+            _f(v.get("heading_deg")),
+            _f(v.get("formation_error_m")),
+            _solve(v),
+            _heard(v),
+            _links(v, sep),
+            _rejected(v, sep),
+        ])
+    return rows
+
+
+def format_header(snapshot: Mapping[str, Any]) -> str:
+    """``t = 12.3 / 60.0 s   real-time factor 1.00   links: ...`` (and ``flight ended`` at the end)."""
+    t = snapshot.get("t_s")
+    duration = snapshot.get("duration_s")
+    parts = [f"t = {_f(t)}" + ("" if duration is None else f" / {_f(duration)}") + " s"]
+    parts.append(f"real-time factor {_f(snapshot.get('real_time_factor'), '.2f')}")
+    summary: Mapping[str, int] = snapshot.get("links_summary") or {}
+    if summary:
+        parts.append("links: " + ", ".join(f"{summary.get(k, 0)} {k}" for k in ("up", "degraded", "killed", "closed")))
+    if snapshot.get("overruns") is not None:
+        parts.append(f"overruns {snapshot['overruns']}")
+    if snapshot.get("ended"):
+        parts.append("flight ended")
+    return "   ".join(parts)
+
+
+# --------------------------------------------------------------------------- whole views
+
+
+def format_text(snapshot: Mapping[str, Any]) -> str:
+    """The snapshot as plain text: the header line, then an aligned table (no trailing newline)."""
+    rows = [list(COLUMNS), *format_rows(snapshot)]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
+    lines = [format_header(snapshot)]
+    lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def format_table(snapshot: Mapping[str, Any]) -> Table:
+    """The snapshot as a rich table (title: the header line); LOST, killed, closed and degraded are coloured."""
+    table = Table(title=format_header(snapshot), title_justify="left", box=box.SIMPLE_HEAD,
+                  collapse_padding=True)
+    for name in COLUMNS:  # one line per item: about 150 columns wide; a narrower terminal cuts cells (ellipsis)
+        table.add_column(name, no_wrap=True)
+    for v, cells in zip(snapshot.get("vehicles", []), format_rows(snapshot, multiline=True)):
+        styles = [""] * len(COLUMNS)
+        styles[COLUMNS.index("status")] = "green" if v.get("alive", True) else "bold red"
+        links = cells[COLUMNS.index("links in")]
+        if "closed" in links or "killed" in links:
+            styles[COLUMNS.index("links in")] = "red"
+        elif "degraded" in links:
+            styles[COLUMNS.index("links in")] = "yellow"
+        if cells[COLUMNS.index("rejected")] != "0":
+            styles[COLUMNS.index("rejected")] = "yellow"
+        table.add_row(*(Text(c, style=s) for c, s in zip(cells, styles)))  # Text: no markup in the values
+    return table
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def run_monitor(
+    get_snapshot: Callable[[float], Snapshot | None],
+    once: bool,
+    as_json: bool,
+    refresh_hz: float = 4.0,
+    out: TextIO | None = None,
+    *,
+    err: TextIO | None = None,
+    stale_after_s: float = 3.0,
+) -> int:
+    """Show a running flight; the exit code.
+
+    ``get_snapshot(timeout_s)`` returns the latest snapshot, or None when none
+    arrived within ``timeout_s`` (it is trusted to have waited that long: this
+    loop reads no clock). The first call waits ``stale_after_s``; if it gets
+    nothing, "no flight is running" goes to ``err`` (default stderr) and the
+    result is 1. ``once``: print that snapshot (``as_json``: as one JSON
+    object; else :func:`format_text`) to ``out`` (default stdout) and return 0.
+    Otherwise draw :func:`format_table` in a :class:`rich.live.Live` view,
+    polling ``refresh_hz`` times a second (``as_json``: print each new snapshot
+    as one JSON line instead, and the closing line to ``err``), until Ctrl-C
+    (0) or until no snapshot came for ``stale_after_s``: then 0 with "flight
+    ended ..." if the last snapshot said ``"ended": true``, else 1 with "...
+    the flight stopped" (on ``err``). Ctrl-C at any point returns 0.
+    """
+    if not refresh_hz > 0.0:
+        raise ValueError(f"refresh_hz must be > 0, got {refresh_hz}")
+    out = sys.stdout if out is None else out
+    err = sys.stderr if err is None else err
+    try:
+        first = get_snapshot(stale_after_s)
+    except KeyboardInterrupt:
+        return 0
+    if first is None:
+        print(NO_FLIGHT, file=err, flush=True)
+        return 1
+    snap: Snapshot = first
+    if once:
+        print(json.dumps(snap) if as_json else format_text(snap), file=out, flush=True)
+        return 0
+    period = 1.0 / refresh_hz
+    quiet_polls = [0]  # polls in a row that brought nothing
+
+    def quiet_s() -> float:
+        return quiet_polls[0] * period
+
+    def poll() -> tuple[Snapshot | None, bool]:
+        """The next snapshot (None for a quiet poll), and whether it has now been quiet for stale_after_s."""
+        nxt = get_snapshot(period)
+        if nxt is not None:
+            quiet_polls[0] = 0
+            return nxt, False
+        quiet_polls[0] += 1
+        return None, quiet_s() >= stale_after_s - 1e-9
+
+    try:
+        if as_json:
+            print(json.dumps(snap), file=out, flush=True)
+            while True:
+                nxt, stale = poll()
+                if stale:
+                    break
+                if nxt is not None:
+                    snap = nxt
+                    print(json.dumps(snap), file=out, flush=True)
+        else:
+            console = Console(file=out)
+            with Live(_live_view(snap, 0.0), console=console, auto_refresh=False, redirect_stdout=False,
+                      redirect_stderr=False) as live:
+                while True:
+                    nxt, stale = poll()
+                    if stale:
+                        break
+                    if nxt is not None:
+                        snap = nxt
+                    live.update(_live_view(snap, quiet_s()), refresh=True)
+    except KeyboardInterrupt:
+        return 0
+    t = _f(snap.get("t_s"))
+    if snap.get("ended"):
+        print(f"flight ended at t = {t} s", file=err if as_json else out, flush=True)  # JSON lines stay JSON
+        return 0
+    print(f"no snapshot from the ground for {stale_after_s:g} s: the flight stopped at t = {t} s", file=err, flush=True)
+    return 1
+
+
+def _live_view(snap: Mapping[str, Any], quiet_s: float) -> Table:
+    table = format_table(snap)
+    if quiet_s > 0.0:
+        table.caption = f"no update for {quiet_s:.1f} s"
+    return table
+
+
+__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_table", "format_text", "run_monitor"]

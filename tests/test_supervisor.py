@@ -1,0 +1,306 @@
+"""The ground's supervisor: vehicle loss from HEARTBEAT age on sim time, modes, formation error, links, refusals."""
+
+import json
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ground.supervisor as supervisor_module
+from ground.supervisor import Supervisor
+from sitl_formation.flightlog import MODE_CODES
+from sitl_formation.messages import PeerReport
+from sitl_formation.messages.codec import Decoder, Encoder
+from sitl_formation.scenario import load_scenario
+
+SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # 1 leader, wingmen 2 and 3; kill all at 10 s, restore at 16 s
+TICK_MS = 100
+KEY = bytes(range(32))
+
+
+def true_state(sysid, k):
+    """A made-up true state [V, psi, x, y] of vehicle ``sysid`` at tick ``k``."""
+    lead = [25.0, 0.3, 2.5 * k, 1.0 * k]
+    if sysid == 1:
+        return lead
+    return [24.0 + sysid, 0.25, lead[2] - 40.0 - sysid, lead[3] + (-45.0 if sysid == 2 else 52.0)]
+
+
+def estimate(sysid, k):
+    x = true_state(sysid, k)
+    return [x[0] + 0.5, x[1] - 0.01, x[2] + 1.5, x[3] - 2.0]
+
+
+def done_msg(sysid, k, rejected=0):
+    x = true_state(sysid, k)
+    return {
+        "sysid": sysid, "k": k, "x": x, "x_next": true_state(sysid, k + 1), "x_est": estimate(sysid, k),
+        "u": [0.1, -0.2], "u_solver": [0.1, -0.2], "solve_time_s": 0.001 * (1 + k % 5), "iterations": 3,
+        "mode": None if sysid == 1 else "comm", "mode_changes": [], "published": True, "delivered": 2,
+        "rejected": rejected, "v2v": {"sent": 2 * (k + 1), "delivered": 2 * k, "dropped": 0},
+    }
+
+
+class Flight:
+    """Vehicles that send telemetry (reports each tick, HEARTBEAT at 1 Hz) through the ground's decoder."""
+
+    def __init__(self, lost_after_s=3.0):
+        self.sc = load_scenario(SHORT)
+        self.sup = Supervisor(self.sc, lost_after_s=lost_after_s)
+        self.enc = {s: Encoder(s, 1) for s in (1, 2, 3)}
+        self.dec = Decoder(None, own_sysid=255)
+        self.events = []
+
+    def frames(self, sysid, k, status=()):
+        t_ms = k * TICK_MS
+        e = self.enc[sysid]
+        out = e.report(PeerReport.make(sysid, t_ms, np.array(estimate(sysid, k)), np.zeros((3, 2))))
+        if k % 10 == 0:
+            out += e.heartbeat(MODE_CODES["comm" if sysid != 1 else None])
+        for text in status:
+            out += e.statustext(text)
+        return out
+
+    def tick(self, k, senders=(1, 2, 3), status=None):
+        """Tick k: the ground's advance, then what every sender says of tick k and its done message."""
+        wall = 0.05 * k
+        new = self.sup.advance(k * TICK_MS, wall)
+        self.events += new
+        for s in senders:
+            self.sup.on_telemetry(self.dec.feed(self.frames(s, k, (status or {}).get(s, ()))), wall)
+            self.sup.on_done(done_msg(s, k))
+        return new
+
+    def fly(self, ks, **kw):
+        return [e for k in ks for e in self.tick(k, **kw)]
+
+
+def vehicle(snap, sysid):
+    return next(v for v in snap["vehicles"] if v["sysid"] == sysid)
+
+
+def test_vehicle_lost_after_lost_after_s_of_sim_time_and_back_on_its_next_heartbeat():
+    f = Flight()
+    assert f.fly(range(0, 56)) == []  # every vehicle heard; vehicle 3's last HEARTBEAT is at k = 50 (5.0 s)
+    # vehicle 3 goes silent after k = 55: 3.0 s after its last beat it is not lost yet ...
+    assert f.fly(range(56, 81), senders=(1, 2)) == []
+    snap = f.sup.snapshot(80 * TICK_MS, 1.0, 4.0)
+    assert vehicle(snap, 3)["alive"] is True
+    assert vehicle(snap, 3)["last_heard_s_ago"] == pytest.approx(2.5)  # its last report: 5.5 s
+    # ... and lost at the first tick it is more than 3.0 s old
+    assert f.tick(81, senders=(1, 2)) == [
+        {"event": "vehicle_lost", "t_s": 8.1, "sysid": 3, "last_heartbeat_s": 5.0, "source": "heartbeat"}]
+    assert f.fly(range(82, 115), senders=(1, 2)) == []  # once
+    snap = f.sup.snapshot(114 * TICK_MS, 1.0, 5.7)
+    v3 = vehicle(snap, 3)
+    assert (v3["alive"], v3["lost_since_s"]) == (False, 8.1)
+    assert v3["last_heard_s_ago"] == pytest.approx(11.4 - 5.5)
+    assert v3["last_heard_wall_s_ago"] == pytest.approx(5.7 - 0.05 * 55)
+    assert all(vehicle(snap, s)["alive"] for s in (1, 2))
+    # it talks again at k = 115 (reports only): back with its next HEARTBEAT, at 12.0 s
+    assert f.fly(range(115, 120)) == []
+    assert f.tick(120) == []  # the beat is taken after the ground's advance of tick 120 ...
+    assert f.tick(121) == [{"event": "vehicle_back", "t_s": 12.0, "sysid": 3, "lost_s": pytest.approx(3.9)}]
+    assert f.fly(range(122, 200)) == []
+    snap = f.sup.snapshot(199 * TICK_MS, 1.0, 10.0)
+    assert vehicle(snap, 3)["alive"] is True and vehicle(snap, 3)["lost_since_s"] is None
+    assert f.sup.summary()["lost_vehicles"] == [{"sysid": 3, "lost_at_s": 8.1, "back_at_s": 12.0}]
+
+
+def test_a_vehicle_never_heard_is_lost_lost_after_s_from_the_start():
+    f = Flight(lost_after_s=2.0)
+    assert f.fly(range(0, 21), senders=(1, 2)) == []
+    assert vehicle(f.sup.snapshot(20 * TICK_MS, 1.0, 1.0), 3)["last_heard_s_ago"] is None
+    assert f.tick(21, senders=(1, 2)) == [
+        {"event": "vehicle_lost", "t_s": 2.1, "sysid": 3, "last_heartbeat_s": None, "source": "heartbeat"}]
+
+
+def test_a_loss_noticed_by_a_snapshot_is_reported_by_the_next_advance():
+    f = Flight()
+    f.fly(range(0, 5))
+    snap = f.sup.snapshot(50 * TICK_MS, 1.0, 1.0)  # the ground's clock jumped: nobody beat since 0.0 s
+    assert not any(v["alive"] for v in snap["vehicles"])
+    events = f.sup.advance(50 * TICK_MS, 1.0)
+    assert sorted(e["sysid"] for e in events) == [1, 2, 3] and {e["t_s"] for e in events} == {5.0}
+    assert f.sup.advance(51 * TICK_MS, 1.0) == []
+
+
+def test_mode_from_statustext_and_heartbeat():
+    f = Flight()
+    f.fly(range(0, 3))
+    snap = f.sup.snapshot(2 * TICK_MS, 1.0, 0.1)
+    assert vehicle(snap, 2)["mode"] == "comm" and vehicle(snap, 2)["modes"] == {"1": "comm"}  # from the HEARTBEAT
+    assert vehicle(snap, 1)["mode"] is None and vehicle(snap, 1)["modes"] == {}
+    f.tick(3, status={2: ["2: leader 1 -> radar"], 3: ["3: leader 1 -> lost", "3: leader 2 -> radar"]})
+    f.tick(4, status={2: ["hello", "3: leader 1 -> comm"]})  # not a mode line of its own: ignored
+    snap = f.sup.snapshot(4 * TICK_MS, 1.0, 0.2)
+    assert (vehicle(snap, 2)["mode"], vehicle(snap, 2)["modes"]) == ("radar", {"1": "radar"})
+    assert (vehicle(snap, 3)["mode"], vehicle(snap, 3)["modes"]) == ("lost", {"1": "lost", "2": "radar"})
+
+
+def test_position_speed_heading_from_telemetry_and_truth_from_done():
+    f = Flight()
+    f.fly(range(0, 8))
+    v2 = vehicle(f.sup.snapshot(7 * TICK_MS, 1.0, 0.4), 2)
+    est = np.float32(estimate(2, 7))
+    assert v2["position_m"] == [float(est[2]), float(est[3])]
+    assert v2["speed_mps"] == float(est[0])
+    assert v2["heading_deg"] == pytest.approx(math.degrees(float(est[1])))
+    assert v2["true_position_m"] == true_state(2, 7)[2:]
+    assert v2["k"] == 7 and v2["iterations"] == 3
+    assert v2["solve_time_ms"] == pytest.approx(3.0)  # 0.001 * (1 + 7 % 5) s
+    assert v2["solve_time_ms_median"] == pytest.approx(2.5)  # median of 1 2 3 4 5 1 2 3 ms
+    assert v2["v2v"] == {"sent": 16, "delivered": 14, "dropped": 0}
+
+
+def test_solve_time_median_runs_over_the_last_50_ticks():
+    sup = Supervisor(load_scenario(SHORT))
+    for k in range(60):
+        sup.on_done({**done_msg(2, k), "solve_time_s": 1.0 if k < 10 else 0.002})
+    sup.on_done({**done_msg(2, 5), "solve_time_s": 9.0})  # a late message of an old tick changes nothing shown
+    v2 = vehicle(sup.snapshot(5900, 1.0, 0.0), 2)
+    assert (v2["k"], v2["solve_time_ms"], v2["solve_time_ms_median"]) == (59, 2.0, 2.0)
+
+
+def test_formation_error_is_the_distance_to_the_slot_around_the_true_leader_of_the_same_tick():
+    f = Flight()
+    f.fly(range(0, 10))
+    f.sup.on_done(done_msg(2, 10))  # wingman 2 is a tick ahead: paired with the leader's tick 9
+    snap = f.sup.snapshot(10 * TICK_MS, 1.0, 0.5)
+    for sysid, k in ((2, 9), (3, 9)):
+        fwd, right = f.sc.vehicle(sysid).slot_m
+        _, psi, xl, yl = true_state(1, k)
+        slot = (xl + fwd * math.cos(psi) - right * math.sin(psi), yl + fwd * math.sin(psi) + right * math.cos(psi))
+        _, _, x, y = true_state(sysid, k)
+        v = vehicle(snap, sysid)
+        assert v["formation_error_m"] == pytest.approx(math.hypot(x - slot[0], y - slot[1]), rel=1e-12)
+        assert v["formation_error_t_s"] == pytest.approx(k / 10)
+    assert vehicle(snap, 2)["k"] == 10
+    assert vehicle(snap, 1)["formation_error_m"] is None
+
+
+def links_of(snap):
+    return {(int(src), v["sysid"]): link for v in snap["vehicles"] for src, link in v["links"].items()}
+
+
+def test_link_states_after_kill_degrade_restore_and_hard_kill():
+    f = Flight()
+    sup = f.sup
+    snap = sup.snapshot(9900, 1.0, 0.0)
+    assert {link["state"] for link in links_of(snap).values()} == {"up"}
+    assert snap["links_summary"] == {"up": 6, "degraded": 0, "killed": 0, "closed": 0, "total": 6}
+    # the scenario's kill of every link at 10 s, and a runtime degrade of a killed link (it stays killed)
+    sup.on_link(12_000, "degrade", 2, 3, 0.3, 0.2)
+    assert {link["state"] for link in links_of(sup.snapshot(11_900, 1.0, 0.0)).values()} == {"killed"}
+    links = links_of(sup.snapshot(12_000, 1.0, 0.0))
+    assert {link["state"] for link in links.values()} == {"killed"}
+    assert links[(2, 3)] == {"state": "killed", "loss": 0.3, "latency_s": 0.2}
+    # the scenario's restore at 16 s: every link up, loss and latency gone; then a degrade of 2 -> 3
+    sup.on_link(17_000, "degrade", 2, 3, 0.3, 0.2)
+    links = links_of(sup.snapshot(16_000, 1.0, 0.0))
+    assert {link["state"] for link in links.values()} == {"up"} and links[(2, 3)]["loss"] == 0.0
+    snap = sup.snapshot(17_000, 1.0, 0.0)
+    assert vehicle(snap, 3)["links"] == {"1": {"state": "up", "loss": 0.0, "latency_s": 0.0},
+                                         "2": {"state": "degraded", "loss": 0.3, "latency_s": 0.2}}
+    assert snap["links_summary"]["degraded"] == 1
+    # one directed link killed at runtime
+    sup.on_link(17_500, "kill", 1, 2, 0.0, 0.0)
+    links = links_of(sup.snapshot(17_500, 1.0, 0.0))
+    assert links[(1, 2)]["state"] == "killed" and links[(2, 1)]["state"] == "up"
+    # a hard kill of vehicle 2: its v2v session is closed, every link to and from it
+    sup.on_link(18_000, "kill", 2, None, 0.0, 0.0, hard=True)
+    links = links_of(sup.snapshot(18_000, 1.0, 0.0))
+    assert {k for k, link in links.items() if link["state"] == "closed"} == {(1, 2), (3, 2), (2, 1), (2, 3)}
+    assert links[(1, 3)]["state"] == links[(3, 1)]["state"] == "up"
+    # a hard restore of it: the radio's own state shows again
+    sup.on_link(19_000, "restore", 2, None, 0.0, 0.0, hard=True)
+    links = links_of(sup.snapshot(19_000, 1.0, 0.0))
+    assert (links[(1, 2)]["state"], links[(2, 3)]["state"], links[(2, 1)]["state"]) == ("killed", "degraded", "up")
+    # a hard kill of every vehicle
+    sup.on_link(19_500, "kill", None, None, hard=True)
+    snap = sup.snapshot(19_500, 1.0, 0.0)
+    assert snap["links_summary"] == {"up": 0, "degraded": 0, "killed": 0, "closed": 6, "total": 6}
+
+
+def test_on_link_refuses_bad_faults():
+    sup = Flight().sup
+    with pytest.raises(ValueError, match="unknown link action"):
+        sup.on_link(0, "explode", 1, 2)
+    with pytest.raises(ValueError, match="loss"):
+        sup.on_link(0, "degrade", 1, 2, 1.5, 0.0)
+    with pytest.raises(ValueError, match="hard"):
+        sup.on_link(0, "degrade", 1, 2, 0.1, 0.0, hard=True)
+
+
+def test_rejected_counts_merged_per_sender():
+    sc = load_scenario(SHORT)
+    sup = Supervisor(sc)
+    dec = Decoder(KEY, own_sysid=255)
+    good = Encoder(2, 1, KEY, link_id=2)
+    forged = Encoder(2, 1, bytes(32), link_id=2)  # the wrong key
+    dec.feed(good.heartbeat(1))
+    dec.feed(forged.heartbeat(1))
+    dec.feed(forged.heartbeat(1))
+    dec.feed(Encoder(3, 1).heartbeat(1))  # unsigned
+    dec.feed(b"\x01\x02garbage")
+    sup.on_rejected(dec.rejected)
+    sup.on_rejected(dec.rejected)  # cumulative counts: taking them again adds nothing
+    for s, n in ((1, 0), (2, 0), (3, 4)):
+        sup.on_done(done_msg(s, 0, rejected=n))
+    snap = sup.snapshot(0, 1.0, 0.0)
+    assert vehicle(snap, 2)["rejected"] == {"bad_signature": 2}
+    assert vehicle(snap, 3)["rejected"] == {"unsigned": 1}
+    assert vehicle(snap, 1)["rejected"] == {}
+    assert (vehicle(snap, 3)["refused_v2v"], vehicle(snap, 1)["refused_v2v"]) == (4, 0)
+    summary = sup.summary()
+    assert summary["rejected_by_sender"] == {"2": {"bad_signature": 2}, "3": {"unsigned": 1}, "unknown": {"malformed": 1}}
+    assert summary["refused_by_vehicle"] == {"1": 0, "2": 0, "3": 4}
+    sup.on_rejected(Counter({("replay", 2): 1, ("bad_signature", 2): 2}))
+    assert sup.summary()["rejected_by_sender"] == {"2": {"bad_signature": 2, "replay": 1}}
+
+
+def test_frames_of_unknown_senders_are_counted_only():
+    f = Flight()
+    dec = Decoder(None, own_sysid=255)
+    f.sup.on_telemetry(dec.feed(Encoder(9, 1).heartbeat(1)), 0.0)
+    assert f.sup.summary()["unknown_senders"] == {"9": 1}
+    assert [v["sysid"] for v in f.sup.snapshot(0, 1.0, 0.0)["vehicles"]] == [1, 2, 3]
+
+
+VEHICLE_KEYS = {"sysid", "role", "follows", "alive", "lost_since_s", "mode", "modes", "position_m", "true_position_m",
+                "speed_mps", "heading_deg", "formation_error_m", "formation_error_t_s", "k", "solve_time_ms",
+                "solve_time_ms_median", "iterations", "last_heard_s_ago", "last_heard_wall_s_ago", "rejected",
+                "refused_v2v", "v2v", "links"}
+TOP_KEYS = {"t_s", "real_time_factor", "duration_s", "ended", "vehicles", "links_summary"}
+
+
+def test_snapshot_has_every_documented_key_and_is_json():
+    doc = supervisor_module.__doc__
+    for key in VEHICLE_KEYS | TOP_KEYS | {"overruns"}:
+        assert f"\n    {key} " in doc or f"\n      {key} " in doc, key  # documented
+    f = Flight()
+    empty = f.sup.snapshot(0, 0.0, 0.0)  # before anything was heard: the same keys, unknowns null
+    f.fly(range(0, 30), status={2: ["2: leader 1 -> radar"]})
+    full = f.sup.snapshot(29 * TICK_MS, 2.5, 1.5, ended=True)
+    for snap in (empty, full):
+        assert set(snap) == TOP_KEYS
+        assert len(snap["vehicles"]) == 3
+        for v in snap["vehicles"]:
+            assert set(v) == VEHICLE_KEYS, v["sysid"]
+            assert set(v["links"]) == {str(s) for s in (1, 2, 3)} - {str(v["sysid"])}
+        assert json.loads(json.dumps(snap, allow_nan=False)) == snap
+    assert empty["vehicles"][1]["position_m"] is None and empty["vehicles"][1]["formation_error_m"] is None
+    assert (full["t_s"], full["real_time_factor"], full["ended"], full["duration_s"]) == (2.9, 2.5, True, 24.0)
+    with_overruns = f.sup.snapshot(29 * TICK_MS, 2.5, 1.5, overruns=4, vehicle_overruns={2: 1})
+    assert with_overruns["overruns"] == 4
+    assert "overruns" in vehicle(with_overruns, 2) and "overruns" not in vehicle(with_overruns, 1)
+    assert f.sup.snapshot(29 * TICK_MS, float("inf"), 1.5)["real_time_factor"] is None  # JSON has no inf
+
+
+def test_summary_keys():
+    f = Flight()
+    f.fly(range(0, 3))
+    assert f.sup.summary() == {"lost_vehicles": [], "rejected_by_sender": {}, "refused_by_vehicle": {"1": 0, "2": 0, "3": 0},
+                               "unknown_senders": {}}
