@@ -37,8 +37,9 @@ def entry(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as e:
         print(f"ground: {e}", file=sys.stderr)
         return 2
-    cfg = GroundConfig(sc, spec, args.out, args.clock, key, args.solver, args.ready_timeout, args.lost_after,
-                       not args.no_twin, scenario_text(args.scenario)[0], overrides_from_args(args))
+    cfg = GroundConfig(scenario=sc, bus=spec, out=args.out, clock=args.clock, key=key, solver=args.solver,
+                       ready_timeout_s=args.ready_timeout, lost_after_s=args.lost_after, twin=not args.no_twin,
+                       scenario_toml=scenario_text(args.scenario)[0], overrides=overrides_from_args(args))
     return main(cfg)
 
 

@@ -23,17 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.messages import ModeChange
-from sitl_formation.flightlog import SIM_COMPID, truth_values
+from sitl_formation.flightlog import SIM_COMPID, assemble_record, truth_values
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
-from sitl_formation.simulate import FlightRecord, LinkEvent, VehicleTrace
+from sitl_formation.simulate import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
+
+from .supervisor import Supervisor
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,7 @@ class GroundConfig:
     key: bytes | None = None
     solver: str | None = None
     ready_timeout_s: float = 30.0
+    heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
     scenario_toml: str = ""  # the scenario's text and overrides go into events.jsonl's start event,
@@ -80,6 +81,9 @@ class GroundProcess:
         self.runtime_events: list[LinkEvent] = []
         self.ctl_seen: set[Any] = set()
         self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
+        self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
+        self.last_status = 0.0
+        self.wall0 = time.monotonic()  # the flight's start, reset when it starts
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -100,19 +104,23 @@ class GroundProcess:
         except (ValueError, KeyError, TypeError):
             self.sh.bad += 1
             return
-        if sysid not in self.ids or not 0 <= k < self.n:
+        if sysid not in self.ids or not 0 <= k < self.n or not _valid_done(msg):
             self.sh.bad += 1
             return
         with self.sh.lock:
             self.sh.done.setdefault(sysid, {})[k] = msg
             self.sh.lock.notify_all()
+        self.sup.on_done(msg)
         self._log_truth(sysid, k, msg)
         for m in msg.get("mode_changes", []):
             self.event("mode", t_s=m["time_ms"] / 1000.0, sysid=sysid, peer=m["peer"], mode=m["mode"])
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
-            self.tlm_decoder.feed(data)  # every frame that passes its checks is logged by _log_frame
+            items = self.tlm_decoder.feed(data)  # every frame that passes its checks is logged by _log_frame
+            rejected = dict(self.tlm_decoder.rejected)
+        self.sup.on_telemetry(items, time.monotonic())
+        self.sup.on_rejected(rejected)
 
     def _log_frame(self, frame: bytes) -> None:
         if self.tlog is not None:
@@ -177,6 +185,16 @@ class GroundProcess:
                 self.stop.set()
                 continue
             fault = {k: msg.get(k) for k in ("id", "action", "from", "to", "loss", "latency_s", "hard", "sysids")}
+            try:
+                if fault.get("hard"):
+                    for s in fault.get("sysids") or [None]:
+                        self.sup.on_link(t_ms, str(msg["action"]), s, None, hard=True)
+                else:
+                    self.sup.on_link(t_ms, str(msg["action"]), fault["from"], fault["to"],
+                                     float(fault["loss"] or 0.0), float(fault["latency_s"] or 0.0))
+            except (ValueError, TypeError) as e:
+                print(f"ground: link command refused: {e}", file=sys.stderr, flush=True)
+                continue
             out.append(fault)
             self.runtime_events.append(LinkEvent(t_ms, str(msg["action"]) + ("-hard" if msg.get("hard") else ""),
                                                  fault["from"], fault["to"], float(fault["loss"] or 0.0),
@@ -196,7 +214,7 @@ class GroundProcess:
         for f in sc.faults:
             self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
                 k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
-        wall0 = time.monotonic()
+        wall0 = self.wall0 = time.monotonic()
         last_print = wall0
         for k in range(self.n + 1):
             # wait until tick k may go out (every live vehicle finished k - 1)
@@ -215,9 +233,11 @@ class GroundProcess:
                                 for s in sorted(clock.pending()):
                                     self.lost.add(s)
                                     clock.forget(s)
-                                    self.event("vehicle_lost", t_s=(k - 1) * sc.ts_s, sysid=s)
+                                    self.event("vehicle_lost", t_s=(k - 1) * sc.ts_s, sysid=s, source="lockstep")
                                 break
-                            self.sh.lock.wait(min(left, 0.5))
+                            self.sh.lock.wait(min(left, 0.25))
+                            if time.monotonic() - self.last_status >= 0.25:  # keep monitors fed while waiting
+                                self._publish_status((k - 1) * self.tick_ms, clock)
                         else:
                             left = clock.wait_s()
                             if left <= 0 or self.stop.is_set():
@@ -231,68 +251,61 @@ class GroundProcess:
             if self.stop.is_set() or k == self.n:
                 break
             t_ms = k * self.tick_ms
+            for e in self.sup.advance(t_ms, time.monotonic()):
+                self.event(e.pop("event"), **e)
             tick = {"k": k, "t_ms": t_ms, "states": self._states(k, last_state), "published": published,
                     "faults": self._drain_ctl(t_ms)}
             assert self.bus is not None
             self.bus.publish("sim/tick", json.dumps(tick).encode())
             clock.issue()
             now = time.monotonic()
+            if now - self.last_status >= 0.25:
+                self._publish_status(t_ms, clock)
             if now - last_print >= 0.5:
                 rtf = (k * sc.ts_s) / max(now - wall0, 1e-9)
                 print(f"PROGRESS {k} {self.n} {k * sc.ts_s:.1f} {rtf:.2f}", flush=True)
                 last_print = now
         self.wall_s = time.monotonic() - wall0
         self.clock_obj = clock
+        self.last_t_ms = min(k, self.n) * self.tick_ms
         return 0 if not self.stop.is_set() else 1
 
+    def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
+        """The supervisor's snapshot on sim/status, for monitors."""
+        now = time.monotonic()
+        snap = self.sup.snapshot(t_ms, (t_ms / 1000.0) / max(now - self.wall0, 1e-9), now, ended=ended,
+                                 overruns=clock.overruns)
+        snap["run_id"] = self.cfg.bus.run_id
+        snap["clock"] = self.cfg.clock
+        snap["transport"] = self.cfg.bus.transport
+        assert self.bus is not None
+        self.bus.publish("sim/status", json.dumps(snap).encode())
+        self.last_status = now
+
+    def lost_for_good(self) -> set[int]:
+        """Vehicles the lockstep clock gave up on, or whose HEARTBEAT stopped and never came back."""
+        gone = {int(x["sysid"]) for x in self.sup.summary()["lost_vehicles"] if x.get("back_at_s") is None}
+        return self.lost | gone
+
     def record(self) -> FlightRecord:
-        """The flight as ``simulate`` would have recorded it, from the vehicles' done messages."""
-        sc = self.sc
-        n = self.n
-        traces = {}
-        for v in sc.vehicles:
-            done = self.sh.done.get(v.sysid, {})
-            ks = sorted(done)
-            m = len(ks)
-            if m == 0:
-                continue
-            x_true = np.array([done[k]["x"] for k in ks] + [done[ks[-1]]["x_next"]])
-            mode_changes = [ModeChange(c["time_ms"], v.sysid, c["peer"], c["mode"])
-                            for k in ks for c in done[k]["mode_changes"]]
-            traces[v.sysid] = VehicleTrace(
-                sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
-                x_true=x_true,
-                x_est=np.array([done[k]["x_est"] for k in ks]),
-                u=np.array([done[k]["u"] for k in ks]),
-                u_solver=np.array([done[k]["u_solver"] for k in ks]),
-                solve_time_s=np.array([done[k]["solve_time_s"] for k in ks]),
-                iterations=np.array([done[k]["iterations"] for k in ks], dtype=int),
-                mode=[done[k]["mode"] for k in ks],
-                delivered=np.array([done[k]["delivered"] for k in ks], dtype=int),
-                mode_changes=mode_changes,
-            )
-        flown = min((len(self.sh.done.get(s, {})) for s in traces if s not in self.lost), default=0)
-        for tr in traces.values():  # a common time base: the ticks every surviving vehicle flew
-            if tr.x_est.shape[0] > flown:
-                _truncate(tr, flown, self.tick_ms)
-        events = sorted(
-            [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
-             for f in sc.faults if f.at_s * 1000 < flown * self.tick_ms] + self.runtime_events,
-            key=lambda e: e.time_ms)
+        """The flight as ``simulate`` would have recorded it, from the vehicles' tick-done messages."""
+        with self.sh.lock:
+            rows = {s: {k: truth_values(m) for k, m in ticks.items()} for s, ticks in self.sh.done.items()}
+            last = {s: ticks[max(ticks)] for s, ticks in self.sh.done.items() if ticks}
         v2v = {"sent": 0, "delivered": 0, "dropped": 0}
-        for s in traces:
-            last = self.sh.done[s][max(self.sh.done[s])]
+        for msg in last.values():
             for key in v2v:
-                v2v[key] += int(last.get("v2v", {}).get(key, 0))
-        return FlightRecord(sc, self.cfg.solver or sc.control.solver, np.arange(flown) * sc.ts_s, traces, v2v, events,
-                            self.wall_s)
+                v2v[key] += int(msg.get("v2v", {}).get(key, 0))
+        return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
+                               self.runtime_events, v2v, self.wall_s)
 
     def run(self) -> int:
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
         self.tlog = TlogWriter(cfg.out / "flight.tlog")
         self.events_f = open(cfg.out / "events.jsonl", "a")
-        self.bus = open_bus(cfg.bus, GROUND_SYSID, planes=("sim/tick", "sim/done", "sim/ready", "sim/ctl", "tlm"))
+        self.bus = open_bus(cfg.bus, GROUND_SYSID,
+                            planes=("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
         self.bus.subscribe("sim/ready", self.on_ready)
         self.bus.subscribe("sim/done", self.on_done)
         self.bus.subscribe("tlm", self.on_tlm)
@@ -307,6 +320,7 @@ class GroundProcess:
                        scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             rc = self.fly()
             for _ in range(3):
+                self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
                 self.bus.publish("sim/tick", json.dumps({"k": -1, "stop": True}).encode())
             self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0, lost=sorted(self.lost))
             self.write_outputs()
@@ -329,7 +343,8 @@ class GroundProcess:
         summary["clock"] = self.cfg.clock
         summary["transport"] = self.cfg.bus.transport
         summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n
-        summary["lost_vehicles"] = sorted(self.lost)
+        summary["lost_vehicles"] = sorted(self.lost_for_good())
+        summary["supervisor"] = self.sup.summary()
         summary["ticks"] = {"issued": clock.ticks_issued, "overruns": clock.overruns,
                             "overrun_share": clock.overruns / max(1, clock.ticks_issued)}
         if isinstance(clock, RealTimeClock):
@@ -342,12 +357,16 @@ class GroundProcess:
         write_run_folder(self.cfg.out, record, summary, twin)
 
 
-def _truncate(tr: VehicleTrace, m: int, tick_ms: int) -> None:
-    tr.x_true = tr.x_true[: m + 1]
-    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations", "delivered"):
-        setattr(tr, name, getattr(tr, name)[:m])
-    tr.mode = tr.mode[:m]
-    tr.mode_changes = [c for c in tr.mode_changes if c.time_ms < m * tick_ms]
+def _valid_done(msg: Any) -> bool:
+    """A tick-done message has the fields the record and the log need, of the right shapes."""
+    try:
+        vectors = all(len(msg[k]) == n and all(isinstance(v, (int, float)) for v in msg[k])
+                      for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
+        return vectors and isinstance(msg["iterations"], int) and isinstance(msg["delivered"], int) and \
+            isinstance(msg["solve_time_s"], (int, float)) and isinstance(msg["mode_changes"], list) and \
+            isinstance(msg["published"], bool)
+    except (KeyError, TypeError):
+        return False
 
 
 def main(cfg: GroundConfig) -> int:

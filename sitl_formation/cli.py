@@ -6,6 +6,8 @@
     sitl-formation compare  [SCENARIO] --seeds K [--first-seed N] [--solver NAME] [--out DIR]
     sitl-formation run      [SCENARIO] [--clock lockstep|realtime] [--transport zenoh|udp] [--seed N] [--duration S] [--out DIR]
     sitl-formation link     kill|restore|degrade [--from N] [--to M] [--loss P] [--latency S] [--hard] [--run-id ID]
+    sitl-formation monitor  [--run-id ID] [--connect ENDPOINT] [--once] [--json]
+    sitl-formation report   RUN_DIR [RUN_DIR_B] [--out DIR]
     sitl-formation scenarios
 
 SCENARIO is a packaged name (``paper``) or a path to a TOML file. Exit codes: 0
@@ -73,6 +75,12 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("run_dir_b", type=Path, nargs="?",
                     help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based")
     rp.add_argument("--out", type=Path, help="folder to write (default RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
+
+    mo = sub.add_parser("monitor", help="watch a running flight: a live table per vehicle")
+    mo.add_argument("--run-id", help="the flight (default: the newest running on this machine)")
+    mo.add_argument("--connect", help="a zenoh endpoint of the flight (another machine); needs --run-id")
+    mo.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    mo.add_argument("--json", action="store_true", help="as JSON (with --once: one object; else one per line)")
 
     sub.add_parser("scenarios", help="list the packaged scenarios")
     return p
@@ -250,6 +258,55 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import json
+    import queue
+
+    from .launch import find_run
+    from .monitor import run_monitor
+    from .procs import BusSpec, open_bus
+    from .transport.bus import MONITOR_SYSID
+
+    if args.connect:
+        if not args.run_id:
+            print("sitl-formation monitor: --connect: give the flight's --run-id too", file=sys.stderr)
+            return EXIT_USAGE
+        spec = BusSpec("zenoh", args.run_id, (), connect=(args.connect,), connect_timeout_s=3.0)
+    else:
+        try:
+            info = find_run(args.run_id)
+        except LookupError as e:
+            print(f"sitl-formation monitor: {e}", file=sys.stderr)
+            return EXIT_FAIL
+        spec = BusSpec(info["transport"], info["run_id"], tuple(info["sysids"]), connect=tuple(info.get("connect") or ()),
+                       udp_base_port=int(info.get("udp_base_port") or 0), connect_timeout_s=3.0)
+    snaps: queue.Queue[bytes] = queue.Queue()
+    try:
+        bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))
+    except TimeoutError:
+        print(f"sitl-formation monitor: no flight is running (run {spec.run_id} does not answer)", file=sys.stderr)
+        return EXIT_FAIL
+    except (OSError, ValueError) as e:
+        print(f"sitl-formation monitor: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    bus.subscribe("sim/status", snaps.put)
+
+    def get_snapshot(timeout_s: float) -> dict[str, Any] | None:
+        try:
+            data = snaps.get(timeout=timeout_s)
+            while not snaps.empty():  # the newest only
+                data = snaps.get_nowait()
+            snap = json.loads(data)
+            return snap if isinstance(snap, dict) else None
+        except (queue.Empty, ValueError):
+            return None
+
+    try:
+        return run_monitor(get_snapshot, once=args.once, as_json=args.json)
+    finally:
+        bus.close()
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from .scenario import packaged_scenarios
 
@@ -261,7 +318,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
-                "report": cmd_report, "scenarios": cmd_scenarios}
+                "report": cmd_report, "monitor": cmd_monitor, "scenarios": cmd_scenarios}
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

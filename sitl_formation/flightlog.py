@@ -9,8 +9,14 @@ a flight's summary, Table I and figures can be rebuilt from the log alone.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any
+
+import numpy as np
+
+from .messages.types import ModeChange
+from .scenario import Scenario
+from .simulate import FlightRecord, LinkEvent, VehicleTrace
 
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""
@@ -37,3 +43,73 @@ def truth_values(done: Mapping[str, Any]) -> list[float]:
         *map(float, done["u_solver"]), *map(float, done["x_est"]), float(done["solve_time_s"]),
         float(done["iterations"]), float(done["delivered"]), float(MODE_CODES.get(done["mode"], 0)),
     ]
+
+
+_F = {name: i for i, name in enumerate(TRUTH_FIELDS)}
+
+
+def _prefix(ticks: Mapping[int, Any]) -> int:
+    """How many ticks 0, 1, 2, ... are there without a gap."""
+    m = 0
+    while m in ticks:
+        m += 1
+    return m
+
+
+def assemble_record(
+    scenario: Scenario,
+    solver: str,
+    rows: Mapping[int, Mapping[int, Sequence[float]]],
+    lost: Collection[int] = (),
+    runtime_events: Sequence[LinkEvent] = (),
+    v2v: Mapping[str, int] | None = None,
+    wall_s: float = 0.0,
+) -> FlightRecord:
+    """The :class:`FlightRecord` of a flight from its per-tick :data:`TRUTH_FIELDS` rows.
+
+    ``rows[sysid][k]`` holds vehicle ``sysid``'s values of tick ``k``: what the
+    ground received in its tick-done messages, or what a tlog's truth frames
+    carry, so a run and its log give one record. Vehicles in ``lost`` (lost for
+    good) are left out, unless the leader is among them: then every trace ends
+    where the leader's does. The others share one time base, the ticks all of
+    them flew. Mode changes are where a wingman's per-tick mode differs from the
+    tick before (the first tick's included), as the brain reports them.
+    """
+    tick_ms = int(round(scenario.ts_s * 1000.0))
+    leader = scenario.leader.sysid
+    keep = [v for v in scenario.vehicles if rows.get(v.sysid) and (v.sysid not in lost or v.sysid == leader)]
+    flown = min((_prefix(rows[v.sysid]) for v in keep), default=0)
+    flown = min(flown, scenario.n_steps)
+    traces: dict[int, VehicleTrace] = {}
+    for v in keep:
+        got = rows[v.sysid]
+        r = np.array([got[k] for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
+
+        def cols(*names: str, r: np.ndarray = r) -> np.ndarray:
+            return r[:, [_F[c] for c in names]]
+
+        modes = [MODES_BY_CODE.get(int(round(c))) for c in r[:, _F["mode"]]]
+        changes = []
+        prev: str | None = None
+        for k, mode in enumerate(modes):
+            if mode != prev and v.follows is not None and mode is not None:
+                changes.append(ModeChange(k * tick_ms, v.sysid, v.follows, mode))
+            prev = mode
+        last_next = cols("V_next", "psi_next", "x_next", "y_next")[-1:] if flown else np.empty((0, 4))
+        traces[v.sysid] = VehicleTrace(
+            sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
+            x_true=np.vstack([cols("V", "psi", "x", "y"), last_next]) if flown else np.empty((0, 4)),
+            x_est=cols("V_est", "psi_est", "x_est", "y_est"),
+            u=cols("u1", "u2"),
+            u_solver=cols("u1_solver", "u2_solver"),
+            solve_time_s=r[:, _F["solve_time_s"]].copy(),
+            iterations=np.rint(r[:, _F["iterations"]]).astype(int),
+            mode=modes,
+            delivered=np.rint(r[:, _F["delivered"]]).astype(int),
+            mode_changes=changes,
+        )
+    events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+              for f in scenario.faults if f.at_s * 1000 < flown * tick_ms]
+    events = sorted(events + list(runtime_events), key=lambda e: e.time_ms)
+    return FlightRecord(scenario, solver, np.arange(flown, dtype=np.float64) * scenario.ts_s, traces,
+                        dict(v2v or {}), events, wall_s)

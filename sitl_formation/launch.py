@@ -203,10 +203,10 @@ class Launcher:
                 v.proc.wait(timeout=5.0)
             except subprocess.TimeoutExpired:
                 pass
-        failed = [v for v in vehicles if v.proc.returncode not in (0, None)]
-        if rc == 0 and failed:
-            names = ", ".join(f"{v.name} (exit {v.proc.returncode})" for v in failed)
-            raise LaunchError(f"the flight ended but {names} failed:\n{failed[0].tail()}")
+        for v in vehicles:  # the flight went on without it; the ground's summary records the loss
+            if v.proc.returncode not in (0, None):
+                print(f"sitl-formation run: {v.name} ended with exit code {v.proc.returncode} during the flight:\n"
+                      f"{v.tail()}", file=sys.stderr, flush=True)
         return rc
 
     def _register(self, endpoint: str | None, udp_base: int | None) -> None:

@@ -213,3 +213,49 @@ def test_invalid_scenario_starts_nothing(tmp_path):
     assert r.returncode == 2
     assert str(bad) in r.stderr and "duration_s" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_a_killed_wingman_is_lost_and_the_others_fly_on(launch):
+    from sitl_formation.messages.codec import Decoder, TruthDecoded
+    from sitl_formation.tlog import read_tlog
+
+    ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+    time.sleep(3.0)  # real time: the flight goes on meanwhile
+    os.killpg(ln.children()["vehicle-3"], signal.SIGKILL)
+    rc, out = ln.wait()
+    assert rc == 0, out
+    assert "vehicle-3 ended with exit code -9" in out
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] and s["lost_vehicles"] == [3]
+    assert [v["sysid"] for v in s["vehicles"]] == [1, 2]  # the others flew the whole flight
+    assert s["ticks"]["issued"] == 120
+    dec = Decoder()
+    last_ms = max(d.time_ms for _, f in read_tlog(ln.out / "flight.tlog") for d in dec.feed(f)
+                  if isinstance(d, TruthDecoded) and d.sysid == 3)
+    lost = [e for e in map(json.loads, (ln.out / "events.jsonl").read_text().splitlines())
+            if e["event"] == "vehicle_lost" and e["sysid"] == 3]
+    assert len(lost) == 1
+    assert last_ms / 1000.0 < lost[0]["t_s"] <= last_ms / 1000.0 + 3.0 + 0.1 + 1e-9
+    assert_all_gone(ln)
+
+
+def test_monitor_once_json_on_a_running_flight(launch):
+    ln = launch("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
+    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+    run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    snap = json.loads(r.stdout)
+    assert snap["run_id"] == run_id and snap["t_s"] >= 0.0
+    assert [v["sysid"] for v in snap["vehicles"]] == [1, 2, 3]
+    for v in snap["vehicles"]:
+        for key in ("role", "alive", "mode", "position_m", "speed_mps", "heading_deg", "formation_error_m",
+                    "solve_time_ms", "last_heard_s_ago", "links", "rejected"):
+            assert key in v, key
+    rc, out = ln.wait()
+    assert rc == 0, out
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", run_id],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "no flight is running" in r.stderr
