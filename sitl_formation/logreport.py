@@ -18,7 +18,9 @@ What the log does not carry, and the rebuilt summary therefore leaves out
 (listed in its ``rebuilt_from_log.not_rebuilt``): the clock's tick counts
 (``ticks``: issued, overruns), the v2v plane's message counts
 (``messages.v2v``; a log written by :func:`write_flight_log` carries them in its
-end event) and the sim plane's rejected messages (``messages.sim``).
+end event) and the sim plane's rejected messages (``messages.sim``); nor any
+key the ground's summary gains later (the report names, against the run's own
+``summary.json``, every key it could not rebuild).
 ``wall_time_s`` is the time between the start and end events' wall stamps,
 which brackets the ground's own measure (its flying loop) closely but not
 exactly. Values travel as hi/lo float32 pairs, so rebuilt floats equal the
@@ -187,11 +189,14 @@ def _scenario(log: FlightLog) -> Scenario:
 
 
 def _lost(log: FlightLog) -> set[int]:
-    lost = {int(e["sysid"]) for e in log.events if e.get("event") == "vehicle_lost" and "sysid" in e}
+    """The vehicles the ground flew on without (its ``lost``): the end event's list, or without one (a
+    crash) the lockstep's vehicle_lost events; a HEARTBEAT-age loss (``source`` "heartbeat") is the
+    supervisor's view, may come back, and does not change the record's time base."""
     end = log.end
-    if end is not None:
-        lost |= {int(s) for s in end.get("lost", [])}
-    return lost
+    if end is not None and isinstance(end.get("lost"), list):
+        return {int(s) for s in end["lost"]}
+    return {int(e["sysid"]) for e in log.events
+            if e.get("event") == "vehicle_lost" and "sysid" in e and e.get("source", "lockstep") == "lockstep"}
 
 
 def _record(log: FlightLog) -> FlightRecord:
@@ -199,7 +204,16 @@ def _record(log: FlightLog) -> FlightRecord:
     sc = _scenario(log)
     n = sc.n_steps
     tick_ms = int(round(sc.ts_s * 1000.0))
-    lost = _lost(log)
+    try:
+        lost = _lost(log)
+        runtime_events = [
+            LinkEvent(int(round(float(e["t_s"]) * 1000)), str(e["action"]) + ("-hard" if e.get("hard") else ""),
+                      e.get("from"), e.get("to"), float(e.get("loss") or 0.0), float(e.get("latency_s") or 0.0))
+            for e in log.events if e.get("event") == "link" and e.get("source") == "runtime"
+        ]
+        v2v = {str(k): int(c) for k, c in ((log.end or {}).get("v2v") or {}).items()}  # logs of write_flight_log
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise LogError(log.run_dir / EVENTS, f"corrupt: a link, vehicle_lost or end event: {e!r}") from None
     traces: dict[int, VehicleTrace] = {}
     for v in sc.vehicles:
         done = {k: vals for k, vals in log.truth.get(v.sysid, {}).items() if 0 <= k < n}
@@ -237,14 +251,8 @@ def _record(log: FlightLog) -> FlightRecord:
             _truncate(tr, flown, tick_ms)
     scenario_events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
                        for f in sc.faults if f.at_s * 1000 < flown * tick_ms]
-    runtime_events = [
-        LinkEvent(int(round(float(e["t_s"]) * 1000)), str(e["action"]) + ("-hard" if e.get("hard") else ""),
-                  e.get("from"), e.get("to"), float(e.get("loss") or 0.0), float(e.get("latency_s") or 0.0))
-        for e in log.events if e.get("event") == "link" and e.get("source") == "runtime"
-    ]
     events = sorted(scenario_events + runtime_events, key=lambda e: e.time_ms)
     end = log.end
-    v2v = {str(k): int(c) for k, c in (end or {}).get("v2v", {}).items()}  # only logs of write_flight_log
     wall = 0.0
     if end is not None and isinstance(end.get("wall_time_s"), (int, float)):
         wall = float(end["wall_time_s"])
@@ -523,6 +531,17 @@ def _rel(a: float, b: float) -> float:
     return abs(a - b) / max(abs(a), abs(b), 1e-300)
 
 
+def _missing_keys(own: Any, rebuilt: Any, prefix: str = "") -> list[str]:
+    """Dotted keys of ``own`` (top level and ``messages``) that ``rebuilt`` lacks."""
+    out = []
+    for k, v in own.items():
+        if k not in rebuilt:
+            out.append(prefix + k)
+        elif k == "messages" and isinstance(v, dict) and isinstance(rebuilt[k], dict):
+            out += _missing_keys(v, rebuilt[k], prefix + k + ".")
+    return out
+
+
 def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | None) -> list[str]:
     """Compare the rebuilt figures with the run's own summary.json / table1.json, if it has them."""
     out = []
@@ -544,6 +563,9 @@ def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | 
     out.append(f"check: {'agrees with' if ok else 'DIFFERS from'} the run's summary.json "
                f"(largest relative difference {_rel(worst[1], worst[2]):.1e}, in {worst[0]}"
                + (f"; differing: {', '.join(bad_ints)}" if bad_ints else "") + ")")
+    missing = _missing_keys(own, summary)
+    if missing:
+        out.append(f"not rebuilt from the log (in the run's summary.json only): {', '.join(missing)}")
     if t1 is not None:
         try:
             own_t1 = json.loads((run_dir / "table1.json").read_text())

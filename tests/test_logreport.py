@@ -1,0 +1,411 @@
+"""A flight rebuilt from its logs (sitl_formation.logreport, ``sitl-formation report``).
+
+In-process flights of tests/scenarios/short.toml are written as logs with
+``write_flight_log`` and read back; one end-to-end test reads the log of a real
+``sitl-formation run`` over UDP and checks it against that run's summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sitl_formation import cli
+from sitl_formation.experiment import comm_twin
+from sitl_formation.logreport import (
+    EVENTS,
+    SYNTHETIC_EPOCH_US,
+    TLOG,
+    LogError,
+    record_from_log,
+    report,
+    summary_from_log,
+    write_flight_log,
+)
+from sitl_formation.metrics import summarize
+from sitl_formation.report import format_table1, table1
+from sitl_formation.scenario import load_scenario, scenario_text
+from sitl_formation.simulate import FlightRecord, simulate
+from sitl_formation.tlog import read_tlog
+
+SHORT = Path(__file__).parent / "scenarios" / "short.toml"
+TIMEOUT_S = 120
+REL = 1e-9
+
+
+def assert_close(a: Any, b: Any, path: str = "", skip: tuple[str, ...] = ()) -> None:
+    """Equal JSON-like values; floats to REL relative."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict), path
+        keys = set(a) - set(skip)
+        assert keys == set(b) - set(skip), f"{path}: keys {sorted(keys ^ (set(b) - set(skip)))}"
+        for k in keys:
+            assert_close(a[k], b[k], f"{path}.{k}", skip)
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_close(x, y, f"{path}[{i}]", skip)
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a is not None and b is not None, f"{path}: {a!r} vs {b!r}"
+        assert math.isclose(a, b, rel_tol=REL, abs_tol=1e-300), f"{path}: {a!r} vs {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} vs {b!r}"
+
+
+@pytest.fixture(scope="module")
+def flights() -> dict[str, Any]:
+    sc = load_scenario(SHORT)
+    toml, _ = scenario_text(SHORT)
+    rec = simulate(sc)
+    twin = simulate(comm_twin(sc))
+    return {"sc": sc, "toml": toml, "rec": rec, "twin": twin}
+
+
+def make_run(flights: dict[str, Any], root: Path, twin: bool = True) -> Path:
+    run = root / "run"
+    write_flight_log(flights["rec"], run, flights["toml"], {}, flights["rec"].solver)
+    if twin:
+        write_flight_log(flights["twin"], run / "twin", flights["toml"], {}, flights["twin"].solver)
+    return run
+
+
+def assert_same_record(a: FlightRecord, b: FlightRecord) -> None:
+    assert a.scenario == b.scenario
+    assert a.solver == b.solver
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    assert a.link_events == b.link_events
+    assert sorted(a.vehicles) == sorted(b.vehicles)
+    for s, ta in a.vehicles.items():
+        tb = b.vehicles[s]
+        assert (ta.role, ta.slot_m, ta.follows) == (tb.role, tb.slot_m, tb.follows)
+        for name in ("x_true", "x_est", "u", "u_solver", "solve_time_s"):
+            x, y = getattr(ta, name), getattr(tb, name)
+            assert x.shape == y.shape, name
+            np.testing.assert_allclose(y, x, rtol=1e-13, atol=1e-300, err_msg=f"{s}.{name}")
+        np.testing.assert_array_equal(ta.iterations, tb.iterations)
+        np.testing.assert_array_equal(ta.delivered, tb.delivered)
+        assert ta.mode == tb.mode
+        assert ta.mode_changes == tb.mode_changes
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+def test_record_round_trip(flights: dict[str, Any], tmp_path: Path) -> None:
+    rec = flights["rec"]
+    run = make_run(flights, tmp_path, twin=False)
+    back = record_from_log(run)
+    assert_same_record(rec, back)
+    assert back.v2v == rec.v2v and back.wall_time_s == rec.wall_time_s
+    assert any(c.mode == "radar" for tr in back.vehicles.values() for c in tr.mode_changes)  # the kill was seen
+    assert [e.action for e in back.link_events] == ["kill", "restore"]
+    assert_close(summarize(rec), summarize(back))
+
+
+def test_twin_round_trip_keeps_its_faultless_scenario(flights: dict[str, Any], tmp_path: Path) -> None:
+    twin = flights["twin"]
+    write_flight_log(twin, tmp_path / "twin", flights["toml"], {}, twin.solver)  # the file's text has faults
+    back = record_from_log(tmp_path / "twin")
+    assert back.scenario.faults == () and back.link_events == []
+    assert_same_record(twin, back)
+    assert_close(summarize(twin), summarize(back))
+
+
+def test_overrides_round_trip_paper(tmp_path: Path) -> None:
+    sc = load_scenario("paper", overrides={"duration_s": 35.0, "seed": 2})
+    rec = simulate(sc)
+    write_flight_log(rec, tmp_path, scenario_text("paper")[0], {"duration_s": 35.0, "seed": 2}, rec.solver)
+    back = record_from_log(tmp_path)
+    assert back.scenario.seed == 2 and back.t_s.size == 350
+    assert_same_record(rec, back)
+    assert_close(summarize(rec), summarize(back))
+
+
+def test_summary_from_log_keys(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    s = summary_from_log(run)
+    assert s["clock"] == "simulate" and s["transport"] == "memory"
+    assert s["completed"] is True and s["lost_vehicles"] == []
+    assert "ticks" not in s and "sim" not in s["messages"]
+    assert s["messages"]["v2v"] == flights["rec"].v2v  # a write_flight_log log carries them
+    assert "ticks" in s["rebuilt_from_log"]["not_rebuilt"]
+    assert_close(summarize(flights["rec"]), s, skip=("clock", "transport", "completed", "lost_vehicles",
+                                                     "rebuilt_from_log", "messages"))
+
+
+def test_write_flight_log_refuses_a_log_that_would_not_rebuild(flights: dict[str, Any], tmp_path: Path) -> None:
+    rec = flights["rec"]
+    with pytest.raises(ValueError, match="scenario"):
+        write_flight_log(rec, tmp_path, flights["toml"], {"seed": 7}, rec.solver)
+    with pytest.raises(ValueError, match="solver"):
+        write_flight_log(rec, tmp_path, flights["toml"], {}, "costate")
+
+
+def test_synthetic_stamps(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    stamps = [us for us, _ in read_tlog(run / TLOG)]
+    assert len(stamps) == 3 * flights["sc"].n_steps
+    assert stamps[0] == SYNTHETIC_EPOCH_US and stamps[-1] == SYNTHETIC_EPOCH_US + (flights["sc"].n_steps - 1) * 100_000
+
+
+# --------------------------------------------------------------------------- damaged and partial logs
+
+
+def test_truncated_tlog_reads_what_is_whole(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    data = (run / TLOG).read_bytes()
+    (run / TLOG).write_bytes(data[:-7])  # the writer died inside the last record
+    n = flights["sc"].n_steps
+    back = record_from_log(run)
+    assert back.t_s.size == n - 1  # the last tick's last vehicle is cut: the common ticks are one fewer
+    rec = flights["rec"]
+    for s, tr in back.vehicles.items():
+        np.testing.assert_allclose(tr.x_true, rec.vehicles[s].x_true[:n], rtol=1e-13)
+        np.testing.assert_array_equal(tr.iterations, rec.vehicles[s].iterations[: n - 1])
+    s = summary_from_log(run)
+    assert s["duration_s"] == pytest.approx((n - 1) * 0.1)
+    assert s["completed"] is False  # the log's end event says completed, but not every tick is in it
+
+
+def test_unterminated_last_event_line_is_dropped(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    with open(run / EVENTS, "a") as f:
+        f.write('{"event": "mode", "t_s": 3')
+    assert record_from_log(run).t_s.size == flights["sc"].n_steps
+
+
+def _drop_frames_of(run: Path, sysid: int, from_k: int) -> None:
+    keep = [(us, f) for us, f in read_tlog(run / TLOG)
+            if not (f[5] == sysid and us >= SYNTHETIC_EPOCH_US + from_k * 100_000)]
+    (run / TLOG).write_bytes(b"".join(struct.pack(">Q", us) + f for us, f in keep))
+
+
+def _edit_events(run: Path, lost: list[int] | None, extra: list[dict[str, Any]]) -> None:
+    """Put ``extra`` events before the end event and set its ``lost`` (None: drop the end event)."""
+    events = [json.loads(line) for line in (run / EVENTS).read_text().splitlines()]
+    end = events.pop()
+    assert end["event"] == "end"
+    events += extra
+    if lost is not None:
+        events.append({**end, "lost": lost})
+    (run / EVENTS).write_text("".join(json.dumps(e) + "\n" for e in events))
+
+
+@pytest.mark.parametrize("with_end", [True, False])
+def test_lost_vehicle(with_end: bool, flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    _drop_frames_of(run, 3, 200)
+    _edit_events(run, [3] if with_end else None,
+                 [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 19.9, "sysid": 3, "source": "lockstep"}])
+    back = record_from_log(run)
+    n = flights["sc"].n_steps
+    assert back.t_s.size == n  # as the ground: the ticks every surviving vehicle has
+    assert back.vehicles[3].x_est.shape[0] == 200 and back.vehicles[2].x_est.shape[0] == n
+    s = summary_from_log(run)  # judged over the ticks every vehicle has
+    assert s["lost_vehicles"] == [3]
+    assert s["completed"] is with_end  # the ground's rule: an end event saying so, and the survivors flew every tick
+    assert s["rebuilt_from_log"]["judged_ticks"] == 200 and s["duration_s"] == pytest.approx(20.0)
+    text = report([run])
+    assert "lost vehicles [3]" in text and "200 ticks" in text
+
+
+def test_heartbeat_loss_does_not_change_the_time_base(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    _edit_events(run, [], [
+        {"event": "vehicle_lost", "wall_time": 0.0, "t_s": 5.0, "sysid": 2, "source": "heartbeat",
+         "last_heartbeat_s": 1.0},
+        {"event": "vehicle_back", "wall_time": 0.0, "t_s": 6.0, "sysid": 2, "lost_s": 1.0}])
+    assert_same_record(flights["rec"], record_from_log(run))
+    assert summary_from_log(run)["lost_vehicles"] == []
+
+
+def test_vehicle_missing_ticks_without_lost_event(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    _drop_frames_of(run, 2, 150)  # the ground crashed: no lost event, no end event
+    lines = (run / EVENTS).read_text().splitlines()
+    (run / EVENTS).write_text("\n".join(line for line in lines if '"end"' not in line) + "\n")
+    back = record_from_log(run)
+    assert back.t_s.size == 150 and all(tr.x_est.shape[0] == 150 for tr in back.vehicles.values())
+    assert back.wall_time_s == 0.0
+    assert summary_from_log(run)["completed"] is False
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def test_report_one_run_with_twin(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path)
+    text = report([run], None)
+    out = run / "report"
+    expected = table1([(summarize(flights["twin"]), summarize(flights["rec"]))])
+    got = json.loads((out / "table1.json").read_text())
+    assert_close(expected, got)
+    assert (out / "table1.md").read_text() == format_table1(expected)
+    assert format_table1(expected) in text
+    for name in ("summary.json", "fig1_relative_distance.png", "fig2_controls_wingman1.png",
+                 "fig3_controls_wingman2.png"):
+        assert (out / name).exists(), name
+    assert_close(summarize(flights["rec"]), json.loads((out / "summary.json").read_text()),
+                 skip=("clock", "transport", "completed", "lost_vehicles", "rebuilt_from_log", "messages"))
+
+
+def test_report_checks_against_the_runs_own_files(flights: dict[str, Any], tmp_path: Path) -> None:
+    from sitl_formation.experiment import write_run_folder
+
+    run = make_run(flights, tmp_path)
+    write_run_folder(run, flights["rec"], summarize(flights["rec"]), summarize(flights["twin"]))  # as a run would
+    text = report([run], tmp_path / "elsewhere")
+    assert "check: agrees with the run's summary.json" in text
+    assert "check: Table I agrees with the run's table1.json" in text
+    assert (tmp_path / "elsewhere" / "table1.md").exists()
+
+
+def test_report_one_run_without_twin(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    text = report([run], None)
+    assert "no Table I" in text and "twin" in text
+    assert not (run / "report" / "table1.md").exists() and not (run / "report" / "table1.json").exists()
+    assert (run / "report" / "summary.json").exists()
+
+
+def test_report_two_runs(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path)
+    text = report([run / "twin", run], None)
+    out = run / "report-vs-twin"
+    expected = table1([(summarize(flights["twin"]), summarize(flights["rec"]))])
+    assert_close(expected, json.loads((out / "table1.json").read_text()))
+    compare = (out / "compare.md").read_text()
+    for figure in ("total cost", "formation error RMS, comm [m]", "solve time median [ms]", "iterations"):
+        assert figure in compare
+    for s in (1, 2, 3):
+        assert f"| {s} " in compare
+    assert compare.split("\n", 2)[2] in text  # the table printed is the one written
+    assert "note:" not in text  # same scenario, seed and solver
+
+
+def test_report_two_runs_notes_differences(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path)
+    text = report([run, run / "twin"], tmp_path / "swapped")  # A had its links killed
+    assert "A had links killed" in text
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def test_cli_report(flights: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = make_run(flights, tmp_path)
+    assert cli.main(["report", str(run), "--out", str(tmp_path / "r1")]) == 0
+    assert "Table I" in capsys.readouterr().out
+    assert cli.main(["report", str(run / "twin"), str(run)]) == 0
+    assert "Table I" in capsys.readouterr().out
+    assert (run / "report-vs-twin" / "compare.md").exists()
+
+
+def _garble_truth_frame(run: Path) -> None:
+    data = bytearray((run / TLOG).read_bytes())
+    data[8 + 10 + 20] ^= 0xFF  # a payload byte of the first frame: its CRC fails
+    (run / TLOG).write_bytes(bytes(data))
+
+
+def _append(path: Path, text: str) -> None:
+    with open(path, "a") as f:
+        f.write(text)
+
+
+BAD_RUNS = {
+    "missing folder": (lambda run: None, "nope", "no such folder"),
+    "a file": (lambda run: (run / "flight.tlog").rename(run.parent / "afile"), "afile", "not a folder"),
+    "no tlog": (lambda run: (run / TLOG).unlink(), "run", "flight.tlog: missing"),
+    "no events": (lambda run: (run / EVENTS).unlink(), "run", "events.jsonl: missing"),
+    "tlog garbage": (lambda run: (run / TLOG).write_bytes(b"\x00" * 64), "run", "flight.tlog: corrupt"),
+    "tlog bad crc": (_garble_truth_frame, "run", "flight.tlog: corrupt: 1 truth frame(s) do not decode"),
+    "tlog empty": (lambda run: (run / TLOG).write_bytes(b""), "run", "flight.tlog: no truth frames"),
+    "events garbage": (lambda run: (run / EVENTS).write_text('{"event": "start"}\nnot json\n{"event": "end"}\n'),
+                       "run", "events.jsonl: corrupt: line 2"),
+    "events no start": (lambda run: (run / EVENTS).write_text('{"event": "end", "ticks": 3}\n'),
+                        "run", "events.jsonl: corrupt: no start event"),
+    "events no scenario": (lambda run: (run / EVENTS).write_text('{"event": "start", "clock": "lockstep"}\n'),
+                           "run", "events.jsonl: the start event carries no scenario_toml"),
+    "events bad link": (lambda run: _append(run / EVENTS, '{"event": "link", "source": "runtime"}\n'),
+                        "run", "events.jsonl: corrupt: a link, vehicle_lost or end event"),
+    "events bad scenario": (lambda run: (run / EVENTS).write_text(json.dumps(
+        {"event": "start", "scenario_toml": "seed = -1\n", "scenario_source": "x.toml"}) + "\n"),
+        "run", "events.jsonl: the start event's scenario does not validate"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_RUNS))
+def test_cli_bad_run_folder(case: str, flights: dict[str, Any], tmp_path: Path,
+                            capsys: pytest.CaptureFixture[str]) -> None:
+    damage, name, message = BAD_RUNS[case]
+    run = make_run(flights, tmp_path, twin=False)
+    damage(run)
+    assert cli.main(["report", str(tmp_path / name)]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert captured.out == ""
+    assert "\n" not in err, err
+    assert err.startswith(f"sitl-formation report: {tmp_path / name}"), err
+    assert message in err, err
+    with pytest.raises(LogError):
+        report([tmp_path / name])
+
+
+def test_cli_bad_second_run(flights: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = make_run(flights, tmp_path)
+    assert cli.main(["report", str(run), str(tmp_path / "missing")]) == 2
+    assert "missing: no such folder" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- a real run
+
+
+def test_report_of_a_real_run_over_udp(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl_formation", "run", str(SHORT), "--transport", "udp", "--no-progress",
+         "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+        start_new_session=True,
+    )
+    try:
+        log, _ = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, log
+    own = json.loads((out / "summary.json").read_text())
+    rebuilt = summarize(record_from_log(out))
+    assert math.isclose(rebuilt["total_cost"], own["total_cost"], rel_tol=REL)
+    by_sysid = {v["sysid"]: v for v in own["vehicles"]}
+    for v in rebuilt["vehicles"]:
+        o = by_sysid[v["sysid"]]
+        assert math.isclose(v["total_cost"], o["total_cost"], rel_tol=REL)
+        for key in ("formation_error_rms_m", "formation_error_max_m"):
+            if v["role"] == "wingman":
+                assert math.isclose(v[key], o[key], rel_tol=REL), key
+        for key in ("formation_error_rms_by_mode_m", "formation_error_max_by_mode_m"):
+            for mode, x in v.get(key, {}).items():
+                assert (x is None and o[key][mode] is None) or math.isclose(x, o[key][mode], rel_tol=REL)
+        assert v["iterations_total"] == o["iterations_total"] and v["mode_changes"] == o["mode_changes"]
+        assert v["v2v_delivered"] == o["v2v_delivered"]
+    full = summary_from_log(out)
+    assert set(full) - set(own) == {"rebuilt_from_log"}
+    assert_close({k: own[k] for k in full if k in own}, full, skip=("messages", "rebuilt_from_log", "wall_time_s"))
+    assert json.loads(json.dumps(full["messages"]["tlm"])) == own["messages"]["tlm"]
+    text = report([out])
+    assert "check: agrees with the run's summary.json" in text
+    if (out / "twin").exists():  # once the ground writes its twin's log, Table I is rebuilt and checked too
+        assert "check: Table I agrees with the run's table1.json" in text
+        assert (out / "report" / "table1.md").read_text() == (out / "table1.md").read_text()
