@@ -1,0 +1,732 @@
+"""The GCS bridge: the ground's telemetry, forwarded to MAVLink ground stations (MAVProxy, QGroundControl).
+
+``--gcs udp:HOST:PORT`` (or ``udpout:HOST:PORT``) makes the ground send, from one
+UDP socket bound to an ephemeral port, to a ground station listening on
+HOST:PORT (QGroundControl listens on 14550; ``mavproxy.py --master
+udpin:127.0.0.1:14550``). The ground station answers to the address it heard us
+from, so the same socket receives its requests, on a daemon thread. As in
+MAVProxy's ``--out``, ``udp:`` means *send to*; a listening bridge (``udpin:``)
+is not offered.
+
+Every vehicle of the scenario appears as a system of its own (its sysid,
+component 1, the MAVLink layout of ARCHITECTURE.md), UNSIGNED: ground stations
+hold no key. What goes out, built from what the ground's telemetry decoder gives
+:meth:`GcsBridge.on_telemetry` (frames of :mod:`sitl_formation.model`: x north,
+y east, psi clockwise from north)::
+
+    HEARTBEAT            on each vehicle HEARTBEAT (1 Hz of sim time), and at least every
+                         KEEPALIVE_S of wall time while the vehicle is heard (anything from
+                         its sysid within HEARD_S), so a real-time ground station does not
+                         time it out: FIXED_WING, GENERIC, custom|guided|armed,
+                         custom_mode = the vehicle's mode code (flightlog.MODE_CODES), ACTIVE
+    GLOBAL_POSITION_INT  per report: codec.local_to_global about scenario.home; alt = home.alt_m
+                         + relative_alt_m (default 0), vx, vy cm/s, hdg cdeg 0..35999
+    ATTITUDE             per report: roll = atan(u2_0 / g), pitch 0, yaw = psi, yawspeed = u2_0 / V
+    LOCAL_POSITION_NED   per report: x, y, z = -relative_alt_m, vx, vy
+    GPS_GLOBAL_ORIGIN,   on a vehicle's first report, then every ORIGIN_EVERY_S of wall time
+    HOME_POSITION        while it is heard: scenario.home
+    STATUSTEXT           as received (a vehicle's mode changes)
+
+Time stamps (time_boot_ms, time_usec) are sim time, as the vehicles send them.
+
+Rate limiting. In lockstep the flight may run 20x faster than real time (200
+reports a second per vehicle); a ground station's map needs no more than a few
+hertz. Each vehicle's position frames and its HEARTBEAT go out at most once per
+MIN_INTERVAL_S (10 Hz) of wall time each: an item that arrives sooner is held
+and replaced by any newer one (only the newest goes out, when its turn comes;
+the replaced ones are counted in ``dropped``). STATUSTEXTs are events, not
+states, so none is replaced: they wait in a queue of STATUS_QUEUE per vehicle
+(the oldest dropped and counted if it overflows) and leave through a token
+bucket of 10 a second (bursts of STATUS_BURST). Held items are sent by the
+caller of :meth:`on_telemetry` when due, otherwise by the bridge's thread
+within POLL_S. The pacing runs on ``wall_clock``; if it is stepped back, a
+time stamp in the future counts as "now", so sending pauses for one interval,
+not for the step.
+
+What a ground station may send, parsed by ``codec.Decoder(key=None)``:
+
+* PARAM_REQUEST_LIST (target_system a vehicle's sysid, or 0 = every vehicle):
+  every PARAM_VALUE of that vehicle (:func:`params_for`, index 0..count-1).
+  PARAM_REQUEST_READ by index, or by id (index -1). PARAM_SET: refused, the
+  parameters are the scenario's and read-only: the current PARAM_VALUE is sent
+  back (the parameter protocol's answer to a write that did not take) with a
+  STATUSTEXT that says so (none if the value sent equals the current one).
+  INT32 parameters travel C-cast in the float field (ArduPilot's convention,
+  advertised as MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST).
+* COMMAND_LONG / COMMAND_INT addressed to a vehicle (or broadcast): always
+  acked, never acted on; this SITL takes no commands from ground stations (the
+  flight is the scenario's; faults go through ``sitl-formation link``). Results
+  per the MAVLink command protocol:
+
+  - MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: ACCEPTED, then AUTOPILOT_VERSION
+    (capabilities MAVLINK2 | PARAM_FLOAT | PARAM_ENCODE_C_CAST);
+  - MAV_CMD_REQUEST_MESSAGE of HEARTBEAT, AUTOPILOT_VERSION,
+    GLOBAL_POSITION_INT or HOME_POSITION: ACCEPTED, then that message;
+    TEMPORARILY_REJECTED while there is nothing to send yet (no heartbeat / no
+    report heard: retrying later works); DENIED for any other message id or
+    a param1 that is no message id (the command is supported, its parameter is
+    not: retrying will not work);
+  - anything else (arming, takeoff, mode changes, ...): UNSUPPORTED.
+* MISSION_REQUEST_LIST: MISSION_COUNT 0 of the mission type asked (a vehicle
+  here has no mission; QGroundControl asks on connection).
+* anything else: ignored, counted in ``ignored``. Requests for another system
+  or a component other than 0 or 1 are ignored too.
+
+Replies go to the address the request came from. Nothing a ground station sends
+raises out of the thread: the decoder never raises, and every handler and
+socket error is caught and counted in ``errors``. Nothing it sends reaches the
+flight either: the bridge has no path to the vehicles.
+
+The ground wires it as::
+
+    bridge = GcsBridge(args.gcs, scenario)       # ValueError for a bad --gcs
+    bridge.start()                               # OSError if HOST does not resolve
+    ...                                          # in the telemetry handler:
+    bridge.on_telemetry(self.tlm_decoder.feed(data))   # only frames that passed its checks
+    ...
+    bridge.close()                               # in the finally; idempotent
+"""
+
+from __future__ import annotations
+
+import collections
+import ipaddress
+import math
+import socket
+import struct
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_formation import __version__
+from sitl_formation.messages.codec import (
+    G_MPS2,
+    Decoded,
+    Decoder,
+    Encoder,
+    HeartbeatDecoded,
+    OtherDecoded,
+    ReportDecoded,
+    StatusDecoded,
+    local_to_global,
+)
+from sitl_formation.messages.types import PeerReport
+from sitl_formation.scenario import Home, Scenario
+
+__all__ = [
+    "GcsBridge",
+    "autopilot_version_frame",
+    "heartbeat_frame",
+    "origin_frames",
+    "params_for",
+    "parse_target",
+    "position_frames",
+]
+
+OPTION = "--gcs"
+"""The command-line option a bad target is blamed on."""
+TARGET_FORMS = "udp:HOST:PORT or udpout:HOST:PORT (e.g. udp:127.0.0.1:14550)"
+
+COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+"""Every vehicle speaks as component 1 (QGroundControl makes vehicles only from it)."""
+MIN_INTERVAL_S = 0.1
+"""At most 10 Hz (wall time) per vehicle per forwarded message."""
+KEEPALIVE_S = 0.9
+"""A heard vehicle's HEARTBEAT is repeated after this long without one (wall time): at least 1 Hz."""
+HEARD_S = 3.0
+"""A vehicle counts as heard while anything came from its sysid within this many wall seconds."""
+ORIGIN_EVERY_S = 5.0
+"""GPS_GLOBAL_ORIGIN and HOME_POSITION are repeated this often (wall time) while a vehicle is heard."""
+POLL_S = 0.05
+"""The thread's socket timeout: held items go out, and close() is noticed, within this."""
+STATUS_QUEUE = 32
+STATUS_BURST = 5
+
+PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+PARAM_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
+PARAM_NAMES = (
+    "FORM_ROLE", "FORM_FOLLOWS", "FORM_SLOT_FWD", "FORM_SLOT_RGT", "LINK_TIMEOUT", "NMPC_HORIZON", "NMPC_TS",
+    "NMPC_U1_MAX", "NMPC_U2_MAX", "NMPC_V_MIN", "NMPC_V_MAX", "NMPC_SOLVER", "EKF_P0_LAMBDA", "RADAR_STD", "GPS_STD",
+)
+"""The parameters every vehicle reports, in param_index order."""
+
+CAPABILITIES = (
+    mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+)
+REQUESTABLE = frozenset({
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+})
+"""The message ids MAV_CMD_REQUEST_MESSAGE is accepted for."""
+
+Address = tuple[Any, ...]
+Param = tuple[str, float | int, int]
+
+
+# --------------------------------------------------------------------------- the target option
+
+
+def parse_target(target: str) -> tuple[str, int]:
+    """(host, port) of ``udp:HOST:PORT`` / ``udpout:HOST:PORT`` (IPv6 hosts in brackets); ValueError otherwise."""
+
+    def bad(problem: str) -> ValueError:
+        return ValueError(f"{OPTION} {target!r}: {problem}; expected {TARGET_FORMS}")
+
+    if not isinstance(target, str):
+        raise ValueError(f"{OPTION}: expected a string {TARGET_FORMS}, got {type(target).__name__}")
+    scheme, sep, rest = target.partition(":")
+    if not sep:
+        raise bad("no scheme")
+    if scheme == "udpin":
+        raise bad("the bridge sends to a ground station that listens; it does not listen itself (udpin)")
+    if scheme not in ("udp", "udpout"):
+        raise bad(f"unsupported scheme {scheme!r} (only UDP output)")
+    if rest.startswith("["):
+        host, bracket, tail = rest[1:].partition("]")
+        if not bracket or not tail.startswith(":"):
+            raise bad("an IPv6 host needs the form [ADDR]:PORT")
+        port_text = tail[1:]
+    else:
+        host, sep, port_text = rest.rpartition(":")
+        if not sep:
+            raise bad("no port")
+        if ":" in host:
+            raise bad("an IPv6 host must be written in brackets, [ADDR]:PORT")
+    if not host:
+        raise bad("no host")
+    if not port_text.isdigit():
+        raise bad(f"port {port_text!r} is not a number")
+    port = int(port_text)
+    if not 1 <= port <= 65535:
+        raise bad(f"port {port} is not in 1..65535")
+    return host, port
+
+
+# --------------------------------------------------------------------------- pure translation
+
+
+def _encoder(sysid: int, encoder: Encoder | None) -> Encoder:
+    if encoder is None:
+        return Encoder(sysid, COMPID)
+    if encoder.sysid != sysid:
+        raise ValueError(f"the encoder speaks for sysid {encoder.sysid}, not {sysid}")
+    return encoder
+
+
+def heartbeat_frame(sysid: int, mode_code: int, *, encoder: Encoder | None = None) -> bytes:
+    """The HEARTBEAT of vehicle ``sysid`` in mode ``mode_code`` (see :meth:`Encoder.heartbeat`), unsigned."""
+    return _encoder(sysid, encoder).heartbeat(mode_code)
+
+
+def position_frames(
+    report: PeerReport, home: Home, *, relative_alt_m: float = 0.0, encoder: Encoder | None = None
+) -> list[bytes]:
+    """GLOBAL_POSITION_INT, ATTITUDE and LOCAL_POSITION_NED of ``report``, georeferenced to ``home``.
+
+    ValueError for values a frame cannot carry (non-finite; the decoder never
+    delivers such a report).
+    """
+    enc = _encoder(report.sysid, encoder)
+    v, psi, x, y = (float(c) for c in report.x)
+    u2 = float(report.u_plan[0, 1]) if report.u_plan.size else 0.0
+    vx, vy = v * math.cos(psi), v * math.sin(psi)
+    t = report.time_ms
+    h = home
+    gpi = enc.global_position(t, x, y, relative_alt_m, vx, vy, psi, h.lat_deg, h.lon_deg, h.alt_m)
+    yaw = math.remainder(psi, 2.0 * math.pi)
+    yawspeed = u2 / v if v > 0.0 else 0.0
+    att = enc.encode(mavlink2.MAVLink_attitude_message(t, math.atan(u2 / G_MPS2), 0.0, yaw, 0.0, 0.0, yawspeed))
+    lpn = enc.encode(mavlink2.MAVLink_local_position_ned_message(t, x, y, -relative_alt_m, vx, vy, 0.0))
+    return [gpi, att, lpn]
+
+
+def origin_frames(sysid: int, home: Home, *, time_usec: int = 0, encoder: Encoder | None = None) -> list[bytes]:
+    """GPS_GLOBAL_ORIGIN and HOME_POSITION of ``home`` (the local frame's origin), from vehicle ``sysid``."""
+    enc = _encoder(sysid, encoder)
+    lat, lon = local_to_global(0.0, 0.0, home.lat_deg, home.lon_deg)  # checks home as the positions do
+    lat_e7, lon_e7, alt_mm = round(lat * 1e7), round(lon * 1e7), round(home.alt_m * 1000.0)
+    return [
+        enc.encode(mavlink2.MAVLink_gps_global_origin_message(lat_e7, lon_e7, alt_mm, time_usec)),
+        enc.encode(mavlink2.MAVLink_home_position_message(
+            lat_e7, lon_e7, alt_mm, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, time_usec)),
+    ]
+
+
+def _version_word(version: str) -> int:
+    parts = [int(p) if p.isdigit() else 0 for p in version.split(".")[:3]] + [0, 0, 0]
+    dev = int(mavlink2.FIRMWARE_VERSION_TYPE_DEV)
+    return (parts[0] & 0xFF) << 24 | (parts[1] & 0xFF) << 16 | (parts[2] & 0xFF) << 8 | dev
+
+
+def autopilot_version_frame(sysid: int, *, encoder: Encoder | None = None) -> bytes:
+    """AUTOPILOT_VERSION of vehicle ``sysid``: :data:`CAPABILITIES`, this package's version, uid = sysid."""
+    enc = _encoder(sysid, encoder)
+    custom = list(b"sitlform")
+    return enc.encode(mavlink2.MAVLink_autopilot_version_message(
+        CAPABILITIES, _version_word(__version__), 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, sysid))
+
+
+def params_for(scenario: Scenario, sysid: int) -> list[Param]:
+    """Vehicle ``sysid``'s parameters ``(name, value, MAV_PARAM_TYPE)`` in param_index order.
+
+    Values are the scenario's exactly (int for INT32, float for REAL32); a
+    PARAM_VALUE carries them as float32 (INT32 C-cast). KeyError for a sysid the
+    scenario does not have. A leader follows nobody (FORM_FOLLOWS 0) and has
+    slot (0, 0).
+    """
+    v = scenario.vehicle(sysid)
+    c, e, n = scenario.control, scenario.estimation, scenario.noise
+    slot = v.slot_m or (0.0, 0.0)
+    values: list[Param] = [
+        ("FORM_ROLE", 0 if v.role == "leader" else 1, PARAM_INT32),
+        ("FORM_FOLLOWS", v.follows or 0, PARAM_INT32),
+        ("FORM_SLOT_FWD", float(slot[0]), PARAM_REAL32),
+        ("FORM_SLOT_RGT", float(slot[1]), PARAM_REAL32),
+        ("LINK_TIMEOUT", float(e.link_timeout_s), PARAM_REAL32),
+        ("NMPC_HORIZON", int(c.horizon), PARAM_INT32),
+        ("NMPC_TS", float(scenario.ts_s), PARAM_REAL32),
+        ("NMPC_U1_MAX", float(c.u_max_mps2[0]), PARAM_REAL32),
+        ("NMPC_U2_MAX", float(c.u_max_mps2[1]), PARAM_REAL32),
+        ("NMPC_V_MIN", float(c.v_bounds_mps[0]), PARAM_REAL32),
+        ("NMPC_V_MAX", float(c.v_bounds_mps[1]), PARAM_REAL32),
+        ("NMPC_SOLVER", 0 if c.solver == "newton" else 1, PARAM_INT32),
+        ("EKF_P0_LAMBDA", float(e.p0_lambda), PARAM_REAL32),
+        ("RADAR_STD", float(n.radar_std_m), PARAM_REAL32),
+        ("GPS_STD", float(n.gps_std_m), PARAM_REAL32),
+    ]
+    assert tuple(name for name, _, _ in values) == PARAM_NAMES
+    return values
+
+
+def _param_value_frame(enc: Encoder, params: Sequence[Param], index: int) -> bytes:
+    name, value, ptype = params[index]
+    msg = mavlink2.MAVLink_param_value_message(name.encode("ascii"), float(value), ptype, len(params), index)
+    return enc.encode(msg)
+
+
+def _msg_name(frame: bytes) -> str:
+    cls = mavlink2.mavlink_map.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+    return str(cls.msgname) if cls is not None else "UNKNOWN"
+
+
+def _same_on_the_wire(sent: float, current: float) -> bool:
+    """Whether ``sent`` (a PARAM_SET's float32) is ``current`` as a PARAM_VALUE would carry it."""
+    try:
+        return bool(struct.unpack("<f", struct.pack("<f", current))[0] == sent)
+    except OverflowError:
+        return False
+
+# --------------------------------------------------------------------------- the bridge
+
+
+@dataclass
+class _Vehicle:
+    sysid: int
+    enc: Encoder
+    params: list[Param]
+    heard: float = -math.inf
+    mode_code: int | None = None
+    hb_pending: bool = False
+    hb_sent: float = -math.inf
+    report_pending: PeerReport | None = None
+    report_last: PeerReport | None = None
+    report_sent: float = -math.inf
+    origin_sent: float | None = None
+    status: collections.deque[tuple[str, int]] = field(default_factory=lambda: collections.deque(maxlen=STATUS_QUEUE))
+    status_tokens: float = float(STATUS_BURST)
+    status_at: float = -math.inf
+
+
+class GcsBridge:
+    """Forwards the ground's decoded telemetry to a ground station and answers its requests.
+
+    ``target``: ``udp:HOST:PORT`` or ``udpout:HOST:PORT`` (ValueError otherwise).
+    ``wall_clock`` (Unix s) paces the rate limits, keep-alives and repeats;
+    injected for tests. ``relative_alt_m``: the height above home ground
+    stations are shown (the plant is 2-D). Counters (``collections.Counter``):
+    ``received`` valid frames by message type, ``rejected`` the decoder's
+    refusals by (reason, sysid), ``sent`` frames by message type, ``dropped``
+    telemetry replaced by newer items or overflowing the queue by kind,
+    ``ignored`` requests not handled by reason, ``errors`` caught exceptions by
+    where they happened; ``datagrams`` counts what ground stations sent.
+
+    Use: ``b = GcsBridge(...); b.start()``; ``b.on_telemetry(items)`` from any
+    thread; ``b.close()`` (idempotent; also a context manager).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        scenario: Scenario,
+        *,
+        wall_clock: Callable[[], float] = time.time,
+        relative_alt_m: float = 0.0,
+    ) -> None:
+        self.host, self.port = parse_target(target)
+        if not math.isfinite(relative_alt_m):
+            raise ValueError(f"relative_alt_m must be finite, got {relative_alt_m!r}")
+        self.target = target
+        self.scenario = scenario
+        self.relative_alt_m = float(relative_alt_m)
+        self._wall = wall_clock
+        self._vehicles = {
+            v.sysid: _Vehicle(v.sysid, Encoder(v.sysid, COMPID), params_for(scenario, v.sysid))
+            for v in scenario.vehicles
+        }
+        self.received: Counter[str] = Counter()
+        self.sent: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self.datagrams = 0
+        """Datagrams read from ground stations (good or not)."""
+        self._decoder = Decoder(key=None, on_frame=self._count_received)
+        self._lock = threading.RLock()
+        self._sock: socket.socket | None = None
+        self._dest: Address | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._closed = False
+        self._last_pump = -math.inf
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else ("running" if self._sock is not None else "not started")
+        return f"GcsBridge({self.target!r}, vehicles={sorted(self._vehicles)}, {state})"
+
+    def __enter__(self) -> GcsBridge:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def rejected(self) -> Counter[Any]:
+        """The receive decoder's refusals, by (reason, sysid)."""
+        return self._decoder.rejected
+
+    @property
+    def address(self) -> Address:
+        """The local (host, port) ground stations' requests come to; RuntimeError before start()."""
+        if self._sock is None:
+            raise RuntimeError("the GCS bridge is not started")
+        return tuple(self._sock.getsockname())
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # --- life cycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Open the socket and start the receive thread. OSError if HOST does not resolve."""
+        if self._closed:
+            raise RuntimeError("a closed GCS bridge cannot be started again")
+        if self._sock is not None:
+            raise RuntimeError("the GCS bridge is already started")
+        infos = socket.getaddrinfo(self.host, self.port, 0, socket.SOCK_DGRAM)
+        family, _, _, _, dest = next((i for i in infos if i[0] == socket.AF_INET), infos[0])
+        # A loopback target is answered from loopback only; a ground station on
+        # another host needs a socket it can reach, so bind to every interface then.
+        loopback = ipaddress.ip_address(str(dest[0]).split("%")[0]).is_loopback
+        v6 = family == socket.AF_INET6
+        bind_host = ("::1" if v6 else "127.0.0.1") if loopback else ("::" if v6 else "0.0.0.0")
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.bind((bind_host, 0))
+            sock.settimeout(POLL_S)
+        except OSError:
+            sock.close()
+            raise
+        with self._lock:
+            self._sock = sock
+            self._dest = tuple(dest)
+        self._thread = threading.Thread(target=self._run, name=f"gcs-bridge {self.target}", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the thread (within POLL_S) and close the socket; idempotent."""
+        self._closed = True
+        self._stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        with self._lock:
+            if self._sock is not None:
+                self._sock.close()
+            self._sock = None
+
+    def _error(self, where: str) -> None:
+        with self._lock:  # counters are bumped from the ground's threads and the bridge's
+            self.errors[where] += 1
+
+    # --- telemetry in (the ground's threads) ---------------------------------------------------
+
+    def on_telemetry(self, items: Sequence[Decoded]) -> None:
+        """Take what the ground's telemetry decoder produced; sends what is due. Never raises."""
+        try:
+            now = self._wall()
+            with self._lock:
+                for item in items:
+                    self._take(item, now)
+                self._pump(now)
+        except Exception as e:  # the ground's telemetry handler must not die of its GCS output
+            self._error(f"on_telemetry: {type(e).__name__}")
+
+    def _take(self, item: Decoded, now: float) -> None:
+        sysid: object = item.report.sysid if isinstance(item, ReportDecoded) else getattr(item, "sysid", None)
+        v = self._vehicles.get(sysid) if isinstance(sysid, int) else None
+        if v is None:
+            self.ignored["telemetry of a system not in the scenario"] += 1
+            return
+        v.heard = now
+        if isinstance(item, ReportDecoded):
+            newest = v.report_pending or v.report_last
+            if newest is not None and item.report.time_ms < newest.time_ms:
+                self.dropped["report (older than one already taken)"] += 1
+                return
+            if v.report_pending is not None:
+                self.dropped["report"] += 1
+            v.report_pending = item.report
+        elif isinstance(item, HeartbeatDecoded):
+            if item.compid != COMPID:
+                return
+            if v.hb_pending:
+                self.dropped["heartbeat"] += 1
+            v.mode_code = item.mode_code
+            v.hb_pending = True
+        elif isinstance(item, StatusDecoded):
+            if len(v.status) == v.status.maxlen:
+                self.dropped["statustext"] += 1
+            v.status.append((item.text, item.severity))
+        # any other item (LOCAL_POSITION_NED, ATTITUDE of the vehicle, truth frames) only says it is heard
+
+    # --- telemetry out --------------------------------------------------------------------------
+
+    def _pump(self, now: float) -> None:
+        """Send what is due for every vehicle (with the lock held)."""
+        self._last_pump = now
+        if self._sock is None or self._dest is None:
+            return
+        for v in self._vehicles.values():
+            try:
+                self._pump_vehicle(v, now)
+            except Exception as e:  # one bad value must not stop the others
+                self._error(f"send {v.sysid}: {type(e).__name__}")
+
+    def _pump_vehicle(self, v: _Vehicle, now: float) -> None:
+        assert self._dest is not None
+        # The wall clock may be stepped back (NTP): a stamp in the future is taken as
+        # "just now", which delays the next send by one interval instead of by the step.
+        v.heard, v.hb_sent = min(v.heard, now), min(v.hb_sent, now)
+        v.report_sent, v.status_at = min(v.report_sent, now), min(v.status_at, now)
+        if v.origin_sent is not None:
+            v.origin_sent = min(v.origin_sent, now)
+        heard = now - v.heard <= HEARD_S
+        if v.mode_code is not None:
+            due = now - v.hb_sent
+            if (v.hb_pending and due >= MIN_INTERVAL_S) or (heard and due >= KEEPALIVE_S):
+                v.hb_pending = False
+                v.hb_sent = now
+                self._send([v.enc.heartbeat(v.mode_code)], self._dest)
+        if v.report_pending is not None and now - v.report_sent >= MIN_INTERVAL_S:
+            report, v.report_pending = v.report_pending, None
+            v.report_sent = now
+            v.report_last = report
+            if v.origin_sent is None:  # home first, on the first report
+                self._send_origin(v, now)
+            self._send(position_frames(report, self.scenario.home, relative_alt_m=self.relative_alt_m, encoder=v.enc),
+                       self._dest)
+        if v.origin_sent is not None and heard and now - v.origin_sent >= ORIGIN_EVERY_S:
+            self._send_origin(v, now)
+        if v.status:
+            v.status_tokens = min(float(STATUS_BURST), v.status_tokens + (now - v.status_at) / MIN_INTERVAL_S)
+            v.status_at = now
+            while v.status and v.status_tokens >= 1.0:
+                text, severity = v.status.popleft()
+                v.status_tokens -= 1.0
+                self._send([self._statustext(v, text, severity)], self._dest)
+
+    def _send_origin(self, v: _Vehicle, now: float) -> None:
+        assert self._dest is not None
+        v.origin_sent = now
+        t_us = v.report_last.time_ms * 1000 if v.report_last is not None else 0
+        self._send(origin_frames(v.sysid, self.scenario.home, time_usec=t_us, encoder=v.enc), self._dest)
+
+    @staticmethod
+    def _statustext(v: _Vehicle, text: str, severity: int) -> bytes:
+        raw = str(text).encode("ascii", errors="replace")[:50]
+        return v.enc.encode(mavlink2.MAVLink_statustext_message(int(severity) & 0xFF, raw, 0, 0))
+
+    def _send(self, frames: Sequence[bytes], addr: Address) -> None:
+        """One datagram per frame (what every MAVLink tool expects of UDP)."""
+        sock = self._sock
+        if sock is None:
+            return
+        for f in frames:
+            try:
+                sock.sendto(f, addr)
+            except OSError as e:  # e.g. no route to a remote ground station: count, carry on
+                self._error(f"sendto: {type(e).__name__}")
+                continue
+            self.sent[_msg_name(f)] += 1
+
+    # --- ground station in (the bridge's thread) ----------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sock = self._sock
+                if sock is None:
+                    break
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except TimeoutError:
+                    pass
+                except OSError:
+                    if self._stop.is_set():
+                        break
+                    self._error("recvfrom")
+                    self._stop.wait(POLL_S)  # a broken socket must not spin
+                else:
+                    self._on_datagram(data, addr)
+                now = self._wall()
+                if now - self._last_pump >= POLL_S or now < self._last_pump:
+                    with self._lock:
+                        self._pump(now)
+            except Exception as e:  # nothing may end the thread but close()
+                self._error(f"thread: {type(e).__name__}")
+
+    def _count_received(self, frame: bytes) -> None:
+        with self._lock:
+            self.received[_msg_name(frame)] += 1
+
+    def _on_datagram(self, data: bytes, addr: Address) -> None:
+        self.datagrams += 1  # the decoder and these counters are this thread's alone
+        items = self._decoder.feed(data)  # never raises; refusals counted in rejected
+        for item in items:
+            try:
+                with self._lock:
+                    self._handle(item, tuple(addr))
+            except Exception as e:
+                self._error(f"handler: {type(e).__name__}")
+
+    def _handle(self, item: Decoded, addr: Address) -> None:
+        if not isinstance(item, OtherDecoded):
+            return  # a ground station's own HEARTBEAT (or STATUSTEXT): nothing to answer
+        msg = item.msg
+        handler = self._HANDLERS.get(msg.get_msgId())
+        if handler is None:
+            self.ignored[str(msg.get_type())] += 1
+            return
+        targets = self._targets(int(msg.target_system), int(msg.target_component))
+        if not targets:
+            self.ignored[f"{msg.get_type()}: not for a vehicle here"] += 1
+            return
+        for v in targets:
+            handler(self, v, item, addr)
+
+    def _targets(self, system: int, component: int) -> list[_Vehicle]:
+        if component not in (0, COMPID):
+            return []
+        if system == 0:
+            return list(self._vehicles.values())
+        v = self._vehicles.get(system)
+        return [v] if v is not None else []
+
+    # handlers: (vehicle addressed, the request, reply address), lock held
+
+    def _param_request_list(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        self._send([_param_value_frame(v.enc, v.params, i) for i in range(len(v.params))], addr)
+
+    def _param_index(self, v: _Vehicle, param_id: Any) -> int | None:
+        name = str(param_id).split("\x00", 1)[0]
+        return next((i for i, p in enumerate(v.params) if p[0] == name), None)
+
+    def _param_request_read(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        index = int(item.msg.param_index)
+        i = self._param_index(v, item.msg.param_id) if index < 0 else (index if index < len(v.params) else None)
+        if i is None:
+            self.ignored["PARAM_REQUEST_READ: unknown parameter"] += 1
+            return
+        self._send([_param_value_frame(v.enc, v.params, i)], addr)
+
+    def _param_set(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        i = self._param_index(v, item.msg.param_id)
+        if i is None:
+            self.ignored["PARAM_SET: unknown parameter"] += 1
+            return
+        name, value, _ = v.params[i]
+        frames = [_param_value_frame(v.enc, v.params, i)]  # the value stays: that is the refusal
+        if not _same_on_the_wire(float(item.msg.param_value), float(value)):
+            why = f"{name} is read-only: set it in the scenario"
+            frames.append(self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING))
+        self._send(frames, addr)
+
+    def _command(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        msg = item.msg
+        command = int(msg.command)
+        result, then = self._command_result(v, command, float(msg.param1))
+        ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, item.sysid, item.compid)
+        self._send([v.enc.encode(ack), *then], addr)
+
+    def _command_result(self, v: _Vehicle, command: int, param1: float) -> tuple[int, list[bytes]]:
+        if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return mavlink2.MAV_RESULT_ACCEPTED, [autopilot_version_frame(v.sysid, encoder=v.enc)]
+        if command != mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            return mavlink2.MAV_RESULT_UNSUPPORTED, []  # this SITL takes no commands from ground stations
+        if not (math.isfinite(param1) and param1 == int(param1) and int(param1) in REQUESTABLE):
+            return mavlink2.MAV_RESULT_DENIED, []
+        msg_id = int(param1)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return mavlink2.MAV_RESULT_ACCEPTED, [autopilot_version_frame(v.sysid, encoder=v.enc)]
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
+            return mavlink2.MAV_RESULT_ACCEPTED, origin_frames(v.sysid, self.scenario.home, encoder=v.enc)[1:]
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+            if v.mode_code is None:
+                return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, []
+            return mavlink2.MAV_RESULT_ACCEPTED, [v.enc.heartbeat(v.mode_code)]
+        report = v.report_pending or v.report_last  # GLOBAL_POSITION_INT
+        if report is None:
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, []
+        frames = position_frames(report, self.scenario.home, relative_alt_m=self.relative_alt_m, encoder=v.enc)
+        return mavlink2.MAV_RESULT_ACCEPTED, frames[:1]
+
+    def _mission_request_list(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        mission_type = int(getattr(item.msg, "mission_type", 0))
+        count = mavlink2.MAVLink_mission_count_message(item.sysid, item.compid, 0, mission_type)
+        self._send([v.enc.encode(count)], addr)
+
+    _HANDLERS: dict[int, Callable[[GcsBridge, _Vehicle, OtherDecoded, Address], None]] = {
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _param_request_list,
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_READ: _param_request_read,
+        mavlink2.MAVLINK_MSG_ID_PARAM_SET: _param_set,
+        mavlink2.MAVLINK_MSG_ID_COMMAND_LONG: _command,
+        mavlink2.MAVLINK_MSG_ID_COMMAND_INT: _command,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _mission_request_list,
+    }
+
+    # --- for the ground's summary ---------------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        """The counters as plain JSON-ready dicts (e.g. for summary.json)."""
+        with self._lock:
+            return {
+                "target": self.target,
+                "datagrams": self.datagrams,
+                "sent": dict(sorted(self.sent.items())),
+                "received": dict(sorted(self.received.items())),
+                "rejected": {f"{r}:{s}": n for (r, s), n in sorted(dict(self.rejected).items(), key=str)},
+                "dropped": dict(sorted(self.dropped.items())),
+                "ignored": dict(sorted(self.ignored.items())),
+                "errors": dict(sorted(self.errors.items())),
+            }
