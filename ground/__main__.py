@@ -21,6 +21,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for every vehicle")
     p.add_argument("--lost-after", type=float, default=10.0, help="lockstep: s to wait for a silent vehicle")
     p.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+    p.add_argument("--gcs", help="forward telemetry to a ground station, e.g. udp:127.0.0.1:14550")
     return p.parse_args(argv)
 
 
@@ -39,8 +40,13 @@ def entry(argv: list[str] | None = None) -> int:
         return 2
     cfg = GroundConfig(scenario=sc, bus=spec, out=args.out, clock=args.clock, key=key, solver=args.solver,
                        ready_timeout_s=args.ready_timeout, lost_after_s=args.lost_after, twin=not args.no_twin,
-                       scenario_toml=scenario_text(args.scenario)[0], overrides=overrides_from_args(args))
-    return main(cfg)
+                       scenario_toml=scenario_text(args.scenario)[0], overrides=overrides_from_args(args),
+                       gcs=args.gcs)
+    try:
+        return main(cfg)
+    except ValueError as e:  # a bad --gcs target
+        print(f"ground: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from sitl_formation.simulate import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
 
+from .gcs import GcsBridge
 from .supervisor import Supervisor
 
 
@@ -46,6 +47,7 @@ class GroundConfig:
     solver: str | None = None
     ready_timeout_s: float = 30.0
     heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
+    gcs: str | None = None  # "udp:HOST:PORT": forward telemetry to a ground station (MAVProxy, QGroundControl)
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
     scenario_toml: str = ""  # the scenario's text and overrides go into events.jsonl's start event,
@@ -84,6 +86,7 @@ class GroundProcess:
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
         self.wall0 = time.monotonic()  # the flight's start, reset when it starts
+        self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -119,6 +122,8 @@ class GroundProcess:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
             items = self.tlm_decoder.feed(data)  # every frame that passes its checks is logged by _log_frame
             rejected = dict(self.tlm_decoder.rejected)
+            if self.gcs is not None:
+                self.gcs.on_telemetry(items)
         self.sup.on_telemetry(items, time.monotonic())
         self.sup.on_rejected(rejected)
 
@@ -310,6 +315,8 @@ class GroundProcess:
         self.bus.subscribe("sim/done", self.on_done)
         self.bus.subscribe("tlm", self.on_tlm)
         self.bus.subscribe("sim/ctl", self.on_ctl)
+        if self.gcs is not None:
+            self.gcs.start()
         print(ready_line("ground", GROUND_SYSID), flush=True)
         rc = 1
         try:
@@ -325,6 +332,8 @@ class GroundProcess:
             self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0, lost=sorted(self.lost))
             self.write_outputs()
         finally:
+            if self.gcs is not None:
+                self.gcs.close()
             self.bus.close()
             with self.tlog_lock:
                 self.tlog.close()
@@ -345,6 +354,8 @@ class GroundProcess:
         summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n
         summary["lost_vehicles"] = sorted(self.lost_for_good())
         summary["supervisor"] = self.sup.summary()
+        if self.gcs is not None:
+            summary["gcs"] = {"target": self.cfg.gcs, **self.gcs.stats()}
         summary["ticks"] = {"issued": clock.ticks_issued, "overruns": clock.overruns,
                             "overrun_share": clock.overruns / max(1, clock.ticks_issued)}
         if isinstance(clock, RealTimeClock):

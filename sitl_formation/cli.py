@@ -58,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for each process to be ready")
     r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process")
     r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+    r.add_argument("--gcs", help="forward telemetry to a ground station: udp:HOST:PORT (MAVProxy, QGroundControl)")
 
     lk = sub.add_parser("link", help="kill, restore or degrade v2v links of a running flight")
     lk.add_argument("action", choices=("kill", "restore", "degrade"))
@@ -192,7 +193,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=args.zenoh_config, twin=not args.no_twin)
+                       zenoh_config=args.zenoh_config, twin=not args.no_twin, gcs=args.gcs)
+    if args.gcs:
+        from ground.gcs import parse_target
+
+        try:
+            parse_target(args.gcs)
+        except ValueError as e:
+            print(f"sitl-formation run: {e}", file=sys.stderr)
+            return EXIT_USAGE
     with _progress(not args.no_progress, f"{args.clock} over {args.transport}") as prog:
 
         def on_line(name: str, line: str) -> None:

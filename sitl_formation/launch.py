@@ -113,6 +113,7 @@ class LaunchConfig:
     ready_timeout_s: float = 30.0
     zenoh_config: str | None = None
     twin: bool = True
+    gcs: str | None = None
 
 
 class Launcher:
@@ -186,6 +187,8 @@ class Launcher:
                        "--ready-timeout", repr(c.ready_timeout_s)]
         if not c.twin:
             ground_argv.append("--no-twin")
+        if c.gcs:
+            ground_argv += ["--gcs", c.gcs]
         ground = self.start("ground", ground_argv)
         self.wait_ready([ground])
         lockstep_wait = "2.0" if c.clock == "lockstep" else "0"

@@ -259,3 +259,58 @@ def test_monitor_once_json_on_a_running_flight(launch):
     r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", run_id],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and "no flight is running" in r.stderr
+
+
+def test_a_ground_station_sees_every_vehicle_and_its_parameters(launch):
+    from pymavlink import mavutil
+
+    from sitl_formation.launch import free_udp_base
+
+    port = free_udp_base([1]) + 1  # a free UDP port
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    try:
+        ln = launch("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
+        _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+        seen_hb: set[int] = set()
+        seen_pos: set[int] = set()
+        deadline = time.monotonic() + 5.0
+        while (seen_hb != {1, 2, 3} or seen_pos != {1, 2, 3}) and time.monotonic() < deadline:
+            m = gcs.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT"], blocking=True, timeout=0.5)
+            if m is None:
+                continue
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.type == mavutil.mavlink.MAV_TYPE_FIXED_WING:
+                seen_hb.add(m.get_srcSystem())
+            if m.get_type() == "GLOBAL_POSITION_INT" and abs(m.lat / 1e7 - 36.3721) < 0.1 \
+                    and abs(m.lon / 1e7 - 127.3604) < 0.1:
+                seen_pos.add(m.get_srcSystem())
+        assert seen_hb == {1, 2, 3} and seen_pos == {1, 2, 3}
+        for sysid in (1, 2, 3):
+            gcs.mav.srcSystem = 255
+            gcs.mav.param_request_list_send(sysid, 1)
+            got: dict[int, object] = {}
+            count = None
+            deadline = time.monotonic() + 5.0
+            while (count is None or len(got) < count) and time.monotonic() < deadline:
+                m = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+                if m is not None and m.get_srcSystem() == sysid:
+                    count = m.param_count
+                    got[m.param_index] = m.param_value
+            assert count is not None and count > 5 and sorted(got) == list(range(count)), (sysid, count, sorted(got))
+        rc, out = ln.wait()
+        assert rc == 0, out
+        s = json.loads((ln.out / "summary.json").read_text())
+        assert s["gcs"]["target"] == f"udp:127.0.0.1:{port}"
+    finally:
+        gcs.close()
+
+
+def test_mavlogdump_reads_the_tlog(launch):
+    ln = launch(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
+    rc, out = ln.wait()
+    assert rc == 0, out
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    cmd = [sys.executable, str(tool)] if tool.exists() else ["mavlogdump.py"]
+    r = subprocess.run([*cmd, "--types", "HEARTBEAT", str(ln.out / "flight.tlog")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("HEARTBEAT") == 3 * 3  # 1 Hz of sim time, 3 s, 3 vehicles
