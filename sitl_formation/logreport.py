@@ -6,8 +6,10 @@ frame and, per vehicle per tick, one simulator "truth" frame (component
 :data:`~sitl_formation.flightlog.TRUTH_FIELDS`); ``events.jsonl``'s start event
 carries the scenario's full TOML text and the overrides it was flown with. From
 these :func:`record_from_log` rebuilds the :class:`~sitl_formation.simulate.FlightRecord`
-the ground built (``GroundProcess.record``), so the summary, Table I and the
-figures of any run can be made again, or made for two runs side by side.
+the ground built (``GroundProcess.record``; both assemble it with
+:func:`~sitl_formation.flightlog.assemble_record` from the same per-tick
+values), so the summary, Table I and the figures of any run can be made again,
+or made for two runs side by side.
 
 Trust: the report trusts its own log. Truth frames are decoded with
 ``Decoder(key=None)``, so MAVLink 2 signatures are not verified (the key is not
@@ -18,9 +20,11 @@ What the log does not carry, and the rebuilt summary therefore leaves out
 (listed in its ``rebuilt_from_log.not_rebuilt``): the clock's tick counts
 (``ticks``: issued, overruns), the v2v plane's message counts
 (``messages.v2v``; a log written by :func:`write_flight_log` carries them in its
-end event) and the sim plane's rejected messages (``messages.sim``); nor any
-key the ground's summary gains later (the report names, against the run's own
-``summary.json``, every key it could not rebuild).
+end event), the sim plane's rejected messages (``messages.sim``) and the
+supervisor's summary (``supervisor``: refusals per sender; its losses are in
+the events, and in ``lost_vehicles``); nor any key the ground's summary gains
+later (the report names, against the run's own ``summary.json``, every key it
+could not rebuild).
 ``wall_time_s`` is the time between the start and end events' wall stamps,
 which brackets the ground's own measure (its flying loop) closely but not
 exactly. Values travel as hi/lo float32 pairs, so rebuilt floats equal the
@@ -34,7 +38,6 @@ that record back.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -45,11 +48,10 @@ from typing import Any
 import numpy as np
 
 from .errors import ScenarioError
-from .flightlog import MODES_BY_CODE, SIM_COMPID, TRUTH_FIELDS, truth_values
-from .messages import ModeChange
+from .flightlog import SIM_COMPID, TRUTH_FIELDS, assemble_record, truth_values
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .scenario import LinkFault, Scenario, scenario_from_dict
-from .simulate import FlightRecord, LinkEvent, VehicleTrace
+from .simulate import FlightRecord, LinkEvent
 from .tlog import TlogWriter, read_tlog
 
 TLOG = "flight.tlog"
@@ -60,7 +62,7 @@ REPORT = "report"
 SYNTHETIC_EPOCH_US = 946_684_800_000_000
 """Stamps of a log written by :func:`write_flight_log`: 2000-01-01T00:00:00Z plus sim time."""
 
-NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim")
+NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor")
 """Summary keys the ground writes that a ground log cannot supply."""
 APPROXIMATE = ("wall_time_s",)
 
@@ -189,21 +191,29 @@ def _scenario(log: FlightLog) -> Scenario:
 
 
 def _lost(log: FlightLog) -> set[int]:
-    """The vehicles the ground flew on without (its ``lost``): the end event's list, or without one (a
-    crash) the lockstep's vehicle_lost events; a HEARTBEAT-age loss (``source`` "heartbeat") is the
-    supervisor's view, may come back, and does not change the record's time base."""
+    """The vehicles the ground left out of its record (``GroundProcess.lost_for_good``): those the
+    lockstep clock gave up on (the end event's ``lost``; without an end event, a crash, the lockstep's
+    vehicle_lost events), and those whose HEARTBEAT stopped (a vehicle_lost event of source
+    "heartbeat") and never came back (no vehicle_back after it)."""
     end = log.end
     if end is not None and isinstance(end.get("lost"), list):
-        return {int(s) for s in end["lost"]}
-    return {int(e["sysid"]) for e in log.events
-            if e.get("event") == "vehicle_lost" and "sysid" in e and e.get("source", "lockstep") == "lockstep"}
+        lost = {int(s) for s in end["lost"]}
+    else:
+        lost = {int(e["sysid"]) for e in log.events
+                if e.get("event") == "vehicle_lost" and e.get("source", "lockstep") == "lockstep"}
+    gone: set[int] = set()
+    for e in log.events:
+        if e.get("event") == "vehicle_lost" and e.get("source") == "heartbeat":
+            gone.add(int(e["sysid"]))
+        elif e.get("event") == "vehicle_back":
+            gone.discard(int(e["sysid"]))
+    return lost | gone
 
 
 def _record(log: FlightLog) -> FlightRecord:
-    """GroundProcess.record, on the truth frames instead of the vehicles' done messages."""
+    """GroundProcess.record, on the truth frames instead of the vehicles' tick-done messages (both go
+    through :func:`~sitl_formation.flightlog.assemble_record`)."""
     sc = _scenario(log)
-    n = sc.n_steps
-    tick_ms = int(round(sc.ts_s * 1000.0))
     try:
         lost = _lost(log)
         runtime_events = [
@@ -211,48 +221,10 @@ def _record(log: FlightLog) -> FlightRecord:
                       e.get("from"), e.get("to"), float(e.get("loss") or 0.0), float(e.get("latency_s") or 0.0))
             for e in log.events if e.get("event") == "link" and e.get("source") == "runtime"
         ]
-        v2v = {str(k): int(c) for k, c in ((log.end or {}).get("v2v") or {}).items()}  # logs of write_flight_log
+        end = log.end
+        v2v = {str(k): int(c) for k, c in ((end or {}).get("v2v") or {}).items()}  # logs of write_flight_log
     except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise LogError(log.run_dir / EVENTS, f"corrupt: a link, vehicle_lost or end event: {e!r}") from None
-    traces: dict[int, VehicleTrace] = {}
-    for v in sc.vehicles:
-        done = {k: vals for k, vals in log.truth.get(v.sysid, {}).items() if 0 <= k < n}
-        ks = sorted(done)
-        if not ks:
-            continue
-        rows = np.array([done[k] for k in ks], dtype=float)  # (m, len(TRUTH_FIELDS))
-
-        def cols(*names: str, rows: np.ndarray = rows) -> np.ndarray:
-            return rows[:, [_F[c] for c in names]]
-
-        x = cols("V", "psi", "x", "y")
-        modes = [MODES_BY_CODE.get(int(round(c))) for c in rows[:, _F["mode"]]]
-        changes = []
-        prev: str | None = None  # VehicleBrain starts with no mode and emits a change whenever it differs
-        for k, mode in zip(ks, modes):
-            if mode != prev and v.follows is not None:
-                changes.append(ModeChange(k * tick_ms, v.sysid, v.follows, mode))  # type: ignore[arg-type]
-            prev = mode
-        traces[v.sysid] = VehicleTrace(
-            sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
-            x_true=np.vstack([x, cols("V_next", "psi_next", "x_next", "y_next")[-1:]]),
-            x_est=cols("V_est", "psi_est", "x_est", "y_est"),
-            u=cols("u1", "u2"),
-            u_solver=cols("u1_solver", "u2_solver"),
-            solve_time_s=rows[:, _F["solve_time_s"]].copy(),
-            iterations=np.rint(rows[:, _F["iterations"]]).astype(int),
-            mode=modes,
-            delivered=np.rint(rows[:, _F["delivered"]]).astype(int),
-            mode_changes=changes,
-        )
-    flown = min((tr.x_est.shape[0] for s, tr in traces.items() if s not in lost), default=0)
-    for tr in traces.values():  # a common time base: the ticks every surviving vehicle flew
-        if tr.x_est.shape[0] > flown:
-            _truncate(tr, flown, tick_ms)
-    scenario_events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
-                       for f in sc.faults if f.at_s * 1000 < flown * tick_ms]
-    events = sorted(scenario_events + runtime_events, key=lambda e: e.time_ms)
-    end = log.end
+        raise LogError(log.run_dir / EVENTS, f"corrupt: a link, vehicle_lost/back or end event: {e!r}") from None
     wall = 0.0
     if end is not None and isinstance(end.get("wall_time_s"), (int, float)):
         wall = float(end["wall_time_s"])
@@ -260,15 +232,7 @@ def _record(log: FlightLog) -> FlightRecord:
             and isinstance(log.start.get("wall_time"), (int, float)):
         wall = float(end["wall_time"]) - float(log.start["wall_time"])
     solver = str(log.start.get("solver") or sc.control.solver)
-    return FlightRecord(sc, solver, np.arange(flown) * sc.ts_s, traces, v2v, events, wall)
-
-
-def _truncate(tr: VehicleTrace, m: int, tick_ms: int) -> None:
-    tr.x_true = tr.x_true[: m + 1]
-    for name in ("x_est", "u", "u_solver", "solve_time_s", "iterations", "delivered"):
-        setattr(tr, name, getattr(tr, name)[:m])
-    tr.mode = tr.mode[:m]
-    tr.mode_changes = [c for c in tr.mode_changes if c.time_ms < m * tick_ms]
+    return assemble_record(sc, solver, log.truth, lost, runtime_events, v2v, wall)
 
 
 def record_from_log(run_dir: Path) -> FlightRecord:
@@ -280,30 +244,10 @@ def record_from_log(run_dir: Path) -> FlightRecord:
     return _record(read_flight_log(Path(run_dir)))
 
 
-def _judged(record: FlightRecord) -> tuple[FlightRecord, int | None]:
-    """The record cut to the ticks every vehicle has, lost ones included, and that count (None if no cut).
-
-    A lost vehicle's trace ends before the survivors' time base (as in the
-    ground's record), and ``metrics.summarize`` and the figures need one length
-    for all: its figures, and a lost leader's wingmen's, are undefined after.
-    """
-    m = min((tr.x_est.shape[0] for tr in record.vehicles.values()), default=0)
-    if m >= record.t_s.size:
-        return record, None
-    tick_ms = int(round(record.scenario.ts_s * 1000.0))
-    traces = {}
-    for s, tr in record.vehicles.items():
-        traces[s] = dataclasses.replace(tr)
-        _truncate(traces[s], m, tick_ms)
-    events = [e for e in record.link_events if e.time_ms < m * tick_ms]
-    return dataclasses.replace(record, t_s=record.t_s[:m], vehicles=traces, link_events=events), m
-
-
 def _summary(log: FlightLog, record: FlightRecord) -> dict[str, Any]:
     from .metrics import summarize
 
-    judged, cut = _judged(record)
-    summary = summarize(judged)
+    summary = summarize(record)
     end = log.end
     summary["clock"] = log.start.get("clock")
     summary["transport"] = log.start.get("transport")
@@ -318,11 +262,6 @@ def _summary(log: FlightLog, record: FlightRecord) -> dict[str, Any]:
     summary["messages"] = messages
     summary["rebuilt_from_log"] = {"run_dir": str(log.run_dir), "not_rebuilt": not_rebuilt,
                                    "approximate": list(APPROXIMATE)}
-    if cut is not None:
-        summary["rebuilt_from_log"]["judged_ticks"] = cut
-        summary["rebuilt_from_log"]["note"] = (
-            f"a lost vehicle's log ends at tick {cut}: every figure is judged over the {cut} ticks all vehicles flew, "
-            f"not the {record.t_s.size} the survivors flew")
     return summary
 
 
@@ -521,10 +460,8 @@ def _headline(summary: dict[str, Any], run_dir: Path) -> str:
     sc_n = summary["duration_s"]
     done = "complete" if summary.get("completed") else "NOT complete"
     lost = f", lost vehicles {summary['lost_vehicles']}" if summary.get("lost_vehicles") else ""
-    line = (f"{run_dir}: {summary['scenario']}, seed {summary['seed']}, {sc_n:.1f} s flown ({done}{lost}), "
+    return (f"{run_dir}: {summary['scenario']}, seed {summary['seed']}, {sc_n:.1f} s flown ({done}{lost}), "
             f"solver {summary['solver']}, {summary.get('clock')} over {summary.get('transport')}")
-    note = summary.get("rebuilt_from_log", {}).get("note")
-    return line + (f"\n  note: {note}" if note else "")
 
 
 def _rel(a: float, b: float) -> float:
@@ -585,7 +522,6 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
     log = read_flight_log(run_dir)
     record = _record(log)
     summary = _summary(log, record)
-    record, _ = _judged(record)  # the figures need one length for every vehicle too
     twin_dir = run_dir / TWIN
     twin = summary_from_log(twin_dir) if twin_dir.exists() else None
     out = out if out is not None else run_dir / REPORT

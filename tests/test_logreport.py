@@ -202,24 +202,33 @@ def _edit_events(run: Path, lost: list[int] | None, extra: list[dict[str, Any]])
 
 
 @pytest.mark.parametrize("with_end", [True, False])
-def test_lost_vehicle(with_end: bool, flights: dict[str, Any], tmp_path: Path) -> None:
+def test_lost_vehicle_is_left_out(with_end: bool, flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
     _drop_frames_of(run, 3, 200)
     _edit_events(run, [3] if with_end else None,
                  [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 19.9, "sysid": 3, "source": "lockstep"}])
     back = record_from_log(run)
     n = flights["sc"].n_steps
-    assert back.t_s.size == n  # as the ground: the ticks every surviving vehicle has
-    assert back.vehicles[3].x_est.shape[0] == 200 and back.vehicles[2].x_est.shape[0] == n
-    s = summary_from_log(run)  # judged over the ticks every vehicle has
-    assert s["lost_vehicles"] == [3]
-    assert s["completed"] is with_end  # the ground's rule: an end event saying so, and the survivors flew every tick
-    assert s["rebuilt_from_log"]["judged_ticks"] == 200 and s["duration_s"] == pytest.approx(20.0)
-    text = report([run])
-    assert "lost vehicles [3]" in text and "200 ticks" in text
+    assert back.t_s.size == n and sorted(back.vehicles) == [1, 2]  # as the ground: the others fly on
+    s = summary_from_log(run)
+    assert s["lost_vehicles"] == [3] and [v["sysid"] for v in s["vehicles"]] == [1, 2]
+    assert s["completed"] is with_end  # the ground's rule: an end event saying so, and every tick flown
+    rec = flights["rec"]
+    for v in s["vehicles"]:
+        assert math.isclose(v["total_cost"], summarize(rec)["vehicles"][v["sysid"] - 1]["total_cost"], rel_tol=REL)
+    assert "lost vehicles [3]" in report([run])
 
 
-def test_heartbeat_loss_does_not_change_the_time_base(flights: dict[str, Any], tmp_path: Path) -> None:
+def test_heartbeat_loss_for_good_is_left_out(flights: dict[str, Any], tmp_path: Path) -> None:
+    run = make_run(flights, tmp_path, twin=False)
+    _edit_events(run, [], [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 5.0, "sysid": 2,
+                            "source": "heartbeat", "last_heartbeat_s": 1.0}])
+    back = record_from_log(run)
+    assert sorted(back.vehicles) == [1, 3] and back.t_s.size == flights["sc"].n_steps
+    assert summary_from_log(run)["lost_vehicles"] == [2]
+
+
+def test_heartbeat_loss_and_back_changes_nothing(flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
     _edit_events(run, [], [
         {"event": "vehicle_lost", "wall_time": 0.0, "t_s": 5.0, "sysid": 2, "source": "heartbeat",
@@ -337,7 +346,7 @@ BAD_RUNS = {
     "events no scenario": (lambda run: (run / EVENTS).write_text('{"event": "start", "clock": "lockstep"}\n'),
                            "run", "events.jsonl: the start event carries no scenario_toml"),
     "events bad link": (lambda run: _append(run / EVENTS, '{"event": "link", "source": "runtime"}\n'),
-                        "run", "events.jsonl: corrupt: a link, vehicle_lost or end event"),
+                        "run", "events.jsonl: corrupt: a link, vehicle_lost/back or end event"),
     "events bad scenario": (lambda run: (run / EVENTS).write_text(json.dumps(
         {"event": "start", "scenario_toml": "seed = -1\n", "scenario_source": "x.toml"}) + "\n"),
         "run", "events.jsonl: the start event's scenario does not validate"),
