@@ -87,6 +87,7 @@ class GroundProcess:
         self.last_status = 0.0
         self.wall0 = time.monotonic()  # the flight's start, reset when it starts
         self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
+        self.lockstep_timeouts = 0
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -301,6 +302,7 @@ class GroundProcess:
         for msg in last.values():
             for key in v2v:
                 v2v[key] += int(msg.get("v2v", {}).get(key, 0))
+        self.lockstep_timeouts = sum(int(msg.get("lockstep_timeouts", 0)) for msg in last.values())
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
                                self.runtime_events, v2v, self.wall_s)
 
@@ -329,7 +331,8 @@ class GroundProcess:
             for _ in range(3):
                 self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
                 self.bus.publish("sim/tick", json.dumps({"k": -1, "stop": True}).encode())
-            self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0, lost=sorted(self.lost))
+            self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0,
+                       lost=sorted(self.lost_for_good()))
             self.write_outputs()
         finally:
             if self.gcs is not None:
@@ -344,6 +347,7 @@ class GroundProcess:
 
     def write_outputs(self) -> None:
         from sitl_formation.experiment import comm_twin, fly, write_run_folder
+        from sitl_formation.logreport import write_flight_log
         from sitl_formation.metrics import summarize
 
         record = self.record()
@@ -353,6 +357,7 @@ class GroundProcess:
         summary["transport"] = self.cfg.bus.transport
         summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n
         summary["lost_vehicles"] = sorted(self.lost_for_good())
+        summary["lockstep_timeouts"] = self.lockstep_timeouts  # > 0: a v2v bundle came late; not simulate's flight
         summary["supervisor"] = self.sup.summary()
         if self.gcs is not None:
             summary["gcs"] = {"target": self.cfg.gcs, **self.gcs.stats()}
@@ -363,8 +368,10 @@ class GroundProcess:
         summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
                                "sim": {"rejected": self.sh.bad}}
         twin = None
-        if self.cfg.twin and self.sc.faults:
-            _, twin = fly(comm_twin(self.sc), self.cfg.solver)
+        if self.cfg.twin and self.sc.faults:  # the communication-based twin, in process, with its own log
+            twin_record, twin = fly(comm_twin(self.sc), self.cfg.solver)
+            write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
+                             twin_record.solver)
         write_run_folder(self.cfg.out, record, summary, twin)
 
 

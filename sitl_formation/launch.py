@@ -191,7 +191,7 @@ class Launcher:
             ground_argv += ["--gcs", c.gcs]
         ground = self.start("ground", ground_argv)
         self.wait_ready([ground])
-        lockstep_wait = "2.0" if c.clock == "lockstep" else "0"
+        lockstep_wait = "5.0" if c.clock == "lockstep" else "0"
         vehicles = [
             self.start(f"vehicle-{s}", ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s),
                                         "--lockstep-wait", lockstep_wait])

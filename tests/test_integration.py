@@ -104,6 +104,7 @@ def test_lockstep_run_equals_simulate(launch, simulated, transport):
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and s["clock"] == "lockstep" and s["transport"] == transport
+    assert s["lockstep_timeouts"] == 0  # every v2v bundle arrived in time: the flight can equal simulate's
     assert s["duration_s"] == simulated["duration_s"]
     for a, b in zip(s["vehicles"], simulated["vehicles"]):
         assert a["sysid"] == b["sysid"]

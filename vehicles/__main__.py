@@ -15,7 +15,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m vehicles", description="one UAV of a formation, as a process")
     add_common_args(p)
     p.add_argument("--id", type=int, required=True, help="this vehicle's sysid")
-    p.add_argument("--lockstep-wait", type=float, default=2.0,
+    p.add_argument("--lockstep-wait", type=float, default=5.0,
                    help="lockstep: longest wait for a peer's v2v bundle, s (0 = real time: never wait)")
     return p.parse_args(argv)
 

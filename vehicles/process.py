@@ -38,7 +38,7 @@ import numpy as np
 
 from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
-from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.model import IX, IY, plant_step
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
@@ -56,7 +56,7 @@ class VehicleConfig:
     bus: BusSpec
     key: bytes | None
     solver: str | None = None
-    lockstep_wait_s: float = 2.0
+    lockstep_wait_s: float = 5.0
 
 
 @dataclass
@@ -98,10 +98,18 @@ class VehicleProcess:
         self.stop = threading.Event()
         self.bad_ticks = 0
         self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
+        self.lockstep_timeouts = 0
+        self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
 
     # --- network handlers (transport threads) -------------------------------------------
     def on_v2v(self, data: bytes) -> None:
-        got = [d.report for d in self.decoder.feed(data) if isinstance(d, ReportDecoded)]
+        items = self.decoder.feed(data)
+        for d in items:
+            if isinstance(d, HeartbeatDecoded) and d.sysid in self.peers and d.sysid not in self.heard:
+                with self.inbox.lock:
+                    self.heard.add(d.sysid)
+                    self.inbox.lock.notify_all()
+        got = [d.report for d in items if isinstance(d, ReportDecoded)]
         if got:
             with self.inbox.lock:
                 for r in got:
@@ -142,7 +150,8 @@ class VehicleProcess:
             with self.inbox.lock:
                 while not all((p, t_prev) in self.inbox.seen for p in want):
                     left = deadline - time.monotonic()
-                    if left <= 0:
+                    if left <= 0:  # the flight goes on, but it is no longer simulate's flight: say so
+                        self.lockstep_timeouts += 1
                         break
                     self.inbox.lock.wait(left)
         with self.inbox.lock:
@@ -173,13 +182,17 @@ class VehicleProcess:
             self.radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             self.next_fault += 1
         for f in runtime:
-            if f.get("hard"):
-                targets = f.get("sysids")
-                if targets is None or self.sysid in targets:
-                    self.close_v2v() if f["action"] == "kill" else self.open_v2v()
-            else:
-                self.radio.apply(f["action"], f.get("from"), f.get("to"), float(f.get("loss", 0.0)),
-                                 float(f.get("latency_s", 0.0)))
+            try:
+                if f.get("hard"):
+                    targets = f.get("sysids")
+                    if targets is None or self.sysid in targets:
+                        self.close_v2v() if f["action"] == "kill" else self.open_v2v()
+                else:
+                    self.radio.apply(f["action"], f.get("from"), f.get("to"), float(f.get("loss") or 0.0),
+                                     float(f.get("latency_s") or 0.0))
+            except (KeyError, TypeError, ValueError) as e:  # a bad command changes nothing
+                self.bad_ticks += 1
+                print(f"vehicle {self.sysid}: link command {f!r} ignored: {e}", file=sys.stderr, flush=True)
 
     def step(self, tick: dict[str, Any]) -> dict[str, Any]:
         k = int(tick["k"])
@@ -223,7 +236,25 @@ class VehicleProcess:
             "delivered": len(inbox),
             "rejected": sum(self.decoder.rejected.values()),
             "v2v": dict(self.v2v_counts),
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "bad_ticks": self.bad_ticks,
         }
+
+    def wait_for_mesh(self, timeout_s: float = 20.0) -> None:
+        """Beat on v2v until every peer's beat has reached us: then, once all vehicles are ready, every
+        v2v link is up in both directions and no report of the flight's first ticks is lost to a mesh
+        still forming (Zenoh peers find each other through the rendezvous, asynchronously). Beats
+        before the flight go around the radio model, which only ever sees reports."""
+        deadline = time.monotonic() + timeout_s
+        with self.inbox.lock:
+            while set(self.peers) - self.heard and time.monotonic() < deadline and not self.stop.is_set():
+                if self.v2v is not None:
+                    self.v2v.publish("v2v", self.encoder.heartbeat(0))
+                self.inbox.lock.wait(0.05)
+        missing = sorted(set(self.peers) - self.heard)
+        if missing:
+            print(f"vehicle {self.sysid}: no v2v heartbeat from {missing} after {timeout_s:.0f} s; flying anyway",
+                  file=sys.stderr, flush=True)
 
     def run(self) -> int:
         from sitl_formation.control import warmup
@@ -232,6 +263,7 @@ class VehicleProcess:
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
         self.open_v2v()
+        self.wait_for_mesh()
         ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
         self.bus.publish("sim/ready", ready)
         print(ready_line("vehicle", self.sysid), flush=True)
