@@ -1,15 +1,20 @@
-"""The MAVLink 2 codec: PeerReport round trips, pymavlink interoperability, plan assembly, garbage, georeference."""
+"""The MAVLink 2 codec: PeerReport round trips, pymavlink interoperability, plan assembly, garbage, georeference,
+and the fast paths against the all-pymavlink ones."""
 
+import dataclasses
 import math
 import os
+import pickle
+import struct
 import subprocess
 import sys
+from collections import Counter
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages import PeerReport
+from sitl_formation.messages import PeerReport, codec
 from sitl_formation.messages.codec import (
     EARTH_RADIUS_M,
     Decoder,
@@ -18,10 +23,12 @@ from sitl_formation.messages.codec import (
     OtherDecoded,
     ReportDecoded,
     StatusDecoded,
+    TruthDecoded,
     global_to_local,
     local_to_global,
     plan_parts,
 )
+from sitl_formation.messages.signing import signature, signing_timestamp
 
 KEY = bytes(range(32))
 WALL = 1_750_000_000.0  # a fixed wall clock (Unix s) for signing timestamps
@@ -440,3 +447,303 @@ def test_local_global_round_trip():
     assert lon < 0 and global_to_local(lat, lon, 10.0, 179.99) == pytest.approx((0.0, 5000.0), abs=1e-6)
     with pytest.raises(ValueError, match="latitude"):
         local_to_global(0.0, 0.0, 90.0, 0.0)
+
+
+# --------------------------------------------------------------------------- fast paths against pymavlink
+#
+# The Decoder reads the hot message types (DEBUG_FLOAT_ARRAY, HEARTBEAT; LOCAL_POSITION_NED and
+# ATTITUDE lazily) without pymavlink, and Encoder.report packs its frames itself; both keep the
+# all-pymavlink path behind a switch, and must agree with it on everything.
+
+HOT = {
+    "DEBUG_FLOAT_ARRAY": mavlink2.MAVLink_debug_float_array_message,
+    "LOCAL_POSITION_NED": mavlink2.MAVLink_local_position_ned_message,
+    "ATTITUDE": mavlink2.MAVLink_attitude_message,
+    "HEARTBEAT": mavlink2.MAVLink_heartbeat_message,
+}
+
+
+class TickingClock:
+    """A wall clock that moves on 3 us at every read: two encoders agree only if they read it equally often."""
+
+    def __init__(self, t=WALL):
+        self.t = t
+
+    def __call__(self):
+        self.t += 3e-6
+        return self.t
+
+
+def raw_frame(cls, payload, seq=0, sysid=2, compid=1, key=None, link_id=0, ts=None):
+    """A CRC-valid MAVLink 2 frame of ``payload`` as it is (any length, trailing zeros or not), by pymavlink's x25crc."""
+    msg_id = cls.id
+    head = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 1 if key is not None else 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
+    crc = mavlink2.x25crc(head[1:] + payload)
+    crc.accumulate(bytes((cls.crc_extra,)))
+    frame = head + payload + crc.crc.to_bytes(2, "little")
+    if key is not None:
+        frame += bytes((link_id,)) + (ts if ts is not None else signing_timestamp(WALL)).to_bytes(6, "little")
+        frame += signature(key, frame)
+    return frame
+
+
+def random_payload(rng, cls, name=None):
+    """Random payload bytes for ``cls``: any length from empty to 3 bytes past the message (capped at 255)."""
+    size = cls.unpacker.size
+    n = int(rng.integers(0, min(size + 3, 255) + 1))
+    b = bytearray(rng.bytes(n))
+    if name is not None and cls is mavlink2.MAVLink_debug_float_array_message and n >= 10:
+        b[10:20] = name.ljust(10, b"\x00")[:10]
+    if n and rng.random() < 0.3:  # runs of zeros, as truncation leaves and as real data has
+        k = int(rng.integers(0, n))
+        b[k:] = bytes(n - k)
+    return bytes(b)
+
+
+def bits(v):
+    """A value with floats by their bits (so NaN == NaN, and 0.0 != -0.0)."""
+    if isinstance(v, float):
+        return ("f", struct.pack("<d", v))
+    if isinstance(v, (list, tuple)):
+        return tuple(bits(x) for x in v)
+    return v
+
+
+def msg_key(m):
+    """Everything of a pymavlink message object, floats by bits."""
+    h = m.get_header()
+    return (
+        m.get_type(),
+        tuple((f, bits(getattr(m, f))) for f in m.get_fieldnames()),
+        (h.msgId, h.incompat_flags, h.compat_flags, h.mlen, h.seq, h.srcSystem, h.srcComponent),
+        m.get_crc(),
+        m.get_signed(),
+        m.get_link_id(),
+        bytes(m.get_msgbuf()),
+        bytes(m.get_payload()),
+    )
+
+
+def item_key(it):
+    """A Decoded value, comparable with NaN-carrying pymavlink objects and numpy arrays."""
+    if isinstance(it, ReportDecoded):
+        r = it.report
+        return ("report", r.sysid, r.time_ms, r.x.dtype.str, r.x.tobytes(), r.u_plan.dtype.str, r.u_plan.shape, r.u_plan.tobytes(), r.x.flags.writeable, r.u_plan.flags.writeable)
+    if isinstance(it, OtherDecoded):
+        return ("other", it.sysid, it.compid, msg_key(it.msg))
+    return ("value", type(it).__name__, bits(dataclasses.astuple(it)))
+
+
+def test_crc_matches_pymavlinks_x25crc_on_random_data():
+    rng = np.random.default_rng(20)
+    assert codec.crc16_mcrf4xx(b"123456789") == codec.crc16_mcrf4xx_py(b"123456789") == 0x6F91  # the CRC's check value
+    for _ in range(500):
+        data = rng.bytes(int(rng.integers(0, 600)))
+        ref = mavlink2._x25crc_slow(data).crc  # pymavlink's bitwise pure-Python CRC
+        assert codec.crc16_mcrf4xx(data) == codec.crc16_mcrf4xx_py(data) == mavlink2.x25crc(data).crc == ref
+        # continued from a running CRC, as the CRC_EXTRA byte is
+        k = int(rng.integers(0, len(data) + 1))
+        first = mavlink2._x25crc_slow(data[:k])
+        assert codec.crc16_mcrf4xx_py(data[k:], first.crc) == codec.crc16_mcrf4xx(data[k:], first.crc) == ref
+        assert codec.crc16_mcrf4xx_py(bytearray(data)) == codec.crc16_mcrf4xx_py(memoryview(data)) == ref
+
+
+def test_layouts_come_from_the_generated_classes():
+    dfa, hb = codec._DFA, codec._HB
+    assert dfa.struct is mavlink2.MAVLink_debug_float_array_message.unpacker and dfa.struct.format == "<QH10s58f"
+    assert hb.struct is mavlink2.MAVLink_heartbeat_message.unpacker
+    assert [dfa.index[f] for f in ("time_usec", "array_id", "name", "data")] == [slice(0, 1), slice(1, 2), slice(2, 3), slice(3, 61)]
+    assert (codec._HB_CUSTOM_MODE, codec._HB_TYPE) == (0, 1)
+    assert codec._DFA_DATA_OFFSET == 20
+
+
+@pytest.mark.parametrize("type_name", list(HOT))
+def test_fast_reads_equal_pymavlinks_decode_on_random_frames(type_name):
+    """Random payloads (any bytes: NaN, inf, subnormals; truncated, empty, or longer than the message)."""
+    cls = HOT[type_name]
+    rng = np.random.default_rng(sum(type_name.encode()))
+    mav = mavlink2.MAVLink(None)
+    for k in range(2000):
+        name = [None, b"plan", b"truth", b"pla", b"plan\x00x", b"pl\xffan"][k % 6]
+        frame = raw_frame(cls, random_payload(rng, cls, name), seq=k % 256, sysid=int(rng.integers(1, 256)), compid=int(rng.integers(0, 256)))
+        assert codec._crc_ok(frame) and codec._crc_ok_pymavlink(frame)
+        ref = mav.decode(bytearray(frame))
+        if cls is mavlink2.MAVLink_debug_float_array_message:
+            f = codec._DFA.unpack(frame)
+            payload = codec._DFA.payload(frame)
+            assert len(payload) == 252
+            assert (f[codec._DFA_TIME], f[codec._DFA_ARRAY_ID], codec._c_string(f[codec._DFA_NAME])) == (ref.time_usec, ref.array_id, ref.name)
+            assert bits(list(f[codec._DFA_DATA])) == bits(ref.data)
+            assert bits(struct.unpack("<58f", payload[codec._DFA_DATA_OFFSET :])) == bits(tuple(ref.data))  # the raw floats
+        elif cls is mavlink2.MAVLink_heartbeat_message:
+            f = codec._HB.unpack(frame)
+            for field, s in codec._HB.index.items():
+                assert f[s.start] == getattr(ref, field), field
+        # and what the Decoder makes of the frame, either way
+        got, want = Decoder().feed(frame), Decoder(pymavlink_decode=True).feed(frame)
+        assert [item_key(it) for it in got] == [item_key(it) for it in want]
+        if type_name in ("LOCAL_POSITION_NED", "ATTITUDE"):
+            assert msg_key(got[0].msg) == msg_key(ref)
+
+
+def test_truncated_plan_parts_read_as_zero_padded():
+    enc = Encoder(2)
+    frame = plan_frame(enc, 5000, 0 | (1 << 8), [20.0, 0.1, 3.0, -4.0, 2.0, 0.5, -0.25])  # N = 2, then zeros
+    assert frame[1] == 20 + 7 * 4  # trailing zero floats are not sent
+    floats = codec._DFA.unpack(frame)[codec._DFA_DATA]
+    assert floats[:7] == (20.0, float(np.float32(0.1)), 3.0, -4.0, 2.0, 0.5, -0.25) and not any(floats[7:])
+    for dec in (Decoder(), Decoder(pymavlink_decode=True)):
+        (item,) = dec.feed(frame)
+        assert item.report.u_plan.tolist() == [[0.5, -0.25], [0.0, 0.0]]
+    # a payload cut to nothing at all, and one longer than the message
+    for payload in (b"", bytes(252) + b"\x07\x08\x09", b"\x01"):
+        frame = raw_frame(mavlink2.MAVLink_debug_float_array_message, payload)
+        ref = mavlink2.MAVLink(None).decode(bytearray(frame))
+        f = codec._DFA.unpack(frame)
+        assert (f[0], f[1], list(f[3:])) == (ref.time_usec, ref.array_id, ref.data)
+
+
+def mixed_inputs(rng, key, clock):
+    """Datagrams of every kind: valid reports (also with impossible values, out of order, lost, twice),
+    plan parts with random floats and ids, truth frames, heartbeats, status texts, other messages,
+    random hot frames (signed with ``key``), then hostile mutations of all of them."""
+    enc = Encoder(2, key=KEY, wall_clock=clock)
+    other = Encoder(3, key=KEY, wall_clock=clock)
+    inputs = []
+    for k in range(120):
+        t = 100 * (k // 3)  # some reports share a time: duplicates, stale parts
+        n = int(rng.choice([1, 26, 27, 50, 60, 120, 500]))
+        r = make_report(rng, n=n, time_ms=t)
+        if k % 5 == 0:  # impossible values somewhere
+            x, u = r.x.copy(), r.u_plan.copy()
+            bad = rng.choice([np.nan, np.inf, -np.inf, 2e3, -1.0001e3, 1e3, -1e3, -0.0])
+            if rng.integers(0, 3) == 0:
+                x[rng.integers(0, 4)] = bad
+            else:
+                u[rng.integers(0, n), rng.integers(0, 2)] = bad
+            r = PeerReport.make(2, t, x, u)
+        parts = frames_of(enc.report(r))
+        if k % 4 == 1:  # out of order, some lost, some twice
+            parts = [parts[i] for i in rng.permutation(len(parts))][: max(1, len(parts) - 1)] + parts[:1]
+        inputs += parts
+        fl = list(rng.normal(scale=float(rng.choice([1.0, 300.0, 2e3])), size=58).astype(np.float32).tolist())
+        fl[4] = float(rng.choice([1, 26, 27, 2.5, 0]))
+        inputs.append(plan_frame(enc, 1000 * int(rng.integers(0, 50)), int(rng.integers(0, 4)) | (int(rng.integers(0, 4)) << 8), fl))
+        inputs.append(enc.truth(t, list(rng.normal(size=int(rng.integers(1, 30))))))
+        inputs.append(enc.heartbeat(int(rng.integers(0, 2**32))) + other.statustext(f"text {k}"))
+        inputs.append(other.encode(mavlink2.MAVLink_system_time_message(k, k)))
+        inputs.append(enc.encode(mavlink2.MAVLink_debug_float_array_message(k, b"other", k, list(rng.normal(size=58)))))
+        cls = list(HOT.values())[k % 4]
+        inputs.append(raw_frame(cls, random_payload(rng, cls, b"plan"), seq=k % 256, sysid=9, key=key, ts=signing_timestamp(WALL) + k))
+    return inputs + list(_mutations(rng, [f for data in inputs for f in frames_of_lenient(data) if f[1]], 6000))
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_fast_decoder_equals_the_pymavlink_path_item_for_item(key):
+    """The same bytes into both decoders: the same items, rejections, pending plans and on_frame calls."""
+    rng = np.random.default_rng(21)
+    clock = FakeClock()
+    inputs = mixed_inputs(rng, key, clock)
+    seen = ([], [])
+    fast = Decoder(key=key, own_sysid=1, wall_clock=clock, on_frame=seen[0].append)
+    ref = Decoder(key=key, own_sysid=1, wall_clock=clock, on_frame=seen[1].append, pymavlink_decode=True)
+    kinds = Counter()
+    for data in inputs:
+        got, want = fast.feed(data), ref.feed(data)
+        assert [item_key(it) for it in got] == [item_key(it) for it in want], data.hex()
+        assert fast.rejected == ref.rejected and fast.pending_plans == ref.pending_plans
+        kinds.update(type(it).__name__ for it in got)
+    assert seen[0] == seen[1]
+    assert {"ReportDecoded", "HeartbeatDecoded", "StatusDecoded", "TruthDecoded", "OtherDecoded"} <= set(kinds)
+    assert {"bad_value", "stale", "malformed"} <= {reason for reason, _ in fast.rejected}
+    assert kinds["ReportDecoded"] >= 25
+
+
+def frames_of_lenient(data):
+    """The whole frames at the start of well-formed ``data`` (stops at anything else)."""
+    out, i = [], 0
+    while i + 12 <= len(data) and data[i] == 0xFD:
+        n = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        out.append(data[i : i + n])
+        i += n
+    return out
+
+
+def test_plan_input_limits_exactly_at_u_max():
+    """|u| = U_MAX passes, the next float32 above fails, and many large inputs (norm > U_MAX) still pass."""
+    above = float(np.nextafter(np.float32(1e3), np.float32(2e3)))
+    cases = [(1e3, True), (-1e3, True), (above, False), (-above, False), (999.9, True)]
+    for value, ok in cases:
+        for where in (0, 1):  # in part 0 (after the header) and in part 1
+            u = np.full((60, 2), 999.0)
+            u[5 if where == 0 else 40, 1] = value
+            r = PeerReport.make(2, 500, np.array([20.0, 0.1, 0.0, 0.0]), u)
+            for dec in (Decoder(), Decoder(pymavlink_decode=True)):
+                got = reports(dec.feed(Encoder(2).report(r)))
+                assert (len(got) == 1 and same_bits(got[0], r)) == ok, (value, where)
+                assert dec.rejected == ({} if ok else {("bad_value", 2): 1})
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_report_frames_are_byte_identical_to_pymavlinks(key):
+    """Same sequence numbers (wrapping past 255), signing timestamps, link id and ids; odd values included."""
+    rng = np.random.default_rng(22)
+    link_id, compid = int(rng.integers(0, 256)), int(rng.integers(0, 256))
+    fast = Encoder(7, compid, key=key, link_id=link_id, wall_clock=TickingClock())
+    ref = Encoder(7, compid, key=key, link_id=link_id, wall_clock=TickingClock(), pymavlink_pack=True)
+    specials = [np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-45, 3.4e38, -3.4e38, float(np.float32(np.pi))]
+    frames = 0
+    for k in range(200):
+        n = int(rng.choice([1, 2, 26, 27, 50, 56, 120, 500]))
+        x = np.array([rng.uniform(0, 40), rng.uniform(-7, 7), rng.uniform(-1e4, 1e4), rng.uniform(-1e4, 1e4)])
+        u = rng.normal(scale=3.0, size=(n, 2))
+        if k % 3 == 0:
+            u[rng.integers(0, n, size=3), rng.integers(0, 2, size=3)] = rng.choice(specials, size=3)
+            x[rng.integers(0, 4)] = rng.choice(specials)
+        if k % 7 == 0:
+            u[:] = 0.0  # long zero tails: maximal truncation
+        r = PeerReport.make(2, int(rng.integers(0, 2**32)), x, u)
+        if k == 5:  # all-zero LOCAL_POSITION_NED and ATTITUDE payloads: one zero byte is sent
+            r = PeerReport.make(2, 0, np.zeros(4), np.zeros((1, 2)))
+        a, b = fast.report(r), ref.report(r)
+        assert a == b, k
+        frames += len(frames_of(a))
+        if k % 10 == 0:  # the generic path in between shares the sequence and timestamps
+            assert fast.heartbeat(k) == ref.heartbeat(k)
+            assert fast.statustext(f"t{k}") == ref.statustext(f"t{k}")
+    assert frames > 600  # the sequence number wrapped
+    assert fast._mav.seq == ref._mav.seq and fast._mav.signing.timestamp == ref._mav.signing.timestamp
+    # and pymavlink's own parser takes them
+    msgs = pymavlink_parse(fast.report(make_report(rng, n=50)), key=key)
+    assert [m.get_type() for m in msgs] == ["LOCAL_POSITION_NED", "ATTITUDE", "DEBUG_FLOAT_ARRAY", "DEBUG_FLOAT_ARRAY"]
+
+
+def test_lazy_other_decoded_is_the_eager_one():
+    enc = Encoder(2, key=KEY, wall_clock=FakeClock())
+    r = make_report(np.random.default_rng(23))
+    data = enc.report(r)
+    lazy = Decoder(key=KEY, wall_clock=FakeClock()).feed(data)[:2]
+    eager = Decoder(key=KEY, wall_clock=FakeClock(), pymavlink_decode=True).feed(data)[:2]
+    assert "msg" not in lazy[0].__dict__  # not decoded yet
+    for a, b in zip(lazy, eager):
+        assert type(a) is OtherDecoded and a == b and repr(a).split(" object at")[0] == repr(b).split(" object at")[0]
+        assert msg_key(a.msg) == msg_key(b.msg) and a.msg is a.msg  # decoded once
+        assert dataclasses.astuple(a)[:2] == (2, 1) and dataclasses.replace(a, sysid=5).msg is a.msg
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            a.sysid = 3
+        with pytest.raises(AttributeError):
+            a.nothing  # noqa: B018
+    back = pickle.loads(pickle.dumps(Decoder().feed(Encoder(2).report(r))[0]))  # pickled before its msg was read
+    assert back.msg.get_type() == "LOCAL_POSITION_NED" and back.msg.time_boot_ms == r.time_ms
+    with pytest.raises(AttributeError):
+        OtherDecoded(1, 1, None).__getattr__("msg")
+    assert OtherDecoded(1, 2, "m").msg == "m"
+
+
+def test_truth_frames_decode_the_same_either_way():
+    enc = Encoder(2)
+    values = [1.0 / 3.0, -2e5 + 1e-7, 0.0, 123456.789, -1e-30]
+    data = enc.truth(4_000, values)
+    for dec in (Decoder(), Decoder(pymavlink_decode=True)):
+        (t,) = dec.feed(data)
+        assert isinstance(t, TruthDecoded) and t.time_ms == 4_000 and t.values == pytest.approx(values, rel=1e-13, abs=1e-40)

@@ -29,16 +29,31 @@ in ``Decoder.rejected[(reason, sysid)]``; a frame that fails changes nothing:
     bad_value   a plan part with NaN/inf or absurd values (see the ``*_MAX`` limits),
                 inconsistent part counts or padding, or a duplicate part that differs
     stale       also: a plan part for a sim time at or before the sender's last delivered report
+
+Speed: reports cross the wire every tick, so their frames skip pymavlink's
+generic machinery, with the same bytes and values as a result. The CRC is
+fastcrc's CRC-16/MCRF4XX (pymavlink's own dependency; a table-driven Python
+fallback otherwise); DEBUG_FLOAT_ARRAY and HEARTBEAT payloads are read with the
+generated classes' precompiled ``struct.Struct`` (MAVLink 2's truncated trailing
+zeros padded back); LOCAL_POSITION_NED, ATTITUDE and other-named
+DEBUG_FLOAT_ARRAY frames become an :class:`OtherDecoded` whose pymavlink object
+is decoded from the frame when first read; every other type goes through
+pymavlink's ``decode`` as before. :meth:`Encoder.report` packs its frames
+itself, byte for byte as pymavlink's ``pack`` would. ``Decoder(pymavlink_decode=True)``
+and ``Encoder(pymavlink_pack=True)`` keep the all-pymavlink paths, as the
+reference the tests compare against and the baseline of ``bench/bench_codec.py``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -87,6 +102,126 @@ float32(v - hi)), so hi + lo recovers it to about 1e-14 relative: 29 values fit 
 """Partial plans kept per sender; a newer one evicts the oldest."""
 
 _FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
+
+
+# --------------------------------------------------------------------------- wire: CRC, payload layouts
+
+
+def _crc_table() -> tuple[int, ...]:
+    """The byte table of CRC-16/MCRF4XX: pymavlink's bitwise x25crc step for one byte, from a zero CRC."""
+    table = []
+    for x in range(256):
+        t = (x ^ (x << 4)) & 0xFF
+        table.append((t << 8) ^ (t << 3) ^ (t >> 4))
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16_mcrf4xx_py(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX (MAVLink's "X.25" checksum) of ``data``, continuing from ``crc``; table-driven.
+
+    The fallback of :func:`crc16_mcrf4xx` when fastcrc is not installed (it is a
+    pymavlink dependency, so it normally is).
+    """
+    table = _CRC_TABLE
+    for b in bytes(data):
+        crc = (crc >> 8) ^ table[(crc ^ b) & 0xFF]
+    return crc
+
+
+crc16_mcrf4xx: Callable[..., int]
+"""CRC-16/MCRF4XX ``(data, crc=0xFFFF) -> int``: fastcrc's if installed, else :func:`crc16_mcrf4xx_py`."""
+try:
+    from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx
+except ImportError:  # pragma: no cover - fastcrc comes with pymavlink
+    crc16_mcrf4xx = crc16_mcrf4xx_py
+
+_CRC_EXTRA: dict[int, bytes] = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlink_map.items()}
+"""The CRC_EXTRA byte of every message id of the common dialect."""
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+"""A MAVLink 2 header as pymavlink packs it: magic, len, incompat, compat, seq, sysid, compid, msgid (16 + 8 bits)."""
+_SIGN_BLOCK = struct.Struct("<BQ")
+"""link_id and timestamp, as pymavlink's sign_packet packs them (the first 7 bytes are used)."""
+_ZEROS = bytes(256)
+
+
+class _Layout:
+    """One message type's payload, read as its generated pymavlink class reads it.
+
+    The class's precompiled ``unpacker`` (fields in wire order,
+    ``ordered_fieldnames``; a numeric array is ``lengths[k]`` values, a char
+    array one ``bytes``), with MAVLink 2's payload truncation undone as
+    pymavlink's ``decode`` does: a short payload is zero-padded to the full
+    length, a long one (extension fields of a newer dialect) cut to it.
+    """
+
+    def __init__(self, cls: type[Any]) -> None:
+        self.cls = cls
+        self.struct: struct.Struct = cls.unpacker
+        self.size = self.struct.size
+        self.index: dict[str, slice] = {}
+        start = 0
+        for name, count in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
+            self.index[name] = slice(start, start + count)
+            start += count
+        if start != len(self.struct.unpack(bytes(self.size))):
+            raise RuntimeError(f"{cls.msgname}: field lengths do not match its format {self.struct.format!r}")
+
+    def at(self, field: str) -> int:
+        """The position of a scalar (or char array) ``field`` in :meth:`unpack`'s tuple."""
+        s = self.index[field]
+        if s.stop - s.start != 1:
+            raise ValueError(f"{self.cls.msgname}.{field} is an array")
+        return int(s.start)
+
+    def payload(self, frame: bytes) -> bytes:
+        """The full-length payload of a whole frame (header at 0)."""
+        plen = frame[1]
+        if plen >= self.size:
+            return frame[HEADER_LEN : HEADER_LEN + self.size]
+        return frame[HEADER_LEN : HEADER_LEN + plen] + _ZEROS[: self.size - plen]
+
+    def unpack(self, frame: bytes) -> tuple[Any, ...]:
+        """The payload values of a whole frame, in wire order."""
+        return self.struct.unpack(self.payload(frame))
+
+
+def _c_string(raw: bytes) -> str:
+    """A char[] field as the generated constructors make it: up to the first NUL, ASCII, others as U+FFFD."""
+    return raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
+
+
+_ID_DFA = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
+_ID_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+_ID_LPN = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_ID_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+_DFA = _Layout(mavlink2.MAVLink_debug_float_array_message)
+_DFA_TIME, _DFA_ARRAY_ID, _DFA_NAME = (_DFA.at(f) for f in ("time_usec", "array_id", "name"))
+_DFA_DATA = _DFA.index["data"]
+_PLAN_PART = struct.Struct(f"<{PLAN_FLOATS_PER_PART}f")
+"""DEBUG_FLOAT_ARRAY.data: the last field, the payload's last bytes."""
+_DFA_DATA_OFFSET = _DFA.size - _PLAN_PART.size
+if _DFA.cls.ordered_fieldnames[-1] != "data" or _DFA_DATA.stop - _DFA_DATA.start != PLAN_FLOATS_PER_PART or not _DFA.struct.format.endswith(
+    f"{PLAN_FLOATS_PER_PART}f"
+):
+    raise RuntimeError(f"unexpected DEBUG_FLOAT_ARRAY layout {_DFA.struct.format!r}")
+_HB = _Layout(mavlink2.MAVLink_heartbeat_message)
+_HB_CUSTOM_MODE, _HB_TYPE = _HB.at("custom_mode"), _HB.at("type")
+_FAST_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT, _ID_LPN, _ID_ATTITUDE))
+"""The hot types: DEBUG_FLOAT_ARRAY and HEARTBEAT are read here; LOCAL_POSITION_NED and ATTITUDE
+(and DEBUG_FLOAT_ARRAYs of other names), which nothing here reads, become an :class:`OtherDecoded`
+that decodes its pymavlink object on first use."""
+
+_LAZY_MAV = mavlink2.MAVLink(None)
+"""The parser that lazily decoded frames go through (signing off: nothing of it is stateful then)."""
+
+
+def _pymavlink_decode(frame: bytes) -> Any:
+    """pymavlink's message object of a whole frame."""
+    return _LAZY_MAV.decode(bytearray(frame))
 
 
 def plan_parts(n_inputs: int) -> int:
@@ -147,6 +282,11 @@ class Encoder:
     strictly increasing per encoder. Receivers keep one timestamp per (sysid,
     compid, link_id) stream, so two encoders that share those three would reject
     each other's frames as replays: use one encoder per stream.
+
+    :meth:`report` packs its frames itself, the same bytes as pymavlink's
+    ``pack`` (and the same sequence numbers and signing timestamps);
+    ``pymavlink_pack=True`` has pymavlink pack them instead (the reference, for
+    tests and benchmarks).
     """
 
     def __init__(
@@ -157,6 +297,7 @@ class Encoder:
         link_id: int = 0,
         *,
         wall_clock: Callable[[], float] = time.time,
+        pymavlink_pack: bool = False,
     ) -> None:
         for name, value, low in (("sysid", sysid, 1), ("compid", compid, 0), ("link_id", link_id, 0)):
             if not low <= value <= 255:
@@ -169,6 +310,7 @@ class Encoder:
         # The v20 dialect module packs MAVLink 2 (its WIRE_PROTOCOL_VERSION is "2.0");
         # nothing is read from or written to the environment.
         self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._pymavlink_pack = pymavlink_pack
         if key is not None:
             self._mav.signing.secret_key = bytes(key)
             self._mav.signing.link_id = link_id
@@ -189,6 +331,33 @@ class Encoder:
         mav.seq = (mav.seq + 1) % 256
         return frame
 
+    def _encode_payload(self, cls: type[Any], payload: bytes) -> bytes:
+        """What :meth:`encode` makes of a message of type ``cls`` whose full payload is ``payload``.
+
+        pymavlink's ``_pack`` and ``sign_packet`` without the message object:
+        trailing zero bytes dropped (one byte kept at least), header, CRC with
+        CRC_EXTRA, then link_id, the 48-bit timestamp (which then grows by one)
+        and the signature; the same sequence and timestamp state as :meth:`encode`.
+        """
+        mav = self._mav
+        signing = mav.signing
+        sign = signing.sign_outgoing
+        if sign:
+            signing.timestamp = max(signing.timestamp, signing_timestamp(self._wall_clock()))
+        body = payload.rstrip(b"\x00") or payload[:1]
+        msg_id = cls.id
+        head = _HEADER.pack(
+            MAGIC_V2, len(body), IFLAG_SIGNED if sign else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16
+        )
+        crc = crc16_mcrf4xx(_CRC_EXTRA[msg_id], crc16_mcrf4xx(head[1:] + body))
+        frame = head + body + crc.to_bytes(2, "little")
+        if sign:
+            frame += _SIGN_BLOCK.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        mav.seq = (mav.seq + 1) % 256
+        return frame
+
     def report(self, r: PeerReport) -> bytes:
         """LOCAL_POSITION_NED, ATTITUDE and the plan's DEBUG_FLOAT_ARRAY parts of ``r``, concatenated."""
         x = np.asarray(r.x, dtype=np.float32)
@@ -204,19 +373,33 @@ class Encoder:
         finite = math.isfinite(psi)
         vx, vy = (v * math.cos(psi), v * math.sin(psi)) if finite else (math.nan, math.nan)
         yaw = _wrap_pi(psi) if finite else math.nan
-        out = [
-            self.encode(mavlink2.MAVLink_local_position_ned_message(time_ms, px, py, 0.0, vx, vy, 0.0)),
-            self.encode(mavlink2.MAVLink_attitude_message(time_ms, math.atan(float(u[0, 1]) / G_MPS2), 0.0, yaw, 0.0, 0.0, 0.0)),
-        ]
+        roll = math.atan(float(u[0, 1]) / G_MPS2)
         parts = plan_parts(n)
         floats = np.zeros(parts * PLAN_FLOATS_PER_PART, dtype=np.float32)
         floats[:4] = x
         floats[4] = n
         floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * n] = u.ravel()
         name = PLAN_NAME.encode("ascii")
+        data = floats.tolist()
+        if self._pymavlink_pack:
+            out = [
+                self.encode(mavlink2.MAVLink_local_position_ned_message(time_ms, px, py, 0.0, vx, vy, 0.0)),
+                self.encode(mavlink2.MAVLink_attitude_message(time_ms, roll, 0.0, yaw, 0.0, 0.0, 0.0)),
+            ]
+            for p in range(parts):
+                part = data[p * PLAN_FLOATS_PER_PART : (p + 1) * PLAN_FLOATS_PER_PART]
+                out.append(self.encode(mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, name, p | (parts << 8), part)))
+            return b"".join(out)
+        # The generated classes' own structs, given the values their pack methods give them
+        # (fields in wire order); none of these values can overflow a float32 field.
+        lpn, att, dfa = mavlink2.MAVLink_local_position_ned_message, mavlink2.MAVLink_attitude_message, _DFA.cls
+        out = [
+            self._encode_payload(lpn, lpn.unpacker.pack(time_ms, px, py, 0.0, vx, vy, 0.0)),
+            self._encode_payload(att, att.unpacker.pack(time_ms, roll, 0.0, yaw, 0.0, 0.0, 0.0)),
+        ]
         for p in range(parts):
-            data = floats[p * PLAN_FLOATS_PER_PART : (p + 1) * PLAN_FLOATS_PER_PART].tolist()
-            out.append(self.encode(mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, name, p | (parts << 8), data)))
+            part = data[p * PLAN_FLOATS_PER_PART : (p + 1) * PLAN_FLOATS_PER_PART]
+            out.append(self._encode_payload(dfa, dfa.unpacker.pack(time_ms * 1000, p | (parts << 8), name, *part)))
         return b"".join(out)
 
     def truth(self, time_ms: int, values: Sequence[float]) -> bytes:
@@ -353,11 +536,36 @@ class TruthDecoded:
 
 @dataclass(frozen=True)
 class OtherDecoded:
-    """Any other valid message; ``msg`` is the pymavlink object, for the boundary to translate."""
+    """Any other valid message; ``msg`` is the pymavlink object, for the boundary to translate.
+
+    The Decoder makes those of hot message types nothing here reads (the
+    LOCAL_POSITION_NED and ATTITUDE of every report) with :meth:`of_frame`:
+    pymavlink decodes ``msg`` from the frame when it is first read, to the same
+    object it would have made at once.
+    """
 
     sysid: int
     compid: int
     msg: Any
+
+    @classmethod
+    def of_frame(cls, sysid: int, compid: int, frame: bytes) -> OtherDecoded:
+        """One whose ``msg`` is decoded from ``frame`` on first use; ``frame`` must be a whole,
+        CRC-valid frame of a known message id (then pymavlink's decode cannot fail)."""
+        item = object.__new__(cls)
+        item.__dict__.update(sysid=sysid, compid=compid, _frame=frame)
+        return item
+
+    if not TYPE_CHECKING:  # (for the type checker, ``msg`` is a plain field)
+
+        def __getattr__(self, name: str) -> Any:
+            # Only called for attributes not set: ``msg`` of an of_frame item not read yet.
+            frame = self.__dict__.get("_frame") if name == "msg" else None
+            if frame is None:
+                raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+            msg = _pymavlink_decode(frame)
+            object.__setattr__(self, "msg", msg)
+            return msg
 
 
 Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | OtherDecoded
@@ -366,10 +574,12 @@ Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | Othe
 # --------------------------------------------------------------------------- plan assembly
 
 
-@dataclass
+@dataclass(slots=True)
 class _Plan:
     n_parts: int
-    parts: dict[int, list[float]]
+    parts: dict[int, tuple[float, ...]]
+    raw: dict[int, bytes]
+    """Each part's floats as little-endian float32 bytes."""
     n_inputs: int | None
     """N, known once part 0 is in."""
 
@@ -392,29 +602,37 @@ class _PlanAssembler:
     def pending(self) -> int:
         return sum(len(plans) for plans in self._pending.values())
 
-    def offer(self, sysid: int, time_usec: int, array_id: int, data: Sequence[float]) -> tuple[Reason | None, PeerReport | None]:
+    def offer(
+        self, sysid: int, time_usec: int, array_id: int, data: Sequence[float], raw: bytes | None = None
+    ) -> tuple[Reason | None, PeerReport | None]:
+        """``data``: the part's floats as decoded (float32 values); ``raw``, if known, the same as the
+        payload's little-endian float32 bytes."""
         p, n = array_id & 0xFF, array_id >> 8
         if not (1 <= n <= PARTS_MAX and p < n) or len(data) != PLAN_FLOATS_PER_PART or time_usec % 1000:
             return "bad_value", None
         last = self._delivered.get(sysid)
         if last is not None and time_usec <= last:
             return "stale", None
-        values = list(data)
-        vals = np.asarray(values, dtype=np.float64)
-        if not np.isfinite(vals).all():
-            return "bad_value", None
+        values = data if type(data) is tuple else tuple(float(f) for f in data)
+        # Every value must be finite and within its limits: the comparisons below are false for NaN.
         n_inputs: int | None = None
         if p == 0:
-            v, psi, px, py, nf = (float(c) for c in vals[:PLAN_HEADER_FLOATS])
+            v, psi, px, py, nf = values[:PLAN_HEADER_FLOATS]
             if not (0.0 < v < V_MAX_MPS and abs(psi) <= PSI_MAX_RAD and abs(px) <= POS_MAX_M and abs(py) <= POS_MAX_M):
                 return "bad_value", None
-            if nf != int(nf) or not 1 <= nf <= N_MAX or plan_parts(int(nf)) != n:
+            if not 1 <= nf <= N_MAX or nf != int(nf):
                 return "bad_value", None
             n_inputs = int(nf)
-            inputs = vals[PLAN_HEADER_FLOATS:]
+            if -(-(PLAN_HEADER_FLOATS + 2 * n_inputs) // PLAN_FLOATS_PER_PART) != n:  # plan_parts(N)
+                return "bad_value", None
+            inputs = values[PLAN_HEADER_FLOATS:]
         else:
-            inputs = vals
-        if inputs.size and float(np.abs(inputs).max()) > U_MAX:
+            inputs = values
+        # max |u| <= U_MAX, all finite, in one C call mostly: hypot is NaN or inf if any u is, and
+        # never below max |u| (it is within an ulp of the Euclidean norm, and the float32 values
+        # nearest U_MAX are far more than an ulp from it); only above U_MAX is max |u| needed.
+        norm = math.hypot(*inputs)
+        if not norm <= U_MAX and (not math.isfinite(norm) or max(inputs) > U_MAX or min(inputs) < -U_MAX):
             return "bad_value", None
 
         plans = self._pending.get(sysid, {})
@@ -431,7 +649,7 @@ class _PlanAssembler:
         last_part = values if p == n - 1 else (plan.parts.get(n - 1) if plan is not None else None)
         if n_inputs is not None and last_part is not None:
             used = PLAN_HEADER_FLOATS + 2 * n_inputs - PLAN_FLOATS_PER_PART * (n - 1)
-            if any(f != 0.0 for f in last_part[used:]):
+            if any(last_part[used:]):  # a float is true iff != 0.0 (-0.0 counts as zero)
                 return "bad_value", None
         evict: int | None = None
         if plan is None and len(plans) >= self._max_pending:
@@ -443,10 +661,11 @@ class _PlanAssembler:
         if evict is not None:
             del plans[evict]
         if plan is None:
-            plan = _Plan(n_parts=n, parts={}, n_inputs=None)
+            plan = _Plan(n_parts=n, parts={}, raw={}, n_inputs=None)
             plans[time_usec] = plan
             self._pending[sysid] = plans
         plan.parts[p] = values
+        plan.raw[p] = _PLAN_PART.pack(*values) if raw is None else raw
         if p == 0:
             plan.n_inputs = n_inputs
         if len(plan.parts) < n or plan.n_inputs is None:
@@ -456,7 +675,7 @@ class _PlanAssembler:
         if not plans:
             del self._pending[sysid]
         self._delivered[sysid] = time_usec
-        floats = np.array([f for q in range(n) for f in plan.parts[q]], dtype=np.float64)
+        floats = np.frombuffer(b"".join([plan.raw[q] for q in range(n)]), dtype="<f4")
         nu = plan.n_inputs
         report = PeerReport.make(
             sysid,
@@ -482,6 +701,8 @@ class Decoder:
     next. Refusals are counted in :attr:`rejected` by (reason, sysid); sysid is
     None for bytes that do not even look like a frame. ``on_frame`` is called
     with the raw bytes of every frame that passed all checks (e.g. to log it).
+    ``pymavlink_decode``: have pymavlink check the CRC of and decode every frame
+    (the reference path the fast one is tested against; slower, same results).
     """
 
     def __init__(
@@ -494,6 +715,7 @@ class Decoder:
         wall_clock: Callable[[], float] = time.time,
         max_pending_plans: int = MAX_PENDING_PLANS,
         on_frame: Callable[[bytes], None] | None = None,
+        pymavlink_decode: bool = False,
     ) -> None:
         self.rejected: Counter[tuple[Reason, int | None]] = Counter()
         self.on_frame = on_frame
@@ -505,6 +727,8 @@ class Decoder:
         self._mav.robust_parsing = True
         self._plans = _PlanAssembler(max_pending_plans)
         self._tail = b""
+        self._fast = not pymavlink_decode
+        self._crc_ok = _crc_ok_pymavlink if pymavlink_decode else _crc_ok
 
     def __repr__(self) -> str:
         key = "key=<set>" if self._verifier is not None else "key=None"
@@ -540,6 +764,7 @@ class Decoder:
         n = len(buf)
         i = 0
         counted = False  # the bytes being skipped were already counted as one rejection
+        crc_ok, take = self._crc_ok, self._frame
         while i < n:
             j = buf.find(MAGIC_V2, i)
             if j < 0:
@@ -556,7 +781,7 @@ class Decoder:
                     self.rejected[("malformed", buf[j + 5])] += 1
                     i, counted = j + 1, True
                     continue
-                flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags & IFLAG_SIGNED else 0)
+                flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
             if n - j < HEADER_LEN or n - j < flen:
                 if self._stream:
                     self._tail = buf[j:]
@@ -565,12 +790,12 @@ class Decoder:
                 i, counted = j + 1, True
                 continue
             frame = buf[j : j + flen]
-            if not _crc_ok(frame):
+            if not crc_ok(frame):
                 self.rejected[("malformed", frame[5])] += 1
                 i, counted = j + 1, True
                 continue
             try:
-                self._frame(frame, out)
+                take(frame, out)
             except Exception:
                 self.rejected[("malformed", frame[5])] += 1
             i = j + flen
@@ -578,54 +803,100 @@ class Decoder:
     def _frame(self, frame: bytes, out: list[Decoded]) -> None:
         """Check and take one whole, CRC-valid frame."""
         sysid, compid = frame[5], frame[6]
-        if self.own_sysid is not None and sysid == self.own_sysid:
+        if sysid == self.own_sysid:  # never for own_sysid None
             self.rejected[("own_sysid", sysid)] += 1
             return
+        verifier = self._verifier
         stamp = None
-        if self._verifier is not None:
-            reason, stamp = self._verifier.inspect(frame)
+        if verifier is not None:
+            reason, stamp = verifier.inspect(frame)
             if reason is not None:
                 self.rejected[(reason, sysid)] += 1
                 return
-        # decode() of one whole frame: the framing above replaces parse_buffer, so
-        # robust_parsing (set anyway) has nothing left to do; errors are caught here.
-        try:
-            msg = self._mav.decode(bytearray(frame))
-        except Exception:  # MAVError, or anything else a generated constructor raises
-            self.rejected[("malformed", sysid)] += 1
-            return
-        item: Decoded | None
-        msg_id = msg.get_msgId()
-        if msg_id == mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY and msg.name == PLAN_NAME:
-            why, report = self._plans.offer(sysid, int(msg.time_usec), int(msg.array_id), msg.data)
-            if why is not None:
-                self.rejected[(why, sysid)] += 1
-                return
-            item = ReportDecoded(report) if report is not None else None
-        elif msg_id == mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY and msg.name == TRUTH_NAME:
-            n = int(msg.array_id)
-            data = list(msg.data) + [0.0] * (2 * TRUTH_MAX_VALUES - len(msg.data))
-            if not 1 <= n <= TRUTH_MAX_VALUES or not all(math.isfinite(v) for v in data[: 2 * n]):
-                self.rejected[("bad_value", sysid)] += 1
-                return
-            values = tuple(float(np.float64(data[2 * i]) + np.float64(data[2 * i + 1])) for i in range(n))
-            item = TruthDecoded(sysid, compid, int(msg.time_usec) // 1000, values)
-        elif msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
-            item = HeartbeatDecoded(sysid, compid, int(msg.custom_mode), int(msg.type))
-        elif msg_id == mavlink2.MAVLINK_MSG_ID_STATUSTEXT:
-            item = StatusDecoded(sysid, str(msg.text), int(msg.severity))
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        item: Decoded | Reason | None
+        if self._fast and msg_id in _FAST_IDS:
+            # Nothing here can fail on a whole, CRC-valid frame.
+            if msg_id == _ID_DFA:
+                payload = _DFA.payload(frame)
+                f = _DFA.struct.unpack(payload)
+                name = _c_string(f[_DFA_NAME])
+                raw = payload[_DFA_DATA_OFFSET:]
+                item = self._debug_array(sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw, None, frame)
+            elif msg_id == _ID_HEARTBEAT:
+                f = _HB.unpack(frame)
+                item = HeartbeatDecoded(sysid, compid, int(f[_HB_CUSTOM_MODE]), int(f[_HB_TYPE]))
+            else:
+                item = OtherDecoded.of_frame(sysid, compid, frame)
         else:
-            item = OtherDecoded(sysid, compid, msg)
-        if stamp is not None and self._verifier is not None:
-            self._verifier.commit(stamp)
+            # decode() of one whole frame: the framing above replaces parse_buffer, so
+            # robust_parsing (set anyway) has nothing left to do; errors are caught here.
+            try:
+                msg = self._mav.decode(bytearray(frame))
+            except Exception:  # MAVError, or anything else a generated constructor raises
+                self.rejected[("malformed", sysid)] += 1
+                return
+            if msg_id == _ID_DFA:
+                item = self._debug_array(sysid, compid, msg.time_usec, msg.array_id, msg.name, msg.data, None, msg, frame)
+            elif msg_id == _ID_HEARTBEAT:
+                item = HeartbeatDecoded(sysid, compid, int(msg.custom_mode), int(msg.type))
+            elif msg_id == mavlink2.MAVLINK_MSG_ID_STATUSTEXT:
+                item = StatusDecoded(sysid, str(msg.text), int(msg.severity))
+            else:
+                item = OtherDecoded(sysid, compid, msg)
+        if isinstance(item, str):
+            self.rejected[(item, sysid)] += 1
+            return
+        if stamp is not None:
+            verifier.commit(stamp)  # type: ignore[union-attr]  # a stamp comes from the verifier
         if self.on_frame is not None:
             self.on_frame(frame)
         if item is not None:
             out.append(item)
 
+    def _debug_array(
+        self,
+        sysid: int,
+        compid: int,
+        time_usec: int,
+        array_id: int,
+        name: str,
+        data: Sequence[float],
+        raw: bytes | None,
+        msg: Any,
+        frame: bytes,
+    ) -> Decoded | Reason | None:
+        """The item of a DEBUG_FLOAT_ARRAY (None: a plan part taken, its report not complete), or why it is refused.
+
+        ``raw``: ``data`` as the payload's float32 bytes, if at hand; ``msg``: the
+        pymavlink object, if decoded (else ``frame`` is, lazily, if it must be).
+        """
+        if name == PLAN_NAME:
+            why, report = self._plans.offer(sysid, int(time_usec), int(array_id), data, raw)
+            if why is not None:
+                return why
+            return ReportDecoded(report) if report is not None else None
+        if name == TRUTH_NAME:
+            n = int(array_id)
+            values = list(data) + [0.0] * (2 * TRUTH_MAX_VALUES - len(data))
+            if not 1 <= n <= TRUTH_MAX_VALUES or not all(math.isfinite(v) for v in values[: 2 * n]):
+                return "bad_value"
+            truth = tuple(float(np.float64(values[2 * i]) + np.float64(values[2 * i + 1])) for i in range(n))
+            return TruthDecoded(sysid, compid, int(time_usec) // 1000, truth)
+        return OtherDecoded(sysid, compid, msg) if msg is not None else OtherDecoded.of_frame(sysid, compid, frame)
+
 
 def _crc_ok(frame: bytes) -> bool:
     """Whether a whole MAVLink 2 frame's CRC matches (its message id known to the common dialect)."""
+    extra = _CRC_EXTRA.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+    if extra is None:
+        return False
+    end = HEADER_LEN + frame[1]
+    return crc16_mcrf4xx(extra, crc16_mcrf4xx(frame[1:end])) == frame[end] | (frame[end + 1] << 8)
+
+
+def _crc_ok_pymavlink(frame: bytes) -> bool:
+    """:func:`_crc_ok` with pymavlink's x25crc and class attributes (the reference path)."""
     msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
     cls = mavlink2.mavlink_map.get(msg_id)
     if cls is None:

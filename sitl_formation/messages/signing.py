@@ -32,6 +32,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+_compare_digest = hmac.compare_digest
+_sha256 = hashlib.sha256
+
 SigningReason = Literal["unsigned", "bad_signature", "replay", "stale", "malformed"]
 """Why :class:`Verifier` refused a frame."""
 
@@ -99,12 +102,12 @@ class Verifier:
         flags = frame[2]
         if flags & ~IFLAG_SIGNED:
             return "malformed", None
-        signed = bool(flags & IFLAG_SIGNED)
-        if n != HEADER_LEN + frame[1] + CRC_LEN + (SIGNATURE_BLOCK_LEN if signed else 0):
+        # flags is now 0 or IFLAG_SIGNED
+        if n != HEADER_LEN + frame[1] + CRC_LEN + (SIGNATURE_BLOCK_LEN if flags else 0):
             return "malformed", None
-        if not signed:
+        if not flags:
             return "unsigned", None
-        if not hmac.compare_digest(signature(self._key, frame[:-6]), bytes(frame[-6:])):
+        if not _compare_digest(_sha256(self._key + frame[:-6]).digest()[:6], frame[-6:]):  # signature(); constant time
             return "bad_signature", None
         stream = (frame[5], frame[6], frame[-13])
         ts = int.from_bytes(frame[-12:-6], "little")
@@ -121,7 +124,9 @@ class Verifier:
     def commit(self, stamp: Stamp) -> None:
         """Record an inspected frame as accepted: its stream now needs later timestamps."""
         stream, ts = stamp
-        self._last[stream] = max(ts, self._last.get(stream, -1))
+        last = self._last
+        if ts > last.get(stream, -1):
+            last[stream] = ts
 
     def check(self, frame: bytes | bytearray | memoryview) -> SigningReason | None:
         """:meth:`inspect` and, if the frame passes, :meth:`commit`; None means accepted."""
