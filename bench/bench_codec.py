@@ -4,7 +4,16 @@ One JSON line per measurement: the median over batches of the time per operation
 ``sign_us`` is the difference between a signed and an unsigned encode of the same
 frame; ``verify_us`` is :class:`Verifier.check` accepting a fresh signed frame;
 ``decode_us`` is :meth:`Decoder.feed` of one frame (with ``signed``: verified).
-The report lines are LOCAL_POSITION_NED + ATTITUDE + 2 plan parts a report.
+The report lines are LOCAL_POSITION_NED + ATTITUDE + 2 plan parts a report:
+``codec_report_decode`` is :meth:`Decoder.feed` of one pre-encoded report bundle
+(the receiver's per-peer, per-tick cost), ``codec_report_encode`` is
+:meth:`Encoder.report`, ``codec_report_encode_decode`` both.
+
+``path``: "pymavlink" is the all-pymavlink reference path
+(``Decoder(pymavlink_decode=True)``, ``Encoder(pymavlink_pack=True)``), the
+before; "fast" the default, the after. The two are measured in the same run, in
+alternating batches (so load on the machine hits both alike), and the fast line
+carries ``speedup`` = pymavlink median / fast median.
 """
 
 from __future__ import annotations
@@ -18,6 +27,12 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+try:
+    import sitl_formation  # noqa: F401
+except ImportError:  # run from a checkout without installation
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation.messages import PeerReport
@@ -25,23 +40,36 @@ from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.messages.signing import Verifier
 
 KEY = bytes(range(32))
+WALL = 1_750_000_000.0
 
 
 def _median_us(op: Callable[[int], None], batch: int, batches: int) -> float:
     """Median over ``batches`` of the time per call of ``op(i)``, i running over every call."""
-    per = []
-    i = 0
-    for _ in range(batches):
-        t0 = time.perf_counter()
-        for _ in range(batch):
-            op(i)
-            i += 1
-        per.append((time.perf_counter() - t0) / batch * 1e6)
-    return statistics.median(per)
+    return _medians_us({"op": op}, batch, batches)["op"]
+
+
+def _medians_us(ops: dict[str, Callable[[int], None]], batch: int, batches: int) -> dict[str, float]:
+    """:func:`_median_us` of each op, their batches alternating; each op's i runs over its own calls."""
+    per: dict[str, list[float]] = {name: [] for name in ops}
+    for b in range(batches):
+        for name, op in ops.items():
+            t0 = time.perf_counter()
+            for i in range(b * batch, (b + 1) * batch):
+                op(i)
+            per[name].append((time.perf_counter() - t0) / batch * 1e6)
+    return {name: statistics.median(v) for name, v in per.items()}
 
 
 def _line(bench: str, us: float, **extra: Any) -> dict[str, Any]:
     return {"bench": bench, "us_median": round(us, 2), **extra, "cores": os.cpu_count()}
+
+
+def _pair(bench: str, us: dict[str, float], **extra: Any) -> list[dict[str, Any]]:
+    """The before (pymavlink) and after (fast) lines of one measurement."""
+    return [
+        _line(bench, us["pymavlink"], path="pymavlink", **extra),
+        _line(bench, us["fast"], path="fast", **extra, speedup=round(us["pymavlink"] / us["fast"], 2)),
+    ]
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
@@ -62,10 +90,12 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     verify_us = _median_us(lambda i: verifier.check(signed_frames[i]) and None, batch, batches)
 
     plain_frame = plain.encode(lpn(0))
-    dec = Decoder()
-    decode_us = _median_us(lambda i: dec.feed(plain_frame) and None, batch, batches)
-    dec_signed = Decoder(key=KEY)
-    decode_signed_us = _median_us(lambda i: dec_signed.feed(signed_frames[i]) and None, batch, batches)
+    dec = {path: Decoder(pymavlink_decode=path == "pymavlink") for path in ("pymavlink", "fast")}
+    decode_us = _medians_us({path: (lambda i, d=d: d.feed(plain_frame) and None) for path, d in dec.items()}, batch, batches)
+    dec_signed = {path: Decoder(key=KEY, pymavlink_decode=path == "pymavlink") for path in ("pymavlink", "fast")}
+    decode_signed_us = _medians_us(
+        {path: (lambda i, d=d: d.feed(signed_frames[i]) and None) for path, d in dec_signed.items()}, batch, batches
+    )
 
     n = 50
     rep_batch, rep_batches = (20, 5) if quick else (100, 15)
@@ -73,22 +103,33 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         PeerReport.make(2, 100 * k, np.array([20.0, 0.3, 10.0, -4.0]), rng.normal(size=(n, 2)))
         for k in range(rep_batch * rep_batches)
     ]
-    rep_enc, rep_dec = Encoder(2, key=KEY), Decoder(key=KEY, own_sysid=1)
-    report_us = _median_us(lambda i: rep_dec.feed(rep_enc.report(reports[i])) and None, rep_batch, rep_batches)
-    rep_enc_u, rep_dec_u = Encoder(2), Decoder(own_sysid=1)
-    report_unsigned_us = _median_us(lambda i: rep_dec_u.feed(rep_enc_u.report(reports[i])) and None, rep_batch, rep_batches)
-    frame_bytes = len(rep_enc.report(reports[0]))
-    assert not rep_dec.rejected and not rep_dec_u.rejected and not dec_signed.rejected
-
-    return [
+    lines: list[dict[str, Any]] = [
         _line("codec_encode_frame", enc_us, message="LOCAL_POSITION_NED", signed=False),
         _line("codec_sign_frame", enc_signed_us - enc_us, message="LOCAL_POSITION_NED", note="signed minus unsigned encode"),
         _line("codec_verify_frame", verify_us, message="LOCAL_POSITION_NED"),
-        _line("codec_decode_frame", decode_us, message="LOCAL_POSITION_NED", signed=False),
-        _line("codec_decode_frame", decode_signed_us, message="LOCAL_POSITION_NED", signed=True),
-        _line("codec_report_encode_decode", report_us, n_inputs=n, frames=4, bytes=frame_bytes, signed=True),
-        _line("codec_report_encode_decode", report_unsigned_us, n_inputs=n, frames=4, signed=False),
+        *_pair("codec_decode_frame", decode_us, message="LOCAL_POSITION_NED", signed=False),
+        *_pair("codec_decode_frame", decode_signed_us, message="LOCAL_POSITION_NED", signed=True),
     ]
+    decoders: list[Decoder] = [*dec.values(), *dec_signed.values()]
+    for key in (KEY, None):
+        paths = ("pymavlink", "fast")
+        # Decode: every path's decoder is fed the same bundles, encoded beforehand (signed
+        # ones are fresh to each decoder: each keeps its own replay state).
+        bundle_enc = Encoder(2, key=key, wall_clock=lambda: WALL)
+        bundles = [bundle_enc.report(r) for r in reports]
+        rep_dec = {p: Decoder(key=key, own_sysid=1, wall_clock=lambda: WALL, pymavlink_decode=p == "pymavlink") for p in paths}
+        us = _medians_us({p: (lambda i, d=d: d.feed(bundles[i]) and None) for p, d in rep_dec.items()}, rep_batch, rep_batches)
+        lines += _pair("codec_report_decode", us, n_inputs=n, frames=4, bytes=len(bundles[0]), signed=key is not None)
+        rep_enc = {p: Encoder(2, key=key, pymavlink_pack=p == "pymavlink") for p in paths}
+        us = _medians_us({p: (lambda i, e=e: e.report(reports[i]) and None) for p, e in rep_enc.items()}, rep_batch, rep_batches)
+        lines += _pair("codec_report_encode", us, n_inputs=n, frames=4, signed=key is not None)
+        # Encode then decode, as before this split (one encoder and decoder pair a path).
+        pairs = {p: (Encoder(2, key=key, pymavlink_pack=p == "pymavlink"), Decoder(key=key, own_sysid=1, pymavlink_decode=p == "pymavlink")) for p in paths}
+        us = _medians_us({p: (lambda i, e=e, d=d: d.feed(e.report(reports[i])) and None) for p, (e, d) in pairs.items()}, rep_batch, rep_batches)
+        lines += _pair("codec_report_encode_decode", us, n_inputs=n, frames=4, signed=key is not None)
+        decoders += [*rep_dec.values(), *(d for _, d in pairs.values())]
+    assert not any(d.rejected for d in decoders)
+    return lines
 
 
 if __name__ == "__main__":
