@@ -201,9 +201,10 @@ class Launcher:
         self.ready_s = time.monotonic() - t0
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id}))
         rc = ground.proc.wait()
-        for v in vehicles:  # they stop on the ground's last tick; give them a moment, then make sure
+        deadline = time.monotonic() + 5.0  # they stop on the ground's last tick; give them a moment together
+        for v in vehicles:
             try:
-                v.proc.wait(timeout=5.0)
+                v.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
         for v in vehicles:  # the flight went on without it; the ground's summary records the loss

@@ -315,3 +315,28 @@ def test_mavlogdump_reads_the_tlog(launch):
                        timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("HEARTBEAT") == 3 * 3  # 1 Hz of sim time, 3 s, 3 vehicles
+
+
+def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
+    from sitl_formation.tlog import read_tlog
+
+    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
+    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+    tlog = ln.out / "flight.tlog"
+    deadline = time.monotonic() + 20
+    while (not tlog.exists() or tlog.stat().st_size < 60_000) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os.killpg(ln.children()["ground"], signal.SIGKILL)
+    size = tlog.stat().st_size
+    records = list(read_tlog(tlog))
+    assert len(records) > 200
+    whole = sum(8 + len(f) for _, f in records)
+    assert size - whole < 300  # at most the one record being written at the kill is cut short
+    from sitl_formation.messages.codec import Decoder
+
+    dec = Decoder()
+    for _, frame in records:
+        assert dec.feed(frame) is not None
+    assert not dec.rejected  # every record before the kill is a whole, valid frame
+    ln.wait()
+    assert_all_gone(ln)
