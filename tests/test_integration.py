@@ -138,9 +138,12 @@ def test_tlog_reads_back_with_pymavlink(launch):
     assert rc == 0, out
     log = mavutil.mavlink_connection(str(ln.out / "flight.tlog"))
     counts: dict[tuple[int, int, str], int] = {}
-    while (m := log.recv_match()) is not None:
-        key = (m.get_srcSystem(), m.get_srcComponent(), m.get_type())
-        counts[key] = counts.get(key, 0) + 1
+    try:
+        while (m := log.recv_match()) is not None:
+            key = (m.get_srcSystem(), m.get_srcComponent(), m.get_type())
+            counts[key] = counts.get(key, 0) + 1
+    finally:
+        log.close()
     for s in (1, 2, 3):
         assert counts[(s, 1, "LOCAL_POSITION_NED")] == 50
         assert counts[(s, 1, "HEARTBEAT")] == 5
@@ -326,17 +329,22 @@ def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
     deadline = time.monotonic() + 20
     while (not tlog.exists() or tlog.stat().st_size < 60_000) and time.monotonic() < deadline:
         time.sleep(0.1)
-    os.killpg(ln.children()["ground"], signal.SIGKILL)
+    ground = ln.children()["ground"]
+    os.killpg(ground, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while _alive(ground) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not _alive(ground)
     size = tlog.stat().st_size
     records = list(read_tlog(tlog))
-    assert len(records) > 200
+    assert len(records) > 200, (len(records), size)
     whole = sum(8 + len(f) for _, f in records)
-    assert size - whole < 300  # at most the one record being written at the kill is cut short
+    assert whole == size, (whole, size)  # one unbuffered write per record: none is half written
     from sitl_formation.messages.codec import Decoder
 
     dec = Decoder()
     for _, frame in records:
-        assert dec.feed(frame) is not None
-    assert not dec.rejected  # every record before the kill is a whole, valid frame
+        dec.feed(frame)
+    assert not dec.rejected, dec.rejected  # every record before the kill is a whole, valid frame
     ln.wait()
     assert_all_gone(ln)

@@ -240,21 +240,26 @@ class VehicleProcess:
             "bad_ticks": self.bad_ticks,
         }
 
-    def wait_for_mesh(self, timeout_s: float = 20.0) -> None:
-        """Beat on v2v until every peer's beat has reached us: then, once all vehicles are ready, every
-        v2v link is up in both directions and no report of the flight's first ticks is lost to a mesh
-        still forming (Zenoh peers find each other through the rendezvous, asynchronously). Beats
-        before the flight go around the radio model, which only ever sees reports."""
-        deadline = time.monotonic() + timeout_s
+    def _before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
+        """Until the first tick: beat on v2v, and tell the ground we are ready once every peer's beat reached us.
+
+        Then, when the ground has every vehicle's ready, every v2v link is up in both directions, and no
+        report of the first ticks is lost to a mesh still forming (Zenoh peers find each other through the
+        rendezvous, asynchronously). Everyone beats until the flight starts, so a beat lost while a link
+        was forming is sent again. Beats go around the radio model, which only ever sees reports.
+        """
+        now = time.monotonic()
+        if now - last_beat >= 0.1 and self.v2v is not None:
+            self.v2v.publish("v2v", self.encoder.heartbeat(0))
+            last_beat = now
         with self.inbox.lock:
-            while set(self.peers) - self.heard and time.monotonic() < deadline and not self.stop.is_set():
-                if self.v2v is not None:
-                    self.v2v.publish("v2v", self.encoder.heartbeat(0))
-                self.inbox.lock.wait(0.05)
-        missing = sorted(set(self.peers) - self.heard)
-        if missing:
-            print(f"vehicle {self.sysid}: no v2v heartbeat from {missing} after {timeout_s:.0f} s; flying anyway",
-                  file=sys.stderr, flush=True)
+            mesh = set(self.peers) <= self.heard
+        if mesh and now - last_ready >= 0.5 and self.bus is not None:
+            if last_ready == 0.0:
+                print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher
+            self.bus.publish("sim/ready", ready)
+            last_ready = now
+        return last_ready, last_beat
 
     def run(self) -> int:
         from sitl_formation.control import warmup
@@ -263,20 +268,18 @@ class VehicleProcess:
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
         self.open_v2v()
-        self.wait_for_mesh()
         ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
-        self.bus.publish("sim/ready", ready)
-        print(ready_line("vehicle", self.sysid), flush=True)
-        last_ready = time.monotonic()
+        last_ready = last_beat = 0.0
+        started = False
         try:
             while not self.stop.is_set():
                 try:
-                    tick = self.ticks.get(timeout=0.2)
+                    tick = self.ticks.get(timeout=0.05 if not started else 0.2)
                 except queue.Empty:
-                    if time.monotonic() - last_ready > 0.5:  # until the ground has heard us
-                        self.bus.publish("sim/ready", ready)
-                        last_ready = time.monotonic()
+                    if not started:
+                        last_ready, last_beat = self._before_the_flight(ready, last_ready, last_beat)
                     continue
+                started = True
                 if tick.get("stop"):
                     break
                 if str(self.sysid) not in tick.get("states", {}):
