@@ -6,8 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sitl_formation.errors import ScenarioError
-from sitl_formation.procs import add_common_args, bus_spec_from_args, key_from_args, overrides_from_args, scenario_from_args
+from sitl_formation.procs import add_common_args, overrides_from_args, setup_from_args
 from sitl_formation.scenario import scenario_text
 
 from .process import GroundConfig, main
@@ -27,17 +26,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def entry(argv: list[str] | None = None) -> int:
     args = parse(argv)
-    try:
-        sc = scenario_from_args(args)
-    except ScenarioError as e:
-        print(str(e), file=sys.stderr)
-        return 2
-    try:
-        key = key_from_args(args)
-        spec = bus_spec_from_args(args, [v.sysid for v in sc.vehicles])
-    except (OSError, ValueError) as e:
-        print(f"ground: {e}", file=sys.stderr)
-        return 2
+    sc, key, spec = setup_from_args(args, "ground")
     cfg = GroundConfig(scenario=sc, bus=spec, out=args.out, clock=args.clock, key=key, solver=args.solver,
                        ready_timeout_s=args.ready_timeout, lost_after_s=args.lost_after, twin=not args.no_twin,
                        scenario_toml=scenario_text(args.scenario)[0], overrides=overrides_from_args(args),

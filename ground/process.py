@@ -327,6 +327,7 @@ class GroundProcess:
             self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids, pid=os.getpid(),
                        solver=cfg.solver or self.sc.control.solver, scenario_source=self.sc.source,
                        scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
+            threading.Thread(target=_preload_reporting, daemon=True).start()  # overlaps the flight's idle time
             rc = self.fly()
             for _ in range(3):
                 self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
@@ -373,6 +374,16 @@ class GroundProcess:
             write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
                              twin_record.solver)
         write_run_folder(self.cfg.out, record, summary, twin)
+
+
+def _preload_reporting() -> None:
+    """Import what the run folder needs (matplotlib is ~0.5 s) while the flight runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import sitl_formation.report  # noqa: F401
 
 
 def _valid_done(msg: Any) -> bool:

@@ -108,3 +108,19 @@ def key_from_args(args: argparse.Namespace) -> bytes | None:
     if os.environ.get(KEY_ENV):
         return key_from_env(KEY_ENV)
     return None
+
+
+def setup_from_args(args: argparse.Namespace, who: str) -> tuple[Any, bytes | None, BusSpec]:
+    """The scenario, signing key and bus of a process, or SystemExit(2) with one line naming the problem."""
+    import sys
+
+    from .errors import ScenarioError
+
+    try:
+        sc = scenario_from_args(args)
+        return sc, key_from_args(args), bus_spec_from_args(args, [v.sysid for v in sc.vehicles])
+    except ScenarioError as e:
+        print(str(e), file=sys.stderr)
+    except (OSError, ValueError) as e:
+        print(f"{who}: {e}", file=sys.stderr)
+    raise SystemExit(2)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sitl_formation.errors import ScenarioError
-from sitl_formation.procs import add_common_args, bus_spec_from_args, key_from_args, scenario_from_args
+from sitl_formation.procs import add_common_args, setup_from_args
 
 from .process import VehicleConfig, main
 
@@ -22,20 +21,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def entry(argv: list[str] | None = None) -> int:
     args = parse(argv)
-    try:
-        sc = scenario_from_args(args)
-        sc.vehicle(args.id)
-    except ScenarioError as e:
-        print(str(e), file=sys.stderr)
-        return 2
-    except KeyError:
-        print(f"vehicle: --id: no vehicle with sysid {args.id} in {args.scenario}", file=sys.stderr)
-        return 2
-    try:
-        key = key_from_args(args)
-        spec = bus_spec_from_args(args, [v.sysid for v in sc.vehicles])
-    except (OSError, ValueError) as e:
-        print(f"vehicle {args.id}: {e}", file=sys.stderr)
+    sc, key, spec = setup_from_args(args, f"vehicle {args.id}")
+    if args.id not in {v.sysid for v in sc.vehicles}:
+        print(f"vehicle: --id: no vehicle with sysid {args.id} in {sc.source}", file=sys.stderr)
         return 2
     return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait))
 
