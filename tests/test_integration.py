@@ -314,10 +314,20 @@ def test_mavlogdump_reads_the_tlog(launch):
     assert rc == 0, out
     tool = Path(sys.executable).parent / "mavlogdump.py"
     cmd = [sys.executable, str(tool)] if tool.exists() else ["mavlogdump.py"]
-    r = subprocess.run([*cmd, "--types", "HEARTBEAT", str(ln.out / "flight.tlog")], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run([*cmd, "--show-source", "--types", "HEARTBEAT,LOCAL_POSITION_NED,DEBUG_FLOAT_ARRAY",
+                        str(ln.out / "flight.tlog")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.count("HEARTBEAT") == 3 * 3  # 1 Hz of sim time, 3 s, 3 vehicles
+    counts: dict[tuple[str, str, str], int] = {}
+    for line in r.stdout.splitlines():
+        kind = line.split(": ", 1)[1].split(" ", 1)[0]
+        src = line.rsplit("srcSystem=", 1)[1].split()
+        key = (src[0], src[1].split("=")[1], kind)
+        counts[key] = counts.get(key, 0) + 1
+    for sysid in ("1", "2", "3"):  # 3 s at 10 Hz: per vehicle, the expected frames of each kind
+        assert counts[(sysid, "1", "HEARTBEAT")] == 3  # 1 Hz of sim time
+        assert counts[(sysid, "1", "LOCAL_POSITION_NED")] == 30
+        assert counts[(sysid, "1", "DEBUG_FLOAT_ARRAY")] == 60  # the plan, in two parts a tick
+        assert counts[(sysid, "200", "DEBUG_FLOAT_ARRAY")] == 30  # the simulator's true state
 
 
 def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
