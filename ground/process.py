@@ -13,6 +13,7 @@ to ``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -25,7 +26,7 @@ from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.flightlog import SIM_COMPID, assemble_record, truth_values
+from sitl_formation.flightlog import MODE_CODES, SIM_COMPID, assemble_record, truth_values
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
@@ -93,7 +94,7 @@ class GroundProcess:
     def on_ready(self, data: bytes) -> None:
         try:
             sysid = int(json.loads(data)["sysid"])
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, RecursionError):
             self.sh.bad += 1
             return
         with self.sh.lock:
@@ -105,7 +106,7 @@ class GroundProcess:
         try:
             msg = json.loads(data)
             sysid, k = int(msg["sysid"]), int(msg["k"])
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, RecursionError):
             self.sh.bad += 1
             return
         if sysid not in self.ids or not 0 <= k < self.n or not _valid_done(msg):
@@ -138,7 +139,16 @@ class GroundProcess:
             msg = json.loads(data)
             if not isinstance(msg, dict) or msg.get("action") not in ("kill", "restore", "degrade", "stop"):
                 raise ValueError("bad control message")
-        except ValueError:
+            for key in ("from", "to"):
+                if msg.get(key) is not None and (not isinstance(msg[key], int) or isinstance(msg[key], bool)):
+                    raise ValueError(f"bad {key}")
+            for key in ("loss", "latency_s"):
+                if msg.get(key) is not None and not (isinstance(msg[key], (int, float)) and msg[key] >= 0):
+                    raise ValueError(f"bad {key}")
+            sysids = msg.get("sysids")
+            if sysids is not None and not (isinstance(sysids, list) and all(isinstance(x, int) for x in sysids)):
+                raise ValueError("bad sysids")
+        except (ValueError, RecursionError):
             self.sh.bad += 1
             return
         self.sh.ctl.put(msg)
@@ -386,14 +396,20 @@ def _preload_reporting() -> None:
     import sitl_formation.report  # noqa: F401
 
 
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _valid_done(msg: Any) -> bool:
-    """A tick-done message has the fields the record and the log need, of the right shapes."""
+    """A tick-done message has the fields the record and the log need, of the right shapes and finite."""
     try:
-        vectors = all(len(msg[k]) == n and all(isinstance(v, (int, float)) for v in msg[k])
+        vectors = all(len(msg[k]) == n and all(_finite(v) for v in msg[k])
                       for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
-        return vectors and isinstance(msg["iterations"], int) and isinstance(msg["delivered"], int) and \
-            isinstance(msg["solve_time_s"], (int, float)) and isinstance(msg["mode_changes"], list) and \
-            isinstance(msg["published"], bool)
+        changes = all(isinstance(c, dict) and isinstance(c.get("time_ms"), int) and isinstance(c.get("peer"), int)
+                      and c.get("mode") in MODE_CODES for c in msg["mode_changes"])
+        return bool(vectors and changes and isinstance(msg["iterations"], int) and isinstance(msg["delivered"], int)
+                    and _finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
+                    and msg["mode"] in MODE_CODES)
     except (KeyError, TypeError):
         return False
 

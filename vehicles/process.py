@@ -25,6 +25,7 @@ flight as ``simulate``'s, to the bit.
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -121,9 +122,10 @@ class VehicleProcess:
     def on_tick(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            if not isinstance(msg, dict) or not isinstance(msg.get("k"), int):
-                raise ValueError("not a tick")
-        except ValueError:
+            ok = _valid_tick(msg)
+        except (ValueError, RecursionError):
+            ok = False
+        if not ok:
             self.bad_ticks += 1
             return
         self.ticks.put(msg)
@@ -290,6 +292,28 @@ class VehicleProcess:
             self.close_v2v()
             self.bus.close()
         return 0
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _valid_tick(msg: Any) -> bool:
+    """A tick from the ground has the shape the step needs; anything else is dropped (and counted)."""
+    if not isinstance(msg, dict):
+        return False
+    if msg.get("stop") is True:
+        return True
+    k, states, published, faults = msg.get("k"), msg.get("states"), msg.get("published", {}), msg.get("faults", [])
+    if not isinstance(k, int) or isinstance(k, bool) or k < 0:
+        return False
+    if not isinstance(states, dict) or not all(
+        isinstance(v, list) and len(v) == 4 and all(_number(x) for x in v) for v in states.values()
+    ):
+        return False
+    if not isinstance(published, dict) or not all(isinstance(v, bool) for v in published.values()):
+        return False
+    return isinstance(faults, list) and all(isinstance(f, dict) for f in faults)
 
 
 def main(cfg: VehicleConfig) -> int:
