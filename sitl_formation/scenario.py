@@ -93,6 +93,11 @@ to the value shown, which is the paper's::
     loss = 0.0                     # [0, 1]
     latency_s = 0.0                # >= 0
 
+    [lost_leader]                  # a wingman with neither a fresh report nor a radar track
+    hold_s = 10.0                  # >= 0: flies on the leader's last known track this long
+    orbit_radius_m = 300.0         # > 0: then orbits (right) about where it was;
+                                   # v_bounds_mps[1]^2 / radius <= u_max_mps2[1]
+
     [[faults]]                     # v2v faults, applied in order of at_s
     at_s = 30.0                    # (required) [0, duration_s]; a shorter duration_s
                                    # override drops the faults after its end
@@ -101,6 +106,18 @@ to the value shown, which is the paper's::
     to = 1                         # receiver sysid; absent = every vehicle
     loss = 0.5                     # degrade only, [0, 1]   (a degrade needs
     latency_s = 0.2                # degrade only, >= 0      loss or latency_s)
+
+The lost-leader behaviour (``[lost_leader]``): when a wingman has neither a
+report from its leader fresher than ``estimation.link_timeout_s`` nor a radar
+track of it (mode "lost"), it first dead-reckons: for ``hold_s`` seconds after
+the leader was last known (the last tick with a fresh report or a track) it
+flies its slot around the leader's last known state, flown on at that state's
+speed and heading. Then it orbits, turning right, on a circle of
+``orbit_radius_m`` about the point where it was when the hold ended, at the
+speed it had then. The check against ``control.u_max_mps2[1]`` takes the
+fastest speed the wingman may have, ``control.v_bounds_mps[1]``. A wingman that
+never knew its leader (the first tick of a flight) flies straight on. It returns
+to "comm" or "radar" as soon as a report or a track comes back.
 
 A random start is drawn from ``np.random.default_rng((seed, sysid))``, so each
 vehicle's start depends only on the seed and its own sysid (a wingman's also on
@@ -138,6 +155,7 @@ __all__ = [
     "LeaderPath",
     "LinkConfig",
     "LinkFault",
+    "LostLeaderConfig",
     "NoiseConfig",
     "PathSegment",
     "Role",
@@ -330,6 +348,20 @@ class LinkConfig:
 
 
 @dataclass(frozen=True)
+class LostLeaderConfig:
+    """What a wingman does with neither a fresh report nor a radar track of its leader.
+
+    For ``hold_s`` seconds after the leader was last known it flies its slot
+    around the leader's last known state dead-reckoned (constant speed and
+    heading); then it orbits to the right on a circle of ``orbit_radius_m``
+    about where it was when the hold ended, at the speed it had then.
+    """
+
+    hold_s: float = 10.0
+    orbit_radius_m: float = 300.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One formation flight: timing, configuration of every component, vehicles, faults."""
 
@@ -348,6 +380,7 @@ class Scenario:
     vehicles: tuple[VehicleSpec, ...]
     faults: tuple[LinkFault, ...]
     link: LinkConfig
+    lost_leader: LostLeaderConfig = dataclasses.field(default_factory=LostLeaderConfig)
 
     @property
     def leader(self) -> VehicleSpec:
@@ -787,6 +820,7 @@ def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | Non
     estimation = _estimation(top.table("estimation", _field_names(EstimationConfig)))
     noise = _noise(top.table("noise", _field_names(NoiseConfig)))
     link = _link(top.table("link", _field_names(LinkConfig)))
+    lost_leader = _lost_leader(top.table("lost_leader", _field_names(LostLeaderConfig)), control)
     leader_path = _leader_path(top.table("leader_path", _field_names(LeaderPath), required=True), control)
     vehicles = _vehicles(top, control)
     horizon_s = max(duration_s, fault_horizon_s or 0.0)
@@ -806,6 +840,7 @@ def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | Non
         vehicles=vehicles,
         faults=faults,
         link=link,
+        lost_leader=lost_leader,
     )
 
 
@@ -862,6 +897,23 @@ def _noise(t: _Table) -> NoiseConfig:
 def _link(t: _Table) -> LinkConfig:
     d = LinkConfig()
     return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=1.0), latency_s=t.number("latency_s", d.latency_s, ge=0.0))
+
+
+def _lost_leader(t: _Table, control: ControlConfig) -> LostLeaderConfig:
+    d = LostLeaderConfig()
+    hold = t.number("hold_s", d.hold_s, ge=0.0)
+    radius = t.number("orbit_radius_m", d.orbit_radius_m, gt=0.0)
+    v_max = control.v_bounds_mps[1]
+    u2_max = control.u_max_mps2[1]
+    lateral = v_max**2 / radius
+    if lateral > u2_max:
+        raise t.error(
+            "orbit_radius_m",
+            f"an orbit of {_fmt(radius)} m at up to control.v_bounds_mps[1] = {_fmt(v_max)} m/s needs "
+            f"{lateral:.3g} m/s^2 of lateral acceleration, more than control.u_max_mps2[1] = {_fmt(u2_max)} "
+            f"(the radius must be at least {v_max**2 / u2_max:.4g} m)",
+        )
+    return LostLeaderConfig(hold_s=hold, orbit_radius_m=radius)
 
 
 def _check_speed(t: _Table, key: str, speeds: Sequence[float], control: ControlConfig) -> None:

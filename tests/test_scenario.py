@@ -20,6 +20,7 @@ from sitl_formation.scenario import (
     LeaderPath,
     LinkConfig,
     LinkFault,
+    LostLeaderConfig,
     NoiseConfig,
     PathSegment,
     Scenario,
@@ -134,6 +135,7 @@ def test_paper_values_are_the_dataclass_defaults() -> None:
     assert sc.noise == NoiseConfig()
     assert sc.home == Home()
     assert sc.leader_path == LeaderPath()
+    assert sc.lost_leader == LostLeaderConfig()
 
 
 def test_paper_toml_shows_every_field() -> None:
@@ -142,9 +144,10 @@ def test_paper_toml_shows_every_field() -> None:
     keys |= set(re.findall(r"\b([a-z_0-9]+)\s*=", text))  # keys of inline tables
     toml_names = {"from_sysid": "from", "to_sysid": "to"}
     classes = (Scenario, Home, ControlConfig, EstimationConfig, NoiseConfig, LeaderPath, PathSegment,
-               VehicleSpec, StartSpec, LinkFault, LinkConfig)  # fmt: skip
+               VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
-              "start", "source"}  # fmt: skip
+              "start", "source", "lost_leader"}  # fmt: skip
+    assert re.search(r"^\[lost_leader\]", text, flags=re.M)
     for cls in classes:
         for f in dataclasses.fields(cls):
             if f.name not in tables:
@@ -177,6 +180,7 @@ def test_file_path_source_and_defaults(tmp_path: Path) -> None:
     sc = load_scenario(path)
     assert sc.source == str(path)
     assert sc.description == "" and sc.estimation == EstimationConfig()
+    assert sc.lost_leader == LostLeaderConfig(hold_s=10.0, orbit_radius_m=300.0)  # no [lost_leader]: defaults
     assert sc.vehicle(3).follows == 1  # defaults to the leader
     assert sc.vehicle(2).start.speed_range_mps == (22.0, 28.0)
     assert load_scenario(str(path)) == sc
@@ -205,6 +209,13 @@ def test_overrides_apply(tmp_path: Path) -> None:
     assert (sc.seed, sc.duration_s, sc.n_steps, sc.control.solver) == (3, 40.0, 400, "costate")
     assert sc.vehicle(2).start.radius_m == 5.0
     assert load_scenario("paper") == load_scenario("paper", overrides={})  # the packaged data is not mutated
+
+
+def test_lost_leader_table_parsed(tmp_path: Path) -> None:
+    sc = load_scenario(write(tmp_path, BASE + "\n[lost_leader]\nhold_s = 0\norbit_radius_m = 160\n"))
+    assert sc.lost_leader == LostLeaderConfig(hold_s=0.0, orbit_radius_m=160.0)  # 40^2 / 160 = 10: just allowed
+    sc = load_scenario("paper", overrides={"lost_leader.hold_s": 4.5, "lost_leader.orbit_radius_m": 500.0})
+    assert sc.lost_leader == LostLeaderConfig(hold_s=4.5, orbit_radius_m=500.0)
 
 
 def test_scenario_from_dict() -> None:
@@ -287,6 +298,13 @@ BROKEN = [
     ("fault-from", edit('action = "kill"', 'action = "kill"\nfrom = 9'), "faults[0].from", "no vehicle has sysid 9"),
     ("fault-self", edit('action = "kill"', 'action = "kill"\nfrom = 2\nto = 2'), "faults[0].to", "the link from 2 to itself"),
     ("fault-type", edit('action = "kill"', 'action = "kill"\nto = "all"'), "faults[0].to", "expected an integer, got string 'all'"),
+    ("lost-hold-negative", BASE + "[lost_leader]\nhold_s = -1.0\n", "lost_leader.hold_s", "must be >= 0, got -1"),
+    ("lost-hold-string", BASE + '[lost_leader]\nhold_s = "10"\n', "lost_leader.hold_s", "expected a number, got string '10'"),
+    ("lost-radius-zero", BASE + "[lost_leader]\norbit_radius_m = 0\n", "lost_leader.orbit_radius_m", "must be > 0, got 0"),
+    ("lost-radius-negative", BASE + "[lost_leader]\norbit_radius_m = -300.0\n", "lost_leader.orbit_radius_m", "must be > 0, got -300"),
+    ("lost-radius-tight", BASE + "[lost_leader]\norbit_radius_m = 100.0\n", "lost_leader.orbit_radius_m", "an orbit of 100 m at up to control.v_bounds_mps[1] = 40 m/s needs 16 m/s^2 of lateral acceleration, more than control.u_max_mps2[1] = 10 (the radius must be at least 160 m)"),
+    ("lost-unknown", BASE + "[lost_leader]\nhold = 10.0\n", "lost_leader.hold", "unknown key 'hold' (did you mean 'hold_s'?)"),
+    ("lost-not-table", BASE.replace("seed = 1", "seed = 1\nlost_leader = 3"), "lost_leader", "expected a table, got integer 3"),
 ]  # fmt: skip
 
 
@@ -343,6 +361,8 @@ BAD_OVERRIDES = [
     ({"vehicles[9].sysid": 3}, "vehicles[9].sysid", "vehicles has no element [9] (it has 3)"),
     ({"seed.x": 3}, "seed.x", "seed is not a table"),
     ({"control..q": 3}, "control..q", "not a key path"),
+    ({"lost_leader.hold_s": -0.5}, "lost_leader.hold_s", "must be >= 0, got -0.5"),
+    ({"lost_leader.orbit_radius_m": 150}, "lost_leader.orbit_radius_m", "needs 10.7 m/s^2 of lateral acceleration"),
 ]
 
 
