@@ -12,8 +12,24 @@ Following a peer (Sec. IV.B-C). Nobody tells the brain that a link died. While
 the newest report from its leader is no older than ``link_timeout_s`` the
 wingman flies on the shared estimate and plan (mode "comm"); when it goes stale
 it flies on its radar tracker's estimate, predicted at constant speed and
-heading (mode "radar"); when reports flow again it goes back to "comm". With
-neither it is "lost" and flies on straight from its own estimate.
+heading (mode "radar"); when reports flow again it goes back to "comm".
+
+Lost leader (the scenario's ``[lost_leader]``). With neither a fresh report nor a
+track (the leader's process died, or it flew out of radar range) the mode is
+"lost", and the wingman
+
+1. *holds* for ``lost_hold_s`` after the leader was last known (the last tick
+   it had a fresh report or a track): it flies its slot around the leader's
+   last known state, dead-reckoned at that state's speed and heading;
+2. then *orbits*: a right-hand (clockwise seen from above) circle of
+   ``orbit_radius_m`` about the point where it was when the hold ended, at the
+   speed it had then (:func:`orbit_positions` gives the desired outputs over
+   the horizon).
+
+Its mode stays "lost" through both (the phase is :attr:`VehicleBrain.lost_phase`);
+a report or a track that comes back returns it to "comm" or "radar" at once,
+and a later loss starts a new hold. A wingman that never knew its leader (the
+first tick of a flight) flies on straight from its own estimate.
 """
 
 from __future__ import annotations
@@ -27,11 +43,13 @@ from .control import NMPTCProblem, Solution, shift_inputs, solve
 from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from .guidance import horizon_times, path_pose, predict_from_plan, slot_positions
 from .messages import ModeChange, PeerReport
-from .model import IV, IX, IY, FloatArray
+from .model import IPSI, IV, IX, IY, FloatArray
 from .scenario import Scenario
 from .sensors import OwnSensorNoise, own_measurement_cov
 
 COMM, RADAR, LOST = "comm", "radar", "lost"
+STRAIGHT, HOLD, ORBIT = "straight", "hold", "orbit"
+"""Phases of the "lost" mode: nothing ever known of the leader, dead-reckoning its last track, orbiting."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +74,9 @@ class BrainConfig:
     path_heading_rad: float = 0.0
     path_start_m: tuple[float, float] = (0.0, 0.0)
     path_segments: tuple[tuple[float, float], ...] = ()
+    # wingmen, leader lost: dead-reckon its last track this long, then orbit (right) on this radius
+    lost_hold_s: float = 10.0
+    orbit_radius_m: float = 300.0
 
     @property
     def ts(self) -> float:
@@ -111,7 +132,87 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         path_heading_rad=float(np.deg2rad(lp.heading_deg)),
         path_start_m=lp.start_m,
         path_segments=tuple((s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments),
+        lost_hold_s=scenario.lost_leader.hold_s,
+        orbit_radius_m=scenario.lost_leader.orbit_radius_m,
     )
+
+
+ORBIT_GAIN = 4.0
+"""``k`` of the orbit's vector field (:func:`orbit_course`): how sharply it turns onto the circle."""
+
+
+def orbit_course(
+    centre_m: FloatArray,
+    radius_m: float,
+    position_m: FloatArray,
+    entry_course_rad: float,
+    gain: float = ORBIT_GAIN,
+) -> float:
+    """The course (rad, from north towards east) a right-hand orbit asks for at ``position_m``.
+
+    Away from the centre it is the vector field of Beard & McLain (*Small
+    Unmanned Aircraft*, eq. 10.13) for a clockwise orbit, ``chi = b + pi/2 +
+    atan(gain (d - R) / R)``, with ``b`` the bearing and ``d`` the distance of
+    the position from the centre: the tangent on the circle (a right turn),
+    outwards inside it, inwards outside it. That field winds ever tighter
+    towards the centre, where an orbit begins (it is centred on where the
+    vehicle was), so inside ``d < R / 2`` the course is blended towards
+    ``entry_course_rad`` (the heading the vehicle had there) with the weight
+    ``w = 3 s^2 - 2 s^3``, ``s = 2 d / R``: the vehicle flies out straight and
+    turns smoothly onto the circle. Flown from the centre at speed ``V`` that
+    entry turns at up to about ``2.5 V^2 / R`` (no path from the centre can join
+    the circle below ``2 V^2 / R``), the circle itself at ``V^2 / R``; the gain
+    of 4 and the blend out to ``R / 2`` keep the entry near that bound and on
+    the circle within 1 % of ``R`` after about ``1.7 R / V`` (20 s for 300 m at 25 m/s).
+    """
+    dx = float(position_m[0] - centre_m[0])
+    dy = float(position_m[1] - centre_m[1])
+    d = float(np.hypot(dx, dy))
+    field = float(np.arctan2(dy, dx)) + 0.5 * np.pi + float(np.arctan(gain * (d - radius_m) / radius_m))
+    s = min(1.0, 2.0 * d / radius_m)
+    w = s * s * (3.0 - 2.0 * s)
+    off = float(np.pi - np.mod(np.pi - (field - entry_course_rad), 2.0 * np.pi))  # wrapped to (-pi, pi]
+    return entry_course_rad + w * off
+
+
+def orbit_positions(
+    centre_m: FloatArray,
+    radius_m: float,
+    position_m: FloatArray,
+    speed_mps: float,
+    horizon: int,
+    ts: float,
+    entry_course_rad: float,
+    gain: float = ORBIT_GAIN,
+) -> FloatArray:
+    """Desired positions (N+1, 2) of a right-hand orbit, from where the vehicle is now.
+
+    Row 0 is ``position_m`` (2,); each next row is ``speed_mps * ts`` further
+    along the streamline of :func:`orbit_course` (midpoint steps), so a vehicle
+    at the centre ``centre_m`` (2,) is led out onto the circle of ``radius_m``
+    and one on it flies it clockwise seen from above, needing ``u2 = speed^2 /
+    radius``. A pure function; the brain calls it every tick from where it is.
+    """
+    c = np.asarray(centre_m, dtype=np.float64)
+    out = np.empty((horizon + 1, 2))
+    out[0] = np.asarray(position_m, dtype=np.float64)
+    step = speed_mps * ts
+    for k in range(horizon):
+        p = out[k]
+        chi0 = orbit_course(c, radius_m, p, entry_course_rad, gain)
+        mid = p + 0.5 * step * np.array([np.cos(chi0), np.sin(chi0)])
+        chi = orbit_course(c, radius_m, mid, entry_course_rad, gain)
+        out[k + 1, 0] = p[0] + step * np.cos(chi)
+        out[k + 1, 1] = p[1] + step * np.sin(chi)
+    return out
+
+
+def dead_reckon(state: FloatArray, dt_s: float) -> FloatArray:
+    """``state`` [V, psi, x, y] (4,) flown on ``dt_s`` seconds at constant speed and heading."""
+    out = np.array(state, dtype=np.float64)
+    out[IX] += dt_s * out[IV] * np.cos(out[IPSI])
+    out[IY] += dt_s * out[IV] * np.sin(out[IPSI])
+    return out
 
 
 @dataclass(frozen=True)
@@ -135,6 +236,7 @@ class StepResult:
     mode: str | None  # how it follows its leader (None for the leader)
     outbox: tuple[PeerReport, ...]
     mode_changes: tuple[ModeChange, ...]
+    desired: FloatArray  # (N+1, 2) the desired outputs y_d over the horizon the solver tracked
 
 
 def _no_timer() -> float:
@@ -160,10 +262,33 @@ class VehicleBrain:
         self._warm: FloatArray | None = None
         self._mode: str | None = None
         self._umax = np.asarray(config.problem.u_max, dtype=float)
+        # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
+        self._last_known: tuple[int, FloatArray] | None = None
+        self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
+        self._lost_phase: str | None = None
 
     @property
     def mode(self) -> str | None:
         return self._mode
+
+    @property
+    def lost_phase(self) -> str | None:
+        """In mode "lost": "straight" (leader never known), "hold" or "orbit"; otherwise None."""
+        return self._lost_phase
+
+    @property
+    def leader_last_known(self) -> tuple[int, FloatArray] | None:
+        """``(time_ms, state (4,))``: the leader as last known (a fresh report or a track), or None."""
+        if self._last_known is None:
+            return None
+        return self._last_known[0], self._last_known[1].copy()
+
+    @property
+    def orbit(self) -> tuple[FloatArray, float, float] | None:
+        """The orbit being flown, ``(centre (2,), speed_mps, entry_course_rad)``, or None."""
+        if self._orbit is None:
+            return None
+        return self._orbit[0].copy(), self._orbit[1], self._orbit[2]
 
     def step(self, time_ms: int, readings: Readings, inbox: Sequence[PeerReport]) -> StepResult:
         cfg = self.config
@@ -191,8 +316,7 @@ class VehicleBrain:
             )
         else:
             assert cfg.follows is not None and cfg.slot_m is not None
-            mode, leader_traj = self._leader_future(time_ms, x_hat)
-            y_ref = slot_positions(leader_traj, cfg.slot_m) if mode != LOST else leader_traj[:, IX : IY + 1]
+            mode, y_ref = self._follow(time_ms, x_hat)
             if mode != self._mode:
                 changes.append(ModeChange(time_ms, cfg.sysid, cfg.follows, mode))
             self._mode = mode
@@ -207,19 +331,50 @@ class VehicleBrain:
         clipped = bool(np.any(np.abs(u0) > self._umax))
         self._u_prev = command
         report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
-        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes))
+        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref)
 
-    def _leader_future(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
-        """How to follow the leader now, and its predicted trajectory (N+1, 4)."""
+    def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
+        """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
         cfg = self.config
-        assert cfg.follows is not None
+        assert cfg.follows is not None and cfg.slot_m is not None
         n = cfg.problem.horizon
         r = self._reports.get(cfg.follows)
         timeout_ms = int(round(cfg.link_timeout_s * 1000.0))
+        mode: str | None = None
+        leader_traj: FloatArray | None = None
         if r is not None and time_ms - r.time_ms <= timeout_ms:
             age = (time_ms - r.time_ms) // cfg.tick_ms
-            return COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
-        track = self._bank.estimate(cfg.follows)
-        if track is not None:
-            return RADAR, predict_constant(track[0], n, cfg.ts)
-        return LOST, predict_constant(x_hat, n, cfg.ts)
+            mode, leader_traj = COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
+        else:
+            track = self._bank.estimate(cfg.follows)
+            if track is not None:
+                mode, leader_traj = RADAR, predict_constant(track[0], n, cfg.ts)
+        if mode is not None and leader_traj is not None:
+            self._last_known = (time_ms, leader_traj[0].copy())
+            self._orbit = None
+            self._lost_phase = None
+            return mode, slot_positions(leader_traj, cfg.slot_m)
+        return LOST, self._lost_reference(time_ms, x_hat)
+
+    def _lost_reference(self, time_ms: int, x_hat: FloatArray) -> FloatArray:
+        """Desired outputs (N+1, 2) with the leader lost: straight on, hold, or orbit (module doc)."""
+        cfg = self.config
+        assert cfg.slot_m is not None
+        n, ts = cfg.problem.horizon, cfg.ts
+        if self._last_known is None:  # never knew the leader: fly on straight
+            self._lost_phase = STRAIGHT
+            straight: FloatArray = predict_constant(x_hat, n, ts)[:, IX : IY + 1]
+            return straight
+        known_ms, leader = self._last_known
+        if time_ms - known_ms < int(round(cfg.lost_hold_s * 1000.0)):
+            self._lost_phase = HOLD
+            now = dead_reckon(leader, (time_ms - known_ms) / 1000.0)
+            return slot_positions(predict_constant(now, n, ts), cfg.slot_m)
+        if self._orbit is None:  # the hold ends here: orbit about this point at this speed
+            lo, hi = cfg.problem.v_bounds
+            fastest = min(hi, float(np.sqrt(cfg.problem.u_max[1] * cfg.orbit_radius_m)))
+            speed = float(np.clip(x_hat[IV], min(lo, fastest), fastest))
+            self._orbit = (np.array(x_hat[IX : IY + 1], dtype=np.float64), speed, float(x_hat[IPSI]))
+        self._lost_phase = ORBIT
+        centre, speed, entry = self._orbit
+        return orbit_positions(centre, cfg.orbit_radius_m, x_hat[IX : IY + 1], speed, n, ts, entry)
