@@ -1,16 +1,21 @@
-"""Faults: the lost-leader behaviour (hold, then orbit).
+"""Faults: the lost-leader behaviour (hold, then orbit) and a seeded v2v fault soak.
 
 The lost leader is tested on the brain itself: :meth:`VehicleBrain.step` is fed
 synthetic readings (its own noisy sensors on a truth integrated here with
 ``model.plant_step``, the radar return of the leader while it lives) and the
-leader's reports, which stop when its process dies.
+leader's reports, which stop when its process dies. The soak flies the paper
+scenario in process (``simulate``) under kill/restore cycles of every v2v link,
+packet loss and latency, and prints one JSON line of figures per case
+(``pytest -s`` shows them).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,9 +23,11 @@ import pytest
 from sitl_formation.estimation import predict_constant
 from sitl_formation.guidance import slot_position, slot_positions
 from sitl_formation.messages import PeerReport
+from sitl_formation.metrics import summarize
 from sitl_formation.model import IPSI, IV, IX, IY, plant_step
-from sitl_formation.scenario import LostLeaderConfig, load_scenario
+from sitl_formation.scenario import LinkFault, LostLeaderConfig, Scenario, load_scenario
 from sitl_formation.sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
+from sitl_formation.simulate import simulate
 from sitl_formation.vehicle import (
     BrainConfig,
     Readings,
@@ -327,3 +334,87 @@ def test_lost_leader_flight_repeats_exactly() -> None:
     a, b = (fly_wingman(cfg, 8.0, lambda t: t < 2000, lambda t: False) for _ in range(2))
     assert all(np.array_equal(x.command, y.command) and x.phase == y.phase for x, y in zip(a, b))
     assert any(t.phase == "orbit" for t in a)
+
+
+# --------------------------------------------------------------------------- the soak
+
+BOUND_M = 30.0  # every wingman within this of its slot after the join-up, in every case
+
+
+def _all_links(at_s: float, action: str) -> LinkFault:
+    return LinkFault(at_s=at_s, action=action)  # type: ignore[arg-type]
+
+
+def kill_restore_cycles(first_s: float = 25.0, n: int = 20, down_s: float = 5.0) -> tuple[LinkFault, ...]:
+    """``n`` kills of every v2v link for ``down_s``, each followed by 5-10 s of link (5, 6, ... 10, 5, ...)."""
+    out: list[LinkFault] = []
+    t = first_s
+    for i in range(n):
+        out += [_all_links(t, "kill"), _all_links(t + down_s, "restore")]
+        t += down_s + 5.0 + (i % 6)
+    return tuple(out)
+
+
+def _figures(case: str, summary: dict[str, Any]) -> dict[str, Any]:
+    wingmen = [v for v in summary["vehicles"] if v["role"] == "wingman"]
+    return {
+        "case": case,
+        "wingmen": {
+            str(v["sysid"]): {
+                "formation_error_rms_m": round(v["formation_error_rms_m"], 3),
+                "formation_error_max_m": round(v["formation_error_max_m"], 3),
+                "mode_changes": len(v["mode_changes"]),
+            }
+            for v in wingmen
+        },
+    }
+
+
+def _soak(case: str, sc: Scenario) -> dict[str, Any]:
+    summary = summarize(simulate(sc))
+    print(json.dumps(_figures(case, summary)))
+    for v in summary["vehicles"]:
+        if v["role"] == "wingman":
+            assert v["formation_error_max_m"] <= BOUND_M, (case, v["sysid"], v["formation_error_max_m"])
+            assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"])), (case, v)
+            assert all(c["mode"] != "lost" for c in v["mode_changes"] if c["t_s"] > 1.0), (case, v["mode_changes"])
+    return summary
+
+
+def test_soak_20_kill_restore_cycles_of_every_link() -> None:
+    sc = load_scenario("paper", overrides={"duration_s": 300.0})
+    faults = kill_restore_cycles()
+    sc = sc.with_faults(faults)  # the paper's own kill at 30 s is replaced
+    assert len([f for f in sc.faults if f.action == "kill"]) == 20 and sc.faults[-1].at_s < 300.0
+    summary = _soak("kill_restore_x20", sc)
+    limit_s = sc.estimation.link_timeout_s + 0.1 + 1e-9
+    kills = [f.at_s for f in faults if f.action == "kill"]
+    restores = [f.at_s for f in faults if f.action == "restore"]
+    for v in (v for v in summary["vehicles"] if v["role"] == "wingman"):
+        changes = [(c["t_s"], c["mode"]) for c in v["mode_changes"]]
+        assert changes[:2] == [(0.0, "lost"), (0.1, "comm")]
+        # after that, exactly one switch to radar per kill and one back to comm per restore, in turn
+        assert [m for _, m in changes[2:]] == ["radar", "comm"] * len(kills)
+        for (t_radar, _), (t_comm, _), kill, restore in zip(changes[2::2], changes[3::2], kills, restores):
+            assert kill < t_radar <= kill + limit_s
+            assert restore < t_comm <= restore + 0.2 + 1e-9  # the first report after a restore lands a tick later
+
+
+SOAK_CASES = [
+    ("loss_10pct", {"link.loss": 0.1}),
+    ("loss_30pct", {"link.loss": 0.3}),
+    ("loss_50pct", {"link.loss": 0.5}),
+    ("latency_0.1s", {"link.latency_s": 0.1}),
+    ("latency_0.5s", {"link.latency_s": 0.5}),
+]
+
+
+@pytest.mark.parametrize(("case", "link"), SOAK_CASES, ids=[c[0] for c in SOAK_CASES])
+def test_soak_loss_and_latency(case: str, link: dict[str, float]) -> None:
+    sc = load_scenario("paper", overrides={"duration_s": 120.0, **link}).with_faults(())  # the link is never killed
+    summary = _soak(case, sc)
+    for v in (v for v in summary["vehicles"] if v["role"] == "wingman"):
+        assert v["v2v_delivered"] > 0
+        if case == "latency_0.5s":  # every report arrives exactly link_timeout_s old: still on the link
+            assert [c["mode"] for c in v["mode_changes"] if c["t_s"] > 0.5] == []
+            assert v["mode_changes"][-1] == {"t_s": 0.5, "peer": 1, "mode": "comm"}  # the first report lands
