@@ -189,15 +189,16 @@ class Launcher:
             ground_argv.append("--no-twin")
         if c.gcs:
             ground_argv += ["--gcs", c.gcs]
+        # Everything starts at once: a vehicle's imports and JIT warm-up take longer than the ground needs to
+        # listen, and a vehicle that connects early retries until the ground answers (or its timeout).
         ground = self.start("ground", ground_argv)
-        self.wait_ready([ground])
         lockstep_wait = "5.0" if c.clock == "lockstep" else "0"
         vehicles = [
             self.start(f"vehicle-{s}", ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s),
                                         "--lockstep-wait", lockstep_wait])
             for s in self.sysids
         ]
-        self.wait_ready(vehicles)
+        self.wait_ready([ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id}))
         rc = ground.proc.wait()
