@@ -16,6 +16,7 @@ from sitl_formation.errors import ScenarioError
 from sitl_formation.scenario import (
     ControlConfig,
     EstimationConfig,
+    FormationConfig,
     Home,
     LeaderPath,
     LinkConfig,
@@ -144,10 +145,12 @@ def test_paper_toml_shows_every_field() -> None:
     keys |= set(re.findall(r"\b([a-z_0-9]+)\s*=", text))  # keys of inline tables
     toml_names = {"from_sysid": "from", "to_sysid": "to"}
     classes = (Scenario, Home, ControlConfig, EstimationConfig, NoiseConfig, LeaderPath, PathSegment,
-               VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig)  # fmt: skip
+               VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
-              "start", "source", "lost_leader"}  # fmt: skip
+              "start", "source", "lost_leader", "formation"}  # fmt: skip
     assert re.search(r"^\[lost_leader\]", text, flags=re.M)
+    assert re.search(r"^# \[formation\]$", text, flags=re.M)  # documented, commented out: paper lists its wingmen
+    assert load_scenario("paper").formation is None
     for cls in classes:
         for f in dataclasses.fields(cls):
             if f.name not in tables:
