@@ -103,7 +103,7 @@ def edit(old: str, new: str, count: int = 1) -> str:
 
 
 def test_packaged_scenarios_lists_paper() -> None:
-    assert packaged_scenarios() == ["paper"]
+    assert packaged_scenarios() == ["paper", "vee-10", "vee-50"]
 
 
 def test_paper_has_what_the_paper_says() -> None:
@@ -341,7 +341,9 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_unknown_name_lists_packaged() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("papr")
-    assert str(info.value) == "papr: scenario: neither a packaged scenario (paper) nor a file (did you mean 'paper'?)"
+    assert str(info.value) == (
+        "papr: scenario: neither a packaged scenario (paper, vee-10, vee-50) nor a file (did you mean 'paper'?)"
+    )
 
 
 def test_not_utf8(tmp_path: Path) -> None:
