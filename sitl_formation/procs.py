@@ -40,13 +40,19 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
     if spec.transport == "zenoh":
         from .transport.zenoh_bus import ZenohBus
 
-        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen, config_file=spec.zenoh_config,
+        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen,
+                        config_file=zenoh_config_for(spec.zenoh_config, sysid),
                         connect_timeout_s=spec.connect_timeout_s if spec.connect else None)
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 
         return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes))
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
+
+
+def zenoh_config_for(path: str | None, sysid: int) -> str | None:
+    """``path`` with every ``{sysid}`` replaced by ``sysid``: one pattern gives each process its own file."""
+    return path.replace("{sysid}", str(sysid)) if path else path
 
 
 def ready_line(role: str, sysid: int) -> str:
@@ -63,7 +69,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
     p.add_argument("--udp-base-port", type=int, default=0, help="first port of the UDP layout")
-    p.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed through")
+    p.add_argument("--zenoh-config",
+                   help="a zenoh JSON5 configuration file handed through ({sysid} in the path: this process's sysid)")
     p.add_argument("--run-id", default="default", help="names this flight on the bus")
     p.add_argument("--key-file", type=Path, help="signing key file (else $SITL_FORMATION_KEY; else unsigned)")
 

@@ -183,8 +183,21 @@ def build_config(
     return config
 
 
+def _endpoints_in(config: Any, key: str, fallback: Sequence[str]) -> tuple[str, ...]:
+    """The endpoints ``config`` really has at ``key`` (a config file may have replaced ours), for messages."""
+    try:
+        value = json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return tuple(fallback)
+    if isinstance(value, dict):  # zenoh's per-mode form: {"router": [...], "peer": [...]}
+        value = [ep for eps in value.values() for ep in (eps or [])]
+    return tuple(str(ep) for ep in value) if isinstance(value, list) else tuple(fallback)
+
+
 def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s: float | None) -> Any:
     """``zenoh.open`` with its errors turned into ``OSError`` s that name the endpoint."""
+    listen = _endpoints_in(config, "listen/endpoints", listen)
+    connect = _endpoints_in(config, "connect/endpoints", connect)
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
@@ -196,7 +209,7 @@ def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s:
             raise TimeoutError(
                 errno.ETIMEDOUT,
                 f"zenoh: the connect endpoints {', '.join(connect)} did not all answer within {timeout_s} s "
-                "(is the rendezvous/router running?)",
+                "(is the rendezvous/router running, and does it accept this session's credentials?)",
             ) from None
         raise OSError(f"zenoh could not open a session (listen={list(listen)}, connect={list(connect)}): "
                       f"{_first_line(exc)}") from None
