@@ -70,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened")
     lk.add_argument("--run-id", help="the flight (default: the newest running)")
     lk.add_argument("--timeout", type=float, default=5.0, help="s to wait for the ground to take the command")
+    lk.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
 
     rp = sub.add_parser("report", help="rebuild a run's summary, Table I and figures from its logs, or compare two runs")
     rp.add_argument("run_dir", type=Path, help="a run folder (flight.tlog, events.jsonl)")
@@ -82,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
     mo.add_argument("--connect", help="a zenoh endpoint of the flight (another machine); needs --run-id")
     mo.add_argument("--once", action="store_true", help="print one snapshot and exit")
     mo.add_argument("--json", action="store_true", help="as JSON (with --once: one object; else one per line)")
+    mo.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
 
     sub.add_parser("scenarios", help="list the packaged scenarios")
     return p
@@ -246,7 +248,7 @@ def cmd_link(args: argparse.Namespace) -> int:
 
     try:
         msg = send_link_command(args.run_id, args.action, args.src, args.dst, args.loss, args.latency, args.hard,
-                                args.timeout)
+                                args.timeout, args.zenoh_config)
     except (LookupError, TimeoutError, ValueError) as e:
         print(f"sitl-formation link: {e}", file=sys.stderr)
         return EXIT_FAIL if isinstance(e, TimeoutError) else EXIT_USAGE
@@ -280,7 +282,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         if not args.run_id:
             print("sitl-formation monitor: --connect: give the flight's --run-id too", file=sys.stderr)
             return EXIT_USAGE
-        spec = BusSpec("zenoh", args.run_id, (), connect=(args.connect,), connect_timeout_s=3.0)
+        spec = BusSpec("zenoh", args.run_id, (), connect=(args.connect,), connect_timeout_s=3.0,
+                       zenoh_config=args.zenoh_config)
     else:
         try:
             info = find_run(args.run_id)
@@ -288,7 +291,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             print(f"sitl-formation monitor: {e}", file=sys.stderr)
             return EXIT_FAIL
         spec = BusSpec(info["transport"], info["run_id"], tuple(info["sysids"]), connect=tuple(info.get("connect") or ()),
-                       udp_base_port=int(info.get("udp_base_port") or 0), connect_timeout_s=3.0)
+                       udp_base_port=int(info.get("udp_base_port") or 0), connect_timeout_s=3.0,
+                       zenoh_config=args.zenoh_config)
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
         bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))

@@ -40,11 +40,12 @@ def link_command(action: str, src: int | None, dst: int | None, loss: float, lat
 
 
 def send_link_command(run_id: str | None, action: str, src: int | None, dst: int | None, loss: float,
-                      latency_s: float, hard: bool, timeout_s: float = 5.0) -> str:
+                      latency_s: float, hard: bool, timeout_s: float = 5.0, zenoh_config: str | None = None) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
     info = find_run(run_id)
     spec = BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
-                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0))
+                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0),
+                   zenoh_config=zenoh_config)
     acked = threading.Event()
     applied: dict[str, Any] = {}
 
