@@ -22,6 +22,24 @@ solved by the backward DDP/LQR recursion restricted at each stage to the free
 inputs, then a forward pass on the linear dynamics. Gauss-Newton = the same
 with the lambda terms dropped (always positive definite since R > 0).
 
+Separation from other vehicles (optional ``others`` (N+1, M, 2), predicted
+positions ``o_k,j``; rows with a NaN are skipped): a stage cost of the
+position only, for k = 1..N,
+
+    sep_k(p) = 1/2 w sum_j max(0, d_safe - d_kj)^2,   e = p_k - o_k,j,  d = ||e||,
+    d sep/dp = -w (d_safe - d) e/d,
+    d2 sep/dp2 = w [e e'/d^2 - (d_safe - d)/d (I - e e'/d^2)]     (d < d_safe),
+
+added to lambda_k (x, y entries) and to Qxx_k (a 2x2 block); Gauss-Newton keeps
+only ``w e e'/d^2``. For d < SEP_D_EPS the direction e/d is replaced by the
+fixed (1, 0) and only the Gauss-Newton block is used (the curvature term is
+unbounded there). ``objective``, ``gradient`` and ``newton_direction`` take
+``others`` as an optional last argument, the solvers come as ``newton_solve``
+/ ``costate_solve`` (without) and ``newton_solve_sep`` / ``costate_solve_sep``
+(with): numba prunes the ``others is not None`` branches when ``others`` is
+omitted or None, so the kernels without it compile to the code without the
+term.
+
 All kernels are compiled lazily on first call (``cache=True`` when numba can
 find a writable cache directory, silently without a disk cache otherwise).
 """
@@ -58,7 +76,9 @@ P_MUMAX = 18
 P_KKTTOL = 19
 P_CMAXIT = 20
 P_NMMEM = 21
-NPAR = 22
+P_DSAFE = 22  # sep_min_m * sep_margin: the separation penalty starts below this distance
+P_SEPW = 23  # sep_weight
+NPAR = 24
 
 # Layout of the info array the solver kernels fill.
 I_COST = 0
@@ -71,13 +91,15 @@ I_VIOL = 6
 I_NGN = 7  # newton: iterations that fell back to Gauss-Newton; costate: outer (KKT) rounds
 I_MU1 = 8
 I_MU2 = 9
-NINFO = 10
+I_DMIN = 10  # smallest predicted distance to another vehicle over k = 1..N (inf: none)
+NINFO = 11
 
 V_FLOOR = 1e-3  # a rollout with V_k below this is rejected (infinite objective)
 ARMIJO_SIGMA = 1e-4
 ARMIJO_BETA = 0.5
 MAX_BACKTRACK = 40
 MAX_FLAT = 3
+SEP_D_EPS = 1e-6  # below this distance (m) the separation gradient uses a fixed direction
 
 
 def _make_jit() -> Callable[[Callable[..., Any]], Any]:
@@ -127,8 +149,86 @@ def rollout(x0, u, ts, xs):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def objective(xs, u, yref, par):  # type: ignore[no-untyped-def]
-    """(J of eq. (3), speed-band penalty) for states xs and inputs u."""
+def _sep_cost(px, py, others, k, dsafe):  # type: ignore[no-untyped-def]
+    """sum_j max(0, d_safe - d_kj)^2 at position (px, py) (NaN rows skipped: d2 < . is False)."""
+    dsafe2 = dsafe * dsafe
+    acc = 0.0
+    for j in range(others.shape[1]):
+        ex = px - others[k, j, 0]
+        ey = py - others[k, j, 1]
+        d2 = ex * ex + ey * ey
+        if d2 < dsafe2:
+            gap = dsafe - math.sqrt(d2)
+            acc += gap * gap
+    return acc
+
+
+@_jit
+def _sep_grad(px, py, others, k, dsafe):  # type: ignore[no-untyped-def]
+    """d/dp of 1/2 sum_j max(0, d_safe - d_kj)^2 (without the weight w)."""
+    dsafe2 = dsafe * dsafe
+    gx = 0.0
+    gy = 0.0
+    for j in range(others.shape[1]):
+        ex = px - others[k, j, 0]
+        ey = py - others[k, j, 1]
+        d2 = ex * ex + ey * ey
+        if d2 < dsafe2:
+            d = math.sqrt(d2)
+            gap = dsafe - d
+            if d < SEP_D_EPS:
+                gx -= gap
+            else:
+                gx -= gap * ex / d
+                gy -= gap * ey / d
+    return gx, gy
+
+
+@_jit
+def _sep_hess(px, py, others, k, dsafe, exact):  # type: ignore[no-untyped-def]
+    """(hxx, hxy, hyy) of 1/2 sum_j max(0, d_safe - d_kj)^2 (without w); Gauss-Newton part if not exact."""
+    dsafe2 = dsafe * dsafe
+    hxx = 0.0
+    hxy = 0.0
+    hyy = 0.0
+    for j in range(others.shape[1]):
+        ex = px - others[k, j, 0]
+        ey = py - others[k, j, 1]
+        d2 = ex * ex + ey * ey
+        if d2 < dsafe2:
+            d = math.sqrt(d2)
+            if d < SEP_D_EPS:
+                hxx += 1.0
+                continue
+            nx = ex / d
+            ny = ey / d
+            # n n' - c (I - n n') = (1 + c) n n' - c I,  c = (d_safe - d) / d
+            c = (dsafe - d) / d if exact else 0.0
+            hxx += (1.0 + c) * nx * nx - c
+            hxy += (1.0 + c) * nx * ny
+            hyy += (1.0 + c) * ny * ny - c
+    return hxx, hxy, hyy
+
+
+@_jit
+def min_separation(xs, others):  # type: ignore[no-untyped-def]
+    """Smallest ||p_k - o_k,j|| over k = 1..N and the rows with a prediction (inf if none)."""
+    best = np.inf
+    for k in range(1, xs.shape[0]):
+        px = xs[k, 2]
+        py = xs[k, 3]
+        for j in range(others.shape[1]):
+            ex = px - others[k, j, 0]
+            ey = py - others[k, j, 1]
+            d2 = ex * ex + ey * ey
+            if d2 < best:
+                best = d2
+    return math.sqrt(best)
+
+
+@_jit
+def objective(xs, u, yref, par, others=None):  # type: ignore[no-untyped-def]
+    """(J of eq. (3), penalties: speed band (+ separation with ``others``)) for states xs and inputs u."""
     n = u.shape[0]
     q1 = par[P_Q1]
     q2 = par[P_Q2]
@@ -151,7 +251,14 @@ def objective(xs, u, yref, par):  # type: ignore[no-untyped-def]
             pen += (v - vmax) * (v - vmax)
         elif v < vmin:
             pen += (vmin - v) * (vmin - v)
-    return 0.5 * cost, 0.5 * par[P_VPEN] * pen
+    pen = 0.5 * par[P_VPEN] * pen
+    if others is not None:
+        dsafe = par[P_DSAFE]
+        sep = 0.0
+        for k in range(1, n + 1):
+            sep += _sep_cost(xs[k, 2], xs[k, 3], others, k, dsafe)
+        pen += 0.5 * par[P_SEPW] * sep
+    return 0.5 * cost, pen
 
 
 @_jit
@@ -171,8 +278,8 @@ def _d2pen(v, vmin, vmax, vpen):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def gradient(xs, u, yref, par, lam, g):  # type: ignore[no-untyped-def]
-    """Costates lam[k] = lambda_k (k = 1..N) and the gradient g (N, 2) of J + pen."""
+def gradient(xs, u, yref, par, lam, g, others=None):  # type: ignore[no-untyped-def]
+    """Costates lam[k] = lambda_k (k = 1..N) and the gradient g (N, 2) of J + pen (+ separation)."""
     n = u.shape[0]
     ts = par[P_TS]
     q1 = par[P_Q1]
@@ -186,6 +293,12 @@ def gradient(xs, u, yref, par, lam, g):  # type: ignore[no-untyped-def]
     lp = 0.0
     lx = -par[P_P1] * (yref[n, 0] - xs[n, 2])
     ly = -par[P_P2] * (yref[n, 1] - xs[n, 3])
+    if others is not None:
+        dsafe = par[P_DSAFE]
+        sepw = par[P_SEPW]
+        sx, sy = _sep_grad(xs[n, 2], xs[n, 3], others, n, dsafe)
+        lx += sepw * sx
+        ly += sepw * sy
     lam[n, 0] = lv
     lam[n, 1] = lp
     lam[n, 2] = lx
@@ -203,6 +316,10 @@ def gradient(xs, u, yref, par, lam, g):  # type: ignore[no-untyped-def]
         npsi = lp + ts * v * (c * ly - s * lx)
         lx = lx - q1 * (yref[k, 0] - xs[k, 2])
         ly = ly - q2 * (yref[k, 1] - xs[k, 3])
+        if others is not None:
+            sx, sy = _sep_grad(xs[k, 2], xs[k, 3], others, k, dsafe)
+            lx += sepw * sx
+            ly += sepw * sy
         lv = nv
         lp = npsi
         lam[k, 0] = lv
@@ -212,11 +329,12 @@ def gradient(xs, u, yref, par, lam, g):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d):  # type: ignore[no-untyped-def]
+def newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d, others=None):  # type: ignore[no-untyped-def]
     """Newton (exact=True) or Gauss-Newton direction on the free inputs into d (N, 2).
 
     ``free`` (N, 2) bool; non-free components get d = 0 here. Returns False if a
     stage's reduced Quu is not positive definite (only possible when exact).
+    ``others``: the separation blocks (exact, or their Gauss-Newton part) join Qxx.
     """
     n = u.shape[0]
     ts = par[P_TS]
@@ -237,6 +355,14 @@ def newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d):  # type: i
     S[0, 0] = _d2pen(xs[n, 0], vmin, vmax, vpen)
     S[2, 2] = par[P_P1]
     S[3, 3] = par[P_P2]
+    if others is not None:
+        dsafe = par[P_DSAFE]
+        sepw = par[P_SEPW]
+        hxx, hxy, hyy = _sep_hess(xs[n, 2], xs[n, 3], others, n, dsafe, exact)
+        S[2, 2] += sepw * hxx
+        S[2, 3] += sepw * hxy
+        S[3, 2] += sepw * hxy
+        S[3, 3] += sepw * hyy
     for i in range(4):
         A[i, i] = 1.0
     for k in range(n - 1, -1, -1):
@@ -269,6 +395,12 @@ def newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d):  # type: i
         Qxx[0, 0] += _d2pen(v, vmin, vmax, vpen)
         Qxx[2, 2] += q1
         Qxx[3, 3] += q2
+        if others is not None:  # (a bare `is not None` test: numba prunes it when omitted)
+            if k > 0:
+                hxx, hxy, hyy = _sep_hess(xs[k, 2], xs[k, 3], others, k, dsafe, exact)
+                Qxx[2, 2] += sepw * hxx
+                Qxx[2, 3] += sepw * hxy
+                Qxx[3, 3] += sepw * hyy
         for j in range(4):
             Qux[0, j] = b0 * SA[0, j]
             Qux[1, j] = b1 * SA[1, j]
@@ -400,6 +532,18 @@ def box_violation(u, par):  # type: ignore[no-untyped-def]
 
 @_jit
 def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
+    """:func:`_newton_solve` without others (the kernels without the separation term)."""
+    _newton_solve(x0, yref, u, par, xs, info, None)
+
+
+@_jit
+def newton_solve_sep(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyped-def]
+    """:func:`_newton_solve` with others (N+1, M, 2)."""
+    _newton_solve(x0, yref, u, par, xs, info, others)
+
+
+@_jit
+def _newton_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyped-def]
     """Bertsekas' projected Newton on the 2N inputs; u (N, 2) in: start (in the box), out: solution.
 
     Per iteration: gradient by costates; epsilon-active set I+ (eps = min(eps0,
@@ -411,6 +555,8 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     no step passes the line search, or after MAX_FLAT accepted steps in a row
     that decreased f by no more than the rounding slack (tol below what f can
     resolve; converged only if the tol test then holds). Fills xs (N+1, 4), info.
+    ``others`` (N+1, M, 2): with the separation term (module docstring); None:
+    without it (the branches on it are pruned at compile time).
     """
     n = u.shape[0]
     ts = par[P_TS]
@@ -428,7 +574,7 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     kgain = np.empty((n, 2, 4))
     kff = np.empty((n, 2))
     rollout(x0, u, ts, xs)
-    cost, pen = objective(xs, u, yref, par)
+    cost, pen = objective(xs, u, yref, par, others)
     f = cost + pen
     c_t = cost
     p_t = pen
@@ -440,7 +586,7 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     converged = False
     pinf = 0.0
     while True:
-        gradient(xs, u, yref, par, lam, g)
+        gradient(xs, u, yref, par, lam, g, others)
         pinf, p2 = projected_gradient(u, g, par)
         if pinf <= tol:
             converged = True
@@ -456,7 +602,7 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
         accepted = False
         for mode in range(2):
             exact = mode == 0
-            ok = newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d)
+            ok = newton_direction(xs, u, lam, g, free, par, exact, kgain, kff, d, others)
             if not ok:
                 continue
             if not exact:
@@ -480,7 +626,7 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
                         else:
                             pred += g[k, j] * (u[k, j] - ut)
                 if rollout(x0, u_t, ts, xs_t):
-                    c_t, p_t = objective(xs_t, u_t, yref, par)
+                    c_t, p_t = objective(xs_t, u_t, yref, par, others)
                     f_t = c_t + p_t
                     if f - f_t >= ARMIJO_SIGMA * pred - slack:
                         accepted = True
@@ -507,7 +653,7 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
         f = f_t
         it += 1
         if n_flat >= MAX_FLAT:
-            gradient(xs, u, yref, par, lam, g)
+            gradient(xs, u, yref, par, lam, g, others)
             pinf, p2 = projected_gradient(u, g, par)
             converged = pinf <= tol
             break
@@ -521,6 +667,9 @@ def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     info[I_NGN] = n_gn
     info[I_MU1] = 0.0
     info[I_MU2] = 0.0
+    info[I_DMIN] = np.inf
+    if others is not None:
+        info[I_DMIN] = min_separation(xs, others)
 
 
 @_jit
@@ -556,6 +705,18 @@ def _kkt_gradient(u, mu1, mu2, par, g):  # type: ignore[no-untyped-def]
 
 @_jit
 def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
+    """:func:`_costate_solve` without others (the kernels without the separation term)."""
+    _costate_solve(x0, yref, u, par, xs, info, None)
+
+
+@_jit
+def costate_solve_sep(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyped-def]
+    """:func:`_costate_solve` with others (N+1, M, 2)."""
+    _costate_solve(x0, yref, u, par, xs, info, others)
+
+
+@_jit
+def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyped-def]
     """The paper's costate gradient method (its Ref. 2) with the KKT penalty of eq. (5)-(6).
 
     Minimizes J_a = J + pen + sum mu_j Qc q_j^2 by steepest descent on u with
@@ -567,6 +728,8 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     iteration cap. Then, while some input exceeds its
     bound by more than kkt_tol, mu_j *= kkt_growth (up to kkt_mu_max) and the
     descent resumes from the current u. Fills xs, info; u in/out.
+    ``others`` (N+1, M, 2): with the separation term (module docstring); None:
+    without it.
     """
     n = u.shape[0]
     ts = par[P_TS]
@@ -586,7 +749,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     g = np.empty((n, 2))
     g_prev = np.empty((n, 2))
     rollout(x0, u, ts, xs)
-    cost, pen = objective(xs, u, yref, par)
+    cost, pen = objective(xs, u, yref, par, others)
     c_t = cost
     p_t = pen
     it = 0
@@ -597,7 +760,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     while True:
         rounds += 1
         f = cost + pen + _kkt_objective(u, mu1, mu2, par)
-        gradient(xs, u, yref, par, lam, g)
+        gradient(xs, u, yref, par, lam, g, others)
         _kkt_gradient(u, mu1, mu2, par, g)
         alpha = 1e-2
         have_prev = False
@@ -636,7 +799,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
                     u_t[k, 0] = u[k, 0] - alpha * g[k, 0]
                     u_t[k, 1] = u[k, 1] - alpha * g[k, 1]
                 if rollout(x0, u_t, ts, xs_t):
-                    c_t, p_t = objective(xs_t, u_t, yref, par)
+                    c_t, p_t = objective(xs_t, u_t, yref, par, others)
                     f_t = c_t + p_t + _kkt_objective(u_t, mu1, mu2, par)
                     if f_t <= f_ref - ARMIJO_SIGMA * alpha * gg:
                         accepted = True
@@ -663,7 +826,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
             fhist[ih] = f
             cost = c_t
             pen = p_t
-            gradient(xs, u, yref, par, lam, g)
+            gradient(xs, u, yref, par, lam, g, others)
             _kkt_gradient(u, mu1, mu2, par, g)
             if 0.0 <= decrease < epsilon * max(abs(f), 1.0):
                 inner_done = True
@@ -685,7 +848,7 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
             break
     viol = box_violation(u, par)
     # the box-KKT residual of the true problem (without the KKT penalty)
-    gradient(xs, u, yref, par, lam, g)
+    gradient(xs, u, yref, par, lam, g, others)
     pinf, _p2 = projected_gradient(u, g, par)
     kkt = _kkt_objective(u, mu1, mu2, par)
     info[I_COST] = cost
@@ -698,3 +861,6 @@ def costate_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     info[I_NGN] = rounds
     info[I_MU1] = mu1
     info[I_MU2] = mu2
+    info[I_DMIN] = np.inf
+    if others is not None:
+        info[I_DMIN] = min_separation(xs, others)

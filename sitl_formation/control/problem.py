@@ -22,12 +22,38 @@ Constraints
           pen(u) = 1/2 v_penalty sum_{k=1}^{N} (max(0, V_k - v_max)^2 + max(0, v_min - V_k)^2)
 
       (``V_k = V_0 + Ts sum_{i<k} u1_i`` is linear in ``u``.)
+    * separation from other vehicles (issue 5; only when ``solve`` is given
+      ``others``, the predicted positions ``o_k,j`` (N+1, M, 2) of M other
+      vehicles), a soft penalty for k = 1..N::
 
-Both solvers minimize the same ``J + pen`` over the box: ``"newton"`` treats the
-box exactly (projection), ``"costate"`` with the KKT penalty of eq. (5)-(6).
-``Solution.cost`` is always ``J`` of eq. (3) alone; ``Solution.objective`` adds
-the speed penalty (and, for ``"costate"``, the KKT penalty with its final
-weights).
+          sep(u) = 1/2 sep_weight sum_{k=1}^{N} sum_j max(0, d_safe - ||p_k - o_k,j||)^2,
+          d_safe = sep_margin * sep_min_m,      p_k = [x_k, y_k],
+
+      The documented minimum distance is ``sep_min_m`` (d_min, default 15 m);
+      the penalty acts on ``d_safe`` = 1.5 d_min by default, so the controller
+      starts to push away before d_min is reached and the unavoidable
+      penetration of a soft penalty is spent in the margin: with the default
+      weight 100 the predicted distance stays >= 0.9 d_min in the tests (head-on
+      crossing of another vehicle's path). It is not a hard guarantee: a
+      tracking error large enough (e.g. two slots less than d_min apart) buys
+      its way in, the penalty gradient ``sep_weight * (d_safe - d)`` per stage
+      against the tracking weights. A row of ``others`` with a NaN (no
+      prediction of vehicle j at step k) is skipped; ``others[0]`` is not
+      used (``p_0`` is given). ``sep_weight = 0`` switches the term off.
+      The term is not convex (pass left or right): the solvers find a local
+      minimum, the side depending on the start. An exactly symmetric
+      head-on (the other vehicle's predictions exactly on a straight
+      predicted path, nothing else breaking the symmetry) is a saddle: the
+      gradient has no lateral part, and the wingman holds back at about
+      d_safe instead of passing (safe, but it does not join); half a metre
+      of asymmetry is enough to pass.
+
+Both solvers minimize the same ``J + pen (+ sep)`` over the box: ``"newton"``
+treats the box exactly (projection), ``"costate"`` with the KKT penalty of
+eq. (5)-(6).
+``Solution.cost`` is always ``J`` of eq. (3) alone (the tracking cost);
+``Solution.objective`` adds the speed penalty, the separation penalty (with
+``others``) and, for ``"costate"``, the KKT penalty with its final weights.
 """
 
 from __future__ import annotations
@@ -103,6 +129,11 @@ class NMPTCProblem:
         nonmonotone line search of Grippo, Lampariello and Lucidi, which lets
         the Barzilai-Borwein steps through; 1 = monotone Armijo). The cost
         variation in the stop test is that of one iteration.
+
+    Separation (used only when ``solve`` gets ``others``; module docstring):
+        ``sep_min_m``: the documented minimum distance d_min (m, > 0);
+        ``sep_margin``: d_safe = ``sep_margin * sep_min_m`` is where the penalty
+        starts (>= 1); ``sep_weight``: its weight (>= 0, 0 = off).
     """
 
     horizon: int = 50
@@ -126,6 +157,10 @@ class NMPTCProblem:
     kkt_tol: float = 1e-3
     costate_max_iter: int = 20000
     costate_memory: int = 10
+    # separation from other vehicles (issue 5)
+    sep_min_m: float = 15.0
+    sep_weight: float = 100.0
+    sep_margin: float = 1.5
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -173,6 +208,18 @@ class NMPTCProblem:
         s(self, "max_iter", _integer("max_iter", self.max_iter, 1))
         s(self, "costate_max_iter", _integer("costate_max_iter", self.costate_max_iter, 1))
         s(self, "costate_memory", _integer("costate_memory", self.costate_memory, 1))
+        dmin = _number("sep_min_m", self.sep_min_m)
+        if dmin <= 0.0:
+            raise ValueError(f"NMPTCProblem.sep_min_m: must be > 0, got {dmin}")
+        s(self, "sep_min_m", dmin)
+        sw = _number("sep_weight", self.sep_weight)
+        if sw < 0.0:
+            raise ValueError(f"NMPTCProblem.sep_weight: must be >= 0, got {sw}")
+        s(self, "sep_weight", sw)
+        sm = _number("sep_margin", self.sep_margin)
+        if sm < 1.0:
+            raise ValueError(f"NMPTCProblem.sep_margin: must be >= 1, got {sm}")
+        s(self, "sep_margin", sm)
         # not a dataclass field: dataclasses.asdict/fields/replace see only the settings
         s(self, "_params", self._pack())
 
@@ -199,6 +246,8 @@ class NMPTCProblem:
         par[kn.P_KKTTOL] = self.kkt_tol
         par[kn.P_CMAXIT] = self.costate_max_iter
         par[kn.P_NMMEM] = self.costate_memory
+        par[kn.P_DSAFE] = self.sep_safe_m
+        par[kn.P_SEPW] = self.sep_weight
         par.setflags(write=False)
         return par
 
@@ -207,6 +256,11 @@ class NMPTCProblem:
         """The problem packed as the flat float64 array the numba kernels take (read-only)."""
         par: FloatArray = self.__dict__["_params"]
         return par
+
+    @property
+    def sep_safe_m(self) -> float:
+        """d_safe = ``sep_margin * sep_min_m``: the distance below which the separation penalty acts (m)."""
+        return self.sep_margin * self.sep_min_m
 
     @property
     def lower(self) -> FloatArray:
@@ -224,14 +278,18 @@ class Solution:
     """A solver's answer for one NMPTC problem (arrays are read-only).
 
     ``u`` (N, 2) inputs; ``x`` (N+1, 4) states predicted by the design model
-    under ``u``; ``cost`` J of eq. (3); ``objective`` the minimized function:
-    ``J`` + speed-band penalty (+ the KKT penalty of eq. (5) with the final
-    weights for ``"costate"``); ``iterations``; ``converged`` whether the
+    under ``u``; ``cost`` J of eq. (3) (tracking only); ``objective`` the
+    minimized function: ``J`` + speed-band penalty + separation penalty (with
+    ``others``) (+ the KKT penalty of eq. (5) with the final weights for
+    ``"costate"``); ``iterations``; ``converged`` whether the
     solver's own stopping rule was met (``"costate"``: and the box is violated
     by at most ``kkt_tol``); ``projected_gradient_inf`` = ``||u - P(u - g)||_inf``
-    with ``g`` the gradient of ``J`` + speed penalty (the box-KKT residual of the
-    problem, whichever solver); ``box_violation`` = ``max(0, max_kj |u_kj| -
-    u_max_j)`` (0 for ``"newton"``, may be > 0 for ``"costate"``: clip before use).
+    with ``g`` the gradient of ``J`` + speed (+ separation) penalty (the
+    box-KKT residual of the problem, whichever solver); ``box_violation`` =
+    ``max(0, max_kj |u_kj| - u_max_j)`` (0 for ``"newton"``, may be > 0 for
+    ``"costate"``: clip before use); ``min_separation_m``: the smallest
+    predicted distance ``||p_k - o_k,j||`` over k = 1..N and the rows of
+    ``others`` with a prediction (``inf`` without ``others``).
     """
 
     u: FloatArray
@@ -243,3 +301,4 @@ class Solution:
     projected_gradient_inf: float
     solver: str = "newton"
     box_violation: float = 0.0
+    min_separation_m: float = math.inf
