@@ -4,7 +4,9 @@ Problem (:class:`NMPTCProblem`): minimize the tracking cost of eq. (3) over the
 input sequence ``u_0..u_{N-1}``, the states following the Euler design model of
 eq. (2) (single shooting), subject to the input box of eq. (4) and to the
 paper's speed "state saturation" ``v_min <= V_k <= v_max`` (k = 1..N) as a soft
-quadratic penalty. Solvers (:func:`solve`):
+quadratic penalty, and, given the predicted positions of other vehicles
+(``others``), a soft separation penalty that keeps ``sep_min_m`` (d_min) from
+them (issue 5). Solvers (:func:`solve`):
 
 * ``"newton"`` (default): projected Newton with the exact Hessian by a Riccati
   recursion; the box exactly.
@@ -20,6 +22,8 @@ Usage::
     warmup()                                # JIT compile at start-up
     sol = solve(problem, x0, y_ref, warm)   # x0 (4,), y_ref (N+1, 2), warm (N, 2) | None
     u_cmd = sol.u[0]; warm = shift_inputs(sol.u)
+    sol = solve(problem, x0, y_ref, warm, others)  # others (N+1, M, 2) | None, NaN = no prediction
+    sol.min_separation_m                    # closest predicted approach to another vehicle
 """
 
 from sitl_formation.control.problem import NMPTCProblem, Solution

@@ -11,6 +11,14 @@ with the gradient from the costates, the box of eq. (4) as the KKT penalty of
 eq. (5)-(6) with heuristic weight growth, stop on the cost variation. Its
 ``u`` may exceed the box slightly (``Solution.box_violation``); callers clip.
 
+Both take the optional predicted positions of other vehicles (``others``) and
+then add the separation penalty (issue 5; :mod:`~sitl_formation.control.problem`)
+to the objective, its exact gradient to the costates and, for ``"newton"``, its
+exact 2x2 Hessian blocks to the Riccati recursion (its Gauss-Newton part in the
+fallback); the cost is O(N M) per evaluation. Without ``others`` (or with
+``sep_weight = 0``, M = 0, or no prediction at all) the kernels are the ones
+without the term, exactly as fast as before it existed.
+
 The kernels compile on first use; call :func:`warmup` at process start-up to
 pay the JIT cost (about a few seconds, less with the on-disk numba cache) there.
 """
@@ -38,12 +46,32 @@ def _as_array(name: str, value: object, shape: tuple[int, ...]) -> FloatArray:
     return arr
 
 
-def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None = None) -> Solution:
+def _as_others(value: object, n: int) -> FloatArray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise SolverError(f"others: not a float array ({err})") from None
+    if arr.ndim != 3 or arr.shape[0] != n + 1 or arr.shape[2] != 2:
+        raise SolverError(f"others: shape {arr.shape}, expected ({n + 1}, M, 2)")
+    if np.isinf(arr).any():
+        raise SolverError("others: contains infinite values (NaN marks a missing prediction)")
+    return arr
+
+
+def solve(
+    problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None = None, others: object | None = None
+) -> Solution:
     """Solve the NMPTC problem from state ``x0`` (4,) for desired positions ``y_ref`` (N+1, 2).
 
     ``warm`` (N, 2): initial inputs (clipped into the box), zeros if None.
+    ``others`` (N+1, M, 2) or None: predicted positions ``[x, y]`` of M other
+    vehicles at k = 0..N, for the separation penalty (M = 0 allowed; a row
+    with a NaN = no prediction of that vehicle at that k, skipped; row k = 0
+    unused). The caller chooses which vehicles to pass (e.g. those within
+    some radius); the cost per iteration grows as N M.
     Raises :class:`~sitl_formation.errors.SolverError` on wrong shapes,
-    non-finite data, a non-positive speed ``x0[0]`` or a non-finite result.
+    non-finite data (``others``: infinite values), a non-positive speed
+    ``x0[0]`` or a non-finite result.
     """
     n = problem.horizon
     x0a = _as_array("x0", x0, (4,))
@@ -57,6 +85,7 @@ def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None 
         # a fresh C-contiguous copy: a Fortran-ordered or strided input would
         # otherwise make numba compile another specialization mid-flight
         u = np.ascontiguousarray(np.clip(_as_array("warm", warm, (n, 2)), -umax, umax))
+    oth = None if others is None else _as_others(others, n)
     # The problem is invariant under a translation of the plane: solve it in
     # coordinates centred on the current position. Far from the origin (km)
     # this keeps ytil = y_ref - y exact to ~1e-14 m instead of ~1e-12 m, which
@@ -67,25 +96,40 @@ def solve(problem: NMPTCProblem, x0: object, y_ref: object, warm: object | None 
     yr = np.ascontiguousarray(yr - origin)
     xs = np.empty((n + 1, 4))
     info = np.empty(kn.NINFO)
-    if problem.solver == "newton":
-        kn.newton_solve(x0c, yr, u, problem.params, xs, info)
+    if oth is not None:
+        # (a fresh C-contiguous array in the centred frame; NaN stays NaN)
+        oth = np.ascontiguousarray(oth - origin)
+        if oth.shape[1] == 0 or np.isnan(oth[1:]).all():
+            oth = None  # nothing to keep away from: the kernels without the term
+    if oth is not None and problem.sep_weight > 0.0:
+        if problem.solver == "newton":
+            kn.newton_solve_sep(x0c, yr, u, problem.params, xs, info, oth)
+        else:
+            kn.costate_solve_sep(x0c, yr, u, problem.params, xs, info, oth)
     else:
-        kn.costate_solve(x0c, yr, u, problem.params, xs, info)
+        if problem.solver == "newton":
+            kn.newton_solve(x0c, yr, u, problem.params, xs, info)
+        else:
+            kn.costate_solve(x0c, yr, u, problem.params, xs, info)
+        if oth is not None:  # sep_weight = 0: no term, but still report the distance
+            info[kn.I_DMIN] = kn.min_separation(xs, oth)
     xs[:, 2:4] += origin
     if not (np.isfinite(info[: kn.I_VIOL + 1]).all() and np.isfinite(u).all() and np.isfinite(xs).all()):
         raise SolverError(f"{problem.solver}: non-finite result")
     u.setflags(write=False)
     xs.setflags(write=False)
+    res = info.tolist()  # Python floats in one call (cheaper than one float() per entry)
     return Solution(
         u=u,
         x=xs,
-        cost=float(info[kn.I_COST]),
-        objective=float(info[kn.I_OBJ]),
-        iterations=int(info[kn.I_ITER]),
-        converged=bool(info[kn.I_CONV] != 0.0),
-        projected_gradient_inf=float(info[kn.I_PGINF]),
+        cost=res[kn.I_COST],
+        objective=res[kn.I_OBJ],
+        iterations=int(res[kn.I_ITER]),
+        converged=res[kn.I_CONV] != 0.0,
+        projected_gradient_inf=res[kn.I_PGINF],
         solver=problem.solver,
-        box_violation=float(info[kn.I_VIOL]),
+        box_violation=res[kn.I_VIOL],
+        min_separation_m=res[kn.I_DMIN],
     )
 
 
@@ -100,13 +144,21 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-def warmup() -> None:
-    """Compile (or load from the numba cache) every kernel once on a tiny problem."""
+def warmup(separation: bool = True) -> None:
+    """Compile (or load from the numba cache) every kernel once on a tiny problem.
+
+    ``separation``: also the kernels with ``others`` (the separation term;
+    without a disk cache they double the compile time, about 5 s more).
+    """
     x0 = np.array([20.0, 0.1, 0.0, 0.0])
+    # one other vehicle close to the path (the separation term active), one row without a prediction
+    others = np.array([[[4.0, 2.0], [np.nan, np.nan]]] * 4)
     for solver in ("newton", "costate"):
         prob = NMPTCProblem(horizon=3, solver=solver, max_iter=3, costate_max_iter=3)
         y_ref = np.column_stack([np.linspace(0.0, 6.0, 4), np.full(4, 1.0)])
         solve(prob, x0, y_ref, np.ones((3, 2)))
+        if separation:
+            solve(prob, x0, y_ref, np.ones((3, 2)), others)
     prob = NMPTCProblem(horizon=3)
     n = prob.horizon
     u = np.zeros((n, 2))
@@ -121,3 +173,11 @@ def warmup() -> None:
     kn.newton_direction(xs, u, lam, g, free, prob.params, True, np.empty((n, 2, 4)), np.empty((n, 2)), np.empty((n, 2)))
     kn.projected_gradient(u, g, prob.params)
     kn.box_violation(u, prob.params)
+    if not separation:
+        return
+    kn.objective(xs, u, y_ref, prob.params, others)
+    kn.gradient(xs, u, y_ref, prob.params, lam, g, others)
+    kn.newton_direction(
+        xs, u, lam, g, free, prob.params, True, np.empty((n, 2, 4)), np.empty((n, 2)), np.empty((n, 2)), others
+    )
+    kn.min_separation(xs, others)
