@@ -1,7 +1,7 @@
 """Independent reference solver for the NMPTC problem: scipy L-BFGS-B, pure numpy.
 
 Same problem as :mod:`sitl_formation.control.problem` (eq. (3) + the speed-band
-penalty, dynamics eq. (2) by single shooting, the box of eq. (4) as L-BFGS-B
+penalty (+ the separation penalty with ``others``), dynamics eq. (2) by single shooting, the box of eq. (4) as L-BFGS-B
 bounds), with its own vectorized rollout and costate gradient (no numba, no
 code shared with the kernels). Slow (tens to hundreds of milliseconds); for
 tests and benchmarks only.
@@ -14,6 +14,8 @@ reverse cumulative sums of terms that only involve later costates.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.optimize import minimize  # type: ignore[import-untyped, unused-ignore]
@@ -44,10 +46,32 @@ def _rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
     return xs
 
 
+def _separation(problem: NMPTCProblem, pos: FloatArray, others: FloatArray) -> tuple[float, FloatArray]:
+    """(separation penalty, its gradient (N, 2)) at positions p_k = pos[k - 1], k = 1..N; others (N+1, M, 2)."""
+    dsafe = problem.sep_margin * problem.sep_min_m
+    w = problem.sep_weight
+    e = pos[:, None, :] - others[1:]  # (N, M, 2)
+    with np.errstate(invalid="ignore"):
+        dist = np.hypot(e[..., 0], e[..., 1])
+        act = dist < dsafe  # False where NaN (no prediction)
+        tiny = dist < 1e-6  # the kernels' SEP_D_EPS: a fixed direction (1, 0)
+    gap = np.where(act, dsafe - np.where(act, dist, 0.0), 0.0)
+    pen = 0.5 * w * float(np.sum(gap * gap))
+    safe_d = np.where(act & ~tiny, dist, 1.0)
+    unit = np.where(act[..., None], e, 0.0) / safe_d[..., None]
+    unit[tiny] = (1.0, 0.0)
+    grad = -w * np.sum(gap[..., None] * unit, axis=1)
+    return pen, grad
+
+
 def reference_objective_and_gradient(
-    problem: NMPTCProblem, x0: FloatArray, y_ref: FloatArray, u: FloatArray
+    problem: NMPTCProblem, x0: FloatArray, y_ref: FloatArray, u: FloatArray, others: FloatArray | None = None
 ) -> tuple[float, float, FloatArray, FloatArray]:
-    """(J of eq. (3), speed penalty, gradient (N, 2) of J + penalty, states (N+1, 4)) at ``u``."""
+    """(J of eq. (3), penalties, gradient (N, 2) of J + penalties, states (N+1, 4)) at ``u``.
+
+    The penalties are the speed band's, plus the separation penalty when
+    ``others`` (N+1, M, 2) is given (NaN rows skipped).
+    """
     ts = problem.ts
     n = u.shape[0]
     q = np.asarray(problem.q)
@@ -67,6 +91,10 @@ def reference_objective_and_gradient(
     dpen = problem.v_penalty * (hi - lo)  # dpen/dV_k, k = 1..N
     # costates lambda_k, k = 1..N (index k of these arrays; index 0 unused)
     h = -w * e  # dL/d(x, y) at k (and dphi at N)
+    if others is not None and problem.sep_weight > 0.0:
+        sep, sep_grad = _separation(problem, xs[1:, 2:4], np.asarray(others, dtype=np.float64))
+        pen += sep
+        h[1:] += sep_grad
     lxy = np.zeros((n + 1, 2))
     lxy[1:] = np.column_stack([_rcumsum(h[1:, 0]), _rcumsum(h[1:, 1])])
     vk, pk, u2k = v[1:n], xs[1:n, 1], u[1:n, 1]  # k = 1..N-1
@@ -92,8 +120,12 @@ def solve_reference(
     *,
     tol: float = 1e-10,
     max_iter: int = 50000,
+    others: object | None = None,
 ) -> Solution:
-    """Minimize J + speed penalty over the box by L-BFGS-B (gtol = ``tol``, ftol = ``tol`` * 1e-3).
+    """Minimize J + penalties over the box by L-BFGS-B (gtol = ``tol``, ftol = ``tol`` * 1e-3).
+
+    ``others`` (N+1, M, 2): predicted positions of other vehicles, as for
+    :func:`~sitl_formation.control.solve` (the separation penalty).
 
     ``converged``: L-BFGS-B reported success (usually its ftol test: the objective
     is flat to working precision) or ``||u - P(u - g)||_inf <= 1e3 tol``. Its
@@ -113,6 +145,12 @@ def solve_reference(
     x0a = x0a.copy()
     x0a[2:4] = 0.0
     yr = yr - origin
+    oth = None
+    if others is not None:
+        oth = np.asarray(others, dtype=np.float64)
+        if oth.ndim != 3 or oth.shape[0] != n + 1 or oth.shape[2] != 2 or np.isinf(oth).any():
+            raise SolverError(f"others: shape {oth.shape}, expected ({n + 1}, M, 2), no inf")
+        oth = oth - origin
     umax = np.asarray(problem.u_max)
     u0 = np.zeros((n, 2)) if warm is None else np.clip(np.asarray(warm, dtype=np.float64), -umax, umax)
     if u0.shape != (n, 2) or not np.isfinite(u0).all():
@@ -124,7 +162,7 @@ def solve_reference(
         vmin_reach = x0a[0] + problem.ts * np.concatenate([[0.0], np.cumsum(u[:-1, 0])])
         if np.min(vmin_reach) <= 1e-3:
             return 1e30, np.zeros_like(z)
-        c, pn, g, _ = reference_objective_and_gradient(problem, x0a, yr, u)
+        c, pn, g, _ = reference_objective_and_gradient(problem, x0a, yr, u, oth)
         return c + pn, g.ravel()
 
     bounds = [(-umax[j], umax[j]) for _ in range(n) for j in range(2)]
@@ -137,8 +175,14 @@ def solve_reference(
         options={"maxiter": max_iter, "maxfun": 4 * max_iter, "ftol": tol * 1e-3, "gtol": tol, "maxcor": 30},
     )
     u = np.clip(np.asarray(res.x, dtype=np.float64).reshape(n, 2), -umax, umax)
-    cost, pen, g, xs = reference_objective_and_gradient(problem, x0a, yr, u)
+    cost, pen, g, xs = reference_objective_and_gradient(problem, x0a, yr, u, oth)
     pg = float(np.max(np.abs(u - np.clip(u - g, -umax, umax))))
+    dmin = math.inf
+    if oth is not None:
+        with np.errstate(invalid="ignore"):
+            dist = np.hypot(*np.moveaxis(xs[1:, None, 2:4] - oth[1:], -1, 0))
+        if not np.isnan(dist).all():
+            dmin = float(np.nanmin(dist))
     xs[:, 2:4] += origin
     u.setflags(write=False)
     xs.setflags(write=False)
@@ -152,4 +196,5 @@ def solve_reference(
         projected_gradient_inf=pg,
         solver="reference",
         box_violation=0.0,
+        min_separation_m=dmin,
     )
