@@ -89,12 +89,13 @@ class GroundProcess:
         self.wall0 = time.monotonic()  # the flight's start, reset when it starts
         self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
         self.lockstep_timeouts = 0
+        self.bad_ticks: dict[str, int] = {}  # sim/tick messages each vehicle refused (its last done)
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
         try:
             sysid = int(json.loads(data)["sysid"])
-        except (ValueError, KeyError, TypeError, RecursionError):
+        except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
             return
         with self.sh.lock:
@@ -106,7 +107,7 @@ class GroundProcess:
         try:
             msg = json.loads(data)
             sysid, k = int(msg["sysid"]), int(msg["k"])
-        except (ValueError, KeyError, TypeError, RecursionError):
+        except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
             return
         if sysid not in self.ids or not 0 <= k < self.n or not _valid_done(msg):
@@ -142,9 +143,11 @@ class GroundProcess:
             for key in ("from", "to"):
                 if msg.get(key) is not None and (not isinstance(msg[key], int) or isinstance(msg[key], bool)):
                     raise ValueError(f"bad {key}")
-            for key in ("loss", "latency_s"):
-                if msg.get(key) is not None and not (isinstance(msg[key], (int, float)) and msg[key] >= 0):
+            for key, top in (("loss", 1.0), ("latency_s", MAX_LATENCY_S)):
+                if msg.get(key) is not None and not (_finite(msg[key]) and 0 <= msg[key] <= top):
                     raise ValueError(f"bad {key}")
+            if not isinstance(msg.get("id"), (str, int, float, type(None))):
+                raise ValueError("bad id")  # it goes into a set
             sysids = msg.get("sysids")
             if sysids is not None and not (isinstance(sysids, list) and all(isinstance(x, int) for x in sysids)):
                 raise ValueError("bad sysids")
@@ -313,6 +316,7 @@ class GroundProcess:
             for key in v2v:
                 v2v[key] += int(msg.get("v2v", {}).get(key, 0))
         self.lockstep_timeouts = sum(int(msg.get("lockstep_timeouts", 0)) for msg in last.values())
+        self.bad_ticks = {str(s): int(msg.get("bad_ticks", 0)) for s, msg in sorted(last.items())}
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
                                self.runtime_events, v2v, self.wall_s)
 
@@ -377,7 +381,7 @@ class GroundProcess:
         if isinstance(clock, RealTimeClock):
             summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
         summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
-                               "sim": {"rejected": self.sh.bad}}
+                               "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks}}
         twin = None
         if self.cfg.twin and self.sc.faults:  # the communication-based twin, in process, with its own log
             twin_record, twin = fly(comm_twin(self.sc), self.cfg.solver)
@@ -396,8 +400,20 @@ def _preload_reporting() -> None:
     import sitl_formation.report  # noqa: F401
 
 
+MAX_LATENCY_S = 1e6
+"""The largest link latency a runtime command may ask for (its ms must stay a finite float)."""
+_INT_MAX = 2**53
+"""Ints beyond this do not survive the float() the record and the log apply (and math.isfinite raises)."""
+
+
 def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if isinstance(v, int) and not isinstance(v, bool):
+        return -_INT_MAX <= v <= _INT_MAX
+    return isinstance(v, float) and math.isfinite(v)
+
+
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and -_INT_MAX <= v <= _INT_MAX
 
 
 def _valid_done(msg: Any) -> bool:
@@ -405,9 +421,12 @@ def _valid_done(msg: Any) -> bool:
     try:
         vectors = all(len(msg[k]) == n and all(_finite(v) for v in msg[k])
                       for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
-        changes = all(isinstance(c, dict) and isinstance(c.get("time_ms"), int) and isinstance(c.get("peer"), int)
+        changes = all(isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
                       and c.get("mode") in MODE_CODES for c in msg["mode_changes"])
-        return bool(vectors and changes and isinstance(msg["iterations"], int) and isinstance(msg["delivered"], int)
+        v2v = msg.get("v2v", {})
+        counts = isinstance(v2v, dict) and all(_int(v2v.get(k, 0)) for k in ("sent", "delivered", "dropped")) and all(
+            _int(msg.get(k, 0)) for k in ("rejected", "lockstep_timeouts", "bad_ticks"))
+        return bool(vectors and changes and counts and _int(msg["iterations"]) and _int(msg["delivered"])
                     and _finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
                     and msg["mode"] in MODE_CODES)
     except (KeyError, TypeError):

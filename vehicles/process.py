@@ -122,8 +122,8 @@ class VehicleProcess:
     def on_tick(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            ok = _valid_tick(msg)
-        except (ValueError, RecursionError):
+            ok = _valid_tick(msg) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
+        except (ValueError, RecursionError, OverflowError):  # OverflowError: math.isfinite of a huge int
             ok = False
         if not ok:
             self.bad_ticks += 1
