@@ -9,6 +9,7 @@ that was still connecting; the ground ignores repeats by the command's id.
 from __future__ import annotations
 
 import json
+import math
 import secrets
 import threading
 import time
@@ -23,10 +24,10 @@ def link_command(action: str, src: int | None, dst: int | None, loss: float, lat
     """The control message; raises ValueError naming a bad option."""
     if action not in ("kill", "restore", "degrade"):
         raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
-    if not 0.0 <= loss <= 1.0:
+    if not (math.isfinite(loss) and 0.0 <= loss <= 1.0):
         raise ValueError(f"--loss: must be in [0, 1], got {loss}")
-    if latency_s < 0.0:
-        raise ValueError(f"--latency: must be >= 0, got {latency_s}")
+    if not (math.isfinite(latency_s) and 0.0 <= latency_s <= 3600.0):
+        raise ValueError(f"--latency: must be in [0, 3600] s, got {latency_s}")
     if action == "degrade" and loss == 0.0 and latency_s == 0.0:
         raise ValueError("degrade: give --loss or --latency")
     if hard and action == "degrade":

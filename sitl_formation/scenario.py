@@ -50,6 +50,9 @@ to the value shown, which is the paper's::
     max_iter = 100                 # integer >= 1
     costate_epsilon = 1e-10        # > 0
     costate_max_iter = 20000       # integer >= 1
+    sep_min_m = 15.0               # > 0: the minimum distance wingmen keep from every other vehicle
+    sep_weight = 100.0             # >= 0: weight of the separation penalty (0: off)
+    sep_margin = 1.5               # >= 1: the penalty acts below sep_margin * sep_min_m
 
     [estimation]
     p0_lambda = 10.0               # P(0) = lambda I, > 0
@@ -251,6 +254,9 @@ class ControlConfig:
     max_iter: int = 100
     costate_epsilon: float = 1e-10
     costate_max_iter: int = 20000
+    sep_min_m: float = 15.0
+    sep_weight: float = 100.0
+    sep_margin: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -915,6 +921,8 @@ _VEHICLE_KEYS = _field_names(VehicleSpec)
 _FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
 _RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
 _FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
+MAX_LATENCY_S = 3600.0
+"""The longest radio latency a scenario may ask for (beyond it a flight has no link in any sense)."""
 _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
@@ -983,6 +991,9 @@ def _control(t: _Table) -> ControlConfig:
         max_iter=t.integer("max_iter", d.max_iter, ge=1),
         costate_epsilon=t.number("costate_epsilon", d.costate_epsilon, gt=0.0),
         costate_max_iter=t.integer("costate_max_iter", d.costate_max_iter, ge=1),
+        sep_min_m=t.number("sep_min_m", d.sep_min_m, gt=0.0),
+        sep_weight=t.number("sep_weight", d.sep_weight, ge=0.0),
+        sep_margin=t.number("sep_margin", d.sep_margin, ge=1.0),
     )
 
 
@@ -1010,7 +1021,8 @@ def _noise(t: _Table) -> NoiseConfig:
 
 def _link(t: _Table) -> LinkConfig:
     d = LinkConfig()
-    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=1.0), latency_s=t.number("latency_s", d.latency_s, ge=0.0))
+    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=1.0),
+                      latency_s=t.number("latency_s", d.latency_s, ge=0.0, le=MAX_LATENCY_S))
 
 
 def _lost_leader(t: _Table, control: ControlConfig) -> LostLeaderConfig:
@@ -1252,5 +1264,5 @@ def _check_fault(source: str, path: str, f: LinkFault, duration_s: float, sysids
         raise fail("to", f"the link from {f.from_sysid} to itself")
     if not 0.0 <= f.loss <= 1.0:
         raise fail("loss", f"must be in [0, 1], got {_fmt(f.loss)}")
-    if not (f.latency_s >= 0.0 and math.isfinite(f.latency_s)):
-        raise fail("latency_s", f"must be >= 0, got {_fmt(f.latency_s)}")
+    if not (0.0 <= f.latency_s <= MAX_LATENCY_S and math.isfinite(f.latency_s)):
+        raise fail("latency_s", f"must be in [0, {MAX_LATENCY_S:g}] s, got {_fmt(f.latency_s)}")

@@ -48,6 +48,9 @@ from .scenario import Scenario
 from .sensors import OwnSensorNoise, own_measurement_cov
 
 COMM, RADAR, LOST = "comm", "radar", "lost"
+
+SEPARATION_RADIUS_M = 300.0
+"""A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""
 STRAIGHT, HOLD, ORBIT = "straight", "hold", "orbit"
 """Phases of the "lost" mode: nothing ever known of the leader, dead-reckoning its last track, orbiting."""
 
@@ -104,6 +107,9 @@ def nmptc_problem(scenario: Scenario, solver: str | None = None) -> NMPTCProblem
         max_iter=c.max_iter,
         epsilon=c.costate_epsilon,
         costate_max_iter=c.costate_max_iter,
+        sep_min_m=c.sep_min_m,
+        sep_weight=c.sep_weight,
+        sep_margin=c.sep_margin,
     )
 
 
@@ -321,9 +327,11 @@ class VehicleBrain:
                 changes.append(ModeChange(time_ms, cfg.sysid, cfg.follows, mode))
             self._mode = mode
 
-        # Solve the NMPTC problem (eq. 3-6), warm-started from the shifted last plan.
+        # Solve the NMPTC problem (eq. 3-6), warm-started from the shifted last plan; a wingman also keeps
+        # its distance from every vehicle it knows of nearby (the separation term).
+        others = self._others(time_ms, x_hat) if cfg.role == "wingman" and cfg.problem.sep_weight > 0 else None
         t0 = self._timer()
-        sol = solve(cfg.problem, x_hat, y_ref, warm=self._warm)
+        sol = solve(cfg.problem, x_hat, y_ref, warm=self._warm, others=others)
         solve_time = self._timer() - t0
         self._warm = shift_inputs(sol.u)
         u0 = sol.u[0]
@@ -332,6 +340,30 @@ class VehicleBrain:
         self._u_prev = command
         report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
         return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref)
+
+    def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
+        """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.
+
+        From a fresh report (its plan), else from the radar track (constant speed and heading), as for
+        the leader; vehicles known neither way are not avoided.
+        """
+        cfg = self.config
+        n = cfg.problem.horizon
+        timeout_ms = int(round(cfg.link_timeout_s * 1000.0))
+        preds = []
+        for s in sorted((set(self._reports) | set(self._bank.ids)) - {cfg.sysid}):
+            r = self._reports.get(s)
+            if r is not None and time_ms - r.time_ms <= timeout_ms:
+                age = (time_ms - r.time_ms) // cfg.tick_ms
+                traj = predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
+            else:
+                track = self._bank.estimate(s)
+                if track is None:
+                    continue
+                traj = predict_constant(track[0], n, cfg.ts)
+            if float(np.hypot(*(traj[0, IX : IY + 1] - x_hat[IX : IY + 1]))) <= SEPARATION_RADIUS_M:
+                preds.append(traj[:, IX : IY + 1])
+        return np.stack(preds, axis=1) if preds else None
 
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
