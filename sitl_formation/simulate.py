@@ -77,6 +77,34 @@ class FlightRecord:
     wall_time_s: float = 0.0
 
 
+class VehicleSim:
+    """What a host adds to a brain: the vehicle's true plant and its sensors, with their seeded streams.
+
+    ``simulate`` and the UAV process both use it, so a vehicle's noise is the same draw wherever it flies.
+    """
+
+    def __init__(self, scenario: Scenario, sysid: int) -> None:
+        n = scenario.noise
+        self.sysid = sysid
+        self.ts = scenario.ts_s
+        self.rng = {p: np.random.default_rng([scenario.seed, p, sysid]) for p in (PLANT, OWN_SENSORS, RADAR)}
+        self.own_noise = OwnSensorNoise(n.gps_std_m, n.speed_std_mps, n.heading_std_rad)
+        self.radar_cfg = RadarConfig(n.radar_std_m, n.radar_range_m)
+        self.w_std = np.asarray(n.process_std, dtype=float)
+        self.x: FloatArray = initial_state(scenario, sysid)
+
+    def readings(self, other_ids: np.ndarray, other_pos: FloatArray) -> Readings:
+        """Own sensors on the true state, and the radar on the others' true positions (K,), (K, 2)."""
+        z = own_measurement(self.x, self.own_noise, self.rng[OWN_SENSORS])
+        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], other_ids, other_pos, self.radar_cfg, self.rng[RADAR])
+        return Readings(z, r_ids, r_z)
+
+    def advance(self, command: FloatArray) -> FloatArray:
+        """Fly the plant one sample under ``command``; the new true state."""
+        self.x = plant_step(self.x, command, self.ts, self.w_std, self.rng[PLANT])
+        return self.x
+
+
 def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     """The leader's reference positions (n, 2) at times ``t_s``."""
     lp = scenario.leader_path
@@ -100,17 +128,9 @@ def simulate(
     n = scenario.n_steps
     specs = scenario.vehicles
     ids = np.array([v.sysid for v in specs], dtype=int)
-    seed = scenario.seed
-    noise = scenario.noise
-    own_noise = OwnSensorNoise(noise.gps_std_m, noise.speed_std_mps, noise.heading_std_rad)
-    radar_cfg = RadarConfig(noise.radar_std_m, noise.radar_range_m)
-    w_std = np.asarray(noise.process_std, dtype=float)
-
     brains = {v.sysid: VehicleBrain(brain_config(scenario, v.sysid, solver), timer) for v in specs}
-    rngs = {
-        v.sysid: {p: np.random.default_rng([seed, p, v.sysid]) for p in (PLANT, OWN_SENSORS, RADAR)} for v in specs
-    }
-    radio = RadioModel(ids.tolist(), seed, scenario.link.loss, scenario.link.latency_s)
+    sims = {v.sysid: VehicleSim(scenario, v.sysid) for v in specs}
+    radio = RadioModel(ids.tolist(), scenario.seed, scenario.link.loss, scenario.link.latency_s)
     bus: MemoryBus[PeerReport] = MemoryBus(radio, tick_ms)
     traces = {
         v.sysid: VehicleTrace(
@@ -129,7 +149,7 @@ def simulate(
         )
         for v in specs
     }
-    x_true = np.stack([initial_state(scenario, int(s)) for s in ids])  # (M, 4), row i is ids[i]
+    x_true = np.stack([sims[int(s)].x for s in ids])  # (M, 4), row i is ids[i]: the sim plane
     for i, s in enumerate(ids):
         traces[int(s)].x_true[0] = x_true[i]
     faults = sorted(scenario.faults, key=lambda f: f.at_s)
@@ -148,11 +168,8 @@ def simulate(
         for i, s in enumerate(ids):
             sid = int(s)
             others = ids != s
-            z = own_measurement(x_true[i], own_noise, rngs[sid][OWN_SENSORS])
-            r_ids, r_z = radar_measurements(
-                x_true[i, IX : IY + 1], ids[others], x_true[others, IX : IY + 1], radar_cfg, rngs[sid][RADAR]
-            )
-            res = brains[sid].step(t_ms, Readings(z, r_ids, r_z), inboxes[sid])
+            readings = sims[sid].readings(ids[others], x_true[others, IX : IY + 1])
+            res = brains[sid].step(t_ms, readings, inboxes[sid])
             for rep in res.outbox:
                 bus.broadcast(sid, rep, t_ms)
             tr = traces[sid]
@@ -166,7 +183,7 @@ def simulate(
             tr.mode_changes.extend(res.mode_changes)
             commands[i] = res.command
         for i, s in enumerate(ids):
-            x_true[i] = plant_step(x_true[i], commands[i], ts, w_std, rngs[int(s)][PLANT])
+            x_true[i] = sims[int(s)].advance(commands[i])
             traces[int(s)].x_true[k + 1] = x_true[i]
         if progress is not None:
             progress(k + 1, n)

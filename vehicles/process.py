@@ -40,14 +40,13 @@ import numpy as np
 from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
-from sitl_formation.model import IX, IY, plant_step
+from sitl_formation.model import IX, IY
 from sitl_formation.procs import BusSpec, open_bus, ready_line
-from sitl_formation.scenario import Scenario, initial_state
-from sitl_formation.sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
-from sitl_formation.simulate import OWN_SENSORS, PLANT, RADAR
+from sitl_formation.scenario import Scenario
+from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
 from sitl_formation.transport.bus import Bus
-from sitl_formation.vehicle import Readings, VehicleBrain, brain_config
+from sitl_formation.vehicle import VehicleBrain, brain_config
 
 
 @dataclass(frozen=True)
@@ -79,12 +78,7 @@ class VehicleProcess:
         self.ids = np.array([v.sysid for v in sc.vehicles], dtype=int)
         self.peers = [int(s) for s in self.ids if s != cfg.sysid]
         self.brain = VehicleBrain(brain_config(sc, cfg.sysid, cfg.solver), time.perf_counter)
-        self.rng = {p: np.random.default_rng([sc.seed, p, cfg.sysid]) for p in (PLANT, OWN_SENSORS, RADAR)}
-        n = sc.noise
-        self.own_noise = OwnSensorNoise(n.gps_std_m, n.speed_std_mps, n.heading_std_rad)
-        self.radar_cfg = RadarConfig(n.radar_std_m, n.radar_range_m)
-        self.w_std = np.asarray(n.process_std, dtype=float)
-        self.x = initial_state(sc, cfg.sysid)
+        self.sim = VehicleSim(sc, cfg.sysid)  # the plant and sensors, with simulate's random streams
         self.radio = RadioModel(self.ids.tolist(), sc.seed, sc.link.loss, sc.link.latency_s)
         self.faults = sorted(sc.faults, key=lambda f: f.at_s)
         self.next_fault = 0
@@ -205,10 +199,7 @@ class VehicleProcess:
         states = tick["states"]
         others = [p for p in self.peers if str(p) in states]
         pos = np.array([states[str(p)][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
-        z = own_measurement(self.x, self.own_noise, self.rng[OWN_SENSORS])
-        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], np.array(others, dtype=int), pos, self.radar_cfg,
-                                        self.rng[RADAR])
-        res = self.brain.step(t_ms, Readings(z, r_ids, r_z), inbox)
+        res = self.brain.step(t_ms, self.sim.readings(np.array(others, dtype=int), pos), inbox)
         frames = b"".join(self.encoder.report(rep) for rep in res.outbox)
         if k % max(1, int(round(1.0 / self.ts))) == 0:
             frames += self.encoder.heartbeat(MODE_CODES.get(res.mode, 0))
@@ -220,13 +211,13 @@ class VehicleProcess:
             self.v2v_counts["sent"] += len(self.peers)
         assert self.bus is not None
         self.bus.publish("tlm", frames)
-        x_before = self.x
-        self.x = plant_step(self.x, res.command, self.ts, self.w_std, self.rng[PLANT])
+        x_before = self.sim.x
+        x_next = self.sim.advance(res.command)
         return {
             "sysid": self.sysid,
             "k": k,
             "x": [float(v) for v in x_before],
-            "x_next": [float(v) for v in self.x],
+            "x_next": [float(v) for v in x_next],
             "x_est": [float(v) for v in res.estimate],
             "u": [float(v) for v in res.command],
             "u_solver": [float(v) for v in res.solution.u[0]],
