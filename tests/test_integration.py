@@ -358,3 +358,19 @@ def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
     assert not dec.rejected, dec.rejected  # every record before the kill is a whole, valid frame
     ln.wait()
     assert_all_gone(ln)
+
+
+def test_vee10_as_ten_processes_in_lockstep_equals_simulate(launch):
+    ln = launch("vee-10", "--transport", "udp", "--no-twin", "--duration", "12")
+    rc, out = ln.wait(240)
+    assert rc == 0, out
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] and s["lockstep_timeouts"] == 0
+    ref = summarize(simulate(load_scenario("vee-10", overrides={"duration_s": 12.0})))
+    assert [v["sysid"] for v in s["vehicles"]] == list(range(1, 11))
+    for a, b in zip(s["vehicles"], ref["vehicles"]):
+        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
+        assert a["iterations_total"] == b["iterations_total"]
+        assert a["mode_changes"] == b["mode_changes"]
+    assert len(ln.children()) == 11
+    assert_all_gone(ln)
