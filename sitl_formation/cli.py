@@ -275,7 +275,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     from .launch import find_run
     from .monitor import run_monitor
-    from .procs import BusSpec, open_bus
+    from .procs import BusSpec, bus_spec_from_registry, open_bus
     from .transport.bus import MONITOR_SYSID
 
     if args.connect:
@@ -290,9 +290,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         except LookupError as e:
             print(f"sitl-formation monitor: {e}", file=sys.stderr)
             return EXIT_FAIL
-        spec = BusSpec(info["transport"], info["run_id"], tuple(info["sysids"]), connect=tuple(info.get("connect") or ()),
-                       udp_base_port=int(info.get("udp_base_port") or 0), connect_timeout_s=3.0,
-                       zenoh_config=args.zenoh_config)
+        spec = bus_spec_from_registry(info, connect_timeout_s=3.0, zenoh_config=args.zenoh_config)
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
         bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))

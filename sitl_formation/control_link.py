@@ -16,7 +16,7 @@ import time
 from typing import Any
 
 from .launch import find_run
-from .procs import BusSpec, open_bus
+from .procs import bus_spec_from_registry, open_bus
 from .transport.bus import CLI_SYSID
 
 
@@ -44,9 +44,7 @@ def send_link_command(run_id: str | None, action: str, src: int | None, dst: int
                       latency_s: float, hard: bool, timeout_s: float = 5.0, zenoh_config: str | None = None) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
     info = find_run(run_id)
-    spec = BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
-                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0),
-                   zenoh_config=zenoh_config)
+    spec = bus_spec_from_registry(info, zenoh_config=zenoh_config)
     acked = threading.Event()
     applied: dict[str, Any] = {}
 

@@ -35,6 +35,12 @@ class BusSpec:
     connect_timeout_s: float | None = 10.0  # zenoh: an endpoint that does not answer is a clear error
 
 
+def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
+    """How a tool (link, monitor) reaches a live run, from its registry entry (see launch.find_run)."""
+    return BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
+                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0), **kw)
+
+
 def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
     """A bus for ``sysid`` carrying ``planes``."""
     if spec.transport == "zenoh":

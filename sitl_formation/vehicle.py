@@ -347,41 +347,37 @@ class VehicleBrain:
         From a fresh report (its plan), else from the radar track (constant speed and heading), as for
         the leader; vehicles known neither way are not avoided.
         """
-        cfg = self.config
-        n = cfg.problem.horizon
-        timeout_ms = int(round(cfg.link_timeout_s * 1000.0))
         preds = []
-        for s in sorted((set(self._reports) | set(self._bank.ids)) - {cfg.sysid}):
-            r = self._reports.get(s)
-            if r is not None and time_ms - r.time_ms <= timeout_ms:
-                age = (time_ms - r.time_ms) // cfg.tick_ms
-                traj = predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
-            else:
-                track = self._bank.estimate(s)
-                if track is None:
-                    continue
-                traj = predict_constant(track[0], n, cfg.ts)
+        for s in sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid}):
+            known = self._predict_peer(s, time_ms)
+            if known is None:
+                continue
+            traj = known[1]
             if float(np.hypot(*(traj[0, IX : IY + 1] - x_hat[IX : IY + 1]))) <= SEPARATION_RADIUS_M:
                 preds.append(traj[:, IX : IY + 1])
         return np.stack(preds, axis=1) if preds else None
+
+    def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:
+        """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
+        (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None."""
+        cfg = self.config
+        n = cfg.problem.horizon
+        r = self._reports.get(sysid)
+        if r is not None and time_ms - r.time_ms <= int(round(cfg.link_timeout_s * 1000.0)):
+            age = (time_ms - r.time_ms) // cfg.tick_ms
+            return COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
+        track = self._bank.estimate(sysid)
+        if track is not None:
+            return RADAR, predict_constant(track[0], n, cfg.ts)
+        return None
 
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
         cfg = self.config
         assert cfg.follows is not None and cfg.slot_m is not None
-        n = cfg.problem.horizon
-        r = self._reports.get(cfg.follows)
-        timeout_ms = int(round(cfg.link_timeout_s * 1000.0))
-        mode: str | None = None
-        leader_traj: FloatArray | None = None
-        if r is not None and time_ms - r.time_ms <= timeout_ms:
-            age = (time_ms - r.time_ms) // cfg.tick_ms
-            mode, leader_traj = COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
-        else:
-            track = self._bank.estimate(cfg.follows)
-            if track is not None:
-                mode, leader_traj = RADAR, predict_constant(track[0], n, cfg.ts)
-        if mode is not None and leader_traj is not None:
+        known = self._predict_peer(cfg.follows, time_ms)
+        if known is not None:
+            mode, leader_traj = known
             self._last_known = (time_ms, leader_traj[0].copy())
             self._orbit = None
             self._lost_phase = None
