@@ -40,18 +40,18 @@ unbounded there). ``objective``, ``gradient`` and ``newton_direction`` take
 omitted or None, so the kernels without it compile to the code without the
 term.
 
-All kernels are compiled lazily on first call (``cache=True`` when numba can
-find a writable cache directory, silently without a disk cache otherwise).
+All kernels are compiled lazily on first call (:func:`sitl_formation._jit.jit`:
+``cache=True`` when numba can find a writable cache directory, silently
+without a disk cache otherwise).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
-from numba import njit  # type: ignore[import-untyped, unused-ignore]
+
+from sitl_formation._jit import jit
 
 # Layout of the packed parameter array (see NMPTCProblem.params).
 P_TS = 0
@@ -102,19 +102,7 @@ MAX_FLAT = 3
 SEP_D_EPS = 1e-6  # below this distance (m) the separation gradient uses a fixed direction
 
 
-def _make_jit() -> Callable[[Callable[..., Any]], Any]:
-    def deco(fn: Callable[..., Any]) -> Any:
-        try:
-            return njit(cache=True, nogil=True)(fn)
-        except RuntimeError:
-            # "cannot cache function ...: no locator available": no writable
-            # cache dir anywhere; compile in memory instead.
-            return njit(cache=False, nogil=True)(fn)
-
-    return deco
-
-
-_jit = _make_jit()
+_jit = jit
 
 
 @_jit
