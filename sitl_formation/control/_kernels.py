@@ -518,6 +518,80 @@ def box_violation(u, par):  # type: ignore[no-untyped-def]
     return viol
 
 
+# --------------------------------------------------------------------------- solve's prologue and epilogue
+# ``solver.solve`` works in coordinates centred on the current position (see there); these do its
+# element-wise checks, the clip of the warm start and the change of origin in one pass each.
+
+PREP_OK = 0
+PREP_YREF_NONFINITE = 1
+PREP_WARM_NONFINITE = 2
+OTHERS_OK = 0
+OTHERS_INFINITE = 1
+OTHERS_NONE = 2  # M = 0 or no prediction at all in rows 1..N: nothing to keep away from
+
+
+@_jit
+def prepare(x0, yref, warm, par, x0c, yrc, u):  # type: ignore[no-untyped-def]
+    """Centre on ``x0``'s position: ``x0c`` = x0 with x, y = 0, ``yrc = yref - (x0_x, x0_y)``;
+    ``u`` = ``warm`` (N, 2) clipped into the box of eq. (4). Returns PREP_OK, or which input
+    has a NaN or an infinity (``yref`` first)."""
+    ox = x0[2]
+    oy = x0[3]
+    for k in range(yref.shape[0]):
+        for j in range(2):
+            if not math.isfinite(yref[k, j]):
+                return PREP_YREF_NONFINITE
+        yrc[k, 0] = yref[k, 0] - ox
+        yrc[k, 1] = yref[k, 1] - oy
+    for k in range(warm.shape[0]):
+        for j in range(2):
+            w = warm[k, j]
+            if not math.isfinite(w):
+                return PREP_WARM_NONFINITE
+            um = par[P_UMAX1 + j]
+            u[k, j] = min(max(w, -um), um)
+    x0c[0] = x0[0]
+    x0c[1] = x0[1]
+    x0c[2] = 0.0
+    x0c[3] = 0.0
+    return PREP_OK
+
+
+@_jit
+def prepare_others(others, ox, oy, out):  # type: ignore[no-untyped-def]
+    """``out = others - (ox, oy)`` (NaN stays NaN); OTHERS_INFINITE if some entry is infinite,
+    OTHERS_NONE if there is no prediction in rows 1..N (or M = 0), else OTHERS_OK."""
+    some = False
+    for k in range(others.shape[0]):
+        for j in range(others.shape[1]):
+            a = others[k, j, 0]
+            b = others[k, j, 1]
+            if math.isinf(a) or math.isinf(b):
+                return OTHERS_INFINITE
+            out[k, j, 0] = a - ox
+            out[k, j, 1] = b - oy
+            if k > 0 and not (math.isnan(a) and math.isnan(b)):
+                some = True
+    return OTHERS_OK if some else OTHERS_NONE
+
+
+@_jit
+def finish(xs, ox, oy, u, info):  # type: ignore[no-untyped-def]
+    """Move the states ``xs`` back to the original origin; False if ``info[:I_VIOL + 1]``, ``u`` or ``xs``
+    has a NaN or an infinity."""
+    ok = True
+    for i in range(I_VIOL + 1):
+        ok = ok and math.isfinite(info[i])
+    for k in range(u.shape[0]):
+        ok = ok and math.isfinite(u[k, 0]) and math.isfinite(u[k, 1])
+    for k in range(xs.shape[0]):
+        xs[k, 2] += ox
+        xs[k, 3] += oy
+        for j in range(4):
+            ok = ok and math.isfinite(xs[k, j])
+    return ok
+
+
 @_jit
 def newton_solve(x0, yref, u, par, xs, info):  # type: ignore[no-untyped-def]
     """:func:`_newton_solve` without others (the kernels without the separation term)."""

@@ -25,8 +25,11 @@ pay the JIT cost (about a few seconds, less with the on-disk numba cache) there.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from sitl_formation._jit import kernel_array
 from sitl_formation.control import _kernels as kn
 from sitl_formation.control.problem import FloatArray, NMPTCProblem, Solution
 from sitl_formation.errors import SolverError
@@ -35,26 +38,23 @@ __all__ = ["solve", "shift_inputs", "warmup"]
 
 
 def _as_array(name: str, value: object, shape: tuple[int, ...]) -> FloatArray:
+    """``value`` as a C-contiguous, writeable float64 array of ``shape`` (finiteness: the caller checks)."""
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = kernel_array(value)
     except (TypeError, ValueError) as err:
         raise SolverError(f"{name}: not a float array ({err})") from None
     if arr.shape != shape:
         raise SolverError(f"{name}: shape {arr.shape}, expected {shape}")
-    if not np.isfinite(arr).all():
-        raise SolverError(f"{name}: contains non-finite values")
     return arr
 
 
 def _as_others(value: object, n: int) -> FloatArray:
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = kernel_array(value)
     except (TypeError, ValueError) as err:
         raise SolverError(f"others: not a float array ({err})") from None
     if arr.ndim != 3 or arr.shape[0] != n + 1 or arr.shape[2] != 2:
         raise SolverError(f"others: shape {arr.shape}, expected ({n + 1}, M, 2)")
-    if np.isinf(arr).any():
-        raise SolverError("others: contains infinite values (NaN marks a missing prediction)")
     return arr
 
 
@@ -74,47 +74,54 @@ def solve(
     ``x0[0]`` or a non-finite result.
     """
     n = problem.horizon
+    par = problem.params
     x0a = _as_array("x0", x0, (4,))
-    if x0a[0] <= 0.0:
+    x0l = x0a.tolist()
+    if not all(math.isfinite(v) for v in x0l):
+        raise SolverError("x0: contains non-finite values")
+    if x0l[0] <= 0.0:
         raise SolverError(f"x0: speed V = {x0a[0]} must be > 0")
     yr = _as_array("y_ref", y_ref, (n + 1, 2))
-    umax = np.asarray(problem.u_max)
-    if warm is None:
-        u = np.zeros((n, 2))
-    else:
-        # a fresh C-contiguous copy: a Fortran-ordered or strided input would
-        # otherwise make numba compile another specialization mid-flight
-        u = np.ascontiguousarray(np.clip(_as_array("warm", warm, (n, 2)), -umax, umax))
-    oth = None if others is None else _as_others(others, n)
+    wa = np.zeros((n, 2)) if warm is None else _as_array("warm", warm, (n, 2))
     # The problem is invariant under a translation of the plane: solve it in
     # coordinates centred on the current position. Far from the origin (km)
     # this keeps ytil = y_ref - y exact to ~1e-14 m instead of ~1e-12 m, which
     # is what lets the Armijo test still see the last Newton decreases.
-    origin = x0a[2:4].copy()
-    x0c = x0a.copy()
-    x0c[2:4] = 0.0
-    yr = np.ascontiguousarray(yr - origin)
+    # (``prepare`` also checks y_ref and warm for NaN and infinity and clips
+    # the warm start into the box, into fresh C-contiguous arrays.)
+    ox, oy = x0l[2], x0l[3]
+    x0c = np.empty(4)
+    yrc = np.empty((n + 1, 2))
+    u = np.empty((n, 2))
+    code = kn.prepare(x0a, yr, wa, par, x0c, yrc, u)
+    if code == kn.PREP_YREF_NONFINITE:
+        raise SolverError("y_ref: contains non-finite values")
+    if code == kn.PREP_WARM_NONFINITE:
+        raise SolverError("warm: contains non-finite values")
+    oth = None
+    if others is not None:
+        raw = _as_others(others, n)
+        oth = np.empty_like(raw)
+        code = kn.prepare_others(raw, ox, oy, oth)
+        if code == kn.OTHERS_INFINITE:
+            raise SolverError("others: contains infinite values (NaN marks a missing prediction)")
+        if code == kn.OTHERS_NONE:
+            oth = None  # nothing to keep away from: the kernels without the term
     xs = np.empty((n + 1, 4))
     info = np.empty(kn.NINFO)
-    if oth is not None:
-        # (a fresh C-contiguous array in the centred frame; NaN stays NaN)
-        oth = np.ascontiguousarray(oth - origin)
-        if oth.shape[1] == 0 or np.isnan(oth[1:]).all():
-            oth = None  # nothing to keep away from: the kernels without the term
     if oth is not None and problem.sep_weight > 0.0:
         if problem.solver == "newton":
-            kn.newton_solve_sep(x0c, yr, u, problem.params, xs, info, oth)
+            kn.newton_solve_sep(x0c, yrc, u, par, xs, info, oth)
         else:
-            kn.costate_solve_sep(x0c, yr, u, problem.params, xs, info, oth)
+            kn.costate_solve_sep(x0c, yrc, u, par, xs, info, oth)
     else:
         if problem.solver == "newton":
-            kn.newton_solve(x0c, yr, u, problem.params, xs, info)
+            kn.newton_solve(x0c, yrc, u, par, xs, info)
         else:
-            kn.costate_solve(x0c, yr, u, problem.params, xs, info)
+            kn.costate_solve(x0c, yrc, u, par, xs, info)
         if oth is not None:  # sep_weight = 0: no term, but still report the distance
             info[kn.I_DMIN] = kn.min_separation(xs, oth)
-    xs[:, 2:4] += origin
-    if not (np.isfinite(info[: kn.I_VIOL + 1]).all() and np.isfinite(u).all() and np.isfinite(xs).all()):
+    if not kn.finish(xs, ox, oy, u, info):
         raise SolverError(f"{problem.solver}: non-finite result")
     u.setflags(write=False)
     xs.setflags(write=False)
