@@ -21,12 +21,19 @@ Continuous model, eq. (1) without the noise::
 Euler design model, eq. (2): ``f_d(x, u, Ts) = x + Ts f_c(x, u)``. The plant
 integrates ``f_c`` with RK4 and adds the process noise ``w(t)``, held constant
 over each sample, so that ``w_k = Ts w(t)`` as eq. (2) defines it.
+
+:func:`plant_step` and :func:`rollout`, which run every tick, do their arithmetic
+in the numba kernels of :mod:`sitl_formation._model_kernels` (the same operations
+as the numpy formulations here, on scalars). They import it when first called, so
+that importing this module (the scenario, the ground station) does not load numba.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+
+from sitl_formation._jit import kernel_array
 
 FloatArray = NDArray[np.float64]
 
@@ -72,17 +79,13 @@ def rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
     cumulative sums of ``Ts V (cos psi, sin psi)``. Equal to iterating
     :func:`f_d` up to rounding.
     """
-    n = u.shape[0]
-    xs = np.empty((n + 1, NX))
-    xs[:, IV] = x0[IV]
-    xs[1:, IV] += np.cumsum(ts * u[:, IU1])
-    xs[:, IPSI] = x0[IPSI]
-    xs[1:, IPSI] += np.cumsum(ts * u[:, IU2] / xs[:-1, IV])
-    v, psi = xs[:-1, IV], xs[:-1, IPSI]
-    xs[:, IX] = x0[IX]
-    xs[1:, IX] += np.cumsum(ts * v * np.cos(psi))
-    xs[:, IY] = x0[IY]
-    xs[1:, IY] += np.cumsum(ts * v * np.sin(psi))
+    from sitl_formation import _model_kernels as mk
+
+    x0a = kernel_array(x0)
+    ua = kernel_array(u)
+    if x0a.shape != (NX,) or ua.ndim != 2 or ua.shape[1] != NU:
+        raise ValueError(f"x0 must have shape (4,) and u (N, 2), got {x0a.shape}, {ua.shape}")
+    xs: FloatArray = mk.rollout(x0a, ua, float(ts))
     return xs
 
 
@@ -115,13 +118,14 @@ def plant_step(
     integrated with ``substeps`` RK4 steps. The result's heading is wrapped to
     (-pi, pi].
     """
-    w = w_std * rng.standard_normal(NX)
-    h = ts / substeps
-    xn = x
-    for _ in range(substeps):
-        xn = rk4_step(xn, u, h, w)
-    xn = xn.copy()
-    xn[IPSI] = wrap_angle(float(xn[IPSI]))
+    from sitl_formation import _model_kernels as mk
+
+    w = kernel_array(w_std * rng.standard_normal(NX))
+    xa = kernel_array(x)
+    ua = kernel_array(u)
+    if xa.shape != (NX,) or ua.shape != (NU,) or w.shape != (NX,):
+        raise ValueError(f"x, u and w_std must have shapes (4,), (2,), (4,), got {xa.shape}, {ua.shape}, {w.shape}")
+    xn: FloatArray = mk.plant_step(xa, ua, ts / substeps, w, int(substeps))
     return xn
 
 

@@ -1,0 +1,97 @@
+"""numba kernels of the point-mass model (:mod:`sitl_formation.model`): the plant and the rollout.
+
+The same arithmetic as the numpy formulations in :mod:`sitl_formation.model`,
+operation for operation (``x + (0.5 dt) k1``, ``((k1 + 2 k2) + 2 k3) + k4``,
+a cumulative sum added to ``x0``), on scalars instead of 4-vectors, so that one
+call replaces the dozens of tiny numpy operations of an RK4 step. State
+``x = [V, psi, x, y]``, input ``u = [u1, u2]``, eq. (1)::
+
+    f_c(x, u) = [u1, u2 / V, V cos(psi), V sin(psi)]
+
+``model.plant_step`` and ``model.rollout`` call these; the kernels used in the
+own-state EKF (:mod:`sitl_formation._ekf_kernels`) share :func:`rk4`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sitl_formation._jit import jit
+from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
+
+
+@jit
+def wrap_angle(a):  # type: ignore[no-untyped-def]
+    """``a`` wrapped to (-pi, pi]: ``pi - mod(pi - a, 2 pi)`` (Python's float ``%`` is numpy's ``mod``)."""
+    return np.pi - (np.pi - a) % (2.0 * np.pi)
+
+
+@jit
+def _rhs(v, psi, u1, u2, w0, w1, w2, w3):  # type: ignore[no-untyped-def]
+    """``f_c(x, u) + w`` of eq. (1) at ``x = [v, psi, ., .]``, as 4 scalars."""
+    return u1 + w0, u2 / v + w1, v * math.cos(psi) + w2, v * math.sin(psi) + w3
+
+
+@jit
+def rk4(v, psi, px, py, u1, u2, dt, w0, w1, w2, w3):  # type: ignore[no-untyped-def]
+    """One RK4 step of ``x_dot = f_c(x, u) + w``, ``u`` and ``w`` held over ``dt``; 4 scalars."""
+    h = 0.5 * dt
+    a0, a1, a2, a3 = _rhs(v, psi, u1, u2, w0, w1, w2, w3)
+    b0, b1, b2, b3 = _rhs(v + h * a0, psi + h * a1, u1, u2, w0, w1, w2, w3)
+    c0, c1, c2, c3 = _rhs(v + h * b0, psi + h * b1, u1, u2, w0, w1, w2, w3)
+    d0, d1, d2, d3 = _rhs(v + dt * c0, psi + dt * c1, u1, u2, w0, w1, w2, w3)
+    s = dt / 6.0
+    return (
+        v + s * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+        psi + s * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+        px + s * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+        py + s * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+    )
+
+
+@jit
+def plant_step(x, u, h, w, substeps):  # type: ignore[no-untyped-def]
+    """``substeps`` RK4 steps of length ``h`` from ``x`` (4,) under ``u`` (2,) and noise ``w`` (4,).
+
+    Returns the new state (4,), its heading wrapped to (-pi, pi] (``model.plant_step``).
+    """
+    v, psi, px, py = x[IV], x[IPSI], x[IX], x[IY]
+    for _ in range(substeps):
+        v, psi, px, py = rk4(v, psi, px, py, u[IU1], u[IU2], h, w[0], w[1], w[2], w[3])
+    out = np.empty(NX)
+    out[IV] = v
+    out[IPSI] = wrap_angle(psi)
+    out[IX] = px
+    out[IY] = py
+    return out
+
+
+@jit
+def rollout(x0, u, ts):  # type: ignore[no-untyped-def]
+    """States (N+1, 4) of the Euler design model f_d (eq. (2)) from ``x0`` (4,) under ``u`` (N, 2).
+
+    As ``model.rollout``: each component is ``x0`` plus the running sum of its
+    increments ``Ts u1``, ``Ts u2 / V_k``, ``Ts V_k cos psi_k``, ``Ts V_k sin psi_k``.
+    """
+    n = u.shape[0]
+    xs = np.empty((n + 1, NX))
+    for j in range(NX):
+        xs[0, j] = x0[j]
+    sv = 0.0
+    spsi = 0.0
+    sx = 0.0
+    sy = 0.0
+    for k in range(n):
+        v = xs[k, IV]
+        psi = xs[k, IPSI]
+        sv += ts * u[k, IU1]
+        spsi += ts * u[k, IU2] / v
+        sx += ts * v * math.cos(psi)
+        sy += ts * v * math.sin(psi)
+        xs[k + 1, IV] = x0[IV] + sv
+        xs[k + 1, IPSI] = x0[IPSI] + spsi
+        xs[k + 1, IX] = x0[IX] + sx
+        xs[k + 1, IY] = x0[IY] + sy
+    return xs
