@@ -34,10 +34,14 @@ it half a sample with the design model so that **the initialized estimate refers
 t1**, the time of the second measurement, and the next call is an ordinary
 predict-then-update to ``t1 + Ts``.
 
-Everything here is pure numpy: no I/O, no clock (time is passed in), no randomness.
+Everything here is pure numerics: no I/O, no clock (time is passed in), no randomness.
 The filters exist as pure functions (``ekf_predict``, ``ekf_update`` and their
 batched forms over a leading target axis) and as thin classes holding state
-(:class:`OwnStateEKF`, :class:`TrackerBank`).
+(:class:`OwnStateEKF`, :class:`TrackerBank`). The arithmetic on the 4-vectors and
+4x4 covariances runs in the numba kernels of :mod:`sitl_formation._ekf_kernels`
+(the same equations, written as loops: numpy's per-call overhead on arrays this
+small was most of a vehicle's tick); the pure functions call them too, so the
+classes and the pure functions agree to the last bit.
 """
 
 from __future__ import annotations
@@ -47,7 +51,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX, f_d, jac_f_d, rk4_step
+from sitl_formation import _ekf_kernels as _ek
+from sitl_formation._jit import kernel_array
+from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX, f_d, rk4_step
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -75,9 +81,25 @@ def wrap_angles(a: FloatArray) -> FloatArray:
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
 
 
-def _sym(p: FloatArray) -> FloatArray:
-    """``(P + P^T) / 2`` over the last two axes."""
-    return 0.5 * (p + np.swapaxes(p, -1, -2))
+def _f64(a: object) -> FloatArray:
+    """``a`` as a C-contiguous, writeable float64 array (no copy if it is one): what the kernels take."""
+    return kernel_array(a)
+
+
+def _rows(angle_rows: Sequence[int]) -> IntArray:
+    return np.array(angle_rows, dtype=np.int64).reshape(-1)
+
+
+def _check_shapes(**arrays: tuple[FloatArray, tuple[int | None, ...]]) -> None:
+    """Raise ValueError unless every array has its shape (None: any length on that axis)."""
+    for name, (arr, shape) in arrays.items():
+        if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape)):
+            want = "(" + ", ".join("*" if n is None else str(n) for n in shape) + ")"
+            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+
+
+def _singular() -> np.linalg.LinAlgError:
+    return np.linalg.LinAlgError("Singular matrix: the innovation covariance S = H P H^T + R")
 
 
 def initial_cov(p0_lambda: float | FloatArray) -> FloatArray:
@@ -130,10 +152,13 @@ def ekf_predict(
     (see :class:`OwnStateEKF` for why the own filter uses that). Shapes: ``x`` (4,),
     ``P`` (4, 4), ``u`` (2,) = [u1 m/s^2, u2 m/s^2], ``Q`` (4, 4); ``ts`` in seconds.
     """
-    a, _ = jac_f_d(x, u, ts)
-    xn = np.array(fx(x, u, ts), dtype=np.float64)
-    xn[IPSI] = wrap_angles(xn[IPSI])
-    return xn, _sym(a @ P @ a.T + Q)
+    xa, pa, ua, qa = _f64(x), _f64(P), _f64(u), _f64(Q)
+    _check_shapes(x=(xa, (NX,)), P=(pa, (NX, NX)), u=(ua, (2,)), Q=(qa, (NX, NX)))
+    xn, pn = _ek.ekf_predict(xa, pa, ua, float(ts), qa, fx is rk4_step)
+    if fx is not f_d and fx is not rk4_step:  # another mean step: its mean, the same covariance
+        xn = np.array(fx(x, u, ts), dtype=np.float64)
+        xn[IPSI] = wrap_angles(xn[IPSI])
+    return xn, pn
 
 
 def ekf_update(
@@ -151,19 +176,13 @@ def ekf_update(
     heading is wrapped too. ``nis = y^T S^-1 y`` with ``S = H P H^T + R``.
     Shapes: ``x`` (4,), ``P`` (4, 4), ``z`` (m,), ``H`` (m, 4), ``R`` (m, m).
     """
-    y = z - H @ x
-    rows = list(angle_rows)
-    if rows:
-        y[rows] = wrap_angles(y[rows])
-    pht = P @ H.T
-    s = H @ pht + R
-    k = np.linalg.solve(s, pht.T).T
-    xn = x + k @ y
-    xn[IPSI] = wrap_angles(xn[IPSI])
-    ikh = np.eye(x.shape[0]) - k @ H
-    pn = _sym(ikh @ P @ ikh.T + k @ R @ k.T)
-    nis = float(y @ np.linalg.solve(s, y))
-    return xn, pn, nis
+    xa, pa, za, ha, ra = _f64(x), _f64(P), _f64(z), _f64(H), _f64(R)
+    n, m = xa.shape[0], za.shape[0]
+    _check_shapes(x=(xa, (None,)), P=(pa, (n, n)), z=(za, (None,)), H=(ha, (m, n)), R=(ra, (m, m)))
+    xn, pn, nis, ok = _ek.ekf_update(xa, pa, za, ha, ra, _rows(angle_rows))
+    if not ok:
+        raise _singular()
+    return xn, pn, float(nis)
 
 
 def ekf_predict_batch(
@@ -175,22 +194,16 @@ def ekf_predict_batch(
     constant-speed, constant-heading target model; it never divides by ``V``),
     ``Q`` (4, 4) shared or (M, 4, 4). Same equations as :func:`ekf_predict`.
     """
-    v = x[:, IV]
-    c, s = np.cos(x[:, IPSI]), np.sin(x[:, IPSI])
-    xn = x.copy()
-    xn[:, IX] += ts * (v * c)
-    xn[:, IY] += ts * (v * s)
-    a = np.broadcast_to(np.eye(NX), (x.shape[0], NX, NX)).copy()
-    a[:, IX, IV] = ts * c
-    a[:, IX, IPSI] = -ts * v * s
-    a[:, IY, IV] = ts * s
-    a[:, IY, IPSI] = ts * v * c
-    if u is not None:
-        xn[:, IV] += ts * u[:, IU1]
-        xn[:, IPSI] += ts * (u[:, IU2] / v)
-        a[:, IPSI, IV] = -ts * u[:, IU2] / (v * v)
-    xn[:, IPSI] = wrap_angles(xn[:, IPSI])
-    return xn, _sym(a @ P @ np.swapaxes(a, 1, 2) + Q)
+    xa, pa = _f64(x), _f64(P)
+    m = xa.shape[0]
+    qa = _f64(Q)
+    q3 = qa[None] if qa.ndim == 2 else qa
+    _check_shapes(x=(xa, (None, NX)), P=(pa, (m, NX, NX)), Q=(q3, (m if q3.shape[0] != 1 else 1, NX, NX)))
+    if u is None:
+        return _ek.ekf_predict_batch(xa, pa, None, float(ts), q3)  # type: ignore[no-any-return]
+    ua = _f64(u)
+    _check_shapes(u=(ua, (m, 2)))
+    return _ek.ekf_predict_batch(xa, pa, ua, float(ts), q3)  # type: ignore[no-any-return]
 
 
 def ekf_update_batch(
@@ -206,20 +219,16 @@ def ekf_update_batch(
     ``x`` (K, 4), ``P`` (K, 4, 4), ``z`` (K, m), ``H`` (m, 4) shared,
     ``R`` (m, m) shared or (K, m, m). Returns ``(x, P, nis (K,))``.
     """
-    y = z - x @ H.T
-    rows = list(angle_rows)
-    if rows:
-        y[:, rows] = wrap_angles(y[:, rows])
-    pht = P @ H.T  # (K, 4, m)
-    s = H @ pht + R  # (K, m, m)
-    # one solve for both S^-1 (P H^T)^T and S^-1 y
-    sol = np.linalg.solve(s, np.concatenate([np.swapaxes(pht, 1, 2), y[:, :, None]], axis=2))
-    k = np.swapaxes(sol[:, :, :-1], 1, 2)  # (K, 4, m)
-    xn = x + (k @ y[:, :, None])[:, :, 0]
-    xn[:, IPSI] = wrap_angles(xn[:, IPSI])
-    ikh = np.eye(x.shape[1]) - k @ H
-    pn = _sym(ikh @ P @ np.swapaxes(ikh, 1, 2) + k @ R @ np.swapaxes(k, 1, 2))
-    nis = np.einsum("ki,ki->k", y, sol[:, :, -1])
+    xa, pa, za, ha, ra = _f64(x), _f64(P), _f64(z), _f64(H), _f64(R)
+    k, m = xa.shape[0], ha.shape[0]
+    r3 = ra[None] if ra.ndim == 2 else ra
+    _check_shapes(
+        x=(xa, (None, NX)), P=(pa, (k, NX, NX)), z=(za, (k, m)), H=(ha, (m, NX)),
+        R=(r3, (k if r3.shape[0] != 1 else 1, m, m)),
+    )
+    xn, pn, nis, ok = _ek.ekf_update_batch(xa, pa, za, ha, r3, _rows(angle_rows))
+    if not ok:
+        raise _singular()
     return xn, pn, nis
 
 
@@ -339,12 +348,8 @@ def predict_constant(x: FloatArray, n_steps: int, ts: float) -> FloatArray:
     x = np.asarray(x, dtype=np.float64)
     if x.shape[-1:] != (NX,) or n_steps < 0:
         raise ValueError(f"x must have shape (..., 4) and n_steps >= 0, got {x.shape}, {n_steps}")
-    tk = ts * np.arange(n_steps + 1, dtype=np.float64)  # (N+1,)
-    out = np.repeat(x[..., None, :], n_steps + 1, axis=-2)
-    v = x[..., IV, None]
-    out[..., IX] += tk * (v * np.cos(x[..., IPSI, None]))
-    out[..., IY] += tk * (v * np.sin(x[..., IPSI, None]))
-    return out
+    out: FloatArray = _ek.predict_constant(_f64(x.reshape(-1, NX)), int(n_steps), float(ts))
+    return out.reshape(x.shape[:-1] + (n_steps + 1, NX))
 
 
 # --------------------------------------------------------------------------- classes
@@ -393,6 +398,7 @@ class OwnStateEKF:
         self._p0 = p0_lambda
         self._fx = fx
         self._h = np.eye(NX)
+        self._angle_rows = _rows((IPSI,))
         self._z0: FloatArray | None = None
         self._x: FloatArray | None = None
         self._p: FloatArray | None = None
@@ -420,14 +426,24 @@ class OwnStateEKF:
 
     def step(self, z: FloatArray, u_prev: FloatArray) -> bool:
         """Take measurement ``z`` (4,) after input ``u_prev`` (2,); return :attr:`ready`."""
-        z = np.asarray(z, dtype=np.float64)
-        u = np.asarray(u_prev, dtype=np.float64)
+        z = _f64(z)
+        u = _f64(u_prev)
         if self._x is None or self._p is None:
             if self._z0 is None:
                 self._z0 = z.copy()
                 return False
             self._x, self._p = init_own(self._z0, z, self._ts, self._p0, u)
             self._z0 = None
+            return True
+        if self._fx is rk4_step or self._fx is f_d:  # predict and update in one kernel call
+            if z.shape != (NX,) or u.shape != (2,):
+                raise ValueError(f"z must have shape (4,) and u_prev (2,), got {z.shape}, {u.shape}")
+            xn, pn, nis, ok = _ek.own_step(
+                self._x, self._p, z, u, self._ts, self._q, self._h, self._r, self._angle_rows, self._fx is rk4_step
+            )
+            if not ok:
+                raise _singular()
+            self._x, self._p, self.nis = xn, pn, float(nis)
             return True
         x, p = ekf_predict(self._x, self._p, u, self._ts, self._q, self._fx)
         self._x, self._p, self.nis = ekf_update(x, p, z, self._h, self._r, (IPSI,))
@@ -452,8 +468,8 @@ class TrackerBank:
     in a sample) and the NEES is high meanwhile.
 
     Call :meth:`step` once per sample ``t_s = k ts`` with the radar returns. All the
-    filter arithmetic is one numpy pass over the (M, 4) / (M, 4, 4) arrays, whatever
-    the number of targets. A track starts at the second measurement of an id
+    filter arithmetic is one kernel pass over the (M, 4) / (M, 4, 4) arrays
+    (:func:`sitl_formation._ekf_kernels.bank_step`), whatever the number of targets. A track starts at the second measurement of an id
     (:func:`init_target`, with the real interval between the two if a scan was
     missed) and is dropped once ``drop_after_s`` seconds pass without one.
     """
@@ -522,38 +538,35 @@ class TrackerBank:
            ``drop_after_s``), from those two measurements; remember ids seen once;
         4. drop tracks (and single sightings) older than ``drop_after_s``.
         """
-        ids = np.asarray(ids, dtype=np.int64)
-        z = np.asarray(z, dtype=np.float64)
-        if ids.ndim != 1 or z.shape != (ids.shape[0], 2):
+        ids = kernel_array(ids, np.int64)
+        z = _f64(z)
+        k = ids.shape[0]
+        if ids.ndim != 1 or z.shape != (k, 2):
             raise ValueError(f"ids must be (K,) and z (K, 2), got {ids.shape}, {z.shape}")
-        if ids.shape[0] > 1:
-            srt = np.sort(ids)
-            if np.any(srt[1:] == srt[:-1]):
-                raise ValueError("ids must not repeat within one step")
+        if k > 1 and len(set(ids.tolist())) != k:
+            raise ValueError("ids must not repeat within one step")
         if self._t is not None and not t_s > self._t:
             raise ValueError(f"t_s must increase: {t_s!r} after {self._t!r}")
         self._t = float(t_s)
-        n = self._ids.shape[0]
 
-        # 1. predict
-        if n:
-            self._x, self._p = ekf_predict_batch(self._x, self._p, None, self._ts, self._q)
-
-        # 2. update the live tracks measured now
-        live, idx = _lookup(self._ids, ids)
-        if np.any(live):
-            xu, pu, _ = ekf_update_batch(self._x[idx], self._p[idx], z[live], self._h, self._r)
-            self._x[idx], self._p[idx] = flip_negative_speed(xu, pu)
-            self._t_meas[idx] = t_s
+        # 1. predict every track (u = 0), 2. update (Joseph form) and flip the live tracks measured now,
+        # in place, in one pass; count the tracks not measured for drop_after_s
+        live = np.empty(k, dtype=np.bool_)
+        stale = _ek.bank_step(
+            self._ids, self._x, self._p, self._t_meas, ids, z, self._t,
+            self._ts, self._q, self._h, self._r, self._drop - _TIME_TOL_S, live,
+        )
+        if stale < 0:
+            raise _singular()
 
         # 4a. drop live tracks not measured for drop_after_s
-        keep = (t_s - self._t_meas) < self._drop - _TIME_TOL_S
-        if not np.all(keep):
+        if stale:
+            keep = (t_s - self._t_meas) < self._drop - _TIME_TOL_S
             self._ids, self._x = self._ids[keep], self._x[keep]
             self._p, self._t_meas = self._p[keep], self._t_meas[keep]
 
         # 3. start tracks from two measurements
-        if np.all(live) and self._pend_ids.shape[0] == 0:
+        if self._pend_ids.shape[0] == 0 and bool(live.all()):
             return  # nothing new and nothing waiting: the usual steady state
         new_ids, new_z = ids[~live], z[~live]
         seen, pidx = _lookup(self._pend_ids, new_ids)
