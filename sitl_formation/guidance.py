@@ -22,6 +22,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ._jit import kernel_array
 from .model import IPSI, IX, IY, NU, FloatArray, rollout
 
 
@@ -36,41 +37,23 @@ def path_pose(
 
     ``segments`` are ``(duration_s, turn_rate_rad_s)``; the path starts at
     ``start_m`` with heading ``heading0_rad`` at t = 0 and flies at ``speed_mps``.
-    A steady turn at rate ``w`` follows the arc of radius ``speed / |w|``.
+    A steady turn at rate ``w`` follows the arc of radius ``speed / |w|``: from the
+    pose ``(p0, h0)`` at a segment's start, after ``tau`` seconds, ``h = h0 + w tau``
+    and ``p = p0 + (V/w) [sin h - sin h0, -(cos h - cos h0)]`` (``p0 + V tau [cos h0,
+    sin h0]`` for ``w = 0``). A time belongs to the first segment it falls before
+    the end of; the last segment extends for ever. (The arithmetic runs in the
+    numba kernel :func:`sitl_formation._guidance_kernels.path_pose`, imported on
+    first use so that importing this module does not load numba.)
     """
-    t = np.asarray(t_s, dtype=float)
-    pos = np.empty((t.size, 2))
-    hdg = np.empty(t.size)
-    # Pose at the start of each segment; the last segment is open-ended.
-    seg_t0 = 0.0
-    p0 = np.array(start_m, dtype=float)
-    h0 = heading0_rad
-    n_seg = len(segments)
-    remaining = np.ones(t.size, dtype=bool)
-    for i, (dur, rate) in enumerate(segments):
-        last = i == n_seg - 1
-        mask = remaining & ((t < seg_t0 + dur) | last)
-        tau = t[mask] - seg_t0
-        pm, hm = _arc(p0, h0, speed_mps, rate, tau)
-        pos[mask], hdg[mask] = pm, hm
-        remaining &= ~mask
-        p_end, h_end = _arc(p0, h0, speed_mps, rate, np.array([dur]))
-        p0, h0 = p_end[0], float(h_end[0])
-        seg_t0 += dur
+    from sitl_formation import _guidance_kernels as gk
+
+    t = kernel_array(np.reshape(t_s, -1))
+    segs = kernel_array(np.reshape(np.asarray(segments, dtype=np.float64), (-1, 2)))
+    x0, y0 = start_m
+    pos: FloatArray
+    hdg: FloatArray
+    pos, hdg = gk.path_pose(t, float(speed_mps), float(heading0_rad), float(x0), float(y0), segs)
     return pos, hdg
-
-
-def _arc(p0: FloatArray, h0: float, v: float, rate: float, tau: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Pose after flying ``tau`` seconds from (p0, h0) at speed v and constant turn rate."""
-    h = h0 + rate * tau
-    if abs(rate) < 1e-12:
-        dx = v * tau * np.cos(h0)
-        dy = v * tau * np.sin(h0)
-    else:
-        r = v / rate
-        dx = r * (np.sin(h) - np.sin(h0))
-        dy = -r * (np.cos(h) - np.cos(h0))
-    return np.column_stack((p0[0] + dx, p0[1] + dy)), h
 
 
 def horizon_times(t0_s: float, horizon: int, ts: float) -> FloatArray:
