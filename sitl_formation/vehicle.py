@@ -272,6 +272,8 @@ class VehicleBrain:
         self._last_known: tuple[int, FloatArray] | None = None
         self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
         self._lost_phase: str | None = None
+        # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
+        self._predicted: dict[int, tuple[str, FloatArray] | None] = {}
 
     @property
     def mode(self) -> str | None:
@@ -311,6 +313,7 @@ class VehicleBrain:
         x_hat[IV] = max(float(x_hat[IV]), 1.0)  # psi_dot = u2 / V needs V > 0
         t_s = time_ms / 1000.0
         self._bank.step(t_s, readings.radar_ids, readings.radar_z)
+        self._predicted = {}
 
         # Predict and guide: the desired outputs over the horizon.
         n = cfg.problem.horizon
@@ -353,23 +356,29 @@ class VehicleBrain:
             if known is None:
                 continue
             traj = known[1]
-            if float(np.hypot(*(traj[0, IX : IY + 1] - x_hat[IX : IY + 1]))) <= SEPARATION_RADIUS_M:
+            if float(np.hypot(traj[0, IX] - x_hat[IX], traj[0, IY] - x_hat[IY])) <= SEPARATION_RADIUS_M:
                 preds.append(traj[:, IX : IY + 1])
         return np.stack(preds, axis=1) if preds else None
 
     def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:
         """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
-        (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None."""
+        (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None.
+        Computed once per tick and peer (the tick's reports and tracks are fixed once :meth:`step` has read them)."""
+        if sysid in self._predicted:
+            return self._predicted[sysid]
         cfg = self.config
         n = cfg.problem.horizon
         r = self._reports.get(sysid)
+        known: tuple[str, FloatArray] | None = None
         if r is not None and time_ms - r.time_ms <= int(round(cfg.link_timeout_s * 1000.0)):
             age = (time_ms - r.time_ms) // cfg.tick_ms
-            return COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
-        track = self._bank.estimate(sysid)
-        if track is not None:
-            return RADAR, predict_constant(track[0], n, cfg.ts)
-        return None
+            known = COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
+        else:
+            track = self._bank.estimate(sysid)
+            if track is not None:
+                known = RADAR, predict_constant(track[0], n, cfg.ts)
+        self._predicted[sysid] = known
+        return known
 
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
