@@ -19,7 +19,7 @@ check for tests and benchmarks; it is not imported here.
 Usage::
 
     problem = NMPTCProblem(horizon=50, ts=0.1, solver="newton")
-    warmup()                                # JIT compile at start-up
+    warmup()                                # JIT compile (or load) every kernel of a tick at start-up
     sol = solve(problem, x0, y_ref, warm)   # x0 (4,), y_ref (N+1, 2), warm (N, 2) | None
     u_cmd = sol.u[0]; warm = shift_inputs(sol.u)
     sol = solve(problem, x0, y_ref, warm, others)  # others (N+1, M, 2) | None, NaN = no prediction

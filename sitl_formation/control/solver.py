@@ -151,12 +151,18 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-def warmup(separation: bool = True) -> None:
+def warmup(separation: bool = True, tick: bool = True) -> None:
     """Compile (or load from the numba cache) every kernel once on a tiny problem.
 
     ``separation``: also the kernels with ``others`` (the separation term;
     without a disk cache they double the compile time, about 5 s more).
+    ``tick``: also the kernels of the rest of a vehicle's tick (the EKFs, the
+    plant, the reference path: :mod:`sitl_formation._tick_warmup`).
     """
+    if tick:
+        from sitl_formation._tick_warmup import warmup_tick
+
+        warmup_tick()
     x0 = np.array([20.0, 0.1, 0.0, 0.0])
     # one other vehicle close to the path (the separation term active), one row without a prediction
     others = np.array([[[4.0, 2.0], [np.nan, np.nan]]] * 4)
