@@ -22,7 +22,10 @@ public pure functions of :mod:`~sitl_formation.estimation` call them),
 :func:`bank_step` (the predict and update of every track of ``TrackerBank.step``
 in one pass) and :func:`predict_constant`. A singular ``S`` is reported
 (``ok = False``), not hidden: the callers raise ``numpy.linalg.LinAlgError`` as
-``numpy.linalg.solve`` would.
+``numpy.linalg.solve`` would. Compiled with numpy's error model
+(:data:`sitl_formation._jit.jit_numpy_errors`): a division by zero gives inf or
+NaN, as in numpy, never ZeroDivisionError; the target model (``u = 0``) divides
+by nothing, so a tracked target may stand still.
 """
 
 from __future__ import annotations
@@ -31,20 +34,23 @@ import math
 
 import numpy as np
 
-from sitl_formation._jit import jit
+from sitl_formation._jit import jit_numpy_errors as jit
 from sitl_formation._model_kernels import rk4, wrap_angle
 from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
 
 
 @jit
-def _jac_a(x, u2, ts, a):  # type: ignore[no-untyped-def]
-    """``A = df_d/dx`` (4, 4) of eq. (2) at ``x`` (4,) with lateral input ``u2``, into ``a``."""
+def _jac_a(x, ts, a):  # type: ignore[no-untyped-def]
+    """``A = df_d/dx`` (4, 4) of eq. (2) at ``x`` (4,) under ``u = 0``, into ``a``.
+
+    With an input the caller adds ``A[psi, V] = -Ts u2 / V^2``; without one nothing
+    divides by ``V`` (a target tracker's speed may be 0).
+    """
     v, psi = x[IV], x[IPSI]
     c, s = math.cos(psi), math.sin(psi)
     a[:, :] = 0.0
     for i in range(NX):
         a[i, i] = 1.0
-    a[IPSI, IV] = -ts * u2 / (v * v)
     a[IX, IV] = ts * c
     a[IX, IPSI] = -ts * v * s
     a[IY, IV] = ts * s
@@ -89,8 +95,9 @@ def _predict_into(x, p, u1, u2, ts, q, use_rk4, xn, pn):  # type: ignore[no-unty
     the Euler ``f_d`` of eq. (2) (written as ``model.f_d``: ``x + Ts f_c``).
     """
     a = np.empty((NX, NX))
-    _jac_a(x, u2, ts, a)
+    _jac_a(x, ts, a)
     v, psi = x[IV], x[IPSI]
+    a[IPSI, IV] = -ts * u2 / (v * v)
     if use_rk4:
         xn[IV], xn[IPSI], xn[IX], xn[IY] = rk4(v, psi, x[IX], x[IY], u1, u2, ts, 0.0, 0.0, 0.0, 0.0)
     else:
@@ -257,8 +264,7 @@ def ekf_predict_batch(x, p, u, ts, q):  # type: ignore[no-untyped-def]
     for i in range(m):
         qi = q[0] if q.shape[0] == 1 else q[i]
         if u is None:
-            _jac_a(x[i], 0.0, ts, a)
-            a[IPSI, IV] = 0.0
+            _jac_a(x[i], ts, a)
             v, psi = x[i, IV], x[i, IPSI]
             xn[i, IV] = v
             xn[i, IPSI] = wrap_angle(psi)
@@ -332,8 +338,7 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, h, r, drop_s, found): 
     a = np.empty((NX, NX))
     no_rows = np.empty(0, dtype=np.int64)
     for i in range(m):
-        _jac_a(x[i], 0.0, ts, a)
-        a[IPSI, IV] = 0.0
+        _jac_a(x[i], ts, a)
         v, psi = x[i, IV], x[i, IPSI]
         x[i, IPSI] = wrap_angle(psi)
         x[i, IX] = x[i, IX] + ts * (v * math.cos(psi))

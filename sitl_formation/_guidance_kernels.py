@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from sitl_formation._jit import jit
+from sitl_formation._jit import jit_numpy_errors as jit
 
 STRAIGHT_RATE_RAD_S = 1e-12
 """Below this turn rate a segment is flown as a straight line."""

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from sitl_formation._jit import jit
+from sitl_formation._jit import jit_numpy_errors as jit
 from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
 
 

@@ -457,6 +457,27 @@ def test_tracker_bank_step_equals_the_numpy_formulation(m: int) -> None:
     assert ref is not None and ref.flips > 0, "the negative-speed flip was exercised"
 
 
+def test_a_target_standing_still_is_tracked_as_numpy_tracked_it() -> None:
+    """Two identical returns start a track with V = 0 exactly; the target model never divides by V."""
+    bank = TrackerBank(TS, r_std=10.0)
+    ids = np.array([4], dtype=np.int64)
+    z = np.array([[120.0, -40.0]])
+    for k in range(2):
+        bank.step(k * TS, ids, z)
+    _, x, p = bank.states()
+    assert x[0, IV] == 0.0
+    ref = _RefBank(ids, x, p)
+    for k in range(2, 30):
+        bank.step(k * TS, ids, z)
+        ref.step(ids, z)
+        _, xg, pg = bank.states()
+        assert np.all(np.isfinite(xg)) and np.all(np.isfinite(pg))
+        _check_state(xg, ref.x)
+        _close(pg, ref.p)
+    xb, pb = ekf_predict_batch(np.zeros((1, 4)), np.eye(4)[None], None, TS, np.eye(4))
+    np.testing.assert_array_equal(xb, np.zeros((1, 4)))
+
+
 # --------------------------------------------------------------------------- model and guidance
 
 
