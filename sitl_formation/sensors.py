@@ -152,7 +152,7 @@ def radar_measurements(
     pos = np.asarray(target_pos, dtype=np.float64)
     if own.shape != (2,):
         raise ValueError(f"own_pos must have shape (2,), got {own.shape}")
-    if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+    if ids.ndim != 1 or ids.dtype.kind not in "iu":  # np.issubdtype(ids.dtype, np.integer), cheaper
         raise ValueError(f"target_ids must be a 1-D integer array, got {ids.dtype} {ids.shape}")
     if pos.shape != (ids.shape[0], 2):
         raise ValueError(f"target_pos must have shape ({ids.shape[0]}, 2), got {pos.shape}")

@@ -268,6 +268,7 @@ class VehicleBrain:
         self._warm: FloatArray | None = None
         self._mode: str | None = None
         self._umax = np.asarray(config.problem.u_max, dtype=float)
+        self._umax_l: list[float] = self._umax.tolist()
         # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
         self._last_known: tuple[int, FloatArray] | None = None
         self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
@@ -338,8 +339,9 @@ class VehicleBrain:
         solve_time = self._timer() - t0
         self._warm = shift_inputs(sol.u)
         u0 = sol.u[0]
-        command = np.clip(u0, -self._umax, self._umax)
-        clipped = bool(np.any(np.abs(u0) > self._umax))
+        command = np.minimum(np.maximum(u0, -self._umax), self._umax)  # np.clip, without its Python overhead
+        u0l, umax = u0.tolist(), self._umax_l
+        clipped = abs(u0l[0]) > umax[0] or abs(u0l[1]) > umax[1]
         self._u_prev = command
         report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
         return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref)
