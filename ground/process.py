@@ -1,19 +1,19 @@
 """The ground process: clock master, logger, and the run folder's author.
 
-It issues the ticks (lockstep: when every live vehicle finished the last one;
-real time: at 10 Hz of the wall clock), carries every vehicle's true state of
-``t_k`` in tick ``k`` (the sim plane: what the radars see), forwards link faults
-(the scenario's schedule is applied by the vehicles themselves; runtime faults
-from ``sitl-formation link`` go out in the next tick), records every telemetry
-frame and every vehicle's true state to ``flight.tlog``, link and mode events
-to ``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
+It issues the ticks (lockstep: tick ``k`` once every live vehicle finished tick
+``k - LOCKSTEP_LEAD``, the vehicles keeping the step among themselves; real time:
+at 10 Hz of the wall clock), each naming the live vehicles and carrying the runtime
+link faults from ``sitl-formation link`` (the scenario's schedule is applied by the
+vehicles themselves). The vehicles' tick-done messages carry their true states to
+each other (what the radars see) and to the ground, which records every telemetry
+frame and every vehicle's true state to ``flight.tlog``, link and mode events to
+``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
 ``simulate``'s), ``table1.md`` and the figures.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import signal
@@ -26,10 +26,10 @@ from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.flightlog import MODE_CODES, SIM_COMPID, assemble_record, truth_values
+from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
-from sitl_formation.scenario import Scenario, initial_state
+from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
@@ -110,7 +110,7 @@ class GroundProcess:
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
             return
-        if sysid not in self.ids or not 0 <= k < self.n or not _valid_done(msg):
+        if sysid not in self.ids or not 0 <= k < self.n or not valid_done(msg):
             self.sh.bad += 1
             return
         with self.sh.lock:
@@ -220,60 +220,83 @@ class GroundProcess:
                                                  float(fault["latency_s"] or 0.0)))
             self.event("link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in fault.items() if v is not None})
 
-    def _states(self, k: int, last: dict[int, list[float]]) -> dict[str, list[float]]:
-        return {str(s): last[s] for s in self.ids if s not in self.lost}
+    def _await_lockstep(self, j: int, clock: LockstepClock) -> None:
+        """Wait until every live vehicle finished tick ``j``; give up on one after ``lost_after_s`` of wall time.
+
+        While it waits it re-sends the ticks issued after ``j`` (a datagram lost on the way must not stall the
+        flight; a vehicle takes each tick once) and keeps the monitors fed. A vehicle it gives up on is left
+        out of those ticks, which are sent again: the others were waiting for its state after tick ``j``.
+        """
+        if j < 0:
+            return
+        deadline = time.monotonic() + self.cfg.lost_after_s
+        last_send = time.monotonic()
+        while not self.stop.is_set():
+            with self.sh.lock:
+                for s in list(clock.live):
+                    if j in self.sh.done.get(s, {}):
+                        clock.finished(s, j)
+                missing = {s for s in clock.live if j not in self.sh.done.get(s, {})}
+                if missing and time.monotonic() < deadline:
+                    self.sh.lock.wait(min(deadline - time.monotonic(), 0.25))
+            if not missing:
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                for s in sorted(missing):
+                    self.lost.add(s)
+                    clock.forget(s)
+                    self.event("vehicle_lost", t_s=j * self.sc.ts_s, sysid=s, source="lockstep")
+                self._resend_after(j, live=sorted(clock.live))
+                return
+            if now - last_send >= 0.25:
+                self._resend_after(j)
+                last_send = now
+            if now - self.last_status >= 0.25:
+                self._publish_status(j * self.tick_ms, clock)
+
+    def _resend_after(self, j: int, live: list[int] | None = None) -> None:
+        assert self.bus is not None
+        for k in sorted(k for k in self.issued if k > j):
+            if live is not None:
+                self.issued[k]["live"] = live
+            self.bus.publish("sim/tick", json.dumps(self.issued[k]).encode())
 
     def fly(self) -> int:
         sc = self.sc
         lockstep = self.cfg.clock == "lockstep"
         clock: LockstepClock | RealTimeClock
-        clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
-        last_state = {s: [float(v) for v in initial_state(sc, s)] for s in self.ids}
-        published = {str(s): False for s in self.ids}
+        clock = LockstepClock(self.ids, lead=LOCKSTEP_LEAD) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
+        self.issued: dict[int, dict[str, Any]] = {}
         for f in sc.faults:
             self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
                 k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
         wall0 = self.wall0 = time.monotonic()
         last_print = wall0
         for k in range(self.n + 1):
-            # wait until tick k may go out (every live vehicle finished k - 1)
-            if k > 0:
-                deadline = time.monotonic() + self.cfg.lost_after_s
+            # wait until tick k may go out (lockstep: every live vehicle finished k - lead; at the end, the last tick)
+            if lockstep:
+                assert isinstance(clock, LockstepClock)
+                self._await_lockstep(k - LOCKSTEP_LEAD if k < self.n else self.n - 1, clock)
+                self.issued = {j: t for j, t in self.issued.items() if j >= k - LOCKSTEP_LEAD}
+            elif k > 0:
                 with self.sh.lock:
-                    while True:
+                    while not self.stop.is_set():
                         for s in list(clock.live):
                             if k - 1 in self.sh.done.get(s, {}):
                                 clock.finished(s, k - 1)
-                        if lockstep:
-                            if not clock.pending() or self.stop.is_set():
-                                break
-                            left = deadline - time.monotonic()
-                            if left <= 0:
-                                for s in sorted(clock.pending()):
-                                    self.lost.add(s)
-                                    clock.forget(s)
-                                    self.event("vehicle_lost", t_s=(k - 1) * sc.ts_s, sysid=s, source="lockstep")
-                                break
-                            self.sh.lock.wait(min(left, 0.25))
-                            if time.monotonic() - self.last_status >= 0.25:  # keep monitors fed while waiting
-                                self._publish_status((k - 1) * self.tick_ms, clock)
-                        else:
-                            left = clock.wait_s()
-                            if left <= 0 or self.stop.is_set():
-                                break
-                            self.sh.lock.wait(left)
-                    for s in self.ids:
-                        d = self.sh.done.get(s, {}).get(k - 1)
-                        if d is not None:
-                            last_state[s] = d["x_next"]
-                            published[str(s)] = bool(d["published"])
+                        left = clock.wait_s()
+                        if left <= 0:
+                            break
+                        self.sh.lock.wait(left)
             if self.stop.is_set() or k == self.n:
                 break
             t_ms = k * self.tick_ms
             for e in self.sup.advance(t_ms, time.monotonic()):
                 self.event(e.pop("event"), **e)
-            tick = {"k": k, "t_ms": t_ms, "states": self._states(k, last_state), "published": published,
+            tick = {"k": k, "t_ms": t_ms, "live": [s for s in self.ids if s not in self.lost],
                     "faults": self._drain_ctl(t_ms)}
+            self.issued[k] = tick
             assert self.bus is not None
             self.bus.publish("sim/tick", json.dumps(tick).encode())
             clock.issue()
@@ -400,39 +423,13 @@ def _preload_reporting() -> None:
     import sitl_formation.report  # noqa: F401
 
 
+LOCKSTEP_LEAD = 3
+"""Lockstep: the ground hands out tick ``k`` once every live vehicle finished tick ``k - 3``; the vehicles
+start it only once every live peer finished ``k - 1`` (``vehicles/process.py``). The ground's logging and
+supervision then run beside the flight instead of between its ticks."""
+
 MAX_LATENCY_S = 1e6
 """The largest link latency a runtime command may ask for (its ms must stay a finite float)."""
-_INT_MAX = 2**53
-"""Ints beyond this do not survive the float() the record and the log apply (and math.isfinite raises)."""
-
-
-def _finite(v: Any) -> bool:
-    if isinstance(v, int) and not isinstance(v, bool):
-        return -_INT_MAX <= v <= _INT_MAX
-    return isinstance(v, float) and math.isfinite(v)
-
-
-def _int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and -_INT_MAX <= v <= _INT_MAX
-
-
-def _valid_done(msg: Any) -> bool:
-    """A tick-done message has the fields the record and the log need, of the right shapes and finite."""
-    try:
-        vectors = all(len(msg[k]) == n and all(_finite(v) for v in msg[k])
-                      for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
-        changes = all(isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
-                      and c.get("mode") in MODE_CODES for c in msg["mode_changes"])
-        v2v = msg.get("v2v", {})
-        counts = isinstance(v2v, dict) and all(_int(v2v.get(k, 0)) for k in ("sent", "delivered", "dropped")) and all(
-            _int(msg.get(k, 0)) for k in ("rejected", "lockstep_timeouts", "bad_ticks"))
-        return bool(vectors and changes and counts and _int(msg["iterations"]) and _int(msg["delivered"])
-                    and _finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
-                    and msg["mode"] in MODE_CODES)
-    except (KeyError, TypeError):
-        return False
-
-
 def main(cfg: GroundConfig) -> int:
     proc = GroundProcess(cfg)
 

@@ -4,7 +4,7 @@ Inside the brain there is only sim time ``t_k = k Ts``. The ground process is th
 clock master and decides when tick ``k`` may go out:
 
 * :class:`LockstepClock`: as soon as every live vehicle has finished tick
-  ``k - 1`` (the ground calls :meth:`~LockstepClock.finished`); a lockstep flight
+  ``k - lead`` (the ground calls :meth:`~LockstepClock.finished`); a lockstep flight
   is deterministic and as fast as the slowest vehicle.
 * :class:`RealTimeClock`: at ``t0 + k Ts`` of the wall clock; a tick that goes
   out late, or before every vehicle finished the last one, is an *overrun*.
@@ -35,9 +35,19 @@ class Clock(Protocol):
 
 
 class LockstepClock:
-    """Tick ``k`` goes out when every live vehicle has finished tick ``k - 1``."""
+    """Tick ``k`` goes out when every live vehicle has finished tick ``k - lead``.
 
-    def __init__(self, sysids: Iterable[int]) -> None:
+    ``lead = 1`` is the plain lockstep. With a larger lead the ground hands out ticks
+    a little ahead and the vehicles keep the step themselves: each starts tick ``k``
+    only once every live peer has finished tick ``k - 1`` (it needs their true
+    states at ``t_k`` for its radar), so the flight is the same and the ground's
+    own work is off the critical path.
+    """
+
+    def __init__(self, sysids: Iterable[int], lead: int = 1) -> None:
+        if lead < 1:
+            raise ValueError(f"lead must be >= 1, got {lead}")
+        self.lead = lead
         self.live = set(sysids)
         self._done: dict[int, int] = {s: -1 for s in self.live}
         self.ticks_issued = 0
@@ -52,8 +62,8 @@ class LockstepClock:
         self.live.discard(sysid)
 
     def pending(self) -> set[int]:
-        """Live vehicles that have not finished the last issued tick."""
-        last = self.ticks_issued - 1
+        """Live vehicles that have not finished tick ``ticks_issued - lead`` (the next tick waits for them)."""
+        last = self.ticks_issued - self.lead
         return {s for s in self.live if self._done[s] < last}
 
     def wait_s(self) -> float:

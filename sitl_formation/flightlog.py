@@ -9,6 +9,7 @@ a flight's summary, Table I and figures can be rebuilt from the log alone.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
@@ -34,6 +35,40 @@ TRUTH_FIELDS = (
     "V_est", "psi_est", "x_est", "y_est",  # the brain's own estimate
     "solve_time_s", "iterations", "delivered", "mode",  # solver effort, v2v reports delivered, MODE_CODES
 )
+
+
+INT_MAX = 2**53
+"""Ints beyond this do not survive the float() the record and the log apply (and math.isfinite raises)."""
+
+
+def finite(v: Any) -> bool:
+    """A JSON number that is a finite float and survives ``float()``."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return -INT_MAX <= v <= INT_MAX
+    return isinstance(v, float) and math.isfinite(v)
+
+
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and -INT_MAX <= v <= INT_MAX
+
+
+def valid_done(msg: Any) -> bool:
+    """A tick-done message (``vehicles/process.py``) has the fields the record, the log and the peers' radars
+    need, of the right shapes and finite. Its sender and tick are for the receiver to check."""
+    try:
+        vectors = all(len(msg[k]) == n and all(finite(v) for v in msg[k])
+                      for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
+        changes = all(isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
+                      and c.get("mode") in MODE_CODES for c in msg["mode_changes"])
+        v2v = msg.get("v2v", {})
+        counts = isinstance(v2v, dict) and all(_int(v2v.get(k, 0)) for k in ("sent", "delivered", "dropped")) and all(
+            _int(msg.get(k, 0)) for k in ("rejected", "lockstep_timeouts", "bad_ticks"))
+        return bool(vectors and changes and counts and _int(msg["sysid"]) and _int(msg["k"])
+                    and _int(msg["iterations"]) and _int(msg["delivered"])
+                    and finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
+                    and msg["mode"] in MODE_CODES)
+    except (KeyError, TypeError):
+        return False
 
 
 def truth_values(done: Mapping[str, Any]) -> list[float]:

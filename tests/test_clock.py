@@ -22,6 +22,24 @@ def test_lockstep_waits_for_every_live_vehicle():
     assert c.pending() == {1, 2}
 
 
+def test_lockstep_with_a_lead_hands_out_ticks_ahead():
+    c = LockstepClock([1, 2], lead=3)
+    assert [c.issue() for _ in range(3)] == [0, 1, 2]  # ticks 0..2 need nothing finished
+    assert c.pending() == {1, 2} and math.isinf(c.wait_s())  # tick 3 waits for tick 0 of both
+    c.finished(1, 0)
+    assert c.pending() == {2}
+    c.finished(2, 1)  # finished tick 1, so tick 0 as well
+    assert c.wait_s() == 0.0 and c.issue() == 3
+    assert c.pending() == {1}  # tick 4 waits for tick 1
+
+
+def test_lockstep_lead_must_be_positive():
+    import pytest
+
+    with pytest.raises(ValueError, match="lead"):
+        LockstepClock([1], lead=0)
+
+
 class FakeWall:
     def __init__(self):
         self.t = 100.0

@@ -46,6 +46,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -558,16 +559,11 @@ NAN, INF = math.nan, math.inf
 
 
 def _tick_mutations(n_steps: int) -> list[tuple[str, Any]]:
-    vec = [25.0, 0.0, 0.0, 0.0]
     return [
         ("k", -1), ("k", "5"), ("k", 5.5), ("k", True), ("k", None), ("k", NAN), ("k", INF), ("k", BIG),
         ("k", n_steps), ("k", n_steps + 1000), ("k", 2**64), ("k", [5]), ("k", _MISSING),
-        ("states", []), ("states", "x"), ("states", None), ("states", {"1": [1, 2, 3]}),
-        ("states", {"1": [NAN, 0, 0, 0], "2": vec, "3": vec}), ("states", {"1": vec, "2": [INF, 0, 0, 0], "3": vec}),
-        ("states", {"1": vec, "2": vec, "3": ["a", 0, 0, 0]}), ("states", {"1": [BIG, 0, 0, 0], "2": vec, "3": vec}),
-        ("states", {"1": None, "2": vec, "3": vec}), ("states", {"1": [True, 0, 0, 0], "2": vec, "3": vec}),
-        ("states", {"1": vec, "2": vec, "3": [0, 0, 0, -INF]}), ("states", _MISSING),
-        ("published", []), ("published", {"1": 1}), ("published", {"2": "yes"}), ("published", {"3": None}),
+        ("live", {}), ("live", "x"), ("live", None), ("live", [1, 2, "3"]), ("live", [1.0, 2, 3]),
+        ("live", [True, 2, 3]), ("live", [[1], 2, 3]), ("live", [NAN]), ("live", _MISSING),
         ("faults", {}), ("faults", "x"), ("faults", [1]), ("faults", [None]), ("faults", [[{"action": "kill"}]]),
     ]
 
@@ -883,7 +879,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
 
     sim = s["messages"]["sim"]
     assert sim["rejected"] == N_DONE + N_READY + N_CTL, sim
-    assert sim.get("rejected_by_vehicle") == {str(v): N_TICK for v in SYSIDS}, sim
+    # every vehicle refused every tick, and every peer's tick-done message that reached it (not its own)
+    done_from = Counter(sender for plane, sender, _, _ in plan if plane == "sim/done")
+    assert sim.get("rejected_by_vehicle") == {str(v): N_TICK + N_DONE - done_from[v] for v in SYSIDS}, sim
 
     g = s["gcs"]
     local_gcs = Decoder()
@@ -1040,19 +1038,32 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
     from vehicles.process import VehicleConfig, VehicleProcess
 
     v = VehicleProcess(VehicleConfig(short_paper, 2, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), None))
-    states = {str(s): [25.0, 0.0, 0.0, float(s)] for s in SYSIDS}
+    live = list(SYSIDS)
     bad = [
-        {"k": BIG, "states": states},  # stepped: t_ms does not fit MAVLink's uint32, the vehicle died
-        {"k": 2**40, "states": states},
-        {"k": short_paper.n_steps, "states": states},
-        {"k": 3, "states": {**states, "1": [BIG, 0, 0, 0]}},  # math.isfinite raised past the except: uncounted
+        {"k": BIG, "live": live},  # stepped: t_ms does not fit MAVLink's uint32, the vehicle died
+        {"k": 2**40, "live": live},
+        {"k": short_paper.n_steps, "live": live},
+        {"k": 3, "live": [1, "2"]},
+        {"k": 3, "live": live, "faults": [1]},
     ]
     for m in bad:
         v.on_tick(json.dumps(m).encode())
-    assert v.bad_ticks == len(bad) and v.ticks.empty()
-    v.on_tick(json.dumps({"k": short_paper.n_steps - 1, "states": states}).encode())
+    assert v.bad_ticks == len(bad) and not v.inbox.ticks
+    v.on_tick(json.dumps({"k": short_paper.n_steps - 1, "live": live}).encode())
     v.on_tick(b'{"k": -1, "stop": true}')
-    assert v.ticks.qsize() == 2
+    assert list(v.inbox.ticks) == [short_paper.n_steps - 1] and v.inbox.stop
+    # a peer's true state is the radar's truth: a tick-done message the ground would refuse is refused here too,
+    # and so is one that names this vehicle, a sysid not in the fleet or a tick not in the flight
+    bad_peer = [json.loads(_done(1, 1, x_next=[BIG, 0, 0, 0])), json.loads(_done(1, 1, x_next=[NAN, 0, 0, 0])),
+                json.loads(_done(1, 1, x_next=[0, 0, 0])), json.loads(_done(1, 1, published=1)),
+                json.loads(_done(1, 1, iterations="7")), json.loads(_done(2, 1)), json.loads(_done(9, 1)),
+                json.loads(_done(1, short_paper.n_steps)), [1, 2, 3]]
+    for m in bad_peer:
+        v.on_peer_done(json.dumps(m).encode())
+    v.on_peer_done(b"\xff not json")
+    assert v.bad_ticks == len(bad) + len(bad_peer) + 1 and not v.inbox.states
+    v.on_peer_done(_done(1, 1))
+    assert v.inbox.states == {1: {1: ([25.0, 0.0, 3.0, 2.0], True)}}
     # the ground reports each vehicle's refused ticks (they were counted, and shown nowhere)
     g = _ground(short_paper, tmp_path)
     g.wall_s = 0.0

@@ -6,8 +6,11 @@ the sensors, the same :class:`~sitl_formation.vehicle.VehicleBrain` that
 hard outage can close it; the sim and telemetry planes on the other) and the
 ground's ticks.
 
-Each tick ``k`` (a ``sim/tick`` message from the ground, carrying every vehicle's
-true state at ``t_k``, which is what the radar sees, and any runtime link faults):
+Tick ``k`` starts when the ground's ``sim/tick`` message ``k`` is here (it names the
+live vehicles and carries any runtime link faults) and, in lockstep, when every
+live peer has finished tick ``k - 1``: its ``sim/done`` message carries its true
+state at ``t_k``, which is what this vehicle's radar sees (the sim plane is never
+faulted). Then:
 
 1. in lockstep, wait until the v2v bundles of tick ``k - 1`` from every peer that
    sent one have arrived (bounded), and put them through this vehicle's side of
@@ -15,7 +18,11 @@ true state at ``t_k``, which is what the radar sees, and any runtime link faults
 2. apply the link faults due at ``t_k``; hand the brain what the radio delivers;
 3. read the own sensors and the radar, step the brain, send the report on v2v
    and telemetry (plus HEARTBEAT at 1 Hz of sim time and STATUSTEXT on a mode
-   change), step the plant, and tell the ground the tick is done.
+   change), step the plant, and publish ``sim/done`` (true state after the tick,
+   and the figures of the record) to the ground and the other vehicles.
+
+In real time nobody waits: the ground paces the ticks by the wall clock, and the
+radar sees each peer's latest true state.
 
 The random streams are those of ``simulate`` (``default_rng([seed, purpose,
 sysid])``) and the radio model is the same, so a lockstep flight is the same
@@ -27,7 +34,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import queue
 import signal
 import sys
 import threading
@@ -37,12 +43,12 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.flightlog import MODE_CODES
+from sitl_formation.flightlog import MODE_CODES, valid_done
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.model import IX, IY
 from sitl_formation.procs import BusSpec, open_bus, ready_line
-from sitl_formation.scenario import Scenario
+from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
 from sitl_formation.transport.bus import Bus
@@ -61,11 +67,18 @@ class VehicleConfig:
 
 @dataclass
 class _Inbox:
-    """Reports received on v2v, kept until the tick that admits them to the radio model."""
+    """What the network brought, under one lock: the main loop waits on it for a tick's inputs.
+
+    Reports received on v2v are kept until the tick that admits them to the radio model;
+    ticks and the peers' tick-done states until the tick that uses them.
+    """
 
     lock: threading.Condition = field(default_factory=threading.Condition)
     pending: list[PeerReport] = field(default_factory=list)
     seen: set[tuple[int, int]] = field(default_factory=set)  # (sysid, time_ms)
+    ticks: dict[int, dict[str, Any]] = field(default_factory=dict)  # k -> the ground's latest tick k
+    states: dict[int, dict[int, tuple[list[float], bool]]] = field(default_factory=dict)  # peer -> k -> (x, published)
+    stop: bool = False
 
 
 class VehicleProcess:
@@ -87,7 +100,8 @@ class VehicleProcess:
         self.inbox = _Inbox()
         self.in_flight: list[tuple[int, int, PeerReport]] = []  # (deliver_ms, seq, report)
         self.seq = 0
-        self.ticks: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.initial = {p: [float(v) for v in initial_state(sc, p)] for p in self.peers}
+        self.lockstep = cfg.lockstep_wait_s > 0
         self.v2v: Bus | None = None
         self.bus: Bus | None = None
         self.stop = threading.Event()
@@ -122,7 +136,26 @@ class VehicleProcess:
         if not ok:
             self.bad_ticks += 1
             return
-        self.ticks.put(msg)
+        with self.inbox.lock:
+            if msg.get("stop") is True:
+                self.inbox.stop = True
+            else:  # a repeat replaces it: the ground may re-issue a tick with a vehicle it gave up on left out
+                self.inbox.ticks[msg["k"]] = msg
+            self.inbox.lock.notify_all()
+
+    def on_peer_done(self, data: bytes) -> None:
+        """A peer finished a tick: keep its true state after it (the radar's truth) and whether it sent v2v."""
+        try:
+            msg = json.loads(data)
+            ok = _valid_peer_done(msg, self.peers, self.cfg.scenario.n_steps)
+        except (ValueError, RecursionError, OverflowError):
+            ok = False
+        if not ok:
+            self.bad_ticks += 1
+            return
+        with self.inbox.lock:
+            self.inbox.states.setdefault(msg["sysid"], {})[msg["k"]] = (msg["x_next"], msg["published"])
+            self.inbox.lock.notify_all()
 
     # --- v2v plane ------------------------------------------------------------------------
     def open_v2v(self) -> None:
@@ -136,12 +169,12 @@ class VehicleProcess:
             self.v2v = None
 
     # --- one tick ---------------------------------------------------------------------------
-    def _admit_previous(self, k: int, published: dict[str, bool]) -> None:
+    def _admit_previous(self, k: int, published: dict[int, bool]) -> None:
         """Wait (lockstep) for the bundles of tick k-1, then admit the reports sent before tick k, in send order."""
         t_ms = k * self.tick_ms
         t_prev = t_ms - self.tick_ms
-        if k > 0 and self.v2v is not None and self.cfg.lockstep_wait_s > 0:
-            want = {p for p in self.peers if published.get(str(p), False)}
+        if k > 0 and self.v2v is not None and self.lockstep:
+            want = {p for p, sent in published.items() if sent}
             deadline = time.monotonic() + self.cfg.lockstep_wait_s
             with self.inbox.lock:
                 while not all((p, t_prev) in self.inbox.seen for p in want):
@@ -190,15 +223,54 @@ class VehicleProcess:
                 self.bad_ticks += 1
                 print(f"vehicle {self.sysid}: link command {f!r} ignored: {e}", file=sys.stderr, flush=True)
 
-    def step(self, tick: dict[str, Any]) -> dict[str, Any]:
+    def _next_tick(self, k: int, wait_s: float) -> tuple[dict[str, Any], dict[int, list[float]], dict[int, bool]] | None:
+        """Tick ``k``'s inputs once they are all here: the tick, each live peer's true state at ``t_k`` and
+        whether it sent v2v at ``k - 1``. None after ``wait_s`` without them, or when the flight stops.
+
+        Lockstep: exactly tick ``k``, and the states after tick ``k - 1`` of every peer the tick names live
+        (a re-issued tick with a peer left out ends the wait for it). Real time: the first tick from ``k`` on,
+        and each peer's latest state.
+        """
+        deadline = time.monotonic() + wait_s
+        box = self.inbox
+        with box.lock:
+            while not (box.stop or self.stop.is_set()):
+                ahead = [j for j in box.ticks if j >= k]
+                tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
+                if tick is not None:
+                    live = [p for p in tick["live"] if p in self.initial]
+                    if tick["k"] == 0:
+                        return tick, {p: self.initial[p] for p in live}, {p: False for p in live}
+                    if not self.lockstep:
+                        latest = {p: box.states[p][max(box.states[p])] for p in live if box.states.get(p)}
+                        return (tick, {p: latest[p][0] if p in latest else self.initial[p] for p in live},
+                                {p: False for p in live})
+                    done = [box.states.get(p, {}).get(k - 1) for p in live]
+                    if all(d is not None for d in done):
+                        return tick, {p: d[0] for p, d in zip(live, done) if d}, {p: d[1] for p, d in zip(live, done) if d}
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                box.lock.wait(left)
+        return None
+
+    def _forget_before(self, k: int) -> None:
+        """Drop ticks before ``k`` and peer states before ``k - 1`` (real time: all but each peer's latest)."""
+        with self.inbox.lock:
+            self.inbox.ticks = {j: t for j, t in self.inbox.ticks.items() if j > k}
+            for p, by_k in self.inbox.states.items():
+                keep = k - 1 if self.lockstep else max(by_k, default=0)
+                self.inbox.states[p] = {j: v for j, v in by_k.items() if j >= keep}
+
+    def step(self, tick: dict[str, Any], truth: dict[int, list[float]], published: dict[int, bool]) -> dict[str, Any]:
+        """Fly tick ``k``: ``truth`` holds the live peers' true states at ``t_k`` (what the radar sees)."""
         k = int(tick["k"])
         t_ms = k * self.tick_ms
-        self._admit_previous(k, tick.get("published", {}))
+        self._admit_previous(k, published)
         self._apply_faults(t_ms, tick.get("faults", []))
         inbox = self._deliver(t_ms)
-        states = tick["states"]
-        others = [p for p in self.peers if str(p) in states]
-        pos = np.array([states[str(p)][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
+        others = sorted(truth)
+        pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
         res = self.brain.step(t_ms, self.sim.readings(np.array(others, dtype=int), pos), inbox)
         frames = b"".join(self.encoder.report(rep) for rep in res.outbox)
         if k % max(1, int(round(1.0 / self.ts))) == 0:
@@ -260,25 +332,32 @@ class VehicleProcess:
         warmup()
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
+        self.bus.subscribe("sim/done", self.on_peer_done)
         self.open_v2v()
         ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
         last_ready = last_beat = 0.0
         started = False
+        k = 0
         try:
-            while not self.stop.is_set():
-                try:
-                    tick = self.ticks.get(timeout=0.05 if not started else 0.2)
-                except queue.Empty:
+            while not self.stop.is_set() and k < self.cfg.scenario.n_steps:
+                got = self._next_tick(k, 0.05 if not started else 0.2)
+                if got is None:
+                    if self.inbox.stop:
+                        break
                     if not started:
                         last_ready, last_beat = self._before_the_flight(ready, last_ready, last_beat)
                     continue
                 started = True
-                if tick.get("stop"):
-                    break
-                if str(self.sysid) not in tick.get("states", {}):
-                    continue  # not (or no longer) part of this flight
-                done = self.step(tick)
-                self.bus.publish("sim/done", json.dumps(done).encode())
+                tick, truth, published = got
+                k = int(tick["k"])
+                self._forget_before(k)
+                if self.sysid in tick["live"]:  # else: not (or no longer) part of this flight
+                    done = self.step(tick, truth, published)
+                    self.bus.publish("sim/done", json.dumps(done).encode())
+                k += 1
+            with self.inbox.lock:  # the last tick is flown: stay until the ground says the flight is over
+                while not (self.inbox.stop or self.stop.is_set()):
+                    self.inbox.lock.wait(0.2)
         finally:
             self.close_v2v()
             self.bus.close()
@@ -289,22 +368,28 @@ def _number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _valid_tick(msg: Any) -> bool:
     """A tick from the ground has the shape the step needs; anything else is dropped (and counted)."""
     if not isinstance(msg, dict):
         return False
     if msg.get("stop") is True:
         return True
-    k, states, published, faults = msg.get("k"), msg.get("states"), msg.get("published", {}), msg.get("faults", [])
-    if not isinstance(k, int) or isinstance(k, bool) or k < 0:
+    k, live, faults = msg.get("k"), msg.get("live"), msg.get("faults", [])
+    if not _int(k) or k < 0:
         return False
-    if not isinstance(states, dict) or not all(
-        isinstance(v, list) and len(v) == 4 and all(_number(x) for x in v) for v in states.values()
-    ):
-        return False
-    if not isinstance(published, dict) or not all(isinstance(v, bool) for v in published.values()):
+    if not isinstance(live, list) or not all(_int(s) for s in live):
         return False
     return isinstance(faults, list) and all(isinstance(f, dict) for f in faults)
+
+
+def _valid_peer_done(msg: Any, peers: list[int], n_steps: int) -> bool:
+    """A peer's tick-done message: the ground's checks (a message it would refuse is refused here too), a
+    peer's sysid and a tick of this flight."""
+    return valid_done(msg) and msg["sysid"] in peers and 0 <= msg["k"] < n_steps
 
 
 def main(cfg: VehicleConfig) -> int:

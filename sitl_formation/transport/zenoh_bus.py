@@ -42,7 +42,7 @@ QoS, all planes RELIABLE (hop-by-hop, over TCP) and congestion control
   Messages from *different* senders have no mutual order: a vehicle may get the
   next ``sim/tick`` from the ground before a peer's v2v frame of the last tick.
 
-Threads: zenoh calls back on its own network threads; those only copy the
+Threads: zenoh runs one worker thread a process (:data:`RUNTIME`) and calls back on it; callbacks only copy the
 payload into a queue, and one dispatch thread per bus (started on the first
 ``subscribe``) calls the handlers, in arrival order, across planes. So handlers
 run on that thread, never concurrently with each other on one bus.
@@ -62,6 +62,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import os
 import queue
 import threading
 from collections.abc import Callable, Collection, Sequence
@@ -194,8 +195,16 @@ def _endpoints_in(config: Any, key: str, fallback: Sequence[str]) -> tuple[str, 
     return tuple(str(ep) for ep in value) if isinstance(value, list) else tuple(fallback)
 
 
+RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+"""Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
+thread that every pool hands over to. zenoh starts several pools of worker threads per process by default;
+on a 2-core machine running a ground and N vehicles they only contend, and one thread a process cut the
+CPU of a lockstep flight by about a tenth (measured on the paper scenario)."""
+
+
 def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s: float | None) -> Any:
     """``zenoh.open`` with its errors turned into ``OSError`` s that name the endpoint."""
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)  # read when the process's first session starts the runtime
     listen = _endpoints_in(config, "listen/endpoints", listen)
     connect = _endpoints_in(config, "connect/endpoints", connect)
     try:

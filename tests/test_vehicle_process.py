@@ -1,0 +1,111 @@
+"""The UAV process's tick gate, without a network: which inputs tick k waits for, in lockstep and real time."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from sitl_formation.procs import BusSpec
+from sitl_formation.scenario import initial_state, load_scenario
+from vehicles.process import VehicleConfig, VehicleProcess
+
+SYSIDS = [1, 2, 3]
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Any:
+    return load_scenario("paper", overrides={"duration_s": 10.0})
+
+
+def vehicle(scenario: Any, lockstep: bool) -> VehicleProcess:
+    spec = BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000)  # never opened here
+    return VehicleProcess(VehicleConfig(scenario, 2, spec, None, lockstep_wait_s=5.0 if lockstep else 0.0))
+
+
+def tick(v: VehicleProcess, k: int, live: list[int] = SYSIDS) -> None:
+    v.on_tick(json.dumps({"k": k, "t_ms": 100 * k, "live": live, "faults": []}).encode())
+
+
+def done(v: VehicleProcess, sysid: int, k: int, y: float, published: bool = True) -> None:
+    msg = {"sysid": sysid, "k": k, "x": [25.0, 0.0, 0.0, y], "x_next": [25.0, 0.0, 0.0, y],
+           "x_est": [25.0, 0.0, 0.0, y], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 1e-4,
+           "iterations": 3, "mode": "comm", "mode_changes": [], "published": published, "delivered": 2,
+           "rejected": 0, "v2v": {"sent": 2, "delivered": 2, "dropped": 0}, "lockstep_timeouts": 0, "bad_ticks": 0}
+    v.on_peer_done(json.dumps(msg).encode())
+    assert v.bad_ticks == 0
+
+
+def test_tick_zero_sees_every_peer_at_its_initial_state(scenario):
+    v = vehicle(scenario, lockstep=True)
+    tick(v, 0)
+    got = v._next_tick(0, 1.0)
+    assert got is not None
+    t, truth, published = got
+    assert t["k"] == 0 and published == {1: False, 3: False}
+    assert truth == {p: [float(x) for x in initial_state(scenario, p)] for p in (1, 3)}
+
+
+def test_lockstep_tick_waits_for_every_live_peer_to_finish_the_one_before(scenario):
+    v = vehicle(scenario, lockstep=True)
+    tick(v, 5)
+    assert v._next_tick(5, 0.05) is None  # no peer has finished tick 4
+    done(v, 1, 4, 10.0)
+    done(v, 3, 3, 99.0)  # an older tick of peer 3 is not enough
+    assert v._next_tick(5, 0.05) is None
+    assert v._next_tick(4, 0.05) is None  # and tick 4 itself has not come from the ground
+    done(v, 3, 4, 30.0, published=False)
+    t, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
+    assert t["k"] == 5 and truth == {1: [25.0, 0.0, 0.0, 10.0], 3: [25.0, 0.0, 0.0, 30.0]}
+    assert published == {1: True, 3: False}
+
+
+def test_lockstep_wait_ends_when_the_ground_reissues_the_tick_without_a_lost_peer(scenario):
+    v = vehicle(scenario, lockstep=True)
+    tick(v, 7)
+    done(v, 1, 6, 10.0)
+    result: list[Any] = []
+    waiter = threading.Thread(target=lambda: result.append(v._next_tick(7, 5.0)))
+    waiter.start()
+    time.sleep(0.05)
+    assert not result  # still waiting for peer 3
+    tick(v, 7, live=[1, 2])  # the ground gave up on 3
+    waiter.join(2.0)
+    assert result and result[0] is not None
+    assert set(result[0][1]) == {1}
+
+
+def test_lockstep_wait_ends_on_stop(scenario):
+    v = vehicle(scenario, lockstep=True)
+    tick(v, 3)
+    v.on_tick(b'{"k": -1, "stop": true}')
+    assert v._next_tick(3, 5.0) is None and v.inbox.stop
+
+
+def test_real_time_takes_the_next_tick_and_each_peers_latest_state(scenario):
+    v = vehicle(scenario, lockstep=False)
+    tick(v, 3)  # a tick from the past (a replay): never flown again
+    tick(v, 9)
+    tick(v, 8)
+    done(v, 1, 5, 10.0)
+    done(v, 1, 6, 11.0)
+    t, truth, _ = v._next_tick(7, 0.05)  # type: ignore[misc]
+    assert t["k"] == 8
+    assert truth[1] == [25.0, 0.0, 0.0, 11.0]
+    assert truth[3] == [float(x) for x in initial_state(scenario, 3)]  # never heard of: where it started
+    v._forget_before(8)
+    assert list(v.inbox.ticks) == [9] and list(v.inbox.states[1]) == [6]
+
+
+def test_lockstep_forgets_what_no_later_tick_needs(scenario):
+    v = vehicle(scenario, lockstep=True)
+    for k in (4, 5, 6):
+        tick(v, k)
+        done(v, 1, k - 1, float(k))
+        done(v, 3, k - 1, float(k))
+    v._forget_before(5)
+    assert sorted(v.inbox.ticks) == [6]
+    assert sorted(v.inbox.states[1]) == [4, 5] and sorted(v.inbox.states[3]) == [4, 5]
