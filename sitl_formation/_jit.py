@@ -15,13 +15,13 @@ import cost.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 
-def make_jit(error_model: str = "python") -> Callable[[Callable[..., Any]], Any]:
+def make_jit(error_model: Literal["python", "numpy"] = "python") -> Callable[[Callable[..., Any]], Any]:
     """The decorator, with numba's ``error_model``: "python" raises ZeroDivisionError on a division by
     zero, "numpy" gives inf or NaN as the numpy code a kernel replaces does."""
 
