@@ -59,42 +59,47 @@ def _jac_a(x, ts, a):  # type: ignore[no-untyped-def]
 
 @jit
 def _sym_into(p, out):  # type: ignore[no-untyped-def]
-    """``out = (p + p^T) / 2`` (exactly symmetric; the diagonal is ``p``'s)."""
-    n = p.shape[0]
-    for i in range(n):
-        for j in range(n):
+    """``out = (p + p^T) / 2`` for (4, 4) ``p`` (exactly symmetric; the diagonal is ``p``'s)."""
+    for i in range(NX):
+        for j in range(NX):
             out[i, j] = 0.5 * (p[i, j] + p[j, i])
 
 
 @jit
-def _cov_predict(a, p, q, out):  # type: ignore[no-untyped-def]
-    """``out = sym(A P A^T + Q)`` for (n, n) matrices (``out`` may be ``p``)."""
-    n = a.shape[0]
-    ap = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
+def _cov_predict(a, p, q, out, work):  # type: ignore[no-untyped-def]
+    """``out = sym(A P A^T + Q)`` for (4, 4) matrices (``out`` may be ``p``); ``work`` (2, 4, 4) scratch."""
+    ap = work[0]
+    full = work[1]
+    for i in range(NX):
+        for j in range(NX):
             s = 0.0
-            for k in range(n):
+            for k in range(NX):
                 s += a[i, k] * p[k, j]
             ap[i, j] = s
-    full = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
+    for i in range(NX):
+        for j in range(NX):
             s = 0.0
-            for k in range(n):
+            for k in range(NX):
                 s += ap[i, k] * a[j, k]
             full[i, j] = s + q[i, j]
     _sym_into(full, out)
 
 
 @jit
-def _predict_into(x, p, u1, u2, ts, q, use_rk4, xn, pn):  # type: ignore[no-untyped-def]
+def _predict_scratch():  # type: ignore[no-untyped-def]
+    """Scratch of :func:`_predict_into` (A and two products), allocated once per batch."""
+    return np.empty((3, NX, NX))
+
+
+@jit
+def _predict_into(x, p, u1, u2, ts, q, use_rk4, xn, pn, work):  # type: ignore[no-untyped-def]
     """One time update of ``(x (4,), p (4, 4))`` under ``u = [u1, u2]`` into ``xn``, ``pn``.
 
     ``use_rk4``: the mean by one RK4 step of eq. (1) (``model.rk4_step``), else by
     the Euler ``f_d`` of eq. (2) (written as ``model.f_d``: ``x + Ts f_c``).
+    ``work``: :func:`_predict_scratch`.
     """
-    a = np.empty((NX, NX))
+    a = work[0]
     _jac_a(x, ts, a)
     v, psi = x[IV], x[IPSI]
     a[IPSI, IV] = -ts * u2 / (v * v)
@@ -106,7 +111,7 @@ def _predict_into(x, p, u1, u2, ts, q, use_rk4, xn, pn):  # type: ignore[no-unty
         xn[IX] = x[IX] + ts * (v * math.cos(psi))
         xn[IY] = x[IY] + ts * (v * math.sin(psi))
     xn[IPSI] = wrap_angle(xn[IPSI])
-    _cov_predict(a, p, q, pn)
+    _cov_predict(a, p, q, pn, work[1:])
 
 
 @jit
@@ -148,15 +153,26 @@ def _solve_into(a, b):  # type: ignore[no-untyped-def]
 
 
 @jit
-def _update_into(x, p, z, h, r, angle_rows, xn, pn):  # type: ignore[no-untyped-def]
-    """Joseph-form update of ``(x (n,), p (n, n))`` with ``z (m,) = H x + v``; returns ``(nis, ok)``.
+def _update_scratch(m):  # type: ignore[no-untyped-def]
+    """Scratch of :func:`_update_into` for an m-row measurement, allocated once per batch:
+    ``y``, ``P H^T``, ``S``, ``S^-1 [(P H^T)^T | y]``, ``I - K H``, ``K R``, ``(I - K H) P`` and the sum."""
+    return (
+        np.empty(m), np.empty((NX, m)), np.empty((m, m)), np.empty((m, NX + 1)),
+        np.empty((NX, NX)), np.empty((NX, m)), np.empty((NX, NX)), np.empty((NX, NX)),
+    )
+
+
+@jit
+def _update_into(x, p, z, h, r, angle_rows, xn, pn, scratch):  # type: ignore[no-untyped-def]
+    """Joseph-form update of ``(x (4,), p (4, 4))`` with ``z (m,) = H x + v``; returns ``(nis, ok)``.
 
     Writes ``xn``, ``pn`` (which may be ``x``, ``p`` themselves: both are read
     before either is written). ``angle_rows``: rows of ``y`` wrapped to (-pi, pi].
+    ``scratch``: :func:`_update_scratch` of ``m``.
     """
-    n = x.shape[0]
+    n = NX
     m = h.shape[0]
-    y = np.empty(m)
+    y, pht, smat, sol, ikh, kr, ip, full = scratch
     for i in range(m):
         s = 0.0
         for k in range(n):
@@ -164,21 +180,21 @@ def _update_into(x, p, z, h, r, angle_rows, xn, pn):  # type: ignore[no-untyped-
         y[i] = z[i] - s
     for i in angle_rows:
         y[i] = wrap_angle(y[i])
-    pht = np.empty((n, m))  # P H^T
+    # pht: P H^T
     for i in range(n):
         for j in range(m):
             s = 0.0
             for k in range(n):
                 s += p[i, k] * h[j, k]
             pht[i, j] = s
-    smat = np.empty((m, m))  # S = H P H^T + R
+    # smat: S = H P H^T + R
     for i in range(m):
         for j in range(m):
             s = 0.0
             for k in range(n):
                 s += h[i, k] * pht[k, j]
             smat[i, j] = s + r[i, j]
-    sol = np.empty((m, n + 1))  # S^-1 [(P H^T)^T | y]: K^T and S^-1 y
+    # sol: S^-1 [(P H^T)^T | y]: K^T and S^-1 y
     for i in range(m):
         for j in range(n):
             sol[i, j] = pht[j, i]
@@ -188,28 +204,28 @@ def _update_into(x, p, z, h, r, angle_rows, xn, pn):  # type: ignore[no-untyped-
     nis = 0.0
     for i in range(m):
         nis += y[i] * sol[i, n]
-    ikh = np.empty((n, n))  # I - K H
+    # ikh: I - K H
     for i in range(n):
         for j in range(n):
             s = 0.0
             for k in range(m):
                 s += sol[k, i] * h[k, j]
             ikh[i, j] = (1.0 if i == j else 0.0) - s
-    kr = np.empty((n, m))  # K R
+    # kr: K R
     for i in range(n):
         for j in range(m):
             s = 0.0
             for k in range(m):
                 s += sol[k, i] * r[k, j]
             kr[i, j] = s
-    ip = np.empty((n, n))  # (I - K H) P
+    # ip: (I - K H) P
     for i in range(n):
         for j in range(n):
             s = 0.0
             for k in range(n):
                 s += ikh[i, k] * p[k, j]
             ip[i, j] = s
-    full = np.empty((n, n))  # (I - K H) P (I - K H)^T + K R K^T
+    # full: (I - K H) P (I - K H)^T + K R K^T
     for i in range(n):
         for j in range(n):
             s = 0.0
@@ -237,17 +253,16 @@ def ekf_predict(x, p, u, ts, q, use_rk4):  # type: ignore[no-untyped-def]
     """``estimation.ekf_predict`` with ``fx`` = ``model.rk4_step`` (``use_rk4``) or ``model.f_d``."""
     xn = np.empty(NX)
     pn = np.empty((NX, NX))
-    _predict_into(x, p, u[IU1], u[IU2], ts, q, use_rk4, xn, pn)
+    _predict_into(x, p, u[IU1], u[IU2], ts, q, use_rk4, xn, pn, _predict_scratch())
     return xn, pn
 
 
 @jit
 def ekf_update(x, p, z, h, r, angle_rows):  # type: ignore[no-untyped-def]
     """``estimation.ekf_update``: ``(x, P, nis, ok)``."""
-    n = x.shape[0]
-    xn = np.empty(n)
-    pn = np.empty((n, n))
-    nis, ok = _update_into(x, p, z, h, r, angle_rows, xn, pn)
+    xn = np.empty(NX)
+    pn = np.empty((NX, NX))
+    nis, ok = _update_into(x, p, z, h, r, angle_rows, xn, pn, _update_scratch(h.shape[0]))
     return xn, pn, nis, ok
 
 
@@ -260,7 +275,8 @@ def ekf_predict_batch(x, p, u, ts, q):  # type: ignore[no-untyped-def]
     m = x.shape[0]
     xn = np.empty((m, NX))
     pn = np.empty((m, NX, NX))
-    a = np.empty((NX, NX))
+    work = _predict_scratch()
+    a = work[0]
     for i in range(m):
         qi = q[0] if q.shape[0] == 1 else q[i]
         if u is None:
@@ -270,9 +286,9 @@ def ekf_predict_batch(x, p, u, ts, q):  # type: ignore[no-untyped-def]
             xn[i, IPSI] = wrap_angle(psi)
             xn[i, IX] = x[i, IX] + ts * (v * math.cos(psi))
             xn[i, IY] = x[i, IY] + ts * (v * math.sin(psi))
-            _cov_predict(a, p[i], qi, pn[i])
+            _cov_predict(a, p[i], qi, pn[i], work[1:])
         else:
-            _predict_into(x[i], p[i], u[i, IU1], u[i, IU2], ts, qi, False, xn[i], pn[i])
+            _predict_into(x[i], p[i], u[i, IU1], u[i, IU2], ts, qi, False, xn[i], pn[i], work)
     return xn, pn
 
 
@@ -286,9 +302,10 @@ def ekf_update_batch(x, p, z, h, r, angle_rows):  # type: ignore[no-untyped-def]
     xn = np.empty((k, NX))
     pn = np.empty((k, NX, NX))
     nis = np.empty(k)
+    scratch = _update_scratch(h.shape[0])
     for i in range(k):
         ri = r[0] if r.shape[0] == 1 else r[i]
-        nis[i], ok = _update_into(x[i], p[i], z[i], h, ri, angle_rows, xn[i], pn[i])
+        nis[i], ok = _update_into(x[i], p[i], z[i], h, ri, angle_rows, xn[i], pn[i], scratch)
         if not ok:
             return xn, pn, nis, False
     return xn, pn, nis, True
@@ -302,10 +319,10 @@ def own_step(x, p, z, u, ts, q, h, r, angle_rows, use_rk4):  # type: ignore[no-u
     """
     xp = np.empty(NX)
     pp = np.empty((NX, NX))
-    _predict_into(x, p, u[IU1], u[IU2], ts, q, use_rk4, xp, pp)
+    _predict_into(x, p, u[IU1], u[IU2], ts, q, use_rk4, xp, pp, _predict_scratch())
     xn = np.empty(NX)
     pn = np.empty((NX, NX))
-    nis, ok = _update_into(xp, pp, z, h, r, angle_rows, xn, pn)
+    nis, ok = _update_into(xp, pp, z, h, r, angle_rows, xn, pn, _update_scratch(h.shape[0]))
     return xn, pn, nis, ok
 
 
@@ -335,7 +352,9 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, h, r, drop_s, found): 
     or -1 if some ``S`` was singular.
     """
     m = x.shape[0]
-    a = np.empty((NX, NX))
+    work = _predict_scratch()
+    a = work[0]
+    scratch = _update_scratch(h.shape[0])
     no_rows = np.empty(0, dtype=np.int64)
     for i in range(m):
         _jac_a(x[i], ts, a)
@@ -343,13 +362,13 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, h, r, drop_s, found): 
         x[i, IPSI] = wrap_angle(psi)
         x[i, IX] = x[i, IX] + ts * (v * math.cos(psi))
         x[i, IY] = x[i, IY] + ts * (v * math.sin(psi))
-        _cov_predict(a, p[i], q, p[i])
+        _cov_predict(a, p[i], q, p[i], work[1:])
     for j in range(meas_ids.shape[0]):
         i = np.searchsorted(ids, meas_ids[j])
         found[j] = i < m and ids[i] == meas_ids[j]
         if not found[j]:
             continue
-        _, ok = _update_into(x[i], p[i], z[j], h, r, no_rows, x[i], p[i])
+        _, ok = _update_into(x[i], p[i], z[j], h, r, no_rows, x[i], p[i], scratch)
         if not ok:
             return -1
         _flip_negative_speed(x[i], p[i])

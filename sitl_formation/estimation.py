@@ -177,8 +177,8 @@ def ekf_update(
     Shapes: ``x`` (4,), ``P`` (4, 4), ``z`` (m,), ``H`` (m, 4), ``R`` (m, m).
     """
     xa, pa, za, ha, ra = _f64(x), _f64(P), _f64(z), _f64(H), _f64(R)
-    n, m = xa.shape[0], za.shape[0]
-    _check_shapes(x=(xa, (None,)), P=(pa, (n, n)), z=(za, (None,)), H=(ha, (m, n)), R=(ra, (m, m)))
+    m = za.shape[0]
+    _check_shapes(x=(xa, (NX,)), P=(pa, (NX, NX)), z=(za, (None,)), H=(ha, (m, NX)), R=(ra, (m, m)))
     xn, pn, nis, ok = _ek.ekf_update(xa, pa, za, ha, ra, _rows(angle_rows))
     if not ok:
         raise _singular()
