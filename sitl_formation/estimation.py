@@ -93,6 +93,8 @@ def _rows(angle_rows: Sequence[int]) -> IntArray:
 def _check_shapes(**arrays: tuple[FloatArray, tuple[int | None, ...]]) -> None:
     """Raise ValueError unless every array has its shape (None: any length on that axis)."""
     for name, (arr, shape) in arrays.items():
+        if arr.shape == shape:
+            continue
         if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape)):
             want = "(" + ", ".join("*" if n is None else str(n) for n in shape) + ")"
             raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
