@@ -18,7 +18,17 @@ Inputs
 * :meth:`Supervisor.on_done`: a vehicle's tick-done message (sim plane): true
   state, solver time and effort, what its own decoder refused, v2v counts.
 * :meth:`Supervisor.on_rejected`: the ground decoder's cumulative rejection
-  counts ``{(reason, sysid): n}``; they replace the previous ones.
+  counts ``{(reason, sysid): n}``; they replace the previous ones (a second
+  vehicle on a sysid shows there too, as ``duplicate_sysid``: see
+  :mod:`sitl_formation.messages.codec`).
+* :meth:`Supervisor.on_ready`: a vehicle's ``sim/ready`` message, ``(sysid, pid)``.
+  Two processes claiming one sysid (a vehicle started twice with the same ``--id``)
+  give, the first time, the event
+  ``{"event": "duplicate_sysid", "t_s": ground sim time, "sysid": int, "pids": [first pid, second pid]}``.
+  A new pid for a vehicle that is lost (see below) is a restart, not a second
+  claim: it replaces the old one. Pids are per host, so two machines may happen
+  to claim a sysid with the same pid; such a duplicate shows only in the
+  decoders' ``duplicate_sysid`` counts.
 * :meth:`Supervisor.on_link`: a link fault, applied when the ground's sim time
   reaches ``t_ms`` (by the semantics of :class:`~sitl_formation.transport.radio.RadioModel`).
   The scenario's own faults are queued by the constructor: feed only runtime ones.
@@ -85,6 +95,8 @@ Every key is always present (a value not known yet is ``null``) unless marked
                                                  for bytes that did not even name one
     refused_by_vehicle  {sysid: int}             what each vehicle's own decoder refused
     unknown_senders     {sysid: int}             valid frames from sysids not in the scenario
+    duplicate_sysids    {sysid: [pid, ...]}      sysids claimed by more than one live process (on_ready),
+                                                 their pids in the order seen (at most MAX_PIDS)
 """
 
 from __future__ import annotations
@@ -112,6 +124,8 @@ SOLVE_TIME_WINDOW = 50
 """Done ticks in the running median of the solver time."""
 TRUTH_WINDOW = 100
 """Ticks of true states kept per vehicle, to pair a wingman's tick with its leader's."""
+MAX_PIDS = 8
+"""Pids remembered per sysid (sim/ready is unsigned: a flood of made-up pids must not grow without end)."""
 
 _STATUS_MODE = re.compile(r"^\s*(\d+): leader (\d+) -> (\w+)\s*$")
 
@@ -135,6 +149,7 @@ class _Vehicle:
     iterations: int | None = None
     refused_v2v: int = 0
     v2v: dict[str, int] = field(default_factory=lambda: {"sent": 0, "delivered": 0, "dropped": 0})
+    pids: list[int] = field(default_factory=list)  # the live processes that said ready as this sysid
 
 
 @dataclass(frozen=True)
@@ -174,6 +189,7 @@ class Supervisor:
         self._losses: list[dict[str, Any]] = []  # {"sysid", "lost_at_s", "back_at_s"}
         self._ground_rejected: dict[tuple[str, int | None], int] = {}
         self._unknown: dict[int, int] = {}
+        self._duplicates: dict[int, list[int]] = {}  # sysid -> every pid that claimed it alongside another
         self._lock = threading.Lock()
 
     # --- inputs ---------------------------------------------------------------------------------
@@ -237,6 +253,34 @@ class Supervisor:
             v.refused_v2v = int(msg.get("rejected", 0))
             counts = msg.get("v2v") or {}
             v.v2v = {key: int(counts.get(key, 0)) for key in ("sent", "delivered", "dropped")}
+
+    def on_ready(self, sysid: int, pid: int) -> dict[str, Any] | None:
+        """A ``sim/ready`` of process ``pid`` as vehicle ``sysid``: the ``duplicate_sysid`` event the first
+        time a second live process claims ``sysid``, else None (see the module doc).
+
+        Unknown sysids and pids that are not positive integers are ignored (None): the sim plane is
+        not signed, and nothing it carries may raise here.
+        """
+        if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+            return None
+        with self._lock:
+            v = self._v.get(sysid) if isinstance(sysid, int) else None
+            if v is None or pid in v.pids:
+                return None
+            if v.lost_at_ms is not None:  # a restart: the old process is gone
+                v.pids = [pid]
+                return None
+            if len(v.pids) < MAX_PIDS:
+                v.pids.append(pid)
+            if not v.pids[1:]:
+                return None
+            dup = self._duplicates.get(sysid)
+            if dup is not None:
+                if pid not in dup and len(dup) < MAX_PIDS:
+                    dup.append(pid)
+                return None
+            self._duplicates[sysid] = list(v.pids)
+            return {"event": "duplicate_sysid", "t_s": self._t_ms / 1000.0, "sysid": sysid, "pids": list(v.pids)}
 
     def on_rejected(self, counts: Mapping[tuple[str, int | None], int]) -> None:
         """Take the ground decoder's cumulative rejection counts ``{(reason, sysid): n}``."""
@@ -411,6 +455,7 @@ class Supervisor:
                 "rejected_by_sender": by_sender,
                 "refused_by_vehicle": {str(s): v.refused_v2v for s, v in self._v.items()},
                 "unknown_senders": {str(s): n for s, n in sorted(self._unknown.items())},
+                "duplicate_sysids": {str(s): list(pids) for s, pids in sorted(self._duplicates.items())},
             }
 
 

@@ -268,15 +268,17 @@ def test_inconsistent_parts_are_bad_values():
         assert dec.feed(frame) == [], what
         assert dec.rejected == {("bad_value", 2): 1}, what
         assert dec.pending_plans == 0, what
-    # parts that disagree about the count, or a duplicate that differs
+    # parts that disagree about the count, or a copy that differs: two reports for one (sysid, time),
+    # refused as a second sender on the sysid (tests/test_duplicate_sysid.py), never taken
+    for second in (plan_frame(enc, 1000, 1 | (3 << 8), [0.5] * 58), plan_frame(enc, 1000, 1 | (2 << 8), [0.25] * 58)):
+        dec = Decoder()
+        dec.feed(plan_frame(enc, 1000, 1 | (2 << 8), [0.5] * 58))
+        assert dec.feed(second) == [] and dec.rejected == {("duplicate_sysid", 2): 1}
+    # part 0 whose N leaves non-zero padding in the last part already received
     dec = Decoder()
     dec.feed(plan_frame(enc, 1000, 1 | (2 << 8), [0.5] * 58))
-    dec.feed(plan_frame(enc, 1000, 1 | (3 << 8), [0.5] * 58))
-    dec.feed(plan_frame(enc, 1000, 1 | (2 << 8), [0.25] * 58))
-    assert dec.rejected == {("bad_value", 2): 2}
-    # part 0 whose N leaves non-zero padding in the last part already received
     dec.feed(plan_frame(enc, 1000, 0 | (2 << 8), header + [27.0] + [0.0] * 53))  # 59 floats: part 1 carries 1
-    assert dec.rejected == {("bad_value", 2): 3}
+    assert dec.rejected == {("bad_value", 2): 1}
     assert dec.pending_plans == 1
 
 
@@ -403,7 +405,7 @@ def test_twenty_thousand_hostile_inputs_raise_nothing_and_are_counted(key):
         total = now  # unsigned, a mutated frame with a good CRC is a valid frame (often a pending plan part)
     reasons = {r for r, _ in dec.rejected}
     assert "malformed" in reasons
-    assert reasons <= {"malformed", "bad_signature", "bad_value", "stale", "replay", "unsigned"}
+    assert reasons <= {"malformed", "bad_signature", "bad_value", "stale", "replay", "unsigned", "duplicate_sysid"}
     if key is not None:
         assert decoded == 0 and "bad_signature" in reasons
     # and the decoder still works

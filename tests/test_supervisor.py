@@ -303,4 +303,4 @@ def test_summary_keys():
     f = Flight()
     f.fly(range(0, 3))
     assert f.sup.summary() == {"lost_vehicles": [], "rejected_by_sender": {}, "refused_by_vehicle": {"1": 0, "2": 0, "3": 0},
-                               "unknown_senders": {}}
+                               "unknown_senders": {}, "duplicate_sysids": {}}

@@ -21,14 +21,40 @@ The receiver rebuilds the report from the plan alone, bit-exactly: the float32
 estimate travels in it; the first two frames are for ground stations and logs.
 
 Decoding checks each frame in order and stops at the first failure, counting it
-in ``Decoder.rejected[(reason, sysid)]``; a frame that fails changes nothing:
+in ``Decoder.rejected[(reason, sysid)]``; a frame that fails changes nothing (one
+exception, a ``duplicate_sysid`` part against an incomplete report, below):
 
     malformed   not a whole MAVLink 2 frame, bad CRC, unknown message id, unknown incompat flag
     own_sysid   the frame claims the decoder's own sysid
     unsigned / bad_signature / replay / stale   (with a key; see :mod:`.signing`)
     bad_value   a plan part with NaN/inf or absurd values (see the ``*_MAX`` limits),
-                inconsistent part counts or padding, or a duplicate part that differs
+                inconsistent part counts or padding
     stale       also: a plan part for a sim time at or before the sender's last delivered report
+                (an exact copy of a part already taken, or a report older than the newest taken)
+    duplicate_sysid   a plan part of a second, different report from the same sysid for the same
+                sim time: two vehicles claim one sysid (see below)
+
+A second vehicle on a sysid already in use (a process started twice with one
+``--id``, or an insider holding the fleet key) shows as two different reports
+from that sysid for the same sim time. One sender's reports arrive in time
+order (reports of different senders may interleave), and a genuine sender sends
+one report per sim time, so the receiver keeps, per sender, the last
+:data:`RECENT_REPORTS` report times it took with a digest of each plan part. A
+part for one of those times that differs from the part taken (or whose part
+count differs) is refused as ``duplicate_sysid``; an exact copy is ``stale``, as
+is any part older than the sender's newest report that is not remembered (a
+late or reordered frame: it cannot be told from a duplicate, and is refused
+either way; so the digest only names the reason, it never decides what is
+taken). The first report seen is kept: the receiver cannot know which sender is
+genuine. (With signing, two such processes also share one signing stream,
+(sysid, compid, link_id), so many of the second one's frames are refused as
+``replay`` before their content is read.) If the two reports' parts interleave, so that the first is
+still incomplete when a differing part arrives, that sim time is dropped for
+the sender (its parts can no longer be told apart, and a report made of both
+would be one neither vehicle sent) and every later part of it is refused as
+``duplicate_sysid``. Memory stays bounded: at most :data:`RECENT_REPORTS`
+digests and :data:`MAX_PENDING_PLANS` partial plans per sysid, and sysids are
+one byte.
 
 Speed: reports cross the wire every tick, so their frames skip pymavlink's
 generic machinery, with the same bytes and values as a result. The CRC is
@@ -70,7 +96,9 @@ from .signing import (
 )
 from .types import PeerReport
 
-Reason = Literal["bad_signature", "unsigned", "replay", "stale", "malformed", "bad_value", "own_sysid"]
+Reason = Literal[
+    "bad_signature", "unsigned", "replay", "stale", "malformed", "bad_value", "own_sysid", "duplicate_sysid"
+]
 """Why the :class:`Decoder` refused a frame (the keys of ``Decoder.rejected`` pair it with a sysid)."""
 
 G_MPS2 = 9.81
@@ -93,13 +121,17 @@ U_MAX = 1e3
 """Receiver-side limits: a report with 0 < V < V_MAX, |psi| <= PSI_MAX, |x|, |y| <= POS_MAX, |u| <= U_MAX."""
 
 MAX_PENDING_PLANS = 4
+"""Partial plans kept per sender; a newer one evicts the oldest."""
+RECENT_REPORTS = 16
+"""Report times remembered per sender after delivery (1.6 s at 10 Hz), each with a digest of every part,
+to tell a second vehicle using the same sysid (a different report for a time already taken) from a late
+copy of the one taken."""
 
 TRUTH_NAME = "truth"
 TRUTH_MAX_VALUES = 29
 """A simulator's true-state frame: DEBUG_FLOAT_ARRAY "truth", time_usec = sim time, array_id = the
 number of values; each float64 value travels as a (hi, lo) float32 pair (hi = float32(v), lo =
 float32(v - hi)), so hi + lo recovers it to about 1e-14 relative: 29 values fit in 58 floats."""
-"""Partial plans kept per sender; a newer one evicts the oldest."""
 
 _FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
 
@@ -584,23 +616,73 @@ class _Plan:
     """N, known once part 0 is in."""
 
 
+_Taken = tuple[int, tuple[bytes, ...]] | None
+"""A report time a sender used: (its part count, the digest of each part), or None for a time two
+senders contested before either report was whole (nothing of it was delivered)."""
+
+
+def _part_digest(raw: bytes) -> bytes:
+    """The digest of a plan part's float32 bytes that :class:`_PlanAssembler` remembers."""
+    return hashlib.blake2b(raw, digest_size=8).digest()
+
+
 class _PlanAssembler:
     """Collects DEBUG_FLOAT_ARRAY "plan" parts per (sysid, time_usec) into reports.
 
-    :meth:`offer` either refuses a part (returning the reason, changing nothing)
-    or takes it. Parts may come in any order and more than once; a sender keeps
+    :meth:`offer` either refuses a part (returning the reason, changing nothing,
+    except that a part contradicting a partial plan drops that plan's time: see
+    the module doc) or takes it. Parts may come in any order and more than once; a sender keeps
     at most ``max_pending`` partial plans (a newer one evicts the oldest); a
     delivered report evicts its sender's partial plans of that time and earlier,
-    and later parts of those times are refused as stale.
+    and later parts of those times are refused as stale, or as duplicate_sysid if
+    they differ from the delivered report's (its last ``max_recent`` times are
+    remembered with a digest of each part; see the module doc).
     """
 
-    def __init__(self, max_pending: int) -> None:
+    def __init__(self, max_pending: int, max_recent: int = RECENT_REPORTS) -> None:
+        if max_pending < 1 or max_recent < 1:
+            raise ValueError(f"max_pending and max_recent must be >= 1, got {max_pending}, {max_recent}")
         self._max_pending = max_pending
+        self._max_recent = max_recent
         self._pending: dict[int, dict[int, _Plan]] = {}
         self._delivered: dict[int, int] = {}
+        self._taken: dict[int, dict[int, _Taken]] = {}
+        """Per sender, its last report times taken (in time order), see :data:`_Taken`."""
 
     def pending(self) -> int:
         return sum(len(plans) for plans in self._pending.values())
+
+    def remembered(self) -> int:
+        return sum(len(times) for times in self._taken.values())
+
+    def _late(self, sysid: int, time_usec: int, n: int, p: int, data: Sequence[float], raw: bytes | None) -> Reason:
+        """Why a part for a time at or before the sender's last taken one is refused."""
+        times = self._taken.get(sysid)
+        if times is None or time_usec not in times:
+            return "stale"
+        taken = times[time_usec]
+        if taken is None:
+            return "duplicate_sysid"
+        n_taken, digests = taken
+        if n != n_taken:
+            return "duplicate_sysid"
+        if raw is None:
+            raw = _PLAN_PART.pack(*data)
+        return "stale" if _part_digest(raw) == digests[p] else "duplicate_sysid"
+
+    def _take(self, sysid: int, time_usec: int, taken: _Taken) -> None:
+        """Record ``time_usec`` as the sender's newest time taken: its partial plans up to it go."""
+        plans = self._pending.get(sysid)
+        if plans is not None:
+            for t in [t for t in plans if t <= time_usec]:
+                del plans[t]
+            if not plans:
+                del self._pending[sysid]
+        self._delivered[sysid] = time_usec
+        times = self._taken.setdefault(sysid, {})
+        times[time_usec] = taken
+        if len(times) > self._max_recent:
+            del times[next(iter(times))]  # the oldest: times are taken in increasing order
 
     def offer(
         self, sysid: int, time_usec: int, array_id: int, data: Sequence[float], raw: bytes | None = None
@@ -612,7 +694,7 @@ class _PlanAssembler:
             return "bad_value", None
         last = self._delivered.get(sysid)
         if last is not None and time_usec <= last:
-            return "stale", None
+            return self._late(sysid, time_usec, n, p, data, raw), None
         values = data if type(data) is tuple else tuple(float(f) for f in data)
         # Every value must be finite and within its limits: the comparisons below are false for NaN.
         n_inputs: int | None = None
@@ -638,11 +720,14 @@ class _PlanAssembler:
         plans = self._pending.get(sysid, {})
         plan = plans.get(time_usec)
         if plan is not None:
-            if plan.n_parts != n:
-                return "bad_value", None
+            # Two different reports for one (sysid, time): two senders. The parts taken so far may be
+            # either's, so the time is dropped (see the module doc).
             old = plan.parts.get(p)
+            if plan.n_parts != n or (old is not None and old != values):
+                self._take(sysid, time_usec, None)
+                return "duplicate_sysid", None
             if old is not None:
-                return (None, None) if old == values else ("bad_value", None)
+                return None, None  # an exact copy of a part already here
             if plan.n_inputs is not None:
                 n_inputs = plan.n_inputs
         # The last part's padding must be zero; check it as soon as N and that part are both known.
@@ -670,11 +755,7 @@ class _PlanAssembler:
             plan.n_inputs = n_inputs
         if len(plan.parts) < n or plan.n_inputs is None:
             return None, None
-        for t in [t for t in plans if t <= time_usec]:
-            del plans[t]
-        if not plans:
-            del self._pending[sysid]
-        self._delivered[sysid] = time_usec
+        self._take(sysid, time_usec, (n, tuple(_part_digest(plan.raw[q]) for q in range(n))))
         floats = np.frombuffer(b"".join([plan.raw[q] for q in range(n)]), dtype="<f4")
         nu = plan.n_inputs
         report = PeerReport.make(
@@ -738,6 +819,12 @@ class Decoder:
     def pending_plans(self) -> int:
         """Partial plans waiting for parts."""
         return self._plans.pending()
+
+    @property
+    def remembered_reports(self) -> int:
+        """Report times remembered (with digests) to detect a second sender on a sysid; at most
+        :data:`RECENT_REPORTS` per sysid."""
+        return self._plans.remembered()
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Decoded]:
         """The values decoded from ``data`` (after any bytes kept from the last call in stream mode)."""
