@@ -56,7 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
     r.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for each process to be ready")
-    r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process")
+    r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process ({sysid} in the "
+                   "path: each process's sysid); default: the scenario's [transport] zenoh_config")
     r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
     r.add_argument("--gcs", help="forward telemetry to a ground station: udp:HOST:PORT (MAVProxy, QGroundControl)")
 
@@ -193,9 +194,18 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
     out = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
+    zenoh_config = args.zenoh_config or sc.transport.zenoh_config  # the command line wins
+    if args.zenoh_config is not None and args.transport == "zenoh":
+        from .procs import zenoh_config_problem
+        from .transport.bus import GROUND_SYSID
+
+        problem = zenoh_config_problem(args.zenoh_config, [GROUND_SYSID, *(v.sysid for v in sc.vehicles)])
+        if problem is not None:
+            print(f"sitl-formation run: --zenoh-config: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=args.zenoh_config, twin=not args.no_twin, gcs=args.gcs)
+                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs)
     if args.gcs:
         from ground.gcs import parse_target
 

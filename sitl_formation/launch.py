@@ -111,7 +111,7 @@ class LaunchConfig:
     duration_s: float | None = None
     solver: str | None = None
     ready_timeout_s: float = 30.0
-    zenoh_config: str | None = None
+    zenoh_config: str | None = None  # handed to every process as --zenoh-config (the CLI's, else the scenario's)
     twin: bool = True
     gcs: str | None = None
 
@@ -182,7 +182,7 @@ class Launcher:
             ground_bus = bus_args = ["--udp-base-port", str(base)]
         self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
         (c.out / "logs").mkdir(parents=True, exist_ok=True)
-        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id}))
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id, "zenoh_config": c.zenoh_config}))
         ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
                        "--ready-timeout", repr(c.ready_timeout_s)]
         if not c.twin:
@@ -200,7 +200,8 @@ class Launcher:
         ]
         self.wait_ready([ground, *vehicles])
         self.ready_s = time.monotonic() - t0
-        (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id}))
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id,
+                                                                "zenoh_config": c.zenoh_config}))
         rc = ground.proc.wait()
         deadline = time.monotonic() + 5.0  # they stop on the ground's last tick; give them a moment together
         for v in vehicles:

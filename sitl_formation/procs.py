@@ -10,7 +10,7 @@ key file (``--key-file``).
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,6 +61,31 @@ def zenoh_config_for(path: str | None, sysid: int) -> str | None:
     return path.replace("{sysid}", str(sysid)) if path else path
 
 
+def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
+    """Why the Zenoh configuration ``path`` (a ``{sysid}`` pattern or one file) cannot be handed to the
+    processes of ``sysids``, in one line (the first file that is missing, a directory, or unreadable),
+    or None when every file it names can be read. Its content is Zenoh's to judge, when it opens."""
+    if not path.strip():
+        return "an empty path"
+    seen: set[str] = set()
+    for sysid in sysids:
+        file = zenoh_config_for(path, sysid) or path
+        if file in seen:
+            continue
+        seen.add(file)
+        whose = f" (the file of sysid {sysid})" if "{sysid}" in path else ""
+        try:
+            with open(file, "rb") as f:
+                f.read(1)
+        except FileNotFoundError:
+            return f"{file}{whose}: not found"
+        except IsADirectoryError:
+            return f"{file}{whose}: is a directory, not a Zenoh configuration file"
+        except OSError as e:
+            return f"{file}{whose}: cannot read it ({e.strerror or e})"
+    return None
+
+
 def ready_line(role: str, sysid: int) -> str:
     """The line a process prints on stdout when it is ready (the launcher waits for it)."""
     return f"{READY} {role} {sysid}"
@@ -96,7 +121,9 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
     return load_scenario(args.scenario, overrides=overrides_from_args(args) or None)
 
 
-def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int]) -> BusSpec:
+def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int], zenoh_config: str | None = None) -> BusSpec:
+    """The bus of a process; ``zenoh_config`` (the scenario's ``[transport] zenoh_config``) is used
+    when the command line gives no ``--zenoh-config`` (the command line wins)."""
     if args.transport == "udp" and not args.udp_base_port:
         raise ValueError("--udp-base-port: required with --transport udp")
     return BusSpec(
@@ -106,7 +133,7 @@ def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int]) -> BusSp
         connect=tuple(args.connect),
         listen=tuple(args.listen) or ("tcp/127.0.0.1:0",),
         udp_base_port=args.udp_base_port,
-        zenoh_config=args.zenoh_config,
+        zenoh_config=args.zenoh_config or zenoh_config,
     )
 
 
@@ -131,7 +158,8 @@ def setup_from_args(args: argparse.Namespace, who: str) -> tuple[Any, bytes | No
 
     try:
         sc = scenario_from_args(args)
-        return sc, key_from_args(args), bus_spec_from_args(args, [v.sysid for v in sc.vehicles])
+        return sc, key_from_args(args), bus_spec_from_args(args, [v.sysid for v in sc.vehicles],
+                                                           sc.transport.zenoh_config)
     except ScenarioError as e:
         print(str(e), file=sys.stderr)
     except (OSError, ValueError) as e:

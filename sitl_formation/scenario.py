@@ -119,6 +119,12 @@ to the value shown, which is the paper's::
     loss = 0.5                     # degrade only, [0, 1]   (a degrade needs
     latency_s = 0.2                # degrade only, >= 0      loss or latency_s)
 
+    [transport]                    # optional: how the processes of `sitl-formation run` reach each other
+    zenoh_config = "zenoh/sysid-{sysid}.json5"   # a Zenoh JSON5 configuration handed to every process
+                                   # (ground and vehicles) when the command line gives no --zenoh-config;
+                                   # relative to this file's folder; {sysid}: each process's sysid (the
+                                   # ground's is 255); every file it names must exist and be readable
+
 Formations of any size (``[formation]``): instead of listing every wingman,
 a scenario may generate them. Wingman ``i`` (from 1) gets sysid ``i + 1``,
 ``follows`` the leader, flies the slot below (``(forward, right)`` in metres in
@@ -150,6 +156,12 @@ speed it had then. The check against ``control.u_max_mps2[1]`` takes the
 fastest speed the wingman may have, ``control.v_bounds_mps[1]``. A wingman that
 never knew its leader (the first tick of a flight) flies straight on. It returns
 to "comm" or "radar" as soon as a report or a track comes back.
+
+The ``[transport]`` table is deployment, not flight: it is not part of a
+scenario's equality (a flight with and without a Zenoh configuration is the
+same flight), and only a scenario loaded from a file has its path resolved and
+its files checked (:func:`load_scenario`; a scenario rebuilt from a log by
+:func:`scenario_from_dict` keeps the path as written, unchecked).
 
 A random start is drawn from ``np.random.default_rng((seed, sysid))``, so each
 vehicle's start depends only on the seed and its own sysid (a wingman's also on
@@ -198,6 +210,7 @@ __all__ = [
     "Solver",
     "StartKind",
     "StartSpec",
+    "TransportConfig",
     "VehicleSpec",
     "formation_slots",
     "initial_state",
@@ -404,6 +417,16 @@ class LostLeaderConfig:
     orbit_radius_m: float = 300.0
 
 
+@dataclass(frozen=True)
+class TransportConfig:
+    """How the processes of a multi-process run reach each other (the ``[transport]`` table)."""
+
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 configuration file for every process, ``{sysid}`` standing for each process's sysid
+    (:func:`sitl_formation.procs.zenoh_config_for`); resolved against the scenario file's folder; None:
+    none. ``--zenoh-config`` on the command line wins over it."""
+
+
 def formation_slots(
     pattern: Pattern, wingmen: int, spacing_m: float, *, side: Side = "right", columns: int | None = None
 ) -> tuple[tuple[float, float], ...]:
@@ -497,6 +520,8 @@ class Scenario:
     lost_leader: LostLeaderConfig = dataclasses.field(default_factory=LostLeaderConfig)
     formation: FormationConfig | None = None
     """How the wingmen were generated, if by a ``[formation]`` table (they are in ``vehicles`` either way)."""
+    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig, compare=False)
+    """Deployment, not flight: left out of equality and hashing (see the module doc)."""
 
     @property
     def leader(self) -> VehicleSpec:
@@ -575,7 +600,9 @@ def load_scenario(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(source, "toml", str(e)) from None
-    return _from_dict_with_overrides(data, source, overrides or {})
+    # Paths in the file are relative to its folder; a packaged scenario's to the working directory.
+    base_dir = Path.cwd() if source.startswith("packaged:") else Path(source).resolve().parent
+    return _from_dict_with_overrides(data, source, overrides or {}, base_dir)
 
 
 def scenario_text(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
@@ -587,9 +614,16 @@ def scenario_from_dict(
     data: Mapping[str, object],
     source: str,
     overrides: Mapping[str, object] | None = None,
+    *,
+    base_dir: str | os.PathLike[str] | None = None,
 ) -> Scenario:
-    """Validate a TOML-shaped mapping (as ``tomllib`` returns it) into a :class:`Scenario`."""
-    return _from_dict_with_overrides(data, source, overrides or {})
+    """Validate a TOML-shaped mapping (as ``tomllib`` returns it) into a :class:`Scenario`.
+
+    ``base_dir``: the folder relative paths (``transport.zenoh_config``) are resolved against, and
+    whose files are then checked; None keeps such paths as written, unchecked (a scenario rebuilt
+    from a log, perhaps on another machine).
+    """
+    return _from_dict_with_overrides(data, source, overrides or {}, None if base_dir is None else Path(base_dir))
 
 
 def parse_override(text: str) -> tuple[str, object]:
@@ -645,10 +679,10 @@ _KEY_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
 def _from_dict_with_overrides(
-    data: Mapping[str, object], source: str, overrides: Mapping[str, object]
+    data: Mapping[str, object], source: str, overrides: Mapping[str, object], base_dir: Path | None = None
 ) -> Scenario:
     if not overrides:
-        return _build(data, source)
+        return _build(data, source, base_dir=base_dir)
     merged: dict[str, object] = copy.deepcopy(dict(data))
     label = f"{source} (override)"
     for key, value in overrides.items():
@@ -660,7 +694,7 @@ def _from_dict_with_overrides(
     if isinstance(file_duration, (int, float)) and not isinstance(file_duration, bool) and file_duration > 0:
         fault_horizon_s = float(file_duration)
     try:
-        return _build(merged, source, fault_horizon_s)
+        return _build(merged, source, fault_horizon_s, base_dir)
     except ScenarioError as e:
         for key in overrides:
             if e.field == key or e.field.startswith((key + ".", key + "[")):
@@ -927,8 +961,11 @@ _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
 
-def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | None = None) -> Scenario:
-    """Validate ``data``; faults may lie up to ``fault_horizon_s`` if later than duration_s, then are cut."""
+def _build(
+    data: Mapping[str, object], source: str, fault_horizon_s: float | None = None, base_dir: Path | None = None
+) -> Scenario:
+    """Validate ``data``; faults may lie up to ``fault_horizon_s`` if later than duration_s, then are cut;
+    relative paths are resolved against ``base_dir`` and their files checked (None: kept as written)."""
     top = _Table(source, "", data, _TOP_KEYS)
     name = top.string("name", nonempty=True)
     description = top.string("description", "")
@@ -946,6 +983,7 @@ def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | Non
     vehicles = _vehicles(top, control, leader_path, formation)
     horizon_s = max(duration_s, fault_horizon_s or 0.0)
     faults = tuple(f for f in _faults(top, horizon_s, {v.sysid for v in vehicles}) if f.at_s <= duration_s)
+    transport = _transport(top.table("transport", _field_names(TransportConfig)), vehicles, base_dir)
     return Scenario(
         name=name,
         description=description,
@@ -963,6 +1001,7 @@ def _build(data: Mapping[str, object], source: str, fault_horizon_s: float | Non
         link=link,
         lost_leader=lost_leader,
         formation=formation,
+        transport=transport,
     )
 
 
@@ -1040,6 +1079,22 @@ def _lost_leader(t: _Table, control: ControlConfig) -> LostLeaderConfig:
             f"(the radius must be at least {v_max**2 / u2_max:.4g} m)",
         )
     return LostLeaderConfig(hold_s=hold, orbit_radius_m=radius)
+
+
+def _transport(t: _Table, vehicles: Sequence[VehicleSpec], base_dir: Path | None) -> TransportConfig:
+    if not t.has("zenoh_config"):
+        return TransportConfig()
+    raw = t.string("zenoh_config", nonempty=True)
+    if base_dir is None:
+        return TransportConfig(zenoh_config=raw)
+    from .procs import zenoh_config_problem
+    from .transport.bus import GROUND_SYSID
+
+    path = raw if os.path.isabs(raw) else os.path.join(base_dir, raw)
+    problem = zenoh_config_problem(path, [GROUND_SYSID, *(v.sysid for v in vehicles)])
+    if problem is not None:
+        raise t.error("zenoh_config", problem)
+    return TransportConfig(zenoh_config=path)
 
 
 def _check_speed(t: _Table, key: str, speeds: Sequence[float], control: ControlConfig) -> None:

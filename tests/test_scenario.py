@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import sitl_formation.scenario as scenario_module
 from sitl_formation.errors import ScenarioError
 from sitl_formation.scenario import (
     ControlConfig,
@@ -26,6 +27,7 @@ from sitl_formation.scenario import (
     PathSegment,
     Scenario,
     StartSpec,
+    TransportConfig,
     VehicleSpec,
     initial_state,
     load_scenario,
@@ -147,7 +149,10 @@ def test_paper_toml_shows_every_field() -> None:
     classes = (Scenario, Home, ControlConfig, EstimationConfig, NoiseConfig, LeaderPath, PathSegment,
                VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
-              "start", "source", "lost_leader", "formation"}  # fmt: skip
+              "start", "source", "lost_leader", "formation", "transport"}  # fmt: skip
+    # [transport] (deployment, not flight) is documented in the schema's docstring; paper.toml does not show it yet
+    doc = scenario_module.__doc__ or ""
+    assert re.search(r"^    \[transport\]", doc, flags=re.M) and "    zenoh_config = " in doc
     assert re.search(r"^\[lost_leader\]", text, flags=re.M)
     assert re.search(r"^# \[formation\]$", text, flags=re.M)  # documented, commented out: paper lists its wingmen
     assert load_scenario("paper").formation is None
@@ -309,6 +314,14 @@ BROKEN = [
     ("lost-radius-tight", BASE + "[lost_leader]\norbit_radius_m = 100.0\n", "lost_leader.orbit_radius_m", "an orbit of 100 m at up to control.v_bounds_mps[1] = 40 m/s needs 16 m/s^2 of lateral acceleration, more than control.u_max_mps2[1] = 10 (the radius must be at least 160 m)"),
     ("lost-unknown", BASE + "[lost_leader]\nhold = 10.0\n", "lost_leader.hold", "unknown key 'hold' (did you mean 'hold_s'?)"),
     ("lost-not-table", BASE.replace("seed = 1", "seed = 1\nlost_leader = 3"), "lost_leader", "expected a table, got integer 3"),
+    ("zenoh-config-missing", BASE + '[transport]\nzenoh_config = "nope.json5"\n', "transport.zenoh_config", "nope.json5: not found"),
+    ("zenoh-config-pattern", BASE + '[transport]\nzenoh_config = "z/sysid-{sysid}.json5"\n', "transport.zenoh_config", "z/sysid-255.json5 (the file of sysid 255): not found"),
+    ("zenoh-config-dir", BASE + '[transport]\nzenoh_config = "."\n', "transport.zenoh_config", "is a directory, not a Zenoh configuration file"),
+    ("zenoh-config-type", BASE + "[transport]\nzenoh_config = 5\n", "transport.zenoh_config", "expected a string, got integer 5"),
+    ("zenoh-config-array", BASE + '[transport]\nzenoh_config = ["a.json5"]\n', "transport.zenoh_config", "expected a string, got an array of 1"),
+    ("zenoh-config-empty", BASE + '[transport]\nzenoh_config = ""\n', "transport.zenoh_config", "must not be empty"),
+    ("transport-unknown", BASE + '[transport]\nzenoh = "a.json5"\n', "transport.zenoh", "unknown key 'zenoh' (expected one of: zenoh_config)"),
+    ("transport-not-table", BASE.replace("seed = 1", 'seed = 1\ntransport = "zenoh"'), "transport", "expected a table, got string 'zenoh'"),
 ]  # fmt: skip
 
 
@@ -330,6 +343,55 @@ def test_broken_cases_are_distinct() -> None:
     assert len({c[1] for c in BROKEN}) == len(BROKEN) >= 20
     for _, text, _, _ in BROKEN:
         assert text != BASE
+
+
+# --------------------------------------------------------------------------- [transport]
+
+
+def zenoh_files(folder: Path, sysids: tuple[int, ...] = (255, 1, 2, 3)) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for s in sysids:
+        (folder / f"sysid-{s}.json5").write_text('{ "mode": "peer" }\n')
+
+
+def test_zenoh_config_is_relative_to_the_scenario_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    zenoh_files(tmp_path / "fleet" / "zenoh")
+    path = write(tmp_path / "fleet", BASE + '[transport]\nzenoh_config = "zenoh/sysid-{sysid}.json5"\n')
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # not the working directory's
+    sc = load_scenario(path)
+    assert sc.transport == TransportConfig(zenoh_config=str(tmp_path / "fleet" / "zenoh" / "sysid-{sysid}.json5"))
+    # by a relative scenario path too; an absolute zenoh_config is kept as it is
+    assert load_scenario(Path("..") / "fleet" / "s.toml").transport == sc.transport
+    one = tmp_path / "one.json5"
+    one.write_text("{}")
+    absolute = write(tmp_path, BASE + f'[transport]\nzenoh_config = "{one}"\n', "abs.toml")
+    assert load_scenario(absolute).transport.zenoh_config == str(one)
+    # deployment, not flight: the same scenario with or without it
+    plain = load_scenario(write(tmp_path / "fleet", BASE, "plain.toml"))
+    assert dataclasses.replace(plain, source=sc.source) == sc and plain.transport == TransportConfig()
+
+
+def test_zenoh_config_needs_every_process_file(tmp_path: Path) -> None:
+    zenoh_files(tmp_path / "z", (255, 1, 2))  # vehicle 3's is missing
+    path = write(tmp_path, BASE + '[transport]\nzenoh_config = "z/sysid-{sysid}.json5"\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value) == (f"{path}: transport.zenoh_config: {tmp_path}/z/sysid-3.json5 "
+                               "(the file of sysid 3): not found")
+    zenoh_files(tmp_path / "z", (3,))
+    assert load_scenario(path).transport.zenoh_config == f"{tmp_path}/z/sysid-{{sysid}}.json5"
+
+
+def test_zenoh_config_of_a_scenario_rebuilt_from_a_mapping_is_unchecked(tmp_path: Path) -> None:
+    """A log's scenario (sitl-formation report, maybe on another machine) keeps the path as written."""
+    data = tomllib.loads(BASE + '[transport]\nzenoh_config = "z/sysid-{sysid}.json5"\n')
+    assert scenario_from_dict(data, "events.jsonl").transport.zenoh_config == "z/sysid-{sysid}.json5"
+    with pytest.raises(ScenarioError, match="transport.zenoh_config: .*sysid-255.json5 .*not found"):
+        scenario_from_dict(data, "x", base_dir=tmp_path)
+    zenoh_files(tmp_path / "z")
+    assert scenario_from_dict(data, "x", base_dir=tmp_path).transport.zenoh_config == f"{tmp_path}/z/sysid-{{sysid}}.json5"
 
 
 def test_missing_file(tmp_path: Path) -> None:

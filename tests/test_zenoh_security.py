@@ -399,11 +399,13 @@ def test_mesh_a_certificate_outside_the_fleet_gets_nothing(tmp_path: Path) -> No
 # -- whole runs: `sitl-formation run --zenoh-config DIR/sysid-{sysid}.json5` ------------------------------
 
 
-def _run(tmp_path: Path, pattern: Path, *extra: str, timeout: float = 120.0) -> tuple[int, str, Path]:
+def _run(tmp_path: Path, pattern: Path | None, *extra: str, timeout: float = 120.0,
+         scenario: Path = SHORT) -> tuple[int, str, Path]:
     out = tmp_path / "run"
+    option = [] if pattern is None else ["--zenoh-config", str(pattern)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_formation", "run", str(SHORT), "--duration", "3", "--no-twin", "--no-progress",
-         "--out", str(out), "--zenoh-config", str(pattern), *extra],
+        [sys.executable, "-m", "sitl_formation", "run", str(scenario), "--duration", "3", "--no-twin", "--no-progress",
+         "--out", str(out), *option, *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, start_new_session=True,
     )
     try:
@@ -446,3 +448,93 @@ def test_a_run_whose_vehicle_2_holds_vehicle_3s_credentials_never_starts(tmp_pat
     assert rc != 0
     assert "not ready" in text + _logs(out)
     assert not (out / "summary.json").exists()
+
+
+# -- the scenario's [transport] zenoh_config ------------------------------------------------------------
+
+
+def _scenario_with(tmp_path: Path, zenoh_config: str) -> Path:
+    path = tmp_path / "secured.toml"
+    path.write_text(SHORT.read_text() + f'\n[transport]\nzenoh_config = "{zenoh_config}"\n')
+    return path
+
+
+def test_a_run_flies_with_the_scenarios_zenoh_config(tmp_path: Path) -> None:
+    """No --zenoh-config: the scenario's, relative to the scenario file, goes to every process."""
+    hub_files(tmp_path)
+    scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
+    rc, text, out = _run(tmp_path, None, scenario=scenario)
+    assert rc == 0, text + _logs(out)
+    assert json.loads((out / "summary.json").read_text())["completed"]
+    launch = json.loads((out / "logs" / "launch.json").read_text())
+    assert launch["zenoh_config"] == str(tmp_path / "usrpwd-hub" / PATTERN)
+
+
+class _Launcher:
+    """Stands in for sitl_formation.launch.Launcher: keeps the config it was given, starts nothing."""
+
+    configs: list[Any] = []
+
+    def __init__(self, cfg: Any, sysids: Any, on_line: Any) -> None:
+        self.configs.append(cfg)
+        self.children: list[Any] = []
+
+    def launch(self) -> int:
+        return 1
+
+    def teardown(self) -> None:
+        pass
+
+
+def _handed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *argv: str) -> tuple[int, str | None]:
+    import sitl_formation.launch
+    from sitl_formation.cli import main
+
+    _Launcher.configs = []
+    monkeypatch.setattr(sitl_formation.launch, "Launcher", _Launcher)
+    rc = main(["run", *argv, "--no-progress", "--out", str(tmp_path / "out")])
+    return rc, (_Launcher.configs[0].zenoh_config if _Launcher.configs else None)
+
+
+def test_the_command_line_wins_over_the_scenario(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    files = hub_files(tmp_path)
+    scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
+    assert _handed(tmp_path, monkeypatch, str(scenario))[1] == str(files / PATTERN)
+    other = tmp_path / "other.json5"
+    other.write_text("{}")
+    assert _handed(tmp_path, monkeypatch, str(scenario), "--zenoh-config", str(other))[1] == str(other)
+    assert _handed(tmp_path, monkeypatch, str(SHORT))[1] is None
+    capsys.readouterr()
+
+
+def test_a_missing_zenoh_config_is_one_line_and_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    files = hub_files(tmp_path)
+    (files / "sysid-3.json5").unlink()
+    scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
+    rc, handed = _handed(tmp_path, monkeypatch, str(scenario))
+    err = capsys.readouterr().err
+    assert (rc, handed) == (2, None)
+    assert err == (f"{scenario}: transport.zenoh_config: {files}/sysid-3.json5 (the file of sysid 3): not found\n")
+    rc, handed = _handed(tmp_path, monkeypatch, str(SHORT), "--zenoh-config", str(files / PATTERN))
+    assert (rc, handed) == (2, None)
+    assert capsys.readouterr().err == (f"sitl-formation run: --zenoh-config: {files}/sysid-3.json5 "
+                                       "(the file of sysid 3): not found\n")
+
+
+def test_a_process_started_by_hand_takes_the_scenarios_zenoh_config(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import argparse
+
+    from sitl_formation.procs import KEY_ENV, add_common_args, setup_from_args
+
+    monkeypatch.delenv(KEY_ENV, raising=False)
+    files = hub_files(tmp_path)
+    scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
+    p = argparse.ArgumentParser()
+    add_common_args(p)
+    _, _, spec = setup_from_args(p.parse_args(["--scenario", str(scenario)]), "vehicle")
+    assert spec.zenoh_config == str(files / PATTERN)
+    _, _, spec = setup_from_args(p.parse_args(["--scenario", str(scenario), "--zenoh-config", "x.json5"]), "vehicle")
+    assert spec.zenoh_config == "x.json5"
