@@ -94,7 +94,8 @@ class GroundProcess:
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
         try:
-            sysid = int(json.loads(data)["sysid"])
+            msg = json.loads(data)
+            sysid = int(msg["sysid"])
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
             return
@@ -102,6 +103,9 @@ class GroundProcess:
             if sysid in self.ids:
                 self.sh.ready.add(sysid)
                 self.sh.lock.notify_all()
+        event = self.sup.on_ready(sysid, msg.get("pid"))  # two processes on one sysid: said, and in the summary
+        if event is not None:
+            self.event(event.pop("event"), **event)
 
     def on_done(self, data: bytes) -> None:
         try:

@@ -150,9 +150,10 @@ def test_paper_toml_shows_every_field() -> None:
                VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
               "start", "source", "lost_leader", "formation", "transport"}  # fmt: skip
-    # [transport] (deployment, not flight) is documented in the schema's docstring; paper.toml does not show it yet
+    # [transport] (deployment, not flight): in the schema's docstring, and commented out in paper.toml
     doc = scenario_module.__doc__ or ""
     assert re.search(r"^    \[transport\]", doc, flags=re.M) and "    zenoh_config = " in doc
+    assert re.search(r"^# \[transport\]", text, flags=re.M) and re.search(r"^# zenoh_config = ", text, flags=re.M)
     assert re.search(r"^\[lost_leader\]", text, flags=re.M)
     assert re.search(r"^# \[formation\]$", text, flags=re.M)  # documented, commented out: paper lists its wingmen
     assert load_scenario("paper").formation is None

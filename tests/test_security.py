@@ -1033,6 +1033,19 @@ def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_cou
     assert list(g.sh.done) == [2]
 
 
+def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short_paper, tmp_path, capsys):
+    g = _ground(short_paper, tmp_path)
+    g.on_ready(b'{"sysid": 2, "pid": 1000}')
+    g.on_ready(b'{"sysid": 2, "pid": 1000}')  # the same process, saying it again: nothing
+    assert "duplicate_sysid" not in capsys.readouterr().err
+    g.on_ready(b'{"sysid": 2, "pid": 2000}')
+    err = capsys.readouterr().err
+    assert "ground: duplicate_sysid" in err and '"pids": [1000, 2000]' in err
+    assert g.sup.summary()["duplicate_sysids"] and g.sh.ready == {2}
+    g.on_ready(b'{"sysid": 2, "pid": "x"}')  # a pid that is not one: ignored, never raised
+    assert g.sh.bad == 0
+
+
 def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_paper, tmp_path):
     from sitl_formation.procs import BusSpec
     from vehicles.process import VehicleConfig, VehicleProcess
