@@ -7,6 +7,13 @@
 ``ekf_update`` with ``H = I`` and the heading row wrapped), on a recorded seeded
 run of the plant (RK4 with process noise) and the own sensors.
 
+``own_ekf_class_step``: the same samples through :meth:`OwnStateEKF.step`, the path a
+vehicle's tick takes (predict and update fused in one kernel call,
+:func:`sitl_formation._ekf_kernels.own_step`).
+
+``plant_step``: one :func:`model.plant_step` (4 RK4 substeps with process noise), the
+host's half of a vehicle tick.
+
 ``tracker_bank_step``: one :meth:`TrackerBank.step` with ``targets`` live tracks,
 every target measured (the worst case: predict all, update all); M = 2, 9 and 49
 are the trackers of one vehicle in a formation of 3, 10 and 50. The targets fly
@@ -33,7 +40,8 @@ try:
 except ImportError:  # run from a checkout without installation
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from sitl_formation.estimation import TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
+from sitl_formation.control import warmup
+from sitl_formation.estimation import OwnStateEKF, TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
 from sitl_formation.model import IPSI, IX, IY, plant_step, rk4_step
 from sitl_formation.sensors import OwnSensorNoise, own_measurement, own_measurement_cov
 
@@ -55,10 +63,9 @@ def _line(bench: str, ns: list[int], **extra: Any) -> dict[str, Any]:
     }
 
 
-def bench_ekf_step(n: int, seed: int = 0) -> dict[str, Any]:
+def _own_samples(n: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     rng = np.random.default_rng(seed)
     noise = OwnSensorNoise()
-    q, r, h = process_noise_cov(W_STD, TS), own_measurement_cov(noise), np.eye(4)
     x = np.array([25.0, 0.3, 0.0, 0.0])
     zs, us = [], []
     for k in range(n + 2):
@@ -66,6 +73,12 @@ def bench_ekf_step(n: int, seed: int = 0) -> dict[str, Any]:
         x = plant_step(x, u, TS, W_STD, rng)
         zs.append(own_measurement(x, noise, rng))
         us.append(u)
+    return zs, us
+
+
+def bench_ekf_step(n: int, seed: int = 0) -> dict[str, Any]:
+    q, r, h = process_noise_cov(W_STD, TS), own_measurement_cov(OwnSensorNoise()), np.eye(4)
+    zs, us = _own_samples(n, seed)
     xe, pe = init_own(zs[0], zs[1], TS, 10.0, us[1])
     for k in range(2, min(n + 2, 50)):  # warm-up
         xw, pw = ekf_predict(xe, pe, us[k], TS, q, rk4_step)
@@ -77,6 +90,37 @@ def bench_ekf_step(n: int, seed: int = 0) -> dict[str, Any]:
         xe, pe, _ = ekf_update(xe, pe, zs[k], h, r, (IPSI,))
         ns.append(time.perf_counter_ns() - t0)
     return _line("ekf_step", ns)
+
+
+def bench_own_ekf_class_step(n: int, seed: int = 0) -> dict[str, Any]:
+    q, r = process_noise_cov(W_STD, TS), own_measurement_cov(OwnSensorNoise())
+    zs, us = _own_samples(n, seed)
+    warm = OwnStateEKF(TS, q, r, 10.0)
+    for k in range(min(n + 2, 50)):  # warm-up
+        warm.step(zs[k], us[k])
+    ekf = OwnStateEKF(TS, q, r, 10.0)
+    ekf.step(zs[0], us[0])
+    ekf.step(zs[1], us[1])
+    ns = []
+    for k in range(2, n + 2):
+        t0 = time.perf_counter_ns()
+        ekf.step(zs[k], us[k])
+        ns.append(time.perf_counter_ns() - t0)
+    return _line("own_ekf_class_step", ns)
+
+
+def bench_plant_step(n: int, seed: int = 0) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    x = np.array([25.0, 0.3, 0.0, 0.0])
+    us = [np.array([0.3 * np.sin(0.05 * k), 1.3 * np.sin(0.01 * k)]) for k in range(n)]
+    for u in us[:50]:  # warm-up
+        plant_step(x, u, TS, W_STD, rng)
+    ns = []
+    for u in us:
+        t0 = time.perf_counter_ns()
+        x = plant_step(x, u, TS, W_STD, rng)
+        ns.append(time.perf_counter_ns() - t0)
+    return _line("plant_step", ns)
 
 
 def bench_tracker_bank(m: int, n: int, seed: int = 0) -> dict[str, Any]:
@@ -105,7 +149,8 @@ def bench_tracker_bank(m: int, n: int, seed: int = 0) -> dict[str, Any]:
 def run(quick: bool = False) -> list[dict[str, Any]]:
     """All estimation benchmarks as JSON-ready dicts (``quick``: fewer samples)."""
     n = 300 if quick else 3000
-    out = [bench_ekf_step(n)]
+    warmup()  # loads the kernels, as a vehicle process does at start-up
+    out = [bench_ekf_step(n), bench_own_ekf_class_step(n), bench_plant_step(n)]
     out += [bench_tracker_bank(m, n) for m in TARGET_COUNTS]
     return out
 
