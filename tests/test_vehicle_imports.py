@@ -1,0 +1,72 @@
+"""What a UAV process loads: a guard on its memory (issue 5: <= 150 MB per vehicle process).
+
+Each test is a fresh interpreter that goes the way ``python -m vehicles`` goes (its ``__main__``, run as a
+program, then the kernels' warmup and both buses, as ``VehicleProcess.run`` does), and looks at ``sys.modules``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# The vehicle's own start-up, then what its run loads. --id 99 is no vehicle of paper: entry() has imported the
+# process module and loaded the scenario, then returns 2.
+CHILD = """
+import json, runpy, sys
+sys.argv = ["vehicles", "--scenario", "paper", "--id", "99"]
+try:
+    runpy.run_module("vehicles", run_name="__main__", alter_sys=True)
+except SystemExit as e:
+    assert e.code == 2, e.code
+from sitl_formation.control import warmup
+warmup()
+import sitl_formation.transport.udp_bus, sitl_formation.transport.zenoh_bus
+print(json.dumps({name: mod is not None for name, mod in sys.modules.items()}))
+"""
+
+# Never in a UAV process: plotting and report tooling, the launcher and tools, the ground, the scipy reference
+# solver, pymavlink's mavutil (environment variables and global dialect state at import).
+NEVER = (
+    "matplotlib", "rich", "pymavlink.mavutil", "ground", "scipy.optimize", "scipy.linalg", "numpy.testing",
+    "numpy.f2py", "unittest", "sitl_formation.report", "sitl_formation.experiment", "sitl_formation.logreport",
+    "sitl_formation.metrics", "sitl_formation.monitor", "sitl_formation.launch", "sitl_formation.cli",
+    "sitl_formation.tlog", "sitl_formation.control.reference",
+)
+
+
+def _vehicle_modules() -> dict[str, bool]:
+    res = subprocess.run([sys.executable, "-c", CHILD], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    modules: dict[str, bool] = json.loads(res.stdout.strip().splitlines()[-1])
+    return modules
+
+
+def test_vehicle_process_imports_nothing_it_never_uses() -> None:
+    from vehicles.__main__ import KEEP_OUT
+
+    modules = _vehicle_modules()
+    # what it does need is there (the test is not vacuous)
+    for name in ("vehicles.process", "numba", "sitl_formation.control._kernels", "sitl_formation.messages.codec",
+                 "sitl_formation.transport.zenoh_bus"):
+        assert modules.get(name), name
+    loaded = {name for name, real in modules.items() if real}
+    never = [name for name in loaded if any(name == n or name.startswith(n + ".") for n in NEVER)]
+    assert never == []
+    # kept out by vehicles.__main__ (numba probed for them and found nothing), not merely not yet imported
+    for name in KEEP_OUT:
+        assert modules.get(name) is False, name
+        assert not [m for m in loaded if m.startswith(name + ".")], name
+
+
+def test_keep_out_leaves_an_imported_module_alone() -> None:
+    code = (
+        "import sys, json; import vehicles.__main__ as m; m.keep_out(('json', 'not_a_module_xyz'));"
+        "assert sys.modules['json'] is json and sys.modules['not_a_module_xyz'] is None;"
+        "\ntry:\n import not_a_module_xyz\nexcept ImportError: pass\nelse: raise AssertionError"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
