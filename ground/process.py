@@ -51,6 +51,7 @@ class GroundConfig:
     gcs: str | None = None  # "udp:HOST:PORT": forward telemetry to a ground station (MAVProxy, QGroundControl)
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
+    attach: bool = False  # real time: join a flight under way (a restart), from the first tick not yet flown
     scenario_toml: str = ""  # the scenario's text and overrides go into events.jsonl's start event,
     overrides: dict[str, Any] = field(default_factory=dict)  # so a flight can be rebuilt from its logs
 
@@ -90,6 +91,8 @@ class GroundProcess:
         self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
         self.lockstep_timeouts = 0
         self.bad_ticks: dict[str, int] = {}  # sim/tick messages each vehicle refused (its last done)
+        self.first_k = 0  # the first tick of its record (> 0 when it attached to a flight under way)
+        self.start_k = 0  # the first tick it issues
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -194,6 +197,23 @@ class GroundProcess:
                 self.sh.lock.wait(min(left, 0.2))
         return True
 
+    def _wait_flying(self) -> bool:
+        """Attach: wait for the vehicles' tick-done messages, then take the flight from the next tick on."""
+        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        with self.sh.lock:
+            while not self.sh.done:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.is_set():
+                    print(f"ground: --attach: no vehicle flying after {self.cfg.ready_timeout_s:.0f} s",
+                          file=sys.stderr, flush=True)
+                    return False
+                self.sh.lock.wait(min(left, 0.2))
+            # the record starts at the first tick seen of every vehicle; the ticks, after the last one seen
+            self.first_k = max(min(ticks) for ticks in self.sh.done.values())
+            self.start_k = min(self.n, 1 + max(k for ticks in self.sh.done.values() for k in ticks))
+        self.sup.since_ms = self.first_k * self.tick_ms
+        return True
+
     def _drain_ctl(self, t_ms: int) -> list[dict[str, Any]]:
         out = []
         while True:
@@ -277,13 +297,13 @@ class GroundProcess:
                 k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
         wall0 = self.wall0 = time.monotonic()
         last_print = wall0
-        for k in range(self.n + 1):
+        for k in range(self.start_k, self.n + 1):
             # wait until tick k may go out (lockstep: every live vehicle finished k - lead; at the end, the last tick)
             if lockstep:
                 assert isinstance(clock, LockstepClock)
                 self._await_lockstep(k - LOCKSTEP_LEAD if k < self.n else self.n - 1, clock)
                 self.issued = {j: t for j, t in self.issued.items() if j >= k - LOCKSTEP_LEAD}
-            elif k > 0:
+            elif k > self.start_k:
                 with self.sh.lock:
                     while not self.stop.is_set():
                         for s in list(clock.live):
@@ -308,7 +328,7 @@ class GroundProcess:
             if now - self.last_status >= 0.25:
                 self._publish_status(t_ms, clock)
             if now - last_print >= 0.5:
-                rtf = (k * sc.ts_s) / max(now - wall0, 1e-9)
+                rtf = ((k - self.start_k) * sc.ts_s) / max(now - wall0, 1e-9)
                 print(f"PROGRESS {k} {self.n} {k * sc.ts_s:.1f} {rtf:.2f}", flush=True)
                 last_print = now
         self.wall_s = time.monotonic() - wall0
@@ -345,12 +365,12 @@ class GroundProcess:
         self.lockstep_timeouts = sum(int(msg.get("lockstep_timeouts", 0)) for msg in last.values())
         self.bad_ticks = {str(s): int(msg.get("bad_ticks", 0)) for s, msg in sorted(last.items())}
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
-                               self.runtime_events, v2v, self.wall_s)
+                               self.runtime_events, v2v, self.wall_s, first_k=self.first_k)
 
     def run(self) -> int:
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
-        self.tlog = TlogWriter(cfg.out / "flight.tlog")
+        self.tlog = TlogWriter(cfg.out / tlog_name(cfg.out) if cfg.attach else cfg.out / "flight.tlog")
         self.events_f = open(cfg.out / "events.jsonl", "a")
         self.bus = open_bus(cfg.bus, GROUND_SYSID,
                             planes=("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
@@ -363,11 +383,17 @@ class GroundProcess:
         print(ready_line("ground", GROUND_SYSID), flush=True)
         rc = 1
         try:
-            if not self._wait_ready():
+            if cfg.attach:
+                if not self._wait_flying():
+                    return 3
+                self.event("attach", t_s=self.first_k * self.sc.ts_s, clock=cfg.clock, transport=cfg.bus.transport,
+                           vehicles=self.ids, pid=os.getpid(), tlog=self.tlog.path.name)
+            elif not self._wait_ready():
                 return 3
-            self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids, pid=os.getpid(),
-                       solver=cfg.solver or self.sc.control.solver, scenario_source=self.sc.source,
-                       scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
+            else:
+                self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
+                           pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
+                           scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             threading.Thread(target=_preload_reporting, daemon=True).start()  # overlaps the flight's idle time
             rc = self.fly()
             for _ in range(3):
@@ -397,7 +423,9 @@ class GroundProcess:
         clock = self.clock_obj
         summary["clock"] = self.cfg.clock
         summary["transport"] = self.cfg.bus.transport
-        summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n
+        summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n - self.first_k
+        if self.cfg.attach:  # the figures are of the rest of the flight; the part before is in the earlier tlog
+            summary["attached_at_s"] = self.first_k * self.sc.ts_s
         summary["lost_vehicles"] = sorted(self.lost_for_good())
         summary["lockstep_timeouts"] = self.lockstep_timeouts  # > 0: a v2v bundle came late; not simulate's flight
         summary["supervisor"] = self.sup.summary()
@@ -410,11 +438,19 @@ class GroundProcess:
         summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
                                "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks}}
         twin = None
-        if self.cfg.twin and self.sc.faults:  # the communication-based twin, in process, with its own log
+        if self.cfg.twin and self.sc.faults and not self.cfg.attach:  # the communication-based twin, in process, with its own log
             twin_record, twin = fly(comm_twin(self.sc), self.cfg.solver)
             write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
                              twin_record.solver)
         write_run_folder(self.cfg.out, record, summary, twin)
+
+
+def tlog_name(out: Path) -> str:
+    """The next free ``flight-N.tlog`` (N >= 2) in ``out``: where a ground that attached logs."""
+    n = 2
+    while (out / f"flight-{n}.tlog").exists():
+        n += 1
+    return f"flight-{n}.tlog"
 
 
 def _preload_reporting() -> None:

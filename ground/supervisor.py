@@ -38,8 +38,8 @@ Inputs
 
 Vehicle loss: a vehicle is lost when its latest HEARTBEAT is more than
 ``lost_after_s`` of sim time old at the ground's sim time (never beaten: more
-than ``lost_after_s`` since sim time 0), and back when a beat makes it fresh
-again. :meth:`Supervisor.advance` returns these events::
+than ``lost_after_s`` since supervision began: sim time 0, or when the ground
+attached to a flight under way), and back when a beat makes it fresh again. :meth:`Supervisor.advance` returns these events::
 
     {"event": "vehicle_lost", "t_s": ground sim time of detection, "sysid": int,
      "last_heartbeat_s": sim time of its latest beat | None, "source": "heartbeat"}
@@ -185,6 +185,7 @@ class Supervisor:
             for f in sorted(scenario.faults, key=lambda f: f.at_s)
         ]
         self._t_ms = 0
+        self.since_ms = 0  # when supervision began (a ground that attached to a flight under way: then)
         self._events: list[dict[str, Any]] = []
         self._losses: list[dict[str, Any]] = []  # {"sysid", "lost_at_s", "back_at_s"}
         self._ground_rejected: dict[tuple[str, int | None], int] = {}
@@ -322,7 +323,7 @@ class Supervisor:
         while self._pending_links and self._pending_links[0].t_ms <= t_ms:
             self._apply_link(self._pending_links.pop(0))
         for sysid, v in self._v.items():
-            ref = v.beat_ms if v.beat_ms is not None else 0
+            ref = v.beat_ms if v.beat_ms is not None else self.since_ms
             fresh = t_ms - ref <= self.lost_after_ms
             if v.lost_at_ms is None and not fresh:
                 v.lost_at_ms = t_ms

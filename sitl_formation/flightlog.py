@@ -83,10 +83,10 @@ def truth_values(done: Mapping[str, Any]) -> list[float]:
 _F = {name: i for i, name in enumerate(TRUTH_FIELDS)}
 
 
-def _prefix(ticks: Mapping[int, Any]) -> int:
-    """How many ticks 0, 1, 2, ... are there without a gap."""
+def _prefix(ticks: Mapping[int, Any], first_k: int = 0) -> int:
+    """How many ticks ``first_k``, ``first_k + 1``, ... are there without a gap."""
     m = 0
-    while m in ticks:
+    while first_k + m in ticks:
         m += 1
     return m
 
@@ -99,6 +99,7 @@ def assemble_record(
     runtime_events: Sequence[LinkEvent] = (),
     v2v: Mapping[str, int] | None = None,
     wall_s: float = 0.0,
+    first_k: int = 0,
 ) -> FlightRecord:
     """The :class:`FlightRecord` of a flight from its per-tick :data:`TRUTH_FIELDS` rows.
 
@@ -109,16 +110,18 @@ def assemble_record(
     where the leader's does. The others share one time base, the ticks all of
     them flew. Mode changes are where a wingman's per-tick mode differs from the
     tick before (the first tick's included), as the brain reports them.
+    ``first_k > 0``: the record starts at tick ``first_k`` (a ground that attached to a
+    flight under way saw only the rest of it); its times are the flight's.
     """
     tick_ms = int(round(scenario.ts_s * 1000.0))
     leader = scenario.leader.sysid
     keep = [v for v in scenario.vehicles if rows.get(v.sysid) and (v.sysid not in lost or v.sysid == leader)]
-    flown = min((_prefix(rows[v.sysid]) for v in keep), default=0)
-    flown = min(flown, scenario.n_steps)
+    flown = min((_prefix(rows[v.sysid], first_k) for v in keep), default=0)
+    flown = max(0, min(flown, scenario.n_steps - first_k))
     traces: dict[int, VehicleTrace] = {}
     for v in keep:
         got = rows[v.sysid]
-        r = np.array([got[k] for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
+        r = np.array([got[first_k + k] for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
 
         def cols(*names: str, r: np.ndarray = r) -> np.ndarray:
             return r[:, [_F[c] for c in names]]
@@ -128,7 +131,7 @@ def assemble_record(
         prev: str | None = None
         for k, mode in enumerate(modes):
             if mode != prev and v.follows is not None and mode is not None:
-                changes.append(ModeChange(k * tick_ms, v.sysid, v.follows, mode))
+                changes.append(ModeChange((first_k + k) * tick_ms, v.sysid, v.follows, mode))
             prev = mode
         last_next = cols("V_next", "psi_next", "x_next", "y_next")[-1:] if flown else np.empty((0, 4))
         traces[v.sysid] = VehicleTrace(
@@ -144,7 +147,7 @@ def assemble_record(
             mode_changes=changes,
         )
     events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
-              for f in scenario.faults if f.at_s * 1000 < flown * tick_ms]
+              for f in scenario.faults if f.at_s * 1000 < (first_k + flown) * tick_ms]
     events = sorted(events + list(runtime_events), key=lambda e: e.time_ms)
-    return FlightRecord(scenario, solver, np.arange(flown, dtype=np.float64) * scenario.ts_s, traces,
+    return FlightRecord(scenario, solver, (first_k + np.arange(flown, dtype=np.float64)) * scenario.ts_s, traces,
                         dict(v2v or {}), events, wall_s)

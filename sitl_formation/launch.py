@@ -7,6 +7,10 @@ every vehicle in parallel, each in a process group of its own; waits for each to
 say it is ready (a line on stdout) with a timeout; shows progress; and at the
 end, or on Ctrl-C, or when anything fails, tears every group down, so nothing
 it started outlives it. Each process's output goes to ``DIR/logs/NAME.log``.
+In real time the vehicles fly on when the ground dies of a signal (a crash):
+the launcher starts a new ground with ``--attach`` (up to
+:data:`MAX_GROUND_RESTARTS` times), which joins the flight under way and logs to
+``flight-2.tlog`` (``-3``, ...); ``events.jsonl`` gets an ``attach`` event.
 
 A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
 run folder) lets ``sitl-formation link`` and the monitor find a flight.
@@ -30,6 +34,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from .procs import KEY_ENV, READY
+
+
+MAX_GROUND_RESTARTS = 3
+"""Real time: how many times ``run`` starts a new ground after one died of a signal."""
 
 
 class LaunchError(RuntimeError):
@@ -203,6 +211,16 @@ class Launcher:
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id,
                                                                 "zenoh_config": c.zenoh_config}))
         rc = ground.proc.wait()
+        restarts = 0
+        while rc < 0 and c.clock == "realtime" and restarts < MAX_GROUND_RESTARTS and any(
+                v.proc.poll() is None for v in vehicles):
+            # the ground died of a signal (a crash, SIGKILL): the vehicles fly on in real time; a new ground
+            # attaches to the flight and logs to the next flight-N.tlog
+            restarts += 1
+            print(f"sitl-formation run: the ground died (signal {-rc}); starting a new one, which attaches to "
+                  f"the flight", file=sys.stderr, flush=True)
+            ground = self.start(f"ground-{restarts + 1}", [*ground_argv, "--attach"])
+            rc = ground.proc.wait()
         deadline = time.monotonic() + 5.0  # they stop on the ground's last tick; give them a moment together
         for v in vehicles:
             try:
@@ -229,7 +247,7 @@ class Launcher:
     def interrupt(self) -> None:
         """Ask the ground to end the flight (it still writes the run folder)."""
         for ch in self.children:
-            if ch.name == "ground" and ch.proc.poll() is None:
+            if ch.name.startswith("ground") and ch.proc.poll() is None:
                 ch.proc.send_signal(signal.SIGINT)
 
     def teardown(self, grace_s: float = 3.0) -> None:

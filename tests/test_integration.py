@@ -330,7 +330,7 @@ def test_mavlogdump_reads_the_tlog(launch):
         assert counts[(sysid, "200", "DEBUG_FLOAT_ARRAY")] == 30  # the simulator's true state
 
 
-def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
+def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(launch):
     from sitl_formation.tlog import read_tlog
 
     ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
@@ -356,7 +356,28 @@ def test_the_tlog_survives_a_ground_killed_mid_flight(launch):
     for _, frame in records:
         dec.feed(frame)
     assert not dec.rejected, dec.rejected  # every record before the kill is a whole, valid frame
-    ln.wait()
+
+    # the vehicles fly on without a ground; `run` starts a new one, which attaches and logs to flight-2.tlog
+    rc, out = ln.wait()
+    assert rc == 0, out
+    assert "the ground died (signal 9)" in out
+    from sitl_formation.logreport import _read_truth
+
+    before, _ = _read_truth(tlog)
+    after, _ = _read_truth(ln.out / "flight-2.tlog")
+    events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
+    attach = next(e for e in events if e["event"] == "attach")
+    first_k = round(attach["t_s"] * 10)  # the first tick the new ground saw of every vehicle
+    n = 200
+    for s in (1, 2, 3):
+        ks_before, ks_after = sorted(before[s]), sorted(after[s])
+        assert ks_before == list(range(len(ks_before)))  # the first tlog: every tick up to the kill
+        assert ks_after[0] <= first_k <= ks_after[0] + 1  # the second: from where the new ground attached
+        assert ks_after == list(range(ks_after[0], n))  # to the end, no gap
+        assert ks_after[0] > ks_before[-1] + 5  # the vehicles flew on while no ground was up
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] and s["attached_at_s"] == attach["t_s"] and s["lost_vehicles"] == []
+    assert s["supervisor"]["lost_vehicles"] == []  # none was lost, not even at the attach
     assert_all_gone(ln)
 
 

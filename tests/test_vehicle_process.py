@@ -109,3 +109,30 @@ def test_lockstep_forgets_what_no_later_tick_needs(scenario):
     v._forget_before(5)
     assert sorted(v.inbox.ticks) == [6]
     assert sorted(v.inbox.states[1]) == [4, 5] and sorted(v.inbox.states[3]) == [4, 5]
+
+
+def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario):
+    from vehicles.process import SELF_PACE_GRACE_S
+
+    v = vehicle(scenario, lockstep=False)
+    assert v._next_tick(0, 0.05) is None  # before the flight starts, only the ground starts it
+    v.t0 = time.monotonic() - 5 * v.ts  # tick 5 is due now
+    v.live = [1, 2]
+    t0 = time.monotonic()
+    got = v._next_tick(5, 2.0)
+    assert got is not None and time.monotonic() - t0 >= SELF_PACE_GRACE_S * 0.9
+    tick_, truth, _ = got
+    assert tick_ == {"k": 5, "t_ms": 500, "live": [1, 2], "faults": []} and set(truth) == {1}
+    assert v.self_paced == 1
+
+
+def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(scenario):
+    v = vehicle(scenario, lockstep=False)
+    fault = {"action": "kill", "from": None, "to": None}
+    v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault]}).encode())
+    v._forget_before(4)  # tick 4 was flown on the own clock first
+    assert v.late_faults == [fault] and not v.inbox.ticks
+    lock = vehicle(scenario, lockstep=True)  # in lockstep an old tick is a repeat of one flown: nothing carried
+    lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault]}).encode())
+    lock._forget_before(4)
+    assert lock.late_faults == []

@@ -55,6 +55,12 @@ from sitl_formation.transport.bus import Bus
 from sitl_formation.vehicle import VehicleBrain, brain_config
 
 
+SELF_PACE_GRACE_S = 0.05
+"""Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
+END_WAIT_S = 10.0
+"""Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
     scenario: Scenario
@@ -102,6 +108,10 @@ class VehicleProcess:
         self.seq = 0
         self.initial = {p: [float(v) for v in initial_state(sc, p)] for p in self.peers}
         self.lockstep = cfg.lockstep_wait_s > 0
+        self.t0: float | None = None  # real time: when tick 0 was due (monotonic s), set by the first tick
+        self.live = [int(s) for s in self.ids]  # the live vehicles of the latest tick
+        self.late_faults: list[dict[str, Any]] = []  # real time: faults of ground ticks that came too late
+        self.self_paced = 0  # real time: ticks flown on the own clock, the ground's tick not (yet) here
         self.v2v: Bus | None = None
         self.bus: Bus | None = None
         self.stop = threading.Event()
@@ -229,7 +239,9 @@ class VehicleProcess:
 
         Lockstep: exactly tick ``k``, and the states after tick ``k - 1`` of every peer the tick names live
         (a re-issued tick with a peer left out ends the wait for it). Real time: the first tick from ``k`` on,
-        and each peer's latest state.
+        and each peer's latest state; once the flight is on, a ground that is silent past the tick's time
+        (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle flies tick ``k`` on its own clock
+        with the last live set, and a new ground can attach later.
         """
         deadline = time.monotonic() + wait_s
         box = self.inbox
@@ -237,6 +249,10 @@ class VehicleProcess:
             while not (box.stop or self.stop.is_set()):
                 ahead = [j for j in box.ticks if j >= k]
                 tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
+                due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
+                if tick is None and due is not None and time.monotonic() >= due:
+                    tick = {"k": k, "t_ms": k * self.tick_ms, "live": self.live, "faults": []}
+                    self.self_paced += 1
                 if tick is not None:
                     live = [p for p in tick["live"] if p in self.initial]
                     if tick["k"] == 0:
@@ -248,15 +264,22 @@ class VehicleProcess:
                     done = [box.states.get(p, {}).get(k - 1) for p in live]
                     if all(d is not None for d in done):
                         return tick, {p: d[0] for p, d in zip(live, done) if d}, {p: d[1] for p, d in zip(live, done) if d}
-                left = deadline - time.monotonic()
-                if left <= 0:
+                now = time.monotonic()
+                if now >= deadline and (due is None or now < due):
                     return None
-                box.lock.wait(left)
+                box.lock.wait(max((deadline if due is None else min(deadline, due)) - now, 0.0))
         return None
 
     def _forget_before(self, k: int) -> None:
-        """Drop ticks before ``k`` and peer states before ``k - 1`` (real time: all but each peer's latest)."""
+        """Drop ticks up to ``k`` and peer states before ``k - 1`` (real time: all but each peer's latest).
+
+        In real time a ground tick older than ``k`` was never flown (it came after the vehicle flew that tick
+        on its own clock): its faults go into the next tick. In lockstep it is a repeat of one flown.
+        """
         with self.inbox.lock:
+            if not self.lockstep:
+                for j in sorted(j for j in self.inbox.ticks if j < k):
+                    self.late_faults += self.inbox.ticks[j].get("faults", [])
             self.inbox.ticks = {j: t for j, t in self.inbox.ticks.items() if j > k}
             for p, by_k in self.inbox.states.items():
                 keep = k - 1 if self.lockstep else max(by_k, default=0)
@@ -303,6 +326,7 @@ class VehicleProcess:
             "v2v": dict(self.v2v_counts),
             "lockstep_timeouts": self.lockstep_timeouts,
             "bad_ticks": self.bad_ticks,
+            "self_paced": self.self_paced,
         }
 
     def _before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
@@ -350,13 +374,20 @@ class VehicleProcess:
                 started = True
                 tick, truth, published = got
                 k = int(tick["k"])
+                if self.t0 is None:
+                    self.t0 = time.monotonic() - k * self.ts
+                self.live = list(tick["live"])
                 self._forget_before(k)
+                if self.late_faults:
+                    tick = {**tick, "faults": [*self.late_faults, *tick.get("faults", [])]}
+                    self.late_faults = []
                 if self.sysid in tick["live"]:  # else: not (or no longer) part of this flight
                     done = self.step(tick, truth, published)
                     self.bus.publish("sim/done", json.dumps(done).encode())
                 k += 1
+            end = time.monotonic() + (float("inf") if self.lockstep else END_WAIT_S)
             with self.inbox.lock:  # the last tick is flown: stay until the ground says the flight is over
-                while not (self.inbox.stop or self.stop.is_set()):
+                while not (self.inbox.stop or self.stop.is_set()) and time.monotonic() < end:
                     self.inbox.lock.wait(0.2)
         finally:
             self.close_v2v()
