@@ -29,7 +29,7 @@ from sitl_formation.clock import LockstepClock, RealTimeClock
 from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
-from sitl_formation.scenario import Scenario
+from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.simulate import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
@@ -93,6 +93,7 @@ class GroundProcess:
         self.bad_ticks: dict[str, int] = {}  # sim/tick messages each vehicle refused (its last done)
         self.first_k = 0  # the first tick of its record (> 0 when it attached to a flight under way)
         self.start_k = 0  # the first tick it issues
+        self.rejoined: set[int] = set()  # pids of vehicles that rejoined the flight
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -102,6 +103,9 @@ class GroundProcess:
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
             return
+        if isinstance(msg, dict) and msg.get("rejoin") is True:
+            self._answer_rejoin(sysid, msg.get("pid"))
+            return
         with self.sh.lock:
             if sysid in self.ids:
                 self.sh.ready.add(sysid)
@@ -109,6 +113,23 @@ class GroundProcess:
         event = self.sup.on_ready(sysid, msg.get("pid"))  # two processes on one sysid: said, and in the summary
         if event is not None:
             self.event(event.pop("event"), **event)
+
+    def _answer_rejoin(self, sysid: int, pid: Any) -> None:
+        """A vehicle restarted in a real-time flight asks where it was: its last tick done, the state after it."""
+        if sysid not in self.ids or not isinstance(pid, int) or isinstance(pid, bool) or self.bus is None \
+                or self.cfg.clock != "realtime":
+            self.sh.bad += 1
+            return
+        with self.sh.lock:
+            ticks = self.sh.done.get(sysid, {})
+            k = max(ticks, default=-1)
+            x = ticks[k]["x_next"] if ticks else [float(v) for v in initial_state(self.sc, sysid)]
+            first = pid not in self.rejoined
+            self.rejoined.add(pid)
+        self.bus.publish("sim/tick", json.dumps({"rejoin": sysid, "pid": pid, "k": k, "x_next": x}).encode())
+        if first:
+            self.sup.on_ready(sysid, pid, restart=True)
+            self.event("vehicle_rejoin", t_s=(k + 1) * self.sc.ts_s, sysid=sysid, pid=pid)
 
     def on_done(self, data: bytes) -> None:
         try:

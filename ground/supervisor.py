@@ -255,9 +255,10 @@ class Supervisor:
             counts = msg.get("v2v") or {}
             v.v2v = {key: int(counts.get(key, 0)) for key in ("sent", "delivered", "dropped")}
 
-    def on_ready(self, sysid: int, pid: int) -> dict[str, Any] | None:
+    def on_ready(self, sysid: int, pid: int, restart: bool = False) -> dict[str, Any] | None:
         """A ``sim/ready`` of process ``pid`` as vehicle ``sysid``: the ``duplicate_sysid`` event the first
-        time a second live process claims ``sysid``, else None (see the module doc).
+        time a second live process claims ``sysid``, else None (see the module doc). ``restart``: the
+        process says it replaces the old one (a vehicle that rejoins a real-time flight).
 
         Unknown sysids and pids that are not positive integers are ignored (None): the sim plane is
         not signed, and nothing it carries may raise here.
@@ -268,7 +269,7 @@ class Supervisor:
             v = self._v.get(sysid) if isinstance(sysid, int) else None
             if v is None or pid in v.pids:
                 return None
-            if v.lost_at_ms is not None:  # a restart: the old process is gone
+            if v.lost_at_ms is not None or restart:  # a restart: the old process is gone
                 v.pids = [pid]
                 return None
             if len(v.pids) < MAX_PIDS:

@@ -244,6 +244,51 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(launch):
     assert_all_gone(ln)
 
 
+def test_a_wingman_restarted_mid_flight_rejoins(launch, monkeypatch):
+    from sitl_formation.launch import runs_dir
+    from sitl_formation.logreport import _read_truth
+
+    monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
+    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
+    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+    time.sleep(3.0)
+    old = ln.children()["vehicle-3"]
+    os.killpg(old, signal.SIGKILL)
+    time.sleep(1.0)  # the airframe flies on without its computer
+    run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
+    info = json.loads((runs_dir() / f"{run_id}.json").read_text())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vehicles", "--scenario", "paper", "--duration", "20", "--run-id", run_id,
+         "--connect", info["connect"][0], "--id", "3", "--lockstep-wait", "0", "--rejoin"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        rc, out = ln.wait()
+        assert rc == 0, out
+        v_out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, v_out
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
+    rejoin = [e for e in events if e["event"] == "vehicle_rejoin"]
+    assert len(rejoin) == 1 and rejoin[0]["sysid"] == 3 and rejoin[0]["pid"] == proc.pid
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] and s["lost_vehicles"] == []
+    assert not s["supervisor"]["duplicate_sysids"]  # a restart, not a second vehicle on its sysid
+    assert [v["sysid"] for v in s["vehicles"]] == [1, 2, 3]  # it flew the whole flight, the gap included
+    truth, _ = _read_truth(ln.out / "flight.tlog")
+    assert sorted(truth[3]) == list(range(200))  # no gap in the log: the stretch it was down is there too
+    from sitl_formation.messages.codec import Decoder, TruthDecoded
+    from sitl_formation.tlog import read_tlog
+
+    dec = Decoder()
+    modes = [d.values[-1] for _, f in read_tlog(ln.out / "flight.tlog") for d in dec.feed(f)
+             if isinstance(d, TruthDecoded) and d.sysid == 3]
+    assert modes[-1] == 1.0  # back on the link (MODE_CODES["comm"]) at the end
+    assert 3.0 in modes  # and "lost" while it was down
+    assert_all_gone(ln)
+
+
 def test_monitor_once_json_on_a_running_flight(launch):
     ln = launch("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
     _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)

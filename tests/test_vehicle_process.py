@@ -136,3 +136,21 @@ def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(
     lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault]}).encode())
     lock._forget_before(4)
     assert lock.late_faults == []
+
+
+def test_a_rejoin_answer_is_taken_only_by_the_process_that_asked(scenario):
+    import os
+
+    v = vehicle(scenario, lockstep=False)
+    x = [25.0, 0.0, 10.0, 20.0]
+    for bad in ({"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [1, 2, 3]},
+                {"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [float("nan"), 0, 0, 0]},
+                {"rejoin": 2, "pid": "me", "k": 5, "x_next": x},
+                {"rejoin": 2, "pid": os.getpid(), "k": scenario.n_steps, "x_next": x}):
+        v.on_tick(json.dumps(bad).encode())
+    assert v.bad_ticks == 4 and v.inbox.rejoin is None
+    v.on_tick(json.dumps({"rejoin": 2, "pid": os.getpid() + 1, "k": 5, "x_next": x}).encode())  # another's
+    v.on_tick(json.dumps({"rejoin": 3, "pid": os.getpid(), "k": 5, "x_next": x}).encode())
+    assert v.bad_ticks == 4 and v.inbox.rejoin is None
+    v.on_tick(json.dumps({"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": x}).encode())
+    assert v.inbox.rejoin == (5, x)

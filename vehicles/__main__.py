@@ -41,7 +41,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--id", type=int, required=True, help="this vehicle's sysid")
     p.add_argument("--lockstep-wait", type=float, default=5.0,
                    help="lockstep: longest wait for a peer's v2v bundle, s (0 = real time: never wait)")
-    return p.parse_args(argv)
+    p.add_argument("--rejoin", action="store_true",
+                   help="real time: join the flight under way as this vehicle (a restart after a crash)")
+    args = p.parse_args(argv)
+    if args.rejoin and args.lockstep_wait > 0:
+        p.error("--rejoin: only a real-time flight flies on without a vehicle (use --lockstep-wait 0)")
+    return args
 
 
 def entry(argv: list[str] | None = None) -> int:
@@ -52,7 +57,7 @@ def entry(argv: list[str] | None = None) -> int:
     if args.id not in {v.sysid for v in sc.vehicles}:
         print(f"vehicle: --id: no vehicle with sysid {args.id} in {sc.source}", file=sys.stderr)
         return 2
-    return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait))
+    return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
 
 
 if __name__ == "__main__":

@@ -46,7 +46,7 @@ import numpy as np
 from sitl_formation.flightlog import MODE_CODES, valid_done
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
-from sitl_formation.model import IX, IY
+from sitl_formation.model import IX, IY, plant_step
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.simulate import VehicleSim
@@ -57,6 +57,8 @@ from sitl_formation.vehicle import VehicleBrain, brain_config
 
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
+REJOIN_TIMEOUT_S = 10.0
+"""Real time: how long a rejoining vehicle asks the ground for its place in the flight."""
 END_WAIT_S = 10.0
 """Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
 
@@ -69,6 +71,7 @@ class VehicleConfig:
     key: bytes | None
     solver: str | None = None
     lockstep_wait_s: float = 5.0
+    rejoin: bool = False  # real time: join the flight under way (a restart), from the ground's record of it
 
 
 @dataclass
@@ -85,6 +88,7 @@ class _Inbox:
     ticks: dict[int, dict[str, Any]] = field(default_factory=dict)  # k -> the ground's latest tick k
     states: dict[int, dict[int, tuple[list[float], bool]]] = field(default_factory=dict)  # peer -> k -> (x, published)
     stop: bool = False
+    rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
 
 
 class VehicleProcess:
@@ -140,7 +144,16 @@ class VehicleProcess:
     def on_tick(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            ok = _valid_tick(msg) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
+            if isinstance(msg, dict) and "rejoin" in msg:  # the ground's answer to a vehicle that rejoins
+                if _valid_rejoin(msg, self.cfg.scenario.n_steps):
+                    if msg["rejoin"] == self.sysid and msg["pid"] == os.getpid():
+                        with self.inbox.lock:
+                            self.inbox.rejoin = (msg["k"], [float(v) for v in msg["x_next"]])
+                            self.inbox.lock.notify_all()
+                    return
+                ok = False
+            else:
+                ok = _valid_tick(msg) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
         except (ValueError, RecursionError, OverflowError):  # OverflowError: math.isfinite of a huge int
             ok = False
         if not ok:
@@ -350,6 +363,47 @@ class VehicleProcess:
             last_ready = now
         return last_ready, last_beat
 
+    def _rejoin(self, timeout_s: float = REJOIN_TIMEOUT_S) -> int | None:
+        """Join a real-time flight under way: the first tick to fly, or None when no answer came.
+
+        Ask the ground (``sim/ready`` with ``rejoin``) for the last tick this vehicle finished and its true
+        state after it; its airframe flew on without control while the process was down, so the plant
+        starts from that state flown straight at constant speed (u = 0, no noise) to the ground's current
+        tick. Those ticks go to the ground as tick-done messages in mode ``lost`` (estimate = truth: there
+        was none), so the log has no gap. The brain starts afresh (its EKF from the next two measurements).
+        """
+        assert self.bus is not None
+        ask = json.dumps({"sysid": self.sysid, "pid": os.getpid(), "rejoin": True}).encode()
+        deadline = time.monotonic() + timeout_s
+        with self.inbox.lock:
+            while self.inbox.rejoin is None or not self.inbox.ticks:
+                if time.monotonic() > deadline or self.stop.is_set() or self.inbox.stop:
+                    return None
+                self.inbox.lock.release()
+                try:
+                    self.bus.publish("sim/ready", ask)
+                finally:
+                    self.inbox.lock.acquire()
+                self.inbox.lock.wait(0.2)
+            k_last, x = self.inbox.rejoin
+            k_now = max(k_last + 1, max(self.inbox.ticks))
+        print(ready_line("vehicle", self.sysid), flush=True)
+        x_arr = np.asarray(x, dtype=float)
+        rng = np.random.default_rng(0)  # unused: no noise
+        for k in range(k_last + 1, k_now):  # the stretch it was down, flown straight on, and logged
+            x_next = plant_step(x_arr, np.zeros(2), self.ts, np.zeros(4), rng)
+            row = [float(v) for v in x_arr]
+            self.bus.publish("sim/done", json.dumps({
+                "sysid": self.sysid, "k": k, "x": row, "x_next": [float(v) for v in x_next], "x_est": row,
+                "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 0.0, "iterations": 0, "mode": "lost"
+                if self.brain.config.role == "wingman" else None, "mode_changes": [], "published": False,
+                "delivered": 0, "rejected": 0, "v2v": dict(self.v2v_counts), "lockstep_timeouts": 0,
+                "bad_ticks": self.bad_ticks, "self_paced": 0}).encode())
+            x_arr = x_next
+        self.sim.x = x_arr
+        self.t0 = time.monotonic() - k_now * self.ts
+        return k_now
+
     def run(self) -> int:
         from sitl_formation.control import warmup
 
@@ -363,6 +417,13 @@ class VehicleProcess:
         started = False
         k = 0
         try:
+            if self.cfg.rejoin:
+                first = self._rejoin()
+                if first is None:
+                    print(f"vehicle {self.sysid}: --rejoin: no answer from a ground flying this flight after "
+                          f"{REJOIN_TIMEOUT_S:.0f} s", file=sys.stderr, flush=True)
+                    return 3
+                started, k = True, first
             while not self.stop.is_set() and k < self.cfg.scenario.n_steps:
                 got = self._next_tick(k, 0.05 if not started else 0.2)
                 if got is None:
@@ -415,6 +476,13 @@ def _valid_tick(msg: Any) -> bool:
     if not isinstance(live, list) or not all(_int(s) for s in live):
         return False
     return isinstance(faults, list) and all(isinstance(f, dict) for f in faults)
+
+
+def _valid_rejoin(msg: Any, n_steps: int) -> bool:
+    """The ground's answer to a rejoining vehicle: whose, for which process, its last tick and state after it."""
+    x = msg.get("x_next")
+    return (_int(msg.get("rejoin")) and _int(msg.get("pid")) and _int(msg.get("k")) and -1 <= msg["k"] < n_steps
+            and isinstance(x, list) and len(x) == 4 and all(_number(v) for v in x))
 
 
 def _valid_peer_done(msg: Any, peers: list[int], n_steps: int) -> bool:
