@@ -415,7 +415,7 @@ class GroundProcess:
                 self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
                            pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
-            threading.Thread(target=_preload_reporting, daemon=True).start()  # overlaps the flight's idle time
+            threading.Thread(target=_preload_reporting, args=(self.sc,), daemon=True).start()  # beside the flight
             rc = self.fly()
             for _ in range(3):
                 self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
@@ -474,20 +474,28 @@ def tlog_name(out: Path) -> str:
     return f"flight-{n}.tlog"
 
 
-def _preload_reporting() -> None:
-    """Import what the run folder needs (matplotlib is ~0.5 s) while the flight runs."""
+def _preload_reporting(sc: Scenario) -> None:
+    """Load what the run folder needs while the flight runs: matplotlib (~0.5 s), and numba with the
+    leader's reference path kernel that the metrics use (~0.45 s the first time in a process)."""
     import matplotlib
+    import numpy as np
+
+    from sitl_formation.simulate import leader_reference
 
     matplotlib.use("Agg")
     import matplotlib.pyplot  # noqa: F401
 
     import sitl_formation.report  # noqa: F401
 
+    leader_reference(sc, np.arange(2, dtype=np.float64) * sc.ts_s)
 
-LOCKSTEP_LEAD = 3
-"""Lockstep: the ground hands out tick ``k`` once every live vehicle finished tick ``k - 3``; the vehicles
+
+LOCKSTEP_LEAD = 10
+"""Lockstep: the ground hands out tick ``k`` once every live vehicle finished tick ``k - 10``; the vehicles
 start it only once every live peer finished ``k - 1`` (``vehicles/process.py``). The ground's logging and
-supervision then run beside the flight instead of between its ticks."""
+supervision then run beside the flight instead of between its ticks, and a ground a few ticks behind
+(the CPU is shared) does not stall the vehicles (with a lead of 3 they waited for its ticks ~200 times in
+a 1500-tick Zenoh flight)."""
 
 MAX_LATENCY_S = 1e6
 """The largest link latency a runtime command may ask for (its ms must stay a finite float)."""

@@ -687,6 +687,20 @@ def test_plan_input_limits_exactly_at_u_max():
 
 
 @pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
+def test_truth_frames_are_byte_identical_to_pymavlinks(key):
+    rng = np.random.default_rng(23)
+    fast = Encoder(3, 200, key=key, link_id=3, wall_clock=TickingClock())
+    ref = Encoder(3, 200, key=key, link_id=3, wall_clock=TickingClock(), pymavlink_pack=True)
+    for k in range(300):
+        n = int(rng.integers(1, 30))
+        values = list(rng.normal(scale=10.0 ** rng.integers(-3, 9), size=n))
+        if k % 5 == 0:
+            values[int(rng.integers(0, n))] = float(rng.choice([0.0, -0.0, 1e-40, 3.5e38, -1e39, 123456789.123]))
+        t = int(rng.integers(0, 2**40))
+        assert fast.truth(t, values) == ref.truth(t, values), k
+
+
+@pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
 def test_report_frames_are_byte_identical_to_pymavlinks(key):
     """Same sequence numbers (wrapping past 255), signing timestamps, link id and ids; odd values included."""
     rng = np.random.default_rng(22)

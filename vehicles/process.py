@@ -17,9 +17,9 @@ faulted). Then:
    the radio model (the links ``peer -> self``) in the order they were sent;
 2. apply the link faults due at ``t_k``; hand the brain what the radio delivers;
 3. read the own sensors and the radar, step the brain, send the report on v2v
-   and telemetry (plus HEARTBEAT at 1 Hz of sim time and STATUSTEXT on a mode
-   change), step the plant, and publish ``sim/done`` (true state after the tick,
-   and the figures of the record) to the ground and the other vehicles.
+   (plus HEARTBEAT at 1 Hz of sim time and STATUSTEXT on a mode change), step the
+   plant, publish ``sim/done`` (true state after the tick, and the figures of the
+   record) to the ground and the other vehicles, then the same frames on telemetry.
 
 In real time nobody waits: the ground paces the ticks by the wall clock, and the
 radar sees each peer's latest true state.
@@ -116,6 +116,7 @@ class VehicleProcess:
         self.live = [int(s) for s in self.ids]  # the live vehicles of the latest tick
         self.late_faults: list[dict[str, Any]] = []  # real time: faults of ground ticks that came too late
         self.self_paced = 0  # real time: ticks flown on the own clock, the ground's tick not (yet) here
+        self.tlm_frames = b""  # the last tick's telemetry
         self.v2v: Bus | None = None
         self.bus: Bus | None = None
         self.stop = threading.Event()
@@ -317,18 +318,17 @@ class VehicleProcess:
         if self.v2v is not None:
             self.v2v.publish("v2v", frames)
             self.v2v_counts["sent"] += len(self.peers)
-        assert self.bus is not None
-        self.bus.publish("tlm", frames)
+        self.tlm_frames = frames  # sent after the tick-done message, which the peers wait for
         x_before = self.sim.x
         x_next = self.sim.advance(res.command)
         return {
             "sysid": self.sysid,
             "k": k,
-            "x": [float(v) for v in x_before],
-            "x_next": [float(v) for v in x_next],
-            "x_est": [float(v) for v in res.estimate],
-            "u": [float(v) for v in res.command],
-            "u_solver": [float(v) for v in res.solution.u[0]],
+            "x": np.asarray(x_before, dtype=float).tolist(),
+            "x_next": np.asarray(x_next, dtype=float).tolist(),
+            "x_est": np.asarray(res.estimate, dtype=float).tolist(),
+            "u": np.asarray(res.command, dtype=float).tolist(),
+            "u_solver": np.asarray(res.solution.u[0], dtype=float).tolist(),
             "solve_time_s": res.solve_time_s,
             "iterations": int(res.solution.iterations),
             "mode": res.mode,
@@ -445,6 +445,7 @@ class VehicleProcess:
                 if self.sysid in tick["live"]:  # else: not (or no longer) part of this flight
                     done = self.step(tick, truth, published)
                     self.bus.publish("sim/done", json.dumps(done).encode())
+                    self.bus.publish("tlm", self.tlm_frames)
                 k += 1
             end = time.monotonic() + (float("inf") if self.lockstep else END_WAIT_S)
             with self.inbox.lock:  # the last tick is flown: stay until the ground says the flight is over

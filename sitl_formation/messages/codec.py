@@ -438,15 +438,17 @@ class Encoder:
         """A true-state frame (see :data:`TRUTH_NAME`): float64 ``values`` at sim time ``time_ms``."""
         if not 1 <= len(values) <= TRUTH_MAX_VALUES:
             raise ValueError(f"a truth frame carries 1..{TRUTH_MAX_VALUES} values, got {len(values)}")
-        floats: list[float] = []
-        for v in values:
-            hi = np.float32(v)
-            floats += [float(hi), float(np.float32(float(v) - float(hi)))]
-        floats += [0.0] * (2 * TRUTH_MAX_VALUES - len(floats))
-        msg = mavlink2.MAVLink_debug_float_array_message(
-            _uint64("time_ms", time_ms) * 1000, TRUTH_NAME.encode(), len(values), floats
-        )
-        return self.encode(msg)
+        v64 = np.asarray(values, dtype=np.float64)
+        pairs = np.zeros((TRUTH_MAX_VALUES, 2), dtype=np.float32)  # each value as float32 hi + float32 lo
+        with np.errstate(over="ignore"):  # beyond float32: inf, as pymavlink's struct packing gives
+            pairs[: len(v64), 0] = v64.astype(np.float32)
+            pairs[: len(v64), 1] = (v64 - pairs[: len(v64), 0].astype(np.float64)).astype(np.float32)
+        floats = pairs.ravel().tolist()
+        usec = _uint64("time_ms", time_ms) * 1000
+        if self._pymavlink_pack:
+            return self.encode(mavlink2.MAVLink_debug_float_array_message(usec, TRUTH_NAME.encode(), len(values), floats))
+        dfa = _DFA.cls  # fields in wire order, as in report()
+        return self._encode_payload(dfa, dfa.unpacker.pack(usec, len(values), TRUTH_NAME.encode(), *floats))
 
     def heartbeat(self, mode_code: int) -> bytes:
         """HEARTBEAT of an armed, guided fixed-wing in custom mode ``mode_code``."""
