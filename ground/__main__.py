@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -45,4 +46,9 @@ def entry(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(entry())
+    rc = entry()
+    # Everything is written and closed by now (tlog fsynced, events, run folder, the bus); what is left is
+    # the interpreter's teardown of numba, matplotlib and zenoh, ~0.25 s the launcher would wait for.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)

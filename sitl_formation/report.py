@@ -109,6 +109,10 @@ def _kill_times(summary_events: Sequence[Any]) -> list[float]:
     return [e.time_ms / 1000.0 for e in summary_events if e.action == "kill"]
 
 
+_MARGINS = {"left": 0.09, "right": 0.98, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
+"""Fixed figure margins: tight_layout measured every tick label again, a third of the figures' time."""
+
+
 def write_figures(record: Any, out_dir: Path) -> list[Path]:
     """Figures 1-3 of the paper for a flight record; returns the files written."""
     import matplotlib
@@ -140,8 +144,9 @@ def write_figures(record: Any, out_dir: Path) -> list[Path]:
     ax1.set_ylabel("distance to leader [m]")
     ax2.set_ylabel("distance to slot [m]")
     ax2.set_xlabel("time [s]")
-    ax1.set_title("Fig. 1: relative distance between the leader and wingmen (dotted: desired; dashed: link killed)")
-    fig.tight_layout()
+    ax1.set_title("Fig. 1: relative distance between the leader and wingmen (dotted: desired; dashed: link killed)",
+                  fontsize=9)
+    fig.subplots_adjust(**_MARGINS)
     files.append(out_dir / FIG1)
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
@@ -160,8 +165,9 @@ def write_figures(record: Any, out_dir: Path) -> list[Path]:
             ax.grid(True, alpha=0.3)
         axes[1].set_xlabel("time [s]")
         num = wingmen.index(s) + 1
-        axes[0].set_title(f"Fig. {num + 1}: control input history of wingman {num} (sysid {s}; dotted: u_max)")
-        fig.tight_layout()
+        axes[0].set_title(f"Fig. {num + 1}: control input history of wingman {num} (sysid {s}; dotted: u_max)",
+                          fontsize=9)
+        fig.subplots_adjust(**_MARGINS)
         files.append(out_dir / name)
         fig.savefig(files[-1], dpi=110)
         plt.close(fig)
