@@ -6,7 +6,8 @@ synthetic readings (its own noisy sensors on a truth integrated here with
 leader's reports, which stop when its process dies. The soak flies the paper
 scenario in process (``simulate``) under kill/restore cycles of every v2v link,
 packet loss and latency, and prints one JSON line of figures per case
-(``pytest -s`` shows them).
+(``pytest -s`` shows them); then flies every case again as processes
+(``sitl-formation run``, lockstep over UDP), which must equal the in-process flight.
 """
 
 from __future__ import annotations
@@ -418,3 +419,61 @@ def test_soak_loss_and_latency(case: str, link: dict[str, float]) -> None:
         if case == "latency_0.5s":  # every report arrives exactly link_timeout_s old: still on the link
             assert [c["mode"] for c in v["mode_changes"] if c["t_s"] > 0.5] == []
             assert v["mode_changes"][-1] == {"t_s": 0.5, "peer": 1, "mode": "comm"}  # the first report lands
+
+
+# --------------------------------------------------------------------------- the soak, once more as processes
+
+MP_CASES = [("kill_restore_x20", {})] + SOAK_CASES
+
+
+def _soak_toml(case: str, link: dict[str, float]) -> str:
+    """The paper scenario's text with the case's faults (the 20 cycles) or its radio (loss, latency)."""
+    from sitl_formation.scenario import scenario_text
+
+    text, _ = scenario_text("paper")
+    head = text[: text.index("[[faults]]")]
+    if case == "kill_restore_x20":
+        faults = "".join(f'[[faults]]\nat_s = {f.at_s!r}\naction = "{f.action}"\n\n' for f in kill_restore_cycles())
+        return head + faults
+    for key, value in link.items():  # "link.loss" -> the [link] table's "loss = 0.0" line
+        name = key.split(".", 1)[1]
+        start = head.index("[link]")
+        line_at = head.index(f"\n{name} = ", start) + 1
+        head = head[:line_at] + f"{name} = {value!r}" + head[head.index("  ", line_at):]
+    return head
+
+
+@pytest.mark.parametrize(("case", "link"), MP_CASES, ids=[c[0] for c in MP_CASES])
+def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, link: dict[str, float], tmp_path) -> None:
+    """The same soak cases flown by `sitl-formation run` (a ground and three UAV processes, UDP, lockstep):
+    nothing crashes, the run equals `simulate` to 1e-9 (the radio model's losses and delays included), and
+    the in-process bounds hold for it."""
+    import subprocess
+    import sys
+
+    from sitl_formation.scenario import load_scenario as load
+
+    duration = 300.0 if case == "kill_restore_x20" else 120.0
+    toml = tmp_path / f"{case}.toml"
+    toml.write_text(_soak_toml(case, link))
+    sc = load(str(toml), overrides={"duration_s": duration})
+    if case == "kill_restore_x20":
+        assert sc.faults == kill_restore_cycles()
+    else:
+        assert (sc.link.loss, sc.link.latency_s) == (link.get("link.loss", 0.0), link.get("link.latency_s", 0.0))
+    want = summarize(simulate(sc))
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", str(toml), "--duration", repr(duration),
+                        "--transport", "udp", "--no-twin", "--no-progress", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, start_new_session=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = json.loads((out / "summary.json").read_text())
+    assert got["completed"] and got["lockstep_timeouts"] == 0 and got["lost_vehicles"] == []
+    print(json.dumps({**_figures(case, got), "processes": True}))
+    for a, b in zip(got["vehicles"], want["vehicles"], strict=True):
+        assert a["sysid"] == b["sysid"] and a["mode_changes"] == b["mode_changes"]
+        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
+        assert a["v2v_delivered"] == b["v2v_delivered"]
+        if a["role"] == "wingman":
+            assert a["formation_error_max_m"] == pytest.approx(b["formation_error_max_m"], rel=1e-9, abs=1e-9)
+            assert a["formation_error_max_m"] <= BOUND_M, (case, a["sysid"])
