@@ -57,7 +57,7 @@ from sitl_formation.vehicle import VehicleBrain, brain_config
 
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
-REJOIN_TIMEOUT_S = 10.0
+REJOIN_TIMEOUT_S = 30.0
 """Real time: how long a rejoining vehicle asks the ground for its place in the flight."""
 END_WAIT_S = 10.0
 """Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
