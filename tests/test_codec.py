@@ -695,7 +695,8 @@ def test_truth_frames_are_byte_identical_to_pymavlinks(key):
         n = int(rng.integers(1, 30))
         values = list(rng.normal(scale=10.0 ** rng.integers(-3, 9), size=n))
         if k % 5 == 0:
-            values[int(rng.integers(0, n))] = float(rng.choice([0.0, -0.0, 1e-40, 3.5e38, -1e39, 123456789.123]))
+            values[int(rng.integers(0, n))] = float(rng.choice([0.0, -0.0, 1e-40, 3.5e38, -1e39, 123456789.123,
+                                                                math.inf, -math.inf, math.nan]))
         t = int(rng.integers(0, 2**40))
         assert fast.truth(t, values) == ref.truth(t, values), k
 

@@ -440,7 +440,7 @@ class Encoder:
             raise ValueError(f"a truth frame carries 1..{TRUTH_MAX_VALUES} values, got {len(values)}")
         v64 = np.asarray(values, dtype=np.float64)
         pairs = np.zeros((TRUTH_MAX_VALUES, 2), dtype=np.float32)  # each value as float32 hi + float32 lo
-        with np.errstate(over="ignore"):  # beyond float32: inf, as pymavlink's struct packing gives
+        with np.errstate(over="ignore", invalid="ignore"):  # beyond float32: inf; inf - inf: NaN, as before
             pairs[: len(v64), 0] = v64.astype(np.float32)
             pairs[: len(v64), 1] = (v64 - pairs[: len(v64), 0].astype(np.float64)).astype(np.float32)
         floats = pairs.ravel().tolist()
