@@ -683,7 +683,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
     from sitl_formation.scenario import load_scenario
     from sitl_formation.tlog import read_tlog
 
-    duration = 28.0
+    duration = 40.0  # the fuzz starts at 14 s and must end 4 s before the flight does (it took ~8-15 s here)
     sc = load_scenario("paper", overrides={"duration_s": duration})
     n_steps = sc.n_steps
     rng = random.Random(20_240_601)
