@@ -55,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, help="override the scenario's seed")
     r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
-    r.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for each process to be ready")
+    r.add_argument("--ready-timeout", type=float, default=None,
+                   help="s to wait for every process to be ready (default: 30 s + 3 s x vehicles / cores)")
     r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process ({sysid} in the "
                    "path: each process's sysid); default: the scenario's [transport] zenoh_config")
     r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")

@@ -4,8 +4,9 @@ The launcher validates the scenario, makes a run id and (unless the environment
 names one) a random signing key that it hands to the children in their
 environment, never on a command line; picks free ports; starts the ground, then
 every vehicle in parallel, each in a process group of its own; waits for each to
-say it is ready (a line on stdout) with a timeout; shows progress; and at the
-end, or on Ctrl-C, or when anything fails, tears every group down, so nothing
+say it is ready (a line on stdout) with a timeout that grows with the fleet
+(:func:`default_ready_timeout`); shows progress; and at the end, or on Ctrl-C,
+or when anything fails, tears every group down, so nothing
 it started outlives it. Each process's output goes to ``DIR/logs/NAME.log``.
 In real time the vehicles fly on when the ground dies of a signal (a crash):
 the launcher starts a new ground with ``--attach`` (up to
@@ -38,6 +39,26 @@ from .procs import KEY_ENV, READY
 
 MAX_GROUND_RESTARTS = 3
 """Real time: how many times ``run`` starts a new ground after one died of a signal."""
+
+READY_TIMEOUT_BASE_S = 30.0
+READY_TIMEOUT_PER_VEHICLE_S = 3.0
+"""The default ready timeout: :data:`READY_TIMEOUT_BASE_S` plus this many CPU seconds per vehicle, shared by the
+cores. Every process starts at once and a vehicle's start-up (imports, numba's cache, the bus, the v2v mesh) is
+CPU-bound, about 1.5 s of CPU each: on 2 cores 50 vehicles were ready after 22 s over UDP and 34-43 s over Zenoh
+(with the mesh settings of ``bench/bench_scale_run.py``), past the fixed 30 s this replaces."""
+
+
+def usable_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def default_ready_timeout(n_vehicles: int, cores: int | None = None) -> float:
+    """How long ``run`` waits for every process to be ready when no ``--ready-timeout`` is given: it grows with
+    the fleet and shrinks with the cores (30 s + 3 s x vehicles / cores; 105 s for 50 vehicles on 2 cores)."""
+    return READY_TIMEOUT_BASE_S + READY_TIMEOUT_PER_VEHICLE_S * n_vehicles / (cores or usable_cores())
 
 
 class LaunchError(RuntimeError):
@@ -118,7 +139,7 @@ class LaunchConfig:
     seed: int | None = None
     duration_s: float | None = None
     solver: str | None = None
-    ready_timeout_s: float = 30.0
+    ready_timeout_s: float | None = None  # None: default_ready_timeout(the fleet's size)
     zenoh_config: str | None = None  # handed to every process as --zenoh-config (the CLI's, else the scenario's)
     twin: bool = True
     gcs: str | None = None
@@ -131,6 +152,8 @@ class Launcher:
         self.on_line = on_line
         self.children: list[Child] = []
         self.run_id = secrets.token_hex(4)
+        self.ready_timeout_s = (cfg.ready_timeout_s if cfg.ready_timeout_s is not None
+                                else default_ready_timeout(len(self.sysids)))
         self.registry: Path | None = None
         self.env = dict(os.environ)
         if not self.env.get(KEY_ENV):
@@ -166,13 +189,13 @@ class Launcher:
         return child
 
     def wait_ready(self, children: Sequence[Child]) -> None:
-        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        deadline = time.monotonic() + self.ready_timeout_s
         for ch in children:
             while not ch.ready.wait(0.05):
                 if ch.proc.poll() is not None:
                     raise LaunchError(f"{ch.name} exited with code {ch.proc.returncode} before it was ready:\n{ch.tail()}")
                 if time.monotonic() > deadline:
-                    raise LaunchError(f"{ch.name} was not ready after {self.cfg.ready_timeout_s:.0f} s:\n{ch.tail()}")
+                    raise LaunchError(f"{ch.name} was not ready after {self.ready_timeout_s:.0f} s:\n{ch.tail()}")
 
     def launch(self) -> int:
         """Start everything and fly; returns the ground's exit code."""
@@ -190,9 +213,10 @@ class Launcher:
             ground_bus = bus_args = ["--udp-base-port", str(base)]
         self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
         (c.out / "logs").mkdir(parents=True, exist_ok=True)
-        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id, "zenoh_config": c.zenoh_config}))
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id, "zenoh_config": c.zenoh_config,
+                                                                "ready_timeout_s": self.ready_timeout_s}))
         ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
-                       "--ready-timeout", repr(c.ready_timeout_s)]
+                       "--ready-timeout", repr(self.ready_timeout_s)]
         if not c.twin:
             ground_argv.append("--no-twin")
         if c.gcs:
@@ -209,7 +233,8 @@ class Launcher:
         self.wait_ready([ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id,
-                                                                "zenoh_config": c.zenoh_config}))
+                                                                "zenoh_config": c.zenoh_config,
+                                                                "ready_timeout_s": self.ready_timeout_s}))
         rc = ground.proc.wait()
         restarts = 0
         while rc < 0 and c.clock == "realtime" and restarts < MAX_GROUND_RESTARTS and any(
