@@ -1,7 +1,18 @@
-"""The multi-process stack at scale: ``sitl-formation run`` of vee formations of 3, 10 and 20 UAVs.
+"""The multi-process stack at scale: ``sitl-formation run`` of vee formations of 3, 10, 20 and 50 UAVs.
 
-Per size, in lockstep over UDP (and the 3-UAV one over Zenoh as well): start-up (launch until every process is
-ready), the flight's real-time factor, and the memory of each process, sampled every 0.1 s while it flew:
+Two sweeps, each line one flight:
+
+* ``run_scale_lockstep``: 3 (over UDP and over Zenoh), 10, 20 and 50 UAVs in lockstep over UDP: start-up (launch
+  until every process is ready), the flight's real-time factor (simulated s / flight wall s), memory per process.
+  50 UAVs are flown over Zenoh as well (see below why).
+* ``run_scale_realtime``: 3, 10, 20 and 50 UAVs with ``--clock realtime`` over Zenoh (the default transport): the
+  ground's tick accounting from the run's summary.json (``ticks.overruns``: ticks that went out more than 20 ms
+  late or before every live vehicle had finished the previous one; ``overrun_share``; ``worst_late_ms``, the
+  worst lateness of a tick on the wall clock), start-up, memory per process.
+
+The scenarios are the packaged ``vee-10`` text with ``wingmen = N - 1`` (the same path, spacing and fault; radar
+range 1500 m). Memory, sampled while the run flies (every 0.1 s, every 0.5 s for 20 processes or more, so the
+sampler's own reads of ``/proc`` stay small next to the flight on a 2-core machine):
 
 * ``rss_mb``: the largest VmRSS seen (what ``top`` shows, and what the target is about). It counts every page
   mapped in the process, shared library pages included: most of a vehicle's file-backed part is numba's
@@ -11,8 +22,19 @@ ready), the flight's real-time factor, and the memory of each process, sampled e
 * ``uss_mb``: Private_Clean + Private_Dirty at that sample (the memory only this process holds; what its exit
   would free).
 
-Per process, then the median (and the max of RSS) over the vehicle processes. Targets (issue 5): 20 UAVs in
-lockstep at a real-time factor >= 5; <= 150 MB RSS per vehicle process; start-up <= 1.5 s.
+Per process, then the median (and the max of RSS) over the vehicle processes.
+
+A flight that fails gives a line with ``ok: false``, the launcher's message (``error``), how many processes said
+they were ready (``ready``), the vehicles that did not, and the last line of the ground's log. A Zenoh flight
+that fails to *start* (not every process ready in time) is flown once more with :data:`ZENOH_WORKAROUND` handed
+to every process (``--zenoh-config``; the line says so in ``zenoh_config``): on 2 cores, 50 vehicles (101 Zenoh
+sessions, a full mesh learnt by gossip) never complete the v2v mesh with Zenoh's defaults, and the flight itself
+is then measured with the workaround. 50 UAVs in lockstep over UDP fail for another reason (the ground's
+``sim/status`` snapshot outgrows a UDP datagram), hence the lockstep flight over Zenoh as well.
+
+Targets (issue 5): 20 UAVs in lockstep at a real-time factor >= 5; 50 UAVs in real time over Zenoh with <= 1 %
+overrun ticks; <= 150 MB RSS per vehicle process; start-up <= 1.5 s (of one vehicle: here the whole fleet on
+the machine's cores, so it is a reference, not the target's measure).
 """
 
 from __future__ import annotations
@@ -24,12 +46,31 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from sitl_formation.scenario import scenario_text
 
 TARGET_RSS_MB = 150.0
+TARGET_RTF_20 = 5.0
+TARGET_OVERRUN_SHARE_50 = 0.01
+TARGET_STARTUP_S = 1.5
+
+ZENOH_WORKAROUND = """\
+// bench_scale_run: Zenoh settings under which 50 vehicles (101 sessions) form their mesh on 2 cores
+{
+  scouting: { gossip: { autoconnect_strategy: { peer: { to_router: "always", to_peer: "greater-zid" } } } },
+  transport: { unicast: { open_timeout: 60000, accept_timeout: 60000, accept_pending: 1000 } },
+}
+"""
+"""Zenoh's gossip makes *both* peers of a pair connect to each other at once (``always``); only one link is kept,
+and under the CPU starvation of 50 processes starting on 2 cores the handshakes also outlast the 10 s open/accept
+timeouts. A pair left without a link is not retried, so some v2v heartbeat never arrives and that vehicle never
+says it is ready. ``greater-zid`` (one side dials) and 60 s handshakes let every pair connect (measured: all 51
+processes ready in 34-43 s; greater-zid alone left 3 of 50 vehicles unready after 150 s, longer timeouts and a 60 s
+lease without greater-zid left 1). The fix belongs in ``sitl_formation/transport/zenoh_bus.py`` (``build_config``'s
+own settings); until then this file is only the bench's, passed the documented way."""
 
 
 def _mem_mb(pid: int) -> dict[str, float] | None:
@@ -54,64 +95,160 @@ def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
 
 
-def _fly(toml: Path, out: Path, duration_s: float, transport: str) -> dict[str, Any]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_formation", "run", str(toml), "--transport", transport, "--duration",
-         repr(duration_s), "--out", str(out), "--no-progress", "--no-twin"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-    )
-    rss: dict[str, float] = {}
-    shared: dict[str, dict[str, float]] = {}  # pss, uss at the last sample with every process alive
-    while proc.poll() is None:
+def _order(name: str) -> tuple[bool, int]:
+    return name != "ground", int(name.rpartition("-")[2]) if name[-1].isdigit() else 0
+
+
+def _failure(out: Path, stderr: str) -> dict[str, Any]:
+    """What a failed run leaves: the launcher's message, who was ready, the ground's last word."""
+    logs = out / "logs"
+    said = [line for line in stderr.splitlines() if line.startswith("sitl-formation run:")]
+    ready, names = [], []
+    for log in sorted(logs.glob("*.log"), key=lambda p: _order(p.stem)):
+        names.append(log.stem)
         try:
-            kids = json.loads((out / "logs" / "processes.json").read_text())
-        except (OSError, ValueError):
-            kids = {}
-        now = {name: _mem_mb(pid) for name, pid in kids.items()}
-        for name, m in now.items():
-            if m is not None:
-                rss[name] = max(rss.get(name, 0.0), m["rss"])
-        if now and all(m is not None for m in now.values()):
-            shared = {name: m for name, m in now.items() if m is not None}
-        time.sleep(0.1)
-    summary = json.loads((out / "summary.json").read_text())
-    names = sorted(rss, key=lambda n: (n != "ground", int(n.rpartition("-")[2]) if n[-1].isdigit() else 0))
+            if any(line.startswith("READY") for line in log.read_text(errors="replace").splitlines()):
+                ready.append(log.stem)
+        except OSError:
+            pass
+    try:
+        ground_last = (logs / "ground.log").read_text(errors="replace").strip().splitlines()[-1][:300]
+    except (OSError, IndexError):
+        ground_last = None
+    return {"ok": False, "error": said[0][len("sitl-formation run: "):] if said else stderr.strip()[-300:],
+            "ready": f"{len(ready)}/{len(names)}",
+            "not_ready": [n for n in names if n not in ready and n.startswith("vehicle-")][:20],
+            "ground_log_last": ground_last}
+
+
+def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str,
+         zenoh_config: Path | None = None) -> dict[str, Any]:
+    argv = [sys.executable, "-m", "sitl_formation", "run", str(toml), "--transport", transport, "--clock", clock,
+            "--duration", repr(duration_s), "--out", str(out), "--no-progress", "--no-twin"]
+    if zenoh_config is not None:
+        argv += ["--zenoh-config", str(zenoh_config)]
+    err_path = out.parent / f"{out.name}.stderr"
+    t0 = time.monotonic()
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        rss: dict[str, float] = {}
+        shared: dict[str, dict[str, float]] = {}  # pss, uss at the last sample with every process alive
+        while proc.poll() is None:
+            try:
+                kids = json.loads((out / "logs" / "processes.json").read_text())
+            except (OSError, ValueError):
+                kids = {}
+            now = {name: _mem_mb(pid) for name, pid in kids.items()}
+            for name, m in now.items():
+                if m is not None:
+                    rss[name] = max(rss.get(name, 0.0), m["rss"])
+            if now and all(m is not None for m in now.values()):
+                shared = {name: m for name, m in now.items() if m is not None}
+            time.sleep(0.1 if len(kids) < 20 else 0.5)
+    wall = time.monotonic() - t0
+    stderr = err_path.read_text(errors="replace")
+    try:
+        launch = json.loads((out / "logs" / "launch.json").read_text())
+    except (OSError, ValueError):
+        launch = {}
+    r: dict[str, Any] = {"ok": True, "run_exit": proc.returncode, "run_wall_s": wall,
+                         "startup_s": launch.get("startup_s"), "ready_timeout_s": launch.get("ready_timeout_s")}
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = None
+    if summary is None:
+        r.update(_failure(out, stderr))
+    else:
+        r["flight_s"] = summary["wall_time_s"]
+        r["real_time_factor"] = summary["duration_s"] / summary["wall_time_s"]
+        r["completed"] = summary.get("completed")
+        if not summary.get("completed"):
+            r["ok"] = False
+            r["sim_s_flown"] = summary["duration_s"]
+        ticks = summary.get("ticks", {})
+        if clock == "realtime":
+            r.update({"ticks": ticks.get("issued"), "overruns": ticks.get("overruns"),
+                      "overrun_share": ticks.get("overrun_share"), "worst_late_ms": ticks.get("worst_late_ms")})
+        r["lockstep_timeouts"] = summary.get("lockstep_timeouts")
+        r["lost_vehicles"] = len(summary.get("lost_vehicles", []))
+    ended = [line for line in stderr.splitlines() if "ended with exit code" in line]
+    if ended:  # a vehicle that failed on its way out (or during the flight): the flight may still be complete
+        r["vehicles_failed_exit"] = len(ended)
+        r["vehicle_exit_error"] = next((line.strip() for line in stderr.splitlines()
+                                        if line.strip().startswith(("zenoh.", "OSError", "TimeoutError"))), None)
+    names = sorted(rss, key=_order)
     vehicles = [n for n in names if n.startswith("vehicle-")]
     v_rss = [rss[n] for n in vehicles]
-    return {
-        "startup_s": json.loads((out / "logs" / "launch.json").read_text())["startup_s"],
-        "flight_s": summary["wall_time_s"],
-        "real_time_factor": duration_s / summary["wall_time_s"],
+    r.update({
         "vehicle_rss_mb_max": max(v_rss) if v_rss else None,
         "vehicle_rss_mb_median": _median(v_rss),
         "vehicle_pss_mb_median": _median([shared[n]["pss"] for n in vehicles if n in shared]),
         "vehicle_uss_mb_median": _median([shared[n]["uss"] for n in vehicles if n in shared]),
         "ground_rss_mb": rss.get("ground"),
         "ground_pss_mb": shared["ground"]["pss"] if "ground" in shared else None,
-        "rss_mb": {n: round(rss[n], 1) for n in names},
-        "pss_mb": {n: round(shared[n]["pss"], 1) for n in names if n in shared},
-        "uss_mb": {n: round(shared[n]["uss"], 1) for n in names if n in shared},
         "vehicle_rss_ok": bool(v_rss) and max(v_rss) <= TARGET_RSS_MB,
-    }
+    })
+    if len(names) <= 20:  # every process by name; for 50 the medians say it
+        r.update({"rss_mb": {n: round(rss[n], 1) for n in names},
+                  "pss_mb": {n: round(shared[n]["pss"], 1) for n in names if n in shared},
+                  "uss_mb": {n: round(shared[n]["uss"], 1) for n in names if n in shared}})
+    return r
 
 
-def run(quick: bool = False) -> list[dict[str, Any]]:
+def _round(r: dict[str, Any]) -> dict[str, Any]:
+    return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
+
+
+def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float]]) -> Iterator[dict[str, Any]]:
+    workaround = tmp / "zenoh-workaround.json5"
+    workaround.write_text(ZENOH_WORKAROUND)
+    cores = os.cpu_count()
+    for clock, n, transport, duration in plan:
+        toml = tmp / f"vee-{n}.toml"
+        toml.write_text(base.replace("wingmen = 9", f"wingmen = {n - 1}", 1))
+        tries: list[Path | None] = [None]
+        while tries:
+            config = tries.pop(0)
+            tag = f"{clock}-{n}-{transport}" + ("-workaround" if config else "")
+            r = _fly(toml, tmp / tag, duration, transport, clock, config)
+            line: dict[str, Any] = {
+                "bench": f"run_scale_{clock}", "clock": clock, "transport": transport, "vehicles": n,
+                "scenario": f"vee-10 with wingmen = {n - 1}", "sim_duration_s": duration,
+                "zenoh_config": None if config is None else "bench workaround: gossip greater-zid, 60 s open/accept",
+                **_round(r),
+            }
+            if clock == "lockstep":
+                line["target"] = f"real_time_factor >= {TARGET_RTF_20} at 20 UAVs in lockstep"
+                line["target_rtf_20"] = TARGET_RTF_20
+                if n == 20:
+                    line["meets_target"] = bool(r.get("ok")) and r.get("real_time_factor", 0.0) >= TARGET_RTF_20
+            else:
+                line["target"] = f"overrun_share <= {TARGET_OVERRUN_SHARE_50} at 50 UAVs in real time over Zenoh"
+                line["target_overrun_share_50"] = TARGET_OVERRUN_SHARE_50
+                if n == 50:
+                    share = r.get("overrun_share")
+                    line["meets_target"] = bool(r.get("ok")) and share is not None and share <= TARGET_OVERRUN_SHARE_50
+            line.update({"target_rss_mb": TARGET_RSS_MB, "target_startup_s": TARGET_STARTUP_S, "cores": cores})
+            yield line
+            if transport == "zenoh" and config is None and r.get("startup_s") is None:
+                tries.append(workaround)  # did not start with Zenoh's defaults: measure the flight with the workaround
+
+
+def run(quick: bool = False) -> Iterator[dict[str, Any]]:
     base, _ = scenario_text("vee-10")
-    duration = 10.0 if quick else 30.0
-    lines = []
+    if quick:
+        plan = [("lockstep", 3, "udp", 10.0), ("lockstep", 3, "zenoh", 10.0), ("lockstep", 10, "udp", 10.0),
+                ("realtime", 3, "zenoh", 10.0), ("realtime", 10, "zenoh", 10.0)]
+    else:
+        plan = [("lockstep", 3, "udp", 30.0), ("lockstep", 3, "zenoh", 30.0), ("lockstep", 10, "udp", 30.0),
+                ("lockstep", 20, "udp", 30.0), ("lockstep", 50, "udp", 10.0), ("lockstep", 50, "zenoh", 10.0),
+                ("realtime", 3, "zenoh", 30.0), ("realtime", 10, "zenoh", 30.0), ("realtime", 20, "zenoh", 30.0),
+                ("realtime", 50, "zenoh", 30.0)]
     with tempfile.TemporaryDirectory() as tmp:
-        for wingmen, transport in ((2, "udp"), (2, "zenoh"), (9, "udp"), (19, "udp")):
-            toml = Path(tmp) / f"vee-{wingmen + 1}.toml"
-            toml.write_text(base.replace("wingmen = 9", f"wingmen = {wingmen}", 1))
-            r = _fly(toml, Path(tmp) / f"out-{wingmen}-{transport}", duration, transport)
-            lines.append({"bench": "run_scale_lockstep", "transport": transport, "vehicles": wingmen + 1,
-                          "sim_duration_s": duration, **{k: (round(v, 3) if isinstance(v, float) else v)
-                                                         for k, v in r.items()},
-                          "target_rtf_20": 5.0, "target_rss_mb": TARGET_RSS_MB, "target_startup_s": 1.5,
-                          "cores": os.cpu_count()})
-    return lines
+        yield from _flights(Path(tmp), base, plan)
 
 
 if __name__ == "__main__":
     for line in run("--quick" in sys.argv):
-        print(json.dumps(line))
+        print(json.dumps(line), flush=True)
