@@ -415,7 +415,10 @@ class ZenohBus(BaseBus):
                 entity.undeclare()
             except zenoh.ZError:
                 pass
-        self._session.close()
+        try:
+            self._session.close()
+        except zenoh.ZError as exc:  # "close operation timed out!" on a machine loaded with 50 processes
+            log.warning("sysid %d: zenoh session close: %s", self.sysid, exc)
         self._inbox.put(None)
         if thread is not None and thread is not threading.current_thread():
             thread.join()
