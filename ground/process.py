@@ -385,6 +385,8 @@ class GroundProcess:
                 v2v[key] += int(msg.get("v2v", {}).get(key, 0))
         self.lockstep_timeouts = sum(int(msg.get("lockstep_timeouts", 0)) for msg in last.values())
         self.bad_ticks = {str(s): int(msg.get("bad_ticks", 0)) for s, msg in sorted(last.items())}
+        if self.cfg.attach:  # from the first tick seen of every vehicle (some were not heard yet at the attach)
+            self.first_k = max([self.first_k, *(min(ticks) for ticks in rows.values() if ticks)])
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
                                self.runtime_events, v2v, self.wall_s, first_k=self.first_k)
 
