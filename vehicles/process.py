@@ -38,6 +38,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -321,20 +322,28 @@ class VehicleProcess:
         self.tlm_frames = frames  # sent after the tick-done message, which the peers wait for
         x_before = self.sim.x
         x_next = self.sim.advance(res.command)
+        return self._done_message(k, x_before, x_next, res.estimate, res.command, res.solution.u[0],
+                                  res.solve_time_s, int(res.solution.iterations), res.mode, res.mode_changes,
+                                  published, len(inbox))
+
+    def _done_message(self, k: int, x: Any, x_next: Any, x_est: Any, u: Any, u_solver: Any, solve_time_s: float,
+                      iterations: int, mode: str | None, mode_changes: Sequence[Any], published: bool,
+                      delivered: int) -> dict[str, Any]:
+        """The tick-done message of tick ``k`` (``flightlog.valid_done`` checks it), with this process's counters."""
         return {
             "sysid": self.sysid,
             "k": k,
-            "x": np.asarray(x_before, dtype=float).tolist(),
+            "x": np.asarray(x, dtype=float).tolist(),
             "x_next": np.asarray(x_next, dtype=float).tolist(),
-            "x_est": np.asarray(res.estimate, dtype=float).tolist(),
-            "u": np.asarray(res.command, dtype=float).tolist(),
-            "u_solver": np.asarray(res.solution.u[0], dtype=float).tolist(),
-            "solve_time_s": res.solve_time_s,
-            "iterations": int(res.solution.iterations),
-            "mode": res.mode,
-            "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in res.mode_changes],
+            "x_est": np.asarray(x_est, dtype=float).tolist(),
+            "u": np.asarray(u, dtype=float).tolist(),
+            "u_solver": np.asarray(u_solver, dtype=float).tolist(),
+            "solve_time_s": solve_time_s,
+            "iterations": iterations,
+            "mode": mode,
+            "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in mode_changes],
             "published": published,
-            "delivered": len(inbox),
+            "delivered": delivered,
             "rejected": sum(self.decoder.rejected.values()),
             "v2v": dict(self.v2v_counts),
             "lockstep_timeouts": self.lockstep_timeouts,
@@ -390,15 +399,11 @@ class VehicleProcess:
         print(ready_line("vehicle", self.sysid), flush=True)
         x_arr = np.asarray(x, dtype=float)
         rng = np.random.default_rng(0)  # unused: no noise
+        mode = "lost" if self.brain.config.role == "wingman" else None
         for k in range(k_last + 1, k_now):  # the stretch it was down, flown straight on, and logged
             x_next = plant_step(x_arr, np.zeros(2), self.ts, np.zeros(4), rng)
-            row = [float(v) for v in x_arr]
-            self.bus.publish("sim/done", json.dumps({
-                "sysid": self.sysid, "k": k, "x": row, "x_next": [float(v) for v in x_next], "x_est": row,
-                "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 0.0, "iterations": 0, "mode": "lost"
-                if self.brain.config.role == "wingman" else None, "mode_changes": [], "published": False,
-                "delivered": 0, "rejected": 0, "v2v": dict(self.v2v_counts), "lockstep_timeouts": 0,
-                "bad_ticks": self.bad_ticks, "self_paced": 0}).encode())
+            done = self._done_message(k, x_arr, x_next, x_arr, np.zeros(2), np.zeros(2), 0.0, 0, mode, (), False, 0)
+            self.bus.publish("sim/done", json.dumps(done).encode())
             x_arr = x_next
         self.sim.x = x_arr
         self.t0 = time.monotonic() - k_now * self.ts
