@@ -90,6 +90,26 @@ class _Inbox:
     states: dict[int, dict[int, tuple[list[float], bool]]] = field(default_factory=dict)  # peer -> k -> (x, published)
     stop: bool = False
     rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
+    # What the main loop waits for (:meth:`wait`): a peer's state or report wakes it only when the count of
+    # those of its tick reaches what it needs, not once a message (with N vehicles, N - 1 wake-ups a tick).
+    wake: tuple[str, int, int] | None = None  # ("states", k, n) | ("reports", t_ms, n) | ("tick", 0, 0)
+    state_count: dict[int, int] = field(default_factory=dict)  # k -> peers whose state after tick k is here
+    report_count: dict[int, int] = field(default_factory=dict)  # t_ms -> peers whose report of t_ms is here
+
+    def wait(self, wake: tuple[str, int, int] | None, timeout_s: float) -> None:
+        """Wait (holding ``lock``) until :meth:`arrived` or a tick, stop or rejoin answer notifies, or the timeout."""
+        self.wake = wake
+        try:
+            self.lock.wait(max(timeout_s, 0.0))
+        finally:
+            self.wake = None
+
+    def arrived(self, kind: str, key: int, count: int) -> None:
+        """``count`` peers' states (``kind`` "states", ``key`` the tick) or reports ("reports", their time) are
+        here: notify the main loop if it waits for everything, or for these and now has enough (holding ``lock``)."""
+        w = self.wake
+        if w is None or (w[0] == kind and w[1] == key and count >= w[2]):
+            self.lock.notify_all()
 
 
 class VehicleProcess:
@@ -129,19 +149,23 @@ class VehicleProcess:
     # --- network handlers (transport threads) -------------------------------------------
     def on_v2v(self, data: bytes) -> None:
         items = self.decoder.feed(data)
+        box = self.inbox
         for d in items:
             if isinstance(d, HeartbeatDecoded) and d.sysid in self.peers and d.sysid not in self.heard:
-                with self.inbox.lock:
+                with box.lock:
                     self.heard.add(d.sysid)
-                    self.inbox.lock.notify_all()
+                    if box.wake is None:
+                        box.lock.notify_all()
         got = [d.report for d in items if isinstance(d, ReportDecoded)]
         if got:
-            with self.inbox.lock:
+            with box.lock:
                 for r in got:
                     if r.sysid in self.peers:
-                        self.inbox.pending.append(r)
-                        self.inbox.seen.add((r.sysid, r.time_ms))
-                self.inbox.lock.notify_all()
+                        box.pending.append(r)
+                        if (r.sysid, r.time_ms) not in box.seen:
+                            box.seen.add((r.sysid, r.time_ms))
+                            box.report_count[r.time_ms] = box.report_count.get(r.time_ms, 0) + 1
+                        box.arrived("reports", r.time_ms, box.report_count.get(r.time_ms, 0))
 
     def on_tick(self, data: bytes) -> None:
         try:
@@ -178,9 +202,13 @@ class VehicleProcess:
         if not ok:
             self.bad_ticks += 1
             return
-        with self.inbox.lock:
-            self.inbox.states.setdefault(msg["sysid"], {})[msg["k"]] = (msg["x_next"], msg["published"])
-            self.inbox.lock.notify_all()
+        box, k = self.inbox, msg["k"]
+        with box.lock:
+            by_k = box.states.setdefault(msg["sysid"], {})
+            if k not in by_k:
+                box.state_count[k] = box.state_count.get(k, 0) + 1
+            by_k[k] = (msg["x_next"], msg["published"])
+            box.arrived("states", k, box.state_count.get(k, 0))
 
     # --- v2v plane ------------------------------------------------------------------------
     def open_v2v(self) -> None:
@@ -207,13 +235,14 @@ class VehicleProcess:
                     if left <= 0:  # the flight goes on, but it is no longer simulate's flight: say so
                         self.lockstep_timeouts += 1
                         break
-                    self.inbox.lock.wait(left)
+                    self.inbox.wait(("reports", t_prev, len(want)), left)
         with self.inbox.lock:
             # Only reports sent before this tick: a faster peer's report of tick k may already be here, and it
             # must meet the radio as it is after this tick's faults, i.e. at the next tick.
             held = sorted((r for r in self.inbox.pending if r.time_ms < t_ms), key=lambda r: (r.time_ms, r.sysid))
             self.inbox.pending = [r for r in self.inbox.pending if r.time_ms >= t_ms]
             self.inbox.seen = {s for s in self.inbox.seen if s[1] >= t_prev}
+            self.inbox.report_count = {t: n for t, n in self.inbox.report_count.items() if t >= t_prev}
         for r in held:
             at = self.radio.admit(r.sysid, self.sysid, r.time_ms, self.tick_ms)
             if at is None:
@@ -268,6 +297,7 @@ class VehicleProcess:
                 if tick is None and due is not None and time.monotonic() >= due:
                     tick = {"k": k, "t_ms": k * self.tick_ms, "live": self.live, "faults": []}
                     self.self_paced += 1
+                wake: tuple[str, int, int] = ("tick", 0, 0)  # only a tick (or stop) can complete what is missing
                 if tick is not None:
                     live = [p for p in tick["live"] if p in self.initial]
                     if tick["k"] == 0:
@@ -276,13 +306,16 @@ class VehicleProcess:
                         latest = {p: box.states[p][max(box.states[p])] for p in live if box.states.get(p)}
                         return (tick, {p: latest[p][0] if p in latest else self.initial[p] for p in live},
                                 {p: False for p in live})
-                    done = [box.states.get(p, {}).get(k - 1) for p in live]
-                    if all(d is not None for d in done):
-                        return tick, {p: d[0] for p, d in zip(live, done) if d}, {p: d[1] for p, d in zip(live, done) if d}
+                    if box.state_count.get(k - 1, 0) >= len(live):
+                        done = [box.states.get(p, {}).get(k - 1) for p in live]
+                        if all(d is not None for d in done):
+                            return (tick, {p: d[0] for p, d in zip(live, done) if d},
+                                    {p: d[1] for p, d in zip(live, done) if d})
+                    wake = ("states", k - 1, len(live))
                 now = time.monotonic()
                 if now >= deadline and (due is None or now < due):
                     return None
-                box.lock.wait(max((deadline if due is None else min(deadline, due)) - now, 0.0))
+                box.wait(wake, (deadline if due is None else min(deadline, due)) - now)
         return None
 
     def _forget_before(self, k: int) -> None:
@@ -299,6 +332,7 @@ class VehicleProcess:
             for p, by_k in self.inbox.states.items():
                 keep = k - 1 if self.lockstep else max(by_k, default=0)
                 self.inbox.states[p] = {j: v for j, v in by_k.items() if j >= keep}
+            self.inbox.state_count = {j: n for j, n in self.inbox.state_count.items() if j >= k - 1}
 
     def step(self, tick: dict[str, Any], truth: dict[int, list[float]], published: dict[int, bool]) -> dict[str, Any]:
         """Fly tick ``k``: ``truth`` holds the live peers' true states at ``t_k`` (what the radar sees)."""
