@@ -49,7 +49,12 @@ attached to a flight under way), and back when a beat makes it fresh again. :met
 Snapshot (:meth:`Supervisor.snapshot`, the JSON of ``sitl-formation monitor --once --json``)
 -------------------------------------------------------------------------------------------
 Every key is always present (a value not known yet is ``null``) unless marked
-*optional*. Dict keys that are sysids are strings (JSON)::
+*optional*. Dict keys that are sysids are strings (JSON). Measured floats are
+rounded to 3 decimals (mm, mm/s, 1e-3 deg, microseconds of solver time, ms of wall
+time) and a vehicle lists only the links that differ from ``link_default``, so that
+``sim/status`` over UDP fits one datagram (65,507 bytes): about 560 bytes a vehicle
+(56 KB for 100, with ``json.dumps``' default separators), plus 25-60 bytes per listed
+link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
 
     t_s                 float  the ground's sim time
     real_time_factor    float  sim time over wall time, as given by the ground
@@ -85,8 +90,16 @@ Every key is always present (a value not known yet is ``null``) unless marked
       v2v               {"sent", "delivered", "dropped": int}  its v2v counts (latest done message)
       links             {peer: {"state": "up" | "killed" | "degraded" | "closed",
                                 "loss": float, "latency_s": float}}  its incoming links peer -> it
+                                       that differ from link_default, each with its "state" and those
+                                       of "loss" and "latency_s" that differ from link_default's: the
+                                       link is link_default updated with it. A peer of the scenario
+                                       that is not listed has link_default (so a full mesh of links
+                                       that are all up, or all killed, lists none)
       overruns          int            optional: only if the ground gives per-vehicle counts
     links_summary       {"up", "degraded", "killed", "closed", "total": int}  over every directed link
+    link_default        {"state", "loss", "latency_s"}  the state most directed links are in (of equal
+                                       counts, the first in sysid order); the scenario's base link
+                                       state when there is no link (a single vehicle)
 
 :meth:`Supervisor.summary` (merged into ``summary.json``)::
 
@@ -374,11 +387,24 @@ class Supervisor:
         with self._lock:
             self._update(int(t_ms))
             now = self._t_ms
-            vehicles = [self._vehicle_row(v, now, wall_s, vehicle_overruns) for v in self._v.values()]
+            links = {(src, dst): self._link(src, dst) for src, dst in self._radio.links()}
             summary = {"up": 0, "degraded": 0, "killed": 0, "closed": 0, "total": 0}
-            for src, dst in self._radio.links():
-                summary[self._link(src, dst)["state"]] += 1
+            counts: dict[tuple[str, float, float], int] = {}
+            for link in links.values():
+                summary[link["state"]] += 1
                 summary["total"] += 1
+                key = (link["state"], link["loss"], link["latency_s"])
+                counts[key] = counts.get(key, 0) + 1
+            if counts:
+                state, loss, latency_s = max(counts, key=counts.__getitem__)  # the first of equal counts
+                default = {"state": state, "loss": loss, "latency_s": latency_s}
+            else:
+                base = self.scenario.link
+                degraded = base.loss > 0.0 or base.latency_s > 0.0
+                default = {"state": "degraded" if degraded else "up", "loss": float(base.loss),
+                           "latency_s": float(base.latency_s)}
+            vehicles = [self._vehicle_row(v, now, wall_s, vehicle_overruns, links, default)
+                        for v in self._v.values()]
             snap: dict[str, Any] = {
                 "t_s": now / 1000.0,
                 "real_time_factor": _num(rtf),
@@ -389,10 +415,11 @@ class Supervisor:
                 snap["overruns"] = int(overruns)
             snap["vehicles"] = vehicles
             snap["links_summary"] = summary
+            snap["link_default"] = default
             return snap
 
-    def _vehicle_row(self, v: _Vehicle, now: int, wall_s: float,
-                     vehicle_overruns: Mapping[int, int] | None) -> dict[str, Any]:
+    def _vehicle_row(self, v: _Vehicle, now: int, wall_s: float, vehicle_overruns: Mapping[int, int] | None,
+                     links: Mapping[tuple[int, int], dict[str, Any]], default: Mapping[str, Any]) -> dict[str, Any]:
         sysid = v.spec.sysid
         est = v.estimate
         true_x = v.truth.get(v.k) if v.k is not None else None
@@ -409,22 +436,23 @@ class Supervisor:
             "lost_since_s": None if v.lost_at_ms is None else v.lost_at_ms / 1000.0,
             "mode": v.mode,
             "modes": {str(p): m for p, m in sorted(v.modes.items())},
-            "position_m": None if est is None else [est[2], est[3]],
-            "true_position_m": None if true_x is None else [true_x[2], true_x[3]],
-            "speed_mps": None if est is None else est[0],
-            "heading_deg": None if est is None else math.degrees(est[1]) % 360.0,
-            "formation_error_m": err,
+            "position_m": None if est is None else [_r3(est[2]), _r3(est[3])],
+            "true_position_m": None if true_x is None else [_r3(true_x[2]), _r3(true_x[3])],
+            "speed_mps": None if est is None else _r3(est[0]),
+            "heading_deg": None if est is None else _r3(math.degrees(est[1]) % 360.0) % 360.0,
+            "formation_error_m": None if err is None else _r3(err),
             "formation_error_t_s": None if err_k is None else err_k * self.tick_ms / 1000.0,
             "k": v.k,
-            "solve_time_ms": None if v.solve_time_s is None else v.solve_time_s * 1000.0,
-            "solve_time_ms_median": statistics.median(v.solve_times_s) * 1000.0 if v.solve_times_s else None,
+            "solve_time_ms": None if v.solve_time_s is None else _r3(v.solve_time_s * 1000.0),
+            "solve_time_ms_median": _r3(statistics.median(v.solve_times_s) * 1000.0) if v.solve_times_s else None,
             "iterations": v.iterations,
             "last_heard_s_ago": None if v.heard_ms is None else max(0, now - v.heard_ms) / 1000.0,
-            "last_heard_wall_s_ago": None if v.heard_wall_s is None else max(0.0, wall_s - v.heard_wall_s),
+            "last_heard_wall_s_ago": None if v.heard_wall_s is None else _r3(max(0.0, wall_s - v.heard_wall_s)),
             "rejected": rejected,
             "refused_v2v": v.refused_v2v,
             "v2v": dict(v.v2v),
-            "links": {str(p): self._link(p, sysid) for p in self._v if p != sysid},
+            "links": {str(p): _diff(link, default) for p in self._v if p != sysid
+                      and (link := links[(p, sysid)]) != default},
         }
         if vehicle_overruns is not None and sysid in vehicle_overruns:
             row["overruns"] = int(vehicle_overruns[sysid])
@@ -459,6 +487,16 @@ class Supervisor:
                 "unknown_senders": {str(s): n for s, n in sorted(self._unknown.items())},
                 "duplicate_sysids": {str(s): list(pids) for s, pids in sorted(self._duplicates.items())},
             }
+
+
+def _diff(link: Mapping[str, Any], default: Mapping[str, Any]) -> dict[str, Any]:
+    """``link``'s state, and its loss and latency where they differ from ``default`` ."""
+    return {"state": link["state"], **{k: link[k] for k in ("loss", "latency_s") if link[k] != default[k]}}
+
+
+def _r3(x: float) -> float:
+    """``x`` rounded to 3 decimals (a measured value: its JSON stays short)."""
+    return round(float(x), 3)
 
 
 def _num(x: float) -> float | None:

@@ -7,7 +7,9 @@ pulls snapshots from a callable and draws them:
 
 * :func:`format_text` -- plain text (tests, pipes, ``monitor --once``);
 * :func:`format_table` -- the same rows as a :class:`rich.table.Table` (``monitor``);
-* :func:`format_header`, :func:`format_rows`, :func:`format_link` -- their pieces.
+* :func:`format_header`, :func:`format_rows`, :func:`format_link` -- their pieces;
+  :func:`incoming_links` -- a vehicle's every incoming link (a snapshot lists only
+  those that differ from its ``link_default``).
 
 Per vehicle: sysid, role, alive / LOST, mode toward each peer, estimated
 position, speed and heading, formation error (wingmen), solver time (last and
@@ -90,9 +92,26 @@ def _heard(v: Mapping[str, Any]) -> str:
     return "never" if ago is None else f"{ago:.1f} s ago"
 
 
-def _links(v: Mapping[str, Any], sep: str) -> str:
+def incoming_links(snapshot: Mapping[str, Any], v: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """Every incoming link ``(peer, link)`` of vehicle row ``v``, in the order of the snapshot's vehicles.
+
+    A row's ``links`` lists only the links that differ from the snapshot's ``link_default`` (and of
+    those, only the fields that differ): the others are ``link_default``. A snapshot without
+    ``link_default`` (an older ground's) lists every link in full, in its own order.
+    """
     links: Mapping[str, Mapping[str, Any]] = v.get("links") or {}
-    return sep.join(f"{peer} {format_link(link)}" for peer, link in links.items()) or "-"
+    default = snapshot.get("link_default")
+    if not isinstance(default, Mapping):
+        return [(str(peer), dict(link)) for peer, link in links.items()]
+    me = str(v.get("sysid"))
+    peers = [str(w.get("sysid")) for w in snapshot.get("vehicles", [])]
+    peers = [p for p in peers if p != me]
+    peers += [str(p) for p in links if str(p) not in peers]  # listed, though not a vehicle of the snapshot
+    return [(p, {**default, **links.get(p, {})}) for p in peers]
+
+
+def _links(snapshot: Mapping[str, Any], v: Mapping[str, Any], sep: str) -> str:
+    return sep.join(f"{peer} {format_link(link)}" for peer, link in incoming_links(snapshot, v)) or "-"
 
 
 def _rejected(v: Mapping[str, Any], sep: str) -> str:
@@ -123,7 +142,7 @@ def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[li
             _f(v.get("formation_error_m")),
             _solve(v),
             _heard(v),
-            _links(v, sep),
+            _links(snapshot, v, sep),
             _rejected(v, sep),
         ])
     return rows
@@ -273,4 +292,5 @@ def _live_view(snap: Mapping[str, Any], quiet_s: float) -> Table:
     return table
 
 
-__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_table", "format_text", "run_monitor"]
+__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_table", "format_text", "incoming_links",
+           "run_monitor"]

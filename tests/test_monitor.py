@@ -8,7 +8,8 @@ import pytest
 from rich.console import Console
 
 from ground.supervisor import Supervisor
-from sitl_formation.monitor import COLUMNS, format_link, format_table, format_text, run_monitor
+from sitl_formation.monitor import (COLUMNS, format_link, format_rows, format_table, format_text, incoming_links,
+                                    run_monitor)
 from sitl_formation.scenario import load_scenario
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"
@@ -100,12 +101,34 @@ def test_format_table_renders_every_vehicle():
         assert marker in out, marker
 
 
+def compact(snap):
+    """``snap`` as the ground sends it: rows list only the links that differ from ``link_default`` (up)."""
+    default = link("up")
+    vehicles = [{**v, "links": {p: ({"state": lk["state"]} | {k: lk[k] for k in ("loss", "latency_s") if lk[k]})
+                                for p, lk in v["links"].items() if lk != default}} for v in snap["vehicles"]]
+    return {**snap, "vehicles": vehicles, "link_default": default}
+
+
+def test_links_not_listed_are_the_snapshots_link_default():
+    full, small = snapshot(), compact(snapshot())
+    assert small["vehicles"][0]["links"] == {"3": {"state": "killed"}}  # 2 -> 1 is up: not listed
+    assert format_text(small) == format_text(full)
+    for multiline in (False, True):
+        assert format_rows(small, multiline) == format_rows(full, multiline)
+    assert incoming_links(small, small["vehicles"][1]) == [("1", link("degraded", 0.3, 0.2)), ("3", link("up"))]
+    rows = [row(1, "leader", links={"2": {"state": "up"}}), row(2, "wingman"), row(3, "wingman")]
+    killed_default = {**small, "link_default": link("killed"), "vehicles": rows}
+    assert "2 up, 3 killed" in lines_of(format_text(killed_default), 1)
+    assert "1 killed, 3 killed" in lines_of(format_text(killed_default), 2)
+
+
 def test_a_supervisor_snapshot_renders():
     sup = Supervisor(load_scenario(SHORT))
     sup.on_link(0, "degrade", 1, 2, 0.25, 0.5)
     snap = sup.snapshot(0, 1.0, 0.0)
     text = format_text(snap)
-    assert "1 degraded 25% 0.5 s" in lines_of(text, 2)
+    assert "1 degraded 25% 0.5 s, 3 up" in lines_of(text, 2)
+    assert "2 up, 3 up" in lines_of(text, 1)  # links up: the default, listed in no row, shown in every one
     console = Console(record=True, width=160)
     console.print(format_table(snap))
     assert "degraded 25% 0.5 s" in console.export_text()

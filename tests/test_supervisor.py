@@ -2,6 +2,7 @@
 
 import json
 import math
+import tomllib
 from collections import Counter
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from ground.supervisor import Supervisor
 from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder
-from sitl_formation.scenario import load_scenario
+from sitl_formation.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # 1 leader, wingmen 2 and 3; kill all at 10 s, restore at 16 s
 TICK_MS = 100
@@ -145,9 +146,9 @@ def test_position_speed_heading_from_telemetry_and_truth_from_done():
     f.fly(range(0, 8))
     v2 = vehicle(f.sup.snapshot(7 * TICK_MS, 1.0, 0.4), 2)
     est = np.float32(estimate(2, 7))
-    assert v2["position_m"] == [float(est[2]), float(est[3])]
-    assert v2["speed_mps"] == float(est[0])
-    assert v2["heading_deg"] == pytest.approx(math.degrees(float(est[1])))
+    assert v2["position_m"] == [round(float(est[2]), 3), round(float(est[3]), 3)]  # mm
+    assert v2["speed_mps"] == round(float(est[0]), 3)
+    assert v2["heading_deg"] == pytest.approx(math.degrees(float(est[1])), abs=5e-4)
     assert v2["true_position_m"] == true_state(2, 7)[2:]
     assert v2["k"] == 7 and v2["iterations"] == 3
     assert v2["solve_time_ms"] == pytest.approx(3.0)  # 0.001 * (1 + 7 % 5) s
@@ -175,14 +176,20 @@ def test_formation_error_is_the_distance_to_the_slot_around_the_true_leader_of_t
         slot = (xl + fwd * math.cos(psi) - right * math.sin(psi), yl + fwd * math.sin(psi) + right * math.cos(psi))
         _, _, x, y = true_state(sysid, k)
         v = vehicle(snap, sysid)
-        assert v["formation_error_m"] == pytest.approx(math.hypot(x - slot[0], y - slot[1]), rel=1e-12)
+        assert v["formation_error_m"] == pytest.approx(math.hypot(x - slot[0], y - slot[1]), abs=5e-4)  # mm
         assert v["formation_error_t_s"] == pytest.approx(k / 10)
     assert vehicle(snap, 2)["k"] == 10
     assert vehicle(snap, 1)["formation_error_m"] is None
 
 
 def links_of(snap):
-    return {(int(src), v["sysid"]): link for v in snap["vehicles"] for src, link in v["links"].items()}
+    """Every directed link (src, dst): link_default, updated with what dst's row lists for src."""
+    ids = [v["sysid"] for v in snap["vehicles"]]
+    for v in snap["vehicles"]:
+        assert set(v["links"]) <= {str(p) for p in ids if p != v["sysid"]}
+        assert all(link != snap["link_default"] for link in v["links"].values())  # only what differs
+    return {(p, v["sysid"]): {**snap["link_default"], **v["links"].get(str(p), {})}
+            for v in snap["vehicles"] for p in ids if p != v["sysid"]}
 
 
 def test_link_states_after_kill_degrade_restore_and_hard_kill():
@@ -190,20 +197,25 @@ def test_link_states_after_kill_degrade_restore_and_hard_kill():
     sup = f.sup
     snap = sup.snapshot(9900, 1.0, 0.0)
     assert {link["state"] for link in links_of(snap).values()} == {"up"}
+    assert snap["link_default"] == {"state": "up", "loss": 0.0, "latency_s": 0.0}
+    assert all(v["links"] == {} for v in snap["vehicles"])  # every link is the default: none listed
     assert snap["links_summary"] == {"up": 6, "degraded": 0, "killed": 0, "closed": 0, "total": 6}
     # the scenario's kill of every link at 10 s, and a runtime degrade of a killed link (it stays killed)
     sup.on_link(12_000, "degrade", 2, 3, 0.3, 0.2)
     assert {link["state"] for link in links_of(sup.snapshot(11_900, 1.0, 0.0)).values()} == {"killed"}
-    links = links_of(sup.snapshot(12_000, 1.0, 0.0))
+    snap = sup.snapshot(12_000, 1.0, 0.0)
+    links = links_of(snap)
     assert {link["state"] for link in links.values()} == {"killed"}
     assert links[(2, 3)] == {"state": "killed", "loss": 0.3, "latency_s": 0.2}
+    assert snap["link_default"] == {"state": "killed", "loss": 0.0, "latency_s": 0.0}
+    assert vehicle(snap, 3)["links"] == {"2": {"state": "killed", "loss": 0.3, "latency_s": 0.2}}
     # the scenario's restore at 16 s: every link up, loss and latency gone; then a degrade of 2 -> 3
     sup.on_link(17_000, "degrade", 2, 3, 0.3, 0.2)
     links = links_of(sup.snapshot(16_000, 1.0, 0.0))
     assert {link["state"] for link in links.values()} == {"up"} and links[(2, 3)]["loss"] == 0.0
     snap = sup.snapshot(17_000, 1.0, 0.0)
-    assert vehicle(snap, 3)["links"] == {"1": {"state": "up", "loss": 0.0, "latency_s": 0.0},
-                                         "2": {"state": "degraded", "loss": 0.3, "latency_s": 0.2}}
+    assert vehicle(snap, 3)["links"] == {"2": {"state": "degraded", "loss": 0.3, "latency_s": 0.2}}
+    assert links_of(snap)[(1, 3)] == {"state": "up", "loss": 0.0, "latency_s": 0.0}
     assert snap["links_summary"]["degraded"] == 1
     # one directed link killed at runtime
     sup.on_link(17_500, "kill", 1, 2, 0.0, 0.0)
@@ -211,9 +223,14 @@ def test_link_states_after_kill_degrade_restore_and_hard_kill():
     assert links[(1, 2)]["state"] == "killed" and links[(2, 1)]["state"] == "up"
     # a hard kill of vehicle 2: its v2v session is closed, every link to and from it
     sup.on_link(18_000, "kill", 2, None, 0.0, 0.0, hard=True)
-    links = links_of(sup.snapshot(18_000, 1.0, 0.0))
+    snap = sup.snapshot(18_000, 1.0, 0.0)
+    links = links_of(snap)
     assert {k for k, link in links.items() if link["state"] == "closed"} == {(1, 2), (3, 2), (2, 1), (2, 3)}
     assert links[(1, 3)]["state"] == links[(3, 1)]["state"] == "up"
+    # most links are closed with no loss: that is the default; a listed link carries only what differs from it
+    assert snap["link_default"] == {"state": "closed", "loss": 0.0, "latency_s": 0.0}
+    assert vehicle(snap, 3)["links"] == {"1": {"state": "up"}, "2": {"state": "closed", "loss": 0.3, "latency_s": 0.2}}
+    assert links[(2, 3)] == {"state": "closed", "loss": 0.3, "latency_s": 0.2}
     # a hard restore of it: the radio's own state shows again
     sup.on_link(19_000, "restore", 2, None, 0.0, 0.0, hard=True)
     links = links_of(sup.snapshot(19_000, 1.0, 0.0))
@@ -273,7 +290,7 @@ VEHICLE_KEYS = {"sysid", "role", "follows", "alive", "lost_since_s", "mode", "mo
                 "speed_mps", "heading_deg", "formation_error_m", "formation_error_t_s", "k", "solve_time_ms",
                 "solve_time_ms_median", "iterations", "last_heard_s_ago", "last_heard_wall_s_ago", "rejected",
                 "refused_v2v", "v2v", "links"}
-TOP_KEYS = {"t_s", "real_time_factor", "duration_s", "ended", "vehicles", "links_summary"}
+TOP_KEYS = {"t_s", "real_time_factor", "duration_s", "ended", "vehicles", "links_summary", "link_default"}
 
 
 def test_snapshot_has_every_documented_key_and_is_json():
@@ -289,7 +306,8 @@ def test_snapshot_has_every_documented_key_and_is_json():
         assert len(snap["vehicles"]) == 3
         for v in snap["vehicles"]:
             assert set(v) == VEHICLE_KEYS, v["sysid"]
-            assert set(v["links"]) == {str(s) for s in (1, 2, 3)} - {str(v["sysid"])}
+            assert v["links"] == {}  # every link up: the default
+        assert snap["link_default"] == {"state": "up", "loss": 0.0, "latency_s": 0.0}
         assert json.loads(json.dumps(snap, allow_nan=False)) == snap
     assert empty["vehicles"][1]["position_m"] is None and empty["vehicles"][1]["formation_error_m"] is None
     assert (full["t_s"], full["real_time_factor"], full["ended"], full["duration_s"]) == (2.9, 2.5, True, 24.0)
@@ -304,3 +322,56 @@ def test_summary_keys():
     f.fly(range(0, 3))
     assert f.sup.summary() == {"lost_vehicles": [], "rejected_by_sender": {}, "refused_by_vehicle": {"1": 0, "2": 0, "3": 0},
                                "unknown_senders": {}, "duplicate_sysids": {}}
+
+
+UDP_DATAGRAM_MAX = 65_507
+"""The largest UDP payload over IPv4: UdpBus refuses a bigger sim/status."""
+
+
+def fleet(n, k=1499):
+    """A supervisor of the vee-10 path with ``n`` UAVs, ``k`` ticks into the flight (150 s: long counters, far
+    positions), having heard every vehicle: reports, HEARTBEATs, a mode line, done messages."""
+    text, _ = scenario_text("vee-10")
+    sc = scenario_from_dict(tomllib.loads(text.replace("wingmen = 9", f"wingmen = {n - 1}", 1)), "vee-n")
+    sup = Supervisor(sc)
+    ids = [v.sysid for v in sc.vehicles]
+    enc = {s: Encoder(s, 1) for s in ids}
+    dec = Decoder(None, own_sysid=255)
+    rng = np.random.default_rng(5)
+    sup.since_ms = (k - 1) * TICK_MS  # as a ground that attached then: nobody lost for want of earlier beats
+    spread = np.array([0.1, 0.01, 1.0, 1.0])  # of V, psi, x, y
+    for kk in (k - 1, k):
+        sup.advance(kk * TICK_MS, 0.1 * kk)
+        for s in ids:
+            x = initial_state(sc, s) + np.array([0.0, 0.0, 2.5 * kk, -0.8 * kk]) + rng.normal(0.0, 3.0, 4) * spread
+            est = x + rng.normal(0.0, 1.0, 4) * spread
+            frames = enc[s].report(PeerReport.make(s, kk * TICK_MS, est, np.zeros((3, 2))))
+            frames += enc[s].heartbeat(MODE_CODES["radar" if s != 1 else None])
+            if s != 1:
+                frames += enc[s].statustext(f"{s}: leader 1 -> radar")
+            sup.on_telemetry(dec.feed(frames), 0.1 * kk + rng.uniform(0.0, 0.05))
+            sup.on_done({"sysid": s, "k": kk, "x": list(x), "solve_time_s": rng.uniform(0.001, 0.02), "iterations": 7,
+                         "rejected": 0, "v2v": {"sent": 99 * kk, "delivered": 98 * kk - 17, "dropped": kk + 17}})
+    return sup
+
+
+def status_json(sup, t_ms):
+    """The sim/status payload as the ground publishes it (ground/process.py: _publish_status)."""
+    snap = sup.snapshot(t_ms, 0.998, 151.234, overruns=123)
+    snap.update({"run_id": "0123abcd", "clock": "realtime", "transport": "udp"})
+    return json.dumps(snap).encode()
+
+
+def test_a_100_vehicle_snapshot_fits_a_udp_datagram():
+    sup = fleet(100)
+    t_ms = 1499 * TICK_MS  # the scenario's kill of every link at 60 s is behind: every link killed, the default
+    snap = json.loads(status_json(sup, t_ms))
+    assert len(snap["vehicles"]) == 100 and all(v["position_m"] is not None for v in snap["vehicles"])
+    assert snap["links_summary"]["killed"] == 100 * 99 and all(v["links"] == {} for v in snap["vehicles"])
+    assert len(status_json(sup, t_ms)) < 60_000
+    # a hard kill of one vehicle: 2 x 99 links closed, listed in the rows; still one datagram
+    sup.on_link(t_ms, "kill", 7, None, hard=True)
+    payload = status_json(sup, t_ms)
+    assert len(payload) < UDP_DATAGRAM_MAX
+    snap = json.loads(payload)
+    assert len(vehicle(snap, 7)["links"]) == 99 and vehicle(snap, 8)["links"] == {"7": {"state": "closed"}}
