@@ -63,6 +63,18 @@ class _Shared:
     done: dict[int, dict[int, dict[str, Any]]] = field(default_factory=dict)  # sysid -> k -> done message
     ctl: queue.Queue[dict[str, Any]] = field(default_factory=queue.Queue)
     bad: int = 0
+    # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
+    # with N vehicles, not N wake-ups a tick.
+    done_count: dict[int, int] = field(default_factory=dict)  # k -> vehicles whose tick-done of k is here
+    wake: tuple[int, int] | None = None  # (k, n): wake once n tick-done messages of tick k are here; None: any
+
+    def wait(self, wake: tuple[int, int] | None, timeout_s: float) -> None:
+        """Wait (holding ``lock``) for a notify: by ``on_done`` only as ``wake`` says; others always notify."""
+        self.wake = wake
+        try:
+            self.lock.wait(max(timeout_s, 0.0))
+        finally:
+            self.wake = None
 
 
 class GroundProcess:
@@ -81,6 +93,7 @@ class GroundProcess:
         self.tlog_lock = threading.Lock()
         self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
         self.tlm_frames: dict[int, int] = {}
+        self._frames: list[bytes] = []  # the frames of the telemetry message being taken, to log
         self.lost: set[int] = set()
         self.runtime_events: list[LinkEvent] = []
         self.ctl_seen: set[Any] = set()
@@ -141,9 +154,14 @@ class GroundProcess:
         if sysid not in self.ids or not 0 <= k < self.n or not valid_done(msg):
             self.sh.bad += 1
             return
-        with self.sh.lock:
-            self.sh.done.setdefault(sysid, {})[k] = msg
-            self.sh.lock.notify_all()
+        sh = self.sh
+        with sh.lock:
+            ticks = sh.done.setdefault(sysid, {})
+            if k not in ticks:
+                sh.done_count[k] = sh.done_count.get(k, 0) + 1
+            ticks[k] = msg
+            if sh.wake is None or (sh.wake[0] == k and sh.done_count[k] >= sh.wake[1]):
+                sh.lock.notify_all()
         self.sup.on_done(msg)
         self._log_truth(sysid, k, msg)
         for m in msg.get("mode_changes", []):
@@ -151,7 +169,10 @@ class GroundProcess:
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
-            items = self.tlm_decoder.feed(data)  # every frame that passes its checks is logged by _log_frame
+            items = self.tlm_decoder.feed(data)  # every frame that passes its checks is kept by _log_frame
+            if self.tlog is not None:  # and written here, the datagram's frames in one write (and syscall)
+                self.tlog.write_many(self._frames)
+            self._frames = []
             rejected = dict(self.tlm_decoder.rejected)
             if self.gcs is not None:
                 self.gcs.on_telemetry(items)
@@ -160,7 +181,7 @@ class GroundProcess:
 
     def _log_frame(self, frame: bytes) -> None:
         if self.tlog is not None:
-            self.tlog.write(frame)
+            self._frames.append(frame)
             self.tlm_frames[frame[5]] = self.tlm_frames.get(frame[5], 0) + 1
 
     def on_ctl(self, data: bytes) -> None:
@@ -282,8 +303,8 @@ class GroundProcess:
                     if j in self.sh.done.get(s, {}):
                         clock.finished(s, j)
                 missing = {s for s in clock.live if j not in self.sh.done.get(s, {})}
-                if missing and time.monotonic() < deadline:
-                    self.sh.lock.wait(min(deadline - time.monotonic(), 0.25))
+                if missing and time.monotonic() < deadline:  # the count is of every sender: lost ones too
+                    self.sh.wait((j, len(clock.live)), min(deadline - time.monotonic(), 0.25))
             if not missing:
                 return
             now = time.monotonic()
@@ -333,7 +354,7 @@ class GroundProcess:
                         left = clock.wait_s()
                         if left <= 0:
                             break
-                        self.sh.lock.wait(left)
+                        self.sh.wait((-1, 0), left)  # the wall clock's time: no tick-done message ends it
             if self.stop.is_set() or k == self.n:
                 break
             t_ms = k * self.tick_ms

@@ -45,6 +45,15 @@ class TlogWriter:
         self.records += 1
         self.maybe_sync()
 
+    def write_many(self, frames: list[bytes], stamp_us: int | None = None) -> None:
+        """Write frames received together (one datagram) as one write: each its own record, one stamp."""
+        if not frames:
+            return
+        stamp = _STAMP.pack(self._wall_us() if stamp_us is None else stamp_us)
+        self._f.write(b"".join(stamp + f for f in frames))
+        self.records += len(frames)
+        self.maybe_sync()
+
     def maybe_sync(self) -> None:
         """fsync if the last one was ``sync_every_s`` ago or more."""
         now = self._mono()
