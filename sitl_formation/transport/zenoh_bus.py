@@ -42,10 +42,12 @@ QoS, all planes RELIABLE (hop-by-hop, over TCP) and congestion control
   Messages from *different* senders have no mutual order: a vehicle may get the
   next ``sim/tick`` from the ground before a peer's v2v frame of the last tick.
 
-Threads: zenoh runs one worker thread a process (:data:`RUNTIME`) and calls back on it; callbacks only copy the
-payload into a queue, and one dispatch thread per bus (started on the first
-``subscribe``) calls the handlers, in arrival order, across planes. So handlers
-run on that thread, never concurrently with each other on one bus.
+Threads: zenoh runs one worker thread a process (:data:`RUNTIME`); it puts each sample into the subscriber's
+FIFO channel, and one thread per subscribed plane (started by ``subscribe``) takes them out and calls the
+plane's handlers, in arrival order. So a plane's handlers never run concurrently with each other, but those
+of two planes may (as over UDP, a thread per port). A channel rather than a callback: a callback runs Python
+on zenoh's thread, which must take the GIL for it and hand the message to a thread of ours anyway; from the
+channel our thread takes it directly (measured: 26 us of CPU a message by callback, 11 us by channel).
 
 Zenoh pub/sub does not buffer: a message published before the subscriber's
 declaration has reached the publisher is not delivered. Use
@@ -63,9 +65,8 @@ import errno
 import json
 import logging
 import os
-import queue
 import threading
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Collection, Sequence
 from typing import Any
 
 import zenoh
@@ -136,6 +137,32 @@ def _first_line(exc: BaseException) -> str:
     return (text[:cut] if cut > 0 else text).splitlines()[0] if text else type(exc).__name__
 
 
+MESH_SETTINGS: tuple[tuple[str, str], ...] = (
+    ("scouting/gossip/autoconnect_strategy", '{peer: {to_router: "always", to_peer: "greater-zid"}}'),
+    ("transport/unicast/open_timeout", "60000"),
+    ("transport/unicast/accept_timeout", "60000"),
+    ("transport/unicast/accept_pending", "1000"),
+)
+"""Our zenoh settings (key, JSON5 value) for the mesh of a large fleet on few cores (:func:`build_config`).
+
+Every session of a run learns every other one's locator by gossip and connects to it: a full mesh
+(50 vehicles: two sessions each, plus the ground's, 101 sessions and some 5000 links). Zenoh's defaults
+fail it on a 2-core machine: gossip's ``autoconnect_strategy`` "always" makes *both* peers of a pair
+dial each other at once (only one link is kept), and under the CPU starvation of 51 processes starting
+together the handshakes outlast the 10 s ``open_timeout`` / ``accept_timeout``; a pair left without a
+link is never retried, so some v2v heartbeat never arrives and that vehicle never says it is ready.
+With ``to_peer: "greater-zid"`` only the peer with the greater zenoh id dials, and 60 s handshakes (and
+up to 1000 of them pending at a listener, not 100) let every pair connect: all 51 processes ready in
+34-43 s on 2 cores, where zenoh's defaults never got there (``bench/bench_scale_run.py``, these settings
+in a config file); as our defaults, 66 s and 98 s with the 2 cores shared with other runs. greater-zid
+alone left 3 of 50 vehicles unready after 150 s; the longer timeouts alone (and a 60 s lease) left 1.
+The paper's 3 vehicles start as fast as before: ``startup_s`` median 1.69 s over 6 runs, 1.70 s with
+zenoh's defaults restated in a config file (runs interleaved). A dead or silent endpoint still fails
+fast: ``connect/timeout_ms`` (``connect_timeout_s``) bounds the first connect (measured: 2.0 s for a
+listener that accepts and never answers, with ``connect_timeout_s=2``).
+"""
+
+
 def build_config(
     *,
     listen: Sequence[str],
@@ -151,7 +178,12 @@ def build_config(
     sets: an explicit ``listen``/``connect`` argument the file overrides is ignored
     with a warning. Our settings: ``mode`` = peer, ``scouting/multicast/enabled`` =
     false, ``listen/endpoints``, ``connect/endpoints`` and, with
-    ``connect_timeout_s``, ``connect/timeout_ms`` and ``connect/exit_on_failure`` = true.
+    ``connect_timeout_s``, ``connect/timeout_ms`` and ``connect/exit_on_failure`` = true;
+    and, so that a large fleet forms its mesh (:data:`MESH_SETTINGS`),
+    ``scouting/gossip/autoconnect_strategy`` = ``{peer: {to_router: "always", to_peer:
+    "greater-zid"}}`` (one key: a file that sets any part of it keeps its own) and
+    ``transport/unicast/open_timeout`` = ``accept_timeout`` = 60000 (ms),
+    ``transport/unicast/accept_pending`` = 1000.
     """
     listen = _check_endpoints("listen", listen)
     connect = _check_endpoints("connect", connect)
@@ -168,6 +200,7 @@ def build_config(
         ("scouting/multicast/enabled", "false", False),
         ("listen/endpoints", _json_list(listen), listen != DEFAULT_LISTEN),
     ]
+    ours += [(key, value, False) for key, value in MESH_SETTINGS]
     if connect:
         ours.append(("connect/endpoints", _json_list(connect), True))
     if connect_timeout_s is not None:
@@ -194,6 +227,10 @@ def _endpoints_in(config: Any, key: str, fallback: Sequence[str]) -> tuple[str, 
         value = [ep for eps in value.values() for ep in (eps or [])]
     return tuple(str(ep) for ep in value) if isinstance(value, list) else tuple(fallback)
 
+
+CHANNEL_CAPACITY = 1 << 16
+"""Samples a subscriber's channel holds before zenoh's thread waits for ours to take some (never, in a flight:
+a vehicle receives a few dozen messages a tick)."""
 
 RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
 """Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
@@ -271,7 +308,7 @@ class ZenohBus(BaseBus):
         OSError: a listen endpoint already in use (``errno.EADDRINUSE``), or zenoh
             could not open; ``TimeoutError`` (an ``OSError``) on the connect timeout.
 
-    Handlers run on this bus's dispatch thread. Do not fork after creating one.
+    Handlers run on this bus's thread for their plane. Do not fork after creating one.
     """
 
     def __init__(
@@ -296,8 +333,7 @@ class ZenohBus(BaseBus):
         self._lock = threading.Lock()  # publishers / subscribers tables
         self._publishers: dict[str, Any] = {}
         self._subscribers: list[Any] = []
-        self._inbox: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()  # None: stop
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     @classmethod
     def rendezvous(cls, listen: str, *, config_file: str | None = None) -> ZenohRendezvous:
@@ -364,41 +400,33 @@ class ZenohBus(BaseBus):
     # -- subscribing --------------------------------------------------------------
 
     def subscribe(self, plane: str, handler: Handler) -> None:
-        """Call ``handler(data)`` (on this bus's dispatch thread) for each message others publish on ``plane``."""
+        """Call ``handler(data)`` (on this bus's thread for ``plane``) for each message others publish on ``plane``."""
         if not self._add_handler(plane, handler):
             return
         with self._lock:
-            if self._thread is None:
-                self._thread = threading.Thread(
-                    target=self._dispatch, name=f"zenoh-bus-{self.run_id}-{self.sysid}", daemon=True
-                )
-                self._thread.start()
-            key = f"{KEY_PREFIX}/{self.run_id}/{plane}/*"
             sub = self._session.declare_subscriber(
-                key, zenoh.handlers.Callback(self._on_sample_for(plane), indirect=False)
+                f"{KEY_PREFIX}/{self.run_id}/{plane}/*", zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
             )
             self._subscribers.append(sub)
+            thread = threading.Thread(target=self._take, args=(plane, sub.handler), daemon=True,
+                                      name=f"zenoh-bus-{self.run_id}-{self.sysid}-{plane}")
+            self._threads.append(thread)
+            thread.start()
 
-    def _on_sample_for(self, plane: str) -> Callable[[Any], None]:
+    def _take(self, plane: str, channel: Any) -> None:
+        """Deliver the samples of ``plane`` from its channel until the subscriber is undeclared."""
         me = self._me
-        put = self._inbox.put
-
-        def on_sample(sample: Any) -> None:  # on a zenoh network thread: copy and hand over, nothing else
+        recv, deliver = channel.recv, self._deliver
+        while True:
+            try:
+                sample = recv()  # waits without the GIL; ZError once the subscriber is undeclared
+            except zenoh.ZError:
+                return
             try:
                 if str(sample.key_expr).rsplit("/", 1)[-1] != me:
-                    put((plane, sample.payload.to_bytes()))
-            except Exception:  # never let anything escape into zenoh
+                    deliver(plane, sample.payload.to_bytes())
+            except Exception:  # _deliver catches the handlers' errors; this is a sample we cannot read
                 log.exception("sysid %d: bad sample on %s", self.sysid, plane)
-
-        return on_sample
-
-    def _dispatch(self) -> None:
-        get = self._inbox.get
-        while True:
-            item = get()
-            if item is None or self._closed:
-                return
-            self._deliver(*item)
 
     # -- closing ------------------------------------------------------------------
 
@@ -409,7 +437,7 @@ class ZenohBus(BaseBus):
         with self._lock:
             subs, self._subscribers = self._subscribers, []
             pubs, self._publishers = list(self._publishers.values()), {}
-            thread = self._thread
+            threads, self._threads = self._threads, []
         for entity in (*subs, *pubs):
             try:
                 entity.undeclare()
@@ -419,9 +447,9 @@ class ZenohBus(BaseBus):
             self._session.close()
         except zenoh.ZError as exc:  # "close operation timed out!" on a machine loaded with 50 processes
             log.warning("sysid %d: zenoh session close: %s", self.sysid, exc)
-        self._inbox.put(None)
-        if thread is not None and thread is not threading.current_thread():
-            thread.join()
+        for thread in threads:  # each ends once its subscriber is undeclared (its channel closed)
+            if thread is not threading.current_thread():
+                thread.join()
 
     def __enter__(self) -> ZenohBus:
         return self
