@@ -4,7 +4,7 @@ Two sweeps, each line one flight:
 
 * ``run_scale_lockstep``: 3 (over UDP and over Zenoh), 10, 20 and 50 UAVs in lockstep over UDP: start-up (launch
   until every process is ready), the flight's real-time factor (simulated s / flight wall s), memory per process.
-  50 UAVs are flown over Zenoh as well (see below why).
+  50 UAVs are flown over Zenoh as well (the two transports at that size; see below).
 * ``run_scale_realtime``: 3, 10, 20 and 50 UAVs with ``--clock realtime`` over Zenoh (the default transport): the
   ground's tick accounting from the run's summary.json (``ticks.overruns``: ticks that went out more than 20 ms
   late or before every live vehicle had finished the previous one; ``overrun_share``; ``worst_late_ms``, the
@@ -25,12 +25,26 @@ sampler's own reads of ``/proc`` stay small next to the flight on a 2-core machi
 Per process, then the median (and the max of RSS) over the vehicle processes.
 
 A flight that fails gives a line with ``ok: false``, the launcher's message (``error``), how many processes said
-they were ready (``ready``), the vehicles that did not, and the last line of the ground's log. A Zenoh flight
-that fails to *start* (not every process ready in time) is flown once more with :data:`ZENOH_WORKAROUND` handed
-to every process (``--zenoh-config``; the line says so in ``zenoh_config``): on 2 cores, 50 vehicles (101 Zenoh
-sessions, a full mesh learnt by gossip) never complete the v2v mesh with Zenoh's defaults, and the flight itself
-is then measured with the workaround. 50 UAVs in lockstep over UDP fail for another reason (the ground's
-``sim/status`` snapshot outgrows a UDP datagram), hence the lockstep flight over Zenoh as well.
+they were ready (``ready``), the vehicles that did not, and the last line of the ground's log.
+
+Every flight runs with the stack's own settings: no ``--zenoh-config``, no retry. Two bugs found here at 50 UAVs
+are fixed in the stack:
+
+* Zenoh: with zenoh's defaults, 50 vehicles (101 sessions, a full mesh learnt by gossip) never all became ready
+  on 2 cores (both peers of a pair dialled at once, handshakes outlasted the 10 s open/accept timeouts, and a
+  pair left without a link was never retried). This bench used to fly such a flight once more with a workaround
+  config; those settings (gossip ``to_peer: "greater-zid"``, 60 s open/accept timeouts, 1000 pending accepts) are
+  now ``build_config``'s own (``MESH_SETTINGS`` in ``sitl_formation/transport/zenoh_bus.py``). Measured with
+  them as defaults, 50-UAV lockstep flights over Zenoh (3 s) on the 2-core machine while other runs shared it:
+  all 51 processes ready in 66 s, flight complete, no lockstep timeout; in a second flight, under more load,
+  all 51 said READY at 98 s but the ground's sim/ready of vehicle 48 was still missing when its default ready
+  timeout (105 s for 50 vehicles on 2 cores) ran out: exit 3. The workaround config had given 34-43 s on a
+  quieter machine. The paper's 3 UAVs start as before (``startup_s`` median 1.69 s over 6 runs, 1.70 s with
+  zenoh's defaults restated in a config file, interleaved). No retry: a flight that fails says why.
+* UDP: the ground's ``sim/status`` snapshot of 50 UAVs was 175 KB of JSON (each row repeated every incoming
+  link), more than a UDP datagram, and the ground exited 2; rows now list only the links that differ from the
+  snapshot's ``link_default`` (``ground/supervisor.py``): 28 KB for 50 UAVs, 56 KB for 100. Measured: a 50-UAV
+  lockstep flight over UDP (3 s) now completes (exit 0, all ready in 20.5 s, no lockstep timeout).
 
 Targets (issue 5): 20 UAVs in lockstep at a real-time factor >= 5; 50 UAVs in real time over Zenoh with <= 1 %
 overrun ticks; <= 150 MB RSS per vehicle process; start-up <= 1.5 s (of one vehicle: here the whole fleet on
@@ -56,21 +70,6 @@ TARGET_RSS_MB = 150.0
 TARGET_RTF_20 = 5.0
 TARGET_OVERRUN_SHARE_50 = 0.01
 TARGET_STARTUP_S = 1.5
-
-ZENOH_WORKAROUND = """\
-// bench_scale_run: Zenoh settings under which 50 vehicles (101 sessions) form their mesh on 2 cores
-{
-  scouting: { gossip: { autoconnect_strategy: { peer: { to_router: "always", to_peer: "greater-zid" } } } },
-  transport: { unicast: { open_timeout: 60000, accept_timeout: 60000, accept_pending: 1000 } },
-}
-"""
-"""Zenoh's gossip makes *both* peers of a pair connect to each other at once (``always``); only one link is kept,
-and under the CPU starvation of 50 processes starting on 2 cores the handshakes also outlast the 10 s open/accept
-timeouts. A pair left without a link is not retried, so some v2v heartbeat never arrives and that vehicle never
-says it is ready. ``greater-zid`` (one side dials) and 60 s handshakes let every pair connect (measured: all 51
-processes ready in 34-43 s; greater-zid alone left 3 of 50 vehicles unready after 150 s, longer timeouts and a 60 s
-lease without greater-zid left 1). The fix belongs in ``sitl_formation/transport/zenoh_bus.py`` (``build_config``'s
-own settings); until then this file is only the bench's, passed the documented way."""
 
 
 def _mem_mb(pid: int) -> dict[str, float] | None:
@@ -121,12 +120,9 @@ def _failure(out: Path, stderr: str) -> dict[str, Any]:
             "ground_log_last": ground_last}
 
 
-def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str,
-         zenoh_config: Path | None = None) -> dict[str, Any]:
+def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -> dict[str, Any]:
     argv = [sys.executable, "-m", "sitl_formation", "run", str(toml), "--transport", transport, "--clock", clock,
             "--duration", repr(duration_s), "--out", str(out), "--no-progress", "--no-twin"]
-    if zenoh_config is not None:
-        argv += ["--zenoh-config", str(zenoh_config)]
     err_path = out.parent / f"{out.name}.stderr"
     t0 = time.monotonic()
     with open(err_path, "w") as err:
@@ -201,38 +197,28 @@ def _round(r: dict[str, Any]) -> dict[str, Any]:
 
 
 def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float]]) -> Iterator[dict[str, Any]]:
-    workaround = tmp / "zenoh-workaround.json5"
-    workaround.write_text(ZENOH_WORKAROUND)
     cores = os.cpu_count()
     for clock, n, transport, duration in plan:
         toml = tmp / f"vee-{n}.toml"
         toml.write_text(base.replace("wingmen = 9", f"wingmen = {n - 1}", 1))
-        tries: list[Path | None] = [None]
-        while tries:
-            config = tries.pop(0)
-            tag = f"{clock}-{n}-{transport}" + ("-workaround" if config else "")
-            r = _fly(toml, tmp / tag, duration, transport, clock, config)
-            line: dict[str, Any] = {
-                "bench": f"run_scale_{clock}", "clock": clock, "transport": transport, "vehicles": n,
-                "scenario": f"vee-10 with wingmen = {n - 1}", "sim_duration_s": duration,
-                "zenoh_config": None if config is None else "bench workaround: gossip greater-zid, 60 s open/accept",
-                **_round(r),
-            }
-            if clock == "lockstep":
-                line["target"] = f"real_time_factor >= {TARGET_RTF_20} at 20 UAVs in lockstep"
-                line["target_rtf_20"] = TARGET_RTF_20
-                if n == 20:
-                    line["meets_target"] = bool(r.get("ok")) and r.get("real_time_factor", 0.0) >= TARGET_RTF_20
-            else:
-                line["target"] = f"overrun_share <= {TARGET_OVERRUN_SHARE_50} at 50 UAVs in real time over Zenoh"
-                line["target_overrun_share_50"] = TARGET_OVERRUN_SHARE_50
-                if n == 50:
-                    share = r.get("overrun_share")
-                    line["meets_target"] = bool(r.get("ok")) and share is not None and share <= TARGET_OVERRUN_SHARE_50
-            line.update({"target_rss_mb": TARGET_RSS_MB, "target_startup_s": TARGET_STARTUP_S, "cores": cores})
-            yield line
-            if transport == "zenoh" and config is None and r.get("startup_s") is None:
-                tries.append(workaround)  # did not start with Zenoh's defaults: measure the flight with the workaround
+        r = _fly(toml, tmp / f"{clock}-{n}-{transport}", duration, transport, clock)
+        line: dict[str, Any] = {
+            "bench": f"run_scale_{clock}", "clock": clock, "transport": transport, "vehicles": n,
+            "scenario": f"vee-10 with wingmen = {n - 1}", "sim_duration_s": duration, **_round(r),
+        }
+        if clock == "lockstep":
+            line["target"] = f"real_time_factor >= {TARGET_RTF_20} at 20 UAVs in lockstep"
+            line["target_rtf_20"] = TARGET_RTF_20
+            if n == 20:
+                line["meets_target"] = bool(r.get("ok")) and r.get("real_time_factor", 0.0) >= TARGET_RTF_20
+        else:
+            line["target"] = f"overrun_share <= {TARGET_OVERRUN_SHARE_50} at 50 UAVs in real time over Zenoh"
+            line["target_overrun_share_50"] = TARGET_OVERRUN_SHARE_50
+            if n == 50:
+                share = r.get("overrun_share")
+                line["meets_target"] = bool(r.get("ok")) and share is not None and share <= TARGET_OVERRUN_SHARE_50
+        line.update({"target_rss_mb": TARGET_RSS_MB, "target_startup_s": TARGET_STARTUP_S, "cores": cores})
+        yield line
 
 
 def run(quick: bool = False) -> Iterator[dict[str, Any]]:

@@ -636,6 +636,26 @@ def test_zenoh_config_file_wins_where_it_sets_a_key(tmp_path: Path, zworld: Zeno
         a.close()
 
 
+def test_zenoh_mesh_settings_are_ours_unless_a_config_file_sets_them(tmp_path: Path) -> None:
+    """gossip greater-zid and 60 s handshakes (a 50-vehicle mesh on 2 cores: see MESH_SETTINGS); a file wins."""
+    cfg = build_config(listen=("tcp/127.0.0.1:0",))
+    assert json.loads(cfg.get_json("scouting/gossip/autoconnect_strategy")) == {
+        "peer": {"to_router": "always", "to_peer": "greater-zid"}}
+    assert json.loads(cfg.get_json("transport/unicast/open_timeout")) == 60000
+    assert json.loads(cfg.get_json("transport/unicast/accept_timeout")) == 60000
+    assert json.loads(cfg.get_json("transport/unicast/accept_pending")) == 1000
+    f = tmp_path / "z.json5"
+    f.write_text('{ scouting: { gossip: { autoconnect_strategy: {\n'
+                 '    peer: { to_router: "always", to_peer: "always" } } } },\n'
+                 '  transport: { unicast: { open_timeout: 5000, accept_pending: 50 } } }')
+    cfg = build_config(listen=("tcp/127.0.0.1:0",), config_file=str(f))
+    assert json.loads(cfg.get_json("scouting/gossip/autoconnect_strategy")) == {
+        "peer": {"to_router": "always", "to_peer": "always"}}  # the file's
+    assert json.loads(cfg.get_json("transport/unicast/open_timeout")) == 5000
+    assert json.loads(cfg.get_json("transport/unicast/accept_pending")) == 50
+    assert json.loads(cfg.get_json("transport/unicast/accept_timeout")) == 60000  # ours: the file leaves it unset
+
+
 def test_zenoh_listens_on_loopback_only_by_default() -> None:
     cfg = build_config(listen=("tcp/127.0.0.1:0",))
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
