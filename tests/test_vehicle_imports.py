@@ -70,3 +70,38 @@ def test_keep_out_leaves_an_imported_module_alone() -> None:
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
+
+
+def test_release_llvm_pages_leaves_llvm_working() -> None:
+    # Released pages are libllvmlite's read-only, unwritten ones: LLVM still works after (a kernel compiled in
+    # memory, which runs LLVM's optimizer and code generator and their relocated vtables) and its pages come back
+    # from the page cache as it runs.
+    code = """
+import re
+def rss():
+    return int(re.search(r"VmRSS:\\s+(\\d+)", open("/proc/self/status").read()).group(1)) / 1024
+import vehicles.__main__ as m
+import llvmlite.binding
+before = rss()
+released = m.release_llvm_pages()
+after = rss()
+assert released > 10 and before - after > 10, (released, before, after)
+assert m.release_llvm_pages() == 0.0  # nothing resident left to release
+assert m.release_llvm_pages("not_a_library_xyz") == 0.0
+from numba import njit
+@njit(cache=False)
+def f(x):
+    return 2.0 * x + 1.0
+assert f(3.0) == 7.0
+m.release_llvm_pages()
+@njit(cache=False)
+def g(x):
+    return x * x
+assert g(3.0) == 9.0 and f(1.0) == 3.0
+"""
+    if not Path("/proc/self/smaps").exists():
+        import pytest
+
+        pytest.skip("no /proc/self/smaps")
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr

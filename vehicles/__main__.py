@@ -1,12 +1,15 @@
 """``python -m vehicles --scenario S --id N [--transport zenoh|udp] [--connect ENDPOINT] [--run-id ID]``.
 
 Run as a program, the process first makes :data:`KEEP_OUT` unimportable (see
-:func:`keep_out`): what numba would load for features the kernels never use.
+:func:`keep_out`): what numba would load for features the kernels never use. Its start-up then
+loads the numba kernels (:func:`warm_up`) and lets go of the pages of LLVM's code that only the
+start-up ran (:func:`release_llvm_pages`), before the flight.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from sitl_formation.procs import add_common_args, setup_from_args
@@ -35,6 +38,75 @@ def keep_out(names: tuple[str, ...] = KEEP_OUT) -> None:
             sys.modules[name] = None  # type: ignore[assignment]  # the import system's "not importable" marker
 
 
+#: The shared library whose pages :func:`release_llvm_pages` releases: LLVM, in llvmlite.
+LLVM_LIBRARY = "libllvmlite"
+_MADV_DONTNEED = 4  # <sys/mman.h>, Linux
+
+
+def release_llvm_pages(library: str = LLVM_LIBRARY) -> float:
+    """Take this process's resident pages of ``library``'s read-only file mappings out of its page tables
+    (``madvise(MADV_DONTNEED)``); the MB released (0.0 where there is no ``/proc/self/smaps`` or no madvise).
+
+    Of a vehicle's resident memory (VmRSS, what ``top`` shows), 67 of 162 MB were pages of libllvmlite.so's
+    code and read-only data: its static initializers when it loads, then numba compiling its runtime (NRT)
+    with LLVM at the first kernel; loading kernels from numba's cache touches a few MB more. A tick never
+    runs LLVM (the kernels are machine code by then), so those pages stay resident for nothing. They are
+    shared, clean file pages: the kernel's page cache keeps them, only this process stops mapping them, and
+    should LLVM run again (a kernel compiled for a new signature) they come back from the page cache as
+    minor faults. A mapping is released only when read-only and without a page of its own (``Anonymous: 0``
+    in smaps): a page written in it (a relocated one) would come back as the file's, so such a mapping
+    (libllvmlite's RELRO) is left alone.
+    """
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+    except (OSError, AttributeError):
+        return 0.0
+    madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    madvise.restype = ctypes.c_int
+    maps: list[list[int]] = []  # [start, end, Rss kB, Anonymous kB] of the read-only mappings of library
+    cur: list[int] | None = None
+    try:
+        with open("/proc/self/smaps") as f:
+            for line in f:
+                key, _, rest = line.partition(" ")
+                if not key.endswith(":"):  # a mapping's first line: "start-end perms offset dev inode [path]"
+                    fields = line.split(None, 5)
+                    cur = None
+                    if len(fields) > 5 and library in os.path.basename(fields[5].strip()) and fields[1][1] != "w":
+                        start, _, end = fields[0].partition("-")
+                        cur = [int(start, 16), int(end, 16), 0, -1]
+                        maps.append(cur)
+                elif cur is not None and key in ("Rss:", "Anonymous:"):
+                    cur[2 if key == "Rss:" else 3] = int(rest.split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    released = 0
+    for start, end, rss_kb, anon_kb in maps:
+        if anon_kb == 0 and rss_kb > 0 and madvise(start, end - start, _MADV_DONTNEED) == 0:
+            released += rss_kb
+    return released / 1024.0
+
+
+def warm_up() -> None:
+    """Load (or compile) every kernel of a vehicle (``control.warmup``), releasing LLVM's pages as it goes.
+
+    In two parts, each followed by :func:`release_llvm_pages`: the tick's kernels first (numba compiles its
+    runtime there), then the solver's. The peak of the start-up is then 137 MB, not 162 (a release after the
+    whole warmup) or 143 (after loading libllvmlite and after the whole warmup). ``VehicleProcess.run``
+    calls ``control.warmup`` again: every kernel loaded, that takes about a millisecond.
+    """
+    from sitl_formation._tick_warmup import warmup_tick
+    from sitl_formation.control import warmup
+
+    warmup_tick()
+    release_llvm_pages()
+    warmup(tick=False)
+    release_llvm_pages()
+
+
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m vehicles", description="one UAV of a formation, as a process")
     add_common_args(p)
@@ -53,10 +125,12 @@ def entry(argv: list[str] | None = None) -> int:
     args = parse(argv)
     from .process import VehicleConfig, main  # numba, after keep_out (and not for --help)
 
+    release_llvm_pages()  # what loading libllvmlite touched (its static initializers): 34 MB
     sc, key, spec = setup_from_args(args, f"vehicle {args.id}")
     if args.id not in {v.sysid for v in sc.vehicles}:
         print(f"vehicle: --id: no vehicle with sysid {args.id} in {sc.source}", file=sys.stderr)
         return 2
+    warm_up()
     return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
 
 
