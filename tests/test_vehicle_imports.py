@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # The vehicle's own start-up, then what its run loads. --id 99 is no vehicle of paper: entry() has imported the
@@ -46,8 +48,9 @@ def _vehicle_modules() -> dict[str, bool]:
 
 
 def test_vehicle_process_imports_nothing_it_never_uses() -> None:
-    from vehicles.__main__ import KEEP_OUT
+    from vehicles.__main__ import KEEP_OUT, NUMBA_CONFIG_FILE
 
+    assert not (ROOT / NUMBA_CONFIG_FILE).exists()  # else yaml is (rightly) imported
     modules = _vehicle_modules()
     # what it does need is there (the test is not vacuous)
     for name in ("vehicles.process", "numba", "sitl_formation.control._kernels", "sitl_formation.messages.codec",
@@ -57,9 +60,18 @@ def test_vehicle_process_imports_nothing_it_never_uses() -> None:
     never = [name for name in loaded if any(name == n or name.startswith(n + ".") for n in NEVER)]
     assert never == []
     # kept out by vehicles.__main__ (numba probed for them and found nothing), not merely not yet imported
-    for name in KEEP_OUT:
+    for name in (*KEEP_OUT, "yaml"):
         assert modules.get(name) is False, name
         assert not [m for m in loaded if m.startswith(name + ".")], name
+
+
+def test_yaml_is_kept_out_only_without_a_numba_config_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from vehicles.__main__ import KEEP_OUT, NUMBA_CONFIG_FILE, vehicle_keep_out
+
+    monkeypatch.chdir(tmp_path)
+    assert vehicle_keep_out() == (*KEEP_OUT, "yaml")
+    (tmp_path / NUMBA_CONFIG_FILE).write_text("cache_dir: /tmp/x\n")
+    assert vehicle_keep_out() == KEEP_OUT
 
 
 def test_keep_out_leaves_an_imported_module_alone() -> None:
@@ -100,8 +112,6 @@ def g(x):
 assert g(3.0) == 9.0 and f(1.0) == 3.0
 """
     if not Path("/proc/self/smaps").exists():
-        import pytest
-
         pytest.skip("no /proc/self/smaps")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr

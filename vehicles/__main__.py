@@ -26,6 +26,16 @@ from sitl_formation.procs import add_common_args, setup_from_args
 #: algebra"): it would need scipy taken out of this list, and the memory back.
 KEEP_OUT = ("scipy", "cffi")
 
+#: numba's configuration file, read from the working directory with pyyaml (``yaml``) when that imports.
+#: Without the file numba imports yaml for nothing: 0.8 MB (18 modules), kept out by :func:`vehicle_keep_out`.
+NUMBA_CONFIG_FILE = ".numba_config.yaml"
+
+
+def vehicle_keep_out() -> tuple[str, ...]:
+    """What a vehicle keeps out: :data:`KEEP_OUT`, and ``yaml`` unless numba has a :data:`NUMBA_CONFIG_FILE`
+    to read with it (then it stays importable, and the file is read as before)."""
+    return KEEP_OUT if os.path.isfile(NUMBA_CONFIG_FILE) else (*KEEP_OUT, "yaml")
+
 
 def keep_out(names: tuple[str, ...] = KEEP_OUT) -> None:
     """Make ``names`` unimportable in this process (``import`` raises ImportError); for a process's ``__main__`` only.
@@ -135,5 +145,5 @@ def entry(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    keep_out()
+    keep_out(vehicle_keep_out())
     sys.exit(entry())
