@@ -86,8 +86,8 @@ def release_llvm_pages(library: str = LLVM_LIBRARY) -> float:
                     fields = line.split(None, 5)
                     cur = None
                     if len(fields) > 5 and library in os.path.basename(fields[5].strip()) and fields[1][1] != "w":
-                        start, _, end = fields[0].partition("-")
-                        cur = [int(start, 16), int(end, 16), 0, -1]
+                        lo, _, hi = fields[0].partition("-")
+                        cur = [int(lo, 16), int(hi, 16), 0, -1]
                         maps.append(cur)
                 elif cur is not None and key in ("Rss:", "Anonymous:"):
                     cur[2 if key == "Rss:" else 3] = int(rest.split()[0])
