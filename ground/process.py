@@ -438,7 +438,7 @@ class GroundProcess:
                 self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
                            pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
-            threading.Thread(target=_preload_reporting, args=(self.sc,), daemon=True).start()  # beside the flight
+            threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
             rc = self.fly()
             for _ in range(3):
                 self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
@@ -497,20 +497,15 @@ def tlog_name(out: Path) -> str:
     return f"flight-{n}.tlog"
 
 
-def _preload_reporting(sc: Scenario) -> None:
-    """Load what the run folder needs while the flight runs: matplotlib (~0.5 s), and numba with the
-    leader's reference path kernel that the metrics use (~0.45 s the first time in a process)."""
+def _preload_reporting() -> None:
+    """Load what the run folder needs while the flight runs: matplotlib (~0.5 s). (The metrics need no numba:
+    see :func:`sitl_formation.guidance.path_pose_many`.)"""
     import matplotlib
-    import numpy as np
-
-    from sitl_formation.simulate import leader_reference
 
     matplotlib.use("Agg")
     import matplotlib.pyplot  # noqa: F401
 
     import sitl_formation.report  # noqa: F401
-
-    leader_reference(sc, np.arange(2, dtype=np.float64) * sc.ts_s)
 
 
 LOCKSTEP_LEAD = 10

@@ -56,6 +56,49 @@ def path_pose(
     return pos, hdg
 
 
+def path_pose_many(
+    t_s: FloatArray,
+    speed_mps: float,
+    heading0_rad: float,
+    start_m: tuple[float, float],
+    segments: Sequence[tuple[float, float]],
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`path_pose` in numpy, a segment at a time over all times: for a whole flight's times at once.
+
+    The same arithmetic (equal to rounding, tested); it needs no numba, so a process that only writes a
+    flight's report (the ground) never starts numba's compiler for it (~0.45 s of CPU in the middle of a
+    flight). The brain, at 51 times a tick, calls :func:`path_pose`.
+    """
+    from ._guidance_kernels import STRAIGHT_RATE_RAD_S
+
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    pos = np.empty((t.size, 2))
+    hdg = np.empty(t.size)
+    seg_t0 = 0.0
+    px, py = (float(v) for v in start_m)
+    h0 = float(heading0_rad)
+    v = float(speed_mps)
+    remaining = np.ones(t.size, dtype=bool)
+
+    def arc(tau: FloatArray, rate: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        h = h0 + rate * tau
+        if abs(rate) < STRAIGHT_RATE_RAD_S:
+            dx, dy = v * tau * np.cos(h0), v * tau * np.sin(h0)
+        else:
+            r = v / rate
+            dx, dy = r * (np.sin(h) - np.sin(h0)), -r * (np.cos(h) - np.cos(h0))
+        return px + dx, py + dy, h
+
+    for i, (dur, rate) in enumerate(segments):
+        mask = remaining & ((t < seg_t0 + dur) | (i == len(segments) - 1))
+        pos[mask, 0], pos[mask, 1], hdg[mask] = arc(t[mask] - seg_t0, float(rate))
+        remaining &= ~mask
+        ex, ey, eh = arc(np.array([float(dur)]), float(rate))
+        px, py, h0 = float(ex[0]), float(ey[0]), float(eh[0])
+        seg_t0 += dur
+    return pos, hdg
+
+
 def horizon_times(t0_s: float, horizon: int, ts: float) -> FloatArray:
     """Times t0 + k Ts for k = 0..N, shape (N+1,)."""
     return t0_s + ts * np.arange(horizon + 1, dtype=np.float64)

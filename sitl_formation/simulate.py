@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .control import warmup
-from .guidance import path_pose, slot_positions
+from .guidance import path_pose_many, slot_positions
 from .messages import ModeChange, PeerReport
 from .model import IX, IY, FloatArray, plant_step
 from .scenario import Scenario, initial_state
@@ -106,10 +106,10 @@ class VehicleSim:
 
 
 def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
-    """The leader's reference positions (n, 2) at times ``t_s``."""
+    """The leader's reference positions (n, 2) at times ``t_s`` (for the metrics: without numba)."""
     lp = scenario.leader_path
     segs = [(s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments]
-    pos, _ = path_pose(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, segs)
+    pos, _ = path_pose_many(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, segs)
     return pos
 
 

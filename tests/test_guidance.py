@@ -6,10 +6,11 @@ import pytest
 from sitl_formation import guidance, model
 
 
-def test_path_level_turn_level():
+@pytest.mark.parametrize("path_pose", [guidance.path_pose, guidance.path_pose_many], ids=["kernel", "numpy"])
+def test_path_level_turn_level(path_pose):
     rate = np.deg2rad(3.0)
     segs = [(40.0, 0.0), (40.0, rate), (10.0, 0.0)]
-    pos, hdg = guidance.path_pose(np.array([0.0, 40.0, 80.0, 100.0, 200.0]), 25.0, 0.0, (0.0, 0.0), segs)
+    pos, hdg = path_pose(np.array([0.0, 40.0, 80.0, 100.0, 200.0]), 25.0, 0.0, (0.0, 0.0), segs)
     r = 25.0 / rate
     np.testing.assert_allclose(pos[1], [1000.0, 0.0])
     np.testing.assert_allclose(pos[2], [1000.0 + r * np.sin(2 * np.pi / 3), r * (1 - np.cos(2 * np.pi / 3))])
@@ -19,9 +20,10 @@ def test_path_level_turn_level():
     np.testing.assert_allclose(d, 25.0 * 100.0 * np.array([np.cos(hdg[3]), np.sin(hdg[3])]))
 
 
-def test_path_is_continuous_and_at_speed():
+@pytest.mark.parametrize("path_pose", [guidance.path_pose, guidance.path_pose_many], ids=["kernel", "numpy"])
+def test_path_is_continuous_and_at_speed(path_pose):
     t = np.arange(0.0, 150.0, 0.1)
-    pos, _ = guidance.path_pose(t, 25.0, 0.3, (5.0, -5.0), [(40.0, 0.0), (40.0, np.deg2rad(-3)), (1.0, 0.0)])
+    pos, _ = path_pose(t, 25.0, 0.3, (5.0, -5.0), [(40.0, 0.0), (40.0, np.deg2rad(-3)), (1.0, 0.0)])
     step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
     np.testing.assert_allclose(step, 2.5, rtol=1e-4)
     np.testing.assert_allclose(pos[0], [5.0, -5.0])

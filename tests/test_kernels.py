@@ -34,7 +34,7 @@ from sitl_formation.estimation import (
     process_noise_cov,
     wrap_angles,
 )
-from sitl_formation.guidance import path_pose
+from sitl_formation.guidance import path_pose, path_pose_many
 from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
 from sitl_formation.sensors import radar_measurement_matrix
 
@@ -142,40 +142,6 @@ def _ref_plant_step(x, u, ts, w_std, rng, substeps=4):  # type: ignore[no-untype
     xn = xn.copy()
     xn[IPSI] = model.wrap_angle(float(xn[IPSI]))
     return xn
-
-
-def _ref_arc(p0, h0, v, rate, tau):  # type: ignore[no-untyped-def]
-    h = h0 + rate * tau
-    if abs(rate) < 1e-12:
-        dx = v * tau * np.cos(h0)
-        dy = v * tau * np.sin(h0)
-    else:
-        r = v / rate
-        dx = r * (np.sin(h) - np.sin(h0))
-        dy = -r * (np.cos(h) - np.cos(h0))
-    return np.column_stack((p0[0] + dx, p0[1] + dy)), h
-
-
-def _ref_path_pose(t_s, speed_mps, heading0_rad, start_m, segments):  # type: ignore[no-untyped-def]
-    t = np.asarray(t_s, dtype=float)
-    pos = np.empty((t.size, 2))
-    hdg = np.empty(t.size)
-    seg_t0 = 0.0
-    p0 = np.array(start_m, dtype=float)
-    h0 = heading0_rad
-    n_seg = len(segments)
-    remaining = np.ones(t.size, dtype=bool)
-    for i, (dur, rate) in enumerate(segments):
-        last = i == n_seg - 1
-        mask = remaining & ((t < seg_t0 + dur) | last)
-        tau = t[mask] - seg_t0
-        pm, hm = _ref_arc(p0, h0, speed_mps, rate, tau)
-        pos[mask], hdg[mask] = pm, hm
-        remaining &= ~mask
-        p_end, h_end = _ref_arc(p0, h0, speed_mps, rate, np.array([dur]))
-        p0, h0 = p_end[0], float(h_end[0])
-        seg_t0 += dur
-    return pos, hdg
 
 
 # --------------------------------------------------------------------------- helpers
@@ -526,7 +492,7 @@ def test_path_pose_equals_the_numpy_formulation(segments: Sequence[tuple[float, 
     t = np.concatenate([[0.0, 10.0, 40.0, 80.0, total, total + 100.0], rng.uniform(0.0, total + 50.0, 200)])
     for heading in (0.0, np.pi, -2.0):
         pos, hdg = path_pose(t, 25.0, heading, (100.0, -50.0), segments)
-        pr, hr = _ref_path_pose(t, 25.0, heading, (100.0, -50.0), segments)
+        pr, hr = path_pose_many(t, 25.0, heading, (100.0, -50.0), segments)
         _close(pos, pr)
         _close(hdg, hr)
 
