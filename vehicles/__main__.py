@@ -9,6 +9,7 @@ start-up ran (:func:`release_llvm_pages`), before the flight.
 from __future__ import annotations
 
 import argparse
+import signal
 import os
 import sys
 
@@ -140,6 +141,11 @@ def entry(argv: list[str] | None = None) -> int:
     if args.id not in {v.sysid for v in sc.vehicles}:
         print(f"vehicle: --id: no vehicle with sysid {args.id} in {sc.source}", file=sys.stderr)
         return 2
+    def stop_early(signum: int, frame: object) -> None:  # nothing is open yet: just go (main() replaces this)
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop_early)
+    signal.signal(signal.SIGINT, stop_early)
     warm_up()
     return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
 
