@@ -30,7 +30,7 @@ from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _fin
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
-from sitl_formation.simulate import FlightRecord, LinkEvent
+from sitl_formation.record import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
 

@@ -16,7 +16,7 @@ from typing import Any
 from .metrics import summarize
 from .report import format_table1, table1, write_figures
 from .scenario import Scenario
-from .simulate import FlightRecord, simulate
+from .record import FlightRecord
 
 Progress = Callable[[int, int], None]
 
@@ -27,6 +27,8 @@ def comm_twin(scenario: Scenario) -> Scenario:
 
 
 def fly(scenario: Scenario, solver: str | None = None, progress: Progress | None = None) -> tuple[FlightRecord, dict[str, Any]]:
+    from .simulate import simulate  # numba: only when a flight is flown in process
+
     record = simulate(scenario, solver=solver, progress=progress)
     return record, summarize(record)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from .messages.types import ModeChange
 from .scenario import Scenario
-from .simulate import FlightRecord, LinkEvent, VehicleTrace
+from .record import FlightRecord, LinkEvent, VehicleTrace
 
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""

@@ -5,7 +5,7 @@ frame and, per vehicle per tick, one simulator "truth" frame (component
 :data:`~sitl_formation.flightlog.SIM_COMPID`, the float64 values of
 :data:`~sitl_formation.flightlog.TRUTH_FIELDS`); ``events.jsonl``'s start event
 carries the scenario's full TOML text and the overrides it was flown with. From
-these :func:`record_from_log` rebuilds the :class:`~sitl_formation.simulate.FlightRecord`
+these :func:`record_from_log` rebuilds the :class:`~sitl_formation.record.FlightRecord`
 the ground built (``GroundProcess.record``; both assemble it with
 :func:`~sitl_formation.flightlog.assemble_record` from the same per-tick
 values), so the summary, Table I and the figures of any run can be made again,
@@ -51,7 +51,7 @@ from .errors import ScenarioError
 from .flightlog import SIM_COMPID, TRUTH_FIELDS, assemble_record, truth_values
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .scenario import LinkFault, Scenario, scenario_from_dict
-from .simulate import FlightRecord, LinkEvent
+from .record import FlightRecord, LinkEvent
 from .tlog import TlogWriter, read_tlog
 
 TLOG = "flight.tlog"

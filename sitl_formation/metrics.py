@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .model import IX, IY, FloatArray
-from .simulate import FlightRecord, desired_positions
+from .record import FlightRecord, desired_positions
 
 JOIN_UP_S = 20.0
 

@@ -19,62 +19,22 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from .control import warmup
-from .guidance import path_pose_many, slot_positions
-from .messages import ModeChange, PeerReport
+from .messages import PeerReport
 from .model import IX, IY, FloatArray, plant_step
+from .record import FlightRecord, LinkEvent, VehicleTrace, desired_positions, leader_reference
 from .scenario import Scenario, initial_state
 from .sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
 from .transport import MemoryBus, RadioModel
 from .vehicle import Readings, VehicleBrain, brain_config
 
+__all__ = ["FlightRecord", "LinkEvent", "VehicleSim", "VehicleTrace", "desired_positions", "leader_reference",
+           "simulate"]  # the record's types and its reference (in .record since they need no numba), and the simulator
+
 PLANT, OWN_SENSORS, RADAR = 1, 2, 3
-
-
-@dataclass
-class VehicleTrace:
-    """What one vehicle did, tick by tick (n ticks, n + 1 true states)."""
-
-    sysid: int
-    role: str
-    slot_m: tuple[float, float] | None
-    follows: int | None
-    x_true: FloatArray  # (n+1, 4)
-    x_est: FloatArray  # (n, 4)
-    u: FloatArray  # (n, 2) applied
-    u_solver: FloatArray  # (n, 2) the solver's first input, before clipping
-    solve_time_s: FloatArray  # (n,)
-    iterations: np.ndarray  # (n,) int
-    mode: list[str | None]  # (n,) toward its leader
-    delivered: np.ndarray  # (n,) int: v2v reports the radio delivered to the brain at each tick
-    mode_changes: list[ModeChange] = field(default_factory=list)
-
-
-@dataclass
-class LinkEvent:
-    time_ms: int
-    action: str
-    from_sysid: int | None
-    to_sysid: int | None
-    loss: float
-    latency_s: float
-
-
-@dataclass
-class FlightRecord:
-    """A whole flight: the scenario, the time base, every vehicle's trace, the v2v plane's counts."""
-
-    scenario: Scenario
-    solver: str
-    t_s: FloatArray  # (n,)
-    vehicles: dict[int, VehicleTrace]
-    v2v: dict[str, int]
-    link_events: list[LinkEvent]
-    wall_time_s: float = 0.0
 
 
 class VehicleSim:
@@ -103,14 +63,6 @@ class VehicleSim:
         """Fly the plant one sample under ``command``; the new true state."""
         self.x = plant_step(self.x, command, self.ts, self.w_std, self.rng[PLANT])
         return self.x
-
-
-def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
-    """The leader's reference positions (n, 2) at times ``t_s`` (for the metrics: without numba)."""
-    lp = scenario.leader_path
-    segs = [(s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments]
-    pos, _ = path_pose_many(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, segs)
-    return pos
 
 
 def simulate(
@@ -197,16 +149,3 @@ def simulate(
         link_events=events,
         wall_time_s=time.perf_counter() - wall0,
     )
-
-
-def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
-    """Where ``sysid`` should have been (n, 2), judged on true states.
-
-    The leader: its reference path. A wingman: its slot around the true leader.
-    """
-    tr = record.vehicles[sysid]
-    n = record.t_s.size
-    if tr.role == "leader":
-        return leader_reference(record.scenario, record.t_s)
-    assert tr.follows is not None and tr.slot_m is not None
-    return slot_positions(record.vehicles[tr.follows].x_true[:n], tr.slot_m)
