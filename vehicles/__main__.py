@@ -152,4 +152,10 @@ def entry(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     keep_out(vehicle_keep_out())
-    sys.exit(entry())
+    rc = entry()
+    # The buses are closed by now (VehicleProcess.run's finally) and nothing is buffered but stdio; what is
+    # left is the interpreter's teardown of numba and zenoh, ~0.25 s of CPU a vehicle that the ground's
+    # run-folder writing (its figures) would share the cores with, at the end of every flight.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
