@@ -19,9 +19,7 @@ import math
 import numpy as np
 
 from sitl_formation._jit import jit_numpy_errors as jit
-
-STRAIGHT_RATE_RAD_S = 1e-12
-"""Below this turn rate a segment is flown as a straight line."""
+from sitl_formation.guidance import STRAIGHT_RATE_RAD_S
 
 
 @jit

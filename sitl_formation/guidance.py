@@ -56,6 +56,10 @@ def path_pose(
     return pos, hdg
 
 
+STRAIGHT_RATE_RAD_S = 1e-12
+"""Below this turn rate a segment is flown as a straight line (both formulations of the path)."""
+
+
 def path_pose_many(
     t_s: FloatArray,
     speed_mps: float,
@@ -69,8 +73,6 @@ def path_pose_many(
     flight's report (the ground) never starts numba's compiler for it (~0.45 s of CPU in the middle of a
     flight). The brain, at 51 times a tick, calls :func:`path_pose`.
     """
-    from ._guidance_kernels import STRAIGHT_RATE_RAD_S
-
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     pos = np.empty((t.size, 2))
     hdg = np.empty(t.size)
