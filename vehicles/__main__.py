@@ -9,9 +9,10 @@ start-up ran (:func:`release_llvm_pages`), before the flight.
 from __future__ import annotations
 
 import argparse
-import signal
 import os
+import signal
 import sys
+from collections.abc import Callable
 
 from sitl_formation.procs import add_common_args, setup_from_args
 
@@ -132,7 +133,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def entry(argv: list[str] | None = None) -> int:
+def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None = None) -> int:
+    """Parse, warm up and fly; ``on_flown(rc)`` is called once the vehicle has flown (see :func:`flown`)."""
     args = parse(argv)
     from .process import VehicleConfig, main  # numba, after keep_out (and not for --help)
 
@@ -147,15 +149,21 @@ def entry(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, stop_early)
     signal.signal(signal.SIGINT, stop_early)
     warm_up()
-    return main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
+    rc = main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
+    if on_flown is not None:
+        on_flown(rc)
+    return rc
+
+
+def flown(rc: int) -> None:
+    """Leave after a flight: the buses are closed by now (``VehicleProcess.run``'s finally) and nothing is
+    buffered but stdio; what is left is the interpreter's teardown of numba and zenoh, ~0.25 s of CPU a vehicle
+    that the ground's run-folder writing (its figures) would share the cores with, at the end of every flight."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 if __name__ == "__main__":
     keep_out(vehicle_keep_out())
-    rc = entry()
-    # The buses are closed by now (VehicleProcess.run's finally) and nothing is buffered but stdio; what is
-    # left is the interpreter's teardown of numba and zenoh, ~0.25 s of CPU a vehicle that the ground's
-    # run-folder writing (its figures) would share the cores with, at the end of every flight.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(rc)
+    sys.exit(entry(on_flown=flown))
