@@ -113,6 +113,10 @@ _MARGINS = {"left": 0.09, "right": 0.98, "bottom": 0.09, "top": 0.93, "hspace": 
 """Fixed figure margins: tight_layout measured every tick label again, a third of the figures' time."""
 
 
+_PNG = {"compress_level": 1}
+"""zlib level 1 for the PNGs: 0.35 -> 0.29 s for the three figures, for files 6-18 % larger than at level 6."""
+
+
 def write_figures(record: Any, out_dir: Path) -> list[Path]:
     """Figures 1-3 of the paper for a flight record; returns the files written."""
     import matplotlib
@@ -148,7 +152,7 @@ def write_figures(record: Any, out_dir: Path) -> list[Path]:
                   fontsize=9)
     fig.subplots_adjust(**_MARGINS)
     files.append(out_dir / FIG1)
-    fig.savefig(files[-1], dpi=110)
+    fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
     plt.close(fig)
 
     umax = record.scenario.control.u_max_mps2
@@ -169,6 +173,6 @@ def write_figures(record: Any, out_dir: Path) -> list[Path]:
                           fontsize=9)
         fig.subplots_adjust(**_MARGINS)
         files.append(out_dir / name)
-        fig.savefig(files[-1], dpi=110)
+        fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
         plt.close(fig)
     return files
