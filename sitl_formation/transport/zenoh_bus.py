@@ -404,8 +404,9 @@ class ZenohBus(BaseBus):
         if not self._add_handler(plane, handler):
             return
         with self._lock:
-            sub = self._session.declare_subscriber(
-                f"{KEY_PREFIX}/{self.run_id}/{plane}/*", zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+            sub = self._session.declare_subscriber(  # REMOTE: zenoh does not loop our own puts back to us
+                f"{KEY_PREFIX}/{self.run_id}/{plane}/*", zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
+                allowed_origin=zenoh.Locality.REMOTE,
             )
             self._subscribers.append(sub)
             thread = threading.Thread(target=self._take, args=(plane, sub.handler), daemon=True,
