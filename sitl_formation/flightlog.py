@@ -52,19 +52,39 @@ def _int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and -INT_MAX <= v <= INT_MAX
 
 
+_VECTORS = (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2))
+_COUNTERS = ("rejected", "lockstep_timeouts", "bad_ticks")
+_V2V_COUNTS = ("sent", "delivered", "dropped")
+
+
 def valid_done(msg: Any) -> bool:
     """A tick-done message (``vehicles/process.py``) has the fields the record, the log and the peers' radars
-    need, of the right shapes and finite. Its sender and tick are for the receiver to check."""
+    need, of the right shapes and finite. Its sender and tick are for the receiver to check.
+
+    (Loops rather than generator expressions: the ground checks N of these a tick, and every vehicle N - 1.)
+    """
     try:
-        vectors = all(len(msg[k]) == n and all(finite(v) for v in msg[k])
-                      for k, n in (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2)))
-        changes = all(isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
-                      and c.get("mode") in MODE_CODES for c in msg["mode_changes"])
+        for key, n in _VECTORS:
+            vec = msg[key]
+            if len(vec) != n:
+                return False
+            for v in vec:
+                if not finite(v):
+                    return False
+        for c in msg["mode_changes"]:
+            if not (isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
+                    and c.get("mode") in MODE_CODES):
+                return False
         v2v = msg.get("v2v", {})
-        counts = isinstance(v2v, dict) and all(_int(v2v.get(k, 0)) for k in ("sent", "delivered", "dropped")) and all(
-            _int(msg.get(k, 0)) for k in ("rejected", "lockstep_timeouts", "bad_ticks"))
-        return bool(vectors and changes and counts and _int(msg["sysid"]) and _int(msg["k"])
-                    and _int(msg["iterations"]) and _int(msg["delivered"])
+        if not isinstance(v2v, dict):
+            return False
+        for key in _V2V_COUNTS:
+            if not _int(v2v.get(key, 0)):
+                return False
+        for key in _COUNTERS:
+            if not _int(msg.get(key, 0)):
+                return False
+        return bool(_int(msg["sysid"]) and _int(msg["k"]) and _int(msg["iterations"]) and _int(msg["delivered"])
                     and finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
                     and msg["mode"] in MODE_CODES)
     except (KeyError, TypeError):
