@@ -40,7 +40,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -264,18 +264,18 @@ class VehicleProcess:
             f = self.faults[self.next_fault]
             self.radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             self.next_fault += 1
-        for f in runtime:
+        for cmd in runtime:
             try:
-                if f.get("hard"):
-                    targets = f.get("sysids")
+                if cmd.get("hard"):
+                    targets = cmd.get("sysids")
                     if targets is None or self.sysid in targets:
-                        self.close_v2v() if f["action"] == "kill" else self.open_v2v()
+                        self.close_v2v() if cmd["action"] == "kill" else self.open_v2v()
                 else:
-                    self.radio.apply(f["action"], f.get("from"), f.get("to"), float(f.get("loss") or 0.0),
-                                     float(f.get("latency_s") or 0.0))
+                    self.radio.apply(cmd["action"], cmd.get("from"), cmd.get("to"), float(cmd.get("loss") or 0.0),
+                                     float(cmd.get("latency_s") or 0.0))
             except (KeyError, TypeError, ValueError) as e:  # a bad command changes nothing
                 self.bad_ticks += 1
-                print(f"vehicle {self.sysid}: link command {f!r} ignored: {e}", file=sys.stderr, flush=True)
+                print(f"vehicle {self.sysid}: link command {cmd!r} ignored: {e}", file=sys.stderr, flush=True)
 
     def _next_tick(self, k: int, wait_s: float) -> tuple[dict[str, Any], dict[int, list[float]], dict[int, bool]] | None:
         """Tick ``k``'s inputs once they are all here: the tick, each live peer's true state at ``t_k`` and
@@ -349,7 +349,7 @@ class VehicleProcess:
             frames += self.encoder.heartbeat(MODE_CODES.get(res.mode, 0))
         for m in res.mode_changes:
             frames += self.encoder.statustext(m.text())
-        published = self.v2v is not None
+        sent = self.v2v is not None
         if self.v2v is not None:
             self.v2v.publish("v2v", frames)
             self.v2v_counts["sent"] += len(self.peers)
@@ -358,7 +358,7 @@ class VehicleProcess:
         x_next = self.sim.advance(res.command)
         return self._done_message(k, x_before, x_next, res.estimate, res.command, res.solution.u[0],
                                   res.solve_time_s, int(res.solution.iterations), res.mode, res.mode_changes,
-                                  published, len(inbox))
+                                  sent, len(inbox))
 
     def _done_message(self, k: int, x: Any, x_next: Any, x_est: Any, u: Any, u_solver: Any, solve_time_s: float,
                       iterations: int, mode: str | None, mode_changes: Sequence[Any], published: bool,
@@ -500,7 +500,7 @@ def _number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _int(v: Any) -> bool:
+def _int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
