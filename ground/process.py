@@ -173,7 +173,7 @@ class GroundProcess:
             if self.tlog is not None:  # and written here, the datagram's frames in one write (and syscall)
                 self.tlog.write_many(self._frames)
             self._frames = []
-            rejected: dict[tuple[str, int | None], int] = dict(self.tlm_decoder.rejected)
+            rejected: dict[tuple[str, int | None], int] = {key: n for key, n in self.tlm_decoder.rejected.items()}
             if self.gcs is not None:
                 self.gcs.on_telemetry(items)
         self.sup.on_telemetry(items, time.monotonic())
