@@ -228,9 +228,12 @@ def _endpoints_in(config: Any, key: str, fallback: Sequence[str]) -> tuple[str, 
     return tuple(str(ep) for ep in value) if isinstance(value, list) else tuple(fallback)
 
 
-CHANNEL_CAPACITY = 1 << 16
-"""Samples a subscriber's channel holds before zenoh's thread waits for ours to take some (never, in a flight:
-a vehicle receives a few dozen messages a tick)."""
+CHANNEL_CAPACITY = 1024
+"""Samples a subscriber's channel holds; when it is full zenoh's thread waits for ours to take some, which
+holds back the senders (every plane is published with congestion control BLOCK unless ``drop_planes``).
+About 20 ticks of a 50-vehicle fleet's messages on one plane: a lockstep flight never fills it. A real-time
+fleet too large for the machine does, and then stalls its senders rather than queueing without bound
+(with 65,536, 50 vehicles in real time on 2 cores grew to 190 MB of private memory each)."""
 
 RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
 """Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
