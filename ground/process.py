@@ -147,6 +147,9 @@ class GroundProcess:
     def on_done(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
+            if isinstance(msg, dict) and msg.get("hello") is True and set(msg) == {"sysid", "hello"} \
+                    and msg["sysid"] in self.ids:
+                return  # a vehicle's beat to its peers before the flight (vehicles/process.py)
             sysid, k = int(msg["sysid"]), int(msg["k"])
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1

@@ -740,6 +740,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         captured = att.stop_capture()
         t_fuzz = time.monotonic()
         templates = {k: [json.loads(d) for t, kk, d in captured if kk.startswith(k)] for k in ("sim/tick", "sim/done")}
+        templates["sim/done"] = [d for d in templates["sim/done"] if "hello" not in d]  # a beat before the flight
         old = [(kk, d) for t, kk, d in captured if t < t_fuzz - 1.0 and kk.split("/")[0] in ("v2v", "tlm")]
         assert templates["sim/tick"] and templates["sim/done"] and len(old) > 200, {k: len(v) for k, v in
                                                                                      templates.items()}
@@ -1084,3 +1085,12 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
         g.on_done(_done(s, 0, bad_ticks=s * 10))
     g.record()
     assert g.bad_ticks == {"1": 10, "2": 20, "3": 30}
+
+
+def test_the_ground_ignores_the_vehicles_hellos_and_refuses_anything_like_one(short_paper, tmp_path):
+    g = _ground(short_paper, tmp_path)
+    g.on_done(json.dumps({"sysid": 2, "hello": True}).encode())  # a vehicle's beat to its peers: not an error
+    assert g.sh.bad == 0 and not g.sh.done
+    for bad in ({"sysid": 9, "hello": True}, {"sysid": 2, "hello": True, "k": 3}, {"sysid": 2, "hello": 1}):
+        g.on_done(json.dumps(bad).encode())
+    assert g.sh.bad == 3 and not g.sh.done

@@ -154,3 +154,39 @@ def test_a_rejoin_answer_is_taken_only_by_the_process_that_asked(scenario):
     assert v.bad_ticks == 4 and v.inbox.rejoin is None
     v.on_tick(json.dumps({"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": x}).encode())
     assert v.inbox.rejoin == (5, x)
+
+
+class _Recorder:
+    """A bus that keeps what is published on it."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, bytes]] = []
+
+    def publish(self, plane: str, data: bytes) -> None:
+        self.sent.append((plane, data))
+
+
+def test_ready_only_once_every_peer_is_heard_on_v2v_and_on_the_sim_plane(scenario, capsys):
+    """The peers' tick-done messages cross the sim plane vehicle to vehicle: its links must be up too."""
+    from sitl_formation.messages.codec import Encoder
+
+    v = vehicle(scenario, lockstep=True)
+    v.bus, v.v2v = _Recorder(), _Recorder()  # type: ignore[assignment]
+    ready = b'{"sysid": 2}'
+    last_ready, last_beat = v._before_the_flight(ready, 0.0, 0.0)
+    planes = [p for p, _ in v.bus.sent]  # type: ignore[attr-defined]
+    assert planes == ["sim/done"] and json.loads(v.bus.sent[0][1]) == {"sysid": 2, "hello": True}  # type: ignore[attr-defined]
+    for peer in (1, 3):  # every v2v beat is in, but no sim-plane hello: not ready
+        v.on_v2v(Encoder(peer, 1, None).heartbeat(0))
+    v._before_the_flight(ready, last_ready, 0.0)
+    assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
+    v.on_peer_done(json.dumps({"sysid": 1, "hello": True}).encode())
+    v.on_peer_done(json.dumps({"sysid": 9, "hello": True}).encode())  # no such peer: refused, counted
+    v.on_peer_done(json.dumps({"sysid": 3, "hello": True, "k": 4}).encode())  # not a hello: refused, counted
+    assert v.heard_sim == {1} and v.bad_ticks == 2
+    v._before_the_flight(ready, last_ready, 0.0)
+    assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
+    v.on_peer_done(json.dumps({"sysid": 3, "hello": True}).encode())
+    v._before_the_flight(ready, last_ready, 0.0)
+    assert ("sim/ready", ready) in v.bus.sent and v.bad_ticks == 2  # type: ignore[attr-defined]
+    assert "READY" in capsys.readouterr().out

@@ -142,9 +142,11 @@ class VehicleProcess:
         self.bus: Bus | None = None
         self.stop = threading.Event()
         self.bad_ticks = 0
+        self._hello = json.dumps({"sysid": cfg.sysid, "hello": True}).encode()
         self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
         self.lockstep_timeouts = 0
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
+        self.heard_sim: set[int] = set()  # peers whose sim-plane hello reached us (their tick-done messages will)
 
     # --- network handlers (transport threads) -------------------------------------------
     def on_v2v(self, data: bytes) -> None:
@@ -196,6 +198,14 @@ class VehicleProcess:
         """A peer finished a tick: keep its true state after it (the radar's truth) and whether it sent v2v."""
         try:
             msg = json.loads(data)
+            if isinstance(msg, dict) and msg.get("hello") is True and set(msg) == {"sysid", "hello"} \
+                    and msg["sysid"] in self.peers:
+                with self.inbox.lock:  # a peer's beat before the flight (see _before_the_flight)
+                    if msg["sysid"] not in self.heard_sim:
+                        self.heard_sim.add(msg["sysid"])
+                        if self.inbox.wake is None:
+                            self.inbox.lock.notify_all()
+                return
             ok = _valid_peer_done(msg, self.peers, self.cfg.scenario.n_steps)
         except (ValueError, RecursionError, OverflowError):
             ok = False
@@ -392,13 +402,20 @@ class VehicleProcess:
         report of the first ticks is lost to a mesh still forming (Zenoh peers find each other through the
         rendezvous, asynchronously). Everyone beats until the flight starts, so a beat lost while a link
         was forming is sent again. Beats go around the radio model, which only ever sees reports.
+
+        The same goes for the sim plane, which the peers' tick-done messages cross from vehicle to vehicle
+        on the other bus (its own Zenoh session, with links of its own): a hello there (``{"sysid": s,
+        "hello": true}`` on ``sim/done``, which the ground ignores) from every peer. Without it, 50 vehicles
+        over Zenoh on 2 cores lost some peer's first tick-done message to a link not yet up, and waited for
+        it until the ground gave up on them.
         """
         now = time.monotonic()
-        if now - last_beat >= 0.1 and self.v2v is not None:
+        if now - last_beat >= 0.1 and self.v2v is not None and self.bus is not None:
             self.v2v.publish("v2v", self.encoder.heartbeat(0))
+            self.bus.publish("sim/done", self._hello)
             last_beat = now
         with self.inbox.lock:
-            mesh = set(self.peers) <= self.heard
+            mesh = set(self.peers) <= self.heard and set(self.peers) <= self.heard_sim
         if mesh and now - last_ready >= 0.5 and self.bus is not None:
             if last_ready == 0.0:
                 print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher
