@@ -102,20 +102,21 @@ def release_llvm_pages(library: str = LLVM_LIBRARY) -> float:
     return released / 1024.0
 
 
-def warm_up() -> None:
-    """Load (or compile) every kernel of a vehicle (``control.warmup``), releasing LLVM's pages as it goes.
+def warm_up(solver: str) -> None:
+    """Load (or compile) every kernel of a vehicle flying ``solver`` (``control.warmup``), releasing LLVM's
+    pages as it goes.
 
     In two parts, each followed by :func:`release_llvm_pages`: the tick's kernels first (numba compiles its
     runtime there), then the solver's. The peak of the start-up is then 137 MB, not 162 (a release after the
     whole warmup) or 143 (after loading libllvmlite and after the whole warmup). ``VehicleProcess.run``
-    calls ``control.warmup`` again: every kernel loaded, that takes about a millisecond.
+    calls ``control.warmup`` again for the same kernels: all loaded, that takes about a millisecond.
     """
     from sitl_formation._tick_warmup import warmup_tick
     from sitl_formation.control import warmup
 
     warmup_tick()
     release_llvm_pages()
-    warmup(tick=False)
+    warmup(tick=False, solvers=(solver,), helpers=False)
     release_llvm_pages()
 
 
@@ -148,7 +149,7 @@ def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None 
 
     signal.signal(signal.SIGTERM, stop_early)
     signal.signal(signal.SIGINT, stop_early)
-    warm_up()
+    warm_up(args.solver or sc.control.solver)
     rc = main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
     if on_flown is not None:
         on_flown(rc)

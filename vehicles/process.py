@@ -463,7 +463,7 @@ class VehicleProcess:
     def run(self) -> int:
         from sitl_formation.control import warmup
 
-        warmup()
+        warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
         self.bus.subscribe("sim/done", self.on_peer_done)

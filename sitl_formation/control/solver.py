@@ -151,13 +151,20 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-def warmup(separation: bool = True, tick: bool = True) -> None:
+SOLVERS = ("newton", "costate")
+
+
+def warmup(separation: bool = True, tick: bool = True, solvers: tuple[str, ...] = SOLVERS,
+           helpers: bool = True) -> None:
     """Compile (or load from the numba cache) every kernel once on a tiny problem.
 
     ``separation``: also the kernels with ``others`` (the separation term;
     without a disk cache they double the compile time, about 5 s more).
     ``tick``: also the kernels of the rest of a vehicle's tick (the EKFs, the
     plant, the reference path: :mod:`sitl_formation._tick_warmup`).
+    ``solvers``: the solvers whose kernels to load; ``helpers``: also the
+    kernels that only tests and benchmarks call on their own (a vehicle flies
+    one solver and needs no helper: 34 ms and 4 MB less at its start).
     """
     if tick:
         from sitl_formation._tick_warmup import warmup_tick
@@ -166,12 +173,14 @@ def warmup(separation: bool = True, tick: bool = True) -> None:
     x0 = np.array([20.0, 0.1, 0.0, 0.0])
     # one other vehicle close to the path (the separation term active), one row without a prediction
     others = np.array([[[4.0, 2.0], [np.nan, np.nan]]] * 4)
-    for solver in ("newton", "costate"):
+    for solver in solvers:
         prob = NMPTCProblem(horizon=3, solver=solver, max_iter=3, costate_max_iter=3)
         y_ref = np.column_stack([np.linspace(0.0, 6.0, 4), np.full(4, 1.0)])
         solve(prob, x0, y_ref, np.ones((3, 2)))
         if separation:
             solve(prob, x0, y_ref, np.ones((3, 2)), others)
+    if not helpers:
+        return
     prob = NMPTCProblem(horizon=3)
     n = prob.horizon
     u = np.zeros((n, 2))
