@@ -26,7 +26,7 @@ from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
+from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, is_hello, truth_values, valid_done
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
@@ -147,8 +147,7 @@ class GroundProcess:
     def on_done(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            if isinstance(msg, dict) and msg.get("hello") is True and set(msg) == {"sysid", "hello"} \
-                    and msg["sysid"] in self.ids:
+            if is_hello(msg, self.ids):
                 return  # a vehicle's beat to its peers before the flight (vehicles/process.py)
             sysid, k = int(msg["sysid"]), int(msg["k"])
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):

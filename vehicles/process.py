@@ -44,7 +44,7 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from sitl_formation.flightlog import MODE_CODES, valid_done
+from sitl_formation.flightlog import MODE_CODES, hello, is_hello, valid_done
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.model import IX, IY, plant_step
@@ -142,7 +142,7 @@ class VehicleProcess:
         self.bus: Bus | None = None
         self.stop = threading.Event()
         self.bad_ticks = 0
-        self._hello = json.dumps({"sysid": cfg.sysid, "hello": True}).encode()
+        self._hello = json.dumps(hello(cfg.sysid)).encode()
         self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
         self.lockstep_timeouts = 0
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
@@ -198,8 +198,7 @@ class VehicleProcess:
         """A peer finished a tick: keep its true state after it (the radar's truth) and whether it sent v2v."""
         try:
             msg = json.loads(data)
-            if isinstance(msg, dict) and msg.get("hello") is True and set(msg) == {"sysid", "hello"} \
-                    and msg["sysid"] in self.peers:
+            if is_hello(msg, self.peers):
                 with self.inbox.lock:  # a peer's beat before the flight (see _before_the_flight)
                     if msg["sysid"] not in self.heard_sim:
                         self.heard_sim.add(msg["sysid"])
@@ -415,7 +414,7 @@ class VehicleProcess:
             self.bus.publish("sim/done", self._hello)
             last_beat = now
         with self.inbox.lock:
-            mesh = set(self.peers) <= self.heard and set(self.peers) <= self.heard_sim
+            mesh = set(self.peers) <= self.heard & self.heard_sim
         if mesh and now - last_ready >= 0.5 and self.bus is not None:
             if last_ready == 0.0:
                 print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher
