@@ -40,10 +40,7 @@ class TlogWriter:
 
     def write(self, frame: bytes, stamp_us: int | None = None) -> None:
         """Write one frame (unbuffered: it is with the OS when this returns)."""
-        us = self._wall_us() if stamp_us is None else stamp_us
-        self._f.write(_STAMP.pack(us) + frame)
-        self.records += 1
-        self.maybe_sync()
+        self.write_many([frame], stamp_us)
 
     def write_many(self, frames: list[bytes], stamp_us: int | None = None) -> None:
         """Write frames received together (one datagram) as one write: each its own record, one stamp."""
