@@ -47,7 +47,7 @@ FIFO channel, and one thread per subscribed plane (started by ``subscribe``) tak
 plane's handlers, in arrival order. So a plane's handlers never run concurrently with each other, but those
 of two planes may (as over UDP, a thread per port). A channel rather than a callback: a callback runs Python
 on zenoh's thread, which must take the GIL for it and hand the message to a thread of ours anyway; from the
-channel our thread takes it directly (measured: 26 us of CPU a message by callback, 11 us by channel).
+channel our thread takes it directly (receiver CPU a message, measured: 26-35 us by callback, 8-11 us by channel).
 
 Zenoh pub/sub does not buffer: a message published before the subscriber's
 declaration has reached the publisher is not delivered. Use
