@@ -309,6 +309,28 @@ def test_impossible_values_are_rejected(x, u):
     assert len(got) == 2  # LOCAL_POSITION_NED and ATTITUDE are passed on for the boundary to judge
 
 
+def test_a_decoder_that_takes_only_some_ids_passes_over_the_rest_unchecked():
+    """A vehicle reads only the plan parts and HEARTBEATs of its peers: the same reports and beats as a full
+    decoder, the state frames passed over (a forged one too: it changes nothing), a forged plan part refused."""
+    from sitl_formation.messages.codec import PEER_IDS
+
+    rng = np.random.default_rng(9)
+    clock = FakeClock()
+    enc = Encoder(2, key=KEY, link_id=2, wall_clock=clock)
+    data = b"".join(enc.report(make_report(rng, time_ms=100 * k)) + enc.heartbeat(1) for k in range(1, 4))
+    full, some = Decoder(KEY, own_sysid=1, wall_clock=clock), Decoder(KEY, own_sysid=1, wall_clock=clock, only=PEER_IDS)
+    got_full, got_some = full.feed(data), some.feed(data)
+    assert [same_bits(a, b) for a, b in zip(reports(got_full), reports(got_some))] == [True] * 3
+    assert [i for i in got_some if isinstance(i, HeartbeatDecoded)] == [i for i in got_full if isinstance(i, HeartbeatDecoded)]
+    assert len(got_full) == 3 * 4 and len(got_some) == 3 * 2  # the full one also returns LPN and ATTITUDE frames
+    assert some.passed_over == 3 * 2 and full.passed_over == 0 and not some.rejected and not full.rejected
+    forger = Encoder(2, key=bytes(32), link_id=2, wall_clock=clock)  # the wrong key
+    lpn, att, *plan = frames_of(forger.report(make_report(rng, time_ms=500)))
+    assert some.feed(lpn + att) == [] and some.passed_over == 3 * 2 + 2 and not some.rejected
+    assert some.feed(b"".join(plan)) == [] and some.rejected == {("bad_signature", 2): len(plan)}
+    assert sum(full.rejected.values()) == 0 and full.feed(lpn) == [] and full.rejected == {("bad_signature", 2): 1}
+
+
 def test_own_sysid_is_refused():
     dec = Decoder(own_sysid=2)
     rng = np.random.default_rng(5)

@@ -77,7 +77,7 @@ import math
 import struct
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -242,6 +242,9 @@ if _DFA.cls.ordered_fieldnames[-1] != "data" or _DFA_DATA.stop - _DFA_DATA.start
     raise RuntimeError(f"unexpected DEBUG_FLOAT_ARRAY layout {_DFA.struct.format!r}")
 _HB = _Layout(mavlink2.MAVLink_heartbeat_message)
 _HB_CUSTOM_MODE, _HB_TYPE = _HB.at("custom_mode"), _HB.at("type")
+PEER_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT))
+"""What a vehicle takes of its peers' frames (``Decoder(only=PEER_IDS)``): the plan parts a report is made
+of (they carry its estimate too) and HEARTBEAT; LOCAL_POSITION_NED and ATTITUDE are for MAVLink tools."""
 _FAST_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT, _ID_LPN, _ID_ATTITUDE))
 """The hot types: DEBUG_FLOAT_ARRAY and HEARTBEAT are read here; LOCAL_POSITION_NED and ATTITUDE
 (and DEBUG_FLOAT_ARRAYs of other names), which nothing here reads, become an :class:`OtherDecoded`
@@ -786,6 +789,11 @@ class Decoder:
     with the raw bytes of every frame that passed all checks (e.g. to log it).
     ``pymavlink_decode``: have pymavlink check the CRC of and decode every frame
     (the reference path the fast one is tested against; slower, same results).
+    ``only``: the message ids to take; a whole, CRC-valid frame of any other id is
+    passed over (counted in :attr:`passed_over`, not in :attr:`rejected`) without
+    its signature checked or its payload decoded: it changes nothing. A receiver
+    that uses a few of the frames it gets (a vehicle on v2v: the plan and the
+    HEARTBEAT) saves the rest of the work.
     """
 
     def __init__(
@@ -799,8 +807,11 @@ class Decoder:
         max_pending_plans: int = MAX_PENDING_PLANS,
         on_frame: Callable[[bytes], None] | None = None,
         pymavlink_decode: bool = False,
+        only: Collection[int] | None = None,
     ) -> None:
         self.rejected: Counter[tuple[Reason, int | None]] = Counter()
+        self.passed_over = 0
+        self._only = frozenset(only) if only is not None else None
         self.on_frame = on_frame
         self.own_sysid = own_sysid
         self._stream = stream
@@ -891,6 +902,10 @@ class Decoder:
 
     def _frame(self, frame: bytes, out: list[Decoded]) -> None:
         """Check and take one whole, CRC-valid frame."""
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        if self._only is not None and msg_id not in self._only:
+            self.passed_over += 1
+            return
         sysid, compid = frame[5], frame[6]
         if sysid == self.own_sysid:  # never for own_sysid None
             self.rejected[("own_sysid", sysid)] += 1
@@ -902,7 +917,6 @@ class Decoder:
             if reason is not None:
                 self.rejected[(reason, sysid)] += 1
                 return
-        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         item: Decoded | Reason | None
         if self._fast and msg_id in _FAST_IDS:
             # Nothing here can fail on a whole, CRC-valid frame.
