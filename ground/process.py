@@ -1,14 +1,18 @@
 """The ground process: clock master, logger, and the run folder's author.
 
 It issues the ticks (lockstep: tick ``k`` once every live vehicle finished tick
-``k - LOCKSTEP_LEAD``, the vehicles keeping the step among themselves; real time:
-at 10 Hz of the wall clock), each naming the live vehicles and carrying the runtime
-link faults from ``sitl-formation link`` (the scenario's schedule is applied by the
-vehicles themselves). The vehicles' tick-done messages carry their true states to
-each other (what the radars see) and to the ground, which records every telemetry
-frame and every vehicle's true state to ``flight.tlog``, link and mode events to
-``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
-``simulate``'s), ``table1.md`` and the figures.
+``k - 1``; real time: at 10 Hz of the wall clock), each naming the live vehicles,
+carrying the runtime link faults from ``sitl-formation link`` (the scenario's
+schedule is applied by the vehicles themselves) and relaying every live vehicle's
+true state from its latest tick-done message (lockstep: of tick ``k - 1``), which
+is what the radars see. It records every telemetry frame and every vehicle's true
+state to ``flight.tlog``, link and mode events to ``events.jsonl``, and at the end
+writes ``summary.json`` (the same figures as ``simulate``'s), ``table1.md`` and the
+figures.
+
+Relaying the truth costs each tick one hop through the ground, and saves every
+vehicle the tick-done messages of all its peers: with N vehicles, the sim plane
+carries 2N messages a tick instead of N².
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, is_hello, truth_values, valid_done
+from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
@@ -66,6 +70,7 @@ class _Shared:
     # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
     # with N vehicles, not N wake-ups a tick.
     done_count: dict[int, int] = field(default_factory=dict)  # k -> vehicles whose tick-done of k is here
+    latest: dict[int, int] = field(default_factory=dict)  # sysid -> its latest tick done
     wake: tuple[int, int] | None = None  # (k, n): wake once n tick-done messages of tick k are here; None: any
 
     def wait(self, wake: tuple[int, int] | None, timeout_s: float) -> None:
@@ -147,8 +152,6 @@ class GroundProcess:
     def on_done(self, data: bytes) -> None:
         try:
             msg = json.loads(data)
-            if is_hello(msg, self.ids):
-                return  # a vehicle's beat to its peers before the flight (vehicles/process.py)
             sysid, k = int(msg["sysid"]), int(msg["k"])
         except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
             self.sh.bad += 1
@@ -162,6 +165,8 @@ class GroundProcess:
             if k not in ticks:
                 sh.done_count[k] = sh.done_count.get(k, 0) + 1
             ticks[k] = msg
+            if k > sh.latest.get(sysid, -1):
+                sh.latest[sysid] = k
             if sh.wake is None or (sh.wake[0] == k and sh.done_count[k] >= sh.wake[1]):
                 sh.lock.notify_all()
         self.sup.on_done(msg)
@@ -334,7 +339,7 @@ class GroundProcess:
         sc = self.sc
         lockstep = self.cfg.clock == "lockstep"
         clock: LockstepClock | RealTimeClock
-        clock = LockstepClock(self.ids, lead=LOCKSTEP_LEAD) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
+        clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
         self.issued: dict[int, dict[str, Any]] = {}
         for f in sc.faults:
             self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
@@ -342,11 +347,11 @@ class GroundProcess:
         wall0 = self.wall0 = time.monotonic()
         last_print = wall0
         for k in range(self.start_k, self.n + 1):
-            # wait until tick k may go out (lockstep: every live vehicle finished k - lead; at the end, the last tick)
+            # wait until tick k may go out (lockstep: every live vehicle finished k - 1, also after the last tick)
             if lockstep:
                 assert isinstance(clock, LockstepClock)
-                self._await_lockstep(k - LOCKSTEP_LEAD if k < self.n else self.n - 1, clock)
-                self.issued = {j: t for j, t in self.issued.items() if j >= k - LOCKSTEP_LEAD}
+                self._await_lockstep(k - 1, clock)
+                self.issued = {j: t for j, t in self.issued.items() if j >= k - 1}
             elif k > self.start_k:
                 with self.sh.lock:
                     while not self.stop.is_set():
@@ -362,8 +367,8 @@ class GroundProcess:
             t_ms = k * self.tick_ms
             for e in self.sup.advance(t_ms, time.monotonic()):
                 self.event(e.pop("event"), **e)
-            tick = {"k": k, "t_ms": t_ms, "live": [s for s in self.ids if s not in self.lost],
-                    "faults": self._drain_ctl(t_ms)}
+            live = [s for s in self.ids if s not in self.lost]
+            tick = {"k": k, "t_ms": t_ms, "live": live, "faults": self._drain_ctl(t_ms), "truth": self._truth(k, live)}
             self.issued[k] = tick
             assert self.bus is not None
             self.bus.publish("sim/tick", json.dumps(tick).encode())
@@ -379,6 +384,22 @@ class GroundProcess:
         self.clock_obj = clock
         self.last_t_ms = min(k, self.n) * self.tick_ms
         return 0 if not self.stop.is_set() else 1
+
+    def _truth(self, k: int, live: list[int]) -> list[list[Any]]:
+        """The true states the radars see in tick ``k``: ``[sysid, V, psi, x, y, published]`` per live vehicle,
+        from its tick-done message of tick ``k - 1`` (lockstep; real time: its latest), ``published`` saying
+        whether it sent v2v in that tick; at the flight's first tick, the scenario's initial states. A vehicle
+        whose state the ground does not know (attached to a flight under way, not heard yet) has no row."""
+        rows: list[list[Any]] = []
+        with self.sh.lock:
+            for s in live:
+                j = k - 1 if self.cfg.clock == "lockstep" else self.sh.latest.get(s)
+                done = self.sh.done.get(s, {}).get(j) if j is not None else None
+                if done is not None:
+                    rows.append([s, *done["x_next"], done["published"]])
+                elif k == 0:
+                    rows.append([s, *(float(v) for v in initial_state(self.sc, s)), False])
+        return rows
 
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors."""
@@ -509,13 +530,6 @@ def _preload_reporting() -> None:
 
     import sitl_formation.report  # noqa: F401
 
-
-LOCKSTEP_LEAD = 10
-"""Lockstep: the ground hands out tick ``k`` once every live vehicle finished tick ``k - 10``; the vehicles
-start it only once every live peer finished ``k - 1`` (``vehicles/process.py``). The ground's logging and
-supervision then run beside the flight instead of between its ticks, and a ground a few ticks behind
-(the CPU is shared) does not stall the vehicles (with a lead of 3 they waited for its ticks ~200 times in
-a 1500-tick Zenoh flight)."""
 
 MAX_LATENCY_S = 1e6
 """The largest link latency a runtime command may ask for (its ms must stay a finite float)."""

@@ -91,18 +91,6 @@ def valid_done(msg: Any) -> bool:
         return False
 
 
-def hello(sysid: int) -> dict[str, Any]:
-    """A vehicle's beat on ``sim/done`` before the flight, for its peers to know the sim plane reaches them."""
-    return {"sysid": sysid, "hello": True}
-
-
-def is_hello(msg: Any, senders: Sequence[int]) -> bool:
-    """Whether ``msg`` is exactly a :func:`hello` from one of ``senders`` (a sequence: a JSON value of any type
-    is looked up in it without error); anything else is a tick-done message, to be checked as one."""
-    return (isinstance(msg, dict) and msg.get("hello") is True and set(msg) == {"sysid", "hello"}
-            and msg["sysid"] in senders)
-
-
 def truth_values(done: Mapping[str, Any]) -> list[float]:
     """The :data:`TRUTH_FIELDS` of one vehicle's tick-done message."""
     return [

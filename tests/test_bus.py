@@ -36,7 +36,7 @@ PROBE = b"\xffprobe"
 END = b"\xffend"
 VEHICLES = (1, 2, 3)
 RECEIVES = {  # what each role subscribes to (the UDP layout routes exactly these)
-    "vehicle": ("v2v", "cmd", "sim/tick", "sim/done"),
+    "vehicle": ("v2v", "cmd", "sim/tick"),
     "ground": ("tlm", "sim/done", "sim/ready", "sim/ctl"),
     "monitor": ("sim/status",),
 }
@@ -214,7 +214,7 @@ ROUTES = [  # publisher, plane, the subscribers it must reach
     (GROUND_SYSID, "cmd", [1, 2, 3]),
     (GROUND_SYSID, "sim/tick", [1, 2, 3]),
     (1, "tlm", [GROUND_SYSID]),
-    (2, "sim/done", [GROUND_SYSID, 1, 3]),
+    (2, "sim/done", [GROUND_SYSID]),
     (3, "sim/ready", [GROUND_SYSID]),
     (CLI_SYSID, "sim/ctl", [GROUND_SYSID]),
     (GROUND_SYSID, "sim/status", [MONITOR_SYSID]),
@@ -444,7 +444,7 @@ def test_udp_garbage_is_dropped_and_counted_on_every_port(uworld: UdpWorld) -> N
     v1.publish("tlm", END)
     g.publish("cmd", END)
     v1.publish("v2v", END)
-    for key in [(GROUND_SYSID, "sim/done"), (GROUND_SYSID, "tlm"), (2, "cmd"), (2, "v2v"), (2, "sim/done")]:
+    for key in [(GROUND_SYSID, "sim/done"), (GROUND_SYSID, "tlm"), (2, "cmd"), (2, "v2v")]:
         assert recs[key].until_end() == [], f"garbage reached {key}"
     assert all(r.empty() for r in recs.values())
     expected = {"bad header": 4, "wrong run id": 1, "bad sender": 1, "wrong plane": 1, "unknown source": 7}

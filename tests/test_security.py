@@ -46,7 +46,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -264,15 +263,21 @@ class Attacker:
         self.session.close()
 
 
-def _frames_in(bundle: bytes) -> int:
-    """How many whole MAVLink 2 frames a genuine bundle (frames back to back) holds."""
-    i = n = 0
+def _frames(bundle: bytes) -> list[bytes]:
+    """The whole MAVLink 2 frames of a genuine bundle (frames back to back)."""
+    i, out = 0, []
     while i + 10 <= len(bundle):
         assert bundle[i] == 0xFD
-        i += 12 + bundle[i + 1] + (13 if bundle[i + 2] & 1 else 0)
-        n += 1
+        n = 12 + bundle[i + 1] + (13 if bundle[i + 2] & 1 else 0)
+        out.append(bundle[i : i + n])
+        i += n
     assert i == len(bundle)
-    return n
+    return out
+
+
+def _frames_in(bundle: bytes) -> int:
+    """How many whole MAVLink 2 frames a genuine bundle holds."""
+    return len(_frames(bundle))
 
 
 def _monitor_snapshot(run_id: str) -> dict[str, Any]:
@@ -288,7 +293,7 @@ def _monitor_snapshot(run_id: str) -> dict[str, Any]:
 def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights):
     """Frames claiming the leader, 100 km away, signed with a wrong key, at 20 Hz on v2v and tlm."""
     from sitl_formation.messages import PeerReport
-    from sitl_formation.messages.codec import Decoder, Encoder, OtherDecoded
+    from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, OtherDecoded
     from sitl_formation.tlog import read_tlog
 
     fleet_key = secrets.token_bytes(32)
@@ -354,8 +359,10 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
         assert [(m["t_s"], m["mode"]) for m in v["mode_changes"]] == [(0.0, "lost"), (0.1, "comm")], v
     sup = s["supervisor"]
     n = per_message * sent
-    # The leader's own bus drops samples on its own key; each wingman's decoder refuses every frame.
-    assert sup["refused_by_vehicle"] == {"1": 0, "2": n, "3": n}, (sup, sent)
+    # The leader's own bus drops samples on its own key; each wingman's decoder refuses every frame it reads
+    # (the plan parts; the state frames, which no vehicle reads, it passes over unchecked); the ground, every one.
+    read = sum(fr[7] | fr[8] << 8 | fr[9] << 16 in PEER_IDS for fr in _frames(forged(0))) * sent
+    assert read == n // 2 and sup["refused_by_vehicle"] == {"1": 0, "2": read, "3": read}, (sup, sent)
     assert sup["rejected_by_sender"] == {"1": {"bad_signature": n}}, (sup, sent)
     assert sup["unknown_senders"] == {} and sup["lost_vehicles"] == []
     # and nothing of the forger reached the tlog
@@ -565,6 +572,10 @@ def _tick_mutations(n_steps: int) -> list[tuple[str, Any]]:
         ("live", {}), ("live", "x"), ("live", None), ("live", [1, 2, "3"]), ("live", [1.0, 2, 3]),
         ("live", [True, 2, 3]), ("live", [[1], 2, 3]), ("live", [NAN]), ("live", _MISSING),
         ("faults", {}), ("faults", "x"), ("faults", [1]), ("faults", [None]), ("faults", [[{"action": "kill"}]]),
+        ("truth", None), ("truth", {}), ("truth", "x"), ("truth", [[1, NAN, 0, 0, 0, True]]),
+        ("truth", [[1, 25, 0, 0, BIG, True]]), ("truth", [[9, 25, 0, 0, 0, True]]), ("truth", [[1, 25, 0, 0, 0, 1]]),
+        ("truth", [[1, 25, 0, 0]]), ("truth", [[1, 25, 0, 0, 0, True]] * 2), ("truth", [["1", 25, 0, 0, 0, True]]),
+        ("truth", _MISSING),
     ]
 
 
@@ -678,7 +689,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
     from pymavlink.dialects.v20 import common as mavlink2
 
     from sitl_formation.launch import free_udp_base
-    from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, OtherDecoded, ReportDecoded, \
+    from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, OtherDecoded, ReportDecoded, \
         StatusDecoded
     from sitl_formation.scenario import load_scenario
     from sitl_formation.tlog import read_tlog
@@ -740,7 +751,6 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         captured = att.stop_capture()
         t_fuzz = time.monotonic()
         templates = {k: [json.loads(d) for t, kk, d in captured if kk.startswith(k)] for k in ("sim/tick", "sim/done")}
-        templates["sim/done"] = [d for d in templates["sim/done"] if "hello" not in d]  # a beat before the flight
         old = [(kk, d) for t, kk, d in captured if t < t_fuzz - 1.0 and kk.split("/")[0] in ("v2v", "tlm")]
         assert templates["sim/tick"] and templates["sim/done"] and len(old) > 200, {k: len(v) for k, v in
                                                                                      templates.items()}
@@ -845,7 +855,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         assert v["formation_error_max_m"] < 30.0, v
 
     # the counts, exactly: local decoders with each receiver's settings, fed what each one was sent
-    local = {v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall) for v in SYSIDS}
+    local = {v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall, only=PEER_IDS) for v in SYSIDS}  # as they read
     logged: list[bytes] = []
     ground = Decoder(key, own_sysid=255, wall_clock=lambda: fuzz_wall, on_frame=logged.append)
     replayed = dict.fromkeys((*SYSIDS, 255), 0)
@@ -854,8 +864,8 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         if plane == "v2v":
             for v in SYSIDS:
                 if v != sysid:  # the vehicle's bus drops its own key
-                    if kind == "replay":
-                        replayed[v] += _frames_in(data)
+                    if kind == "replay":  # refused as replays: the frames it reads (the others it passes over)
+                        replayed[v] += sum(fr[7] | fr[8] << 8 | fr[9] << 16 in PEER_IDS for fr in _frames(data))
                     else:
                         local[v].feed(data)
         elif plane == "tlm":
@@ -880,9 +890,8 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
 
     sim = s["messages"]["sim"]
     assert sim["rejected"] == N_DONE + N_READY + N_CTL, sim
-    # every vehicle refused every tick, and every peer's tick-done message that reached it (not its own)
-    done_from = Counter(sender for plane, sender, _, _ in plan if plane == "sim/done")
-    assert sim.get("rejected_by_vehicle") == {str(v): N_TICK + N_DONE - done_from[v] for v in SYSIDS}, sim
+    # every vehicle refused every tick (the tick-done messages go to the ground only)
+    assert sim.get("rejected_by_vehicle") == {str(v): N_TICK for v in SYSIDS}, sim
 
     g = s["gcs"]
     local_gcs = Decoder()
@@ -1063,21 +1072,9 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
     for m in bad:
         v.on_tick(json.dumps(m).encode())
     assert v.bad_ticks == len(bad) and not v.inbox.ticks
-    v.on_tick(json.dumps({"k": short_paper.n_steps - 1, "live": live}).encode())
+    v.on_tick(json.dumps({"k": short_paper.n_steps - 1, "live": live, "truth": []}).encode())
     v.on_tick(b'{"k": -1, "stop": true}')
     assert list(v.inbox.ticks) == [short_paper.n_steps - 1] and v.inbox.stop
-    # a peer's true state is the radar's truth: a tick-done message the ground would refuse is refused here too,
-    # and so is one that names this vehicle, a sysid not in the fleet or a tick not in the flight
-    bad_peer = [json.loads(_done(1, 1, x_next=[BIG, 0, 0, 0])), json.loads(_done(1, 1, x_next=[NAN, 0, 0, 0])),
-                json.loads(_done(1, 1, x_next=[0, 0, 0])), json.loads(_done(1, 1, published=1)),
-                json.loads(_done(1, 1, iterations="7")), json.loads(_done(2, 1)), json.loads(_done(9, 1)),
-                json.loads(_done(1, short_paper.n_steps)), [1, 2, 3]]
-    for m in bad_peer:
-        v.on_peer_done(json.dumps(m).encode())
-    v.on_peer_done(b"\xff not json")
-    assert v.bad_ticks == len(bad) + len(bad_peer) + 1 and not v.inbox.states
-    v.on_peer_done(_done(1, 1))
-    assert v.inbox.states == {1: {1: ([25.0, 0.0, 3.0, 2.0], True)}}
     # the ground reports each vehicle's refused ticks (they were counted, and shown nowhere)
     g = _ground(short_paper, tmp_path)
     g.wall_s = 0.0
@@ -1087,10 +1084,3 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
     assert g.bad_ticks == {"1": 10, "2": 20, "3": 30}
 
 
-def test_the_ground_ignores_the_vehicles_hellos_and_refuses_anything_like_one(short_paper, tmp_path):
-    g = _ground(short_paper, tmp_path)
-    g.on_done(json.dumps({"sysid": 2, "hello": True}).encode())  # a vehicle's beat to its peers: not an error
-    assert g.sh.bad == 0 and not g.sh.done
-    for bad in ({"sysid": 9, "hello": True}, {"sysid": 2, "hello": True, "k": 3}, {"sysid": 2, "hello": 1}):
-        g.on_done(json.dumps(bad).encode())
-    assert g.sh.bad == 3 and not g.sh.done

@@ -26,89 +26,86 @@ def vehicle(scenario: Any, lockstep: bool) -> VehicleProcess:
     return VehicleProcess(VehicleConfig(scenario, 2, spec, None, lockstep_wait_s=5.0 if lockstep else 0.0))
 
 
-def tick(v: VehicleProcess, k: int, live: list[int] = SYSIDS) -> None:
-    v.on_tick(json.dumps({"k": k, "t_ms": 100 * k, "live": live, "faults": []}).encode())
+def tick(v: VehicleProcess, k: int, live: list[int] = SYSIDS, truth: list[list[Any]] | None = None) -> None:
+    rows = [[s, 25.0, 0.0, float(k), float(s), True] for s in live] if truth is None else truth
+    v.on_tick(json.dumps({"k": k, "t_ms": 100 * k, "live": live, "faults": [], "truth": rows}).encode())
 
 
-def done(v: VehicleProcess, sysid: int, k: int, y: float, published: bool = True) -> None:
-    msg = {"sysid": sysid, "k": k, "x": [25.0, 0.0, 0.0, y], "x_next": [25.0, 0.0, 0.0, y],
-           "x_est": [25.0, 0.0, 0.0, y], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 1e-4,
-           "iterations": 3, "mode": "comm", "mode_changes": [], "published": published, "delivered": 2,
-           "rejected": 0, "v2v": {"sent": 2, "delivered": 2, "dropped": 0}, "lockstep_timeouts": 0, "bad_ticks": 0}
-    v.on_peer_done(json.dumps(msg).encode())
-    assert v.bad_ticks == 0
-
-
-def test_tick_zero_sees_every_peer_at_its_initial_state(scenario):
+def test_the_tick_brings_the_live_peers_true_states_and_whether_they_sent(scenario):
     v = vehicle(scenario, lockstep=True)
-    tick(v, 0)
+    x1, x3 = [float(x) for x in initial_state(scenario, 1)], [float(x) for x in initial_state(scenario, 3)]
+    tick(v, 0, truth=[[1, *x1, False], [2, 1.0, 2.0, 3.0, 4.0, False], [3, *x3, False]])
     got = v._next_tick(0, 1.0)
-    assert got is not None
+    assert got is not None and v.bad_ticks == 0
     t, truth, published = got
-    assert t["k"] == 0 and published == {1: False, 3: False}
-    assert truth == {p: [float(x) for x in initial_state(scenario, p)] for p in (1, 3)}
-
-
-def test_lockstep_tick_waits_for_every_live_peer_to_finish_the_one_before(scenario):
-    v = vehicle(scenario, lockstep=True)
-    tick(v, 5)
-    assert v._next_tick(5, 0.05) is None  # no peer has finished tick 4
-    done(v, 1, 4, 10.0)
-    done(v, 3, 3, 99.0)  # an older tick of peer 3 is not enough
-    assert v._next_tick(5, 0.05) is None
-    assert v._next_tick(4, 0.05) is None  # and tick 4 itself has not come from the ground
-    done(v, 3, 4, 30.0, published=False)
+    assert t["k"] == 0 and truth == {1: x1, 3: x3} and published == {1: False, 3: False}  # not its own row
+    tick(v, 5, truth=[[1, 25.0, 0.0, 0.0, 10.0, True], [3, 25.0, 0.0, 0.0, 30.0, False]])
     t, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
     assert t["k"] == 5 and truth == {1: [25.0, 0.0, 0.0, 10.0], 3: [25.0, 0.0, 0.0, 30.0]}
     assert published == {1: True, 3: False}
 
 
-def test_lockstep_wait_ends_when_the_ground_reissues_the_tick_without_a_lost_peer(scenario):
+def test_lockstep_waits_for_exactly_its_tick(scenario):
     v = vehicle(scenario, lockstep=True)
-    tick(v, 7)
-    done(v, 1, 6, 10.0)
+    tick(v, 4)
+    tick(v, 6)
+    assert v._next_tick(5, 0.05) is None  # neither an earlier nor a later tick will do
     result: list[Any] = []
-    waiter = threading.Thread(target=lambda: result.append(v._next_tick(7, 5.0)))
+    waiter = threading.Thread(target=lambda: result.append(v._next_tick(5, 5.0)))
     waiter.start()
     time.sleep(0.05)
-    assert not result  # still waiting for peer 3
-    tick(v, 7, live=[1, 2])  # the ground gave up on 3
+    assert not result
+    tick(v, 5)
     waiter.join(2.0)
-    assert result and result[0] is not None
-    assert set(result[0][1]) == {1}
+    assert result and result[0] is not None and result[0][0]["k"] == 5
+
+
+def test_a_reissued_tick_without_a_lost_peer_replaces_the_first(scenario):
+    v = vehicle(scenario, lockstep=True)
+    tick(v, 7)
+    tick(v, 7, live=[1, 2], truth=[[1, 25.0, 0.0, 0.0, 1.0, True], [3, 25.0, 0.0, 0.0, 3.0, True]])  # gave up on 3
+    t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
+    assert t["live"] == [1, 2] and set(truth) == {1} and published == {1: True}  # a row of a vehicle not live: unseen
 
 
 def test_lockstep_wait_ends_on_stop(scenario):
     v = vehicle(scenario, lockstep=True)
-    tick(v, 3)
     v.on_tick(b'{"k": -1, "stop": true}')
     assert v._next_tick(3, 5.0) is None and v.inbox.stop
 
 
-def test_real_time_takes_the_next_tick_and_each_peers_latest_state(scenario):
+def test_real_time_takes_the_next_tick_and_waits_for_no_report(scenario):
     v = vehicle(scenario, lockstep=False)
     tick(v, 3)  # a tick from the past (a replay): never flown again
     tick(v, 9)
-    tick(v, 8)
-    done(v, 1, 5, 10.0)
-    done(v, 1, 6, 11.0)
-    t, truth, _ = v._next_tick(7, 0.05)  # type: ignore[misc]
-    assert t["k"] == 8
-    assert truth[1] == [25.0, 0.0, 0.0, 11.0]
-    assert truth[3] == [float(x) for x in initial_state(scenario, 3)]  # never heard of: where it started
+    tick(v, 8, live=[1, 2, 3], truth=[[1, 25.0, 0.0, 0.0, 11.0, True]])  # 3 not heard yet by this ground
+    t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
+    assert t["k"] == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
     v._forget_before(8)
-    assert list(v.inbox.ticks) == [9] and list(v.inbox.states[1]) == [6]
+    assert list(v.inbox.ticks) == [9]
 
 
-def test_lockstep_forgets_what_no_later_tick_needs(scenario):
+def test_lockstep_forgets_the_ticks_flown(scenario):
     v = vehicle(scenario, lockstep=True)
     for k in (4, 5, 6):
         tick(v, k)
-        done(v, 1, k - 1, float(k))
-        done(v, 3, k - 1, float(k))
     v._forget_before(5)
     assert sorted(v.inbox.ticks) == [6]
-    assert sorted(v.inbox.states[1]) == [4, 5] and sorted(v.inbox.states[3]) == [4, 5]
+
+
+@pytest.mark.parametrize("rows", [
+    None, {}, "x", [[2, 1.0, 2.0, 3.0, 4.0]], [[2, 1.0, 2.0, 3.0, 4.0, 1]], [[9, 1.0, 2.0, 3.0, 4.0, True]],
+    [[2.0, 1.0, 2.0, 3.0, 4.0, True]], [[True, 1.0, 2.0, 3.0, 4.0, True]], [[2, 1.0, "2", 3.0, 4.0, True]],
+    [[2, 1.0, 2.0, 3.0, 1e999, True]], [[2, 1.0, 2.0, 3.0, True, True]], [[1, 1.0, 2.0, 3.0, 4.0, True]] * 2,
+    [[s, 1.0, 2.0, 3.0, 4.0, True] for s in (1, 2, 3, 1)], [{"sysid": 1}], [[1, 1.0, 2.0, 3.0, 4.0, True, 0]],
+])
+def test_a_tick_with_a_bad_truth_is_refused_and_counted(scenario, rows):
+    v = vehicle(scenario, lockstep=True)
+    msg = {"k": 2, "t_ms": 200, "live": SYSIDS, "faults": []}
+    if rows is not None:
+        msg["truth"] = rows
+    v.on_tick(json.dumps(msg).encode())
+    assert v.bad_ticks == 1 and not v.inbox.ticks
 
 
 def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario):
@@ -122,18 +119,18 @@ def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario)
     got = v._next_tick(5, 2.0)
     assert got is not None and time.monotonic() - t0 >= SELF_PACE_GRACE_S * 0.9
     tick_, truth, _ = got
-    assert tick_ == {"k": 5, "t_ms": 500, "live": [1, 2], "faults": []} and set(truth) == {1}
+    assert tick_ == {"k": 5, "t_ms": 500, "live": [1, 2], "faults": [], "truth": []} and truth == {}  # no simulator
     assert v.self_paced == 1
 
 
 def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(scenario):
     v = vehicle(scenario, lockstep=False)
     fault = {"action": "kill", "from": None, "to": None}
-    v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault]}).encode())
+    v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     v._forget_before(4)  # tick 4 was flown on the own clock first
     assert v.late_faults == [fault] and not v.inbox.ticks
     lock = vehicle(scenario, lockstep=True)  # in lockstep an old tick is a repeat of one flown: nothing carried
-    lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault]}).encode())
+    lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     lock._forget_before(4)
     assert lock.late_faults == []
 
@@ -166,27 +163,52 @@ class _Recorder:
         self.sent.append((plane, data))
 
 
-def test_ready_only_once_every_peer_is_heard_on_v2v_and_on_the_sim_plane(scenario, capsys):
-    """The peers' tick-done messages cross the sim plane vehicle to vehicle: its links must be up too."""
+def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
     from sitl_formation.messages.codec import Encoder
 
     v = vehicle(scenario, lockstep=True)
     v.bus, v.v2v = _Recorder(), _Recorder()  # type: ignore[assignment]
     ready = b'{"sysid": 2}'
     last_ready, last_beat = v._before_the_flight(ready, 0.0, 0.0)
-    planes = [p for p, _ in v.bus.sent]  # type: ignore[attr-defined]
-    assert planes == ["sim/done"] and json.loads(v.bus.sent[0][1]) == {"sysid": 2, "hello": True}  # type: ignore[attr-defined]
-    for peer in (1, 3):  # every v2v beat is in, but no sim-plane hello: not ready
-        v.on_v2v(Encoder(peer, 1, None).heartbeat(0))
+    assert not v.bus.sent and [p for p, _ in v.v2v.sent] == ["v2v"]  # type: ignore[attr-defined]  # a beat
+    v.on_v2v(Encoder(1, 1, None).heartbeat(0))
+    v.on_v2v(Encoder(9, 1, None).heartbeat(0))  # no such peer
     v._before_the_flight(ready, last_ready, 0.0)
     assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
-    v.on_peer_done(json.dumps({"sysid": 1, "hello": True}).encode())
-    v.on_peer_done(json.dumps({"sysid": 9, "hello": True}).encode())  # no such peer: refused, counted
-    v.on_peer_done(json.dumps({"sysid": 3, "hello": True, "k": 4}).encode())  # not a hello: refused, counted
-    assert v.heard_sim == {1} and v.bad_ticks == 2
+    v.on_v2v(Encoder(3, 1, None).heartbeat(0))
     v._before_the_flight(ready, last_ready, 0.0)
-    assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
-    v.on_peer_done(json.dumps({"sysid": 3, "hello": True}).encode())
-    v._before_the_flight(ready, last_ready, 0.0)
-    assert ("sim/ready", ready) in v.bus.sent and v.bad_ticks == 2  # type: ignore[attr-defined]
+    assert ("sim/ready", ready) in v.bus.sent  # type: ignore[attr-defined]
     assert "READY" in capsys.readouterr().out
+
+
+def _done_msg(sysid: int, k: int, y: float, published: bool = True) -> bytes:
+    return json.dumps({"sysid": sysid, "k": k, "x": [25.0, 0.0, 0.0, y], "x_next": [25.0, 0.0, 1.0, y],
+                       "x_est": [25.0, 0.0, 0.0, y], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 1e-4,
+                       "iterations": 3, "mode": "comm", "mode_changes": [], "published": published, "delivered": 2,
+                       "rejected": 0, "v2v": {"sent": 2, "delivered": 2, "dropped": 0}, "lockstep_timeouts": 0,
+                       "bad_ticks": 0}).encode()
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, tmp_path, clock):
+    """Both sides of the tick's truth: the ground's rows from the tick-done messages, the vehicle's radar input."""
+    from ground.process import GroundConfig, GroundProcess
+
+    g = GroundProcess(GroundConfig(scenario, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path, clock=clock))
+    x0 = {s: [float(x) for x in initial_state(scenario, s)] for s in SYSIDS}
+    assert g._truth(0, SYSIDS) == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
+    assert g._truth(1, SYSIDS) == []  # nobody's tick 0 is in (real time: a ground attached, not heard them yet)
+    for s in SYSIDS:
+        g.on_done(_done_msg(s, 4, float(s), published=s != 3))
+    g.on_done(_done_msg(1, 5, 50.0))  # real time: 1's latest; lockstep: not the tick before tick 5
+    assert g.sh.bad == 0
+    rows = g._truth(5, [1, 3])  # 2 given up on: not relayed
+    if clock == "lockstep":
+        assert rows == [[1, 25.0, 0.0, 1.0, 1.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
+    else:
+        assert rows == [[1, 25.0, 0.0, 1.0, 50.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
+    v = vehicle(scenario, lockstep=clock == "lockstep")
+    v.on_tick(json.dumps({"k": 5, "t_ms": 500, "live": [1, 2, 3], "faults": [], "truth": rows}).encode())
+    _, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
+    assert truth == {1: rows[0][1:5], 3: rows[1][1:5]}
+    assert published == ({1: True, 3: False} if clock == "lockstep" else {1: False, 3: False})

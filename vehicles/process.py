@@ -6,11 +6,12 @@ the sensors, the same :class:`~sitl_formation.vehicle.VehicleBrain` that
 hard outage can close it; the sim and telemetry planes on the other) and the
 ground's ticks.
 
-Tick ``k`` starts when the ground's ``sim/tick`` message ``k`` is here (it names the
-live vehicles and carries any runtime link faults) and, in lockstep, when every
-live peer has finished tick ``k - 1``: its ``sim/done`` message carries its true
-state at ``t_k``, which is what this vehicle's radar sees (the sim plane is never
-faulted). Then:
+Tick ``k`` starts when the ground's ``sim/tick`` message ``k`` is here. It names the
+live vehicles, carries any runtime link faults, and relays every live vehicle's
+true state at ``t_k`` from its ``sim/done`` message of tick ``k - 1`` (what this
+vehicle's radar sees; the sim plane is never faulted) with whether it sent v2v
+then. In lockstep the ground issues tick ``k`` only once every live vehicle has
+finished tick ``k - 1``, so those are exactly the states after ``k - 1``. Then:
 
 1. in lockstep, wait until the v2v bundles of tick ``k - 1`` from every peer that
    sent one have arrived (bounded), and put them through this vehicle's side of
@@ -19,10 +20,16 @@ faulted). Then:
 3. read the own sensors and the radar, step the brain, send the report on v2v
    (plus HEARTBEAT at 1 Hz of sim time and STATUSTEXT on a mode change), step the
    plant, publish ``sim/done`` (true state after the tick, and the figures of the
-   record) to the ground and the other vehicles, then the same frames on telemetry.
+   record) to the ground, then the same frames on telemetry.
 
 In real time nobody waits: the ground paces the ticks by the wall clock, and the
-radar sees each peer's latest true state.
+radar sees each peer's latest true state the ground had when it issued the tick.
+A vehicle whose ground falls silent flies on by itself (``SELF_PACE_GRACE_S``);
+its radar sees nobody until a ground ticks again, as no simulator relays the truth.
+
+The sim plane carries nothing from vehicle to vehicle: each vehicle hears only the
+ground there, whatever the size of the fleet (with N vehicles, one tick message a
+tick instead of N - 1 peer messages).
 
 The random streams are those of ``simulate`` (``default_rng([seed, purpose,
 sysid])``) and the radio model is the same, so a lockstep flight is the same
@@ -44,12 +51,12 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from sitl_formation.flightlog import MODE_CODES, hello, is_hello, valid_done
+from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
-from sitl_formation.messages.codec import Decoder, Encoder, HeartbeatDecoded, ReportDecoded
+from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.model import IX, IY, plant_step
 from sitl_formation.procs import BusSpec, open_bus, ready_line
-from sitl_formation.scenario import Scenario, initial_state
+from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
 from sitl_formation.transport.bus import Bus
@@ -80,20 +87,18 @@ class _Inbox:
     """What the network brought, under one lock: the main loop waits on it for a tick's inputs.
 
     Reports received on v2v are kept until the tick that admits them to the radio model;
-    ticks and the peers' tick-done states until the tick that uses them.
+    ticks until the tick that uses them.
     """
 
     lock: threading.Condition = field(default_factory=threading.Condition)
     pending: list[PeerReport] = field(default_factory=list)
     seen: set[tuple[int, int]] = field(default_factory=set)  # (sysid, time_ms)
     ticks: dict[int, dict[str, Any]] = field(default_factory=dict)  # k -> the ground's latest tick k
-    states: dict[int, dict[int, tuple[list[float], bool]]] = field(default_factory=dict)  # peer -> k -> (x, published)
     stop: bool = False
     rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
-    # What the main loop waits for (:meth:`wait`): a peer's state or report wakes it only when the count of
-    # those of its tick reaches what it needs, not once a message (with N vehicles, N - 1 wake-ups a tick).
-    wake: tuple[str, int, int] | None = None  # ("states", k, n) | ("reports", t_ms, n) | ("tick", 0, 0)
-    state_count: dict[int, int] = field(default_factory=dict)  # k -> peers whose state after tick k is here
+    # What the main loop waits for (:meth:`wait`): a peer's report wakes it only when the count of those
+    # of its tick reaches what it needs, not once a message (with N vehicles, N - 1 wake-ups a tick).
+    wake: tuple[str, int, int] | None = None  # ("reports", t_ms, n) | ("tick", 0, 0)
     report_count: dict[int, int] = field(default_factory=dict)  # t_ms -> peers whose report of t_ms is here
 
     def wait(self, wake: tuple[str, int, int] | None, timeout_s: float) -> None:
@@ -105,8 +110,8 @@ class _Inbox:
             self.wake = None
 
     def arrived(self, kind: str, key: int, count: int) -> None:
-        """``count`` peers' states (``kind`` "states", ``key`` the tick) or reports ("reports", their time) are
-        here: notify the main loop if it waits for everything, or for these and now has enough (holding ``lock``)."""
+        """``count`` peers' reports (``kind`` "reports", ``key`` their time) are here: notify the main loop if
+        it waits for everything, or for these and now has enough (holding ``lock``)."""
         w = self.wake
         if w is None or (w[0] == kind and w[1] == key and count >= w[2]):
             self.lock.notify_all()
@@ -127,11 +132,11 @@ class VehicleProcess:
         self.faults = sorted(sc.faults, key=lambda f: f.at_s)
         self.next_fault = 0
         self.encoder = Encoder(cfg.sysid, 1, cfg.key, link_id=cfg.sysid % 256)
-        self.decoder = Decoder(cfg.key, own_sysid=cfg.sysid)
+        self.decoder = Decoder(cfg.key, own_sysid=cfg.sysid, only=PEER_IDS)  # the frames it reads
         self.inbox = _Inbox()
         self.in_flight: list[tuple[int, int, PeerReport]] = []  # (deliver_ms, seq, report)
         self.seq = 0
-        self.initial = {p: [float(v) for v in initial_state(sc, p)] for p in self.peers}
+        self.sysids = frozenset(int(s) for s in self.ids)
         self.lockstep = cfg.lockstep_wait_s > 0
         self.t0: float | None = None  # real time: when tick 0 was due (monotonic s), set by the first tick
         self.live = [int(s) for s in self.ids]  # the live vehicles of the latest tick
@@ -142,11 +147,9 @@ class VehicleProcess:
         self.bus: Bus | None = None
         self.stop = threading.Event()
         self.bad_ticks = 0
-        self._hello = json.dumps(hello(cfg.sysid)).encode()
         self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
         self.lockstep_timeouts = 0
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
-        self.heard_sim: set[int] = set()  # peers whose sim-plane hello reached us (their tick-done messages will)
 
     # --- network handlers (transport threads) -------------------------------------------
     def on_v2v(self, data: bytes) -> None:
@@ -181,7 +184,7 @@ class VehicleProcess:
                     return
                 ok = False
             else:
-                ok = _valid_tick(msg) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
+                ok = _valid_tick(msg, self.sysids) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
         except (ValueError, RecursionError, OverflowError):  # OverflowError: math.isfinite of a huge int
             ok = False
         if not ok:
@@ -193,31 +196,6 @@ class VehicleProcess:
             else:  # a repeat replaces it: the ground may re-issue a tick with a vehicle it gave up on left out
                 self.inbox.ticks[msg["k"]] = msg
             self.inbox.lock.notify_all()
-
-    def on_peer_done(self, data: bytes) -> None:
-        """A peer finished a tick: keep its true state after it (the radar's truth) and whether it sent v2v."""
-        try:
-            msg = json.loads(data)
-            if is_hello(msg, self.peers):
-                with self.inbox.lock:  # a peer's beat before the flight (see _before_the_flight)
-                    if msg["sysid"] not in self.heard_sim:
-                        self.heard_sim.add(msg["sysid"])
-                        if self.inbox.wake is None:
-                            self.inbox.lock.notify_all()
-                return
-            ok = _valid_peer_done(msg, self.peers, self.cfg.scenario.n_steps)
-        except (ValueError, RecursionError, OverflowError):
-            ok = False
-        if not ok:
-            self.bad_ticks += 1
-            return
-        box, k = self.inbox, msg["k"]
-        with box.lock:
-            by_k = box.states.setdefault(msg["sysid"], {})
-            if k not in by_k:
-                box.state_count[k] = box.state_count.get(k, 0) + 1
-            by_k[k] = (msg["x_next"], msg["published"])
-            box.arrived("states", k, box.state_count.get(k, 0))
 
     # --- v2v plane ------------------------------------------------------------------------
     def open_v2v(self) -> None:
@@ -287,14 +265,13 @@ class VehicleProcess:
                 print(f"vehicle {self.sysid}: link command {cmd!r} ignored: {e}", file=sys.stderr, flush=True)
 
     def _next_tick(self, k: int, wait_s: float) -> tuple[dict[str, Any], dict[int, list[float]], dict[int, bool]] | None:
-        """Tick ``k``'s inputs once they are all here: the tick, each live peer's true state at ``t_k`` and
-        whether it sent v2v at ``k - 1``. None after ``wait_s`` without them, or when the flight stops.
+        """Tick ``k``'s inputs once here: the tick, each live peer's true state at ``t_k`` and (lockstep)
+        whether it sent v2v at ``k - 1``, both relayed by the tick. None after ``wait_s`` without a tick, or
+        when the flight stops.
 
-        Lockstep: exactly tick ``k``, and the states after tick ``k - 1`` of every peer the tick names live
-        (a re-issued tick with a peer left out ends the wait for it). Real time: the first tick from ``k`` on,
-        and each peer's latest state; once the flight is on, a ground that is silent past the tick's time
-        (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle flies tick ``k`` on its own clock
-        with the last live set, and a new ground can attach later.
+        Lockstep: exactly tick ``k``. Real time: the first tick from ``k`` on; once the flight is on, a ground
+        that is silent past the tick's time (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle
+        flies tick ``k`` on its own clock with the last live set and no truth, and a new ground can attach later.
         """
         deadline = time.monotonic() + wait_s
         box = self.inbox
@@ -304,31 +281,20 @@ class VehicleProcess:
                 tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
                 if tick is None and due is not None and time.monotonic() >= due:
-                    tick = {"k": k, "t_ms": k * self.tick_ms, "live": self.live, "faults": []}
+                    tick = {"k": k, "t_ms": k * self.tick_ms, "live": self.live, "faults": [], "truth": []}
                     self.self_paced += 1
-                wake: tuple[str, int, int] = ("tick", 0, 0)  # only a tick (or stop) can complete what is missing
                 if tick is not None:
-                    live = [p for p in tick["live"] if p in self.initial]
-                    if tick["k"] == 0:
-                        return tick, {p: self.initial[p] for p in live}, {p: False for p in live}
-                    if not self.lockstep:
-                        latest = {p: box.states[p][max(box.states[p])] for p in live if box.states.get(p)}
-                        return (tick, {p: latest[p][0] if p in latest else self.initial[p] for p in live},
-                                {p: False for p in live})
-                    if box.state_count.get(k - 1, 0) >= len(live):
-                        done = [box.states.get(p, {}).get(k - 1) for p in live]
-                        if all(d is not None for d in done):
-                            return (tick, {p: d[0] for p, d in zip(live, done) if d},
-                                    {p: d[1] for p, d in zip(live, done) if d})
-                    wake = ("states", k - 1, len(live))
+                    live = set(tick["live"])
+                    rows = [r for r in tick["truth"] if r[0] in live and r[0] != self.sysid]
+                    return tick, {r[0]: r[1:5] for r in rows}, {r[0]: self.lockstep and r[5] for r in rows}
                 now = time.monotonic()
                 if now >= deadline and (due is None or now < due):
                     return None
-                box.wait(wake, (deadline if due is None else min(deadline, due)) - now)
+                box.wait(("tick", 0, 0), (deadline if due is None else min(deadline, due)) - now)
         return None
 
     def _forget_before(self, k: int) -> None:
-        """Drop ticks up to ``k`` and peer states before ``k - 1`` (real time: all but each peer's latest).
+        """Drop ticks up to ``k``.
 
         In real time a ground tick older than ``k`` was never flown (it came after the vehicle flew that tick
         on its own clock): its faults go into the next tick. In lockstep it is a repeat of one flown.
@@ -338,10 +304,6 @@ class VehicleProcess:
                 for j in sorted(j for j in self.inbox.ticks if j < k):
                     self.late_faults += self.inbox.ticks[j].get("faults", [])
             self.inbox.ticks = {j: t for j, t in self.inbox.ticks.items() if j > k}
-            for p, by_k in self.inbox.states.items():
-                keep = k - 1 if self.lockstep else max(by_k, default=0)
-                self.inbox.states[p] = {j: v for j, v in by_k.items() if j >= keep}
-            self.inbox.state_count = {j: n for j, n in self.inbox.state_count.items() if j >= k - 1}
 
     def step(self, tick: dict[str, Any], truth: dict[int, list[float]], published: dict[int, bool]) -> dict[str, Any]:
         """Fly tick ``k``: ``truth`` holds the live peers' true states at ``t_k`` (what the radar sees)."""
@@ -400,21 +362,15 @@ class VehicleProcess:
         Then, when the ground has every vehicle's ready, every v2v link is up in both directions, and no
         report of the first ticks is lost to a mesh still forming (Zenoh peers find each other through the
         rendezvous, asynchronously). Everyone beats until the flight starts, so a beat lost while a link
-        was forming is sent again. Beats go around the radio model, which only ever sees reports.
-
-        The same goes for the sim plane, which the peers' tick-done messages cross from vehicle to vehicle
-        on the other bus (its own Zenoh session, with links of its own): a hello there (``{"sysid": s,
-        "hello": true}`` on ``sim/done``, which the ground ignores) from every peer. Without it, 50 vehicles
-        over Zenoh on 2 cores lost some peer's first tick-done message to a link not yet up, and waited for
-        it until the ground gave up on them.
+        was forming is sent again. Beats go around the radio model, which only ever sees reports. (On the
+        sim plane a vehicle hears only the ground, whose ticks are sent again until they are answered.)
         """
         now = time.monotonic()
-        if now - last_beat >= 0.1 and self.v2v is not None and self.bus is not None:
+        if now - last_beat >= 0.1 and self.v2v is not None:
             self.v2v.publish("v2v", self.encoder.heartbeat(0))
-            self.bus.publish("sim/done", self._hello)
             last_beat = now
         with self.inbox.lock:
-            mesh = set(self.peers) <= self.heard & self.heard_sim
+            mesh = set(self.peers) <= self.heard
         if mesh and now - last_ready >= 0.5 and self.bus is not None:
             if last_ready == 0.0:
                 print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher
@@ -465,7 +421,6 @@ class VehicleProcess:
         warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
-        self.bus.subscribe("sim/done", self.on_peer_done)
         self.open_v2v()
         ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
         last_ready = last_beat = 0.0
@@ -520,7 +475,7 @@ def _int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _valid_tick(msg: Any) -> bool:
+def _valid_tick(msg: Any, sysids: frozenset[int]) -> bool:
     """A tick from the ground has the shape the step needs; anything else is dropped (and counted)."""
     if not isinstance(msg, dict):
         return False
@@ -531,7 +486,20 @@ def _valid_tick(msg: Any) -> bool:
         return False
     if not isinstance(live, list) or not all(_int(s) for s in live):
         return False
-    return isinstance(faults, list) and all(isinstance(f, dict) for f in faults)
+    return isinstance(faults, list) and all(isinstance(f, dict) for f in faults) and _valid_truth(msg.get("truth"), sysids)
+
+
+def _valid_truth(rows: Any, sysids: frozenset[int]) -> bool:
+    """The tick's ``truth``: at most one ``[sysid, V, psi, x, y, published]`` row per vehicle of the flight."""
+    if not isinstance(rows, list) or len(rows) > len(sysids):
+        return False
+    seen = set()
+    for r in rows:
+        if not (isinstance(r, list) and len(r) == 6 and _int(r[0]) and r[0] in sysids and r[0] not in seen
+                and _number(r[1]) and _number(r[2]) and _number(r[3]) and _number(r[4]) and isinstance(r[5], bool)):
+            return False
+        seen.add(r[0])
+    return True
 
 
 def _valid_rejoin(msg: Any, n_steps: int) -> bool:
@@ -539,12 +507,6 @@ def _valid_rejoin(msg: Any, n_steps: int) -> bool:
     x = msg.get("x_next")
     return (_int(msg.get("rejoin")) and _int(msg.get("pid")) and _int(msg.get("k")) and -1 <= msg["k"] < n_steps
             and isinstance(x, list) and len(x) == 4 and all(_number(v) for v in x))
-
-
-def _valid_peer_done(msg: Any, peers: list[int], n_steps: int) -> bool:
-    """A peer's tick-done message: the ground's checks (a message it would refuse is refused here too), a
-    peer's sysid and a tick of this flight."""
-    return valid_done(msg) and msg["sysid"] in peers and 0 <= msg["k"] < n_steps
 
 
 def main(cfg: VehicleConfig) -> int:

@@ -15,9 +15,11 @@ plane          carries                      who publishes -> who subscribes
                bundle a tick                be killed, lossy, delayed)
 ``tlm``        MAVLink 2 frames             vehicles -> ground
 ``cmd``        MAVLink 2 frames             ground -> vehicles
-``sim/tick``   JSON: the clock tick         ground -> vehicles (never faulted)
-``sim/done``   JSON: a vehicle's tick done  vehicles -> ground and the other
-               (its true state after it)    vehicles (their radars' truth)
+``sim/tick``   JSON: the clock tick, with   ground -> vehicles (never faulted)
+               the true states (the
+               radars' truth)
+``sim/done``   JSON: a vehicle's tick done  vehicles -> ground
+               (its true state after it)
 ``sim/ready``  JSON: a process is up        vehicles -> ground
 ``sim/ctl``    JSON: link faults, stop      CLI -> ground
 ``sim/status`` JSON: the ground's snapshot  ground -> monitors (a few times a second)

@@ -6,7 +6,7 @@ sysids, so nobody has to talk to learn it (``B`` = ``base_port``)::
     process            port        receives                            raw / headered
     ground (255)       B           sim/done, sim/ready, sim/ctl        headered
                        B + 1       tlm                                 raw MAVLink
-    vehicle s          B + 10 + 2s cmd, sim/tick, sim/done             headered
+    vehicle s          B + 10 + 2s cmd, sim/tick                       headered
                        B + 11 + 2s v2v                                 raw MAVLink
     CLI (254)          ephemeral   nothing (it only sends sim/ctl)
     monitor (253)      B + 2       sim/status                          headered (one UDP monitor at a time)
@@ -16,8 +16,7 @@ Routing of ``publish(plane, data)``:
 * ``v2v``  -> every other vehicle's v2v port, sent from the sender's own v2v port;
 * ``tlm``  -> the ground's tlm port, sent from the vehicle's sim port;
 * ``cmd``, ``sim/tick`` -> every (other) vehicle's sim port;
-* ``sim/done`` -> the ground's sim port and every other vehicle's sim port;
-* ``sim/ready``, ``sim/ctl`` -> the ground's sim port;
+* ``sim/done``, ``sim/ready``, ``sim/ctl`` -> the ground's sim port;
 * ``sim/status`` (ground only) -> the monitor port ``B + 2``.
 
 ``v2v`` and ``tlm`` datagrams are the raw bytes (plain MAVLink 2: any MAVLink tool
@@ -68,7 +67,7 @@ MAX_DATAGRAM = 65_507
 RECV_BUFFER = 4 << 20
 
 RAW_PLANES = frozenset({"v2v", "tlm"})
-TO_VEHICLES = frozenset({"cmd", "sim/tick", "sim/done"})
+TO_VEHICLES = frozenset({"cmd", "sim/tick"})
 TO_GROUND = frozenset({"sim/done", "sim/ready", "sim/ctl"})
 MAX_VEHICLE_SYSID = 253
 
