@@ -61,6 +61,8 @@ def _parser() -> argparse.ArgumentParser:
                    "path: each process's sysid); default: the scenario's [transport] zenoh_config")
     r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
     r.add_argument("--gcs", help="forward telemetry to a ground station: udp:HOST:PORT (MAVProxy, QGroundControl)")
+    r.add_argument("--no-pin", action="store_true",
+                   help="let the OS place the processes (default: each on one core, round robin over the cores)")
 
     lk = sub.add_parser("link", help="kill, restore or degrade v2v links of a running flight")
     lk.add_argument("action", choices=("kill", "restore", "degrade"))
@@ -206,7 +208,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             return EXIT_USAGE
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs)
+                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin)
     if args.gcs:
         from ground.gcs import parse_target
 

@@ -13,6 +13,17 @@ the launcher starts a new ground with ``--attach`` (up to
 :data:`MAX_GROUND_RESTARTS` times), which joins the flight under way and logs to
 ``flight-2.tlog`` (``-3``, ...); ``events.jsonl`` gets an ``attach`` event.
 
+Once every process is ready, each one flies on one core (:func:`cpu_plan`: the
+ground, then the vehicles by sysid, round robin over the cores the launcher may
+use), unless ``--no-pin``. A fleet has more processes than a small machine has
+cores, and a process whose threads the scheduler moves from core to core at its
+wake-ups (a tick is a few of each) runs on cold caches: on 2 cores, pinned, the
+paper scenario's lockstep flight took 9-11 % (Zenoh) and 11-15 % (UDP) less wall
+time, and 20 UAVs over UDP 8 % less (same-window A/B, medians). The start-up is
+left to the OS: pinned from the start it took 0.1 s longer (the processes' start-up
+costs differ, a core's share of them did not). The plan is in ``logs/launch.json``
+(``cpus``); a ground started later (``--attach``) gets the ground's core.
+
 A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
 run folder) lets ``sitl-formation link`` and the monitor find a flight.
 """
@@ -53,6 +64,15 @@ def usable_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def cpu_plan(n_processes: int, cpus: Sequence[int]) -> list[int | None]:
+    """The core of each process in start order (the ground, then the vehicles by sysid): round robin over
+    ``cpus``, so the processes of each core are as many as can be; all None (unpinned) given one core or none."""
+    cores = sorted(set(cpus))
+    if len(cores) < 2:
+        return [None] * n_processes
+    return [cores[i % len(cores)] for i in range(n_processes)]
 
 
 def default_ready_timeout(n_vehicles: int, cores: int | None = None) -> float:
@@ -143,6 +163,7 @@ class LaunchConfig:
     zenoh_config: str | None = None  # handed to every process as --zenoh-config (the CLI's, else the scenario's)
     twin: bool = True
     gcs: str | None = None
+    pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
 
 
 class Launcher:
@@ -159,6 +180,12 @@ class Launcher:
         if not self.env.get(KEY_ENV):
             self.env[KEY_ENV] = secrets.token_hex(32)
         self.env["PYTHONUNBUFFERED"] = "1"
+        try:
+            usable = sorted(os.sched_getaffinity(0)) if cfg.pin else []
+        except AttributeError:  # not on Linux: no affinity to set
+            usable = []
+        self.cores = cpu_plan(1 + len(self.sysids), usable)  # the ground's, then each vehicle's by sysid
+        self.cpus: dict[str, int] = {}  # name -> the core it was put on
 
     def common_args(self) -> list[str]:
         c = self.cfg
@@ -187,6 +214,25 @@ class Launcher:
         (logs / "processes.json").write_text(json.dumps({ch.name: ch.proc.pid for ch in self.children}))
         threading.Thread(target=_pump, args=(child, log, self.on_line), daemon=True).start()
         return child
+
+    def pin(self, child: Child, core: int | None) -> None:
+        """Put every thread of ``child`` on ``core`` (threads it makes later inherit it from theirs). A child
+        gone, a thread ended meanwhile, a core taken away since: that part runs where the OS puts it."""
+        if core is None:
+            return
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{child.proc.pid}/task")]
+        except OSError:
+            return
+        pinned = False
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, {core})
+                pinned = True
+            except OSError:
+                pass
+        if pinned:
+            self.cpus[child.name] = core
 
     def wait_ready(self, children: Sequence[Child]) -> None:
         deadline = time.monotonic() + self.ready_timeout_s
@@ -232,9 +278,12 @@ class Launcher:
         ]
         self.wait_ready([ground, *vehicles])
         self.ready_s = time.monotonic() - t0
+        for child, core in zip([ground, *vehicles], self.cores):
+            self.pin(child, core)
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id,
                                                                 "zenoh_config": c.zenoh_config,
-                                                                "ready_timeout_s": self.ready_timeout_s}))
+                                                                "ready_timeout_s": self.ready_timeout_s,
+                                                                "cpus": self.cpus}))
         rc = ground.proc.wait()
         restarts = 0
         while rc < 0 and c.clock == "realtime" and restarts < MAX_GROUND_RESTARTS and any(
@@ -245,6 +294,7 @@ class Launcher:
             print(f"sitl-formation run: the ground died (signal {-rc}); starting a new one, which attaches to "
                   f"the flight", file=sys.stderr, flush=True)
             ground = self.start(f"ground-{restarts + 1}", [*ground_argv, "--attach"])
+            self.pin(ground, self.cores[0])
             rc = ground.proc.wait()
         deadline = time.monotonic() + 5.0  # they stop on the ground's last tick; give them a moment together
         for v in vehicles:

@@ -130,6 +130,43 @@ def test_lockstep_run_equals_simulate(launch, simulated, transport):
     assert_all_gone(ln)
 
 
+def test_cpu_plan_spreads_the_processes_round_robin():
+    from sitl_formation.launch import cpu_plan
+
+    assert cpu_plan(4, [0, 1]) == [0, 1, 0, 1]  # the ground, vehicles 1, 2, 3
+    assert cpu_plan(3, [5, 2, 7, 9]) == [2, 5, 7]
+    assert cpu_plan(4, [3]) == [None] * 4 and cpu_plan(2, []) == [None, None]  # one core: nothing to place
+
+
+def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(launch):
+    from sitl_formation.launch import cpu_plan
+
+    usable = sorted(os.sched_getaffinity(0))
+    for args, pinned in (((), True), (("--no-pin",), False)):
+        ln = launch("paper", "--clock", "realtime", "--duration", "4", "--no-twin", *args, out=f"run{len(args)}")
+        _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+        deadline = time.monotonic() + 10
+        while "cpus" not in json.loads((ln.out / "logs" / "launch.json").read_text()):
+            assert time.monotonic() < deadline, "launch.json without the pinning's record"
+            time.sleep(0.05)
+        cpus = json.loads((ln.out / "logs" / "launch.json").read_text())["cpus"]
+        kids = ln.children()
+        plan = dict(zip(["ground", "vehicle-1", "vehicle-2", "vehicle-3"], cpu_plan(4, usable)))
+        want = {n: c for n, c in plan.items() if c is not None} if pinned else {}
+        assert cpus == want, (cpus, usable)
+        for name, pid in kids.items():
+            allowed = set()
+            for t in os.listdir(f"/proc/{pid}/task"):
+                try:
+                    allowed.add(frozenset(os.sched_getaffinity(int(t))))
+                except ProcessLookupError:  # a thread that just ended
+                    pass
+            assert allowed == {frozenset({want[name]}) if name in want else frozenset(usable)}, (name, allowed)
+        rc, out = ln.wait()
+        assert rc == 0, out
+        assert_all_gone(ln)
+
+
 def test_tlog_reads_back_with_pymavlink(launch):
     from pymavlink import mavutil
 
