@@ -41,11 +41,12 @@ are fixed in the stack:
   timeout (105 s for 50 vehicles on 2 cores) ran out: exit 3. The workaround config had given 34-43 s on a
   quieter machine. The paper's 3 UAVs start as before (``startup_s`` median 1.69 s over 6 runs, 1.70 s with
   zenoh's defaults restated in a config file, interleaved). No retry: a flight that fails says why.
-  Ready also means the sim plane's links (the other bus's session) are up between every pair of vehicles
-  (``vehicles/process.py``, ``_before_the_flight``): before that, a 50-UAV Zenoh flight lost 4-11 vehicles at
-  t = 0.1 s, when their peers' first tick-done messages had met links not yet up. Since, on 2 cores, some pairs of
-  those sessions do not connect by gossip within the ready timeout (6 of 50 vehicles not ready after 105 s in one
-  run), and the flight fails to start, naming them.
+  A 50-UAV Zenoh flight once lost 4-11 vehicles at t = 0.1 s: their peers' first tick-done messages, which
+  crossed the sim plane vehicle to vehicle, met links not yet up; waiting for those links instead made such a
+  flight fail to start (some pairs of sessions never connected by gossip within the ready timeout). Now the
+  ground relays the true states in its ticks, nothing crosses the sim plane from vehicle to vehicle, and a
+  vehicle's sim session dials no peer (``mesh=False`` in ``sitl_formation/transport/zenoh_bus.py``): 50 UAVs
+  over Zenoh start (40-67 s on 2 cores) and fly.
 * UDP: the ground's ``sim/status`` snapshot of 50 UAVs was 175 KB of JSON (each row repeated every incoming
   link), more than a UDP datagram, and the ground exited 2; rows now list only the links that differ from the
   snapshot's ``link_default`` (``ground/supervisor.py``): 28 KB for 50 UAVs, 56 KB for 100. Measured: a 50-UAV
