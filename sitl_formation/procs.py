@@ -41,15 +41,14 @@ def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
                    connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0), **kw)
 
 
-def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], mesh: bool = True) -> Bus:
-    """A bus for ``sysid`` carrying ``planes``; ``mesh=False``: one that talks only with the ground (or the
-    router) it connects to, not with every process of the run (Zenoh: it dials no session it hears of)."""
+def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
+    """A bus for ``sysid`` carrying ``planes``."""
     if spec.transport == "zenoh":
         from .transport.zenoh_bus import ZenohBus
 
         return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen,
                         config_file=zenoh_config_for(spec.zenoh_config, sysid),
-                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None, mesh=mesh)
+                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None)
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 

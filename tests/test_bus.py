@@ -572,42 +572,6 @@ def test_zenoh_peers_find_each_other_through_the_rendezvous_only(zworld: ZenohWo
     assert r.take(1) == [b"still up"]
 
 
-def test_zenoh_buses_off_the_mesh_talk_with_the_ground_and_never_link_to_each_other(zworld: ZenohWorld) -> None:
-    """A vehicle's sim bus (mesh=False) needs the ground only: it dials no session gossip tells it of."""
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    ground = ZenohBus(zworld.run_id, GROUND_SYSID, listen=[endpoint])
-    buses: list[ZenohBus] = [ground]
-    try:
-        stars = [ZenohBus(zworld.run_id, s, connect=[endpoint], connect_timeout_s=TIMEOUT, mesh=False) for s in (1, 2)]
-        buses += stars
-        meshed = ZenohBus(zworld.run_id, 3, connect=[endpoint], connect_timeout_s=TIMEOUT)
-        buses.append(meshed)
-        ticks = {b.sysid: Recorder() for b in buses[1:]}
-        for b in buses[1:]:
-            b.subscribe("sim/tick", ticks[b.sysid])
-        done = Recorder()
-        ground.subscribe("sim/done", done)
-        settle(ground, "sim/tick", list(ticks.values()))
-        for star in stars:
-            settle(star, "sim/done", [done])
-        zid = {b.sysid: str(b._session.info.zid()) for b in buses}
-
-        def peers(b: ZenohBus) -> set[str]:
-            return {str(z) for z in b._session.info.peers_zid()}
-
-        # gossip links a meshed pair within milliseconds (the meshed bus and the ground are, by now); the two
-        # buses off the mesh stay unlinked, watched for a while
-        assert zid[GROUND_SYSID] in peers(meshed)
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            for star, other in ((stars[0], stars[1]), (stars[1], stars[0])):
-                assert zid[GROUND_SYSID] in peers(star) and zid[other.sysid] not in peers(star), (peers(star), zid)
-            time.sleep(0.02)
-    finally:
-        for b in reversed(buses):
-            b.close()
-
-
 def test_zenoh_other_run_ids_are_not_heard(zworld: ZenohWorld) -> None:
     a = zworld.bus(1)
     other = ZenohBus("other-run", 2, connect=[zworld.endpoint], connect_timeout_s=TIMEOUT)

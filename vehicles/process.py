@@ -419,9 +419,7 @@ class VehicleProcess:
         from sitl_formation.control import warmup
 
         warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
-        # On these planes a vehicle talks only with the ground: with Zenoh its session links to the ground alone
-        self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"),
-                            mesh=False)
+        self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
         self.open_v2v()
         ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()

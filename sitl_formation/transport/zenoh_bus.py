@@ -169,7 +169,6 @@ def build_config(
     connect: Sequence[str] = (),
     config_file: str | None = None,
     connect_timeout_s: float | None = None,
-    mesh: bool = True,
 ) -> Any:
     """The ``zenoh.Config`` a bus opens with.
 
@@ -185,13 +184,6 @@ def build_config(
     "greater-zid"}}`` (one key: a file that sets any part of it keeps its own) and
     ``transport/unicast/open_timeout`` = ``accept_timeout`` = 60000 (ms),
     ``transport/unicast/accept_pending`` = 1000.
-
-    ``mesh=False``: a session that needs only what it connects to (a vehicle's sim and telemetry
-    bus: the ground, or a router) dials none of the sessions gossip tells it of
-    (``scouting/gossip/autoconnect`` = none). It still listens (without a listener, zenoh 1.10
-    delivered its samples to and from the ground up to 0.25 s late), so sessions of the mesh
-    with a greater zenoh id still dial it; but two such sessions never link: with 50 vehicles,
-    about 2,600 links in the run instead of 5,000.
     """
     listen = _check_endpoints("listen", listen)
     connect = _check_endpoints("connect", connect)
@@ -208,8 +200,6 @@ def build_config(
         ("scouting/multicast/enabled", "false", False),
         ("listen/endpoints", _json_list(listen), listen != DEFAULT_LISTEN),
     ]
-    if not mesh:
-        ours.append(("scouting/gossip/autoconnect", "{router: [], peer: []}", False))
     ours += [(key, value, False) for key, value in MESH_SETTINGS]
     if connect:
         ours.append(("connect/endpoints", _json_list(connect), True))
@@ -306,7 +296,6 @@ class ZenohBus(BaseBus):
         listen: endpoints to listen on; loopback with an ephemeral port by default.
         config_file: a zenoh JSON5 configuration loaded first; it wins over our
             settings for every key it sets (see :func:`build_config`).
-        mesh: False for a session that needs only what it connects to (see :func:`build_config`).
         connect_timeout_s: ``None`` keeps zenoh's behaviour for peers: the session
             opens even if nothing answers (after about 0.5 s) and retries the
             endpoints forever in the background, silently. With a number, opening
@@ -335,14 +324,13 @@ class ZenohBus(BaseBus):
         config_file: str | None = None,
         connect_timeout_s: float | None = None,
         drop_planes: Collection[str] = (),
-        mesh: bool = True,
     ) -> None:
         super().__init__(sysid)
         self.run_id = check_run_id(run_id)
         self.drop_planes = frozenset(check_plane(p) for p in drop_planes)
         self._me = str(sysid)
         config = build_config(
-            listen=listen, connect=connect, config_file=config_file, connect_timeout_s=connect_timeout_s, mesh=mesh
+            listen=listen, connect=connect, config_file=config_file, connect_timeout_s=connect_timeout_s
         )
         self._session = _open(config, tuple(listen), tuple(connect), connect_timeout_s)
         self._lock = threading.Lock()  # publishers / subscribers tables
