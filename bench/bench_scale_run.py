@@ -44,9 +44,10 @@ are fixed in the stack:
   A 50-UAV Zenoh flight once lost 4-11 vehicles at t = 0.1 s: their peers' first tick-done messages, which
   crossed the sim plane vehicle to vehicle, met links not yet up; waiting for those links instead made such a
   flight fail to start (some pairs of sessions never connected by gossip within the ready timeout). Now the
-  ground relays the true states in its ticks, nothing crosses the sim plane from vehicle to vehicle, and a
-  vehicle's sim session dials no peer (``mesh=False`` in ``sitl_formation/transport/zenoh_bus.py``): 50 UAVs
-  over Zenoh start (40-67 s on 2 cores) and fly.
+  ground relays the true states in its ticks and nothing needs to cross the sim plane from vehicle to vehicle:
+  50 UAVs over Zenoh start (67 s on 2 cores) and fly. (A vehicle's sim session still joins the full mesh: a
+  peer-mode session forwards nothing, so a Zenoh tool that subscribes to ``tlm`` hears a vehicle only over a
+  link of its own to it. Keeping that session off the mesh halved the run's links, and starved such tools.)
 * UDP: the ground's ``sim/status`` snapshot of 50 UAVs was 175 KB of JSON (each row repeated every incoming
   link), more than a UDP datagram, and the ground exited 2; rows now list only the links that differ from the
   snapshot's ``link_default`` (``ground/supervisor.py``): 28 KB for 50 UAVs, 56 KB for 100. Measured: a 50-UAV
