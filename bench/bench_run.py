@@ -7,6 +7,12 @@
 
 Targets (issue 3): lockstep paper scenario <= 6 s wall, start-up <= 1.5 s, real
 time <= 1 % overruns.
+
+The reference, measured in the same run: before each flight, ``simulate`` flies the
+same scenario in this process (one core, no I/O; ``reference_simulate_s_median``), and
+``wall_over_reference`` is the median of each flight's wall time over the reference
+just before it. This machine's speed drifts by up to 1.5x within an hour; the ratio
+moves much less than either time, so it is what to compare across sessions.
 """
 
 from __future__ import annotations
@@ -29,14 +35,28 @@ def _run(out: Path, *args: str) -> float:
     return time.perf_counter() - t0
 
 
+def _reference_s(sc: Any) -> float:
+    from sitl_formation.simulate import simulate
+
+    t0 = time.perf_counter()
+    simulate(sc)
+    return time.perf_counter() - t0
+
+
 def run(quick: bool = False) -> list[dict[str, Any]]:
+    from sitl_formation.control import warmup
+    from sitl_formation.scenario import load_scenario
+
+    warmup()
+    sc = load_scenario("paper")
     lines = []
     reps = 1 if quick else 3
     with tempfile.TemporaryDirectory() as tmp:
         for transport in ("zenoh", "udp"):
-            walls, startups, flights = [], [], []
+            walls, startups, flights, refs = [], [], [], []
             for i in range(reps):
                 out = Path(tmp) / f"{transport}-{i}"
+                refs.append(_reference_s(sc))
                 walls.append(_run(out, "paper", "--transport", transport))
                 startups.append(json.loads((out / "logs" / "launch.json").read_text())["startup_s"])
                 flights.append(json.loads((out / "summary.json").read_text())["wall_time_s"])
@@ -45,6 +65,8 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
                 "wall_s_median": round(statistics.median(walls), 3),
                 "startup_s_median": round(statistics.median(startups), 3),
                 "flight_s_median": round(statistics.median(flights), 3),
+                "reference_simulate_s_median": round(statistics.median(refs), 3),
+                "wall_over_reference": round(statistics.median(w / r for w, r in zip(walls, refs)), 3),
                 "target_wall_s": 6.0, "target_startup_s": 1.5, "cores": os.cpu_count(),
             })
         duration = "20" if quick else "60"
