@@ -37,11 +37,9 @@ class Clock(Protocol):
 class LockstepClock:
     """Tick ``k`` goes out when every live vehicle has finished tick ``k - lead``.
 
-    ``lead = 1`` is the plain lockstep. With a larger lead the ground hands out ticks
-    a little ahead and the vehicles keep the step themselves: each starts tick ``k``
-    only once every live peer has finished tick ``k - 1`` (it needs their true
-    states at ``t_k`` for its radar), so the flight is the same and the ground's
-    own work is off the critical path.
+    ``lead = 1`` is the plain lockstep, the ground's: tick ``k`` relays every vehicle's
+    true state after tick ``k - 1``. A larger lead hands ticks out ahead; it suits a
+    host whose vehicles get each other's states some other way.
     """
 
     def __init__(self, sysids: Iterable[int], lead: int = 1) -> None:
