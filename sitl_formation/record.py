@@ -62,8 +62,7 @@ class FlightRecord:
 def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     """The leader's reference positions (n, 2) at times ``t_s`` (for the metrics: without numba)."""
     lp = scenario.leader_path
-    segs = [(s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments]
-    pos, _ = path_pose_many(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, segs)
+    pos, _ = path_pose_many(t_s, lp.speed_mps, float(np.deg2rad(lp.heading_deg)), lp.start_m, lp.segments_rad())
     return pos
 
 

@@ -315,6 +315,10 @@ class LeaderPath:
     start_m: tuple[float, float] = (0.0, 0.0)
     segments: tuple[PathSegment, ...] = dataclasses.field(default_factory=_paper_segments)
 
+    def segments_rad(self) -> tuple[tuple[float, float], ...]:
+        """The segments as ``guidance.path_pose`` takes them: ``(duration_s, turn_rate_rad_s)``."""
+        return tuple((s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in self.segments)
+
 
 @dataclass(frozen=True)
 class StartSpec:

@@ -137,7 +137,7 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         path_speed_mps=lp.speed_mps,
         path_heading_rad=float(np.deg2rad(lp.heading_deg)),
         path_start_m=lp.start_m,
-        path_segments=tuple((s.duration_s, float(np.deg2rad(s.turn_rate_deg_s))) for s in lp.segments),
+        path_segments=lp.segments_rad(),
         lost_hold_s=scenario.lost_leader.hold_s,
         orbit_radius_m=scenario.lost_leader.orbit_radius_m,
     )
