@@ -280,6 +280,13 @@ def _frames_in(bundle: bytes) -> int:
     return len(_frames(bundle))
 
 
+def _frames_vehicles_read(bundle: bytes) -> int:
+    """How many of a genuine bundle's frames a vehicle reads (and checks) of a peer's: ``codec.PEER_IDS``."""
+    from sitl_formation.messages.codec import PEER_IDS
+
+    return sum(f[7] | f[8] << 8 | f[9] << 16 in PEER_IDS for f in _frames(bundle))
+
+
 def _monitor_snapshot(run_id: str) -> dict[str, Any]:
     r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
@@ -293,7 +300,7 @@ def _monitor_snapshot(run_id: str) -> dict[str, Any]:
 def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights):
     """Frames claiming the leader, 100 km away, signed with a wrong key, at 20 Hz on v2v and tlm."""
     from sitl_formation.messages import PeerReport
-    from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, OtherDecoded
+    from sitl_formation.messages.codec import Decoder, Encoder, OtherDecoded
     from sitl_formation.tlog import read_tlog
 
     fleet_key = secrets.token_bytes(32)
@@ -361,7 +368,7 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
     n = per_message * sent
     # The leader's own bus drops samples on its own key; each wingman's decoder refuses every frame it reads
     # (the plan parts; the state frames, which no vehicle reads, it passes over unchecked); the ground, every one.
-    read = sum(fr[7] | fr[8] << 8 | fr[9] << 16 in PEER_IDS for fr in _frames(forged(0))) * sent
+    read = _frames_vehicles_read(forged(0)) * sent
     assert read == n // 2 and sup["refused_by_vehicle"] == {"1": 0, "2": read, "3": read}, (sup, sent)
     assert sup["rejected_by_sender"] == {"1": {"bad_signature": n}}, (sup, sent)
     assert sup["unknown_senders"] == {} and sup["lost_vehicles"] == []
@@ -865,7 +872,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
             for v in SYSIDS:
                 if v != sysid:  # the vehicle's bus drops its own key
                     if kind == "replay":  # refused as replays: the frames it reads (the others it passes over)
-                        replayed[v] += sum(fr[7] | fr[8] << 8 | fr[9] << 16 in PEER_IDS for fr in _frames(data))
+                        replayed[v] += _frames_vehicles_read(data)
                     else:
                         local[v].feed(data)
         elif plane == "tlm":
