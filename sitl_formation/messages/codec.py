@@ -761,14 +761,10 @@ class _PlanAssembler:
         if len(plan.parts) < n or plan.n_inputs is None:
             return None, None
         self._take(sysid, time_usec, (n, tuple(_part_digest(plan.raw[q]) for q in range(n))))
+        # Views of one read-only float32 buffer: what PeerReport.make would copy them to.
         floats = np.frombuffer(b"".join([plan.raw[q] for q in range(n)]), dtype="<f4")
         nu = plan.n_inputs
-        report = PeerReport.make(
-            sysid,
-            time_usec // 1000,
-            floats[:4],
-            floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2),
-        )
+        report = PeerReport(sysid, time_usec // 1000, floats[:4], floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2))
         return None, report
 
 
