@@ -41,8 +41,9 @@ def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
                    connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0), **kw)
 
 
-def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
-    """A bus for ``sysid`` carrying ``planes``."""
+def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[str] = ()) -> Bus:
+    """A bus for ``sysid`` carrying ``planes``; over UDP, ``inlets`` are read by :meth:`~.Bus.inlet` alone
+    (no receive thread for their ports; any bus has inlets, these are only a UDP bus's choice of threads)."""
     if spec.transport == "zenoh":
         from .transport.zenoh_bus import ZenohBus
 
@@ -52,7 +53,8 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str]) -> Bus:
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 
-        return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes))
+        return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes),
+                      inlets=tuple(inlets))
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from sitl_formation.launch import free_tcp_port, free_udp_base
-from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES
+from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Inlet
 from sitl_formation.transport.local_bus import BaseBus, LocalNetwork
 from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
 from sitl_formation.transport.zenoh_bus import ZenohBus, build_config
@@ -265,6 +265,69 @@ def test_v2v_burst_of_500_keeps_order_per_sender(world: World) -> None:
     # counters: every probe went before the burst from the same sender, so all have been handled by now
     assert a.sent["v2v"] == probes_a + 500 and c.sent["v2v"] == probes_c + 500
     assert b.received["v2v"] == rb.calls >= 1000
+
+
+def _inlet_bus(world: World, sysid: int) -> BaseBus:
+    """A vehicle bus whose v2v plane is read through an inlet (over UDP, a port with no thread)."""
+    return world.bus(sysid, planes=["v2v"], inlets=["v2v"]) if world.kind == "udp" else world.bus(sysid)
+
+
+def _take_until_end(inlet: Inlet, timeout_s: float = TIMEOUT) -> list[bytes]:
+    got: list[bytes] = []
+    deadline = time.monotonic() + timeout_s
+    while END not in got:
+        assert time.monotonic() < deadline, f"END never came through the inlet ({len(got)} messages)"
+        got += inlet.take(0.5)
+    return got[: got.index(END)]
+
+
+def test_an_inlet_hands_a_planes_messages_to_the_caller_in_order(world: World) -> None:
+    a, b = world.bus(1), _inlet_bus(world, 2)
+    inlet = b.inlet("v2v")
+    deadline = time.monotonic() + TIMEOUT
+    while not inlet.take(0.05):  # Zenoh: until the subscription has reached the publisher
+        assert time.monotonic() < deadline, "the inlet never heard vehicle 1"
+        a.publish("v2v", b"probe")
+    a.publish("v2v", END)
+    _take_until_end(inlet)  # the probes still on the way
+    assert inlet.take() == []  # nothing more: no wait with the default timeout
+    rng = random.Random(11)
+    sent = [struct.pack(">I", i) + rng.randbytes(rng.randint(0, 600)) for i in range(300)]
+    for m in sent:
+        a.publish("v2v", m)
+    a.publish("v2v", END)
+    assert _take_until_end(inlet) == sent
+    assert b.received["v2v"] >= len(sent) + 1 and inlet.dropped == 0 and b.handler_errors == 0
+    b.close()
+    assert inlet.take(0.05) == []  # closed: nothing, and no error
+
+
+def test_a_full_queue_inlet_drops_and_counts() -> None:
+    from sitl_formation.transport.local_bus import QueueInlet
+
+    q = QueueInlet(max_bytes=10)
+    for m in (b"12345", b"6789", b"ab", b"c"):
+        q.put(m)
+    assert q.take() == [b"12345", b"6789", b"c"] and q.dropped == 1  # b"ab" would have made 11 bytes
+    q.put(b"abcdefghij")  # the queue was emptied by take
+    assert q.take() == [b"abcdefghij"] and q.dropped == 1
+
+
+def test_udp_inlets_need_a_port_of_their_own_and_read_only_through_the_inlet(uworld: UdpWorld) -> None:
+    with pytest.raises(ValueError, match="'sim/tick' needs a port of its own"):
+        uworld.bus(2, inlets=["sim/tick"])  # the sim port also carries cmd
+    v2 = uworld.bus(2, planes=["v2v"], inlets=["v2v"])
+    with pytest.raises(ValueError, match="read through its inlet"):
+        v2.subscribe("v2v", Recorder())
+    with pytest.raises(ValueError, match="no inlet for 'cmd'"):
+        uworld.bus(3).inlet("cmd")
+    inlet = v2.inlet("v2v")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue:  # not a vehicle's v2v port
+        rogue.sendto(b"garbage", ("127.0.0.1", vehicle_ports(uworld.base, 2)["v2v"]))
+    uworld.bus(1, planes=["v2v"]).publish("v2v", END)
+    assert _take_until_end(inlet) == []
+    assert v2.dropped_by_reason == {"unknown source": 1}  # type: ignore[attr-defined]
+    assert [t.name for t in threading.enumerate() if t.name.startswith("udp-bus-2-")] == []  # no receive thread
 
 
 def test_close_is_idempotent_stops_delivery_and_publish_becomes_a_no_op(world: World) -> None:

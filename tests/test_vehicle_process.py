@@ -166,16 +166,19 @@ class _Recorder:
 def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
     from sitl_formation.messages.codec import Encoder
 
+    from sitl_formation.transport.local_bus import QueueInlet
+
     v = vehicle(scenario, lockstep=True)
     v.bus, v.v2v = _Recorder(), _Recorder()  # type: ignore[assignment]
+    v.v2v_in = heard = QueueInlet()
     ready = b'{"sysid": 2}'
     last_ready, last_beat = v._before_the_flight(ready, 0.0, 0.0)
     assert not v.bus.sent and [p for p, _ in v.v2v.sent] == ["v2v"]  # type: ignore[attr-defined]  # a beat
-    v.on_v2v(Encoder(1, 1, None).heartbeat(0))
-    v.on_v2v(Encoder(9, 1, None).heartbeat(0))  # no such peer
+    heard.put(Encoder(1, 1, None).heartbeat(0))
+    heard.put(Encoder(9, 1, None).heartbeat(0))  # no such peer
     v._before_the_flight(ready, last_ready, 0.0)
     assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
-    v.on_v2v(Encoder(3, 1, None).heartbeat(0))
+    heard.put(Encoder(3, 1, None).heartbeat(0))
     v._before_the_flight(ready, last_ready, 0.0)
     assert ("sim/ready", ready) in v.bus.sent  # type: ignore[attr-defined]
     assert "READY" in capsys.readouterr().out

@@ -59,7 +59,7 @@ from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
-from sitl_formation.transport.bus import Bus
+from sitl_formation.transport.bus import Bus, Inlet
 from sitl_formation.vehicle import VehicleBrain, brain_config
 
 
@@ -84,37 +84,17 @@ class VehicleConfig:
 
 @dataclass
 class _Inbox:
-    """What the network brought, under one lock: the main loop waits on it for a tick's inputs.
+    """What the sim plane brought, under one lock: the main loop waits on it for a tick.
 
-    Reports received on v2v are kept until the tick that admits them to the radio model;
-    ticks until the tick that uses them.
+    Ticks are kept until the tick that uses them. (The v2v plane has no part here: the main loop
+    reads it through its bus's inlet, a tick's N - 1 bundles in one go, with no thread woken and no
+    handoff a datagram.)
     """
 
     lock: threading.Condition = field(default_factory=threading.Condition)
-    pending: list[PeerReport] = field(default_factory=list)
-    seen: set[tuple[int, int]] = field(default_factory=set)  # (sysid, time_ms)
     ticks: dict[int, dict[str, Any]] = field(default_factory=dict)  # k -> the ground's latest tick k
     stop: bool = False
     rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
-    # What the main loop waits for (:meth:`wait`): a peer's report wakes it only when the count of those
-    # of its tick reaches what it needs, not once a message (with N vehicles, N - 1 wake-ups a tick).
-    wake: tuple[str, int, int] | None = None  # ("reports", t_ms, n) | ("tick", 0, 0)
-    report_count: dict[int, int] = field(default_factory=dict)  # t_ms -> peers whose report of t_ms is here
-
-    def wait(self, wake: tuple[str, int, int] | None, timeout_s: float) -> None:
-        """Wait (holding ``lock``) until :meth:`arrived` or a tick, stop or rejoin answer notifies, or the timeout."""
-        self.wake = wake
-        try:
-            self.lock.wait(max(timeout_s, 0.0))
-        finally:
-            self.wake = None
-
-    def arrived(self, kind: str, key: int, count: int) -> None:
-        """``count`` peers' reports (``kind`` "reports", ``key`` their time) are here: notify the main loop if
-        it waits for everything, or for these and now has enough (holding ``lock``)."""
-        w = self.wake
-        if w is None or (w[0] == kind and w[1] == key and count >= w[2]):
-            self.lock.notify_all()
 
 
 class VehicleProcess:
@@ -126,6 +106,7 @@ class VehicleProcess:
         self.tick_ms = int(round(sc.ts_s * 1000.0))
         self.ids = np.array([v.sysid for v in sc.vehicles], dtype=int)
         self.peers = [int(s) for s in self.ids if s != cfg.sysid]
+        self.peer_set = frozenset(self.peers)
         self.brain = VehicleBrain(brain_config(sc, cfg.sysid, cfg.solver), time.perf_counter)
         self.sim = VehicleSim(sc, cfg.sysid)  # the plant and sensors, with simulate's random streams
         self.radio = RadioModel(self.ids.tolist(), sc.seed, sc.link.loss, sc.link.latency_s)
@@ -134,6 +115,9 @@ class VehicleProcess:
         self.encoder = Encoder(cfg.sysid, 1, cfg.key, link_id=cfg.sysid % 256)
         self.decoder = Decoder(cfg.key, own_sysid=cfg.sysid, only=PEER_IDS)  # the frames it reads
         self.inbox = _Inbox()
+        # Decoded v2v, the main loop's alone: reports kept until the tick that admits them to the radio model.
+        self.pending: list[PeerReport] = []
+        self.seen: set[tuple[int, int]] = set()  # (sysid, time_ms) of the reports here or admitted last tick
         self.in_flight: list[tuple[int, int, PeerReport]] = []  # (deliver_ms, seq, report)
         self.seq = 0
         self.sysids = frozenset(int(s) for s in self.ids)
@@ -144,6 +128,8 @@ class VehicleProcess:
         self.self_paced = 0  # real time: ticks flown on the own clock, the ground's tick not (yet) here
         self.tlm_frames = b""  # the last tick's telemetry
         self.v2v: Bus | None = None
+        self.v2v_in: Inlet | None = None  # the v2v bus's inlet: what the peers sent, decoded by the main loop
+        self.v2v_overflow = 0  # v2v datagrams lost to a full inlet, of the v2v buses closed so far
         self.bus: Bus | None = None
         self.stop = threading.Event()
         self.bad_ticks = 0
@@ -152,25 +138,21 @@ class VehicleProcess:
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
 
     # --- network handlers (transport threads) -------------------------------------------
-    def on_v2v(self, data: bytes) -> None:
-        items = self.decoder.feed(data)
-        box = self.inbox
-        for d in items:
-            if isinstance(d, HeartbeatDecoded) and d.sysid in self.peers and d.sysid not in self.heard:
-                with box.lock:
+    def _take_v2v(self, timeout_s: float = 0.0) -> None:
+        """Decode the v2v datagrams here so far (waiting up to ``timeout_s`` if none): peers' reports go to
+        ``pending``, their HEARTBEATs to ``heard``."""
+        if self.v2v_in is None:
+            return
+        peers = self.peer_set
+        for data in self.v2v_in.take(timeout_s):
+            for d in self.decoder.feed(data):
+                if isinstance(d, ReportDecoded):
+                    r = d.report
+                    if r.sysid in peers:
+                        self.pending.append(r)
+                        self.seen.add((r.sysid, r.time_ms))
+                elif isinstance(d, HeartbeatDecoded) and d.sysid in peers:
                     self.heard.add(d.sysid)
-                    if box.wake is None:
-                        box.lock.notify_all()
-        got = [d.report for d in items if isinstance(d, ReportDecoded)]
-        if got:
-            with box.lock:
-                for r in got:
-                    if r.sysid in self.peers:
-                        box.pending.append(r)
-                        if (r.sysid, r.time_ms) not in box.seen:
-                            box.seen.add((r.sysid, r.time_ms))
-                            box.report_count[r.time_ms] = box.report_count.get(r.time_ms, 0) + 1
-                        box.arrived("reports", r.time_ms, box.report_count.get(r.time_ms, 0))
 
     def on_tick(self, data: bytes) -> None:
         try:
@@ -200,10 +182,14 @@ class VehicleProcess:
     # --- v2v plane ------------------------------------------------------------------------
     def open_v2v(self) -> None:
         if self.v2v is None:
-            self.v2v = open_bus(self.cfg.bus, self.sysid, planes=("v2v",))
-            self.v2v.subscribe("v2v", self.on_v2v)
+            self.v2v = open_bus(self.cfg.bus, self.sysid, planes=("v2v",), inlets=("v2v",))
+            self.v2v_in = self.v2v.inlet("v2v")
 
     def close_v2v(self) -> None:
+        if self.v2v_in is not None:
+            self._take_v2v()  # what came before the outage is still read
+            self.v2v_overflow += self.v2v_in.dropped
+            self.v2v_in = None
         if self.v2v is not None:
             self.v2v.close()
             self.v2v = None
@@ -213,23 +199,21 @@ class VehicleProcess:
         """Wait (lockstep) for the bundles of tick k-1, then admit the reports sent before tick k, in send order."""
         t_ms = k * self.tick_ms
         t_prev = t_ms - self.tick_ms
+        self._take_v2v()
         if k > 0 and self.v2v is not None and self.lockstep:
-            want = {p for p, sent in published.items() if sent}
+            want = [p for p, sent in published.items() if sent]
             deadline = time.monotonic() + self.cfg.lockstep_wait_s
-            with self.inbox.lock:
-                while not all((p, t_prev) in self.inbox.seen for p in want):
-                    left = deadline - time.monotonic()
-                    if left <= 0:  # the flight goes on, but it is no longer simulate's flight: say so
-                        self.lockstep_timeouts += 1
-                        break
-                    self.inbox.wait(("reports", t_prev, len(want)), left)
-        with self.inbox.lock:
-            # Only reports sent before this tick: a faster peer's report of tick k may already be here, and it
-            # must meet the radio as it is after this tick's faults, i.e. at the next tick.
-            held = sorted((r for r in self.inbox.pending if r.time_ms < t_ms), key=lambda r: (r.time_ms, r.sysid))
-            self.inbox.pending = [r for r in self.inbox.pending if r.time_ms >= t_ms]
-            self.inbox.seen = {s for s in self.inbox.seen if s[1] >= t_prev}
-            self.inbox.report_count = {t: n for t, n in self.inbox.report_count.items() if t >= t_prev}
+            while not all((p, t_prev) in self.seen for p in want) and not (self.stop.is_set() or self.inbox.stop):
+                left = deadline - time.monotonic()
+                if left <= 0:  # the flight goes on, but it is no longer simulate's flight: say so
+                    self.lockstep_timeouts += 1
+                    break
+                self._take_v2v(min(left, 0.1))
+        # Only reports sent before this tick: a faster peer's report of tick k may already be here, and it
+        # must meet the radio as it is after this tick's faults, i.e. at the next tick.
+        held = sorted((r for r in self.pending if r.time_ms < t_ms), key=lambda r: (r.time_ms, r.sysid))
+        self.pending = [r for r in self.pending if r.time_ms >= t_ms]
+        self.seen = {s for s in self.seen if s[1] >= t_prev}
         for r in held:
             at = self.radio.admit(r.sysid, self.sysid, r.time_ms, self.tick_ms)
             if at is None:
@@ -290,7 +274,7 @@ class VehicleProcess:
                 now = time.monotonic()
                 if now >= deadline and (due is None or now < due):
                     return None
-                box.wait(("tick", 0, 0), (deadline if due is None else min(deadline, due)) - now)
+                box.lock.wait(max((deadline if due is None else min(deadline, due)) - now, 0.0))
         return None
 
     def _forget_before(self, k: int) -> None:
@@ -349,7 +333,7 @@ class VehicleProcess:
             "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in mode_changes],
             "published": published,
             "delivered": delivered,
-            "rejected": sum(self.decoder.rejected.values()),
+            "rejected": sum(self.decoder.rejected.values()) + self.v2v_overflow + (self.v2v_in.dropped if self.v2v_in else 0),
             "v2v": dict(self.v2v_counts),
             "lockstep_timeouts": self.lockstep_timeouts,
             "bad_ticks": self.bad_ticks,
@@ -369,8 +353,8 @@ class VehicleProcess:
         if now - last_beat >= 0.1 and self.v2v is not None:
             self.v2v.publish("v2v", self.encoder.heartbeat(0))
             last_beat = now
-        with self.inbox.lock:
-            mesh = set(self.peers) <= self.heard
+        self._take_v2v()
+        mesh = self.peer_set <= self.heard
         if mesh and now - last_ready >= 0.5 and self.bus is not None:
             if last_ready == 0.0:
                 print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher

@@ -39,11 +39,25 @@ MONITOR_SYSID = 253
 Handler = Callable[[bytes], None]
 
 
+class Inlet(Protocol):
+    """A plane's messages kept for one consumer thread to take, instead of handed to a handler."""
+
+    dropped: int
+    """Messages refused because the inlet was full (they are lost, as on a radio)."""
+
+    def take(self, timeout_s: float = 0.0) -> list[bytes]:
+        """The messages that came since the last call, in arrival order; if there are none yet, waits up to
+        ``timeout_s`` for some (an empty list when none came, or the bus is closed)."""
+        ...
+
+
 class Bus(Protocol):
-    """Publish bytes on a plane; receive a plane's bytes in a callback (called from any thread)."""
+    """Publish bytes on a plane; receive a plane's bytes in a callback (called from any thread) or an inlet."""
 
     def publish(self, plane: str, data: bytes) -> None: ...
 
     def subscribe(self, plane: str, handler: Handler) -> None: ...
+
+    def inlet(self, plane: str) -> Inlet: ...
 
     def close(self) -> None: ...

@@ -17,8 +17,9 @@ sysid: a vehicle's v2v-only bus and its main bus do not hear each other),
 counts per plane, and catches and counts handler exceptions.
 
 This module also holds :class:`BaseBus`, the part all three buses share: the
-handler table, the counters, handler-error containment and the close gate that
-guarantees no delivery after ``close()`` returns.
+handler table, the counters, handler-error containment, the close gate that
+guarantees no delivery after ``close()`` returns, and :meth:`BaseBus.inlet`
+(a plane's messages queued for a consumer thread to take).
 """
 
 from __future__ import annotations
@@ -28,9 +29,12 @@ import re
 import threading
 from collections.abc import Iterable
 
-from .bus import PLANES, Handler
+from .bus import PLANES, Handler, Inlet
 
 log = logging.getLogger(__name__)
+
+INLET_BYTES = 4 << 20
+"""At most this many bytes wait in a :class:`QueueInlet`; more messages are dropped (and counted)."""
 
 
 def check_plane(plane: str) -> str:
@@ -116,6 +120,14 @@ class BaseBus:
             self._handlers[plane] = (*old, handler)
             return not old
 
+    def inlet(self, plane: str) -> Inlet:
+        """The plane's messages, kept for the caller to :meth:`~QueueInlet.take` (the transport's thread only
+        queues them): a consumer that wants a batch at a time does its work on its own thread, with no
+        handoff a message. One per plane; the plane may have handlers too."""
+        q = QueueInlet()
+        self.subscribe(plane, q.put)  # type: ignore[attr-defined]  # every bus has subscribe
+        return q
+
     def _count_sent(self, plane: str) -> None:
         with self._cond:
             self._sent[plane] += 1
@@ -170,6 +182,34 @@ class BaseBus:
             self._closed = True
             self._cond.wait_for(lambda: all(t == me for t in self._busy))
             return True
+
+
+class QueueInlet:
+    """An :class:`~sitl_formation.transport.bus.Inlet` fed by a handler (:meth:`put`) on any thread;
+    it holds at most ``max_bytes`` (then drops, counting in ``dropped``)."""
+
+    def __init__(self, max_bytes: int = INLET_BYTES) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._items: list[bytes] = []
+        self._bytes = 0
+        self._max_bytes = max_bytes
+        self.dropped = 0
+
+    def put(self, data: bytes) -> None:
+        with self._cond:
+            if self._bytes + len(data) > self._max_bytes:
+                self.dropped += 1
+                return
+            self._items.append(data)
+            self._bytes += len(data)
+            self._cond.notify()
+
+    def take(self, timeout_s: float = 0.0) -> list[bytes]:
+        with self._cond:
+            if not self._items and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            out, self._items, self._bytes = self._items, [], 0
+        return out
 
 
 class LocalBus(BaseBus):

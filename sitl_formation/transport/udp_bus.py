@@ -42,7 +42,11 @@ datagrams instead of failing with a clear error.
 
 Threads: one daemon receive thread per bound port (woken by a self-pipe on
 close) calls the handlers; handlers of planes that share a port are called in
-arrival order on that thread, handlers of different ports concurrently.
+arrival order on that thread, handlers of different ports concurrently. A plane
+named in ``inlets`` has no thread: its port is read by whoever calls
+:meth:`UdpBus.inlet`'s ``take`` (a vehicle's main loop reads its peers' v2v
+datagrams itself, a tick's worth at a time, and no thread wakes per datagram);
+such a port carries only that plane.
 Ordering: per sender and port, loopback UDP keeps send order. Loss: none at
 the sender (blocking ``sendto``) but the kernel drops datagrams when a
 receiver's buffer (4 MiB requested, capped by ``net.core.rmem_max``) is full;
@@ -59,7 +63,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler
+from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler, Inlet
 from .local_bus import BaseBus, check_plane, check_run_id
 
 MAGIC = b"sitlf"
@@ -106,6 +110,8 @@ class UdpBus(BaseBus):
         planes: the planes this bus may publish or subscribe (all by default); it
             binds only the ports they need.
         host: the IPv4 address every process binds and sends to.
+        inlets: planes read through :meth:`inlet` rather than handlers; each must
+            be the only plane its port accepts.
 
     Raises:
         ValueError: bad sysids, ports outside 1..65535, unknown planes, or planes
@@ -123,6 +129,7 @@ class UdpBus(BaseBus):
         sysids: Sequence[int],
         planes: Sequence[str] = PLANES,
         host: str = "127.0.0.1",
+        inlets: Sequence[str] = (),
     ) -> None:
         super().__init__(sysid)
         self.run_id = check_run_id(run_id)
@@ -148,6 +155,13 @@ class UdpBus(BaseBus):
         self._layout = self._plan()
         if not self._layout:
             raise ValueError(f"sysid {sysid} needs no udp port for planes {sorted(self.planes)}")
+        inlet_ports: dict[str, _Port] = {}
+        for plane in inlets:
+            port = next((p for p in self._layout.values() if plane in p.accepts), None)
+            if port is None or port.accepts != {plane}:
+                raise ValueError(f"udp bus of sysid {sysid}: an inlet for {plane!r} needs a port of its own "
+                                 f"(ports: {', '.join(f'{p.role} {sorted(p.accepts)}' for p in self._layout.values())})")
+            inlet_ports[plane] = port
         self._socks: dict[str, socket.socket] = {}
         self._wake_r, self._wake_w = socket.socketpair()
         try:
@@ -159,9 +173,10 @@ class UdpBus(BaseBus):
             raise
         self.ports = {role: s.getsockname()[1] for role, s in self._socks.items()}
         self._routes = self._plan_routes()
+        self._inlets = {plane: _SocketInlet(self, p) for plane, p in inlet_ports.items()}
         self._threads: list[threading.Thread] = []
         for p in self._layout.values():
-            if p.accepts:
+            if p.accepts and p not in inlet_ports.values():
                 t = threading.Thread(
                     target=self._recv_loop, args=(p,), name=f"udp-bus-{sysid}-{p.role}", daemon=True
                 )
@@ -307,7 +322,19 @@ class UdpBus(BaseBus):
                 f"udp bus of sysid {self.sysid} (planes {sorted(self.planes)}) never receives {plane!r}: "
                 "v2v, cmd and sim/tick go to vehicles; tlm, sim/done, sim/ready and sim/ctl to the ground"
             )
+        if plane in self._inlets:
+            raise ValueError(f"udp bus of sysid {self.sysid}: {plane!r} is read through its inlet, not handlers")
         self._add_handler(plane, handler)
+
+    def inlet(self, plane: str) -> Inlet:
+        """The reader of ``plane``'s port (named in ``inlets`` when the bus was made): ``take`` reads
+        what the socket holds, in the caller's thread."""
+        check_plane(plane)
+        got = self._inlets.get(plane)
+        if got is None:
+            raise ValueError(f"udp bus of sysid {self.sysid}: no inlet for {plane!r} (inlets: {sorted(self._inlets)}); "
+                             "name it in inlets= when the bus is made")
+        return got
 
     def close(self) -> None:
         """Stop the receive threads and release every port; idempotent; no delivery after it returns."""
@@ -352,28 +379,74 @@ class UdpBus(BaseBus):
                     self._on_datagram(p, data, addr)
 
     def _on_datagram(self, p: _Port, data: bytes, addr: tuple[str, int]) -> None:
+        got = self._accept(p, data, addr)
+        if got is not None:
+            self._deliver(*got)
+
+    def _accept(self, p: _Port, data: bytes, addr: tuple[str, int]) -> tuple[str, bytes] | None:
+        """``(plane, payload)`` of a datagram that passes the port's checks, else None (dropped, counted)."""
         if p.raw_sources:
             if addr[0] != self.host or addr[1] not in p.raw_sources:
                 self._drop("unknown source")
-                return
-            self._deliver(p.role, data)  # a raw port's role is its plane's name
-            return
+                return None
+            return p.role, data  # a raw port's role is its plane's name
         parts = data.split(b"\0", 4)
         if len(parts) != 5 or parts[0] != MAGIC:
             self._drop("bad header")
-            return
+            return None
         _, plane_b, sender_b, run_b, payload = parts
         if run_b != self._run_b:
             self._drop("wrong run id")
-            return
+            return None
         if not sender_b.isdigit() or not 0 < int(sender_b) < 256 or int(sender_b) == self.sysid:
             self._drop("bad sender")
-            return
+            return None
         plane = plane_b.decode("ascii", "replace")
         if plane not in p.accepts:
             self._drop("wrong plane")
-            return
-        self._deliver(plane, payload)
+            return None
+        return plane, payload
+
+
+class _SocketInlet:
+    """A port read by the consumer's thread (:meth:`UdpBus.inlet`): the kernel's receive buffer is the queue
+    (4 MiB requested), and what it cannot hold the kernel drops, uncounted here (``dropped`` stays 0)."""
+
+    def __init__(self, bus: UdpBus, port: _Port) -> None:
+        self._bus = bus
+        self._port = port
+        self.dropped = 0
+
+    def take(self, timeout_s: float = 0.0) -> list[bytes]:
+        out: list[bytes] = []
+        self._read(out)
+        if not out and timeout_s > 0 and not self._bus.closed:
+            try:
+                select.select([self._bus._socks[self._port.role], self._bus._wake_r], [], [], timeout_s)
+            except (OSError, ValueError):
+                return out  # closed meanwhile
+            self._read(out)
+        return out
+
+    def _read(self, out: list[bytes]) -> None:
+        bus, p = self._bus, self._port
+        sock = bus._socks[p.role]
+        n = len(out)
+        while not bus.closed:
+            try:
+                data, addr = sock.recvfrom(65536)
+            except BlockingIOError:
+                break
+            except ConnectionError:
+                continue  # an ICMP error reported on the socket: nothing to read
+            except OSError:
+                break  # closed meanwhile
+            got = bus._accept(p, data, addr)
+            if got is not None:
+                out.append(got[1])
+        if len(out) > n:
+            with bus._cond:
+                bus._received[next(iter(p.accepts))] += len(out) - n  # an inlet's port accepts one plane
 
 
 def _check_sysids(sysids: Sequence[int]) -> tuple[int, ...]:
