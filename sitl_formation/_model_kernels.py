@@ -95,3 +95,46 @@ def rollout(x0, u, ts):  # type: ignore[no-untyped-def]
         xs[k + 1, IX] = x0[IX] + sx
         xs[k + 1, IY] = x0[IY] + sy
     return xs
+
+
+@jit
+def predict_plans(x0s, plans, lengths, ages, horizon, ts):  # type: ignore[no-untyped-def]
+    """``guidance.predict_from_plan`` of M peers in one call: states (M, horizon + 1, 4).
+
+    Peer ``i``: estimate ``x0s[i]`` (4,), plan ``plans[i, :lengths[i]]`` (its last input held past its end,
+    zero if it has none), ``ages[i]`` samples old. Row by row the same arithmetic as :func:`rollout`
+    on the held inputs, from which the first ``ages[i]`` states are dropped.
+    """
+    m = x0s.shape[0]
+    out = np.empty((m, horizon + 1, NX))
+    for i in range(m):
+        age = ages[i]
+        n = lengths[i]
+        v0, psi0, x0, y0 = x0s[i, IV], x0s[i, IPSI], x0s[i, IX], x0s[i, IY]
+        v, psi, px, py = v0, psi0, x0, y0
+        sv = 0.0
+        spsi = 0.0
+        sx = 0.0
+        sy = 0.0
+        if age == 0:
+            out[i, 0, IV], out[i, 0, IPSI], out[i, 0, IX], out[i, 0, IY] = v, psi, px, py
+        for k in range(age + horizon):
+            if n == 0:
+                u1 = 0.0
+                u2 = 0.0
+            else:
+                j = k if k < n else n - 1
+                u1 = plans[i, j, IU1]
+                u2 = plans[i, j, IU2]
+            sv += ts * u1
+            spsi += ts * u2 / v
+            sx += ts * v * math.cos(psi)
+            sy += ts * v * math.sin(psi)
+            v = v0 + sv
+            psi = psi0 + spsi
+            px = x0 + sx
+            py = y0 + sy
+            if k + 1 >= age:
+                r = k + 1 - age
+                out[i, r, IV], out[i, r, IPSI], out[i, r, IX], out[i, r, IY] = v, psi, px, py
+    return out

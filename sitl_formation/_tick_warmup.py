@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from sitl_formation.estimation import OwnStateEKF, TrackerBank, predict_constant
-from sitl_formation.guidance import path_pose, predict_from_plan
+from sitl_formation.guidance import path_pose, predict_from_plan, predict_from_plans
 from sitl_formation.model import plant_step
 
 
@@ -32,4 +32,5 @@ def warmup_tick() -> None:
         bank.step(k * ts, ids, np.array([[100.0 + 2.0 * k, 50.0]]))
     predict_constant(ekf.x, 3, ts)
     predict_from_plan(x, np.zeros((3, 2)), 1, 3, ts)
+    predict_from_plans([x, x], [np.zeros((3, 2)), np.zeros((2, 2))], [0, 1], 3, ts)
     path_pose(np.array([0.0, 1.0]), 20.0, 0.0, (0.0, 0.0), ((0.5, 0.0), (1.0, 0.1)))

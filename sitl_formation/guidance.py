@@ -142,3 +142,26 @@ def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, hor
     u[:take] = u_plan[:take]
     u[take:] = u_plan[m - 1] if m else 0.0
     return rollout(np.asarray(x_msg, dtype=float), u, ts)[age_steps:]
+
+
+def predict_from_plans(
+    x_msgs: Sequence[FloatArray], u_plans: Sequence[FloatArray], age_steps: Sequence[int], horizon: int, ts: float
+) -> FloatArray:
+    """:func:`predict_from_plan` of several peers in one kernel call: (M, N+1, 4), equal to theirs to the bit.
+
+    A wingman predicts every peer it hears each tick; one call instead of M saves the Python of M.
+    """
+    from sitl_formation import _model_kernels as mk
+
+    m = len(x_msgs)
+    width = max((p.shape[0] for p in u_plans), default=0)
+    plans = np.zeros((m, max(width, 1), NU))
+    for i, p in enumerate(u_plans):
+        plans[i, : p.shape[0]] = p
+    x0s = np.array(x_msgs, dtype=np.float64).reshape(m, 4)
+    lengths = np.array([p.shape[0] for p in u_plans], dtype=np.int64)
+    ages = np.array(age_steps, dtype=np.int64)
+    if (ages < 0).any():
+        raise ValueError(f"age_steps must be >= 0, got {list(age_steps)}")
+    out: FloatArray = mk.predict_plans(x0s, plans, lengths, ages, int(horizon), float(ts))
+    return out

@@ -41,7 +41,7 @@ import numpy as np
 
 from .control import NMPTCProblem, Solution, shift_inputs, solve
 from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
-from .guidance import horizon_times, path_pose, predict_from_plan, slot_positions
+from .guidance import horizon_times, path_pose, predict_from_plan, predict_from_plans, slot_positions
 from .messages import ModeChange, PeerReport
 from .model import IPSI, IV, IX, IY, FloatArray
 from .scenario import Scenario
@@ -352,15 +352,32 @@ class VehicleBrain:
         From a fresh report (its plan), else from the radar track (constant speed and heading), as for
         the leader; vehicles known neither way are not avoided.
         """
-        preds = []
-        for s in sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid}):
-            known = self._predict_peer(s, time_ms)
-            if known is None:
-                continue
-            traj = known[1]
-            if float(np.hypot(traj[0, IX] - x_hat[IX], traj[0, IY] - x_hat[IY])) <= SEPARATION_RADIUS_M:
-                preds.append(traj[:, IX : IY + 1])
-        return np.stack(preds, axis=1) if preds else None
+        peers = sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid})
+        self._predict_from_reports(peers, time_ms)
+        known = [k[1] for k in (self._predict_peer(s, time_ms) for s in peers) if k is not None]
+        if not known:
+            return None
+        pos = np.stack(known, axis=1)[:, :, IX : IY + 1]  # (N+1, M, 2), in sysid order
+        near = np.hypot(pos[0, :, 0] - x_hat[IX], pos[0, :, 1] - x_hat[IY]) <= SEPARATION_RADIUS_M
+        return pos[:, near] if near.any() else None
+
+    def _fresh(self, sysid: int, time_ms: int) -> PeerReport | None:
+        """``sysid``'s last report if it is within the link timeout, else None."""
+        r = self._reports.get(sysid)
+        if r is not None and time_ms - r.time_ms <= int(round(self.config.link_timeout_s * 1000.0)):
+            return r
+        return None
+
+    def _predict_from_reports(self, peers: Sequence[int], time_ms: int) -> None:
+        """:meth:`_predict_peer` of every one of ``peers`` with a fresh report, in one kernel call."""
+        cfg = self.config
+        todo = [(s, r) for s in peers if s not in self._predicted and (r := self._fresh(s, time_ms)) is not None]
+        if not todo:
+            return
+        trajs = predict_from_plans([r.x.astype(float) for _, r in todo], [r.u_plan.astype(float) for _, r in todo],
+                                   [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo], cfg.problem.horizon, cfg.ts)
+        for (s, _), traj in zip(todo, trajs):
+            self._predicted[s] = (COMM, traj)
 
     def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:
         """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
@@ -370,9 +387,9 @@ class VehicleBrain:
             return self._predicted[sysid]
         cfg = self.config
         n = cfg.problem.horizon
-        r = self._reports.get(sysid)
+        r = self._fresh(sysid, time_ms)
         known: tuple[str, FloatArray] | None = None
-        if r is not None and time_ms - r.time_ms <= int(round(cfg.link_timeout_s * 1000.0)):
+        if r is not None:
             age = (time_ms - r.time_ms) // cfg.tick_ms
             known = COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
         else:

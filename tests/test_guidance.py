@@ -41,6 +41,20 @@ def test_slot_in_leader_frame(psi):
         np.testing.assert_allclose(right, [0.0, 1.0], atol=1e-12)
 
 
+def test_predict_from_plans_equals_predict_from_plan_of_each_to_the_bit():
+    rng = np.random.default_rng(3)
+    x0s = [np.array([rng.uniform(15, 35), rng.uniform(-3, 3), rng.normal(0, 500), rng.normal(0, 500)]) for _ in range(6)]
+    plans = [rng.normal(0, 2, (m, 2)) for m in (50, 50, 7, 1, 0, 80)]  # held past the end; none: zero inputs
+    ages = [0, 3, 12, 1, 2, 0]
+    got = guidance.predict_from_plans(x0s, plans, ages, 50, 0.1)
+    assert got.shape == (6, 51, 4)
+    for i in range(6):
+        assert np.array_equal(got[i], guidance.predict_from_plan(x0s[i], plans[i], ages[i], 50, 0.1)), i
+    assert guidance.predict_from_plans([], [], [], 50, 0.1).shape == (0, 51, 4)
+    with pytest.raises(ValueError, match="age_steps must be >= 0"):
+        guidance.predict_from_plans(x0s[:1], plans[:1], [-1], 50, 0.1)
+
+
 def test_predict_from_plan_skips_the_age():
     rng = np.random.default_rng(0)
     x0 = np.array([25.0, 0.2, 0.0, 0.0])
