@@ -468,7 +468,7 @@ def _valid_tick(msg: Any, sysids: frozenset[int]) -> bool:
     k, live, faults = msg.get("k"), msg.get("live"), msg.get("faults", [])
     if not _int(k) or k < 0:
         return False
-    if not isinstance(live, list) or not all(_int(s) for s in live):
+    if not isinstance(live, list) or not all(type(s) is int for s in live):  # JSON's ints (a bool is not one)
         return False
     return isinstance(faults, list) and all(isinstance(f, dict) for f in faults) and _valid_truth(msg.get("truth"), sysids)
 
@@ -478,11 +478,16 @@ def _valid_truth(rows: Any, sysids: frozenset[int]) -> bool:
     if not isinstance(rows, list) or len(rows) > len(sysids):
         return False
     seen = set()
+    finite, num = math.isfinite, (int, float)  # JSON's numbers; type(True) is bool, not int
     for r in rows:
-        if not (isinstance(r, list) and len(r) == 6 and _int(r[0]) and r[0] in sysids and r[0] not in seen
-                and _number(r[1]) and _number(r[2]) and _number(r[3]) and _number(r[4]) and isinstance(r[5], bool)):
+        if not (isinstance(r, list) and len(r) == 6):
             return False
-        seen.add(r[0])
+        s, v, psi, x, y, sent = r
+        if not (type(s) is int and s in sysids and s not in seen and type(sent) is bool and type(v) in num
+                and type(psi) in num and type(x) in num and type(y) in num
+                and finite(v) and finite(psi) and finite(x) and finite(y)):
+            return False
+        seen.add(s)
     return True
 
 
