@@ -860,7 +860,7 @@ class Decoder:
         n = len(buf)
         i = 0
         counted = False  # the bytes being skipped were already counted as one rejection
-        crc_ok, take = self._crc_ok, self._frame
+        crc_ok, take, only = self._crc_ok, self._frame, self._only
         while i < n:
             j = buf.find(MAGIC_V2, i)
             if j < 0:
@@ -890,18 +890,18 @@ class Decoder:
                 self.rejected[("malformed", frame[5])] += 1
                 i, counted = j + 1, True
                 continue
+            i = j + flen
+            if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
+                self.passed_over += 1  # whole and CRC-valid, and nothing here reads it
+                continue
             try:
                 take(frame, out)
             except Exception:
                 self.rejected[("malformed", frame[5])] += 1
-            i = j + flen
 
     def _frame(self, frame: bytes, out: list[Decoded]) -> None:
         """Check and take one whole, CRC-valid frame."""
-        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-        if self._only is not None and msg_id not in self._only:
-            self.passed_over += 1
-            return
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)  # one ``only`` takes (the framer passed over the rest)
         sysid, compid = frame[5], frame[6]
         if sysid == self.own_sysid:  # never for own_sysid None
             self.rejected[("own_sysid", sysid)] += 1
