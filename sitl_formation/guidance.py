@@ -154,12 +154,15 @@ def predict_from_plans(
     from sitl_formation import _model_kernels as mk
 
     m = len(x_msgs)
-    width = max((p.shape[0] for p in u_plans), default=0)
-    plans = np.zeros((m, max(width, 1), NU))
-    for i, p in enumerate(u_plans):
-        plans[i, : p.shape[0]] = p
+    sizes = [p.shape[0] for p in u_plans]
+    if m and min(sizes) == max(sizes) > 0:  # the usual case: every plan over the same horizon
+        plans = np.array(u_plans, dtype=np.float64)
+    else:
+        plans = np.zeros((m, max(max(sizes, default=0), 1), NU))
+        for i, p in enumerate(u_plans):
+            plans[i, : p.shape[0]] = p
     x0s = np.array(x_msgs, dtype=np.float64).reshape(m, 4)
-    lengths = np.array([p.shape[0] for p in u_plans], dtype=np.int64)
+    lengths = np.array(sizes, dtype=np.int64)
     ages = np.array(age_steps, dtype=np.int64)
     if (ages < 0).any():
         raise ValueError(f"age_steps must be >= 0, got {list(age_steps)}")

@@ -264,6 +264,7 @@ class VehicleBrain:
             config.tracker_drop_after_s,
         )
         self._reports: dict[int, PeerReport] = {}
+        self._timeout_ms = int(round(config.link_timeout_s * 1000.0))
         self._u_prev = np.zeros(2)
         self._warm: FloatArray | None = None
         self._mode: str | None = None
@@ -364,9 +365,7 @@ class VehicleBrain:
     def _fresh(self, sysid: int, time_ms: int) -> PeerReport | None:
         """``sysid``'s last report if it is within the link timeout, else None."""
         r = self._reports.get(sysid)
-        if r is not None and time_ms - r.time_ms <= int(round(self.config.link_timeout_s * 1000.0)):
-            return r
-        return None
+        return r if r is not None and time_ms - r.time_ms <= self._timeout_ms else None
 
     def _predict_from_reports(self, peers: Sequence[int], time_ms: int) -> None:
         """:meth:`_predict_peer` of every one of ``peers`` with a fresh report, in one kernel call."""
@@ -374,7 +373,7 @@ class VehicleBrain:
         todo = [(s, r) for s in peers if s not in self._predicted and (r := self._fresh(s, time_ms)) is not None]
         if not todo:
             return
-        trajs = predict_from_plans([r.x.astype(float) for _, r in todo], [r.u_plan.astype(float) for _, r in todo],
+        trajs = predict_from_plans([r.x for _, r in todo], [r.u_plan for _, r in todo],  # float32 to 64: exact
                                    [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo], cfg.problem.horizon, cfg.ts)
         for (s, _), traj in zip(todo, trajs):
             self._predicted[s] = (COMM, traj)
