@@ -19,8 +19,10 @@ clockwise from north in radians.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ._jit import kernel_array
 from .model import IPSI, IX, IY, NU, FloatArray, rollout
@@ -145,7 +147,8 @@ def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, hor
 
 
 def predict_from_plans(
-    x_msgs: Sequence[FloatArray], u_plans: Sequence[FloatArray], age_steps: Sequence[int], horizon: int, ts: float
+    x_msgs: Sequence[NDArray[np.floating[Any]]], u_plans: Sequence[NDArray[np.floating[Any]]], age_steps: Sequence[int],
+    horizon: int, ts: float,
 ) -> FloatArray:
     """:func:`predict_from_plan` of several peers in one kernel call: (M, N+1, 4), equal to theirs to the bit.
 
