@@ -9,6 +9,7 @@ start-up ran (:func:`release_llvm_pages`), before the flight.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import sys
@@ -135,7 +136,21 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None = None) -> int:
-    """Parse, warm up and fly; ``on_flown(rc)`` is called once the vehicle has flown (see :func:`flown`)."""
+    """Parse, warm up and fly; ``on_flown(rc)`` is called once the vehicle has flown (see :func:`flown`).
+
+    The start-up runs without Python's cyclic garbage collector: importing and loading numba's kernels made
+    ~250 collections, 0.1 s of a vehicle's ~0.9 s start-up, that freed nothing measurable (the same RSS).
+    Before the flight what the start-up made is frozen (``gc.freeze``: never scanned again) and the collector
+    is on again; a flight's ticks make no collection at all.
+    """
+    gc.disable()
+    try:
+        return _entry(argv, on_flown)
+    finally:
+        gc.enable()
+
+
+def _entry(argv: list[str] | None, on_flown: Callable[[int], None] | None) -> int:
     args = parse(argv)
     from .process import VehicleConfig, main  # numba, after keep_out (and not for --help)
 
@@ -150,6 +165,8 @@ def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None 
     signal.signal(signal.SIGTERM, stop_early)
     signal.signal(signal.SIGINT, stop_early)
     warm_up(args.solver or sc.control.solver)
+    gc.freeze()
+    gc.enable()
     rc = main(VehicleConfig(sc, args.id, spec, key, args.solver, args.lockstep_wait, rejoin=args.rejoin))
     if on_flown is not None:
         on_flown(rc)
