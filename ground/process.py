@@ -17,6 +17,7 @@ carries 2N messages a tick instead of N².
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import queue
@@ -461,6 +462,7 @@ class GroundProcess:
                 self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
                            pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
+            gc.freeze()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
             rc = self.fly()
             for _ in range(3):
@@ -529,6 +531,8 @@ def _preload_reporting() -> None:
     import matplotlib.pyplot  # noqa: F401
 
     import sitl_formation.report  # noqa: F401
+
+    gc.freeze()  # modules for good: a collection in the flight need not scan them (one was ~35 ms, every vehicle waiting)
 
 
 MAX_LATENCY_S = 1e6
