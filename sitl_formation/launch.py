@@ -220,17 +220,22 @@ class Launcher:
         gone, a thread ended meanwhile, a core taken away since: that part runs where the OS puts it."""
         if core is None:
             return
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{child.proc.pid}/task")]
-        except OSError:
-            return
         pinned = False
-        for tid in tids:
-            try:
-                os.sched_setaffinity(tid, {core})
-                pinned = True
+        done: set[int] = set()
+        for _ in range(20):  # again until a look finds no thread not yet moved: one made meanwhile by a thread
+            try:             # not yet moved (the ground starts one as its flight begins) is moved too
+                tids = {int(t) for t in os.listdir(f"/proc/{child.proc.pid}/task")} - done
             except OSError:
-                pass
+                return
+            if not tids:
+                break
+            for tid in tids:
+                try:
+                    os.sched_setaffinity(tid, {core})
+                    pinned = True
+                except OSError:
+                    pass
+            done |= tids
         if pinned:
             self.cpus[child.name] = core
 

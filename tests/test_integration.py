@@ -45,6 +45,8 @@ class Launcher:
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
+        if self.proc.stdout is not None:  # a test that failed before wait(): no pipe left to warn later
+            self.proc.stdout.close()
 
     def children(self) -> dict[str, int]:
         p = self.out / "logs" / "processes.json"
