@@ -60,7 +60,7 @@ import errno
 import select
 import socket
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler, Inlet
@@ -367,16 +367,21 @@ class UdpBus(BaseBus):
             if self._closed:
                 return
             if sock in readable:
-                while not self._closed:
-                    try:
-                        data, addr = sock.recvfrom(65536)
-                    except BlockingIOError:
-                        break
-                    except ConnectionError:
-                        continue  # an ICMP error reported on the socket: nothing to read
-                    except OSError:
-                        return
+                for data, addr in self._datagrams(sock):
                     self._on_datagram(p, data, addr)
+
+    def _datagrams(self, sock: socket.socket) -> Iterator[tuple[bytes, tuple[str, int]]]:
+        """What ``sock`` holds now: non-blocking reads until it is empty (or closed under us)."""
+        while not self._closed:
+            try:
+                data, addr = sock.recvfrom(65536)
+            except BlockingIOError:
+                return
+            except ConnectionError:
+                continue  # an ICMP error reported on the socket: nothing to read
+            except OSError:
+                return  # closed meanwhile
+            yield data, addr
 
     def _on_datagram(self, p: _Port, data: bytes, addr: tuple[str, int]) -> None:
         got = self._accept(p, data, addr)
@@ -430,17 +435,8 @@ class _SocketInlet:
 
     def _read(self, out: list[bytes]) -> None:
         bus, p = self._bus, self._port
-        sock = bus._socks[p.role]
         n = len(out)
-        while not bus.closed:
-            try:
-                data, addr = sock.recvfrom(65536)
-            except BlockingIOError:
-                break
-            except ConnectionError:
-                continue  # an ICMP error reported on the socket: nothing to read
-            except OSError:
-                break  # closed meanwhile
+        for data, addr in bus._datagrams(bus._socks[p.role]):
             got = bus._accept(p, data, addr)
             if got is not None:
                 out.append(got[1])
