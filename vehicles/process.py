@@ -137,7 +137,7 @@ class VehicleProcess:
         self.lockstep_timeouts = 0
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
 
-    # --- network handlers (transport threads) -------------------------------------------
+    # --- what the network brought: v2v read by the main loop, ticks on the transport's thread ---
     def _take_v2v(self, timeout_s: float = 0.0) -> None:
         """Decode the v2v datagrams here so far (waiting up to ``timeout_s`` if none): peers' reports go to
         ``pending``, their HEARTBEATs to ``heard``."""
