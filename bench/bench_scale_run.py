@@ -1,6 +1,7 @@
 """The multi-process stack at scale: ``sitl-formation run`` of vee formations of 3, 10, 20 and 50 UAVs.
 
-Two sweeps, each line one flight:
+Two sweeps, each line one flight (the 20-UAV lockstep line, a target's, is the median of 3 flights by real-time
+factor, every flight's factor in ``real_time_factor_runs``: one flight of it varies by up to 25 % here):
 
 * ``run_scale_lockstep``: 3 (over UDP and over Zenoh), 10, 20 and 50 UAVs in lockstep over UDP: start-up (launch
   until every process is ready), the flight's real-time factor (simulated s / flight wall s), memory per process.
@@ -203,16 +204,22 @@ def _round(r: dict[str, Any]) -> dict[str, Any]:
     return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
 
 
-def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float]]) -> Iterator[dict[str, Any]]:
+def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float, int]]) -> Iterator[dict[str, Any]]:
+    """One line a plan entry ``(clock, vehicles, transport, duration_s, runs)``: with ``runs`` > 1, the flight
+    of the median real-time factor, with every flight's factor in ``real_time_factor_runs``."""
     cores = os.cpu_count()
-    for clock, n, transport, duration in plan:
+    for clock, n, transport, duration, runs in plan:
         toml = tmp / f"vee-{n}.toml"
         toml.write_text(base.replace("wingmen = 9", f"wingmen = {n - 1}", 1))
-        r = _fly(toml, tmp / f"{clock}-{n}-{transport}", duration, transport, clock)
+        flown = [_fly(toml, tmp / f"{clock}-{n}-{transport}-{i}", duration, transport, clock) for i in range(runs)]
+        flown.sort(key=lambda f: f.get("real_time_factor", 0.0))
+        r = flown[(len(flown) - 1) // 2]  # the median flight (the lower middle one of an even count)
         line: dict[str, Any] = {
             "bench": f"run_scale_{clock}", "clock": clock, "transport": transport, "vehicles": n,
             "scenario": f"vee-10 with wingmen = {n - 1}", "sim_duration_s": duration, **_round(r),
         }
+        if runs > 1:
+            line.update(runs=runs, real_time_factor_runs=[round(f.get("real_time_factor", 0.0), 3) for f in flown])
         if clock == "lockstep":
             line["target"] = f"real_time_factor >= {TARGET_RTF_20} at 20 UAVs in lockstep"
             line["target_rtf_20"] = TARGET_RTF_20
@@ -231,13 +238,13 @@ def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float]]) -> I
 def run(quick: bool = False) -> Iterator[dict[str, Any]]:
     base, _ = scenario_text("vee-10")
     if quick:
-        plan = [("lockstep", 3, "udp", 10.0), ("lockstep", 3, "zenoh", 10.0), ("lockstep", 10, "udp", 10.0),
-                ("realtime", 3, "zenoh", 10.0), ("realtime", 10, "zenoh", 10.0)]
-    else:
-        plan = [("lockstep", 3, "udp", 30.0), ("lockstep", 3, "zenoh", 30.0), ("lockstep", 10, "udp", 30.0),
-                ("lockstep", 20, "udp", 30.0), ("lockstep", 50, "udp", 10.0), ("lockstep", 50, "zenoh", 10.0),
-                ("realtime", 3, "zenoh", 30.0), ("realtime", 10, "zenoh", 30.0), ("realtime", 20, "zenoh", 30.0),
-                ("realtime", 50, "zenoh", 30.0)]
+        plan = [("lockstep", 3, "udp", 10.0, 1), ("lockstep", 3, "zenoh", 10.0, 1), ("lockstep", 10, "udp", 10.0, 1),
+                ("realtime", 3, "zenoh", 10.0, 1), ("realtime", 10, "zenoh", 10.0, 1)]
+    else:  # the 20-UAV lockstep flight, a target's, three times: one flight of it varies by 25 % on this machine
+        plan = [("lockstep", 3, "udp", 30.0, 1), ("lockstep", 3, "zenoh", 30.0, 1), ("lockstep", 10, "udp", 30.0, 1),
+                ("lockstep", 20, "udp", 30.0, 3), ("lockstep", 50, "udp", 10.0, 1), ("lockstep", 50, "zenoh", 10.0, 1),
+                ("realtime", 3, "zenoh", 30.0, 1), ("realtime", 10, "zenoh", 30.0, 1),
+                ("realtime", 20, "zenoh", 30.0, 1), ("realtime", 50, "zenoh", 30.0, 1)]
     with tempfile.TemporaryDirectory() as tmp:
         yield from _flights(Path(tmp), base, plan)
 
