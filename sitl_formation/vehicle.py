@@ -41,7 +41,7 @@ import numpy as np
 
 from .control import NMPTCProblem, Solution, shift_inputs, solve
 from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
-from .guidance import horizon_times, path_pose, predict_from_plan, predict_from_plans, slot_positions
+from .guidance import horizon_times, path_pose, predict_from_plans, slot_positions
 from .messages import ModeChange, PeerReport
 from .model import IPSI, IV, IX, IY, FloatArray
 from .scenario import Scenario
@@ -382,21 +382,14 @@ class VehicleBrain:
         """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
         (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None.
         Computed once per tick and peer (the tick's reports and tracks are fixed once :meth:`step` has read them)."""
-        if sysid in self._predicted:
-            return self._predicted[sysid]
-        cfg = self.config
-        n = cfg.problem.horizon
-        r = self._fresh(sysid, time_ms)
-        known: tuple[str, FloatArray] | None = None
-        if r is not None:
-            age = (time_ms - r.time_ms) // cfg.tick_ms
-            known = COMM, predict_from_plan(r.x.astype(float), r.u_plan.astype(float), age, n, cfg.ts)
-        else:
+        if sysid not in self._predicted:
+            self._predict_from_reports((sysid,), time_ms)  # "comm", if it has a fresh report
+        if sysid not in self._predicted:
             track = self._bank.estimate(sysid)
-            if track is not None:
-                known = RADAR, predict_constant(track[0], n, cfg.ts)
-        self._predicted[sysid] = known
-        return known
+            cfg = self.config
+            self._predicted[sysid] = None if track is None else (RADAR, predict_constant(track[0], cfg.problem.horizon,
+                                                                                         cfg.ts))
+        return self._predicted[sysid]
 
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
