@@ -423,26 +423,23 @@ class _SocketInlet:
         self.dropped = 0
 
     def take(self, timeout_s: float = 0.0) -> list[bytes]:
-        out: list[bytes] = []
-        self._read(out)
+        out = self._read()
         if not out and timeout_s > 0 and not self._bus.closed:
             try:
                 select.select([self._bus._socks[self._port.role], self._bus._wake_r], [], [], timeout_s)
             except (OSError, ValueError):
                 return out  # closed meanwhile
-            self._read(out)
+            out = self._read()
         return out
 
-    def _read(self, out: list[bytes]) -> None:
+    def _read(self) -> list[bytes]:
+        """The payloads the socket holds now that pass the port's checks."""
         bus, p = self._bus, self._port
-        n = len(out)
-        for data, addr in bus._datagrams(bus._socks[p.role]):
-            got = bus._accept(p, data, addr)
-            if got is not None:
-                out.append(got[1])
-        if len(out) > n:
+        out = [got[1] for data, addr in bus._datagrams(bus._socks[p.role]) if (got := bus._accept(p, data, addr))]
+        if out:
             with bus._cond:
-                bus._received[next(iter(p.accepts))] += len(out) - n  # an inlet's port accepts one plane
+                bus._received[next(iter(p.accepts))] += len(out)  # an inlet's port accepts one plane
+        return out
 
 
 def _check_sysids(sysids: Sequence[int]) -> tuple[int, ...]:
