@@ -12,7 +12,9 @@ The reference, measured in the same run: before each flight, ``simulate`` flies 
 same scenario in this process (one core, no I/O; ``reference_simulate_s_median``), and
 ``wall_over_reference`` is the median of each flight's wall time over the reference
 just before it. This machine's speed drifts by up to 1.5x within an hour; the ratio
-moves much less than either time, so it is what to compare across sessions.
+moves much less than either time, so it is what to compare across sessions, as long as
+``simulate`` itself (the vehicle's brain it shares with the stack) did not get faster or
+slower between them.
 """
 
 from __future__ import annotations
