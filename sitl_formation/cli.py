@@ -61,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
                    "path: each process's sysid); default: the scenario's [transport] zenoh_config")
     r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
     r.add_argument("--gcs", help="forward telemetry to a ground station: udp:HOST:PORT (MAVProxy, QGroundControl)")
+    r.add_argument("--zenoh-topology", choices=("auto", "mesh", "routed"), default="auto",
+                   help="mesh: every process links to every other; routed: all through a router process "
+                        "the launcher starts; auto (default): routed from 10 vehicles on, unless --zenoh-config")
     r.add_argument("--no-pin", action="store_true",
                    help="let the OS place the processes (default: each on one core, round robin over the cores)")
 
@@ -206,9 +209,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         if problem is not None:
             print(f"sitl-formation run: --zenoh-config: {problem}", file=sys.stderr)
             return EXIT_USAGE
+    if args.transport == "zenoh":
+        from .launch import zenoh_routed
+
+        try:
+            zenoh_routed(args.zenoh_topology, len(sc.vehicles), zenoh_config)
+        except ValueError as e:
+            print(f"sitl-formation run: {e}", file=sys.stderr)
+            return EXIT_USAGE
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin)
+                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
+                       zenoh_topology=args.zenoh_topology)
     if args.gcs:
         from ground.gcs import parse_target
 
@@ -233,7 +245,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             launcher.interrupt()
             try:
-                launcher.children[0].proc.wait(timeout=30.0)
+                [ch for ch in launcher.children if ch.name.startswith("ground")][-1].proc.wait(timeout=30.0)
             except Exception:
                 pass
             print(f"sitl-formation run: interrupted; run folder: {out}", file=sys.stderr)

@@ -24,6 +24,13 @@ left to the OS: pinned from the start it took 0.1 s longer (the processes' start
 costs differ, a core's share of them did not). The plan is in ``logs/launch.json``
 (``cpus``); a ground started later (``--attach``) gets the ground's core.
 
+Over Zenoh a fleet of :data:`ROUTED_FROM_VEHICLES` or more is routed (:func:`zenoh_routed`): the launcher
+first starts a Zenoh router in a process of its own (``router``,
+:mod:`~sitl_formation.transport.zenoh_router`, left where the OS puts it), and the
+ground and the vehicles connect to it as clients; a smaller fleet meshes, the
+ground's bus being the rendezvous (``--zenoh-topology`` chooses; see the
+topologies in :mod:`~sitl_formation.transport.zenoh_bus`).
+
 A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
 run folder) lets ``sitl-formation link`` and the monitor find a flight.
 """
@@ -57,6 +64,31 @@ READY_TIMEOUT_PER_VEHICLE_S = 3.0
 cores. Every process starts at once and a vehicle's start-up (imports, numba's cache, the bus, the v2v mesh) is
 CPU-bound, about 1.5 s of CPU each: on 2 cores 50 vehicles were ready after 22 s over UDP and 34-43 s over Zenoh
 (with the mesh settings of ``bench/bench_scale_run.py``), past the fixed 30 s this replaces."""
+
+
+ROUTED_FROM_VEHICLES = 10
+"""Over Zenoh, ``run`` routes fleets of this many vehicles or more through a router (:func:`zenoh_routed`).
+Measured on 2 cores, lockstep, mesh against routed (same window, medians): the paper's 3 vehicles flew in
+3.99 against 4.14 s (6 runs each), vee-10 in 3.18 against 3.12 s (30 s, 4 runs), 20 vehicles in 9.60
+against 8.37 s (30 s, 3 runs); 50 vehicles were ready after 20 s instead of 49, flew at a real-time factor
+of 0.67 instead of 0.38, and their largest resident memory was 134 MB instead of 193."""
+
+ZENOH_TOPOLOGIES = ("auto", "mesh", "routed")
+
+
+def zenoh_routed(topology: str, n_vehicles: int, zenoh_config: str | None) -> bool:
+    """Whether a Zenoh run of ``n_vehicles`` is routed: ``topology`` "routed" or "mesh" says so; "auto" routes
+    fleets of :data:`ROUTED_FROM_VEHICLES` or more, unless a Zenoh configuration file is given (it describes the
+    processes' own sessions, not a router's, so such a run meshes). ``ValueError`` for an unknown topology or
+    "routed" with a configuration file (run a router of your own and ``--connect`` the processes to it)."""
+    if topology not in ZENOH_TOPOLOGIES:
+        raise ValueError(f"zenoh topology {topology!r}: expected one of {', '.join(ZENOH_TOPOLOGIES)}")
+    if topology == "routed" and zenoh_config:
+        raise ValueError("--zenoh-topology routed cannot be combined with a zenoh configuration file "
+                         f"({zenoh_config}): the launcher's router would not follow it")
+    if topology == "auto":
+        return n_vehicles >= ROUTED_FROM_VEHICLES and not zenoh_config
+    return topology == "routed"
 
 
 def usable_cores() -> int:
@@ -164,6 +196,7 @@ class LaunchConfig:
     twin: bool = True
     gcs: str | None = None
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
+    zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
 
 
 class Launcher:
@@ -185,6 +218,7 @@ class Launcher:
         except AttributeError:  # not on Linux: no affinity to set
             usable = []
         self.cores = cpu_plan(1 + len(self.sysids), usable)  # the ground's, then each vehicle's by sysid
+        self.routed = cfg.transport == "zenoh" and zenoh_routed(cfg.zenoh_topology, len(self.sysids), cfg.zenoh_config)
         self.cpus: dict[str, int] = {}  # name -> the core it was put on
 
     def common_args(self) -> list[str]:
@@ -255,17 +289,23 @@ class Launcher:
         c.out.mkdir(parents=True, exist_ok=True)
         bus_args: list[str]
         endpoint = None
+        first: list[Child] = []
         if c.transport == "zenoh":
             endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-            ground_bus = ["--listen", endpoint]
-            bus_args = ["--connect", endpoint]
+            if self.routed:
+                first.append(self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint]))
+                ground_bus = bus_args = ["--connect", endpoint, "--zenoh-mode", "client"]
+            else:
+                ground_bus = ["--listen", endpoint]
+                bus_args = ["--connect", endpoint]
         else:
             base = free_udp_base(self.sysids)
             ground_bus = bus_args = ["--udp-base-port", str(base)]
         self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
         (c.out / "logs").mkdir(parents=True, exist_ok=True)
-        (c.out / "logs" / "launch.json").write_text(json.dumps({"run_id": self.run_id, "zenoh_config": c.zenoh_config,
-                                                                "ready_timeout_s": self.ready_timeout_s}))
+        info = {"run_id": self.run_id, "zenoh_config": c.zenoh_config, "ready_timeout_s": self.ready_timeout_s,
+                "zenoh_topology": ("routed" if self.routed else "mesh") if c.transport == "zenoh" else None}
+        (c.out / "logs" / "launch.json").write_text(json.dumps(info))
         ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
                        "--ready-timeout", repr(self.ready_timeout_s)]
         if not c.twin:
@@ -281,14 +321,11 @@ class Launcher:
                                         "--lockstep-wait", lockstep_wait])
             for s in self.sysids
         ]
-        self.wait_ready([ground, *vehicles])
+        self.wait_ready([*first, ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         for child, core in zip([ground, *vehicles], self.cores):
             self.pin(child, core)
-        (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, "run_id": self.run_id,
-                                                                "zenoh_config": c.zenoh_config,
-                                                                "ready_timeout_s": self.ready_timeout_s,
-                                                                "cpus": self.cpus}))
+        (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, **info, "cpus": self.cpus}))
         rc = ground.proc.wait()
         restarts = 0
         while rc < 0 and c.clock == "realtime" and restarts < MAX_GROUND_RESTARTS and any(
@@ -319,6 +356,7 @@ class Launcher:
         self.registry = d / f"{self.run_id}.json"
         info: dict[str, Any] = {
             "run_id": self.run_id, "transport": self.cfg.transport, "connect": [endpoint] if endpoint else [],
+            "zenoh_mode": "client" if self.routed else "peer",
             "udp_base_port": udp_base, "sysids": self.sysids, "out": str(self.cfg.out.resolve()),
             "launcher_pid": os.getpid(), "started": time.time(), "clock": self.cfg.clock,
         }

@@ -33,12 +33,14 @@ class BusSpec:
     udp_base_port: int = 0
     zenoh_config: str | None = None
     connect_timeout_s: float | None = 10.0  # zenoh: an endpoint that does not answer is a clear error
+    zenoh_mode: str = "peer"  # "client": the run is routed, ``connect`` names its router (transport/zenoh_bus.py)
 
 
 def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
     """How a tool (link, monitor) reaches a live run, from its registry entry (see launch.find_run)."""
     return BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
-                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0), **kw)
+                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0),
+                   zenoh_mode=str(info.get("zenoh_mode") or "peer"), **kw)
 
 
 def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[str] = ()) -> Bus:
@@ -49,7 +51,7 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
 
         return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen,
                         config_file=zenoh_config_for(spec.zenoh_config, sysid),
-                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None)
+                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None, mode=spec.zenoh_mode)
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 
@@ -101,6 +103,8 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                   help="peer: join the mesh (default); client: reach the others through the router --connect names")
     p.add_argument("--udp-base-port", type=int, default=0, help="first port of the UDP layout")
     p.add_argument("--zenoh-config",
                    help="a zenoh JSON5 configuration file handed through ({sysid} in the path: this process's sysid)")
@@ -136,6 +140,7 @@ def bus_spec_from_args(args: argparse.Namespace, sysids: Sequence[int], zenoh_co
         listen=tuple(args.listen) or ("tcp/127.0.0.1:0",),
         udp_base_port=args.udp_base_port,
         zenoh_config=args.zenoh_config or zenoh_config,
+        zenoh_mode=args.zenoh_mode,
     )
 
 

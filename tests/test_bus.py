@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 from pathlib import Path
 
 import pytest
@@ -137,15 +138,54 @@ class LocalWorld(World):
 
 class ZenohWorld(World):
     kind = "zenoh"
+    mode = "peer"  # the buses' mode
 
     def __init__(self) -> None:
         super().__init__()
         self.run_id = "t%d" % random.randrange(10**9)
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.rendezvous = ZenohBus.rendezvous(self.endpoint)
+        self.rendezvous: Any = ZenohBus.rendezvous(self.endpoint)
 
     def _make(self, sysid: int, **kw: object) -> BaseBus:
-        return ZenohBus(self.run_id, sysid, connect=[self.endpoint], connect_timeout_s=TIMEOUT, **kw)  # type: ignore[arg-type]
+        return ZenohBus(self.run_id, sysid, connect=[self.endpoint], connect_timeout_s=TIMEOUT, mode=self.mode,
+                        **kw)  # type: ignore[arg-type]
+
+
+class RouterProcess:
+    """The router process ``sitl-formation run`` starts for a routed run, here for a test's buses."""
+
+    def __init__(self, endpoint: str) -> None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+        self.proc = subprocess.Popen([sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                     start_new_session=True)
+        try:
+            first = _lines(self.proc).get(timeout=30)
+        except queue.Empty:
+            first = None
+        if first != "READY router":
+            self.close()
+            pytest.fail(f"the router did not start: {first!r}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=TIMEOUT)
+        for f in (self.proc.stdout, self.proc.stderr):
+            if f is not None:
+                f.close()
+
+
+class RoutedZenohWorld(ZenohWorld):
+    """Client buses that reach each other through a router process (``run``'s topology for large fleets)."""
+
+    mode = "client"
+
+    def __init__(self) -> None:
+        World.__init__(self)
+        self.run_id = "t%d" % random.randrange(10**9)
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.rendezvous = RouterProcess(self.endpoint)
 
     def close(self) -> None:
         super().close()
@@ -164,7 +204,8 @@ class UdpWorld(World):
         return UdpBus(self.run_id, sysid, base_port=self.base, sysids=VEHICLES, **kw)  # type: ignore[arg-type]
 
 
-WORLDS: dict[str, Callable[[], World]] = {"local": LocalWorld, "zenoh": ZenohWorld, "udp": UdpWorld}
+WORLDS: dict[str, Callable[[], World]] = {"local": LocalWorld, "zenoh": ZenohWorld, "zenoh-routed": RoutedZenohWorld,
+                                          "udp": UdpWorld}
 
 
 @pytest.fixture(params=list(WORLDS))
@@ -633,6 +674,49 @@ def test_zenoh_peers_find_each_other_through_the_rendezvous_only(zworld: ZenohWo
     zworld.rendezvous.close()  # the direct link does not need it any more
     a.publish("sim/ready", b"still up")
     assert r.take(1) == [b"still up"]
+
+
+def test_zenoh_clients_reach_each_other_through_the_router_only() -> None:
+    # the opposite of the mesh: clients have no links of their own
+    w = RoutedZenohWorld()
+    try:
+        a, b = w.bus(1), w.bus(2)
+        r = Recorder()
+        b.subscribe("sim/ready", r)
+        assert a.wait_matched("sim/ready", TIMEOUT)  # type: ignore[attr-defined]
+        a.publish("sim/ready", b"up")
+        assert r.take(1) == [b"up"]
+        for bus in (a, b):  # linked to the router alone, never to each other
+            info = bus._session.info  # type: ignore[attr-defined]
+            assert list(info.peers_zid()) == [] and len(list(info.routers_zid())) == 1
+    finally:
+        w.close()
+
+
+def test_zenoh_modes_a_bus_and_a_rendezvous_take() -> None:
+    client = build_config(listen=("tcp/127.0.0.1:0",), connect=("tcp/127.0.0.1:7447",), mode="client")
+    assert json.loads(client.get_json("mode")) == "client"
+    listen = json.loads(client.get_json("listen/endpoints"))  # zenoh's default: per mode, none for a client
+    assert isinstance(listen, dict) and not listen.get("client")  # a client only connects
+    router = build_config(listen=("tcp/127.0.0.1:0",), mode="router")
+    assert json.loads(router.get_json("mode")) == "router"
+    assert json.loads(router.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    with pytest.raises(ValueError, match="zenoh mode 'server'"):
+        build_config(listen=("tcp/127.0.0.1:0",), mode="server")
+    with pytest.raises(ValueError, match="a bus is a peer or a client"):
+        ZenohBus("r", 1, mode="router")
+    with pytest.raises(ValueError, match="peer or router, not client"):
+        ZenohBus.rendezvous("tcp/127.0.0.1:0", mode="client")
+
+
+def test_the_router_process_ends_on_sigterm_and_refuses_a_bad_endpoint() -> None:
+    router = RouterProcess(f"tcp/127.0.0.1:{free_tcp_port()}")
+    router.proc.terminate()
+    assert router.proc.wait(timeout=TIMEOUT) == 0
+    router.close()
+    p = subprocess.run([sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", "tcp/nowhere"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "invalid zenoh listen endpoint 'tcp/nowhere'" in p.stderr
 
 
 def test_zenoh_other_run_ids_are_not_heard(zworld: ZenohWorld) -> None:

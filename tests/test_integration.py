@@ -414,10 +414,12 @@ def test_mavlogdump_reads_the_tlog(launch):
         assert counts[(sysid, "200", "DEBUG_FLOAT_ARRAY")] == 30  # the simulator's true state
 
 
-def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(launch):
+# Routed, the v2v links go through the router's process, not the ground's: they outlive the ground too.
+@pytest.mark.parametrize("topology", ["mesh", "routed"])
+def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(launch, topology):
     from sitl_formation.tlog import read_tlog
 
-    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
+    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
     _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
     tlog = ln.out / "flight.tlog"
     deadline = time.monotonic() + 20
@@ -453,29 +455,64 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(l
     attach = next(e for e in events if e["event"] == "attach")
     first_k = round(attach["t_s"] * 10)  # the first tick the new ground saw of every vehicle
     n = 200
+    # ticks flown with no ground up, at least: meshed, the vehicles' sessions must find the new ground's
+    # listener again (zenoh retries after a second or so); routed, it reaches their router at once (0.2 s measured)
+    unlogged = 5 if topology == "mesh" else 1
     for s in (1, 2, 3):
         ks_before, ks_after = sorted(before[s]), sorted(after[s])
         assert ks_before == list(range(len(ks_before)))  # the first tlog: every tick up to the kill
         assert abs(ks_after[0] - first_k) <= 1  # the second: from where the new ground attached
         assert ks_after == list(range(ks_after[0], n))  # to the end, no gap
-        assert ks_after[0] > ks_before[-1] + 5  # the vehicles flew on while no ground was up
+        assert ks_after[0] > ks_before[-1] + unlogged  # the vehicles flew on while no ground was up
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and abs(s["attached_at_s"] - attach["t_s"]) <= 0.1 + 1e-9 and s["lost_vehicles"] == []
     assert s["supervisor"]["lost_vehicles"] == []  # none was lost, not even at the attach
     assert_all_gone(ln)
 
 
-def test_vee10_as_ten_processes_in_lockstep_equals_simulate(launch):
-    ln = launch("vee-10", "--transport", "udp", "--no-twin", "--duration", "12")
+@pytest.fixture(scope="module")
+def vee10_simulated():
+    return summarize(simulate(load_scenario("vee-10", overrides={"duration_s": 12.0})))
+
+
+# Over Zenoh ten vehicles are routed (ROUTED_FROM_VEHICLES): the ground and the vehicles are clients of a router.
+@pytest.mark.parametrize("transport", ["udp", "zenoh"])
+def test_vee10_as_ten_processes_in_lockstep_equals_simulate(launch, vee10_simulated, transport):
+    ln = launch("vee-10", "--transport", transport, "--no-twin", "--duration", "12")
     rc, out = ln.wait(240)
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and s["lockstep_timeouts"] == 0
-    ref = summarize(simulate(load_scenario("vee-10", overrides={"duration_s": 12.0})))
     assert [v["sysid"] for v in s["vehicles"]] == list(range(1, 11))
-    for a, b in zip(s["vehicles"], ref["vehicles"]):
+    for a, b in zip(s["vehicles"], vee10_simulated["vehicles"]):
         assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
         assert a["iterations_total"] == b["iterations_total"]
         assert a["mode_changes"] == b["mode_changes"]
-    assert len(ln.children()) == 11
+    kids = ln.children()
+    assert len(kids) == (12 if transport == "zenoh" else 11) and ("router" in kids) == (transport == "zenoh")
+    topology = json.loads((ln.out / "logs" / "launch.json").read_text())["zenoh_topology"]
+    assert topology == ("routed" if transport == "zenoh" else None)
     assert_all_gone(ln)
+
+
+def test_zenoh_runs_are_routed_from_ten_vehicles_unless_told_or_configured():
+    from sitl_formation.launch import ROUTED_FROM_VEHICLES, zenoh_routed
+
+    assert ROUTED_FROM_VEHICLES == 10
+    assert [zenoh_routed("auto", n, None) for n in (1, 3, 9, 10, 50)] == [False, False, False, True, True]
+    assert not zenoh_routed("auto", 50, "z.json5")  # a configuration file describes the processes' own sessions
+    assert zenoh_routed("routed", 3, None) and not zenoh_routed("mesh", 50, None)
+    with pytest.raises(ValueError, match="routed cannot be combined with a zenoh configuration file"):
+        zenoh_routed("routed", 3, "z.json5")
+    with pytest.raises(ValueError, match="zenoh topology 'star'"):
+        zenoh_routed("star", 3, None)
+
+
+def test_a_routed_run_with_a_zenoh_config_file_is_refused_before_anything_starts(tmp_path):
+    cfg = tmp_path / "z.json5"
+    cfg.write_text("{}")
+    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", "paper", "--zenoh-topology", "routed",
+                        "--zenoh-config", str(cfg), "--out", str(tmp_path / "o")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "--zenoh-topology routed cannot be combined" in r.stderr
+    assert not (tmp_path / "o").exists()

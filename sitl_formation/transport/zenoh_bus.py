@@ -5,12 +5,26 @@ per plane, declared on first use) and subscribes ``sitlf/{run_id}/{plane}/*``,
 dropping the samples whose last chunk is its own sysid. Runs with different
 run ids share nothing even on the same Zenoh network.
 
-Topology: every bus listens on loopback (``tcp/127.0.0.1:0`` by default, never on
-all interfaces unless ``listen`` says so), multicast scouting is off, gossip is
-on. One session listens on a known port, a *rendezvous* (the ground's own bus or
-:meth:`ZenohBus.rendezvous`); the others ``connect`` to it, learn each other's
-locators by gossip and connect directly. Pointing every process at a Zenoh
-router instead (``connect=["tcp/HOST:7447"]``) spreads the run over machines.
+Topology, one of two (``mode``):
+
+* **mesh** (``mode="peer"``, the default): every bus listens on loopback
+  (``tcp/127.0.0.1:0`` by default, never on all interfaces unless ``listen`` says
+  so), multicast scouting is off, gossip is on. One session listens on a known
+  port, a *rendezvous* (the ground's own bus or :meth:`ZenohBus.rendezvous`); the
+  others ``connect`` to it, learn each other's locators by gossip and connect
+  directly. One hop a message, but every pair of sessions has a link of its own.
+* **routed** (``mode="client"``): every bus connects to one router (a rendezvous
+  opened with ``mode="router"``, :mod:`.zenoh_router`) and nothing else; the
+  router forwards each message to the sessions subscribed. Two hops a message,
+  one link a session. ``sitl-formation run`` routes fleets of
+  :data:`~sitl_formation.launch.ROUTED_FROM_VEHICLES` or more: a full mesh grows
+  with the square of the fleet (50 vehicles, 101 sessions: some 5000 links and
+  40-60 MB of zenoh state in each process), and measured on 2 cores the router
+  made lockstep flights of 20 and 50 vehicles faster while the paper's 3 fly a
+  little faster meshed (``ROUTED_FROM_VEHICLES`` has the figures).
+
+Pointing every process at a Zenoh router of your own (``connect=["tcp/HOST:7447"]``)
+spreads the run over machines.
 
 QoS, all planes RELIABLE (hop-by-hop, over TCP) and congestion control
 **BLOCK** by default; ``drop_planes`` switches chosen planes to DROP.
@@ -169,6 +183,7 @@ def build_config(
     connect: Sequence[str] = (),
     config_file: str | None = None,
     connect_timeout_s: float | None = None,
+    mode: str = "peer",
 ) -> Any:
     """The ``zenoh.Config`` a bus opens with.
 
@@ -176,8 +191,9 @@ def build_config(
     only where the file leaves the key at zenoh's default (a key the file sets to
     exactly zenoh's default counts as unset). **The file wins** for every key it
     sets: an explicit ``listen``/``connect`` argument the file overrides is ignored
-    with a warning. Our settings: ``mode`` = peer, ``scouting/multicast/enabled`` =
-    false, ``listen/endpoints``, ``connect/endpoints`` and, with
+    with a warning. Our settings: ``mode`` (:data:`MODES`: peer, client or router),
+    ``scouting/multicast/enabled`` = false, ``listen/endpoints`` (not for a client,
+    which only connects), ``connect/endpoints`` and, with
     ``connect_timeout_s``, ``connect/timeout_ms`` and ``connect/exit_on_failure`` = true;
     and, so that a large fleet forms its mesh (:data:`MESH_SETTINGS`),
     ``scouting/gossip/autoconnect_strategy`` = ``{peer: {to_router: "always", to_peer:
@@ -185,6 +201,8 @@ def build_config(
     ``transport/unicast/open_timeout`` = ``accept_timeout`` = 60000 (ms),
     ``transport/unicast/accept_pending`` = 1000.
     """
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
     listen = _check_endpoints("listen", listen)
     connect = _check_endpoints("connect", connect)
     default = zenoh.Config()
@@ -196,10 +214,11 @@ def build_config(
     else:
         config = zenoh.Config()
     ours: list[tuple[str, str, bool]] = [  # key, json5 value, did the caller choose it explicitly
-        ("mode", '"peer"', False),
+        ("mode", json.dumps(mode), mode != "peer"),
         ("scouting/multicast/enabled", "false", False),
-        ("listen/endpoints", _json_list(listen), listen != DEFAULT_LISTEN),
     ]
+    if mode != "client":
+        ours.append(("listen/endpoints", _json_list(listen), listen != DEFAULT_LISTEN))
     ours += [(key, value, False) for key, value in MESH_SETTINGS]
     if connect:
         ours.append(("connect/endpoints", _json_list(connect), True))
@@ -215,6 +234,10 @@ def build_config(
             continue
         config.insert_json5(key, value)
     return config
+
+
+MODES = ("peer", "client", "router")
+"""The zenoh session modes a bus or rendezvous opens in (see the module doc's topologies)."""
 
 
 def _endpoints_in(config: Any, key: str, fallback: Sequence[str]) -> tuple[str, ...]:
@@ -244,7 +267,8 @@ CPU of a lockstep flight by about a tenth (measured on the paper scenario)."""
 
 def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s: float | None) -> Any:
     """``zenoh.open`` with its errors turned into ``OSError`` s that name the endpoint."""
-    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)  # read when the process's first session starts the runtime
+    if json.loads(config.get_json("mode")) != "router":  # a router runs on zenoh's own runtime (ZenohRendezvous)
+        os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)  # read when the process's first session starts the runtime
     listen = _endpoints_in(config, "listen/endpoints", listen)
     connect = _endpoints_in(config, "connect/endpoints", connect)
     try:
@@ -265,14 +289,23 @@ def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s:
 
 
 class ZenohRendezvous:
-    """A session that only listens on a known endpoint, so peers that connect to it find each other.
+    """A session that only listens on a known endpoint, for the others to connect to.
 
-    It publishes and subscribes nothing. Close it with :meth:`close` (idempotent) or ``with``.
+    ``mode="peer"``: peers that connect to it find each other (the mesh); ``mode="router"``: clients that
+    connect to it reach each other through it (routed). It publishes and subscribes nothing itself. Close it
+    with :meth:`close` (idempotent) or ``with``.
+
+    A router needs a process of its own (:mod:`.zenoh_router`), on zenoh's own runtime rather than
+    :data:`RUNTIME`: it forwards on zenoh's threads, and with one thread a forward blocked on a full link
+    (congestion control BLOCK) also stops the transmit task that would empty it. Measured in one process
+    with one thread: a burst of 500 messages through the router, none delivered.
     """
 
-    def __init__(self, listen: str, *, config_file: str | None = None) -> None:
+    def __init__(self, listen: str, *, config_file: str | None = None, mode: str = "peer") -> None:
+        if mode == "client":
+            raise ValueError("a rendezvous listens: its mode is peer or router, not client")
         self.endpoint = listen
-        config = build_config(listen=(listen,), config_file=config_file)
+        config = build_config(listen=(listen,), config_file=config_file, mode=mode)
         self._session = _open(config, (listen,), (), None)
 
     def close(self) -> None:
@@ -305,6 +338,8 @@ class ZenohBus(BaseBus):
             reconnects by itself if a peer goes away.
         drop_planes: planes published with congestion control DROP instead of
             BLOCK (see the module docstring); none by default.
+        mode: "peer" (the mesh) or "client" (routed: ``connect`` names the
+            router, and the bus does not listen); see the module docstring.
 
     Raises:
         ValueError: a bad run id, sysid, endpoint string or config file.
@@ -324,13 +359,16 @@ class ZenohBus(BaseBus):
         config_file: str | None = None,
         connect_timeout_s: float | None = None,
         drop_planes: Collection[str] = (),
+        mode: str = "peer",
     ) -> None:
         super().__init__(sysid)
         self.run_id = check_run_id(run_id)
         self.drop_planes = frozenset(check_plane(p) for p in drop_planes)
         self._me = str(sysid)
+        if mode == "router":
+            raise ValueError("a bus is a peer or a client; a router is a rendezvous (ZenohBus.rendezvous)")
         config = build_config(
-            listen=listen, connect=connect, config_file=config_file, connect_timeout_s=connect_timeout_s
+            listen=listen, connect=connect, config_file=config_file, connect_timeout_s=connect_timeout_s, mode=mode
         )
         self._session = _open(config, tuple(listen), tuple(connect), connect_timeout_s)
         self._lock = threading.Lock()  # publishers / subscribers tables
@@ -339,9 +377,10 @@ class ZenohBus(BaseBus):
         self._threads: list[threading.Thread] = []
 
     @classmethod
-    def rendezvous(cls, listen: str, *, config_file: str | None = None) -> ZenohRendezvous:
-        """A listen-only session on ``listen`` (e.g. ``tcp/127.0.0.1:7447``) for others to ``connect`` to."""
-        return ZenohRendezvous(listen, config_file=config_file)
+    def rendezvous(cls, listen: str, *, config_file: str | None = None, mode: str = "peer") -> ZenohRendezvous:
+        """A listen-only session on ``listen`` (e.g. ``tcp/127.0.0.1:7447``) for others to ``connect`` to:
+        peers with ``mode="peer"``, clients with ``mode="router"``."""
+        return ZenohRendezvous(listen, config_file=config_file, mode=mode)
 
     def key(self, plane: str) -> str:
         """The key expression this bus publishes ``plane`` on."""
