@@ -2,7 +2,7 @@
 on_ready (two processes saying ready as one sysid).
 
 The rule (``sitl_formation/messages/codec.py``, module doc): per sender, the last RECENT_REPORTS report
-times taken are remembered with a digest of each plan part; a different report for one of those times is
+times taken are remembered with the bytes of each plan part; a different report for one of those times is
 refused as ``duplicate_sysid`` (the first one seen is kept), an exact copy is ``stale`` as before, and
 genuine senders, whose reports arrive in order per sender but interleaved across senders, never trip it.
 """

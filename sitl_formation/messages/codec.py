@@ -39,13 +39,13 @@ A second vehicle on a sysid already in use (a process started twice with one
 from that sysid for the same sim time. One sender's reports arrive in time
 order (reports of different senders may interleave), and a genuine sender sends
 one report per sim time, so the receiver keeps, per sender, the last
-:data:`RECENT_REPORTS` report times it took with a digest of each plan part. A
+:data:`RECENT_REPORTS` report times it took with the bytes of each plan part. A
 part for one of those times that differs from the part taken (or whose part
 count differs) is refused as ``duplicate_sysid``; an exact copy is ``stale``, as
 is any part older than the sender's newest report that is not remembered (a
 late or reordered frame: it cannot be told from a duplicate, and is refused
-either way; so the digest only names the reason, it never decides what is
-taken). The first report seen is kept: the receiver cannot know which sender is
+either way; so the remembered parts only name the reason, they never decide
+what is taken). The first report seen is kept: the receiver cannot know which sender is
 genuine. (With signing, two such processes also share one signing stream,
 (sysid, compid, link_id), so many of the second one's frames are refused as
 ``replay`` before their content is read.) If the two reports' parts interleave, so that the first is
@@ -53,8 +53,8 @@ still incomplete when a differing part arrives, that sim time is dropped for
 the sender (its parts can no longer be told apart, and a report made of both
 would be one neither vehicle sent) and every later part of it is refused as
 ``duplicate_sysid``. Memory stays bounded: at most :data:`RECENT_REPORTS`
-digests and :data:`MAX_PENDING_PLANS` partial plans per sysid, and sysids are
-one byte.
+reports' parts (232 bytes a part) and :data:`MAX_PENDING_PLANS` partial plans per
+sysid, and sysids are one byte.
 
 Speed: reports cross the wire every tick, so their frames skip pymavlink's
 generic machinery, with the same bytes and values as a result. The CRC is
@@ -123,7 +123,7 @@ U_MAX = 1e3
 MAX_PENDING_PLANS = 4
 """Partial plans kept per sender; a newer one evicts the oldest."""
 RECENT_REPORTS = 16
-"""Report times remembered per sender after delivery (1.6 s at 10 Hz), each with a digest of every part,
+"""Report times remembered per sender after delivery (1.6 s at 10 Hz), each with the bytes of every part,
 to tell a second vehicle using the same sysid (a different report for a time already taken) from a late
 copy of the one taken."""
 
@@ -622,13 +622,8 @@ class _Plan:
 
 
 _Taken = tuple[int, tuple[bytes, ...]] | None
-"""A report time a sender used: (its part count, the digest of each part), or None for a time two
+"""A report time a sender used: (its part count, each part's float32 bytes), or None for a time two
 senders contested before either report was whole (nothing of it was delivered)."""
-
-
-def _part_digest(raw: bytes) -> bytes:
-    """The digest of a plan part's float32 bytes that :class:`_PlanAssembler` remembers."""
-    return hashlib.blake2b(raw, digest_size=8).digest()
 
 
 class _PlanAssembler:
@@ -641,7 +636,7 @@ class _PlanAssembler:
     delivered report evicts its sender's partial plans of that time and earlier,
     and later parts of those times are refused as stale, or as duplicate_sysid if
     they differ from the delivered report's (its last ``max_recent`` times are
-    remembered with a digest of each part; see the module doc).
+    remembered with the bytes of each part; see the module doc).
     """
 
     def __init__(self, max_pending: int, max_recent: int = RECENT_REPORTS) -> None:
@@ -668,12 +663,12 @@ class _PlanAssembler:
         taken = times[time_usec]
         if taken is None:
             return "duplicate_sysid"
-        n_taken, digests = taken
+        n_taken, parts = taken
         if n != n_taken:
             return "duplicate_sysid"
         if raw is None:
             raw = _PLAN_PART.pack(*data)
-        return "stale" if _part_digest(raw) == digests[p] else "duplicate_sysid"
+        return "stale" if raw == parts[p] else "duplicate_sysid"
 
     def _take(self, sysid: int, time_usec: int, taken: _Taken) -> None:
         """Record ``time_usec`` as the sender's newest time taken: its partial plans up to it go."""
@@ -760,9 +755,10 @@ class _PlanAssembler:
             plan.n_inputs = n_inputs
         if len(plan.parts) < n or plan.n_inputs is None:
             return None, None
-        self._take(sysid, time_usec, (n, tuple(_part_digest(plan.raw[q]) for q in range(n))))
+        parts = tuple([plan.raw[q] for q in range(n)])
+        self._take(sysid, time_usec, (n, parts))
         # Views of one read-only float32 buffer: what PeerReport.make would copy them to.
-        floats = np.frombuffer(b"".join([plan.raw[q] for q in range(n)]), dtype="<f4")
+        floats = np.frombuffer(b"".join(parts), dtype="<f4")
         nu = plan.n_inputs
         report = PeerReport(sysid, time_usec // 1000, floats[:4], floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2))
         return None, report
@@ -831,7 +827,7 @@ class Decoder:
 
     @property
     def remembered_reports(self) -> int:
-        """Report times remembered (with digests) to detect a second sender on a sysid; at most
+        """Report times remembered (with their parts) to detect a second sender on a sysid; at most
         :data:`RECENT_REPORTS` per sysid."""
         return self._plans.remembered()
 
