@@ -65,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="mesh: every process links to every other; routed: all through a router process "
                         "the launcher starts; auto (default): routed from 10 vehicles on, unless --zenoh-config")
     r.add_argument("--no-pin", action="store_true",
-                   help="let the OS place the processes (default: each on one core, round robin over the cores)")
+                   help="let the OS place the processes (default: each on one core, the work evened out over the cores)")
 
     lk = sub.add_parser("link", help="kill, restore or degrade v2v links of a running flight")
     lk.add_argument("action", choices=("kill", "restore", "degrade"))

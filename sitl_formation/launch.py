@@ -14,8 +14,8 @@ the launcher starts a new ground with ``--attach`` (up to
 ``flight-2.tlog`` (``-3``, ...); ``events.jsonl`` gets an ``attach`` event.
 
 Once every process is ready, each one flies on one core (:func:`cpu_plan`: the
-ground, then the vehicles by sysid, round robin over the cores the launcher may
-use), unless ``--no-pin``. A fleet has more processes than a small machine has
+ground, then each vehicle by sysid on the core with the least work so far, the
+ground counting as :data:`GROUND_WEIGHT` vehicles), unless ``--no-pin``. A fleet has more processes than a small machine has
 cores, and a process whose threads the scheduler moves from core to core at its
 wake-ups (a tick is a few of each) runs on cold caches: on 2 cores, pinned, the
 paper scenario's lockstep flight took 9-11 % (Zenoh) and 11-15 % (UDP) less wall
@@ -98,13 +98,30 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def cpu_plan(n_processes: int, cpus: Sequence[int]) -> list[int | None]:
-    """The core of each process in start order (the ground, then the vehicles by sysid): round robin over
-    ``cpus``, so the processes of each core are as many as can be; all None (unpinned) given one core or none."""
+GROUND_WEIGHT = 2.0
+"""How many vehicles' work the ground counts as when :func:`cpu_plan` shares the cores out. In a lockstep
+tick the ground takes every vehicle's tick-done message and telemetry: 3.2 ms of CPU a tick with 20
+vehicles, each of which takes 1.8 ms (thread CPU, measured), and the tick ends when the busier core is
+done. Round robin put the ground and 10 vehicles on one of 2 cores, 10 on the other; with the ground as 2,
+9 and 11. Same-window A/Bs of vee-20 over UDP, lockstep flight medians: 6.96 to 6.32 s and 6.70 to 6.25 s
+(6 and 5 runs each); as 3 vehicles (8 and 12), 6.35 s."""
+
+
+def cpu_plan(n_processes: int, cpus: Sequence[int], ground_weight: float = GROUND_WEIGHT) -> list[int | None]:
+    """The core of each process in start order (the ground, then the vehicles by sysid): the ground on the
+    first of ``cpus``, then each vehicle on the core with the least work so far (the lowest on a tie), the
+    ground counting as ``ground_weight`` vehicles; all None (unpinned) given one core or none."""
     cores = sorted(set(cpus))
-    if len(cores) < 2:
+    if len(cores) < 2 or n_processes < 1:
         return [None] * n_processes
-    return [cores[i % len(cores)] for i in range(n_processes)]
+    load = dict.fromkeys(cores, 0.0)
+    load[cores[0]] = ground_weight
+    plan: list[int | None] = [cores[0]]
+    for _ in range(n_processes - 1):
+        core = min(cores, key=lambda c: (load[c], c))
+        plan.append(core)
+        load[core] += 1.0
+    return plan
 
 
 def default_ready_timeout(n_vehicles: int, cores: int | None = None) -> float:

@@ -132,12 +132,17 @@ def test_lockstep_run_equals_simulate(launch, simulated, transport):
     assert_all_gone(ln)
 
 
-def test_cpu_plan_spreads_the_processes_round_robin():
-    from sitl_formation.launch import cpu_plan
+def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
+    from sitl_formation.launch import GROUND_WEIGHT, cpu_plan
 
-    assert cpu_plan(4, [0, 1]) == [0, 1, 0, 1]  # the ground, vehicles 1, 2, 3
+    assert GROUND_WEIGHT == 2.0
+    assert cpu_plan(4, [0, 1]) == [0, 1, 1, 0]  # the ground, vehicles 1, 2, 3
+    plan = cpu_plan(21, [0, 1])  # 20 vehicles: 9 beside the ground, 11 on the other core
+    assert plan[0] == 0 and plan[1:].count(0) == 9 and plan[1:].count(1) == 11
     assert cpu_plan(3, [5, 2, 7, 9]) == [2, 5, 7]
+    assert cpu_plan(7, [0, 1, 2], ground_weight=1.0) == [0, 1, 2, 0, 1, 2, 0]  # as 1 vehicle: round robin
     assert cpu_plan(4, [3]) == [None] * 4 and cpu_plan(2, []) == [None, None]  # one core: nothing to place
+    assert cpu_plan(0, [0, 1]) == []
 
 
 def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(launch):
