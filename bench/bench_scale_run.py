@@ -28,8 +28,10 @@ Per process, then the median (and the max of RSS) over the vehicle processes.
 A flight that fails gives a line with ``ok: false``, the launcher's message (``error``), how many processes said
 they were ready (``ready``), the vehicles that did not, and the last line of the ground's log.
 
-Every flight runs with the stack's own settings: no ``--zenoh-config``, no retry. Two bugs found here at 50 UAVs
-are fixed in the stack:
+Every flight runs with the stack's own settings: no ``--zenoh-config``, no retry. Over Zenoh that means a mesh
+below 10 UAVs and, from 10 on, a run routed through a router process (``ROUTED_FROM_VEHICLES`` in
+``sitl_formation/launch.py``); each line says which (``zenoh_topology``) and, routed, the router's memory
+(``router_rss_mb``). Two bugs found here at 50 UAVs, before the router, are fixed in the stack:
 
 * Zenoh: with zenoh's defaults, 50 vehicles (101 sessions, a full mesh learnt by gossip) never all became ready
   on 2 cores (both peers of a pair dialled at once, handshakes outlasted the 10 s open/accept timeouts, and a
@@ -157,6 +159,8 @@ def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -
         launch = {}
     r: dict[str, Any] = {"ok": True, "run_exit": proc.returncode, "run_wall_s": wall,
                          "startup_s": launch.get("startup_s"), "ready_timeout_s": launch.get("ready_timeout_s")}
+    if transport == "zenoh":
+        r["zenoh_topology"] = launch.get("zenoh_topology")
     try:
         summary = json.loads((out / "summary.json").read_text())
     except (OSError, ValueError):
@@ -190,6 +194,7 @@ def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -
         "vehicle_pss_mb_median": _median([shared[n]["pss"] for n in vehicles if n in shared]),
         "vehicle_uss_mb_median": _median([shared[n]["uss"] for n in vehicles if n in shared]),
         "ground_rss_mb": rss.get("ground"),
+        **({"router_rss_mb": rss["router"]} if "router" in rss else {}),
         "ground_pss_mb": shared["ground"]["pss"] if "ground" in shared else None,
         "vehicle_rss_ok": bool(v_rss) and max(v_rss) <= TARGET_RSS_MB,
     })

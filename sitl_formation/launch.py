@@ -15,11 +15,12 @@ the launcher starts a new ground with ``--attach`` (up to
 
 Once every process is ready, each one flies on one core (:func:`cpu_plan`: the
 ground, then each vehicle by sysid on the core with the least work so far, the
-ground counting as :data:`GROUND_WEIGHT` vehicles), unless ``--no-pin``. A fleet has more processes than a small machine has
-cores, and a process whose threads the scheduler moves from core to core at its
-wake-ups (a tick is a few of each) runs on cold caches: on 2 cores, pinned, the
-paper scenario's lockstep flight took 9-11 % (Zenoh) and 11-15 % (UDP) less wall
-time, and 20 UAVs over UDP 8 % less (same-window A/B, medians). The start-up is
+ground counting as :data:`GROUND_WEIGHT` vehicles), unless ``--no-pin``. A fleet
+has more processes than a small machine has cores, and a process whose threads
+the scheduler moves from core to core at its wake-ups (a tick is a few of each)
+runs on cold caches: on 2 cores, pinned, the paper scenario's lockstep flight
+took 9-11 % (Zenoh) and 11-15 % (UDP) less wall time, and 20 UAVs over UDP 8 %
+less (same-window A/B, medians). The start-up is
 left to the OS: pinned from the start it took 0.1 s longer (the processes' start-up
 costs differ, a core's share of them did not). The plan is in ``logs/launch.json``
 (``cpus``); a ground started later (``--attach``) gets the ground's core.
@@ -306,11 +307,11 @@ class Launcher:
         c.out.mkdir(parents=True, exist_ok=True)
         bus_args: list[str]
         endpoint = None
-        first: list[Child] = []
+        routers: list[Child] = []  # the router of a routed run, ready before the rest
         if c.transport == "zenoh":
             endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
             if self.routed:
-                first.append(self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint]))
+                routers.append(self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint]))
                 ground_bus = bus_args = ["--connect", endpoint, "--zenoh-mode", "client"]
             else:
                 ground_bus = ["--listen", endpoint]
@@ -338,7 +339,7 @@ class Launcher:
                                         "--lockstep-wait", lockstep_wait])
             for s in self.sysids
         ]
-        self.wait_ready([*first, ground, *vehicles])
+        self.wait_ready([*routers, ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         for child, core in zip([ground, *vehicles], self.cores):
             self.pin(child, core)

@@ -627,6 +627,21 @@ def test_truncated_plan_parts_read_as_zero_padded():
         assert (f[0], f[1], list(f[3:])) == (ref.time_usec, ref.array_id, ref.data)
 
 
+def test_a_plan_name_with_bytes_after_its_nul_reads_as_plan_either_way():
+    # Encoder.report pads "plan" with NULs, which the Decoder reads directly; a name that C reads as "plan"
+    # all the same (bytes after the NUL, as the generated constructors cut them) takes the general path
+    r = make_report(np.random.default_rng(4), n=50)
+    clean = frames_of(Encoder(2).report(r))[2:]  # the plan parts
+    odd = []
+    for f in clean:
+        payload = bytearray(f[10 : 10 + f[1]])
+        payload[10:20] = b"plan\x00junk\x01"
+        odd.append(raw_frame(mavlink2.MAVLink_debug_float_array_message, bytes(payload)))
+    for dec in (Decoder(), Decoder(pymavlink_decode=True)):
+        (item,) = [it for f in odd for it in dec.feed(f)]
+        assert item_key(item) == item_key(ReportDecoded(r)) and not dec.rejected
+
+
 def mixed_inputs(rng, key, clock):
     """Datagrams of every kind: valid reports (also with impossible values, out of order, lost, twice),
     plan parts with random floats and ids, truth frames, heartbeats, status texts, other messages,

@@ -240,6 +240,9 @@ if _DFA.cls.ordered_fieldnames[-1] != "data" or _DFA_DATA.stop - _DFA_DATA.start
     f"{PLAN_FLOATS_PER_PART}f"
 ):
     raise RuntimeError(f"unexpected DEBUG_FLOAT_ARRAY layout {_DFA.struct.format!r}")
+_PLAN_NAME_FIELD = PLAN_NAME.encode("ascii").ljust(len(_DFA.struct.unpack(bytes(_DFA.size))[_DFA_NAME]), b"\0")
+"""DEBUG_FLOAT_ARRAY.name of a plan part as :meth:`Encoder.report` packs it, NUL-padded to the field (a name
+that reads as "plan" otherwise, say with bytes after its NUL, takes the general path to the same result)."""
 _HB = _Layout(mavlink2.MAVLink_heartbeat_message)
 _HB_CUSTOM_MODE, _HB_TYPE = _HB.at("custom_mode"), _HB.at("type")
 PEER_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT))
@@ -915,9 +918,14 @@ class Decoder:
             if msg_id == _ID_DFA:
                 payload = _DFA.payload(frame)
                 f = _DFA.struct.unpack(payload)
-                name = _c_string(f[_DFA_NAME])
                 raw = payload[_DFA_DATA_OFFSET:]
-                item = self._debug_array(sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw, None, frame)
+                if f[_DFA_NAME] == _PLAN_NAME_FIELD:  # a plan part, as every sender here writes its name
+                    why, report = self._plans.offer(sysid, f[_DFA_TIME], f[_DFA_ARRAY_ID], f[_DFA_DATA], raw)
+                    item = why if why is not None else ReportDecoded(report) if report is not None else None
+                else:
+                    name = _c_string(f[_DFA_NAME])
+                    item = self._debug_array(sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw,
+                                             None, frame)
             elif msg_id == _ID_HEARTBEAT:
                 f = _HB.unpack(frame)
                 item = HeartbeatDecoded(sysid, compid, int(f[_HB_CUSTOM_MODE]), int(f[_HB_TYPE]))
