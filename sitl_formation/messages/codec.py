@@ -920,8 +920,7 @@ class Decoder:
                 f = _DFA.struct.unpack(payload)
                 raw = payload[_DFA_DATA_OFFSET:]
                 if f[_DFA_NAME] == _PLAN_NAME_FIELD:  # a plan part, as every sender here writes its name
-                    why, report = self._plans.offer(sysid, f[_DFA_TIME], f[_DFA_ARRAY_ID], f[_DFA_DATA], raw)
-                    item = why if why is not None else ReportDecoded(report) if report is not None else None
+                    item = self._plan_part(sysid, f[_DFA_TIME], f[_DFA_ARRAY_ID], f[_DFA_DATA], raw)
                 else:
                     name = _c_string(f[_DFA_NAME])
                     item = self._debug_array(sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw,
@@ -957,6 +956,14 @@ class Decoder:
         if item is not None:
             out.append(item)
 
+    def _plan_part(self, sysid: int, time_usec: int, array_id: int, data: Sequence[float],
+                   raw: bytes | None) -> ReportDecoded | Reason | None:
+        """A plan part offered to the assembler: the report it completes, None (taken, not complete), or why not."""
+        why, report = self._plans.offer(sysid, time_usec, array_id, data, raw)
+        if why is not None:
+            return why
+        return ReportDecoded(report) if report is not None else None
+
     def _debug_array(
         self,
         sysid: int,
@@ -975,10 +982,7 @@ class Decoder:
         pymavlink object, if decoded (else ``frame`` is, lazily, if it must be).
         """
         if name == PLAN_NAME:
-            why, report = self._plans.offer(sysid, int(time_usec), int(array_id), data, raw)
-            if why is not None:
-                return why
-            return ReportDecoded(report) if report is not None else None
+            return self._plan_part(sysid, int(time_usec), int(array_id), data, raw)
         if name == TRUTH_NAME:
             n = int(array_id)
             values = list(data) + [0.0] * (2 * TRUTH_MAX_VALUES - len(data))
