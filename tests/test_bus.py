@@ -662,15 +662,21 @@ def test_zenoh_across_processes(zworld: ZenohWorld) -> None:
     assert rc == 0, err
 
 
-def test_zenoh_peers_find_each_other_through_the_rendezvous_only(zworld: ZenohWorld) -> None:
-    # a and b are configured with the rendezvous's endpoint only; they reach each other directly (gossip):
-    # a peer-mode rendezvous does not forward data
-    a, b = zworld.bus(1), zworld.bus(2)
+def _a_reaches_b(world: ZenohWorld) -> tuple[BaseBus, Recorder]:
+    """Two buses of ``world``; the first's "up" on sim/ready has reached the second's recorder."""
+    a, b = world.bus(1), world.bus(2)
     r = Recorder()
     b.subscribe("sim/ready", r)
     assert a.wait_matched("sim/ready", TIMEOUT)  # type: ignore[attr-defined]
     a.publish("sim/ready", b"up")
     assert r.take(1) == [b"up"]
+    return a, r
+
+
+def test_zenoh_peers_find_each_other_through_the_rendezvous_only(zworld: ZenohWorld) -> None:
+    # a and b are configured with the rendezvous's endpoint only; they reach each other directly (gossip):
+    # a peer-mode rendezvous does not forward data
+    a, r = _a_reaches_b(zworld)
     zworld.rendezvous.close()  # the direct link does not need it any more
     a.publish("sim/ready", b"still up")
     assert r.take(1) == [b"still up"]
@@ -680,13 +686,8 @@ def test_zenoh_clients_reach_each_other_through_the_router_only() -> None:
     # the opposite of the mesh: clients have no links of their own
     w = RoutedZenohWorld()
     try:
-        a, b = w.bus(1), w.bus(2)
-        r = Recorder()
-        b.subscribe("sim/ready", r)
-        assert a.wait_matched("sim/ready", TIMEOUT)  # type: ignore[attr-defined]
-        a.publish("sim/ready", b"up")
-        assert r.take(1) == [b"up"]
-        for bus in (a, b):  # linked to the router alone, never to each other
+        _a_reaches_b(w)
+        for bus in w.buses:  # linked to the router alone, never to each other
             info = bus._session.info  # type: ignore[attr-defined]
             assert list(info.peers_zid()) == [] and len(list(info.routers_zid())) == 1
     finally:
