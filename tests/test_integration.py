@@ -513,6 +513,14 @@ def test_zenoh_runs_are_routed_from_ten_vehicles_unless_told_or_configured():
         zenoh_routed("star", 3, None)
 
 
+def test_tools_join_a_run_in_the_mode_its_registry_records():
+    from sitl_formation.procs import bus_spec_from_registry
+
+    info = {"transport": "zenoh", "run_id": "r1", "sysids": [1, 2], "connect": ["tcp/127.0.0.1:7447"]}
+    assert bus_spec_from_registry({**info, "zenoh_mode": "client"}).zenoh_mode == "client"  # a routed run
+    assert bus_spec_from_registry(info).zenoh_mode == "peer"  # a registry written before the router
+
+
 def test_a_routed_run_with_a_zenoh_config_file_is_refused_before_anything_starts(tmp_path):
     cfg = tmp_path / "z.json5"
     cfg.write_text("{}")
