@@ -236,9 +236,11 @@ def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
     assert_all_gone(ln)
 
 
-def test_ctrl_c_stops_everything(launch):
-    ln = launch("paper", "--clock", "realtime", "--duration", "60", "--no-twin")
+@pytest.mark.parametrize("topology", ["mesh", "routed"])  # routed: the router process goes too
+def test_ctrl_c_stops_everything(launch, topology):
+    ln = launch("paper", "--clock", "realtime", "--duration", "60", "--no-twin", "--zenoh-topology", topology)
     _wait_line(ln.out / "logs" / "ground.log", 'ground: start', 60)
+    assert ("router" in ln.children()) == (topology == "routed")
     os.kill(ln.proc.pid, signal.SIGINT)  # what Ctrl-C sends to the launcher
     rc, out = ln.wait(60)
     assert rc == 130, out
