@@ -144,7 +144,11 @@ class ZenohWorld(World):
         super().__init__()
         self.run_id = "t%d" % random.randrange(10**9)
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.rendezvous: Any = ZenohBus.rendezvous(self.endpoint)
+        self.rendezvous = self._rendezvous(self.endpoint)
+
+    def _rendezvous(self, endpoint: str) -> Any:
+        """What the buses connect to, listening on ``endpoint`` (closed with the world)."""
+        return ZenohBus.rendezvous(endpoint)
 
     def _make(self, sysid: int, **kw: object) -> BaseBus:
         return ZenohBus(self.run_id, sysid, connect=[self.endpoint], connect_timeout_s=TIMEOUT, mode=self.mode,
@@ -181,11 +185,8 @@ class RoutedZenohWorld(ZenohWorld):
 
     mode = "client"
 
-    def __init__(self) -> None:
-        World.__init__(self)
-        self.run_id = "t%d" % random.randrange(10**9)
-        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.rendezvous = RouterProcess(self.endpoint)
+    def _rendezvous(self, endpoint: str) -> Any:
+        return RouterProcess(endpoint)
 
     def close(self) -> None:
         super().close()
