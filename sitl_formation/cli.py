@@ -117,6 +117,47 @@ def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]
         yield update
 
 
+def _kernels_ready(progress: bool) -> bool:
+    """Compile the numba kernels first if numba's cache is cold (a fresh clone, a new numba, an edited kernel),
+    saying so, so that no process of the flight compiles them itself (:mod:`~sitl_formation.warmup`). False
+    (and a line on stderr) if compiling failed."""
+    from .warmup import GROUPS, WarmupError, cache_dir, compile_kernels, is_warm
+
+    warm = is_warm()
+    if warm:
+        return True
+    if warm is None:
+        print("sitl-formation: numba has no writable cache directory (set NUMBA_CACHE_DIR to one): every "
+              "process compiles the kernels for itself, which takes long", file=sys.stderr)
+        return True
+    from rich.console import Console
+
+    console = Console(stderr=True, highlight=False)
+    console.print(f"sitl-formation: compiling the numba kernels, first run only: {len(GROUPS)} parts over the "
+                  f"cores, then a check; later runs load them from numba's cache in {cache_dir()}", soft_wrap=True)
+    try:
+        if progress and console.is_terminal:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn
+            from rich.progress import TimeElapsedColumn
+
+            with Progress(SpinnerColumn(), TextColumn("compiling the numba kernels"), BarColumn(),
+                          MofNCompleteColumn(), TimeElapsedColumn(), console=console, transient=True) as bar:
+                task = bar.add_task("compile", total=len(GROUPS) + 1)
+
+                def done(g: Any) -> None:
+                    bar.update(task, advance=1)
+                    console.print(f"  {g.name} kernels: {g.wall_s:.1f} s")
+
+                wall = compile_kernels(on_done=done)
+        else:
+            wall = compile_kernels(on_done=lambda g: console.print(f"  {g.name} kernels: {g.wall_s:.1f} s"))
+    except WarmupError as e:
+        print(f"sitl-formation: {e}", file=sys.stderr)
+        return False
+    console.print(f"sitl-formation: kernels compiled in {wall:.0f} s")
+    return True
+
+
 def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
     from .scenario import load_scenario
 
@@ -153,6 +194,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .experiment import comm_twin, fly, write_run_folder
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
+    if not _kernels_ready(not args.no_progress):
+        return EXIT_FAIL
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)
@@ -178,6 +221,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print("sitl-formation compare: --seeds: must be at least 1", file=sys.stderr)
         return EXIT_USAGE
     sc = _load(args)
+    if not _kernels_ready(not args.no_progress):
+        return EXIT_FAIL
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     with _progress(not args.no_progress, f"{2 * len(seeds)} flights") as prog:
         try:
@@ -229,6 +274,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
+    if not _kernels_ready(not args.no_progress):  # before anything starts: the ready timeout never counts it
+        return EXIT_FAIL
     with _progress(not args.no_progress, f"{args.clock} over {args.transport}") as prog:
 
         def on_line(name: str, line: str) -> None:

@@ -298,7 +298,8 @@ class Launcher:
                 if ch.proc.poll() is not None:
                     raise LaunchError(f"{ch.name} exited with code {ch.proc.returncode} before it was ready:\n{ch.tail()}")
                 if time.monotonic() > deadline:
-                    raise LaunchError(f"{ch.name} was not ready after {self.ready_timeout_s:.0f} s:\n{ch.tail()}")
+                    raise LaunchError(f"{ch.name} was not ready after {self.ready_timeout_s:.0f} s (a slow machine: "
+                                      f"give it longer with --ready-timeout S):\n{ch.tail()}")
 
     def launch(self) -> int:
         """Start everything and fly; returns the ground's exit code."""

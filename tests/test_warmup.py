@@ -1,0 +1,89 @@
+"""The numba kernels compiled once before a flight (``sitl_formation.warmup``), and a cold first ``run``.
+
+The cold test is the user's first command on a fresh machine: ``sitl-formation run`` with an empty
+``NUMBA_CACHE_DIR`` and the default ready timeout must say it is compiling, compile, and fly the paper
+scenario to the end; the next run loads the cache and says nothing of compiling.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl_formation import warmup
+
+SHORT = Path(__file__).parent / "scenarios" / "short.toml"
+
+
+def test_fingerprint_follows_a_source_file_like_numbas_index(tmp_path: Path) -> None:
+    src = tmp_path / "kernels.py"
+    src.write_text("x = 1\n")
+    before = warmup.fingerprint(tmp_path)
+    assert warmup.fingerprint(tmp_path) == before
+    os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 1_000_000_000))  # touched: numba recompiles
+    touched = warmup.fingerprint(tmp_path)
+    assert touched != before
+    src.write_text("x = 22\n")
+    assert warmup.fingerprint(tmp_path) not in (before, touched)
+
+
+def test_the_stamp_lives_in_numbas_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    assert warmup.cache_dir() == tmp_path / "cache"
+    stamp = warmup.stamp_path()
+    assert stamp is not None and stamp.parent == tmp_path / "cache"
+    assert warmup.is_warm() is False
+    stamp.write_text("")
+    assert warmup.is_warm() is True
+
+
+def test_no_writable_cache_dir_is_said(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "cache"))  # under a file: cannot be made
+    assert warmup.cache_dir() is None
+    assert warmup.is_warm() is None
+
+
+def test_a_failing_part_names_itself_and_leaves_no_stamp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    with pytest.raises(warmup.WarmupError, match=r"compiling the no-such-part kernels failed \(exit 2\)"):
+        warmup.compile_kernels(groups=("no-such-part",))
+    assert warmup.is_warm() is False
+
+
+def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
+                            env=env, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=400)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+
+
+def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path) -> None:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    cold = _run(env, tmp_path / "cold")  # the README's first command: every default, the ready timeout too
+    assert cold.returncode == 0, cold.stderr[-3000:]
+    assert "compiling the numba kernels, first run only" in cold.stderr
+    assert "kernels compiled in" in cold.stderr
+    summary = json.loads((tmp_path / "cold" / "summary.json").read_text())
+    assert summary["completed"] is True
+    assert (tmp_path / "cold" / "table1.md").exists()
+    assert any(p.name.startswith(warmup.STAMP_PREFIX) and not p.name.endswith("lock")
+               for p in (tmp_path / "numba-cache").iterdir())
+    warm = _run(env, tmp_path / "warm", str(SHORT), "--transport", "udp", "--no-twin")
+    assert warm.returncode == 0, warm.stderr[-3000:]
+    assert "compiling" not in warm.stderr
