@@ -27,7 +27,7 @@ every field. Keys marked (required) have no default; every other key defaults
 to the value shown, which is the paper's::
 
     name = "paper"                 # (required) non-empty string
-    description = ""
+    description = ""               # one line: what `sitl-formation scenarios` shows
     seed = 1                       # integer >= 0 (default 0); seeds every random draw
     duration_s = 150.0             # (required) > 0
     ts_s = 0.1                     # (required) sample time, > 0 and <= duration_s
@@ -217,6 +217,7 @@ __all__ = [
     "load_scenario",
     "packaged_scenarios",
     "parse_override",
+    "parse_overrides",
     "scenario_from_dict",
 ]
 
@@ -596,8 +597,12 @@ def load_scenario(
 
     ``overrides`` maps dotted keys (``"seed"``, ``"control.solver"``,
     ``"vehicles[1].start.radius_m"``) to values, which replace the file's
-    before validation; a problem with one is reported with source
-    ``"SOURCE (override)"`` and the override's key as the field.
+    before validation, in order; a problem with one is reported with source
+    ``"SOURCE (override)"`` and the override's key as the field. An element of
+    an array (of tables, or of numbers) is addressed by its index from 0, as
+    ``faults[0].at_s`` or ``faults.0.at_s``; it must exist (an override
+    replaces, it does not append: set the whole array, ``faults = [{...}]``,
+    to change its length). A key that names a table the file lacks creates it.
     """
     text, source = _read_source(name_or_path)
     try:
@@ -634,17 +639,35 @@ def parse_override(text: str) -> tuple[str, object]:
     """Split a command-line ``KEY=VALUE``; VALUE is read as a TOML value, else kept as a string.
 
     ``"seed=3"`` -> ``("seed", 3)``; ``"control.solver=costate"`` ->
-    ``("control.solver", "costate")``; ``"control.q=[2, 2]"`` -> ``("control.q", [2, 2])``.
+    ``("control.solver", "costate")``; ``"control.q=[2, 2]"`` -> ``("control.q", [2, 2])``;
+    ``'description="a b"'`` -> ``("description", "a b")``. A VALUE that is no TOML value (a
+    bare word, ``5m``) is the string as written; the scenario's validation then judges it.
+    A text without ``=`` or without a key raises :class:`ScenarioError` naming it.
     """
     key, sep, raw = text.partition("=")
     key, raw = key.strip(), raw.strip()
     if not sep or not key:
-        raise ScenarioError("override", text, "expected KEY=VALUE")
+        example = "noise.radar_std_m=5"
+        raise ScenarioError("--set", repr(text), f"expected KEY=VALUE, e.g. {example}")
     try:
         value: object = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
     return key, value
+
+
+def parse_overrides(texts: Iterable[str]) -> dict[str, object]:
+    """The overrides of repeated ``--set KEY=VALUE`` options, in order (a key given twice: the last wins).
+
+    Every process of a run parses its ``--set`` options with this one function, so that the
+    ground and the vehicles fly the same scenario; see :func:`parse_override` for one option.
+    """
+    out: dict[str, object] = {}
+    for text in texts:
+        key, value = parse_override(text)
+        out.pop(key, None)  # the last one given is applied last
+        out[key] = value
+    return out
 
 
 def _read_source(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
@@ -701,18 +724,32 @@ def _from_dict_with_overrides(
         return _build(merged, source, fault_horizon_s, base_dir)
     except ScenarioError as e:
         for key in overrides:
-            if e.field == key or e.field.startswith((key + ".", key + "[")):
+            canonical = _canonical_key(key)
+            if _within(e.field, canonical) or _within(canonical, e.field):
                 raise ScenarioError(label, e.field, e.problem) from None
         raise
+
+
+def _canonical_key(key: str) -> str:
+    """A key path as error messages spell it: ``faults.0.at_s`` -> ``faults[0].at_s``."""
+    return re.sub(r"\.(\d+)(?=\.|\[|$)", r"[\1]", key)
+
+
+def _within(field: str, key: str) -> bool:
+    """Whether ``field`` is ``key`` or lies inside it (``control.q[1]`` is inside ``control.q``)."""
+    return field == key or field.startswith((key + ".", key + "["))
 
 
 def _apply_override(data: dict[str, object], key: str, value: object, label: str) -> None:
     """Set ``data[key]`` for a dotted key with optional [i] indices, creating tables as needed."""
     steps: list[str | int] = []
     for part in key.split("."):
+        if part.isdigit() and steps:  # faults.0.at_s is faults[0].at_s
+            steps.append(int(part))
+            continue
         m = _KEY_PART.fullmatch(part)
         if m is None:
-            raise ScenarioError(label, key, "not a key path like 'control.solver' or 'vehicles[1].slot_m'")
+            raise ScenarioError(label, key, "not a key path like 'control.solver' or 'faults[0].at_s'")
         steps.append(m.group(1))
         steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
     node: object = data
@@ -973,6 +1010,8 @@ def _build(
     top = _Table(source, "", data, _TOP_KEYS)
     name = top.string("name", nonempty=True)
     description = top.string("description", "")
+    if any(c in description for c in "\n\r\t\v\f"):
+        raise top.error("description", "must be one line (`sitl-formation scenarios` shows it on one)")
     seed = top.integer("seed", 0, ge=0, le=2**63 - 1)
     duration_s = top.number("duration_s", gt=0.0)
     ts_s = top.number("ts_s", gt=0.0, le=duration_s)
