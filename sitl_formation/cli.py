@@ -1,24 +1,18 @@
-"""The ``sitl-formation`` command.
+"""The ``sitl-formation`` command: its parser (options, help, exit codes) and one handler per subcommand.
 
-::
-
-    sitl-formation simulate [SCENARIO] [--seed N] [--duration S] [--solver NAME] [--out DIR]
-    sitl-formation compare  [SCENARIO] --seeds K [--first-seed N] [--solver NAME] [--out DIR]
-    sitl-formation run      [SCENARIO] [--clock lockstep|realtime] [--transport zenoh|udp] [--seed N] [--duration S] [--out DIR]
-    sitl-formation link     kill|restore|degrade [--from N] [--to M] [--loss P] [--latency S] [--hard] [--run-id ID]
-    sitl-formation monitor  [--run-id ID] [--connect ENDPOINT] [--once] [--json]
-    sitl-formation report   RUN_DIR [RUN_DIR_B] [--out DIR]
-    sitl-formation scenarios
-
-SCENARIO is a packaged name (``paper``) or a path to a TOML file. Exit codes: 0
-done, 2 bad input (an invalid scenario or option: one line on stderr naming the
-file, the field and the problem), 1 a failure while flying.
+The handlers load and validate the scenario once (file, then ``--set`` overrides, then the
+``--seed`` / ``--duration`` shorthands; :func:`_load`), then fly it in process (``simulate``,
+``compare``) or as real processes (``run``, which hands the same overrides to every process),
+or talk to a running flight (``link``, ``monitor``), or rebuild reports from logs (``report``).
+Bad input is one line on stderr naming what is wrong and exit code 2 (:data:`EXIT_USAGE`); a
+failure while flying is exit code 1; help and errors of a subcommand show that subcommand's usage.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -28,71 +22,187 @@ from .errors import ScenarioError
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
+PROG = "sitl-formation"
+
+DESCRIPTION = """\
+Software-in-the-loop leader-follower UAV formation flight under communication
+failure: each UAV flies nonlinear model predictive tracking control on extended
+Kalman filters, shares its state and plan over MAVLink 2 (Zenoh or UDP), and
+falls back to its radar when the links die. A ground process keeps the clock,
+writes a tlog and a run folder (summary, the paper's Table I and figures), and
+bridges to MAVProxy or QGroundControl."""
+
+EPILOG = """\
+SCENARIO is a packaged name (`sitl-formation scenarios` lists them) or a path to a
+TOML file. On run, simulate and compare, --set KEY=VALUE changes any field of it
+(repeatable; dotted TOML keys, array elements by index from 0; VALUE read as TOML,
+a bare word as a string), validated like the file.
+
+examples:
+  sitl-formation run                                   the paper's flight: 3 UAVs, links killed at 30 s
+  sitl-formation simulate --set noise.radar_std_m=5 --set faults[0].at_s=20
+  sitl-formation run --clock realtime &  sitl-formation link kill
+  sitl-formation scenarios paper                       the TOML of a scenario: every field --set can change
+  sitl-formation COMMAND -h                            a command's options and defaults
+
+exit codes:
+  0    done
+  1    a failure while flying (a process died, the flight did not complete), or the
+       flight to talk to did not answer
+  2    bad input: an invalid scenario, --set, option or run folder (one line on stderr
+       naming it)
+  130  interrupted (Ctrl-C); the run folder has what was flown"""
+
+SET_HELP = ("set a scenario field: a dotted TOML key and a TOML value (a bare word is a string), e.g. "
+            "noise.radar_std_m=5, control.solver=costate, faults[0].at_s=20 (or faults.0.at_s; an array's "
+            "elements by index from 0), 'faults=[]'; repeatable, applied in order, then --seed and --duration")
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions and epilogs keep their line breaks; an option's help ends with its default when it
+    has one worth saying (not None, not a flag's False) and the help does not already say it."""
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=28)
+        self._action_max_length = 18  # a floor: the commands' help in one column, whatever their names' lengths
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default is None or default is False or default == []
+                or default is argparse.SUPPRESS or not (action.option_strings or action.nargs == "?")):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class _SubcommandParser(argparse.ArgumentParser):
+    """A subcommand's parser: arguments it does not know are its error, shown with its own usage.
+
+    (argparse's subparsers hand unknown arguments up to the top-level parser, whose error shows the
+    top-level usage: ``sitl-formation run --bogus`` would not say what ``run`` takes.)
+    """
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        ns, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return ns, extras
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sitl-formation", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+    from . import version
 
-    def scenario_args(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("scenario", nargs="?", default="paper", help="packaged name or TOML path (default: paper)")
-        sp.add_argument("--duration", type=float, help="override duration_s")
-        sp.add_argument("--solver", choices=("newton", "costate"), help="override the scenario's solver")
-        sp.add_argument("--out", type=Path, help="run folder to write")
-        sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG, formatter_class=_HelpFormatter)
+    p.add_argument("--version", action="version", version=f"%(prog)s {version()}",
+                   help="print the installed version and exit")
+    sub = p.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND",
+                           parser_class=_SubcommandParser)
 
-    s = sub.add_parser("simulate", help="fly every vehicle in one process over the in-memory link")
-    scenario_args(s)
-    s.add_argument("--seed", type=int, help="override the scenario's seed")
-    s.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+    def command(name: str, summary: str, details: str = "") -> argparse.ArgumentParser:
+        text = summary[0].upper() + summary[1:] + "." + (f"\n\n{textwrap.fill(details, 80)}" if details else "")
+        return sub.add_parser(name, help=summary, description=text, formatter_class=_HelpFormatter)
 
-    c = sub.add_parser("compare", help="Table I: communication- vs sensor-based over several seeds")
-    scenario_args(c)
-    c.add_argument("--seeds", type=int, required=True, help="number of seeds")
-    c.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
+    def scenario_args(sp: argparse.ArgumentParser, out: str) -> None:
+        sp.add_argument("scenario", nargs="?", default="paper",
+                        help="a packaged name (`sitl-formation scenarios` lists them) or a TOML file")
+        sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+        sp.add_argument("--duration", type=float, metavar="S",
+                        help="fly S seconds of the scenario, its faults after that dropped "
+                             "(--set duration_s=S; default: the scenario's duration_s)")
+        sp.add_argument("--solver", choices=("newton", "costate"),
+                        help="the NMPTC solver: newton (projected Newton, exact Hessian) or costate (the paper's "
+                             "gradient method) (default: the scenario's control.solver)")
+        sp.add_argument("--out", type=Path, metavar="DIR", help=f"run folder to write (default: {out})")
+        sp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
-    r = sub.add_parser("run", help="fly the scenario as real processes (ground + one per UAV) on localhost")
-    scenario_args(r)
-    r.add_argument("--seed", type=int, help="override the scenario's seed")
-    r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
-    r.add_argument("--ready-timeout", type=float, default=None,
+    def seed_arg(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--seed", type=int, metavar="N",
+                        help="seed of every random draw (--set seed=N; default: the scenario's seed)")
+
+    s = command("simulate", "fly every vehicle in one process over the in-memory link",
+                "The same brain and radio model as `run`, without processes or a network: a lockstep `run` of "
+                "the same scenario and seed gives the same flight.")
+    scenario_args(s, "runs/simulate-NAME-seedN")
+    seed_arg(s)
+    s.add_argument("--no-twin", action="store_true",
+                   help="skip the communication-based twin (the same flight, links kept): no table1.md")
+
+    c = command("compare", "Table I: communication- vs sensor-based over several seeds",
+                "Each seed is flown twice (links killed as the scenario says, and kept); the table gives the mean "
+                "costs and formation errors with 95 % intervals.")
+    scenario_args(c, "runs/compare-NAME")
+    c.add_argument("--seeds", type=int, required=True, metavar="K", help="number of seeds to fly (required)")
+    c.add_argument("--first-seed", type=int, default=1, metavar="N", help="the first seed; then N+1 .. N+K-1")
+
+    r = command("run", "fly the scenario as real processes (ground + one per UAV) on localhost",
+                "The ground keeps the clock, logs flight.tlog and writes the run folder; every process flies the "
+                "same scenario, --set overrides included.")
+    scenario_args(r, "runs/run-NAME-seedN")
+    seed_arg(r)
+    r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: each tick once every vehicle finished the last, as fast as the machine goes, "
+                        "the same flight as simulate; realtime: 10 Hz by the wall clock (link, monitor and ground "
+                        "stations join it)")
+    r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh",
+                   help="how the processes reach each other: zenoh (a peer mesh, or routed from 10 vehicles) or "
+                        "udp (plain UDP on localhost)")
+    r.add_argument("--ready-timeout", type=float, default=None, metavar="S",
                    help="s to wait for every process to be ready (default: 30 s + 3 s x vehicles / cores)")
-    r.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file handed to every process ({sysid} in the "
-                   "path: each process's sysid); default: the scenario's [transport] zenoh_config")
-    r.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
-    r.add_argument("--gcs", help="forward telemetry to a ground station: udp:HOST:PORT (MAVProxy, QGroundControl)")
+    r.add_argument("--zenoh-config", metavar="FILE",
+                   help="a zenoh JSON5 configuration file handed to every process ({sysid} in the path: each "
+                        "process's sysid) (default: the scenario's [transport] zenoh_config, else none)")
+    r.add_argument("--no-twin", action="store_true",
+                   help="skip the communication-based twin (the same flight, links kept): no table1.md")
+    r.add_argument("--gcs", metavar="udp:HOST:PORT",
+                   help="forward telemetry to a ground station (MAVProxy, QGroundControl) (default: none)")
     r.add_argument("--zenoh-topology", choices=("auto", "mesh", "routed"), default="auto",
                    help="mesh: every process links to every other; routed: all through a router process "
-                        "the launcher starts; auto (default): routed from 10 vehicles on, unless --zenoh-config")
+                        "the launcher starts; auto: routed from 10 vehicles on, unless --zenoh-config")
     r.add_argument("--no-pin", action="store_true",
-                   help="let the OS place the processes (default: each on one core, the work evened out over the cores)")
+                   help="let the OS place the processes (default: each on one core, the work evened out over the "
+                        "cores)")
 
-    lk = sub.add_parser("link", help="kill, restore or degrade v2v links of a running flight")
-    lk.add_argument("action", choices=("kill", "restore", "degrade"))
-    lk.add_argument("--from", dest="src", type=int, help="sender sysid (default: every vehicle)")
-    lk.add_argument("--to", dest="dst", type=int, help="receiver sysid (default: every vehicle)")
-    lk.add_argument("--loss", type=float, default=0.0, help="degrade: loss probability 0..1")
-    lk.add_argument("--latency", type=float, default=0.0, help="degrade: latency, s")
+    lk = command("link", "kill, restore or degrade v2v links of a running flight",
+                 "In the radio model (the vehicles find out from stale data), or with --hard as a real outage.")
+    lk.add_argument("action", choices=("kill", "restore", "degrade"),
+                    help="kill: cut the links; restore: bring them back; degrade: set --loss and --latency")
+    lk.add_argument("--from", dest="src", type=int, metavar="SYSID", help="sender sysid (default: every vehicle)")
+    lk.add_argument("--to", dest="dst", type=int, metavar="SYSID", help="receiver sysid (default: every vehicle)")
+    lk.add_argument("--loss", type=float, default=0.0, metavar="P", help="degrade: loss probability, 0..1")
+    lk.add_argument("--latency", type=float, default=0.0, metavar="S", help="degrade: latency, s")
     lk.add_argument("--hard", action="store_true",
                     help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened")
-    lk.add_argument("--run-id", help="the flight (default: the newest running)")
-    lk.add_argument("--timeout", type=float, default=5.0, help="s to wait for the ground to take the command")
-    lk.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
+    lk.add_argument("--run-id", metavar="ID", help="the flight (default: the newest running on this machine)")
+    lk.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                    help="s to wait for the ground to take the command (exit 1 after)")
+    lk.add_argument("--zenoh-config", metavar="FILE",
+                    help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)")
 
-    rp = sub.add_parser("report", help="rebuild a run's summary, Table I and figures from its logs, or compare two runs")
-    rp.add_argument("run_dir", type=Path, help="a run folder (flight.tlog, events.jsonl)")
-    rp.add_argument("run_dir_b", type=Path, nargs="?",
+    rp = command("report", "rebuild a run's summary, Table I and figures from its logs, or compare two runs",
+                 "Reads only flight.tlog and events.jsonl (which carries the scenario and its overrides).")
+    rp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (flight.tlog, events.jsonl)")
+    rp.add_argument("run_dir_b", type=Path, nargs="?", metavar="RUN_DIR_B",
                     help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based")
-    rp.add_argument("--out", type=Path, help="folder to write (default RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
+    rp.add_argument("--out", type=Path, metavar="DIR",
+                    help="folder to write (default: RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
 
-    mo = sub.add_parser("monitor", help="watch a running flight: a live table per vehicle")
-    mo.add_argument("--run-id", help="the flight (default: the newest running on this machine)")
-    mo.add_argument("--connect", help="a zenoh endpoint of the flight (another machine); needs --run-id")
-    mo.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    mo = command("monitor", "watch a running flight: a live table per vehicle")
+    mo.add_argument("--run-id", metavar="ID", help="the flight (default: the newest running on this machine)")
+    mo.add_argument("--connect", metavar="ENDPOINT",
+                    help="a zenoh endpoint of the flight on another machine; needs --run-id (default: from the "
+                         "run registry)")
+    mo.add_argument("--once", action="store_true", help="print one snapshot and exit (exit 1: no flight runs)")
     mo.add_argument("--json", action="store_true", help="as JSON (with --once: one object; else one per line)")
-    mo.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
+    mo.add_argument("--zenoh-config", metavar="FILE",
+                    help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)")
 
-    sub.add_parser("scenarios", help="list the packaged scenarios")
+    sc = command("scenarios", "list the packaged scenarios, or print one's TOML",
+                 "One line each: name, vehicles, duration, description. With a SCENARIO, its TOML text (every "
+                 "field, with its comments): the keys --set can change.")
+    sc.add_argument("scenario", nargs="?", default=None,
+                    help="a packaged name or a TOML file: print its text (default: list the packaged ones)")
     return p
 
 
@@ -118,11 +228,13 @@ def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]
 
 
 def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
+    """The scenario of ``args``: the file, then ``--set`` in order, then ``--seed`` and ``--duration``
+    (:func:`~sitl_formation.procs.overrides_from_args`, as every process of a run reads them), then
+    ``extra``; ScenarioError (one line naming the key) if any is invalid."""
+    from .procs import overrides_from_args
     from .scenario import load_scenario
 
-    overrides: dict[str, Any] = dict(extra or {})
-    if args.duration is not None:
-        overrides["duration_s"] = args.duration
+    overrides = {**overrides_from_args(args), **(extra or {})}
     return load_scenario(args.scenario, overrides=overrides or None)
 
 
@@ -220,7 +332,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
                        zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
-                       zenoh_topology=args.zenoh_topology)
+                       zenoh_topology=args.zenoh_topology, overrides=tuple(args.set))
     if args.gcs:
         from ground.gcs import parse_target
 
@@ -343,11 +455,22 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         bus.close()
 
 
-def cmd_scenarios(args: argparse.Namespace) -> int:
-    from .scenario import packaged_scenarios
+def format_scenarios(scenarios: Sequence[Any]) -> str:
+    """One line per scenario: name, vehicles, duration, description; the columns aligned."""
+    rows = [(sc.name, f"{len(sc.vehicles)} UAV{'s' if len(sc.vehicles) != 1 else ''}", f"{sc.duration_s:g} s",
+             sc.description or "-") for sc in scenarios]
+    widths = [max((len(row[i]) for row in rows), default=0) for i in range(3)]
+    return "\n".join(f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:>{widths[2]}}  {d}" for a, b, c, d in rows)
 
-    for name in packaged_scenarios():
-        print(name)
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from .scenario import load_scenario, packaged_scenarios, scenario_text
+
+    if args.scenario is not None:
+        load_scenario(args.scenario)  # a file that is no valid scenario: one line, exit 2
+        sys.stdout.write(scenario_text(args.scenario)[0])
+        return EXIT_OK
+    print(format_scenarios([load_scenario(name) for name in packaged_scenarios()]))
     return EXIT_OK
 
 

@@ -215,6 +215,7 @@ class LaunchConfig:
     gcs: str | None = None
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
+    overrides: tuple[str, ...] = ()  # the command line's --set KEY=VALUE texts, handed to every process as given
 
 
 class Launcher:
@@ -250,6 +251,7 @@ class Launcher:
             a += ["--solver", c.solver]
         if c.zenoh_config:
             a += ["--zenoh-config", c.zenoh_config]
+        a += [f"--set={text}" for text in c.overrides]  # one form, whatever the text starts with
         return a
 
     def start(self, name: str, argv: list[str]) -> Child:

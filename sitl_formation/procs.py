@@ -100,6 +100,9 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--duration", type=float, help="override duration_s")
     p.add_argument("--solver", choices=("newton", "costate"), help="override the scenario's solver")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, as `sitl-formation run --set` (repeatable, applied in order, "
+                        "then --seed and --duration)")
     p.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
@@ -113,11 +116,20 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    overrides: dict[str, Any] = {}
-    if args.seed is not None:
-        overrides["seed"] = args.seed
-    if args.duration is not None:
-        overrides["duration_s"] = args.duration
+    """The scenario overrides of a command line, in the order they apply: every ``--set KEY=VALUE``
+    (:func:`~sitl_formation.scenario.parse_overrides`), then ``--seed`` and ``--duration``, which win.
+
+    The one reading of these options for the ``sitl-formation`` command and every process it starts,
+    so that they all fly the same scenario; the ground records the result in ``events.jsonl``.
+    ScenarioError (one line) for a ``--set`` that is not ``KEY=VALUE``.
+    """
+    from .scenario import parse_overrides
+
+    overrides: dict[str, Any] = parse_overrides(getattr(args, "set", None) or ())
+    for key, value in (("seed", getattr(args, "seed", None)), ("duration_s", getattr(args, "duration", None))):
+        if value is not None:
+            overrides.pop(key, None)
+            overrides[key] = value
     return overrides
 
 
