@@ -40,7 +40,7 @@ a bare word as a string), validated like the file.
 
 examples:
   sitl-formation run                                   the paper's flight: 3 UAVs, links killed at 30 s
-  sitl-formation simulate --set noise.radar_std_m=5 --set faults[0].at_s=20
+  sitl-formation simulate --set noise.radar_std_m=5 --set faults.0.at_s=20
   sitl-formation run --clock realtime &  sitl-formation link kill
   sitl-formation scenarios paper                       the TOML of a scenario: every field --set can change
   sitl-formation COMMAND -h                            a command's options and defaults
@@ -54,8 +54,9 @@ exit codes:
   130  interrupted (Ctrl-C); the run folder has what was flown"""
 
 SET_HELP = ("set a scenario field: a dotted TOML key and a TOML value (a bare word is a string), e.g. "
-            "noise.radar_std_m=5, control.solver=costate, faults[0].at_s=20 (or faults.0.at_s; an array's "
-            "elements by index from 0), 'faults=[]'; repeatable, applied in order, then --seed and --duration")
+            "noise.radar_std_m=5, control.solver=costate, faults.0.at_s=20 (an array's element by index from 0, "
+            "also faults[0].at_s), 'faults=[]'; repeatable, applied in order, then --seed and --duration "
+            "(default: none, the scenario as written)")
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -184,7 +185,8 @@ def _parser() -> argparse.ArgumentParser:
                  "Reads only flight.tlog and events.jsonl (which carries the scenario and its overrides).")
     rp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (flight.tlog, events.jsonl)")
     rp.add_argument("run_dir_b", type=Path, nargs="?", metavar="RUN_DIR_B",
-                    help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based")
+                    help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based "
+                         "(default: none, RUN_DIR alone)")
     rp.add_argument("--out", type=Path, metavar="DIR",
                     help="folder to write (default: RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
 
@@ -486,6 +488,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sitl-formation: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `sitl-formation report RUN | head`: the reader has gone, nothing to say to it
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit's flush
+        return EXIT_FAIL
 
 
 if __name__ == "__main__":
