@@ -95,6 +95,22 @@ def simulated():
     return summarize(simulate(load_scenario(str(SHORT))))
 
 
+def assert_same_flight(run, simulated):
+    """A lockstep run's summary against simulate's for the same scenario and seed: the same flight."""
+    assert run["lockstep_timeouts"] == 0  # every v2v bundle arrived in time: the flight can equal simulate's
+    assert run["duration_s"] == simulated["duration_s"]
+    assert [a["sysid"] for a in run["vehicles"]] == [b["sysid"] for b in simulated["vehicles"]]
+    for a, b in zip(run["vehicles"], simulated["vehicles"]):
+        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
+        for key in ("formation_error_rms_m", "formation_error_max_m"):
+            assert (a.get(key) is None) == (b.get(key) is None)
+            if b.get(key) is not None:
+                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9)
+        assert a["iterations_total"] == b["iterations_total"]
+        assert a["mode_changes"] == b["mode_changes"]
+        assert a["v2v_delivered"] == b["v2v_delivered"]
+
+
 def _first_change_after(v, t_s, mode):
     return next(m["t_s"] for m in v["mode_changes"] if m["t_s"] >= t_s - 1e-9 and m["mode"] == mode)
 
@@ -106,18 +122,7 @@ def test_lockstep_run_equals_simulate(launch, simulated, transport):
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and s["clock"] == "lockstep" and s["transport"] == transport
-    assert s["lockstep_timeouts"] == 0  # every v2v bundle arrived in time: the flight can equal simulate's
-    assert s["duration_s"] == simulated["duration_s"]
-    for a, b in zip(s["vehicles"], simulated["vehicles"]):
-        assert a["sysid"] == b["sysid"]
-        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
-        for key in ("formation_error_rms_m", "formation_error_max_m"):
-            assert (a.get(key) is None) == (b.get(key) is None)
-            if b.get(key) is not None:
-                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9)
-        assert a["iterations_total"] == b["iterations_total"]
-        assert a["mode_changes"] == b["mode_changes"]
-        assert a["v2v_delivered"] == b["v2v_delivered"]
+    assert_same_flight(s, simulated)
     # the kill and the restore, seen from stale data alone
     for v in s["vehicles"]:
         if v["role"] == "wingman":

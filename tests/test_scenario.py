@@ -33,6 +33,7 @@ from sitl_formation.scenario import (
     load_scenario,
     packaged_scenarios,
     parse_override,
+    parse_overrides,
     scenario_from_dict,
 )
 
@@ -234,6 +235,22 @@ def test_scenario_from_dict() -> None:
         scenario_from_dict({**tomllib.loads(BASE), "seed": "x"}, "dict")
 
 
+def test_array_elements_by_index_either_way() -> None:
+    dotted = load_scenario("paper", overrides={"faults.0.at_s": 20, "vehicles.1.start.radius_m": 5, "control.q.1": 3})
+    bracketed = load_scenario("paper", overrides={"faults[0].at_s": 20, "vehicles[1].start.radius_m": 5,
+                                                  "control.q[1]": 3})
+    assert dotted == bracketed and dotted.faults[0].at_s == 20.0 and dotted.control.q == (1.0, 3.0)
+    assert dotted.vehicle(2).start.radius_m == 5.0
+
+
+def test_parse_overrides_keeps_the_order_and_the_last_value() -> None:
+    ov = parse_overrides(["seed=3", "noise.radar_std_m=5", "seed=4", 'description="a = b"', "faults=[]"])
+    assert ov == {"noise.radar_std_m": 5, "seed": 4, "description": "a = b", "faults": []}
+    assert list(ov) == ["noise.radar_std_m", "seed", "description", "faults"]
+    with pytest.raises(ScenarioError, match=r"^--set: 'seed': expected KEY=VALUE"):
+        parse_overrides(["seed=1", "seed"])
+
+
 def test_parse_override() -> None:
     assert parse_override("seed=3") == ("seed", 3)
     assert parse_override("control.solver = costate") == ("control.solver", "costate")
@@ -432,6 +449,10 @@ BAD_OVERRIDES = [
     ({"control..q": 3}, "control..q", "not a key path"),
     ({"lost_leader.hold_s": -0.5}, "lost_leader.hold_s", "must be >= 0, got -0.5"),
     ({"lost_leader.orbit_radius_m": 150}, "lost_leader.orbit_radius_m", "needs 10.7 m/s^2 of lateral acceleration"),
+    ({"nose.radar_std_m": 5}, "nose", "unknown key 'nose' (did you mean 'noise'?)"),  # a table the file lacks
+    ({"faults.0.at_s": -1}, "faults[0].at_s", "must be in [0, duration_s = 100], got -1"),
+    ({"faults.1.at_s": 1}, "faults.1.at_s", "faults has no element [1] (it has 1)"),
+    ({"description": "two\nlines"}, "description", "must be one line"),
 ]
 
 
