@@ -653,7 +653,19 @@ def parse_override(text: str) -> tuple[str, object]:
         value: object = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    if _has_datetime(value):  # no field takes one, and the run's log (JSON) could not record it
+        raise ScenarioError("--set", key, f"{raw} is a TOML date or time, which no scenario field takes")
     return key, value
+
+
+def _has_datetime(value: object) -> bool:
+    if isinstance(value, (date, time)):  # datetime is a date
+        return True
+    if isinstance(value, Mapping):
+        return any(_has_datetime(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_datetime(v) for v in value)
+    return False
 
 
 def parse_overrides(texts: Iterable[str]) -> dict[str, object]:

@@ -211,6 +211,8 @@ BAD_SETS = [
                               "'costat' (did you mean 'costate'?)"),
     ("noise.radar_std_m5", "--set: 'noise.radar_std_m5': expected KEY=VALUE, e.g. noise.radar_std_m=5"),
     ("=5", "--set: '=5': expected KEY=VALUE, e.g. noise.radar_std_m=5"),
+    ("faults=[{at_s = 1979-05-27, action = 'kill'}]",
+     "--set: faults: [{at_s = 1979-05-27, action = 'kill'}] is a TOML date or time, which no scenario field takes"),
     ("control..q=1", "packaged:paper (override): control..q: not a key path like 'control.solver' or "
                      "'faults[0].at_s'"),
 ]
