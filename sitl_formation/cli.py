@@ -106,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=summary, description=text, formatter_class=_HelpFormatter)
 
     def scenario_args(sp: argparse.ArgumentParser, out: str) -> None:
-        sp.add_argument("scenario", nargs="?", default="paper",
+        sp.add_argument("scenario", nargs="?", default="paper", metavar="SCENARIO",
                         help="a packaged name (`sitl-formation scenarios` lists them) or a TOML file")
         sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
         sp.add_argument("--duration", type=float, metavar="S",
@@ -203,7 +203,7 @@ def _parser() -> argparse.ArgumentParser:
     sc = command("scenarios", "list the packaged scenarios, or print one's TOML",
                  "One line each: name, vehicles, duration, description. With a SCENARIO, its TOML text (every "
                  "field, with its comments): the keys --set can change.")
-    sc.add_argument("scenario", nargs="?", default=None,
+    sc.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                     help="a packaged name or a TOML file: print its text (default: list the packaged ones)")
     return p
 
