@@ -744,7 +744,7 @@ def _from_dict_with_overrides(
 
 def _canonical_key(key: str) -> str:
     """A key path as error messages spell it: ``faults.0.at_s`` -> ``faults[0].at_s``."""
-    return re.sub(r"\.(\d+)(?=\.|\[|$)", r"[\1]", key)
+    return re.sub(r"\.([0-9]+)(?=\.|\[|$)", r"[\1]", key)
 
 
 def _within(field: str, key: str) -> bool:
@@ -756,7 +756,7 @@ def _apply_override(data: dict[str, object], key: str, value: object, label: str
     """Set ``data[key]`` for a dotted key with optional [i] indices, creating tables as needed."""
     steps: list[str | int] = []
     for part in key.split("."):
-        if part.isdigit() and steps:  # faults.0.at_s is faults[0].at_s
+        if part.isascii() and part.isdigit() and steps:  # faults.0.at_s is faults[0].at_s
             steps.append(int(part))
             continue
         m = _KEY_PART.fullmatch(part)
@@ -1022,7 +1022,7 @@ def _build(
     top = _Table(source, "", data, _TOP_KEYS)
     name = top.string("name", nonempty=True)
     description = top.string("description", "")
-    if any(c in description for c in "\n\r\t\v\f"):
+    if any(c in description for c in "\n\r\v\f"):
         raise top.error("description", "must be one line (`sitl-formation scenarios` shows it on one)")
     seed = top.integer("seed", 0, ge=0, le=2**63 - 1)
     duration_s = top.number("duration_s", gt=0.0)
