@@ -1,5 +1,4 @@
 """The ``sitl-formation`` command: its parser (options, help, exit codes) and one handler per subcommand.
-
 The handlers load and validate the scenario once (file, then ``--set`` overrides, then the
 ``--seed`` / ``--duration`` shorthands; :func:`_load`), then fly it in process (``simulate``,
 ``compare``) or as real processes (``run``, which hands the same overrides to every process),
@@ -63,8 +62,9 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Descriptions and epilogs keep their line breaks; an option's help ends with its default when it
     has one worth saying (not None, not a flag's False) and the help does not already say it."""
 
-    def __init__(self, prog: str) -> None:
-        super().__init__(prog, max_help_position=28)
+    def __init__(self, prog: str, **kwargs: Any) -> None:
+        kwargs.setdefault("max_help_position", 28)
+        super().__init__(prog, **kwargs)
         self._action_max_length = 18  # a floor: the commands' help in one column, whatever their names' lengths
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
