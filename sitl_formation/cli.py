@@ -205,6 +205,10 @@ def _parser() -> argparse.ArgumentParser:
                  "field, with its comments): the keys --set can change.")
     sc.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                     help="a packaged name or a TOML file: print its text (default: list the packaged ones)")
+
+    command("warmup", "compile the numba kernels into numba's cache now",
+            "run, simulate and compare do it themselves, once, when the cache is cold (a fresh clone, a new numba, "
+            "an edited kernel); this does it ahead, e.g. when building an image. Exit 1 if compiling failed.")
     return p
 
 
@@ -523,10 +527,19 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_warmup(args: argparse.Namespace) -> int:
+    from .warmup import cache_dir, is_warm
+
+    if is_warm():
+        print(f"sitl-formation warmup: the kernels are compiled already, in {cache_dir()}")
+        return EXIT_OK
+    return EXIT_OK if _kernels_ready(progress=True) else EXIT_FAIL
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
-                "report": cmd_report, "monitor": cmd_monitor, "scenarios": cmd_scenarios}
+                "report": cmd_report, "monitor": cmd_monitor, "scenarios": cmd_scenarios, "warmup": cmd_warmup}
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

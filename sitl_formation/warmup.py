@@ -9,9 +9,10 @@ first ask :func:`is_warm`, and where the cache is cold :func:`compile_kernels`
 compiles every kernel once, in :data:`GROUPS` spread over the cores (a process per
 group, ``python -m sitl_formation.warmup --group NAME``), then checks the whole set
 loads in one process, and leaves a stamp beside numba's cache. The stamp names what
-numba's cache depends on (:func:`fingerprint`: the package's sources by modification
-time and size, as numba's own index does, numba's and Python's versions, the
-machine), so an edited source or a new numba makes the cache cold again.
+numba's cache depends on (:func:`fingerprint`: the sources that define or feed
+kernels, by modification time and size as numba's own index checks them, numba's and
+Python's versions, the machine), so an edited kernel or a new numba makes the cache
+cold again, and an edited command line does not.
 
 Where the stamp lives follows numba's own choice of cache directory
 (:func:`cache_dir`): ``$NUMBA_CACHE_DIR``, else the package's ``__pycache__`` when it
@@ -104,10 +105,20 @@ def cache_dir() -> Path | None:
     return None
 
 
+KERNEL_MARK = "_jit import"
+"""What a source file holds when it defines numba kernels or hands them their arrays (it imports from
+:mod:`sitl_formation._jit`): the files whose edits make numba's cache of the package cold."""
+
+
+def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
+    """The source files under ``package_dir`` that hold :data:`KERNEL_MARK`, sorted."""
+    return sorted(p for p in package_dir.rglob("*.py") if KERNEL_MARK in p.read_text(errors="replace"))
+
+
 def fingerprint(package_dir: Path = PACKAGE_DIR) -> str:
-    """A digest of what numba's cache of this package depends on: every source file's path, modification time
-    and size under ``package_dir`` (numba's index checks the same), numba's, llvmlite's and Python's versions,
-    and the machine."""
+    """A digest of what numba's cache of this package depends on: the path, modification time and size of
+    every :func:`kernel_sources` file under ``package_dir`` (numba's index checks the same of each kernel's
+    file), numba's, llvmlite's and Python's versions, and the machine."""
     h = hashlib.sha256()
     for name in ("numba", "llvmlite", "numpy"):
         try:
@@ -115,7 +126,7 @@ def fingerprint(package_dir: Path = PACKAGE_DIR) -> str:
         except metadata.PackageNotFoundError:
             h.update(f"{name}=?;".encode())
     h.update(f"{sys.version};{platform.machine()};{sys.executable};".encode())
-    for path in sorted(package_dir.rglob("*.py")):
+    for path in kernel_sources(package_dir):
         st = path.stat()
         h.update(f"{path}:{st.st_mtime_ns}:{st.st_size};".encode())
     return h.hexdigest()[:24]

@@ -23,13 +23,17 @@ SHORT = Path(__file__).parent / "scenarios" / "short.toml"
 
 def test_fingerprint_follows_a_source_file_like_numbas_index(tmp_path: Path) -> None:
     src = tmp_path / "kernels.py"
-    src.write_text("x = 1\n")
+    src.write_text("from ._jit import jit\nx = 1\n")
+    other = tmp_path / "cli.py"
+    other.write_text("y = 1\n")
     before = warmup.fingerprint(tmp_path)
+    other.write_text("y = 2\n")  # no kernel in it: numba's cache stays warm
+    assert warmup.fingerprint(tmp_path) == before
     assert warmup.fingerprint(tmp_path) == before
     os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 1_000_000_000))  # touched: numba recompiles
     touched = warmup.fingerprint(tmp_path)
     assert touched != before
-    src.write_text("x = 22\n")
+    src.write_text("from ._jit import jit\nx = 22\n")
     assert warmup.fingerprint(tmp_path) not in (before, touched)
 
 
@@ -56,6 +60,21 @@ def test_a_failing_part_names_itself_and_leaves_no_stamp(tmp_path: Path, monkeyp
     with pytest.raises(warmup.WarmupError, match=r"compiling the no-such-part kernels failed \(exit 2\)"):
         warmup.compile_kernels(groups=("no-such-part",))
     assert warmup.is_warm() is False
+
+
+def test_warmup_command_compiles_then_says_it_is_done(tmp_path: Path) -> None:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    env_bad = {**env, "NUMBA_CACHE_DIR": str(blocker / "cache")}  # nowhere to compile into: said, exit 0
+    done = subprocess.run([sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True,
+                          env=env_bad, timeout=60)
+    assert done.returncode == 0 and "no writable cache directory" in done.stderr
+    stamp = tmp_path / f"{warmup.STAMP_PREFIX}{warmup.fingerprint()}"
+    stamp.write_text("")  # as a finished compile leaves it
+    done = subprocess.run([sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert done.returncode == 0 and "compiled already" in done.stdout
 
 
 def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProcess[str]:
