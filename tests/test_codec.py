@@ -146,23 +146,23 @@ def test_heartbeat_statustext_and_other_messages():
     enc = Encoder(3, key=KEY, wall_clock=FakeClock())
     dec = Decoder(key=KEY, wall_clock=FakeClock())
     long_text = "x" * 60
-    data = enc.heartbeat(7) + enc.statustext("2: leader 1 -> radar") + enc.statustext(long_text, mavlink2.MAV_SEVERITY_WARNING)
+    data = enc.heartbeat(3) + enc.statustext("2: leader 1 -> radar") + enc.statustext(long_text, mavlink2.MAV_SEVERITY_WARNING)
     data += enc.statustext("café")
     data += enc.encode(mavlink2.MAVLink_system_time_message(1_700_000_000_000_000, 4_000))
     got = dec.feed(data)
-    assert got[0] == HeartbeatDecoded(sysid=3, compid=1, mode_code=7, mav_type=mavlink2.MAV_TYPE_FIXED_WING)
+    assert got[0] == HeartbeatDecoded(sysid=3, compid=1, mode_code=3, mav_type=mavlink2.MAV_TYPE_FIXED_WING)
     assert got[1] == StatusDecoded(sysid=3, text="2: leader 1 -> radar", severity=mavlink2.MAV_SEVERITY_NOTICE)
     assert got[2] == StatusDecoded(sysid=3, text="x" * 50, severity=mavlink2.MAV_SEVERITY_WARNING)
     assert got[3].text == "caf?"
     assert isinstance(got[4], OtherDecoded) and got[4].msg.get_type() == "SYSTEM_TIME" and got[4].msg.time_boot_ms == 4_000
-    hb = pymavlink_parse(enc.heartbeat(7), key=KEY)[0]
+    hb = pymavlink_parse(enc.heartbeat(3), key=KEY)[0]
     assert (hb.type, hb.autopilot, hb.custom_mode, hb.system_status) == (
         mavlink2.MAV_TYPE_FIXED_WING,
         mavlink2.MAV_AUTOPILOT_GENERIC,
-        7,
+        12,  # ArduPlane's LOITER: a lost wingman
         mavlink2.MAV_STATE_ACTIVE,
     )
-    flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.base_mode == flags
     assert not dec.rejected
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl_formation.messages.codec import Encoder
+from sitl_formation.messages.codec import HEARTBEAT_MODES, Encoder
 from sitl_formation.tlog import TlogWriter, read_tlog
 
 
@@ -45,7 +45,7 @@ def test_pymavlink_reads_what_write_many_wrote(tmp_path: Path, monkeypatch: pyte
     got = []
     try:
         while (m := log.recv_match(type="HEARTBEAT")) is not None:
-            got.append(m.custom_mode)
+            got.append((m.base_mode, m.custom_mode))
     finally:
         log.close()
-    assert got == [i % 4 for i in range(6)]
+    assert got == [HEARTBEAT_MODES[i % 4] for i in range(6)]

@@ -244,7 +244,39 @@ _PLAN_NAME_FIELD = PLAN_NAME.encode("ascii").ljust(len(_DFA.struct.unpack(bytes(
 """DEBUG_FLOAT_ARRAY.name of a plan part as :meth:`Encoder.report` packs it, NUL-padded to the field (a name
 that reads as "plan" otherwise, say with bytes after its NUL, takes the general path to the same result)."""
 _HB = _Layout(mavlink2.MAVLink_heartbeat_message)
-_HB_CUSTOM_MODE, _HB_TYPE = _HB.at("custom_mode"), _HB.at("type")
+_HB_CUSTOM_MODE, _HB_TYPE, _HB_BASE_MODE = _HB.at("custom_mode"), _HB.at("type"), _HB.at("base_mode")
+
+PLANE_AUTO, PLANE_LOITER, PLANE_GUIDED = 10, 12, 15
+"""ArduPlane's custom-mode numbers that a HEARTBEAT here borrows (pymavlink's ``mode_mapping_apm``)."""
+_HB_FLAGS = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+_HB_AUTO, _HB_GUIDED = mavlink2.MAV_MODE_FLAG_AUTO_ENABLED, mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
+    0: (_HB_FLAGS | _HB_AUTO, PLANE_AUTO),  # the leader: flies its own reference path
+    1: (_HB_FLAGS | _HB_GUIDED, PLANE_GUIDED),  # "comm": steered by the plan its leader sends over the link
+    2: (_HB_FLAGS | _HB_AUTO | _HB_GUIDED, PLANE_AUTO),  # "radar": on its own radar track of the leader
+    3: (_HB_FLAGS | _HB_AUTO, PLANE_LOITER),  # "lost": holds the leader's last track, then orbits a point
+}
+"""(base_mode, custom_mode) of the HEARTBEAT of each mode code (:data:`~sitl_formation.flightlog.MODE_CODES`).
+
+MAV_AUTOPILOT_GENERIC and MAV_TYPE_FIXED_WING with the custom-mode flag make
+MAVProxy (``mavutil.mode_string_v10``) name the custom mode by ArduPlane's
+table, so the numbers are ArduPlane modes that say what the vehicle does:
+AUTO when it flies on what it has on board (the leader's path; a radar
+wingman's own track of its leader), GUIDED when its target comes over MAVLink
+from another system (a comm wingman flies its slot on the leader's shared
+plan), LOITER when it has lost its leader. The GUIDED flag tells a radar
+wingman (AUTO, guided by its track) from the leader (AUTO); the pair is what
+:class:`Decoder` reads back as :attr:`HeartbeatDecoded.mode_code`.
+"""
+_MODE_OF_HEARTBEAT = {(base & (_HB_AUTO | _HB_GUIDED), custom): code for code, (base, custom) in HEARTBEAT_MODES.items()}
+MODE_CODE_UNKNOWN = -1
+""":attr:`HeartbeatDecoded.mode_code` of a HEARTBEAT that is none of :data:`HEARTBEAT_MODES` (a ground station's)."""
+
+
+def heartbeat_mode_code(base_mode: int, custom_mode: int) -> int:
+    """The mode code of a HEARTBEAT's ``base_mode`` and ``custom_mode``; :data:`MODE_CODE_UNKNOWN` if none."""
+    return _MODE_OF_HEARTBEAT.get((int(base_mode) & (_HB_AUTO | _HB_GUIDED), int(custom_mode)), MODE_CODE_UNKNOWN)
+
 PEER_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT))
 """What a vehicle takes of its peers' frames (``Decoder(only=PEER_IDS)``): the plan parts a report is made
 of (they carry its estimate too) and HEARTBEAT; LOCAL_POSITION_NED and ATTITUDE are for MAVLink tools."""
@@ -457,18 +489,20 @@ class Encoder:
         return self._encode_payload(dfa, dfa.unpacker.pack(usec, len(values), TRUTH_NAME.encode(), *floats))
 
     def heartbeat(self, mode_code: int) -> bytes:
-        """HEARTBEAT of an armed, guided fixed-wing in custom mode ``mode_code``."""
-        base_mode = (
-            mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-            | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        )
+        """HEARTBEAT of an armed fixed-wing in mode ``mode_code`` (see :data:`HEARTBEAT_MODES`).
+
+        Any other uint32 goes out as the custom_mode itself, with neither the
+        AUTO nor the GUIDED flag (no vehicle here sends one: it is how a test
+        plays a sender of modes nobody knows, which decode as
+        :data:`MODE_CODE_UNKNOWN`). ValueError beyond a uint32.
+        """
+        base_mode, custom_mode = HEARTBEAT_MODES.get(mode_code, (_HB_FLAGS, _uint32("mode_code", mode_code)))
         return self.encode(
             mavlink2.MAVLink_heartbeat_message(
                 mavlink2.MAV_TYPE_FIXED_WING,
                 mavlink2.MAV_AUTOPILOT_GENERIC,
                 base_mode,
-                _uint32("mode_code", mode_code),
+                custom_mode,
                 mavlink2.MAV_STATE_ACTIVE,
                 3,
             )
@@ -553,7 +587,7 @@ class HeartbeatDecoded:
     sysid: int
     compid: int
     mode_code: int
-    """HEARTBEAT.custom_mode."""
+    """The mode code its base_mode and custom_mode stand for (:data:`HEARTBEAT_MODES`), or :data:`MODE_CODE_UNKNOWN`."""
     mav_type: int
 
 
@@ -927,7 +961,8 @@ class Decoder:
                                              None, frame)
             elif msg_id == _ID_HEARTBEAT:
                 f = _HB.unpack(frame)
-                item = HeartbeatDecoded(sysid, compid, int(f[_HB_CUSTOM_MODE]), int(f[_HB_TYPE]))
+                item = HeartbeatDecoded(sysid, compid, heartbeat_mode_code(f[_HB_BASE_MODE], f[_HB_CUSTOM_MODE]),
+                                        int(f[_HB_TYPE]))
             else:
                 item = OtherDecoded.of_frame(sysid, compid, frame)
         else:
@@ -941,7 +976,7 @@ class Decoder:
             if msg_id == _ID_DFA:
                 item = self._debug_array(sysid, compid, msg.time_usec, msg.array_id, msg.name, msg.data, None, msg, frame)
             elif msg_id == _ID_HEARTBEAT:
-                item = HeartbeatDecoded(sysid, compid, int(msg.custom_mode), int(msg.type))
+                item = HeartbeatDecoded(sysid, compid, heartbeat_mode_code(msg.base_mode, msg.custom_mode), int(msg.type))
             elif msg_id == mavlink2.MAVLINK_MSG_ID_STATUSTEXT:
                 item = StatusDecoded(sysid, str(msg.text), int(msg.severity))
             else:
