@@ -17,8 +17,10 @@ y east, psi clockwise from north)::
     HEARTBEAT            on each vehicle HEARTBEAT (1 Hz of sim time), and at least every
                          KEEPALIVE_S of wall time while the vehicle is heard (anything from
                          its sysid within HEARD_S), so a real-time ground station does not
-                         time it out: FIXED_WING, GENERIC, custom|guided|armed,
-                         custom_mode = the vehicle's mode code (flightlog.MODE_CODES), ACTIVE
+                         time it out: as the vehicle sent it (FIXED_WING, GENERIC, ACTIVE,
+                         base_mode and custom_mode of its mode, codec.HEARTBEAT_MODES:
+                         ArduPlane's AUTO for the leader and a radar wingman, GUIDED for a
+                         wingman on the link, LOITER for a lost one)
     GLOBAL_POSITION_INT  per report: codec.local_to_global about scenario.home; alt = home.alt_m
                          + relative_alt_m (default 0), vx, vy cm/s, hdg cdeg 0..35999
     ATTITUDE             per report: roll = atan(u2_0 / g), pitch 0, yaw = psi, yawspeed = u2_0 / V
@@ -69,6 +71,15 @@ What a ground station may send, parsed by ``codec.Decoder(key=None)``:
   - anything else (arming, takeoff, mode changes, ...): UNSUPPORTED.
 * MISSION_REQUEST_LIST: MISSION_COUNT 0 of the mission type asked (a vehicle
   here has no mission; QGroundControl asks on connection).
+* FILE_TRANSFER_PROTOCOL (MAVLink FTP; MAVProxy asks for ``@PARAM/param.pck``
+  on connection, then falls back to PARAM_REQUEST_LIST): a vehicle here has no
+  files, so every request gets a NAK at once (:func:`ftp_reply`: seq + 1, the
+  request's session and opcode, one error byte: FileNotFound for what names a
+  file or directory, FileProtected for creating one, InvalidSession for what
+  needs an open session, UnknownCommand otherwise), except ResetSessions, which
+  succeeds (there is none to reset: ACK). Replies (ACK / NAK opcodes) are not
+  answered. At most 10 replies a second per vehicle (bursts of FTP_BURST);
+  the others are counted in ``dropped`` (the client retries).
 * anything else: ignored, counted in ``ignored``. Requests for another system
   or a component other than 0 or 1 are ignored too.
 
@@ -109,6 +120,7 @@ from sitl_formation.messages.codec import (
     Decoded,
     Decoder,
     Encoder,
+    HEARTBEAT_MODES,
     HeartbeatDecoded,
     OtherDecoded,
     ReportDecoded,
@@ -121,6 +133,7 @@ from sitl_formation.scenario import Home, Scenario
 __all__ = [
     "GcsBridge",
     "autopilot_version_frame",
+    "ftp_reply",
     "heartbeat_frame",
     "origin_frames",
     "params_for",
@@ -146,6 +159,8 @@ POLL_S = 0.05
 """The thread's socket timeout: held items go out, and close() is noticed, within this."""
 STATUS_QUEUE = 32
 STATUS_BURST = 5
+FTP_BURST = 5
+"""FTP replies a vehicle may send at once; then one every MIN_INTERVAL_S."""
 
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 PARAM_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
@@ -275,6 +290,55 @@ def autopilot_version_frame(sysid: int, *, encoder: Encoder | None = None) -> by
         CAPABILITIES, _version_word(__version__), 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, sysid))
 
 
+FTP_OP_RESET_SESSIONS = 2
+FTP_OP_ACK, FTP_OP_NAK = 128, 129
+FTP_ERR_INVALID_SESSION, FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_PROTECTED, FTP_ERR_FILE_NOT_FOUND = 4, 7, 9, 10
+FTP_ERRORS: dict[int, int] = {
+    1: FTP_ERR_INVALID_SESSION,  # TerminateSession
+    3: FTP_ERR_FILE_NOT_FOUND,  # ListDirectory
+    4: FTP_ERR_FILE_NOT_FOUND,  # OpenFileRO
+    5: FTP_ERR_INVALID_SESSION,  # ReadFile
+    6: FTP_ERR_FILE_PROTECTED,  # CreateFile
+    7: FTP_ERR_INVALID_SESSION,  # WriteFile
+    8: FTP_ERR_FILE_NOT_FOUND,  # RemoveFile
+    9: FTP_ERR_FILE_PROTECTED,  # CreateDirectory
+    10: FTP_ERR_FILE_NOT_FOUND,  # RemoveDirectory
+    11: FTP_ERR_FILE_NOT_FOUND,  # OpenFileWO
+    12: FTP_ERR_FILE_NOT_FOUND,  # TruncateFile
+    13: FTP_ERR_FILE_NOT_FOUND,  # Rename
+    14: FTP_ERR_FILE_NOT_FOUND,  # CalcFileCRC32
+    15: FTP_ERR_INVALID_SESSION,  # BurstReadFile
+}
+"""The NAK error of each MAVLink FTP request opcode (a vehicle here has no files and no sessions);
+any other request opcode gets FTP_ERR_UNKNOWN_COMMAND."""
+FTP_PAYLOAD_LEN = 251
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+"""seq_number, session, opcode, size, req_opcode, burst_complete, padding, offset; then data[239]."""
+
+
+def ftp_reply(request_payload: Sequence[int]) -> list[int] | None:
+    """The FILE_TRANSFER_PROTOCOL payload answering the request ``request_payload`` (251 bytes), or None.
+
+    None for a reply (ACK / NAK opcode) or a payload too short for the header:
+    those are not answered. Otherwise an ACK of ResetSessions, or a NAK carrying
+    one error byte (:data:`FTP_ERRORS`), with seq_number + 1 and the request's
+    session and opcode (as req_opcode), per the MAVLink FTP protocol.
+    """
+    raw = bytes(int(b) & 0xFF for b in request_payload[:FTP_PAYLOAD_LEN])
+    if len(raw) < _FTP_HEADER.size:
+        return None
+    seq, session, opcode = _FTP_HEADER.unpack_from(raw)[:3]
+    if opcode in (FTP_OP_ACK, FTP_OP_NAK):
+        return None
+    next_seq = (seq + 1) % 65536
+    if opcode == FTP_OP_RESET_SESSIONS:
+        head, data = _FTP_HEADER.pack(next_seq, session, FTP_OP_ACK, 0, opcode, 0, 0, 0), b""
+    else:
+        error = FTP_ERRORS.get(opcode, FTP_ERR_UNKNOWN_COMMAND)
+        head, data = _FTP_HEADER.pack(next_seq, session, FTP_OP_NAK, 1, opcode, 0, 0, 0), bytes((error,))
+    return list((head + data).ljust(FTP_PAYLOAD_LEN, b"\0"))
+
+
 def params_for(scenario: Scenario, sysid: int) -> list[Param]:
     """Vehicle ``sysid``'s parameters ``(name, value, MAV_PARAM_TYPE)`` in param_index order.
 
@@ -344,6 +408,8 @@ class _Vehicle:
     status: collections.deque[tuple[str, int]] = field(default_factory=lambda: collections.deque(maxlen=STATUS_QUEUE))
     status_tokens: float = float(STATUS_BURST)
     status_at: float = -math.inf
+    ftp_tokens: float = float(FTP_BURST)
+    ftp_at: float = -math.inf
 
 
 class GcsBridge:
@@ -499,6 +565,9 @@ class GcsBridge:
             v.report_pending = item.report
         elif isinstance(item, HeartbeatDecoded):
             if item.compid != COMPID:
+                return
+            if item.mode_code not in HEARTBEAT_MODES:
+                self.ignored["heartbeat of an unknown mode"] += 1
                 return
             if v.hb_pending:
                 self.dropped["heartbeat"] += 1
@@ -706,6 +775,21 @@ class GcsBridge:
         count = mavlink2.MAVLink_mission_count_message(item.sysid, item.compid, 0, mission_type)
         self._send([v.enc.encode(count)], addr)
 
+    def _ftp(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        payload = ftp_reply(item.msg.payload)
+        if payload is None:
+            self.ignored["FILE_TRANSFER_PROTOCOL: not a request"] += 1
+            return
+        now = self._wall()
+        v.ftp_tokens = min(float(FTP_BURST), v.ftp_tokens + max(0.0, now - v.ftp_at) / MIN_INTERVAL_S)
+        v.ftp_at = now
+        if v.ftp_tokens < 1.0:
+            self.dropped["ftp reply"] += 1
+            return
+        v.ftp_tokens -= 1.0
+        reply = mavlink2.MAVLink_file_transfer_protocol_message(0, item.sysid, item.compid, payload)
+        self._send([v.enc.encode(reply)], addr)
+
     _HANDLERS: dict[int, Callable[[GcsBridge, _Vehicle, OtherDecoded, Address], None]] = {
         mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _param_request_list,
         mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_READ: _param_request_read,
@@ -713,6 +797,7 @@ class GcsBridge:
         mavlink2.MAVLINK_MSG_ID_COMMAND_LONG: _command,
         mavlink2.MAVLINK_MSG_ID_COMMAND_INT: _command,
         mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _mission_request_list,
+        mavlink2.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: _ftp,
     }
 
     # --- for the ground's summary ---------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from ground.gcs import (
     CAPABILITIES,
+    FTP_BURST,
     HEARD_S,
     KEEPALIVE_S,
     MIN_INTERVAL_S,
@@ -31,6 +33,7 @@ from ground.gcs import (
     PARAM_REAL32,
     GcsBridge,
     autopilot_version_frame,
+    ftp_reply,
     heartbeat_frame,
     origin_frames,
     params_for,
@@ -41,6 +44,7 @@ from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import (
     Decoder,
     Encoder,
+    MODE_CODE_UNKNOWN,
     HeartbeatDecoded,
     OtherDecoded,
     ReportDecoded,
@@ -168,17 +172,40 @@ def decode(frames: bytes | list[bytes]) -> list[Any]:
 # --------------------------------------------------------------------------- pure translation
 
 
+ARMED_CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+AUTO, GUIDED = mavlink2.MAV_MODE_FLAG_AUTO_ENABLED, mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+MODE_NAMES = {None: "AUTO", "comm": "GUIDED", "radar": "AUTO", "lost": "LOITER"}
+"""What MAVProxy names each mode (the README's MAVProxy section)."""
+
+
 def test_heartbeat_frame_is_an_unsigned_fixed_wing_of_component_1():
     frame = heartbeat_frame(2, 3)
     assert frame[2] & 1 == 0  # no signature: ground stations hold no key
     msg = mavlink2.MAVLink(None).parse_buffer(frame)[0]
     assert (msg.get_srcSystem(), msg.get_srcComponent()) == (2, 1)
     assert msg.type == mavlink2.MAV_TYPE_FIXED_WING and msg.autopilot == mavlink2.MAV_AUTOPILOT_GENERIC
-    flags = (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-             | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
-    assert msg.base_mode == flags and msg.custom_mode == 3 and msg.system_status == mavlink2.MAV_STATE_ACTIVE
+    assert msg.base_mode == ARMED_CUSTOM | AUTO and msg.custom_mode == 12  # ArduPlane's LOITER
+    assert msg.system_status == mavlink2.MAV_STATE_ACTIVE
     with pytest.raises(ValueError, match="sysid 1, not 2"):
         heartbeat_frame(2, 0, encoder=Encoder(1))
+    (unknown,) = Decoder().feed(heartbeat_frame(2, 4))  # no mode of ours: nobody reads one into it
+    assert isinstance(unknown, HeartbeatDecoded) and unknown.mode_code == MODE_CODE_UNKNOWN
+
+
+def test_every_mode_has_its_own_heartbeat_and_mavutil_names_it(mavutil):
+    from sitl_formation.flightlog import MODE_CODES
+
+    fields = {}
+    for mode, code in MODE_CODES.items():
+        msg = mavlink2.MAVLink(None).parse_buffer(heartbeat_frame(2, code))[0]
+        assert mavutil.mode_string_v10(msg) == MODE_NAMES[mode], mode
+        assert mavutil.mode_mapping_bynumber(msg.type)[msg.custom_mode] == MODE_NAMES[mode]
+        assert msg.base_mode & ARMED_CUSTOM == ARMED_CUSTOM
+        fields[mode] = (msg.base_mode, msg.custom_mode)
+        (back,) = Decoder().feed(heartbeat_frame(2, code))
+        assert isinstance(back, HeartbeatDecoded) and back.mode_code == code  # the ground reads its mode back
+    assert len(set(fields.values())) == len(MODE_CODES)
+    assert fields["radar"][0] & GUIDED and not fields[None][0] & GUIDED  # what tells the two AUTOs apart
 
 
 @pytest.mark.parametrize("psi", [0.3, -0.5, math.pi, -3.0, 7.0])
@@ -291,15 +318,16 @@ def test_good_targets(scenario):
 # --------------------------------------------------------------------------- a ground station connected
 
 
-def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenario):
+def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenario, mavutil):
     bridge = bridge_for(port_of(gcs))
     assert bridge.address[0] == "127.0.0.1" and bridge.running
     tlm = Vehicles()
     t = {"ms": 0}
+    modes = {1: 0, 2: 1, 3: 2}  # the leader, a wingman on the link, one on radar (flightlog.MODE_CODES)
 
     def fly():  # the ground's telemetry handler, at 10 Hz of sim time
         for s in SYSIDS:
-            bridge.on_telemetry(tlm.items(s, t["ms"], heartbeat=t["ms"] % 1000 == 0))
+            bridge.on_telemetry(tlm.items(s, t["ms"], heartbeat=t["ms"] % 1000 == 0, mode=modes[s]))
         t["ms"] += 100
 
     def seen_all(msgs):
@@ -310,7 +338,11 @@ def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenari
     home = scenario.home
     for s in SYSIDS:
         for hb in of(msgs, "HEARTBEAT", s):
-            assert hb.get_srcComponent() == 1 and hb.type == mavlink2.MAV_TYPE_FIXED_WING and hb.custom_mode == 1
+            assert hb.get_srcComponent() == 1 and hb.type == mavlink2.MAV_TYPE_FIXED_WING
+            assert hb.autopilot == mavlink2.MAV_AUTOPILOT_GENERIC and hb.system_status == mavlink2.MAV_STATE_ACTIVE
+            assert (hb.base_mode, hb.custom_mode) == {1: (ARMED_CUSTOM | AUTO, 10), 2: (ARMED_CUSTOM | GUIDED, 15),
+                                                      3: (ARMED_CUSTOM | AUTO | GUIDED, 10)}[s]
+            assert mavutil.mode_string_v10(hb) == {1: "AUTO", 2: "GUIDED", 3: "AUTO"}[s]
         for gpi in of(msgs, "GLOBAL_POSITION_INT", s):
             assert gpi.get_srcComponent() == 1
             assert (gpi.lat, gpi.lon) != (0, 0)
@@ -319,6 +351,11 @@ def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenari
         assert (hp.latitude, hp.longitude) == (round(home.lat_deg * 1e7), round(home.lon_deg * 1e7))
     assert not any(m.get_signed() for m in msgs)
     assert bridge.sent["HEARTBEAT"] >= 3 and bridge.errors == {}
+    modes[3] = 3  # wingman 3 loses its leader
+    t["ms"] = 1000 * (t["ms"] // 1000 + 1)
+    msgs = recv_until(gcs, lambda g: any(hb.custom_mode == 12 for hb in of(g, "HEARTBEAT", 3)), between=fly)
+    lost = [hb for hb in of(msgs, "HEARTBEAT", 3) if hb.custom_mode == 12][0]
+    assert lost.base_mode == ARMED_CUSTOM | AUTO and mavutil.mode_string_v10(lost) == "LOITER"
 
 
 def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
@@ -470,6 +507,80 @@ def test_mission_request_list_gets_an_empty_mission(gcs, bridge_for):
     assert bridge.ignored["MISSION_ACK"] == 1 and bridge.received["MISSION_REQUEST_LIST"] == 2
 
 
+FTP_OPEN_RO, FTP_BURST_READ, FTP_RESET, FTP_LIST, FTP_CREATE = 4, 15, 2, 3, 6
+
+
+def ftp_request(seq: int, session: int, opcode: int, path: bytes = b"") -> list[int]:
+    """A MAVLink FTP request payload, as MAVProxy's ``FTP_OP.pack`` makes it."""
+    head = struct.pack("<HBBBBBBI", seq, session, opcode, len(path), 0, 0, 0, 0)
+    return list((head + path).ljust(251, b"\0"))
+
+
+def ftp_fields(payload: list[int]) -> tuple[int, ...]:
+    """(seq, session, opcode, size, req_opcode, data[0]) of a reply payload."""
+    seq, session, opcode, size, req_opcode = struct.unpack_from("<HBBBB", bytes(payload))
+    return seq, session, opcode, size, req_opcode, payload[12]
+
+
+@pytest.mark.parametrize("opcode, error", [(FTP_OPEN_RO, 10), (FTP_LIST, 10), (FTP_BURST_READ, 4), (FTP_CREATE, 9),
+                                           (1, 4), (0, 7), (16, 7), (99, 7)])
+def test_ftp_requests_get_a_nak_with_the_spec_error(opcode, error):
+    payload = ftp_reply(ftp_request(65535, 3, opcode, b"@PARAM/param.pck"))
+    assert payload is not None and len(payload) == 251
+    assert ftp_fields(payload) == (0, 3, 129, 1, opcode, error)  # seq + 1 (wrapped), same session, NAK
+    assert not any(payload[13:])
+
+
+def test_ftp_reset_sessions_succeeds_and_replies_are_not_answered():
+    assert ftp_fields(ftp_reply(ftp_request(7, 0, FTP_RESET))) == (8, 0, 128, 0, FTP_RESET, 0)  # ACK: none to reset
+    assert ftp_reply(ftp_request(7, 0, 128)) is None and ftp_reply(ftp_request(7, 0, 129)) is None
+    assert ftp_reply([4, 0]) is None  # too short for the header
+    assert ftp_fields(ftp_reply([300, -1] + [0] * 10)) == (65325, 0, 129, 1, 0, 7)  # bytes taken mod 256: 44, 255
+
+
+def test_a_ground_station_gets_a_prompt_ftp_nak(gcs, bridge_for):
+    bridge = bridge_for(port_of(gcs))
+    tlm = Vehicles()
+    recv_until(gcs, lambda ms: of(ms, "HEARTBEAT", 2), between=lambda: bridge.on_telemetry(tlm.items(2, 0)))
+    # MAVProxy's first request on connection: the parameters as a file
+    gcs.mav.file_transfer_protocol_send(0, 2, 1, ftp_request(41, 0, FTP_OPEN_RO, b"@PARAM/param.pck?withdefaults=1"))
+    (nak,) = recv_until(gcs, lambda ms: len(ms) == 1, types="FILE_TRANSFER_PROTOCOL")
+    assert (nak.get_srcSystem(), nak.get_srcComponent()) == (2, 1)
+    assert (nak.target_network, nak.target_system, nak.target_component) == (0, 255, 190)  # back to the asker
+    assert ftp_fields(nak.payload) == (42, 0, 129, 1, FTP_OPEN_RO, 10)  # FileNotFound
+    # another system, or a reply: nobody answers; broadcast: every vehicle
+    gcs.mav.file_transfer_protocol_send(0, 7, 1, ftp_request(43, 0, FTP_OPEN_RO, b"x"))
+    gcs.mav.file_transfer_protocol_send(0, 2, 1, ftp_request(44, 0, 129))
+    gcs.mav.file_transfer_protocol_send(0, 0, 0, ftp_request(45, 0, FTP_LIST, b"/"))
+    msgs = recv_until(gcs, lambda ms: {m.get_srcSystem() for m in ms} == set(SYSIDS), types="FILE_TRANSFER_PROTOCOL")
+    assert len(msgs) == 3 and {ftp_fields(m.payload) for m in msgs} == {(46, 0, 129, 1, FTP_LIST, 10)}
+    assert bridge.ignored["FILE_TRANSFER_PROTOCOL: not for a vehicle here"] == 1
+    assert bridge.ignored["FILE_TRANSFER_PROTOCOL: not a request"] == 1
+    assert bridge.received["FILE_TRANSFER_PROTOCOL"] == 4 and bridge.errors == {}
+
+
+def test_ftp_replies_are_rate_limited_per_vehicle(listener, bridge_for):
+    clock = FakeClock()
+    bridge = bridge_for(listener.port, wall_clock=clock)
+    gs = Encoder(255, 190)
+
+    def flood(n: int, sysid: int = 2) -> None:
+        for k in range(n):
+            listener.sock.sendto(gs.encode(mavlink2.MAVLink_file_transfer_protocol_message(
+                0, sysid, 1, ftp_request(k, 0, FTP_OPEN_RO, b"a"))), bridge.address)
+        listener.sock.sendto(gs.encode(mavlink2.MAVLink_param_request_read_message(sysid, 1, b"GPS_STD", -1)),
+                             bridge.address)  # a marker: all of the flood before it was handled
+        listener.until(lambda g: kinds(g, "PARAM_VALUE"))
+
+    flood(20)  # at one instant of the wall clock: a burst, then nothing
+    assert bridge.sent["FILE_TRANSFER_PROTOCOL"] == FTP_BURST and bridge.dropped["ftp reply"] == 20 - FTP_BURST
+    flood(3, sysid=3)  # another vehicle has its own budget
+    assert bridge.sent["FILE_TRANSFER_PROTOCOL"] == FTP_BURST + 3
+    clock.t += 2.5 * MIN_INTERVAL_S  # two more for vehicle 2
+    flood(5)
+    assert bridge.sent["FILE_TRANSFER_PROTOCOL"] == FTP_BURST + 3 + 2 and bridge.errors == {}
+
+
 # --------------------------------------------------------------------------- rate limiting and keep-alive
 
 
@@ -522,17 +633,17 @@ def test_only_the_newest_goes_out_at_10_hz(listener, bridge_for):
     tlm = Vehicles()
     # 20x real time: 100 reports and 10 heartbeats within the same wall-clock instant
     for k in range(100):
-        bridge.on_telemetry(tlm.items(2, 100 * k, heartbeat=k % 10 == 0, mode=k // 10))
+        bridge.on_telemetry(tlm.items(2, 100 * k, heartbeat=k % 10 == 0, mode=k // 10 % 4))
     got = listener.until(lambda g: kinds(g, "GLOBAL_POSITION_INT"))
     clock.t += 1.5 * MIN_INTERVAL_S  # the bridge's thread sends what it held: the newest report and heartbeat
     got += listener.until(lambda g: kinds(g, "GLOBAL_POSITION_INT"))
     clock.t += 1.5 * MIN_INTERVAL_S
-    bridge.on_telemetry(tlm.items(2, 10_000, heartbeat=True, mode=7))
+    bridge.on_telemetry(tlm.items(2, 10_000, heartbeat=True, mode=3))
     got += listener.until(lambda g: any(m.time_boot_ms == 10_000 for m in kinds(g, "LOCAL_POSITION_NED")))  # the last
     assert [m.time_boot_ms for m in kinds(got, "GLOBAL_POSITION_INT")] == [0, 9_900, 10_000]
     assert [m.time_boot_ms for m in kinds(got, "ATTITUDE")] == [0, 9_900, 10_000]
     hb = [it for it in got if isinstance(it, HeartbeatDecoded)]
-    assert [h.mode_code for h in hb] == [0, 9, 7]
+    assert [h.mode_code for h in hb] == [0, 1, 3]
     assert bridge.dropped["report"] == 98 and bridge.dropped["heartbeat"] == 8
     assert len(kinds(got, "HOME_POSITION")) == len(kinds(got, "GPS_GLOBAL_ORIGIN")) == 1  # once, on the first report
 
