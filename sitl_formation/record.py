@@ -46,6 +46,51 @@ class LinkEvent:
     latency_s: float
 
 
+@dataclass(frozen=True)
+class VehicleArrays:
+    """One vehicle's flight as numpy arrays, one row per tick k = 0 .. n-1 (:meth:`FlightRecord.arrays`).
+
+    States are ``[V, psi, x, y]`` (:mod:`sitl_formation.model`: speed m/s,
+    heading rad clockwise from north, x north m, y east m from the scenario's
+    home); inputs ``[u1, u2]`` m/s^2 (forward, lateral positive to the right).
+
+    ========================  ========  =======================================================
+    field                     shape     what
+    ========================  ========  =======================================================
+    ``t_s``                   (n,)      sim time of tick k, ``k * ts_s``, s
+    ``x_true``                (n, 4)    true state at ``t_s`` (the plant's, what the radars see)
+    ``x_true_next``           (n, 4)    true state one sample later (row n-1: the flight's end)
+    ``x_est``                 (n, 4)    the vehicle's own EKF estimate at ``t_s``
+    ``u``                     (n, 2)    command applied over ``[t_k, t_k + ts_s)``, after clipping
+    ``u_solver``              (n, 2)    the NMPTC solver's first input, before clipping
+    ``mode``                  (n,)      str: ``"comm"``, ``"radar"`` or ``"lost"`` toward its
+                                        leader; ``""`` for the leader
+    ``solve_time_s``          (n,)      solver wall time, s
+    ``iterations``            (n,)      int: solver iterations
+    ``delivered``             (n,)      int: v2v reports the radio delivered at tick k
+    ========================  ========  =======================================================
+
+    ``sysid``, ``role`` (``"leader"`` / ``"wingman"``), ``follows`` and
+    ``slot_m`` (forward, right, m in the leader's frame) come from the scenario.
+    The arrays are copies: changing them leaves the record as it was.
+    """
+
+    sysid: int
+    role: str
+    follows: int | None
+    slot_m: tuple[float, float] | None
+    t_s: FloatArray
+    x_true: FloatArray
+    x_true_next: FloatArray
+    x_est: FloatArray
+    u: FloatArray
+    u_solver: FloatArray
+    mode: np.ndarray
+    solve_time_s: FloatArray
+    iterations: np.ndarray
+    delivered: np.ndarray
+
+
 @dataclass
 class FlightRecord:
     """A whole flight: the scenario, the time base, every vehicle's trace, the v2v plane's counts."""
@@ -57,6 +102,37 @@ class FlightRecord:
     v2v: dict[str, int]
     link_events: list[LinkEvent]
     wall_time_s: float = 0.0
+
+    @property
+    def sysids(self) -> list[int]:
+        """The vehicles' sysids, in increasing order (the leader is usually 1)."""
+        return sorted(self.vehicles)
+
+    def arrays(self, sysid: int) -> VehicleArrays:
+        """Vehicle ``sysid``'s ticks as numpy arrays (see :class:`VehicleArrays` for shapes, units, frames).
+
+        KeyError naming the sysids flown if ``sysid`` is not one of them.
+        """
+        tr = self.vehicles.get(sysid)
+        if tr is None:
+            raise KeyError(f"no vehicle {sysid!r} in this flight (sysids {self.sysids})")
+        n = self.t_s.size
+        return VehicleArrays(
+            sysid=tr.sysid,
+            role=tr.role,
+            follows=tr.follows,
+            slot_m=tr.slot_m,
+            t_s=np.array(self.t_s, dtype=np.float64),
+            x_true=np.array(tr.x_true[:n], dtype=np.float64),
+            x_true_next=np.array(tr.x_true[1 : n + 1], dtype=np.float64),
+            x_est=np.array(tr.x_est[:n], dtype=np.float64),
+            u=np.array(tr.u[:n], dtype=np.float64),
+            u_solver=np.array(tr.u_solver[:n], dtype=np.float64),
+            mode=np.array(["" if m is None else m for m in tr.mode[:n]], dtype=str),
+            solve_time_s=np.array(tr.solve_time_s[:n], dtype=np.float64),
+            iterations=np.array(tr.iterations[:n], dtype=np.int64),
+            delivered=np.array(tr.delivered[:n], dtype=np.int64),
+        )
 
 
 def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
