@@ -251,7 +251,7 @@ PLANE_AUTO, PLANE_LOITER, PLANE_GUIDED = 10, 12, 15
 _HB_FLAGS = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _HB_AUTO, _HB_GUIDED = mavlink2.MAV_MODE_FLAG_AUTO_ENABLED, mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
 HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
-    0: (_HB_FLAGS | _HB_AUTO, PLANE_AUTO),  # the leader: flies its own reference path
+    0: (_HB_FLAGS | _HB_AUTO, PLANE_AUTO),  # the leader, flying its own reference path (or a wingman before its first tick)
     1: (_HB_FLAGS | _HB_GUIDED, PLANE_GUIDED),  # "comm": steered by the plan its leader sends over the link
     2: (_HB_FLAGS | _HB_AUTO | _HB_GUIDED, PLANE_AUTO),  # "radar": on its own radar track of the leader
     3: (_HB_FLAGS | _HB_AUTO, PLANE_LOITER),  # "lost": holds the leader's last track, then orbits a point
