@@ -368,17 +368,29 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(launch):
         _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
         seen_hb: set[int] = set()
         seen_pos: set[int] = set()
+        names: dict[int, set[str]] = {1: set(), 2: set(), 3: set()}  # MAVProxy's mode names (the README's table)
         deadline = time.monotonic() + 5.0
-        while (seen_hb != {1, 2, 3} or seen_pos != {1, 2, 3}) and time.monotonic() < deadline:
+        while (seen_hb != {1, 2, 3} or seen_pos != {1, 2, 3} or not all("GUIDED" in names[s] for s in (2, 3))) \
+                and time.monotonic() < deadline:
             m = gcs.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT"], blocking=True, timeout=0.5)
             if m is None:
                 continue
             if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.type == mavutil.mavlink.MAV_TYPE_FIXED_WING:
                 seen_hb.add(m.get_srcSystem())
+                names[m.get_srcSystem()].add(mavutil.mode_string_v10(m))
             if m.get_type() == "GLOBAL_POSITION_INT" and abs(m.lat / 1e7 - 36.3721) < 0.1 \
                     and abs(m.lon / 1e7 - 127.3604) < 0.1:
                 seen_pos.add(m.get_srcSystem())
         assert seen_hb == {1, 2, 3} and seen_pos == {1, 2, 3}
+        # the leader flies its path (AUTO); the wingmen follow on the link (GUIDED; LOITER at t = 0, leader unheard)
+        assert names[1] == {"AUTO"} and "GUIDED" in names[2] and names[2] | names[3] <= {"GUIDED", "LOITER"}, names
+        # MAVProxy's first request: the parameters over MAVLink FTP, refused at once (FileNotFound)
+        gcs.mav.srcSystem = 255
+        gcs.mav.file_transfer_protocol_send(0, 2, 1, list(bytes([7, 0, 0, 4, 6, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM"
+                                                        + bytes(233)))
+        nak = gcs.recv_match(type="FILE_TRANSFER_PROTOCOL", blocking=True, timeout=5.0)
+        assert nak is not None and nak.get_srcSystem() == 2 and list(nak.payload[:6]) == [8, 0, 0, 129, 1, 4]
+        assert nak.payload[12] == 10
         for sysid in (1, 2, 3):
             gcs.mav.srcSystem = 255
             gcs.mav.param_request_list_send(sysid, 1)
