@@ -27,6 +27,15 @@ FIG2 = "fig2_controls_wingman1.png"
 FIG3 = "fig3_controls_wingman2.png"
 
 
+def vehicle_name(sysid: int, role: str) -> str:
+    """The one name of a vehicle in every figure, table and text: its role and its MAVLink sysid.
+
+    ``vehicle_name(2, "wingman") == "wingman 2"`` is sysid 2, whatever its place in the formation (the
+    paper's "wingman 1" is the first wingman, sysid 2).
+    """
+    return f"{role} {sysid}"
+
+
 def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
     """Mean and two-sided 95 % Student-t interval of per-seed ratios (interval None for one seed)."""
     a = np.asarray(values, dtype=float)
@@ -105,74 +114,8 @@ def format_table1(t: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _kill_times(summary_events: Sequence[Any]) -> list[float]:
-    return [e.time_ms / 1000.0 for e in summary_events if e.action == "kill"]
-
-
-_MARGINS = {"left": 0.09, "right": 0.98, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
-"""Fixed figure margins: tight_layout measured every tick label again, a third of the figures' time."""
-
-
-_PNG = {"compress_level": 1}
-"""zlib level 1 for the PNGs: 0.35 -> 0.29 s for the three figures, for files 6-18 % larger than at level 6."""
-
-
 def write_figures(record: Any, out_dir: Path) -> list[Path]:
-    """Figures 1-3 of the paper for a flight record; returns the files written."""
-    import matplotlib
+    """Every figure of a flight record (:func:`sitl_formation.figures.write_all`); returns the files written."""
+    from .figures import write_all
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .metrics import formation_errors
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t = record.t_s
-    kills = _kill_times(record.link_events)
-    wingmen = [s for s in sorted(record.vehicles) if record.vehicles[s].role == "wingman"]
-    files = []
-
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for s in wingmen:
-        tr = record.vehicles[s]
-        lead = record.vehicles[tr.follows].x_true[: t.size, 2:4]
-        dist = np.linalg.norm(tr.x_true[: t.size, 2:4] - lead, axis=1)
-        (line,) = ax1.plot(t, dist, label=f"wingman {s}")
-        ax1.axhline(float(np.hypot(*tr.slot_m)), color=line.get_color(), ls=":", lw=0.8)
-        ax2.plot(t, formation_errors(record, s), label=f"wingman {s}")
-    for ax in (ax1, ax2):
-        for tk in kills:
-            ax.axvline(tk, color="k", ls="--", lw=0.8)
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right")
-    ax1.set_ylabel("distance to leader [m]")
-    ax2.set_ylabel("distance to slot [m]")
-    ax2.set_xlabel("time [s]")
-    ax1.set_title("Fig. 1: relative distance between the leader and wingmen (dotted: desired; dashed: link killed)",
-                  fontsize=9)
-    fig.subplots_adjust(**_MARGINS)
-    files.append(out_dir / FIG1)
-    fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
-    plt.close(fig)
-
-    umax = record.scenario.control.u_max_mps2
-    for name, s in zip((FIG2, FIG3), wingmen[:2]):
-        tr = record.vehicles[s]
-        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-        for j, (ax, label) in enumerate(zip(axes, ("u1 forward [m/s^2]", "u2 lateral [m/s^2]"))):
-            ax.plot(t, tr.u[:, j], lw=0.8)
-            ax.axhline(umax[j], color="r", ls=":", lw=0.8)
-            ax.axhline(-umax[j], color="r", ls=":", lw=0.8)
-            for tk in kills:
-                ax.axvline(tk, color="k", ls="--", lw=0.8)
-            ax.set_ylabel(label)
-            ax.grid(True, alpha=0.3)
-        axes[1].set_xlabel("time [s]")
-        num = wingmen.index(s) + 1
-        axes[0].set_title(f"Fig. {num + 1}: control input history of wingman {num} (sysid {s}; dotted: u_max)",
-                          fontsize=9)
-        fig.subplots_adjust(**_MARGINS)
-        files.append(out_dir / name)
-        fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
-        plt.close(fig)
-    return files
+    return write_all(record, out_dir)
