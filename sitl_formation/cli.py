@@ -127,14 +127,17 @@ def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
 
 
 def format_flight(summary: dict[str, Any]) -> str:
-    """A few lines on a flight, for the terminal."""
+    """A few lines on a flight, for the terminal (vehicles named by sysid: ``report.vehicle_name``)."""
+    from .report import vehicle_name
+
     lines = [
         f"{summary['scenario']}: seed {summary['seed']}, {summary['duration_s']:.1f} s, solver {summary['solver']}, "
         f"wall {summary['wall_time_s']:.2f} s"
     ]
     for v in summary["vehicles"]:
         st = v["solve_time_s"]
-        line = f"  {v['role']:7s} {v['sysid']:3d}: cost {v['total_cost']:12.1f}  solve median {st['median'] * 1e3:6.3f} ms"
+        line = (f"  {vehicle_name(v['sysid'], v['role']):>11s}: cost {v['total_cost']:12.1f}  "
+                f"solve median {st['median'] * 1e3:6.3f} ms")
         if v["role"] == "wingman":
             by = v["formation_error_rms_by_mode_m"]
 
@@ -149,15 +152,32 @@ def format_flight(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _planned_kills(args: argparse.Namespace) -> list[tuple[float, str]]:
+    """The scenario file's own faults, as (t_s, action), when ``--duration`` cut the flight (and dropped
+    the faults after its end): so that "no Table I" can say which failure the flight ended before."""
+    if args.duration is None:
+        return []
+    from .scenario import load_scenario
+
+    try:
+        return [(f.at_s, f.action) for f in load_scenario(args.scenario).faults]
+    except ScenarioError:
+        return []
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .experiment import comm_twin, fly, write_run_folder
+    from .report import table1_unavailable
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)
+    end_s = summary["duration_s"]
+    reason = table1_unavailable(sc, end_s, [(e["t_s"], e["action"]) for e in summary["link_events"]]
+                                + _planned_kills(args))
     twin = None
-    if sc.faults and not args.no_twin:
+    if reason is None and not args.no_twin:
         with _progress(not args.no_progress, "communication-based twin") as prog:
             _, twin = fly(comm_twin(sc), args.solver, prog)
     t1 = write_run_folder(out, record, summary, twin)
@@ -166,18 +186,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from .report import format_table1
 
         print(format_table1(t1))
+    else:
+        print(reason or "no Table I: --no-twin (the communication-based twin was not flown)")
     print(f"run folder: {out}")
     return EXIT_OK
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from .experiment import compare, write_json
-    from .report import format_table1
+    from .report import format_table1, table1_unavailable
 
     if args.seeds < 1:
         print("sitl-formation compare: --seeds: must be at least 1", file=sys.stderr)
         return EXIT_USAGE
     sc = _load(args)
+    reason = table1_unavailable(sc, sc.duration_s, _planned_kills(args))
+    if reason is not None:
+        print(f"sitl-formation compare: {sc.source}: {reason}", file=sys.stderr)
+        return EXIT_USAGE
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     with _progress(not args.no_progress, f"{2 * len(seeds)} flights") as prog:
         try:
@@ -264,8 +290,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     t1 = out / "table1.md"
     if t1.exists():
         print(t1.read_text())
+    else:
+        print(_run_table1_reason(args, sc, summary))
     print(f"run folder: {out}")
     return EXIT_OK if summary.get("completed") else EXIT_FAIL
+
+
+def _run_table1_reason(args: argparse.Namespace, sc: Any, summary: dict[str, Any]) -> str:
+    """Why the ground wrote no Table I for this run (the rule the ground applied, on its summary)."""
+    from .report import table1_unavailable
+
+    if args.no_twin:
+        return "no Table I: --no-twin (the communication-based twin was not flown)"
+    if "attached_at_s" in summary:
+        return "no Table I: the ground attached to the flight under way and saw only its rest"
+    end_s = float(summary["duration_s"])
+    events = [(float(e["t_s"]), str(e["action"])) for e in summary.get("link_events", [])]
+    reason = table1_unavailable(sc, end_s, events + _planned_kills(args))
+    return reason or f"no Table I: the ground wrote none (see {args.out or 'the run folder'}/logs/ground)"
 
 
 def cmd_link(args: argparse.Namespace) -> int:

@@ -2,7 +2,9 @@
 
 A run folder holds ``summary.json``, ``table1.md`` / ``table1.json`` and the
 figures. Its Table I pairs the flight with its twin: the same scenario and seed
-with every link fault removed (communication-based), flown in process.
+with every link fault removed (communication-based), flown in process. A flight
+without a link failure before its end has no Table I (:func:`table1_reason`
+says why, and the commands print it); its folder then holds no table1 files.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from .metrics import summarize
-from .report import format_table1, table1, write_figures
+from .report import format_table1, table1, table1_unavailable, write_figures
 from .scenario import Scenario
 from .record import FlightRecord
 
@@ -37,14 +39,25 @@ def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n")
 
 
+def table1_reason(record: FlightRecord) -> str | None:
+    """Why ``record`` gets no Table I (one line, for the terminal), or None: see :func:`report.table1_unavailable`."""
+    end_s = float(record.t_s[-1]) + record.scenario.ts_s if record.t_s.size else 0.0
+    runtime = [(e.time_ms / 1000.0, e.action) for e in record.link_events]
+    return table1_unavailable(record.scenario, end_s, runtime)
+
+
 def write_run_folder(
     out: Path, record: FlightRecord, summary: dict[str, Any], twin_summary: dict[str, Any] | None
 ) -> dict[str, Any] | None:
-    """Write summary.json, the figures, and Table I (when a twin is given). Returns Table I."""
+    """Write summary.json, the figures, and Table I (when a twin is given and the flight had a link
+    failure before its end, see :func:`table1_reason`). Returns Table I. A folder without a Table I
+    keeps no table1.md / table1.json from an earlier flight."""
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "summary.json", summary)
     write_figures(record, out)
-    if twin_summary is None:
+    if twin_summary is None or table1_reason(record) is not None:
+        for name in ("table1.md", "table1.json"):
+            (out / name).unlink(missing_ok=True)
         return None
     t1 = table1([(twin_summary, summary)])
     (out / "table1.md").write_text(format_table1(t1))
@@ -59,8 +72,9 @@ def compare(
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Table I over ``seeds``: each seed flown communication-based and sensor-based."""
-    if not scenario.faults:
-        raise ValueError(f"{scenario.source}: faults: the scenario has no link failure to compare against")
+    reason = table1_unavailable(scenario, scenario.duration_s)
+    if reason is not None:
+        raise ValueError(f"{scenario.source}: {reason}")
     pairs = []
     total = 2 * len(seeds)
     done = 0

@@ -493,10 +493,11 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
     ax.grid(True, alpha=0.3)
     ax.set_title("Plan view, north up: every vehicle's path; (a)-(%s): the formation at those instants"
                  % chr(96 + max(1, len(snaps))), fontsize=10, loc="left")
-    extra = [Line2D([], [], ls="none", marker="o", mfc="white", mec="k", label="start"),
-             Line2D([], [], ls="none", marker="X", color=_EVENT_COLOURS["kill"], mec="white", ms=9,
-                    label="link event (leader)"),
-             Line2D([], [], ls="none", marker="s", mfc="none", mec="k", label="snapshot")]
+    extra = [Line2D([], [], ls="none", marker="o", mfc="white", mec="k", label="start")]
+    if marks:
+        extra.append(Line2D([], [], ls="none", marker="X", color=_EVENT_COLOURS["kill"], mec="white", ms=9,
+                            label="link event (leader)"))
+    extra.append(Line2D([], [], ls="none", marker="s", mfc="none", mec="k", label="snapshot"))
     if many:
         cax = fig.add_axes((0.82, ax.get_position().y0 + 0.3 * ax.get_position().height, 0.015,
                             0.55 * ax.get_position().height))

@@ -52,6 +52,7 @@ from .flightlog import SIM_COMPID, TRUTH_FIELDS, assemble_record, truth_values
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent
+from .report import vehicle_name
 from .tlog import TlogWriter, read_tlog
 
 TLOG = "flight.tlog"
@@ -419,12 +420,12 @@ def _fmt(x: float | int | None) -> str:
 
 
 def format_vehicles(summary: dict[str, Any]) -> str:
-    """The key figures of one flight, one row per vehicle, as Markdown."""
+    """The key figures of one flight, one row per vehicle (named by sysid), as Markdown."""
     names = list(_vehicle_figures(summary["vehicles"][0]))
     lines = ["| vehicle | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for v in summary["vehicles"]:
         figs = _vehicle_figures(v)
-        lines.append(f"| {v['sysid']} {v['role']} | " + " | ".join(_fmt(figs[k]) for k in names) + " |")
+        lines.append(f"| {vehicle_name(v['sysid'], v['role'])} | " + " | ".join(_fmt(figs[k]) for k in names) + " |")
     lines.append(f"| fleet | {_fmt(summary['total_cost'])} | | | | "
                  f"(total {summary['total_solve_time_s'] * 1e3:.1f} ms) | {summary['total_iterations']} |")
     return "\n".join(lines)
@@ -449,7 +450,7 @@ def format_side_by_side(a: dict[str, Any], b: dict[str, Any], label_a: str, labe
             x, y = fa.get(name), fb.get(name)
             if x is None and y is None:
                 continue
-            lines.append(f"| {s} {role} | {name} | {_fmt(x)} | {_fmt(y)} | {_ratio(x, y)} |")
+            lines.append(f"| {vehicle_name(s, role)} | {name} | {_fmt(x)} | {_fmt(y)} | {_ratio(x, y)} |")
     for name, key in (("total cost", "total_cost"), ("total solve time [s]", "total_solve_time_s"),
                       ("iterations", "total_iterations")):
         lines.append(f"| fleet | {name} | {_fmt(a[key])} | {_fmt(b[key])} | {_ratio(a[key], b[key])} |")
@@ -516,7 +517,7 @@ def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | 
 
 
 def _report_one(run_dir: Path, out: Path | None) -> str:
-    from .experiment import write_run_folder
+    from .experiment import table1_reason, write_run_folder
     from .report import format_table1
 
     log = read_flight_log(run_dir)
@@ -529,6 +530,8 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
     lines = [_headline(summary, run_dir), "", format_vehicles(summary), ""]
     if t1 is not None:
         lines += [format_table1(t1), f"(communication-based: the twin's log in {twin_dir})", ""]
+    elif table1_reason(record) is not None:
+        lines += [str(table1_reason(record)), ""]
     else:
         lines += [f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
                   "instead: sitl-formation report COMM_RUN SENSOR_RUN", ""]
@@ -541,28 +544,38 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
 
 
 def _report_pair(a_dir: Path, b_dir: Path, out: Path | None) -> str:
-    from .experiment import write_json
+    from .experiment import table1_reason, write_json
     from .report import format_table1, table1
 
     a = summary_from_log(a_dir)
-    b = summary_from_log(b_dir)
+    b_log = read_flight_log(Path(b_dir))
+    b_record = _record(b_log)
+    b = _summary(b_log, b_record)
     out = out if out is not None else b_dir / f"report-vs-{a_dir.resolve().name}"
     out.mkdir(parents=True, exist_ok=True)
-    t1 = table1([(a, b)])
+    reason = table1_reason(b_record)  # B must have had a link failure before its end
+    t1 = table1([(a, b)]) if reason is None else None
     notes = [f"{key}: A {a[key]!r}, B {b[key]!r}" for key in ("scenario", "seed", "duration_s", "solver")
              if a[key] != b[key]]
     if any(e["action"].startswith("kill") for e in a["link_events"]):
         notes.append("A had links killed: it is not a communication-based flight")
     side = format_side_by_side(a, b, str(a_dir), str(b_dir))
-    text_t1 = format_table1(t1)
-    (out / "table1.md").write_text(text_t1)
-    write_json(out / "table1.json", t1)
+    if t1 is not None:
+        text_t1 = format_table1(t1)
+        (out / "table1.md").write_text(text_t1)
+        write_json(out / "table1.json", t1)
+        written = "table1.md, table1.json, compare.md, compare.json"
+    else:
+        text_t1 = f"{reason} (B, the sensor-based flight, is {b_dir})"
+        for name in ("table1.md", "table1.json"):
+            (out / name).unlink(missing_ok=True)
+        written = "compare.md, compare.json"
     doc = "\n".join([f"# {b_dir} (B, sensor-based) against {a_dir} (A, communication-based)", "", side, ""])
     (out / "compare.md").write_text(doc)
     write_json(out / "compare.json", {"a": str(a_dir), "b": str(b_dir), "a_summary": a, "b_summary": b, "table1": t1})
     lines = [f"A (communication-based): {_headline(a, a_dir)}", f"B (sensor-based):        {_headline(b, b_dir)}"]
     lines += [f"note: A and B differ in {n}" for n in notes]
-    lines += ["", side, "", text_t1, f"written to {out}: table1.md, table1.json, compare.md, compare.json"]
+    lines += ["", side, "", text_t1, f"written to {out}: {written}"]
     return "\n".join(lines)
 
 

@@ -1,23 +1,29 @@
-"""The paper's Table I and Figures 1-3 from flight data.
+"""The paper's Table I from flight summaries, the one naming of vehicles, and the entry to the figures.
 
 Table I compares a communication-based flight (the link kept for the whole
 flight) with a sensor-based one (the scenario's link failure) flown with the same
 seed: the ratio, sensor over communication, of the fleet's total closed-loop cost
-and of its total solver time. Over several seeds each ratio is given as a mean
-with a 95 % Student-t interval. The paper's values are 1.0328 and 1.1297.
+and of its total solver time. A flight gets a Table I only if a link failed (was
+killed) before its end (:func:`table1_unavailable` says why not). Over several
+seeds each ratio, a ratio of positive quantities, is given as a geometric mean
+with the exp of a 95 % Student-t interval on its logarithm, which is positive
+and never crosses zero. The paper's values are 1.0328 and 1.1297.
 
 Formatting functions are pure (``format_*``); figure writers take a record and a
-folder and import matplotlib only when called.
+folder and import matplotlib only when called (:mod:`sitl_formation.figures`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 PAPER_COST_RATIO = 1.0328
 PAPER_TIME_RATIO = 1.1297
@@ -36,18 +42,59 @@ def vehicle_name(sysid: int, role: str) -> str:
     return f"{role} {sysid}"
 
 
+RATIO_METHOD = "log-t"
+RATIO_METHOD_TEXT = ("geometric mean over seeds, 95 % interval = exp of a Student-t interval on the log of the "
+                     "per-seed ratios")
+
+
 def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
-    """Mean and two-sided 95 % Student-t interval of per-seed ratios (interval None for one seed)."""
+    """Geometric mean and 95 % interval of per-seed ratios of positive quantities (interval None for one seed).
+
+    With ``l_i = log r_i`` (n seeds), mean ``m`` and sample standard deviation ``s``: ``mean = exp(m)``,
+    ``[ci95_low, ci95_high] = exp(m -+ t_{0.975, n-1} s / sqrt(n))``, positive whatever the spread.
+    ``method`` names this (:data:`RATIO_METHOD`); ``arithmetic_mean`` is the plain mean, for reference.
+    ValueError on an empty list or a ratio that is not positive and finite.
+    """
     a = np.asarray(values, dtype=float)
-    mean = float(np.mean(a))
+    if a.size == 0:
+        raise ValueError("ratio_stats: no ratios")
+    if not np.all(np.isfinite(a)) or np.any(a <= 0.0):
+        raise ValueError(f"ratio_stats: ratios must be positive and finite, got {[float(v) for v in a]}")
+    logs = np.log(a)
+    m = float(np.mean(logs))
+    lo: float | None
+    hi: float | None
     if a.size < 2:
         lo = hi = None
     else:
         from scipy.stats import t as student_t
 
-        half = float(student_t.ppf(0.975, a.size - 1) * np.std(a, ddof=1) / math.sqrt(a.size))
-        lo, hi = mean - half, mean + half
-    return {"mean": mean, "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a]}
+        half = float(student_t.ppf(0.975, a.size - 1) * np.std(logs, ddof=1) / math.sqrt(a.size))
+        lo, hi = math.exp(m - half), math.exp(m + half)
+    return {"mean": math.exp(m), "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a],
+            "method": RATIO_METHOD if a.size > 1 else "one seed", "arithmetic_mean": float(np.mean(a))}
+
+
+def table1_unavailable(scenario: Scenario, end_s: float,
+                       link_events: Iterable[tuple[float, str]] = ()) -> str | None:
+    """Why a flight of ``scenario`` that ended at ``end_s`` gets no Table I; None when it gets one.
+
+    Table I needs a link failure before the end: a kill (soft or hard, of any link) from the scenario's
+    faults or from ``link_events`` (``(t_s, action)``: the commands given at run time). Without one
+    the "sensor-based" flight was communication-based too, and its ratio to its twin would mean nothing.
+    """
+    events = [(f.at_s, f.action) for f in scenario.faults] + [(float(t), str(a)) for t, a in link_events]
+    kills = sorted(t for t, a in events if a.startswith("kill"))
+    if any(t < end_s for t in kills):
+        return None
+    if kills:
+        return (f"no Table I: the flight ends at {end_s:.1f} s, before its first link failure (kill at "
+                f"{kills[0]:.1f} s), so it has no sensor-based part to compare with its communication-based twin")
+    if events:
+        return ("no Table I: no link is killed during the flight (only degraded or restored), so it has no "
+                "sensor-based part to compare with its communication-based twin")
+    return ("no Table I: the scenario has no link failure (no kill in [[faults]]), so the flight has no "
+            "sensor-based part to compare with its communication-based twin")
 
 
 def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
@@ -93,12 +140,12 @@ def _fmt_ratio(r: dict[str, Any]) -> str:
 def format_table1(t: dict[str, Any]) -> str:
     """Table I as Markdown."""
     k = len(t["seeds"])
-    interval = "mean [95 % interval]" if k > 1 else "one seed"
+    interval = f"{RATIO_METHOD_TEXT}, shown as mean [low, high]" if k > 1 else "one seed"
     lines = [
         f"# Table I: the performance comparison ({t['scenario']}, solver {t['solver']}, "
         f"{k} seed{'s' if k != 1 else ''}: {', '.join(str(s) for s in t['seeds'])})",
         "",
-        f"Ratios sensor-based / communication-based, {interval}; the paper's values beside.",
+        f"Ratios sensor-based / communication-based ({interval}); the paper's values beside.",
         "",
         "| | Communication-based | Sensor-based | Paper (sensor-based) |",
         "|---|---|---|---|",
