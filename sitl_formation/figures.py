@@ -403,7 +403,7 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
     wingmen = _wingmen(record)
     umax = record.scenario.control.u_max_mps2
     window = max(1, int(round(MEAN_WINDOW_S / record.scenario.ts_s)))
-    rows_h = max(1.2, 0.07 * len(wingmen) + 0.6)
+    rows_h = max(1.6, 0.07 * len(wingmen) + 0.6)
     fig = plt.figure(figsize=(9.0, 1.6 + 2 * rows_h))
     gs = fig.add_gridspec(3, 1, height_ratios=[0.45, rows_h, rows_h], hspace=0.12, left=0.08, right=0.86,
                           top=1 - 0.45 / (1.6 + 2 * rows_h), bottom=0.45 / (1.6 + 2 * rows_h) + 0.02)
@@ -437,21 +437,19 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
 
 
 def snapshot_times(record: FlightRecord, marks: list[EventMark], count: int = 4) -> list[float]:
-    """A few instants to draw the formation at: after the join-up, at the first events, the end."""
+    """A few instants (at most ``count``) to draw the formation at: after the join-up (20 s, or a third of a
+    shorter flight), 5 s after the first link events, and the end."""
     t = record.t_s
     if t.size == 0:
         return []
-    end = float(t[-1])
-    join = min(20.0, end / 3)
-    wanted = [join] + [m.t_s + 5.0 for m in marks] + [end]
+    start, end = float(t[0]), float(t[-1])
+    gap = 0.08 * (end - start)
     out: list[float] = []
-    for w in wanted:
-        w = min(max(w, float(t[0])), end)
-        if all(abs(w - o) > 0.08 * (end - float(t[0]) + 1e-9) for o in out):
+    for w in [min(start + 20.0, start + (end - start) / 3)] + [m.t_s + 5.0 for m in marks]:
+        w = min(max(w, start), end)
+        if len(out) < count - 1 and end - w > gap and all(abs(w - o) > gap for o in out):
             out.append(w)
-    if len(out) > count:
-        out = out[: count - 1] + [end]
-    return sorted(out)
+    return sorted(out) + [end]
 
 
 def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:

@@ -296,8 +296,8 @@ def test_report_two_runs(flights: dict[str, Any], tmp_path: Path) -> None:
     compare = (out / "compare.md").read_text()
     for figure in ("total cost", "formation error RMS, comm [m]", "solve time median [ms]", "iterations"):
         assert figure in compare
-    for s in (1, 2, 3):
-        assert f"| {s} " in compare
+    for name in ("leader 1", "wingman 2", "wingman 3"):  # report.vehicle_name: named by sysid
+        assert f"| {name} |" in compare
     assert compare.split("\n", 2)[2] in text  # the table printed is the one written
     assert "note:" not in text  # same scenario, seed and solver
 

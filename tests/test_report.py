@@ -1,0 +1,280 @@
+"""Table I and the figures (sitl_formation.report, sitl_formation.figures).
+
+The ratio statistics against values worked out by hand; the rule that a flight
+without a link failure before its end gets no Table I, in the pure function and
+through ``sitl-formation simulate`` / ``compare``; the figures of short seeded
+in-process flights: every file (one control history per wingman, the plan view),
+the event labels, and the one naming of vehicles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sitl_formation import cli
+from sitl_formation.experiment import comm_twin, table1_reason, write_run_folder
+from sitl_formation.figures import (
+    CONTROLS_DIR,
+    FIG4,
+    FIG5,
+    control_figure_name,
+    event_marks,
+    mode_runs,
+    moving_mean,
+    snapshot_times,
+)
+from sitl_formation.logreport import format_side_by_side, format_vehicles
+from sitl_formation.metrics import summarize
+from sitl_formation.record import LinkEvent
+from sitl_formation.report import (
+    FIG1,
+    FIG2,
+    FIG3,
+    RATIO_METHOD,
+    format_table1,
+    ratio_stats,
+    table1,
+    table1_unavailable,
+    vehicle_name,
+    write_figures,
+)
+from sitl_formation.scenario import LinkFault, load_scenario
+from sitl_formation.simulate import FlightRecord, simulate
+
+SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # kill at 10 s, restore at 16 s, 24 s
+T975_DF2 = 0.95 * math.sqrt(2.0 / (1.0 - 0.95**2))  # Student-t 0.975 quantile, 2 degrees of freedom, in closed form
+
+
+# --------------------------------------------------------------------------- ratio statistics
+
+
+def test_log_t_interval_on_a_known_sample() -> None:
+    r = ratio_stats([1.0, math.e, math.e**2])  # logs 0, 1, 2: mean 1, sample sd 1, n 3
+    half = T975_DF2 * 1.0 / math.sqrt(3)
+    assert r["mean"] == pytest.approx(math.e, rel=1e-12)
+    assert r["ci95_low"] == pytest.approx(math.exp(1 - half), rel=1e-12)  # 0.2267
+    assert r["ci95_high"] == pytest.approx(math.exp(1 + half), rel=1e-12)  # 32.59
+    assert r["per_seed"] == [1.0, math.e, math.e**2]
+    assert r["method"] == RATIO_METHOD
+    assert r["arithmetic_mean"] == pytest.approx((1 + math.e + math.e**2) / 3, rel=1e-12)
+
+
+def test_log_t_interval_of_equal_ratios_is_a_point() -> None:
+    r = ratio_stats([1.03, 1.03, 1.03, 1.03, 1.03])
+    assert r["mean"] == pytest.approx(1.03, rel=1e-12)
+    assert r["ci95_low"] == pytest.approx(1.03, rel=1e-12) and r["ci95_high"] == pytest.approx(1.03, rel=1e-12)
+
+
+def test_one_seed_has_no_interval() -> None:
+    r = ratio_stats([1.25])
+    assert (r["mean"], r["ci95_low"], r["ci95_high"], r["method"]) == (1.25, None, None, "one seed")
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_ratio_intervals_stay_positive_with_wild_spread(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    values = np.exp(rng.normal(0.0, 3.0, size=3))  # ratios from 1/1000 to 1000
+    values[0] = 40.0  # one wild seed
+    r = ratio_stats(list(values))
+    a = np.asarray(values)
+    naive_low = np.mean(a) - T975_DF2 * np.std(a, ddof=1) / math.sqrt(a.size)
+    assert naive_low < 0.0  # the raw-ratio t-interval would cross zero here
+    assert 0.0 < r["ci95_low"] <= r["mean"] <= r["ci95_high"]
+    assert math.isfinite(r["ci95_high"])
+
+
+@pytest.mark.parametrize("bad", [[], [1.0, 0.0], [1.0, -2.0], [1.0, math.nan], [math.inf]])
+def test_ratio_stats_refuses_what_is_not_a_positive_ratio(bad: list[float]) -> None:
+    with pytest.raises(ValueError, match="ratio"):
+        ratio_stats(bad)
+
+
+def _summary(seed: int, cost: float, time_s: float) -> dict[str, Any]:
+    return {"scenario": "s", "solver": "newton", "seed": seed, "total_cost": cost, "total_solve_time_s": time_s,
+            "total_iterations": 100,
+            "vehicles": [{"role": "leader", "total_cost": 1.0}, {"role": "wingman", "total_cost": cost - 1.0}]}
+
+
+def test_table1_over_seeds_keeps_its_keys_and_says_its_method() -> None:
+    pairs = [(_summary(s, 10.0, 1.0), _summary(s, c, 1.0)) for s, c in ((1, 9.0), (2, 40.0), (3, 11.0))]
+    t = table1(pairs)
+    for key in ("cost_ratio", "time_ratio", "wingmen_cost_ratio", "iterations_ratio"):
+        assert {"mean", "ci95_low", "ci95_high", "per_seed", "method"} <= set(t[key])
+    assert t["cost_ratio"]["per_seed"] == [0.9, 4.0, 1.1]
+    assert t["cost_ratio"]["ci95_low"] > 0.0
+    assert t["cost_ratio"]["mean"] == pytest.approx((0.9 * 4.0 * 1.1) ** (1 / 3), rel=1e-12)
+    text = format_table1(t)
+    assert "geometric mean" in text and "log of the per-seed ratios" in text
+    assert f"{t['cost_ratio']['mean']:.4f} [{t['cost_ratio']['ci95_low']:.4f}, " in text
+
+
+# --------------------------------------------------------------------------- no Table I without a failure
+
+
+def test_table1_unavailable_rule() -> None:
+    sc = load_scenario(SHORT)  # kill at 10 s
+    assert table1_unavailable(sc, 24.0) is None
+    assert table1_unavailable(sc, 10.05) is None
+    why = table1_unavailable(sc, 10.0)
+    assert why is not None and why.startswith("no Table I: the flight ends at 10.0 s, before its first link "
+                                              "failure (kill at 10.0 s)")
+    none = sc.with_faults(())
+    assert "no link failure" in str(table1_unavailable(none, 24.0))
+    assert table1_unavailable(none, 24.0, [(5.0, "kill-hard")]) is None  # a hard kill given at run time
+    assert table1_unavailable(none, 24.0, [(5.0, "kill")]) is None
+    degraded = sc.with_faults([LinkFault(5.0, "degrade", loss=0.5)])
+    assert "only degraded" in str(table1_unavailable(degraded, 24.0))
+    cut = load_scenario(SHORT, overrides={"duration_s": 8.0})  # the loader drops the faults after the end
+    assert "kill at 10.0 s" in str(table1_unavailable(cut, 8.0, [(10.0, "kill"), (16.0, "restore")]))
+
+
+def test_simulate_before_the_kill_writes_no_table1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("table1.md", "table1.json"):  # an earlier flight's, in the same folder
+        (out / name).write_text("stale")
+    rc = cli.main(["simulate", str(SHORT), "--duration", "8", "--out", str(out), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert ("no Table I: the flight ends at 8.0 s, before its first link failure (kill at 10.0 s)") in printed
+    assert "Total cost" not in printed
+    assert not (out / "table1.md").exists() and not (out / "table1.json").exists()
+    assert json.loads((out / "summary.json").read_text())["duration_s"] == pytest.approx(8.0)
+
+
+def test_compare_before_the_kill_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(["compare", str(SHORT), "--duration", "8", "--seeds", "2", "--out", str(tmp_path / "c"),
+                   "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and "no Table I: the flight ends at 8.0 s" in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "c").exists()
+
+
+# --------------------------------------------------------------------------- the figures
+
+
+@pytest.fixture(scope="module")
+def short_flight() -> FlightRecord:
+    return simulate(load_scenario(SHORT))
+
+
+@pytest.fixture(scope="module")
+def vee_flight() -> FlightRecord:
+    """vee-10 for 12 s (9 wingmen: more than get a colour each), killed at 6 s, plus run-time commands."""
+    sc = load_scenario("vee-10", overrides={"duration_s": 12.0})
+    rec = simulate(sc.with_faults([LinkFault(6.0, "kill")]))
+    rec.link_events += [LinkEvent(8000, "degrade", 2, None, 0.3, 0.2), LinkEvent(9000, "kill-hard", 3, None, 0.0, 0.0),
+                        LinkEvent(10000, "restore-hard", 3, None, 0.0, 0.0)]
+    return rec
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    with Image.open(path) as im:
+        im.verify()
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        return im.size
+
+
+@pytest.mark.parametrize("which", ["short_flight", "vee_flight"])
+def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.FixtureRequest,
+                                                   tmp_path: Path) -> None:
+    rec: FlightRecord = request.getfixturevalue(which)
+    wingmen = [s for s, tr in sorted(rec.vehicles.items()) if tr.role == "wingman"]
+    files = write_figures(rec, tmp_path)
+    expected = [FIG1, FIG2, FIG3, FIG4, FIG5] + [control_figure_name(s) for s in wingmen]
+    assert [str(p.relative_to(tmp_path)) for p in files] == expected
+    assert sorted(p.name for p in (tmp_path / CONTROLS_DIR).iterdir()) == sorted(f"wingman{s}.png" for s in wingmen)
+    for p in files:
+        w, h = _png_size(p)
+        assert w >= 900 and h >= 500, p
+    # Fig. 2 is the first wingman's control history: its own file's plots (the title above them differs)
+    fig2, fig3, own2, own3 = (_plots(tmp_path / name) for name in (
+        FIG2, FIG3, control_figure_name(wingmen[0]), control_figure_name(wingmen[1])))
+    np.testing.assert_array_equal(fig2, own2)
+    np.testing.assert_array_equal(fig3, own3)
+    assert not np.array_equal(fig2, fig3)
+
+
+def _plots(path: Path) -> np.ndarray:
+    """A control figure's pixels below its title."""
+    with Image.open(path) as im:
+        a = np.asarray(im.convert("RGB"))
+    return a[a.shape[0] // 8 :]
+
+
+def test_every_event_is_labelled(vee_flight: FlightRecord) -> None:
+    marks = event_marks(vee_flight)
+    assert [(m.t_s, m.label, m.hard, m.command) for m in marks] == [
+        (6.0, "kill all", False, False),
+        (8.0, "degrade 2\u2192all 30%, 200 ms (cmd)", False, True),
+        (9.0, "hard kill 3 (cmd)", True, True),
+        (10.0, "hard restore 3 (cmd)", True, True),
+    ]
+    assert marks[0].colour != [m for m in marks if "restore" in m.label][0].colour
+
+
+def test_snapshots_after_the_join_up_after_each_event_and_at_the_end(short_flight: FlightRecord,
+                                                                     vee_flight: FlightRecord) -> None:
+    end = float(short_flight.t_s[-1])  # 23.9 s; kill at 10 s, restore at 16 s
+    snaps = snapshot_times(short_flight, event_marks(short_flight))
+    np.testing.assert_allclose(snaps, [end / 3, 15.0, 21.0, end])
+    # four events in the last half of a 12 s flight: one snapshot after the join-up, none crowding the end
+    snaps = snapshot_times(vee_flight, event_marks(vee_flight))
+    np.testing.assert_allclose(snaps, [float(vee_flight.t_s[-1]) / 3, float(vee_flight.t_s[-1])])
+
+
+def test_moving_mean_reads_through_chatter() -> None:
+    chatter = np.where(np.arange(200) % 2 == 0, 5.0, -5.0) + 1.0  # bang-bang about 1.0
+    mean = moving_mean(chatter, 10)
+    assert mean.shape == chatter.shape
+    np.testing.assert_allclose(mean[10:-10], 1.0, atol=1e-12)
+    np.testing.assert_allclose(moving_mean(np.arange(5.0), 3), [0.5, 1.0, 2.0, 3.0, 3.5])
+
+
+def test_mode_runs() -> None:
+    t = np.arange(6) * 0.1
+    runs = mode_runs([None, "comm", "comm", "radar", "radar", "comm"], t, 0.1)
+    assert [(round(a, 9), round(b, 9), m) for a, b, m in runs] == [
+        (0.0, 0.1, None), (0.1, 0.3, "comm"), (0.3, 0.5, "radar"), (0.5, 0.6, "comm")]
+
+
+# --------------------------------------------------------------------------- one naming of vehicles
+
+
+def test_vehicle_name_is_role_and_sysid() -> None:
+    assert vehicle_name(2, "wingman") == "wingman 2"
+    assert vehicle_name(1, "leader") == "leader 1"
+
+
+def test_tables_and_text_name_vehicles_by_sysid(short_flight: FlightRecord) -> None:
+    s = summarize(short_flight)
+    rows = format_vehicles(s).splitlines()
+    assert rows[2].startswith("| leader 1 |") and rows[3].startswith("| wingman 2 |") \
+        and rows[4].startswith("| wingman 3 |")
+    side = format_side_by_side(s, s, "a", "b")
+    assert "| wingman 3 | total cost |" in side
+    flight = cli.format_flight(s).splitlines()
+    assert flight[1].strip().startswith("leader 1:") and flight[3].strip().startswith("wingman 3:")
+
+
+def test_run_folder_of_a_flight_with_its_twin(short_flight: FlightRecord, tmp_path: Path) -> None:
+    twin = simulate(comm_twin(short_flight.scenario))
+    assert table1_reason(short_flight) is None
+    t1 = write_run_folder(tmp_path, short_flight, summarize(short_flight), summarize(twin))
+    assert t1 is not None and t1["cost_ratio"]["method"] == "one seed"
+    assert json.loads((tmp_path / "table1.json").read_text())["cost_ratio"]["mean"] == t1["cost_ratio"]["mean"]
+    # the same flight cut before its kill: no Table I even with a twin at hand, and no stale files
+    cut = dataclasses.replace(short_flight, t_s=short_flight.t_s[:80], link_events=[])
+    assert table1_reason(cut) is not None
+    assert write_run_folder(tmp_path, short_flight, summarize(short_flight), None) is None
+    assert not (tmp_path / "table1.md").exists()
