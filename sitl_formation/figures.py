@@ -145,49 +145,108 @@ def _colours(record: FlightRecord) -> tuple[dict[int, Any], Any]:
     return out, mpl.cm.ScalarMappable(norm=norm, cmap=cmap)
 
 
-def _mark_events(axes: list[Any], marks: list[EventMark]) -> None:
+def _mark_events(axes: list[Any], marks: list[EventMark], colour: str | None = None) -> None:
+    """A vertical line at every event (its own colour, or ``colour`` over a colour map); hard ones solid."""
     for ax in axes:
         for m in marks:
-            ax.axvline(m.t_s, color=m.colour, ls="-" if m.hard else "--", lw=1.2 if m.hard else 0.9, zorder=1.5)
+            ax.axvline(m.t_s, color=colour or m.colour, ls="-" if m.hard else "--", lw=1.2 if m.hard else 0.9,
+                       zorder=1.5)
 
 
-def _event_strip(ax: Any, marks: list[EventMark], t0: float, t1: float) -> None:
-    """Label every event in a strip axis above the plots; labels that would touch go to a lower row."""
+_LABEL_PT = 7.0
+_ROW_IN = 0.15  # one row of event labels
+
+
+@dataclass(frozen=True)
+class _Label:
+    t_s: float
+    text: str
+    mark: EventMark
+    row: int
+    right_aligned: bool
+
+
+def _event_labels(marks: list[EventMark], t0: float, t1: float, width_in: float) -> list[_Label]:
+    """Where each event's label goes in the strip above the plots: events at one tick share a label; a label
+    that would touch the one before it goes one row down; near the right edge it goes left of its line."""
+    s_per_char = (t1 - t0) / width_in * (_LABEL_PT * 0.62 / 72)
+    pad = 0.004 * (t1 - t0)
+    groups: list[tuple[float, list[EventMark]]] = []
+    for m in marks:
+        if groups and abs(groups[-1][0] - m.t_s) < 1e-9:
+            groups[-1][1].append(m)
+        else:
+            groups.append((m.t_s, [m]))
+    rows: list[float] = []  # the right edge of the last label in each row, s
+    out = []
+    for t, ms in groups:
+        text = "; ".join(m.label for m in ms)
+        size = len(text) * s_per_char
+        left, right, flip = t + pad, t + pad + size, False
+        if right > t1:
+            left, right, flip = t - pad - size, t - pad, True
+        row = next((i for i, edge in enumerate(rows) if edge < left), None)
+        if row is None:
+            rows.append(right)
+            row = len(rows) - 1
+        else:
+            rows[row] = right
+        out.append(_Label(t, text, ms[0], row, flip))
+    return out
+
+
+def _event_strip(ax: Any, labels: list[_Label], t0: float, t1: float) -> None:
+    """Label every event in a strip axis above the plots (see :func:`_event_labels`)."""
     ax.set_xlim(t0, t1)
     ax.set_ylim(0, 1)
     ax.set_yticks([])
     ax.tick_params(axis="x", which="both", bottom=False, labelbottom=False)
     for side in ("left", "right", "bottom", "top"):
         ax.spines[side].set_visible(False)
-    if not marks:
-        ax.text(0.0, 0.2, "no link events", transform=ax.transAxes, fontsize=7, color="0.4")
+    if not labels:
+        ax.text(0.0, 0.3, "no link events", transform=ax.transAxes, fontsize=_LABEL_PT, color="0.4")
         return
-    fig = ax.figure
-    width_in = fig.get_figwidth() * ax.get_position().width
-    s_per_char = (t1 - t0) / width_in * (7 * 0.55 / 72)  # 7 pt text, about 0.55 em a character
-    rows: list[float] = []  # right edge of the last label in each row, s
-    groups: list[tuple[float, list[EventMark]]] = []
-    for m in marks:  # events at one tick share a label
-        if groups and abs(groups[-1][0] - m.t_s) < 1e-9:
-            groups[-1][1].append(m)
-        else:
-            groups.append((m.t_s, [m]))
-    for t, ms in groups:
-        label = "; ".join(m.label for m in ms)
-        x = t + 0.004 * (t1 - t0)
-        right = x + len(label) * s_per_char
-        row = next((i for i, edge in enumerate(rows) if edge < x), None)
-        if row is None:
-            rows.append(right)
-            row = len(rows) - 1
-        else:
-            rows[row] = right
-        ha = "left"
-        if right > t1:  # near the right edge: put it on the left of its line
-            x, ha = t - 0.004 * (t1 - t0), "right"
-        ax.text(x, 0.78 - 0.3 * min(row, 2), label, fontsize=7, color=ms[0].colour, ha=ha, va="center",
-                clip_on=False)
-        ax.plot([t, t], [0, 1], color=ms[0].colour, ls="-" if ms[0].hard else "--", lw=0.9)
+    nrows = 1 + max(lb.row for lb in labels)
+    pad = 0.004 * (t1 - t0)
+    for lb in labels:
+        y = 1.0 - (lb.row + 0.5) / nrows
+        x = lb.t_s - pad if lb.right_aligned else lb.t_s + pad
+        ax.text(x, y, lb.text, fontsize=_LABEL_PT, color=lb.mark.colour, ha="right" if lb.right_aligned else "left",
+                va="center", clip_on=False)
+        ax.plot([lb.t_s, lb.t_s], [0, 1], color=lb.mark.colour, ls="-" if lb.mark.hard else "--", lw=0.9)
+
+
+_W_IN, _LEFT_IN, _TOP_IN, _BOTTOM_IN, _GAP_IN = 9.0, 0.75, 0.4, 0.55, 0.12
+
+
+def _time_figure(record: FlightRecord, marks: list[EventMark], heights_in: list[float],
+                 right_in: float) -> tuple[Any, Any, list[Any]]:
+    """A figure of panels over time (heights in inches, top to bottom, sharing x) under an event strip as
+    tall as its labels need; returns (figure, strip, panels)."""
+    plt = _plt()
+    t = record.t_s
+    t0 = float(t[0]) if t.size else 0.0
+    t1 = float(t[-1]) + record.scenario.ts_s if t.size else 1.0
+    width_in = _W_IN - _LEFT_IN - right_in
+    labels = _event_labels(marks, t0, t1, width_in)
+    strip_in = _ROW_IN * max(1, 1 + max((lb.row for lb in labels), default=0)) + 0.05
+    height = _TOP_IN + strip_in + sum(heights_in) + _GAP_IN * len(heights_in) + _BOTTOM_IN
+    fig = plt.figure(figsize=(_W_IN, height))
+    x0, w = _LEFT_IN / _W_IN, width_in / _W_IN
+    y = 1.0 - _TOP_IN / height
+    strip = fig.add_axes((x0, y - strip_in / height, w, strip_in / height))
+    y -= (strip_in + 0.02) / height
+    panels: list[Any] = []
+    for h in heights_in:
+        ax = fig.add_axes((x0, y - h / height, w, h / height), sharex=panels[0] if panels else None)
+        panels.append(ax)
+        y -= (h + _GAP_IN) / height
+    panels[0].set_xlim(t0, t1)
+    for ax in panels[:-1]:
+        ax.tick_params(labelbottom=False)
+    panels[-1].set_xlabel("time [s]")
+    _event_strip(strip, labels, t0, t1)
+    return fig, strip, panels
 
 
 def _shade_modes(ax: Any, record: FlightRecord, sysid: int) -> list[Any]:
@@ -235,19 +294,12 @@ def _event_handles() -> list[Any]:
 def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
     from .metrics import formation_errors
 
-    plt = _plt()
     t = record.t_s
     wingmen = _wingmen(record)
     colours, scale = _colours(record)
     many = scale is not None
     mode_h = max(1.4, 0.6 + 0.03 * len(wingmen))
-    fig = plt.figure(figsize=(9.0, 5.4 + mode_h))
-    gs = fig.add_gridspec(4, 1, height_ratios=[0.3, 2.4, 2.4, mode_h], hspace=0.08,
-                          left=0.08, right=0.78, top=0.94, bottom=0.07)
-    strip = fig.add_subplot(gs[0])
-    ax1 = fig.add_subplot(gs[1])
-    ax2 = fig.add_subplot(gs[2], sharex=ax1)
-    ax3 = fig.add_subplot(gs[3], sharex=ax1)
+    fig, strip, (ax1, ax2, ax3) = _time_figure(record, marks, [2.4, 2.4, mode_h], right_in=2.0)
     lw = 1.1 if not many else 0.6
     errs = np.vstack([formation_errors(record, s) for s in wingmen]) if wingmen else np.empty((0, t.size))
     for i, s in enumerate(wingmen):
@@ -272,19 +324,16 @@ def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
             ax2.text(0.995, 0.97, f"axis clipped: up to {over:.0f} m during the join-up", transform=ax2.transAxes,
                      fontsize=7, va="top", ha="right", color="0.35",
                      bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.0})
-    _mark_events([ax1, ax2, ax3], marks)
+    _mark_events([ax1, ax2], marks)
+    _mark_events([ax3], marks, "k")  # over the mode colours
     _mode_raster(ax3, record, wingmen)
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)
-        ax.tick_params(labelbottom=False)
     ax1.set_ylabel("distance to leader [m]")
     ax2.set_ylabel("distance to slot [m]")
-    ax3.set_xlabel("time [s]")
-    if t.size:
-        ax1.set_xlim(float(t[0]), float(t[-1]) + record.scenario.ts_s)
-        _event_strip(strip, marks, float(t[0]), float(t[-1]) + record.scenario.ts_s)
     if many:
-        cax = fig.add_axes((0.80, ax1.get_position().y0, 0.015, ax1.get_position().height))
+        box = ax1.get_position()
+        cax = fig.add_axes((box.x1 + 0.02, box.y0, 0.015, box.height))
         fig.colorbar(scale, cax=cax, label="wingman sysid")
         hl = ax2.get_legend_handles_labels()
         ax2.legend(hl[0][-2:], hl[1][-2:], loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
@@ -336,12 +385,7 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
     t = record.t_s
     umax = record.scenario.control.u_max_mps2
     window = max(1, int(round(MEAN_WINDOW_S / record.scenario.ts_s)))
-    fig = plt.figure(figsize=(9.0, 5.0))
-    gs = fig.add_gridspec(3, 1, height_ratios=[0.3, 2.0, 2.0], hspace=0.08, left=0.08, right=0.8, top=0.93,
-                          bottom=0.1)
-    strip = fig.add_subplot(gs[0])
-    axes = [fig.add_subplot(gs[1])]
-    axes.append(fig.add_subplot(gs[2], sharex=axes[0]))
+    fig, strip, axes = _time_figure(record, marks, [2.0, 2.0], right_in=1.8)
     raw, mean = [], []
     for j, (ax, label) in enumerate(zip(axes, ("u1 forward [m/s\u00b2]", "u2 lateral [m/s\u00b2]"))):
         raw.append(ax.plot(t, np.zeros(t.size), color="tab:blue", lw=0.5, alpha=0.45)[0])
@@ -352,11 +396,6 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     _mark_events(axes, marks)
-    axes[0].tick_params(labelbottom=False)
-    axes[1].set_xlabel("time [s]")
-    if t.size:
-        axes[0].set_xlim(float(t[0]), float(t[-1]) + record.scenario.ts_s)
-        _event_strip(strip, marks, float(t[0]), float(t[-1]) + record.scenario.ts_s)
     handles: list[Any] = [Line2D([], [], color="tab:blue", lw=0.5, alpha=0.6, label="applied"),
                           Line2D([], [], color="tab:blue", lw=1.6, label=f"{MEAN_WINDOW_S:g} s moving mean"),
                           Line2D([], [], color="r", ls=":", lw=0.9, label="\u00b1 u_max")]
@@ -398,20 +437,13 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
 
 def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
     """Every wingman's inputs as colour rows (1 s moving mean over u_max), one row per wingman."""
-    plt = _plt()
     t = record.t_s
     wingmen = _wingmen(record)
     umax = record.scenario.control.u_max_mps2
     window = max(1, int(round(MEAN_WINDOW_S / record.scenario.ts_s)))
     rows_h = max(1.6, 0.07 * len(wingmen) + 0.6)
-    fig = plt.figure(figsize=(9.0, 1.6 + 2 * rows_h))
-    gs = fig.add_gridspec(3, 1, height_ratios=[0.45, rows_h, rows_h], hspace=0.12, left=0.08, right=0.86,
-                          top=1 - 0.45 / (1.6 + 2 * rows_h), bottom=0.45 / (1.6 + 2 * rows_h) + 0.02)
-    strip = fig.add_subplot(gs[0])
-    axes = [fig.add_subplot(gs[1])]
-    axes.append(fig.add_subplot(gs[2], sharex=axes[0]))
-    t1 = float(t[-1]) + record.scenario.ts_s if t.size else 1.0
-    t0 = float(t[0]) if t.size else 0.0
+    fig, strip, axes = _time_figure(record, marks, [rows_h, rows_h], right_in=1.3)
+    t0, t1 = axes[0].get_xlim()
     image = None
     for j, (ax, name) in enumerate(zip(axes, ("u1 forward", "u2 lateral"))):
         grid = np.array([moving_mean(record.vehicles[s].u[:, j], window) / umax[j] for s in wingmen])
@@ -422,14 +454,11 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
         idx = list(range(0, len(wingmen), step))
         ax.set_yticks(idx, [str(wingmen[i]) for i in idx], fontsize=7 if len(wingmen) > 6 else 8)
         ax.set_ylabel(f"{name}\nwingman (sysid)", fontsize=8)
-    _mark_events(axes, marks)
-    axes[0].tick_params(labelbottom=False)
-    axes[1].set_xlabel("time [s]")
+    _mark_events(axes, marks, "k")
     axes[0].set_xlim(t0, t1)
-    _event_strip(strip, marks, t0, t1)
     if image is not None:
-        cax = fig.add_axes((0.88, axes[1].get_position().y0, 0.015,
-                            axes[0].get_position().y1 - axes[1].get_position().y0))
+        top, bottom = axes[0].get_position(), axes[1].get_position()
+        cax = fig.add_axes((top.x1 + 0.02, bottom.y0, 0.015, top.y1 - bottom.y0))
         fig.colorbar(image, cax=cax, label=f"input / u_max ({MEAN_WINDOW_S:g} s moving mean)")
     strip.set_title("Control inputs of every wingman, as a share of their bounds (vehicles named by sysid)",
                     fontsize=10, loc="left", pad=4)
@@ -464,9 +493,17 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
     colours, scale = _colours(record)
     many = scale is not None
     snaps = snapshot_times(record, marks)
-    fig = plt.figure(figsize=(9.0, 9.6))
-    gs = fig.add_gridspec(2, max(1, len(snaps)), height_ratios=[3.2, 1.25], hspace=0.28, wspace=0.32,
-                          left=0.1, right=0.8, top=0.94, bottom=0.07)
+    every = np.vstack([tr.x_true[: n + 1, IX : IY + 1] for tr in record.vehicles.values()])
+    span = np.ptp(every, axis=0) if every.size else np.ones(2)  # north, east
+    map_w = 6.3
+    map_h = float(np.clip(map_w * (span[0] + 1.0) / (span[1] + 1.0) * 1.08, 3.0, 7.0))  # the map's own aspect
+    snap_h = 1.9 if snaps else 0.0
+    height = 0.45 + map_h + 0.65 + (snap_h + 0.85 if snaps else 0.0)
+    fig = plt.figure(figsize=(9.0, height))
+    gs = fig.add_gridspec(2, max(1, len(snaps)), height_ratios=[map_h, max(snap_h, 1e-3)],
+                          hspace=(0.65 + 0.5) / ((map_h + snap_h) / 2), wspace=0.32,
+                          left=0.85 / 9.0, right=(0.85 + map_w) / 9.0, top=1 - 0.45 / height,
+                          bottom=(0.5 if snaps else 0.6) / height)
     ax = fig.add_subplot(gs[0, :])
     east = {s: tr.x_true[: n + 1, IY] for s, tr in record.vehicles.items()}
     north = {s: tr.x_true[: n + 1, IX] for s, tr in record.vehicles.items()}
@@ -497,8 +534,8 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
                             label="link event (leader)"))
     extra.append(Line2D([], [], ls="none", marker="s", mfc="none", mec="k", label="snapshot"))
     if many:
-        cax = fig.add_axes((0.82, ax.get_position().y0 + 0.3 * ax.get_position().height, 0.015,
-                            0.55 * ax.get_position().height))
+        box = ax.get_position()
+        cax = fig.add_axes((box.x1 + 0.025, box.y0 + 0.05 * box.height, 0.015, 0.55 * box.height))
         fig.colorbar(scale, cax=cax, label="wingman sysid")
         _legend_outside(ax, [Line2D([], [], color="k", lw=2.0, label=vehicle_name(leader, "leader")), *extra])
     else:
@@ -543,7 +580,7 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
                 Line2D([], [], ls="none", marker="o", color="tab:blue" if not many else "0.3", label="wingman"),
                 Line2D([], [], ls="none", marker="s", mfc="none", mec="0.4", label="its slot"),
                 Line2D([], [], color="0.3", lw=0.7, label="last 5 s")]
-    fig.legend(handles=handles2, loc="upper left", bbox_to_anchor=(0.81, gs[1, 0].get_position(fig).y1),
+    fig.legend(handles=handles2, loc="upper left", bbox_to_anchor=((0.95 + map_w) / 9.0, gs[1, 0].get_position(fig).y1),
                fontsize=8, frameon=False)
     return _save(fig, path)
 
