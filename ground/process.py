@@ -483,7 +483,7 @@ class GroundProcess:
         return rc
 
     def write_outputs(self) -> None:
-        from sitl_formation.experiment import comm_twin, fly, table1_reason, write_run_folder
+        from sitl_formation.experiment import comm_twin, file_faults, fly, table1_reason, write_run_folder
         from sitl_formation.logreport import write_flight_log
         from sitl_formation.metrics import summarize
 
@@ -507,7 +507,8 @@ class GroundProcess:
         summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
                                "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks}}
         twin = None
-        no_table1 = table1_reason(record)  # no link failure before the end: no Table I, so no twin either
+        no_table1 = table1_reason(record, file_faults(self.cfg.scenario_toml, self.sc.source, self.cfg.overrides))
+        # no link failure before the end: no Table I, so no twin either
         if no_table1 is not None:
             print(f"ground: {no_table1}", flush=True)
         if self.cfg.twin and no_table1 is None and not self.cfg.attach:  # the communication-based twin, in process, with its own log

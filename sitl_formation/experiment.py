@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,11 +39,31 @@ def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n")
 
 
-def table1_reason(record: FlightRecord) -> str | None:
-    """Why ``record`` gets no Table I (one line, for the terminal), or None: see :func:`report.table1_unavailable`."""
+def table1_reason(record: FlightRecord, planned: Sequence[tuple[float, str]] = ()) -> str | None:
+    """Why ``record`` gets no Table I (one line, for the terminal), or None: see :func:`report.table1_unavailable`.
+
+    ``planned``: the scenario file's own faults as (t_s, action) (:func:`file_faults`), so that the line
+    can name the failure a shortened flight ended before.
+    """
     end_s = float(record.t_s[-1]) + record.scenario.ts_s if record.t_s.size else 0.0
     runtime = [(e.time_ms / 1000.0, e.action) for e in record.link_events]
-    return table1_unavailable(record.scenario, end_s, runtime)
+    return table1_unavailable(record.scenario, end_s, runtime + list(planned))
+
+
+def file_faults(scenario_toml: str, source: str, overrides: Mapping[str, Any]) -> list[tuple[float, str]]:
+    """The faults, as (t_s, action), of a scenario's text under ``overrides`` but its own duration: with those
+    a shorter ``duration_s`` dropped. Empty if the text does not load."""
+    import tomllib
+
+    from .errors import ScenarioError
+    from .scenario import scenario_from_dict
+
+    try:
+        sc = scenario_from_dict(tomllib.loads(scenario_toml), source,
+                                {k: v for k, v in overrides.items() if k != "duration_s"})
+    except (tomllib.TOMLDecodeError, ScenarioError, ValueError):
+        return []
+    return [(f.at_s, f.action) for f in sc.faults]
 
 
 def write_run_folder(

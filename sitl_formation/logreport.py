@@ -516,6 +516,14 @@ def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | 
     return out
 
 
+def _file_faults(log: FlightLog) -> list[tuple[float, str]]:
+    """The faults of the log's scenario text at its own duration (see :func:`experiment.file_faults`)."""
+    from .experiment import file_faults
+
+    return file_faults(log.start["scenario_toml"], str(log.start.get("scenario_source", "events.jsonl")),
+                       log.start.get("overrides") or {})
+
+
 def _report_one(run_dir: Path, out: Path | None) -> str:
     from .experiment import table1_reason, write_run_folder
     from .report import format_table1
@@ -531,7 +539,7 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
     if t1 is not None:
         lines += [format_table1(t1), f"(communication-based: the twin's log in {twin_dir})", ""]
     elif table1_reason(record) is not None:
-        lines += [str(table1_reason(record)), ""]
+        lines += [str(table1_reason(record, _file_faults(log))), ""]
     else:
         lines += [f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
                   "instead: sitl-formation report COMM_RUN SENSOR_RUN", ""]
@@ -553,7 +561,7 @@ def _report_pair(a_dir: Path, b_dir: Path, out: Path | None) -> str:
     b = _summary(b_log, b_record)
     out = out if out is not None else b_dir / f"report-vs-{a_dir.resolve().name}"
     out.mkdir(parents=True, exist_ok=True)
-    reason = table1_reason(b_record)  # B must have had a link failure before its end
+    reason = table1_reason(b_record, _file_faults(b_log))  # B must have had a link failure before its end
     t1 = table1([(a, b)]) if reason is None else None
     notes = [f"{key}: A {a[key]!r}, B {b[key]!r}" for key in ("scenario", "seed", "duration_s", "solver")
              if a[key] != b[key]]

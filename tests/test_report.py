@@ -278,3 +278,22 @@ def test_run_folder_of_a_flight_with_its_twin(short_flight: FlightRecord, tmp_pa
     assert table1_reason(cut) is not None
     assert write_run_folder(tmp_path, short_flight, summarize(short_flight), None) is None
     assert not (tmp_path / "table1.md").exists()
+
+
+def test_report_of_a_flight_cut_before_its_kill_says_why(tmp_path: Path) -> None:
+    from sitl_formation.logreport import report, write_flight_log
+    from sitl_formation.scenario import scenario_text
+
+    toml, _ = scenario_text(SHORT)
+    sc = load_scenario(SHORT, overrides={"duration_s": 8.0})  # the loader drops the kill at 10 s
+    rec, twin = simulate(sc), simulate(comm_twin(sc))
+    run = tmp_path / "run"
+    write_flight_log(rec, run, toml, {"duration_s": 8.0}, rec.solver)
+    write_flight_log(twin, run / "twin", toml, {"duration_s": 8.0}, twin.solver)
+    text = report([run])
+    assert "no Table I: the flight ends at 8.0 s, before its first link failure (kill at 10.0 s)" in text
+    assert not (run / "report" / "table1.md").exists() and (run / "report" / FIG4).exists()
+    pair = report([run / "twin", run])
+    assert "no Table I: the flight ends at 8.0 s" in pair
+    assert not (run / "report-vs-twin" / "table1.json").exists()
+    assert json.loads((run / "report-vs-twin" / "compare.json").read_text())["table1"] is None
