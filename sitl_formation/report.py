@@ -140,7 +140,7 @@ def _fmt_ratio(r: dict[str, Any]) -> str:
 def format_table1(t: dict[str, Any]) -> str:
     """Table I as Markdown."""
     k = len(t["seeds"])
-    interval = f"{RATIO_METHOD_TEXT}, shown as mean [low, high]" if k > 1 else "one seed"
+    interval = f"{RATIO_METHOD_TEXT}; shown as geometric mean [low, high]" if k > 1 else "one seed"
     lines = [
         f"# Table I: the performance comparison ({t['scenario']}, solver {t['solver']}, "
         f"{k} seed{'s' if k != 1 else ''}: {', '.join(str(s) for s in t['seeds'])})",
