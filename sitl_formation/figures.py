@@ -90,7 +90,8 @@ def event_marks(record: FlightRecord) -> list[EventMark]:
 
 def moving_mean(a: FloatArray, window: int) -> FloatArray:
     """Centred moving mean of ``a`` (n,) over ``window`` samples, shorter at the ends (same length)."""
-    if window <= 1 or a.size == 0:
+    window = min(window, a.size)  # np.convolve's "same" is as long as the longer input
+    if window <= 1:
         return np.asarray(a, dtype=float).copy()
     kernel = np.ones(window)
     num = np.convolve(a, kernel, mode="same")
@@ -492,6 +493,10 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
     wingmen = _wingmen(record)
     colours, scale = _colours(record)
     many = scale is not None
+    if n == 0:  # nothing flown: an empty map that says so
+        fig = plt.figure(figsize=(9.0, 4.0))
+        fig.text(0.5, 0.5, "plan view: no tick was flown", ha="center", va="center")
+        return _save(fig, path)
     snaps = snapshot_times(record, marks)
     every = np.vstack([tr.x_true[: n + 1, IX : IY + 1] for tr in record.vehicles.values()])
     span = np.ptp(every, axis=0) if every.size else np.ones(2)  # north, east
