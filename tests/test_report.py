@@ -239,7 +239,7 @@ def test_moving_mean_reads_through_chatter() -> None:
     assert mean.shape == chatter.shape
     np.testing.assert_allclose(mean[10:-10], 1.0, atol=1e-12)
     np.testing.assert_allclose(moving_mean(np.arange(5.0), 3), [0.5, 1.0, 2.0, 3.0, 3.5])
-    np.testing.assert_allclose(moving_mean(np.array([1.0, 3.0]), 10), [2.0, 2.0])  # a flight shorter than 1 s
+    np.testing.assert_allclose(moving_mean(np.array([1.0, 3.0, 2.0]), 10), [2.0, 2.0, 2.5])  # shorter than 1 s
     assert moving_mean(np.empty(0), 10).shape == (0,)
 
 
