@@ -9,7 +9,6 @@ thin with their 1 s moving mean bold, so that a chattering input stays readable.
 Up to :data:`FEW` wingmen get a colour each and a legend beside the axes; more
 are coloured by sysid along a colour bar, so that no legend covers data. The
 plan view is a map, north up: x east, y north (the state's ``y`` and ``x``).
-
 matplotlib is imported only when a figure is drawn.
 """
 
