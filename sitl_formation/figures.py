@@ -251,9 +251,19 @@ def _time_figure(record: FlightRecord, marks: list[EventMark], heights_in: list[
 
 def _shade_modes(ax: Any, record: FlightRecord, sysid: int) -> list[Any]:
     """Shade the times ``sysid`` was not in comm mode; returns the patches."""
-    return [ax.axvspan(a, b, color=MODE_COLOURS[mode], alpha=0.14, lw=0, zorder=0)
+    return [ax.axvspan(a, b, zorder=0, **_shade_style(mode))
             for a, b, mode in mode_runs(record.vehicles[sysid].mode, record.t_s, record.scenario.ts_s)
             if mode != "comm"]
+
+
+def _shade_style(mode: str | None) -> dict[str, Any]:
+    """How a time span off the link is shaded: radar light, lost hatched (told apart without colour)."""
+    from matplotlib.colors import to_rgba
+
+    style: dict[str, Any] = {"facecolor": to_rgba(MODE_COLOURS[mode], 0.14), "lw": 0}
+    if mode == "lost":
+        style.update(hatch="///", edgecolor=to_rgba(MODE_COLOURS[mode], 0.45))
+    return style
 
 
 def _save(fig: Any, path: Path) -> Path:
@@ -399,8 +409,7 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
     handles: list[Any] = [Line2D([], [], color="tab:blue", lw=0.5, alpha=0.6, label="applied"),
                           Line2D([], [], color="tab:blue", lw=1.6, label=f"{MEAN_WINDOW_S:g} s moving mean"),
                           Line2D([], [], color="r", ls=":", lw=0.9, label="\u00b1 u_max")]
-    handles += [Patch(facecolor=MODE_COLOURS[m], alpha=0.3, label=f"mode {MODE_LABELS[m]}")
-                for m in ("radar", "lost", None)]
+    handles += [Patch(**_shade_style(m), label=f"mode {m}" if m else MODE_LABELS[m]) for m in ("radar", "lost", None)]
     handles += _event_handles()
     _legend_outside(axes[0], handles)
     title = strip.set_title("", fontsize=10, loc="left", pad=4, animated=True)
