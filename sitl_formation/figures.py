@@ -599,9 +599,12 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
 
 
 def write_all(record: FlightRecord, out_dir: Path) -> list[Path]:
-    """Every figure of a flight into ``out_dir``; returns the files written (Figs. 1-3 first)."""
+    """Every figure of a flight into ``out_dir``; returns the files written (Figs. 1-5, then one control
+    history per wingman in ``controls/``, where no earlier flight's are left)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in (out_dir / CONTROLS_DIR).glob("wingman*.png"):  # an earlier flight's, maybe of more wingmen
+        stale.unlink()
     marks = event_marks(record)
     wingmen = _wingmen(record)
     files = [_fig1(record, marks, out_dir / FIG1)]

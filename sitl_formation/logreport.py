@@ -544,7 +544,10 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
         lines += [f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
                   "instead: sitl-formation report COMM_RUN SENSOR_RUN", ""]
     lines += _check_against(run_dir, summary, t1)
-    written = ["summary.json", *sorted(p.name for p in out.glob("fig*.png"))]
+    from .figures import CONTROLS_DIR
+
+    written = ["summary.json", *sorted(p.name for p in out.glob("fig*.png")),
+               f"{CONTROLS_DIR}/ ({len(list((out / CONTROLS_DIR).glob('wingman*.png')))} wingmen)"]
     if t1 is not None:
         written += ["table1.md", "table1.json"]
     lines.append(f"written to {out}: {', '.join(written)}")

@@ -190,7 +190,12 @@ def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.F
                                                    tmp_path: Path) -> None:
     rec: FlightRecord = request.getfixturevalue(which)
     wingmen = [s for s, tr in sorted(rec.vehicles.items()) if tr.role == "wingman"]
+    (tmp_path / CONTROLS_DIR).mkdir()
+    (tmp_path / CONTROLS_DIR / "wingman99.png").write_bytes(b"an earlier flight's")
+    (tmp_path / CONTROLS_DIR / "notes.txt").write_text("the user's")
     files = write_figures(rec, tmp_path)
+    assert (tmp_path / CONTROLS_DIR / "notes.txt").exists()
+    (tmp_path / CONTROLS_DIR / "notes.txt").unlink()
     expected = [FIG1, FIG2, FIG3, FIG4, FIG5] + [control_figure_name(s) for s in wingmen]
     assert [str(p.relative_to(tmp_path)) for p in files] == expected
     assert sorted(p.name for p in (tmp_path / CONTROLS_DIR).iterdir()) == sorted(f"wingman{s}.png" for s in wingmen)
