@@ -39,7 +39,7 @@ MODE_COLOURS = {"comm": "#1a9850", "radar": "#f46d43", "lost": "#a50026", None: 
 MODE_LABELS = {"comm": "comm (link)", "radar": "radar", "lost": "lost", None: "no mode"}
 _EVENT_COLOURS = {"kill": "#d62728", "restore": "#2ca02c", "degrade": "#ff7f0e"}
 
-_PNG = {"compress_level": 1}
+_PNG = {"compress_level": 6}
 _DPI = 120
 
 
@@ -437,8 +437,8 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
         title.set_text(text)
         strip.draw_artist(title)
         path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(np.asarray(canvas.buffer_rgba())).save(path, dpi=(_DPI, _DPI),
-                                                               compress_level=_PNG["compress_level"])
+        rgb = Image.fromarray(np.asarray(canvas.buffer_rgba())).convert("RGB")  # opaque: no alpha to store
+        rgb.save(path, dpi=(_DPI, _DPI), compress_level=_PNG["compress_level"])
         out.append(path)
     plt.close(fig)
     return out
