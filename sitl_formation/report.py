@@ -1,23 +1,29 @@
-"""The paper's Table I and Figures 1-3 from flight data.
+"""The paper's Table I from flight summaries, the one naming of vehicles, and the entry to the figures.
 
 Table I compares a communication-based flight (the link kept for the whole
 flight) with a sensor-based one (the scenario's link failure) flown with the same
 seed: the ratio, sensor over communication, of the fleet's total closed-loop cost
-and of its total solver time. Over several seeds each ratio is given as a mean
-with a 95 % Student-t interval. The paper's values are 1.0328 and 1.1297.
+and of its total solver time. A flight gets a Table I only if a link failed (was
+killed) before its end (:func:`table1_unavailable` says why not). Over several
+seeds each ratio, a ratio of positive quantities, is given as a geometric mean
+with the exp of a 95 % Student-t interval on its logarithm, which is positive
+and never crosses zero. The paper's values are 1.0328 and 1.1297.
 
 Formatting functions are pure (``format_*``); figure writers take a record and a
-folder and import matplotlib only when called.
+folder and import matplotlib only when called (:mod:`sitl_formation.figures`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 PAPER_COST_RATIO = 1.0328
 PAPER_TIME_RATIO = 1.1297
@@ -27,18 +33,68 @@ FIG2 = "fig2_controls_wingman1.png"
 FIG3 = "fig3_controls_wingman2.png"
 
 
+def vehicle_name(sysid: int, role: str) -> str:
+    """The one name of a vehicle in every figure, table and text: its role and its MAVLink sysid.
+
+    ``vehicle_name(2, "wingman") == "wingman 2"`` is sysid 2, whatever its place in the formation (the
+    paper's "wingman 1" is the first wingman, sysid 2).
+    """
+    return f"{role} {sysid}"
+
+
+RATIO_METHOD = "log-t"
+RATIO_METHOD_TEXT = ("geometric mean over seeds, 95 % interval = exp of a Student-t interval on the log of the "
+                     "per-seed ratios")
+
+
 def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
-    """Mean and two-sided 95 % Student-t interval of per-seed ratios (interval None for one seed)."""
+    """Geometric mean and 95 % interval of per-seed ratios of positive quantities (interval None for one seed).
+
+    With ``l_i = log r_i`` (n seeds), mean ``m`` and sample standard deviation ``s``: ``mean = exp(m)``,
+    ``[ci95_low, ci95_high] = exp(m -+ t_{0.975, n-1} s / sqrt(n))``, positive whatever the spread.
+    ``method`` names this (:data:`RATIO_METHOD`); ``arithmetic_mean`` is the plain mean, for reference.
+    ValueError on an empty list or a ratio that is not positive and finite.
+    """
     a = np.asarray(values, dtype=float)
-    mean = float(np.mean(a))
+    if a.size == 0:
+        raise ValueError("ratio_stats: no ratios")
+    if not np.all(np.isfinite(a)) or np.any(a <= 0.0):
+        raise ValueError(f"ratio_stats: ratios must be positive and finite, got {[float(v) for v in a]}")
+    logs = np.log(a)
+    m = float(np.mean(logs))
+    lo: float | None
+    hi: float | None
     if a.size < 2:
         lo = hi = None
     else:
         from scipy.stats import t as student_t
 
-        half = float(student_t.ppf(0.975, a.size - 1) * np.std(a, ddof=1) / math.sqrt(a.size))
-        lo, hi = mean - half, mean + half
-    return {"mean": mean, "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a]}
+        half = float(student_t.ppf(0.975, a.size - 1) * np.std(logs, ddof=1) / math.sqrt(a.size))
+        lo, hi = math.exp(m - half), math.exp(m + half)
+    return {"mean": math.exp(m), "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a],
+            "method": RATIO_METHOD if a.size > 1 else "one seed", "arithmetic_mean": float(np.mean(a))}
+
+
+def table1_unavailable(scenario: Scenario, end_s: float,
+                       link_events: Iterable[tuple[float, str]] = ()) -> str | None:
+    """Why a flight of ``scenario`` that ended at ``end_s`` gets no Table I; None when it gets one.
+
+    Table I needs a link failure before the end: a kill (soft or hard, of any link) from the scenario's
+    faults or from ``link_events`` (``(t_s, action)``: the commands given at run time). Without one
+    the "sensor-based" flight was communication-based too, and its ratio to its twin would mean nothing.
+    """
+    events = [(f.at_s, f.action) for f in scenario.faults] + [(float(t), str(a)) for t, a in link_events]
+    kills = sorted(t for t, a in events if a.startswith("kill"))
+    if any(t < end_s for t in kills):
+        return None
+    if kills:
+        return (f"no Table I: the flight ends at {end_s:.1f} s, before its first link failure (kill at "
+                f"{kills[0]:.1f} s), so it has no sensor-based part to compare with its communication-based twin")
+    if events:
+        return ("no Table I: no link is killed during the flight (only degraded or restored), so it has no "
+                "sensor-based part to compare with its communication-based twin")
+    return ("no Table I: the scenario has no link failure (no kill in [[faults]]), so the flight has no "
+            "sensor-based part to compare with its communication-based twin")
 
 
 def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
@@ -84,12 +140,12 @@ def _fmt_ratio(r: dict[str, Any]) -> str:
 def format_table1(t: dict[str, Any]) -> str:
     """Table I as Markdown."""
     k = len(t["seeds"])
-    interval = "mean [95 % interval]" if k > 1 else "one seed"
+    interval = f"{RATIO_METHOD_TEXT}; shown as geometric mean [low, high]" if k > 1 else "one seed"
     lines = [
         f"# Table I: the performance comparison ({t['scenario']}, solver {t['solver']}, "
         f"{k} seed{'s' if k != 1 else ''}: {', '.join(str(s) for s in t['seeds'])})",
         "",
-        f"Ratios sensor-based / communication-based, {interval}; the paper's values beside.",
+        f"Ratios sensor-based / communication-based ({interval}); the paper's values beside.",
         "",
         "| | Communication-based | Sensor-based | Paper (sensor-based) |",
         "|---|---|---|---|",
@@ -105,74 +161,8 @@ def format_table1(t: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _kill_times(summary_events: Sequence[Any]) -> list[float]:
-    return [e.time_ms / 1000.0 for e in summary_events if e.action == "kill"]
-
-
-_MARGINS = {"left": 0.09, "right": 0.98, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
-"""Fixed figure margins: tight_layout measured every tick label again, a third of the figures' time."""
-
-
-_PNG = {"compress_level": 1}
-"""zlib level 1 for the PNGs: 0.35 -> 0.29 s for the three figures, for files 6-18 % larger than at level 6."""
-
-
 def write_figures(record: Any, out_dir: Path) -> list[Path]:
-    """Figures 1-3 of the paper for a flight record; returns the files written."""
-    import matplotlib
+    """Every figure of a flight record (:func:`sitl_formation.figures.write_all`); returns the files written."""
+    from .figures import write_all
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .metrics import formation_errors
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t = record.t_s
-    kills = _kill_times(record.link_events)
-    wingmen = [s for s in sorted(record.vehicles) if record.vehicles[s].role == "wingman"]
-    files = []
-
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for s in wingmen:
-        tr = record.vehicles[s]
-        lead = record.vehicles[tr.follows].x_true[: t.size, 2:4]
-        dist = np.linalg.norm(tr.x_true[: t.size, 2:4] - lead, axis=1)
-        (line,) = ax1.plot(t, dist, label=f"wingman {s}")
-        ax1.axhline(float(np.hypot(*tr.slot_m)), color=line.get_color(), ls=":", lw=0.8)
-        ax2.plot(t, formation_errors(record, s), label=f"wingman {s}")
-    for ax in (ax1, ax2):
-        for tk in kills:
-            ax.axvline(tk, color="k", ls="--", lw=0.8)
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right")
-    ax1.set_ylabel("distance to leader [m]")
-    ax2.set_ylabel("distance to slot [m]")
-    ax2.set_xlabel("time [s]")
-    ax1.set_title("Fig. 1: relative distance between the leader and wingmen (dotted: desired; dashed: link killed)",
-                  fontsize=9)
-    fig.subplots_adjust(**_MARGINS)
-    files.append(out_dir / FIG1)
-    fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
-    plt.close(fig)
-
-    umax = record.scenario.control.u_max_mps2
-    for name, s in zip((FIG2, FIG3), wingmen[:2]):
-        tr = record.vehicles[s]
-        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-        for j, (ax, label) in enumerate(zip(axes, ("u1 forward [m/s^2]", "u2 lateral [m/s^2]"))):
-            ax.plot(t, tr.u[:, j], lw=0.8)
-            ax.axhline(umax[j], color="r", ls=":", lw=0.8)
-            ax.axhline(-umax[j], color="r", ls=":", lw=0.8)
-            for tk in kills:
-                ax.axvline(tk, color="k", ls="--", lw=0.8)
-            ax.set_ylabel(label)
-            ax.grid(True, alpha=0.3)
-        axes[1].set_xlabel("time [s]")
-        num = wingmen.index(s) + 1
-        axes[0].set_title(f"Fig. {num + 1}: control input history of wingman {num} (sysid {s}; dotted: u_max)",
-                          fontsize=9)
-        fig.subplots_adjust(**_MARGINS)
-        files.append(out_dir / name)
-        fig.savefig(files[-1], dpi=110, pil_kwargs=_PNG)
-        plt.close(fig)
-    return files
+    return write_all(record, out_dir)
