@@ -104,6 +104,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation import __version__
+from sitl_formation.flightlog import global_position_frame
 from sitl_formation.messages.codec import (
     G_MPS2,
     Decoded,
@@ -240,8 +241,7 @@ def position_frames(
     u2 = float(report.u_plan[0, 1]) if report.u_plan.size else 0.0
     vx, vy = v * math.cos(psi), v * math.sin(psi)
     t = report.time_ms
-    h = home
-    gpi = enc.global_position(t, x, y, relative_alt_m, vx, vy, psi, h.lat_deg, h.lon_deg, h.alt_m)
+    gpi = global_position_frame(enc, report, home, relative_alt_m)  # the one the ground's tlog logs too
     yaw = math.remainder(psi, 2.0 * math.pi)
     yawspeed = u2 / v if v > 0.0 else 0.0
     att = enc.encode(mavlink2.MAVLink_attitude_message(t, math.atan(u2 / G_MPS2), 0.0, yaw, 0.0, 0.0, yawspeed))

@@ -6,9 +6,13 @@ carrying the runtime link faults from ``sitl-formation link`` (the scenario's
 schedule is applied by the vehicles themselves) and relaying every live vehicle's
 true state from its latest tick-done message (lockstep: of tick ``k - 1``), which
 is what the radars see. It records every telemetry frame and every vehicle's true
-state to ``flight.tlog``, link and mode events to ``events.jsonl``, and at the end
-writes ``summary.json`` (the same figures as ``simulate``'s), ``table1.md`` and the
-figures.
+state to ``flight.tlog``, with a GLOBAL_POSITION_INT of every report for the map
+(:func:`~sitl_formation.flightlog.global_position_frame`), link and mode events to
+``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
+``simulate``'s), ``table1.md`` and the figures. In lockstep the tlog's record
+stamps are sim time on the flight's start (see :mod:`sitl_formation.tlog`): a
+truth frame's is its tick's, a telemetry datagram's the sim time of the report in
+it; in real time they are the wall clock's.
 
 Relaying the truth costs each tick one hop through the ground, and saves every
 vehicle the tick-done messages of all its peers: with N vehicles, the sim plane
@@ -31,12 +35,20 @@ from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
-from sitl_formation.messages.codec import Decoder, Encoder
+from sitl_formation.flightlog import (
+    SIM_COMPID,
+    assemble_record,
+    finite as _finite,
+    global_position_frame,
+    position_encoder,
+    truth_values,
+    valid_done,
+)
+from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.record import FlightRecord, LinkEvent
-from sitl_formation.tlog import TlogWriter
+from sitl_formation.tlog import TlogWriter, sim_epoch_us, sim_stamp_us
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
 
 from .gcs import GcsBridge
@@ -98,6 +110,11 @@ class GroundProcess:
         self.events_f: Any = None
         self.tlog_lock = threading.Lock()
         self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
+        self.position_enc = {s: position_encoder(s, cfg.key) for s in self.ids}
+        # the flight's wall-clock start (ms), set at the start event; in lockstep the tlog's stamps are it + sim time
+        self.epoch_us: int | None = None
+        self.sim_stamps = cfg.clock == "lockstep"
+        self.issued_ms = 0  # the sim time of the latest tick issued
         self.tlm_frames: dict[int, int] = {}
         self._frames: list[bytes] = []  # the frames of the telemetry message being taken, to log
         self.lost: set[int] = set()
@@ -179,13 +196,38 @@ class GroundProcess:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
             items = self.tlm_decoder.feed(data)  # every frame that passes its checks is kept by _log_frame
             if self.tlog is not None:  # and written here, the datagram's frames in one write (and syscall)
-                self.tlog.write_many(self._frames)
+                t_ms = self._log_positions(items)
+                self.tlog.write_many(self._frames, self._stamp(self.issued_ms if t_ms is None else t_ms))
             self._frames = []
             rejected: dict[tuple[str, int | None], int] = {key: n for key, n in self.tlm_decoder.rejected.items()}
             if self.gcs is not None:
                 self.gcs.on_telemetry(items)
         self.sup.on_telemetry(items, time.monotonic())
         self.sup.on_rejected(rejected)
+
+    def _log_positions(self, items: list[Any]) -> int | None:
+        """Queue a GLOBAL_POSITION_INT of each scenario vehicle's report among ``items`` (with ``tlog_lock``
+        held); the latest sim time of those reports, None if there is none."""
+        t_ms: int | None = None
+        for item in items:
+            if not isinstance(item, ReportDecoded) or item.report.sysid not in self.position_enc:
+                continue
+            r = item.report
+            try:
+                frame = global_position_frame(self.position_enc[r.sysid], r, self.sc.home)
+            except ValueError:  # values no frame can carry: the decoder delivers none such
+                continue
+            self._frames.append(frame)
+            self.tlm_frames[r.sysid] = self.tlm_frames.get(r.sysid, 0) + 1
+            t_ms = r.time_ms if t_ms is None else max(t_ms, r.time_ms)
+        return t_ms
+
+    def _stamp(self, t_ms: int) -> int | None:
+        """The tlog stamp of what happened at sim time ``t_ms``: lockstep, the epoch plus it; else None
+        (the wall clock's, when it is written)."""
+        if self.sim_stamps and self.epoch_us is not None:
+            return sim_stamp_us(self.epoch_us, t_ms)
+        return None
 
     def _log_frame(self, frame: bytes) -> None:
         if self.tlog is not None:
@@ -231,7 +273,7 @@ class GroundProcess:
         frame = self.truth_enc[sysid].truth(k * self.tick_ms, truth_values(msg))
         with self.tlog_lock:
             if self.tlog is not None:
-                self.tlog.write(frame)
+                self.tlog.write(frame, self._stamp(k * self.tick_ms))
 
     # --- the flight ---------------------------------------------------------------------------------
     def _wait_ready(self) -> bool:
@@ -366,6 +408,7 @@ class GroundProcess:
             if self.stop.is_set() or k == self.n:
                 break
             t_ms = k * self.tick_ms
+            self.issued_ms = t_ms
             for e in self.sup.advance(t_ms, time.monotonic()):
                 self.event(e.pop("event"), **e)
             live = [s for s in self.ids if s not in self.lost]
@@ -459,8 +502,10 @@ class GroundProcess:
             elif not self._wait_ready():
                 return 3
             else:
+                self.epoch_us = sim_epoch_us(time.time())
                 self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
                            pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
+                           tlog_stamps="sim" if self.sim_stamps else "wall", tlog_epoch_us=self.epoch_us,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             gc.freeze()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
@@ -510,7 +555,7 @@ class GroundProcess:
         if self.cfg.twin and self.sc.faults and not self.cfg.attach:  # the communication-based twin, in process, with its own log
             twin_record, twin = fly(comm_twin(self.sc), self.cfg.solver)
             write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
-                             twin_record.solver)
+                             twin_record.solver, epoch_us=self.epoch_us)  # on the flight's time axis
         write_run_folder(self.cfg.out, record, summary, twin)
 
 

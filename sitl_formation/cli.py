@@ -150,17 +150,34 @@ def format_flight(summary: dict[str, Any]) -> str:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    import time
+
     from .experiment import comm_twin, fly, write_run_folder
+    from .logreport import TWIN, write_flight_log
+    from .procs import overrides_from_args
+    from .scenario import scenario_text
+    from .tlog import sim_epoch_us
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
+    text = scenario_text(args.scenario)[0]  # for events.jsonl, as run's ground logs it: report rebuilds from it
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
+    epoch_us = sim_epoch_us(time.time())  # the logs' stamps: the flight's start plus sim time
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)
-    twin = None
+    twin = twin_record = None
     if sc.faults and not args.no_twin:
         with _progress(not args.no_progress, "communication-based twin") as prog:
-            _, twin = fly(comm_twin(sc), args.solver, prog)
+            twin_record, twin = fly(comm_twin(sc), args.solver, prog)
     t1 = write_run_folder(out, record, summary, twin)
+    write_flight_log(record, out, text, overrides_from_args(args), record.solver, epoch_us=epoch_us)
+    if twin_record is not None:
+        write_flight_log(twin_record, out / TWIN, text, overrides_from_args(args), twin_record.solver,
+                         epoch_us=epoch_us)
+    else:  # a twin's log left by an earlier flight into this folder is not this flight's
+        for name in ("flight.tlog", "events.jsonl"):
+            (out / TWIN / name).unlink(missing_ok=True)
+        if (out / TWIN).is_dir() and not any((out / TWIN).iterdir()):
+            (out / TWIN).rmdir()
     print(format_flight(summary))
     if t1 is not None:
         from .report import format_table1

@@ -1,10 +1,15 @@
-"""What a flight log holds beyond telemetry: the simulator's true-state frames.
+"""What a flight log holds beyond the vehicles' own telemetry: true states, and positions on the map.
 
 The ground writes, for every vehicle and tick, one frame from the simulator
 component (:data:`SIM_COMPID`) with the vehicle's sysid: a DEBUG_FLOAT_ARRAY
 "truth" (:meth:`~sitl_formation.messages.codec.Encoder.truth`) whose float64
 values are :data:`TRUTH_FIELDS`, in that order. With them and ``events.jsonl``
 a flight's summary, Table I and figures can be rebuilt from the log alone.
+For every report a vehicle sends it also logs a GLOBAL_POSITION_INT of it
+(:func:`global_position_frame`, the one the GCS bridge sends ground stations),
+as from the vehicle's autopilot (component 1) on a signing link of the
+ground's own (:func:`position_encoder`), so that MAVLink tools (MAVExplorer's
+map, mavlogdump) see every vehicle where it flew, about the scenario's home.
 """
 
 from __future__ import annotations
@@ -15,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from .messages.types import ModeChange
-from .scenario import Scenario
+from .messages.codec import Encoder
+from .messages.types import ModeChange, PeerReport
+from .scenario import Home, Scenario
 from .record import FlightRecord, LinkEvent, VehicleTrace
 
 SIM_COMPID = 200
@@ -35,6 +41,28 @@ TRUTH_FIELDS = (
     "V_est", "psi_est", "x_est", "y_est",  # the brain's own estimate
     "solve_time_s", "iterations", "delivered", "mode",  # solver effort, v2v reports delivered, MODE_CODES
 )
+
+
+AUTOPILOT_COMPID = 1
+"""Component id of a vehicle's own frames (its autopilot), and of the positions logged for it."""
+POSITION_LINK_OFFSET = 128
+"""The signing link of the positions logged for vehicle ``s`` is ``(s + POSITION_LINK_OFFSET) % 256``: never
+the vehicle's own (``s % 256``), so the two streams keep their own replay counters."""
+
+
+def position_encoder(sysid: int, key: bytes | None) -> Encoder:
+    """The encoder of the GLOBAL_POSITION_INT frames logged for vehicle ``sysid`` (signed with ``key``)."""
+    return Encoder(sysid, AUTOPILOT_COMPID, key, link_id=(sysid + POSITION_LINK_OFFSET) % 256)
+
+
+def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, relative_alt_m: float = 0.0) -> bytes:
+    """GLOBAL_POSITION_INT of a vehicle's ``report`` (its own estimate ``x = [V, psi, x north, y east]``,
+    metres from ``home``), georeferenced by :func:`~sitl_formation.messages.codec.local_to_global`, at the
+    report's sim time, ``relative_alt_m`` above home; vx, vy = V cos psi, V sin psi. ValueError for values
+    a frame cannot carry (non-finite: a decoder never delivers such a report)."""
+    v, psi, x, y = (float(c) for c in report.x)
+    return encoder.global_position(report.time_ms, x, y, relative_alt_m, v * math.cos(psi), v * math.sin(psi), psi,
+                                   home.lat_deg, home.lon_deg, home.alt_m)
 
 
 INT_MAX = 2**53

@@ -31,9 +31,13 @@ exactly. Values travel as hi/lo float32 pairs, so rebuilt floats equal the
 ground's to about 1e-14 relative; integers (ticks, iterations, delivered
 reports, modes) are exact.
 
-:func:`write_flight_log` writes such a log for an in-process record (the
-communication-based twin), with synthetic stamps, so that the same reader gives
-that record back.
+:func:`write_flight_log` writes such a log for an in-process record (``simulate``'s
+flight and its twin, the ground's communication-based twin): the truth frames, the
+telemetry the vehicles would have sent (their reports' LOCAL_POSITION_NED and
+ATTITUDE, HEARTBEAT at 1 Hz, STATUSTEXT on a mode change; not the plan, which a
+record does not keep) and the ground's GLOBAL_POSITION_INT of each report, on
+sim-time stamps, so that the same reader gives that record back and MAVLink
+tools read it as they read a lockstep run's.
 """
 
 from __future__ import annotations
@@ -48,11 +52,21 @@ from typing import Any
 import numpy as np
 
 from .errors import ScenarioError
-from .flightlog import SIM_COMPID, TRUTH_FIELDS, assemble_record, truth_values
+from .flightlog import (
+    AUTOPILOT_COMPID,
+    MODE_CODES,
+    SIM_COMPID,
+    TRUTH_FIELDS,
+    assemble_record,
+    global_position_frame,
+    position_encoder,
+    truth_values,
+)
 from .messages.codec import Decoder, Encoder, TruthDecoded
+from .messages.types import ModeChange, PeerReport
 from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent
-from .tlog import TlogWriter, read_tlog
+from .tlog import TlogWriter, read_tlog, sim_stamp_us, split_frames
 
 TLOG = "flight.tlog"
 EVENTS = "events.jsonl"
@@ -60,7 +74,8 @@ TWIN = "twin"
 REPORT = "report"
 
 SYNTHETIC_EPOCH_US = 946_684_800_000_000
-"""Stamps of a log written by :func:`write_flight_log`: 2000-01-01T00:00:00Z plus sim time."""
+"""The default epoch of a log written by :func:`write_flight_log` (2000-01-01T00:00:00Z): its stamps are
+the epoch plus sim time. ``simulate`` and the ground give the flight's own start instead."""
 
 NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor")
 """Summary keys the ground writes that a ground log cannot supply."""
@@ -325,17 +340,24 @@ def write_flight_log(
     overrides: Mapping[str, Any],
     solver: str,
     clock: str = "simulate",
+    *,
+    epoch_us: int | None = None,
 ) -> None:
-    """Write ``out_dir/flight.tlog`` (truth frames only) and ``out_dir/events.jsonl`` for an in-process record.
+    """Write ``out_dir/flight.tlog`` and ``out_dir/events.jsonl`` for an in-process record.
 
-    Stamps are synthetic (:data:`SYNTHETIC_EPOCH_US` plus sim time); events are in
-    the ground's format (start, link, mode, end), the end event also carrying the
-    record's ``wall_time_s`` and ``v2v`` counts. Existing files are replaced.
-    ``record_from_log(out_dir)`` gives the record back (floats to ~1e-14 relative;
-    a scenario fault off the tick grid comes back at its own time, the ground's
-    convention, rather than at the tick ``simulate`` applied it). ValueError if
-    ``scenario_toml`` and ``overrides`` (with the record's faults) do not give the
-    record's scenario, or ``solver`` is not the record's.
+    The tlog holds, per tick and vehicle (in sysid order), the truth frame, then
+    what the vehicle would have sent on telemetry (:func:`telemetry_frames`),
+    then the ground's GLOBAL_POSITION_INT of its report, all stamped
+    ``epoch_us`` (default :data:`SYNTHETIC_EPOCH_US`; ``simulate`` gives the
+    flight's wall-clock start, :func:`~sitl_formation.tlog.sim_epoch_us`) plus
+    the tick's sim time, unsigned. Events are in the ground's format (start,
+    link, mode, end; wall times on the same epoch), the end event also carrying
+    the record's ``wall_time_s`` and ``v2v`` counts. Existing files are
+    replaced. ``record_from_log(out_dir)`` gives the record back (floats to
+    ~1e-14 relative; a scenario fault off the tick grid comes back at its own
+    time, the ground's convention, rather than at the tick ``simulate`` applied
+    it). ValueError if ``scenario_toml`` and ``overrides`` (with the record's
+    faults) do not give the record's scenario, or ``solver`` is not the record's.
     """
     sc = record.scenario
     if solver != record.solver:
@@ -343,13 +365,14 @@ def write_flight_log(
     ov = _overrides_for(sc, scenario_toml, overrides)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    epoch = SYNTHETIC_EPOCH_US if epoch_us is None else int(epoch_us)
     tick_ms = int(round(sc.ts_s * 1000.0))
     n = record.t_s.size
-    epoch_s = SYNTHETIC_EPOCH_US / 1e6
+    epoch_s = epoch / 1e6
     lines: list[dict[str, Any]] = [{
         "event": "start", "wall_time": epoch_s, "clock": clock, "transport": "memory",
-        "vehicles": [v.sysid for v in sc.vehicles], "solver": solver, "scenario_source": sc.source,
-        "scenario_toml": scenario_toml, "overrides": ov,
+        "vehicles": [v.sysid for v in sc.vehicles], "solver": solver, "tlog_stamps": "sim", "tlog_epoch_us": epoch,
+        "scenario_source": sc.source, "scenario_toml": scenario_toml, "overrides": ov,
     }]
     for f in sc.faults:
         lines.append({"event": "link", "wall_time": epoch_s, "t_s": f.at_s, "source": "scenario", "action": f.action,
@@ -378,20 +401,48 @@ def write_flight_log(
 
     for name in (TLOG, EVENTS):
         (out_dir / name).unlink(missing_ok=True)
-    encoders = {s: Encoder(s, SIM_COMPID, None, link_id=s % 256) for s in record.vehicles}
+    ids = sorted(record.vehicles)
+    truth_enc = {s: Encoder(s, SIM_COMPID, None, link_id=s % 256) for s in ids}
+    tlm_enc = {s: Encoder(s, AUTOPILOT_COMPID, None, link_id=s % 256) for s in ids}  # as the vehicle's own
+    pos_enc = {s: position_encoder(s, None) for s in ids}
+    changes: dict[tuple[int, int], list[ModeChange]] = {}
+    for s in ids:
+        for c in record.vehicles[s].mode_changes:
+            changes.setdefault((s, c.time_ms), []).append(c)
+    beat_every = max(1, int(round(1.0 / sc.ts_s)))
     with TlogWriter(out_dir / TLOG) as w:
         for k in range(n):
-            for s in sorted(record.vehicles):
+            t_ms = k * tick_ms
+            frames: list[bytes] = []
+            for s in ids:
                 tr = record.vehicles[s]
                 if k >= tr.x_est.shape[0]:
                     continue
                 done = {"k": k, "x": tr.x_true[k], "x_next": tr.x_true[k + 1], "u": tr.u[k], "u_solver": tr.u_solver[k],
                         "x_est": tr.x_est[k], "solve_time_s": tr.solve_time_s[k], "iterations": tr.iterations[k],
                         "delivered": tr.delivered[k], "mode": tr.mode[k]}
-                w.write(encoders[s].truth(k * tick_ms, truth_values(done)), SYNTHETIC_EPOCH_US + k * tick_ms * 1000)
+                frames.append(truth_enc[s].truth(t_ms, truth_values(done)))
+                report = PeerReport.make(s, t_ms, tr.x_est[k], tr.u_solver[k : k + 1])
+                mode = MODE_CODES.get(tr.mode[k], 0) if k % beat_every == 0 else None
+                frames += telemetry_frames(tlm_enc[s], report, mode, changes.get((s, t_ms), ()))
+                frames.append(global_position_frame(pos_enc[s], report, sc.home))
+            w.write_many(frames, sim_stamp_us(epoch, t_ms))
     with open(out_dir / EVENTS, "w", encoding="utf-8") as fh:
         for ev in lines:
             fh.write(json.dumps(ev) + "\n")
+
+
+def telemetry_frames(encoder: Encoder, report: PeerReport, heartbeat_mode: int | None,
+                     mode_changes: Sequence[ModeChange] = ()) -> list[bytes]:
+    """What a vehicle sends on telemetry in a tick (``vehicles/process.py``), without the plan: its
+    report's LOCAL_POSITION_NED and ATTITUDE, a HEARTBEAT in mode ``heartbeat_mode`` (None: not in
+    this tick; the vehicles beat at 1 Hz of sim time), a STATUSTEXT per mode change. ``report.u_plan``
+    needs only its first input (the ATTITUDE's bank)."""
+    frames = split_frames(encoder.report(report))[:2]  # LOCAL_POSITION_NED, ATTITUDE; then the plan's parts
+    if heartbeat_mode is not None:
+        frames.append(encoder.heartbeat(heartbeat_mode))
+    frames += [encoder.statustext(c.text()) for c in mode_changes]
+    return frames
 
 
 # --------------------------------------------------------------------------- the report
@@ -581,5 +632,5 @@ def report(run_dirs: Sequence[Path], out: Path | None = None) -> str:
 
 __all__ = [
     "FlightLog", "LogError", "NOT_REBUILT", "format_side_by_side", "format_vehicles", "read_flight_log",
-    "record_from_log", "report", "summary_from_log", "write_flight_log",
+    "record_from_log", "report", "summary_from_log", "telemetry_frames", "write_flight_log",
 ]

@@ -1,11 +1,26 @@
 """The standard MAVLink telemetry log (``.tlog``): every record is an 8-byte
 big-endian Unix timestamp in microseconds, then one raw MAVLink frame.
 
-pymavlink's ``mavlogdump.py``, MAVProxy and QGroundControl read it. (Readers take
-the low 2 bits of the stamp as a link number; we leave them as the clock gives
-them.) The writer flushes every record to the operating system, so a crash of
-the writing process loses nothing already written, and ``fsync``s at least once
-a second (and on close), so a crash of the machine loses at most a second.
+pymavlink's ``mavlogdump.py``, MAVExplorer, MAVProxy and QGroundControl read it,
+and draw their time axes from the record stamps. What a stamp means depends on
+the clock the flight flew on:
+
+* real time: the wall clock when the frame was logged (readers take the low 2
+  bits as a link number; we leave them as the clock gives them);
+* lockstep and ``simulate`` (faster than real time): sim time on a fixed epoch,
+  ``stamp = epoch + t`` (:func:`sim_stamp_us`), where the epoch is the flight's
+  wall-clock start floored to the millisecond (:func:`sim_epoch_us`), so stamps
+  are still plausible Unix times, sim time ``t`` maps to ``start + t``, and 30 s
+  of flight span 30 s of graph however fast it flew. Every stamp is then a
+  multiple of 1000 us: link number 0. Records stay in the order they were
+  logged, so frames logged late (another plane, another vehicle) may carry a
+  stamp a tick earlier than the record before them. The run's ``events.jsonl``
+  start event says which (``tlog_stamps``: ``"sim"`` or ``"wall"``) and gives
+  ``tlog_epoch_us``.
+
+The writer flushes every record to the operating system, so a crash of the
+writing process loses nothing already written, and ``fsync``s at least once a
+second (and on close), so a crash of the machine loses at most a second.
 """
 
 from __future__ import annotations
@@ -18,6 +33,17 @@ from pathlib import Path
 from types import TracebackType
 
 _STAMP = struct.Struct(">Q")
+
+
+def sim_epoch_us(wall_s: float) -> int:
+    """The epoch of a sim-time tlog: the wall-clock time ``wall_s`` (Unix seconds, the flight's start)
+    floored to whole milliseconds, in microseconds."""
+    return int(wall_s * 1000.0) * 1000
+
+
+def sim_stamp_us(epoch_us: int, time_ms: int) -> int:
+    """The record stamp of what happened at sim time ``time_ms`` in a flight whose tlog epoch is ``epoch_us``."""
+    return epoch_us + time_ms * 1000
 
 
 class TlogWriter:
@@ -81,17 +107,34 @@ def read_tlog(path: Path) -> Iterator[tuple[int, bytes]]:
     while i + 8 + 3 <= len(data):
         (us,) = _STAMP.unpack_from(data, i)
         j = i + 8
-        magic, plen = data[j], data[j + 1]
-        if magic == 0xFD:
-            if j + 3 > len(data):
-                return
-            signed = data[j + 2] & 0x01
-            n = 10 + plen + 2 + (13 if signed else 0)
-        elif magic == 0xFE:
-            n = 6 + plen + 2
-        else:
-            raise ValueError(f"{path}: byte {j}: not a MAVLink frame (magic 0x{magic:02x})")
+        n = _frame_length(data, j)
+        if n is None:
+            raise ValueError(f"{path}: byte {j}: not a MAVLink frame (magic 0x{data[j]:02x})")
         if j + n > len(data):
             return
         yield us, data[j : j + n]
         i = j + n
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """The MAVLink frames of a buffer of whole frames back to back (one datagram); ValueError otherwise."""
+    out = []
+    i = 0
+    while i < len(data):
+        n = _frame_length(data, i) if i + 3 <= len(data) else None
+        if n is None or i + n > len(data):
+            raise ValueError(f"byte {i}: not a whole MAVLink frame")
+        out.append(data[i : i + n])
+        i += n
+    return out
+
+
+def _frame_length(data: bytes, j: int) -> int | None:
+    """The length of the MAVLink 2 (magic 0xFD) or 1 (0xFE) frame at ``data[j]`` (3 bytes at least there),
+    from its header; None if no frame starts there."""
+    magic, plen = data[j], data[j + 1]
+    if magic == 0xFD:
+        return 10 + plen + 2 + (13 if data[j + 2] & 0x01 else 0)
+    if magic == 0xFE:
+        return 6 + plen + 2
+    return None
