@@ -22,6 +22,7 @@ import pytest
 
 from sitl_formation import cli
 from sitl_formation.experiment import comm_twin
+from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.logreport import (
     EVENTS,
     SYNTHETIC_EPOCH_US,
@@ -39,6 +40,7 @@ from sitl_formation.simulate import FlightRecord, simulate
 from sitl_formation.tlog import read_tlog
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"
+EPOCH_US = 1_797_778_011_147_000  # a flight's start, as simulate and the ground take it (whole ms)
 TIMEOUT_S = 120
 REL = 1e-9
 
@@ -151,11 +153,104 @@ def test_write_flight_log_refuses_a_log_that_would_not_rebuild(flights: dict[str
         write_flight_log(rec, tmp_path, flights["toml"], {}, "costate")
 
 
-def test_synthetic_stamps(flights: dict[str, Any], tmp_path: Path) -> None:
-    run = make_run(flights, tmp_path, twin=False)
-    stamps = [us for us, _ in read_tlog(run / TLOG)]
-    assert len(stamps) == 3 * flights["sc"].n_steps
-    assert stamps[0] == SYNTHETIC_EPOCH_US and stamps[-1] == SYNTHETIC_EPOCH_US + (flights["sc"].n_steps - 1) * 100_000
+def test_written_log_stamps_are_the_epoch_plus_sim_time(flights: dict[str, Any], tmp_path: Path) -> None:
+    from sitl_formation.messages.codec import Decoder, TruthDecoded
+
+    n = flights["sc"].n_steps
+    for epoch, run in ((SYNTHETIC_EPOCH_US, make_run(flights, tmp_path, twin=False)), (EPOCH_US, tmp_path / "e")):
+        if epoch == EPOCH_US:
+            write_flight_log(flights["rec"], run, flights["toml"], {}, flights["rec"].solver, epoch_us=EPOCH_US)
+        records = list(read_tlog(run / TLOG))
+        truth = [(us, d) for us, f in records if f[6] == 200 for d in Decoder(key=None).feed(f)]
+        assert len(truth) == 3 * n and all(isinstance(d, TruthDecoded) for _, d in truth)
+        assert all(us == epoch + d.time_ms * 1000 for us, d in truth)
+        assert records[0][0] == epoch and records[-1][0] == epoch + (n - 1) * 100_000
+        start = json.loads((run / EVENTS).read_text().splitlines()[0])
+        assert (start["tlog_stamps"], start["tlog_epoch_us"]) == ("sim", epoch)
+
+
+def _read_mavutil(path: Path, monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every message of a tlog as MAVExplorer reads it (pymavlink's mavutil), with ``_timestamp``."""
+    for name in ("MAVLINK20", "MAVLINK_DIALECT"):  # mavutil sets them: restored after the test
+        monkeypatch.setenv(name, os.environ.get(name, ""))
+        if not os.environ[name]:
+            monkeypatch.delenv(name)
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    try:
+        while (m := log.recv_match()) is not None:
+            out.append(m)
+    finally:
+        log.close()
+    return out
+
+
+def assert_positions_on_the_map(msgs: list[Any], sc: Any, epoch_us: int) -> None:
+    """GLOBAL_POSITION_INT from every vehicle (component 1) every tick, near home and moving, on sim-time stamps."""
+    from sitl_formation.messages.codec import global_to_local
+
+    assert not [m for m in msgs if m.get_type() == "BAD_DATA"]
+    n = sc.n_steps
+    for v in sc.vehicles:
+        gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == v.sysid]
+        assert [m.time_boot_ms for m in gpi] == [k * 100 for k in range(n)], v.sysid
+        assert all(m.get_srcComponent() == 1 for m in gpi)
+        assert all(m._timestamp == pytest.approx((epoch_us + m.time_boot_ms * 1000) / 1e6, abs=1e-6) for m in gpi)
+        local = np.array([global_to_local(m.lat / 1e7, m.lon / 1e7, sc.home.lat_deg, sc.home.lon_deg) for m in gpi])
+        assert np.hypot(local[:, 0], local[:, 1]).max() < 2_000.0  # 24 s at 25 m/s from within 100 m of home
+        assert np.hypot(*(local[-1] - local[0])) > 10.0 * sc.duration_s  # and it moved (at 15 m/s or more)
+        assert all(m.alt == round(sc.home.alt_m * 1000) and m.relative_alt == 0 for m in gpi)
+        # each one is where the vehicle's own LOCAL_POSITION_NED of that tick says it is
+        lpn = {m.time_boot_ms: m for m in msgs if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == v.sysid}
+        for m, (north, east) in zip(gpi, local):
+            assert abs(north - lpn[m.time_boot_ms].x) < 0.02 and abs(east - lpn[m.time_boot_ms].y) < 0.02
+
+
+def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    sc, rec = flights["sc"], flights["rec"]
+    write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
+    msgs = _read_mavutil(tmp_path / TLOG, monkeypatch)
+    assert_positions_on_the_map(msgs, sc, EPOCH_US)
+    span = msgs[-1]._timestamp - msgs[0]._timestamp
+    assert abs(span - sc.duration_s) <= sc.ts_s + 1e-6  # the time axis is the flight's
+    n = sc.n_steps
+    for s, tr in rec.vehicles.items():
+        mine = [m for m in msgs if m.get_srcSystem() == s and m.get_srcComponent() == 1]
+        kinds = [m.get_type() for m in mine]
+        assert kinds.count("LOCAL_POSITION_NED") == n and kinds.count("ATTITUDE") == n
+        assert kinds.count("DEBUG_FLOAT_ARRAY") == 0  # the plan is not in a record
+        beats = [m for m in mine if m.get_type() == "HEARTBEAT"]
+        assert len(beats) == n // 10  # 1 Hz of sim time
+        assert [b.custom_mode for b in beats] == [MODE_CODES[tr.mode[k]] for k in range(0, n, 10)]
+        texts = [m.text for m in mine if m.get_type() == "STATUSTEXT"]
+        assert texts == [c.text() for c in tr.mode_changes] and (s == 1) == (not texts)
+        lpn = [m for m in mine if m.get_type() == "LOCAL_POSITION_NED"]
+        np.testing.assert_allclose([(m.x, m.y) for m in lpn], tr.x_est[:, 2:4], rtol=1e-6)
+
+
+def test_mavlogdump_reads_a_written_log(flights: dict[str, Any], tmp_path: Path) -> None:
+    rec = flights["rec"]
+    write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    cmd = [sys.executable, str(tool)] if tool.exists() else ["mavlogdump.py"]
+    r = subprocess.run([*cmd, "--format", "json", "--show-source", "--types", "GLOBAL_POSITION_INT,HEARTBEAT,DEBUG_FLOAT_ARRAY",
+                        str(tmp_path / TLOG)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    counts: dict[tuple[int, int, str], int] = {}
+    stamps = []
+    for line in r.stdout.splitlines():
+        meta = json.loads(line)["meta"]
+        key = (meta["srcSystem"], meta["srcComponent"], meta["type"])
+        counts[key] = counts.get(key, 0) + 1
+        stamps.append(meta["timestamp"])
+    n = flights["sc"].n_steps
+    assert counts == {k: v for s in (1, 2, 3) for k, v in (
+        ((s, 1, "GLOBAL_POSITION_INT"), n), ((s, 1, "HEARTBEAT"), n // 10), ((s, 200, "DEBUG_FLOAT_ARRAY"), n))}
+    assert min(stamps) == pytest.approx(EPOCH_US / 1e6, abs=1e-6)
+    assert max(stamps) == pytest.approx(EPOCH_US / 1e6 + (n - 1) * 0.1, abs=1e-6)
 
 
 # --------------------------------------------------------------------------- damaged and partial logs
@@ -164,7 +259,12 @@ def test_synthetic_stamps(flights: dict[str, Any], tmp_path: Path) -> None:
 def test_truncated_tlog_reads_what_is_whole(flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
     data = (run / TLOG).read_bytes()
-    (run / TLOG).write_bytes(data[:-7])  # the writer died inside the last record
+    ends, at = [], 0
+    for _, f in read_tlog(run / TLOG):
+        at += 8 + len(f)
+        ends.append((at, f[6]))
+    last_truth = max(end for end, compid in ends if compid == 200)
+    (run / TLOG).write_bytes(data[: last_truth - 7])  # the writer died inside the last truth record
     n = flights["sc"].n_steps
     back = record_from_log(run)
     assert back.t_s.size == n - 1  # the last tick's last vehicle is cut: the common ticks are one fewer
@@ -379,8 +479,10 @@ def test_cli_bad_second_run(flights: dict[str, Any], tmp_path: Path, capsys: pyt
 # --------------------------------------------------------------------------- a real run
 
 
-def test_report_of_a_real_run_over_udp(tmp_path: Path) -> None:
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def real_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run folder of a real lockstep ``sitl-formation run`` of short.toml over UDP."""
+    out = tmp_path_factory.mktemp("real") / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "sitl_formation", "run", str(SHORT), "--transport", "udp", "--no-progress",
          "--out", str(out)],
@@ -394,6 +496,11 @@ def test_report_of_a_real_run_over_udp(tmp_path: Path) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == 0, log
+    return out
+
+
+def test_report_of_a_real_run_over_udp(real_run: Path) -> None:
+    out = real_run
     own = json.loads((out / "summary.json").read_text())
     rebuilt = summarize(record_from_log(out))
     assert math.isclose(rebuilt["total_cost"], own["total_cost"], rel_tol=REL)
@@ -418,3 +525,57 @@ def test_report_of_a_real_run_over_udp(tmp_path: Path) -> None:
     if (out / "twin").exists():  # once the ground writes its twin's log, Table I is rebuilt and checked too
         assert "check: Table I agrees with the run's table1.json" in text
         assert (out / "report" / "table1.md").read_text() == (out / "table1.md").read_text()
+
+
+def test_a_lockstep_runs_tlog_is_on_sim_time_with_every_vehicle_on_the_map(
+        real_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    events = [json.loads(line) for line in (real_run / EVENTS).read_text().splitlines()]
+    start, end = events[0], events[-1]
+    assert start["event"] == "start" and start["clock"] == "lockstep" and start["tlog_stamps"] == "sim"
+    epoch = start["tlog_epoch_us"]
+    assert epoch % 1000 == 0 and abs(epoch / 1e6 - start["wall_time"]) < 1.0  # the flight's start, to the ms
+    sc = load_scenario(SHORT)
+    msgs = _read_mavutil(real_run / TLOG, monkeypatch)
+    assert_positions_on_the_map(msgs, sc, epoch)
+    # every record is on the tick grid of sim time from the epoch: the time axis is the flight's, not the wall's
+    stamps = [us for us, _ in read_tlog(real_run / TLOG)]
+    assert all((us - epoch) % 100_000 == 0 and 0 <= us - epoch < sc.n_steps * 100_000 for us in stamps)
+    span = msgs[-1]._timestamp - msgs[0]._timestamp
+    assert abs(span - sc.duration_s) <= sc.ts_s + 1e-6, span
+    assert max(m._timestamp for m in msgs) - min(m._timestamp for m in msgs) == pytest.approx(span, abs=1e-6)
+    print(f"\nlockstep run: tlog spans {span:.1f} s of sim time; the flight took "
+          f"{end['wall_time'] - start['wall_time']:.1f} s of wall time")
+    # the twin's log shares the flight's time axis
+    twin_start = json.loads((real_run / "twin" / EVENTS).read_text().splitlines()[0])
+    assert twin_start["tlog_epoch_us"] == epoch
+    assert next(read_tlog(real_run / "twin" / TLOG))[0] == epoch
+
+
+def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
+        flights: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sim"
+    assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--out", str(out)]) == 0
+    capsys.readouterr()
+    for name in (TLOG, EVENTS, f"twin/{TLOG}", f"twin/{EVENTS}", "summary.json", "table1.json"):
+        assert (out / name).is_file(), name
+    text = report([out])
+    assert "check: agrees with the run's summary.json" in text, text
+    assert "check: Table I agrees with the run's table1.json" in text, text
+    own = json.loads((out / "summary.json").read_text())
+    rebuilt = summary_from_log(out)
+    assert rebuilt["clock"] == "simulate" and rebuilt["completed"] is True
+    assert set(own) - set(rebuilt) == set()  # the log gives back every figure simulate's summary has
+    assert_close(own, {k: rebuilt[k] for k in own}, skip=("messages",))
+    assert rebuilt["messages"]["v2v"] == own["messages"]["v2v"]
+    sc = load_scenario(SHORT, overrides={"duration_s": 12.0})
+    start = json.loads((out / EVENTS).read_text().splitlines()[0])
+    assert start["overrides"] == {"duration_s": 12.0}
+    assert_positions_on_the_map(_read_mavutil(out / TLOG, monkeypatch), sc, start["tlog_epoch_us"])
+    # flown again into the same folder without its twin: the earlier twin's log is not taken for this one's
+    assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-twin", "--seed", "4",
+                     "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert not (out / "twin").exists()
+    text = report([out])
+    assert "no Table I" in text and "seed 4" in text
