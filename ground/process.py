@@ -48,7 +48,7 @@ from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.procs import BusSpec, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.record import FlightRecord, LinkEvent
-from sitl_formation.tlog import TlogWriter, sim_epoch_us, sim_stamp_us
+from sitl_formation.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
 
 from .gcs import GcsBridge
@@ -557,6 +557,11 @@ class GroundProcess:
             write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
                              twin_record.solver, epoch_us=self.epoch_us)  # on the flight's time axis
         write_run_folder(self.cfg.out, record, summary, twin)
+        if self.tlog is not None:  # one log per vehicle, for the tools that take a log for one vehicle
+            try:
+                split_by_sysid(self.tlog.path, self.cfg.out / BY_VEHICLE)
+            except (OSError, ValueError) as e:
+                print(f"ground: {BY_VEHICLE}/ not written: {e}", file=sys.stderr, flush=True)
 
 
 def tlog_name(out: Path) -> str:

@@ -153,7 +153,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import time
 
     from .experiment import comm_twin, fly, write_run_folder
-    from .logreport import TWIN, write_flight_log
+    from .logreport import TWIN, remove_flight_log, write_flight_log
     from .procs import overrides_from_args
     from .scenario import scenario_text
     from .tlog import sim_epoch_us
@@ -174,10 +174,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         write_flight_log(twin_record, out / TWIN, text, overrides_from_args(args), twin_record.solver,
                          epoch_us=epoch_us)
     else:  # a twin's log left by an earlier flight into this folder is not this flight's
-        for name in ("flight.tlog", "events.jsonl"):
-            (out / TWIN / name).unlink(missing_ok=True)
-        if (out / TWIN).is_dir() and not any((out / TWIN).iterdir()):
-            (out / TWIN).rmdir()
+        remove_flight_log(out / TWIN)
     print(format_flight(summary))
     if t1 is not None:
         from .report import format_table1

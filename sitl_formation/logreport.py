@@ -66,7 +66,7 @@ from .messages.codec import Decoder, Encoder, TruthDecoded
 from .messages.types import ModeChange, PeerReport
 from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent
-from .tlog import TlogWriter, read_tlog, sim_stamp_us, split_frames
+from .tlog import BY_VEHICLE, TlogWriter, read_tlog, sim_stamp_us, split_by_sysid, split_frames
 
 TLOG = "flight.tlog"
 EVENTS = "events.jsonl"
@@ -343,7 +343,8 @@ def write_flight_log(
     *,
     epoch_us: int | None = None,
 ) -> None:
-    """Write ``out_dir/flight.tlog`` and ``out_dir/events.jsonl`` for an in-process record.
+    """Write ``out_dir/flight.tlog`` (and its split, one log per vehicle, in ``out_dir/by_vehicle/``) and
+    ``out_dir/events.jsonl`` for an in-process record.
 
     The tlog holds, per tick and vehicle (in sysid order), the truth frame, then
     what the vehicle would have sent on telemetry (:func:`telemetry_frames`),
@@ -427,9 +428,21 @@ def write_flight_log(
                 frames += telemetry_frames(tlm_enc[s], report, mode, changes.get((s, t_ms), ()))
                 frames.append(global_position_frame(pos_enc[s], report, sc.home))
             w.write_many(frames, sim_stamp_us(epoch, t_ms))
+    split_by_sysid(out_dir / TLOG, out_dir / BY_VEHICLE)
     with open(out_dir / EVENTS, "w", encoding="utf-8") as fh:
         for ev in lines:
             fh.write(json.dumps(ev) + "\n")
+
+
+def remove_flight_log(out_dir: Path) -> None:
+    """Remove what :func:`write_flight_log` writes in ``out_dir`` (a log of an earlier flight into the same
+    folder), and ``out_dir`` itself if that leaves it empty."""
+    out_dir = Path(out_dir)
+    for path in (out_dir / TLOG, out_dir / EVENTS, *(out_dir / BY_VEHICLE).glob(f"{Path(TLOG).stem}-sysid*.tlog")):
+        path.unlink(missing_ok=True)
+    for folder in (out_dir / BY_VEHICLE, out_dir):
+        if folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
 
 
 def telemetry_frames(encoder: Encoder, report: PeerReport, heartbeat_mode: int | None,
@@ -632,5 +645,5 @@ def report(run_dirs: Sequence[Path], out: Path | None = None) -> str:
 
 __all__ = [
     "FlightLog", "LogError", "NOT_REBUILT", "format_side_by_side", "format_vehicles", "read_flight_log",
-    "record_from_log", "report", "summary_from_log", "telemetry_frames", "write_flight_log",
+    "record_from_log", "remove_flight_log", "report", "summary_from_log", "telemetry_frames", "write_flight_log",
 ]

@@ -21,6 +21,13 @@ the clock the flight flew on:
 The writer flushes every record to the operating system, so a crash of the
 writing process loses nothing already written, and ``fsync``s at least once a
 second (and on close), so a crash of the machine loses at most a second.
+
+MAVExplorer and ``mavflightview.py`` take a log for one vehicle: they draw
+every GLOBAL_POSITION_INT of a log as one track, whatever its sysid, so the
+vehicles of a formation would merge into one ribbon. :func:`split_by_sysid`
+writes each vehicle's records to a log of its own (``by_vehicle/`` of a run
+folder), as pymavlink's ``mavsplit_sysid.py`` would, but beside the flight's
+own names rather than as ``flight-N.tlog`` (the name of a ground that attached).
 """
 
 from __future__ import annotations
@@ -138,3 +145,27 @@ def _frame_length(data: bytes, j: int) -> int | None:
     if magic == 0xFE:
         return 6 + plen + 2
     return None
+
+
+BY_VEHICLE = "by_vehicle"
+"""The folder of a run folder that holds one tlog per vehicle (:func:`split_by_sysid`)."""
+
+
+def split_by_sysid(path: Path, out_dir: Path) -> dict[int, Path]:
+    """Write every sysid's records of the tlog ``path`` (stamps and order kept) to
+    ``out_dir/<name>-sysid<N>.tlog`` (``<name>``: ``path``'s without ``.tlog``), replacing every such file
+    already there; the files written, by sysid. ValueError if ``path`` is not a tlog (see :func:`read_tlog`)."""
+    by_sysid: dict[int, list[bytes]] = {}
+    for us, frame in read_tlog(path):
+        sysid = frame[5] if frame[0] == 0xFD else frame[3]
+        by_sysid.setdefault(sysid, []).append(_STAMP.pack(us) + frame)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(f"{Path(path).stem}-sysid*.tlog"):  # of an earlier flight into this folder
+        stale.unlink()
+    written = {}
+    for sysid, records in sorted(by_sysid.items()):
+        target = out_dir / f"{Path(path).stem}-sysid{sysid}.tlog"
+        target.write_bytes(b"".join(records))
+        written[sysid] = target
+    return written

@@ -208,12 +208,26 @@ def assert_positions_on_the_map(msgs: list[Any], sc: Any, epoch_us: int) -> None
             assert abs(north - lpn[m.time_boot_ms].x) < 0.02 and abs(east - lpn[m.time_boot_ms].y) < 0.02
 
 
+def assert_one_log_per_vehicle(run: Path, sc: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``by_vehicle/``: each vehicle's records of flight.tlog, its own GLOBAL_POSITION_INT track among them."""
+    files = sorted(p.name for p in (run / "by_vehicle").iterdir())
+    assert files == [f"flight-sysid{v.sysid}.tlog" for v in sc.vehicles]
+    whole = list(read_tlog(run / TLOG))
+    for v in sc.vehicles:
+        mine = list(read_tlog(run / "by_vehicle" / f"flight-sysid{v.sysid}.tlog"))
+        assert mine == [(us, f) for us, f in whole if f[5] == v.sysid]
+    msgs = _read_mavutil(run / "by_vehicle" / "flight-sysid2.tlog", monkeypatch)
+    assert {m.get_srcSystem() for m in msgs} == {2}
+    assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs) == sc.n_steps
+
+
 def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     sc, rec = flights["sc"], flights["rec"]
     write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
     msgs = _read_mavutil(tmp_path / TLOG, monkeypatch)
     assert_positions_on_the_map(msgs, sc, EPOCH_US)
+    assert_one_log_per_vehicle(tmp_path, sc, monkeypatch)
     span = msgs[-1]._timestamp - msgs[0]._timestamp
     assert abs(span - sc.duration_s) <= sc.ts_s + 1e-6  # the time axis is the flight's
     n = sc.n_steps
@@ -537,6 +551,7 @@ def test_a_lockstep_runs_tlog_is_on_sim_time_with_every_vehicle_on_the_map(
     sc = load_scenario(SHORT)
     msgs = _read_mavutil(real_run / TLOG, monkeypatch)
     assert_positions_on_the_map(msgs, sc, epoch)
+    assert_one_log_per_vehicle(real_run, sc, monkeypatch)
     # every record is on the tick grid of sim time from the epoch: the time axis is the flight's, not the wall's
     stamps = [us for us, _ in read_tlog(real_run / TLOG)]
     assert all((us - epoch) % 100_000 == 0 and 0 <= us - epoch < sc.n_steps * 100_000 for us in stamps)
@@ -572,6 +587,7 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
     start = json.loads((out / EVENTS).read_text().splitlines()[0])
     assert start["overrides"] == {"duration_s": 12.0}
     assert_positions_on_the_map(_read_mavutil(out / TLOG, monkeypatch), sc, start["tlog_epoch_us"])
+    assert_one_log_per_vehicle(out, sc, monkeypatch)
     # flown again into the same folder without its twin: the earlier twin's log is not taken for this one's
     assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-twin", "--seed", "4",
                      "--out", str(out)]) == 0

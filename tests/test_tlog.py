@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sitl_formation.messages.codec import Encoder
-from sitl_formation.tlog import TlogWriter, read_tlog, sim_epoch_us, sim_stamp_us, split_frames
+from sitl_formation.tlog import TlogWriter, read_tlog, sim_epoch_us, sim_stamp_us, split_by_sysid, split_frames
 
 
 def _frames(n: int) -> list[bytes]:
@@ -145,3 +145,20 @@ def test_split_frames(tmp_path: Path) -> None:
         split_frames(b"".join(frames)[:-1])
     with pytest.raises(ValueError, match="byte 0"):
         split_frames(b"\x00" * 20)
+
+
+def test_split_by_sysid_keeps_each_vehicles_records_in_order(tmp_path: Path) -> None:
+    path = tmp_path / "flight-2.tlog"
+    recs = [(10 * i, Encoder(s, c).heartbeat(i)) for i, (s, c) in enumerate([(1, 1), (2, 1), (2, 200), (1, 1), (3, 1)])]
+    with TlogWriter(path) as w:
+        for us, frame in recs:
+            w.write(frame, us)
+    (tmp_path / "by").mkdir()
+    (tmp_path / "by" / "flight-2-sysid9.tlog").write_bytes(b"an earlier flight's")
+    (tmp_path / "by" / "flight-sysid9.tlog").write_bytes(b"another log's")
+    written = split_by_sysid(path, tmp_path / "by")
+    assert written == {s: tmp_path / "by" / f"flight-2-sysid{s}.tlog" for s in (1, 2, 3)}
+    for s, p in written.items():
+        assert list(read_tlog(p)) == [(us, f) for us, f in recs if f[5] == s]
+    assert sorted(p.name for p in (tmp_path / "by").iterdir()) == [
+        "flight-2-sysid1.tlog", "flight-2-sysid2.tlog", "flight-2-sysid3.tlog", "flight-sysid9.tlog"]
