@@ -161,6 +161,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
     text = scenario_text(args.scenario)[0]  # for events.jsonl, as run's ground logs it: report rebuilds from it
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
+    if out.exists() and not out.is_dir():  # before flying, not after
+        print(f"sitl-formation simulate: --out {out}: not a folder", file=sys.stderr)
+        return EXIT_USAGE
     epoch_us = sim_epoch_us(time.time())  # the logs' stamps: the flight's start plus sim time
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)

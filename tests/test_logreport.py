@@ -595,3 +595,18 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
     assert not (out / "twin").exists()
     text = report([out])
     assert "no Table I" in text and "seed 4" in text
+
+
+def test_simulate_into_a_file_is_refused_before_flying(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from sitl_formation import experiment
+
+    def no_flight(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("flown")
+
+    monkeypatch.setattr(experiment, "fly", no_flight)
+    (tmp_path / "afile").write_text("mine")
+    assert cli.main(["simulate", str(SHORT), "--no-progress", "--out", str(tmp_path / "afile")]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"sitl-formation simulate: --out {tmp_path / 'afile'}: not a folder\n"
+    assert (tmp_path / "afile").read_text() == "mine"
