@@ -111,7 +111,8 @@ class GroundProcess:
         self.tlog_lock = threading.Lock()
         self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
         self.position_enc = {s: position_encoder(s, cfg.key) for s in self.ids}
-        # the flight's wall-clock start (ms), set at the start event; in lockstep the tlog's stamps are it + sim time
+        # the flight's wall-clock start (us, floored to the ms), set at the start event; in lockstep the tlog's
+        # stamps are it + sim time, and the twin's log is stamped on it in either clock
         self.epoch_us: int | None = None
         self.sim_stamps = cfg.clock == "lockstep"
         self.issued_ms = 0  # the sim time of the latest tick issued
