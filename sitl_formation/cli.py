@@ -327,23 +327,40 @@ def _planned_kills(args: argparse.Namespace) -> list[tuple[float, str]]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    import time
+
     from .experiment import comm_twin, fly, write_run_folder
+    from .logreport import TWIN, remove_flight_log, write_flight_log
+    from .procs import overrides_from_args
     from .report import table1_unavailable
+    from .scenario import scenario_text
+    from .tlog import sim_epoch_us
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
+    text = scenario_text(args.scenario)[0]  # for events.jsonl, as run's ground logs it: report rebuilds from it
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
+    if out.exists() and not out.is_dir():  # before flying, not after
+        print(f"sitl-formation simulate: --out {out}: not a folder", file=sys.stderr)
+        return EXIT_USAGE
+    epoch_us = sim_epoch_us(time.time())  # the logs' stamps: the flight's start plus sim time
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)
     end_s = summary["duration_s"]
     reason = table1_unavailable(sc, end_s, [(e["t_s"], e["action"]) for e in summary["link_events"]]
                                 + _planned_kills(args))
-    twin = None
+    twin = twin_record = None
     if reason is None and not args.no_twin:
         with _progress(not args.no_progress, "communication-based twin") as prog:
-            _, twin = fly(comm_twin(sc), args.solver, prog)
+            twin_record, twin = fly(comm_twin(sc), args.solver, prog)
     t1 = write_run_folder(out, record, summary, twin)
+    write_flight_log(record, out, text, overrides_from_args(args), record.solver, epoch_us=epoch_us)
+    if twin_record is not None:
+        write_flight_log(twin_record, out / TWIN, text, overrides_from_args(args), twin_record.solver,
+                         epoch_us=epoch_us)
+    else:  # a twin's log left by an earlier flight into this folder is not this flight's
+        remove_flight_log(out / TWIN)
     print(format_flight(summary))
     if t1 is not None:
         from .report import format_table1
