@@ -33,6 +33,7 @@ from sitl_formation.logreport import (
     summary_from_log,
     write_flight_log,
 )
+from sitl_formation.messages.codec import heartbeat_mode_code
 from sitl_formation.metrics import summarize
 from sitl_formation.report import format_table1, table1
 from sitl_formation.scenario import load_scenario, scenario_text
@@ -238,7 +239,8 @@ def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp
         assert kinds.count("DEBUG_FLOAT_ARRAY") == 0  # the plan is not in a record
         beats = [m for m in mine if m.get_type() == "HEARTBEAT"]
         assert len(beats) == n // 10  # 1 Hz of sim time
-        assert [b.custom_mode for b in beats] == [MODE_CODES[tr.mode[k]] for k in range(0, n, 10)]
+        assert [heartbeat_mode_code(b.base_mode, b.custom_mode) for b in beats] == [
+            MODE_CODES[tr.mode[k]] for k in range(0, n, 10)]  # the modes as the vehicles send them
         texts = [m.text for m in mine if m.get_type() == "STATUSTEXT"]
         assert texts == [c.text() for c in tr.mode_changes] and (s == 1) == (not texts)
         lpn = [m for m in mine if m.get_type() == "LOCAL_POSITION_NED"]
