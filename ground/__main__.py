@@ -49,6 +49,9 @@ if __name__ == "__main__":
     rc = entry()
     # Everything is written and closed by now (tlog fsynced, events, run folder, the bus); what is left is
     # the interpreter's teardown of numba, matplotlib and zenoh, ~0.25 s the launcher would wait for.
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a reader gone (procs.emit sends stdout to /dev/null then): nothing to keep
+            pass
     os._exit(rc)

@@ -33,7 +33,7 @@ from typing import Any
 from sitl_formation.clock import LockstepClock, RealTimeClock
 from sitl_formation.flightlog import SIM_COMPID, assemble_record, finite as _finite, truth_values, valid_done
 from sitl_formation.messages.codec import Decoder, Encoder
-from sitl_formation.procs import BusSpec, open_bus, ready_line
+from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.record import FlightRecord, LinkEvent
 from sitl_formation.tlog import TlogWriter
@@ -113,6 +113,7 @@ class GroundProcess:
         self.first_k = 0  # the first tick of its record (> 0 when it attached to a flight under way)
         self.start_k = 0  # the first tick it issues
         self.rejoined: set[int] = set()  # pids of vehicles that rejoined the flight
+        self.out_path = str(cfg.out.resolve())  # the run folder, in status snapshots (monitors name the run)
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -379,7 +380,7 @@ class GroundProcess:
                 self._publish_status(t_ms, clock)
             if now - last_print >= 0.5:
                 rtf = ((k - self.start_k) * sc.ts_s) / max(now - wall0, 1e-9)
-                print(f"PROGRESS {k} {self.n} {k * sc.ts_s:.1f} {rtf:.2f}", flush=True)
+                emit(progress_line(k, self.n, k * sc.ts_s, rtf, sc.duration_s))
                 last_print = now
         self.wall_s = time.monotonic() - wall0
         self.clock_obj = clock
@@ -410,6 +411,8 @@ class GroundProcess:
         snap["run_id"] = self.cfg.bus.run_id
         snap["clock"] = self.cfg.clock
         snap["transport"] = self.cfg.bus.transport
+        snap["scenario"] = self.sc.name
+        snap["out"] = self.out_path
         assert self.bus is not None
         self.bus.publish("sim/status", json.dumps(snap).encode())
         self.last_status = now
@@ -448,18 +451,19 @@ class GroundProcess:
         self.bus.subscribe("sim/ctl", self.on_ctl)
         if self.gcs is not None:
             self.gcs.start()
-        print(ready_line("ground", GROUND_SYSID), flush=True)
+        emit(ready_line("ground", GROUND_SYSID))
         rc = 1
         try:
             if cfg.attach:
                 if not self._wait_flying():
                     return 3
-                self.event("attach", t_s=self.first_k * self.sc.ts_s, clock=cfg.clock, transport=cfg.bus.transport,
+                self.event("attach", t_s=self.first_k * self.sc.ts_s, run_id=cfg.bus.run_id, clock=cfg.clock,
+                           transport=cfg.bus.transport,
                            vehicles=self.ids, pid=os.getpid(), tlog=self.tlog.path.name)
             elif not self._wait_ready():
                 return 3
             else:
-                self.event("start", clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
+                self.event("start", run_id=cfg.bus.run_id, clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
                            pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             gc.freeze()  # the start-up's objects: never scanned again by the collections of the flight
@@ -514,6 +518,12 @@ class GroundProcess:
         write_run_folder(self.cfg.out, record, summary, twin)
 
 
+def progress_line(k: int, n: int, t_s: float, real_time_factor: float, duration_s: float) -> str:
+    """``PROGRESS k n t_s rtf duration_s``: the line the ground prints for the launcher's progress bar and
+    registry twice a second (read by :func:`sitl_formation.launch.parse_progress`)."""
+    return f"PROGRESS {k} {n} {t_s:.1f} {real_time_factor:.2f} {duration_s:.1f}"
+
+
 def tlog_name(out: Path) -> str:
     """The next free ``flight-N.tlog`` (N >= 2) in ``out``: where a ground that attached logs."""
     n = 2
@@ -545,4 +555,5 @@ def main(cfg: GroundConfig) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGHUP, on_signal)  # in a session of its own it has no terminal; a HUP still ends it cleanly
     return proc.run()

@@ -7,22 +7,33 @@
     sitl-formation run      [SCENARIO] [--clock lockstep|realtime] [--transport zenoh|udp] [--seed N] [--duration S] [--out DIR]
     sitl-formation link     kill|restore|degrade [--from N] [--to M] [--loss P] [--latency S] [--hard] [--run-id ID]
     sitl-formation monitor  [--run-id ID] [--connect ENDPOINT] [--once] [--json]
+    sitl-formation ps       [--json]
+    sitl-formation stop     [RUN] [--timeout S]
     sitl-formation report   RUN_DIR [RUN_DIR_B] [--out DIR]
     sitl-formation scenarios
 
 SCENARIO is a packaged name (``paper``) or a path to a TOML file. Exit codes: 0
 done, 2 bad input (an invalid scenario or option: one line on stderr naming the
-file, the field and the problem), 1 a failure while flying.
+file, the field and the problem), 1 a failure while flying. ``run`` ended by a
+signal (Ctrl-C, SIGHUP, SIGTERM, ``stop``) exits 128 + the signal's number.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
+import stat
+import subprocess
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .launch import FlightProgress
 
 from .errors import ScenarioError
 
@@ -75,7 +86,7 @@ def _parser() -> argparse.ArgumentParser:
     lk.add_argument("--latency", type=float, default=0.0, help="degrade: latency, s")
     lk.add_argument("--hard", action="store_true",
                     help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened")
-    lk.add_argument("--run-id", help="the flight (default: the newest running)")
+    lk.add_argument("--run-id", help="the flight: its run id or run folder (default: the only one running)")
     lk.add_argument("--timeout", type=float, default=5.0, help="s to wait for the ground to take the command")
     lk.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
 
@@ -86,11 +97,18 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, help="folder to write (default RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
 
     mo = sub.add_parser("monitor", help="watch a running flight: a live table per vehicle")
-    mo.add_argument("--run-id", help="the flight (default: the newest running on this machine)")
+    mo.add_argument("--run-id", help="the flight: its run id or run folder (default: the only one running)")
     mo.add_argument("--connect", help="a zenoh endpoint of the flight (another machine); needs --run-id")
     mo.add_argument("--once", action="store_true", help="print one snapshot and exit")
     mo.add_argument("--json", action="store_true", help="as JSON (with --once: one object; else one per line)")
     mo.add_argument("--zenoh-config", help="the zenoh configuration of a secured run (see docs/zenoh-security.md)")
+
+    pl = sub.add_parser("ps", help="list the flights running on this machine")
+    pl.add_argument("--json", action="store_true", help="as JSON: a list of their registry entries")
+
+    st = sub.add_parser("stop", help="end a running flight as Ctrl-C does (the partial summary is written)")
+    st.add_argument("run", nargs="?", help="its run id or run folder (default: the only one running)")
+    st.add_argument("--timeout", type=float, default=60.0, help="s to wait for the flight to end (default 60)")
 
     sub.add_parser("scenarios", help="list the packaged scenarios")
     return p
@@ -115,6 +133,96 @@ def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]
                 bar.update(task, completed=k / n)
 
         yield update
+
+
+def format_progress(run_id: str, progress: FlightProgress | None) -> str:
+    """The progress bar's text: ``run ID  t = 12.3 / 150.0 s  real-time factor 2.45`` (``starting`` before the
+    ground's first status)."""
+    if progress is None:
+        return f"run {run_id}  starting"
+    return (f"run {run_id}  t = {progress.t_s:.1f} / {progress.duration_s:.1f} s  "
+            f"real-time factor {progress.real_time_factor:.2f}")
+
+
+@contextmanager
+def _run_progress(enabled: bool, run_id: str) -> Iterator[Callable[[FlightProgress], None]]:
+    """``run``'s bar: moved by every status of the ground (:class:`~sitl_formation.launch.FlightProgress`), in
+    sim time, with the run id, t / duration and the real-time factor (:func:`format_progress`)."""
+    if not enabled:
+        yield lambda p: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+        console=Console(stderr=True), transient=True,
+    ) as bar:
+        task = bar.add_task(format_progress(run_id, None), total=1.0)
+
+        def update(p: FlightProgress) -> None:
+            bar.update(task, completed=p.fraction, description=format_progress(run_id, p))
+
+        yield update
+
+
+class _Interrupted(KeyboardInterrupt):
+    """A signal that ends ``run``'s flight as Ctrl-C does: ``signum`` says which."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _detach_terminal() -> None:
+    """The terminal hung up: point stdin, stdout and stderr that were on it (a character device other than
+    /dev/null) at /dev/null, so that nothing written from now on (the bar, the last lines) fails."""
+    try:
+        null = os.stat(os.devnull).st_rdev
+        fd_null = os.open(os.devnull, os.O_RDWR)
+    except OSError:
+        return
+    for fd in (0, 1, 2):
+        try:
+            st = os.fstat(fd)
+            if stat.S_ISCHR(st.st_mode) and st.st_rdev != null:
+                os.dup2(fd_null, fd)
+        except OSError:
+            pass
+    os.close(fd_null)
+
+
+@contextmanager
+def _signals_end_the_flight() -> Iterator[Callable[[], None]]:
+    """SIGHUP (the terminal closed), SIGTERM (``stop``, ``kill``) and SIGINT (Ctrl-C) raise
+    :class:`_Interrupted` in the main thread, so that each ends the flight the same way; a SIGINT ignored from
+    the start (a background job of a script) stays ignored. The callable yielded makes further signals
+    no-ops (for the teardown, which nothing may cut short). The old handlers come back at the end."""
+    quiet = [False]
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        if signum == signal.SIGHUP:
+            _detach_terminal()
+        if not quiet[0]:
+            raise _Interrupted(signum)
+
+    sigs = [signal.SIGHUP, signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        sigs.append(signal.SIGINT)
+    old = {sig: signal.signal(sig, on_signal) for sig in sigs}
+    try:
+        yield lambda: quiet.__setitem__(0, True)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _say(line: str) -> None:
+    """A line on stderr that never fails (a reader gone, a terminal hung up)."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
@@ -196,10 +304,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .launch import LaunchConfig, LaunchError, Launcher
+    from .launch import LaunchConfig, LaunchError, Launcher, RunFolderError, claim_run_folder, parse_progress
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
-    out = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
+    asked = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
     zenoh_config = args.zenoh_config or sc.transport.zenoh_config  # the command line wins
     if args.zenoh_config is not None and args.transport == "zenoh":
         from .procs import zenoh_config_problem
@@ -217,10 +325,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
-    cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
-                       duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
-                       zenoh_topology=args.zenoh_topology)
     if args.gcs:
         from ground.gcs import parse_target
 
@@ -229,33 +333,60 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
-    with _progress(not args.no_progress, f"{args.clock} over {args.transport}") as prog:
+    # The folder is the flight's: locked for its life; the default one's next free name if it holds a flight
+    try:
+        lock = claim_run_folder(asked, next_free=args.out is None)
+    except RunFolderError as e:
+        print(f"sitl-formation run: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    out = lock.path
+    cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
+                       duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
+                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
+                       zenoh_topology=args.zenoh_topology, scenario_name=sc.name)
+    bars: list[Callable[[FlightProgress], None]] = []
 
-        def on_line(name: str, line: str) -> None:
-            if name == "ground" and line.startswith("PROGRESS "):
-                _, k, n, *_ = line.split()
-                prog(int(k), int(n))
+    def on_line(name: str, line: str) -> None:
+        if name.startswith("ground") and bars:  # a ground started again (--attach) reports on
+            p = parse_progress(line)
+            if p is not None:
+                bars[0](p)
 
-        launcher = Launcher(cfg, [v.sysid for v in sc.vehicles], on_line)
+    launcher = Launcher(cfg, [v.sysid for v in sc.vehicles], on_line)
+    launcher.folder_lock = lock
+    moved = "" if out == asked else f" ({asked} holds an earlier flight)"
+    _say(f"sitl-formation run: run {launcher.run_id} ({sc.name}, {args.clock} over {args.transport}), "
+         f"folder {out}{moved}")
+    with _signals_end_the_flight() as quiet, _run_progress(not args.no_progress, launcher.run_id) as prog:
+        bars.append(prog)
         try:
             rc = launcher.launch()
         except LaunchError as e:
-            print(f"sitl-formation run: {e}", file=sys.stderr)
+            _say(f"sitl-formation run: {e}")
             return EXIT_FAIL
-        except KeyboardInterrupt:
-            launcher.interrupt()
+        except KeyboardInterrupt as e:
+            signum = e.signum if isinstance(e, _Interrupted) else int(signal.SIGINT)
+            launcher.interrupt()  # the ground ends the flight and writes the partial summary
             try:
-                [ch for ch in launcher.children if ch.name.startswith("ground")][-1].proc.wait(timeout=30.0)
-            except Exception:
+                grounds = [ch for ch in launcher.children if ch.name.startswith("ground")]
+                if grounds:
+                    grounds[-1].proc.wait(timeout=30.0)
+            except (KeyboardInterrupt, subprocess.TimeoutExpired):  # a second signal: wait no longer
                 pass
-            print(f"sitl-formation run: interrupted; run folder: {out}", file=sys.stderr)
-            return 130
+            quiet()
+            how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+            t = launcher.progress
+            at = "" if t is None else f" at t = {t.t_s:.1f} s"
+            written = "partial summary " + str(out / "summary.json") if (out / "summary.json").exists() \
+                else f"run folder: {out}"
+            _say(f"sitl-formation run: {how}{at}; {written}")
+            return 128 + signum
         finally:
+            quiet()  # nothing cuts the teardown short
             launcher.teardown()
     summary_path = out / "summary.json"
     if rc != 0 or not summary_path.exists():
-        print(f"sitl-formation run: the flight did not complete (ground exit {rc}); logs in {out / 'logs'}",
-              file=sys.stderr)
+        _say(f"sitl-formation run: the flight did not complete (ground exit {rc}); logs in {out / 'logs'}")
         return EXIT_FAIL
     import json
 
@@ -281,6 +412,84 @@ def cmd_link(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def format_runs(runs: Sequence[Mapping[str, Any]]) -> str:
+    """The flights of ``runs`` (registry entries, see :func:`~sitl_formation.launch.list_runs`) as an aligned
+    table: run id, scenario, clock, transport, sim time t / duration, state, folder, every process's pid."""
+    from .launch import short_path
+
+    def t_cell(r: Mapping[str, Any]) -> str:
+        t, d = r.get("t_s"), r.get("duration_s")
+        if t is None:
+            return "-"
+        return f"{float(t):.1f}" + ("" if d is None else f" / {float(d):.1f}") + " s"
+
+    rows = [["run id", "scenario", "clock", "transport", "t", "state", "folder", "pids"]]
+    for r in runs:
+        pids: Mapping[str, Any] = r.get("pids") or {"launcher": r.get("launcher_pid")}
+        rows.append([str(r.get("run_id", "?")), str(r.get("scenario", "?")), str(r.get("clock", "?")),
+                     str(r.get("transport", "?")), t_cell(r), str(r.get("state", "?")),
+                     short_path(str(r.get("out", "?"))), ", ".join(f"{name} {pid}" for name, pid in pids.items())])
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
+
+
+def cmd_ps(args: argparse.Namespace) -> int:
+    import json
+
+    from .launch import list_runs
+
+    runs = list_runs()
+    if args.json:
+        print(json.dumps(runs))
+    elif runs:
+        print(format_runs(runs))
+    else:
+        print("no flight is running")
+    return EXIT_OK
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    import time
+
+    from .launch import find_run, format_run_brief, launcher_alive, short_path
+
+    if not args.timeout > 0:
+        print(f"sitl-formation stop: --timeout: must be > 0, got {args.timeout}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        info = find_run(args.run, how="sitl-formation stop RUN")
+    except LookupError as e:
+        print(f"sitl-formation stop: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    name = format_run_brief(info)
+    try:
+        os.kill(int(info["launcher_pid"]), signal.SIGTERM)  # its launcher ends it as it does on Ctrl-C
+    except ProcessLookupError:
+        pass  # it ended meanwhile
+    except PermissionError:
+        print(f"sitl-formation stop: run {name}: not allowed to signal its launcher "
+              f"(pid {info['launcher_pid']})", file=sys.stderr)
+        return EXIT_FAIL
+    deadline = time.monotonic() + args.timeout
+    while launcher_alive(info):
+        if time.monotonic() > deadline:
+            print(f"sitl-formation stop: run {name} did not end within {args.timeout:g} s", file=sys.stderr)
+            return EXIT_FAIL
+        time.sleep(0.1)
+    summary = Path(str(info["out"])) / "summary.json"
+    written = f"partial summary {short_path(str(summary))}" if summary.exists() \
+        else "no summary (the flight had not started)"
+    print(f"run {name}: stopped; {written}")
+    return EXIT_OK
+
+
+def _which_run(folder: Path) -> str:
+    from .launch import run_id_of
+
+    rid = run_id_of(folder)
+    return f"{folder}: run {rid}" if rid else f"{folder}: no run id (not a flight of `run`)"
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .logreport import LogError, report
 
@@ -290,6 +499,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     except LogError as e:
         print(f"sitl-formation report: {e}", file=sys.stderr)
         return EXIT_USAGE
+    print("report of " + "; ".join(_which_run(d) for d in dirs))
     print(text)
     return EXIT_OK
 
@@ -298,7 +508,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     import json
     import queue
 
-    from .launch import find_run
+    from .launch import AmbiguousRunError, find_run
     from .monitor import run_monitor
     from .procs import BusSpec, bus_spec_from_registry, open_bus
     from .transport.bus import MONITOR_SYSID
@@ -312,9 +522,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     else:
         try:
             info = find_run(args.run_id)
-        except LookupError as e:
+        except LookupError as e:  # none: 1 (as when it stopped); several, none named: 2, a bad invocation
             print(f"sitl-formation monitor: {e}", file=sys.stderr)
-            return EXIT_FAIL
+            return EXIT_USAGE if isinstance(e, AmbiguousRunError) else EXIT_FAIL
         spec = bus_spec_from_registry(info, connect_timeout_s=3.0, zenoh_config=args.zenoh_config)
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
@@ -354,7 +564,8 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
-                "report": cmd_report, "monitor": cmd_monitor, "scenarios": cmd_scenarios}
+                "report": cmd_report, "monitor": cmd_monitor, "ps": cmd_ps, "stop": cmd_stop,
+                "scenarios": cmd_scenarios}
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

@@ -1,6 +1,8 @@
 """``sitl-formation link``: send a link fault to a running flight over the sim plane.
 
-The command goes to the ground (``sim/ctl``), which puts it into its next tick,
+The flight is the one named (run id or run folder), or the only one alive: with
+several alive and none named it refuses, listing them (``launch.find_run``). The
+command goes to the ground (``sim/ctl``), which puts it into its next tick,
 so every vehicle applies it at the same sim time. The sender repeats it until it
 sees it in a tick (the acknowledgement), so a command is never lost to a bus
 that was still connecting; the ground ignores repeats by the command's id.
@@ -15,7 +17,7 @@ import threading
 import time
 from typing import Any
 
-from .launch import find_run
+from .launch import find_run, format_run_brief
 from .procs import bus_spec_from_registry, open_bus
 from .transport.bus import CLI_SYSID
 
@@ -65,7 +67,7 @@ def send_link_command(run_id: str | None, action: str, src: int | None, dst: int
                 time.sleep(0.05)
         finally:
             bus.close()
-        return f"run {info['run_id']}: link {_what(msg)} sent to the ground (UDP: not acknowledged)"
+        return f"run {format_run_brief(info)}: link {_what(msg)} sent to the ground (UDP: not acknowledged)"
     try:
         bus.subscribe("sim/tick", on_tick)
         deadline = time.monotonic() + timeout_s
@@ -76,7 +78,7 @@ def send_link_command(run_id: str | None, action: str, src: int | None, dst: int
             acked.wait(0.2)
     finally:
         bus.close()
-    return f"run {info['run_id']}: link {_what(msg)} applied at t = {applied['t_ms'] / 1000.0:.1f} s"
+    return f"run {format_run_brief(info)}: link {_what(msg)} applied at t = {applied['t_ms'] / 1000.0:.1f} s"
 
 
 def _what(msg: dict[str, Any]) -> str:

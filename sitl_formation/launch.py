@@ -33,12 +33,19 @@ ground's bus being the rendezvous (``--zenoh-topology`` chooses; see the
 topologies in :mod:`~sitl_formation.transport.zenoh_bus`).
 
 A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
-run folder) lets ``sitl-formation link`` and the monitor find a flight.
+run folder, scenario, clock, every process's pid, and the sim time of the ground's
+latest ``PROGRESS`` line) lets ``sitl-formation link``, ``monitor``, ``ps`` and
+``stop`` find a flight (:func:`list_runs`, :func:`find_run`: with several alive, a
+tool must be told which). The launcher holds a lock on its run folder for the
+flight's life (:func:`claim_run_folder`), so two flights never write one folder,
+and a folder that holds an earlier flight is never appended to.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import math
 import os
 import secrets
 import signal
@@ -135,9 +142,121 @@ class LaunchError(RuntimeError):
     """A process did not come up, or died; the message names it and shows its last lines."""
 
 
+class RunFolderError(LaunchError):
+    """The run folder is in use by a live flight, or holds an earlier one; the message names it (bad input)."""
+
+
+class AmbiguousRunError(LookupError):
+    """Several flights are alive and none was named: ``runs`` are their registry entries, oldest first."""
+
+    def __init__(self, runs: Sequence[dict[str, Any]], how: str = "--run-id ID") -> None:
+        self.runs = list(runs)
+        super().__init__(self.message(how))
+
+    def message(self, how: str) -> str:
+        """One line listing the flights (:func:`format_run_brief`) and saying how to name one (``how``)."""
+        listed = "; ".join(format_run_brief(r) for r in self.runs)
+        return f"{len(self.runs)} flights are running; name one ({how}): {listed}"
+
+
 def runs_dir() -> Path:
     base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/sitl-formation-{os.getuid()}"
     return Path(base) / "sitl-formation-runs"
+
+
+LOCK_FILE = ".run.lock"
+"""The lock file in a run folder, held (``fcntl.flock``) by the launcher flying into it; it names the holder."""
+
+EARLIER_FLIGHT_FILES = ("events.jsonl", "flight.tlog", "summary.json", "logs/processes.json")
+"""A run folder holding any of these has had a flight (or a launch) already: it is never flown into again."""
+
+
+@dataclass
+class RunFolderLock:
+    """A run folder claimed for one flight (:func:`claim_run_folder`): ``path``, and the open lock file."""
+
+    path: Path
+    fd: int
+
+    def set_owner(self, run_id: str, pid: int | None = None) -> None:
+        """Write who holds the folder into the lock file (read by a refused second launch's message)."""
+        if self.fd < 0:
+            return
+        data = json.dumps({"run_id": run_id, "pid": os.getpid() if pid is None else pid}).encode()
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, data, 0)
+
+    def release(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)  # closing the only descriptor drops the flock
+            self.fd = -1
+
+
+def earlier_flight(folder: Path) -> str | None:
+    """What in ``folder`` shows an earlier flight (its first file of :data:`EARLIER_FLIGHT_FILES`), or None."""
+    for name in EARLIER_FLIGHT_FILES:
+        if (folder / name).exists():
+            return name
+    return None
+
+
+def _lock_holder(folder: Path) -> str:
+    try:
+        info = json.loads((folder / LOCK_FILE).read_text())
+        return f"run {info['run_id']} (launcher pid {int(info['pid'])})"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another flight"
+
+
+def _folder_run_id(folder: Path) -> str | None:
+    try:
+        rid = json.loads((folder / "logs" / "launch.json").read_text()).get("run_id")
+        return str(rid) if rid else None
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def claim_run_folder(out: Path, next_free: bool = False) -> RunFolderLock:
+    """Claim ``out`` for a flight: create it, lock its :data:`LOCK_FILE` (held until :meth:`RunFolderLock.release`
+    or this process's exit) and check it holds no earlier flight (:func:`earlier_flight`).
+
+    A folder in use by a live flight, or holding an earlier one, raises :class:`RunFolderError` naming it; with
+    ``next_free`` (``run`` without ``--out``) the next free name is taken instead: ``out-2``, ``out-3``, ...
+    (the lock's :attr:`~RunFolderLock.path` says which).
+    """
+    for i in range(1, 10_000):
+        folder = out if i == 1 else out.with_name(f"{out.name}-{i}")
+        mark = None if (folder / LOCK_FILE).exists() else earlier_flight(folder)
+        if mark is not None:  # an earlier flight's folder (made before the lock file was): not even locked
+            if next_free:
+                continue
+            raise _earlier(folder, mark)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd = os.open(folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise RunFolderError(f"{folder}: cannot use it as a run folder ({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            if next_free:
+                continue
+            raise RunFolderError(f"{folder}: in use by {_lock_holder(folder)}; give another --out") from None
+        lock = RunFolderLock(folder, fd)
+        mark = earlier_flight(folder)
+        if mark is None:
+            return lock
+        lock.release()
+        if not next_free:
+            raise _earlier(folder, mark)
+    raise RunFolderError(f"{out}: no free run folder name after {out.name}-9999")
+
+
+def _earlier(folder: Path, mark: str) -> RunFolderError:
+    rid = _folder_run_id(folder)
+    which = f"the flight of run {rid}" if rid else "an earlier flight"
+    return RunFolderError(f"{folder}: holds {which} ({mark}); give another --out, or remove the folder")
 
 
 def free_tcp_port() -> int:
@@ -196,8 +315,53 @@ def _pump(child: Child, log: IO[str], on_line: Callable[[str, str], None]) -> No
         child.lines.append(line)
         if line.startswith(READY):
             child.ready.set()
-        on_line(child.name, line)
+        try:
+            on_line(child.name, line)
+        except Exception as e:  # noqa: BLE001  the pipe is read to its end whatever a line does (else the child blocks)
+            print(f"sitl-formation run: a line of {child.name} not taken ({type(e).__name__}: {e}): {line[:200]}",
+                  file=sys.stderr, flush=True)
     log.close()
+
+
+@dataclass(frozen=True)
+class FlightProgress:
+    """One ``PROGRESS k n t_s rtf [duration_s]`` line of the ground: tick ``k`` of ``n`` issued at sim time
+    ``t_s``, at a real-time factor ``rtf`` (sim s per wall s) since the flight started, of ``duration_s``."""
+
+    k: int
+    n: int
+    t_s: float
+    real_time_factor: float
+    duration_s: float
+
+    @property
+    def fraction(self) -> float:
+        """How much of the flight is flown, 0..1, in sim time."""
+        return progress_fraction(self.t_s, self.duration_s)
+
+
+def progress_fraction(t_s: float, duration_s: float) -> float:
+    """``t_s / duration_s`` clipped to [0, 1] (0 for a duration that is not positive and finite)."""
+    if not (math.isfinite(t_s) and math.isfinite(duration_s)) or duration_s <= 0.0:
+        return 0.0
+    return min(1.0, max(0.0, t_s / duration_s))
+
+
+def parse_progress(line: str) -> FlightProgress | None:
+    """The ground's ``PROGRESS`` line, or None for any other line or a malformed one. A line without the
+    duration (an older ground's) gives ``n`` ticks of ``t_s / k`` each."""
+    parts = line.split()
+    if len(parts) not in (5, 6) or parts[0] != "PROGRESS":
+        return None
+    try:
+        k, n = int(parts[1]), int(parts[2])
+        t_s, rtf = float(parts[3]), float(parts[4])
+        duration_s = float(parts[5]) if len(parts) == 6 else (t_s / k * n if k > 0 else math.nan)
+    except (ValueError, ZeroDivisionError):
+        return None
+    if not (0 <= k <= n and math.isfinite(t_s) and t_s >= 0.0):
+        return None
+    return FlightProgress(k, n, t_s, rtf, duration_s)
 
 
 @dataclass(frozen=True)
@@ -215,6 +379,7 @@ class LaunchConfig:
     gcs: str | None = None
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
+    scenario_name: str = ""  # for the registry (ps); default: the scenario argument's file stem
 
 
 class Launcher:
@@ -238,6 +403,10 @@ class Launcher:
         self.cores = cpu_plan(1 + len(self.sysids), usable)  # the ground's, then each vehicle's by sysid
         self.routed = cfg.transport == "zenoh" and zenoh_routed(cfg.zenoh_topology, len(self.sysids), cfg.zenoh_config)
         self.cpus: dict[str, int] = {}  # name -> the core it was put on
+        self.folder_lock: RunFolderLock | None = None  # claimed by launch() unless given; released by teardown()
+        self.progress: FlightProgress | None = None  # the ground's latest PROGRESS line
+        self._registry_info: dict[str, Any] = {}
+        self._registry_lock = threading.Lock()
 
     def common_args(self) -> list[str]:
         c = self.cfg
@@ -264,8 +433,22 @@ class Launcher:
         child = Child(name, proc, log_path)
         self.children.append(child)
         (logs / "processes.json").write_text(json.dumps({ch.name: ch.proc.pid for ch in self.children}))
-        threading.Thread(target=_pump, args=(child, log, self.on_line), daemon=True).start()
+        self._update_registry(pids=self._pids())
+        threading.Thread(target=_pump, args=(child, log, self._on_child_line), daemon=True).start()
         return child
+
+    def _pids(self) -> dict[str, int]:
+        return {"launcher": os.getpid(), **{ch.name: ch.proc.pid for ch in self.children}}
+
+    def _on_child_line(self, name: str, line: str) -> None:
+        if name.startswith("ground") and line.startswith("PROGRESS "):
+            p = parse_progress(line)
+            if p is not None:
+                self.progress = p
+                self._update_registry(t_s=p.t_s, duration_s=p.duration_s if math.isfinite(p.duration_s) else None,
+                                      real_time_factor=p.real_time_factor if math.isfinite(p.real_time_factor)
+                                      else None)
+        self.on_line(name, line)
 
     def pin(self, child: Child, core: int | None) -> None:
         """Put every thread of ``child`` on ``core`` (threads it makes later inherit it from theirs). A child
@@ -304,7 +487,9 @@ class Launcher:
         """Start everything and fly; returns the ground's exit code."""
         c = self.cfg
         t0 = time.monotonic()
-        c.out.mkdir(parents=True, exist_ok=True)
+        if self.folder_lock is None:
+            self.folder_lock = claim_run_folder(c.out)
+        self.folder_lock.set_owner(self.run_id)
         bus_args: list[str]
         endpoint = None
         routers: list[Child] = []  # the router of a routed run, ready before the rest
@@ -341,6 +526,7 @@ class Launcher:
         ]
         self.wait_ready([*routers, ground, *vehicles])
         self.ready_s = time.monotonic() - t0
+        self._update_registry(state="flying")
         for child, core in zip([ground, *vehicles], self.cores):
             self.pin(child, core)
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, **info, "cpus": self.cpus}))
@@ -377,11 +563,29 @@ class Launcher:
             "zenoh_mode": "client" if self.routed else "peer",
             "udp_base_port": udp_base, "sysids": self.sysids, "out": str(self.cfg.out.resolve()),
             "launcher_pid": os.getpid(), "started": time.time(), "clock": self.cfg.clock,
+            "scenario": self.cfg.scenario_name or Path(self.cfg.scenario).stem, "state": "starting",
+            "t_s": None, "duration_s": None, "real_time_factor": None, "pids": self._pids(),
         }
-        self.registry.write_text(json.dumps(info))
+        with self._registry_lock:
+            self._registry_info = info
+        self._update_registry()
+
+    def _update_registry(self, **fields: Any) -> None:
+        """Rewrite the registry entry with ``fields`` changed; atomically (a reader sees the old or the new)."""
+        with self._registry_lock:
+            if self.registry is None or not self._registry_info:
+                return
+            self._registry_info.update(fields)
+            tmp = self.registry.with_name(self.registry.name + ".tmp")
+            try:
+                tmp.write_text(json.dumps(self._registry_info))
+                os.replace(tmp, self.registry)
+            except OSError as e:  # the flight does not depend on it; ps and link would miss an update
+                print(f"sitl-formation run: registry {self.registry}: {e}", file=sys.stderr, flush=True)
 
     def interrupt(self) -> None:
         """Ask the ground to end the flight (it still writes the run folder)."""
+        self._update_registry(state="stopping")
         for ch in self.children:
             if ch.name.startswith("ground") and ch.proc.poll() is None:
                 ch.proc.send_signal(signal.SIGINT)
@@ -404,7 +608,11 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 pass
         if self.registry is not None:
-            self.registry.unlink(missing_ok=True)
+            with self._registry_lock:
+                self._registry_info = {}  # no pump thread writes it again
+                self.registry.unlink(missing_ok=True)
+        if self.folder_lock is not None:
+            self.folder_lock.release()
 
 
 def _killpg(pgid: int, sig: int) -> None:
@@ -414,8 +622,30 @@ def _killpg(pgid: int, sig: int) -> None:
         pass
 
 
-def find_run(run_id: str | None) -> dict[str, Any]:
-    """The registry entry of a live run (the newest when ``run_id`` is None)."""
+def launcher_alive(info: dict[str, Any]) -> bool:
+    """Whether the launcher of registry entry ``info`` still runs: its pid is alive, not a zombie, and (where
+    ``/proc`` says when it started) started no later than the entry was written, so a pid the system gave to
+    another process since a launcher was killed is not taken for it."""
+    try:
+        pid = int(info["launcher_pid"])
+        os.kill(pid, 0)
+    except (OSError, KeyError, ValueError, TypeError, OverflowError):
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[-1].split()
+        if fields[0] == "Z":  # exited, not yet reaped: flies nothing
+            return False
+        with open("/proc/stat") as f:
+            btime = next(float(line.split()[1]) for line in f if line.startswith("btime "))
+        started_s = btime + int(fields[19]) / os.sysconf("SC_CLK_TCK")
+        return started_s <= _num(info.get("started")) + 2.0  # btime is whole seconds
+    except (OSError, IndexError, ValueError, StopIteration):
+        return True  # no /proc: kill(0) said it is there
+
+
+def list_runs() -> list[dict[str, Any]]:
+    """The registry entries of the flights alive on this machine (their launcher is running), oldest first."""
     d = runs_dir()
     entries = []
     for p in d.glob("*.json") if d.exists() else []:
@@ -423,14 +653,73 @@ def find_run(run_id: str | None) -> dict[str, Any]:
             info = json.loads(p.read_text())
         except (OSError, ValueError):
             continue
+        if isinstance(info, dict) and "run_id" in info and launcher_alive(info):
+            entries.append(info)
+    return sorted(entries, key=lambda e: (_num(e.get("started")), str(e.get("run_id"))))
+
+
+def _num(x: Any) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def find_run(run_id: str | None, how: str = "--run-id ID") -> dict[str, Any]:
+    """The registry entry of a live run: the one whose run id (or run folder) is ``run_id``; given None, the only
+    one alive. :class:`LookupError` when there is none, :class:`AmbiguousRunError` (a LookupError) when
+    ``run_id`` is None and several are alive: a tool never guesses which flight a command is for (``how``, in
+    that error's message, says how to name one)."""
+    d = runs_dir()
+    entries = list_runs()
+    if run_id is None:
+        if not entries:
+            raise LookupError(f"no flight is running at all (looked in {d})")
+        if len(entries) > 1:
+            raise AmbiguousRunError(entries, how)
+        return entries[0]
+    found = [e for e in entries if e.get("run_id") == run_id]
+    if not found:
         try:
-            os.kill(int(info["launcher_pid"]), 0)
-        except (OSError, KeyError, ValueError):
-            continue  # its launcher is gone
-        entries.append(info)
-    if run_id is not None:
-        entries = [e for e in entries if e.get("run_id") == run_id]
-    if not entries:
-        which = f"with run id {run_id}" if run_id else "at all"
-        raise LookupError(f"no flight is running {which} (looked in {d})")
-    return max(entries, key=lambda e: float(e.get("started", 0)))
+            folder = str(Path(run_id).resolve())
+        except (OSError, RuntimeError, ValueError):
+            folder = None
+        found = [e for e in entries if folder is not None and e.get("out") == folder]
+    if not found:
+        alive = f" (running: {', '.join(str(e['run_id']) for e in entries)})" if entries else ""
+        raise LookupError(f"no flight is running with run id {run_id}{alive}")
+    return found[-1]
+
+
+def format_run_brief(info: dict[str, Any]) -> str:
+    """``RUN_ID (scenario, clock, folder)`` of a registry entry: how tools name a flight in one line."""
+    return f"{info.get('run_id', '?')} ({info.get('scenario', '?')}, {info.get('clock', '?')}, " \
+           f"{short_path(str(info.get('out', '?')))})"
+
+
+def short_path(path: str) -> str:
+    """``path`` relative to the working directory when it is inside it, else as it is."""
+    try:
+        return str(Path(path).relative_to(Path.cwd()))
+    except (ValueError, OSError):
+        return path
+
+
+def run_id_of(folder: Path) -> str | None:
+    """The run id of the flight a run folder holds (``logs/launch.json``, else the start event of
+    ``events.jsonl``); None for a folder no launcher made (``simulate``, a twin)."""
+    rid = _folder_run_id(folder)
+    if rid is not None:
+        return rid
+    try:
+        with open(folder / "events.jsonl") as f:
+            for line in f:
+                try:
+                    e = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(e, dict) and e.get("event") in ("start", "attach") and e.get("run_id"):
+                    return str(e["run_id"])
+    except OSError:
+        pass
+    return None

@@ -7,7 +7,7 @@ pulls snapshots from a callable and draws them:
 
 * :func:`format_text` -- plain text (tests, pipes, ``monitor --once``);
 * :func:`format_table` -- the same rows as a :class:`rich.table.Table` (``monitor``);
-* :func:`format_header`, :func:`format_rows`, :func:`format_link` -- their pieces;
+* :func:`format_header` (its run: :func:`format_run`), :func:`format_rows`, :func:`format_link` -- their pieces;
   :func:`incoming_links` -- a vehicle's every incoming link (a snapshot lists only
   those that differ from its ``link_default``).
 
@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, TextIO
 
 from rich import box
@@ -148,11 +149,26 @@ def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[li
     return rows
 
 
+def format_run(snapshot: Mapping[str, Any]) -> str:
+    """``run 1a2b3c4d (paper, realtime, runs/run-paper-seed1)``: the flight a snapshot is of (its folder
+    relative to the working directory when inside it); what the snapshot does not say is left out."""
+    details = [str(snapshot[k]) for k in ("scenario", "clock") if snapshot.get(k)]
+    out = snapshot.get("out")
+    if out:
+        try:
+            details.append(str(Path(str(out)).relative_to(Path.cwd())))
+        except (ValueError, OSError):
+            details.append(str(out))
+    return f"run {snapshot.get('run_id') or '?'}" + (f" ({', '.join(details)})" if details else "")
+
+
 def format_header(snapshot: Mapping[str, Any]) -> str:
-    """``t = 12.3 / 60.0 s   real-time factor 1.00   links: ...`` (and ``flight ended`` at the end)."""
+    """``run ID (scenario, clock, folder)   t = 12.3 / 60.0 s   real-time factor 1.00   links: ...`` (and
+    ``flight ended`` at the end); the run's part only when the snapshot names its run."""
     t = snapshot.get("t_s")
     duration = snapshot.get("duration_s")
-    parts = [f"t = {_f(t)}" + ("" if duration is None else f" / {_f(duration)}") + " s"]
+    parts = [format_run(snapshot)] if snapshot.get("run_id") else []
+    parts.append(f"t = {_f(t)}" + ("" if duration is None else f" / {_f(duration)}") + " s")
     parts.append(f"real-time factor {_f(snapshot.get('real_time_factor'), '.2f')}")
     summary: Mapping[str, int] = snapshot.get("links_summary") or {}
     if summary:
@@ -292,5 +308,5 @@ def _live_view(snap: Mapping[str, Any], quiet_s: float) -> Table:
     return table
 
 
-__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_table", "format_text", "incoming_links",
-           "run_monitor"]
+__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_run", "format_table", "format_text",
+           "incoming_links", "run_monitor"]

@@ -10,6 +10,8 @@ key file (``--key-file``).
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,6 +90,23 @@ def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
         except OSError as e:
             return f"{file}{whose}: cannot read it ({e.strerror or e})"
     return None
+
+
+def emit(line: str) -> bool:
+    """Print ``line`` on stdout, for the launcher (readiness, progress). A reader that vanished (the pipe
+    closed: the launcher was killed) is no error: stdout goes to ``/dev/null`` from then on, so that no later
+    write or the exit's flush raises either, and the process flies on. False when the line was dropped."""
+    try:
+        print(line, flush=True)
+        return True
+    except (OSError, ValueError):  # BrokenPipeError, EIO from a hung-up terminal, a closed file
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        except (OSError, ValueError):
+            pass
+        return False
 
 
 def ready_line(role: str, sysid: int) -> str:

@@ -55,7 +55,7 @@ from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.model import IX, IY, plant_step
-from sitl_formation.procs import BusSpec, open_bus, ready_line
+from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
@@ -357,7 +357,7 @@ class VehicleProcess:
         mesh = self.peer_set <= self.heard
         if mesh and now - last_ready >= 0.5 and self.bus is not None:
             if last_ready == 0.0:
-                print(ready_line("vehicle", self.sysid), flush=True)  # for the launcher
+                emit(ready_line("vehicle", self.sysid))  # for the launcher
             self.bus.publish("sim/ready", ready)
             last_ready = now
         return last_ready, last_beat
@@ -386,7 +386,7 @@ class VehicleProcess:
                 self.inbox.lock.wait(0.2)
             k_last, x = self.inbox.rejoin
             k_now = max(k_last + 1, max(self.inbox.ticks))
-        print(ready_line("vehicle", self.sysid), flush=True)
+        emit(ready_line("vehicle", self.sysid))
         x_arr = np.asarray(x, dtype=float)
         rng = np.random.default_rng(0)  # unused: no noise
         mode = "lost" if self.brain.config.role == "wingman" else None
@@ -506,6 +506,7 @@ def main(cfg: VehicleConfig) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGHUP, on_signal)
     try:
         return proc.run()
     except Exception as e:  # report, never a traceback storm
