@@ -463,8 +463,8 @@ class GroundProcess:
             elif not self._wait_ready():
                 return 3
             else:
-                self.event("start", run_id=cfg.bus.run_id, clock=cfg.clock, transport=cfg.bus.transport, vehicles=self.ids,
-                           pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
+                self.event("start", run_id=cfg.bus.run_id, clock=cfg.clock, transport=cfg.bus.transport,
+                           vehicles=self.ids, pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
             gc.freeze()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight

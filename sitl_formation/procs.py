@@ -95,7 +95,7 @@ def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
 def emit(line: str) -> bool:
     """Print ``line`` on stdout, for the launcher (readiness, progress). A reader that vanished (the pipe
     closed: the launcher was killed) is no error: stdout goes to ``/dev/null`` from then on, so that no later
-    write or the exit's flush raises either, and the process flies on. False when the line was dropped."""
+    write or the exit's flush raises either, and the process flies on. False when this line found the reader gone."""
     try:
         print(line, flush=True)
         return True
