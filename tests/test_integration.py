@@ -531,3 +531,129 @@ def test_a_routed_run_with_a_zenoh_config_file_is_refused_before_anything_starts
                        timeout=60)
     assert r.returncode == 2 and "--zenoh-topology routed cannot be combined" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- which flight is which
+
+
+def _cli(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sitl_formation", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _flying(ln: Launcher, timeout: float = 90) -> str:
+    """Wait until the flight of ``ln`` is under way and its launcher has had a status of the ground (its
+    registry entry has a sim time); its run id."""
+    from sitl_formation.launch import runs_dir
+
+    _wait_line(ln.out / "logs" / "ground.log", "ground: start", timeout)
+    run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if json.loads((runs_dir() / f"{run_id}.json").read_text()).get("t_s") is not None:
+                return str(run_id)
+        except (OSError, ValueError):
+            pass
+        assert time.monotonic() < deadline, f"no sim time in the registry of {run_id}"
+        assert ln.proc.poll() is None, "the launcher ended"
+        time.sleep(0.1)
+
+
+def _runtime_links(ln: Launcher) -> list[dict[str, object]]:
+    events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
+    return [e for e in events if e["event"] == "link" and e.get("source") == "runtime"]
+
+
+def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(launch, tmp_path, monkeypatch):
+    from sitl_formation.launch import list_runs, runs_dir
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))  # a registry of this test's flights only
+    args = ("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
+    a, b = launch(*args, out="a"), launch(*args, out="b")
+    ida, idb = _flying(a), _flying(b)
+    assert ida != idb
+
+    r = _cli("link", "kill")  # no --run-id: it refuses, listing both, and sends nothing
+    line = r.stderr.strip()
+    assert r.returncode == 2 and r.stdout == "" and "\n" not in line, r.stderr
+    assert line.startswith("sitl-formation link: 2 flights are running; name one (--run-id ID): "), line
+    for rid, ln in ((ida, a), (idb, b)):
+        assert f"{rid} (paper, realtime, {ln.out.resolve()})" in line, line
+
+    r = _cli("run", "paper", "--clock", "realtime", "--transport", "udp", "--out", str(a.out), "--no-progress")
+    assert r.returncode == 2 and r.stderr.strip() == \
+        f"sitl-formation run: {a.out}: in use by run {ida} (launcher pid {a.proc.pid}); give another --out", r.stderr
+
+    r = _cli("ps", "--json")
+    assert r.returncode == 0, r.stderr
+    runs = {x["run_id"]: x for x in json.loads(r.stdout)}
+    assert sorted(runs) == sorted([ida, idb])
+    for rid, ln in ((ida, a), (idb, b)):
+        x = runs[rid]
+        assert (x["scenario"], x["clock"], x["transport"], x["out"]) == ("paper", "realtime", "udp",
+                                                                          str(ln.out.resolve()))
+        assert x["pids"] == {"launcher": ln.proc.pid, **ln.children()} and len(x["pids"]) == 5
+        assert x["t_s"] >= 0.0 and x["duration_s"] == 300.0 and x["state"] == "flying"
+    r = _cli("ps")
+    assert r.returncode == 0 and len(r.stdout.strip().splitlines()) == 3, r.stdout
+    for rid, ln in ((ida, a), (idb, b)):
+        row = next(x for x in r.stdout.splitlines() if x.startswith(rid))
+        assert str(ln.out.resolve()) in row and f"launcher {ln.proc.pid}" in row, row
+
+    r = _cli("stop")
+    assert r.returncode == 2 and "2 flights are running" in r.stderr and ida in r.stderr and idb in r.stderr
+
+    r = _cli("stop", ida)  # as Ctrl-C: the partial summary, every process gone, the registry cleaned
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"run {ida} (paper, realtime, {a.out.resolve()}): stopped; partial summary "), r.stdout
+    rc, out = a.wait(60)
+    assert rc == 128 + signal.SIGTERM, out
+    assert out.splitlines()[0] == f"sitl-formation run: run {ida} (paper, realtime over udp), folder {a.out}", out
+    assert "stopped by SIGTERM" in out
+    s = json.loads((a.out / "summary.json").read_text())
+    assert s["completed"] is False and s["clock"] == "realtime"
+    assert not (runs_dir() / f"{ida}.json").exists()
+    assert_all_gone(a)
+    assert b.proc.poll() is None and [x["run_id"] for x in list_runs()] == [idb]  # the other flies on
+
+    r = _cli("link", "kill")  # one flight alive: that one, and it says so
+    assert r.returncode == 0 and r.stdout.startswith(f"run {idb} (paper, realtime, {b.out.resolve()}): link kill"), \
+        r.stdout + r.stderr
+    deadline = time.monotonic() + 30
+    while not _runtime_links(b):  # UDP: not acknowledged; the ground logs it when it takes it
+        assert time.monotonic() < deadline, "the link kill never reached the flight"
+        time.sleep(0.1)
+    r = _cli("stop")
+    assert r.returncode == 0 and r.stdout.startswith(f"run {idb} "), r.stdout + r.stderr
+    rc, out = b.wait(60)
+    assert rc == 128 + signal.SIGTERM, out
+    assert_all_gone(b)
+    assert list_runs() == [] and not list(runs_dir().glob("*.json"))
+    assert [e["action"] for e in _runtime_links(b)] == ["kill"] and _runtime_links(a) == []  # b's, and b's only
+    a_start = [json.loads(x) for x in (a.out / "events.jsonl").read_text().splitlines()]
+    assert [e["run_id"] for e in a_start if e["event"] == "start"] == [ida]  # one flight in the folder
+
+
+def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(launch, tmp_path, monkeypatch):
+    from sitl_formation.launch import list_runs, runs_dir
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
+    ln = launch("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
+    run_id = _flying(ln)  # statuses flow through the ground's stdout to the launcher
+    os.kill(ln.proc.pid, signal.SIGHUP)  # the terminal closed
+    rc, out = ln.wait(90)
+    assert rc == 128 + signal.SIGHUP, out
+    assert "stopped by SIGHUP" in out
+    assert_all_gone(ln)  # no orphan flies on
+    assert not (runs_dir() / f"{run_id}.json").exists() and list_runs() == []
+    logs = sorted((ln.out / "logs").glob("*.log"))
+    assert [p.name for p in logs] == ["ground.log", "vehicle-1.log", "vehicle-2.log", "vehicle-3.log"]
+    for p in logs:
+        text = p.read_text()
+        for bad in ("Traceback", "Exception ignored", "BrokenPipeError"):
+            assert bad not in text, f"{p.name}:\n{text}"
+    s = json.loads((ln.out / "summary.json").read_text())
+    assert s["completed"] is False and s["ticks"]["issued"] > 0
+    events = [json.loads(x) for x in (ln.out / "events.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events if e["event"] in ("start", "end")] == ["start", "end"]
