@@ -304,7 +304,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .launch import LaunchConfig, LaunchError, Launcher, RunFolderError, claim_run_folder, parse_progress
+    from .launch import (LaunchConfig, LaunchError, Launcher, RunFolderError, claim_run_folder, new_run_id,
+                         parse_progress)
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
     asked = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
@@ -340,10 +341,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"sitl-formation run: {e}", file=sys.stderr)
         return EXIT_USAGE
     out = lock.path
+    run_id = new_run_id()
+    lock.set_owner(run_id)
     cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
                        duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
                        zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
-                       zenoh_topology=args.zenoh_topology, scenario_name=sc.name)
+                       zenoh_topology=args.zenoh_topology, scenario_name=sc.name, run_id=run_id)
     bars: list[Callable[[FlightProgress], None]] = []
 
     def on_line(name: str, line: str) -> None:
@@ -353,11 +356,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                 bars[0](p)
 
     launcher = Launcher(cfg, [v.sysid for v in sc.vehicles], on_line)
-    launcher.folder_lock = lock
+    launcher.folder_lock = lock  # held for the flight's life
     moved = "" if out == asked else f" ({asked} holds an earlier flight)"
-    _say(f"sitl-formation run: run {launcher.run_id} ({sc.name}, {args.clock} over {args.transport}), "
-         f"folder {out}{moved}")
-    with _signals_end_the_flight() as quiet, _run_progress(not args.no_progress, launcher.run_id) as prog:
+    _say(f"sitl-formation run: run {run_id} ({sc.name}, {args.clock} over {args.transport}), folder {out}{moved}")
+    with _signals_end_the_flight() as quiet, _run_progress(not args.no_progress, run_id) as prog:
         bars.append(prog)
         try:
             rc = launcher.launch()
@@ -375,7 +377,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 pass
             quiet()
             how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
-            t = launcher.progress
+            t = getattr(launcher, "progress", None)
             at = "" if t is None else f" at t = {t.t_s:.1f} s"
             written = "partial summary " + str(out / "summary.json") if (out / "summary.json").exists() \
                 else f"run folder: {out}"
@@ -384,6 +386,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         finally:
             quiet()  # nothing cuts the teardown short
             launcher.teardown()
+            lock.release()  # teardown released it already; this once more costs nothing
     summary_path = out / "summary.json"
     if rc != 0 or not summary_path.exists():
         _say(f"sitl-formation run: the flight did not complete (ground exit {rc}); logs in {out / 'logs'}")

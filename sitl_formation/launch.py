@@ -159,6 +159,11 @@ class AmbiguousRunError(LookupError):
         return f"{len(self.runs)} flights are running; name one ({how}): {listed}"
 
 
+def new_run_id() -> str:
+    """A fresh run id: 8 random hex digits (it names the flight on the bus, in the registry, in its keys)."""
+    return secrets.token_hex(4)
+
+
 def runs_dir() -> Path:
     base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/sitl-formation-{os.getuid()}"
     return Path(base) / "sitl-formation-runs"
@@ -380,6 +385,7 @@ class LaunchConfig:
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
     scenario_name: str = ""  # for the registry (ps); default: the scenario argument's file stem
+    run_id: str | None = None  # None: a random one (the launcher's run_id)
 
 
 class Launcher:
@@ -388,7 +394,7 @@ class Launcher:
         self.sysids = list(sysids)
         self.on_line = on_line
         self.children: list[Child] = []
-        self.run_id = secrets.token_hex(4)
+        self.run_id = cfg.run_id or new_run_id()
         self.ready_timeout_s = (cfg.ready_timeout_s if cfg.ready_timeout_s is not None
                                 else default_ready_timeout(len(self.sysids)))
         self.registry: Path | None = None

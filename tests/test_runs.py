@@ -235,3 +235,43 @@ def test_a_process_whose_reader_vanished_flies_on_without_a_traceback() -> None:
     proc.stderr.close()
     assert proc.wait(timeout=60) == 0, err
     assert err.splitlines() == ["[False, True, True]", "flew on"], err  # no BrokenPipeError, not even at exit
+
+
+class _StandIn:
+    """Stands in for ``launch.Launcher`` in ``cli.main(["run", ...])``: keeps its config, flies nothing."""
+
+    configs: list[Any] = []
+
+    def __init__(self, cfg: Any, sysids: Any, on_line: Any) -> None:
+        self.configs.append(cfg)
+        self.children: list[Any] = []
+
+    def launch(self) -> int:
+        assert self.configs[-1].out.is_dir()  # claimed, and locked while it "flies"
+        with pytest.raises(RunFolderError, match="in use by run"):
+            claim_run_folder(self.configs[-1].out)
+        return 1
+
+    def teardown(self) -> None:
+        pass
+
+
+def test_run_without_out_takes_the_next_free_folder_and_says_so_first(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    import sitl_formation.launch
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sitl_formation.launch, "Launcher", _StandIn)
+    _StandIn.configs = []
+    first = Path("runs") / "run-paper-seed1"
+    first.mkdir(parents=True)
+    (first / "events.jsonl").write_text('{"event": "start"}\n')
+    assert cli.main(["run", "--no-progress"]) == 1  # the stand-in's flight "did not complete"
+    cfg, = _StandIn.configs
+    assert cfg.out == Path("runs") / "run-paper-seed1-2" and cfg.scenario_name == "paper"
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == (f"sitl-formation run: run {cfg.run_id} (paper, lockstep over zenoh), folder "
+                        f"runs/run-paper-seed1-2 (runs/run-paper-seed1 holds an earlier flight)"), lines
+    assert (first / "events.jsonl").read_text() == '{"event": "start"}\n'  # the earlier flight untouched
+    claim_run_folder(cfg.out).release()  # released at the end: free again (nothing was flown into it)
