@@ -195,8 +195,9 @@ def _detach_terminal() -> None:
 @contextmanager
 def _signals_end_the_flight() -> Iterator[Callable[[], None]]:
     """SIGHUP (the terminal closed), SIGTERM (``stop``, ``kill``) and SIGINT (Ctrl-C) raise
-    :class:`_Interrupted` in the main thread, so that each ends the flight the same way; a SIGINT ignored from
-    the start (a background job of a script) stays ignored. The callable yielded makes further signals
+    :class:`_Interrupted` in the main thread, so that each ends the flight the same way; a signal ignored from
+    the start stays ignored (``nohup``: SIGHUP; a background job of a script: SIGINT). The callable yielded makes
+    further signals
     no-ops (for the teardown, which nothing may cut short). The old handlers come back at the end."""
     quiet = [False]
 
@@ -206,9 +207,7 @@ def _signals_end_the_flight() -> Iterator[Callable[[], None]]:
         if not quiet[0]:
             raise _Interrupted(signum)
 
-    sigs = [signal.SIGHUP, signal.SIGTERM]
-    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-        sigs.append(signal.SIGINT)
+    sigs = [s for s in (signal.SIGHUP, signal.SIGTERM, signal.SIGINT) if signal.getsignal(s) is not signal.SIG_IGN]
     old = {sig: signal.signal(sig, on_signal) for sig in sigs}
     try:
         yield lambda: quiet.__setitem__(0, True)

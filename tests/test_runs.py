@@ -221,6 +221,17 @@ def test_sighup_and_sigterm_end_the_flight_as_ctrl_c_does_and_not_the_teardown()
     assert {s: signal.getsignal(s) for s in before} == before
 
 
+def test_a_flight_started_with_nohup_survives_its_terminal() -> None:
+    old = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # what nohup hands its command
+    try:
+        with cli._signals_end_the_flight():
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_IGN, signal.SIG_DFL)
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, old)
+
+
 def test_a_process_whose_reader_vanished_flies_on_without_a_traceback() -> None:
     code = ("import sys\nfrom sitl_formation.procs import emit\n"
             "sys.stdin.read()\n"  # until the test has closed the pipe's read end
