@@ -32,10 +32,10 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from .errors import ScenarioError
+
 if TYPE_CHECKING:
     from .launch import FlightProgress
-
-from .errors import ScenarioError
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
