@@ -562,7 +562,9 @@ class GroundProcess:
         if no_table1 is not None:
             print(f"ground: {no_table1}", flush=True)
         if self.cfg.twin and no_table1 is None and not self.cfg.attach:  # the communication-based twin, in process, with its own log
-            twin_record, twin = fly(comm_twin(self.sc), self.cfg.solver)
+            # a flight stopped early is judged against its twin over the same stretch of time
+            end_s = None if summary["completed"] else float(record.t_s[-1]) + self.sc.ts_s
+            twin_record, twin = fly(comm_twin(self.sc, end_s), self.cfg.solver)
             write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
                              twin_record.solver, epoch_us=self.epoch_us)  # on the flight's time axis
         write_run_folder(self.cfg.out, record, summary, twin)

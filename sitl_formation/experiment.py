@@ -23,9 +23,14 @@ from .record import FlightRecord
 Progress = Callable[[int, int], None]
 
 
-def comm_twin(scenario: Scenario) -> Scenario:
-    """The same flight with the link kept for the whole flight (no faults)."""
-    return scenario.with_faults(())
+def comm_twin(scenario: Scenario, end_s: float | None = None) -> Scenario:
+    """The same flight with the link kept for the whole flight (no faults); with ``end_s``, flown only that
+    far (to the tick), so that a flight stopped before its end is judged against the same stretch of time."""
+    twin = scenario.with_faults(())
+    if end_s is None or end_s >= scenario.duration_s:
+        return twin
+    ticks = max(1, round(end_s / scenario.ts_s))
+    return dataclasses.replace(twin, duration_s=ticks * scenario.ts_s)
 
 
 def fly(scenario: Scenario, solver: str | None = None, progress: Progress | None = None) -> tuple[FlightRecord, dict[str, Any]]:

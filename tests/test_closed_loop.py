@@ -104,3 +104,17 @@ def test_scenario_control_defaults_are_the_solver_defaults():
     c, p = ControlConfig(), NMPTCProblem()
     assert (c.max_iter, c.costate_epsilon, c.costate_max_iter, c.tol, c.v_penalty) == (
         p.max_iter, p.epsilon, p.costate_max_iter, p.tol, p.v_penalty)
+
+
+def test_a_twin_cut_short_flies_the_first_stretch_of_the_whole_twin():
+    """A flight stopped at t is judged against its twin over [0, t]: that twin is the whole twin's first part."""
+    from sitl_formation.experiment import comm_twin
+
+    sc = load_scenario("paper", overrides={"duration_s": 12.0})
+    whole, cut = simulate(comm_twin(sc)), simulate(comm_twin(sc, 5.04))
+    assert comm_twin(sc, 5.04).duration_s == pytest.approx(5.0) and comm_twin(sc, 99.0).duration_s == 12.0
+    assert comm_twin(sc, 5.0).faults == ()
+    assert cut.t_s.size == 50 and whole.t_s.size == 120
+    for sysid, tr in cut.vehicles.items():
+        np.testing.assert_array_equal(tr.x_true, whole.vehicles[sysid].x_true[: tr.x_true.shape[0]])
+        np.testing.assert_array_equal(tr.u, whole.vehicles[sysid].u[:50])
