@@ -128,7 +128,7 @@ import numpy as np
 from sitl_formation.flightlog import MODES_BY_CODE
 from sitl_formation.guidance import slot_position
 from sitl_formation.messages.codec import Decoded, HeartbeatDecoded, ReportDecoded, StatusDecoded
-from sitl_formation.model import IPSI, IV, IX, IY
+from sitl_formation.state import IPSI, IV, IX, IY
 from sitl_formation.scenario import Scenario, VehicleSpec
 from sitl_formation.transport.radio import RadioModel
 

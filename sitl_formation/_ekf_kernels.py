@@ -35,8 +35,9 @@ import math
 import numpy as np
 
 from sitl_formation._jit import jit_numpy_errors as jit
-from sitl_formation._model_kernels import rk4, wrap_angle
-from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
+from sitl_formation._model_kernels import rk4
+from sitl_formation._state_kernels import wrap_angle
+from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NX
 
 
 @jit

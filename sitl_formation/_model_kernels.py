@@ -19,13 +19,8 @@ import math
 import numpy as np
 
 from sitl_formation._jit import jit_numpy_errors as jit
-from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
-
-
-@jit
-def wrap_angle(a):  # type: ignore[no-untyped-def]
-    """``a`` wrapped to (-pi, pi]: ``pi - mod(pi - a, 2 pi)`` (Python's float ``%`` is numpy's ``mod``)."""
-    return np.pi - (np.pi - a) % (2.0 * np.pi)
+from sitl_formation._state_kernels import wrap_angle
+from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NX
 
 
 @jit

@@ -53,10 +53,9 @@ from numpy.typing import NDArray
 
 from sitl_formation import _ekf_kernels as _ek
 from sitl_formation._jit import kernel_array
-from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX, f_d, rk4_step
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
+from sitl_formation.model import f_d, rk4_step
+from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NX, FloatArray, IntArray
+from sitl_formation.state import wrap_angles as wrap_angles
 StepFn = Callable[[FloatArray, FloatArray, float], FloatArray]
 """Mean propagation over one sample, ``x_{k+1} = fx(x_k, u_k, Ts)`` (like ``model.f_d``)."""
 
@@ -74,11 +73,6 @@ acceleration, so it should grow for slower targets."""
 
 _TIME_TOL_S = 1e-6
 """Slack on sim-time comparisons (sample times are multiples of Ts in float)."""
-
-
-def wrap_angles(a: FloatArray) -> FloatArray:
-    """Wrap angles elementwise to (-pi, pi] (vector form of ``model.wrap_angle``)."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
 
 
 def _f64(a: object) -> FloatArray:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .model import IPSI, IX, IY, FloatArray
+from .state import IPSI, IX, IY, FloatArray
 from .record import FlightRecord, LinkEvent, desired_positions
 from .report import FIG1, FIG2, FIG3, vehicle_name
 

@@ -25,7 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._jit import kernel_array
-from .model import IPSI, IX, IY, NU, FloatArray, rollout
+from .model import rollout
+from .state import IPSI, IX, IY, NU, FloatArray
 
 
 def path_pose(

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .model import IX, IY, FloatArray
+from .state import IX, IY, FloatArray
 from .record import FlightRecord, desired_positions
 
 JOIN_UP_S = 20.0

@@ -31,17 +31,12 @@ that importing this module (the scenario, the ground station) does not load numb
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from sitl_formation._jit import kernel_array
+from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NU, NX, FloatArray, wrap_angle
 
-FloatArray = NDArray[np.float64]
-
-IV, IPSI, IX, IY = 0, 1, 2, 3
-"""Indices of the state vector ``x = [V, psi, x, y]``."""
-IU1, IU2 = 0, 1
-"""Indices of the input vector ``u = [u1, u2]``."""
-NX, NU = 4, 2
+__all__ = ["IPSI", "IU1", "IU2", "IV", "IX", "IY", "NU", "NX", "FloatArray", "f_c", "f_d", "jac_f_d", "plant_step",
+           "rk4_step", "rollout", "wrap_angle"]
 
 
 def f_c(x: FloatArray, u: FloatArray) -> FloatArray:
@@ -127,8 +122,3 @@ def plant_step(
         raise ValueError(f"x, u and w_std must have shapes (4,), (2,), (4,), got {xa.shape}, {ua.shape}, {w.shape}")
     xn: FloatArray = mk.plant_step(xa, ua, ts / substeps, w, int(substeps))
     return xn
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    return float(np.pi - np.mod(np.pi - a, 2.0 * np.pi))

@@ -13,7 +13,7 @@ import numpy as np
 
 from .guidance import path_pose_many, slot_positions
 from .messages.types import ModeChange
-from .model import FloatArray
+from .state import FloatArray
 from .scenario import Scenario
 
 

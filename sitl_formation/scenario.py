@@ -189,7 +189,7 @@ import numpy as np
 
 from .errors import ScenarioError
 from .guidance import slot_position
-from .model import FloatArray, wrap_angle
+from .state import FloatArray, wrap_angle
 
 __all__ = [
     "ControlConfig",

@@ -33,12 +33,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from sitl_formation.model import IPSI, IX, IY, NX
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
+from sitl_formation.state import IPSI, IX, IY, NX, FloatArray, IntArray, wrap_angle
 
 
 def _check_positive(owner: str, name: str, value: object) -> None:
@@ -114,7 +110,7 @@ def own_measurement(
     if x.shape != (NX,):
         raise ValueError(f"x_true must have shape (4,), got {x.shape}")
     z = x + noise.std() * rng.standard_normal(NX)
-    z[IPSI] = np.pi - np.mod(np.pi - z[IPSI], 2.0 * np.pi)
+    z[IPSI] = wrap_angle(float(z[IPSI]))
     return z
 
 

@@ -24,7 +24,8 @@ import numpy as np
 
 from .control import warmup
 from .messages import PeerReport
-from .model import IX, IY, FloatArray, plant_step
+from .model import plant_step
+from .state import IX, IY, FloatArray
 from .record import FlightRecord, LinkEvent, VehicleTrace, desired_positions, leader_reference
 from .scenario import Scenario, initial_state
 from .sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements

@@ -43,7 +43,7 @@ from .control import NMPTCProblem, Solution, shift_inputs, solve
 from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from .guidance import horizon_times, path_pose, predict_from_plans, slot_positions
 from .messages import ModeChange, PeerReport
-from .model import IPSI, IV, IX, IY, FloatArray
+from .state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 from .scenario import Scenario
 from .sensors import OwnSensorNoise, own_measurement_cov
 
@@ -177,7 +177,7 @@ def orbit_course(
     field = float(np.arctan2(dy, dx)) + 0.5 * np.pi + float(np.arctan(gain * (d - radius_m) / radius_m))
     s = min(1.0, 2.0 * d / radius_m)
     w = s * s * (3.0 - 2.0 * s)
-    off = float(np.pi - np.mod(np.pi - (field - entry_course_rad), 2.0 * np.pi))  # wrapped to (-pi, pi]
+    off = wrap_angle(field - entry_course_rad)
     return entry_course_rad + w * off
 
 

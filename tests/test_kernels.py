@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl_formation import model
+from sitl_formation import model, state
 from sitl_formation.estimation import (
     DEFAULT_TARGET_Q_STD,
     OwnStateEKF,
@@ -183,13 +183,14 @@ SEAM = [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, -0.0, 2 * np.pi, -2 * np.pi, 
 
 
 def test_the_kernels_angle_wrap_is_numpys_bit_for_bit() -> None:
-    from sitl_formation._model_kernels import wrap_angle
+    from sitl_formation._state_kernels import wrap_angle
 
     rng = np.random.default_rng(1)
     a = np.concatenate([SEAM, rng.uniform(-40.0, 40.0, 2000)])
     got = np.array([wrap_angle(v) for v in a])
     # (bit for bit, also where the formula itself lands on the seam: the float just above pi maps to -pi)
     np.testing.assert_array_equal(got, np.pi - np.mod(np.pi - a, 2.0 * np.pi))
+    np.testing.assert_array_equal(got, state.wrap_angles(a))  # and so the numpy definition's
 
 
 # --------------------------------------------------------------------------- pure EKF functions

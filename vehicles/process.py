@@ -54,7 +54,8 @@ import numpy as np
 from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
-from sitl_formation.model import IX, IY, plant_step
+from sitl_formation.model import plant_step
+from sitl_formation.state import IX, IY
 from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim

@@ -63,11 +63,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass, fields
 
 import numpy as np
-from numpy.typing import NDArray
 
 from sitl_formation.control import _kernels as kn
-
-FloatArray = NDArray[np.float64]
+from sitl_formation.state import FloatArray
 
 SOLVERS = ("newton", "costate")
 

@@ -20,7 +20,8 @@ import math
 import numpy as np
 from scipy.optimize import minimize  # type: ignore[import-untyped, unused-ignore]
 
-from sitl_formation.control.problem import FloatArray, NMPTCProblem, Solution
+from sitl_formation.control.problem import NMPTCProblem, Solution
+from sitl_formation.state import FloatArray
 from sitl_formation.errors import SolverError
 
 __all__ = ["solve_reference", "reference_objective_and_gradient"]

@@ -31,7 +31,8 @@ import numpy as np
 
 from sitl_formation._jit import kernel_array
 from sitl_formation.control import _kernels as kn
-from sitl_formation.control.problem import FloatArray, NMPTCProblem, Solution
+from sitl_formation.control.problem import NMPTCProblem, Solution
+from sitl_formation.state import FloatArray
 from sitl_formation.errors import SolverError
 
 __all__ = ["solve", "shift_inputs", "warmup"]

@@ -84,6 +84,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ..state import wrap_angle
 from .signing import (
     CRC_LEN,
     HEADER_LEN,
@@ -335,12 +336,6 @@ def _check_home(home_lat_deg: float, home_lon_deg: float) -> None:
         raise ValueError(f"home longitude {home_lon_deg!r} deg: must be finite and within +-180 deg")
 
 
-def _wrap_pi(a: float) -> float:
-    """``a`` wrapped to (-pi, pi]."""
-    w = math.remainder(a, 2.0 * math.pi)
-    return math.pi if w == -math.pi else w
-
-
 # --------------------------------------------------------------------------- encoder
 
 
@@ -442,7 +437,7 @@ class Encoder:
         # Non-finite values are sent as they are (NaN); receivers refuse such reports.
         finite = math.isfinite(psi)
         vx, vy = (v * math.cos(psi), v * math.sin(psi)) if finite else (math.nan, math.nan)
-        yaw = _wrap_pi(psi) if finite else math.nan
+        yaw = wrap_angle(psi) if finite else math.nan
         roll = math.atan(float(u[0, 1]) / G_MPS2)
         parts = plan_parts(n)
         floats = np.zeros(parts * PLAN_FLOATS_PER_PART, dtype=np.float32)
