@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from sitl_formation._jit import jit_numpy_errors as jit
-from sitl_formation.guidance import STRAIGHT_RATE_RAD_S
+from sitl_formation.state import STRAIGHT_RATE_RAD_S
 
 
 @jit

@@ -520,7 +520,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     asked = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
     zenoh_config = args.zenoh_config or sc.transport.zenoh_config  # the command line wins
     if args.zenoh_config is not None and args.transport == "zenoh":
-        from .procs import zenoh_config_problem
+        from .transport.zenoh_files import zenoh_config_problem
         from .transport.bus import GROUND_SYSID
 
         problem = zenoh_config_problem(args.zenoh_config, [GROUND_SYSID, *(v.sysid for v in sc.vehicles)])

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from .metrics import summarize
-from .report import format_table1, table1, table1_unavailable, write_figures
+from .figures import write_all
+from .report import format_table1, table1, table1_unavailable
 from .scenario import Scenario
 from .record import FlightRecord
 
@@ -79,7 +80,7 @@ def write_run_folder(
     keeps no table1.md / table1.json from an earlier flight."""
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "summary.json", summary)
-    write_figures(record, out)
+    write_all(record, out)
     if twin_summary is None or table1_reason(record) is not None:
         for name in ("table1.md", "table1.json"):
             (out / name).unlink(missing_ok=True)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .state import IPSI, IX, IY, FloatArray
-from .record import FlightRecord, LinkEvent, desired_positions
+from .record import FlightRecord, LinkEvent, desired_positions, scenario_link_events
 from .report import FIG1, FIG2, FIG3, vehicle_name
 
 FIG4 = "fig4_plan_view.png"
@@ -67,9 +67,7 @@ def _scope(e: LinkEvent) -> str:
 
 def event_marks(record: FlightRecord) -> list[EventMark]:
     """Every link event of the flight (scenario faults and run-time commands), in time order."""
-    from .logreport import _scenario_link_events
-
-    from_scenario = set(_scenario_link_events(record.scenario, record))
+    from_scenario = set(scenario_link_events(record.scenario, record))
     out = []
     for i, e in enumerate(sorted(record.link_events, key=lambda e: e.time_ms)):
         hard = e.action.endswith("-hard")

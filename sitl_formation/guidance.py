@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from ._jit import kernel_array
 from .model import rollout
-from .state import IPSI, IX, IY, NU, FloatArray
+from .state import IPSI, IX, IY, NU, STRAIGHT_RATE_RAD_S, FloatArray
 
 
 def path_pose(
@@ -57,10 +57,6 @@ def path_pose(
     hdg: FloatArray
     pos, hdg = gk.path_pose(t, float(speed_mps), float(heading0_rad), float(x0), float(y0), segs)
     return pos, hdg
-
-
-STRAIGHT_RATE_RAD_S = 1e-12
-"""Below this turn rate a segment is flown as a straight line (both formulations of the path)."""
 
 
 def path_pose_many(

@@ -65,7 +65,7 @@ from .flightlog import (
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .messages.types import ModeChange, PeerReport
 from .scenario import LinkFault, Scenario, scenario_from_dict
-from .record import FlightRecord, LinkEvent
+from .record import FlightRecord, LinkEvent, scenario_link_events
 from .report import vehicle_name
 from .tlog import BY_VEHICLE, TlogWriter, read_tlog, sim_stamp_us, split_by_sysid, split_frames
 
@@ -317,23 +317,6 @@ def _overrides_for(sc: Scenario, scenario_toml: str, overrides: Mapping[str, Any
                      "(not even with its faults put in): the log would not rebuild this flight")
 
 
-def _scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:
-    """Indices of ``record.link_events`` that the scenario's faults account for (the rest were runtime)."""
-    tick_ms = int(round(sc.ts_s * 1000.0))
-    left = list(sc.faults)
-    used = []
-    for i, e in enumerate(record.link_events):
-        for f in left:
-            at = int(round(f.at_s * 1000))
-            applied = -(-at // tick_ms) * tick_ms  # the first tick at or after at_s: when simulate applies it
-            if (f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s) == (
-                    e.action, e.from_sysid, e.to_sysid, e.loss, e.latency_s) and e.time_ms in (at, applied):
-                left.remove(f)
-                used.append(i)
-                break
-    return used
-
-
 def write_flight_log(
     record: FlightRecord,
     out_dir: Path,
@@ -380,7 +363,7 @@ def write_flight_log(
         lines.append({"event": "link", "wall_time": epoch_s, "t_s": f.at_s, "source": "scenario", "action": f.action,
                       **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None}})
     timed: list[tuple[int, int, dict[str, Any]]] = []
-    from_scenario = set(_scenario_link_events(sc, record))
+    from_scenario = set(scenario_link_events(sc, record))
     for i, e in enumerate(record.link_events):
         if i in from_scenario:
             continue

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from .transport.bus import Bus
+from .transport.zenoh_files import zenoh_config_for as zenoh_config_for
+from .transport.zenoh_files import zenoh_config_problem as zenoh_config_problem
 
 READY = "READY"
 KEY_ENV = "SITL_FORMATION_KEY"
@@ -60,36 +62,6 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
         return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes),
                       inlets=tuple(inlets))
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
-
-
-def zenoh_config_for(path: str | None, sysid: int) -> str | None:
-    """``path`` with every ``{sysid}`` replaced by ``sysid``: one pattern gives each process its own file."""
-    return path.replace("{sysid}", str(sysid)) if path else path
-
-
-def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
-    """Why the Zenoh configuration ``path`` (a ``{sysid}`` pattern or one file) cannot be handed to the
-    processes of ``sysids``, in one line (the first file that is missing, a directory, or unreadable),
-    or None when every file it names can be read. Its content is Zenoh's to judge, when it opens."""
-    if not path.strip():
-        return "an empty path"
-    seen: set[str] = set()
-    for sysid in sysids:
-        file = zenoh_config_for(path, sysid) or path
-        if file in seen:
-            continue
-        seen.add(file)
-        whose = f" (the file of sysid {sysid})" if "{sysid}" in path else ""
-        try:
-            with open(file, "rb") as f:
-                f.read(1)
-        except FileNotFoundError:
-            return f"{file}{whose}: not found"
-        except IsADirectoryError:
-            return f"{file}{whose}: is a directory, not a Zenoh configuration file"
-        except OSError as e:
-            return f"{file}{whose}: cannot read it ({e.strerror or e})"
-    return None
 
 
 def emit(line: str) -> bool:

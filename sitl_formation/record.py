@@ -153,3 +153,20 @@ def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
         return leader_reference(record.scenario, record.t_s)
     assert tr.follows is not None and tr.slot_m is not None
     return slot_positions(record.vehicles[tr.follows].x_true[:n], tr.slot_m)
+
+
+def scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:
+    """Indices of ``record.link_events`` that the scenario's faults account for (the rest were runtime)."""
+    tick_ms = int(round(sc.ts_s * 1000.0))
+    left = list(sc.faults)
+    used = []
+    for i, e in enumerate(record.link_events):
+        for f in left:
+            at = int(round(f.at_s * 1000))
+            applied = -(-at // tick_ms) * tick_ms  # the first tick at or after at_s: when simulate applies it
+            if (f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s) == (
+                    e.action, e.from_sysid, e.to_sysid, e.loss, e.latency_s) and e.time_ms in (at, applied):
+                left.remove(f)
+                used.append(i)
+                break
+    return used

@@ -159,10 +159,3 @@ def format_table1(t: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def write_figures(record: Any, out_dir: Path) -> list[Path]:
-    """Every figure of a flight record (:func:`sitl_formation.figures.write_all`); returns the files written."""
-    from .figures import write_all
-
-    return write_all(record, out_dir)

@@ -1142,7 +1142,7 @@ def _transport(t: _Table, vehicles: Sequence[VehicleSpec], base_dir: Path | None
     raw = t.string("zenoh_config", nonempty=True)
     if base_dir is None:
         return TransportConfig(zenoh_config=raw)
-    from .procs import zenoh_config_problem
+    from .transport.zenoh_files import zenoh_config_problem
     from .transport.bus import GROUND_SYSID
 
     path = raw if os.path.isabs(raw) else os.path.join(base_dir, raw)

@@ -26,6 +26,9 @@ IU1, IU2 = 0, 1
 NX, NU = 4, 2
 """Sizes of the state and input vectors."""
 
+STRAIGHT_RATE_RAD_S = 1e-12
+"""Below this turn rate a path segment is flown as a straight line (by the guidance and its kernel alike)."""
+
 
 def wrap_angles(a: ArrayLike) -> FloatArray:
     """Angles ``a`` (rad, any shape) wrapped elementwise to (-pi, pi]: ``pi - mod(pi - a, 2 pi)``."""

@@ -30,6 +30,7 @@ from sitl_formation.figures import (
     mode_runs,
     moving_mean,
     snapshot_times,
+    write_all,
 )
 from sitl_formation.logreport import format_side_by_side, format_vehicles
 from sitl_formation.metrics import summarize
@@ -44,7 +45,6 @@ from sitl_formation.report import (
     table1,
     table1_unavailable,
     vehicle_name,
-    write_figures,
 )
 from sitl_formation.scenario import LinkFault, load_scenario
 from sitl_formation.simulate import FlightRecord, simulate
@@ -193,7 +193,7 @@ def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.F
     (tmp_path / CONTROLS_DIR).mkdir()
     (tmp_path / CONTROLS_DIR / "wingman99.png").write_bytes(b"an earlier flight's")
     (tmp_path / CONTROLS_DIR / "notes.txt").write_text("the user's")
-    files = write_figures(rec, tmp_path)
+    files = write_all(rec, tmp_path)
     assert (tmp_path / CONTROLS_DIR / "notes.txt").exists()
     (tmp_path / CONTROLS_DIR / "notes.txt").unlink()
     expected = [FIG1, FIG2, FIG3, FIG4, FIG5] + [control_figure_name(s) for s in wingmen]
