@@ -44,6 +44,7 @@ from sitl_formation.flightlog import (
     truth_values,
     valid_done,
 )
+from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
@@ -244,7 +245,7 @@ class GroundProcess:
             for key in ("from", "to"):
                 if msg.get(key) is not None and (not isinstance(msg[key], int) or isinstance(msg[key], bool)):
                     raise ValueError(f"bad {key}")
-            for key, top in (("loss", 1.0), ("latency_s", MAX_LATENCY_S)):
+            for key, top in (("loss", LOSS_MAX), ("latency_s", MAX_LATENCY_S)):
                 if msg.get(key) is not None and not (_finite(msg[key]) and 0 <= msg[key] <= top):
                     raise ValueError(f"bad {key}")
             if not isinstance(msg.get("id"), (str, int, float, type(None))):
@@ -602,8 +603,6 @@ def _preload_reporting() -> None:
     gc.freeze()  # modules for good: a collection in the flight need not scan them (one was ~35 ms, every vehicle waiting)
 
 
-MAX_LATENCY_S = 1e6
-"""The largest link latency a runtime command may ask for (its ms must stay a finite float)."""
 def main(cfg: GroundConfig) -> int:
     proc = GroundProcess(cfg)
 

@@ -25,6 +25,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from .errors import ScenarioError
+from .names import SOLVERS
 
 if TYPE_CHECKING:
     from .launch import FlightProgress
@@ -123,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--duration", type=float, metavar="S",
                         help="fly S seconds of the scenario, its faults after that dropped "
                              "(--set duration_s=S; default: the scenario's duration_s)")
-        sp.add_argument("--solver", choices=("newton", "costate"),
+        sp.add_argument("--solver", choices=SOLVERS,
                         help="the NMPTC solver: newton (projected Newton, exact Hessian) or costate (the paper's "
                              "gradient method) (default: the scenario's control.solver)")
         sp.add_argument("--out", type=Path, metavar="DIR", help=f"run folder to write (default: {out})")

@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from .launch import find_run, format_run_brief
+from .limits import LOSS_MAX, MAX_LATENCY_S
 from .procs import bus_spec_from_registry, open_bus
 from .transport.bus import CLI_SYSID
 
@@ -26,10 +27,10 @@ def link_command(action: str, src: int | None, dst: int | None, loss: float, lat
     """The control message; raises ValueError naming a bad option."""
     if action not in ("kill", "restore", "degrade"):
         raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
-    if not (math.isfinite(loss) and 0.0 <= loss <= 1.0):
-        raise ValueError(f"--loss: must be in [0, 1], got {loss}")
-    if not (math.isfinite(latency_s) and 0.0 <= latency_s <= 3600.0):
-        raise ValueError(f"--latency: must be in [0, 3600] s, got {latency_s}")
+    if not (math.isfinite(loss) and 0.0 <= loss <= LOSS_MAX):
+        raise ValueError(f"--loss: must be in [0, {LOSS_MAX:g}], got {loss}")
+    if not (math.isfinite(latency_s) and 0.0 <= latency_s <= MAX_LATENCY_S):
+        raise ValueError(f"--latency: must be in [0, {MAX_LATENCY_S:g}] s, got {latency_s}")
     if action == "degrade" and loss == 0.0 and latency_s == 0.0:
         raise ValueError("degrade: give --loss or --latency")
     if hard and action == "degrade":

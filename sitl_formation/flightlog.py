@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from .messages.codec import Encoder
+from .names import MODE_CODES as MODE_CODES
+from .names import MODES_BY_CODE as MODES_BY_CODE
 from .messages.types import ModeChange, PeerReport
 from .scenario import Home, Scenario
 from .record import FlightRecord, LinkEvent, VehicleTrace
@@ -28,9 +30,6 @@ from .record import FlightRecord, LinkEvent, VehicleTrace
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""
 
-MODE_CODES: dict[str | None, int] = {None: 0, "comm": 1, "radar": 2, "lost": 3}
-"""How a vehicle follows its leader, as HEARTBEAT.custom_mode and in truth frames."""
-MODES_BY_CODE = {v: k for k, v in MODE_CODES.items()}
 
 TRUTH_FIELDS = (
     "k",  # tick

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .names import SOLVERS
 from .transport.bus import Bus
 from .transport.zenoh_files import zenoh_config_for as zenoh_config_for
 from .transport.zenoh_files import zenoh_config_problem as zenoh_config_problem
@@ -90,7 +91,7 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper", help="packaged name or TOML path (default: paper)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--duration", type=float, help="override duration_s")
-    p.add_argument("--solver", choices=("newton", "costate"), help="override the scenario's solver")
+    p.add_argument("--solver", choices=SOLVERS, help="override the scenario's solver")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field, as `sitl-formation run --set` (repeatable, applied in order, "
                         "then --seed and --duration)")

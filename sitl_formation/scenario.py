@@ -189,6 +189,8 @@ import numpy as np
 
 from .errors import ScenarioError
 from .guidance import slot_position
+from .limits import LOSS_MAX, MAX_LATENCY_S, SYSID_MAX, SYSID_MIN
+from .names import ROLES, SOLVERS, Role, Solver
 from .state import FloatArray, wrap_angle
 
 __all__ = [
@@ -221,21 +223,15 @@ __all__ = [
     "scenario_from_dict",
 ]
 
-Solver = Literal["newton", "costate"]
-Role = Literal["leader", "wingman"]
 StartKind = Literal["fixed", "random"]
 FaultAction = Literal["kill", "restore", "degrade"]
 Pattern = Literal["vee", "echelon", "line", "grid"]
 Side = Literal["right", "left"]
 
-SOLVERS: tuple[Solver, ...] = ("newton", "costate")
-ROLES: tuple[Role, ...] = ("leader", "wingman")
 START_KINDS: tuple[StartKind, ...] = ("fixed", "random")
 FAULT_ACTIONS: tuple[FaultAction, ...] = ("kill", "restore", "degrade")
 PATTERNS: tuple[Pattern, ...] = ("vee", "echelon", "line", "grid")
 SIDES: tuple[Side, ...] = ("right", "left")
-SYSID_MIN, SYSID_MAX = 1, 250
-"""Vehicle sysids; 255 is the ground."""
 
 _PACKAGE = "sitl_formation.scenarios"
 
@@ -1008,8 +1004,6 @@ _VEHICLE_KEYS = _field_names(VehicleSpec)
 _FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
 _RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
 _FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
-MAX_LATENCY_S = 3600.0
-"""The longest radio latency a scenario may ask for (beyond it a flight has no link in any sense)."""
 _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
@@ -1115,7 +1109,7 @@ def _noise(t: _Table) -> NoiseConfig:
 
 def _link(t: _Table) -> LinkConfig:
     d = LinkConfig()
-    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=1.0),
+    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=LOSS_MAX),
                       latency_s=t.number("latency_s", d.latency_s, ge=0.0, le=MAX_LATENCY_S))
 
 
@@ -1372,7 +1366,7 @@ def _check_fault(source: str, path: str, f: LinkFault, duration_s: float, sysids
             raise fail(key, f"no vehicle has sysid {sysid}")
     if f.from_sysid is not None and f.from_sysid == f.to_sysid:
         raise fail("to", f"the link from {f.from_sysid} to itself")
-    if not 0.0 <= f.loss <= 1.0:
-        raise fail("loss", f"must be in [0, 1], got {_fmt(f.loss)}")
+    if not 0.0 <= f.loss <= LOSS_MAX:
+        raise fail("loss", f"must be in [0, {LOSS_MAX:g}], got {_fmt(f.loss)}")
     if not (0.0 <= f.latency_s <= MAX_LATENCY_S and math.isfinite(f.latency_s)):
         raise fail("latency_s", f"must be in [0, {MAX_LATENCY_S:g}] s, got {_fmt(f.latency_s)}")

@@ -35,7 +35,8 @@ from .vehicle import Readings, VehicleBrain, brain_config
 __all__ = ["FlightRecord", "LinkEvent", "VehicleSim", "VehicleTrace", "desired_positions", "leader_reference",
            "simulate"]  # the record's types and its reference (in .record since they need no numba), and the simulator
 
-PLANT, OWN_SENSORS, RADAR = 1, 2, 3
+STREAM_PLANT, STREAM_OWN_SENSORS, STREAM_RADAR = 1, 2, 3
+"""The random streams of a vehicle, ``default_rng([seed, stream, sysid])`` (the radio model's is 4)."""
 
 
 class VehicleSim:
@@ -48,7 +49,8 @@ class VehicleSim:
         n = scenario.noise
         self.sysid = sysid
         self.ts = scenario.ts_s
-        self.rng = {p: np.random.default_rng([scenario.seed, p, sysid]) for p in (PLANT, OWN_SENSORS, RADAR)}
+        streams = (STREAM_PLANT, STREAM_OWN_SENSORS, STREAM_RADAR)
+        self.rng = {p: np.random.default_rng([scenario.seed, p, sysid]) for p in streams}
         self.own_noise = OwnSensorNoise(n.gps_std_m, n.speed_std_mps, n.heading_std_rad)
         self.radar_cfg = RadarConfig(n.radar_std_m, n.radar_range_m)
         self.w_std = np.asarray(n.process_std, dtype=float)
@@ -56,13 +58,13 @@ class VehicleSim:
 
     def readings(self, other_ids: np.ndarray, other_pos: FloatArray) -> Readings:
         """Own sensors on the true state, and the radar on the others' true positions (K,), (K, 2)."""
-        z = own_measurement(self.x, self.own_noise, self.rng[OWN_SENSORS])
-        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], other_ids, other_pos, self.radar_cfg, self.rng[RADAR])
+        z = own_measurement(self.x, self.own_noise, self.rng[STREAM_OWN_SENSORS])
+        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], other_ids, other_pos, self.radar_cfg, self.rng[STREAM_RADAR])
         return Readings(z, r_ids, r_z)
 
     def advance(self, command: FloatArray) -> FloatArray:
         """Fly the plant one sample under ``command``; the new true state."""
-        self.x = plant_step(self.x, command, self.ts, self.w_std, self.rng[PLANT])
+        self.x = plant_step(self.x, command, self.ts, self.w_std, self.rng[STREAM_PLANT])
         return self.x
 
 

@@ -43,11 +43,10 @@ from .control import NMPTCProblem, Solution, shift_inputs, solve
 from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from .guidance import horizon_times, path_pose, predict_from_plans, slot_positions
 from .messages import ModeChange, PeerReport
+from .names import COMM, LOST, RADAR
 from .state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 from .scenario import Scenario
 from .sensors import OwnSensorNoise, own_measurement_cov
-
-COMM, RADAR, LOST = "comm", "radar", "lost"
 
 SEPARATION_RADIUS_M = 300.0
 """A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""

@@ -69,3 +69,17 @@ def test_bad_fault_values_are_refused():
         r.apply("degrade", None, None, loss=1.5)
     with pytest.raises(ValueError, match="unknown link action"):
         r.apply("explode", None, None)
+
+
+def test_the_radio_and_the_link_command_take_the_scenarios_latency_bound() -> None:
+    from sitl_formation.control_link import link_command
+    from sitl_formation.limits import MAX_LATENCY_S
+
+    radio = RadioModel([1, 2], seed=1)
+    radio.degrade(1, 2, 0.0, MAX_LATENCY_S)
+    assert radio.state(1, 2).latency_s == MAX_LATENCY_S
+    with pytest.raises(ValueError, match="latency_s must be in"):
+        radio.degrade(1, 2, 0.0, MAX_LATENCY_S + 1.0)
+    assert link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S, False)["latency_s"] == MAX_LATENCY_S
+    with pytest.raises(ValueError, match="--latency: must be in"):
+        link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S + 1.0, False)

@@ -65,9 +65,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from sitl_formation.control import _kernels as kn
+from sitl_formation.names import SOLVERS
 from sitl_formation.state import FloatArray
 
-SOLVERS = ("newton", "costate")
 
 
 def _pair(name: str, value: object) -> tuple[float, float]:

@@ -34,6 +34,7 @@ from sitl_formation.control import _kernels as kn
 from sitl_formation.control.problem import NMPTCProblem, Solution
 from sitl_formation.state import FloatArray
 from sitl_formation.errors import SolverError
+from sitl_formation.names import SOLVERS
 
 __all__ = ["solve", "shift_inputs", "warmup"]
 
@@ -152,7 +153,6 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-SOLVERS = ("newton", "costate")
 
 
 def warmup(separation: bool = True, tick: bool = True, solvers: tuple[str, ...] = SOLVERS,

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..limits import LOSS_MAX, MAX_LATENCY_S
+
 
 @dataclass(frozen=True)
 class LinkState:
@@ -59,10 +61,10 @@ class RadioModel:
             self._state[k] = LinkState(True, 0.0, 0.0)
 
     def degrade(self, src: int | None, dst: int | None, loss: float, latency_s: float) -> None:
-        if not 0.0 <= loss <= 1.0:
-            raise ValueError(f"loss must be in [0, 1], got {loss}")
-        if not latency_s >= 0.0:
-            raise ValueError(f"latency_s must be >= 0, got {latency_s}")
+        if not 0.0 <= loss <= LOSS_MAX:
+            raise ValueError(f"loss must be in [0, {LOSS_MAX:g}], got {loss}")
+        if not 0.0 <= latency_s <= MAX_LATENCY_S:
+            raise ValueError(f"latency_s must be in [0, {MAX_LATENCY_S:g}] s, got {latency_s}")
         for k in self.links(src, dst):
             self._state[k] = LinkState(self._state[k].up, loss, latency_s)
 
