@@ -27,7 +27,8 @@ import pytest
 
 from sitl_formation.launch import free_tcp_port, free_udp_base
 from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Inlet
-from sitl_formation.transport.local_bus import BaseBus, LocalNetwork
+from sitl_formation.transport.bus import BaseBus
+from sitl_formation.transport.local_bus import LocalNetwork
 from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
 from sitl_formation.transport.zenoh_bus import ZenohBus, build_config
 

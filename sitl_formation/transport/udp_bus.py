@@ -64,7 +64,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler, Inlet
-from .local_bus import BaseBus, check_plane, check_run_id
+from .bus import BaseBus, check_plane, check_run_id
 
 MAGIC = b"sitlf"
 MAX_DATAGRAM = 65_507

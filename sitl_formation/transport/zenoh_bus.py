@@ -86,7 +86,7 @@ from typing import Any
 import zenoh
 
 from .bus import Handler
-from .local_bus import BaseBus, check_plane, check_run_id
+from .bus import BaseBus, check_plane, check_run_id
 
 log = logging.getLogger(__name__)
 
