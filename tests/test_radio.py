@@ -83,3 +83,18 @@ def test_the_radio_and_the_link_command_take_the_scenarios_latency_bound() -> No
     assert link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S, False)["latency_s"] == MAX_LATENCY_S
     with pytest.raises(ValueError, match="--latency: must be in"):
         link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S + 1.0, False)
+
+
+def test_the_radio_queue_delivers_in_delivery_then_send_order_and_drops_on_a_link_now_down() -> None:
+    from sitl_formation.transport import RadioQueue
+
+    radio = RadioModel([1, 2, 3], seed=1)
+    radio.degrade(3, 1, 0.0, 0.25)  # three ticks late
+    q: RadioQueue[str] = RadioQueue(radio, TICK)
+    assert q.send(3, 1, "slow", 0) and q.send(2, 1, "a", 0) and q.send(2, 1, "b", 0) and q.send(1, 2, "c", 0)
+    assert len(q) == 4
+    assert q.deliver(50) == ([], 0)
+    assert q.deliver(100) == ([(1, "a"), (1, "b"), (2, "c")], 0)
+    radio.kill(3, 1)
+    assert q.deliver(300) == ([], 1) and len(q) == 0
+    assert not q.send(3, 1, "never", 300)

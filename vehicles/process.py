@@ -59,7 +59,7 @@ from sitl_formation.state import IX, IY
 from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim
-from sitl_formation.transport import RadioModel
+from sitl_formation.transport import RadioModel, RadioQueue
 from sitl_formation.transport.bus import Bus, Inlet
 from sitl_formation.vehicle import VehicleBrain, brain_config
 
@@ -119,8 +119,7 @@ class VehicleProcess:
         # Decoded v2v, the main loop's alone: reports kept until the tick that admits them to the radio model.
         self.pending: list[PeerReport] = []
         self.seen: set[tuple[int, int]] = set()  # (sysid, time_ms) of the reports here or admitted last tick
-        self.in_flight: list[tuple[int, int, PeerReport]] = []  # (deliver_ms, seq, report)
-        self.seq = 0
+        self.in_flight: RadioQueue[PeerReport] = RadioQueue(self.radio, self.tick_ms)  # admitted, not yet due
         self.sysids = frozenset(int(s) for s in self.ids)
         self.lockstep = cfg.lockstep_wait_s > 0
         self.t0: float | None = None  # real time: when tick 0 was due (monotonic s), set by the first tick
@@ -216,20 +215,14 @@ class VehicleProcess:
         self.pending = [r for r in self.pending if r.time_ms >= t_ms]
         self.seen = {s for s in self.seen if s[1] >= t_prev}
         for r in held:
-            at = self.radio.admit(r.sysid, self.sysid, r.time_ms, self.tick_ms)
-            if at is None:
+            if not self.in_flight.send(r.sysid, self.sysid, r, r.time_ms):
                 self.v2v_counts["dropped"] += 1
-            else:
-                self.seq += 1
-                self.in_flight.append((at, self.seq, r))
 
     def _deliver(self, t_ms: int) -> list[PeerReport]:
-        due = sorted((f for f in self.in_flight if f[0] <= t_ms), key=lambda f: (f[0], f[1]))
-        self.in_flight = [f for f in self.in_flight if f[0] > t_ms]
-        out = [r for _, _, r in due if self.radio.is_up(r.sysid, self.sysid)]
-        self.v2v_counts["delivered"] += len(out)
-        self.v2v_counts["dropped"] += len(due) - len(out)
-        return out
+        due, dropped = self.in_flight.deliver(t_ms)
+        self.v2v_counts["delivered"] += len(due)
+        self.v2v_counts["dropped"] += dropped
+        return [r for _, r in due]
 
     def _apply_faults(self, t_ms: int, runtime: list[dict[str, Any]]) -> None:
         while self.next_fault < len(self.faults) and int(round(self.faults[self.next_fault].at_s * 1000.0)) <= t_ms:

@@ -7,6 +7,6 @@
 """
 
 from .memory import MemoryBus
-from .radio import LinkState, RadioModel
+from .radio import LinkState, RadioModel, RadioQueue
 
-__all__ = ["LinkState", "MemoryBus", "RadioModel"]
+__all__ = ["LinkState", "MemoryBus", "RadioModel", "RadioQueue"]

@@ -1,12 +1,15 @@
-"""The in-memory v2v bus: every vehicle broadcasts to every other through the radio model."""
+"""The in-memory v2v bus: every vehicle broadcasts to every other through the radio model.
+
+The frames in flight are a :class:`~sitl_formation.transport.radio.RadioQueue`, the same queue the vehicle
+process keeps, so that ``simulate`` and a lockstep flight deliver alike. Imports only :mod:`.radio`.
+"""
 
 from __future__ import annotations
 
-import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from .radio import RadioModel
+from .radio import RadioModel, RadioQueue
 
 T = TypeVar("T")
 
@@ -23,15 +26,6 @@ class PlaneCounts:
         return {"sent": self.sent, "delivered": self.delivered, "dropped": self.dropped}
 
 
-@dataclass(order=True)
-class _InFlight(Generic[T]):
-    deliver_ms: int
-    seq: int
-    src: int = field(compare=False)
-    dst: int = field(compare=False)
-    payload: T = field(compare=False)
-
-
 class MemoryBus(Generic[T]):
     """Broadcast bus over a :class:`RadioModel`; ``deliver`` hands out what is due by a tick."""
 
@@ -39,8 +33,7 @@ class MemoryBus(Generic[T]):
         self.radio = radio
         self.tick_ms = tick_ms
         self.counts = PlaneCounts()
-        self._queue: list[_InFlight[T]] = []
-        self._seq = 0
+        self._in_flight: RadioQueue[T] = RadioQueue(radio, tick_ms)
 
     def broadcast(self, src: int, payload: T, send_ms: int) -> None:
         """Send ``payload`` from ``src`` to every other vehicle."""
@@ -48,21 +41,15 @@ class MemoryBus(Generic[T]):
             if dst == src:
                 continue
             self.counts.sent += 1
-            at = self.radio.admit(src, dst, send_ms, self.tick_ms)
-            if at is None:
+            if not self._in_flight.send(src, dst, payload, send_ms):
                 self.counts.dropped += 1
-                continue
-            self._seq += 1
-            heapq.heappush(self._queue, _InFlight(at, self._seq, src, dst, payload))
 
     def deliver(self, now_ms: int) -> dict[int, list[T]]:
         """Everything due by ``now_ms``, per destination, in send order; a link now down drops it."""
         out: dict[int, list[T]] = {d: [] for d in self.radio.sysids}
-        while self._queue and self._queue[0].deliver_ms <= now_ms:
-            f = heapq.heappop(self._queue)
-            if self.radio.is_up(f.src, f.dst):
-                self.counts.delivered += 1
-                out[f.dst].append(f.payload)
-            else:
-                self.counts.dropped += 1
+        due, dropped = self._in_flight.deliver(now_ms)
+        for dst, payload in due:
+            out[dst].append(payload)
+        self.counts.delivered += len(due)
+        self.counts.dropped += dropped
         return out

@@ -8,17 +8,25 @@ in which a host hands frames over. Times are sim time in integer milliseconds.
 A frame is *admitted* when it is sent (the link must be up and the loss draw must
 pass) and *delivered* at the first tick strictly after its send time and no
 earlier than ``send + latency``; a link killed in between drops it in flight.
+:class:`RadioQueue` holds the frames in flight between the two: the one queue that
+the in-memory bus (``simulate``) and the vehicle process both use, so that a
+lockstep flight delivers what ``simulate`` delivers, in the same order. This
+module imports numpy and :mod:`sitl_formation.limits`, nothing of any bus.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 
 from ..limits import LOSS_MAX, MAX_LATENCY_S
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -92,3 +100,48 @@ class RadioModel:
 
     def is_up(self, src: int, dst: int) -> bool:
         return self._state[(src, dst)].up
+
+
+@dataclass(order=True)
+class _InFlight(Generic[T]):
+    deliver_ms: int
+    seq: int
+    src: int = field(compare=False)
+    dst: int = field(compare=False)
+    payload: T = field(compare=False)
+
+
+class RadioQueue(Generic[T]):
+    """The frames a :class:`RadioModel` admitted, in flight until the tick that delivers them."""
+
+    def __init__(self, radio: RadioModel, tick_ms: int) -> None:
+        self.radio = radio
+        self.tick_ms = tick_ms
+        self._queue: list[_InFlight[T]] = []
+        self._seq = 0
+
+    def __len__(self) -> int:
+        """The frames in flight."""
+        return len(self._queue)
+
+    def send(self, src: int, dst: int, payload: T, send_ms: int) -> bool:
+        """Offer ``payload`` sent at ``send_ms`` to the link ``src -> dst``; False if the radio drops it now."""
+        at = self.radio.admit(src, dst, send_ms, self.tick_ms)
+        if at is None:
+            return False
+        self._seq += 1
+        heapq.heappush(self._queue, _InFlight(at, self._seq, src, dst, payload))
+        return True
+
+    def deliver(self, now_ms: int) -> tuple[list[tuple[int, T]], int]:
+        """``([(dst, payload), ...], dropped)``: the frames due by ``now_ms`` in delivery-time then send order,
+        and how many of those due were dropped because their link is down now."""
+        out: list[tuple[int, T]] = []
+        dropped = 0
+        while self._queue and self._queue[0].deliver_ms <= now_ms:
+            f = heapq.heappop(self._queue)
+            if self.radio.is_up(f.src, f.dst):
+                out.append((f.dst, f.payload))
+            else:
+                dropped += 1
+        return out, dropped
