@@ -190,6 +190,7 @@ import numpy as np
 from .errors import ScenarioError
 from .guidance import slot_position
 from .limits import LOSS_MAX, MAX_LATENCY_S, SYSID_MAX, SYSID_MIN
+from . import nmptc_defaults as D
 from .names import ROLES, SOLVERS, Role, Solver
 from .state import FloatArray, wrap_angle
 
@@ -252,21 +253,36 @@ class Home:
 class ControlConfig:
     """The NMPTC problem of eq. (3)-(6) and its solver's settings (data only)."""
 
-    solver: Solver = "newton"
-    horizon: int = 50
-    q: tuple[float, float] = (1.0, 1.0)
-    r: tuple[float, float] = (0.1, 0.1)
-    p: tuple[float, float] = (10.0, 10.0)
-    u_max_mps2: tuple[float, float] = (5.0, 10.0)
-    v_bounds_mps: tuple[float, float] = (15.0, 40.0)
-    v_penalty: float = 100.0
-    tol: float = 1e-6
-    max_iter: int = 100
-    costate_epsilon: float = 1e-10
-    costate_max_iter: int = 20000
-    sep_min_m: float = 15.0
-    sep_weight: float = 100.0
-    sep_margin: float = 1.5
+    solver: Solver = D.SOLVER
+    horizon: int = D.HORIZON
+    q: tuple[float, float] = D.Q
+    r: tuple[float, float] = D.R
+    p: tuple[float, float] = D.P
+    u_max_mps2: tuple[float, float] = D.U_MAX_MPS2
+    v_bounds_mps: tuple[float, float] = D.V_BOUNDS_MPS
+    v_penalty: float = D.V_PENALTY
+    tol: float = D.TOL
+    max_iter: int = D.MAX_ITER
+    costate_epsilon: float = D.COSTATE_EPSILON
+    costate_max_iter: int = D.COSTATE_MAX_ITER
+    sep_min_m: float = D.SEP_MIN_M
+    sep_weight: float = D.SEP_WEIGHT
+    sep_margin: float = D.SEP_MARGIN
+
+    @property
+    def u_max(self) -> tuple[float, float]:
+        """``u_max_mps2`` under the solver's name (``NMPTCProblem.u_max``)."""
+        return self.u_max_mps2
+
+    @property
+    def v_bounds(self) -> tuple[float, float]:
+        """``v_bounds_mps`` under the solver's name (``NMPTCProblem.v_bounds``)."""
+        return self.v_bounds_mps
+
+    @property
+    def epsilon(self) -> float:
+        """``costate_epsilon`` under the solver's name (``NMPTCProblem.epsilon``)."""
+        return self.costate_epsilon
 
 
 @dataclass(frozen=True)

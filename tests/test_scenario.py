@@ -544,3 +544,15 @@ def test_resolve_uses_its_own_stream() -> None:
     assert (v, psi) == (20.0, 0.0) and math.hypot(x - 100.0, y - 200.0) <= 10.0
     assert spec.resolve(7, 2, (100.0, 200.0)) == (v, psi, x, y)
     assert spec.resolve(7, 3, (100.0, 200.0)) != (v, psi, x, y)
+
+
+def test_a_control_table_that_sets_nothing_gives_the_solvers_default_problem() -> None:
+    from sitl_formation.control import NMPTCProblem
+    from sitl_formation.scenario import ControlConfig
+    from sitl_formation.vehicle import nmptc_problem
+
+    sc = dataclasses.replace(load_scenario("paper"), control=ControlConfig())
+    assert nmptc_problem(sc) == NMPTCProblem(ts=sc.ts_s)
+    c, prob = ControlConfig(), NMPTCProblem()
+    assert (c.u_max, c.v_bounds, c.epsilon) == (prob.u_max_mps2, prob.v_bounds_mps, prob.costate_epsilon)
+    assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max, prob.v_bounds, prob.epsilon)

@@ -65,6 +65,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from sitl_formation.control import _kernels as kn
+from sitl_formation import nmptc_defaults as D
 from sitl_formation.names import SOLVERS
 from sitl_formation.state import FloatArray
 
@@ -134,31 +135,31 @@ class NMPTCProblem:
         starts (>= 1); ``sep_weight``: its weight (>= 0, 0 = off).
     """
 
-    horizon: int = 50
-    ts: float = 0.1
-    q: tuple[float, float] = (1.0, 1.0)
-    r: tuple[float, float] = (0.1, 0.1)
-    p: tuple[float, float] = (10.0, 10.0)
-    u_max: tuple[float, float] = (5.0, 10.0)
-    v_bounds: tuple[float, float] = (15.0, 40.0)
-    solver: str = "newton"
-    v_penalty: float = 100.0
+    horizon: int = D.HORIZON
+    ts: float = D.TS_S
+    q: tuple[float, float] = D.Q
+    r: tuple[float, float] = D.R
+    p: tuple[float, float] = D.P
+    u_max: tuple[float, float] = D.U_MAX_MPS2
+    v_bounds: tuple[float, float] = D.V_BOUNDS_MPS
+    solver: str = D.SOLVER
+    v_penalty: float = D.V_PENALTY
     # newton
-    tol: float = 1e-6
-    max_iter: int = 100
+    tol: float = D.TOL
+    max_iter: int = D.MAX_ITER
     active_eps: float = 1e-2
     # costate
-    epsilon: float = 1e-10
+    epsilon: float = D.COSTATE_EPSILON
     kkt_mu0: float = 1e3
     kkt_growth: float = 10.0
     kkt_mu_max: float = 1e7
     kkt_tol: float = 1e-3
-    costate_max_iter: int = 20000
+    costate_max_iter: int = D.COSTATE_MAX_ITER
     costate_memory: int = 10
-    # separation from other vehicles (issue 5)
-    sep_min_m: float = 15.0
-    sep_weight: float = 100.0
-    sep_margin: float = 1.5
+    # separation from other vehicles
+    sep_min_m: float = D.SEP_MIN_M
+    sep_weight: float = D.SEP_WEIGHT
+    sep_margin: float = D.SEP_MARGIN
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -220,6 +221,21 @@ class NMPTCProblem:
         s(self, "sep_margin", sm)
         # not a dataclass field: dataclasses.asdict/fields/replace see only the settings
         s(self, "_params", self._pack())
+
+    @property
+    def u_max_mps2(self) -> tuple[float, float]:
+        """``u_max`` under the scenario's name (``ControlConfig.u_max_mps2``)."""
+        return self.u_max
+
+    @property
+    def v_bounds_mps(self) -> tuple[float, float]:
+        """``v_bounds`` under the scenario's name (``ControlConfig.v_bounds_mps``)."""
+        return self.v_bounds
+
+    @property
+    def costate_epsilon(self) -> float:
+        """``epsilon`` under the scenario's name (``ControlConfig.costate_epsilon``)."""
+        return self.epsilon
 
     def __reduce__(self) -> tuple[type[NMPTCProblem], tuple[object, ...]]:
         # pickle the settings only; the packed array is rebuilt (and read-only again)
