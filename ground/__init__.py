@@ -1,5 +1,6 @@
 """The ground process: clock master, tlog logger, supervisor, fault control, GCS bridge.
 
-Not built yet: it comes with issue 3 ("Multi-process SITL") and issue 4 ("The
-ground station"). Until then ``sitl-formation simulate`` writes the run folder.
+``python -m ground`` (started by ``sitl-formation run``) keeps the sim clock, logs every frame to the
+tlog, supervises the vehicles, applies link faults and bridges the fleet to ground stations over UDP.
+It imports :mod:`sitl_formation` and never the vehicle process (:mod:`vehicles`).
 """

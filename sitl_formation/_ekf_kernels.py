@@ -26,6 +26,8 @@ in one pass) and :func:`predict_constant`. A singular ``S`` is reported
 (:data:`sitl_formation._jit.jit_numpy_errors`): a division by zero gives inf or
 NaN, as in numpy, never ZeroDivisionError; the target model (``u = 0``) divides
 by nothing, so a tracked target may stand still.
+
+Imports numba (through :mod:`._jit`), the model's kernels and :mod:`.state` only.
 """
 
 from __future__ import annotations

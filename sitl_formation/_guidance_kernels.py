@@ -10,6 +10,8 @@ from the pose ``(p0, h0)`` at a segment's start, after ``tau`` seconds::
 
 A time belongs to the first segment it falls before the end of; the last segment
 extends for ever.
+
+Imports numba (through :mod:`._jit`) and :mod:`.state` only: not :mod:`.guidance`, which imports this module lazily.
 """
 
 from __future__ import annotations

@@ -1,15 +1,18 @@
 """numba kernels of the point-mass model (:mod:`sitl_formation.model`): the plant and the rollout.
 
-The same arithmetic as the numpy formulations in :mod:`sitl_formation.model`,
-operation for operation (``x + (0.5 dt) k1``, ``((k1 + 2 k2) + 2 k3) + k4``,
-a cumulative sum added to ``x0``), on scalars instead of 4-vectors, so that one
-call replaces the dozens of tiny numpy operations of an RK4 step. State
-``x = [V, psi, x, y]``, input ``u = [u1, u2]``, eq. (1)::
+:func:`rk4` is :func:`sitl_formation.model.rk4_step` operation for operation
+(``x + (0.5 dt) k1``, ``((k1 + 2 k2) + 2 k3) + k4``) on scalars instead of
+4-vectors, so that one call replaces the dozens of tiny numpy operations of an
+RK4 step; :func:`rollout` iterates the Euler model keeping each component as
+``x0`` plus a running sum of its increments. State ``x = [V, psi, x, y]``,
+input ``u = [u1, u2]``, eq. (1)::
 
     f_c(x, u) = [u1, u2 / V, V cos(psi), V sin(psi)]
 
 ``model.plant_step`` and ``model.rollout`` call these; the kernels used in the
-own-state EKF (:mod:`sitl_formation._ekf_kernels`) share :func:`rk4`.
+own-state EKF (:mod:`sitl_formation._ekf_kernels`) share :func:`rk4`. Imports
+numba (through :mod:`._jit`), :mod:`.state` and :mod:`._state_kernels` only: not
+:mod:`.model`, which imports this module lazily.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ reached through the public function a tick calls, on tiny inputs of the same typ
 (C-contiguous float64 / int64 arrays, Python floats), so that the specialization
 the flight needs is the one loaded here; with numba's disk cache warm that is a
 load, not a compile.
+
+It imports the numerics it warms up (estimation, guidance, model), nothing above them.
 """
 
 from __future__ import annotations

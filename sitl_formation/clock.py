@@ -11,6 +11,8 @@ clock master and decides when tick ``k`` may go out:
 
 Neither reads a clock of its own: the wall clock is passed in (``time.monotonic``
 in the processes, a fake in tests), after trio's ``Clock``/``MockClock``.
+
+It imports nothing of ``sitl_formation``, and no clock of its own: the wall clock is passed in.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@
     └── SolverError               (RuntimeError) a solver was misused or produced non-finite values
 
 Each subclasses a builtin too, so ``except ValueError`` still catches a bad scenario.
+
+It imports nothing, so that every layer can raise these.
 """
 
 from __future__ import annotations

@@ -42,6 +42,9 @@ batched forms over a leading target axis) and as thin classes holding state
 (the same equations, written as loops: numpy's per-call overhead on arrays this
 small was most of a vehicle's tick); the pure functions call them too, so the
 classes and the pure functions agree to the last bit.
+
+It imports numpy, the model and its kernels and :mod:`.state`: nothing that does I/O, reads a clock or logs,
+and nothing of transport, analysis or the command line.
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ clockwise from north in radians.
   (communication-based, Sec. IV.B, :func:`predict_from_plan`) or from the
   tracker's estimate flown on at constant speed and heading (sensor-based,
   Sec. IV.C step 4, :func:`sitl_formation.estimation.predict_constant`).
+
+It imports numpy, the model and :mod:`.state` (and its kernels on first use): nothing that does I/O, and
+nothing of transport, analysis or the command line.
 """
 
 from __future__ import annotations

@@ -18,11 +18,10 @@ ground, then each vehicle by sysid on the core with the least work so far, the
 ground counting as :data:`GROUND_WEIGHT` vehicles), unless ``--no-pin``. A fleet
 has more processes than a small machine has cores, and a process whose threads
 the scheduler moves from core to core at its wake-ups (a tick is a few of each)
-runs on cold caches: on 2 cores, pinned, the paper scenario's lockstep flight
-took 9-11 % (Zenoh) and 11-15 % (UDP) less wall time, and 20 UAVs over UDP 8 %
-less (same-window A/B, medians). The start-up is
-left to the OS: pinned from the start it took 0.1 s longer (the processes' start-up
-costs differ, a core's share of them did not). The plan is in ``logs/launch.json``
+runs on cold caches; pinning makes lockstep flights faster (the README's
+performance notes have the figures). The start-up is left to the OS: pinned from
+the start it took longer (the processes' start-up costs differ, a core's share of
+them did not). The plan is in ``logs/launch.json``
 (``cpus``); a ground started later (``--attach``) gets the ground's core.
 
 Over Zenoh a fleet of :data:`ROUTED_FROM_VEHICLES` or more is routed (:func:`zenoh_routed`): the launcher
@@ -70,16 +69,14 @@ READY_TIMEOUT_BASE_S = 30.0
 READY_TIMEOUT_PER_VEHICLE_S = 3.0
 """The default ready timeout: :data:`READY_TIMEOUT_BASE_S` plus this many CPU seconds per vehicle, shared by the
 cores. Every process starts at once and a vehicle's start-up (imports, numba's cache, the bus, the v2v mesh) is
-CPU-bound, about 1.5 s of CPU each: on 2 cores 50 vehicles were ready after 22 s over UDP and 34-43 s over Zenoh
-(with the mesh settings of ``bench/bench_scale_run.py``), past the fixed 30 s this replaces."""
+CPU-bound, so the time a fleet needs to be ready grows with the fleet over the cores (``bench/bench_scale_run.py``
+measures it)."""
 
 
 ROUTED_FROM_VEHICLES = 10
-"""Over Zenoh, ``run`` routes fleets of this many vehicles or more through a router (:func:`zenoh_routed`).
-Measured on 2 cores, lockstep, mesh against routed (same window, medians): the paper's 3 vehicles flew in
-3.99 against 4.14 s (6 runs each), vee-10 in 3.18 against 3.12 s (30 s, 4 runs), 20 vehicles in 9.60
-against 8.37 s (30 s, 3 runs); 50 vehicles were ready after 20 s instead of 49, flew at a real-time factor
-of 0.67 instead of 0.38, and their largest resident memory was 134 MB instead of 193."""
+"""Over Zenoh, ``run`` routes fleets of this many vehicles or more through a router (:func:`zenoh_routed`):
+from about this size the router's two hops cost less than a mesh whose links grow with the square of the
+fleet (the README's performance notes have the A/B figures)."""
 
 ZENOH_TOPOLOGIES = ("auto", "mesh", "routed")
 
@@ -108,11 +105,9 @@ def usable_cores() -> int:
 
 GROUND_WEIGHT = 2.0
 """How many vehicles' work the ground counts as when :func:`cpu_plan` shares the cores out. In a lockstep
-tick the ground takes every vehicle's tick-done message and telemetry: 3.2 ms of CPU a tick with 20
-vehicles, each of which takes 1.8 ms (thread CPU, measured), and the tick ends when the busier core is
-done. Round robin put the ground and 10 vehicles on one of 2 cores, 10 on the other; with the ground as 2,
-9 and 11. Same-window A/Bs of vee-20 over UDP, lockstep flight medians: 6.96 to 6.32 s and 6.70 to 6.25 s
-(6 and 5 runs each); as 3 vehicles (8 and 12), 6.35 s."""
+tick the ground takes every vehicle's tick-done message and telemetry, about twice a vehicle's own CPU a
+tick, and the tick ends when the busier core is done: round robin put the ground and 10 vehicles on one of
+2 cores and 10 on the other; with the ground as 2, 9 and 11 (the README's performance notes have the A/B)."""
 
 
 def cpu_plan(n_processes: int, cpus: Sequence[int], ground_weight: float = GROUND_WEIGHT) -> list[int | None]:

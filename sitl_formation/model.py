@@ -23,9 +23,12 @@ integrates ``f_c`` with RK4 and adds the process noise ``w(t)``, held constant
 over each sample, so that ``w_k = Ts w(t)`` as eq. (2) defines it.
 
 :func:`plant_step` and :func:`rollout`, which run every tick, do their arithmetic
-in the numba kernels of :mod:`sitl_formation._model_kernels` (the same operations
-as the numpy formulations here, on scalars). They import it when first called, so
-that importing this module (the scenario, the ground station) does not load numba.
+in the numba kernels of :mod:`sitl_formation._model_kernels` (RK4 of :func:`f_c`
+as :func:`rk4_step` does it, and :func:`f_d` iterated, on scalars). They import it
+when first called, so that importing this module (the scenario, the ground
+station) does not load numba. The state's indices, the array type and the angle
+wrap are :mod:`sitl_formation.state`'s (re-exported here). This module imports
+only :mod:`.state` and :mod:`._jit`: nothing that does I/O, and no other numerics.
 """
 
 from __future__ import annotations
@@ -69,9 +72,9 @@ def jac_f_d(x: FloatArray, u: FloatArray, ts: float) -> tuple[FloatArray, FloatA
 def rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
     """States ``x_0..x_N`` of the design model f_d under inputs ``u`` (N, 2); shape (N+1, 4).
 
-    Vectorized by the structure of the Euler model: ``V`` is a cumulative sum of
-    ``u1``, then ``psi`` a cumulative sum of ``Ts u2 / V``, then the positions
-    cumulative sums of ``Ts V (cos psi, sin psi)``. Equal to iterating
+    Each component is ``x0`` plus the running sum of its increments ``Ts u1``,
+    ``Ts u2 / V_k``, ``Ts V_k cos psi_k``, ``Ts V_k sin psi_k`` (the kernel
+    :func:`sitl_formation._model_kernels.rollout`); equal to iterating
     :func:`f_d` up to rounding.
     """
     from sitl_formation import _model_kernels as mk

@@ -3,6 +3,8 @@
 Plain data and numpy, no numba: ``simulate`` and the ground (from the vehicles' tick-done messages) both
 build a :class:`FlightRecord`, and the metrics, the report and the log reader read one, so a process that
 only records and reports a flight never loads the controller's kernels.
+
+It imports the scenario's schema, the guidance and the message types: no transport, no plotting.
 """
 
 from __future__ import annotations

@@ -25,6 +25,9 @@ referenced to the local frame, with the observer's own position error not modell
 
 Pure functions: randomness only through the ``np.random.Generator`` passed in; no I/O,
 no clock.
+
+It imports numpy and :mod:`.state` only; the random generator is passed in, and nothing here does I/O or reads
+a clock.
 """
 
 from __future__ import annotations

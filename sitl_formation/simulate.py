@@ -13,6 +13,8 @@ here instead of in a vehicle process. Each tick ``t_k = k Ts``:
 Random streams are per vehicle and per purpose, ``default_rng([seed, purpose,
 sysid])`` (1 plant, 2 own sensors, 3 radar; the radio uses 4), so a vehicle's
 noise never depends on how many others fly or in which order they are stepped.
+
+It imports the brain, the plant, the scenario and the in-memory bus: no real transport, no process, no command line.
 """
 
 from __future__ import annotations

@@ -30,6 +30,9 @@ Its mode stays "lost" through both (the phase is :attr:`VehicleBrain.lost_phase`
 a report or a track that comes back returns it to "comm" or "radar" at once,
 and a later loss starts a new hold. A wingman that never knew its leader (the
 first tick of a flight) flies on straight from its own estimate.
+
+It imports the numerics (control, estimation, guidance, sensors, state), the message types and the scenario's
+schema: never a transport, a clock, analysis or the command line, so that every host runs the same brain.
 """
 
 from __future__ import annotations

@@ -21,16 +21,16 @@ from sitl_formation.procs import add_common_args, setup_from_args
 #: target comes up (``control.warmup``), and each probe treats ImportError as "not available":
 #:
 #: * ``scipy``: ``numba.np.arraymath`` imports ``scipy.linalg.cython_blas`` to offer ``np.dot``/``np.linalg`` in
-#:   kernels (ours use neither), and with it scipy.linalg, numpy.testing, numpy.f2py, unittest...: 16 MB of the
-#:   process's resident memory; numba's own ``import scipy`` (a version check) 1 MB more.
-#: * ``cffi``: numba's support for calling cffi functions from kernels (unused): 1.3 MB.
+#:   kernels (ours use neither), and with it scipy.linalg, numpy.testing, numpy.f2py, unittest...: a large share
+#:   of the process's resident memory; numba's own ``import scipy`` (a version check) some more.
+#: * ``cffi``: numba's support for calling cffi functions from kernels (unused).
 #:
 #: A kernel that uses ``np.dot`` or ``np.linalg`` fails to compile here ("scipy 0.16+ is required for linear
 #: algebra"): it would need scipy taken out of this list, and the memory back.
 KEEP_OUT = ("scipy", "cffi")
 
 #: numba's configuration file, read from the working directory with pyyaml (``yaml``) when that imports.
-#: Without the file numba imports yaml for nothing: 0.8 MB (18 modules), kept out by :func:`vehicle_keep_out`.
+#: Without the file numba imports yaml for nothing (18 modules), kept out by :func:`vehicle_keep_out`.
 NUMBA_CONFIG_FILE = ".numba_config.yaml"
 
 
@@ -60,15 +60,15 @@ def release_llvm_pages(library: str = LLVM_LIBRARY) -> float:
     """Take this process's resident pages of ``library``'s read-only file mappings out of its page tables
     (``madvise(MADV_DONTNEED)``); the MB released (0.0 where there is no ``/proc/self/smaps`` or no madvise).
 
-    Of a vehicle's resident memory (VmRSS, what ``top`` shows), 67 of 162 MB were pages of libllvmlite.so's
-    code and read-only data: its static initializers when it loads, then numba compiling its runtime (NRT)
-    with LLVM at the first kernel; loading kernels from numba's cache touches a few MB more. A tick never
-    runs LLVM (the kernels are machine code by then), so those pages stay resident for nothing. They are
-    shared, clean file pages: the kernel's page cache keeps them, only this process stops mapping them, and
-    should LLVM run again (a kernel compiled for a new signature) they come back from the page cache as
-    minor faults. A mapping is released only when read-only and without a page of its own (``Anonymous: 0``
-    in smaps): a page written in it (a relocated one) would come back as the file's, so such a mapping
-    (libllvmlite's RELRO) is left alone.
+    Much of a vehicle's resident memory (VmRSS, what ``top`` shows; the README's performance notes have the
+    figures) is pages of libllvmlite.so's code and read-only data: its static initializers when it loads, then
+    numba compiling its runtime (NRT) with LLVM at the first kernel; loading kernels from numba's cache touches
+    some more. A tick never runs LLVM (the kernels are machine code by then), so those pages stay resident
+    for nothing. They are shared, clean file pages: the kernel's page cache keeps them, only this process stops
+    mapping them, and should LLVM run again (a kernel compiled for a new signature) they come back from the page
+    cache as minor faults. A mapping is released only when read-only and without a page of its own
+    (``Anonymous: 0`` in smaps): a page written in it (a relocated one) would come back as the file's, so such a
+    mapping (libllvmlite's RELRO) is left alone.
     """
     import ctypes
 

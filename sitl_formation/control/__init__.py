@@ -6,7 +6,7 @@ eq. (2) (single shooting), subject to the input box of eq. (4) and to the
 paper's speed "state saturation" ``v_min <= V_k <= v_max`` (k = 1..N) as a soft
 quadratic penalty, and, given the predicted positions of other vehicles
 (``others``), a soft separation penalty that keeps ``sep_min_m`` (d_min) from
-them (issue 5). Solvers (:func:`solve`):
+them. Solvers (:func:`solve`):
 
 * ``"newton"`` (default): projected Newton with the exact Hessian by a Riccati
   recursion; the box exactly.
@@ -24,6 +24,9 @@ Usage::
     u_cmd = sol.u[0]; warm = shift_inputs(sol.u)
     sol = solve(problem, x0, y_ref, warm, others)  # others (N+1, M, 2) | None, NaN = no prediction
     sol.min_separation_m                    # closest predicted approach to another vehicle
+
+The package imports only its own modules and the bottom modules (state, names, errors): no estimation,
+guidance, transport or I/O.
 """
 
 from sitl_formation.control.problem import NMPTCProblem, Solution

@@ -43,6 +43,8 @@ term.
 All kernels are compiled lazily on first call (:func:`sitl_formation._jit.jit`:
 ``cache=True`` when numba can find a writable cache directory, silently
 without a disk cache otherwise).
+
+Imports numba (through :mod:`sitl_formation._jit`) and nothing else of the package.
 """
 
 from __future__ import annotations

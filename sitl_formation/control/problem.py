@@ -22,7 +22,7 @@ Constraints
           pen(u) = 1/2 v_penalty sum_{k=1}^{N} (max(0, V_k - v_max)^2 + max(0, v_min - V_k)^2)
 
       (``V_k = V_0 + Ts sum_{i<k} u1_i`` is linear in ``u``.)
-    * separation from other vehicles (issue 5; only when ``solve`` is given
+    * separation from other vehicles (only when ``solve`` is given
       ``others``, the predicted positions ``o_k,j`` (N+1, M, 2) of M other
       vehicles), a soft penalty for k = 1..N::
 
@@ -54,6 +54,9 @@ eq. (5)-(6).
 ``Solution.cost`` is always ``J`` of eq. (3) alone (the tracking cost);
 ``Solution.objective`` adds the speed penalty, the separation penalty (with
 ``others``) and, for ``"costate"``, the KKT penalty with its final weights.
+
+It imports its kernels' layout, :mod:`sitl_formation.state`, :mod:`sitl_formation.names` and
+:mod:`sitl_formation.nmptc_defaults`: no estimation, guidance, transport or I/O.
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ sums: ``V`` is a cumulative sum of ``Ts u1``, ``psi`` of ``Ts u2 / V``, the
 positions of ``Ts V (cos psi, sin psi)``; backwards, ``lambda_x``, ``lambda_y``
 are reverse cumulative sums of ``dL/dx``, then ``lambda_psi`` and ``lambda_V``
 reverse cumulative sums of terms that only involve later costates.
+
+It imports scipy (for tests and benchmarks only; a vehicle never imports this module), the problem and
+:mod:`sitl_formation.state`.
 """
 
 from __future__ import annotations

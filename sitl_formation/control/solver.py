@@ -12,7 +12,7 @@ eq. (5)-(6) with heuristic weight growth, stop on the cost variation. Its
 ``u`` may exceed the box slightly (``Solution.box_violation``); callers clip.
 
 Both take the optional predicted positions of other vehicles (``others``) and
-then add the separation penalty (issue 5; :mod:`~sitl_formation.control.problem`)
+then add the separation penalty (:mod:`~sitl_formation.control.problem`)
 to the objective, its exact gradient to the costates and, for ``"newton"``, its
 exact 2x2 Hessian blocks to the Riccati recursion (its Gauss-Newton part in the
 fallback); the cost is O(N M) per evaluation. Without ``others`` (or with
@@ -21,6 +21,9 @@ without the term, exactly as fast as before it existed.
 
 The kernels compile on first use; call :func:`warmup` at process start-up to
 pay the JIT cost (about a few seconds, less with the on-disk numba cache) there.
+
+It imports the problem, its kernels and :mod:`sitl_formation.state`: no estimation, guidance, transport or I/O
+(the tick's kernels are warmed up by :mod:`sitl_formation._tick_warmup`, imported lazily).
 """
 
 from __future__ import annotations
@@ -160,12 +163,12 @@ def warmup(separation: bool = True, tick: bool = True, solvers: tuple[str, ...] 
     """Compile (or load from the numba cache) every kernel once on a tiny problem.
 
     ``separation``: also the kernels with ``others`` (the separation term;
-    without a disk cache they double the compile time, about 5 s more).
+    without a disk cache they double the compile time).
     ``tick``: also the kernels of the rest of a vehicle's tick (the EKFs, the
     plant, the reference path: :mod:`sitl_formation._tick_warmup`).
     ``solvers``: the solvers whose kernels to load; ``helpers``: also the
     kernels that only tests and benchmarks call on their own (a vehicle flies
-    one solver and needs no helper: 34 ms and 4 MB less at its start).
+    one solver and needs no helper, and starts faster without them).
     """
     if tick:
         from sitl_formation._tick_warmup import warmup_tick

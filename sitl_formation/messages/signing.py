@@ -20,6 +20,8 @@ grow strictly within each (sysid, compid, link_id) stream.
 
 Keys are 32 bytes; :func:`load_key` / :func:`key_from_env` accept 64 hex
 characters or 32 raw bytes. No message or repr here ever contains a key.
+
+It imports only the standard library: no pymavlink, no transport.
 """
 
 from __future__ import annotations

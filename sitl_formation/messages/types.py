@@ -6,6 +6,8 @@ or control policy). Values are rounded to float32 when a report is made, which i
 what the MAVLink 2 wire carries, so a report means the same number in the
 in-memory simulation and after a trip through the codec. Times are sim time in
 integer milliseconds (MAVLink's ``time_boot_ms``).
+
+It imports numpy only: no codec, no pymavlink, no transport.
 """
 
 from __future__ import annotations

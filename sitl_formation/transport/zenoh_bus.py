@@ -18,10 +18,10 @@ Topology, one of two (``mode``):
   router forwards each message to the sessions subscribed. Two hops a message,
   one link a session. ``sitl-formation run`` routes fleets of
   :data:`~sitl_formation.launch.ROUTED_FROM_VEHICLES` or more: a full mesh grows
-  with the square of the fleet (50 vehicles, 101 sessions: some 5000 links and
-  40-60 MB of zenoh state in each process), and measured on 2 cores the router
-  made lockstep flights of 20 and 50 vehicles faster while the paper's 3 fly a
-  little faster meshed (``ROUTED_FROM_VEHICLES`` has the figures).
+  with the square of the fleet (50 vehicles, 101 sessions: some 5000 links, and
+  zenoh state in each process to match), and the router makes large lockstep
+  fleets faster while the paper's 3 fly a little faster meshed (the README's
+  performance notes have the figures).
 
 Pointing every process at a Zenoh router of your own (``connect=["tcp/HOST:7447"]``)
 spreads the run over machines.
@@ -256,7 +256,7 @@ CHANNEL_CAPACITY = 1024
 holds back the senders (every plane is published with congestion control BLOCK unless ``drop_planes``).
 About 20 ticks of a 50-vehicle fleet's messages on one plane: a lockstep flight never fills it. A real-time
 fleet too large for the machine does, and then stalls its senders rather than queueing without bound
-(with 65,536, 50 vehicles in real time on 2 cores grew to 190 MB of private memory each)."""
+(with a channel of 65,536 a 50-vehicle real-time fleet's memory grew without bound)."""
 
 RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
 """Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
