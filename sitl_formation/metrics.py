@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .names import COMM, RADAR
 from .state import IX, IY, FloatArray
 from .record import FlightRecord, desired_positions
 
@@ -101,8 +102,8 @@ def vehicle_summary(record: FlightRecord, sysid: int, join_up_s: float = JOIN_UP
         out["follows"] = tr.follows
         out["formation_error_rms_m"] = _rms(err[after])
         out["formation_error_max_m"] = _max(err[after])
-        out["formation_error_rms_by_mode_m"] = {m: _rms(err[after & (modes == m)]) for m in ("comm", "radar")}
-        out["formation_error_max_by_mode_m"] = {m: _max(err[after & (modes == m)]) for m in ("comm", "radar")}
+        out["formation_error_rms_by_mode_m"] = {m: _rms(err[after & (modes == m)]) for m in (COMM, RADAR)}
+        out["formation_error_max_by_mode_m"] = {m: _max(err[after & (modes == m)]) for m in (COMM, RADAR)}
     return out
 
 

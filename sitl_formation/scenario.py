@@ -269,21 +269,6 @@ class ControlConfig:
     sep_weight: float = D.SEP_WEIGHT
     sep_margin: float = D.SEP_MARGIN
 
-    @property
-    def u_max(self) -> tuple[float, float]:
-        """``u_max_mps2`` under the solver's name (``NMPTCProblem.u_max``)."""
-        return self.u_max_mps2
-
-    @property
-    def v_bounds(self) -> tuple[float, float]:
-        """``v_bounds_mps`` under the solver's name (``NMPTCProblem.v_bounds``)."""
-        return self.v_bounds_mps
-
-    @property
-    def epsilon(self) -> float:
-        """``costate_epsilon`` under the solver's name (``NMPTCProblem.epsilon``)."""
-        return self.costate_epsilon
-
 
 @dataclass(frozen=True)
 class EstimationConfig:

@@ -554,5 +554,5 @@ def test_a_control_table_that_sets_nothing_gives_the_solvers_default_problem() -
     sc = dataclasses.replace(load_scenario("paper"), control=ControlConfig())
     assert nmptc_problem(sc) == NMPTCProblem(ts=sc.ts_s)
     c, prob = ControlConfig(), NMPTCProblem()
-    assert (c.u_max, c.v_bounds, c.epsilon) == (prob.u_max_mps2, prob.v_bounds_mps, prob.costate_epsilon)
+    assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max_mps2, prob.v_bounds_mps, prob.costate_epsilon)
     assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max, prob.v_bounds, prob.epsilon)
