@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also append the lines to this file")
     p.add_argument("--only", action="append", help="run only these modules (e.g. bench_solver)")
     args = p.parse_args(argv)
-    out = open(args.json, "a") if args.json else None
+    out = open(args.json, "a") if args.json else None  # noqa: SIM115 - closed in the finally below
     try:
         for name in MODULES:
             if args.only and name.split(".")[-1] not in args.only:

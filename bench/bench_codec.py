@@ -118,7 +118,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         bundle_enc = Encoder(2, key=key, wall_clock=lambda: WALL)
         bundles = [bundle_enc.report(r) for r in reports]
         rep_dec = {p: Decoder(key=key, own_sysid=1, wall_clock=lambda: WALL, pymavlink_decode=p == "pymavlink") for p in paths}
-        us = _medians_us({p: (lambda i, d=d: d.feed(bundles[i]) and None) for p, d in rep_dec.items()}, rep_batch, rep_batches)
+        us = _medians_us({p: (lambda i, d=d, b=bundles: d.feed(b[i]) and None) for p, d in rep_dec.items()}, rep_batch, rep_batches)
         lines += _pair("codec_report_decode", us, n_inputs=n, frames=4, bytes=len(bundles[0]), signed=key is not None)
         rep_enc = {p: Encoder(2, key=key, pymavlink_pack=p == "pymavlink") for p in paths}
         us = _medians_us({p: (lambda i, e=e: e.report(reports[i]) and None) for p, e in rep_enc.items()}, rep_batch, rep_batches)

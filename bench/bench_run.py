@@ -68,7 +68,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
                 "startup_s_median": round(statistics.median(startups), 3),
                 "flight_s_median": round(statistics.median(flights), 3),
                 "reference_simulate_s_median": round(statistics.median(refs), 3),
-                "wall_over_reference": round(statistics.median(w / r for w, r in zip(walls, refs)), 3),
+                "wall_over_reference": round(statistics.median(w / r for w, r in zip(walls, refs, strict=True)), 3),
                 "target_wall_s": 6.0, "target_startup_s": 1.5, "cores": os.cpu_count(),
             })
         duration = "20" if quick else "60"

@@ -268,7 +268,7 @@ def run(quick: bool = False, seed: int = 0, noisy: bool = False) -> list[dict[st
         refs.append(best)
     for solver in sols:
         gaps, ogaps = [], []
-        for sol, (x0, y_ref), (rc, ro) in zip(sols[solver], instances, refs):
+        for sol, (x0, y_ref), (rc, ro) in zip(sols[solver], instances, refs, strict=True):
             c, o = _true_objective(ref_prob, x0, y_ref, sol.u)
             gaps.append((c - rc) / max(abs(rc), 1.0))
             ogaps.append((o - ro) / max(abs(ro), 1.0))

@@ -62,7 +62,7 @@ def plot(record: FlightRecord, path: Path) -> None:
         north, east = a.x_true[:, IX], a.x_true[:, IY]
         # one line per run of ticks in the same mode, so that the colour says how it followed
         cuts = [0] + [k for k in range(1, a.mode.size) if a.mode[k] != a.mode[k - 1]] + [a.mode.size]
-        for k0, k1 in zip(cuts[:-1], cuts[1:]):
+        for k0, k1 in zip(cuts[:-1], cuts[1:], strict=True):
             mode = str(a.mode[k0])
             seen.add(mode)
             ax_map.plot(east[k0 : k1 + 1], north[k0 : k1 + 1], color=MODE_COLOURS.get(mode, "grey"), lw=1.5)
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("t_s", "x_true", "x_est", "u", "mode"):
             arrays[f"{sysid}_{name}"] = getattr(a, name)
         modes, counts = np.unique(a.mode, return_counts=True)
-        share = ", ".join(f"{m or 'leader'} {c}" for m, c in zip(modes, counts))
+        share = ", ".join(f"{m or 'leader'} {c}" for m, c in zip(modes, counts, strict=True))
         print(f"{a.role:8} {sysid}: {a.t_s.size} ticks ({share}), cost {costs[sysid]:.1f}")
     np.savez(out / "flight.npz", **arrays)
     plot(record, out / "trajectories.png")

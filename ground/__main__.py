@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -50,8 +51,7 @@ if __name__ == "__main__":
     # Everything is written and closed by now (tlog fsynced, events, run folder, the bus); what is left is
     # the interpreter's teardown of numba, matplotlib and zenoh, ~0.25 s the launcher would wait for.
     for stream in (sys.stdout, sys.stderr):
-        try:
+        # a reader gone (procs.emit sends stdout to /dev/null then): nothing to keep
+        with contextlib.suppress(OSError, ValueError):
             stream.flush()
-        except (OSError, ValueError):  # a reader gone (procs.emit sends stdout to /dev/null then): nothing to keep
-            pass
     os._exit(rc)

@@ -118,10 +118,10 @@ from sitl_formation import __version__
 from sitl_formation.flightlog import global_position_frame
 from sitl_formation.messages.codec import (
     G_MPS2,
+    HEARTBEAT_MODES,
     Decoded,
     Decoder,
     Encoder,
-    HEARTBEAT_MODES,
     HeartbeatDecoded,
     OtherDecoded,
     ReportDecoded,

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import textwrap
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -273,8 +273,14 @@ def _kernels_ready(progress: bool) -> bool:
                   f"cores, then a check; later runs load them from numba's cache in {cache_dir()}", soft_wrap=True)
     try:
         if progress and console.is_terminal:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn
-            from rich.progress import TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
 
             with Progress(SpinnerColumn(), TextColumn("compiling the numba kernels"), BarColumn(),
                           MofNCompleteColumn(), TimeElapsedColumn(), console=console, transient=True) as bar:
@@ -377,10 +383,8 @@ def _signals_end_the_flight() -> Iterator[Callable[[], None]]:
 
 def _say(line: str) -> None:
     """A line on stderr that never fails (a reader gone, a terminal hung up)."""
-    try:
+    with suppress(OSError, ValueError):
         print(line, file=sys.stderr, flush=True)
-    except (OSError, ValueError):
-        pass
 
 
 def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
@@ -513,8 +517,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .launch import (LaunchConfig, LaunchError, Launcher, RunFolderError, claim_run_folder, new_run_id,
-                         parse_progress)
+    from .launch import (
+        LaunchConfig,
+        Launcher,
+        LaunchError,
+        RunFolderError,
+        claim_run_folder,
+        new_run_id,
+        parse_progress,
+    )
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
     asked = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
@@ -661,7 +672,7 @@ def format_runs(runs: Sequence[Mapping[str, Any]]) -> str:
                      str(r.get("transport", "?")), t_cell(r), str(r.get("state", "?")),
                      short_path(str(r.get("out", "?"))), ", ".join(f"{name} {pid}" for name, pid in pids.items())])
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in rows)
 
 
 def cmd_ps(args: argparse.Namespace) -> int:

@@ -95,7 +95,7 @@ def _check_shapes(**arrays: tuple[FloatArray, tuple[int | None, ...]]) -> None:
     for name, (arr, shape) in arrays.items():
         if arr.shape == shape:
             continue
-        if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape)):
+        if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape, strict=True)):
             want = "(" + ", ".join("*" if n is None else str(n) for n in shape) + ")"
             raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
 

@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from .metrics import summarize
+from .record import FlightRecord
 from .report import format_table1, table1, table1_unavailable, write_figures
 from .scenario import Scenario
-from .record import FlightRecord
 
 Progress = Callable[[int, int], None]
 

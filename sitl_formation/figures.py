@@ -397,7 +397,7 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
     window = max(1, int(round(MEAN_WINDOW_S / record.scenario.ts_s)))
     fig, strip, axes = _time_figure(record, marks, [2.0, 2.0], right_in=1.8)
     raw, mean = [], []
-    for j, (ax, label) in enumerate(zip(axes, ("u1 forward [m/s\u00b2]", "u2 lateral [m/s\u00b2]"))):
+    for j, (ax, label) in enumerate(zip(axes, ("u1 forward [m/s\u00b2]", "u2 lateral [m/s\u00b2]"), strict=True)):
         raw.append(ax.plot(t, np.zeros(t.size), color="tab:blue", lw=0.5, alpha=0.45)[0])
         mean.append(ax.plot(t, np.zeros(t.size), color="tab:blue", lw=1.6)[0])
         for sign in (1, -1):
@@ -446,7 +446,6 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
 
 def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
     """Every wingman's inputs as colour rows (1 s moving mean over u_max), one row per wingman."""
-    t = record.t_s
     wingmen = _wingmen(record)
     umax = record.scenario.control.u_max_mps2
     window = max(1, int(round(MEAN_WINDOW_S / record.scenario.ts_s)))
@@ -454,7 +453,7 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
     fig, strip, axes = _time_figure(record, marks, [rows_h, rows_h], right_in=1.3)
     t0, t1 = axes[0].get_xlim()
     image = None
-    for j, (ax, name) in enumerate(zip(axes, ("u1 forward", "u2 lateral"))):
+    for j, (ax, name) in enumerate(zip(axes, ("u1 forward", "u2 lateral"), strict=True)):
         grid = np.array([moving_mean(record.vehicles[s].u[:, j], window) / umax[j] for s in wingmen])
         if grid.size:
             image = ax.imshow(grid, aspect="auto", cmap="RdBu_r", vmin=-1.0, vmax=1.0, interpolation="nearest",
@@ -539,8 +538,9 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.grid(True, alpha=0.3)
-    ax.set_title("Plan view, north up: every vehicle's path; (a)-(%s): the formation at those instants"
-                 % chr(96 + max(1, len(snaps))), fontsize=10, loc="left")
+    last = chr(96 + max(1, len(snaps)))
+    ax.set_title(f"Plan view, north up: every vehicle's path; (a)-({last}): the formation at those instants",
+                 fontsize=10, loc="left")
     extra = [Line2D([], [], ls="none", marker="o", mfc="white", mec="k", label="start")]
     if marks:
         extra.append(Line2D([], [], ls="none", marker="X", color=_EVENT_COLOURS["kill"], mec="white", ms=9,
@@ -609,7 +609,7 @@ def write_all(record: FlightRecord, out_dir: Path) -> list[Path]:
     wingmen = _wingmen(record)
     files = [_fig1(record, marks, out_dir / FIG1)]
     jobs = [(s, f"Fig. {i + 2}: control input history of {vehicle_name(s, 'wingman')} (the paper's wingman {i + 1})",
-             out_dir / name) for i, (name, s) in enumerate(zip((FIG2, FIG3), wingmen[:2]))]
+             out_dir / name) for i, (name, s) in enumerate(zip((FIG2, FIG3), wingmen[:2], strict=False))]
     jobs += [(s, f"Control input history of {vehicle_name(s, 'wingman')}", out_dir / control_figure_name(s))
              for s in wingmen]
     controls = _controls(record, marks, jobs)

@@ -22,8 +22,8 @@ import numpy as np
 
 from .messages.codec import Encoder
 from .messages.types import ModeChange, PeerReport
-from .scenario import Home, Scenario
 from .record import FlightRecord, LinkEvent, VehicleTrace
+from .scenario import Home, Scenario
 
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""

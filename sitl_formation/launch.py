@@ -43,6 +43,7 @@ and a folder that holds an earlier flight is never appended to.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import math
@@ -61,7 +62,6 @@ from pathlib import Path
 from typing import IO, Any
 
 from .procs import KEY_ENV, READY
-
 
 MAX_GROUND_RESTARTS = 3
 """Real time: how many times ``run`` starts a new ground after one died of a signal."""
@@ -433,7 +433,7 @@ class Launcher:
         logs = self.cfg.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
-        log = open(log_path, "w")
+        log = open(log_path, "w")  # noqa: SIM115 - the child's log, held by its pump thread, closed when it ends
         proc = subprocess.Popen(
             [sys.executable, *argv], stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
             env=self.env, start_new_session=True,
@@ -536,7 +536,7 @@ class Launcher:
         self.wait_ready([*routers, ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         self._update_registry(state="flying")
-        for child, core in zip([ground, *vehicles], self.cores):
+        for child, core in zip([ground, *vehicles], self.cores, strict=False):
             self.pin(child, core)
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, **info, "cpus": self.cpus}))
         rc = ground.proc.wait()
@@ -553,10 +553,8 @@ class Launcher:
             rc = ground.proc.wait()
         deadline = time.monotonic() + 5.0  # they stop on the ground's last tick; give them a moment together
         for v in vehicles:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 v.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
         for v in vehicles:  # the flight went on without it; the ground's summary records the loss
             if v.proc.returncode not in (0, None):
                 print(f"sitl-formation run: {v.name} ended with exit code {v.proc.returncode} during the flight:\n"
@@ -606,16 +604,12 @@ class Launcher:
             _killpg(ch.proc.pid, signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for ch in live:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 ch.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
         for ch in self.children:  # the group too: anything a child started
             _killpg(ch.proc.pid, signal.SIGKILL)
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 ch.proc.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                pass
         if self.registry is not None:
             with self._registry_lock:
                 self._registry_info = {}  # no pump thread writes it again
@@ -625,10 +619,8 @@ class Launcher:
 
 
 def _killpg(pgid: int, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pgid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
 
 
 def launcher_alive(info: dict[str, Any]) -> bool:

@@ -49,8 +49,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import ScenarioError
 from .flightlog import (
     AUTOPILOT_COMPID,
@@ -64,9 +62,9 @@ from .flightlog import (
 )
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .messages.types import ModeChange, PeerReport
-from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent
 from .report import vehicle_name
+from .scenario import LinkFault, Scenario, scenario_from_dict
 from .tlog import BY_VEHICLE, TlogWriter, read_tlog, sim_stamp_us, split_by_sysid, split_frames
 
 TLOG = "flight.tlog"

@@ -188,7 +188,7 @@ def format_text(snapshot: Mapping[str, Any]) -> str:
     rows = [list(COLUMNS), *format_rows(snapshot)]
     widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
     lines = [format_header(snapshot)]
-    lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    lines += ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     return "\n".join(lines)
 
 
@@ -198,7 +198,7 @@ def format_table(snapshot: Mapping[str, Any]) -> Table:
                   collapse_padding=True)
     for name in COLUMNS:  # one line per item: about 150 columns wide; a narrower terminal cuts cells (ellipsis)
         table.add_column(name, no_wrap=True)
-    for v, cells in zip(snapshot.get("vehicles", []), format_rows(snapshot, multiline=True)):
+    for v, cells in zip(snapshot.get("vehicles", []), format_rows(snapshot, multiline=True), strict=False):
         styles = [""] * len(COLUMNS)
         styles[COLUMNS.index("status")] = "green" if v.get("alive", True) else "bold red"
         links = cells[COLUMNS.index("links in")]
@@ -208,7 +208,7 @@ def format_table(snapshot: Mapping[str, Any]) -> Table:
             styles[COLUMNS.index("links in")] = "yellow"
         if cells[COLUMNS.index("rejected")] != "0":
             styles[COLUMNS.index("rejected")] = "yellow"
-        table.add_row(*(Text(c, style=s) for c, s in zip(cells, styles)))  # Text: no markup in the values
+        table.add_row(*(Text(c, style=s) for c, s in zip(cells, styles, strict=True)))  # Text: no markup in the values
     return table
 
 

@@ -766,7 +766,7 @@ def _apply_override(data: dict[str, object], key: str, value: object, label: str
         steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
     node: object = data
     where = ""
-    for step, nxt in zip(steps, steps[1:] + [None]):
+    for step, nxt in zip(steps, steps[1:] + [None], strict=True):
         last = nxt is None
         if isinstance(step, int):
             if not isinstance(node, list) or step >= len(node):
@@ -1329,7 +1329,7 @@ def _formation_vehicles(
         leader = VehicleSpec(sysid=1, role="leader", start=start)
     wingmen = tuple(
         VehicleSpec(sysid=sysid, role="wingman", start=formation.start, slot_m=slot, follows=leader.sysid)
-        for sysid, slot in zip(ids, formation.slots())
+        for sysid, slot in zip(ids, formation.slots(), strict=False)
     )
     return (leader, *wingmen)
 

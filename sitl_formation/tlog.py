@@ -64,7 +64,7 @@ class TlogWriter:
         monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.path = path
-        self._f = open(path, "ab", buffering=0)
+        self._f = open(path, "ab", buffering=0)  # noqa: SIM115 - held by the writer, closed by its close()
         self._wall_us = wall_us
         self._mono = monotonic
         self._sync_every = sync_every_s

@@ -375,7 +375,7 @@ class VehicleBrain:
             return
         trajs = predict_from_plans([r.x for _, r in todo], [r.u_plan for _, r in todo],  # float32 to 64: exact
                                    [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo], cfg.problem.horizon, cfg.ts)
-        for (s, _), traj in zip(todo, trajs):
+        for (s, _), traj in zip(todo, trajs, strict=True):
             self._predicted[s] = (COMM, traj)
 
     def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:

@@ -56,6 +56,7 @@ bytes (the IPv4 limit), header included.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import select
 import socket
@@ -244,10 +245,8 @@ class UdpBus(BaseBus):
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if p.accepts:
-                try:
+                with contextlib.suppress(OSError):  # keep the default size
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER)
-                except OSError:
-                    pass  # keep the default size
             sock.bind((self.host, p.port))
             sock.setblocking(False)
         except OSError as exc:

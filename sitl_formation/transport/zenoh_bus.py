@@ -75,6 +75,7 @@ method) only.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import logging
@@ -482,10 +483,8 @@ class ZenohBus(BaseBus):
             pubs, self._publishers = list(self._publishers.values()), {}
             threads, self._threads = self._threads, []
         for entity in (*subs, *pubs):
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()
-            except zenoh.ZError:
-                pass
         try:
             self._session.close()
         except zenoh.ZError as exc:  # "close operation timed out!" on a machine loaded with 50 processes
