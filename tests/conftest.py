@@ -1,18 +1,102 @@
-"""Fixtures shared by every test module.
+"""Fixtures shared by every test module, and the layer each test belongs to.
 
 ``numba_kernels``: the suite's first test compiles the numba kernels into numba's cache once, over the cores
 (:mod:`sitl_formation.warmup`), as ``sitl-formation run`` does on a cold cache, so that no test's flight has
 every one of its processes compile them at once. With the cache warm it costs a few stat calls.
+
+``flights``: starts ``sitl-formation run ARGS`` as a :class:`helpers.Flight` (its own process group) and kills
+every group it started when the test ends, passed or failed. ``fake_clock``: a fixed wall clock.
+
+Layers (markers registered in pyproject.toml, ``--strict-markers``): ``unit`` (numerics and pure parts in one
+process), ``closedloop`` (seeded flights in one process: simulate, the in-memory bus) and ``integration`` (real
+processes, sockets, Zenoh sessions). A test keeps a layer marker it carries; otherwise one that uses a fixture of
+``INTEGRATION_FIXTURES`` is ``integration``, and the rest take their module's layer from ``LAYERS`` (a module missing there is an error:
+a new module says what it tests). ``pytest -m "not integration"`` runs the first two layers.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+
 import pytest
+from helpers import FakeClock, Flight
 
 from sitl_formation import warmup
+
+LAYER_MARKERS = ("unit", "closedloop", "integration")
+INTEGRATION_FIXTURES = {"flights", "real_run"}  # a test that uses one of these runs real processes
+
+LAYERS: dict[str, str] = {
+    "test_bus": "integration",  # real Zenoh sessions, UDP sockets, a router process
+    "test_cli": "unit",
+    "test_clock": "unit",
+    "test_closed_loop": "closedloop",
+    "test_codec": "unit",
+    "test_control": "unit",
+    "test_duplicate_sysid": "unit",
+    "test_estimation": "unit",
+    "test_examples": "integration",  # runs the examples as scripts
+    "test_faults": "closedloop",
+    "test_gcs": "integration",  # a GCS bridge on real UDP sockets
+    "test_guidance": "unit",
+    "test_integration": "integration",
+    "test_kernels": "unit",
+    "test_logreport": "closedloop",
+    "test_model": "unit",
+    "test_monitor": "unit",
+    "test_radio": "unit",
+    "test_report": "closedloop",
+    "test_runs": "unit",
+    "test_scale": "closedloop",
+    "test_scenario": "unit",
+    "test_security": "integration",
+    "test_sensors": "unit",
+    "test_signing": "unit",
+    "test_supervisor": "unit",
+    "test_tlog": "unit",
+    "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
+    "test_vehicle_process": "unit",
+    "test_warmup": "integration",  # fresh interpreters compiling numba's cache
+    "test_zenoh_security": "integration",
+}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if any(item.get_closest_marker(m) is not None for m in LAYER_MARKERS):
+            continue
+        if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.integration)
+            continue
+        module = item.path.stem
+        if module not in LAYERS:
+            raise pytest.UsageError(f"tests/conftest.py: {module} has no layer in LAYERS ({', '.join(LAYER_MARKERS)})")
+        item.add_marker(getattr(pytest.mark, LAYERS[module]))
 
 
 @pytest.fixture(scope="session", autouse=True)
 def numba_kernels() -> None:
     if warmup.is_warm() is False:
         warmup.compile_kernels()
+
+
+@pytest.fixture
+def flights(tmp_path: Path) -> Iterator[Callable[..., Flight]]:
+    """``flights(*ARGS, name="run", env=None)``: ``sitl-formation run ARGS`` with its run folder at
+    ``tmp_path/name``, ``env`` changing the test's environment for it (None removes a variable)."""
+    started: list[Flight] = []
+
+    def start(*args: str, name: str = "run", env: Mapping[str, str | None] | None = None) -> Flight:
+        f = Flight(tmp_path / name, args, env)
+        started.append(f)
+        return f
+
+    yield start
+    for f in started:  # torn down even when the test failed
+        f.kill()
+
+
+@pytest.fixture
+def fake_clock() -> FakeClock:
+    return FakeClock()

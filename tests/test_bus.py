@@ -20,8 +20,8 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -142,7 +142,7 @@ class ZenohWorld(World):
 
     def __init__(self) -> None:
         super().__init__()
-        self.run_id = "t%d" % random.randrange(10**9)
+        self.run_id = f"t{random.randrange(10**9)}"
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.rendezvous = self._rendezvous(self.endpoint)
 
@@ -198,7 +198,7 @@ class UdpWorld(World):
 
     def __init__(self) -> None:
         super().__init__()
-        self.run_id = "t%d" % random.randrange(10**9)
+        self.run_id = f"t{random.randrange(10**9)}"
         self.base = free_udp_base(VEHICLES)
 
     def _make(self, sysid: int, **kw: object) -> BaseBus:
@@ -297,7 +297,7 @@ def test_v2v_burst_of_500_keeps_order_per_sender(world: World) -> None:
     rng = random.Random(7)
     sent_a = [struct.pack(">I", i) + rng.randbytes(rng.randint(50, 600)) for i in range(500)]
     sent_c = [b"c" + struct.pack(">I", i) for i in range(500)]
-    for x, y in zip(sent_a, sent_c):
+    for x, y in zip(sent_a, sent_c, strict=True):
         a.publish("v2v", x)
         c.publish("v2v", y)
     got_b = rb.take(1000)
@@ -578,10 +578,10 @@ def test_udp_v2v_only_bus_closes_and_reopens_on_the_same_port(uworld: UdpWorld) 
 
 def test_udp_port_in_use_is_a_clear_oserror(uworld: UdpWorld) -> None:
     uworld.bus(2)
-    with pytest.raises(OSError, match=r"udp port %d \(sim of sysid 2\).* already in use" % (uworld.base + 14)) as ei:
+    with pytest.raises(OSError, match=rf"udp port {uworld.base + 14} \(sim of sysid 2\).* already in use") as ei:
         UdpBus(uworld.run_id, 2, base_port=uworld.base, sysids=VEHICLES)
     assert ei.value.errno == errno.EADDRINUSE
-    with pytest.raises(OSError, match=r"udp port %d \(v2v of sysid 2\).* already in use" % (uworld.base + 15)):
+    with pytest.raises(OSError, match=rf"udp port {uworld.base + 15} \(v2v of sysid 2\).* already in use"):
         UdpBus(uworld.run_id, 2, base_port=uworld.base, sysids=VEHICLES, planes=["v2v"])
     # the failed attempts left nothing bound: vehicle 1's whole layout still binds
     uworld.bus(1)
@@ -763,9 +763,9 @@ def test_zenoh_listen_port_in_use_is_a_clear_oserror(zworld: ZenohWorld) -> None
 def test_zenoh_config_file_wins_where_it_sets_a_key(tmp_path: Path, zworld: ZenohWorld) -> None:
     port = free_tcp_port()
     f = tmp_path / "z.json5"
-    f.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:%d"] }, /* comments are fine */ }' % port)
+    f.write_text(f'{{ listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}, /* comments are fine */ }}')
     cfg = build_config(listen=["tcp/127.0.0.1:0"], connect=[zworld.endpoint], config_file=str(f))
-    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:%d" % port]  # the file's
+    assert json.loads(cfg.get_json("listen/endpoints")) == [f"tcp/127.0.0.1:{port}"]  # the file's
     assert json.loads(cfg.get_json("connect/endpoints")) == [zworld.endpoint]  # ours: the file leaves it unset
     assert json.loads(cfg.get_json("mode")) == "peer"
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False

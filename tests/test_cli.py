@@ -16,11 +16,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from helpers import SHORT, assert_same_flight
 
 from sitl_formation.cli import _load, _parser, main
 from sitl_formation.scenario import load_scenario, packaged_scenarios, scenario_text
-
-from test_integration import SHORT, assert_all_gone, assert_same_flight, launch  # noqa: F401  (launch: a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -118,6 +117,7 @@ def test_a_mistyped_option_shows_the_commands_usage(
     assert last.startswith(f"sitl-formation {command}: error: ") and problem in last, err
 
 
+@pytest.mark.integration  # a process of its own
 def test_the_installed_command_shows_the_subcommands_usage() -> None:
     p = subprocess.run([sys.executable, "-m", "sitl_formation", "run", "--bogus"], capture_output=True, text=True,
                        timeout=60, stdin=subprocess.DEVNULL)
@@ -135,7 +135,7 @@ def test_scenarios_shows_each_packaged_scenario_on_one_line(capsys: pytest.Captu
     lines = capsys.readouterr().out.splitlines()
     names = packaged_scenarios()
     assert len(lines) == len(names)
-    for line, name in zip(lines, names):
+    for line, name in zip(lines, names, strict=True):
         sc = load_scenario(name)
         assert sc.description.strip(), f"{name}: no description"
         words = line.split()
@@ -230,7 +230,7 @@ def test_a_bad_set_is_one_line_naming_the_key_and_exit_2(
     assert not out.exists() and not (tmp_path / "runs").exists()  # nothing started, nothing written
 
 
-def test_set_reaches_every_process_of_a_run_and_its_log(launch, tmp_path: Path,  # noqa: F811
+def test_set_reaches_every_process_of_a_run_and_its_log(flights, tmp_path: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
     from sitl_formation.logreport import record_from_log
@@ -238,7 +238,7 @@ def test_set_reaches_every_process_of_a_run_and_its_log(launch, tmp_path: Path, 
 
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]
     sets = [a for t in texts for a in ("--set", t)]
-    ln = launch(str(SHORT), "--transport", "udp", "--no-twin", *sets)
+    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", *sets)
     assert main(["simulate", str(SHORT), *sets, "--no-twin", "--no-progress", "--out", str(tmp_path / "sim")]) == 0
     capsys.readouterr()
     rc, out = ln.wait()
@@ -257,4 +257,4 @@ def test_set_reaches_every_process_of_a_run_and_its_log(launch, tmp_path: Path, 
     expected = load_scenario(str(SHORT), overrides=parse_overrides(texts))
     assert expected.noise.radar_std_m == 4.5 and [f.at_s for f in expected.faults] == [4.0, 8.0]
     assert record_from_log(ln.out).scenario == expected  # `report` rebuilds the flight that was flown
-    assert_all_gone(ln)
+    ln.assert_all_gone()

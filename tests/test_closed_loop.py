@@ -39,7 +39,7 @@ def test_paper_formation_holds_on_link_and_on_radar(paper):
 def test_paper_commands_stay_within_u_max(paper):
     _, record, s = paper
     for v in s["vehicles"]:
-        assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"])), v
+        assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"], strict=True)), v
         assert v["clipped_steps"] <= 0.01 * record.t_s.size  # clipping is rare
     # the solver is really working: the lateral input reaches well into its range during the join-up
     assert max(v["u_abs_max"][1] for v in s["vehicles"]) > 1.0
@@ -89,7 +89,7 @@ def test_restore_switches_back_to_comm():
 def test_seeded_runs_repeat_exactly():
     sc = load_scenario("paper", overrides={"duration_s": 10.0})
     a, b = summarize(simulate(sc)), summarize(simulate(sc))
-    for va, vb in zip(a["vehicles"], b["vehicles"]):
+    for va, vb in zip(a["vehicles"], b["vehicles"], strict=True):
         assert va["total_cost"] == vb["total_cost"]
     c = summarize(simulate(dataclasses.replace(sc, seed=sc.seed + 1)))
     assert c["total_cost"] != a["total_cost"]

@@ -12,6 +12,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from helpers import WALL, FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation.messages import PeerReport, codec
@@ -31,15 +32,6 @@ from sitl_formation.messages.codec import (
 from sitl_formation.messages.signing import signature, signing_timestamp
 
 KEY = bytes(range(32))
-WALL = 1_750_000_000.0  # a fixed wall clock (Unix s) for signing timestamps
-
-
-class FakeClock:
-    def __init__(self, t=WALL):
-        self.t = t
-
-    def __call__(self):
-        return self.t
 
 
 def make_report(rng, n=50, sysid=2, time_ms=12_300):
@@ -187,6 +179,7 @@ def test_encoder_refuses_reports_it_cannot_represent():
         Encoder(0)
 
 
+@pytest.mark.integration  # a process of its own
 def test_importing_the_codec_leaves_environment_and_mavutil_alone():
     code = (
         "import os, sys; env = dict(os.environ); import sitl_formation.messages.codec, sitl_formation.messages.signing;"
@@ -320,7 +313,7 @@ def test_a_decoder_that_takes_only_some_ids_passes_over_the_rest_unchecked():
     data = b"".join(enc.report(make_report(rng, time_ms=100 * k)) + enc.heartbeat(1) for k in range(1, 4))
     full, some = Decoder(KEY, own_sysid=1, wall_clock=clock), Decoder(KEY, own_sysid=1, wall_clock=clock, only=PEER_IDS)
     got_full, got_some = full.feed(data), some.feed(data)
-    assert [same_bits(a, b) for a, b in zip(reports(got_full), reports(got_some))] == [True] * 3
+    assert [same_bits(a, b) for a, b in zip(reports(got_full), reports(got_some), strict=True)] == [True] * 3
     assert [i for i in got_some if isinstance(i, HeartbeatDecoded)] == [i for i in got_full if isinstance(i, HeartbeatDecoded)]
     assert len(got_full) == 3 * 4 and len(got_some) == 3 * 2  # the full one also returns LPN and ATTITUDE frames
     assert some.passed_over == 3 * 2 and full.passed_over == 0 and not some.rejected and not full.rejected
@@ -365,7 +358,7 @@ def test_stream_mode_reassembles_frames_cut_anywhere():
     dec = Decoder(key=KEY, stream=True, wall_clock=FakeClock())
     got = []
     cuts = np.sort(rng.choice(len(data), size=40, replace=False))
-    for a, b in zip([0, *cuts], [*cuts, len(data)]):
+    for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True):
         got += dec.feed(data[a:b])
     assert len(got) == 4 and same_bits(reports(got)[0], r)
     # byte by byte too
@@ -485,17 +478,6 @@ HOT = {
     "ATTITUDE": mavlink2.MAVLink_attitude_message,
     "HEARTBEAT": mavlink2.MAVLink_heartbeat_message,
 }
-
-
-class TickingClock:
-    """A wall clock that moves on 3 us at every read: two encoders agree only if they read it equally often."""
-
-    def __init__(self, t=WALL):
-        self.t = t
-
-    def __call__(self):
-        self.t += 3e-6
-        return self.t
 
 
 def raw_frame(cls, payload, seq=0, sysid=2, compid=1, key=None, link_id=0, ts=None):
@@ -726,8 +708,8 @@ def test_plan_input_limits_exactly_at_u_max():
 @pytest.mark.parametrize("key", [None, KEY], ids=["unsigned", "signed"])
 def test_truth_frames_are_byte_identical_to_pymavlinks(key):
     rng = np.random.default_rng(23)
-    fast = Encoder(3, 200, key=key, link_id=3, wall_clock=TickingClock())
-    ref = Encoder(3, 200, key=key, link_id=3, wall_clock=TickingClock(), pymavlink_pack=True)
+    fast = Encoder(3, 200, key=key, link_id=3, wall_clock=FakeClock(step=3e-6))
+    ref = Encoder(3, 200, key=key, link_id=3, wall_clock=FakeClock(step=3e-6), pymavlink_pack=True)
     for k in range(300):
         n = int(rng.integers(1, 30))
         values = list(rng.normal(scale=10.0 ** rng.integers(-3, 9), size=n))
@@ -743,8 +725,8 @@ def test_report_frames_are_byte_identical_to_pymavlinks(key):
     """Same sequence numbers (wrapping past 255), signing timestamps, link id and ids; odd values included."""
     rng = np.random.default_rng(22)
     link_id, compid = int(rng.integers(0, 256)), int(rng.integers(0, 256))
-    fast = Encoder(7, compid, key=key, link_id=link_id, wall_clock=TickingClock())
-    ref = Encoder(7, compid, key=key, link_id=link_id, wall_clock=TickingClock(), pymavlink_pack=True)
+    fast = Encoder(7, compid, key=key, link_id=link_id, wall_clock=FakeClock(step=3e-6))
+    ref = Encoder(7, compid, key=key, link_id=link_id, wall_clock=FakeClock(step=3e-6), pymavlink_pack=True)
     specials = [np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-45, 3.4e38, -3.4e38, float(np.float32(np.pi))]
     frames = 0
     for k in range(200):
@@ -779,7 +761,7 @@ def test_lazy_other_decoded_is_the_eager_one():
     lazy = Decoder(key=KEY, wall_clock=FakeClock()).feed(data)[:2]
     eager = Decoder(key=KEY, wall_clock=FakeClock(), pymavlink_decode=True).feed(data)[:2]
     assert "msg" not in lazy[0].__dict__  # not decoded yet
-    for a, b in zip(lazy, eager):
+    for a, b in zip(lazy, eager, strict=True):
         assert type(a) is OtherDecoded and a == b and repr(a).split(" object at")[0] == repr(b).split(" object at")[0]
         assert msg_key(a.msg) == msg_key(b.msg) and a.msg is a.msg  # decoded once
         assert dataclasses.astuple(a)[:2] == (2, 1) and dataclasses.replace(a, sysid=5).msg is a.msg

@@ -501,6 +501,7 @@ def test_problem_defaults_and_normalization() -> None:
 # --------------------------------------------------------------------------- numba cache
 
 
+@pytest.mark.integration  # a process of its own
 def test_import_and_warmup_without_any_writable_numba_cache() -> None:
     """No cache locator at all (as with a read-only install and HOME): no error, no warning escapes."""
     env = dict(os.environ)
@@ -522,6 +523,7 @@ def test_import_and_warmup_without_any_writable_numba_cache() -> None:
     assert "Warning" not in res.stderr
 
 
+@pytest.mark.integration  # a process of its own
 def test_import_does_not_compile() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -967,6 +969,7 @@ def test_bench_others_near_path() -> None:
     np.testing.assert_array_equal(mod.others_near_path(path, 9, 0), oth)  # fixed
 
 
+@pytest.mark.integration  # a process of its own
 def test_warmup_compiles_the_separation_kernels_unless_told_not_to() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import WALL, FakeClock
 
 from ground.supervisor import MAX_PIDS, Supervisor
 from sitl_formation.messages import PeerReport
@@ -22,16 +23,7 @@ from sitl_formation.messages.codec import RECENT_REPORTS, Decoder, Encoder, Repo
 from sitl_formation.scenario import load_scenario
 
 KEY = bytes(range(32))
-WALL = 1_750_000_000.0
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"
-
-
-class FakeClock:
-    def __init__(self, t: float = WALL) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
 
 
 def report(rng: np.random.Generator, sysid: int, time_ms: int, n: int = 50) -> PeerReport:

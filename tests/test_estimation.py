@@ -7,7 +7,6 @@ import pytest
 from scipy import stats
 
 from sitl_formation import model
-from sitl_formation.model import IPSI, IV, IX, IY
 from sitl_formation.estimation import (
     DEFAULT_TARGET_Q_STD,
     OwnStateEKF,
@@ -24,6 +23,7 @@ from sitl_formation.estimation import (
     process_noise_cov,
     wrap_angles,
 )
+from sitl_formation.model import IPSI, IV, IX, IY
 from sitl_formation.sensors import (
     OwnSensorNoise,
     RadarConfig,
@@ -272,7 +272,7 @@ def test_own_ekf_class_agrees_with_the_pure_functions(euler: bool) -> None:
         x = model.plant_step(x, u, TS, W_STD, rng)
     xr, pr = init_own(zs[0], zs[1], TS, 10.0, us[1])
     nis = float("nan")
-    for z, uu in zip(zs[2:], us[2:]):
+    for z, uu in zip(zs[2:], us[2:], strict=True):
         xr, pr = ekf_predict(xr, pr, uu, TS, q, fx)
         xr, pr, nis = ekf_update(xr, pr, z, np.eye(4), r, (IPSI,))
     np.testing.assert_array_equal(ekf.x, xr)
@@ -415,7 +415,7 @@ class _LoopBank:
         for i, (x, p, tm) in list(self.tracks.items()):
             x, p = ekf_predict(x, p, np.zeros(2), TS, self.q)
             self.tracks[i] = (x, p, tm)
-        meas = {int(i): zz for i, zz in zip(ids, z)}
+        meas = {int(i): zz for i, zz in zip(ids, z, strict=True)}
         for i, zz in meas.items():
             if i in self.tracks:
                 x, p, _ = self.tracks[i]
@@ -423,7 +423,7 @@ class _LoopBank:
                 self.flips += int(x[IV] < 0.0)
                 x, p = flip_negative_speed(x, p)
                 self.tracks[i] = (x, p, t)
-        for i, (x, p, tm) in list(self.tracks.items()):
+        for i, (_x, _p, tm) in list(self.tracks.items()):
             if t - tm >= self.drop - 1e-6:
                 del self.tracks[i]
         for i, zz in meas.items():
@@ -508,7 +508,6 @@ def test_a_stale_single_sighting_does_not_start_a_track() -> None:
 
 def test_tracks_are_dropped_after_drop_after_s_without_measurements() -> None:
     bank = TrackerBank(TS, drop_after_s=0.5)
-    empty_i, empty_z = np.empty(0, dtype=np.int64), np.empty((0, 2))
     for k in range(10):
         bank.step(k * TS, np.array([5, 6]), np.array([[2.0 * k, 0.0], [0.0, 100.0 + 2.0 * k]]))
     last = 9 * TS

@@ -333,7 +333,7 @@ def test_no_hold_orbits_at_once_and_a_leader_never_known_is_flown_away_from_stra
 def test_lost_leader_flight_repeats_exactly() -> None:
     cfg = replace(brain_config(load_scenario("paper"), 2), lost_hold_s=1.0)
     a, b = (fly_wingman(cfg, 8.0, lambda t: t < 2000, lambda t: False) for _ in range(2))
-    assert all(np.array_equal(x.command, y.command) and x.phase == y.phase for x, y in zip(a, b))
+    assert all(np.array_equal(x.command, y.command) and x.phase == y.phase for x, y in zip(a, b, strict=True))
     assert any(t.phase == "orbit" for t in a)
 
 
@@ -377,7 +377,7 @@ def _soak(case: str, sc: Scenario) -> dict[str, Any]:
     for v in summary["vehicles"]:
         if v["role"] == "wingman":
             assert v["formation_error_max_m"] <= BOUND_M, (case, v["sysid"], v["formation_error_max_m"])
-            assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"])), (case, v)
+            assert all(a <= m + 1e-12 for a, m in zip(v["u_abs_max"], v["u_max"], strict=True)), (case, v)
             assert all(c["mode"] != "lost" for c in v["mode_changes"] if c["t_s"] > 1.0), (case, v["mode_changes"])
     return summary
 
@@ -396,7 +396,7 @@ def test_soak_20_kill_restore_cycles_of_every_link() -> None:
         assert changes[:2] == [(0.0, "lost"), (0.1, "comm")]
         # after that, exactly one switch to radar per kill and one back to comm per restore, in turn
         assert [m for _, m in changes[2:]] == ["radar", "comm"] * len(kills)
-        for (t_radar, _), (t_comm, _), kill, restore in zip(changes[2::2], changes[3::2], kills, restores):
+        for (t_radar, _), (t_comm, _), kill, restore in zip(changes[2::2], changes[3::2], kills, restores, strict=True):
             assert kill < t_radar <= kill + limit_s
             assert restore < t_comm <= restore + 0.2 + 1e-9  # the first report after a restore lands a tick later
 
@@ -443,13 +443,13 @@ def _soak_toml(case: str, link: dict[str, float]) -> str:
     return head
 
 
+@pytest.mark.integration  # a process of its own
 @pytest.mark.parametrize(("case", "link"), MP_CASES, ids=[c[0] for c in MP_CASES])
-def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, link: dict[str, float], tmp_path) -> None:
+def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, link: dict[str, float], tmp_path,
+                                                                  flights) -> None:
     """The same soak cases flown by `sitl-formation run` (a ground and three UAV processes, UDP, lockstep):
     nothing crashes, the run equals `simulate` to 1e-9 (the radio model's losses and delays included), and
     the in-process bounds hold for it."""
-    import subprocess
-    import sys
 
     from sitl_formation.scenario import load_scenario as load
 
@@ -462,12 +462,10 @@ def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, lin
     else:
         assert (sc.link.loss, sc.link.latency_s) == (link.get("link.loss", 0.0), link.get("link.latency_s", 0.0))
     want = summarize(simulate(sc))
-    out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", str(toml), "--duration", repr(duration),
-                        "--transport", "udp", "--no-twin", "--no-progress", "--out", str(out)],
-                       capture_output=True, text=True, timeout=300, start_new_session=True)
-    assert r.returncode == 0, r.stdout + r.stderr
-    got = json.loads((out / "summary.json").read_text())
+    f = flights(str(toml), "--duration", repr(duration), "--transport", "udp", "--no-twin")
+    rc, console = f.wait(300)
+    assert rc == 0, console
+    got = f.summary()
     assert got["completed"] and got["lockstep_timeouts"] == 0 and got["lost_vehicles"] == []
     print(json.dumps({**_figures(case, got), "processes": True}))
     for a, b in zip(got["vehicles"], want["vehicles"], strict=True):

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ground.gcs import (
@@ -42,9 +43,9 @@ from ground.gcs import (
 )
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import (
+    MODE_CODE_UNKNOWN,
     Decoder,
     Encoder,
-    MODE_CODE_UNKNOWN,
     HeartbeatDecoded,
     OtherDecoded,
     ReportDecoded,
@@ -85,14 +86,6 @@ def gcs(mavutil) -> Iterator[Any]:
         yield m
     finally:
         m.close()
-
-
-class FakeClock:
-    def __init__(self, t: float = 1_750_000_000.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
 
 
 @pytest.fixture

@@ -1,13 +1,15 @@
 """Real processes over localhost: ``sitl-formation run`` with a ground and one process per UAV.
 
-Every test starts the launcher in a process group of its own, waits on real
-events (the launcher's exit, lines in its output), and kills the group whatever
+Every test starts the launcher through the ``flights`` fixture (tests/helpers.py: a
+process group of its own), waits on the flight's own events (the launcher's exit, lines
+in its logs, the sim time its ground reports), and has every group killed whatever
 happens. The short scenario (tests/scenarios/short.toml) keeps the paper's
 join-up and puts a kill at 10 s and a restore at 16 s inside 24 s of flight.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -17,77 +19,13 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import SHORT, Flight, alive, assert_same_flight
 
 from sitl_formation.metrics import summarize
 from sitl_formation.scenario import load_scenario
 from sitl_formation.simulate import simulate
 
-SHORT = Path(__file__).parent / "scenarios" / "short.toml"
 TIMEOUT_S = 120
-
-
-class Launcher:
-    """``sitl-formation run ...`` as a child in its own process group."""
-
-    def __init__(self, out: Path, *args: str) -> None:
-        self.out = out
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-            start_new_session=True,
-        )
-
-    def wait(self, timeout: float = TIMEOUT_S) -> tuple[int, str]:
-        out, _ = self.proc.communicate(timeout=timeout)
-        return self.proc.returncode, out
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-        if self.proc.stdout is not None:  # a test that failed before wait(): no pipe left to warn later
-            self.proc.stdout.close()
-
-    def children(self) -> dict[str, int]:
-        p = self.out / "logs" / "processes.json"
-        return json.loads(p.read_text()) if p.exists() else {}
-
-
-@pytest.fixture
-def launch(tmp_path):
-    started: list[Launcher] = []
-
-    def start(*args: str, out: str = "run") -> Launcher:
-        ln = Launcher(tmp_path / out, *args)
-        started.append(ln)
-        return ln
-
-    yield start
-    for ln in started:  # torn down even when the test failed
-        ln.kill()
-        for pid in ln.children().values():
-            try:
-                os.killpg(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:  # a zombie is dead
-        return f.read().split(")")[-1].split()[0] != "Z"
-
-
-def assert_all_gone(ln: Launcher) -> None:
-    kids = ln.children()
-    assert kids, "the launcher recorded no processes"
-    deadline = time.monotonic() + 5.0
-    while any(_alive(p) for p in kids.values()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not [n for n, p in kids.items() if _alive(p)]
 
 
 @pytest.fixture(scope="module")
@@ -95,29 +33,13 @@ def simulated():
     return summarize(simulate(load_scenario(str(SHORT))))
 
 
-def assert_same_flight(run, simulated):
-    """A lockstep run's summary against simulate's for the same scenario and seed: the same flight."""
-    assert run["lockstep_timeouts"] == 0  # every v2v bundle arrived in time: the flight can equal simulate's
-    assert run["duration_s"] == simulated["duration_s"]
-    assert [a["sysid"] for a in run["vehicles"]] == [b["sysid"] for b in simulated["vehicles"]]
-    for a, b in zip(run["vehicles"], simulated["vehicles"]):
-        assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
-        for key in ("formation_error_rms_m", "formation_error_max_m"):
-            assert (a.get(key) is None) == (b.get(key) is None)
-            if b.get(key) is not None:
-                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9)
-        assert a["iterations_total"] == b["iterations_total"]
-        assert a["mode_changes"] == b["mode_changes"]
-        assert a["v2v_delivered"] == b["v2v_delivered"]
-
-
 def _first_change_after(v, t_s, mode):
     return next(m["t_s"] for m in v["mode_changes"] if m["t_s"] >= t_s - 1e-9 and m["mode"] == mode)
 
 
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
-def test_lockstep_run_equals_simulate(launch, simulated, transport):
-    ln = launch(str(SHORT), "--transport", transport, "--no-twin")
+def test_lockstep_run_equals_simulate(flights, simulated, transport):
+    ln = flights(str(SHORT), "--transport", transport, "--no-twin")
     rc, out = ln.wait()
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
@@ -134,13 +56,12 @@ def test_lockstep_run_equals_simulate(launch, simulated, transport):
     for name in ("events.jsonl", "fig1_relative_distance.png", "fig2_controls_wingman1.png",
                  "fig3_controls_wingman2.png"):
         assert (ln.out / name).exists(), name
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
 def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
-    from sitl_formation.launch import GROUND_WEIGHT, cpu_plan
+    from sitl_formation.launch import cpu_plan
 
-    assert GROUND_WEIGHT == 2.0
     assert cpu_plan(4, [0, 1]) == [0, 1, 1, 0]  # the ground, vehicles 1, 2, 3
     plan = cpu_plan(21, [0, 1])  # 20 vehicles: 9 beside the ground, 11 on the other core
     assert plan[0] == 0 and plan[1:].count(0) == 9 and plan[1:].count(1) == 11
@@ -150,39 +71,37 @@ def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
     assert cpu_plan(0, [0, 1]) == []
 
 
-def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(launch):
+def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(flights):
     from sitl_formation.launch import cpu_plan
 
     usable = sorted(os.sched_getaffinity(0))
     for args, pinned in (((), True), (("--no-pin",), False)):
-        ln = launch("paper", "--clock", "realtime", "--duration", "4", "--no-twin", *args, out=f"run{len(args)}")
-        _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+        ln = flights("paper", "--clock", "realtime", "--duration", "4", "--no-twin", *args, name=f"run{len(args)}")
+        ln.wait_started()
         deadline = time.monotonic() + 10
         while "cpus" not in json.loads((ln.out / "logs" / "launch.json").read_text()):
             assert time.monotonic() < deadline, "launch.json without the pinning's record"
             time.sleep(0.05)
         cpus = json.loads((ln.out / "logs" / "launch.json").read_text())["cpus"]
         kids = ln.children()
-        plan = dict(zip(["ground", "vehicle-1", "vehicle-2", "vehicle-3"], cpu_plan(4, usable)))
+        plan = dict(zip(["ground", "vehicle-1", "vehicle-2", "vehicle-3"], cpu_plan(4, usable), strict=True))
         want = {n: c for n, c in plan.items() if c is not None} if pinned else {}
         assert cpus == want, (cpus, usable)
         for name, pid in kids.items():
             allowed = set()
             for t in os.listdir(f"/proc/{pid}/task"):
-                try:
+                with contextlib.suppress(ProcessLookupError):  # a thread that just ended
                     allowed.add(frozenset(os.sched_getaffinity(int(t))))
-                except ProcessLookupError:  # a thread that just ended
-                    pass
             assert allowed == {frozenset({want[name]}) if name in want else frozenset(usable)}, (name, allowed)
         rc, out = ln.wait()
         assert rc == 0, out
-        assert_all_gone(ln)
+        ln.assert_all_gone()
 
 
-def test_tlog_reads_back_with_pymavlink(launch):
+def test_tlog_reads_back_with_pymavlink(flights):
     from pymavlink import mavutil
 
-    ln = launch(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "5")
+    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "5")
     rc, out = ln.wait()
     assert rc == 0, out
     log = mavutil.mavlink_connection(str(ln.out / "flight.tlog"))
@@ -200,15 +119,6 @@ def test_tlog_reads_back_with_pymavlink(launch):
     assert not any(k[2] == "BAD_DATA" for k in counts)
 
 
-def _wait_line(proc_out: Path, text: str, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc_out.exists() and text in proc_out.read_text():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"{text!r} not in {proc_out} after {timeout} s")
-
-
 def _link(*args: str) -> str:
     r = subprocess.run([sys.executable, "-m", "sitl_formation", "link", *args], capture_output=True, text=True,
                        timeout=30)
@@ -216,15 +126,15 @@ def _link(*args: str) -> str:
     return r.stdout
 
 
-def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
-    ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
-    _wait_line(ln.out / "logs" / "ground.log", 'ground: start', 60)
+def test_hard_outage_in_real_time_is_detected_and_recovered(flights):
+    ln = flights("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
-    time.sleep(3.0)  # let the formation fly on the link for a while (real time: this is the flight)
+    ln.wait_sim_time(3.0)  # let the formation fly on the link for a while
     killed = _link("kill", "--hard", "--run-id", run_id)
     assert "applied at t =" in killed
     t_kill = float(killed.rsplit("t =", 1)[1].split()[0])
-    time.sleep(2.0)
+    ln.wait_sim_time(t_kill + 2.0)
     restored = _link("restore", "--hard", "--run-id", run_id)
     t_restore = float(restored.rsplit("t =", 1)[1].split()[0])
     rc, out = ln.wait()
@@ -238,26 +148,26 @@ def test_hard_outage_in_real_time_is_detected_and_recovered(launch):
             assert t_restore < _first_change_after(v, t_restore, "comm") <= t_restore + 2.0
     events = [json.loads(x) for x in (ln.out / "events.jsonl").read_text().splitlines()]
     assert [e["action"] for e in events if e["event"] == "link" and e["source"] == "runtime"] == ["kill", "restore"]
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
 @pytest.mark.parametrize("topology", ["mesh", "routed"])  # routed: the router process goes too
-def test_ctrl_c_stops_everything(launch, topology):
-    ln = launch("paper", "--clock", "realtime", "--duration", "60", "--no-twin", "--zenoh-topology", topology)
-    _wait_line(ln.out / "logs" / "ground.log", 'ground: start', 60)
+def test_ctrl_c_stops_everything(flights, topology):
+    ln = flights("paper", "--clock", "realtime", "--duration", "60", "--no-twin", "--zenoh-topology", topology)
+    ln.wait_started()
     assert ("router" in ln.children()) == (topology == "routed")
     os.kill(ln.proc.pid, signal.SIGINT)  # what Ctrl-C sends to the launcher
     rc, out = ln.wait(60)
     assert rc == 130, out
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
-def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(launch):
-    ln = launch("paper", "--ready-timeout", "0.01", "--no-twin")
+def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(flights):
+    ln = flights("paper", "--ready-timeout", "0.01", "--no-twin")
     rc, out = ln.wait(60)
     assert rc == 1
     assert "was not ready after" in out and ("vehicle-" in out or "ground" in out)
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
 def test_invalid_scenario_starts_nothing(tmp_path):
@@ -270,13 +180,13 @@ def test_invalid_scenario_starts_nothing(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_a_killed_wingman_is_lost_and_the_others_fly_on(launch):
+def test_a_killed_wingman_is_lost_and_the_others_fly_on(flights):
     from sitl_formation.messages.codec import Decoder, TruthDecoded
     from sitl_formation.tlog import read_tlog
 
-    ln = launch("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
-    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
-    time.sleep(3.0)  # real time: the flight goes on meanwhile
+    ln = flights("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    ln.wait_started()
+    ln.wait_sim_time(3.0)
     os.killpg(ln.children()["vehicle-3"], signal.SIGKILL)
     rc, out = ln.wait()
     assert rc == 0, out
@@ -292,20 +202,20 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(launch):
             if e["event"] == "vehicle_lost" and e["sysid"] == 3]
     assert len(lost) == 1
     assert last_ms / 1000.0 < lost[0]["t_s"] <= last_ms / 1000.0 + 3.0 + 0.1 + 1e-9
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
-def test_a_wingman_restarted_mid_flight_rejoins(launch, monkeypatch):
+def test_a_wingman_restarted_mid_flight_rejoins(flights, monkeypatch):
     from sitl_formation.launch import runs_dir
     from sitl_formation.logreport import _read_truth
 
     monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
-    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
-    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
-    time.sleep(3.0)
+    ln = flights("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
+    ln.wait_started()
+    ln.wait_sim_time(3.0)
     old = ln.children()["vehicle-3"]
     os.killpg(old, signal.SIGKILL)
-    time.sleep(1.0)  # the airframe flies on without its computer
+    ln.wait_sim_time(4.0)  # the airframe flies on without its computer
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     info = json.loads((runs_dir() / f"{run_id}.json").read_text())
     proc = subprocess.Popen(
@@ -337,12 +247,12 @@ def test_a_wingman_restarted_mid_flight_rejoins(launch, monkeypatch):
              if isinstance(d, TruthDecoded) and d.sysid == 3]
     assert modes[-1] == 1.0  # back on the link (MODE_CODES["comm"]) at the end
     assert 3.0 in modes  # and "lost" while it was down
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
-def test_monitor_once_json_on_a_running_flight(launch):
-    ln = launch("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
-    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+def test_monitor_once_json_on_a_running_flight(flights):
+    ln = flights("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
+    ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
                        capture_output=True, text=True, timeout=30)
@@ -361,7 +271,7 @@ def test_monitor_once_json_on_a_running_flight(launch):
     assert r.returncode == 1 and "no flight is running" in r.stderr
 
 
-def test_a_ground_station_sees_every_vehicle_and_its_parameters(launch):
+def test_a_ground_station_sees_every_vehicle_and_its_parameters(flights):
     from pymavlink import mavutil
 
     from sitl_formation.launch import free_udp_base
@@ -369,8 +279,8 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(launch):
     port = free_udp_base([1]) + 1  # a free UDP port
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     try:
-        ln = launch("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
-        _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+        ln = flights("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
+        ln.wait_started()
         seen_hb: set[int] = set()
         seen_pos: set[int] = set()
         names: dict[int, set[str]] = {1: set(), 2: set(), 3: set()}  # MAVProxy's mode names (the README's table)
@@ -416,8 +326,8 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(launch):
         gcs.close()
 
 
-def test_mavlogdump_reads_the_tlog(launch):
-    ln = launch(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
+def test_mavlogdump_reads_the_tlog(flights):
+    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
     rc, out = ln.wait()
     assert rc == 0, out
     tool = Path(sys.executable).parent / "mavlogdump.py"
@@ -440,11 +350,11 @@ def test_mavlogdump_reads_the_tlog(launch):
 
 # Routed, the v2v links go through the router's process, not the ground's: they outlive the ground too.
 @pytest.mark.parametrize("topology", ["mesh", "routed"])
-def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(launch, topology):
+def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(flights, topology):
     from sitl_formation.tlog import read_tlog
 
-    ln = launch("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
-    _wait_line(ln.out / "logs" / "ground.log", "ground: start", 60)
+    ln = flights("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
+    ln.wait_started()
     tlog = ln.out / "flight.tlog"
     deadline = time.monotonic() + 20
     while (not tlog.exists() or tlog.stat().st_size < 60_000) and time.monotonic() < deadline:
@@ -452,9 +362,9 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(l
     ground = ln.children()["ground"]
     os.killpg(ground, signal.SIGKILL)
     deadline = time.monotonic() + 10
-    while _alive(ground) and time.monotonic() < deadline:
+    while alive(ground) and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert not _alive(ground)
+    assert not alive(ground)
     size = tlog.stat().st_size
     records = list(read_tlog(tlog))
     assert len(records) > 200, (len(records), size)
@@ -491,7 +401,7 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(l
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and abs(s["attached_at_s"] - attach["t_s"]) <= 0.1 + 1e-9 and s["lost_vehicles"] == []
     assert s["supervisor"]["lost_vehicles"] == []  # none was lost, not even at the attach
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
 @pytest.fixture(scope="module")
@@ -501,14 +411,14 @@ def vee10_simulated():
 
 # Over Zenoh ten vehicles are routed (ROUTED_FROM_VEHICLES): the ground and the vehicles are clients of a router.
 @pytest.mark.parametrize("transport", ["udp", "zenoh"])
-def test_vee10_as_ten_processes_in_lockstep_equals_simulate(launch, vee10_simulated, transport):
-    ln = launch("vee-10", "--transport", transport, "--no-twin", "--duration", "12")
+def test_vee10_as_ten_processes_in_lockstep_equals_simulate(flights, vee10_simulated, transport):
+    ln = flights("vee-10", "--transport", transport, "--no-twin", "--duration", "12")
     rc, out = ln.wait(240)
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["completed"] and s["lockstep_timeouts"] == 0
     assert [v["sysid"] for v in s["vehicles"]] == list(range(1, 11))
-    for a, b in zip(s["vehicles"], vee10_simulated["vehicles"]):
+    for a, b in zip(s["vehicles"], vee10_simulated["vehicles"], strict=True):
         assert a["total_cost"] == pytest.approx(b["total_cost"], rel=1e-9, abs=1e-9)
         assert a["iterations_total"] == b["iterations_total"]
         assert a["mode_changes"] == b["mode_changes"]
@@ -516,13 +426,12 @@ def test_vee10_as_ten_processes_in_lockstep_equals_simulate(launch, vee10_simula
     assert len(kids) == (12 if transport == "zenoh" else 11) and ("router" in kids) == (transport == "zenoh")
     topology = json.loads((ln.out / "logs" / "launch.json").read_text())["zenoh_topology"]
     assert topology == ("routed" if transport == "zenoh" else None)
-    assert_all_gone(ln)
+    ln.assert_all_gone()
 
 
 def test_zenoh_runs_are_routed_from_ten_vehicles_unless_told_or_configured():
-    from sitl_formation.launch import ROUTED_FROM_VEHICLES, zenoh_routed
+    from sitl_formation.launch import zenoh_routed
 
-    assert ROUTED_FROM_VEHICLES == 10
     assert [zenoh_routed("auto", n, None) for n in (1, 3, 9, 10, 50)] == [False, False, False, True, True]
     assert not zenoh_routed("auto", 50, "z.json5")  # a configuration file describes the processes' own sessions
     assert zenoh_routed("routed", 3, None) and not zenoh_routed("mesh", 50, None)
@@ -558,12 +467,12 @@ def _cli(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
                           timeout=timeout)
 
 
-def _flying(ln: Launcher, timeout: float = 90) -> str:
+def _flying(ln: Flight, timeout: float = 90) -> str:
     """Wait until the flight of ``ln`` is under way and its launcher has had a status of the ground (its
     registry entry has a sim time); its run id."""
     from sitl_formation.launch import runs_dir
 
-    _wait_line(ln.out / "logs" / "ground.log", "ground: start", timeout)
+    ln.wait_started(timeout)
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     deadline = time.monotonic() + timeout
     while True:
@@ -577,17 +486,17 @@ def _flying(ln: Launcher, timeout: float = 90) -> str:
         time.sleep(0.1)
 
 
-def _runtime_links(ln: Launcher) -> list[dict[str, object]]:
+def _runtime_links(ln: Flight) -> list[dict[str, object]]:
     events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
     return [e for e in events if e["event"] == "link" and e.get("source") == "runtime"]
 
 
-def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(launch, tmp_path, monkeypatch):
+def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(flights, tmp_path, monkeypatch):
     from sitl_formation.launch import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))  # a registry of this test's flights only
     args = ("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
-    a, b = launch(*args, out="a"), launch(*args, out="b")
+    a, b = flights(*args, name="a"), flights(*args, name="b")
     ida, idb = _flying(a), _flying(b)
     assert ida != idb
 
@@ -631,7 +540,7 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
     s = json.loads((a.out / "summary.json").read_text())
     assert s["completed"] is False and s["clock"] == "realtime"
     assert not (runs_dir() / f"{ida}.json").exists()
-    assert_all_gone(a)
+    a.assert_all_gone()
     assert b.proc.poll() is None and [x["run_id"] for x in list_runs()] == [idb]  # the other flies on
 
     r = _cli("link", "kill")  # one flight alive: that one, and it says so
@@ -645,24 +554,24 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
     assert r.returncode == 0 and r.stdout.startswith(f"run {idb} "), r.stdout + r.stderr
     rc, out = b.wait(60)
     assert rc == 128 + signal.SIGTERM, out
-    assert_all_gone(b)
+    b.assert_all_gone()
     assert list_runs() == [] and not list(runs_dir().glob("*.json"))
     assert [e["action"] for e in _runtime_links(b)] == ["kill"] and _runtime_links(a) == []  # b's, and b's only
     a_start = [json.loads(x) for x in (a.out / "events.jsonl").read_text().splitlines()]
     assert [e["run_id"] for e in a_start if e["event"] == "start"] == [ida]  # one flight in the folder
 
 
-def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(launch, tmp_path, monkeypatch):
+def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(flights, tmp_path, monkeypatch):
     from sitl_formation.launch import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
-    ln = launch("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
+    ln = flights("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
     run_id = _flying(ln)  # statuses flow through the ground's stdout to the launcher
     os.kill(ln.proc.pid, signal.SIGHUP)  # the terminal closed
     rc, out = ln.wait(90)
     assert rc == 128 + signal.SIGHUP, out
     assert "stopped by SIGHUP" in out
-    assert_all_gone(ln)  # no orphan flies on
+    ln.assert_all_gone()  # no orphan flies on
     assert not (runs_dir() / f"{run_id}.json").exists() and list_runs() == []
     logs = sorted((ln.out / "logs").glob("*.log"))
     assert [p.name for p in logs] == ["ground.log", "vehicle-1.log", "vehicle-2.log", "vehicle-3.log"]

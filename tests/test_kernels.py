@@ -359,7 +359,7 @@ def test_own_ekf_fused_step_equals_the_pure_functions_and_the_numpy_formulation(
     ekf.step(zs[0], us[0])
     ekf.step(zs[1], us[1])
     crossed = 0
-    for z, u in zip(zs[2:], us[2:]):
+    for z, u in zip(zs[2:], us[2:], strict=True):
         ekf.step(z, u)
         xp, pp = ekf_predict(xp, pp, u, TS, q, fx)
         xp, pp, nis = ekf_update(xp, pp, z, np.eye(4), r, (IPSI,))
@@ -510,6 +510,7 @@ def _run(code: str) -> str:
     return res.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.integration  # a process of its own
 def test_importing_the_numerics_compiles_nothing_and_model_and_guidance_do_not_load_numba() -> None:
     code = (
         "import sys, json\n"
@@ -524,6 +525,7 @@ def test_importing_the_numerics_compiles_nothing_and_model_and_guidance_do_not_l
     assert json.loads(_run(code)) == [True, 0]
 
 
+@pytest.mark.integration  # a process of its own
 def test_after_the_warmup_a_flight_compiles_nothing() -> None:
     """Every kernel a tick calls is loaded by ``warmup()``, in the specialization the flight uses.
 

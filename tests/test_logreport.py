@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import struct
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import Flight
 
 from sitl_formation import cli
 from sitl_formation.experiment import comm_twin
@@ -56,7 +56,7 @@ def assert_close(a: Any, b: Any, path: str = "", skip: tuple[str, ...] = ()) -> 
             assert_close(a[k], b[k], f"{path}.{k}", skip)
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_close(x, y, f"{path}[{i}]", skip)
     elif isinstance(a, float) or isinstance(b, float):
         assert a is not None and b is not None, f"{path}: {a!r} vs {b!r}"
@@ -205,7 +205,7 @@ def assert_positions_on_the_map(msgs: list[Any], sc: Any, epoch_us: int) -> None
         assert all(m.alt == round(sc.home.alt_m * 1000) and m.relative_alt == 0 for m in gpi)
         # each one is where the vehicle's own LOCAL_POSITION_NED of that tick says it is
         lpn = {m.time_boot_ms: m for m in msgs if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == v.sysid}
-        for m, (north, east) in zip(gpi, local):
+        for m, (north, east) in zip(gpi, local, strict=True):
             assert abs(north - lpn[m.time_boot_ms].x) < 0.02 and abs(east - lpn[m.time_boot_ms].y) < 0.02
 
 
@@ -247,6 +247,7 @@ def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp
         np.testing.assert_allclose([(m.x, m.y) for m in lpn], tr.x_est[:, 2:4], rtol=1e-6)
 
 
+@pytest.mark.integration  # a process of its own
 def test_mavlogdump_reads_a_written_log(flights: dict[str, Any], tmp_path: Path) -> None:
     rec = flights["rec"]
     write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
@@ -499,19 +500,12 @@ def test_cli_bad_second_run(flights: dict[str, Any], tmp_path: Path, capsys: pyt
 def real_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The run folder of a real lockstep ``sitl-formation run`` of short.toml over UDP."""
     out = tmp_path_factory.mktemp("real") / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_formation", "run", str(SHORT), "--transport", "udp", "--no-progress",
-         "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-        start_new_session=True,
-    )
+    f = Flight(out, [str(SHORT), "--transport", "udp"])
     try:
-        log, _ = proc.communicate(timeout=TIMEOUT_S)
+        rc, log = f.wait(TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 0, log
+        f.kill()  # every group it started, whatever happened
+    assert rc == 0, log
     return out
 
 

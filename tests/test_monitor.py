@@ -8,8 +8,15 @@ import pytest
 from rich.console import Console
 
 from ground.supervisor import Supervisor
-from sitl_formation.monitor import (COLUMNS, format_link, format_rows, format_table, format_text, incoming_links,
-                                    run_monitor)
+from sitl_formation.monitor import (
+    COLUMNS,
+    format_link,
+    format_rows,
+    format_table,
+    format_text,
+    incoming_links,
+    run_monitor,
+)
 from sitl_formation.scenario import load_scenario
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"

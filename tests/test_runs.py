@@ -16,9 +16,19 @@ import pytest
 
 from ground.process import progress_line
 from sitl_formation import cli
-from sitl_formation.launch import (AmbiguousRunError, FlightProgress, RunFolderError, claim_run_folder, find_run,
-                                   format_run_brief, list_runs, parse_progress, progress_fraction, run_id_of,
-                                   runs_dir)
+from sitl_formation.launch import (
+    AmbiguousRunError,
+    FlightProgress,
+    RunFolderError,
+    claim_run_folder,
+    find_run,
+    format_run_brief,
+    list_runs,
+    parse_progress,
+    progress_fraction,
+    run_id_of,
+    runs_dir,
+)
 from sitl_formation.monitor import format_header, format_text
 
 
@@ -154,6 +164,7 @@ def test_find_run_never_guesses_among_several_flights(registry: Path, tmp_path: 
     assert format_run_brief(one) == f"aaaa1111 (paper, realtime, {tmp_path / 'one'})"
 
 
+@pytest.mark.integration  # a process of its own
 def test_entries_of_launchers_that_are_gone_are_not_flights(registry: Path, tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     register(registry, "dead0001", tmp_path / "x", launcher_pid=int(done.stdout))  # exited and reaped
@@ -232,6 +243,7 @@ def test_a_flight_started_with_nohup_survives_its_terminal() -> None:
         signal.signal(signal.SIGHUP, old)
 
 
+@pytest.mark.integration  # a process of its own
 def test_a_process_whose_reader_vanished_flies_on_without_a_traceback() -> None:
     code = ("import sys\nfrom sitl_formation.procs import emit\n"
             "sys.stdin.read()\n"  # until the test has closed the pipe's read end

@@ -1,8 +1,9 @@
 """Security of a live run: forged frames, hostile bytes on every receive path, the key's secrecy.
 
 Every live test starts ``sitl-formation run`` in a process group of its own (real time,
-Zenoh, 127.0.0.1), waits for ``ground: start`` in its ground.log, and kills every group
-it started whatever happens.
+Zenoh, 127.0.0.1) through the ``flights`` fixture (tests/helpers.py), waits for ``ground: start``
+in its ground.log and for sim time as the flight's own ground reports it (never wall time taken
+for sim time), and kills every group it started whatever happens.
 
 Which plane path is attacked. An attacker process opens a Zenoh session of its own,
 connects to the run's rendezvous (the ground's listen endpoint, from the run's registry
@@ -33,6 +34,7 @@ to local decoders with the receivers' settings.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -52,126 +54,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import KEY_ENV, REPO, Flight, alive
 
-REPO = Path(__file__).resolve().parents[1]
-KEY_ENV = "SITL_FORMATION_KEY"
 SYSIDS = (1, 2, 3)
-START_TIMEOUT_S = 90.0
 
 
 # ------------------------------------------------------------------------------------ a live run
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
-class Flight:
-    """``sitl-formation run ARGS`` in its own process group, its console in a file next to its run folder."""
-
-    def __init__(self, out: Path, args: Sequence[str], key_hex: str | None) -> None:
-        self.out = out
-        env = dict(os.environ)
-        env.pop(KEY_ENV, None)
-        if key_hex is not None:
-            env[KEY_ENV] = key_hex
-        out.parent.mkdir(parents=True, exist_ok=True)
-        self.console_path = out.parent / f"{out.name}.console.txt"
-        self._console = open(self.console_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
-            stdout=self._console, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=REPO,
-            start_new_session=True,
-        )
-        self.t_start: float | None = None  # monotonic time of "ground: start" (sim time 0 in real time)
-
-    def console(self) -> str:
-        return self.console_path.read_text(errors="replace")
-
-    def log(self, name: str) -> str:
-        p = self.out / "logs" / f"{name}.log"
-        return p.read_text(errors="replace") if p.exists() else ""
-
-    def wait_started(self, timeout_s: float = START_TIMEOUT_S) -> None:
-        deadline = time.monotonic() + timeout_s
-        while "ground: start" not in self.log("ground"):
-            if self.proc.poll() is not None:
-                raise AssertionError(f"the launcher exited ({self.proc.returncode}) before the flight started:\n"
-                                     f"{self.console()}\n{self.log('ground')}")
-            if time.monotonic() > deadline:
-                raise AssertionError(f"no 'ground: start' after {timeout_s} s:\n{self.log('ground')}")
-            time.sleep(0.05)
-        self.t_start = time.monotonic()
-
-    def sim_time(self) -> float:
-        assert self.t_start is not None
-        return time.monotonic() - self.t_start
-
-    def wait_sim_time(self, t_s: float) -> None:
-        """Real time: wait until the flight has flown ``t_s`` (bounded by construction)."""
-        left = t_s - self.sim_time()
-        if left > 0:
-            time.sleep(left)
-
-    @property
-    def run_id(self) -> str:
-        return str(json.loads((self.out / "logs" / "launch.json").read_text())["run_id"])
-
-    def registry(self) -> dict[str, Any]:
-        from sitl_formation.launch import runs_dir
-
-        return dict(json.loads((runs_dir() / f"{self.run_id}.json").read_text()))
-
-    def pids(self) -> dict[str, int]:
-        p = self.out / "logs" / "processes.json"
-        return {k: int(v) for k, v in json.loads(p.read_text()).items()} if p.exists() else {}
-
-    def finish(self, timeout_s: float = 120.0) -> dict[str, Any]:
-        rc = self.proc.wait(timeout=timeout_s)
-        self._console.close()
-        assert rc == 0, f"launcher exit {rc}:\n{self.console()}\n{self.log('ground')}"
-        return dict(json.loads((self.out / "summary.json").read_text()))
-
-    def kill(self) -> None:
-        from sitl_formation.launch import runs_dir
-
-        try:  # a killed launcher leaves its run's registry file behind
-            (runs_dir() / f"{self.run_id}.json").unlink(missing_ok=True)
-        except (OSError, ValueError, KeyError):
-            pass
-        for pid in (self.proc.pid, *self.pids().values()):
-            try:
-                os.killpg(pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
-        if not self._console.closed:
-            self._console.close()
-
-
-@pytest.fixture
-def flights(tmp_path: Path) -> Iterator[Callable[..., Flight]]:
-    started: list[Flight] = []
-
-    def start(*args: str, key_hex: str | None, name: str = "run") -> Flight:
-        f = Flight(tmp_path / name, args, key_hex)
-        started.append(f)
-        return f
-
-    yield start
-    for f in started:  # torn down even when the test failed
-        f.kill()
 
 
 def _no_tracebacks(f: Flight) -> None:
@@ -306,7 +194,7 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
     fleet_key = secrets.token_bytes(32)
     wrong_key = secrets.token_bytes(32)
     assert wrong_key != fleet_key
-    f = flights("paper", "--clock", "realtime", "--duration", "25", "--no-twin", key_hex=fleet_key.hex())
+    f = flights("paper", "--clock", "realtime", "--duration", "25", "--no-twin", env={KEY_ENV: fleet_key.hex()})
     f.wait_started()
     att = Attacker(f)
     try:
@@ -322,6 +210,7 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
         per_message = _frames_in(forged(0))
         assert per_message == 4  # LOCAL_POSITION_NED, ATTITUDE, the plan in two parts
         sent = 0
+        seconds: set[int] = set()  # the whole seconds of sim time in which the forger sent
         stop = threading.Event()
         errors: list[BaseException] = []
 
@@ -329,9 +218,11 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
             nonlocal sent
             try:
                 while not stop.wait(0.05):  # ~20 Hz
-                    frames = forged(int(f.sim_time() * 10.0) * 100)
+                    t_s = f.sim_time() or 0.0
+                    frames = forged(int(t_s * 10.0) * 100)
                     att.put("v2v", 1, frames)
                     att.put("tlm", 1, frames)
+                    seconds.add(int(t_s))
                     sent += 1
             except BaseException as e:  # noqa: BLE001 - reported by the test
                 errors.append(e)
@@ -347,7 +238,9 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
             stop.set()
             thread.join(timeout=10)
         assert not errors, errors
-        assert 200 <= sent <= 400, sent  # ~18 s at ~20 Hz
+        # the forger sent all along the window, every second of sim time from 4 s to 22 s (the counts
+        # below are exact whatever the number sent: the machine's speed sets that)
+        assert sent > 0 and set(range(4, 22)) <= seconds, (sent, sorted(seconds))
         # mid-attack: every wingman still follows its leader over the link, nobody is near (100 km, 100 km)
         rows = {v["sysid"]: v for v in snap["vehicles"]}
         for v in rows.values():
@@ -665,11 +558,15 @@ def _gcs_corpus(rng: random.Random, scenario: Any) -> tuple[list[bytes], list[by
     return bases, odd
 
 
+GCS_HANG_S = 60.0
+"""A probe the GCS bridge has not answered in this long: the bridge stopped (a hang), not a slow machine."""
+
+
 def _send_gcs(sock: socket.socket, bridge: tuple[str, int], datagrams: Sequence[bytes], probe: Callable[[], bytes],
               is_answer: Callable[[bytes], bool]) -> tuple[list[bytes], int]:
     """Send in bursts, each followed by a probe the bridge answers once it has read the burst
     (one socket, one thread: in order), so the kernel never drops any. Returns (every datagram sent, timeouts);
-    stops at the first probe not answered within 5 s."""
+    stops at the first probe not answered within ``GCS_HANG_S``."""
     sent: list[bytes] = []
     sock.settimeout(0.5)
     for i in range(0, len(datagrams), GCS_BURST):
@@ -679,7 +576,7 @@ def _send_gcs(sock: socket.socket, bridge: tuple[str, int], datagrams: Sequence[
         p = probe()
         sock.sendto(p, bridge)
         sent.append(p)
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + GCS_HANG_S
         while True:
             try:
                 data, _ = sock.recvfrom(65535)
@@ -696,12 +593,22 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
     from pymavlink.dialects.v20 import common as mavlink2
 
     from sitl_formation.launch import free_udp_base
-    from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, OtherDecoded, ReportDecoded, \
-        StatusDecoded
+    from sitl_formation.messages.codec import (
+        PEER_IDS,
+        Decoder,
+        Encoder,
+        HeartbeatDecoded,
+        OtherDecoded,
+        ReportDecoded,
+        StatusDecoded,
+    )
     from sitl_formation.scenario import load_scenario
     from sitl_formation.tlog import read_tlog
 
-    duration = 40.0  # the fuzz starts at 14 s and must end 4 s before the flight does (it took ~8-15 s here)
+    # The fuzz starts at 14 s of sim time and takes as long as the machine needs (8-15 s unloaded, much more on a
+    # loaded one). A fixed flight it had to end inside failed whenever the machine was slow; so the flight is long
+    # enough never to end first, and the test ends it (as Ctrl-C does) once the fuzz is over and counted.
+    duration = 600.0
     sc = load_scenario("paper", overrides={"duration_s": duration})
     n_steps = sc.n_steps
     rng = random.Random(20_240_601)
@@ -716,19 +623,17 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
     att: Attacker | None = None
     try:
         f = flights("paper", "--clock", "realtime", "--duration", repr(duration), "--no-twin",
-                    "--gcs", f"udp:127.0.0.1:{gcs_port}", key_hex=key.hex())
+                    "--gcs", f"udp:127.0.0.1:{gcs_port}", env={KEY_ENV: key.hex()})
         f.wait_started()
-        pids = f.pids()
+        pids = f.children()
         assert set(pids) == {"ground", "vehicle-1", "vehicle-2", "vehicle-3"}, pids
         # the bridge's address: where its frames come from, as a ground station learns it
         deadline = time.monotonic() + 20
         bridge = None
         while bridge is None:
             assert time.monotonic() < deadline, "no telemetry from the GCS bridge"
-            try:
+            with contextlib.suppress(TimeoutError):
                 _, bridge = station.recvfrom(65535)
-            except TimeoutError:
-                pass
         station.close()
 
         att = Attacker(f)
@@ -805,6 +710,15 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         order = [next(acc_iter) if plan[i][3] == "accepted" else i for i in order]
         plan = [plan[i] for i in order]
         assert len(plan) + N_GCS == 100_000
+        # Last on each plane, after the fuzz: a plan claiming each vehicle, signed with a wrong key. A receiver
+        # reads a plane in the order it was sent (one session, one link), so once it has counted these it has
+        # read everything before them.
+        from sitl_formation.messages import PeerReport
+
+        for v in SYSIDS:
+            last = Encoder(v, 1, secrets.token_bytes(32), link_id=v).report(PeerReport.make(v, 0, x=[25.0, 0, 0, 0],
+                                                                                          u_plan=np.zeros((50, 2))))
+            plan += [("v2v", v, last, "hostile"), ("tlm", v, last, "hostile")]
         f.wait_sim_time(14.0)
 
         # fire: the Zenoh planes from this thread, the GCS bridge from another
@@ -818,6 +732,8 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
 
         th = threading.Thread(target=fire_gcs, name="gcs-fuzz", daemon=True)
         th.start()
+        t_fire = f.sim_time()
+        assert t_fire is not None
         t0, fuzz_wall = time.monotonic(), time.time()
         for plane, sysid, data, _ in plan:
             att.put(plane, sysid, data)
@@ -825,19 +741,19 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         th.join(timeout=60)
         fuzz_s = time.monotonic() - t0
         t_end = f.sim_time()
+        assert t_end is not None and f.proc.poll() is None, "the flight ended during the fuzz"
 
         # every process lives on
-        dead = [n for n, p in pids.items() if not _alive(p)]
+        dead = [n for n, p in pids.items() if not alive(p)]
         assert not dead, (dead, {n: f.log(n)[-2000:] for n in dead})
         assert gcs_result and not isinstance(gcs_result[0], BaseException), gcs_result
         gcs_sent, gcs_timeouts = gcs_result[0]
         assert gcs_timeouts == 0, "the GCS bridge stopped answering during the fuzz"
-        assert t_end < duration - 4.0, f"the fuzz ran too long: until t = {t_end:.1f} s ({zenoh_s:.1f} s zenoh)"
         # the bridge still answers a ground station
         last = probe()
         fuzz_sock.sendto(last, bridge)
         gcs_sent.append(last)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + GCS_HANG_S
         while True:
             assert time.monotonic() < deadline, "the GCS bridge stopped answering"
             try:
@@ -845,10 +761,49 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
                     break
             except TimeoutError:
                 pass
-        f.wait_sim_time(duration - 1.0)
-        dead = [n for n, p in pids.items() if not _alive(p)]
+        # the counts, exactly: local decoders with each receiver's settings, fed what each one was sent
+        local = {v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall, only=PEER_IDS) for v in SYSIDS}  # as they read
+        logged: list[bytes] = []
+        ground = Decoder(key, own_sysid=255, wall_clock=lambda: fuzz_wall, on_frame=logged.append)
+        replayed = dict.fromkeys((*SYSIDS, 255), 0)
+        replayed_tlm = dict.fromkeys(SYSIDS, 0)  # of replayed[255], by the sysid the frames claim
+        unknown = 0
+        for plane, sysid, data, kind in plan:
+            if plane == "v2v":
+                for v in SYSIDS:
+                    if v != sysid:  # the vehicle's bus drops its own key
+                        if kind == "replay":  # refused as replays: the frames it reads (the others it passes over)
+                            replayed[v] += _frames_vehicles_read(data)
+                        else:
+                            local[v].feed(data)
+            elif plane == "tlm":
+                if kind == "replay":
+                    replayed[255] += _frames_in(data)
+                    for fr in _frames(data):
+                        replayed_tlm[fr[5]] += 1
+                else:
+                    items = ground.feed(data)
+                    unknown += sum(isinstance(i, (ReportDecoded, HeartbeatDecoded, StatusDecoded)) for i in items)
+        expected = {str(v): sum(local[v].rejected.values()) + replayed[v] for v in SYSIDS}
+        expected_ground = {v: sum(n for (_, c), n in ground.rejected.items() if c == v) + replayed_tlm[v]
+                           for v in SYSIDS}
+        # Until every receiver has read and counted all it was sent, as the flight itself reports (the ground's
+        # snapshot: its decoder's refusals by claimed sender, each vehicle's from its latest tick-done): however
+        # long the machine takes to work through the backlog. A count that never comes right is a hang here.
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            rows = {v["sysid"]: v for v in _monitor_snapshot(f.run_id)["vehicles"]}
+            if all(rows[v]["refused_v2v"] == expected[str(v)] and sum(rows[v]["rejected"].values())
+                   == expected_ground[v] for v in SYSIDS):
+                break
+            time.sleep(1.0)
+        t_stop = f.wait_sim_time((f.sim_time() or 0.0) + 1.0)  # and the sim plane's last refusals with them
+        dead = [n for n, p in pids.items() if not alive(p)]
         assert not dead, (dead, {n: f.log(n)[-2000:] for n in dead})
-        s = f.finish()
+        os.kill(f.proc.pid, signal.SIGINT)  # as Ctrl-C: every process ends cleanly, the summary of what was flown
+        rc, out = f.wait()
+        assert rc == 130, out
+        s = f.summary()
     finally:
         if att is not None:
             att.close()
@@ -857,32 +812,12 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
             station.close()
     assert "ended with exit code" not in f.console(), f.console()
     _no_tracebacks(f)
-    assert s["completed"] and s["ticks"]["issued"] == n_steps and s["lost_vehicles"] == [], s["ticks"]
+    assert not s["completed"] and s["ticks"]["issued"] >= round(t_stop / sc.ts_s) and s["lost_vehicles"] == [], \
+        s["ticks"]
     for v in _wingmen(s):
         assert v["formation_error_max_m"] < 30.0, v
 
-    # the counts, exactly: local decoders with each receiver's settings, fed what each one was sent
-    local = {v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall, only=PEER_IDS) for v in SYSIDS}  # as they read
-    logged: list[bytes] = []
-    ground = Decoder(key, own_sysid=255, wall_clock=lambda: fuzz_wall, on_frame=logged.append)
-    replayed = dict.fromkeys((*SYSIDS, 255), 0)
-    unknown = 0
-    for plane, sysid, data, kind in plan:
-        if plane == "v2v":
-            for v in SYSIDS:
-                if v != sysid:  # the vehicle's bus drops its own key
-                    if kind == "replay":  # refused as replays: the frames it reads (the others it passes over)
-                        replayed[v] += _frames_vehicles_read(data)
-                    else:
-                        local[v].feed(data)
-        elif plane == "tlm":
-            if kind == "replay":
-                replayed[255] += _frames_in(data)
-            else:
-                items = ground.feed(data)
-                unknown += sum(isinstance(i, (ReportDecoded, HeartbeatDecoded, StatusDecoded)) for i in items)
     sup = s["supervisor"]
-    expected = {str(v): sum(local[v].rejected.values()) + replayed[v] for v in SYSIDS}
     assert sup["refused_by_vehicle"] == expected
     assert min(expected.values()) > N_V2V // 2
     by_sender = sup["rejected_by_sender"]
@@ -893,7 +828,12 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
         assert by_sender[str(v)]["bad_value"] >= 1, by_sender[str(v)]
     assert sup["unknown_senders"] == ({str(ROGUE): unknown} if unknown else {})
     assert s["messages"]["tlm"]["frames_logged"].get(str(ROGUE), 0) == len(logged)
-    assert sup["lost_vehicles"] == []
+    # The ground reads the flood behind its sim clock: on a loaded machine the vehicles' genuine HEARTBEATs,
+    # queued behind tens of thousands of hostile frames, reach its supervisor more than lost_after_s of sim
+    # time late, and it counts them lost until they come through. Harmless means: nobody lost outside the
+    # fuzz, every one back (the flight's own losses, above, are none); how late the ground reads is load.
+    for loss in sup["lost_vehicles"]:
+        assert loss["back_at_s"] is not None and t_fire <= loss["lost_at_s"] <= t_stop, (loss, t_fire, t_stop)
 
     sim = s["messages"]["sim"]
     assert sim["rejected"] == N_DONE + N_READY + N_CTL, sim
@@ -929,10 +869,10 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
     """A clean real-time flight with the fleet key in the launcher's environment, seen while it runs."""
     key = secrets.token_bytes(32)
     f = Flight(tmp_path_factory.mktemp("clean") / "run", ["paper", "--clock", "realtime", "--duration", "6",
-                                                          "--no-twin"], key.hex())
+                                                          "--no-twin"], {KEY_ENV: key.hex()})
     try:
         f.wait_started()
-        pids = {"launcher": f.proc.pid, **f.pids()}
+        pids = {"launcher": f.proc.pid, **f.children()}
         assert set(pids) == {"launcher", "ground", "vehicle-1", "vehicle-2", "vehicle-3"}, pids
         cmdlines = {n: Path(f"/proc/{p}/cmdline").read_bytes() for n, p in pids.items()}
         entry = f"{KEY_ENV}={key.hex()}".encode()

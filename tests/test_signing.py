@@ -1,9 +1,11 @@
 """MAVLink 2 signing: our verifier, its use in the Decoder, timestamps and keys."""
 
+import itertools
 import os
 
 import numpy as np
 import pytest
+from helpers import WALL, FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation.messages import PeerReport
@@ -19,15 +21,6 @@ from sitl_formation.messages.signing import (
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
-WALL = 1_750_000_000.0
-
-
-class FakeClock:
-    def __init__(self, t=WALL):
-        self.t = t
-
-    def __call__(self):
-        return self.t
 
 
 def frames_of(data):
@@ -71,7 +64,7 @@ def test_encoder_timestamps_are_wall_clock_and_strictly_increasing():
     frames = frames_of(enc.report(report()) + enc.heartbeat(0))
     stamps = [timestamp_of(f) for f in frames]
     assert stamps[0] == signing_timestamp(WALL)
-    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert all(b > a for a, b in itertools.pairwise(stamps))
     assert all(f[-13] == 4 for f in frames)  # link_id
     clock.t -= 10.0  # the wall clock steps back: timestamps still grow
     later = timestamp_of(enc.heartbeat(0))

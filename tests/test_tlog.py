@@ -102,7 +102,7 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
     positions = [(us, it) for us, it in got if isinstance(it, OtherDecoded) and it.msg.get_type() == "GLOBAL_POSITION_INT"]
     assert len(positions) == len(sent)
     home = g.sc.home
-    for (us, it), ((s, k), x) in zip(positions, sent.items()):
+    for (us, it), ((s, k), x) in zip(positions, sent.items(), strict=True):
         assert (it.sysid, it.compid, it.msg.time_boot_ms) == (s, 1, k * 100)
         north, east = global_to_local(it.msg.lat / 1e7, it.msg.lon / 1e7, home.lat_deg, home.lon_deg)
         assert abs(north - x[2]) < 0.02 and abs(east - x[3]) < 0.02  # 1e-7 degrees is about a centimetre

@@ -7,6 +7,7 @@ scenario to the end; the next run loads the cache and says nothing of compiling.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -84,10 +85,10 @@ def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProc
     try:
         stdout, stderr = proc.communicate(timeout=400)
     finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+        kids = out / "logs" / "processes.json"  # the launcher's group, and each of its children's
+        for pid in (proc.pid, *(json.loads(kids.read_text()).values() if kids.exists() else ())):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)
         proc.wait()
     return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 

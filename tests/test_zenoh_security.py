@@ -34,7 +34,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -369,10 +369,9 @@ def test_mesh_refuses_a_certificate_from_another_ca(tmp_path: Path) -> None:
     make_fleet.make_certs(tmp_path / "other-ca", ["uav2"])
     bad = tmp_path / "bad.json5"
     bad.write_text((files / "sysid-2.json5").read_text().replace(str(files / "certs"), str(tmp_path / "other-ca")))
-    with fleet(files, endpoint):
-        # the file's endpoint is named, not the tcp argument it overrides
-        with pytest.raises(TimeoutError, match=f"{endpoint} did not all answer"):
-            ZenohBus(RUN, 2, connect=["tcp/127.0.0.1:9"], config_file=str(bad), connect_timeout_s=1.0)
+    # the file's endpoint is named, not the tcp argument it overrides
+    with fleet(files, endpoint), pytest.raises(TimeoutError, match=f"{endpoint} did not all answer"):
+        ZenohBus(RUN, 2, connect=["tcp/127.0.0.1:9"], config_file=str(bad), connect_timeout_s=1.0)
 
 
 def test_mesh_a_certificate_outside_the_fleet_gets_nothing(tmp_path: Path) -> None:
@@ -420,10 +419,8 @@ def _run(tmp_path: Path, pattern: Path | None, *extra: str, timeout: float = 120
 
 
 def _kill_group(pid: int) -> None:
-    try:
+    with suppress(ProcessLookupError):
         os.killpg(pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
 
 
 def _logs(out: Path) -> str:
