@@ -126,7 +126,7 @@ def read_flight_log(run_dir: Path) -> FlightLog:
                                          "were self-contained cannot be rebuilt)")
     if not isinstance(start.get("overrides", {}), dict):
         raise LogError(run_dir / EVENTS, "corrupt: the start event's overrides is not a JSON object")
-    truth, tlm = _read_truth(run_dir / TLOG)
+    truth, tlm = read_truth(run_dir / TLOG)
     return FlightLog(run_dir, start, events, truth, tlm)
 
 
@@ -156,7 +156,9 @@ def _read_events(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dict[int, int]]:
+def read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dict[int, int]]:
+    """The simulator's true states in the tlog at ``path``, ``{sysid: {tick k: values}}``, and the number of
+    telemetry frames (not the simulator's) by sysid; :class:`LogError` when it is missing or corrupt."""
     decoder = Decoder(key=None)
     truth: dict[int, dict[int, tuple[float, ...]]] = {}
     tlm: dict[int, int] = {}

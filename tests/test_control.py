@@ -538,12 +538,7 @@ def test_import_does_not_compile() -> None:
 
 
 def test_bench_instances_are_importable() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_solver", ROOT / "bench" / "bench_solver.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
     inst = mod.closed_loop_instances(3, 0)
     assert len(inst) == 3
     x0, y_ref = inst[0]
@@ -953,12 +948,7 @@ def test_bad_others_raise_solver_error(solver: str) -> None:
 
 
 def test_bench_others_near_path() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_solver", ROOT / "bench" / "bench_solver.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
     path = np.column_stack([np.linspace(0, 1000, 400), np.zeros(400)])
     oth = mod.others_near_path(path, 9, 0)
     assert oth.shape == (N + 1, 9, 2) and oth.flags.c_contiguous

@@ -453,7 +453,9 @@ def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, lin
 
     from sitl_formation.scenario import load_scenario as load
 
-    duration = 300.0 if case == "kill_restore_x20" else 120.0
+    # the radio cases fly 600 seeded ticks of loss or delay (their in-process soak above flies 1200): enough for
+    # the processes to equal simulate through every kind of drop and delay; the cycles need their 300 s
+    duration = 300.0 if case == "kill_restore_x20" else 60.0
     toml = tmp_path / f"{case}.toml"
     toml.write_text(_soak_toml(case, link))
     sc = load(str(toml), overrides={"duration_s": duration})

@@ -207,7 +207,7 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(flights):
 
 def test_a_wingman_restarted_mid_flight_rejoins(flights, monkeypatch):
     from sitl_formation.launch import runs_dir
-    from sitl_formation.logreport import _read_truth
+    from sitl_formation.logreport import read_truth
 
     monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
     ln = flights("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
@@ -237,7 +237,7 @@ def test_a_wingman_restarted_mid_flight_rejoins(flights, monkeypatch):
     assert s["completed"] and s["lost_vehicles"] == []
     assert not s["supervisor"]["duplicate_sysids"]  # a restart, not a second vehicle on its sysid
     assert [v["sysid"] for v in s["vehicles"]] == [1, 2, 3]  # it flew the whole flight, the gap included
-    truth, _ = _read_truth(ln.out / "flight.tlog")
+    truth, _ = read_truth(ln.out / "flight.tlog")
     assert sorted(truth[3]) == list(range(200))  # no gap in the log: the stretch it was down is there too
     from sitl_formation.messages.codec import Decoder, TruthDecoded
     from sitl_formation.tlog import read_tlog
@@ -381,10 +381,10 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(f
     rc, out = ln.wait()
     assert rc == 0, out
     assert "the ground died (signal 9)" in out
-    from sitl_formation.logreport import _read_truth
+    from sitl_formation.logreport import read_truth
 
-    before, _ = _read_truth(tlog)
-    after, _ = _read_truth(ln.out / "flight-2.tlog")
+    before, _ = read_truth(tlog)
+    after, _ = read_truth(ln.out / "flight-2.tlog")
     events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
     attach = next(e for e in events if e["event"] == "attach")
     first_k = round(attach["t_s"] * 10)  # the first tick the new ground saw of every vehicle
