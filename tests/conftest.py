@@ -4,7 +4,7 @@
 (:mod:`sitl_formation.warmup`), as ``sitl-formation run`` does on a cold cache, so that no test's flight has
 every one of its processes compile them at once. With the cache warm it costs a few stat calls.
 
-``flights``: starts ``sitl-formation run ARGS`` as a :class:`helpers.Flight` (its own process group) and kills
+``run_flight``: starts ``sitl-formation run ARGS`` as a :class:`helpers.Flight` (its own process group) and kills
 every group it started when the test ends, passed or failed. ``fake_clock``: a fixed wall clock.
 
 Layers (markers registered in pyproject.toml, ``--strict-markers``): ``unit`` (numerics and pure parts in one
@@ -25,7 +25,7 @@ from helpers import FakeClock, Flight
 from sitl_formation import warmup
 
 LAYER_MARKERS = ("unit", "closedloop", "integration")
-INTEGRATION_FIXTURES = {"flights", "real_run"}  # a test that uses one of these runs real processes
+INTEGRATION_FIXTURES = {"run_flight", "real_run"}  # a test that uses one of these runs real processes
 
 LAYERS: dict[str, str] = {
     "test_bus": "integration",  # real Zenoh sessions, UDP sockets, a router process
@@ -82,8 +82,8 @@ def numba_kernels() -> None:
 
 
 @pytest.fixture
-def flights(tmp_path: Path) -> Iterator[Callable[..., Flight]]:
-    """``flights(*ARGS, name="run", env=None)``: ``sitl-formation run ARGS`` with its run folder at
+def run_flight(tmp_path: Path) -> Iterator[Callable[..., Flight]]:
+    """``run_flight(*ARGS, name="run", env=None)``: ``sitl-formation run ARGS`` with its run folder at
     ``tmp_path/name``, ``env`` changing the test's environment for it (None removes a variable)."""
     started: list[Flight] = []
 

@@ -5,7 +5,7 @@ scenario and the check that a lockstep run is the flight ``simulate`` flies (:fu
 its run folder (a file, not a pipe: a chatty flight never blocks on a full pipe nobody reads), and waits on the
 flight's own events: ``ground: start`` in its ground.log, the sim time its ground reports (the launcher writes it
 into the run's registry entry twice a second), its exit. :meth:`Flight.kill` kills the launcher's group and
-every child's group, whatever state the flight is in; the ``flights`` fixture of ``tests/conftest.py`` calls it
+every child's group, whatever state the flight is in; the ``run_flight`` fixture of ``tests/conftest.py`` calls it
 for every flight a test started, the test passed or not. Tests use this module, the library never does; it
 imports nothing of ``vehicles`` or ``ground``.
 """

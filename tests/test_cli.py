@@ -230,7 +230,7 @@ def test_a_bad_set_is_one_line_naming_the_key_and_exit_2(
     assert not out.exists() and not (tmp_path / "runs").exists()  # nothing started, nothing written
 
 
-def test_set_reaches_every_process_of_a_run_and_its_log(flights, tmp_path: Path,
+def test_set_reaches_every_process_of_a_run_and_its_log(run_flight, tmp_path: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
     from sitl_formation.logreport import record_from_log
@@ -238,7 +238,7 @@ def test_set_reaches_every_process_of_a_run_and_its_log(flights, tmp_path: Path,
 
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]
     sets = [a for t in texts for a in ("--set", t)]
-    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", *sets)
+    ln = run_flight(str(SHORT), "--transport", "udp", "--no-twin", *sets)
     assert main(["simulate", str(SHORT), *sets, "--no-twin", "--no-progress", "--out", str(tmp_path / "sim")]) == 0
     capsys.readouterr()
     rc, out = ln.wait()

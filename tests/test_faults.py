@@ -446,7 +446,7 @@ def _soak_toml(case: str, link: dict[str, float]) -> str:
 @pytest.mark.integration  # a process of its own
 @pytest.mark.parametrize(("case", "link"), MP_CASES, ids=[c[0] for c in MP_CASES])
 def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, link: dict[str, float], tmp_path,
-                                                                  flights) -> None:
+                                                                  run_flight) -> None:
     """The same soak cases flown by `sitl-formation run` (a ground and three UAV processes, UDP, lockstep):
     nothing crashes, the run equals `simulate` to 1e-9 (the radio model's losses and delays included), and
     the in-process bounds hold for it."""
@@ -464,7 +464,7 @@ def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, lin
     else:
         assert (sc.link.loss, sc.link.latency_s) == (link.get("link.loss", 0.0), link.get("link.latency_s", 0.0))
     want = summarize(simulate(sc))
-    f = flights(str(toml), "--duration", repr(duration), "--transport", "udp", "--no-twin")
+    f = run_flight(str(toml), "--duration", repr(duration), "--transport", "udp", "--no-twin")
     rc, console = f.wait(300)
     assert rc == 0, console
     got = f.summary()

@@ -1,6 +1,6 @@
 """Real processes over localhost: ``sitl-formation run`` with a ground and one process per UAV.
 
-Every test starts the launcher through the ``flights`` fixture (tests/helpers.py: a
+Every test starts the launcher through the ``run_flight`` fixture (tests/helpers.py: a
 process group of its own), waits on the flight's own events (the launcher's exit, lines
 in its logs, the sim time its ground reports), and has every group killed whatever
 happens. The short scenario (tests/scenarios/short.toml) keeps the paper's
@@ -38,8 +38,8 @@ def _first_change_after(v, t_s, mode):
 
 
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
-def test_lockstep_run_equals_simulate(flights, simulated, transport):
-    ln = flights(str(SHORT), "--transport", transport, "--no-twin")
+def test_lockstep_run_equals_simulate(run_flight, simulated, transport):
+    ln = run_flight(str(SHORT), "--transport", transport, "--no-twin")
     rc, out = ln.wait()
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
@@ -71,12 +71,12 @@ def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
     assert cpu_plan(0, [0, 1]) == []
 
 
-def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(flights):
+def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(run_flight):
     from sitl_formation.launch import cpu_plan
 
     usable = sorted(os.sched_getaffinity(0))
     for args, pinned in (((), True), (("--no-pin",), False)):
-        ln = flights("paper", "--clock", "realtime", "--duration", "4", "--no-twin", *args, name=f"run{len(args)}")
+        ln = run_flight("paper", "--clock", "realtime", "--duration", "4", "--no-twin", *args, name=f"run{len(args)}")
         ln.wait_started()
         deadline = time.monotonic() + 10
         while "cpus" not in json.loads((ln.out / "logs" / "launch.json").read_text()):
@@ -98,10 +98,10 @@ def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(fligh
         ln.assert_all_gone()
 
 
-def test_tlog_reads_back_with_pymavlink(flights):
+def test_tlog_reads_back_with_pymavlink(run_flight):
     from pymavlink import mavutil
 
-    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "5")
+    ln = run_flight(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "5")
     rc, out = ln.wait()
     assert rc == 0, out
     log = mavutil.mavlink_connection(str(ln.out / "flight.tlog"))
@@ -126,8 +126,8 @@ def _link(*args: str) -> str:
     return r.stdout
 
 
-def test_hard_outage_in_real_time_is_detected_and_recovered(flights):
-    ln = flights("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+def test_hard_outage_in_real_time_is_detected_and_recovered(run_flight):
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
     ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     ln.wait_sim_time(3.0)  # let the formation fly on the link for a while
@@ -152,8 +152,8 @@ def test_hard_outage_in_real_time_is_detected_and_recovered(flights):
 
 
 @pytest.mark.parametrize("topology", ["mesh", "routed"])  # routed: the router process goes too
-def test_ctrl_c_stops_everything(flights, topology):
-    ln = flights("paper", "--clock", "realtime", "--duration", "60", "--no-twin", "--zenoh-topology", topology)
+def test_ctrl_c_stops_everything(run_flight, topology):
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "60", "--no-twin", "--zenoh-topology", topology)
     ln.wait_started()
     assert ("router" in ln.children()) == (topology == "routed")
     os.kill(ln.proc.pid, signal.SIGINT)  # what Ctrl-C sends to the launcher
@@ -162,8 +162,8 @@ def test_ctrl_c_stops_everything(flights, topology):
     ln.assert_all_gone()
 
 
-def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(flights):
-    ln = flights("paper", "--ready-timeout", "0.01", "--no-twin")
+def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(run_flight):
+    ln = run_flight("paper", "--ready-timeout", "0.01", "--no-twin")
     rc, out = ln.wait(60)
     assert rc == 1
     assert "was not ready after" in out and ("vehicle-" in out or "ground" in out)
@@ -180,11 +180,11 @@ def test_invalid_scenario_starts_nothing(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_a_killed_wingman_is_lost_and_the_others_fly_on(flights):
+def test_a_killed_wingman_is_lost_and_the_others_fly_on(run_flight):
     from sitl_formation.messages.codec import Decoder, TruthDecoded
     from sitl_formation.tlog import read_tlog
 
-    ln = flights("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
     ln.wait_started()
     ln.wait_sim_time(3.0)
     os.killpg(ln.children()["vehicle-3"], signal.SIGKILL)
@@ -205,12 +205,12 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(flights):
     ln.assert_all_gone()
 
 
-def test_a_wingman_restarted_mid_flight_rejoins(flights, monkeypatch):
+def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
     from sitl_formation.launch import runs_dir
     from sitl_formation.logreport import read_truth
 
     monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
-    ln = flights("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
     ln.wait_started()
     ln.wait_sim_time(3.0)
     old = ln.children()["vehicle-3"]
@@ -250,8 +250,8 @@ def test_a_wingman_restarted_mid_flight_rejoins(flights, monkeypatch):
     ln.assert_all_gone()
 
 
-def test_monitor_once_json_on_a_running_flight(flights):
-    ln = flights("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
+def test_monitor_once_json_on_a_running_flight(run_flight):
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
     ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
@@ -271,7 +271,7 @@ def test_monitor_once_json_on_a_running_flight(flights):
     assert r.returncode == 1 and "no flight is running" in r.stderr
 
 
-def test_a_ground_station_sees_every_vehicle_and_its_parameters(flights):
+def test_a_ground_station_sees_every_vehicle_and_its_parameters(run_flight):
     from pymavlink import mavutil
 
     from sitl_formation.launch import free_udp_base
@@ -279,7 +279,7 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(flights):
     port = free_udp_base([1]) + 1  # a free UDP port
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     try:
-        ln = flights("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
+        ln = run_flight("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
         ln.wait_started()
         seen_hb: set[int] = set()
         seen_pos: set[int] = set()
@@ -326,8 +326,8 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(flights):
         gcs.close()
 
 
-def test_mavlogdump_reads_the_tlog(flights):
-    ln = flights(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
+def test_mavlogdump_reads_the_tlog(run_flight):
+    ln = run_flight(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
     rc, out = ln.wait()
     assert rc == 0, out
     tool = Path(sys.executable).parent / "mavlogdump.py"
@@ -350,10 +350,10 @@ def test_mavlogdump_reads_the_tlog(flights):
 
 # Routed, the v2v links go through the router's process, not the ground's: they outlive the ground too.
 @pytest.mark.parametrize("topology", ["mesh", "routed"])
-def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(flights, topology):
+def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(run_flight, topology):
     from sitl_formation.tlog import read_tlog
 
-    ln = flights("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
     ln.wait_started()
     tlog = ln.out / "flight.tlog"
     deadline = time.monotonic() + 20
@@ -411,8 +411,8 @@ def vee10_simulated():
 
 # Over Zenoh ten vehicles are routed (ROUTED_FROM_VEHICLES): the ground and the vehicles are clients of a router.
 @pytest.mark.parametrize("transport", ["udp", "zenoh"])
-def test_vee10_as_ten_processes_in_lockstep_equals_simulate(flights, vee10_simulated, transport):
-    ln = flights("vee-10", "--transport", transport, "--no-twin", "--duration", "12")
+def test_vee10_as_ten_processes_in_lockstep_equals_simulate(run_flight, vee10_simulated, transport):
+    ln = run_flight("vee-10", "--transport", transport, "--no-twin", "--duration", "12")
     rc, out = ln.wait(240)
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
@@ -491,12 +491,12 @@ def _runtime_links(ln: Flight) -> list[dict[str, object]]:
     return [e for e in events if e["event"] == "link" and e.get("source") == "runtime"]
 
 
-def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(flights, tmp_path, monkeypatch):
+def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(run_flight, tmp_path, monkeypatch):
     from sitl_formation.launch import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))  # a registry of this test's flights only
     args = ("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
-    a, b = flights(*args, name="a"), flights(*args, name="b")
+    a, b = run_flight(*args, name="a"), run_flight(*args, name="b")
     ida, idb = _flying(a), _flying(b)
     assert ida != idb
 
@@ -561,11 +561,11 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
     assert [e["run_id"] for e in a_start if e["event"] == "start"] == [ida]  # one flight in the folder
 
 
-def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(flights, tmp_path, monkeypatch):
+def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(run_flight, tmp_path, monkeypatch):
     from sitl_formation.launch import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
-    ln = flights("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
+    ln = run_flight("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
     run_id = _flying(ln)  # statuses flow through the ground's stdout to the launcher
     os.kill(ln.proc.pid, signal.SIGHUP)  # the terminal closed
     rc, out = ln.wait(90)

@@ -1,7 +1,7 @@
 """Security of a live run: forged frames, hostile bytes on every receive path, the key's secrecy.
 
 Every live test starts ``sitl-formation run`` in a process group of its own (real time,
-Zenoh, 127.0.0.1) through the ``flights`` fixture (tests/helpers.py), waits for ``ground: start``
+Zenoh, 127.0.0.1) through the ``run_flight`` fixture (tests/helpers.py), waits for ``ground: start``
 in its ground.log and for sim time as the flight's own ground reports it (never wall time taken
 for sim time), and kills every group it started whatever happens.
 
@@ -185,7 +185,7 @@ def _monitor_snapshot(run_id: str) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------ 1. a forged leader
 
 
-def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights):
+def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(run_flight):
     """Frames claiming the leader, 100 km away, signed with a wrong key, at 20 Hz on v2v and tlm."""
     from sitl_formation.messages import PeerReport
     from sitl_formation.messages.codec import Decoder, Encoder, OtherDecoded
@@ -194,7 +194,7 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(flights)
     fleet_key = secrets.token_bytes(32)
     wrong_key = secrets.token_bytes(32)
     assert wrong_key != fleet_key
-    f = flights("paper", "--clock", "realtime", "--duration", "25", "--no-twin", env={KEY_ENV: fleet_key.hex()})
+    f = run_flight("paper", "--clock", "realtime", "--duration", "25", "--no-twin", env={KEY_ENV: fleet_key.hex()})
     f.wait_started()
     att = Attacker(f)
     try:
@@ -589,7 +589,7 @@ def _send_gcs(sock: socket.socket, bridge: tuple[str, int], datagrams: Sequence[
     return sent, 0
 
 
-def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(flights):
+def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(run_flight):
     from pymavlink.dialects.v20 import common as mavlink2
 
     from sitl_formation.launch import free_udp_base
@@ -622,7 +622,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(fl
     fuzz_sock.bind(("127.0.0.1", 0))
     att: Attacker | None = None
     try:
-        f = flights("paper", "--clock", "realtime", "--duration", repr(duration), "--no-twin",
+        f = run_flight("paper", "--clock", "realtime", "--duration", repr(duration), "--no-twin",
                     "--gcs", f"udp:127.0.0.1:{gcs_port}", env={KEY_ENV: key.hex()})
         f.wait_started()
         pids = f.children()
