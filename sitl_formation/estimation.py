@@ -59,6 +59,7 @@ from sitl_formation._jit import kernel_array
 from sitl_formation.model import f_d, rk4_step
 from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NX, FloatArray, IntArray
 from sitl_formation.state import wrap_angles as wrap_angles
+
 StepFn = Callable[[FloatArray, FloatArray, float], FloatArray]
 """Mean propagation over one sample, ``x_{k+1} = fx(x_k, u_k, Ts)`` (like ``model.f_d``)."""
 
@@ -92,7 +93,7 @@ def _check_shapes(**arrays: tuple[FloatArray, tuple[int | None, ...]]) -> None:
     for name, (arr, shape) in arrays.items():
         if arr.shape == shape:
             continue
-        if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape)):
+        if arr.ndim != len(shape) or any(n is not None and d != n for d, n in zip(arr.shape, shape, strict=True)):
             want = "(" + ", ".join("*" if n is None else str(n) for n in shape) + ")"
             raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
 

@@ -15,11 +15,11 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .metrics import summarize
 from .figures import write_all
+from .metrics import summarize
+from .record import FlightRecord
 from .report import format_table1, table1, table1_unavailable
 from .scenario import Scenario
-from .record import FlightRecord
 
 Progress = Callable[[int, int], None]
 

@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 
 from .messages.codec import Encoder
+from .messages.types import ModeChange, PeerReport
 from .names import MODE_CODES as MODE_CODES
 from .names import MODES_BY_CODE as MODES_BY_CODE
-from .messages.types import ModeChange, PeerReport
-from .scenario import Home, Scenario
 from .record import FlightRecord, LinkEvent, VehicleTrace
+from .scenario import Home, Scenario
 
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""

@@ -49,8 +49,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import ScenarioError
 from .flightlog import (
     AUTOPILOT_COMPID,
@@ -64,9 +62,9 @@ from .flightlog import (
 )
 from .messages.codec import Decoder, Encoder, TruthDecoded
 from .messages.types import ModeChange, PeerReport
-from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent, scenario_link_events
 from .report import vehicle_name
+from .scenario import LinkFault, Scenario, scenario_from_dict
 from .tlog import BY_VEHICLE, TlogWriter, read_tlog, sim_stamp_us, split_by_sysid, split_frames
 
 TLOG = "flight.tlog"
@@ -128,7 +126,7 @@ def read_flight_log(run_dir: Path) -> FlightLog:
                                          "were self-contained cannot be rebuilt)")
     if not isinstance(start.get("overrides", {}), dict):
         raise LogError(run_dir / EVENTS, "corrupt: the start event's overrides is not a JSON object")
-    truth, tlm = _read_truth(run_dir / TLOG)
+    truth, tlm = read_truth(run_dir / TLOG)
     return FlightLog(run_dir, start, events, truth, tlm)
 
 
@@ -158,7 +156,9 @@ def _read_events(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dict[int, int]]:
+def read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dict[int, int]]:
+    """The simulator's true states in the tlog at ``path``, ``{sysid: {tick k: values}}``, and the number of
+    telemetry frames (not the simulator's) by sysid; :class:`LogError` when it is missing or corrupt."""
     decoder = Decoder(key=None)
     truth: dict[int, dict[int, tuple[float, ...]]] = {}
     tlm: dict[int, int] = {}

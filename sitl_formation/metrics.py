@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from .names import COMM, RADAR
-from .state import IX, IY, FloatArray
 from .record import FlightRecord, desired_positions
+from .state import IX, IY, FloatArray
 
 JOIN_UP_S = 20.0
 

@@ -15,8 +15,8 @@ import numpy as np
 
 from .guidance import path_pose_many, slot_positions
 from .messages.types import ModeChange
-from .state import FloatArray
 from .scenario import Scenario
+from .state import FloatArray
 
 
 @dataclass

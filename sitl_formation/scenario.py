@@ -187,10 +187,10 @@ from typing import ClassVar, Literal, cast
 
 import numpy as np
 
+from . import nmptc_defaults as D
 from .errors import ScenarioError
 from .guidance import slot_position
 from .limits import LOSS_MAX, MAX_LATENCY_S, SYSID_MAX, SYSID_MIN
-from . import nmptc_defaults as D
 from .names import ROLES, SOLVERS, Role, Solver
 from .state import FloatArray, wrap_angle
 
@@ -763,7 +763,7 @@ def _apply_override(data: dict[str, object], key: str, value: object, label: str
         steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
     node: object = data
     where = ""
-    for step, nxt in zip(steps, steps[1:] + [None]):
+    for step, nxt in zip(steps, steps[1:] + [None], strict=True):
         last = nxt is None
         if isinstance(step, int):
             if not isinstance(node, list) or step >= len(node):
@@ -1137,8 +1137,8 @@ def _transport(t: _Table, vehicles: Sequence[VehicleSpec], base_dir: Path | None
     raw = t.string("zenoh_config", nonempty=True)
     if base_dir is None:
         return TransportConfig(zenoh_config=raw)
-    from .transport.zenoh_files import zenoh_config_problem
     from .transport.bus import GROUND_SYSID
+    from .transport.zenoh_files import zenoh_config_problem
 
     path = raw if os.path.isabs(raw) else os.path.join(base_dir, raw)
     problem = zenoh_config_problem(path, [GROUND_SYSID, *(v.sysid for v in vehicles)])
@@ -1324,7 +1324,7 @@ def _formation_vehicles(
         leader = VehicleSpec(sysid=1, role="leader", start=start)
     wingmen = tuple(
         VehicleSpec(sysid=sysid, role="wingman", start=formation.start, slot_m=slot, follows=leader.sysid)
-        for sysid, slot in zip(ids, formation.slots())
+        for sysid, slot in zip(ids, formation.slots(), strict=False)
     )
     return (leader, *wingmen)
 

@@ -27,10 +27,10 @@ import numpy as np
 from .control import warmup
 from .messages import PeerReport
 from .model import plant_step
-from .state import IX, IY, FloatArray
 from .record import FlightRecord, LinkEvent, VehicleTrace, desired_positions, leader_reference
 from .scenario import Scenario, initial_state
 from .sensors import OwnSensorNoise, RadarConfig, own_measurement, radar_measurements
+from .state import IX, IY, FloatArray
 from .transport import MemoryBus, RadioModel
 from .vehicle import Readings, VehicleBrain, brain_config
 

@@ -47,9 +47,9 @@ from .estimation import OwnStateEKF, TrackerBank, predict_constant, process_nois
 from .guidance import horizon_times, path_pose, predict_from_plans, slot_positions
 from .messages import ModeChange, PeerReport
 from .names import COMM, LOST, RADAR
-from .state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 from .scenario import Scenario
 from .sensors import OwnSensorNoise, own_measurement_cov
+from .state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 
 SEPARATION_RADIUS_M = 300.0
 """A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""
@@ -377,7 +377,7 @@ class VehicleBrain:
             return
         trajs = predict_from_plans([r.x for _, r in todo], [r.u_plan for _, r in todo],  # float32 to 64: exact
                                    [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo], cfg.problem.horizon, cfg.ts)
-        for (s, _), traj in zip(todo, trajs):
+        for (s, _), traj in zip(todo, trajs, strict=True):
             self._predicted[s] = (COMM, traj)
 
     def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:

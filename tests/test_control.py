@@ -501,6 +501,7 @@ def test_problem_defaults_and_normalization() -> None:
 # --------------------------------------------------------------------------- numba cache
 
 
+@pytest.mark.integration  # a process of its own
 def test_import_and_warmup_without_any_writable_numba_cache() -> None:
     """No cache locator at all (as with a read-only install and HOME): no error, no warning escapes."""
     env = dict(os.environ)
@@ -522,6 +523,7 @@ def test_import_and_warmup_without_any_writable_numba_cache() -> None:
     assert "Warning" not in res.stderr
 
 
+@pytest.mark.integration  # a process of its own
 def test_import_does_not_compile() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -536,12 +538,7 @@ def test_import_does_not_compile() -> None:
 
 
 def test_bench_instances_are_importable() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_solver", ROOT / "bench" / "bench_solver.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
     inst = mod.closed_loop_instances(3, 0)
     assert len(inst) == 3
     x0, y_ref = inst[0]
@@ -951,12 +948,7 @@ def test_bad_others_raise_solver_error(solver: str) -> None:
 
 
 def test_bench_others_near_path() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_solver", ROOT / "bench" / "bench_solver.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
     path = np.column_stack([np.linspace(0, 1000, 400), np.zeros(400)])
     oth = mod.others_near_path(path, 9, 0)
     assert oth.shape == (N + 1, 9, 2) and oth.flags.c_contiguous
@@ -967,6 +959,7 @@ def test_bench_others_near_path() -> None:
     np.testing.assert_array_equal(mod.others_near_path(path, 9, 0), oth)  # fixed
 
 
+@pytest.mark.integration  # a process of its own
 def test_warmup_compiles_the_separation_kernels_unless_told_not_to() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")

@@ -67,11 +67,10 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sitl_formation.control import _kernels as kn
 from sitl_formation import nmptc_defaults as D
+from sitl_formation.control import _kernels as kn
 from sitl_formation.names import SOLVERS
 from sitl_formation.state import FloatArray
-
 
 
 def _pair(name: str, value: object) -> tuple[float, float]:

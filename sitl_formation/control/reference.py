@@ -24,8 +24,8 @@ import numpy as np
 from scipy.optimize import minimize  # type: ignore[import-untyped, unused-ignore]
 
 from sitl_formation.control.problem import NMPTCProblem, Solution
-from sitl_formation.state import FloatArray
 from sitl_formation.errors import SolverError
+from sitl_formation.state import FloatArray
 
 __all__ = ["solve_reference", "reference_objective_and_gradient"]
 

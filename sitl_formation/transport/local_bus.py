@@ -30,6 +30,7 @@ from .bus import QueueInlet as QueueInlet
 from .bus import check_plane as check_plane
 from .bus import check_run_id as check_run_id
 
+
 class LocalBus(BaseBus):
     """One process's bus on a :class:`LocalNetwork`; create it with :meth:`LocalNetwork.bus`."""
 

@@ -56,6 +56,7 @@ bytes (the IPv4 limit), header included.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import select
 import socket
@@ -63,8 +64,7 @@ import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
-from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, Handler, Inlet
-from .bus import BaseBus, check_plane, check_run_id
+from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, BaseBus, Handler, Inlet, check_plane, check_run_id
 
 MAGIC = b"sitlf"
 MAX_DATAGRAM = 65_507
@@ -244,10 +244,8 @@ class UdpBus(BaseBus):
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if p.accepts:
-                try:
+                with contextlib.suppress(OSError):  # keep the default size
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER)
-                except OSError:
-                    pass  # keep the default size
             sock.bind((self.host, p.port))
             sock.setblocking(False)
         except OSError as exc:
