@@ -40,6 +40,7 @@ LAYERS: dict[str, str] = {
     "test_faults": "closedloop",
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
+    "test_import_graph": "unit",
     "test_integration": "integration",
     "test_kernels": "unit",
     "test_logreport": "closedloop",
