@@ -29,22 +29,33 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 
 from sitl_formation.clock import LockstepClock, RealTimeClock
+from sitl_formation.errors import MessageError
 from sitl_formation.flightlog import (
     SIM_COMPID,
     assemble_record,
-    finite as _finite,
     global_position_frame,
     position_encoder,
     truth_values,
-    valid_done,
 )
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.sim import (
+    LinkCommand,
+    RejoinReply,
+    RejoinRequest,
+    Status,
+    Stop,
+    Tick,
+    TickDone,
+    TruthRow,
+    as_state,
+    decode_ready_plane,
+)
 from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.record import FlightRecord, LinkEvent
@@ -77,8 +88,8 @@ class GroundConfig:
 class _Shared:
     lock: threading.Condition = field(default_factory=threading.Condition)
     ready: set[int] = field(default_factory=set)
-    done: dict[int, dict[int, dict[str, Any]]] = field(default_factory=dict)  # sysid -> k -> done message
-    ctl: queue.Queue[dict[str, Any]] = field(default_factory=queue.Queue)
+    done: dict[int, dict[int, TickDone]] = field(default_factory=dict)  # sysid -> k -> done message
+    ctl: queue.Queue[LinkCommand] = field(default_factory=queue.Queue)
     bad: int = 0
     # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
     # with N vehicles, not N wake-ups a tick.
@@ -136,47 +147,45 @@ class GroundProcess:
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
         try:
-            msg = json.loads(data)
-            sysid = int(msg["sysid"])
-        except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
+            msg = decode_ready_plane(data)
+        except MessageError:
             self.sh.bad += 1
             return
-        if isinstance(msg, dict) and msg.get("rejoin") is True:
-            self._answer_rejoin(sysid, msg.get("pid"))
+        if isinstance(msg, RejoinRequest):
+            self._answer_rejoin(msg.sysid, msg.pid)
             return
         with self.sh.lock:
-            if sysid in self.ids:
-                self.sh.ready.add(sysid)
+            if msg.sysid in self.ids:
+                self.sh.ready.add(msg.sysid)
                 self.sh.lock.notify_all()
-        event = self.sup.on_ready(sysid, msg.get("pid"))  # two processes on one sysid: said, and in the summary
+        event = self.sup.on_ready(msg.sysid, msg.pid)  # two processes on one sysid: said, and in the summary
         if event is not None:
             self.event(event.pop("event"), **event)
 
-    def _answer_rejoin(self, sysid: int, pid: Any) -> None:
+    def _answer_rejoin(self, sysid: int, pid: int) -> None:
         """A vehicle restarted in a real-time flight asks where it was: its last tick done, the state after it."""
-        if sysid not in self.ids or not isinstance(pid, int) or isinstance(pid, bool) or self.bus is None \
-                or self.cfg.clock != "realtime":
+        if sysid not in self.ids or self.bus is None or self.cfg.clock != "realtime":
             self.sh.bad += 1
             return
         with self.sh.lock:
             ticks = self.sh.done.get(sysid, {})
             k = max(ticks, default=-1)
-            x = ticks[k]["x_next"] if ticks else [float(v) for v in initial_state(self.sc, sysid)]
+            x = ticks[k].x_next if ticks else as_state(initial_state(self.sc, sysid))
             first = pid not in self.rejoined
             self.rejoined.add(pid)
-        self.bus.publish("sim/tick", json.dumps({"rejoin": sysid, "pid": pid, "k": k, "x_next": x}).encode())
+        self.bus.publish("sim/tick", RejoinReply(sysid, pid, k, x).encode())
         if first:
             self.sup.on_ready(sysid, pid, restart=True)
             self.event("vehicle_rejoin", t_s=(k + 1) * self.sc.ts_s, sysid=sysid, pid=pid)
 
     def on_done(self, data: bytes) -> None:
         try:
-            msg = json.loads(data)
-            sysid, k = int(msg["sysid"]), int(msg["k"])
-        except (ValueError, KeyError, TypeError, RecursionError, OverflowError):
+            msg = TickDone.decode(data)
+        except MessageError:
             self.sh.bad += 1
             return
-        if sysid not in self.ids or not 0 <= k < self.n or not valid_done(msg):
+        sysid, k = msg.sysid, msg.k
+        if sysid not in self.ids or not k < self.n:
             self.sh.bad += 1
             return
         sh = self.sh
@@ -191,8 +200,8 @@ class GroundProcess:
                 sh.lock.notify_all()
         self.sup.on_done(msg)
         self._log_truth(sysid, k, msg)
-        for m in msg.get("mode_changes", []):
-            self.event("mode", t_s=m["time_ms"] / 1000.0, sysid=sysid, peer=m["peer"], mode=m["mode"])
+        for m in msg.mode_changes:
+            self.event("mode", t_s=m.time_ms / 1000.0, sysid=sysid, peer=m.peer, mode=m.mode)
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
@@ -238,21 +247,11 @@ class GroundProcess:
 
     def on_ctl(self, data: bytes) -> None:
         try:
-            msg = json.loads(data)
-            if not isinstance(msg, dict) or msg.get("action") not in ("kill", "restore", "degrade", "stop"):
-                raise ValueError("bad control message")
-            for key in ("from", "to"):
-                if msg.get(key) is not None and (not isinstance(msg[key], int) or isinstance(msg[key], bool)):
-                    raise ValueError(f"bad {key}")
-            for key, top in (("loss", 1.0), ("latency_s", MAX_LATENCY_S)):
-                if msg.get(key) is not None and not (_finite(msg[key]) and 0 <= msg[key] <= top):
-                    raise ValueError(f"bad {key}")
-            if not isinstance(msg.get("id"), (str, int, float, type(None))):
-                raise ValueError("bad id")  # it goes into a set
-            sysids = msg.get("sysids")
-            if sysids is not None and not (isinstance(sysids, list) and all(isinstance(x, int) for x in sysids)):
-                raise ValueError("bad sysids")
-        except (ValueError, RecursionError):
+            msg = LinkCommand.decode(data)
+        except MessageError:
+            self.sh.bad += 1
+            return
+        if msg.latency_s is not None and msg.latency_s > MAX_LATENCY_S:
             self.sh.bad += 1
             return
         self.sh.ctl.put(msg)
@@ -271,7 +270,7 @@ class GroundProcess:
             print(f"ground: {fields['sysid']}: leader {fields['peer']} -> {fields['mode']} at {fields['t_s']:.1f} s",
                   file=sys.stderr, flush=True)
 
-    def _log_truth(self, sysid: int, k: int, msg: dict[str, Any]) -> None:
+    def _log_truth(self, sysid: int, k: int, msg: TickDone) -> None:
         frame = self.truth_enc[sysid].truth(k * self.tick_ms, truth_values(msg))
         with self.tlog_lock:
             if self.tlog is not None:
@@ -308,35 +307,34 @@ class GroundProcess:
         self.sup.since_ms = self.first_k * self.tick_ms
         return True
 
-    def _drain_ctl(self, t_ms: int) -> list[dict[str, Any]]:
-        out: list[dict[str, Any]] = []
+    def _drain_ctl(self, t_ms: int) -> list[LinkCommand]:
+        out: list[LinkCommand] = []
         while True:
             try:
                 msg = self.sh.ctl.get_nowait()
             except queue.Empty:
                 return out
-            if msg.get("id") in self.ctl_seen:
+            if msg.id in self.ctl_seen:
                 continue  # a repeat: the sender had not yet seen its acknowledgement
-            self.ctl_seen.add(msg.get("id"))
-            if msg["action"] == "stop":
+            self.ctl_seen.add(msg.id)
+            if msg.action == "stop":
                 self.stop.set()
                 continue
-            fault = {k: msg.get(k) for k in ("id", "action", "from", "to", "loss", "latency_s", "hard", "sysids")}
+            loss, latency_s = msg.loss or 0.0, msg.latency_s or 0.0
             try:
-                if fault.get("hard"):
-                    for s in fault.get("sysids") or [None]:
-                        self.sup.on_link(t_ms, str(msg["action"]), s, None, hard=True)
+                if msg.hard:
+                    for s in msg.sysids or [None]:
+                        self.sup.on_link(t_ms, msg.action, s, None, hard=True)
                 else:
-                    self.sup.on_link(t_ms, str(msg["action"]), fault["from"], fault["to"],
-                                     float(fault["loss"] or 0.0), float(fault["latency_s"] or 0.0))
+                    self.sup.on_link(t_ms, msg.action, msg.src, msg.dst, loss, latency_s)
             except (ValueError, TypeError) as e:
                 print(f"ground: link command refused: {e}", file=sys.stderr, flush=True)
                 continue
-            out.append(fault)
-            self.runtime_events.append(LinkEvent(t_ms, str(msg["action"]) + ("-hard" if msg.get("hard") else ""),
-                                                 fault["from"], fault["to"], float(fault["loss"] or 0.0),
-                                                 float(fault["latency_s"] or 0.0)))
-            self.event("link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in fault.items() if v is not None})
+            out.append(msg)
+            self.runtime_events.append(LinkEvent(t_ms, msg.action + ("-hard" if msg.hard else ""), msg.src, msg.dst,
+                                                 loss, latency_s))
+            self.event("link", t_s=t_ms / 1000.0, source="runtime",
+                       **{k: v for k, v in msg.to_json().items() if v is not None})
 
     def _await_lockstep(self, j: int, clock: LockstepClock) -> None:
         """Wait until every live vehicle finished tick ``j``; give up on one after ``lost_after_s`` of wall time.
@@ -377,15 +375,15 @@ class GroundProcess:
         assert self.bus is not None
         for k in sorted(k for k in self.issued if k > j):
             if live is not None:
-                self.issued[k]["live"] = live
-            self.bus.publish("sim/tick", json.dumps(self.issued[k]).encode())
+                self.issued[k] = replace(self.issued[k], live=tuple(live))
+            self.bus.publish("sim/tick", self.issued[k].encode())
 
     def fly(self) -> int:
         sc = self.sc
         lockstep = self.cfg.clock == "lockstep"
         clock: LockstepClock | RealTimeClock
         clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
-        self.issued: dict[int, dict[str, Any]] = {}
+        self.issued: dict[int, Tick] = {}
         for f in sc.faults:
             self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
                 k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
@@ -414,10 +412,10 @@ class GroundProcess:
             for e in self.sup.advance(t_ms, time.monotonic()):
                 self.event(e.pop("event"), **e)
             live = [s for s in self.ids if s not in self.lost]
-            tick = {"k": k, "t_ms": t_ms, "live": live, "faults": self._drain_ctl(t_ms), "truth": self._truth(k, live)}
+            tick = Tick(k, t_ms, tuple(live), tuple(self._drain_ctl(t_ms)), tuple(self._truth(k, live)))
             self.issued[k] = tick
             assert self.bus is not None
-            self.bus.publish("sim/tick", json.dumps(tick).encode())
+            self.bus.publish("sim/tick", tick.encode())
             clock.issue()
             now = time.monotonic()
             if now - self.last_status >= 0.25:
@@ -431,20 +429,20 @@ class GroundProcess:
         self.last_t_ms = min(k, self.n) * self.tick_ms
         return 0 if not self.stop.is_set() else 1
 
-    def _truth(self, k: int, live: list[int]) -> list[list[Any]]:
+    def _truth(self, k: int, live: list[int]) -> list[TruthRow]:
         """The true states the radars see in tick ``k``: ``[sysid, V, psi, x, y, published]`` per live vehicle,
         from its tick-done message of tick ``k - 1`` (lockstep; real time: its latest), ``published`` saying
         whether it sent v2v in that tick; at the flight's first tick, the scenario's initial states. A vehicle
         whose state the ground does not know (attached to a flight under way, not heard yet) has no row."""
-        rows: list[list[Any]] = []
+        rows: list[TruthRow] = []
         with self.sh.lock:
             for s in live:
                 j = k - 1 if self.cfg.clock == "lockstep" else self.sh.latest.get(s)
                 done = self.sh.done.get(s, {}).get(j) if j is not None else None
                 if done is not None:
-                    rows.append([s, *done["x_next"], done["published"]])
+                    rows.append(TruthRow(s, done.x_next, done.published))
                 elif k == 0:
-                    rows.append([s, *(float(v) for v in initial_state(self.sc, s)), False])
+                    rows.append(TruthRow(s, as_state(initial_state(self.sc, s)), False))
         return rows
 
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
@@ -458,7 +456,7 @@ class GroundProcess:
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
         assert self.bus is not None
-        self.bus.publish("sim/status", json.dumps(snap).encode())
+        self.bus.publish("sim/status", Status.of(snap).encode())
         self.last_status = now
 
     def lost_for_good(self) -> set[int]:
@@ -471,12 +469,10 @@ class GroundProcess:
         with self.sh.lock:
             rows = {s: {k: truth_values(m) for k, m in ticks.items()} for s, ticks in self.sh.done.items()}
             last = {s: ticks[max(ticks)] for s, ticks in self.sh.done.items() if ticks}
-        v2v = {"sent": 0, "delivered": 0, "dropped": 0}
-        for msg in last.values():
-            for key in v2v:
-                v2v[key] += int(msg.get("v2v", {}).get(key, 0))
-        self.lockstep_timeouts = sum(int(msg.get("lockstep_timeouts", 0)) for msg in last.values())
-        self.bad_ticks = {str(s): int(msg.get("bad_ticks", 0)) for s, msg in sorted(last.items())}
+        v2v = {"sent": sum(m.v2v.sent for m in last.values()), "delivered": sum(m.v2v.delivered for m in last.values()),
+               "dropped": sum(m.v2v.dropped for m in last.values())}
+        self.lockstep_timeouts = sum(msg.lockstep_timeouts for msg in last.values())
+        self.bad_ticks = {str(s): msg.bad_ticks for s, msg in sorted(last.items())}
         if self.cfg.attach:  # from the first tick seen of every vehicle (some were not heard yet at the attach)
             self.first_k = max([self.first_k, *(min(ticks) for ticks in rows.values() if ticks)])
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
@@ -517,7 +513,7 @@ class GroundProcess:
             rc = self.fly()
             for _ in range(3):
                 self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
-                self.bus.publish("sim/tick", json.dumps({"k": -1, "stop": True}).encode())
+                self.bus.publish("sim/tick", Stop().encode())
             self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0,
                        lost=sorted(self.lost_for_good()))
             self.write_outputs()

@@ -125,9 +125,10 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.flightlog import MODES_BY_CODE
 from sitl_formation.guidance import slot_position
 from sitl_formation.messages.codec import Decoded, HeartbeatDecoded, ReportDecoded, StatusDecoded
+from sitl_formation.messages.sim import TickDone
+from sitl_formation.messages.types import MODES_BY_CODE
 from sitl_formation.model import IPSI, IV, IX, IY
 from sitl_formation.scenario import Scenario, VehicleSpec
 from sitl_formation.transport.radio import RadioModel
@@ -247,26 +248,24 @@ class Supervisor:
         if peer == v.follows:
             v.mode = mode
 
-    def on_done(self, msg: Mapping[str, Any]) -> None:
+    def on_done(self, msg: TickDone) -> None:
         """Take one vehicle's tick-done message (``vehicles/process.py``); unknown sysids are ignored."""
-        sysid, k = int(msg["sysid"]), int(msg["k"])
+        sysid, k = msg.sysid, msg.k
         with self._lock:
             v = self._v.get(sysid)
             if v is None:
                 return
-            x = tuple(float(c) for c in msg["x"])
-            v.truth[k] = (x[0], x[1], x[2], x[3])
+            v.truth[k] = msg.x
             while len(v.truth) > TRUTH_WINDOW:
                 del v.truth[min(v.truth)]
             if v.k is not None and k < v.k:
                 return  # a late one: its true state is kept for pairing, the rest is older than what we show
             v.k = k
-            v.solve_time_s = float(msg["solve_time_s"])
+            v.solve_time_s = msg.solve_time_s
             v.solve_times_s.append(v.solve_time_s)
-            v.iterations = int(msg["iterations"])
-            v.refused_v2v = int(msg.get("rejected", 0))
-            counts = msg.get("v2v") or {}
-            v.v2v = {key: int(counts.get(key, 0)) for key in ("sent", "delivered", "dropped")}
+            v.iterations = msg.iterations
+            v.refused_v2v = msg.rejected
+            v.v2v = {"sent": msg.v2v.sent, "delivered": msg.v2v.delivered, "dropped": msg.v2v.dropped}
 
     def on_ready(self, sysid: int, pid: int, restart: bool = False) -> dict[str, Any] | None:
         """A ``sim/ready`` of process ``pid`` as vehicle ``sysid``: the ``duplicate_sysid`` event the first

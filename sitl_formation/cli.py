@@ -736,10 +736,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    import json
     import queue
 
+    from .errors import MessageError
     from .launch import AmbiguousRunError, find_run
+    from .messages.sim import Status
     from .monitor import run_monitor
     from .procs import BusSpec, bus_spec_from_registry, open_bus
     from .transport.bus import MONITOR_SYSID
@@ -773,9 +774,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             data = snaps.get(timeout=timeout_s)
             while not snaps.empty():  # the newest only
                 data = snaps.get_nowait()
-            snap = json.loads(data)
-            return snap if isinstance(snap, dict) else None
-        except (queue.Empty, ValueError):
+            return dict(Status.decode(data).snapshot)
+        except (queue.Empty, MessageError):
             return None
 
     try:

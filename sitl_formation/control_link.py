@@ -10,19 +10,20 @@ that was still connecting; the ground ignores repeats by the command's id.
 
 from __future__ import annotations
 
-import json
 import math
+from typing import cast
 import secrets
 import threading
 import time
-from typing import Any
 
+from .errors import MessageError
 from .launch import find_run, format_run_brief
+from .messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
 from .procs import bus_spec_from_registry, open_bus
 from .transport.bus import CLI_SYSID
 
 
-def link_command(action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool) -> dict[str, Any]:
+def link_command(action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool) -> LinkCommand:
     """The control message; raises ValueError naming a bad option."""
     if action not in ("kill", "restore", "degrade"):
         raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
@@ -34,36 +35,34 @@ def link_command(action: str, src: int | None, dst: int | None, loss: float, lat
         raise ValueError("degrade: give --loss or --latency")
     if hard and action == "degrade":
         raise ValueError("--hard: only with kill or restore")
-    msg: dict[str, Any] = {"id": secrets.token_hex(6), "action": action, "from": src, "to": dst}
-    if action == "degrade":
-        msg.update(loss=loss, latency_s=latency_s)
-    if hard:
-        msg.update(hard=True, sysids=None if src is None else [src])
-    return msg
+    degrade = action == "degrade"
+    return LinkCommand(cast(LinkAction, action), secrets.token_hex(6), src, dst, loss if degrade else None,
+                       latency_s if degrade else None, hard, (None if src is None else (src,)) if hard else None)
 
 
 def send_link_command(run_id: str | None, action: str, src: int | None, dst: int | None, loss: float,
                       latency_s: float, hard: bool, timeout_s: float = 5.0, zenoh_config: str | None = None) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
+    data = msg.encode()
     info = find_run(run_id)
     spec = bus_spec_from_registry(info, zenoh_config=zenoh_config)
     acked = threading.Event()
-    applied: dict[str, Any] = {}
+    applied: list[int | None] = []
 
     def on_tick(data: bytes) -> None:
         try:
-            tick = json.loads(data)
-            if any(f.get("id") == msg["id"] for f in tick.get("faults", [])):
-                applied["t_ms"] = tick.get("t_ms")
-                acked.set()
-        except (ValueError, AttributeError, TypeError):
-            pass
+            tick = decode_tick_plane(data)
+        except MessageError:
+            return
+        if isinstance(tick, Tick) and any(f.id == msg.id for f in tick.faults):
+            applied.append(tick.t_ms)
+            acked.set()
 
     bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
     if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
         try:
             for _ in range(3):
-                bus.publish("sim/ctl", json.dumps(msg).encode())
+                bus.publish("sim/ctl", data)
                 time.sleep(0.05)
         finally:
             bus.close()
@@ -74,13 +73,15 @@ def send_link_command(run_id: str | None, action: str, src: int | None, dst: int
         while not acked.is_set():
             if time.monotonic() > deadline:
                 raise TimeoutError(f"the ground of run {info['run_id']} did not take the command within {timeout_s:.0f} s")
-            bus.publish("sim/ctl", json.dumps(msg).encode())
+            bus.publish("sim/ctl", data)
             acked.wait(0.2)
     finally:
         bus.close()
-    return f"run {format_run_brief(info)}: link {_what(msg)} applied at t = {applied['t_ms'] / 1000.0:.1f} s"
+    t_ms = applied[0]
+    at = "?" if t_ms is None else f"{t_ms / 1000.0:.1f}"
+    return f"run {format_run_brief(info)}: link {_what(msg)} applied at t = {at} s"
 
 
-def _what(msg: dict[str, Any]) -> str:
-    hard = " (hard)" if msg.get("hard") else ""
-    return f"{msg['action']}{hard} from {msg['from'] or 'all'} to {msg['to'] or 'all'}"
+def _what(msg: LinkCommand) -> str:
+    hard = " (hard)" if msg.hard else ""
+    return f"{msg.action}{hard} from {msg.src or 'all'} to {msg.dst or 'all'}"

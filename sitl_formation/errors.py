@@ -4,6 +4,7 @@
 
     SitlFormationError            (Exception)   base of everything below
     ├── ScenarioError             (ValueError)  a scenario file or override is invalid
+    ├── MessageError              (ValueError)  a sim-plane message is malformed (names the field)
     └── SolverError               (RuntimeError) a solver was misused or produced non-finite values
 
 Each subclasses a builtin too, so ``except ValueError`` still catches a bad scenario.
@@ -24,6 +25,17 @@ class ScenarioError(SitlFormationError, ValueError):
         self.field = field
         self.problem = problem
         super().__init__(f"{source}: {field}: {problem}")
+
+
+class MessageError(SitlFormationError, ValueError):
+    """A sim-plane message (:mod:`sitl_formation.messages.sim`) is malformed: ``str(err)`` names the message,
+    the field and the problem."""
+
+    def __init__(self, message: str, field: str, problem: str) -> None:
+        self.message = message
+        self.field = field
+        self.problem = problem
+        super().__init__(f"{message}: {field}: {problem}")
 
 
 class SolverError(SitlFormationError, RuntimeError):

@@ -21,16 +21,14 @@ from typing import Any
 import numpy as np
 
 from .messages.codec import Encoder
-from .messages.types import ModeChange, PeerReport
+from .messages.sim import TickDone
+from .messages.types import MODE_CODES as MODE_CODES, MODES_BY_CODE as MODES_BY_CODE, ModeChange, PeerReport
 from .scenario import Home, Scenario
 from .record import FlightRecord, LinkEvent, VehicleTrace
 
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""
 
-MODE_CODES: dict[str | None, int] = {None: 0, "comm": 1, "radar": 2, "lost": 3}
-"""How a vehicle follows its leader, as HEARTBEAT.custom_mode and in truth frames."""
-MODES_BY_CODE = {v: k for k, v in MODE_CODES.items()}
 
 TRUTH_FIELDS = (
     "k",  # tick
@@ -65,66 +63,11 @@ def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, rela
                                    home.lat_deg, home.lon_deg, home.alt_m)
 
 
-INT_MAX = 2**53
-"""Ints beyond this do not survive the float() the record and the log apply (and math.isfinite raises)."""
-
-
-def finite(v: Any) -> bool:
-    """A JSON number that is a finite float and survives ``float()``."""
-    if isinstance(v, int) and not isinstance(v, bool):
-        return -INT_MAX <= v <= INT_MAX
-    return isinstance(v, float) and math.isfinite(v)
-
-
-def _int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and -INT_MAX <= v <= INT_MAX
-
-
-_VECTORS = (("x", 4), ("x_next", 4), ("x_est", 4), ("u", 2), ("u_solver", 2))
-_COUNTERS = ("rejected", "lockstep_timeouts", "bad_ticks")
-_V2V_COUNTS = ("sent", "delivered", "dropped")
-
-
-def valid_done(msg: Any) -> bool:
-    """A tick-done message (``vehicles/process.py``) has the fields the record, the log and the peers' radars
-    need, of the right shapes and finite. Its sender and tick are for the receiver to check.
-
-    (Loops rather than generator expressions: the ground checks N of these a tick, and every vehicle N - 1.)
-    """
-    try:
-        for key, n in _VECTORS:
-            vec = msg[key]
-            if len(vec) != n:
-                return False
-            for v in vec:
-                if not finite(v):
-                    return False
-        for c in msg["mode_changes"]:
-            if not (isinstance(c, dict) and _int(c.get("time_ms")) and _int(c.get("peer"))
-                    and c.get("mode") in MODE_CODES):
-                return False
-        v2v = msg.get("v2v", {})
-        if not isinstance(v2v, dict):
-            return False
-        for key in _V2V_COUNTS:
-            if not _int(v2v.get(key, 0)):
-                return False
-        for key in _COUNTERS:
-            if not _int(msg.get(key, 0)):
-                return False
-        return bool(_int(msg["sysid"]) and _int(msg["k"]) and _int(msg["iterations"]) and _int(msg["delivered"])
-                    and finite(msg["solve_time_s"]) and isinstance(msg["published"], bool)
-                    and msg["mode"] in MODE_CODES)
-    except (KeyError, TypeError):
-        return False
-
-
-def truth_values(done: Mapping[str, Any]) -> list[float]:
+def truth_values(done: TickDone) -> list[float]:
     """The :data:`TRUTH_FIELDS` of one vehicle's tick-done message."""
     return [
-        float(done["k"]), *map(float, done["x"]), *map(float, done["x_next"]), *map(float, done["u"]),
-        *map(float, done["u_solver"]), *map(float, done["x_est"]), float(done["solve_time_s"]),
-        float(done["iterations"]), float(done["delivered"]), float(MODE_CODES.get(done["mode"], 0)),
+        float(done.k), *done.x, *done.x_next, *done.u, *done.u_solver, *done.x_est, done.solve_time_s,
+        float(done.iterations), float(done.delivered), float(MODE_CODES.get(done.mode, 0)),
     ]
 
 

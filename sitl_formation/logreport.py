@@ -47,14 +47,13 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from .errors import ScenarioError
 from .flightlog import (
     AUTOPILOT_COMPID,
-    MODE_CODES,
     SIM_COMPID,
     TRUTH_FIELDS,
     assemble_record,
@@ -63,7 +62,8 @@ from .flightlog import (
     truth_values,
 )
 from .messages.codec import Decoder, Encoder, TruthDecoded
-from .messages.types import ModeChange, PeerReport
+from .messages.sim import Mode, TickDone, as_input, as_state
+from .messages.types import MODE_CODES, ModeChange, PeerReport
 from .scenario import LinkFault, Scenario, scenario_from_dict
 from .record import FlightRecord, LinkEvent
 from .report import vehicle_name
@@ -420,9 +420,10 @@ def write_flight_log(
                 tr = record.vehicles[s]
                 if k >= tr.x_est.shape[0]:
                     continue
-                done = {"k": k, "x": tr.x_true[k], "x_next": tr.x_true[k + 1], "u": tr.u[k], "u_solver": tr.u_solver[k],
-                        "x_est": tr.x_est[k], "solve_time_s": tr.solve_time_s[k], "iterations": tr.iterations[k],
-                        "delivered": tr.delivered[k], "mode": tr.mode[k]}
+                done = TickDone(sysid=s, k=k, x=as_state(tr.x_true[k]), x_next=as_state(tr.x_true[k + 1]),
+                                u=as_input(tr.u[k]), u_solver=as_input(tr.u_solver[k]), x_est=as_state(tr.x_est[k]),
+                                solve_time_s=float(tr.solve_time_s[k]), iterations=int(tr.iterations[k]),
+                                delivered=int(tr.delivered[k]), mode=cast("Mode | None", tr.mode[k]))
                 frames.append(truth_enc[s].truth(t_ms, truth_values(done)))
                 report = PeerReport.make(s, t_ms, tr.x_est[k], tr.u_solver[k : k + 1])
                 mode = MODE_CODES.get(tr.mode[k], 0) if k % beat_every == 0 else None

@@ -1026,7 +1026,7 @@ def test_link_commands_that_would_kill_the_ground_or_the_vehicles_are_refused(sh
     assert g.sh.bad == len(bad) and g.sh.ctl.empty()
     g.on_ctl(b'{"id": "ok", "action": "degrade", "from": 2, "to": 3, "loss": 0.5, "latency_s": 0.2}')
     assert g.sh.ctl.qsize() == 1
-    assert [x["latency_s"] for x in g._drain_ctl(0)] == [0.2]
+    assert [x.latency_s for x in g._drain_ctl(0)] == [0.2]
 
 
 def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_counted(short_paper, tmp_path):
@@ -1059,8 +1059,8 @@ def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short
     err = capsys.readouterr().err
     assert "ground: duplicate_sysid" in err and '"pids": [1000, 2000]' in err
     assert g.sup.summary()["duplicate_sysids"] and g.sh.ready == {2}
-    g.on_ready(b'{"sysid": 2, "pid": "x"}')  # a pid that is not one: ignored, never raised
-    assert g.sh.bad == 0
+    g.on_ready(b'{"sysid": 2, "pid": "x"}')  # a pid that is not one: refused and counted, never raised
+    assert g.sh.bad == 1 and g.sup.summary()["duplicate_sysids"] == {"2": [1000, 2000]}
 
 
 def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_paper, tmp_path):

@@ -14,6 +14,7 @@ from ground.supervisor import Supervisor
 from sitl_formation.flightlog import MODE_CODES
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder
+from sitl_formation.messages.sim import TickDone, V2VCounts, as_state
 from sitl_formation.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # 1 leader, wingmen 2 and 3; kill all at 10 s, restore at 16 s
@@ -34,14 +35,14 @@ def estimate(sysid, k):
     return [x[0] + 0.5, x[1] - 0.01, x[2] + 1.5, x[3] - 2.0]
 
 
-def done_msg(sysid, k, rejected=0):
-    x = true_state(sysid, k)
-    return {
-        "sysid": sysid, "k": k, "x": x, "x_next": true_state(sysid, k + 1), "x_est": estimate(sysid, k),
-        "u": [0.1, -0.2], "u_solver": [0.1, -0.2], "solve_time_s": 0.001 * (1 + k % 5), "iterations": 3,
-        "mode": None if sysid == 1 else "comm", "mode_changes": [], "published": True, "delivered": 2,
-        "rejected": rejected, "v2v": {"sent": 2 * (k + 1), "delivered": 2 * k, "dropped": 0},
-    }
+def done_msg(sysid, k, rejected=0, solve_time_s=None):
+    return TickDone(
+        sysid=sysid, k=k, x=as_state(true_state(sysid, k)), x_next=as_state(true_state(sysid, k + 1)),
+        x_est=as_state(estimate(sysid, k)), u=(0.1, -0.2), u_solver=(0.1, -0.2),
+        solve_time_s=0.001 * (1 + k % 5) if solve_time_s is None else solve_time_s, iterations=3,
+        mode=None if sysid == 1 else "comm", published=True, delivered=2, rejected=rejected,
+        v2v=V2VCounts(2 * (k + 1), 2 * k, 0),
+    )
 
 
 class Flight:
@@ -159,8 +160,8 @@ def test_position_speed_heading_from_telemetry_and_truth_from_done():
 def test_solve_time_median_runs_over_the_last_50_ticks():
     sup = Supervisor(load_scenario(SHORT))
     for k in range(60):
-        sup.on_done({**done_msg(2, k), "solve_time_s": 1.0 if k < 10 else 0.002})
-    sup.on_done({**done_msg(2, 5), "solve_time_s": 9.0})  # a late message of an old tick changes nothing shown
+        sup.on_done(done_msg(2, k, solve_time_s=1.0 if k < 10 else 0.002))
+    sup.on_done(done_msg(2, 5, solve_time_s=9.0))  # a late message of an old tick changes nothing shown
     v2 = vehicle(sup.snapshot(5900, 1.0, 0.0), 2)
     assert (v2["k"], v2["solve_time_ms"], v2["solve_time_ms_median"]) == (59, 2.0, 2.0)
 
@@ -350,8 +351,9 @@ def fleet(n, k=1499):
             if s != 1:
                 frames += enc[s].statustext(f"{s}: leader 1 -> radar")
             sup.on_telemetry(dec.feed(frames), 0.1 * kk + rng.uniform(0.0, 0.05))
-            sup.on_done({"sysid": s, "k": kk, "x": list(x), "solve_time_s": rng.uniform(0.001, 0.02), "iterations": 7,
-                         "rejected": 0, "v2v": {"sent": 99 * kk, "delivered": 98 * kk - 17, "dropped": kk + 17}})
+            sup.on_done(TickDone(sysid=s, k=kk, x=as_state(x), x_next=as_state(x), x_est=as_state(est), u=(0.0, 0.0),
+                                 u_solver=(0.0, 0.0), solve_time_s=rng.uniform(0.001, 0.02), iterations=7, mode=None,
+                                 v2v=V2VCounts(99 * kk, 98 * kk - 17, kk + 17)))
     return sup
 
 

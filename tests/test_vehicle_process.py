@@ -9,6 +9,7 @@ from typing import Any
 
 import pytest
 
+from sitl_formation.messages.sim import LinkCommand, Tick, TickDone, V2VCounts
 from sitl_formation.procs import BusSpec
 from sitl_formation.scenario import initial_state, load_scenario
 from vehicles.process import VehicleConfig, VehicleProcess
@@ -38,10 +39,10 @@ def test_the_tick_brings_the_live_peers_true_states_and_whether_they_sent(scenar
     got = v._next_tick(0, 1.0)
     assert got is not None and v.bad_ticks == 0
     t, truth, published = got
-    assert t["k"] == 0 and truth == {1: x1, 3: x3} and published == {1: False, 3: False}  # not its own row
+    assert t.k == 0 and truth == {1: x1, 3: x3} and published == {1: False, 3: False}  # not its own row
     tick(v, 5, truth=[[1, 25.0, 0.0, 0.0, 10.0, True], [3, 25.0, 0.0, 0.0, 30.0, False]])
     t, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
-    assert t["k"] == 5 and truth == {1: [25.0, 0.0, 0.0, 10.0], 3: [25.0, 0.0, 0.0, 30.0]}
+    assert t.k == 5 and truth == {1: [25.0, 0.0, 0.0, 10.0], 3: [25.0, 0.0, 0.0, 30.0]}
     assert published == {1: True, 3: False}
 
 
@@ -57,7 +58,7 @@ def test_lockstep_waits_for_exactly_its_tick(scenario):
     assert not result
     tick(v, 5)
     waiter.join(2.0)
-    assert result and result[0] is not None and result[0][0]["k"] == 5
+    assert result and result[0] is not None and result[0][0].k == 5
 
 
 def test_a_reissued_tick_without_a_lost_peer_replaces_the_first(scenario):
@@ -65,7 +66,7 @@ def test_a_reissued_tick_without_a_lost_peer_replaces_the_first(scenario):
     tick(v, 7)
     tick(v, 7, live=[1, 2], truth=[[1, 25.0, 0.0, 0.0, 1.0, True], [3, 25.0, 0.0, 0.0, 3.0, True]])  # gave up on 3
     t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
-    assert t["live"] == [1, 2] and set(truth) == {1} and published == {1: True}  # a row of a vehicle not live: unseen
+    assert t.live == (1, 2) and set(truth) == {1} and published == {1: True}  # a row of a vehicle not live: unseen
 
 
 def test_lockstep_wait_ends_on_stop(scenario):
@@ -80,7 +81,7 @@ def test_real_time_takes_the_next_tick_and_waits_for_no_report(scenario):
     tick(v, 9)
     tick(v, 8, live=[1, 2, 3], truth=[[1, 25.0, 0.0, 0.0, 11.0, True]])  # 3 not heard yet by this ground
     t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
-    assert t["k"] == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
+    assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
     v._forget_before(8)
     assert list(v.inbox.ticks) == [9]
 
@@ -119,7 +120,7 @@ def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario)
     got = v._next_tick(5, 2.0)
     assert got is not None and time.monotonic() - t0 >= SELF_PACE_GRACE_S * 0.9
     tick_, truth, _ = got
-    assert tick_ == {"k": 5, "t_ms": 500, "live": [1, 2], "faults": [], "truth": []} and truth == {}  # no simulator
+    assert tick_ == Tick(5, 500, (1, 2), faults=(), truth=()) and truth == {}  # no simulator
     assert v.self_paced == 1
 
 
@@ -128,7 +129,7 @@ def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(
     fault = {"action": "kill", "from": None, "to": None}
     v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     v._forget_before(4)  # tick 4 was flown on the own clock first
-    assert v.late_faults == [fault] and not v.inbox.ticks
+    assert v.late_faults == [LinkCommand("kill")] and not v.inbox.ticks
     lock = vehicle(scenario, lockstep=True)  # in lockstep an old tick is a repeat of one flown: nothing carried
     lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     lock._forget_before(4)
@@ -185,11 +186,9 @@ def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
 
 
 def _done_msg(sysid: int, k: int, y: float, published: bool = True) -> bytes:
-    return json.dumps({"sysid": sysid, "k": k, "x": [25.0, 0.0, 0.0, y], "x_next": [25.0, 0.0, 1.0, y],
-                       "x_est": [25.0, 0.0, 0.0, y], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 1e-4,
-                       "iterations": 3, "mode": "comm", "mode_changes": [], "published": published, "delivered": 2,
-                       "rejected": 0, "v2v": {"sent": 2, "delivered": 2, "dropped": 0}, "lockstep_timeouts": 0,
-                       "bad_ticks": 0}).encode()
+    return TickDone(sysid=sysid, k=k, x=(25.0, 0.0, 0.0, y), x_next=(25.0, 0.0, 1.0, y), x_est=(25.0, 0.0, 0.0, y),
+                    u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=1e-4, iterations=3, mode="comm",
+                    published=published, delivered=2, v2v=V2VCounts(2, 2, 0)).encode()
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
@@ -199,13 +198,13 @@ def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, t
 
     g = GroundProcess(GroundConfig(scenario, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path, clock=clock))
     x0 = {s: [float(x) for x in initial_state(scenario, s)] for s in SYSIDS}
-    assert g._truth(0, SYSIDS) == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
+    assert [r.to_json() for r in g._truth(0, SYSIDS)] == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
     assert g._truth(1, SYSIDS) == []  # nobody's tick 0 is in (real time: a ground attached, not heard them yet)
     for s in SYSIDS:
         g.on_done(_done_msg(s, 4, float(s), published=s != 3))
     g.on_done(_done_msg(1, 5, 50.0))  # real time: 1's latest; lockstep: not the tick before tick 5
     assert g.sh.bad == 0
-    rows = g._truth(5, [1, 3])  # 2 given up on: not relayed
+    rows = [r.to_json() for r in g._truth(5, [1, 3])]  # 2 given up on: not relayed
     if clock == "lockstep":
         assert rows == [[1, 25.0, 0.0, 1.0, 1.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
     else:

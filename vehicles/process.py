@@ -38,22 +38,35 @@ flight as ``simulate``'s, to the bit.
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, TypeGuard
+from dataclasses import dataclass, field, replace
+from typing import Any, cast
 
 import numpy as np
 
-from sitl_formation.flightlog import MODE_CODES
+from sitl_formation.errors import MessageError
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
+from sitl_formation.messages.sim import (
+    LinkCommand,
+    Mode,
+    Ready,
+    RejoinReply,
+    RejoinRequest,
+    Stop,
+    Tick,
+    TickDone,
+    V2VCounts,
+    as_input,
+    as_state,
+    decode_tick_plane,
+)
+from sitl_formation.messages.types import MODE_CODES
 from sitl_formation.model import IX, IY, plant_step
 from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
 from sitl_formation.scenario import Scenario
@@ -92,7 +105,7 @@ class _Inbox:
     """
 
     lock: threading.Condition = field(default_factory=threading.Condition)
-    ticks: dict[int, dict[str, Any]] = field(default_factory=dict)  # k -> the ground's latest tick k
+    ticks: dict[int, Tick] = field(default_factory=dict)  # k -> the ground's latest tick k
     stop: bool = False
     rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
 
@@ -124,7 +137,7 @@ class VehicleProcess:
         self.lockstep = cfg.lockstep_wait_s > 0
         self.t0: float | None = None  # real time: when tick 0 was due (monotonic s), set by the first tick
         self.live = [int(s) for s in self.ids]  # the live vehicles of the latest tick
-        self.late_faults: list[dict[str, Any]] = []  # real time: faults of ground ticks that came too late
+        self.late_faults: list[LinkCommand] = []  # real time: faults of ground ticks that came too late
         self.self_paced = 0  # real time: ticks flown on the own clock, the ground's tick not (yet) here
         self.tlm_frames = b""  # the last tick's telemetry
         self.v2v: Bus | None = None
@@ -155,28 +168,30 @@ class VehicleProcess:
                     self.heard.add(d.sysid)
 
     def on_tick(self, data: bytes) -> None:
+        """Take what came on ``sim/tick``: a tick, the stop, or the ground's answer to a rejoin. Anything this
+        flight cannot use (malformed, a tick past the end, a truth row of a vehicle not in it) is counted."""
         try:
-            msg = json.loads(data)
-            if isinstance(msg, dict) and "rejoin" in msg:  # the ground's answer to a vehicle that rejoins
-                if _valid_rejoin(msg, self.cfg.scenario.n_steps):
-                    if msg["rejoin"] == self.sysid and msg["pid"] == os.getpid():
-                        with self.inbox.lock:
-                            self.inbox.rejoin = (msg["k"], [float(v) for v in msg["x_next"]])
-                            self.inbox.lock.notify_all()
-                    return
-                ok = False
-            else:
-                ok = _valid_tick(msg, self.sysids) and (msg.get("stop") is True or msg["k"] < self.cfg.scenario.n_steps)
-        except (ValueError, RecursionError, OverflowError):  # OverflowError: math.isfinite of a huge int
-            ok = False
-        if not ok:
+            msg = decode_tick_plane(data)
+        except MessageError:
+            self.bad_ticks += 1
+            return
+        if isinstance(msg, RejoinReply):  # the ground's answer to a vehicle that rejoins
+            if msg.k >= self.cfg.scenario.n_steps:
+                self.bad_ticks += 1
+            elif msg.sysid == self.sysid and msg.pid == os.getpid():
+                with self.inbox.lock:
+                    self.inbox.rejoin = (msg.k, list(msg.x_next))
+                    self.inbox.lock.notify_all()
+            return
+        if isinstance(msg, Tick) and not (msg.k < self.cfg.scenario.n_steps
+                                          and all(r.sysid in self.sysids for r in msg.truth)):
             self.bad_ticks += 1
             return
         with self.inbox.lock:
-            if msg.get("stop") is True:
+            if isinstance(msg, Stop):
                 self.inbox.stop = True
             else:  # a repeat replaces it: the ground may re-issue a tick with a vehicle it gave up on left out
-                self.inbox.ticks[msg["k"]] = msg
+                self.inbox.ticks[msg.k] = msg
             self.inbox.lock.notify_all()
 
     # --- v2v plane ------------------------------------------------------------------------
@@ -230,25 +245,23 @@ class VehicleProcess:
         self.v2v_counts["dropped"] += len(due) - len(out)
         return out
 
-    def _apply_faults(self, t_ms: int, runtime: list[dict[str, Any]]) -> None:
+    def _apply_faults(self, t_ms: int, runtime: Sequence[LinkCommand]) -> None:
         while self.next_fault < len(self.faults) and int(round(self.faults[self.next_fault].at_s * 1000.0)) <= t_ms:
             f = self.faults[self.next_fault]
             self.radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             self.next_fault += 1
         for cmd in runtime:
             try:
-                if cmd.get("hard"):
-                    targets = cmd.get("sysids")
-                    if targets is None or self.sysid in targets:
-                        self.close_v2v() if cmd["action"] == "kill" else self.open_v2v()
+                if cmd.hard:
+                    if cmd.sysids is None or self.sysid in cmd.sysids:
+                        self.close_v2v() if cmd.action == "kill" else self.open_v2v()
                 else:
-                    self.radio.apply(cmd["action"], cmd.get("from"), cmd.get("to"), float(cmd.get("loss") or 0.0),
-                                     float(cmd.get("latency_s") or 0.0))
-            except (KeyError, TypeError, ValueError) as e:  # a bad command changes nothing
+                    self.radio.apply(cmd.action, cmd.src, cmd.dst, cmd.loss or 0.0, cmd.latency_s or 0.0)
+            except (TypeError, ValueError) as e:  # a bad command changes nothing
                 self.bad_ticks += 1
                 print(f"vehicle {self.sysid}: link command {cmd!r} ignored: {e}", file=sys.stderr, flush=True)
 
-    def _next_tick(self, k: int, wait_s: float) -> tuple[dict[str, Any], dict[int, list[float]], dict[int, bool]] | None:
+    def _next_tick(self, k: int, wait_s: float) -> tuple[Tick, dict[int, list[float]], dict[int, bool]] | None:
         """Tick ``k``'s inputs once here: the tick, each live peer's true state at ``t_k`` and (lockstep)
         whether it sent v2v at ``k - 1``, both relayed by the tick. None after ``wait_s`` without a tick, or
         when the flight stops.
@@ -265,12 +278,12 @@ class VehicleProcess:
                 tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
                 if tick is None and due is not None and time.monotonic() >= due:
-                    tick = {"k": k, "t_ms": k * self.tick_ms, "live": self.live, "faults": [], "truth": []}
+                    tick = Tick(k, k * self.tick_ms, tuple(self.live))
                     self.self_paced += 1
                 if tick is not None:
-                    live = set(tick["live"])
-                    rows = [r for r in tick["truth"] if r[0] in live and r[0] != self.sysid]
-                    return tick, {r[0]: r[1:5] for r in rows}, {r[0]: self.lockstep and r[5] for r in rows}
+                    live = set(tick.live)
+                    rows = [r for r in tick.truth if r.sysid in live and r.sysid != self.sysid]
+                    return tick, {r.sysid: list(r.x) for r in rows}, {r.sysid: self.lockstep and r.published for r in rows}
                 now = time.monotonic()
                 if now >= deadline and (due is None or now < due):
                     return None
@@ -286,15 +299,15 @@ class VehicleProcess:
         with self.inbox.lock:
             if not self.lockstep:
                 for j in sorted(j for j in self.inbox.ticks if j < k):
-                    self.late_faults += self.inbox.ticks[j].get("faults", [])
+                    self.late_faults += self.inbox.ticks[j].faults
             self.inbox.ticks = {j: t for j, t in self.inbox.ticks.items() if j > k}
 
-    def step(self, tick: dict[str, Any], truth: dict[int, list[float]], published: dict[int, bool]) -> dict[str, Any]:
+    def step(self, tick: Tick, truth: dict[int, list[float]], published: dict[int, bool]) -> TickDone:
         """Fly tick ``k``: ``truth`` holds the live peers' true states at ``t_k`` (what the radar sees)."""
-        k = int(tick["k"])
+        k = tick.k
         t_ms = k * self.tick_ms
         self._admit_previous(k, published)
-        self._apply_faults(t_ms, tick.get("faults", []))
+        self._apply_faults(t_ms, tick.faults)
         inbox = self._deliver(t_ms)
         others = sorted(truth)
         pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
@@ -311,34 +324,18 @@ class VehicleProcess:
         self.tlm_frames = frames  # sent after the tick-done message, which the peers wait for
         x_before = self.sim.x
         x_next = self.sim.advance(res.command)
-        return self._done_message(k, x_before, x_next, res.estimate, res.command, res.solution.u[0],
-                                  res.solve_time_s, int(res.solution.iterations), res.mode, res.mode_changes,
-                                  sent, len(inbox))
+        return self._counted(TickDone(
+            sysid=self.sysid, k=k, x=as_state(x_before), x_next=as_state(x_next), x_est=as_state(res.estimate),
+            u=as_input(res.command), u_solver=as_input(res.solution.u[0]), solve_time_s=float(res.solve_time_s),
+            iterations=int(res.solution.iterations), mode=cast("Mode | None", res.mode),
+            mode_changes=tuple(res.mode_changes), published=sent, delivered=len(inbox)))
 
-    def _done_message(self, k: int, x: Any, x_next: Any, x_est: Any, u: Any, u_solver: Any, solve_time_s: float,
-                      iterations: int, mode: str | None, mode_changes: Sequence[Any], published: bool,
-                      delivered: int) -> dict[str, Any]:
-        """The tick-done message of tick ``k`` (``flightlog.valid_done`` checks it), with this process's counters."""
-        return {
-            "sysid": self.sysid,
-            "k": k,
-            "x": np.asarray(x, dtype=float).tolist(),
-            "x_next": np.asarray(x_next, dtype=float).tolist(),
-            "x_est": np.asarray(x_est, dtype=float).tolist(),
-            "u": np.asarray(u, dtype=float).tolist(),
-            "u_solver": np.asarray(u_solver, dtype=float).tolist(),
-            "solve_time_s": solve_time_s,
-            "iterations": iterations,
-            "mode": mode,
-            "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in mode_changes],
-            "published": published,
-            "delivered": delivered,
-            "rejected": sum(self.decoder.rejected.values()) + self.v2v_overflow + (self.v2v_in.dropped if self.v2v_in else 0),
-            "v2v": dict(self.v2v_counts),
-            "lockstep_timeouts": self.lockstep_timeouts,
-            "bad_ticks": self.bad_ticks,
-            "self_paced": self.self_paced,
-        }
+    def _counted(self, done: TickDone) -> TickDone:
+        """``done`` with this process's counters so far."""
+        in_inlet = self.v2v_in.dropped if self.v2v_in else 0
+        return replace(done, rejected=sum(self.decoder.rejected.values()) + self.v2v_overflow + in_inlet,
+                       v2v=V2VCounts(**self.v2v_counts), lockstep_timeouts=self.lockstep_timeouts,
+                       bad_ticks=self.bad_ticks, self_paced=self.self_paced)
 
     def _before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
         """Until the first tick: beat on v2v, and tell the ground we are ready once every peer's beat reached us.
@@ -372,7 +369,7 @@ class VehicleProcess:
         was none), so the log has no gap. The brain starts afresh (its EKF from the next two measurements).
         """
         assert self.bus is not None
-        ask = json.dumps({"sysid": self.sysid, "pid": os.getpid(), "rejoin": True}).encode()
+        ask = RejoinRequest(self.sysid, os.getpid()).encode()
         deadline = time.monotonic() + timeout_s
         with self.inbox.lock:
             while self.inbox.rejoin is None or not self.inbox.ticks:
@@ -389,11 +386,12 @@ class VehicleProcess:
         emit(ready_line("vehicle", self.sysid))
         x_arr = np.asarray(x, dtype=float)
         rng = np.random.default_rng(0)  # unused: no noise
-        mode = "lost" if self.brain.config.role == "wingman" else None
+        mode: Mode | None = "lost" if self.brain.config.role == "wingman" else None
         for k in range(k_last + 1, k_now):  # the stretch it was down, flown straight on, and logged
             x_next = plant_step(x_arr, np.zeros(2), self.ts, np.zeros(4), rng)
-            done = self._done_message(k, x_arr, x_next, x_arr, np.zeros(2), np.zeros(2), 0.0, 0, mode, (), False, 0)
-            self.bus.publish("sim/done", json.dumps(done).encode())
+            done = TickDone(sysid=self.sysid, k=k, x=as_state(x_arr), x_next=as_state(x_next), x_est=as_state(x_arr),
+                            u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=0.0, iterations=0, mode=mode)
+            self.bus.publish("sim/done", self._counted(done).encode())
             x_arr = x_next
         self.sim.x = x_arr
         self.t0 = time.monotonic() - k_now * self.ts
@@ -406,7 +404,7 @@ class VehicleProcess:
         self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
         self.bus.subscribe("sim/tick", self.on_tick)
         self.open_v2v()
-        ready = json.dumps({"sysid": self.sysid, "pid": os.getpid()}).encode()
+        ready = Ready(self.sysid, os.getpid()).encode()
         last_ready = last_beat = 0.0
         started = False
         k = 0
@@ -428,17 +426,17 @@ class VehicleProcess:
                     continue
                 started = True
                 tick, truth, published = got
-                k = int(tick["k"])
+                k = tick.k
                 if self.t0 is None:
                     self.t0 = time.monotonic() - k * self.ts
-                self.live = list(tick["live"])
+                self.live = list(tick.live)
                 self._forget_before(k)
                 if self.late_faults:
-                    tick = {**tick, "faults": [*self.late_faults, *tick.get("faults", [])]}
+                    tick = replace(tick, faults=(*self.late_faults, *tick.faults))
                     self.late_faults = []
-                if self.sysid in tick["live"]:  # else: not (or no longer) part of this flight
+                if self.sysid in tick.live:  # else: not (or no longer) part of this flight
                     done = self.step(tick, truth, published)
-                    self.bus.publish("sim/done", json.dumps(done).encode())
+                    self.bus.publish("sim/done", done.encode())
                     self.bus.publish("tlm", self.tlm_frames)
                 k += 1
             end = time.monotonic() + (float("inf") if self.lockstep else END_WAIT_S)
@@ -449,53 +447,6 @@ class VehicleProcess:
             self.close_v2v()
             self.bus.close()
         return 0
-
-
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _int(v: Any) -> TypeGuard[int]:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _valid_tick(msg: Any, sysids: frozenset[int]) -> bool:
-    """A tick from the ground has the shape the step needs; anything else is dropped (and counted)."""
-    if not isinstance(msg, dict):
-        return False
-    if msg.get("stop") is True:
-        return True
-    k, live, faults = msg.get("k"), msg.get("live"), msg.get("faults", [])
-    if not _int(k) or k < 0:
-        return False
-    if not isinstance(live, list) or not all(type(s) is int for s in live):  # JSON's ints (a bool is not one)
-        return False
-    return isinstance(faults, list) and all(isinstance(f, dict) for f in faults) and _valid_truth(msg.get("truth"), sysids)
-
-
-def _valid_truth(rows: Any, sysids: frozenset[int]) -> bool:
-    """The tick's ``truth``: at most one ``[sysid, V, psi, x, y, published]`` row per vehicle of the flight."""
-    if not isinstance(rows, list) or len(rows) > len(sysids):
-        return False
-    seen = set()
-    finite, num = math.isfinite, (int, float)  # JSON's numbers; type(True) is bool, not int
-    for r in rows:
-        if not (isinstance(r, list) and len(r) == 6):
-            return False
-        s, v, psi, x, y, sent = r
-        if not (type(s) is int and s in sysids and s not in seen and type(sent) is bool and type(v) in num
-                and type(psi) in num and type(x) in num and type(y) in num
-                and finite(v) and finite(psi) and finite(x) and finite(y)):
-            return False
-        seen.add(s)
-    return True
-
-
-def _valid_rejoin(msg: Any, n_steps: int) -> bool:
-    """The ground's answer to a rejoining vehicle: whose, for which process, its last tick and state after it."""
-    x = msg.get("x_next")
-    return (_int(msg.get("rejoin")) and _int(msg.get("pid")) and _int(msg.get("k")) and -1 <= msg["k"] < n_steps
-            and isinstance(x, list) and len(x) == 4 and all(_number(v) for v in x))
 
 
 def main(cfg: VehicleConfig) -> int:

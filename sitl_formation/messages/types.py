@@ -15,6 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+MODE_CODES: dict[str | None, int] = {None: 0, "comm": 1, "radar": 2, "lost": 3}
+"""How a vehicle follows its leader, as HEARTBEAT.custom_mode, in truth frames and in tick-done messages."""
+MODES_BY_CODE = {v: k for k, v in MODE_CODES.items()}
+
 
 @dataclass(frozen=True)
 class PeerReport:

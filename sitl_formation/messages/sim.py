@@ -1,0 +1,534 @@
+"""The sim plane's messages between processes, as typed values with one wire form each.
+
+Every message the ground, the vehicles, ``sitl-formation link`` and the monitors
+exchange on the sim plane is a frozen dataclass here, with ``encode() -> bytes``
+(JSON, the keys the processes have always used) and a classmethod
+``decode(bytes)`` that checks every field (type, finiteness, range) and raises
+:class:`~sitl_formation.errors.MessageError` naming the field, and nothing else,
+on any bytes. The checks that need the flight (is this sysid one of the
+scenario's, is this tick before the end) are the receiver's.
+
+=====================  ==============  ===========================================
+message                plane           who
+=====================  ==============  ===========================================
+:class:`Tick`          ``sim/tick``    ground -> vehicles: tick ``k``, live set, faults, truth
+:class:`Stop`          ``sim/tick``    ground -> vehicles: the flight is over
+:class:`RejoinReply`   ``sim/tick``    ground -> a rejoining vehicle: its last tick, state after it
+:class:`TickDone`      ``sim/done``    vehicle -> ground: the tick's true states, figures, counters
+:class:`Ready`         ``sim/ready``   vehicle -> ground: up, every peer heard on v2v
+:class:`RejoinRequest` ``sim/ready``   vehicle -> ground: a restarted vehicle asks where it was
+:class:`LinkCommand`   ``sim/ctl``     CLI -> ground (and, inside a tick, ground -> vehicles)
+:class:`Status`        ``sim/status``  ground -> monitors: the supervisor's snapshot
+=====================  ==============  ===========================================
+
+:func:`decode_tick_plane` and :func:`decode_ready_plane` tell apart the messages
+that share a plane. This module imports only the standard library, the error
+types and :mod:`.types`: nothing of transports, processes, numerics or analysis.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal, NoReturn, SupportsFloat, cast
+
+from ..errors import MessageError
+from .types import MODE_CODES, ModeChange
+
+INT_MAX = 2**53
+"""Integers beyond this do not survive a ``float()`` (and ``math.isfinite`` raises on them)."""
+SYSID_MAX = 255
+"""MAVLink system ids are 1..255."""
+
+LinkAction = Literal["kill", "restore", "degrade", "stop"]
+LINK_ACTIONS: tuple[LinkAction, ...] = ("kill", "restore", "degrade", "stop")
+Mode = Literal["comm", "radar", "lost"]
+
+State = tuple[float, float, float, float]
+"""A vehicle state ``[V m/s, psi rad, x north m, y east m]``."""
+Input = tuple[float, float]
+"""A command ``[u1, u2]`` (m/s^2)."""
+
+def as_state(values: Iterable[SupportsFloat]) -> State:
+    """A state of four numbers (a numpy array's, say) as the messages carry it."""
+    a, b, c, d = (float(v) for v in values)
+    return (a, b, c, d)
+
+
+def as_input(values: Iterable[SupportsFloat]) -> Input:
+    """A command of two numbers as the messages carry it."""
+    a, b = (float(v) for v in values)
+    return (a, b)
+
+
+# --- field checks: each names the message and the field it refuses ------------------------------------------------
+def _load(name: str, data: bytes) -> Any:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(name, "(bytes)", f"not bytes: {type(data).__name__}")
+    try:
+        return json.loads(bytes(data))
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise MessageError(name, "(bytes)", f"not JSON: {e}") from None
+
+
+def _object(name: str, obj: Any, where: str = "(message)") -> dict[str, Any]:
+    if not isinstance(obj, dict):
+        raise MessageError(name, where, f"not a JSON object: {type(obj).__name__}")
+    return cast(dict[str, Any], obj)
+
+
+def _is_int(v: Any) -> bool:
+    return type(v) is int and -INT_MAX <= v <= INT_MAX
+
+
+def _is_number(v: Any) -> bool:
+    """A JSON number that is finite and survives ``float()``: an int of at most 2**53, or a finite float."""
+    if type(v) is int:
+        return -INT_MAX <= v <= INT_MAX
+    return type(v) is float and math.isfinite(v)
+
+
+def _int(name: str, where: str, v: Any, lo: int = -INT_MAX, hi: int = INT_MAX) -> int:
+    if not _is_int(v):
+        raise MessageError(name, where, f"not an integer: {_brief(v)}")
+    if not lo <= v <= hi:
+        raise MessageError(name, where, f"out of [{lo}, {hi}]: {v}")
+    return int(v)
+
+
+def _number(name: str, where: str, v: Any, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if not _is_number(v):
+        raise MessageError(name, where, f"not a finite number: {_brief(v)}")
+    x = float(v)
+    if not lo <= x <= hi:
+        raise MessageError(name, where, f"out of [{lo}, {hi}]: {x}")
+    return x
+
+
+def _bool(name: str, where: str, v: Any) -> bool:
+    if type(v) is not bool:
+        raise MessageError(name, where, f"not true or false: {_brief(v)}")
+    return v
+
+
+def _list(name: str, where: str, v: Any, max_len: int | None = None) -> list[Any]:
+    if not isinstance(v, list):
+        raise MessageError(name, where, f"not a list: {_brief(v)}")
+    if max_len is not None and len(v) > max_len:
+        raise MessageError(name, where, f"more than {max_len} items: {len(v)}")
+    return v
+
+
+def _vector(name: str, where: str, v: Any, n: int) -> tuple[float, ...]:
+    items = _list(name, where, v)
+    if len(items) != n:
+        raise MessageError(name, where, f"{len(items)} values, not {n}")
+    return tuple(_number(name, f"{where}[{i}]", x) for i, x in enumerate(items))
+
+
+def _state(name: str, where: str, v: Any) -> State:
+    a, b, c, d = _vector(name, where, v, 4)
+    return (a, b, c, d)
+
+
+def _input(name: str, where: str, v: Any) -> Input:
+    a, b = _vector(name, where, v, 2)
+    return (a, b)
+
+
+def _sysid(name: str, where: str, v: Any) -> int:
+    return _int(name, where, v, 1, SYSID_MAX)
+
+
+def _mode(name: str, where: str, v: Any) -> Mode | None:
+    if v is not None and not (isinstance(v, str) and v in MODE_CODES):
+        raise MessageError(name, where, f"not a mode ({', '.join(str(m) for m in MODE_CODES)}): {_brief(v)}")
+    return cast("Mode | None", v)
+
+
+def _brief(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _dumps(obj: Mapping[str, Any]) -> bytes:
+    return json.dumps(obj).encode()
+
+
+# --- ground -> vehicles: sim/tick ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LinkCommand:
+    """A runtime link fault (or ``stop``) from ``sitl-formation link``; the ground relays it inside a tick.
+
+    ``src`` / ``dst`` (``from`` / ``to`` on the wire): the directed link's ends, None for all. ``loss`` in
+    [0, 1] and ``latency_s`` >= 0 for ``degrade``; ``hard``: a real transport outage of the vehicles in
+    ``sysids`` (None: all) instead of the radio model's. ``id`` makes repeats recognisable.
+    """
+
+    action: LinkAction
+    id: str | int | float | None = None
+    src: int | None = None
+    dst: int | None = None
+    loss: float | None = None
+    latency_s: float | None = None
+    hard: bool = False
+    sysids: tuple[int, ...] | None = None
+
+    NAME: ClassVar[str] = "link command"
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"id": self.id, "action": self.action, "from": self.src, "to": self.dst}
+        if self.loss is not None:
+            out["loss"] = self.loss
+        if self.latency_s is not None:
+            out["latency_s"] = self.latency_s
+        if self.hard:
+            out["hard"] = True
+            out["sysids"] = None if self.sysids is None else list(self.sysids)
+        return out
+
+    def encode(self) -> bytes:
+        return _dumps(self.to_json())
+
+    @classmethod
+    def decode(cls, data: bytes) -> LinkCommand:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any, where: str = "") -> LinkCommand:
+        n = cls.NAME
+        msg = _object(n, obj, where.rstrip(".") or "(message)")
+        action = msg.get("action")
+        if action not in LINK_ACTIONS:
+            raise MessageError(n, where + "action", f"not one of {', '.join(LINK_ACTIONS)}: {_brief(action)}")
+        ident = msg.get("id")
+        if not (ident is None or isinstance(ident, str) or _is_number(ident)):
+            raise MessageError(n, where + "id", f"not a string, a finite number or null: {_brief(ident)}")
+        ends = [None if msg.get(k) is None else _int(n, where + k, msg[k], 0, INT_MAX) for k in ("from", "to")]
+        loss = None if msg.get("loss") is None else _number(n, where + "loss", msg["loss"], 0.0, 1.0)
+        latency = None if msg.get("latency_s") is None else _number(n, where + "latency_s", msg["latency_s"], 0.0)
+        hard = msg.get("hard")
+        hard = False if hard is None else _bool(n, where + "hard", hard)
+        raw = msg.get("sysids")
+        sysids = None if raw is None else tuple(
+            _int(n, f"{where}sysids[{i}]", s, 0, INT_MAX) for i, s in enumerate(_list(n, where + "sysids", raw)))
+        return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
+
+
+@dataclass(frozen=True)
+class TruthRow:
+    """One live vehicle's true state in a tick (what the radars see), and whether it sent v2v the tick before."""
+
+    sysid: int
+    x: State
+    published: bool
+
+    def to_json(self) -> list[Any]:
+        return [self.sysid, *self.x, self.published]
+
+    @classmethod
+    def from_json(cls, obj: Any, where: str) -> TruthRow:
+        n = Tick.NAME
+        row = _list(n, where, obj)
+        if len(row) != 6:
+            raise MessageError(n, where, f"{len(row)} values, not 6 ([sysid, V, psi, x, y, published])")
+        return cls(_sysid(n, f"{where}[0]", row[0]), _state(n, where + "[1:5]", row[1:5]),
+                   _bool(n, f"{where}[5]", row[5]))
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Tick ``k`` at sim time ``t_ms``: the live vehicles, the runtime faults due, the truth the radars see.
+
+    ``t_ms`` is informative (``k`` times the scenario's step is the tick's time): None when not given.
+    ``truth`` holds at most one row per vehicle (a vehicle the ground has not heard yet has none).
+    """
+
+    k: int
+    t_ms: int | None
+    live: tuple[int, ...]
+    faults: tuple[LinkCommand, ...] = ()
+    truth: tuple[TruthRow, ...] = ()
+
+    NAME: ClassVar[str] = "tick"
+
+    def encode(self) -> bytes:
+        head: dict[str, Any] = {"k": self.k} if self.t_ms is None else {"k": self.k, "t_ms": self.t_ms}
+        return _dumps({**head, "live": list(self.live), "faults": [f.to_json() for f in self.faults],
+                       "truth": [r.to_json() for r in self.truth]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Tick:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Tick:
+        n = cls.NAME
+        msg = _object(n, obj)
+        k = _int(n, "k", msg.get("k"), 0, INT_MAX)
+        t_ms = _int(n, "t_ms", msg["t_ms"], 0, INT_MAX) if "t_ms" in msg else None
+        live = tuple(_sysid(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"))))
+        faults = tuple(LinkCommand.from_json(f, f"faults[{i}].")
+                       for i, f in enumerate(_list(n, "faults", msg.get("faults", []))))
+        rows = _list(n, "truth", msg.get("truth"), SYSID_MAX)
+        truth = tuple(TruthRow.from_json(r, f"truth[{i}]") for i, r in enumerate(rows))
+        seen: set[int] = set()
+        for i, r in enumerate(truth):
+            if r.sysid in seen:
+                raise MessageError(n, f"truth[{i}][0]", f"a second row of vehicle {r.sysid}")
+            seen.add(r.sysid)
+        return cls(k, t_ms, live, faults, truth)
+
+
+@dataclass(frozen=True)
+class Stop:
+    """The flight is over: vehicles end."""
+
+    NAME: ClassVar[str] = "stop"
+
+    def encode(self) -> bytes:
+        return _dumps({"k": -1, "stop": True})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Stop:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Stop:
+        if _object(cls.NAME, obj).get("stop") is not True:
+            raise MessageError(cls.NAME, "stop", "not true")
+        return cls()
+
+
+@dataclass(frozen=True)
+class RejoinReply:
+    """The ground's answer to the process ``pid`` rejoining as ``sysid``: its last tick done ``k`` (-1: none)
+    and its true state after it."""
+
+    sysid: int
+    pid: int
+    k: int
+    x_next: State
+
+    NAME: ClassVar[str] = "rejoin reply"
+
+    def encode(self) -> bytes:
+        return _dumps({"rejoin": self.sysid, "pid": self.pid, "k": self.k, "x_next": list(self.x_next)})
+
+    @classmethod
+    def decode(cls, data: bytes) -> RejoinReply:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> RejoinReply:
+        n = cls.NAME
+        msg = _object(n, obj)
+        return cls(_sysid(n, "rejoin", msg.get("rejoin")), _int(n, "pid", msg.get("pid"), 1),
+                   _int(n, "k", msg.get("k"), -1), _state(n, "x_next", msg.get("x_next")))
+
+
+def decode_tick_plane(data: bytes) -> Tick | Stop | RejoinReply:
+    """What came on ``sim/tick``: a rejoin answer (it has ``rejoin``), a stop (``stop`` true) or a tick."""
+    obj = _load(Tick.NAME, data)
+    msg = _object(Tick.NAME, obj)
+    if "rejoin" in msg:
+        return RejoinReply.from_json(msg)
+    if msg.get("stop") is True:
+        return Stop()
+    return Tick.from_json(msg)
+
+
+# --- vehicles -> ground: sim/done, sim/ready -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class V2VCounts:
+    """A vehicle's v2v reports so far: sent (one per peer), delivered to its brain, dropped by the radio."""
+
+    sent: int = 0
+    delivered: int = 0
+    dropped: int = 0
+
+
+@dataclass(frozen=True)
+class TickDone:
+    """Vehicle ``sysid`` flew tick ``k``: its true state before and after, what its brain did, its counters.
+
+    ``x`` / ``x_next``: true states at ``t_k`` / ``t_{k+1}``; ``x_est`` the brain's estimate; ``u`` the
+    command applied, ``u_solver`` the solver's first input before clipping; ``mode`` how it follows its
+    leader (None: the leader); ``published``: it sent v2v; ``delivered``: v2v reports its brain got this
+    tick. The counters are the process's totals: ``rejected`` frames its decoder refused (and datagrams lost
+    to a full inlet), ``bad_ticks`` sim messages it refused, ``self_paced`` ticks flown on its own clock.
+    """
+
+    sysid: int
+    k: int
+    x: State
+    x_next: State
+    x_est: State
+    u: Input
+    u_solver: Input
+    solve_time_s: float
+    iterations: int
+    mode: Mode | None
+    mode_changes: tuple[ModeChange, ...] = ()
+    published: bool = False
+    delivered: int = 0
+    rejected: int = 0
+    v2v: V2VCounts = field(default_factory=V2VCounts)
+    lockstep_timeouts: int = 0
+    bad_ticks: int = 0
+    self_paced: int = 0
+
+    NAME: ClassVar[str] = "tick-done"
+
+    def encode(self) -> bytes:
+        return _dumps({
+            "sysid": self.sysid, "k": self.k, "x": list(self.x), "x_next": list(self.x_next),
+            "x_est": list(self.x_est), "u": list(self.u), "u_solver": list(self.u_solver),
+            "solve_time_s": self.solve_time_s, "iterations": self.iterations, "mode": self.mode,
+            "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in self.mode_changes],
+            "published": self.published, "delivered": self.delivered, "rejected": self.rejected,
+            "v2v": {"sent": self.v2v.sent, "delivered": self.v2v.delivered, "dropped": self.v2v.dropped},
+            "lockstep_timeouts": self.lockstep_timeouts, "bad_ticks": self.bad_ticks, "self_paced": self.self_paced,
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> TickDone:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> TickDone:
+        n = cls.NAME
+        msg = _object(n, obj)
+        sysid = _sysid(n, "sysid", msg.get("sysid"))
+        changes: list[ModeChange] = []
+        for i, c in enumerate(_list(n, "mode_changes", msg.get("mode_changes"))):
+            where = f"mode_changes[{i}]"
+            c = _object(n, c, where)
+            mode = _mode(n, where + ".mode", c.get("mode"))
+            if mode is None:
+                raise MessageError(n, where + ".mode", "null")
+            changes.append(ModeChange(_int(n, where + ".time_ms", c.get("time_ms"), 0), sysid,
+                                      _sysid(n, where + ".peer", c.get("peer")), mode))
+        counts = _object(n, msg.get("v2v", {}), "v2v")
+        v2v = V2VCounts(*(_int(n, f"v2v.{key}", counts.get(key, 0), 0) for key in ("sent", "delivered", "dropped")))
+        return cls(
+            sysid=sysid, k=_int(n, "k", msg.get("k"), 0),
+            x=_state(n, "x", msg.get("x")), x_next=_state(n, "x_next", msg.get("x_next")),
+            x_est=_state(n, "x_est", msg.get("x_est")),
+            u=_input(n, "u", msg.get("u")), u_solver=_input(n, "u_solver", msg.get("u_solver")),
+            solve_time_s=_number(n, "solve_time_s", msg.get("solve_time_s"), 0.0),
+            iterations=_int(n, "iterations", msg.get("iterations"), 0),
+            mode=_mode(n, "mode", msg["mode"]) if "mode" in msg else _missing(n, "mode"),
+            mode_changes=tuple(changes),
+            published=_bool(n, "published", msg.get("published")),
+            delivered=_int(n, "delivered", msg.get("delivered"), 0),
+            rejected=_int(n, "rejected", msg.get("rejected", 0), 0),
+            v2v=v2v,
+            lockstep_timeouts=_int(n, "lockstep_timeouts", msg.get("lockstep_timeouts", 0), 0),
+            bad_ticks=_int(n, "bad_ticks", msg.get("bad_ticks", 0), 0),
+            self_paced=_int(n, "self_paced", msg.get("self_paced", 0), 0),
+        )
+
+
+def _missing(name: str, where: str) -> NoReturn:
+    raise MessageError(name, where, "missing")
+
+
+@dataclass(frozen=True)
+class Ready:
+    """Process ``pid`` is up as vehicle ``sysid`` and has heard every peer on v2v."""
+
+    sysid: int
+    pid: int
+
+    NAME: ClassVar[str] = "ready"
+
+    def encode(self) -> bytes:
+        return _dumps({"sysid": self.sysid, "pid": self.pid})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Ready:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Ready:
+        msg = _object(cls.NAME, obj)
+        return cls(_sysid(cls.NAME, "sysid", msg.get("sysid")), _int(cls.NAME, "pid", msg.get("pid"), 1))
+
+
+@dataclass(frozen=True)
+class RejoinRequest:
+    """Process ``pid``, restarted as vehicle ``sysid`` in a real-time flight, asks where it was."""
+
+    sysid: int
+    pid: int
+
+    NAME: ClassVar[str] = "rejoin request"
+
+    def encode(self) -> bytes:
+        return _dumps({"sysid": self.sysid, "pid": self.pid, "rejoin": True})
+
+    @classmethod
+    def decode(cls, data: bytes) -> RejoinRequest:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> RejoinRequest:
+        n = cls.NAME
+        msg = _object(n, obj)
+        if msg.get("rejoin") is not True:
+            raise MessageError(n, "rejoin", "not true")
+        return cls(_sysid(n, "sysid", msg.get("sysid")), _int(n, "pid", msg.get("pid"), 1))
+
+
+def decode_ready_plane(data: bytes) -> Ready | RejoinRequest:
+    """What came on ``sim/ready``: a rejoin request (``rejoin`` true) or a ready."""
+    msg = _object(Ready.NAME, _load(Ready.NAME, data))
+    if msg.get("rejoin") is True:
+        return RejoinRequest.from_json(msg)
+    return Ready.from_json(msg)
+
+
+# --- ground -> monitors: sim/status ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Status:
+    """The ground's status snapshot for monitors (its keys: :mod:`ground.supervisor`'s module doc).
+
+    The flight's header is typed; ``snapshot`` is the whole JSON object, every vehicle row in it an object
+    with an integer ``sysid``, for the monitor's ``format_*`` functions and ``monitor --json``.
+    """
+
+    t_s: float
+    real_time_factor: float
+    duration_s: float
+    ended: bool
+    vehicles: tuple[Mapping[str, Any], ...]
+    snapshot: Mapping[str, Any]
+
+    NAME: ClassVar[str] = "status"
+
+    @classmethod
+    def of(cls, snapshot: Mapping[str, Any]) -> Status:
+        """The status of a snapshot built by the supervisor (checked as a decoder would)."""
+        return cls.from_json(dict(snapshot))
+
+    def encode(self) -> bytes:
+        return _dumps(self.snapshot)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Status:
+        return cls.from_json(_load(cls.NAME, data))
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Status:
+        n = cls.NAME
+        msg = _object(n, obj)
+        rows = _list(n, "vehicles", msg.get("vehicles"))
+        vehicles = tuple(_object(n, v, f"vehicles[{i}]") for i, v in enumerate(rows))
+        for i, v in enumerate(vehicles):
+            _sysid(n, f"vehicles[{i}].sysid", v.get("sysid"))
+        return cls(_number(n, "t_s", msg.get("t_s")), _number(n, "real_time_factor", msg.get("real_time_factor")),
+                   _number(n, "duration_s", msg.get("duration_s")), _bool(n, "ended", msg.get("ended")),
+                   vehicles, msg)
