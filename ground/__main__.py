@@ -1,14 +1,18 @@
-"""``python -m ground --scenario S --out DIR [--clock lockstep|realtime] [--transport zenoh|udp] [...]``."""
+"""``python -m ground --scenario S --out DIR [--clock lockstep|realtime] [--transport zenoh|udp] [...]``.
+
+It parses the arguments, flies the ground (:func:`ground.process.main`) and leaves through
+:func:`sitl_formation.tuning.exit_now`; it imports nothing of the vehicles.
+"""
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from sitl_formation.procs import add_common_args, overrides_from_args, setup_from_args
 from sitl_formation.scenario import scenario_text
+from sitl_formation.tuning import exit_now
 
 from .process import GroundConfig, main
 
@@ -46,12 +50,6 @@ def entry(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    rc = entry()
-    # Everything is written and closed by now (tlog fsynced, events, run folder, the bus); what is left is
-    # the interpreter's teardown of numba, matplotlib and zenoh, ~0.25 s the launcher would wait for.
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a reader gone (procs.emit sends stdout to /dev/null then): nothing to keep
-            pass
-    os._exit(rc)
+    # Everything is written and closed by then (tlog fsynced, events, run folder, the bus); what is left is
+    # the interpreter's teardown of numba, matplotlib and zenoh, which the launcher would wait for.
+    exit_now(entry())

@@ -48,7 +48,7 @@ def _vehicle_modules() -> dict[str, bool]:
 
 
 def test_vehicle_process_imports_nothing_it_never_uses() -> None:
-    from vehicles.__main__ import KEEP_OUT, NUMBA_CONFIG_FILE
+    from sitl_formation.tuning import KEEP_OUT, NUMBA_CONFIG_FILE
 
     assert not (ROOT / NUMBA_CONFIG_FILE).exists()  # else yaml is (rightly) imported
     modules = _vehicle_modules()
@@ -59,14 +59,15 @@ def test_vehicle_process_imports_nothing_it_never_uses() -> None:
     loaded = {name for name, real in modules.items() if real}
     never = [name for name in loaded if any(name == n or name.startswith(n + ".") for n in NEVER)]
     assert never == []
-    # kept out by vehicles.__main__ (numba probed for them and found nothing), not merely not yet imported
+    # kept out by vehicles.__main__ with sitl_formation.tuning.keep_out (numba probed for them and found
+    # nothing), not merely not yet imported
     for name in (*KEEP_OUT, "yaml"):
         assert modules.get(name) is False, name
         assert not [m for m in loaded if m.startswith(name + ".")], name
 
 
 def test_yaml_is_kept_out_only_without_a_numba_config_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from vehicles.__main__ import KEEP_OUT, NUMBA_CONFIG_FILE, vehicle_keep_out
+    from sitl_formation.tuning import KEEP_OUT, NUMBA_CONFIG_FILE, vehicle_keep_out
 
     monkeypatch.chdir(tmp_path)
     assert vehicle_keep_out() == (*KEEP_OUT, "yaml")
@@ -76,7 +77,7 @@ def test_yaml_is_kept_out_only_without_a_numba_config_file(tmp_path: Path, monke
 
 def test_keep_out_leaves_an_imported_module_alone() -> None:
     code = (
-        "import sys, json; import vehicles.__main__ as m; m.keep_out(('json', 'not_a_module_xyz'));"
+        "import sys, json; import sitl_formation.tuning as m; m.keep_out(('json', 'not_a_module_xyz'));"
         "assert sys.modules['json'] is json and sys.modules['not_a_module_xyz'] is None;"
         "\ntry:\n import not_a_module_xyz\nexcept ImportError: pass\nelse: raise AssertionError"
     )
@@ -92,7 +93,7 @@ def test_release_llvm_pages_leaves_llvm_working() -> None:
 import re
 def rss():
     return int(re.search(r"VmRSS:\\s+(\\d+)", open("/proc/self/status").read()).group(1)) / 1024
-import vehicles.__main__ as m
+import sitl_formation.tuning as m
 import llvmlite.binding
 before = rss()
 released = m.release_llvm_pages()
