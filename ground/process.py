@@ -21,7 +21,6 @@ carries 2N messages a tick instead of N².
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import queue
@@ -29,6 +28,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -56,11 +56,13 @@ from sitl_formation.messages.sim import (
     as_state,
     decode_ready_plane,
 )
-from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
+from sitl_formation.procs import BusSpec, emit, ready_line
+from sitl_formation.procs import open_bus as _open_spec_bus
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.record import FlightRecord, LinkEvent
 from sitl_formation.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
+from sitl_formation.tuning import freeze_heap
 
 from .gcs import GcsBridge
 from .supervisor import Supervisor
@@ -106,9 +108,21 @@ class _Shared:
             self.wake = None
 
 
+BusOpener = Callable[[int, tuple[str, ...]], Bus]
+"""Opens a bus for ``(sysid, planes)``: the configured transport's, or an in-memory one in tests."""
+
+
 class GroundProcess:
-    def __init__(self, cfg: GroundConfig) -> None:
+    """The ground's host: the sim-plane handlers (:meth:`on_ready`, :meth:`on_done`, :meth:`on_ctl`,
+    :meth:`on_tlm`), the flight loop (:meth:`fly`) and the run folder (:meth:`write_outputs`). ``open_bus``
+    and ``now`` (monotonic seconds) are the transport and the wall clock it uses: in tests, an in-memory bus
+    and a clock of theirs."""
+
+    def __init__(self, cfg: GroundConfig, open_bus: BusOpener | None = None,
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg
+        self.open_bus: BusOpener = open_bus or (lambda sysid, planes: _open_spec_bus(cfg.bus, sysid, planes=planes))
+        self.now = now
         sc = cfg.scenario
         self.sc = sc
         self.ids = [v.sysid for v in sc.vehicles]
@@ -135,7 +149,7 @@ class GroundProcess:
         self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
-        self.wall0 = time.monotonic()  # the flight's start, reset when it starts
+        self.wall0 = self.now()  # the flight's start, reset when it starts
         self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
         self.lockstep_timeouts = 0
         self.bad_ticks: dict[str, int] = {}  # sim/tick messages each vehicle refused (its last done)
@@ -143,6 +157,10 @@ class GroundProcess:
         self.start_k = 0  # the first tick it issues
         self.rejoined: set[int] = set()  # pids of vehicles that rejoined the flight
         self.out_path = str(cfg.out.resolve())  # the run folder, in status snapshots (monitors name the run)
+        self.issued: dict[int, Tick] = {}  # the ticks issued and not yet finished by every live vehicle
+        self.clock_obj: LockstepClock | RealTimeClock | None = None  # the flight's clock, once it flies
+        self.wall_s = 0.0  # the flight's wall time, once flown
+        self.last_t_ms = 0  # the sim time it flew to
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -213,7 +231,7 @@ class GroundProcess:
             rejected: dict[tuple[str, int | None], int] = {key: n for key, n in self.tlm_decoder.rejected.items()}
             if self.gcs is not None:
                 self.gcs.on_telemetry(items)
-        self.sup.on_telemetry(items, time.monotonic())
+        self.sup.on_telemetry(items, self.now())
         self.sup.on_rejected(rejected)
 
     def _log_positions(self, items: list[Any]) -> int | None:
@@ -278,10 +296,10 @@ class GroundProcess:
 
     # --- the flight ---------------------------------------------------------------------------------
     def _wait_ready(self) -> bool:
-        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        deadline = self.now() + self.cfg.ready_timeout_s
         with self.sh.lock:
             while set(self.ids) - self.sh.ready:
-                left = deadline - time.monotonic()
+                left = deadline - self.now()
                 if left <= 0 or self.stop.is_set():
                     missing = sorted(set(self.ids) - self.sh.ready)
                     print(f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}",
@@ -292,10 +310,10 @@ class GroundProcess:
 
     def _wait_flying(self) -> bool:
         """Attach: wait for the vehicles' tick-done messages, then take the flight from the next tick on."""
-        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        deadline = self.now() + self.cfg.ready_timeout_s
         with self.sh.lock:
             while not self.sh.done:
-                left = deadline - time.monotonic()
+                left = deadline - self.now()
                 if left <= 0 or self.stop.is_set():
                     print(f"ground: --attach: no vehicle flying after {self.cfg.ready_timeout_s:.0f} s",
                           file=sys.stderr, flush=True)
@@ -307,7 +325,7 @@ class GroundProcess:
         self.sup.since_ms = self.first_k * self.tick_ms
         return True
 
-    def _drain_ctl(self, t_ms: int) -> list[LinkCommand]:
+    def drain_ctl(self, t_ms: int) -> list[LinkCommand]:
         out: list[LinkCommand] = []
         while True:
             try:
@@ -345,19 +363,19 @@ class GroundProcess:
         """
         if j < 0:
             return
-        deadline = time.monotonic() + self.cfg.lost_after_s
-        last_send = time.monotonic()
+        deadline = self.now() + self.cfg.lost_after_s
+        last_send = self.now()
         while not self.stop.is_set():
             with self.sh.lock:
                 for s in list(clock.live):
                     if j in self.sh.done.get(s, {}):
                         clock.finished(s, j)
                 missing = {s for s in clock.live if j not in self.sh.done.get(s, {})}
-                if missing and time.monotonic() < deadline:  # the count is of every sender: lost ones too
-                    self.sh.wait((j, len(clock.live)), min(deadline - time.monotonic(), 0.25))
+                if missing and self.now() < deadline:  # the count is of every sender: lost ones too
+                    self.sh.wait((j, len(clock.live)), min(deadline - self.now(), 0.25))
             if not missing:
                 return
-            now = time.monotonic()
+            now = self.now()
             if now >= deadline:
                 for s in sorted(missing):
                     self.lost.add(s)
@@ -382,12 +400,12 @@ class GroundProcess:
         sc = self.sc
         lockstep = self.cfg.clock == "lockstep"
         clock: LockstepClock | RealTimeClock
-        clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, time.monotonic)
-        self.issued: dict[int, Tick] = {}
+        clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, self.now)
+        self.issued = {}
         for f in sc.faults:
             self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
                 k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
-        wall0 = self.wall0 = time.monotonic()
+        wall0 = self.wall0 = self.now()
         last_print = wall0
         for k in range(self.start_k, self.n + 1):
             # wait until tick k may go out (lockstep: every live vehicle finished k - 1, also after the last tick)
@@ -409,27 +427,27 @@ class GroundProcess:
                 break
             t_ms = k * self.tick_ms
             self.issued_ms = t_ms
-            for e in self.sup.advance(t_ms, time.monotonic()):
+            for e in self.sup.advance(t_ms, self.now()):
                 self.event(e.pop("event"), **e)
             live = [s for s in self.ids if s not in self.lost]
-            tick = Tick(k, t_ms, tuple(live), tuple(self._drain_ctl(t_ms)), tuple(self._truth(k, live)))
+            tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)))
             self.issued[k] = tick
             assert self.bus is not None
             self.bus.publish("sim/tick", tick.encode())
             clock.issue()
-            now = time.monotonic()
+            now = self.now()
             if now - self.last_status >= 0.25:
                 self._publish_status(t_ms, clock)
             if now - last_print >= 0.5:
                 rtf = ((k - self.start_k) * sc.ts_s) / max(now - wall0, 1e-9)
                 emit(progress_line(k, self.n, k * sc.ts_s, rtf, sc.duration_s))
                 last_print = now
-        self.wall_s = time.monotonic() - wall0
+        self.wall_s = self.now() - wall0
         self.clock_obj = clock
         self.last_t_ms = min(k, self.n) * self.tick_ms
         return 0 if not self.stop.is_set() else 1
 
-    def _truth(self, k: int, live: list[int]) -> list[TruthRow]:
+    def truth_rows(self, k: int, live: list[int]) -> list[TruthRow]:
         """The true states the radars see in tick ``k``: ``[sysid, V, psi, x, y, published]`` per live vehicle,
         from its tick-done message of tick ``k - 1`` (lockstep; real time: its latest), ``published`` saying
         whether it sent v2v in that tick; at the flight's first tick, the scenario's initial states. A vehicle
@@ -447,7 +465,7 @@ class GroundProcess:
 
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors."""
-        now = time.monotonic()
+        now = self.now()
         snap = self.sup.snapshot(t_ms, (t_ms / 1000.0) / max(now - self.wall0, 1e-9), now, ended=ended,
                                  overruns=clock.overruns)
         snap["run_id"] = self.cfg.bus.run_id
@@ -478,17 +496,21 @@ class GroundProcess:
         return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
                                self.runtime_events, v2v, self.wall_s, first_k=self.first_k)
 
+    def connect(self) -> Bus:
+        """Open the ground's bus, its handlers on the planes they read."""
+        self.bus = self.open_bus(GROUND_SYSID, ("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
+        self.bus.subscribe("sim/ready", self.on_ready)
+        self.bus.subscribe("sim/done", self.on_done)
+        self.bus.subscribe("tlm", self.on_tlm)
+        self.bus.subscribe("sim/ctl", self.on_ctl)
+        return self.bus
+
     def run(self) -> int:
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
         self.tlog = TlogWriter(cfg.out / tlog_name(cfg.out) if cfg.attach else cfg.out / "flight.tlog")
         self.events_f = open(cfg.out / "events.jsonl", "a")
-        self.bus = open_bus(cfg.bus, GROUND_SYSID,
-                            planes=("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
-        self.bus.subscribe("sim/ready", self.on_ready)
-        self.bus.subscribe("sim/done", self.on_done)
-        self.bus.subscribe("tlm", self.on_tlm)
-        self.bus.subscribe("sim/ctl", self.on_ctl)
+        self.bus = self.connect()
         if self.gcs is not None:
             self.gcs.start()
         emit(ready_line("ground", GROUND_SYSID))
@@ -508,11 +530,13 @@ class GroundProcess:
                            vehicles=self.ids, pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
                            tlog_stamps="sim" if self.sim_stamps else "wall", tlog_epoch_us=self.epoch_us,
                            scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
-            gc.freeze()  # the start-up's objects: never scanned again by the collections of the flight
+            freeze_heap()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
             rc = self.fly()
+            clock = self.clock_obj
+            assert clock is not None
             for _ in range(3):
-                self._publish_status(self.last_t_ms, self.clock_obj, ended=True)
+                self._publish_status(self.last_t_ms, clock, ended=True)
                 self.bus.publish("sim/tick", Stop().encode())
             self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0,
                        lost=sorted(self.lost_for_good()))
@@ -536,6 +560,7 @@ class GroundProcess:
         record = self.record()
         summary = summarize(record)
         clock = self.clock_obj
+        assert clock is not None
         summary["clock"] = self.cfg.clock
         summary["transport"] = self.cfg.bus.transport
         summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n - self.first_k
@@ -595,7 +620,7 @@ def _preload_reporting() -> None:
 
     import sitl_formation.report  # noqa: F401
 
-    gc.freeze()  # modules for good: a collection in the flight need not scan them (one was ~35 ms, every vehicle waiting)
+    freeze_heap()  # modules for good: a collection in the flight need not scan them (every vehicle waits on one)
 
 
 MAX_LATENCY_S = 1e6

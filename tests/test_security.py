@@ -1026,7 +1026,7 @@ def test_link_commands_that_would_kill_the_ground_or_the_vehicles_are_refused(sh
     assert g.sh.bad == len(bad) and g.sh.ctl.empty()
     g.on_ctl(b'{"id": "ok", "action": "degrade", "from": 2, "to": 3, "loss": 0.5, "latency_s": 0.2}')
     assert g.sh.ctl.qsize() == 1
-    assert [x.latency_s for x in g._drain_ctl(0)] == [0.2]
+    assert [x.latency_s for x in g.drain_ctl(0)] == [0.2]
 
 
 def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_counted(short_paper, tmp_path):

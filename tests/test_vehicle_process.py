@@ -36,12 +36,12 @@ def test_the_tick_brings_the_live_peers_true_states_and_whether_they_sent(scenar
     v = vehicle(scenario, lockstep=True)
     x1, x3 = [float(x) for x in initial_state(scenario, 1)], [float(x) for x in initial_state(scenario, 3)]
     tick(v, 0, truth=[[1, *x1, False], [2, 1.0, 2.0, 3.0, 4.0, False], [3, *x3, False]])
-    got = v._next_tick(0, 1.0)
+    got = v.next_tick(0, 1.0)
     assert got is not None and v.bad_ticks == 0
     t, truth, published = got
     assert t.k == 0 and truth == {1: x1, 3: x3} and published == {1: False, 3: False}  # not its own row
     tick(v, 5, truth=[[1, 25.0, 0.0, 0.0, 10.0, True], [3, 25.0, 0.0, 0.0, 30.0, False]])
-    t, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
+    t, truth, published = v.next_tick(5, 0.05)  # type: ignore[misc]
     assert t.k == 5 and truth == {1: [25.0, 0.0, 0.0, 10.0], 3: [25.0, 0.0, 0.0, 30.0]}
     assert published == {1: True, 3: False}
 
@@ -50,9 +50,9 @@ def test_lockstep_waits_for_exactly_its_tick(scenario):
     v = vehicle(scenario, lockstep=True)
     tick(v, 4)
     tick(v, 6)
-    assert v._next_tick(5, 0.05) is None  # neither an earlier nor a later tick will do
+    assert v.next_tick(5, 0.05) is None  # neither an earlier nor a later tick will do
     result: list[Any] = []
-    waiter = threading.Thread(target=lambda: result.append(v._next_tick(5, 5.0)))
+    waiter = threading.Thread(target=lambda: result.append(v.next_tick(5, 5.0)))
     waiter.start()
     time.sleep(0.05)
     assert not result
@@ -65,14 +65,14 @@ def test_a_reissued_tick_without_a_lost_peer_replaces_the_first(scenario):
     v = vehicle(scenario, lockstep=True)
     tick(v, 7)
     tick(v, 7, live=[1, 2], truth=[[1, 25.0, 0.0, 0.0, 1.0, True], [3, 25.0, 0.0, 0.0, 3.0, True]])  # gave up on 3
-    t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
+    t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.live == (1, 2) and set(truth) == {1} and published == {1: True}  # a row of a vehicle not live: unseen
 
 
 def test_lockstep_wait_ends_on_stop(scenario):
     v = vehicle(scenario, lockstep=True)
     v.on_tick(b'{"k": -1, "stop": true}')
-    assert v._next_tick(3, 5.0) is None and v.inbox.stop
+    assert v.next_tick(3, 5.0) is None and v.inbox.stop
 
 
 def test_real_time_takes_the_next_tick_and_waits_for_no_report(scenario):
@@ -80,9 +80,9 @@ def test_real_time_takes_the_next_tick_and_waits_for_no_report(scenario):
     tick(v, 3)  # a tick from the past (a replay): never flown again
     tick(v, 9)
     tick(v, 8, live=[1, 2, 3], truth=[[1, 25.0, 0.0, 0.0, 11.0, True]])  # 3 not heard yet by this ground
-    t, truth, published = v._next_tick(7, 0.05)  # type: ignore[misc]
+    t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
-    v._forget_before(8)
+    v.forget_before(8)
     assert list(v.inbox.ticks) == [9]
 
 
@@ -90,7 +90,7 @@ def test_lockstep_forgets_the_ticks_flown(scenario):
     v = vehicle(scenario, lockstep=True)
     for k in (4, 5, 6):
         tick(v, k)
-    v._forget_before(5)
+    v.forget_before(5)
     assert sorted(v.inbox.ticks) == [6]
 
 
@@ -113,11 +113,11 @@ def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario)
     from vehicles.process import SELF_PACE_GRACE_S
 
     v = vehicle(scenario, lockstep=False)
-    assert v._next_tick(0, 0.05) is None  # before the flight starts, only the ground starts it
+    assert v.next_tick(0, 0.05) is None  # before the flight starts, only the ground starts it
     v.t0 = time.monotonic() - 5 * v.ts  # tick 5 is due now
     v.live = [1, 2]
     t0 = time.monotonic()
-    got = v._next_tick(5, 2.0)
+    got = v.next_tick(5, 2.0)
     assert got is not None and time.monotonic() - t0 >= SELF_PACE_GRACE_S * 0.9
     tick_, truth, _ = got
     assert tick_ == Tick(5, 500, (1, 2), faults=(), truth=()) and truth == {}  # no simulator
@@ -128,11 +128,11 @@ def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(
     v = vehicle(scenario, lockstep=False)
     fault = {"action": "kill", "from": None, "to": None}
     v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
-    v._forget_before(4)  # tick 4 was flown on the own clock first
+    v.forget_before(4)  # tick 4 was flown on the own clock first
     assert v.late_faults == [LinkCommand("kill")] and not v.inbox.ticks
     lock = vehicle(scenario, lockstep=True)  # in lockstep an old tick is a repeat of one flown: nothing carried
     lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
-    lock._forget_before(4)
+    lock.forget_before(4)
     assert lock.late_faults == []
 
 
@@ -173,14 +173,14 @@ def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
     v.bus, v.v2v = _Recorder(), _Recorder()  # type: ignore[assignment]
     v.v2v_in = heard = QueueInlet()
     ready = b'{"sysid": 2}'
-    last_ready, last_beat = v._before_the_flight(ready, 0.0, 0.0)
+    last_ready, last_beat = v.before_the_flight(ready, 0.0, 0.0)
     assert not v.bus.sent and [p for p, _ in v.v2v.sent] == ["v2v"]  # type: ignore[attr-defined]  # a beat
     heard.put(Encoder(1, 1, None).heartbeat(0))
     heard.put(Encoder(9, 1, None).heartbeat(0))  # no such peer
-    v._before_the_flight(ready, last_ready, 0.0)
+    v.before_the_flight(ready, last_ready, 0.0)
     assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
     heard.put(Encoder(3, 1, None).heartbeat(0))
-    v._before_the_flight(ready, last_ready, 0.0)
+    v.before_the_flight(ready, last_ready, 0.0)
     assert ("sim/ready", ready) in v.bus.sent  # type: ignore[attr-defined]
     assert "READY" in capsys.readouterr().out
 
@@ -198,19 +198,19 @@ def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, t
 
     g = GroundProcess(GroundConfig(scenario, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path, clock=clock))
     x0 = {s: [float(x) for x in initial_state(scenario, s)] for s in SYSIDS}
-    assert [r.to_json() for r in g._truth(0, SYSIDS)] == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
-    assert g._truth(1, SYSIDS) == []  # nobody's tick 0 is in (real time: a ground attached, not heard them yet)
+    assert [r.to_json() for r in g.truth_rows(0, SYSIDS)] == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
+    assert g.truth_rows(1, SYSIDS) == []  # nobody's tick 0 is in (real time: a ground attached, not heard them yet)
     for s in SYSIDS:
         g.on_done(_done_msg(s, 4, float(s), published=s != 3))
     g.on_done(_done_msg(1, 5, 50.0))  # real time: 1's latest; lockstep: not the tick before tick 5
     assert g.sh.bad == 0
-    rows = [r.to_json() for r in g._truth(5, [1, 3])]  # 2 given up on: not relayed
+    rows = [r.to_json() for r in g.truth_rows(5, [1, 3])]  # 2 given up on: not relayed
     if clock == "lockstep":
         assert rows == [[1, 25.0, 0.0, 1.0, 1.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
     else:
         assert rows == [[1, 25.0, 0.0, 1.0, 50.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
     v = vehicle(scenario, lockstep=clock == "lockstep")
     v.on_tick(json.dumps({"k": 5, "t_ms": 500, "live": [1, 2, 3], "faults": [], "truth": rows}).encode())
-    _, truth, published = v._next_tick(5, 0.05)  # type: ignore[misc]
+    _, truth, published = v.next_tick(5, 0.05)  # type: ignore[misc]
     assert truth == {1: rows[0][1:5], 3: rows[1][1:5]}
     assert published == ({1: True, 3: False} if clock == "lockstep" else {1: False, 3: False})

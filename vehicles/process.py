@@ -43,7 +43,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, cast
 
@@ -68,7 +68,8 @@ from sitl_formation.messages.sim import (
 )
 from sitl_formation.messages.types import MODE_CODES
 from sitl_formation.model import IX, IY, plant_step
-from sitl_formation.procs import BusSpec, emit, open_bus, ready_line
+from sitl_formation.procs import BusSpec, emit, ready_line
+from sitl_formation.procs import open_bus as _open_spec_bus
 from sitl_formation.scenario import Scenario
 from sitl_formation.simulate import VehicleSim
 from sitl_formation.transport import RadioModel
@@ -110,9 +111,20 @@ class _Inbox:
     rejoin: tuple[int, list[float]] | None = None  # the ground's answer to a rejoin: (last tick done, x after it)
 
 
+BusOpener = Callable[[int, tuple[str, ...], tuple[str, ...]], Bus]
+"""Opens a bus for ``(sysid, planes, inlets)``: the configured transport's, or an in-memory one in tests."""
+
+
 class VehicleProcess:
-    def __init__(self, cfg: VehicleConfig) -> None:
+    """One vehicle's host: the sim-plane handler (:meth:`on_tick`), the tick gate (:meth:`next_tick`), one
+    tick (:meth:`step`) and the loop around them (:meth:`run`). ``open_bus`` and ``now`` (monotonic
+    seconds) are the transport and the wall clock it uses: in tests, an in-memory bus and a clock of theirs."""
+
+    def __init__(self, cfg: VehicleConfig, open_bus: BusOpener | None = None,
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg
+        self.open_bus: BusOpener = open_bus or (lambda sysid, planes, inlets: _open_bus(cfg.bus, sysid, planes, inlets))
+        self.now = now
         sc = cfg.scenario
         self.sysid = cfg.sysid
         self.ts = sc.ts_s
@@ -197,7 +209,7 @@ class VehicleProcess:
     # --- v2v plane ------------------------------------------------------------------------
     def open_v2v(self) -> None:
         if self.v2v is None:
-            self.v2v = open_bus(self.cfg.bus, self.sysid, planes=("v2v",), inlets=("v2v",))
+            self.v2v = self.open_bus(self.sysid, ("v2v",), ("v2v",))
             self.v2v_in = self.v2v.inlet("v2v")
 
     def close_v2v(self) -> None:
@@ -217,9 +229,9 @@ class VehicleProcess:
         self._take_v2v()
         if k > 0 and self.v2v is not None and self.lockstep:
             want = [p for p, sent in published.items() if sent]
-            deadline = time.monotonic() + self.cfg.lockstep_wait_s
+            deadline = self.now() + self.cfg.lockstep_wait_s
             while not all((p, t_prev) in self.seen for p in want) and not (self.stop.is_set() or self.inbox.stop):
-                left = deadline - time.monotonic()
+                left = deadline - self.now()
                 if left <= 0:  # the flight goes on, but it is no longer simulate's flight: say so
                     self.lockstep_timeouts += 1
                     break
@@ -261,7 +273,7 @@ class VehicleProcess:
                 self.bad_ticks += 1
                 print(f"vehicle {self.sysid}: link command {cmd!r} ignored: {e}", file=sys.stderr, flush=True)
 
-    def _next_tick(self, k: int, wait_s: float) -> tuple[Tick, dict[int, list[float]], dict[int, bool]] | None:
+    def next_tick(self, k: int, wait_s: float) -> tuple[Tick, dict[int, list[float]], dict[int, bool]] | None:
         """Tick ``k``'s inputs once here: the tick, each live peer's true state at ``t_k`` and (lockstep)
         whether it sent v2v at ``k - 1``, both relayed by the tick. None after ``wait_s`` without a tick, or
         when the flight stops.
@@ -270,27 +282,27 @@ class VehicleProcess:
         that is silent past the tick's time (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle
         flies tick ``k`` on its own clock with the last live set and no truth, and a new ground can attach later.
         """
-        deadline = time.monotonic() + wait_s
+        deadline = self.now() + wait_s
         box = self.inbox
         with box.lock:
             while not (box.stop or self.stop.is_set()):
                 ahead = [j for j in box.ticks if j >= k]
                 tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
-                if tick is None and due is not None and time.monotonic() >= due:
+                if tick is None and due is not None and self.now() >= due:
                     tick = Tick(k, k * self.tick_ms, tuple(self.live))
                     self.self_paced += 1
                 if tick is not None:
                     live = set(tick.live)
                     rows = [r for r in tick.truth if r.sysid in live and r.sysid != self.sysid]
                     return tick, {r.sysid: list(r.x) for r in rows}, {r.sysid: self.lockstep and r.published for r in rows}
-                now = time.monotonic()
+                now = self.now()
                 if now >= deadline and (due is None or now < due):
                     return None
                 box.lock.wait(max((deadline if due is None else min(deadline, due)) - now, 0.0))
         return None
 
-    def _forget_before(self, k: int) -> None:
+    def forget_before(self, k: int) -> None:
         """Drop ticks up to ``k``.
 
         In real time a ground tick older than ``k`` was never flown (it came after the vehicle flew that tick
@@ -337,7 +349,7 @@ class VehicleProcess:
                        v2v=V2VCounts(**self.v2v_counts), lockstep_timeouts=self.lockstep_timeouts,
                        bad_ticks=self.bad_ticks, self_paced=self.self_paced)
 
-    def _before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
+    def before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
         """Until the first tick: beat on v2v, and tell the ground we are ready once every peer's beat reached us.
 
         Then, when the ground has every vehicle's ready, every v2v link is up in both directions, and no
@@ -346,7 +358,7 @@ class VehicleProcess:
         was forming is sent again. Beats go around the radio model, which only ever sees reports. (On the
         sim plane a vehicle hears only the ground, whose ticks are sent again until they are answered.)
         """
-        now = time.monotonic()
+        now = self.now()
         if now - last_beat >= 0.1 and self.v2v is not None:
             self.v2v.publish("v2v", self.encoder.heartbeat(0))
             last_beat = now
@@ -370,10 +382,10 @@ class VehicleProcess:
         """
         assert self.bus is not None
         ask = RejoinRequest(self.sysid, os.getpid()).encode()
-        deadline = time.monotonic() + timeout_s
+        deadline = self.now() + timeout_s
         with self.inbox.lock:
             while self.inbox.rejoin is None or not self.inbox.ticks:
-                if time.monotonic() > deadline or self.stop.is_set() or self.inbox.stop:
+                if self.now() > deadline or self.stop.is_set() or self.inbox.stop:
                     return None
                 self.inbox.lock.release()
                 try:
@@ -394,16 +406,21 @@ class VehicleProcess:
             self.bus.publish("sim/done", self._counted(done).encode())
             x_arr = x_next
         self.sim.x = x_arr
-        self.t0 = time.monotonic() - k_now * self.ts
+        self.t0 = self.now() - k_now * self.ts
         return k_now
+
+    def connect(self) -> None:
+        """Open the sim and telemetry planes (ticks go to :meth:`on_tick`) and the v2v plane."""
+        self.bus = self.open_bus(self.sysid, ("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"), ())
+        self.bus.subscribe("sim/tick", self.on_tick)
+        self.open_v2v()
 
     def run(self) -> int:
         from sitl_formation.control import warmup
 
         warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
-        self.bus = open_bus(self.cfg.bus, self.sysid, planes=("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"))
-        self.bus.subscribe("sim/tick", self.on_tick)
-        self.open_v2v()
+        self.connect()
+        assert self.bus is not None
         ready = Ready(self.sysid, os.getpid()).encode()
         last_ready = last_beat = 0.0
         started = False
@@ -417,20 +434,20 @@ class VehicleProcess:
                     return 3
                 started, k = True, first
             while not self.stop.is_set() and k < self.cfg.scenario.n_steps:
-                got = self._next_tick(k, 0.05 if not started else 0.2)
+                got = self.next_tick(k, 0.05 if not started else 0.2)
                 if got is None:
                     if self.inbox.stop:
                         break
                     if not started:
-                        last_ready, last_beat = self._before_the_flight(ready, last_ready, last_beat)
+                        last_ready, last_beat = self.before_the_flight(ready, last_ready, last_beat)
                     continue
                 started = True
                 tick, truth, published = got
                 k = tick.k
                 if self.t0 is None:
-                    self.t0 = time.monotonic() - k * self.ts
+                    self.t0 = self.now() - k * self.ts
                 self.live = list(tick.live)
-                self._forget_before(k)
+                self.forget_before(k)
                 if self.late_faults:
                     tick = replace(tick, faults=(*self.late_faults, *tick.faults))
                     self.late_faults = []
@@ -439,14 +456,18 @@ class VehicleProcess:
                     self.bus.publish("sim/done", done.encode())
                     self.bus.publish("tlm", self.tlm_frames)
                 k += 1
-            end = time.monotonic() + (float("inf") if self.lockstep else END_WAIT_S)
+            end = self.now() + (float("inf") if self.lockstep else END_WAIT_S)
             with self.inbox.lock:  # the last tick is flown: stay until the ground says the flight is over
-                while not (self.inbox.stop or self.stop.is_set()) and time.monotonic() < end:
+                while not (self.inbox.stop or self.stop.is_set()) and self.now() < end:
                     self.inbox.lock.wait(0.2)
         finally:
             self.close_v2v()
             self.bus.close()
         return 0
+
+
+def _open_bus(spec: BusSpec, sysid: int, planes: tuple[str, ...], inlets: tuple[str, ...]) -> Bus:
+    return _open_spec_bus(spec, sysid, planes=planes, inlets=inlets)
 
 
 def main(cfg: VehicleConfig) -> int:

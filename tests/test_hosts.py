@@ -1,0 +1,144 @@
+"""The process hosts over the in-memory bus, with a clock of the test's: what goes in on one plane, comes out
+on another, through the hosts' public handlers and typed messages (no network, no private attribute)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ground.process import GroundConfig, GroundProcess
+from sitl_formation.messages.sim import (
+    LinkCommand,
+    Ready,
+    Tick,
+    TickDone,
+    TruthRow,
+    V2VCounts,
+    as_state,
+    decode_tick_plane,
+)
+from sitl_formation.procs import BusSpec
+from sitl_formation.scenario import initial_state, load_scenario
+from sitl_formation.transport.bus import Bus
+from sitl_formation.transport.local_bus import LocalNetwork
+from vehicles.process import VehicleConfig, VehicleProcess
+
+SYSIDS = [1, 2, 3]
+SPEC = BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000)  # never opened: the hosts get in-memory buses
+
+
+class StepClock:
+    """A monotonic clock that moves only when told."""
+
+    def __init__(self, t_s: float = 100.0) -> None:
+        self.t_s = t_s
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+class Inbox:
+    """What a bus heard on one plane."""
+
+    def __init__(self, bus: Bus, plane: str) -> None:
+        self.got: list[bytes] = []
+        bus.subscribe(plane, self.got.append)
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Any:
+    return load_scenario("paper", overrides={"duration_s": 10.0})
+
+
+@pytest.fixture
+def net() -> LocalNetwork:
+    return LocalNetwork()
+
+
+def _done(sysid: int, k: int, y: float) -> TickDone:
+    return TickDone(sysid=sysid, k=k, x=(25.0, 0.0, 0.0, y), x_next=(25.0, 0.0, 2.5, y), x_est=(25.0, 0.0, 0.0, y),
+                    u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=1e-3, iterations=3,
+                    mode=None if sysid == 1 else "comm", published=sysid != 3, delivered=2, v2v=V2VCounts(2, 2, 0))
+
+
+def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario, net, tmp_path: Path) -> None:
+    g = GroundProcess(GroundConfig(scenario, SPEC, tmp_path), open_bus=lambda sysid, planes: net.bus(sysid),
+                      now=StepClock())
+    g.connect()
+    vehicle, cli = net.bus(2), net.bus(254)
+    vehicle.publish("sim/ready", Ready(2, 1000).encode())
+    vehicle.publish("sim/ready", Ready(2, 2000).encode())  # a second process on sysid 2
+    assert g.sup.summary()["duplicate_sysids"] == {"2": [1000, 2000]}
+    for s in SYSIDS:
+        vehicle.publish("sim/done", _done(s, 0, float(s)).encode())
+    vehicle.publish("sim/done", b'{"sysid": 2, "k": 1}')  # malformed: counted, nothing else
+    vehicle.publish("sim/done", _done(9, 0, 0.0).encode())  # no such vehicle in this flight
+    assert g.sh.bad == 2
+    assert g.truth_rows(1, SYSIDS) == [TruthRow(s, (25.0, 0.0, 2.5, float(s)), s != 3) for s in SYSIDS]
+    g.wall_s = 1.0
+    record = g.record()
+    assert sorted(record.vehicles) == SYSIDS and record.t_s.tolist() == [0.0]
+    assert record.v2v == {"sent": 6, "delivered": 6, "dropped": 0}
+    kill = LinkCommand("kill", "c1", 1, 2)
+    cli.publish("sim/ctl", kill.encode())
+    cli.publish("sim/ctl", kill.encode())  # a repeat: the sender had not seen its acknowledgement yet
+    cli.publish("sim/ctl", b'{"action": "degrade", "latency_s": 1e300}')  # beyond any latency: refused
+    assert g.drain_ctl(500) == [kill] and g.sh.bad == 3
+
+
+def test_a_vehicle_flies_a_tick_from_the_bus_and_answers_on_it(scenario, net) -> None:
+    clock = StepClock()
+    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=5.0),
+                       open_bus=lambda sysid, planes, inlets: net.bus(sysid), now=clock)
+    v.connect()
+    ground = net.bus(255)
+    done_in = Inbox(ground, "sim/done")
+    x = {s: as_state(initial_state(scenario, s)) for s in SYSIDS}
+    tick = Tick(0, 0, tuple(SYSIDS), (), tuple(TruthRow(s, x[s], False) for s in SYSIDS))
+    ground.publish("sim/tick", tick.encode())
+    ground.publish("sim/tick", b'{"k": 0, "live": [1, 2, 3], "truth": [[7, 1, 2, 3, 4, true]]}')  # no vehicle 7
+    got = v.next_tick(0, 1.0)
+    assert got is not None
+    flown, truth, published = got
+    assert flown == tick and truth == {1: list(x[1]), 3: list(x[3])} and published == {1: False, 3: False}
+    v.bus.publish("sim/done", v.step(flown, truth, published).encode())  # type: ignore[union-attr]
+    [data] = done_in.got
+    done = TickDone.decode(data)
+    assert (done.sysid, done.k, done.x, done.bad_ticks) == (2, 0, x[2], 1)
+    assert done.published and done.v2v.sent == 2 and done.x_next != done.x  # sent to both peers; the plant moved
+    v.close_v2v()
+
+
+def test_a_real_time_vehicle_flies_on_its_own_clock_when_the_ground_is_late(scenario, net) -> None:
+    clock = StepClock(50.0)
+    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
+                       open_bus=lambda sysid, planes, inlets: net.bus(sysid), now=clock)
+    v.connect()
+    ground = net.bus(255)
+    ground.publish("sim/tick", Tick(4, 400, tuple(SYSIDS)).encode())
+    got = v.next_tick(4, 0.0)
+    assert got is not None and got[0].k == 4
+    v.t0 = clock.t_s - 4 * scenario.ts_s  # the flight is on: tick 4 was due now
+    v.forget_before(4)
+    clock.t_s += 1.0  # the ground falls silent; tick 5 is long due on the vehicle's own clock
+    got = v.next_tick(5, 0.0)
+    assert got is not None and got[0] == Tick(5, 500, tuple(SYSIDS)) and v.self_paced == 1
+    v.close_v2v()
+
+
+def test_a_rejoin_answer_comes_over_the_bus(scenario, net) -> None:
+    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
+                       open_bus=lambda sysid, planes, inlets: net.bus(sysid))
+    v.connect()
+    ground = net.bus(255)
+    ground.publish("sim/tick", b'{"rejoin": 2, "pid": 1, "k": 3, "x_next": [25.0, 0.0, 1.0, 2.0]}')  # not ours
+    assert v.inbox.rejoin is None
+    ground.publish("sim/tick", b'{"rejoin": 2, "pid": %d, "k": 3, "x_next": [25.0, 0.0, 1.0, 2.0]}' % os.getpid())
+    assert v.inbox.rejoin == (3, [25.0, 0.0, 1.0, 2.0]) and v.bad_ticks == 0
+    assert decode_tick_plane(b'{"k": -1, "stop": true}') is not None
+    ground.publish("sim/tick", b'{"k": -1, "stop": true}')
+    assert v.next_tick(0, 0.0) is None and v.inbox.stop
+    v.close_v2v()
