@@ -32,7 +32,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, NoReturn, SupportsFloat, cast
+from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from ..errors import MessageError
 from .types import MODE_CODES, ModeChange
@@ -153,13 +153,33 @@ def _brief(v: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def _dumps(obj: Mapping[str, Any]) -> bytes:
-    return json.dumps(obj).encode()
+class SimMessage:
+    """What every sim-plane message has: its name in errors, its JSON value, its bytes and its decoder."""
+
+    NAME: ClassVar[str] = "message"
+
+    def to_json(self) -> Any:
+        """The JSON value of the message (keys as on the wire)."""
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        """The message's bytes on the wire (JSON)."""
+        return json.dumps(self.to_json()).encode()
+
+    @classmethod
+    def from_json(cls, obj: Any) -> Self:
+        """The message of a JSON value; MessageError naming the first field it refuses."""
+        raise NotImplementedError
+
+    @classmethod
+    def decode(cls, data: bytes) -> Self:
+        """The message of ``data``; MessageError (and nothing else) on any bytes that are not one."""
+        return cls.from_json(_load(cls.NAME, data))
 
 
 # --- ground -> vehicles: sim/tick ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class LinkCommand:
+class LinkCommand(SimMessage):
     """A runtime link fault (or ``stop``) from ``sitl-formation link``; the ground relays it inside a tick.
 
     ``src`` / ``dst`` (``from`` / ``to`` on the wire): the directed link's ends, None for all. ``loss`` in
@@ -188,13 +208,6 @@ class LinkCommand:
             out["hard"] = True
             out["sysids"] = None if self.sysids is None else list(self.sysids)
         return out
-
-    def encode(self) -> bytes:
-        return _dumps(self.to_json())
-
-    @classmethod
-    def decode(cls, data: bytes) -> LinkCommand:
-        return cls.from_json(_load(cls.NAME, data))
 
     @classmethod
     def from_json(cls, obj: Any, where: str = "") -> LinkCommand:
@@ -239,7 +252,7 @@ class TruthRow:
 
 
 @dataclass(frozen=True)
-class Tick:
+class Tick(SimMessage):
     """Tick ``k`` at sim time ``t_ms``: the live vehicles, the runtime faults due, the truth the radars see.
 
     ``t_ms`` is informative (``k`` times the scenario's step is the tick's time): None when not given.
@@ -254,14 +267,10 @@ class Tick:
 
     NAME: ClassVar[str] = "tick"
 
-    def encode(self) -> bytes:
+    def to_json(self) -> Any:
         head: dict[str, Any] = {"k": self.k} if self.t_ms is None else {"k": self.k, "t_ms": self.t_ms}
-        return _dumps({**head, "live": list(self.live), "faults": [f.to_json() for f in self.faults],
-                       "truth": [r.to_json() for r in self.truth]})
-
-    @classmethod
-    def decode(cls, data: bytes) -> Tick:
-        return cls.from_json(_load(cls.NAME, data))
+        return {**head, "live": list(self.live), "faults": [f.to_json() for f in self.faults],
+                "truth": [r.to_json() for r in self.truth]}
 
     @classmethod
     def from_json(cls, obj: Any) -> Tick:
@@ -283,17 +292,13 @@ class Tick:
 
 
 @dataclass(frozen=True)
-class Stop:
+class Stop(SimMessage):
     """The flight is over: vehicles end."""
 
     NAME: ClassVar[str] = "stop"
 
-    def encode(self) -> bytes:
-        return _dumps({"k": -1, "stop": True})
-
-    @classmethod
-    def decode(cls, data: bytes) -> Stop:
-        return cls.from_json(_load(cls.NAME, data))
+    def to_json(self) -> Any:
+        return {"k": -1, "stop": True}
 
     @classmethod
     def from_json(cls, obj: Any) -> Stop:
@@ -303,7 +308,7 @@ class Stop:
 
 
 @dataclass(frozen=True)
-class RejoinReply:
+class RejoinReply(SimMessage):
     """The ground's answer to the process ``pid`` rejoining as ``sysid``: its last tick done ``k`` (-1: none)
     and its true state after it."""
 
@@ -314,12 +319,8 @@ class RejoinReply:
 
     NAME: ClassVar[str] = "rejoin reply"
 
-    def encode(self) -> bytes:
-        return _dumps({"rejoin": self.sysid, "pid": self.pid, "k": self.k, "x_next": list(self.x_next)})
-
-    @classmethod
-    def decode(cls, data: bytes) -> RejoinReply:
-        return cls.from_json(_load(cls.NAME, data))
+    def to_json(self) -> Any:
+        return {"rejoin": self.sysid, "pid": self.pid, "k": self.k, "x_next": list(self.x_next)}
 
     @classmethod
     def from_json(cls, obj: Any) -> RejoinReply:
@@ -351,7 +352,7 @@ class V2VCounts:
 
 
 @dataclass(frozen=True)
-class TickDone:
+class TickDone(SimMessage):
     """Vehicle ``sysid`` flew tick ``k``: its true state before and after, what its brain did, its counters.
 
     ``x`` / ``x_next``: true states at ``t_k`` / ``t_{k+1}``; ``x_est`` the brain's estimate; ``u`` the
@@ -382,8 +383,8 @@ class TickDone:
 
     NAME: ClassVar[str] = "tick-done"
 
-    def encode(self) -> bytes:
-        return _dumps({
+    def to_json(self) -> Any:
+        return {
             "sysid": self.sysid, "k": self.k, "x": list(self.x), "x_next": list(self.x_next),
             "x_est": list(self.x_est), "u": list(self.u), "u_solver": list(self.u_solver),
             "solve_time_s": self.solve_time_s, "iterations": self.iterations, "mode": self.mode,
@@ -391,11 +392,7 @@ class TickDone:
             "published": self.published, "delivered": self.delivered, "rejected": self.rejected,
             "v2v": {"sent": self.v2v.sent, "delivered": self.v2v.delivered, "dropped": self.v2v.dropped},
             "lockstep_timeouts": self.lockstep_timeouts, "bad_ticks": self.bad_ticks, "self_paced": self.self_paced,
-        })
-
-    @classmethod
-    def decode(cls, data: bytes) -> TickDone:
-        return cls.from_json(_load(cls.NAME, data))
+        }
 
     @classmethod
     def from_json(cls, obj: Any) -> TickDone:
@@ -437,7 +434,7 @@ def _missing(name: str, where: str) -> NoReturn:
 
 
 @dataclass(frozen=True)
-class Ready:
+class Ready(SimMessage):
     """Process ``pid`` is up as vehicle ``sysid`` and has heard every peer on v2v."""
 
     sysid: int
@@ -445,12 +442,8 @@ class Ready:
 
     NAME: ClassVar[str] = "ready"
 
-    def encode(self) -> bytes:
-        return _dumps({"sysid": self.sysid, "pid": self.pid})
-
-    @classmethod
-    def decode(cls, data: bytes) -> Ready:
-        return cls.from_json(_load(cls.NAME, data))
+    def to_json(self) -> Any:
+        return {"sysid": self.sysid, "pid": self.pid}
 
     @classmethod
     def from_json(cls, obj: Any) -> Ready:
@@ -459,7 +452,7 @@ class Ready:
 
 
 @dataclass(frozen=True)
-class RejoinRequest:
+class RejoinRequest(SimMessage):
     """Process ``pid``, restarted as vehicle ``sysid`` in a real-time flight, asks where it was."""
 
     sysid: int
@@ -467,12 +460,8 @@ class RejoinRequest:
 
     NAME: ClassVar[str] = "rejoin request"
 
-    def encode(self) -> bytes:
-        return _dumps({"sysid": self.sysid, "pid": self.pid, "rejoin": True})
-
-    @classmethod
-    def decode(cls, data: bytes) -> RejoinRequest:
-        return cls.from_json(_load(cls.NAME, data))
+    def to_json(self) -> Any:
+        return {"sysid": self.sysid, "pid": self.pid, "rejoin": True}
 
     @classmethod
     def from_json(cls, obj: Any) -> RejoinRequest:
@@ -493,7 +482,7 @@ def decode_ready_plane(data: bytes) -> Ready | RejoinRequest:
 
 # --- ground -> monitors: sim/status ----------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Status:
+class Status(SimMessage):
     """The ground's status snapshot for monitors (its keys: :mod:`ground.supervisor`'s module doc).
 
     The flight's header is typed; ``snapshot`` is the whole JSON object, every vehicle row in it an object
@@ -514,12 +503,8 @@ class Status:
         """The status of a snapshot built by the supervisor (checked as a decoder would)."""
         return cls.from_json(dict(snapshot))
 
-    def encode(self) -> bytes:
-        return _dumps(self.snapshot)
-
-    @classmethod
-    def decode(cls, data: bytes) -> Status:
-        return cls.from_json(_load(cls.NAME, data))
+    def to_json(self) -> Any:
+        return self.snapshot
 
     @classmethod
     def from_json(cls, obj: Any) -> Status:
