@@ -24,6 +24,8 @@ plane          carries                      who publishes -> who subscribes
 ``sim/ctl``    JSON: link faults, stop      CLI -> ground
 ``sim/status`` JSON: the ground's snapshot  ground -> monitors (a few times a second)
 =============  ===========================  =====================================
+
+The sim planes' JSON messages are the typed values of :mod:`sitl_formation.messages.sim`.
 """
 
 from __future__ import annotations
