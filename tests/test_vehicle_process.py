@@ -154,35 +154,31 @@ def test_a_rejoin_answer_is_taken_only_by_the_process_that_asked(scenario):
     assert v.inbox.rejoin == (5, x)
 
 
-class _Recorder:
-    """A bus that keeps what is published on it."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[str, bytes]] = []
-
-    def publish(self, plane: str, data: bytes) -> None:
-        self.sent.append((plane, data))
-
-
 def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
     from sitl_formation.messages.codec import Encoder
+    from sitl_formation.transport.local_bus import LocalNetwork
 
-    from sitl_formation.transport.local_bus import QueueInlet
-
-    v = vehicle(scenario, lockstep=True)
-    v.bus, v.v2v = _Recorder(), _Recorder()  # type: ignore[assignment]
-    v.v2v_in = heard = QueueInlet()
+    net = LocalNetwork()
+    v = VehicleProcess(VehicleConfig(scenario, 2, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), None),
+                       open_bus=lambda sysid, planes, inlets: net.bus(sysid))
+    v.connect()
+    ground, peer1, peer3, stranger = net.bus(255), net.bus(1), net.bus(3), net.bus(9)
+    readies: list[bytes] = []
+    beats: list[bytes] = []
+    ground.subscribe("sim/ready", readies.append)
+    peer1.subscribe("v2v", beats.append)
     ready = b'{"sysid": 2}'
     last_ready, last_beat = v.before_the_flight(ready, 0.0, 0.0)
-    assert not v.bus.sent and [p for p, _ in v.v2v.sent] == ["v2v"]  # type: ignore[attr-defined]  # a beat
-    heard.put(Encoder(1, 1, None).heartbeat(0))
-    heard.put(Encoder(9, 1, None).heartbeat(0))  # no such peer
+    assert not readies and len(beats) == 1  # a beat
+    peer1.publish("v2v", Encoder(1, 1, None).heartbeat(0))
+    stranger.publish("v2v", Encoder(9, 1, None).heartbeat(0))  # no such peer
     v.before_the_flight(ready, last_ready, 0.0)
-    assert ("sim/ready", ready) not in v.bus.sent  # type: ignore[attr-defined]
-    heard.put(Encoder(3, 1, None).heartbeat(0))
+    assert ready not in readies
+    peer3.publish("v2v", Encoder(3, 1, None).heartbeat(0))
     v.before_the_flight(ready, last_ready, 0.0)
-    assert ("sim/ready", ready) in v.bus.sent  # type: ignore[attr-defined]
+    assert ready in readies
     assert "READY" in capsys.readouterr().out
+    v.close_v2v()
 
 
 def _done_msg(sysid: int, k: int, y: float, published: bool = True) -> bytes:
