@@ -40,6 +40,7 @@ LAYERS: dict[str, str] = {
     "test_faults": "closedloop",
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
+    "test_hosts": "unit",
     "test_import_graph": "unit",
     "test_integration": "integration",
     "test_kernels": "unit",
@@ -54,8 +55,10 @@ LAYERS: dict[str, str] = {
     "test_security": "integration",
     "test_sensors": "unit",
     "test_signing": "unit",
+    "test_sim_messages": "unit",
     "test_supervisor": "unit",
     "test_tlog": "unit",
+    "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_process": "unit",
     "test_warmup": "integration",  # fresh interpreters compiling numba's cache

@@ -17,6 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_formation.names import MODE_CODES as MODE_CODES  # defined once there; re-exported for the wire types
+from sitl_formation.names import MODES_BY_CODE as MODES_BY_CODE
+
 
 @dataclass(frozen=True)
 class PeerReport:

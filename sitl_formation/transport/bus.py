@@ -29,6 +29,8 @@ This module also holds :class:`BaseBus`, the part all three buses (in-memory, UD
 handler table, the counters, handler-error containment, the close gate that guarantees no delivery after
 ``close()`` returns, and :meth:`BaseBus.inlet` (a plane's messages queued for a consumer thread to take).
 It imports no transport, Zenoh or socket, and nothing of ``sitl_formation`` outside this package.
+
+The sim planes' JSON messages are the typed values of :mod:`sitl_formation.messages.sim`.
 """
 
 from __future__ import annotations
