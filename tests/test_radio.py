@@ -80,7 +80,7 @@ def test_the_radio_and_the_link_command_take_the_scenarios_latency_bound() -> No
     assert radio.state(1, 2).latency_s == MAX_LATENCY_S
     with pytest.raises(ValueError, match="latency_s must be in"):
         radio.degrade(1, 2, 0.0, MAX_LATENCY_S + 1.0)
-    assert link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S, False)["latency_s"] == MAX_LATENCY_S
+    assert link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S, False).latency_s == MAX_LATENCY_S
     with pytest.raises(ValueError, match="--latency: must be in"):
         link_command("degrade", 1, 2, 0.0, MAX_LATENCY_S + 1.0, False)
 

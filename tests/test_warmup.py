@@ -95,7 +95,9 @@ def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProc
 
 def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path) -> None:
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
-    cold = _run(env, tmp_path / "cold")  # the README's first command: every default, the ready timeout too
+    # the README's first command, every default (the ready timeout too) but the flight's length: the kill at
+    # 30 s and a Table I stay in it (bench_cold_start times the whole 150 s flight)
+    cold = _run(env, tmp_path / "cold", "--duration", "40")
     assert cold.returncode == 0, cold.stderr[-3000:]
     assert "compiling the numba kernels, first run only" in cold.stderr
     assert "kernels compiled in" in cold.stderr
