@@ -7,8 +7,17 @@ import importlib
 import json
 import sys
 
-MODULES = ["bench.bench_solver", "bench.bench_estimation", "bench.bench_codec", "bench.bench_transport", "bench.bench_simulate", "bench.bench_scale", "bench.bench_run", "bench.bench_scale_run",
-           "bench.bench_cold_start"]
+MODULES = [
+    "bench.bench_solver",
+    "bench.bench_estimation",
+    "bench.bench_codec",
+    "bench.bench_transport",
+    "bench.bench_simulate",
+    "bench.bench_scale",
+    "bench.bench_run",
+    "bench.bench_scale_run",
+    "bench.bench_cold_start",
+]
 
 
 def main(argv: list[str] | None = None) -> int:

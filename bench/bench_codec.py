@@ -91,7 +91,9 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 
     plain_frame = plain.encode(lpn(0))
     dec = {path: Decoder(pymavlink_decode=path == "pymavlink") for path in ("pymavlink", "fast")}
-    decode_us = _medians_us({path: (lambda i, d=d: d.feed(plain_frame) and None) for path, d in dec.items()}, batch, batches)
+    decode_us = _medians_us(
+        {path: (lambda i, d=d: d.feed(plain_frame) and None) for path, d in dec.items()}, batch, batches
+    )
     dec_signed = {path: Decoder(key=KEY, pymavlink_decode=path == "pymavlink") for path in ("pymavlink", "fast")}
     decode_signed_us = _medians_us(
         {path: (lambda i, d=d: d.feed(signed_frames[i]) and None) for path, d in dec_signed.items()}, batch, batches
@@ -105,7 +107,12 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     ]
     lines: list[dict[str, Any]] = [
         _line("codec_encode_frame", enc_us, message="LOCAL_POSITION_NED", signed=False),
-        _line("codec_sign_frame", enc_signed_us - enc_us, message="LOCAL_POSITION_NED", note="signed minus unsigned encode"),
+        _line(
+            "codec_sign_frame",
+            enc_signed_us - enc_us,
+            message="LOCAL_POSITION_NED",
+            note="signed minus unsigned encode",
+        ),
         _line("codec_verify_frame", verify_us, message="LOCAL_POSITION_NED"),
         *_pair("codec_decode_frame", decode_us, message="LOCAL_POSITION_NED", signed=False),
         *_pair("codec_decode_frame", decode_signed_us, message="LOCAL_POSITION_NED", signed=True),
@@ -117,15 +124,31 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         # ones are fresh to each decoder: each keeps its own replay state).
         bundle_enc = Encoder(2, key=key, wall_clock=lambda: WALL)
         bundles = [bundle_enc.report(r) for r in reports]
-        rep_dec = {p: Decoder(key=key, own_sysid=1, wall_clock=lambda: WALL, pymavlink_decode=p == "pymavlink") for p in paths}
-        us = _medians_us({p: (lambda i, d=d, b=bundles: d.feed(b[i]) and None) for p, d in rep_dec.items()}, rep_batch, rep_batches)
+        rep_dec = {
+            p: Decoder(key=key, own_sysid=1, wall_clock=lambda: WALL, pymavlink_decode=p == "pymavlink") for p in paths
+        }
+        us = _medians_us(
+            {p: (lambda i, d=d, b=bundles: d.feed(b[i]) and None) for p, d in rep_dec.items()}, rep_batch, rep_batches
+        )
         lines += _pair("codec_report_decode", us, n_inputs=n, frames=4, bytes=len(bundles[0]), signed=key is not None)
         rep_enc = {p: Encoder(2, key=key, pymavlink_pack=p == "pymavlink") for p in paths}
-        us = _medians_us({p: (lambda i, e=e: e.report(reports[i]) and None) for p, e in rep_enc.items()}, rep_batch, rep_batches)
+        us = _medians_us(
+            {p: (lambda i, e=e: e.report(reports[i]) and None) for p, e in rep_enc.items()}, rep_batch, rep_batches
+        )
         lines += _pair("codec_report_encode", us, n_inputs=n, frames=4, signed=key is not None)
         # Encode then decode, as before this split (one encoder and decoder pair a path).
-        pairs = {p: (Encoder(2, key=key, pymavlink_pack=p == "pymavlink"), Decoder(key=key, own_sysid=1, pymavlink_decode=p == "pymavlink")) for p in paths}
-        us = _medians_us({p: (lambda i, e=e, d=d: d.feed(e.report(reports[i])) and None) for p, (e, d) in pairs.items()}, rep_batch, rep_batches)
+        pairs = {
+            p: (
+                Encoder(2, key=key, pymavlink_pack=p == "pymavlink"),
+                Decoder(key=key, own_sysid=1, pymavlink_decode=p == "pymavlink"),
+            )
+            for p in paths
+        }
+        us = _medians_us(
+            {p: (lambda i, e=e, d=d: d.feed(e.report(reports[i])) and None) for p, (e, d) in pairs.items()},
+            rep_batch,
+            rep_batches,
+        )
         lines += _pair("codec_report_encode_decode", us, n_inputs=n, frames=4, signed=key is not None)
         decoders += [*rep_dec.values(), *(d for _, d in pairs.values())]
     assert not any(d.rejected for d in decoders)

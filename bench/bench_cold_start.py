@@ -22,8 +22,14 @@ from typing import Any
 
 def _run(out: Path, env: dict[str, str]) -> tuple[float, str]:
     t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "sitl_formation", "run", "--out", str(out), "--no-progress"],
-                          capture_output=True, text=True, timeout=900, env=env, start_new_session=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "run", "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+        start_new_session=True,
+    )
     wall = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"sitl-formation run exited {done.returncode}:\n{done.stderr[-2000:]}")
@@ -36,14 +42,21 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         cold_s, cold_err = _run(Path(tmp) / "cold", env)
         warm_s, warm_err = _run(Path(tmp) / "warm", env)
     m = re.search(r"kernels compiled in (\d+(?:\.\d+)?) s", cold_err)
-    return [{
-        "bench": "run_cold_start", "scenario": "paper", "flags": "defaults (lockstep, zenoh, twin)",
-        "cold_wall_s": round(cold_s, 3), "warm_wall_s": round(warm_s, 3),
-        "compile_s": float(m.group(1)) if m else None,
-        "cold_said_compiling": "compiling the numba kernels" in cold_err,
-        "warm_said_compiling": "compiling the numba kernels" in warm_err,
-        "cold_over_warm": round(cold_s / warm_s, 3), "target_cold_wall_s": 60.0, "cores": os.cpu_count(),
-    }]
+    return [
+        {
+            "bench": "run_cold_start",
+            "scenario": "paper",
+            "flags": "defaults (lockstep, zenoh, twin)",
+            "cold_wall_s": round(cold_s, 3),
+            "warm_wall_s": round(warm_s, 3),
+            "compile_s": float(m.group(1)) if m else None,
+            "cold_said_compiling": "compiling the numba kernels" in cold_err,
+            "warm_said_compiling": "compiling the numba kernels" in warm_err,
+            "cold_over_warm": round(cold_s / warm_s, 3),
+            "target_cold_wall_s": 60.0,
+            "cores": os.cpu_count(),
+        }
+    ]
 
 
 if __name__ == "__main__":

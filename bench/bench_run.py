@@ -32,8 +32,13 @@ from typing import Any
 
 def _run(out: Path, *args: str) -> float:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress",
-                    "--no-twin"], check=True, capture_output=True, timeout=600, start_new_session=True)
+    subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress", "--no-twin"],
+        check=True,
+        capture_output=True,
+        timeout=600,
+        start_new_session=True,
+    )
     return time.perf_counter() - t0
 
 
@@ -62,25 +67,39 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
                 walls.append(_run(out, "paper", "--transport", transport))
                 startups.append(json.loads((out / "logs" / "launch.json").read_text())["startup_s"])
                 flights.append(json.loads((out / "summary.json").read_text())["wall_time_s"])
-            lines.append({
-                "bench": "run_paper_lockstep", "transport": transport, "sim_duration_s": 150.0, "runs": reps,
-                "wall_s_median": round(statistics.median(walls), 3),
-                "startup_s_median": round(statistics.median(startups), 3),
-                "flight_s_median": round(statistics.median(flights), 3),
-                "reference_simulate_s_median": round(statistics.median(refs), 3),
-                "wall_over_reference": round(statistics.median(w / r for w, r in zip(walls, refs, strict=True)), 3),
-                "target_wall_s": 6.0, "target_startup_s": 1.5, "cores": os.cpu_count(),
-            })
+            lines.append(
+                {
+                    "bench": "run_paper_lockstep",
+                    "transport": transport,
+                    "sim_duration_s": 150.0,
+                    "runs": reps,
+                    "wall_s_median": round(statistics.median(walls), 3),
+                    "startup_s_median": round(statistics.median(startups), 3),
+                    "flight_s_median": round(statistics.median(flights), 3),
+                    "reference_simulate_s_median": round(statistics.median(refs), 3),
+                    "wall_over_reference": round(statistics.median(w / r for w, r in zip(walls, refs, strict=True)), 3),
+                    "target_wall_s": 6.0,
+                    "target_startup_s": 1.5,
+                    "cores": os.cpu_count(),
+                }
+            )
         duration = "20" if quick else "60"
         out = Path(tmp) / "realtime"
         _run(out, "paper", "--clock", "realtime", "--duration", duration)
         s = json.loads((out / "summary.json").read_text())
-        lines.append({
-            "bench": "run_paper_realtime", "transport": "zenoh", "sim_duration_s": float(duration),
-            "ticks": s["ticks"]["issued"], "overruns": s["ticks"]["overruns"],
-            "overrun_share": round(s["ticks"]["overrun_share"], 4),
-            "worst_late_ms": s["ticks"].get("worst_late_ms"), "target_overrun_share": 0.01, "cores": os.cpu_count(),
-        })
+        lines.append(
+            {
+                "bench": "run_paper_realtime",
+                "transport": "zenoh",
+                "sim_duration_s": float(duration),
+                "ticks": s["ticks"]["issued"],
+                "overruns": s["ticks"]["overruns"],
+                "overrun_share": round(s["ticks"]["overrun_share"], 4),
+                "worst_late_ms": s["ticks"].get("worst_late_ms"),
+                "target_overrun_share": 0.01,
+                "cores": os.cpu_count(),
+            }
+        )
     return lines
 
 

@@ -96,8 +96,11 @@ def _mem_mb(pid: int) -> dict[str, float] | None:
             kb[key] = int(rest.split()[0])
     if "VmRSS" not in kb or "Pss" not in kb:  # a zombie: no mappings left
         return None
-    return {"rss": kb["VmRSS"] / 1024.0, "pss": kb["Pss"] / 1024.0,
-            "uss": (kb.get("Private_Clean", 0) + kb.get("Private_Dirty", 0)) / 1024.0}
+    return {
+        "rss": kb["VmRSS"] / 1024.0,
+        "pss": kb["Pss"] / 1024.0,
+        "uss": (kb.get("Private_Clean", 0) + kb.get("Private_Dirty", 0)) / 1024.0,
+    }
 
 
 def _median(values: list[float]) -> float | None:
@@ -124,15 +127,33 @@ def _failure(out: Path, stderr: str) -> dict[str, Any]:
         ground_last = (logs / "ground.log").read_text(errors="replace").strip().splitlines()[-1][:300]
     except (OSError, IndexError):
         ground_last = None
-    return {"ok": False, "error": said[0][len("sitl-formation run: "):] if said else stderr.strip()[-300:],
-            "ready": f"{len(ready)}/{len(names)}",
-            "not_ready": [n for n in names if n not in ready and n.startswith("vehicle-")][:20],
-            "ground_log_last": ground_last}
+    return {
+        "ok": False,
+        "error": said[0][len("sitl-formation run: ") :] if said else stderr.strip()[-300:],
+        "ready": f"{len(ready)}/{len(names)}",
+        "not_ready": [n for n in names if n not in ready and n.startswith("vehicle-")][:20],
+        "ground_log_last": ground_last,
+    }
 
 
 def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -> dict[str, Any]:
-    argv = [sys.executable, "-m", "sitl_formation", "run", str(toml), "--transport", transport, "--clock", clock,
-            "--duration", repr(duration_s), "--out", str(out), "--no-progress", "--no-twin"]
+    argv = [
+        sys.executable,
+        "-m",
+        "sitl_formation",
+        "run",
+        str(toml),
+        "--transport",
+        transport,
+        "--clock",
+        clock,
+        "--duration",
+        repr(duration_s),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-twin",
+    ]
     err_path = out.parent / f"{out.name}.stderr"
     t0 = time.monotonic()
     with open(err_path, "w") as err:
@@ -157,8 +178,13 @@ def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -
         launch = json.loads((out / "logs" / "launch.json").read_text())
     except (OSError, ValueError):
         launch = {}
-    r: dict[str, Any] = {"ok": True, "run_exit": proc.returncode, "run_wall_s": wall,
-                         "startup_s": launch.get("startup_s"), "ready_timeout_s": launch.get("ready_timeout_s")}
+    r: dict[str, Any] = {
+        "ok": True,
+        "run_exit": proc.returncode,
+        "run_wall_s": wall,
+        "startup_s": launch.get("startup_s"),
+        "ready_timeout_s": launch.get("ready_timeout_s"),
+    }
     if transport == "zenoh":
         r["zenoh_topology"] = launch.get("zenoh_topology")
     try:
@@ -176,32 +202,50 @@ def _fly(toml: Path, out: Path, duration_s: float, transport: str, clock: str) -
             r["sim_s_flown"] = summary["duration_s"]
         ticks = summary.get("ticks", {})
         if clock == "realtime":
-            r.update({"ticks": ticks.get("issued"), "overruns": ticks.get("overruns"),
-                      "overrun_share": ticks.get("overrun_share"), "worst_late_ms": ticks.get("worst_late_ms")})
+            r.update(
+                {
+                    "ticks": ticks.get("issued"),
+                    "overruns": ticks.get("overruns"),
+                    "overrun_share": ticks.get("overrun_share"),
+                    "worst_late_ms": ticks.get("worst_late_ms"),
+                }
+            )
         r["lockstep_timeouts"] = summary.get("lockstep_timeouts")
         r["lost_vehicles"] = len(summary.get("lost_vehicles", []))
     ended = [line for line in stderr.splitlines() if "ended with exit code" in line]
     if ended:  # a vehicle that failed on its way out (or during the flight): the flight may still be complete
         r["vehicles_failed_exit"] = len(ended)
-        r["vehicle_exit_error"] = next((line.strip() for line in stderr.splitlines()
-                                        if line.strip().startswith(("zenoh.", "OSError", "TimeoutError"))), None)
+        r["vehicle_exit_error"] = next(
+            (
+                line.strip()
+                for line in stderr.splitlines()
+                if line.strip().startswith(("zenoh.", "OSError", "TimeoutError"))
+            ),
+            None,
+        )
     names = sorted(rss, key=_order)
     vehicles = [n for n in names if n.startswith("vehicle-")]
     v_rss = [rss[n] for n in vehicles]
-    r.update({
-        "vehicle_rss_mb_max": max(v_rss) if v_rss else None,
-        "vehicle_rss_mb_median": _median(v_rss),
-        "vehicle_pss_mb_median": _median([shared[n]["pss"] for n in vehicles if n in shared]),
-        "vehicle_uss_mb_median": _median([shared[n]["uss"] for n in vehicles if n in shared]),
-        "ground_rss_mb": rss.get("ground"),
-        **({"router_rss_mb": rss["router"]} if "router" in rss else {}),
-        "ground_pss_mb": shared["ground"]["pss"] if "ground" in shared else None,
-        "vehicle_rss_ok": bool(v_rss) and max(v_rss) <= TARGET_RSS_MB,
-    })
+    r.update(
+        {
+            "vehicle_rss_mb_max": max(v_rss) if v_rss else None,
+            "vehicle_rss_mb_median": _median(v_rss),
+            "vehicle_pss_mb_median": _median([shared[n]["pss"] for n in vehicles if n in shared]),
+            "vehicle_uss_mb_median": _median([shared[n]["uss"] for n in vehicles if n in shared]),
+            "ground_rss_mb": rss.get("ground"),
+            **({"router_rss_mb": rss["router"]} if "router" in rss else {}),
+            "ground_pss_mb": shared["ground"]["pss"] if "ground" in shared else None,
+            "vehicle_rss_ok": bool(v_rss) and max(v_rss) <= TARGET_RSS_MB,
+        }
+    )
     if len(names) <= 20:  # every process by name; for 50 the medians say it
-        r.update({"rss_mb": {n: round(rss[n], 1) for n in names},
-                  "pss_mb": {n: round(shared[n]["pss"], 1) for n in names if n in shared},
-                  "uss_mb": {n: round(shared[n]["uss"], 1) for n in names if n in shared}})
+        r.update(
+            {
+                "rss_mb": {n: round(rss[n], 1) for n in names},
+                "pss_mb": {n: round(shared[n]["pss"], 1) for n in names if n in shared},
+                "uss_mb": {n: round(shared[n]["uss"], 1) for n in names if n in shared},
+            }
+        )
     return r
 
 
@@ -220,8 +264,13 @@ def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float, int]])
         flown.sort(key=lambda f: f.get("real_time_factor", 0.0))
         r = flown[(len(flown) - 1) // 2]  # the median flight (the lower middle one of an even count)
         line: dict[str, Any] = {
-            "bench": f"run_scale_{clock}", "clock": clock, "transport": transport, "vehicles": n,
-            "scenario": f"vee-10 with wingmen = {n - 1}", "sim_duration_s": duration, **_round(r),
+            "bench": f"run_scale_{clock}",
+            "clock": clock,
+            "transport": transport,
+            "vehicles": n,
+            "scenario": f"vee-10 with wingmen = {n - 1}",
+            "sim_duration_s": duration,
+            **_round(r),
         }
         if runs > 1:
             line.update(runs=runs, real_time_factor_runs=[round(f.get("real_time_factor", 0.0), 3) for f in flown])
@@ -243,13 +292,26 @@ def _flights(tmp: Path, base: str, plan: list[tuple[str, int, str, float, int]])
 def run(quick: bool = False) -> Iterator[dict[str, Any]]:
     base, _ = scenario_text("vee-10")
     if quick:
-        plan = [("lockstep", 3, "udp", 10.0, 1), ("lockstep", 3, "zenoh", 10.0, 1), ("lockstep", 10, "udp", 10.0, 1),
-                ("realtime", 3, "zenoh", 10.0, 1), ("realtime", 10, "zenoh", 10.0, 1)]
+        plan = [
+            ("lockstep", 3, "udp", 10.0, 1),
+            ("lockstep", 3, "zenoh", 10.0, 1),
+            ("lockstep", 10, "udp", 10.0, 1),
+            ("realtime", 3, "zenoh", 10.0, 1),
+            ("realtime", 10, "zenoh", 10.0, 1),
+        ]
     else:  # the 20-UAV lockstep flight, a target's, three times: one flight of it varies by 25 % on this machine
-        plan = [("lockstep", 3, "udp", 30.0, 1), ("lockstep", 3, "zenoh", 30.0, 1), ("lockstep", 10, "udp", 30.0, 1),
-                ("lockstep", 20, "udp", 30.0, 3), ("lockstep", 50, "udp", 10.0, 1), ("lockstep", 50, "zenoh", 10.0, 1),
-                ("realtime", 3, "zenoh", 30.0, 1), ("realtime", 10, "zenoh", 30.0, 1),
-                ("realtime", 20, "zenoh", 30.0, 1), ("realtime", 50, "zenoh", 30.0, 1)]
+        plan = [
+            ("lockstep", 3, "udp", 30.0, 1),
+            ("lockstep", 3, "zenoh", 30.0, 1),
+            ("lockstep", 10, "udp", 30.0, 1),
+            ("lockstep", 20, "udp", 30.0, 3),
+            ("lockstep", 50, "udp", 10.0, 1),
+            ("lockstep", 50, "zenoh", 10.0, 1),
+            ("realtime", 3, "zenoh", 30.0, 1),
+            ("realtime", 10, "zenoh", 30.0, 1),
+            ("realtime", 20, "zenoh", 30.0, 1),
+            ("realtime", 50, "zenoh", 30.0, 1),
+        ]
     with tempfile.TemporaryDirectory() as tmp:
         yield from _flights(Path(tmp), base, plan)
 

@@ -97,15 +97,19 @@ def slot_positions(t: np.ndarray) -> np.ndarray:
     """Desired wingman positions (len(t), 2) at times t."""
     x, y, psi = leader_pose(t)
     fwd, right = SLOT
-    return np.column_stack(
-        [x + fwd * np.cos(psi) - right * np.sin(psi), y + fwd * np.sin(psi) + right * np.cos(psi)]
-    )
+    return np.column_stack([x + fwd * np.cos(psi) - right * np.sin(psi), y + fwd * np.sin(psi) + right * np.cos(psi)])
 
 
 def problem(solver: str = "newton") -> NMPTCProblem:
     return NMPTCProblem(
-        horizon=HORIZON, ts=TS, q=(1.0, 1.0), r=(0.1, 0.1), p=(10.0, 10.0), u_max=(5.0, 10.0),
-        v_bounds=(15.0, 40.0), solver=solver,
+        horizon=HORIZON,
+        ts=TS,
+        q=(1.0, 1.0),
+        r=(0.1, 0.1),
+        p=(10.0, 10.0),
+        u_max=(5.0, 10.0),
+        v_bounds=(15.0, 40.0),
+        solver=solver,
     )
 
 
@@ -126,12 +130,14 @@ def closed_loop_instances(
     _, _, psi0 = leader_pose(np.array([0.0]))
     fwd, right = START_OFFSET
     c, s = math.cos(float(psi0[0])), math.sin(float(psi0[0]))
-    x = np.array([
-        LEADER_SPEED + rng.uniform(-3.0, 3.0),
-        float(psi0[0]) + math.radians(rng.uniform(-10.0, 10.0)),
-        slot0[0] + fwd * c - right * s,
-        slot0[1] + fwd * s + right * c,
-    ])
+    x = np.array(
+        [
+            LEADER_SPEED + rng.uniform(-3.0, 3.0),
+            float(psi0[0]) + math.radians(rng.uniform(-10.0, 10.0)),
+            slot0[0] + fwd * c - right * s,
+            slot0[1] + fwd * s + right * c,
+        ]
+    )
     out: list[Instance] = []
     warm = None
     for i in range(n_steps):
@@ -211,25 +217,27 @@ def run_others(quick: bool = False, seed: int = 0, counts: tuple[int, ...] = (9,
             alt = solve_reference(prob, x0, y_ref, sols[i].u, tol=1e-10, others=others)
             ro = min(ref.objective, alt.objective)
             ogaps.append((sols[i].objective - ro) / max(abs(ro), 1.0))
-        results.append({
-            "bench": "nmptc_step_sep",
-            "solver": "newton",
-            "others": m,
-            "horizon": HORIZON,
-            "steps": len(instances),
-            "median_ms": round(_pct(ms, 50), 4),
-            "p95_ms": round(_pct(ms, 95), 4),
-            "max_ms": round(max(ms), 4),
-            "iterations_median": float(np.median([s.iterations for s in sols])),
-            "iterations_max": int(max(s.iterations for s in sols)),
-            "objective_gap_median": float(np.median(ogaps)),
-            "objective_gap_max": float(np.max(np.abs(ogaps))),
-            "converged_fraction": float(np.mean([s.converged for s in sols])),
-            "min_separation_m": round(float(min(s.min_separation_m for s in sols)), 3),
-            "flown_min_separation_m": round(flown_min, 3),
-            "sep_min_m": prob.sep_min_m,
-            "cores": os.cpu_count(),
-        })
+        results.append(
+            {
+                "bench": "nmptc_step_sep",
+                "solver": "newton",
+                "others": m,
+                "horizon": HORIZON,
+                "steps": len(instances),
+                "median_ms": round(_pct(ms, 50), 4),
+                "p95_ms": round(_pct(ms, 95), 4),
+                "max_ms": round(max(ms), 4),
+                "iterations_median": float(np.median([s.iterations for s in sols])),
+                "iterations_max": int(max(s.iterations for s in sols)),
+                "objective_gap_median": float(np.median(ogaps)),
+                "objective_gap_max": float(np.max(np.abs(ogaps))),
+                "converged_fraction": float(np.mean([s.converged for s in sols])),
+                "min_separation_m": round(float(min(s.min_separation_m for s in sols)), 3),
+                "flown_min_separation_m": round(flown_min, 3),
+                "sep_min_m": prob.sep_min_m,
+                "cores": os.cpu_count(),
+            }
+        )
     return results
 
 
@@ -273,24 +281,26 @@ def run(quick: bool = False, seed: int = 0, noisy: bool = False) -> list[dict[st
             gaps.append((c - rc) / max(abs(rc), 1.0))
             ogaps.append((o - ro) / max(abs(ro), 1.0))
         ms = [1e3 * t for t in times[solver]]
-        results.append({
-            "bench": "nmptc_step_noisy" if noisy else "nmptc_step",
-            "solver": solver,
-            "horizon": HORIZON,
-            "steps": len(instances),
-            "median_ms": round(_pct(ms, 50), 4),
-            "p95_ms": round(_pct(ms, 95), 4),
-            "max_ms": round(max(ms), 4),
-            "iterations_median": float(np.median([s.iterations for s in sols[solver]])),
-            "iterations_max": int(max(s.iterations for s in sols[solver])),
-            "cost_gap_median": float(np.median(gaps)),
-            "cost_gap_max": float(np.max(np.abs(gaps))),
-            "objective_gap_median": float(np.median(ogaps)),
-            "objective_gap_max": float(np.max(np.abs(ogaps))),
-            "converged_fraction": float(np.mean([s.converged for s in sols[solver]])),
-            "box_violation_max": float(max(s.box_violation for s in sols[solver])),
-            "cores": os.cpu_count(),
-        })
+        results.append(
+            {
+                "bench": "nmptc_step_noisy" if noisy else "nmptc_step",
+                "solver": solver,
+                "horizon": HORIZON,
+                "steps": len(instances),
+                "median_ms": round(_pct(ms, 50), 4),
+                "p95_ms": round(_pct(ms, 95), 4),
+                "max_ms": round(max(ms), 4),
+                "iterations_median": float(np.median([s.iterations for s in sols[solver]])),
+                "iterations_max": int(max(s.iterations for s in sols[solver])),
+                "cost_gap_median": float(np.median(gaps)),
+                "cost_gap_max": float(np.max(np.abs(gaps))),
+                "objective_gap_median": float(np.median(ogaps)),
+                "objective_gap_max": float(np.max(np.abs(ogaps))),
+                "converged_fraction": float(np.mean([s.converged for s in sols[solver]])),
+                "box_violation_max": float(max(s.box_violation for s in sols[solver])),
+                "cores": os.cpu_count(),
+            }
+        )
     return results
 
 

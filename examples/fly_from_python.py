@@ -38,8 +38,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out_dir", nargs="?", type=Path, help="where the PNG and the arrays go (default: a new temp dir)")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of flight (default 60)")
-    p.add_argument("--kill-at", type=float, default=None,
-                   help="when every v2v link dies, s (default: the scenario's 30 s, or half the flight if shorter)")
+    p.add_argument(
+        "--kill-at",
+        type=float,
+        default=None,
+        help="when every v2v link dies, s (default: the scenario's 30 s, or half the flight if shorter)",
+    )
     p.add_argument("--seed", type=int, default=1, help="seeds every random draw (default 1)")
     return p.parse_args(argv)
 
@@ -52,8 +56,9 @@ def plot(record: FlightRecord, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_map, ax_err, ax_est) = plt.subplots(1, 3, figsize=(15, 5), layout="constrained",
-                                                 gridspec_kw={"width_ratios": (1.0, 1.3, 1.3)})
+    fig, (ax_map, ax_err, ax_est) = plt.subplots(
+        1, 3, figsize=(15, 5), layout="constrained", gridspec_kw={"width_ratios": (1.0, 1.3, 1.3)}
+    )
     seen: set[str] = set()
     wingmen = [s for s in record.sysids if record.vehicles[s].role != "leader"]
     for sysid in record.sysids:
@@ -67,9 +72,14 @@ def plot(record: FlightRecord, path: Path) -> None:
             seen.add(mode)
             ax_map.plot(east[k0 : k1 + 1], north[k0 : k1 + 1], color=MODE_COLOURS.get(mode, "grey"), lw=1.5)
         right = a.slot_m is not None and a.slot_m[1] > 0.0  # label each track on its own side
-        ax_map.annotate(f"{sysid}", (east[-1], north[-1]), textcoords="offset points", fontsize=9,
-                        xytext=(6 if right else -6, 0) if a.slot_m else (0, 6),
-                        ha="left" if right else ("right" if a.slot_m else "center"))
+        ax_map.annotate(
+            f"{sysid}",
+            (east[-1], north[-1]),
+            textcoords="offset points",
+            fontsize=9,
+            xytext=(6 if right else -6, 0) if a.slot_m else (0, 6),
+            ha="left" if right else ("right" if a.slot_m else "center"),
+        )
         est_err = np.hypot(*(a.x_est[:, IX : IY + 1] - a.x_true[:, IX : IY + 1]).T)
         ax_est.plot(a.t_s, est_err, lw=0.8, color=colour, label=f"{a.role} {sysid}")
         if a.role != "leader":
@@ -78,8 +88,15 @@ def plot(record: FlightRecord, path: Path) -> None:
     for ax in (ax_err, ax_est):
         for ev in record.link_events:
             ax.axvline(ev.time_ms / 1000.0, color="tab:red", lw=0.8, ls="--")
-            ax.annotate(f"link {ev.action}", (ev.time_ms / 1000.0, 1.0), xycoords=("data", "axes fraction"),
-                        xytext=(3, -12), textcoords="offset points", fontsize=8, color="tab:red")
+            ax.annotate(
+                f"link {ev.action}",
+                (ev.time_ms / 1000.0, 1.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(3, -12),
+                textcoords="offset points",
+                fontsize=8,
+                color="tab:red",
+            )
         ax.set_ylim(bottom=0.0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
@@ -100,14 +117,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     kill_at = args.kill_at if args.kill_at is not None else min(30.0, args.duration / 2.0)
     try:  # dotted keys replace the file's values before validation, as `--seed` etc. do on the command line
-        scenario = load_scenario("paper", overrides={"duration_s": args.duration, "seed": args.seed,
-                                                     "faults[0].at_s": kill_at})
+        scenario = load_scenario(
+            "paper", overrides={"duration_s": args.duration, "seed": args.seed, "faults[0].at_s": kill_at}
+        )
     except ScenarioError as e:
         print(f"fly_from_python: {e}", file=sys.stderr)
         return 2
     if not scenario.faults:  # a fault after the flight's end is dropped with it
-        print(f"fly_from_python: --kill-at {kill_at:g} is after the flight's end ({scenario.duration_s:g} s)",
-              file=sys.stderr)
+        print(
+            f"fly_from_python: --kill-at {kill_at:g} is after the flight's end ({scenario.duration_s:g} s)",
+            file=sys.stderr,
+        )
         return 2
     out = args.out_dir if args.out_dir is not None else Path(tempfile.mkdtemp(prefix="fly-from-python-"))
     try:

@@ -26,9 +26,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lost-after", type=float, default=10.0, help="lockstep: s to wait for a silent vehicle")
     p.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
     p.add_argument("--gcs", help="forward telemetry to a ground station, e.g. udp:127.0.0.1:14550")
-    p.add_argument("--attach", action="store_true",
-                   help="real time: join a flight already under way (a ground restarted after a crash); logs to "
-                        "the next free flight-N.tlog in the run folder")
+    p.add_argument(
+        "--attach",
+        action="store_true",
+        help="real time: join a flight already under way (a ground restarted after a crash); logs to "
+        "the next free flight-N.tlog in the run folder",
+    )
     args = p.parse_args(argv)
     if args.attach and args.clock != "realtime":
         p.error("--attach: only a real-time flight flies on without its ground (use --clock realtime)")
@@ -38,10 +41,21 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def entry(argv: list[str] | None = None) -> int:
     args = parse(argv)
     sc, key, spec = setup_from_args(args, "ground")
-    cfg = GroundConfig(scenario=sc, bus=spec, out=args.out, clock=args.clock, key=key, solver=args.solver,
-                       ready_timeout_s=args.ready_timeout, lost_after_s=args.lost_after, twin=not args.no_twin,
-                       scenario_toml=scenario_text(args.scenario)[0], overrides=overrides_from_args(args),
-                       gcs=args.gcs, attach=args.attach)
+    cfg = GroundConfig(
+        scenario=sc,
+        bus=spec,
+        out=args.out,
+        clock=args.clock,
+        key=key,
+        solver=args.solver,
+        ready_timeout_s=args.ready_timeout,
+        lost_after_s=args.lost_after,
+        twin=not args.no_twin,
+        scenario_toml=scenario_text(args.scenario)[0],
+        overrides=overrides_from_args(args),
+        gcs=args.gcs,
+        attach=args.attach,
+    )
     try:
         return main(cfg)
     except ValueError as e:  # a bad --gcs target

@@ -166,8 +166,21 @@ FTP_BURST = 5
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 PARAM_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
 PARAM_NAMES = (
-    "FORM_ROLE", "FORM_FOLLOWS", "FORM_SLOT_FWD", "FORM_SLOT_RGT", "LINK_TIMEOUT", "NMPC_HORIZON", "NMPC_TS",
-    "NMPC_U1_MAX", "NMPC_U2_MAX", "NMPC_V_MIN", "NMPC_V_MAX", "NMPC_SOLVER", "EKF_P0_LAMBDA", "RADAR_STD", "GPS_STD",
+    "FORM_ROLE",
+    "FORM_FOLLOWS",
+    "FORM_SLOT_FWD",
+    "FORM_SLOT_RGT",
+    "LINK_TIMEOUT",
+    "NMPC_HORIZON",
+    "NMPC_TS",
+    "NMPC_U1_MAX",
+    "NMPC_U2_MAX",
+    "NMPC_V_MIN",
+    "NMPC_V_MAX",
+    "NMPC_SOLVER",
+    "EKF_P0_LAMBDA",
+    "RADAR_STD",
+    "GPS_STD",
 )
 """The parameters every vehicle reports, in param_index order."""
 
@@ -176,12 +189,14 @@ CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 )
-REQUESTABLE = frozenset({
-    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
-    mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
-})
+REQUESTABLE = frozenset(
+    {
+        mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+        mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+        mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+    }
+)
 """The message ids MAV_CMD_REQUEST_MESSAGE is accepted for."""
 
 Address = tuple[Any, ...]
@@ -271,8 +286,11 @@ def origin_frames(sysid: int, home: Home, *, time_usec: int = 0, encoder: Encode
     lat_e7, lon_e7, alt_mm = round(lat * 1e7), round(lon * 1e7), round(home.alt_m * 1000.0)
     return [
         enc.encode(mavlink2.MAVLink_gps_global_origin_message(lat_e7, lon_e7, alt_mm, time_usec)),
-        enc.encode(mavlink2.MAVLink_home_position_message(
-            lat_e7, lon_e7, alt_mm, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, time_usec)),
+        enc.encode(
+            mavlink2.MAVLink_home_position_message(
+                lat_e7, lon_e7, alt_mm, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, time_usec
+            )
+        ),
     ]
 
 
@@ -286,8 +304,11 @@ def autopilot_version_frame(sysid: int, *, encoder: Encoder | None = None) -> by
     """AUTOPILOT_VERSION of vehicle ``sysid``: :data:`CAPABILITIES`, this package's version, uid = sysid."""
     enc = _encoder(sysid, encoder)
     custom = list(b"sitlform")
-    return enc.encode(mavlink2.MAVLink_autopilot_version_message(
-        CAPABILITIES, _version_word(__version__), 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, sysid))
+    return enc.encode(
+        mavlink2.MAVLink_autopilot_version_message(
+            CAPABILITIES, _version_word(__version__), 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, sysid
+        )
+    )
 
 
 FTP_OP_RESET_SESSIONS = 2
@@ -388,6 +409,7 @@ def _same_on_the_wire(sent: float, current: float) -> bool:
         return bool(struct.unpack("<f", struct.pack("<f", current))[0] == sent)
     except OverflowError:
         return False
+
 
 # --------------------------------------------------------------------------- the bridge
 
@@ -613,8 +635,10 @@ class GcsBridge:
             v.report_last = report
             if v.origin_sent is None:  # home first, on the first report
                 self._send_origin(v, now)
-            self._send(position_frames(report, self.scenario.home, relative_alt_m=self.relative_alt_m, encoder=v.enc),
-                       self._dest)
+            self._send(
+                position_frames(report, self.scenario.home, relative_alt_m=self.relative_alt_m, encoder=v.enc),
+                self._dest,
+            )
         if v.origin_sent is not None and heard and now - v.origin_sent >= ORIGIN_EVERY_S:
             self._send_origin(v, now)
         if v.status:

@@ -118,8 +118,9 @@ class GroundProcess:
     and ``now`` (monotonic seconds) are the transport and the wall clock it uses: in tests, an in-memory bus
     and a clock of theirs."""
 
-    def __init__(self, cfg: GroundConfig, open_bus: BusOpener | None = None,
-                 now: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, cfg: GroundConfig, open_bus: BusOpener | None = None, now: Callable[[], float] = time.monotonic
+    ) -> None:
         self.cfg = cfg
         self.open_bus: BusOpener = open_bus or (lambda sysid, planes: _open_spec_bus(cfg.bus, sysid, planes=planes))
         self.now = now
@@ -285,8 +286,11 @@ class GroundProcess:
             brief = {k: v for k, v in fields.items() if k != "scenario_toml"}
             print(f"ground: {kind} {json.dumps(brief)}", file=sys.stderr, flush=True)
         else:
-            print(f"ground: {fields['sysid']}: leader {fields['peer']} -> {fields['mode']} at {fields['t_s']:.1f} s",
-                  file=sys.stderr, flush=True)
+            print(
+                f"ground: {fields['sysid']}: leader {fields['peer']} -> {fields['mode']} at {fields['t_s']:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def _log_truth(self, sysid: int, k: int, msg: TickDone) -> None:
         frame = self.truth_enc[sysid].truth(k * self.tick_ms, truth_values(msg))
@@ -302,8 +306,11 @@ class GroundProcess:
                 left = deadline - self.now()
                 if left <= 0 or self.stop.is_set():
                     missing = sorted(set(self.ids) - self.sh.ready)
-                    print(f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     return False
                 self.sh.lock.wait(min(left, 0.2))
         return True
@@ -315,8 +322,11 @@ class GroundProcess:
             while not self.sh.done:
                 left = deadline - self.now()
                 if left <= 0 or self.stop.is_set():
-                    print(f"ground: --attach: no vehicle flying after {self.cfg.ready_timeout_s:.0f} s",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"ground: --attach: no vehicle flying after {self.cfg.ready_timeout_s:.0f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     return False
                 self.sh.lock.wait(min(left, 0.2))
             # the record starts at the first tick seen of every vehicle; the ticks, after the last one seen
@@ -349,10 +359,12 @@ class GroundProcess:
                 print(f"ground: link command refused: {e}", file=sys.stderr, flush=True)
                 continue
             out.append(msg)
-            self.runtime_events.append(LinkEvent(t_ms, msg.action + ("-hard" if msg.hard else ""), msg.src, msg.dst,
-                                                 loss, latency_s))
-            self.event("link", t_s=t_ms / 1000.0, source="runtime",
-                       **{k: v for k, v in msg.to_json().items() if v is not None})
+            self.runtime_events.append(
+                LinkEvent(t_ms, msg.action + ("-hard" if msg.hard else ""), msg.src, msg.dst, loss, latency_s)
+            )
+            self.event(
+                "link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in msg.to_json().items() if v is not None}
+            )
 
     def _await_lockstep(self, j: int, clock: LockstepClock) -> None:
         """Wait until every live vehicle finished tick ``j``; give up on one after ``lost_after_s`` of wall time.
@@ -403,8 +415,13 @@ class GroundProcess:
         clock = LockstepClock(self.ids) if lockstep else RealTimeClock(self.ids, sc.ts_s, self.now)
         self.issued = {}
         for f in sc.faults:
-            self.event("link", t_s=f.at_s, source="scenario", action=f.action, **{
-                k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None})
+            self.event(
+                "link",
+                t_s=f.at_s,
+                source="scenario",
+                action=f.action,
+                **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None},
+            )
         wall0 = self.wall0 = self.now()
         last_print = wall0
         for k in range(self.start_k, self.n + 1):
@@ -466,8 +483,9 @@ class GroundProcess:
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors."""
         now = self.now()
-        snap = self.sup.snapshot(t_ms, (t_ms / 1000.0) / max(now - self.wall0, 1e-9), now, ended=ended,
-                                 overruns=clock.overruns)
+        snap = self.sup.snapshot(
+            t_ms, (t_ms / 1000.0) / max(now - self.wall0, 1e-9), now, ended=ended, overruns=clock.overruns
+        )
         snap["run_id"] = self.cfg.bus.run_id
         snap["clock"] = self.cfg.clock
         snap["transport"] = self.cfg.bus.transport
@@ -487,14 +505,25 @@ class GroundProcess:
         with self.sh.lock:
             rows = {s: {k: truth_values(m) for k, m in ticks.items()} for s, ticks in self.sh.done.items()}
             last = {s: ticks[max(ticks)] for s, ticks in self.sh.done.items() if ticks}
-        v2v = {"sent": sum(m.v2v.sent for m in last.values()), "delivered": sum(m.v2v.delivered for m in last.values()),
-               "dropped": sum(m.v2v.dropped for m in last.values())}
+        v2v = {
+            "sent": sum(m.v2v.sent for m in last.values()),
+            "delivered": sum(m.v2v.delivered for m in last.values()),
+            "dropped": sum(m.v2v.dropped for m in last.values()),
+        }
         self.lockstep_timeouts = sum(msg.lockstep_timeouts for msg in last.values())
         self.bad_ticks = {str(s): msg.bad_ticks for s, msg in sorted(last.items())}
         if self.cfg.attach:  # from the first tick seen of every vehicle (some were not heard yet at the attach)
             self.first_k = max([self.first_k, *(min(ticks) for ticks in rows.values() if ticks)])
-        return assemble_record(self.sc, self.cfg.solver or self.sc.control.solver, rows, self.lost_for_good(),
-                               self.runtime_events, v2v, self.wall_s, first_k=self.first_k)
+        return assemble_record(
+            self.sc,
+            self.cfg.solver or self.sc.control.solver,
+            rows,
+            self.lost_for_good(),
+            self.runtime_events,
+            v2v,
+            self.wall_s,
+            first_k=self.first_k,
+        )
 
     def connect(self) -> Bus:
         """Open the ground's bus, its handlers on the planes they read."""
@@ -519,17 +548,34 @@ class GroundProcess:
             if cfg.attach:
                 if not self._wait_flying():
                     return 3
-                self.event("attach", t_s=self.first_k * self.sc.ts_s, run_id=cfg.bus.run_id, clock=cfg.clock,
-                           transport=cfg.bus.transport,
-                           vehicles=self.ids, pid=os.getpid(), tlog=self.tlog.path.name)
+                self.event(
+                    "attach",
+                    t_s=self.first_k * self.sc.ts_s,
+                    run_id=cfg.bus.run_id,
+                    clock=cfg.clock,
+                    transport=cfg.bus.transport,
+                    vehicles=self.ids,
+                    pid=os.getpid(),
+                    tlog=self.tlog.path.name,
+                )
             elif not self._wait_ready():
                 return 3
             else:
                 self.epoch_us = sim_epoch_us(time.time())
-                self.event("start", run_id=cfg.bus.run_id, clock=cfg.clock, transport=cfg.bus.transport,
-                           vehicles=self.ids, pid=os.getpid(), solver=cfg.solver or self.sc.control.solver,
-                           tlog_stamps="sim" if self.sim_stamps else "wall", tlog_epoch_us=self.epoch_us,
-                           scenario_source=self.sc.source, scenario_toml=cfg.scenario_toml, overrides=cfg.overrides)
+                self.event(
+                    "start",
+                    run_id=cfg.bus.run_id,
+                    clock=cfg.clock,
+                    transport=cfg.bus.transport,
+                    vehicles=self.ids,
+                    pid=os.getpid(),
+                    solver=cfg.solver or self.sc.control.solver,
+                    tlog_stamps="sim" if self.sim_stamps else "wall",
+                    tlog_epoch_us=self.epoch_us,
+                    scenario_source=self.sc.source,
+                    scenario_toml=cfg.scenario_toml,
+                    overrides=cfg.overrides,
+                )
             freeze_heap()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
             rc = self.fly()
@@ -538,8 +584,12 @@ class GroundProcess:
             for _ in range(3):
                 self._publish_status(self.last_t_ms, clock, ended=True)
                 self.bus.publish("sim/tick", Stop().encode())
-            self.event("end", ticks=len(self.sh.done.get(self.ids[0], {})), completed=rc == 0,
-                       lost=sorted(self.lost_for_good()))
+            self.event(
+                "end",
+                ticks=len(self.sh.done.get(self.ids[0], {})),
+                completed=rc == 0,
+                lost=sorted(self.lost_for_good()),
+            )
             self.write_outputs()
         finally:
             if self.gcs is not None:
@@ -571,23 +621,37 @@ class GroundProcess:
         summary["supervisor"] = self.sup.summary()
         if self.gcs is not None:
             summary["gcs"] = {"target": self.cfg.gcs, **self.gcs.stats()}
-        summary["ticks"] = {"issued": clock.ticks_issued, "overruns": clock.overruns,
-                            "overrun_share": clock.overruns / max(1, clock.ticks_issued)}
+        summary["ticks"] = {
+            "issued": clock.ticks_issued,
+            "overruns": clock.overruns,
+            "overrun_share": clock.overruns / max(1, clock.ticks_issued),
+        }
         if isinstance(clock, RealTimeClock):
             summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
-        summary["messages"] = {"v2v": record.v2v, "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
-                               "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks}}
+        summary["messages"] = {
+            "v2v": record.v2v,
+            "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
+            "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks},
+        }
         twin = None
         no_table1 = table1_reason(record, file_faults(self.cfg.scenario_toml, self.sc.source, self.cfg.overrides))
         # no link failure before the end: no Table I, so no twin either
         if no_table1 is not None:
             print(f"ground: {no_table1}", flush=True)
-        if self.cfg.twin and no_table1 is None and not self.cfg.attach:  # the communication-based twin, in process, with its own log
+        if (
+            self.cfg.twin and no_table1 is None and not self.cfg.attach
+        ):  # the communication-based twin, in process, with its own log
             # a flight stopped early is judged against its twin over the same stretch of time
             end_s = None if summary["completed"] else float(record.t_s[-1]) + self.sc.ts_s
             twin_record, twin = fly(comm_twin(self.sc, end_s), self.cfg.solver)
-            write_flight_log(twin_record, self.cfg.out / "twin", self.cfg.scenario_toml, self.cfg.overrides,
-                             twin_record.solver, epoch_us=self.epoch_us)  # on the flight's time axis
+            write_flight_log(
+                twin_record,
+                self.cfg.out / "twin",
+                self.cfg.scenario_toml,
+                self.cfg.overrides,
+                twin_record.solver,
+                epoch_us=self.epoch_us,
+            )  # on the flight's time axis
         write_run_folder(self.cfg.out, record, summary, twin)
         if self.tlog is not None:  # one log per vehicle, for the tools that take a log for one vehicle
             try:

@@ -189,7 +189,9 @@ class Supervisor:
         self.leader_sysid = scenario.leader.sysid
         self._v: dict[int, _Vehicle] = {}
         for spec in scenario.vehicles:
-            follows = None if spec.role == "leader" else (spec.follows if spec.follows is not None else self.leader_sysid)
+            follows = (
+                None if spec.role == "leader" else (spec.follows if spec.follows is not None else self.leader_sysid)
+            )
             self._v[spec.sysid] = _Vehicle(spec, follows)
         ids = list(self._v)
         self._radio = RadioModel(ids, scenario.seed, scenario.link.loss, scenario.link.latency_s)
@@ -301,8 +303,16 @@ class Supervisor:
         with self._lock:
             self._ground_rejected = {(str(r), s): int(n) for (r, s), n in counts.items() if n}
 
-    def on_link(self, t_ms: int, action: str, src: int | None, dst: int | None, loss: float = 0.0,
-                latency_s: float = 0.0, hard: bool = False) -> None:
+    def on_link(
+        self,
+        t_ms: int,
+        action: str,
+        src: int | None,
+        dst: int | None,
+        loss: float = 0.0,
+        latency_s: float = 0.0,
+        hard: bool = False,
+    ) -> None:
         """A link fault at sim time ``t_ms`` on the directed links ``src -> dst`` (None: every vehicle).
 
         ``hard``: ``kill`` / ``restore`` of the v2v session of ``src`` (``dst`` is not used).
@@ -341,17 +351,29 @@ class Supervisor:
             if v.lost_at_ms is None and not fresh:
                 v.lost_at_ms = t_ms
                 self._losses.append({"sysid": sysid, "lost_at_s": t_ms / 1000.0, "back_at_s": None})
-                self._events.append({"event": "vehicle_lost", "t_s": t_ms / 1000.0, "sysid": sysid,
-                                     "last_heartbeat_s": None if v.beat_ms is None else v.beat_ms / 1000.0,
-                                     "source": "heartbeat"})
+                self._events.append(
+                    {
+                        "event": "vehicle_lost",
+                        "t_s": t_ms / 1000.0,
+                        "sysid": sysid,
+                        "last_heartbeat_s": None if v.beat_ms is None else v.beat_ms / 1000.0,
+                        "source": "heartbeat",
+                    }
+                )
             elif v.lost_at_ms is not None and fresh and v.beat_ms is not None:
                 back_ms = max(v.beat_ms, v.lost_at_ms)
                 for loss in reversed(self._losses):
                     if loss["sysid"] == sysid and loss["back_at_s"] is None:
                         loss["back_at_s"] = back_ms / 1000.0
                         break
-                self._events.append({"event": "vehicle_back", "t_s": back_ms / 1000.0, "sysid": sysid,
-                                     "lost_s": (back_ms - v.lost_at_ms) / 1000.0})
+                self._events.append(
+                    {
+                        "event": "vehicle_back",
+                        "t_s": back_ms / 1000.0,
+                        "sysid": sysid,
+                        "lost_s": (back_ms - v.lost_at_ms) / 1000.0,
+                    }
+                )
                 v.lost_at_ms = None
 
     def _apply_link(self, c: _LinkChange) -> None:
@@ -377,8 +399,16 @@ class Supervisor:
         return {"state": state, "loss": float(s.loss), "latency_s": float(s.latency_s)}
 
     # --- outputs ----------------------------------------------------------------------------------
-    def snapshot(self, t_ms: int, rtf: float, wall_s: float, *, ended: bool = False, overruns: int | None = None,
-                 vehicle_overruns: Mapping[int, int] | None = None) -> dict[str, Any]:
+    def snapshot(
+        self,
+        t_ms: int,
+        rtf: float,
+        wall_s: float,
+        *,
+        ended: bool = False,
+        overruns: int | None = None,
+        vehicle_overruns: Mapping[int, int] | None = None,
+    ) -> dict[str, Any]:
         """The state at the ground's sim time ``t_ms`` as JSON-able values (keys: the module doc).
 
         Events this raises (a loss noticed here first) are returned by the next :meth:`advance`.
@@ -400,10 +430,12 @@ class Supervisor:
             else:
                 base = self.scenario.link
                 degraded = base.loss > 0.0 or base.latency_s > 0.0
-                default = {"state": "degraded" if degraded else "up", "loss": float(base.loss),
-                           "latency_s": float(base.latency_s)}
-            vehicles = [self._vehicle_row(v, now, wall_s, vehicle_overruns, links, default)
-                        for v in self._v.values()]
+                default = {
+                    "state": "degraded" if degraded else "up",
+                    "loss": float(base.loss),
+                    "latency_s": float(base.latency_s),
+                }
+            vehicles = [self._vehicle_row(v, now, wall_s, vehicle_overruns, links, default) for v in self._v.values()]
             snap: dict[str, Any] = {
                 "t_s": now / 1000.0,
                 "real_time_factor": _num(rtf),
@@ -417,8 +449,15 @@ class Supervisor:
             snap["link_default"] = default
             return snap
 
-    def _vehicle_row(self, v: _Vehicle, now: int, wall_s: float, vehicle_overruns: Mapping[int, int] | None,
-                     links: Mapping[tuple[int, int], dict[str, Any]], default: Mapping[str, Any]) -> dict[str, Any]:
+    def _vehicle_row(
+        self,
+        v: _Vehicle,
+        now: int,
+        wall_s: float,
+        vehicle_overruns: Mapping[int, int] | None,
+        links: Mapping[tuple[int, int], dict[str, Any]],
+        default: Mapping[str, Any],
+    ) -> dict[str, Any]:
         sysid = v.spec.sysid
         est = v.estimate
         true_x = v.truth.get(v.k) if v.k is not None else None
@@ -450,8 +489,9 @@ class Supervisor:
             "rejected": rejected,
             "refused_v2v": v.refused_v2v,
             "v2v": dict(v.v2v),
-            "links": {str(p): _diff(link, default) for p in self._v if p != sysid
-                      and (link := links[(p, sysid)]) != default},
+            "links": {
+                str(p): _diff(link, default) for p in self._v if p != sysid and (link := links[(p, sysid)]) != default
+            },
         }
         if vehicle_overruns is not None and sysid in vehicle_overruns:
             row["overruns"] = int(vehicle_overruns[sysid])
@@ -476,7 +516,9 @@ class Supervisor:
         """Losses and refused frames for ``summary.json`` (keys: the module doc)."""
         with self._lock:
             by_sender: dict[str, dict[str, int]] = {}
-            for (reason, s), n in sorted(self._ground_rejected.items(), key=lambda kv: (kv[0][1] is None, kv[0][1] or 0, kv[0][0])):
+            for (reason, s), n in sorted(
+                self._ground_rejected.items(), key=lambda kv: (kv[0][1] is None, kv[0][1] or 0, kv[0][0])
+            ):
                 d = by_sender.setdefault("unknown" if s is None else str(s), {})
                 d[reason] = d.get(reason, 0) + n
             return {

@@ -160,8 +160,14 @@ def _update_scratch(m):  # type: ignore[no-untyped-def]
     """Scratch of :func:`_update_into` for an m-row measurement, allocated once per batch:
     ``y``, ``P H^T``, ``S``, ``S^-1 [(P H^T)^T | y]``, ``I - K H``, ``K R``, ``(I - K H) P`` and the sum."""
     return (
-        np.empty(m), np.empty((NX, m)), np.empty((m, m)), np.empty((m, NX + 1)),
-        np.empty((NX, NX)), np.empty((NX, m)), np.empty((NX, NX)), np.empty((NX, NX)),
+        np.empty(m),
+        np.empty((NX, m)),
+        np.empty((m, m)),
+        np.empty((m, NX + 1)),
+        np.empty((NX, NX)),
+        np.empty((NX, m)),
+        np.empty((NX, NX)),
+        np.empty((NX, NX)),
     )
 
 

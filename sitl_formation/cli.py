@@ -64,10 +64,12 @@ exit codes:
   130  interrupted (Ctrl-C; run: 128 + the signal, 129 SIGHUP, 143 SIGTERM or stop); the run
        folder has what was flown"""
 
-SET_HELP = ("set a scenario field: a dotted TOML key and a TOML value (a bare word is a string), e.g. "
-            "noise.radar_std_m=5, control.solver=costate, faults.0.at_s=20 (an array's element by index from 0, "
-            "also faults[0].at_s), 'faults=[]'; repeatable, applied in order, then --seed and --duration "
-            "(default: none, the scenario as written)")
+SET_HELP = (
+    "set a scenario field: a dotted TOML key and a TOML value (a bare word is a string), e.g. "
+    "noise.radar_std_m=5, control.solver=costate, faults.0.at_s=20 (an array's element by index from 0, "
+    "also faults[0].at_s), 'faults=[]'; repeatable, applied in order, then --seed and --duration "
+    "(default: none, the scenario as written)"
+)
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -82,8 +84,14 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
         default = action.default
-        if ("default" in text or default is None or default is False or default == []
-                or default is argparse.SUPPRESS or not (action.option_strings or action.nargs == "?")):
+        if (
+            "default" in text
+            or default is None
+            or default is False
+            or default == []
+            or default is argparse.SUPPRESS
+            or not (action.option_strings or action.nargs == "?")
+        ):
             return text
         return text + " (default: %(default)s)"
 
@@ -108,128 +116,234 @@ def _parser() -> argparse.ArgumentParser:
     from . import version
 
     p = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG, formatter_class=_HelpFormatter)
-    p.add_argument("--version", action="version", version=f"%(prog)s {version()}",
-                   help="print the installed version and exit")
-    sub = p.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND",
-                           parser_class=_SubcommandParser)
+    p.add_argument(
+        "--version", action="version", version=f"%(prog)s {version()}", help="print the installed version and exit"
+    )
+    sub = p.add_subparsers(
+        dest="command", required=True, title="commands", metavar="COMMAND", parser_class=_SubcommandParser
+    )
 
     def command(name: str, summary: str, details: str = "") -> argparse.ArgumentParser:
         text = summary[0].upper() + summary[1:] + "." + (f"\n\n{textwrap.fill(details, 80)}" if details else "")
         return sub.add_parser(name, help=summary, description=text, formatter_class=_HelpFormatter)
 
     def scenario_args(sp: argparse.ArgumentParser, out: str) -> None:
-        sp.add_argument("scenario", nargs="?", default="paper", metavar="SCENARIO",
-                        help="a packaged name (`sitl-formation scenarios` lists them) or a TOML file")
+        sp.add_argument(
+            "scenario",
+            nargs="?",
+            default="paper",
+            metavar="SCENARIO",
+            help="a packaged name (`sitl-formation scenarios` lists them) or a TOML file",
+        )
         sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
-        sp.add_argument("--duration", type=float, metavar="S",
-                        help="fly S seconds of the scenario, its faults after that dropped "
-                             "(--set duration_s=S; default: the scenario's duration_s)")
-        sp.add_argument("--solver", choices=SOLVERS,
-                        help="the NMPTC solver: newton (projected Newton, exact Hessian) or costate (the paper's "
-                             "gradient method) (default: the scenario's control.solver)")
+        sp.add_argument(
+            "--duration",
+            type=float,
+            metavar="S",
+            help="fly S seconds of the scenario, its faults after that dropped "
+            "(--set duration_s=S; default: the scenario's duration_s)",
+        )
+        sp.add_argument(
+            "--solver",
+            choices=SOLVERS,
+            help="the NMPTC solver: newton (projected Newton, exact Hessian) or costate (the paper's "
+            "gradient method) (default: the scenario's control.solver)",
+        )
         sp.add_argument("--out", type=Path, metavar="DIR", help=f"run folder to write (default: {out})")
         sp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     def seed_arg(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--seed", type=int, metavar="N",
-                        help="seed of every random draw (--set seed=N; default: the scenario's seed)")
+        sp.add_argument(
+            "--seed",
+            type=int,
+            metavar="N",
+            help="seed of every random draw (--set seed=N; default: the scenario's seed)",
+        )
 
-    s = command("simulate", "fly every vehicle in one process over the in-memory link",
-                "The same brain and radio model as `run`, without processes or a network: a lockstep `run` of "
-                "the same scenario and seed gives the same flight.")
+    s = command(
+        "simulate",
+        "fly every vehicle in one process over the in-memory link",
+        "The same brain and radio model as `run`, without processes or a network: a lockstep `run` of "
+        "the same scenario and seed gives the same flight.",
+    )
     scenario_args(s, "runs/simulate-NAME-seedN")
     seed_arg(s)
-    s.add_argument("--no-twin", action="store_true",
-                   help="skip the communication-based twin (the same flight, links kept): no table1.md")
+    s.add_argument(
+        "--no-twin",
+        action="store_true",
+        help="skip the communication-based twin (the same flight, links kept): no table1.md",
+    )
 
-    c = command("compare", "Table I: communication- vs sensor-based over several seeds",
-                "Each seed is flown twice (links killed as the scenario says, and kept); the table gives the mean "
-                "costs and formation errors with 95 % intervals.")
+    c = command(
+        "compare",
+        "Table I: communication- vs sensor-based over several seeds",
+        "Each seed is flown twice (links killed as the scenario says, and kept); the table gives the mean "
+        "costs and formation errors with 95 % intervals.",
+    )
     scenario_args(c, "runs/compare-NAME")
     c.add_argument("--seeds", type=int, required=True, metavar="K", help="number of seeds to fly (required)")
     c.add_argument("--first-seed", type=int, default=1, metavar="N", help="the first seed; then N+1 .. N+K-1")
 
-    r = command("run", "fly the scenario as real processes (ground + one per UAV) on localhost",
-                "The ground keeps the clock, logs flight.tlog and writes the run folder; every process flies the "
-                "same scenario, --set overrides included.")
+    r = command(
+        "run",
+        "fly the scenario as real processes (ground + one per UAV) on localhost",
+        "The ground keeps the clock, logs flight.tlog and writes the run folder; every process flies the "
+        "same scenario, --set overrides included.",
+    )
     scenario_args(r, "runs/run-NAME-seedN")
     seed_arg(r)
-    r.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep: each tick once every vehicle finished the last, as fast as the machine goes, "
-                        "the same flight as simulate; realtime: 10 Hz by the wall clock (link, monitor and ground "
-                        "stations join it)")
-    r.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh",
-                   help="how the processes reach each other: zenoh (a peer mesh, or routed from 10 vehicles) or "
-                        "udp (plain UDP on localhost)")
-    r.add_argument("--ready-timeout", type=float, default=None, metavar="S",
-                   help="s to wait for every process to be ready (default: 30 s + 3 s x vehicles / cores)")
-    r.add_argument("--zenoh-config", metavar="FILE",
-                   help="a zenoh JSON5 configuration file handed to every process ({sysid} in the path: each "
-                        "process's sysid) (default: the scenario's [transport] zenoh_config, else none)")
-    r.add_argument("--no-twin", action="store_true",
-                   help="skip the communication-based twin (the same flight, links kept): no table1.md")
-    r.add_argument("--gcs", metavar="udp:HOST:PORT",
-                   help="forward telemetry to a ground station (MAVProxy, QGroundControl) (default: none)")
-    r.add_argument("--zenoh-topology", choices=("auto", "mesh", "routed"), default="auto",
-                   help="mesh: every process links to every other; routed: all through a router process "
-                        "the launcher starts; auto: routed from 10 vehicles on, unless --zenoh-config")
-    r.add_argument("--no-pin", action="store_true",
-                   help="let the OS place the processes (default: each on one core, the work evened out over the "
-                        "cores)")
+    r.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: each tick once every vehicle finished the last, as fast as the machine goes, "
+        "the same flight as simulate; realtime: 10 Hz by the wall clock (link, monitor and ground "
+        "stations join it)",
+    )
+    r.add_argument(
+        "--transport",
+        choices=("zenoh", "udp"),
+        default="zenoh",
+        help="how the processes reach each other: zenoh (a peer mesh, or routed from 10 vehicles) or "
+        "udp (plain UDP on localhost)",
+    )
+    r.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="s to wait for every process to be ready (default: 30 s + 3 s x vehicles / cores)",
+    )
+    r.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a zenoh JSON5 configuration file handed to every process ({sysid} in the path: each "
+        "process's sysid) (default: the scenario's [transport] zenoh_config, else none)",
+    )
+    r.add_argument(
+        "--no-twin",
+        action="store_true",
+        help="skip the communication-based twin (the same flight, links kept): no table1.md",
+    )
+    r.add_argument(
+        "--gcs",
+        metavar="udp:HOST:PORT",
+        help="forward telemetry to a ground station (MAVProxy, QGroundControl) (default: none)",
+    )
+    r.add_argument(
+        "--zenoh-topology",
+        choices=("auto", "mesh", "routed"),
+        default="auto",
+        help="mesh: every process links to every other; routed: all through a router process "
+        "the launcher starts; auto: routed from 10 vehicles on, unless --zenoh-config",
+    )
+    r.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="let the OS place the processes (default: each on one core, the work evened out over the cores)",
+    )
 
-    lk = command("link", "kill, restore or degrade v2v links of a running flight",
-                 "In the radio model (the vehicles find out from stale data), or with --hard as a real outage.")
-    lk.add_argument("action", choices=("kill", "restore", "degrade"),
-                    help="kill: cut the links; restore: bring them back; degrade: set --loss and --latency")
+    lk = command(
+        "link",
+        "kill, restore or degrade v2v links of a running flight",
+        "In the radio model (the vehicles find out from stale data), or with --hard as a real outage.",
+    )
+    lk.add_argument(
+        "action",
+        choices=("kill", "restore", "degrade"),
+        help="kill: cut the links; restore: bring them back; degrade: set --loss and --latency",
+    )
     lk.add_argument("--from", dest="src", type=int, metavar="SYSID", help="sender sysid (default: every vehicle)")
     lk.add_argument("--to", dest="dst", type=int, metavar="SYSID", help="receiver sysid (default: every vehicle)")
     lk.add_argument("--loss", type=float, default=0.0, metavar="P", help="degrade: loss probability, 0..1")
     lk.add_argument("--latency", type=float, default=0.0, metavar="S", help="degrade: latency, s")
-    lk.add_argument("--hard", action="store_true",
-                    help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened")
-    lk.add_argument("--run-id", metavar="ID", help="the flight: its run id or run folder (default: the only one running)")
-    lk.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                    help="s to wait for the ground to take the command (exit 1 after)")
-    lk.add_argument("--zenoh-config", metavar="FILE",
-                    help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)")
+    lk.add_argument(
+        "--hard",
+        action="store_true",
+        help="a real outage: the v2v transport of the --from vehicle (default all) is closed / reopened",
+    )
+    lk.add_argument(
+        "--run-id", metavar="ID", help="the flight: its run id or run folder (default: the only one running)"
+    )
+    lk.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="s to wait for the ground to take the command (exit 1 after)",
+    )
+    lk.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)",
+    )
 
-    rp = command("report", "rebuild a run's summary, Table I and figures from its logs, or compare two runs",
-                 "Reads only flight.tlog and events.jsonl (which carries the scenario and its overrides).")
+    rp = command(
+        "report",
+        "rebuild a run's summary, Table I and figures from its logs, or compare two runs",
+        "Reads only flight.tlog and events.jsonl (which carries the scenario and its overrides).",
+    )
     rp.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (flight.tlog, events.jsonl)")
-    rp.add_argument("run_dir_b", type=Path, nargs="?", metavar="RUN_DIR_B",
-                    help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based "
-                         "(default: none, RUN_DIR alone)")
-    rp.add_argument("--out", type=Path, metavar="DIR",
-                    help="folder to write (default: RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)")
+    rp.add_argument(
+        "run_dir_b",
+        type=Path,
+        nargs="?",
+        metavar="RUN_DIR_B",
+        help="a second run folder: Table I with RUN_DIR communication-based and this one sensor-based "
+        "(default: none, RUN_DIR alone)",
+    )
+    rp.add_argument(
+        "--out", type=Path, metavar="DIR", help="folder to write (default: RUN_DIR/report, or RUN_DIR_B/report-vs-NAME)"
+    )
 
     mo = command("monitor", "watch a running flight: a live table per vehicle")
-    mo.add_argument("--run-id", metavar="ID", help="the flight: its run id or run folder (default: the only one running)")
-    mo.add_argument("--connect", metavar="ENDPOINT",
-                    help="a zenoh endpoint of the flight on another machine; needs --run-id (default: from the "
-                         "run registry)")
+    mo.add_argument(
+        "--run-id", metavar="ID", help="the flight: its run id or run folder (default: the only one running)"
+    )
+    mo.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="a zenoh endpoint of the flight on another machine; needs --run-id (default: from the run registry)",
+    )
     mo.add_argument("--once", action="store_true", help="print one snapshot and exit (exit 1: no flight runs)")
     mo.add_argument("--json", action="store_true", help="as JSON (with --once: one object; else one per line)")
-    mo.add_argument("--zenoh-config", metavar="FILE",
-                    help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)")
+    mo.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)",
+    )
 
-    pl = command("ps", "list the flights running on this machine",
-                 "One line each: run id, scenario, clock, transport, sim time, folder, pids.")
+    pl = command(
+        "ps",
+        "list the flights running on this machine",
+        "One line each: run id, scenario, clock, transport, sim time, folder, pids.",
+    )
     pl.add_argument("--json", action="store_true", help="as JSON: a list of their registry entries")
 
     st = command("stop", "end a running flight as Ctrl-C does (the partial summary is written)")
-    st.add_argument("run", nargs="?", metavar="RUN",
-                    help="its run id or run folder (default: the only one running)")
+    st.add_argument("run", nargs="?", metavar="RUN", help="its run id or run folder (default: the only one running)")
     st.add_argument("--timeout", type=float, default=60.0, metavar="S", help="s to wait for the flight to end")
 
-    sc = command("scenarios", "list the packaged scenarios, or print one's TOML",
-                 "One line each: name, vehicles, duration, description. With a SCENARIO, its TOML text (every "
-                 "field, with its comments): the keys --set can change.")
-    sc.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
-                    help="a packaged name or a TOML file: print its text (default: list the packaged ones)")
+    sc = command(
+        "scenarios",
+        "list the packaged scenarios, or print one's TOML",
+        "One line each: name, vehicles, duration, description. With a SCENARIO, its TOML text (every "
+        "field, with its comments): the keys --set can change.",
+    )
+    sc.add_argument(
+        "scenario",
+        nargs="?",
+        default=None,
+        metavar="SCENARIO",
+        help="a packaged name or a TOML file: print its text (default: list the packaged ones)",
+    )
 
-    command("warmup", "compile the numba kernels into numba's cache now",
-            "run, simulate and compare do it themselves, once, when the cache is cold (a fresh clone, a new numba, "
-            "an edited kernel); this does it ahead, e.g. when building an image. Exit 1 if compiling failed.")
+    command(
+        "warmup",
+        "compile the numba kernels into numba's cache now",
+        "run, simulate and compare do it themselves, once, when the cache is cold (a fresh clone, a new numba, "
+        "an edited kernel); this does it ahead, e.g. when building an image. Exit 1 if compiling failed.",
+    )
     return p
 
 
@@ -242,8 +356,12 @@ def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
-        TextColumn(label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
-        console=Console(stderr=True), transient=True,
+        TextColumn(label),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
     ) as bar:
         task = bar.add_task(label, total=1.0)
 
@@ -264,14 +382,20 @@ def _kernels_ready(progress: bool) -> bool:
     if warm:
         return True
     if warm is None:
-        print("sitl-formation: numba has no writable cache directory (set NUMBA_CACHE_DIR to one): every "
-              "process compiles the kernels for itself, which takes long", file=sys.stderr)
+        print(
+            "sitl-formation: numba has no writable cache directory (set NUMBA_CACHE_DIR to one): every "
+            "process compiles the kernels for itself, which takes long",
+            file=sys.stderr,
+        )
         return True
     from rich.console import Console
 
     console = Console(stderr=True, highlight=False)
-    console.print(f"sitl-formation: compiling the numba kernels, first run only: {len(GROUPS)} parts over the "
-                  f"cores, then a check; later runs load them from numba's cache in {cache_dir()}", soft_wrap=True)
+    console.print(
+        f"sitl-formation: compiling the numba kernels, first run only: {len(GROUPS)} parts over the "
+        f"cores, then a check; later runs load them from numba's cache in {cache_dir()}",
+        soft_wrap=True,
+    )
     try:
         if progress and console.is_terminal:
             from rich.progress import (
@@ -283,8 +407,15 @@ def _kernels_ready(progress: bool) -> bool:
                 TimeElapsedColumn,
             )
 
-            with Progress(SpinnerColumn(), TextColumn("compiling the numba kernels"), BarColumn(),
-                          MofNCompleteColumn(), TimeElapsedColumn(), console=console, transient=True) as bar:
+            with Progress(
+                SpinnerColumn(),
+                TextColumn("compiling the numba kernels"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=console,
+                transient=True,
+            ) as bar:
                 task = bar.add_task("compile", total=len(GROUPS) + 1)
 
                 def done(g: Any) -> None:
@@ -306,8 +437,10 @@ def format_progress(run_id: str, progress: FlightProgress | None) -> str:
     ground's first status)."""
     if progress is None:
         return f"run {run_id}  starting"
-    return (f"run {run_id}  t = {progress.t_s:.1f} / {progress.duration_s:.1f} s  "
-            f"real-time factor {progress.real_time_factor:.2f}")
+    return (
+        f"run {run_id}  t = {progress.t_s:.1f} / {progress.duration_s:.1f} s  "
+        f"real-time factor {progress.real_time_factor:.2f}"
+    )
 
 
 @contextmanager
@@ -321,8 +454,12 @@ def _run_progress(enabled: bool, run_id: str) -> Iterator[Callable[[FlightProgre
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(
-        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
-        console=Console(stderr=True), transient=True,
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
     ) as bar:
         task = bar.add_task(format_progress(run_id, None), total=1.0)
 
@@ -409,8 +546,10 @@ def format_flight(summary: dict[str, Any]) -> str:
     ]
     for v in summary["vehicles"]:
         st = v["solve_time_s"]
-        line = (f"  {vehicle_name(v['sysid'], v['role']):>11s}: cost {v['total_cost']:12.1f}  "
-                f"solve median {st['median'] * 1e3:6.3f} ms")
+        line = (
+            f"  {vehicle_name(v['sysid'], v['role']):>11s}: cost {v['total_cost']:12.1f}  "
+            f"solve median {st['median'] * 1e3:6.3f} ms"
+        )
         if v["role"] == "wingman":
             by = v["formation_error_rms_by_mode_m"]
 
@@ -462,8 +601,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     with _progress(not args.no_progress, "flying") as prog:
         record, summary = fly(sc, args.solver, prog)
     end_s = summary["duration_s"]
-    reason = table1_unavailable(sc, end_s, [(e["t_s"], e["action"]) for e in summary["link_events"]]
-                                + _planned_kills(args))
+    reason = table1_unavailable(
+        sc, end_s, [(e["t_s"], e["action"]) for e in summary["link_events"]] + _planned_kills(args)
+    )
     twin = twin_record = None
     if reason is None and not args.no_twin:
         with _progress(not args.no_progress, "communication-based twin") as prog:
@@ -471,8 +611,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     t1 = write_run_folder(out, record, summary, twin)
     write_flight_log(record, out, text, overrides_from_args(args), record.solver, epoch_us=epoch_us)
     if twin_record is not None:
-        write_flight_log(twin_record, out / TWIN, text, overrides_from_args(args), twin_record.solver,
-                         epoch_us=epoch_us)
+        write_flight_log(
+            twin_record, out / TWIN, text, overrides_from_args(args), twin_record.solver, epoch_us=epoch_us
+        )
     else:  # a twin's log left by an earlier flight into this folder is not this flight's
         remove_flight_log(out / TWIN)
     print(format_flight(summary))
@@ -566,11 +707,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = lock.path
     run_id = new_run_id()
     lock.set_owner(run_id)
-    cfg = LaunchConfig(scenario=args.scenario, out=out, clock=args.clock, transport=args.transport, seed=args.seed,
-                       duration_s=args.duration, solver=args.solver, ready_timeout_s=args.ready_timeout,
-                       zenoh_config=zenoh_config, twin=not args.no_twin, gcs=args.gcs, pin=not args.no_pin,
-                       zenoh_topology=args.zenoh_topology, overrides=tuple(args.set), scenario_name=sc.name,
-                       run_id=run_id)
+    cfg = LaunchConfig(
+        scenario=args.scenario,
+        out=out,
+        clock=args.clock,
+        transport=args.transport,
+        seed=args.seed,
+        duration_s=args.duration,
+        solver=args.solver,
+        ready_timeout_s=args.ready_timeout,
+        zenoh_config=zenoh_config,
+        twin=not args.no_twin,
+        gcs=args.gcs,
+        pin=not args.no_pin,
+        zenoh_topology=args.zenoh_topology,
+        overrides=tuple(args.set),
+        scenario_name=sc.name,
+        run_id=run_id,
+    )
     bars: list[Callable[[FlightProgress], None]] = []
 
     def on_line(name: str, line: str) -> None:
@@ -603,8 +757,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
             t = getattr(launcher, "progress", None)
             at = "" if t is None else f" at t = {t.t_s:.1f} s"
-            written = "partial summary " + str(out / "summary.json") if (out / "summary.json").exists() \
+            written = (
+                "partial summary " + str(out / "summary.json")
+                if (out / "summary.json").exists()
                 else f"run folder: {out}"
+            )
             _say(f"sitl-formation run: {how}{at}; {written}")
             return 128 + signum
         finally:
@@ -646,8 +803,17 @@ def cmd_link(args: argparse.Namespace) -> int:
     from .control_link import send_link_command
 
     try:
-        msg = send_link_command(args.run_id, args.action, args.src, args.dst, args.loss, args.latency, args.hard,
-                                args.timeout, args.zenoh_config)
+        msg = send_link_command(
+            args.run_id,
+            args.action,
+            args.src,
+            args.dst,
+            args.loss,
+            args.latency,
+            args.hard,
+            args.timeout,
+            args.zenoh_config,
+        )
     except (LookupError, TimeoutError, ValueError) as e:
         print(f"sitl-formation link: {e}", file=sys.stderr)
         return EXIT_FAIL if isinstance(e, TimeoutError) else EXIT_USAGE
@@ -669,9 +835,18 @@ def format_runs(runs: Sequence[Mapping[str, Any]]) -> str:
     rows = [["run id", "scenario", "clock", "transport", "t", "state", "folder", "pids"]]
     for r in runs:
         pids: Mapping[str, Any] = r.get("pids") or {"launcher": r.get("launcher_pid")}
-        rows.append([str(r.get("run_id", "?")), str(r.get("scenario", "?")), str(r.get("clock", "?")),
-                     str(r.get("transport", "?")), t_cell(r), str(r.get("state", "?")),
-                     short_path(str(r.get("out", "?"))), ", ".join(f"{name} {pid}" for name, pid in pids.items())])
+        rows.append(
+            [
+                str(r.get("run_id", "?")),
+                str(r.get("scenario", "?")),
+                str(r.get("clock", "?")),
+                str(r.get("transport", "?")),
+                t_cell(r),
+                str(r.get("state", "?")),
+                short_path(str(r.get("out", "?"))),
+                ", ".join(f"{name} {pid}" for name, pid in pids.items()),
+            ]
+        )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in rows)
 
@@ -710,8 +885,10 @@ def cmd_stop(args: argparse.Namespace) -> int:
     except ProcessLookupError:
         pass  # it ended meanwhile
     except PermissionError:
-        print(f"sitl-formation stop: run {name}: not allowed to signal its launcher "
-              f"(pid {info['launcher_pid']})", file=sys.stderr)
+        print(
+            f"sitl-formation stop: run {name}: not allowed to signal its launcher (pid {info['launcher_pid']})",
+            file=sys.stderr,
+        )
         return EXIT_FAIL
     deadline = time.monotonic() + args.timeout
     while launcher_alive(info):
@@ -720,8 +897,9 @@ def cmd_stop(args: argparse.Namespace) -> int:
             return EXIT_FAIL
         time.sleep(0.1)
     summary = Path(str(info["out"])) / "summary.json"
-    written = f"partial summary {short_path(str(summary))}" if summary.exists() \
-        else "no summary (the flight had not started)"
+    written = (
+        f"partial summary {short_path(str(summary))}" if summary.exists() else "no summary (the flight had not started)"
+    )
     print(f"run {name}: stopped; {written}")
     return EXIT_OK
 
@@ -761,8 +939,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         if not args.run_id:
             print("sitl-formation monitor: --connect: give the flight's --run-id too", file=sys.stderr)
             return EXIT_USAGE
-        spec = BusSpec("zenoh", args.run_id, (), connect=(args.connect,), connect_timeout_s=3.0,
-                       zenoh_config=args.zenoh_config)
+        spec = BusSpec(
+            "zenoh", args.run_id, (), connect=(args.connect,), connect_timeout_s=3.0, zenoh_config=args.zenoh_config
+        )
     else:
         try:
             info = find_run(args.run_id)
@@ -798,8 +977,15 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 def format_scenarios(scenarios: Sequence[Any]) -> str:
     """One line per scenario: name, vehicles, duration, description; the columns aligned."""
-    rows = [(sc.name, f"{len(sc.vehicles)} UAV{'s' if len(sc.vehicles) != 1 else ''}", f"{sc.duration_s:g} s",
-             sc.description or "-") for sc in scenarios]
+    rows = [
+        (
+            sc.name,
+            f"{len(sc.vehicles)} UAV{'s' if len(sc.vehicles) != 1 else ''}",
+            f"{sc.duration_s:g} s",
+            sc.description or "-",
+        )
+        for sc in scenarios
+    ]
     widths = [max((len(row[i]) for row in rows), default=0) for i in range(3)]
     return "\n".join(f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:>{widths[2]}}  {d}" for a, b, c, d in rows)
 
@@ -826,9 +1012,18 @@ def cmd_warmup(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"simulate": cmd_simulate, "compare": cmd_compare, "run": cmd_run, "link": cmd_link,
-                "report": cmd_report, "monitor": cmd_monitor, "ps": cmd_ps, "stop": cmd_stop,
-                "scenarios": cmd_scenarios, "warmup": cmd_warmup}
+    handlers = {
+        "simulate": cmd_simulate,
+        "compare": cmd_compare,
+        "run": cmd_run,
+        "link": cmd_link,
+        "report": cmd_report,
+        "monitor": cmd_monitor,
+        "ps": cmd_ps,
+        "stop": cmd_stop,
+        "scenarios": cmd_scenarios,
+        "warmup": cmd_warmup,
+    }
     try:
         return handlers[args.command](args)
     except ScenarioError as e:

@@ -78,7 +78,9 @@ class LockstepClock:
 class RealTimeClock:
     """Tick ``k`` goes out at ``t0 + k ts`` on the wall clock ``now`` (monotonic seconds)."""
 
-    def __init__(self, sysids: Iterable[int], ts: float, now: Callable[[], float], late_tolerance_s: float = 0.02) -> None:
+    def __init__(
+        self, sysids: Iterable[int], ts: float, now: Callable[[], float], late_tolerance_s: float = 0.02
+    ) -> None:
         self._lock = LockstepClock(sysids)
         self.ts = ts
         self._now = now

@@ -24,7 +24,9 @@ from .procs import bus_spec_from_registry, open_bus
 from .transport.bus import CLI_SYSID
 
 
-def link_command(action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool) -> LinkCommand:
+def link_command(
+    action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool
+) -> LinkCommand:
     """The control message; raises ValueError naming a bad option."""
     if action not in ("kill", "restore", "degrade"):
         raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
@@ -37,12 +39,29 @@ def link_command(action: str, src: int | None, dst: int | None, loss: float, lat
     if hard and action == "degrade":
         raise ValueError("--hard: only with kill or restore")
     degrade = action == "degrade"
-    return LinkCommand(cast(LinkAction, action), secrets.token_hex(6), src, dst, loss if degrade else None,
-                       latency_s if degrade else None, hard, (None if src is None else (src,)) if hard else None)
+    return LinkCommand(
+        cast(LinkAction, action),
+        secrets.token_hex(6),
+        src,
+        dst,
+        loss if degrade else None,
+        latency_s if degrade else None,
+        hard,
+        (None if src is None else (src,)) if hard else None,
+    )
 
 
-def send_link_command(run_id: str | None, action: str, src: int | None, dst: int | None, loss: float,
-                      latency_s: float, hard: bool, timeout_s: float = 5.0, zenoh_config: str | None = None) -> str:
+def send_link_command(
+    run_id: str | None,
+    action: str,
+    src: int | None,
+    dst: int | None,
+    loss: float,
+    latency_s: float,
+    hard: bool,
+    timeout_s: float = 5.0,
+    zenoh_config: str | None = None,
+) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
     data = msg.encode()
     info = find_run(run_id)
@@ -73,7 +92,9 @@ def send_link_command(run_id: str | None, action: str, src: int | None, dst: int
         deadline = time.monotonic() + timeout_s
         while not acked.is_set():
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the ground of run {info['run_id']} did not take the command within {timeout_s:.0f} s")
+                raise TimeoutError(
+                    f"the ground of run {info['run_id']} did not take the command within {timeout_s:.0f} s"
+                )
             bus.publish("sim/ctl", data)
             acked.wait(0.2)
     finally:

@@ -223,7 +223,10 @@ def ekf_update_batch(
     k, m = xa.shape[0], ha.shape[0]
     r3 = ra[None] if ra.ndim == 2 else ra
     _check_shapes(
-        x=(xa, (None, NX)), P=(pa, (k, NX, NX)), z=(za, (k, m)), H=(ha, (m, NX)),
+        x=(xa, (None, NX)),
+        P=(pa, (k, NX, NX)),
+        z=(za, (k, m)),
+        H=(ha, (m, NX)),
         R=(r3, (k if r3.shape[0] != 1 else 1, m, m)),
     )
     xn, pn, nis, ok = _ek.ekf_update_batch(xa, pa, za, ha, r3, _rows(angle_rows))
@@ -282,9 +285,7 @@ def init_own(
         raise ValueError(f"ts must be > 0, got {ts!r}")
     p = initial_cov(p0_lambda)
     v = 0.5 * (z0[IV] + z1[IV])
-    psi = float(
-        np.arctan2(np.sin(z0[IPSI]) + np.sin(z1[IPSI]), np.cos(z0[IPSI]) + np.cos(z1[IPSI]))
-    )
+    psi = float(np.arctan2(np.sin(z0[IPSI]) + np.sin(z1[IPSI]), np.cos(z0[IPSI]) + np.cos(z1[IPSI])))
     h = 0.5 * ts
     x = np.empty(NX)
     x[IV] = v
@@ -553,8 +554,19 @@ class TrackerBank:
         # in place, in one pass; count the tracks not measured for drop_after_s
         live = np.empty(k, dtype=np.bool_)
         stale = _ek.bank_step(
-            self._ids, self._x, self._p, self._t_meas, ids, z, self._t,
-            self._ts, self._q, self._h, self._r, self._drop - _TIME_TOL_S, live,
+            self._ids,
+            self._x,
+            self._p,
+            self._t_meas,
+            ids,
+            z,
+            self._t,
+            self._ts,
+            self._q,
+            self._h,
+            self._r,
+            self._drop - _TIME_TOL_S,
+            live,
         )
         if stale < 0:
             raise _singular()
@@ -591,9 +603,7 @@ class TrackerBank:
         order = np.argsort(ids_p, kind="stable")
         self._pend_ids = ids_p[order]
         self._pend_z = np.concatenate([self._pend_z[kp], new_z[~fresh]])[order]
-        self._pend_t = np.concatenate(
-            [self._pend_t[kp], np.full(int(np.count_nonzero(~fresh)), float(t_s))]
-        )[order]
+        self._pend_t = np.concatenate([self._pend_t[kp], np.full(int(np.count_nonzero(~fresh)), float(t_s))])[order]
 
 
 def _lookup(sorted_ids: IntArray, query: IntArray) -> tuple[NDArray[np.bool_], IntArray]:

@@ -34,7 +34,9 @@ def comm_twin(scenario: Scenario, end_s: float | None = None) -> Scenario:
     return dataclasses.replace(twin, duration_s=ticks * scenario.ts_s)
 
 
-def fly(scenario: Scenario, solver: str | None = None, progress: Progress | None = None) -> tuple[FlightRecord, dict[str, Any]]:
+def fly(
+    scenario: Scenario, solver: str | None = None, progress: Progress | None = None
+) -> tuple[FlightRecord, dict[str, Any]]:
     from .simulate import simulate  # numba: only when a flight is flown in process
 
     record = simulate(scenario, solver=solver, progress=progress)
@@ -65,8 +67,9 @@ def file_faults(scenario_toml: str, source: str, overrides: Mapping[str, Any]) -
     from .scenario import scenario_from_dict
 
     try:
-        sc = scenario_from_dict(tomllib.loads(scenario_toml), source,
-                                {k: v for k, v in overrides.items() if k != "duration_s"})
+        sc = scenario_from_dict(
+            tomllib.loads(scenario_toml), source, {k: v for k, v in overrides.items() if k != "duration_s"}
+        )
     except (tomllib.TOMLDecodeError, ScenarioError, ValueError):
         return []
     return [(f.at_s, f.action) for f in sc.faults]
@@ -108,6 +111,7 @@ def compare(
         sc = dataclasses.replace(scenario, seed=int(seed))
         pair = []
         for variant in (comm_twin(sc), sc):
+
             def prog(k: int, n: int, base: int = done) -> None:
                 if progress is not None:
                     progress(base * n + k, total * n)

@@ -147,8 +147,9 @@ def _mark_events(axes: list[Any], marks: list[EventMark], colour: str | None = N
     """A vertical line at every event (its own colour, or ``colour`` over a colour map); hard ones solid."""
     for ax in axes:
         for m in marks:
-            ax.axvline(m.t_s, color=colour or m.colour, ls="-" if m.hard else "--", lw=1.2 if m.hard else 0.9,
-                       zorder=1.5)
+            ax.axvline(
+                m.t_s, color=colour or m.colour, ls="-" if m.hard else "--", lw=1.2 if m.hard else 0.9, zorder=1.5
+            )
 
 
 _LABEL_PT = 7.0
@@ -209,16 +210,25 @@ def _event_strip(ax: Any, labels: list[_Label], t0: float, t1: float) -> None:
     for lb in labels:
         y = 1.0 - (lb.row + 0.5) / nrows
         x = lb.t_s - pad if lb.right_aligned else lb.t_s + pad
-        ax.text(x, y, lb.text, fontsize=_LABEL_PT, color=lb.mark.colour, ha="right" if lb.right_aligned else "left",
-                va="center", clip_on=False)
+        ax.text(
+            x,
+            y,
+            lb.text,
+            fontsize=_LABEL_PT,
+            color=lb.mark.colour,
+            ha="right" if lb.right_aligned else "left",
+            va="center",
+            clip_on=False,
+        )
         ax.plot([lb.t_s, lb.t_s], [0, 1], color=lb.mark.colour, ls="-" if lb.mark.hard else "--", lw=0.9)
 
 
 _W_IN, _LEFT_IN, _TOP_IN, _BOTTOM_IN, _GAP_IN = 9.0, 0.75, 0.4, 0.55, 0.12
 
 
-def _time_figure(record: FlightRecord, marks: list[EventMark], heights_in: list[float],
-                 right_in: float) -> tuple[Any, Any, list[Any]]:
+def _time_figure(
+    record: FlightRecord, marks: list[EventMark], heights_in: list[float], right_in: float
+) -> tuple[Any, Any, list[Any]]:
     """A figure of panels over time (heights in inches, top to bottom, sharing x) under an event strip as
     tall as its labels need; returns (figure, strip, panels)."""
     plt = _plt()
@@ -249,9 +259,11 @@ def _time_figure(record: FlightRecord, marks: list[EventMark], heights_in: list[
 
 def _shade_modes(ax: Any, record: FlightRecord, sysid: int) -> list[Any]:
     """Shade the times ``sysid`` was not in comm mode; returns the patches."""
-    return [ax.axvspan(a, b, zorder=0, **_shade_style(mode))
-            for a, b, mode in mode_runs(record.vehicles[sysid].mode, record.t_s, record.scenario.ts_s)
-            if mode != "comm"]
+    return [
+        ax.axvspan(a, b, zorder=0, **_shade_style(mode))
+        for a, b, mode in mode_runs(record.vehicles[sysid].mode, record.t_s, record.scenario.ts_s)
+        if mode != "comm"
+    ]
 
 
 def _shade_style(mode: str | None) -> dict[str, Any]:
@@ -272,8 +284,13 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _legend_outside(ax: Any, handles: list[Any] | None = None, title: str | None = None) -> None:
-    kw: dict[str, Any] = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "fontsize": 8, "frameon": False,
-                          "borderaxespad": 0.0}
+    kw: dict[str, Any] = {
+        "loc": "upper left",
+        "bbox_to_anchor": (1.01, 1.0),
+        "fontsize": 8,
+        "frameon": False,
+        "borderaxespad": 0.0,
+    }
     if title:
         kw["title"] = title
         kw["title_fontsize"] = 8
@@ -292,8 +309,10 @@ def _mode_handles() -> list[Any]:
 def _event_handles() -> list[Any]:
     from matplotlib.lines import Line2D
 
-    return [Line2D([], [], color=_EVENT_COLOURS["kill"], ls="--", lw=0.9, label="link event"),
-            Line2D([], [], color=_EVENT_COLOURS["kill"], ls="-", lw=1.2, label="hard (transport)")]
+    return [
+        Line2D([], [], color=_EVENT_COLOURS["kill"], ls="--", lw=0.9, label="link event"),
+        Line2D([], [], color=_EVENT_COLOURS["kill"], ls="-", lw=1.2, label="hard (transport)"),
+    ]
 
 
 # --------------------------------------------------------------------------- the figures
@@ -329,9 +348,17 @@ def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
         ax2.set_ylim(0.0, max(top, 1.0))
         over = float(np.max(errs))
         if over > top:
-            ax2.text(0.995, 0.97, f"axis clipped: up to {over:.0f} m during the join-up", transform=ax2.transAxes,
-                     fontsize=7, va="top", ha="right", color="0.35",
-                     bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.0})
+            ax2.text(
+                0.995,
+                0.97,
+                f"axis clipped: up to {over:.0f} m during the join-up",
+                transform=ax2.transAxes,
+                fontsize=7,
+                va="top",
+                ha="right",
+                color="0.35",
+                bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.0},
+            )
     _mark_events([ax1, ax2], marks)
     _mark_events([ax3], marks, "k")  # over the mode colours
     _mode_raster(ax3, record, wingmen)
@@ -344,16 +371,30 @@ def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
         cax = fig.add_axes((box.x1 + 0.02, box.y0, 0.015, box.height))
         fig.colorbar(scale, cax=cax, label="wingman sysid")
         hl = ax2.get_legend_handles_labels()
-        ax2.legend(hl[0][-2:], hl[1][-2:], loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
-                   frameon=False, borderaxespad=0.0, title="all wingmen", title_fontsize=8)
+        ax2.legend(
+            hl[0][-2:],
+            hl[1][-2:],
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.0),
+            fontsize=8,
+            frameon=False,
+            borderaxespad=0.0,
+            title="all wingmen",
+            title_fontsize=8,
+        )
     else:
         from matplotlib.lines import Line2D
 
-        _legend_outside(ax1, ax1.get_legend_handles_labels()[0]
-                        + [Line2D([], [], color="0.3", ls=":", lw=0.9, label="desired")])
+        _legend_outside(
+            ax1, ax1.get_legend_handles_labels()[0] + [Line2D([], [], color="0.3", ls=":", lw=0.9, label="desired")]
+        )
     _legend_outside(ax3, _mode_handles() + _event_handles(), "mode toward leader")
-    strip.set_title("Fig. 1: relative distance between the leader and the wingmen (vehicles named by sysid)",
-                    fontsize=10, loc="left", pad=4)
+    strip.set_title(
+        "Fig. 1: relative distance between the leader and the wingmen (vehicles named by sysid)",
+        fontsize=10,
+        loc="left",
+        pad=4,
+    )
     return _save(fig, path)
 
 
@@ -369,8 +410,15 @@ def _mode_raster(ax: Any, record: FlightRecord, wingmen: list[int]) -> None:
         ax.set_yticks([])
         return
     cmap = ListedColormap([MODE_COLOURS[m] for m in order])
-    ax.imshow(grid, aspect="auto", cmap=cmap, vmin=-0.5, vmax=3.5, interpolation="nearest",
-              extent=(float(t[0]), float(t[-1]) + record.scenario.ts_s, len(wingmen) - 0.5, -0.5))
+    ax.imshow(
+        grid,
+        aspect="auto",
+        cmap=cmap,
+        vmin=-0.5,
+        vmax=3.5,
+        interpolation="nearest",
+        extent=(float(t[0]), float(t[-1]) + record.scenario.ts_s, len(wingmen) - 0.5, -0.5),
+    )
     step = 1 if len(wingmen) <= 12 else int(math.ceil(len(wingmen) / 10))
     idx = list(range(0, len(wingmen), step))
     ax.set_yticks(idx, [str(wingmen[i]) for i in idx], fontsize=7 if len(wingmen) > 6 else 8)
@@ -404,9 +452,11 @@ def _controls(record: FlightRecord, marks: list[EventMark], jobs: list[tuple[int
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     _mark_events(axes, marks)
-    handles: list[Any] = [Line2D([], [], color="tab:blue", lw=0.5, alpha=0.6, label="applied"),
-                          Line2D([], [], color="tab:blue", lw=1.6, label=f"{MEAN_WINDOW_S:g} s moving mean"),
-                          Line2D([], [], color="r", ls=":", lw=0.9, label="\u00b1 u_max")]
+    handles: list[Any] = [
+        Line2D([], [], color="tab:blue", lw=0.5, alpha=0.6, label="applied"),
+        Line2D([], [], color="tab:blue", lw=1.6, label=f"{MEAN_WINDOW_S:g} s moving mean"),
+        Line2D([], [], color="r", ls=":", lw=0.9, label="\u00b1 u_max"),
+    ]
     handles += [Patch(**_shade_style(m), label=f"mode {m}" if m else MODE_LABELS[m]) for m in ("radar", "lost", None)]
     handles += _event_handles()
     _legend_outside(axes[0], handles)
@@ -454,8 +504,15 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
     for j, (ax, name) in enumerate(zip(axes, ("u1 forward", "u2 lateral"), strict=True)):
         grid = np.array([moving_mean(record.vehicles[s].u[:, j], window) / umax[j] for s in wingmen])
         if grid.size:
-            image = ax.imshow(grid, aspect="auto", cmap="RdBu_r", vmin=-1.0, vmax=1.0, interpolation="nearest",
-                              extent=(t0, t1, len(wingmen) - 0.5, -0.5))
+            image = ax.imshow(
+                grid,
+                aspect="auto",
+                cmap="RdBu_r",
+                vmin=-1.0,
+                vmax=1.0,
+                interpolation="nearest",
+                extent=(t0, t1, len(wingmen) - 0.5, -0.5),
+            )
         step = 1 if len(wingmen) <= 12 else int(math.ceil(len(wingmen) / 10))
         idx = list(range(0, len(wingmen), step))
         ax.set_yticks(idx, [str(wingmen[i]) for i in idx], fontsize=7 if len(wingmen) > 6 else 8)
@@ -466,8 +523,12 @@ def _controls_all(record: FlightRecord, marks: list[EventMark], path: Path) -> P
         top, bottom = axes[0].get_position(), axes[1].get_position()
         cax = fig.add_axes((top.x1 + 0.02, bottom.y0, 0.015, top.y1 - bottom.y0))
         fig.colorbar(image, cax=cax, label=f"input / u_max ({MEAN_WINDOW_S:g} s moving mean)")
-    strip.set_title("Control inputs of every wingman, as a share of their bounds (vehicles named by sysid)",
-                    fontsize=10, loc="left", pad=4)
+    strip.set_title(
+        "Control inputs of every wingman, as a share of their bounds (vehicles named by sysid)",
+        fontsize=10,
+        loc="left",
+        pad=4,
+    )
     return _save(fig, path)
 
 
@@ -510,39 +571,78 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
     snap_h = 1.9 if snaps else 0.0
     height = 0.45 + map_h + 0.65 + (snap_h + 0.85 if snaps else 0.0)
     fig = plt.figure(figsize=(9.0, height))
-    gs = fig.add_gridspec(2, max(1, len(snaps)), height_ratios=[map_h, max(snap_h, 1e-3)],
-                          hspace=(0.65 + 0.5) / ((map_h + snap_h) / 2), wspace=0.32,
-                          left=0.85 / 9.0, right=(0.85 + map_w) / 9.0, top=1 - 0.45 / height,
-                          bottom=(0.5 if snaps else 0.6) / height)
+    gs = fig.add_gridspec(
+        2,
+        max(1, len(snaps)),
+        height_ratios=[map_h, max(snap_h, 1e-3)],
+        hspace=(0.65 + 0.5) / ((map_h + snap_h) / 2),
+        wspace=0.32,
+        left=0.85 / 9.0,
+        right=(0.85 + map_w) / 9.0,
+        top=1 - 0.45 / height,
+        bottom=(0.5 if snaps else 0.6) / height,
+    )
     ax = fig.add_subplot(gs[0, :])
     east = {s: tr.x_true[: n + 1, IY] for s, tr in record.vehicles.items()}
     north = {s: tr.x_true[: n + 1, IX] for s, tr in record.vehicles.items()}
     for s in [*wingmen, leader]:
-        ax.plot(east[s], north[s], color=colours[s], lw=2.0 if s == leader else (0.6 if many else 1.0),
-                zorder=3 if s == leader else 2, label=vehicle_name(s, record.vehicles[s].role))
+        ax.plot(
+            east[s],
+            north[s],
+            color=colours[s],
+            lw=2.0 if s == leader else (0.6 if many else 1.0),
+            zorder=3 if s == leader else 2,
+            label=vehicle_name(s, record.vehicles[s].role),
+        )
         ax.plot(east[s][0], north[s][0], "o", mfc="white", mec=colours[s], ms=5, mew=1.0, zorder=4)
     lead_x = record.vehicles[leader].x_true
     for m in marks:
         k = min(n, max(0, int(round((m.t_s - (float(t[0]) if n else 0.0)) / ts))))
         ax.plot(lead_x[k, IY], lead_x[k, IX], "X", color=m.colour, ms=10, mec="white", mew=0.8, zorder=6)
-        ax.annotate(f"{m.label}, {m.t_s:.1f} s", (lead_x[k, IY], lead_x[k, IX]), xytext=(8, -12),
-                    textcoords="offset points", fontsize=8, color=m.colour)
+        ax.annotate(
+            f"{m.label}, {m.t_s:.1f} s",
+            (lead_x[k, IY], lead_x[k, IX]),
+            xytext=(8, -12),
+            textcoords="offset points",
+            fontsize=8,
+            color=m.colour,
+        )
     for i, ts_snap in enumerate(snaps):
         k = min(n, int(round((ts_snap - float(t[0])) / ts)))
-        ax.annotate(f"({chr(97 + i)})", (lead_x[k, IY], lead_x[k, IX]), xytext=(-6, 8), textcoords="offset points",
-                    fontsize=8, ha="right", zorder=7)
+        ax.annotate(
+            f"({chr(97 + i)})",
+            (lead_x[k, IY], lead_x[k, IX]),
+            xytext=(-6, 8),
+            textcoords="offset points",
+            fontsize=8,
+            ha="right",
+            zorder=7,
+        )
         ax.plot(lead_x[k, IY], lead_x[k, IX], "s", mfc="none", mec="k", ms=7, zorder=6)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.grid(True, alpha=0.3)
     last = chr(96 + max(1, len(snaps)))
-    ax.set_title(f"Plan view, north up: every vehicle's path; (a)-({last}): the formation at those instants",
-                 fontsize=10, loc="left")
+    ax.set_title(
+        f"Plan view, north up: every vehicle's path; (a)-({last}): the formation at those instants",
+        fontsize=10,
+        loc="left",
+    )
     extra = [Line2D([], [], ls="none", marker="o", mfc="white", mec="k", label="start")]
     if marks:
-        extra.append(Line2D([], [], ls="none", marker="X", color=_EVENT_COLOURS["kill"], mec="white", ms=9,
-                            label="link event (leader)"))
+        extra.append(
+            Line2D(
+                [],
+                [],
+                ls="none",
+                marker="X",
+                color=_EVENT_COLOURS["kill"],
+                mec="white",
+                ms=9,
+                label="link event (leader)",
+            )
+        )
     extra.append(Line2D([], [], ls="none", marker="s", mfc="none", mec="k", label="snapshot"))
     if many:
         box = ax.get_position()
@@ -562,8 +662,7 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
         trail = max(0, k - int(round(5.0 / ts)))
         for s in [*wingmen, leader]:
             tr = record.vehicles[s]
-            sub.plot(tr.x_true[trail : k + 1, IY], tr.x_true[trail : k + 1, IX], color=colours[s], lw=0.7,
-                     alpha=0.6)
+            sub.plot(tr.x_true[trail : k + 1, IY], tr.x_true[trail : k + 1, IX], color=colours[s], lw=0.7, alpha=0.6)
         for s in wingmen:
             slot = desired_positions(record, s)[k]
             sub.plot([le, slot[1]], [ln, slot[0]], color="0.6", lw=0.6, zorder=1)
@@ -572,8 +671,11 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
             sub.plot(pos[IY], pos[IX], "o", color=colours[s], ms=2.5 if many else 4.5, zorder=3)
         psi = float(lead_x[k, IPSI])
         sub.plot(le, ln, marker=(3, 0, -math.degrees(psi)), color="k", ms=8, zorder=4)
-        pts = np.array([[le, ln]] + [[record.vehicles[s].x_true[k, IY], record.vehicles[s].x_true[k, IX]]
-                                     for s in wingmen] + [desired_positions(record, s)[k, ::-1] for s in wingmen])
+        pts = np.array(
+            [[le, ln]]
+            + [[record.vehicles[s].x_true[k, IY], record.vehicles[s].x_true[k, IX]] for s in wingmen]
+            + [desired_positions(record, s)[k, ::-1] for s in wingmen]
+        )
         lo, hi = pts.min(axis=0), pts.max(axis=0)  # a square window around the formation, east / north
         mid, half = (lo + hi) / 2, 0.58 * float(np.max(hi - lo)) + 20.0
         sub.set_xlim(mid[0] - half, mid[0] + half)
@@ -587,12 +689,19 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
         if i == 0:
             sub.set_ylabel("north [m]", fontsize=8)
         sub.set_xlabel("east [m]", fontsize=8)
-    handles2 = [Line2D([], [], ls="none", marker=(3, 0, 0), color="k", label="leader"),
-                Line2D([], [], ls="none", marker="o", color="tab:blue" if not many else "0.3", label="wingman"),
-                Line2D([], [], ls="none", marker="s", mfc="none", mec="0.4", label="its slot"),
-                Line2D([], [], color="0.3", lw=0.7, label="last 5 s")]
-    fig.legend(handles=handles2, loc="upper left", bbox_to_anchor=((0.95 + map_w) / 9.0, gs[1, 0].get_position(fig).y1),
-               fontsize=8, frameon=False)
+    handles2 = [
+        Line2D([], [], ls="none", marker=(3, 0, 0), color="k", label="leader"),
+        Line2D([], [], ls="none", marker="o", color="tab:blue" if not many else "0.3", label="wingman"),
+        Line2D([], [], ls="none", marker="s", mfc="none", mec="0.4", label="its slot"),
+        Line2D([], [], color="0.3", lw=0.7, label="last 5 s"),
+    ]
+    fig.legend(
+        handles=handles2,
+        loc="upper left",
+        bbox_to_anchor=((0.95 + map_w) / 9.0, gs[1, 0].get_position(fig).y1),
+        fontsize=8,
+        frameon=False,
+    )
     return _save(fig, path)
 
 
@@ -606,10 +715,17 @@ def write_all(record: FlightRecord, out_dir: Path) -> list[Path]:
     marks = event_marks(record)
     wingmen = _wingmen(record)
     files = [_fig1(record, marks, out_dir / FIG1)]
-    jobs = [(s, f"Fig. {i + 2}: control input history of {vehicle_name(s, 'wingman')} (the paper's wingman {i + 1})",
-             out_dir / name) for i, (name, s) in enumerate(zip((FIG2, FIG3), wingmen[:2], strict=False))]
-    jobs += [(s, f"Control input history of {vehicle_name(s, 'wingman')}", out_dir / control_figure_name(s))
-             for s in wingmen]
+    jobs = [
+        (
+            s,
+            f"Fig. {i + 2}: control input history of {vehicle_name(s, 'wingman')} (the paper's wingman {i + 1})",
+            out_dir / name,
+        )
+        for i, (name, s) in enumerate(zip((FIG2, FIG3), wingmen[:2], strict=False))
+    ]
+    jobs += [
+        (s, f"Control input history of {vehicle_name(s, 'wingman')}", out_dir / control_figure_name(s)) for s in wingmen
+    ]
     controls = _controls(record, marks, jobs)
     files += controls[: min(2, len(wingmen))]
     files.append(_plan_view(record, marks, out_dir / FIG4))

@@ -34,12 +34,26 @@ SIM_COMPID = 200
 
 TRUTH_FIELDS = (
     "k",  # tick
-    "V", "psi", "x", "y",  # true state at t_k
-    "V_next", "psi_next", "x_next", "y_next",  # true state at t_{k+1}
-    "u1", "u2",  # command applied over [t_k, t_{k+1})
-    "u1_solver", "u2_solver",  # the solver's first input before clipping
-    "V_est", "psi_est", "x_est", "y_est",  # the brain's own estimate
-    "solve_time_s", "iterations", "delivered", "mode",  # solver effort, v2v reports delivered, MODE_CODES
+    "V",
+    "psi",
+    "x",
+    "y",  # true state at t_k
+    "V_next",
+    "psi_next",
+    "x_next",
+    "y_next",  # true state at t_{k+1}
+    "u1",
+    "u2",  # command applied over [t_k, t_{k+1})
+    "u1_solver",
+    "u2_solver",  # the solver's first input before clipping
+    "V_est",
+    "psi_est",
+    "x_est",
+    "y_est",  # the brain's own estimate
+    "solve_time_s",
+    "iterations",
+    "delivered",
+    "mode",  # solver effort, v2v reports delivered, MODE_CODES
 )
 
 
@@ -61,15 +75,33 @@ def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, rela
     report's sim time, ``relative_alt_m`` above home; vx, vy = V cos psi, V sin psi. ValueError for values
     a frame cannot carry (non-finite: a decoder never delivers such a report)."""
     v, psi, x, y = (float(c) for c in report.x)
-    return encoder.global_position(report.time_ms, x, y, relative_alt_m, v * math.cos(psi), v * math.sin(psi), psi,
-                                   home.lat_deg, home.lon_deg, home.alt_m)
+    return encoder.global_position(
+        report.time_ms,
+        x,
+        y,
+        relative_alt_m,
+        v * math.cos(psi),
+        v * math.sin(psi),
+        psi,
+        home.lat_deg,
+        home.lon_deg,
+        home.alt_m,
+    )
 
 
 def truth_values(done: TickDone) -> list[float]:
     """The :data:`TRUTH_FIELDS` of one vehicle's tick-done message."""
     return [
-        float(done.k), *done.x, *done.x_next, *done.u, *done.u_solver, *done.x_est, done.solve_time_s,
-        float(done.iterations), float(done.delivered), float(MODE_CODES.get(done.mode, 0)),
+        float(done.k),
+        *done.x,
+        *done.x_next,
+        *done.u,
+        *done.u_solver,
+        *done.x_est,
+        done.solve_time_s,
+        float(done.iterations),
+        float(done.delivered),
+        float(MODE_CODES.get(done.mode, 0)),
     ]
 
 
@@ -128,7 +160,10 @@ def assemble_record(
             prev = mode
         last_next = cols("V_next", "psi_next", "x_next", "y_next")[-1:] if flown else np.empty((0, 4))
         traces[v.sysid] = VehicleTrace(
-            sysid=v.sysid, role=v.role, slot_m=v.slot_m, follows=v.follows,
+            sysid=v.sysid,
+            role=v.role,
+            slot_m=v.slot_m,
+            follows=v.follows,
             x_true=np.vstack([cols("V", "psi", "x", "y"), last_next]) if flown else np.empty((0, 4)),
             x_est=cols("V_est", "psi_est", "x_est", "y_est"),
             u=cols("u1", "u2"),
@@ -139,8 +174,18 @@ def assemble_record(
             delivered=np.rint(r[:, _F["delivered"]]).astype(int),
             mode_changes=changes,
         )
-    events = [LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
-              for f in scenario.faults if f.at_s * 1000 < (first_k + flown) * tick_ms]
+    events = [
+        LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+        for f in scenario.faults
+        if f.at_s * 1000 < (first_k + flown) * tick_ms
+    ]
     events = sorted(events + list(runtime_events), key=lambda e: e.time_ms)
-    return FlightRecord(scenario, solver, (first_k + np.arange(flown, dtype=np.float64)) * scenario.ts_s, traces,
-                        dict(v2v or {}), events, wall_s)
+    return FlightRecord(
+        scenario,
+        solver,
+        (first_k + np.arange(flown, dtype=np.float64)) * scenario.ts_s,
+        traces,
+        dict(v2v or {}),
+        events,
+        wall_s,
+    )

@@ -147,8 +147,11 @@ def predict_from_plan(x_msg: FloatArray, u_plan: FloatArray, age_steps: int, hor
 
 
 def predict_from_plans(
-    x_msgs: Sequence[NDArray[np.floating[Any]]], u_plans: Sequence[NDArray[np.floating[Any]]], age_steps: Sequence[int],
-    horizon: int, ts: float,
+    x_msgs: Sequence[NDArray[np.floating[Any]]],
+    u_plans: Sequence[NDArray[np.floating[Any]]],
+    age_steps: Sequence[int],
+    horizon: int,
+    ts: float,
 ) -> FloatArray:
     """:func:`predict_from_plan` of several peers in one kernel call: (M, N+1, 4), equal to theirs to the bit.
 

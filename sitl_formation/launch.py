@@ -89,8 +89,10 @@ def zenoh_routed(topology: str, n_vehicles: int, zenoh_config: str | None) -> bo
     if topology not in ZENOH_TOPOLOGIES:
         raise ValueError(f"zenoh topology {topology!r}: expected one of {', '.join(ZENOH_TOPOLOGIES)}")
     if topology == "routed" and zenoh_config:
-        raise ValueError("--zenoh-topology routed cannot be combined with a zenoh configuration file "
-                         f"({zenoh_config}): the launcher's router would not follow it")
+        raise ValueError(
+            "--zenoh-topology routed cannot be combined with a zenoh configuration file "
+            f"({zenoh_config}): the launcher's router would not follow it"
+        )
     if topology == "auto":
         return n_vehicles >= ROUTED_FROM_VEHICLES and not zenoh_config
     return topology == "routed"
@@ -318,8 +320,11 @@ def _pump(child: Child, log: IO[str], on_line: Callable[[str, str], None]) -> No
         try:
             on_line(child.name, line)
         except Exception as e:  # noqa: BLE001  the pipe is read to its end whatever a line does (else the child blocks)
-            print(f"sitl-formation run: a line of {child.name} not taken ({type(e).__name__}: {e}): {line[:200]}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"sitl-formation run: a line of {child.name} not taken ({type(e).__name__}: {e}): {line[:200]}",
+                file=sys.stderr,
+                flush=True,
+            )
     log.close()
 
 
@@ -391,8 +396,9 @@ class Launcher:
         self.on_line = on_line
         self.children: list[Child] = []
         self.run_id = cfg.run_id or new_run_id()
-        self.ready_timeout_s = (cfg.ready_timeout_s if cfg.ready_timeout_s is not None
-                                else default_ready_timeout(len(self.sysids)))
+        self.ready_timeout_s = (
+            cfg.ready_timeout_s if cfg.ready_timeout_s is not None else default_ready_timeout(len(self.sysids))
+        )
         self.registry: Path | None = None
         self.env = dict(os.environ)
         if not self.env.get(KEY_ENV):
@@ -430,8 +436,13 @@ class Launcher:
         log_path = logs / f"{name}.log"
         log = open(log_path, "w")  # noqa: SIM115 - the child's log, held by its pump thread, closed when it ends
         proc = subprocess.Popen(
-            [sys.executable, *argv], stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL, text=True,
-            env=self.env, start_new_session=True,
+            [sys.executable, *argv],
+            stdout=subprocess.PIPE,
+            stderr=log,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=self.env,
+            start_new_session=True,
         )
         child = Child(name, proc, log_path)
         self.children.append(child)
@@ -448,9 +459,11 @@ class Launcher:
             p = parse_progress(line)
             if p is not None:
                 self.progress = p
-                self._update_registry(t_s=p.t_s, duration_s=p.duration_s if math.isfinite(p.duration_s) else None,
-                                      real_time_factor=p.real_time_factor if math.isfinite(p.real_time_factor)
-                                      else None)
+                self._update_registry(
+                    t_s=p.t_s,
+                    duration_s=p.duration_s if math.isfinite(p.duration_s) else None,
+                    real_time_factor=p.real_time_factor if math.isfinite(p.real_time_factor) else None,
+                )
         self.on_line(name, line)
 
     def pin(self, child: Child, core: int | None) -> None:
@@ -461,7 +474,7 @@ class Launcher:
         pinned = False
         done: set[int] = set()
         for _ in range(20):  # again until a look finds no thread not yet moved: one made meanwhile by a thread
-            try:             # not yet moved (the ground starts one as its flight begins) is moved too
+            try:  # not yet moved (the ground starts one as its flight begins) is moved too
                 tids = {int(t) for t in os.listdir(f"/proc/{child.proc.pid}/task")} - done
             except OSError:
                 return
@@ -482,10 +495,14 @@ class Launcher:
         for ch in children:
             while not ch.ready.wait(0.05):
                 if ch.proc.poll() is not None:
-                    raise LaunchError(f"{ch.name} exited with code {ch.proc.returncode} before it was ready:\n{ch.tail()}")
+                    raise LaunchError(
+                        f"{ch.name} exited with code {ch.proc.returncode} before it was ready:\n{ch.tail()}"
+                    )
                 if time.monotonic() > deadline:
-                    raise LaunchError(f"{ch.name} was not ready after {self.ready_timeout_s:.0f} s (a slow machine: "
-                                      f"give it longer with --ready-timeout S):\n{ch.tail()}")
+                    raise LaunchError(
+                        f"{ch.name} was not ready after {self.ready_timeout_s:.0f} s (a slow machine: "
+                        f"give it longer with --ready-timeout S):\n{ch.tail()}"
+                    )
 
     def launch(self) -> int:
         """Start everything and fly; returns the ground's exit code."""
@@ -500,7 +517,9 @@ class Launcher:
         if c.transport == "zenoh":
             endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
             if self.routed:
-                routers.append(self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint]))
+                routers.append(
+                    self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint])
+                )
                 ground_bus = bus_args = ["--connect", endpoint, "--zenoh-mode", "client"]
             else:
                 ground_bus = ["--listen", endpoint]
@@ -510,11 +529,25 @@ class Launcher:
             ground_bus = bus_args = ["--udp-base-port", str(base)]
         self._register(endpoint, None if c.transport == "zenoh" else int(bus_args[1]))
         (c.out / "logs").mkdir(parents=True, exist_ok=True)
-        info = {"run_id": self.run_id, "zenoh_config": c.zenoh_config, "ready_timeout_s": self.ready_timeout_s,
-                "zenoh_topology": ("routed" if self.routed else "mesh") if c.transport == "zenoh" else None}
+        info = {
+            "run_id": self.run_id,
+            "zenoh_config": c.zenoh_config,
+            "ready_timeout_s": self.ready_timeout_s,
+            "zenoh_topology": ("routed" if self.routed else "mesh") if c.transport == "zenoh" else None,
+        }
         (c.out / "logs" / "launch.json").write_text(json.dumps(info))
-        ground_argv = ["-m", "ground", *self.common_args(), *ground_bus, "--out", str(c.out), "--clock", c.clock,
-                       "--ready-timeout", repr(self.ready_timeout_s)]
+        ground_argv = [
+            "-m",
+            "ground",
+            *self.common_args(),
+            *ground_bus,
+            "--out",
+            str(c.out),
+            "--clock",
+            c.clock,
+            "--ready-timeout",
+            repr(self.ready_timeout_s),
+        ]
         if not c.twin:
             ground_argv.append("--no-twin")
         if c.gcs:
@@ -524,8 +557,10 @@ class Launcher:
         ground = self.start("ground", ground_argv)
         lockstep_wait = "5.0" if c.clock == "lockstep" else "0"
         vehicles = [
-            self.start(f"vehicle-{s}", ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s),
-                                        "--lockstep-wait", lockstep_wait])
+            self.start(
+                f"vehicle-{s}",
+                ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
+            )
             for s in self.sysids
         ]
         self.wait_ready([*routers, ground, *vehicles])
@@ -536,13 +571,20 @@ class Launcher:
         (c.out / "logs" / "launch.json").write_text(json.dumps({"startup_s": self.ready_s, **info, "cpus": self.cpus}))
         rc = ground.proc.wait()
         restarts = 0
-        while rc < 0 and c.clock == "realtime" and restarts < MAX_GROUND_RESTARTS and any(
-                v.proc.poll() is None for v in vehicles):
+        while (
+            rc < 0
+            and c.clock == "realtime"
+            and restarts < MAX_GROUND_RESTARTS
+            and any(v.proc.poll() is None for v in vehicles)
+        ):
             # the ground died of a signal (a crash, SIGKILL): the vehicles fly on in real time; a new ground
             # attaches to the flight and logs to the next flight-N.tlog
             restarts += 1
-            print(f"sitl-formation run: the ground died (signal {-rc}); starting a new one, which attaches to "
-                  f"the flight", file=sys.stderr, flush=True)
+            print(
+                f"sitl-formation run: the ground died (signal {-rc}); starting a new one, which attaches to the flight",
+                file=sys.stderr,
+                flush=True,
+            )
             ground = self.start(f"ground-{restarts + 1}", [*ground_argv, "--attach"])
             self.pin(ground, self.cores[0])
             rc = ground.proc.wait()
@@ -552,8 +594,12 @@ class Launcher:
                 v.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         for v in vehicles:  # the flight went on without it; the ground's summary records the loss
             if v.proc.returncode not in (0, None):
-                print(f"sitl-formation run: {v.name} ended with exit code {v.proc.returncode} during the flight:\n"
-                      f"{v.tail()}", file=sys.stderr, flush=True)
+                print(
+                    f"sitl-formation run: {v.name} ended with exit code {v.proc.returncode} during the flight:\n"
+                    f"{v.tail()}",
+                    file=sys.stderr,
+                    flush=True,
+                )
         return rc
 
     def _register(self, endpoint: str | None, udp_base: int | None) -> None:
@@ -561,12 +607,22 @@ class Launcher:
         d.mkdir(parents=True, exist_ok=True)
         self.registry = d / f"{self.run_id}.json"
         info: dict[str, Any] = {
-            "run_id": self.run_id, "transport": self.cfg.transport, "connect": [endpoint] if endpoint else [],
+            "run_id": self.run_id,
+            "transport": self.cfg.transport,
+            "connect": [endpoint] if endpoint else [],
             "zenoh_mode": "client" if self.routed else "peer",
-            "udp_base_port": udp_base, "sysids": self.sysids, "out": str(self.cfg.out.resolve()),
-            "launcher_pid": os.getpid(), "started": time.time(), "clock": self.cfg.clock,
-            "scenario": self.cfg.scenario_name or Path(self.cfg.scenario).stem, "state": "starting",
-            "t_s": None, "duration_s": None, "real_time_factor": None, "pids": self._pids(),
+            "udp_base_port": udp_base,
+            "sysids": self.sysids,
+            "out": str(self.cfg.out.resolve()),
+            "launcher_pid": os.getpid(),
+            "started": time.time(),
+            "clock": self.cfg.clock,
+            "scenario": self.cfg.scenario_name or Path(self.cfg.scenario).stem,
+            "state": "starting",
+            "t_s": None,
+            "duration_s": None,
+            "real_time_factor": None,
+            "pids": self._pids(),
         }
         with self._registry_lock:
             self._registry_info = info
@@ -689,8 +745,10 @@ def find_run(run_id: str | None, how: str = "--run-id ID") -> dict[str, Any]:
 
 def format_run_brief(info: dict[str, Any]) -> str:
     """``RUN_ID (scenario, clock, folder)`` of a registry entry: how tools name a flight in one line."""
-    return f"{info.get('run_id', '?')} ({info.get('scenario', '?')}, {info.get('clock', '?')}, " \
-           f"{short_path(str(info.get('out', '?')))})"
+    return (
+        f"{info.get('run_id', '?')} ({info.get('scenario', '?')}, {info.get('clock', '?')}, "
+        f"{short_path(str(info.get('out', '?')))})"
+    )
 
 
 def short_path(path: str) -> str:

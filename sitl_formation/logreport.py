@@ -123,8 +123,10 @@ def read_flight_log(run_dir: Path) -> FlightLog:
     if start is None:
         raise LogError(run_dir / EVENTS, "corrupt: no start event")
     if not isinstance(start.get("scenario_toml"), str) or not start["scenario_toml"].strip():
-        raise LogError(run_dir / EVENTS, "the start event carries no scenario_toml (a log from before logs "
-                                         "were self-contained cannot be rebuilt)")
+        raise LogError(
+            run_dir / EVENTS,
+            "the start event carries no scenario_toml (a log from before logs were self-contained cannot be rebuilt)",
+        )
     if not isinstance(start.get("overrides", {}), dict):
         raise LogError(run_dir / EVENTS, "corrupt: the start event's overrides is not a JSON object")
     truth, tlm = read_truth(run_dir / TLOG)
@@ -186,10 +188,15 @@ def read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dic
     except (ValueError, IndexError) as e:
         raise LogError(path, f"corrupt: {str(e).removeprefix(f'{path}: ')}") from None
     if bad:
-        raise LogError(path, f"corrupt: {bad} truth frame(s) do not decode (bad CRC or values), the first is record {first_bad}")
+        raise LogError(
+            path, f"corrupt: {bad} truth frame(s) do not decode (bad CRC or values), the first is record {first_bad}"
+        )
     if not truth:
-        raise LogError(path, f"no truth frames (DEBUG_FLOAT_ARRAY 'truth' from component {SIM_COMPID}): "
-                             "not a log of the ground, or it stopped before the first tick")
+        raise LogError(
+            path,
+            f"no truth frames (DEBUG_FLOAT_ARRAY 'truth' from component {SIM_COMPID}): "
+            "not a log of the ground, or it stopped before the first tick",
+        )
     return dict(sorted(truth.items())), dict(sorted(tlm.items()))
 
 
@@ -216,8 +223,11 @@ def _lost(log: FlightLog) -> set[int]:
     if end is not None and isinstance(end.get("lost"), list):
         lost = {int(s) for s in end["lost"]}
     else:
-        lost = {int(e["sysid"]) for e in log.events
-                if e.get("event") == "vehicle_lost" and e.get("source", "lockstep") == "lockstep"}
+        lost = {
+            int(e["sysid"])
+            for e in log.events
+            if e.get("event") == "vehicle_lost" and e.get("source", "lockstep") == "lockstep"
+        }
     gone: set[int] = set()
     for e in log.events:
         if e.get("event") == "vehicle_lost" and e.get("source") == "heartbeat":
@@ -234,9 +244,16 @@ def _record(log: FlightLog) -> FlightRecord:
     try:
         lost = _lost(log)
         runtime_events = [
-            LinkEvent(int(round(float(e["t_s"]) * 1000)), str(e["action"]) + ("-hard" if e.get("hard") else ""),
-                      e.get("from"), e.get("to"), float(e.get("loss") or 0.0), float(e.get("latency_s") or 0.0))
-            for e in log.events if e.get("event") == "link" and e.get("source") == "runtime"
+            LinkEvent(
+                int(round(float(e["t_s"]) * 1000)),
+                str(e["action"]) + ("-hard" if e.get("hard") else ""),
+                e.get("from"),
+                e.get("to"),
+                float(e.get("loss") or 0.0),
+                float(e.get("latency_s") or 0.0),
+            )
+            for e in log.events
+            if e.get("event") == "link" and e.get("source") == "runtime"
         ]
         end = log.end
         v2v = {str(k): int(c) for k, c in ((end or {}).get("v2v") or {}).items()}  # logs of write_flight_log
@@ -245,8 +262,11 @@ def _record(log: FlightLog) -> FlightRecord:
     wall = 0.0
     if end is not None and isinstance(end.get("wall_time_s"), (int, float)):
         wall = float(end["wall_time_s"])
-    elif end is not None and isinstance(end.get("wall_time"), (int, float)) \
-            and isinstance(log.start.get("wall_time"), (int, float)):
+    elif (
+        end is not None
+        and isinstance(end.get("wall_time"), (int, float))
+        and isinstance(log.start.get("wall_time"), (int, float))
+    ):
         wall = float(end["wall_time"]) - float(log.start["wall_time"])
     solver = str(log.start.get("solver") or sc.control.solver)
     return assemble_record(sc, solver, log.truth, lost, runtime_events, v2v, wall)
@@ -277,8 +297,11 @@ def _summary(log: FlightLog, record: FlightRecord) -> dict[str, Any]:
         not_rebuilt.remove("messages.v2v")
     messages["tlm"] = {"frames_logged": dict(log.tlm_frames)}
     summary["messages"] = messages
-    summary["rebuilt_from_log"] = {"run_dir": str(log.run_dir), "not_rebuilt": not_rebuilt,
-                                   "approximate": list(APPROXIMATE)}
+    summary["rebuilt_from_log"] = {
+        "run_dir": str(log.run_dir),
+        "not_rebuilt": not_rebuilt,
+        "approximate": list(APPROXIMATE),
+    }
     return summary
 
 
@@ -314,8 +337,10 @@ def _overrides_for(sc: Scenario, scenario_toml: str, overrides: Mapping[str, Any
     ov["faults"] = [_fault_toml(f) for f in sc.faults]
     if scenario_from_dict(data, sc.source, ov) == sc:
         return ov
-    raise ValueError(f"{sc.source}: the record's scenario is not the one scenario_toml and overrides give "
-                     "(not even with its faults put in): the log would not rebuild this flight")
+    raise ValueError(
+        f"{sc.source}: the record's scenario is not the one scenario_toml and overrides give "
+        "(not even with its faults put in): the log would not rebuild this flight"
+    )
 
 
 def write_flight_log(
@@ -355,35 +380,84 @@ def write_flight_log(
     tick_ms = int(round(sc.ts_s * 1000.0))
     n = record.t_s.size
     epoch_s = epoch / 1e6
-    lines: list[dict[str, Any]] = [{
-        "event": "start", "wall_time": epoch_s, "clock": clock, "transport": "memory",
-        "vehicles": [v.sysid for v in sc.vehicles], "solver": solver, "tlog_stamps": "sim", "tlog_epoch_us": epoch,
-        "scenario_source": sc.source, "scenario_toml": scenario_toml, "overrides": ov,
-    }]
+    lines: list[dict[str, Any]] = [
+        {
+            "event": "start",
+            "wall_time": epoch_s,
+            "clock": clock,
+            "transport": "memory",
+            "vehicles": [v.sysid for v in sc.vehicles],
+            "solver": solver,
+            "tlog_stamps": "sim",
+            "tlog_epoch_us": epoch,
+            "scenario_source": sc.source,
+            "scenario_toml": scenario_toml,
+            "overrides": ov,
+        }
+    ]
     for f in sc.faults:
-        lines.append({"event": "link", "wall_time": epoch_s, "t_s": f.at_s, "source": "scenario", "action": f.action,
-                      **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None}})
+        lines.append(
+            {
+                "event": "link",
+                "wall_time": epoch_s,
+                "t_s": f.at_s,
+                "source": "scenario",
+                "action": f.action,
+                **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None},
+            }
+        )
     timed: list[tuple[int, int, dict[str, Any]]] = []
     from_scenario = set(scenario_link_events(sc, record))
     for i, e in enumerate(record.link_events):
         if i in from_scenario:
             continue
         action, hard = (e.action[: -len("-hard")], True) if e.action.endswith("-hard") else (e.action, None)
-        fields = {"action": action, "from": e.from_sysid, "to": e.to_sysid, "loss": e.loss, "latency_s": e.latency_s,
-                  "hard": hard}
-        timed.append((e.time_ms, 0, {"event": "link", "t_s": e.time_ms / 1000.0, "source": "runtime",
-                                     **{k: v for k, v in fields.items() if v is not None}}))
+        fields = {
+            "action": action,
+            "from": e.from_sysid,
+            "to": e.to_sysid,
+            "loss": e.loss,
+            "latency_s": e.latency_s,
+            "hard": hard,
+        }
+        timed.append(
+            (
+                e.time_ms,
+                0,
+                {
+                    "event": "link",
+                    "t_s": e.time_ms / 1000.0,
+                    "source": "runtime",
+                    **{k: v for k, v in fields.items() if v is not None},
+                },
+            )
+        )
     for s in sorted(record.vehicles):
         for c in record.vehicles[s].mode_changes:
-            timed.append((c.time_ms, 1, {"event": "mode", "t_s": c.time_ms / 1000.0, "sysid": c.sysid,
-                                         "peer": c.peer, "mode": c.mode}))
+            timed.append(
+                (
+                    c.time_ms,
+                    1,
+                    {"event": "mode", "t_s": c.time_ms / 1000.0, "sysid": c.sysid, "peer": c.peer, "mode": c.mode},
+                )
+            )
     timed.sort(key=lambda t: (t[0], t[1]))
     for t_ms, _, ev in timed:
         lines.append({"event": ev.pop("event"), "wall_time": epoch_s + t_ms / 1000.0, **ev})
-    lost = sorted(v.sysid for v in sc.vehicles
-                  if v.sysid not in record.vehicles or record.vehicles[v.sysid].x_est.shape[0] < n)
-    lines.append({"event": "end", "wall_time": epoch_s + n * sc.ts_s, "ticks": n, "completed": n == sc.n_steps,
-                  "lost": lost, "wall_time_s": record.wall_time_s, "v2v": dict(record.v2v)})
+    lost = sorted(
+        v.sysid for v in sc.vehicles if v.sysid not in record.vehicles or record.vehicles[v.sysid].x_est.shape[0] < n
+    )
+    lines.append(
+        {
+            "event": "end",
+            "wall_time": epoch_s + n * sc.ts_s,
+            "ticks": n,
+            "completed": n == sc.n_steps,
+            "lost": lost,
+            "wall_time_s": record.wall_time_s,
+            "v2v": dict(record.v2v),
+        }
+    )
 
     for name in (TLOG, EVENTS):
         (out_dir / name).unlink(missing_ok=True)
@@ -404,10 +478,19 @@ def write_flight_log(
                 tr = record.vehicles[s]
                 if k >= tr.x_est.shape[0]:
                     continue
-                done = TickDone(sysid=s, k=k, x=as_state(tr.x_true[k]), x_next=as_state(tr.x_true[k + 1]),
-                                u=as_input(tr.u[k]), u_solver=as_input(tr.u_solver[k]), x_est=as_state(tr.x_est[k]),
-                                solve_time_s=float(tr.solve_time_s[k]), iterations=int(tr.iterations[k]),
-                                delivered=int(tr.delivered[k]), mode=cast("Mode | None", tr.mode[k]))
+                done = TickDone(
+                    sysid=s,
+                    k=k,
+                    x=as_state(tr.x_true[k]),
+                    x_next=as_state(tr.x_true[k + 1]),
+                    u=as_input(tr.u[k]),
+                    u_solver=as_input(tr.u_solver[k]),
+                    x_est=as_state(tr.x_est[k]),
+                    solve_time_s=float(tr.solve_time_s[k]),
+                    iterations=int(tr.iterations[k]),
+                    delivered=int(tr.delivered[k]),
+                    mode=cast("Mode | None", tr.mode[k]),
+                )
                 frames.append(truth_enc[s].truth(t_ms, truth_values(done)))
                 report = PeerReport.make(s, t_ms, tr.x_est[k], tr.u_solver[k : k + 1])
                 mode = MODE_CODES.get(tr.mode[k], 0) if k % beat_every == 0 else None
@@ -431,8 +514,9 @@ def remove_flight_log(out_dir: Path) -> None:
             folder.rmdir()
 
 
-def telemetry_frames(encoder: Encoder, report: PeerReport, heartbeat_mode: int | None,
-                     mode_changes: Sequence[ModeChange] = ()) -> list[bytes]:
+def telemetry_frames(
+    encoder: Encoder, report: PeerReport, heartbeat_mode: int | None, mode_changes: Sequence[ModeChange] = ()
+) -> list[bytes]:
     """What a vehicle sends on telemetry in a tick (``vehicles/process.py``), without the plan: its
     report's LOCAL_POSITION_NED and ATTITUDE, a HEARTBEAT in mode ``heartbeat_mode`` (None: not in
     this tick; the vehicles beat at 1 Hz of sim time), a STATUSTEXT per mode change. ``report.u_plan``
@@ -475,8 +559,10 @@ def format_vehicles(summary: dict[str, Any]) -> str:
     for v in summary["vehicles"]:
         figs = _vehicle_figures(v)
         lines.append(f"| {vehicle_name(v['sysid'], v['role'])} | " + " | ".join(_fmt(figs[k]) for k in names) + " |")
-    lines.append(f"| fleet | {_fmt(summary['total_cost'])} | | | | "
-                 f"(total {summary['total_solve_time_s'] * 1e3:.1f} ms) | {summary['total_iterations']} |")
+    lines.append(
+        f"| fleet | {_fmt(summary['total_cost'])} | | | | "
+        f"(total {summary['total_solve_time_s'] * 1e3:.1f} ms) | {summary['total_iterations']} |"
+    )
     return "\n".join(lines)
 
 
@@ -495,13 +581,16 @@ def format_side_by_side(a: dict[str, Any], b: dict[str, Any], label_a: str, labe
         fa = _vehicle_figures(va[s]) if s in va else {}
         fb = _vehicle_figures(vb[s]) if s in vb else {}
         role = (va.get(s) or vb[s])["role"]
-        for name in (fa or fb):
+        for name in fa or fb:
             x, y = fa.get(name), fb.get(name)
             if x is None and y is None:
                 continue
             lines.append(f"| {vehicle_name(s, role)} | {name} | {_fmt(x)} | {_fmt(y)} | {_ratio(x, y)} |")
-    for name, key in (("total cost", "total_cost"), ("total solve time [s]", "total_solve_time_s"),
-                      ("iterations", "total_iterations")):
+    for name, key in (
+        ("total cost", "total_cost"),
+        ("total solve time [s]", "total_solve_time_s"),
+        ("iterations", "total_iterations"),
+    ):
         lines.append(f"| fleet | {name} | {_fmt(a[key])} | {_fmt(b[key])} | {_ratio(a[key], b[key])} |")
     return "\n".join(lines)
 
@@ -510,8 +599,10 @@ def _headline(summary: dict[str, Any], run_dir: Path) -> str:
     sc_n = summary["duration_s"]
     done = "complete" if summary.get("completed") else "NOT complete"
     lost = f", lost vehicles {summary['lost_vehicles']}" if summary.get("lost_vehicles") else ""
-    return (f"{run_dir}: {summary['scenario']}, seed {summary['seed']}, {sc_n:.1f} s flown ({done}{lost}), "
-            f"solver {summary['solver']}, {summary.get('clock')} over {summary.get('transport')}")
+    return (
+        f"{run_dir}: {summary['scenario']}, seed {summary['seed']}, {sc_n:.1f} s flown ({done}{lost}), "
+        f"solver {summary['solver']}, {summary.get('clock')} over {summary.get('transport')}"
+    )
 
 
 def _rel(a: float, b: float) -> float:
@@ -547,9 +638,12 @@ def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | 
     worst = max(pairs, key=lambda p: _rel(p[1], p[2]))
     bad_ints = [name for name, x, y in ints if x != y]
     ok = _rel(worst[1], worst[2]) <= 1e-9 and not bad_ints
-    out.append(f"check: {'agrees with' if ok else 'DIFFERS from'} the run's summary.json "
-               f"(largest relative difference {_rel(worst[1], worst[2]):.1e}, in {worst[0]}"
-               + (f"; differing: {', '.join(bad_ints)}" if bad_ints else "") + ")")
+    out.append(
+        f"check: {'agrees with' if ok else 'DIFFERS from'} the run's summary.json "
+        f"(largest relative difference {_rel(worst[1], worst[2]):.1e}, in {worst[0]}"
+        + (f"; differing: {', '.join(bad_ints)}" if bad_ints else "")
+        + ")"
+    )
     missing = _missing_keys(own, summary)
     if missing:
         out.append(f"not rebuilt from the log (in the run's summary.json only): {', '.join(missing)}")
@@ -558,8 +652,10 @@ def _check_against(run_dir: Path, summary: dict[str, Any], t1: dict[str, Any] | 
             own_t1 = json.loads((run_dir / "table1.json").read_text())
             keys = ("cost_ratio", "time_ratio", "wingmen_cost_ratio", "iterations_ratio")
             diff = max(_rel(own_t1[k]["mean"], t1[k]["mean"]) for k in keys)
-            out.append(f"check: Table I {'agrees with' if diff <= 1e-9 else 'DIFFERS from'} the run's table1.json "
-                       f"(largest relative difference {diff:.1e})")
+            out.append(
+                f"check: Table I {'agrees with' if diff <= 1e-9 else 'DIFFERS from'} the run's table1.json "
+                f"(largest relative difference {diff:.1e})"
+            )
         except (OSError, ValueError, KeyError, TypeError):
             out.append("(the run folder has no readable table1.json to check Table I against)")
     return out
@@ -569,8 +665,11 @@ def _file_faults(log: FlightLog) -> list[tuple[float, str]]:
     """The faults of the log's scenario text at its own duration (see :func:`experiment.file_faults`)."""
     from .experiment import file_faults
 
-    return file_faults(log.start["scenario_toml"], str(log.start.get("scenario_source", "events.jsonl")),
-                       log.start.get("overrides") or {})
+    return file_faults(
+        log.start["scenario_toml"],
+        str(log.start.get("scenario_source", "events.jsonl")),
+        log.start.get("overrides") or {},
+    )
 
 
 def _report_one(run_dir: Path, out: Path | None) -> str:
@@ -590,13 +689,19 @@ def _report_one(run_dir: Path, out: Path | None) -> str:
     elif table1_reason(record) is not None:
         lines += [str(table1_reason(record, _file_faults(log))), ""]
     else:
-        lines += [f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
-                  "instead: sitl-formation report COMM_RUN SENSOR_RUN", ""]
+        lines += [
+            f"no Table I: {twin_dir} holds no communication-based twin to compare with. Compare two runs "
+            "instead: sitl-formation report COMM_RUN SENSOR_RUN",
+            "",
+        ]
     lines += _check_against(run_dir, summary, t1)
     from .figures import CONTROLS_DIR
 
-    written = ["summary.json", *sorted(p.name for p in out.glob("fig*.png")),
-               f"{CONTROLS_DIR}/ ({len(list((out / CONTROLS_DIR).glob('wingman*.png')))} wingmen)"]
+    written = [
+        "summary.json",
+        *sorted(p.name for p in out.glob("fig*.png")),
+        f"{CONTROLS_DIR}/ ({len(list((out / CONTROLS_DIR).glob('wingman*.png')))} wingmen)",
+    ]
     if t1 is not None:
         written += ["table1.md", "table1.json"]
     lines.append(f"written to {out}: {', '.join(written)}")
@@ -615,8 +720,9 @@ def _report_pair(a_dir: Path, b_dir: Path, out: Path | None) -> str:
     out.mkdir(parents=True, exist_ok=True)
     reason = table1_reason(b_record, _file_faults(b_log))  # B must have had a link failure before its end
     t1 = table1([(a, b)]) if reason is None else None
-    notes = [f"{key}: A {a[key]!r}, B {b[key]!r}" for key in ("scenario", "seed", "duration_s", "solver")
-             if a[key] != b[key]]
+    notes = [
+        f"{key}: A {a[key]!r}, B {b[key]!r}" for key in ("scenario", "seed", "duration_s", "solver") if a[key] != b[key]
+    ]
     if any(e["action"].startswith("kill") for e in a["link_events"]):
         notes.append("A had links killed: it is not a communication-based flight")
     side = format_side_by_side(a, b, str(a_dir), str(b_dir))
@@ -653,6 +759,16 @@ def report(run_dirs: Sequence[Path], out: Path | None = None) -> str:
 
 
 __all__ = [
-    "FlightLog", "LogError", "NOT_REBUILT", "format_side_by_side", "format_vehicles", "read_flight_log",
-    "record_from_log", "remove_flight_log", "report", "summary_from_log", "telemetry_frames", "write_flight_log",
+    "FlightLog",
+    "LogError",
+    "NOT_REBUILT",
+    "format_side_by_side",
+    "format_vehicles",
+    "read_flight_log",
+    "record_from_log",
+    "remove_flight_log",
+    "report",
+    "summary_from_log",
+    "telemetry_frames",
+    "write_flight_log",
 ]

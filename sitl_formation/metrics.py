@@ -49,8 +49,9 @@ def all_links_killed(record: FlightRecord) -> np.ndarray:
     tick_ms = int(round(record.scenario.ts_s * 1000.0))
     out = np.zeros(n, dtype=bool)
     killed = False
-    events = sorted((e for e in record.link_events if e.from_sysid is None and e.to_sysid is None),
-                    key=lambda e: e.time_ms)
+    events = sorted(
+        (e for e in record.link_events if e.from_sysid is None and e.to_sysid is None), key=lambda e: e.time_ms
+    )
     i = 0
     for k in range(n):
         while i < len(events) and events[i].time_ms <= k * tick_ms:
@@ -125,8 +126,14 @@ def summarize(record: FlightRecord, seed: int | None = None, join_up_s: float = 
         "total_solve_time_s": float(sum(v["solve_time_s"]["total"] for v in vehicles)),
         "total_iterations": int(sum(v["iterations_total"] for v in vehicles)),
         "link_events": [
-            {"t_s": e.time_ms / 1000.0, "action": e.action, "from": e.from_sysid, "to": e.to_sysid,
-             "loss": e.loss, "latency_s": e.latency_s}
+            {
+                "t_s": e.time_ms / 1000.0,
+                "action": e.action,
+                "from": e.from_sysid,
+                "to": e.to_sysid,
+                "loss": e.loss,
+                "latency_s": e.latency_s,
+            }
             for e in record.link_events
         ],
         "messages": {"v2v": dict(record.v2v)},

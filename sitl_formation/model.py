@@ -38,8 +38,24 @@ import numpy as np
 from sitl_formation._jit import kernel_array
 from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NU, NX, FloatArray, wrap_angle
 
-__all__ = ["IPSI", "IU1", "IU2", "IV", "IX", "IY", "NU", "NX", "FloatArray", "f_c", "f_d", "jac_f_d", "plant_step",
-           "rk4_step", "rollout", "wrap_angle"]
+__all__ = [
+    "IPSI",
+    "IU1",
+    "IU2",
+    "IV",
+    "IX",
+    "IY",
+    "NU",
+    "NX",
+    "FloatArray",
+    "f_c",
+    "f_d",
+    "jac_f_d",
+    "plant_step",
+    "rk4_step",
+    "rollout",
+    "wrap_angle",
+]
 
 
 def f_c(x: FloatArray, u: FloatArray) -> FloatArray:

@@ -34,8 +34,20 @@ from rich.text import Text
 
 Snapshot = dict[str, Any]
 
-COLUMNS = ("id", "role", "status", "mode", "position m", "V m/s", "hdg deg", "form err m", "solve ms",
-           "heard", "links in", "rejected")
+COLUMNS = (
+    "id",
+    "role",
+    "status",
+    "mode",
+    "position m",
+    "V m/s",
+    "hdg deg",
+    "form err m",
+    "solve ms",
+    "heard",
+    "links in",
+    "rejected",
+)
 """The columns of :func:`format_text` and :func:`format_table`, in order."""
 
 NO_FLIGHT = "no flight is running"
@@ -132,20 +144,22 @@ def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[li
     sep = "\n" if multiline else ", "
     rows = []
     for v in snapshot.get("vehicles", []):
-        rows.append([
-            str(v.get("sysid", "?")),
-            str(v.get("role", "?")),
-            _status(v),
-            _mode(v, "\n" if multiline else " "),
-            _position(v),
-            _f(v.get("speed_mps")),
-            _f(v.get("heading_deg")),
-            _f(v.get("formation_error_m")),
-            _solve(v),
-            _heard(v),
-            _links(snapshot, v, sep),
-            _rejected(v, sep),
-        ])
+        rows.append(
+            [
+                str(v.get("sysid", "?")),
+                str(v.get("role", "?")),
+                _status(v),
+                _mode(v, "\n" if multiline else " "),
+                _position(v),
+                _f(v.get("speed_mps")),
+                _f(v.get("heading_deg")),
+                _f(v.get("formation_error_m")),
+                _solve(v),
+                _heard(v),
+                _links(snapshot, v, sep),
+                _rejected(v, sep),
+            ]
+        )
     return rows
 
 
@@ -194,8 +208,7 @@ def format_text(snapshot: Mapping[str, Any]) -> str:
 
 def format_table(snapshot: Mapping[str, Any]) -> Table:
     """The snapshot as a rich table (title: the header line); LOST, killed, closed and degraded are coloured."""
-    table = Table(title=format_header(snapshot), title_justify="left", box=box.SIMPLE_HEAD,
-                  collapse_padding=True)
+    table = Table(title=format_header(snapshot), title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True)
     for name in COLUMNS:  # one line per item: about 150 columns wide; a narrower terminal cuts cells (ellipsis)
         table.add_column(name, no_wrap=True)
     for v, cells in zip(snapshot.get("vehicles", []), format_rows(snapshot, multiline=True), strict=False):
@@ -282,8 +295,9 @@ def run_monitor(
                     print(json.dumps(snap), file=out, flush=True)
         else:
             console = Console(file=out)
-            with Live(_live_view(snap, 0.0), console=console, auto_refresh=False, redirect_stdout=False,
-                      redirect_stderr=False) as live:
+            with Live(
+                _live_view(snap, 0.0), console=console, auto_refresh=False, redirect_stdout=False, redirect_stderr=False
+            ) as live:
                 while True:
                     nxt, stale = poll()
                     if stale:
@@ -308,5 +322,14 @@ def _live_view(snap: Mapping[str, Any], quiet_s: float) -> Table:
     return table
 
 
-__all__ = ["COLUMNS", "format_header", "format_link", "format_rows", "format_run", "format_table", "format_text",
-           "incoming_links", "run_monitor"]
+__all__ = [
+    "COLUMNS",
+    "format_header",
+    "format_link",
+    "format_rows",
+    "format_run",
+    "format_table",
+    "format_text",
+    "incoming_links",
+    "run_monitor",
+]

@@ -43,9 +43,15 @@ class BusSpec:
 
 def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
     """How a tool (link, monitor) reaches a live run, from its registry entry (see launch.find_run)."""
-    return BusSpec(transport=info["transport"], run_id=info["run_id"], sysids=tuple(info["sysids"]),
-                   connect=tuple(info.get("connect") or ()), udp_base_port=int(info.get("udp_base_port") or 0),
-                   zenoh_mode=str(info.get("zenoh_mode") or "peer"), **kw)
+    return BusSpec(
+        transport=info["transport"],
+        run_id=info["run_id"],
+        sysids=tuple(info["sysids"]),
+        connect=tuple(info.get("connect") or ()),
+        udp_base_port=int(info.get("udp_base_port") or 0),
+        zenoh_mode=str(info.get("zenoh_mode") or "peer"),
+        **kw,
+    )
 
 
 def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[str] = ()) -> Bus:
@@ -54,14 +60,26 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
     if spec.transport == "zenoh":
         from .transport.zenoh_bus import ZenohBus
 
-        return ZenohBus(spec.run_id, sysid, connect=spec.connect, listen=spec.listen,
-                        config_file=zenoh_config_for(spec.zenoh_config, sysid),
-                        connect_timeout_s=spec.connect_timeout_s if spec.connect else None, mode=spec.zenoh_mode)
+        return ZenohBus(
+            spec.run_id,
+            sysid,
+            connect=spec.connect,
+            listen=spec.listen,
+            config_file=zenoh_config_for(spec.zenoh_config, sysid),
+            connect_timeout_s=spec.connect_timeout_s if spec.connect else None,
+            mode=spec.zenoh_mode,
+        )
     if spec.transport == "udp":
         from .transport.udp_bus import UdpBus
 
-        return UdpBus(spec.run_id, sysid, base_port=spec.udp_base_port, sysids=spec.sysids, planes=tuple(planes),
-                      inlets=tuple(inlets))
+        return UdpBus(
+            spec.run_id,
+            sysid,
+            base_port=spec.udp_base_port,
+            sysids=spec.sysids,
+            planes=tuple(planes),
+            inlets=tuple(inlets),
+        )
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
 
 
@@ -92,17 +110,28 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--duration", type=float, help="override duration_s")
     p.add_argument("--solver", choices=SOLVERS, help="override the scenario's solver")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, as `sitl-formation run --set` (repeatable, applied in order, "
-                        "then --seed and --duration)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, as `sitl-formation run --set` (repeatable, applied in order, "
+        "then --seed and --duration)",
+    )
     p.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
-                   help="peer: join the mesh (default); client: reach the others through the router --connect names")
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="peer: join the mesh (default); client: reach the others through the router --connect names",
+    )
     p.add_argument("--udp-base-port", type=int, default=0, help="first port of the UDP layout")
-    p.add_argument("--zenoh-config",
-                   help="a zenoh JSON5 configuration file handed through ({sysid} in the path: this process's sysid)")
+    p.add_argument(
+        "--zenoh-config",
+        help="a zenoh JSON5 configuration file handed through ({sysid} in the path: this process's sysid)",
+    )
     p.add_argument("--run-id", default="default", help="names this flight on the bus")
     p.add_argument("--key-file", type=Path, help="signing key file (else $SITL_FORMATION_KEY; else unsigned)")
 
@@ -169,8 +198,11 @@ def setup_from_args(args: argparse.Namespace, who: str) -> tuple[Any, bytes | No
 
     try:
         sc = scenario_from_args(args)
-        return sc, key_from_args(args), bus_spec_from_args(args, [v.sysid for v in sc.vehicles],
-                                                           sc.transport.zenoh_config)
+        return (
+            sc,
+            key_from_args(args),
+            bus_spec_from_args(args, [v.sysid for v in sc.vehicles], sc.transport.zenoh_config),
+        )
     except ScenarioError as e:
         print(str(e), file=sys.stderr)
     except (OSError, ValueError) as e:

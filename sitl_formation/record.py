@@ -167,7 +167,12 @@ def scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:
             at = int(round(f.at_s * 1000))
             applied = -(-at // tick_ms) * tick_ms  # the first tick at or after at_s: when simulate applies it
             if (f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s) == (
-                    e.action, e.from_sysid, e.to_sysid, e.loss, e.latency_s) and e.time_ms in (at, applied):
+                e.action,
+                e.from_sysid,
+                e.to_sysid,
+                e.loss,
+                e.latency_s,
+            ) and e.time_ms in (at, applied):
                 left.remove(f)
                 used.append(i)
                 break

@@ -42,8 +42,9 @@ def vehicle_name(sysid: int, role: str) -> str:
 
 
 RATIO_METHOD = "log-t"
-RATIO_METHOD_TEXT = ("geometric mean over seeds, 95 % interval = exp of a Student-t interval on the log of the "
-                     "per-seed ratios")
+RATIO_METHOD_TEXT = (
+    "geometric mean over seeds, 95 % interval = exp of a Student-t interval on the log of the per-seed ratios"
+)
 
 
 def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
@@ -70,12 +71,17 @@ def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
 
         half = float(student_t.ppf(0.975, a.size - 1) * np.std(logs, ddof=1) / math.sqrt(a.size))
         lo, hi = math.exp(m - half), math.exp(m + half)
-    return {"mean": math.exp(m), "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a],
-            "method": RATIO_METHOD if a.size > 1 else "one seed", "arithmetic_mean": float(np.mean(a))}
+    return {
+        "mean": math.exp(m),
+        "ci95_low": lo,
+        "ci95_high": hi,
+        "per_seed": [float(v) for v in a],
+        "method": RATIO_METHOD if a.size > 1 else "one seed",
+        "arithmetic_mean": float(np.mean(a)),
+    }
 
 
-def table1_unavailable(scenario: Scenario, end_s: float,
-                       link_events: Iterable[tuple[float, str]] = ()) -> str | None:
+def table1_unavailable(scenario: Scenario, end_s: float, link_events: Iterable[tuple[float, str]] = ()) -> str | None:
     """Why a flight of ``scenario`` that ended at ``end_s`` gets no Table I; None when it gets one.
 
     Table I needs a link failure before the end: a kill (soft or hard, of any link) from the scenario's
@@ -87,13 +93,19 @@ def table1_unavailable(scenario: Scenario, end_s: float,
     if any(t < end_s for t in kills):
         return None
     if kills:
-        return (f"no Table I: the flight ends at {end_s:.1f} s, before its first link failure (kill at "
-                f"{kills[0]:.1f} s), so it has no sensor-based part to compare with its communication-based twin")
+        return (
+            f"no Table I: the flight ends at {end_s:.1f} s, before its first link failure (kill at "
+            f"{kills[0]:.1f} s), so it has no sensor-based part to compare with its communication-based twin"
+        )
     if events:
-        return ("no Table I: no link is killed during the flight (only degraded or restored), so it has no "
-                "sensor-based part to compare with its communication-based twin")
-    return ("no Table I: the scenario has no link failure (no kill in [[faults]]), so the flight has no "
-            "sensor-based part to compare with its communication-based twin")
+        return (
+            "no Table I: no link is killed during the flight (only degraded or restored), so it has no "
+            "sensor-based part to compare with its communication-based twin"
+        )
+    return (
+        "no Table I: the scenario has no link failure (no kill in [[faults]]), so the flight has no "
+        "sensor-based part to compare with its communication-based twin"
+    )
 
 
 def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
@@ -116,10 +128,16 @@ def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, 
         "per_seed": [
             {
                 "seed": s["seed"],
-                "comm": {"total_cost": c["total_cost"], "total_solve_time_s": c["total_solve_time_s"],
-                         "total_iterations": c["total_iterations"]},
-                "sensor": {"total_cost": s["total_cost"], "total_solve_time_s": s["total_solve_time_s"],
-                           "total_iterations": s["total_iterations"]},
+                "comm": {
+                    "total_cost": c["total_cost"],
+                    "total_solve_time_s": c["total_solve_time_s"],
+                    "total_iterations": c["total_iterations"],
+                },
+                "sensor": {
+                    "total_cost": s["total_cost"],
+                    "total_solve_time_s": s["total_solve_time_s"],
+                    "total_iterations": s["total_iterations"],
+                },
             }
             for c, s in pairs
         ],

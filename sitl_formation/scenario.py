@@ -959,7 +959,9 @@ class _Table:
             raise self.error(key, f"expected an array of {n} numbers, got an array of {len(v)}")
         return tuple(self._number_at(f"{self.field(key)}[{i}]", x, gt, ge, lt, le) for i, x in enumerate(v))
 
-    def pair(self, key: str, default: tuple[float, float] | _Missing = _MISSING, **bounds: float) -> tuple[float, float]:
+    def pair(
+        self, key: str, default: tuple[float, float] | _Missing = _MISSING, **bounds: float
+    ) -> tuple[float, float]:
         a, b = self.numbers(key, 2, default, **bounds)
         return a, b
 
@@ -1061,7 +1063,9 @@ def _home(t: _Table) -> Home:
     lon = t.number("lon_deg", d.lon_deg, ge=-180.0, le=180.0)
     alt = t.number("alt_m", d.alt_m, ge=-500.0, le=20000.0)
     if lat == 0.0 and lon == 0.0:
-        raise t.error("lon_deg" if t.has("lon_deg") else "lat_deg", "home at (0, 0): ground stations hide vehicles there")
+        raise t.error(
+            "lon_deg" if t.has("lon_deg") else "lat_deg", "home at (0, 0): ground stations hide vehicles there"
+        )
     return Home(lat_deg=lat, lon_deg=lon, alt_m=alt)
 
 
@@ -1110,8 +1114,10 @@ def _noise(t: _Table) -> NoiseConfig:
 
 def _link(t: _Table) -> LinkConfig:
     d = LinkConfig()
-    return LinkConfig(loss=t.number("loss", d.loss, ge=0.0, le=LOSS_MAX),
-                      latency_s=t.number("latency_s", d.latency_s, ge=0.0, le=MAX_LATENCY_S))
+    return LinkConfig(
+        loss=t.number("loss", d.loss, ge=0.0, le=LOSS_MAX),
+        latency_s=t.number("latency_s", d.latency_s, ge=0.0, le=MAX_LATENCY_S),
+    )
 
 
 def _lost_leader(t: _Table, control: ControlConfig) -> LostLeaderConfig:

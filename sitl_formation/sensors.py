@@ -69,9 +69,7 @@ class OwnSensorNoise:
 
     def std(self) -> FloatArray:
         """Standard deviations in state order ``[V, psi, x, y]``, shape (4,)."""
-        return np.array(
-            [self.speed_std_mps, self.heading_std_rad, self.gps_std_m, self.gps_std_m]
-        )
+        return np.array([self.speed_std_mps, self.heading_std_rad, self.gps_std_m, self.gps_std_m])
 
 
 @dataclass(frozen=True)
@@ -101,9 +99,7 @@ def own_measurement_cov(noise: OwnSensorNoise) -> FloatArray:
     return np.diag(noise.std() ** 2)
 
 
-def own_measurement(
-    x_true: FloatArray, noise: OwnSensorNoise, rng: np.random.Generator
-) -> FloatArray:
+def own_measurement(x_true: FloatArray, noise: OwnSensorNoise, rng: np.random.Generator) -> FloatArray:
     """One reading of the own sensors: ``z = x_true + v``, shape (4,) = [V, psi, x, y].
 
     ``v`` is drawn as ``noise.std() * rng.standard_normal(4)`` (one draw of 4 values);

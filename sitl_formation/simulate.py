@@ -34,8 +34,15 @@ from .state import IX, IY, FloatArray
 from .transport import MemoryBus, RadioModel
 from .vehicle import Readings, VehicleBrain, brain_config
 
-__all__ = ["FlightRecord", "LinkEvent", "VehicleSim", "VehicleTrace", "desired_positions", "leader_reference",
-           "simulate"]  # the record's types and its reference (in .record since they need no numba), and the simulator
+__all__ = [
+    "FlightRecord",
+    "LinkEvent",
+    "VehicleSim",
+    "VehicleTrace",
+    "desired_positions",
+    "leader_reference",
+    "simulate",
+]  # the record's types and its reference (in .record since they need no numba), and the simulator
 
 STREAM_PLANT, STREAM_OWN_SENSORS, STREAM_RADAR = 1, 2, 3
 """The random streams of a vehicle, ``default_rng([seed, stream, sysid])`` (the radio model's is 4)."""
@@ -61,7 +68,9 @@ class VehicleSim:
     def readings(self, other_ids: np.ndarray, other_pos: FloatArray) -> Readings:
         """Own sensors on the true state, and the radar on the others' true positions (K,), (K, 2)."""
         z = own_measurement(self.x, self.own_noise, self.rng[STREAM_OWN_SENSORS])
-        r_ids, r_z = radar_measurements(self.x[IX : IY + 1], other_ids, other_pos, self.radar_cfg, self.rng[STREAM_RADAR])
+        r_ids, r_z = radar_measurements(
+            self.x[IX : IY + 1], other_ids, other_pos, self.radar_cfg, self.rng[STREAM_RADAR]
+        )
         return Readings(z, r_ids, r_z)
 
     def advance(self, command: FloatArray) -> FloatArray:

@@ -325,7 +325,11 @@ class VehicleBrain:
         mode: str | None = None
         if cfg.role == "leader":
             y_ref, _ = path_pose(
-                horizon_times(t_s, n, cfg.ts), cfg.path_speed_mps, cfg.path_heading_rad, cfg.path_start_m, cfg.path_segments
+                horizon_times(t_s, n, cfg.ts),
+                cfg.path_speed_mps,
+                cfg.path_heading_rad,
+                cfg.path_start_m,
+                cfg.path_segments,
             )
         else:
             assert cfg.follows is not None and cfg.slot_m is not None
@@ -375,8 +379,13 @@ class VehicleBrain:
         todo = [(s, r) for s in peers if s not in self._predicted and (r := self._fresh(s, time_ms)) is not None]
         if not todo:
             return
-        trajs = predict_from_plans([r.x for _, r in todo], [r.u_plan for _, r in todo],  # float32 to 64: exact
-                                   [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo], cfg.problem.horizon, cfg.ts)
+        trajs = predict_from_plans(
+            [r.x for _, r in todo],
+            [r.u_plan for _, r in todo],  # float32 to 64: exact
+            [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo],
+            cfg.problem.horizon,
+            cfg.ts,
+        )
         for (s, _), traj in zip(todo, trajs, strict=True):
             self._predicted[s] = (COMM, traj)
 
@@ -389,8 +398,9 @@ class VehicleBrain:
         if sysid not in self._predicted:
             track = self._bank.estimate(sysid)
             cfg = self.config
-            self._predicted[sysid] = None if track is None else (RADAR, predict_constant(track[0], cfg.problem.horizon,
-                                                                                         cfg.ts))
+            self._predicted[sysid] = (
+                None if track is None else (RADAR, predict_constant(track[0], cfg.problem.horizon, cfg.ts))
+            )
         return self._predicted[sysid]
 
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:

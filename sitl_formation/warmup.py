@@ -72,7 +72,8 @@ def _group_all() -> None:
 
 
 GROUPS: Mapping[str, Callable[[], None]] = MappingProxyType(
-    {"newton": _group_newton, "tick": _group_tick, "costate": _group_costate})
+    {"newton": _group_newton, "tick": _group_tick, "costate": _group_costate}
+)
 """The kernels in parts that compile independently, the longest first (they are started in this order):
 the default solver's, a vehicle's tick outside the solver (EKFs, plant, guidance), and the paper's solver
 with the helpers that only tests and benchmarks call on their own."""
@@ -192,8 +193,12 @@ def _run_groups(names: list[str], jobs: int, on_done: Callable[[GroupDone], None
                 name = pending.pop(0)
                 out = Path(tempfile.mkstemp(prefix=f"sitl-formation-warmup-{name}-", suffix=".log")[1])
                 with open(out, "wb") as f:
-                    proc = subprocess.Popen([sys.executable, "-m", "sitl_formation.warmup", "--group", name],
-                                            stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT)
+                    proc = subprocess.Popen(
+                        [sys.executable, "-m", "sitl_formation.warmup", "--group", name],
+                        stdin=subprocess.DEVNULL,
+                        stdout=f,
+                        stderr=subprocess.STDOUT,
+                    )
                 running[name] = (proc, time.monotonic(), out)
             time.sleep(0.05)
             for name, (proc, started, out) in list(running.items()):
@@ -215,10 +220,15 @@ def _run_groups(names: list[str], jobs: int, on_done: Callable[[GroupDone], None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sitl_formation.warmup",
-                                description="compile sitl-formation's numba kernels into numba's cache")
-    p.add_argument("--group", choices=(*GROUPS, CHECK), help="compile one group in this process (what "
-                   "compile_kernels runs); default: every group, spread over the cores, then the stamp")
+    p = argparse.ArgumentParser(
+        prog="python -m sitl_formation.warmup", description="compile sitl-formation's numba kernels into numba's cache"
+    )
+    p.add_argument(
+        "--group",
+        choices=(*GROUPS, CHECK),
+        help="compile one group in this process (what "
+        "compile_kernels runs); default: every group, spread over the cores, then the stamp",
+    )
     args = p.parse_args(argv)
     if args.group is not None:
         (_group_all if args.group == CHECK else GROUPS[args.group])()

@@ -87,7 +87,11 @@ class Flight:
         self._console = open(self.console_path, "w")  # noqa: SIM115 - the child's stdout until kill() or wait()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
-            stdout=self._console, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=full, cwd=REPO,
+            stdout=self._console,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=full,
+            cwd=REPO,
             start_new_session=True,
         )
         self._run_id: str | None = None
@@ -131,8 +135,9 @@ class Flight:
 
     def _check_running(self, what: str) -> None:
         if self.proc.poll() is not None:
-            raise AssertionError(f"the launcher exited ({self.proc.returncode}) before {what}:\n"
-                                 f"{self.console()}\n{self.log('ground')}")
+            raise AssertionError(
+                f"the launcher exited ({self.proc.returncode}) before {what}:\n{self.console()}\n{self.log('ground')}"
+            )
 
     def wait_started(self, timeout_s: float = START_TIMEOUT_S) -> None:
         """Until ``ground: start`` is in the ground's log: every process is up and tick 0 is going out."""

@@ -151,8 +151,7 @@ class ZenohWorld(World):
         return ZenohBus.rendezvous(endpoint)
 
     def _make(self, sysid: int, **kw: object) -> BaseBus:
-        return ZenohBus(self.run_id, sysid, connect=[self.endpoint], connect_timeout_s=TIMEOUT, mode=self.mode,
-                        **kw)  # type: ignore[arg-type]
+        return ZenohBus(self.run_id, sysid, connect=[self.endpoint], connect_timeout_s=TIMEOUT, mode=self.mode, **kw)  # type: ignore[arg-type]
 
 
 class RouterProcess:
@@ -160,9 +159,14 @@ class RouterProcess:
 
     def __init__(self, endpoint: str) -> None:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-        self.proc = subprocess.Popen([sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            start_new_session=True,
+        )
         try:
             first = _lines(self.proc).get(timeout=30)
         except queue.Empty:
@@ -205,8 +209,12 @@ class UdpWorld(World):
         return UdpBus(self.run_id, sysid, base_port=self.base, sysids=VEHICLES, **kw)  # type: ignore[arg-type]
 
 
-WORLDS: dict[str, Callable[[], World]] = {"local": LocalWorld, "zenoh": ZenohWorld, "zenoh-routed": RoutedZenohWorld,
-                                          "udp": UdpWorld}
+WORLDS: dict[str, Callable[[], World]] = {
+    "local": LocalWorld,
+    "zenoh": ZenohWorld,
+    "zenoh-routed": RoutedZenohWorld,
+    "udp": UdpWorld,
+}
 
 
 @pytest.fixture(params=list(WORLDS))
@@ -636,7 +644,11 @@ def test_zenoh_across_processes(zworld: ZenohWorld) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen(
         [sys.executable, "-c", CHILD, zworld.run_id, zworld.endpoint, "20"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
         start_new_session=True,
     )
     try:
@@ -716,8 +728,12 @@ def test_the_router_process_ends_on_sigterm_and_refuses_a_bad_endpoint() -> None
     router.proc.terminate()
     assert router.proc.wait(timeout=TIMEOUT) == 0
     router.close()
-    p = subprocess.run([sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", "tcp/nowhere"],
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "sitl_formation.transport.zenoh_router", "--listen", "tcp/nowhere"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 2 and "invalid zenoh listen endpoint 'tcp/nowhere'" in p.stderr
 
 
@@ -789,17 +805,21 @@ def test_zenoh_mesh_settings_are_ours_unless_a_config_file_sets_them(tmp_path: P
     """gossip greater-zid and 60 s handshakes (a 50-vehicle mesh on 2 cores: see MESH_SETTINGS); a file wins."""
     cfg = build_config(listen=("tcp/127.0.0.1:0",))
     assert json.loads(cfg.get_json("scouting/gossip/autoconnect_strategy")) == {
-        "peer": {"to_router": "always", "to_peer": "greater-zid"}}
+        "peer": {"to_router": "always", "to_peer": "greater-zid"}
+    }
     assert json.loads(cfg.get_json("transport/unicast/open_timeout")) == 60000
     assert json.loads(cfg.get_json("transport/unicast/accept_timeout")) == 60000
     assert json.loads(cfg.get_json("transport/unicast/accept_pending")) == 1000
     f = tmp_path / "z.json5"
-    f.write_text('{ scouting: { gossip: { autoconnect_strategy: {\n'
-                 '    peer: { to_router: "always", to_peer: "always" } } } },\n'
-                 '  transport: { unicast: { open_timeout: 5000, accept_pending: 50 } } }')
+    f.write_text(
+        "{ scouting: { gossip: { autoconnect_strategy: {\n"
+        '    peer: { to_router: "always", to_peer: "always" } } } },\n'
+        "  transport: { unicast: { open_timeout: 5000, accept_pending: 50 } } }"
+    )
     cfg = build_config(listen=("tcp/127.0.0.1:0",), config_file=str(f))
     assert json.loads(cfg.get_json("scouting/gossip/autoconnect_strategy")) == {
-        "peer": {"to_router": "always", "to_peer": "always"}}  # the file's
+        "peer": {"to_router": "always", "to_peer": "always"}
+    }  # the file's
     assert json.loads(cfg.get_json("transport/unicast/open_timeout")) == 5000
     assert json.loads(cfg.get_json("transport/unicast/accept_pending")) == 50
     assert json.loads(cfg.get_json("transport/unicast/accept_timeout")) == 60000  # ours: the file leaves it unset

@@ -47,8 +47,7 @@ def test_version_is_the_installed_distributions(capsys: pytest.CaptureFixture[st
     assert installed not in (ROOT / "sitl_formation" / "__init__.py").read_text()
 
 
-def test_top_level_help_says_what_the_tool_does_its_commands_and_exit_codes(
-        capsys: pytest.CaptureFixture[str]) -> None:
+def test_top_level_help_says_what_the_tool_does_its_commands_and_exit_codes(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as info:
         main(["--help"])
     assert info.value.code == 0
@@ -98,16 +97,20 @@ def test_each_command_help_shows_its_defaults(capsys: pytest.CaptureFixture[str]
 # --------------------------------------------------------------------------- usage errors
 
 
-@pytest.mark.parametrize(("argv", "command", "problem"), [
-    (["run", "--bogus"], "run", "unrecognized arguments: --bogus"),
-    (["simulate", "paper", "--sed", "3"], "simulate", "unrecognized arguments: --sed 3"),
-    (["run", "paper", "extra"], "run", "unrecognized arguments: extra"),
-    (["link", "kil"], "link", "invalid choice: 'kil'"),
-    (["compare", "paper"], "compare", "the following arguments are required: --seeds"),
-    (["run", "--seed", "x"], "run", "argument --seed: invalid int value: 'x'"),
-])
+@pytest.mark.parametrize(
+    ("argv", "command", "problem"),
+    [
+        (["run", "--bogus"], "run", "unrecognized arguments: --bogus"),
+        (["simulate", "paper", "--sed", "3"], "simulate", "unrecognized arguments: --sed 3"),
+        (["run", "paper", "extra"], "run", "unrecognized arguments: extra"),
+        (["link", "kil"], "link", "invalid choice: 'kil'"),
+        (["compare", "paper"], "compare", "the following arguments are required: --seeds"),
+        (["run", "--seed", "x"], "run", "argument --seed: invalid int value: 'x'"),
+    ],
+)
 def test_a_mistyped_option_shows_the_commands_usage(
-        capsys: pytest.CaptureFixture[str], argv: list[str], command: str, problem: str) -> None:
+    capsys: pytest.CaptureFixture[str], argv: list[str], command: str, problem: str
+) -> None:
     with pytest.raises(SystemExit) as info:
         main(argv)
     assert info.value.code == 2
@@ -119,8 +122,13 @@ def test_a_mistyped_option_shows_the_commands_usage(
 
 @pytest.mark.integration  # a process of its own
 def test_the_installed_command_shows_the_subcommands_usage() -> None:
-    p = subprocess.run([sys.executable, "-m", "sitl_formation", "run", "--bogus"], capture_output=True, text=True,
-                       timeout=60, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "run", "--bogus"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+    )
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.startswith("usage: sitl-formation run ")
     assert p.stderr.splitlines()[-1] == "sitl-formation run: error: unrecognized arguments: --bogus"
@@ -163,14 +171,31 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 def test_set_overrides_nested_keys_of_the_scenario() -> None:
-    sc = _load(_args("simulate", "--set", "noise.radar_std_m=5", "--set", "control.solver=costate",
-                     "--set", "faults[0].at_s=20", "--set", "vehicles.1.start.radius_m=12.5",
-                     "--set", 'description="my flight"', "--set", "control.q=[2, 3]"))
+    sc = _load(
+        _args(
+            "simulate",
+            "--set",
+            "noise.radar_std_m=5",
+            "--set",
+            "control.solver=costate",
+            "--set",
+            "faults[0].at_s=20",
+            "--set",
+            "vehicles.1.start.radius_m=12.5",
+            "--set",
+            'description="my flight"',
+            "--set",
+            "control.q=[2, 3]",
+        )
+    )
     assert sc.noise.radar_std_m == 5.0 and sc.control.solver == "costate" and sc.faults[0].at_s == 20.0
     assert sc.vehicle(2).start.radius_m == 12.5 and sc.description == "my flight" and sc.control.q == (2.0, 3.0)
     paper = load_scenario("paper")
     assert (sc.noise.radar_range_m, sc.control.horizon, sc.vehicles[0]) == (
-        paper.noise.radar_range_m, paper.control.horizon, paper.vehicles[0])  # the rest as the file has it
+        paper.noise.radar_range_m,
+        paper.control.horizon,
+        paper.vehicles[0],
+    )  # the rest as the file has it
 
 
 def test_set_applies_in_order_and_the_shorthands_win() -> None:
@@ -183,8 +208,10 @@ def test_set_applies_in_order_and_the_shorthands_win() -> None:
 def test_set_changes_a_simulated_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sets = ["--set", "noise.radar_std_m=5", "--set", "duration_s=5", "--set", "faults[0].at_s=2"]
     assert main(["simulate", str(SHORT), *sets, "--no-twin", "--no-progress", "--out", str(tmp_path / "a")]) == 0
-    assert main(["simulate", str(SHORT), "--duration", "5", "--no-twin", "--no-progress",
-                 "--out", str(tmp_path / "b")]) == 0
+    assert (
+        main(["simulate", str(SHORT), "--duration", "5", "--no-twin", "--no-progress", "--out", str(tmp_path / "b")])
+        == 0
+    )
     capsys.readouterr()
     changed = json.loads((tmp_path / "a" / "summary.json").read_text())
     plain = json.loads((tmp_path / "b" / "summary.json").read_text())
@@ -199,29 +226,36 @@ def test_set_changes_a_simulated_flight(tmp_path: Path, capsys: pytest.CaptureFi
 
 BAD_SETS = [
     # (--set text, what the one line must say)
-    ("noise.radar_stdm=5", "packaged:paper (override): noise.radar_stdm: unknown key 'radar_stdm' (did you mean "
-                           "'radar_std_m'?)"),
+    (
+        "noise.radar_stdm=5",
+        "packaged:paper (override): noise.radar_stdm: unknown key 'radar_stdm' (did you mean 'radar_std_m'?)",
+    ),
     ("nose.radar_std_m=5", "packaged:paper (override): nose: unknown key 'nose' (did you mean 'noise'?)"),
     ("noise.radar_std_m=abc", "packaged:paper (override): noise.radar_std_m: expected a number, got string 'abc'"),
     ("noise.radar_std_m=true", "packaged:paper (override): noise.radar_std_m: expected a number, got boolean true"),
     ("noise.radar_std_m=-1", "packaged:paper (override): noise.radar_std_m: must be > 0, got -1"),
     ("faults[0].at_s=151", "packaged:paper (override): faults[0].at_s: must be in [0, duration_s = 150], got 151"),
     ("faults.3.at_s=1", "packaged:paper (override): faults.3.at_s: faults has no element [3] (it has 1)"),
-    ("control.solver=costat", "packaged:paper (override): control.solver: must be one of 'newton' | 'costate', got "
-                              "'costat' (did you mean 'costate'?)"),
+    (
+        "control.solver=costat",
+        "packaged:paper (override): control.solver: must be one of 'newton' | 'costate', got "
+        "'costat' (did you mean 'costate'?)",
+    ),
     ("noise.radar_std_m5", "--set: 'noise.radar_std_m5': expected KEY=VALUE, e.g. noise.radar_std_m=5"),
     ("=5", "--set: '=5': expected KEY=VALUE, e.g. noise.radar_std_m=5"),
-    ("faults=[{at_s = 1979-05-27, action = 'kill'}]",
-     "--set: faults: [{at_s = 1979-05-27, action = 'kill'}] is a TOML date or time, which no scenario field takes"),
-    ("control..q=1", "packaged:paper (override): control..q: not a key path like 'control.solver' or "
-                     "'faults[0].at_s'"),
+    (
+        "faults=[{at_s = 1979-05-27, action = 'kill'}]",
+        "--set: faults: [{at_s = 1979-05-27, action = 'kill'}] is a TOML date or time, which no scenario field takes",
+    ),
+    ("control..q=1", "packaged:paper (override): control..q: not a key path like 'control.solver' or 'faults[0].at_s'"),
 ]
 
 
 @pytest.mark.parametrize("command", ["simulate", "run", "compare"])
 @pytest.mark.parametrize(("text", "line"), BAD_SETS, ids=[b[0] for b in BAD_SETS])
 def test_a_bad_set_is_one_line_naming_the_key_and_exit_2(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, text: str, line: str) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str, text: str, line: str
+) -> None:
     out = tmp_path / "out"
     extra = ["--seeds", "1"] if command == "compare" else []
     assert main([command, "--set", text, *extra, "--no-progress", "--out", str(out)]) == 2
@@ -230,8 +264,9 @@ def test_a_bad_set_is_one_line_naming_the_key_and_exit_2(
     assert not out.exists() and not (tmp_path / "runs").exists()  # nothing started, nothing written
 
 
-def test_set_reaches_every_process_of_a_run_and_its_log(run_flight, tmp_path: Path,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_set_reaches_every_process_of_a_run_and_its_log(
+    run_flight, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
     from sitl_formation.logreport import record_from_log
     from sitl_formation.scenario import parse_overrides

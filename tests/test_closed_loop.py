@@ -103,7 +103,12 @@ def test_scenario_control_defaults_are_the_solver_defaults():
     assert nmptc_problem(load_scenario("paper")) == NMPTCProblem()
     c, p = ControlConfig(), NMPTCProblem()
     assert (c.max_iter, c.costate_epsilon, c.costate_max_iter, c.tol, c.v_penalty) == (
-        p.max_iter, p.epsilon, p.costate_max_iter, p.tol, p.v_penalty)
+        p.max_iter,
+        p.epsilon,
+        p.costate_max_iter,
+        p.tol,
+        p.v_penalty,
+    )
 
 
 def test_a_twin_cut_short_flies_the_first_stretch_of_the_whole_twin():

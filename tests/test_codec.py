@@ -56,7 +56,14 @@ def reports(items):
 
 
 def same_bits(a, b):
-    return a.sysid == b.sysid and a.time_ms == b.time_ms and a.x.tobytes() == b.x.tobytes() and a.u_plan.dtype == b.u_plan.dtype and a.u_plan.shape == b.u_plan.shape and a.u_plan.tobytes() == b.u_plan.tobytes()
+    return (
+        a.sysid == b.sysid
+        and a.time_ms == b.time_ms
+        and a.x.tobytes() == b.x.tobytes()
+        and a.u_plan.dtype == b.u_plan.dtype
+        and a.u_plan.shape == b.u_plan.shape
+        and a.u_plan.tobytes() == b.u_plan.tobytes()
+    )
 
 
 def pymavlink_parse(data, key=None):
@@ -117,10 +124,17 @@ def test_each_frame_decodes_with_pymavlinks_own_parser():
         v, psi, x, y = (float(c) for c in r.x)
         lpn, att, p0, p1 = msgs
         assert lpn.time_boot_ms == r.time_ms and (lpn.x, lpn.y, lpn.z) == (x, y, 0.0)
-        assert lpn.vx == pytest.approx(v * math.cos(psi), rel=1e-6) and lpn.vy == pytest.approx(v * math.sin(psi), rel=1e-6)
+        assert lpn.vx == pytest.approx(v * math.cos(psi), rel=1e-6) and lpn.vy == pytest.approx(
+            v * math.sin(psi), rel=1e-6
+        )
         assert att.yaw == pytest.approx(psi, abs=1e-6) and att.pitch == 0.0
         assert att.roll == pytest.approx(math.atan(float(r.u_plan[0, 1]) / 9.81), rel=1e-6)
-        assert (p0.name, p0.time_usec, p0.array_id, p1.array_id) == ("plan", r.time_ms * 1000, 0 | (2 << 8), 1 | (2 << 8))
+        assert (p0.name, p0.time_usec, p0.array_id, p1.array_id) == (
+            "plan",
+            r.time_ms * 1000,
+            0 | (2 << 8),
+            1 | (2 << 8),
+        )
         floats = np.array(p0.data + p1.data, dtype=np.float32)
         assert floats[:4].tobytes() == r.x.tobytes() and floats[4] == 50
         assert floats[5:105].tobytes() == r.u_plan.tobytes() and not floats[105:].any()
@@ -138,7 +152,11 @@ def test_heartbeat_statustext_and_other_messages():
     enc = Encoder(3, key=KEY, wall_clock=FakeClock())
     dec = Decoder(key=KEY, wall_clock=FakeClock())
     long_text = "x" * 60
-    data = enc.heartbeat(3) + enc.statustext("2: leader 1 -> radar") + enc.statustext(long_text, mavlink2.MAV_SEVERITY_WARNING)
+    data = (
+        enc.heartbeat(3)
+        + enc.statustext("2: leader 1 -> radar")
+        + enc.statustext(long_text, mavlink2.MAV_SEVERITY_WARNING)
+    )
     data += enc.statustext("café")
     data += enc.encode(mavlink2.MAVLink_system_time_message(1_700_000_000_000_000, 4_000))
     got = dec.feed(data)
@@ -146,7 +164,9 @@ def test_heartbeat_statustext_and_other_messages():
     assert got[1] == StatusDecoded(sysid=3, text="2: leader 1 -> radar", severity=mavlink2.MAV_SEVERITY_NOTICE)
     assert got[2] == StatusDecoded(sysid=3, text="x" * 50, severity=mavlink2.MAV_SEVERITY_WARNING)
     assert got[3].text == "caf?"
-    assert isinstance(got[4], OtherDecoded) and got[4].msg.get_type() == "SYSTEM_TIME" and got[4].msg.time_boot_ms == 4_000
+    assert (
+        isinstance(got[4], OtherDecoded) and got[4].msg.get_type() == "SYSTEM_TIME" and got[4].msg.time_boot_ms == 4_000
+    )
     hb = pymavlink_parse(enc.heartbeat(3), key=KEY)[0]
     assert (hb.type, hb.autopilot, hb.custom_mode, hb.system_status) == (
         mavlink2.MAV_TYPE_FIXED_WING,
@@ -154,14 +174,20 @@ def test_heartbeat_statustext_and_other_messages():
         12,  # ArduPlane's LOITER: a lost wingman
         mavlink2.MAV_STATE_ACTIVE,
     )
-    flags = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    flags = (
+        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+        | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    )
     assert hb.base_mode == flags
     assert not dec.rejected
 
 
 def test_global_position_is_georeferenced_to_home():
     home = (36.3721, -94.2088, 380.0)
-    msg = pymavlink_parse(Encoder(2).global_position(5_000, 1000.0, -500.0, 120.0, 18.0, -6.0, math.radians(-30.0), *home))[0]
+    msg = pymavlink_parse(
+        Encoder(2).global_position(5_000, 1000.0, -500.0, 120.0, 18.0, -6.0, math.radians(-30.0), *home)
+    )[0]
     lat, lon = local_to_global(1000.0, -500.0, home[0], home[1])
     assert (msg.time_boot_ms, msg.lat, msg.lon) == (5_000, round(lat * 1e7), round(lon * 1e7))
     assert (msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz, msg.hdg) == (500_000, 120_000, 1800, -600, 0, 33_000)
@@ -185,7 +211,12 @@ def test_importing_the_codec_leaves_environment_and_mavutil_alone():
         "import os, sys; env = dict(os.environ); import sitl_formation.messages.codec, sitl_formation.messages.signing;"
         "assert dict(os.environ) == env; assert 'pymavlink.mavutil' not in sys.modules; print('ok')"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")})
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")},
+    )
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
     code = "import sys, sitl_formation.messages; assert not any(m.startswith('pymavlink') for m in sys.modules)"
@@ -314,7 +345,9 @@ def test_a_decoder_that_takes_only_some_ids_passes_over_the_rest_unchecked():
     full, some = Decoder(KEY, own_sysid=1, wall_clock=clock), Decoder(KEY, own_sysid=1, wall_clock=clock, only=PEER_IDS)
     got_full, got_some = full.feed(data), some.feed(data)
     assert [same_bits(a, b) for a, b in zip(reports(got_full), reports(got_some), strict=True)] == [True] * 3
-    assert [i for i in got_some if isinstance(i, HeartbeatDecoded)] == [i for i in got_full if isinstance(i, HeartbeatDecoded)]
+    assert [i for i in got_some if isinstance(i, HeartbeatDecoded)] == [
+        i for i in got_full if isinstance(i, HeartbeatDecoded)
+    ]
     assert len(got_full) == 3 * 4 and len(got_some) == 3 * 2  # the full one also returns LPN and ATTITUDE frames
     assert some.passed_over == 3 * 2 and full.passed_over == 0 and not some.rejected and not full.rejected
     forger = Encoder(2, key=bytes(32), link_id=2, wall_clock=clock)  # the wrong key
@@ -341,7 +374,15 @@ def test_frames_behind_garbage_are_not_lost():
     good = enc.report(r) + enc.heartbeat(1)
     # stray headers claiming long frames, a truncated frame, a frame with a bad CRC, a MAVLink 1 start byte
     hb = enc.heartbeat(1)
-    for junk in [b"\xfd\xff\x00", b"\xfd\x30\x00\x00\x00\x05", hb[:15], hb[:-1] + b"\x00", b"\xfe\x09", b"\x00" * 7, b"\xfd\x01\x02" + bytes(20)]:
+    for junk in [
+        b"\xfd\xff\x00",
+        b"\xfd\x30\x00\x00\x00\x05",
+        hb[:15],
+        hb[:-1] + b"\x00",
+        b"\xfe\x09",
+        b"\x00" * 7,
+        b"\xfd\x01\x02" + bytes(20),
+    ]:
         dec = Decoder()
         got = dec.feed(junk + good)
         assert len(got) == 4, junk  # LOCAL_POSITION_NED, ATTITUDE, the report, HEARTBEAT
@@ -483,7 +524,18 @@ HOT = {
 def raw_frame(cls, payload, seq=0, sysid=2, compid=1, key=None, link_id=0, ts=None):
     """A CRC-valid MAVLink 2 frame of ``payload`` as it is (any length, trailing zeros or not), by pymavlink's x25crc."""
     msg_id = cls.id
-    head = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 1 if key is not None else 0, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16)
+    head = struct.pack(
+        "<BBBBBBBHB",
+        0xFD,
+        len(payload),
+        1 if key is not None else 0,
+        0,
+        seq,
+        sysid,
+        compid,
+        msg_id & 0xFFFF,
+        msg_id >> 16,
+    )
     crc = mavlink2.x25crc(head[1:] + payload)
     crc.accumulate(bytes((cls.crc_extra,)))
     frame = head + payload + crc.crc.to_bytes(2, "little")
@@ -534,7 +586,18 @@ def item_key(it):
     """A Decoded value, comparable with NaN-carrying pymavlink objects and numpy arrays."""
     if isinstance(it, ReportDecoded):
         r = it.report
-        return ("report", r.sysid, r.time_ms, r.x.dtype.str, r.x.tobytes(), r.u_plan.dtype.str, r.u_plan.shape, r.u_plan.tobytes(), r.x.flags.writeable, r.u_plan.flags.writeable)
+        return (
+            "report",
+            r.sysid,
+            r.time_ms,
+            r.x.dtype.str,
+            r.x.tobytes(),
+            r.u_plan.dtype.str,
+            r.u_plan.shape,
+            r.u_plan.tobytes(),
+            r.x.flags.writeable,
+            r.u_plan.flags.writeable,
+        )
     if isinstance(it, OtherDecoded):
         return ("other", it.sysid, it.compid, msg_key(it.msg))
     return ("value", type(it).__name__, bits(dataclasses.astuple(it)))
@@ -558,7 +621,12 @@ def test_layouts_come_from_the_generated_classes():
     dfa, hb = codec._DFA, codec._HB
     assert dfa.struct is mavlink2.MAVLink_debug_float_array_message.unpacker and dfa.struct.format == "<QH10s58f"
     assert hb.struct is mavlink2.MAVLink_heartbeat_message.unpacker
-    assert [dfa.index[f] for f in ("time_usec", "array_id", "name", "data")] == [slice(0, 1), slice(1, 2), slice(2, 3), slice(3, 61)]
+    assert [dfa.index[f] for f in ("time_usec", "array_id", "name", "data")] == [
+        slice(0, 1),
+        slice(1, 2),
+        slice(2, 3),
+        slice(3, 61),
+    ]
     assert (codec._HB_CUSTOM_MODE, codec._HB_TYPE) == (0, 1)
     assert codec._DFA_DATA_OFFSET == 20
 
@@ -571,16 +639,28 @@ def test_fast_reads_equal_pymavlinks_decode_on_random_frames(type_name):
     mav = mavlink2.MAVLink(None)
     for k in range(2000):
         name = [None, b"plan", b"truth", b"pla", b"plan\x00x", b"pl\xffan"][k % 6]
-        frame = raw_frame(cls, random_payload(rng, cls, name), seq=k % 256, sysid=int(rng.integers(1, 256)), compid=int(rng.integers(0, 256)))
+        frame = raw_frame(
+            cls,
+            random_payload(rng, cls, name),
+            seq=k % 256,
+            sysid=int(rng.integers(1, 256)),
+            compid=int(rng.integers(0, 256)),
+        )
         assert codec._crc_ok(frame) and codec._crc_ok_pymavlink(frame)
         ref = mav.decode(bytearray(frame))
         if cls is mavlink2.MAVLink_debug_float_array_message:
             f = codec._DFA.unpack(frame)
             payload = codec._DFA.payload(frame)
             assert len(payload) == 252
-            assert (f[codec._DFA_TIME], f[codec._DFA_ARRAY_ID], codec._c_string(f[codec._DFA_NAME])) == (ref.time_usec, ref.array_id, ref.name)
+            assert (f[codec._DFA_TIME], f[codec._DFA_ARRAY_ID], codec._c_string(f[codec._DFA_NAME])) == (
+                ref.time_usec,
+                ref.array_id,
+                ref.name,
+            )
             assert bits(list(f[codec._DFA_DATA])) == bits(ref.data)
-            assert bits(struct.unpack("<58f", payload[codec._DFA_DATA_OFFSET :])) == bits(tuple(ref.data))  # the raw floats
+            assert bits(struct.unpack("<58f", payload[codec._DFA_DATA_OFFSET :])) == bits(
+                tuple(ref.data)
+            )  # the raw floats
         elif cls is mavlink2.MAVLink_heartbeat_message:
             f = codec._HB.unpack(frame)
             for field, s in codec._HB.index.items():
@@ -649,13 +729,21 @@ def mixed_inputs(rng, key, clock):
         inputs += parts
         fl = list(rng.normal(scale=float(rng.choice([1.0, 300.0, 2e3])), size=58).astype(np.float32).tolist())
         fl[4] = float(rng.choice([1, 26, 27, 2.5, 0]))
-        inputs.append(plan_frame(enc, 1000 * int(rng.integers(0, 50)), int(rng.integers(0, 4)) | (int(rng.integers(0, 4)) << 8), fl))
+        inputs.append(
+            plan_frame(
+                enc, 1000 * int(rng.integers(0, 50)), int(rng.integers(0, 4)) | (int(rng.integers(0, 4)) << 8), fl
+            )
+        )
         inputs.append(enc.truth(t, list(rng.normal(size=int(rng.integers(1, 30))))))
         inputs.append(enc.heartbeat(int(rng.integers(0, 2**32))) + other.statustext(f"text {k}"))
         inputs.append(other.encode(mavlink2.MAVLink_system_time_message(k, k)))
         inputs.append(enc.encode(mavlink2.MAVLink_debug_float_array_message(k, b"other", k, list(rng.normal(size=58)))))
         cls = list(HOT.values())[k % 4]
-        inputs.append(raw_frame(cls, random_payload(rng, cls, b"plan"), seq=k % 256, sysid=9, key=key, ts=signing_timestamp(WALL) + k))
+        inputs.append(
+            raw_frame(
+                cls, random_payload(rng, cls, b"plan"), seq=k % 256, sysid=9, key=key, ts=signing_timestamp(WALL) + k
+            )
+        )
     return inputs + list(_mutations(rng, [f for data in inputs for f in frames_of_lenient(data) if f[1]], 6000))
 
 
@@ -714,8 +802,9 @@ def test_truth_frames_are_byte_identical_to_pymavlinks(key):
         n = int(rng.integers(1, 30))
         values = list(rng.normal(scale=10.0 ** rng.integers(-3, 9), size=n))
         if k % 5 == 0:
-            values[int(rng.integers(0, n))] = float(rng.choice([0.0, -0.0, 1e-40, 3.5e38, -1e39, 123456789.123,
-                                                                math.inf, -math.inf, math.nan]))
+            values[int(rng.integers(0, n))] = float(
+                rng.choice([0.0, -0.0, 1e-40, 3.5e38, -1e39, 123456789.123, math.inf, -math.inf, math.nan])
+            )
         t = int(rng.integers(0, 2**40))
         assert fast.truth(t, values) == ref.truth(t, values), k
 
@@ -782,4 +871,8 @@ def test_truth_frames_decode_the_same_either_way():
     data = enc.truth(4_000, values)
     for dec in (Decoder(), Decoder(pymavlink_decode=True)):
         (t,) = dec.feed(data)
-        assert isinstance(t, TruthDecoded) and t.time_ms == 4_000 and t.values == pytest.approx(values, rel=1e-13, abs=1e-40)
+        assert (
+            isinstance(t, TruthDecoded)
+            and t.time_ms == 4_000
+            and t.values == pytest.approx(values, rel=1e-13, abs=1e-40)
+        )

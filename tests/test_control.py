@@ -531,14 +531,16 @@ def test_import_does_not_compile() -> None:
         "import sitl_formation.control as c, sitl_formation.control._kernels as kn\n"
         "print(len(kn.newton_solve.signatures), len(kn.costate_solve.signatures))\n"
     )
-    res = subprocess.run([sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True,
-                         timeout=120, check=False)
+    res = subprocess.run(
+        [sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True, timeout=120, check=False
+    )
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["0", "0"]
 
 
 def test_bench_instances_are_importable() -> None:
     from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
+
     inst = mod.closed_loop_instances(3, 0)
     assert len(inst) == 3
     x0, y_ref = inst[0]
@@ -602,8 +604,15 @@ def test_separation_fields_defaults_and_validation() -> None:
     p2 = NMPTCProblem(sep_min_m=10, sep_weight=0, sep_margin=1)
     assert (p2.sep_min_m, p2.sep_weight, p2.sep_margin) == (10.0, 0.0, 1.0)
     assert isinstance(p2.sep_min_m, float)
-    for field, value in [("sep_min_m", 0.0), ("sep_min_m", -1.0), ("sep_min_m", float("nan")), ("sep_weight", -1.0),
-                         ("sep_weight", "a"), ("sep_margin", 0.99), ("sep_margin", float("inf"))]:
+    for field, value in [
+        ("sep_min_m", 0.0),
+        ("sep_min_m", -1.0),
+        ("sep_min_m", float("nan")),
+        ("sep_weight", -1.0),
+        ("sep_weight", "a"),
+        ("sep_margin", 0.99),
+        ("sep_margin", float("inf")),
+    ]:
         with pytest.raises(ValueError, match=rf"\b{field}\b"):
             NMPTCProblem(**{field: value})  # type: ignore[arg-type]
 
@@ -637,8 +646,9 @@ def test_separation_gradient_and_hessian_blocks_match_finite_differences() -> No
         gn = np.array(kn._sep_hess(px, py, others, 0, d_safe, False))
         act = dists < d_safe
         nv = np.column_stack([px - others[0, :5, 0], py - others[0, :5, 1]])[act] / dists[act, None]
-        np.testing.assert_allclose(gn, [np.sum(nv[:, 0] ** 2), np.sum(nv[:, 0] * nv[:, 1]), np.sum(nv[:, 1] ** 2)],
-                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            gn, [np.sum(nv[:, 0] ** 2), np.sum(nv[:, 0] * nv[:, 1]), np.sum(nv[:, 1] ** 2)], rtol=1e-12, atol=1e-12
+        )
     # on top of another vehicle (d < 1e-6): a fixed direction, finite values
     on = np.zeros((1, 1, 2))
     assert kn._sep_grad(0.0, 0.0, on, 0, d_safe) == (-d_safe, 0.0)
@@ -671,8 +681,9 @@ def test_kernel_objective_and_gradient_with_separation_match_direct_reference_an
             for j in range(2):
                 e = np.zeros_like(u)
                 e[k, j] = h
-                g_fd[k, j] = (total_with_sep(prob, x0, y_ref, u + e, others)
-                              - total_with_sep(prob, x0, y_ref, u - e, others)) / (2 * h)
+                g_fd[k, j] = (
+                    total_with_sep(prob, x0, y_ref, u + e, others) - total_with_sep(prob, x0, y_ref, u - e, others)
+                ) / (2 * h)
         scale = max(1.0, float(np.max(np.abs(g))))
         np.testing.assert_allclose(g, g_fd, rtol=0, atol=1e-6 * scale)
         assert np.max(np.abs(g - kernel_grad(prob, x0, y_ref, u)[0])) > 1e-2 * scale  # the term matters
@@ -802,8 +813,12 @@ def _sep_instances() -> list[tuple[str, NMPTCProblem, np.ndarray, np.ndarray, np
     y = slot_ref(30.0, turn_from=0.0)
     psi = TURN_RATE * (30.0 + TS * np.arange(N + 1))
     c, s = np.cos(psi), np.sin(psi)
-    blk = [np.column_stack([y[:, 0] + 35 * (f * c - r * s), y[:, 1] + 35 * (f * s + r * c)])
-           for f in (-1, 0, 1) for r in (-1, 0, 1) if (f, r) != (0, 0)]
+    blk = [
+        np.column_stack([y[:, 0] + 35 * (f * c - r * s), y[:, 1] + 35 * (f * s + r * c)])
+        for f in (-1, 0, 1)
+        for r in (-1, 0, 1)
+        if (f, r) != (0, 0)
+    ]
     nb = np.stack(blk, axis=1)
     nb[31:, 2] = np.nan
     out.append(("neighbours_8", prob, wingman_off_slot(y, TURN_RATE * 30.0, -80, 0, 25.0, 0.0), y, nb))
@@ -872,8 +887,11 @@ def test_nan_rows_of_others_are_ignored(solver: str) -> None:
     more = np.concatenate([oth, extra], axis=1)
     sol = solve(prob, x0, y, others=more)
     np.testing.assert_array_equal(sol.u, base.u)
-    assert (sol.objective, sol.iterations, sol.min_separation_m) == (base.objective, base.iterations,
-                                                                      base.min_separation_m)
+    assert (sol.objective, sol.iterations, sol.min_separation_m) == (
+        base.objective,
+        base.iterations,
+        base.min_separation_m,
+    )
     # nothing predicted at all, or M = 0, or sep_weight = 0: the problem without the term
     plain = solve(prob, x0, y)
     for others in (np.full((N + 1, 2, 2), np.nan), np.zeros((N + 1, 0, 2))):
@@ -939,8 +957,16 @@ def test_bad_others_raise_solver_error(solver: str) -> None:
     prob = NMPTCProblem(horizon=5, solver=solver)
     x0 = np.array([25.0, 0.0, 0.0, 0.0])
     y = np.zeros((6, 2))
-    for bad in (np.zeros((5, 1, 2)), np.zeros((6, 1, 3)), np.zeros((6, 2)), np.zeros((6, 1, 2, 1)), np.zeros(12),
-                np.full((6, 1, 2), np.inf), np.array([[["a", "b"]]] * 6), 3.0):
+    for bad in (
+        np.zeros((5, 1, 2)),
+        np.zeros((6, 1, 3)),
+        np.zeros((6, 2)),
+        np.zeros((6, 1, 2, 1)),
+        np.zeros(12),
+        np.full((6, 1, 2), np.inf),
+        np.array([[["a", "b"]]] * 6),
+        3.0,
+    ):
         with pytest.raises(SolverError, match="others"):
             solve(prob, x0, y, others=bad)
     with pytest.raises(SolverError, match="others"):
@@ -949,6 +975,7 @@ def test_bad_others_raise_solver_error(solver: str) -> None:
 
 def test_bench_others_near_path() -> None:
     from bench import bench_solver as mod  # the benchmark package, importable from the repository's root
+
     path = np.column_stack([np.linspace(0, 1000, 400), np.zeros(400)])
     oth = mod.others_near_path(path, 9, 0)
     assert oth.shape == (N + 1, 9, 2) and oth.flags.c_contiguous
@@ -971,7 +998,8 @@ def test_warmup_compiles_the_separation_kernels_unless_told_not_to() -> None:
         "c.warmup()\n"
         "print(*sigs())\n"
     )
-    res = subprocess.run([sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True,
-                         timeout=300, check=False)
+    res = subprocess.run(
+        [sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True, timeout=300, check=False
+    )
     assert res.returncode == 0, res.stderr
     assert res.stdout.splitlines() == ["1 0 0", "1 1 1"]

@@ -45,8 +45,11 @@ def reports(items: list) -> list[PeerReport]:
 
 
 def same(a: PeerReport, b: PeerReport) -> bool:
-    return (a.sysid, a.time_ms) == (b.sysid, b.time_ms) and a.x.tobytes() == b.x.tobytes() \
+    return (
+        (a.sysid, a.time_ms) == (b.sysid, b.time_ms)
+        and a.x.tobytes() == b.x.tobytes()
         and a.u_plan.tobytes() == b.u_plan.tobytes()
+    )
 
 
 # --------------------------------------------------------------------------- the Decoder

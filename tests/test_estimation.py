@@ -96,9 +96,7 @@ def test_init_own_takes_the_midpoint_advanced_to_t1() -> None:
     v, psi = 21.0, 0.45
     assert x[IV] == pytest.approx(v)
     assert x[IPSI] == pytest.approx(psi, abs=1e-12)
-    np.testing.assert_allclose(
-        x[[IX, IY]], [101.0 + 0.05 * v * np.cos(psi), 50.5 + 0.05 * v * np.sin(psi)], atol=1e-12
-    )
+    np.testing.assert_allclose(x[[IX, IY]], [101.0 + 0.05 * v * np.cos(psi), 50.5 + 0.05 * v * np.sin(psi)], atol=1e-12)
     np.testing.assert_array_equal(p, 10.0 * np.eye(4))
     # with the input held over [t0, t1] the speed and heading advance half a step too
     xu, _ = init_own(z0, z1, TS, 10.0, np.array([1.0, 2.1]))
@@ -195,9 +193,7 @@ def test_ekf_update_wraps_the_angle_innovation_across_the_seam() -> None:
 def test_batched_predict_and_update_equal_the_single_forms() -> None:
     rng = np.random.default_rng(13)
     m = 7
-    x = np.column_stack(
-        [rng.uniform(10, 30, m), rng.uniform(-np.pi, np.pi, m), rng.normal(0, 500, (m, 2))]
-    )
+    x = np.column_stack([rng.uniform(10, 30, m), rng.uniform(-np.pi, np.pi, m), rng.normal(0, 500, (m, 2))])
     p = np.array([_random_spd(rng) for _ in range(m)])
     u = rng.normal(0.0, 1.0, (m, 2))
     q = process_noise_cov(DEFAULT_TARGET_Q_STD, TS)

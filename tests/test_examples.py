@@ -21,11 +21,18 @@ FLIGHT_TIMEOUT_S = 900.0  # a guard against a hung child on a loaded machine, no
 def _trace(sysid: int, role: str, n: int, rng: np.random.Generator) -> VehicleTrace:
     modes: list[str | None] = [None] * n if role == "leader" else ["comm"] * (n // 2) + ["radar"] * (n - n // 2)
     return VehicleTrace(
-        sysid=sysid, role=role, slot_m=None if role == "leader" else (-50.0, 50.0 * (sysid - 2.5)),
+        sysid=sysid,
+        role=role,
+        slot_m=None if role == "leader" else (-50.0, 50.0 * (sysid - 2.5)),
         follows=None if role == "leader" else 1,
-        x_true=rng.normal(size=(n + 1, 4)), x_est=rng.normal(size=(n, 4)), u=rng.normal(size=(n, 2)),
-        u_solver=rng.normal(size=(n, 2)), solve_time_s=rng.random(n), iterations=rng.integers(1, 9, n),
-        mode=modes, delivered=rng.integers(0, 3, n),
+        x_true=rng.normal(size=(n + 1, 4)),
+        x_est=rng.normal(size=(n, 4)),
+        u=rng.normal(size=(n, 2)),
+        u_solver=rng.normal(size=(n, 2)),
+        solve_time_s=rng.random(n),
+        iterations=rng.integers(1, 9, n),
+        mode=modes,
+        delivered=rng.integers(0, 3, n),
     )
 
 
@@ -38,8 +45,16 @@ def test_arrays_gives_each_vehicle_by_sysid_with_the_documented_shapes():
     a = rec.arrays(3)
     assert isinstance(a, VehicleArrays) and (a.sysid, a.role, a.follows, a.slot_m) == (3, "wingman", 1, (-50.0, 25.0))
     assert a.t_s.shape == (n,) and np.array_equal(a.t_s, np.arange(n) * 0.1)
-    for name, shape in [("x_true", (n, 4)), ("x_true_next", (n, 4)), ("x_est", (n, 4)), ("u", (n, 2)),
-                        ("u_solver", (n, 2)), ("solve_time_s", (n,)), ("iterations", (n,)), ("delivered", (n,))]:
+    for name, shape in [
+        ("x_true", (n, 4)),
+        ("x_true_next", (n, 4)),
+        ("x_est", (n, 4)),
+        ("u", (n, 2)),
+        ("u_solver", (n, 2)),
+        ("solve_time_s", (n,)),
+        ("iterations", (n,)),
+        ("delivered", (n,)),
+    ]:
         assert getattr(a, name).shape == shape, name
     tr = traces[3]
     assert np.array_equal(a.x_true, tr.x_true[:n]) and np.array_equal(a.x_true_next, tr.x_true[1:])
@@ -61,8 +76,9 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, str(EXAMPLE), *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=FLIGHT_TIMEOUT_S)
+    return subprocess.run(
+        [sys.executable, str(EXAMPLE), *args], cwd=ROOT, capture_output=True, text=True, timeout=FLIGHT_TIMEOUT_S
+    )
 
 
 def test_the_example_flies_a_short_flight_and_writes_its_figure_and_arrays(tmp_path):
@@ -100,12 +116,15 @@ def test_the_example_defaults_to_a_temporary_folder(tmp_path):
         png.parent.rmdir()
 
 
-@pytest.mark.parametrize("args, problem", [
-    (["--duration", "-5"], "duration_s: must be > 0"),
-    (["--duration", "nan"], "duration_s: must be finite"),
-    (["--duration", "10", "--kill-at", "20"], "--kill-at 20 is after the flight's end (10 s)"),
-    (["--seed", "-1"], "seed: must be in"),
-])
+@pytest.mark.parametrize(
+    "args, problem",
+    [
+        (["--duration", "-5"], "duration_s: must be > 0"),
+        (["--duration", "nan"], "duration_s: must be finite"),
+        (["--duration", "10", "--kill-at", "20"], "--kill-at 20 is after the flight's end (10 s)"),
+        (["--seed", "-1"], "seed: must be in"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2_and_writes_nothing(tmp_path, args, problem):
     out = tmp_path / "out"
     proc = _run(str(out), *args)

@@ -439,14 +439,15 @@ def _soak_toml(case: str, link: dict[str, float]) -> str:
         name = key.split(".", 1)[1]
         start = head.index("[link]")
         line_at = head.index(f"\n{name} = ", start) + 1
-        head = head[:line_at] + f"{name} = {value!r}" + head[head.index("  ", line_at):]
+        head = head[:line_at] + f"{name} = {value!r}" + head[head.index("  ", line_at) :]
     return head
 
 
 @pytest.mark.integration  # a process of its own
 @pytest.mark.parametrize(("case", "link"), MP_CASES, ids=[c[0] for c in MP_CASES])
-def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(case: str, link: dict[str, float], tmp_path,
-                                                                  run_flight) -> None:
+def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(
+    case: str, link: dict[str, float], tmp_path, run_flight
+) -> None:
     """The same soak cases flown by `sitl-formation run` (a ground and three UAV processes, UDP, lockstep):
     nothing crashes, the run equals `simulate` to 1e-9 (the radio model's losses and delays included), and
     the in-process bounds hold for it."""

@@ -121,8 +121,17 @@ class Vehicles:
         u[:, 1] = u2
         return PeerReport.make(sysid, time_ms, np.array(x, dtype=float), u)
 
-    def items(self, sysid: int, time_ms: int, *, heartbeat: bool = True, mode: int = 1, status: str | None = None,
-              x=None, u2: float = 2.0) -> list[Any]:
+    def items(
+        self,
+        sysid: int,
+        time_ms: int,
+        *,
+        heartbeat: bool = True,
+        mode: int = 1,
+        status: str | None = None,
+        x=None,
+        u2: float = 2.0,
+    ) -> list[Any]:
         e = self.enc[sysid]
         data = e.report(self.report(sysid, time_ms, x, u2))
         if heartbeat:
@@ -132,8 +141,14 @@ class Vehicles:
         return self.dec.feed(data)
 
 
-def recv_until(m: Any, done: Callable[[list[Any]], bool], *, types=None, deadline_s: float = DEADLINE_S,
-               between: Callable[[], None] | None = None) -> list[Any]:
+def recv_until(
+    m: Any,
+    done: Callable[[list[Any]], bool],
+    *,
+    types=None,
+    deadline_s: float = DEADLINE_S,
+    between: Callable[[], None] | None = None,
+) -> list[Any]:
     """Messages received until ``done(messages)`` or the deadline (then the test fails)."""
     got: list[Any] = []
     end = time.monotonic() + deadline_s
@@ -249,11 +264,20 @@ def expected_params(scenario, sysid):
     c, e, n = scenario.control, scenario.estimation, scenario.noise
     slot = v.slot_m or (0.0, 0.0)
     return {
-        "FORM_ROLE": 0 if v.role == "leader" else 1, "FORM_FOLLOWS": v.follows or 0,
-        "FORM_SLOT_FWD": slot[0], "FORM_SLOT_RGT": slot[1], "LINK_TIMEOUT": e.link_timeout_s,
-        "NMPC_HORIZON": c.horizon, "NMPC_TS": scenario.ts_s, "NMPC_U1_MAX": c.u_max_mps2[0],
-        "NMPC_U2_MAX": c.u_max_mps2[1], "NMPC_V_MIN": c.v_bounds_mps[0], "NMPC_V_MAX": c.v_bounds_mps[1],
-        "NMPC_SOLVER": 0 if c.solver == "newton" else 1, "EKF_P0_LAMBDA": e.p0_lambda, "RADAR_STD": n.radar_std_m,
+        "FORM_ROLE": 0 if v.role == "leader" else 1,
+        "FORM_FOLLOWS": v.follows or 0,
+        "FORM_SLOT_FWD": slot[0],
+        "FORM_SLOT_RGT": slot[1],
+        "LINK_TIMEOUT": e.link_timeout_s,
+        "NMPC_HORIZON": c.horizon,
+        "NMPC_TS": scenario.ts_s,
+        "NMPC_U1_MAX": c.u_max_mps2[0],
+        "NMPC_U2_MAX": c.u_max_mps2[1],
+        "NMPC_V_MIN": c.v_bounds_mps[0],
+        "NMPC_V_MAX": c.v_bounds_mps[1],
+        "NMPC_SOLVER": 0 if c.solver == "newton" else 1,
+        "EKF_P0_LAMBDA": e.p0_lambda,
+        "RADAR_STD": n.radar_std_m,
         "GPS_STD": n.gps_std_m,
     }
 
@@ -274,22 +298,25 @@ def test_params_for_are_the_scenarios(scenario, sysid):
 # --------------------------------------------------------------------------- the target option
 
 
-@pytest.mark.parametrize("target, problem", [
-    ("", "no scheme"),
-    ("127.0.0.1:14550", "unsupported scheme"),
-    ("udp:", "no port"),
-    ("udp:127.0.0.1", "no port"),
-    ("udp:127.0.0.1:", "is not a number"),
-    ("udp::14550", "no host"),
-    ("udp:127.0.0.1:0", "not in 1..65535"),
-    ("udp:127.0.0.1:65536", "not in 1..65535"),
-    ("udp:127.0.0.1:14550x", "is not a number"),
-    ("udp:127.0.0.1:-1", "is not a number"),
-    ("tcp:127.0.0.1:5760", "unsupported scheme 'tcp'"),
-    ("udpin:127.0.0.1:14550", "does not listen"),
-    ("udp:::1:14550", "in brackets"),
-    ("udp:[::1:14550", "IPv6"),
-])
+@pytest.mark.parametrize(
+    "target, problem",
+    [
+        ("", "no scheme"),
+        ("127.0.0.1:14550", "unsupported scheme"),
+        ("udp:", "no port"),
+        ("udp:127.0.0.1", "no port"),
+        ("udp:127.0.0.1:", "is not a number"),
+        ("udp::14550", "no host"),
+        ("udp:127.0.0.1:0", "not in 1..65535"),
+        ("udp:127.0.0.1:65536", "not in 1..65535"),
+        ("udp:127.0.0.1:14550x", "is not a number"),
+        ("udp:127.0.0.1:-1", "is not a number"),
+        ("tcp:127.0.0.1:5760", "unsupported scheme 'tcp'"),
+        ("udpin:127.0.0.1:14550", "does not listen"),
+        ("udp:::1:14550", "in brackets"),
+        ("udp:[::1:14550", "IPv6"),
+    ],
+)
 def test_bad_targets_are_refused_with_the_option_and_the_expected_form(scenario, target, problem):
     with pytest.raises(ValueError) as e:
         GcsBridge(target, scenario)
@@ -324,8 +351,10 @@ def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenari
         t["ms"] += 100
 
     def seen_all(msgs):
-        return all(of(msgs, "HEARTBEAT", s) and of(msgs, "GLOBAL_POSITION_INT", s) and of(msgs, "HOME_POSITION", s)
-                   for s in SYSIDS)
+        return all(
+            of(msgs, "HEARTBEAT", s) and of(msgs, "GLOBAL_POSITION_INT", s) and of(msgs, "HOME_POSITION", s)
+            for s in SYSIDS
+        )
 
     msgs = recv_until(gcs, seen_all, between=fly)
     home = scenario.home
@@ -333,8 +362,11 @@ def test_a_ground_station_sees_every_vehicle_on_the_map(gcs, bridge_for, scenari
         for hb in of(msgs, "HEARTBEAT", s):
             assert hb.get_srcComponent() == 1 and hb.type == mavlink2.MAV_TYPE_FIXED_WING
             assert hb.autopilot == mavlink2.MAV_AUTOPILOT_GENERIC and hb.system_status == mavlink2.MAV_STATE_ACTIVE
-            assert (hb.base_mode, hb.custom_mode) == {1: (ARMED_CUSTOM | AUTO, 10), 2: (ARMED_CUSTOM | GUIDED, 15),
-                                                      3: (ARMED_CUSTOM | AUTO | GUIDED, 10)}[s]
+            assert (hb.base_mode, hb.custom_mode) == {
+                1: (ARMED_CUSTOM | AUTO, 10),
+                2: (ARMED_CUSTOM | GUIDED, 15),
+                3: (ARMED_CUSTOM | AUTO | GUIDED, 10),
+            }[s]
             assert mavutil.mode_string_v10(hb) == {1: "AUTO", 2: "GUIDED", 3: "AUTO"}[s]
         for gpi in of(msgs, "GLOBAL_POSITION_INT", s):
             assert gpi.get_srcComponent() == 1
@@ -355,8 +387,11 @@ def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
     bridge = bridge_for(port_of(gcs))
     tlm = Vehicles()
     # a ground station talks back to the address it heard from: wait for the vehicles first
-    recv_until(gcs, lambda msgs: len({m.get_srcSystem() for m in of(msgs, "HEARTBEAT")}) == 3,
-               between=lambda: [bridge.on_telemetry(tlm.items(s, 0)) for s in SYSIDS])
+    recv_until(
+        gcs,
+        lambda msgs: len({m.get_srcSystem() for m in of(msgs, "HEARTBEAT")}) == 3,
+        between=lambda: [bridge.on_telemetry(tlm.items(s, 0)) for s in SYSIDS],
+    )
 
     def values(msgs, sysid):
         return {(m.param_index, m.param_id): m for m in of(msgs, "PARAM_VALUE", sysid)}
@@ -380,7 +415,8 @@ def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
     msgs = recv_until(gcs, lambda ms: all(len(values(ms, s)) == len(PARAM_NAMES) for s in SYSIDS), types="PARAM_VALUE")
     for s in SYSIDS:
         assert {n: m.param_value for (_, n), m in values(msgs, s).items()} == {
-            n: f32(v) for n, v in expected_params(scenario, s).items()}
+            n: f32(v) for n, v in expected_params(scenario, s).items()
+        }
 
     # read by index and by id
     gcs.mav.param_request_read_send(3, 1, b"", 5)
@@ -392,8 +428,9 @@ def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
 
     # a write is refused: the current value comes back, with a STATUSTEXT that says why
     gcs.mav.param_set_send(2, 1, b"NMPC_HORIZON", 99.0, PARAM_INT32)
-    msgs = recv_until(gcs, lambda ms: of(ms, "PARAM_VALUE") and of(ms, "STATUSTEXT"),
-                      types=["PARAM_VALUE", "STATUSTEXT"])
+    msgs = recv_until(
+        gcs, lambda ms: of(ms, "PARAM_VALUE") and of(ms, "STATUSTEXT"), types=["PARAM_VALUE", "STATUSTEXT"]
+    )
     (pv,), (st,) = of(msgs, "PARAM_VALUE", 2), of(msgs, "STATUSTEXT", 2)
     assert (pv.param_id, pv.param_value, pv.param_index) == ("NMPC_HORIZON", 50.0, 5)
     assert "read-only" in st.text and "NMPC_HORIZON" in st.text and st.severity == mavlink2.MAV_SEVERITY_WARNING
@@ -427,37 +464,49 @@ def command_ack(gcs, send, command, *then):
 def test_commands_are_acked_never_acted_on(gcs, bridge_for):
     bridge = bridge_for(port_of(gcs))
     tlm = Vehicles()
-    recv_until(gcs, lambda ms: of(ms, "HEARTBEAT", 1),
-               between=lambda: bridge.on_telemetry(tlm.items(1, 0, heartbeat=True)[:1]))  # a heartbeat, no report yet
+    recv_until(
+        gcs, lambda ms: of(ms, "HEARTBEAT", 1), between=lambda: bridge.on_telemetry(tlm.items(1, 0, heartbeat=True)[:1])
+    )  # a heartbeat, no report yet
     mav = gcs.mav
 
     def long(cmd, p1=0.0, target=1):
         return lambda: mav.command_long_send(target, 1, cmd, 0, p1, 0, 0, 0, 0, 0, 0)
 
-    for cmd, p1 in [(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), (mavlink2.MAV_CMD_NAV_TAKEOFF, 0.0),
-                    (mavlink2.MAV_CMD_DO_SET_MODE, 1.0), (mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1.0)]:
+    for cmd, p1 in [
+        (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0),
+        (mavlink2.MAV_CMD_NAV_TAKEOFF, 0.0),
+        (mavlink2.MAV_CMD_DO_SET_MODE, 1.0),
+        (mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1.0),
+    ]:
         ack, _ = command_ack(gcs, long(cmd, p1), cmd)
         assert ack.result == mavlink2.MAV_RESULT_UNSUPPORTED
 
-    ack, msgs = command_ack(gcs, long(mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1.0),
-                            mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, "AUTOPILOT_VERSION")
+    ack, msgs = command_ack(
+        gcs,
+        long(mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1.0),
+        mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        "AUTOPILOT_VERSION",
+    )
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     (ver,) = of(msgs, "AUTOPILOT_VERSION", 1)
     assert ver.capabilities & mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert ver.capabilities & mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 
     req = mavlink2.MAV_CMD_REQUEST_MESSAGE
-    for msg_id, kind in [(mavlink2.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION"),
-                         (mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, "AUTOPILOT_VERSION"),
-                         (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT")]:
+    for msg_id, kind in [
+        (mavlink2.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION"),
+        (mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, "AUTOPILOT_VERSION"),
+        (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT"),
+    ]:
         ack, msgs = command_ack(gcs, long(req, float(msg_id)), req, kind)
         assert ack.result == mavlink2.MAV_RESULT_ACCEPTED and of(msgs, kind, 1)
     # no report heard yet: a position cannot be sent now, later it can
     ack, _ = command_ack(gcs, long(req, float(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)), req)
     assert ack.result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
     bridge.on_telemetry(tlm.items(1, 100, heartbeat=False))
-    ack, msgs = command_ack(gcs, long(req, float(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)), req,
-                            "GLOBAL_POSITION_INT")
+    ack, msgs = command_ack(
+        gcs, long(req, float(mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)), req, "GLOBAL_POSITION_INT"
+    )
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     # supported command, a message it cannot send or no message id at all: denied
     for p1 in (float(mavlink2.MAVLINK_MSG_ID_SYS_STATUS), 33.5, math.nan, -1.0, 1e30):
@@ -466,11 +515,17 @@ def test_commands_are_acked_never_acted_on(gcs, bridge_for):
 
     # COMMAND_INT too
     home_id = float(mavlink2.MAVLINK_MSG_ID_HOME_POSITION)
-    ack, msgs = command_ack(gcs, lambda: mav.command_int_send(1, 1, 0, req, 0, 0, home_id, 0, 0, 0, 0, 0, 0.0), req,
-                            "HOME_POSITION")
+    ack, msgs = command_ack(
+        gcs, lambda: mav.command_int_send(1, 1, 0, req, 0, 0, home_id, 0, 0, 0, 0, 0, 0.0), req, "HOME_POSITION"
+    )
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
-    ack, _ = command_ack(gcs, lambda: mav.command_int_send(1, 1, 6, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0,
-                                                           363721000, 1273604000, 50.0), mavlink2.MAV_CMD_DO_REPOSITION)
+    ack, _ = command_ack(
+        gcs,
+        lambda: mav.command_int_send(
+            1, 1, 6, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, 0, 363721000, 1273604000, 50.0
+        ),
+        mavlink2.MAV_CMD_DO_REPOSITION,
+    )
     assert ack.result == mavlink2.MAV_RESULT_UNSUPPORTED
 
     # broadcast: every vehicle acks; another system or component: nobody does
@@ -515,8 +570,10 @@ def ftp_fields(payload: list[int]) -> tuple[int, ...]:
     return seq, session, opcode, size, req_opcode, payload[12]
 
 
-@pytest.mark.parametrize("opcode, error", [(FTP_OPEN_RO, 10), (FTP_LIST, 10), (FTP_BURST_READ, 4), (FTP_CREATE, 9),
-                                           (1, 4), (0, 7), (16, 7), (99, 7)])
+@pytest.mark.parametrize(
+    "opcode, error",
+    [(FTP_OPEN_RO, 10), (FTP_LIST, 10), (FTP_BURST_READ, 4), (FTP_CREATE, 9), (1, 4), (0, 7), (16, 7), (99, 7)],
+)
 def test_ftp_requests_get_a_nak_with_the_spec_error(opcode, error):
     payload = ftp_reply(ftp_request(65535, 3, opcode, b"@PARAM/param.pck"))
     assert payload is not None and len(payload) == 251
@@ -559,10 +616,15 @@ def test_ftp_replies_are_rate_limited_per_vehicle(listener, bridge_for):
 
     def flood(n: int, sysid: int = 2) -> None:
         for k in range(n):
-            listener.sock.sendto(gs.encode(mavlink2.MAVLink_file_transfer_protocol_message(
-                0, sysid, 1, ftp_request(k, 0, FTP_OPEN_RO, b"a"))), bridge.address)
-        listener.sock.sendto(gs.encode(mavlink2.MAVLink_param_request_read_message(sysid, 1, b"GPS_STD", -1)),
-                             bridge.address)  # a marker: all of the flood before it was handled
+            listener.sock.sendto(
+                gs.encode(
+                    mavlink2.MAVLink_file_transfer_protocol_message(0, sysid, 1, ftp_request(k, 0, FTP_OPEN_RO, b"a"))
+                ),
+                bridge.address,
+            )
+        listener.sock.sendto(
+            gs.encode(mavlink2.MAVLink_param_request_read_message(sysid, 1, b"GPS_STD", -1)), bridge.address
+        )  # a marker: all of the flood before it was handled
         listener.until(lambda g: kinds(g, "PARAM_VALUE"))
 
     flood(20)  # at one instant of the wall clock: a burst, then nothing
@@ -588,8 +650,12 @@ class Listener:
         self.dec = Decoder()
         self.peer: Any = None
 
-    def until(self, done: Callable[[list[Any]], bool], deadline_s: float = DEADLINE_S,
-              on_timeout: Callable[[], None] | None = None) -> list[Any]:
+    def until(
+        self,
+        done: Callable[[list[Any]], bool],
+        deadline_s: float = DEADLINE_S,
+        on_timeout: Callable[[], None] | None = None,
+    ) -> list[Any]:
         """What arrives until ``done(items)``; ``on_timeout`` is called after each 0.1 s of silence."""
         got: list[Any] = []
         end = time.monotonic() + deadline_s
@@ -662,8 +728,9 @@ def test_a_heard_vehicle_beats_every_second_of_wall_time_and_a_silent_one_stops(
     clock.t += HEARD_S + 1.0
     sent = bridge.sent["HEARTBEAT"]
     for _ in range(2):  # the thread pumps between two requests it answers
-        listener.sock.sendto(Encoder(255, 190).encode(
-            mavlink2.MAVLink_param_request_read_message(3, 1, b"GPS_STD", -1)), bridge.address)
+        listener.sock.sendto(
+            Encoder(255, 190).encode(mavlink2.MAVLink_param_request_read_message(3, 1, b"GPS_STD", -1)), bridge.address
+        )
         listener.until(lambda g: kinds(g, "PARAM_VALUE"))
     assert bridge.sent["HEARTBEAT"] == sent
 
@@ -782,8 +849,20 @@ def hostile(rng: np.random.Generator, frames: list[bytes], count: int) -> Iterat
             payload = bytearray(rng.bytes(plen))
             if plen >= 2 and rng.random() < 0.5:
                 payload[:2] = bytes([int(rng.integers(0, 4)), int(rng.choice([0, 1]))])
-            head = bytes([0xFD, plen, 0, 0, int(rng.integers(256)), int(rng.integers(256)), int(rng.integers(256)),
-                          msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16])
+            head = bytes(
+                [
+                    0xFD,
+                    plen,
+                    0,
+                    0,
+                    int(rng.integers(256)),
+                    int(rng.integers(256)),
+                    int(rng.integers(256)),
+                    msg_id & 0xFF,
+                    (msg_id >> 8) & 0xFF,
+                    msg_id >> 16,
+                ]
+            )
             yield with_crc(head + bytes(payload) + b"\0\0")
 
 
@@ -805,8 +884,10 @@ def test_twenty_thousand_hostile_datagrams_leave_the_bridge_answering(gcs, bridg
             listener.sock.sendto(data, bridge.address)
             if k % 100 == 99:  # flow control: wait until the bridge has read this far (asked again if lost)
                 ask()
-                sync.until(lambda g: any(m.get_srcSystem() == 3 and m.param_id == "GPS_STD"
-                                         for m in kinds(g, "PARAM_VALUE")), on_timeout=ask)
+                sync.until(
+                    lambda g: any(m.get_srcSystem() == 3 and m.param_id == "GPS_STD" for m in kinds(g, "PARAM_VALUE")),
+                    on_timeout=ask,
+                )
     finally:
         sync.close()
     assert bridge.running
@@ -871,8 +952,9 @@ def test_stats_are_plain_json(scenario, listener, bridge_for):
     bridge.on_telemetry(Vehicles().items(1, 0))
     listener.until(lambda g: kinds(g, "GLOBAL_POSITION_INT"))
     listener.sock.sendto(b"\xfd garbage", bridge.address)
-    listener.sock.sendto(Encoder(255, 190).encode(mavlink2.MAVLink_param_request_read_message(1, 1, b"", 0)),
-                         bridge.address)
+    listener.sock.sendto(
+        Encoder(255, 190).encode(mavlink2.MAVLink_param_request_read_message(1, 1, b"", 0)), bridge.address
+    )
     listener.until(lambda g: kinds(g, "PARAM_VALUE"))
     s = json.loads(json.dumps(bridge.stats()))
     assert s["sent"]["GLOBAL_POSITION_INT"] == 1 and s["received"] == {"PARAM_REQUEST_READ": 1}
@@ -880,7 +962,9 @@ def test_stats_are_plain_json(scenario, listener, bridge_for):
 
 
 def test_the_bridge_does_not_import_mavutil():
-    code = ("import os, sys; env = dict(os.environ); import ground.gcs; "
-            "assert 'pymavlink.mavutil' not in sys.modules; assert dict(os.environ) == env; print('ok')")
+    code = (
+        "import os, sys; env = dict(os.environ); import ground.gcs; "
+        "assert 'pymavlink.mavutil' not in sys.modules; assert dict(os.environ) == env; print('ok')"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

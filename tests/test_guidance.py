@@ -43,7 +43,9 @@ def test_slot_in_leader_frame(psi):
 
 def test_predict_from_plans_equals_predict_from_plan_of_each_to_the_bit():
     rng = np.random.default_rng(3)
-    x0s = [np.array([rng.uniform(15, 35), rng.uniform(-3, 3), rng.normal(0, 500), rng.normal(0, 500)]) for _ in range(6)]
+    x0s = [
+        np.array([rng.uniform(15, 35), rng.uniform(-3, 3), rng.normal(0, 500), rng.normal(0, 500)]) for _ in range(6)
+    ]
     plans = [rng.normal(0, 2, (m, 2)) for m in (50, 50, 7, 1, 0, 80)]  # held past the end; none: zero inputs
     ages = [0, 3, 12, 1, 2, 0]
     got = guidance.predict_from_plans(x0s, plans, ages, 50, 0.1)

@@ -59,14 +59,27 @@ def net() -> LocalNetwork:
 
 
 def _done(sysid: int, k: int, y: float) -> TickDone:
-    return TickDone(sysid=sysid, k=k, x=(25.0, 0.0, 0.0, y), x_next=(25.0, 0.0, 2.5, y), x_est=(25.0, 0.0, 0.0, y),
-                    u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=1e-3, iterations=3,
-                    mode=None if sysid == 1 else "comm", published=sysid != 3, delivered=2, v2v=V2VCounts(2, 2, 0))
+    return TickDone(
+        sysid=sysid,
+        k=k,
+        x=(25.0, 0.0, 0.0, y),
+        x_next=(25.0, 0.0, 2.5, y),
+        x_est=(25.0, 0.0, 0.0, y),
+        u=(0.0, 0.0),
+        u_solver=(0.0, 0.0),
+        solve_time_s=1e-3,
+        iterations=3,
+        mode=None if sysid == 1 else "comm",
+        published=sysid != 3,
+        delivered=2,
+        v2v=V2VCounts(2, 2, 0),
+    )
 
 
 def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario, net, tmp_path: Path) -> None:
-    g = GroundProcess(GroundConfig(scenario, SPEC, tmp_path), open_bus=lambda sysid, planes: net.bus(sysid),
-                      now=StepClock())
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path), open_bus=lambda sysid, planes: net.bus(sysid), now=StepClock()
+    )
     g.connect()
     vehicle, cli = net.bus(2), net.bus(254)
     vehicle.publish("sim/ready", Ready(2, 1000).encode())
@@ -91,8 +104,11 @@ def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario,
 
 def test_a_vehicle_flies_a_tick_from_the_bus_and_answers_on_it(scenario, net) -> None:
     clock = StepClock()
-    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=5.0),
-                       open_bus=lambda sysid, planes, inlets: net.bus(sysid), now=clock)
+    v = VehicleProcess(
+        VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=5.0),
+        open_bus=lambda sysid, planes, inlets: net.bus(sysid),
+        now=clock,
+    )
     v.connect()
     ground = net.bus(255)
     done_in = Inbox(ground, "sim/done")
@@ -114,8 +130,11 @@ def test_a_vehicle_flies_a_tick_from_the_bus_and_answers_on_it(scenario, net) ->
 
 def test_a_real_time_vehicle_flies_on_its_own_clock_when_the_ground_is_late(scenario, net) -> None:
     clock = StepClock(50.0)
-    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
-                       open_bus=lambda sysid, planes, inlets: net.bus(sysid), now=clock)
+    v = VehicleProcess(
+        VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
+        open_bus=lambda sysid, planes, inlets: net.bus(sysid),
+        now=clock,
+    )
     v.connect()
     ground = net.bus(255)
     ground.publish("sim/tick", Tick(4, 400, tuple(SYSIDS)).encode())
@@ -130,8 +149,10 @@ def test_a_real_time_vehicle_flies_on_its_own_clock_when_the_ground_is_late(scen
 
 
 def test_a_rejoin_answer_comes_over_the_bus(scenario, net) -> None:
-    v = VehicleProcess(VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
-                       open_bus=lambda sysid, planes, inlets: net.bus(sysid))
+    v = VehicleProcess(
+        VehicleConfig(scenario, 2, SPEC, None, lockstep_wait_s=0.0),
+        open_bus=lambda sysid, planes, inlets: net.bus(sysid),
+    )
     v.connect()
     ground = net.bus(255)
     ground.publish("sim/tick", b'{"rejoin": 2, "pid": 1, "k": 3, "x_next": [25.0, 0.0, 1.0, 2.0]}')  # not ours

@@ -17,8 +17,20 @@ PACKAGE = "sitl_formation"
 
 NUMERICS = {"model", "sensors", "estimation", "control", "guidance", "vehicle", "state", "plant", "brain"}
 """Modules (or subpackages) of the numerics: the brain and everything it is made of."""
-FORBIDDEN = {"transport", "analysis", "metrics", "report", "figures", "logreport", "experiment", "record", "launch",
-             "cli", "procs", "monitor"}
+FORBIDDEN = {
+    "transport",
+    "analysis",
+    "metrics",
+    "report",
+    "figures",
+    "logreport",
+    "experiment",
+    "record",
+    "launch",
+    "cli",
+    "procs",
+    "monitor",
+}
 """What the numerics must never import: I/O, analysis and the command line."""
 
 
@@ -128,11 +140,5 @@ def test_the_state_module_is_the_bottom() -> None:
 
 def test_the_numerics_import_no_transport_analysis_or_command_line() -> None:
     graph = _graph()
-    bad = {
-        (n, d)
-        for n, deps in graph.items()
-        if _parts(n) & NUMERICS
-        for d in deps
-        if _parts(d) & FORBIDDEN
-    }
+    bad = {(n, d) for n, deps in graph.items() if _parts(n) & NUMERICS for d in deps if _parts(d) & FORBIDDEN}
     assert bad == set()

@@ -53,8 +53,12 @@ def test_lockstep_run_equals_simulate(run_flight, simulated, transport):
             assert v["v2v_delivered_while_all_killed"] == 0
     assert s["messages"]["v2v"]["dropped"] > 0 and s["messages"]["v2v"]["delivered"] > 0
     assert (ln.out / "flight.tlog").stat().st_size > 0
-    for name in ("events.jsonl", "fig1_relative_distance.png", "fig2_controls_wingman1.png",
-                 "fig3_controls_wingman2.png"):
+    for name in (
+        "events.jsonl",
+        "fig1_relative_distance.png",
+        "fig2_controls_wingman1.png",
+        "fig3_controls_wingman2.png",
+    ):
         assert (ln.out / name).exists(), name
     ln.assert_all_gone()
 
@@ -120,8 +124,9 @@ def test_tlog_reads_back_with_pymavlink(run_flight):
 
 
 def _link(*args: str) -> str:
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "link", *args], capture_output=True, text=True,
-                       timeout=30)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "link", *args], capture_output=True, text=True, timeout=30
+    )
     assert r.returncode == 0, r.stderr
     return r.stdout
 
@@ -173,8 +178,12 @@ def test_a_process_that_does_not_come_up_is_named_and_nothing_is_left(run_flight
 def test_invalid_scenario_starts_nothing(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nduration_s = "long"\nts_s = 0.1\n')
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", str(bad), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "run", str(bad), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert str(bad) in r.stderr and "duration_s" in r.stderr
     assert not (tmp_path / "o").exists()
@@ -196,10 +205,17 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(run_flight):
     assert [v["sysid"] for v in s["vehicles"]] == [1, 2]  # the others flew the whole flight
     assert s["ticks"]["issued"] == 120
     dec = Decoder()
-    last_ms = max(d.time_ms for _, f in read_tlog(ln.out / "flight.tlog") for d in dec.feed(f)
-                  if isinstance(d, TruthDecoded) and d.sysid == 3)
-    lost = [e for e in map(json.loads, (ln.out / "events.jsonl").read_text().splitlines())
-            if e["event"] == "vehicle_lost" and e["sysid"] == 3]
+    last_ms = max(
+        d.time_ms
+        for _, f in read_tlog(ln.out / "flight.tlog")
+        for d in dec.feed(f)
+        if isinstance(d, TruthDecoded) and d.sysid == 3
+    )
+    lost = [
+        e
+        for e in map(json.loads, (ln.out / "events.jsonl").read_text().splitlines())
+        if e["event"] == "vehicle_lost" and e["sysid"] == 3
+    ]
     assert len(lost) == 1
     assert last_ms / 1000.0 < lost[0]["t_s"] <= last_ms / 1000.0 + 3.0 + 0.1 + 1e-9
     ln.assert_all_gone()
@@ -219,9 +235,30 @@ def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     info = json.loads((runs_dir() / f"{run_id}.json").read_text())
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vehicles", "--scenario", "paper", "--duration", "20", "--run-id", run_id,
-         "--connect", info["connect"][0], "--id", "3", "--lockstep-wait", "0", "--rejoin"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+        [
+            sys.executable,
+            "-m",
+            "vehicles",
+            "--scenario",
+            "paper",
+            "--duration",
+            "20",
+            "--run-id",
+            run_id,
+            "--connect",
+            info["connect"][0],
+            "--id",
+            "3",
+            "--lockstep-wait",
+            "0",
+            "--rejoin",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
     try:
         rc, out = ln.wait()
         assert rc == 0, out
@@ -243,8 +280,12 @@ def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
     from sitl_formation.tlog import read_tlog
 
     dec = Decoder()
-    modes = [d.values[-1] for _, f in read_tlog(ln.out / "flight.tlog") for d in dec.feed(f)
-             if isinstance(d, TruthDecoded) and d.sysid == 3]
+    modes = [
+        d.values[-1]
+        for _, f in read_tlog(ln.out / "flight.tlog")
+        for d in dec.feed(f)
+        if isinstance(d, TruthDecoded) and d.sysid == 3
+    ]
     assert modes[-1] == 1.0  # back on the link (MODE_CODES["comm"]) at the end
     assert 3.0 in modes  # and "lost" while it was down
     ln.assert_all_gone()
@@ -254,20 +295,39 @@ def test_monitor_once_json_on_a_running_flight(run_flight):
     ln = run_flight("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
     ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
-                       capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 0, r.stderr
     snap = json.loads(r.stdout)
     assert snap["run_id"] == run_id and snap["t_s"] >= 0.0
     assert [v["sysid"] for v in snap["vehicles"]] == [1, 2, 3]
     for v in snap["vehicles"]:
-        for key in ("role", "alive", "mode", "position_m", "speed_mps", "heading_deg", "formation_error_m",
-                    "solve_time_ms", "last_heard_s_ago", "links", "rejected"):
+        for key in (
+            "role",
+            "alive",
+            "mode",
+            "position_m",
+            "speed_mps",
+            "heading_deg",
+            "formation_error_m",
+            "solve_time_ms",
+            "last_heard_s_ago",
+            "links",
+            "rejected",
+        ):
             assert key in v, key
     rc, out = ln.wait()
     assert rc == 0, out
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", run_id],
-                       capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", run_id],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 1 and "no flight is running" in r.stderr
 
 
@@ -279,30 +339,41 @@ def test_a_ground_station_sees_every_vehicle_and_its_parameters(run_flight):
     port = free_udp_base([1]) + 1  # a free UDP port
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
     try:
-        ln = run_flight("paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}")
+        ln = run_flight(
+            "paper", "--clock", "realtime", "--duration", "15", "--no-twin", "--gcs", f"udp:127.0.0.1:{port}"
+        )
         ln.wait_started()
         seen_hb: set[int] = set()
         seen_pos: set[int] = set()
         names: dict[int, set[str]] = {1: set(), 2: set(), 3: set()}  # MAVProxy's mode names (the README's table)
         deadline = time.monotonic() + 5.0
-        while (seen_hb != {1, 2, 3} or seen_pos != {1, 2, 3} or not all("GUIDED" in names[s] for s in (2, 3))) \
-                and time.monotonic() < deadline:
+        while (
+            seen_hb != {1, 2, 3} or seen_pos != {1, 2, 3} or not all("GUIDED" in names[s] for s in (2, 3))
+        ) and time.monotonic() < deadline:
             m = gcs.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT"], blocking=True, timeout=0.5)
             if m is None:
                 continue
-            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.type == mavutil.mavlink.MAV_TYPE_FIXED_WING:
+            if (
+                m.get_type() == "HEARTBEAT"
+                and m.get_srcComponent() == 1
+                and m.type == mavutil.mavlink.MAV_TYPE_FIXED_WING
+            ):
                 seen_hb.add(m.get_srcSystem())
                 names[m.get_srcSystem()].add(mavutil.mode_string_v10(m))
-            if m.get_type() == "GLOBAL_POSITION_INT" and abs(m.lat / 1e7 - 36.3721) < 0.1 \
-                    and abs(m.lon / 1e7 - 127.3604) < 0.1:
+            if (
+                m.get_type() == "GLOBAL_POSITION_INT"
+                and abs(m.lat / 1e7 - 36.3721) < 0.1
+                and abs(m.lon / 1e7 - 127.3604) < 0.1
+            ):
                 seen_pos.add(m.get_srcSystem())
         assert seen_hb == {1, 2, 3} and seen_pos == {1, 2, 3}
         # the leader flies its path (AUTO); the wingmen follow on the link (GUIDED; LOITER at t = 0, leader unheard)
         assert names[1] == {"AUTO"} and "GUIDED" in names[2] and names[2] | names[3] <= {"GUIDED", "LOITER"}, names
         # MAVProxy's first request: the parameters over MAVLink FTP, refused at once (FileNotFound)
         gcs.mav.srcSystem = 255
-        gcs.mav.file_transfer_protocol_send(0, 2, 1, list(bytes([7, 0, 0, 4, 6, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM"
-                                                        + bytes(233)))
+        gcs.mav.file_transfer_protocol_send(
+            0, 2, 1, list(bytes([7, 0, 0, 4, 6, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM" + bytes(233))
+        )
         nak = gcs.recv_match(type="FILE_TRANSFER_PROTOCOL", blocking=True, timeout=5.0)
         assert nak is not None and nak.get_srcSystem() == 2 and list(nak.payload[:6]) == [8, 0, 0, 129, 1, 4]
         assert nak.payload[12] == 10
@@ -332,8 +403,18 @@ def test_mavlogdump_reads_the_tlog(run_flight):
     assert rc == 0, out
     tool = Path(sys.executable).parent / "mavlogdump.py"
     cmd = [sys.executable, str(tool)] if tool.exists() else ["mavlogdump.py"]
-    r = subprocess.run([*cmd, "--show-source", "--types", "HEARTBEAT,LOCAL_POSITION_NED,DEBUG_FLOAT_ARRAY",
-                        str(ln.out / "flight.tlog")], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            *cmd,
+            "--show-source",
+            "--types",
+            "HEARTBEAT,LOCAL_POSITION_NED,DEBUG_FLOAT_ARRAY",
+            str(ln.out / "flight.tlog"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     counts: dict[tuple[str, str, str], int] = {}
     for line in r.stdout.splitlines():
@@ -452,9 +533,24 @@ def test_tools_join_a_run_in_the_mode_its_registry_records():
 def test_a_routed_run_with_a_zenoh_config_file_is_refused_before_anything_starts(tmp_path):
     cfg = tmp_path / "z.json5"
     cfg.write_text("{}")
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "run", "paper", "--zenoh-topology", "routed",
-                        "--zenoh-config", str(cfg), "--out", str(tmp_path / "o")], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sitl_formation",
+            "run",
+            "paper",
+            "--zenoh-topology",
+            "routed",
+            "--zenoh-config",
+            str(cfg),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--zenoh-topology routed cannot be combined" in r.stderr
     assert not (tmp_path / "o").exists()
 
@@ -463,8 +559,9 @@ def test_a_routed_run_with_a_zenoh_config_file_is_refused_before_anything_starts
 
 
 def _cli(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "sitl_formation", *args], capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "sitl_formation", *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def _flying(ln: Flight, timeout: float = 90) -> str:
@@ -508,8 +605,11 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
         assert f"{rid} (paper, realtime, {ln.out.resolve()})" in line, line
 
     r = _cli("run", "paper", "--clock", "realtime", "--transport", "udp", "--out", str(a.out), "--no-progress")
-    assert r.returncode == 2 and r.stderr.strip() == \
-        f"sitl-formation run: {a.out}: in use by run {ida} (launcher pid {a.proc.pid}); give another --out", r.stderr
+    assert (
+        r.returncode == 2
+        and r.stderr.strip()
+        == f"sitl-formation run: {a.out}: in use by run {ida} (launcher pid {a.proc.pid}); give another --out"
+    ), r.stderr
 
     r = _cli("ps", "--json")
     assert r.returncode == 0, r.stderr
@@ -517,8 +617,12 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
     assert sorted(runs) == sorted([ida, idb])
     for rid, ln in ((ida, a), (idb, b)):
         x = runs[rid]
-        assert (x["scenario"], x["clock"], x["transport"], x["out"]) == ("paper", "realtime", "udp",
-                                                                          str(ln.out.resolve()))
+        assert (x["scenario"], x["clock"], x["transport"], x["out"]) == (
+            "paper",
+            "realtime",
+            "udp",
+            str(ln.out.resolve()),
+        )
         assert x["pids"] == {"launcher": ln.proc.pid, **ln.children()} and len(x["pids"]) == 5
         assert x["t_s"] >= 0.0 and x["duration_s"] == 300.0 and x["state"] == "flying"
     r = _cli("ps")
@@ -544,8 +648,9 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
     assert b.proc.poll() is None and [x["run_id"] for x in list_runs()] == [idb]  # the other flies on
 
     r = _cli("link", "kill")  # one flight alive: that one, and it says so
-    assert r.returncode == 0 and r.stdout.startswith(f"run {idb} (paper, realtime, {b.out.resolve()}): link kill"), \
+    assert r.returncode == 0 and r.stdout.startswith(f"run {idb} (paper, realtime, {b.out.resolve()}): link kill"), (
         r.stdout + r.stderr
+    )
     deadline = time.monotonic() + 30
     while not _runtime_links(b):  # UDP: not acknowledged; the ground logs it when it takes it
         assert time.monotonic() < deadline, "the link kill never reached the flight"

@@ -178,8 +178,22 @@ def _check_state(a: np.ndarray, b: np.ndarray) -> None:
 # --------------------------------------------------------------------------- angle wrap
 
 
-SEAM = [np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, -0.0, 2 * np.pi, -2 * np.pi, np.nextafter(np.pi, 4.0),
-        np.nextafter(-np.pi, -4.0), np.nextafter(np.pi, 0.0), 1e-300, 1e6 + 0.5, -7.5]
+SEAM = [
+    np.pi,
+    -np.pi,
+    3 * np.pi,
+    -3 * np.pi,
+    0.0,
+    -0.0,
+    2 * np.pi,
+    -2 * np.pi,
+    np.nextafter(np.pi, 4.0),
+    np.nextafter(-np.pi, -4.0),
+    np.nextafter(np.pi, 0.0),
+    1e-300,
+    1e6 + 0.5,
+    -7.5,
+]
 
 
 def test_the_kernels_angle_wrap_is_numpys_bit_for_bit() -> None:
@@ -572,4 +586,3 @@ def test_read_only_and_strided_inputs_reuse_the_compiled_kernels() -> None:
         model.plant_step(z, u, TS, np.zeros(4), np.random.default_rng(0))
     assert len(_ekf_kernels.own_step.signatures) == n_own
     assert len(_model_kernels.plant_step.signatures) == n_plant
-

@@ -142,8 +142,11 @@ def test_summary_from_log_keys(flights: dict[str, Any], tmp_path: Path) -> None:
     assert "ticks" not in s and "sim" not in s["messages"]
     assert s["messages"]["v2v"] == flights["rec"].v2v  # a write_flight_log log carries them
     assert "ticks" in s["rebuilt_from_log"]["not_rebuilt"]
-    assert_close(summarize(flights["rec"]), s, skip=("clock", "transport", "completed", "lost_vehicles",
-                                                     "rebuilt_from_log", "messages"))
+    assert_close(
+        summarize(flights["rec"]),
+        s,
+        skip=("clock", "transport", "completed", "lost_vehicles", "rebuilt_from_log", "messages"),
+    )
 
 
 def test_write_flight_log_refuses_a_log_that_would_not_rebuild(flights: dict[str, Any], tmp_path: Path) -> None:
@@ -222,8 +225,9 @@ def assert_one_log_per_vehicle(run: Path, sc: Any, monkeypatch: pytest.MonkeyPat
     assert sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs) == sc.n_steps
 
 
-def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp_path: Path,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_written_log_reads_in_pymavlink_as_a_flight(
+    flights: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     sc, rec = flights["sc"], flights["rec"]
     write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
     msgs = _read_mavutil(tmp_path / TLOG, monkeypatch)
@@ -240,7 +244,8 @@ def test_written_log_reads_in_pymavlink_as_a_flight(flights: dict[str, Any], tmp
         beats = [m for m in mine if m.get_type() == "HEARTBEAT"]
         assert len(beats) == n // 10  # 1 Hz of sim time
         assert [heartbeat_mode_code(b.base_mode, b.custom_mode) for b in beats] == [
-            MODE_CODES[tr.mode[k]] for k in range(0, n, 10)]  # the modes as the vehicles send them
+            MODE_CODES[tr.mode[k]] for k in range(0, n, 10)
+        ]  # the modes as the vehicles send them
         texts = [m.text for m in mine if m.get_type() == "STATUSTEXT"]
         assert texts == [c.text() for c in tr.mode_changes] and (s == 1) == (not texts)
         lpn = [m for m in mine if m.get_type() == "LOCAL_POSITION_NED"]
@@ -253,8 +258,20 @@ def test_mavlogdump_reads_a_written_log(flights: dict[str, Any], tmp_path: Path)
     write_flight_log(rec, tmp_path, flights["toml"], {}, rec.solver, epoch_us=EPOCH_US)
     tool = Path(sys.executable).parent / "mavlogdump.py"
     cmd = [sys.executable, str(tool)] if tool.exists() else ["mavlogdump.py"]
-    r = subprocess.run([*cmd, "--format", "json", "--show-source", "--types", "GLOBAL_POSITION_INT,HEARTBEAT,DEBUG_FLOAT_ARRAY",
-                        str(tmp_path / TLOG)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            *cmd,
+            "--format",
+            "json",
+            "--show-source",
+            "--types",
+            "GLOBAL_POSITION_INT,HEARTBEAT,DEBUG_FLOAT_ARRAY",
+            str(tmp_path / TLOG),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     counts: dict[tuple[int, int, str], int] = {}
     stamps = []
@@ -264,8 +281,15 @@ def test_mavlogdump_reads_a_written_log(flights: dict[str, Any], tmp_path: Path)
         counts[key] = counts.get(key, 0) + 1
         stamps.append(meta["timestamp"])
     n = flights["sc"].n_steps
-    assert counts == {k: v for s in (1, 2, 3) for k, v in (
-        ((s, 1, "GLOBAL_POSITION_INT"), n), ((s, 1, "HEARTBEAT"), n // 10), ((s, 200, "DEBUG_FLOAT_ARRAY"), n))}
+    assert counts == {
+        k: v
+        for s in (1, 2, 3)
+        for k, v in (
+            ((s, 1, "GLOBAL_POSITION_INT"), n),
+            ((s, 1, "HEARTBEAT"), n // 10),
+            ((s, 200, "DEBUG_FLOAT_ARRAY"), n),
+        )
+    }
     assert min(stamps) == pytest.approx(EPOCH_US / 1e6, abs=1e-6)
     assert max(stamps) == pytest.approx(EPOCH_US / 1e6 + (n - 1) * 0.1, abs=1e-6)
 
@@ -302,8 +326,11 @@ def test_unterminated_last_event_line_is_dropped(flights: dict[str, Any], tmp_pa
 
 
 def _drop_frames_of(run: Path, sysid: int, from_k: int) -> None:
-    keep = [(us, f) for us, f in read_tlog(run / TLOG)
-            if not (f[5] == sysid and us >= SYNTHETIC_EPOCH_US + from_k * 100_000)]
+    keep = [
+        (us, f)
+        for us, f in read_tlog(run / TLOG)
+        if not (f[5] == sysid and us >= SYNTHETIC_EPOCH_US + from_k * 100_000)
+    ]
     (run / TLOG).write_bytes(b"".join(struct.pack(">Q", us) + f for us, f in keep))
 
 
@@ -322,8 +349,11 @@ def _edit_events(run: Path, lost: list[int] | None, extra: list[dict[str, Any]])
 def test_lost_vehicle_is_left_out(with_end: bool, flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
     _drop_frames_of(run, 3, 200)
-    _edit_events(run, [3] if with_end else None,
-                 [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 19.9, "sysid": 3, "source": "lockstep"}])
+    _edit_events(
+        run,
+        [3] if with_end else None,
+        [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 19.9, "sysid": 3, "source": "lockstep"}],
+    )
     back = record_from_log(run)
     n = flights["sc"].n_steps
     assert back.t_s.size == n and sorted(back.vehicles) == [1, 2]  # as the ground: the others fly on
@@ -338,8 +368,20 @@ def test_lost_vehicle_is_left_out(with_end: bool, flights: dict[str, Any], tmp_p
 
 def test_heartbeat_loss_for_good_is_left_out(flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
-    _edit_events(run, [], [{"event": "vehicle_lost", "wall_time": 0.0, "t_s": 5.0, "sysid": 2,
-                            "source": "heartbeat", "last_heartbeat_s": 1.0}])
+    _edit_events(
+        run,
+        [],
+        [
+            {
+                "event": "vehicle_lost",
+                "wall_time": 0.0,
+                "t_s": 5.0,
+                "sysid": 2,
+                "source": "heartbeat",
+                "last_heartbeat_s": 1.0,
+            }
+        ],
+    )
     back = record_from_log(run)
     assert sorted(back.vehicles) == [1, 3] and back.t_s.size == flights["sc"].n_steps
     assert summary_from_log(run)["lost_vehicles"] == [2]
@@ -347,10 +389,21 @@ def test_heartbeat_loss_for_good_is_left_out(flights: dict[str, Any], tmp_path: 
 
 def test_heartbeat_loss_and_back_changes_nothing(flights: dict[str, Any], tmp_path: Path) -> None:
     run = make_run(flights, tmp_path, twin=False)
-    _edit_events(run, [], [
-        {"event": "vehicle_lost", "wall_time": 0.0, "t_s": 5.0, "sysid": 2, "source": "heartbeat",
-         "last_heartbeat_s": 1.0},
-        {"event": "vehicle_back", "wall_time": 0.0, "t_s": 6.0, "sysid": 2, "lost_s": 1.0}])
+    _edit_events(
+        run,
+        [],
+        [
+            {
+                "event": "vehicle_lost",
+                "wall_time": 0.0,
+                "t_s": 5.0,
+                "sysid": 2,
+                "source": "heartbeat",
+                "last_heartbeat_s": 1.0,
+            },
+            {"event": "vehicle_back", "wall_time": 0.0, "t_s": 6.0, "sysid": 2, "lost_s": 1.0},
+        ],
+    )
     assert_same_record(flights["rec"], record_from_log(run))
     assert summary_from_log(run)["lost_vehicles"] == []
 
@@ -378,11 +431,18 @@ def test_report_one_run_with_twin(flights: dict[str, Any], tmp_path: Path) -> No
     assert_close(expected, got)
     assert (out / "table1.md").read_text() == format_table1(expected)
     assert format_table1(expected) in text
-    for name in ("summary.json", "fig1_relative_distance.png", "fig2_controls_wingman1.png",
-                 "fig3_controls_wingman2.png"):
+    for name in (
+        "summary.json",
+        "fig1_relative_distance.png",
+        "fig2_controls_wingman1.png",
+        "fig3_controls_wingman2.png",
+    ):
         assert (out / name).exists(), name
-    assert_close(summarize(flights["rec"]), json.loads((out / "summary.json").read_text()),
-                 skip=("clock", "transport", "completed", "lost_vehicles", "rebuilt_from_log", "messages"))
+    assert_close(
+        summarize(flights["rec"]),
+        json.loads((out / "summary.json").read_text()),
+        skip=("clock", "transport", "completed", "lost_vehicles", "rebuilt_from_log", "messages"),
+    )
 
 
 def test_report_checks_against_the_runs_own_files(flights: dict[str, Any], tmp_path: Path) -> None:
@@ -456,23 +516,40 @@ BAD_RUNS = {
     "tlog garbage": (lambda run: (run / TLOG).write_bytes(b"\x00" * 64), "run", "flight.tlog: corrupt"),
     "tlog bad crc": (_garble_truth_frame, "run", "flight.tlog: corrupt: 1 truth frame(s) do not decode"),
     "tlog empty": (lambda run: (run / TLOG).write_bytes(b""), "run", "flight.tlog: no truth frames"),
-    "events garbage": (lambda run: (run / EVENTS).write_text('{"event": "start"}\nnot json\n{"event": "end"}\n'),
-                       "run", "events.jsonl: corrupt: line 2"),
-    "events no start": (lambda run: (run / EVENTS).write_text('{"event": "end", "ticks": 3}\n'),
-                        "run", "events.jsonl: corrupt: no start event"),
-    "events no scenario": (lambda run: (run / EVENTS).write_text('{"event": "start", "clock": "lockstep"}\n'),
-                           "run", "events.jsonl: the start event carries no scenario_toml"),
-    "events bad link": (lambda run: _append(run / EVENTS, '{"event": "link", "source": "runtime"}\n'),
-                        "run", "events.jsonl: corrupt: a link, vehicle_lost/back or end event"),
-    "events bad scenario": (lambda run: (run / EVENTS).write_text(json.dumps(
-        {"event": "start", "scenario_toml": "seed = -1\n", "scenario_source": "x.toml"}) + "\n"),
-        "run", "events.jsonl: the start event's scenario does not validate"),
+    "events garbage": (
+        lambda run: (run / EVENTS).write_text('{"event": "start"}\nnot json\n{"event": "end"}\n'),
+        "run",
+        "events.jsonl: corrupt: line 2",
+    ),
+    "events no start": (
+        lambda run: (run / EVENTS).write_text('{"event": "end", "ticks": 3}\n'),
+        "run",
+        "events.jsonl: corrupt: no start event",
+    ),
+    "events no scenario": (
+        lambda run: (run / EVENTS).write_text('{"event": "start", "clock": "lockstep"}\n'),
+        "run",
+        "events.jsonl: the start event carries no scenario_toml",
+    ),
+    "events bad link": (
+        lambda run: _append(run / EVENTS, '{"event": "link", "source": "runtime"}\n'),
+        "run",
+        "events.jsonl: corrupt: a link, vehicle_lost/back or end event",
+    ),
+    "events bad scenario": (
+        lambda run: (run / EVENTS).write_text(
+            json.dumps({"event": "start", "scenario_toml": "seed = -1\n", "scenario_source": "x.toml"}) + "\n"
+        ),
+        "run",
+        "events.jsonl: the start event's scenario does not validate",
+    ),
 }
 
 
 @pytest.mark.parametrize("case", list(BAD_RUNS))
-def test_cli_bad_run_folder(case: str, flights: dict[str, Any], tmp_path: Path,
-                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_bad_run_folder(
+    case: str, flights: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     damage, name, message = BAD_RUNS[case]
     run = make_run(flights, tmp_path, twin=False)
     damage(run)
@@ -538,7 +615,8 @@ def test_report_of_a_real_run_over_udp(real_run: Path) -> None:
 
 
 def test_a_lockstep_runs_tlog_is_on_sim_time_with_every_vehicle_on_the_map(
-        real_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real_run: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     events = [json.loads(line) for line in (real_run / EVENTS).read_text().splitlines()]
     start, end = events[0], events[-1]
     assert start["event"] == "start" and start["clock"] == "lockstep" and start["tlog_stamps"] == "sim"
@@ -554,8 +632,10 @@ def test_a_lockstep_runs_tlog_is_on_sim_time_with_every_vehicle_on_the_map(
     span = msgs[-1]._timestamp - msgs[0]._timestamp
     assert abs(span - sc.duration_s) <= sc.ts_s + 1e-6, span
     assert max(m._timestamp for m in msgs) - min(m._timestamp for m in msgs) == pytest.approx(span, abs=1e-6)
-    print(f"\nlockstep run: tlog spans {span:.1f} s of sim time; the flight took "
-          f"{end['wall_time'] - start['wall_time']:.1f} s of wall time")
+    print(
+        f"\nlockstep run: tlog spans {span:.1f} s of sim time; the flight took "
+        f"{end['wall_time'] - start['wall_time']:.1f} s of wall time"
+    )
     # the twin's log shares the flight's time axis
     twin_start = json.loads((real_run / "twin" / EVENTS).read_text().splitlines()[0])
     assert twin_start["tlog_epoch_us"] == epoch
@@ -563,8 +643,8 @@ def test_a_lockstep_runs_tlog_is_on_sim_time_with_every_vehicle_on_the_map(
 
 
 def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
-        flights: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    flights: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "sim"
     assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--out", str(out)]) == 0
     capsys.readouterr()
@@ -585,16 +665,21 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
     assert_positions_on_the_map(_read_mavutil(out / TLOG, monkeypatch), sc, start["tlog_epoch_us"])
     assert_one_log_per_vehicle(out, sc, monkeypatch)
     # flown again into the same folder without its twin: the earlier twin's log is not taken for this one's
-    assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-twin", "--seed", "4",
-                     "--out", str(out)]) == 0
+    assert (
+        cli.main(
+            ["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-twin", "--seed", "4", "--out", str(out)]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert not (out / "twin").exists()
     text = report([out])
     assert "no Table I" in text and "seed 4" in text
 
 
-def test_simulate_into_a_file_is_refused_before_flying(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_simulate_into_a_file_is_refused_before_flying(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     from sitl_formation import experiment
 
     def no_flight(*args: Any, **kwargs: Any) -> Any:

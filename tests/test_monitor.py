@@ -28,12 +28,29 @@ def link(state, loss=0.0, latency_s=0.0):
 
 def row(sysid, role, **kw):
     v = {
-        "sysid": sysid, "role": role, "follows": None if role == "leader" else 1, "alive": True, "lost_since_s": None,
-        "mode": None, "modes": {}, "position_m": [100.0 * sysid, -20.5], "true_position_m": [100.0 * sysid, -20.0],
-        "speed_mps": 25.0 + sysid, "heading_deg": 10.0 * sysid, "formation_error_m": None,
-        "formation_error_t_s": None, "k": 123, "solve_time_ms": 3.25, "solve_time_ms_median": 2.75, "iterations": 4,
-        "last_heard_s_ago": 0.1, "last_heard_wall_s_ago": 0.05, "rejected": {}, "refused_v2v": 0,
-        "v2v": {"sent": 10, "delivered": 9, "dropped": 1}, "links": {},
+        "sysid": sysid,
+        "role": role,
+        "follows": None if role == "leader" else 1,
+        "alive": True,
+        "lost_since_s": None,
+        "mode": None,
+        "modes": {},
+        "position_m": [100.0 * sysid, -20.5],
+        "true_position_m": [100.0 * sysid, -20.0],
+        "speed_mps": 25.0 + sysid,
+        "heading_deg": 10.0 * sysid,
+        "formation_error_m": None,
+        "formation_error_t_s": None,
+        "k": 123,
+        "solve_time_ms": 3.25,
+        "solve_time_ms_median": 2.75,
+        "iterations": 4,
+        "last_heard_s_ago": 0.1,
+        "last_heard_wall_s_ago": 0.05,
+        "rejected": {},
+        "refused_v2v": 0,
+        "v2v": {"sent": 10, "delivered": 9, "dropped": 1},
+        "links": {},
     }
     v.update(kw)
     return v
@@ -41,14 +58,33 @@ def row(sysid, role, **kw):
 
 def snapshot(**kw):
     snap = {
-        "t_s": 12.3, "real_time_factor": 0.98, "duration_s": 60.0, "ended": False,
+        "t_s": 12.3,
+        "real_time_factor": 0.98,
+        "duration_s": 60.0,
+        "ended": False,
         "vehicles": [
             row(1, "leader", links={"2": link("up"), "3": link("killed")}),
-            row(2, "wingman", mode="radar", modes={"1": "radar"}, formation_error_m=4.56,
+            row(
+                2,
+                "wingman",
+                mode="radar",
+                modes={"1": "radar"},
+                formation_error_m=4.56,
                 links={"1": link("degraded", 0.3, 0.2), "3": link("up")},
-                rejected={"bad_signature": 2, "replay": 1}, refused_v2v=5),
-            row(3, "wingman", alive=False, lost_since_s=8.1, mode="comm", modes={"1": "comm"}, formation_error_m=7.89,
-                last_heard_s_ago=4.2, links={"1": link("closed"), "2": link("up")}),
+                rejected={"bad_signature": 2, "replay": 1},
+                refused_v2v=5,
+            ),
+            row(
+                3,
+                "wingman",
+                alive=False,
+                lost_since_s=8.1,
+                mode="comm",
+                modes={"1": "comm"},
+                formation_error_m=7.89,
+                last_heard_s_ago=4.2,
+                links={"1": link("closed"), "2": link("up")},
+            ),
         ],
         "links_summary": {"up": 3, "degraded": 1, "killed": 1, "closed": 1, "total": 6},
     }
@@ -78,8 +114,18 @@ def test_format_text_has_a_header_and_every_vehicle_field():
     one, two, three = (lines_of(text, s) for s in (1, 2, 3))
     for part in ("leader", "alive", "(100.0, -20.5)", "26.0", "10.0", "3.2 (med 2.8)", "0.1 s ago", "2 up", "3 killed"):
         assert part in one, part
-    for part in ("wingman", "alive", "1:radar", "(200.0, -20.5)", "27.0", "20.0", "4.6", "1 degraded 30% 0.2 s",
-                 "3 up", "bad_signature 2, replay 1; v2v refused 5"):
+    for part in (
+        "wingman",
+        "alive",
+        "1:radar",
+        "(200.0, -20.5)",
+        "27.0",
+        "20.0",
+        "4.6",
+        "1 degraded 30% 0.2 s",
+        "3 up",
+        "bad_signature 2, replay 1; v2v refused 5",
+    ):
         assert part in two, part
     for part in ("LOST since 8.1 s", "1:comm", "7.9", "4.2 s ago", "1 closed", "2 up"):
         assert part in three, part
@@ -87,8 +133,22 @@ def test_format_text_has_a_header_and_every_vehicle_field():
 
 
 def test_format_text_of_nothing_known_yet():
-    snap = snapshot(vehicles=[row(2, "wingman", position_m=None, speed_mps=None, heading_deg=None, solve_time_ms=None,
-                                  solve_time_ms_median=None, last_heard_s_ago=None)], ended=True, overruns=3)
+    snap = snapshot(
+        vehicles=[
+            row(
+                2,
+                "wingman",
+                position_m=None,
+                speed_mps=None,
+                heading_deg=None,
+                solve_time_ms=None,
+                solve_time_ms_median=None,
+                last_heard_s_ago=None,
+            )
+        ],
+        ended=True,
+        overruns=3,
+    )
     text = format_text(snap)
     assert "flight ended" in text.splitlines()[0] and "overruns 3" in text.splitlines()[0]
     assert "never" in lines_of(text, 2) and lines_of(text, 2).split()[2:9] == ["alive", "-", "-", "-", "-", "-", "-"]
@@ -111,8 +171,17 @@ def test_format_table_renders_every_vehicle():
 def compact(snap):
     """``snap`` as the ground sends it: rows list only the links that differ from ``link_default`` (up)."""
     default = link("up")
-    vehicles = [{**v, "links": {p: ({"state": lk["state"]} | {k: lk[k] for k in ("loss", "latency_s") if lk[k]})
-                                for p, lk in v["links"].items() if lk != default}} for v in snap["vehicles"]]
+    vehicles = [
+        {
+            **v,
+            "links": {
+                p: ({"state": lk["state"]} | {k: lk[k] for k in ("loss", "latency_s") if lk[k]})
+                for p, lk in v["links"].items()
+                if lk != default
+            },
+        }
+        for v in snap["vehicles"]
+    ]
     return {**snap, "vehicles": vehicles, "link_default": default}
 
 
@@ -194,15 +263,19 @@ def test_live_loop_ends_quietly_after_the_flight_ended():
 
 def test_live_loop_fails_when_the_ground_goes_quiet_before_the_end():
     out, err = io.StringIO(), io.StringIO()
-    assert run_monitor(Feed([snapshot(), snapshot(t_s=12.5)]), once=False, as_json=False, refresh_hz=4.0,
-                       out=out, err=err) == 1
+    assert (
+        run_monitor(Feed([snapshot(), snapshot(t_s=12.5)]), once=False, as_json=False, refresh_hz=4.0, out=out, err=err)
+        == 1
+    )
     assert "no snapshot from the ground for 3 s: the flight stopped at t = 12.5 s" in err.getvalue()
 
 
 def test_live_loop_ctrl_c_is_a_clean_exit():
     out = io.StringIO()
-    assert run_monitor(Feed([snapshot()], then=KeyboardInterrupt()), once=False, as_json=False, out=out,
-                       err=io.StringIO()) == 0
+    assert (
+        run_monitor(Feed([snapshot()], then=KeyboardInterrupt()), once=False, as_json=False, out=out, err=io.StringIO())
+        == 0
+    )
 
 
 def test_live_json_prints_one_line_per_snapshot():

@@ -11,7 +11,7 @@ def _fly(bus, ticks, senders=(1, 2, 3), faults=None):
     got = {s: [] for s in bus.radio.sysids}
     for k in range(ticks):
         t = k * TICK
-        for at, args in (faults or []):
+        for at, args in faults or []:
             if at == t:
                 bus.radio.apply(*args)
         for dst, items in bus.deliver(t).items():
@@ -24,7 +24,12 @@ def _fly(bus, ticks, senders=(1, 2, 3), faults=None):
 def test_frames_arrive_next_tick():
     bus = MemoryBus(RadioModel([1, 2, 3], seed=1), TICK)
     got = _fly(bus, 5)
-    assert [(t, it) for t, it in got[2] if it[0] == 1] == [(100, (1, 0)), (200, (1, 100)), (300, (1, 200)), (400, (1, 300))]
+    assert [(t, it) for t, it in got[2] if it[0] == 1] == [
+        (100, (1, 0)),
+        (200, (1, 100)),
+        (300, (1, 200)),
+        (400, (1, 300)),
+    ]
     assert all(it[0] != 2 for _, it in got[2])  # nobody hears itself
     assert bus.counts.as_dict() == {"sent": 30, "delivered": 24, "dropped": 0}
 

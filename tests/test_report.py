@@ -98,9 +98,15 @@ def test_ratio_stats_refuses_what_is_not_a_positive_ratio(bad: list[float]) -> N
 
 
 def _summary(seed: int, cost: float, time_s: float) -> dict[str, Any]:
-    return {"scenario": "s", "solver": "newton", "seed": seed, "total_cost": cost, "total_solve_time_s": time_s,
-            "total_iterations": 100,
-            "vehicles": [{"role": "leader", "total_cost": 1.0}, {"role": "wingman", "total_cost": cost - 1.0}]}
+    return {
+        "scenario": "s",
+        "solver": "newton",
+        "seed": seed,
+        "total_cost": cost,
+        "total_solve_time_s": time_s,
+        "total_iterations": 100,
+        "vehicles": [{"role": "leader", "total_cost": 1.0}, {"role": "wingman", "total_cost": cost - 1.0}],
+    }
 
 
 def test_table1_over_seeds_keeps_its_keys_and_says_its_method() -> None:
@@ -124,8 +130,9 @@ def test_table1_unavailable_rule() -> None:
     assert table1_unavailable(sc, 24.0) is None
     assert table1_unavailable(sc, 10.05) is None
     why = table1_unavailable(sc, 10.0)
-    assert why is not None and why.startswith("no Table I: the flight ends at 10.0 s, before its first link "
-                                              "failure (kill at 10.0 s)")
+    assert why is not None and why.startswith(
+        "no Table I: the flight ends at 10.0 s, before its first link failure (kill at 10.0 s)"
+    )
     none = sc.with_faults(())
     assert "no link failure" in str(table1_unavailable(none, 24.0))
     assert table1_unavailable(none, 24.0, [(5.0, "kill-hard")]) is None  # a hard kill given at run time
@@ -151,8 +158,9 @@ def test_simulate_before_the_kill_writes_no_table1(tmp_path: Path, capsys: pytes
 
 
 def test_compare_before_the_kill_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rc = cli.main(["compare", str(SHORT), "--duration", "8", "--seeds", "2", "--out", str(tmp_path / "c"),
-                   "--no-progress"])
+    rc = cli.main(
+        ["compare", str(SHORT), "--duration", "8", "--seeds", "2", "--out", str(tmp_path / "c"), "--no-progress"]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1 and "no Table I: the flight ends at 8.0 s" in err[0] and "Traceback" not in err[0]
@@ -172,8 +180,11 @@ def vee_flight() -> FlightRecord:
     """vee-10 for 12 s (9 wingmen: more than get a colour each), killed at 6 s, plus run-time commands."""
     sc = load_scenario("vee-10", overrides={"duration_s": 12.0})
     rec = simulate(sc.with_faults([LinkFault(6.0, "kill")]))
-    rec.link_events += [LinkEvent(8000, "degrade", 2, None, 0.3, 0.2), LinkEvent(9000, "kill-hard", 3, None, 0.0, 0.0),
-                        LinkEvent(10000, "restore-hard", 3, None, 0.0, 0.0)]
+    rec.link_events += [
+        LinkEvent(8000, "degrade", 2, None, 0.3, 0.2),
+        LinkEvent(9000, "kill-hard", 3, None, 0.0, 0.0),
+        LinkEvent(10000, "restore-hard", 3, None, 0.0, 0.0),
+    ]
     return rec
 
 
@@ -186,8 +197,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 @pytest.mark.parametrize("which", ["short_flight", "vee_flight"])
-def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.FixtureRequest,
-                                                   tmp_path: Path) -> None:
+def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
     rec: FlightRecord = request.getfixturevalue(which)
     wingmen = [s for s, tr in sorted(rec.vehicles.items()) if tr.role == "wingman"]
     (tmp_path / CONTROLS_DIR).mkdir()
@@ -203,8 +213,10 @@ def test_figures_for_every_wingman_and_a_plan_view(which: str, request: pytest.F
         w, h = _png_size(p)
         assert w >= 900 and h >= 500, p
     # Fig. 2 is the first wingman's control history: its own file's plots (the title above them differs)
-    fig2, fig3, own2, own3 = (_plots(tmp_path / name) for name in (
-        FIG2, FIG3, control_figure_name(wingmen[0]), control_figure_name(wingmen[1])))
+    fig2, fig3, own2, own3 = (
+        _plots(tmp_path / name)
+        for name in (FIG2, FIG3, control_figure_name(wingmen[0]), control_figure_name(wingmen[1]))
+    )
     np.testing.assert_array_equal(fig2, own2)
     np.testing.assert_array_equal(fig3, own3)
     assert not np.array_equal(fig2, fig3)
@@ -228,8 +240,9 @@ def test_every_event_is_labelled(vee_flight: FlightRecord) -> None:
     assert marks[0].colour != [m for m in marks if "restore" in m.label][0].colour
 
 
-def test_snapshots_after_the_join_up_after_each_event_and_at_the_end(short_flight: FlightRecord,
-                                                                     vee_flight: FlightRecord) -> None:
+def test_snapshots_after_the_join_up_after_each_event_and_at_the_end(
+    short_flight: FlightRecord, vee_flight: FlightRecord
+) -> None:
     end = float(short_flight.t_s[-1])  # 23.9 s; kill at 10 s, restore at 16 s
     snaps = snapshot_times(short_flight, event_marks(short_flight))
     np.testing.assert_allclose(snaps, [end / 3, 15.0, 21.0, end])
@@ -252,7 +265,11 @@ def test_mode_runs() -> None:
     t = np.arange(6) * 0.1
     runs = mode_runs([None, "comm", "comm", "radar", "radar", "comm"], t, 0.1)
     assert [(round(a, 9), round(b, 9), m) for a, b, m in runs] == [
-        (0.0, 0.1, None), (0.1, 0.3, "comm"), (0.3, 0.5, "radar"), (0.5, 0.6, "comm")]
+        (0.0, 0.1, None),
+        (0.1, 0.3, "comm"),
+        (0.3, 0.5, "radar"),
+        (0.5, 0.6, "comm"),
+    ]
 
 
 # --------------------------------------------------------------------------- one naming of vehicles
@@ -266,8 +283,11 @@ def test_vehicle_name_is_role_and_sysid() -> None:
 def test_tables_and_text_name_vehicles_by_sysid(short_flight: FlightRecord) -> None:
     s = summarize(short_flight)
     rows = format_vehicles(s).splitlines()
-    assert rows[2].startswith("| leader 1 |") and rows[3].startswith("| wingman 2 |") \
+    assert (
+        rows[2].startswith("| leader 1 |")
+        and rows[3].startswith("| wingman 2 |")
         and rows[4].startswith("| wingman 3 |")
+    )
     side = format_side_by_side(s, s, "a", "b")
     assert "| wingman 3 | total cost |" in side
     flight = cli.format_flight(s).splitlines()

@@ -43,10 +43,25 @@ def registry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 def register(d: Path, run_id: str, out: Path, **kw: Any) -> dict[str, Any]:
     """A registry entry as the launcher writes it, of a flight whose launcher is this process."""
-    info = {"run_id": run_id, "transport": "udp", "connect": [], "zenoh_mode": "peer", "udp_base_port": 1,
-            "sysids": [1, 2, 3], "out": str(out), "launcher_pid": os.getpid(), "started": time.time(),
-            "clock": "realtime", "scenario": "paper", "state": "flying", "t_s": 12.3, "duration_s": 150.0,
-            "real_time_factor": 1.0, "pids": {"launcher": os.getpid(), "ground": 11, "vehicle-1": 12}, **kw}
+    info = {
+        "run_id": run_id,
+        "transport": "udp",
+        "connect": [],
+        "zenoh_mode": "peer",
+        "udp_base_port": 1,
+        "sysids": [1, 2, 3],
+        "out": str(out),
+        "launcher_pid": os.getpid(),
+        "started": time.time(),
+        "clock": "realtime",
+        "scenario": "paper",
+        "state": "flying",
+        "t_s": 12.3,
+        "duration_s": 150.0,
+        "real_time_factor": 1.0,
+        "pids": {"launcher": os.getpid(), "ground": 11, "vehicle-1": 12},
+        **kw,
+    }
     (d / f"{run_id}.json").write_text(json.dumps(info))
     return info
 
@@ -69,9 +84,18 @@ def test_the_progress_at_a_status_moves_with_sim_time_at_any_tick() -> None:
 
 
 def test_progress_lines_that_are_not_or_are_broken_give_none() -> None:
-    for line in ("", "PROGRESS", "PROGRESS 1 2", "PROGRESS a 2 0.1 1.0 0.2", "PROGRESS 3 2 0.3 1.0 0.2",
-                 "PROGRESS 1 2 nan 1.0 0.2", "PROGRESS 1 2 -1 1.0 0.2", "READY ground 255", "ground: start {}",
-                 "PROGRESS 1 2 0.1 1.0 0.2 extra words"):
+    for line in (
+        "",
+        "PROGRESS",
+        "PROGRESS 1 2",
+        "PROGRESS a 2 0.1 1.0 0.2",
+        "PROGRESS 3 2 0.3 1.0 0.2",
+        "PROGRESS 1 2 nan 1.0 0.2",
+        "PROGRESS 1 2 -1 1.0 0.2",
+        "READY ground 255",
+        "ground: start {}",
+        "PROGRESS 1 2 0.1 1.0 0.2 extra words",
+    ):
         assert parse_progress(line) is None, line
     old = parse_progress("PROGRESS 30 300 3.0 1.00")  # a ground without the duration in its line
     assert old is not None and old.duration_s == pytest.approx(30.0) and old.fraction == pytest.approx(0.1)
@@ -92,8 +116,11 @@ def test_a_run_folder_is_locked_while_flown_and_never_flown_again(tmp_path: Path
     first = claim_run_folder(out)
     assert first.path == out and out.is_dir()
     first.set_owner("aaaa1111", 4242)
-    with pytest.raises(RunFolderError, match=r"run-paper-seed1: in use by run aaaa1111 \(launcher pid 4242\); "
-                                             r"give another --out"):
+    with pytest.raises(
+        RunFolderError,
+        match=r"run-paper-seed1: in use by run aaaa1111 \(launcher pid 4242\); "
+        r"give another --out",
+    ):
         claim_run_folder(out)
     second = claim_run_folder(out, next_free=True)  # the default folder: the next free name
     assert second.path == tmp_path / "runs" / "run-paper-seed1-2"
@@ -119,8 +146,9 @@ def test_a_folder_of_an_earlier_flight_without_a_lock_file_is_refused_as_it_is(t
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # nothing added to it
 
 
-def test_a_cli_run_into_a_finished_folder_is_refused_with_one_line(tmp_path: Path,
-                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_cli_run_into_a_finished_folder_is_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "done"
     out.mkdir()
     (out / "events.jsonl").write_text('{"event": "start"}\n')
@@ -177,8 +205,9 @@ def test_entries_of_launchers_that_are_gone_are_not_flights(registry: Path, tmp_
 
 
 @pytest.mark.parametrize("argv", [["link", "kill"], ["monitor", "--once"], ["stop"]])
-def test_tools_refuse_with_several_flights_alive_and_none_named(registry: Path, tmp_path: Path, argv: list[str],
-                                                                capsys: pytest.CaptureFixture[str]) -> None:
+def test_tools_refuse_with_several_flights_alive_and_none_named(
+    registry: Path, tmp_path: Path, argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
     register(registry, "aaaa1111", tmp_path / "one")
     register(registry, "bbbb2222", tmp_path / "two", started=time.time() + 1)
     assert cli.main(argv) == 2  # before any bus is opened or any signal sent (the launcher here is this process)
@@ -189,13 +218,23 @@ def test_tools_refuse_with_several_flights_alive_and_none_named(registry: Path, 
     assert "aaaa1111 (paper, realtime" in err and "bbbb2222 (paper, realtime" in err
 
 
-def test_ps_lists_every_flight_with_its_time_folder_and_pids(registry: Path, tmp_path: Path,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_ps_lists_every_flight_with_its_time_folder_and_pids(
+    registry: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert cli.main(["ps"]) == 0 and capsys.readouterr().out.strip() == "no flight is running"
     assert cli.main(["ps", "--json"]) == 0 and json.loads(capsys.readouterr().out) == []
     a = register(registry, "aaaa1111", tmp_path / "one")
-    b = register(registry, "bbbb2222", tmp_path / "two", started=time.time() + 1, t_s=None, duration_s=None,
-                 state="starting", transport="zenoh", clock="lockstep")
+    b = register(
+        registry,
+        "bbbb2222",
+        tmp_path / "two",
+        started=time.time() + 1,
+        t_s=None,
+        duration_s=None,
+        state="starting",
+        transport="zenoh",
+        clock="lockstep",
+    )
     assert cli.main(["ps", "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == [a, b]
     assert cli.main(["ps"]) == 0
@@ -208,8 +247,16 @@ def test_ps_lists_every_flight_with_its_time_folder_and_pids(registry: Path, tmp
 
 
 def test_the_monitor_header_names_the_run_it_watches() -> None:
-    snap = {"run_id": "1a2b3c4d", "scenario": "paper", "clock": "realtime", "out": "/data/runs/x", "t_s": 1.5,
-            "duration_s": 150.0, "real_time_factor": 1.0, "vehicles": []}
+    snap = {
+        "run_id": "1a2b3c4d",
+        "scenario": "paper",
+        "clock": "realtime",
+        "out": "/data/runs/x",
+        "t_s": 1.5,
+        "duration_s": 150.0,
+        "real_time_factor": 1.0,
+        "vehicles": [],
+    }
     header = format_header(snap)
     assert header.startswith("run 1a2b3c4d (paper, realtime, /data/runs/x)   t = 1.5 / 150.0 s"), header
     assert format_text(snap).splitlines()[0] == header
@@ -245,12 +292,15 @@ def test_a_flight_started_with_nohup_survives_its_terminal() -> None:
 
 @pytest.mark.integration  # a process of its own
 def test_a_process_whose_reader_vanished_flies_on_without_a_traceback() -> None:
-    code = ("import sys\nfrom sitl_formation.procs import emit\n"
-            "sys.stdin.read()\n"  # until the test has closed the pipe's read end
-            "print([emit(f'PROGRESS {k} 10 0.{k} 1.00 1.0') for k in range(3)], file=sys.stderr)\n"  # then /dev/null
-            "print('flew on', file=sys.stderr)\n")
-    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    code = (
+        "import sys\nfrom sitl_formation.procs import emit\n"
+        "sys.stdin.read()\n"  # until the test has closed the pipe's read end
+        "print([emit(f'PROGRESS {k} 10 0.{k} 1.00 1.0') for k in range(3)], file=sys.stderr)\n"  # then /dev/null
+        "print('flew on', file=sys.stderr)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     assert proc.stdout is not None and proc.stdin is not None and proc.stderr is not None
     proc.stdout.close()  # the launcher is gone
     proc.stdin.close()
@@ -279,9 +329,9 @@ class _StandIn:
         pass
 
 
-def test_run_without_out_takes_the_next_free_folder_and_says_so_first(tmp_path: Path,
-                                                                      monkeypatch: pytest.MonkeyPatch,
-                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_run_without_out_takes_the_next_free_folder_and_says_so_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     import sitl_formation.launch
 
     monkeypatch.chdir(tmp_path)
@@ -291,10 +341,12 @@ def test_run_without_out_takes_the_next_free_folder_and_says_so_first(tmp_path: 
     first.mkdir(parents=True)
     (first / "events.jsonl").write_text('{"event": "start"}\n')
     assert cli.main(["run", "--no-progress"]) == 1  # the stand-in's flight "did not complete"
-    cfg, = _StandIn.configs
+    (cfg,) = _StandIn.configs
     assert cfg.out == Path("runs") / "run-paper-seed1-2" and cfg.scenario_name == "paper"
     lines = capsys.readouterr().err.splitlines()
-    assert lines[0] == (f"sitl-formation run: run {cfg.run_id} (paper, lockstep over zenoh), folder "
-                        f"runs/run-paper-seed1-2 (runs/run-paper-seed1 holds an earlier flight)"), lines
+    assert lines[0] == (
+        f"sitl-formation run: run {cfg.run_id} (paper, lockstep over zenoh), folder "
+        f"runs/run-paper-seed1-2 (runs/run-paper-seed1 holds an earlier flight)"
+    ), lines
     assert (first / "events.jsonl").read_text() == '{"event": "start"}\n'  # the earlier flight untouched
     claim_run_folder(cfg.out).release()  # released at the end: free again (nothing was flown into it)

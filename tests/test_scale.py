@@ -82,7 +82,13 @@ def edit(old: str, new: str, base: str = BASE) -> str:
 
 def test_vee_slots() -> None:
     # wingman i at (-s ceil(i/2), +-s ceil(i/2)), odd i on the right
-    assert formation_slots("vee", 5, 10.0) == ((-10.0, 10.0), (-10.0, -10.0), (-20.0, 20.0), (-20.0, -20.0), (-30.0, 30.0))
+    assert formation_slots("vee", 5, 10.0) == (
+        (-10.0, 10.0),
+        (-10.0, -10.0),
+        (-20.0, 20.0),
+        (-20.0, -20.0),
+        (-30.0, 30.0),
+    )
 
 
 def test_echelon_slots() -> None:
@@ -166,7 +172,9 @@ def test_formation_is_hashable_and_overridable() -> None:
     sc = load_scenario("vee-10", overrides={"formation.wingmen": 19, "formation.pattern": "echelon"})
     assert len(sc.vehicles) == 20 and sc.formation is not None
     assert sc.formation.pattern == "echelon" and sc.vehicle(20).slot_m == (-950.0, 950.0)
-    assert hash(sc) == hash(load_scenario("vee-10", overrides={"formation.wingmen": 19, "formation.pattern": "echelon"}))
+    assert hash(sc) == hash(
+        load_scenario("vee-10", overrides={"formation.wingmen": 19, "formation.pattern": "echelon"})
+    )
 
 
 # --------------------------------------------------------------------------- the packaged scenarios

@@ -237,8 +237,9 @@ def test_scenario_from_dict() -> None:
 
 def test_array_elements_by_index_either_way() -> None:
     dotted = load_scenario("paper", overrides={"faults.0.at_s": 20, "vehicles.1.start.radius_m": 5, "control.q.1": 3})
-    bracketed = load_scenario("paper", overrides={"faults[0].at_s": 20, "vehicles[1].start.radius_m": 5,
-                                                  "control.q[1]": 3})
+    bracketed = load_scenario(
+        "paper", overrides={"faults[0].at_s": 20, "vehicles[1].start.radius_m": 5, "control.q[1]": 3}
+    )
     assert dotted == bracketed and dotted.faults[0].at_s == 20.0 and dotted.control.q == (1.0, 3.0)
     assert dotted.vehicle(2).start.radius_m == 5.0
 
@@ -396,8 +397,9 @@ def test_zenoh_config_needs_every_process_file(tmp_path: Path) -> None:
     path = write(tmp_path, BASE + '[transport]\nzenoh_config = "z/sysid-{sysid}.json5"\n')
     with pytest.raises(ScenarioError) as info:
         load_scenario(path)
-    assert str(info.value) == (f"{path}: transport.zenoh_config: {tmp_path}/z/sysid-3.json5 "
-                               "(the file of sysid 3): not found")
+    assert str(info.value) == (
+        f"{path}: transport.zenoh_config: {tmp_path}/z/sysid-3.json5 (the file of sysid 3): not found"
+    )
     zenoh_files(tmp_path / "z", (3,))
     assert load_scenario(path).transport.zenoh_config == f"{tmp_path}/z/sysid-{{sysid}}.json5"
 
@@ -409,7 +411,9 @@ def test_zenoh_config_of_a_scenario_rebuilt_from_a_mapping_is_unchecked(tmp_path
     with pytest.raises(ScenarioError, match="transport.zenoh_config: .*sysid-255.json5 .*not found"):
         scenario_from_dict(data, "x", base_dir=tmp_path)
     zenoh_files(tmp_path / "z")
-    assert scenario_from_dict(data, "x", base_dir=tmp_path).transport.zenoh_config == f"{tmp_path}/z/sysid-{{sysid}}.json5"
+    assert (
+        scenario_from_dict(data, "x", base_dir=tmp_path).transport.zenoh_config == f"{tmp_path}/z/sysid-{{sysid}}.json5"
+    )
 
 
 def test_missing_file(tmp_path: Path) -> None:
@@ -508,7 +512,8 @@ def test_initial_state_is_independent_per_vehicle(tmp_path: Path) -> None:
     # vehicle 3 removed, or given another start: vehicle 2's draw does not move
     only_two = dataclasses.replace(full, vehicles=full.vehicles[:2])
     other_three = dataclasses.replace(
-        full, vehicles=(*full.vehicles[:2], dataclasses.replace(full.vehicles[2], start=StartSpec("random", radius_m=1.0)))
+        full,
+        vehicles=(*full.vehicles[:2], dataclasses.replace(full.vehicles[2], start=StartSpec("random", radius_m=1.0))),
     )
     reordered = dataclasses.replace(full, vehicles=tuple(reversed(full.vehicles)))
     for sc in (only_two, other_three, reordered):
@@ -529,7 +534,10 @@ def test_random_starts_lie_within_radius_of_slot(seed: int) -> None:
 
 def test_random_start_slot_turns_with_the_leader(tmp_path: Path) -> None:
     text = edit("heading_deg = 0.0 }", "heading_deg = 90.0 }").replace("radius_m = 60.0", "radius_m = 0.0")
-    text = text.replace("start = { kind = \"random\", radius_m = 0.0 }", 'start = { kind = "random", radius_m = 0.0, heading_range_deg = [5.0, 5.0] }')
+    text = text.replace(
+        'start = { kind = "random", radius_m = 0.0 }',
+        'start = { kind = "random", radius_m = 0.0, heading_range_deg = [5.0, 5.0] }',
+    )
     sc = load_scenario(write(tmp_path, text))
     v, psi, x, y = initial_state(sc, 2)  # slot (-50 forward, -50 right) of a leader heading east
     assert (x, y) == pytest.approx((50.0, -50.0))
@@ -554,5 +562,9 @@ def test_a_control_table_that_sets_nothing_gives_the_solvers_default_problem() -
     sc = dataclasses.replace(load_scenario("paper"), control=ControlConfig())
     assert nmptc_problem(sc) == NMPTCProblem(ts=sc.ts_s)
     c, prob = ControlConfig(), NMPTCProblem()
-    assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max_mps2, prob.v_bounds_mps, prob.costate_epsilon)
+    assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (
+        prob.u_max_mps2,
+        prob.v_bounds_mps,
+        prob.costate_epsilon,
+    )
     assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max, prob.v_bounds, prob.epsilon)

@@ -88,8 +88,9 @@ class Attacker:
         info = flight.registry()
         assert info["transport"] == "zenoh" and info["connect"], info
         self.prefix = f"sitlf/{flight.run_id}"
-        self.session = zenoh.open(build_config(listen=("tcp/127.0.0.1:0",), connect=tuple(info["connect"]),
-                                               connect_timeout_s=10.0))
+        self.session = zenoh.open(
+            build_config(listen=("tcp/127.0.0.1:0",), connect=tuple(info["connect"]), connect_timeout_s=10.0)
+        )
         self._lock = threading.Lock()
         self.captured: list[tuple[float, str, bytes]] = []  # (monotonic, "plane/sysid", payload)
         self.seen: set[str] = set()
@@ -138,7 +139,8 @@ class Attacker:
         if pub is None:
             z = self._zenoh
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE)
+                key, congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE
+            )
         pub.put(data)
 
     def close(self) -> None:
@@ -176,8 +178,13 @@ def _frames_vehicles_read(bundle: bytes) -> int:
 
 
 def _monitor_snapshot(run_id: str) -> dict[str, Any]:
-    r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
-                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     return dict(json.loads(r.stdout))
 
@@ -204,8 +211,9 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(run_flig
         forger = Encoder(1, 1, key=wrong_key)  # the leader's sysid and component
 
         def forged(t_ms: int) -> bytes:
-            return forger.report(PeerReport.make(1, t_ms, x=[25.0, 0.0, 100_000.0, 100_000.0],
-                                                 u_plan=np.zeros((50, 2))))
+            return forger.report(
+                PeerReport.make(1, t_ms, x=[25.0, 0.0, 100_000.0, 100_000.0], u_plan=np.zeros((50, 2)))
+            )
 
         per_message = _frames_in(forged(0))
         assert per_message == 4  # LOCAL_POSITION_NED, ATTITUDE, the plan in two parts
@@ -308,7 +316,7 @@ def _with_crc(frame: bytes) -> bytes:
     if cls is None:
         return frame
     crc = crc16_mcrf4xx(bytes((cls.crc_extra,)), crc16_mcrf4xx(frame[1:end]))
-    return frame[:end] + crc.to_bytes(2, "little") + frame[end + 2:]
+    return frame[:end] + crc.to_bytes(2, "little") + frame[end + 2 :]
 
 
 class Stamps:
@@ -344,16 +352,31 @@ def _mavlink_corpus(rng: random.Random, key: bytes) -> tuple[list[bytes], list[b
     for s in (*SYSIDS, ROGUE):
         for enc in (Encoder(s, 1, secrets.token_bytes(32), link_id=s), Encoder(s, 1, None)):  # a wrong key; unsigned
             for x in ([25.0, 0.1, 50.0, -50.0], [25.0, 0.0, 1e5, 1e5], [nan, inf, -inf, nan], [1e30, 9.0, 1e12, 0]):
-                bases.append(enc.report(PeerReport.make(s, rng.randrange(0, 30_000, 100), x=x,
-                                                        u_plan=np.full((50, 2), rng.choice([0.0, nan, 1e9])))))
+                bases.append(
+                    enc.report(
+                        PeerReport.make(
+                            s, rng.randrange(0, 30_000, 100), x=x, u_plan=np.full((50, 2), rng.choice([0.0, nan, 1e9]))
+                        )
+                    )
+                )
             bases += [enc.heartbeat(m) for m in (0, 1, 2, 3, 2**32 - 1)]
             bases += [enc.statustext(t) for t in (f"{s}: leader 1 -> radar", f"{s}: leader 1 -> lost", "x" * 60)]
             bases.append(enc.truth(1000, [1.0, 2.0, 3.0]))
     # The fleet key, values every receiver refuses before looking at any state: NaN/inf/absurd plan
     # headers, NaN inputs, impossible part counts, times that are not whole ms; NaN truth frames.
     check = {s: Decoder(key, own_sysid=None) for s in (*SYSIDS, ROGUE)}
-    bad_headers = [[nan, 0, 0, 0, 50], [25, inf, 0, 0, 50], [25, 0, 1e8, 0, 50], [0, 0, 0, 0, 50], [-5, 0, 0, 0, 50],
-                   [25, 0, 0, 0, 0], [25, 0, 0, 0, 501], [25, 0, 0, 0, 2.5], [25, 0, 0, -inf, 50], [600, 0, 0, 0, 50]]
+    bad_headers = [
+        [nan, 0, 0, 0, 50],
+        [25, inf, 0, 0, 50],
+        [25, 0, 1e8, 0, 50],
+        [0, 0, 0, 0, 50],
+        [-5, 0, 0, 0, 50],
+        [25, 0, 0, 0, 0],
+        [25, 0, 0, 0, 501],
+        [25, 0, 0, 0, 2.5],
+        [25, 0, 0, -inf, 50],
+        [600, 0, 0, 0, 50],
+    ]
     for s in (*SYSIDS, ROGUE):
         enc = Encoder(s, 1, key, link_id=200)  # no vehicle's stream (theirs are link_id = sysid)
         sim = Encoder(s, 200, key, link_id=200)
@@ -361,10 +384,14 @@ def _mavlink_corpus(rng: random.Random, key: bytes) -> tuple[list[bytes], list[b
         for h in bad_headers:
             data = [float(v) for v in h] + [0.0] * 53
             frames.append(enc.encode(mavlink2.MAVLink_debug_float_array_message(1_000_000, b"plan", 0 | 2 << 8, data)))
-        for data, array_id, t_us in (([nan] * 58, 1 | 2 << 8, 2_000_000), ([inf] + [0.0] * 57, 1 | 2 << 8, 2_000_000),
-                                     ([1e9] * 58, 1 | 2 << 8, 2_000_000), ([25.0] + [0.0] * 57, 0, 3_000_000),
-                                     ([25.0] + [0.0] * 57, 5 | 2 << 8, 3_000_000),
-                                     ([25.0, 0, 0, 0, 50] + [0.0] * 53, 0 | 2 << 8, 3_000_500)):
+        for data, array_id, t_us in (
+            ([nan] * 58, 1 | 2 << 8, 2_000_000),
+            ([inf] + [0.0] * 57, 1 | 2 << 8, 2_000_000),
+            ([1e9] * 58, 1 | 2 << 8, 2_000_000),
+            ([25.0] + [0.0] * 57, 0, 3_000_000),
+            ([25.0] + [0.0] * 57, 5 | 2 << 8, 3_000_000),
+            ([25.0, 0, 0, 0, 50] + [0.0] * 53, 0 | 2 << 8, 3_000_500),
+        ):
             frames.append(enc.encode(mavlink2.MAVLink_debug_float_array_message(t_us, b"plan", array_id, data)))
         for values in ([nan, 1.0], [inf] * 4, [-inf]):
             frames.append(sim.truth(1000, values))
@@ -428,8 +455,17 @@ def _mutate(rng: random.Random, bases: Sequence[bytes]) -> bytes:
         for _ in range(rng.randrange(1, 4)):
             parts += [rng.choice(bases), rng.randbytes(rng.randrange(0, 8))]
         return b"".join(parts) or b"\xfd"
-    return bytes(rng.choice([b"\xfd", b"\xfd" * rng.randrange(2, 400), b"\0" * rng.randrange(1, 400),
-                             b"\xfd\x09\x01" * 50, b"\xff" * rng.randrange(1, 64)]))
+    return bytes(
+        rng.choice(
+            [
+                b"\xfd",
+                b"\xfd" * rng.randrange(2, 400),
+                b"\0" * rng.randrange(1, 400),
+                b"\xfd\x09\x01" * 50,
+                b"\xff" * rng.randrange(1, 64),
+            ]
+        )
+    )
 
 
 _MSG_IDS = _mavlink_ids()
@@ -451,8 +487,20 @@ def _bad_json(rng: random.Random, template: Any, mutations: Sequence[tuple[str, 
     if r < 0.86:
         return json.dumps(rng.choice([[1, 2], "tick", 42, None, 1e308, [], [template], True])).encode()
     if r < 0.9:
-        return rng.choice([b"[" * 50_000, b'{"a":' * 20_000, b"NaN", b"Infinity", b"-Infinity", b"1" + b"0" * 5000,
-                           b"\xef\xbb\xbf{}", b'"' + b"x" * 60_000 + b'"', b"{", b"\xff\xfe\x00{"])
+        return rng.choice(
+            [
+                b"[" * 50_000,
+                b'{"a":' * 20_000,
+                b"NaN",
+                b"Infinity",
+                b"-Infinity",
+                b"1" + b"0" * 5000,
+                b"\xef\xbb\xbf{}",
+                b'"' + b"x" * 60_000 + b'"',
+                b"{",
+                b"\xff\xfe\x00{",
+            ]
+        )
     text = json.dumps(template)
     return text[: rng.randrange(1, len(text))].encode()  # cut short
 
@@ -467,57 +515,174 @@ NAN, INF = math.nan, math.inf
 
 def _tick_mutations(n_steps: int) -> list[tuple[str, Any]]:
     return [
-        ("k", -1), ("k", "5"), ("k", 5.5), ("k", True), ("k", None), ("k", NAN), ("k", INF), ("k", BIG),
-        ("k", n_steps), ("k", n_steps + 1000), ("k", 2**64), ("k", [5]), ("k", _MISSING),
-        ("live", {}), ("live", "x"), ("live", None), ("live", [1, 2, "3"]), ("live", [1.0, 2, 3]),
-        ("live", [True, 2, 3]), ("live", [[1], 2, 3]), ("live", [NAN]), ("live", _MISSING),
-        ("faults", {}), ("faults", "x"), ("faults", [1]), ("faults", [None]), ("faults", [[{"action": "kill"}]]),
-        ("truth", None), ("truth", {}), ("truth", "x"), ("truth", [[1, NAN, 0, 0, 0, True]]),
-        ("truth", [[1, 25, 0, 0, BIG, True]]), ("truth", [[9, 25, 0, 0, 0, True]]), ("truth", [[1, 25, 0, 0, 0, 1]]),
-        ("truth", [[1, 25, 0, 0]]), ("truth", [[1, 25, 0, 0, 0, True]] * 2), ("truth", [["1", 25, 0, 0, 0, True]]),
+        ("k", -1),
+        ("k", "5"),
+        ("k", 5.5),
+        ("k", True),
+        ("k", None),
+        ("k", NAN),
+        ("k", INF),
+        ("k", BIG),
+        ("k", n_steps),
+        ("k", n_steps + 1000),
+        ("k", 2**64),
+        ("k", [5]),
+        ("k", _MISSING),
+        ("live", {}),
+        ("live", "x"),
+        ("live", None),
+        ("live", [1, 2, "3"]),
+        ("live", [1.0, 2, 3]),
+        ("live", [True, 2, 3]),
+        ("live", [[1], 2, 3]),
+        ("live", [NAN]),
+        ("live", _MISSING),
+        ("faults", {}),
+        ("faults", "x"),
+        ("faults", [1]),
+        ("faults", [None]),
+        ("faults", [[{"action": "kill"}]]),
+        ("truth", None),
+        ("truth", {}),
+        ("truth", "x"),
+        ("truth", [[1, NAN, 0, 0, 0, True]]),
+        ("truth", [[1, 25, 0, 0, BIG, True]]),
+        ("truth", [[9, 25, 0, 0, 0, True]]),
+        ("truth", [[1, 25, 0, 0, 0, 1]]),
+        ("truth", [[1, 25, 0, 0]]),
+        ("truth", [[1, 25, 0, 0, 0, True]] * 2),
+        ("truth", [["1", 25, 0, 0, 0, True]]),
         ("truth", _MISSING),
     ]
 
 
 def _done_mutations(n_steps: int) -> list[tuple[str, Any]]:
     return [
-        ("sysid", INF), ("sysid", NAN), ("sysid", "two"), ("sysid", None), ("sysid", [2]), ("sysid", 99),
-        ("sysid", -INF), ("sysid", _MISSING), ("k", INF), ("k", NAN), ("k", -1), ("k", n_steps), ("k", BIG),
-        ("k", None), ("k", _MISSING),
-        ("x", [NAN, 0, 0, 0]), ("x", [0, 0, INF]), ("x", [0, 0, 0, BIG]), ("x", "abcd"), ("x", None), ("x", _MISSING),
-        ("x_next", [1, 2, 3, -INF]), ("x_next", [1, 2, 3, 4, 5]), ("x_est", [NAN] * 4), ("x_est", {"a": 1}),
-        ("u", [INF, 0]), ("u", [0]), ("u", [BIG, 0]), ("u_solver", [NAN, NAN]), ("u_solver", [True, 0]),
-        ("iterations", BIG), ("iterations", 2.5), ("iterations", "7"), ("iterations", NAN), ("iterations", None),
-        ("delivered", BIG), ("delivered", INF), ("delivered", "2"), ("solve_time_s", NAN), ("solve_time_s", INF),
-        ("solve_time_s", BIG), ("solve_time_s", "fast"), ("published", 1), ("published", "yes"), ("published", None),
-        ("mode", "teleport"), ("mode", ["comm"]), ("mode", 1), ("mode", {}), ("mode_changes", "comm"),  # (None: a leader)
-        ("mode_changes", [{"time_ms": BIG, "peer": 1, "mode": "comm"}]), ("mode_changes", [{"time_ms": 1.5, "peer": 1,
-                                                                                          "mode": "comm"}]),
-        ("mode_changes", [{"time_ms": 100, "peer": "1", "mode": "comm"}]), ("mode_changes", [None]),
-        ("mode_changes", [{"time_ms": 100, "peer": 1, "mode": "warp"}]), ("mode_changes", None),
-        ("rejected", "many"), ("rejected", BIG), ("rejected", NAN), ("rejected", [1]),
-        ("v2v", []), ("v2v", "x"), ("v2v", {"sent": "x"}), ("v2v", {"delivered": BIG}), ("v2v", {"dropped": NAN}),
-        ("lockstep_timeouts", "x"), ("lockstep_timeouts", BIG), ("bad_ticks", "x"), ("bad_ticks", INF),
+        ("sysid", INF),
+        ("sysid", NAN),
+        ("sysid", "two"),
+        ("sysid", None),
+        ("sysid", [2]),
+        ("sysid", 99),
+        ("sysid", -INF),
+        ("sysid", _MISSING),
+        ("k", INF),
+        ("k", NAN),
+        ("k", -1),
+        ("k", n_steps),
+        ("k", BIG),
+        ("k", None),
+        ("k", _MISSING),
+        ("x", [NAN, 0, 0, 0]),
+        ("x", [0, 0, INF]),
+        ("x", [0, 0, 0, BIG]),
+        ("x", "abcd"),
+        ("x", None),
+        ("x", _MISSING),
+        ("x_next", [1, 2, 3, -INF]),
+        ("x_next", [1, 2, 3, 4, 5]),
+        ("x_est", [NAN] * 4),
+        ("x_est", {"a": 1}),
+        ("u", [INF, 0]),
+        ("u", [0]),
+        ("u", [BIG, 0]),
+        ("u_solver", [NAN, NAN]),
+        ("u_solver", [True, 0]),
+        ("iterations", BIG),
+        ("iterations", 2.5),
+        ("iterations", "7"),
+        ("iterations", NAN),
+        ("iterations", None),
+        ("delivered", BIG),
+        ("delivered", INF),
+        ("delivered", "2"),
+        ("solve_time_s", NAN),
+        ("solve_time_s", INF),
+        ("solve_time_s", BIG),
+        ("solve_time_s", "fast"),
+        ("published", 1),
+        ("published", "yes"),
+        ("published", None),
+        ("mode", "teleport"),
+        ("mode", ["comm"]),
+        ("mode", 1),
+        ("mode", {}),
+        ("mode_changes", "comm"),  # (None: a leader)
+        ("mode_changes", [{"time_ms": BIG, "peer": 1, "mode": "comm"}]),
+        ("mode_changes", [{"time_ms": 1.5, "peer": 1, "mode": "comm"}]),
+        ("mode_changes", [{"time_ms": 100, "peer": "1", "mode": "comm"}]),
+        ("mode_changes", [None]),
+        ("mode_changes", [{"time_ms": 100, "peer": 1, "mode": "warp"}]),
+        ("mode_changes", None),
+        ("rejected", "many"),
+        ("rejected", BIG),
+        ("rejected", NAN),
+        ("rejected", [1]),
+        ("v2v", []),
+        ("v2v", "x"),
+        ("v2v", {"sent": "x"}),
+        ("v2v", {"delivered": BIG}),
+        ("v2v", {"dropped": NAN}),
+        ("lockstep_timeouts", "x"),
+        ("lockstep_timeouts", BIG),
+        ("bad_ticks", "x"),
+        ("bad_ticks", INF),
     ]
 
 
 READY_MUTATIONS: list[tuple[str, Any]] = [
-    ("sysid", "abc"), ("sysid", None), ("sysid", [2]), ("sysid", {}), ("sysid", NAN), ("sysid", INF),
-    ("sysid", -INF), ("sysid", "1e999"), ("sysid", _MISSING),
+    ("sysid", "abc"),
+    ("sysid", None),
+    ("sysid", [2]),
+    ("sysid", {}),
+    ("sysid", NAN),
+    ("sysid", INF),
+    ("sysid", -INF),
+    ("sysid", "1e999"),
+    ("sysid", _MISSING),
 ]
 
 CTL_RESTORE = {"id": "fz", "action": "restore", "from": 2, "to": 3}  # a no-op, were it taken
 CTL_DEGRADE = {"id": "fz", "action": "degrade", "from": 2, "to": 3, "loss": 0.0, "latency_s": 0.0}
 CTL_MUTATIONS_RESTORE: list[tuple[str, Any]] = [
-    ("action", "explode"), ("action", ""), ("action", 5), ("action", None), ("action", ["kill"]), ("action", "STOP"),
-    ("action", _MISSING), ("from", "2"), ("from", 2.5), ("from", True), ("from", [2]), ("to", {}), ("to", NAN),
-    ("sysids", "all"), ("sysids", [1.5]), ("sysids", ["1"]), ("sysids", 5), ("sysids", {"1": 1}),
-    ("id", [1]), ("id", {"x": 1}), ("id", [[]]),
+    ("action", "explode"),
+    ("action", ""),
+    ("action", 5),
+    ("action", None),
+    ("action", ["kill"]),
+    ("action", "STOP"),
+    ("action", _MISSING),
+    ("from", "2"),
+    ("from", 2.5),
+    ("from", True),
+    ("from", [2]),
+    ("to", {}),
+    ("to", NAN),
+    ("sysids", "all"),
+    ("sysids", [1.5]),
+    ("sysids", ["1"]),
+    ("sysids", 5),
+    ("sysids", {"1": 1}),
+    ("id", [1]),
+    ("id", {"x": 1}),
+    ("id", [[]]),
 ]
 CTL_MUTATIONS_DEGRADE: list[tuple[str, Any]] = [
-    ("loss", -1), ("loss", NAN), ("loss", INF), ("loss", -INF), ("loss", "0.1"), ("loss", BIG), ("loss", 2.0),
-    ("latency_s", -0.1), ("latency_s", NAN), ("latency_s", INF), ("latency_s", BIG), ("latency_s", 1e306),
-    ("latency_s", 1e300), ("latency_s", "1"), ("latency_s", [0.1]),
+    ("loss", -1),
+    ("loss", NAN),
+    ("loss", INF),
+    ("loss", -INF),
+    ("loss", "0.1"),
+    ("loss", BIG),
+    ("loss", 2.0),
+    ("latency_s", -0.1),
+    ("latency_s", NAN),
+    ("latency_s", INF),
+    ("latency_s", BIG),
+    ("latency_s", 1e306),
+    ("latency_s", 1e300),
+    ("latency_s", "1"),
+    ("latency_s", [0.1]),
 ]
 
 
@@ -562,8 +727,13 @@ GCS_HANG_S = 60.0
 """A probe the GCS bridge has not answered in this long: the bridge stopped (a hang), not a slow machine."""
 
 
-def _send_gcs(sock: socket.socket, bridge: tuple[str, int], datagrams: Sequence[bytes], probe: Callable[[], bytes],
-              is_answer: Callable[[bytes], bool]) -> tuple[list[bytes], int]:
+def _send_gcs(
+    sock: socket.socket,
+    bridge: tuple[str, int],
+    datagrams: Sequence[bytes],
+    probe: Callable[[], bytes],
+    is_answer: Callable[[bytes], bool],
+) -> tuple[list[bytes], int]:
     """Send in bursts, each followed by a probe the bridge answers once it has read the burst
     (one socket, one thread: in order), so the kernel never drops any. Returns (every datagram sent, timeouts);
     stops at the first probe not answered within ``GCS_HANG_S``."""
@@ -622,8 +792,17 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
     fuzz_sock.bind(("127.0.0.1", 0))
     att: Attacker | None = None
     try:
-        f = run_flight("paper", "--clock", "realtime", "--duration", repr(duration), "--no-twin",
-                    "--gcs", f"udp:127.0.0.1:{gcs_port}", env={KEY_ENV: key.hex()})
+        f = run_flight(
+            "paper",
+            "--clock",
+            "realtime",
+            "--duration",
+            repr(duration),
+            "--no-twin",
+            "--gcs",
+            f"udp:127.0.0.1:{gcs_port}",
+            env={KEY_ENV: key.hex()},
+        )
         f.wait_started()
         pids = f.children()
         assert set(pids) == {"ground", "vehicle-1", "vehicle-2", "vehicle-3"}, pids
@@ -651,21 +830,29 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         gcs = Encoder(254, 191)
 
         def probe() -> bytes:
-            return gcs.encode(mavlink2.MAVLink_command_long_message(
-                3, 1, mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0))
+            return gcs.encode(
+                mavlink2.MAVLink_command_long_message(
+                    3, 1, mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0
+                )
+            )
 
         def is_answer(data: bytes) -> bool:
-            return any(isinstance(i, OtherDecoded) and i.sysid == 3 and i.msg.get_type() == "COMMAND_ACK"
-                       and (i.msg.target_system, i.msg.target_component) == (254, 191)
-                       for i in Decoder().feed(data))
+            return any(
+                isinstance(i, OtherDecoded)
+                and i.sysid == 3
+                and i.msg.get_type() == "COMMAND_ACK"
+                and (i.msg.target_system, i.msg.target_component) == (254, 191)
+                for i in Decoder().feed(data)
+            )
 
         f.wait_sim_time(8.0)
         captured = att.stop_capture()
         t_fuzz = time.monotonic()
         templates = {k: [json.loads(d) for t, kk, d in captured if kk.startswith(k)] for k in ("sim/tick", "sim/done")}
         old = [(kk, d) for t, kk, d in captured if t < t_fuzz - 1.0 and kk.split("/")[0] in ("v2v", "tlm")]
-        assert templates["sim/tick"] and templates["sim/done"] and len(old) > 200, {k: len(v) for k, v in
-                                                                                     templates.items()}
+        assert templates["sim/tick"] and templates["sim/done"] and len(old) > 200, {
+            k: len(v) for k, v in templates.items()
+        }
         # (plane, key sysid, payload, kind): one list, sent in this order
         plan: list[tuple[str, int, bytes, str]] = []
         acc = iter(accepted)
@@ -688,14 +875,22 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
                 k, d = rng.choice(pool)
                 plan.append((plane, int(k.split("/")[1]), d, "replay"))
         for _ in range(N_TICK):
-            plan.append(("sim/tick", 255, _bad_json(rng, rng.choice(templates["sim/tick"]),
-                                                    _tick_mutations(n_steps)), "sim"))
+            plan.append(
+                ("sim/tick", 255, _bad_json(rng, rng.choice(templates["sim/tick"]), _tick_mutations(n_steps)), "sim")
+            )
         for _ in range(N_DONE):
-            plan.append(("sim/done", rng.choice(SYSIDS), _bad_json(rng, rng.choice(templates["sim/done"]),
-                                                                   _done_mutations(n_steps)), "sim"))
+            plan.append(
+                (
+                    "sim/done",
+                    rng.choice(SYSIDS),
+                    _bad_json(rng, rng.choice(templates["sim/done"]), _done_mutations(n_steps)),
+                    "sim",
+                )
+            )
         for _ in range(N_READY):
-            plan.append(("sim/ready", rng.choice(SYSIDS), _bad_json(rng, {"sysid": 2, "pid": 4242},
-                                                                    READY_MUTATIONS), "sim"))
+            plan.append(
+                ("sim/ready", rng.choice(SYSIDS), _bad_json(rng, {"sysid": 2, "pid": 4242}, READY_MUTATIONS), "sim")
+            )
         for i in range(N_CTL):
             if i % 2:
                 msg = _bad_json(rng, dict(CTL_RESTORE, id=f"fz{i}"), CTL_MUTATIONS_RESTORE)
@@ -716,8 +911,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         from sitl_formation.messages import PeerReport
 
         for v in SYSIDS:
-            last = Encoder(v, 1, secrets.token_bytes(32), link_id=v).report(PeerReport.make(v, 0, x=[25.0, 0, 0, 0],
-                                                                                          u_plan=np.zeros((50, 2))))
+            last = Encoder(v, 1, secrets.token_bytes(32), link_id=v).report(
+                PeerReport.make(v, 0, x=[25.0, 0, 0, 0], u_plan=np.zeros((50, 2)))
+            )
             plan += [("v2v", v, last, "hostile"), ("tlm", v, last, "hostile")]
         f.wait_sim_time(14.0)
 
@@ -762,7 +958,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
             except TimeoutError:
                 pass
         # the counts, exactly: local decoders with each receiver's settings, fed what each one was sent
-        local = {v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall, only=PEER_IDS) for v in SYSIDS}  # as they read
+        local = {
+            v: Decoder(key, own_sysid=v, wall_clock=lambda: fuzz_wall, only=PEER_IDS) for v in SYSIDS
+        }  # as they read
         logged: list[bytes] = []
         ground = Decoder(key, own_sysid=255, wall_clock=lambda: fuzz_wall, on_frame=logged.append)
         replayed = dict.fromkeys((*SYSIDS, 255), 0)
@@ -785,16 +983,19 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
                     items = ground.feed(data)
                     unknown += sum(isinstance(i, (ReportDecoded, HeartbeatDecoded, StatusDecoded)) for i in items)
         expected = {str(v): sum(local[v].rejected.values()) + replayed[v] for v in SYSIDS}
-        expected_ground = {v: sum(n for (_, c), n in ground.rejected.items() if c == v) + replayed_tlm[v]
-                           for v in SYSIDS}
+        expected_ground = {
+            v: sum(n for (_, c), n in ground.rejected.items() if c == v) + replayed_tlm[v] for v in SYSIDS
+        }
         # Until every receiver has read and counted all it was sent, as the flight itself reports (the ground's
         # snapshot: its decoder's refusals by claimed sender, each vehicle's from its latest tick-done): however
         # long the machine takes to work through the backlog. A count that never comes right is a hang here.
         deadline = time.monotonic() + 120.0
         while time.monotonic() < deadline:
             rows = {v["sysid"]: v for v in _monitor_snapshot(f.run_id)["vehicles"]}
-            if all(rows[v]["refused_v2v"] == expected[str(v)] and sum(rows[v]["rejected"].values())
-                   == expected_ground[v] for v in SYSIDS):
+            if all(
+                rows[v]["refused_v2v"] == expected[str(v)] and sum(rows[v]["rejected"].values()) == expected_ground[v]
+                for v in SYSIDS
+            ):
                 break
             time.sleep(1.0)
         t_stop = f.wait_sim_time((f.sim_time() or 0.0) + 1.0)  # and the sim plane's last refusals with them
@@ -812,8 +1013,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
             station.close()
     assert "ended with exit code" not in f.console(), f.console()
     _no_tracebacks(f)
-    assert not s["completed"] and s["ticks"]["issued"] >= round(t_stop / sc.ts_s) and s["lost_vehicles"] == [], \
-        s["ticks"]
+    assert not s["completed"] and s["ticks"]["issued"] >= round(t_stop / sc.ts_s) and s["lost_vehicles"] == [], s[
+        "ticks"
+    ]
     for v in _wingmen(s):
         assert v["formation_error_max_m"] < 30.0, v
 
@@ -821,8 +1023,10 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
     assert sup["refused_by_vehicle"] == expected
     assert min(expected.values()) > N_V2V // 2
     by_sender = sup["rejected_by_sender"]
-    assert sum(n for reasons in by_sender.values() for n in reasons.values()) \
+    assert (
+        sum(n for reasons in by_sender.values() for n in reasons.values())
         == sum(ground.rejected.values()) + replayed[255]
+    )
     for v in SYSIDS:  # the replays were seen as such, the forgeries as forgeries
         assert by_sender[str(v)]["replay"] >= 1 and by_sender[str(v)]["bad_signature"] >= 1, by_sender[str(v)]
         assert by_sender[str(v)]["bad_value"] >= 1, by_sender[str(v)]
@@ -856,9 +1060,11 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
             if isinstance(item, OtherDecoded) and item.sysid in SYSIDS and item.msg.get_type() == "LOCAL_POSITION_NED":
                 assert math.hypot(item.msg.x, item.msg.y) < 5_000.0
     assert not dec.rejected, dec.rejected
-    print(f"\nfuzz: {len(plan)} zenoh messages in {zenoh_s:.1f} s, {len(gcs_sent)} GCS datagrams; "
-          f"{fuzz_s:.1f} s in all; vehicles refused {expected}, the ground {sum(ground.rejected.values())} + "
-          f"{replayed[255]} replays, sim {sim}")
+    print(
+        f"\nfuzz: {len(plan)} zenoh messages in {zenoh_s:.1f} s, {len(gcs_sent)} GCS datagrams; "
+        f"{fuzz_s:.1f} s in all; vehicles refused {expected}, the ground {sum(ground.rejected.values())} + "
+        f"{replayed[255]} replays, sim {sim}"
+    )
 
 
 # ------------------------------------------------------------------------------------ 3, 4. a clean run
@@ -868,8 +1074,11 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
 def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """A clean real-time flight with the fleet key in the launcher's environment, seen while it runs."""
     key = secrets.token_bytes(32)
-    f = Flight(tmp_path_factory.mktemp("clean") / "run", ["paper", "--clock", "realtime", "--duration", "6",
-                                                          "--no-twin"], {KEY_ENV: key.hex()})
+    f = Flight(
+        tmp_path_factory.mktemp("clean") / "run",
+        ["paper", "--clock", "realtime", "--duration", "6", "--no-twin"],
+        {KEY_ENV: key.hex()},
+    )
     try:
         f.wait_started()
         pids = {"launcher": f.proc.pid, **f.children()}
@@ -879,8 +1088,14 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
         key_in_env = {n: entry in Path(f"/proc/{p}/environ").read_bytes().split(b"\0") for n, p in pids.items()}
         registry = json.dumps(f.registry()).encode()
         summary = f.finish()
-        yield {"flight": f, "key": key, "cmdlines": cmdlines, "key_in_env": key_in_env, "registry": registry,
-               "summary": summary}
+        yield {
+            "flight": f,
+            "key": key,
+            "cmdlines": cmdlines,
+            "key_in_env": key_in_env,
+            "registry": registry,
+            "summary": summary,
+        }
     finally:
         f.kill()
 
@@ -903,8 +1118,12 @@ def test_the_key_is_in_no_file_and_no_command_line(clean_run):
         dec.feed(fr)
     assert len(frames) > 500 and not dec.rejected, dec.rejected
     assert (f.out / "events.jsonl").exists() and (f.out / "summary.json").exists()
-    assert sorted(p.name for p in (f.out / "logs").glob("*.log")) == ["ground.log", "vehicle-1.log", "vehicle-2.log",
-                                                                     "vehicle-3.log"]
+    assert sorted(p.name for p in (f.out / "logs").glob("*.log")) == [
+        "ground.log",
+        "vehicle-1.log",
+        "vehicle-2.log",
+        "vehicle-3.log",
+    ]
     # and no file of the run folder holds it: tlog, logs, events.jsonl, summary.json, figures, console
     files = [p for p in f.out.rglob("*") if p.is_file()] + [f.console_path]
     for p in files:
@@ -941,10 +1160,25 @@ def _ground(sc: Any, tmp_path: Path) -> Any:
 
 
 def _done(sysid: int, k: int, **changes: Any) -> bytes:
-    msg = {"sysid": sysid, "k": k, "x": [25.0, 0.0, 1.0, 2.0], "x_next": [25.0, 0.0, 3.0, 2.0],
-           "x_est": [25.0, 0.0, 1.0, 2.0], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 1e-4,
-           "iterations": 3, "mode": "comm", "mode_changes": [], "published": True, "delivered": 2, "rejected": 0,
-           "v2v": {"sent": 2, "delivered": 2, "dropped": 0}, "lockstep_timeouts": 0, "bad_ticks": 0}
+    msg = {
+        "sysid": sysid,
+        "k": k,
+        "x": [25.0, 0.0, 1.0, 2.0],
+        "x_next": [25.0, 0.0, 3.0, 2.0],
+        "x_est": [25.0, 0.0, 1.0, 2.0],
+        "u": [0.0, 0.0],
+        "u_solver": [0.0, 0.0],
+        "solve_time_s": 1e-4,
+        "iterations": 3,
+        "mode": "comm",
+        "mode_changes": [],
+        "published": True,
+        "delivered": 2,
+        "rejected": 0,
+        "v2v": {"sent": 2, "delivered": 2, "dropped": 0},
+        "lockstep_timeouts": 0,
+        "bad_ticks": 0,
+    }
     msg.update(changes)
     return json.dumps(msg).encode()
 
@@ -975,12 +1209,17 @@ def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_cou
     for m in bad_ready:
         g.on_ready(m)  # int(inf) raised OverflowError past the handler's except: uncounted
     bad_done = [
-        b'{"sysid": 1e999, "k": 1}', b'{"sysid": 2, "k": 1e999}',
+        b'{"sysid": 1e999, "k": 1}',
+        b'{"sysid": 2, "k": 1e999}',
         _done(2, 5, iterations=BIG),  # stored, then float() of it broke the tlog write and the record at the end
-        _done(2, 5, delivered=BIG), _done(2, 5, x=[BIG, 0, 0, 0]),  # math.isfinite(huge int) raised
+        _done(2, 5, delivered=BIG),
+        _done(2, 5, x=[BIG, 0, 0, 0]),  # math.isfinite(huge int) raised
         _done(2, 5, mode_changes=[{"time_ms": BIG, "peer": 1, "mode": "comm"}]),
-        _done(2, 5, rejected="many"), _done(2, 5, v2v=[]), _done(2, 5, v2v={"sent": "x"}),  # broke the supervisor
-        _done(2, 5, lockstep_timeouts="x"), _done(2, 5, bad_ticks=None),  # and the record at the end
+        _done(2, 5, rejected="many"),
+        _done(2, 5, v2v=[]),
+        _done(2, 5, v2v={"sent": "x"}),  # broke the supervisor
+        _done(2, 5, lockstep_timeouts="x"),
+        _done(2, 5, bad_ticks=None),  # and the record at the end
     ]
     for m in bad_done:
         g.on_done(m)
@@ -1029,5 +1268,3 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
         g.on_done(_done(s, 0, bad_ticks=s * 10))
     g.record()
     assert g.bad_ticks == {"1": 10, "2": 20, "3": 30}
-
-

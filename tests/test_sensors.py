@@ -52,9 +52,7 @@ def test_own_measurement_heading_wraps_and_keeps_its_noise() -> None:
 
 def test_own_measurement_cov_and_matrix() -> None:
     noise = OwnSensorNoise(gps_std_m=4.0, speed_std_mps=0.3, heading_std_rad=0.01)
-    np.testing.assert_array_equal(
-        own_measurement_cov(noise), np.diag([0.09, 0.0001, 16.0, 16.0])
-    )
+    np.testing.assert_array_equal(own_measurement_cov(noise), np.diag([0.09, 0.0001, 16.0, 16.0]))
     np.testing.assert_array_equal(own_measurement_matrix(), np.eye(4))
     assert OwnSensorNoise().std()[[IV, IPSI, IX, IY]].tolist() == [0.5, 0.02, 5.0, 5.0]
 
@@ -87,9 +85,7 @@ def test_radar_range_limit_is_inclusive_and_relative_to_the_observer() -> None:
     rng = np.random.default_rng(4)
     cfg = RadarConfig(std_m=1.0, range_m=1500.0)
     own = np.array([100.0, -200.0])
-    offsets = np.array(
-        [[1500.0, 0.0], [0.0, -1500.0], [1500.01, 0.0], [900.0, 1200.0], [1000.0, 1200.0], [0.0, 0.0]]
-    )
+    offsets = np.array([[1500.0, 0.0], [0.0, -1500.0], [1500.01, 0.0], [900.0, 1200.0], [1000.0, 1200.0], [0.0, 0.0]])
     ids = np.array([5, 6, 7, 8, 9, 10], dtype=np.int64)
     got, z = radar_measurements(own, ids, own + offsets, cfg, rng)
     np.testing.assert_array_equal(got, [5, 6, 8, 10])

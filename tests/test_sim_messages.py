@@ -33,24 +33,60 @@ from sitl_formation.messages.sim import (
 from sitl_formation.messages.types import ModeChange
 
 DONE = TickDone(
-    sysid=2, k=7, x=(25.0, 0.1, 10.0, -5.0), x_next=(25.1, 0.11, 12.5, -5.0), x_est=(24.9, 0.1, 10.2, -5.1),
-    u=(0.1, -0.2), u_solver=(0.15, -0.25), solve_time_s=1.5e-3, iterations=4, mode="radar",
-    mode_changes=(ModeChange(700, 2, 1, "radar"),), published=True, delivered=2, rejected=3,
-    v2v=V2VCounts(14, 12, 2), lockstep_timeouts=1, bad_ticks=5, self_paced=6,
+    sysid=2,
+    k=7,
+    x=(25.0, 0.1, 10.0, -5.0),
+    x_next=(25.1, 0.11, 12.5, -5.0),
+    x_est=(24.9, 0.1, 10.2, -5.1),
+    u=(0.1, -0.2),
+    u_solver=(0.15, -0.25),
+    solve_time_s=1.5e-3,
+    iterations=4,
+    mode="radar",
+    mode_changes=(ModeChange(700, 2, 1, "radar"),),
+    published=True,
+    delivered=2,
+    rejected=3,
+    v2v=V2VCounts(14, 12, 2),
+    lockstep_timeouts=1,
+    bad_ticks=5,
+    self_paced=6,
 )
 DEGRADE = LinkCommand("degrade", "a1b2", 1, 2, 0.5, 0.2)
 HARD = LinkCommand("kill", 7, 2, None, hard=True, sysids=(2,))
-TICK = Tick(12, 1200, (1, 2, 3), (DEGRADE, HARD), (TruthRow(1, (25.0, 0.0, 1.0, 2.0), True),
-                                                   TruthRow(3, (24.0, 0.5, -1.0, 3.0), False)))
+TICK = Tick(
+    12,
+    1200,
+    (1, 2, 3),
+    (DEGRADE, HARD),
+    (TruthRow(1, (25.0, 0.0, 1.0, 2.0), True), TruthRow(3, (24.0, 0.5, -1.0, 3.0), False)),
+)
 REJOIN = RejoinReply(2, 4242, 31, (25.0, 0.2, 100.0, -20.0))
-SNAPSHOT = {"t_s": 1.5, "real_time_factor": 0.998, "duration_s": 60.0, "ended": False,
-            "vehicles": [{"sysid": 1, "role": "leader"}, {"sysid": 2, "role": "wingman"}],
-            "links_summary": {"up": 2, "total": 2}, "run_id": "r1"}
+SNAPSHOT = {
+    "t_s": 1.5,
+    "real_time_factor": 0.998,
+    "duration_s": 60.0,
+    "ended": False,
+    "vehicles": [{"sysid": 1, "role": "leader"}, {"sysid": 2, "role": "wingman"}],
+    "links_summary": {"up": 2, "total": 2},
+    "run_id": "r1",
+}
 
-MESSAGES: list[Any] = [DONE, TickDone(**{**DONE.__dict__, "mode": None, "mode_changes": ()}), TICK,
-                       Tick(0, None, (1,)), Stop(), REJOIN, RejoinReply(1, 1, -1, (0.0, 0.0, 0.0, 0.0)),
-                       Ready(3, 99), RejoinRequest(3, 100), DEGRADE, HARD, LinkCommand("stop"),
-                       Status.of(SNAPSHOT)]
+MESSAGES: list[Any] = [
+    DONE,
+    TickDone(**{**DONE.__dict__, "mode": None, "mode_changes": ()}),
+    TICK,
+    Tick(0, None, (1,)),
+    Stop(),
+    REJOIN,
+    RejoinReply(1, 1, -1, (0.0, 0.0, 0.0, 0.0)),
+    Ready(3, 99),
+    RejoinRequest(3, 100),
+    DEGRADE,
+    HARD,
+    LinkCommand("stop"),
+    Status.of(SNAPSHOT),
+]
 
 
 @pytest.mark.parametrize("msg", MESSAGES, ids=lambda m: type(m).__name__)
@@ -71,16 +107,35 @@ def test_the_planes_tell_their_messages_apart() -> None:
 
 def test_the_wire_keeps_the_keys_the_processes_always_used() -> None:
     assert json.loads(DONE.encode()) == {
-        "sysid": 2, "k": 7, "x": [25.0, 0.1, 10.0, -5.0], "x_next": [25.1, 0.11, 12.5, -5.0],
-        "x_est": [24.9, 0.1, 10.2, -5.1], "u": [0.1, -0.2], "u_solver": [0.15, -0.25], "solve_time_s": 1.5e-3,
-        "iterations": 4, "mode": "radar", "mode_changes": [{"time_ms": 700, "peer": 1, "mode": "radar"}],
-        "published": True, "delivered": 2, "rejected": 3, "v2v": {"sent": 14, "delivered": 12, "dropped": 2},
-        "lockstep_timeouts": 1, "bad_ticks": 5, "self_paced": 6}
+        "sysid": 2,
+        "k": 7,
+        "x": [25.0, 0.1, 10.0, -5.0],
+        "x_next": [25.1, 0.11, 12.5, -5.0],
+        "x_est": [24.9, 0.1, 10.2, -5.1],
+        "u": [0.1, -0.2],
+        "u_solver": [0.15, -0.25],
+        "solve_time_s": 1.5e-3,
+        "iterations": 4,
+        "mode": "radar",
+        "mode_changes": [{"time_ms": 700, "peer": 1, "mode": "radar"}],
+        "published": True,
+        "delivered": 2,
+        "rejected": 3,
+        "v2v": {"sent": 14, "delivered": 12, "dropped": 2},
+        "lockstep_timeouts": 1,
+        "bad_ticks": 5,
+        "self_paced": 6,
+    }
     assert json.loads(TICK.encode()) == {
-        "k": 12, "t_ms": 1200, "live": [1, 2, 3],
-        "faults": [{"id": "a1b2", "action": "degrade", "from": 1, "to": 2, "loss": 0.5, "latency_s": 0.2},
-                   {"id": 7, "action": "kill", "from": 2, "to": None, "hard": True, "sysids": [2]}],
-        "truth": [[1, 25.0, 0.0, 1.0, 2.0, True], [3, 24.0, 0.5, -1.0, 3.0, False]]}
+        "k": 12,
+        "t_ms": 1200,
+        "live": [1, 2, 3],
+        "faults": [
+            {"id": "a1b2", "action": "degrade", "from": 1, "to": 2, "loss": 0.5, "latency_s": 0.2},
+            {"id": 7, "action": "kill", "from": 2, "to": None, "hard": True, "sysids": [2]},
+        ],
+        "truth": [[1, 25.0, 0.0, 1.0, 2.0, True], [3, 24.0, 0.5, -1.0, 3.0, False]],
+    }
     assert Stop().encode() == b'{"k": -1, "stop": true}'
     assert json.loads(REJOIN.encode()) == {"rejoin": 2, "pid": 4242, "k": 31, "x_next": [25.0, 0.2, 100.0, -20.0]}
     assert json.loads(Ready(3, 99).encode()) == {"sysid": 3, "pid": 99}
@@ -135,39 +190,87 @@ def _set(obj: Any, path: str, value: Any) -> None:
         obj[key] = value
 
 
-DONE_BAD = _cases(_done, {
-    "sysid": [*NOT_INTS, 0, 256, -1, ...], "k": [*NOT_INTS, -1, ...],
-    "x": [None, [1.0, 2.0, 3.0], [1.0] * 5, "abcd", ...], "x[2]": NOT_NUMBERS, "x_next[0]": NOT_NUMBERS,
-    "x_est[3]": NOT_NUMBERS, "u": [[0.0], [0.0] * 3, None, ...], "u[1]": NOT_NUMBERS, "u_solver[0]": NOT_NUMBERS,
-    "solve_time_s": [*NOT_NUMBERS, -1e-3, ...], "iterations": [*NOT_INTS, -1, ...],
-    "mode": ["", "flying", 1, True, ...], "mode_changes": [None, {}, "x", ...], "mode_changes[0]": [None, [], 3],
-    "mode_changes[0].time_ms": [*NOT_INTS, -1, ...], "mode_changes[0].peer": [*NOT_INTS, 0, 256, ...],
-    "mode_changes[0].mode": [None, "x", 2, ...], "published": [None, 1, 0, "true", ...],
-    "delivered": [*NOT_INTS, -2, ...], "rejected": [*NOT_INTS, -1], "v2v": [None, [], 3, "x"],
-    "v2v.sent": [*NOT_INTS, -1], "v2v.delivered": NOT_INTS, "v2v.dropped": NOT_INTS,
-    "lockstep_timeouts": NOT_INTS, "bad_ticks": NOT_INTS, "self_paced": [*NOT_INTS, -1],
-})
-TICK_BAD = _cases(_tick, {
-    "k": [*NOT_INTS, -1, ...], "t_ms": [*NOT_INTS, -100], "live": [None, 1, "1,2", {}, ...],
-    "live[1]": [*NOT_INTS, 0, 256, 2.0], "faults": [None, {}, "kill"], "faults[0]": [None, 1, []],
-    "faults[0].action": [None, "", "explode", 1, ...], "faults[0].loss": [*NOT_NUMBERS[1:], -0.1, 1.5],
-    "faults[0].latency_s": [*NOT_NUMBERS[1:], -1.0], "faults[0].from": [*NOT_INTS[1:], -1],
-    "faults[0].to": NOT_INTS[1:], "faults[0].id": [[1], {"a": 1}, True, float("nan")],
-    "faults[1].hard": [1, "yes"], "faults[1].sysids": [2, "2", {}], "faults[1].sysids[0]": [*NOT_INTS, -1],
-    "truth": [None, {}, "x", ...], "truth[0]": [None, [], [1, 2, 3, 4, 5], 1],
-    "truth[0].0": [*NOT_INTS, 0, 256], "truth[0].1": NOT_NUMBERS, "truth[1].4": NOT_NUMBERS,
-    "truth[0].5": [None, 1, 0, "True"],
-})
-REJOIN_BAD = _cases(lambda: dict(json.loads(REJOIN.encode())), {
-    "rejoin": [*NOT_INTS, 0, 256], "pid": [*NOT_INTS, 0, -1, ...], "k": [*NOT_INTS, -2, ...],
-    "x_next": [None, [1.0, 2.0, 3.0], ...], "x_next[1]": NOT_NUMBERS,
-})
+DONE_BAD = _cases(
+    _done,
+    {
+        "sysid": [*NOT_INTS, 0, 256, -1, ...],
+        "k": [*NOT_INTS, -1, ...],
+        "x": [None, [1.0, 2.0, 3.0], [1.0] * 5, "abcd", ...],
+        "x[2]": NOT_NUMBERS,
+        "x_next[0]": NOT_NUMBERS,
+        "x_est[3]": NOT_NUMBERS,
+        "u": [[0.0], [0.0] * 3, None, ...],
+        "u[1]": NOT_NUMBERS,
+        "u_solver[0]": NOT_NUMBERS,
+        "solve_time_s": [*NOT_NUMBERS, -1e-3, ...],
+        "iterations": [*NOT_INTS, -1, ...],
+        "mode": ["", "flying", 1, True, ...],
+        "mode_changes": [None, {}, "x", ...],
+        "mode_changes[0]": [None, [], 3],
+        "mode_changes[0].time_ms": [*NOT_INTS, -1, ...],
+        "mode_changes[0].peer": [*NOT_INTS, 0, 256, ...],
+        "mode_changes[0].mode": [None, "x", 2, ...],
+        "published": [None, 1, 0, "true", ...],
+        "delivered": [*NOT_INTS, -2, ...],
+        "rejected": [*NOT_INTS, -1],
+        "v2v": [None, [], 3, "x"],
+        "v2v.sent": [*NOT_INTS, -1],
+        "v2v.delivered": NOT_INTS,
+        "v2v.dropped": NOT_INTS,
+        "lockstep_timeouts": NOT_INTS,
+        "bad_ticks": NOT_INTS,
+        "self_paced": [*NOT_INTS, -1],
+    },
+)
+TICK_BAD = _cases(
+    _tick,
+    {
+        "k": [*NOT_INTS, -1, ...],
+        "t_ms": [*NOT_INTS, -100],
+        "live": [None, 1, "1,2", {}, ...],
+        "live[1]": [*NOT_INTS, 0, 256, 2.0],
+        "faults": [None, {}, "kill"],
+        "faults[0]": [None, 1, []],
+        "faults[0].action": [None, "", "explode", 1, ...],
+        "faults[0].loss": [*NOT_NUMBERS[1:], -0.1, 1.5],
+        "faults[0].latency_s": [*NOT_NUMBERS[1:], -1.0],
+        "faults[0].from": [*NOT_INTS[1:], -1],
+        "faults[0].to": NOT_INTS[1:],
+        "faults[0].id": [[1], {"a": 1}, True, float("nan")],
+        "faults[1].hard": [1, "yes"],
+        "faults[1].sysids": [2, "2", {}],
+        "faults[1].sysids[0]": [*NOT_INTS, -1],
+        "truth": [None, {}, "x", ...],
+        "truth[0]": [None, [], [1, 2, 3, 4, 5], 1],
+        "truth[0].0": [*NOT_INTS, 0, 256],
+        "truth[0].1": NOT_NUMBERS,
+        "truth[1].4": NOT_NUMBERS,
+        "truth[0].5": [None, 1, 0, "True"],
+    },
+)
+REJOIN_BAD = _cases(
+    lambda: dict(json.loads(REJOIN.encode())),
+    {
+        "rejoin": [*NOT_INTS, 0, 256],
+        "pid": [*NOT_INTS, 0, -1, ...],
+        "k": [*NOT_INTS, -2, ...],
+        "x_next": [None, [1.0, 2.0, 3.0], ...],
+        "x_next[1]": NOT_NUMBERS,
+    },
+)
 READY_BAD = _cases(lambda: {"sysid": 3, "pid": 99}, {"sysid": [*NOT_INTS, 0, 256, ...], "pid": [*NOT_INTS, 0, ...]})
-STATUS_BAD = _cases(lambda: json.loads(json.dumps(SNAPSHOT)), {
-    "t_s": [*NOT_NUMBERS, ...], "real_time_factor": [*NOT_NUMBERS, ...], "duration_s": [*NOT_NUMBERS, ...],
-    "ended": [None, 1, "no", ...], "vehicles": [None, {}, 3, ...], "vehicles[0]": [None, 1, []],
-    "vehicles[1].sysid": [*NOT_INTS, 0, ...],
-})
+STATUS_BAD = _cases(
+    lambda: json.loads(json.dumps(SNAPSHOT)),
+    {
+        "t_s": [*NOT_NUMBERS, ...],
+        "real_time_factor": [*NOT_NUMBERS, ...],
+        "duration_s": [*NOT_NUMBERS, ...],
+        "ended": [None, 1, "no", ...],
+        "vehicles": [None, {}, 3, ...],
+        "vehicles[0]": [None, 1, []],
+        "vehicles[1].sysid": [*NOT_INTS, 0, ...],
+    },
+)
 
 
 def _field_of(path: str) -> str:
@@ -178,11 +281,17 @@ def _field_of(path: str) -> str:
     return path
 
 
-@pytest.mark.parametrize(("decode", "base", "path", "bad"), [
-    *[(TickDone.decode, *c) for c in DONE_BAD], *[(Tick.decode, *c) for c in TICK_BAD],
-    *[(RejoinReply.decode, *c) for c in REJOIN_BAD], *[(Ready.decode, *c) for c in READY_BAD],
-    *[(Status.decode, *c) for c in STATUS_BAD],
-], ids=lambda v: repr(v)[:30])
+@pytest.mark.parametrize(
+    ("decode", "base", "path", "bad"),
+    [
+        *[(TickDone.decode, *c) for c in DONE_BAD],
+        *[(Tick.decode, *c) for c in TICK_BAD],
+        *[(RejoinReply.decode, *c) for c in REJOIN_BAD],
+        *[(Ready.decode, *c) for c in READY_BAD],
+        *[(Status.decode, *c) for c in STATUS_BAD],
+    ],
+    ids=lambda v: repr(v)[:30],
+)
 def test_each_malformed_field_is_refused_by_name(decode: Any, base: Any, path: str, bad: Any) -> None:
     msg = base()
     _set(msg, path, bad)
@@ -195,11 +304,33 @@ def test_each_malformed_field_is_refused_by_name(decode: Any, base: Any, path: s
     assert isinstance(err.value, ValueError) and named in str(err.value)
 
 
-@pytest.mark.parametrize("data", [b"", b"{", b"\xff\xfe", b"[1, 2]", b"null", b"1e999", b"[" * 100_000,
-                                  b'{"k": 1' + b"0" * 5000 + b"}", "{}".encode("utf-16")])
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"{",
+        b"\xff\xfe",
+        b"[1, 2]",
+        b"null",
+        b"1e999",
+        b"[" * 100_000,
+        b'{"k": 1' + b"0" * 5000 + b"}",
+        "{}".encode("utf-16"),
+    ],
+)
 def test_bytes_that_are_no_message_are_refused(data: bytes) -> None:
-    for decode in (TickDone.decode, Tick.decode, Stop.decode, RejoinReply.decode, Ready.decode,
-                   RejoinRequest.decode, LinkCommand.decode, Status.decode, decode_tick_plane, decode_ready_plane):
+    for decode in (
+        TickDone.decode,
+        Tick.decode,
+        Stop.decode,
+        RejoinReply.decode,
+        Ready.decode,
+        RejoinRequest.decode,
+        LinkCommand.decode,
+        Status.decode,
+        decode_tick_plane,
+        decode_ready_plane,
+    ):
         with pytest.raises(MessageError):
             decode(data)
 
@@ -242,8 +373,23 @@ def _mutate(rng: np.random.Generator, data: bytes) -> bytes:
 
 def _json_mutate(rng: np.random.Generator, obj: Any) -> Any:
     """A copy of ``obj`` with one value somewhere replaced by a hostile one."""
-    hostile: list[Any] = [None, True, -1, 0, 2**63, 1e308, -1e-308, "", "x" * 50, [], {}, [None] * 7, 1.5,
-                          float("nan"), float("inf")]
+    hostile: list[Any] = [
+        None,
+        True,
+        -1,
+        0,
+        2**63,
+        1e308,
+        -1e-308,
+        "",
+        "x" * 50,
+        [],
+        {},
+        [None] * 7,
+        1.5,
+        float("nan"),
+        float("inf"),
+    ]
     obj = json.loads(json.dumps(obj))
     node = obj
     for _ in range(4):
@@ -260,8 +406,18 @@ def _json_mutate(rng: np.random.Generator, obj: Any) -> Any:
 
 def test_a_seeded_fuzz_raises_nothing_but_message_errors() -> None:
     rng = np.random.default_rng(15)
-    decoders = (TickDone.decode, Tick.decode, Stop.decode, RejoinReply.decode, Ready.decode, RejoinRequest.decode,
-                LinkCommand.decode, Status.decode, decode_tick_plane, decode_ready_plane)
+    decoders = (
+        TickDone.decode,
+        Tick.decode,
+        Stop.decode,
+        RejoinReply.decode,
+        Ready.decode,
+        RejoinRequest.decode,
+        LinkCommand.decode,
+        Status.decode,
+        decode_tick_plane,
+        decode_ready_plane,
+    )
     seeds = [m.encode() for m in MESSAGES]
     refused = accepted = 0
     for i in range(3000):

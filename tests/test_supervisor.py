@@ -17,7 +17,9 @@ from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.messages.sim import TickDone, V2VCounts, as_state
 from sitl_formation.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
 
-SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # 1 leader, wingmen 2 and 3; kill all at 10 s, restore at 16 s
+SHORT = (
+    Path(__file__).parent / "scenarios" / "short.toml"
+)  # 1 leader, wingmen 2 and 3; kill all at 10 s, restore at 16 s
 TICK_MS = 100
 KEY = bytes(range(32))
 
@@ -37,10 +39,19 @@ def estimate(sysid, k):
 
 def done_msg(sysid, k, rejected=0, solve_time_s=None):
     return TickDone(
-        sysid=sysid, k=k, x=as_state(true_state(sysid, k)), x_next=as_state(true_state(sysid, k + 1)),
-        x_est=as_state(estimate(sysid, k)), u=(0.1, -0.2), u_solver=(0.1, -0.2),
-        solve_time_s=0.001 * (1 + k % 5) if solve_time_s is None else solve_time_s, iterations=3,
-        mode=None if sysid == 1 else "comm", published=True, delivered=2, rejected=rejected,
+        sysid=sysid,
+        k=k,
+        x=as_state(true_state(sysid, k)),
+        x_next=as_state(true_state(sysid, k + 1)),
+        x_est=as_state(estimate(sysid, k)),
+        u=(0.1, -0.2),
+        u_solver=(0.1, -0.2),
+        solve_time_s=0.001 * (1 + k % 5) if solve_time_s is None else solve_time_s,
+        iterations=3,
+        mode=None if sysid == 1 else "comm",
+        published=True,
+        delivered=2,
+        rejected=rejected,
         v2v=V2VCounts(2 * (k + 1), 2 * k, 0),
     )
 
@@ -93,7 +104,8 @@ def test_vehicle_lost_after_lost_after_s_of_sim_time_and_back_on_its_next_heartb
     assert vehicle(snap, 3)["last_heard_s_ago"] == pytest.approx(2.5)  # its last report: 5.5 s
     # ... and lost at the first tick it is more than 3.0 s old
     assert f.tick(81, senders=(1, 2)) == [
-        {"event": "vehicle_lost", "t_s": 8.1, "sysid": 3, "last_heartbeat_s": 5.0, "source": "heartbeat"}]
+        {"event": "vehicle_lost", "t_s": 8.1, "sysid": 3, "last_heartbeat_s": 5.0, "source": "heartbeat"}
+    ]
     assert f.fly(range(82, 115), senders=(1, 2)) == []  # once
     snap = f.sup.snapshot(114 * TICK_MS, 1.0, 5.7)
     v3 = vehicle(snap, 3)
@@ -116,7 +128,8 @@ def test_a_vehicle_never_heard_is_lost_lost_after_s_from_the_start():
     assert f.fly(range(0, 21), senders=(1, 2)) == []
     assert vehicle(f.sup.snapshot(20 * TICK_MS, 1.0, 1.0), 3)["last_heard_s_ago"] is None
     assert f.tick(21, senders=(1, 2)) == [
-        {"event": "vehicle_lost", "t_s": 2.1, "sysid": 3, "last_heartbeat_s": None, "source": "heartbeat"}]
+        {"event": "vehicle_lost", "t_s": 2.1, "sysid": 3, "last_heartbeat_s": None, "source": "heartbeat"}
+    ]
 
 
 def test_a_loss_noticed_by_a_snapshot_is_reported_by_the_next_advance():
@@ -189,8 +202,12 @@ def links_of(snap):
     for v in snap["vehicles"]:
         assert set(v["links"]) <= {str(p) for p in ids if p != v["sysid"]}
         assert all(link != snap["link_default"] for link in v["links"].values())  # only what differs
-    return {(p, v["sysid"]): {**snap["link_default"], **v["links"].get(str(p), {})}
-            for v in snap["vehicles"] for p in ids if p != v["sysid"]}
+    return {
+        (p, v["sysid"]): {**snap["link_default"], **v["links"].get(str(p), {})}
+        for v in snap["vehicles"]
+        for p in ids
+        if p != v["sysid"]
+    }
 
 
 def test_link_states_after_kill_degrade_restore_and_hard_kill():
@@ -273,7 +290,11 @@ def test_rejected_counts_merged_per_sender():
     assert vehicle(snap, 1)["rejected"] == {}
     assert (vehicle(snap, 3)["refused_v2v"], vehicle(snap, 1)["refused_v2v"]) == (4, 0)
     summary = sup.summary()
-    assert summary["rejected_by_sender"] == {"2": {"bad_signature": 2}, "3": {"unsigned": 1}, "unknown": {"malformed": 1}}
+    assert summary["rejected_by_sender"] == {
+        "2": {"bad_signature": 2},
+        "3": {"unsigned": 1},
+        "unknown": {"malformed": 1},
+    }
     assert summary["refused_by_vehicle"] == {"1": 0, "2": 0, "3": 4}
     sup.on_rejected(Counter({("replay", 2): 1, ("bad_signature", 2): 2}))
     assert sup.summary()["rejected_by_sender"] == {"2": {"bad_signature": 2, "replay": 1}}
@@ -287,10 +308,31 @@ def test_frames_of_unknown_senders_are_counted_only():
     assert [v["sysid"] for v in f.sup.snapshot(0, 1.0, 0.0)["vehicles"]] == [1, 2, 3]
 
 
-VEHICLE_KEYS = {"sysid", "role", "follows", "alive", "lost_since_s", "mode", "modes", "position_m", "true_position_m",
-                "speed_mps", "heading_deg", "formation_error_m", "formation_error_t_s", "k", "solve_time_ms",
-                "solve_time_ms_median", "iterations", "last_heard_s_ago", "last_heard_wall_s_ago", "rejected",
-                "refused_v2v", "v2v", "links"}
+VEHICLE_KEYS = {
+    "sysid",
+    "role",
+    "follows",
+    "alive",
+    "lost_since_s",
+    "mode",
+    "modes",
+    "position_m",
+    "true_position_m",
+    "speed_mps",
+    "heading_deg",
+    "formation_error_m",
+    "formation_error_t_s",
+    "k",
+    "solve_time_ms",
+    "solve_time_ms_median",
+    "iterations",
+    "last_heard_s_ago",
+    "last_heard_wall_s_ago",
+    "rejected",
+    "refused_v2v",
+    "v2v",
+    "links",
+}
 TOP_KEYS = {"t_s", "real_time_factor", "duration_s", "ended", "vehicles", "links_summary", "link_default"}
 
 
@@ -321,8 +363,13 @@ def test_snapshot_has_every_documented_key_and_is_json():
 def test_summary_keys():
     f = Flight()
     f.fly(range(0, 3))
-    assert f.sup.summary() == {"lost_vehicles": [], "rejected_by_sender": {}, "refused_by_vehicle": {"1": 0, "2": 0, "3": 0},
-                               "unknown_senders": {}, "duplicate_sysids": {}}
+    assert f.sup.summary() == {
+        "lost_vehicles": [],
+        "rejected_by_sender": {},
+        "refused_by_vehicle": {"1": 0, "2": 0, "3": 0},
+        "unknown_senders": {},
+        "duplicate_sysids": {},
+    }
 
 
 UDP_DATAGRAM_MAX = 65_507
@@ -351,9 +398,21 @@ def fleet(n, k=1499):
             if s != 1:
                 frames += enc[s].statustext(f"{s}: leader 1 -> radar")
             sup.on_telemetry(dec.feed(frames), 0.1 * kk + rng.uniform(0.0, 0.05))
-            sup.on_done(TickDone(sysid=s, k=kk, x=as_state(x), x_next=as_state(x), x_est=as_state(est), u=(0.0, 0.0),
-                                 u_solver=(0.0, 0.0), solve_time_s=rng.uniform(0.001, 0.02), iterations=7, mode=None,
-                                 v2v=V2VCounts(99 * kk, 98 * kk - 17, kk + 17)))
+            sup.on_done(
+                TickDone(
+                    sysid=s,
+                    k=kk,
+                    x=as_state(x),
+                    x_next=as_state(x),
+                    x_est=as_state(est),
+                    u=(0.0, 0.0),
+                    u_solver=(0.0, 0.0),
+                    solve_time_s=rng.uniform(0.001, 0.02),
+                    iterations=7,
+                    mode=None,
+                    v2v=V2VCounts(99 * kk, 98 * kk - 17, kk + 17),
+                )
+            )
     return sup
 
 

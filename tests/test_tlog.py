@@ -67,8 +67,9 @@ def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
     from sitl_formation.scenario import load_scenario
 
     sc = load_scenario("paper", overrides={"duration_s": 5.0})
-    g = GroundProcess(GroundConfig(sc, BusSpec("udp", "unit", [1, 2, 3], udp_base_port=40_000), tmp_path,
-                                   clock=clock, key=KEY))
+    g = GroundProcess(
+        GroundConfig(sc, BusSpec("udp", "unit", [1, 2, 3], udp_base_port=40_000), tmp_path, clock=clock, key=KEY)
+    )
     g.tlog = TlogWriter(tmp_path / "flight.tlog", wall_us=lambda: wall_us)
     g.epoch_us = EPOCH_US
     return g
@@ -99,7 +100,9 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
     for us, frame in records:
         got += [(us, item) for item in dec.feed(frame)]
     assert not dec.rejected, dec.rejected
-    positions = [(us, it) for us, it in got if isinstance(it, OtherDecoded) and it.msg.get_type() == "GLOBAL_POSITION_INT"]
+    positions = [
+        (us, it) for us, it in got if isinstance(it, OtherDecoded) and it.msg.get_type() == "GLOBAL_POSITION_INT"
+    ]
     assert len(positions) == len(sent)
     home = g.sc.home
     for (us, it), ((s, k), x) in zip(positions, sent.items(), strict=True):
@@ -118,9 +121,21 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
 def test_the_ground_stamps_truth_frames_with_their_tick_in_lockstep(tmp_path: Path, clock: str) -> None:
     wall_us = 1_900_000_000_000_001
     g = _ground(tmp_path, clock, wall_us)
-    done = {"sysid": 2, "k": 13, "x": [25.0, 0.0, 1.0, 2.0], "x_next": [25.0, 0.0, 3.5, 2.0],
-            "x_est": [25.0, 0.0, 1.1, 2.0], "u": [0.0, 0.0], "u_solver": [0.0, 0.0], "solve_time_s": 0.001,
-            "iterations": 3, "mode": "comm", "mode_changes": [], "published": True, "delivered": 2}
+    done = {
+        "sysid": 2,
+        "k": 13,
+        "x": [25.0, 0.0, 1.0, 2.0],
+        "x_next": [25.0, 0.0, 3.5, 2.0],
+        "x_est": [25.0, 0.0, 1.1, 2.0],
+        "u": [0.0, 0.0],
+        "u_solver": [0.0, 0.0],
+        "solve_time_s": 0.001,
+        "iterations": 3,
+        "mode": "comm",
+        "mode_changes": [],
+        "published": True,
+        "delivered": 2,
+    }
     import json
 
     g.on_done(json.dumps(done).encode())
@@ -161,4 +176,8 @@ def test_split_by_sysid_keeps_each_vehicles_records_in_order(tmp_path: Path) -> 
     for s, p in written.items():
         assert list(read_tlog(p)) == [(us, f) for us, f in recs if f[5] == s]
     assert sorted(p.name for p in (tmp_path / "by").iterdir()) == [
-        "flight-2-sysid1.tlog", "flight-2-sysid2.tlog", "flight-2-sysid3.tlog", "flight-sysid9.tlog"]
+        "flight-2-sysid1.tlog",
+        "flight-2-sysid2.tlog",
+        "flight-2-sysid3.tlog",
+        "flight-sysid9.tlog",
+    ]

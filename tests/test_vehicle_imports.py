@@ -33,10 +33,24 @@ print(json.dumps({name: mod is not None for name, mod in sys.modules.items()}))
 # Never in a UAV process: plotting and report tooling, the launcher and tools, the ground, the scipy reference
 # solver, pymavlink's mavutil (environment variables and global dialect state at import).
 NEVER = (
-    "matplotlib", "rich", "pymavlink.mavutil", "ground", "scipy.optimize", "scipy.linalg", "numpy.testing",
-    "numpy.f2py", "unittest", "sitl_formation.report", "sitl_formation.experiment", "sitl_formation.logreport",
-    "sitl_formation.metrics", "sitl_formation.monitor", "sitl_formation.launch", "sitl_formation.cli",
-    "sitl_formation.tlog", "sitl_formation.control.reference",
+    "matplotlib",
+    "rich",
+    "pymavlink.mavutil",
+    "ground",
+    "scipy.optimize",
+    "scipy.linalg",
+    "numpy.testing",
+    "numpy.f2py",
+    "unittest",
+    "sitl_formation.report",
+    "sitl_formation.experiment",
+    "sitl_formation.logreport",
+    "sitl_formation.metrics",
+    "sitl_formation.monitor",
+    "sitl_formation.launch",
+    "sitl_formation.cli",
+    "sitl_formation.tlog",
+    "sitl_formation.control.reference",
 )
 
 
@@ -53,8 +67,13 @@ def test_vehicle_process_imports_nothing_it_never_uses() -> None:
     assert not (ROOT / NUMBA_CONFIG_FILE).exists()  # else yaml is (rightly) imported
     modules = _vehicle_modules()
     # what it does need is there (the test is not vacuous)
-    for name in ("vehicles.process", "numba", "sitl_formation.control._kernels", "sitl_formation.messages.codec",
-                 "sitl_formation.transport.zenoh_bus"):
+    for name in (
+        "vehicles.process",
+        "numba",
+        "sitl_formation.control._kernels",
+        "sitl_formation.messages.codec",
+        "sitl_formation.transport.zenoh_bus",
+    ):
         assert modules.get(name), name
     loaded = {name for name, real in modules.items() if real}
     never = [name for name in loaded if any(name == n or name.startswith(n + ".") for n in NEVER)]

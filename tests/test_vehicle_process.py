@@ -92,12 +92,26 @@ def test_lockstep_forgets_the_ticks_flown(scenario):
     assert sorted(v.inbox.ticks) == [6]
 
 
-@pytest.mark.parametrize("rows", [
-    None, {}, "x", [[2, 1.0, 2.0, 3.0, 4.0]], [[2, 1.0, 2.0, 3.0, 4.0, 1]], [[9, 1.0, 2.0, 3.0, 4.0, True]],
-    [[2.0, 1.0, 2.0, 3.0, 4.0, True]], [[True, 1.0, 2.0, 3.0, 4.0, True]], [[2, 1.0, "2", 3.0, 4.0, True]],
-    [[2, 1.0, 2.0, 3.0, 1e999, True]], [[2, 1.0, 2.0, 3.0, True, True]], [[1, 1.0, 2.0, 3.0, 4.0, True]] * 2,
-    [[s, 1.0, 2.0, 3.0, 4.0, True] for s in (1, 2, 3, 1)], [{"sysid": 1}], [[1, 1.0, 2.0, 3.0, 4.0, True, 0]],
-])
+@pytest.mark.parametrize(
+    "rows",
+    [
+        None,
+        {},
+        "x",
+        [[2, 1.0, 2.0, 3.0, 4.0]],
+        [[2, 1.0, 2.0, 3.0, 4.0, 1]],
+        [[9, 1.0, 2.0, 3.0, 4.0, True]],
+        [[2.0, 1.0, 2.0, 3.0, 4.0, True]],
+        [[True, 1.0, 2.0, 3.0, 4.0, True]],
+        [[2, 1.0, "2", 3.0, 4.0, True]],
+        [[2, 1.0, 2.0, 3.0, 1e999, True]],
+        [[2, 1.0, 2.0, 3.0, True, True]],
+        [[1, 1.0, 2.0, 3.0, 4.0, True]] * 2,
+        [[s, 1.0, 2.0, 3.0, 4.0, True] for s in (1, 2, 3, 1)],
+        [{"sysid": 1}],
+        [[1, 1.0, 2.0, 3.0, 4.0, True, 0]],
+    ],
+)
 def test_a_tick_with_a_bad_truth_is_refused_and_counted(scenario, rows):
     v = vehicle(scenario, lockstep=True)
     msg = {"k": 2, "t_ms": 200, "live": SYSIDS, "faults": []}
@@ -139,10 +153,12 @@ def test_a_rejoin_answer_is_taken_only_by_the_process_that_asked(scenario):
 
     v = vehicle(scenario, lockstep=False)
     x = [25.0, 0.0, 10.0, 20.0]
-    for bad in ({"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [1, 2, 3]},
-                {"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [float("nan"), 0, 0, 0]},
-                {"rejoin": 2, "pid": "me", "k": 5, "x_next": x},
-                {"rejoin": 2, "pid": os.getpid(), "k": scenario.n_steps, "x_next": x}):
+    for bad in (
+        {"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [1, 2, 3]},
+        {"rejoin": 2, "pid": os.getpid(), "k": 5, "x_next": [float("nan"), 0, 0, 0]},
+        {"rejoin": 2, "pid": "me", "k": 5, "x_next": x},
+        {"rejoin": 2, "pid": os.getpid(), "k": scenario.n_steps, "x_next": x},
+    ):
         v.on_tick(json.dumps(bad).encode())
     assert v.bad_ticks == 4 and v.inbox.rejoin is None
     v.on_tick(json.dumps({"rejoin": 2, "pid": os.getpid() + 1, "k": 5, "x_next": x}).encode())  # another's
@@ -157,8 +173,10 @@ def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
     from sitl_formation.transport.local_bus import LocalNetwork
 
     net = LocalNetwork()
-    v = VehicleProcess(VehicleConfig(scenario, 2, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), None),
-                       open_bus=lambda sysid, planes, inlets: net.bus(sysid))
+    v = VehicleProcess(
+        VehicleConfig(scenario, 2, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), None),
+        open_bus=lambda sysid, planes, inlets: net.bus(sysid),
+    )
     v.connect()
     ground, peer1, peer3, stranger = net.bus(255), net.bus(1), net.bus(3), net.bus(9)
     readies: list[bytes] = []
@@ -180,9 +198,21 @@ def test_ready_only_once_every_peer_is_heard_on_v2v(scenario, capsys):
 
 
 def _done_msg(sysid: int, k: int, y: float, published: bool = True) -> bytes:
-    return TickDone(sysid=sysid, k=k, x=(25.0, 0.0, 0.0, y), x_next=(25.0, 0.0, 1.0, y), x_est=(25.0, 0.0, 0.0, y),
-                    u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=1e-4, iterations=3, mode="comm",
-                    published=published, delivered=2, v2v=V2VCounts(2, 2, 0)).encode()
+    return TickDone(
+        sysid=sysid,
+        k=k,
+        x=(25.0, 0.0, 0.0, y),
+        x_next=(25.0, 0.0, 1.0, y),
+        x_est=(25.0, 0.0, 0.0, y),
+        u=(0.0, 0.0),
+        u_solver=(0.0, 0.0),
+        solve_time_s=1e-4,
+        iterations=3,
+        mode="comm",
+        published=published,
+        delivered=2,
+        v2v=V2VCounts(2, 2, 0),
+    ).encode()
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
@@ -190,9 +220,13 @@ def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, t
     """Both sides of the tick's truth: the ground's rows from the tick-done messages, the vehicle's radar input."""
     from ground.process import GroundConfig, GroundProcess
 
-    g = GroundProcess(GroundConfig(scenario, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path, clock=clock))
+    g = GroundProcess(
+        GroundConfig(scenario, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path, clock=clock)
+    )
     x0 = {s: [float(x) for x in initial_state(scenario, s)] for s in SYSIDS}
-    assert [r.to_json() for r in g.truth_rows(0, SYSIDS)] == [[s, *x0[s], False] for s in SYSIDS]  # the first tick: where they start
+    assert [r.to_json() for r in g.truth_rows(0, SYSIDS)] == [
+        [s, *x0[s], False] for s in SYSIDS
+    ]  # the first tick: where they start
     assert g.truth_rows(1, SYSIDS) == []  # nobody's tick 0 is in (real time: a ground attached, not heard them yet)
     for s in SYSIDS:
         g.on_done(_done_msg(s, 4, float(s), published=s != 3))

@@ -68,20 +68,28 @@ def test_warmup_command_compiles_then_says_it_is_done(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("")
     env_bad = {**env, "NUMBA_CACHE_DIR": str(blocker / "cache")}  # nowhere to compile into: said, exit 0
-    done = subprocess.run([sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True,
-                          env=env_bad, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True, env=env_bad, timeout=60
+    )
     assert done.returncode == 0 and "no writable cache directory" in done.stderr
     stamp = tmp_path / f"{warmup.STAMP_PREFIX}{warmup.fingerprint()}"
     stamp.write_text("")  # as a finished compile leaves it
-    done = subprocess.run([sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True,
-                          env=env, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "sitl_formation", "warmup"], capture_output=True, text=True, env=env, timeout=60
+    )
     assert done.returncode == 0 and "compiled already" in done.stdout
 
 
 def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-                            env=env, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=env,
+        start_new_session=True,
+    )
     try:
         stdout, stderr = proc.communicate(timeout=400)
     finally:
@@ -104,8 +112,10 @@ def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path) -> Non
     summary = json.loads((tmp_path / "cold" / "summary.json").read_text())
     assert summary["completed"] is True
     assert (tmp_path / "cold" / "table1.md").exists()
-    assert any(p.name.startswith(warmup.STAMP_PREFIX) and not p.name.endswith("lock")
-               for p in (tmp_path / "numba-cache").iterdir())
+    assert any(
+        p.name.startswith(warmup.STAMP_PREFIX) and not p.name.endswith("lock")
+        for p in (tmp_path / "numba-cache").iterdir()
+    )
     warm = _run(env, tmp_path / "warm", str(SHORT), "--transport", "udp", "--no-twin")
     assert warm.returncode == 0, warm.stderr[-3000:]
     assert "compiling" not in warm.stderr

@@ -145,8 +145,9 @@ class Fleet:
     def spec(self, *, ground: bool = False) -> BusSpec:
         if ground:
             return BusSpec("zenoh", RUN, (1, 2, 3), listen=(self.endpoint,), zenoh_config=self.pattern)
-        return BusSpec("zenoh", RUN, (1, 2, 3), connect=(self.endpoint,), zenoh_config=self.pattern,
-                       connect_timeout_s=TIMEOUT)
+        return BusSpec(
+            "zenoh", RUN, (1, 2, 3), connect=(self.endpoint,), zenoh_config=self.pattern, connect_timeout_s=TIMEOUT
+        )
 
     def config_of(self, sysid: int) -> str:
         path = zenoh_config_for(self.pattern, sysid)
@@ -170,8 +171,9 @@ def fleet(files: Path, endpoint: str) -> Iterator[Fleet]:
 @contextmanager
 def raw_session(config_file: str, endpoint: str) -> Iterator[Any]:
     """A plain Zenoh session (not a bus: it may put on any key) with a process's configuration file."""
-    session: Any = zenoh.open(build_config(listen=DEFAULT_LISTEN, connect=[endpoint], config_file=config_file,
-                                           connect_timeout_s=TIMEOUT))
+    session: Any = zenoh.open(
+        build_config(listen=DEFAULT_LISTEN, connect=[endpoint], config_file=config_file, connect_timeout_s=TIMEOUT)
+    )
     try:
         yield session
     finally:
@@ -207,8 +209,9 @@ def forge_as_vehicle_2(f: Fleet, observers: tuple[int, ...]) -> dict[int, list[b
 
     def put(session: Any, k: str, payload: bytes) -> None:
         if k not in pubs:
-            pubs[k] = session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                reliability=zenoh.Reliability.RELIABLE)
+            pubs[k] = session.declare_publisher(
+                k, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            )
         pubs[k].put(payload)
 
     with raw_session(f.config_of(2), f.endpoint) as forger:
@@ -282,12 +285,21 @@ def test_hub_vehicle_2_cannot_publish_on_the_leaders_or_the_grounds_keys(tmp_pat
 def test_hub_refuses_a_session_without_valid_credentials(tmp_path: Path, case: str) -> None:
     files = hub_files(tmp_path)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    usrpwd = {"wrong password": {"user": "uav2", "password": "not-the-password"},
-              "unknown user": {"user": "uav9", "password": "demo-uav2-not-secret"},
-              "no credentials": None}[case]
+    usrpwd = {
+        "wrong password": {"user": "uav2", "password": "not-the-password"},
+        "unknown user": {"user": "uav9", "password": "demo-uav2-not-secret"},
+        "no credentials": None,
+    }[case]
     bad = tmp_path / "bad.json5"
-    bad.write_text(json.dumps({"mode": "client", "listen": {"endpoints": []},
-                               **({"transport": {"auth": {"usrpwd": usrpwd}}} if usrpwd else {})}))
+    bad.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "listen": {"endpoints": []},
+                **({"transport": {"auth": {"usrpwd": usrpwd}}} if usrpwd else {}),
+            }
+        )
+    )
     with fleet(files, endpoint):
         t0 = time.monotonic()
         with pytest.raises(TimeoutError, match=f"{endpoint} did not all answer .*credentials"):
@@ -305,15 +317,21 @@ def test_usrpwd_identifies_only_the_session_that_opened_the_link(tmp_path: Path)
     side may open each link, so filtering by user name there is a coin toss.
     """
     hub = hub_files(tmp_path)
-    control = json.loads("\n".join(
-        line for line in (hub / f"sysid-{GROUND_SYSID}.json5").read_text().splitlines() if not line.startswith("//")
-    ))["access_control"]
+    control = json.loads(
+        "\n".join(
+            line for line in (hub / f"sysid-{GROUND_SYSID}.json5").read_text().splitlines() if not line.startswith("//")
+        )
+    )["access_control"]
     dictionary = str(hub / "credentials.txt")
 
     def peer_config(user: str, acl: bool) -> str:
         path = tmp_path / f"{user}-{acl}.json5"
-        body: dict[str, Any] = {"scouting": {"gossip": {"enabled": False}}, "transport": {"auth": {"usrpwd": {
-            "user": user, "password": f"demo-{user}-not-secret", "dictionary_file": dictionary}}}}
+        body: dict[str, Any] = {
+            "scouting": {"gossip": {"enabled": False}},
+            "transport": {
+                "auth": {"usrpwd": {"user": user, "password": f"demo-{user}-not-secret", "dictionary_file": dictionary}}
+            },
+        }
         if acl:
             body["access_control"] = control
         path.write_text(json.dumps(body))
@@ -325,8 +343,9 @@ def test_usrpwd_identifies_only_the_session_that_opened_the_link(tmp_path: Path)
         first, second = (b_cfg, a_cfg) if a_connects_to_b else (a_cfg, b_cfg)
         listener = ZenohBus(RUN, 2 if a_connects_to_b else 1, listen=[ep], config_file=first)
         try:
-            opener = ZenohBus(RUN, 1 if a_connects_to_b else 2, connect=[ep], config_file=second,
-                              connect_timeout_s=TIMEOUT)
+            opener = ZenohBus(
+                RUN, 1 if a_connects_to_b else 2, connect=[ep], config_file=second, connect_timeout_s=TIMEOUT
+            )
             try:
                 a, b = (opener, listener) if a_connects_to_b else (listener, opener)
                 seen = Seen()
@@ -398,21 +417,39 @@ def test_mesh_a_certificate_outside_the_fleet_gets_nothing(tmp_path: Path) -> No
 # -- whole runs: `sitl-formation run --zenoh-config DIR/sysid-{sysid}.json5` ------------------------------
 
 
-def _run(tmp_path: Path, pattern: Path | None, *extra: str, timeout: float = 120.0,
-         scenario: Path = SHORT) -> tuple[int, str, Path]:
+def _run(
+    tmp_path: Path, pattern: Path | None, *extra: str, timeout: float = 120.0, scenario: Path = SHORT
+) -> tuple[int, str, Path]:
     out = tmp_path / "run"
     option = [] if pattern is None else ["--zenoh-config", str(pattern)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_formation", "run", str(scenario), "--duration", "3", "--no-twin", "--no-progress",
-         "--out", str(out), *option, *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "sitl_formation",
+            "run",
+            str(scenario),
+            "--duration",
+            "3",
+            "--no-twin",
+            "--no-progress",
+            "--out",
+            str(out),
+            *option,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
     )
     try:
         text, _ = proc.communicate(timeout=timeout)
     finally:
         _kill_group(proc.pid)
         kids = out / "logs" / "processes.json"
-        for pid in (json.loads(kids.read_text()).values() if kids.exists() else ()):
+        for pid in json.loads(kids.read_text()).values() if kids.exists() else ():
             _kill_group(pid)
         proc.wait()
     return proc.returncode, text, out
@@ -493,8 +530,9 @@ def _handed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *argv: str) -> tupl
     return rc, (_Launcher.configs[0].zenoh_config if _Launcher.configs else None)
 
 
-def test_the_command_line_wins_over_the_scenario(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_command_line_wins_over_the_scenario(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     files = hub_files(tmp_path)
     scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
     assert _handed(tmp_path, monkeypatch, str(scenario))[1] == str(files / PATTERN)
@@ -505,8 +543,9 @@ def test_the_command_line_wins_over_the_scenario(tmp_path: Path, monkeypatch: py
     capsys.readouterr()
 
 
-def test_a_missing_zenoh_config_is_one_line_and_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_missing_zenoh_config_is_one_line_and_exit_2(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     files = hub_files(tmp_path)
     (files / "sysid-3.json5").unlink()
     scenario = _scenario_with(tmp_path, "usrpwd-hub/" + PATTERN)
@@ -516,12 +555,14 @@ def test_a_missing_zenoh_config_is_one_line_and_exit_2(tmp_path: Path, monkeypat
     assert err == (f"{scenario}: transport.zenoh_config: {files}/sysid-3.json5 (the file of sysid 3): not found\n")
     rc, handed = _handed(tmp_path, monkeypatch, str(SHORT), "--zenoh-config", str(files / PATTERN))
     assert (rc, handed) == (2, None)
-    assert capsys.readouterr().err == (f"sitl-formation run: --zenoh-config: {files}/sysid-3.json5 "
-                                       "(the file of sysid 3): not found\n")
+    assert capsys.readouterr().err == (
+        f"sitl-formation run: --zenoh-config: {files}/sysid-3.json5 (the file of sysid 3): not found\n"
+    )
 
 
-def test_a_process_started_by_hand_takes_the_scenarios_zenoh_config(tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_process_started_by_hand_takes_the_scenarios_zenoh_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import argparse
 
     from sitl_formation.procs import KEY_ENV, add_common_args, setup_from_args

@@ -41,10 +41,17 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m vehicles", description="one UAV of a formation, as a process")
     add_common_args(p)
     p.add_argument("--id", type=int, required=True, help="this vehicle's sysid")
-    p.add_argument("--lockstep-wait", type=float, default=5.0,
-                   help="lockstep: longest wait for a peer's v2v bundle, s (0 = real time: never wait)")
-    p.add_argument("--rejoin", action="store_true",
-                   help="real time: join the flight under way as this vehicle (a restart after a crash)")
+    p.add_argument(
+        "--lockstep-wait",
+        type=float,
+        default=5.0,
+        help="lockstep: longest wait for a peer's v2v bundle, s (0 = real time: never wait)",
+    )
+    p.add_argument(
+        "--rejoin",
+        action="store_true",
+        help="real time: join the flight under way as this vehicle (a restart after a crash)",
+    )
     args = p.parse_args(argv)
     if args.rejoin and args.lockstep_wait > 0:
         p.error("--rejoin: only a real-time flight flies on without a vehicle (use --lockstep-wait 0)")
@@ -71,6 +78,7 @@ def _entry(argv: list[str] | None, on_flown: Callable[[int], None] | None) -> in
     if args.id not in {v.sysid for v in sc.vehicles}:
         print(f"vehicle: --id: no vehicle with sysid {args.id} in {sc.source}", file=sys.stderr)
         return 2
+
     def stop_early(signum: int, frame: object) -> None:  # nothing is open yet: just go (main() replaces this)
         raise SystemExit(0)
 

@@ -120,8 +120,9 @@ class VehicleProcess:
     tick (:meth:`step`) and the loop around them (:meth:`run`). ``open_bus`` and ``now`` (monotonic
     seconds) are the transport and the wall clock it uses: in tests, an in-memory bus and a clock of theirs."""
 
-    def __init__(self, cfg: VehicleConfig, open_bus: BusOpener | None = None,
-                 now: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, cfg: VehicleConfig, open_bus: BusOpener | None = None, now: Callable[[], float] = time.monotonic
+    ) -> None:
         self.cfg = cfg
         self.open_bus: BusOpener = open_bus or (lambda sysid, planes, inlets: _open_bus(cfg.bus, sysid, planes, inlets))
         self.now = now
@@ -194,8 +195,9 @@ class VehicleProcess:
                     self.inbox.rejoin = (msg.k, list(msg.x_next))
                     self.inbox.lock.notify_all()
             return
-        if isinstance(msg, Tick) and not (msg.k < self.cfg.scenario.n_steps
-                                          and all(r.sysid in self.sysids for r in msg.truth)):
+        if isinstance(msg, Tick) and not (
+            msg.k < self.cfg.scenario.n_steps and all(r.sysid in self.sysids for r in msg.truth)
+        ):
             self.bad_ticks += 1
             return
         with self.inbox.lock:
@@ -288,7 +290,11 @@ class VehicleProcess:
                 if tick is not None:
                     live = set(tick.live)
                     rows = [r for r in tick.truth if r.sysid in live and r.sysid != self.sysid]
-                    return tick, {r.sysid: list(r.x) for r in rows}, {r.sysid: self.lockstep and r.published for r in rows}
+                    return (
+                        tick,
+                        {r.sysid: list(r.x) for r in rows},
+                        {r.sysid: self.lockstep and r.published for r in rows},
+                    )
                 now = self.now()
                 if now >= deadline and (due is None or now < due):
                     return None
@@ -329,18 +335,35 @@ class VehicleProcess:
         self.tlm_frames = frames  # sent after the tick-done message, which the peers wait for
         x_before = self.sim.x
         x_next = self.sim.advance(res.command)
-        return self._counted(TickDone(
-            sysid=self.sysid, k=k, x=as_state(x_before), x_next=as_state(x_next), x_est=as_state(res.estimate),
-            u=as_input(res.command), u_solver=as_input(res.solution.u[0]), solve_time_s=float(res.solve_time_s),
-            iterations=int(res.solution.iterations), mode=cast("Mode | None", res.mode),
-            mode_changes=tuple(res.mode_changes), published=sent, delivered=len(inbox)))
+        return self._counted(
+            TickDone(
+                sysid=self.sysid,
+                k=k,
+                x=as_state(x_before),
+                x_next=as_state(x_next),
+                x_est=as_state(res.estimate),
+                u=as_input(res.command),
+                u_solver=as_input(res.solution.u[0]),
+                solve_time_s=float(res.solve_time_s),
+                iterations=int(res.solution.iterations),
+                mode=cast("Mode | None", res.mode),
+                mode_changes=tuple(res.mode_changes),
+                published=sent,
+                delivered=len(inbox),
+            )
+        )
 
     def _counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""
         in_inlet = self.v2v_in.dropped if self.v2v_in else 0
-        return replace(done, rejected=sum(self.decoder.rejected.values()) + self.v2v_overflow + in_inlet,
-                       v2v=V2VCounts(**self.v2v_counts), lockstep_timeouts=self.lockstep_timeouts,
-                       bad_ticks=self.bad_ticks, self_paced=self.self_paced)
+        return replace(
+            done,
+            rejected=sum(self.decoder.rejected.values()) + self.v2v_overflow + in_inlet,
+            v2v=V2VCounts(**self.v2v_counts),
+            lockstep_timeouts=self.lockstep_timeouts,
+            bad_ticks=self.bad_ticks,
+            self_paced=self.self_paced,
+        )
 
     def before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:
         """Until the first tick: beat on v2v, and tell the ground we are ready once every peer's beat reached us.
@@ -394,8 +417,18 @@ class VehicleProcess:
         mode: Mode | None = "lost" if self.brain.config.role == "wingman" else None
         for k in range(k_last + 1, k_now):  # the stretch it was down, flown straight on, and logged
             x_next = plant_step(x_arr, np.zeros(2), self.ts, np.zeros(4), rng)
-            done = TickDone(sysid=self.sysid, k=k, x=as_state(x_arr), x_next=as_state(x_next), x_est=as_state(x_arr),
-                            u=(0.0, 0.0), u_solver=(0.0, 0.0), solve_time_s=0.0, iterations=0, mode=mode)
+            done = TickDone(
+                sysid=self.sysid,
+                k=k,
+                x=as_state(x_arr),
+                x_next=as_state(x_next),
+                x_est=as_state(x_arr),
+                u=(0.0, 0.0),
+                u_solver=(0.0, 0.0),
+                solve_time_s=0.0,
+                iterations=0,
+                mode=mode,
+            )
             self.bus.publish("sim/done", self._counted(done).encode())
             x_arr = x_next
         self.sim.x = x_arr
@@ -422,8 +455,12 @@ class VehicleProcess:
             if self.cfg.rejoin:
                 first = self._rejoin()
                 if first is None:
-                    print(f"vehicle {self.sysid}: --rejoin: no answer from a ground flying this flight after "
-                          f"{REJOIN_TIMEOUT_S:.0f} s", file=sys.stderr, flush=True)
+                    print(
+                        f"vehicle {self.sysid}: --rejoin: no answer from a ground flying this flight after "
+                        f"{REJOIN_TIMEOUT_S:.0f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     return 3
                 started, k = True, first
             while not self.stop.is_set() and k < self.cfg.scenario.n_steps:

@@ -156,10 +156,9 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-
-
-def warmup(separation: bool = True, tick: bool = True, solvers: tuple[str, ...] = SOLVERS,
-           helpers: bool = True) -> None:
+def warmup(
+    separation: bool = True, tick: bool = True, solvers: tuple[str, ...] = SOLVERS, helpers: bool = True
+) -> None:
     """Compile (or load from the numba cache) every kernel once on a tiny problem.
 
     ``separation``: also the kernels with ``others`` (the separation term;

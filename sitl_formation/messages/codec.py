@@ -237,8 +237,10 @@ _DFA_DATA = _DFA.index["data"]
 _PLAN_PART = struct.Struct(f"<{PLAN_FLOATS_PER_PART}f")
 """DEBUG_FLOAT_ARRAY.data: the last field, the payload's last bytes."""
 _DFA_DATA_OFFSET = _DFA.size - _PLAN_PART.size
-if _DFA.cls.ordered_fieldnames[-1] != "data" or _DFA_DATA.stop - _DFA_DATA.start != PLAN_FLOATS_PER_PART or not _DFA.struct.format.endswith(
-    f"{PLAN_FLOATS_PER_PART}f"
+if (
+    _DFA.cls.ordered_fieldnames[-1] != "data"
+    or _DFA_DATA.stop - _DFA_DATA.start != PLAN_FLOATS_PER_PART
+    or not _DFA.struct.format.endswith(f"{PLAN_FLOATS_PER_PART}f")
 ):
     raise RuntimeError(f"unexpected DEBUG_FLOAT_ARRAY layout {_DFA.struct.format!r}")
 _PLAN_NAME_FIELD = PLAN_NAME.encode("ascii").ljust(len(_DFA.struct.unpack(bytes(_DFA.size))[_DFA_NAME]), b"\0")
@@ -252,7 +254,10 @@ PLANE_AUTO, PLANE_LOITER, PLANE_GUIDED = 10, 12, 15
 _HB_FLAGS = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _HB_AUTO, _HB_GUIDED = mavlink2.MAV_MODE_FLAG_AUTO_ENABLED, mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
 HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
-    0: (_HB_FLAGS | _HB_AUTO, PLANE_AUTO),  # the leader, flying its own reference path (or a wingman before its first tick)
+    0: (
+        _HB_FLAGS | _HB_AUTO,
+        PLANE_AUTO,
+    ),  # the leader, flying its own reference path (or a wingman before its first tick)
     1: (_HB_FLAGS | _HB_GUIDED, PLANE_GUIDED),  # "comm": steered by the plan its leader sends over the link
     2: (_HB_FLAGS | _HB_AUTO | _HB_GUIDED, PLANE_AUTO),  # "radar": on its own radar track of the leader
     3: (_HB_FLAGS | _HB_AUTO, PLANE_LOITER),  # "lost": holds the leader's last track, then orbits a point
@@ -269,7 +274,9 @@ plan), LOITER when it has lost its leader. The GUIDED flag tells a radar
 wingman (AUTO, guided by its track) from the leader (AUTO); the pair is what
 :class:`Decoder` reads back as :attr:`HeartbeatDecoded.mode_code`.
 """
-_MODE_OF_HEARTBEAT = {(base & (_HB_AUTO | _HB_GUIDED), custom): code for code, (base, custom) in HEARTBEAT_MODES.items()}
+_MODE_OF_HEARTBEAT = {
+    (base & (_HB_AUTO | _HB_GUIDED), custom): code for code, (base, custom) in HEARTBEAT_MODES.items()
+}
 MODE_CODE_UNKNOWN = -1
 """:attr:`HeartbeatDecoded.mode_code` of a HEARTBEAT that is none of :data:`HEARTBEAT_MODES` (a ground station's)."""
 
@@ -277,6 +284,7 @@ MODE_CODE_UNKNOWN = -1
 def heartbeat_mode_code(base_mode: int, custom_mode: int) -> int:
     """The mode code of a HEARTBEAT's ``base_mode`` and ``custom_mode``; :data:`MODE_CODE_UNKNOWN` if none."""
     return _MODE_OF_HEARTBEAT.get((int(base_mode) & (_HB_AUTO | _HB_GUIDED), int(custom_mode)), MODE_CODE_UNKNOWN)
+
 
 PEER_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT))
 """What a vehicle takes of its peers' frames (``Decoder(only=PEER_IDS)``): the plan parts a report is made
@@ -331,7 +339,9 @@ def global_to_local(lat_deg: float, lon_deg: float, home_lat_deg: float, home_lo
 
 def _check_home(home_lat_deg: float, home_lon_deg: float) -> None:
     if not (math.isfinite(home_lat_deg) and abs(home_lat_deg) <= 89.0):
-        raise ValueError(f"home latitude {home_lat_deg!r} deg: must be finite and within +-89 deg for a flat-earth frame")
+        raise ValueError(
+            f"home latitude {home_lat_deg!r} deg: must be finite and within +-89 deg for a flat-earth frame"
+        )
     if not (math.isfinite(home_lon_deg) and abs(home_lon_deg) <= 180.0):
         raise ValueError(f"home longitude {home_lon_deg!r} deg: must be finite and within +-180 deg")
 
@@ -412,7 +422,15 @@ class Encoder:
         body = payload.rstrip(b"\x00") or payload[:1]
         msg_id = cls.id
         head = _HEADER.pack(
-            MAGIC_V2, len(body), IFLAG_SIGNED if sign else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16
+            MAGIC_V2,
+            len(body),
+            IFLAG_SIGNED if sign else 0,
+            0,
+            mav.seq,
+            mav.srcSystem,
+            mav.srcComponent,
+            msg_id & 0xFFFF,
+            msg_id >> 16,
         )
         crc = crc16_mcrf4xx(_CRC_EXTRA[msg_id], crc16_mcrf4xx(head[1:] + body))
         frame = head + body + crc.to_bytes(2, "little")
@@ -453,7 +471,11 @@ class Encoder:
             ]
             for p in range(parts):
                 part = data[p * PLAN_FLOATS_PER_PART : (p + 1) * PLAN_FLOATS_PER_PART]
-                out.append(self.encode(mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, name, p | (parts << 8), part)))
+                out.append(
+                    self.encode(
+                        mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, name, p | (parts << 8), part)
+                    )
+                )
             return b"".join(out)
         # The generated classes' own structs, given the values their pack methods give them
         # (fields in wire order); none of these values can overflow a float32 field.
@@ -479,7 +501,9 @@ class Encoder:
         floats = pairs.ravel().tolist()
         usec = _uint64("time_ms", time_ms) * 1000
         if self._pymavlink_pack:
-            return self.encode(mavlink2.MAVLink_debug_float_array_message(usec, TRUTH_NAME.encode(), len(values), floats))
+            return self.encode(
+                mavlink2.MAVLink_debug_float_array_message(usec, TRUTH_NAME.encode(), len(values), floats)
+            )
         dfa = _DFA.cls  # fields in wire order, as in report()
         return self._encode_payload(dfa, dfa.unpacker.pack(usec, len(values), TRUTH_NAME.encode(), *floats))
 
@@ -529,7 +553,15 @@ class Encoder:
         ``home_alt_m + alt_m``. ``vx``, ``vy`` are north / east m/s, ``psi`` the
         heading (rad, clockwise from north).
         """
-        values = {"x_north_m": x_north_m, "y_east_m": y_east_m, "alt_m": alt_m, "vx": vx, "vy": vy, "psi": psi, "home_alt_m": home_alt_m}
+        values = {
+            "x_north_m": x_north_m,
+            "y_east_m": y_east_m,
+            "alt_m": alt_m,
+            "vx": vx,
+            "vy": vy,
+            "psi": psi,
+            "home_alt_m": home_alt_m,
+        }
         for name, value in values.items():
             if not math.isfinite(value):
                 raise ValueError(f"global_position: {name} must be finite, got {value!r}")
@@ -792,7 +824,12 @@ class _PlanAssembler:
         # Views of one read-only float32 buffer: what PeerReport.make would copy them to.
         floats = np.frombuffer(b"".join(parts), dtype="<f4")
         nu = plan.n_inputs
-        report = PeerReport(sysid, time_usec // 1000, floats[:4], floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2))
+        report = PeerReport(
+            sysid,
+            time_usec // 1000,
+            floats[:4],
+            floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2),
+        )
         return None, report
 
 
@@ -952,12 +989,14 @@ class Decoder:
                     item = self._plan_part(sysid, f[_DFA_TIME], f[_DFA_ARRAY_ID], f[_DFA_DATA], raw)
                 else:
                     name = _c_string(f[_DFA_NAME])
-                    item = self._debug_array(sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw,
-                                             None, frame)
+                    item = self._debug_array(
+                        sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw, None, frame
+                    )
             elif msg_id == _ID_HEARTBEAT:
                 f = _HB.unpack(frame)
-                item = HeartbeatDecoded(sysid, compid, heartbeat_mode_code(f[_HB_BASE_MODE], f[_HB_CUSTOM_MODE]),
-                                        int(f[_HB_TYPE]))
+                item = HeartbeatDecoded(
+                    sysid, compid, heartbeat_mode_code(f[_HB_BASE_MODE], f[_HB_CUSTOM_MODE]), int(f[_HB_TYPE])
+                )
             else:
                 item = OtherDecoded.of_frame(sysid, compid, frame)
         else:
@@ -969,9 +1008,13 @@ class Decoder:
                 self.rejected[("malformed", sysid)] += 1
                 return
             if msg_id == _ID_DFA:
-                item = self._debug_array(sysid, compid, msg.time_usec, msg.array_id, msg.name, msg.data, None, msg, frame)
+                item = self._debug_array(
+                    sysid, compid, msg.time_usec, msg.array_id, msg.name, msg.data, None, msg, frame
+                )
             elif msg_id == _ID_HEARTBEAT:
-                item = HeartbeatDecoded(sysid, compid, heartbeat_mode_code(msg.base_mode, msg.custom_mode), int(msg.type))
+                item = HeartbeatDecoded(
+                    sysid, compid, heartbeat_mode_code(msg.base_mode, msg.custom_mode), int(msg.type)
+                )
             elif msg_id == mavlink2.MAVLINK_MSG_ID_STATUSTEXT:
                 item = StatusDecoded(sysid, str(msg.text), int(msg.severity))
             else:
@@ -986,8 +1029,9 @@ class Decoder:
         if item is not None:
             out.append(item)
 
-    def _plan_part(self, sysid: int, time_usec: int, array_id: int, data: Sequence[float],
-                   raw: bytes | None) -> ReportDecoded | Reason | None:
+    def _plan_part(
+        self, sysid: int, time_usec: int, array_id: int, data: Sequence[float], raw: bytes | None
+    ) -> ReportDecoded | Reason | None:
         """A plan part offered to the assembler: the report it completes, None (taken, not complete), or why not."""
         why, report = self._plans.offer(sysid, time_usec, array_id, data, raw)
         if why is not None:

@@ -51,6 +51,7 @@ State = tuple[float, float, float, float]
 Input = tuple[float, float]
 """A command ``[u1, u2]`` (m/s^2)."""
 
+
 def as_state(values: Iterable[SupportsFloat]) -> State:
     """A state of four numbers (a numpy array's, say) as the messages carry it."""
     a, b, c, d = (float(v) for v in values)
@@ -225,8 +226,13 @@ class LinkCommand(SimMessage):
         hard = msg.get("hard")
         hard = False if hard is None else _bool(n, where + "hard", hard)
         raw = msg.get("sysids")
-        sysids = None if raw is None else tuple(
-            _int(n, f"{where}sysids[{i}]", s, 0, INT_MAX) for i, s in enumerate(_list(n, where + "sysids", raw)))
+        sysids = (
+            None
+            if raw is None
+            else tuple(
+                _int(n, f"{where}sysids[{i}]", s, 0, INT_MAX) for i, s in enumerate(_list(n, where + "sysids", raw))
+            )
+        )
         return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
 
 
@@ -247,8 +253,9 @@ class TruthRow:
         row = _list(n, where, obj)
         if len(row) != 6:
             raise MessageError(n, where, f"{len(row)} values, not 6 ([sysid, V, psi, x, y, published])")
-        return cls(_sysid(n, f"{where}[0]", row[0]), _state(n, where + "[1:5]", row[1:5]),
-                   _bool(n, f"{where}[5]", row[5]))
+        return cls(
+            _sysid(n, f"{where}[0]", row[0]), _state(n, where + "[1:5]", row[1:5]), _bool(n, f"{where}[5]", row[5])
+        )
 
 
 @dataclass(frozen=True)
@@ -269,8 +276,12 @@ class Tick(SimMessage):
 
     def to_json(self) -> Any:
         head: dict[str, Any] = {"k": self.k} if self.t_ms is None else {"k": self.k, "t_ms": self.t_ms}
-        return {**head, "live": list(self.live), "faults": [f.to_json() for f in self.faults],
-                "truth": [r.to_json() for r in self.truth]}
+        return {
+            **head,
+            "live": list(self.live),
+            "faults": [f.to_json() for f in self.faults],
+            "truth": [r.to_json() for r in self.truth],
+        }
 
     @classmethod
     def from_json(cls, obj: Any) -> Tick:
@@ -279,8 +290,9 @@ class Tick(SimMessage):
         k = _int(n, "k", msg.get("k"), 0, INT_MAX)
         t_ms = _int(n, "t_ms", msg["t_ms"], 0, INT_MAX) if "t_ms" in msg else None
         live = tuple(_sysid(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"))))
-        faults = tuple(LinkCommand.from_json(f, f"faults[{i}].")
-                       for i, f in enumerate(_list(n, "faults", msg.get("faults", []))))
+        faults = tuple(
+            LinkCommand.from_json(f, f"faults[{i}].") for i, f in enumerate(_list(n, "faults", msg.get("faults", [])))
+        )
         rows = _list(n, "truth", msg.get("truth"), SYSID_MAX)
         truth = tuple(TruthRow.from_json(r, f"truth[{i}]") for i, r in enumerate(rows))
         seen: set[int] = set()
@@ -326,8 +338,12 @@ class RejoinReply(SimMessage):
     def from_json(cls, obj: Any) -> RejoinReply:
         n = cls.NAME
         msg = _object(n, obj)
-        return cls(_sysid(n, "rejoin", msg.get("rejoin")), _int(n, "pid", msg.get("pid"), 1),
-                   _int(n, "k", msg.get("k"), -1), _state(n, "x_next", msg.get("x_next")))
+        return cls(
+            _sysid(n, "rejoin", msg.get("rejoin")),
+            _int(n, "pid", msg.get("pid"), 1),
+            _int(n, "k", msg.get("k"), -1),
+            _state(n, "x_next", msg.get("x_next")),
+        )
 
 
 def decode_tick_plane(data: bytes) -> Tick | Stop | RejoinReply:
@@ -385,13 +401,24 @@ class TickDone(SimMessage):
 
     def to_json(self) -> Any:
         return {
-            "sysid": self.sysid, "k": self.k, "x": list(self.x), "x_next": list(self.x_next),
-            "x_est": list(self.x_est), "u": list(self.u), "u_solver": list(self.u_solver),
-            "solve_time_s": self.solve_time_s, "iterations": self.iterations, "mode": self.mode,
+            "sysid": self.sysid,
+            "k": self.k,
+            "x": list(self.x),
+            "x_next": list(self.x_next),
+            "x_est": list(self.x_est),
+            "u": list(self.u),
+            "u_solver": list(self.u_solver),
+            "solve_time_s": self.solve_time_s,
+            "iterations": self.iterations,
+            "mode": self.mode,
             "mode_changes": [{"time_ms": m.time_ms, "peer": m.peer, "mode": m.mode} for m in self.mode_changes],
-            "published": self.published, "delivered": self.delivered, "rejected": self.rejected,
+            "published": self.published,
+            "delivered": self.delivered,
+            "rejected": self.rejected,
             "v2v": {"sent": self.v2v.sent, "delivered": self.v2v.delivered, "dropped": self.v2v.dropped},
-            "lockstep_timeouts": self.lockstep_timeouts, "bad_ticks": self.bad_ticks, "self_paced": self.self_paced,
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "bad_ticks": self.bad_ticks,
+            "self_paced": self.self_paced,
         }
 
     @classmethod
@@ -406,15 +433,24 @@ class TickDone(SimMessage):
             mode = _mode(n, where + ".mode", c.get("mode"))
             if mode is None:
                 raise MessageError(n, where + ".mode", "null")
-            changes.append(ModeChange(_int(n, where + ".time_ms", c.get("time_ms"), 0), sysid,
-                                      _sysid(n, where + ".peer", c.get("peer")), mode))
+            changes.append(
+                ModeChange(
+                    _int(n, where + ".time_ms", c.get("time_ms"), 0),
+                    sysid,
+                    _sysid(n, where + ".peer", c.get("peer")),
+                    mode,
+                )
+            )
         counts = _object(n, msg.get("v2v", {}), "v2v")
         v2v = V2VCounts(*(_int(n, f"v2v.{key}", counts.get(key, 0), 0) for key in ("sent", "delivered", "dropped")))
         return cls(
-            sysid=sysid, k=_int(n, "k", msg.get("k"), 0),
-            x=_state(n, "x", msg.get("x")), x_next=_state(n, "x_next", msg.get("x_next")),
+            sysid=sysid,
+            k=_int(n, "k", msg.get("k"), 0),
+            x=_state(n, "x", msg.get("x")),
+            x_next=_state(n, "x_next", msg.get("x_next")),
             x_est=_state(n, "x_est", msg.get("x_est")),
-            u=_input(n, "u", msg.get("u")), u_solver=_input(n, "u_solver", msg.get("u_solver")),
+            u=_input(n, "u", msg.get("u")),
+            u_solver=_input(n, "u_solver", msg.get("u_solver")),
             solve_time_s=_number(n, "solve_time_s", msg.get("solve_time_s"), 0.0),
             iterations=_int(n, "iterations", msg.get("iterations"), 0),
             mode=_mode(n, "mode", msg["mode"]) if "mode" in msg else _missing(n, "mode"),
@@ -514,6 +550,11 @@ class Status(SimMessage):
         vehicles = tuple(_object(n, v, f"vehicles[{i}]") for i, v in enumerate(rows))
         for i, v in enumerate(vehicles):
             _sysid(n, f"vehicles[{i}].sysid", v.get("sysid"))
-        return cls(_number(n, "t_s", msg.get("t_s")), _number(n, "real_time_factor", msg.get("real_time_factor")),
-                   _number(n, "duration_s", msg.get("duration_s")), _bool(n, "ended", msg.get("ended")),
-                   vehicles, msg)
+        return cls(
+            _number(n, "t_s", msg.get("t_s")),
+            _number(n, "real_time_factor", msg.get("real_time_factor")),
+            _number(n, "duration_s", msg.get("duration_s")),
+            _bool(n, "ended", msg.get("ended")),
+            vehicles,
+            msg,
+        )

@@ -92,7 +92,9 @@ _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 def check_run_id(run_id: str) -> str:
     """``run_id`` if it is 1-64 letters, digits, ``_``, ``.`` or ``-`` (a Zenoh key chunk and a UDP header field)."""
     if not isinstance(run_id, str) or not _RUN_ID.fullmatch(run_id):
-        raise ValueError(f"run id {run_id!r} must be 1-64 characters of [A-Za-z0-9_.-], starting with a letter or digit")
+        raise ValueError(
+            f"run id {run_id!r} must be 1-64 characters of [A-Za-z0-9_.-], starting with a letter or digit"
+        )
     return run_id
 
 

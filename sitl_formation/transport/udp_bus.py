@@ -159,8 +159,10 @@ class UdpBus(BaseBus):
         for plane in inlets:
             port = next((p for p in self._layout.values() if plane in p.accepts), None)
             if port is None or port.accepts != {plane}:
-                raise ValueError(f"udp bus of sysid {sysid}: an inlet for {plane!r} needs a port of its own "
-                                 f"(ports: {', '.join(f'{p.role} {sorted(p.accepts)}' for p in self._layout.values())})")
+                raise ValueError(
+                    f"udp bus of sysid {sysid}: an inlet for {plane!r} needs a port of its own "
+                    f"(ports: {', '.join(f'{p.role} {sorted(p.accepts)}' for p in self._layout.values())})"
+                )
             inlet_ports[plane] = port
         self._socks: dict[str, socket.socket] = {}
         self._wake_r, self._wake_w = socket.socketpair()
@@ -177,9 +179,7 @@ class UdpBus(BaseBus):
         self._threads: list[threading.Thread] = []
         for p in self._layout.values():
             if p.accepts and p not in inlet_ports.values():
-                t = threading.Thread(
-                    target=self._recv_loop, args=(p,), name=f"udp-bus-{sysid}-{p.role}", daemon=True
-                )
+                t = threading.Thread(target=self._recv_loop, args=(p,), name=f"udp-bus-{sysid}-{p.role}", daemon=True)
                 self._threads.append(t)
                 t.start()
 
@@ -330,8 +330,10 @@ class UdpBus(BaseBus):
         check_plane(plane)
         got = self._inlets.get(plane)
         if got is None:
-            raise ValueError(f"udp bus of sysid {self.sysid}: no inlet for {plane!r} (inlets: {sorted(self._inlets)}); "
-                             "name it in inlets= when the bus is made")
+            raise ValueError(
+                f"udp bus of sysid {self.sysid}: no inlet for {plane!r} (inlets: {sorted(self._inlets)}); "
+                "name it in inlets= when the bus is made"
+            )
         return got
 
     def close(self) -> None:

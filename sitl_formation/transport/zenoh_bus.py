@@ -258,7 +258,9 @@ About 20 ticks of a 50-vehicle fleet's messages on one plane: a lockstep flight 
 fleet too large for the machine does, and then stalls its senders rather than queueing without bound
 (with a channel of 65,536 a 50-vehicle real-time fleet's memory grew without bound)."""
 
-RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+RUNTIME = (
+    "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+)
 """Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
 thread that every pool hands over to. zenoh starts several pools of worker threads per process by default;
 on a 2-core machine running a ground and N vehicles they only contend, and one thread a process cut the
@@ -284,8 +286,9 @@ def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s:
                 f"zenoh: the connect endpoints {', '.join(connect)} did not all answer within {timeout_s} s "
                 "(is the rendezvous/router running, and does it accept this session's credentials?)",
             ) from None
-        raise OSError(f"zenoh could not open a session (listen={list(listen)}, connect={list(connect)}): "
-                      f"{_first_line(exc)}") from None
+        raise OSError(
+            f"zenoh could not open a session (listen={list(listen)}, connect={list(connect)}): {_first_line(exc)}"
+        ) from None
 
 
 class ZenohRendezvous:
@@ -447,12 +450,17 @@ class ZenohBus(BaseBus):
             return
         with self._lock:
             sub = self._session.declare_subscriber(  # REMOTE: zenoh does not loop our own puts back to us
-                f"{KEY_PREFIX}/{self.run_id}/{plane}/*", zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
+                f"{KEY_PREFIX}/{self.run_id}/{plane}/*",
+                zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
                 allowed_origin=zenoh.Locality.REMOTE,
             )
             self._subscribers.append(sub)
-            thread = threading.Thread(target=self._take, args=(plane, sub.handler), daemon=True,
-                                      name=f"zenoh-bus-{self.run_id}-{self.sysid}-{plane}")
+            thread = threading.Thread(
+                target=self._take,
+                args=(plane, sub.handler),
+                daemon=True,
+                name=f"zenoh-bus-{self.run_id}-{self.sysid}-{plane}",
+            )
             self._threads.append(thread)
             thread.start()
 

@@ -27,7 +27,9 @@ PARENT_POLL_S = 1.0
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sitl_formation.transport.zenoh_router", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m sitl_formation.transport.zenoh_router", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--listen", required=True, help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     args = p.parse_args(argv)
     stop = threading.Event()
