@@ -7,19 +7,16 @@ scenario to the end; the next run loads the cache and says nothing of compiling.
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
-import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from helpers import SHORT, Flight
 
 from sitl_formation import warmup
-
-SHORT = Path(__file__).parent / "scenarios" / "short.toml"
 
 
 def test_fingerprint_follows_a_source_file_like_numbas_index(tmp_path: Path) -> None:
@@ -80,42 +77,22 @@ def test_warmup_command_compiles_then_says_it_is_done(tmp_path: Path) -> None:
     assert done.returncode == 0 and "compiled already" in done.stdout
 
 
-def _run(env: dict[str, str], out: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=env,
-        start_new_session=True,
-    )
-    try:
-        stdout, stderr = proc.communicate(timeout=400)
-    finally:
-        kids = out / "logs" / "processes.json"  # the launcher's group, and each of its children's
-        for pid in (proc.pid, *(json.loads(kids.read_text()).values() if kids.exists() else ())):
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(pid, signal.SIGKILL)
-        proc.wait()
-    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
-
-
-def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path) -> None:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path, run_flight: Callable[..., Flight]) -> None:
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
     # the README's first command, every default (the ready timeout too) but the flight's length: the kill at
     # 30 s and a Table I stay in it (bench_cold_start times the whole 150 s flight)
-    cold = _run(env, tmp_path / "cold", "--duration", "40")
-    assert cold.returncode == 0, cold.stderr[-3000:]
-    assert "compiling the numba kernels, first run only" in cold.stderr
-    assert "kernels compiled in" in cold.stderr
-    summary = json.loads((tmp_path / "cold" / "summary.json").read_text())
-    assert summary["completed"] is True
-    assert (tmp_path / "cold" / "table1.md").exists()
+    cold = run_flight("--duration", "40", name="cold", env=env)
+    rc, text = cold.wait(400)
+    assert rc == 0, text[-3000:]
+    assert "compiling the numba kernels, first run only" in text
+    assert "kernels compiled in" in text
+    assert cold.summary()["completed"] is True
+    assert (cold.out / "table1.md").exists()
     assert any(
         p.name.startswith(warmup.STAMP_PREFIX) and not p.name.endswith("lock")
         for p in (tmp_path / "numba-cache").iterdir()
     )
-    warm = _run(env, tmp_path / "warm", str(SHORT), "--transport", "udp", "--no-twin")
-    assert warm.returncode == 0, warm.stderr[-3000:]
-    assert "compiling" not in warm.stderr
+    warm = run_flight(str(SHORT), "--transport", "udp", "--no-twin", name="warm", env=env)
+    rc, text = warm.wait(400)
+    assert rc == 0, text[-3000:]
+    assert "compiling" not in text
