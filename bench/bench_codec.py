@@ -35,9 +35,9 @@ except ImportError:  # run from a checkout without installation
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.messages.signing import Verifier
+from sitl_formation.messages.types import PeerReport
 
 KEY = bytes(range(32))
 WALL = 1_750_000_000.0

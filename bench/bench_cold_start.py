@@ -1,7 +1,7 @@
 """The first command a user runs: ``sitl-formation run`` with its default flags, cold and warm.
 
 Cold: numba's cache empty (a fresh ``NUMBA_CACHE_DIR``), as on a fresh clone, so the run
-first compiles the kernels (:mod:`sitl_formation.warmup`) and then flies the paper
+first compiles the kernels (:mod:`sitl_formation.launch.precompile`) and then flies the paper
 scenario with its communication-based twin. Warm: the same command again with the cache
 the cold run left. ``compile_s`` is what the run itself said compiling took. Target:
 the cold first run completes in at most 60 s on 2 cores.

@@ -9,7 +9,7 @@ run of the plant (RK4 with process noise) and the own sensors.
 
 ``own_ekf_class_step``: the same samples through :meth:`OwnStateEKF.step`, the path a
 vehicle's tick takes (predict and update fused in one kernel call,
-:func:`sitl_formation._ekf_kernels.own_step`).
+:func:`sitl_formation.estimation._ekf_kernels.own_step`).
 
 ``plant_step``: one :func:`model.plant_step` (4 RK4 substeps with process noise), the
 host's half of a vehicle tick.
@@ -40,10 +40,10 @@ try:
 except ImportError:  # run from a checkout without installation
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from sitl_formation.control import warmup
-from sitl_formation.estimation import OwnStateEKF, TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
-from sitl_formation.model import IPSI, IX, IY, plant_step, rk4_step
-from sitl_formation.sensors import OwnSensorNoise, own_measurement, own_measurement_cov
+from sitl_formation.control.solver import warmup
+from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
+from sitl_formation.plant.model import IPSI, IX, IY, plant_step, rk4_step
+from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement, own_measurement_cov
 
 TS = 0.1
 W_STD = np.array([0.2, 0.01, 0.5, 0.5])

@@ -43,7 +43,7 @@ def _run(out: Path, *args: str) -> float:
 
 
 def _reference_s(sc: Any) -> float:
-    from sitl_formation.simulate import simulate
+    from sitl_formation.sim.simulate import simulate
 
     t0 = time.perf_counter()
     simulate(sc)
@@ -51,8 +51,8 @@ def _reference_s(sc: Any) -> float:
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
-    from sitl_formation.control import warmup
-    from sitl_formation.scenario import load_scenario
+    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.control.solver import warmup
 
     warmup()
     sc = load_scenario("paper")

@@ -1,6 +1,6 @@
 """Wall time of ``simulate`` against the formation's size: 3 (paper), 10 (vee-10), 20, 50 (vee-50) UAVs.
 
-Everything flies in one process (``sitl_formation.simulate``), one vehicle after
+Everything flies in one process (``sitl_formation.sim.simulate``), one vehicle after
 the other each tick, so the cost should grow about linearly with the number of
 vehicles (every brain solves its own NMPTC) plus the radar tracker banks (each
 vehicle tracks every other one in range: quadratic). The 20-UAV formation is
@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.control import warmup
-from sitl_formation.scenario import Scenario, load_scenario
-from sitl_formation.simulate import simulate
+from sitl_formation.config.scenario import Scenario, load_scenario
+from sitl_formation.control.solver import warmup
+from sitl_formation.sim.simulate import simulate
 
 QUICK_DURATION_S = 20.0
 

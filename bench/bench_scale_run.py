@@ -30,7 +30,7 @@ they were ready (``ready``), the vehicles that did not, and the last line of the
 
 Every flight runs with the stack's own settings: no ``--zenoh-config``, no retry. Over Zenoh that means a mesh
 below 10 UAVs and, from 10 on, a run routed through a router process (``ROUTED_FROM_VEHICLES`` in
-``sitl_formation/launch.py``); each line says which (``zenoh_topology``) and, routed, the router's memory
+``sitl_formation/launch/launcher.py``); each line says which (``zenoh_topology``) and, routed, the router's memory
 (``router_rss_mb``). Two bugs found here at 50 UAVs, before the router, are fixed in the stack:
 
 * Zenoh: with zenoh's defaults, 50 vehicles (101 sessions, a full mesh learnt by gossip) never all became ready
@@ -74,7 +74,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from sitl_formation.scenario import scenario_text
+from sitl_formation.config.scenario import scenario_text
 
 TARGET_RSS_MB = 150.0
 TARGET_RTF_20 = 5.0

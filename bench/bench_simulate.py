@@ -20,10 +20,10 @@ import sys
 import time
 from typing import Any
 
-from sitl_formation.control import warmup
-from sitl_formation.experiment import comm_twin
-from sitl_formation.scenario import load_scenario
-from sitl_formation.simulate import simulate
+from sitl_formation.analysis.experiment import comm_twin
+from sitl_formation.config.scenario import load_scenario
+from sitl_formation.control.solver import warmup
+from sitl_formation.sim.simulate import simulate
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
@@ -72,7 +72,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 WARMUP_CHILD = """
 import json, time
 t0 = time.perf_counter()
-from sitl_formation.control import warmup
+from sitl_formation.control.solver import warmup
 t1 = time.perf_counter()
 warmup()
 print(json.dumps([t1 - t0, time.perf_counter() - t1]))

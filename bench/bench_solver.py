@@ -63,9 +63,10 @@ try:
 except ImportError:  # run from a checkout without installation
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from sitl_formation.control import NMPTCProblem, shift_inputs, solve, warmup
+from sitl_formation.control.problem import NMPTCProblem
 from sitl_formation.control.reference import reference_objective_and_gradient, solve_reference
-from sitl_formation.model import f_d, plant_step
+from sitl_formation.control.solver import shift_inputs, solve, warmup
+from sitl_formation.plant.model import f_d, plant_step
 
 HORIZON = 50
 TS = 0.1

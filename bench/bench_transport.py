@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sitl_formation.launch import free_tcp_port, free_udp_base
+from sitl_formation.launch.launcher import free_tcp_port, free_udp_base
 from sitl_formation.transport.udp_bus import UdpBus
 from sitl_formation.transport.zenoh_bus import ZenohBus
 

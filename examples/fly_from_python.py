@@ -2,9 +2,9 @@
 
 The same steps work in a notebook. The flight is the packaged ``paper``
 scenario (a leader and two wingmen, every v2v link killed at ``--kill-at``),
-flown by :func:`sitl_formation.experiment.fly` in this process; its
-:class:`~sitl_formation.record.FlightRecord` gives each vehicle's ticks as
-numpy arrays (:meth:`~sitl_formation.record.FlightRecord.arrays`). The script
+flown by :func:`sitl_formation.analysis.experiment.fly` in this process; its
+:class:`~sitl_formation.sim.record.FlightRecord` gives each vehicle's ticks as
+numpy arrays (:meth:`~sitl_formation.sim.record.FlightRecord.arrays`). The script
 writes ``trajectories.png`` (true tracks, coloured by how each wingman follows
 its leader, and each wingman's distance to its slot) and ``flight.npz`` (the
 arrays, keyed ``SYSID_FIELD``) to OUT_DIR, a new temporary folder if none is
@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sitl_formation.analysis.experiment import fly
+from sitl_formation.config.scenario import load_scenario
 from sitl_formation.errors import ScenarioError
-from sitl_formation.experiment import fly
-from sitl_formation.model import IX, IY
-from sitl_formation.record import FlightRecord, desired_positions
-from sitl_formation.scenario import load_scenario
+from sitl_formation.plant.model import IX, IY
+from sitl_formation.sim.record import FlightRecord, desired_positions
 
 MODE_COLOURS = {"": "black", "comm": "tab:blue", "radar": "tab:orange", "lost": "tab:red"}
 """Line colour by mode (the leader's is "")."""

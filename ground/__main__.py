@@ -1,7 +1,7 @@
 """``python -m ground --scenario S --out DIR [--clock lockstep|realtime] [--transport zenoh|udp] [...]``.
 
 It parses the arguments, flies the ground (:func:`ground.process.main`) and leaves through
-:func:`sitl_formation.tuning.exit_now`; it imports nothing of the vehicles.
+:func:`sitl_formation.host.tuning.exit_now`; it imports nothing of the vehicles.
 """
 
 from __future__ import annotations
@@ -10,11 +10,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from sitl_formation.procs import add_common_args, overrides_from_args, setup_from_args
-from sitl_formation.scenario import scenario_text
-from sitl_formation.tuning import exit_now
-
-from .process import GroundConfig, main
+from ground.process import GroundConfig, main
+from sitl_formation.config.scenario import scenario_text
+from sitl_formation.host.procs import add_common_args, overrides_from_args, setup_from_args
+from sitl_formation.host.tuning import exit_now
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

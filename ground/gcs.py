@@ -11,7 +11,7 @@ is not offered.
 Every vehicle of the scenario appears as a system of its own (its sysid,
 component 1, the MAVLink layout of ARCHITECTURE.md), UNSIGNED: ground stations
 hold no key. What goes out, built from what the ground's telemetry decoder gives
-:meth:`GcsBridge.on_telemetry` (frames of :mod:`sitl_formation.model`: x north,
+:meth:`GcsBridge.on_telemetry` (frames of :mod:`sitl_formation.plant.model`: x north,
 y east, psi clockwise from north)::
 
     HEARTBEAT            on each vehicle HEARTBEAT (1 Hz of sim time), and at least every
@@ -115,7 +115,8 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation import __version__
-from sitl_formation.flightlog import global_position_frame
+from sitl_formation.analysis.flightlog import global_position_frame
+from sitl_formation.config.scenario import Home, Scenario
 from sitl_formation.messages.codec import (
     G_MPS2,
     HEARTBEAT_MODES,
@@ -129,7 +130,6 @@ from sitl_formation.messages.codec import (
     local_to_global,
 )
 from sitl_formation.messages.types import PeerReport
-from sitl_formation.scenario import Home, Scenario
 
 __all__ = [
     "GcsBridge",

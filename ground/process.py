@@ -7,10 +7,10 @@ schedule is applied by the vehicles themselves) and relaying every live vehicle'
 true state from its latest tick-done message (lockstep: of tick ``k - 1``), which
 is what the radars see. It records every telemetry frame and every vehicle's true
 state to ``flight.tlog``, with a GLOBAL_POSITION_INT of every report for the map
-(:func:`~sitl_formation.flightlog.global_position_frame`), link and mode events to
+(:func:`~sitl_formation.analysis.flightlog.global_position_frame`), link and mode events to
 ``events.jsonl``, and at the end writes ``summary.json`` (the same figures as
 ``simulate``'s), ``table1.md`` and the figures. In lockstep the tlog's record
-stamps are sim time on the flight's start (see :mod:`sitl_formation.tlog`): a
+stamps are sim time on the flight's start (see :mod:`sitl_formation.messages.tlog`): a
 truth frame's is its tick's, a telemetry datagram's the sim time of the report in
 it; in real time they are the wall clock's.
 
@@ -33,16 +33,21 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from sitl_formation.clock import LockstepClock, RealTimeClock
-from sitl_formation.errors import MessageError
-from sitl_formation.flightlog import (
+from ground.gcs import GcsBridge
+from ground.supervisor import Supervisor
+from sitl_formation.analysis.flightlog import (
     SIM_COMPID,
     assemble_record,
     global_position_frame,
     position_encoder,
     truth_values,
 )
-from sitl_formation.limits import MAX_LATENCY_S
+from sitl_formation.config.scenario import Scenario, initial_state
+from sitl_formation.errors import MessageError
+from sitl_formation.host.procs import BusSpec, emit, ready_line
+from sitl_formation.host.procs import open_bus as _open_spec_bus
+from sitl_formation.host.tuning import freeze_heap
+from sitl_formation.limits import GROUND_SYSID, MAX_LATENCY_S
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.messages.sim import (
     LinkCommand,
@@ -56,16 +61,10 @@ from sitl_formation.messages.sim import (
     as_state,
     decode_ready_plane,
 )
-from sitl_formation.procs import BusSpec, emit, ready_line
-from sitl_formation.procs import open_bus as _open_spec_bus
-from sitl_formation.record import FlightRecord, LinkEvent
-from sitl_formation.scenario import Scenario, initial_state
-from sitl_formation.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
-from sitl_formation.transport.bus import GROUND_SYSID, Bus
-from sitl_formation.tuning import freeze_heap
-
-from .gcs import GcsBridge
-from .supervisor import Supervisor
+from sitl_formation.messages.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
+from sitl_formation.sim.clock import LockstepClock, RealTimeClock
+from sitl_formation.sim.record import FlightRecord, LinkEvent
+from sitl_formation.transport.bus import Bus
 
 
 @dataclass(frozen=True)
@@ -603,9 +602,9 @@ class GroundProcess:
         return rc
 
     def write_outputs(self) -> None:
-        from sitl_formation.experiment import comm_twin, file_faults, fly, table1_reason, write_run_folder
-        from sitl_formation.logreport import write_flight_log
-        from sitl_formation.metrics import summarize
+        from sitl_formation.analysis.experiment import comm_twin, file_faults, fly, table1_reason, write_run_folder
+        from sitl_formation.analysis.logreport import write_flight_log
+        from sitl_formation.analysis.metrics import summarize
 
         record = self.record()
         summary = summarize(record)
@@ -662,7 +661,7 @@ class GroundProcess:
 
 def progress_line(k: int, n: int, t_s: float, real_time_factor: float, duration_s: float) -> str:
     """``PROGRESS k n t_s rtf duration_s``: the line the ground prints for the launcher's progress bar and
-    registry twice a second (read by :func:`sitl_formation.launch.parse_progress`)."""
+    registry twice a second (read by :func:`sitl_formation.launch.launcher.parse_progress`)."""
     return f"PROGRESS {k} {n} {t_s:.1f} {real_time_factor:.2f} {duration_s:.1f}"
 
 
@@ -676,13 +675,13 @@ def tlog_name(out: Path) -> str:
 
 def _preload_reporting() -> None:
     """Load what the run folder needs while the flight runs: matplotlib (~0.5 s). (The metrics need no numba:
-    see :func:`sitl_formation.guidance.path_pose_many`.)"""
+    see :func:`sitl_formation.guidance.path.path_pose_many`.)"""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot  # noqa: F401
 
-    import sitl_formation.report  # noqa: F401
+    import sitl_formation.analysis.report  # noqa: F401
 
     freeze_heap()  # modules for good: a collection in the flight need not scan them (every vehicle waits on one)
 

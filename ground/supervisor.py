@@ -12,7 +12,7 @@ Inputs
   clock (the report's ``time_ms``); ``HeartbeatDecoded`` is a beat, dated by the
   sim time of that vehicle's latest report (HEARTBEAT carries no sim time; with
   no report yet, the ground's sim time of the last :meth:`advance`) and carrying
-  its mode toward its leader (``custom_mode``, :data:`~sitl_formation.flightlog.MODE_CODES`);
+  its mode toward its leader (``custom_mode``, :data:`~sitl_formation.analysis.flightlog.MODE_CODES`);
   ``StatusDecoded`` ``"S: leader P -> MODE"`` sets its mode toward peer ``P``.
   Frames from sysids not in the scenario are only counted (``unknown_senders``).
 * :meth:`Supervisor.on_done`: a vehicle's tick-done message (sim plane): true
@@ -125,11 +125,11 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.guidance import slot_position
+from sitl_formation.config.scenario import Scenario, VehicleSpec
+from sitl_formation.guidance.path import slot_position
 from sitl_formation.messages.codec import Decoded, HeartbeatDecoded, ReportDecoded, StatusDecoded
 from sitl_formation.messages.sim import TickDone
 from sitl_formation.names import MODES_BY_CODE
-from sitl_formation.scenario import Scenario, VehicleSpec
 from sitl_formation.state import IPSI, IV, IX, IY
 from sitl_formation.transport.radio import RadioModel
 

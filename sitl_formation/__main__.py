@@ -1,5 +1,5 @@
 import sys
 
-from .cli import main
+from sitl_formation.launch.cli import main
 
 sys.exit(main())

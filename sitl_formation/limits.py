@@ -17,4 +17,8 @@ MAX_LATENCY_S: Final = 3600.0
 in any sense; its milliseconds stay far inside a float's integers)."""
 SYSID_MIN: Final = 1
 SYSID_MAX: Final = 250
-"""Vehicle sysids lie in [SYSID_MIN, SYSID_MAX]; the monitor, the CLI and the ground are 253, 254 and 255."""
+"""Vehicle sysids lie in [SYSID_MIN, SYSID_MAX]; the monitor, the CLI and the ground have the sysids below."""
+MONITOR_SYSID: Final = 253
+CLI_SYSID: Final = 254
+GROUND_SYSID: Final = 255
+"""The sysids of the processes that are not vehicles: the monitor, the CLI clients (``link``, ``stop``) and the ground."""

@@ -1,7 +1,7 @@
 """Fixtures shared by every test module, and the layer each test belongs to.
 
 ``numba_kernels``: the suite's first test compiles the numba kernels into numba's cache once, over the cores
-(:mod:`sitl_formation.warmup`), as ``sitl-formation run`` does on a cold cache, so that no test's flight has
+(:mod:`sitl_formation.launch.precompile`), as ``sitl-formation run`` does on a cold cache, so that no test's flight has
 every one of its processes compile them at once. With the cache warm it costs a few stat calls.
 
 ``run_flight``: starts ``sitl-formation run ARGS`` as a :class:`helpers.Flight` (its own process group) and kills
@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from helpers import FakeClock, Flight
 
-from sitl_formation import warmup
+from sitl_formation.launch import precompile as warmup
 
 LAYER_MARKERS = ("unit", "closedloop", "integration")
 INTEGRATION_FIXTURES = {"run_flight", "real_run"}  # a test that uses one of these runs real processes

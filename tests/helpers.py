@@ -121,7 +121,7 @@ class Flight:
 
     def registry(self) -> dict[str, Any]:
         """The run's registry entry (``launch.runs_dir()/RUN_ID.json``)."""
-        from sitl_formation.launch import runs_dir
+        from sitl_formation.launch.launcher import runs_dir
 
         return dict(json.loads((runs_dir() / f"{self.run_id}.json").read_text()))
 
@@ -195,7 +195,7 @@ class Flight:
 
     def kill(self) -> None:
         """SIGKILL the launcher's group and every child's group; idempotent, whatever state the flight is in."""
-        from sitl_formation.launch import runs_dir
+        from sitl_formation.launch.launcher import runs_dir
 
         with contextlib.suppress(OSError, ValueError, KeyError):  # a killed launcher leaves its registry entry
             (runs_dir() / f"{self.run_id}.json").unlink(missing_ok=True)

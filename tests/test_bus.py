@@ -25,8 +25,9 @@ from typing import Any
 
 import pytest
 
-from sitl_formation.launch import free_tcp_port, free_udp_base
-from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, BaseBus, Inlet
+from sitl_formation.launch.launcher import free_tcp_port, free_udp_base
+from sitl_formation.limits import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID
+from sitl_formation.transport.bus import PLANES, BaseBus, Inlet
 from sitl_formation.transport.local_bus import LocalNetwork
 from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
 from sitl_formation.transport.zenoh_bus import ZenohBus, build_config

@@ -1,6 +1,6 @@
 """The ``sitl-formation`` command as its users meet it: help, ``--version``, errors, ``scenarios``, ``--set``.
 
-Most tests call :func:`sitl_formation.cli.main` in process with an argument list; one runs the installed
+Most tests call :func:`sitl_formation.launch.cli.main` in process with an argument list; one runs the installed
 command's module as a program (what a shell runs), and one flies a lockstep ``run`` over UDP with ``--set``
 against ``simulate`` with the same ``--set``.
 """
@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 from helpers import SHORT, assert_same_flight
 
-from sitl_formation.cli import _load, _parser, main
-from sitl_formation.scenario import load_scenario, packaged_scenarios, scenario_text
+from sitl_formation.config.scenario import load_scenario, packaged_scenarios, scenario_text
+from sitl_formation.launch.cli import _load, _parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -268,8 +268,8 @@ def test_set_reaches_every_process_of_a_run_and_its_log(
     run_flight, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
-    from sitl_formation.logreport import record_from_log
-    from sitl_formation.scenario import parse_overrides
+    from sitl_formation.analysis.logreport import record_from_log
+    from sitl_formation.config.scenario import parse_overrides
 
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]
     sets = [a for t in texts for a in ("--set", t)]

@@ -2,7 +2,7 @@
 
 import math
 
-from sitl_formation.clock import LockstepClock, RealTimeClock
+from sitl_formation.sim.clock import LockstepClock, RealTimeClock
 
 
 def test_lockstep_waits_for_every_live_vehicle():

@@ -1,4 +1,4 @@
-"""Closed-loop, seeded: the paper scenario flown in process (sitl_formation.simulate).
+"""Closed-loop, seeded: the paper scenario flown in process (sitl_formation.sim.simulate).
 
 Issue 2's acceptance: both wingmen hold formation within 5 m RMS while the link is
 up and 10 m on radar after the failure; commands never exceed u_max; each switches
@@ -10,9 +10,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sitl_formation.metrics import summarize
-from sitl_formation.scenario import LinkFault, load_scenario
-from sitl_formation.simulate import simulate
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.config.scenario import LinkFault, load_scenario
+from sitl_formation.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +96,9 @@ def test_seeded_runs_repeat_exactly():
 
 
 def test_scenario_control_defaults_are_the_solver_defaults():
-    from sitl_formation.control import NMPTCProblem
-    from sitl_formation.scenario import ControlConfig
-    from sitl_formation.vehicle import nmptc_problem
+    from sitl_formation.brain.vehicle import nmptc_problem
+    from sitl_formation.config.scenario import ControlConfig
+    from sitl_formation.control.problem import NMPTCProblem
 
     assert nmptc_problem(load_scenario("paper")) == NMPTCProblem()
     c, p = ControlConfig(), NMPTCProblem()
@@ -113,7 +113,7 @@ def test_scenario_control_defaults_are_the_solver_defaults():
 
 def test_a_twin_cut_short_flies_the_first_stretch_of_the_whole_twin():
     """A flight stopped at t is judged against its twin over [0, t]: that twin is the whole twin's first part."""
-    from sitl_formation.experiment import comm_twin
+    from sitl_formation.analysis.experiment import comm_twin
 
     sc = load_scenario("paper", overrides={"duration_s": 12.0})
     whole, cut = simulate(comm_twin(sc)), simulate(comm_twin(sc, 5.04))

@@ -15,7 +15,7 @@ import pytest
 from helpers import WALL, FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages import PeerReport, codec
+from sitl_formation.messages import codec
 from sitl_formation.messages.codec import (
     EARTH_RADIUS_M,
     Decoder,
@@ -30,6 +30,7 @@ from sitl_formation.messages.codec import (
     plan_parts,
 )
 from sitl_formation.messages.signing import signature, signing_timestamp
+from sitl_formation.messages.types import PeerReport
 
 KEY = bytes(range(32))
 

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl_formation import model
-from sitl_formation.control import NMPTCProblem, Solution, shift_inputs, solve, warmup
 from sitl_formation.control import _kernels as kn
+from sitl_formation.control.problem import NMPTCProblem, Solution
 from sitl_formation.control.reference import reference_objective_and_gradient, solve_reference
+from sitl_formation.control.solver import shift_inputs, solve, warmup
 from sitl_formation.errors import SolverError
+from sitl_formation.plant import model
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 50
@@ -53,7 +54,7 @@ def wingman_off_slot(y_ref: np.ndarray, psi_l: float, fwd: float, right: float, 
 
 
 def eq3_cost(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> tuple[float, float]:
-    """(eq. (3), speed-band penalty) computed from sitl_formation.model directly."""
+    """(eq. (3), speed-band penalty) computed from sitl_formation.plant.model directly."""
     xs = np.empty((u.shape[0] + 1, 4))
     xs[0] = x0
     for k in range(u.shape[0]):
@@ -509,7 +510,10 @@ def test_import_and_warmup_without_any_writable_numba_cache() -> None:
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     code = (
         "import numpy as np\n"
-        "from sitl_formation.control import NMPTCProblem, solve, warmup, _kernels as kn\n"
+        "from sitl_formation.control import _kernels as kn\n"
+        "from sitl_formation.control.problem import NMPTCProblem\n"
+        "from sitl_formation.control.solver import solve\n"
+        "from sitl_formation.brain.warmup import warmup\n"
         "assert type(kn.newton_solve._cache).__name__ == 'NullCache'\n"
         "warmup()\n"
         "s = solve(NMPTCProblem(horizon=5), np.array([25.0, 0, 0, 0]), np.ones((6, 2)))\n"

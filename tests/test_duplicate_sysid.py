@@ -18,9 +18,9 @@ import pytest
 from helpers import WALL, FakeClock
 
 from ground.supervisor import MAX_PIDS, Supervisor
-from sitl_formation.messages import PeerReport
+from sitl_formation.config.scenario import load_scenario
 from sitl_formation.messages.codec import RECENT_REPORTS, Decoder, Encoder, ReportDecoded
-from sitl_formation.scenario import load_scenario
+from sitl_formation.messages.types import PeerReport
 
 KEY = bytes(range(32))
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sitl_formation import model
-from sitl_formation.estimation import (
+from sitl_formation.estimation.ekf import (
     DEFAULT_TARGET_Q_STD,
     OwnStateEKF,
     TrackerBank,
@@ -23,8 +22,9 @@ from sitl_formation.estimation import (
     process_noise_cov,
     wrap_angles,
 )
-from sitl_formation.model import IPSI, IV, IX, IY
-from sitl_formation.sensors import (
+from sitl_formation.plant import model
+from sitl_formation.plant.model import IPSI, IV, IX, IY
+from sitl_formation.plant.sensors import (
     OwnSensorNoise,
     RadarConfig,
     own_measurement,

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl_formation.record import FlightRecord, VehicleArrays, VehicleTrace
-from sitl_formation.scenario import load_scenario
+from sitl_formation.config.scenario import load_scenario
+from sitl_formation.sim.record import FlightRecord, VehicleArrays, VehicleTrace
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "fly_from_python.py"

@@ -41,7 +41,7 @@ from ground.gcs import (
     parse_target,
     position_frames,
 )
-from sitl_formation.messages import PeerReport
+from sitl_formation.config.scenario import Home, load_scenario
 from sitl_formation.messages.codec import (
     MODE_CODE_UNKNOWN,
     Decoder,
@@ -52,7 +52,7 @@ from sitl_formation.messages.codec import (
     StatusDecoded,
     local_to_global,
 )
-from sitl_formation.scenario import Home, load_scenario
+from sitl_formation.messages.types import PeerReport
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSIDS = (1, 2, 3)
@@ -201,7 +201,7 @@ def test_heartbeat_frame_is_an_unsigned_fixed_wing_of_component_1():
 
 
 def test_every_mode_has_its_own_heartbeat_and_mavutil_names_it(mavutil):
-    from sitl_formation.flightlog import MODE_CODES
+    from sitl_formation.analysis.flightlog import MODE_CODES
 
     fields = {}
     for mode, code in MODE_CODES.items():

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from sitl_formation import guidance, model
+from sitl_formation.guidance import path as guidance
+from sitl_formation.plant import model
 
 
 @pytest.mark.parametrize("path_pose", [guidance.path_pose, guidance.path_pose_many], ids=["kernel", "numpy"])

@@ -10,6 +10,8 @@ from typing import Any
 import pytest
 
 from ground.process import GroundConfig, GroundProcess
+from sitl_formation.config.scenario import initial_state, load_scenario
+from sitl_formation.host.procs import BusSpec
 from sitl_formation.messages.sim import (
     LinkCommand,
     Ready,
@@ -20,8 +22,6 @@ from sitl_formation.messages.sim import (
     as_state,
     decode_tick_plane,
 )
-from sitl_formation.procs import BusSpec
-from sitl_formation.scenario import initial_state, load_scenario
 from sitl_formation.transport.bus import Bus
 from sitl_formation.transport.local_bus import LocalNetwork
 from vehicles.process import VehicleConfig, VehicleProcess

@@ -119,15 +119,15 @@ def _parts(name: str) -> set[str]:
 
 def test_the_walk_finds_the_package() -> None:
     mods = _modules()
-    assert {"sitl_formation.state", "sitl_formation.model", "sitl_formation.vehicle"} <= set(mods)
+    assert {"sitl_formation.state", "sitl_formation.plant.model", "sitl_formation.brain.vehicle"} <= set(mods)
     assert any(n.startswith("sitl_formation.control.") for n in mods)
 
 
 def test_the_parser_sees_relative_absolute_and_lazy_imports() -> None:
     graph = _graph()
-    assert "sitl_formation.state" in graph["sitl_formation.model"]  # absolute, at the top
-    assert "sitl_formation._model_kernels" in graph["sitl_formation.model"]  # inside a function
-    assert "sitl_formation.model" in graph["sitl_formation.guidance"]  # relative
+    assert "sitl_formation.state" in graph["sitl_formation.plant.model"]  # absolute, at the top
+    assert "sitl_formation.plant._model_kernels" in graph["sitl_formation.plant.model"]  # inside a function
+    assert "sitl_formation.plant.model" in graph["sitl_formation.guidance.path"]  # relative
 
 
 def test_no_import_cycles_among_the_packages_modules() -> None:

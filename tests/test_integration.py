@@ -21,9 +21,9 @@ from pathlib import Path
 import pytest
 from helpers import SHORT, Flight, alive, assert_same_flight
 
-from sitl_formation.metrics import summarize
-from sitl_formation.scenario import load_scenario
-from sitl_formation.simulate import simulate
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.config.scenario import load_scenario
+from sitl_formation.sim.simulate import simulate
 
 TIMEOUT_S = 120
 
@@ -64,7 +64,7 @@ def test_lockstep_run_equals_simulate(run_flight, simulated, transport):
 
 
 def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
-    from sitl_formation.launch import cpu_plan
+    from sitl_formation.launch.launcher import cpu_plan
 
     assert cpu_plan(4, [0, 1]) == [0, 1, 1, 0]  # the ground, vehicles 1, 2, 3
     plan = cpu_plan(21, [0, 1])  # 20 vehicles: 9 beside the ground, 11 on the other core
@@ -76,7 +76,7 @@ def test_cpu_plan_evens_out_the_work_the_ground_counting_as_two_vehicles():
 
 
 def test_each_process_flies_pinned_to_its_core_and_no_pin_leaves_them_free(run_flight):
-    from sitl_formation.launch import cpu_plan
+    from sitl_formation.launch.launcher import cpu_plan
 
     usable = sorted(os.sched_getaffinity(0))
     for args, pinned in (((), True), (("--no-pin",), False)):
@@ -191,7 +191,7 @@ def test_invalid_scenario_starts_nothing(tmp_path):
 
 def test_a_killed_wingman_is_lost_and_the_others_fly_on(run_flight):
     from sitl_formation.messages.codec import Decoder, TruthDecoded
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
 
     ln = run_flight("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
     ln.wait_started()
@@ -222,8 +222,8 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(run_flight):
 
 
 def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
-    from sitl_formation.launch import runs_dir
-    from sitl_formation.logreport import read_truth
+    from sitl_formation.analysis.logreport import read_truth
+    from sitl_formation.launch.launcher import runs_dir
 
     monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
     ln = run_flight("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
@@ -277,7 +277,7 @@ def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
     truth, _ = read_truth(ln.out / "flight.tlog")
     assert sorted(truth[3]) == list(range(200))  # no gap in the log: the stretch it was down is there too
     from sitl_formation.messages.codec import Decoder, TruthDecoded
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
 
     dec = Decoder()
     modes = [
@@ -334,7 +334,7 @@ def test_monitor_once_json_on_a_running_flight(run_flight):
 def test_a_ground_station_sees_every_vehicle_and_its_parameters(run_flight):
     from pymavlink import mavutil
 
-    from sitl_formation.launch import free_udp_base
+    from sitl_formation.launch.launcher import free_udp_base
 
     port = free_udp_base([1]) + 1  # a free UDP port
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
@@ -432,7 +432,7 @@ def test_mavlogdump_reads_the_tlog(run_flight):
 # Routed, the v2v links go through the router's process, not the ground's: they outlive the ground too.
 @pytest.mark.parametrize("topology", ["mesh", "routed"])
 def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(run_flight, topology):
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
 
     ln = run_flight("paper", "--clock", "realtime", "--duration", "20", "--no-twin", "--zenoh-topology", topology)
     ln.wait_started()
@@ -462,7 +462,7 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(r
     rc, out = ln.wait()
     assert rc == 0, out
     assert "the ground died (signal 9)" in out
-    from sitl_formation.logreport import read_truth
+    from sitl_formation.analysis.logreport import read_truth
 
     before, _ = read_truth(tlog)
     after, _ = read_truth(ln.out / "flight-2.tlog")
@@ -511,7 +511,7 @@ def test_vee10_as_ten_processes_in_lockstep_equals_simulate(run_flight, vee10_si
 
 
 def test_zenoh_runs_are_routed_from_ten_vehicles_unless_told_or_configured():
-    from sitl_formation.launch import zenoh_routed
+    from sitl_formation.launch.launcher import zenoh_routed
 
     assert [zenoh_routed("auto", n, None) for n in (1, 3, 9, 10, 50)] == [False, False, False, True, True]
     assert not zenoh_routed("auto", 50, "z.json5")  # a configuration file describes the processes' own sessions
@@ -523,7 +523,7 @@ def test_zenoh_runs_are_routed_from_ten_vehicles_unless_told_or_configured():
 
 
 def test_tools_join_a_run_in_the_mode_its_registry_records():
-    from sitl_formation.procs import bus_spec_from_registry
+    from sitl_formation.host.procs import bus_spec_from_registry
 
     info = {"transport": "zenoh", "run_id": "r1", "sysids": [1, 2], "connect": ["tcp/127.0.0.1:7447"]}
     assert bus_spec_from_registry({**info, "zenoh_mode": "client"}).zenoh_mode == "client"  # a routed run
@@ -567,7 +567,7 @@ def _cli(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
 def _flying(ln: Flight, timeout: float = 90) -> str:
     """Wait until the flight of ``ln`` is under way and its launcher has had a status of the ground (its
     registry entry has a sim time); its run id."""
-    from sitl_formation.launch import runs_dir
+    from sitl_formation.launch.launcher import runs_dir
 
     ln.wait_started(timeout)
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
@@ -589,7 +589,7 @@ def _runtime_links(ln: Flight) -> list[dict[str, object]]:
 
 
 def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(run_flight, tmp_path, monkeypatch):
-    from sitl_formation.launch import list_runs, runs_dir
+    from sitl_formation.launch.launcher import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))  # a registry of this test's flights only
     args = ("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")
@@ -667,7 +667,7 @@ def test_with_two_flights_alive_tools_name_them_ps_lists_them_and_stop_ends_one(
 
 
 def test_sighup_to_run_ends_the_flight_as_ctrl_c_does(run_flight, tmp_path, monkeypatch):
-    from sitl_formation.launch import list_runs, runs_dir
+    from sitl_formation.launch.launcher import list_runs, runs_dir
 
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
     ln = run_flight("paper", "--clock", "realtime", "--transport", "udp", "--duration", "300", "--no-twin")

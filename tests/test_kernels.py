@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl_formation import model, state
-from sitl_formation.estimation import (
+from sitl_formation import state
+from sitl_formation.estimation.ekf import (
     DEFAULT_TARGET_Q_STD,
     OwnStateEKF,
     TrackerBank,
@@ -34,9 +34,10 @@ from sitl_formation.estimation import (
     process_noise_cov,
     wrap_angles,
 )
-from sitl_formation.guidance import path_pose, path_pose_many
-from sitl_formation.model import IPSI, IU1, IU2, IV, IX, IY, NX
-from sitl_formation.sensors import radar_measurement_matrix
+from sitl_formation.guidance.path import path_pose, path_pose_many
+from sitl_formation.plant import model
+from sitl_formation.plant.model import IPSI, IU1, IU2, IV, IX, IY, NX
+from sitl_formation.plant.sensors import radar_measurement_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 TS = 0.1
@@ -529,10 +530,12 @@ def _run(code: str) -> str:
 def test_importing_the_numerics_compiles_nothing_and_model_and_guidance_do_not_load_numba() -> None:
     code = (
         "import sys, json\n"
-        "import sitl_formation.model, sitl_formation.guidance, sitl_formation.scenario, sitl_formation.sensors\n"
+        "import sitl_formation.plant.model, sitl_formation.guidance.path, sitl_formation.config.scenario, sitl_formation.plant.sensors\n"
         "light = 'numba' not in sys.modules\n"
-        "import sitl_formation.estimation, sitl_formation._tick_warmup\n"
-        "from sitl_formation import _ekf_kernels, _model_kernels, _guidance_kernels\n"
+        "import sitl_formation.estimation.ekf, sitl_formation.brain.warmup\n"
+        "from sitl_formation.estimation import _ekf_kernels\n"
+        "from sitl_formation.plant import _model_kernels\n"
+        "from sitl_formation.guidance import _path_kernels as _guidance_kernels\n"
         "n = sum(len(f.signatures) for m in (_ekf_kernels, _model_kernels, _guidance_kernels)\n"
         "        for f in vars(m).values() if hasattr(f, 'signatures'))\n"
         "print(json.dumps([light, n]))\n"
@@ -549,10 +552,13 @@ def test_after_the_warmup_a_flight_compiles_nothing() -> None:
     """
     code = (
         "import json\n"
-        "from sitl_formation.control import warmup, _kernels as kn\n"
-        "from sitl_formation import _ekf_kernels, _model_kernels, _guidance_kernels\n"
-        "from sitl_formation.scenario import load_scenario\n"
-        "from sitl_formation.simulate import simulate\n"
+        "from sitl_formation.control import _kernels as kn\n"
+        "from sitl_formation.brain.warmup import warmup\n"
+        "from sitl_formation.estimation import _ekf_kernels\n"
+        "from sitl_formation.plant import _model_kernels\n"
+        "from sitl_formation.guidance import _path_kernels as _guidance_kernels\n"
+        "from sitl_formation.config.scenario import load_scenario\n"
+        "from sitl_formation.sim.simulate import simulate\n"
         "mods = (kn, _ekf_kernels, _model_kernels, _guidance_kernels)\n"
         "def count():\n"
         "    return {m.__name__ + '.' + k: len(f.signatures) for m in mods for k, f in vars(m).items()\n"
@@ -569,7 +575,8 @@ def test_after_the_warmup_a_flight_compiles_nothing() -> None:
 
 def test_read_only_and_strided_inputs_reuse_the_compiled_kernels() -> None:
     """A read-only or Fortran-ordered array is copied, not compiled for (numba specializes on both)."""
-    from sitl_formation import _ekf_kernels, _model_kernels
+    from sitl_formation.estimation import _ekf_kernels
+    from sitl_formation.plant import _model_kernels
 
     ekf = OwnStateEKF(TS, 1e-3 * np.eye(4), np.eye(4), 10.0)
     x = np.array([20.0, 0.1, 0.0, 0.0])

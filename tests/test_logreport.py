@@ -1,4 +1,4 @@
-"""A flight rebuilt from its logs (sitl_formation.logreport, ``sitl-formation report``).
+"""A flight rebuilt from its logs (sitl_formation.analysis.logreport, ``sitl-formation report``).
 
 In-process flights of tests/scenarios/short.toml are written as logs with
 ``write_flight_log`` and read back; one end-to-end test reads the log of a real
@@ -20,10 +20,9 @@ import numpy as np
 import pytest
 from helpers import Flight
 
-from sitl_formation import cli
-from sitl_formation.experiment import comm_twin
-from sitl_formation.flightlog import MODE_CODES
-from sitl_formation.logreport import (
+from sitl_formation.analysis.experiment import comm_twin
+from sitl_formation.analysis.flightlog import MODE_CODES
+from sitl_formation.analysis.logreport import (
     EVENTS,
     SYNTHETIC_EPOCH_US,
     TLOG,
@@ -33,12 +32,13 @@ from sitl_formation.logreport import (
     summary_from_log,
     write_flight_log,
 )
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.analysis.report import format_table1, table1
+from sitl_formation.config.scenario import load_scenario, scenario_text
+from sitl_formation.launch import cli
 from sitl_formation.messages.codec import heartbeat_mode_code
-from sitl_formation.metrics import summarize
-from sitl_formation.report import format_table1, table1
-from sitl_formation.scenario import load_scenario, scenario_text
-from sitl_formation.simulate import FlightRecord, simulate
-from sitl_formation.tlog import read_tlog
+from sitl_formation.messages.tlog import read_tlog
+from sitl_formation.sim.simulate import FlightRecord, simulate
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"
 EPOCH_US = 1_797_778_011_147_000  # a flight's start, as simulate and the ground take it (whole ms)
@@ -446,7 +446,7 @@ def test_report_one_run_with_twin(flights: dict[str, Any], tmp_path: Path) -> No
 
 
 def test_report_checks_against_the_runs_own_files(flights: dict[str, Any], tmp_path: Path) -> None:
-    from sitl_formation.experiment import write_run_folder
+    from sitl_formation.analysis.experiment import write_run_folder
 
     run = make_run(flights, tmp_path)
     write_run_folder(run, flights["rec"], summarize(flights["rec"]), summarize(flights["twin"]))  # as a run would
@@ -680,7 +680,7 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
 def test_simulate_into_a_file_is_refused_before_flying(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from sitl_formation import experiment
+    from sitl_formation.analysis import experiment
 
     def no_flight(*args: Any, **kwargs: Any) -> Any:
         raise AssertionError("flown")

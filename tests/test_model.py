@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sitl_formation import model
+from sitl_formation.plant import model
 
 
 def _fd_jac(fun, z, eps=1e-6):

@@ -8,7 +8,8 @@ import pytest
 from rich.console import Console
 
 from ground.supervisor import Supervisor
-from sitl_formation.monitor import (
+from sitl_formation.config.scenario import load_scenario
+from sitl_formation.launch.monitor import (
     COLUMNS,
     format_link,
     format_rows,
@@ -17,7 +18,6 @@ from sitl_formation.monitor import (
     incoming_links,
     run_monitor,
 )
-from sitl_formation.scenario import load_scenario
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"
 

@@ -2,7 +2,8 @@
 
 import pytest
 
-from sitl_formation.transport import MemoryBus, RadioModel
+from sitl_formation.transport.memory import MemoryBus
+from sitl_formation.transport.radio import RadioModel
 
 TICK = 100
 
@@ -77,7 +78,7 @@ def test_bad_fault_values_are_refused():
 
 
 def test_the_radio_and_the_link_command_take_the_scenarios_latency_bound() -> None:
-    from sitl_formation.control_link import link_command
+    from sitl_formation.launch.link import link_command
     from sitl_formation.limits import MAX_LATENCY_S
 
     radio = RadioModel([1, 2], seed=1)
@@ -91,7 +92,7 @@ def test_the_radio_and_the_link_command_take_the_scenarios_latency_bound() -> No
 
 
 def test_the_radio_queue_delivers_in_delivery_then_send_order_and_drops_on_a_link_now_down() -> None:
-    from sitl_formation.transport import RadioQueue
+    from sitl_formation.transport.radio import RadioQueue
 
     radio = RadioModel([1, 2, 3], seed=1)
     radio.degrade(3, 1, 0.0, 0.25)  # three ticks late

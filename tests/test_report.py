@@ -1,4 +1,4 @@
-"""Table I and the figures (sitl_formation.report, sitl_formation.figures).
+"""Table I and the figures (sitl_formation.analysis.report, sitl_formation.analysis.figures).
 
 The ratio statistics against values worked out by hand; the rule that a flight
 without a link failure before its end gets no Table I, in the pure function and
@@ -19,9 +19,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sitl_formation import cli
-from sitl_formation.experiment import comm_twin, table1_reason, write_run_folder
-from sitl_formation.figures import (
+from sitl_formation.analysis.experiment import comm_twin, table1_reason, write_run_folder
+from sitl_formation.analysis.figures import (
     CONTROLS_DIR,
     FIG4,
     FIG5,
@@ -32,10 +31,9 @@ from sitl_formation.figures import (
     snapshot_times,
     write_all,
 )
-from sitl_formation.logreport import format_side_by_side, format_vehicles
-from sitl_formation.metrics import summarize
-from sitl_formation.record import LinkEvent
-from sitl_formation.report import (
+from sitl_formation.analysis.logreport import format_side_by_side, format_vehicles
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.analysis.report import (
     FIG1,
     FIG2,
     FIG3,
@@ -46,8 +44,10 @@ from sitl_formation.report import (
     table1_unavailable,
     vehicle_name,
 )
-from sitl_formation.scenario import LinkFault, load_scenario
-from sitl_formation.simulate import FlightRecord, simulate
+from sitl_formation.config.scenario import LinkFault, load_scenario
+from sitl_formation.launch import cli
+from sitl_formation.sim.record import LinkEvent
+from sitl_formation.sim.simulate import FlightRecord, simulate
 
 SHORT = Path(__file__).parent / "scenarios" / "short.toml"  # kill at 10 s, restore at 16 s, 24 s
 T975_DF2 = 0.95 * math.sqrt(2.0 / (1.0 - 0.95**2))  # Student-t 0.975 quantile, 2 degrees of freedom, in closed form
@@ -308,8 +308,8 @@ def test_run_folder_of_a_flight_with_its_twin(short_flight: FlightRecord, tmp_pa
 
 
 def test_report_of_a_flight_cut_before_its_kill_says_why(tmp_path: Path) -> None:
-    from sitl_formation.logreport import report, write_flight_log
-    from sitl_formation.scenario import scenario_text
+    from sitl_formation.analysis.logreport import report, write_flight_log
+    from sitl_formation.config.scenario import scenario_text
 
     toml, _ = scenario_text(SHORT)
     sc = load_scenario(SHORT, overrides={"duration_s": 8.0})  # the loader drops the kill at 10 s

@@ -15,8 +15,8 @@ from typing import Any
 import pytest
 
 from ground.process import progress_line
-from sitl_formation import cli
-from sitl_formation.launch import (
+from sitl_formation.launch import cli
+from sitl_formation.launch.launcher import (
     AmbiguousRunError,
     FlightProgress,
     RunFolderError,
@@ -29,7 +29,7 @@ from sitl_formation.launch import (
     run_id_of,
     runs_dir,
 )
-from sitl_formation.monitor import format_header, format_text
+from sitl_formation.launch.monitor import format_header, format_text
 
 
 @pytest.fixture
@@ -293,7 +293,7 @@ def test_a_flight_started_with_nohup_survives_its_terminal() -> None:
 @pytest.mark.integration  # a process of its own
 def test_a_process_whose_reader_vanished_flies_on_without_a_traceback() -> None:
     code = (
-        "import sys\nfrom sitl_formation.procs import emit\n"
+        "import sys\nfrom sitl_formation.host.procs import emit\n"
         "sys.stdin.read()\n"  # until the test has closed the pipe's read end
         "print([emit(f'PROGRESS {k} 10 0.{k} 1.00 1.0') for k in range(3)], file=sys.stderr)\n"  # then /dev/null
         "print('flew on', file=sys.stderr)\n"
@@ -332,10 +332,10 @@ class _StandIn:
 def test_run_without_out_takes_the_next_free_folder_and_says_so_first(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import sitl_formation.launch
+    import sitl_formation.launch.launcher
 
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(sitl_formation.launch, "Launcher", _StandIn)
+    monkeypatch.setattr(sitl_formation.launch.launcher, "Launcher", _StandIn)
     _StandIn.configs = []
     first = Path("runs") / "run-paper-seed1"
     first.mkdir(parents=True)

@@ -11,10 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sitl_formation.errors import ScenarioError
-from sitl_formation.metrics import summarize
-from sitl_formation.model import IX, IY
-from sitl_formation.scenario import (
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.config.scenario import (
     FormationConfig,
     Scenario,
     StartSpec,
@@ -24,7 +22,9 @@ from sitl_formation.scenario import (
     packaged_scenarios,
     scenario_from_dict,
 )
-from sitl_formation.simulate import FlightRecord, VehicleTrace, simulate
+from sitl_formation.errors import ScenarioError
+from sitl_formation.plant.model import IX, IY
+from sitl_formation.sim.simulate import FlightRecord, VehicleTrace, simulate
 
 MIN_SEPARATION_M = 15.0
 

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sitl_formation.scenario as scenario_module
-from sitl_formation.errors import ScenarioError
-from sitl_formation.scenario import (
+import sitl_formation.config.scenario as scenario_module
+from sitl_formation.config.scenario import (
     ControlConfig,
     EstimationConfig,
     FormationConfig,
@@ -36,6 +35,7 @@ from sitl_formation.scenario import (
     parse_overrides,
     scenario_from_dict,
 )
+from sitl_formation.errors import ScenarioError
 
 BASE = """\
 name = "t"
@@ -143,7 +143,7 @@ def test_paper_values_are_the_dataclass_defaults() -> None:
 
 
 def test_paper_toml_shows_every_field() -> None:
-    text = resources.files("sitl_formation.scenarios").joinpath("paper.toml").read_text(encoding="utf-8")
+    text = resources.files("sitl_formation.config.scenarios").joinpath("paper.toml").read_text(encoding="utf-8")
     keys = set(re.findall(r"^#?\s*([a-z_0-9]+)\s*=", text, flags=re.M))
     keys |= set(re.findall(r"\b([a-z_0-9]+)\s*=", text))  # keys of inline tables
     toml_names = {"from_sysid": "from", "to_sysid": "to"}
@@ -555,9 +555,9 @@ def test_resolve_uses_its_own_stream() -> None:
 
 
 def test_a_control_table_that_sets_nothing_gives_the_solvers_default_problem() -> None:
-    from sitl_formation.control import NMPTCProblem
-    from sitl_formation.scenario import ControlConfig
-    from sitl_formation.vehicle import nmptc_problem
+    from sitl_formation.brain.vehicle import nmptc_problem
+    from sitl_formation.config.scenario import ControlConfig
+    from sitl_formation.control.problem import NMPTCProblem
 
     sc = dataclasses.replace(load_scenario("paper"), control=ControlConfig())
     assert nmptc_problem(sc) == NMPTCProblem(ts=sc.ts_s)

@@ -194,9 +194,9 @@ def _monitor_snapshot(run_id: str) -> dict[str, Any]:
 
 def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(run_flight):
     """Frames claiming the leader, 100 km away, signed with a wrong key, at 20 Hz on v2v and tlm."""
-    from sitl_formation.messages import PeerReport
     from sitl_formation.messages.codec import Decoder, Encoder, OtherDecoded
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
+    from sitl_formation.messages.types import PeerReport
 
     fleet_key = secrets.token_bytes(32)
     wrong_key = secrets.token_bytes(32)
@@ -344,8 +344,8 @@ def _mavlink_corpus(rng: random.Random, key: bytes) -> tuple[list[bytes], list[b
     and frames of the rogue sysid that carry the fleet key and are accepted (sent as they are, in order)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from sitl_formation.messages import PeerReport
     from sitl_formation.messages.codec import Decoder, Encoder
+    from sitl_formation.messages.types import PeerReport
 
     bases: list[bytes] = []
     nan, inf = math.nan, math.inf
@@ -762,7 +762,8 @@ def _send_gcs(
 def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(run_flight):
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from sitl_formation.launch import free_udp_base
+    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.launch.launcher import free_udp_base
     from sitl_formation.messages.codec import (
         PEER_IDS,
         Decoder,
@@ -772,8 +773,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         ReportDecoded,
         StatusDecoded,
     )
-    from sitl_formation.scenario import load_scenario
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
 
     # The fuzz starts at 14 s of sim time and takes as long as the machine needs (8-15 s unloaded, much more on a
     # loaded one). A fixed flight it had to end inside failed whenever the machine was slow; so the flight is long
@@ -908,7 +908,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         # Last on each plane, after the fuzz: a plan claiming each vehicle, signed with a wrong key. A receiver
         # reads a plane in the order it was sent (one session, one link), so once it has counted these it has
         # read everything before them.
-        from sitl_formation.messages import PeerReport
+        from sitl_formation.messages.types import PeerReport
 
         for v in SYSIDS:
             last = Encoder(v, 1, secrets.token_bytes(32), link_id=v).report(
@@ -1102,7 +1102,7 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 
 def test_the_key_is_in_no_file_and_no_command_line(clean_run):
     from sitl_formation.messages.codec import Decoder
-    from sitl_formation.tlog import read_tlog
+    from sitl_formation.messages.tlog import read_tlog
 
     f, key = clean_run["flight"], clean_run["key"]
     needles = [key, key.hex().encode(), key.hex().upper().encode()]
@@ -1147,14 +1147,14 @@ def test_a_clean_run_refuses_nothing(clean_run):
 
 @pytest.fixture(scope="module")
 def short_paper() -> Any:
-    from sitl_formation.scenario import load_scenario
+    from sitl_formation.config.scenario import load_scenario
 
     return load_scenario("paper", overrides={"duration_s": 10.0})
 
 
 def _ground(sc: Any, tmp_path: Path) -> Any:
     from ground.process import GroundConfig, GroundProcess
-    from sitl_formation.procs import BusSpec
+    from sitl_formation.host.procs import BusSpec
 
     return GroundProcess(GroundConfig(sc, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), tmp_path / "out"))
 
@@ -1243,7 +1243,7 @@ def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short
 
 
 def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_paper, tmp_path):
-    from sitl_formation.procs import BusSpec
+    from sitl_formation.host.procs import BusSpec
     from vehicles.process import VehicleConfig, VehicleProcess
 
     v = VehicleProcess(VehicleConfig(short_paper, 2, BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000), None))

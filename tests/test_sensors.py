@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sitl_formation.model import IPSI, IV, IX, IY
-from sitl_formation.sensors import (
+from sitl_formation.plant.model import IPSI, IV, IX, IY
+from sitl_formation.plant.sensors import (
     OwnSensorNoise,
     RadarConfig,
     own_measurement,

@@ -8,7 +8,6 @@ import pytest
 from helpers import WALL, FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.messages.signing import (
     EPOCH_2015_UNIX_S,
@@ -18,6 +17,7 @@ from sitl_formation.messages.signing import (
     signature,
     signing_timestamp,
 )
+from sitl_formation.messages.types import PeerReport
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))

@@ -11,11 +11,11 @@ import pytest
 
 import ground.supervisor as supervisor_module
 from ground.supervisor import Supervisor
-from sitl_formation.flightlog import MODE_CODES
-from sitl_formation.messages import PeerReport
+from sitl_formation.analysis.flightlog import MODE_CODES
+from sitl_formation.config.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.messages.sim import TickDone, V2VCounts, as_state
-from sitl_formation.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
+from sitl_formation.messages.types import PeerReport
 
 SHORT = (
     Path(__file__).parent / "scenarios" / "short.toml"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sitl_formation.messages.codec import HEARTBEAT_MODES, Encoder
-from sitl_formation.tlog import TlogWriter, read_tlog, sim_epoch_us, sim_stamp_us, split_by_sysid, split_frames
+from sitl_formation.messages.tlog import TlogWriter, read_tlog, sim_epoch_us, sim_stamp_us, split_by_sysid, split_frames
 
 
 def _frames(n: int) -> list[bytes]:
@@ -63,8 +63,8 @@ EPOCH_US = 1_797_000_000_123_000
 def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
     """A ground process (its bus never opened) logging to ``tmp_path/flight.tlog`` with a fixed wall clock."""
     from ground.process import GroundConfig, GroundProcess
-    from sitl_formation.procs import BusSpec
-    from sitl_formation.scenario import load_scenario
+    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.host.procs import BusSpec
 
     sc = load_scenario("paper", overrides={"duration_s": 5.0})
     g = GroundProcess(
@@ -77,7 +77,7 @@ def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
 
 def _bundle(enc: Encoder, k: int, x: tuple[float, float, float, float]) -> bytes:
     """What vehicle ``enc.sysid`` sends on telemetry in tick ``k`` (vehicles/process.py): report, HEARTBEAT."""
-    from sitl_formation.messages import PeerReport
+    from sitl_formation.messages.types import PeerReport
 
     rep = PeerReport.make(enc.sysid, k * 100, np.array(x), np.zeros((50, 2)))
     return enc.report(rep) + enc.heartbeat(1)

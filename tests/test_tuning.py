@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from sitl_formation import tuning
+from sitl_formation.host import tuning
 
 
 @pytest.fixture
@@ -49,7 +49,7 @@ def test_on_linux_it_is_on_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.parametrize(("switch", "rc"), [("1", 3), ("0", 5)])
 def test_exit_now_leaves_with_its_code_and_stdout_written(switch: str, rc: int) -> None:
-    code = f"from sitl_formation.tuning import exit_now; print('flown', end=''); exit_now({rc})"
+    code = f"from sitl_formation.host.tuning import exit_now; print('flown', end=''); exit_now({rc})"
     env = {"PATH": "/usr/bin:/bin", tuning.SWITCH: switch}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     assert (done.returncode, done.stdout) == (rc, "flown")

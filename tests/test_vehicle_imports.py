@@ -24,7 +24,7 @@ try:
     runpy.run_module("vehicles", run_name="__main__", alter_sys=True)
 except SystemExit as e:
     assert e.code == 2, e.code
-from sitl_formation.control import warmup
+from sitl_formation.brain.warmup import warmup
 warmup()
 import sitl_formation.transport.udp_bus, sitl_formation.transport.zenoh_bus
 print(json.dumps({name: mod is not None for name, mod in sys.modules.items()}))
@@ -42,14 +42,14 @@ NEVER = (
     "numpy.testing",
     "numpy.f2py",
     "unittest",
-    "sitl_formation.report",
-    "sitl_formation.experiment",
-    "sitl_formation.logreport",
-    "sitl_formation.metrics",
-    "sitl_formation.monitor",
-    "sitl_formation.launch",
-    "sitl_formation.cli",
-    "sitl_formation.tlog",
+    "sitl_formation.analysis.report",
+    "sitl_formation.analysis.experiment",
+    "sitl_formation.analysis.logreport",
+    "sitl_formation.analysis.metrics",
+    "sitl_formation.launch.monitor",
+    "sitl_formation.launch.launcher",
+    "sitl_formation.launch.cli",
+    "sitl_formation.messages.tlog",
     "sitl_formation.control.reference",
 )
 
@@ -62,7 +62,7 @@ def _vehicle_modules() -> dict[str, bool]:
 
 
 def test_vehicle_process_imports_nothing_it_never_uses() -> None:
-    from sitl_formation.tuning import KEEP_OUT, NUMBA_CONFIG_FILE
+    from sitl_formation.host.tuning import KEEP_OUT, NUMBA_CONFIG_FILE
 
     assert not (ROOT / NUMBA_CONFIG_FILE).exists()  # else yaml is (rightly) imported
     modules = _vehicle_modules()
@@ -78,7 +78,7 @@ def test_vehicle_process_imports_nothing_it_never_uses() -> None:
     loaded = {name for name, real in modules.items() if real}
     never = [name for name in loaded if any(name == n or name.startswith(n + ".") for n in NEVER)]
     assert never == []
-    # kept out by vehicles.__main__ with sitl_formation.tuning.keep_out (numba probed for them and found
+    # kept out by vehicles.__main__ with sitl_formation.host.tuning.keep_out (numba probed for them and found
     # nothing), not merely not yet imported
     for name in (*KEEP_OUT, "yaml"):
         assert modules.get(name) is False, name
@@ -86,7 +86,7 @@ def test_vehicle_process_imports_nothing_it_never_uses() -> None:
 
 
 def test_yaml_is_kept_out_only_without_a_numba_config_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from sitl_formation.tuning import KEEP_OUT, NUMBA_CONFIG_FILE, vehicle_keep_out
+    from sitl_formation.host.tuning import KEEP_OUT, NUMBA_CONFIG_FILE, vehicle_keep_out
 
     monkeypatch.chdir(tmp_path)
     assert vehicle_keep_out() == (*KEEP_OUT, "yaml")
@@ -96,7 +96,7 @@ def test_yaml_is_kept_out_only_without_a_numba_config_file(tmp_path: Path, monke
 
 def test_keep_out_leaves_an_imported_module_alone() -> None:
     code = (
-        "import sys, json; import sitl_formation.tuning as m; m.keep_out(('json', 'not_a_module_xyz'));"
+        "import sys, json; import sitl_formation.host.tuning as m; m.keep_out(('json', 'not_a_module_xyz'));"
         "assert sys.modules['json'] is json and sys.modules['not_a_module_xyz'] is None;"
         "\ntry:\n import not_a_module_xyz\nexcept ImportError: pass\nelse: raise AssertionError"
     )
@@ -112,7 +112,7 @@ def test_release_llvm_pages_leaves_llvm_working() -> None:
 import re
 def rss():
     return int(re.search(r"VmRSS:\\s+(\\d+)", open("/proc/self/status").read()).group(1)) / 1024
-import sitl_formation.tuning as m
+import sitl_formation.host.tuning as m
 import llvmlite.binding
 before = rss()
 released = m.release_llvm_pages()

@@ -9,9 +9,9 @@ from typing import Any
 
 import pytest
 
+from sitl_formation.config.scenario import initial_state, load_scenario
+from sitl_formation.host.procs import BusSpec
 from sitl_formation.messages.sim import LinkCommand, Tick, TickDone, V2VCounts
-from sitl_formation.procs import BusSpec
-from sitl_formation.scenario import initial_state, load_scenario
 from vehicles.process import VehicleConfig, VehicleProcess
 
 SYSIDS = [1, 2, 3]

@@ -1,4 +1,4 @@
-"""The numba kernels compiled once before a flight (``sitl_formation.warmup``), and a cold first ``run``.
+"""The numba kernels compiled once before a flight (``sitl_formation.launch.precompile``), and a cold first ``run``.
 
 The cold test is the user's first command on a fresh machine: ``sitl-formation run`` with an empty
 ``NUMBA_CACHE_DIR`` and the default ready timeout must say it is compiling, compile, and fly the paper
@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from helpers import SHORT, Flight
 
-from sitl_formation import warmup
+from sitl_formation.launch import precompile as warmup
 
 
 def test_fingerprint_follows_a_source_file_like_numbas_index(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ Two layouts, from ``examples/zenoh/`` (see docs/zenoh-security.md):
 
 Each test copies the committed files into ``tmp_path`` (their paths rewritten, the
 mesh's fixed TLS port replaced by a free one, fresh certificates) and opens the
-buses as the processes do: :func:`~sitl_formation.procs.open_bus` with the one
+buses as the processes do: :func:`~sitl_formation.host.procs.open_bus` with the one
 pattern ``sysid-{sysid}.json5``.
 
 How absence is shown. The *forger* is one raw Zenoh session with vehicle 2's
@@ -42,9 +42,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from sitl_formation.launch import free_tcp_port
-from sitl_formation.procs import BusSpec, open_bus, zenoh_config_for
-from sitl_formation.transport.bus import GROUND_SYSID
+from sitl_formation.host.procs import BusSpec, open_bus, zenoh_config_for
+from sitl_formation.launch.launcher import free_tcp_port
+from sitl_formation.limits import GROUND_SYSID
 from sitl_formation.transport.zenoh_bus import DEFAULT_LISTEN, ZenohBus, build_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -505,7 +505,7 @@ def test_a_run_flies_with_the_scenarios_zenoh_config(tmp_path: Path) -> None:
 
 
 class _Launcher:
-    """Stands in for sitl_formation.launch.Launcher: keeps the config it was given, starts nothing."""
+    """Stands in for sitl_formation.launch.launcher.Launcher: keeps the config it was given, starts nothing."""
 
     configs: list[Any] = []
 
@@ -521,11 +521,11 @@ class _Launcher:
 
 
 def _handed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, *argv: str) -> tuple[int, str | None]:
-    import sitl_formation.launch
-    from sitl_formation.cli import main
+    import sitl_formation.launch.launcher
+    from sitl_formation.launch.cli import main
 
     _Launcher.configs = []
-    monkeypatch.setattr(sitl_formation.launch, "Launcher", _Launcher)
+    monkeypatch.setattr(sitl_formation.launch.launcher, "Launcher", _Launcher)
     rc = main(["run", *argv, "--no-progress", "--out", str(tmp_path / "out")])
     return rc, (_Launcher.configs[0].zenoh_config if _Launcher.configs else None)
 
@@ -565,7 +565,7 @@ def test_a_process_started_by_hand_takes_the_scenarios_zenoh_config(
 ) -> None:
     import argparse
 
-    from sitl_formation.procs import KEY_ENV, add_common_args, setup_from_args
+    from sitl_formation.host.procs import KEY_ENV, add_common_args, setup_from_args
 
     monkeypatch.delenv(KEY_ENV, raising=False)
     files = hub_files(tmp_path)

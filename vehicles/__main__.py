@@ -1,10 +1,10 @@
 """``python -m vehicles --scenario S --id N [--transport zenoh|udp] [--connect ENDPOINT] [--run-id ID]``.
 
-Run as a program, the process first makes :data:`~sitl_formation.tuning.KEEP_OUT` unimportable
-(:func:`~sitl_formation.tuning.keep_out`): what numba would load for features the kernels never use.
+Run as a program, the process first makes :data:`~sitl_formation.host.tuning.KEEP_OUT` unimportable
+(:func:`~sitl_formation.host.tuning.keep_out`): what numba would load for features the kernels never use.
 Its start-up then loads the numba kernels (:func:`warm_up`) and lets go of the pages of LLVM's code
-that only the start-up ran (:func:`~sitl_formation.tuning.release_llvm_pages`), before the flight.
-That tuning is Linux's, in :mod:`sitl_formation.tuning` behind its one switch. This module parses
+that only the start-up ran (:func:`~sitl_formation.host.tuning.release_llvm_pages`), before the flight.
+That tuning is Linux's, in :mod:`sitl_formation.host.tuning` behind its one switch. This module parses
 and starts; it imports no analysis.
 """
 
@@ -15,25 +15,25 @@ import signal
 import sys
 from collections.abc import Callable
 
-from sitl_formation.procs import add_common_args, setup_from_args
-from sitl_formation.tuning import exit_now, freeze_heap, keep_out, release_llvm_pages, startup_gc, vehicle_keep_out
+from sitl_formation.host.procs import add_common_args, setup_from_args
+from sitl_formation.host.tuning import exit_now, freeze_heap, keep_out, release_llvm_pages, startup_gc, vehicle_keep_out
 
 
 def warm_up(solver: str) -> None:
-    """Load (or compile) every kernel of a vehicle flying ``solver`` (``control.warmup``), releasing LLVM's
+    """Load (or compile) every kernel of a vehicle flying ``solver`` (:func:`sitl_formation.brain.warmup.warmup`), releasing LLVM's
     pages as it goes.
 
-    In two parts, each followed by :func:`~sitl_formation.tuning.release_llvm_pages`: the tick's kernels
+    In two parts, each followed by :func:`~sitl_formation.host.tuning.release_llvm_pages`: the tick's kernels
     first (numba compiles its runtime there), then the solver's, so the start-up's peak memory stays lower
-    than with one release after the whole warm-up. ``VehicleProcess.run`` calls ``control.warmup`` again
+    than with one release after the whole warm-up. ``VehicleProcess.run`` calls the same warm-up again
     for the same kernels: all loaded, that is quick.
     """
-    from sitl_formation._tick_warmup import warmup_tick
-    from sitl_formation.control import warmup
+    from sitl_formation.brain.warmup import warmup_tick
+    from sitl_formation.control.solver import warmup
 
     warmup_tick()
     release_llvm_pages()
-    warmup(tick=False, solvers=(solver,), helpers=False)
+    warmup(solvers=(solver,), helpers=False)
     release_llvm_pages()
 
 
@@ -61,9 +61,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None = None) -> int:
     """Parse, warm up and fly; ``on_flown(rc)`` is called once the vehicle has flown (see :func:`flown`).
 
-    The start-up runs without Python's cyclic garbage collector (:func:`~sitl_formation.tuning.startup_gc`:
+    The start-up runs without Python's cyclic garbage collector (:func:`~sitl_formation.host.tuning.startup_gc`:
     importing and loading numba's kernels made many collections that freed nothing). Before the flight what
-    the start-up made is frozen (:func:`~sitl_formation.tuning.freeze_heap`) and the collector is on again.
+    the start-up made is frozen (:func:`~sitl_formation.host.tuning.freeze_heap`) and the collector is on again.
     """
     with startup_gc():
         return _entry(argv, on_flown)
@@ -71,7 +71,7 @@ def entry(argv: list[str] | None = None, on_flown: Callable[[int], None] | None 
 
 def _entry(argv: list[str] | None, on_flown: Callable[[int], None] | None) -> int:
     args = parse(argv)
-    from .process import VehicleConfig, main  # numba, after keep_out (and not for --help)
+    from vehicles.process import VehicleConfig, main  # numba, after keep_out (and not for --help)
 
     release_llvm_pages()  # what loading libllvmlite touched (its static initializers)
     sc, key, spec = setup_from_args(args, f"vehicle {args.id}")
@@ -95,7 +95,7 @@ def _entry(argv: list[str] | None, on_flown: Callable[[int], None] | None) -> in
 def flown(rc: int) -> None:
     """Leave after a flight: the buses are closed by now (``VehicleProcess.run``'s finally) and nothing is
     buffered but stdio; the interpreter's teardown of numba and zenoh would share the cores with the
-    ground's run-folder writing (:func:`~sitl_formation.tuning.exit_now`)."""
+    ground's run-folder writing (:func:`~sitl_formation.host.tuning.exit_now`)."""
     exit_now(rc)
 
 

@@ -1,7 +1,7 @@
 """One UAV as an OS process: its plant, sensors, brain, links and clock.
 
-The process only wires library pieces together: the plant (:mod:`~sitl_formation.model`),
-the sensors, the same :class:`~sitl_formation.vehicle.VehicleBrain` that
+The process only wires library pieces together: the plant (:mod:`~sitl_formation.plant.model`),
+the sensors, the same :class:`~sitl_formation.brain.vehicle.VehicleBrain` that
 ``simulate`` runs, the MAVLink codec, two buses (the v2v plane on its own, so a
 hard outage can close it; the sim and telemetry planes on the other) and the
 ground's ticks.
@@ -49,8 +49,11 @@ from typing import Any, cast
 
 import numpy as np
 
+from sitl_formation.brain.vehicle import VehicleBrain, brain_config
+from sitl_formation.config.scenario import Scenario
 from sitl_formation.errors import MessageError
-from sitl_formation.messages import PeerReport
+from sitl_formation.host.procs import BusSpec, emit, ready_line
+from sitl_formation.host.procs import open_bus as _open_spec_bus
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.messages.sim import (
     LinkCommand,
@@ -66,16 +69,13 @@ from sitl_formation.messages.sim import (
     as_state,
     decode_tick_plane,
 )
-from sitl_formation.model import plant_step
+from sitl_formation.messages.types import PeerReport
 from sitl_formation.names import MODE_CODES
-from sitl_formation.procs import BusSpec, emit, ready_line
-from sitl_formation.procs import open_bus as _open_spec_bus
-from sitl_formation.scenario import Scenario
-from sitl_formation.simulate import VehicleSim
+from sitl_formation.plant.model import plant_step
+from sitl_formation.sim.vehicle_sim import VehicleSim
 from sitl_formation.state import IX, IY
-from sitl_formation.transport import RadioModel, RadioQueue
 from sitl_formation.transport.bus import Bus, Inlet
-from sitl_formation.vehicle import VehicleBrain, brain_config
+from sitl_formation.transport.radio import RadioModel, RadioQueue
 
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
@@ -442,7 +442,7 @@ class VehicleProcess:
         self.open_v2v()
 
     def run(self) -> int:
-        from sitl_formation.control import warmup
+        from sitl_formation.brain.warmup import warmup
 
         warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
         self.connect()

@@ -16,7 +16,7 @@ them. Solvers (:func:`solve`):
 ``reference.solve_reference`` (scipy L-BFGS-B, pure numpy) is an independent
 check for tests and benchmarks; it is not imported here.
 
-Usage::
+Usage (``solve``, ``shift_inputs``, ``warmup`` from :mod:`.solver`, ``NMPTCProblem`` from :mod:`.problem`)::
 
     problem = NMPTCProblem(horizon=50, ts=0.1, solver="newton")
     warmup()                                # JIT compile (or load) every kernel of a tick at start-up
@@ -25,11 +25,6 @@ Usage::
     sol = solve(problem, x0, y_ref, warm, others)  # others (N+1, M, 2) | None, NaN = no prediction
     sol.min_separation_m                    # closest predicted approach to another vehicle
 
-The package imports only its own modules and the bottom modules (state, names, errors): no estimation,
-guidance, transport or I/O.
+Its modules import only each other and the foundations (state, names, errors): no estimation, guidance,
+transport or I/O. This ``__init__`` imports nothing, so that :mod:`.defaults` loads without numba.
 """
-
-from sitl_formation.control.problem import NMPTCProblem, Solution
-from sitl_formation.control.solver import shift_inputs, solve, warmup
-
-__all__ = ["NMPTCProblem", "Solution", "solve", "shift_inputs", "warmup"]

@@ -10,7 +10,7 @@ of eq. (3)::
     ytil_k = y_d,k - [x_k, y_k],
 
 where the states follow the Euler design model of eq. (2) without noise,
-``x_{k+1} = f_d(x_k, u_k)`` (``sitl_formation.model.f_d``), so that ``J`` is a
+``x_{k+1} = f_d(x_k, u_k)`` (``sitl_formation.plant.model.f_d``), so that ``J`` is a
 function of ``u`` alone. ``Q, R, P`` are diagonal (``q, r, p``); ``P`` is the
 paper's ``P_0`` of eq. (3).
 
@@ -56,7 +56,7 @@ eq. (5)-(6).
 ``others``) and, for ``"costate"``, the KKT penalty with its final weights.
 
 It imports its kernels' layout, :mod:`sitl_formation.state`, :mod:`sitl_formation.names` and
-:mod:`sitl_formation.nmptc_defaults`: no estimation, guidance, transport or I/O.
+:mod:`sitl_formation.control.defaults`: no estimation, guidance, transport or I/O.
 """
 
 from __future__ import annotations
@@ -67,8 +67,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sitl_formation import nmptc_defaults as D
 from sitl_formation.control import _kernels as kn
+from sitl_formation.control import defaults as D
 from sitl_formation.names import SOLVERS
 from sitl_formation.state import FloatArray
 

@@ -23,7 +23,7 @@ The kernels compile on first use; call :func:`warmup` at process start-up to
 pay the JIT cost (about a few seconds, less with the on-disk numba cache) there.
 
 It imports the problem, its kernels and :mod:`sitl_formation.state`: no estimation, guidance, transport or I/O
-(the tick's kernels are warmed up by :mod:`sitl_formation._tick_warmup`, imported lazily).
+(the rest of a tick's kernels are warmed up by :mod:`sitl_formation.brain.warmup`, above it).
 """
 
 from __future__ import annotations
@@ -156,23 +156,15 @@ def shift_inputs(u: object) -> FloatArray:
     return out
 
 
-def warmup(
-    separation: bool = True, tick: bool = True, solvers: tuple[str, ...] = SOLVERS, helpers: bool = True
-) -> None:
-    """Compile (or load from the numba cache) every kernel once on a tiny problem.
+def warmup(separation: bool = True, solvers: tuple[str, ...] = SOLVERS, helpers: bool = True) -> None:
+    """Compile (or load from the numba cache) every kernel of the solvers once on a tiny problem.
 
     ``separation``: also the kernels with ``others`` (the separation term;
     without a disk cache they double the compile time).
-    ``tick``: also the kernels of the rest of a vehicle's tick (the EKFs, the
-    plant, the reference path: :mod:`sitl_formation._tick_warmup`).
     ``solvers``: the solvers whose kernels to load; ``helpers``: also the
     kernels that only tests and benchmarks call on their own (a vehicle flies
     one solver and needs no helper, and starts faster without them).
     """
-    if tick:
-        from sitl_formation._tick_warmup import warmup_tick
-
-        warmup_tick()
     x0 = np.array([20.0, 0.1, 0.0, 0.0])
     # one other vehicle close to the path (the separation term active), one row without a prediction
     others = np.array([[[4.0, 2.0], [np.nan, np.nan]]] * 4)

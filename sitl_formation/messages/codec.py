@@ -7,7 +7,7 @@ the small ``*Decoded`` dataclasses (``OtherDecoded`` hands the pymavlink object
 of any other message to the boundary code that translates it).
 
 What a :class:`PeerReport` becomes on the wire (frames: x north, y east, psi
-clockwise from north, as in :mod:`sitl_formation.model`)::
+clockwise from north, as in :mod:`sitl_formation.plant.model`)::
 
     LOCAL_POSITION_NED  time_boot_ms = sim time; x, y, z = 0; vx = V cos psi, vy = V sin psi, vz = 0
     ATTITUDE            time_boot_ms; roll = atan(u2_0 / g) (bank of the first planned input),
@@ -84,8 +84,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from ..state import wrap_angle
-from .signing import (
+from sitl_formation.messages.signing import (
     CRC_LEN,
     HEADER_LEN,
     IFLAG_SIGNED,
@@ -95,7 +94,8 @@ from .signing import (
     Verifier,
     signing_timestamp,
 )
-from .types import PeerReport
+from sitl_formation.messages.types import PeerReport
+from sitl_formation.state import wrap_angle
 
 Reason = Literal[
     "bad_signature", "unsigned", "replay", "stale", "malformed", "bad_value", "own_sysid", "duplicate_sysid"
@@ -262,7 +262,7 @@ HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
     2: (_HB_FLAGS | _HB_AUTO | _HB_GUIDED, PLANE_AUTO),  # "radar": on its own radar track of the leader
     3: (_HB_FLAGS | _HB_AUTO, PLANE_LOITER),  # "lost": holds the leader's last track, then orbits a point
 }
-"""(base_mode, custom_mode) of the HEARTBEAT of each mode code (:data:`~sitl_formation.flightlog.MODE_CODES`).
+"""(base_mode, custom_mode) of the HEARTBEAT of each mode code (:data:`~sitl_formation.analysis.flightlog.MODE_CODES`).
 
 MAV_AUTOPILOT_GENERIC and MAV_TYPE_FIXED_WING with the custom-mode flag make
 MAVProxy (``mavutil.mode_string_v10``) name the custom mode by ArduPlane's

@@ -34,8 +34,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
-from ..errors import MessageError
-from .types import MODE_CODES, ModeChange
+from sitl_formation.errors import MessageError
+from sitl_formation.messages.types import MODE_CODES, ModeChange
 
 INT_MAX = 2**53
 """Integers beyond this do not survive a ``float()`` (and ``math.isfinite`` raises on them)."""

@@ -2,11 +2,6 @@
 
 * :mod:`.radio`: the seeded radio model of the v2v plane, per directed link:
   up or killed, loss probability, latency; changed at run time by link faults.
-* :mod:`.memory`: the in-memory bus that :mod:`sitl_formation.simulate` and the
+* :mod:`.memory`: the in-memory bus that :mod:`sitl_formation.sim.simulate` and the
   tests use, with the same radio model the multi-process stack applies.
 """
-
-from .memory import MemoryBus
-from .radio import LinkState, RadioModel, RadioQueue
-
-__all__ = ["LinkState", "MemoryBus", "RadioModel", "RadioQueue"]

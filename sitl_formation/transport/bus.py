@@ -42,9 +42,6 @@ from collections.abc import Callable, Iterable
 from typing import Protocol
 
 PLANES = ("v2v", "tlm", "cmd", "sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status")
-GROUND_SYSID = 255
-CLI_SYSID = 254
-MONITOR_SYSID = 253
 
 Handler = Callable[[bytes], None]
 

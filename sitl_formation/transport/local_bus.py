@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import threading
 
-from .bus import INLET_BYTES as INLET_BYTES
-from .bus import BaseBus as BaseBus
-from .bus import Handler
-from .bus import QueueInlet as QueueInlet
-from .bus import check_plane as check_plane
-from .bus import check_run_id as check_run_id
+from sitl_formation.transport.bus import INLET_BYTES as INLET_BYTES
+from sitl_formation.transport.bus import BaseBus as BaseBus
+from sitl_formation.transport.bus import Handler
+from sitl_formation.transport.bus import QueueInlet as QueueInlet
+from sitl_formation.transport.bus import check_plane as check_plane
+from sitl_formation.transport.bus import check_run_id as check_run_id
 
 
 class LocalBus(BaseBus):

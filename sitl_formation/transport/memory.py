@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from .radio import RadioModel, RadioQueue
+from sitl_formation.transport.radio import RadioModel, RadioQueue
 
 T = TypeVar("T")
 

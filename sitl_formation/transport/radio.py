@@ -24,7 +24,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from ..limits import LOSS_MAX, MAX_LATENCY_S
+from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S
 
 T = TypeVar("T")
 

@@ -64,7 +64,8 @@ import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
-from .bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, BaseBus, Handler, Inlet, check_plane, check_run_id
+from sitl_formation.limits import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID
+from sitl_formation.transport.bus import PLANES, BaseBus, Handler, Inlet, check_plane, check_run_id
 
 MAGIC = b"sitlf"
 MAX_DATAGRAM = 65_507

@@ -17,7 +17,7 @@ Topology, one of two (``mode``):
   opened with ``mode="router"``, :mod:`.zenoh_router`) and nothing else; the
   router forwards each message to the sessions subscribed. Two hops a message,
   one link a session. ``sitl-formation run`` routes fleets of
-  :data:`~sitl_formation.launch.ROUTED_FROM_VEHICLES` or more: a full mesh grows
+  :data:`~sitl_formation.launch.launcher.ROUTED_FROM_VEHICLES` or more: a full mesh grows
   with the square of the fleet (50 vehicles, 101 sessions: some 5000 links, and
   zenoh state in each process to match), and the router makes large lockstep
   fleets faster while the paper's 3 fly a little faster meshed (the README's
@@ -86,7 +86,7 @@ from typing import Any
 
 import zenoh
 
-from .bus import BaseBus, Handler, check_plane, check_run_id
+from sitl_formation.transport.bus import BaseBus, Handler, check_plane, check_run_id
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     os.environ.pop("ZENOH_RUNTIME", None)  # before zenoh starts its runtime: zenoh's defaults, not ours
-    from .zenoh_bus import ZenohRendezvous
+    from sitl_formation.transport.zenoh_bus import ZenohRendezvous
 
     parent = os.getppid()
     try:

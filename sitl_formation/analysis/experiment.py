@@ -1,0 +1,123 @@
+"""Flights as experiments: a flight and its communication-based twin, seeds compared, run folders.
+
+A run folder holds ``summary.json``, ``table1.md`` / ``table1.json`` and the
+figures. Its Table I pairs the flight with its twin: the same scenario and seed
+with every link fault removed (communication-based), flown in process. A flight
+without a link failure before its end has no Table I (:func:`table1_reason`
+says why, and the commands print it); its folder then holds no table1 files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sitl_formation.analysis.figures import write_all
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.analysis.report import format_table1, table1, table1_unavailable
+from sitl_formation.config.scenario import Scenario
+from sitl_formation.sim.record import FlightRecord
+
+Progress = Callable[[int, int], None]
+
+
+def comm_twin(scenario: Scenario, end_s: float | None = None) -> Scenario:
+    """The same flight with the link kept for the whole flight (no faults); with ``end_s``, flown only that
+    far (to the tick), so that a flight stopped before its end is judged against the same stretch of time."""
+    twin = scenario.with_faults(())
+    if end_s is None or end_s >= scenario.duration_s:
+        return twin
+    ticks = max(1, round(end_s / scenario.ts_s))
+    return dataclasses.replace(twin, duration_s=ticks * scenario.ts_s)
+
+
+def fly(
+    scenario: Scenario, solver: str | None = None, progress: Progress | None = None
+) -> tuple[FlightRecord, dict[str, Any]]:
+    from sitl_formation.sim.simulate import simulate  # numba: only when a flight is flown in process
+
+    record = simulate(scenario, solver=solver, progress=progress)
+    return record, summarize(record)
+
+
+def write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def table1_reason(record: FlightRecord, planned: Sequence[tuple[float, str]] = ()) -> str | None:
+    """Why ``record`` gets no Table I (one line, for the terminal), or None: see :func:`report.table1_unavailable`.
+
+    ``planned``: the scenario file's own faults as (t_s, action) (:func:`file_faults`), so that the line
+    can name the failure a shortened flight ended before.
+    """
+    end_s = float(record.t_s[-1]) + record.scenario.ts_s if record.t_s.size else 0.0
+    runtime = [(e.time_ms / 1000.0, e.action) for e in record.link_events]
+    return table1_unavailable(record.scenario, end_s, runtime + list(planned))
+
+
+def file_faults(scenario_toml: str, source: str, overrides: Mapping[str, Any]) -> list[tuple[float, str]]:
+    """The faults, as (t_s, action), of a scenario's text under ``overrides`` but its own duration: with those
+    a shorter ``duration_s`` dropped. Empty if the text does not load."""
+    import tomllib
+
+    from sitl_formation.config.scenario import scenario_from_dict
+    from sitl_formation.errors import ScenarioError
+
+    try:
+        sc = scenario_from_dict(
+            tomllib.loads(scenario_toml), source, {k: v for k, v in overrides.items() if k != "duration_s"}
+        )
+    except (tomllib.TOMLDecodeError, ScenarioError, ValueError):
+        return []
+    return [(f.at_s, f.action) for f in sc.faults]
+
+
+def write_run_folder(
+    out: Path, record: FlightRecord, summary: dict[str, Any], twin_summary: dict[str, Any] | None
+) -> dict[str, Any] | None:
+    """Write summary.json, the figures, and Table I (when a twin is given and the flight had a link
+    failure before its end, see :func:`table1_reason`). Returns Table I. A folder without a Table I
+    keeps no table1.md / table1.json from an earlier flight."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "summary.json", summary)
+    write_all(record, out)
+    if twin_summary is None or table1_reason(record) is not None:
+        for name in ("table1.md", "table1.json"):
+            (out / name).unlink(missing_ok=True)
+        return None
+    t1 = table1([(twin_summary, summary)])
+    (out / "table1.md").write_text(format_table1(t1))
+    write_json(out / "table1.json", t1)
+    return t1
+
+
+def compare(
+    scenario: Scenario,
+    seeds: Sequence[int],
+    solver: str | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Table I over ``seeds``: each seed flown communication-based and sensor-based."""
+    reason = table1_unavailable(scenario, scenario.duration_s)
+    if reason is not None:
+        raise ValueError(f"{scenario.source}: {reason}")
+    pairs = []
+    total = 2 * len(seeds)
+    done = 0
+    for seed in seeds:
+        sc = dataclasses.replace(scenario, seed=int(seed))
+        pair = []
+        for variant in (comm_twin(sc), sc):
+
+            def prog(k: int, n: int, base: int = done) -> None:
+                if progress is not None:
+                    progress(base * n + k, total * n)
+
+            _, summary = fly(variant, solver, prog)
+            pair.append(summary)
+            done += 1
+        pairs.append((pair[0], pair[1]))
+    return table1(pairs)

@@ -1,0 +1,191 @@
+"""What a flight log holds beyond the vehicles' own telemetry: true states, and positions on the map.
+
+The ground writes, for every vehicle and tick, one frame from the simulator
+component (:data:`SIM_COMPID`) with the vehicle's sysid: a DEBUG_FLOAT_ARRAY
+"truth" (:meth:`~sitl_formation.messages.codec.Encoder.truth`) whose float64
+values are :data:`TRUTH_FIELDS`, in that order. With them and ``events.jsonl``
+a flight's summary, Table I and figures can be rebuilt from the log alone.
+For every report a vehicle sends it also logs a GLOBAL_POSITION_INT of it
+(:func:`global_position_frame`, the one the GCS bridge sends ground stations),
+as from the vehicle's autopilot (component 1) on a signing link of the
+ground's own (:func:`position_encoder`), so that MAVLink tools (MAVExplorer's
+map, mavlogdump) see every vehicle where it flew, about the scenario's home.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from sitl_formation.config.scenario import Home, Scenario
+from sitl_formation.messages.codec import Encoder
+from sitl_formation.messages.sim import TickDone
+from sitl_formation.messages.types import ModeChange, PeerReport
+from sitl_formation.names import MODE_CODES as MODE_CODES
+from sitl_formation.names import MODES_BY_CODE as MODES_BY_CODE
+from sitl_formation.sim.record import FlightRecord, LinkEvent, VehicleTrace
+
+SIM_COMPID = 200
+"""Component id of the simulator's frames (true states) in a tlog."""
+
+
+TRUTH_FIELDS = (
+    "k",  # tick
+    "V",
+    "psi",
+    "x",
+    "y",  # true state at t_k
+    "V_next",
+    "psi_next",
+    "x_next",
+    "y_next",  # true state at t_{k+1}
+    "u1",
+    "u2",  # command applied over [t_k, t_{k+1})
+    "u1_solver",
+    "u2_solver",  # the solver's first input before clipping
+    "V_est",
+    "psi_est",
+    "x_est",
+    "y_est",  # the brain's own estimate
+    "solve_time_s",
+    "iterations",
+    "delivered",
+    "mode",  # solver effort, v2v reports delivered, MODE_CODES
+)
+
+
+AUTOPILOT_COMPID = 1
+"""Component id of a vehicle's own frames (its autopilot), and of the positions logged for it."""
+POSITION_LINK_OFFSET = 128
+"""The signing link of the positions logged for vehicle ``s`` is ``(s + POSITION_LINK_OFFSET) % 256``: never
+the vehicle's own (``s % 256``), so the two streams keep their own replay counters."""
+
+
+def position_encoder(sysid: int, key: bytes | None) -> Encoder:
+    """The encoder of the GLOBAL_POSITION_INT frames logged for vehicle ``sysid`` (signed with ``key``)."""
+    return Encoder(sysid, AUTOPILOT_COMPID, key, link_id=(sysid + POSITION_LINK_OFFSET) % 256)
+
+
+def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, relative_alt_m: float = 0.0) -> bytes:
+    """GLOBAL_POSITION_INT of a vehicle's ``report`` (its own estimate ``x = [V, psi, x north, y east]``,
+    metres from ``home``), georeferenced by :func:`~sitl_formation.messages.codec.local_to_global`, at the
+    report's sim time, ``relative_alt_m`` above home; vx, vy = V cos psi, V sin psi. ValueError for values
+    a frame cannot carry (non-finite: a decoder never delivers such a report)."""
+    v, psi, x, y = (float(c) for c in report.x)
+    return encoder.global_position(
+        report.time_ms,
+        x,
+        y,
+        relative_alt_m,
+        v * math.cos(psi),
+        v * math.sin(psi),
+        psi,
+        home.lat_deg,
+        home.lon_deg,
+        home.alt_m,
+    )
+
+
+def truth_values(done: TickDone) -> list[float]:
+    """The :data:`TRUTH_FIELDS` of one vehicle's tick-done message."""
+    return [
+        float(done.k),
+        *done.x,
+        *done.x_next,
+        *done.u,
+        *done.u_solver,
+        *done.x_est,
+        done.solve_time_s,
+        float(done.iterations),
+        float(done.delivered),
+        float(MODE_CODES.get(done.mode, 0)),
+    ]
+
+
+_F = {name: i for i, name in enumerate(TRUTH_FIELDS)}
+
+
+def _prefix(ticks: Mapping[int, Any], first_k: int = 0) -> int:
+    """How many ticks ``first_k``, ``first_k + 1``, ... are there without a gap."""
+    m = 0
+    while first_k + m in ticks:
+        m += 1
+    return m
+
+
+def assemble_record(
+    scenario: Scenario,
+    solver: str,
+    rows: Mapping[int, Mapping[int, Sequence[float]]],
+    lost: Collection[int] = (),
+    runtime_events: Sequence[LinkEvent] = (),
+    v2v: Mapping[str, int] | None = None,
+    wall_s: float = 0.0,
+    first_k: int = 0,
+) -> FlightRecord:
+    """The :class:`FlightRecord` of a flight from its per-tick :data:`TRUTH_FIELDS` rows.
+
+    ``rows[sysid][k]`` holds vehicle ``sysid``'s values of tick ``k``: what the
+    ground received in its tick-done messages, or what a tlog's truth frames
+    carry, so a run and its log give one record. Vehicles in ``lost`` (lost for
+    good) are left out, unless the leader is among them: then every trace ends
+    where the leader's does. The others share one time base, the ticks all of
+    them flew. Mode changes are where a wingman's per-tick mode differs from the
+    tick before (the first tick's included), as the brain reports them.
+    ``first_k > 0``: the record starts at tick ``first_k`` (a ground that attached to a
+    flight under way saw only the rest of it); its times are the flight's.
+    """
+    tick_ms = int(round(scenario.ts_s * 1000.0))
+    leader = scenario.leader.sysid
+    keep = [v for v in scenario.vehicles if rows.get(v.sysid) and (v.sysid not in lost or v.sysid == leader)]
+    flown = min((_prefix(rows[v.sysid], first_k) for v in keep), default=0)
+    flown = max(0, min(flown, scenario.n_steps - first_k))
+    traces: dict[int, VehicleTrace] = {}
+    for v in keep:
+        got = rows[v.sysid]
+        r = np.array([got[first_k + k] for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
+
+        def cols(*names: str, r: np.ndarray = r) -> np.ndarray:
+            return r[:, [_F[c] for c in names]]
+
+        modes = [MODES_BY_CODE.get(int(round(c))) for c in r[:, _F["mode"]]]
+        changes = []
+        prev: str | None = None
+        for k, mode in enumerate(modes):
+            if mode != prev and v.follows is not None and mode is not None:
+                changes.append(ModeChange((first_k + k) * tick_ms, v.sysid, v.follows, mode))
+            prev = mode
+        last_next = cols("V_next", "psi_next", "x_next", "y_next")[-1:] if flown else np.empty((0, 4))
+        traces[v.sysid] = VehicleTrace(
+            sysid=v.sysid,
+            role=v.role,
+            slot_m=v.slot_m,
+            follows=v.follows,
+            x_true=np.vstack([cols("V", "psi", "x", "y"), last_next]) if flown else np.empty((0, 4)),
+            x_est=cols("V_est", "psi_est", "x_est", "y_est"),
+            u=cols("u1", "u2"),
+            u_solver=cols("u1_solver", "u2_solver"),
+            solve_time_s=r[:, _F["solve_time_s"]].copy(),
+            iterations=np.rint(r[:, _F["iterations"]]).astype(int),
+            mode=modes,
+            delivered=np.rint(r[:, _F["delivered"]]).astype(int),
+            mode_changes=changes,
+        )
+    events = [
+        LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
+        for f in scenario.faults
+        if f.at_s * 1000 < (first_k + flown) * tick_ms
+    ]
+    events = sorted(events + list(runtime_events), key=lambda e: e.time_ms)
+    return FlightRecord(
+        scenario,
+        solver,
+        (first_k + np.arange(flown, dtype=np.float64)) * scenario.ts_s,
+        traces,
+        dict(v2v or {}),
+        events,
+        wall_s,
+    )

@@ -1,0 +1,141 @@
+"""Closed-loop figures of a flight: costs, formation errors, solver effort; the summary.json.
+
+All of it is judged on true states. The closed-loop cost of a vehicle is the sum
+over the flight of the stage cost of eq. (3), ``L = 1/2 ytil' Q ytil + 1/2 u' R u``,
+with ``ytil`` the gap between where it should have been (the leader: its reference
+path; a wingman: its slot around the true leader) and where it truly was, and
+``u`` the command applied. The formation error of a wingman is the distance from
+its true position to its slot around the true leader; its figures are taken over
+``t >= join_up_s`` (after the join-up from random starts) and split by the mode
+the wingman was in toward its leader.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sitl_formation.names import COMM, RADAR
+from sitl_formation.sim.record import FlightRecord, desired_positions
+from sitl_formation.state import IX, IY, FloatArray
+
+JOIN_UP_S = 20.0
+
+
+def stage_costs(record: FlightRecord, sysid: int) -> FloatArray:
+    """Stage cost of eq. (3) per tick (n,) for ``sysid``, on true states and applied inputs."""
+    tr = record.vehicles[sysid]
+    c = record.scenario.control
+    n = record.t_s.size
+    ytil = desired_positions(record, sysid) - tr.x_true[:n, IX : IY + 1]
+    q = np.asarray(c.q, dtype=float)
+    r = np.asarray(c.r, dtype=float)
+    out: FloatArray = 0.5 * (ytil**2 @ q) + 0.5 * (tr.u**2 @ r)
+    return out
+
+
+def formation_errors(record: FlightRecord, sysid: int) -> FloatArray:
+    """Distance (n,) from a wingman's true position to its slot around the true leader, m."""
+    tr = record.vehicles[sysid]
+    n = record.t_s.size
+    out: FloatArray = np.linalg.norm(desired_positions(record, sysid) - tr.x_true[:n, IX : IY + 1], axis=1)
+    return out
+
+
+def all_links_killed(record: FlightRecord) -> np.ndarray:
+    """(n,) bool: ticks at which every v2v link was killed (by a kill of all links not yet restored)."""
+    n = record.t_s.size
+    tick_ms = int(round(record.scenario.ts_s * 1000.0))
+    out = np.zeros(n, dtype=bool)
+    killed = False
+    events = sorted(
+        (e for e in record.link_events if e.from_sysid is None and e.to_sysid is None), key=lambda e: e.time_ms
+    )
+    i = 0
+    for k in range(n):
+        while i < len(events) and events[i].time_ms <= k * tick_ms:
+            if events[i].action.startswith("kill"):
+                killed = True
+            elif events[i].action.startswith("restore"):
+                killed = False
+            i += 1
+        out[k] = killed
+    return out
+
+
+def _rms(a: FloatArray) -> float | None:
+    return float(np.sqrt(np.mean(a**2))) if a.size else None
+
+
+def _max(a: FloatArray) -> float | None:
+    return float(np.max(a)) if a.size else None
+
+
+def vehicle_summary(record: FlightRecord, sysid: int, join_up_s: float = JOIN_UP_S) -> dict[str, Any]:
+    tr = record.vehicles[sysid]
+    c = record.scenario.control
+    st = tr.solve_time_s
+    out: dict[str, Any] = {
+        "sysid": sysid,
+        "role": tr.role,
+        "total_cost": float(np.sum(stage_costs(record, sysid))),
+        "u_abs_max": [float(v) for v in np.max(np.abs(tr.u), axis=0)],
+        "u_max": [float(v) for v in c.u_max_mps2],
+        "u_solver_abs_max": [float(v) for v in np.max(np.abs(tr.u_solver), axis=0)],
+        "clipped_steps": int(np.sum(np.any(np.abs(tr.u_solver) > np.asarray(c.u_max_mps2), axis=1))),
+        "solve_time_s": {
+            "total": float(np.sum(st)),
+            "median": float(np.median(st)),
+            "p95": float(np.percentile(st, 95)),
+        },
+        "iterations_total": int(np.sum(tr.iterations)),
+        "v2v_delivered": int(np.sum(tr.delivered)),
+        "v2v_delivered_while_all_killed": int(np.sum(tr.delivered[all_links_killed(record)])),
+        "mode_changes": [{"t_s": m.time_ms / 1000.0, "peer": m.peer, "mode": m.mode} for m in tr.mode_changes],
+    }
+    if tr.role == "wingman":
+        assert tr.slot_m is not None
+        err = formation_errors(record, sysid)
+        after = record.t_s >= join_up_s - 1e-9
+        modes = np.array([m or "none" for m in tr.mode])
+        out["slot_m"] = [float(v) for v in tr.slot_m]
+        out["follows"] = tr.follows
+        out["formation_error_rms_m"] = _rms(err[after])
+        out["formation_error_max_m"] = _max(err[after])
+        out["formation_error_rms_by_mode_m"] = {m: _rms(err[after & (modes == m)]) for m in (COMM, RADAR)}
+        out["formation_error_max_by_mode_m"] = {m: _max(err[after & (modes == m)]) for m in (COMM, RADAR)}
+    return out
+
+
+def summarize(record: FlightRecord, seed: int | None = None, join_up_s: float = JOIN_UP_S) -> dict[str, Any]:
+    """The ``summary.json`` of a flight."""
+    sc = record.scenario
+    vehicles = [vehicle_summary(record, s, join_up_s) for s in sorted(record.vehicles)]
+    return {
+        "scenario": sc.name,
+        "seed": sc.seed if seed is None else seed,
+        "duration_s": float(record.t_s.size * sc.ts_s),
+        "ts_s": sc.ts_s,
+        "solver": record.solver,
+        "horizon": sc.control.horizon,
+        "link_timeout_s": sc.estimation.link_timeout_s,
+        "join_up_s": join_up_s,
+        "vehicles": vehicles,
+        "total_cost": float(sum(v["total_cost"] for v in vehicles)),
+        "total_solve_time_s": float(sum(v["solve_time_s"]["total"] for v in vehicles)),
+        "total_iterations": int(sum(v["iterations_total"] for v in vehicles)),
+        "link_events": [
+            {
+                "t_s": e.time_ms / 1000.0,
+                "action": e.action,
+                "from": e.from_sysid,
+                "to": e.to_sysid,
+                "loss": e.loss,
+                "latency_s": e.latency_s,
+            }
+            for e in record.link_events
+        ],
+        "messages": {"v2v": dict(record.v2v)},
+        "wall_time_s": record.wall_time_s,
+    }

@@ -1,0 +1,441 @@
+"""The vehicle brain: one step per tick, sense -> estimate -> predict -> guide -> solve.
+
+The brain is the whole method of the paper for one UAV, and the only one: the
+UAV process, :mod:`sitl_formation.sim.simulate` and the tests all call
+:meth:`VehicleBrain.step`. It does no I/O and reads no clock; the host hands in
+sim time, the sensor readings and the reports received since the last tick, and
+gets back the command for the plant and the reports to send. (A host that wants
+solver times passes a ``timer``, e.g. ``time.perf_counter``; the brain only
+subtracts two of its readings.)
+
+Following a peer (Sec. IV.B-C). Nobody tells the brain that a link died. While
+the newest report from its leader is no older than ``link_timeout_s`` the
+wingman flies on the shared estimate and plan (mode "comm"); when it goes stale
+it flies on its radar tracker's estimate, predicted at constant speed and
+heading (mode "radar"); when reports flow again it goes back to "comm".
+
+Lost leader (the scenario's ``[lost_leader]``). With neither a fresh report nor a
+track (the leader's process died, or it flew out of radar range) the mode is
+"lost", and the wingman
+
+1. *holds* for ``lost_hold_s`` after the leader was last known (the last tick
+   it had a fresh report or a track): it flies its slot around the leader's
+   last known state, dead-reckoned at that state's speed and heading;
+2. then *orbits*: a right-hand (clockwise seen from above) circle of
+   ``orbit_radius_m`` about the point where it was when the hold ended, at the
+   speed it had then (:func:`orbit_positions` gives the desired outputs over
+   the horizon).
+
+Its mode stays "lost" through both (the phase is :attr:`VehicleBrain.lost_phase`);
+a report or a track that comes back returns it to "comm" or "radar" at once,
+and a later loss starts a new hold. A wingman that never knew its leader (the
+first tick of a flight) flies on straight from its own estimate.
+
+It imports the numerics (control, estimation, guidance, sensors, state), the message types and the scenario's
+schema: never a transport, a clock, analysis or the command line, so that every host runs the same brain.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sitl_formation.config.scenario import Scenario
+from sitl_formation.control.problem import NMPTCProblem, Solution
+from sitl_formation.control.solver import shift_inputs, solve
+from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
+from sitl_formation.guidance.path import horizon_times, path_pose, predict_from_plans, slot_positions
+from sitl_formation.messages.types import ModeChange, PeerReport
+from sitl_formation.names import COMM, LOST, RADAR
+from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
+from sitl_formation.state import IPSI, IV, IX, IY, FloatArray, wrap_angle
+
+SEPARATION_RADIUS_M = 300.0
+"""A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""
+STRAIGHT, HOLD, ORBIT = "straight", "hold", "orbit"
+"""Phases of the "lost" mode: nothing ever known of the leader, dead-reckoning its last track, orbiting."""
+
+
+@dataclass(frozen=True)
+class BrainConfig:
+    """Everything one brain needs, built once from the scenario by :func:`brain_config`."""
+
+    sysid: int
+    role: str  # "leader" | "wingman"
+    problem: NMPTCProblem
+    link_timeout_s: float
+    own_q: FloatArray  # (4, 4) EKF process noise
+    own_r: FloatArray  # (4, 4) own measurement noise
+    p0_lambda: float
+    tracker_q_std: tuple[float, float, float, float]
+    radar_std_m: float
+    tracker_drop_after_s: float
+    # wingmen
+    follows: int | None = None
+    slot_m: tuple[float, float] | None = None
+    # leader: reference path (speed, initial heading, start, segments as (duration_s, rate_rad_s))
+    path_speed_mps: float = 0.0
+    path_heading_rad: float = 0.0
+    path_start_m: tuple[float, float] = (0.0, 0.0)
+    path_segments: tuple[tuple[float, float], ...] = ()
+    # wingmen, leader lost: dead-reckon its last track this long, then orbit (right) on this radius
+    lost_hold_s: float = 10.0
+    orbit_radius_m: float = 300.0
+
+    @property
+    def ts(self) -> float:
+        return self.problem.ts
+
+    @property
+    def tick_ms(self) -> int:
+        return int(round(self.problem.ts * 1000.0))
+
+
+def nmptc_problem(scenario: Scenario, solver: str | None = None) -> NMPTCProblem:
+    """The scenario's NMPTC problem, optionally with another solver."""
+    c = scenario.control
+    return NMPTCProblem(
+        horizon=c.horizon,
+        ts=scenario.ts_s,
+        q=c.q,
+        r=c.r,
+        p=c.p,
+        u_max=c.u_max_mps2,
+        v_bounds=c.v_bounds_mps,
+        solver=solver or c.solver,
+        v_penalty=c.v_penalty,
+        tol=c.tol,
+        max_iter=c.max_iter,
+        epsilon=c.costate_epsilon,
+        costate_max_iter=c.costate_max_iter,
+        sep_min_m=c.sep_min_m,
+        sep_weight=c.sep_weight,
+        sep_margin=c.sep_margin,
+    )
+
+
+def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> BrainConfig:
+    """The brain of vehicle ``sysid`` in ``scenario``."""
+    spec = scenario.vehicle(sysid)
+    n = scenario.noise
+    e = scenario.estimation
+    lp = scenario.leader_path
+    return BrainConfig(
+        sysid=sysid,
+        role=spec.role,
+        problem=nmptc_problem(scenario, solver),
+        link_timeout_s=e.link_timeout_s,
+        own_q=process_noise_cov(np.asarray(n.process_std, dtype=float), scenario.ts_s),
+        own_r=own_measurement_cov(
+            OwnSensorNoise(gps_std_m=n.gps_std_m, speed_std_mps=n.speed_std_mps, heading_std_rad=n.heading_std_rad)
+        ),
+        p0_lambda=e.p0_lambda,
+        tracker_q_std=e.tracker_q_std,
+        radar_std_m=n.radar_std_m,
+        tracker_drop_after_s=e.tracker_drop_after_s,
+        follows=spec.follows,
+        slot_m=spec.slot_m,
+        path_speed_mps=lp.speed_mps,
+        path_heading_rad=float(np.deg2rad(lp.heading_deg)),
+        path_start_m=lp.start_m,
+        path_segments=lp.segments_rad(),
+        lost_hold_s=scenario.lost_leader.hold_s,
+        orbit_radius_m=scenario.lost_leader.orbit_radius_m,
+    )
+
+
+ORBIT_GAIN = 4.0
+"""``k`` of the orbit's vector field (:func:`orbit_course`): how sharply it turns onto the circle."""
+
+
+def orbit_course(
+    centre_m: FloatArray,
+    radius_m: float,
+    position_m: FloatArray,
+    entry_course_rad: float,
+    gain: float = ORBIT_GAIN,
+) -> float:
+    """The course (rad, from north towards east) a right-hand orbit asks for at ``position_m``.
+
+    Away from the centre it is the vector field of Beard & McLain (*Small
+    Unmanned Aircraft*, eq. 10.13) for a clockwise orbit, ``chi = b + pi/2 +
+    atan(gain (d - R) / R)``, with ``b`` the bearing and ``d`` the distance of
+    the position from the centre: the tangent on the circle (a right turn),
+    outwards inside it, inwards outside it. That field winds ever tighter
+    towards the centre, where an orbit begins (it is centred on where the
+    vehicle was), so inside ``d < R / 2`` the course is blended towards
+    ``entry_course_rad`` (the heading the vehicle had there) with the weight
+    ``w = 3 s^2 - 2 s^3``, ``s = 2 d / R``: the vehicle flies out straight and
+    turns smoothly onto the circle. Flown from the centre at speed ``V`` that
+    entry turns at up to about ``2.5 V^2 / R`` (no path from the centre can join
+    the circle below ``2 V^2 / R``), the circle itself at ``V^2 / R``; the gain
+    of 4 and the blend out to ``R / 2`` keep the entry near that bound and on
+    the circle within 1 % of ``R`` after about ``1.7 R / V`` (20 s for 300 m at 25 m/s).
+    """
+    dx = float(position_m[0] - centre_m[0])
+    dy = float(position_m[1] - centre_m[1])
+    d = float(np.hypot(dx, dy))
+    field = float(np.arctan2(dy, dx)) + 0.5 * np.pi + float(np.arctan(gain * (d - radius_m) / radius_m))
+    s = min(1.0, 2.0 * d / radius_m)
+    w = s * s * (3.0 - 2.0 * s)
+    off = wrap_angle(field - entry_course_rad)
+    return entry_course_rad + w * off
+
+
+def orbit_positions(
+    centre_m: FloatArray,
+    radius_m: float,
+    position_m: FloatArray,
+    speed_mps: float,
+    horizon: int,
+    ts: float,
+    entry_course_rad: float,
+    gain: float = ORBIT_GAIN,
+) -> FloatArray:
+    """Desired positions (N+1, 2) of a right-hand orbit, from where the vehicle is now.
+
+    Row 0 is ``position_m`` (2,); each next row is ``speed_mps * ts`` further
+    along the streamline of :func:`orbit_course` (midpoint steps), so a vehicle
+    at the centre ``centre_m`` (2,) is led out onto the circle of ``radius_m``
+    and one on it flies it clockwise seen from above, needing ``u2 = speed^2 /
+    radius``. A pure function; the brain calls it every tick from where it is.
+    """
+    c = np.asarray(centre_m, dtype=np.float64)
+    out = np.empty((horizon + 1, 2))
+    out[0] = np.asarray(position_m, dtype=np.float64)
+    step = speed_mps * ts
+    for k in range(horizon):
+        p = out[k]
+        chi0 = orbit_course(c, radius_m, p, entry_course_rad, gain)
+        mid = p + 0.5 * step * np.array([np.cos(chi0), np.sin(chi0)])
+        chi = orbit_course(c, radius_m, mid, entry_course_rad, gain)
+        out[k + 1, 0] = p[0] + step * np.cos(chi)
+        out[k + 1, 1] = p[1] + step * np.sin(chi)
+    return out
+
+
+def dead_reckon(state: FloatArray, dt_s: float) -> FloatArray:
+    """``state`` [V, psi, x, y] (4,) flown on ``dt_s`` seconds at constant speed and heading."""
+    out = np.array(state, dtype=np.float64)
+    out[IX] += dt_s * out[IV] * np.cos(out[IPSI])
+    out[IY] += dt_s * out[IV] * np.sin(out[IPSI])
+    return out
+
+
+@dataclass(frozen=True)
+class Readings:
+    """One tick's sensor readings: own [V, psi, x, y] (4,) and radar positions of others."""
+
+    own_z: FloatArray
+    radar_ids: np.ndarray
+    radar_z: FloatArray
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one brain step decided."""
+
+    command: FloatArray  # (2,) sent to the plant, never beyond u_max
+    clipped: bool  # the solver's first input exceeded u_max and was clipped
+    solution: Solution
+    solve_time_s: float
+    estimate: FloatArray  # (4,) own state estimate used by the controller
+    mode: str | None  # how it follows its leader (None for the leader)
+    outbox: tuple[PeerReport, ...]
+    mode_changes: tuple[ModeChange, ...]
+    desired: FloatArray  # (N+1, 2) the desired outputs y_d over the horizon the solver tracked
+
+
+def _no_timer() -> float:
+    return 0.0
+
+
+class VehicleBrain:
+    """The state one vehicle carries from tick to tick, and its :meth:`step`."""
+
+    def __init__(self, config: BrainConfig, timer: Callable[[], float] = _no_timer) -> None:
+        self.config = config
+        self._timer = timer
+        self._ekf = OwnStateEKF(config.ts, config.own_q, config.own_r, config.p0_lambda)
+        self._bank = TrackerBank(
+            config.ts,
+            np.asarray(config.tracker_q_std, dtype=float),
+            config.radar_std_m,
+            None,  # the bank's own start-up covariance for a two-point radar start (see TrackerBank)
+            config.tracker_drop_after_s,
+        )
+        self._reports: dict[int, PeerReport] = {}
+        self._timeout_ms = int(round(config.link_timeout_s * 1000.0))
+        self._u_prev = np.zeros(2)
+        self._warm: FloatArray | None = None
+        self._mode: str | None = None
+        self._umax = np.asarray(config.problem.u_max, dtype=float)
+        self._umax_l: list[float] = self._umax.tolist()
+        # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
+        self._last_known: tuple[int, FloatArray] | None = None
+        self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
+        self._lost_phase: str | None = None
+        # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
+        self._predicted: dict[int, tuple[str, FloatArray] | None] = {}
+
+    @property
+    def mode(self) -> str | None:
+        return self._mode
+
+    @property
+    def lost_phase(self) -> str | None:
+        """In mode "lost": "straight" (leader never known), "hold" or "orbit"; otherwise None."""
+        return self._lost_phase
+
+    @property
+    def leader_last_known(self) -> tuple[int, FloatArray] | None:
+        """``(time_ms, state (4,))``: the leader as last known (a fresh report or a track), or None."""
+        if self._last_known is None:
+            return None
+        return self._last_known[0], self._last_known[1].copy()
+
+    @property
+    def orbit(self) -> tuple[FloatArray, float, float] | None:
+        """The orbit being flown, ``(centre (2,), speed_mps, entry_course_rad)``, or None."""
+        if self._orbit is None:
+            return None
+        return self._orbit[0].copy(), self._orbit[1], self._orbit[2]
+
+    def step(self, time_ms: int, readings: Readings, inbox: Sequence[PeerReport]) -> StepResult:
+        cfg = self.config
+        for r in inbox:
+            old = self._reports.get(r.sysid)
+            if r.sysid != cfg.sysid and (old is None or r.time_ms > old.time_ms):
+                self._reports[r.sysid] = r
+
+        # Estimate: own state (eq. 7-9 start-up, then EKF), other vehicles from radar.
+        if self._ekf.step(readings.own_z, self._u_prev):
+            x_hat = np.array(self._ekf.x, dtype=float)
+        else:
+            x_hat = np.array(readings.own_z, dtype=float)
+        x_hat[IV] = max(float(x_hat[IV]), 1.0)  # psi_dot = u2 / V needs V > 0
+        t_s = time_ms / 1000.0
+        self._bank.step(t_s, readings.radar_ids, readings.radar_z)
+        self._predicted = {}
+
+        # Predict and guide: the desired outputs over the horizon.
+        n = cfg.problem.horizon
+        changes: list[ModeChange] = []
+        mode: str | None = None
+        if cfg.role == "leader":
+            y_ref, _ = path_pose(
+                horizon_times(t_s, n, cfg.ts),
+                cfg.path_speed_mps,
+                cfg.path_heading_rad,
+                cfg.path_start_m,
+                cfg.path_segments,
+            )
+        else:
+            assert cfg.follows is not None and cfg.slot_m is not None
+            mode, y_ref = self._follow(time_ms, x_hat)
+            if mode != self._mode:
+                changes.append(ModeChange(time_ms, cfg.sysid, cfg.follows, mode))
+            self._mode = mode
+
+        # Solve the NMPTC problem (eq. 3-6), warm-started from the shifted last plan; a wingman also keeps
+        # its distance from every vehicle it knows of nearby (the separation term).
+        others = self._others(time_ms, x_hat) if cfg.role == "wingman" and cfg.problem.sep_weight > 0 else None
+        t0 = self._timer()
+        sol = solve(cfg.problem, x_hat, y_ref, warm=self._warm, others=others)
+        solve_time = self._timer() - t0
+        self._warm = shift_inputs(sol.u)
+        u0 = sol.u[0]
+        command = np.minimum(np.maximum(u0, -self._umax), self._umax)  # np.clip, without its Python overhead
+        u0l, umax = u0.tolist(), self._umax_l
+        clipped = abs(u0l[0]) > umax[0] or abs(u0l[1]) > umax[1]
+        self._u_prev = command
+        report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
+        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref)
+
+    def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
+        """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.
+
+        From a fresh report (its plan), else from the radar track (constant speed and heading), as for
+        the leader; vehicles known neither way are not avoided.
+        """
+        peers = sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid})
+        self._predict_from_reports(peers, time_ms)
+        known = [k[1] for k in (self._predict_peer(s, time_ms) for s in peers) if k is not None]
+        if not known:
+            return None
+        pos = np.stack(known, axis=1)[:, :, IX : IY + 1]  # (N+1, M, 2), in sysid order
+        near = np.hypot(pos[0, :, 0] - x_hat[IX], pos[0, :, 1] - x_hat[IY]) <= SEPARATION_RADIUS_M
+        return pos[:, near] if near.any() else None
+
+    def _fresh(self, sysid: int, time_ms: int) -> PeerReport | None:
+        """``sysid``'s last report if it is within the link timeout, else None."""
+        r = self._reports.get(sysid)
+        return r if r is not None and time_ms - r.time_ms <= self._timeout_ms else None
+
+    def _predict_from_reports(self, peers: Sequence[int], time_ms: int) -> None:
+        """:meth:`_predict_peer` of every one of ``peers`` with a fresh report, in one kernel call."""
+        cfg = self.config
+        todo = [(s, r) for s in peers if s not in self._predicted and (r := self._fresh(s, time_ms)) is not None]
+        if not todo:
+            return
+        trajs = predict_from_plans(
+            [r.x for _, r in todo],
+            [r.u_plan for _, r in todo],  # float32 to 64: exact
+            [(time_ms - r.time_ms) // cfg.tick_ms for _, r in todo],
+            cfg.problem.horizon,
+            cfg.ts,
+        )
+        for (s, _), traj in zip(todo, trajs, strict=True):
+            self._predicted[s] = (COMM, traj)
+
+    def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:
+        """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
+        (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None.
+        Computed once per tick and peer (the tick's reports and tracks are fixed once :meth:`step` has read them)."""
+        if sysid not in self._predicted:
+            self._predict_from_reports((sysid,), time_ms)  # "comm", if it has a fresh report
+        if sysid not in self._predicted:
+            track = self._bank.estimate(sysid)
+            cfg = self.config
+            self._predicted[sysid] = (
+                None if track is None else (RADAR, predict_constant(track[0], cfg.problem.horizon, cfg.ts))
+            )
+        return self._predicted[sysid]
+
+    def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
+        """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
+        cfg = self.config
+        assert cfg.follows is not None and cfg.slot_m is not None
+        known = self._predict_peer(cfg.follows, time_ms)
+        if known is not None:
+            mode, leader_traj = known
+            self._last_known = (time_ms, leader_traj[0].copy())
+            self._orbit = None
+            self._lost_phase = None
+            return mode, slot_positions(leader_traj, cfg.slot_m)
+        return LOST, self._lost_reference(time_ms, x_hat)
+
+    def _lost_reference(self, time_ms: int, x_hat: FloatArray) -> FloatArray:
+        """Desired outputs (N+1, 2) with the leader lost: straight on, hold, or orbit (module doc)."""
+        cfg = self.config
+        assert cfg.slot_m is not None
+        n, ts = cfg.problem.horizon, cfg.ts
+        if self._last_known is None:  # never knew the leader: fly on straight
+            self._lost_phase = STRAIGHT
+            straight: FloatArray = predict_constant(x_hat, n, ts)[:, IX : IY + 1]
+            return straight
+        known_ms, leader = self._last_known
+        if time_ms - known_ms < int(round(cfg.lost_hold_s * 1000.0)):
+            self._lost_phase = HOLD
+            now = dead_reckon(leader, (time_ms - known_ms) / 1000.0)
+            return slot_positions(predict_constant(now, n, ts), cfg.slot_m)
+        if self._orbit is None:  # the hold ends here: orbit about this point at this speed
+            lo, hi = cfg.problem.v_bounds
+            fastest = min(hi, float(np.sqrt(cfg.problem.u_max[1] * cfg.orbit_radius_m)))
+            speed = float(np.clip(x_hat[IV], min(lo, fastest), fastest))
+            self._orbit = (np.array(x_hat[IX : IY + 1], dtype=np.float64), speed, float(x_hat[IPSI]))
+        self._lost_phase = ORBIT
+        centre, speed, entry = self._orbit
+        return orbit_positions(centre, cfg.orbit_radius_m, x_hat[IX : IY + 1], speed, n, ts, entry)

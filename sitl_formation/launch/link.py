@@ -1,0 +1,108 @@
+"""``sitl-formation link``: send a link fault to a running flight over the sim plane.
+
+The flight is the one named (run id or run folder), or the only one alive: with
+several alive and none named it refuses, listing them (``launch.find_run``). The
+command goes to the ground (``sim/ctl``), which puts it into its next tick,
+so every vehicle applies it at the same sim time. The sender repeats it until it
+sees it in a tick (the acknowledgement), so a command is never lost to a bus
+that was still connecting; the ground ignores repeats by the command's id.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+import threading
+import time
+from typing import cast
+
+from sitl_formation.errors import MessageError
+from sitl_formation.host.procs import bus_spec_from_registry, open_bus
+from sitl_formation.launch.launcher import find_run, format_run_brief
+from sitl_formation.limits import CLI_SYSID, LOSS_MAX, MAX_LATENCY_S
+from sitl_formation.messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
+
+
+def link_command(
+    action: str, src: int | None, dst: int | None, loss: float, latency_s: float, hard: bool
+) -> LinkCommand:
+    """The control message; raises ValueError naming a bad option."""
+    if action not in ("kill", "restore", "degrade"):
+        raise ValueError(f"action: unknown {action!r} (kill, restore, degrade)")
+    if not (math.isfinite(loss) and 0.0 <= loss <= LOSS_MAX):
+        raise ValueError(f"--loss: must be in [0, {LOSS_MAX:g}], got {loss}")
+    if not (math.isfinite(latency_s) and 0.0 <= latency_s <= MAX_LATENCY_S):
+        raise ValueError(f"--latency: must be in [0, {MAX_LATENCY_S:g}] s, got {latency_s}")
+    if action == "degrade" and loss == 0.0 and latency_s == 0.0:
+        raise ValueError("degrade: give --loss or --latency")
+    if hard and action == "degrade":
+        raise ValueError("--hard: only with kill or restore")
+    degrade = action == "degrade"
+    return LinkCommand(
+        cast(LinkAction, action),
+        secrets.token_hex(6),
+        src,
+        dst,
+        loss if degrade else None,
+        latency_s if degrade else None,
+        hard,
+        (None if src is None else (src,)) if hard else None,
+    )
+
+
+def send_link_command(
+    run_id: str | None,
+    action: str,
+    src: int | None,
+    dst: int | None,
+    loss: float,
+    latency_s: float,
+    hard: bool,
+    timeout_s: float = 5.0,
+    zenoh_config: str | None = None,
+) -> str:
+    msg = link_command(action, src, dst, loss, latency_s, hard)
+    data = msg.encode()
+    info = find_run(run_id)
+    spec = bus_spec_from_registry(info, zenoh_config=zenoh_config)
+    acked = threading.Event()
+    applied: list[int | None] = []
+
+    def on_tick(data: bytes) -> None:
+        try:
+            tick = decode_tick_plane(data)
+        except MessageError:
+            return
+        if isinstance(tick, Tick) and any(f.id == msg.id for f in tick.faults):
+            applied.append(tick.t_ms)
+            acked.set()
+
+    bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
+    if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
+        try:
+            for _ in range(3):
+                bus.publish("sim/ctl", data)
+                time.sleep(0.05)
+        finally:
+            bus.close()
+        return f"run {format_run_brief(info)}: link {_what(msg)} sent to the ground (UDP: not acknowledged)"
+    try:
+        bus.subscribe("sim/tick", on_tick)
+        deadline = time.monotonic() + timeout_s
+        while not acked.is_set():
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"the ground of run {info['run_id']} did not take the command within {timeout_s:.0f} s"
+                )
+            bus.publish("sim/ctl", data)
+            acked.wait(0.2)
+    finally:
+        bus.close()
+    t_ms = applied[0]
+    at = "?" if t_ms is None else f"{t_ms / 1000.0:.1f}"
+    return f"run {format_run_brief(info)}: link {_what(msg)} applied at t = {at} s"
+
+
+def _what(msg: LinkCommand) -> str:
+    hard = " (hard)" if msg.hard else ""
+    return f"{msg.action}{hard} from {msg.src or 'all'} to {msg.dst or 'all'}"
