@@ -1,8 +1,10 @@
-"""The import graph of the package: no cycles among its modules, and the numerics import nothing above them.
+"""The import graph of the package: no cycles, and every import points down the layers of the architecture.
 
 The modules are discovered by walking the package's folder and their imports read with ``ast`` (nothing is
-imported), so the test keeps working when modules move into subpackages: it names the forbidden modules by
-the last part of their dotted names and by the subpackages that will hold them.
+imported). :data:`LAYERS` is the architecture of ``docs/architecture.md``, bottom first: a module may import
+its own subpackage and the layers below its own, never a sibling of its layer or anything above it. So the
+brain (with everything it is made of) never imports a transport, the simulator, a process host, analysis or
+the command line.
 """
 
 from __future__ import annotations
@@ -10,28 +12,47 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import sitl_formation
 
 ROOT = Path(sitl_formation.__file__).resolve().parent
 PACKAGE = "sitl_formation"
 
-NUMERICS = {"model", "sensors", "estimation", "control", "guidance", "vehicle", "state", "plant", "brain"}
-"""Modules (or subpackages) of the numerics: the brain and everything it is made of."""
-FORBIDDEN = {
-    "transport",
-    "analysis",
-    "metrics",
-    "report",
-    "figures",
-    "logreport",
-    "experiment",
-    "record",
-    "launch",
-    "cli",
-    "procs",
-    "monitor",
-}
-"""What the numerics must never import: I/O, analysis and the command line."""
+LAYERS: tuple[frozenset[str], ...] = tuple(
+    frozenset(layer)
+    for layer in (
+        {"state", "names", "limits", "errors", "_jit"},  # the foundations: they import nothing of the package
+        {"_state_kernels"},  # the angle wrap compiled, for the kernels of the plant and the EKF
+        {"plant"},
+        {"estimation", "guidance", "control"},
+        {"config", "messages"},
+        {"brain", "transport"},
+        {"sim"},
+        {"host", "analysis"},
+        {"launch"},
+        {"__main__"},
+    )
+)
+"""The groups (first name below ``sitl_formation``) of each layer, bottom first."""
+
+
+def _group(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def _rank(module: str) -> int:
+    """The layer of ``module``; the package's own ``__init__`` (which imports nothing) is the bottom."""
+    group = _group(module)
+    if not group:
+        return -1
+    for rank, layer in enumerate(LAYERS):
+        if group in layer:
+            return rank
+    raise AssertionError(
+        f"{module}: its group {group!r} is in no layer of LAYERS (add it, and to docs/architecture.md)"
+    )
 
 
 def _module_name(path: Path) -> str:
@@ -112,22 +133,25 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def _parts(name: str) -> set[str]:
-    """The dotted parts of a module's name below the package, kernels named as what they speed up."""
-    return {p.lstrip("_").removesuffix("_kernels") for p in name.split(".")[1:]}
-
-
 def test_the_walk_finds_the_package() -> None:
     mods = _modules()
     assert {"sitl_formation.state", "sitl_formation.plant.model", "sitl_formation.brain.vehicle"} <= set(mods)
     assert any(n.startswith("sitl_formation.control.") for n in mods)
 
 
-def test_the_parser_sees_relative_absolute_and_lazy_imports() -> None:
+def test_the_parser_sees_relative_absolute_and_lazy_imports(tmp_path: Path) -> None:
     graph = _graph()
     assert "sitl_formation.state" in graph["sitl_formation.plant.model"]  # absolute, at the top
     assert "sitl_formation.plant._model_kernels" in graph["sitl_formation.plant.model"]  # inside a function
-    assert "sitl_formation.plant.model" in graph["sitl_formation.guidance.path"]  # relative
+    src = tmp_path / "mod.py"
+    src.write_text("from .model import plant_step\nfrom .. import state\n")
+    known = set(_modules())
+    # ``from .. import state`` names the package (an edge _graph drops) and its module
+    assert _imports("sitl_formation.plant.mod", src, known) == {
+        "sitl_formation",
+        "sitl_formation.plant.model",
+        "sitl_formation.state",
+    }
 
 
 def test_no_import_cycles_among_the_packages_modules() -> None:
@@ -138,7 +162,29 @@ def test_the_state_module_is_the_bottom() -> None:
     assert _graph()["sitl_formation.state"] == set()
 
 
-def test_the_numerics_import_no_transport_analysis_or_command_line() -> None:
+def test_every_module_is_in_a_layer() -> None:
+    for name in _modules():
+        _rank(name)  # raises, naming the module, when its group is in no layer
+
+
+def test_every_import_points_down_the_layers() -> None:
     graph = _graph()
-    bad = {(n, d) for n, deps in graph.items() if _parts(n) & NUMERICS for d in deps if _parts(d) & FORBIDDEN}
+    up = sorted(
+        f"{n} -> {d}" for n, deps in graph.items() for d in deps if _group(d) != _group(n) and _rank(d) >= _rank(n)
+    )
+    assert up == []
+
+
+@pytest.mark.parametrize("above", ["transport", "sim", "host", "analysis", "launch"])
+def test_the_brain_and_its_numerics_never_import_io_analysis_or_the_command_line(above: str) -> None:
+    graph = _graph()
+    numerics = {"plant", "estimation", "guidance", "control", "brain", "state", "_state_kernels"}
+    bad = {(n, d) for n, deps in graph.items() if _group(n) in numerics for d in deps if _group(d) == above}
     assert bad == set()
+
+
+def test_the_layer_rule_catches_an_upward_import() -> None:
+    """The rule is not vacuous: the brain importing a transport, or the plant the brain, would be refused."""
+    assert _rank("sitl_formation.transport.bus") >= _rank("sitl_formation.brain.vehicle")
+    assert _rank("sitl_formation.brain.vehicle") > _rank("sitl_formation.plant.model")
+    assert _group("sitl_formation.transport.bus") != _group("sitl_formation.brain.vehicle")
