@@ -2,7 +2,7 @@
 
 ``njit(cache=True, nogil=True)``: compiled lazily on the first call (importing a
 kernel module compiles nothing), the machine code kept in numba's on-disk cache
-so that the next process only loads it (see ``control.warmup``). Where numba
+so that the next process only loads it (see :func:`sitl_formation.brain.warmup.warmup`). Where numba
 finds no writable cache directory at all (a read-only install and HOME), the
 kernel is compiled in memory instead, silently. No ``fastmath``: the kernels do
 the IEEE arithmetic of the numpy formulations they replace.

@@ -71,7 +71,7 @@ def eq3_cost(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarra
 def kernel_grad(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray):  # type: ignore[no-untyped-def]
     n = u.shape[0]
     xs = np.empty((n + 1, 4))
-    kn.rollout(x0, u, prob.ts, xs)
+    kn.rollout_into(x0, u, prob.ts, xs)
     lam = np.zeros((n + 1, 4))
     g = np.empty((n, 2))
     kn.gradient(xs, u, y_ref, prob.params, lam, g)
@@ -80,7 +80,7 @@ def kernel_grad(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.nda
 
 def kernel_f(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarray) -> float:
     xs = np.empty((u.shape[0] + 1, 4))
-    kn.rollout(x0, u, prob.ts, xs)
+    kn.rollout_into(x0, u, prob.ts, xs)
     c, p = kn.objective(xs, u, y_ref, prob.params)
     return float(c + p)
 
@@ -117,7 +117,7 @@ def test_kernel_rollout_matches_model() -> None:
         x0 = np.array([rng.uniform(15, 40), rng.uniform(-3, 3), rng.uniform(-100, 100), rng.uniform(-100, 100)])
         u = rng.uniform(-3, 3, (N, 2))
         xs = np.empty((N + 1, 4))
-        assert kn.rollout(x0, u, TS, xs)
+        assert kn.rollout_into(x0, u, TS, xs)
         ref = np.empty_like(xs)
         ref[0] = x0
         for k in range(N):
@@ -133,7 +133,7 @@ def test_kernel_objective_is_eq3_plus_speed_penalty() -> None:
     y_ref = rng.normal(0, 30, (N + 1, 2))
     u = rng.uniform(-2, 2, (N, 2))
     xs = np.empty((N + 1, 4))
-    kn.rollout(x0, u, TS, xs)
+    kn.rollout_into(x0, u, TS, xs)
     c, p = kn.objective(xs, u, y_ref, prob.params)
     c_ref, p_ref = eq3_cost(prob, x0, y_ref, u)
     assert p_ref > 0.0  # the speed band is active somewhere
@@ -532,7 +532,7 @@ def test_import_does_not_compile() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     code = (
-        "import sitl_formation.control as c, sitl_formation.control._kernels as kn\n"
+        "import sitl_formation.control.solver as c, sitl_formation.control._kernels as kn\n"
         "print(len(kn.newton_solve.signatures), len(kn.costate_solve.signatures))\n"
     )
     res = subprocess.run(
@@ -593,7 +593,7 @@ def others_around(rng: np.random.Generator, xs: np.ndarray, d_lo: float, d_hi: f
 def kernel_grad_sep(prob, x0, y_ref, u, others):  # type: ignore[no-untyped-def]
     n = u.shape[0]
     xs = np.empty((n + 1, 4))
-    kn.rollout(x0, u, prob.ts, xs)
+    kn.rollout_into(x0, u, prob.ts, xs)
     lam = np.zeros((n + 1, 4))
     g = np.empty((n, 2))
     kn.gradient(xs, u, y_ref, prob.params, lam, g, others)
@@ -995,7 +995,7 @@ def test_warmup_compiles_the_separation_kernels_unless_told_not_to() -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     code = (
-        "import sitl_formation.control as c, sitl_formation.control._kernels as kn\n"
+        "import sitl_formation.control.solver as c, sitl_formation.control._kernels as kn\n"
         "sigs = lambda: [len(f.signatures) for f in (kn.newton_solve, kn.newton_solve_sep, kn.costate_solve_sep)]\n"
         "c.warmup(separation=False)\n"
         "print(*sigs())\n"

@@ -44,7 +44,9 @@ All kernels are compiled lazily on first call (:func:`sitl_formation._jit.jit`:
 ``cache=True`` when numba can find a writable cache directory, silently
 without a disk cache otherwise).
 
-Imports numba (through :mod:`sitl_formation._jit`) and nothing else of the package.
+The rollout of the design model is the plant's (:func:`sitl_formation.plant._model_kernels.rollout_into`,
+re-exported here). Imports numba (through :mod:`sitl_formation._jit`) and that kernel module
+only: nothing of estimation, guidance, transport or I/O.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ import math
 import numpy as np
 
 from sitl_formation._jit import jit
+from sitl_formation.plant._model_kernels import rollout_into as rollout_into
 
 # Layout of the packed parameter array (see NMPTCProblem.params).
 P_TS = 0
@@ -96,7 +99,6 @@ I_MU2 = 9
 I_DMIN = 10  # smallest predicted distance to another vehicle over k = 1..N (inf: none)
 NINFO = 11
 
-V_FLOOR = 1e-3  # a rollout with V_k below this is rejected (infinite objective)
 ARMIJO_SIGMA = 1e-4
 ARMIJO_BETA = 0.5
 MAX_BACKTRACK = 40
@@ -105,37 +107,6 @@ SEP_D_EPS = 1e-6  # below this distance (m) the separation gradient uses a fixed
 
 
 _jit = jit
-
-
-@_jit
-def rollout(x0, u, ts, xs):  # type: ignore[no-untyped-def]
-    """States of f_d under u into xs (N+1, 4); False if some V_k < V_FLOOR (k < N)."""
-    n = u.shape[0]
-    v = x0[0]
-    psi = x0[1]
-    px = x0[2]
-    py = x0[3]
-    xs[0, 0] = v
-    xs[0, 1] = psi
-    xs[0, 2] = px
-    xs[0, 3] = py
-    ok = True
-    for k in range(n):
-        if v < V_FLOOR:
-            ok = False
-            v = V_FLOOR
-        c = math.cos(psi)
-        s = math.sin(psi)
-        vn = v + ts * u[k, 0]
-        psi = psi + ts * u[k, 1] / v
-        px = px + ts * v * c
-        py = py + ts * v * s
-        v = vn
-        xs[k + 1, 0] = v
-        xs[k + 1, 1] = psi
-        xs[k + 1, 2] = px
-        xs[k + 1, 3] = py
-    return ok
 
 
 @_jit
@@ -637,7 +608,7 @@ def _newton_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untype
     free = np.empty((n, 2), dtype=np.bool_)
     kgain = np.empty((n, 2, 4))
     kff = np.empty((n, 2))
-    rollout(x0, u, ts, xs)
+    rollout_into(x0, u, ts, xs)
     cost, pen = objective(xs, u, yref, par, others)
     f = cost + pen
     c_t = cost
@@ -689,7 +660,7 @@ def _newton_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untype
                             pred -= alpha * g[k, j] * d[k, j]
                         else:
                             pred += g[k, j] * (u[k, j] - ut)
-                if rollout(x0, u_t, ts, xs_t):
+                if rollout_into(x0, u_t, ts, xs_t):
                     c_t, p_t = objective(xs_t, u_t, yref, par, others)
                     f_t = c_t + p_t
                     if f - f_t >= ARMIJO_SIGMA * pred - slack:
@@ -812,7 +783,7 @@ def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyp
     lam = np.zeros((n + 1, 4))
     g = np.empty((n, 2))
     g_prev = np.empty((n, 2))
-    rollout(x0, u, ts, xs)
+    rollout_into(x0, u, ts, xs)
     cost, pen = objective(xs, u, yref, par, others)
     c_t = cost
     p_t = pen
@@ -862,7 +833,7 @@ def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyp
                 for k in range(n):
                     u_t[k, 0] = u[k, 0] - alpha * g[k, 0]
                     u_t[k, 1] = u[k, 1] - alpha * g[k, 1]
-                if rollout(x0, u_t, ts, xs_t):
+                if rollout_into(x0, u_t, ts, xs_t):
                     c_t, p_t = objective(xs_t, u_t, yref, par, others)
                     f_t = c_t + p_t + _kkt_objective(u_t, mu1, mu2, par)
                     if f_t <= f_ref - ARMIJO_SIGMA * alpha * gg:

@@ -2,18 +2,18 @@
 
 Same problem as :mod:`sitl_formation.control.problem` (eq. (3) + the speed-band
 penalty (+ the separation penalty with ``others``), dynamics eq. (2) by single shooting, the box of eq. (4) as L-BFGS-B
-bounds), with its own vectorized rollout and costate gradient (no numba, no
-code shared with the kernels). Slow (tens to hundreds of milliseconds); for
-tests and benchmarks only.
+bounds), with its own vectorized costate gradient and objective (no code shared
+with the solver's kernels but the rollout, :func:`sitl_formation.plant.model.rollout`,
+which the tests check against iterating f_d). Slow (tens to hundreds of
+milliseconds); for tests and benchmarks only.
 
-The Euler model has a triangular structure that makes both passes cumulative
-sums: ``V`` is a cumulative sum of ``Ts u1``, ``psi`` of ``Ts u2 / V``, the
-positions of ``Ts V (cos psi, sin psi)``; backwards, ``lambda_x``, ``lambda_y``
-are reverse cumulative sums of ``dL/dx``, then ``lambda_psi`` and ``lambda_V``
-reverse cumulative sums of terms that only involve later costates.
+The Euler model has a triangular structure that makes the backward pass
+cumulative sums: ``lambda_x``, ``lambda_y`` are reverse cumulative sums of
+``dL/dx``, then ``lambda_psi`` and ``lambda_V`` reverse cumulative sums of terms
+that only involve later costates.
 
-It imports scipy (for tests and benchmarks only; a vehicle never imports this module), the problem and
-:mod:`sitl_formation.state`.
+It imports scipy (for tests and benchmarks only; a vehicle never imports this module), the problem, the
+plant's rollout and :mod:`sitl_formation.state`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from scipy.optimize import minimize  # type: ignore[import-untyped, unused-ignor
 
 from sitl_formation.control.problem import NMPTCProblem, Solution
 from sitl_formation.errors import SolverError
+from sitl_formation.plant.model import rollout
 from sitl_formation.state import FloatArray
 
 __all__ = ["solve_reference", "reference_objective_and_gradient"]
@@ -33,21 +34,6 @@ __all__ = ["solve_reference", "reference_objective_and_gradient"]
 def _rcumsum(a: FloatArray) -> FloatArray:
     out: FloatArray = np.cumsum(a[::-1])[::-1]
     return out
-
-
-def _rollout(x0: FloatArray, u: FloatArray, ts: float) -> FloatArray:
-    n = u.shape[0]
-    xs = np.empty((n + 1, 4))
-    xs[:, 0] = x0[0]
-    xs[1:, 0] += np.cumsum(ts * u[:, 0])
-    xs[:, 1] = x0[1]
-    xs[1:, 1] += np.cumsum(ts * u[:, 1] / xs[:-1, 0])
-    v, psi = xs[:-1, 0], xs[:-1, 1]
-    xs[:, 2] = x0[2]
-    xs[1:, 2] += np.cumsum(ts * v * np.cos(psi))
-    xs[:, 3] = x0[3]
-    xs[1:, 3] += np.cumsum(ts * v * np.sin(psi))
-    return xs
 
 
 def _separation(problem: NMPTCProblem, pos: FloatArray, others: FloatArray) -> tuple[float, FloatArray]:
@@ -82,7 +68,7 @@ def reference_objective_and_gradient(
     r = np.asarray(problem.r)
     p = np.asarray(problem.p)
     vmin, vmax = problem.v_bounds
-    xs = _rollout(x0, u, ts)
+    xs = rollout(x0, u, ts)
     e = y_ref - xs[:, 2:4]  # ytil_k, k = 0..N
     w = np.empty((n + 1, 2))
     w[:n] = q
@@ -129,7 +115,7 @@ def solve_reference(
     """Minimize J + penalties over the box by L-BFGS-B (gtol = ``tol``, ftol = ``tol`` * 1e-3).
 
     ``others`` (N+1, M, 2): predicted positions of other vehicles, as for
-    :func:`~sitl_formation.control.solve` (the separation penalty).
+    :func:`~sitl_formation.control.solver.solve` (the separation penalty).
 
     ``converged``: L-BFGS-B reported success (usually its ftol test: the objective
     is flat to working precision) or ``||u - P(u - g)||_inf <= 1e3 tol``. Its

@@ -181,7 +181,7 @@ def warmup(separation: bool = True, solvers: tuple[str, ...] = SOLVERS, helpers:
     u = np.zeros((n, 2))
     xs = np.empty((n + 1, 4))
     y_ref = np.zeros((n + 1, 2))
-    kn.rollout(x0, u, prob.ts, xs)
+    kn.rollout_into(x0, u, prob.ts, xs)
     kn.objective(xs, u, y_ref, prob.params)
     lam = np.zeros((n + 1, 4))
     g = np.empty((n, 2))

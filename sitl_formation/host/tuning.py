@@ -30,7 +30,7 @@ def enabled() -> bool:
 
 
 #: Packages a UAV process never imports. numba loads them only to probe for optional features when its CPU
-#: target comes up (``control.warmup``), and each probe treats ImportError as "not available":
+#: target comes up (the warm-up of :mod:`sitl_formation.brain.warmup`), and each probe treats ImportError as "not available":
 #:
 #: * ``scipy``: ``numba.np.arraymath`` imports ``scipy.linalg.cython_blas`` to offer ``np.dot``/``np.linalg`` in
 #:   kernels (ours use neither), and with it scipy.linalg, numpy.testing, numpy.f2py, unittest...; numba's own

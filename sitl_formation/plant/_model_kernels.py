@@ -3,8 +3,8 @@
 :func:`rk4` is :func:`sitl_formation.plant.model.rk4_step` operation for operation
 (``x + (0.5 dt) k1``, ``((k1 + 2 k2) + 2 k3) + k4``) on scalars instead of
 4-vectors, so that one call replaces the dozens of tiny numpy operations of an
-RK4 step; :func:`rollout` iterates the Euler model keeping each component as
-``x0`` plus a running sum of its increments. State ``x = [V, psi, x, y]``,
+RK4 step; :func:`rollout_into` iterates the Euler model keeping each component as
+``x0`` plus a running sum of its increments (the solver's rollout too). State ``x = [V, psi, x, y]``,
 input ``u = [u1, u2]``, eq. (1)::
 
     f_c(x, u) = [u1, u2 / V, V cos(psi), V sin(psi)]
@@ -66,32 +66,50 @@ def plant_step(x, u, h, w, substeps):  # type: ignore[no-untyped-def]
     return out
 
 
-@jit
-def rollout(x0, u, ts):  # type: ignore[no-untyped-def]
-    """States (N+1, 4) of the Euler design model f_d (eq. (2)) from ``x0`` (4,) under ``u`` (N, 2).
+V_FLOOR = 1e-3
+"""A speed below this (m/s) is taken as this in a rollout (``u2 / V`` stays finite), and the rollout flagged."""
 
-    As ``model.rollout``: each component is ``x0`` plus the running sum of its
-    increments ``Ts u1``, ``Ts u2 / V_k``, ``Ts V_k cos psi_k``, ``Ts V_k sin psi_k``.
+
+@jit
+def rollout_into(x0, u, ts, xs):  # type: ignore[no-untyped-def]
+    """States (N+1, 4) of the Euler design model f_d (eq. (2)) from ``x0`` (4,) under ``u`` (N, 2), into ``xs``.
+
+    Each component is ``x0`` plus the running sum of its increments ``Ts u1``, ``Ts u2 / V_k``,
+    ``Ts V_k cos psi_k``, ``Ts V_k sin psi_k``. Returns False when some ``V_k`` (k < N) was below
+    :data:`V_FLOOR` (its increments then use ``V_FLOOR``): the solver rejects such a rollout. The one
+    rollout of the package: the plant's, the peers' predictions and the solver's.
     """
     n = u.shape[0]
-    xs = np.empty((n + 1, NX))
-    for j in range(NX):
-        xs[0, j] = x0[j]
+    v0, psi0, px0, py0 = x0[IV], x0[IPSI], x0[IX], x0[IY]
+    xs[0, IV], xs[0, IPSI], xs[0, IX], xs[0, IY] = v0, psi0, px0, py0
+    v, psi = v0, psi0
     sv = 0.0
     spsi = 0.0
     sx = 0.0
     sy = 0.0
+    ok = True
     for k in range(n):
-        v = xs[k, IV]
-        psi = xs[k, IPSI]
+        if v < V_FLOOR:
+            ok = False
+            v = V_FLOOR
         sv += ts * u[k, IU1]
         spsi += ts * u[k, IU2] / v
         sx += ts * v * math.cos(psi)
         sy += ts * v * math.sin(psi)
-        xs[k + 1, IV] = x0[IV] + sv
-        xs[k + 1, IPSI] = x0[IPSI] + spsi
-        xs[k + 1, IX] = x0[IX] + sx
-        xs[k + 1, IY] = x0[IY] + sy
+        v = v0 + sv
+        psi = psi0 + spsi
+        xs[k + 1, IV] = v
+        xs[k + 1, IPSI] = psi
+        xs[k + 1, IX] = px0 + sx
+        xs[k + 1, IY] = py0 + sy
+    return ok
+
+
+@jit
+def rollout(x0, u, ts):  # type: ignore[no-untyped-def]
+    """:func:`rollout_into` a new array (N+1, 4)."""
+    xs = np.empty((u.shape[0] + 1, NX))
+    rollout_into(x0, u, ts, xs)
     return xs
 
 
@@ -108,31 +126,13 @@ def predict_plans(x0s, plans, lengths, ages, horizon, ts):  # type: ignore[no-un
     for i in range(m):
         age = ages[i]
         n = lengths[i]
-        v0, psi0, x0, y0 = x0s[i, IV], x0s[i, IPSI], x0s[i, IX], x0s[i, IY]
-        v, psi, px, py = v0, psi0, x0, y0
-        sv = 0.0
-        spsi = 0.0
-        sx = 0.0
-        sy = 0.0
-        if age == 0:
-            out[i, 0, IV], out[i, 0, IPSI], out[i, 0, IX], out[i, 0, IY] = v, psi, px, py
+        held = np.zeros((age + horizon, 2))
         for k in range(age + horizon):
-            if n == 0:
-                u1 = 0.0
-                u2 = 0.0
-            else:
+            if n > 0:
                 j = k if k < n else n - 1
-                u1 = plans[i, j, IU1]
-                u2 = plans[i, j, IU2]
-            sv += ts * u1
-            spsi += ts * u2 / v
-            sx += ts * v * math.cos(psi)
-            sy += ts * v * math.sin(psi)
-            v = v0 + sv
-            psi = psi0 + spsi
-            px = x0 + sx
-            py = y0 + sy
-            if k + 1 >= age:
-                r = k + 1 - age
-                out[i, r, IV], out[i, r, IPSI], out[i, r, IX], out[i, r, IY] = v, psi, px, py
+                held[k, IU1] = plans[i, j, IU1]
+                held[k, IU2] = plans[i, j, IU2]
+        xs = np.empty((age + horizon + 1, NX))
+        rollout_into(x0s[i], held, ts, xs)
+        out[i] = xs[age:]
     return out
