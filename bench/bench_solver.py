@@ -108,8 +108,8 @@ def problem(solver: str = "newton") -> NMPTCProblem:
         q=(1.0, 1.0),
         r=(0.1, 0.1),
         p=(10.0, 10.0),
-        u_max=(5.0, 10.0),
-        v_bounds=(15.0, 40.0),
+        u_max_mps2=(5.0, 10.0),
+        v_bounds_mps=(15.0, 40.0),
         solver=solver,
     )
 

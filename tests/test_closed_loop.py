@@ -104,7 +104,7 @@ def test_scenario_control_defaults_are_the_solver_defaults():
     c, p = ControlConfig(), NMPTCProblem()
     assert (c.max_iter, c.costate_epsilon, c.costate_max_iter, c.tol, c.v_penalty) == (
         p.max_iter,
-        p.epsilon,
+        p.costate_epsilon,
         p.costate_max_iter,
         p.tol,
         p.v_penalty,

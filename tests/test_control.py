@@ -62,7 +62,7 @@ def eq3_cost(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarra
     e = y_ref - xs[:, 2:4]
     q, r, p = np.diag(prob.q), np.diag(prob.r), np.diag(prob.p)
     j = 0.5 * sum(e[k] @ q @ e[k] + u[k] @ r @ u[k] for k in range(u.shape[0])) + 0.5 * e[-1] @ p @ e[-1]
-    vmin, vmax = prob.v_bounds
+    vmin, vmax = prob.v_bounds_mps
     v = xs[1:, 0]
     pen = 0.5 * prob.v_penalty * float(np.sum(np.maximum(0, v - vmax) ** 2 + np.maximum(0, vmin - v) ** 2))
     return float(j), pen
@@ -128,7 +128,7 @@ def test_kernel_rollout_matches_model() -> None:
 
 def test_kernel_objective_is_eq3_plus_speed_penalty() -> None:
     rng = np.random.default_rng(2)
-    prob = NMPTCProblem(horizon=N, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds=(24.0, 26.0))
+    prob = NMPTCProblem(horizon=N, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds_mps=(24.0, 26.0))
     x0 = np.array([25.0, 0.2, 0.0, 0.0])
     y_ref = rng.normal(0, 30, (N + 1, 2))
     u = rng.uniform(-2, 2, (N, 2))
@@ -144,7 +144,7 @@ def test_kernel_objective_is_eq3_plus_speed_penalty() -> None:
 def test_kernel_gradient_matches_reference_and_finite_differences() -> None:
     rng = np.random.default_rng(3)
     n = 20
-    prob = NMPTCProblem(horizon=n, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds=(24.0, 26.0))
+    prob = NMPTCProblem(horizon=n, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds_mps=(24.0, 26.0))
     for _ in range(3):
         x0 = np.array([25.0, rng.uniform(-3, 3), 0.0, 0.0])
         y_ref = rng.normal(0, 30, (n + 1, 2))
@@ -174,7 +174,7 @@ def eq3_total(prob: NMPTCProblem, x0: np.ndarray, y_ref: np.ndarray, u: np.ndarr
 def test_riccati_newton_direction_equals_dense_exact_hessian_direction(seed: int) -> None:
     rng = np.random.default_rng(seed)
     n = 15
-    prob = NMPTCProblem(horizon=n, v_bounds=(10.0, 60.0) if seed % 2 else (24.9, 25.1))
+    prob = NMPTCProblem(horizon=n, v_bounds_mps=(10.0, 60.0) if seed % 2 else (24.9, 25.1))
     x0, y_ref, u = random_interior_point(rng, n)
     g, xs, lam = kernel_grad(prob, x0, y_ref, u)
     hess = dense_fd_hessian(prob, x0, y_ref, u)
@@ -231,13 +231,13 @@ def _instances() -> list[tuple[str, NMPTCProblem, np.ndarray, np.ndarray]]:
         )
         out.append((f"random_{i}", base, x0, y))
     # the box active: tight inputs, and a far start
-    tight = NMPTCProblem(horizon=N, ts=TS, u_max=(1.0, 2.0))
+    tight = NMPTCProblem(horizon=N, ts=TS, u_max_mps2=(1.0, 2.0))
     y = slot_ref(0.0, turn_from=1e9)
     out.append(("tight_box", tight, wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.2), y))
     y = slot_ref(25.0, turn_from=20.0)
     out.append(("far_150m", base, wingman_off_slot(y, TURN_RATE * 5.0, -150, 120, 22.0, -0.3), y))
     # the speed band active
-    band = NMPTCProblem(horizon=N, ts=TS, v_bounds=(22.0, 28.0))
+    band = NMPTCProblem(horizon=N, ts=TS, v_bounds_mps=(22.0, 28.0))
     y = slot_ref(0.0, turn_from=1e9)
     out.append(("speed_band", band, wingman_off_slot(y, 0.0, -80, 20, 25.0, 0.0), y))
     return out
@@ -264,7 +264,7 @@ def test_newton_reaches_the_box_kkt_point_and_the_reference_optimum(name: str, s
     prob, x0, y, sn, _, ref = solved[name]
     assert sn.converged
     assert sn.projected_gradient_inf <= prob.tol
-    umax = np.asarray(prob.u_max)
+    umax = np.asarray(prob.u_max_mps2)
     assert np.all(np.abs(sn.u) <= umax)  # exactly, no tolerance
     assert sn.box_violation == 0.0
     gap = (sn.objective - ref.objective) / max(abs(ref.objective), 1.0)
@@ -282,7 +282,7 @@ def test_newton_reaches_the_box_kkt_point_and_the_reference_optimum(name: str, s
 
 
 def test_the_instances_cover_the_box_and_the_speed_band(solved) -> None:  # type: ignore[no-untyped-def]
-    active_box = [n for n, (pr, _, _, sn, _, _) in solved.items() if np.any(np.abs(sn.u) >= np.asarray(pr.u_max))]
+    active_box = [n for n, (pr, _, _, sn, _, _) in solved.items() if np.any(np.abs(sn.u) >= np.asarray(pr.u_max_mps2))]
     active_band = [n for n, (pr, _, _, sn, _, _) in solved.items() if sn.objective > sn.cost]
     assert {"tight_box", "far_150m", "straight_70m"} <= set(active_box)
     assert "speed_band" in active_band
@@ -294,7 +294,7 @@ def test_costate_within_one_percent_of_newton(name: str, solved) -> None:  # typ
     assert sc.solver == "costate"
     assert abs(sc.cost - sn.cost) <= 0.01 * max(abs(sn.cost), 1.0), (sc.cost, sn.cost)
     # honest reporting of the penalty method's box violation
-    viol = float(np.max(np.abs(sc.u) - np.asarray(prob.u_max)))
+    viol = float(np.max(np.abs(sc.u) - np.asarray(prob.u_max_mps2)))
     assert sc.box_violation == pytest.approx(max(viol, 0.0), abs=1e-15)
     if sc.converged:
         assert sc.box_violation <= prob.kkt_tol
@@ -403,7 +403,7 @@ def test_warm_start_is_clipped_into_the_box() -> None:
     y = slot_ref(0.0, 1e9, n=10)
     x0 = np.array([25.0, 0.0, y[0, 0], y[0, 1]])
     sol = solve(prob, x0, y, np.full((10, 2), 100.0))
-    assert np.all(np.abs(sol.u) <= np.asarray(prob.u_max))
+    assert np.all(np.abs(sol.u) <= np.asarray(prob.u_max_mps2))
 
 
 def test_solution_is_frozen_and_read_only() -> None:
@@ -459,17 +459,17 @@ def test_bad_shapes_and_non_finite_inputs_raise_solver_error(solver: str) -> Non
         ("p", (1.0, -0.5)),
         ("r", (0.0, 0.1)),
         ("r", "ab"),
-        ("u_max", (0.0, 1.0)),
-        ("u_max", (5.0, float("inf"))),
-        ("v_bounds", (0.0, 10.0)),
-        ("v_bounds", (30.0, 20.0)),
-        ("v_bounds", (20.0, 20.0)),
+        ("u_max_mps2", (0.0, 1.0)),
+        ("u_max_mps2", (5.0, float("inf"))),
+        ("v_bounds_mps", (0.0, 10.0)),
+        ("v_bounds_mps", (30.0, 20.0)),
+        ("v_bounds_mps", (20.0, 20.0)),
         ("solver", "ipopt"),
         ("v_penalty", -1.0),
         ("tol", 0.0),
         ("max_iter", 0),
         ("active_eps", -1.0),
-        ("epsilon", 0.0),
+        ("costate_epsilon", 0.0),
         ("kkt_mu0", 0.0),
         ("kkt_growth", 1.0),
         ("kkt_mu_max", 1.0),
@@ -662,7 +662,7 @@ def test_separation_gradient_and_hessian_blocks_match_finite_differences() -> No
 def test_kernel_objective_and_gradient_with_separation_match_direct_reference_and_fd() -> None:
     rng = np.random.default_rng(32)
     n = 20
-    prob = NMPTCProblem(horizon=n, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds=(24.0, 26.0))
+    prob = NMPTCProblem(horizon=n, q=(1.0, 2.0), r=(0.1, 0.3), p=(10.0, 5.0), v_bounds_mps=(24.0, 26.0))
     for _ in range(3):
         x0, y_ref, u = random_interior_point(rng, n)
         xs = model.rollout(x0, u, TS)
@@ -849,7 +849,7 @@ def solved_sep() -> dict[str, tuple[NMPTCProblem, np.ndarray, np.ndarray, np.nda
 def test_newton_with_others_reaches_the_reference_optimum(name: str, solved_sep):  # type: ignore[no-untyped-def]
     prob, x0, y, oth, sn, _, ref = solved_sep[name]
     assert sn.converged and sn.projected_gradient_inf <= prob.tol
-    assert np.all(np.abs(sn.u) <= np.asarray(prob.u_max))
+    assert np.all(np.abs(sn.u) <= np.asarray(prob.u_max_mps2))
     gap = (sn.objective - ref.objective) / max(abs(ref.objective), 1.0)
     assert abs(gap) <= 1e-3, gap
     # the free path would come closer than d_min; this one keeps 0.9 d_min
@@ -863,7 +863,7 @@ def test_newton_with_others_reaches_the_reference_optimum(name: str, solved_sep)
     assert sn.cost == pytest.approx(c, rel=1e-10)
     assert sn.objective == pytest.approx(c + p + sep_penalty(prob, np.asarray(sn.x), oth), rel=1e-10)
     _, _, g, _ = reference_objective_and_gradient(prob, x0, y, np.asarray(sn.u), oth)
-    umax = np.asarray(prob.u_max)
+    umax = np.asarray(prob.u_max_mps2)
     assert np.max(np.abs(sn.u - np.clip(sn.u - g, -umax, umax))) <= 10 * prob.tol
 
 

@@ -208,7 +208,7 @@ def _first(ticks: list[Tick], pred: Callable[[Tick], bool]) -> Tick:
 
 def _within_u_max(ticks: list[Tick], cfg: BrainConfig) -> bool:
     u = np.array([t.command for t in ticks])
-    return bool(np.all(np.abs(u) <= np.asarray(cfg.problem.u_max) + 1e-12))
+    return bool(np.all(np.abs(u) <= np.asarray(cfg.problem.u_max_mps2) + 1e-12))
 
 
 @pytest.fixture(scope="module")

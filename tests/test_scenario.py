@@ -567,4 +567,19 @@ def test_a_control_table_that_sets_nothing_gives_the_solvers_default_problem() -
         prob.v_bounds_mps,
         prob.costate_epsilon,
     )
-    assert (c.u_max_mps2, c.v_bounds_mps, c.costate_epsilon) == (prob.u_max, prob.v_bounds, prob.epsilon)
+
+
+def test_the_control_table_is_the_problems_fields_with_the_problems_defaults() -> None:
+    """One field list: every setting a scenario's [control] may give is the NMPTC problem's setting of the same
+    name with the same default, so a scenario that sets nothing solves ``NMPTCProblem()``."""
+    from sitl_formation.brain.vehicle import nmptc_problem
+    from sitl_formation.config.scenario import ControlConfig, load_scenario
+    from sitl_formation.control.problem import NMPTCProblem
+
+    problem = {f.name: f.default for f in dataclasses.fields(NMPTCProblem)}
+    for f in dataclasses.fields(ControlConfig):
+        assert f.name in problem, f.name
+        assert f.default == problem[f.name], f.name
+    sc = load_scenario("paper", overrides={"control.u_max_mps2": [4.0, 9.0], "control.costate_epsilon": 1e-9})
+    prob = nmptc_problem(sc, "costate")
+    assert (prob.u_max_mps2, prob.costate_epsilon, prob.solver, prob.ts) == ((4.0, 9.0), 1e-9, "costate", sc.ts_s)

@@ -38,7 +38,8 @@ schema: never a transport, a clock, analysis or the command line, so that every 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -94,26 +95,17 @@ class BrainConfig:
 
 
 def nmptc_problem(scenario: Scenario, solver: str | None = None) -> NMPTCProblem:
-    """The scenario's NMPTC problem, optionally with another solver."""
+    """The scenario's NMPTC problem, optionally with another solver.
+
+    Every field of the scenario's :class:`~sitl_formation.config.scenario.ControlConfig` is the problem's field
+    of the same name (one list, one set of defaults: :mod:`sitl_formation.control.defaults`); ``ts`` is the
+    scenario's, the problem's other solver settings keep their defaults.
+    """
     c = scenario.control
-    return NMPTCProblem(
-        horizon=c.horizon,
-        ts=scenario.ts_s,
-        q=c.q,
-        r=c.r,
-        p=c.p,
-        u_max=c.u_max_mps2,
-        v_bounds=c.v_bounds_mps,
-        solver=solver or c.solver,
-        v_penalty=c.v_penalty,
-        tol=c.tol,
-        max_iter=c.max_iter,
-        epsilon=c.costate_epsilon,
-        costate_max_iter=c.costate_max_iter,
-        sep_min_m=c.sep_min_m,
-        sep_weight=c.sep_weight,
-        sep_margin=c.sep_margin,
-    )
+    settings: dict[str, Any] = {f.name: getattr(c, f.name) for f in fields(c)}
+    if solver:
+        settings["solver"] = solver
+    return NMPTCProblem(ts=scenario.ts_s, **settings)
 
 
 def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> BrainConfig:
@@ -271,7 +263,7 @@ class VehicleBrain:
         self._u_prev = np.zeros(2)
         self._warm: FloatArray | None = None
         self._mode: str | None = None
-        self._umax = np.asarray(config.problem.u_max, dtype=float)
+        self._umax = np.asarray(config.problem.u_max_mps2, dtype=float)
         self._umax_l: list[float] = self._umax.tolist()
         # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
         self._last_known: tuple[int, FloatArray] | None = None
@@ -432,8 +424,8 @@ class VehicleBrain:
             now = dead_reckon(leader, (time_ms - known_ms) / 1000.0)
             return slot_positions(predict_constant(now, n, ts), cfg.slot_m)
         if self._orbit is None:  # the hold ends here: orbit about this point at this speed
-            lo, hi = cfg.problem.v_bounds
-            fastest = min(hi, float(np.sqrt(cfg.problem.u_max[1] * cfg.orbit_radius_m)))
+            lo, hi = cfg.problem.v_bounds_mps
+            fastest = min(hi, float(np.sqrt(cfg.problem.u_max_mps2[1] * cfg.orbit_radius_m)))
             speed = float(np.clip(x_hat[IV], min(lo, fastest), fastest))
             self._orbit = (np.array(x_hat[IX : IY + 1], dtype=np.float64), speed, float(x_hat[IPSI]))
         self._lost_phase = ORBIT

@@ -25,9 +25,9 @@ R: Final = (0.1, 0.1)
 P: Final = (10.0, 10.0)
 """Terminal output weights."""
 U_MAX_MPS2: Final = (5.0, 10.0)
-"""Input bounds |u1|, |u2|, m/s^2 (``ControlConfig.u_max_mps2``, ``NMPTCProblem.u_max``)."""
+"""Input bounds |u1|, |u2|, m/s^2."""
 V_BOUNDS_MPS: Final = (15.0, 40.0)
-"""Speed bounds, m/s (``ControlConfig.v_bounds_mps``, ``NMPTCProblem.v_bounds``)."""
+"""Speed bounds, m/s."""
 V_PENALTY: Final = 100.0
 """Weight of the penalty on speeds outside the bounds."""
 TOL: Final = 1e-6
@@ -35,7 +35,7 @@ TOL: Final = 1e-6
 MAX_ITER: Final = 100
 """Newton: iteration cap."""
 COSTATE_EPSILON: Final = 1e-10
-"""Costate: stop on the relative cost decrease (``ControlConfig.costate_epsilon``, ``NMPTCProblem.epsilon``)."""
+"""Costate: stop on the relative cost decrease."""
 COSTATE_MAX_ITER: Final = 20000
 """Costate: cap on the gradient iterations."""
 SEP_MIN_M: Final = 15.0

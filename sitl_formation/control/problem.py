@@ -119,8 +119,8 @@ class NMPTCProblem:
         ``J + pen``, ``P`` the projection on the box); ``max_iter``: iteration cap;
         ``active_eps``: ``eps0`` of the epsilon-active set.
     ``costate`` (the paper's gradient method with the KKT penalty of eq. (5)-(6))
-        ``epsilon``: stop the gradient iterations when the cost decrease of one
-        iteration is below ``epsilon * max(|J_a|, 1)`` (relative to ``J_a`` when
+        ``costate_epsilon``: stop the gradient iterations when the cost decrease of one
+        iteration is below ``costate_epsilon * max(|J_a|, 1)`` (relative to ``J_a`` when
         ``|J_a| >= 1``, absolute below); ``kkt_mu0``: initial KKT weight
         ``mu_j``; ``kkt_growth``: factor applied to ``mu_j`` while the box is
         still violated by more than ``kkt_tol`` at convergence, up to
@@ -142,8 +142,8 @@ class NMPTCProblem:
     q: tuple[float, float] = D.Q
     r: tuple[float, float] = D.R
     p: tuple[float, float] = D.P
-    u_max: tuple[float, float] = D.U_MAX_MPS2
-    v_bounds: tuple[float, float] = D.V_BOUNDS_MPS
+    u_max_mps2: tuple[float, float] = D.U_MAX_MPS2
+    v_bounds_mps: tuple[float, float] = D.V_BOUNDS_MPS
     solver: str = D.SOLVER
     v_penalty: float = D.V_PENALTY
     # newton
@@ -151,7 +151,7 @@ class NMPTCProblem:
     max_iter: int = D.MAX_ITER
     active_eps: float = 1e-2
     # costate
-    epsilon: float = D.COSTATE_EPSILON
+    costate_epsilon: float = D.COSTATE_EPSILON
     kkt_mu0: float = 1e3
     kkt_growth: float = 10.0
     kkt_mu_max: float = 1e7
@@ -179,21 +179,21 @@ class NMPTCProblem:
         if min(r) <= 0.0:
             raise ValueError(f"NMPTCProblem.r: weights must be > 0, got {r}")
         s(self, "r", r)
-        u_max = _pair("u_max", self.u_max)
-        if min(u_max) <= 0.0:
-            raise ValueError(f"NMPTCProblem.u_max: must be > 0, got {u_max}")
-        s(self, "u_max", u_max)
-        vb = _pair("v_bounds", self.v_bounds)
+        u_max_mps2 = _pair("u_max_mps2", self.u_max_mps2)
+        if min(u_max_mps2) <= 0.0:
+            raise ValueError(f"NMPTCProblem.u_max_mps2: must be > 0, got {u_max_mps2}")
+        s(self, "u_max_mps2", u_max_mps2)
+        vb = _pair("v_bounds_mps", self.v_bounds_mps)
         if not 0.0 < vb[0] < vb[1]:
-            raise ValueError(f"NMPTCProblem.v_bounds: need 0 < v_min < v_max, got {vb}")
-        s(self, "v_bounds", vb)
+            raise ValueError(f"NMPTCProblem.v_bounds_mps: need 0 < v_min < v_max, got {vb}")
+        s(self, "v_bounds_mps", vb)
         if self.solver not in SOLVERS:
             raise ValueError(f"NMPTCProblem.solver: must be one of {SOLVERS}, got {self.solver!r}")
         vp = _number("v_penalty", self.v_penalty)
         if vp < 0.0:
             raise ValueError(f"NMPTCProblem.v_penalty: must be >= 0, got {vp}")
         s(self, "v_penalty", vp)
-        for name in ("tol", "active_eps", "epsilon", "kkt_mu0", "kkt_tol"):
+        for name in ("tol", "active_eps", "costate_epsilon", "kkt_mu0", "kkt_tol"):
             v = _number(name, getattr(self, name))
             if v <= 0.0:
                 raise ValueError(f"NMPTCProblem.{name}: must be > 0, got {v}")
@@ -224,21 +224,6 @@ class NMPTCProblem:
         # not a dataclass field: dataclasses.asdict/fields/replace see only the settings
         s(self, "_params", self._pack())
 
-    @property
-    def u_max_mps2(self) -> tuple[float, float]:
-        """``u_max`` under the scenario's name (``ControlConfig.u_max_mps2``)."""
-        return self.u_max
-
-    @property
-    def v_bounds_mps(self) -> tuple[float, float]:
-        """``v_bounds`` under the scenario's name (``ControlConfig.v_bounds_mps``)."""
-        return self.v_bounds
-
-    @property
-    def costate_epsilon(self) -> float:
-        """``epsilon`` under the scenario's name (``ControlConfig.costate_epsilon``)."""
-        return self.epsilon
-
     def __reduce__(self) -> tuple[type[NMPTCProblem], tuple[object, ...]]:
         # pickle the settings only; the packed array is rebuilt (and read-only again)
         return (type(self), tuple(getattr(self, f.name) for f in fields(self)))
@@ -249,13 +234,13 @@ class NMPTCProblem:
         par[kn.P_Q1], par[kn.P_Q2] = self.q
         par[kn.P_R1], par[kn.P_R2] = self.r
         par[kn.P_P1], par[kn.P_P2] = self.p
-        par[kn.P_UMAX1], par[kn.P_UMAX2] = self.u_max
-        par[kn.P_VMIN], par[kn.P_VMAX] = self.v_bounds
+        par[kn.P_UMAX1], par[kn.P_UMAX2] = self.u_max_mps2
+        par[kn.P_VMIN], par[kn.P_VMAX] = self.v_bounds_mps
         par[kn.P_VPEN] = self.v_penalty
         par[kn.P_TOL] = self.tol
         par[kn.P_MAXIT] = self.max_iter
         par[kn.P_EPS0] = self.active_eps
-        par[kn.P_EPSILON] = self.epsilon
+        par[kn.P_EPSILON] = self.costate_epsilon
         par[kn.P_MU0] = self.kkt_mu0
         par[kn.P_GROWTH] = self.kkt_growth
         par[kn.P_MUMAX] = self.kkt_mu_max
@@ -281,12 +266,12 @@ class NMPTCProblem:
     @property
     def lower(self) -> FloatArray:
         """Lower bounds of the box of eq. (4), shape (2,)."""
-        return -np.asarray(self.u_max, dtype=np.float64)
+        return -np.asarray(self.u_max_mps2, dtype=np.float64)
 
     @property
     def upper(self) -> FloatArray:
         """Upper bounds of the box of eq. (4), shape (2,)."""
-        return np.asarray(self.u_max, dtype=np.float64)
+        return np.asarray(self.u_max_mps2, dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)

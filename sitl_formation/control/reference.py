@@ -67,7 +67,7 @@ def reference_objective_and_gradient(
     q = np.asarray(problem.q)
     r = np.asarray(problem.r)
     p = np.asarray(problem.p)
-    vmin, vmax = problem.v_bounds
+    vmin, vmax = problem.v_bounds_mps
     xs = rollout(x0, u, ts)
     e = y_ref - xs[:, 2:4]  # ytil_k, k = 0..N
     w = np.empty((n + 1, 2))
@@ -141,7 +141,7 @@ def solve_reference(
         if oth.ndim != 3 or oth.shape[0] != n + 1 or oth.shape[2] != 2 or np.isinf(oth).any():
             raise SolverError(f"others: shape {oth.shape}, expected ({n + 1}, M, 2), no inf")
         oth = oth - origin
-    umax = np.asarray(problem.u_max)
+    umax = np.asarray(problem.u_max_mps2)
     u0 = np.zeros((n, 2)) if warm is None else np.clip(np.asarray(warm, dtype=np.float64), -umax, umax)
     if u0.shape != (n, 2) or not np.isfinite(u0).all():
         raise SolverError(f"warm: shape {u0.shape}, expected ({n}, 2), finite")
