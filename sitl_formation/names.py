@@ -25,7 +25,7 @@ RADAR: Final[Mode] = "radar"
 LOST: Final[Mode] = "lost"
 MODES: Final[tuple[Mode, ...]] = (COMM, RADAR, LOST)
 
-MODE_CODES: Final[dict[str | None, int]] = {None: 0, COMM: 1, RADAR: 2, LOST: 3}
+MODE_CODES: Final[dict[Mode | None, int]] = {None: 0, COMM: 1, RADAR: 2, LOST: 3}
 """How a vehicle follows its leader, as HEARTBEAT.custom_mode and in truth frames (0: the leader, none)."""
-MODES_BY_CODE: Final[dict[int, str | None]] = {v: k for k, v in MODE_CODES.items()}
+MODES_BY_CODE: Final[dict[int, Mode | None]] = {v: k for k, v in MODE_CODES.items()}
 """The inverse of :data:`MODE_CODES`."""

@@ -45,7 +45,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +57,6 @@ from sitl_formation.host.procs import open_bus as _open_spec_bus
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.messages.sim import (
     LinkCommand,
-    Mode,
     Ready,
     RejoinReply,
     RejoinRequest,
@@ -70,7 +69,7 @@ from sitl_formation.messages.sim import (
     decode_tick_plane,
 )
 from sitl_formation.messages.types import PeerReport
-from sitl_formation.names import MODE_CODES
+from sitl_formation.names import MODE_CODES, Mode
 from sitl_formation.plant.model import plant_step
 from sitl_formation.sim.vehicle_sim import VehicleSim
 from sitl_formation.state import IX, IY
@@ -346,7 +345,7 @@ class VehicleProcess:
                 u_solver=as_input(res.solution.u[0]),
                 solve_time_s=float(res.solve_time_s),
                 iterations=int(res.solution.iterations),
-                mode=cast("Mode | None", res.mode),
+                mode=res.mode,
                 mode_changes=tuple(res.mode_changes),
                 published=sent,
                 delivered=len(inbox),

@@ -15,6 +15,7 @@ matplotlib is imported only when a figure is drawn.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,7 @@ def moving_mean(a: FloatArray, window: int) -> FloatArray:
     return out
 
 
-def mode_runs(modes: list[str | None], t_s: FloatArray, ts_s: float) -> list[tuple[float, float, str | None]]:
+def mode_runs(modes: Sequence[str | None], t_s: FloatArray, ts_s: float) -> list[tuple[float, float, str | None]]:
     """Contiguous runs of one mode: (start s, end s, mode), tick k covering [t_k, t_k + ts)."""
     runs: list[tuple[float, float, str | None]] = []
     start = 0

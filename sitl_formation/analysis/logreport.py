@@ -47,7 +47,7 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 from sitl_formation.analysis.flightlog import (
     AUTOPILOT_COMPID,
@@ -62,7 +62,7 @@ from sitl_formation.analysis.report import vehicle_name
 from sitl_formation.config.scenario import LinkFault, Scenario, scenario_from_dict
 from sitl_formation.errors import ScenarioError
 from sitl_formation.messages.codec import Decoder, Encoder, TruthDecoded
-from sitl_formation.messages.sim import Mode, TickDone, as_input, as_state
+from sitl_formation.messages.sim import TickDone, as_input, as_state
 from sitl_formation.messages.tlog import BY_VEHICLE, TlogWriter, read_tlog, sim_stamp_us, split_by_sysid, split_frames
 from sitl_formation.messages.types import ModeChange, PeerReport
 from sitl_formation.names import MODE_CODES
@@ -489,7 +489,7 @@ def write_flight_log(
                     solve_time_s=float(tr.solve_time_s[k]),
                     iterations=int(tr.iterations[k]),
                     delivered=int(tr.delivered[k]),
-                    mode=cast("Mode | None", tr.mode[k]),
+                    mode=tr.mode[k],
                 )
                 frames.append(truth_enc[s].truth(t_ms, truth_values(done)))
                 report = PeerReport.make(s, t_ms, tr.x_est[k], tr.u_solver[k : k + 1])

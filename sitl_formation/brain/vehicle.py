@@ -49,7 +49,7 @@ from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.guidance.path import horizon_times, path_pose, predict_from_plans, slot_positions
 from sitl_formation.messages.types import ModeChange, PeerReport
-from sitl_formation.names import COMM, LOST, RADAR
+from sitl_formation.names import COMM, LOST, RADAR, Mode
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
 from sitl_formation.state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 
@@ -234,7 +234,7 @@ class StepResult:
     solution: Solution
     solve_time_s: float
     estimate: FloatArray  # (4,) own state estimate used by the controller
-    mode: str | None  # how it follows its leader (None for the leader)
+    mode: Mode | None  # how it follows its leader (None for the leader)
     outbox: tuple[PeerReport, ...]
     mode_changes: tuple[ModeChange, ...]
     desired: FloatArray  # (N+1, 2) the desired outputs y_d over the horizon the solver tracked
@@ -262,7 +262,7 @@ class VehicleBrain:
         self._timeout_ms = int(round(config.link_timeout_s * 1000.0))
         self._u_prev = np.zeros(2)
         self._warm: FloatArray | None = None
-        self._mode: str | None = None
+        self._mode: Mode | None = None
         self._umax = np.asarray(config.problem.u_max_mps2, dtype=float)
         self._umax_l: list[float] = self._umax.tolist()
         # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
@@ -270,10 +270,10 @@ class VehicleBrain:
         self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
         self._lost_phase: str | None = None
         # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
-        self._predicted: dict[int, tuple[str, FloatArray] | None] = {}
+        self._predicted: dict[int, tuple[Mode, FloatArray] | None] = {}
 
     @property
-    def mode(self) -> str | None:
+    def mode(self) -> Mode | None:
         return self._mode
 
     @property
@@ -315,7 +315,7 @@ class VehicleBrain:
         # Predict and guide: the desired outputs over the horizon.
         n = cfg.problem.horizon
         changes: list[ModeChange] = []
-        mode: str | None = None
+        mode: Mode | None = None
         if cfg.role == "leader":
             y_ref, _ = path_pose(
                 horizon_times(t_s, n, cfg.ts),
@@ -382,7 +382,7 @@ class VehicleBrain:
         for (s, _), traj in zip(todo, trajs, strict=True):
             self._predicted[s] = (COMM, traj)
 
-    def _predict_peer(self, sysid: int, time_ms: int) -> tuple[str, FloatArray] | None:
+    def _predict_peer(self, sysid: int, time_ms: int) -> tuple[Mode, FloatArray] | None:
         """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
         (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None.
         Computed once per tick and peer (the tick's reports and tracks are fixed once :meth:`step` has read them)."""
@@ -396,7 +396,7 @@ class VehicleBrain:
             )
         return self._predicted[sysid]
 
-    def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[str, FloatArray]:
+    def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[Mode, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
         cfg = self.config
         assert cfg.follows is not None and cfg.slot_m is not None

@@ -36,6 +36,7 @@ from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from sitl_formation.errors import MessageError
 from sitl_formation.messages.types import MODE_CODES, ModeChange
+from sitl_formation.names import Mode
 
 INT_MAX = 2**53
 """Integers beyond this do not survive a ``float()`` (and ``math.isfinite`` raises on them)."""
@@ -44,7 +45,6 @@ SYSID_MAX = 255
 
 LinkAction = Literal["kill", "restore", "degrade", "stop"]
 LINK_ACTIONS: tuple[LinkAction, ...] = ("kill", "restore", "degrade", "stop")
-Mode = Literal["comm", "radar", "lost"]
 
 State = tuple[float, float, float, float]
 """A vehicle state ``[V m/s, psi rad, x north m, y east m]``."""
@@ -146,7 +146,8 @@ def _sysid(name: str, where: str, v: Any) -> int:
 def _mode(name: str, where: str, v: Any) -> Mode | None:
     if v is not None and not (isinstance(v, str) and v in MODE_CODES):
         raise MessageError(name, where, f"not a mode ({', '.join(str(m) for m in MODE_CODES)}): {_brief(v)}")
-    return cast("Mode | None", v)
+    mode: Mode | None = v
+    return mode
 
 
 def _brief(v: Any) -> str:

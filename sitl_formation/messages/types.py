@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from sitl_formation.names import MODE_CODES as MODE_CODES  # defined once there; re-exported for the wire types
 from sitl_formation.names import MODES_BY_CODE as MODES_BY_CODE
+from sitl_formation.names import Mode
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class ModeChange:
     time_ms: int
     sysid: int
     peer: int
-    mode: str
+    mode: Mode
 
     def text(self) -> str:
         """The STATUSTEXT line for this change, e.g. ``"2: leader 1 -> radar"``."""

@@ -16,6 +16,7 @@ import numpy as np
 from sitl_formation.config.scenario import Scenario
 from sitl_formation.guidance.path import path_pose_many, slot_positions
 from sitl_formation.messages.types import ModeChange
+from sitl_formation.names import Mode
 from sitl_formation.state import FloatArray
 
 
@@ -33,7 +34,7 @@ class VehicleTrace:
     u_solver: FloatArray  # (n, 2) the solver's first input, before clipping
     solve_time_s: FloatArray  # (n,)
     iterations: np.ndarray  # (n,) int
-    mode: list[str | None]  # (n,) toward its leader
+    mode: list[Mode | None]  # (n,) toward its leader
     delivered: np.ndarray  # (n,) int: v2v reports the radio delivered to the brain at each tick
     mode_changes: list[ModeChange] = field(default_factory=list)
 
