@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ground.process import GroundConfig, main
 from sitl_formation.config.scenario import scenario_text
+from sitl_formation.extras import missing_analysis
 from sitl_formation.host.procs import add_common_args, overrides_from_args, setup_from_args
 from sitl_formation.host.tuning import exit_now
 
@@ -39,6 +40,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def entry(argv: list[str] | None = None) -> int:
     args = parse(argv)
+    if problem := missing_analysis("the ground process (summary figures, Table I)"):
+        print(f"ground: {problem}", file=sys.stderr)
+        return 2
     sc, key, spec = setup_from_args(args, "ground")
     cfg = GroundConfig(
         scenario=sc,

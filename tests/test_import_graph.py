@@ -22,7 +22,7 @@ PACKAGE = "sitl_formation"
 LAYERS: tuple[frozenset[str], ...] = tuple(
     frozenset(layer)
     for layer in (
-        {"state", "names", "limits", "errors", "_jit"},  # the foundations: they import nothing of the package
+        {"state", "names", "limits", "errors", "extras", "_jit"},  # the foundations: they import nothing of the package
         {"_state_kernels"},  # the angle wrap compiled, for the kernels of the plant and the EKF
         {"plant"},
         {"estimation", "guidance", "control"},

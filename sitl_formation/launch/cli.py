@@ -25,6 +25,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from sitl_formation.errors import ScenarioError
+from sitl_formation.extras import missing_analysis
 from sitl_formation.names import SOLVERS
 
 if TYPE_CHECKING:
@@ -1010,6 +1011,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return EXIT_OK if _kernels_ready(progress=True) else EXIT_FAIL
 
 
+NEEDS_ANALYSIS = frozenset({"simulate", "compare", "run", "report", "monitor"})
+"""The subcommands that write figures, Table I or a live display: they need the ``analysis`` extra."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {
@@ -1024,6 +1029,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "scenarios": cmd_scenarios,
         "warmup": cmd_warmup,
     }
+    if args.command in NEEDS_ANALYSIS and (problem := missing_analysis(f"sitl-formation {args.command}")):
+        print(problem, file=sys.stderr)
+        return EXIT_USAGE
     try:
         return handlers[args.command](args)
     except ScenarioError as e:
