@@ -96,6 +96,8 @@ The ground wires it as::
     bridge.on_telemetry(self.tlm_decoder.feed(data))   # only frames that passed its checks
     ...
     bridge.close()                               # in the finally; idempotent
+
+It imports the codec, the messages and the supervisor's view; never a vehicle, the brain or the command line.
 """
 
 from __future__ import annotations

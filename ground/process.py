@@ -17,6 +17,8 @@ it; in real time they are the wall clock's.
 Relaying the truth costs each tick one hop through the ground, and saves every
 vehicle the tick-done messages of all its peers: with N vehicles, the sim plane
 carries 2N messages a tick instead of N².
+
+It imports the library's messages, transports, host plumbing, clock and analysis; never the vehicles' package or the command line.
 """
 
 from __future__ import annotations

@@ -110,6 +110,8 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
     unknown_senders     {sysid: int}             valid frames from sysids not in the scenario
     duplicate_sysids    {sysid: [pid, ...]}      sysids claimed by more than one live process (on_ready),
                                                  their pids in the order seen (at most MAX_PIDS)
+
+It imports the scenario, the radio model, the slot geometry and the decoded message types; never a transport, a process or the command line (the ground feeds it).
 """
 
 from __future__ import annotations

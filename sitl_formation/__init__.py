@@ -5,6 +5,8 @@ The numerics (``model``, ``sensors``, ``estimation``, ``control``, ``guidance``,
 ``vehicle``) are pure: they do no I/O, read no clock and log nothing.
 ``__version__`` is the installed distribution's version (``pyproject.toml`` is the
 one place it is written), read from its metadata when first asked for.
+
+It imports nothing: a process imports only the modules it uses.
 """
 
 from __future__ import annotations

@@ -3,6 +3,8 @@
 The same arithmetic, ``pi - mod(pi - a, 2 pi)``, on one float (Python's float ``%`` is numpy's ``mod``),
 checked against the numpy function bit for bit in the tests. Imports numba (through :mod:`._jit`) and
 nothing of ``sitl_formation`` above :mod:`.state`.
+
+It imports numba (through :mod:`sitl_formation._jit`) only.
 """
 
 from __future__ import annotations

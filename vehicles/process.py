@@ -34,6 +34,8 @@ tick instead of N - 1 peer messages).
 The random streams are those of ``simulate`` (``default_rng([seed, purpose,
 sysid])``) and the radio model is the same, so a lockstep flight is the same
 flight as ``simulate``'s, to the bit.
+
+It imports the brain, the vehicle's simulated body, the codec, the sim messages, the transports and the host plumbing; never the ground, analysis or the command line.
 """
 
 from __future__ import annotations

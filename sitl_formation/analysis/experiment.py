@@ -5,6 +5,8 @@ figures. Its Table I pairs the flight with its twin: the same scenario and seed
 with every link fault removed (communication-based), flown in process. A flight
 without a link failure before its end has no Table I (:func:`table1_reason`
 says why, and the commands print it); its folder then holds no table1 files.
+
+It imports the simulator, the record, the scenario and the other analysis modules; never a transport, a process host or the command line.
 """
 
 from __future__ import annotations

@@ -10,6 +10,8 @@ For every report a vehicle sends it also logs a GLOBAL_POSITION_INT of it
 as from the vehicle's autopilot (component 1) on a signing link of the
 ground's own (:func:`position_encoder`), so that MAVLink tools (MAVExplorer's
 map, mavlogdump) see every vehicle where it flew, about the scenario's home.
+
+It imports the codec, the sim messages, the record and the scenario; never a transport, a process host or the command line.
 """
 
 from __future__ import annotations

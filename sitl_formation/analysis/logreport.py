@@ -38,6 +38,8 @@ ATTITUDE, HEARTBEAT at 1 Hz, STATUSTEXT on a mode change; not the plan, which a
 record does not keep) and the ground's GLOBAL_POSITION_INT of each report, on
 sim-time stamps, so that the same reader gives that record back and MAVLink
 tools read it as they read a lockstep run's.
+
+It imports the codec, the tlog, the record, the scenario and the other analysis modules; never a transport, a process host or the command line.
 """
 
 from __future__ import annotations

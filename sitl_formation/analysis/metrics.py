@@ -8,6 +8,8 @@ path; a wingman: its slot around the true leader) and where it truly was, and
 its true position to its slot around the true leader; its figures are taken over
 ``t >= join_up_s`` (after the join-up from random starts) and split by the mode
 the wingman was in toward its leader.
+
+It imports the record, the names and the state module (numpy only); never numba, a transport, a process or the command line.
 """
 
 from __future__ import annotations

@@ -166,6 +166,8 @@ its files checked (:func:`load_scenario`; a scenario rebuilt from a log by
 A random start is drawn from ``np.random.default_rng((seed, sysid))``, so each
 vehicle's start depends only on the seed and its own sysid (a wingman's also on
 the leader's start pose, around which its slot is placed).
+
+It imports the foundations, guidance (the slot geometry), the control defaults and the Zenoh file checks; never the solver (numba), the brain, a transport, a process or analysis.
 """
 
 from __future__ import annotations

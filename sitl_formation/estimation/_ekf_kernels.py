@@ -28,6 +28,8 @@ NaN, as in numpy, never ZeroDivisionError; the target model (``u = 0``) divides
 by nothing, so a tracked target may stand still.
 
 Imports numba (through :mod:`._jit`), the model's kernels and :mod:`.state` only.
+
+It imports numba (through :mod:`sitl_formation._jit`), the state module and the plant's kernels only.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ parsing; this module holds the parsing they have in common and builds the bus
 from a :class:`BusSpec`. The signing key never travels on a command line: it
 comes from the environment variable ``SITL_FORMATION_KEY`` (64 hex digits) or a
 key file (``--key-file``).
+
+It imports the scenario, the signing keys and the transports; never the brain, analysis or the command line.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ or talk to a running flight (``link``, ``monitor``, ``ps``, ``stop``), or rebuil
 Bad input is one line on stderr naming what is wrong and exit code 2 (:data:`EXIT_USAGE`); a
 failure while flying is exit code 1; ``run`` ended by a signal (Ctrl-C, SIGHUP, SIGTERM, ``stop``)
 exits 128 + the signal's number; help and errors of a subcommand show that subcommand's usage.
+
+The top of the package: it may import anything below it (analysis and the launcher lazily, per subcommand); nothing imports it but ``__main__``.
 """
 
 from __future__ import annotations

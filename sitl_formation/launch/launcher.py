@@ -38,6 +38,8 @@ latest ``PROGRESS`` line) lets ``sitl-formation link``, ``monitor``, ``ps`` and
 tool must be told which). The launcher holds a lock on its run folder for the
 flight's life (:func:`claim_run_folder`), so two flights never write one folder,
 and a folder that holds an earlier flight is never appended to.
+
+It imports the host plumbing and the scenario; never the brain, the simulator or analysis (the processes it starts do their own imports).
 """
 
 from __future__ import annotations

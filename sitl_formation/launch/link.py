@@ -6,6 +6,8 @@ command goes to the ground (``sim/ctl``), which puts it into its next tick,
 so every vehicle applies it at the same sim time. The sender repeats it until it
 sees it in a tick (the acknowledgement), so a command is never lost to a bus
 that was still connecting; the ground ignores repeats by the command's id.
+
+It imports the sim messages, the limits and the host plumbing; never the brain, the simulator or analysis.
 """
 
 from __future__ import annotations

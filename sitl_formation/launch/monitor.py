@@ -16,6 +16,8 @@ position, speed and heading, formation error (wingmen), solver time (last and
 running median), when it was last heard (sim time), the state of each incoming
 v2v link (``up``, ``killed``, ``degraded 30% 0.2 s``, ``closed``) and the frames
 refused (by the ground, claiming its sysid; by its own decoder on v2v).
+
+It imports rich and the standard library only: the status it renders arrives as JSON.
 """
 
 from __future__ import annotations

@@ -28,6 +28,8 @@ vehicles of a formation would merge into one ribbon. :func:`split_by_sysid`
 writes each vehicle's records to a log of its own (``by_vehicle/`` of a run
 folder), as pymavlink's ``mavsplit_sysid.py`` would, but beside the flight's
 own names rather than as ``flight-N.tlog`` (the name of a ground that attached).
+
+It imports the standard library only.
 """
 
 from __future__ import annotations

@@ -52,6 +52,8 @@ the sender (blocking ``sendto``) but the kernel drops datagrams when a
 receiver's buffer (4 MiB requested, capped by ``net.core.rmem_max``) is full;
 send errors are counted in ``send_errors``, not raised. Datagrams up to 65,507
 bytes (the IPv4 limit), header included.
+
+It imports the base bus and the limits only: no Zenoh, no message types.
 """
 
 from __future__ import annotations

@@ -71,6 +71,8 @@ first messages.
 **Fork:** never ``fork`` a process after it called ``zenoh.open`` (the child
 hangs). Start child processes with :mod:`subprocess` (or the ``spawn`` start
 method) only.
+
+It imports Zenoh and the base bus only: no message types, nothing above the transport.
 """
 
 from __future__ import annotations

@@ -11,6 +11,8 @@ It runs on zenoh's own runtime, whatever ``$ZENOH_RUNTIME`` it inherited (see
 :class:`~.zenoh_bus.ZenohRendezvous`). It prints ``READY router`` once it listens, and ends on SIGTERM or SIGINT, or
 when the process that started it is gone. Exit codes: 0 when asked to stop, 1
 when its parent went away, 2 for a bad argument or an endpoint it cannot listen on.
+
+It imports Zenoh and the Zenoh bus's configuration only.
 """
 
 from __future__ import annotations
