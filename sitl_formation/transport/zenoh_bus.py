@@ -61,7 +61,7 @@ FIFO channel, and one thread per subscribed plane (started by ``subscribe``) tak
 plane's handlers, in arrival order. So a plane's handlers never run concurrently with each other, but those
 of two planes may (as over UDP, a thread per port). A channel rather than a callback: a callback runs Python
 on zenoh's thread, which must take the GIL for it and hand the message to a thread of ours anyway; from the
-channel our thread takes it directly (receiver CPU a message, measured: 26-35 us by callback, 8-11 us by channel).
+channel our thread takes it directly, at a fraction of the receiver's CPU a message (the README's performance notes).
 
 Zenoh pub/sub does not buffer: a message published before the subscriber's
 declaration has reached the publisher is not delivered. Use
@@ -168,14 +168,11 @@ dial each other at once (only one link is kept), and under the CPU starvation of
 together the handshakes outlast the 10 s ``open_timeout`` / ``accept_timeout``; a pair left without a
 link is never retried, so some v2v heartbeat never arrives and that vehicle never says it is ready.
 With ``to_peer: "greater-zid"`` only the peer with the greater zenoh id dials, and 60 s handshakes (and
-up to 1000 of them pending at a listener, not 100) let every pair connect: all 51 processes ready in
-34-43 s on 2 cores, where zenoh's defaults never got there (``bench/bench_scale_run.py``, these settings
-in a config file); as our defaults, 66 s and 98 s with the 2 cores shared with other runs. greater-zid
-alone left 3 of 50 vehicles unready after 150 s; the longer timeouts alone (and a 60 s lease) left 1.
-The paper's 3 vehicles start as fast as before: ``startup_s`` median 1.69 s over 6 runs, 1.70 s with
-zenoh's defaults restated in a config file (runs interleaved). A dead or silent endpoint still fails
-fast: ``connect/timeout_ms`` (``connect_timeout_s``) bounds the first connect (measured: 2.0 s for a
-listener that accepts and never answers, with ``connect_timeout_s=2``).
+up to 1000 of them pending at a listener, not 100) let every pair connect, where zenoh's defaults never got
+there; either change alone left some vehicles unready (``bench/bench_scale_run.py`` measures it; the
+README's performance notes have the figures). A small fleet starts as fast as with zenoh's defaults. A
+dead or silent endpoint still fails fast: ``connect/timeout_ms`` (``connect_timeout_s``) bounds the first
+connect.
 """
 
 
@@ -265,8 +262,8 @@ RUNTIME = (
 )
 """Zenoh's async runtime for our processes (``$ZENOH_RUNTIME``, unless the environment sets it): one worker
 thread that every pool hands over to. zenoh starts several pools of worker threads per process by default;
-on a 2-core machine running a ground and N vehicles they only contend, and one thread a process cut the
-CPU of a lockstep flight by about a tenth (measured on the paper scenario)."""
+on a 2-core machine running a ground and N vehicles they only contend, and one thread a process costs a
+lockstep flight less CPU (the README's performance notes)."""
 
 
 def _open(config: Any, listen: Sequence[str], connect: Sequence[str], timeout_s: float | None) -> Any:
