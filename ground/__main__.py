@@ -25,6 +25,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ready-timeout", type=float, default=30.0, help="s to wait for every vehicle")
     p.add_argument("--lost-after", type=float, default=10.0, help="lockstep: s to wait for a silent vehicle")
     p.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
+    p.add_argument("--no-figures", action="store_true", help="write no figures (summary, logs and Table I still)")
     p.add_argument("--gcs", help="forward telemetry to a ground station, e.g. udp:127.0.0.1:14550")
     p.add_argument(
         "--attach",
@@ -54,6 +55,7 @@ def entry(argv: list[str] | None = None) -> int:
         ready_timeout_s=args.ready_timeout,
         lost_after_s=args.lost_after,
         twin=not args.no_twin,
+        figures=not args.no_figures,
         scenario_toml=scenario_text(args.scenario)[0],
         overrides=overrides_from_args(args),
         gcs=args.gcs,

@@ -82,6 +82,7 @@ class GroundConfig:
     gcs: str | None = None  # "udp:HOST:PORT": forward telemetry to a ground station (MAVProxy, QGroundControl)
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
+    figures: bool = True  # write the figures into the run folder
     attach: bool = False  # real time: join a flight under way (a restart), from the first tick not yet flown
     scenario_toml: str = ""  # the scenario's text and overrides go into events.jsonl's start event,
     overrides: dict[str, Any] = field(default_factory=dict)  # so a flight can be rebuilt from its logs
@@ -653,7 +654,7 @@ class GroundProcess:
                 twin_record.solver,
                 epoch_us=self.epoch_us,
             )  # on the flight's time axis
-        write_run_folder(self.cfg.out, record, summary, twin)
+        write_run_folder(self.cfg.out, record, summary, twin, figures=self.cfg.figures)
         if self.tlog is not None:  # one log per vehicle, for the tools that take a log for one vehicle
             try:
                 split_by_sysid(self.tlog.path, self.cfg.out / BY_VEHICLE)

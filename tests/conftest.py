@@ -88,12 +88,15 @@ def numba_kernels() -> None:
 
 @pytest.fixture
 def run_flight(tmp_path: Path) -> Iterator[Callable[..., Flight]]:
-    """``run_flight(*ARGS, name="run", env=None)``: ``sitl-formation run ARGS`` with its run folder at
-    ``tmp_path/name``, ``env`` changing the test's environment for it (None removes a variable)."""
+    """``run_flight(*ARGS, name="run", env=None, figures=False)``: ``sitl-formation run ARGS`` with its run
+    folder at ``tmp_path/name``, ``env`` changing the test's environment for it (None removes a variable),
+    the figures drawn only when asked."""
     started: list[Flight] = []
 
-    def start(*args: str, name: str = "run", env: Mapping[str, str | None] | None = None) -> Flight:
-        f = Flight(tmp_path / name, args, env)
+    def start(
+        *args: str, name: str = "run", env: Mapping[str, str | None] | None = None, figures: bool = False
+    ) -> Flight:
+        f = Flight(tmp_path / name, args, env, figures=figures)
         started.append(f)
         return f
 

@@ -70,11 +70,19 @@ def wait_for(what: str, cond: Any, timeout_s: float = WAIT_TIMEOUT_S, poll_s: fl
 
 
 class Flight:
-    """``sitl-formation run ARGS --out OUT --no-progress`` in its own process group.
+    """``sitl-formation run ARGS --out OUT --no-progress [--no-figures]`` in its own process group.
 
-    ``env``: changes to the test's environment for the launcher (a value of None removes the variable)."""
+    ``env``: changes to the test's environment for the launcher (a value of None removes the variable);
+    ``figures``: let the ground draw the figures (off by default: a test that looks at them asks)."""
 
-    def __init__(self, out: Path, args: Sequence[str], env: Mapping[str, str | None] | None = None) -> None:
+    def __init__(
+        self,
+        out: Path,
+        args: Sequence[str],
+        env: Mapping[str, str | None] | None = None,
+        *,
+        figures: bool = False,
+    ) -> None:
         self.out = out
         full = dict(os.environ)
         for k, v in (env or {}).items():
@@ -86,7 +94,17 @@ class Flight:
         self.console_path = out.parent / f"{out.name}.console.txt"
         self._console = open(self.console_path, "w")  # noqa: SIM115 - the child's stdout until kill() or wait()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_formation", "run", *args, "--out", str(out), "--no-progress"],
+            [
+                sys.executable,
+                "-m",
+                "sitl_formation",
+                "run",
+                *args,
+                "--out",
+                str(out),
+                "--no-progress",
+                *(() if figures else ("--no-figures",)),
+            ],
             stdout=self._console,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

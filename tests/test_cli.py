@@ -208,11 +208,11 @@ def test_set_applies_in_order_and_the_shorthands_win() -> None:
 def test_set_changes_a_simulated_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sets = ["--set", "noise.radar_std_m=5", "--set", "duration_s=5", "--set", "faults[0].at_s=2"]
     assert main(["simulate", str(SHORT), *sets, "--no-twin", "--no-progress", "--out", str(tmp_path / "a")]) == 0
-    assert (
-        main(["simulate", str(SHORT), "--duration", "5", "--no-twin", "--no-progress", "--out", str(tmp_path / "b")])
-        == 0
-    )
+    plain_argv = ["simulate", str(SHORT), "--duration", "5", "--no-twin", "--no-progress", "--no-figures"]
+    assert main([*plain_argv, "--out", str(tmp_path / "b")]) == 0
     capsys.readouterr()
+    assert (tmp_path / "a" / "fig1_relative_distance.png").is_file()
+    assert (tmp_path / "b" / "summary.json").is_file() and not list((tmp_path / "b").rglob("*.png"))  # --no-figures
     changed = json.loads((tmp_path / "a" / "summary.json").read_text())
     plain = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert changed["duration_s"] == plain["duration_s"] == 5.0
@@ -274,7 +274,21 @@ def test_set_reaches_every_process_of_a_run_and_its_log(
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]
     sets = [a for t in texts for a in ("--set", t)]
     ln = run_flight(str(SHORT), "--transport", "udp", "--no-twin", *sets)
-    assert main(["simulate", str(SHORT), *sets, "--no-twin", "--no-progress", "--out", str(tmp_path / "sim")]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                str(SHORT),
+                *sets,
+                "--no-twin",
+                "--no-progress",
+                "--no-figures",
+                "--out",
+                str(tmp_path / "sim"),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     rc, out = ln.wait()
     assert rc == 0, out

@@ -39,7 +39,7 @@ def _first_change_after(v, t_s, mode):
 
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
 def test_lockstep_run_equals_simulate(run_flight, simulated, transport):
-    ln = run_flight(str(SHORT), "--transport", transport, "--no-twin")
+    ln = run_flight(str(SHORT), "--transport", transport, "--no-twin", figures=True)
     rc, out = ln.wait()
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())

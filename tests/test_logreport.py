@@ -646,7 +646,9 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
     flights: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "sim"
-    assert cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--out", str(out)]) == 0
+    assert (
+        cli.main(["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-figures", "--out", str(out)]) == 0
+    )
     capsys.readouterr()
     for name in (TLOG, EVENTS, f"twin/{TLOG}", f"twin/{EVENTS}", "summary.json", "table1.json"):
         assert (out / name).is_file(), name
@@ -667,7 +669,11 @@ def test_report_reads_a_simulate_folder_and_agrees_with_its_summary(
     # flown again into the same folder without its twin: the earlier twin's log is not taken for this one's
     assert (
         cli.main(
-            ["simulate", str(SHORT), "--duration", "12", "--no-progress", "--no-twin", "--seed", "4", "--out", str(out)]
+            [
+                "simulate",
+                str(SHORT),
+                *("--duration", "12", "--no-progress", "--no-twin", "--no-figures", "--seed", "4", "--out", str(out)),
+            ]
         )
         == 0
     )

@@ -78,14 +78,20 @@ def file_faults(scenario_toml: str, source: str, overrides: Mapping[str, Any]) -
 
 
 def write_run_folder(
-    out: Path, record: FlightRecord, summary: dict[str, Any], twin_summary: dict[str, Any] | None
+    out: Path,
+    record: FlightRecord,
+    summary: dict[str, Any],
+    twin_summary: dict[str, Any] | None,
+    *,
+    figures: bool = True,
 ) -> dict[str, Any] | None:
-    """Write summary.json, the figures, and Table I (when a twin is given and the flight had a link
-    failure before its end, see :func:`table1_reason`). Returns Table I. A folder without a Table I
-    keeps no table1.md / table1.json from an earlier flight."""
+    """Write summary.json, the figures (unless ``figures`` is False), and Table I (when a twin is given and
+    the flight had a link failure before its end, see :func:`table1_reason`). Returns Table I. A folder
+    without a Table I keeps no table1.md / table1.json from an earlier flight."""
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "summary.json", summary)
-    write_all(record, out)
+    if figures:
+        write_all(record, out)
     if twin_summary is None or table1_reason(record) is not None:
         for name in ("table1.md", "table1.json"):
             (out / name).unlink(missing_ok=True)

@@ -176,6 +176,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip the communication-based twin (the same flight, links kept): no table1.md",
     )
+    s.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="skip the figures (summary.json, the logs and Table I are still written; `report` draws them later)",
+    )
 
     c = command(
         "compare",
@@ -227,6 +232,11 @@ def _parser() -> argparse.ArgumentParser:
         "--no-twin",
         action="store_true",
         help="skip the communication-based twin (the same flight, links kept): no table1.md",
+    )
+    r.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="skip the figures (summary.json, the logs and Table I are still written; `report` draws them later)",
     )
     r.add_argument(
         "--gcs",
@@ -611,7 +621,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if reason is None and not args.no_twin:
         with _progress(not args.no_progress, "communication-based twin") as prog:
             twin_record, twin = fly(comm_twin(sc), args.solver, prog)
-    t1 = write_run_folder(out, record, summary, twin)
+    t1 = write_run_folder(out, record, summary, twin, figures=not args.no_figures)
     write_flight_log(record, out, text, overrides_from_args(args), record.solver, epoch_us=epoch_us)
     if twin_record is not None:
         write_flight_log(
@@ -721,6 +731,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         ready_timeout_s=args.ready_timeout,
         zenoh_config=zenoh_config,
         twin=not args.no_twin,
+        figures=not args.no_figures,
         gcs=args.gcs,
         pin=not args.no_pin,
         zenoh_topology=args.zenoh_topology,

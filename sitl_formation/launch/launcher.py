@@ -383,6 +383,7 @@ class LaunchConfig:
     ready_timeout_s: float | None = None  # None: default_ready_timeout(the fleet's size)
     zenoh_config: str | None = None  # handed to every process as --zenoh-config (the CLI's, else the scenario's)
     twin: bool = True
+    figures: bool = True  # False: the ground writes no figures (``--no-figures``)
     gcs: str | None = None
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
@@ -552,6 +553,8 @@ class Launcher:
         ]
         if not c.twin:
             ground_argv.append("--no-twin")
+        if not c.figures:
+            ground_argv.append("--no-figures")
         if c.gcs:
             ground_argv += ["--gcs", c.gcs]
         # Everything starts at once: a vehicle's imports and JIT warm-up take longer than the ground needs to
