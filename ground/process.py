@@ -606,7 +606,7 @@ class GroundProcess:
 
     def write_outputs(self) -> None:
         from sitl_formation.analysis.experiment import comm_twin, file_faults, fly, table1_reason, write_run_folder
-        from sitl_formation.analysis.logreport import write_flight_log
+        from sitl_formation.analysis.logwrite import write_flight_log
         from sitl_formation.analysis.metrics import summarize
 
         record = self.record()

@@ -268,7 +268,7 @@ def test_set_reaches_every_process_of_a_run_and_its_log(
     run_flight, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
-    from sitl_formation.analysis.logreport import record_from_log
+    from sitl_formation.analysis.logread import record_from_log
     from sitl_formation.config.scenario import parse_overrides
 
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]

@@ -222,7 +222,7 @@ def test_a_killed_wingman_is_lost_and_the_others_fly_on(run_flight):
 
 
 def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
-    from sitl_formation.analysis.logreport import read_truth
+    from sitl_formation.analysis.logread import read_truth
     from sitl_formation.launch.launcher import runs_dir
 
     monkeypatch.setenv("SITL_FORMATION_KEY", "5a" * 32)  # the fleet's key, which the restarted process needs too
@@ -462,7 +462,7 @@ def test_a_ground_killed_mid_flight_leaves_a_whole_tlog_and_a_new_one_attaches(r
     rc, out = ln.wait()
     assert rc == 0, out
     assert "the ground died (signal 9)" in out
-    from sitl_formation.analysis.logreport import read_truth
+    from sitl_formation.analysis.logread import read_truth
 
     before, _ = read_truth(tlog)
     after, _ = read_truth(ln.out / "flight-2.tlog")

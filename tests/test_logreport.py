@@ -21,17 +21,10 @@ import pytest
 from helpers import Flight
 
 from sitl_formation.analysis.experiment import comm_twin
-from sitl_formation.analysis.flightlog import MODE_CODES
-from sitl_formation.analysis.logreport import (
-    EVENTS,
-    SYNTHETIC_EPOCH_US,
-    TLOG,
-    LogError,
-    record_from_log,
-    report,
-    summary_from_log,
-    write_flight_log,
-)
+from sitl_formation.analysis.flightlog import EVENTS, MODE_CODES, TLOG
+from sitl_formation.analysis.logread import LogError, record_from_log, summary_from_log
+from sitl_formation.analysis.logreport import report
+from sitl_formation.analysis.logwrite import SYNTHETIC_EPOCH_US, write_flight_log
 from sitl_formation.analysis.metrics import summarize
 from sitl_formation.analysis.report import format_table1, table1
 from sitl_formation.config.scenario import load_scenario, scenario_text

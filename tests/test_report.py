@@ -308,7 +308,8 @@ def test_run_folder_of_a_flight_with_its_twin(short_flight: FlightRecord, tmp_pa
 
 
 def test_report_of_a_flight_cut_before_its_kill_says_why(tmp_path: Path) -> None:
-    from sitl_formation.analysis.logreport import report, write_flight_log
+    from sitl_formation.analysis.logreport import report
+    from sitl_formation.analysis.logwrite import write_flight_log
     from sitl_formation.config.scenario import scenario_text
 
     toml, _ = scenario_text(SHORT)

@@ -45,6 +45,8 @@ NEVER = (
     "sitl_formation.analysis.report",
     "sitl_formation.analysis.experiment",
     "sitl_formation.analysis.logreport",
+    "sitl_formation.analysis.logread",
+    "sitl_formation.analysis.logwrite",
     "sitl_formation.analysis.metrics",
     "sitl_formation.launch.monitor",
     "sitl_formation.launch.launcher",

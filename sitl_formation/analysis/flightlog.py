@@ -30,6 +30,13 @@ from sitl_formation.names import MODE_CODES as MODE_CODES
 from sitl_formation.names import MODES_BY_CODE as MODES_BY_CODE
 from sitl_formation.sim.record import FlightRecord, LinkEvent, VehicleTrace
 
+TLOG = "flight.tlog"
+"""A run folder's MAVLink log (and a twin's, in its :data:`TWIN` folder)."""
+EVENTS = "events.jsonl"
+"""A run folder's events: the start (scenario, overrides, epoch), link events, mode changes, the end."""
+TWIN = "twin"
+"""The folder of the communication-based twin's log inside a run folder."""
+
 SIM_COMPID = 200
 """Component id of the simulator's frames (true states) in a tlog."""
 

@@ -596,7 +596,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import time
 
     from sitl_formation.analysis.experiment import comm_twin, fly, write_run_folder
-    from sitl_formation.analysis.logreport import TWIN, remove_flight_log, write_flight_log
+    from sitl_formation.analysis.flightlog import TWIN
+    from sitl_formation.analysis.logwrite import remove_flight_log, write_flight_log
     from sitl_formation.analysis.report import table1_unavailable
     from sitl_formation.config.scenario import scenario_text
     from sitl_formation.host.procs import overrides_from_args
@@ -926,7 +927,8 @@ def _which_run(folder: Path) -> str:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from sitl_formation.analysis.logreport import LogError, report
+    from sitl_formation.analysis.logread import LogError
+    from sitl_formation.analysis.logreport import report
 
     dirs = [args.run_dir] + ([args.run_dir_b] if args.run_dir_b is not None else [])
     try:
