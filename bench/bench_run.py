@@ -51,7 +51,7 @@ def _reference_s(sc: Any) -> float:
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
     from sitl_formation.control.solver import warmup
 
     warmup()

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.config.scenario import Scenario, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.solver import warmup
 from sitl_formation.sim.simulate import simulate
 

@@ -74,7 +74,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from sitl_formation.config.scenario import scenario_text
+from sitl_formation.config.load import scenario_text
 
 TARGET_RSS_MB = 150.0
 TARGET_RTF_20 = 5.0

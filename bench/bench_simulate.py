@@ -21,7 +21,7 @@ import time
 from typing import Any
 
 from sitl_formation.analysis.experiment import comm_twin
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.control.solver import warmup
 from sitl_formation.sim.simulate import simulate
 

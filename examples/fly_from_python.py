@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl_formation.analysis.experiment import fly
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.errors import ScenarioError
 from sitl_formation.plant.model import IX, IY
 from sitl_formation.sim.record import FlightRecord, desired_positions

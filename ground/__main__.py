@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from ground.process import GroundConfig, main
-from sitl_formation.config.scenario import scenario_text
+from sitl_formation.config.load import scenario_text
 from sitl_formation.extras import missing_analysis
 from sitl_formation.host.procs import add_common_args, overrides_from_args, setup_from_args
 from sitl_formation.host.tuning import exit_now

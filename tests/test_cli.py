@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from helpers import SHORT, assert_same_flight
 
-from sitl_formation.config.scenario import load_scenario, packaged_scenarios, scenario_text
+from sitl_formation.config.load import load_scenario, packaged_scenarios, scenario_text
 from sitl_formation.launch.cli import _load, _parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -269,7 +269,7 @@ def test_set_reaches_every_process_of_a_run_and_its_log(
 ) -> None:
     """A lockstep run over UDP with --set flies what simulate with the same --set flies, and its log rebuilds it."""
     from sitl_formation.analysis.logread import record_from_log
-    from sitl_formation.config.scenario import parse_overrides
+    from sitl_formation.config.load import parse_overrides
 
     texts = ["duration_s=12", "faults[0].at_s=4", "faults.1.at_s=8", "noise.radar_std_m=4.5"]
     sets = [a for t in texts for a in ("--set", t)]

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from sitl_formation.analysis.metrics import summarize
-from sitl_formation.config.scenario import LinkFault, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import LinkFault
 from sitl_formation.sim.simulate import simulate
 
 

@@ -18,7 +18,7 @@ import pytest
 from helpers import WALL, FakeClock
 
 from ground.supervisor import MAX_PIDS, Supervisor
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.messages.codec import RECENT_REPORTS, Decoder, Encoder, ReportDecoded
 from sitl_formation.messages.types import PeerReport
 

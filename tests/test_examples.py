@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.sim.record import FlightRecord, VehicleArrays, VehicleTrace
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -31,7 +31,8 @@ from sitl_formation.brain.vehicle import (
     orbit_course,
     orbit_positions,
 )
-from sitl_formation.config.scenario import LinkFault, LostLeaderConfig, Scenario, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import LinkFault, LostLeaderConfig, Scenario
 from sitl_formation.estimation.ekf import predict_constant
 from sitl_formation.guidance.path import slot_position, slot_positions
 from sitl_formation.messages.types import PeerReport
@@ -428,7 +429,7 @@ MP_CASES = [("kill_restore_x20", {})] + SOAK_CASES
 
 def _soak_toml(case: str, link: dict[str, float]) -> str:
     """The paper scenario's text with the case's faults (the 20 cycles) or its radio (loss, latency)."""
-    from sitl_formation.config.scenario import scenario_text
+    from sitl_formation.config.load import scenario_text
 
     text, _ = scenario_text("paper")
     head = text[: text.index("[[faults]]")]
@@ -452,7 +453,7 @@ def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(
     nothing crashes, the run equals `simulate` to 1e-9 (the radio model's losses and delays included), and
     the in-process bounds hold for it."""
 
-    from sitl_formation.config.scenario import load_scenario as load
+    from sitl_formation.config.load import load_scenario as load
 
     # the radio cases fly 600 seeded ticks of loss or delay (their in-process soak above flies 1200): enough for
     # the processes to equal simulate through every kind of drop and delay; the cycles need their 300 s

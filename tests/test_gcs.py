@@ -41,7 +41,8 @@ from ground.gcs import (
     parse_target,
     position_frames,
 )
-from sitl_formation.config.scenario import Home, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import Home
 from sitl_formation.messages.codec import (
     MODE_CODE_UNKNOWN,
     Decoder,

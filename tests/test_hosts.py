@@ -10,7 +10,8 @@ from typing import Any
 import pytest
 
 from ground.process import GroundConfig, GroundProcess
-from sitl_formation.config.scenario import initial_state, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import initial_state
 from sitl_formation.host.procs import BusSpec
 from sitl_formation.messages.sim import (
     LinkCommand,

@@ -22,7 +22,7 @@ import pytest
 from helpers import SHORT, Flight, alive, assert_same_flight
 
 from sitl_formation.analysis.metrics import summarize
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.sim.simulate import simulate
 
 TIMEOUT_S = 120

@@ -27,7 +27,7 @@ from sitl_formation.analysis.logreport import report
 from sitl_formation.analysis.logwrite import SYNTHETIC_EPOCH_US, write_flight_log
 from sitl_formation.analysis.metrics import summarize
 from sitl_formation.analysis.report import format_table1, table1
-from sitl_formation.config.scenario import load_scenario, scenario_text
+from sitl_formation.config.load import load_scenario, scenario_text
 from sitl_formation.launch import cli
 from sitl_formation.messages.codec import heartbeat_mode_code
 from sitl_formation.messages.tlog import read_tlog

@@ -8,7 +8,7 @@ import pytest
 from rich.console import Console
 
 from ground.supervisor import Supervisor
-from sitl_formation.config.scenario import load_scenario
+from sitl_formation.config.load import load_scenario
 from sitl_formation.launch.monitor import (
     COLUMNS,
     format_link,

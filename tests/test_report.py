@@ -44,7 +44,8 @@ from sitl_formation.analysis.report import (
     table1_unavailable,
     vehicle_name,
 )
-from sitl_formation.config.scenario import LinkFault, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import LinkFault
 from sitl_formation.launch import cli
 from sitl_formation.sim.record import LinkEvent
 from sitl_formation.sim.simulate import FlightRecord, simulate
@@ -310,7 +311,7 @@ def test_run_folder_of_a_flight_with_its_twin(short_flight: FlightRecord, tmp_pa
 def test_report_of_a_flight_cut_before_its_kill_says_why(tmp_path: Path) -> None:
     from sitl_formation.analysis.logreport import report
     from sitl_formation.analysis.logwrite import write_flight_log
-    from sitl_formation.config.scenario import scenario_text
+    from sitl_formation.config.load import scenario_text
 
     toml, _ = scenario_text(SHORT)
     sc = load_scenario(SHORT, overrides={"duration_s": 8.0})  # the loader drops the kill at 10 s

@@ -12,16 +12,8 @@ import numpy as np
 import pytest
 
 from sitl_formation.analysis.metrics import summarize
-from sitl_formation.config.scenario import (
-    FormationConfig,
-    Scenario,
-    StartSpec,
-    formation_slots,
-    initial_state,
-    load_scenario,
-    packaged_scenarios,
-    scenario_from_dict,
-)
+from sitl_formation.config.load import load_scenario, packaged_scenarios, scenario_from_dict
+from sitl_formation.config.scenario import FormationConfig, Scenario, StartSpec, formation_slots, initial_state
 from sitl_formation.errors import ScenarioError
 from sitl_formation.plant.model import IX, IY
 from sitl_formation.sim.simulate import FlightRecord, VehicleTrace, simulate

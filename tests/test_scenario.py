@@ -13,6 +13,13 @@ import numpy as np
 import pytest
 
 import sitl_formation.config.scenario as scenario_module
+from sitl_formation.config.load import (
+    load_scenario,
+    packaged_scenarios,
+    parse_override,
+    parse_overrides,
+    scenario_from_dict,
+)
 from sitl_formation.config.scenario import (
     ControlConfig,
     EstimationConfig,
@@ -29,11 +36,6 @@ from sitl_formation.config.scenario import (
     TransportConfig,
     VehicleSpec,
     initial_state,
-    load_scenario,
-    packaged_scenarios,
-    parse_override,
-    parse_overrides,
-    scenario_from_dict,
 )
 from sitl_formation.errors import ScenarioError
 
@@ -151,9 +153,9 @@ def test_paper_toml_shows_every_field() -> None:
                VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
               "start", "source", "lost_leader", "formation", "transport"}  # fmt: skip
-    # [transport] (deployment, not flight): in the schema's docstring, and commented out in paper.toml
+    # [transport] (deployment, not flight): commented out in paper.toml, the one listing of every field
     doc = scenario_module.__doc__ or ""
-    assert re.search(r"^    \[transport\]", doc, flags=re.M) and "    zenoh_config = " in doc
+    assert "paper.toml" in doc and not re.search(r"^    \[control\]", doc, flags=re.M)  # points to it, no copy
     assert re.search(r"^# \[transport\]", text, flags=re.M) and re.search(r"^# zenoh_config = ", text, flags=re.M)
     assert re.search(r"^\[lost_leader\]", text, flags=re.M)
     assert re.search(r"^# \[formation\]$", text, flags=re.M)  # documented, commented out: paper lists its wingmen
@@ -573,7 +575,8 @@ def test_the_control_table_is_the_problems_fields_with_the_problems_defaults() -
     """One field list: every setting a scenario's [control] may give is the NMPTC problem's setting of the same
     name with the same default, so a scenario that sets nothing solves ``NMPTCProblem()``."""
     from sitl_formation.brain.vehicle import nmptc_problem
-    from sitl_formation.config.scenario import ControlConfig, load_scenario
+    from sitl_formation.config.load import load_scenario
+    from sitl_formation.config.scenario import ControlConfig
     from sitl_formation.control.problem import NMPTCProblem
 
     problem = {f.name: f.default for f in dataclasses.fields(NMPTCProblem)}

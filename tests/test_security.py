@@ -762,7 +762,7 @@ def _send_gcs(
 def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(run_flight):
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
     from sitl_formation.launch.launcher import free_udp_base
     from sitl_formation.messages.codec import (
         PEER_IDS,
@@ -1147,7 +1147,7 @@ def test_a_clean_run_refuses_nothing(clean_run):
 
 @pytest.fixture(scope="module")
 def short_paper() -> Any:
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
 
     return load_scenario("paper", overrides={"duration_s": 10.0})
 

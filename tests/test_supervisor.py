@@ -12,7 +12,8 @@ import pytest
 import ground.supervisor as supervisor_module
 from ground.supervisor import Supervisor
 from sitl_formation.analysis.flightlog import MODE_CODES
-from sitl_formation.config.scenario import initial_state, load_scenario, scenario_from_dict, scenario_text
+from sitl_formation.config.load import load_scenario, scenario_from_dict, scenario_text
+from sitl_formation.config.scenario import initial_state
 from sitl_formation.messages.codec import Decoder, Encoder
 from sitl_formation.messages.sim import TickDone, V2VCounts, as_state
 from sitl_formation.messages.types import PeerReport

@@ -63,7 +63,7 @@ EPOCH_US = 1_797_000_000_123_000
 def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
     """A ground process (its bus never opened) logging to ``tmp_path/flight.tlog`` with a fixed wall clock."""
     from ground.process import GroundConfig, GroundProcess
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
     from sitl_formation.host.procs import BusSpec
 
     sc = load_scenario("paper", overrides={"duration_s": 5.0})

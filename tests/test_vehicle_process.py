@@ -9,7 +9,8 @@ from typing import Any
 
 import pytest
 
-from sitl_formation.config.scenario import initial_state, load_scenario
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import initial_state
 from sitl_formation.host.procs import BusSpec
 from sitl_formation.messages.sim import LinkCommand, Tick, TickDone, V2VCounts
 from vehicles.process import VehicleConfig, VehicleProcess

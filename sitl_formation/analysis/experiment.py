@@ -65,7 +65,7 @@ def file_faults(scenario_toml: str, source: str, overrides: Mapping[str, Any]) -
     a shorter ``duration_s`` dropped. Empty if the text does not load."""
     import tomllib
 
-    from sitl_formation.config.scenario import scenario_from_dict
+    from sitl_formation.config.load import scenario_from_dict
     from sitl_formation.errors import ScenarioError
 
     try:

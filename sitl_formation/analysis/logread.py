@@ -49,7 +49,8 @@ from sitl_formation.analysis.flightlog import (
     TRUTH_FIELDS,
     assemble_record,
 )
-from sitl_formation.config.scenario import Scenario, scenario_from_dict
+from sitl_formation.config.load import scenario_from_dict
+from sitl_formation.config.scenario import Scenario
 from sitl_formation.errors import ScenarioError
 from sitl_formation.messages.codec import Decoder, TruthDecoded
 from sitl_formation.messages.tlog import read_tlog

@@ -28,7 +28,8 @@ from sitl_formation.analysis.flightlog import (
     position_encoder,
     truth_values,
 )
-from sitl_formation.config.scenario import LinkFault, Scenario, scenario_from_dict
+from sitl_formation.config.load import scenario_from_dict
+from sitl_formation.config.scenario import LinkFault, Scenario
 from sitl_formation.messages.codec import Encoder
 from sitl_formation.messages.sim import TickDone, as_input, as_state
 from sitl_formation.messages.tlog import BY_VEHICLE, TlogWriter, sim_stamp_us, split_by_sysid, split_frames

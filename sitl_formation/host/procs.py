@@ -140,13 +140,13 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The scenario overrides of a command line, in the order they apply: every ``--set KEY=VALUE``
-    (:func:`~sitl_formation.config.scenario.parse_overrides`), then ``--seed`` and ``--duration``, which win.
+    (:func:`~sitl_formation.config.load.parse_overrides`), then ``--seed`` and ``--duration``, which win.
 
     The one reading of these options for the ``sitl-formation`` command and every process it starts,
     so that they all fly the same scenario; the ground records the result in ``events.jsonl``.
     ScenarioError (one line) for a ``--set`` that is not ``KEY=VALUE``.
     """
-    from sitl_formation.config.scenario import parse_overrides
+    from sitl_formation.config.load import parse_overrides
 
     overrides: dict[str, Any] = parse_overrides(getattr(args, "set", None) or ())
     for key, value in (("seed", getattr(args, "seed", None)), ("duration_s", getattr(args, "duration", None))):
@@ -157,7 +157,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def scenario_from_args(args: argparse.Namespace) -> Any:
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
 
     return load_scenario(args.scenario, overrides=overrides_from_args(args) or None)
 

@@ -542,7 +542,7 @@ def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
     """The scenario of ``args``: the file, then ``--set`` in order, then ``--seed`` and ``--duration``
     (:func:`~sitl_formation.host.procs.overrides_from_args`, as every process of a run reads them), then
     ``extra``; ScenarioError (one line naming the key) if any is invalid."""
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
     from sitl_formation.host.procs import overrides_from_args
 
     overrides = {**overrides_from_args(args), **(extra or {})}
@@ -580,7 +580,7 @@ def format_flight(summary: dict[str, Any]) -> str:
 def _planned_kills(args: argparse.Namespace) -> list[tuple[float, str]]:
     """The scenario file's own faults, as (t_s, action), when ``--duration`` cut the flight (and dropped
     the faults after its end): so that "no Table I" can say which failure the flight ended before."""
-    from sitl_formation.config.scenario import load_scenario
+    from sitl_formation.config.load import load_scenario
     from sitl_formation.host.procs import overrides_from_args
 
     overrides = overrides_from_args(args)
@@ -599,7 +599,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from sitl_formation.analysis.flightlog import TWIN
     from sitl_formation.analysis.logwrite import remove_flight_log, write_flight_log
     from sitl_formation.analysis.report import table1_unavailable
-    from sitl_formation.config.scenario import scenario_text
+    from sitl_formation.config.load import scenario_text
     from sitl_formation.host.procs import overrides_from_args
     from sitl_formation.messages.tlog import sim_epoch_us
 
@@ -1007,7 +1007,7 @@ def format_scenarios(scenarios: Sequence[Any]) -> str:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    from sitl_formation.config.scenario import load_scenario, packaged_scenarios, scenario_text
+    from sitl_formation.config.load import load_scenario, packaged_scenarios, scenario_text
 
     if args.scenario is not None:
         load_scenario(args.scenario)  # a file that is no valid scenario: one line, exit 2
