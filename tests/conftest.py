@@ -24,6 +24,8 @@ from helpers import FakeClock, Flight
 
 from sitl_formation import warmup
 
+pytest_plugins = ["no_skip"]  # SITL_FORMATION_NO_SKIP=1 (.ci/run) makes a skip a failure
+
 LAYER_MARKERS = ("unit", "closedloop", "integration")
 INTEGRATION_FIXTURES = {"run_flight", "real_run"}  # a test that uses one of these runs real processes
 
@@ -47,6 +49,7 @@ LAYERS: dict[str, str] = {
     "test_logreport": "closedloop",
     "test_model": "unit",
     "test_monitor": "unit",
+    "test_no_skip": "integration",  # fresh pytest processes
     "test_radio": "unit",
     "test_report": "closedloop",
     "test_runs": "unit",
