@@ -42,7 +42,7 @@ from sitl_formation.flightlog import (
     position_encoder,
     truth_values,
 )
-from sitl_formation.limits import MAX_LATENCY_S
+from sitl_formation.limits import MAX_COMMANDS_PER_TICK, MAX_QUEUED_COMMANDS, MAX_SEEN_COMMAND_IDS
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
 from sitl_formation.messages.sim import (
     LinkCommand,
@@ -91,7 +91,8 @@ class _Shared:
     lock: threading.Condition = field(default_factory=threading.Condition)
     ready: set[int] = field(default_factory=set)
     done: dict[int, dict[int, TickDone]] = field(default_factory=dict)  # sysid -> k -> done message
-    ctl: queue.Queue[LinkCommand] = field(default_factory=queue.Queue)
+    # link commands waiting for a tick: bounded, so that a flood of them is refused (and counted), never held
+    ctl: queue.Queue[LinkCommand] = field(default_factory=lambda: queue.Queue(MAX_QUEUED_COMMANDS))
     bad: int = 0
     # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
     # with N vehicles, not N wake-ups a tick.
@@ -146,7 +147,7 @@ class GroundProcess:
         self._frames: list[bytes] = []  # the frames of the telemetry message being taken, to log
         self.lost: set[int] = set()
         self.runtime_events: list[LinkEvent] = []
-        self.ctl_seen: set[Any] = set()
+        self.ctl_seen: dict[Any, None] = {}  # the latest MAX_SEEN_COMMAND_IDS command ids taken, oldest first
         self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
@@ -266,14 +267,14 @@ class GroundProcess:
 
     def on_ctl(self, data: bytes) -> None:
         try:
-            msg = LinkCommand.decode(data)
+            msg = LinkCommand.decode(data)  # the scenario's bounds (sitl_formation.limits), as every receiver
         except MessageError:
             self.sh.bad += 1
             return
-        if msg.latency_s is not None and msg.latency_s > MAX_LATENCY_S:
+        try:
+            self.sh.ctl.put_nowait(msg)
+        except queue.Full:  # a flood: refused and counted, never held
             self.sh.bad += 1
-            return
-        self.sh.ctl.put(msg)
 
     # --- logging ----------------------------------------------------------------------------------
     def event(self, kind: str, **fields: Any) -> None:
@@ -336,15 +337,19 @@ class GroundProcess:
         return True
 
     def drain_ctl(self, t_ms: int) -> list[LinkCommand]:
+        """The link commands tick ``t_ms`` relays: at most MAX_COMMANDS_PER_TICK (the rest wait for the next
+        ticks, so that a tick stays small), repeats of a command taken left out."""
         out: list[LinkCommand] = []
-        while True:
+        while len(out) < MAX_COMMANDS_PER_TICK:
             try:
                 msg = self.sh.ctl.get_nowait()
             except queue.Empty:
                 return out
             if msg.id in self.ctl_seen:
                 continue  # a repeat: the sender had not yet seen its acknowledgement
-            self.ctl_seen.add(msg.id)
+            self.ctl_seen[msg.id] = None
+            if len(self.ctl_seen) > MAX_SEEN_COMMAND_IDS:
+                del self.ctl_seen[next(iter(self.ctl_seen))]
             if msg.action == "stop":
                 self.stop.set()
                 continue
@@ -365,6 +370,7 @@ class GroundProcess:
             self.event(
                 "link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in msg.to_json().items() if v is not None}
             )
+        return out
 
     def _await_lockstep(self, j: int, clock: LockstepClock) -> None:
         """Wait until every live vehicle finished tick ``j``; give up on one after ``lost_after_s`` of wall time.

@@ -51,6 +51,7 @@ LAYERS: dict[str, str] = {
     "test_monitor": "unit",
     "test_no_skip": "integration",  # fresh pytest processes
     "test_radio": "unit",
+    "test_receivers": "unit",
     "test_report": "closedloop",
     "test_runs": "unit",
     "test_scale": "closedloop",

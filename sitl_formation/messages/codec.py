@@ -84,6 +84,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ..limits import PLAN_INPUTS_MAX, POS_MAX_M, V_MAX_MPS
 from ..state import wrap_angle
 from .signing import (
     CRC_LEN,
@@ -112,14 +113,13 @@ PLAN_FLOATS_PER_PART = 58
 """DEBUG_FLOAT_ARRAY carries 58 floats a frame."""
 PLAN_HEADER_FLOATS = 5
 """[V, psi, x, y, N] before the inputs."""
-N_MAX = 500
-"""Longest plan (inputs) a report may carry."""
+N_MAX = PLAN_INPUTS_MAX
+"""Longest plan (inputs) a report may carry (the scenario's horizon is bounded by the same constant)."""
 
-V_MAX_MPS = 500.0
 PSI_MAX_RAD = 4.0
-POS_MAX_M = 1e7
 U_MAX = 1e3
-"""Receiver-side limits: a report with 0 < V < V_MAX, |psi| <= PSI_MAX, |x|, |y| <= POS_MAX, |u| <= U_MAX."""
+"""Receiver-side limits: a report with 0 < V < V_MAX_MPS, |psi| <= PSI_MAX, |x|, |y| <= POS_MAX_M (those two
+from :mod:`sitl_formation.limits`), |u| <= U_MAX."""
 
 MAX_PENDING_PLANS = 4
 """Partial plans kept per sender; a newer one evicts the oldest."""

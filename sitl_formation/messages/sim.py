@@ -5,8 +5,11 @@ exchange on the sim plane is a frozen dataclass here, with ``encode() -> bytes``
 (JSON, the keys the processes have always used) and a classmethod
 ``decode(bytes)`` that checks every field (type, finiteness, range) and raises
 :class:`~sitl_formation.errors.MessageError` naming the field, and nothing else,
-on any bytes. The checks that need the flight (is this sysid one of the
-scenario's, is this tick before the end) are the receiver's.
+on any bytes. The ranges are :mod:`sitl_formation.limits`' (a fault's loss and
+latency, sysids, a command id's length, the commands a tick carries, a true
+state's speed and position), the scenario's own, so that every receiver refuses
+what the scenario would. The checks that need the flight (is this sysid one of
+the scenario's, is this tick before the end) are the receiver's.
 
 =====================  ==============  ===========================================
 message                plane           who
@@ -23,7 +26,8 @@ message                plane           who
 
 :func:`decode_tick_plane` and :func:`decode_ready_plane` tell apart the messages
 that share a plane. This module imports only the standard library, the error
-types and :mod:`.types`: nothing of transports, processes, numerics or analysis.
+types, :mod:`sitl_formation.limits` and :mod:`.types`: nothing of transports,
+processes, numerics or analysis.
 """
 
 from __future__ import annotations
@@ -35,6 +39,16 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from ..errors import MessageError
+from ..limits import (
+    COMMAND_ID_MAX_CHARS,
+    LOSS_MAX,
+    MAX_COMMANDS_PER_TICK,
+    MAX_LATENCY_S,
+    POS_MAX_M,
+    SYSID_MIN,
+    V_MAX_MPS,
+)
+from ..limits import SYSID_MAX as VEHICLE_SYSID_MAX
 from .types import MODE_CODES, ModeChange
 
 INT_MAX = 2**53
@@ -143,6 +157,11 @@ def _sysid(name: str, where: str, v: Any) -> int:
     return _int(name, where, v, 1, SYSID_MAX)
 
 
+def _vehicle(name: str, where: str, v: Any) -> int:
+    """A vehicle's sysid: in the scenario's range (the monitor, the CLI and the ground are above it)."""
+    return _int(name, where, v, SYSID_MIN, VEHICLE_SYSID_MAX)
+
+
 def _mode(name: str, where: str, v: Any) -> Mode | None:
     if v is not None and not (isinstance(v, str) and v in MODE_CODES):
         raise MessageError(name, where, f"not a mode ({', '.join(str(m) for m in MODE_CODES)}): {_brief(v)}")
@@ -220,9 +239,15 @@ class LinkCommand(SimMessage):
         ident = msg.get("id")
         if not (ident is None or isinstance(ident, str) or _is_number(ident)):
             raise MessageError(n, where + "id", f"not a string, a finite number or null: {_brief(ident)}")
-        ends = [None if msg.get(k) is None else _int(n, where + k, msg[k], 0, INT_MAX) for k in ("from", "to")]
-        loss = None if msg.get("loss") is None else _number(n, where + "loss", msg["loss"], 0.0, 1.0)
-        latency = None if msg.get("latency_s") is None else _number(n, where + "latency_s", msg["latency_s"], 0.0)
+        if isinstance(ident, str) and len(ident) > COMMAND_ID_MAX_CHARS:
+            raise MessageError(n, where + "id", f"longer than {COMMAND_ID_MAX_CHARS} characters: {len(ident)}")
+        ends = [None if msg.get(k) is None else _vehicle(n, where + k, msg[k]) for k in ("from", "to")]
+        loss = None if msg.get("loss") is None else _number(n, where + "loss", msg["loss"], 0.0, LOSS_MAX)
+        latency = (
+            None
+            if msg.get("latency_s") is None
+            else _number(n, where + "latency_s", msg["latency_s"], 0.0, MAX_LATENCY_S)
+        )
         hard = msg.get("hard")
         hard = False if hard is None else _bool(n, where + "hard", hard)
         raw = msg.get("sysids")
@@ -230,7 +255,8 @@ class LinkCommand(SimMessage):
             None
             if raw is None
             else tuple(
-                _int(n, f"{where}sysids[{i}]", s, 0, INT_MAX) for i, s in enumerate(_list(n, where + "sysids", raw))
+                _vehicle(n, f"{where}sysids[{i}]", s)
+                for i, s in enumerate(_list(n, where + "sysids", raw, VEHICLE_SYSID_MAX))
             )
         )
         return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
@@ -253,9 +279,12 @@ class TruthRow:
         row = _list(n, where, obj)
         if len(row) != 6:
             raise MessageError(n, where, f"{len(row)} values, not 6 ([sysid, V, psi, x, y, published])")
-        return cls(
-            _sysid(n, f"{where}[0]", row[0]), _state(n, where + "[1:5]", row[1:5]), _bool(n, f"{where}[5]", row[5])
-        )
+        sysid = _vehicle(n, f"{where}[0]", row[0])
+        x = _state(n, where + "[1:5]", row[1:5])
+        for i, bound in ((0, V_MAX_MPS), (2, POS_MAX_M), (3, POS_MAX_M)):  # speed, north, east
+            if not abs(x[i]) <= bound:
+                raise MessageError(n, f"{where}[1:5][{i}]", f"out of [{-bound}, {bound}]: {x[i]}")
+        return cls(sysid, x, _bool(n, f"{where}[5]", row[5]))
 
 
 @dataclass(frozen=True)
@@ -289,11 +318,14 @@ class Tick(SimMessage):
         msg = _object(n, obj)
         k = _int(n, "k", msg.get("k"), 0, INT_MAX)
         t_ms = _int(n, "t_ms", msg["t_ms"], 0, INT_MAX) if "t_ms" in msg else None
-        live = tuple(_sysid(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"))))
-        faults = tuple(
-            LinkCommand.from_json(f, f"faults[{i}].") for i, f in enumerate(_list(n, "faults", msg.get("faults", [])))
+        live = tuple(
+            _vehicle(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"), VEHICLE_SYSID_MAX))
         )
-        rows = _list(n, "truth", msg.get("truth"), SYSID_MAX)
+        faults = tuple(
+            LinkCommand.from_json(f, f"faults[{i}].")
+            for i, f in enumerate(_list(n, "faults", msg.get("faults", []), MAX_COMMANDS_PER_TICK))
+        )
+        rows = _list(n, "truth", msg.get("truth"), VEHICLE_SYSID_MAX)
         truth = tuple(TruthRow.from_json(r, f"truth[{i}]") for i, r in enumerate(rows))
         seen: set[int] = set()
         for i, r in enumerate(truth):
