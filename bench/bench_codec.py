@@ -9,6 +9,13 @@ The report lines are LOCAL_POSITION_NED + ATTITUDE + 2 plan parts a report:
 (the receiver's per-peer, per-tick cost), ``codec_report_encode`` is
 :meth:`Encoder.report`, ``codec_report_encode_decode`` both.
 
+``codec_framer_garbage`` is :meth:`Decoder.feed` of 60 KB datagrams of garbage (``garbage``: all 0xFD,
+the flood that once cost a Python step a byte, or random bytes), in MB/s; ``codec_framer_genuine`` of
+datagrams of genuine report bundles, in MB/s, with ``only`` = none (the framer and the CRC alone) or
+all (every frame decoded). Both carry ``path``: "legacy" is the framer as it was (:class:`LegacyFramer`,
+kept here as the baseline), "fast" the default; they are measured in alternating batches, and the fast
+line carries ``ratio`` = fast MB/s / legacy MB/s.
+
 ``path``: "pymavlink" is the all-pymavlink reference path
 (``Decoder(pymavlink_decode=True)``, ``Encoder(pymavlink_pack=True)``), the
 before; "fast" the default, the after. The two are measured in the same run, in
@@ -36,8 +43,8 @@ except ImportError:  # run from a checkout without installation
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation.messages import PeerReport
-from sitl_formation.messages.codec import Decoder, Encoder
-from sitl_formation.messages.signing import Verifier
+from sitl_formation.messages.codec import _FRAME_OVERHEAD, Decoded, Decoder, Encoder
+from sitl_formation.messages.signing import HEADER_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_BLOCK_LEN, Verifier
 
 KEY = bytes(range(32))
 WALL = 1_750_000_000.0
@@ -70,6 +77,106 @@ def _pair(bench: str, us: dict[str, float], **extra: Any) -> list[dict[str, Any]
         _line(bench, us["pymavlink"], path="pymavlink", **extra),
         _line(bench, us["fast"], path="fast", **extra, speedup=round(us["pymavlink"] / us["fast"], 2)),
     ]
+
+
+class LegacyFramer(Decoder):
+    """The decoder with the framer it had before garbage was skipped at C speed: the baseline of the
+    ``codec_framer_*`` lines (its refusals were counted per candidate, by the candidate's sysid byte)."""
+
+    def _split(self, buf: bytes, out: list[Decoded]) -> None:
+        n = len(buf)
+        i = 0
+        counted = False  # the bytes being skipped were already counted as one rejection
+        crc_ok, take, only = self._crc_ok, self._frame, self._only
+        while i < n:
+            j = buf.find(MAGIC_V2, i)
+            if j < 0:
+                if not counted:
+                    self.rejected[("malformed", None)] += 1
+                return
+            if j > i and not counted:
+                self.rejected[("malformed", None)] += 1
+            counted = False
+            flen = n  # unknown until the header is in
+            if n - j >= HEADER_LEN:
+                flags = buf[j + 2]
+                if flags & ~IFLAG_SIGNED:
+                    self.rejected[("malformed", buf[j + 5])] += 1
+                    i, counted = j + 1, True
+                    continue
+                flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
+            if n - j < HEADER_LEN or n - j < flen:
+                if self._stream:
+                    self._tail = buf[j:]
+                    return
+                self.rejected[("malformed", buf[j + 5] if n - j > 5 else None)] += 1
+                i, counted = j + 1, True
+                continue
+            frame = buf[j : j + flen]
+            if not crc_ok(frame):
+                self.rejected[("malformed", frame[5])] += 1
+                i, counted = j + 1, True
+                continue
+            i = j + flen
+            if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
+                self.passed_over += 1  # whole and CRC-valid, and nothing here reads it
+                continue
+            try:
+                take(frame, out)
+            except Exception:
+                self.rejected[("malformed", frame[5])] += 1
+
+
+def _mbps(us: float, n_bytes: int) -> float:
+    return round(n_bytes / us, 2)  # bytes per microsecond = MB/s
+
+
+def framer_lines(quick: bool = False) -> list[dict[str, Any]]:
+    """The framer's throughput on garbage and on genuine traffic, the fast framer against the legacy one."""
+    batch, batches = (2, 5) if quick else (5, 15)
+    rng = np.random.default_rng(1)
+    size = 60_000
+    lines: list[dict[str, Any]] = []
+    garbage = {"0xFD": bytes((MAGIC_V2,)) * size, "random": rng.bytes(size)}
+    for name, data in garbage.items():
+        framers = {"legacy": LegacyFramer(), "fast": Decoder()}
+        b = batch if name == "random" else 1  # the legacy framer takes tens of ms a datagram of 0xFD
+        us = _medians_us({p: (lambda i, d=d, x=data: d.feed(x) and None) for p, d in framers.items()}, b, batches)
+        mbps = {p: _mbps(t, size) for p, t in us.items()}
+        for p in ("legacy", "fast"):
+            extra = {"ratio": round(mbps["fast"] / mbps["legacy"], 2)} if p == "fast" else {}
+            lines.append(
+                {"bench": "codec_framer_garbage", "path": p, "garbage": name, "bytes": size, "mbps": mbps[p]}
+                | extra
+                | {"rejected_per_datagram": sum(framers[p].rejected.values()) / (b * batches), "cores": os.cpu_count()}
+            )
+    gbatch, gbatches = (20, 5) if quick else (50, 41)  # short batches, many: load hits both paths alike
+    enc = Encoder(2)
+    bundles = [  # one a call, each a tick's v2v datagram of a vehicle: its report (N = 50) and a HEARTBEAT
+        enc.report(PeerReport.make(2, 100 * k, np.array([20.0, 0.3, 10.0, -4.0]), rng.normal(size=(50, 2))))
+        + enc.heartbeat(1)
+        for k in range(gbatch * gbatches)
+    ]
+    size = sum(len(x) for x in bundles) // len(bundles)
+    for only in ("none", "all"):
+        framers = {
+            p: cls(only=() if only == "none" else None) for p, cls in (("legacy", LegacyFramer), ("fast", Decoder))
+        }
+        us = _medians_us(
+            {p: (lambda i, d=d: d.feed(bundles[i]) and None) for p, d in framers.items()},
+            gbatch,
+            gbatches,
+        )
+        mbps = {p: _mbps(t, size) for p, t in us.items()}
+        for p in ("legacy", "fast"):
+            extra = {"ratio": round(mbps["fast"] / mbps["legacy"], 3)} if p == "fast" else {}
+            lines.append(
+                {"bench": "codec_framer_genuine", "path": p, "only": only, "bytes": size, "mbps": mbps[p]}
+                | extra
+                | {"cores": os.cpu_count()}
+            )
+        assert not any(d.rejected for d in framers.values())
+    return lines
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
@@ -152,7 +259,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         lines += _pair("codec_report_encode_decode", us, n_inputs=n, frames=4, signed=key is not None)
         decoders += [*rep_dec.values(), *(d for _, d in pairs.values())]
     assert not any(d.rejected for d in decoders)
-    return lines
+    return lines + framer_lines(quick)
 
 
 if __name__ == "__main__":

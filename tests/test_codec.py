@@ -876,3 +876,53 @@ def test_truth_frames_decode_the_same_either_way():
             and t.time_ms == 4_000
             and t.values == pytest.approx(values, rel=1e-13, abs=1e-40)
         )
+
+
+# --------------------------------------------------------------------------- garbage
+
+
+def _garbage_kinds(rng: np.random.Generator) -> dict[str, bytes]:
+    hb = Encoder(7).heartbeat(1)
+    return {
+        "0xFD x 60000": b"\xfd" * 60_000,
+        "0xFD x 1": b"\xfd",
+        "0xFD x 2": b"\xfd\xfd",
+        "0xFD runs and flags": b"\xfd\xfd\x02" * 500 + b"\xfd" * 700 + b"\xfd\x05\x03" * 100,
+        "random": rng.bytes(20_000),
+        "random and 0xFD": bytes(rng.choice([0xFD, 0x00, 0x01, 0x42], size=20_000).astype(np.uint8)),
+        "a frame cut short": hb[:-3],
+        "a frame with a bad CRC": hb[:-1] + bytes([hb[-1] ^ 1]),
+        "0xFD then a cut frame": b"\xfd" * 1000 + hb[:5],
+    }
+
+
+@pytest.mark.parametrize("kind", list(_garbage_kinds(np.random.default_rng(0))))
+def test_garbage_in_a_datagram_is_counted_once_and_blames_nobody(kind):
+    rng = np.random.default_rng(11)
+    junk = _garbage_kinds(rng)[kind]
+    enc = Encoder(2)
+    r = make_report(rng)
+    good = enc.report(r) + enc.heartbeat(1)
+    dec = Decoder()
+    assert dec.feed(junk) == [] and dec.rejected == {("malformed", None): 1}
+    for data in (junk + good, good + junk, junk + good + junk):  # frames on either side of it are all taken
+        dec = Decoder()
+        got = dec.feed(data)
+        assert len(got) == 4 and same_bits(reports(got)[0], r), kind
+        assert dec.rejected == {("malformed", None): 1}, kind
+
+
+def test_frames_between_floods_of_magic_bytes_are_all_taken():
+    rng = np.random.default_rng(12)
+    enc = Encoder(2)
+    rs = [make_report(rng, time_ms=100 * k) for k in range(20)]
+    data = b"".join(b"\xfd" * int(rng.integers(0, 3000)) + enc.report(r) for r in rs) + b"\xfd" * 5
+    for stream in (False, True):
+        dec = Decoder(stream=stream)
+        if stream:  # cut anywhere, a magic byte at every cut included
+            cuts = np.sort(rng.choice(len(data), size=200, replace=False))
+            got = [it for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True) for it in dec.feed(data[a:b])]
+        else:
+            got = dec.feed(data)
+        assert [x.time_ms for x in reports(got)] == [r.time_ms for r in rs]
+        assert set(dec.rejected) == {("malformed", None)}

@@ -24,7 +24,9 @@ Decoding checks each frame in order and stops at the first failure, counting it
 in ``Decoder.rejected[(reason, sysid)]``; a frame that fails changes nothing (one
 exception, a ``duplicate_sysid`` part against an incomplete report, below):
 
-    malformed   not a whole MAVLink 2 frame, bad CRC, unknown message id, unknown incompat flag
+    malformed   not a whole MAVLink 2 frame, bad CRC, unknown message id, unknown incompat flag: garbage,
+                counted once per datagram (per :meth:`Decoder.feed`) with sysid None, since bytes
+                without a frame name no sender; or a whole, CRC-valid frame that fails to decode
     own_sysid   the frame claims the decoder's own sysid
     unsigned / bad_signature / replay / stale   (with a key; see :mod:`.signing`)
     bad_value   a plan part with NaN/inf or absurd values (see the ``*_MAX`` limits),
@@ -74,6 +76,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import struct
 import time
 from collections import Counter
@@ -135,6 +138,10 @@ number of values; each float64 value travels as a (hi, lo) float32 pair (hi = fl
 float32(v - hi)), so hi + lo recovers it to about 1e-14 relative: 29 values fit in 58 floats."""
 
 _FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
+_MAGIC_RUN = re.compile(re.escape(bytes((MAGIC_V2,))) + b"+")
+"""A run of MAVLink 2 magic bytes (the framer skips one whole)."""
+_CANDIDATE = re.compile(re.escape(bytes((MAGIC_V2,))) + b".[" + re.escape(bytes((0, IFLAG_SIGNED))) + b"]", re.DOTALL)
+"""Where a MAVLink 2 frame may start: the magic byte, any length, incompat flags none or signed."""
 
 
 # --------------------------------------------------------------------------- wire: CRC, payload layouts
@@ -846,7 +853,7 @@ class Decoder:
     UDP), so bytes left over at the end are garbage; True for a byte stream
     (serial, TCP), where a frame cut at the end of one call is completed by the
     next. Refusals are counted in :attr:`rejected` by (reason, sysid); sysid is
-    None for bytes that do not even look like a frame. ``on_frame`` is called
+    None for garbage (bytes in no whole, CRC-valid frame), counted once a call. ``on_frame`` is called
     with the raw bytes of every frame that passed all checks (e.g. to log it).
     ``pymavlink_decode``: have pymavlink check the CRC of and decode every frame
     (the reference path the fast one is tested against; slower, same results).
@@ -918,42 +925,47 @@ class Decoder:
     # stray header at the end of one datagram eats the frames of the next. Here a
     # candidate that fails (bad CRC, unknown id, bad flags, or cut short in a
     # datagram) costs one byte: the search resumes just after its magic byte, so
-    # no genuine frame behind garbage is lost. The CRC is checked here too, with
-    # the message's CRC_EXTRA, which also makes pymavlink's MAV_IGNORE_CRC
-    # environment switch irrelevant.
+    # no genuine frame behind garbage is lost. Magic bytes are found with
+    # ``bytes.find``; where one heads no header (its incompat flags unknown), the
+    # regex engine skips, at C speed rather than a Python step a byte, the run of
+    # magic bytes it starts (a flood of 0xFD) to the last two, the only ones of the
+    # run whose flags byte (two bytes on) is not a magic byte, and then on to the
+    # next plausible header (:data:`_CANDIDATE`).
+    # The CRC is checked here too, with the message's CRC_EXTRA, which also makes
+    # pymavlink's MAV_IGNORE_CRC environment switch irrelevant. Bytes in no whole,
+    # CRC-valid frame are garbage: they name no sender (their sysid byte is as
+    # random as the rest), so a call that met any counts one ``("malformed", None)``.
     def _split(self, buf: bytes, out: list[Decoded]) -> None:
         n = len(buf)
         i = 0
-        counted = False  # the bytes being skipped were already counted as one rejection
+        garbage = False  # bytes of this call in no frame
         crc_ok, take, only = self._crc_ok, self._frame, self._only
         while i < n:
             j = buf.find(MAGIC_V2, i)
             if j < 0:
-                if not counted:
-                    self.rejected[("malformed", None)] += 1
-                return
-            if j > i and not counted:
-                self.rejected[("malformed", None)] += 1
-            counted = False
-            flen = n  # unknown until the header is in
-            if n - j >= HEADER_LEN:
+                garbage = True
+                break
+            if j > i:
+                garbage = True
+            flen = n  # unknown until the flags are in
+            if n - j > 2:
                 flags = buf[j + 2]
-                if flags & ~IFLAG_SIGNED:
-                    self.rejected[("malformed", buf[j + 5])] += 1
-                    i, counted = j + 1, True
+                if flags & ~IFLAG_SIGNED:  # no header: skip to the next that may be one
+                    garbage = True
+                    end = _MAGIC_RUN.match(buf, j).end()  # type: ignore[union-attr]  # buf[j] is the magic byte
+                    m = _CANDIDATE.search(buf, max(j + 1, end - 2))
+                    i = max(j + 1, n - 2) if m is None else m.start()  # None: only a header cut at the end is left
                     continue
                 flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
             if n - j < HEADER_LEN or n - j < flen:
                 if self._stream:
                     self._tail = buf[j:]
-                    return
-                self.rejected[("malformed", buf[j + 5] if n - j > 5 else None)] += 1
-                i, counted = j + 1, True
+                    break
+                garbage, i = True, j + 1
                 continue
             frame = buf[j : j + flen]
             if not crc_ok(frame):
-                self.rejected[("malformed", frame[5])] += 1
-                i, counted = j + 1, True
+                garbage, i = True, j + 1
                 continue
             i = j + flen
             if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
@@ -963,6 +975,8 @@ class Decoder:
                 take(frame, out)
             except Exception:
                 self.rejected[("malformed", frame[5])] += 1
+        if garbage:
+            self.rejected[("malformed", None)] += 1
 
     def _frame(self, frame: bytes, out: list[Decoded]) -> None:
         """Check and take one whole, CRC-valid frame."""
