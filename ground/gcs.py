@@ -214,6 +214,8 @@ def parse_target(target: str) -> tuple[str, int]:
 
     if not isinstance(target, str):
         raise ValueError(f"{OPTION}: expected a string {TARGET_FORMS}, got {type(target).__name__}")
+    if any(c.isspace() for c in target) or not target.isprintable():
+        raise bad("a space or a control character in it")
     scheme, sep, rest = target.partition(":")
     if not sep:
         raise bad("no scheme")
@@ -240,6 +242,17 @@ def parse_target(target: str) -> tuple[str, int]:
     if not 1 <= port <= 65535:
         raise bad(f"port {port} is not in 1..65535")
     return host, port
+
+
+def resolve_target(host: str, port: int) -> tuple[int, Address]:
+    """The socket family and address of a ground station at (``host``, ``port``), IPv4 first; ValueError
+    (one line naming the option) if the host does not resolve."""
+    try:
+        infos = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as e:  # socket.gaierror is an OSError; an IDNA label too long a UnicodeError
+        raise ValueError(f"{OPTION}: host {host!r} does not resolve ({getattr(e, 'strerror', None) or e})") from None
+    family, _, _, _, dest = next((i for i in infos if i[0] == socket.AF_INET), infos[0])
+    return family, tuple(dest)
 
 
 # --------------------------------------------------------------------------- pure translation

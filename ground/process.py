@@ -545,9 +545,12 @@ class GroundProcess:
         cfg.out.mkdir(parents=True, exist_ok=True)
         self.tlog = TlogWriter(cfg.out / tlog_name(cfg.out) if cfg.attach else cfg.out / "flight.tlog")
         self.events_f = open(cfg.out / "events.jsonl", "a")  # noqa: SIM115 (open for the flight; closed in run)
-        self.bus = self.connect()
         if self.gcs is not None:
-            self.gcs.start()
+            try:
+                self.gcs.start()  # before the bus: a ground station it cannot reach leaves nothing open
+            except OSError as e:  # a host that does not resolve, no socket: a bad --gcs, one line
+                raise ValueError(f"--gcs {self.cfg.gcs!r}: {e.strerror or e}") from None
+        self.bus = self.connect()
         emit(ready_line("ground", GROUND_SYSID))
         rc = 1
         try:

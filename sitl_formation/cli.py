@@ -12,6 +12,7 @@ exits 128 + the signal's number; help and errors of a subcommand show that subco
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import stat
@@ -658,6 +659,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _zenoh_config_refused(where: str, path: str, sysids: Sequence[int]) -> bool:
+    """Whether the Zenoh configuration ``path`` of the processes ``sysids`` is refused, said in one line
+    (``sitl-formation WHERE: FILE: problem``): the files first (a FIFO would hang Zenoh's reader, /dev/zero
+    fill its memory), then what Zenoh makes of them."""
+    from .transport.zenoh_bus import zenoh_config_content_problem
+    from .transport.zenoh_files import zenoh_config_problem
+
+    problem = zenoh_config_problem(path, sysids) or zenoh_config_content_problem(path, sysids)
+    if problem is not None:
+        print(f"sitl-formation {where}: {problem}", file=sys.stderr)
+    return problem is not None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .launch import (
         LaunchConfig,
@@ -670,15 +684,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
 
     sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
+    if args.ready_timeout is not None and not (math.isfinite(args.ready_timeout) and args.ready_timeout > 0):
+        print(
+            f"sitl-formation run: --ready-timeout: must be a number of seconds > 0, got {args.ready_timeout}",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     asked = args.out or Path("runs") / f"run-{sc.name}-seed{sc.seed}"
     zenoh_config = args.zenoh_config or sc.transport.zenoh_config  # the command line wins
-    if args.zenoh_config is not None and args.transport == "zenoh":
+    if zenoh_config and args.transport == "zenoh":
         from .transport.bus import GROUND_SYSID
-        from .transport.zenoh_files import zenoh_config_problem
 
-        problem = zenoh_config_problem(args.zenoh_config, [GROUND_SYSID, *(v.sysid for v in sc.vehicles)])
-        if problem is not None:
-            print(f"sitl-formation run: --zenoh-config: {problem}", file=sys.stderr)
+        where = "--zenoh-config" if args.zenoh_config else f"{sc.source}: transport.zenoh_config"
+        if _zenoh_config_refused(f"run: {where}", zenoh_config, [GROUND_SYSID, *(v.sysid for v in sc.vehicles)]):
             return EXIT_USAGE
     if args.transport == "zenoh":
         from .launch import zenoh_routed
@@ -689,10 +707,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
     if args.gcs:
-        from ground.gcs import parse_target
+        from ground.gcs import parse_target, resolve_target
 
         try:
-            parse_target(args.gcs)
+            resolve_target(*parse_target(args.gcs))  # a host that does not resolve: here, not in the ground
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
@@ -801,7 +819,10 @@ def _run_table1_reason(args: argparse.Namespace, sc: Any, summary: dict[str, Any
 
 def cmd_link(args: argparse.Namespace) -> int:
     from .control_link import send_link_command
+    from .transport.bus import CLI_SYSID
 
+    if args.zenoh_config is not None and _zenoh_config_refused("link: --zenoh-config", args.zenoh_config, [CLI_SYSID]):
+        return EXIT_USAGE
     try:
         msg = send_link_command(
             args.run_id,
@@ -935,6 +956,10 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from .procs import BusSpec, bus_spec_from_registry, open_bus
     from .transport.bus import MONITOR_SYSID
 
+    if args.zenoh_config is not None and _zenoh_config_refused(
+        "monitor: --zenoh-config", args.zenoh_config, [MONITOR_SYSID]
+    ):
+        return EXIT_USAGE
     if args.connect:
         if not args.run_id:
             print("sitl-formation monitor: --connect: give the flight's --run-id too", file=sys.stderr)

@@ -5,6 +5,7 @@
     SitlFormationError            (Exception)   base of everything below
     ├── ScenarioError             (ValueError)  a scenario file or override is invalid
     ├── MessageError              (ValueError)  a sim-plane message is malformed (names the field)
+    ├── ConfigFileError           (ValueError)  a configuration file is no regular file, or too large
     └── SolverError               (RuntimeError) a solver was misused or produced non-finite values
 
 Each subclasses a builtin too, so ``except ValueError`` still catches a bad scenario.
@@ -27,6 +28,16 @@ class ScenarioError(SitlFormationError, ValueError):
         self.field = field
         self.problem = problem
         super().__init__(f"{source}: {field}: {problem}")
+
+
+class ConfigFileError(SitlFormationError, ValueError):
+    """A configuration file a user named cannot be read as one (:mod:`sitl_formation.config_files`):
+    ``str(err)`` is one line, the path and the problem."""
+
+    def __init__(self, path: str, problem: str) -> None:
+        self.path = path
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
 
 
 class MessageError(SitlFormationError, ValueError):

@@ -39,7 +39,7 @@ to the value shown, which is the paper's::
 
     [control]                      # NMPTC, eq. (3)-(6)
     solver = "newton"              # "newton" | "costate"
-    horizon = 50                   # integer >= 1
+    horizon = 50                   # integer in [1, 500]: the longest plan a v2v report carries
     q = [1.0, 1.0]                 # output weights (x, y), >= 0
     r = [0.1, 0.1]                 # input weights (u1, u2), > 0
     p = [10.0, 10.0]               # terminal weights (x, y), >= 0
@@ -188,9 +188,10 @@ from typing import ClassVar, Literal, cast
 import numpy as np
 
 from . import nmptc_defaults as D
-from .errors import ScenarioError
+from .config_files import read_config_file
+from .errors import ConfigFileError, ScenarioError
 from .guidance import slot_position
-from .limits import LOSS_MAX, MAX_LATENCY_S, SYSID_MAX, SYSID_MIN
+from .limits import LOSS_MAX, MAX_LATENCY_S, PLAN_INPUTS_MAX, SYSID_MAX, SYSID_MIN, TICK_MS_MIN
 from .names import ROLES, SOLVERS, Role, Solver
 from .state import FloatArray, wrap_angle
 
@@ -606,6 +607,8 @@ def load_scenario(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(source, "toml", str(e)) from None
+    except RecursionError:
+        raise ScenarioError(source, "toml", "arrays or tables nested too deeply") from None
     # Paths in the file are relative to its folder; a packaged scenario's to the working directory.
     base_dir = Path.cwd() if source.startswith("packaged:") else Path(source).resolve().parent
     return _from_dict_with_overrides(data, source, overrides or {}, base_dir)
@@ -650,6 +653,8 @@ def parse_override(text: str) -> tuple[str, object]:
         value: object = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise ScenarioError("--set", key, "arrays or tables nested too deeply") from None
     if _has_datetime(value):  # no field takes one, and the run's log (JSON) could not record it
         raise ScenarioError("--set", key, f"{raw} is a TOML date or time, which no scenario field takes")
     return key, value
@@ -696,7 +701,9 @@ def _read_source(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
             f"neither a packaged scenario ({', '.join(packaged)}) nor a file{hint}",
         )
     try:
-        raw = path.read_bytes()
+        raw = read_config_file(path)  # a regular file of bounded size: a FIFO or /dev/zero is refused, not read
+    except ConfigFileError as e:
+        raise ScenarioError(as_text, "file", e.problem) from None
     except FileNotFoundError:
         raise ScenarioError(as_text, "file", "not found") from None
     except IsADirectoryError:
@@ -1024,6 +1031,8 @@ def _build(
     seed = top.integer("seed", 0, ge=0, le=2**63 - 1)
     duration_s = top.number("duration_s", gt=0.0)
     ts_s = top.number("ts_s", gt=0.0, le=duration_s)
+    if int(round(ts_s * 1000.0)) < TICK_MS_MIN:  # the processes' tick, in the whole ms sim time travels in
+        raise top.error("ts_s", f"rounds to a tick of 0 ms (sim time is in whole milliseconds), got {_fmt(ts_s)}")
     home = _home(top.table("home", _field_names(Home)))
     control = _control(top.table("control", _field_names(ControlConfig)))
     estimation = _estimation(top.table("estimation", _field_names(EstimationConfig)))
@@ -1073,7 +1082,7 @@ def _control(t: _Table) -> ControlConfig:
     d = ControlConfig()
     return ControlConfig(
         solver=cast(Solver, t.choice("solver", SOLVERS, d.solver)),
-        horizon=t.integer("horizon", d.horizon, ge=1, le=10000),
+        horizon=t.integer("horizon", d.horizon, ge=1, le=PLAN_INPUTS_MAX),  # the longest plan a v2v report carries
         q=t.pair("q", d.q, ge=0.0),
         r=t.pair("r", d.r, gt=0.0),
         p=t.pair("p", d.p, ge=0.0),

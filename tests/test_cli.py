@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -19,6 +20,7 @@ import pytest
 from helpers import SHORT, assert_same_flight
 
 from sitl_formation.cli import _load, _parser, main
+from sitl_formation.config_files import MAX_CONFIG_BYTES
 from sitl_formation.scenario import load_scenario, packaged_scenarios, scenario_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -293,3 +295,97 @@ def test_set_reaches_every_process_of_a_run_and_its_log(
     assert expected.noise.radar_std_m == 4.5 and [f.at_s for f in expected.faults] == [4.0, 8.0]
     assert record_from_log(ln.out).scenario == expected  # `report` rebuilds the flight that was flown
     ln.assert_all_gone()
+
+
+# --------------------------------------------------------------------------- input checks at the edge
+
+
+def _deep_toml(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+@pytest.fixture
+def edge_files(tmp_path: Path) -> dict[str, Path]:
+    """Files a user might hand the command by mistake (or on purpose): a FIFO, /dev/zero, nonsense."""
+    fifo = tmp_path / "fifo.json5"
+    os.mkfifo(fifo)
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ mode: "peer", listen: { endpoints: [ }')
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text('{ mode: "nonsense" }')
+    deep = tmp_path / "deep.toml"
+    deep.write_text(scenario_text("paper")[0] + f"\nextra = {_deep_toml(50_000)}\n")
+    fifo_toml = tmp_path / "fifo.toml"
+    os.mkfifo(fifo_toml)
+    big = tmp_path / "big.toml"
+    big.write_bytes(b"# " + b"x" * (MAX_CONFIG_BYTES + 1) + b"\n")
+    return {"fifo": fifo, "zero": Path("/dev/zero"), "bad": bad, "wrong": wrong, "deep": deep} | {
+        "fifo_toml": fifo_toml,
+        "big": big,
+    }
+
+
+EDGE_INPUTS = [
+    # (argv, with {name} a file of edge_files; what the one line must start with; what it must say)
+    (["run", "--set", "control.horizon=600"], "packaged:paper (override): control.horizon: ", "[1, 500]"),
+    (["simulate", "--set", "control.horizon=501"], "packaged:paper (override): control.horizon: ", "[1, 500]"),
+    (["run", "--set", "ts_s=0.0004"], "packaged:paper (override): ts_s: ", "rounds to a tick of 0 ms"),
+    (["simulate", "--set", "ts_s=0.0004"], "packaged:paper (override): ts_s: ", "rounds to a tick of 0 ms"),
+    (["run", "{deep}"], "{deep}: toml: ", "nested too deeply"),
+    (["simulate", "{deep}"], "{deep}: toml: ", "nested too deeply"),
+    (["run", "--set", f"faults={_deep_toml(50_000)}"], "--set: faults: ", "nested too deeply"),
+    (["simulate", "{fifo_toml}"], "{fifo_toml}: file: ", "is a FIFO, not a regular file"),
+    (["run", "{big}"], "{big}: file: ", f"larger than {MAX_CONFIG_BYTES} bytes"),
+    (["run", "--gcs", "udp:host.invalid:14550"], "sitl-formation run: --gcs: host 'host.invalid' ", "not resolve"),
+    (["run", "--gcs", " udp:127.0.0.1:14550"], "sitl-formation run: --gcs ' udp:127.0.0.1:14550': ", "a space"),
+    (["run", "--gcs", "udp: 127.0.0.1:14550"], "sitl-formation run: --gcs 'udp: 127.0.0.1:14550': ", "a space"),
+    (["run", "--zenoh-config", "{fifo}"], "sitl-formation run: --zenoh-config: {fifo}: ", "is a FIFO"),
+    (["run", "--zenoh-config", "{zero}"], "sitl-formation run: --zenoh-config: /dev/zero: ", "a character device"),
+    (["run", "--zenoh-config", "{bad}"], "sitl-formation run: --zenoh-config: {bad}: ", "not a valid Zenoh config"),
+    (["run", "--zenoh-config", "{wrong}"], "sitl-formation run: --zenoh-config: {wrong}: ", "unknown variant"),
+    (["link", "kill", "--zenoh-config", "{fifo}"], "sitl-formation link: --zenoh-config: {fifo}: ", "is a FIFO"),
+    (["monitor", "--zenoh-config", "{zero}"], "sitl-formation monitor: --zenoh-config: /dev/zero: ", "device"),
+    (["run", "--ready-timeout", "nan"], "sitl-formation run: --ready-timeout: ", "got nan"),
+    (["run", "--ready-timeout", "-1"], "sitl-formation run: --ready-timeout: ", "got -1.0"),
+    (["run", "--ready-timeout", "0"], "sitl-formation run: --ready-timeout: ", "got 0.0"),
+    (["run", "--ready-timeout", "inf"], "sitl-formation run: --ready-timeout: ", "got inf"),
+]
+
+
+@pytest.mark.timeout(60)  # a FIFO read would hang: fail, never wait for the suite's timeout
+@pytest.mark.parametrize(("argv", "start", "says"), EDGE_INPUTS, ids=[" ".join(e[0]) for e in EDGE_INPUTS])
+def test_each_bad_input_at_the_edge_is_one_line_naming_it_and_exit_2(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    edge_files: dict[str, Path],
+    argv: list[str],
+    start: str,
+    says: str,
+) -> None:
+    names = {k: str(v) for k, v in edge_files.items()}
+    out = tmp_path / "out"
+    argv = [a.format(**names) for a in argv]
+    tail = ["--no-progress", "--out", str(out)] if argv[0] in ("run", "simulate") else []
+    assert main([*argv, *tail]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and captured.out == "", captured.err
+    assert lines[0].startswith(start.format(**names)) and says in lines[0], lines[0]
+    assert not out.exists() and not (tmp_path / "runs").exists()  # nothing started, nothing written
+    assert "Traceback" not in captured.err
+
+
+def test_the_scenario_refuses_a_horizon_the_codec_cannot_carry() -> None:
+    """One bound, the codec's: the longest horizon passes, one more does not, and a plan of it is encoded."""
+    from sitl_formation.errors import ScenarioError
+    from sitl_formation.limits import PLAN_INPUTS_MAX
+    from sitl_formation.messages.codec import N_MAX, Encoder
+    from sitl_formation.messages.types import PeerReport
+
+    assert N_MAX == PLAN_INPUTS_MAX
+    sc = load_scenario("paper", overrides={"control.horizon": PLAN_INPUTS_MAX})
+    assert sc.control.horizon == PLAN_INPUTS_MAX
+    report = PeerReport.make(1, 0, [20.0, 0.0, 0.0, 0.0], [[0.0, 0.0]] * sc.control.horizon)
+    assert Encoder(1).report(report)
+    with pytest.raises(ScenarioError, match=r"control.horizon: must be in \[1, 500\], got 501"):
+        load_scenario("paper", overrides={"control.horizon": PLAN_INPUTS_MAX + 1})

@@ -87,6 +87,7 @@ from typing import Any
 import zenoh
 
 from .bus import BaseBus, Handler, check_plane, check_run_id
+from .zenoh_files import zenoh_config_for
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +152,30 @@ def _first_line(exc: BaseException) -> str:
     return (text[:cut] if cut > 0 else text).splitlines()[0] if text else type(exc).__name__
 
 
+def _config_error(exc: BaseException) -> str:
+    """Zenoh's error on a configuration file in one line: what it expected, and where (its parser draws the
+    line with a caret over several lines, the first only the location)."""
+    text = str(exc)
+    cut = text.find(" at /")  # the Rust source location
+    lines = [line.strip() for line in (text[:cut] if cut > 0 else text).splitlines() if line.strip()]
+    where = next((line[3:].strip() for line in lines if line.startswith("-->")), None)
+    what = next((line[1:].strip() for line in lines if line.startswith("= ")), lines[0] if lines else "")
+    what = what or type(exc).__name__
+    return f"{what} (at {where})" if where else what
+
+
+def zenoh_config_content_problem(path: str, sysids: Sequence[int]) -> str | None:
+    """Why Zenoh would refuse the configuration ``path`` (one file, or a ``{sysid}`` pattern) of one of the
+    processes of ``sysids``, in one line, or None. Check the files first (:func:`.zenoh_files.zenoh_config_problem`:
+    a FIFO would hang Zenoh's reader)."""
+    for file in dict.fromkeys(zenoh_config_for(path, s) or path for s in sysids):
+        try:
+            zenoh.Config.from_file(file)
+        except zenoh.ZError as exc:
+            return f"{file}: not a valid Zenoh configuration: {_config_error(exc)}"
+    return None
+
+
 MESH_SETTINGS: tuple[tuple[str, str], ...] = (
     ("scouting/gossip/autoconnect_strategy", '{peer: {to_router: "always", to_peer: "greater-zid"}}'),
     ("transport/unicast/open_timeout", "60000"),
@@ -210,7 +235,7 @@ def build_config(
         try:
             config = zenoh.Config.from_file(config_file)
         except zenoh.ZError as exc:
-            raise ValueError(f"zenoh config file {config_file}: {_first_line(exc)}") from None
+            raise ValueError(f"zenoh config file {config_file}: {_config_error(exc)}") from None
     else:
         config = zenoh.Config()
     ours: list[tuple[str, str, bool]] = [  # key, json5 value, did the caller choose it explicitly

@@ -1,13 +1,17 @@
 """The Zenoh configuration files a run hands its processes: one file, or a ``{sysid}`` pattern of one per process.
 
 Plain file-system checks, used by the scenario's validation and the launcher before any process starts, so
-that a missing file is an error naming the field rather than a process that dies at start. It imports
-nothing of Zenoh and nothing of ``sitl_formation`` (the scenario imports it; it must import no scenario).
+that a missing file is an error naming the field rather than a process that dies at start (or a FIFO one
+that hangs it). It imports nothing of Zenoh and of ``sitl_formation`` only :mod:`~sitl_formation.config_files`
+and the errors (the scenario imports it; it must import no scenario).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
+
+from ..config_files import read_config_file
+from ..errors import ConfigFileError
 
 
 def zenoh_config_for(path: str | None, sysid: int) -> str | None:
@@ -17,8 +21,9 @@ def zenoh_config_for(path: str | None, sysid: int) -> str | None:
 
 def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
     """Why the Zenoh configuration ``path`` (a ``{sysid}`` pattern or one file) cannot be handed to the
-    processes of ``sysids``, in one line (the first file that is missing, a directory, or unreadable),
-    or None when every file it names can be read. Its content is Zenoh's to judge, when it opens."""
+    processes of ``sysids``, in one line (the first file that is missing, a directory, no regular file,
+    too large or unreadable), or None when every file it names can be read. Its content is Zenoh's to
+    judge, when it opens."""
     if not path.strip():
         return "an empty path"
     seen: set[str] = set()
@@ -29,8 +34,9 @@ def zenoh_config_problem(path: str, sysids: Iterable[int]) -> str | None:
         seen.add(file)
         whose = f" (the file of sysid {sysid})" if "{sysid}" in path else ""
         try:
-            with open(file, "rb") as f:
-                f.read(1)
+            read_config_file(file)
+        except ConfigFileError as e:
+            return f"{file}{whose}: {e.problem}"
         except FileNotFoundError:
             return f"{file}{whose}: not found"
         except IsADirectoryError:
