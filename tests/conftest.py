@@ -39,6 +39,7 @@ LAYERS: dict[str, str] = {
     "test_duplicate_sysid": "unit",
     "test_estimation": "unit",
     "test_examples": "integration",  # runs the examples as scripts
+    "test_floods": "integration",
     "test_faults": "closedloop",
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
