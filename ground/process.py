@@ -147,6 +147,7 @@ class GroundProcess:
         self._frames: list[bytes] = []  # the frames of the telemetry message being taken, to log
         self.lost: set[int] = set()
         self.runtime_events: list[LinkEvent] = []
+        self.status_unsent = 0  # status snapshots too large for the transport
         self.ctl_seen: dict[Any, None] = {}  # the latest MAX_SEEN_COMMAND_IDS command ids taken, oldest first
         self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
@@ -498,7 +499,12 @@ class GroundProcess:
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
         assert self.bus is not None
-        self.bus.publish("sim/status", Status.of(snap).encode())
+        try:
+            self.bus.publish("sim/status", Status.of(snap).encode())
+        except ValueError as e:  # larger than the transport carries (a UDP datagram): the monitors miss it
+            if not self.status_unsent:
+                print(f"ground: status not sent: {e}", file=sys.stderr, flush=True)
+            self.status_unsent += 1
         self.last_status = now
 
     def lost_for_good(self) -> set[int]:

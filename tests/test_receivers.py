@@ -194,3 +194,23 @@ def test_the_largest_tick_the_bounds_allow_fits_a_udp_datagram() -> None:
     data = tick.encode()
     assert Tick.decode(data) == tick
     assert len(data) + 64 <= MAX_DATAGRAM, len(data)  # room for the bus's own header
+
+
+def test_a_status_too_large_for_the_transport_is_skipped_not_fatal(scenario, tmp_path, capsys) -> None:
+    from types import SimpleNamespace
+
+    g = _ground(scenario, tmp_path)
+    bus = g.connect()
+    sent: list[str] = []
+
+    def publish(plane: str, data: bytes) -> None:
+        if plane == "sim/status":
+            raise ValueError("sim/status message of 70000 bytes does not fit a udp datagram (65507 max)")
+        sent.append(plane)
+
+    bus.publish = publish  # type: ignore[method-assign]
+    clock = SimpleNamespace(overruns=0)
+    g._publish_status(0, clock)
+    g._publish_status(100, clock)
+    assert g.status_unsent == 2
+    assert capsys.readouterr().err.count("ground: status not sent: ") == 1  # said once
