@@ -14,7 +14,8 @@ the flood that once cost a Python step a byte, or random bytes), in MB/s; ``code
 datagrams of genuine report bundles, in MB/s, with ``only`` = none (the framer and the CRC alone) or
 all (every frame decoded). Both carry ``path``: "legacy" is the framer as it was (:class:`LegacyFramer`,
 kept here as the baseline), "fast" the default; they are measured in alternating batches, and the fast
-line carries ``ratio`` = fast MB/s / legacy MB/s.
+line carries ``ratio`` = fast MB/s / legacy MB/s; ``rejected_per_datagram`` counts the refusals each
+datagram cost (the legacy framer counted garbage once a candidate, the fast one once a datagram).
 
 ``path``: "pymavlink" is the all-pymavlink reference path
 (``Decoder(pymavlink_decode=True)``, ``Encoder(pymavlink_pack=True)``), the
@@ -127,29 +128,32 @@ class LegacyFramer(Decoder):
                 self.rejected[("malformed", frame[5])] += 1
 
 
-def _mbps(us: float, n_bytes: int) -> float:
-    return round(n_bytes / us, 2)  # bytes per microsecond = MB/s
+def _framer_pair(
+    bench: str, framers: dict[str, Decoder], data: Callable[[int], bytes], batch: int, batches: int, **extra: Any
+) -> list[dict[str, Any]]:
+    """The legacy and fast lines of one framer measurement: MB/s of ``feed(data(i))``, alternating batches."""
+    us = _medians_us({p: (lambda i, d=d: d.feed(data(i)) and None) for p, d in framers.items()}, batch, batches)
+    size = sum(len(data(i)) for i in range(batch * batches)) / (batch * batches)
+    mbps = {p: round(size / t, 2) for p, t in us.items()}  # bytes per microsecond = MB/s
+    calls = batch * batches
+    return [
+        {"bench": bench, "path": p, **extra, "bytes": round(size), "mbps": mbps[p]}
+        | ({"ratio": round(mbps["fast"] / mbps["legacy"], 3)} if p == "fast" else {})
+        | {"rejected_per_datagram": round(sum(framers[p].rejected.values()) / calls, 3), "cores": os.cpu_count()}
+        for p in ("legacy", "fast")
+    ]
 
 
 def framer_lines(quick: bool = False) -> list[dict[str, Any]]:
     """The framer's throughput on garbage and on genuine traffic, the fast framer against the legacy one."""
-    batch, batches = (2, 5) if quick else (5, 15)
+    batches = 5 if quick else 15
     rng = np.random.default_rng(1)
-    size = 60_000
     lines: list[dict[str, Any]] = []
-    garbage = {"0xFD": bytes((MAGIC_V2,)) * size, "random": rng.bytes(size)}
+    garbage = {"0xFD": bytes((MAGIC_V2,)) * 60_000, "random": rng.bytes(60_000)}
     for name, data in garbage.items():
+        batch = (2 if quick else 5) if name == "random" else 1  # the legacy framer takes tens of ms a datagram of 0xFD
         framers = {"legacy": LegacyFramer(), "fast": Decoder()}
-        b = batch if name == "random" else 1  # the legacy framer takes tens of ms a datagram of 0xFD
-        us = _medians_us({p: (lambda i, d=d, x=data: d.feed(x) and None) for p, d in framers.items()}, b, batches)
-        mbps = {p: _mbps(t, size) for p, t in us.items()}
-        for p in ("legacy", "fast"):
-            extra = {"ratio": round(mbps["fast"] / mbps["legacy"], 2)} if p == "fast" else {}
-            lines.append(
-                {"bench": "codec_framer_garbage", "path": p, "garbage": name, "bytes": size, "mbps": mbps[p]}
-                | extra
-                | {"rejected_per_datagram": sum(framers[p].rejected.values()) / (b * batches), "cores": os.cpu_count()}
-            )
+        lines += _framer_pair("codec_framer_garbage", framers, lambda i, x=data: x, batch, batches, garbage=name)
     gbatch, gbatches = (20, 5) if quick else (50, 41)  # short batches, many: load hits both paths alike
     enc = Encoder(2)
     bundles = [  # one a call, each a tick's v2v datagram of a vehicle: its report (N = 50) and a HEARTBEAT
@@ -157,24 +161,9 @@ def framer_lines(quick: bool = False) -> list[dict[str, Any]]:
         + enc.heartbeat(1)
         for k in range(gbatch * gbatches)
     ]
-    size = sum(len(x) for x in bundles) // len(bundles)
     for only in ("none", "all"):
-        framers = {
-            p: cls(only=() if only == "none" else None) for p, cls in (("legacy", LegacyFramer), ("fast", Decoder))
-        }
-        us = _medians_us(
-            {p: (lambda i, d=d: d.feed(bundles[i]) and None) for p, d in framers.items()},
-            gbatch,
-            gbatches,
-        )
-        mbps = {p: _mbps(t, size) for p, t in us.items()}
-        for p in ("legacy", "fast"):
-            extra = {"ratio": round(mbps["fast"] / mbps["legacy"], 3)} if p == "fast" else {}
-            lines.append(
-                {"bench": "codec_framer_genuine", "path": p, "only": only, "bytes": size, "mbps": mbps[p]}
-                | extra
-                | {"cores": os.cpu_count()}
-            )
+        framers = {p: c(only=() if only == "none" else None) for p, c in (("legacy", LegacyFramer), ("fast", Decoder))}
+        lines += _framer_pair("codec_framer_genuine", framers, bundles.__getitem__, gbatch, gbatches, only=only)
         assert not any(d.rejected for d in framers.values())
     return lines
 
