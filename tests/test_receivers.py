@@ -214,3 +214,35 @@ def test_a_status_too_large_for_the_transport_is_skipped_not_fatal(scenario, tmp
     g._publish_status(100, clock)
     assert g.status_unsent == 2
     assert capsys.readouterr().err.count("ground: status not sent: ") == 1  # said once
+
+
+@pytest.mark.parametrize("field", ["x", "x_next"])
+@pytest.mark.parametrize(
+    "value", [[V_MAX_MPS * 2, 0.0, 0.0, 0.0], [25.0, 0.0, POS_MAX_M * 2, 0.0], [25.0, 0.0, 0.0, -1e308]]
+)
+def test_the_ground_takes_no_true_state_a_vehicle_would_refuse(scenario, tmp_path, field, value) -> None:
+    """What the ground takes from a tick-done it relays to every radar: a state past the bounds would make
+    every vehicle refuse every tick after it, so the ground refuses it first (and counts it)."""
+    from sitl_formation.messages.sim import RejoinReply, V2VCounts
+
+    done = TickDone(
+        sysid=2,
+        k=0,
+        x=(25.0, 0.0, 0.0, 0.0),
+        x_next=(25.0, 0.0, 2.5, 0.0),
+        x_est=(25.0, 0.0, 0.0, 0.0),
+        u=(0.0, 0.0),
+        u_solver=(0.0, 0.0),
+        solve_time_s=1e-3,
+        iterations=1,
+        mode="comm",
+        v2v=V2VCounts(),
+    )
+    msg = done.to_json() | {field: value}
+    g = _ground(scenario, tmp_path)
+    g.on_done(json.dumps(msg).encode())
+    assert g.sh.bad == 1 and g.truth_rows(1, SYSIDS) == []
+    g.on_done(done.encode())
+    assert g.sh.bad == 1 and [r.sysid for r in g.truth_rows(1, SYSIDS)] == [2]
+    with pytest.raises(MessageError):
+        RejoinReply.decode(json.dumps({"rejoin": 2, "pid": 10, "k": 3, "x_next": value}).encode())

@@ -148,6 +148,16 @@ def _state(name: str, where: str, v: Any) -> State:
     return (a, b, c, d)
 
 
+def _true_state(name: str, where: str, v: Any) -> State:
+    """A vehicle's true state: |V| <= V_MAX_MPS, |x|, |y| <= POS_MAX_M, psi any angle (the plant's is unwrapped).
+    The ground relays what it takes to every radar, so it takes only what every vehicle takes."""
+    x = _state(name, where, v)
+    for i, bound in ((0, V_MAX_MPS), (2, POS_MAX_M), (3, POS_MAX_M)):  # speed, north, east
+        if not abs(x[i]) <= bound:
+            raise MessageError(name, f"{where}[{i}]", f"out of [{-bound}, {bound}]: {x[i]}")
+    return x
+
+
 def _input(name: str, where: str, v: Any) -> Input:
     a, b = _vector(name, where, v, 2)
     return (a, b)
@@ -280,11 +290,7 @@ class TruthRow:
         if len(row) != 6:
             raise MessageError(n, where, f"{len(row)} values, not 6 ([sysid, V, psi, x, y, published])")
         sysid = _vehicle(n, f"{where}[0]", row[0])
-        x = _state(n, where + "[1:5]", row[1:5])
-        for i, bound in ((0, V_MAX_MPS), (2, POS_MAX_M), (3, POS_MAX_M)):  # speed, north, east
-            if not abs(x[i]) <= bound:
-                raise MessageError(n, f"{where}[1:5][{i}]", f"out of [{-bound}, {bound}]: {x[i]}")
-        return cls(sysid, x, _bool(n, f"{where}[5]", row[5]))
+        return cls(sysid, _true_state(n, where + "[1:5]", row[1:5]), _bool(n, f"{where}[5]", row[5]))
 
 
 @dataclass(frozen=True)
@@ -374,7 +380,7 @@ class RejoinReply(SimMessage):
             _sysid(n, "rejoin", msg.get("rejoin")),
             _int(n, "pid", msg.get("pid"), 1),
             _int(n, "k", msg.get("k"), -1),
-            _state(n, "x_next", msg.get("x_next")),
+            _true_state(n, "x_next", msg.get("x_next")),
         )
 
 
@@ -478,8 +484,8 @@ class TickDone(SimMessage):
         return cls(
             sysid=sysid,
             k=_int(n, "k", msg.get("k"), 0),
-            x=_state(n, "x", msg.get("x")),
-            x_next=_state(n, "x_next", msg.get("x_next")),
+            x=_true_state(n, "x", msg.get("x")),
+            x_next=_true_state(n, "x_next", msg.get("x_next")),
             x_est=_state(n, "x_est", msg.get("x_est")),
             u=_input(n, "u", msg.get("u")),
             u_solver=_input(n, "u_solver", msg.get("u_solver")),
