@@ -24,6 +24,8 @@ from helpers import FakeClock, Flight
 
 from sitl_formation.launch import precompile as warmup
 
+pytest_plugins = ["no_skip"]  # SITL_FORMATION_NO_SKIP=1 (.ci/run) makes a skip a failure
+
 LAYER_MARKERS = ("unit", "closedloop", "integration")
 INTEGRATION_FIXTURES = {"run_flight", "real_run"}  # a test that uses one of these runs real processes
 
@@ -38,6 +40,7 @@ LAYERS: dict[str, str] = {
     "test_estimation": "unit",
     "test_examples": "integration",  # runs the examples as scripts
     "test_extras": "unit",
+    "test_floods": "integration",
     "test_faults": "closedloop",
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
@@ -48,7 +51,9 @@ LAYERS: dict[str, str] = {
     "test_logreport": "closedloop",
     "test_model": "unit",
     "test_monitor": "unit",
+    "test_no_skip": "integration",  # fresh pytest processes
     "test_radio": "unit",
+    "test_receivers": "unit",
     "test_report": "closedloop",
     "test_runs": "unit",
     "test_scale": "closedloop",

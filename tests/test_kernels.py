@@ -557,7 +557,7 @@ def test_after_the_warmup_a_flight_compiles_nothing() -> None:
         "from sitl_formation.estimation import _ekf_kernels\n"
         "from sitl_formation.plant import _model_kernels\n"
         "from sitl_formation.guidance import _path_kernels as _guidance_kernels\n"
-        "from sitl_formation.config.scenario import load_scenario\n"
+        "from sitl_formation.config.load import load_scenario\n"
         "from sitl_formation.sim.simulate import simulate\n"
         "mods = (kn, _ekf_kernels, _model_kernels, _guidance_kernels)\n"
         "def count():\n"

@@ -19,9 +19,10 @@ from datetime import date, time
 from importlib import resources
 from pathlib import Path
 
+from sitl_formation.config.files import read_config_file
 from sitl_formation.config.scenario import Scenario
 from sitl_formation.config.validate import build_scenario, did_you_mean, field_path
-from sitl_formation.errors import ScenarioError
+from sitl_formation.errors import ConfigFileError, ScenarioError
 
 _PACKAGE = "sitl_formation.config.scenarios"
 """Where the packaged scenarios live (``NAME.toml``)."""
@@ -56,6 +57,8 @@ def load_scenario(
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(source, "toml", str(e)) from None
+    except RecursionError:
+        raise ScenarioError(source, "toml", "arrays or tables nested too deeply") from None
     # Paths in the file are relative to its folder; a packaged scenario's to the working directory.
     base_dir = Path.cwd() if source.startswith("packaged:") else Path(source).resolve().parent
     return _from_dict_with_overrides(data, source, overrides or {}, base_dir)
@@ -100,6 +103,8 @@ def parse_override(text: str) -> tuple[str, object]:
         value: object = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        raise ScenarioError("--set", key, "arrays or tables nested too deeply") from None
     if _has_datetime(value):  # no field takes one, and the run's log (JSON) could not record it
         raise ScenarioError("--set", key, f"{raw} is a TOML date or time, which no scenario field takes")
     return key, value
@@ -146,7 +151,9 @@ def _read_source(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
             f"neither a packaged scenario ({', '.join(packaged)}) nor a file{hint}",
         )
     try:
-        raw = path.read_bytes()
+        raw = read_config_file(path)  # a regular file of bounded size: a FIFO or /dev/zero is refused, not read
+    except ConfigFileError as e:
+        raise ScenarioError(as_text, "file", e.problem) from None
     except FileNotFoundError:
         raise ScenarioError(as_text, "file", "not found") from None
     except IsADirectoryError:

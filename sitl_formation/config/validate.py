@@ -49,7 +49,15 @@ from sitl_formation.config.scenario import (
 )
 from sitl_formation.config.zenoh_files import zenoh_config_problem
 from sitl_formation.errors import ScenarioError
-from sitl_formation.limits import GROUND_SYSID, LOSS_MAX, MAX_LATENCY_S, SYSID_MAX, SYSID_MIN
+from sitl_formation.limits import (
+    GROUND_SYSID,
+    LOSS_MAX,
+    MAX_LATENCY_S,
+    PLAN_INPUTS_MAX,
+    SYSID_MAX,
+    SYSID_MIN,
+    TICK_MS_MIN,
+)
 from sitl_formation.names import ROLES, SOLVERS, Role, Solver
 
 # --------------------------------------------------------------------------- validation
@@ -282,6 +290,8 @@ def build_scenario(
     seed = top.integer("seed", 0, ge=0, le=2**63 - 1)
     duration_s = top.number("duration_s", gt=0.0)
     ts_s = top.number("ts_s", gt=0.0, le=duration_s)
+    if int(round(ts_s * 1000.0)) < TICK_MS_MIN:  # the processes' tick, in the whole ms sim time travels in
+        raise top.error("ts_s", f"rounds to a tick of 0 ms (sim time is in whole milliseconds), got {fmt_number(ts_s)}")
     home = _home(top.table("home", _field_names(Home)))
     control = _control(top.table("control", _field_names(ControlConfig)))
     estimation = _estimation(top.table("estimation", _field_names(EstimationConfig)))
@@ -331,7 +341,7 @@ def _control(t: _Table) -> ControlConfig:
     d = ControlConfig()
     return ControlConfig(
         solver=cast(Solver, t.choice("solver", SOLVERS, d.solver)),
-        horizon=t.integer("horizon", d.horizon, ge=1, le=10000),
+        horizon=t.integer("horizon", d.horizon, ge=1, le=PLAN_INPUTS_MAX),  # the longest plan a v2v report carries
         q=t.pair("q", d.q, ge=0.0),
         r=t.pair("r", d.r, gt=0.0),
         p=t.pair("p", d.p, ge=0.0),

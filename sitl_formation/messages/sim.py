@@ -5,8 +5,11 @@ exchange on the sim plane is a frozen dataclass here, with ``encode() -> bytes``
 (JSON, the keys the processes have always used) and a classmethod
 ``decode(bytes)`` that checks every field (type, finiteness, range) and raises
 :class:`~sitl_formation.errors.MessageError` naming the field, and nothing else,
-on any bytes. The checks that need the flight (is this sysid one of the
-scenario's, is this tick before the end) are the receiver's.
+on any bytes. The ranges are :mod:`sitl_formation.limits`' (a fault's loss and
+latency, sysids, a command id's length, the commands a tick carries, a true
+state's speed and position), the scenario's own, so that every receiver refuses
+what the scenario would. The checks that need the flight (is this sysid one of
+the scenario's, is this tick before the end) are the receiver's.
 
 =====================  ==============  ===========================================
 message                plane           who
@@ -23,7 +26,8 @@ message                plane           who
 
 :func:`decode_tick_plane` and :func:`decode_ready_plane` tell apart the messages
 that share a plane. This module imports only the standard library, the error
-types and :mod:`.types`: nothing of transports, processes, numerics or analysis.
+types, :mod:`sitl_formation.limits` and :mod:`.types`: nothing of transports,
+processes, numerics or analysis.
 """
 
 from __future__ import annotations
@@ -35,6 +39,16 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from sitl_formation.errors import MessageError
+from sitl_formation.limits import (
+    COMMAND_ID_MAX_CHARS,
+    LOSS_MAX,
+    MAX_COMMANDS_PER_TICK,
+    MAX_LATENCY_S,
+    POS_MAX_M,
+    SYSID_MIN,
+    V_MAX_MPS,
+)
+from sitl_formation.limits import SYSID_MAX as VEHICLE_SYSID_MAX
 from sitl_formation.messages.types import MODE_CODES, ModeChange
 from sitl_formation.names import Mode
 
@@ -134,6 +148,16 @@ def _state(name: str, where: str, v: Any) -> State:
     return (a, b, c, d)
 
 
+def _true_state(name: str, where: str, v: Any) -> State:
+    """A vehicle's true state: |V| <= V_MAX_MPS, |x|, |y| <= POS_MAX_M, psi any angle (the plant's is unwrapped).
+    The ground relays what it takes to every radar, so it takes only what every vehicle takes."""
+    x = _state(name, where, v)
+    for i, bound in ((0, V_MAX_MPS), (2, POS_MAX_M), (3, POS_MAX_M)):  # speed, north, east
+        if not abs(x[i]) <= bound:
+            raise MessageError(name, f"{where}[{i}]", f"out of [{-bound}, {bound}]: {x[i]}")
+    return x
+
+
 def _input(name: str, where: str, v: Any) -> Input:
     a, b = _vector(name, where, v, 2)
     return (a, b)
@@ -141,6 +165,11 @@ def _input(name: str, where: str, v: Any) -> Input:
 
 def _sysid(name: str, where: str, v: Any) -> int:
     return _int(name, where, v, 1, SYSID_MAX)
+
+
+def _vehicle(name: str, where: str, v: Any) -> int:
+    """A vehicle's sysid: in the scenario's range (the monitor, the CLI and the ground are above it)."""
+    return _int(name, where, v, SYSID_MIN, VEHICLE_SYSID_MAX)
 
 
 def _mode(name: str, where: str, v: Any) -> Mode | None:
@@ -221,9 +250,15 @@ class LinkCommand(SimMessage):
         ident = msg.get("id")
         if not (ident is None or isinstance(ident, str) or _is_number(ident)):
             raise MessageError(n, where + "id", f"not a string, a finite number or null: {_brief(ident)}")
-        ends = [None if msg.get(k) is None else _int(n, where + k, msg[k], 0, INT_MAX) for k in ("from", "to")]
-        loss = None if msg.get("loss") is None else _number(n, where + "loss", msg["loss"], 0.0, 1.0)
-        latency = None if msg.get("latency_s") is None else _number(n, where + "latency_s", msg["latency_s"], 0.0)
+        if isinstance(ident, str) and len(ident) > COMMAND_ID_MAX_CHARS:
+            raise MessageError(n, where + "id", f"longer than {COMMAND_ID_MAX_CHARS} characters: {len(ident)}")
+        ends = [None if msg.get(k) is None else _vehicle(n, where + k, msg[k]) for k in ("from", "to")]
+        loss = None if msg.get("loss") is None else _number(n, where + "loss", msg["loss"], 0.0, LOSS_MAX)
+        latency = (
+            None
+            if msg.get("latency_s") is None
+            else _number(n, where + "latency_s", msg["latency_s"], 0.0, MAX_LATENCY_S)
+        )
         hard = msg.get("hard")
         hard = False if hard is None else _bool(n, where + "hard", hard)
         raw = msg.get("sysids")
@@ -231,7 +266,8 @@ class LinkCommand(SimMessage):
             None
             if raw is None
             else tuple(
-                _int(n, f"{where}sysids[{i}]", s, 0, INT_MAX) for i, s in enumerate(_list(n, where + "sysids", raw))
+                _vehicle(n, f"{where}sysids[{i}]", s)
+                for i, s in enumerate(_list(n, where + "sysids", raw, VEHICLE_SYSID_MAX))
             )
         )
         return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
@@ -254,9 +290,8 @@ class TruthRow:
         row = _list(n, where, obj)
         if len(row) != 6:
             raise MessageError(n, where, f"{len(row)} values, not 6 ([sysid, V, psi, x, y, published])")
-        return cls(
-            _sysid(n, f"{where}[0]", row[0]), _state(n, where + "[1:5]", row[1:5]), _bool(n, f"{where}[5]", row[5])
-        )
+        sysid = _vehicle(n, f"{where}[0]", row[0])
+        return cls(sysid, _true_state(n, where + "[1:5]", row[1:5]), _bool(n, f"{where}[5]", row[5]))
 
 
 @dataclass(frozen=True)
@@ -290,11 +325,14 @@ class Tick(SimMessage):
         msg = _object(n, obj)
         k = _int(n, "k", msg.get("k"), 0, INT_MAX)
         t_ms = _int(n, "t_ms", msg["t_ms"], 0, INT_MAX) if "t_ms" in msg else None
-        live = tuple(_sysid(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"))))
-        faults = tuple(
-            LinkCommand.from_json(f, f"faults[{i}].") for i, f in enumerate(_list(n, "faults", msg.get("faults", [])))
+        live = tuple(
+            _vehicle(n, f"live[{i}]", s) for i, s in enumerate(_list(n, "live", msg.get("live"), VEHICLE_SYSID_MAX))
         )
-        rows = _list(n, "truth", msg.get("truth"), SYSID_MAX)
+        faults = tuple(
+            LinkCommand.from_json(f, f"faults[{i}].")
+            for i, f in enumerate(_list(n, "faults", msg.get("faults", []), MAX_COMMANDS_PER_TICK))
+        )
+        rows = _list(n, "truth", msg.get("truth"), VEHICLE_SYSID_MAX)
         truth = tuple(TruthRow.from_json(r, f"truth[{i}]") for i, r in enumerate(rows))
         seen: set[int] = set()
         for i, r in enumerate(truth):
@@ -343,7 +381,7 @@ class RejoinReply(SimMessage):
             _sysid(n, "rejoin", msg.get("rejoin")),
             _int(n, "pid", msg.get("pid"), 1),
             _int(n, "k", msg.get("k"), -1),
-            _state(n, "x_next", msg.get("x_next")),
+            _true_state(n, "x_next", msg.get("x_next")),
         )
 
 
@@ -447,8 +485,8 @@ class TickDone(SimMessage):
         return cls(
             sysid=sysid,
             k=_int(n, "k", msg.get("k"), 0),
-            x=_state(n, "x", msg.get("x")),
-            x_next=_state(n, "x_next", msg.get("x_next")),
+            x=_true_state(n, "x", msg.get("x")),
+            x_next=_true_state(n, "x_next", msg.get("x_next")),
             x_est=_state(n, "x_est", msg.get("x_est")),
             u=_input(n, "u", msg.get("u")),
             u_solver=_input(n, "u_solver", msg.get("u_solver")),
