@@ -35,7 +35,9 @@ A registry file per live run (``runs_dir()/RUN_ID.json``: transport, endpoints,
 run folder, scenario, clock, every process's pid, and the sim time of the ground's
 latest ``PROGRESS`` line) lets ``sitl-formation link``, ``monitor``, ``ps`` and
 ``stop`` find a flight (:func:`list_runs`, :func:`find_run`: with several alive, a
-tool must be told which). The launcher holds a lock on its run folder for the
+tool must be told which). The registry is the user's alone (:func:`private_dir`: 0700,
+owned by the user, else refused); an entry that is not a regular file of the user's,
+names another run, or whose launcher is not a live process of the user's is ignored. The launcher holds a lock on its run folder for the
 flight's life (:func:`claim_run_folder`), so two flights never write one folder,
 and a folder that holds an earlier flight is never appended to.
 """
@@ -50,6 +52,7 @@ import os
 import secrets
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -162,9 +165,65 @@ def new_run_id() -> str:
 
 
 def runs_dir() -> Path:
+    """Where the run registry lives: ``$XDG_RUNTIME_DIR/sitl-formation-runs``, else
+    ``/tmp/sitl-formation-UID/sitl-formation-runs``. Only a path: :func:`private_dir` makes and checks it."""
     base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/sitl-formation-{os.getuid()}"
     return Path(base) / "sitl-formation-runs"
 
+
+class RegistryError(OSError):
+    """The run registry's directory is not the user's own (another owner, a symlink, open to others)."""
+
+
+def private_dir(path: Path, create: bool = True) -> bool:
+    """Make sure ``path`` is a directory only this user can use: created 0700 (its parent too, when that is
+    the ``/tmp`` fallback of :func:`runs_dir`), owned by this user, not a symlink; a directory of its own
+    that others may read or write is closed to them (0700). False when it does not exist and ``create`` is
+    False. :class:`RegistryError` (one line) when it, or the ``/tmp`` fallback above it, belongs to someone
+    else or is no directory: nothing is written there, nothing read."""
+    chain = [path]
+    if not os.environ.get("XDG_RUNTIME_DIR"):
+        chain.insert(0, path.parent)  # /tmp/sitl-formation-UID: anyone could have made it first
+    for d in chain:
+        try:
+            st = os.lstat(d)
+        except FileNotFoundError:
+            if not create:
+                return False
+            if not d.parent.exists():
+                d.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileExistsError):
+                os.mkdir(d, 0o700)
+            st = os.lstat(d)
+        if not stat.S_ISDIR(st.st_mode):
+            raise RegistryError(f"run registry: {d} is not a directory (a symlink or a file): remove it")
+        if st.st_uid != os.getuid():
+            raise RegistryError(
+                f"run registry: {d} belongs to uid {st.st_uid}, not to you (uid {os.getuid()}): remove it, "
+                "or set XDG_RUNTIME_DIR"
+            )
+        if stat.S_IMODE(st.st_mode) & 0o077:
+            os.chmod(d, 0o700)
+    return True
+
+
+def _entry_problem(p: Path) -> str | None:
+    """Why the registry file ``p`` is no entry of this user's (another owner, a link, writable by others), or None."""
+    try:
+        st = os.lstat(p)
+    except OSError as e:
+        return str(e.strerror)
+    if not stat.S_ISREG(st.st_mode):
+        return "not a regular file"
+    if st.st_uid != os.getuid():
+        return f"owned by uid {st.st_uid}, not by you"
+    if stat.S_IMODE(st.st_mode) & 0o022:
+        return "writable by others"
+    return None
+
+
+MAX_ENTRY_BYTES = 1 << 20
+"""A registry entry is read up to this size (a few hundred bytes a process): a bigger one is no entry."""
 
 LOCK_FILE = ".run.lock"
 """The lock file in a run folder, held (``fcntl.flock``) by the launcher flying into it; it names the holder."""
@@ -604,7 +663,11 @@ class Launcher:
 
     def _register(self, endpoint: str | None, udp_base: int | None) -> None:
         d = runs_dir()
-        d.mkdir(parents=True, exist_ok=True)
+        try:
+            private_dir(d)
+        except OSError as e:  # the flight does not depend on it; ps, link, monitor and stop will not find it
+            print(f"sitl-formation run: {e}; this flight is not registered", file=sys.stderr, flush=True)
+            return
         self.registry = d / f"{self.run_id}.json"
         info: dict[str, Any] = {
             "run_id": self.run_id,
@@ -636,7 +699,10 @@ class Launcher:
             self._registry_info.update(fields)
             tmp = self.registry.with_name(self.registry.name + ".tmp")
             try:
-                tmp.write_text(json.dumps(self._registry_info))
+                tmp.unlink(missing_ok=True)
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+                with os.fdopen(fd, "w") as f:
+                    f.write(json.dumps(self._registry_info))
                 os.replace(tmp, self.registry)
             except OSError as e:  # the flight does not depend on it; ps and link would miss an update
                 print(f"sitl-formation run: registry {self.registry}: {e}", file=sys.stderr, flush=True)
@@ -680,10 +746,14 @@ def launcher_alive(info: dict[str, Any]) -> bool:
     another process since a launcher was killed is not taken for it."""
     try:
         pid = int(info["launcher_pid"])
+        if pid <= 0:
+            return False
         os.kill(pid, 0)
     except (OSError, KeyError, ValueError, TypeError, OverflowError):
         return False
     try:
+        if os.stat(f"/proc/{pid}").st_uid != os.getuid():  # another user's process: no launcher of ours
+            return False
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[-1].split()
         if fields[0] == "Z":  # exited, not yet reaped: flies nothing
@@ -699,14 +769,28 @@ def launcher_alive(info: dict[str, Any]) -> bool:
 def list_runs() -> list[dict[str, Any]]:
     """The registry entries of the flights alive on this machine (their launcher is running), oldest first."""
     d = runs_dir()
+    try:
+        exists = private_dir(d, create=False)
+    except RegistryError as e:
+        print(f"sitl-formation: {e}; no registered flight is read from it", file=sys.stderr)
+        return []
     entries = []
-    for p in d.glob("*.json") if d.exists() else []:
-        try:
-            info = json.loads(p.read_text())
-        except (OSError, ValueError):
+    for p in d.glob("*.json") if exists else []:
+        problem = _entry_problem(p)
+        if problem is not None:
+            print(f"sitl-formation: registry entry {p} ignored: {problem}", file=sys.stderr)
             continue
-        if isinstance(info, dict) and "run_id" in info and launcher_alive(info):
-            entries.append(info)
+        try:
+            with open(p, encoding="utf-8") as f:
+                info = json.loads(f.read(MAX_ENTRY_BYTES))
+        except (OSError, ValueError, RecursionError):
+            continue
+        if not (isinstance(info, dict) and "run_id" in info and launcher_alive(info)):
+            continue
+        if info.get("run_id") != p.stem:
+            print(f"sitl-formation: registry entry {p} ignored: it names run {info.get('run_id')!r}", file=sys.stderr)
+            continue
+        entries.append(info)
     return sorted(entries, key=lambda e: (_num(e.get("started")), str(e.get("run_id"))))
 
 

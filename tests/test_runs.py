@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -19,12 +21,14 @@ from sitl_formation import cli
 from sitl_formation.launch import (
     AmbiguousRunError,
     FlightProgress,
+    RegistryError,
     RunFolderError,
     claim_run_folder,
     find_run,
     format_run_brief,
     list_runs,
     parse_progress,
+    private_dir,
     progress_fraction,
     run_id_of,
     runs_dir,
@@ -350,3 +354,102 @@ def test_run_without_out_takes_the_next_free_folder_and_says_so_first(
     ), lines
     assert (first / "events.jsonl").read_text() == '{"event": "start"}\n'  # the earlier flight untouched
     claim_run_folder(cfg.out).release()  # released at the end: free again (nothing was flown into it)
+
+
+# --------------------------------------------------------------------------- a registry only the user can use
+
+OTHER_UID = 65534  # nobody
+
+
+def _plant(registry: Path, run_id: str, out: Path, uid: int = OTHER_UID, **kw: Any) -> Path:
+    """A registry entry another user wrote (this test runs as root: it can give the file away)."""
+    register(registry, run_id, out, **kw)
+    p = registry / f"{run_id}.json"
+    os.chown(p, uid, -1)
+    return p
+
+
+def test_a_planted_registry_entry_is_ignored(
+    registry: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert os.getuid() == 0, "these checks plant files of another user: run as root"
+    _plant(registry, "evil0001", tmp_path / "evil", udp_base_port=40000)  # another user's file, naming our pid
+    target = register(tmp_path, "link0001", tmp_path / "t")  # a good entry, elsewhere: linked in
+    (registry / "link0001.json").symlink_to(tmp_path / "link0001.json")
+    register(registry, "open0001", tmp_path / "o")
+    os.chmod(registry / "open0001.json", 0o666)  # anyone could have rewritten it
+    (registry / "misn0001.json").write_text(json.dumps({**target, "run_id": "real0001"}))  # another run's name
+    assert list_runs() == []
+    err = capsys.readouterr().err
+    assert f"registry entry {registry / 'evil0001.json'} ignored: owned by uid {OTHER_UID}, not by you" in err
+    assert f"registry entry {registry / 'link0001.json'} ignored: not a regular file" in err
+    assert f"registry entry {registry / 'open0001.json'} ignored: writable by others" in err
+    assert f"registry entry {registry / 'misn0001.json'} ignored: it names run 'real0001'" in err
+    assert cli.main(["link", "kill"]) == 2  # nothing to send to: not the planted port
+    assert "no flight is running at all" in capsys.readouterr().err
+    register(registry, "good0001", tmp_path / "g")
+    assert [r["run_id"] for r in list_runs()] == ["good0001"]
+
+
+@pytest.mark.integration  # a process of another user
+def test_an_entry_naming_another_users_process_is_no_flight(registry: Path, tmp_path: Path) -> None:
+    assert os.getuid() == 0, "this test starts a process as another user: run as root"
+    other = subprocess.Popen(["sleep", "60"], user=OTHER_UID)
+    try:
+        register(registry, "theirs01", tmp_path / "x", launcher_pid=other.pid, started=time.time() + 5)
+        assert list_runs() == []
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_the_registry_directory_is_private(registry: Path) -> None:
+    assert stat.S_IMODE(os.lstat(registry).st_mode) == 0o755  # as the fixture made it
+    assert private_dir(registry)
+    assert stat.S_IMODE(os.lstat(registry).st_mode) == 0o700  # closed to others, once it is used
+    os.chown(registry, OTHER_UID, -1)
+    with pytest.raises(RegistryError, match=rf"belongs to uid {OTHER_UID}, not to you"):
+        private_dir(registry)
+    assert list_runs() == []
+
+
+def test_the_tmp_fallback_is_made_private_and_a_planted_one_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    uid = 4_000_000_000 + os.getpid() % 1000  # no real user: the /tmp path is this test's alone
+    monkeypatch.setattr(os, "getuid", lambda: uid)
+    d = runs_dir()
+    assert d.parent == Path(f"/tmp/sitl-formation-{uid}")
+    try:
+        os.mkdir(d.parent, 0o777)
+        os.chown(d.parent, OTHER_UID, -1)  # someone made it first, for everyone
+        with pytest.raises(RegistryError, match=rf"/tmp/sitl-formation-{uid} belongs to uid {OTHER_UID}"):
+            private_dir(d)
+        assert not d.exists()  # nothing made inside
+        assert list_runs() == []
+        assert "no registered flight is read from it" in capsys.readouterr().err
+        os.rmdir(d.parent)
+        monkeypatch.setattr(os, "lstat", _lstat_as(uid))
+        assert private_dir(d)
+        for p in (d.parent, d):
+            assert stat.S_IMODE(os.stat(p).st_mode) == 0o700
+    finally:
+        for p in (d, d.parent):
+            with contextlib.suppress(OSError):
+                os.rmdir(p)
+
+
+def _lstat_as(uid: int) -> Any:
+    """``os.lstat`` telling that what this process owns belongs to ``uid``."""
+    real = os.lstat
+
+    def lstat(path: Any) -> Any:
+        st = real(path)
+        if st.st_uid != os.geteuid():
+            return st
+        fields = list(st)
+        fields[stat.ST_UID] = uid
+        return os.stat_result(fields)
+
+    return lstat
