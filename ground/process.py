@@ -162,6 +162,10 @@ class GroundProcess:
         self.clock_obj: LockstepClock | RealTimeClock | None = None  # the flight's clock, once it flies
         self.wall_s = 0.0  # the flight's wall time, once flown
         self.last_t_ms = 0  # the sim time it flew to
+        # real time: a vehicle whose latest tick-done is this many ticks old is silent (dead or frozen), and
+        # its truth is no longer relayed: radars see nobody where it was (``withheld``: since when, sim ms)
+        self.silent_ticks = max(1, int(round(cfg.heartbeat_lost_s / sc.ts_s)))
+        self.withheld: dict[int, int] = {}
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -468,17 +472,38 @@ class GroundProcess:
         """The true states the radars see in tick ``k``: ``[sysid, V, psi, x, y, published]`` per live vehicle,
         from its tick-done message of tick ``k - 1`` (lockstep; real time: its latest), ``published`` saying
         whether it sent v2v in that tick; at the flight's first tick, the scenario's initial states. A vehicle
-        whose state the ground does not know (attached to a flight under way, not heard yet) has no row."""
+        whose state the ground does not know (attached to a flight under way, not heard yet) has no row; nor, in
+        real time, one whose latest tick-done is more than ``heartbeat_lost_s`` old (it died or froze: the
+        radars lose it, as they would a vehicle that fell out of the sky), until it is heard again."""
         rows: list[TruthRow] = []
+        realtime = self.cfg.clock != "lockstep"
+        silent: dict[int, int] = {}  # real time: sysid -> its latest tick done, for those silent too long
         with self.sh.lock:
             for s in live:
-                j = k - 1 if self.cfg.clock == "lockstep" else self.sh.latest.get(s)
+                j = k - 1 if not realtime else self.sh.latest.get(s)
+                if realtime and j is not None and k - 1 - j > self.silent_ticks:
+                    silent[s] = j  # dead or frozen: no simulator keeps a ghost of it on the radars
+                    continue
                 done = self.sh.done.get(s, {}).get(j) if j is not None else None
                 if done is not None:
                     rows.append(TruthRow(s, done.x_next, done.published))
                 elif k == 0:
                     rows.append(TruthRow(s, as_state(initial_state(self.sc, s)), False))
+        if realtime:
+            self._note_withheld(k, silent)
         return rows
+
+    def _note_withheld(self, k: int, silent: dict[int, int]) -> None:
+        """Say when a vehicle's truth stops being relayed (``truth_withheld``) and when it is again
+        (``truth_relayed``): real time, a vehicle silent on the sim plane for ``heartbeat_lost_s``."""
+        t_s = k * self.sc.ts_s
+        for s, j in sorted(silent.items()):
+            if s not in self.withheld:
+                self.withheld[s] = k * self.tick_ms
+                self.event("truth_withheld", t_s=t_s, sysid=s, last_tick_s=j * self.sc.ts_s, source="silent")
+        for s in sorted(set(self.withheld) - set(silent)):
+            since_ms = self.withheld.pop(s)
+            self.event("truth_relayed", t_s=t_s, sysid=s, withheld_s=(k * self.tick_ms - since_ms) / 1000.0)
 
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors."""

@@ -163,3 +163,24 @@ def test_a_rejoin_answer_comes_over_the_bus(scenario, net) -> None:
     ground.publish("sim/tick", b'{"k": -1, "stop": true}')
     assert v.next_tick(0, 0.0) is None and v.inbox.stop
     v.close_v2v()
+
+
+def test_in_real_time_a_silent_vehicle_leaves_the_radars_and_returns_when_heard(scenario, net, tmp_path: Path) -> None:
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path, clock="realtime", heartbeat_lost_s=3.0),
+        open_bus=lambda sysid, planes: net.bus(sysid),
+        now=StepClock(),
+    )
+    g.connect()
+    vehicle = net.bus(2)
+    for k in range(5):
+        for s in SYSIDS:
+            vehicle.publish("sim/done", _done(s, k, float(s)).encode())
+    for k in range(5, 40):  # the leader is dead from tick 5 on: only the wingmen go on
+        for s in (2, 3):
+            vehicle.publish("sim/done", _done(s, k, float(s)).encode())
+    assert [r.sysid for r in g.truth_rows(35, SYSIDS)] == SYSIDS  # 30 ticks (3 s) since it was last heard
+    assert [r.sysid for r in g.truth_rows(36, SYSIDS)] == [2, 3]  # 31: silent too long, no ghost on the radars
+    assert [r.sysid for r in g.truth_rows(40, SYSIDS)] == [2, 3]
+    vehicle.publish("sim/done", _done(1, 40, 1.0).encode())  # back (a rejoin)
+    assert [r.sysid for r in g.truth_rows(41, SYSIDS)] == SYSIDS
