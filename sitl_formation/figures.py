@@ -15,6 +15,7 @@ matplotlib is imported only when a figure is drawn.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -340,13 +341,16 @@ def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
             ax1.axhline(float(np.hypot(*tr.slot_m)), color=colours[s], ls=":", lw=0.9)
         ax2.plot(t, errs[i], color=colours[s], lw=lw, alpha=0.7 if many else 1.0, label=name)
     if many and wingmen:
-        ax2.plot(t, np.median(errs, axis=0), color="k", lw=1.6, label="median")
-        ax2.plot(t, np.max(errs, axis=0), color="k", lw=1.0, ls="--", label="max")
+        with warnings.catch_warnings():  # a tick no wingman reported (a gap in the record) has neither
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ax2.plot(t, np.nanmedian(errs, axis=0), color="k", lw=1.6, label="median")
+            ax2.plot(t, np.nanmax(errs, axis=0), color="k", lw=1.0, ls="--", label="max")
     join = t >= min(20.0, float(t[-1]) / 2) if t.size else t.astype(bool)
-    if wingmen and np.any(join):  # the join-up from random starts must not flatten the rest of the flight
-        top = float(np.percentile(errs[:, join], 99.5)) * 1.3
+    joined = errs[:, join][~np.isnan(errs[:, join])] if wingmen else errs
+    if joined.size:  # the join-up from random starts must not flatten the rest of the flight
+        top = float(np.percentile(joined, 99.5)) * 1.3
         ax2.set_ylim(0.0, max(top, 1.0))
-        over = float(np.max(errs))
+        over = float(np.nanmax(errs))
         if over > top:
             ax2.text(
                 0.995,
@@ -565,6 +569,7 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
         return _save(fig, path)
     snaps = snapshot_times(record, marks)
     every = np.vstack([tr.x_true[: n + 1, IX : IY + 1] for tr in record.vehicles.values()])
+    every = every[~np.isnan(every).any(axis=1)]  # a gap in the record (NaN) is no place on the map
     span = np.ptp(every, axis=0) if every.size else np.ones(2)  # north, east
     map_w = 6.3
     map_h = float(np.clip(map_w * (span[0] + 1.0) / (span[1] + 1.0) * 1.08, 3.0, 7.0))  # the map's own aspect
@@ -670,12 +675,16 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
             pos = record.vehicles[s].x_true[k]
             sub.plot(pos[IY], pos[IX], "o", color=colours[s], ms=2.5 if many else 4.5, zorder=3)
         psi = float(lead_x[k, IPSI])
-        sub.plot(le, ln, marker=(3, 0, -math.degrees(psi)), color="k", ms=8, zorder=4)
+        if not math.isnan(psi):  # NaN: the leader reported no tick k (a gap in the record)
+            sub.plot(le, ln, marker=(3, 0, -math.degrees(psi)), color="k", ms=8, zorder=4)
         pts = np.array(
             [[le, ln]]
             + [[record.vehicles[s].x_true[k, IY], record.vehicles[s].x_true[k, IX]] for s in wingmen]
             + [desired_positions(record, s)[k, ::-1] for s in wingmen]
         )
+        pts = pts[~np.isnan(pts).any(axis=1)]
+        if not pts.size:
+            pts = np.zeros((1, 2))
         lo, hi = pts.min(axis=0), pts.max(axis=0)  # a square window around the formation, east / north
         mid, half = (lo + hi) / 2, 0.58 * float(np.max(hi - lo)) + 20.0
         sub.set_xlim(mid[0] - half, mid[0] + half)

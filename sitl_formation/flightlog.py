@@ -108,12 +108,24 @@ def truth_values(done: TickDone) -> list[float]:
 _F = {name: i for i, name in enumerate(TRUTH_FIELDS)}
 
 
-def _prefix(ticks: Mapping[int, Any], first_k: int = 0) -> int:
-    """How many ticks ``first_k``, ``first_k + 1``, ... are there without a gap."""
-    m = 0
-    while first_k + m in ticks:
-        m += 1
-    return m
+def _span(ticks: Mapping[int, Any], first_k: int = 0) -> int:
+    """How many ticks from ``first_k`` to the last one here (gaps included)."""
+    return max((k + 1 - first_k for k in ticks if k >= first_k), default=0)
+
+
+def gaps_of(ticks: Collection[int], first_k: int, flown: int) -> list[tuple[int, int]]:
+    """The stretches ``[k0, k1)`` of ticks ``first_k .. first_k + flown - 1`` missing from ``ticks``."""
+    out: list[tuple[int, int]] = []
+    start: int | None = None
+    for k in range(first_k, first_k + flown):
+        if k not in ticks:
+            start = k if start is None else start
+        elif start is not None:
+            out.append((start, k))
+            start = None
+    if start is not None:
+        out.append((start, first_k + flown))
+    return out
 
 
 def assemble_record(
@@ -137,24 +149,41 @@ def assemble_record(
     tick before (the first tick's included), as the brain reports them.
     ``first_k > 0``: the record starts at tick ``first_k`` (a ground that attached to a
     flight under way saw only the rest of it); its times are the flight's.
+
+    The record runs to the last tick every vehicle still flying reached (a leader lost
+    for good does not cut it short). Ticks a kept vehicle did not report (its process
+    stopped or froze; a lost leader after its loss) are gaps: NaN in its float arrays,
+    0 in its counts, mode None; ``record.gaps`` lists them per vehicle. A flight
+    without a gap is exactly the record of the ticks flown.
     """
     tick_ms = int(round(scenario.ts_s * 1000.0))
     leader = scenario.leader.sysid
     keep = [v for v in scenario.vehicles if rows.get(v.sysid) and (v.sysid not in lost or v.sysid == leader)]
-    flown = min((_prefix(rows[v.sysid], first_k) for v in keep), default=0)
+    ends = [_span(rows[v.sysid], first_k) for v in keep if v.sysid not in lost]
+    flown = min(ends or [_span(rows[v.sysid], first_k) for v in keep] or [0])
     flown = max(0, min(flown, scenario.n_steps - first_k))
     traces: dict[int, VehicleTrace] = {}
+    gaps: dict[int, list[tuple[int, int]]] = {}
+    blank = [math.nan] * len(TRUTH_FIELDS)
     for v in keep:
         got = rows[v.sysid]
-        r = np.array([got[first_k + k] for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
+        missing = gaps_of(got.keys(), first_k, flown)
+        if missing:
+            gaps[v.sysid] = missing
+        r = np.array([got.get(first_k + k, blank) for k in range(flown)], dtype=float).reshape(flown, len(TRUTH_FIELDS))
+        absent = np.isnan(r[:, _F["k"]])
+        r[absent, _F["iterations"]] = 0.0
+        r[absent, _F["delivered"]] = 0.0
 
         def cols(*names: str, r: np.ndarray = r) -> np.ndarray:
             return r[:, [_F[c] for c in names]]
 
-        modes = [MODES_BY_CODE.get(int(round(c))) for c in r[:, _F["mode"]]]
+        modes = [None if np.isnan(c) else MODES_BY_CODE.get(int(round(c))) for c in r[:, _F["mode"]]]
         changes = []
         prev: str | None = None
         for k, mode in enumerate(modes):
+            if absent[k]:
+                continue  # a gap: the mode after it is a change only if it differs from the one before
             if mode != prev and v.follows is not None and mode is not None:
                 changes.append(ModeChange((first_k + k) * tick_ms, v.sysid, v.follows, mode))
             prev = mode
@@ -188,4 +217,5 @@ def assemble_record(
         dict(v2v or {}),
         events,
         wall_s,
+        gaps,
     )

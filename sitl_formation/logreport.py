@@ -77,7 +77,7 @@ SYNTHETIC_EPOCH_US = 946_684_800_000_000
 """The default epoch of a log written by :func:`write_flight_log` (2000-01-01T00:00:00Z): its stamps are
 the epoch plus sim time. ``simulate`` and the ground give the flight's own start instead."""
 
-NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor")
+NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor", "completion", "gaps")
 """Summary keys the ground writes that a ground log cannot supply."""
 APPROXIMATE = ("wall_time_s",)
 

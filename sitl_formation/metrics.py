@@ -65,25 +65,36 @@ def all_links_killed(record: FlightRecord) -> np.ndarray:
 
 
 def _rms(a: FloatArray) -> float | None:
+    a = a[~np.isnan(a)]  # the ticks of a gap in the record (a vehicle that was silent) count for nothing
     return float(np.sqrt(np.mean(a**2))) if a.size else None
 
 
 def _max(a: FloatArray) -> float | None:
+    a = a[~np.isnan(a)]
     return float(np.max(a)) if a.size else None
+
+
+def _flown(a: FloatArray) -> FloatArray:
+    """The rows of ``a`` (n, ...) at the ticks the vehicle flew: a gap's rows (NaN) left out."""
+    bad = np.isnan(a).reshape(a.shape[0], -1).any(axis=1) if a.size else np.zeros(a.shape[0], dtype=bool)
+    out: FloatArray = a[~bad]
+    return out
 
 
 def vehicle_summary(record: FlightRecord, sysid: int, join_up_s: float = JOIN_UP_S) -> dict[str, Any]:
     tr = record.vehicles[sysid]
     c = record.scenario.control
-    st = tr.solve_time_s
+    st = _flown(tr.solve_time_s)
+    u, u_solver = _flown(tr.u), _flown(tr.u_solver)
+    costs = _flown(stage_costs(record, sysid))  # also leaves out a wingman's ticks its leader did not report
     out: dict[str, Any] = {
         "sysid": sysid,
         "role": tr.role,
-        "total_cost": float(np.sum(stage_costs(record, sysid))),
-        "u_abs_max": [float(v) for v in np.max(np.abs(tr.u), axis=0)],
+        "total_cost": float(np.sum(costs)),
+        "u_abs_max": [float(v) for v in np.max(np.abs(u), axis=0)],
         "u_max": [float(v) for v in c.u_max_mps2],
-        "u_solver_abs_max": [float(v) for v in np.max(np.abs(tr.u_solver), axis=0)],
-        "clipped_steps": int(np.sum(np.any(np.abs(tr.u_solver) > np.asarray(c.u_max_mps2), axis=1))),
+        "u_solver_abs_max": [float(v) for v in np.max(np.abs(u_solver), axis=0)],
+        "clipped_steps": int(np.sum(np.any(np.abs(u_solver) > np.asarray(c.u_max_mps2), axis=1))),
         "solve_time_s": {
             "total": float(np.sum(st)),
             "median": float(np.median(st)),

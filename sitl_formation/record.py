@@ -104,6 +104,9 @@ class FlightRecord:
     v2v: dict[str, int]
     link_events: list[LinkEvent]
     wall_time_s: float = 0.0
+    # ticks a vehicle did not report, [k0, k1) per vehicle: NaN in its float arrays (the ground's record of a
+    # vehicle that stopped or froze, or of a leader after its loss); simulate's records have none
+    gaps: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
 
     @property
     def sysids(self) -> list[int]:

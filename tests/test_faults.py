@@ -478,3 +478,45 @@ def test_soak_as_processes_in_lockstep_equals_the_soak_in_process(
         if a["role"] == "wingman":
             assert a["formation_error_max_m"] == pytest.approx(b["formation_error_max_m"], rel=1e-9, abs=1e-9)
             assert a["formation_error_max_m"] <= BOUND_M, (case, a["sysid"])
+
+
+# --------------------------------------------------------------------------- a record with gaps
+
+
+def test_a_record_with_gaps_covers_the_whole_flight_and_its_figures_draw(tmp_path: Any) -> None:
+    """A wingman silent for a stretch (its process stopped) and a leader dead before the end: the record
+    still runs to the last tick the others flew, the silent ticks are gaps (NaN, counted for nothing), and
+    the summary and every figure are written (warnings are errors here)."""
+    from helpers import SHORT
+
+    from sitl_formation.experiment import write_run_folder
+    from sitl_formation.flightlog import assemble_record
+    from sitl_formation.logreport import read_truth, write_flight_log
+
+    sc = load_scenario(str(SHORT))
+    sim = simulate(sc)
+    write_flight_log(sim, tmp_path / "log", SHORT.read_text(), {}, sim.solver)
+    rows, _ = read_truth(tmp_path / "log" / "flight.tlog")
+    n = sc.n_steps
+    whole = assemble_record(sc, sim.solver, rows)
+    assert whole.gaps == {} and whole.t_s.size == sim.t_s.size == n
+    holed = {s: dict(r) for s, r in rows.items()}
+    for k in range(50, 120):  # wingman 3 frozen for 7 s
+        del holed[3][k]
+    for k in range(200, n):  # the leader dead at 20 s, lost for good
+        del holed[1][k]
+    rec = assemble_record(sc, sim.solver, holed, lost={1})
+    assert rec.t_s.size == n  # not the 5 s before the first gap
+    assert rec.gaps == {1: [(200, n)], 3: [(50, 120)]}
+    assert np.isnan(rec.vehicles[3].x_true[50:120]).all() and not np.isnan(rec.vehicles[3].x_true[120:]).any()
+    summary = summarize(rec)
+    json.dumps(summary, allow_nan=False)  # no NaN leaks into summary.json
+    v3 = next(v for v in summary["vehicles"] if v["sysid"] == 3)
+    full3 = next(v for v in summarize(whole)["vehicles"] if v["sysid"] == 3)
+    gap_solve_s = sum(rows[3][k][-4] for k in range(50, 120))  # TRUTH_FIELDS: ..., solve_time_s, iterations, ...
+    assert v3["solve_time_s"]["total"] == pytest.approx(full3["solve_time_s"]["total"] - gap_solve_s, rel=1e-12)
+    outside = [m for m in full3["mode_changes"] if not 5.0 <= m["t_s"] <= 12.0]
+    assert [m for m in v3["mode_changes"] if m["t_s"] != 12.0] == outside  # the gap changes nothing else
+    assert [m["mode"] for m in v3["mode_changes"] if m["t_s"] == 12.0] == ["radar"]  # where it was at the end
+    write_run_folder(tmp_path / "run", rec, summary, None)
+    assert (tmp_path / "run" / "fig4_plan_view.png").stat().st_size > 0
