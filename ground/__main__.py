@@ -27,6 +27,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-twin", action="store_true", help="skip the communication-based twin (no table1.md)")
     p.add_argument("--gcs", help="forward telemetry to a ground station, e.g. udp:127.0.0.1:14550")
     p.add_argument(
+        "--gcs-remote",
+        action="store_true",
+        help="let the GCS bridge answer a ground station on another host (it binds the interface that "
+        "routes there; without this it answers on loopback only)",
+    )
+    p.add_argument(
         "--attach",
         action="store_true",
         help="real time: join a flight already under way (a ground restarted after a crash); logs to "
@@ -54,6 +60,7 @@ def entry(argv: list[str] | None = None) -> int:
         scenario_toml=scenario_text(args.scenario)[0],
         overrides=overrides_from_args(args),
         gcs=args.gcs,
+        gcs_remote=args.gcs_remote,
         attach=args.attach,
     )
     try:

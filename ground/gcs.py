@@ -83,7 +83,21 @@ What a ground station may send, parsed by ``codec.Decoder(key=None)``:
 * anything else: ignored, counted in ``ignored``. Requests for another system
   or a component other than 0 or 1 are ignored too.
 
-Replies go to the address the request came from. Nothing a ground station sends
+Replies go to the address the request came from, within a budget per source
+(address and port): ``reply_burst`` replies at once (twice every vehicle's whole
+parameter list, REPLY_BURST_MIN at least), refilled at REPLY_FRAMES_PER_S. A vehicle's answer to a
+request that does not fit what is left is refused whole (counted in ``refused``
+as ``rate limit``, once per vehicle addressed; the client retries later): a stream of 13-byte requests cannot
+make the bridge send more than that to anyone, whatever source they claim. At
+most MAX_SOURCES sources are remembered (the longest idle forgotten first).
+
+The bridge's socket is bound to loopback when the target is on this host. A
+target on another host is refused (ValueError at start) unless the bridge is
+told it may answer from the network (``remote=True``, the ground's
+``--gcs-remote``); it then binds the one interface that routes to that target,
+never every interface.
+
+Nothing a ground station sends
 raises out of the thread: the decoder never raises, and every handler and
 socket error is caught and counted in ``errors``. Nothing it sends reaches the
 flight either: the bridge has no path to the vehicles.
@@ -161,6 +175,13 @@ POLL_S = 0.05
 STATUS_QUEUE = 32
 STATUS_BURST = 5
 FTP_BURST = 5
+REPLY_FRAMES_PER_S = 20.0
+"""Replies a second a ground station (one source address) is sent, over time (bursts: ``reply_burst``)."""
+REPLY_BURST_MIN = 64
+"""Replies a source may get at once, at least; and at least twice every vehicle's parameter list (a ground
+station connecting asks for it, and for a few messages, within a second)."""
+MAX_SOURCES = 64
+"""Sources whose reply budget is remembered; the longest idle is forgotten first."""
 """FTP replies a vehicle may send at once; then one every MIN_INTERVAL_S."""
 
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
@@ -240,6 +261,17 @@ def parse_target(target: str) -> tuple[str, int]:
     if not 1 <= port <= 65535:
         raise bad(f"port {port} is not in 1..65535")
     return host, port
+
+
+def _interface_to(family: int, dest: Any) -> str:
+    """The local address this host sends from to reach ``dest``: the one interface a remote ground station
+    can answer to (a connected UDP socket's name; no datagram is sent)."""
+    probe = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        probe.connect(dest)
+        return str(probe.getsockname()[0])
+    finally:
+        probe.close()
 
 
 # --------------------------------------------------------------------------- pure translation
@@ -458,8 +490,10 @@ class GcsBridge:
         *,
         wall_clock: Callable[[], float] = time.time,
         relative_alt_m: float = 0.0,
+        remote: bool = False,
     ) -> None:
         self.host, self.port = parse_target(target)
+        self.remote = bool(remote)
         if not math.isfinite(relative_alt_m):
             raise ValueError(f"relative_alt_m must be finite, got {relative_alt_m!r}")
         self.target = target
@@ -475,8 +509,14 @@ class GcsBridge:
         self.dropped: Counter[str] = Counter()
         self.ignored: Counter[str] = Counter()
         self.errors: Counter[str] = Counter()
+        self.refused: Counter[str] = Counter()
+        """Requests refused whole, by reason (``rate limit``)."""
         self.datagrams = 0
         """Datagrams read from ground stations (good or not)."""
+        params = sum(len(v.params) for v in self._vehicles.values())
+        self.reply_burst = max(REPLY_BURST_MIN, 2 * (params + 2 * len(self._vehicles)))
+        self._budget: collections.OrderedDict[Address, tuple[float, float]] = collections.OrderedDict()
+        """source -> (replies left, when counted), the most recently served last."""
         self._decoder = Decoder(key=None, on_frame=self._count_received)
         self._lock = threading.RLock()
         self._sock: socket.socket | None = None
@@ -523,11 +563,19 @@ class GcsBridge:
             raise RuntimeError("the GCS bridge is already started")
         infos = socket.getaddrinfo(self.host, self.port, 0, socket.SOCK_DGRAM)
         family, _, _, _, dest = next((i for i in infos if i[0] == socket.AF_INET), infos[0])
-        # A loopback target is answered from loopback only; a ground station on
-        # another host needs a socket it can reach, so bind to every interface then.
+        # A loopback target is answered from loopback only; a ground station on another host only when
+        # the user said so, and then from the one interface that routes to it, never from every interface.
         loopback = ipaddress.ip_address(str(dest[0]).split("%")[0]).is_loopback
         v6 = family == socket.AF_INET6
-        bind_host = ("::1" if v6 else "127.0.0.1") if loopback else ("::" if v6 else "0.0.0.0")
+        if loopback:
+            bind_host = "::1" if v6 else "127.0.0.1"
+        elif not self.remote:
+            raise ValueError(
+                f"{OPTION} {self.target}: {dest[0]} is not on this host; the bridge answers only on loopback "
+                "unless told to answer from the network: add --gcs-remote"
+            )
+        else:
+            bind_host = _interface_to(family, dest)
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             sock.bind((bind_host, 0))
@@ -660,6 +708,36 @@ class GcsBridge:
         raw = str(text).encode("ascii", errors="replace")[:50]
         return v.enc.encode(mavlink2.MAVLink_statustext_message(int(severity) & 0xFF, raw, 0, 0))
 
+    def _afford(self, addr: Address, frames: int) -> bool:
+        """Whether the source ``addr`` may be sent ``frames`` replies now (its budget is charged), else the
+        request is refused and counted (``rate limit``). Lock held."""
+        now = self._wall()
+        left, at = self._budget.pop(addr, (float(self.reply_burst), now))
+        left = min(float(self.reply_burst), left + max(0.0, now - at) * REPLY_FRAMES_PER_S)
+        ok = frames <= left
+        self._budget[addr] = (left - frames if ok else left, now)
+        while len(self._budget) > MAX_SOURCES:
+            self._budget.popitem(last=False)
+        if not ok:
+            self.refused["rate limit"] += 1
+        return ok
+
+    def _reply(self, frames: Sequence[bytes], addr: Address) -> None:
+        """Answer a ground station's request: all of ``frames`` if its source's budget allows, else none."""
+        if self._afford(addr, len(frames)):
+            self._send(frames, addr)
+
+    def refusals(self) -> dict[str, int]:
+        """Every refusal of the bridge's receiver, by reason: the decoder's (``unsigned`` never: ground
+        stations do not sign; ``malformed``, ...), and requests refused whole (``rate limit``)."""
+        with self._lock:
+            out: dict[str, int] = {}
+            for (why, _), n in self._decoder.rejected.items():
+                out[str(why)] = out.get(str(why), 0) + n
+            for what, n in self.refused.items():
+                out[what] = out.get(what, 0) + n
+            return dict(sorted(out.items()))
+
     def _send(self, frames: Sequence[bytes], addr: Address) -> None:
         """One datagram per frame (what every MAVLink tool expects of UDP)."""
         sock = self._sock
@@ -739,7 +817,7 @@ class GcsBridge:
     # handlers: (vehicle addressed, the request, reply address), lock held
 
     def _param_request_list(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
-        self._send([_param_value_frame(v.enc, v.params, i) for i in range(len(v.params))], addr)
+        self._reply([_param_value_frame(v.enc, v.params, i) for i in range(len(v.params))], addr)
 
     def _param_index(self, v: _Vehicle, param_id: Any) -> int | None:
         name = str(param_id).split("\x00", 1)[0]
@@ -751,7 +829,7 @@ class GcsBridge:
         if i is None:
             self.ignored["PARAM_REQUEST_READ: unknown parameter"] += 1
             return
-        self._send([_param_value_frame(v.enc, v.params, i)], addr)
+        self._reply([_param_value_frame(v.enc, v.params, i)], addr)
 
     def _param_set(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         i = self._param_index(v, item.msg.param_id)
@@ -763,14 +841,14 @@ class GcsBridge:
         if not _same_on_the_wire(float(item.msg.param_value), float(value)):
             why = f"{name} is read-only: set it in the scenario"
             frames.append(self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING))
-        self._send(frames, addr)
+        self._reply(frames, addr)
 
     def _command(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         msg = item.msg
         command = int(msg.command)
         result, then = self._command_result(v, command, float(msg.param1))
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, item.sysid, item.compid)
-        self._send([v.enc.encode(ack), *then], addr)
+        self._reply([v.enc.encode(ack), *then], addr)
 
     def _command_result(self, v: _Vehicle, command: int, param1: float) -> tuple[int, list[bytes]]:
         if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -797,7 +875,7 @@ class GcsBridge:
     def _mission_request_list(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         mission_type = int(getattr(item.msg, "mission_type", 0))
         count = mavlink2.MAVLink_mission_count_message(item.sysid, item.compid, 0, mission_type)
-        self._send([v.enc.encode(count)], addr)
+        self._reply([v.enc.encode(count)], addr)
 
     def _ftp(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         payload = ftp_reply(item.msg.payload)
@@ -812,7 +890,7 @@ class GcsBridge:
             return
         v.ftp_tokens -= 1.0
         reply = mavlink2.MAVLink_file_transfer_protocol_message(0, item.sysid, item.compid, payload)
-        self._send([v.enc.encode(reply)], addr)
+        self._reply([v.enc.encode(reply)], addr)
 
     _HANDLERS: dict[int, Callable[[GcsBridge, _Vehicle, OtherDecoded, Address], None]] = {
         mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _param_request_list,
@@ -837,5 +915,6 @@ class GcsBridge:
                 "rejected": {f"{r}:{s}": n for (r, s), n in sorted(dict(self.rejected).items(), key=str)},
                 "dropped": dict(sorted(self.dropped.items())),
                 "ignored": dict(sorted(self.ignored.items())),
+                "refused": dict(sorted(self.refused.items())),
                 "errors": dict(sorted(self.errors.items())),
             }

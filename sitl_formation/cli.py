@@ -231,6 +231,12 @@ def _parser() -> argparse.ArgumentParser:
         help="forward telemetry to a ground station (MAVProxy, QGroundControl) (default: none)",
     )
     r.add_argument(
+        "--gcs-remote",
+        action="store_true",
+        help="let the GCS bridge answer a ground station on another host: it binds the one interface "
+        "that routes there (default: loopback only, and a remote --gcs is refused)",
+    )
+    r.add_argument(
         "--zenoh-topology",
         choices=("auto", "mesh", "routed"),
         default="auto",
@@ -719,6 +725,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         zenoh_config=zenoh_config,
         twin=not args.no_twin,
         gcs=args.gcs,
+        gcs_remote=args.gcs_remote,
         pin=not args.no_pin,
         zenoh_topology=args.zenoh_topology,
         overrides=tuple(args.set),

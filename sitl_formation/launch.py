@@ -441,6 +441,7 @@ class LaunchConfig:
     zenoh_config: str | None = None  # handed to every process as --zenoh-config (the CLI's, else the scenario's)
     twin: bool = True
     gcs: str | None = None
+    gcs_remote: bool = False  # the GCS bridge may answer a ground station on another host
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
     overrides: tuple[str, ...] = ()  # the command line's --set KEY=VALUE texts, handed to every process as given
@@ -611,6 +612,8 @@ class Launcher:
             ground_argv.append("--no-twin")
         if c.gcs:
             ground_argv += ["--gcs", c.gcs]
+            if c.gcs_remote:
+                ground_argv.append("--gcs-remote")
         # Everything starts at once: a vehicle's imports and JIT warm-up take longer than the ground needs to
         # listen, and a vehicle that connects early retries until the ground answers (or its timeout).
         ground = self.start("ground", ground_argv)

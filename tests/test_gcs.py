@@ -968,3 +968,58 @@ def test_the_bridge_does_not_import_mavutil():
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+# --------------------------------------------------------------------------- no amplifier, loopback unless told
+
+
+def test_replies_are_rate_limited_per_source_and_refusals_counted(listener, bridge_for, scenario):
+    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 15 parameters: a flood of them gets at most
+    the source's budget, the rest refused whole and counted; another source has its own budget, and the
+    budget comes back with the (injected) wall clock."""
+    from ground.gcs import REPLY_FRAMES_PER_S
+
+    clock = FakeClock()
+    bridge = bridge_for(listener.port, wall_clock=clock)
+    gs = Encoder(255, 190)
+    ask_all = gs.encode(mavlink2.MAVLink_param_request_list_message(0, 0))
+    assert len(ask_all) < 20
+    per_list = 3 * len(PARAM_NAMES)
+    assert bridge.reply_burst == 2 * (per_list + 6)  # two whole lists and a few replies, at once
+
+    for _ in range(100):
+        listener.sock.sendto(ask_all, bridge.address)
+    # a small request: once answered, the flood before it was handled
+    listener.sock.sendto(gs.encode(mavlink2.MAVLink_mission_request_list_message(2, 1, 0)), bridge.address)
+    got = listener.until(lambda g: kinds(g, "MISSION_COUNT"))
+    assert len(kinds(got, "PARAM_VALUE")) == 2 * per_list  # two lists of the hundred
+    refused = {"rate limit": 98 * 3}  # each vehicle's answer to each of the 98 requests
+    assert bridge.refused == refused and bridge.refusals() == refused and bridge.stats()["refused"] == refused
+    other = Listener()  # another ground station: a budget of its own
+    try:
+        other.sock.sendto(ask_all, bridge.address)
+        assert len(kinds(other.until(lambda g: len(kinds(g, "PARAM_VALUE")) == per_list), "PARAM_VALUE")) == per_list
+    finally:
+        other.close()
+    clock.t += per_list / REPLY_FRAMES_PER_S  # the first source's budget refills, at its rate
+    listener.sock.sendto(ask_all, bridge.address)
+    assert len(kinds(listener.until(lambda g: len(kinds(g, "PARAM_VALUE")) == per_list), "PARAM_VALUE")) == per_list
+    assert bridge.refused == refused and bridge.errors == {}
+
+
+def test_the_bridge_answers_on_loopback_unless_told_to_answer_a_remote_host(scenario):
+    for target in ("udp:127.0.0.1:14550", "udpout:localhost:14550"):
+        with GcsBridge(target, scenario) as b:
+            assert b.address[0] == "127.0.0.1"
+    remote = "udp:203.0.113.7:14550"  # TEST-NET-3: a host elsewhere
+    b = GcsBridge(remote, scenario)
+    with pytest.raises(ValueError, match=r"203\.0\.113\.7 is not on this host.*add --gcs-remote"):
+        b.start()
+    assert not b.running
+    b.close()
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.connect(("203.0.113.7", 14550))
+    interface = probe.getsockname()[0]
+    probe.close()
+    with GcsBridge(remote, scenario, remote=True) as b:
+        assert b.address[0] == interface and interface not in ("0.0.0.0", "127.0.0.1")  # that interface only
