@@ -62,6 +62,7 @@ from sitl_formation.record import FlightRecord, LinkEvent
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
+from sitl_formation.transport.udp_bus import bus_refusals
 from sitl_formation.tuning import freeze_heap
 
 from .gcs import GcsBridge
@@ -79,6 +80,7 @@ class GroundConfig:
     ready_timeout_s: float = 30.0
     heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
     gcs: str | None = None  # "udp:HOST:PORT": forward telemetry to a ground station (MAVProxy, QGroundControl)
+    gcs_remote: bool = False  # the bridge may answer a ground station on another host (else: loopback only)
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
     attach: bool = False  # real time: join a flight under way (a restart), from the first tick not yet flown
@@ -151,7 +153,7 @@ class GroundProcess:
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
         self.wall0 = self.now()  # the flight's start, reset when it starts
-        self.gcs = GcsBridge(cfg.gcs, sc) if cfg.gcs else None
+        self.gcs = GcsBridge(cfg.gcs, sc, remote=cfg.gcs_remote) if cfg.gcs else None
         self.lockstep_timeouts = 0
         self.bad_ticks: dict[str, int] = {}  # sim/tick messages each vehicle refused (its last done)
         self.first_k = 0  # the first tick of its record (> 0 when it attached to a flight under way)
@@ -166,6 +168,8 @@ class GroundProcess:
         # its truth is no longer relayed: radars see nobody where it was (``withheld``: since when, sim ms)
         self.silent_ticks = max(1, int(round(cfg.heartbeat_lost_s / sc.ts_s)))
         self.withheld: dict[int, int] = {}
+        self.v2v_faults: dict[int, str | None] = {}  # sysid -> the v2v fault its latest tick-done reported
+        self.vehicle_refused: dict[int, dict[str, int]] = {}  # sysid -> its receivers' refusals (latest done)
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -222,9 +226,45 @@ class GroundProcess:
             if sh.wake is None or (sh.wake[0] == k and sh.done_count[k] >= sh.wake[1]):
                 sh.lock.notify_all()
         self.sup.on_done(msg)
+        self._note_vehicle(msg)
         self._log_truth(sysid, k, msg)
         for m in msg.mode_changes:
             self.event("mode", t_s=m.time_ms / 1000.0, sysid=sysid, peer=m.peer, mode=m.mode)
+
+    def _note_vehicle(self, msg: TickDone) -> None:
+        """Keep a vehicle's refusal counts, and say when its v2v transport fails to open and opens again."""
+        with self.sh.lock:
+            if msg.k < self.sh.latest.get(msg.sysid, -1):
+                return  # a late one: older than what is kept
+            self.vehicle_refused[msg.sysid] = dict(msg.refused)
+            before = self.v2v_faults.get(msg.sysid)
+            self.v2v_faults[msg.sysid] = msg.v2v_fault
+        t_s = msg.k * self.sc.ts_s
+        if msg.v2v_fault is not None and msg.v2v_fault != before:
+            self.event("v2v_fault", t_s=t_s, sysid=msg.sysid, fault=msg.v2v_fault)
+        elif msg.v2v_fault is None and before is not None:
+            self.event("v2v_reopened", t_s=t_s, sysid=msg.sysid)
+
+    def refused(self, totals: bool = False) -> dict[str, Any]:
+        """Every refusal of every receiver, by receiver: ``ground`` (its telemetry decoder's ``tlm: REASON``,
+        the sim messages it refused, what its bus dropped before reading, its GCS bridge's) and ``vehicle N``
+        (as its latest tick-done says). ``totals``: each vehicle as one number (for the status snapshot,
+        which must fit one datagram)."""
+        ground: dict[str, int] = {}
+        with self.tlog_lock:
+            for (reason, _), n in self.tlm_decoder.rejected.items():
+                ground[f"tlm: {reason}"] = ground.get(f"tlm: {reason}", 0) + n
+        with self.sh.lock:
+            if self.sh.bad:
+                ground["sim: bad message"] = self.sh.bad
+            vehicles = {s: dict(r) for s, r in sorted(self.vehicle_refused.items())}
+        ground.update(bus_refusals(self.bus))
+        if self.gcs is not None:
+            ground.update({f"gcs: {k}": n for k, n in self.gcs.refusals().items()})
+        out: dict[str, Any] = {"ground": dict(sorted(ground.items()))}
+        for s, r in vehicles.items():
+            out[f"vehicle {s}"] = sum(r.values()) if totals else r
+        return out
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
@@ -516,6 +556,7 @@ class GroundProcess:
         snap["transport"] = self.cfg.bus.transport
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
+        snap["refused"] = self.refused(totals=True)
         assert self.bus is not None
         self.bus.publish("sim/status", Status.of(snap).encode())
         self.last_status = now
@@ -549,6 +590,49 @@ class GroundProcess:
             self.wall_s,
             first_k=self.first_k,
         )
+
+    def completion(self, record: FlightRecord) -> dict[str, Any]:
+        """What completed, in words and figures: ``flight`` (the ground flew every tick, or where it stopped),
+        ``record_s`` (the stretch of sim time the summary covers) and, per scenario vehicle, ``vehicles``:
+        "whole flight", "M of N ticks (gaps)" or "left out: lost for good at T s"."""
+        ts = self.sc.ts_s
+        t0, t1 = self.first_k * ts, (self.first_k + record.t_s.size) * ts
+        stopped = self.stop.is_set() or t1 < self.sc.duration_s - ts / 2
+        vehicles: dict[str, str] = {}
+        lost = self.sup.summary()["lost_vehicles"]
+        for s in self.ids:
+            if s not in record.vehicles:
+                at = [x["lost_at_s"] for x in lost if x["sysid"] == s]
+                vehicles[str(s)] = f"left out: lost for good at {at[-1]:.1f} s" if at else "left out: never heard"
+                continue
+            missing = sum(k1 - k0 for k0, k1 in record.gaps.get(s, []))
+            n = record.t_s.size
+            vehicles[str(s)] = "whole flight" if not missing else f"{n - missing} of {n} ticks (gaps)"
+        return {
+            "flight": f"stopped at t = {t1:.1f} s" if stopped else "flown to its end",
+            "record_s": [round(t0, 3), round(t1, 3)],
+            "vehicles": vehicles,
+        }
+
+    def gaps(self, record: FlightRecord) -> dict[str, list[dict[str, Any]]]:
+        """Per vehicle, the stretches of ticks it did not report: ``from_s``, ``to_s``, ``ticks`` and ``why``."""
+        ts = self.sc.ts_s
+        end = self.first_k + record.t_s.size
+        lost = self.sup.summary()["lost_vehicles"]
+        out: dict[str, list[dict[str, Any]]] = {}
+        for s, stretches in sorted(record.gaps.items()):
+            rows = []
+            for k0, k1 in stretches:
+                if k1 >= end:
+                    why = "silent to the end (its process died or froze; lost for good)"
+                else:
+                    why = "silent: no tick-done from it (its process stopped or froze), then heard again"
+                declared = [x for x in lost if x["sysid"] == s and k0 * ts - 1e-9 <= x["lost_at_s"] <= k1 * ts]
+                if declared:
+                    why += f"; declared lost at {declared[0]['lost_at_s']:.1f} s"
+                rows.append({"from_s": round(k0 * ts, 3), "to_s": round(k1 * ts, 3), "ticks": k1 - k0, "why": why})
+            out[str(s)] = rows
+        return out
 
     def connect(self) -> Bus:
         """Open the ground's bus, its handlers on the planes they read."""
@@ -639,6 +723,8 @@ class GroundProcess:
         summary["clock"] = self.cfg.clock
         summary["transport"] = self.cfg.bus.transport
         summary["completed"] = not self.stop.is_set() and record.t_s.size == self.n - self.first_k
+        summary["completion"] = self.completion(record)
+        summary["gaps"] = self.gaps(record)
         if self.cfg.attach:  # the figures are of the rest of the flight; the part before is in the earlier tlog
             summary["attached_at_s"] = self.first_k * self.sc.ts_s
         summary["lost_vehicles"] = sorted(self.lost_for_good())
@@ -653,6 +739,7 @@ class GroundProcess:
         }
         if isinstance(clock, RealTimeClock):
             summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
+        summary["refused"] = self.refused()
         summary["messages"] = {
             "v2v": record.v2v,
             "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},

@@ -15,7 +15,8 @@ Per vehicle: sysid, role, alive / LOST, mode toward each peer, estimated
 position, speed and heading, formation error (wingmen), solver time (last and
 running median), when it was last heard (sim time), the state of each incoming
 v2v link (``up``, ``killed``, ``degraded 30% 0.2 s``, ``closed``) and the frames
-refused (by the ground, claiming its sysid; by its own decoder on v2v).
+refused (by the ground, claiming its sysid; by its own decoder on v2v). The header
+adds every refusal of every receiver (:func:`format_refused`).
 """
 
 from __future__ import annotations
@@ -189,9 +190,30 @@ def format_header(snapshot: Mapping[str, Any]) -> str:
         parts.append("links: " + ", ".join(f"{summary.get(k, 0)} {k}" for k in ("up", "degraded", "killed", "closed")))
     if snapshot.get("overruns") is not None:
         parts.append(f"overruns {snapshot['overruns']}")
+    if isinstance(snapshot.get("refused"), Mapping):
+        parts.append(format_refused(snapshot["refused"]))
     if snapshot.get("ended"):
         parts.append("flight ended")
     return "   ".join(parts)
+
+
+def format_refused(refused: Mapping[str, Any]) -> str:
+    """``refused 12 (ground 10: tlm: unsigned 9, udp tlm: unknown source 1; vehicle 2 2)``: every refusal of
+    every receiver (the snapshot's ``refused``: the ground's by reason, each vehicle's total)."""
+    total = 0
+    parts = []
+    for who, counts in refused.items():
+        if isinstance(counts, Mapping):
+            n = sum(int(c) for c in counts.values() if isinstance(c, int))
+            detail = ", ".join(f"{reason} {c}" for reason, c in counts.items())
+            if n:
+                parts.append(f"{who} {n}: {detail}")
+        else:
+            n = int(counts) if isinstance(counts, int) else 0
+            if n:
+                parts.append(f"{who} {n}")
+        total += n
+    return f"refused {total}" + (f" ({'; '.join(parts)})" if parts else "")
 
 
 # --------------------------------------------------------------------------- whole views

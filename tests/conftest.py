@@ -38,6 +38,7 @@ LAYERS: dict[str, str] = {
     "test_estimation": "unit",
     "test_examples": "integration",  # runs the examples as scripts
     "test_faults": "closedloop",
+    "test_faults_live": "integration",  # real-time flights with processes killed, frozen, squatted
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
     "test_hosts": "unit",

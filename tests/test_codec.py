@@ -357,6 +357,21 @@ def test_a_decoder_that_takes_only_some_ids_passes_over_the_rest_unchecked():
     assert sum(full.rejected.values()) == 0 and full.feed(lpn) == [] and full.rejected == {("bad_signature", 2): 1}
 
 
+def test_unsigned_frames_a_decoder_passes_over_are_counted_as_refused():
+    """A vehicle does not read its peers' LOCAL_POSITION_NED and ATTITUDE, but an unsigned one is refused
+    (counted, with its sender) rather than passed over: a keyless process's frames show in the counts."""
+    from sitl_formation.messages.codec import PEER_IDS
+
+    rng = np.random.default_rng(10)
+    clock = FakeClock()
+    some = Decoder(KEY, own_sysid=1, wall_clock=clock, only=PEER_IDS)
+    lpn, att, *plan = frames_of(Encoder(2).report(make_report(rng, time_ms=500)))  # no key: unsigned
+    assert some.feed(lpn + att) == [] and some.passed_over == 0
+    assert some.rejected == {("unsigned", 2): 2}
+    assert some.feed(b"".join(plan)) == [] and some.rejected == {("unsigned", 2): 2 + len(plan)}
+    keyless = Decoder(None, own_sysid=1, only=PEER_IDS)  # a decoder without a key checks nothing
+    assert keyless.feed(lpn + att) == [] and keyless.passed_over == 2 and not keyless.rejected
+
 def test_own_sysid_is_refused():
     dec = Decoder(own_sysid=2)
     rng = np.random.default_rng(5)

@@ -184,3 +184,30 @@ def test_in_real_time_a_silent_vehicle_leaves_the_radars_and_returns_when_heard(
     assert [r.sysid for r in g.truth_rows(40, SYSIDS)] == [2, 3]
     vehicle.publish("sim/done", _done(1, 40, 1.0).encode())  # back (a rejoin)
     assert [r.sysid for r in g.truth_rows(41, SYSIDS)] == SYSIDS
+
+
+def test_every_refusal_of_every_receiver_reaches_the_summary_and_the_status(
+    scenario, net, tmp_path: Path, capsys
+) -> None:
+    from dataclasses import replace
+
+    from sitl_formation.messages.codec import Encoder
+
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path, clock="realtime", key=b"k" * 32),
+        open_bus=lambda sysid, planes: net.bus(sysid),
+        now=StepClock(),
+    )
+    g.connect()
+    vehicle = net.bus(2)
+    vehicle.publish("tlm", Encoder(2, 1, None).heartbeat(1))  # unsigned, to a ground with the fleet key
+    vehicle.publish("sim/done", b"{}")
+    squatted = replace(_done(2, 0, 2.0), refused=(("v2v: unsigned", 4),), v2v_fault="v2v transport will not open")
+    vehicle.publish("sim/done", squatted.encode())
+    vehicle.publish("sim/done", replace(_done(2, 1, 2.0), refused=(("v2v: unsigned", 5),)).encode())
+    refused = g.refused()
+    assert refused == {"ground": {"sim: bad message": 1, "tlm: unsigned": 1}, "vehicle 2": {"v2v: unsigned": 5}}
+    assert g.refused(totals=True)["vehicle 2"] == 5
+    err = capsys.readouterr().err
+    assert 'ground: v2v_fault {"t_s": 0.0, "sysid": 2, "fault": "v2v transport will not open"}' in err
+    assert 'ground: v2v_reopened {"t_s": 0.1, "sysid": 2}' in err

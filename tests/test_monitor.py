@@ -289,3 +289,14 @@ def test_live_json_prints_one_line_per_snapshot():
 def test_refresh_rate_must_be_positive():
     with pytest.raises(ValueError, match="refresh_hz"):
         run_monitor(Feed([snapshot()]), once=False, as_json=False, refresh_hz=0.0)
+
+
+def test_every_refusal_of_every_receiver_is_in_the_header() -> None:
+    from sitl_formation.monitor import format_header, format_refused
+
+    refused = {"ground": {"tlm: unsigned": 9, "udp tlm: unknown source": 1}, "vehicle 2": 2, "vehicle 3": 0}
+    line = format_refused(refused)
+    assert line == "refused 12 (ground 10: tlm: unsigned 9, udp tlm: unknown source 1; vehicle 2 2)"
+    assert format_refused({"ground": {}, "vehicle 2": 0}) == "refused 0"
+    assert line in format_header({"t_s": 1.0, "refused": refused})
+    assert "refused" not in format_header({"t_s": 1.0})  # a ground that does not count them says nothing

@@ -436,3 +436,20 @@ def test_a_seeded_fuzz_raises_nothing_but_message_errors() -> None:
             except MessageError:
                 refused += 1
     assert refused > 0 and accepted > 0
+
+
+def test_a_tick_done_carries_its_refusals_and_a_v2v_fault_only_when_there_are_some() -> None:
+    from dataclasses import replace
+
+    told = replace(DONE, refused=(("udp v2v: unknown source", 3), ("v2v: unsigned", 2)), v2v_fault="port taken")
+    assert TickDone.decode(told.encode()) == told
+    assert "refused" not in json.loads(DONE.encode()) and "v2v_fault" not in json.loads(DONE.encode())
+    bad = json.loads(told.encode())
+    for field, value, problem in [
+        ("refused", {f"k{i}": 1 for i in range(33)}, "more than 32 counters"),
+        ("refused", {"v2v: unsigned": -1}, "refused.v2v: unsigned"),
+        ("v2v_fault", "x" * 201, "not a string of at most 200 characters"),
+        ("v2v_fault", 5, "not a string"),
+    ]:
+        with pytest.raises(MessageError, match=problem):
+            TickDone.decode(json.dumps({**bad, field: value}).encode())

@@ -242,3 +242,43 @@ def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, t
     _, truth, published = v.next_tick(5, 0.05)  # type: ignore[misc]
     assert truth == {1: rows[0][1:5], 3: rows[1][1:5]}
     assert published == ({1: True, 3: False} if clock == "lockstep" else {1: False, 3: False})
+
+
+def test_a_v2v_port_taken_during_a_hard_outage_is_retried_and_reported_never_fatal(scenario, capsys):
+    """On ``link restore --hard`` the v2v transport will not open (another process bound the port meanwhile):
+    the vehicle flies on without it, says why in its tick-done messages, retries, and is back once it can."""
+    import errno
+
+    from sitl_formation.transport.local_bus import LocalNetwork
+    from vehicles.process import V2V_RETRY_TICKS
+
+    net = LocalNetwork()
+    taken = {"v2v": False}
+
+    def open_bus(sysid: int, planes: tuple[str, ...], inlets: tuple[str, ...]) -> Any:
+        if "v2v" in planes and taken["v2v"]:
+            raise OSError(errno.EADDRINUSE, "udp port 40012 (v2v of sysid 2) on 127.0.0.1 already in use")
+        return net.bus(sysid)
+
+    spec = BusSpec("udp", "unit", SYSIDS, udp_base_port=40_000)
+    v = VehicleProcess(VehicleConfig(scenario, 2, spec, None, lockstep_wait_s=0.0), open_bus=open_bus)
+    v.connect()
+    truth = {s: [float(x) for x in initial_state(scenario, s)] for s in (1, 3)}
+
+    def fly(k: int, *faults: LinkCommand) -> TickDone:
+        return v.step(Tick(k, 100 * k, tuple(SYSIDS), faults), truth, {1: False, 3: False})
+
+    kill = LinkCommand("kill", "k", hard=True, sysids=(2,))
+    restore = LinkCommand("restore", "r", hard=True, sysids=(2,))
+    assert fly(0).v2v_fault is None and fly(1, kill).v2v_fault is None and v.v2v is None
+    taken["v2v"] = True  # a squatter bound the port during the outage
+    done = fly(2, restore)
+    assert done.v2v_fault is not None and "already in use" in done.v2v_fault and not done.published
+    assert "retrying every" in capsys.readouterr().err and v.bad_ticks == 0
+    for k in range(3, 2 + V2V_RETRY_TICKS - 1):
+        assert fly(k).v2v_fault == done.v2v_fault  # flies on, says so every tick
+    taken["v2v"] = False  # the squatter went away
+    assert fly(2 + V2V_RETRY_TICKS - 1).v2v_fault is not None  # not before its next try
+    back = fly(2 + V2V_RETRY_TICKS)
+    assert back.v2v_fault is None and back.published and v.v2v is not None
+    v.close_v2v()

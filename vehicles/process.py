@@ -53,6 +53,7 @@ from sitl_formation.errors import MessageError
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
 from sitl_formation.messages.sim import (
+    MAX_REFUSAL_KEYS,
     LinkCommand,
     Mode,
     Ready,
@@ -75,6 +76,7 @@ from sitl_formation.simulate import VehicleSim
 from sitl_formation.state import IX, IY
 from sitl_formation.transport import RadioModel, RadioQueue
 from sitl_formation.transport.bus import Bus, Inlet
+from sitl_formation.transport.udp_bus import bus_refusals
 from sitl_formation.vehicle import VehicleBrain, brain_config
 
 SELF_PACE_GRACE_S = 0.05
@@ -83,6 +85,8 @@ REJOIN_TIMEOUT_S = 30.0
 """Real time: how long a rejoining vehicle asks the ground for its place in the flight."""
 END_WAIT_S = 10.0
 """Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
+V2V_RETRY_TICKS = 10
+"""Ticks between two tries to reopen a v2v transport that would not open (a port taken, say)."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +165,10 @@ class VehicleProcess:
         self.v2v_counts = {"sent": 0, "delivered": 0, "dropped": 0}
         self.lockstep_timeouts = 0
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
+        self.v2v_wanted = True  # False from a hard kill to its restore
+        self.v2v_fault: str | None = None  # why the v2v transport is not open though wanted (it retries)
+        self.v2v_retry_k = 0  # the tick of the next try
+        self.bus_refusals: dict[str, int] = {}  # of the v2v buses closed so far: "plane: reason" -> n
 
     # --- what the network brought: v2v read by the main loop, ticks on the transport's thread ---
     def _take_v2v(self, timeout_s: float = 0.0) -> None:
@@ -219,8 +227,47 @@ class VehicleProcess:
             self.v2v_overflow += self.v2v_in.dropped
             self.v2v_in = None
         if self.v2v is not None:
+            for key, n in bus_refusals(self.v2v).items():
+                self.bus_refusals[key] = self.bus_refusals.get(key, 0) + n
             self.v2v.close()
             self.v2v = None
+
+    def reopen_v2v(self, k: int) -> None:
+        """Open the v2v transport again (a hard restore, or a retry at tick ``k``); if it will not open (its
+        port taken by another process meanwhile, say), say why once, fly on without it, and try again
+        :data:`V2V_RETRY_TICKS` later: a fault of the transport never ends the flight."""
+        self.v2v_wanted = True
+        if self.v2v is not None:
+            return
+        try:
+            self.open_v2v()
+        except (OSError, ValueError, RuntimeError) as e:  # EADDRINUSE, a Zenoh session that will not open
+            fault = f"v2v transport will not open: {e}"[:200]
+            if fault != self.v2v_fault:
+                print(f"vehicle {self.sysid}: {fault}; retrying every {V2V_RETRY_TICKS} ticks", file=sys.stderr)
+            self.v2v_fault = fault
+            self.v2v_retry_k = k + V2V_RETRY_TICKS
+            return
+        if self.v2v_fault is not None:
+            print(f"vehicle {self.sysid}: v2v transport open again at tick {k}", file=sys.stderr, flush=True)
+        self.v2v_fault = None
+
+    def refusals(self) -> dict[str, int]:
+        """Every refusal of this vehicle's receivers so far, by ``"plane: reason"``: its v2v decoder's
+        (``v2v: unsigned``, ...), the sim messages it refused (``sim: bad tick``), and what its buses dropped
+        before a message was read (``udp sim: unknown source``, ...)."""
+        out: dict[str, int] = {}
+        for (reason, _), n in self.decoder.rejected.items():
+            out[f"v2v: {reason}"] = out.get(f"v2v: {reason}", 0) + n
+        if self.bad_ticks:
+            out["sim: bad tick"] = self.bad_ticks
+        overflow = self.v2v_overflow + (self.v2v_in.dropped if self.v2v_in else 0)
+        if overflow:
+            out["v2v: inlet full"] = overflow
+        buses = [b for b in (self.bus, self.v2v) if b is not None]
+        for key, n in [*self.bus_refusals.items(), *(kv for b in buses for kv in bus_refusals(b).items())]:
+            out[key] = out.get(key, 0) + n
+        return out
 
     # --- one tick ---------------------------------------------------------------------------
     def _admit_previous(self, k: int, published: dict[int, bool]) -> None:
@@ -261,7 +308,12 @@ class VehicleProcess:
             try:
                 if cmd.hard:
                     if cmd.sysids is None or self.sysid in cmd.sysids:
-                        self.close_v2v() if cmd.action == "kill" else self.open_v2v()
+                        if cmd.action == "kill":
+                            self.v2v_wanted = False
+                            self.v2v_fault = None
+                            self.close_v2v()
+                        else:
+                            self.reopen_v2v(t_ms // self.tick_ms)
                 else:
                     self.radio.apply(cmd.action, cmd.src, cmd.dst, cmd.loss or 0.0, cmd.latency_s or 0.0)
             except (TypeError, ValueError) as e:  # a bad command changes nothing
@@ -319,6 +371,8 @@ class VehicleProcess:
         t_ms = k * self.tick_ms
         self._admit_previous(k, published)
         self._apply_faults(t_ms, tick.faults)
+        if self.v2v_wanted and self.v2v is None and k >= self.v2v_retry_k:
+            self.reopen_v2v(k)
         inbox = self._deliver(t_ms)
         others = sorted(truth)
         pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
@@ -363,6 +417,8 @@ class VehicleProcess:
             lockstep_timeouts=self.lockstep_timeouts,
             bad_ticks=self.bad_ticks,
             self_paced=self.self_paced,
+            refused=tuple(sorted(self.refusals().items()))[:MAX_REFUSAL_KEYS],
+            v2v_fault=self.v2v_fault,
         )
 
     def before_the_flight(self, ready: bytes, last_ready: float, last_beat: float) -> tuple[float, float]:

@@ -852,7 +852,9 @@ class Decoder:
     (the reference path the fast one is tested against; slower, same results).
     ``only``: the message ids to take; a whole, CRC-valid frame of any other id is
     passed over (counted in :attr:`passed_over`, not in :attr:`rejected`) without
-    its signature checked or its payload decoded: it changes nothing. A receiver
+    its signature checked or its payload decoded: it changes nothing. With a key, such
+    a frame without any signature is counted as refused (``unsigned``), since that costs
+    no check. A receiver
     that uses a few of the frames it gets (a vehicle on v2v: the plan and the
     HEARTBEAT) saves the rest of the work.
     """
@@ -957,7 +959,10 @@ class Decoder:
                 continue
             i = j + flen
             if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
-                self.passed_over += 1  # whole and CRC-valid, and nothing here reads it
+                if self._verifier is not None and not frame[2] & IFLAG_SIGNED:
+                    self.rejected[("unsigned", frame[5])] += 1  # refused for what it lacks, unread
+                else:
+                    self.passed_over += 1  # whole, CRC-valid and signed, and nothing here reads it
                 continue
             try:
                 take(frame, out)

@@ -375,7 +375,10 @@ class TickDone(SimMessage):
     command applied, ``u_solver`` the solver's first input before clipping; ``mode`` how it follows its
     leader (None: the leader); ``published``: it sent v2v; ``delivered``: v2v reports its brain got this
     tick. The counters are the process's totals: ``rejected`` frames its decoder refused (and datagrams lost
-    to a full inlet), ``bad_ticks`` sim messages it refused, ``self_paced`` ticks flown on its own clock.
+    to a full inlet), ``bad_ticks`` sim messages it refused, ``self_paced`` ticks flown on its own clock;
+    ``refused`` every refusal of its receivers by ``"plane: reason"`` (at most :data:`MAX_REFUSAL_KEYS`).
+    ``v2v_fault``: why its v2v transport is not open though it should be (a port taken during a hard
+    outage, say; it retries), None when all is well.
     """
 
     sysid: int
@@ -396,11 +399,13 @@ class TickDone(SimMessage):
     lockstep_timeouts: int = 0
     bad_ticks: int = 0
     self_paced: int = 0
+    refused: tuple[tuple[str, int], ...] = ()
+    v2v_fault: str | None = None
 
     NAME: ClassVar[str] = "tick-done"
 
     def to_json(self) -> Any:
-        return {
+        out = {
             "sysid": self.sysid,
             "k": self.k,
             "x": list(self.x),
@@ -420,6 +425,11 @@ class TickDone(SimMessage):
             "bad_ticks": self.bad_ticks,
             "self_paced": self.self_paced,
         }
+        if self.refused:  # only when there is something to say: a tick's message stays as short as it was
+            out["refused"] = dict(self.refused)
+        if self.v2v_fault is not None:
+            out["v2v_fault"] = self.v2v_fault
+        return out
 
     @classmethod
     def from_json(cls, obj: Any) -> TickDone:
@@ -462,7 +472,35 @@ class TickDone(SimMessage):
             lockstep_timeouts=_int(n, "lockstep_timeouts", msg.get("lockstep_timeouts", 0), 0),
             bad_ticks=_int(n, "bad_ticks", msg.get("bad_ticks", 0), 0),
             self_paced=_int(n, "self_paced", msg.get("self_paced", 0), 0),
+            refused=_refusals(n, "refused", msg.get("refused", {})),
+            v2v_fault=_text_or_none(n, "v2v_fault", msg.get("v2v_fault")),
         )
+
+
+MAX_REFUSAL_KEYS = 32
+"""Refusal counters a tick-done message may carry (reasons by plane: a handful each)."""
+MAX_TEXT = 200
+"""Characters of a free-text field (a fault's description)."""
+
+
+def _refusals(name: str, where: str, v: Any) -> tuple[tuple[str, int], ...]:
+    obj = _object(name, v, where)
+    if len(obj) > MAX_REFUSAL_KEYS:
+        raise MessageError(name, where, f"more than {MAX_REFUSAL_KEYS} counters")
+    out = []
+    for key, n in sorted(obj.items()):
+        if len(key) > MAX_TEXT:
+            raise MessageError(name, where, f"a key longer than {MAX_TEXT} characters")
+        out.append((key, _int(name, f"{where}.{key}", n, 0)))
+    return tuple(out)
+
+
+def _text_or_none(name: str, where: str, v: Any) -> str | None:
+    if v is None:
+        return None
+    if not isinstance(v, str) or len(v) > MAX_TEXT:
+        raise MessageError(name, where, f"not a string of at most {MAX_TEXT} characters: {_brief(v)}")
+    return v
 
 
 def _missing(name: str, where: str) -> NoReturn:

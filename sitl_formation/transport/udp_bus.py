@@ -151,6 +151,7 @@ class UdpBus(BaseBus):
         except OSError as exc:
             raise ValueError(f"udp host {host!r} does not resolve: {exc}") from None
         self._dropped: dict[str, int] = {}
+        self._dropped_port: dict[tuple[str, str], int] = {}
         self._send_errors = dict.fromkeys(PLANES, 0)
         self._layout = self._plan()
         if not self._layout:
@@ -275,9 +276,16 @@ class UdpBus(BaseBus):
         with self._cond:
             return dict(self._send_errors)
 
-    def _drop(self, reason: str) -> None:
+    @property
+    def dropped_by_port(self) -> dict[tuple[str, str], int]:
+        """The same datagrams dropped, by ``(port role, reason)``: "sim", "tlm", "v2v", "status"."""
+        with self._cond:
+            return dict(self._dropped_port)
+
+    def _drop(self, reason: str, role: str) -> None:
         with self._cond:
             self._dropped[reason] = self._dropped.get(reason, 0) + 1
+            self._dropped_port[(role, reason)] = self._dropped_port.get((role, reason), 0) + 1
 
     # -- the Bus ------------------------------------------------------------------------
 
@@ -392,23 +400,23 @@ class UdpBus(BaseBus):
         """``(plane, payload)`` of a datagram that passes the port's checks, else None (dropped, counted)."""
         if p.raw_sources:
             if addr[0] != self.host or addr[1] not in p.raw_sources:
-                self._drop("unknown source")
+                self._drop("unknown source", p.role)
                 return None
             return p.role, data  # a raw port's role is its plane's name
         parts = data.split(b"\0", 4)
         if len(parts) != 5 or parts[0] != MAGIC:
-            self._drop("bad header")
+            self._drop("bad header", p.role)
             return None
         _, plane_b, sender_b, run_b, payload = parts
         if run_b != self._run_b:
-            self._drop("wrong run id")
+            self._drop("wrong run id", p.role)
             return None
         if not sender_b.isdigit() or not 0 < int(sender_b) < 256 or int(sender_b) == self.sysid:
-            self._drop("bad sender")
+            self._drop("bad sender", p.role)
             return None
         plane = plane_b.decode("ascii", "replace")
         if plane not in p.accepts:
-            self._drop("wrong plane")
+            self._drop("wrong plane", p.role)
             return None
         return plane, payload
 
@@ -440,6 +448,15 @@ class _SocketInlet:
             with bus._cond:
                 bus._received[next(iter(p.accepts))] += len(out)  # an inlet's port accepts one plane
         return out
+
+
+def bus_refusals(bus: object) -> dict[str, int]:
+    """What ``bus`` dropped before a message was read, by ``"udp ROLE: reason"`` (a UDP bus: datagrams of an
+    unknown source, a wrong run id, ...; ROLE is the port's: sim, tlm, v2v, status); other buses drop none
+    that they could count, so: empty."""
+    if not isinstance(bus, UdpBus):
+        return {}
+    return {f"udp {role}: {reason}": n for (role, reason), n in sorted(bus.dropped_by_port.items())}
 
 
 def _check_sysids(sysids: Sequence[int]) -> tuple[int, ...]:
