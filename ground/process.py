@@ -536,11 +536,11 @@ class GroundProcess:
     def _note_withheld(self, k: int, silent: dict[int, int]) -> None:
         """Say when a vehicle's truth stops being relayed (``truth_withheld``) and when it is again
         (``truth_relayed``): real time, a vehicle silent on the sim plane for ``heartbeat_lost_s``."""
-        t_s = k * self.sc.ts_s
+        t_s = k * self.tick_ms / 1000.0
         for s, j in sorted(silent.items()):
             if s not in self.withheld:
                 self.withheld[s] = k * self.tick_ms
-                self.event("truth_withheld", t_s=t_s, sysid=s, last_tick_s=j * self.sc.ts_s, source="silent")
+                self.event("truth_withheld", t_s=t_s, sysid=s, last_tick_s=j * self.tick_ms / 1000.0, source="silent")
         for s in sorted(set(self.withheld) - set(silent)):
             since_ms = self.withheld.pop(s)
             self.event("truth_relayed", t_s=t_s, sysid=s, withheld_s=(k * self.tick_ms - since_ms) / 1000.0)

@@ -956,6 +956,15 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             print(f"sitl-formation monitor: {e}", file=sys.stderr)
             return EXIT_USAGE if isinstance(e, AmbiguousRunError) else EXIT_FAIL
         spec = bus_spec_from_registry(info, connect_timeout_s=3.0, zenoh_config=args.zenoh_config)
+        if spec.transport == "udp":  # the status comes from the ground's port: it must be the flight's
+            from .procs import check_udp_port
+            from .transport.udp_bus import ground_ports
+
+            try:
+                check_udp_port(ground_ports(spec.udp_base_port)["sim"], info, "ground's port")
+            except LookupError as e:
+                print(f"sitl-formation monitor: {e}", file=sys.stderr)
+                return EXIT_FAIL
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
         bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))

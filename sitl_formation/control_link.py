@@ -20,8 +20,9 @@ from .errors import MessageError
 from .launch import find_run, format_run_brief
 from .limits import LOSS_MAX, MAX_LATENCY_S
 from .messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
-from .procs import bus_spec_from_registry, open_bus
+from .procs import bus_spec_from_registry, check_udp_port, open_bus
 from .transport.bus import CLI_SYSID
+from .transport.udp_bus import ground_ports
 
 
 def link_command(
@@ -78,6 +79,8 @@ def send_link_command(
             applied.append(tick.t_ms)
             acked.set()
 
+    if spec.transport == "udp":  # the ground's port must be the flight's, not a process that took it
+        check_udp_port(ground_ports(spec.udp_base_port)["sim"], info, "ground's control port")
     bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
     if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
         try:

@@ -10,6 +10,7 @@ key file (``--key-file``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from collections.abc import Sequence
@@ -81,6 +82,49 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
             inlets=tuple(inlets),
         )
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
+
+
+def udp_port_holders(port: int, pids: Sequence[int], proc: Path = Path("/proc")) -> set[int] | None:
+    """Which of ``pids`` hold a UDP socket bound to the local ``port`` (from ``/proc``: the socket's inode in
+    ``net/udp`` and ``net/udp6``, among each pid's open files); None where ``/proc`` does not tell (not Linux).
+    A tool checks a registered flight's port with it before it sends there or trusts what comes from it: a
+    port another process took is not the flight's."""
+    inodes: set[str] = set()
+    try:
+        for table in ("net/udp", "net/udp6"):
+            with contextlib.suppress(FileNotFoundError), open(proc / table) as f:
+                for line in f.readlines()[1:]:
+                    fields = line.split()
+                    if len(fields) > 9 and int(fields[1].rsplit(":", 1)[1], 16) == port:
+                        inodes.add(fields[9])
+    except (OSError, ValueError, IndexError):
+        return None
+    held = set()
+    for pid in pids:
+        try:
+            fds = os.listdir(proc / str(pid) / "fd")
+        except OSError:
+            continue  # gone, or not ours to read: holds nothing of the flight's
+        for fd in fds:
+            try:
+                target = os.readlink(proc / str(pid) / "fd" / fd)
+            except OSError:
+                continue
+            if target.startswith("socket:[") and target[8:-1] in inodes:
+                held.add(pid)
+                break
+    return held
+
+
+def check_udp_port(port: int, info: dict[str, Any], what: str) -> None:
+    """LookupError (one line) unless a process of the registered flight ``info`` holds the UDP ``port``."""
+    pids = [p for p in (info.get("pids") or {}).values() if isinstance(p, int) and not isinstance(p, bool)]
+    held = udp_port_holders(port, pids)
+    if held is not None and not held:
+        raise LookupError(
+            f"run {info.get('run_id')}: its {what} (udp port {port}) is held by none of its processes "
+            f"({', '.join(map(str, sorted(pids))) or 'none registered'}): another process took it; refusing it"
+        )
 
 
 def emit(line: str) -> bool:

@@ -28,7 +28,7 @@ import pytest
 from sitl_formation.launch import free_tcp_port, free_udp_base
 from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID, MONITOR_SYSID, PLANES, BaseBus, Inlet
 from sitl_formation.transport.local_bus import LocalNetwork
-from sitl_formation.transport.udp_bus import UdpBus, ground_ports, vehicle_ports
+from sitl_formation.transport.udp_bus import UdpBus, bus_refusals, ground_ports, monitor_port, vehicle_ports
 from sitl_formation.transport.zenoh_bus import ZenohBus, build_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -565,6 +565,19 @@ def test_udp_garbage_is_dropped_and_counted_on_every_port(uworld: UdpWorld) -> N
         assert bus.dropped_by_reason == expected  # type: ignore[attr-defined]
         assert bus.dropped == 2 * len(garbage)  # type: ignore[attr-defined]
         assert bus.handler_errors == 0
+
+
+def test_udp_status_is_taken_from_the_grounds_port_only_and_drops_counted_by_port(uworld: UdpWorld) -> None:
+    g, mon = uworld.bus(GROUND_SYSID), uworld.bus(MONITOR_SYSID)
+    rec = Recorder()
+    mon.subscribe("sim/status", rec)
+    forged = b"sitlf\x00sim/status\x00255\x00" + uworld.run_id.encode() + b"\x00{}"  # a good header, not from it
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue:
+        rogue.sendto(forged, ("127.0.0.1", monitor_port(uworld.base)))
+    g.publish("sim/status", END)
+    assert rec.until_end() == []
+    assert mon.dropped_by_port == {("status", "unknown source"): 1}  # type: ignore[attr-defined]
+    assert bus_refusals(mon) == {"udp status: unknown source": 1} and bus_refusals(g) == {}
 
 
 def test_udp_v2v_only_bus_closes_and_reopens_on_the_same_port(uworld: UdpWorld) -> None:

@@ -453,3 +453,30 @@ def _lstat_as(uid: int) -> Any:
         return os.stat_result(fields)
 
     return lstat
+
+
+def test_link_and_monitor_refuse_a_registered_udp_port_that_no_process_of_the_run_holds(
+    registry: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import socket
+
+    from sitl_formation.procs import udp_port_holders
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the "ground's" port, held by this process
+    taken.bind(("127.0.0.1", 0))
+    try:
+        port = taken.getsockname()[1]
+        assert udp_port_holders(port, [os.getpid(), 999_999]) == {os.getpid()}
+        assert udp_port_holders(port, [999_999]) == set()
+        register(registry, "squat001", tmp_path / "s", udp_base_port=port, pids={"ground": 999_999})
+        assert cli.main(["link", "kill"]) == 2
+        err = capsys.readouterr().err
+        assert f"its ground's control port (udp port {port}) is held by none of its processes (999999)" in err
+        assert cli.main(["monitor", "--once"]) == 1
+        assert f"its ground's port (udp port {port}) is held by none of its processes" in capsys.readouterr().err
+        taken.settimeout(2.0)
+        register(registry, "squat001", tmp_path / "s", udp_base_port=port, pids={"ground": os.getpid()})
+        assert cli.main(["link", "kill"]) == 0  # the run's own process holds it: sent there
+        assert taken.recv(65536).startswith(b"sitlf\0sim/ctl\0")
+    finally:
+        taken.close()

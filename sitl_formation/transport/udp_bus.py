@@ -411,6 +411,9 @@ class UdpBus(BaseBus):
         if run_b != self._run_b:
             self._drop("wrong run id", p.role)
             return None
+        if p.role == "status" and (addr[0] != self.host or addr[1] != ground_ports(self.base_port)["sim"]):
+            self._drop("unknown source", p.role)  # only the ground sends status, from its sim port
+            return None
         if not sender_b.isdigit() or not 0 < int(sender_b) < 256 or int(sender_b) == self.sysid:
             self._drop("bad sender", p.role)
             return None
