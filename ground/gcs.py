@@ -263,6 +263,25 @@ def parse_target(target: str) -> tuple[str, int]:
     return host, port
 
 
+def remote_problem(target: str) -> str | None:
+    """Why the bridge would refuse ``target`` without ``remote=True`` (its host is not this one), or None
+    (a loopback host, or one that does not resolve: that is said when the bridge starts)."""
+    host, port = parse_target(target)
+    try:
+        infos = socket.getaddrinfo(host, port, 0, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError):
+        return None
+    addr = str(next((i for i in infos if i[0] == socket.AF_INET), infos[0])[4][0]).split("%")[0]
+    return None if ipaddress.ip_address(addr).is_loopback else _not_here(target, addr)
+
+
+def _not_here(target: str, addr: str) -> str:
+    return (
+        f"{OPTION} {target}: {addr} is not on this host; the bridge answers only on loopback "
+        "unless told to answer from the network: add --gcs-remote"
+    )
+
+
 def _interface_to(family: int, dest: Any) -> str:
     """The local address this host sends from to reach ``dest``: the one interface a remote ground station
     can answer to (a connected UDP socket's name; no datagram is sent)."""
@@ -570,10 +589,7 @@ class GcsBridge:
         if loopback:
             bind_host = "::1" if v6 else "127.0.0.1"
         elif not self.remote:
-            raise ValueError(
-                f"{OPTION} {self.target}: {dest[0]} is not on this host; the bridge answers only on loopback "
-                "unless told to answer from the network: add --gcs-remote"
-            )
+            raise ValueError(_not_here(self.target, str(dest[0])))
         else:
             bind_host = _interface_to(family, dest)
         sock = socket.socket(family, socket.SOCK_DGRAM)

@@ -695,12 +695,16 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
     if args.gcs:
-        from ground.gcs import parse_target
+        from ground.gcs import parse_target, remote_problem
 
         try:
             parse_target(args.gcs)
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        problem = None if args.gcs_remote else remote_problem(args.gcs)
+        if problem is not None:
+            print(f"sitl-formation run: {problem}", file=sys.stderr)
             return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):  # before anything starts: the ready timeout never counts it
         return EXIT_FAIL

@@ -1023,3 +1023,16 @@ def test_the_bridge_answers_on_loopback_unless_told_to_answer_a_remote_host(scen
     probe.close()
     with GcsBridge(remote, scenario, remote=True) as b:
         assert b.address[0] == interface and interface not in ("0.0.0.0", "127.0.0.1")  # that interface only
+
+
+def test_run_refuses_a_remote_gcs_target_without_gcs_remote_in_one_line(capsys):
+    from ground.gcs import remote_problem
+    from sitl_formation import cli
+
+    assert remote_problem("udp:127.0.0.1:14550") is None and remote_problem("udp:localhost:14550") is None
+    assert cli.main(["run", "--gcs", "udp:203.0.113.7:14550", "--out", "/nonexistent/never-made"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "sitl-formation run: --gcs udp:203.0.113.7:14550: 203.0.113.7 is not on this host; the bridge answers "
+        "only on loopback unless told to answer from the network: add --gcs-remote"
+    )
