@@ -84,11 +84,15 @@ What a ground station may send, parsed by ``codec.Decoder(key=None)``:
   or a component other than 0 or 1 are ignored too.
 
 Replies go to the address the request came from, within a budget per source
-(address and port): ``reply_burst`` replies at once (twice every vehicle's whole
-parameter list, REPLY_BURST_MIN at least), refilled at REPLY_FRAMES_PER_S. A vehicle's answer to a
-request that does not fit what is left is refused whole (counted in ``refused``
-as ``rate limit``, once per vehicle addressed; the client retries later): a stream of 13-byte requests cannot
-make the bridge send more than that to anyone, whatever source they claim. At
+(address and port), in bytes: every datagram a source sends adds AMPLIFICATION
+times its size (so an answer no bigger than that, a COMMAND_ACK, is always
+sent), the budget also refills at REFILL_BYTES_PER_S, and it holds at most
+``reply_burst_bytes`` (twice the fleet's parameter lists, so a ground station
+that connects gets them at once). A vehicle's answer to a request that does not
+fit what is left is refused whole (counted in ``refused`` as ``rate limit``,
+once per vehicle addressed; the client retries later): a stream of 13-byte
+PARAM_REQUEST_LISTs draws at most AMPLIFICATION times its bytes, plus the
+refill and one burst, whatever source it claims. At
 most MAX_SOURCES sources are remembered (the longest idle forgotten first).
 
 The bridge's socket is bound to loopback when the target is on this host. A
@@ -175,10 +179,12 @@ POLL_S = 0.05
 STATUS_QUEUE = 32
 STATUS_BURST = 5
 FTP_BURST = 5
-REPLY_FRAMES_PER_S = 20.0
-"""Replies a second a ground station (one source address) is sent, over time (bursts: ``reply_burst``)."""
-REPLY_BURST_MIN = 64
-"""Replies a source may get at once, at least; and at least twice every vehicle's parameter list (a ground
+AMPLIFICATION = 3
+"""Bytes of replies a source earns per byte it sends (the anti-amplification factor QUIC uses)."""
+REFILL_BYTES_PER_S = 256.0
+"""Bytes of replies a source earns a second, besides."""
+REPLY_BURST_MIN_BYTES = 4096
+"""The most a source may hold, at least; and at least twice every vehicle's parameter list (a ground
 station connecting asks for it, and for a few messages, within a second)."""
 MAX_SOURCES = 64
 """Sources whose reply budget is remembered; the longest idle is forgotten first."""
@@ -532,8 +538,12 @@ class GcsBridge:
         """Requests refused whole, by reason (``rate limit``)."""
         self.datagrams = 0
         """Datagrams read from ground stations (good or not)."""
-        params = sum(len(v.params) for v in self._vehicles.values())
-        self.reply_burst = max(REPLY_BURST_MIN, 2 * (params + 2 * len(self._vehicles)))
+        lists = sum(  # the bytes of every vehicle's parameter list, on a scratch encoder (no sequence used up)
+            len(_param_value_frame(Encoder(v.sysid, COMPID), v.params, i))
+            for v in self._vehicles.values()
+            for i in range(len(v.params))
+        )
+        self.reply_burst_bytes = max(REPLY_BURST_MIN_BYTES, 2 * lists)
         self._budget: collections.OrderedDict[Address, tuple[float, float]] = collections.OrderedDict()
         """source -> (replies left, when counted), the most recently served last."""
         self._decoder = Decoder(key=None, on_frame=self._count_received)
@@ -724,31 +734,32 @@ class GcsBridge:
         raw = str(text).encode("ascii", errors="replace")[:50]
         return v.enc.encode(mavlink2.MAVLink_statustext_message(int(severity) & 0xFF, raw, 0, 0))
 
-    def _afford(self, addr: Address, frames: int) -> bool:
-        """Whether the source ``addr`` may be sent ``frames`` replies now (its budget is charged), else the
-        request is refused and counted (``rate limit``). Lock held."""
+    def _earn(self, addr: Address, nbytes: int) -> None:
+        """A datagram of ``nbytes`` came from ``addr``: its budget grows (module doc). Lock held."""
         now = self._wall()
-        left, at = self._budget.pop(addr, (float(self.reply_burst), now))
-        left = min(float(self.reply_burst), left + max(0.0, now - at) * REPLY_FRAMES_PER_S)
-        ok = frames <= left
-        self._budget[addr] = (left - frames if ok else left, now)
+        cap = float(self.reply_burst_bytes)
+        left, at = self._budget.pop(addr, (cap, now))
+        self._budget[addr] = (min(cap, left + AMPLIFICATION * nbytes + max(0.0, now - at) * REFILL_BYTES_PER_S), now)
         while len(self._budget) > MAX_SOURCES:
             self._budget.popitem(last=False)
-        if not ok:
-            self.refused["rate limit"] += 1
-        return ok
 
     def _reply(self, frames: Sequence[bytes], addr: Address) -> None:
-        """Answer a ground station's request: all of ``frames`` if its source's budget allows, else none."""
-        if self._afford(addr, len(frames)):
-            self._send(frames, addr)
+        """Answer a ground station's request: all of ``frames`` if its source's budget allows (and charge it),
+        else none (refused, counted: ``rate limit``). Lock held."""
+        cost = sum(len(f) for f in frames)
+        left, at = self._budget.get(addr, (float(self.reply_burst_bytes), self._wall()))
+        if cost > left:
+            self.refused["rate limit"] += 1
+            return
+        self._budget[addr] = (left - cost, at)
+        self._send(frames, addr)
 
     def refusals(self) -> dict[str, int]:
         """Every refusal of the bridge's receiver, by reason: the decoder's (``unsigned`` never: ground
         stations do not sign; ``malformed``, ...), and requests refused whole (``rate limit``)."""
         with self._lock:
             out: dict[str, int] = {}
-            for (why, _), n in self._decoder.rejected.items():
+            for (why, _), n in dict(self._decoder.rejected).items():  # a copy: the bridge's thread counts on
                 out[str(why)] = out.get(str(why), 0) + n
             for what, n in self.refused.items():
                 out[what] = out.get(what, 0) + n
@@ -799,6 +810,8 @@ class GcsBridge:
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self.datagrams += 1  # the decoder and these counters are this thread's alone
+        with self._lock:
+            self._earn(tuple(addr), len(data))
         items = self._decoder.feed(data)  # never raises; refusals counted in rejected
         for item in items:
             try:

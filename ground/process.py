@@ -546,7 +546,8 @@ class GroundProcess:
             self.event("truth_relayed", t_s=t_s, sysid=s, withheld_s=(k * self.tick_ms - since_ms) / 1000.0)
 
     def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
-        """The supervisor's snapshot on sim/status, for monitors."""
+        """The supervisor's snapshot on sim/status, for monitors, with the run's names (``run_id``, ``clock``,
+        ``transport``, ``scenario``, ``out``) and ``refused`` (:meth:`refused`, each vehicle as a total)."""
         now = self.now()
         snap = self.sup.snapshot(
             t_ms, (t_ms / 1000.0) / max(now - self.wall0, 1e-9), now, ended=ended, overruns=clock.overruns

@@ -974,10 +974,10 @@ def test_the_bridge_does_not_import_mavutil():
 
 
 def test_replies_are_rate_limited_per_source_and_refusals_counted(listener, bridge_for, scenario):
-    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 15 parameters: a flood of them gets at most
-    the source's budget, the rest refused whole and counted; another source has its own budget, and the
-    budget comes back with the (injected) wall clock."""
-    from ground.gcs import REPLY_FRAMES_PER_S
+    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 15 parameters: a flood of them draws at most
+    AMPLIFICATION times its bytes (and one burst) back, the rest refused whole and counted, while a small
+    request is still answered; another source has its own budget; the budget refills with the wall clock."""
+    from ground.gcs import AMPLIFICATION, REFILL_BYTES_PER_S
 
     clock = FakeClock()
     bridge = bridge_for(listener.port, wall_clock=clock)
@@ -985,25 +985,38 @@ def test_replies_are_rate_limited_per_source_and_refusals_counted(listener, brid
     ask_all = gs.encode(mavlink2.MAVLink_param_request_list_message(0, 0))
     assert len(ask_all) < 20
     per_list = 3 * len(PARAM_NAMES)
-    assert bridge.reply_burst == 2 * (per_list + 6)  # two whole lists and a few replies, at once
+
+    def received(sock: socket.socket) -> tuple[list[Any], int]:
+        """What came back to ``sock`` until the MISSION_COUNT that answers the marker, and its bytes."""
+        sock.sendto(gs.encode(mavlink2.MAVLink_mission_request_list_message(2, 1, 0)), bridge.address)
+        items, nbytes = [], 0
+        dec = Decoder()
+        while not kinds(items, "MISSION_COUNT"):
+            data = sock.recv(65535)
+            nbytes += len(data)
+            items += [it.msg if isinstance(it, OtherDecoded) else it for it in dec.feed(data)]
+        return items, nbytes
 
     for _ in range(100):
         listener.sock.sendto(ask_all, bridge.address)
-    # a small request: once answered, the flood before it was handled
-    listener.sock.sendto(gs.encode(mavlink2.MAVLink_mission_request_list_message(2, 1, 0)), bridge.address)
-    got = listener.until(lambda g: kinds(g, "MISSION_COUNT"))
-    assert len(kinds(got, "PARAM_VALUE")) == 2 * per_list  # two lists of the hundred
-    refused = {"rate limit": 98 * 3}  # each vehicle's answer to each of the 98 requests
-    assert bridge.refused == refused and bridge.refusals() == refused and bridge.stats()["refused"] == refused
+    listener.sock.settimeout(DEADLINE_S)
+    got, nbytes = received(listener.sock)  # the marker is answered: a small request always is
+    lists = len(kinds(got, "PARAM_VALUE")) / per_list
+    assert lists >= 2  # a ground station that connects gets the fleet's parameters at once
+    assert nbytes <= bridge.reply_burst_bytes + AMPLIFICATION * (100 * len(ask_all) + 100)  # no amplifier
+    refused = dict(bridge.refused)
+    assert refused["rate limit"] >= 3 * 90  # most of the hundred, once per vehicle addressed
+    assert bridge.refusals() == refused and bridge.stats()["refused"] == refused
     other = Listener()  # another ground station: a budget of its own
     try:
         other.sock.sendto(ask_all, bridge.address)
-        assert len(kinds(other.until(lambda g: len(kinds(g, "PARAM_VALUE")) == per_list), "PARAM_VALUE")) == per_list
+        other.sock.settimeout(DEADLINE_S)
+        assert len(kinds(received(other.sock)[0], "PARAM_VALUE")) == per_list
     finally:
         other.close()
-    clock.t += per_list / REPLY_FRAMES_PER_S  # the first source's budget refills, at its rate
+    clock.t += bridge.reply_burst_bytes / REFILL_BYTES_PER_S  # the first source's budget refills, at its rate
     listener.sock.sendto(ask_all, bridge.address)
-    assert len(kinds(listener.until(lambda g: len(kinds(g, "PARAM_VALUE")) == per_list), "PARAM_VALUE")) == per_list
+    assert len(kinds(received(listener.sock)[0], "PARAM_VALUE")) == per_list
     assert bridge.refused == refused and bridge.errors == {}
 
 
