@@ -372,6 +372,7 @@ def test_unsigned_frames_a_decoder_passes_over_are_counted_as_refused():
     keyless = Decoder(None, own_sysid=1, only=PEER_IDS)  # a decoder without a key checks nothing
     assert keyless.feed(lpn + att) == [] and keyless.passed_over == 2 and not keyless.rejected
 
+
 def test_own_sysid_is_refused():
     dec = Decoder(own_sysid=2)
     rng = np.random.default_rng(5)
