@@ -42,6 +42,7 @@ LAYERS: dict[str, str] = {
     "test_extras": "unit",
     "test_floods": "integration",
     "test_faults": "closedloop",
+    "test_faults_live": "integration",  # real-time flights with processes killed, frozen, squatted
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_guidance": "unit",
     "test_hosts": "unit",

@@ -969,3 +969,84 @@ def test_the_bridge_does_not_import_mavutil():
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+# --------------------------------------------------------------------------- no amplifier, loopback unless told
+
+
+def test_replies_are_rate_limited_per_source_and_refusals_counted(listener, bridge_for, scenario):
+    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 15 parameters: a flood of them draws at most
+    AMPLIFICATION times its bytes (and one burst) back, the rest refused whole and counted, while a small
+    request is still answered; another source has its own budget; the budget refills with the wall clock."""
+    from ground.gcs import AMPLIFICATION, REFILL_BYTES_PER_S
+
+    clock = FakeClock()
+    bridge = bridge_for(listener.port, wall_clock=clock)
+    gs = Encoder(255, 190)
+    ask_all = gs.encode(mavlink2.MAVLink_param_request_list_message(0, 0))
+    assert len(ask_all) < 20
+    per_list = 3 * len(PARAM_NAMES)
+
+    def received(sock: socket.socket) -> tuple[list[Any], int]:
+        """What came back to ``sock`` until the MISSION_COUNT that answers the marker, and its bytes."""
+        sock.sendto(gs.encode(mavlink2.MAVLink_mission_request_list_message(2, 1, 0)), bridge.address)
+        items, nbytes = [], 0
+        dec = Decoder()
+        while not kinds(items, "MISSION_COUNT"):
+            data = sock.recv(65535)
+            nbytes += len(data)
+            items += [it.msg if isinstance(it, OtherDecoded) else it for it in dec.feed(data)]
+        return items, nbytes
+
+    for _ in range(100):
+        listener.sock.sendto(ask_all, bridge.address)
+    listener.sock.settimeout(DEADLINE_S)
+    got, nbytes = received(listener.sock)  # the marker is answered: a small request always is
+    lists = len(kinds(got, "PARAM_VALUE")) / per_list
+    assert lists >= 2  # a ground station that connects gets the fleet's parameters at once
+    assert nbytes <= bridge.reply_burst_bytes + AMPLIFICATION * (100 * len(ask_all) + 100)  # no amplifier
+    refused = dict(bridge.refused)
+    assert refused["rate limit"] >= 3 * 90  # most of the hundred, once per vehicle addressed
+    assert bridge.refusals() == refused and bridge.stats()["refused"] == refused
+    other = Listener()  # another ground station: a budget of its own
+    try:
+        other.sock.sendto(ask_all, bridge.address)
+        other.sock.settimeout(DEADLINE_S)
+        assert len(kinds(received(other.sock)[0], "PARAM_VALUE")) == per_list
+    finally:
+        other.close()
+    clock.t += bridge.reply_burst_bytes / REFILL_BYTES_PER_S  # the first source's budget refills, at its rate
+    listener.sock.sendto(ask_all, bridge.address)
+    assert len(kinds(received(listener.sock)[0], "PARAM_VALUE")) == per_list
+    assert bridge.refused == refused and bridge.errors == {}
+
+
+def test_the_bridge_answers_on_loopback_unless_told_to_answer_a_remote_host(scenario):
+    for target in ("udp:127.0.0.1:14550", "udpout:localhost:14550"):
+        with GcsBridge(target, scenario) as b:
+            assert b.address[0] == "127.0.0.1"
+    remote = "udp:203.0.113.7:14550"  # TEST-NET-3: a host elsewhere
+    b = GcsBridge(remote, scenario)
+    with pytest.raises(ValueError, match=r"203\.0\.113\.7 is not on this host.*add --gcs-remote"):
+        b.start()
+    assert not b.running
+    b.close()
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.connect(("203.0.113.7", 14550))
+    interface = probe.getsockname()[0]
+    probe.close()
+    with GcsBridge(remote, scenario, remote=True) as b:
+        assert b.address[0] == interface and interface not in ("0.0.0.0", "127.0.0.1")  # that interface only
+
+
+def test_run_refuses_a_remote_gcs_target_without_gcs_remote_in_one_line(capsys):
+    from ground.gcs import remote_problem
+    from sitl_formation.launch import cli
+
+    assert remote_problem("udp:127.0.0.1:14550") is None and remote_problem("udp:localhost:14550") is None
+    assert cli.main(["run", "--gcs", "udp:203.0.113.7:14550", "--out", "/nonexistent/never-made"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "sitl-formation run: --gcs udp:203.0.113.7:14550: 203.0.113.7 is not on this host; the bridge answers "
+        "only on loopback unless told to answer from the network: add --gcs-remote"
+    )

@@ -164,3 +164,51 @@ def test_a_rejoin_answer_comes_over_the_bus(scenario, net) -> None:
     ground.publish("sim/tick", b'{"k": -1, "stop": true}')
     assert v.next_tick(0, 0.0) is None and v.inbox.stop
     v.close_v2v()
+
+
+def test_in_real_time_a_silent_vehicle_leaves_the_radars_and_returns_when_heard(scenario, net, tmp_path: Path) -> None:
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path, clock="realtime", heartbeat_lost_s=3.0),
+        open_bus=lambda sysid, planes: net.bus(sysid),
+        now=StepClock(),
+    )
+    g.connect()
+    vehicle = net.bus(2)
+    for k in range(5):
+        for s in SYSIDS:
+            vehicle.publish("sim/done", _done(s, k, float(s)).encode())
+    for k in range(5, 40):  # the leader is dead from tick 5 on: only the wingmen go on
+        for s in (2, 3):
+            vehicle.publish("sim/done", _done(s, k, float(s)).encode())
+    assert [r.sysid for r in g.truth_rows(35, SYSIDS)] == SYSIDS  # 30 ticks (3 s) since it was last heard
+    assert [r.sysid for r in g.truth_rows(36, SYSIDS)] == [2, 3]  # 31: silent too long, no ghost on the radars
+    assert [r.sysid for r in g.truth_rows(40, SYSIDS)] == [2, 3]
+    vehicle.publish("sim/done", _done(1, 40, 1.0).encode())  # back (a rejoin)
+    assert [r.sysid for r in g.truth_rows(41, SYSIDS)] == SYSIDS
+
+
+def test_every_refusal_of_every_receiver_reaches_the_summary_and_the_status(
+    scenario, net, tmp_path: Path, capsys
+) -> None:
+    from dataclasses import replace
+
+    from sitl_formation.messages.codec import Encoder
+
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path, clock="realtime", key=b"k" * 32),
+        open_bus=lambda sysid, planes: net.bus(sysid),
+        now=StepClock(),
+    )
+    g.connect()
+    vehicle = net.bus(2)
+    vehicle.publish("tlm", Encoder(2, 1, None).heartbeat(1))  # unsigned, to a ground with the fleet key
+    vehicle.publish("sim/done", b"{}")
+    squatted = replace(_done(2, 0, 2.0), refused=(("v2v: unsigned", 4),), v2v_fault="v2v transport will not open")
+    vehicle.publish("sim/done", squatted.encode())
+    vehicle.publish("sim/done", replace(_done(2, 1, 2.0), refused=(("v2v: unsigned", 5),)).encode())
+    refused = g.refused()
+    assert refused == {"ground": {"sim: bad message": 1, "tlm: unsigned": 1}, "vehicle 2": {"v2v: unsigned": 5}}
+    assert g.refused(totals=True)["vehicle 2"] == 5
+    err = capsys.readouterr().err
+    assert 'ground: v2v_fault {"t_s": 0.0, "sysid": 2, "fault": "v2v transport will not open"}' in err
+    assert 'ground: v2v_reopened {"t_s": 0.1, "sysid": 2}' in err

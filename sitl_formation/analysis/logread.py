@@ -56,7 +56,7 @@ from sitl_formation.messages.codec import Decoder, TruthDecoded
 from sitl_formation.messages.tlog import read_tlog
 from sitl_formation.sim.record import FlightRecord, LinkEvent
 
-NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor")
+NOT_REBUILT = ("ticks", "messages.v2v", "messages.sim", "supervisor", "completion", "gaps")
 """Summary keys the ground writes that a ground log cannot supply."""
 APPROXIMATE = ("wall_time_s",)
 

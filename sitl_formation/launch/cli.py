@@ -245,6 +245,12 @@ def _parser() -> argparse.ArgumentParser:
         help="forward telemetry to a ground station (MAVProxy, QGroundControl) (default: none)",
     )
     r.add_argument(
+        "--gcs-remote",
+        action="store_true",
+        help="let the GCS bridge answer a ground station on another host: it binds the one interface "
+        "that routes there (default: loopback only, and a remote --gcs is refused)",
+    )
+    r.add_argument(
         "--zenoh-topology",
         choices=("auto", "mesh", "routed"),
         default="auto",
@@ -721,12 +727,16 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
     if args.gcs:
-        from ground.gcs import parse_target, resolve_target
+        from ground.gcs import parse_target, remote_problem, resolve_target
 
         try:
             resolve_target(*parse_target(args.gcs))  # a host that does not resolve: here, not in the ground
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        problem = None if args.gcs_remote else remote_problem(args.gcs)
+        if problem is not None:
+            print(f"sitl-formation run: {problem}", file=sys.stderr)
             return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):  # before anything starts: the ready timeout never counts it
         return EXIT_FAIL
@@ -752,6 +762,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         twin=not args.no_twin,
         figures=not args.no_figures,
         gcs=args.gcs,
+        gcs_remote=args.gcs_remote,
         pin=not args.no_pin,
         zenoh_topology=args.zenoh_topology,
         overrides=tuple(args.set),
@@ -990,6 +1001,15 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             print(f"sitl-formation monitor: {e}", file=sys.stderr)
             return EXIT_USAGE if isinstance(e, AmbiguousRunError) else EXIT_FAIL
         spec = bus_spec_from_registry(info, connect_timeout_s=3.0, zenoh_config=args.zenoh_config)
+        if spec.transport == "udp":  # the status comes from the ground's port: it must be the flight's
+            from sitl_formation.host.procs import check_udp_port
+            from sitl_formation.transport.udp_bus import ground_ports
+
+            try:
+                check_udp_port(ground_ports(spec.udp_base_port)["sim"], info, "ground's port")
+            except LookupError as e:
+                print(f"sitl-formation monitor: {e}", file=sys.stderr)
+                return EXIT_FAIL
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
         bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))

@@ -19,10 +19,11 @@ import time
 from typing import cast
 
 from sitl_formation.errors import MessageError
-from sitl_formation.host.procs import bus_spec_from_registry, open_bus
+from sitl_formation.host.procs import bus_spec_from_registry, check_udp_port, open_bus
 from sitl_formation.launch.launcher import find_run, format_run_brief
 from sitl_formation.limits import CLI_SYSID, LOSS_MAX, MAX_LATENCY_S
 from sitl_formation.messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
+from sitl_formation.transport.udp_bus import ground_ports
 
 
 def link_command(
@@ -79,6 +80,8 @@ def send_link_command(
             applied.append(tick.t_ms)
             acked.set()
 
+    if spec.transport == "udp":  # the ground's port must be the flight's, not a process that took it
+        check_udp_port(ground_ports(spec.udp_base_port)["sim"], info, "ground's control port")
     bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
     if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
         try:
