@@ -8,108 +8,21 @@ from, so the same socket receives its requests, on a daemon thread. As in
 MAVProxy's ``--out``, ``udp:`` means *send to*; a listening bridge (``udpin:``)
 is not offered.
 
-Every vehicle of the scenario appears as a system of its own (its sysid,
-component 1, the MAVLink layout of ARCHITECTURE.md), UNSIGNED: ground stations
-hold no key. What goes out, built from what the ground's telemetry decoder gives
-:meth:`GcsBridge.on_telemetry` (frames of :mod:`sitl_formation.plant.model`: x north,
-y east, psi clockwise from north)::
+Every vehicle appears as a system of its own, unsigned (ground stations hold no key): HEARTBEAT in its
+ArduPlane mode, GLOBAL_POSITION_INT, ATTITUDE, LOCAL_POSITION_NED, the origin and home, STATUSTEXT, paced
+per vehicle on the wall clock. A ground station may read the parameters (the scenario's, read-only), ask
+for capabilities and messages, list missions (none) and try MAVLink FTP (no files); commands are acked and
+never acted on. Replies keep within a byte budget per source, and the socket is bound to loopback unless
+``remote``. The whole protocol, message by message, with its rates and budgets: ``docs/gcs.md``.
 
-    HEARTBEAT            on each vehicle HEARTBEAT (1 Hz of sim time), and at least every
-                         KEEPALIVE_S of wall time while the vehicle is heard (anything from
-                         its sysid within HEARD_S), so a real-time ground station does not
-                         time it out: as the vehicle sent it (FIXED_WING, GENERIC, ACTIVE,
-                         base_mode and custom_mode of its mode, codec.HEARTBEAT_MODES:
-                         ArduPlane's AUTO for the leader and a radar wingman, GUIDED for a
-                         wingman on the link, LOITER for a lost one)
-    GLOBAL_POSITION_INT  per report: codec.local_to_global about scenario.home; alt = home.alt_m
-                         + relative_alt_m (default 0), vx, vy cm/s, hdg cdeg 0..35999
-    ATTITUDE             per report: roll = atan(u2_0 / g), pitch 0, yaw = psi, yawspeed = u2_0 / V
-    LOCAL_POSITION_NED   per report: x, y, z = -relative_alt_m, vx, vy
-    GPS_GLOBAL_ORIGIN,   on a vehicle's first report, then every ORIGIN_EVERY_S of wall time
-    HOME_POSITION        while it is heard: scenario.home
-    STATUSTEXT           as received (a vehicle's mode changes)
-
-Time stamps (time_boot_ms, time_usec) are sim time, as the vehicles send them.
-
-Rate limiting. In lockstep the flight may run 20x faster than real time (200
-reports a second per vehicle); a ground station's map needs no more than a few
-hertz. Each vehicle's position frames and its HEARTBEAT go out at most once per
-MIN_INTERVAL_S (10 Hz) of wall time each: an item that arrives sooner is held
-and replaced by any newer one (only the newest goes out, when its turn comes;
-the replaced ones are counted in ``dropped``). STATUSTEXTs are events, not
-states, so none is replaced: they wait in a queue of STATUS_QUEUE per vehicle
-(the oldest dropped and counted if it overflows) and leave through a token
-bucket of 10 a second (bursts of STATUS_BURST). Held items are sent by the
-caller of :meth:`on_telemetry` when due, otherwise by the bridge's thread
-within POLL_S. The pacing runs on ``wall_clock``; if it is stepped back, a
-time stamp in the future counts as "now", so sending pauses for one interval,
-not for the step.
-
-What a ground station may send, parsed by ``codec.Decoder(key=None)``:
-
-* PARAM_REQUEST_LIST (target_system a vehicle's sysid, or 0 = every vehicle):
-  every PARAM_VALUE of that vehicle (:func:`params_for`, index 0..count-1).
-  PARAM_REQUEST_READ by index, or by id (index -1). PARAM_SET: refused, the
-  parameters are the scenario's and read-only: the current PARAM_VALUE is sent
-  back (the parameter protocol's answer to a write that did not take) with a
-  STATUSTEXT that says so (none if the value sent equals the current one).
-  INT32 parameters travel C-cast in the float field (ArduPilot's convention,
-  advertised as MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST).
-* COMMAND_LONG / COMMAND_INT addressed to a vehicle (or broadcast): always
-  acked, never acted on; this SITL takes no commands from ground stations (the
-  flight is the scenario's; faults go through ``sitl-formation link``). Results
-  per the MAVLink command protocol:
-
-  - MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: ACCEPTED, then AUTOPILOT_VERSION
-    (capabilities MAVLINK2 | PARAM_FLOAT | PARAM_ENCODE_C_CAST);
-  - MAV_CMD_REQUEST_MESSAGE of HEARTBEAT, AUTOPILOT_VERSION,
-    GLOBAL_POSITION_INT or HOME_POSITION: ACCEPTED, then that message;
-    TEMPORARILY_REJECTED while there is nothing to send yet (no heartbeat / no
-    report heard: retrying later works); DENIED for any other message id or
-    a param1 that is no message id (the command is supported, its parameter is
-    not: retrying will not work);
-  - anything else (arming, takeoff, mode changes, ...): UNSUPPORTED.
-* MISSION_REQUEST_LIST: MISSION_COUNT 0 of the mission type asked (a vehicle
-  here has no mission; QGroundControl asks on connection).
-* FILE_TRANSFER_PROTOCOL (MAVLink FTP; MAVProxy asks for ``@PARAM/param.pck``
-  on connection, then falls back to PARAM_REQUEST_LIST): a vehicle here has no
-  files, so every request gets a NAK at once (:func:`ftp_reply`: seq + 1, the
-  request's session and opcode, one error byte: FileNotFound for what names a
-  file or directory, FileProtected for creating one, InvalidSession for what
-  needs an open session, UnknownCommand otherwise), except ResetSessions, which
-  succeeds (there is none to reset: ACK). Replies (ACK / NAK opcodes) are not
-  answered. At most 10 replies a second per vehicle (bursts of FTP_BURST);
-  the others are counted in ``dropped`` (the client retries).
-* anything else: ignored, counted in ``ignored``. Requests for another system
-  or a component other than 0 or 1 are ignored too.
-
-Replies go to the address the request came from, within a budget per source
-(address and port), in bytes: every datagram a source sends adds AMPLIFICATION
-times its size (so an answer no bigger than that, a COMMAND_ACK, is always
-sent), the budget also refills at REFILL_BYTES_PER_S, and it holds at most
-``reply_burst_bytes`` (twice the fleet's parameter lists, so a ground station
-that connects gets them at once). A vehicle's answer to a request that does not
-fit what is left is refused whole (counted in ``refused`` as ``rate limit``,
-once per vehicle addressed; the client retries later): a stream of 13-byte
-PARAM_REQUEST_LISTs draws at most AMPLIFICATION times its bytes, plus the
-refill and one burst, whatever source it claims. At
-most MAX_SOURCES sources are remembered (the longest idle forgotten first).
-
-The bridge's socket is bound to loopback when the target is on this host. A
-target on another host is refused (ValueError at start) unless the bridge is
-told it may answer from the network (``remote=True``, the ground's
-``--gcs-remote``); it then binds the one interface that routes to that target,
-never every interface.
-
-Nothing a ground station sends
-raises out of the thread: the decoder never raises, and every handler and
-socket error is caught and counted in ``errors``. Nothing it sends reaches the
-flight either: the bridge has no path to the vehicles.
+Nothing a ground station sends raises out of the thread: the decoder never raises, and every handler and
+socket error is caught and counted in ``errors``. Nothing it sends reaches the flight either: the bridge has
+no path to the vehicles.
 
 The ground wires it as::
 
     bridge = GcsBridge(args.gcs, scenario)       # ValueError for a bad --gcs
-    bridge.start()                               # OSError if HOST does not resolve
+    bridge.start()                               # ValueError if HOST does not resolve, or is remote
     ...                                          # in the telemetry handler:
     bridge.on_telemetry(self.tlm_decoder.feed(data))   # only frames that passed its checks
     ...
