@@ -60,8 +60,8 @@ from sitl_formation.messages.codec import (
     OtherDecoded,
     ReportDecoded,
     StatusDecoded,
-    local_to_global,
 )
+from sitl_formation.messages.geodesy import local_to_global
 from sitl_formation.messages.types import PeerReport
 
 __all__ = [

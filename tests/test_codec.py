@@ -17,7 +17,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_formation.messages import codec
 from sitl_formation.messages.codec import (
-    EARTH_RADIUS_M,
     Decoder,
     Encoder,
     HeartbeatDecoded,
@@ -25,10 +24,9 @@ from sitl_formation.messages.codec import (
     ReportDecoded,
     StatusDecoded,
     TruthDecoded,
-    global_to_local,
-    local_to_global,
     plan_parts,
 )
+from sitl_formation.messages.geodesy import EARTH_RADIUS_M, global_to_local, local_to_global
 from sitl_formation.messages.signing import signature, signing_timestamp
 from sitl_formation.messages.types import PeerReport
 

@@ -186,7 +186,7 @@ def _read_mavutil(path: Path, monkeypatch: pytest.MonkeyPatch) -> list[Any]:
 
 def assert_positions_on_the_map(msgs: list[Any], sc: Any, epoch_us: int) -> None:
     """GLOBAL_POSITION_INT from every vehicle (component 1) every tick, near home and moving, on sim-time stamps."""
-    from sitl_formation.messages.codec import global_to_local
+    from sitl_formation.messages.geodesy import global_to_local
 
     assert not [m for m in msgs if m.get_type() == "BAD_DATA"]
     n = sc.n_steps

@@ -85,7 +85,8 @@ def _bundle(enc: Encoder, k: int, x: tuple[float, float, float, float]) -> bytes
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_path: Path, clock: str) -> None:
-    from sitl_formation.messages.codec import Decoder, OtherDecoded, global_to_local
+    from sitl_formation.messages.codec import Decoder, OtherDecoded
+    from sitl_formation.messages.geodesy import global_to_local
 
     wall_us = 1_900_000_000_000_001
     g = _ground(tmp_path, clock, wall_us)

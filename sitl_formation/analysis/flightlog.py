@@ -80,7 +80,7 @@ def position_encoder(sysid: int, key: bytes | None) -> Encoder:
 
 def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, relative_alt_m: float = 0.0) -> bytes:
     """GLOBAL_POSITION_INT of a vehicle's ``report`` (its own estimate ``x = [V, psi, x north, y east]``,
-    metres from ``home``), georeferenced by :func:`~sitl_formation.messages.codec.local_to_global`, at the
+    metres from ``home``), georeferenced by :func:`~sitl_formation.messages.geodesy.local_to_global`, at the
     report's sim time, ``relative_alt_m`` above home; vx, vy = V cos psi, V sin psi. ValueError for values
     a frame cannot carry (non-finite: a decoder never delivers such a report)."""
     v, psi, x, y = (float(c) for c in report.x)

@@ -7,6 +7,7 @@
 * :mod:`.codec` -- ``Encoder`` / ``Decoder``: typed values <-> bytes of MAVLink 2
   frames of the common dialect, no sockets; the only module that sees pymavlink
   message objects.
+* :mod:`.geodesy` -- the local frame to latitude and longitude and back.
 * :mod:`.signing` -- MAVLink 2 signing verification done by us, signing
   timestamps and key loading.
 
