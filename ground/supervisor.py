@@ -61,7 +61,8 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
     duration_s          float  the scenario's duration
     ended               bool   the flight is over (the ground's last snapshots say true)
     overruns            int    optional: the clock's late ticks so far (only if given)
-    vehicles            list, one per scenario vehicle in scenario order:
+    vehicles            list, one per scenario vehicle in scenario order (each row a
+                        :class:`~sitl_formation.messages.sim.VehicleStatus`, its one field list):
       sysid             int
       role              "leader" | "wingman"
       follows           int | null   its leader's sysid (null for the leader)
@@ -123,15 +124,15 @@ import threading
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from sitl_formation.config.scenario import Scenario, VehicleSpec
 from sitl_formation.guidance.path import slot_position
 from sitl_formation.messages.codec import Decoded, HeartbeatDecoded, ReportDecoded, StatusDecoded
-from sitl_formation.messages.sim import TickDone
-from sitl_formation.names import MODES_BY_CODE
+from sitl_formation.messages.sim import TickDone, VehicleStatus
+from sitl_formation.names import MODES, MODES_BY_CODE, Mode
 from sitl_formation.state import IPSI, IV, IX, IY
 from sitl_formation.transport.radio import RadioModel
 
@@ -155,8 +156,8 @@ class _Vehicle:
     beat_ms: int | None = None  # sim clock of its latest HEARTBEAT
     heard_ms: int | None = None  # sim clock of the last frame heard
     heard_wall_s: float | None = None
-    mode: str | None = None
-    modes: dict[int, str] = field(default_factory=dict)
+    mode: Mode | None = None
+    modes: dict[int, Mode] = field(default_factory=dict)
     lost_at_ms: int | None = None
     truth: dict[int, tuple[float, float, float, float]] = field(default_factory=dict)  # k -> true x at t_k
     k: int | None = None
@@ -247,7 +248,10 @@ class Supervisor:
         m = _STATUS_MODE.match(item.text.rstrip("\x00"))
         if m is None or int(m.group(1)) != item.sysid:
             return  # some other text, or one naming another vehicle than its sender
-        peer, mode = int(m.group(2)), m.group(3)
+        peer, text = int(m.group(2)), m.group(3)
+        if text not in MODES:
+            return
+        mode = cast(Mode, text)
         v.modes[peer] = mode
         if peer == v.follows:
             v.mode = mode
@@ -468,36 +472,37 @@ class Supervisor:
         for (reason, s), n in sorted(self._ground_rejected.items(), key=lambda kv: kv[0][0]):
             if s == sysid:
                 rejected[reason] = rejected.get(reason, 0) + n
-        row: dict[str, Any] = {
-            "sysid": sysid,
-            "role": v.spec.role,
-            "follows": v.follows,
-            "alive": v.lost_at_ms is None,
-            "lost_since_s": None if v.lost_at_ms is None else v.lost_at_ms / 1000.0,
-            "mode": v.mode,
-            "modes": {str(p): m for p, m in sorted(v.modes.items())},
-            "position_m": None if est is None else [_r3(est[2]), _r3(est[3])],
-            "true_position_m": None if true_x is None else [_r3(true_x[2]), _r3(true_x[3])],
-            "speed_mps": None if est is None else _r3(est[0]),
-            "heading_deg": None if est is None else _r3(math.degrees(est[1]) % 360.0) % 360.0,
-            "formation_error_m": None if err is None else _r3(err),
-            "formation_error_t_s": None if err_k is None else err_k * self.tick_ms / 1000.0,
-            "k": v.k,
-            "solve_time_ms": None if v.solve_time_s is None else _r3(v.solve_time_s * 1000.0),
-            "solve_time_ms_median": _r3(statistics.median(v.solve_times_s) * 1000.0) if v.solve_times_s else None,
-            "iterations": v.iterations,
-            "last_heard_s_ago": None if v.heard_ms is None else max(0, now - v.heard_ms) / 1000.0,
-            "last_heard_wall_s_ago": None if v.heard_wall_s is None else _r3(max(0.0, wall_s - v.heard_wall_s)),
-            "rejected": rejected,
-            "refused_v2v": v.refused_v2v,
-            "v2v": dict(v.v2v),
-            "links": {
+        row = VehicleStatus(
+            sysid=sysid,
+            role=v.spec.role,
+            follows=v.follows,
+            alive=v.lost_at_ms is None,
+            lost_since_s=None if v.lost_at_ms is None else v.lost_at_ms / 1000.0,
+            mode=v.mode,
+            modes={str(p): m for p, m in sorted(v.modes.items())},
+            position_m=None if est is None else (_r3(est[2]), _r3(est[3])),
+            true_position_m=None if true_x is None else (_r3(true_x[2]), _r3(true_x[3])),
+            speed_mps=None if est is None else _r3(est[0]),
+            heading_deg=None if est is None else _r3(math.degrees(est[1]) % 360.0) % 360.0,
+            formation_error_m=None if err is None else _r3(err),
+            formation_error_t_s=None if err_k is None else err_k * self.tick_ms / 1000.0,
+            k=v.k,
+            solve_time_ms=None if v.solve_time_s is None else _r3(v.solve_time_s * 1000.0),
+            solve_time_ms_median=_r3(statistics.median(v.solve_times_s) * 1000.0) if v.solve_times_s else None,
+            iterations=v.iterations,
+            last_heard_s_ago=None if v.heard_ms is None else max(0, now - v.heard_ms) / 1000.0,
+            last_heard_wall_s_ago=None if v.heard_wall_s is None else _r3(max(0.0, wall_s - v.heard_wall_s)),
+            rejected=rejected,
+            refused_v2v=v.refused_v2v,
+            v2v=dict(v.v2v),
+            links={
                 str(p): _diff(link, default) for p in self._v if p != sysid and (link := links[(p, sysid)]) != default
             },
-        }
-        if vehicle_overruns is not None and sysid in vehicle_overruns:
-            row["overruns"] = int(vehicle_overruns[sysid])
-        return row
+            overruns=int(vehicle_overruns[sysid])
+            if vehicle_overruns is not None and sysid in vehicle_overruns
+            else None,
+        )
+        return row.to_json()
 
     def _formation_error(self, v: _Vehicle) -> tuple[float | None, int | None]:
         """Distance (m) of a wingman's true position to its slot, at the latest tick known for both."""

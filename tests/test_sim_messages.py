@@ -453,3 +453,39 @@ def test_a_tick_done_carries_its_refusals_and_a_v2v_fault_only_when_there_are_so
     ]:
         with pytest.raises(MessageError, match=problem):
             TickDone.decode(json.dumps({**bad, field: value}).encode())
+
+
+def test_a_status_row_is_one_typed_field_list_and_round_trips() -> None:
+    """The supervisor's rows are VehicleStatus values: a monitor reads them typed, and gives back the same JSON."""
+    from ground.supervisor import Supervisor
+    from sitl_formation.config.load import load_scenario
+    from sitl_formation.messages.sim import Status, VehicleStatus
+
+    sup = Supervisor(load_scenario("paper"))
+    sup.on_link(0, "degrade", 1, 2, 0.25, 0.5)
+    snap = sup.snapshot(0, 1.0, 0.0, vehicle_overruns={2: 3})
+    status = Status.of(snap)
+    assert [v.sysid for v in status.vehicles] == [1, 2, 3]
+    assert all(isinstance(v, VehicleStatus) for v in status.vehicles)
+    assert [v.to_json() for v in status.vehicles] == snap["vehicles"]
+    assert status.vehicles[1].overruns == 3 and "overruns" not in snap["vehicles"][0]
+    assert status.vehicles[1].links == {"1": {"state": "degraded", "loss": 0.25, "latency_s": 0.5}}
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "problem"),
+    [
+        ("sysid", 0, "vehicles[0].sysid"),
+        ("mode", "fast", "vehicles[0].mode"),
+        ("position_m", [1.0], "vehicles[0].position_m"),
+        ("speed_mps", float("nan"), "vehicles[0].speed_mps"),
+        ("rejected", {"bad_crc": -1}, "vehicles[0].rejected.bad_crc"),
+        ("alive", "yes", "vehicles[0].alive"),
+    ],
+)
+def test_a_bad_status_row_is_refused_naming_its_field(key: str, value: Any, problem: str) -> None:
+    from sitl_formation.messages.sim import Status
+
+    row = {"sysid": 1, "role": "leader", key: value}
+    with pytest.raises(MessageError, match=problem.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
+        Status.from_json({"t_s": 0.0, "real_time_factor": 1.0, "duration_s": 1.0, "ended": False, "vehicles": [row]})

@@ -18,7 +18,8 @@ v2v link (``up``, ``killed``, ``degraded 30% 0.2 s``, ``closed``) and the frames
 refused (by the ground, claiming its sysid; by its own decoder on v2v). The header
 adds every refusal of every receiver (:func:`format_refused`).
 
-It imports rich and the standard library only: the status it renders arrives as JSON.
+It imports rich and the sim plane's message types only: the status it renders arrives as JSON, its rows checked
+by :class:`~sitl_formation.messages.sim.VehicleStatus`.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
+
+from sitl_formation.messages.sim import VehicleStatus
 
 Snapshot = dict[str, Any]
 
@@ -77,63 +80,69 @@ def format_link(link: Mapping[str, Any]) -> str:
     return " ".join(parts)
 
 
-def _status(v: Mapping[str, Any]) -> str:
-    if v.get("alive", True):
+def vehicle_rows(snapshot: Mapping[str, Any]) -> tuple[VehicleStatus, ...]:
+    """The snapshot's vehicle rows, typed and checked (MessageError names the first bad field)."""
+    return tuple(VehicleStatus.from_json(v, f"vehicles[{i}]") for i, v in enumerate(snapshot.get("vehicles", [])))
+
+
+def _status(v: VehicleStatus) -> str:
+    if v.alive:
         return "alive"
-    since = v.get("lost_since_s")
-    return "LOST" if since is None else f"LOST since {since:.1f} s"
+    return "LOST" if v.lost_since_s is None else f"LOST since {v.lost_since_s:.1f} s"
 
 
-def _mode(v: Mapping[str, Any], sep: str) -> str:
-    modes: Mapping[str, Any] = v.get("modes") or {}
-    if modes:
-        return sep.join(f"{peer}:{mode}" for peer, mode in modes.items())
-    return "-" if v.get("mode") is None else str(v["mode"])
+def _mode(v: VehicleStatus, sep: str) -> str:
+    if v.modes:
+        return sep.join(f"{peer}:{mode}" for peer, mode in v.modes.items())
+    return "-" if v.mode is None else v.mode
 
 
-def _position(v: Mapping[str, Any]) -> str:
-    p = v.get("position_m")
+def _position(v: VehicleStatus) -> str:
+    p = v.position_m
     return "-" if p is None else f"({p[0]:.1f}, {p[1]:.1f})"
 
 
-def _solve(v: Mapping[str, Any]) -> str:
-    last, med = v.get("solve_time_ms"), v.get("solve_time_ms_median")
+def _solve(v: VehicleStatus) -> str:
+    last, med = v.solve_time_ms, v.solve_time_ms_median
     if last is None:
         return "-"
     return f"{last:.1f}" if med is None else f"{last:.1f} (med {med:.1f})"
 
 
-def _heard(v: Mapping[str, Any]) -> str:
-    ago = v.get("last_heard_s_ago")
+def _heard(v: VehicleStatus) -> str:
+    ago = v.last_heard_s_ago
     return "never" if ago is None else f"{ago:.1f} s ago"
 
 
-def incoming_links(snapshot: Mapping[str, Any], v: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+def incoming_links(
+    snapshot: Mapping[str, Any], v: VehicleStatus | Mapping[str, Any]
+) -> list[tuple[str, dict[str, Any]]]:
     """Every incoming link ``(peer, link)`` of vehicle row ``v``, in the order of the snapshot's vehicles.
 
     A row's ``links`` lists only the links that differ from the snapshot's ``link_default`` (and of
     those, only the fields that differ): the others are ``link_default``. A snapshot without
     ``link_default`` (an older ground's) lists every link in full, in its own order.
     """
-    links: Mapping[str, Mapping[str, Any]] = v.get("links") or {}
+    if not isinstance(v, VehicleStatus):  # a row of the JSON snapshot
+        v = VehicleStatus.from_json(v)
+    links = v.links
     default = snapshot.get("link_default")
     if not isinstance(default, Mapping):
         return [(str(peer), dict(link)) for peer, link in links.items()]
-    me = str(v.get("sysid"))
+    me = str(v.sysid)
     peers = [str(w.get("sysid")) for w in snapshot.get("vehicles", [])]
     peers = [p for p in peers if p != me]
     peers += [str(p) for p in links if str(p) not in peers]  # listed, though not a vehicle of the snapshot
     return [(p, {**default, **links.get(p, {})}) for p in peers]
 
 
-def _links(snapshot: Mapping[str, Any], v: Mapping[str, Any], sep: str) -> str:
+def _links(snapshot: Mapping[str, Any], v: VehicleStatus, sep: str) -> str:
     return sep.join(f"{peer} {format_link(link)}" for peer, link in incoming_links(snapshot, v)) or "-"
 
 
-def _rejected(v: Mapping[str, Any], sep: str) -> str:
-    rejected: Mapping[str, int] = v.get("rejected") or {}
-    cell = sep.join(f"{reason} {n}" for reason, n in rejected.items()) or "0"
-    refused = int(v.get("refused_v2v") or 0)
+def _rejected(v: VehicleStatus, sep: str) -> str:
+    cell = sep.join(f"{reason} {n}" for reason, n in v.rejected.items()) or "0"
+    refused = v.refused_v2v
     if not refused:
         return cell
     return cell + ("\n" if sep == "\n" else "; ") + f"v2v refused {refused}"
@@ -146,17 +155,17 @@ def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[li
     """
     sep = "\n" if multiline else ", "
     rows = []
-    for v in snapshot.get("vehicles", []):
+    for v in vehicle_rows(snapshot):
         rows.append(
             [
-                str(v.get("sysid", "?")),
-                str(v.get("role", "?")),
+                str(v.sysid),
+                v.role,
                 _status(v),
                 _mode(v, "\n" if multiline else " "),
                 _position(v),
-                _f(v.get("speed_mps")),
-                _f(v.get("heading_deg")),
-                _f(v.get("formation_error_m")),
+                _f(v.speed_mps),
+                _f(v.heading_deg),
+                _f(v.formation_error_m),
                 _solve(v),
                 _heard(v),
                 _links(snapshot, v, sep),
@@ -235,9 +244,9 @@ def format_table(snapshot: Mapping[str, Any]) -> Table:
     table = Table(title=format_header(snapshot), title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True)
     for name in COLUMNS:  # one line per item: about 150 columns wide; a narrower terminal cuts cells (ellipsis)
         table.add_column(name, no_wrap=True)
-    for v, cells in zip(snapshot.get("vehicles", []), format_rows(snapshot, multiline=True), strict=False):
+    for v, cells in zip(vehicle_rows(snapshot), format_rows(snapshot, multiline=True), strict=True):
         styles = [""] * len(COLUMNS)
-        styles[COLUMNS.index("status")] = "green" if v.get("alive", True) else "bold red"
+        styles[COLUMNS.index("status")] = "green" if v.alive else "bold red"
         links = cells[COLUMNS.index("links in")]
         if "closed" in links or "killed" in links:
             styles[COLUMNS.index("links in")] = "red"
@@ -351,6 +360,7 @@ __all__ = [
     "format_header",
     "format_link",
     "format_rows",
+    "vehicle_rows",
     "format_run",
     "format_table",
     "format_text",

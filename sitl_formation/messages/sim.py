@@ -36,6 +36,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclasses_fields
 from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from sitl_formation.errors import MessageError
@@ -594,19 +595,129 @@ def decode_ready_plane(data: bytes) -> Ready | RejoinRequest:
 
 
 # --- ground -> monitors: sim/status ----------------------------------------------------------------------------------
+
+Pair = tuple[float, float]
+"""North and east, m."""
+
+
+def _opt(fn: Any, name: str, where: str, v: Any) -> Any:
+    return None if v is None else fn(name, where, v)
+
+
+def _pair(name: str, where: str, v: Any) -> Pair:
+    a, b = _vector(name, where, v, 2)
+    return (a, b)
+
+
+def _counts(name: str, where: str, v: Any) -> dict[str, int]:
+    obj = _object(name, {} if v is None else v, where)
+    return {str(k): _int(name, f"{where}.{k}", n, 0) for k, n in obj.items()}
+
+
+@dataclass(frozen=True)
+class VehicleStatus:
+    """One vehicle's row of the ground's status snapshot: what the supervisor knows of it, as the monitor shows it.
+
+    The one field list of a row: the supervisor builds these, :meth:`to_json` is the row of ``monitor --json``,
+    :meth:`from_json` checks a row a monitor receives. A field an older ground did not send takes its default.
+    """
+
+    sysid: int
+    role: str
+    follows: int | None = None  # its leader's sysid (None for the leader)
+    alive: bool = True  # not lost
+    lost_since_s: float | None = None  # sim time it was declared lost (None when alive)
+    mode: Mode | None = None  # toward its leader: the latest of HEARTBEAT and STATUSTEXT (None: leader / unknown)
+    modes: Mapping[str, Mode] = field(default_factory=dict)  # toward each peer its STATUSTEXT named
+    position_m: Pair | None = None  # its own estimate (telemetry), north / east m from home
+    true_position_m: Pair | None = None  # true position at t_k of its latest done tick (sim plane)
+    speed_mps: float | None = None  # estimated speed (telemetry)
+    heading_deg: float | None = None  # estimated heading, [0, 360) clockwise from north (telemetry)
+    formation_error_m: float | None = None  # wingmen: true position to its slot about the leader's true state
+    formation_error_t_s: float | None = None  # sim time of that tick
+    k: int | None = None  # its latest done tick
+    solve_time_ms: float | None = None  # the solver's time of that tick
+    solve_time_ms_median: float | None = None  # median over its last done ticks
+    iterations: int | None = None  # solver iterations of that tick
+    last_heard_s_ago: float | None = None  # ground sim time minus the sim time of the last frame heard from it
+    last_heard_wall_s_ago: float | None = None  # the same in wall seconds
+    rejected: Mapping[str, int] = field(default_factory=dict)  # frames claiming its sysid the ground refused
+    refused_v2v: int = 0  # frames its own decoder refused (its latest done message)
+    v2v: Mapping[str, int] = field(default_factory=dict)  # its v2v counts: sent, delivered, dropped
+    links: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # incoming links unlike link_default
+    overruns: int | None = None  # only if the ground gives per-vehicle counts
+
+    def to_json(self) -> dict[str, Any]:
+        """The row as JSON values, every key present but ``overruns`` (only when known)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses_fields(self):
+            v = getattr(self, f.name)
+            if f.name == "overruns" and v is None:
+                continue
+            if isinstance(v, tuple):
+                v = list(v)
+            elif isinstance(v, Mapping):
+                v = {k: dict(x) if isinstance(x, Mapping) else x for k, x in v.items()}
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_json(cls, obj: Any, where: str = "vehicles[?]") -> VehicleStatus:
+        n = Status.NAME
+        r = _object(n, obj, where)
+        w = where
+
+        def num(key: str) -> float | None:
+            return cast("float | None", _opt(_number, n, f"{w}.{key}", r.get(key)))
+
+        def integer(key: str) -> int | None:
+            return cast("int | None", _opt(_int, n, f"{w}.{key}", r.get(key)))
+
+        modes = _object(n, r.get("modes") or {}, f"{w}.modes")
+        links = _object(n, r.get("links") or {}, f"{w}.links")
+        role = r.get("role")
+        if not isinstance(role, str):
+            raise MessageError(n, f"{w}.role", f"not a string: {_brief(role)}")
+        return cls(
+            sysid=_sysid(n, f"{w}.sysid", r.get("sysid")),
+            role=role,
+            follows=cast("int | None", _opt(_sysid, n, f"{w}.follows", r.get("follows"))),
+            alive=_bool(n, f"{w}.alive", r.get("alive", True)),
+            lost_since_s=num("lost_since_s"),
+            mode=_mode(n, f"{w}.mode", r.get("mode")),
+            modes={str(p): m for p, v in modes.items() if (m := _mode(n, f"{w}.modes.{p}", v)) is not None},
+            position_m=cast("Pair | None", _opt(_pair, n, f"{w}.position_m", r.get("position_m"))),
+            true_position_m=cast("Pair | None", _opt(_pair, n, f"{w}.true_position_m", r.get("true_position_m"))),
+            speed_mps=num("speed_mps"),
+            heading_deg=num("heading_deg"),
+            formation_error_m=num("formation_error_m"),
+            formation_error_t_s=num("formation_error_t_s"),
+            k=integer("k"),
+            solve_time_ms=num("solve_time_ms"),
+            solve_time_ms_median=num("solve_time_ms_median"),
+            iterations=integer("iterations"),
+            last_heard_s_ago=num("last_heard_s_ago"),
+            last_heard_wall_s_ago=num("last_heard_wall_s_ago"),
+            rejected=_counts(n, f"{w}.rejected", r.get("rejected")),
+            refused_v2v=_int(n, f"{w}.refused_v2v", r.get("refused_v2v", 0), 0),
+            v2v=_counts(n, f"{w}.v2v", r.get("v2v")),
+            links={str(p): _object(n, link, f"{w}.links.{p}") for p, link in links.items()},
+            overruns=integer("overruns"),
+        )
+
 @dataclass(frozen=True)
 class Status(SimMessage):
     """The ground's status snapshot for monitors (its keys: :mod:`ground.supervisor`'s module doc).
 
-    The flight's header is typed; ``snapshot`` is the whole JSON object, every vehicle row in it an object
-    with an integer ``sysid``, for the monitor's ``format_*`` functions and ``monitor --json``.
+    The flight's header and every vehicle's row (:class:`VehicleStatus`) are typed; ``snapshot`` is the whole
+    JSON object, for ``monitor --json`` and the header's other keys.
     """
 
     t_s: float
     real_time_factor: float
     duration_s: float
     ended: bool
-    vehicles: tuple[Mapping[str, Any], ...]
+    vehicles: tuple[VehicleStatus, ...]
     snapshot: Mapping[str, Any]
 
     NAME: ClassVar[str] = "status"
@@ -624,9 +735,7 @@ class Status(SimMessage):
         n = cls.NAME
         msg = _object(n, obj)
         rows = _list(n, "vehicles", msg.get("vehicles"))
-        vehicles = tuple(_object(n, v, f"vehicles[{i}]") for i, v in enumerate(rows))
-        for i, v in enumerate(vehicles):
-            _sysid(n, f"vehicles[{i}].sysid", v.get("sysid"))
+        vehicles = tuple(VehicleStatus.from_json(v, f"vehicles[{i}]") for i, v in enumerate(rows))
         return cls(
             _number(n, "t_s", msg.get("t_s")),
             _number(n, "real_time_factor", msg.get("real_time_factor")),
