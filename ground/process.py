@@ -44,6 +44,7 @@ from sitl_formation.flightlog import (
 )
 from sitl_formation.limits import MAX_LATENCY_S
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
 from sitl_formation.messages.sim import (
     LinkCommand,
     RejoinReply,
@@ -62,6 +63,7 @@ from sitl_formation.record import FlightRecord, LinkEvent
 from sitl_formation.scenario import Scenario, initial_state
 from sitl_formation.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, sim_stamp_us, split_by_sysid
 from sitl_formation.transport.bus import GROUND_SYSID, Bus
+from sitl_formation.transport.sealed import SealedBus
 from sitl_formation.tuning import freeze_heap
 
 from .gcs import GcsBridge
@@ -74,7 +76,7 @@ class GroundConfig:
     bus: BusSpec
     out: Path
     clock: str = "lockstep"  # "lockstep" | "realtime"
-    key: bytes | None = None
+    key: bytes | None = None  # the fleet key: every key of the run is derived from it and the run id
     solver: str | None = None
     ready_timeout_s: float = 30.0
     heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
@@ -93,6 +95,8 @@ class _Shared:
     done: dict[int, dict[int, TickDone]] = field(default_factory=dict)  # sysid -> k -> done message
     ctl: queue.Queue[LinkCommand] = field(default_factory=queue.Queue)
     bad: int = 0
+    refused: dict[str, int] = field(default_factory=dict)  # well-formed tick-done messages refused, by reason
+    issued_hi: int = -1  # the latest tick issued
     # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
     # with N vehicles, not N wake-ups a tick.
     done_count: dict[int, int] = field(default_factory=dict)  # k -> vehicles whose tick-done of k is here
@@ -107,6 +111,11 @@ class _Shared:
         finally:
             self.wake = None
 
+
+TICK_WINDOW = 10
+"""A tick-done message is taken for a tick at most this many ticks past the latest issued (in real time: or
+past the tick the wall clock is at), so that a vehicle that flew a tick on its own clock a moment before the
+ground issued it is heard; anything later is refused as ``out_of_window``."""
 
 BusOpener = Callable[[int, tuple[str, ...]], Bus]
 """Opens a bus for ``(sysid, planes)``: the configured transport's, or an in-memory one in tests."""
@@ -135,8 +144,11 @@ class GroundProcess:
         self.tlog: TlogWriter | None = None
         self.events_f: Any = None
         self.tlog_lock = threading.Lock()
-        self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
-        self.position_enc = {s: position_encoder(s, cfg.key) for s in self.ids}
+        run_id = cfg.bus.run_id
+        mav_key = run_key(cfg.key, run_id, PURPOSE_MAVLINK) if cfg.key is not None else None
+        self.sim_key = run_key(cfg.key, run_id, PURPOSE_SIM) if cfg.key is not None else None
+        self.truth_enc = {s: Encoder(s, SIM_COMPID, mav_key, link_id=s % 256) for s in self.ids}
+        self.position_enc = {s: position_encoder(s, mav_key) for s in self.ids}
         # the flight's wall-clock start (us, floored to the ms), set at the start event; in lockstep the tlog's
         # stamps are it + sim time, and the twin's log is stamped on it in either clock
         self.epoch_us: int | None = None
@@ -147,7 +159,7 @@ class GroundProcess:
         self.lost: set[int] = set()
         self.runtime_events: list[LinkEvent] = []
         self.ctl_seen: set[Any] = set()
-        self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
+        self.tlm_decoder = Decoder(mav_key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
         self.wall0 = self.now()  # the flight's start, reset when it starts
@@ -162,6 +174,7 @@ class GroundProcess:
         self.clock_obj: LockstepClock | RealTimeClock | None = None  # the flight's clock, once it flies
         self.wall_s = 0.0  # the flight's wall time, once flown
         self.last_t_ms = 0  # the sim time it flew to
+        self.flying = False  # set when the flight loop starts (before it, an attaching ground takes any tick)
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -210,8 +223,11 @@ class GroundProcess:
         sh = self.sh
         with sh.lock:
             ticks = sh.done.setdefault(sysid, {})
-            if k not in ticks:
-                sh.done_count[k] = sh.done_count.get(k, 0) + 1
+            refusal = "duplicate" if k in ticks else self._out_of_window(k)
+            if refusal is not None:  # taken once, and only for a tick this flight is at: never acted on
+                sh.refused[refusal] = sh.refused.get(refusal, 0) + 1
+                return
+            sh.done_count[k] = sh.done_count.get(k, 0) + 1
             ticks[k] = msg
             if k > sh.latest.get(sysid, -1):
                 sh.latest[sysid] = k
@@ -221,6 +237,29 @@ class GroundProcess:
         self._log_truth(sysid, k, msg)
         for m in msg.mode_changes:
             self.event("mode", t_s=m.time_ms / 1000.0, sysid=sysid, peer=m.peer, mode=m.mode)
+
+    def _out_of_window(self, k: int) -> str | None:
+        """``"out_of_window"`` for a tick-done of tick ``k`` the flight has not reached (:data:`TICK_WINDOW`), else
+        None. An attaching ground takes any tick until it flies: those are its predecessor's."""
+        if self.cfg.attach and not self.flying:
+            return None
+        hi = self.sh.issued_hi
+        if self.flying and self.cfg.clock == "realtime":
+            hi = max(hi, int((self.now() - self.wall0) / self.sc.ts_s) + self.start_k)
+        return None if k <= hi + TICK_WINDOW else "out_of_window"
+
+    def sim_refused(self) -> dict[str, int]:
+        """Sim-plane messages the ground refused, by reason: the seal's (a keyless sender, another run, a
+        replay, a wrong sender), ``invalid`` (not a message this flight can use) and the tick-done rules."""
+        with self.sh.lock:
+            out = dict(self.sh.refused)
+            bad = self.sh.bad
+        if bad:
+            out["invalid"] = bad
+        if isinstance(self.bus, SealedBus):
+            for reason, n in self.bus.refused.items():
+                out[reason] = out.get(reason, 0) + n
+        return dict(sorted(out.items()))
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
@@ -423,6 +462,7 @@ class GroundProcess:
                 **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None},
             )
         wall0 = self.wall0 = self.now()
+        self.flying = True
         last_print = wall0
         for k in range(self.start_k, self.n + 1):
             # wait until tick k may go out (lockstep: every live vehicle finished k - 1, also after the last tick)
@@ -449,6 +489,7 @@ class GroundProcess:
             live = [s for s in self.ids if s not in self.lost]
             tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)))
             self.issued[k] = tick
+            self.sh.issued_hi = k
             assert self.bus is not None
             self.bus.publish("sim/tick", tick.encode())
             clock.issue()
@@ -491,6 +532,7 @@ class GroundProcess:
         snap["transport"] = self.cfg.bus.transport
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
+        snap["sim_refused"] = self.sim_refused()
         assert self.bus is not None
         self.bus.publish("sim/status", Status.of(snap).encode())
         self.last_status = now
@@ -527,7 +569,8 @@ class GroundProcess:
 
     def connect(self) -> Bus:
         """Open the ground's bus, its handlers on the planes they read."""
-        self.bus = self.open_bus(GROUND_SYSID, ("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
+        bus = self.open_bus(GROUND_SYSID, ("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
+        self.bus = SealedBus(bus, self.sim_key, GROUND_SYSID) if self.sim_key is not None else bus
         self.bus.subscribe("sim/ready", self.on_ready)
         self.bus.subscribe("sim/done", self.on_done)
         self.bus.subscribe("tlm", self.on_tlm)
@@ -628,10 +671,11 @@ class GroundProcess:
         }
         if isinstance(clock, RealTimeClock):
             summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
+        refused = self.sim_refused()
         summary["messages"] = {
             "v2v": record.v2v,
             "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
-            "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks},
+            "sim": {"rejected": sum(refused.values()), "rejected_by_vehicle": self.bad_ticks, "refused": refused},
         }
         twin = None
         no_table1 = table1_reason(record, file_faults(self.cfg.scenario_toml, self.sc.source, self.cfg.overrides))

@@ -929,10 +929,11 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     import queue
 
     from .errors import MessageError
-    from .launch import AmbiguousRunError, find_run
+    from .keys import client_sim_key
+    from .launch import AmbiguousRunError, find_run, runs_dir
     from .messages.sim import Status
     from .monitor import run_monitor
-    from .procs import BusSpec, bus_spec_from_registry, open_bus
+    from .procs import BusSpec, bus_spec_from_registry, open_sealed_bus
     from .transport.bus import MONITOR_SYSID
 
     if args.connect:
@@ -951,7 +952,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         spec = bus_spec_from_registry(info, connect_timeout_s=3.0, zenoh_config=args.zenoh_config)
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
-        bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))
+        bus = open_sealed_bus(spec, MONITOR_SYSID, ("sim/status",), client_sim_key(runs_dir(), spec.run_id))
     except TimeoutError:
         print(f"sitl-formation monitor: no flight is running (run {spec.run_id} does not answer)", file=sys.stderr)
         return EXIT_FAIL

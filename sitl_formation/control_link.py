@@ -6,6 +6,8 @@ command goes to the ground (``sim/ctl``), which puts it into its next tick,
 so every vehicle applies it at the same sim time. The sender repeats it until it
 sees it in a tick (the acknowledgement), so a command is never lost to a bus
 that was still connecting; the ground ignores repeats by the command's id.
+The command is sealed with the run's sim key (:func:`~sitl_formation.keys.client_sim_key`);
+the ground refuses one that is not.
 """
 
 from __future__ import annotations
@@ -17,10 +19,11 @@ import time
 from typing import cast
 
 from .errors import MessageError
-from .launch import find_run, format_run_brief
+from .keys import client_sim_key
+from .launch import find_run, format_run_brief, runs_dir
 from .limits import LOSS_MAX, MAX_LATENCY_S
 from .messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
-from .procs import bus_spec_from_registry, open_bus
+from .procs import bus_spec_from_registry, open_sealed_bus
 from .transport.bus import CLI_SYSID
 
 
@@ -78,7 +81,8 @@ def send_link_command(
             applied.append(tick.t_ms)
             acked.set()
 
-    bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
+    key = client_sim_key(runs_dir(), spec.run_id)
+    bus = open_sealed_bus(spec, CLI_SYSID, ("sim/ctl", "sim/tick"), key)
     if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
         try:
             for _ in range(3):

@@ -1,8 +1,10 @@
 """``sitl-formation run``: the ground and one process per UAV on localhost.
 
 The launcher validates the scenario, makes a run id and (unless the environment
-names one) a random signing key that it hands to the children in their
-environment, never on a command line; picks free ports; starts the ground, then
+names one) a random fleet key that it hands to the children in their
+environment, never on a command line, and writes the run's sim key (derived from
+it, :mod:`~sitl_formation.keys`) to a 0600 file beside the registry entry for the
+run's own tools (``link``, ``monitor``), removed with the entry; picks free ports; starts the ground, then
 every vehicle in parallel, each in a process group of its own; waits for each to
 say it is ready (a line on stdout) with a timeout that grows with the fleet
 (:func:`default_ready_timeout`); shows progress; and at the end, or on Ctrl-C,
@@ -400,6 +402,7 @@ class Launcher:
             cfg.ready_timeout_s if cfg.ready_timeout_s is not None else default_ready_timeout(len(self.sysids))
         )
         self.registry: Path | None = None
+        self.key_file: Path | None = None  # the run's sim key, for its tools (removed at the teardown)
         self.env = dict(os.environ)
         if not self.env.get(KEY_ENV):
             self.env[KEY_ENV] = secrets.token_hex(32)
@@ -603,8 +606,10 @@ class Launcher:
         return rc
 
     def _register(self, endpoint: str | None, udp_base: int | None) -> None:
+        from .keys import private_dir
+
         d = runs_dir()
-        d.mkdir(parents=True, exist_ok=True)
+        private_dir(d)
         self.registry = d / f"{self.run_id}.json"
         info: dict[str, Any] = {
             "run_id": self.run_id,
@@ -626,7 +631,19 @@ class Launcher:
         }
         with self._registry_lock:
             self._registry_info = info
+        self._write_key_file()
         self._update_registry()
+
+    def _write_key_file(self) -> None:
+        """The run's sim key, where its tools look for it (:func:`~sitl_formation.keys.client_sim_key`)."""
+        from .keys import sim_key_path, write_key_file
+        from .messages.signing import PURPOSE_SIM, parse_key, run_key
+
+        fleet = parse_key(self.env[KEY_ENV].encode(), f"environment variable {KEY_ENV}")
+        path = sim_key_path(runs_dir(), self.run_id)
+        path.unlink(missing_ok=True)  # a run id is fresh: a file of that name is stale (or planted)
+        write_key_file(path, run_key(fleet, self.run_id, PURPOSE_SIM))
+        self.key_file = path
 
     def _update_registry(self, **fields: Any) -> None:
         """Rewrite the registry entry with ``fields`` changed; atomically (a reader sees the old or the new)."""
@@ -665,6 +682,9 @@ class Launcher:
             with self._registry_lock:
                 self._registry_info = {}  # no pump thread writes it again
                 self.registry.unlink(missing_ok=True)
+        if self.key_file is not None:
+            self.key_file.unlink(missing_ok=True)
+            self.key_file = None
         if self.folder_lock is not None:
             self.folder_lock.release()
 

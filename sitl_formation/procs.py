@@ -17,13 +17,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .keys import KEY_ENV as KEY_ENV
 from .names import SOLVERS
 from .transport.bus import Bus
 from .transport.zenoh_files import zenoh_config_for as zenoh_config_for
 from .transport.zenoh_files import zenoh_config_problem as zenoh_config_problem
 
 READY = "READY"
-KEY_ENV = "SITL_FORMATION_KEY"
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,17 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
             inlets=tuple(inlets),
         )
     raise ValueError(f"transport: unknown transport {spec.transport!r} (zenoh, udp)")
+
+
+def open_sealed_bus(spec: BusSpec, sysid: int, planes: Sequence[str], sim_key: bytes | None) -> Bus:
+    """:func:`open_bus`, its sim planes sealed with ``sim_key`` (:class:`~.transport.sealed.SealedBus`) unless
+    it is None: how a tool (``link``, ``monitor``) talks to a flight (its key: :func:`.keys.client_sim_key`)."""
+    bus = open_bus(spec, sysid, planes)
+    if sim_key is None:
+        return bus
+    from .transport.sealed import SealedBus
+
+    return SealedBus(bus, sim_key, sysid)
 
 
 def emit(line: str) -> bool:

@@ -52,6 +52,8 @@ LAYERS: dict[str, str] = {
     "test_runs": "unit",
     "test_scale": "closedloop",
     "test_scenario": "unit",
+    "test_seal": "unit",
+    "test_seal_live": "integration",
     "test_security": "integration",
     "test_sensors": "unit",
     "test_signing": "unit",

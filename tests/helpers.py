@@ -199,6 +199,7 @@ class Flight:
 
         with contextlib.suppress(OSError, ValueError, KeyError):  # a killed launcher leaves its registry entry
             (runs_dir() / f"{self.run_id}.json").unlink(missing_ok=True)
+            (runs_dir() / f"{self.run_id}.key").unlink(missing_ok=True)  # and its sim key file
         for pid in (self.proc.pid, *self.children().values()):
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(pid, signal.SIGKILL)

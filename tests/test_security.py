@@ -24,8 +24,8 @@ telemetry decoder, by claimed sysid and reason), ``["unknown_senders"]``,
 ``summary["messages"]["sim"]`` (the sim-plane JSON the ground refused, and per vehicle
 the ticks it refused), ``summary["gcs"]`` (the bridge's decoder and handler errors).
 
-The hostile-bytes test knows the fleet key (it sets ``SITL_FORMATION_KEY``): with it, it
-can also send frames that pass the signature and must then be refused on their values
+The hostile-bytes test knows the fleet key (it sets ``SITL_FORMATION_KEY``) and signs with the
+run's MAVLink key derived from it (``signing.run_key``): with it, it can also send frames that pass the signature and must then be refused on their values
 (NaN/inf plans, NaN truth frames), and frames from an unknown sysid that are accepted and
 only counted. Since every decoder is deterministic and a refused frame changes no state,
 the expected counts are computed exactly, by feeding the same bytes in the same order
@@ -177,6 +177,13 @@ def _frames_vehicles_read(bundle: bytes) -> int:
     return sum(f[7] | f[8] << 8 | f[9] << 16 in PEER_IDS for f in _frames(bundle))
 
 
+def _mavlink_key(fleet_key: bytes, f: Flight) -> bytes:
+    """The key a flight signs its MAVLink frames with: derived from the fleet key and its run id."""
+    from sitl_formation.messages.signing import PURPOSE_MAVLINK, run_key
+
+    return run_key(fleet_key, f.run_id, PURPOSE_MAVLINK)
+
+
 def _monitor_snapshot(run_id: str) -> dict[str, Any]:
     r = subprocess.run(
         [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
@@ -274,7 +281,7 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(run_flig
     assert sup["rejected_by_sender"] == {"1": {"bad_signature": n}}, (sup, sent)
     assert sup["unknown_senders"] == {} and sup["lost_vehicles"] == []
     # and nothing of the forger reached the tlog
-    dec = Decoder(fleet_key, max_age_s=3600.0)
+    dec = Decoder(_mavlink_key(fleet_key, f), max_age_s=3600.0)
     for _, frame in read_tlog(f.out / "flight.tlog"):
         for item in dec.feed(frame):
             if isinstance(item, OtherDecoded) and item.sysid == 1 and item.msg.get_type() == "LOCAL_POSITION_NED":
@@ -772,6 +779,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         ReportDecoded,
         StatusDecoded,
     )
+    from sitl_formation.messages.seal import body_of
     from sitl_formation.scenario import load_scenario
     from sitl_formation.tlog import read_tlog
 
@@ -820,6 +828,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         att.wait_heard({"v2v/1", "v2v/2", "v2v/3", "tlm/1", "tlm/2", "tlm/3", "sim/tick/255", "sim/done/2"})
 
         # the corpus, while the formation joins up (the signing timestamps are fresh)
+        key = _mavlink_key(key, f)  # from here on, the run's MAVLink key
         bases, accepted = _mavlink_corpus(rng, key)
         gcs_bases, gcs_odd = _gcs_corpus(rng, sc)
         gcs_data = [_mutate(rng, gcs_bases) for _ in range(N_GCS - 3 * len(gcs_odd))] + 3 * gcs_odd
@@ -848,7 +857,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         f.wait_sim_time(8.0)
         captured = att.stop_capture()
         t_fuzz = time.monotonic()
-        templates = {k: [json.loads(d) for t, kk, d in captured if kk.startswith(k)] for k in ("sim/tick", "sim/done")}
+        templates = {
+            k: [json.loads(body_of(d)) for t, kk, d in captured if kk.startswith(k)] for k in ("sim/tick", "sim/done")
+        }
         old = [(kk, d) for t, kk, d in captured if t < t_fuzz - 1.0 and kk.split("/")[0] in ("v2v", "tlm")]
         assert templates["sim/tick"] and templates["sim/done"] and len(old) > 200, {
             k: len(v) for k, v in templates.items()
@@ -1111,9 +1122,9 @@ def test_the_key_is_in_no_file_and_no_command_line(clean_run):
     for name, cmd in clean_run["cmdlines"].items():
         assert cmd and not any(n in cmd for n in needles), (name, cmd)
     assert not any(n in clean_run["registry"] for n in needles)
-    # the flight was signed with it
+    # the flight was signed with the MAVLink key derived from it
     frames = [fr for _, fr in read_tlog(f.out / "flight.tlog")]
-    dec = Decoder(key, max_age_s=3600.0)
+    dec = Decoder(_mavlink_key(key, f), max_age_s=3600.0)
     for fr in frames:
         dec.feed(fr)
     assert len(frames) > 500 and not dec.rejected, dec.rejected
@@ -1138,7 +1149,7 @@ def test_a_clean_run_refuses_nothing(clean_run):
     sup = s["supervisor"]
     assert sup["rejected_by_sender"] == {} and sup["unknown_senders"] == {} and sup["lost_vehicles"] == []
     assert sup["refused_by_vehicle"] == {"1": 0, "2": 0, "3": 0}
-    assert s["messages"]["sim"] == {"rejected": 0, "rejected_by_vehicle": {"1": 0, "2": 0, "3": 0}}
+    assert s["messages"]["sim"] == {"rejected": 0, "rejected_by_vehicle": {"1": 0, "2": 0, "3": 0}, "refused": {}}
     _no_tracebacks(clean_run["flight"])
 
 

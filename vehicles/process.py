@@ -52,6 +52,7 @@ import numpy as np
 from sitl_formation.errors import MessageError
 from sitl_formation.messages import PeerReport
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded, ReportDecoded
+from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
 from sitl_formation.messages.sim import (
     LinkCommand,
     Mode,
@@ -75,6 +76,7 @@ from sitl_formation.simulate import VehicleSim
 from sitl_formation.state import IX, IY
 from sitl_formation.transport import RadioModel, RadioQueue
 from sitl_formation.transport.bus import Bus, Inlet
+from sitl_formation.transport.sealed import SealedBus
 from sitl_formation.vehicle import VehicleBrain, brain_config
 
 SELF_PACE_GRACE_S = 0.05
@@ -90,7 +92,7 @@ class VehicleConfig:
     scenario: Scenario
     sysid: int
     bus: BusSpec
-    key: bytes | None
+    key: bytes | None  # the fleet key: every key of the run is derived from it and the run id
     solver: str | None = None
     lockstep_wait_s: float = 5.0
     rejoin: bool = False  # real time: join the flight under way (a restart), from the ground's record of it
@@ -138,8 +140,11 @@ class VehicleProcess:
         self.radio = RadioModel(self.ids.tolist(), sc.seed, sc.link.loss, sc.link.latency_s)
         self.faults = sorted(sc.faults, key=lambda f: f.at_s)
         self.next_fault = 0
-        self.encoder = Encoder(cfg.sysid, 1, cfg.key, link_id=cfg.sysid % 256)
-        self.decoder = Decoder(cfg.key, own_sysid=cfg.sysid, only=PEER_IDS)  # the frames it reads
+        run_id = cfg.bus.run_id
+        mav_key = run_key(cfg.key, run_id, PURPOSE_MAVLINK) if cfg.key is not None else None
+        self.sim_key = run_key(cfg.key, run_id, PURPOSE_SIM) if cfg.key is not None else None
+        self.encoder = Encoder(cfg.sysid, 1, mav_key, link_id=cfg.sysid % 256)
+        self.decoder = Decoder(mav_key, own_sysid=cfg.sysid, only=PEER_IDS)  # the frames it reads
         self.inbox = _Inbox()
         # Decoded v2v, the main loop's alone: reports kept until the tick that admits them to the radio model.
         self.pending: list[PeerReport] = []
@@ -361,7 +366,7 @@ class VehicleProcess:
             rejected=sum(self.decoder.rejected.values()) + self.v2v_overflow + in_inlet,
             v2v=V2VCounts(**self.v2v_counts),
             lockstep_timeouts=self.lockstep_timeouts,
-            bad_ticks=self.bad_ticks,
+            bad_ticks=self.bad_ticks + (self.bus.refused_total if isinstance(self.bus, SealedBus) else 0),
             self_paced=self.self_paced,
         )
 
@@ -437,7 +442,8 @@ class VehicleProcess:
 
     def connect(self) -> None:
         """Open the sim and telemetry planes (ticks go to :meth:`on_tick`) and the v2v plane."""
-        self.bus = self.open_bus(self.sysid, ("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"), ())
+        bus = self.open_bus(self.sysid, ("sim/tick", "sim/done", "sim/ready", "tlm", "cmd"), ())
+        self.bus = SealedBus(bus, self.sim_key, self.sysid) if self.sim_key is not None else bus
         self.bus.subscribe("sim/tick", self.on_tick)
         self.open_v2v()
 

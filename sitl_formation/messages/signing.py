@@ -19,7 +19,10 @@ units since 2015-01-01 00:00 UTC (wall clock: the format requires it) and must
 grow strictly within each (sysid, compid, link_id) stream.
 
 Keys are 32 bytes; :func:`load_key` / :func:`key_from_env` accept 64 hex
-characters or 32 raw bytes. No message or repr here ever contains a key.
+characters or 32 raw bytes. No message or repr here ever contains a key. The
+fleet key itself signs nothing: every plane's key is :func:`run_key` of it, the
+run id and the plane's purpose (HKDF-SHA256), so a frame of one run, or of one
+plane, is refused by every other.
 
 It imports only the standard library: no pymavlink, no transport.
 """
@@ -136,6 +139,26 @@ class Verifier:
         if stamp is not None:
             self.commit(stamp)
         return reason
+
+
+PURPOSE_MAVLINK = "mavlink"
+"""The key that signs MAVLink 2 frames: v2v and telemetry (a vehicle sends the same frames on both) and the
+tlog's truth frames."""
+PURPOSE_SIM = "sim"
+"""The key that seals the sim plane's messages (:mod:`.seal`)."""
+_HKDF_SALT = b"sitl-formation fleet key v1"
+
+
+def run_key(fleet_key: bytes, run_id: str, purpose: str) -> bytes:
+    """The 32-byte key of ``purpose`` in run ``run_id``: HKDF-SHA256 (RFC 5869) of ``fleet_key``, one
+    block, info ``purpose NUL run_id``. Runs sharing a fleet key share no plane key."""
+    if not isinstance(fleet_key, (bytes, bytearray)) or len(fleet_key) != KEY_LEN:
+        raise ValueError(f"a fleet key must be {KEY_LEN} bytes")
+    if not run_id or not purpose or "\0" in purpose:
+        raise ValueError("run_key needs a run id and a purpose")
+    prk = hmac.new(_HKDF_SALT, bytes(fleet_key), hashlib.sha256).digest()
+    info = purpose.encode() + b"\0" + run_id.encode()
+    return hmac.new(prk, info + b"\x01", hashlib.sha256).digest()
 
 
 def parse_key(data: bytes, source: str) -> bytes:
