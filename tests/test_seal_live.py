@@ -231,12 +231,12 @@ def test_a_runs_genuine_frames_relayed_into_another_run_with_the_same_key_are_re
 ):
     """Two runs share ``$SITL_FORMATION_KEY``; everything run A's leader and ground send is put into run B."""
     key = secrets.token_bytes(32).hex()
-    a = run_flight("paper", "--clock", "realtime", "--duration", "120", "--no-twin", env={KEY_ENV: key})
+    a = run_flight("paper", "--clock", "realtime", "--duration", "120", "--no-twin", name="a", env={KEY_ENV: key})
     a.wait_started()
     att_a = Attacker(a)
     att_a.capture(["v2v", "tlm", "sim/tick", "sim/done", "sim/status"])
     att_a.wait_heard({"v2v/1", "sim/tick/255", "sim/done/1"})
-    b = run_flight("paper", "--duration", repr(PAPER_S), "--no-twin", env={KEY_ENV: key})
+    b = run_flight("paper", "--duration", repr(PAPER_S), "--no-twin", name="b", env={KEY_ENV: key})
     att_b = _attacker(b)
     relayed = 0
     stop = threading.Event()
