@@ -15,6 +15,7 @@ MODULES = [
     "bench.bench_simulate",
     "bench.bench_scale",
     "bench.bench_run",
+    "bench.bench_seal",
     "bench.bench_scale_run",
     "bench.bench_cold_start",
 ]

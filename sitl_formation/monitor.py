@@ -178,7 +178,7 @@ def format_run(snapshot: Mapping[str, Any]) -> str:
 
 def format_header(snapshot: Mapping[str, Any]) -> str:
     """``run ID (scenario, clock, folder)   t = 12.3 / 60.0 s   real-time factor 1.00   links: ...`` (and
-    ``flight ended`` at the end); the run's part only when the snapshot names its run."""
+    ``sim refused N`` once the ground refused sim-plane messages, ``flight ended`` at the end); the run's part only when the snapshot names its run."""
     t = snapshot.get("t_s")
     duration = snapshot.get("duration_s")
     parts = [format_run(snapshot)] if snapshot.get("run_id") else []
@@ -189,6 +189,9 @@ def format_header(snapshot: Mapping[str, Any]) -> str:
         parts.append("links: " + ", ".join(f"{summary.get(k, 0)} {k}" for k in ("up", "degraded", "killed", "closed")))
     if snapshot.get("overruns") is not None:
         parts.append(f"overruns {snapshot['overruns']}")
+    refused: Mapping[str, int] = snapshot.get("sim_refused") or {}
+    if refused:
+        parts.append(f"sim refused {sum(refused.values())}")
     if snapshot.get("ended"):
         parts.append("flight ended")
     return "   ".join(parts)

@@ -199,3 +199,11 @@ def test_a_tick_sealed_by_the_ground_reaches_the_vehicle_and_a_forged_one_is_cou
         assert v._counted(_done(2, 0)).bad_ticks == 2
     finally:
         v.close_v2v()
+
+
+def test_the_monitor_says_when_the_ground_refused_sim_plane_messages():
+    from sitl_formation.monitor import format_header
+
+    snap = {"t_s": 1.0, "duration_s": 10.0, "real_time_factor": 1.0, "vehicles": []}
+    assert "sim refused" not in format_header(snap) and "sim refused" not in format_header({**snap, "sim_refused": {}})
+    assert "sim refused 5" in format_header({**snap, "sim_refused": {"unsealed": 3, "bad_seal": 2}})
