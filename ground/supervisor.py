@@ -142,7 +142,7 @@ SOLVE_TIME_WINDOW = 50
 TRUTH_WINDOW = 100
 """Ticks of true states kept per vehicle, to pair a wingman's tick with its leader's."""
 MAX_PIDS = 8
-"""Pids remembered per sysid (sim/ready is unsigned: a flood of made-up pids must not grow without end)."""
+"""Pids remembered per sysid (unsealed in a run without a key: a flood of made-up pids must not grow without end)."""
 
 _STATUS_MODE = re.compile(r"^\s*(\d+): leader (\d+) -> (\w+)\s*$")
 
