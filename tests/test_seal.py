@@ -15,10 +15,11 @@ from pathlib import Path
 
 import pytest
 from helpers import FakeClock
+from test_hosts import _done
 
 from sitl_formation.messages.seal import TRAILER_LEN, Opener, Sealer, body_of
 from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
-from sitl_formation.messages.sim import LinkCommand, Ready, Stop, Tick, TickDone, V2VCounts
+from sitl_formation.messages.sim import LinkCommand, Ready, Stop, Tick
 from sitl_formation.transport.bus import CLI_SYSID, GROUND_SYSID
 from sitl_formation.transport.local_bus import LocalNetwork
 from sitl_formation.transport.sealed import SealedBus
@@ -118,24 +119,6 @@ def test_the_sealed_bus_hands_on_only_what_a_key_holder_sent_on_its_own_plane(ne
 # ------------------------------------------------------------------------------------ the ground's rules
 
 
-def _done(sysid: int, k: int, y: float = 0.0) -> TickDone:
-    return TickDone(
-        sysid=sysid,
-        k=k,
-        x=(25.0, 0.0, 0.0, y),
-        x_next=(25.0, 0.0, 2.5, y),
-        x_est=(25.0, 0.0, 0.0, y),
-        u=(0.0, 0.0),
-        u_solver=(0.0, 0.0),
-        solve_time_s=1e-3,
-        iterations=3,
-        mode=None if sysid == 1 else "comm",
-        published=True,
-        delivered=2,
-        v2v=V2VCounts(2, 2, 0),
-    )
-
-
 def test_the_ground_takes_a_tick_done_once_and_only_for_a_tick_it_is_at(net, tmp_path: Path):
     from ground.process import TICK_WINDOW, GroundConfig, GroundProcess
     from sitl_formation.procs import BusSpec
@@ -151,7 +134,7 @@ def test_the_ground_takes_a_tick_done_once_and_only_for_a_tick_it_is_at(net, tmp
     g.sh.issued_hi = 3
     v2.publish("sim/done", _done(2, 3, 1.0).encode())
     v2.publish("sim/done", _done(2, 3, 99.0).encode())  # the same tick again: history is not rewritten
-    v2.publish("sim/done", _done(2, 3 + TICK_WINDOW + 1).encode())  # a tick the flight is far from
+    v2.publish("sim/done", _done(2, 3 + TICK_WINDOW + 1, 0.0).encode())  # a tick the flight is far from
     net.bus(2).publish("sim/done", _done(2, 4, 150.0).encode())  # no key: a phantom
     assert list(g.sh.done[2]) == [3] and g.sh.done[2][3].x[3] == 1.0
     assert g.sim_refused() == {"duplicate": 1, "out_of_window": 1, "unsealed": 1}
@@ -196,7 +179,7 @@ def test_a_tick_sealed_by_the_ground_reaches_the_vehicle_and_a_forged_one_is_cou
         net.bus(GROUND_SYSID).publish("sim/tick", Tick(1, 100, (1, 3)).encode())  # a hidden kill, keyless
         net.bus(GROUND_SYSID).publish("sim/tick", Stop().encode())  # a forged end
         assert list(v.inbox.ticks) == [0] and not v.inbox.stop
-        assert v._counted(_done(2, 0)).bad_ticks == 2
+        assert v._counted(_done(2, 0, 0.0)).bad_ticks == 2
     finally:
         v.close_v2v()
 

@@ -16,20 +16,17 @@ A frame of one run relayed into another run with the same fleet key is refused t
 
 from __future__ import annotations
 
-import json
 import os
 import secrets
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from typing import Any
 
 import pytest
-from helpers import KEY_ENV, REPO, SHORT, Flight, assert_same_flight, wait_for
-from test_security import Attacker
+from helpers import KEY_ENV, SHORT, Flight, assert_same_flight, wait_for
+from test_security import Attacker, _monitor_snapshot
 
 from sitl_formation.messages.seal import Sealer
 from sitl_formation.messages.sim import (
@@ -100,18 +97,6 @@ def forged_status() -> bytes:
     return Status.of(snap).encode()
 
 
-def _monitor(run_id: str) -> dict[str, Any]:
-    r = subprocess.run(
-        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=REPO,
-    )
-    assert r.returncode == 0, r.stderr
-    return dict(json.loads(r.stdout))
-
-
 def _truth_frames(f: Flight) -> dict[int, int]:
     """The tlog's truth frames (component 200) by vehicle."""
     from sitl_formation.tlog import read_tlog
@@ -157,7 +142,7 @@ def test_keyless_forgeries_over_zenoh_are_refused_counted_and_change_nothing(run
         th = threading.Thread(target=spam, daemon=True)
         th.start()
         try:
-            snap = _monitor(f.run_id)
+            snap = _monitor_snapshot(f.run_id)
         finally:
             stop.set()
             th.join(10)
