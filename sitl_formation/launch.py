@@ -639,10 +639,15 @@ class Launcher:
         from .keys import sim_key_path, write_key_file
         from .messages.signing import PURPOSE_SIM, parse_key, run_key
 
-        fleet = parse_key(self.env[KEY_ENV].encode(), f"environment variable {KEY_ENV}")
         path = sim_key_path(runs_dir(), self.run_id)
-        path.unlink(missing_ok=True)  # a run id is fresh: a file of that name is stale (or planted)
-        write_key_file(path, run_key(fleet, self.run_id, PURPOSE_SIM))
+        try:
+            fleet = parse_key(self.env[KEY_ENV].encode(), f"environment variable {KEY_ENV}")
+            path.unlink(missing_ok=True)  # a run id is fresh: a file of that name is stale (or planted)
+            write_key_file(path, run_key(fleet, self.run_id, PURPOSE_SIM))
+        except ValueError as e:
+            raise LaunchError(str(e)) from None
+        except OSError as e:
+            raise LaunchError(f"the run's key file {path}: {e.strerror or e}") from None
         self.key_file = path
 
     def _update_registry(self, **fields: Any) -> None:

@@ -190,3 +190,22 @@ def test_the_monitor_says_when_the_ground_refused_sim_plane_messages():
     snap = {"t_s": 1.0, "duration_s": 10.0, "real_time_factor": 1.0, "vehicles": []}
     assert "sim refused" not in format_header(snap) and "sim refused" not in format_header({**snap, "sim_refused": {}})
     assert "sim refused 5" in format_header({**snap, "sim_refused": {"unsealed": 3, "bad_seal": 2}})
+
+
+def test_a_bad_fleet_key_in_the_environment_is_one_line_from_the_launcher(tmp_path: Path, monkeypatch):
+    from sitl_formation.keys import read_key_file
+    from sitl_formation.launch import LaunchConfig, Launcher, LaunchError
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setenv("SITL_FORMATION_KEY", "zz" * 32)
+    launcher = Launcher(LaunchConfig("paper", tmp_path / "run"), [1, 2, 3], lambda name, line: None)
+    with pytest.raises(LaunchError, match="SITL_FORMATION_KEY: 64 characters but not all hexadecimal") as e:
+        launcher._write_key_file()
+    assert "zz" not in str(e.value) and launcher.key_file is None
+    monkeypatch.setenv("SITL_FORMATION_KEY", FLEET.hex())
+    launcher = Launcher(LaunchConfig("paper", tmp_path / "run"), [1, 2, 3], lambda name, line: None)
+    launcher._write_key_file()
+    path = launcher.key_file
+    assert path is not None and read_key_file(path) == run_key(FLEET, launcher.run_id, PURPOSE_SIM)
+    launcher.teardown()  # the flight is over: its key file goes with its registry entry
+    assert not path.exists() and launcher.key_file is None
