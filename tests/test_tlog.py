@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from sitl_formation.messages.codec import HEARTBEAT_MODES, Encoder
+from sitl_formation.messages.signing import PURPOSE_MAVLINK, run_key
 from sitl_formation.tlog import TlogWriter, read_tlog, sim_epoch_us, sim_stamp_us, split_by_sysid, split_frames
 
 
@@ -58,6 +59,8 @@ def test_pymavlink_reads_what_write_many_wrote(tmp_path: Path, monkeypatch: pyte
 
 KEY = bytes(range(32))
 EPOCH_US = 1_797_000_000_123_000
+UNIT_MAVLINK_KEY = run_key(KEY, "unit", PURPOSE_MAVLINK)
+"""What run ``unit`` (the ground's below) signs MAVLink frames with: every key is bound to its run."""
 
 
 def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
@@ -89,13 +92,13 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
 
     wall_us = 1_900_000_000_000_001
     g = _ground(tmp_path, clock, wall_us)
-    encs = {s: Encoder(s, 1, KEY, link_id=s) for s in (2, 3)}
+    encs = {s: Encoder(s, 1, UNIT_MAVLINK_KEY, link_id=s) for s in (2, 3)}  # the run's key, as the vehicles sign
     sent = {(2, 7): (25.0, 0.3, 120.0, -40.0), (3, 7): (26.0, -0.2, 110.0, 45.0), (2, 8): (25.0, 0.3, 122.4, -39.3)}
     for (s, k), x in sent.items():
         g.on_tlm(_bundle(encs[s], k, x))
     g.tlog.close()
     records = list(read_tlog(tmp_path / "flight.tlog"))
-    dec = Decoder(KEY, max_age_s=1e9)  # the ground signs what it adds: the whole log reads back clean
+    dec = Decoder(UNIT_MAVLINK_KEY, max_age_s=1e9)  # the ground signs what it adds: the whole log reads back clean
     got: list[tuple[int, Any]] = []
     for us, frame in records:
         got += [(us, item) for item in dec.feed(frame)]
@@ -138,6 +141,7 @@ def test_the_ground_stamps_truth_frames_with_their_tick_in_lockstep(tmp_path: Pa
     }
     import json
 
+    g.sh.issued_hi = 13  # the ground takes a tick-done only for a tick it has reached
     g.on_done(json.dumps(done).encode())
     g.tlog.close()
     assert g.sh.bad == 0
