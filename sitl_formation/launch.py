@@ -631,8 +631,8 @@ class Launcher:
         }
         with self._registry_lock:
             self._registry_info = info
-        self._write_key_file()
         self._update_registry()
+        self._write_key_file()
 
     def _write_key_file(self) -> None:
         """The run's sim key, where its tools look for it (:func:`~sitl_formation.keys.client_sim_key`)."""
@@ -640,6 +640,9 @@ class Launcher:
         from .messages.signing import PURPOSE_SIM, parse_key, run_key
 
         path = sim_key_path(runs_dir(), self.run_id)
+        for stale in path.parent.glob("*.key"):  # of launchers killed before their teardown: no entry left
+            if not stale.with_suffix(".json").exists():
+                stale.unlink(missing_ok=True)
         try:
             fleet = parse_key(self.env[KEY_ENV].encode(), f"environment variable {KEY_ENV}")
             path.unlink(missing_ok=True)  # a run id is fresh: a file of that name is stale (or planted)

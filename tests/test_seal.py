@@ -203,8 +203,14 @@ def test_a_bad_fleet_key_in_the_environment_is_one_line_from_the_launcher(tmp_pa
         launcher._write_key_file()
     assert "zz" not in str(e.value) and launcher.key_file is None
     monkeypatch.setenv("SITL_FORMATION_KEY", FLEET.hex())
+    runs = tmp_path / "sitl-formation-runs"
+    runs.mkdir(mode=0o700, exist_ok=True)
+    (runs / "dead.key").write_text("00" * 32)  # a launcher killed before its teardown left it
+    (runs / "alive.json").write_text("{}")
+    (runs / "alive.key").write_text("00" * 32)
     launcher = Launcher(LaunchConfig("paper", tmp_path / "run"), [1, 2, 3], lambda name, line: None)
     launcher._write_key_file()
+    assert not (runs / "dead.key").exists() and (runs / "alive.key").exists()
     path = launcher.key_file
     assert path is not None and read_key_file(path) == run_key(FLEET, launcher.run_id, PURPOSE_SIM)
     launcher.teardown()  # the flight is over: its key file goes with its registry entry
