@@ -56,6 +56,7 @@ from sitl_formation.limits import (
     MAX_SEEN_COMMAND_IDS,
 )
 from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
 from sitl_formation.messages.sim import (
     LinkCommand,
     RejoinReply,
@@ -72,6 +73,7 @@ from sitl_formation.messages.tlog import BY_VEHICLE, TlogWriter, sim_epoch_us, s
 from sitl_formation.sim.clock import LockstepClock, RealTimeClock
 from sitl_formation.sim.record import FlightRecord, LinkEvent
 from sitl_formation.transport.bus import Bus
+from sitl_formation.transport.sealed import SealedBus
 from sitl_formation.transport.udp_bus import bus_refusals
 
 
@@ -81,7 +83,7 @@ class GroundConfig:
     bus: BusSpec
     out: Path
     clock: str = "lockstep"  # "lockstep" | "realtime"
-    key: bytes | None = None
+    key: bytes | None = None  # the fleet key: every key of the run is derived from it and the run id
     solver: str | None = None
     ready_timeout_s: float = 30.0
     heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
@@ -103,6 +105,8 @@ class _Shared:
     # link commands waiting for a tick: bounded, so that a flood of them is refused (and counted), never held
     ctl: queue.Queue[LinkCommand] = field(default_factory=lambda: queue.Queue(MAX_QUEUED_COMMANDS))
     bad: int = 0
+    refused: dict[str, int] = field(default_factory=dict)  # well-formed tick-done messages refused, by reason
+    issued_hi: int = -1  # the latest tick issued
     # A tick-done message wakes the flight's thread only when it completes what that waits for (:meth:`wait`):
     # with N vehicles, not N wake-ups a tick.
     done_count: dict[int, int] = field(default_factory=dict)  # k -> vehicles whose tick-done of k is here
@@ -117,6 +121,11 @@ class _Shared:
         finally:
             self.wake = None
 
+
+TICK_WINDOW = 10
+"""A tick-done message is taken for a tick at most this many ticks past the latest issued (in real time: or
+past the tick the wall clock is at), so that a vehicle that flew a tick on its own clock a moment before the
+ground issued it is heard; anything later is refused as ``out_of_window``."""
 
 BusOpener = Callable[[int, tuple[str, ...]], Bus]
 """Opens a bus for ``(sysid, planes)``: the configured transport's, or an in-memory one in tests."""
@@ -145,8 +154,11 @@ class GroundProcess:
         self.tlog: TlogWriter | None = None
         self.events_f: Any = None
         self.tlog_lock = threading.Lock()
-        self.truth_enc = {s: Encoder(s, SIM_COMPID, cfg.key, link_id=s % 256) for s in self.ids}
-        self.position_enc = {s: position_encoder(s, cfg.key) for s in self.ids}
+        run_id = cfg.bus.run_id
+        mav_key = run_key(cfg.key, run_id, PURPOSE_MAVLINK) if cfg.key is not None else None
+        self.sim_key = run_key(cfg.key, run_id, PURPOSE_SIM) if cfg.key is not None else None
+        self.truth_enc = {s: Encoder(s, SIM_COMPID, mav_key, link_id=s % 256) for s in self.ids}
+        self.position_enc = {s: position_encoder(s, mav_key) for s in self.ids}
         # the flight's wall-clock start (us, floored to the ms), set at the start event; in lockstep the tlog's
         # stamps are it + sim time, and the twin's log is stamped on it in either clock
         self.epoch_us: int | None = None
@@ -158,7 +170,7 @@ class GroundProcess:
         self.runtime_events: list[LinkEvent] = []
         self.status_unsent = 0  # status snapshots too large for the transport
         self.ctl_seen: dict[Any, None] = {}  # the latest MAX_SEEN_COMMAND_IDS command ids taken, oldest first
-        self.tlm_decoder = Decoder(cfg.key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
+        self.tlm_decoder = Decoder(mav_key, own_sysid=GROUND_SYSID, on_frame=self._log_frame)
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.last_status = 0.0
         self.wall0 = self.now()  # the flight's start, reset when it starts
@@ -179,6 +191,7 @@ class GroundProcess:
         self.withheld: dict[int, int] = {}
         self.v2v_faults: dict[int, str | None] = {}  # sysid -> the v2v fault its latest tick-done reported
         self.vehicle_refused: dict[int, dict[str, int]] = {}  # sysid -> its receivers' refusals (latest done)
+        self.flying = False  # set when the flight loop starts (before it, an attaching ground takes any tick)
 
     # --- handlers (transport threads) ---------------------------------------------------------
     def on_ready(self, data: bytes) -> None:
@@ -227,8 +240,11 @@ class GroundProcess:
         sh = self.sh
         with sh.lock:
             ticks = sh.done.setdefault(sysid, {})
-            if k not in ticks:
-                sh.done_count[k] = sh.done_count.get(k, 0) + 1
+            refusal = "duplicate" if k in ticks else self._out_of_window(k)
+            if refusal is not None:  # taken once, and only for a tick this flight is at: never acted on
+                sh.refused[refusal] = sh.refused.get(refusal, 0) + 1
+                return
+            sh.done_count[k] = sh.done_count.get(k, 0) + 1
             ticks[k] = msg
             if k > sh.latest.get(sysid, -1):
                 sh.latest[sysid] = k
@@ -263,9 +279,8 @@ class GroundProcess:
         with self.tlog_lock:
             for (reason, _), n in self.tlm_decoder.rejected.items():
                 ground[f"tlm: {reason}"] = ground.get(f"tlm: {reason}", 0) + n
+        ground.update({f"sim: {reason}": n for reason, n in self.sim_refused().items()})
         with self.sh.lock:
-            if self.sh.bad:
-                ground["sim: bad message"] = self.sh.bad
             vehicles = {s: dict(r) for s, r in sorted(self.vehicle_refused.items())}
         ground.update(bus_refusals(self.bus))
         if self.gcs is not None:
@@ -274,6 +289,46 @@ class GroundProcess:
         for s, r in vehicles.items():
             out[f"vehicle {s}"] = sum(r.values()) if totals else r
         return out
+
+    def issue_tick(self, k: int) -> Tick:
+        """Issue tick ``k`` on the sim plane: the supervisor advanced to it, the live vehicles, the link commands
+        due, the truth the radars see. The ground then takes the vehicles' tick-done of ``k`` (and of earlier
+        ticks, within :data:`TICK_WINDOW`). The flight loop's one step of issuing; tests drive the host with it."""
+        t_ms = k * self.tick_ms
+        self.issued_ms = t_ms
+        for e in self.sup.advance(t_ms, self.now()):
+            self.event(e.pop("event"), **e)
+        live = [s for s in self.ids if s not in self.lost]
+        tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)))
+        self.issued[k] = tick
+        with self.sh.lock:
+            self.sh.issued_hi = max(self.sh.issued_hi, k)
+        assert self.bus is not None
+        self.bus.publish("sim/tick", tick.encode())
+        return tick
+
+    def _out_of_window(self, k: int) -> str | None:
+        """``"out_of_window"`` for a tick-done of tick ``k`` the flight has not reached (:data:`TICK_WINDOW`), else
+        None. An attaching ground takes any tick until it flies: those are its predecessor's."""
+        if self.cfg.attach and not self.flying:
+            return None
+        hi = self.sh.issued_hi
+        if self.flying and self.cfg.clock == "realtime":
+            hi = max(hi, int((self.now() - self.wall0) / self.sc.ts_s) + self.start_k)
+        return None if k <= hi + TICK_WINDOW else "out_of_window"
+
+    def sim_refused(self) -> dict[str, int]:
+        """Sim-plane messages the ground refused, by reason: the seal's (a keyless sender, another run, a
+        replay, a wrong sender), ``invalid`` (not a message this flight can use) and the tick-done rules."""
+        with self.sh.lock:
+            out = dict(self.sh.refused)
+            bad = self.sh.bad
+        if bad:
+            out["invalid"] = bad
+        if isinstance(self.bus, SealedBus):
+            for reason, n in self.bus.refused.items():
+                out[reason] = out.get(reason, 0) + n
+        return dict(sorted(out.items()))
 
     def on_tlm(self, data: bytes) -> None:
         with self.tlog_lock:  # the decoder and the tlog are shared by the transport's threads
@@ -481,6 +536,7 @@ class GroundProcess:
                 **{k: v for k, v in (("from", f.from_sysid), ("to", f.to_sysid)) if v is not None},
             )
         wall0 = self.wall0 = self.now()
+        self.flying = True
         last_print = wall0
         for k in range(self.start_k, self.n + 1):
             # wait until tick k may go out (lockstep: every live vehicle finished k - 1, also after the last tick)
@@ -500,15 +556,7 @@ class GroundProcess:
                         self.sh.wait((-1, 0), left)  # the wall clock's time: no tick-done message ends it
             if self.stop.is_set() or k == self.n:
                 break
-            t_ms = k * self.tick_ms
-            self.issued_ms = t_ms
-            for e in self.sup.advance(t_ms, self.now()):
-                self.event(e.pop("event"), **e)
-            live = [s for s in self.ids if s not in self.lost]
-            tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)))
-            self.issued[k] = tick
-            assert self.bus is not None
-            self.bus.publish("sim/tick", tick.encode())
+            t_ms = self.issue_tick(k).t_ms
             clock.issue()
             now = self.now()
             if now - self.last_status >= 0.25:
@@ -572,6 +620,7 @@ class GroundProcess:
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
         snap["refused"] = self.refused(totals=True)
+        snap["sim_refused"] = self.sim_refused()
         assert self.bus is not None
         try:
             self.bus.publish("sim/status", Status.of(snap).encode())
@@ -656,7 +705,8 @@ class GroundProcess:
 
     def connect(self) -> Bus:
         """Open the ground's bus, its handlers on the planes they read."""
-        self.bus = self.open_bus(GROUND_SYSID, ("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
+        bus = self.open_bus(GROUND_SYSID, ("sim/tick", "sim/done", "sim/ready", "sim/ctl", "sim/status", "tlm"))
+        self.bus = SealedBus(bus, self.sim_key, GROUND_SYSID) if self.sim_key is not None else bus
         self.bus.subscribe("sim/ready", self.on_ready)
         self.bus.subscribe("sim/done", self.on_done)
         self.bus.subscribe("tlm", self.on_tlm)
@@ -763,10 +813,11 @@ class GroundProcess:
         if isinstance(clock, RealTimeClock):
             summary["ticks"]["worst_late_ms"] = round(clock.worst_late_s * 1000.0, 3)
         summary["refused"] = self.refused()
+        refused = self.sim_refused()
         summary["messages"] = {
             "v2v": record.v2v,
             "tlm": {"frames_logged": dict(sorted(self.tlm_frames.items()))},
-            "sim": {"rejected": self.sh.bad, "rejected_by_vehicle": self.bad_ticks},
+            "sim": {"rejected": sum(refused.values()), "rejected_by_vehicle": self.bad_ticks, "refused": refused},
         }
         twin = None
         no_table1 = table1_reason(record, file_faults(self.cfg.scenario_toml, self.sc.source, self.cfg.overrides))

@@ -61,6 +61,9 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
     duration_s          float  the scenario's duration
     ended               bool   the flight is over (the ground's last snapshots say true)
     overruns            int    optional: the clock's late ticks so far (only if given)
+    sim_refused         dict   optional (the ground adds it): sim-plane messages it refused, by reason
+                               ("unsealed", "bad_seal", "replay", "stale", "wrong_sender", "invalid",
+                               "duplicate", "out_of_window"); only reasons seen
     vehicles            list, one per scenario vehicle in scenario order (each row a
                         :class:`~sitl_formation.messages.sim.VehicleStatus`, its one field list):
       sysid             int
@@ -142,7 +145,7 @@ SOLVE_TIME_WINDOW = 50
 TRUTH_WINDOW = 100
 """Ticks of true states kept per vehicle, to pair a wingman's tick with its leader's."""
 MAX_PIDS = 8
-"""Pids remembered per sysid (sim/ready is unsigned: a flood of made-up pids must not grow without end)."""
+"""Pids remembered per sysid (unsealed in a run without a key: a flood of made-up pids must not grow without end)."""
 
 _STATUS_MODE = re.compile(r"^\s*(\d+): leader (\d+) -> (\w+)\s*$")
 

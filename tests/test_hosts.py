@@ -174,15 +174,14 @@ def test_in_real_time_a_silent_vehicle_leaves_the_radars_and_returns_when_heard(
     )
     g.connect()
     vehicle = net.bus(2)
-    for k in range(5):
-        for s in SYSIDS:
-            vehicle.publish("sim/done", _done(s, k, float(s)).encode())
-    for k in range(5, 40):  # the leader is dead from tick 5 on: only the wingmen go on
-        for s in (2, 3):
+    for k in range(40):  # the leader is dead from tick 5 on: only the wingmen go on
+        g.issue_tick(k)
+        for s in SYSIDS if k < 5 else (2, 3):
             vehicle.publish("sim/done", _done(s, k, float(s)).encode())
     assert [r.sysid for r in g.truth_rows(35, SYSIDS)] == SYSIDS  # 30 ticks (3 s) since it was last heard
     assert [r.sysid for r in g.truth_rows(36, SYSIDS)] == [2, 3]  # 31: silent too long, no ghost on the radars
     assert [r.sysid for r in g.truth_rows(40, SYSIDS)] == [2, 3]
+    g.issue_tick(40)
     vehicle.publish("sim/done", _done(1, 40, 1.0).encode())  # back (a rejoin)
     assert [r.sysid for r in g.truth_rows(41, SYSIDS)] == SYSIDS
 
@@ -193,6 +192,8 @@ def test_every_refusal_of_every_receiver_reaches_the_summary_and_the_status(
     from dataclasses import replace
 
     from sitl_formation.messages.codec import Encoder
+    from sitl_formation.messages.signing import PURPOSE_SIM, run_key
+    from sitl_formation.transport.sealed import SealedBus
 
     g = GroundProcess(
         GroundConfig(scenario, SPEC, tmp_path, clock="realtime", key=b"k" * 32),
@@ -200,14 +201,16 @@ def test_every_refusal_of_every_receiver_reaches_the_summary_and_the_status(
         now=StepClock(),
     )
     g.connect()
-    vehicle = net.bus(2)
+    g.issue_tick(0)
+    g.issue_tick(1)
+    vehicle = SealedBus(net.bus(2), run_key(b"k" * 32, SPEC.run_id, PURPOSE_SIM), 2)  # as a vehicle of the run
     vehicle.publish("tlm", Encoder(2, 1, None).heartbeat(1))  # unsigned, to a ground with the fleet key
     vehicle.publish("sim/done", b"{}")
     squatted = replace(_done(2, 0, 2.0), refused=(("v2v: unsigned", 4),), v2v_fault="v2v transport will not open")
     vehicle.publish("sim/done", squatted.encode())
     vehicle.publish("sim/done", replace(_done(2, 1, 2.0), refused=(("v2v: unsigned", 5),)).encode())
     refused = g.refused()
-    assert refused == {"ground": {"sim: bad message": 1, "tlm: unsigned": 1}, "vehicle 2": {"v2v: unsigned": 5}}
+    assert refused == {"ground": {"sim: invalid": 1, "tlm: unsigned": 1}, "vehicle 2": {"v2v: unsigned": 5}}
     assert g.refused(totals=True)["vehicle 2"] == 5
     err = capsys.readouterr().err
     assert 'ground: v2v_fault {"t_s": 0.0, "sysid": 2, "fault": "v2v transport will not open"}' in err

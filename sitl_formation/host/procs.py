@@ -22,11 +22,11 @@ from typing import Any
 
 from sitl_formation.config.zenoh_files import zenoh_config_for as zenoh_config_for
 from sitl_formation.config.zenoh_files import zenoh_config_problem as zenoh_config_problem
+from sitl_formation.host.keys import KEY_ENV as KEY_ENV
 from sitl_formation.names import SOLVERS
 from sitl_formation.transport.bus import Bus
 
 READY = "READY"
-KEY_ENV = "SITL_FORMATION_KEY"
 
 
 @dataclass(frozen=True)
@@ -127,6 +127,17 @@ def check_udp_port(port: int, info: dict[str, Any], what: str) -> None:
             f"run {info.get('run_id')}: its {what} (udp port {port}) is held by none of its processes "
             f"({', '.join(map(str, sorted(pids))) or 'none registered'}): another process took it; refusing it"
         )
+
+
+def open_sealed_bus(spec: BusSpec, sysid: int, planes: Sequence[str], sim_key: bytes | None) -> Bus:
+    """:func:`open_bus`, its sim planes sealed with ``sim_key`` (:class:`~sitl_formation.transport.sealed.SealedBus`) unless
+    it is None: how a tool (``link``, ``monitor``) talks to a flight (its key: :func:`sitl_formation.host.keys.client_sim_key`)."""
+    bus = open_bus(spec, sysid, planes)
+    if sim_key is None:
+        return bus
+    from sitl_formation.transport.sealed import SealedBus
+
+    return SealedBus(bus, sim_key, sysid)
 
 
 def emit(line: str) -> bool:

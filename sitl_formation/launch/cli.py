@@ -977,8 +977,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     import queue
 
     from sitl_formation.errors import MessageError
-    from sitl_formation.host.procs import BusSpec, bus_spec_from_registry, open_bus
-    from sitl_formation.launch.launcher import AmbiguousRunError, find_run
+    from sitl_formation.host.keys import client_sim_key
+    from sitl_formation.host.procs import BusSpec, bus_spec_from_registry, open_sealed_bus
+    from sitl_formation.launch.launcher import AmbiguousRunError, find_run, runs_dir
     from sitl_formation.launch.monitor import run_monitor
     from sitl_formation.limits import MONITOR_SYSID
     from sitl_formation.messages.sim import Status
@@ -1012,7 +1013,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                 return EXIT_FAIL
     snaps: queue.Queue[bytes] = queue.Queue()
     try:
-        bus = open_bus(spec, MONITOR_SYSID, planes=("sim/status",))
+        bus = open_sealed_bus(spec, MONITOR_SYSID, ("sim/status",), client_sim_key(runs_dir(), spec.run_id))
     except TimeoutError:
         print(f"sitl-formation monitor: no flight is running (run {spec.run_id} does not answer)", file=sys.stderr)
         return EXIT_FAIL

@@ -7,6 +7,9 @@ so every vehicle applies it at the same sim time. The sender repeats it until it
 sees it in a tick (the acknowledgement), so a command is never lost to a bus
 that was still connecting; the ground ignores repeats by the command's id.
 
+The command is sealed with the run's sim key (:func:`~sitl_formation.host.keys.client_sim_key`);
+the ground refuses one that is not.
+
 It imports the sim messages, the limits and the host plumbing; never the brain, the simulator or analysis.
 """
 
@@ -19,8 +22,9 @@ import time
 from typing import cast
 
 from sitl_formation.errors import MessageError
-from sitl_formation.host.procs import bus_spec_from_registry, check_udp_port, open_bus
-from sitl_formation.launch.launcher import find_run, format_run_brief
+from sitl_formation.host.keys import client_sim_key
+from sitl_formation.host.procs import bus_spec_from_registry, check_udp_port, open_sealed_bus
+from sitl_formation.launch.launcher import find_run, format_run_brief, runs_dir
 from sitl_formation.limits import CLI_SYSID, LOSS_MAX, MAX_LATENCY_S
 from sitl_formation.messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
 from sitl_formation.transport.udp_bus import ground_ports
@@ -82,7 +86,8 @@ def send_link_command(
 
     if spec.transport == "udp":  # the ground's port must be the flight's, not a process that took it
         check_udp_port(ground_ports(spec.udp_base_port)["sim"], info, "ground's control port")
-    bus = open_bus(spec, CLI_SYSID, planes=("sim/ctl", "sim/tick"))
+    key = client_sim_key(runs_dir(), spec.run_id)
+    bus = open_sealed_bus(spec, CLI_SYSID, ("sim/ctl", "sim/tick"), key)
     if spec.transport == "udp":  # ticks go to the vehicles' ports only: no acknowledgement to wait for
         try:
             for _ in range(3):

@@ -190,7 +190,8 @@ def format_run(snapshot: Mapping[str, Any]) -> str:
 
 def format_header(snapshot: Mapping[str, Any]) -> str:
     """``run ID (scenario, clock, folder)   t = 12.3 / 60.0 s   real-time factor 1.00   links: ...`` (and
-    ``flight ended`` at the end); the run's part only when the snapshot names its run."""
+    every refusal of every receiver, :func:`format_refused`, ``flight ended`` at the end); the run's part only
+    when the snapshot names its run."""
     t = snapshot.get("t_s")
     duration = snapshot.get("duration_s")
     parts = [format_run(snapshot)] if snapshot.get("run_id") else []
@@ -201,7 +202,7 @@ def format_header(snapshot: Mapping[str, Any]) -> str:
         parts.append("links: " + ", ".join(f"{summary.get(k, 0)} {k}" for k in ("up", "degraded", "killed", "closed")))
     if snapshot.get("overruns") is not None:
         parts.append(f"overruns {snapshot['overruns']}")
-    if isinstance(snapshot.get("refused"), Mapping):
+    if isinstance(snapshot.get("refused"), Mapping):  # the sim plane's refusals are the ground's "sim: REASON"
         parts.append(format_refused(snapshot["refused"]))
     if snapshot.get("ended"):
         parts.append("flight ended")

@@ -705,6 +705,7 @@ class VehicleStatus:
             overruns=integer("overruns"),
         )
 
+
 @dataclass(frozen=True)
 class Status(SimMessage):
     """The ground's status snapshot for monitors (its keys: :mod:`ground.supervisor`'s module doc).
