@@ -1,5 +1,6 @@
-"""Floods from a keyless local process into a live real-time flight, over its own transport: a burst of
-10,000 link commands (UDP) and 2 MB/s of 0xFD bytes into every plane a process reads (Zenoh). The flight
+"""Floods into a live real-time flight, over its own transport: a burst of 10,000 link commands sealed with the
+run's key (UDP: a key holder's runaway script; a keyless one is refused by the seal, ``test_seal_live``) and
+2 MB/s of 0xFD bytes from a keyless process into every plane a process reads (Zenoh). The flight
 flies to its end, writes its summary, loses no vehicle, and counts the garbage once a datagram, blaming
 no sender for it."""
 
@@ -8,8 +9,9 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from sitl_formation.host.procs import bus_spec_from_registry, open_bus
-from sitl_formation.launch.launcher import find_run
+from sitl_formation.host.keys import client_sim_key
+from sitl_formation.host.procs import bus_spec_from_registry, open_bus, open_sealed_bus
+from sitl_formation.launch.launcher import find_run, runs_dir
 from sitl_formation.limits import CLI_SYSID, MAX_COMMANDS_PER_TICK
 from sitl_formation.messages.sim import LinkCommand
 
@@ -29,7 +31,8 @@ def test_a_flood_of_link_commands_over_udp_leaves_the_ground_flying(run_flight) 
     ln = run_flight("paper", "--clock", "realtime", "--transport", "udp", "--duration", "10", "--no-twin")
     ln.wait_started()
     ln.wait_sim_time(2.0)
-    bus = open_bus(bus_spec_from_registry(find_run(ln.run_id)), CLI_SYSID, planes=("sim/ctl",))
+    key = client_sim_key(runs_dir(), ln.run_id)
+    bus = open_sealed_bus(bus_spec_from_registry(find_run(ln.run_id)), CLI_SYSID, ("sim/ctl",), key)
     burst = [LinkCommand("restore", f"flood-{i}", 1, 2).encode() for i in range(FLOOD_COMMANDS)]
     try:
         for data in burst:  # as fast as it goes (a fraction of a second): restores of a link that is up

@@ -92,7 +92,7 @@ def forged_status() -> bytes:
         "real_time_factor": 1.0,
         "duration_s": 999.0,
         "ended": False,
-        "vehicles": [{"sysid": s, "alive": False} for s in SYSIDS],
+        "vehicles": [{"sysid": s, "role": "leader" if s == 1 else "wingman", "alive": False} for s in SYSIDS],
     }
     return Status.of(snap).encode()
 
