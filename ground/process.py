@@ -556,7 +556,8 @@ class GroundProcess:
                         self.sh.wait((-1, 0), left)  # the wall clock's time: no tick-done message ends it
             if self.stop.is_set() or k == self.n:
                 break
-            t_ms = self.issue_tick(k).t_ms
+            self.issue_tick(k)
+            t_ms = k * self.tick_ms
             clock.issue()
             now = self.now()
             if now - self.last_status >= 0.25:
