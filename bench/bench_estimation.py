@@ -40,7 +40,7 @@ try:
 except ImportError:  # run from a checkout without installation
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from sitl_formation.control.solver import warmup
+from sitl_formation.brain.warmup import warmup
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
 from sitl_formation.plant.model import IPSI, IX, IY, plant_step, rk4_step
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement, own_measurement_cov

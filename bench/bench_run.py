@@ -51,8 +51,8 @@ def _reference_s(sc: Any) -> float:
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
+    from sitl_formation.brain.warmup import warmup
     from sitl_formation.config.load import load_scenario
-    from sitl_formation.control.solver import warmup
 
     warmup()
     sc = load_scenario("paper")

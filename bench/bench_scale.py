@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from sitl_formation.brain.warmup import warmup
 from sitl_formation.config.load import load_scenario
 from sitl_formation.config.scenario import Scenario
-from sitl_formation.control.solver import warmup
 from sitl_formation.sim.simulate import simulate
 
 QUICK_DURATION_S = 20.0

@@ -6,7 +6,7 @@ Target (issue 2): the whole 150-s paper scenario in ``simulate`` <= 3 s.
 1500 ticks times 3 vehicles: each vehicle's brain step, plant step and sensors, plus
 the in-process bus) and ``cpu_s_median`` (this thread's CPU time, less sensitive to
 other load on the machine). ``warmup_fresh_process``: a new interpreter importing
-``sitl_formation.control`` and calling ``warmup()`` with numba's cache warm, as a UAV
+``sitl_formation.brain.warmup`` and calling ``warmup()`` with numba's cache warm, as a UAV
 process does at start-up (median of 3).
 """
 
@@ -21,8 +21,8 @@ import time
 from typing import Any
 
 from sitl_formation.analysis.experiment import comm_twin
+from sitl_formation.brain.warmup import warmup
 from sitl_formation.config.load import load_scenario
-from sitl_formation.control.solver import warmup
 from sitl_formation.sim.simulate import simulate
 
 
@@ -72,7 +72,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 WARMUP_CHILD = """
 import json, time
 t0 = time.perf_counter()
-from sitl_formation.control.solver import warmup
+from sitl_formation.brain.warmup import warmup
 t1 = time.perf_counter()
 warmup()
 print(json.dumps([t1 - t0, time.perf_counter() - t1]))
