@@ -307,6 +307,27 @@ class GroundProcess:
         self.bus.publish("sim/tick", tick.encode())
         return tick
 
+    # --- what the ground has taken: for the summary, monitors and tests (copies, under the lock) ---------------
+
+    def invalid_count(self) -> int:
+        """Sim-plane messages refused as not a message this flight can use (bad JSON, fields out of bounds)."""
+        with self.sh.lock:
+            return self.sh.bad
+
+    def queued_commands(self) -> int:
+        """Link commands taken and waiting for a tick (at most :data:`MAX_QUEUED_COMMANDS`)."""
+        return self.sh.ctl.qsize()
+
+    def ready_vehicles(self) -> frozenset[int]:
+        """The vehicles whose ready message the ground took."""
+        with self.sh.lock:
+            return frozenset(self.sh.ready)
+
+    def taken_done(self) -> dict[int, dict[int, TickDone]]:
+        """The tick-done messages the ground holds, by vehicle and tick."""
+        with self.sh.lock:
+            return {s: dict(d) for s, d in self.sh.done.items()}
+
     def _out_of_window(self, k: int) -> str | None:
         """``"out_of_window"`` for a tick-done of tick ``k`` the flight has not reached (:data:`TICK_WINDOW`), else
         None. An attaching ground takes any tick until it flies: those are its predecessor's."""
@@ -512,7 +533,7 @@ class GroundProcess:
                 self._resend_after(j)
                 last_send = now
             if now - self.last_status >= 0.25:
-                self._publish_status(j * self.tick_ms, clock)
+                self.publish_status(j * self.tick_ms, clock)
 
     def _resend_after(self, j: int, live: list[int] | None = None) -> None:
         assert self.bus is not None
@@ -561,7 +582,7 @@ class GroundProcess:
             clock.issue()
             now = self.now()
             if now - self.last_status >= 0.25:
-                self._publish_status(t_ms, clock)
+                self.publish_status(t_ms, clock)
             if now - last_print >= 0.5:
                 rtf = ((k - self.start_k) * sc.ts_s) / max(now - wall0, 1e-9)
                 emit(progress_line(k, self.n, k * sc.ts_s, rtf, sc.duration_s))
@@ -608,7 +629,7 @@ class GroundProcess:
             since_ms = self.withheld.pop(s)
             self.event("truth_relayed", t_s=t_s, sysid=s, withheld_s=(k * self.tick_ms - since_ms) / 1000.0)
 
-    def _publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
+    def publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors, with the run's names (``run_id``, ``clock``,
         ``transport``, ``scenario``, ``out``) and ``refused`` (:meth:`refused`, each vehicle as a total)."""
         now = self.now()
@@ -765,7 +786,7 @@ class GroundProcess:
             clock = self.clock_obj
             assert clock is not None
             for _ in range(3):
-                self._publish_status(self.last_t_ms, clock, ended=True)
+                self.publish_status(self.last_t_ms, clock, ended=True)
                 self.bus.publish("sim/tick", Stop().encode())
             self.event(
                 "end",

@@ -90,7 +90,7 @@ def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario,
         vehicle.publish("sim/done", _done(s, 0, float(s)).encode())
     vehicle.publish("sim/done", b'{"sysid": 2, "k": 1}')  # malformed: counted, nothing else
     vehicle.publish("sim/done", _done(9, 0, 0.0).encode())  # no such vehicle in this flight
-    assert g.sh.bad == 2
+    assert g.invalid_count() == 2
     assert g.truth_rows(1, SYSIDS) == [TruthRow(s, (25.0, 0.0, 2.5, float(s)), s != 3) for s in SYSIDS]
     g.wall_s = 1.0
     record = g.record()
@@ -100,7 +100,7 @@ def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario,
     cli.publish("sim/ctl", kill.encode())
     cli.publish("sim/ctl", kill.encode())  # a repeat: the sender had not seen its acknowledgement yet
     cli.publish("sim/ctl", b'{"action": "degrade", "latency_s": 1e300}')  # beyond any latency: refused
-    assert g.drain_ctl(500) == [kill] and g.sh.bad == 3
+    assert g.drain_ctl(500) == [kill] and g.invalid_count() == 3
 
 
 def test_a_vehicle_flies_a_tick_from_the_bus_and_answers_on_it(scenario, net) -> None:

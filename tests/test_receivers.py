@@ -153,7 +153,7 @@ def test_the_ground_refuses_and_counts_commands_past_the_bounds(scenario, tmp_pa
     g = _ground(scenario, tmp_path)
     for data in BAD_FAULTS:
         g.on_ctl(data.encode())
-    assert g.sh.bad == len(BAD_FAULTS) and g.sh.ctl.empty()
+    assert g.invalid_count() == len(BAD_FAULTS) and g.queued_commands() == 0
 
 
 def test_a_flood_of_commands_is_bounded_at_every_step(scenario, tmp_path) -> None:
@@ -163,13 +163,13 @@ def test_a_flood_of_commands_is_bounded_at_every_step(scenario, tmp_path) -> Non
     n = 10_000
     for i in range(n):
         g.on_ctl(LinkCommand("restore", f"flood-{i}", 1, 2).encode())
-    assert g.sh.ctl.qsize() == MAX_QUEUED_COMMANDS and g.sh.bad == n - MAX_QUEUED_COMMANDS
+    assert g.queued_commands() == MAX_QUEUED_COMMANDS and g.invalid_count() == n - MAX_QUEUED_COMMANDS
     relayed = [g.drain_ctl(100 * k) for k in range(MAX_QUEUED_COMMANDS // MAX_COMMANDS_PER_TICK + 1)]
     assert [len(r) for r in relayed] == [MAX_COMMANDS_PER_TICK] * (MAX_QUEUED_COMMANDS // MAX_COMMANDS_PER_TICK) + [0]
     assert [c.id for r in relayed for c in r] == [f"flood-{i}" for i in range(MAX_QUEUED_COMMANDS)]
     for i in range(MAX_SEEN_COMMAND_IDS + 10):  # more ids than it remembers, a few at a time
         g.on_ctl(LinkCommand("restore", f"later-{i}", 1, 2).encode())
-        if g.sh.ctl.qsize() >= MAX_COMMANDS_PER_TICK:
+        if g.queued_commands() >= MAX_COMMANDS_PER_TICK:
             g.drain_ctl(0)
     g.drain_ctl(0)
     assert len(g.ctl_seen) == MAX_SEEN_COMMAND_IDS
@@ -211,8 +211,8 @@ def test_a_status_too_large_for_the_transport_is_skipped_not_fatal(scenario, tmp
 
     bus.publish = publish  # type: ignore[method-assign]
     clock = SimpleNamespace(overruns=0)
-    g._publish_status(0, clock)
-    g._publish_status(100, clock)
+    g.publish_status(0, clock)
+    g.publish_status(100, clock)
     assert g.status_unsent == 2
     assert capsys.readouterr().err.count("ground: status not sent: ") == 1  # said once
 
@@ -242,8 +242,8 @@ def test_the_ground_takes_no_true_state_a_vehicle_would_refuse(scenario, tmp_pat
     msg = done.to_json() | {field: value}
     g = _ground(scenario, tmp_path)
     g.on_done(json.dumps(msg).encode())
-    assert g.sh.bad == 1 and g.truth_rows(1, SYSIDS) == []
+    assert g.invalid_count() == 1 and g.truth_rows(1, SYSIDS) == []
     g.on_done(done.encode())
-    assert g.sh.bad == 1 and [r.sysid for r in g.truth_rows(1, SYSIDS)] == [2]
+    assert g.invalid_count() == 1 and [r.sysid for r in g.truth_rows(1, SYSIDS)] == [2]
     with pytest.raises(MessageError):
         RejoinReply.decode(json.dumps({"rejoin": 2, "pid": 10, "k": 3, "x_next": value}).encode())

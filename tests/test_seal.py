@@ -137,7 +137,7 @@ def test_the_ground_takes_a_tick_done_once_and_only_for_a_tick_it_is_at(net, tmp
     v2.publish("sim/done", _done(2, 3, 99.0).encode())  # the same tick again: history is not rewritten
     v2.publish("sim/done", _done(2, 3 + TICK_WINDOW + 1, 0.0).encode())  # a tick the flight is far from
     net.bus(2).publish("sim/done", _done(2, 4, 150.0).encode())  # no key: a phantom
-    assert list(g.sh.done[2]) == [3] and g.sh.done[2][3].x[3] == 1.0
+    assert list(g.taken_done()[2]) == [3] and g.taken_done()[2][3].x[3] == 1.0
     assert g.sim_refused() == {"duplicate": 1, "out_of_window": 1, "unsealed": 1}
 
 

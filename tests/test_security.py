@@ -1208,9 +1208,9 @@ def test_link_commands_that_would_kill_the_ground_or_the_vehicles_are_refused(sh
     ]
     for m in bad:
         g.on_ctl(m)
-    assert g.sh.bad == len(bad) and g.sh.ctl.empty()
+    assert g.invalid_count() == len(bad) and g.queued_commands() == 0
     g.on_ctl(b'{"id": "ok", "action": "degrade", "from": 2, "to": 3, "loss": 0.5, "latency_s": 0.2}')
-    assert g.sh.ctl.qsize() == 1
+    assert g.queued_commands() == 1
     assert [x.latency_s for x in g.drain_ctl(0)] == [0.2]
 
 
@@ -1234,10 +1234,10 @@ def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_cou
     ]
     for m in bad_done:
         g.on_done(m)
-    assert g.sh.bad == len(bad_ready) + len(bad_done)
-    assert g.sh.done == {} and g.sh.ready == set()
+    assert g.invalid_count() == len(bad_ready) + len(bad_done)
+    assert g.taken_done() == {} and g.ready_vehicles() == set()
     g.on_done(_done(2, 5, bad_ticks=4))
-    assert list(g.sh.done) == [2]
+    assert list(g.taken_done()) == [2]
 
 
 def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short_paper, tmp_path, capsys):
@@ -1248,9 +1248,9 @@ def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short
     g.on_ready(b'{"sysid": 2, "pid": 2000}')
     err = capsys.readouterr().err
     assert "ground: duplicate_sysid" in err and '"pids": [1000, 2000]' in err
-    assert g.sup.summary()["duplicate_sysids"] and g.sh.ready == {2}
+    assert g.sup.summary()["duplicate_sysids"] and g.ready_vehicles() == {2}
     g.on_ready(b'{"sysid": 2, "pid": "x"}')  # a pid that is not one: refused and counted, never raised
-    assert g.sh.bad == 1 and g.sup.summary()["duplicate_sysids"] == {"2": [1000, 2000]}
+    assert g.invalid_count() == 1 and g.sup.summary()["duplicate_sysids"] == {"2": [1000, 2000]}
 
 
 def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_paper, tmp_path):

@@ -418,7 +418,7 @@ def fleet(n, k=1499):
 
 
 def status_json(sup, t_ms):
-    """The sim/status payload as the ground publishes it (ground/process.py: _publish_status)."""
+    """The sim/status payload as the ground publishes it (ground/process.py: publish_status)."""
     snap = sup.snapshot(t_ms, 0.998, 151.234, overruns=123)
     snap.update({"run_id": "0123abcd", "clock": "realtime", "transport": "udp"})
     return json.dumps(snap).encode()

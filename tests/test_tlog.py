@@ -145,7 +145,7 @@ def test_the_ground_stamps_truth_frames_with_their_tick_in_lockstep(tmp_path: Pa
     g.sh.issued_hi = 13  # the ground takes a tick-done only for a tick it has reached
     g.on_done(json.dumps(done).encode())
     g.tlog.close()
-    assert g.sh.bad == 0
+    assert g.invalid_count() == 0
     [(us, frame)] = list(read_tlog(tmp_path / "flight.tlog"))
     assert (frame[5], frame[6]) == (2, 200)
     assert us == (EPOCH_US + 1_300_000 if clock == "lockstep" else wall_us)

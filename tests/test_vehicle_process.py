@@ -232,7 +232,7 @@ def test_the_ground_relays_each_vehicles_state_after_the_tick_before(scenario, t
     for s in SYSIDS:
         g.on_done(_done_msg(s, 4, float(s), published=s != 3))
     g.on_done(_done_msg(1, 5, 50.0))  # real time: 1's latest; lockstep: not the tick before tick 5
-    assert g.sh.bad == 0
+    assert g.invalid_count() == 0
     rows = [r.to_json() for r in g.truth_rows(5, [1, 3])]  # 2 given up on: not relayed
     if clock == "lockstep":
         assert rows == [[1, 25.0, 0.0, 1.0, 1.0, True], [3, 25.0, 0.0, 1.0, 3.0, False]]
