@@ -56,6 +56,8 @@ import numpy as np
 import pytest
 from helpers import KEY_ENV, REPO, Flight, alive
 
+from sitl_formation.analysis.metrics import JOIN_UP_S
+
 SYSIDS = (1, 2, 3)
 
 
@@ -1009,7 +1011,9 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
             ):
                 break
             time.sleep(1.0)
-        t_stop = f.wait_sim_time((f.sim_time() or 0.0) + 1.0)  # and the sim plane's last refusals with them
+        # and the sim plane's last refusals with them; past the join-up, so that the formation error below has
+        # ticks to judge (it counts only from JOIN_UP_S on), however fast the receivers caught up
+        t_stop = f.wait_sim_time(max((f.sim_time() or 0.0) + 1.0, JOIN_UP_S + 5.0))
         dead = [n for n, p in pids.items() if not alive(p)]
         assert not dead, (dead, {n: f.log(n)[-2000:] for n in dead})
         os.kill(f.proc.pid, signal.SIGINT)  # as Ctrl-C: every process ends cleanly, the summary of what was flown
@@ -1028,7 +1032,7 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
         "ticks"
     ]
     for v in _wingmen(s):
-        assert v["formation_error_max_m"] < 30.0, v
+        assert v["formation_error_max_m"] is not None and v["formation_error_max_m"] < 30.0, v
 
     sup = s["supervisor"]
     assert sup["refused_by_vehicle"] == expected
