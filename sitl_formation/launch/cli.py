@@ -156,6 +156,19 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--out", type=Path, metavar="DIR", help=f"run folder to write (default: {out})")
         sp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
+    def flight_output_args(sp: argparse.ArgumentParser) -> None:
+        """What a flight's run folder may leave out: the twin (and so Table I), the figures."""
+        sp.add_argument(
+            "--no-twin",
+            action="store_true",
+            help="skip the communication-based twin (the same flight, links kept): no table1.md",
+        )
+        sp.add_argument(
+            "--no-figures",
+            action="store_true",
+            help="skip the figures (summary.json, the logs and Table I are still written; `report` draws them later)",
+        )
+
     def seed_arg(sp: argparse.ArgumentParser) -> None:
         sp.add_argument(
             "--seed",
@@ -172,16 +185,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     scenario_args(s, "runs/simulate-NAME-seedN")
     seed_arg(s)
-    s.add_argument(
-        "--no-twin",
-        action="store_true",
-        help="skip the communication-based twin (the same flight, links kept): no table1.md",
-    )
-    s.add_argument(
-        "--no-figures",
-        action="store_true",
-        help="skip the figures (summary.json, the logs and Table I are still written; `report` draws them later)",
-    )
+    flight_output_args(s)
 
     c = command(
         "compare",
@@ -229,16 +233,7 @@ def _parser() -> argparse.ArgumentParser:
         help="a zenoh JSON5 configuration file handed to every process ({sysid} in the path: each "
         "process's sysid) (default: the scenario's [transport] zenoh_config, else none)",
     )
-    r.add_argument(
-        "--no-twin",
-        action="store_true",
-        help="skip the communication-based twin (the same flight, links kept): no table1.md",
-    )
-    r.add_argument(
-        "--no-figures",
-        action="store_true",
-        help="skip the figures (summary.json, the logs and Table I are still written; `report` draws them later)",
-    )
+    flight_output_args(r)
     r.add_argument(
         "--gcs",
         metavar="udp:HOST:PORT",
