@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -153,9 +153,13 @@ def format_rows(snapshot: Mapping[str, Any], multiline: bool = False) -> list[li
 
     ``multiline``: one line per peer's mode, per link and per refusal reason in their cells (for the table).
     """
+    return _cells(snapshot, vehicle_rows(snapshot), multiline)
+
+
+def _cells(snapshot: Mapping[str, Any], vehicles: Sequence[VehicleStatus], multiline: bool) -> list[list[str]]:
     sep = "\n" if multiline else ", "
     rows = []
-    for v in vehicle_rows(snapshot):
+    for v in vehicles:
         rows.append(
             [
                 str(v.sysid),
@@ -245,7 +249,8 @@ def format_table(snapshot: Mapping[str, Any]) -> Table:
     table = Table(title=format_header(snapshot), title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True)
     for name in COLUMNS:  # one line per item: about 150 columns wide; a narrower terminal cuts cells (ellipsis)
         table.add_column(name, no_wrap=True)
-    for v, cells in zip(vehicle_rows(snapshot), format_rows(snapshot, multiline=True), strict=True):
+    vehicles = vehicle_rows(snapshot)
+    for v, cells in zip(vehicles, _cells(snapshot, vehicles, multiline=True), strict=True):
         styles = [""] * len(COLUMNS)
         styles[COLUMNS.index("status")] = "green" if v.alive else "bold red"
         links = cells[COLUMNS.index("links in")]
