@@ -641,8 +641,7 @@ class GroundProcess:
         snap["transport"] = self.cfg.bus.transport
         snap["scenario"] = self.sc.name
         snap["out"] = self.out_path
-        snap["refused"] = self.refused(totals=True)
-        snap["sim_refused"] = self.sim_refused()
+        snap["refused"] = self.refused(totals=True)  # the sim plane's by reason in its ground entry
         assert self.bus is not None
         try:
             self.bus.publish("sim/status", Status.of(snap).encode())

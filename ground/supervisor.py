@@ -61,9 +61,9 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
     duration_s          float  the scenario's duration
     ended               bool   the flight is over (the ground's last snapshots say true)
     overruns            int    optional: the clock's late ticks so far (only if given)
-    sim_refused         dict   optional (the ground adds it): sim-plane messages it refused, by reason
-                               ("unsealed", "bad_seal", "replay", "stale", "wrong_sender", "invalid",
-                               "duplicate", "out_of_window"); only reasons seen
+    refused             dict   optional (the ground adds it): every refusal of every receiver, "ground"
+                               by "plane: reason" (the sim plane's "sim: unsealed", "sim: duplicate", ...),
+                               "vehicle N" as a total
     vehicles            list, one per scenario vehicle in scenario order (each row a
                         :class:`~sitl_formation.messages.sim.VehicleStatus`, its one field list):
       sysid             int

@@ -10,7 +10,7 @@ sent both as plain JSON and sealed with a key of its own.
 
 The flights are lockstep, so an undisturbed flight of the same seed is ``simulate``'s (to 1e-9,
 ``helpers.assert_same_flight``): the attacked flight must be that flight, and every forgery must be counted
-where the flight reports refusals (``summary.json``'s ``messages.sim``, the monitor's ``sim_refused``).
+where the flight reports refusals (``summary.json``'s ``messages.sim``, the monitor's ``refused``, the ground's ``sim: REASON``).
 A frame of one run relayed into another run with the same fleet key is refused the same way.
 """
 
@@ -149,7 +149,8 @@ def test_keyless_forgeries_over_zenoh_are_refused_counted_and_change_nothing(run
         assert f.proc.poll() is None, "the flight ended during the attack: it is too short for this machine"
         assert snap["t_s"] < PAPER_S and all(v["alive"] for v in snap["vehicles"]), snap
         assert (
-            snap["sim_refused"].get("unsealed", 0) == len(plan["sim/done"] + plan["sim/ctl"] + plan["sim/ready"]) // 2
+            snap["refused"]["ground"].get("sim: unsealed", 0)
+            == len(plan["sim/done"] + plan["sim/ctl"] + plan["sim/ready"]) // 2
         )
         s = f.finish()
     finally:
