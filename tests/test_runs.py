@@ -416,7 +416,7 @@ def test_the_registry_directory_is_private(registry: Path) -> None:
 def test_the_tmp_fallback_is_made_private_and_a_planted_one_refused(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
     uid = 4_000_000_000 + os.getpid() % 1000  # no real user: the /tmp path is this test's alone
     monkeypatch.setattr(os, "getuid", lambda: uid)
     d = runs_dir()
