@@ -43,7 +43,8 @@ except ImportError:  # run from a checkout without installation
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages.codec import _FRAME_OVERHEAD, Decoded, Decoder, Encoder
+from sitl_formation.messages.codec import Decoded, Decoder, Encoder
+from sitl_formation.messages.framing import FRAME_OVERHEAD
 from sitl_formation.messages.signing import HEADER_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_BLOCK_LEN, Verifier
 from sitl_formation.messages.types import PeerReport
 
@@ -105,7 +106,7 @@ class LegacyFramer(Decoder):
                     self.rejected[("malformed", buf[j + 5])] += 1
                     i, counted = j + 1, True
                     continue
-                flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
+                flen = FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
             if n - j < HEADER_LEN or n - j < flen:
                 if self._stream:
                     self._tail = buf[j:]

@@ -393,7 +393,8 @@ def test_the_scenario_refuses_a_horizon_the_codec_cannot_carry() -> None:
     """One bound, the codec's: the longest horizon passes, one more does not, and a plan of it is encoded."""
     from sitl_formation.errors import ScenarioError
     from sitl_formation.limits import PLAN_INPUTS_MAX
-    from sitl_formation.messages.codec import N_MAX, Encoder
+    from sitl_formation.messages.codec import Encoder
+    from sitl_formation.messages.plan import N_MAX
     from sitl_formation.messages.types import PeerReport
 
     assert N_MAX == PLAN_INPUTS_MAX

@@ -15,7 +15,7 @@ import pytest
 from helpers import WALL, FakeClock
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.messages import codec
+from sitl_formation.messages import codec, framing
 from sitl_formation.messages.codec import (
     Decoder,
     Encoder,
@@ -24,9 +24,9 @@ from sitl_formation.messages.codec import (
     ReportDecoded,
     StatusDecoded,
     TruthDecoded,
-    plan_parts,
 )
 from sitl_formation.messages.geodesy import EARTH_RADIUS_M, global_to_local, local_to_global
+from sitl_formation.messages.plan import plan_parts
 from sitl_formation.messages.signing import signature, signing_timestamp
 from sitl_formation.messages.types import PeerReport
 
@@ -620,16 +620,17 @@ def item_key(it):
 
 def test_crc_matches_pymavlinks_x25crc_on_random_data():
     rng = np.random.default_rng(20)
-    assert codec.crc16_mcrf4xx(b"123456789") == codec.crc16_mcrf4xx_py(b"123456789") == 0x6F91  # the CRC's check value
+    check = 0x6F91  # the CRC's check value
+    assert framing.crc16_mcrf4xx(b"123456789") == framing.crc16_mcrf4xx_py(b"123456789") == check
     for _ in range(500):
         data = rng.bytes(int(rng.integers(0, 600)))
         ref = mavlink2._x25crc_slow(data).crc  # pymavlink's bitwise pure-Python CRC
-        assert codec.crc16_mcrf4xx(data) == codec.crc16_mcrf4xx_py(data) == mavlink2.x25crc(data).crc == ref
+        assert framing.crc16_mcrf4xx(data) == framing.crc16_mcrf4xx_py(data) == mavlink2.x25crc(data).crc == ref
         # continued from a running CRC, as the CRC_EXTRA byte is
         k = int(rng.integers(0, len(data) + 1))
         first = mavlink2._x25crc_slow(data[:k])
-        assert codec.crc16_mcrf4xx_py(data[k:], first.crc) == codec.crc16_mcrf4xx(data[k:], first.crc) == ref
-        assert codec.crc16_mcrf4xx_py(bytearray(data)) == codec.crc16_mcrf4xx_py(memoryview(data)) == ref
+        assert framing.crc16_mcrf4xx_py(data[k:], first.crc) == framing.crc16_mcrf4xx(data[k:], first.crc) == ref
+        assert framing.crc16_mcrf4xx_py(bytearray(data)) == framing.crc16_mcrf4xx_py(memoryview(data)) == ref
 
 
 def test_layouts_come_from_the_generated_classes():
@@ -661,13 +662,13 @@ def test_fast_reads_equal_pymavlinks_decode_on_random_frames(type_name):
             sysid=int(rng.integers(1, 256)),
             compid=int(rng.integers(0, 256)),
         )
-        assert codec._crc_ok(frame) and codec._crc_ok_pymavlink(frame)
+        assert framing.crc_ok(frame) and framing.crc_ok_pymavlink(frame)
         ref = mav.decode(bytearray(frame))
         if cls is mavlink2.MAVLink_debug_float_array_message:
             f = codec._DFA.unpack(frame)
             payload = codec._DFA.payload(frame)
             assert len(payload) == 252
-            assert (f[codec._DFA_TIME], f[codec._DFA_ARRAY_ID], codec._c_string(f[codec._DFA_NAME])) == (
+            assert (f[codec._DFA_TIME], f[codec._DFA_ARRAY_ID], framing.c_string(f[codec._DFA_NAME])) == (
                 ref.time_usec,
                 ref.array_id,
                 ref.name,

@@ -1,7 +1,7 @@
 """A second vehicle claiming a sysid already in use: the Decoder's duplicate_sysid rule, and the supervisor's
 on_ready (two processes saying ready as one sysid).
 
-The rule (``sitl_formation/messages/codec.py``, module doc): per sender, the last RECENT_REPORTS report
+The rule (``sitl_formation/messages/dupsysid.py``, module doc): per sender, the last RECENT_REPORTS report
 times taken are remembered with the bytes of each plan part; a different report for one of those times is
 refused as ``duplicate_sysid`` (the first one seen is kept), an exact copy is ``stale`` as before, and
 genuine senders, whose reports arrive in order per sender but interleaved across senders, never trip it.
@@ -19,7 +19,8 @@ from helpers import WALL, FakeClock
 
 from ground.supervisor import MAX_PIDS, Supervisor
 from sitl_formation.config.load import load_scenario
-from sitl_formation.messages.codec import RECENT_REPORTS, Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+from sitl_formation.messages.dupsysid import RECENT_REPORTS
 from sitl_formation.messages.types import PeerReport
 
 KEY = bytes(range(32))

@@ -314,7 +314,7 @@ def _with_crc(frame: bytes) -> bytes:
     """``frame`` with its CRC recomputed for whatever header and payload it has (unknown ids: as it was)."""
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from sitl_formation.messages.codec import crc16_mcrf4xx
+    from sitl_formation.messages.framing import crc16_mcrf4xx
 
     if len(frame) < 12 or frame[0] != 0xFD:
         return frame

@@ -12,17 +12,15 @@ clockwise from north, as in :mod:`sitl_formation.plant.model`)::
     LOCAL_POSITION_NED  time_boot_ms = sim time; x, y, z = 0; vx = V cos psi, vy = V sin psi, vz = 0
     ATTITUDE            time_boot_ms; roll = atan(u2_0 / g) (bank of the first planned input),
                         pitch = 0, yaw = psi wrapped to (-pi, pi], rates 0
-    DEBUG_FLOAT_ARRAY   name "plan", time_usec = sim time in us, one frame per part p:
-                        floats F = [V, psi, x, y, N, u_0_1, u_0_2, ..., u_{N-1}_2] (float32),
-                        part p carries F[58p : 58p + 58] zero-padded,
-                        array_id = p | (n_parts << 8)
+    DEBUG_FLOAT_ARRAY   name "plan", time_usec = sim time in us, one frame per part p
+                        (the layout: :mod:`.plan`)
 
 The receiver rebuilds the report from the plan alone, bit-exactly: the float32
 estimate travels in it; the first two frames are for ground stations and logs.
 
 Decoding checks each frame in order and stops at the first failure, counting it
 in ``Decoder.rejected[(reason, sysid)]``; a frame that fails changes nothing (one
-exception, a ``duplicate_sysid`` part against an incomplete report, below):
+exception, a ``duplicate_sysid`` part against an incomplete report: :mod:`.dupsysid`):
 
     malformed   not a whole MAVLink 2 frame, bad CRC, unknown message id, unknown incompat flag: garbage,
                 counted once per datagram (per :meth:`Decoder.feed`) with sysid None, since bytes
@@ -34,29 +32,11 @@ exception, a ``duplicate_sysid`` part against an incomplete report, below):
     stale       also: a plan part for a sim time at or before the sender's last delivered report
                 (an exact copy of a part already taken, or a report older than the newest taken)
     duplicate_sysid   a plan part of a second, different report from the same sysid for the same
-                sim time: two vehicles claim one sysid (see below)
+                sim time: two vehicles claim one sysid (:mod:`.dupsysid`)
 
-A second vehicle on a sysid already in use (a process started twice with one
-``--id``, or an insider holding the fleet key) shows as two different reports
-from that sysid for the same sim time. One sender's reports arrive in time
-order (reports of different senders may interleave), and a genuine sender sends
-one report per sim time, so the receiver keeps, per sender, the last
-:data:`RECENT_REPORTS` report times it took with the bytes of each plan part. A
-part for one of those times that differs from the part taken (or whose part
-count differs) is refused as ``duplicate_sysid``; an exact copy is ``stale``, as
-is any part older than the sender's newest report that is not remembered (a
-late or reordered frame: it cannot be told from a duplicate, and is refused
-either way; so the remembered parts only name the reason, they never decide
-what is taken). The first report seen is kept: the receiver cannot know which sender is
-genuine. (With signing, two such processes also share one signing stream,
-(sysid, compid, link_id), so many of the second one's frames are refused as
-``replay`` before their content is read.) If the two reports' parts interleave, so that the first is
-still incomplete when a differing part arrives, that sim time is dropped for
-the sender (its parts can no longer be told apart, and a report made of both
-would be one neither vehicle sent) and every later part of it is refused as
-``duplicate_sysid``. Memory stays bounded: at most :data:`RECENT_REPORTS`
-reports' parts (232 bytes a part) and :data:`MAX_PENDING_PLANS` partial plans per
-sysid, and sysids are one byte.
+A second vehicle on a sysid already in use (two different reports from one sysid for one sim
+time) is told from a late copy by :mod:`.dupsysid`, which assembles the plan parts into reports; the
+frames are found in the bytes by :mod:`.framing`, and the plan's layout is :mod:`.plan`'s.
 
 Speed: reports cross the wire every tick, so their frames skip pymavlink's
 generic machinery, with the same bytes and values as a result. The CRC is
@@ -70,65 +50,52 @@ pymavlink's ``decode`` as before. :meth:`Encoder.report` packs its frames
 itself, byte for byte as pymavlink's ``pack`` would. ``Decoder(pymavlink_decode=True)``
 and ``Encoder(pymavlink_pack=True)`` keep the all-pymavlink paths, as the
 reference the tests compare against and the baseline of ``bench/bench_codec.py``.
+
+It imports pymavlink's generated dialect, the framing, the plan's layout, the duplicate-sysid policy,
+signing and geodesy; never a socket, a transport or ``pymavlink.mavutil``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-import re
-import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_formation.limits import PLAN_INPUTS_MAX, POS_MAX_M, V_MAX_MPS
-from sitl_formation.messages.geodesy import local_to_global
-from sitl_formation.messages.signing import (
-    CRC_LEN,
-    HEADER_LEN,
-    IFLAG_SIGNED,
-    KEY_LEN,
-    MAGIC_V2,
-    SIGNATURE_BLOCK_LEN,
-    Verifier,
-    signing_timestamp,
+from sitl_formation.messages.dupsysid import MAX_PENDING_PLANS, PlanAssembler
+from sitl_formation.messages.framing import (
+    CRC_EXTRA,
+    HEADER,
+    SIGN_BLOCK,
+    Layout,
+    c_string,
+    crc16_mcrf4xx,
+    crc_ok,
+    crc_ok_pymavlink,
+    split_frames,
 )
+from sitl_formation.messages.geodesy import local_to_global
+from sitl_formation.messages.plan import (
+    N_MAX,
+    PLAN_FLOATS_PER_PART,
+    PLAN_HEADER_FLOATS,
+    PLAN_NAME,
+    PLAN_PART,
+    Reason,
+    plan_parts,
+)
+from sitl_formation.messages.signing import IFLAG_SIGNED, KEY_LEN, MAGIC_V2, Verifier, signing_timestamp
 from sitl_formation.messages.types import PeerReport
 from sitl_formation.state import wrap_angle
 
-Reason = Literal[
-    "bad_signature", "unsigned", "replay", "stale", "malformed", "bad_value", "own_sysid", "duplicate_sysid"
-]
-"""Why the :class:`Decoder` refused a frame (the keys of ``Decoder.rejected`` pair it with a sysid)."""
-
 G_MPS2 = 9.81
 """Gravity used for the bank angle roll = atan(u2 / g) in ATTITUDE."""
-
-PLAN_NAME = "plan"
-PLAN_FLOATS_PER_PART = 58
-"""DEBUG_FLOAT_ARRAY carries 58 floats a frame."""
-PLAN_HEADER_FLOATS = 5
-"""[V, psi, x, y, N] before the inputs."""
-N_MAX = PLAN_INPUTS_MAX
-"""Longest plan (inputs) a report may carry (the scenario's horizon is bounded by the same constant)."""
-
-PSI_MAX_RAD = 4.0
-U_MAX = 1e3
-"""Receiver-side limits: a report with 0 < V < V_MAX_MPS, |psi| <= PSI_MAX, |x|, |y| <= POS_MAX_M (those two
-from :mod:`sitl_formation.limits`), |u| <= U_MAX."""
-
-MAX_PENDING_PLANS = 4
-"""Partial plans kept per sender; a newer one evicts the oldest."""
-RECENT_REPORTS = 16
-"""Report times remembered per sender after delivery (1.6 s at 10 Hz), each with the bytes of every part,
-to tell a second vehicle using the same sysid (a different report for a time already taken) from a late
-copy of the one taken."""
 
 TRUTH_NAME = "truth"
 TRUTH_MAX_VALUES = 29
@@ -136,113 +103,17 @@ TRUTH_MAX_VALUES = 29
 number of values; each float64 value travels as a (hi, lo) float32 pair (hi = float32(v), lo =
 float32(v - hi)), so hi + lo recovers it to about 1e-14 relative: 29 values fit in 58 floats."""
 
-_FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
-_MAGIC_RUN = re.compile(re.escape(bytes((MAGIC_V2,))) + b"+")
-"""A run of MAVLink 2 magic bytes (the framer skips one whole)."""
-_CANDIDATE = re.compile(re.escape(bytes((MAGIC_V2,))) + b".[" + re.escape(bytes((0, IFLAG_SIGNED))) + b"]", re.DOTALL)
-"""Where a MAVLink 2 frame may start: the magic byte, any length, incompat flags none or signed."""
-
-
-# --------------------------------------------------------------------------- wire: CRC, payload layouts
-
-
-def _crc_table() -> tuple[int, ...]:
-    """The byte table of CRC-16/MCRF4XX: pymavlink's bitwise x25crc step for one byte, from a zero CRC."""
-    table = []
-    for x in range(256):
-        t = (x ^ (x << 4)) & 0xFF
-        table.append((t << 8) ^ (t << 3) ^ (t >> 4))
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16_mcrf4xx_py(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/MCRF4XX (MAVLink's "X.25" checksum) of ``data``, continuing from ``crc``; table-driven.
-
-    The fallback of :func:`crc16_mcrf4xx` when fastcrc is not installed (it is a
-    pymavlink dependency, so it normally is).
-    """
-    table = _CRC_TABLE
-    for b in bytes(data):
-        crc = (crc >> 8) ^ table[(crc ^ b) & 0xFF]
-    return crc
-
-
-crc16_mcrf4xx: Callable[..., int]
-"""CRC-16/MCRF4XX ``(data, crc=0xFFFF) -> int``: fastcrc's if installed, else :func:`crc16_mcrf4xx_py`."""
-try:
-    from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx
-except ImportError:  # pragma: no cover - fastcrc comes with pymavlink
-    crc16_mcrf4xx = crc16_mcrf4xx_py
-
-_CRC_EXTRA: dict[int, bytes] = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink2.mavlink_map.items()}
-"""The CRC_EXTRA byte of every message id of the common dialect."""
-
-_HEADER = struct.Struct("<BBBBBBBHB")
-"""A MAVLink 2 header as pymavlink packs it: magic, len, incompat, compat, seq, sysid, compid, msgid (16 + 8 bits)."""
-_SIGN_BLOCK = struct.Struct("<BQ")
-"""link_id and timestamp, as pymavlink's sign_packet packs them (the first 7 bytes are used)."""
-_ZEROS = bytes(256)
-
-
-class _Layout:
-    """One message type's payload, read as its generated pymavlink class reads it.
-
-    The class's precompiled ``unpacker`` (fields in wire order,
-    ``ordered_fieldnames``; a numeric array is ``lengths[k]`` values, a char
-    array one ``bytes``), with MAVLink 2's payload truncation undone as
-    pymavlink's ``decode`` does: a short payload is zero-padded to the full
-    length, a long one (extension fields of a newer dialect) cut to it.
-    """
-
-    def __init__(self, cls: type[Any]) -> None:
-        self.cls = cls
-        self.struct: struct.Struct = cls.unpacker
-        self.size = self.struct.size
-        self.index: dict[str, slice] = {}
-        start = 0
-        for name, count in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
-            self.index[name] = slice(start, start + count)
-            start += count
-        if start != len(self.struct.unpack(bytes(self.size))):
-            raise RuntimeError(f"{cls.msgname}: field lengths do not match its format {self.struct.format!r}")
-
-    def at(self, field: str) -> int:
-        """The position of a scalar (or char array) ``field`` in :meth:`unpack`'s tuple."""
-        s = self.index[field]
-        if s.stop - s.start != 1:
-            raise ValueError(f"{self.cls.msgname}.{field} is an array")
-        return int(s.start)
-
-    def payload(self, frame: bytes) -> bytes:
-        """The full-length payload of a whole frame (header at 0)."""
-        plen = frame[1]
-        if plen >= self.size:
-            return frame[HEADER_LEN : HEADER_LEN + self.size]
-        return frame[HEADER_LEN : HEADER_LEN + plen] + _ZEROS[: self.size - plen]
-
-    def unpack(self, frame: bytes) -> tuple[Any, ...]:
-        """The payload values of a whole frame, in wire order."""
-        return self.struct.unpack(self.payload(frame))
-
-
-def _c_string(raw: bytes) -> str:
-    """A char[] field as the generated constructors make it: up to the first NUL, ASCII, others as U+FFFD."""
-    return raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
-
+# --------------------------------------------------------------------------- wire: payload layouts
 
 _ID_DFA = mavlink2.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
 _ID_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 _ID_LPN = mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _ID_ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
-_DFA = _Layout(mavlink2.MAVLink_debug_float_array_message)
+_DFA = Layout(mavlink2.MAVLink_debug_float_array_message)
 _DFA_TIME, _DFA_ARRAY_ID, _DFA_NAME = (_DFA.at(f) for f in ("time_usec", "array_id", "name"))
 _DFA_DATA = _DFA.index["data"]
-_PLAN_PART = struct.Struct(f"<{PLAN_FLOATS_PER_PART}f")
-"""DEBUG_FLOAT_ARRAY.data: the last field, the payload's last bytes."""
-_DFA_DATA_OFFSET = _DFA.size - _PLAN_PART.size
+_DFA_DATA_OFFSET = _DFA.size - PLAN_PART.size
+"""Where DEBUG_FLOAT_ARRAY.data, the last field, starts in the payload."""
 if (
     _DFA.cls.ordered_fieldnames[-1] != "data"
     or _DFA_DATA.stop - _DFA_DATA.start != PLAN_FLOATS_PER_PART
@@ -252,7 +123,7 @@ if (
 _PLAN_NAME_FIELD = PLAN_NAME.encode("ascii").ljust(len(_DFA.struct.unpack(bytes(_DFA.size))[_DFA_NAME]), b"\0")
 """DEBUG_FLOAT_ARRAY.name of a plan part as :meth:`Encoder.report` packs it, NUL-padded to the field (a name
 that reads as "plan" otherwise, say with bytes after its NUL, takes the general path to the same result)."""
-_HB = _Layout(mavlink2.MAVLink_heartbeat_message)
+_HB = Layout(mavlink2.MAVLink_heartbeat_message)
 _HB_CUSTOM_MODE, _HB_TYPE, _HB_BASE_MODE = _HB.at("custom_mode"), _HB.at("type"), _HB.at("base_mode")
 
 PLANE_AUTO, PLANE_LOITER, PLANE_GUIDED = 10, 12, 15
@@ -307,14 +178,6 @@ _LAZY_MAV = mavlink2.MAVLink(None)
 def _pymavlink_decode(frame: bytes) -> Any:
     """pymavlink's message object of a whole frame."""
     return _LAZY_MAV.decode(bytearray(frame))
-
-
-def plan_parts(n_inputs: int) -> int:
-    """How many DEBUG_FLOAT_ARRAY parts carry a plan of ``n_inputs`` inputs."""
-    return -(-(PLAN_HEADER_FLOATS + 2 * n_inputs) // PLAN_FLOATS_PER_PART)
-
-
-PARTS_MAX = plan_parts(N_MAX)
 
 
 # --------------------------------------------------------------------------- encoder
@@ -392,7 +255,7 @@ class Encoder:
             signing.timestamp = max(signing.timestamp, signing_timestamp(self._wall_clock()))
         body = payload.rstrip(b"\x00") or payload[:1]
         msg_id = cls.id
-        head = _HEADER.pack(
+        head = HEADER.pack(
             MAGIC_V2,
             len(body),
             IFLAG_SIGNED if sign else 0,
@@ -403,10 +266,10 @@ class Encoder:
             msg_id & 0xFFFF,
             msg_id >> 16,
         )
-        crc = crc16_mcrf4xx(_CRC_EXTRA[msg_id], crc16_mcrf4xx(head[1:] + body))
+        crc = crc16_mcrf4xx(CRC_EXTRA[msg_id], crc16_mcrf4xx(head[1:] + body))
         frame = head + body + crc.to_bytes(2, "little")
         if sign:
-            frame += _SIGN_BLOCK.pack(signing.link_id, signing.timestamp)[:7]
+            frame += SIGN_BLOCK.pack(signing.link_id, signing.timestamp)[:7]
             frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
             signing.timestamp += 1
         mav.seq = (mav.seq + 1) % 256
@@ -643,167 +506,6 @@ class OtherDecoded:
 Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | OtherDecoded
 
 
-# --------------------------------------------------------------------------- plan assembly
-
-
-@dataclass(slots=True)
-class _Plan:
-    n_parts: int
-    parts: dict[int, tuple[float, ...]]
-    raw: dict[int, bytes]
-    """Each part's floats as little-endian float32 bytes."""
-    n_inputs: int | None
-    """N, known once part 0 is in."""
-
-
-_Taken = tuple[int, tuple[bytes, ...]] | None
-"""A report time a sender used: (its part count, each part's float32 bytes), or None for a time two
-senders contested before either report was whole (nothing of it was delivered)."""
-
-
-class _PlanAssembler:
-    """Collects DEBUG_FLOAT_ARRAY "plan" parts per (sysid, time_usec) into reports.
-
-    :meth:`offer` either refuses a part (returning the reason, changing nothing,
-    except that a part contradicting a partial plan drops that plan's time: see
-    the module doc) or takes it. Parts may come in any order and more than once; a sender keeps
-    at most ``max_pending`` partial plans (a newer one evicts the oldest); a
-    delivered report evicts its sender's partial plans of that time and earlier,
-    and later parts of those times are refused as stale, or as duplicate_sysid if
-    they differ from the delivered report's (its last ``max_recent`` times are
-    remembered with the bytes of each part; see the module doc).
-    """
-
-    def __init__(self, max_pending: int, max_recent: int = RECENT_REPORTS) -> None:
-        if max_pending < 1 or max_recent < 1:
-            raise ValueError(f"max_pending and max_recent must be >= 1, got {max_pending}, {max_recent}")
-        self._max_pending = max_pending
-        self._max_recent = max_recent
-        self._pending: dict[int, dict[int, _Plan]] = {}
-        self._delivered: dict[int, int] = {}
-        self._taken: dict[int, dict[int, _Taken]] = {}
-        """Per sender, its last report times taken (in time order), see :data:`_Taken`."""
-
-    def pending(self) -> int:
-        return sum(len(plans) for plans in self._pending.values())
-
-    def remembered(self) -> int:
-        return sum(len(times) for times in self._taken.values())
-
-    def _late(self, sysid: int, time_usec: int, n: int, p: int, data: Sequence[float], raw: bytes | None) -> Reason:
-        """Why a part for a time at or before the sender's last taken one is refused."""
-        times = self._taken.get(sysid)
-        if times is None or time_usec not in times:
-            return "stale"
-        taken = times[time_usec]
-        if taken is None:
-            return "duplicate_sysid"
-        n_taken, parts = taken
-        if n != n_taken:
-            return "duplicate_sysid"
-        if raw is None:
-            raw = _PLAN_PART.pack(*data)
-        return "stale" if raw == parts[p] else "duplicate_sysid"
-
-    def _take(self, sysid: int, time_usec: int, taken: _Taken) -> None:
-        """Record ``time_usec`` as the sender's newest time taken: its partial plans up to it go."""
-        plans = self._pending.get(sysid)
-        if plans is not None:
-            for t in [t for t in plans if t <= time_usec]:
-                del plans[t]
-            if not plans:
-                del self._pending[sysid]
-        self._delivered[sysid] = time_usec
-        times = self._taken.setdefault(sysid, {})
-        times[time_usec] = taken
-        if len(times) > self._max_recent:
-            del times[next(iter(times))]  # the oldest: times are taken in increasing order
-
-    def offer(
-        self, sysid: int, time_usec: int, array_id: int, data: Sequence[float], raw: bytes | None = None
-    ) -> tuple[Reason | None, PeerReport | None]:
-        """``data``: the part's floats as decoded (float32 values); ``raw``, if known, the same as the
-        payload's little-endian float32 bytes."""
-        p, n = array_id & 0xFF, array_id >> 8
-        if not (1 <= n <= PARTS_MAX and p < n) or len(data) != PLAN_FLOATS_PER_PART or time_usec % 1000:
-            return "bad_value", None
-        last = self._delivered.get(sysid)
-        if last is not None and time_usec <= last:
-            return self._late(sysid, time_usec, n, p, data, raw), None
-        values = data if type(data) is tuple else tuple(float(f) for f in data)
-        # Every value must be finite and within its limits: the comparisons below are false for NaN.
-        n_inputs: int | None = None
-        if p == 0:
-            v, psi, px, py, nf = values[:PLAN_HEADER_FLOATS]
-            if not (0.0 < v < V_MAX_MPS and abs(psi) <= PSI_MAX_RAD and abs(px) <= POS_MAX_M and abs(py) <= POS_MAX_M):
-                return "bad_value", None
-            if not 1 <= nf <= N_MAX or nf != int(nf):
-                return "bad_value", None
-            n_inputs = int(nf)
-            if -(-(PLAN_HEADER_FLOATS + 2 * n_inputs) // PLAN_FLOATS_PER_PART) != n:  # plan_parts(N)
-                return "bad_value", None
-            inputs = values[PLAN_HEADER_FLOATS:]
-        else:
-            inputs = values
-        # max |u| <= U_MAX, all finite, in one C call mostly: hypot is NaN or inf if any u is, and
-        # never below max |u| (it is within an ulp of the Euclidean norm, and the float32 values
-        # nearest U_MAX are far more than an ulp from it); only above U_MAX is max |u| needed.
-        norm = math.hypot(*inputs)
-        if not norm <= U_MAX and (not math.isfinite(norm) or max(inputs) > U_MAX or min(inputs) < -U_MAX):
-            return "bad_value", None
-
-        plans = self._pending.get(sysid, {})
-        plan = plans.get(time_usec)
-        if plan is not None:
-            # Two different reports for one (sysid, time): two senders. The parts taken so far may be
-            # either's, so the time is dropped (see the module doc).
-            old = plan.parts.get(p)
-            if plan.n_parts != n or (old is not None and old != values):
-                self._take(sysid, time_usec, None)
-                return "duplicate_sysid", None
-            if old is not None:
-                return None, None  # an exact copy of a part already here
-            if plan.n_inputs is not None:
-                n_inputs = plan.n_inputs
-        # The last part's padding must be zero; check it as soon as N and that part are both known.
-        last_part = values if p == n - 1 else (plan.parts.get(n - 1) if plan is not None else None)
-        if n_inputs is not None and last_part is not None:
-            used = PLAN_HEADER_FLOATS + 2 * n_inputs - PLAN_FLOATS_PER_PART * (n - 1)
-            if any(last_part[used:]):  # a float is true iff != 0.0 (-0.0 counts as zero)
-                return "bad_value", None
-        evict: int | None = None
-        if plan is None and len(plans) >= self._max_pending:
-            evict = min(plans)
-            if time_usec < evict:
-                return "stale", None
-
-        # Every check passed: change state.
-        if evict is not None:
-            del plans[evict]
-        if plan is None:
-            plan = _Plan(n_parts=n, parts={}, raw={}, n_inputs=None)
-            plans[time_usec] = plan
-            self._pending[sysid] = plans
-        plan.parts[p] = values
-        plan.raw[p] = _PLAN_PART.pack(*values) if raw is None else raw
-        if p == 0:
-            plan.n_inputs = n_inputs
-        if len(plan.parts) < n or plan.n_inputs is None:
-            return None, None
-        parts = tuple([plan.raw[q] for q in range(n)])
-        self._take(sysid, time_usec, (n, parts))
-        # Views of one read-only float32 buffer: what PeerReport.make would copy them to.
-        floats = np.frombuffer(b"".join(parts), dtype="<f4")
-        nu = plan.n_inputs
-        report = PeerReport(
-            sysid,
-            time_usec // 1000,
-            floats[:4],
-            floats[PLAN_HEADER_FLOATS : PLAN_HEADER_FLOATS + 2 * nu].reshape(nu, 2),
-        )
-        return None, report
-
-
 # --------------------------------------------------------------------------- decoder
 
 
@@ -853,10 +555,10 @@ class Decoder:
         # pymavlink's parser with its own signing off (no secret_key): we verify.
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
-        self._plans = _PlanAssembler(max_pending_plans)
+        self._plans = PlanAssembler(max_pending_plans)
         self._tail = b""
         self._fast = not pymavlink_decode
-        self._crc_ok = _crc_ok_pymavlink if pymavlink_decode else _crc_ok
+        self._crc_ok = crc_ok_pymavlink if pymavlink_decode else crc_ok
 
     def __repr__(self) -> str:
         key = "key=<set>" if self._verifier is not None else "key=None"
@@ -870,7 +572,7 @@ class Decoder:
     @property
     def remembered_reports(self) -> int:
         """Report times remembered (with their parts) to detect a second sender on a sysid; at most
-        :data:`RECENT_REPORTS` per sysid."""
+        :data:`~.dupsysid.RECENT_REPORTS` per sysid."""
         return self._plans.remembered()
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Decoded]:
@@ -884,56 +586,15 @@ class Decoder:
             self.rejected[("malformed", None)] += 1
         return out
 
-    # Framing is done here rather than by pymavlink's parse_buffer, because under
-    # garbage its parser is wrong twice over: a stray 0xFD and a length byte make
-    # it swallow that many following bytes (genuine frames included) when the
-    # "frame" fails its CRC, and it keeps a partial "frame" across calls, so a
-    # stray header at the end of one datagram eats the frames of the next. Here a
-    # candidate that fails (bad CRC, unknown id, bad flags, or cut short in a
-    # datagram) costs one byte: the search resumes just after its magic byte, so
-    # no genuine frame behind garbage is lost. Magic bytes are found with
-    # ``bytes.find``; where one heads no header (its incompat flags unknown), the
-    # regex engine skips, at C speed rather than a Python step a byte, the run of
-    # magic bytes it starts (a flood of 0xFD) to the last two, the only ones of the
-    # run whose flags byte (two bytes on) is not a magic byte, and then on to the
-    # next plausible header (:data:`_CANDIDATE`).
-    # The CRC is checked here too, with the message's CRC_EXTRA, which also makes
-    # pymavlink's MAV_IGNORE_CRC environment switch irrelevant. Bytes in no whole,
-    # CRC-valid frame are garbage: they name no sender (their sysid byte is as
-    # random as the rest), so a call that met any counts one ``("malformed", None)``.
     def _split(self, buf: bytes, out: list[Decoded]) -> None:
-        n = len(buf)
-        i = 0
-        garbage = False  # bytes of this call in no frame
-        crc_ok, take, only = self._crc_ok, self._frame, self._only
-        while i < n:
-            j = buf.find(MAGIC_V2, i)
-            if j < 0:
-                garbage = True
-                break
-            if j > i:
-                garbage = True
-            flen = n  # unknown until the flags are in
-            if n - j > 2:
-                flags = buf[j + 2]
-                if flags & ~IFLAG_SIGNED:  # no header: skip to the next that may be one
-                    garbage = True
-                    end = _MAGIC_RUN.match(buf, j).end()  # type: ignore[union-attr]  # buf[j] is the magic byte
-                    m = _CANDIDATE.search(buf, max(j + 1, end - 2))
-                    i = max(j + 1, n - 2) if m is None else m.start()  # None: only a header cut at the end is left
-                    continue
-                flen = _FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
-            if n - j < HEADER_LEN or n - j < flen:
-                if self._stream:
-                    self._tail = buf[j:]
-                    break
-                garbage, i = True, j + 1
-                continue
-            frame = buf[j : j + flen]
-            if not crc_ok(frame):
-                garbage, i = True, j + 1
-                continue
-            i = j + flen
+        """Take every whole, CRC-valid frame of ``buf`` (:func:`.framing.split_frames`) that ``only`` lets in.
+
+        Bytes in no such frame are garbage: they name no sender (their sysid byte is as random as the
+        rest), so a call that met any counts one ``("malformed", None)``.
+        """
+        frames, self._tail, garbage = split_frames(buf, self._crc_ok, self._stream)
+        take, only = self._frame, self._only
+        for frame in frames:
             if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
                 if self._verifier is not None and not frame[2] & IFLAG_SIGNED:
                     self.rejected[("unsigned", frame[5])] += 1  # refused for what it lacks, unread
@@ -971,7 +632,7 @@ class Decoder:
                 if f[_DFA_NAME] == _PLAN_NAME_FIELD:  # a plan part, as every sender here writes its name
                     item = self._plan_part(sysid, f[_DFA_TIME], f[_DFA_ARRAY_ID], f[_DFA_DATA], raw)
                 else:
-                    name = _c_string(f[_DFA_NAME])
+                    name = c_string(f[_DFA_NAME])
                     item = self._debug_array(
                         sysid, compid, f[_DFA_TIME], f[_DFA_ARRAY_ID], name, f[_DFA_DATA], raw, None, frame
                     )
@@ -1048,24 +709,3 @@ class Decoder:
             truth = tuple(float(np.float64(values[2 * i]) + np.float64(values[2 * i + 1])) for i in range(n))
             return TruthDecoded(sysid, compid, int(time_usec) // 1000, truth)
         return OtherDecoded(sysid, compid, msg) if msg is not None else OtherDecoded.of_frame(sysid, compid, frame)
-
-
-def _crc_ok(frame: bytes) -> bool:
-    """Whether a whole MAVLink 2 frame's CRC matches (its message id known to the common dialect)."""
-    extra = _CRC_EXTRA.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
-    if extra is None:
-        return False
-    end = HEADER_LEN + frame[1]
-    return crc16_mcrf4xx(extra, crc16_mcrf4xx(frame[1:end])) == frame[end] | (frame[end + 1] << 8)
-
-
-def _crc_ok_pymavlink(frame: bytes) -> bool:
-    """:func:`_crc_ok` with pymavlink's x25crc and class attributes (the reference path)."""
-    msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    cls = mavlink2.mavlink_map.get(msg_id)
-    if cls is None:
-        return False
-    end = HEADER_LEN + frame[1]
-    crc = mavlink2.x25crc(frame[1:end])
-    crc.accumulate(bytes((cls.crc_extra,)))
-    return bool(crc.crc == (frame[end] | (frame[end + 1] << 8)))
