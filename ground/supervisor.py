@@ -134,7 +134,7 @@ import numpy as np
 from sitl_formation.config.scenario import Scenario, VehicleSpec
 from sitl_formation.guidance.path import slot_position
 from sitl_formation.messages.codec import Decoded, HeartbeatDecoded, ReportDecoded, StatusDecoded
-from sitl_formation.messages.sim import TickDone, VehicleStatus
+from sitl_formation.messages.sim import TickDone, V2VCounts, VehicleStatus
 from sitl_formation.names import MODES, MODES_BY_CODE, Mode
 from sitl_formation.state import IPSI, IV, IX, IY
 from sitl_formation.transport.radio import RadioModel
@@ -168,7 +168,7 @@ class _Vehicle:
     solve_times_s: deque[float] = field(default_factory=lambda: deque(maxlen=SOLVE_TIME_WINDOW))
     iterations: int | None = None
     refused_v2v: int = 0
-    v2v: dict[str, int] = field(default_factory=lambda: {"sent": 0, "delivered": 0, "dropped": 0})
+    v2v: V2VCounts = field(default_factory=V2VCounts)
     pids: list[int] = field(default_factory=list)  # the live processes that said ready as this sysid
 
 
@@ -276,7 +276,7 @@ class Supervisor:
             v.solve_times_s.append(v.solve_time_s)
             v.iterations = msg.iterations
             v.refused_v2v = msg.rejected
-            v.v2v = {"sent": msg.v2v.sent, "delivered": msg.v2v.delivered, "dropped": msg.v2v.dropped}
+            v.v2v = msg.v2v
 
     def on_ready(self, sysid: int, pid: int, restart: bool = False) -> dict[str, Any] | None:
         """A ``sim/ready`` of process ``pid`` as vehicle ``sysid``: the ``duplicate_sysid`` event the first
@@ -497,7 +497,7 @@ class Supervisor:
             last_heard_wall_s_ago=None if v.heard_wall_s is None else _r3(max(0.0, wall_s - v.heard_wall_s)),
             rejected=rejected,
             refused_v2v=v.refused_v2v,
-            v2v=dict(v.v2v),
+            v2v=v.v2v,
             links={
                 str(p): _diff(link, default) for p in self._v if p != sysid and (link := links[(p, sysid)]) != default
             },

@@ -489,3 +489,18 @@ def test_a_bad_status_row_is_refused_naming_its_field(key: str, value: Any, prob
     row = {"sysid": 1, "role": "leader", key: value}
     with pytest.raises(MessageError, match=problem.replace(".", r"\.").replace("[", r"\[").replace("]", r"\]")):
         Status.from_json({"t_s": 0.0, "real_time_factor": 1.0, "duration_s": 1.0, "ended": False, "vehicles": [row]})
+
+
+def test_a_status_rows_v2v_counts_are_typed_and_checked_count_by_count() -> None:
+    from sitl_formation.messages.sim import Status, VehicleStatus
+
+    row = VehicleStatus(2, "wingman", v2v=V2VCounts(14, 12, 2))
+    assert row.to_json()["v2v"] == {"sent": 14, "delivered": 12, "dropped": 2}
+    assert VehicleStatus.from_json(row.to_json()) == row
+    assert VehicleStatus.from_json({"sysid": 1, "role": "leader"}).v2v == V2VCounts()  # an older ground's row
+    head = {"t_s": 0.0, "real_time_factor": 1.0, "duration_s": 1.0, "ended": False}
+    for bad, where in (({"sent": -1}, "sent"), ({"delivered": 1.5}, "delivered"), ({"dropped": "x"}, "dropped")):
+        with pytest.raises(MessageError, match=rf"vehicles\[0\]\.v2v\.{where}"):
+            Status.from_json({**head, "vehicles": [{"sysid": 1, "role": "leader", "v2v": bad}]})
+    with pytest.raises(MessageError, match=r"vehicles\[0\]\.v2v"):
+        Status.from_json({**head, "vehicles": [{"sysid": 1, "role": "leader", "v2v": [1, 2, 3]}]})

@@ -406,6 +406,16 @@ class V2VCounts:
     delivered: int = 0
     dropped: int = 0
 
+    def to_json(self) -> dict[str, int]:
+        return {"sent": self.sent, "delivered": self.delivered, "dropped": self.dropped}
+
+    @classmethod
+    def read(cls, name: str, where: str, obj: Any) -> V2VCounts:
+        """The counts of the JSON object ``obj`` (at ``where`` in message ``name``), each a non-negative
+        integer; a count that is missing is 0."""
+        counts = _object(name, obj, where)
+        return cls(*(_int(name, f"{where}.{key}", counts.get(key, 0), 0) for key in ("sent", "delivered", "dropped")))
+
 
 @dataclass(frozen=True)
 class TickDone(SimMessage):
@@ -460,7 +470,7 @@ class TickDone(SimMessage):
             "published": self.published,
             "delivered": self.delivered,
             "rejected": self.rejected,
-            "v2v": {"sent": self.v2v.sent, "delivered": self.v2v.delivered, "dropped": self.v2v.dropped},
+            "v2v": self.v2v.to_json(),
             "lockstep_timeouts": self.lockstep_timeouts,
             "bad_ticks": self.bad_ticks,
             "self_paced": self.self_paced,
@@ -491,8 +501,6 @@ class TickDone(SimMessage):
                     mode,
                 )
             )
-        counts = _object(n, msg.get("v2v", {}), "v2v")
-        v2v = V2VCounts(*(_int(n, f"v2v.{key}", counts.get(key, 0), 0) for key in ("sent", "delivered", "dropped")))
         return cls(
             sysid=sysid,
             k=_int(n, "k", msg.get("k"), 0),
@@ -508,7 +516,7 @@ class TickDone(SimMessage):
             published=_bool(n, "published", msg.get("published")),
             delivered=_int(n, "delivered", msg.get("delivered"), 0),
             rejected=_int(n, "rejected", msg.get("rejected", 0), 0),
-            v2v=v2v,
+            v2v=V2VCounts.read(n, "v2v", msg.get("v2v", {})),
             lockstep_timeouts=_int(n, "lockstep_timeouts", msg.get("lockstep_timeouts", 0), 0),
             bad_ticks=_int(n, "bad_ticks", msg.get("bad_ticks", 0), 0),
             self_paced=_int(n, "self_paced", msg.get("self_paced", 0), 0),
@@ -643,7 +651,7 @@ class VehicleStatus:
     last_heard_wall_s_ago: float | None = None  # the same in wall seconds
     rejected: Mapping[str, int] = field(default_factory=dict)  # frames claiming its sysid the ground refused
     refused_v2v: int = 0  # frames its own decoder refused (its latest done message)
-    v2v: Mapping[str, int] = field(default_factory=dict)  # its v2v counts: sent, delivered, dropped
+    v2v: V2VCounts = field(default_factory=V2VCounts)  # its v2v counts (its latest done message)
     links: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # incoming links unlike link_default
     overruns: int | None = None  # only if the ground gives per-vehicle counts
 
@@ -656,6 +664,8 @@ class VehicleStatus:
                 continue
             if isinstance(v, tuple):
                 v = list(v)
+            elif isinstance(v, V2VCounts):
+                v = v.to_json()
             elif isinstance(v, Mapping):
                 v = {k: dict(x) if isinstance(x, Mapping) else x for k, x in v.items()}
             out[f.name] = v
@@ -700,7 +710,7 @@ class VehicleStatus:
             last_heard_wall_s_ago=num("last_heard_wall_s_ago"),
             rejected=_counts(n, f"{w}.rejected", r.get("rejected")),
             refused_v2v=_int(n, f"{w}.refused_v2v", r.get("refused_v2v", 0), 0),
-            v2v=_counts(n, f"{w}.v2v", r.get("v2v")),
+            v2v=V2VCounts.read(n, f"{w}.v2v", {} if r.get("v2v") is None else r.get("v2v")),
             links={str(p): _object(n, link, f"{w}.links.{p}") for p, link in links.items()},
             overruns=integer("overruns"),
         )
