@@ -69,6 +69,7 @@ LAYERS: dict[str, str] = {
     "test_tlog": "unit",
     "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
+    "test_vehicle_parts": "unit",
     "test_vehicle_process": "unit",
     "test_warmup": "integration",  # fresh interpreters compiling numba's cache
     "test_zenoh_security": "integration",

@@ -141,11 +141,11 @@ def test_a_real_time_vehicle_flies_on_its_own_clock_when_the_ground_is_late(scen
     ground.publish("sim/tick", Tick(4, 400, tuple(SYSIDS)).encode())
     got = v.next_tick(4, 0.0)
     assert got is not None and got[0].k == 4
-    v.t0 = clock.t_s - 4 * scenario.ts_s  # the flight is on: tick 4 was due now
+    v.gate.t0 = clock.t_s - 4 * scenario.ts_s  # the flight is on: tick 4 was due now
     v.forget_before(4)
     clock.t_s += 1.0  # the ground falls silent; tick 5 is long due on the vehicle's own clock
     got = v.next_tick(5, 0.0)
-    assert got is not None and got[0] == Tick(5, 500, tuple(SYSIDS)) and v.self_paced == 1
+    assert got is not None and got[0] == Tick(5, 500, tuple(SYSIDS)) and v.gate.self_paced == 1
     v.close_v2v()
 
 

@@ -180,7 +180,7 @@ def test_a_tick_sealed_by_the_ground_reaches_the_vehicle_and_a_forged_one_is_cou
         net.bus(GROUND_SYSID).publish("sim/tick", Tick(1, 100, (1, 3)).encode())  # a hidden kill, keyless
         net.bus(GROUND_SYSID).publish("sim/tick", Stop().encode())  # a forged end
         assert list(v.inbox.ticks) == [0] and not v.inbox.stop
-        assert v._counted(_done(2, 0, 0.0)).bad_ticks == 2
+        assert v.counted(_done(2, 0, 0.0)).bad_ticks == 2
     finally:
         v.close_v2v()
 
@@ -202,7 +202,7 @@ def test_a_bad_fleet_key_in_the_environment_is_one_line_from_the_launcher(tmp_pa
     monkeypatch.setenv("SITL_FORMATION_KEY", "zz" * 32)
     launcher = Launcher(LaunchConfig("paper", tmp_path / "run"), [1, 2, 3], lambda name, line: None)
     with pytest.raises(LaunchError, match="SITL_FORMATION_KEY: 64 characters but not all hexadecimal") as e:
-        launcher._write_key_file()
+        launcher.write_run_key_file()
     assert "zz" not in str(e.value) and launcher.key_file is None
     monkeypatch.setenv("SITL_FORMATION_KEY", FLEET.hex())
     runs = tmp_path / "sitl-formation-runs"
@@ -211,7 +211,7 @@ def test_a_bad_fleet_key_in_the_environment_is_one_line_from_the_launcher(tmp_pa
     (runs / "alive.json").write_text("{}")
     (runs / "alive.key").write_text("00" * 32)
     launcher = Launcher(LaunchConfig("paper", tmp_path / "run"), [1, 2, 3], lambda name, line: None)
-    launcher._write_key_file()
+    launcher.write_run_key_file()
     assert not (runs / "dead.key").exists() and (runs / "alive.key").exists()
     path = launcher.key_file
     assert path is not None and read_key_file(path) == run_key(FLEET, launcher.run_id, PURPOSE_SIM)

@@ -123,18 +123,18 @@ def test_a_tick_with_a_bad_truth_is_refused_and_counted(scenario, rows):
 
 
 def test_real_time_flies_on_its_own_clock_when_the_ground_falls_silent(scenario):
-    from vehicles.process import SELF_PACE_GRACE_S
+    from vehicles.tickgate import SELF_PACE_GRACE_S
 
     v = vehicle(scenario, lockstep=False)
     assert v.next_tick(0, 0.05) is None  # before the flight starts, only the ground starts it
-    v.t0 = time.monotonic() - 5 * v.ts  # tick 5 is due now
-    v.live = [1, 2]
+    v.gate.t0 = time.monotonic() - 5 * v.ts  # tick 5 is due now
+    v.gate.live = [1, 2]
     t0 = time.monotonic()
     got = v.next_tick(5, 2.0)
     assert got is not None and time.monotonic() - t0 >= SELF_PACE_GRACE_S * 0.9
     tick_, truth, _ = got
     assert tick_ == Tick(5, 500, (1, 2), faults=(), truth=()) and truth == {}  # no simulator
-    assert v.self_paced == 1
+    assert v.gate.self_paced == 1
 
 
 def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(scenario):
@@ -142,11 +142,11 @@ def test_real_time_ground_tick_that_came_too_late_brings_its_faults_to_the_next(
     fault = {"action": "kill", "from": None, "to": None}
     v.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     v.forget_before(4)  # tick 4 was flown on the own clock first
-    assert v.late_faults == [LinkCommand("kill")] and not v.inbox.ticks
+    assert v.gate.late_faults == [LinkCommand("kill")] and not v.inbox.ticks
     lock = vehicle(scenario, lockstep=True)  # in lockstep an old tick is a repeat of one flown: nothing carried
     lock.on_tick(json.dumps({"k": 3, "t_ms": 300, "live": SYSIDS, "faults": [fault], "truth": []}).encode())
     lock.forget_before(4)
-    assert lock.late_faults == []
+    assert lock.gate.late_faults == []
 
 
 def test_a_rejoin_answer_is_taken_only_by_the_process_that_asked(scenario):
@@ -251,7 +251,7 @@ def test_a_v2v_port_taken_during_a_hard_outage_is_retried_and_reported_never_fat
     import errno
 
     from sitl_formation.transport.local_bus import LocalNetwork
-    from vehicles.process import V2V_RETRY_TICKS
+    from vehicles.v2v import V2V_RETRY_TICKS
 
     net = LocalNetwork()
     taken = {"v2v": False}

@@ -703,9 +703,9 @@ class Launcher:
         with self._registry_lock:
             self._registry_info = info
         self._update_registry()
-        self._write_key_file()
+        self.write_run_key_file()
 
-    def _write_key_file(self) -> None:
+    def write_run_key_file(self) -> None:
         """The run's sim key, where its tools look for it (:func:`~sitl_formation.host.keys.client_sim_key`)."""
         from sitl_formation.host.keys import sim_key_path, write_key_file
         from sitl_formation.messages.signing import PURPOSE_SIM, parse_key, run_key

@@ -1,0 +1,70 @@
+"""One tick of one vehicle, flown: the radio's deliveries, the sensors and the radar, the brain, the frames
+it sends, the plant; the tick's :class:`~sitl_formation.messages.sim.TickDone`.
+
+:func:`fly_tick` is the part of a tick that ``simulate`` does too, given its collaborators (the brain, the
+vehicle's simulated body, its encoder and its v2v exchange, whose radio the reports of the tick before have
+already been admitted to and the tick's faults applied); it returns the tick-done message (the process adds
+its counters) and the frames for telemetry. It waits for nothing and reads no clock.
+
+It imports the brain, the vehicle's simulated body, the codec's encoder, the sim messages and the v2v
+exchange; never a transport of its own, the sim plane's gate, the ground or the command line.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sitl_formation.brain.vehicle import VehicleBrain
+from sitl_formation.messages.codec import Encoder
+from sitl_formation.messages.sim import Tick, TickDone, as_input, as_state
+from sitl_formation.names import MODE_CODES
+from sitl_formation.sim.vehicle_sim import VehicleSim
+from sitl_formation.state import IX, IY
+from vehicles.v2v import V2VLink
+
+
+def fly_tick(
+    tick: Tick,
+    truth: dict[int, list[float]],
+    brain: VehicleBrain,
+    body: VehicleSim,
+    encoder: Encoder,
+    link: V2VLink,
+) -> tuple[TickDone, bytes]:
+    """Fly ``tick``: ``truth`` holds the live peers' true states at ``t_k`` (what the radar sees).
+
+    The brain gets what the radio delivers by ``t_k`` and the readings of the own sensors and the radar; its
+    reports go out on v2v with a HEARTBEAT at 1 Hz of sim time and a STATUSTEXT on each mode change (the
+    same frames are returned, for telemetry); the plant flies one sample under its command.
+    """
+    k = tick.k
+    ts = body.ts
+    t_ms = k * link.tick_ms
+    inbox = link.deliver(t_ms)
+    others = sorted(truth)
+    pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
+    res = brain.step(t_ms, body.readings(np.array(others, dtype=int), pos), inbox)
+    frames = b"".join(encoder.report(rep) for rep in res.outbox)
+    if k % max(1, int(round(1.0 / ts))) == 0:
+        frames += encoder.heartbeat(MODE_CODES.get(res.mode, 0))
+    for m in res.mode_changes:
+        frames += encoder.statustext(m.text())
+    sent = link.publish(frames)
+    x_before = body.x
+    x_next = body.advance(res.command)
+    done = TickDone(
+        sysid=body.sysid,
+        k=k,
+        x=as_state(x_before),
+        x_next=as_state(x_next),
+        x_est=as_state(res.estimate),
+        u=as_input(res.command),
+        u_solver=as_input(res.solution.u[0]),
+        solve_time_s=float(res.solve_time_s),
+        iterations=int(res.solution.iterations),
+        mode=res.mode,
+        mode_changes=tuple(res.mode_changes),
+        published=sent,
+        delivered=len(inbox),
+    )
+    return done, frames
