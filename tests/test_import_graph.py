@@ -190,3 +190,14 @@ def test_the_layer_rule_catches_an_upward_import() -> None:
     assert _rank("sitl_formation.transport.bus") >= _rank("sitl_formation.brain.vehicle")
     assert _rank("sitl_formation.brain.vehicle") > _rank("sitl_formation.plant.model")
     assert _group("sitl_formation.transport.bus") != _group("sitl_formation.brain.vehicle")
+
+
+def test_the_codecs_parts_sit_below_it() -> None:
+    """The codec's jobs, one a module: the framer and the duplicate-sysid policy never import the codec, and
+    the plan's layout (which the policy reads) imports no other wire module."""
+    graph = _graph()
+    m = "sitl_formation.messages."
+    assert graph[m + "framing"] <= {m + "signing"}
+    assert graph[m + "plan"] <= {"sitl_formation.limits"}
+    assert graph[m + "dupsysid"] <= {m + "plan", m + "types", "sitl_formation.limits"}
+    assert {m + "framing", m + "plan", m + "dupsysid"} <= graph[m + "codec"]

@@ -300,3 +300,37 @@ def test_the_gate_takes_a_rejoin_answer_only_for_its_own_pid_by_default() -> Non
     g = TickGate(2, SYSIDS, 100, 0.1, False, FakeClock())
     g.on_tick(RejoinReply(2, os.getpid(), 5, (25.0, 0.0, 1.0, 2.0)).encode())
     assert g.inbox.rejoin == (5, [25.0, 0.0, 1.0, 2.0])
+
+
+# --- what each part imports ---------------------------------------------------------------------------------
+
+NEVER = {
+    "tickgate": ("sitl_formation.transport", "sitl_formation.messages.codec", "sitl_formation.brain", "vehicles"),
+    "v2v": ("sitl_formation.brain", "sitl_formation.plant", "vehicles", "ground", "sitl_formation.launch"),
+    "faults": ("sitl_formation.brain", "sitl_formation.plant", "sitl_formation.transport.bus", "vehicles.tickgate"),
+    "step": ("sitl_formation.transport", "vehicles.tickgate", "vehicles.faults", "ground", "sitl_formation.launch"),
+    "handshake": ("sitl_formation.brain", "vehicles.tickgate", "vehicles.step", "ground", "sitl_formation.launch"),
+}
+"""What each part's first paragraph says it never imports (prefixes of module names)."""
+
+
+def _imports(module: str) -> set[str]:
+    import ast
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec(f"vehicles.{module}")
+    assert spec is not None and spec.origin is not None
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    return names | {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+
+
+@pytest.mark.parametrize("part", sorted(NEVER))
+def test_each_part_imports_nothing_its_docstring_rules_out(part: str) -> None:
+    bad = {m for m in _imports(part) for p in NEVER[part] if m == p or m.startswith(p + ".")}
+    assert bad == set()
+
+
+def test_the_import_reader_sees_the_hosts_imports() -> None:
+    assert {"vehicles.tickgate", "vehicles.v2v", "sitl_formation.messages.codec"} <= _imports("process")

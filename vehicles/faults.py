@@ -6,8 +6,8 @@ the tick's runtime commands: a soft one to the radio model, a hard one (``link k
 --hard``) of this vehicle to its v2v transport (:class:`~vehicles.v2v.V2VLink`). A command the radio
 model cannot take changes nothing and is counted (:attr:`LinkFaults.refused`).
 
-It imports the scenario's fault type, the sim messages' link command and the radio model, and the v2v
-exchange it closes and opens; never a transport, the sim plane, the brain or the plant.
+It imports the scenario's fault type, the sim messages' link command, the radio model, and the v2v
+exchange it closes and opens; never a bus of its own, the tick gate, the brain or the plant.
 """
 
 from __future__ import annotations

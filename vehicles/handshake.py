@@ -12,8 +12,8 @@ and :func:`rejoin_stretch` logs the ticks it was down: its airframe flew on with
 was down, straight at constant speed (u = 0, no noise), in mode ``lost`` for a wingman (estimate = truth:
 there was none), so the log has no gap.
 
-It imports the plant's step, the sim messages, the codec's encoder, the host's readiness line and the v2v
-exchange; never the brain, the sim plane's gate, the ground or the command line.
+It imports the plant's step, the sim messages, the codec's encoder, the host's readiness line, the bus
+interface and the v2v exchange; never the brain, the tick gate, the ground or the command line.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ already been admitted to and the tick's faults applied); it returns the tick-don
 its counters) and the frames for telemetry. It waits for nothing and reads no clock.
 
 It imports the brain, the vehicle's simulated body, the codec's encoder, the sim messages and the v2v
-exchange; never a transport of its own, the sim plane's gate, the ground or the command line.
+exchange; never a transport of its own, the tick gate, the faults, the ground or the command line.
 """
 
 from __future__ import annotations

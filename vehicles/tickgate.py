@@ -8,7 +8,8 @@ tick ``k``; in real time the first tick from ``k`` on, or, once the flight is on
 too late go into the next one). The wall clock is the caller's (``now``, monotonic seconds), so a test
 drives it.
 
-It imports the sim messages and the standard library only: no transport, no codec, no brain, no plant.
+It imports the sim messages (and their error) and the standard library only: no transport, no codec, no
+brain, no plant, no other part of the vehicle.
 """
 
 from __future__ import annotations

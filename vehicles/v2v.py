@@ -10,7 +10,7 @@ were sent. In lockstep :meth:`V2VLink.admit_previous` first waits (bounded) for 
 sent, delivered and dropped (:class:`~sitl_formation.messages.sim.V2VCounts`) and what its receivers refused.
 
 It imports the codec, the sim messages' counts, the transport interface and the radio model; never the
-sim plane, the brain, the plant, the ground or the command line.
+tick gate or any other part of the vehicle, the brain, the plant, the ground or the command line.
 """
 
 from __future__ import annotations

@@ -594,9 +594,10 @@ class Decoder:
         """
         frames, self._tail, garbage = split_frames(buf, self._crc_ok, self._stream)
         take, only = self._frame, self._only
+        keyed = self._verifier is not None
         for frame in frames:
             if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
-                if self._verifier is not None and not frame[2] & IFLAG_SIGNED:
+                if keyed and not frame[2] & IFLAG_SIGNED:
                     self.rejected[("unsigned", frame[5])] += 1  # refused for what it lacks, unread
                 else:
                     self.passed_over += 1  # whole, CRC-valid and signed, and nothing here reads it
