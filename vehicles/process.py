@@ -24,7 +24,7 @@ finished tick ``k - 1``, so those are exactly the states after ``k - 1``. Then:
 
 In real time nobody waits: the ground paces the ticks by the wall clock, and the
 radar sees each peer's latest true state the ground had when it issued the tick.
-A vehicle whose ground falls silent flies on by itself (``SELF_PACE_GRACE_S``);
+A vehicle whose ground falls silent flies on by itself (:data:`~vehicles.tickgate.SELF_PACE_GRACE_S`);
 its radar sees nobody until a ground ticks again, as no simulator relays the truth.
 
 The sim plane carries nothing from vehicle to vehicle: each vehicle hears only the
