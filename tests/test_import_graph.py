@@ -197,7 +197,7 @@ def test_the_codecs_parts_sit_below_it() -> None:
     the plan's layout (which the policy reads) imports no other wire module."""
     graph = _graph()
     m = "sitl_formation.messages."
-    assert graph[m + "framing"] <= {m + "signing"}
+    assert graph[m + "framing"] <= {m + "signing", m + "plan"}
     assert graph[m + "plan"] <= {"sitl_formation.limits"}
     assert graph[m + "dupsysid"] <= {m + "plan", m + "types", "sitl_formation.limits"}
     assert {m + "framing", m + "plan", m + "dupsysid"} <= graph[m + "codec"]

@@ -60,7 +60,6 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from collections import Counter
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -73,12 +72,12 @@ from sitl_formation.messages.framing import (
     CRC_EXTRA,
     HEADER,
     SIGN_BLOCK,
+    Framer,
     Layout,
     c_string,
     crc16_mcrf4xx,
     crc_ok,
     crc_ok_pymavlink,
-    split_frames,
 )
 from sitl_formation.messages.geodesy import local_to_global
 from sitl_formation.messages.plan import (
@@ -509,7 +508,7 @@ Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | Othe
 # --------------------------------------------------------------------------- decoder
 
 
-class Decoder:
+class Decoder(Framer[Decoded]):
     """Turns received bytes into :data:`Decoded` values; never raises on any bytes.
 
     ``key``: verify MAVLink 2 signatures with it (:class:`.signing.Verifier`,
@@ -518,8 +517,8 @@ class Decoder:
     ``stream``: False (default) if each :meth:`feed` is whole datagrams (Zenoh,
     UDP), so bytes left over at the end are garbage; True for a byte stream
     (serial, TCP), where a frame cut at the end of one call is completed by the
-    next. Refusals are counted in :attr:`rejected` by (reason, sysid); sysid is
-    None for garbage (bytes in no whole, CRC-valid frame), counted once a call. ``on_frame`` is called
+    next (the framing is :class:`.framing.Framer`'s). Refusals are counted in :attr:`rejected` by (reason,
+    sysid); sysid is None for garbage (bytes in no whole, CRC-valid frame), counted once a call. ``on_frame`` is called
     with the raw bytes of every frame that passed all checks (e.g. to log it).
     ``pymavlink_decode``: have pymavlink check the CRC of and decode every frame
     (the reference path the fast one is tested against; slower, same results).
@@ -545,20 +544,16 @@ class Decoder:
         pymavlink_decode: bool = False,
         only: Collection[int] | None = None,
     ) -> None:
-        self.rejected: Counter[tuple[Reason, int | None]] = Counter()
-        self.passed_over = 0
-        self._only = frozenset(only) if only is not None else None
+        crc_check = crc_ok_pymavlink if pymavlink_decode else crc_ok
+        super().__init__(crc_check, stream=stream, only=only, keyed=key is not None)
         self.on_frame = on_frame
         self.own_sysid = own_sysid
-        self._stream = stream
         self._verifier = Verifier(key, max_age_s=max_age_s, wall_clock=wall_clock) if key is not None else None
         # pymavlink's parser with its own signing off (no secret_key): we verify.
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
         self._plans = PlanAssembler(max_pending_plans)
-        self._tail = b""
         self._fast = not pymavlink_decode
-        self._crc_ok = crc_ok_pymavlink if pymavlink_decode else crc_ok
 
     def __repr__(self) -> str:
         key = "key=<set>" if self._verifier is not None else "key=None"
@@ -585,29 +580,6 @@ class Decoder:
         except Exception:  # a bug of ours must not take a receiver down: count it, keep what was decoded
             self.rejected[("malformed", None)] += 1
         return out
-
-    def _split(self, buf: bytes, out: list[Decoded]) -> None:
-        """Take every whole, CRC-valid frame of ``buf`` (:func:`.framing.split_frames`) that ``only`` lets in.
-
-        Bytes in no such frame are garbage: they name no sender (their sysid byte is as random as the
-        rest), so a call that met any counts one ``("malformed", None)``.
-        """
-        frames, self._tail, garbage = split_frames(buf, self._crc_ok, self._stream)
-        take, only = self._frame, self._only
-        keyed = self._verifier is not None
-        for frame in frames:
-            if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
-                if keyed and not frame[2] & IFLAG_SIGNED:
-                    self.rejected[("unsigned", frame[5])] += 1  # refused for what it lacks, unread
-                else:
-                    self.passed_over += 1  # whole, CRC-valid and signed, and nothing here reads it
-                continue
-            try:
-                take(frame, out)
-            except Exception:
-                self.rejected[("malformed", frame[5])] += 1
-        if garbage:
-            self.rejected[("malformed", None)] += 1
 
     def _frame(self, frame: bytes, out: list[Decoded]) -> None:
         """Check and take one whole, CRC-valid frame."""

@@ -3,9 +3,9 @@
 Everything here works on bytes of the wire, never on a message's meaning: the
 CRC-16/MCRF4XX (MAVLink's "X.25" checksum) with each message's CRC_EXTRA, the
 header's struct, a generated class's payload layout read at C speed, and
-:func:`split_frames`, which cuts a datagram (or a stream's bytes) into whole,
-CRC-valid frames and says whether any bytes were garbage. What a frame says is
-:mod:`.codec`'s business.
+:class:`Framer`, which cuts a datagram (or a stream's bytes) into whole,
+CRC-valid frames, passes over the ids nobody reads and counts the garbage. What a
+frame says is :mod:`.codec`'s business (its ``Decoder`` is a :class:`Framer`).
 
 Why a framer of our own rather than pymavlink's ``parse_buffer``: under garbage
 its parser is wrong twice over. A stray 0xFD and a length byte make it swallow
@@ -23,19 +23,21 @@ message's CRC_EXTRA, which also makes pymavlink's MAV_IGNORE_CRC environment
 switch irrelevant.
 
 It imports pymavlink's generated common dialect (for the CRC_EXTRA bytes and the
-payload layouts) and the signing constants; never the codec, the duplicate-sysid
-policy, a socket or ``pymavlink.mavutil``.
+payload layouts), the signing constants and the refusal reasons; never the codec,
+the duplicate-sysid policy, a socket or ``pymavlink.mavutil``.
 """
 
 from __future__ import annotations
 
 import re
 import struct
-from collections.abc import Callable
-from typing import Any
+from collections import Counter
+from collections.abc import Callable, Collection
+from typing import Any, Generic, TypeVar
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sitl_formation.messages.plan import Reason
 from sitl_formation.messages.signing import CRC_LEN, HEADER_LEN, IFLAG_SIGNED, MAGIC_V2, SIGNATURE_BLOCK_LEN
 
 FRAME_OVERHEAD = HEADER_LEN + CRC_LEN
@@ -162,47 +164,81 @@ def c_string(raw: bytes) -> str:
 
 # --------------------------------------------------------------------------- the framer
 
+T = TypeVar("T")
 
-def split_frames(buf: bytes, crc_check: Callable[[bytes], bool], stream: bool) -> tuple[list[bytes], bytes, bool]:
-    """The whole, CRC-valid frames in ``buf`` (in order), the bytes to keep for the next call, and whether any
-    bytes of ``buf`` were in no such frame (garbage).
 
-    ``crc_check`` is :func:`crc_ok` or :func:`crc_ok_pymavlink`. ``stream``: False if ``buf`` is whole
-    datagrams, so a frame cut at the end is garbage (and nothing is kept); True for a byte stream, where the
-    bytes from a frame cut at the end on are kept, for the next call to complete.
+class Framer(Generic[T]):
+    """Finds whole, CRC-valid MAVLink 2 frames in bytes and hands each one of an id it takes to
+    :meth:`_frame` (a subclass's: the decoder's) with the list it fills.
+
+    ``crc_check`` is :func:`crc_ok` or :func:`crc_ok_pymavlink`. ``stream``: False if each buffer is whole
+    datagrams, so a frame cut at the end is garbage; True for a byte stream, where the bytes from a frame cut
+    at the end on are kept in ``_tail``, for the next buffer to complete. ``only``: the message ids to take; a
+    whole, CRC-valid frame of any other id is passed over (counted in :attr:`passed_over`) unread, or, when
+    ``keyed`` (the receiver checks signatures) and the frame has no signature at all, counted as refused
+    (``unsigned``), since that costs no check. Bytes in no whole, CRC-valid frame are garbage: they name no
+    sender (their sysid byte is as random as the rest), so a buffer that held any counts one
+    ``("malformed", None)`` in :attr:`rejected`; a frame that :meth:`_frame` raises on counts one
+    ``("malformed", sysid)``.
     """
-    frames: list[bytes] = []
-    n = len(buf)
-    i = 0
-    garbage = False
-    tail = b""
-    while i < n:
-        j = buf.find(MAGIC_V2, i)
-        if j < 0:
-            garbage = True
-            break
-        if j > i:
-            garbage = True
-        flen = n  # unknown until the flags are in
-        if n - j > 2:
-            flags = buf[j + 2]
-            if flags & ~IFLAG_SIGNED:  # no header: skip to the next that may be one
+
+    def __init__(
+        self, crc_check: Callable[[bytes], bool], *, stream: bool, only: Collection[int] | None, keyed: bool
+    ) -> None:
+        self.rejected: Counter[tuple[Reason, int | None]] = Counter()
+        self.passed_over = 0
+        self._crc_ok = crc_check
+        self._stream = stream
+        self._only = frozenset(only) if only is not None else None
+        self._keyed = keyed
+        self._tail = b""
+
+    def _frame(self, frame: bytes, out: list[T]) -> None:
+        """Take one whole, CRC-valid frame of an id in ``only``."""
+        raise NotImplementedError
+
+    def _split(self, buf: bytes, out: list[T]) -> None:
+        n = len(buf)
+        i = 0
+        garbage = False  # bytes of this call in no frame
+        crc_ok, take, only = self._crc_ok, self._frame, self._only
+        while i < n:
+            j = buf.find(MAGIC_V2, i)
+            if j < 0:
                 garbage = True
-                end = _MAGIC_RUN.match(buf, j).end()  # type: ignore[union-attr]  # buf[j] is the magic byte
-                m = _CANDIDATE.search(buf, max(j + 1, end - 2))
-                i = max(j + 1, n - 2) if m is None else m.start()  # None: only a header cut at the end is left
-                continue
-            flen = FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
-        if n - j < HEADER_LEN or n - j < flen:
-            if stream:
-                tail = buf[j:]
                 break
-            garbage, i = True, j + 1
-            continue
-        frame = buf[j : j + flen]
-        if not crc_check(frame):
-            garbage, i = True, j + 1
-            continue
-        i = j + flen
-        frames.append(frame)
-    return frames, tail, garbage
+            if j > i:
+                garbage = True
+            flen = n  # unknown until the flags are in
+            if n - j > 2:
+                flags = buf[j + 2]
+                if flags & ~IFLAG_SIGNED:  # no header: skip to the next that may be one
+                    garbage = True
+                    end = _MAGIC_RUN.match(buf, j).end()  # type: ignore[union-attr]  # buf[j] is the magic byte
+                    m = _CANDIDATE.search(buf, max(j + 1, end - 2))
+                    i = max(j + 1, n - 2) if m is None else m.start()  # None: only a header cut at the end is left
+                    continue
+                flen = FRAME_OVERHEAD + buf[j + 1] + (SIGNATURE_BLOCK_LEN if flags else 0)
+            if n - j < HEADER_LEN or n - j < flen:
+                if self._stream:
+                    self._tail = buf[j:]
+                    break
+                garbage, i = True, j + 1
+                continue
+            frame = buf[j : j + flen]
+            if not crc_ok(frame):
+                garbage, i = True, j + 1
+                continue
+            i = j + flen
+            if only is not None and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in only:
+                if self._keyed and not frame[2] & IFLAG_SIGNED:
+                    self.rejected[("unsigned", frame[5])] += 1  # refused for what it lacks, unread
+                else:
+                    self.passed_over += 1  # whole, CRC-valid and signed, and nothing here reads it
+                continue
+            try:
+                take(frame, out)
+            except Exception:
+                self.rejected[("malformed", frame[5])] += 1
+        if garbage:
+            self.rejected[("malformed", None)] += 1
