@@ -281,6 +281,15 @@ def _field_of(path: str) -> str:
     return path
 
 
+def _case_id(v: Any) -> str:
+    """A test id that is the same in every process (pytest-xdist's workers must collect the same names): a
+    decoder by its message's name, a base by its function's name, never an address."""
+    if callable(v):
+        owner = getattr(v, "__self__", None)
+        return f"{owner.__name__}.decode" if isinstance(owner, type) else v.__name__
+    return repr(v)[:30]
+
+
 @pytest.mark.parametrize(
     ("decode", "base", "path", "bad"),
     [
@@ -290,7 +299,7 @@ def _field_of(path: str) -> str:
         *[(Ready.decode, *c) for c in READY_BAD],
         *[(Status.decode, *c) for c in STATUS_BAD],
     ],
-    ids=lambda v: repr(v)[:30],
+    ids=lambda v: _case_id(v),
 )
 def test_each_malformed_field_is_refused_by_name(decode: Any, base: Any, path: str, bad: Any) -> None:
     msg = base()
