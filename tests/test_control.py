@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import subprocess
@@ -503,27 +504,35 @@ def test_problem_defaults_and_normalization() -> None:
 
 
 @pytest.mark.integration  # a process of its own
-def test_import_and_warmup_without_any_writable_numba_cache() -> None:
-    """No cache locator at all (as with a read-only install and HOME): no error, no warning escapes."""
+def test_import_and_solve_without_any_writable_numba_cache() -> None:
+    """No cache locator at all (as with a read-only install and HOME): every kernel of every kernel module falls
+    back to an in-memory cache at import, and one compiles and solves; no error, no warning escapes. (Compiling
+    every kernel the same way adds nothing: the fallback is chosen at import, per kernel, checked here for all.)"""
     env = dict(os.environ)
     env["NUMBA_CACHE_LOCATOR_CLASSES"] = "ZipCacheLocator"  # never applies to a .py file
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     code = (
+        "import importlib, json, pkgutil\n"
         "import numpy as np\n"
-        "from sitl_formation.control import _kernels as kn\n"
+        "from numba.core.registry import CPUDispatcher\n"
+        "import sitl_formation\n"
         "from sitl_formation.control.problem import NMPTCProblem\n"
         "from sitl_formation.control.solver import solve\n"
-        "from sitl_formation.brain.warmup import warmup\n"
-        "assert type(kn.newton_solve._cache).__name__ == 'NullCache'\n"
-        "warmup()\n"
+        "names = [m.name for m in pkgutil.walk_packages(sitl_formation.__path__, 'sitl_formation.')\n"
+        "         if m.name.endswith('kernels')]\n"
+        "kernels = [(n, k) for n in names for k, v in vars(importlib.import_module(n)).items()\n"
+        "           if isinstance(v, CPUDispatcher) and v.__module__ == n]\n"
+        "caches = {type(vars(importlib.import_module(n))[k]._cache).__name__ for n, k in kernels}\n"
         "s = solve(NMPTCProblem(horizon=5), np.array([25.0, 0, 0, 0]), np.ones((6, 2)))\n"
-        "print('ok', s.converged)\n"
+        "print(json.dumps([len(names), len(kernels), sorted(caches), bool(s.converged)]))\n"
     )
     res = subprocess.run(
         [sys.executable, "-W", "error", "-c", code], env=env, capture_output=True, text=True, timeout=300, check=False
     )
     assert res.returncode == 0, res.stderr
-    assert res.stdout.strip() == "ok True"
+    n_modules, n_kernels, caches, converged = json.loads(res.stdout)
+    assert n_modules >= 5 and n_kernels > 20, res.stdout  # every kernel module found, and its kernels
+    assert caches == ["NullCache"] and converged, res.stdout
     assert "Warning" not in res.stderr
 
 
