@@ -130,27 +130,28 @@ def _bound(sock: socket.socket, port: int) -> bool:
     return True
 
 
-def test_a_wingman_frozen_for_30_s_leaves_a_whole_flight_summary_with_its_gap_marked(run_flight: Any) -> None:
-    ln = run_flight("paper", "--clock", "realtime", "--duration", "45", "--no-twin")
+def test_a_wingman_frozen_for_12_s_leaves_a_whole_flight_summary_with_its_gap_marked(run_flight: Any) -> None:
+    # Frozen far past the loss timeout (lost, then back): the summary still covers the whole flight.
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "24", "--no-twin")
     ln.wait_started()
-    ln.wait_sim_time(5.0)
+    ln.wait_sim_time(3.0)
     pid = ln.children()["vehicle-3"]
     os.killpg(pid, signal.SIGSTOP)
     try:
         t_stop = ln.sim_time()
-        ln.wait_sim_time(35.0)
+        ln.wait_sim_time(15.0)
         t_cont = ln.sim_time()
     finally:
         os.killpg(pid, signal.SIGCONT)
-    assert t_stop is not None and t_cont is not None and t_cont - t_stop >= 29.5  # 30 s of sim time
+    assert t_stop is not None and t_cont is not None and t_cont - t_stop >= 11.5  # 12 s of sim time
     rc, out = ln.wait()
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
-    assert s["completed"] and s["duration_s"] == 45.0 and s["completion"]["flight"] == "flown to its end"
+    assert s["completed"] and s["duration_s"] == 24.0 and s["completion"]["flight"] == "flown to its end"
     assert [v["sysid"] for v in s["vehicles"]] == [1, 2, 3]  # the whole flight, every vehicle
     truth, _ = read_truth(ln.out / "flight.tlog")
     for sysid in (1, 2, 3):  # the gaps are exactly the ticks missing from the log, each with why
-        missing = sorted(set(range(450)) - set(truth[sysid]))
+        missing = sorted(set(range(240)) - set(truth[sysid]))
         marked = [
             k for g in s["gaps"].get(str(sysid), []) for k in range(round(g["from_s"] / TS_S), round(g["to_s"] / TS_S))
         ]
