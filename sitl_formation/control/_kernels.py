@@ -58,6 +58,13 @@ import numpy as np
 from sitl_formation._jit import jit
 from sitl_formation.plant._model_kernels import rollout_into as rollout_into
 
+# Why packed float64 arrays and not records. A kernel's machine code is cached on disk per argument type:
+# one float64 array is one type, so every problem compiles (and loads) one specialization. A tuple of 24
+# fields would be a type per mix of int and float fields, and a jitclass or structref argument defeats numba's
+# disk cache (its type changes every run: a new cache entry, a compile in every process). The packing lives at
+# two typed edges only: the array is written by NMPTCProblem.params() (control/problem.py) and the info array
+# read into SolveResult by control/solver.py; nothing else indexes them.
+#
 # Layout of the packed parameter array (see NMPTCProblem.params).
 P_TS = 0
 P_Q1 = 1
