@@ -16,6 +16,10 @@ a new module says what it tests). ``pytest -m "not integration"`` runs the first
 
 from __future__ import annotations
 
+import fcntl
+import os
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
@@ -75,6 +79,17 @@ LAYERS: dict[str, str] = {
 }
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist, each worker gets a flight registry of its own (``$XDG_RUNTIME_DIR``, inherited by the
+    flights and tools it starts): the flights of one worker are never among another's ``ps``, ``stop`` or
+    ``link`` candidates, as two users' flights are not."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is not None:
+        xdg = Path(tempfile.mkdtemp(prefix=f"sitl-formation-tests-{worker}-"))  # 0700, this user's
+        os.environ["XDG_RUNTIME_DIR"] = str(xdg)
+        config.add_cleanup(lambda: shutil.rmtree(xdg, ignore_errors=True))
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if any(item.get_closest_marker(m) is not None for m in LAYER_MARKERS):
@@ -89,9 +104,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.fixture(scope="session", autouse=True)
-def numba_kernels() -> None:
-    if warmup.is_warm() is False:
-        warmup.compile_kernels()
+def numba_kernels(tmp_path_factory: pytest.TempPathFactory) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        if warmup.is_warm() is False:
+            warmup.compile_kernels()
+        return
+    # pytest-xdist's workers share the parent of their base temp dirs (one per session): the first to take
+    # the lock compiles, the others wait and then find the cache warm.
+    with open(tmp_path_factory.getbasetemp().parent / "numba_kernels.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if warmup.is_warm() is False:
+            warmup.compile_kernels()
 
 
 @pytest.fixture
