@@ -92,7 +92,6 @@ def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario,
     vehicle.publish("sim/done", _done(9, 0, 0.0).encode())  # no such vehicle in this flight
     assert g.invalid_count() == 2
     assert g.truth_rows(1, SYSIDS) == [TruthRow(s, (25.0, 0.0, 2.5, float(s)), s != 3) for s in SYSIDS]
-    g.wall_s = 1.0
     record = g.record()
     assert sorted(record.vehicles) == SYSIDS and record.t_s.tolist() == [0.0]
     assert record.v2v == {"sent": 6, "delivered": 6, "dropped": 0}

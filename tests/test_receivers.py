@@ -172,7 +172,7 @@ def test_a_flood_of_commands_is_bounded_at_every_step(scenario, tmp_path) -> Non
         if g.queued_commands() >= MAX_COMMANDS_PER_TICK:
             g.drain_ctl(0)
     g.drain_ctl(0)
-    assert len(g.ctl_seen) == MAX_SEEN_COMMAND_IDS
+    assert g.commands.remembered == MAX_SEEN_COMMAND_IDS
     g.on_ctl(LinkCommand("restore", f"later-{MAX_SEEN_COMMAND_IDS + 9}", 1, 2).encode())  # a repeat: not again
     assert g.drain_ctl(0) == []
 

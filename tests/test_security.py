@@ -1278,8 +1278,7 @@ def test_ticks_a_vehicle_cannot_use_are_refused_and_reach_the_summary(short_pape
     assert list(v.inbox.ticks) == [short_paper.n_steps - 1] and v.inbox.stop
     # the ground reports each vehicle's refused ticks (they were counted, and shown nowhere)
     g = _ground(short_paper, tmp_path)
-    g.wall_s = 0.0
     for s in SYSIDS:
         g.on_done(_done(s, 0, bad_ticks=s * 10))
-    g.record()
-    assert g.bad_ticks == {"1": 10, "2": 20, "3": 30}
+    assert g.record().sysids == list(SYSIDS)
+    assert g.vehicle_totals().bad_ticks == {"1": 10, "2": 20, "3": 30}

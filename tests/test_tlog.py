@@ -73,8 +73,8 @@ def _ground(tmp_path: Path, clock: str, wall_us: int) -> Any:
     g = GroundProcess(
         GroundConfig(sc, BusSpec("udp", "unit", [1, 2, 3], udp_base_port=40_000), tmp_path, clock=clock, key=KEY)
     )
-    g.tlog = TlogWriter(tmp_path / "flight.tlog", wall_us=lambda: wall_us)
-    g.epoch_us = EPOCH_US
+    g.log.open(TlogWriter(tmp_path / "flight.tlog", wall_us=lambda: wall_us))
+    g.log.begin(EPOCH_US)
     return g
 
 
@@ -97,7 +97,7 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
     sent = {(2, 7): (25.0, 0.3, 120.0, -40.0), (3, 7): (26.0, -0.2, 110.0, 45.0), (2, 8): (25.0, 0.3, 122.4, -39.3)}
     for (s, k), x in sent.items():
         g.on_tlm(_bundle(encs[s], k, x))
-    g.tlog.close()
+    g.log.close()
     records = list(read_tlog(tmp_path / "flight.tlog"))
     dec = Decoder(UNIT_MAVLINK_KEY, max_age_s=1e9)  # the ground signs what it adds: the whole log reads back clean
     got: list[tuple[int, Any]] = []
@@ -118,7 +118,7 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
     stamps = {us for us, _ in records}
     assert stamps == ({EPOCH_US + 700_000, EPOCH_US + 800_000} if clock == "lockstep" else {wall_us})
     # and the summary counts the positions with the frames logged: the log's own count
-    assert g.tlm_frames == {2: 2 * (2 + 1 + 2) + 2, 3: (2 + 1 + 2) + 1}  # LPN, ATT, HEARTBEAT, 2 plan parts; GPI
+    assert g.log.frames_logged() == {2: 2 * (2 + 1 + 2) + 2, 3: (2 + 1 + 2) + 1}  # LPN, ATT, HEARTBEAT, 2 plan parts; GPI
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
@@ -142,9 +142,9 @@ def test_the_ground_stamps_truth_frames_with_their_tick_in_lockstep(tmp_path: Pa
     }
     import json
 
-    g.sh.issued_hi = 13  # the ground takes a tick-done only for a tick it has reached
+    g.ticks.reach(13)  # the ground takes a tick-done only for a tick it has reached
     g.on_done(json.dumps(done).encode())
-    g.tlog.close()
+    g.log.close()
     assert g.invalid_count() == 0
     [(us, frame)] = list(read_tlog(tmp_path / "flight.tlog"))
     assert (frame[5], frame[6]) == (2, 200)
