@@ -44,6 +44,7 @@ LAYERS: dict[str, str] = {
     "test_faults": "closedloop",
     "test_faults_live": "integration",  # real-time flights with processes killed, frozen, squatted
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
+    "test_ground_parts": "unit",
     "test_guidance": "unit",
     "test_hosts": "unit",
     "test_import_graph": "unit",
