@@ -118,7 +118,8 @@ def test_the_ground_logs_a_position_of_every_report_on_sim_time_in_lockstep(tmp_
     stamps = {us for us, _ in records}
     assert stamps == ({EPOCH_US + 700_000, EPOCH_US + 800_000} if clock == "lockstep" else {wall_us})
     # and the summary counts the positions with the frames logged: the log's own count
-    assert g.log.frames_logged() == {2: 2 * (2 + 1 + 2) + 2, 3: (2 + 1 + 2) + 1}  # LPN, ATT, HEARTBEAT, 2 plan parts; GPI
+    logged = g.log.frames_logged()
+    assert logged == {2: 2 * (2 + 1 + 2) + 2, 3: (2 + 1 + 2) + 1}  # LPN, ATT, HEARTBEAT, 2 plan parts; GPI
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
