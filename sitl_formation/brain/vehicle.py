@@ -11,8 +11,10 @@ subtracts two of its readings.)
 Following a peer (Sec. IV.B-C). Nobody tells the brain that a link died. While
 the newest report from its leader is no older than ``link_timeout_s`` the
 wingman flies on the shared estimate and plan (mode "comm"); when it goes stale
-it flies on its radar tracker's estimate, predicted at constant speed and
-heading (mode "radar"); when reports flow again it goes back to "comm".
+it flies on its radar tracker's estimate (mode "radar"), predicted along the
+estimated arc of a coordinated turn (the scenario's ``tracker_model = "turn"``,
+:mod:`sitl_formation.estimation.turn`) or, as in the paper, at constant speed
+and heading (``"constant"``); when reports flow again it goes back to "comm".
 
 Lost leader (the scenario's ``[lost_leader]``). With neither a fresh report nor a
 track (the leader's process died, or it flew out of radar range) the mode is
@@ -47,9 +49,10 @@ from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
+from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
 from sitl_formation.guidance.path import horizon_times, path_pose, predict_from_plans, slot_positions
 from sitl_formation.messages.types import ModeChange, PeerReport
-from sitl_formation.names import COMM, LOST, RADAR, Mode
+from sitl_formation.names import COMM, LOST, RADAR, Mode, TrackerModel
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
 from sitl_formation.state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 
@@ -73,6 +76,9 @@ class BrainConfig:
     tracker_q_std: tuple[float, float, float, float]
     radar_std_m: float
     tracker_drop_after_s: float
+    # the radar target model: "turn" (coordinated turn, tracker_turn_q_std) or the paper's "constant"
+    tracker_model: TrackerModel = "turn"
+    tracker_turn_q_std: tuple[float, float, float, float, float] = DEFAULT_TURN_Q_STD
     # wingmen
     follows: int | None = None
     slot_m: tuple[float, float] | None = None
@@ -127,6 +133,8 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         tracker_q_std=e.tracker_q_std,
         radar_std_m=n.radar_std_m,
         tracker_drop_after_s=e.tracker_drop_after_s,
+        tracker_model=e.tracker_model,
+        tracker_turn_q_std=e.tracker_turn_q_std,
         follows=spec.follows,
         slot_m=spec.slot_m,
         path_speed_mps=lp.speed_mps,
@@ -251,13 +259,15 @@ class VehicleBrain:
         self.config = config
         self._timer = timer
         self._ekf = OwnStateEKF(config.ts, config.own_q, config.own_r, config.p0_lambda)
-        self._bank = TrackerBank(
+        turn = config.tracker_model == "turn"
+        self._bank = (TurnTrackerBank if turn else TrackerBank)(
             config.ts,
-            np.asarray(config.tracker_q_std, dtype=float),
+            np.asarray(config.tracker_turn_q_std if turn else config.tracker_q_std, dtype=float),
             config.radar_std_m,
             None,  # the bank's own start-up covariance for a two-point radar start (see TrackerBank)
             config.tracker_drop_after_s,
         )
+        self._predict_track = predict_turn if turn else predict_constant
         self._reports: dict[int, PeerReport] = {}
         self._timeout_ms = int(round(config.link_timeout_s * 1000.0))
         self._u_prev = np.zeros(2)
@@ -349,8 +359,8 @@ class VehicleBrain:
     def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
         """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.
 
-        From a fresh report (its plan), else from the radar track (constant speed and heading), as for
-        the leader; vehicles known neither way are not avoided.
+        From a fresh report (its plan), else from the radar track (flown on as the tracker's model says), as
+        for the leader; vehicles known neither way are not avoided.
         """
         peers = sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid})
         self._predict_from_reports(peers, time_ms)
@@ -384,7 +394,8 @@ class VehicleBrain:
 
     def _predict_peer(self, sysid: int, time_ms: int) -> tuple[Mode, FloatArray] | None:
         """How ``sysid`` is known now and its predicted states (N+1, 4): "comm" from a fresh report's plan
-        (Sec. IV.B), else "radar" from its track flown on at constant speed and heading (Sec. IV.C), else None.
+        (Sec. IV.B), else "radar" from its track flown on (Sec. IV.C: along its estimated arc with the "turn"
+        tracker, at constant speed and heading with the paper's "constant" one), else None.
         Computed once per tick and peer (the tick's reports and tracks are fixed once :meth:`step` has read them)."""
         if sysid not in self._predicted:
             self._predict_from_reports((sysid,), time_ms)  # "comm", if it has a fresh report
@@ -392,7 +403,7 @@ class VehicleBrain:
             track = self._bank.estimate(sysid)
             cfg = self.config
             self._predicted[sysid] = (
-                None if track is None else (RADAR, predict_constant(track[0], cfg.problem.horizon, cfg.ts))
+                None if track is None else (RADAR, self._predict_track(track[0], cfg.problem.horizon, cfg.ts))
             )
         return self._predicted[sysid]
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from sitl_formation.control.solver import warmup as warmup_solvers
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant
+from sitl_formation.estimation.turn import TurnTrackerBank, predict_turn
 from sitl_formation.guidance.path import path_pose, predict_from_plan, predict_from_plans
 from sitl_formation.names import SOLVERS
 from sitl_formation.plant.model import plant_step
@@ -37,10 +38,11 @@ def warmup_tick() -> None:
     ekf = OwnStateEKF(ts, 1e-3 * np.eye(4), np.eye(4), 10.0)
     for _ in range(3):  # store z(0), initialize, then predict + update
         ekf.step(x, u)
-    bank = TrackerBank(ts)
     ids = np.array([2], dtype=np.int64)
-    for k in range(3):  # a sighting, a track, then predict + update
-        bank.step(k * ts, ids, np.array([[100.0 + 2.0 * k, 50.0]]))
+    for bank in (TrackerBank(ts), TurnTrackerBank(ts)):
+        for k in range(3):  # a sighting, a track, then predict + update
+            bank.step(k * ts, ids, np.array([[100.0 + 2.0 * k, 50.0]]))
+    predict_turn(np.array([20.0, 0.1, 0.01, 0.0, 0.0]), 3, ts)
     predict_constant(ekf.x, 3, ts)
     predict_from_plan(x, np.zeros((3, 2)), 1, 3, ts)
     predict_from_plans([x, x], [np.zeros((3, 2)), np.zeros((2, 2))], [0, 1], 3, ts)

@@ -66,7 +66,7 @@ A random start is drawn from ``np.random.default_rng((seed, sysid))``, so each
 vehicle's start depends only on the seed and its own sysid (a wingman's also on
 the leader's start pose, around which its slot is placed).
 
-It imports the foundations, guidance (the slot geometry) and the control defaults; never the solver (numba), the
+It imports the foundations, guidance (the slot geometry) and the control and tracker defaults; never the solver (numba), the
 brain, a transport, a process or analysis.
 """
 
@@ -82,9 +82,10 @@ import numpy as np
 
 from sitl_formation.control import defaults as D
 from sitl_formation.errors import ScenarioError
+from sitl_formation.estimation import defaults as ED
 from sitl_formation.guidance.path import slot_position
 from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S
-from sitl_formation.names import Role, Solver
+from sitl_formation.names import Role, Solver, TrackerModel
 from sitl_formation.state import FloatArray, wrap_angle
 
 StartKind = Literal["fixed", "random"]
@@ -141,12 +142,19 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class EstimationConfig:
-    """EKF start-up (P(0) = lambda I) and the radar target trackers."""
+    """EKF start-up (P(0) = lambda I) and the radar target trackers.
+
+    ``tracker_model`` is the radar target model: ``"turn"`` (coordinated turn with an estimated turn rate,
+    process noise ``tracker_turn_q_std``, predicted along its arc) or ``"constant"`` (the paper's constant
+    speed and heading, process noise ``tracker_q_std``, predicted straight on).
+    """
 
     p0_lambda: float = 10.0
     link_timeout_s: float = 0.5
-    tracker_q_std: tuple[float, float, float, float] = (3.0, 0.2, 0.5, 0.5)
+    tracker_q_std: tuple[float, float, float, float] = ED.CONSTANT_Q_STD
     tracker_drop_after_s: float = 2.0
+    tracker_model: TrackerModel = "turn"
+    tracker_turn_q_std: tuple[float, float, float, float, float] = ED.TURN_Q_STD
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 
 from sitl_formation._jit import kernel_array
 from sitl_formation.estimation import _ekf_kernels as _ek
+from sitl_formation.estimation import defaults as D
 from sitl_formation.plant.model import f_d, rk4_step
 from sitl_formation.state import IPSI, IU1, IU2, IV, IX, IY, NX, FloatArray, IntArray
 from sitl_formation.state import wrap_angles as wrap_angles
@@ -63,7 +64,7 @@ from sitl_formation.state import wrap_angles as wrap_angles
 StepFn = Callable[[FloatArray, FloatArray, float], FloatArray]
 """Mean propagation over one sample, ``x_{k+1} = fx(x_k, u_k, Ts)`` (like ``model.f_d``)."""
 
-DEFAULT_TARGET_Q_STD = (3.0, 0.2, 0.5, 0.5)
+DEFAULT_TARGET_Q_STD = D.CONSTANT_Q_STD
 """Default target process-noise std ``q_std`` = [m/s^2, rad/s, m/s, m/s] for the
 constant-speed, constant-heading target model (u = 0), with the paper's 10 m radar
 at 10 Hz. A manoeuvre the model leaves out shows up as a lag: a steady 3 deg/s turn
@@ -489,15 +490,17 @@ class TrackerBank:
             raise ValueError(f"TrackerBank.r_std must be > 0, got {r_std!r}")
         if not drop_after_s > 0.0:
             raise ValueError(f"TrackerBank.drop_after_s must be > 0, got {drop_after_s!r}")
+        n = self._nstate
+        name = type(self).__name__
         q = np.asarray(q_std, dtype=np.float64)
-        if q.shape != (NX,) or not (np.all(np.isfinite(q)) and np.all(q >= 0.0)):
-            raise ValueError(f"TrackerBank.q_std must be 4 finite values >= 0, got {q_std!r}")
+        if q.shape != (n,) or not (np.all(np.isfinite(q)) and np.all(q >= 0.0)):
+            raise ValueError(f"{name}.q_std must be {n} finite values >= 0, got {q_std!r}")
         self._ts = float(ts)
-        self._q = process_noise_cov(q, ts)
+        self._q = np.diag((self._ts * q) ** 2)  # process_noise_cov, for this bank's state size
         self._r = (r_std**2) * np.eye(2)
         if p0_lambda is None:
-            p0_lambda = np.array([2.0 * r_std**2 / ts**2, np.pi**2, r_std**2, r_std**2])
-        initial_cov(p0_lambda)  # validates
+            p0_lambda = self._default_p0(r_std, self._ts)
+        self._check_p0(p0_lambda)
         self._p0 = p0_lambda
         self._drop = float(drop_after_s)
         self._h = np.zeros((2, NX))
@@ -505,8 +508,8 @@ class TrackerBank:
         self._h[1, IY] = 1.0
         # live tracks, sorted by id
         self._ids: IntArray = np.empty(0, dtype=np.int64)
-        self._x: FloatArray = np.empty((0, NX))
-        self._p: FloatArray = np.empty((0, NX, NX))
+        self._x: FloatArray = np.empty((0, n))
+        self._p: FloatArray = np.empty((0, n, n))
         self._t_meas: FloatArray = np.empty(0)
         # ids seen once, waiting for a second measurement, sorted by id
         self._pend_ids: IntArray = np.empty(0, dtype=np.int64)
@@ -550,29 +553,15 @@ class TrackerBank:
             raise ValueError(f"t_s must increase: {t_s!r} after {self._t!r}")
         self._t = float(t_s)
 
-        # 1. predict every track (u = 0), 2. update (Joseph form) and flip the live tracks measured now,
-        # in place, in one pass; count the tracks not measured for drop_after_s
+        # 1. predict every track (the target model), 2. update (Joseph form) and flip the live tracks measured
+        # now, in place, in one pass; count the tracks not measured for drop_after_s
         live = np.empty(k, dtype=np.bool_)
-        stale = _ek.bank_step(
-            self._ids,
-            self._x,
-            self._p,
-            self._t_meas,
-            ids,
-            z,
-            self._t,
-            self._ts,
-            self._q,
-            self._h,
-            self._r,
-            self._drop - _TIME_TOL_S,
-            live,
-        )
-        if stale < 0:
+        n_stale = self._kernel_step(ids, z, live)
+        if n_stale < 0:
             raise _singular()
 
         # 4a. drop live tracks not measured for drop_after_s
-        if stale:
+        if n_stale:
             keep = (t_s - self._t_meas) < self._drop - _TIME_TOL_S
             self._ids, self._x = self._ids[keep], self._x[keep]
             self._p, self._t_meas = self._p[keep], self._t_meas[keep]
@@ -586,7 +575,7 @@ class TrackerBank:
         fresh[seen] = (t_s - self._pend_t[pidx]) < self._drop - _TIME_TOL_S
         if np.any(fresh):
             pi = pidx[fresh[seen]]
-            x0, p0 = init_target(self._pend_z[pi], new_z[fresh], t_s - self._pend_t[pi], self._p0)
+            x0, p0 = self._start(self._pend_z[pi], new_z[fresh], t_s - self._pend_t[pi])
             ids_all = np.concatenate([self._ids, new_ids[fresh]])
             order = np.argsort(ids_all, kind="stable")
             self._ids = ids_all[order]
@@ -604,6 +593,44 @@ class TrackerBank:
         self._pend_ids = ids_p[order]
         self._pend_z = np.concatenate([self._pend_z[kp], new_z[~fresh]])[order]
         self._pend_t = np.concatenate([self._pend_t[kp], np.full(int(np.count_nonzero(~fresh)), float(t_s))])[order]
+
+    # the target model: what a subclass with another state replaces (see estimation.turn.TurnTrackerBank)
+    _nstate = NX
+    """Size of a track's state."""
+
+    @staticmethod
+    def _default_p0(r_std: float, ts: float) -> FloatArray:
+        """``P(0)``'s diagonal for a two-point radar start (the class docstring)."""
+        return np.array([2.0 * r_std**2 / ts**2, np.pi**2, r_std**2, r_std**2])
+
+    @staticmethod
+    def _check_p0(p0_lambda: float | FloatArray) -> None:
+        initial_cov(p0_lambda)  # validates
+
+    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """New tracks (K, n), (K, n, n) from two radar positions each, ``dt`` (K,) apart (eq. (10))."""
+        return init_target(z0, z1, dt, self._p0)
+
+    def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:
+        """Predict every track, update those measured now (``live`` (K,) marks which returns had a track);
+        the number of tracks to drop, or -1 for a singular ``S``."""
+        return int(
+            _ek.bank_step(
+                self._ids,
+                self._x,
+                self._p,
+                self._t_meas,
+                ids,
+                z,
+                self._t,
+                self._ts,
+                self._q,
+                self._h,
+                self._r,
+                self._drop - _TIME_TOL_S,
+                live,
+            )
+        )
 
 
 def _lookup(sorted_ids: IntArray, query: IntArray) -> tuple[NDArray[np.bool_], IntArray]:
