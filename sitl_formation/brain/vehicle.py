@@ -15,6 +15,9 @@ it flies on its radar tracker's estimate (mode "radar"), predicted along the
 estimated arc of a coordinated turn (the scenario's ``tracker_model = "turn"``,
 :mod:`sitl_formation.estimation.turn`) or, as in the paper, at constant speed
 and heading (``"constant"``); when reports flow again it goes back to "comm".
+On radar it solves the NMPTC problem with the scenario's ``radar_mode_r`` as the
+input weights (by default a heavier forward weight than the link's, so that the
+track's noise does not become bang-bang u1).
 
 Lost leader (the scenario's ``[lost_leader]``). With neither a fresh report nor a
 track (the leader's process died, or it flew out of radar range) the mode is
@@ -40,7 +43,7 @@ schema: never a transport, a clock, analysis or the command line, so that every 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -79,6 +82,8 @@ class BrainConfig:
     # the radar target model: "turn" (coordinated turn, tracker_turn_q_std) or the paper's "constant"
     tracker_model: TrackerModel = "turn"
     tracker_turn_q_std: tuple[float, float, float, float, float] = DEFAULT_TURN_Q_STD
+    # a wingman on radar solves this problem (the scenario's estimation.radar_mode_r as R); None: ``problem``
+    radar_problem: NMPTCProblem | None = None
     # wingmen
     follows: int | None = None
     slot_m: tuple[float, float] | None = None
@@ -120,10 +125,12 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
     n = scenario.noise
     e = scenario.estimation
     lp = scenario.leader_path
+    problem = nmptc_problem(scenario, solver)
     return BrainConfig(
         sysid=sysid,
         role=spec.role,
-        problem=nmptc_problem(scenario, solver),
+        problem=problem,
+        radar_problem=replace(problem, r=e.radar_mode_r) if e.radar_mode_r != problem.r else None,
         link_timeout_s=e.link_timeout_s,
         own_q=process_noise_cov(np.asarray(n.process_std, dtype=float), scenario.ts_s),
         own_r=own_measurement_cov(
@@ -344,8 +351,9 @@ class VehicleBrain:
         # Solve the NMPTC problem (eq. 3-6), warm-started from the shifted last plan; a wingman also keeps
         # its distance from every vehicle it knows of nearby (the separation term).
         others = self._others(time_ms, x_hat) if cfg.role == "wingman" and cfg.problem.sep_weight > 0 else None
+        problem = cfg.radar_problem if mode == RADAR and cfg.radar_problem is not None else cfg.problem
         t0 = self._timer()
-        sol = solve(cfg.problem, x_hat, y_ref, warm=self._warm, others=others)
+        sol = solve(problem, x_hat, y_ref, warm=self._warm, others=others)
         solve_time = self._timer() - t0
         self._warm = shift_inputs(sol.u)
         u0 = sol.u[0]

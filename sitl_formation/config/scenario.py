@@ -147,6 +147,10 @@ class EstimationConfig:
     ``tracker_model`` is the radar target model: ``"turn"`` (coordinated turn with an estimated turn rate,
     process noise ``tracker_turn_q_std``, predicted along its arc) or ``"constant"`` (the paper's constant
     speed and heading, process noise ``tracker_q_std``, predicted straight on).
+
+    ``radar_mode_r`` are the input weights ``R`` of eq. (3) a wingman's NMPTC uses while it flies on radar
+    (``control.r`` otherwise). Larger than ``control.r`` they keep the tracker's remaining noise out of the
+    inputs; ``radar_mode_r = control.r`` is the paper's problem in every mode.
     """
 
     p0_lambda: float = 10.0
@@ -155,6 +159,7 @@ class EstimationConfig:
     tracker_drop_after_s: float = 2.0
     tracker_model: TrackerModel = "turn"
     tracker_turn_q_std: tuple[float, float, float, float, float] = ED.TURN_Q_STD
+    radar_mode_r: tuple[float, float] = ED.RADAR_MODE_R
 
 
 @dataclass(frozen=True)

@@ -365,6 +365,7 @@ def _estimation(t: _Table) -> EstimationConfig:
         link_timeout_s=t.number("link_timeout_s", d.link_timeout_s, gt=0.0),
         tracker_q_std=t.quad("tracker_q_std", d.tracker_q_std, ge=0.0),
         tracker_drop_after_s=t.number("tracker_drop_after_s", d.tracker_drop_after_s, gt=0.0),
+        radar_mode_r=t.pair("radar_mode_r", d.radar_mode_r, gt=0.0),
         tracker_model=cast(TrackerModel, t.choice("tracker_model", TRACKER_MODELS, d.tracker_model)),
         tracker_turn_q_std=cast(
             tuple[float, float, float, float, float], t.numbers("tracker_turn_q_std", 5, d.tracker_turn_q_std, ge=0.0)

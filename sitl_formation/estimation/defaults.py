@@ -17,5 +17,10 @@ rate that wander slowly (a change of turn rate of 3 deg/s is followed in a few s
 position noise for what the model leaves out. Chosen for the paper's 10 m radar at 10 Hz on a leader flying
 the paper's path."""
 
+RADAR_MODE_R: Final = (0.3, 0.1)
+"""Input weights ``R`` (u1, u2) of a wingman's NMPTC while it flies on radar: the forward input weighs three
+times the paper's 0.1, so that the noise of a radar track does not become bang-bang u1 (the paper's ``R`` is
+kept for the lateral input, which a turn needs at once)."""
+
 OMEGA0_STD_RAD_S: Final = 0.1
 """Std of the turn rate of a new coordinated-turn track, which starts at 0 (two points say nothing of a turn)."""
