@@ -459,6 +459,18 @@ BAD_OVERRIDES = [
     ({"faults.0.at_s": -1}, "faults[0].at_s", "must be in [0, duration_s = 100], got -1"),
     ({"faults.1.at_s": 1}, "faults.1.at_s", "faults has no element [1] (it has 1)"),
     ({"description": "two\nlines"}, "description", "must be one line"),
+    ({"estimation.tracker_model": "imm"}, "estimation.tracker_model", "must be one of 'turn' | 'constant', got 'imm'"),
+    (
+        {"estimation.tracker_turn_q_std": [0.3, 0.01, 0.02, 0.1]},
+        "estimation.tracker_turn_q_std",
+        "expected an array of 5 numbers",
+    ),
+    (
+        {"estimation.tracker_turn_q_std": [0.3, -0.01, 0.02, 0.1, 0.1]},
+        "estimation.tracker_turn_q_std[1]",
+        "must be >= 0, got -0.01",
+    ),
+    ({"estimation.radar_mode_r": [0.0, 0.1]}, "estimation.radar_mode_r[0]", "must be > 0, got 0"),
 ]
 
 
@@ -586,3 +598,23 @@ def test_the_control_table_is_the_problems_fields_with_the_problems_defaults() -
     sc = load_scenario("paper", overrides={"control.u_max_mps2": [4.0, 9.0], "control.costate_epsilon": 1e-9})
     prob = nmptc_problem(sc, "costate")
     assert (prob.u_max_mps2, prob.costate_epsilon, prob.solver, prob.ts) == ((4.0, 9.0), 1e-9, "costate", sc.ts_s)
+
+
+def test_the_radar_fallback_options_reach_the_brain() -> None:
+    """tracker_model picks the bank and the prediction; radar_mode_r is the problem a wingman on radar solves
+    (none apart when it equals control.r: the paper's problem in every mode)."""
+    from sitl_formation.brain.vehicle import VehicleBrain, brain_config
+    from sitl_formation.estimation.ekf import TrackerBank
+    from sitl_formation.estimation.turn import TurnTrackerBank
+
+    sc = load_scenario("paper")
+    cfg = brain_config(sc, 2)
+    assert (cfg.tracker_model, cfg.tracker_turn_q_std) == ("turn", sc.estimation.tracker_turn_q_std)
+    assert cfg.radar_problem is not None and cfg.radar_problem.r == sc.estimation.radar_mode_r != cfg.problem.r
+    assert cfg.radar_problem == dataclasses.replace(cfg.problem, r=sc.estimation.radar_mode_r)
+    assert type(VehicleBrain(cfg)._bank) is TurnTrackerBank
+    strict = load_scenario(
+        "paper", overrides={"estimation.tracker_model": "constant", "estimation.radar_mode_r": list(sc.control.r)}
+    )
+    cfg = brain_config(strict, 2)
+    assert cfg.radar_problem is None and type(VehicleBrain(cfg)._bank) is TrackerBank
