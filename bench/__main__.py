@@ -13,6 +13,7 @@ MODULES = [
     "bench.bench_codec",
     "bench.bench_transport",
     "bench.bench_simulate",
+    "bench.bench_radar",
     "bench.bench_scale",
     "bench.bench_run",
     "bench.bench_seal",

@@ -152,3 +152,16 @@ def summarize(record: FlightRecord, seed: int | None = None, join_up_s: float = 
         "messages": {"v2v": dict(record.v2v)},
         "wall_time_s": record.wall_time_s,
     }
+
+
+def input_at_bound_share(record: FlightRecord, sysid: int, axis: int = 0, after_s: float = 0.0) -> float | None:
+    """The share of ticks at ``t >= after_s`` at which input ``axis`` (0: u1, 1: u2) was applied at its bound
+    ``u_max`` (within 1e-6 m/s^2): how much a vehicle's input chatters bang-bang. None without such ticks."""
+    tr = record.vehicles[sysid]
+    n = record.t_s.size
+    u = tr.u[:n, axis]
+    keep = (record.t_s >= after_s - 1e-9) & ~np.isnan(u)
+    if not keep.any():
+        return None
+    bound = float(record.scenario.control.u_max_mps2[axis])
+    return float(np.mean(np.abs(u[keep]) >= bound - 1e-6))
