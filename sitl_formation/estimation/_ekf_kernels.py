@@ -64,27 +64,30 @@ def _jac_a(x, ts, a):  # type: ignore[no-untyped-def]
 
 @jit
 def _sym_into(p, out):  # type: ignore[no-untyped-def]
-    """``out = (p + p^T) / 2`` for (4, 4) ``p`` (exactly symmetric; the diagonal is ``p``'s)."""
-    for i in range(NX):
-        for j in range(NX):
+    """``out = (p + p^T) / 2`` for square ``p`` (exactly symmetric; the diagonal is ``p``'s)."""
+    n = p.shape[0]
+    for i in range(n):
+        for j in range(n):
             out[i, j] = 0.5 * (p[i, j] + p[j, i])
 
 
 @jit
 def _cov_predict(a, p, q, out, work):  # type: ignore[no-untyped-def]
-    """``out = sym(A P A^T + Q)`` for (4, 4) matrices (``out`` may be ``p``); ``work`` (2, 4, 4) scratch."""
+    """``out = sym(A P A^T + Q)`` for (n, n) matrices, here n = 4 (and 5 for the turn tracker's kernels;
+    ``out`` may be ``p``); ``work`` (2, n, n) scratch."""
+    n = p.shape[0]
     ap = work[0]
     full = work[1]
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(n):
+        for j in range(n):
             s = 0.0
-            for k in range(NX):
+            for k in range(n):
                 s += a[i, k] * p[k, j]
             ap[i, j] = s
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(n):
+        for j in range(n):
             s = 0.0
-            for k in range(NX):
+            for k in range(n):
                 s += ap[i, k] * a[j, k]
             full[i, j] = s + q[i, j]
     _sym_into(full, out)
@@ -339,14 +342,27 @@ def own_step(x, p, z, u, ts, q, h, r, angle_rows, use_rk4):  # type: ignore[no-u
 
 @jit
 def _flip_negative_speed(x, p):  # type: ignore[no-untyped-def]
-    """``estimation.flip_negative_speed`` of one track, in place: ``V < 0`` -> ``(-V, psi + pi)``, ``J P J^T``."""
+    """``estimation.flip_negative_speed`` of one track, in place: ``V < 0`` -> ``(-V, psi + pi)``, ``J P J^T``.
+
+    Any state that starts ``[V, psi, ...]`` (the turn tracker's too): ``J = diag(-1, 1, ..., 1)``."""
     if x[IV] < 0.0:
         x[IV] = -x[IV]
         x[IPSI] = wrap_angle(x[IPSI] + np.pi)
-        for j in range(NX):
+        n = p.shape[0]
+        for j in range(n):
             p[IV, j] = -p[IV, j]
-        for i in range(NX):
+        for i in range(n):
             p[i, IV] = -p[i, IV]
+
+
+@jit
+def count_stale(t_meas, t_s, drop_s):  # type: ignore[no-untyped-def]
+    """How many tracks, last measured at ``t_meas`` (M,), have had no return for ``drop_s`` at ``t_s``."""
+    stale = 0
+    for i in range(t_meas.shape[0]):
+        if not t_s - t_meas[i] < drop_s:
+            stale += 1
+    return stale
 
 
 @jit
@@ -384,11 +400,7 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, h, r, drop_s, found): 
             return -1
         _flip_negative_speed(x[i], p[i])
         t_meas[i] = t_s
-    stale = 0
-    for i in range(m):
-        if not t_s - t_meas[i] < drop_s:
-            stale += 1
-    return stale
+    return count_stale(t_meas, t_s, drop_s)
 
 
 @jit

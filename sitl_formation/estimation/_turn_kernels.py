@@ -17,7 +17,8 @@ Jacobian, for the tests against numpy). Compiled with numpy's error model
 (:data:`sitl_formation._jit.jit_numpy_errors`); nothing divides by ``V`` or ``omega``, so a target may
 stand still or fly straight.
 
-It imports numba (through :mod:`sitl_formation._jit`) and the compiled angle wrap only.
+It imports numba (through :mod:`sitl_formation._jit`), the compiled angle wrap and the covariance prediction,
+the speed flip and the drop count of :mod:`sitl_formation.estimation._ekf_kernels` (written for any size).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 
 from sitl_formation._jit import jit_numpy_errors as jit
 from sitl_formation._state_kernels import wrap_angle
+from sitl_formation.estimation._ekf_kernels import _cov_predict, _flip_negative_speed, count_stale
 
 _NT = 5
 _JV, _JPSI, _JOMEGA, _JX, _JY = 0, 1, 2, 3, 4
@@ -77,28 +79,6 @@ def ct_mean_jac(x, ts):  # type: ignore[no-untyped-def]
     f = np.empty((_NT, _NT))
     _mean_jac(x, ts, xn, f)
     return xn, f
-
-
-@jit
-def _cov_predict(f, p, q, work):  # type: ignore[no-untyped-def]
-    """``p = sym(F P F^T + Q)`` in place, (5, 5); ``work`` (2, 5, 5) scratch."""
-    fp = work[0]
-    full = work[1]
-    for i in range(_NT):
-        for j in range(_NT):
-            s = 0.0
-            for k in range(_NT):
-                s += f[i, k] * p[k, j]
-            fp[i, j] = s
-    for i in range(_NT):
-        for j in range(_NT):
-            s = 0.0
-            for k in range(_NT):
-                s += fp[i, k] * f[j, k]
-            full[i, j] = s + q[i, j]
-    for i in range(_NT):
-        for j in range(_NT):
-            p[i, j] = 0.5 * (full[i, j] + full[j, i])
 
 
 @jit
@@ -156,18 +136,6 @@ def _update(x, p, zx, zy, r, work):  # type: ignore[no-untyped-def]
 
 
 @jit
-def _flip_negative_speed(x, p):  # type: ignore[no-untyped-def]
-    """``V < 0`` -> ``(-V, psi + pi)`` (the same velocity), ``J P J^T`` with ``J = diag(-1, 1, 1, 1, 1)``."""
-    if x[_JV] < 0.0:
-        x[_JV] = -x[_JV]
-        x[_JPSI] = wrap_angle(x[_JPSI] + np.pi)
-        for j in range(_NT):
-            p[_JV, j] = -p[_JV, j]
-        for i in range(_NT):
-            p[i, _JV] = -p[i, _JV]
-
-
-@jit
 def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, r, drop_s, found, nis):  # type: ignore[no-untyped-def]
     """Steps 1, 2 and the drop test of ``TurnTrackerBank.step`` on all M tracks at once, in place.
 
@@ -184,7 +152,7 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, r, drop_s, found, nis)
     for i in range(m):
         _mean_jac(x[i], ts, xn, f)
         x[i, :] = xn
-        _cov_predict(f, p[i], q, work)
+        _cov_predict(f, p[i], q, p[i], work)
     for j in range(meas_ids.shape[0]):
         nis[j] = math.nan
         i = np.searchsorted(ids, meas_ids[j])
@@ -196,11 +164,7 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, r, drop_s, found, nis)
             return -1
         _flip_negative_speed(x[i], p[i])
         t_meas[i] = t_s
-    stale = 0
-    for i in range(m):
-        if not t_s - t_meas[i] < drop_s:
-            stale += 1
-    return stale
+    return count_stale(t_meas, t_s, drop_s)
 
 
 @jit

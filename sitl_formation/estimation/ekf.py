@@ -614,23 +614,12 @@ class TrackerBank:
     def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:
         """Predict every track, update those measured now (``live`` (K,) marks which returns had a track);
         the number of tracks to drop, or -1 for a singular ``S``."""
-        return int(
-            _ek.bank_step(
-                self._ids,
-                self._x,
-                self._p,
-                self._t_meas,
-                ids,
-                z,
-                self._t,
-                self._ts,
-                self._q,
-                self._h,
-                self._r,
-                self._drop - _TIME_TOL_S,
-                live,
-            )
-        )
+        drop = self._drop - _TIME_TOL_S
+        return int(_ek.bank_step(*self._tracks(), ids, z, self._t, self._ts, self._q, self._h, self._r, drop, live))
+
+    def _tracks(self) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+        """The live tracks as the kernels take them, updated in place: ``(ids, x, P, t_meas)``."""
+        return self._ids, self._x, self._p, self._t_meas
 
 
 def _lookup(sorted_ids: IntArray, query: IntArray) -> tuple[NDArray[np.bool_], IntArray]:

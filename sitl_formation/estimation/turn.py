@@ -191,20 +191,5 @@ class TurnTrackerBank(TrackerBank):
 
     def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:
         self.nis = np.empty(ids.shape[0])
-        return int(
-            _tk.bank_step(
-                self._ids,
-                self._x,
-                self._p,
-                self._t_meas,
-                ids,
-                z,
-                self._t,
-                self._ts,
-                self._q,
-                self._r,
-                self._drop - _TIME_TOL_S,
-                live,
-                self.nis,
-            )
-        )
+        drop = self._drop - _TIME_TOL_S
+        return int(_tk.bank_step(*self._tracks(), ids, z, self._t, self._ts, self._q, self._r, drop, live, self.nis))
