@@ -124,3 +124,33 @@ def test_a_twin_cut_short_flies_the_first_stretch_of_the_whole_twin():
     for sysid, tr in cut.vehicles.items():
         np.testing.assert_array_equal(tr.x_true, whole.vehicles[sysid].x_true[: tr.x_true.shape[0]])
         np.testing.assert_array_equal(tr.u, whole.vehicles[sysid].u[:50])
+
+
+def _radar_figures(record):
+    """Per wingman: (radar-mode formation error RMS at t >= 20 s, share of ticks after 35 s with u1 at its bound)."""
+    from sitl_formation.analysis.metrics import JOIN_UP_S, formation_errors, input_at_bound_share
+
+    out = []
+    for spec in record.scenario.wingmen:
+        a = record.arrays(spec.sysid)
+        e = formation_errors(record, spec.sysid)[(a.t_s >= JOIN_UP_S) & (a.mode == "radar")]
+        out.append((float(np.sqrt(np.mean(e**2))), input_at_bound_share(record, spec.sysid, 0, 35.0)))
+    return out
+
+
+def test_the_radar_fallback_keeps_formation_without_bang_bang_u1(paper):
+    """The shipped fallback (turn tracker, radar_mode_r) against the paper's (constant tracker, control.r) on
+    the same flight: each wingman within 5 m RMS on radar and u1 at its bound in at most 10 % of the ticks
+    after 35 s, where the paper's tracker puts u1 at its bound in more than 30 % and flies further off."""
+    _, record, _ = paper
+    ours = _radar_figures(record)
+    paper_fallback = _radar_figures(
+        simulate(
+            load_scenario(
+                "paper", overrides={"estimation.tracker_model": "constant", "estimation.radar_mode_r": [0.1, 0.1]}
+            )
+        )
+    )
+    for (rms, at_bound), (rms_p, at_bound_p) in zip(ours, paper_fallback, strict=True):
+        assert rms <= 5.0 and at_bound <= 0.1, (rms, at_bound)
+        assert at_bound_p > 0.3 and rms_p > rms, (rms_p, at_bound_p)
