@@ -16,6 +16,10 @@ a new module says what it tests). ``pytest -m "not integration"`` runs the first
 
 from __future__ import annotations
 
+import fcntl
+import os
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
@@ -44,6 +48,7 @@ LAYERS: dict[str, str] = {
     "test_faults": "closedloop",
     "test_faults_live": "integration",  # real-time flights with processes killed, frozen, squatted
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
+    "test_ground_parts": "unit",
     "test_guidance": "unit",
     "test_hosts": "unit",
     "test_import_graph": "unit",
@@ -68,12 +73,24 @@ LAYERS: dict[str, str] = {
     "test_supervisor": "unit",
     "test_tlog": "unit",
     "test_tuning": "unit",
+    "test_turn_tracker": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_parts": "unit",
     "test_vehicle_process": "unit",
     "test_warmup": "integration",  # fresh interpreters compiling numba's cache
     "test_zenoh_security": "integration",
 }
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under pytest-xdist, each worker gets a flight registry of its own (``$XDG_RUNTIME_DIR``, inherited by the
+    flights and tools it starts): the flights of one worker are never among another's ``ps``, ``stop`` or
+    ``link`` candidates, as two users' flights are not."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is not None:
+        xdg = Path(tempfile.mkdtemp(prefix=f"sitl-formation-tests-{worker}-"))  # 0700, this user's
+        os.environ["XDG_RUNTIME_DIR"] = str(xdg)
+        config.add_cleanup(lambda: shutil.rmtree(xdg, ignore_errors=True))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -90,9 +107,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.fixture(scope="session", autouse=True)
-def numba_kernels() -> None:
-    if warmup.is_warm() is False:
-        warmup.compile_kernels()
+def numba_kernels(tmp_path_factory: pytest.TempPathFactory) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        if warmup.is_warm() is False:
+            warmup.compile_kernels()
+        return
+    # pytest-xdist's workers share the parent of their base temp dirs (one per session): the first to take
+    # the lock compiles, the others wait and then find the cache warm.
+    with open(tmp_path_factory.getbasetemp().parent / "numba_kernels.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if warmup.is_warm() is False:
+            warmup.compile_kernels()
 
 
 @pytest.fixture
