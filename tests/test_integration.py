@@ -132,7 +132,9 @@ def _link(*args: str) -> str:
 
 
 def test_hard_outage_in_real_time_is_detected_and_recovered(run_flight):
-    ln = run_flight("paper", "--clock", "realtime", "--duration", "12", "--no-twin")
+    # 20 s: the restore must come before the end, though each `link` command is a fresh interpreter whose start
+    # a loaded machine can stretch by seconds of the flight's real time
+    ln = run_flight("paper", "--clock", "realtime", "--duration", "20", "--no-twin")
     ln.wait_started()
     run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
     ln.wait_sim_time(3.0)  # let the formation fly on the link for a while
@@ -146,7 +148,7 @@ def test_hard_outage_in_real_time_is_detected_and_recovered(run_flight):
     assert rc == 0, out
     s = json.loads((ln.out / "summary.json").read_text())
     assert s["clock"] == "realtime" and s["completed"]
-    assert s["ticks"]["issued"] == 120
+    assert s["ticks"]["issued"] == 200
     for v in s["vehicles"]:
         if v["role"] == "wingman":
             assert t_kill < _first_change_after(v, t_kill, "radar") <= t_kill + 0.6 + 1e-9
