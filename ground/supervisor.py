@@ -68,7 +68,7 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
                         :class:`~sitl_formation.messages.sim.VehicleStatus`, its one field list):
       sysid             int
       role              "leader" | "wingman"
-      follows           int | null   its leader's sysid (null for the leader)
+      follows           int | null   the sysid of the vehicle it follows (null for the leader)
       alive             bool   not lost (see above)
       lost_since_s      float | null   sim time it was declared lost (null when alive)
       mode              str | null     how it follows its leader: "comm" | "radar" | "lost" (latest

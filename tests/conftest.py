@@ -67,6 +67,7 @@ LAYERS: dict[str, str] = {
     "test_sim_messages": "unit",
     "test_supervisor": "unit",
     "test_tlog": "unit",
+    "test_tree": "unit",
     "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_process": "unit",

@@ -333,8 +333,8 @@ def _fig1(record: FlightRecord, marks: list[EventMark], path: Path) -> Path:
     errs = np.vstack([formation_errors(record, s) for s in wingmen]) if wingmen else np.empty((0, t.size))
     for i, s in enumerate(wingmen):
         tr = record.vehicles[s]
-        assert tr.follows is not None and tr.slot_m is not None
-        lead = record.vehicles[tr.follows].x_true[: t.size, IX : IY + 1]
+        assert tr.slot_m is not None
+        lead = record.vehicles[record.scenario.leader.sysid].x_true[: t.size, IX : IY + 1]
         dist = np.linalg.norm(tr.x_true[: t.size, IX : IY + 1] - lead, axis=1)
         name = vehicle_name(s, "wingman")
         ax1.plot(t, dist, color=colours[s], lw=lw, label=name)

@@ -14,13 +14,28 @@ wingman flies on the shared estimate and plan (mode "comm"); when it goes stale
 it flies on its radar tracker's estimate, predicted at constant speed and
 heading (mode "radar"); when reports flow again it goes back to "comm".
 
+Whose estimate (the scenario's ``follows`` tree). A wingman's slot is in the
+leader's frame, but its reference may be built from another vehicle's
+prediction: that vehicle's predicted states with the slot difference
+``slot - slot_anchor`` in its frame (in steady flight every vehicle of the
+formation has the leader's heading, so this is the same slot). The anchor is
+the first known of, in order: the leader's fresh report, then a fresh report of
+each vehicle down the chain to the followed one (mode "comm": a shared plan is
+exact about its sender, and the one nearest the root carries the least error
+accumulated below it, so over a live link a wingman flies on the leader's own
+plan, as without a tree); then a radar track of the followed vehicle, then of
+the one it follows, and so on up to the leader (mode "radar": a track's heading
+error is multiplied by the distance to it, so the nearest is best). Only with
+none of them known is the mode "lost".
+
 Lost leader (the scenario's ``[lost_leader]``). With neither a fresh report nor a
 track (the leader's process died, or it flew out of radar range) the mode is
 "lost", and the wingman
 
 1. *holds* for ``lost_hold_s`` after the leader was last known (the last tick
-   it had a fresh report or a track): it flies its slot around the leader's
-   last known state, dead-reckoned at that state's speed and heading;
+   it had a fresh report or a track of an anchor; the leader's state is then
+   the anchor's moved back by the anchor's slot): it flies its slot around the
+   leader's last known state, dead-reckoned at that state's speed and heading;
 2. then *orbits*: a right-hand (clockwise seen from above) circle of
    ``orbit_radius_m`` about the point where it was when the hold ended, at the
    speed it had then (:func:`orbit_positions` gives the desired outputs over
@@ -47,7 +62,13 @@ from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
-from sitl_formation.guidance.path import horizon_times, path_pose, predict_from_plans, slot_positions
+from sitl_formation.guidance.path import (
+    horizon_times,
+    path_pose,
+    predict_from_plans,
+    slot_position,
+    slot_positions,
+)
 from sitl_formation.messages.types import ModeChange, PeerReport
 from sitl_formation.names import COMM, LOST, RADAR, Mode
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
@@ -76,6 +97,9 @@ class BrainConfig:
     # wingmen
     follows: int | None = None
     slot_m: tuple[float, float] | None = None
+    # wingmen: (sysid, slot_m) of the vehicles it may build its reference from, nearest first: the followed
+    # one, the one that follows, ..., the leader (slot (0, 0)); empty: the followed one is the leader
+    chain: tuple[tuple[int, tuple[float, float]], ...] = ()
     # leader: reference path (speed, initial heading, start, segments as (duration_s, rate_rad_s))
     path_speed_mps: float = 0.0
     path_heading_rad: float = 0.0
@@ -129,6 +153,7 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         tracker_drop_after_s=e.tracker_drop_after_s,
         follows=spec.follows,
         slot_m=spec.slot_m,
+        chain=tuple((s, scenario.vehicle(s).slot_m or (0.0, 0.0)) for s in scenario.follow_chain(sysid)),
         path_speed_mps=lp.speed_mps,
         path_heading_rad=float(np.deg2rad(lp.heading_deg)),
         path_start_m=lp.start_m,
@@ -213,6 +238,13 @@ def dead_reckon(state: FloatArray, dt_s: float) -> FloatArray:
     out = np.array(state, dtype=np.float64)
     out[IX] += dt_s * out[IV] * np.cos(out[IPSI])
     out[IY] += dt_s * out[IV] * np.sin(out[IPSI])
+    return out
+
+
+def _moved_by_slot(state: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
+    """``state`` [V, psi, x, y] (4,) with its position moved to ``slot_m`` (forward, right) in its own frame."""
+    out = np.array(state, dtype=np.float64)
+    out[IX : IY + 1] = slot_position(out, slot_m)
     return out
 
 
@@ -400,14 +432,34 @@ class VehicleBrain:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
         cfg = self.config
         assert cfg.follows is not None and cfg.slot_m is not None
-        known = self._predict_peer(cfg.follows, time_ms)
-        if known is not None:
-            mode, leader_traj = known
-            self._last_known = (time_ms, leader_traj[0].copy())
+        anchor = self._anchor(time_ms)
+        if anchor is not None:
+            mode, traj, (fwd, right) = anchor
             self._orbit = None
             self._lost_phase = None
-            return mode, slot_positions(leader_traj, cfg.slot_m)
+            if fwd == 0.0 and right == 0.0:  # the leader itself
+                self._last_known = (time_ms, traj[0].copy())
+                return mode, slot_positions(traj, cfg.slot_m)
+            self._last_known = (time_ms, _moved_by_slot(traj[0], (-fwd, -right)))
+            return mode, slot_positions(traj, (cfg.slot_m[0] - fwd, cfg.slot_m[1] - right))
         return LOST, self._lost_reference(time_ms, x_hat)
+
+    def _anchor(self, time_ms: int) -> tuple[Mode, FloatArray, tuple[float, float]] | None:
+        """Whose prediction the reference is built from now (module doc): its mode, its predicted states
+        (N+1, 4) and its slot; None if none of the chain is known."""
+        cfg = self.config
+        assert cfg.follows is not None
+        chain = cfg.chain or ((cfg.follows, (0.0, 0.0)),)
+        for sysid, slot in reversed(chain):  # a shared plan: the leader's first
+            if self._fresh(sysid, time_ms) is not None:
+                known = self._predict_peer(sysid, time_ms)
+                assert known is not None
+                return known[0], known[1], slot
+        for sysid, slot in chain:  # a radar track: the nearest first
+            known = self._predict_peer(sysid, time_ms)
+            if known is not None:
+                return known[0], known[1], slot
+        return None
 
     def _lost_reference(self, time_ms: int, x_hat: FloatArray) -> FloatArray:
         """Desired outputs (N+1, 2) with the leader lost: straight on, hold, or orbit (module doc)."""

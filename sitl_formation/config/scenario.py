@@ -26,9 +26,9 @@ value), its bounds, and which fields are required. Loading and overrides are :mo
 
 Formations of any size (``[formation]``): instead of listing every wingman,
 a scenario may generate them. Wingman ``i`` (from 1) gets sysid ``i + 1``,
-``follows`` the leader, flies the slot below (``(forward, right)`` in metres in
-the leader's frame, ``s = spacing_m``, ``k = ceil(i / 2)``) and starts as
-``start`` says, around its own slot:
+``follows`` the leader (or the vehicle ahead of it: below), flies the slot below
+(``(forward, right)`` in metres in the leader's frame, ``s = spacing_m``, ``k =
+ceil(i / 2)``) and starts as ``start`` says, around its own slot:
 
 * ``"vee"``: ``(-s k, s k)`` for odd ``i`` (right), ``(-s k, -s k)`` for even ``i`` (left);
 * ``"echelon"``: ``(-s i, s i)``, or ``(-s i, -s i)`` with ``side = "left"``;
@@ -43,6 +43,21 @@ with the path's speed and heading. A listed wingman next to ``[formation]`` is a
 error. :func:`formation_slots` computes the slots; ``Scenario.formation`` keeps
 the table. The paper's slots are a ``"vee"`` of 2 wingmen at ``spacing_m = 50``
 (mirrored: the paper lists sysid 2 on the left).
+
+Who follows whom (``follows``): the vehicles form a tree rooted at the leader.
+A wingman's slot is always in the leader's frame (the formation error is judged
+against the leader), but its reference is built from the vehicle it follows:
+that vehicle's predicted track plus the difference of the two slots, so that a
+heading error of a radar track is multiplied by the distance to the followed
+vehicle, not to the leader. A listed wingman names any other vehicle
+(default: the leader); the chain of ``follows`` must end at the leader, without
+cycles. A ``[formation]`` with ``follows = "leader"`` (the default) makes every
+wingman follow the leader; ``follows = "ahead"`` makes each follow the nearest
+vehicle ahead of it (:func:`formation_follows`: in a vee the one ahead on its
+arm, in an echelon the one before it, in a grid the one ahead in its column).
+Over a live link a wingman still flies on the leader's own shared plan (see
+:mod:`sitl_formation.brain.vehicle`); the tree is whose radar track it flies on,
+and how it falls back up the tree before it is "lost".
 
 The lost-leader behaviour (``[lost_leader]``): when a wingman has neither a
 report from its leader fresher than ``estimation.link_timeout_s`` nor a radar
@@ -74,7 +89,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Collection, Iterable
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
@@ -91,11 +106,13 @@ StartKind = Literal["fixed", "random"]
 FaultAction = Literal["kill", "restore", "degrade"]
 Pattern = Literal["vee", "echelon", "line", "grid"]
 Side = Literal["right", "left"]
+FollowRule = Literal["ahead", "leader"]
 
 START_KINDS: tuple[StartKind, ...] = ("fixed", "random")
 FAULT_ACTIONS: tuple[FaultAction, ...] = ("kill", "restore", "degrade")
 PATTERNS: tuple[Pattern, ...] = ("vee", "echelon", "line", "grid")
 SIDES: tuple[Side, ...] = ("right", "left")
+FOLLOW_RULES: tuple[FollowRule, ...] = ("ahead", "leader")
 
 
 def fmt_number(x: float) -> str:
@@ -247,7 +264,7 @@ class VehicleSpec:
     slot_m: tuple[float, float] | None = None
     """Wingmen only: (forward, right) metres in the leader's frame."""
     follows: int | None = None
-    """Wingmen only: the leader's sysid."""
+    """Wingmen only: the sysid of the vehicle it follows (the leader, or a wingman whose chain ends at it)."""
 
 
 @dataclass(frozen=True)
@@ -358,13 +375,38 @@ def formation_slots(
     return tuple(out)
 
 
+def formation_follows(slots_m: Sequence[tuple[float, float]]) -> tuple[int, ...]:
+    """Whom each wingman of a formation follows: 0 for the leader, ``j`` for wingman ``j`` (from 1).
+
+    ``slots_m`` are the wingmen's slots ``(forward, right)`` in order (the leader's is ``(0, 0)``). Wingman
+    ``i`` follows the nearest of the vehicles before it (the leader and wingmen ``1 .. i-1``) whose slot is
+    strictly ahead of its own, or, with none ahead (a line abreast), not behind it; a tie goes to the one
+    farther forward, then to the one listed first. In a vee that is the wingman ahead on the same arm, in
+    an echelon the one before it, in a line abreast the one inside it on the same side, in a grid the one
+    ahead in the same column (the front row follows the leader). Every chain ends at the leader, since each
+    wingman follows one listed before it.
+    """
+    points = [(0.0, 0.0), *slots_m]
+    out: list[int] = []
+    for i in range(1, len(points)):
+        fwd, right = points[i]
+        before = range(i)
+        ahead = [j for j in before if points[j][0] > fwd] or [j for j in before if points[j][0] >= fwd]
+        if not ahead:
+            raise ValueError(f"wingman {i} at {points[i]} has no vehicle before it that is not behind it")
+        best = min(ahead, key=lambda j: (math.dist(points[j], (fwd, right)), -points[j][0], j))
+        out.append(best)
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class FormationConfig:
-    """Wingmen generated by pattern (the ``[formation]`` table): sysids 2..wingmen+1, all following the leader.
+    """Wingmen generated by pattern (the ``[formation]`` table): sysids 2..wingmen+1.
 
     ``side`` is used by ``"echelon"`` only, ``columns`` by ``"grid"`` only (and
     required there); ``start`` is every generated wingman's start, random
-    around its own slot.
+    around its own slot; ``follows`` says whom each follows: ``"leader"`` the leader,
+    ``"ahead"`` the nearest vehicle ahead of it (:func:`formation_follows`).
     """
 
     pattern: Pattern
@@ -373,6 +415,7 @@ class FormationConfig:
     start: StartSpec
     side: Side = "right"
     columns: int | None = None
+    follows: FollowRule = "leader"
 
     FIRST_SYSID: ClassVar[int] = 2
     """The first generated wingman's sysid; the others follow in order."""
@@ -385,6 +428,13 @@ class FormationConfig:
     def slots(self) -> tuple[tuple[float, float], ...]:
         """The slots of wingmen 1..``wingmen`` (see :func:`formation_slots`)."""
         return formation_slots(self.pattern, self.wingmen, self.spacing_m, side=self.side, columns=self.columns)
+
+    def followed(self, leader_sysid: int) -> tuple[int, ...]:
+        """The sysid each generated wingman follows, in slot order (by :attr:`follows`)."""
+        if self.follows == "leader":
+            return (leader_sysid,) * self.wingmen
+        ids = self.sysids
+        return tuple(leader_sysid if j == 0 else ids[j - 1] for j in formation_follows(self.slots()))
 
 
 @dataclass(frozen=True)
@@ -426,6 +476,16 @@ class Scenario:
     def n_steps(self) -> int:
         """Number of control steps, ``round(duration_s / ts_s)``."""
         return round(self.duration_s / self.ts_s)
+
+    def follow_chain(self, sysid: int) -> tuple[int, ...]:
+        """The vehicles wingman ``sysid`` can fall back on, nearest first: the one it follows, the one that
+        one follows, ..., the leader (validation guarantees the chain ends there). Empty for the leader."""
+        chain: list[int] = []
+        v = self.vehicle(sysid)
+        while v.follows is not None and len(chain) < len(self.vehicles):
+            chain.append(v.follows)
+            v = self.vehicle(v.follows)
+        return tuple(chain)
 
     def vehicle(self, sysid: int) -> VehicleSpec:
         """The vehicle with this sysid; KeyError if there is none."""

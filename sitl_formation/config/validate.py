@@ -24,12 +24,14 @@ from typing import cast
 
 from sitl_formation.config.scenario import (
     FAULT_ACTIONS,
+    FOLLOW_RULES,
     PATTERNS,
     SIDES,
     START_KINDS,
     ControlConfig,
     EstimationConfig,
     FaultAction,
+    FollowRule,
     FormationConfig,
     Home,
     LeaderPath,
@@ -492,6 +494,7 @@ def _formation(top: _Table, control: ControlConfig) -> FormationConfig | None:
         columns = t.integer("columns", ge=1, le=wingmen)
     elif t.has("columns"):
         raise t.error("columns", f"only used with pattern = 'grid', not {pattern!r}")
+    follows = cast(FollowRule, t.choice("follows", FOLLOW_RULES, "leader"))
     if not t.has("start"):
         example = '{ kind = "random", radius_m = 40.0 }'
         raise t.error("start", f"missing required table (the wingmen's start, e.g. {example})")
@@ -499,7 +502,9 @@ def _formation(top: _Table, control: ControlConfig) -> FormationConfig | None:
     if st.has("kind") and st.data["kind"] == "fixed":
         raise st.error("kind", "every generated wingman would start at the same point; use kind = 'random'")
     start = _start(st, control)
-    return FormationConfig(pattern=pattern, wingmen=wingmen, spacing_m=spacing, start=start, side=side, columns=columns)
+    return FormationConfig(
+        pattern=pattern, wingmen=wingmen, spacing_m=spacing, start=start, side=side, columns=columns, follows=follows
+    )
 
 
 def _vehicles(
@@ -551,13 +556,31 @@ def _vehicles(
             follows = row.integer("follows", leader_sysid)
             if follows not in first_row:
                 raise row.error("follows", f"no vehicle has sysid {follows}")
-            if follows != leader_sysid:
-                raise row.error("follows", f"sysid {follows} is a wingman; wingmen follow the leader ({leader_sysid})")
+            if follows == sysid:
+                raise row.error(
+                    "follows", f"sysid {sysid} follows itself; follow the leader ({leader_sysid}) or a wingman"
+                )
         if not row.has("start"):
             raise row.error("start", "missing required table")
         start = _start(row.table("start", _START_KEYS), control)
         out.append(VehicleSpec(sysid=sysid, role=role, start=start, slot_m=slot, follows=follows))
+    _check_tree(out, {row.integer("sysid"): row for row in rows}, leader_sysid)
     return tuple(out)
+
+
+def _check_tree(vehicles: Sequence[VehicleSpec], rows: Mapping[int, _Table], leader_sysid: int) -> None:
+    """Every chain of ``follows`` ends at the leader: no wingman is part of a cycle of wingmen."""
+    follows = {v.sysid: v.follows for v in vehicles}
+    for v in vehicles:
+        chain = [v.sysid]
+        nxt = v.follows
+        while nxt is not None and nxt != leader_sysid:
+            if nxt in chain:
+                loop = " -> ".join(str(s) for s in chain[chain.index(nxt) :] + [nxt])
+                problem = f"a cycle of follows ({loop}) that never reaches the leader ({leader_sysid})"
+                raise rows[v.sysid].error("follows", problem)
+            chain.append(nxt)
+            nxt = follows[nxt]
 
 
 def _formation_vehicles(
@@ -594,8 +617,8 @@ def _formation_vehicles(
         start = StartSpec(kind="fixed", x_m=x, y_m=y, speed_mps=path.speed_mps, heading_deg=path.heading_deg)
         leader = VehicleSpec(sysid=1, role="leader", start=start)
     wingmen = tuple(
-        VehicleSpec(sysid=sysid, role="wingman", start=formation.start, slot_m=slot, follows=leader.sysid)
-        for sysid, slot in zip(ids, formation.slots(), strict=False)
+        VehicleSpec(sysid=sysid, role="wingman", start=formation.start, slot_m=slot, follows=followed)
+        for sysid, slot, followed in zip(ids, formation.slots(), formation.followed(leader.sysid), strict=False)
     )
     return (leader, *wingmen)
 

@@ -624,7 +624,7 @@ class VehicleStatus:
 
     sysid: int
     role: str
-    follows: int | None = None  # its leader's sysid (None for the leader)
+    follows: int | None = None  # the sysid of the vehicle it follows (None for the leader)
     alive: bool = True  # not lost
     lost_since_s: float | None = None  # sim time it was declared lost (None when alive)
     mode: Mode | None = None  # toward its leader: the latest of HEARTBEAT and STATUSTEXT (None: leader / unknown)

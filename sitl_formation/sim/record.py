@@ -151,14 +151,15 @@ def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
 def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
     """Where ``sysid`` should have been (n, 2), judged on true states.
 
-    The leader: its reference path. A wingman: its slot around the true leader.
+    The leader: its reference path. A wingman: its slot around the true leader (whichever vehicle it
+    follows: the slots are in the leader's frame).
     """
     tr = record.vehicles[sysid]
     n = record.t_s.size
     if tr.role == "leader":
         return leader_reference(record.scenario, record.t_s)
-    assert tr.follows is not None and tr.slot_m is not None
-    return slot_positions(record.vehicles[tr.follows].x_true[:n], tr.slot_m)
+    assert tr.slot_m is not None
+    return slot_positions(record.vehicles[record.scenario.leader.sysid].x_true[:n], tr.slot_m)
 
 
 def scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:
