@@ -14,6 +14,7 @@ MODULES = [
     "bench.bench_transport",
     "bench.bench_simulate",
     "bench.bench_scale",
+    "bench.bench_tree",
     "bench.bench_run",
     "bench.bench_seal",
     "bench.bench_scale_run",

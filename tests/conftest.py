@@ -68,6 +68,7 @@ LAYERS: dict[str, str] = {
     "test_supervisor": "unit",
     "test_tlog": "unit",
     "test_tree": "unit",
+    "test_tree_flight": "closedloop",
     "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_process": "unit",
