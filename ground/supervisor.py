@@ -511,7 +511,7 @@ class Supervisor:
         """Distance (m) of a wingman's true position to its slot, at the latest tick known for both."""
         if v.follows is None or v.spec.slot_m is None:
             return None, None
-        lead = self._v.get(v.follows)
+        lead = self._v.get(self.leader_sysid)  # the slot is in the leader's frame, whoever it follows
         if lead is None:
             return None, None
         common = v.truth.keys() & lead.truth.keys()

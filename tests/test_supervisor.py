@@ -156,6 +156,28 @@ def test_mode_from_statustext_and_heartbeat():
     assert (vehicle(snap, 3)["mode"], vehicle(snap, 3)["modes"]) == ("lost", {"1": "lost", "2": "radar"})
 
 
+def test_a_wingman_following_a_wingman_names_it_and_is_judged_against_the_leader():
+    f = Flight()
+    f.sc = load_scenario(SHORT, overrides={"vehicles[2].follows": 2})
+    assert f.sc.vehicle(3).follows == 2
+    f.sup = Supervisor(f.sc, lost_after_s=3.0)
+    f.fly(range(0, 3))
+    snap = f.sup.snapshot(2 * TICK_MS, 1.0, 0.1)
+    three = vehicle(snap, 3)
+    assert three["follows"] == 2 and three["mode"] == "comm" and three["modes"] == {"2": "comm"}  # "2:comm"
+    f.tick(3, status={3: ["3: leader 2 -> radar"]})
+    three = vehicle(f.sup.snapshot(3 * TICK_MS, 1.0, 0.2), 3)
+    assert (three["mode"], three["modes"]) == ("radar", {"2": "radar"})
+    slot = f.sc.vehicle(3).slot_m
+    assert slot is not None
+    lead, x = true_state(1, 3), true_state(3, 3)
+    want = math.hypot(
+        x[2] - (lead[2] + slot[0] * math.cos(lead[1]) - slot[1] * math.sin(lead[1])),
+        x[3] - (lead[3] + slot[0] * math.sin(lead[1]) + slot[1] * math.cos(lead[1])),
+    )
+    assert three["formation_error_m"] == pytest.approx(want, abs=1e-3)
+
+
 def test_position_speed_heading_from_telemetry_and_truth_from_done():
     f = Flight()
     f.fly(range(0, 8))
