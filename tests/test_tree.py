@@ -8,8 +8,6 @@ link dies.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -76,54 +74,18 @@ def test_bad_follow_rule_is_one_line() -> None:
 
 # --------------------------------------------------------------------------- listed trees
 
-LISTED = """
-name = "tree"
-duration_s = 20.0
-ts_s = 0.1
-[leader_path]
-speed_mps = 25.0
-[[leader_path.segments]]
-duration_s = 20.0
-[[vehicles]]
-sysid = 1
-role = "leader"
-start = { kind = "fixed", x_m = 0.0, y_m = 0.0, speed_mps = 25.0, heading_deg = 0.0 }
-[[vehicles]]
-sysid = 2
-role = "wingman"
-slot_m = [-50.0, 50.0]
-start = { kind = "random", radius_m = 10.0 }
-[[vehicles]]
-sysid = 3
-role = "wingman"
-slot_m = [-100.0, 100.0]
-follows = 2
-start = { kind = "random", radius_m = 10.0 }
-[[vehicles]]
-sysid = 4
-role = "wingman"
-slot_m = [-150.0, 150.0]
-follows = 3
-start = { kind = "random", radius_m = 10.0 }
-"""
 
-
-def test_a_listed_wingman_may_follow_a_wingman(tmp_path: Path) -> None:
-    path = tmp_path / "tree.toml"
-    path.write_text(LISTED, encoding="utf-8")
-    sc = load_scenario(path)
-    assert [w.follows for w in sc.wingmen] == [1, 2, 3] and sc.follow_chain(4) == (3, 2, 1)
-    cfg = brain_config(sc, 4)
-    assert cfg.follows == 3 and cfg.chain == ((3, (-100.0, 100.0)), (2, (-50.0, 50.0)), (1, (0.0, 0.0)))
+def test_a_listed_wingman_may_follow_a_wingman() -> None:
+    sc = load_scenario("paper", overrides={"vehicles[2].follows": 2})  # the paper lists both following 1
+    assert [w.follows for w in sc.wingmen] == [1, 2] and sc.follow_chain(3) == (2, 1)
+    cfg = brain_config(sc, 3)
+    assert cfg.follows == 2 and cfg.chain == ((2, (-50.0, -50.0)), (1, (0.0, 0.0)))
     assert brain_config(sc, 2).chain == ((1, (0.0, 0.0)),)
-    # a three-vehicle cycle is named in full, at the first vehicle of the file on it
-    path.write_text(
-        LISTED.replace("slot_m = [-50.0, 50.0]\n", "slot_m = [-50.0, 50.0]\nfollows = 4\n"), encoding="utf-8"
-    )
+    # a cycle is named in full, at the first vehicle of the file on it, and blamed on the override
     with pytest.raises(ScenarioError) as info:
-        load_scenario(path)
+        load_scenario("paper", overrides={"vehicles[1].follows": 3, "vehicles[2].follows": 2})
     assert str(info.value) == (
-        f"{path}: vehicles[1].follows: a cycle of follows (2 -> 4 -> 3 -> 2) that never reaches the leader (1)"
+        "packaged:paper (override): vehicles[1].follows: a cycle of follows (2 -> 3 -> 2) that never reaches the leader (1)"
     )
 
 
