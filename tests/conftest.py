@@ -69,6 +69,7 @@ LAYERS: dict[str, str] = {
     "test_tlog": "unit",
     "test_tree": "unit",
     "test_tree_flight": "closedloop",
+    "test_tree_live": "integration",  # a tree flown as real processes in lockstep
     "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_process": "unit",
