@@ -68,7 +68,7 @@ link (a hard kill of one vehicle of 100 lists 198: 5 KB)::
                         :class:`~sitl_formation.messages.sim.VehicleStatus`, its one field list):
       sysid             int
       role              "leader" | "wingman"
-      follows           int | null   its leader's sysid (null for the leader)
+      follows           int | null   the sysid of the vehicle it follows (null for the leader)
       alive             bool   not lost (see above)
       lost_since_s      float | null   sim time it was declared lost (null when alive)
       mode              str | null     how it follows its leader: "comm" | "radar" | "lost" (latest
@@ -511,7 +511,7 @@ class Supervisor:
         """Distance (m) of a wingman's true position to its slot, at the latest tick known for both."""
         if v.follows is None or v.spec.slot_m is None:
             return None, None
-        lead = self._v.get(v.follows)
+        lead = self._v.get(self.leader_sysid)  # the slot is in the leader's frame, whoever it follows
         if lead is None:
             return None, None
         common = v.truth.keys() & lead.truth.keys()

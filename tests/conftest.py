@@ -72,6 +72,9 @@ LAYERS: dict[str, str] = {
     "test_sim_messages": "unit",
     "test_supervisor": "unit",
     "test_tlog": "unit",
+    "test_tree": "unit",
+    "test_tree_flight": "closedloop",
+    "test_tree_live": "integration",  # a tree flown as real processes in lockstep
     "test_tuning": "unit",
     "test_turn_tracker": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
