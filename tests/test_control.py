@@ -303,6 +303,33 @@ def test_costate_within_one_percent_of_newton(name: str, solved) -> None:  # typ
     assert sc.objective >= c + p - 1e-9  # objective adds the KKT penalty
 
 
+def test_costate_answer_is_projected_into_the_box_exactly(solved) -> None:  # type: ignore[no-untyped-def]
+    """The paper's method ends with a projection: its u meets eq. (4) with no tolerance, its states and costs
+    are those of the projected u, and the penalty method's own violation is still reported."""
+    raw = []
+    for prob, x0, y, _, sc, _ in solved.values():
+        umax = np.asarray(prob.u_max_mps2)
+        assert np.all(np.abs(np.asarray(sc.u)) <= umax)  # exactly, no tolerance
+        assert sc.box_violation == 0.0
+        assert sc.box_violation_raw >= 0.0
+        if sc.converged:
+            assert sc.box_violation_raw <= prob.kkt_tol
+        np.testing.assert_allclose(sc.x, model.rollout(x0, np.asarray(sc.u), prob.ts), rtol=1e-12, atol=1e-8)
+        c, _ = eq3_cost(prob, x0, y, np.asarray(sc.u))
+        assert sc.cost == pytest.approx(c, rel=1e-10)
+        raw.append(sc.box_violation_raw)
+    # the projection had something to do: the penalty alone leaves u outside the box on some instances
+    assert max(raw) > 0.0
+
+
+def test_newton_reports_no_violation_before_or_after() -> None:
+    prob = NMPTCProblem(horizon=N, ts=TS, u_max_mps2=(1.0, 2.0))
+    y = slot_ref(0.0, turn_from=1e9)
+    sol = solve(prob, wingman_off_slot(y, 0.0, -50, 50, 25.0, 0.2), y)
+    assert (sol.box_violation, sol.box_violation_raw) == (0.0, 0.0)
+    assert np.max(np.abs(np.asarray(sol.u)[:, 0])) == 1.0  # the box is active, and met exactly
+
+
 def test_warm_start_from_shift_inputs_takes_fewer_iterations_than_cold() -> None:
     prob = NMPTCProblem(horizon=N, ts=TS)
     y = slot_ref(0.0, turn_from=3.0)

@@ -97,7 +97,8 @@ I_NGN = 7  # newton: iterations that fell back to Gauss-Newton; costate: outer (
 I_MU1 = 8
 I_MU2 = 9
 I_DMIN = 10  # smallest predicted distance to another vehicle over k = 1..N (inf: none)
-NINFO = 11
+I_VIOL_RAW = 11  # costate: the box violation of the descent's last iterate, before the final projection
+NINFO = 12
 
 ARMIJO_SIGMA = 1e-4
 ARMIJO_BETA = 0.5
@@ -699,6 +700,7 @@ def _newton_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untype
     info[I_CONV] = 1.0 if converged else 0.0
     info[I_PGINF] = pinf
     info[I_VIOL] = 0.0
+    info[I_VIOL_RAW] = 0.0
     info[I_NGN] = n_gn
     info[I_MU1] = 0.0
     info[I_MU2] = 0.0
@@ -762,7 +764,10 @@ def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyp
     for |J_a| >= 1, absolute below), or no step passes the line search, or the
     iteration cap. Then, while some input exceeds its
     bound by more than kkt_tol, mu_j *= kkt_growth (up to kkt_mu_max) and the
-    descent resumes from the current u. Fills xs, info; u in/out.
+    descent resumes from the current u. Finally u is projected (clipped) into the box, so that the
+    answer meets eq. (4) exactly, and xs and the costs are those of the projected u; info[I_VIOL_RAW]
+    keeps the violation before the projection (at most about kkt_tol when converged). Fills xs, info;
+    u in/out.
     ``others`` (N+1, M, 2): with the separation term (module docstring); None:
     without it.
     """
@@ -882,6 +887,14 @@ def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyp
         if not grew or it >= max_iter:
             break
     viol = box_violation(u, par)
+    if viol > 0.0:
+        # the final projection: the penalty leaves u up to about kkt_tol outside the box; clip it in and
+        # report the states and costs of the inputs returned, so that the box of eq. (4) holds exactly
+        for k in range(n):
+            u[k, 0] = _clip(u[k, 0], -par[P_UMAX1], par[P_UMAX1])
+            u[k, 1] = _clip(u[k, 1], -par[P_UMAX2], par[P_UMAX2])
+        rollout_into(x0, u, ts, xs)
+        cost, pen = objective(xs, u, yref, par, others)
     # the box-KKT residual of the true problem (without the KKT penalty)
     gradient(xs, u, yref, par, lam, g, others)
     pinf, _p2 = projected_gradient(u, g, par)
@@ -892,7 +905,8 @@ def _costate_solve(x0, yref, u, par, xs, info, others):  # type: ignore[no-untyp
     info[I_ITER] = it
     info[I_CONV] = 1.0 if (inner_done and viol <= kkt_tol) else 0.0
     info[I_PGINF] = pinf
-    info[I_VIOL] = max(viol, 0.0)
+    info[I_VIOL] = box_violation(u, par)
+    info[I_VIOL_RAW] = max(viol, 0.0)
     info[I_NGN] = rounds
     info[I_MU1] = mu1
     info[I_MU2] = mu2

@@ -50,7 +50,7 @@ Constraints
 
 Both solvers minimize the same ``J + pen (+ sep)`` over the box: ``"newton"``
 treats the box exactly (projection), ``"costate"`` with the KKT penalty of
-eq. (5)-(6).
+eq. (5)-(6) and a final projection of its answer into the box.
 ``Solution.cost`` is always ``J`` of eq. (3) alone (the tracking cost);
 ``Solution.objective`` adds the speed penalty, the separation penalty (with
 ``others``) and, for ``"costate"``, the KKT penalty with its final weights.
@@ -287,8 +287,11 @@ class Solution:
     by at most ``kkt_tol``); ``projected_gradient_inf`` = ``||u - P(u - g)||_inf``
     with ``g`` the gradient of ``J`` + speed (+ separation) penalty (the
     box-KKT residual of the problem, whichever solver); ``box_violation`` =
-    ``max(0, max_kj |u_kj| - u_max_j)`` (0 for ``"newton"``, may be > 0 for
-    ``"costate"``: clip before use); ``min_separation_m``: the smallest
+    ``max(0, max_kj |u_kj| - u_max_j)`` of the returned ``u`` (0 for both
+    solvers: ``"costate"`` ends with a projection into the box);
+    ``box_violation_raw``: the same before that projection (``"costate"``: the
+    penalty method's own violation, at most about ``kkt_tol`` when converged;
+    0 for ``"newton"``); ``min_separation_m``: the smallest
     predicted distance ``||p_k - o_k,j||`` over k = 1..N and the rows of
     ``others`` with a prediction (``inf`` without ``others``).
     """
@@ -303,3 +306,4 @@ class Solution:
     solver: str = "newton"
     box_violation: float = 0.0
     min_separation_m: float = math.inf
+    box_violation_raw: float = 0.0

@@ -8,8 +8,11 @@ Riccati recursion (Gauss-Newton fallback where it is indefinite).
 
 ``"costate"``: the paper's own method (its Ref. 2): gradient descent on ``u``
 with the gradient from the costates, the box of eq. (4) as the KKT penalty of
-eq. (5)-(6) with heuristic weight growth, stop on the cost variation. Its
-``u`` may exceed the box slightly (``Solution.box_violation``); callers clip.
+eq. (5)-(6) with heuristic weight growth, stop on the cost variation. The
+penalty leaves ``u`` slightly outside the box (up to about ``kkt_tol``), so a
+final projection clips it in: the answer meets eq. (4) exactly
+(``Solution.box_violation`` is 0) and its states and costs are those of the
+clipped inputs; ``Solution.box_violation_raw`` reports the violation before it.
 
 Both take the optional predicted positions of other vehicles (``others``) and
 then add the separation penalty (:mod:`~sitl_formation.control.problem`)
@@ -141,6 +144,7 @@ def solve(
         projected_gradient_inf=res[kn.I_PGINF],
         solver=problem.solver,
         box_violation=res[kn.I_VIOL],
+        box_violation_raw=res[kn.I_VIOL_RAW],
         min_separation_m=res[kn.I_DMIN],
     )
 
