@@ -6,6 +6,9 @@ with every link fault removed (communication-based), flown in process. A flight
 without a link failure before its end has no Table I (:func:`table1_reason`
 says why, and the commands print it); its folder then holds no table1 files.
 
+``compare`` (and :mod:`.sweep`) fly each seed's pair in process and split the twin's cost at the flight's
+failure, and replay every solver call of both flights for the computation-time ratio (:mod:`.replay`).
+
 It imports the simulator, the record, the scenario and the other analysis modules; never a transport, a process host or the command line.
 """
 
@@ -14,14 +17,20 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sitl_formation.analysis.figures import write_all
-from sitl_formation.analysis.metrics import summarize
+from sitl_formation.analysis.metrics import first_kill_s, summarize
+from sitl_formation.analysis.replay import DEFAULT_REPEATS, ReplayTimes, replay_table
 from sitl_formation.analysis.report import format_table1, table1, table1_unavailable
 from sitl_formation.config.scenario import Scenario
+from sitl_formation.names import SOLVERS
 from sitl_formation.sim.record import FlightRecord
+
+if TYPE_CHECKING:
+    from sitl_formation.sim.simulate import SolveCall
 
 Progress = Callable[[int, int], None]
 
@@ -37,12 +46,60 @@ def comm_twin(scenario: Scenario, end_s: float | None = None) -> Scenario:
 
 
 def fly(
-    scenario: Scenario, solver: str | None = None, progress: Progress | None = None
+    scenario: Scenario,
+    solver: str | None = None,
+    progress: Progress | None = None,
+    *,
+    failure_s: float | None = None,
+    solve_calls: list[SolveCall] | None = None,
 ) -> tuple[FlightRecord, dict[str, Any]]:
+    """Fly ``scenario`` in process: its record and summary (its cost split at ``failure_s``, None: at its
+    own first kill); every solver call appended to ``solve_calls`` when it is given."""
     from sitl_formation.sim.simulate import simulate  # numba: only when a flight is flown in process
 
-    record = simulate(scenario, solver=solver, progress=progress)
-    return record, summarize(record)
+    record = simulate(scenario, solver=solver, progress=progress, solve_calls=solve_calls)
+    return record, summarize(record, failure_s=failure_s)
+
+
+@dataclass(frozen=True)
+class PairResult:
+    """One seed's pair of flights: the summaries (the twin's cost split at the flight's failure), the records,
+    and the replayed solver timing (None unless asked for)."""
+
+    comm: dict[str, Any]
+    sensor: dict[str, Any]
+    comm_record: FlightRecord
+    sensor_record: FlightRecord
+    replay: ReplayTimes | None
+
+
+def fly_pair(
+    scenario: Scenario,
+    solver: str | None = None,
+    progress: Progress | None = None,
+    repeats: int = 0,
+) -> PairResult:
+    """``scenario`` flown sensor-based (its faults) and as its communication-based twin, the twin's cost
+    split at the flight's first kill; with ``repeats`` >= 1 every solver call of both replayed
+    (:func:`~sitl_formation.analysis.replay.replay_pair`). ``progress(k, n)`` over both flights."""
+    from sitl_formation.analysis.replay import replay_pair
+
+    def half(base: int) -> Progress | None:
+        if progress is None:
+            return None
+        report = progress
+        return lambda k, n: report(base * n + k, 2 * n)
+
+    comm_calls: list[SolveCall] | None = [] if repeats > 0 else None
+    sensor_calls: list[SolveCall] | None = [] if repeats > 0 else None
+    sensor_record, sensor = fly(scenario, solver, half(0), solve_calls=sensor_calls)
+    comm_record, comm = fly(
+        comm_twin(scenario), solver, half(1), failure_s=first_kill_s(sensor_record), solve_calls=comm_calls
+    )
+    timing = None
+    if comm_calls is not None and sensor_calls is not None:
+        timing = replay_pair(comm_calls, sensor_calls, repeats)
+    return PairResult(comm, sensor, comm_record, sensor_record, timing)
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -107,25 +164,35 @@ def compare(
     seeds: Sequence[int],
     solver: str | None = None,
     progress: Progress | None = None,
+    *,
+    timing_solvers: Sequence[str] = SOLVERS,
+    repeats: int = DEFAULT_REPEATS,
 ) -> dict[str, Any]:
-    """Table I over ``seeds``: each seed flown communication-based and sensor-based."""
+    """Table I over ``seeds``: each seed flown communication-based and sensor-based with ``solver``, and,
+    for the computation-time ratio, every solver call of both flights replayed (``repeats`` times each) for
+    each of ``timing_solvers`` (flown again for the solvers other than ``solver``; none: no replay)."""
     reason = table1_unavailable(scenario, scenario.duration_s)
     if reason is not None:
         raise ValueError(f"{scenario.source}: {reason}")
+    main = solver or scenario.control.solver
+    flown = [main] + [s for s in timing_solvers if s != main]
+    timed = set(timing_solvers) if repeats > 0 else set()
     pairs = []
-    total = 2 * len(seeds)
+    replays: dict[str, list[ReplayTimes]] = {s: [] for s in flown if s in timed}
+    total = len(flown) * len(seeds)
     done = 0
     for seed in seeds:
         sc = dataclasses.replace(scenario, seed=int(seed))
-        pair = []
-        for variant in (comm_twin(sc), sc):
+        for sv in flown:
 
             def prog(k: int, n: int, base: int = done) -> None:
                 if progress is not None:
                     progress(base * n + k, total * n)
 
-            _, summary = fly(variant, solver, prog)
-            pair.append(summary)
+            pair = fly_pair(sc, sv, prog, repeats if sv in timed else 0)
+            if sv == main:
+                pairs.append((pair.comm, pair.sensor))
+            if pair.replay is not None:
+                replays[sv].append(pair.replay)
             done += 1
-        pairs.append((pair[0], pair[1]))
-    return table1(pairs)
+    return table1(pairs, replay_table(replays) if replays else None)

@@ -9,6 +9,16 @@ its true position to its slot around the true leader; its figures are taken over
 ``t >= join_up_s`` (after the join-up from random starts) and split by the mode
 the wingman was in toward its leader.
 
+The join-up and the failure split the cost (:func:`cost_phases`). The join-up
+ends at the first tick at which every wingman is within :data:`JOIN_UP_TOL_M`
+(5 m, the GPS noise's 1 sigma per axis) of its slot, on true states; a flight in
+which that never happens has no end of join-up (``None``: all of it is join-up).
+The cost of the join-up is the fleet's stage cost over the ticks before its end.
+The failure is the flight's first link kill (of any link, soft or hard), or a
+time the caller gives (the communication-based twin has no failure of its own:
+it is split at its sensor-based flight's); the cost from the failure on is the
+fleet's over the ticks at or after it.
+
 It imports the record, the names and the state module (numpy only); never numba, a transport, a process or the command line.
 """
 
@@ -23,6 +33,8 @@ from sitl_formation.sim.record import FlightRecord, desired_positions
 from sitl_formation.state import IX, IY, FloatArray
 
 JOIN_UP_S = 20.0
+JOIN_UP_TOL_M = 5.0
+"""The join-up ends when every wingman is first this close to its slot (m)."""
 
 
 def stage_costs(record: FlightRecord, sysid: int) -> FloatArray:
@@ -43,6 +55,59 @@ def formation_errors(record: FlightRecord, sysid: int) -> FloatArray:
     n = record.t_s.size
     out: FloatArray = np.linalg.norm(desired_positions(record, sysid) - tr.x_true[:n, IX : IY + 1], axis=1)
     return out
+
+
+def fleet_stage_costs(record: FlightRecord) -> FloatArray:
+    """The fleet's stage cost of eq. (3) per tick (n,): the sum over vehicles, a gap's ticks (NaN) counting 0."""
+    per = np.stack([stage_costs(record, s) for s in sorted(record.vehicles)])
+    out: FloatArray = np.sum(np.where(np.isnan(per), 0.0, per), axis=0)
+    return out
+
+
+def join_up_end_s(record: FlightRecord, tol_m: float = JOIN_UP_TOL_M) -> float | None:
+    """The first tick's time (s) at which every wingman is within ``tol_m`` of its slot; None if never (or no
+    wingman: then there is nothing to join, and the join-up ends at 0)."""
+    wingmen = [s for s, tr in sorted(record.vehicles.items()) if tr.role == "wingman"]
+    if not wingmen:
+        return 0.0
+    err = np.stack([formation_errors(record, s) for s in wingmen])
+    joined = np.all(err < tol_m, axis=0)  # a NaN (a gap) is not joined
+    if not np.any(joined):
+        return None
+    return float(record.t_s[int(np.argmax(joined))])
+
+
+def first_kill_s(record: FlightRecord) -> float | None:
+    """The time (s) of the flight's first link kill (soft or hard, of any link), or None."""
+    kills = [e.time_ms for e in record.link_events if e.action.startswith("kill")]
+    return min(kills) / 1000.0 if kills else None
+
+
+def cost_phases(record: FlightRecord, failure_s: float | None = None) -> dict[str, Any]:
+    """The fleet's cost split by the join-up and by the failure (module docstring).
+
+    ``failure_s``: where to split (None: the flight's own first kill). Keys: ``join_up_end_s`` (None: never
+    joined), ``join_up_cost``, ``total_cost``, ``failure_s`` (None: no split), ``cost_before_failure``,
+    ``cost_from_failure`` (None without a split).
+    """
+    costs = fleet_stage_costs(record)
+    t = record.t_s
+    end = join_up_end_s(record)
+    t_fail = first_kill_s(record) if failure_s is None else failure_s
+    join_cost = float(np.sum(costs)) if end is None else float(np.sum(costs[t < end - 1e-9]))
+    before = after = None
+    if t_fail is not None:
+        at = t >= t_fail - 1e-9
+        before, after = float(np.sum(costs[~at])), float(np.sum(costs[at]))
+    return {
+        "join_up_end_s": end,
+        "join_up_tol_m": JOIN_UP_TOL_M,
+        "join_up_cost": join_cost,
+        "total_cost": float(np.sum(costs)),
+        "failure_s": t_fail,
+        "cost_before_failure": before,
+        "cost_from_failure": after,
+    }
 
 
 def all_links_killed(record: FlightRecord) -> np.ndarray:
@@ -121,8 +186,11 @@ def vehicle_summary(record: FlightRecord, sysid: int, join_up_s: float = JOIN_UP
     return out
 
 
-def summarize(record: FlightRecord, seed: int | None = None, join_up_s: float = JOIN_UP_S) -> dict[str, Any]:
-    """The ``summary.json`` of a flight."""
+def summarize(
+    record: FlightRecord, seed: int | None = None, join_up_s: float = JOIN_UP_S, failure_s: float | None = None
+) -> dict[str, Any]:
+    """The ``summary.json`` of a flight; ``failure_s``: where its ``cost_phases`` split the cost (None: at the
+    flight's own first kill, see :func:`cost_phases`)."""
     sc = record.scenario
     vehicles = [vehicle_summary(record, s, join_up_s) for s in sorted(record.vehicles)]
     return {
@@ -138,6 +206,7 @@ def summarize(record: FlightRecord, seed: int | None = None, join_up_s: float = 
         "total_cost": float(sum(v["total_cost"] for v in vehicles)),
         "total_solve_time_s": float(sum(v["solve_time_s"]["total"] for v in vehicles)),
         "total_iterations": int(sum(v["iterations_total"] for v in vehicles)),
+        "cost_phases": cost_phases(record, failure_s),
         "link_events": [
             {
                 "t_s": e.time_ms / 1000.0,

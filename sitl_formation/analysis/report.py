@@ -9,6 +9,15 @@ seeds each ratio, a ratio of positive quantities, is given as a geometric mean
 with the exp of a 95 % Student-t interval on its logarithm, which is positive
 and never crosses zero. The paper's values are 1.0328 and 1.1297.
 
+The table says what the ratio is made of: the cost ratio over the whole flight
+and from the failure on (the twin split at the sensor-based flight's first
+kill), and the share of each flight's cost that the join-up takes (its end is
+defined in :mod:`sitl_formation.analysis.metrics`); shares are fractions, given
+as an arithmetic mean with a 95 % Student-t interval. The computation-time ratio
+of a flight's own solver clocks is machine noise at a fraction of a millisecond a
+solve; a Table I given the replayed timing (:mod:`sitl_formation.analysis.replay`)
+shows that one, per solver, beside the iteration ratio.
+
 Formatting functions are pure (``format_*``); figure writers take a record and a
 folder and import matplotlib only when called (:mod:`sitl_formation.analysis.figures`).
 """
@@ -81,6 +90,67 @@ def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
     }
 
 
+def mean_stats(values: Sequence[float]) -> dict[str, Any]:
+    """Arithmetic mean and 95 % Student-t interval of per-seed values (interval None for one seed).
+
+    For quantities that may be zero or of either sign (a share, a formation error), where the
+    log-t interval of :func:`ratio_stats` does not apply. ValueError on an empty list or a value
+    that is not finite.
+    """
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        raise ValueError("mean_stats: no values")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"mean_stats: values must be finite, got {[float(v) for v in a]}")
+    m = float(np.mean(a))
+    lo: float | None
+    hi: float | None
+    if a.size < 2:
+        lo = hi = None
+    else:
+        from scipy.stats import t as student_t
+
+        half = float(student_t.ppf(0.975, a.size - 1) * np.std(a, ddof=1) / math.sqrt(a.size))
+        lo, hi = m - half, m + half
+    return {"mean": m, "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a]}
+
+
+def _phases(summary: dict[str, Any]) -> dict[str, Any] | None:
+    out: dict[str, Any] | None = summary.get("cost_phases")
+    return out
+
+
+def _from_failure_ratios(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> list[float] | None:
+    """Per seed, sensor over twin cost from the failure on; None unless every twin was split at its flight's
+    failure (a twin summarized on its own has no failure to split at)."""
+    out = []
+    for c, s in pairs:
+        pc, ps = _phases(c), _phases(s)
+        if pc is None or ps is None or ps["failure_s"] is None or pc["failure_s"] != ps["failure_s"]:
+            return None
+        if not pc["cost_from_failure"] > 0.0:
+            return None
+        out.append(ps["cost_from_failure"] / pc["cost_from_failure"])
+    return out
+
+
+def _join_up(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any] | None:
+    """The join-up's end (s, the twin's; None where it never joined) and its share of each flight's cost."""
+    comm = [p for c, _ in pairs if (p := _phases(c)) is not None]
+    sensor = [p for _, s in pairs if (p := _phases(s)) is not None]
+    if len(comm) != len(pairs) or len(sensor) != len(pairs):
+        return None
+    ends: list[float | None] = [p["join_up_end_s"] for p in comm]
+    known = [e for e in ends if e is not None]
+    return {
+        "tol_m": comm[0]["join_up_tol_m"],
+        "end_s": ends,
+        "end_s_max": max(known) if len(known) == len(ends) else None,
+        "share_comm": mean_stats([p["join_up_cost"] / p["total_cost"] for p in comm]),
+        "share_sensor": mean_stats([p["join_up_cost"] / p["total_cost"] for p in sensor]),
+    }
+
+
 def table1_unavailable(scenario: Scenario, end_s: float, link_events: Iterable[tuple[float, str]] = ()) -> str | None:
     """Why a flight of ``scenario`` that ended at ``end_s`` gets no Table I; None when it gets one.
 
@@ -108,10 +178,17 @@ def table1_unavailable(scenario: Scenario, end_s: float, link_events: Iterable[t
     )
 
 
-def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, Any]:
-    """Table I from (communication-based, sensor-based) summary pairs, one pair per seed."""
+def table1(
+    pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]], replay: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Table I from (communication-based, sensor-based) summary pairs, one pair per seed.
+
+    ``replay``: the replayed timing per solver (:func:`sitl_formation.analysis.replay.replay_table`), kept
+    as ``time_ratio_replay``; the flights' own ``time_ratio`` stays beside it.
+    """
     if not pairs:
         raise ValueError("table1 needs at least one (comm, sensor) pair")
+    from_failure = _from_failure_ratios(pairs)
     cost = [s["total_cost"] / c["total_cost"] for c, s in pairs]
     wing_cost = [_wingmen_cost(s) / _wingmen_cost(c) for c, s in pairs]
     time_ = [s["total_solve_time_s"] / c["total_solve_time_s"] for c, s in pairs]
@@ -124,6 +201,10 @@ def table1(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, 
         "time_ratio": ratio_stats(time_),
         "wingmen_cost_ratio": ratio_stats(wing_cost),
         "iterations_ratio": ratio_stats(iters),
+        "cost_ratio_from_failure": None if from_failure is None else ratio_stats(from_failure),
+        "failure_s": (_phases(pairs[0][1]) or {}).get("failure_s"),
+        "join_up": _join_up(pairs),
+        "time_ratio_replay": replay,
         "paper": {"cost_ratio": PAPER_COST_RATIO, "time_ratio": PAPER_TIME_RATIO},
         "per_seed": [
             {
@@ -154,10 +235,74 @@ def _fmt_ratio(r: dict[str, Any]) -> str:
     return f"{r['mean']:.4f} [{r['ci95_low']:.4f}, {r['ci95_high']:.4f}]"
 
 
+def _fmt_share(r: dict[str, Any]) -> str:
+    if r["ci95_low"] is None:
+        return f"{100 * r['mean']:.1f} %"
+    return f"{100 * r['mean']:.1f} % [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}]"
+
+
+def _join_up_rows(t: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """The table's join-up row and the note that defines it."""
+    j = t.get("join_up")
+    if j is None:
+        return [], []
+    end = "never joined" if j["end_s_max"] is None else f"t < {j['end_s_max']:.1f} s at the latest"
+    row = f"| Join-up's share of the total cost ({end}) | {_fmt_share(j['share_comm'])} | {_fmt_share(j['share_sensor'])} | - |"
+    note = (
+        f"The join-up ends at the first tick at which every wingman is within {j['tol_m']:g} m of its slot "
+        "(true states); its share is the fleet's cost before that tick over the flight's total (mean over seeds "
+        "[95 % Student-t interval]). The flights are the same until the failure, so a join-up that is over by "
+        "then costs both the same and weighs the whole-flight ratio toward 1 by its share."
+    )
+    return [row], [note]
+
+
+def _timing_rows(t: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """The computation-time rows (replayed per solver, if measured; the flights' own clocks) and their note."""
+    paper = t["paper"]["time_ratio"]
+    rows: list[str] = []
+    notes: list[str] = []
+    rep = t.get("time_ratio_replay")
+    if rep is not None:
+        for name, r in rep["solvers"].items():
+            bold = "**" if name == t["solver"] else ""
+            rows.append(
+                f"| {bold}Total computation time{bold} (replayed, solver {name}) | 1 | {_fmt_ratio(r['time_ratio'])} "
+                f"| {paper} |"
+            )
+            rows.append(f"| Solver iterations (solver {name}) | 1 | {_fmt_ratio(r['iterations_ratio'])} | - |")
+        notes.append(rep["method"])
+    rows.append(
+        f"| Total computation time (the flights' own clocks, solver {t['solver']}) | 1 | "
+        f"{_fmt_ratio(t['time_ratio'])} | {paper} |"
+    )
+    if rep is None:
+        rows.append(f"| Solver iterations (solver {t['solver']}) | 1 | {_fmt_ratio(t['iterations_ratio'])} | - |")
+    notes.append(
+        "The flights' own clocks time each solve once, as it is flown, on a shared machine: at a fraction of a "
+        "millisecond a solve that ratio is mostly noise (the iteration ratio is its noise-free twin)."
+    )
+    return rows, notes
+
+
 def format_table1(t: dict[str, Any]) -> str:
-    """Table I as Markdown."""
+    """Table I as Markdown: the cost ratio over the whole flight and from the failure on, the join-up's share,
+    the computation-time ratio (replayed per solver when measured, and the flights' own), the iterations."""
     k = len(t["seeds"])
     interval = f"{RATIO_METHOD_TEXT}; shown as geometric mean [low, high]" if k > 1 else "one seed"
+    paper = t["paper"]
+    rows = [f"| **Total cost** | 1 | {_fmt_ratio(t['cost_ratio'])} | {paper['cost_ratio']} |"]
+    notes: list[str] = []
+    ff = t.get("cost_ratio_from_failure")
+    if ff is not None:
+        rows.append(f"| Total cost from the failure on (t >= {t['failure_s']:.1f} s) | 1 | {_fmt_ratio(ff)} | - |")
+    else:
+        notes.append(
+            "The cost from the failure on needs a twin split at the flight's failure (`sitl-formation compare` "
+            "gives it)."
+        )
+    join_rows, join_notes = _join_up_rows(t)
+    time_rows, time_notes = _timing_rows(t)
     lines = [
         f"# Table I: the performance comparison ({t['scenario']}, solver {t['solver']}, "
         f"{k} seed{'s' if k != 1 else ''}: {', '.join(str(s) for s in t['seeds'])})",
@@ -166,13 +311,13 @@ def format_table1(t: dict[str, Any]) -> str:
         "",
         "| | Communication-based | Sensor-based | Paper (sensor-based) |",
         "|---|---|---|---|",
-        f"| **Total cost** | 1 | {_fmt_ratio(t['cost_ratio'])} | {t['paper']['cost_ratio']} |",
-        f"| **Total computation time** | 1 | {_fmt_ratio(t['time_ratio'])} | {t['paper']['time_ratio']} |",
+        *rows,
+        *join_rows,
+        *time_rows,
         "",
-        f"Wingmen only, total cost: {_fmt_ratio(t['wingmen_cost_ratio'])}; "
-        f"solver iterations: {_fmt_ratio(t['iterations_ratio'])}.",
-        "Costs are closed-loop sums of the stage cost of eq. (3) on true states; computation time is the",
-        "solvers' wall time, measured on a shared machine (the iteration ratio is its noise-free twin).",
-        "",
+        f"Wingmen only, total cost: {_fmt_ratio(t['wingmen_cost_ratio'])}. Costs are closed-loop sums of the "
+        "stage cost of eq. (3) on true states.",
     ]
-    return "\n".join(lines)
+    for note in (*join_notes, *time_notes, *notes):
+        lines += ["", note]
+    return "\n".join(lines) + "\n"

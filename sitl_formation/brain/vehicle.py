@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from sitl_formation.config.scenario import Scenario
-from sitl_formation.control.problem import NMPTCProblem, Solution
+from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.guidance.path import horizon_times, path_pose, predict_from_plans, slot_positions
@@ -238,6 +238,7 @@ class StepResult:
     outbox: tuple[PeerReport, ...]
     mode_changes: tuple[ModeChange, ...]
     desired: FloatArray  # (N+1, 2) the desired outputs y_d over the horizon the solver tracked
+    solve_inputs: SolveInputs | None = None  # what the solver was given (a host may record it to replay)
 
 
 def _no_timer() -> float:
@@ -335,7 +336,8 @@ class VehicleBrain:
         # its distance from every vehicle it knows of nearby (the separation term).
         others = self._others(time_ms, x_hat) if cfg.role == "wingman" and cfg.problem.sep_weight > 0 else None
         t0 = self._timer()
-        sol = solve(cfg.problem, x_hat, y_ref, warm=self._warm, others=others)
+        warm = self._warm
+        sol = solve(cfg.problem, x_hat, y_ref, warm=warm, others=others)
         solve_time = self._timer() - t0
         self._warm = shift_inputs(sol.u)
         u0 = sol.u[0]
@@ -344,7 +346,8 @@ class VehicleBrain:
         clipped = abs(u0l[0]) > umax[0] or abs(u0l[1]) > umax[1]
         self._u_prev = command
         report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
-        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref)
+        inputs = SolveInputs(x_hat, y_ref, warm, others)
+        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref, inputs)
 
     def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
         """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.

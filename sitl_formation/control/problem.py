@@ -307,3 +307,18 @@ class Solution:
     box_violation: float = 0.0
     min_separation_m: float = math.inf
     box_violation_raw: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class SolveInputs:
+    """The arguments of one :func:`~sitl_formation.control.solver.solve` call besides the problem, as the
+    solver saw them, so that the call can be replayed (the arrays are not copied: nobody writes to them).
+
+    ``x0`` (4,) the state estimate; ``y_ref`` (N+1, 2) the desired positions; ``warm`` (N, 2) or None the
+    warm start; ``others`` (N+1, M, 2) or None the predicted positions of other vehicles.
+    """
+
+    x0: FloatArray
+    y_ref: FloatArray
+    warm: FloatArray | None
+    others: FloatArray | None

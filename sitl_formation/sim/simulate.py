@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from sitl_formation.brain.vehicle import VehicleBrain, brain_config
 from sitl_formation.brain.warmup import warmup
 from sitl_formation.config.scenario import Scenario
+from sitl_formation.control.problem import NMPTCProblem, SolveInputs
 from sitl_formation.messages.types import PeerReport
 from sitl_formation.sim.record import FlightRecord, LinkEvent, VehicleTrace, desired_positions, leader_reference
 from sitl_formation.sim.vehicle_sim import VehicleSim
@@ -36,6 +38,7 @@ from sitl_formation.transport.radio import RadioModel
 
 __all__ = [
     "FlightRecord",
+    "SolveCall",
     "LinkEvent",
     "VehicleTrace",
     "desired_positions",
@@ -44,14 +47,28 @@ __all__ = [
 ]  # the record's types and its reference (in .record since they need no numba), and the simulator
 
 
+@dataclass(frozen=True, eq=False)
+class SolveCall:
+    """One solver call of a flight, as flown: the vehicle, the tick, the problem and what the solver was given,
+    and the iterations it took (a replay of the call takes as many)."""
+
+    sysid: int
+    tick: int
+    problem: NMPTCProblem
+    inputs: SolveInputs
+    iterations: int
+
+
 def simulate(
     scenario: Scenario,
     *,
     solver: str | None = None,
     timer: Callable[[], float] = time.perf_counter,
     progress: Callable[[int, int], None] | None = None,
+    solve_calls: list[SolveCall] | None = None,
 ) -> FlightRecord:
-    """Fly ``scenario`` in process and return its record. ``progress(k, n)`` is called every tick."""
+    """Fly ``scenario`` in process and return its record. ``progress(k, n)`` is called every tick; every
+    solver call is appended to ``solve_calls`` (tick by tick, in the scenario's order of vehicles) when it is given."""
     wall0 = time.perf_counter()
     warmup()
     ts = scenario.ts_s
@@ -112,6 +129,10 @@ def simulate(
             tr.mode[k] = res.mode
             tr.delivered[k] = len(inboxes[sid])
             tr.mode_changes.extend(res.mode_changes)
+            if solve_calls is not None and res.solve_inputs is not None:
+                solve_calls.append(
+                    SolveCall(sid, k, brains[sid].config.problem, res.solve_inputs, res.solution.iterations)
+                )
             commands[i] = res.command
         for i, s in enumerate(ids):
             x_true[i] = sims[int(s)].advance(commands[i])
