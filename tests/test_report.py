@@ -123,6 +123,107 @@ def test_table1_over_seeds_keeps_its_keys_and_says_its_method() -> None:
     assert f"{t['cost_ratio']['mean']:.4f} [{t['cost_ratio']['ci95_low']:.4f}, " in text
 
 
+# --------------------------------------------------------------------------- what the ratios are made of
+
+
+@pytest.fixture(scope="module")
+def short_pair() -> Any:
+    """The short scenario (kill at 10 s) flown as a pair, every solver call replayed once."""
+    from sitl_formation.analysis.experiment import fly_pair
+
+    return fly_pair(load_scenario(SHORT), repeats=1)
+
+
+def test_cost_phases_split_the_total_at_the_join_up_and_at_the_failure(short_pair: Any) -> None:
+    from sitl_formation.analysis.metrics import JOIN_UP_TOL_M, fleet_stage_costs, formation_errors
+
+    for summary, rec in ((short_pair.sensor, short_pair.sensor_record), (short_pair.comm, short_pair.comm_record)):
+        ph = summary["cost_phases"]
+        assert ph["failure_s"] == 10.0  # the twin is split at its flight's kill, which it does not have itself
+        assert ph["cost_before_failure"] + ph["cost_from_failure"] == pytest.approx(summary["total_cost"], rel=1e-12)
+        assert ph["total_cost"] == pytest.approx(summary["total_cost"], rel=1e-12)
+        end = ph["join_up_end_s"]
+        assert end is not None and 0.0 < end < 10.0
+        k = int(round(end / rec.scenario.ts_s))
+        worst = np.max([formation_errors(rec, s) for s in (2, 3)], axis=0)
+        assert worst[k] < JOIN_UP_TOL_M and np.all(worst[:k] >= JOIN_UP_TOL_M)  # the first tick all are in
+        assert ph["join_up_cost"] == pytest.approx(float(np.sum(fleet_stage_costs(rec)[:k])), rel=1e-12)
+    # the two flights are the same until the failure: the same join-up, at the same cost
+    c, s = short_pair.comm["cost_phases"], short_pair.sensor["cost_phases"]
+    assert (c["join_up_end_s"], c["join_up_cost"], c["cost_before_failure"]) == (
+        s["join_up_end_s"],
+        s["join_up_cost"],
+        s["cost_before_failure"],
+    )
+
+
+def test_table1_gives_the_ratio_from_the_failure_on_and_the_join_up_share(short_pair: Any) -> None:
+    t = table1([(short_pair.comm, short_pair.sensor)])
+    c, s = short_pair.comm["cost_phases"], short_pair.sensor["cost_phases"]
+    assert t["cost_ratio_from_failure"]["mean"] == pytest.approx(s["cost_from_failure"] / c["cost_from_failure"])
+    assert t["join_up"]["share_comm"]["mean"] == pytest.approx(c["join_up_cost"] / c["total_cost"])
+    assert t["join_up"]["share_sensor"]["mean"] == pytest.approx(s["join_up_cost"] / s["total_cost"])
+    text = format_table1(t)
+    assert f"| Total cost from the failure on (t >= 10.0 s) | 1 | {t['cost_ratio_from_failure']['mean']:.4f} |" in text
+    assert f"| Join-up's share of the total cost (t < {c['join_up_end_s']:.1f} s at the latest) |" in text
+    assert "within 5 m of its slot" in text
+    # a twin summarized on its own (no failure to split at) gives no ratio from the failure on, and says so
+    alone = summarize(short_pair.comm_record)
+    assert alone["cost_phases"]["failure_s"] is None
+    t2 = table1([(alone, short_pair.sensor)])
+    assert t2["cost_ratio_from_failure"] is None and "`sitl-formation compare` gives it" in format_table1(t2)
+
+
+def test_replay_repeats_every_call_of_both_flights(short_pair: Any) -> None:
+    r = short_pair.replay
+    n = short_pair.sensor_record.t_s.size * 3
+    assert r.calls == (n, n) and r.repeats == 1
+    # the replayed calls are the flights' calls: the same iterations, call by call and in total
+    assert (r.comm_iterations, r.sensor_iterations) == (
+        short_pair.comm["total_iterations"],
+        short_pair.sensor["total_iterations"],
+    )
+    assert r.comm_time_s > 0.0 and r.sensor_time_s > 0.0
+    assert r.iterations_ratio == pytest.approx(
+        short_pair.sensor["total_iterations"] / short_pair.comm["total_iterations"]
+    )
+
+
+def test_replay_takes_the_best_time_and_alternates_the_flights() -> None:
+    from sitl_formation.analysis.replay import replay_pair, replay_table
+    from sitl_formation.sim.simulate import SolveCall
+
+    calls: dict[str, list[SolveCall]] = {"comm": [], "sensor": []}
+    sc = load_scenario(SHORT, overrides={"duration_s": 1.0})
+    for name, variant in (("comm", comm_twin(sc)), ("sensor", sc)):
+        simulate(variant, solve_calls=calls[name])
+    order: list[int] = []
+    ticks = iter(range(10**6))
+
+    def timer() -> float:  # a fake clock: each solve takes 1 s more than the one before, so the best is the first
+        k = next(ticks)
+        order.append(k)
+        return float(k * k)
+
+    r = replay_pair(calls["comm"], calls["sensor"], repeats=2, timer=timer)
+    assert r.calls == (30, 30)
+    # solve j (j = 0, 1, ...) is timed by readings 2j, 2j+1: (2j+1)^2 - (2j)^2 = 4j + 1; the calls alternate comm
+    # (two repeats), sensor (two repeats), ...; the best of a call's two repeats is its first
+    comm_js = [4 * i for i in range(30)]
+    sensor_js = [4 * i + 2 for i in range(30)]
+    assert r.comm_time_s == sum(4 * j + 1 for j in comm_js)
+    assert r.sensor_time_s == sum(4 * j + 1 for j in sensor_js)
+    t = replay_table({"newton": [r]})
+    assert t["solvers"]["newton"]["time_ratio"]["mean"] == pytest.approx(r.sensor_time_s / r.comm_time_s)
+    assert "alternately" in t["method"] and "each 2 times" in t["method"]
+    # a call that does not replay as it was flown is refused
+    bad = [dataclasses.replace(calls["comm"][0], iterations=calls["comm"][0].iterations + 1)]
+    with pytest.raises(ValueError, match="not the same call"):
+        replay_pair(bad, calls["sensor"][:1], repeats=1)
+    with pytest.raises(ValueError, match="repeats must be at least 1"):
+        replay_pair(calls["comm"], calls["sensor"], repeats=0)
+
+
 # --------------------------------------------------------------------------- no Table I without a failure
 
 
