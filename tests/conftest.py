@@ -66,6 +66,7 @@ LAYERS: dict[str, str] = {
     "test_signing": "unit",
     "test_sim_messages": "unit",
     "test_supervisor": "unit",
+    "test_sweep": "closedloop",  # short seeded sweeps in process
     "test_tlog": "unit",
     "test_tuning": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process

@@ -159,6 +159,45 @@ def write_run_folder(
     return t1
 
 
+def fly_seeds(
+    scenario: Scenario,
+    seeds: Sequence[int],
+    solver: str | None = None,
+    progress: Progress | None = None,
+    *,
+    timing_solvers: Sequence[str] = SOLVERS,
+    repeats: int = DEFAULT_REPEATS,
+) -> tuple[list[tuple[dict[str, Any], dict[str, Any]]], dict[str, Any] | None]:
+    """Each seed's pair with ``solver`` (comm, sensor summaries), and the replayed timing
+    (:func:`~sitl_formation.analysis.replay.replay_table`) for each of ``timing_solvers``: flown again for
+    the solvers other than ``solver``; none, or ``repeats`` 0: no replay (None)."""
+    reason = table1_unavailable(scenario, scenario.duration_s)
+    if reason is not None:
+        raise ValueError(f"{scenario.source}: {reason}")
+    main = solver or scenario.control.solver
+    timed = list(dict.fromkeys(timing_solvers)) if repeats > 0 else []
+    flown = [main] + [s for s in timed if s != main]
+    pairs = []
+    replays: dict[str, list[ReplayTimes]] = {s: [] for s in timed}
+    total = len(flown) * len(seeds)
+    done = 0
+    for seed in seeds:
+        sc = dataclasses.replace(scenario, seed=int(seed))
+        for sv in flown:
+
+            def prog(k: int, n: int, base: int = done) -> None:
+                if progress is not None:
+                    progress(base * n + k, total * n)
+
+            pair = fly_pair(sc, sv, prog, repeats if sv in replays else 0)
+            if sv == main:
+                pairs.append((pair.comm, pair.sensor))
+            if pair.replay is not None:
+                replays[sv].append(pair.replay)
+            done += 1
+    return pairs, (replay_table(replays) if replays else None)
+
+
 def compare(
     scenario: Scenario,
     seeds: Sequence[int],
@@ -170,29 +209,6 @@ def compare(
 ) -> dict[str, Any]:
     """Table I over ``seeds``: each seed flown communication-based and sensor-based with ``solver``, and,
     for the computation-time ratio, every solver call of both flights replayed (``repeats`` times each) for
-    each of ``timing_solvers`` (flown again for the solvers other than ``solver``; none: no replay)."""
-    reason = table1_unavailable(scenario, scenario.duration_s)
-    if reason is not None:
-        raise ValueError(f"{scenario.source}: {reason}")
-    main = solver or scenario.control.solver
-    flown = [main] + [s for s in timing_solvers if s != main]
-    timed = set(timing_solvers) if repeats > 0 else set()
-    pairs = []
-    replays: dict[str, list[ReplayTimes]] = {s: [] for s in flown if s in timed}
-    total = len(flown) * len(seeds)
-    done = 0
-    for seed in seeds:
-        sc = dataclasses.replace(scenario, seed=int(seed))
-        for sv in flown:
-
-            def prog(k: int, n: int, base: int = done) -> None:
-                if progress is not None:
-                    progress(base * n + k, total * n)
-
-            pair = fly_pair(sc, sv, prog, repeats if sv in timed else 0)
-            if sv == main:
-                pairs.append((pair.comm, pair.sensor))
-            if pair.replay is not None:
-                replays[sv].append(pair.replay)
-            done += 1
-    return table1(pairs, replay_table(replays) if replays else None)
+    each of ``timing_solvers`` (:func:`fly_seeds`)."""
+    pairs, replay = fly_seeds(scenario, seeds, solver, progress, timing_solvers=timing_solvers, repeats=repeats)
+    return table1(pairs, replay)

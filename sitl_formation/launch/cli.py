@@ -131,11 +131,11 @@ def _parser() -> argparse.ArgumentParser:
         text = summary[0].upper() + summary[1:] + "." + (f"\n\n{textwrap.fill(details, 80)}" if details else "")
         return sub.add_parser(name, help=summary, description=text, formatter_class=_HelpFormatter)
 
-    def scenario_args(sp: argparse.ArgumentParser, out: str) -> None:
+    def scenario_args(sp: argparse.ArgumentParser, out: str, required: bool = False) -> None:
         sp.add_argument(
             "scenario",
-            nargs="?",
-            default="paper",
+            nargs=None if required else "?",
+            default=None if required else "paper",
             metavar="SCENARIO",
             help="a packaged name (`sitl-formation scenarios` lists them) or a TOML file",
         )
@@ -196,6 +196,25 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(c, "runs/compare-NAME")
     c.add_argument("--seeds", type=int, required=True, metavar="K", help="number of seeds to fly (required)")
     c.add_argument("--first-seed", type=int, default=1, metavar="N", help="the first seed; then N+1 .. N+K-1")
+
+    w = command(
+        "sweep",
+        "Table I and formation errors as one scenario field takes several values",
+        "Each value is flown as `compare` flies a scenario (every seed sensor-based and as its "
+        "communication-based twin, every solver call replayed for the time ratio); the table (sweep.md, "
+        "sweep.json) and the figure (sweep.png) give the ratios and the worst wingman's formation error with "
+        "95 % intervals over seeds. FIELD is a --set key; a [*] in it stands for every element of that array "
+        "that has the rest (vehicles[*].start.radius_m: every wingman's start radius).",
+    )
+    scenario_args(w, "runs/sweep-NAME-FIELD", required=True)
+    w.add_argument("field", metavar="FIELD", help="the scenario field to sweep, as --set names it (noise.radar_std_m)")
+    w.add_argument("values", nargs="+", metavar="VALUE", help="its values, TOML as --set reads them")
+    w.add_argument("--seeds", type=int, required=True, metavar="K", help="number of seeds per value (required)")
+    w.add_argument("--first-seed", type=int, default=1, metavar="N", help="the first seed; then N+1 .. N+K-1")
+    w.add_argument(
+        "--repeats", type=int, default=3, metavar="R", help="times each solver call is replayed (0: no time ratio)"
+    )
+    w.add_argument("--no-figure", action="store_true", help="skip sweep.png")
 
     r = command(
         "run",
@@ -658,7 +677,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    with _progress(not args.no_progress, f"{2 * len(seeds)} flights") as prog:
+    with _progress(not args.no_progress, f"{len(seeds)} seeds") as prog:
         try:
             t1 = compare(sc, seeds, args.solver, prog)
         except ValueError as e:
@@ -671,6 +690,27 @@ def cmd_compare(args: argparse.Namespace) -> int:
     write_json(out / "table1.json", t1)
     print(text)
     print(f"written: {out / 'table1.md'}, {out / 'table1.json'}")
+    return EXIT_OK
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from sitl_formation.analysis.sweep import default_folder, format_sweep, plan_sweep, run_sweep, write_sweep
+    from sitl_formation.host.procs import overrides_from_args
+
+    for name, value, low in (("--seeds", args.seeds, 1), ("--repeats", args.repeats, 0)):
+        if value < low:
+            print(f"sitl-formation sweep: {name}: must be at least {low}, got {value}", file=sys.stderr)
+            return EXIT_USAGE
+    plan = plan_sweep(args.scenario, args.field, args.values, overrides_from_args(args))
+    if not _kernels_ready(not args.no_progress):
+        return EXIT_FAIL
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    with _progress(not args.no_progress, f"{len(plan.values)} values x {len(seeds)} seeds") as prog:
+        result = run_sweep(plan, seeds, args.solver, prog, repeats=args.repeats)
+    out = args.out or default_folder(plan)
+    written = write_sweep(result, out, figure=not args.no_figure)
+    print(format_sweep(result))
+    print(f"written: {', '.join(str(p) for p in written)}")
     return EXIT_OK
 
 
@@ -1067,7 +1107,7 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return EXIT_OK if _kernels_ready(progress=True) else EXIT_FAIL
 
 
-NEEDS_ANALYSIS = frozenset({"simulate", "compare", "run", "report", "monitor"})
+NEEDS_ANALYSIS = frozenset({"simulate", "compare", "sweep", "run", "report", "monitor"})
 """The subcommands that write figures, Table I or a live display: they need the ``analysis`` extra."""
 
 
@@ -1076,6 +1116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {
         "simulate": cmd_simulate,
         "compare": cmd_compare,
+        "sweep": cmd_sweep,
         "run": cmd_run,
         "link": cmd_link,
         "report": cmd_report,
