@@ -199,16 +199,9 @@ def fly_seeds(
 
 
 def compare(
-    scenario: Scenario,
-    seeds: Sequence[int],
-    solver: str | None = None,
-    progress: Progress | None = None,
-    *,
-    timing_solvers: Sequence[str] = SOLVERS,
-    repeats: int = DEFAULT_REPEATS,
+    scenario: Scenario, seeds: Sequence[int], solver: str | None = None, progress: Progress | None = None
 ) -> dict[str, Any]:
     """Table I over ``seeds``: each seed flown communication-based and sensor-based with ``solver``, and,
-    for the computation-time ratio, every solver call of both flights replayed (``repeats`` times each) for
-    each of ``timing_solvers`` (:func:`fly_seeds`)."""
-    pairs, replay = fly_seeds(scenario, seeds, solver, progress, timing_solvers=timing_solvers, repeats=repeats)
-    return table1(pairs, replay)
+    for the computation-time ratio, every solver call of both flights replayed for newton and costate
+    (:func:`fly_seeds`)."""
+    return table1(*fly_seeds(scenario, seeds, solver, progress))

@@ -56,6 +56,16 @@ RATIO_METHOD_TEXT = (
 )
 
 
+def _t_half_width(a: np.ndarray) -> float | None:
+    """Half the width of the 95 % Student-t interval of the mean of ``a`` (n >= 2), None for one value:
+    ``t_{0.975, n-1} s / sqrt(n)``."""
+    if a.size < 2:
+        return None
+    from scipy.stats import t as student_t
+
+    return float(student_t.ppf(0.975, a.size - 1) * np.std(a, ddof=1) / math.sqrt(a.size))
+
+
 def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
     """Geometric mean and 95 % interval of per-seed ratios of positive quantities (interval None for one seed).
 
@@ -71,15 +81,8 @@ def ratio_stats(values: Sequence[float]) -> dict[str, Any]:
         raise ValueError(f"ratio_stats: ratios must be positive and finite, got {[float(v) for v in a]}")
     logs = np.log(a)
     m = float(np.mean(logs))
-    lo: float | None
-    hi: float | None
-    if a.size < 2:
-        lo = hi = None
-    else:
-        from scipy.stats import t as student_t
-
-        half = float(student_t.ppf(0.975, a.size - 1) * np.std(logs, ddof=1) / math.sqrt(a.size))
-        lo, hi = math.exp(m - half), math.exp(m + half)
+    half = _t_half_width(logs)
+    lo, hi = (None, None) if half is None else (math.exp(m - half), math.exp(m + half))
     return {
         "mean": math.exp(m),
         "ci95_low": lo,
@@ -103,15 +106,8 @@ def mean_stats(values: Sequence[float]) -> dict[str, Any]:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"mean_stats: values must be finite, got {[float(v) for v in a]}")
     m = float(np.mean(a))
-    lo: float | None
-    hi: float | None
-    if a.size < 2:
-        lo = hi = None
-    else:
-        from scipy.stats import t as student_t
-
-        half = float(student_t.ppf(0.975, a.size - 1) * np.std(a, ddof=1) / math.sqrt(a.size))
-        lo, hi = m - half, m + half
+    half = _t_half_width(a)
+    lo, hi = (None, None) if half is None else (m - half, m + half)
     return {"mean": m, "ci95_low": lo, "ci95_high": hi, "per_seed": [float(v) for v in a]}
 
 
