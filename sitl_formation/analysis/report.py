@@ -142,9 +142,17 @@ def _join_up(pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str
         "tol_m": comm[0]["join_up_tol_m"],
         "end_s": ends,
         "end_s_max": max(known) if len(known) == len(ends) else None,
-        "share_comm": mean_stats([p["join_up_cost"] / p["total_cost"] for p in comm]),
-        "share_sensor": mean_stats([p["join_up_cost"] / p["total_cost"] for p in sensor]),
+        "share_comm": _share_stats([p["join_up_cost"] / p["total_cost"] for p in comm]),
+        "share_sensor": _share_stats([p["join_up_cost"] / p["total_cost"] for p in sensor]),
     }
+
+
+def _share_stats(shares: Sequence[float]) -> dict[str, Any]:
+    """:func:`mean_stats` of fractions, the interval clipped to [0, 1] (a share is never outside it)."""
+    out = mean_stats(shares)
+    if out["ci95_low"] is not None:
+        out["ci95_low"], out["ci95_high"] = max(out["ci95_low"], 0.0), min(out["ci95_high"], 1.0)
+    return out
 
 
 def table1_unavailable(scenario: Scenario, end_s: float, link_events: Iterable[tuple[float, str]] = ()) -> str | None:
@@ -243,12 +251,13 @@ def _join_up_rows(t: dict[str, Any]) -> tuple[list[str], list[str]]:
     if j is None:
         return [], []
     end = "never joined" if j["end_s_max"] is None else f"t < {j['end_s_max']:.1f} s at the latest"
-    row = f"| Join-up's share of the total cost ({end}) | {_fmt_share(j['share_comm'])} | {_fmt_share(j['share_sensor'])} | - |"
+    shares = f"{_fmt_share(j['share_comm'])} | {_fmt_share(j['share_sensor'])}"
+    row = f"| Join-up's share of the total cost ({end}) | {shares} | - |"
     note = (
         f"The join-up ends at the first tick at which every wingman is within {j['tol_m']:g} m of its slot "
         "(true states); its share is the fleet's cost before that tick over the flight's total (mean over seeds "
-        "[95 % Student-t interval]). The flights are the same until the failure, so a join-up that is over by "
-        "then costs both the same and weighs the whole-flight ratio toward 1 by its share."
+        "[95 % Student-t interval, clipped to 0-100 %]). The flights are the same until the failure, so a "
+        "join-up that is over by then costs both the same and weighs the whole-flight ratio toward 1 by its share."
     )
     return [row], [note]
 
