@@ -215,8 +215,8 @@ def format_sweep(t: Mapping[str, Any]) -> str:
         "[95 % interval] over seeds); shares and formation errors: mean [95 % Student-t interval] over seeds. "
         f"The paper: cost ratio {t['paper']['cost_ratio']}, time ratio {t['paper']['time_ratio']}.",
         "",
-        f"| {t['field']} | cost ratio | from the failure on | join-up's share of the cost, comm (%) | time ratio (replayed) "
-        "| iterations ratio | worst wingman RMS, sensor-based (m) | in radar mode (m) | communication-based (m) |",
+        f"| {t['field']} | cost ratio | from the failure on | join-up's share of the cost, comm (%) "
+        "| time ratio (replayed) | iterations ratio | worst wingman RMS, sensor-based (m) | in radar mode (m) | communication-based (m) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in t["rows"]:
