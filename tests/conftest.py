@@ -71,6 +71,7 @@ LAYERS: dict[str, str] = {
     "test_signing": "unit",
     "test_sim_messages": "unit",
     "test_supervisor": "unit",
+    "test_sweep": "closedloop",  # short seeded sweeps in process
     "test_tlog": "unit",
     "test_tree": "unit",
     "test_tree_flight": "closedloop",
