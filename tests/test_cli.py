@@ -21,7 +21,7 @@ from helpers import SHORT, assert_same_flight
 
 from sitl_formation.config.files import MAX_CONFIG_BYTES
 from sitl_formation.config.load import load_scenario, packaged_scenarios, scenario_text
-from sitl_formation.launch.cli import _load, _parser, main
+from sitl_formation.launch.cli import build_parser, load_from_args, main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,7 +56,7 @@ def test_top_level_help_says_what_the_tool_does_its_commands_and_exit_codes(caps
     out = capsys.readouterr().out
     assert "The ``sitl-formation`` command" not in out
     assert "formation flight under communication" in out
-    for name in _subcommands(_parser()):
+    for name in _subcommands(build_parser()):
         assert f"\n    {name} " in out, name  # each command with its one-line summary
     assert "exit codes:\n  0    done\n" in out and "\n  2    bad input" in out
     assert "--set noise.radar_std_m=5" in out  # an example, its line kept as written
@@ -73,7 +73,7 @@ def _walk(parser: argparse.ArgumentParser, path: str = "sitl-formation"):
 
 def test_every_option_of_every_command_has_help_and_says_its_default() -> None:
     seen = 0
-    for path, parser, action in _walk(_parser()):
+    for path, parser, action in _walk(build_parser()):
         name = "/".join(action.option_strings) or action.dest
         assert action.help and action.help.strip(), f"{path} {name}: no help"
         takes_value = action.nargs != 0  # not a flag (store_true, --help, --version)
@@ -169,11 +169,11 @@ def test_scenarios_prints_one_scenarios_toml(capsys: pytest.CaptureFixture[str],
 
 
 def _args(*argv: str) -> argparse.Namespace:
-    return _parser().parse_args(list(argv))
+    return build_parser().parse_args(list(argv))
 
 
 def test_set_overrides_nested_keys_of_the_scenario() -> None:
-    sc = _load(
+    sc = load_from_args(
         _args(
             "simulate",
             "--set",
@@ -201,9 +201,9 @@ def test_set_overrides_nested_keys_of_the_scenario() -> None:
 
 
 def test_set_applies_in_order_and_the_shorthands_win() -> None:
-    sc = _load(_args("run", "--set", "seed=4", "--set", "seed=5", "--set", "duration_s=20"))
+    sc = load_from_args(_args("run", "--set", "seed=4", "--set", "seed=5", "--set", "duration_s=20"))
     assert (sc.seed, sc.duration_s) == (5, 20.0)
-    sc = _load(_args("run", "--set", "seed=4", "--seed", "7", "--set", "duration_s=20", "--duration", "12"))
+    sc = load_from_args(_args("run", "--set", "seed=4", "--seed", "7", "--set", "duration_s=20", "--duration", "12"))
     assert (sc.seed, sc.duration_s) == (7, 12.0)
 
 

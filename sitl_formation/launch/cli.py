@@ -32,6 +32,7 @@ from sitl_formation.extras import missing_analysis
 from sitl_formation.names import SOLVERS
 
 if TYPE_CHECKING:
+    from sitl_formation.config.scenario import Scenario
     from sitl_formation.launch.launcher import FlightProgress
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -116,7 +117,7 @@ class _SubcommandParser(argparse.ArgumentParser):
         return ns, extras
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     from sitl_formation import version
 
     p = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG, formatter_class=_HelpFormatter)
@@ -190,8 +191,9 @@ def _parser() -> argparse.ArgumentParser:
     c = command(
         "compare",
         "Table I: communication- vs sensor-based over several seeds",
-        "Each seed is flown twice (links killed as the scenario says, and kept); the table gives the mean "
-        "costs and formation errors with 95 % intervals.",
+        "Each seed is flown twice with the scenario's solver (links killed as the scenario says, and kept), "
+        "and twice with the other solver for the replayed time ratio of both; the table gives the mean "
+        "costs and formation errors with 95 % intervals, and what the ratios are made of.",
     )
     scenario_args(c, "runs/compare-NAME")
     c.add_argument("--seeds", type=int, required=True, metavar="K", help="number of seeds to fly (required)")
@@ -559,7 +561,7 @@ def _say(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
 
-def _load(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
+def load_from_args(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Scenario:
     """The scenario of ``args``: the file, then ``--set`` in order, then ``--seed`` and ``--duration``
     (:func:`~sitl_formation.host.procs.overrides_from_args`, as every process of a run reads them), then
     ``extra``; ScenarioError (one line naming the key) if any is invalid."""
@@ -624,7 +626,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from sitl_formation.host.procs import overrides_from_args
     from sitl_formation.messages.tlog import sim_epoch_us
 
-    sc = _load(args, {"seed": args.seed} if args.seed is not None else None)
+    sc = load_from_args(args, {"seed": args.seed} if args.seed is not None else None)
     text = scenario_text(args.scenario)[0]  # for events.jsonl, as run's ground logs it: report rebuilds from it
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
@@ -669,7 +671,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("sitl-formation compare: --seeds: must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    sc = _load(args)
+    sc = load_from_args(args)
     reason = table1_unavailable(sc, sc.duration_s, _planned_kills(args))
     if reason is not None:
         print(f"sitl-formation compare: {sc.source}: {reason}", file=sys.stderr)
@@ -738,7 +740,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         parse_progress,
     )
 
-    sc = _load(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
+    sc = load_from_args(args, {"seed": args.seed} if args.seed is not None else None)  # validate before anything starts
     if args.ready_timeout is not None and not (math.isfinite(args.ready_timeout) and args.ready_timeout > 0):
         print(
             f"sitl-formation run: --ready-timeout: must be a number of seconds > 0, got {args.ready_timeout}",
@@ -1112,7 +1114,7 @@ NEEDS_ANALYSIS = frozenset({"simulate", "compare", "sweep", "run", "report", "mo
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     handlers = {
         "simulate": cmd_simulate,
         "compare": cmd_compare,
