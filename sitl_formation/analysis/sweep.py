@@ -257,6 +257,8 @@ def write_sweep_figure(t: Mapping[str, Any], path: Path) -> Path:
     from sitl_formation.analysis.figures import _plt, _save
 
     plt = _plt()
+    from matplotlib import ticker
+
     rows = t["rows"]
     x = list(range(len(rows)))
     solver = t["solver"]
@@ -294,6 +296,9 @@ def write_sweep_figure(t: Mapping[str, Any], path: Path) -> Path:
     )
     ax.axhline(t["paper"]["time_ratio"], color="k", ls="--", lw=1, label=f"paper {t['paper']['time_ratio']}")
     ax.set_yscale("log")
+    plain = ticker.FuncFormatter(lambda y, _: f"{y:g}")  # 1.06, not 1.06 x 10^0, on a narrow log axis
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
     ax.set_ylabel("sensor / comm")
     ax.legend(fontsize=8)
     ax = axes[2]

@@ -18,7 +18,8 @@ trailer, or no trailer mark), has a ``"bad_seal"`` (wrong key, other run, other 
 may use which plane is the bus's rule (:mod:`sitl_formation.transport.sealed`); what the message says,
 the receiver's. Streams are at most :data:`MAX_STREAMS` (only key holders make them); the oldest go first.
 
-Imports only the standard library; no key or tag ever appears in a message or repr.
+Imports only the standard library and :mod:`.signing` (its key length); no key or tag ever appears in a
+message or repr.
 """
 
 from __future__ import annotations
