@@ -404,3 +404,23 @@ def test_the_scenario_refuses_a_horizon_the_codec_cannot_carry() -> None:
     assert Encoder(1).report(report)
     with pytest.raises(ScenarioError, match=r"control.horizon: must be in \[1, 500\], got 501"):
         load_scenario("paper", overrides={"control.horizon": PLAN_INPUTS_MAX + 1})
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--duration", "2"],
+        ["compare", "--seeds", "1", "--duration", "34"],
+        ["sweep", "paper", "noise.radar_std_m", "5", "--seeds", "1", "--duration", "34"],
+    ],
+    ids=["simulate", "compare", "sweep"],
+)
+def test_an_output_folder_that_cannot_be_made_is_refused_before_anything_flies(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "afile").write_text("")
+    out = tmp_path / "afile" / "results"  # under a regular file: no folder can be made there
+    assert main([*argv, "--no-progress", "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""  # nothing flown, nothing printed
+    assert captured.err == f"sitl-formation {argv[0]}: --out {out}: cannot write the results there (Not a directory)\n"

@@ -631,8 +631,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     out = args.out or Path("runs") / f"simulate-{sc.name}-seed{sc.seed}"
-    if out.exists() and not out.is_dir():  # before flying, not after
-        print(f"sitl-formation simulate: --out {out}: not a folder", file=sys.stderr)
+    if not _made_out("simulate", out):  # before flying, not after
         return EXIT_USAGE
     epoch_us = sim_epoch_us(time.time())  # the logs' stamps: the flight's start plus sim time
     with _progress(not args.no_progress, "flying") as prog:
@@ -664,6 +663,23 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _made_out(cmd: str, out: Path) -> bool:
+    """Make the output folder ``out`` before anything flies; False (said in one line) if it cannot be: a
+    flight's results are never lost to a folder found unwritable at the end."""
+    if out.exists() and not out.is_dir():
+        print(f"sitl-formation {cmd}: --out {out}: not a folder", file=sys.stderr)
+        return False
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".sitl-formation-{os.getpid()}"
+        probe.touch()
+        probe.unlink()
+    except OSError as e:
+        print(f"sitl-formation {cmd}: --out {out}: cannot write the results there ({e.strerror or e})", file=sys.stderr)
+        return False
+    return True
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from sitl_formation.analysis.experiment import compare, write_json
     from sitl_formation.analysis.report import format_table1, table1_unavailable
@@ -676,6 +692,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if reason is not None:
         print(f"sitl-formation compare: {sc.source}: {reason}", file=sys.stderr)
         return EXIT_USAGE
+    out = args.out or Path("runs") / f"compare-{sc.name}"
+    if not _made_out("compare", out):
+        return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
@@ -685,8 +704,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"sitl-formation compare: {e}", file=sys.stderr)
             return EXIT_USAGE
-    out = args.out or Path("runs") / f"compare-{sc.name}"
-    out.mkdir(parents=True, exist_ok=True)
     text = format_table1(t1)
     (out / "table1.md").write_text(text)
     write_json(out / "table1.json", t1)
@@ -704,12 +721,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(f"sitl-formation sweep: {name}: must be at least {low}, got {value}", file=sys.stderr)
             return EXIT_USAGE
     plan = plan_sweep(args.scenario, args.field, args.values, overrides_from_args(args))
+    out = args.out or default_folder(plan)
+    if not _made_out("sweep", out):
+        return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     with _progress(not args.no_progress, f"{len(plan.values)} values x {len(seeds)} seeds") as prog:
         result = run_sweep(plan, seeds, args.solver, prog, repeats=args.repeats)
-    out = args.out or default_folder(plan)
     written = write_sweep(result, out, figure=not args.no_figure)
     print(format_sweep(result))
     print(f"written: {', '.join(str(p) for p in written)}")
