@@ -34,6 +34,7 @@ from sitl_formation.transport.zenoh_bus import ZenohBus, build_config
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 10.0
+BURST_TIMEOUT = 60.0  # a 1000-message burst (test_v2v_burst_of_500_keeps_order_per_sender)
 PROBE = b"\xffprobe"
 END = b"\xffend"
 VEHICLES = (1, 2, 3)
@@ -309,10 +310,12 @@ def test_v2v_burst_of_500_keeps_order_per_sender(world: World) -> None:
     for x, y in zip(sent_a, sent_c, strict=True):
         a.publish("v2v", x)
         c.publish("v2v", y)
-    got_b = rb.take(1000)
+    # A burst on a shared machine: every plane BLOCKs (nothing may be lost), so a receiver starved of CPU by
+    # another test's compile is late, not lossy; it gets BURST_TIMEOUT to take them all.
+    got_b = rb.take(1000, timeout=BURST_TIMEOUT)
     assert [m for m in got_b if not m.startswith(b"c")] == sent_a
     assert [m for m in got_b if m.startswith(b"c")] == sent_c
-    assert rc.take(500) == sent_a
+    assert rc.take(500, timeout=BURST_TIMEOUT) == sent_a
     # counters: every probe went before the burst from the same sender, so all have been handled by now
     assert a.sent["v2v"] == probes_a + 500 and c.sent["v2v"] == probes_c + 500
     assert b.received["v2v"] == rb.calls >= 1000
