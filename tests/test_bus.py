@@ -310,8 +310,8 @@ def test_v2v_burst_of_500_keeps_order_per_sender(world: World) -> None:
     for x, y in zip(sent_a, sent_c, strict=True):
         a.publish("v2v", x)
         c.publish("v2v", y)
-    # A burst on a shared machine: every plane BLOCKs (nothing may be lost), so a receiver starved of CPU by
-    # another test's compile is late, not lossy; it gets BURST_TIMEOUT to take them all.
+    # A burst on a shared machine: every plane BLOCKs (Zenoh drops nothing unless a link stalls for 5 s and
+    # is closed), so a receiver starved of CPU by another test's compile is late; it gets BURST_TIMEOUT.
     got_b = rb.take(1000, timeout=BURST_TIMEOUT)
     assert [m for m in got_b if not m.startswith(b"c")] == sent_a
     assert [m for m in got_b if m.startswith(b"c")] == sent_c
