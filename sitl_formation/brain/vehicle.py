@@ -456,12 +456,9 @@ class VehicleBrain:
         assert cfg.follows is not None and cfg.slot_m is not None
         anchor = self._anchor(time_ms)
         if anchor is not None:
-            mode, traj, (fwd, right) = anchor
+            mode, traj, (fwd, right) = anchor  # the leader itself: slot (0, 0), moved by nothing
             self._orbit = None
             self._lost_phase = None
-            if fwd == 0.0 and right == 0.0:  # the leader itself
-                self._last_known = (time_ms, traj[0].copy())
-                return mode, slot_positions(traj, cfg.slot_m)
             self._last_known = (time_ms, _moved_by_slot(traj[0], (-fwd, -right)))
             return mode, slot_positions(traj, (cfg.slot_m[0] - fwd, cfg.slot_m[1] - right))
         return LOST, self._lost_reference(time_ms, x_hat)
