@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
@@ -112,14 +113,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 @pytest.fixture(scope="session", autouse=True)
 def numba_kernels(tmp_path_factory: pytest.TempPathFactory) -> None:
-    if "PYTEST_XDIST_WORKER" not in os.environ:
-        if warmup.is_warm() is False:
-            warmup.compile_kernels()
-        return
     # pytest-xdist's workers share the parent of their base temp dirs (one per session): the first to take
-    # the lock compiles, the others wait and then find the cache warm.
-    with open(tmp_path_factory.getbasetemp().parent / "numba_kernels.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    # the lock compiles, the others wait and then find the cache warm. Without workers there is nobody to wait for.
+    workers = "PYTEST_XDIST_WORKER" in os.environ
+    with open(tmp_path_factory.getbasetemp().parent / "numba_kernels.lock", "a") if workers else nullcontext() as lock:
+        if lock is not None:
+            fcntl.flock(lock, fcntl.LOCK_EX)
         if warmup.is_warm() is False:
             warmup.compile_kernels()
 
