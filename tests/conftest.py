@@ -19,6 +19,7 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import signal
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import nullcontext
@@ -90,7 +91,13 @@ LAYERS: dict[str, str] = {
 def pytest_configure(config: pytest.Config) -> None:
     """Under pytest-xdist, each worker gets a flight registry of its own (``$XDG_RUNTIME_DIR``, inherited by the
     flights and tools it starts): the flights of one worker are never among another's ``ps``, ``stop`` or
-    ``link`` candidates, as two users' flights are not."""
+    ``link`` candidates, as two users' flights are not.
+
+    SIGINT as at a terminal, even where the suite was started with it ignored (a background job of a script
+    inherits SIG_IGN, and a launcher keeps an ignored signal ignored): the tests that stop a flight by Ctrl-C
+    send SIGINT and must see it taken, and the flights they start inherit this disposition."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker is not None:
         xdg = Path(tempfile.mkdtemp(prefix=f"sitl-formation-tests-{worker}-"))  # 0700, this user's
