@@ -5,8 +5,9 @@
 The paper scenario as shipped (links killed at 30 s), seeds 0..N-1 (20; 3 with ``--quick``), flown in
 ``simulate`` with four settings of the radar fallback, one JSON line each:
 
-* ``default``: the scenario as shipped (the coordinated-turn tracker, ``radar_mode_r``);
-* ``turn_paper_r``: the turn tracker with the paper's input weights on radar (``radar_mode_r = control.r``);
+* ``default``: the scenario as shipped (the IMM tracker of straight flight and a coordinated turn, ``radar_mode_r``);
+* ``turn``: the coordinated-turn tracker alone (``tracker_model = "turn"``), as shipped before the IMM;
+* ``imm_paper_r``: the IMM tracker with the paper's input weights on radar (``radar_mode_r = control.r``);
 * ``paper``: the paper's method in every part (the constant-speed-and-heading tracker, ``control.r``);
 * ``comm``: the same flights with the link kept (no faults), the communication-based twin.
 
@@ -42,7 +43,8 @@ from sitl_formation.sim.simulate import simulate
 CHATTER_AFTER_S = 35.0
 SETTINGS: dict[str, dict[str, object]] = {
     "default": {},
-    "turn_paper_r": {"estimation.radar_mode_r": [0.1, 0.1]},
+    "turn": {"estimation.tracker_model": "turn"},
+    "imm_paper_r": {"estimation.radar_mode_r": [0.1, 0.1]},
     "paper": {"estimation.tracker_model": "constant", "estimation.radar_mode_r": [0.1, 0.1]},
     "comm": {},
 }

@@ -30,7 +30,7 @@ MODE_CODES: Final[dict[Mode | None, int]] = {None: 0, COMM: 1, RADAR: 2, LOST: 3
 MODES_BY_CODE: Final[dict[int, Mode | None]] = {v: k for k, v in MODE_CODES.items()}
 """The inverse of :data:`MODE_CODES`."""
 
-TrackerModel = Literal["turn", "constant"]
-"""A wingman's radar target model: coordinated turn with an estimated turn rate, or the paper's constant speed
-and heading (``u = 0`` in the design model)."""
-TRACKER_MODELS: Final[tuple[TrackerModel, ...]] = ("turn", "constant")
+TrackerModel = Literal["imm", "turn", "constant"]
+"""A wingman's radar target model: an IMM of straight flight and a coordinated turn, the coordinated turn alone
+(an estimated turn rate), or the paper's constant speed and heading (``u = 0`` in the design model)."""
+TRACKER_MODELS: Final[tuple[TrackerModel, ...]] = ("imm", "turn", "constant")

@@ -80,6 +80,7 @@ LAYERS: dict[str, str] = {
     "test_tree_live": "integration",  # a tree flown as real processes in lockstep
     "test_tuning": "unit",
     "test_turn_tracker": "unit",
+    "test_imm_tracker": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_parts": "unit",
     "test_vehicle_process": "unit",

@@ -461,7 +461,12 @@ BAD_OVERRIDES = [
     ({"faults.0.at_s": -1}, "faults[0].at_s", "must be in [0, duration_s = 100], got -1"),
     ({"faults.1.at_s": 1}, "faults.1.at_s", "faults has no element [1] (it has 1)"),
     ({"description": "two\nlines"}, "description", "must be one line"),
-    ({"estimation.tracker_model": "imm"}, "estimation.tracker_model", "must be one of 'turn' | 'constant', got 'imm'"),
+    (
+        {"estimation.tracker_model": "kalman"},
+        "estimation.tracker_model",
+        "must be one of 'imm' | 'turn' | 'constant', got 'kalman'",
+    ),
+    ({"estimation.tracker_imm_stay": 0.0}, "estimation.tracker_imm_stay", "must be in (0, 1), got 0"),
     (
         {"estimation.tracker_turn_q_std": [0.3, 0.01, 0.02, 0.1]},
         "estimation.tracker_turn_q_std",
@@ -607,14 +612,23 @@ def test_the_radar_fallback_options_reach_the_brain() -> None:
     (none apart when it equals control.r: the paper's problem in every mode)."""
     from sitl_formation.brain.vehicle import VehicleBrain, brain_config
     from sitl_formation.estimation.ekf import TrackerBank
+    from sitl_formation.estimation.imm import IMMTrackerBank
     from sitl_formation.estimation.turn import TurnTrackerBank
 
     sc = load_scenario("paper")
     cfg = brain_config(sc, 2)
-    assert (cfg.tracker_model, cfg.tracker_turn_q_std) == ("turn", sc.estimation.tracker_turn_q_std)
+    e = sc.estimation
+    assert (cfg.tracker_model, cfg.tracker_imm_q_std, cfg.tracker_imm_stay) == (
+        "imm",
+        e.tracker_imm_q_std,
+        e.tracker_imm_stay,
+    )
     assert cfg.radar_problem is not None and cfg.radar_problem.r == sc.estimation.radar_mode_r != cfg.problem.r
     assert cfg.radar_problem == dataclasses.replace(cfg.problem, r=sc.estimation.radar_mode_r)
-    assert type(VehicleBrain(cfg)._bank) is TurnTrackerBank
+    bank = VehicleBrain(cfg)._bank
+    assert type(bank) is IMMTrackerBank and bank._trans[0, 0] == e.tracker_imm_stay
+    turn = brain_config(load_scenario("paper", overrides={"estimation.tracker_model": "turn"}), 2)
+    assert turn.tracker_turn_q_std == e.tracker_turn_q_std and type(VehicleBrain(turn)._bank) is TurnTrackerBank
     strict = load_scenario(
         "paper", overrides={"estimation.tracker_model": "constant", "estimation.radar_mode_r": list(sc.control.r)}
     )

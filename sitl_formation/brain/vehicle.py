@@ -67,6 +67,7 @@ from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
+from sitl_formation.estimation.imm import DEFAULT_IMM_Q_STD, DEFAULT_IMM_STAY, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
 from sitl_formation.guidance.path import (
     horizon_times,
@@ -100,9 +101,12 @@ class BrainConfig:
     tracker_q_std: tuple[float, float, float, float]
     radar_std_m: float
     tracker_drop_after_s: float
-    # the radar target model: "turn" (coordinated turn, tracker_turn_q_std) or the paper's "constant"
-    tracker_model: TrackerModel = "turn"
+    # the radar target model: "imm" (straight and turning, tracker_imm_q_std / _stay), "turn" (coordinated
+    # turn, tracker_turn_q_std) or the paper's "constant"
+    tracker_model: TrackerModel = "imm"
     tracker_turn_q_std: tuple[float, float, float, float, float] = DEFAULT_TURN_Q_STD
+    tracker_imm_q_std: tuple[float, float, float, float, float] = DEFAULT_IMM_Q_STD
+    tracker_imm_stay: float = DEFAULT_IMM_STAY
     # a wingman on radar solves this problem (the scenario's estimation.radar_mode_r as R); None: ``problem``
     radar_problem: NMPTCProblem | None = None
     # wingmen
@@ -166,6 +170,8 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         tracker_drop_after_s=e.tracker_drop_after_s,
         tracker_model=e.tracker_model,
         tracker_turn_q_std=e.tracker_turn_q_std,
+        tracker_imm_q_std=e.tracker_imm_q_std,
+        tracker_imm_stay=e.tracker_imm_stay,
         follows=spec.follows,
         slot_m=spec.slot_m,
         chain=tuple((s, scenario.vehicle(s).slot_m or (0.0, 0.0)) for s in scenario.follow_chain(sysid)),
@@ -263,6 +269,17 @@ def _moved_by_slot(state: FloatArray, slot_m: tuple[float, float]) -> FloatArray
     return out
 
 
+def _tracker_bank(config: BrainConfig) -> TrackerBank:
+    """The radar trackers of ``config.tracker_model``, each with the bank's own start-up covariance for a
+    two-point radar start (see :class:`~sitl_formation.estimation.ekf.TrackerBank`)."""
+    ts, r, drop = config.ts, config.radar_std_m, config.tracker_drop_after_s
+    if config.tracker_model == "imm":
+        return IMMTrackerBank(ts, config.tracker_imm_q_std, r, None, drop, config.tracker_imm_stay)
+    if config.tracker_model == "turn":
+        return TurnTrackerBank(ts, config.tracker_turn_q_std, r, None, drop)
+    return TrackerBank(ts, config.tracker_q_std, r, None, drop)
+
+
 @dataclass(frozen=True)
 class Readings:
     """One tick's sensor readings: own [V, psi, x, y] (4,) and radar positions of others."""
@@ -299,15 +316,8 @@ class VehicleBrain:
         self.config = config
         self._timer = timer
         self._ekf = OwnStateEKF(config.ts, config.own_q, config.own_r, config.p0_lambda)
-        turn = config.tracker_model == "turn"
-        self._bank = (TurnTrackerBank if turn else TrackerBank)(
-            config.ts,
-            np.asarray(config.tracker_turn_q_std if turn else config.tracker_q_std, dtype=float),
-            config.radar_std_m,
-            None,  # the bank's own start-up covariance for a two-point radar start (see TrackerBank)
-            config.tracker_drop_after_s,
-        )
-        self._predict_track = predict_turn if turn else predict_constant
+        self._bank = _tracker_bank(config)
+        self._predict_track = predict_constant if config.tracker_model == "constant" else predict_turn
         self._reports: dict[int, PeerReport] = {}
         self._timeout_ms = int(round(config.link_timeout_s * 1000.0))
         self._u_prev = np.zeros(2)

@@ -15,6 +15,7 @@ import numpy as np
 
 from sitl_formation.control.solver import warmup as warmup_solvers
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant
+from sitl_formation.estimation.imm import IMMTrackerBank
 from sitl_formation.estimation.turn import TurnTrackerBank, predict_turn
 from sitl_formation.guidance.path import path_pose, predict_from_plan, predict_from_plans
 from sitl_formation.names import SOLVERS
@@ -39,7 +40,7 @@ def warmup_tick() -> None:
     for _ in range(3):  # store z(0), initialize, then predict + update
         ekf.step(x, u)
     ids = np.array([2], dtype=np.int64)
-    for bank in (TrackerBank(ts), TurnTrackerBank(ts)):
+    for bank in (TrackerBank(ts), TurnTrackerBank(ts), IMMTrackerBank(ts)):
         for k in range(3):  # a sighting, a track, then predict + update
             bank.step(k * ts, ids, np.array([[100.0 + 2.0 * k, 50.0]]))
     predict_turn(np.array([20.0, 0.1, 0.01, 0.0, 0.0]), 3, ts)

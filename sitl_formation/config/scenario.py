@@ -161,9 +161,11 @@ class ControlConfig:
 class EstimationConfig:
     """EKF start-up (P(0) = lambda I) and the radar target trackers.
 
-    ``tracker_model`` is the radar target model: ``"turn"`` (coordinated turn with an estimated turn rate,
-    process noise ``tracker_turn_q_std``, predicted along its arc) or ``"constant"`` (the paper's constant
-    speed and heading, process noise ``tracker_q_std``, predicted straight on).
+    ``tracker_model`` is the radar target model: ``"imm"`` (an IMM of straight flight and a coordinated turn,
+    the turning model's process noise ``tracker_imm_q_std``, ``tracker_imm_stay`` the probability per sample of
+    keeping a model; predicted along the mixture's arc), ``"turn"`` (the coordinated turn alone, process noise
+    ``tracker_turn_q_std``, predicted along its arc) or ``"constant"`` (the paper's constant speed and heading,
+    process noise ``tracker_q_std``, predicted straight on).
 
     ``radar_mode_r`` are the input weights ``R`` of eq. (3) a wingman's NMPTC uses while it flies on radar
     (``control.r`` otherwise). Larger than ``control.r`` they keep the tracker's remaining noise out of the
@@ -174,8 +176,10 @@ class EstimationConfig:
     link_timeout_s: float = 0.5
     tracker_q_std: tuple[float, float, float, float] = ED.CONSTANT_Q_STD
     tracker_drop_after_s: float = 2.0
-    tracker_model: TrackerModel = "turn"
+    tracker_model: TrackerModel = "imm"
     tracker_turn_q_std: tuple[float, float, float, float, float] = ED.TURN_Q_STD
+    tracker_imm_q_std: tuple[float, float, float, float, float] = ED.IMM_Q_STD
+    tracker_imm_stay: float = ED.IMM_STAY
     radar_mode_r: tuple[float, float] = ED.RADAR_MODE_R
 
 

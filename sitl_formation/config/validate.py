@@ -372,6 +372,10 @@ def _estimation(t: _Table) -> EstimationConfig:
         tracker_turn_q_std=cast(
             tuple[float, float, float, float, float], t.numbers("tracker_turn_q_std", 5, d.tracker_turn_q_std, ge=0.0)
         ),
+        tracker_imm_q_std=cast(
+            tuple[float, float, float, float, float], t.numbers("tracker_imm_q_std", 5, d.tracker_imm_q_std, ge=0.0)
+        ),
+        tracker_imm_stay=t.number("tracker_imm_stay", d.tracker_imm_stay, gt=0.0, lt=1.0),
     )
 
 

@@ -17,6 +17,16 @@ rate that wander slowly (a change of turn rate of 3 deg/s is followed in a few s
 position noise for what the model leaves out. Chosen for the paper's 10 m radar at 10 Hz on a leader flying
 the paper's path."""
 
+IMM_Q_STD: Final = (0.15, 0.01, 0.03, 0.1, 0.1)
+"""Process-noise std [m/s^2, rad/s, rad/s^2, m/s, m/s] of the turning model of the IMM tracker (its straight
+model: the same without turn-rate noise). The turn rate may change faster than in :data:`TURN_Q_STD`, since
+the straight model carries straight flight. Chosen on the paper's path with the 10 m radar
+(``bench/bench_radar.py``)."""
+
+IMM_STAY: Final = 0.998
+"""Probability per radar sample (10 Hz) that a target keeps its model (straight or turning) in the IMM tracker:
+a mean sojourn of 50 s, about the paper's legs."""
+
 RADAR_MODE_R: Final = (0.2, 0.1)
 """Input weights ``R`` (u1, u2) of a wingman's NMPTC while it flies on radar: the forward input weighs twice
 the paper's 0.1, so that the noise of a radar track does not become bang-bang u1 (the paper's ``R`` is kept

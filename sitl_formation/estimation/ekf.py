@@ -563,8 +563,8 @@ class TrackerBank:
         # 4a. drop live tracks not measured for drop_after_s
         if n_stale:
             keep = (t_s - self._t_meas) < self._drop - _TIME_TOL_S
-            self._ids, self._x = self._ids[keep], self._x[keep]
-            self._p, self._t_meas = self._p[keep], self._t_meas[keep]
+            for name in self._per_track:
+                setattr(self, name, getattr(self, name)[keep])
 
         # 3. start tracks from two measurements
         if self._pend_ids.shape[0] == 0 and bool(live.all()):
@@ -575,13 +575,12 @@ class TrackerBank:
         fresh[seen] = (t_s - self._pend_t[pidx]) < self._drop - _TIME_TOL_S
         if np.any(fresh):
             pi = pidx[fresh[seen]]
-            x0, p0 = self._start(self._pend_z[pi], new_z[fresh], t_s - self._pend_t[pi])
-            ids_all = np.concatenate([self._ids, new_ids[fresh]])
-            order = np.argsort(ids_all, kind="stable")
-            self._ids = ids_all[order]
-            self._x = np.concatenate([self._x, x0])[order]
-            self._p = np.concatenate([self._p, p0])[order]
-            self._t_meas = np.concatenate([self._t_meas, np.full(x0.shape[0], float(t_s))])[order]
+            started = self._start(self._pend_z[pi], new_z[fresh], t_s - self._pend_t[pi])
+            n_new = started[0].shape[0]
+            rows = (new_ids[fresh], np.full(n_new, float(t_s)), *started)  # in the order of _per_track
+            order = np.argsort(np.concatenate([self._ids, rows[0]]), kind="stable")
+            for name, new in zip(self._per_track, rows, strict=True):
+                setattr(self, name, np.concatenate([getattr(self, name), new])[order])
 
         # 4b. single sightings: drop the used and the stale, add / refresh the rest
         used = np.zeros(self._pend_ids.shape[0], dtype=bool)
@@ -597,6 +596,9 @@ class TrackerBank:
     # the target model: what a subclass with another state replaces (see estimation.turn.TurnTrackerBank)
     _nstate = NX
     """Size of a track's state."""
+    _per_track: tuple[str, ...] = ("_ids", "_t_meas", "_x", "_p")
+    """The arrays with a row per live track, kept in the order of ``_ids``: the id, the time of its last
+    return, then what :meth:`_start` returns for a new track, in that order (a subclass may add more)."""
 
     @staticmethod
     def _default_p0(r_std: float, ts: float) -> FloatArray:
@@ -607,8 +609,9 @@ class TrackerBank:
     def _check_p0(p0_lambda: float | FloatArray) -> None:
         initial_cov(p0_lambda)  # validates
 
-    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """New tracks (K, n), (K, n, n) from two radar positions each, ``dt`` (K,) apart (eq. (10))."""
+    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, ...]:
+        """New tracks ``x`` (K, n), ``P`` (K, n, n) (and a subclass's further rows, :attr:`_per_track`) from two
+        radar positions each, ``dt`` (K,) apart (eq. (10))."""
         return init_target(z0, z1, dt, self._p0)
 
     def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:

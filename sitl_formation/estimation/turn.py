@@ -182,7 +182,7 @@ class TurnTrackerBank(TrackerBank):
                 f"TurnTrackerBank.p0_lambda must be finite and > 0, a scalar or 5 values, got {p0_lambda!r}"
             )
 
-    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, ...]:
         x4, _ = init_target(z0, z1, dt, 1.0)
         x = np.zeros((x4.shape[0], NT))
         x[:, JV], x[:, JPSI], x[:, JX], x[:, JY] = x4[:, IV], x4[:, IPSI], x4[:, IX], x4[:, IY]

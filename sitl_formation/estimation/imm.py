@@ -1,0 +1,175 @@
+"""A radar tracker that knows a leader flies straight most of the time: an IMM of a straight and a turning model.
+
+The coordinated-turn tracker (:mod:`sitl_formation.estimation.turn`) lets the turn rate wander all the
+time, so in straight flight its heading wanders too (2-3 deg RMS on the paper's leader with the 10 m
+radar), and a slot 70 m to the side of the leader moves with it; when a turn ends it goes on turning for
+seconds. Here two models of the same state ``x = [V, psi, omega, x, y]`` run side by side in an interacting
+multiple model (IMM) filter (Bar-Shalom, Li and Kirubarajan, *Estimation with Applications to Tracking and
+Navigation*, Sec. 11.6.6; Blom and Bar-Shalom 1988):
+
+* model 0, *straight*: ``omega`` held at 0, without turn-rate noise (a constant-velocity target);
+* model 1, *turn*: the coordinated turn with process noise ``q_std`` (:data:`DEFAULT_IMM_Q_STD`);
+
+switching between them with probability ``1 - stay`` per sample (:data:`DEFAULT_IMM_STAY`: a mean sojourn
+of 50 s at 10 Hz). What the guidance reads is their mixture, moment-matched (:meth:`estimate`), predicted
+along its arc by :func:`~sitl_formation.estimation.turn.predict_turn` like the turn tracker's. Measured on the
+paper's leader path with 10 m radar (``bench/bench_radar.py`` has the closed loop): the heading error in
+straight flight halves, the slot error at the end of a turn drops by a quarter.
+
+Start-up: as the turn tracker (eq. (10), ``omega = 0``), both models alike, ``mu = (1/2, 1/2)``.
+:func:`imm_cycle` is the numpy formulation of one cycle that the tests hold the kernel
+(:mod:`sitl_formation.estimation._imm_kernels`) to.
+
+It imports numpy, the turn tracker it extends, its kernels and :mod:`.defaults`: nothing that does I/O, reads
+a clock or logs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_formation.estimation import _imm_kernels as _ik
+from sitl_formation.estimation import defaults as D
+from sitl_formation.estimation.ekf import _TIME_TOL_S
+from sitl_formation.estimation.turn import JOMEGA, JPSI, JX, JY, NT, TurnTrackerBank, ct_predict_update
+from sitl_formation.state import FloatArray, IntArray, wrap_angles
+
+DEFAULT_IMM_Q_STD = D.IMM_Q_STD
+"""Process-noise std of the turning model, [m/s^2, rad/s, rad/s^2, m/s, m/s]; the straight model has the same
+without the turn-rate entry (:mod:`.defaults`)."""
+DEFAULT_IMM_STAY = D.IMM_STAY
+"""Probability that a target stays in its model from one radar sample to the next."""
+STRAIGHT_MODEL, TURN_MODEL = 0, 1
+"""Indices of the two models in :meth:`IMMTrackerBank.model_probabilities`."""
+
+
+def model_noise(q_std: FloatArray | Sequence[float], ts: float) -> FloatArray:
+    """The two models' process noise (2, 5, 5): ``diag((ts q_std)^2)``, the straight one without ``omega``."""
+    q = np.diag((ts * np.asarray(q_std, dtype=np.float64)) ** 2)
+    straight = q.copy()
+    straight[JOMEGA, JOMEGA] = 0.0
+    return np.stack([straight, q])
+
+
+def switching(stay: float) -> FloatArray:
+    """``T`` (2, 2): ``T[i, j]`` the probability of model ``j`` after ``i`` one sample on."""
+    return np.array([[stay, 1.0 - stay], [1.0 - stay, stay]])
+
+
+def _wrapped(d: FloatArray) -> FloatArray:
+    out = np.array(d, dtype=np.float64)
+    out[..., JPSI] = wrap_angles(out[..., JPSI])
+    return out
+
+
+def mixture(xm: FloatArray, pm: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Moment-matched ``(x (5,), P (5, 5))`` of the models ``xm`` (2, 5), ``pm`` (2, 5, 5) weighed by ``w``
+    (2,), heading differences wrapped (about the turning model's heading, then wrapped)."""
+    d = _wrapped(xm - xm[TURN_MODEL])
+    x = xm[TURN_MODEL] + w @ d
+    e = _wrapped(xm - x)
+    p = np.einsum("i,iab->ab", w, pm) + np.einsum("i,ia,ib->ab", w, e, e)
+    return _wrapped(x), p
+
+
+def imm_cycle(
+    xm: FloatArray,
+    pm: FloatArray,
+    mu: FloatArray,
+    z: FloatArray | None,
+    ts: float,
+    q: FloatArray,
+    trans: FloatArray,
+    r: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One IMM cycle of one track in numpy (the module doc of :mod:`._imm_kernels`): mix, filter each model
+    (``z`` (2,) or None), reweigh. Returns the new ``(xm (2, 5), pm (2, 5, 5), mu (2,))``."""
+    c = trans.T @ mu
+    xs, ps = [], []
+    for j in range(2):
+        w = trans[:, j] * mu / c[j]
+        x0, p0 = mixture(xm, pm, w)
+        if j == STRAIGHT_MODEL:
+            x0[JOMEGA] = 0.0
+            p0[JOMEGA, :] = 0.0
+            p0[:, JOMEGA] = 0.0
+        xs.append(x0)
+        ps.append(p0)
+    new_x, new_p, like = np.empty((2, NT)), np.empty((2, NT, NT)), np.empty(2)
+    for j in range(2):
+        xp, pp, _ = ct_predict_update(xs[j], ps[j], None, ts, q[j], r)
+        if z is None:
+            new_x[j], new_p[j] = xp, pp
+            continue
+        s = pp[np.ix_([JX, JY], [JX, JY])] + r
+        y = np.asarray(z, dtype=np.float64) - xp[[JX, JY]]
+        like[j] = np.exp(-0.5 * y @ np.linalg.solve(s, y)) / (2.0 * np.pi * np.sqrt(np.linalg.det(s)))
+        xn, pn, _ = ct_predict_update(xs[j], ps[j], z, ts, q[j], r)
+        if xn[0] < 0.0:  # the speed flip of every tracker
+            xn[0], xn[JPSI] = -xn[0], float(wrap_angles(xn[JPSI] + np.pi))
+            flip = np.eye(NT)
+            flip[0, 0] = -1.0
+            pn = flip @ pn @ flip
+        new_x[j], new_p[j] = xn, pn
+    mu_new = c if z is None else c * like / float(c @ like)
+    return new_x, new_p, mu_new
+
+
+class IMMTrackerBank(TurnTrackerBank):
+    """One straight/turn IMM per radar target, batched over targets (the module docstring).
+
+    The bookkeeping of :class:`~sitl_formation.estimation.ekf.TrackerBank` (a track starts at the second
+    return of an id and is dropped ``drop_after_s`` after its last return); :meth:`estimate` and
+    :meth:`states` give the models' mixture ``[V, psi, omega, x, y]``, as the turn tracker's. ``q_std``: the
+    turning model's process noise (5 values); ``stay``: the probability of keeping a model for a sample, in
+    (0, 1). :attr:`nis` holds the NIS of each return of the last step against the mixture's prediction.
+    """
+
+    _per_track = (*TurnTrackerBank._per_track, "_xm", "_pm", "_mu")
+
+    def __init__(
+        self,
+        ts: float,
+        q_std: FloatArray | Sequence[float] = DEFAULT_IMM_Q_STD,
+        r_std: float = 10.0,
+        p0_lambda: float | FloatArray | None = None,
+        drop_after_s: float = 1.0,
+        stay: float = DEFAULT_IMM_STAY,
+    ) -> None:
+        super().__init__(ts, q_std, r_std, p0_lambda, drop_after_s)
+        if not 0.0 < stay < 1.0:
+            raise ValueError(f"IMMTrackerBank.stay must be in (0, 1), got {stay!r}")
+        self._qm = model_noise(q_std, self._ts)
+        self._trans = switching(stay)
+        self._xm: FloatArray = np.empty((0, 2, NT))
+        self._pm: FloatArray = np.empty((0, 2, NT, NT))
+        self._mu: FloatArray = np.empty((0, 2))
+
+    def model_probabilities(self, sysid: int) -> FloatArray | None:
+        """``mu`` (2,) of target ``sysid``: the probabilities of the straight and the turning model, or None."""
+        i = int(np.searchsorted(self._ids, sysid))
+        if i < self._ids.shape[0] and self._ids[i] == sysid:
+            mu: FloatArray = self._mu[i].copy()
+            return mu
+        return None
+
+    def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, ...]:
+        x, p = super()._start(z0, z1, dt)
+        k, nm = x.shape[0], self._qm.shape[0]
+        xm = np.repeat(x[:, None, :], nm, axis=1)
+        pm = np.repeat(p[:, None, :, :], nm, axis=1)
+        xm[:, STRAIGHT_MODEL, JOMEGA] = 0.0
+        return x, p, xm, pm, np.full((k, nm), 1.0 / nm)
+
+    def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:
+        self.nis = np.empty(ids.shape[0])
+        drop = self._drop - _TIME_TOL_S
+        return int(
+            _ik.imm_bank_step(
+                self._ids, self._x, self._p, self._xm, self._pm, self._mu, self._t_meas,
+                ids, z, self._t, self._ts, self._qm, self._trans, self._r, drop, live, self.nis,
+            )
+        )  # fmt: skip
