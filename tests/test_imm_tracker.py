@@ -13,7 +13,7 @@ from sitl_formation.config.load import load_scenario
 from sitl_formation.errors import ScenarioError
 from sitl_formation.estimation.imm import (
     DEFAULT_IMM_Q_STD,
-    DEFAULT_IMM_STAY,
+    DEFAULT_IMM_SWITCH,
     STRAIGHT_MODEL,
     TURN_MODEL,
     IMMTrackerBank,
@@ -60,7 +60,7 @@ def test_the_bank_kernel_equals_the_numpy_cycle_through_a_turn_and_a_missed_retu
     rng = np.random.default_rng(3)
     truth = _leg_path(rng, ((150, 0.0), (200, 3.0), (150, 0.0)))
     bank = IMMTrackerBank(TS, r_std=R_STD)
-    q, trans, r = model_noise(DEFAULT_IMM_Q_STD, TS), switching(DEFAULT_IMM_STAY), R_STD**2 * np.eye(2)
+    q, trans, r = model_noise(DEFAULT_IMM_Q_STD, TS), switching(DEFAULT_IMM_SWITCH), R_STD**2 * np.eye(2)
     z = truth[:, [JX, JY]] + rng.normal(0.0, R_STD, (len(truth), 2))
     bank.step(0.0, np.array([1]), z[:1])
     bank.step(TS, np.array([1]), z[1:2])
@@ -99,13 +99,13 @@ def test_tracks_start_with_both_models_alike_and_the_straight_one_not_turning_an
 
 
 def test_the_bank_rejects_bad_settings_and_the_scenario_names_the_key() -> None:
-    for stay in (0.0, 1.0, 1.5):
-        with pytest.raises(ValueError, match="IMMTrackerBank.stay must be in"):
-            IMMTrackerBank(TS, stay=stay)
+    for switch in ((0.0, 0.1), (0.1, 1.0), (1.5, 0.1)):
+        with pytest.raises(ValueError, match="IMMTrackerBank.switch must be 2 probabilities in"):
+            IMMTrackerBank(TS, switch=switch)
     with pytest.raises(ValueError, match="IMMTrackerBank.q_std must be 5"):
         IMMTrackerBank(TS, q_std=(1.0, 1.0, 1.0, 1.0))
-    with pytest.raises(ScenarioError, match="estimation.tracker_imm_stay"):
-        load_scenario("paper", {"estimation.tracker_imm_stay": 1.0})
+    with pytest.raises(ScenarioError, match="estimation.tracker_imm_switch"):
+        load_scenario("paper", {"estimation.tracker_imm_switch": [0.005, 1.0]})
     with pytest.raises(ScenarioError, match="estimation.tracker_imm_q_std"):
         load_scenario("paper", {"estimation.tracker_imm_q_std": [0.1, 0.1, -0.1, 0.1, 0.1]})
     assert load_scenario("paper").estimation.tracker_model == "imm"
@@ -116,7 +116,8 @@ def test_the_bank_rejects_bad_settings_and_the_scenario_names_the_key() -> None:
 
 def test_it_believes_the_straight_model_on_a_straight_leg_and_the_turn_in_a_turn() -> None:
     """Mean model probabilities over the last 10 s of a 40-s straight leg and of a following 40-s 3 deg/s
-    turn, over 5 seeds: each leg's own model above 0.8."""
+    turn, over 5 seeds: the turning model above 0.8 in the turn, the straight one above 0.6 on the straight
+    leg (its prior is 0.29, the quicker switch into a turn: ``DEFAULT_IMM_SWITCH``; about 0.7 measured)."""
     straight, turning = [], []
     for seed in range(5):
         rng = np.random.default_rng(20 + seed)
@@ -129,7 +130,7 @@ def test_it_believes_the_straight_model_on_a_straight_leg_and_the_turn_in_a_turn
                 straight.append(mu[STRAIGHT_MODEL])
             if mu is not None and k >= 700:
                 turning.append(mu[TURN_MODEL])
-    assert np.mean(straight) > 0.8 and np.mean(turning) > 0.8, (np.mean(straight), np.mean(turning))
+    assert np.mean(straight) > 0.6 and np.mean(turning) > 0.8, (np.mean(straight), np.mean(turning))
 
 
 # --------------------------------------------------------------------------- consistency

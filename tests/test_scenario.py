@@ -466,7 +466,7 @@ BAD_OVERRIDES = [
         "estimation.tracker_model",
         "must be one of 'imm' | 'turn' | 'constant', got 'kalman'",
     ),
-    ({"estimation.tracker_imm_stay": 0.0}, "estimation.tracker_imm_stay", "must be in (0, 1), got 0"),
+    ({"estimation.tracker_imm_switch": [0.0, 0.1]}, "estimation.tracker_imm_switch[0]", "must be in (0, 1), got 0"),
     (
         {"estimation.tracker_turn_q_std": [0.3, 0.01, 0.02, 0.1]},
         "estimation.tracker_turn_q_std",
@@ -618,15 +618,15 @@ def test_the_radar_fallback_options_reach_the_brain() -> None:
     sc = load_scenario("paper")
     cfg = brain_config(sc, 2)
     e = sc.estimation
-    assert (cfg.tracker_model, cfg.tracker_imm_q_std, cfg.tracker_imm_stay) == (
+    assert (cfg.tracker_model, cfg.tracker_imm_q_std, cfg.tracker_imm_switch) == (
         "imm",
         e.tracker_imm_q_std,
-        e.tracker_imm_stay,
+        e.tracker_imm_switch,
     )
     assert cfg.radar_problem is not None and cfg.radar_problem.r == sc.estimation.radar_mode_r != cfg.problem.r
     assert cfg.radar_problem == dataclasses.replace(cfg.problem, r=sc.estimation.radar_mode_r)
     bank = VehicleBrain(cfg)._bank
-    assert type(bank) is IMMTrackerBank and bank._trans[0, 0] == e.tracker_imm_stay
+    assert type(bank) is IMMTrackerBank and bank._trans[0, 1] == e.tracker_imm_switch[0]
     turn = brain_config(load_scenario("paper", overrides={"estimation.tracker_model": "turn"}), 2)
     assert turn.tracker_turn_q_std == e.tracker_turn_q_std and type(VehicleBrain(turn)._bank) is TurnTrackerBank
     strict = load_scenario(

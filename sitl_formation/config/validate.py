@@ -375,7 +375,7 @@ def _estimation(t: _Table) -> EstimationConfig:
         tracker_imm_q_std=cast(
             tuple[float, float, float, float, float], t.numbers("tracker_imm_q_std", 5, d.tracker_imm_q_std, ge=0.0)
         ),
-        tracker_imm_stay=t.number("tracker_imm_stay", d.tracker_imm_stay, gt=0.0, lt=1.0),
+        tracker_imm_switch=t.pair("tracker_imm_switch", d.tracker_imm_switch, gt=0.0, lt=1.0),
     )
 
 

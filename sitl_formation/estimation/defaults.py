@@ -23,9 +23,11 @@ model: the same without turn-rate noise). The turn rate may change faster than i
 the straight model carries straight flight. Chosen on the paper's path with the 10 m radar
 (``bench/bench_radar.py``)."""
 
-IMM_STAY: Final = 0.998
-"""Probability per radar sample (10 Hz) that a target keeps its model (straight or turning) in the IMM tracker:
-a mean sojourn of 50 s, about the paper's legs."""
+IMM_SWITCH: Final = (0.005, 0.002)
+"""Probabilities per radar sample (10 Hz) that a target of the IMM tracker goes from straight flight into a
+turn, and out of a turn into straight flight: mean sojourns of 20 s and 50 s. The quicker way into a turn
+shortens the lag at a turn's start, where the formation error is largest (``bench/bench_radar.py``: the same
+RMS as a symmetric 0.002 and a 99th percentile 0.4 m lower on the paper scenario)."""
 
 RADAR_MODE_R: Final = (0.2, 0.1)
 """Input weights ``R`` (u1, u2) of a wingman's NMPTC while it flies on radar: the forward input weighs twice

@@ -10,8 +10,8 @@ Navigation*, Sec. 11.6.6; Blom and Bar-Shalom 1988):
 * model 0, *straight*: ``omega`` held at 0, without turn-rate noise (a constant-velocity target);
 * model 1, *turn*: the coordinated turn with process noise ``q_std`` (:data:`DEFAULT_IMM_Q_STD`);
 
-switching between them with probability ``1 - stay`` per sample (:data:`DEFAULT_IMM_STAY`: a mean sojourn
-of 50 s at 10 Hz). What the guidance reads is their mixture, moment-matched (:meth:`estimate`), predicted
+switching between them with the probabilities ``switch`` per sample (:data:`DEFAULT_IMM_SWITCH`: into a turn
+0.005, out of one 0.002, mean sojourns of 20 s and 50 s at 10 Hz). What the guidance reads is their mixture, moment-matched (:meth:`estimate`), predicted
 along its arc by :func:`~sitl_formation.estimation.turn.predict_turn` like the turn tracker's. Measured on the
 paper's leader path with 10 m radar (``bench/bench_radar.py`` has the closed loop): the heading error in
 straight flight halves, the slot error at the end of a turn drops by a quarter.
@@ -40,8 +40,9 @@ from sitl_formation.state import FloatArray, IntArray, wrap_angles
 DEFAULT_IMM_Q_STD = D.IMM_Q_STD
 """Process-noise std of the turning model, [m/s^2, rad/s, rad/s^2, m/s, m/s]; the straight model has the same
 without the turn-rate entry (:mod:`.defaults`)."""
-DEFAULT_IMM_STAY = D.IMM_STAY
-"""Probability that a target stays in its model from one radar sample to the next."""
+DEFAULT_IMM_SWITCH = D.IMM_SWITCH
+"""Probabilities per radar sample of going from straight flight into a turn and from a turn into straight
+flight."""
 STRAIGHT_MODEL, TURN_MODEL = 0, 1
 """Indices of the two models in :meth:`IMMTrackerBank.model_probabilities`."""
 
@@ -54,9 +55,11 @@ def model_noise(q_std: FloatArray | Sequence[float], ts: float) -> FloatArray:
     return np.stack([straight, q])
 
 
-def switching(stay: float) -> FloatArray:
-    """``T`` (2, 2): ``T[i, j]`` the probability of model ``j`` after ``i`` one sample on."""
-    return np.array([[stay, 1.0 - stay], [1.0 - stay, stay]])
+def switching(switch: tuple[float, float] | Sequence[float]) -> FloatArray:
+    """``T`` (2, 2): ``T[i, j]`` the probability of model ``j`` after ``i`` one sample on, from ``switch`` =
+    (straight to turn, turn to straight)."""
+    into, out = (float(v) for v in switch)
+    return np.array([[1.0 - into, into], [out, 1.0 - out]])
 
 
 def _wrapped(d: FloatArray) -> FloatArray:
@@ -124,8 +127,8 @@ class IMMTrackerBank(TurnTrackerBank):
     The bookkeeping of :class:`~sitl_formation.estimation.ekf.TrackerBank` (a track starts at the second
     return of an id and is dropped ``drop_after_s`` after its last return); :meth:`estimate` and
     :meth:`states` give the models' mixture ``[V, psi, omega, x, y]``, as the turn tracker's. ``q_std``: the
-    turning model's process noise (5 values); ``stay``: the probability of keeping a model for a sample, in
-    (0, 1). :attr:`nis` holds the NIS of each return of the last step against the mixture's prediction.
+    turning model's process noise (5 values); ``switch``: the probabilities per sample of going into a turn and
+    out of one, each in (0, 1). :attr:`nis` holds the NIS of each return of the last step against the mixture's prediction.
     """
 
     _per_track = (*TurnTrackerBank._per_track, "_xm", "_pm", "_mu")
@@ -137,13 +140,13 @@ class IMMTrackerBank(TurnTrackerBank):
         r_std: float = 10.0,
         p0_lambda: float | FloatArray | None = None,
         drop_after_s: float = 1.0,
-        stay: float = DEFAULT_IMM_STAY,
+        switch: tuple[float, float] = DEFAULT_IMM_SWITCH,
     ) -> None:
         super().__init__(ts, q_std, r_std, p0_lambda, drop_after_s)
-        if not 0.0 < stay < 1.0:
-            raise ValueError(f"IMMTrackerBank.stay must be in (0, 1), got {stay!r}")
+        if len(switch) != 2 or not all(0.0 < v < 1.0 for v in switch):
+            raise ValueError(f"IMMTrackerBank.switch must be 2 probabilities in (0, 1), got {switch!r}")
         self._qm = model_noise(q_std, self._ts)
-        self._trans = switching(stay)
+        self._trans = switching(switch)
         self._xm: FloatArray = np.empty((0, 2, NT))
         self._pm: FloatArray = np.empty((0, 2, NT, NT))
         self._mu: FloatArray = np.empty((0, 2))
