@@ -14,10 +14,13 @@ vehicle's tick takes (predict and update fused in one kernel call,
 ``plant_step``: one :func:`model.plant_step` (4 RK4 substeps with process noise), the
 host's half of a vehicle tick.
 
-``tracker_bank_step``: one :meth:`TrackerBank.step` with ``targets`` live tracks,
+``tracker_bank_step``: one ``step`` of a radar tracker bank with ``targets`` live tracks,
 every target measured (the worst case: predict all, update all); M = 2, 9 and 49
-are the trackers of one vehicle in a formation of 3, 10 and 50. The targets fly
-straight at 20-30 m/s; their radar returns are drawn before timing.
+are the trackers of one vehicle in a formation of 3, 10 and 50. ``model`` says which
+bank: ``constant`` (the paper's :class:`TrackerBank`), ``turn``
+(:class:`TurnTrackerBank`), ``imm`` (:class:`IMMTrackerBank`, the default), each on
+the same returns in the same run. The targets fly straight at 20-30 m/s; their radar
+returns are drawn before timing.
 
 Only the estimator call is timed (``time.perf_counter_ns``), one call per sample;
 a warm-up pass runs first. Output: one JSON object per line with ``median_us``,
@@ -42,6 +45,8 @@ except ImportError:  # run from a checkout without installation
 
 from sitl_formation.brain.warmup import warmup
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, ekf_predict, ekf_update, init_own, process_noise_cov
+from sitl_formation.estimation.imm import IMMTrackerBank
+from sitl_formation.estimation.turn import JX, JY, TurnTrackerBank
 from sitl_formation.plant.model import IPSI, IX, IY, plant_step, rk4_step
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement, own_measurement_cov
 
@@ -123,7 +128,10 @@ def bench_plant_step(n: int, seed: int = 0) -> dict[str, Any]:
     return _line("plant_step", ns)
 
 
-def bench_tracker_bank(m: int, n: int, seed: int = 0) -> dict[str, Any]:
+BANKS: dict[str, type[TrackerBank]] = {"constant": TrackerBank, "turn": TurnTrackerBank, "imm": IMMTrackerBank}
+
+
+def bench_tracker_bank(m: int, n: int, seed: int = 0, model: str = "constant") -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     ids = np.arange(2, 2 + m, dtype=np.int64)
     v = rng.uniform(20.0, 30.0, m)
@@ -133,7 +141,7 @@ def bench_tracker_bank(m: int, n: int, seed: int = 0) -> dict[str, Any]:
     steps = n + 20
     truth = p0[None] + TS * np.arange(steps)[:, None, None] * vel[None]
     zs = truth + rng.normal(0.0, RADAR_STD_M, truth.shape)
-    bank = TrackerBank(TS, r_std=RADAR_STD_M)
+    bank = BANKS[model](TS, r_std=RADAR_STD_M)
     for k in range(20):  # start the tracks, warm up
         bank.step(k * TS, ids, zs[k])
     assert bank.ids.shape == (m,)
@@ -142,8 +150,9 @@ def bench_tracker_bank(m: int, n: int, seed: int = 0) -> dict[str, Any]:
         t0 = time.perf_counter_ns()
         bank.step(k * TS, ids, zs[k])
         ns.append(time.perf_counter_ns() - t0)
-    assert np.all(np.abs(bank.states()[1][:, [IX, IY]] - truth[-1]) < 100.0)
-    return _line("tracker_bank_step", ns, targets=m)
+    pos = bank.states()[1][:, [IX, IY] if model == "constant" else [JX, JY]]
+    assert np.all(np.abs(pos - truth[-1]) < 100.0)
+    return _line("tracker_bank_step", ns, targets=m, model=model)
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
@@ -151,7 +160,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     n = 300 if quick else 3000
     warmup()  # loads the kernels, as a vehicle process does at start-up
     out = [bench_ekf_step(n), bench_own_ekf_class_step(n), bench_plant_step(n)]
-    out += [bench_tracker_bank(m, n) for m in TARGET_COUNTS]
+    out += [bench_tracker_bank(m, n, model=model) for m in TARGET_COUNTS for model in BANKS]
     return out
 
 

@@ -199,7 +199,7 @@ def test_a_turning_leaders_predicted_arc_stays_near_the_truth_over_the_horizon()
 def test_its_heading_is_steadier_in_straight_flight_and_it_stops_turning_sooner_than_the_turn_tracker() -> None:
     """The paper's leader path in miniature (40 s straight, a 40-s 3 deg/s turn, 40 s straight), 10 seeds,
     both trackers on the same returns: over the straight legs after start-up the IMM's heading error is at
-    most 0.7 of the turn tracker's (RMS; about half measured), and over the 10 s after the turn ends at most
+    most 0.7 of the turn tracker's (RMS; about 0.6 measured), and over the 10 s after the turn ends at most
     0.9 of it."""
     legs = ((400, 0.0), (400, 3.0), (400, 0.0))
     err: dict[str, list[np.ndarray]] = {"imm": [], "turn": []}

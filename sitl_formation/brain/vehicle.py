@@ -12,9 +12,11 @@ Following a peer (Sec. IV.B-C). Nobody tells the brain that a link died. While
 the newest report from its leader is no older than ``link_timeout_s`` the
 wingman flies on the shared estimate and plan (mode "comm"); when it goes stale
 it flies on its radar tracker's estimate (mode "radar"), predicted along the
-estimated arc of a coordinated turn (the scenario's ``tracker_model = "turn"``,
-:mod:`sitl_formation.estimation.turn`) or, as in the paper, at constant speed
-and heading (``"constant"``); when reports flow again it goes back to "comm".
+estimated arc (the scenario's ``tracker_model``: ``"imm"``, straight flight and a
+coordinated turn mixed, :mod:`sitl_formation.estimation.imm`; ``"turn"``, the
+coordinated turn alone, :mod:`sitl_formation.estimation.turn`) or, as in the
+paper, at constant speed and heading (``"constant"``); when reports flow again it
+goes back to "comm".
 On radar it solves the NMPTC problem with the scenario's ``radar_mode_r`` as the
 input weights (by default a heavier forward weight than the link's, so that the
 track's noise does not become bang-bang u1).

@@ -13,8 +13,10 @@ Navigation*, Sec. 11.6.6; Blom and Bar-Shalom 1988):
 switching between them with the probabilities ``switch`` per sample (:data:`DEFAULT_IMM_SWITCH`: into a turn
 0.005, out of one 0.002, mean sojourns of 20 s and 50 s at 10 Hz). What the guidance reads is their mixture, moment-matched (:meth:`estimate`), predicted
 along its arc by :func:`~sitl_formation.estimation.turn.predict_turn` like the turn tracker's. Measured on the
-paper's leader path with 10 m radar (``bench/bench_radar.py`` has the closed loop): the heading error in
-straight flight halves, the slot error at the end of a turn drops by a quarter.
+paper's leader path with 10 m radar, eight seeds (``bench/bench_radar.py`` has the closed loop): the
+heading error in straight flight drops from 2.1 to 1.2 deg RMS, the error of a slot 70 m away in the 10 s
+after a turn ends from 5.9 to 4.8 m; in the steady turn it is a little worse (2.6 -> 2.9 m), at a turn's
+start the same (4.8 m).
 
 Start-up: as the turn tracker (eq. (10), ``omega = 0``), both models alike, ``mu = (1/2, 1/2)``.
 :func:`imm_cycle` is the numpy formulation of one cycle that the tests hold the kernel
