@@ -81,6 +81,7 @@ LAYERS: dict[str, str] = {
     "test_tuning": "unit",
     "test_turn_tracker": "unit",
     "test_imm_tracker": "unit",
+    "test_radar_separation": "unit",
     "test_vehicle_imports": "integration",  # fresh interpreters that import a vehicle process
     "test_vehicle_parts": "unit",
     "test_vehicle_process": "unit",

@@ -85,6 +85,12 @@ from sitl_formation.state import IPSI, IV, IX, IY, FloatArray, wrap_angle
 
 SEPARATION_RADIUS_M = 300.0
 """A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""
+RADAR_SEPARATION_HORIZON_S = 2.0
+"""How far ahead a radar track's prediction counts in the separation term (a shared plan counts over the whole
+horizon). Beyond it a track flown on is a guess: in and after a turn a neighbour 70 m away, predicted along
+its estimated arc for 5 s, crossed a wingman's plan that the true neighbour never came near, and the
+wingman swerved from it (vee-10, seed 5: 19.5 m RMS on radar, 5.4 m with this; a neighbour in formation
+closes at a few m/s, so 2 s still sees a real approach from 22.5 m well before 15 m)."""
 STRAIGHT, HOLD, ORBIT = "straight", "hold", "orbit"
 """Phases of the "lost" mode: nothing ever known of the leader, dead-reckoning its last track, orbiting."""
 
@@ -327,6 +333,7 @@ class VehicleBrain:
         self._mode: Mode | None = None
         self._umax = np.asarray(config.problem.u_max_mps2, dtype=float)
         self._umax_l: list[float] = self._umax.tolist()
+        self._radar_sep_steps = int(round(RADAR_SEPARATION_HORIZON_S / config.ts))
         # the lost-leader behaviour: the leader's last known (time_ms, state), the orbit once flown
         self._last_known: tuple[int, FloatArray] | None = None
         self._orbit: tuple[FloatArray, float, float] | None = None  # centre (2,), speed, entry course
@@ -414,15 +421,19 @@ class VehicleBrain:
     def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
         """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.
 
-        From a fresh report (its plan), else from the radar track (flown on as the tracker's model says), as
-        for the leader; vehicles known neither way are not avoided.
+        From a fresh report (its plan), else from the radar track (flown on as the tracker's model says, as
+        for the leader, and only for :data:`RADAR_SEPARATION_HORIZON_S`: NaN, a missing prediction, after
+        it); vehicles known neither way are not avoided.
         """
         peers = sorted((set(self._reports) | set(self._bank.ids)) - {self.config.sysid})
         self._predict_from_reports(peers, time_ms)
-        known = [k[1] for k in (self._predict_peer(s, time_ms) for s in peers) if k is not None]
+        known = [k for k in (self._predict_peer(s, time_ms) for s in peers) if k is not None]
         if not known:
             return None
-        pos = np.stack(known, axis=1)[:, :, IX : IY + 1]  # (N+1, M, 2), in sysid order
+        pos = np.stack([traj for _, traj in known], axis=1)[:, :, IX : IY + 1]  # (N+1, M, 2), in sysid order
+        radar = np.array([mode == RADAR for mode, _ in known])
+        if radar.any():
+            pos[self._radar_sep_steps + 1 :, radar] = np.nan
         near = np.hypot(pos[0, :, 0] - x_hat[IX], pos[0, :, 1] - x_hat[IY]) <= SEPARATION_RADIUS_M
         return pos[:, near] if near.any() else None
 
