@@ -12,7 +12,6 @@ from scipy import stats
 from sitl_formation.config.load import load_scenario
 from sitl_formation.errors import ScenarioError
 from sitl_formation.estimation.imm import (
-    DEFAULT_IMM_Q_STD,
     DEFAULT_IMM_SWITCH,
     STRAIGHT_MODEL,
     TURN_MODEL,
@@ -21,7 +20,17 @@ from sitl_formation.estimation.imm import (
     model_noise,
     switching,
 )
-from sitl_formation.estimation.turn import JOMEGA, JPSI, JX, JY, NT, TurnTrackerBank, ct_step, predict_turn
+from sitl_formation.estimation.turn import (
+    DEFAULT_TURN_Q_STD,
+    JOMEGA,
+    JPSI,
+    JX,
+    JY,
+    NT,
+    TurnTrackerBank,
+    ct_step,
+    predict_turn,
+)
 from sitl_formation.state import IX, IY, wrap_angles
 
 TS = 0.1
@@ -30,14 +39,14 @@ R_STD = 10.0
 
 def _leg_path(rng: np.random.Generator, legs: tuple[tuple[int, float], ...]) -> np.ndarray:
     """True CT states (n, 5) at 25 m/s flying ``legs`` of (samples, turn rate deg/s) in order, with the
-    position noise the trackers assume (0.1 m/s, ``DEFAULT_IMM_Q_STD``)."""
+    position noise the trackers assume (0.1 m/s, ``DEFAULT_TURN_Q_STD``)."""
     x = np.array([25.0, rng.uniform(-np.pi, np.pi), 0.0, 0.0, 0.0])
     out = []
     for n, rate in legs:
         for _ in range(n):
             x[JOMEGA] = np.deg2rad(rate)
             x = ct_step(x, TS)
-            x[[JX, JY]] += rng.normal(0.0, TS * DEFAULT_IMM_Q_STD[JX], 2)
+            x[[JX, JY]] += rng.normal(0.0, TS * DEFAULT_TURN_Q_STD[JX], 2)
             out.append(x.copy())
     return np.array(out)
 
@@ -60,7 +69,7 @@ def test_the_bank_kernel_equals_the_numpy_cycle_through_a_turn_and_a_missed_retu
     rng = np.random.default_rng(3)
     truth = _leg_path(rng, ((150, 0.0), (200, 3.0), (150, 0.0)))
     bank = IMMTrackerBank(TS, r_std=R_STD)
-    q, trans, r = model_noise(DEFAULT_IMM_Q_STD, TS), switching(DEFAULT_IMM_SWITCH), R_STD**2 * np.eye(2)
+    q, trans, r = model_noise(DEFAULT_TURN_Q_STD, TS), switching(DEFAULT_IMM_SWITCH), R_STD**2 * np.eye(2)
     z = truth[:, [JX, JY]] + rng.normal(0.0, R_STD, (len(truth), 2))
     bank.step(0.0, np.array([1]), z[:1])
     bank.step(TS, np.array([1]), z[1:2])
@@ -106,8 +115,6 @@ def test_the_bank_rejects_bad_settings_and_the_scenario_names_the_key() -> None:
         IMMTrackerBank(TS, q_std=(1.0, 1.0, 1.0, 1.0))
     with pytest.raises(ScenarioError, match="estimation.tracker_imm_switch"):
         load_scenario("paper", {"estimation.tracker_imm_switch": [0.005, 1.0]})
-    with pytest.raises(ScenarioError, match="estimation.tracker_imm_q_std"):
-        load_scenario("paper", {"estimation.tracker_imm_q_std": [0.1, 0.1, -0.1, 0.1, 0.1]})
     assert load_scenario("paper").estimation.tracker_model == "imm"
 
 

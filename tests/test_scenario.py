@@ -618,9 +618,9 @@ def test_the_radar_fallback_options_reach_the_brain() -> None:
     sc = load_scenario("paper")
     cfg = brain_config(sc, 2)
     e = sc.estimation
-    assert (cfg.tracker_model, cfg.tracker_imm_q_std, cfg.tracker_imm_switch) == (
+    assert (cfg.tracker_model, cfg.tracker_turn_q_std, cfg.tracker_imm_switch) == (
         "imm",
-        e.tracker_imm_q_std,
+        e.tracker_turn_q_std,
         e.tracker_imm_switch,
     )
     assert cfg.radar_problem is not None and cfg.radar_problem.r == sc.estimation.radar_mode_r != cfg.problem.r

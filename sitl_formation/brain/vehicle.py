@@ -69,7 +69,7 @@ from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
-from sitl_formation.estimation.imm import DEFAULT_IMM_Q_STD, DEFAULT_IMM_SWITCH, IMMTrackerBank
+from sitl_formation.estimation.imm import DEFAULT_IMM_SWITCH, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
 from sitl_formation.guidance.path import (
     horizon_times,
@@ -109,11 +109,10 @@ class BrainConfig:
     tracker_q_std: tuple[float, float, float, float]
     radar_std_m: float
     tracker_drop_after_s: float
-    # the radar target model: "imm" (straight and turning, tracker_imm_q_std / _switch), "turn" (coordinated
-    # turn, tracker_turn_q_std) or the paper's "constant"
+    # the radar target model: "imm" (straight and turning: tracker_imm_switch, the turning model
+    # tracker_turn_q_std), "turn" (coordinated turn, tracker_turn_q_std) or the paper's "constant"
     tracker_model: TrackerModel = "imm"
     tracker_turn_q_std: tuple[float, float, float, float, float] = DEFAULT_TURN_Q_STD
-    tracker_imm_q_std: tuple[float, float, float, float, float] = DEFAULT_IMM_Q_STD
     tracker_imm_switch: tuple[float, float] = DEFAULT_IMM_SWITCH
     # a wingman on radar solves this problem (the scenario's estimation.radar_mode_r as R); None: ``problem``
     radar_problem: NMPTCProblem | None = None
@@ -178,7 +177,6 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
         tracker_drop_after_s=e.tracker_drop_after_s,
         tracker_model=e.tracker_model,
         tracker_turn_q_std=e.tracker_turn_q_std,
-        tracker_imm_q_std=e.tracker_imm_q_std,
         tracker_imm_switch=e.tracker_imm_switch,
         follows=spec.follows,
         slot_m=spec.slot_m,
@@ -282,7 +280,7 @@ def _tracker_bank(config: BrainConfig) -> TrackerBank:
     two-point radar start (see :class:`~sitl_formation.estimation.ekf.TrackerBank`)."""
     ts, r, drop = config.ts, config.radar_std_m, config.tracker_drop_after_s
     if config.tracker_model == "imm":
-        return IMMTrackerBank(ts, config.tracker_imm_q_std, r, None, drop, config.tracker_imm_switch)
+        return IMMTrackerBank(ts, config.tracker_turn_q_std, r, None, drop, config.tracker_imm_switch)
     if config.tracker_model == "turn":
         return TurnTrackerBank(ts, config.tracker_turn_q_std, r, None, drop)
     return TrackerBank(ts, config.tracker_q_std, r, None, drop)

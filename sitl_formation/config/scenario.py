@@ -162,7 +162,7 @@ class EstimationConfig:
     """EKF start-up (P(0) = lambda I) and the radar target trackers.
 
     ``tracker_model`` is the radar target model: ``"imm"`` (an IMM of straight flight and a coordinated turn,
-    the turning model's process noise ``tracker_imm_q_std``, ``tracker_imm_switch`` the probabilities per
+    the turning model's process noise ``tracker_turn_q_std``, ``tracker_imm_switch`` the probabilities per
     sample of going into a turn and out of one; predicted along the mixture's arc), ``"turn"`` (the coordinated turn alone, process noise
     ``tracker_turn_q_std``, predicted along its arc) or ``"constant"`` (the paper's constant speed and heading,
     process noise ``tracker_q_std``, predicted straight on).
@@ -178,7 +178,6 @@ class EstimationConfig:
     tracker_drop_after_s: float = 2.0
     tracker_model: TrackerModel = "imm"
     tracker_turn_q_std: tuple[float, float, float, float, float] = ED.TURN_Q_STD
-    tracker_imm_q_std: tuple[float, float, float, float, float] = ED.IMM_Q_STD
     tracker_imm_switch: tuple[float, float] = ED.IMM_SWITCH
     radar_mode_r: tuple[float, float] = ED.RADAR_MODE_R
 

@@ -372,9 +372,6 @@ def _estimation(t: _Table) -> EstimationConfig:
         tracker_turn_q_std=cast(
             tuple[float, float, float, float, float], t.numbers("tracker_turn_q_std", 5, d.tracker_turn_q_std, ge=0.0)
         ),
-        tracker_imm_q_std=cast(
-            tuple[float, float, float, float, float], t.numbers("tracker_imm_q_std", 5, d.tracker_imm_q_std, ge=0.0)
-        ),
         tracker_imm_switch=t.pair("tracker_imm_switch", d.tracker_imm_switch, gt=0.0, lt=1.0),
     )
 

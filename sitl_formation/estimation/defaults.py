@@ -17,12 +17,6 @@ rate that wander slowly (a change of turn rate of 3 deg/s is followed in a few s
 position noise for what the model leaves out. Chosen for the paper's 10 m radar at 10 Hz on a leader flying
 the paper's path."""
 
-IMM_Q_STD: Final = (0.15, 0.01, 0.03, 0.1, 0.1)
-"""Process-noise std [m/s^2, rad/s, rad/s^2, m/s, m/s] of the turning model of the IMM tracker (its straight
-model: the same without turn-rate noise). The turn rate may change faster than in :data:`TURN_Q_STD`, since
-the straight model carries straight flight. Chosen on the paper's path with the 10 m radar
-(``bench/bench_radar.py``)."""
-
 IMM_SWITCH: Final = (0.005, 0.002)
 """Probabilities per radar sample (10 Hz) that a target of the IMM tracker goes from straight flight into a
 turn, and out of a turn into straight flight: mean sojourns of 20 s and 50 s. The quicker way into a turn

@@ -8,15 +8,16 @@ multiple model (IMM) filter (Bar-Shalom, Li and Kirubarajan, *Estimation with Ap
 Navigation*, Sec. 11.6.6; Blom and Bar-Shalom 1988):
 
 * model 0, *straight*: ``omega`` held at 0, without turn-rate noise (a constant-velocity target);
-* model 1, *turn*: the coordinated turn with process noise ``q_std`` (:data:`DEFAULT_IMM_Q_STD`);
+* model 1, *turn*: the coordinated turn with process noise ``q_std`` (by default the turn tracker's,
+  :data:`~sitl_formation.estimation.turn.DEFAULT_TURN_Q_STD`);
 
 switching between them with the probabilities ``switch`` per sample (:data:`DEFAULT_IMM_SWITCH`: into a turn
 0.005, out of one 0.002, mean sojourns of 20 s and 50 s at 10 Hz). What the guidance reads is their mixture, moment-matched (:meth:`estimate`), predicted
 along its arc by :func:`~sitl_formation.estimation.turn.predict_turn` like the turn tracker's. Measured on the
 paper's leader path with 10 m radar, eight seeds (``bench/bench_radar.py`` has the closed loop): the
-heading error in straight flight drops from 2.1 to 1.2 deg RMS, the error of a slot 70 m away in the 10 s
-after a turn ends from 5.9 to 4.8 m; in the steady turn it is a little worse (2.6 -> 2.9 m), at a turn's
-start the same (4.8 m).
+heading error in straight flight drops from 2.1 to 1.1 deg RMS, the error of a slot 70 m away in the 10 s
+after a turn ends from 5.9 to 5.0 m; in the steady turn it is the same (2.6 m), in the 10 s after a turn
+starts worse (4.8 -> 5.3 m): the straight model is believed a little longer.
 
 Start-up: as the turn tracker (eq. (10), ``omega = 0``), both models alike, ``mu = (1/2, 1/2)``.
 :func:`imm_cycle` is the numpy formulation of one cycle that the tests hold the kernel
@@ -36,12 +37,18 @@ from numpy.typing import NDArray
 from sitl_formation.estimation import _imm_kernels as _ik
 from sitl_formation.estimation import defaults as D
 from sitl_formation.estimation.ekf import _TIME_TOL_S
-from sitl_formation.estimation.turn import JOMEGA, JPSI, JX, JY, NT, TurnTrackerBank, ct_predict_update
+from sitl_formation.estimation.turn import (
+    DEFAULT_TURN_Q_STD,
+    JOMEGA,
+    JPSI,
+    JX,
+    JY,
+    NT,
+    TurnTrackerBank,
+    ct_predict_update,
+)
 from sitl_formation.state import FloatArray, IntArray, wrap_angles
 
-DEFAULT_IMM_Q_STD = D.IMM_Q_STD
-"""Process-noise std of the turning model, [m/s^2, rad/s, rad/s^2, m/s, m/s]; the straight model has the same
-without the turn-rate entry (:mod:`.defaults`)."""
 DEFAULT_IMM_SWITCH = D.IMM_SWITCH
 """Probabilities per radar sample of going from straight flight into a turn and from a turn into straight
 flight."""
@@ -138,7 +145,7 @@ class IMMTrackerBank(TurnTrackerBank):
     def __init__(
         self,
         ts: float,
-        q_std: FloatArray | Sequence[float] = DEFAULT_IMM_Q_STD,
+        q_std: FloatArray | Sequence[float] = DEFAULT_TURN_Q_STD,
         r_std: float = 10.0,
         p0_lambda: float | FloatArray | None = None,
         drop_after_s: float = 1.0,
