@@ -37,50 +37,19 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 
 @jit
-def _mix(xm, pm, mu, trans, out_x, out_p, c, d):  # type: ignore[no-untyped-def]
-    """The mixing step of one track: ``out_x`` (n, 5), ``out_p`` (n, 5, 5) from the n models ``xm``, ``pm``
-    and their probabilities ``mu`` (n,); ``c`` (n,) gets the predicted model probabilities; ``d`` (5,) scratch."""
-    nm = mu.shape[0]
-    for j in range(nm):
-        cj = 0.0
-        for i in range(nm):
-            cj += trans[i, j] * mu[i]
-        c[j] = cj
-    for j in range(nm):
-        for k in range(_NT):
-            out_x[j, k] = xm[j, k]
-        for i in range(nm):
-            w = trans[i, j] * mu[i] / c[j]
-            for k in range(_NT):
-                dk = xm[i, k] - xm[j, k]
-                if k == _JPSI:
-                    dk = wrap_angle(dk)
-                out_x[j, k] += w * dk
-        out_x[j, _JPSI] = wrap_angle(out_x[j, _JPSI])
-        out_p[j, :, :] = 0.0
-        for i in range(nm):
-            w = trans[i, j] * mu[i] / c[j]
-            for k in range(_NT):
-                dk = xm[i, k] - out_x[j, k]
-                d[k] = wrap_angle(dk) if k == _JPSI else dk
-            for a in range(_NT):
-                for b in range(_NT):
-                    out_p[j, a, b] += w * (pm[i, a, b] + d[a] * d[b])
-
-
-@jit
-def _combine(xm, pm, mu, x, p, d):  # type: ignore[no-untyped-def]
-    """``x`` (5,), ``p`` (5, 5): the models' mixture, moment-matched (heading differences wrapped about the
-    last model's)."""
-    nm = mu.shape[0]
+def _moment_match(xm, pm, w, ref, x, p, d):  # type: ignore[no-untyped-def]
+    """``x`` (5,), ``p`` (5, 5): the models ``xm`` (n, 5), ``pm`` (n, 5, 5) weighed by ``w`` (n,), moment-matched,
+    heading differences wrapped about model ``ref``'s; ``d`` (5,) scratch. The mixing step and the output of
+    the module doc are both this, with other weights."""
+    nm = w.shape[0]
     for k in range(_NT):
-        x[k] = xm[nm - 1, k]
+        x[k] = xm[ref, k]
     for i in range(nm):
         for k in range(_NT):
-            dk = xm[i, k] - xm[nm - 1, k]
+            dk = xm[i, k] - xm[ref, k]
             if k == _JPSI:
                 dk = wrap_angle(dk)
-            x[k] += mu[i] * dk
+            x[k] += w[i] * dk
     x[_JPSI] = wrap_angle(x[_JPSI])
     p[:, :] = 0.0
     for i in range(nm):
@@ -89,7 +58,24 @@ def _combine(xm, pm, mu, x, p, d):  # type: ignore[no-untyped-def]
             d[k] = wrap_angle(dk) if k == _JPSI else dk
         for a in range(_NT):
             for b in range(_NT):
-                p[a, b] += mu[i] * (pm[i, a, b] + d[a] * d[b])
+                p[a, b] += w[i] * (pm[i, a, b] + d[a] * d[b])
+
+
+@jit
+def _mix(xm, pm, mu, trans, out_x, out_p, c, w, d):  # type: ignore[no-untyped-def]
+    """The mixing step of one track: ``out_x`` (n, 5), ``out_p`` (n, 5, 5) from the n models ``xm``, ``pm``
+    and their probabilities ``mu`` (n,); ``c`` (n,) gets the predicted model probabilities; ``w`` (n,) and
+    ``d`` (5,) scratch."""
+    nm = mu.shape[0]
+    for j in range(nm):
+        cj = 0.0
+        for i in range(nm):
+            cj += trans[i, j] * mu[i]
+        c[j] = cj
+    for j in range(nm):
+        for i in range(nm):
+            w[i] = trans[i, j] * mu[i] / c[j]
+        _moment_match(xm, pm, w, j, out_x[j], out_p[j], d)
 
 
 @jit
@@ -116,6 +102,7 @@ def imm_bank_step(  # type: ignore[no-untyped-def]
     mx = np.empty((nm, _NT))
     mp = np.empty((nm, _NT, _NT))
     c = np.empty(nm)
+    w = np.empty(nm)
     d = np.empty(_NT)
     logl = np.empty(nm)
     row = np.full(m, -1, dtype=np.int64)  # the return of each track, if any
@@ -126,7 +113,7 @@ def imm_bank_step(  # type: ignore[no-untyped-def]
         if found[j]:
             row[i] = j
     for i in range(m):
-        _mix(xm[i], pm[i], mu[i], trans, mx, mp, c, d)
+        _mix(xm[i], pm[i], mu[i], trans, mx, mp, c, w, d)
         mx[0, _JOMEGA] = 0.0  # the straight model: no turn, and no doubt about it
         for k in range(_NT):
             mp[0, _JOMEGA, k] = 0.0
@@ -159,10 +146,7 @@ def imm_bank_step(  # type: ignore[no-untyped-def]
             nis[jz] = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / det
             top = -math.inf
             for j in range(nm):
-                dj = (pm[i, j, _JX, _JX] + r[0, 0]) * (pm[i, j, _JY, _JY] + r[1, 1]) - (
-                    pm[i, j, _JX, _JY] + r[0, 1]
-                ) * (pm[i, j, _JY, _JX] + r[1, 0])
-                nj, ok = _update(xm[i, j], pm[i, j], zx, zy, r, work)
+                nj, dj, ok = _update(xm[i, j], pm[i, j], zx, zy, r, work)
                 if not ok or dj <= 0.0:
                     return -1
                 _flip_negative_speed(xm[i, j], pm[i, j])
@@ -175,5 +159,5 @@ def imm_bank_step(  # type: ignore[no-untyped-def]
             for j in range(nm):
                 mu[i, j] /= tot
             t_meas[i] = t_s
-        _combine(xm[i], pm[i], mu[i], x[i], p[i], d)
+        _moment_match(xm[i], pm[i], mu[i], nm - 1, x[i], p[i], d)
     return count_stale(t_meas, t_s, drop_s)

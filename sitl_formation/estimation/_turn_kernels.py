@@ -85,7 +85,7 @@ def ct_mean_jac(x, ts):  # type: ignore[no-untyped-def]
 def _update(x, p, zx, zy, r, work):  # type: ignore[no-untyped-def]
     """Joseph-form update of ``x`` (5,), ``p`` (5, 5) in place with the position ``[zx, zy]``; ``r`` (2, 2).
 
-    Returns ``(nis, ok)``; ``ok`` is False if ``S`` is singular (then nothing is changed).
+    Returns ``(nis, det S, ok)``; ``ok`` is False if ``S`` is singular (then nothing is changed).
     ``work`` (3, 5, 5) scratch.
     """
     s00 = p[_JX, _JX] + r[0, 0]
@@ -94,7 +94,7 @@ def _update(x, p, zx, zy, r, work):  # type: ignore[no-untyped-def]
     s11 = p[_JY, _JY] + r[1, 1]
     det = s00 * s11 - s01 * s10
     if det == 0.0 or not math.isfinite(det):
-        return math.nan, False
+        return math.nan, det, False
     i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
     y0 = zx - x[_JX]
     y1 = zy - x[_JY]
@@ -132,7 +132,7 @@ def _update(x, p, zx, zy, r, work):  # type: ignore[no-untyped-def]
             m = 0.5 * (p[i, j] + p[j, i])
             p[i, j] = m
             p[j, i] = m
-    return nis, True
+    return nis, det, True
 
 
 @jit
@@ -159,7 +159,7 @@ def bank_step(ids, x, p, t_meas, meas_ids, z, t_s, ts, q, r, drop_s, found, nis)
         found[j] = i < m and ids[i] == meas_ids[j]
         if not found[j]:
             continue
-        nis[j], ok = _update(x[i], p[i], z[j, 0], z[j, 1], r, work)
+        nis[j], _, ok = _update(x[i], p[i], z[j, 0], z[j, 1], r, work)
         if not ok:
             return -1
         _flip_negative_speed(x[i], p[i])

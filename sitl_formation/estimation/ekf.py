@@ -524,10 +524,13 @@ class TrackerBank:
 
     def estimate(self, sysid: int) -> tuple[FloatArray, FloatArray] | None:
         """``(x (4,), P (4, 4))`` of target ``sysid`` at the last step's time, or None."""
+        i = self._row(sysid)
+        return None if i is None else (self._x[i].copy(), self._p[i].copy())
+
+    def _row(self, sysid: int) -> int | None:
+        """The row of target ``sysid`` in the per-track arrays (:attr:`_per_track`), or None."""
         i = int(np.searchsorted(self._ids, sysid))
-        if i < self._ids.shape[0] and self._ids[i] == sysid:
-            return self._x[i].copy(), self._p[i].copy()
-        return None
+        return i if i < self._ids.shape[0] and self._ids[i] == sysid else None
 
     def states(self) -> tuple[IntArray, FloatArray, FloatArray]:
         """All live tracks at once: ``(ids (M,), x (M, 4), P (M, 4, 4))``, copies."""

@@ -162,18 +162,17 @@ class IMMTrackerBank(TurnTrackerBank):
 
     def model_probabilities(self, sysid: int) -> FloatArray | None:
         """``mu`` (2,) of target ``sysid``: the probabilities of the straight and the turning model, or None."""
-        i = int(np.searchsorted(self._ids, sysid))
-        if i < self._ids.shape[0] and self._ids[i] == sysid:
-            mu: FloatArray = self._mu[i].copy()
-            return mu
-        return None
+        i = self._row(sysid)
+        if i is None:
+            return None
+        mu: FloatArray = self._mu[i].copy()
+        return mu
 
     def _start(self, z0: FloatArray, z1: FloatArray, dt: FloatArray) -> tuple[FloatArray, ...]:
-        x, p = super()._start(z0, z1, dt)
+        x, p = super()._start(z0, z1, dt)  # omega = 0: the straight model's state as it is
         k, nm = x.shape[0], self._qm.shape[0]
         xm = np.repeat(x[:, None, :], nm, axis=1)
         pm = np.repeat(p[:, None, :, :], nm, axis=1)
-        xm[:, STRAIGHT_MODEL, JOMEGA] = 0.0
         return x, p, xm, pm, np.full((k, nm), 1.0 / nm)
 
     def _kernel_step(self, ids: IntArray, z: FloatArray, live: NDArray[np.bool_]) -> int:
