@@ -38,7 +38,7 @@ from ground.summary import GroundSummary, TickCounts, VehicleTotals, completion,
 from ground.supervisor import Supervisor
 from ground.ticks import TICK_WINDOW, Event, TickExchange
 from sitl_formation.analysis.flightlog import assemble_record, truth_values
-from sitl_formation.config.scenario import initial_state
+from sitl_formation.config.scenario import initial_state, scenario_digest
 from sitl_formation.errors import MessageError
 from sitl_formation.host.procs import emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
@@ -47,6 +47,7 @@ from sitl_formation.limits import GROUND_SYSID
 from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
 from sitl_formation.messages.sim import (
     LinkCommand,
+    Ready,
     RejoinReply,
     RejoinRequest,
     State,
@@ -131,6 +132,8 @@ class GroundProcess:
         self.first_k = 0  # the first tick of its record (> 0 when it attached to a flight under way)
         self.start_k = 0  # the first tick it issues
         self.flown: Flown | None = None  # the flight loop's result, once it flew
+        self.digest = scenario_digest(sc)  # a vehicle's ready must carry it (on_ready)
+        self.ready_refused: set[tuple[int, str]] = set()  # (sysid, why) of the readies refused, each said once
         self.out_path = str(cfg.out.resolve())  # the run folder, in status snapshots (monitors name the run)
 
     def _initial(self, sysid: int) -> State:
@@ -146,10 +149,29 @@ class GroundProcess:
         if isinstance(msg, RejoinRequest):
             self._answer_rejoin(msg.sysid, msg.pid)
             return
+        problem = self._ready_problem(msg)
+        if problem is not None:
+            if (msg.sysid, problem) not in self.ready_refused and msg.sysid in self.ids:
+                self.ready_refused.add((msg.sysid, problem))  # said once a vehicle and reason: it repeats its ready
+                self.event("ready_refused", t_s=0.0, sysid=msg.sysid, pid=msg.pid, reason=problem)
+            return
         self.ticks.take_ready(msg.sysid)
         event = self.sup.on_ready(msg.sysid, msg.pid)  # two processes on one sysid: said, and in the summary
         if event is not None:
             self._say(event)
+
+    def _ready_problem(self, msg: Ready) -> str | None:
+        """Why a vehicle's ready is not taken (another scenario or clock than the ground's), or None."""
+        if msg.scenario != self.digest:
+            return (
+                f"it flies another scenario (digest {msg.scenario}, the ground's {self.digest}): start it with "
+                "the ground's scenario file, seed and --set overrides"
+            )
+        if msg.clock != self.cfg.clock:
+            return (
+                f"it flies on the {msg.clock} clock, the ground on {self.cfg.clock}: give it --clock {self.cfg.clock}"
+            )
+        return None
 
     def _answer_rejoin(self, sysid: int, pid: int) -> None:
         """A vehicle restarted in a real-time flight asks where it was: its last tick done, the state after it."""
@@ -298,8 +320,10 @@ class GroundProcess:
     def _wait_ready(self) -> bool:
         missing = self.ticks.wait_ready(self.now() + self.cfg.ready_timeout_s, self.stop)
         if missing:
+            refused = sorted({s for s, _ in self.ready_refused if s in missing})
+            why = f" (refused: {refused}, see the ready_refused events)" if refused else ""
             print(
-                f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}",
+                f"ground: vehicles not ready after {self.cfg.ready_timeout_s:.0f} s: {missing}{why}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -541,6 +565,8 @@ class GroundProcess:
                     tlog=tlog.path.name,
                 )
             elif not self._wait_ready():
+                for _ in range(3):  # the flight is off: vehicles on other hosts, which no launcher here ends, stop
+                    bus.publish("sim/tick", Stop().encode())
                 return 3
             else:
                 self.log.begin(sim_epoch_us(time.time()))

@@ -11,7 +11,7 @@ import pytest
 
 from ground.process import GroundConfig, GroundProcess
 from sitl_formation.config.load import load_scenario
-from sitl_formation.config.scenario import initial_state
+from sitl_formation.config.scenario import initial_state, scenario_digest
 from sitl_formation.host.procs import BusSpec
 from sitl_formation.messages.sim import (
     LinkCommand,
@@ -83,8 +83,9 @@ def test_the_ground_takes_readies_dones_and_link_commands_from_the_bus(scenario,
     )
     g.connect()
     vehicle, cli = net.bus(2), net.bus(254)
-    vehicle.publish("sim/ready", Ready(2, 1000).encode())
-    vehicle.publish("sim/ready", Ready(2, 2000).encode())  # a second process on sysid 2
+    digest = scenario_digest(scenario)
+    vehicle.publish("sim/ready", Ready(2, 1000, digest, "lockstep").encode())
+    vehicle.publish("sim/ready", Ready(2, 2000, digest, "lockstep").encode())  # a second process on sysid 2
     assert g.sup.summary()["duplicate_sysids"] == {"2": [1000, 2000]}
     for s in SYSIDS:
         vehicle.publish("sim/done", _done(s, 0, float(s)).encode())
@@ -214,3 +215,26 @@ def test_every_refusal_of_every_receiver_reaches_the_summary_and_the_status(
     err = capsys.readouterr().err
     assert 'ground: v2v_fault {"t_s": 0.0, "sysid": 2, "fault": "v2v transport will not open"}' in err
     assert 'ground: v2v_reopened {"t_s": 0.1, "sysid": 2}' in err
+
+
+def test_the_ground_refuses_a_ready_of_another_scenario_or_clock_and_says_so_once(
+    scenario, net, tmp_path: Path
+) -> None:
+    g = GroundProcess(
+        GroundConfig(scenario, SPEC, tmp_path), open_bus=lambda sysid, planes: net.bus(sysid), now=StepClock()
+    )
+    g.connect()
+    vehicle = net.bus(2)
+    other = load_scenario("paper", overrides={"duration_s": 10.0, "seed": 7})  # a host that joined with --seed 7
+    assert scenario_digest(other) != scenario_digest(scenario)
+    assert scenario_digest(load_scenario("paper", overrides={"duration_s": 10.0})) == scenario_digest(scenario)
+    for _ in range(3):  # a vehicle repeats its ready until the flight starts
+        vehicle.publish("sim/ready", Ready(2, 1000, scenario_digest(other), "lockstep").encode())
+        vehicle.publish("sim/ready", Ready(3, 1001, scenario_digest(scenario), "realtime").encode())
+    assert g.ticks.wait_ready(0.0, g.stop) == [1, 2, 3]  # none of them taken
+    assert g.sup.summary()["duplicate_sysids"] == {}
+    why = sorted((s, r.split(":")[0]) for s, r in g.ready_refused)
+    assert why == [(2, f"it flies another scenario (digest {scenario_digest(other)}, the ground's {g.digest})"),
+                   (3, "it flies on the realtime clock, the ground on lockstep")]  # fmt: skip
+    vehicle.publish("sim/ready", Ready(2, 1000, g.digest, "lockstep").encode())
+    assert g.ticks.wait_ready(0.0, g.stop) == [1, 3]

@@ -48,7 +48,7 @@ def test_every_key_is_bound_to_its_run_and_its_purpose():
 def test_a_sealed_message_opens_once_and_only_with_its_key_plane_and_run():
     clock = NsClock()
     sealer = Sealer(KEY, 2, wall_ns=clock)
-    body = Ready(2, 1000).encode()
+    body = Ready(2, 1000, "0123abcd", "lockstep").encode()
     data = sealer.seal("sim/ready", body)
     assert len(data) == len(body) + TRAILER_LEN and body_of(data) == body
     opener = Opener(KEY, wall_ns=clock)

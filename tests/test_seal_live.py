@@ -80,7 +80,7 @@ def forgeries(n_steps: int) -> dict[str, list[tuple[int, bytes]]]:
         ]
         + [(255, Stop().encode())],
         "sim/ctl": [(254, LinkCommand("stop", "forged-stop").encode()), (254, LinkCommand("kill", "fk").encode())],
-        "sim/ready": [(2, Ready(2, 4242).encode()), (3, RejoinRequest(3, 4243).encode())],
+        "sim/ready": [(2, Ready(2, 4242, "0123abcd", "lockstep").encode()), (3, RejoinRequest(3, 4243).encode())],
     }
     wrong = secrets.token_bytes(32)
     return {plane: items + [(s, Sealer(wrong, s).seal(plane, m)) for s, m in items] for plane, items in plain.items()}

@@ -80,7 +80,7 @@ MESSAGES: list[Any] = [
     Stop(),
     REJOIN,
     RejoinReply(1, 1, -1, (0.0, 0.0, 0.0, 0.0)),
-    Ready(3, 99),
+    Ready(3, 99, "0123abcd", "lockstep"),
     RejoinRequest(3, 100),
     DEGRADE,
     HARD,
@@ -101,7 +101,7 @@ def test_the_planes_tell_their_messages_apart() -> None:
     assert decode_tick_plane(TICK.encode()) == TICK
     assert decode_tick_plane(Stop().encode()) == Stop()
     assert decode_tick_plane(REJOIN.encode()) == REJOIN
-    assert decode_ready_plane(Ready(3, 99).encode()) == Ready(3, 99)
+    assert decode_ready_plane(Ready(3, 99, "0123abcd", "lockstep").encode()) == Ready(3, 99, "0123abcd", "lockstep")
     assert decode_ready_plane(RejoinRequest(3, 99).encode()) == RejoinRequest(3, 99)
 
 
@@ -138,7 +138,12 @@ def test_the_wire_keeps_the_keys_the_processes_always_used() -> None:
     }
     assert Stop().encode() == b'{"k": -1, "stop": true}'
     assert json.loads(REJOIN.encode()) == {"rejoin": 2, "pid": 4242, "k": 31, "x_next": [25.0, 0.2, 100.0, -20.0]}
-    assert json.loads(Ready(3, 99).encode()) == {"sysid": 3, "pid": 99}
+    assert json.loads(Ready(3, 99, "0123abcd", "lockstep").encode()) == {
+        "sysid": 3,
+        "pid": 99,
+        "scenario": "0123abcd",
+        "clock": "lockstep",
+    }
     assert json.loads(RejoinRequest(3, 99).encode()) == {"sysid": 3, "pid": 99, "rejoin": True}
     assert json.loads(Status.of(SNAPSHOT).encode()) == SNAPSHOT
 
@@ -258,7 +263,15 @@ REJOIN_BAD = _cases(
         "x_next[1]": NOT_NUMBERS,
     },
 )
-READY_BAD = _cases(lambda: {"sysid": 3, "pid": 99}, {"sysid": [*NOT_INTS, 0, 256, ...], "pid": [*NOT_INTS, 0, ...]})
+READY_BAD = _cases(
+    lambda: {"sysid": 3, "pid": 99, "scenario": "0123abcd", "clock": "lockstep"},
+    {
+        "sysid": [*NOT_INTS, 0, 256, ...],
+        "pid": [*NOT_INTS, 0, ...],
+        "scenario": [None, "", "0123ABCD", "g123", "a" * 65, 12, ...],
+        "clock": [None, "", "Lockstep", "wall", 1, ...],
+    },
+)
 STATUS_BAD = _cases(
     lambda: json.loads(json.dumps(SNAPSHOT)),
     {

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from sitl_formation.brain.vehicle import VehicleBrain, brain_config
-from sitl_formation.config.scenario import Scenario
+from sitl_formation.config.scenario import Scenario, scenario_digest
 from sitl_formation.host.procs import BusSpec, emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder
@@ -243,13 +243,18 @@ class VehicleProcess:
         self.bus.subscribe("sim/tick", self.gate.on_tick)
         self.link.open()
 
+    def ready(self) -> Ready:
+        """What this vehicle tells the ground once its mesh is up: who it is, which scenario on which clock."""
+        clock = "lockstep" if self.lockstep else "realtime"
+        return Ready(self.sysid, os.getpid(), scenario_digest(self.cfg.scenario), clock)
+
     def run(self) -> int:
         from sitl_formation.brain.warmup import warmup
 
         warmup(solvers=(self.brain.config.problem.solver,), helpers=False)  # the kernels this vehicle flies
         self.connect()
         assert self.bus is not None
-        handshake = Handshake(self.sysid, self.link, self.encoder, Ready(self.sysid, os.getpid()).encode())
+        handshake = Handshake(self.sysid, self.link, self.encoder, self.ready().encode())
         last_ready = last_beat = 0.0
         started = False
         k = 0
@@ -282,6 +287,14 @@ class VehicleProcess:
                     self.bus.publish("sim/done", done.encode())
                     self.bus.publish("tlm", self.tlm_frames)
                 k += 1
+            if not started and self.gate.inbox.stop:
+                print(
+                    f"vehicle {self.sysid}: the ground ended the flight before it started (its log says why: "
+                    "vehicles not ready, a ready refused)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                return 3
             self.gate.wait_for_stop(float("inf") if self.lockstep else END_WAIT_S)
         finally:
             self.link.close()

@@ -88,6 +88,7 @@ brain, a transport, a process or analysis.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
@@ -518,6 +519,15 @@ class Scenario:
             if (problem := f.problem(self.duration_s, sysids)) is not None:
                 raise ScenarioError(self.source, f"faults[{i}].{problem[0]}", problem[1])
         return dataclasses.replace(self, faults=ordered)
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """16 hex digits of the SHA-256 of everything a flight depends on: every field but where the scenario came
+    from (``source``) and how the processes reach each other (``transport``). Two processes whose digests are
+    equal fly the same scenario, overrides included; a vehicle's ready carries it, so that a host that joins a
+    flight with another file, seed or ``--set`` is refused by name instead of flying another flight."""
+    flight = dataclasses.replace(scenario, source="", transport=TransportConfig())
+    return hashlib.sha256(repr(flight).encode()).hexdigest()[:16]
 
 
 def initial_state(scenario: Scenario, sysid: int) -> FloatArray:

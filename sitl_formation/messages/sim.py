@@ -557,20 +557,33 @@ def _missing(name: str, where: str) -> NoReturn:
 
 @dataclass(frozen=True)
 class Ready(SimMessage):
-    """Process ``pid`` is up as vehicle ``sysid`` and has heard every peer on v2v."""
+    """Process ``pid`` is up as vehicle ``sysid`` and has heard every peer on v2v; it flies the scenario whose
+    :func:`~sitl_formation.config.scenario.scenario_digest` is ``scenario`` on the ``clock`` "lockstep" or
+    "realtime" (the ground takes only a ready of its own scenario and clock: a host that joined with another is
+    refused by name)."""
 
     sysid: int
     pid: int
+    scenario: str
+    clock: str
 
     NAME: ClassVar[str] = "ready"
+    CLOCKS: ClassVar[tuple[str, ...]] = ("lockstep", "realtime")
 
     def to_json(self) -> Any:
-        return {"sysid": self.sysid, "pid": self.pid}
+        return {"sysid": self.sysid, "pid": self.pid, "scenario": self.scenario, "clock": self.clock}
 
     @classmethod
     def from_json(cls, obj: Any) -> Ready:
-        msg = _object(cls.NAME, obj)
-        return cls(_sysid(cls.NAME, "sysid", msg.get("sysid")), _int(cls.NAME, "pid", msg.get("pid"), 1))
+        n = cls.NAME
+        msg = _object(n, obj)
+        digest = msg.get("scenario")
+        if not (isinstance(digest, str) and 0 < len(digest) <= 64 and all(c in "0123456789abcdef" for c in digest)):
+            raise MessageError(n, "scenario", f"not a digest of 1 to 64 hex digits: {_brief(digest)}")
+        clock = msg.get("clock")
+        if clock not in cls.CLOCKS:
+            raise MessageError(n, "clock", f"not one of {', '.join(cls.CLOCKS)}: {_brief(clock)}")
+        return cls(_sysid(n, "sysid", msg.get("sysid")), _int(n, "pid", msg.get("pid"), 1), digest, str(clock))
 
 
 @dataclass(frozen=True)
