@@ -59,6 +59,7 @@ LAYERS: dict[str, str] = {
     "test_logreport": "closedloop",
     "test_model": "unit",
     "test_monitor": "unit",
+    "test_multihost": "integration",  # network namespaces as hosts, real processes in them
     "test_no_skip": "integration",  # fresh pytest processes
     "test_radio": "unit",
     "test_receivers": "unit",

@@ -73,7 +73,9 @@ class Flight:
     """``sitl-formation run ARGS --out OUT --no-progress [--no-figures]`` in its own process group.
 
     ``env``: changes to the test's environment for the launcher (a value of None removes the variable);
-    ``figures``: let the ground draw the figures (off by default: a test that looks at them asks)."""
+    ``figures``: let the ground draw the figures (off by default: a test that looks at them asks);
+    ``command``: ``run``, or ``join`` (the vehicles of a flight whose ground is elsewhere; no figures to skip);
+    ``prefix``: what the command runs under (``ip netns exec NS``: on another "host")."""
 
     def __init__(
         self,
@@ -82,6 +84,8 @@ class Flight:
         env: Mapping[str, str | None] | None = None,
         *,
         figures: bool = False,
+        command: str = "run",
+        prefix: Sequence[str] = (),
     ) -> None:
         self.out = out
         full = dict(os.environ)
@@ -95,15 +99,16 @@ class Flight:
         self._console = open(self.console_path, "w")  # noqa: SIM115 - the child's stdout until kill() or wait()
         self.proc = subprocess.Popen(
             [
+                *prefix,
                 sys.executable,
                 "-m",
                 "sitl_formation",
-                "run",
+                command,
                 *args,
                 "--out",
                 str(out),
                 "--no-progress",
-                *(() if figures else ("--no-figures",)),
+                *(() if figures or command == "join" else ("--no-figures",)),
             ],
             stdout=self._console,
             stderr=subprocess.STDOUT,

@@ -424,3 +424,50 @@ def test_an_output_folder_that_cannot_be_made_is_refused_before_anything_flies(
     captured = capsys.readouterr()
     assert captured.out == ""  # nothing flown, nothing printed
     assert captured.err == f"sitl-formation {argv[0]}: --out {out}: cannot write the results there (Not a directory)\n"
+
+
+# --------------------------------------------------------------------------- a flight over several hosts: bad input
+
+KEY = "ab" * 32
+
+
+@pytest.mark.parametrize(
+    ("argv", "key", "problem"),
+    [
+        (["run", "--vehicles", "1", "--transport", "udp"], KEY, "the UDP transport stays on one host"),
+        (["run", "--vehicles", "1"], KEY, "reach the flight through a Zenoh router: give --router-listen"),
+        (["run", "--vehicles", "1", "--router-listen", "tcp/10.0.0.1:7447"], None, "set $SITL_FORMATION_KEY"),
+        (["run", "--vehicles", "1-4", "--router-listen", "tcp/10.0.0.1:7447"], KEY, "no vehicle with sysid 4"),
+        (["run", "--vehicles", "1,x", "--router", "tcp/h:1"], KEY, "'x' is not a sysid or a range A-B"),
+        (["run", "--vehicles", "3-2", "--router", "tcp/h:1"], KEY, "the range '3-2' is empty"),
+        (["run", "--vehicles", "1", "--router", "tcp/h:0"], KEY, "--router 'tcp/h:0': cannot connect to port 0"),
+        (["run", "--router-listen", "10.0.0.1:7447"], KEY, "--router-listen '10.0.0.1:7447': no protocol/address"),
+        (["run", "--router", "tcp/h:1", "--zenoh-topology", "mesh"], KEY, "not with --zenoh-topology mesh"),
+        (["join", "tcp/h:7447", "--run-id", "r1", "--vehicles", "2"], None, "set $SITL_FORMATION_KEY"),
+        (["join", "h:7447", "--run-id", "r1", "--vehicles", "2"], KEY, "ENDPOINT 'h:7447': no protocol/address"),
+        (["join", "tcp/h:7447", "--run-id", "r1", "--vehicles", "9"], KEY, "no vehicle with sysid 9"),
+        (["join", "tcp/h:7447", "--run-id", "a/b", "--vehicles", "2"], KEY, "run id"),
+        (["join", "tcp/h:7447", "--run-id", "r1", "--vehicles", "2", "--ready-timeout", "0"], KEY, "--ready-timeout"),
+        (["router", "tcp/h"], KEY, "ENDPOINT 'tcp/h': no port"),
+    ],
+)
+def test_a_flight_over_hosts_refuses_bad_input_by_name(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, argv: list[str], key: str | None, problem: str
+) -> None:
+    if key is None:
+        monkeypatch.delenv("SITL_FORMATION_KEY", raising=False)
+    else:
+        monkeypatch.setenv("SITL_FORMATION_KEY", key)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert problem in err and err.count("\n") == 1, err
+
+
+def test_vehicle_lists_read_as_they_are_written() -> None:
+    from sitl_formation.launch.launcher import format_sysids, parse_vehicles
+
+    assert parse_vehicles("26-28,2, 4", range(1, 51)) == (2, 4, 26, 27, 28)
+    assert parse_vehicles("5", [5]) == (5,)
+    for ids in ([1], [2, 3], [1, 2, 3, 5, 7, 8, 9, 20]):
+        assert parse_vehicles(format_sysids(ids), range(1, 30)) == tuple(ids)
+    assert format_sysids([9, 1, 2, 3, 5, 7, 8]) == "1-3,5,7-9"

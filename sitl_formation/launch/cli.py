@@ -279,6 +279,60 @@ def build_parser() -> argparse.ArgumentParser:
         help="let the OS place the processes (default: each on one core, the work evened out over the cores)",
     )
 
+    r.add_argument(
+        "--vehicles",
+        metavar="LIST",
+        help="the vehicles this host starts, as sysids and ranges (1-25,30); the others fly on other hosts, "
+        "which `sitl-formation join` (the line `run` prints) through the router (--router-listen or --router) "
+        "(default: every vehicle)",
+    )
+    routers = r.add_mutually_exclusive_group()
+    routers.add_argument(
+        "--router-listen",
+        metavar="ENDPOINT",
+        help="route the flight through a Zenoh router the launcher starts listening on ENDPOINT "
+        "(tcp/ADDRESS:PORT, an address of this host that the other hosts reach) (default: loopback)",
+    )
+    routers.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        help="route the flight through the Zenoh router at ENDPOINT (`sitl-formation router`, or zenohd), "
+        "started elsewhere (default: the launcher's own)",
+    )
+
+    j = command(
+        "join",
+        "fly some vehicles of a flight whose ground runs on another host",
+        "Starts the vehicles --vehicles names, each connected to the flight's Zenoh router as a client; they fly "
+        "the flight the ground keeps (lockstep or real time) and end with it. The scenario, --seed, --duration, "
+        "--set and --clock must be the ground's (the ground refuses a vehicle that flies another scenario or "
+        "clock), and so must $SITL_FORMATION_KEY: `run --vehicles` prints the line to type.",
+    )
+    j.add_argument("router", metavar="ENDPOINT", help="the flight's Zenoh router, tcp/ADDRESS:PORT")
+    scenario_args(j, "runs/join-RUN_ID")
+    seed_arg(j)
+    j.add_argument("--run-id", required=True, metavar="ID", help="the flight's run id (`run` prints it) (required)")
+    j.add_argument("--vehicles", required=True, metavar="LIST", help="sysids and ranges to fly here (26-50) (required)")
+    j.add_argument(
+        "--clock", choices=("lockstep", "realtime"), default="lockstep", help="the flight's clock, as `run` was given"
+    )
+    j.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="s to wait for the vehicles to be ready (every vehicle of the flight, on every host, up) (default: 600)",
+    )
+
+    ro = command(
+        "router",
+        "run a Zenoh router for flights spread over hosts",
+        "A Zenoh session in router mode listening on ENDPOINT, until Ctrl-C: `run --router ENDPOINT` and `join "
+        "ENDPOINT` connect their processes to it. Access control and TLS are Zenoh's configuration "
+        "(docs/zenoh-security.md).",
+    )
+    ro.add_argument("listen", metavar="ENDPOINT", help="where it listens, tcp/ADDRESS:PORT")
+
     lk = command(
         "link",
         "kill, restore or degrade v2v links of a running flight",
@@ -782,6 +836,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"sitl-formation run: {e}", file=sys.stderr)
             return EXIT_USAGE
+    try:
+        hosts = _hosts_problem(args, sc, zenoh_config)
+    except ValueError as e:
+        hosts = str(e)
+    if hosts is not None:
+        print(f"sitl-formation run: {hosts}", file=sys.stderr)
+        return EXIT_USAGE
     if args.gcs:
         from ground.gcs import parse_target, remote_problem, resolve_target
 
@@ -824,6 +885,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides=tuple(args.set),
         scenario_name=sc.name,
         run_id=run_id,
+        here=_vehicles_here(args, sc),
+        router=args.router,
+        router_listen=args.router_listen,
     )
     bars: list[Callable[[FlightProgress], None]] = []
 
@@ -883,6 +947,136 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(_run_table1_reason(args, sc, summary))
     print(f"run folder: {out}")
     return EXIT_OK if summary.get("completed") else EXIT_FAIL
+
+
+def _vehicles_here(args: argparse.Namespace, sc: Any) -> tuple[int, ...] | None:
+    """The sysids ``--vehicles`` names (None without it: every vehicle); ValueError naming a bad one."""
+    from sitl_formation.launch.launcher import parse_vehicles
+
+    return None if args.vehicles is None else parse_vehicles(args.vehicles, [v.sysid for v in sc.vehicles])
+
+
+def _endpoint_problem(option: str, endpoint: str, connect: bool) -> str | None:
+    from sitl_formation.transport.zenoh_bus import endpoint_problem
+
+    problem = endpoint_problem(endpoint, connect)
+    return None if problem is None else f"{option} {endpoint!r}: {problem} (expected tcp/ADDRESS:PORT)"
+
+
+def _hosts_problem(args: argparse.Namespace, sc: Any, zenoh_config: str | None) -> str | None:
+    """What is wrong with ``run``'s --vehicles / --router / --router-listen (a flight over several hosts), or None."""
+    from sitl_formation.host.keys import KEY_ENV
+
+    here = _vehicles_here(args, sc)
+    remote = here is not None and len(here) < len(sc.vehicles)
+    routed = args.router or args.router_listen
+    if not (remote or routed):
+        return None
+    if args.transport != "zenoh":
+        return (
+            "--vehicles, --router and --router-listen take --transport zenoh: the UDP transport stays on one host "
+            "(its ports are loopback ports)"
+        )
+    if args.zenoh_topology == "mesh" and routed:
+        return "--router and --router-listen route the flight: not with --zenoh-topology mesh"
+    if zenoh_config and routed:
+        return f"--router and --router-listen route the flight: not with a zenoh configuration file ({zenoh_config})"
+    if remote and not routed:
+        return (
+            "vehicles on other hosts reach the flight through a Zenoh router: give --router-listen tcp/ADDRESS:PORT "
+            "(an address of this host the others reach) or --router ENDPOINT"
+        )
+    if remote and not os.environ.get(KEY_ENV):
+        return f"vehicles on other hosts share the fleet's key: set ${KEY_ENV} (64 hex digits) alike on every host"
+    if args.router:
+        return _endpoint_problem("--router", args.router, connect=True)
+    return _endpoint_problem("--router-listen", args.router_listen, connect=False) if args.router_listen else None
+
+
+def cmd_join(args: argparse.Namespace) -> int:
+    from sitl_formation.host.keys import KEY_ENV
+    from sitl_formation.launch.launcher import (
+        JOIN_TIMEOUT_S,
+        LaunchConfig,
+        Launcher,
+        LaunchError,
+        RunFolderError,
+        claim_run_folder,
+    )
+    from sitl_formation.transport.bus import check_run_id
+
+    sc = load_from_args(args, {"seed": args.seed} if args.seed is not None else None)
+    try:
+        check_run_id(args.run_id)
+        here = _vehicles_here(args, sc)
+    except ValueError as e:
+        print(f"sitl-formation join: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    problem = _endpoint_problem("ENDPOINT", args.router, connect=True)
+    if problem is None and not os.environ.get(KEY_ENV):
+        problem = f"a host that joins a flight signs with the fleet's key: set ${KEY_ENV} as on the ground's host"
+    if (
+        problem is None
+        and args.ready_timeout is not None
+        and not (math.isfinite(args.ready_timeout) and args.ready_timeout > 0)
+    ):
+        problem = f"--ready-timeout: must be a number of seconds > 0, got {args.ready_timeout}"
+    if problem is not None:
+        print(f"sitl-formation join: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    if not _kernels_ready(not args.no_progress):
+        return EXIT_FAIL
+    asked = args.out or Path("runs") / f"join-{args.run_id}"
+    try:
+        lock = claim_run_folder(asked, next_free=args.out is None)
+    except RunFolderError as e:
+        print(f"sitl-formation join: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    cfg = LaunchConfig(
+        scenario=args.scenario,
+        out=lock.path,
+        clock=args.clock,
+        seed=args.seed,
+        duration_s=args.duration,
+        solver=args.solver,
+        ready_timeout_s=args.ready_timeout if args.ready_timeout is not None else JOIN_TIMEOUT_S,
+        overrides=tuple(args.set),
+        run_id=args.run_id,
+        here=here,
+        router=args.router,
+    )
+    launcher = Launcher(cfg, [v.sysid for v in sc.vehicles], lambda name, line: None)
+    launcher.folder_lock = lock
+    _say(
+        f"sitl-formation join: vehicles {args.vehicles} of run {args.run_id} ({sc.name}, {args.clock}) through "
+        f"{args.router}, logs in {lock.path / 'logs'}"
+    )
+    with _signals_end_the_flight() as quiet:
+        try:
+            rc = launcher.join(args.router)
+        except LaunchError as e:
+            _say(f"sitl-formation join: {e}")
+            return EXIT_FAIL
+        except KeyboardInterrupt as e:
+            signum = e.signum if isinstance(e, _Interrupted) else int(signal.SIGINT)
+            _say("sitl-formation join: stopped; its vehicles leave the flight (the ground records them lost)")
+            return 128 + signum
+        finally:
+            quiet()
+            launcher.teardown()
+            lock.release()
+    _say(f"sitl-formation join: {'every vehicle flew to the end' if rc == 0 else f'a vehicle ended with {rc}'}")
+    return EXIT_OK if rc == 0 else EXIT_FAIL
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    problem = _endpoint_problem("ENDPOINT", args.listen, connect=False)
+    if problem is not None:
+        print(f"sitl-formation router: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    from sitl_formation.transport import zenoh_router
+
+    return zenoh_router.main(["--listen", args.listen])
 
 
 def _run_table1_reason(args: argparse.Namespace, sc: Any, summary: dict[str, Any]) -> str:
@@ -1139,6 +1333,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "compare": cmd_compare,
         "sweep": cmd_sweep,
         "run": cmd_run,
+        "join": cmd_join,
+        "router": cmd_router,
         "link": cmd_link,
         "report": cmd_report,
         "monitor": cmd_monitor,

@@ -142,6 +142,45 @@ def default_ready_timeout(n_vehicles: int, cores: int | None = None) -> float:
     return READY_TIMEOUT_BASE_S + READY_TIMEOUT_PER_VEHICLE_S * n_vehicles / (cores or usable_cores())
 
 
+JOIN_TIMEOUT_S = 600.0
+"""The default ready timeout of a flight some of whose vehicles fly on other hosts (``run --vehicles``): the
+user starts ``sitl-formation join`` on each of them once ``run`` said what to type there."""
+
+
+def parse_vehicles(text: str, sysids: Sequence[int]) -> tuple[int, ...]:
+    """The sysids a ``--vehicles`` text names, ascending: sysids and ranges ``A-B`` separated by commas (``26-50``,
+    ``2,4-6``), each one of ``sysids``. ``ValueError`` naming the part that is not."""
+    known = set(sysids)
+    out: set[int] = set()
+    for part in text.split(","):
+        a, dash, b = part.strip().partition("-")
+        try:
+            lo, hi = int(a), int(b) if dash else int(a)
+        except ValueError:
+            raise ValueError(f"--vehicles {text!r}: {part.strip()!r} is not a sysid or a range A-B") from None
+        if lo > hi:
+            raise ValueError(f"--vehicles {text!r}: the range {part.strip()!r} is empty")
+        unknown = sorted(set(range(lo, hi + 1)) - known)
+        if unknown:
+            raise ValueError(
+                f"--vehicles {text!r}: no vehicle with sysid {unknown[0]} in the scenario (its sysids: "
+                f"{format_sysids(sorted(known))})"
+            )
+        out.update(range(lo, hi + 1))
+    return tuple(sorted(out))
+
+
+def format_sysids(sysids: Sequence[int]) -> str:
+    """``2-3,5``: ascending sysids with their runs as ranges (what :func:`parse_vehicles` reads)."""
+    parts: list[str] = []
+    for s in sorted(sysids):
+        if parts and parts[-1].rsplit("-", 1)[-1] == str(s - 1):
+            parts[-1] = f"{parts[-1].split('-')[0]}-{s}"
+        else:
+            parts.append(str(s))
+    return ",".join(parts)
+
+
 class LaunchError(RuntimeError):
     """A process did not come up, or died; the message names it and shows its last lines."""
 
@@ -452,6 +491,9 @@ class LaunchConfig:
     overrides: tuple[str, ...] = ()  # the command line's --set KEY=VALUE texts, handed to every process as given
     scenario_name: str = ""  # for the registry (ps); default: the scenario argument's file stem
     run_id: str | None = None  # None: a random one (the launcher's run_id)
+    here: tuple[int, ...] | None = None  # the vehicles started on this host; None: every one (the rest join)
+    router: str | None = None  # a Zenoh router elsewhere that every process connects to (none is started)
+    router_listen: str | None = None  # start the run's router listening here (other hosts connect to it)
 
 
 class Launcher:
@@ -461,8 +503,15 @@ class Launcher:
         self.on_line = on_line
         self.children: list[Child] = []
         self.run_id = cfg.run_id or new_run_id()
+        self.here = list(cfg.here) if cfg.here is not None else list(self.sysids)
+        self.remote = [s for s in self.sysids if s not in self.here]  # the vehicles other hosts fly (join)
+        default_timeout = default_ready_timeout(len(self.here))
         self.ready_timeout_s = (
-            cfg.ready_timeout_s if cfg.ready_timeout_s is not None else default_ready_timeout(len(self.sysids))
+            cfg.ready_timeout_s
+            if cfg.ready_timeout_s is not None
+            else max(default_timeout, JOIN_TIMEOUT_S)
+            if self.remote
+            else default_timeout
         )
         self.registry: Path | None = None
         self.key_file: Path | None = None  # the run's sim key, for its tools (removed at the teardown)
@@ -474,8 +523,12 @@ class Launcher:
             usable = sorted(os.sched_getaffinity(0)) if cfg.pin else []
         except AttributeError:  # not on Linux: no affinity to set
             usable = []
-        self.cores = cpu_plan(1 + len(self.sysids), usable)  # the ground's, then each vehicle's by sysid
-        self.routed = cfg.transport == "zenoh" and zenoh_routed(cfg.zenoh_topology, len(self.sysids), cfg.zenoh_config)
+        self.cores = cpu_plan(1 + len(self.here), usable)  # the ground's, then each vehicle's here by sysid
+        self.routed = cfg.transport == "zenoh" and (
+            cfg.router is not None
+            or cfg.router_listen is not None
+            or zenoh_routed(cfg.zenoh_topology, len(self.sysids), cfg.zenoh_config)
+        )
         self.cpus: dict[str, int] = {}  # name -> the core it was put on
         self.folder_lock: RunFolderLock | None = None  # claimed by launch() unless given; released by teardown()
         self.progress: FlightProgress | None = None  # the ground's latest PROGRESS line
@@ -581,11 +634,12 @@ class Launcher:
         endpoint = None
         routers: list[Child] = []  # the router of a routed run, ready before the rest
         if c.transport == "zenoh":
-            endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+            endpoint = c.router or c.router_listen or f"tcp/127.0.0.1:{free_tcp_port()}"
             if self.routed:
-                routers.append(
-                    self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint])
-                )
+                if c.router is None:  # the run's own router (on the address other hosts reach, if given)
+                    routers.append(
+                        self.start("router", ["-m", "sitl_formation.transport.zenoh_router", "--listen", endpoint])
+                    )
                 ground_bus = bus_args = ["--connect", endpoint, "--zenoh-mode", "client"]
             else:
                 ground_bus = ["--listen", endpoint]
@@ -625,14 +679,16 @@ class Launcher:
         # Everything starts at once: a vehicle's imports and JIT warm-up take longer than the ground needs to
         # listen, and a vehicle that connects early retries until the ground answers (or its timeout).
         ground = self.start("ground", ground_argv)
-        lockstep_wait = "5.0" if c.clock == "lockstep" else "0"
-        vehicles = [
-            self.start(
-                f"vehicle-{s}",
-                ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
+        vehicles = self.start_vehicles(bus_args)
+        if self.remote:
+            assert endpoint is not None
+            print(
+                f"sitl-formation run: vehicles {format_sysids(self.remote)} fly on other hosts; on each, with the "
+                f"same ${KEY_ENV}: {self.join_command(endpoint)}  (the ground waits {self.ready_timeout_s:.0f} s "
+                "for them)",
+                file=sys.stderr,
+                flush=True,
             )
-            for s in self.sysids
-        ]
         self.wait_ready([*routers, ground, *vehicles])
         self.ready_s = time.monotonic() - t0
         self._update_registry(state="flying")
@@ -671,6 +727,61 @@ class Launcher:
                     flush=True,
                 )
         return rc
+
+    def start_vehicles(self, bus_args: Sequence[str]) -> list[Child]:
+        """Start the vehicles of this host (:attr:`here`), every one at once."""
+        lockstep_wait = "5.0" if self.cfg.clock == "lockstep" else "0"
+        return [
+            self.start(
+                f"vehicle-{s}",
+                ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
+            )
+            for s in self.here
+        ]
+
+    def join_command(self, endpoint: str, vehicles: Sequence[int] | None = None) -> str:
+        """The ``sitl-formation join`` line that flies ``vehicles`` (default: every remote one) of this flight on
+        another host: its router, run id, scenario, overrides and clock."""
+        import shlex
+
+        c = self.cfg
+        argv = ["sitl-formation", "join", endpoint, c.scenario, "--run-id", self.run_id]
+        argv += ["--vehicles", format_sysids(self.remote if vehicles is None else vehicles), "--clock", c.clock]
+        if c.seed is not None:
+            argv += ["--seed", str(c.seed)]
+        if c.duration_s is not None:
+            argv += ["--duration", repr(c.duration_s)]
+        if c.solver:
+            argv += ["--solver", c.solver]
+        argv += [f"--set={text}" for text in c.overrides]
+        return shlex.join(argv)
+
+    def join(self, endpoint: str) -> int:
+        """Fly this host's vehicles (:attr:`here`) in a flight whose ground and router are elsewhere: each connects
+        to the router ``endpoint`` as a client (``sitl-formation join``). Waits until each is ready, then until
+        each has ended; 0 when every one ended with 0, else the first other exit code. The ground supervises
+        them as it does its own host's: it sees only the bus."""
+        c = self.cfg
+        if self.folder_lock is None:
+            self.folder_lock = claim_run_folder(c.out)
+        self.folder_lock.set_owner(self.run_id)
+        (c.out / "logs").mkdir(parents=True, exist_ok=True)
+        info = {
+            "run_id": self.run_id,
+            "router": endpoint,
+            "vehicles": self.here,
+            "ready_timeout_s": self.ready_timeout_s,
+        }
+        (c.out / "logs" / "launch.json").write_text(json.dumps(info))
+        vehicles = self.start_vehicles(["--connect", endpoint, "--zenoh-mode", "client"])
+        self.wait_ready(vehicles)
+        rcs = [v.proc.wait() for v in vehicles]
+        for v, rc in zip(vehicles, rcs, strict=True):
+            if rc != 0:
+                print(
+                    f"sitl-formation join: {v.name} ended with exit code {rc}:\n{v.tail()}", file=sys.stderr, flush=True
+                )
+        return next((rc for rc in rcs if rc != 0), 0)
 
     def _register(self, endpoint: str | None, udp_base: int | None) -> None:
         from sitl_formation.host.keys import private_dir

@@ -148,6 +148,11 @@ def _endpoint_problem(what: str, ep: str) -> str | None:
     return None
 
 
+def endpoint_problem(endpoint: str, connect: bool) -> str | None:
+    """What is wrong with a zenoh endpoint to connect to (``connect``) or to listen on, or None."""
+    return _endpoint_problem("connect" if connect else "listen", endpoint)
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc)
     cut = text.find(" at /")  # zenoh appends the Rust source location

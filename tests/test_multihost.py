@@ -1,0 +1,163 @@
+"""A flight spread over hosts: the ground and the Zenoh router on one, vehicles on others, each host joining with
+``sitl-formation join``. The hosts are Linux network namespaces on one switch (:mod:`netns`), each with its own
+address and nothing else: the processes of two hosts reach each other only through their interfaces, as on two
+machines. Lockstep over hosts is the flight ``simulate`` flies; real time takes a link kill and a ground restart;
+a host behind 5 ms and 1 % loss flies the whole flight. Without namespaces (not root, a container that refuses)
+these skip, saying why; the refusal of a joining host with another scenario needs none (loopback)."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import netns
+import pytest
+from helpers import KEY_ENV, REPO, Flight, alive, assert_same_flight, wait_for
+
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.config.load import load_scenario
+from sitl_formation.sim.simulate import simulate
+
+KEY = secrets.token_hex(32)  # the fleet's key, alike on every host (as a user exports it on each)
+PORT = 7447
+
+
+@pytest.fixture
+def hosts() -> Iterator[netns.Hosts]:
+    """Three hosts: ``g`` (the ground and the router), ``a`` and ``b`` (vehicles); nothing of them left after."""
+    why = netns.unavailable()
+    if why is not None:
+        pytest.skip(f"no network namespaces here: {why}")
+    with netns.Hosts(["g", "a", "b"]) as h:
+        yield h
+    assert h.leftovers() == []
+
+
+Fly = Callable[..., Flight]
+
+
+@pytest.fixture
+def fly(tmp_path: Path) -> Iterator[Fly]:
+    """``fly(name, command, args, prefix=())``: ``sitl-formation COMMAND ARGS`` with the fleet's key, its folder at
+    ``tmp_path/name``; every one killed at the end, the test passed or not."""
+    started: list[Flight] = []
+
+    def start(name: str, command: str, args: Sequence[str], prefix: Sequence[str] = ()) -> Flight:
+        f = Flight(tmp_path / name, args, {KEY_ENV: KEY}, command=command, prefix=prefix)
+        started.append(f)
+        return f
+
+    yield start
+    for f in started:
+        f.kill()
+
+
+def _run_id(ground: Flight) -> str:
+    wait_for("the run's launch.json", lambda: (ground.out / "logs" / "launch.json").exists(), timeout_s=60)
+    return ground.run_id
+
+
+def _joined(j: Flight) -> None:
+    rc, out = j.wait()
+    assert rc == 0, f"join exit {rc}:\n{out}"
+    assert "every vehicle flew to the end" in out
+
+
+def test_vee10_over_three_hosts_in_lockstep_is_the_flight_simulate_flies(hosts: netns.Hosts, fly: Fly) -> None:
+    router = f"tcp/{hosts.addr['g']}:{PORT}"
+    flight = ["vee-10", "--duration", "12"]
+    ground = fly("g", "run", [*flight, "--vehicles", "1-4", "--router-listen", router, "--no-pin", "--no-twin"],
+                 hosts.run("g"))  # fmt: skip
+    run_id = _run_id(ground)
+    joins = [
+        fly(name, "join", [router, *flight, "--run-id", run_id, "--vehicles", which], hosts.run(name))
+        for name, which in (("a", "5-7"), ("b", "8-10"))
+    ]
+    summary = ground.finish()
+    assert_same_flight(summary, summarize(simulate(load_scenario("vee-10", overrides={"duration_s": 12.0}))))
+    for j in joins:
+        _joined(j)
+    assert set(ground.children()) == {"ground", "router", *(f"vehicle-{s}" for s in range(1, 5))}
+    assert set(joins[0].children()) == {f"vehicle-{s}" for s in (5, 6, 7)}
+    assert set(joins[1].children()) == {f"vehicle-{s}" for s in (8, 9, 10)}
+    for f in (ground, *joins):
+        f.assert_all_gone()
+
+
+def test_a_real_time_flight_over_hosts_takes_a_link_kill_and_a_ground_restart(hosts: netns.Hosts, fly: Fly) -> None:
+    router = f"tcp/{hosts.addr['g']}:{PORT}"
+    flight = ["paper", "--duration", "16", "--clock", "realtime"]
+    ground = fly("g", "run", [*flight, "--vehicles", "1", "--router-listen", router, "--no-pin", "--no-twin"],
+                 hosts.run("g"))  # fmt: skip
+    run_id = _run_id(ground)
+    joins = [
+        fly(name, "join", [router, *flight, "--run-id", run_id, "--vehicles", which], hosts.run(name))
+        for name, which in (("a", "2"), ("b", "3"))
+    ]
+    ground.wait_started()
+    ground.wait_sim_time(3.0)
+    kill = subprocess.run(
+        [*hosts.run("g"), sys.executable, "-m", "sitl_formation", "link", "kill", "--run-id", run_id],
+        capture_output=True, text=True, timeout=60, cwd=REPO, env={**os.environ, KEY_ENV: KEY},
+    )  # fmt: skip
+    assert kill.returncode == 0, kill.stdout + kill.stderr
+    ground.wait_sim_time(6.0)
+    first = ground.children()["ground"]
+    os.killpg(first, signal.SIGKILL)  # the ground's host loses its ground; the vehicles fly on, a new one attaches
+    wait_for("the ground killed", lambda: not alive(first), timeout_s=10)
+    rc, out = ground.wait()
+    assert rc == 0, out
+    assert "the ground died (signal 9)" in out
+    for j in joins:
+        _joined(j)
+    s = ground.summary()
+    assert s["completed"] and s["lost_vehicles"] == [] and s["supervisor"]["lost_vehicles"] == []
+    events = ground.events()
+    assert any(e["event"] == "attach" for e in events)
+    kills = [e for e in events if e["event"] == "link" and e.get("source") == "runtime"]
+    assert [e["action"] for e in kills] == ["kill"] and 3.0 <= kills[0]["t_s"] <= 6.5, kills
+    radar = {e["sysid"]: e["t_s"] for e in events if e["event"] == "mode" and e["mode"] == "radar"}
+    assert sorted(radar) == [2, 3], radar  # the wingmen on hosts a and b noticed the dead link and flew on radar
+    assert all(kills[0]["t_s"] < t < kills[0]["t_s"] + 2.0 for t in radar.values()), radar
+
+
+def test_a_host_behind_a_slow_lossy_link_flies_the_whole_flight(hosts: netns.Hosts, fly: Fly) -> None:
+    # what host a sends to the router is 5 ms late and 1 % lost (netem, or a relay that does the same to TCP)
+    reach, how = hosts.slow_link("a", to="g", port=PORT, delay_s=0.005, loss=0.01)
+    flight = ["paper", "--duration", "10"]
+    ground = fly("g", "run", [*flight, "--vehicles", "1", "--router-listen", f"tcp/{hosts.addr['g']}:{PORT}",
+                              "--no-pin", "--no-twin"], hosts.run("g"))  # fmt: skip
+    join = fly("a", "join", [f"tcp/{reach}", *flight, "--run-id", _run_id(ground), "--vehicles", "2-3"],
+               hosts.run("a"))  # fmt: skip
+    summary = ground.finish()
+    _joined(join)
+    assert_same_flight(summary, summarize(simulate(load_scenario("paper", overrides={"duration_s": 10.0}))))
+    print(f"slow link by {how}")
+
+
+def test_a_host_that_joins_with_another_scenario_is_refused_by_name(fly: Fly, tmp_path: Path) -> None:
+    port = 20000 + secrets.randbelow(30000)
+    router = f"tcp/127.0.0.1:{port}"
+    ground = fly("g", "run", ["paper", "--duration", "5", "--vehicles", "1", "--router-listen", router,
+                              "--ready-timeout", "10", "--no-twin"])  # fmt: skip
+    run_id = _run_id(ground)
+    join = fly(
+        "a", "join", [router, "paper", "--duration", "5", "--seed", "7", "--run-id", run_id, "--vehicles", "2-3"]
+    )
+    rc, out = ground.wait()
+    assert rc == 1, out
+    log = ground.log("ground")
+    assert "ready_refused" in log and "it flies another scenario" in log
+    assert "vehicles not ready after 10 s: [2, 3] (refused: [2, 3]" in log
+    rc, out = join.wait()  # the ground called the flight off: the joined vehicles end too, and say why
+    assert rc == 1, out
+    assert "the ground ended the flight before it started" in join.log("vehicle-2")
+    events = [json.loads(line) for line in (ground.out / "events.jsonl").read_text().splitlines()]
+    refused = sorted(e["sysid"] for e in events if e["event"] == "ready_refused")
+    assert refused == [2, 3]  # each said once, though each vehicle sent its ready many times
