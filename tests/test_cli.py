@@ -449,6 +449,18 @@ KEY = "ab" * 32
         (["join", "tcp/h:7447", "--run-id", "a/b", "--vehicles", "2"], KEY, "run id"),
         (["join", "tcp/h:7447", "--run-id", "r1", "--vehicles", "2", "--ready-timeout", "0"], KEY, "--ready-timeout"),
         (["router", "tcp/h"], KEY, "ENDPOINT 'tcp/h': no port"),
+        (["router", "tcp/127.0.0.1:7447", "--zenoh-config", "/no/such.json5"], KEY, "/no/such.json5"),
+        (
+            [
+                "run",
+                "--router-listen",
+                "tcp/10.0.0.1:7447",
+                "--zenoh-config",
+                str(ROOT / "examples/zenoh/usrpwd-hub/sysid-{sysid}.json5"),
+            ],
+            KEY,
+            "would not follow the zenoh configuration file",
+        ),  # fmt: skip
     ],
 )
 def test_a_flight_over_hosts_refuses_bad_input_by_name(

@@ -30,11 +30,12 @@ PORT = 7447
 
 @pytest.fixture
 def hosts() -> Iterator[netns.Hosts]:
-    """Three hosts: ``g`` (the ground and the router), ``a`` and ``b`` (vehicles); nothing of them left after."""
+    """Four hosts: ``g`` (the ground, and the run's router), ``a`` and ``b`` (vehicles), ``r`` (a router of its
+    own, for a test that wants one); nothing of them left after."""
     why = netns.unavailable()
     if why is not None:
         pytest.skip(f"no network namespaces here: {why}")
-    with netns.Hosts(["g", "a", "b"]) as h:
+    with netns.Hosts(["g", "a", "b", "r"]) as h:
         yield h
     assert h.leftovers() == []
 
@@ -90,10 +91,20 @@ def test_vee10_over_three_hosts_in_lockstep_is_the_flight_simulate_flies(hosts: 
         f.assert_all_gone()
 
 
-def test_a_real_time_flight_over_hosts_takes_a_link_kill_and_a_ground_restart(hosts: netns.Hosts, fly: Fly) -> None:
-    router = f"tcp/{hosts.addr['g']}:{PORT}"
+def test_a_real_time_flight_over_hosts_takes_a_link_kill_and_a_ground_restart(
+    hosts: netns.Hosts, fly: Fly, tmp_path: Path
+) -> None:
+    # four hosts: a router of its own (`sitl-formation router`), the ground (and the leader), two of wingmen
+    router = f"tcp/{hosts.addr['r']}:{PORT}"
+    with open(tmp_path / "router.txt", "w") as log:
+        standalone = subprocess.Popen(
+            [*hosts.run("r"), sys.executable, "-m", "sitl_formation", "router", router],
+            stdout=subprocess.PIPE, stderr=log, text=True, cwd=REPO, start_new_session=True,
+        )  # fmt: skip
+    assert standalone.stdout is not None
+    assert standalone.stdout.readline().startswith("READY router")
     flight = ["paper", "--duration", "16", "--clock", "realtime"]
-    ground = fly("g", "run", [*flight, "--vehicles", "1", "--router-listen", router, "--no-pin", "--no-twin"],
+    ground = fly("g", "run", [*flight, "--vehicles", "1", "--router", router, "--no-pin", "--no-twin"],
                  hosts.run("g"))  # fmt: skip
     run_id = _run_id(ground)
     joins = [
@@ -125,6 +136,11 @@ def test_a_real_time_flight_over_hosts_takes_a_link_kill_and_a_ground_restart(ho
     radar = {e["sysid"]: e["t_s"] for e in events if e["event"] == "mode" and e["mode"] == "radar"}
     assert sorted(radar) == [2, 3], radar  # the wingmen on hosts a and b noticed the dead link and flew on radar
     assert all(kills[0]["t_s"] < t < kills[0]["t_s"] + 2.0 for t in radar.values()), radar
+    assert "router" not in ground.children()  # the flight went through the router of host r, still up
+    assert standalone.poll() is None
+    standalone.send_signal(signal.SIGINT)
+    assert standalone.wait(timeout=10) == 0  # Ctrl-C ends it cleanly
+    standalone.stdout.close()
 
 
 def test_a_host_behind_a_slow_lossy_link_flies_the_whole_flight(hosts: netns.Hosts, fly: Fly) -> None:

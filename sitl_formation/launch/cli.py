@@ -323,6 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="s to wait for the vehicles to be ready (every vehicle of the flight, on every host, up) (default: 600)",
     )
+    j.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a zenoh JSON5 configuration file for every vehicle ({sysid} in the path: each one's), as `run` "
+        "takes it (default: the scenario's [transport] zenoh_config, else none)",
+    )
 
     ro = command(
         "router",
@@ -332,6 +338,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(docs/zenoh-security.md).",
     )
     ro.add_argument("listen", metavar="ENDPOINT", help="where it listens, tcp/ADDRESS:PORT")
+    ro.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a zenoh JSON5 configuration file for the router (TLS listeners, user/password, access control) "
+        "(default: none)",
+    )
 
     lk = command(
         "link",
@@ -979,9 +991,12 @@ def _hosts_problem(args: argparse.Namespace, sc: Any, zenoh_config: str | None) 
         )
     if args.zenoh_topology == "mesh" and routed:
         return "--router and --router-listen route the flight: not with --zenoh-topology mesh"
-    if zenoh_config and routed:
-        return f"--router and --router-listen route the flight: not with a zenoh configuration file ({zenoh_config})"
-    if remote and not routed:
+    if zenoh_config and args.router_listen:
+        return (
+            f"--router-listen starts a router that would not follow the zenoh configuration file ({zenoh_config}): "
+            "run `sitl-formation router ENDPOINT --zenoh-config FILE` and give --router ENDPOINT"
+        )
+    if remote and not routed and not zenoh_config:  # a configuration file says itself where the others are
         return (
             "vehicles on other hosts reach the flight through a Zenoh router: give --router-listen tcp/ADDRESS:PORT "
             "(an address of this host the others reach) or --router ENDPOINT"
@@ -1024,6 +1039,9 @@ def cmd_join(args: argparse.Namespace) -> int:
     if problem is not None:
         print(f"sitl-formation join: {problem}", file=sys.stderr)
         return EXIT_USAGE
+    zenoh_config = args.zenoh_config or sc.transport.zenoh_config  # the command line wins
+    if zenoh_config and _zenoh_config_refused("join: --zenoh-config", zenoh_config, here or []):
+        return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):
         return EXIT_FAIL
     asked = args.out or Path("runs") / f"join-{args.run_id}"
@@ -1040,6 +1058,7 @@ def cmd_join(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         solver=args.solver,
         ready_timeout_s=args.ready_timeout if args.ready_timeout is not None else JOIN_TIMEOUT_S,
+        zenoh_config=zenoh_config,
         overrides=tuple(args.set),
         run_id=args.run_id,
         here=here,
@@ -1074,9 +1093,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     if problem is not None:
         print(f"sitl-formation router: {problem}", file=sys.stderr)
         return EXIT_USAGE
+    if args.zenoh_config and _zenoh_config_refused("router: --zenoh-config", args.zenoh_config, [0]):
+        return EXIT_USAGE
     from sitl_formation.transport import zenoh_router
 
-    return zenoh_router.main(["--listen", args.listen])
+    config = ["--zenoh-config", args.zenoh_config] if args.zenoh_config else []
+    return zenoh_router.main(["--listen", args.listen, *config])
 
 
 def _run_table1_reason(args: argparse.Namespace, sc: Any, summary: dict[str, Any]) -> str:

@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m sitl_formation.transport.zenoh_router", description=__doc__.splitlines()[0]
     )
     p.add_argument("--listen", required=True, help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file (TLS, access control) for the router")
     args = p.parse_args(argv)
     stop = threading.Event()
 
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parent = os.getppid()
     try:
-        router = ZenohRendezvous(args.listen, mode="router")
+        router = ZenohRendezvous(args.listen, mode="router", config_file=args.zenoh_config)
     except (OSError, ValueError) as e:
         print(f"zenoh router: {e}", file=sys.stderr, flush=True)
         return 2
