@@ -124,6 +124,8 @@ class GroundProcess:
         self.gcs = GcsBridge(cfg.gcs, sc, remote=cfg.gcs_remote) if cfg.gcs else None
         self.issued_ms = 0  # the sim time of the latest tick issued
         self.issued: dict[int, Tick] = {}  # the ticks issued and not yet finished by every live vehicle
+        self.issued_at: dict[int, float] = {}  # tick -> when it first went out (wall, ``now``)
+        self.response_s: list[float] = []  # real time: per flown tick-done, how long after its tick went out
         self.lost: set[int] = set()  # vehicles the lockstep clock gave up on
         self.runtime_events: list[LinkEvent] = []
         self.status_unsent = 0  # status snapshots too large for the transport
@@ -193,6 +195,9 @@ class GroundProcess:
         if not self.ticks.take_done(msg):  # taken once, and only for a tick this flight is at: never acted on
             return
         self.sup.on_done(msg)
+        issued_at = self.issued_at.get(msg.k)
+        if self.cfg.clock == "realtime" and issued_at is not None and not msg.coasted:
+            self.response_s.append(self.now() - issued_at)  # how long after its tick went out it was done
         event = self.ticks.note_vehicle(msg)
         if event is not None:
             self._say(event)
@@ -279,6 +284,7 @@ class GroundProcess:
         ticks, within :data:`TICK_WINDOW`). The flight loop's one step of issuing; tests drive the host with it."""
         t_ms = k * self.tick_ms
         self.issued_ms = t_ms
+        self.issued_at.setdefault(k, self.now())
         for e in self.sup.advance(t_ms, self.now()):
             self._say(e)
         live = [s for s in self.ids if s not in self.lost]
@@ -510,6 +516,9 @@ class GroundProcess:
                 clock.ticks_issued,
                 clock.overruns,
                 round(clock.worst_late_s * 1000.0, 3) if isinstance(clock, RealTimeClock) else None,
+                totals.coasted if self.cfg.clock == "realtime" else None,
+                list(self.response_s) if self.cfg.clock == "realtime" else None,
+                self.sc.ts_s,
             ),
             refused=self.refused(),
             v2v=record.v2v,

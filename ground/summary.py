@@ -16,6 +16,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from sitl_formation.messages.sim import TickDone
 from sitl_formation.sim.record import FlightRecord
 
@@ -31,6 +33,7 @@ class VehicleTotals:
     v2v: Mapping[str, int]
     lockstep_timeouts: int
     bad_ticks: Mapping[str, int]  # str(sysid) -> ticks it refused
+    coasted: Mapping[str, int]  # str(sysid) -> ticks it coasted (real time, late)
 
 
 def vehicle_totals(last: Mapping[int, TickDone]) -> VehicleTotals:
@@ -43,6 +46,7 @@ def vehicle_totals(last: Mapping[int, TickDone]) -> VehicleTotals:
         },
         lockstep_timeouts=sum(m.lockstep_timeouts for m in last.values()),
         bad_ticks={str(s): m.bad_ticks for s, m in sorted(last.items())},
+        coasted={str(s): m.coasted_ticks for s, m in sorted(last.items())},
     )
 
 
@@ -100,11 +104,17 @@ def gaps(record: FlightRecord, first_k: int, lost_vehicles: Sequence[LostVehicle
 
 @dataclass(frozen=True)
 class TickCounts:
-    """The ticks the ground issued, those that went out late, and (real time) the latest one's lateness."""
+    """The ticks the ground issued, those that went out late, and (real time) how late: the latest tick's
+    lateness, the ticks each vehicle coasted (skipped, late: ``coasted`` by str(sysid)), and how long after a
+    tick went out its tick-done came back (``response_ms``: median, p95 and max over every tick flown by every
+    vehicle; past the tick period, the vehicle is late, and ``late_share`` says how often)."""
 
     issued: int
     overruns: int
     worst_late_ms: float | None = None  # real time only
+    coasted: Mapping[str, int] | None = None  # real time only
+    response_s: Sequence[float] | None = None  # real time only: every flown tick's response time
+    ts_s: float = 0.1
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -114,6 +124,16 @@ class TickCounts:
         }
         if self.worst_late_ms is not None:
             out["worst_late_ms"] = self.worst_late_ms
+        if self.coasted is not None:
+            out["coasted"] = dict(self.coasted)
+            vehicle_ticks = max(1, self.issued * max(1, len(self.coasted)))
+            out["coasted_share"] = sum(self.coasted.values()) / vehicle_ticks
+        if self.response_s is not None:
+            r = np.asarray(self.response_s, dtype=float)
+            if r.size:
+                ms = [round(float(v) * 1000.0, 3) for v in (np.median(r), np.percentile(r, 95), np.max(r))]
+                out["response_ms"] = dict(zip(("median", "p95", "max"), ms, strict=True))
+                out["late_share"] = float(np.mean(r > self.ts_s))
         return out
 
 

@@ -130,7 +130,7 @@ def _bound(sock: socket.socket, port: int) -> bool:
     return True
 
 
-def test_a_wingman_frozen_for_12_s_leaves_a_whole_flight_summary_with_its_gap_marked(run_flight: Any) -> None:
+def test_a_wingman_frozen_for_12_s_is_lost_then_back_and_coasts_the_ticks_it_missed(run_flight: Any) -> None:
     # Frozen far past the loss timeout (lost, then back): the summary still covers the whole flight.
     ln = run_flight("paper", "--clock", "realtime", "--duration", "24", "--no-twin")
     ln.wait_started()
@@ -161,5 +161,8 @@ def test_a_wingman_frozen_for_12_s_leaves_a_whole_flight_summary_with_its_gap_ma
     frozen = s["completion"]["vehicles"]["3"]
     lost = [x for x in s["supervisor"]["lost_vehicles"] if x["sysid"] == 3]
     assert lost and lost[0]["back_at_s"] is not None  # lost while frozen, back after
-    assert frozen == "whole flight" or frozen.endswith("ticks (gaps)")
+    # back, it skipped to the newest tick and coasted the 12 s it was frozen (its airframe flew on under the
+    # command it held): the record has no gap, and the ticks say how many it coasted
+    assert frozen == "whole flight" and s["gaps"].get("3", []) == []
+    assert 110 <= s["ticks"]["coasted"]["3"] <= 130 and s["ticks"]["coasted"]["1"] <= 5, s["ticks"]["coasted"]
     ln.assert_all_gone()

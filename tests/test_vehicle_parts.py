@@ -15,7 +15,16 @@ from sitl_formation.brain.vehicle import VehicleBrain, brain_config
 from sitl_formation.config.load import load_scenario
 from sitl_formation.config.scenario import LinkFault, initial_state
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder, HeartbeatDecoded
-from sitl_formation.messages.sim import LinkCommand, RejoinReply, Stop, Tick, TruthRow, V2VCounts, as_state
+from sitl_formation.messages.sim import (
+    LinkCommand,
+    RejoinReply,
+    Stop,
+    Tick,
+    TickDone,
+    TruthRow,
+    V2VCounts,
+    as_state,
+)
 from sitl_formation.messages.types import PeerReport
 from sitl_formation.plant.model import plant_step
 from sitl_formation.sim.vehicle_sim import VehicleSim
@@ -25,7 +34,7 @@ from sitl_formation.transport.local_bus import LocalNetwork
 from sitl_formation.transport.radio import RadioModel
 from vehicles.faults import LinkFaults
 from vehicles.handshake import rejoin_stretch
-from vehicles.step import fly_tick
+from vehicles.step import coast_tick, fly_tick
 from vehicles.tickgate import SELF_PACE_GRACE_S, TickGate
 from vehicles.v2v import V2V_RETRY_TICKS, V2VLink
 
@@ -129,6 +138,31 @@ def test_a_real_time_tick_flown_on_the_own_clock_takes_the_late_grounds_faults_t
     g.on_tick(Tick(6, 600, SYSIDS).encode())
     got = g.next_tick(6, 0.0)
     assert got is not None and g.begin(got[0]).faults == (kill,) and g.late_faults == []
+
+
+def test_a_real_time_vehicle_behind_skips_to_the_newest_tick_and_keeps_the_skipped_ticks_faults() -> None:
+    clock = FakeClock(100.0)
+    g = gate(lockstep=False, clock=clock)
+    g.on_tick(Tick(0, 0, SYSIDS).encode())
+    got = g.next_tick(0, 0.0)
+    assert got is not None and g.begin(got[0]).k == 0
+    kill, degrade = LinkCommand("kill", "k6"), LinkCommand("degrade", "d7", loss=0.5)
+    clock.t += 0.75  # tick 0 took 0.75 s: the ground issued ticks 1..7 meanwhile
+    for k in range(1, 8):
+        faults = (kill,) if k == 6 else (degrade,) if k == 7 else ()
+        g.on_tick(Tick(k, 100 * k, SYSIDS, faults).encode())
+    got = g.next_tick(1, 0.0)
+    assert got is not None and got[0].k == 7  # the newest: ticks 1..6 are skipped (the caller coasts them)
+    flown = g.begin(got[0])
+    assert flown.faults == (kill, degrade) and g.inbox.ticks == {}  # tick 6's kill is not lost with its tick
+    clock.t = g.t0 + 1.23 + SELF_PACE_GRACE_S  # no ground tick since; ticks 8..12 are due on the own clock
+    got = g.next_tick(8, 0.0)
+    assert got is not None and got[0] == Tick(12, 1200, SYSIDS) and g.self_paced == 1
+    lock = gate(lockstep=True, clock=clock)  # lockstep never skips: exactly tick k
+    for k in (3, 4):
+        lock.on_tick(Tick(k, 100 * k, SYSIDS).encode())
+    got = lock.next_tick(3, 0.0)
+    assert got is not None and got[0].k == 3
 
 
 def test_the_end_wait_is_over_when_the_ground_says_so() -> None:
@@ -279,6 +313,35 @@ def test_one_tick_flown_answers_with_the_plants_move_and_sends_its_frames(scenar
     link.kill()
     done2, _ = fly_tick(Tick(2, 200, SYSIDS), truth, brain, body, enc, link)
     assert not done2.published and link.counts.sent == 4 and len(sent) == 2
+
+
+def test_a_coasted_tick_flies_the_plant_on_under_the_held_command_and_predicts_the_estimate(scenario: Any) -> None:
+    from sitl_formation.estimation.ekf import ekf_predict
+    from sitl_formation.plant.model import rk4_step
+
+    _, _, link = opened(seed=scenario.seed)
+    brain = VehicleBrain(brain_config(scenario, 2, None))
+    body = VehicleSim(scenario, 2)
+    truth = {s: [float(v) for v in initial_state(scenario, s)] for s in (1, 3)}
+    for k in range(3):  # the EKF starts at the second measurement: it runs from tick 1 on
+        flown, _ = fly_tick(Tick(k, 100 * k, SYSIDS), truth, brain, body, Encoder(2), link)
+    command, x_est = np.array(flown.u), np.array(flown.x_est)
+    ekf = brain._ekf
+    p = ekf.P
+    x_before = np.array(body.x)
+    coasted = [coast_tick(k, brain, body) for k in (3, 4)]
+    assert [d.k for d in coasted] == [3, 4] and all(d.coasted and d.iterations == 0 for d in coasted)
+    assert all(np.array(d.u) == pytest.approx(command) for d in coasted)  # the command held
+    assert coasted[0].x == as_state(x_before) and coasted[1].x == coasted[0].x_next == as_state(coasted[1].x)
+    assert np.array(body.x) == pytest.approx(np.array(coasted[1].x_next))
+    want_x, want_p = x_est, p
+    for d in coasted:  # the estimate predicted one sample a tick, with the command held: no measurement
+        want_x, want_p = ekf_predict(want_x, want_p, command, 0.1, ekf._q, rk4_step)
+        assert np.array(d.x_est) == pytest.approx(want_x, abs=1e-9)
+    assert pytest.approx(want_p) == ekf.P
+    assert TickDone.decode(coasted[0].encode()) == coasted[0]  # on the wire, "coasted" says what it was
+    nxt, _ = fly_tick(Tick(5, 500, SYSIDS), truth, brain, body, Encoder(2), link)
+    assert not nxt.coasted and nxt.iterations > 0  # the next tick flown solves again, from the predicted estimate
 
 
 def test_the_rejoin_stretch_flies_straight_on_at_constant_speed() -> None:

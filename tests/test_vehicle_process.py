@@ -74,15 +74,18 @@ def test_lockstep_wait_ends_on_stop(scenario):
     assert v.next_tick(3, 5.0) is None and v.inbox.stop
 
 
-def test_real_time_takes_the_next_tick_and_waits_for_no_report(scenario):
+def test_real_time_takes_the_newest_tick_and_waits_for_no_report(scenario):
     v = vehicle(scenario, lockstep=False)
     tick(v, 3)  # a tick from the past (a replay): never flown again
-    tick(v, 9)
     tick(v, 8, live=[1, 2, 3], truth=[[1, 25.0, 0.0, 0.0, 11.0, True]])  # 3 not heard yet by this ground
     t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
-    v.forget_before(8)
-    assert list(v.inbox.ticks) == [9]
+    tick(v, 9)
+    tick(v, 10, live=[1, 2])
+    t, truth, published = v.next_tick(9, 0.05)  # type: ignore[misc]
+    assert t.k == 10 and sorted(truth) == [1]  # behind by a tick: the newest, tick 9 is skipped (and coasted)
+    v.forget_before(10)
+    assert list(v.inbox.ticks) == []
 
 
 def test_lockstep_forgets_the_ticks_flown(scenario):

@@ -73,7 +73,7 @@ from sitl_formation.transport.sealed import SealedBus
 from sitl_formation.transport.udp_bus import bus_refusals
 from vehicles.faults import LinkFaults
 from vehicles.handshake import Handshake, rejoin_stretch
-from vehicles.step import fly_tick
+from vehicles.step import coast_tick, fly_tick
 from vehicles.tickgate import Inbox, TickGate, TickInputs
 from vehicles.v2v import V2VLink
 
@@ -135,6 +135,7 @@ class VehicleProcess:
         )
         self.faults = LinkFaults(cfg.sysid, sc.faults, radio, self.tick_ms)
         self.tlm_frames = b""  # the last tick's telemetry
+        self.coasted = 0  # real time: ticks skipped, coasted (coast)
         self.bus: Bus | None = None
 
     # --- the sim plane: the gate's ------------------------------------------------------------
@@ -191,6 +192,13 @@ class VehicleProcess:
         done, self.tlm_frames = fly_tick(tick, truth, self.brain, self.sim, self.encoder, self.link)
         return self.counted(done)
 
+    def coast(self, k0: int, k1: int) -> None:
+        """Ticks ``k0 .. k1 - 1``, skipped (real time, late): each coasted, its tick-done sent."""
+        assert self.bus is not None
+        for j in range(k0, k1):
+            self.coasted += 1
+            self.bus.publish("sim/done", self.counted(coast_tick(j, self.brain, self.sim)).encode())
+
     def counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""
         return replace(
@@ -200,6 +208,7 @@ class VehicleProcess:
             lockstep_timeouts=self.link.lockstep_timeouts,
             bad_ticks=self.bad_ticks + (self.bus.refused_total if isinstance(self.bus, SealedBus) else 0),
             self_paced=self.gate.self_paced,
+            coasted_ticks=self.coasted,
             refused=tuple(sorted(self.refusals().items()))[:MAX_REFUSAL_KEYS],
             v2v_fault=self.link.fault,
         )
@@ -278,9 +287,11 @@ class VehicleProcess:
                     if not started:
                         last_ready, last_beat = handshake.before_the_flight(self.bus, self.now(), last_ready, last_beat)
                     continue
-                started = True
                 tick, truth, published = got
                 tick = self.gate.begin(tick)
+                if started and tick.k > k:  # real time, late: the ticks skipped are coasted (step.coast_tick)
+                    self.coast(k, tick.k)
+                started = True
                 k = tick.k
                 if self.sysid in tick.live:  # else: not (or no longer) part of this flight
                     done = self.step(tick, truth, published)

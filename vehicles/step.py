@@ -1,5 +1,6 @@
 """One tick of one vehicle, flown: the radio's deliveries, the sensors and the radar, the brain, the frames
-it sends, the plant; the tick's :class:`~sitl_formation.messages.sim.TickDone`.
+it sends, the plant; the tick's :class:`~sitl_formation.messages.sim.TickDone`; or a tick not flown
+(:func:`coast_tick`: real time, the vehicle late).
 
 :func:`fly_tick` is the part of a tick that ``simulate`` does too, given its collaborators (the brain, the
 vehicle's simulated body, its encoder and its v2v exchange, whose radio the reports of the tick before have
@@ -68,3 +69,28 @@ def fly_tick(
         delivered=len(inbox),
     )
     return done, frames
+
+
+def coast_tick(k: int, brain: VehicleBrain, body: VehicleSim) -> TickDone:
+    """Tick ``k``, not flown: the vehicle is late in real time and skips to the newest tick, and this is one of
+    the ticks it skips. The airframe does what an airframe does while its computer is busy: it flies on, one
+    sample under the last command held; the brain's estimate is predicted across the sample (nothing measured,
+    solved or sent). The tick-done says so (``coasted``), so the ground's record has no gap and its solve-time
+    figures leave the tick out."""
+    command = brain.command
+    x_est = brain.coast()
+    x_before = body.x
+    x_next = body.advance(command)
+    return TickDone(
+        sysid=body.sysid,
+        k=k,
+        x=as_state(x_before),
+        x_next=as_state(x_next),
+        x_est=as_state(x_est),
+        u=as_input(command),
+        u_solver=as_input(command),
+        solve_time_s=0.0,
+        iterations=0,
+        mode=brain.mode,
+        coasted=True,
+    )

@@ -3,9 +3,10 @@
 :meth:`TickGate.on_tick` is the handler of ``sim/tick`` (it runs on the transport's thread): it keeps the
 ground's ticks until the tick that uses them, the stop, and the ground's answer to a rejoin, and counts
 what this flight cannot use. :meth:`TickGate.next_tick` is what the main loop waits on: in lockstep exactly
-tick ``k``; in real time the first tick from ``k`` on, or, once the flight is on and the ground is late past
-:data:`SELF_PACE_GRACE_S`, tick ``k`` on the vehicle's own clock (the ground's faults of a tick that came
-too late go into the next one). The wall clock is the caller's (``now``, monotonic seconds), so a test
+tick ``k``; in real time the newest tick from ``k`` on (a vehicle that fell behind skips to it, and the
+ticks it skips are coasted: :func:`~vehicles.step.coast_tick`), or, once the flight is on and the ground is
+late past :data:`SELF_PACE_GRACE_S`, the newest tick due on the vehicle's own clock (the ground's faults of
+a tick skipped or come too late go into the next one flown). The wall clock is the caller's (``now``, monotonic seconds), so a test
 drives it.
 
 It imports the sim messages (and their error) and the standard library only: no transport, no codec, no
@@ -112,19 +113,21 @@ class TickGate:
         whether it sent v2v at ``k - 1``, both relayed by the tick. None after ``wait_s`` without a tick, or
         when the flight stops.
 
-        Lockstep: exactly tick ``k``. Real time: the first tick from ``k`` on; once the flight is on, a ground
-        that is silent past the tick's time (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle
-        flies tick ``k`` on its own clock with the last live set and no truth, and a new ground can attach later.
+        Lockstep: exactly tick ``k``. Real time: the newest tick from ``k`` on (a vehicle late by several ticks
+        skips to the latest, the caller coasts the rest); once the flight is on, a ground that is silent past
+        the tick's time (plus :data:`SELF_PACE_GRACE_S`) does not stop it: the vehicle flies the newest tick
+        due on its own clock with the last live set and no truth, and a new ground can attach later.
         """
         deadline = self.now() + wait_s
         box = self.inbox
         with box.lock:
             while not self.stopped:
                 ahead = [j for j in box.ticks if j >= k]
-                tick = box.ticks.get(k) if self.lockstep else box.ticks[min(ahead)] if ahead else None
+                tick = box.ticks.get(k) if self.lockstep else box.ticks[max(ahead)] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
                 if tick is None and due is not None and self.now() >= due:
-                    tick = Tick(k, k * self.tick_ms, tuple(self.live))
+                    newest = min(self.n_steps - 1, k + int((self.now() - due) / self.ts))
+                    tick = Tick(newest, newest * self.tick_ms, tuple(self.live))
                     self.self_paced += 1
                 if tick is not None:
                     live = set(tick.live)

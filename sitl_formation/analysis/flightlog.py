@@ -62,8 +62,11 @@ TRUTH_FIELDS = (
     "solve_time_s",
     "iterations",
     "delivered",
-    "mode",  # solver effort, v2v reports delivered, MODE_CODES
+    "mode",  # solver effort (solve_time_s COASTED: a tick not flown), v2v reports delivered, MODE_CODES
 )
+COASTED = -1.0
+"""The ``solve_time_s`` of a coasted tick (real time, the vehicle late: nothing solved) in the truth values; the
+record has NaN there, so that the solve-time figures leave it out (a frame carries only finite values)."""
 
 
 AUTOPILOT_COMPID = 1
@@ -107,7 +110,7 @@ def truth_values(done: TickDone) -> list[float]:
         *done.u,
         *done.u_solver,
         *done.x_est,
-        done.solve_time_s,
+        COASTED if done.coasted else done.solve_time_s,
         float(done.iterations),
         float(done.delivered),
         float(MODE_CODES.get(done.mode, 0)),
@@ -206,7 +209,7 @@ def assemble_record(
             x_est=cols("V_est", "psi_est", "x_est", "y_est"),
             u=cols("u1", "u2"),
             u_solver=cols("u1_solver", "u2_solver"),
-            solve_time_s=r[:, _F["solve_time_s"]].copy(),
+            solve_time_s=np.where(r[:, _F["solve_time_s"]] == COASTED, math.nan, r[:, _F["solve_time_s"]]),
             iterations=np.rint(r[:, _F["iterations"]]).astype(int),
             mode=modes,
             delivered=np.rint(r[:, _F["delivered"]]).astype(int),

@@ -329,6 +329,7 @@ class VehicleBrain:
         self._u_prev = np.zeros(2)
         self._warm: FloatArray | None = None
         self._mode: Mode | None = None
+        self._x_hat = np.zeros(4)  # the latest own estimate (what coast() predicts on from)
         self._umax = np.asarray(config.problem.u_max_mps2, dtype=float)
         self._umax_l: list[float] = self._umax.tolist()
         self._radar_sep_steps = int(round(RADAR_SEPARATION_HORIZON_S / config.ts))
@@ -342,6 +343,22 @@ class VehicleBrain:
     @property
     def mode(self) -> Mode | None:
         return self._mode
+
+    @property
+    def command(self) -> FloatArray:
+        """The command of the latest step (zero before the first), a copy: what the airframe holds."""
+        out: FloatArray = self._u_prev.copy()
+        return out
+
+    def coast(self) -> FloatArray:
+        """A sample this brain does not fly (real time, the vehicle late): nothing measured, solved or sent;
+        the own estimate is predicted across it with the command held, the warm start shifted by it. The
+        estimate at the sample's end (once the EKF is started; before, the last one)."""
+        if self._ekf.predict(self._u_prev):
+            self._x_hat = np.array(self._ekf.x, dtype=float)
+        if self._warm is not None:
+            self._warm = shift_inputs(self._warm)
+        return self._x_hat.copy()
 
     @property
     def lost_phase(self) -> str | None:
@@ -375,6 +392,7 @@ class VehicleBrain:
         else:
             x_hat = np.array(readings.own_z, dtype=float)
         x_hat[IV] = max(float(x_hat[IV]), 1.0)  # psi_dot = u2 / V needs V > 0
+        self._x_hat = x_hat
         t_s = time_ms / 1000.0
         self._bank.step(t_s, readings.radar_ids, readings.radar_z)
         self._predicted = {}

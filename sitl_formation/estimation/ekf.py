@@ -451,6 +451,16 @@ class OwnStateEKF:
         self._x, self._p, self.nis = ekf_update(x, p, z, self._h, self._r, (IPSI,))
         return True
 
+    def predict(self, u_prev: FloatArray) -> bool:
+        """One sample without a measurement (the vehicle did not fly it: real time, late): the mean and
+        covariance predicted with the input held over it; afterwards ``x``, ``P`` refer to the end of that
+        sample, and the next :meth:`step` predicts on from there. False (nothing done) before :attr:`ready`:
+        the start-up waits for its two measurements."""
+        if self._x is None or self._p is None:
+            return False
+        self._x, self._p = ekf_predict(self._x, self._p, _f64(u_prev), self._ts, self._q, self._fx)
+        return True
+
 
 class TrackerBank:
     """One EKF per radar target, batched over targets (paper Sec. IV.C).

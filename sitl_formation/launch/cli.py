@@ -663,6 +663,19 @@ def format_flight(summary: dict[str, Any]) -> str:
                 f"  modes " + ", ".join(f"{m['mode']}@{m['t_s']:.1f}s" for m in v["mode_changes"])
             )
         lines.append(line)
+    ticks = summary.get("ticks") or {}
+    if summary.get("clock") == "realtime" and "coasted_share" in ticks:
+        line = (
+            f"  real time: {ticks['overruns']} of {ticks['issued']} ticks late ({ticks['overrun_share']:.1%}), "
+            f"vehicles coasted {ticks['coasted_share']:.1%} of their ticks"
+        )
+        resp = ticks.get("response_ms")
+        if resp:
+            line += (
+                f", tick done {resp['median']:.0f} ms after it went out (p95 {resp['p95']:.0f}, max "
+                f"{resp['max']:.0f}; {ticks['late_share']:.1%} past the period)"
+            )
+        lines.append(line + f", lost for good: {len(summary.get('lost_vehicles') or [])}")
     return "\n".join(lines)
 
 

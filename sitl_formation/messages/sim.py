@@ -424,8 +424,10 @@ class TickDone(SimMessage):
     ``x`` / ``x_next``: true states at ``t_k`` / ``t_{k+1}``; ``x_est`` the brain's estimate; ``u`` the
     command applied, ``u_solver`` the solver's first input before clipping; ``mode`` how it follows its
     leader (None: the leader); ``published``: it sent v2v; ``delivered``: v2v reports its brain got this
-    tick. The counters are the process's totals: ``rejected`` frames its decoder refused (and datagrams lost
-    to a full inlet), ``bad_ticks`` sim messages it refused, ``self_paced`` ticks flown on its own clock;
+    tick; ``coasted``: it did not fly this tick (real time, late: the plant flew on under the last command
+    held, the estimate predicted across it, nothing solved or sent). The counters are the process's totals:
+    ``rejected`` frames its decoder refused (and datagrams lost to a full inlet), ``bad_ticks`` sim messages it
+    refused, ``self_paced`` ticks flown on its own clock, ``coasted_ticks`` ticks coasted;
     ``refused`` every refusal of its receivers by ``"plane: reason"`` (at most :data:`MAX_REFUSAL_KEYS`).
     ``v2v_fault``: why its v2v transport is not open though it should be (a port taken during a hard
     outage, say; it retries), None when all is well.
@@ -451,6 +453,8 @@ class TickDone(SimMessage):
     self_paced: int = 0
     refused: tuple[tuple[str, int], ...] = ()
     v2v_fault: str | None = None
+    coasted: bool = False
+    coasted_ticks: int = 0
 
     NAME: ClassVar[str] = "tick-done"
 
@@ -479,6 +483,10 @@ class TickDone(SimMessage):
             out["refused"] = dict(self.refused)
         if self.v2v_fault is not None:
             out["v2v_fault"] = self.v2v_fault
+        if self.coasted:
+            out["coasted"] = True
+        if self.coasted_ticks:
+            out["coasted_ticks"] = self.coasted_ticks
         return out
 
     @classmethod
@@ -522,6 +530,8 @@ class TickDone(SimMessage):
             self_paced=_int(n, "self_paced", msg.get("self_paced", 0), 0),
             refused=_refusals(n, "refused", msg.get("refused", {})),
             v2v_fault=_text_or_none(n, "v2v_fault", msg.get("v2v_fault")),
+            coasted=_bool(n, "coasted", msg.get("coasted", False)),
+            coasted_ticks=_int(n, "coasted_ticks", msg.get("coasted_ticks", 0), 0),
         )
 
 
