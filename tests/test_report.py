@@ -427,3 +427,17 @@ def test_report_of_a_flight_cut_before_its_kill_says_why(tmp_path: Path) -> None
     assert "no Table I: the flight ends at 8.0 s" in pair
     assert not (run / "report-vs-twin" / "table1.json").exists()
     assert json.loads((run / "report-vs-twin" / "compare.json").read_text())["table1"] is None
+
+
+def test_a_flight_that_lost_every_vehicle_still_writes_its_summary(tmp_path: Path) -> None:
+    # a real-time fleet far over its machine's capacity can lose every vehicle: the run folder says so
+    from sitl_formation.analysis.experiment import write_run_folder
+    from sitl_formation.analysis.flightlog import assemble_record
+    from sitl_formation.analysis.metrics import summarize
+
+    sc = load_scenario("paper", overrides={"duration_s": 5.0})
+    record = assemble_record(sc, "newton", {}, {1, 2, 3}, [], {"sent": 0, "delivered": 0, "dropped": 0}, 0.0)
+    summary = summarize(record)
+    assert summary["vehicles"] == [] and summary["total_cost"] == 0.0
+    write_run_folder(tmp_path, record, summary, None, figures=False)
+    assert json.loads((tmp_path / "summary.json").read_text())["vehicles"] == []

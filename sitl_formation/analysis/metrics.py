@@ -59,6 +59,8 @@ def formation_errors(record: FlightRecord, sysid: int) -> FloatArray:
 
 def fleet_stage_costs(record: FlightRecord) -> FloatArray:
     """The fleet's stage cost of eq. (3) per tick (n,): the sum over vehicles, a gap's ticks (NaN) counting 0."""
+    if not record.vehicles:  # every vehicle lost for good before it was heard: a fleet of none costs nothing
+        return np.zeros(record.t_s.size)
     per = np.stack([stage_costs(record, s) for s in sorted(record.vehicles)])
     out: FloatArray = np.sum(np.where(np.isnan(per), 0.0, per), axis=0)
     return out
