@@ -19,6 +19,7 @@ MODULES = [
     "bench.bench_run",
     "bench.bench_seal",
     "bench.bench_scale_run",
+    "bench.bench_capacity",
     "bench.bench_cold_start",
 ]
 
