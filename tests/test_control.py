@@ -1043,3 +1043,32 @@ def test_warmup_compiles_the_separation_kernels_unless_told_not_to() -> None:
     )
     assert res.returncode == 0, res.stderr
     assert res.stdout.splitlines() == ["1 0 0", "1 1 1"]
+
+
+@pytest.mark.parametrize("solver", ["newton", "costate"])
+def test_a_warm_start_that_brakes_to_a_standstill_is_a_solver_error_and_a_cold_start_solves(solver: str) -> None:
+    # eq. (2) divides by V: from 1 m/s, two samples of -5 m/s^2 reach exactly 0 m/s
+    p = dataclasses.replace(NMPTCProblem(), solver=solver)
+    n = p.horizon
+    x0 = np.array([1.0, 0.0, 0.0, 0.0])
+    y_ref = np.zeros((n + 1, 2))
+    y_ref[:, 0] = -200.0  # behind: a plan that brakes
+    braking = np.tile([-p.u_max_mps2[0], 0.0], (n, 1))
+    with pytest.raises(SolverError, match="the predicted speed reached 0 m/s"):
+        solve(p, x0, y_ref, warm=braking)
+    sol = solve(p, x0, y_ref, warm=None)
+    assert np.all(np.isfinite(sol.u)) and sol.u[0, 0] > 0.0  # from a cold start: speed up first
+
+
+def test_the_brain_flies_on_when_its_warm_start_brakes_to_a_standstill() -> None:
+    from sitl_formation.brain.vehicle import Readings, VehicleBrain, brain_config
+    from sitl_formation.config.load import load_scenario
+
+    brain = VehicleBrain(brain_config(load_scenario("paper"), 2, None))
+    z = np.array([0.2, 0.0, -50.0, -50.0])  # nearly stopped (a slow one that coasted, braking): V clamped to 1
+    none = Readings(z, np.empty(0, dtype=int), np.empty((0, 2)))
+    for k in range(3):
+        brain.step(100 * k, none, [])
+    brain._warm = np.tile([-5.0, 0.0], (brain.config.problem.horizon, 1))
+    res = brain.step(300, none, [])  # the warm start fails; solved again from a cold start
+    assert brain.cold_restarts == 1 and np.all(np.isfinite(res.command))

@@ -68,6 +68,7 @@ import numpy as np
 from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
+from sitl_formation.errors import SolverError
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.estimation.imm import DEFAULT_IMM_SWITCH, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
@@ -330,6 +331,7 @@ class VehicleBrain:
         self._warm: FloatArray | None = None
         self._mode: Mode | None = None
         self._x_hat = np.zeros(4)  # the latest own estimate (what coast() predicts on from)
+        self.cold_restarts = 0  # solves done again from a cold start, the warm one having failed
         self._umax = np.asarray(config.problem.u_max_mps2, dtype=float)
         self._umax_l: list[float] = self._umax.tolist()
         self._radar_sep_steps = int(round(RADAR_SEPARATION_HORIZON_S / config.ts))
@@ -422,7 +424,16 @@ class VehicleBrain:
         problem = cfg.radar_problem if mode == RADAR and cfg.radar_problem is not None else cfg.problem
         t0 = self._timer()
         warm = self._warm
-        sol = solve(problem, x_hat, y_ref, warm=warm, others=others)
+        try:
+            sol = solve(problem, x_hat, y_ref, warm=warm, others=others)
+        except SolverError:
+            if warm is None:
+                raise
+            # the warm start brakes the model to a standstill (a slow vehicle that coasted under a braking
+            # command, say): solved again from a cold start, which keeps the speed
+            self.cold_restarts += 1
+            warm = None
+            sol = solve(problem, x_hat, y_ref, warm=None, others=others)
         solve_time = self._timer() - t0
         self._warm = shift_inputs(sol.u)
         u0 = sol.u[0]

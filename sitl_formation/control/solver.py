@@ -117,18 +117,24 @@ def solve(
             oth = None  # nothing to keep away from: the kernels without the term
     xs = np.empty((n + 1, 4))
     info = np.empty(kn.NINFO)
-    if oth is not None and problem.sep_weight > 0.0:
-        if problem.solver == "newton":
-            kn.newton_solve_sep(x0c, yrc, u, par, xs, info, oth)
+    try:
+        if oth is not None and problem.sep_weight > 0.0:
+            if problem.solver == "newton":
+                kn.newton_solve_sep(x0c, yrc, u, par, xs, info, oth)
+            else:
+                kn.costate_solve_sep(x0c, yrc, u, par, xs, info, oth)
         else:
-            kn.costate_solve_sep(x0c, yrc, u, par, xs, info, oth)
-    else:
-        if problem.solver == "newton":
-            kn.newton_solve(x0c, yrc, u, par, xs, info)
-        else:
-            kn.costate_solve(x0c, yrc, u, par, xs, info)
-        if oth is not None:  # sep_weight = 0: no term, but still report the distance
-            info[kn.I_DMIN] = kn.min_separation(xs, oth)
+            if problem.solver == "newton":
+                kn.newton_solve(x0c, yrc, u, par, xs, info)
+            else:
+                kn.costate_solve(x0c, yrc, u, par, xs, info)
+            if oth is not None:  # sep_weight = 0: no term, but still report the distance
+                info[kn.I_DMIN] = kn.min_separation(xs, oth)
+    except ZeroDivisionError:  # eq. (2) divides by V: a plan that brakes to a standstill has no heading rate
+        raise SolverError(
+            f"{problem.solver}: the predicted speed reached 0 m/s (from V = {x0l[0]:.3g} m/s: a warm start or a "
+            "step that brakes to a standstill)"
+        ) from None
     if not kn.finish(xs, ox, oy, u, info):
         raise SolverError(f"{problem.solver}: non-finite result")
     u.setflags(write=False)
