@@ -36,14 +36,15 @@ Inputs
   its links, both ways, are "closed" until a hard restore of it; the radio state
   underneath (killed / degraded) is kept.
 
-Vehicle loss: a vehicle is lost when its latest HEARTBEAT is more than
-``lost_after_s`` of sim time old at the ground's sim time (never beaten: more
-than ``lost_after_s`` since supervision began: sim time 0, or when the ground
-attached to a flight under way), and back when a beat makes it fresh again. :meth:`Supervisor.advance` returns these events::
+Vehicle loss: a vehicle is lost when it is silent: its latest HEARTBEAT and its latest tick-done are
+both more than ``lost_after_s`` of sim time old at the ground's sim time (never heard: more than
+``lost_after_s`` since supervision began: sim time 0, or when the ground attached to a flight under way),
+and back when a beat or a tick-done makes it fresh again. A vehicle whose telemetry is late or dropped
+(a real-time fleet over its machine's capacity) but whose tick-dones come is late, not lost. :meth:`Supervisor.advance` returns these events::
 
     {"event": "vehicle_lost", "t_s": ground sim time of detection, "sysid": int,
      "last_heartbeat_s": sim time of its latest beat | None, "source": "heartbeat"}
-    {"event": "vehicle_back", "t_s": sim time of the beat that brought it back, "sysid": int,
+    {"event": "vehicle_back", "t_s": sim time of what brought it back, "sysid": int,
      "lost_s": how long it was lost (sim s)}
 
 Snapshot (:meth:`Supervisor.snapshot`, the JSON of ``sitl-formation monitor --once --json``)
@@ -157,6 +158,7 @@ class _Vehicle:
     estimate: tuple[float, float, float, float] | None = None  # [V, psi, x, y], telemetry
     report_ms: int | None = None  # sim time of its latest report
     beat_ms: int | None = None  # sim clock of its latest HEARTBEAT
+    done_ms: int | None = None  # sim clock of its latest tick-done (a sign of life too: on_done)
     heard_ms: int | None = None  # sim clock of the last frame heard
     heard_wall_s: float | None = None
     mode: Mode | None = None
@@ -191,6 +193,7 @@ class Supervisor:
             raise ValueError(f"lost_after_s must be > 0, got {lost_after_s}")
         self.scenario = scenario
         self.lost_after_ms = int(round(lost_after_s * 1000.0))
+        self._tick_ms = int(round(scenario.ts_s * 1000.0))
         self.tick_ms = int(round(scenario.ts_s * 1000.0))
         self.leader_sysid = scenario.leader.sysid
         self._v: dict[int, _Vehicle] = {}
@@ -267,6 +270,8 @@ class Supervisor:
             if v is None:
                 return
             v.truth[k] = msg.x
+            t_ms = k * self._tick_ms
+            v.done_ms = t_ms if v.done_ms is None else max(v.done_ms, t_ms)
             while len(v.truth) > TRUTH_WINDOW:
                 del v.truth[min(v.truth)]
             if v.k is not None and k < v.k:
@@ -355,7 +360,8 @@ class Supervisor:
         while self._pending_links and self._pending_links[0].t_ms <= t_ms:
             self._apply_link(self._pending_links.pop(0))
         for sysid, v in self._v.items():
-            ref = v.beat_ms if v.beat_ms is not None else self.since_ms
+            heard = [t for t in (v.beat_ms, v.done_ms) if t is not None]
+            ref = max(heard) if heard else self.since_ms
             fresh = t_ms - ref <= self.lost_after_ms
             if v.lost_at_ms is None and not fresh:
                 v.lost_at_ms = t_ms
@@ -369,8 +375,8 @@ class Supervisor:
                         "source": "heartbeat",
                     }
                 )
-            elif v.lost_at_ms is not None and fresh and v.beat_ms is not None:
-                back_ms = max(v.beat_ms, v.lost_at_ms)
+            elif v.lost_at_ms is not None and fresh and heard:
+                back_ms = max(ref, v.lost_at_ms)
                 for loss in reversed(self._losses):
                     if loss["sysid"] == sysid and loss["back_at_s"] is None:
                         loss["back_at_s"] = back_ms / 1000.0

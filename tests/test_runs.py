@@ -480,3 +480,23 @@ def test_link_and_monitor_refuse_a_registered_udp_port_that_no_process_of_the_ru
         assert taken.recv(65536).startswith(b"sitlf\0sim/ctl\0")
     finally:
         taken.close()
+
+
+def test_a_vehicle_process_is_deprioritized_in_its_own_scheduling_group() -> None:
+    # each process leads its own session; where the kernel groups scheduling by session, a group's niceness is
+    # what counts against the ground's (launcher.deprioritize)
+    from sitl_formation.launch.launcher import VEHICLE_NICE, deprioritize
+
+    mine = os.getpriority(os.PRIO_PROCESS, os.getpid())
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"], start_new_session=True)
+    try:
+        assert deprioritize(child.pid, VEHICLE_NICE)
+        assert os.getpriority(os.PRIO_PROCESS, child.pid) == VEHICLE_NICE
+        group = Path(f"/proc/{child.pid}/autogroup")
+        if group.exists():  # a kernel with sched_autogroup
+            assert group.read_text().split()[-1] == str(VEHICLE_NICE)
+        assert os.getpriority(os.PRIO_PROCESS, os.getpid()) == mine  # the caller keeps its own
+    finally:
+        child.kill()
+        child.wait()
+    assert not deprioritize(child.pid)  # gone: nothing to set, no error

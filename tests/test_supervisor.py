@@ -95,33 +95,48 @@ def vehicle(snap, sysid):
     return next(v for v in snap["vehicles"] if v["sysid"] == sysid)
 
 
-def test_vehicle_lost_after_lost_after_s_of_sim_time_and_back_on_its_next_heartbeat():
+def test_vehicle_lost_after_lost_after_s_of_silence_and_back_when_it_is_heard_again():
     f = Flight()
     assert f.fly(range(0, 56)) == []  # every vehicle heard; vehicle 3's last HEARTBEAT is at k = 50 (5.0 s)
-    # vehicle 3 goes silent after k = 55: 3.0 s after its last beat it is not lost yet ...
-    assert f.fly(range(56, 81), senders=(1, 2)) == []
-    snap = f.sup.snapshot(80 * TICK_MS, 1.0, 4.0)
+    # vehicle 3 goes silent after k = 55 (its last tick-done, 5.5 s): 3.0 s after it, it is not lost yet ...
+    assert f.fly(range(56, 86), senders=(1, 2)) == []
+    snap = f.sup.snapshot(85 * TICK_MS, 1.0, 4.0)
     assert vehicle(snap, 3)["alive"] is True
-    assert vehicle(snap, 3)["last_heard_s_ago"] == pytest.approx(2.5)  # its last report: 5.5 s
+    assert vehicle(snap, 3)["last_heard_s_ago"] == pytest.approx(3.0)  # its last report: 5.5 s
     # ... and lost at the first tick it is more than 3.0 s old
-    assert f.tick(81, senders=(1, 2)) == [
-        {"event": "vehicle_lost", "t_s": 8.1, "sysid": 3, "last_heartbeat_s": 5.0, "source": "heartbeat"}
+    assert f.tick(86, senders=(1, 2)) == [
+        {"event": "vehicle_lost", "t_s": 8.6, "sysid": 3, "last_heartbeat_s": 5.0, "source": "heartbeat"}
     ]
-    assert f.fly(range(82, 115), senders=(1, 2)) == []  # once
+    assert f.fly(range(87, 115), senders=(1, 2)) == []  # once
     snap = f.sup.snapshot(114 * TICK_MS, 1.0, 5.7)
     v3 = vehicle(snap, 3)
-    assert (v3["alive"], v3["lost_since_s"]) == (False, 8.1)
+    assert (v3["alive"], v3["lost_since_s"]) == (False, 8.6)
     assert v3["last_heard_s_ago"] == pytest.approx(11.4 - 5.5)
     assert v3["last_heard_wall_s_ago"] == pytest.approx(5.7 - 0.05 * 55)
     assert all(vehicle(snap, s)["alive"] for s in (1, 2))
-    # it talks again at k = 115 (reports only): back with its next HEARTBEAT, at 12.0 s
-    assert f.fly(range(115, 120)) == []
-    assert f.tick(120) == []  # the beat is taken after the ground's advance of tick 120 ...
-    assert f.tick(121) == [{"event": "vehicle_back", "t_s": 12.0, "sysid": 3, "lost_s": pytest.approx(3.9)}]
-    assert f.fly(range(122, 200)) == []
+    # it talks again at k = 115: back with what it says of that tick (taken after the ground's advance of 115)
+    assert f.tick(115) == []
+    assert f.tick(116) == [{"event": "vehicle_back", "t_s": 11.5, "sysid": 3, "lost_s": pytest.approx(2.9)}]
+    assert f.fly(range(117, 200)) == []
     snap = f.sup.snapshot(199 * TICK_MS, 1.0, 10.0)
     assert vehicle(snap, 3)["alive"] is True and vehicle(snap, 3)["lost_since_s"] is None
-    assert f.sup.summary()["lost_vehicles"] == [{"sysid": 3, "lost_at_s": 8.1, "back_at_s": 12.0}]
+    assert f.sup.summary()["lost_vehicles"] == [{"sysid": 3, "lost_at_s": 8.6, "back_at_s": 11.5}]
+
+
+def test_a_vehicle_whose_telemetry_stops_but_whose_tick_dones_come_is_late_not_lost():
+    # a real-time fleet over its machine's capacity: the ground's telemetry falls behind (or is dropped),
+    # its tick-dones still come: the vehicle flies, and the ground does not give it up
+    f = Flight()
+    assert f.fly(range(0, 20)) == []
+    for k in range(20, 120):
+        f.events += f.sup.advance(k * TICK_MS, 0.05 * k)
+        for s in (1, 2, 3):
+            if s != 3:
+                f.sup.on_telemetry(f.dec.feed(f.frames(s, k)), 0.05 * k)
+            f.sup.on_done(done_msg(s, k))
+    assert f.events == [] and f.sup.summary()["lost_vehicles"] == []
+    f.fly(range(120, 160), senders=(1, 2))  # and silent on both: lost
+    assert [e["event"] for e in f.events] == ["vehicle_lost"] and f.events[0]["sysid"] == 3
 
 
 def test_a_vehicle_never_heard_is_lost_lost_after_s_from_the_start():

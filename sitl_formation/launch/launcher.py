@@ -87,6 +87,30 @@ fleet (the README's performance notes have the A/B figures)."""
 
 ZENOH_TOPOLOGIES = ("auto", "mesh", "routed")
 
+VEHICLE_NICE = 10
+"""The scheduling niceness of the vehicle processes in real time: the ground (the clock, the world's truth, the
+log) and the router (the network) come first (in lockstep every tick waits for every process anyway: there they
+are left alike). Each process the launcher starts leads a session of its own, and where Linux
+groups the scheduling by session (``sched_autogroup``) every session gets an equal share of the CPU, whatever
+its threads want: 50 vehicles left the ground 4 % of a core in a real-time flight, too little to take the
+fleet's tick-done messages and telemetry, so every vehicle was given up within 3 s (the README's performance
+notes). :func:`deprioritize` sets the session's niceness and the process's."""
+
+
+def deprioritize(pid: int, nice: int = VEHICLE_NICE) -> bool:
+    """Give process ``pid`` (just started, the leader of its own session) the niceness ``nice``: its scheduling
+    group's (``/proc/PID/autogroup``, where the kernel groups by session) and its own (inherited by the threads
+    it starts later). False when neither could be set (not Linux, or the process is gone): it then runs at the
+    default priority."""
+    done = False
+    with contextlib.suppress(OSError):
+        Path(f"/proc/{pid}/autogroup").write_text(str(nice))
+        done = True
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+        done = True
+    return done
+
 
 def zenoh_routed(topology: str, n_vehicles: int, zenoh_config: str | None) -> bool:
     """Whether a Zenoh run of ``n_vehicles`` is routed: ``topology`` "routed" or "mesh" says so; "auto" routes
@@ -549,7 +573,7 @@ class Launcher:
         a += [f"--set={text}" for text in c.overrides]  # one form, whatever the text starts with
         return a
 
-    def start(self, name: str, argv: list[str]) -> Child:
+    def start(self, name: str, argv: list[str], nice: int = 0) -> Child:
         logs = self.cfg.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
@@ -563,6 +587,8 @@ class Launcher:
             env=self.env,
             start_new_session=True,
         )
+        if nice:
+            deprioritize(proc.pid, nice)
         child = Child(name, proc, log_path)
         self.children.append(child)
         (logs / "processes.json").write_text(json.dumps({ch.name: ch.proc.pid for ch in self.children}))
@@ -735,6 +761,7 @@ class Launcher:
             self.start(
                 f"vehicle-{s}",
                 ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
+                nice=VEHICLE_NICE if self.cfg.clock == "realtime" else 0,  # lockstep: every tick waits for all
             )
             for s in self.here
         ]
