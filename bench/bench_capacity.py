@@ -146,7 +146,16 @@ def _ground_us(ticks: int) -> float:
         g.log.open(None, Path(out) / "events.jsonl")
         g.connect()
         sim_key, mav_key = run_key(KEY, "capbench", PURPOSE_SIM), run_key(KEY, "capbench", PURPOSE_MAVLINK)
-        buses = {s: SealedBus(net.bus(s), sim_key, s) for s in ids}
+        sender = net.bus(254)  # one bus carries every vehicle's sealed messages: the ground's is the only other
+
+        class Capture:
+            sealed: list[tuple[str, bytes]] = []
+
+            def publish(self, plane: str, data: bytes) -> None:
+                self.sealed.append((plane, data))
+
+        capture = Capture()
+        buses = {s: SealedBus(capture, sim_key, s) for s in ids}  # type: ignore[arg-type]
         encs = {s: Encoder(s, 1, mav_key, link_id=s % 256) for s in ids}
         x = (25.0, 0.0, 0.0, 0.0)
         msgs = []
@@ -157,10 +166,12 @@ def _ground_us(ticks: int) -> float:
                 report = PeerReport.make(s, 100 * k, np.array(x), np.full((50, 2), 0.1))
                 tlm = encs[s].report(report) + (encs[s].heartbeat(0) if k % 10 == 0 else b"")
                 msgs.append((s, done.encode(), tlm))
-        cpu0 = time.process_time()
         for s, done_bytes, tlm in msgs:
             buses[s].publish("sim/done", done_bytes)
             buses[s].publish("tlm", tlm)
+        cpu0 = time.process_time()
+        for plane, data in capture.sealed:
+            sender.publish(plane, data)
         cpu = time.process_time() - cpu0
         g.log.close()
     return cpu / len(msgs) * 1e6
