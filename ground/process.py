@@ -83,6 +83,10 @@ class Flown:
     stopped: bool
 
 
+END_GRACE_S = 5.0
+"""Real time: how long after its last tick the ground waits for the last tick-done of late vehicles."""
+
+
 class GroundProcess:
     """The ground's host: the sim-plane handlers (:meth:`on_ready`, :meth:`on_done`, :meth:`on_ctl`,
     :meth:`on_tlm`), the flight loop (:meth:`fly`) and the run folder (:meth:`write_outputs`). ``open_bus``
@@ -436,8 +440,23 @@ class GroundProcess:
                 emit(progress_line(k, self.n, k * sc.ts_s, rtf, sc.duration_s))
                 last_print = now
         stopped = self.stop.is_set()
+        if isinstance(clock, RealTimeClock) and not stopped:
+            self._await_stragglers()
         self.flown = Flown(clock, self.now() - wall0, min(k, self.n) * self.tick_ms, stopped)
         return 1 if stopped else 0
+
+    def _await_stragglers(self) -> None:
+        """Real time, the last tick issued: wait (at most :data:`END_GRACE_S`) for the last tick-done of every
+        vehicle not lost for good, so that a late one (coasting to catch up, or its messages queued behind a
+        busy ground) ends its record with the flight's, not seconds before."""
+        j = self.n - 1
+        deadline = self.now() + END_GRACE_S
+        live = [s for s in self.ids if s not in self.lost_for_good()]
+        while not self.stop.is_set():
+            left = deadline - self.now()
+            _, missing = self.ticks.wait_done(j, live, len(live), min(max(left, 0.0), 0.2))
+            if not missing or left <= 0:
+                return
 
     def publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:
         """The supervisor's snapshot on sim/status, for monitors, with the run's names (``run_id``, ``clock``,

@@ -273,7 +273,11 @@ def test_a_leader_forged_with_the_wrong_key_moves_nobody_and_is_counted(run_flig
     assert s["completed"] and s["ticks"]["issued"] == 250 and s["lost_vehicles"] == []
     for v in _wingmen(s):
         assert v["formation_error_max_m"] < 10.0, v  # a clean run: ~2-3 m
-        assert [(m["t_s"], m["mode"]) for m in v["mode_changes"]] == [(0.0, "lost"), (0.1, "comm")], v
+        # lost until the first report, then comm for good: the forgery moved nobody (in real time a vehicle
+        # late at the start may coast a tick or two, so "comm" may come a tick or two after 0.1 s)
+        changes = [(m["t_s"], m["mode"]) for m in v["mode_changes"]]
+        assert changes[0] == (0.0, "lost") and [m for _, m in changes[1:]] == ["comm"], v
+        assert 0.1 <= changes[1][0] <= 0.5, v
     sup = s["supervisor"]
     n = per_message * sent
     # The leader's own bus drops samples on its own key; each wingman's decoder refuses every frame it reads
@@ -1245,11 +1249,15 @@ def test_ready_and_done_messages_with_numbers_no_float_holds_are_refused_and_cou
 
 
 def test_a_second_process_on_a_sysid_in_use_is_an_event_and_in_the_summary(short_paper, tmp_path, capsys):
+    from sitl_formation.config.scenario import scenario_digest
+    from sitl_formation.messages.sim import Ready
+
     g = _ground(short_paper, tmp_path)
-    g.on_ready(b'{"sysid": 2, "pid": 1000}')
-    g.on_ready(b'{"sysid": 2, "pid": 1000}')  # the same process, saying it again: nothing
+    digest = scenario_digest(short_paper)
+    g.on_ready(Ready(2, 1000, digest, "lockstep").encode())
+    g.on_ready(Ready(2, 1000, digest, "lockstep").encode())  # the same process, saying it again: nothing
     assert "duplicate_sysid" not in capsys.readouterr().err
-    g.on_ready(b'{"sysid": 2, "pid": 2000}')
+    g.on_ready(Ready(2, 2000, digest, "lockstep").encode())
     err = capsys.readouterr().err
     assert "ground: duplicate_sysid" in err and '"pids": [1000, 2000]' in err
     assert g.sup.summary()["duplicate_sysids"] and g.ready_vehicles() == {2}

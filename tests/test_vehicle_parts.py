@@ -163,6 +163,11 @@ def test_a_real_time_vehicle_behind_skips_to_the_newest_tick_and_keeps_the_skipp
         lock.on_tick(Tick(k, 100 * k, SYSIDS).encode())
     got = lock.next_tick(3, 0.0)
     assert got is not None and got[0].k == 3
+    first = gate(lockstep=False, clock=clock)  # before the flight is on: the first tick the ground sent
+    for k in (0, 1, 2):
+        first.on_tick(Tick(k, 100 * k, SYSIDS).encode())
+    got = first.next_tick(0, 0.0)
+    assert got is not None and got[0].k == 0
 
 
 def test_the_end_wait_is_over_when_the_ground_says_so() -> None:

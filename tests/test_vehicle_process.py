@@ -80,6 +80,7 @@ def test_real_time_takes_the_newest_tick_and_waits_for_no_report(scenario):
     tick(v, 8, live=[1, 2, 3], truth=[[1, 25.0, 0.0, 0.0, 11.0, True]])  # 3 not heard yet by this ground
     t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
+    v.gate.begin(t)  # the flight is on from tick 8
     tick(v, 9)
     tick(v, 10, live=[1, 2])
     t, truth, published = v.next_tick(9, 0.05)  # type: ignore[misc]

@@ -123,7 +123,9 @@ class TickGate:
         with box.lock:
             while not self.stopped:
                 ahead = [j for j in box.ticks if j >= k]
-                tick = box.ticks.get(k) if self.lockstep else box.ticks[max(ahead)] if ahead else None
+                # real time: the newest, once the flight is on (before, the first the ground sent: the flight's)
+                newest = (max(ahead) if self.t0 is not None else min(ahead)) if ahead else 0
+                tick = box.ticks.get(k) if self.lockstep else box.ticks[newest] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
                 if tick is None and due is not None and self.now() >= due:
                     newest = min(self.n_steps - 1, k + int((self.now() - due) / self.ts))
