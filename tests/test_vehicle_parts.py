@@ -334,7 +334,11 @@ def test_a_coasted_tick_flies_the_plant_on_under_the_held_command_and_predicts_t
     ekf = brain._ekf
     p = ekf.P
     x_before = np.array(body.x)
-    coasted = [coast_tick(k, brain, body) for k in (3, 4)]
+    out = [coast_tick(k, brain, body, Encoder(2), link) for k in (3, 4)]
+    coasted = [d for d, _ in out]
+    reports = [r for _, f in out for r in Decoder().feed(f) if type(r).__name__ == "ReportDecoded"]
+    assert [r.report.time_ms for r in reports] == [300, 400] and all(d.published for d in coasted)
+    assert np.array(reports[0].report.u_plan[0]) == pytest.approx(command, abs=1e-5)  # the command held, reported
     assert [d.k for d in coasted] == [3, 4] and all(d.coasted and d.iterations == 0 for d in coasted)
     assert all(np.array(d.u) == pytest.approx(command) for d in coasted)  # the command held
     assert coasted[0].x == as_state(x_before) and coasted[1].x == coasted[0].x_next == as_state(coasted[1].x)

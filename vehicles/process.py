@@ -197,7 +197,10 @@ class VehicleProcess:
         assert self.bus is not None
         for j in range(k0, k1):
             self.coasted += 1
-            self.bus.publish("sim/done", self.counted(coast_tick(j, self.brain, self.sim)).encode())
+            done, frames = coast_tick(j, self.brain, self.sim, self.encoder, self.link)
+            self.bus.publish("sim/done", self.counted(done).encode())
+            if frames:
+                self.bus.publish("tlm", frames)
 
     def counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""

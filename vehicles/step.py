@@ -18,6 +18,7 @@ import numpy as np
 from sitl_formation.brain.vehicle import VehicleBrain
 from sitl_formation.messages.codec import Encoder
 from sitl_formation.messages.sim import Tick, TickDone, as_input, as_state
+from sitl_formation.messages.types import PeerReport
 from sitl_formation.names import MODE_CODES
 from sitl_formation.sim.vehicle_sim import VehicleSim
 from sitl_formation.state import IX, IY
@@ -71,17 +72,28 @@ def fly_tick(
     return done, frames
 
 
-def coast_tick(k: int, brain: VehicleBrain, body: VehicleSim) -> TickDone:
+def coast_tick(
+    k: int, brain: VehicleBrain, body: VehicleSim, encoder: Encoder, link: V2VLink
+) -> tuple[TickDone, bytes]:
     """Tick ``k``, not flown: the vehicle is late in real time and skips to the newest tick, and this is one of
     the ticks it skips. The airframe does what an airframe does while its computer is busy: it flies on, one
-    sample under the last command held; the brain's estimate is predicted across the sample (nothing measured,
-    solved or sent). The tick-done says so (``coasted``), so the ground's record has no gap and its solve-time
-    figures leave the tick out."""
+    sample under the last command held; the brain's estimate is predicted across the sample (nothing measured
+    or solved). Its radio still speaks: the report of the predicted estimate and the plan it flies on (the held
+    command, then its latest plan shifted) goes out on v2v with the 1-Hz HEARTBEAT, so that its peers do not
+    take a busy computer for a dead link. The tick-done says ``coasted``, so the ground's record has no gap and
+    its solve-time figures leave the tick out; the frames are returned for telemetry."""
     command = brain.command
     x_est = brain.coast()
+    plan = brain.plan()
+    frames = b""
+    if plan is not None:
+        frames = encoder.report(PeerReport.make(body.sysid, k * link.tick_ms, x_est, plan))
+        if k % max(1, int(round(1.0 / body.ts))) == 0:
+            frames += encoder.heartbeat(MODE_CODES.get(brain.mode, 0))
+    sent = link.publish(frames) if frames else False
     x_before = body.x
     x_next = body.advance(command)
-    return TickDone(
+    done = TickDone(
         sysid=body.sysid,
         k=k,
         x=as_state(x_before),
@@ -92,5 +104,7 @@ def coast_tick(k: int, brain: VehicleBrain, body: VehicleSim) -> TickDone:
         solve_time_s=0.0,
         iterations=0,
         mode=brain.mode,
+        published=sent,
         coasted=True,
     )
+    return done, frames

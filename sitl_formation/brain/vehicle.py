@@ -352,6 +352,15 @@ class VehicleBrain:
         out: FloatArray = self._u_prev.copy()
         return out
 
+    def plan(self) -> FloatArray | None:
+        """The plan it flies on (N, 2): the command held, then the rest of its latest plan as shifted since;
+        None before the first step. What a coasting vehicle still reports to its peers."""
+        if self._warm is None:
+            return None
+        out: FloatArray = self._warm.copy()
+        out[0] = self._u_prev
+        return out
+
     def coast(self) -> FloatArray:
         """A sample this brain does not fly (real time, the vehicle late): nothing measured, solved or sent;
         the own estimate is predicted across it with the command held, the warm start shifted by it. The
