@@ -70,16 +70,27 @@ def _joined(j: Flight) -> None:
     assert "every vehicle flew to the end" in out
 
 
-def test_vee10_over_three_hosts_in_lockstep_is_the_flight_simulate_flies(hosts: netns.Hosts, fly: Fly) -> None:
-    router = f"tcp/{hosts.addr['g']}:{PORT}"
-    flight = ["vee-10", "--duration", "12"]
-    ground = fly("g", "run", [*flight, "--vehicles", "1-4", "--router-listen", router, "--no-pin", "--no-twin"],
+def _over_hosts(
+    hosts: netns.Hosts, fly: Fly, flight: list[str], router: tuple[str, str], placement: dict[str, str]
+) -> tuple[Flight, list[Flight]]:
+    """``run`` on host ``g`` with its vehicles of ``placement`` and ``router`` (its option and endpoint), then a
+    ``join`` on every other host of ``placement`` with its vehicles: the ground's flight and the joins."""
+    option, endpoint = router
+    ground = fly("g", "run", [*flight, "--vehicles", placement["g"], option, endpoint, "--no-pin", "--no-twin"],
                  hosts.run("g"))  # fmt: skip
     run_id = _run_id(ground)
     joins = [
-        fly(name, "join", [router, *flight, "--run-id", run_id, "--vehicles", which], hosts.run(name))
-        for name, which in (("a", "5-7"), ("b", "8-10"))
+        fly(name, "join", [endpoint, *flight, "--run-id", run_id, "--vehicles", which], hosts.run(name))
+        for name, which in placement.items()
+        if name != "g"
     ]
+    return ground, joins
+
+
+def test_vee10_over_three_hosts_in_lockstep_is_the_flight_simulate_flies(hosts: netns.Hosts, fly: Fly) -> None:
+    router = ("--router-listen", f"tcp/{hosts.addr['g']}:{PORT}")
+    placement = {"g": "1-4", "a": "5-7", "b": "8-10"}
+    ground, joins = _over_hosts(hosts, fly, ["vee-10", "--duration", "12"], router, placement)
     summary = ground.finish()
     assert_same_flight(summary, summarize(simulate(load_scenario("vee-10", overrides={"duration_s": 12.0}))))
     for j in joins:
@@ -104,13 +115,8 @@ def test_a_real_time_flight_over_hosts_takes_a_link_kill_and_a_ground_restart(
     assert standalone.stdout is not None
     assert standalone.stdout.readline().startswith("READY router")
     flight = ["paper", "--duration", "16", "--clock", "realtime"]
-    ground = fly("g", "run", [*flight, "--vehicles", "1", "--router", router, "--no-pin", "--no-twin"],
-                 hosts.run("g"))  # fmt: skip
-    run_id = _run_id(ground)
-    joins = [
-        fly(name, "join", [router, *flight, "--run-id", run_id, "--vehicles", which], hosts.run(name))
-        for name, which in (("a", "2"), ("b", "3"))
-    ]
+    ground, joins = _over_hosts(hosts, fly, flight, ("--router", router), {"g": "1", "a": "2", "b": "3"})
+    run_id = ground.run_id
     ground.wait_started()
     ground.wait_sim_time(3.0)
     kill = subprocess.run(
