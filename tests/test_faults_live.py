@@ -164,6 +164,8 @@ def test_a_wingman_frozen_for_12_s_is_lost_then_back_and_coasts_the_ticks_it_mis
     # back, it skipped to the newest tick and coasted the 12 s it was frozen (its airframe flew on under the
     # command it held): the record has no gap, and the ticks say how many it coasted
     assert frozen == "whole flight" and s["gaps"].get("3", []) == []
-    frozen_ticks = (t_cont - t_stop) / TS_S  # the sim time it was frozen, as the ground saw it (+- 0.5 s)
-    assert abs(s["ticks"]["coasted"]["3"] - frozen_ticks) <= 10, (s["ticks"]["coasted"], frozen_ticks)
+    # the sim time it was frozen, as the ground saw it (+- 0.5 s), and on a loaded machine the vehicle may come
+    # back later still than the SIGCONT
+    frozen_ticks = (t_cont - t_stop) / TS_S
+    assert frozen_ticks - 10 <= s["ticks"]["coasted"]["3"] <= frozen_ticks + 30, (s["ticks"]["coasted"], frozen_ticks)
     ln.assert_all_gone()

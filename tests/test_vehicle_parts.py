@@ -155,9 +155,17 @@ def test_a_real_time_vehicle_behind_skips_to_the_newest_tick_and_keeps_the_skipp
     assert got is not None and got[0].k == 7  # the newest: ticks 1..6 are skipped (the caller coasts them)
     flown = g.begin(got[0])
     assert flown.faults == (kill, degrade) and g.inbox.ticks == {}  # tick 6's kill is not lost with its tick
-    clock.t = g.t0 + 1.23 + SELF_PACE_GRACE_S  # no ground tick since; ticks 8..12 are due on the own clock
+    clock.t = g.t0 + 1.73 + SELF_PACE_GRACE_S  # no ground tick since; ticks 8..17 are due on the own clock
     got = g.next_tick(8, 0.0)
-    assert got is not None and got[0] == Tick(12, 1200, SYSIDS) and g.self_paced == 1
+    assert got is not None and got[0] == Tick(17, 1700, SYSIDS) and g.self_paced == 1
+    g.begin(got[0])
+    clock.t = g.t0 + 2.03 + SELF_PACE_GRACE_S  # 18..20 due: 2 behind, less than SKIP_AFTER_TICKS: the next one
+    got = g.next_tick(18, 0.0)
+    assert got is not None and got[0].k == 18
+    for k in range(19, 23):  # the ground back, 4 ticks ahead: the next one too
+        g.on_tick(Tick(k, 100 * k, SYSIDS).encode())
+    got = g.next_tick(19, 0.0)
+    assert got is not None and got[0].k == 19
     lock = gate(lockstep=True, clock=clock)  # lockstep never skips: exactly tick k
     for k in (3, 4):
         lock.on_tick(Tick(k, 100 * k, SYSIDS).encode())

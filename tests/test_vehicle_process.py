@@ -81,11 +81,12 @@ def test_real_time_takes_the_newest_tick_and_waits_for_no_report(scenario):
     t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
     v.gate.begin(t)  # the flight is on from tick 8
-    tick(v, 9)
-    tick(v, 10, live=[1, 2])
+    for k in range(9, 16):
+        tick(v, k)
+    tick(v, 16, live=[1, 2])
     t, truth, published = v.next_tick(9, 0.05)  # type: ignore[misc]
-    assert t.k == 10 and sorted(truth) == [1]  # behind by a tick: the newest, tick 9 is skipped (and coasted)
-    v.forget_before(10)
+    assert t.k == 16 and sorted(truth) == [1]  # 7 ticks behind: the newest, ticks 9..15 skipped (and coasted)
+    v.forget_before(16)
     assert list(v.inbox.ticks) == []
 
 

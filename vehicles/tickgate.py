@@ -3,9 +3,10 @@
 :meth:`TickGate.on_tick` is the handler of ``sim/tick`` (it runs on the transport's thread): it keeps the
 ground's ticks until the tick that uses them, the stop, and the ground's answer to a rejoin, and counts
 what this flight cannot use. :meth:`TickGate.next_tick` is what the main loop waits on: in lockstep exactly
-tick ``k``; in real time the newest tick from ``k`` on (a vehicle that fell behind skips to it, and the
-ticks it skips are coasted: :func:`~vehicles.step.coast_tick`), or, once the flight is on and the ground is
-late past :data:`SELF_PACE_GRACE_S`, the newest tick due on the vehicle's own clock (the ground's faults of
+tick ``k``; in real time the next tick from ``k`` on, or the newest once it is more than
+:data:`SKIP_AFTER_TICKS` ahead (a vehicle that fell behind skips to it, and the ticks it skips are coasted:
+:func:`~vehicles.step.coast_tick`), or, once the flight is on and the ground is late past
+:data:`SELF_PACE_GRACE_S`, the tick due on the vehicle's own clock (the newest, past the same lag) (the ground's faults of
 a tick skipped or come too late go into the next one flown). The wall clock is the caller's (``now``, monotonic seconds), so a test
 drives it.
 
@@ -25,6 +26,11 @@ from sitl_formation.messages.sim import LinkCommand, RejoinReply, Stop, Tick, de
 
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
+
+SKIP_AFTER_TICKS = 5
+"""Real time: a vehicle more than this many ticks behind (half a second at 10 Hz) skips to the newest tick and
+coasts the ones between; less behind, it flies the next one and catches up (a solve takes a millisecond or two),
+so a moment's hiccup on a busy machine costs no control."""
 
 TickInputs = tuple[Tick, dict[int, list[float]], dict[int, bool]]
 """A tick to fly, each live peer's true state at ``t_k`` (what the radar sees), and (lockstep) whether
@@ -123,12 +129,15 @@ class TickGate:
         with box.lock:
             while not self.stopped:
                 ahead = [j for j in box.ticks if j >= k]
-                # real time: the newest, once the flight is on (before, the first the ground sent: the flight's)
+                # real time: the next one, or the newest once it is SKIP_AFTER_TICKS ahead and the flight is on
+                # (before, the first the ground sent: the flight's)
                 newest = (max(ahead) if self.t0 is not None else min(ahead)) if ahead else 0
-                tick = box.ticks.get(k) if self.lockstep else box.ticks[newest] if ahead else None
+                nxt = newest if newest - k > SKIP_AFTER_TICKS else min(ahead) if ahead else 0
+                tick = box.ticks.get(k) if self.lockstep else box.ticks[nxt] if ahead else None
                 due = None if self.lockstep or self.t0 is None else self.t0 + k * self.ts + SELF_PACE_GRACE_S
                 if tick is None and due is not None and self.now() >= due:
                     newest = min(self.n_steps - 1, k + int((self.now() - due) / self.ts))
+                    newest = newest if newest - k > SKIP_AFTER_TICKS else k
                     tick = Tick(newest, newest * self.tick_ms, tuple(self.live))
                     self.self_paced += 1
                 if tick is not None:
