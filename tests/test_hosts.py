@@ -143,9 +143,9 @@ def test_a_real_time_vehicle_flies_on_its_own_clock_when_the_ground_is_late(scen
     assert got is not None and got[0].k == 4
     v.gate.t0 = clock.t_s - 4 * scenario.ts_s  # the flight is on: tick 4 was due now
     v.forget_before(4)
-    clock.t_s += 1.0  # the ground falls silent for 1 s: ticks 5..13 are due on the vehicle's own clock
-    got = v.next_tick(5, 0.0)  # the newest of them (the caller coasts 5..12)
-    assert got is not None and got[0] == Tick(13, 1300, tuple(SYSIDS)) and v.gate.self_paced == 1
+    clock.t_s += 3.0  # the ground falls silent for 3 s: ticks 5..33 are due on the vehicle's own clock
+    got = v.next_tick(5, 0.0)  # the newest of them (the caller coasts 5..32)
+    assert got is not None and got[0] == Tick(33, 3300, tuple(SYSIDS)) and v.gate.self_paced == 1
     v.close_v2v()
 
 

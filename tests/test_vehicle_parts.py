@@ -147,25 +147,25 @@ def test_a_real_time_vehicle_behind_skips_to_the_newest_tick_and_keeps_the_skipp
     got = g.next_tick(0, 0.0)
     assert got is not None and g.begin(got[0]).k == 0
     kill, degrade = LinkCommand("kill", "k6"), LinkCommand("degrade", "d7", loss=0.5)
-    clock.t += 0.75  # tick 0 took 0.75 s: the ground issued ticks 1..7 meanwhile
-    for k in range(1, 8):
-        faults = (kill,) if k == 6 else (degrade,) if k == 7 else ()
+    clock.t += 2.55  # tick 0 took 2.55 s: the ground issued ticks 1..25 meanwhile
+    for k in range(1, 26):
+        faults = (kill,) if k == 6 else (degrade,) if k == 25 else ()
         g.on_tick(Tick(k, 100 * k, SYSIDS, faults).encode())
     got = g.next_tick(1, 0.0)
-    assert got is not None and got[0].k == 7  # the newest: ticks 1..6 are skipped (the caller coasts them)
+    assert got is not None and got[0].k == 25  # the newest: ticks 1..24 are skipped (the caller coasts them)
     flown = g.begin(got[0])
     assert flown.faults == (kill, degrade) and g.inbox.ticks == {}  # tick 6's kill is not lost with its tick
-    clock.t = g.t0 + 1.73 + SELF_PACE_GRACE_S  # no ground tick since; ticks 8..17 are due on the own clock
-    got = g.next_tick(8, 0.0)
-    assert got is not None and got[0] == Tick(17, 1700, SYSIDS) and g.self_paced == 1
+    clock.t = g.t0 + 4.83 + SELF_PACE_GRACE_S  # no ground tick since; ticks 26..48 are due on the own clock
+    got = g.next_tick(26, 0.0)
+    assert got is not None and got[0] == Tick(48, 4800, SYSIDS) and g.self_paced == 1
     g.begin(got[0])
-    clock.t = g.t0 + 2.03 + SELF_PACE_GRACE_S  # 18..20 due: 2 behind, less than SKIP_AFTER_TICKS: the next one
-    got = g.next_tick(18, 0.0)
-    assert got is not None and got[0].k == 18
-    for k in range(19, 23):  # the ground back, 4 ticks ahead: the next one too
+    clock.t = g.t0 + 5.13 + SELF_PACE_GRACE_S  # 49..51 due: 2 behind, less than SKIP_AFTER_TICKS: the next one
+    got = g.next_tick(49, 0.0)
+    assert got is not None and got[0].k == 49
+    for k in range(50, 60):  # the ground back, 9 ticks ahead: the next one too
         g.on_tick(Tick(k, 100 * k, SYSIDS).encode())
-    got = g.next_tick(19, 0.0)
-    assert got is not None and got[0].k == 19
+    got = g.next_tick(50, 0.0)
+    assert got is not None and got[0].k == 50
     lock = gate(lockstep=True, clock=clock)  # lockstep never skips: exactly tick k
     for k in (3, 4):
         lock.on_tick(Tick(k, 100 * k, SYSIDS).encode())

@@ -81,12 +81,12 @@ def test_real_time_takes_the_newest_tick_and_waits_for_no_report(scenario):
     t, truth, published = v.next_tick(7, 0.05)  # type: ignore[misc]
     assert t.k == 8 and truth == {1: [25.0, 0.0, 0.0, 11.0]} and published == {1: False}
     v.gate.begin(t)  # the flight is on from tick 8
-    for k in range(9, 16):
+    for k in range(9, 36):
         tick(v, k)
-    tick(v, 16, live=[1, 2])
+    tick(v, 36, live=[1, 2])
     t, truth, published = v.next_tick(9, 0.05)  # type: ignore[misc]
-    assert t.k == 16 and sorted(truth) == [1]  # 7 ticks behind: the newest, ticks 9..15 skipped (and coasted)
-    v.forget_before(16)
+    assert t.k == 36 and sorted(truth) == [1]  # 27 ticks behind: the newest, ticks 9..35 skipped (and coasted)
+    v.forget_before(36)
     assert list(v.inbox.ticks) == []
 
 

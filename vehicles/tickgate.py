@@ -27,10 +27,11 @@ from sitl_formation.messages.sim import LinkCommand, RejoinReply, Stop, Tick, de
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
 
-SKIP_AFTER_TICKS = 5
-"""Real time: a vehicle more than this many ticks behind (half a second at 10 Hz) skips to the newest tick and
-coasts the ones between; less behind, it flies the next one and catches up (a solve takes a millisecond or two),
-so a moment's hiccup on a busy machine costs no control."""
+SKIP_AFTER_TICKS = 20
+"""Real time: a vehicle more than this many ticks behind (2 s at 10 Hz) skips to the newest tick and coasts the
+ones between; less behind, it flies the next one and catches up (a solve takes a millisecond or two), so a busy
+machine's hiccups cost no control: with 5 (half a second), a loaded CI's lags made wingmen coast and drift
+34-43 m from their slots in a test where they keep within 30."""
 
 TickInputs = tuple[Tick, dict[int, list[float]], dict[int, bool]]
 """A tick to fly, each live peer's true state at ``t_k`` (what the radar sees), and (lockstep) whether
