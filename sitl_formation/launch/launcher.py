@@ -97,6 +97,12 @@ fleet's tick-done messages and telemetry, so every vehicle was given up within 3
 notes). :func:`deprioritize` sets the session's niceness and the process's."""
 
 
+NICE_FROM_VEHICLES = 10
+"""Real-time fleets of this many vehicles or more are niced (:data:`VEHICLE_NICE`): a small fleet leaves the
+ground its share anyway, and niced vehicles lose the CPU to everything else on the machine (on CI, the other
+tests: the paper's wingmen then fell back to radar for want of their leader's reports)."""
+
+
 def deprioritize(pid: int, nice: int = VEHICLE_NICE) -> bool:
     """Give process ``pid`` (just started, the leader of its own session) the niceness ``nice``: its scheduling
     group's (``/proc/PID/autogroup``, where the kernel groups by session) and its own (inherited by the threads
@@ -761,7 +767,7 @@ class Launcher:
             self.start(
                 f"vehicle-{s}",
                 ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
-                nice=VEHICLE_NICE if self.cfg.clock == "realtime" else 0,  # lockstep: every tick waits for all
+                nice=VEHICLE_NICE if self.cfg.clock == "realtime" and len(self.sysids) >= NICE_FROM_VEHICLES else 0,
             )
             for s in self.here
         ]
