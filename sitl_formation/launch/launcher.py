@@ -568,14 +568,21 @@ class Launcher:
     def common_args(self) -> list[str]:
         c = self.cfg
         a = ["--scenario", c.scenario, "--run-id", self.run_id, "--transport", c.transport]
+        if c.zenoh_config:
+            a += ["--zenoh-config", c.zenoh_config]
+        return a + self.flight_args()
+
+    def flight_args(self) -> list[str]:
+        """What makes the flight this one on every command line that flies it (the processes', a ``join``'s):
+        ``--seed``, ``--duration``, ``--solver`` and each ``--set``."""
+        c = self.cfg
+        a: list[str] = []
         if c.seed is not None:
             a += ["--seed", str(c.seed)]
         if c.duration_s is not None:
             a += ["--duration", repr(c.duration_s)]
         if c.solver:
             a += ["--solver", c.solver]
-        if c.zenoh_config:
-            a += ["--zenoh-config", c.zenoh_config]
         a += [f"--set={text}" for text in c.overrides]  # one form, whatever the text starts with
         return a
 
@@ -772,21 +779,14 @@ class Launcher:
             for s in self.here
         ]
 
-    def join_command(self, endpoint: str, vehicles: Sequence[int] | None = None) -> str:
-        """The ``sitl-formation join`` line that flies ``vehicles`` (default: every remote one) of this flight on
-        another host: its router, run id, scenario, overrides and clock."""
+    def join_command(self, endpoint: str) -> str:
+        """The ``sitl-formation join`` line that flies the remote vehicles of this flight on another host: its
+        router, run id, scenario, overrides and clock."""
         import shlex
 
         c = self.cfg
         argv = ["sitl-formation", "join", endpoint, c.scenario, "--run-id", self.run_id]
-        argv += ["--vehicles", format_sysids(self.remote if vehicles is None else vehicles), "--clock", c.clock]
-        if c.seed is not None:
-            argv += ["--seed", str(c.seed)]
-        if c.duration_s is not None:
-            argv += ["--duration", repr(c.duration_s)]
-        if c.solver:
-            argv += ["--solver", c.solver]
-        argv += [f"--set={text}" for text in c.overrides]
+        argv += ["--vehicles", format_sysids(self.remote), "--clock", c.clock, *self.flight_args()]
         return shlex.join(argv)
 
     def join(self, endpoint: str) -> int:
