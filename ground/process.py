@@ -83,8 +83,12 @@ class Flown:
     stopped: bool
 
 
-END_GRACE_S = 5.0
-"""Real time: how long after its last tick the ground waits for the last tick-done of late vehicles."""
+END_GRACE_S = 60.0
+"""Real time: how long after its last tick the ground waits at most for the last tick-done of late vehicles
+(while their tick-dones still come: see :meth:`GroundProcess._await_stragglers`)."""
+STRAGGLER_SILENCE_S = 3.0
+"""Real time, after the last tick: the ground stops waiting for late vehicles once none of their tick-dones
+came for this long (they are silent, not late)."""
 
 
 class GroundProcess:
@@ -446,16 +450,21 @@ class GroundProcess:
         return 1 if stopped else 0
 
     def _await_stragglers(self) -> None:
-        """Real time, the last tick issued: wait (at most :data:`END_GRACE_S`) for the last tick-done of every
-        vehicle not lost for good, so that a late one (coasting to catch up, or its messages queued behind a
-        busy ground) ends its record with the flight's, not seconds before."""
+        """Real time, the last tick issued: wait for the last tick-done of every vehicle not lost for good, so
+        that a late one (coasting to catch up, or its messages queued behind a busy ground) ends its record
+        with the flight's, not seconds before. It waits while their tick-dones still come: until
+        :data:`STRAGGLER_SILENCE_S` passed without one, and at most :data:`END_GRACE_S`."""
         j = self.n - 1
-        deadline = self.now() + END_GRACE_S
+        now = self.now()
+        deadline, heard_at = now + END_GRACE_S, now
         live = [s for s in self.ids if s not in self.lost_for_good()]
+        came = self.ticks.done_total()
         while not self.stop.is_set():
-            left = deadline - self.now()
-            _, missing = self.ticks.wait_done(j, live, len(live), min(max(left, 0.0), 0.2))
-            if not missing or left <= 0:
+            _, missing = self.ticks.wait_done(j, live, len(live), 0.2)
+            now = self.now()
+            if self.ticks.done_total() != came:
+                came, heard_at = self.ticks.done_total(), now
+            if not missing or now >= deadline or now - heard_at > STRAGGLER_SILENCE_S:
                 return
 
     def publish_status(self, t_ms: int, clock: Any, ended: bool = False) -> None:

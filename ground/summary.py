@@ -28,7 +28,7 @@ LostVehicle = Mapping[str, Any]
 @dataclass(frozen=True)
 class VehicleTotals:
     """What every vehicle's latest tick-done counts, summed or by vehicle: its v2v frames (``sent``,
-    ``delivered``, ``dropped``), the lockstep waits that timed out, and the ticks each refused."""
+    ``delivered``, ``dropped``; ``superseded`` when some were: not decoded, a newer one of the same peer with it, real time), the lockstep waits that timed out, and the ticks each refused."""
 
     v2v: Mapping[str, int]
     lockstep_timeouts: int
@@ -38,12 +38,16 @@ class VehicleTotals:
 
 def vehicle_totals(last: Mapping[int, TickDone]) -> VehicleTotals:
     """The totals of each vehicle's latest tick-done message (``last``: sysid -> that message)."""
+    v2v = {
+        "sent": sum(m.v2v.sent for m in last.values()),
+        "delivered": sum(m.v2v.delivered for m in last.values()),
+        "dropped": sum(m.v2v.dropped for m in last.values()),
+    }
+    superseded = sum(m.v2v.superseded for m in last.values())
+    if superseded:  # real time only: lockstep's counts are simulate's
+        v2v["superseded"] = superseded
     return VehicleTotals(
-        v2v={
-            "sent": sum(m.v2v.sent for m in last.values()),
-            "delivered": sum(m.v2v.delivered for m in last.values()),
-            "dropped": sum(m.v2v.dropped for m in last.values()),
-        },
+        v2v=v2v,
         lockstep_timeouts=sum(m.lockstep_timeouts for m in last.values()),
         bad_ticks={str(s): m.bad_ticks for s, m in sorted(last.items())},
         coasted={str(s): m.coasted_ticks for s, m in sorted(last.items())},

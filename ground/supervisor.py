@@ -36,11 +36,12 @@ Inputs
   its links, both ways, are "closed" until a hard restore of it; the radio state
   underneath (killed / degraded) is kept.
 
-Vehicle loss: a vehicle is lost when it is silent: its latest HEARTBEAT and its latest tick-done are
-both more than ``lost_after_s`` of sim time old at the ground's sim time (never heard: more than
+Vehicle loss: a vehicle is lost when it is silent: nothing from it (a telemetry frame, a tick-done) has
+reached the ground for more than ``lost_after_s`` of the ground's sim time (never heard: more than
 ``lost_after_s`` since supervision began: sim time 0, or when the ground attached to a flight under way),
-and back when a beat or a tick-done makes it fresh again. A vehicle whose telemetry is late or dropped
-(a real-time fleet over its machine's capacity) but whose tick-dones come is late, not lost. :meth:`Supervisor.advance` returns these events::
+and back when something of it reaches the ground again. What counts is when a message arrives, not the sim
+time it carries: a vehicle whose messages come seconds late (a real-time fleet over its machine's capacity,
+its vehicles coasting and the ground's queues behind) is late, not lost. :meth:`Supervisor.advance` returns these events::
 
     {"event": "vehicle_lost", "t_s": ground sim time of detection, "sysid": int,
      "last_heartbeat_s": sim time of its latest beat | None, "source": "heartbeat"}
@@ -160,6 +161,7 @@ class _Vehicle:
     beat_ms: int | None = None  # sim clock of its latest HEARTBEAT
     done_ms: int | None = None  # sim clock of its latest tick-done (a sign of life too: on_done)
     heard_ms: int | None = None  # sim clock of the last frame heard
+    arrived_ms: int | None = None  # the ground's sim time when the last frame or tick-done of it arrived
     heard_wall_s: float | None = None
     mode: Mode | None = None
     modes: dict[int, Mode] = field(default_factory=dict)
@@ -249,6 +251,7 @@ class Supervisor:
                     self._status(v, item)
                 v.heard_ms = v.report_ms if v.report_ms is not None else self._t_ms
                 v.heard_wall_s = wall_s
+                v.arrived_ms = self._t_ms
 
     def _status(self, v: _Vehicle, item: StatusDecoded) -> None:
         m = _STATUS_MODE.match(item.text.rstrip("\x00"))
@@ -272,6 +275,7 @@ class Supervisor:
             v.truth[k] = msg.x
             t_ms = k * self._tick_ms
             v.done_ms = t_ms if v.done_ms is None else max(v.done_ms, t_ms)
+            v.arrived_ms = self._t_ms
             while len(v.truth) > TRUTH_WINDOW:
                 del v.truth[min(v.truth)]
             if v.k is not None and k < v.k:
@@ -360,8 +364,8 @@ class Supervisor:
         while self._pending_links and self._pending_links[0].t_ms <= t_ms:
             self._apply_link(self._pending_links.pop(0))
         for sysid, v in self._v.items():
-            heard = [t for t in (v.beat_ms, v.done_ms) if t is not None]
-            ref = max(heard) if heard else self.since_ms
+            heard = v.arrived_ms is not None
+            ref = v.arrived_ms if v.arrived_ms is not None else self.since_ms
             fresh = t_ms - ref <= self.lost_after_ms
             if v.lost_at_ms is None and not fresh:
                 v.lost_at_ms = t_ms

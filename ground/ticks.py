@@ -62,6 +62,7 @@ class TickExchange:
         self._ready: set[int] = set()
         self._done: dict[int, dict[int, TickDone]] = {}  # sysid -> k -> done message
         self._done_count: dict[int, int] = {}  # k -> vehicles whose tick-done of k is here
+        self._taken = 0  # tick-done messages taken
         self._latest: dict[int, int] = {}  # sysid -> its latest tick done
         self._refused: dict[str, int] = {}  # well-formed tick-done messages refused, by reason
         self._invalid = 0
@@ -102,6 +103,7 @@ class TickExchange:
                 self._refused[refusal] = self._refused.get(refusal, 0) + 1
                 return False
             self._done_count[k] = self._done_count.get(k, 0) + 1
+            self._taken += 1
             ticks[k] = msg
             if k > self._latest.get(sysid, -1):
                 self._latest[sysid] = k
@@ -190,6 +192,11 @@ class TickExchange:
             if missing and timeout_s > 0:
                 self._wait((j, wake_n), timeout_s)
         return finished, missing
+
+    def done_total(self) -> int:
+        """Tick-done messages taken so far (of every vehicle)."""
+        with self._cond:
+            return self._taken
 
     def finished(self, j: int, live: Collection[int]) -> set[int]:
         """Which of ``live`` finished tick ``j``."""

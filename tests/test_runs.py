@@ -482,6 +482,22 @@ def test_link_and_monitor_refuse_a_registered_udp_port_that_no_process_of_the_ru
         taken.close()
 
 
+def test_the_vehicles_niceness_leaves_the_ground_its_share_of_a_core_at_any_fleet_size() -> None:
+    from sitl_formation.launch.launcher import GROUND_SHARE, NICE_FROM_VEHICLES, NICE_WEIGHTS, vehicle_nice
+
+    assert vehicle_nice(NICE_FROM_VEHICLES - 1, 2) == 0 and vehicle_nice(3, 2) == 0  # small fleets: not niced
+    assert vehicle_nice(10, 2) == 10 and vehicle_nice(50, 2) == 17 and vehicle_nice(50, 8) == 11
+    assert vehicle_nice(500, 2) == 19  # no niceness leaves the share: the least priority there is
+    for n in range(NICE_FROM_VEHICLES, 120):
+        for cores in (1, 2, 4, 8):
+            nice = vehicle_nice(n, cores)
+            share = 1024 / (1024 + NICE_WEIGHTS[nice] * n / cores)
+            assert share >= GROUND_SHARE or nice == 19
+            if nice > 10:  # and the least niceness that does
+                assert 1024 / (1024 + NICE_WEIGHTS[nice - 1] * n / cores) < GROUND_SHARE
+            assert vehicle_nice(n + 1, cores) >= nice
+
+
 def test_a_vehicle_process_is_deprioritized_in_its_own_scheduling_group() -> None:
     # each process leads its own session; where the kernel groups scheduling by session, a group's niceness is
     # what counts against the ground's (launcher.deprioritize)

@@ -139,6 +139,22 @@ def test_a_vehicle_whose_telemetry_stops_but_whose_tick_dones_come_is_late_not_l
     assert [e["event"] for e in f.events] == ["vehicle_lost"] and f.events[0]["sysid"] == 3
 
 
+def test_a_vehicle_whose_messages_arrive_seconds_late_is_late_not_lost():
+    # its messages queued behind a busy machine: every tick the ground hears it, of a tick 5 s before
+    f = Flight()
+    assert f.fly(range(0, 50)) == []
+    for k in range(50, 150):
+        f.events += f.sup.advance(k * TICK_MS, 0.05 * k)
+        for s in (1, 2, 3):
+            j = k - 50 if s == 3 else k
+            f.sup.on_telemetry(f.dec.feed(f.frames(s, j)), 0.05 * k)
+            f.sup.on_done(done_msg(s, j))
+    assert f.events == [] and f.sup.summary()["lost_vehicles"] == []
+    assert vehicle(f.sup.snapshot(149 * TICK_MS, 1.0, 7.5), 3)["alive"] is True
+    f.fly(range(150, 190), senders=(1, 2))  # then nothing more of it arrives: 3 s on, lost
+    assert [(e["event"], e["sysid"], e["t_s"]) for e in f.events] == [("vehicle_lost", 3, 18.0)]
+
+
 def test_a_vehicle_never_heard_is_lost_lost_after_s_from_the_start():
     f = Flight(lost_after_s=2.0)
     assert f.fly(range(0, 21), senders=(1, 2)) == []

@@ -203,6 +203,27 @@ def test_reports_wait_for_the_tick_after_theirs_and_go_through_the_radio_in_send
     link.close()
 
 
+def test_a_late_real_time_vehicle_decodes_only_each_peers_newest_bundle() -> None:
+    # real time, the vehicle fell behind: three ticks of peer 1 and two of peer 3 wait in its inlet
+    net, _, link = opened()
+    e1, e3 = Encoder(1), Encoder(3)
+    for t in (0, 100, 200):
+        net.bus(1).publish("v2v", e1.report(report(1, t)))
+    for t in (0, 100):
+        net.bus(3).publish("v2v", e3.report(report(3, t)))
+    net.bus(3).publish("v2v", b"\xfd\x01garbage")  # no frame: kept for the decoder, which refuses it
+    link.admit_previous(3, {}, 0.0, FakeClock(), lambda: False)
+    got = link.deliver(300)
+    assert sorted((r.sysid, r.time_ms) for r in got) == [(1, 200), (3, 100)]
+    assert link.counts == V2VCounts(0, 2, 0, 3) and link.counts.to_json()["superseded"] == 3
+    assert sum(link.decoder.rejected.values()) >= 1
+    # in lockstep every bundle is read, as simulate's radio takes every report
+    net.bus(1).publish("v2v", e1.report(report(1, 300)))
+    link.admit_previous(4, {1: True}, 2.0, FakeClock(100.0), lambda: False)
+    assert link.counts.superseded == 3
+    link.close()
+
+
 def test_a_lockstep_wait_for_a_bundle_that_never_comes_is_bounded_and_counted() -> None:
     net, _, link = opened()
     link.admit_previous(3, {1: True, 3: False}, 2.0, FakeClock(100.0, step=1.0), lambda: False)
@@ -346,6 +367,7 @@ def test_a_coasted_tick_flies_the_plant_on_under_the_held_command_and_predicts_t
     coasted = [d for d, _ in out]
     reports = [r for _, f in out for r in Decoder().feed(f) if type(r).__name__ == "ReportDecoded"]
     assert [r.report.time_ms for r in reports] == [300, 400] and all(d.published for d in coasted)
+    sent = link.counts.sent
     assert np.array(reports[0].report.u_plan[0]) == pytest.approx(command, abs=1e-5)  # the command held, reported
     assert [d.k for d in coasted] == [3, 4] and all(d.coasted and d.iterations == 0 for d in coasted)
     assert all(np.array(d.u) == pytest.approx(command) for d in coasted)  # the command held
@@ -357,7 +379,13 @@ def test_a_coasted_tick_flies_the_plant_on_under_the_held_command_and_predicts_t
         assert np.array(d.x_est) == pytest.approx(want_x, abs=1e-9)
     assert pytest.approx(want_p) == ekf.P
     assert TickDone.decode(coasted[0].encode()) == coasted[0]  # on the wire, "coasted" says what it was
-    nxt, _ = fly_tick(Tick(5, 500, SYSIDS), truth, brain, body, Encoder(2), link)
+    # a run of skipped ticks speaks once, at its last tick, with the HEARTBEAT of a beat it crossed
+    quiet, silent = coast_tick(5, brain, body, Encoder(2), link, speak=False)
+    assert silent == b"" and not quiet.published and quiet.coasted and link.counts.sent == sent
+    last, frames = coast_tick(6, brain, body, Encoder(2), link, speak=True, beat=True)
+    kinds = [type(d).__name__ for d in Decoder().feed(frames)]
+    assert last.published and kinds.count("ReportDecoded") == 1 and "HeartbeatDecoded" in kinds
+    nxt, _ = fly_tick(Tick(7, 700, SYSIDS), truth, brain, body, Encoder(2), link)
     assert not nxt.coasted and nxt.iterations > 0  # the next tick flown solves again, from the predicted estimate
 
 

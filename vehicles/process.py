@@ -73,7 +73,7 @@ from sitl_formation.transport.sealed import SealedBus
 from sitl_formation.transport.udp_bus import bus_refusals
 from vehicles.faults import LinkFaults
 from vehicles.handshake import Handshake, rejoin_stretch
-from vehicles.step import coast_tick, fly_tick
+from vehicles.step import beat_ticks, coast_tick, fly_tick
 from vehicles.tickgate import Inbox, TickGate, TickInputs
 from vehicles.v2v import V2VLink
 
@@ -81,6 +81,13 @@ REJOIN_TIMEOUT_S = 30.0
 """Real time: how long a rejoining vehicle asks the ground for its place in the flight."""
 END_WAIT_S = 10.0
 """Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
+REAL_TIME_LOSSY_PLANES = ("v2v",)
+"""Real time over Zenoh, the planes published with congestion control DROP and received through a channel
+that drops its oldest message when full (:class:`~sitl_formation.transport.zenoh_bus.ZenohBus`'s
+``drop_planes``): v2v is a radio, and a vehicle too late to read its peers' reports loses the oldest, as a
+busy receiver does, instead of holding every sender back through the router (with BLOCK, one starved
+vehicle stalled the fleet: a 50-UAV fleet on 2 cores fell 10-20 s behind). Lockstep keeps every plane
+loss-free: its flight is ``simulate``'s, whose radio model is the only loss."""
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,14 @@ class VehicleProcess:
         self, cfg: VehicleConfig, open_bus: BusOpener | None = None, now: Callable[[], float] = time.monotonic
     ) -> None:
         self.cfg = cfg
-        self.open_bus: BusOpener = open_bus or (lambda sysid, planes, inlets: _open_bus(cfg.bus, sysid, planes, inlets))
+        self.lockstep = cfg.lockstep_wait_s > 0
+        # real time, v2v is a radio: a receiver behind loses what it is too late for, and holds no sender back
+        lossy = () if self.lockstep else REAL_TIME_LOSSY_PLANES
+        self.open_bus: BusOpener = open_bus or (
+            lambda sysid, planes, inlets: _open_bus(
+                replace(cfg.bus, drop_planes=tuple(p for p in planes if p in lossy)), sysid, planes, inlets
+            )
+        )
         self.now = now
         sc = cfg.scenario
         self.sysid = cfg.sysid
@@ -122,7 +136,6 @@ class VehicleProcess:
         mav_key = run_key(cfg.key, run_id, PURPOSE_MAVLINK) if cfg.key is not None else None
         self.sim_key = run_key(cfg.key, run_id, PURPOSE_SIM) if cfg.key is not None else None
         self.encoder = Encoder(cfg.sysid, 1, mav_key, link_id=cfg.sysid % 256)
-        self.lockstep = cfg.lockstep_wait_s > 0
         self.stop = threading.Event()
         self.gate = TickGate(cfg.sysid, ids, sc.n_steps, sc.ts_s, self.lockstep, now, self.stop)
         self.link = V2VLink(
@@ -193,11 +206,15 @@ class VehicleProcess:
         return self.counted(done)
 
     def coast(self, k0: int, k1: int) -> None:
-        """Ticks ``k0 .. k1 - 1``, skipped (real time, late): each coasted, its tick-done sent."""
+        """Ticks ``k0 .. k1 - 1``, skipped (real time, late): each coasted and its tick-done sent; the last one
+        speaks on v2v and telemetry for the run (:func:`~vehicles.step.coast_tick`)."""
         assert self.bus is not None
+        beats = beat_ticks(self.ts)
         for j in range(k0, k1):
             self.coasted += 1
-            done, frames = coast_tick(j, self.brain, self.sim, self.encoder, self.link)
+            last = j == k1 - 1
+            beat = last and any(i % beats == 0 for i in range(k0, k1))
+            done, frames = coast_tick(j, self.brain, self.sim, self.encoder, self.link, speak=last, beat=beat)
             self.bus.publish("sim/done", self.counted(done).encode())
             if frames:
                 self.bus.publish("tlm", frames)

@@ -47,7 +47,7 @@ def fly_tick(
     pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
     res = brain.step(t_ms, body.readings(np.array(others, dtype=int), pos), inbox)
     frames = b"".join(encoder.report(rep) for rep in res.outbox)
-    if k % max(1, int(round(1.0 / ts))) == 0:
+    if k % beat_ticks(ts) == 0:
         frames += encoder.heartbeat(MODE_CODES.get(res.mode, 0))
     for m in res.mode_changes:
         frames += encoder.statustext(m.text())
@@ -73,22 +73,31 @@ def fly_tick(
 
 
 def coast_tick(
-    k: int, brain: VehicleBrain, body: VehicleSim, encoder: Encoder, link: V2VLink
+    k: int,
+    brain: VehicleBrain,
+    body: VehicleSim,
+    encoder: Encoder,
+    link: V2VLink,
+    speak: bool = True,
+    beat: bool = False,
 ) -> tuple[TickDone, bytes]:
     """Tick ``k``, not flown: the vehicle is late in real time and skips to the newest tick, and this is one of
     the ticks it skips. The airframe does what an airframe does while its computer is busy: it flies on, one
     sample under the last command held; the brain's estimate is predicted across the sample (nothing measured
-    or solved). Its radio still speaks: the report of the predicted estimate and the plan it flies on (the held
-    command, then its latest plan shifted) goes out on v2v with the 1-Hz HEARTBEAT, so that its peers do not
-    take a busy computer for a dead link. The tick-done says ``coasted``, so the ground's record has no gap and
-    its solve-time figures leave the tick out; the frames are returned for telemetry."""
+    or solved). ``speak`` (the last tick of a run of skipped ones): its radio still speaks, the report of the
+    predicted estimate and the plan it flies on (the held command, then its latest plan shifted) goes out on
+    v2v, with a HEARTBEAT if the tick is on the 1-Hz beat or ``beat`` (the run crossed one), so that its peers
+    do not take a busy computer for a dead link. The ticks before it in the run say nothing: their reports
+    would go out in the same instant and be superseded by it on arrival (:func:`vehicles.v2v.newest_of_each`),
+    and at 50 UAVs each one costs 49 receivers. The tick-done says ``coasted``, so the ground's record has no
+    gap and its solve-time figures leave the tick out; the frames are returned for telemetry."""
     command = brain.command
     x_est = brain.coast()
-    plan = brain.plan()
+    plan = brain.plan() if speak else None
     frames = b""
     if plan is not None:
         frames = encoder.report(PeerReport.make(body.sysid, k * link.tick_ms, x_est, plan))
-        if k % max(1, int(round(1.0 / body.ts))) == 0:
+        if beat or k % beat_ticks(body.ts) == 0:
             frames += encoder.heartbeat(MODE_CODES.get(brain.mode, 0))
     sent = link.publish(frames) if frames else False
     x_before = body.x
@@ -108,3 +117,8 @@ def coast_tick(
         coasted=True,
     )
     return done, frames
+
+
+def beat_ticks(ts_s: float) -> int:
+    """Ticks between two HEARTBEATs: 1 Hz of sim time."""
+    return max(1, int(round(1.0 / ts_s)))

@@ -32,6 +32,25 @@ V2VOpener = Callable[[], Bus]
 """Opens this vehicle's v2v bus (the plane ``v2v``, with an inlet on it)."""
 
 
+def newest_of_each(batch: list[bytes]) -> tuple[list[bytes], int]:
+    """The last datagram of each sender in ``batch`` (arrival order kept), and how many were left out.
+
+    A vehicle sends one datagram a tick (its report, the plan it flies, a HEARTBEAT at 1 Hz) and a newer
+    report supersedes an older one, so a real-time vehicle that fell behind, with several ticks of every peer
+    waiting, decodes only each peer's newest: the work of catching up stays that of one tick (decoding
+    every waiting bundle made a late vehicle later; at 50 UAVs on 2 cores it was most of a vehicle's CPU).
+    The sender is the sysid byte of the datagram's first MAVLink 2 frame, read before the frame is checked:
+    a datagram that is not one (a MAVLink 1 frame, garbage) is kept, for the decoder to refuse and count,
+    and a forged datagram naming a peer can at worst hide that peer's report of this tick (it is refused
+    when decoded, as it would be anyway)."""
+    last: dict[int, int] = {}
+    for i, data in enumerate(batch):
+        if len(data) > 5 and data[0] == 0xFD:
+            last[data[5]] = i
+    keep = [data for i, data in enumerate(batch) if len(data) <= 5 or data[0] != 0xFD or last[data[5]] == i]
+    return keep, len(batch) - len(keep)
+
+
 class V2VLink:
     """Vehicle ``sysid``'s v2v plane toward its ``peers``: ``open_bus`` opens the transport, ``decoder``
     reads its frames (signed with the run's key, if any), ``radio`` is this vehicle's copy of the radio
@@ -61,6 +80,7 @@ class V2VLink:
         self.in_flight: RadioQueue[PeerReport] = RadioQueue(radio, tick_ms)  # admitted, not yet due
         self.heard: set[int] = set()  # peers whose v2v HEARTBEAT reached us (the v2v mesh is up)
         self.sent = self.delivered = self.dropped = 0
+        self.superseded = 0  # real time: datagrams not decoded, a later one of the same sender here (take)
         self.lockstep_timeouts = 0  # lockstep waits for a peer's bundle that ran out
         self.wanted = True  # False from a hard kill to its restore
         self.fault: str | None = None  # why the transport is not open though wanted (it retries)
@@ -115,13 +135,18 @@ class V2VLink:
             self.reopen(k)
 
     # --- what came --------------------------------------------------------------------------
-    def take(self, timeout_s: float = 0.0) -> None:
+    def take(self, timeout_s: float = 0.0, newest_only: bool = False) -> None:
         """Decode the datagrams here so far (waiting up to ``timeout_s`` if none): peers' reports go to
-        ``pending``, their HEARTBEATs to ``heard``."""
+        ``pending``, their HEARTBEATs to ``heard``. ``newest_only`` (real time): of each sender's datagrams
+        only the last one is decoded, the others counted as ``superseded`` (see :func:`newest_of_each`)."""
         if self.inlet is None:
             return
         peers = self.peers
-        for data in self.inlet.take(timeout_s):
+        batch = self.inlet.take(timeout_s)
+        if newest_only:
+            batch, superseded = newest_of_each(batch)
+            self.superseded += superseded
+        for data in batch:
             for d in self.decoder.feed(data):
                 if isinstance(d, ReportDecoded):
                     r = d.report
@@ -148,7 +173,7 @@ class V2VLink:
         then, and admit the reports sent before tick ``k`` to the radio model, in send order."""
         t_ms = k * self.tick_ms
         t_prev = t_ms - self.tick_ms
-        self.take()
+        self.take(newest_only=wait_s <= 0)
         if k > 0 and self.bus is not None and wait_s > 0:
             want = [p for p, sent in published.items() if sent]
             deadline = now() + wait_s
@@ -191,7 +216,7 @@ class V2VLink:
     # --- counters -----------------------------------------------------------------------------
     @property
     def counts(self) -> V2VCounts:
-        return V2VCounts(self.sent, self.delivered, self.dropped)
+        return V2VCounts(self.sent, self.delivered, self.dropped, self.superseded)
 
     def rejected(self) -> int:
         """Frames the decoder refused, and datagrams lost to a full inlet."""

@@ -42,6 +42,7 @@ class BusSpec:
     zenoh_config: str | None = None
     connect_timeout_s: float | None = 10.0  # zenoh: an endpoint that does not answer is a clear error
     zenoh_mode: str = "peer"  # "client": the run is routed, ``connect`` names its router (transport/zenoh_bus.py)
+    drop_planes: tuple[str, ...] = ()  # zenoh: planes that drop rather than wait when a receiver is behind
 
 
 def bus_spec_from_registry(info: dict[str, Any], **kw: Any) -> BusSpec:
@@ -70,6 +71,7 @@ def open_bus(spec: BusSpec, sysid: int, planes: Sequence[str], inlets: Sequence[
             listen=spec.listen,
             config_file=zenoh_config_for(spec.zenoh_config, sysid),
             connect_timeout_s=spec.connect_timeout_s if spec.connect else None,
+            drop_planes=spec.drop_planes,
             mode=spec.zenoh_mode,
         )
     if spec.transport == "udp":

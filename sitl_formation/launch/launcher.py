@@ -88,19 +88,41 @@ fleet (the README's performance notes have the A/B figures)."""
 ZENOH_TOPOLOGIES = ("auto", "mesh", "routed")
 
 VEHICLE_NICE = 10
-"""The scheduling niceness of the vehicle processes in real time: the ground (the clock, the world's truth, the
-log) and the router (the network) come first (in lockstep every tick waits for every process anyway: there they
-are left alike). Each process the launcher starts leads a session of its own, and where Linux
-groups the scheduling by session (``sched_autogroup``) every session gets an equal share of the CPU, whatever
-its threads want: 50 vehicles left the ground 4 % of a core in a real-time flight, too little to take the
-fleet's tick-done messages and telemetry, so every vehicle was given up within 3 s (the README's performance
-notes). :func:`deprioritize` sets the session's niceness and the process's."""
-
+"""The least scheduling niceness of the vehicle processes of a real-time fleet of :data:`NICE_FROM_VEHICLES` or
+more (:func:`vehicle_nice`): the ground (the clock, the world's truth, the log) and the router (the network) come
+first (in lockstep every tick waits for every process anyway: there they are left alike). Each process the
+launcher starts leads a session of its own, and where Linux groups the scheduling by session
+(``sched_autogroup``) every session gets a share of the CPU by its weight, whatever its threads want: 50 vehicles
+left the ground 4 % of a core in a real-time flight, too little to take the fleet's tick-done messages and
+telemetry, so every vehicle was given up within 3 s (the README's performance notes). :func:`deprioritize` sets
+the session's niceness and the process's."""
 
 NICE_FROM_VEHICLES = 10
-"""Real-time fleets of this many vehicles or more are niced (:data:`VEHICLE_NICE`): a small fleet leaves the
+"""Real-time fleets of this many vehicles or more are niced (:func:`vehicle_nice`): a small fleet leaves the
 ground its share anyway, and niced vehicles lose the CPU to everything else on the machine (on CI, the other
 tests: the paper's wingmen then fell back to radar for want of their leader's reports)."""
+
+GROUND_SHARE = 0.6
+"""The share of its core the ground's session is to have against the vehicles' sessions there, when all of
+them want the CPU (:func:`vehicle_nice`)."""
+
+NICE_WEIGHTS = {10: 110, 11: 87, 12: 70, 13: 56, 14: 45, 15: 36, 16: 29, 17: 23, 18: 18, 19: 15}
+"""Linux's scheduling weight of each niceness from 10 (``sched_prio_to_weight``; niceness 0 weighs 1024)."""
+
+
+def vehicle_nice(n_vehicles: int, cores: int) -> int:
+    """The niceness of the vehicles of a real-time fleet of ``n_vehicles`` on a host of ``cores``: 0 below
+    :data:`NICE_FROM_VEHICLES`; else the least from :data:`VEHICLE_NICE` on whose weight ``w`` leaves the
+    ground (weight 1024) :data:`GROUND_SHARE` of its core against the ``n / cores`` vehicles there,
+    ``1024 / (1024 + w n / cores) >= GROUND_SHARE``, and 19 if none does. The ground takes only what it
+    needs (about 3 ms of CPU a vehicle-second, 15-30 % of a core at 50 UAVs); the vehicles share the rest.
+    Measured at 50 UAVs on 2 cores (niceness 18 here): with niceness 10 the ground got 21-27 % of a core, its
+    tick-done messages queued 9-12 s deep (median) and the record ended where the last of them did; with 19,
+    2.1 s (the vehicles' own lag), the ground's ticks at most 9 ms late."""
+    if n_vehicles < NICE_FROM_VEHICLES:
+        return 0
+    most = 1024.0 * (1.0 / GROUND_SHARE - 1.0) * max(1, cores) / n_vehicles  # the largest weight that does
+    return next((nice for nice, w in sorted(NICE_WEIGHTS.items()) if nice >= VEHICLE_NICE and w <= most), 19)
 
 
 def deprioritize(pid: int, nice: int = VEHICLE_NICE) -> bool:
@@ -774,7 +796,7 @@ class Launcher:
             self.start(
                 f"vehicle-{s}",
                 ["-m", "vehicles", *self.common_args(), *bus_args, "--id", str(s), "--lockstep-wait", lockstep_wait],
-                nice=VEHICLE_NICE if self.cfg.clock == "realtime" and len(self.sysids) >= NICE_FROM_VEHICLES else 0,
+                nice=vehicle_nice(len(self.sysids), os.cpu_count() or 1) if self.cfg.clock == "realtime" else 0,
             )
             for s in self.here
         ]

@@ -400,21 +400,28 @@ def decode_tick_plane(data: bytes) -> Tick | Stop | RejoinReply:
 # --- vehicles -> ground: sim/done, sim/ready -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class V2VCounts:
-    """A vehicle's v2v reports so far: sent (one per peer), delivered to its brain, dropped by the radio."""
+    """A vehicle's v2v reports so far: sent (one per peer), delivered to its brain, dropped by the radio;
+    ``superseded``: datagrams of peers it did not decode, a newer one of the same peer having come with it
+    (real time, a vehicle that fell behind: :func:`vehicles.v2v.newest_of_each`)."""
 
     sent: int = 0
     delivered: int = 0
     dropped: int = 0
+    superseded: int = 0
 
     def to_json(self) -> dict[str, int]:
-        return {"sent": self.sent, "delivered": self.delivered, "dropped": self.dropped}
+        out = {"sent": self.sent, "delivered": self.delivered, "dropped": self.dropped}
+        if self.superseded:
+            out["superseded"] = self.superseded
+        return out
 
     @classmethod
     def read(cls, name: str, where: str, obj: Any) -> V2VCounts:
         """The counts of the JSON object ``obj`` (at ``where`` in message ``name``), each a non-negative
         integer; a count that is missing is 0."""
         counts = _object(name, obj, where)
-        return cls(*(_int(name, f"{where}.{key}", counts.get(key, 0), 0) for key in ("sent", "delivered", "dropped")))
+        keys = ("sent", "delivered", "dropped", "superseded")
+        return cls(*(_int(name, f"{where}.{key}", counts.get(key, 0), 0) for key in keys))
 
 
 @dataclass(frozen=True)

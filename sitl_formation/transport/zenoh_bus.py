@@ -369,7 +369,9 @@ class ZenohBus(BaseBus):
             in peer mode it waits for all endpoints). Once open, the session still
             reconnects by itself if a peer goes away.
         drop_planes: planes published with congestion control DROP instead of
-            BLOCK (see the module docstring); none by default.
+            BLOCK, and received through a channel that drops its oldest sample when
+            full instead of holding zenoh's thread (see the module docstring); none
+            by default.
         mode: "peer" (the mesh) or "client" (routed: ``connect`` names the
             router, and the bus does not listen); see the module docstring.
 
@@ -478,9 +480,13 @@ class ZenohBus(BaseBus):
         if not self._add_handler(plane, handler):
             return
         with self._lock:
+            # a DROP plane's channel drops its oldest sample when full rather than hold zenoh's thread (and, through
+            # a router, every sender) back: a receiver behind loses what it is too late for, as on a radio
+            lossy = plane in self.drop_planes
+            channel = zenoh.handlers.RingChannel if lossy else zenoh.handlers.FifoChannel
             sub = self._session.declare_subscriber(  # REMOTE: zenoh does not loop our own puts back to us
                 f"{KEY_PREFIX}/{self.run_id}/{plane}/*",
-                zenoh.handlers.FifoChannel(CHANNEL_CAPACITY),
+                channel(CHANNEL_CAPACITY),
                 allowed_origin=zenoh.Locality.REMOTE,
             )
             self._subscribers.append(sub)
