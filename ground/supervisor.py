@@ -39,8 +39,10 @@ Inputs
 Vehicle loss: a vehicle is lost when it is silent: nothing from it (a telemetry frame, a tick-done) has
 reached the ground for more than ``lost_after_s`` of the ground's sim time (never heard: more than
 ``lost_after_s`` since supervision began: sim time 0, or when the ground attached to a flight under way),
-and back when something of it reaches the ground again. What counts is when a message arrives, not the sim
-time it carries: a vehicle whose messages come seconds late (a real-time fleet over its machine's capacity,
+and back when something of it reaches the ground again. A message is dated when it arrives by the ground's
+sim time then (that of its latest :meth:`Supervisor.advance`), or by the sim time it carries if that is
+later (a ground whose own loop is late, its clock about to jump ahead, does not take the vehicles it hears
+for silent): so a vehicle whose messages come seconds late (a real-time fleet over its machine's capacity,
 its vehicles coasting and the ground's queues behind) is late, not lost. :meth:`Supervisor.advance` returns these events::
 
     {"event": "vehicle_lost", "t_s": ground sim time of detection, "sysid": int,
@@ -161,7 +163,7 @@ class _Vehicle:
     beat_ms: int | None = None  # sim clock of its latest HEARTBEAT
     done_ms: int | None = None  # sim clock of its latest tick-done (a sign of life too: on_done)
     heard_ms: int | None = None  # sim clock of the last frame heard
-    arrived_ms: int | None = None  # the ground's sim time when the last frame or tick-done of it arrived
+    arrived_ms: int | None = None  # when the last frame or tick-done of it arrived (see Supervisor's doc)
     heard_wall_s: float | None = None
     mode: Mode | None = None
     modes: dict[int, Mode] = field(default_factory=dict)
@@ -251,7 +253,7 @@ class Supervisor:
                     self._status(v, item)
                 v.heard_ms = v.report_ms if v.report_ms is not None else self._t_ms
                 v.heard_wall_s = wall_s
-                v.arrived_ms = self._t_ms
+                v.arrived_ms = max(self._t_ms, v.heard_ms, v.arrived_ms or 0)
 
     def _status(self, v: _Vehicle, item: StatusDecoded) -> None:
         m = _STATUS_MODE.match(item.text.rstrip("\x00"))
@@ -275,7 +277,7 @@ class Supervisor:
             v.truth[k] = msg.x
             t_ms = k * self._tick_ms
             v.done_ms = t_ms if v.done_ms is None else max(v.done_ms, t_ms)
-            v.arrived_ms = self._t_ms
+            v.arrived_ms = max(self._t_ms, t_ms, v.arrived_ms or 0)
             while len(v.truth) > TRUTH_WINDOW:
                 del v.truth[min(v.truth)]
             if v.k is not None and k < v.k:

@@ -155,6 +155,18 @@ def test_a_vehicle_whose_messages_arrive_seconds_late_is_late_not_lost():
     assert [(e["event"], e["sysid"], e["t_s"]) for e in f.events] == [("vehicle_lost", 3, 18.0)]
 
 
+def test_a_ground_whose_own_loop_is_late_does_not_take_the_vehicles_it_hears_for_silent():
+    # the ground's flight loop stalls from 1 s to 5 s (its clock then jumps ahead); the vehicles fly on and
+    # their messages, of the ticks they fly, arrive all along
+    f = Flight()
+    assert f.fly(range(0, 10)) == []
+    for k in range(10, 50):
+        for s in (1, 2, 3):
+            f.sup.on_telemetry(f.dec.feed(f.frames(s, k)), 0.05 * k)
+            f.sup.on_done(done_msg(s, k))
+    assert f.fly(range(50, 60)) == [] and f.sup.summary()["lost_vehicles"] == []
+
+
 def test_a_vehicle_never_heard_is_lost_lost_after_s_from_the_start():
     f = Flight(lost_after_s=2.0)
     assert f.fly(range(0, 21), senders=(1, 2)) == []

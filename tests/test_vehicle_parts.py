@@ -51,7 +51,7 @@ def gate(lockstep: bool, clock: FakeClock, n_steps: int = 100) -> TickGate:
     return TickGate(2, SYSIDS, n_steps, TICK_MS / 1000.0, lockstep, clock, pid=4242)
 
 
-def opened(opener: Any = None, seed: int = 1) -> tuple[LocalNetwork, RadioModel, V2VLink]:
+def opened(opener: Any = None, seed: int = 1, newest_only: bool = False) -> tuple[LocalNetwork, RadioModel, V2VLink]:
     """Vehicle 2's v2v exchange, open on an in-process network (or on ``opener``), with its radio model."""
     net = LocalNetwork()
     radio = RadioModel(SYSIDS, seed)
@@ -62,6 +62,7 @@ def opened(opener: Any = None, seed: int = 1) -> tuple[LocalNetwork, RadioModel,
         Decoder(None, own_sysid=2, only=PEER_IDS),
         radio,
         TICK_MS,
+        newest_only=newest_only,
     )
     link.open()
     return net, radio, link
@@ -203,9 +204,9 @@ def test_reports_wait_for_the_tick_after_theirs_and_go_through_the_radio_in_send
     link.close()
 
 
-def test_a_late_real_time_vehicle_decodes_only_each_peers_newest_bundle() -> None:
-    # real time, the vehicle fell behind: three ticks of peer 1 and two of peer 3 wait in its inlet
-    net, _, link = opened()
+def test_a_late_vehicle_of_a_large_real_time_fleet_decodes_only_each_peers_newest_bundle() -> None:
+    # a large real-time fleet, the vehicle fell behind: three ticks of peer 1 and two of peer 3 wait in its inlet
+    net, _, link = opened(newest_only=True)
     e1, e3 = Encoder(1), Encoder(3)
     for t in (0, 100, 200):
         net.bus(1).publish("v2v", e1.report(report(1, t)))
@@ -217,10 +218,13 @@ def test_a_late_real_time_vehicle_decodes_only_each_peers_newest_bundle() -> Non
     assert sorted((r.sysid, r.time_ms) for r in got) == [(1, 200), (3, 100)]
     assert link.counts == V2VCounts(0, 2, 0, 3) and link.counts.to_json()["superseded"] == 3
     assert sum(link.decoder.rejected.values()) >= 1
-    # in lockstep every bundle is read, as simulate's radio takes every report
-    net.bus(1).publish("v2v", e1.report(report(1, 300)))
-    link.admit_previous(4, {1: True}, 2.0, FakeClock(100.0), lambda: False)
-    assert link.counts.superseded == 3
+    link.close()
+    # otherwise (lockstep, small fleets) every datagram is read and every refusal counted
+    net, _, link = opened()
+    for t in (0, 100, 200):
+        net.bus(1).publish("v2v", e1.report(report(1, t)))
+    link.admit_previous(3, {}, 0.0, FakeClock(), lambda: False)
+    assert len(link.deliver(300)) == 3 and link.counts.superseded == 0
     link.close()
 
 

@@ -81,13 +81,16 @@ REJOIN_TIMEOUT_S = 30.0
 """Real time: how long a rejoining vehicle asks the ground for its place in the flight."""
 END_WAIT_S = 10.0
 """Real time: how long after its last tick a vehicle waits for the ground's word that the flight is over."""
-REAL_TIME_LOSSY_PLANES = ("v2v",)
-"""Real time over Zenoh, the planes published with congestion control DROP and received through a channel
-that drops its oldest message when full (:class:`~sitl_formation.transport.zenoh_bus.ZenohBus`'s
-``drop_planes``): v2v is a radio, and a vehicle too late to read its peers' reports loses the oldest, as a
-busy receiver does, instead of holding every sender back through the router (with BLOCK, one starved
-vehicle stalled the fleet: a 50-UAV fleet on 2 cores fell 10-20 s behind). Lockstep keeps every plane
-loss-free: its flight is ``simulate``'s, whose radio model is the only loss."""
+LOSSY_RADIO_FROM_VEHICLES = 10
+"""Real-time fleets of this many vehicles or more fly v2v as a lossy radio: over Zenoh it is published with
+congestion control DROP and received through a channel that drops its oldest message when full
+(:class:`~sitl_formation.transport.zenoh_bus.ZenohBus`'s ``drop_planes``), and each tick a vehicle decodes only
+its peers' newest datagrams (:func:`vehicles.v2v.newest_of_each`). A vehicle too late to read its peers'
+reports then loses the oldest, as a busy receiver does, instead of holding every sender back through the
+router (with BLOCK, one starved vehicle stalled the fleet: a 50-UAV fleet on 2 cores fell 10-20 s behind)
+and decoding reports a newer one supersedes. What is lost that way is not counted as refused: smaller fleets,
+which no machine here overloads, keep every message and count every refusal exactly, and lockstep keeps every
+plane loss-free at any size (its flight is ``simulate``'s, whose radio model is the only loss)."""
 
 
 @dataclass(frozen=True)
@@ -115,8 +118,9 @@ class VehicleProcess:
     ) -> None:
         self.cfg = cfg
         self.lockstep = cfg.lockstep_wait_s > 0
-        # real time, v2v is a radio: a receiver behind loses what it is too late for, and holds no sender back
-        lossy = () if self.lockstep else REAL_TIME_LOSSY_PLANES
+        # a large real-time fleet's v2v is a lossy radio (LOSSY_RADIO_FROM_VEHICLES)
+        self.lossy_radio = not self.lockstep and len(cfg.scenario.vehicles) >= LOSSY_RADIO_FROM_VEHICLES
+        lossy = ("v2v",) if self.lossy_radio else ()
         self.open_bus: BusOpener = open_bus or (
             lambda sysid, planes, inlets: _open_bus(
                 replace(cfg.bus, drop_planes=tuple(p for p in planes if p in lossy)), sysid, planes, inlets
@@ -145,6 +149,7 @@ class VehicleProcess:
             Decoder(mav_key, own_sysid=cfg.sysid, only=PEER_IDS),  # the frames it reads
             radio,
             self.tick_ms,
+            newest_only=self.lossy_radio,
         )
         self.faults = LinkFaults(cfg.sysid, sc.faults, radio, self.tick_ms)
         self.tlm_frames = b""  # the last tick's telemetry

@@ -54,7 +54,8 @@ def newest_of_each(batch: list[bytes]) -> tuple[list[bytes], int]:
 class V2VLink:
     """Vehicle ``sysid``'s v2v plane toward its ``peers``: ``open_bus`` opens the transport, ``decoder``
     reads its frames (signed with the run's key, if any), ``radio`` is this vehicle's copy of the radio
-    model (ticks of ``tick_ms``)."""
+    model (ticks of ``tick_ms``); ``newest_only``: each tick, decode only the newest datagram of each peer
+    (a large real-time fleet, whose v2v is a lossy radio: ``vehicles.process.LOSSY_RADIO_FROM_VEHICLES``)."""
 
     def __init__(
         self,
@@ -64,8 +65,10 @@ class V2VLink:
         decoder: Decoder,
         radio: RadioModel,
         tick_ms: int,
+        newest_only: bool = False,
     ) -> None:
         self.sysid = sysid
+        self.newest_only = newest_only  # a large real-time fleet: decode each peer's newest datagram (take)
         self.peers = peers
         self.open_bus = open_bus
         self.decoder = decoder
@@ -137,8 +140,8 @@ class V2VLink:
     # --- what came --------------------------------------------------------------------------
     def take(self, timeout_s: float = 0.0, newest_only: bool = False) -> None:
         """Decode the datagrams here so far (waiting up to ``timeout_s`` if none): peers' reports go to
-        ``pending``, their HEARTBEATs to ``heard``. ``newest_only`` (real time): of each sender's datagrams
-        only the last one is decoded, the others counted as ``superseded`` (see :func:`newest_of_each`)."""
+        ``pending``, their HEARTBEATs to ``heard``. ``newest_only`` (a large real-time fleet): of each sender's
+        datagrams only the last one is decoded, the others counted as ``superseded`` (see :func:`newest_of_each`)."""
         if self.inlet is None:
             return
         peers = self.peers
@@ -173,7 +176,7 @@ class V2VLink:
         then, and admit the reports sent before tick ``k`` to the radio model, in send order."""
         t_ms = k * self.tick_ms
         t_prev = t_ms - self.tick_ms
-        self.take(newest_only=wait_s <= 0)
+        self.take(newest_only=self.newest_only)
         if k > 0 and self.bus is not None and wait_s > 0:
             want = [p for p, sent in published.items() if sent]
             deadline = now() + wait_s
