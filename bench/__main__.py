@@ -17,6 +17,7 @@ MODULES = [
     "bench.bench_scale",
     "bench.bench_tree",
     "bench.bench_run",
+    "bench.bench_tick",
     "bench.bench_seal",
     "bench.bench_scale_run",
     "bench.bench_capacity",
