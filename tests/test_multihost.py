@@ -183,3 +183,66 @@ def test_a_host_that_joins_with_another_scenario_is_refused_by_name(fly: Fly, tm
     events = [json.loads(line) for line in (ground.out / "events.jsonl").read_text().splitlines()]
     refused = sorted(e["sysid"] for e in events if e["event"] == "ready_refused")
     assert refused == [2, 3]  # each said once, though each vehicle sent its ready many times
+
+
+def _tls_files(tmp: Path, router_address: str) -> tuple[Path, Path]:
+    """A fleet CA and the router's certificate for ``router_address`` (``examples/zenoh/make_fleet.py``), the
+    router's Zenoh configuration (TLS only, that certificate) and every other process's (TLS only, the CA)."""
+    sys.path.insert(0, str(REPO / "examples" / "zenoh"))
+    try:
+        import make_fleet
+    finally:
+        sys.path.pop(0)
+    certs = tmp / "certs"
+    make_fleet.make_certs(certs, ["router"], addresses=[router_address])
+    ca = str(certs / "ca.pem")
+    router = tmp / "router.json5"
+    router.write_text(json.dumps({"transport": {"link": {"protocols": ["tls"], "tls": {
+        "root_ca_certificate": ca,
+        "listen_certificate": str(certs / "router.pem"),
+        "listen_private_key": str(certs / "router.key"),
+    }}}}))  # fmt: skip
+    client = tmp / "client.json5"
+    client.write_text(json.dumps({"transport": {"link": {"protocols": ["tls"], "tls": {"root_ca_certificate": ca}}}}))
+    return router, client
+
+
+def test_a_fleet_over_hosts_flies_through_a_tls_router_and_plain_tcp_is_refused(
+    hosts: netns.Hosts, fly: Fly, tmp_path: Path
+) -> None:
+    # the layout of docs/zenoh-security.md over a network: a router of its own on host r listening on TLS alone
+    # (its certificate names its address), the ground and the leader on host g, the wingmen on host a
+    router_cfg, client_cfg = _tls_files(tmp_path, hosts.addr["r"])
+    router = f"tls/{hosts.addr['r']}:{PORT}"
+    with open(tmp_path / "router.txt", "w") as log:
+        standalone = subprocess.Popen(
+            [*hosts.run("r"), sys.executable, "-m", "sitl_formation", "router", router, "--zenoh-config", str(router_cfg)],
+            stdout=subprocess.PIPE, stderr=log, text=True, cwd=REPO, start_new_session=True,
+        )  # fmt: skip
+    try:
+        assert standalone.stdout is not None
+        assert standalone.stdout.readline().startswith("READY router"), (tmp_path / "router.txt").read_text()
+        flight = ["paper", "--duration", "8", "--zenoh-config", str(client_cfg)]
+        ground, joins = _over_hosts(hosts, fly, flight, ("--router", router), {"g": "1", "a": "2-3"})
+        summary = ground.finish()
+        for j in joins:
+            _joined(j)
+        assert_same_flight(summary, summarize(simulate(load_scenario("paper", overrides={"duration_s": 8.0}))))
+        assert f"--zenoh-config {client_cfg}" in ground.console()  # the join line it printed for the other hosts
+        # a process that speaks plain TCP to the router's port gets no session
+        probe = (
+            "from sitl_formation.transport.zenoh_bus import ZenohBus\n"
+            "try:\n"
+            f"    ZenohBus('probe', 200, connect=['tcp/{hosts.addr['r']}:{PORT}'], mode='client', connect_timeout_s=3)\n"
+            "    print('OPENED')\n"
+            "except OSError as e:\n"
+            "    print('REFUSED', e)\n"
+        )
+        got = subprocess.run([*hosts.run("g"), sys.executable, "-c", probe], capture_output=True, text=True,
+                             timeout=60, cwd=REPO)  # fmt: skip
+        assert got.stdout.startswith("REFUSED"), got.stdout + got.stderr
+    finally:
+        standalone.send_signal(signal.SIGINT)
+        assert standalone.wait(timeout=10) == 0
+        if standalone.stdout is not None:
+            standalone.stdout.close()

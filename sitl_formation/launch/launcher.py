@@ -803,12 +803,15 @@ class Launcher:
 
     def join_command(self, endpoint: str) -> str:
         """The ``sitl-formation join`` line that flies the remote vehicles of this flight on another host: its
-        router, run id, scenario, overrides and clock."""
+        router, run id, scenario, overrides, clock and Zenoh configuration (its path here: the file, with its
+        certificates, must be at that path on the other host too, or the line edited to where it is)."""
         import shlex
 
         c = self.cfg
         argv = ["sitl-formation", "join", endpoint, c.scenario, "--run-id", self.run_id]
         argv += ["--vehicles", format_sysids(self.remote), "--clock", c.clock, *self.flight_args()]
+        if c.zenoh_config:
+            argv += ["--zenoh-config", c.zenoh_config]
         return shlex.join(argv)
 
     def join(self, endpoint: str) -> int:
