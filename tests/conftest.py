@@ -52,6 +52,7 @@ LAYERS: dict[str, str] = {
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
     "test_ground_parts": "unit",
     "test_guidance": "unit",
+    "test_guided": "closedloop",  # and a lockstep run over both transports (run_flight: integration)
     "test_hosts": "unit",
     "test_import_graph": "unit",
     "test_integration": "integration",

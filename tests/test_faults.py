@@ -28,12 +28,11 @@ from sitl_formation.brain.vehicle import (
     VehicleBrain,
     brain_config,
     dead_reckon,
-    orbit_course,
-    orbit_positions,
 )
 from sitl_formation.config.load import load_scenario
 from sitl_formation.config.scenario import LinkFault, LostLeaderConfig, Scenario
 from sitl_formation.estimation.ekf import predict_constant
+from sitl_formation.guidance.orbit import orbit_course, orbit_positions
 from sitl_formation.guidance.path import slot_position, slot_positions
 from sitl_formation.messages.types import PeerReport
 from sitl_formation.plant.model import IPSI, IV, IX, IY, plant_step

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from sitl_formation.brain.vehicle import VehicleBrain, brain_config
-from sitl_formation.config.scenario import Scenario, scenario_digest
+from sitl_formation.config.scenario import Scenario, commands_due, scenario_digest
 from sitl_formation.host.procs import BusSpec, emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder
@@ -207,6 +207,7 @@ class VehicleProcess:
         self.link.admit_previous(k, published, self.cfg.lockstep_wait_s, self.now, lambda: self.gate.stopped)
         self.faults.apply(k * self.tick_ms, tick.faults, self.link)
         self.link.retry(k)
+        self.take_orders(k)
         done, self.tlm_frames = fly_tick(tick, truth, self.brain, self.sim, self.encoder, self.link)
         return self.counted(done)
 
@@ -216,6 +217,7 @@ class VehicleProcess:
         assert self.bus is not None
         beats = beat_ticks(self.ts)
         for j in range(k0, k1):
+            self.take_orders(j)  # a coasted tick's orders hold for the next one flown
             self.coasted += 1
             last = j == k1 - 1
             beat = last and any(i % beats == 0 for i in range(k0, k1))
@@ -223,6 +225,12 @@ class VehicleProcess:
             self.bus.publish("sim/done", self.counted(done).encode())
             if frames:
                 self.bus.publish("tlm", frames)
+
+    def take_orders(self, k: int) -> None:
+        """The leader takes the scenario's commands of tick ``k`` (as ``simulate`` does, before its step)."""
+        if self.sysid == self.cfg.scenario.leader.sysid:
+            for order in commands_due(self.cfg.scenario.commands, k, self.ts):
+                self.brain.order(order)
 
     def counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""

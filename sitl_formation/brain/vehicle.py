@@ -65,13 +65,14 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.config.scenario import Scenario
+from sitl_formation.config.scenario import LeaderCommand, Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.errors import SolverError
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.estimation.imm import DEFAULT_IMM_SWITCH, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
+from sitl_formation.guidance.orbit import guided_positions, orbit_positions
 from sitl_formation.guidance.path import (
     horizon_times,
     path_pose,
@@ -82,7 +83,7 @@ from sitl_formation.guidance.path import (
 from sitl_formation.messages.types import ModeChange, PeerReport
 from sitl_formation.names import COMM, LOST, RADAR, Mode, TrackerModel
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
-from sitl_formation.state import IPSI, IV, IX, IY, FloatArray, wrap_angle
+from sitl_formation.state import IPSI, IV, IX, IY, FloatArray
 
 SEPARATION_RADIUS_M = 300.0
 """A wingman keeps its distance (the NMPTC separation term) from the vehicles this close to it now."""
@@ -191,74 +192,10 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
     )
 
 
-ORBIT_GAIN = 4.0
-"""``k`` of the orbit's vector field (:func:`orbit_course`): how sharply it turns onto the circle."""
-
-
-def orbit_course(
-    centre_m: FloatArray,
-    radius_m: float,
-    position_m: FloatArray,
-    entry_course_rad: float,
-    gain: float = ORBIT_GAIN,
-) -> float:
-    """The course (rad, from north towards east) a right-hand orbit asks for at ``position_m``.
-
-    Away from the centre it is the vector field of Beard & McLain (*Small
-    Unmanned Aircraft*, eq. 10.13) for a clockwise orbit, ``chi = b + pi/2 +
-    atan(gain (d - R) / R)``, with ``b`` the bearing and ``d`` the distance of
-    the position from the centre: the tangent on the circle (a right turn),
-    outwards inside it, inwards outside it. That field winds ever tighter
-    towards the centre, where an orbit begins (it is centred on where the
-    vehicle was), so inside ``d < R / 2`` the course is blended towards
-    ``entry_course_rad`` (the heading the vehicle had there) with the weight
-    ``w = 3 s^2 - 2 s^3``, ``s = 2 d / R``: the vehicle flies out straight and
-    turns smoothly onto the circle. Flown from the centre at speed ``V`` that
-    entry turns at up to about ``2.5 V^2 / R`` (no path from the centre can join
-    the circle below ``2 V^2 / R``), the circle itself at ``V^2 / R``; the gain
-    of 4 and the blend out to ``R / 2`` keep the entry near that bound and on
-    the circle within 1 % of ``R`` after about ``1.7 R / V`` (20 s for 300 m at 25 m/s).
-    """
-    dx = float(position_m[0] - centre_m[0])
-    dy = float(position_m[1] - centre_m[1])
-    d = float(np.hypot(dx, dy))
-    field = float(np.arctan2(dy, dx)) + 0.5 * np.pi + float(np.arctan(gain * (d - radius_m) / radius_m))
-    s = min(1.0, 2.0 * d / radius_m)
-    w = s * s * (3.0 - 2.0 * s)
-    off = wrap_angle(field - entry_course_rad)
-    return entry_course_rad + w * off
-
-
-def orbit_positions(
-    centre_m: FloatArray,
-    radius_m: float,
-    position_m: FloatArray,
-    speed_mps: float,
-    horizon: int,
-    ts: float,
-    entry_course_rad: float,
-    gain: float = ORBIT_GAIN,
-) -> FloatArray:
-    """Desired positions (N+1, 2) of a right-hand orbit, from where the vehicle is now.
-
-    Row 0 is ``position_m`` (2,); each next row is ``speed_mps * ts`` further
-    along the streamline of :func:`orbit_course` (midpoint steps), so a vehicle
-    at the centre ``centre_m`` (2,) is led out onto the circle of ``radius_m``
-    and one on it flies it clockwise seen from above, needing ``u2 = speed^2 /
-    radius``. A pure function; the brain calls it every tick from where it is.
-    """
-    c = np.asarray(centre_m, dtype=np.float64)
-    out = np.empty((horizon + 1, 2))
-    out[0] = np.asarray(position_m, dtype=np.float64)
-    step = speed_mps * ts
-    for k in range(horizon):
-        p = out[k]
-        chi0 = orbit_course(c, radius_m, p, entry_course_rad, gain)
-        mid = p + 0.5 * step * np.array([np.cos(chi0), np.sin(chi0)])
-        chi = orbit_course(c, radius_m, mid, entry_course_rad, gain)
-        out[k + 1, 0] = p[0] + step * np.cos(chi)
-        out[k + 1, 1] = p[1] + step * np.sin(chi)
-    return out
+GUIDED_LATERAL_SHARE = 0.5
+"""A guided leader's reference turns with at most this share of the lateral bound ``u_max_mps2[1]`` (its rate
+``share u2max / V``), and orbits at a speed whose ``V^2 / R`` is within it: the rest is the NMPTC's to correct
+with (wind of the process noise, the wingmen's slots outside the turn)."""
 
 
 def dead_reckon(state: FloatArray, dt_s: float) -> FloatArray:
@@ -341,6 +278,27 @@ class VehicleBrain:
         self._lost_phase: str | None = None
         # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
         self._predicted: dict[int, tuple[Mode, FloatArray] | None] = {}
+        self._guided: tuple[FloatArray, float, float] | None = None  # the leader's target: centre, radius, speed
+
+    def order(self, command: LeaderCommand) -> None:
+        """Take a leader's order (:class:`~sitl_formation.config.scenario.LeaderCommand`): from the next step on
+        the reference is the guided flight to its target and the orbit there, or (``path``) the scripted path
+        again. ``ValueError`` for a wingman: only the leader takes orders."""
+        cfg = self.config
+        if cfg.role != "leader":
+            raise ValueError(f"vehicle {cfg.sysid} is a wingman: only the leader takes a {command.command!r} order")
+        if command.command == "path":
+            self._guided = None
+            return
+        lo, hi = cfg.problem.v_bounds_mps
+        fastest = min(hi, float(np.sqrt(GUIDED_LATERAL_SHARE * cfg.problem.u_max_mps2[1] * command.loiter_radius_m)))
+        speed = float(np.clip(cfg.path_speed_mps, lo, max(lo, fastest)))
+        self._guided = (np.array([command.x_m, command.y_m], dtype=np.float64), command.loiter_radius_m, speed)
+
+    @property
+    def guided(self) -> tuple[FloatArray, float, float] | None:
+        """The leader's guided target, ``(centre (2,), loiter radius, speed)``, or None (the scripted path)."""
+        return None if self._guided is None else (self._guided[0].copy(), self._guided[1], self._guided[2])
 
     @property
     def mode(self) -> Mode | None:
@@ -412,7 +370,11 @@ class VehicleBrain:
         n = cfg.problem.horizon
         changes: list[ModeChange] = []
         mode: Mode | None = None
-        if cfg.role == "leader":
+        if cfg.role == "leader" and self._guided is not None:
+            centre, radius, speed = self._guided
+            rate = GUIDED_LATERAL_SHARE * cfg.problem.u_max_mps2[1] / speed
+            y_ref = guided_positions(centre, radius, x_hat[IX : IY + 1], float(x_hat[IPSI]), speed, rate, n, cfg.ts)
+        elif cfg.role == "leader":
             y_ref, _ = path_pose(
                 horizon_times(t_s, n, cfg.ts),
                 cfg.path_speed_mps,

@@ -180,8 +180,8 @@ def _from_dict_with_overrides(
     label = f"{source} (override)"
     for key, value in overrides.items():
         _apply_override(merged, key, value, label)
-    # A shorter duration_s flies the first part of the file's flight: the file's faults are
-    # checked against the file's own duration, and those after the new end are dropped.
+    # A shorter duration_s flies the first part of the file's flight: the file's faults and commands
+    # are checked against the file's own duration, and those after the new end are dropped.
     file_duration = data.get("duration_s")
     fault_horizon_s = None
     if isinstance(file_duration, (int, float)) and not isinstance(file_duration, bool) and file_duration > 0:

@@ -100,7 +100,7 @@ from sitl_formation.control import defaults as D
 from sitl_formation.errors import ScenarioError
 from sitl_formation.estimation import defaults as ED
 from sitl_formation.guidance.path import slot_position
-from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S
+from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S, POS_MAX_M
 from sitl_formation.names import Role, Solver, TrackerModel
 from sitl_formation.state import FloatArray, wrap_angle
 
@@ -109,12 +109,16 @@ FaultAction = Literal["kill", "restore", "degrade"]
 Pattern = Literal["vee", "echelon", "line", "grid"]
 Side = Literal["right", "left"]
 FollowRule = Literal["ahead", "leader"]
+LeaderOrder = Literal["guided", "path"]
 
 START_KINDS: tuple[StartKind, ...] = ("fixed", "random")
 FAULT_ACTIONS: tuple[FaultAction, ...] = ("kill", "restore", "degrade")
 PATTERNS: tuple[Pattern, ...] = ("vee", "echelon", "line", "grid")
 SIDES: tuple[Side, ...] = ("right", "left")
 FOLLOW_RULES: tuple[FollowRule, ...] = ("ahead", "leader")
+LEADER_ORDERS: tuple[LeaderOrder, ...] = ("guided", "path")
+LOITER_RADIUS_M = 200.0
+"""The radius of the orbit a guided leader flies about its target, unless the command says another."""
 
 
 def fmt_number(x: float) -> str:
@@ -455,6 +459,51 @@ class FormationConfig:
 
 
 @dataclass(frozen=True)
+class LeaderCommand:
+    """An order to the leader at sim time ``at_s`` (a scenario's ``[[commands]]``, as a ground station gives it):
+
+    * ``guided``: fly to ``(x_m, y_m)`` (north, east of home) and orbit it clockwise at ``loiter_radius_m``
+      (:func:`sitl_formation.guidance.orbit.guided_positions`), at the path's speed (less if the orbit's lateral
+      acceleration ``V^2 / R`` would pass the bound), until another order;
+    * ``path``: back to the scripted path, where it is at that time (``leader_path``; the default).
+    """
+
+    at_s: float
+    command: LeaderOrder
+    x_m: float = 0.0
+    y_m: float = 0.0
+    loiter_radius_m: float = LOITER_RADIUS_M
+
+    def problem(self, duration_s: float, control: ControlConfig) -> tuple[str, str] | None:
+        """The first thing wrong with this command in a flight of ``duration_s`` under ``control``: (its key, the
+        problem in words), or None."""
+        if not (0.0 <= self.at_s <= duration_s):
+            return "at_s", f"must be in [0, duration_s = {fmt_number(duration_s)}], got {fmt_number(self.at_s)}"
+        if self.command not in LEADER_ORDERS:
+            return "command", f"must be one of {' | '.join(repr(c) for c in LEADER_ORDERS)}, got {self.command!r}"
+        for key, value in (("x_m", self.x_m), ("y_m", self.y_m)):
+            if not (math.isfinite(value) and abs(value) <= POS_MAX_M):
+                return key, f"must be within +-{POS_MAX_M:g} m of home, got {fmt_number(value)}"
+        v_low = control.v_bounds_mps[0]
+        least = v_low * v_low / control.u_max_mps2[1]  # the slowest orbit still needs v_low^2 / R <= u2 max
+        if not (math.isfinite(self.loiter_radius_m) and self.loiter_radius_m >= least):
+            return "loiter_radius_m", (
+                f"must be at least v_bounds_mps[0]^2 / u_max_mps2[1] = {fmt_number(least)} m (an orbit at the "
+                f"lowest speed within the lateral bound), got {fmt_number(self.loiter_radius_m)}"
+            )
+        return None
+
+    def tick(self, ts_s: float) -> int:
+        """The tick that carries it: the first whose time is at or after ``at_s`` (ticks in whole ms)."""
+        return math.ceil(int(round(self.at_s * 1000.0)) / int(round(ts_s * 1000.0)))
+
+
+def commands_due(commands: Sequence[LeaderCommand], k: int, ts_s: float) -> list[LeaderCommand]:
+    """The commands of tick ``k``, in order (:meth:`LeaderCommand.tick`)."""
+    return [c for c in commands if c.tick(ts_s) == k]
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One formation flight: timing, configuration of every component, vehicles, faults."""
 
@@ -476,6 +525,8 @@ class Scenario:
     lost_leader: LostLeaderConfig = dataclasses.field(default_factory=LostLeaderConfig)
     formation: FormationConfig | None = None
     """How the wingmen were generated, if by a ``[formation]`` table (they are in ``vehicles`` either way)."""
+    commands: tuple[LeaderCommand, ...] = ()
+    """Orders to the leader at set times (``[[commands]]``), in time order."""
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig, compare=False)
     """Deployment, not flight: left out of equality and hashing (see the module doc)."""
 

@@ -25,6 +25,8 @@ from typing import cast
 from sitl_formation.config.scenario import (
     FAULT_ACTIONS,
     FOLLOW_RULES,
+    LEADER_ORDERS,
+    LOITER_RADIUS_M,
     PATTERNS,
     SIDES,
     START_KINDS,
@@ -34,6 +36,8 @@ from sitl_formation.config.scenario import (
     FollowRule,
     FormationConfig,
     Home,
+    LeaderCommand,
+    LeaderOrder,
     LeaderPath,
     LinkConfig,
     LinkFault,
@@ -275,6 +279,7 @@ _VEHICLE_KEYS = _field_names(VehicleSpec)
 _FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
 _RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
 _FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
+_COMMAND_KEYS = ("at_s", "command", "x_m", "y_m", "loiter_radius_m")
 _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
@@ -282,7 +287,8 @@ _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 def build_scenario(
     data: Mapping[str, object], source: str, fault_horizon_s: float | None = None, base_dir: Path | None = None
 ) -> Scenario:
-    """Validate ``data``; faults may lie up to ``fault_horizon_s`` if later than duration_s, then are cut;
+    """Validate ``data``; faults and commands may lie up to ``fault_horizon_s`` if later than duration_s, then
+    are cut;
     relative paths are resolved against ``base_dir`` and their files checked (None: kept as written)."""
     top = _Table(source, "", data, _TOP_KEYS)
     name = top.string("name", nonempty=True)
@@ -306,6 +312,7 @@ def build_scenario(
     horizon_s = max(duration_s, fault_horizon_s or 0.0)
     faults = tuple(f for f in _faults(top, horizon_s, {v.sysid for v in vehicles}) if f.at_s <= duration_s)
     transport = _transport(top.table("transport", _field_names(TransportConfig)), vehicles, base_dir)
+    commands = tuple(c for c in _commands(top, horizon_s, control) if c.at_s <= duration_s)
     return Scenario(
         name=name,
         description=description,
@@ -323,6 +330,7 @@ def build_scenario(
         link=link,
         lost_leader=lost_leader,
         formation=formation,
+        commands=commands,
         transport=transport,
     )
 
@@ -650,6 +658,32 @@ def _faults(top: _Table, duration_s: float, sysids: set[int]) -> tuple[LinkFault
         _check_fault(top.source, row.path, fault, duration_s, sysids)
         out.append(fault)
     return tuple(sorted(out, key=lambda f: f.at_s))
+
+
+def _commands(top: _Table, duration_s: float, control: ControlConfig) -> tuple[LeaderCommand, ...]:
+    out: list[LeaderCommand] = []
+    for row in top.tables("commands", _COMMAND_KEYS):
+        order = cast(LeaderOrder, row.choice("command", LEADER_ORDERS))
+        if order == "guided":
+            for key in ("x_m", "y_m"):
+                if not row.has(key):
+                    raise row.error(key, "a 'guided' command needs the target: x_m and y_m (north, east of home)")
+        else:
+            for key in ("x_m", "y_m", "loiter_radius_m"):
+                if row.has(key):
+                    raise row.error(key, f"only used with command = 'guided', not {order!r}")
+        cmd = LeaderCommand(
+            at_s=row.number("at_s"),
+            command=order,
+            x_m=row.number("x_m", 0.0),
+            y_m=row.number("y_m", 0.0),
+            loiter_radius_m=row.number("loiter_radius_m", LOITER_RADIUS_M),
+        )
+        problem = cmd.problem(duration_s, control)
+        if problem is not None:
+            raise ScenarioError(top.source, field_path(row.path, problem[0]), problem[1])
+        out.append(cmd)
+    return tuple(sorted(out, key=lambda c: c.at_s))
 
 
 def _check_fault(source: str, path: str, f: LinkFault, duration_s: float, sysids: set[int]) -> None:

@@ -4,7 +4,8 @@ The same brain (:class:`~sitl_formation.brain.vehicle.VehicleBrain`) and the sam
 model the multi-process stack uses; the plant, the sensors and the radar live
 here instead of in a vehicle process. Each tick ``t_k = k Ts``:
 
-1. link faults due by ``t_k`` change the radio model;
+1. link faults due by ``t_k`` change the radio model, and the leader takes the commands of tick ``k``
+   (the scenario's ``[[commands]]``);
 2. every vehicle reads its own sensors and its radar (true positions of the
    others, the sim plane) and the reports the bus delivers by ``t_k``;
 3. every brain steps and broadcasts its report, stamped ``t_k``;
@@ -27,7 +28,7 @@ import numpy as np
 
 from sitl_formation.brain.vehicle import VehicleBrain, brain_config
 from sitl_formation.brain.warmup import warmup
-from sitl_formation.config.scenario import Scenario
+from sitl_formation.config.scenario import Scenario, commands_due
 from sitl_formation.control.problem import SolveInputs
 from sitl_formation.messages.types import PeerReport
 from sitl_formation.sim.record import FlightRecord, LinkEvent, VehicleTrace, desired_positions, leader_reference
@@ -110,6 +111,8 @@ def simulate(
             radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             events.append(LinkEvent(t_ms, f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s))
             next_fault += 1
+        for order in commands_due(scenario.commands, k, scenario.ts_s):  # the leader's, before its step
+            brains[scenario.leader.sysid].order(order)
         inboxes = bus.deliver(t_ms)
         commands = np.empty((len(ids), 2))
         for i, s in enumerate(ids):
