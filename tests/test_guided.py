@@ -18,6 +18,7 @@ from sitl_formation.config.scenario import LeaderCommand, commands_due
 from sitl_formation.errors import ScenarioError
 from sitl_formation.guidance.orbit import guided_positions
 from sitl_formation.guidance.path import slot_positions
+from sitl_formation.sim.record import desired_positions
 from sitl_formation.sim.simulate import simulate
 from sitl_formation.state import wrap_angle
 
@@ -99,6 +100,9 @@ def test_a_guided_leader_reaches_its_target_and_the_wingmen_keep_their_slots() -
     there = float(t[np.argmax(dist < 1.1 * 200.0)])
     assert dist[: int(20 / TS)].min() > 1700.0 and there < 90.0  # 1.8 km at 25 m/s, and the turns
     assert np.abs(dist[t > there + 20.0] - 200.0).max() < 10.0  # then it orbits the target at its radius
+    # the leader is judged against what it was ordered to fly, from where it was (not the path it left)
+    from_ref = np.hypot(*(desired_positions(rec, 1) - lead[:, 2:4]).T)
+    assert from_ref.max() < 10.0 and summarize(rec)["vehicles"][0]["total_cost"] < 1e5
     for s in (2, 3):
         tr = rec.vehicles[s]
         assert tr.slot_m is not None

@@ -72,7 +72,7 @@ from sitl_formation.errors import SolverError
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.estimation.imm import DEFAULT_IMM_SWITCH, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
-from sitl_formation.guidance.orbit import guided_positions, orbit_positions
+from sitl_formation.guidance.orbit import guided_motion, guided_positions, orbit_positions
 from sitl_formation.guidance.path import (
     horizon_times,
     path_pose,
@@ -192,12 +192,6 @@ def brain_config(scenario: Scenario, sysid: int, solver: str | None = None) -> B
     )
 
 
-GUIDED_LATERAL_SHARE = 0.5
-"""A guided leader's reference turns with at most this share of the lateral bound ``u_max_mps2[1]`` (its rate
-``share u2max / V``), and orbits at a speed whose ``V^2 / R`` is within it: the rest is the NMPTC's to correct
-with (wind of the process noise, the wingmen's slots outside the turn)."""
-
-
 def dead_reckon(state: FloatArray, dt_s: float) -> FloatArray:
     """``state`` [V, psi, x, y] (4,) flown on ``dt_s`` seconds at constant speed and heading."""
     out = np.array(state, dtype=np.float64)
@@ -278,7 +272,8 @@ class VehicleBrain:
         self._lost_phase: str | None = None
         # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
         self._predicted: dict[int, tuple[Mode, FloatArray] | None] = {}
-        self._guided: tuple[FloatArray, float, float] | None = None  # the leader's target: centre, radius, speed
+        # the leader's guided target: centre, loiter radius, speed, turn rate bound (guidance.orbit.guided_motion)
+        self._guided: tuple[FloatArray, float, float, float] | None = None
 
     def order(self, command: LeaderCommand) -> None:
         """Take a leader's order (:class:`~sitl_formation.config.scenario.LeaderCommand`): from the next step on
@@ -290,10 +285,10 @@ class VehicleBrain:
         if command.command == "path":
             self._guided = None
             return
-        lo, hi = cfg.problem.v_bounds_mps
-        fastest = min(hi, float(np.sqrt(GUIDED_LATERAL_SHARE * cfg.problem.u_max_mps2[1] * command.loiter_radius_m)))
-        speed = float(np.clip(cfg.path_speed_mps, lo, max(lo, fastest)))
-        self._guided = (np.array([command.x_m, command.y_m], dtype=np.float64), command.loiter_radius_m, speed)
+        speed, rate = guided_motion(
+            cfg.path_speed_mps, cfg.problem.v_bounds_mps, cfg.problem.u_max_mps2[1], command.loiter_radius_m
+        )
+        self._guided = (np.array([command.x_m, command.y_m], dtype=np.float64), command.loiter_radius_m, speed, rate)
 
     @property
     def guided(self) -> tuple[FloatArray, float, float] | None:
@@ -371,8 +366,7 @@ class VehicleBrain:
         changes: list[ModeChange] = []
         mode: Mode | None = None
         if cfg.role == "leader" and self._guided is not None:
-            centre, radius, speed = self._guided
-            rate = GUIDED_LATERAL_SHARE * cfg.problem.u_max_mps2[1] / speed
+            centre, radius, speed, rate = self._guided
             y_ref = guided_positions(centre, radius, x_hat[IX : IY + 1], float(x_hat[IPSI]), speed, rate, n, cfg.ts)
         elif cfg.role == "leader":
             y_ref, _ = path_pose(

@@ -87,6 +87,24 @@ def orbit_positions(
     return out
 
 
+GUIDED_LATERAL_SHARE = 0.5
+"""A guided leader's reference turns with at most this share of the lateral bound ``u_max_mps2[1]`` (its rate
+``share u2max / V``), and orbits at a speed whose ``V^2 / R`` is within it: the rest is the NMPTC's to correct
+with (the process noise, the wingmen's slots outside the turn)."""
+
+
+def guided_motion(
+    path_speed_mps: float, v_bounds_mps: tuple[float, float], u2_max_mps2: float, radius_m: float
+) -> tuple[float, float]:
+    """The speed and the largest turn rate of a guided flight to an orbit of ``radius_m``: the path's speed,
+    less where the orbit's ``V^2 / R`` would pass :data:`GUIDED_LATERAL_SHARE` of the lateral bound (never
+    below the lowest speed), and that share of the bound over the speed."""
+    lo, hi = v_bounds_mps
+    fastest = min(hi, float(np.sqrt(GUIDED_LATERAL_SHARE * u2_max_mps2 * radius_m)))
+    speed = float(np.clip(path_speed_mps, lo, max(lo, fastest)))
+    return speed, GUIDED_LATERAL_SHARE * u2_max_mps2 / speed
+
+
 def guided_positions(
     centre_m: FloatArray,
     radius_m: float,

@@ -14,10 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sitl_formation.config.scenario import Scenario
+from sitl_formation.guidance.orbit import guided_motion, guided_positions
 from sitl_formation.guidance.path import path_pose_many, slot_positions
 from sitl_formation.messages.types import ModeChange
 from sitl_formation.names import Mode
-from sitl_formation.state import FloatArray
+from sitl_formation.state import IPSI, IX, IY, FloatArray
 
 
 @dataclass
@@ -148,16 +149,42 @@ def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     return pos
 
 
+def leader_desired(record: FlightRecord) -> FloatArray:
+    """Where the leader should have been (n, 2): its reference path, except from each ``guided`` command of the
+    scenario to the next command, where it is the guided flight from the leader's true state at the command's
+    tick (:func:`~sitl_formation.guidance.orbit.guided_positions`, with the brain's speed and turn rate): what
+    it was ordered to fly, flown from where it was. (The leader's NMPTC plans from its estimate each tick, so
+    even a perfect flight keeps a few metres from it on the transit; on the orbit both are the same circle.)"""
+    sc = record.scenario
+    t, ts = record.t_s, sc.ts_s
+    out = leader_reference(sc, t)
+    lead = record.vehicles[sc.leader.sysid]
+    for j, c in enumerate(sc.commands):
+        if c.command != "guided":
+            continue
+        i0 = int(np.searchsorted(t, c.tick(ts) * ts - 1e-9))
+        i1 = t.size if j + 1 == len(sc.commands) else int(np.searchsorted(t, sc.commands[j + 1].tick(ts) * ts - 1e-9))
+        if i0 >= i1:
+            continue
+        x = lead.x_true[i0]
+        speed, rate = guided_motion(sc.leader_path.speed_mps, sc.control.v_bounds_mps, sc.control.u_max_mps2[1],
+                                    c.loiter_radius_m)  # fmt: skip
+        centre = np.array([c.x_m, c.y_m], dtype=np.float64)
+        out[i0:i1] = guided_positions(centre, c.loiter_radius_m, x[IX : IY + 1], float(x[IPSI]), speed, rate,
+                                      i1 - i0 - 1, ts)  # fmt: skip
+    return out
+
+
 def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
     """Where ``sysid`` should have been (n, 2), judged on true states.
 
-    The leader: its reference path. A wingman: its slot around the true leader (whichever vehicle it
+    The leader: its reference path, or its guided flight under a guided command (:func:`leader_desired`). A wingman: its slot around the true leader (whichever vehicle it
     follows: the slots are in the leader's frame).
     """
     tr = record.vehicles[sysid]
     n = record.t_s.size
     if tr.role == "leader":
-        return leader_reference(record.scenario, record.t_s)
+        return leader_desired(record)
     assert tr.slot_m is not None
     return slot_positions(record.vehicles[record.scenario.leader.sysid].x_true[:n], tr.slot_m)
 
