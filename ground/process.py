@@ -461,9 +461,9 @@ class GroundProcess:
         came = self.ticks.done_total()
         while not self.stop.is_set():
             _, missing = self.ticks.wait_done(j, live, len(live), 0.2)
-            now = self.now()
-            if self.ticks.done_total() != came:
-                came, heard_at = self.ticks.done_total(), now
+            now, total = self.now(), self.ticks.done_total()
+            if total != came:
+                came, heard_at = total, now
             if not missing or now >= deadline or now - heard_at > STRAGGLER_SILENCE_S:
                 return
 

@@ -161,7 +161,6 @@ class _Vehicle:
     estimate: tuple[float, float, float, float] | None = None  # [V, psi, x, y], telemetry
     report_ms: int | None = None  # sim time of its latest report
     beat_ms: int | None = None  # sim clock of its latest HEARTBEAT
-    done_ms: int | None = None  # sim clock of its latest tick-done (a sign of life too: on_done)
     heard_ms: int | None = None  # sim clock of the last frame heard
     arrived_ms: int | None = None  # when the last frame or tick-done of it arrived (see Supervisor's doc)
     heard_wall_s: float | None = None
@@ -197,7 +196,6 @@ class Supervisor:
             raise ValueError(f"lost_after_s must be > 0, got {lost_after_s}")
         self.scenario = scenario
         self.lost_after_ms = int(round(lost_after_s * 1000.0))
-        self._tick_ms = int(round(scenario.ts_s * 1000.0))
         self.tick_ms = int(round(scenario.ts_s * 1000.0))
         self.leader_sysid = scenario.leader.sysid
         self._v: dict[int, _Vehicle] = {}
@@ -275,9 +273,7 @@ class Supervisor:
             if v is None:
                 return
             v.truth[k] = msg.x
-            t_ms = k * self._tick_ms
-            v.done_ms = t_ms if v.done_ms is None else max(v.done_ms, t_ms)
-            v.arrived_ms = max(self._t_ms, t_ms, v.arrived_ms or 0)
+            v.arrived_ms = max(self._t_ms, k * self.tick_ms, v.arrived_ms or 0)
             while len(v.truth) > TRUTH_WINDOW:
                 del v.truth[min(v.truth)]
             if v.k is not None and k < v.k:
@@ -366,7 +362,6 @@ class Supervisor:
         while self._pending_links and self._pending_links[0].t_ms <= t_ms:
             self._apply_link(self._pending_links.pop(0))
         for sysid, v in self._v.items():
-            heard = v.arrived_ms is not None
             ref = v.arrived_ms if v.arrived_ms is not None else self.since_ms
             fresh = t_ms - ref <= self.lost_after_ms
             if v.lost_at_ms is None and not fresh:
@@ -381,7 +376,7 @@ class Supervisor:
                         "source": "heartbeat",
                     }
                 )
-            elif v.lost_at_ms is not None and fresh and heard:
+            elif v.lost_at_ms is not None and fresh and v.arrived_ms is not None:
                 back_ms = max(ref, v.lost_at_ms)
                 for loss in reversed(self._losses):
                     if loss["sysid"] == sysid and loss["back_at_s"] is None:

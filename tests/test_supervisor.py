@@ -77,15 +77,22 @@ class Flight:
             out += e.statustext(text)
         return out
 
-    def tick(self, k, senders=(1, 2, 3), status=None):
-        """Tick k: the ground's advance, then what every sender says of tick k and its done message."""
-        wall = 0.05 * k
-        new = self.sup.advance(k * TICK_MS, wall)
+    def tick(self, k, senders=(1, 2, 3), status=None, quiet=(), behind=None):
+        """Tick k: the ground's advance, then what every sender says (:meth:`hear`)."""
+        new = self.sup.advance(k * TICK_MS, 0.05 * k)
         self.events += new
-        for s in senders:
-            self.sup.on_telemetry(self.dec.feed(self.frames(s, k, (status or {}).get(s, ()))), wall)
-            self.sup.on_done(done_msg(s, k))
+        self.hear(k, senders, status, quiet, behind)
         return new
+
+    def hear(self, k, senders=(1, 2, 3), status=None, quiet=(), behind=None):
+        """What every sender says at tick k: its telemetry (none from ``quiet`` ones) and its done message,
+        of tick k, or of ``behind[sysid]`` ticks before (its messages arrive that late)."""
+        wall = 0.05 * k
+        for s in senders:
+            j = k - (behind or {}).get(s, 0)
+            if s not in quiet:
+                self.sup.on_telemetry(self.dec.feed(self.frames(s, j, (status or {}).get(s, ()))), wall)
+            self.sup.on_done(done_msg(s, j))
 
     def fly(self, ks, **kw):
         return [e for k in ks for e in self.tick(k, **kw)]
@@ -128,12 +135,7 @@ def test_a_vehicle_whose_telemetry_stops_but_whose_tick_dones_come_is_late_not_l
     # its tick-dones still come: the vehicle flies, and the ground does not give it up
     f = Flight()
     assert f.fly(range(0, 20)) == []
-    for k in range(20, 120):
-        f.events += f.sup.advance(k * TICK_MS, 0.05 * k)
-        for s in (1, 2, 3):
-            if s != 3:
-                f.sup.on_telemetry(f.dec.feed(f.frames(s, k)), 0.05 * k)
-            f.sup.on_done(done_msg(s, k))
+    f.fly(range(20, 120), quiet=(3,))
     assert f.events == [] and f.sup.summary()["lost_vehicles"] == []
     f.fly(range(120, 160), senders=(1, 2))  # and silent on both: lost
     assert [e["event"] for e in f.events] == ["vehicle_lost"] and f.events[0]["sysid"] == 3
@@ -143,12 +145,7 @@ def test_a_vehicle_whose_messages_arrive_seconds_late_is_late_not_lost():
     # its messages queued behind a busy machine: every tick the ground hears it, of a tick 5 s before
     f = Flight()
     assert f.fly(range(0, 50)) == []
-    for k in range(50, 150):
-        f.events += f.sup.advance(k * TICK_MS, 0.05 * k)
-        for s in (1, 2, 3):
-            j = k - 50 if s == 3 else k
-            f.sup.on_telemetry(f.dec.feed(f.frames(s, j)), 0.05 * k)
-            f.sup.on_done(done_msg(s, j))
+    f.fly(range(50, 150), behind={3: 50})
     assert f.events == [] and f.sup.summary()["lost_vehicles"] == []
     assert vehicle(f.sup.snapshot(149 * TICK_MS, 1.0, 7.5), 3)["alive"] is True
     f.fly(range(150, 190), senders=(1, 2))  # then nothing more of it arrives: 3 s on, lost
@@ -161,9 +158,7 @@ def test_a_ground_whose_own_loop_is_late_does_not_take_the_vehicles_it_hears_for
     f = Flight()
     assert f.fly(range(0, 10)) == []
     for k in range(10, 50):
-        for s in (1, 2, 3):
-            f.sup.on_telemetry(f.dec.feed(f.frames(s, k)), 0.05 * k)
-            f.sup.on_done(done_msg(s, k))
+        f.hear(k)  # no advance of the ground's meanwhile
     assert f.fly(range(50, 60)) == [] and f.sup.summary()["lost_vehicles"] == []
 
 

@@ -116,9 +116,9 @@ def vehicle_nice(n_vehicles: int, cores: int) -> int:
     ground (weight 1024) :data:`GROUND_SHARE` of its core against the ``n / cores`` vehicles there,
     ``1024 / (1024 + w n / cores) >= GROUND_SHARE``, and 19 if none does. The ground takes only what it
     needs (about 3 ms of CPU a vehicle-second, 15-30 % of a core at 50 UAVs); the vehicles share the rest.
-    Measured at 50 UAVs on 2 cores (niceness 18 here): with niceness 10 the ground got 21-27 % of a core, its
-    tick-done messages queued 9-12 s deep (median) and the record ended where the last of them did; with 19,
-    2.1 s (the vehicles' own lag), the ground's ticks at most 9 ms late."""
+    Measured at 50 UAVs on 2 cores (niceness 17 here): with niceness 10 the ground got 21-27 % of a core, its
+    tick-done messages queued 9-12 s deep (median) and the record ended where the last of them did; with 17,
+    1.7-2.2 s (the vehicles' own lag), the ground's ticks at most 47-139 ms late."""
     if n_vehicles < NICE_FROM_VEHICLES:
         return 0
     most = 1024.0 * (1.0 / GROUND_SHARE - 1.0) * max(1, cores) / n_vehicles  # the largest weight that does
