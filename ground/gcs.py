@@ -34,6 +34,7 @@ It imports the codec, the messages and the supervisor's view; never a vehicle, t
 from __future__ import annotations
 
 import collections
+import functools
 import ipaddress
 import math
 import socket
@@ -43,13 +44,24 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ground.gcs_orders import (
+    GUIDED_ITEM,
+    Refusal,
+    guided_order,
+    item_message,
+    item_of,
+    mode_order,
+    position_target_order,
+    reposition_order,
+)
 from sitl_formation import __version__
 from sitl_formation.analysis.flightlog import global_position_frame
 from sitl_formation.config.scenario import Home, Scenario
+from sitl_formation.guidance.orders import MAX_MISSION_ITEMS, MissionItem, Order
 from sitl_formation.messages.codec import (
     G_MPS2,
     HEARTBEAT_MODES,
@@ -130,6 +142,7 @@ CAPABILITIES = (
     mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 )
 REQUESTABLE = frozenset(
     {
@@ -141,7 +154,43 @@ REQUESTABLE = frozenset(
 )
 """The message ids MAV_CMD_REQUEST_MESSAGE is accepted for."""
 
+ORDER_COMMANDS = {
+    mavlink2.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
+    mavlink2.MAV_CMD_DO_REPOSITION: "DO_REPOSITION",
+    mavlink2.MAV_CMD_MISSION_START: "MISSION_START",
+}
+"""The commands that give the leader an order (with an OrderTaker: the ground's)."""
+FORWARDED = frozenset({mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_REACHED})
+"""Telemetry forwarded as it comes (re-encoded, unsigned): the leader's place in its mission."""
+LOGGED = frozenset(
+    {
+        mavlink2.MAVLINK_MSG_ID_COMMAND_LONG,
+        mavlink2.MAVLINK_MSG_ID_COMMAND_INT,
+        mavlink2.MAVLINK_MSG_ID_COMMAND_ACK,
+        mavlink2.MAVLINK_MSG_ID_SET_MODE,
+        mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
+        mavlink2.MAVLINK_MSG_ID_MISSION_COUNT,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_INT,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ITEM,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ACK,
+        mavlink2.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
+        mavlink2.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+        mavlink2.MAVLINK_MSG_ID_PARAM_SET,
+    }
+)
+"""The ground stations' frames (and the bridge's answers) the ground's tlog keeps: their orders."""
+
 Address = tuple[Any, ...]
+
+
+class OrderTaker(Protocol):
+    """Where the bridge passes the leader's orders (:class:`ground.orders.OrderDesk`)."""
+
+    def offer(self, sysid: int, order: Order) -> str | None: ...
+
+    def problem(self, sysid: int, order: Order) -> str | None: ...
+
+
 Param = tuple[str, float | int, int]
 
 
@@ -382,8 +431,12 @@ def _param_value_frame(enc: Encoder, params: Sequence[Param], index: int) -> byt
     return enc.encode(msg)
 
 
+def _msg_id(frame: bytes) -> int:
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == 0xFD else frame[5]
+
+
 def _msg_name(frame: bytes) -> str:
-    cls = mavlink2.mavlink_map.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+    cls = mavlink2.mavlink_map.get(_msg_id(frame))
     return str(cls.msgname) if cls is not None else "UNKNOWN"
 
 
@@ -416,6 +469,21 @@ class _Vehicle:
     status_at: float = -math.inf
     ftp_tokens: float = float(FTP_BURST)
     ftp_at: float = -math.inf
+    leader: bool = False
+    mission: tuple[MissionItem, ...] = ()  # the mission uploaded (the leader's)
+    mission_seq: int = 0  # the item it flies, as its MISSION_CURRENT says
+    upload: _Upload | None = None
+    forward: collections.deque[Any] = field(default_factory=lambda: collections.deque(maxlen=STATUS_QUEUE))
+
+
+@dataclass
+class _Upload:
+    """A mission being uploaded: its count, the items so far, who sends it, when it last did (wall s)."""
+
+    count: int
+    source: Address
+    at: float
+    items: list[MissionItem] = field(default_factory=list)
 
 
 class GcsBridge:
@@ -443,8 +511,17 @@ class GcsBridge:
         wall_clock: Callable[[], float] = time.time,
         relative_alt_m: float = 0.0,
         remote: bool = False,
+        orders: OrderTaker | None = None,
+        on_event: Callable[..., None] | None = None,
+        leader_at: Callable[[int], tuple[float, float, float, float] | None] | None = None,
+        log_frames: Callable[[list[bytes]], None] | None = None,
     ) -> None:
         self.host, self.port = parse_target(target)
+        self.orders = orders
+        self._on_event = on_event
+        self._leader_at = leader_at
+        self._log_frames = log_frames
+        self._later: list[Callable[[], None]] = []  # events and log frames, said once the lock is released
         self.remote = bool(remote)
         if not math.isfinite(relative_alt_m):
             raise ValueError(f"relative_alt_m must be finite, got {relative_alt_m!r}")
@@ -453,7 +530,9 @@ class GcsBridge:
         self.relative_alt_m = float(relative_alt_m)
         self._wall = wall_clock
         self._vehicles = {
-            v.sysid: _Vehicle(v.sysid, Encoder(v.sysid, COMPID), params_for(scenario, v.sysid))
+            v.sysid: _Vehicle(
+                v.sysid, Encoder(v.sysid, COMPID), params_for(scenario, v.sysid), leader=v.role == "leader"
+            )
             for v in scenario.vehicles
         }
         self.received: Counter[str] = Counter()
@@ -463,6 +542,10 @@ class GcsBridge:
         self.errors: Counter[str] = Counter()
         self.refused: Counter[str] = Counter()
         """Requests refused whole, by reason (``rate limit``)."""
+        self.orders_taken: Counter[str] = Counter()
+        """Orders a ground station gave that were passed to the leader, by what asked for them."""
+        self.orders_refused: Counter[str] = Counter()
+        """Orders refused (and acknowledged so), by what asked for them and the result."""
         self.datagrams = 0
         """Datagrams read from ground stations (good or not)."""
         lists = sum(  # the bytes of every vehicle's parameter list, on a scratch encoder (no sequence used up)
@@ -600,6 +683,12 @@ class GcsBridge:
             if len(v.status) == v.status.maxlen:
                 self.dropped["statustext"] += 1
             v.status.append((item.text, item.severity))
+        elif isinstance(item, OtherDecoded) and item.msg.get_msgId() in FORWARDED and item.compid == COMPID:
+            if item.msg.get_msgId() == mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT:
+                v.mission_seq = int(item.msg.seq)
+            if len(v.forward) == v.forward.maxlen:
+                self.dropped["mission"] += 1
+            v.forward.append(item.msg)
         # any other item (LOCAL_POSITION_NED, ATTITUDE of the vehicle, truth frames) only says it is heard
 
     # --- telemetry out --------------------------------------------------------------------------
@@ -642,6 +731,8 @@ class GcsBridge:
             )
         if v.origin_sent is not None and heard and now - v.origin_sent >= ORIGIN_EVERY_S:
             self._send_origin(v, now)
+        while v.forward:
+            self._send([v.enc.encode(v.forward.popleft())], self._dest)
         if v.status:
             v.status_tokens = min(float(STATUS_BURST), v.status_tokens + (now - v.status_at) / MIN_INTERVAL_S)
             v.status_at = now
@@ -704,6 +795,8 @@ class GcsBridge:
                 self._error(f"sendto: {type(e).__name__}")
                 continue
             self.sent[_msg_name(f)] += 1
+            if self._log_frames is not None and _msg_id(f) in LOGGED:
+                self._later.append(functools.partial(self._log_frames, [f]))
 
     # --- ground station in (the bridge's thread) ----------------------------------------------
 
@@ -728,12 +821,15 @@ class GcsBridge:
                 if now - self._last_pump >= POLL_S or now < self._last_pump:
                     with self._lock:
                         self._pump(now)
+                    self._say_later()
             except Exception as e:  # nothing may end the thread but close()
                 self._error(f"thread: {type(e).__name__}")
 
     def _count_received(self, frame: bytes) -> None:
         with self._lock:
             self.received[_msg_name(frame)] += 1
+            if self._log_frames is not None and _msg_id(frame) in LOGGED:
+                self._later.append(functools.partial(self._log_frames, [frame]))
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self.datagrams += 1  # the decoder and these counters are this thread's alone
@@ -746,6 +842,18 @@ class GcsBridge:
                     self._handle(item, tuple(addr))
             except Exception as e:
                 self._error(f"handler: {type(e).__name__}")
+        self._say_later()
+
+    def _say_later(self) -> None:
+        """Say the events and log the frames the handlers left (outside the lock: the ground's log has its own,
+        and its telemetry handler holds that one when it calls the bridge)."""
+        with self._lock:
+            later, self._later = self._later, []
+        for fn in later:
+            try:
+                fn()
+            except Exception as e:
+                self._error(f"log: {type(e).__name__}")
 
     def _handle(self, item: Decoded, addr: Address) -> None:
         if not isinstance(item, OtherDecoded):
@@ -755,7 +863,7 @@ class GcsBridge:
         if handler is None:
             self.ignored[str(msg.get_type())] += 1
             return
-        targets = self._targets(int(msg.target_system), int(msg.target_component))
+        targets = self._targets(int(msg.target_system), int(getattr(msg, "target_component", COMPID)))
         if not targets:
             self.ignored[f"{msg.get_type()}: not for a vehicle here"] += 1
             return
@@ -802,9 +910,208 @@ class GcsBridge:
     def _command(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         msg = item.msg
         command = int(msg.command)
-        result, then = self._command_result(v, command, float(msg.param1))
+        ordering = ORDER_COMMANDS.get(command)
+        if ordering is not None and self.orders is not None:
+            result, then = self._order_command(v, command, msg)
+        else:
+            result, then = self._command_result(v, command, float(msg.param1))
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, item.sysid, item.compid)
         self._reply([v.enc.encode(ack), *then], addr)
+
+    # --- orders to the leader --------------------------------------------------------------------
+
+    def _order(self, v: _Vehicle, made: Order | Refusal, what: str) -> tuple[int, list[bytes]]:
+        """Pass ``made`` (an order, or a refusal of it) to the leader: the MAV_RESULT and the frames that say
+        why it was refused (a STATUSTEXT). Counted, and said in the ground's events."""
+        assert self.orders is not None
+        if isinstance(made, Order):
+            why = self.orders.offer(v.sysid, made)
+            result = mavlink2.MAV_RESULT_ACCEPTED if why is None else mavlink2.MAV_RESULT_DENIED
+        else:
+            result, why = made
+        name = mavlink2.enums["MAV_RESULT"][result].name.removeprefix("MAV_RESULT_")
+        fields: dict[str, Any] = {"sysid": v.sysid, "request": what, "result": name}
+        if why is None:
+            assert isinstance(made, Order)
+            self.orders_taken[what] += 1
+            fields["command"] = made.command
+        else:
+            self.orders_refused[f"{what}: {name}"] += 1
+            fields["why"] = why
+        if self._on_event is not None:
+            self._later.append(functools.partial(self._on_event, "gcs_order", **fields))
+        if why is None:
+            return result, []
+        return result, [self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING)]
+
+    def _leader_xy(self, v: _Vehicle) -> tuple[float, float] | None:
+        est = self._leader_at(v.sysid) if self._leader_at is not None else None
+        if est is None:
+            report = v.report_pending or v.report_last
+            return None if report is None else (float(report.x[2]), float(report.x[3]))
+        return est[2], est[3]
+
+    def _mode_order(self, v: _Vehicle, base_mode: float, custom_mode: float) -> Order | Refusal:
+        if not (math.isfinite(base_mode) and int(base_mode) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            return mavlink2.MAV_RESULT_DENIED, "only custom modes (ArduPlane's numbers) are flown here"
+        return mode_order(custom_mode, v.mission, v.mission_seq, self._leader_xy(v))
+
+    def _order_command(self, v: _Vehicle, command: int, msg: Any) -> tuple[int, list[bytes]]:
+        what = ORDER_COMMANDS[command]
+        if command == mavlink2.MAV_CMD_DO_SET_MODE:
+            return self._order(v, self._mode_order(v, float(msg.param1), float(msg.param2)), what)
+        if command == mavlink2.MAV_CMD_DO_REPOSITION:
+            return self._order(v, reposition_order(msg, self.scenario.home), what)
+        # MAV_CMD_MISSION_START
+        first = float(msg.param1)
+        if not v.mission:
+            made: Order | Refusal = mavlink2.MAV_RESULT_DENIED, "no mission: upload one first"
+        elif not (math.isfinite(first) and first == int(first) and 0 <= first < len(v.mission)):
+            made = mavlink2.MAV_RESULT_DENIED, f"item {first:g} is not in the mission of {len(v.mission)}"
+        else:
+            made = Order("mission", items=v.mission, start=int(first))
+        return self._order(v, made, what)
+
+    def _set_mode(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        if self.orders is None:
+            self.ignored["SET_MODE"] += 1
+            return
+        msg = item.msg
+        result, then = self._order(v, self._mode_order(v, float(msg.base_mode), float(msg.custom_mode)), "SET_MODE")
+        ack = mavlink2.MAVLink_command_ack_message(
+            mavlink2.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, item.sysid, item.compid
+        )
+        self._reply([v.enc.encode(ack), *then], addr)
+
+    def _position_target(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        made = position_target_order(item.msg, self.scenario.home) if self.orders is not None else None
+        if made is None:
+            self.ignored[
+                "SET_POSITION_TARGET_GLOBAL_INT: no position" if self.orders else "SET_POSITION_TARGET_GLOBAL_INT"
+            ] += 1
+            return
+        _, then = self._order(v, made, "SET_POSITION_TARGET_GLOBAL_INT")  # no ACK in the protocol: a refusal says why
+        if then:
+            self._reply(then, addr)
+
+    # --- the mission protocol --------------------------------------------------------------------
+
+    def _mission_ack(self, v: _Vehicle, item: OtherDecoded, result: int, mission_type: int = 0) -> bytes:
+        ack = mavlink2.MAVLink_mission_ack_message(item.sysid, item.compid, result, mission_type)
+        return v.enc.encode(ack)
+
+    def _mission_count(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        msg = item.msg
+        mission_type = int(getattr(msg, "mission_type", 0))
+        count = int(msg.count)
+        if self.orders is None or mission_type != mavlink2.MAV_MISSION_TYPE_MISSION or not v.leader:
+            why = (
+                "this bridge takes no missions" if self.orders is None
+                else f"vehicle {v.sysid} is a wingman: only the leader flies a mission" if not v.leader
+                else "only missions (no fences, no rally points)"
+            )  # fmt: skip
+            result = mavlink2.MAV_MISSION_DENIED if not v.leader else mavlink2.MAV_MISSION_UNSUPPORTED
+            self.orders_refused[f"MISSION_COUNT: {mavlink2.enums['MAV_MISSION_RESULT'][result].name}"] += 1
+            self._reply(
+                [
+                    self._mission_ack(v, item, result, mission_type),
+                    self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING),
+                ],
+                addr,
+            )
+            return
+        if count > MAX_MISSION_ITEMS:
+            self.orders_refused["MISSION_COUNT: MAV_MISSION_NO_SPACE"] += 1
+            self._reply([self._mission_ack(v, item, mavlink2.MAV_MISSION_NO_SPACE)], addr)
+            return
+        if count <= 0:
+            v.mission, v.upload = (), None
+            self._reply([self._mission_ack(v, item, mavlink2.MAV_MISSION_ACCEPTED)], addr)
+            return
+        v.upload = _Upload(count, addr, self._wall())
+        self._request_item(v, item, addr)
+
+    def _request_item(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        assert v.upload is not None
+        seq = len(v.upload.items)
+        self._reply([v.enc.encode(mavlink2.MAVLink_mission_request_int_message(item.sysid, item.compid, seq, 0))], addr)
+
+    def _mission_item(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        msg = item.msg
+        if int(msg.current) == GUIDED_ITEM:  # ArduPilot's guided target (MAVProxy's ``guided``)
+            if self.orders is None:
+                self.ignored["MISSION_ITEM: guided"] += 1
+                return
+            lat, lon = (int(msg.x) / 1e7, int(msg.y) / 1e7) if msg.get_type() == "MISSION_ITEM_INT" else (msg.x, msg.y)
+            result, then = self._order(
+                v, guided_order(float(lat), float(lon), self.scenario.home), f"{msg.get_type()} (guided)"
+            )
+            ok = mavlink2.MAV_MISSION_ACCEPTED if result == mavlink2.MAV_RESULT_ACCEPTED else mavlink2.MAV_MISSION_ERROR
+            self._reply([self._mission_ack(v, item, ok), *then], addr)
+            return
+        up = v.upload
+        if up is None or int(getattr(msg, "mission_type", 0)) != mavlink2.MAV_MISSION_TYPE_MISSION:
+            self.ignored[f"{msg.get_type()}: no upload under way"] += 1
+            return
+        if int(msg.seq) != len(up.items):
+            self._request_item(v, item, addr)  # out of sequence: ask again for the one it waits for
+            return
+        got = item_of(msg, self.scenario.home)
+        if not isinstance(got, MissionItem):
+            v.upload = None
+            self.orders_refused[f"MISSION_ITEM: {mavlink2.enums['MAV_MISSION_RESULT'][got[0]].name}"] += 1
+            self._reply(
+                [self._mission_ack(v, item, got[0]), self._statustext(v, got[1], mavlink2.MAV_SEVERITY_WARNING)], addr
+            )
+            return
+        up.items.append(got)
+        up.at = self._wall()
+        if len(up.items) < up.count:
+            self._request_item(v, item, addr)
+            return
+        v.upload = None
+        mission = tuple(up.items)
+        assert self.orders is not None
+        why = self.orders.problem(v.sysid, Order("mission", items=mission))
+        if why is not None:
+            self.orders_refused["MISSION_ITEM: MAV_MISSION_INVALID"] += 1
+            self._reply(
+                [
+                    self._mission_ack(v, item, mavlink2.MAV_MISSION_INVALID),
+                    self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING),
+                ],
+                addr,
+            )
+            return
+        v.mission, v.mission_seq = mission, 0
+        if self._on_event is not None:
+            self._later.append(functools.partial(self._on_event, "gcs_mission", sysid=v.sysid, items=len(mission)))
+        self._reply([self._mission_ack(v, item, mavlink2.MAV_MISSION_ACCEPTED)], addr)
+
+    def _mission_request(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        msg = item.msg
+        seq = int(msg.seq)
+        if int(getattr(msg, "mission_type", 0)) != mavlink2.MAV_MISSION_TYPE_MISSION or not 0 <= seq < len(v.mission):
+            self.ignored[f"{msg.get_type()}: no such item"] += 1
+            return
+        as_int = msg.get_type() == "MISSION_REQUEST_INT"
+        out = item_message(v.mission[seq], seq, self.scenario.home, (item.sysid, item.compid), as_int)
+        self._reply([v.enc.encode(out)], addr)
+
+    def _mission_clear_all(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        mission_type = int(getattr(item.msg, "mission_type", 0))
+        if mission_type in (mavlink2.MAV_MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_ALL):
+            v.mission, v.upload = (), None
+        self._reply([self._mission_ack(v, item, mavlink2.MAV_MISSION_ACCEPTED, mission_type)], addr)
+
+    def _mission_set_current(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
+        seq = int(item.msg.seq)
+        if self.orders is None or not v.mission or not 0 <= seq < len(v.mission):
+            self.ignored["MISSION_SET_CURRENT: no such item"] += 1
+            return
+        _, then = self._order(v, Order("mission", items=v.mission, start=seq), "MISSION_SET_CURRENT")
+        if then:
+            self._reply(then, addr)
 
     def _command_result(self, v: _Vehicle, command: int, param1: float) -> tuple[int, list[bytes]]:
         if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -830,7 +1137,8 @@ class GcsBridge:
 
     def _mission_request_list(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         mission_type = int(getattr(item.msg, "mission_type", 0))
-        count = mavlink2.MAVLink_mission_count_message(item.sysid, item.compid, 0, mission_type)
+        n = len(v.mission) if mission_type == mavlink2.MAV_MISSION_TYPE_MISSION else 0
+        count = mavlink2.MAVLink_mission_count_message(item.sysid, item.compid, n, mission_type)
         self._reply([v.enc.encode(count)], addr)
 
     def _ftp(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
@@ -856,6 +1164,15 @@ class GcsBridge:
         mavlink2.MAVLINK_MSG_ID_COMMAND_INT: _command,
         mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _mission_request_list,
         mavlink2.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: _ftp,
+        mavlink2.MAVLINK_MSG_ID_SET_MODE: _set_mode,
+        mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _position_target,
+        mavlink2.MAVLINK_MSG_ID_MISSION_COUNT: _mission_count,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ITEM_INT: _mission_item,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ITEM: _mission_item,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT: _mission_request,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST: _mission_request,
+        mavlink2.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: _mission_clear_all,
+        mavlink2.MAVLINK_MSG_ID_MISSION_SET_CURRENT: _mission_set_current,
     }
 
     # --- for the ground's summary ---------------------------------------------------------------
@@ -873,4 +1190,6 @@ class GcsBridge:
                 "ignored": dict(sorted(self.ignored.items())),
                 "refused": dict(sorted(self.refused.items())),
                 "errors": dict(sorted(self.errors.items())),
+                "orders_taken": dict(sorted(self.orders_taken.items())),
+                "orders_refused": dict(sorted(self.orders_refused.items())),
             }

@@ -28,7 +28,7 @@ def write_outputs(
     from sitl_formation.analysis.experiment import comm_twin, file_faults, fly, table1_reason, write_run_folder
     from sitl_formation.analysis.logwrite import write_flight_log
 
-    sc = cfg.scenario
+    sc = record.scenario  # the scenario as flown: a ground station's orders are among its commands
     twin = None
     no_table1 = table1_reason(record, file_faults(cfg.scenario_toml, sc.source, cfg.overrides))
     # no link failure before the end: no Table I, so no twin either

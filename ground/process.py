@@ -32,13 +32,14 @@ from typing import Any
 from ground.commands import CommandQueue
 from ground.config import GroundConfig
 from ground.gcs import GcsBridge
+from ground.orders import OrderDesk
 from ground.outputs import write_outputs
 from ground.recorder import FlightLog
 from ground.summary import GroundSummary, TickCounts, VehicleTotals, completion, gaps, vehicle_totals
 from ground.supervisor import Supervisor
 from ground.ticks import TICK_WINDOW, Event, TickExchange
 from sitl_formation.analysis.flightlog import assemble_record, truth_values
-from sitl_formation.config.scenario import initial_state, scenario_digest
+from sitl_formation.config.scenario import Scenario, initial_state, scenario_digest, with_commands
 from sitl_formation.errors import MessageError
 from sitl_formation.host.procs import emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
@@ -127,9 +128,22 @@ class GroundProcess:
             silent_ticks=max(1, int(round(cfg.heartbeat_lost_s / sc.ts_s))),
         )
         self.commands = CommandQueue()
+        self.orders = OrderDesk(sc)
         self.log = FlightLog(self.ids, sc.home, mav_key, sim_stamps=cfg.clock == "lockstep")
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
-        self.gcs = GcsBridge(cfg.gcs, sc, remote=cfg.gcs_remote) if cfg.gcs else None
+        self.gcs = (
+            GcsBridge(
+                cfg.gcs,
+                sc,
+                remote=cfg.gcs_remote,
+                orders=self.orders,
+                on_event=self.event,
+                leader_at=self.sup.estimate_of,
+                log_frames=lambda f: self.log.frames(f, self.issued_ms),
+            )  # fmt: skip
+            if cfg.gcs
+            else None
+        )
         self.issued_ms = 0  # the sim time of the latest tick issued
         self.issued: dict[int, Tick] = {}  # the ticks issued and not yet finished by every live vehicle
         self.issued_at: dict[int, float] = {}  # tick -> when it first went out (wall, ``now``)
@@ -296,7 +310,10 @@ class GroundProcess:
         for e in self.sup.advance(t_ms, self.now()):
             self._say(e)
         live = [s for s in self.ids if s not in self.lost]
-        tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)))
+        new, orders = self.orders.take(k)
+        for o in new:
+            self.event("order", t_s=t_ms / 1000.0, source="gcs", **o.to_json())
+        tick = Tick(k, t_ms, tuple(live), tuple(self.drain_ctl(t_ms)), tuple(self.truth_rows(k, live)), orders)
         self.issued[k] = tick
         self.ticks.reach(k)
         assert self.bus is not None
@@ -499,6 +516,10 @@ class GroundProcess:
         """The counts of every vehicle's latest tick-done: v2v frames, lockstep timeouts, ticks refused."""
         return self._record(self.ticks.done())[1]
 
+    def flown_scenario(self) -> Scenario:
+        """The scenario as flown: its commands and the orders ground stations gave (dated at their ticks)."""
+        return with_commands(self.sc, self.orders.commands)
+
     def record(self) -> FlightRecord:
         """The flight as ``simulate`` would have recorded it, from the vehicles' tick-done messages."""
         return self._record(self.ticks.done())[0]
@@ -510,7 +531,7 @@ class GroundProcess:
         if self.cfg.attach:  # from the first tick seen of every vehicle (some were not heard yet at the attach)
             self.first_k = max([self.first_k, *(min(ticks) for ticks in rows.values() if ticks)])
         record = assemble_record(
-            self.sc,
+            self.flown_scenario(),
             self.cfg.solver or self.sc.control.solver,
             rows,
             self.lost_for_good(),
@@ -624,6 +645,7 @@ class GroundProcess:
             freeze_heap()  # the start-up's objects: never scanned again by the collections of the flight
             threading.Thread(target=_preload_reporting, daemon=True).start()  # beside the flight
             rc = self.fly()
+            self.ticks.end()  # what came until now is the flight's record, and its tlog's truth
             flown = self.flown
             assert flown is not None
             for _ in range(3):

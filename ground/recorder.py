@@ -17,7 +17,7 @@ import json
 import sys
 import threading
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -132,6 +132,12 @@ class FlightLog:
         if self._tlog is not None:
             self._frames.append(frame)
             self._frames_logged[frame[5]] = self._frames_logged.get(frame[5], 0) + 1
+
+    def frames(self, frames: Sequence[bytes], t_ms: int) -> None:
+        """Log frames of the ground stations' traffic (their orders and the answers) at sim time ``t_ms``."""
+        with self.lock:
+            if self._tlog is not None and frames:
+                self._tlog.write_many(list(frames), self.stamp(t_ms))
 
     def truth(self, msg: TickDone, tick_ms: int) -> None:
         """Log a tick-done's true state as a truth frame of its tick."""

@@ -415,6 +415,13 @@ class Supervisor:
         return {"state": state, "loss": float(s.loss), "latency_s": float(s.latency_s)}
 
     # --- outputs ----------------------------------------------------------------------------------
+    def estimate_of(self, sysid: int) -> tuple[float, float, float, float] | None:
+        """Vehicle ``sysid``'s latest own estimate ``(V, psi, x, y)`` from its telemetry, or None (none yet, or
+        not a vehicle of the flight)."""
+        with self._lock:
+            v = self._v.get(sysid)
+            return None if v is None else v.estimate
+
     def snapshot(
         self,
         t_ms: int,

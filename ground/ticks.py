@@ -63,6 +63,7 @@ class TickExchange:
         self._done: dict[int, dict[int, TickDone]] = {}  # sysid -> k -> done message
         self._done_count: dict[int, int] = {}  # k -> vehicles whose tick-done of k is here
         self._taken = 0  # tick-done messages taken
+        self._ended = False  # the flight is over: no more tick-done messages are taken (end)
         self._latest: dict[int, int] = {}  # sysid -> its latest tick done
         self._refused: dict[str, int] = {}  # well-formed tick-done messages refused, by reason
         self._invalid = 0
@@ -98,7 +99,7 @@ class TickExchange:
             return False
         with self._cond:
             ticks = self._done.setdefault(sysid, {})
-            refusal = "duplicate" if k in ticks else self._out_of_window(k)
+            refusal = "duplicate" if k in ticks else "after_end" if self._ended else self._out_of_window(k)
             if refusal is not None:
                 self._refused[refusal] = self._refused.get(refusal, 0) + 1
                 return False
@@ -110,6 +111,12 @@ class TickExchange:
             if self._wake is None or (self._wake[0] == k and self._done_count[k] >= self._wake[1]):
                 self._cond.notify_all()
         return True
+
+    def end(self) -> None:
+        """The flight is over (flown to its end, or stopped): a tick-done that comes now is refused
+        (``after_end``), so that the record the ground writes and the truth its tlog holds are of the same ticks."""
+        with self._cond:
+            self._ended = True
 
     def _out_of_window(self, k: int) -> str | None:
         """``"out_of_window"`` for a tick the flight has not reached (with the lock held), else None."""

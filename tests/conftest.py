@@ -50,6 +50,8 @@ LAYERS: dict[str, str] = {
     "test_faults": "closedloop",
     "test_faults_live": "integration",  # real-time flights with processes killed, frozen, squatted
     "test_gcs": "integration",  # a GCS bridge on real UDP sockets
+    "test_gcs_commands": "integration",  # the GCS bridge's orders on real UDP sockets
+    "test_gcs_orders": "integration",  # a ground station flies the leader of a lockstep flight
     "test_ground_parts": "unit",
     "test_guidance": "unit",
     "test_guided": "closedloop",  # and a lockstep run over both transports (run_flight: integration)
@@ -61,6 +63,7 @@ LAYERS: dict[str, str] = {
     "test_model": "unit",
     "test_monitor": "unit",
     "test_multihost": "integration",  # network namespaces as hosts, real processes in them
+    "test_orders": "closedloop",  # and a mission flown in simulate
     "test_no_skip": "integration",  # fresh pytest processes
     "test_radio": "unit",
     "test_receivers": "unit",

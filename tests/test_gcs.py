@@ -197,7 +197,7 @@ def test_heartbeat_frame_is_an_unsigned_fixed_wing_of_component_1():
     assert msg.system_status == mavlink2.MAV_STATE_ACTIVE
     with pytest.raises(ValueError, match="sysid 1, not 2"):
         heartbeat_frame(2, 0, encoder=Encoder(1))
-    (unknown,) = Decoder().feed(heartbeat_frame(2, 4))  # no mode of ours: nobody reads one into it
+    (unknown,) = Decoder().feed(heartbeat_frame(2, 6))  # no mode of ours: nobody reads one into it
     assert isinstance(unknown, HeartbeatDecoded) and unknown.mode_code == MODE_CODE_UNKNOWN
 
 
@@ -215,6 +215,17 @@ def test_every_mode_has_its_own_heartbeat_and_mavutil_names_it(mavutil):
         assert isinstance(back, HeartbeatDecoded) and back.mode_code == code  # the ground reads its mode back
     assert len(set(fields.values())) == len(MODE_CODES)
     assert fields["radar"][0] & GUIDED and not fields[None][0] & GUIDED  # what tells the two AUTOs apart
+    # the leader's flight modes under a ground station's orders: their own HEARTBEATs, named as ArduPlane's
+    from sitl_formation.names import LEADER_MODE_CODES
+
+    for order, name in (("path", "AUTO"), ("mission", "AUTO"), ("guided", "GUIDED"), ("loiter", "LOITER")):
+        code = LEADER_MODE_CODES[order]
+        msg = mavlink2.MAVLink(None).parse_buffer(heartbeat_frame(1, code))[0]
+        assert mavutil.mode_string_v10(msg) == name, order
+        (back,) = Decoder().feed(heartbeat_frame(1, code))
+        assert isinstance(back, HeartbeatDecoded) and back.mode_code == code
+        if order in ("guided", "loiter"):
+            assert (msg.base_mode, msg.custom_mode) not in fields.values()  # not a comm or lost wingman's
 
 
 @pytest.mark.parametrize("psi", [0.3, -0.5, math.pi, -3.0, 7.0])

@@ -17,6 +17,7 @@ from sitl_formation.config.load import load_scenario
 from sitl_formation.config.scenario import LeaderCommand, commands_due
 from sitl_formation.errors import ScenarioError
 from sitl_formation.guidance.orbit import guided_positions
+from sitl_formation.guidance.orders import Order
 from sitl_formation.guidance.path import slot_positions
 from sitl_formation.sim.record import desired_positions
 from sitl_formation.sim.simulate import simulate
@@ -60,9 +61,9 @@ def test_the_guided_reference_ends_on_the_orbit_about_the_target_clockwise() -> 
 def test_the_scenario_commands_are_checked_and_carried_in_time_order() -> None:
     sc = load_scenario("paper", overrides={"commands": [{"at_s": 40.0, "command": "path"}, GUIDED]})
     assert [c.command for c in sc.commands] == ["guided", "path"]
-    assert sc.commands[0] == LeaderCommand(20.0, "guided", 1500.0, 1500.0)  # the loiter radius by default
+    assert sc.commands[0] == LeaderCommand(20.0, Order("guided", 1500.0, 1500.0))  # the loiter radius by default
     assert commands_due(sc.commands, 200, TS) == [sc.commands[0]] and commands_due(sc.commands, 201, TS) == []
-    assert LeaderCommand(20.05, "path").tick(TS) == 201  # the first tick at or after its time
+    assert LeaderCommand(20.05, Order("path")).tick(TS) == 201  # the first tick at or after its time
     short = load_scenario("paper", overrides={"commands": [GUIDED], "duration_s": 10.0})
     assert short.commands == ()  # a shorter flight drops what comes after its end, as with faults
     for bad, key in (
@@ -83,13 +84,15 @@ def test_only_the_leader_takes_orders() -> None:
     sc = load_scenario("paper")
     wingman = VehicleBrain(brain_config(sc, 2))
     with pytest.raises(ValueError, match="only the leader"):
-        wingman.order(LeaderCommand(1.0, "guided", 100.0, 100.0))
+        wingman.order(Order("guided", 100.0, 100.0))
+    assert wingman.flight_mode is None
     leader = VehicleBrain(brain_config(sc, 1))
-    leader.order(LeaderCommand(1.0, "guided", 100.0, 200.0, 300.0))
-    guided = leader.guided
-    assert guided is not None and guided[0].tolist() == [100.0, 200.0] and guided[1:] == (300.0, 25.0)
-    leader.order(LeaderCommand(2.0, "path"))
-    assert leader.guided is None
+    assert leader.flight_mode == "path"
+    leader.order(Order("guided", 100.0, 200.0, 300.0))
+    assert leader.flight_mode == "guided" and leader.leader is not None
+    assert leader.leader.current == Order("guided", 100.0, 200.0, 300.0)
+    leader.order(Order("path"))
+    assert leader.flight_mode == "path"
 
 
 def test_a_guided_leader_reaches_its_target_and_the_wingmen_keep_their_slots() -> None:

@@ -527,7 +527,7 @@ BAD_RUNS = {
     "events bad link": (
         lambda run: _append(run / EVENTS, '{"event": "link", "source": "runtime"}\n'),
         "run",
-        "events.jsonl: corrupt: a link, vehicle_lost/back or end event",
+        "events.jsonl: corrupt: a link, order, vehicle_lost/back or end event",
     ),
     "events bad scenario": (
         lambda run: (run / EVENTS).write_text(

@@ -39,6 +39,7 @@ from sitl_formation.config.scenario import (
     initial_state,
 )
 from sitl_formation.errors import ScenarioError
+from sitl_formation.guidance.orders import MissionItem, Order
 
 BASE = """\
 name = "t"
@@ -151,9 +152,10 @@ def test_paper_toml_shows_every_field() -> None:
     keys |= set(re.findall(r"\b([a-z_0-9]+)\s*=", text))  # keys of inline tables
     toml_names = {"from_sysid": "from", "to_sysid": "to"}
     classes = (Scenario, Home, ControlConfig, EstimationConfig, NoiseConfig, LeaderPath, PathSegment,
-               VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig, LeaderCommand)  # fmt: skip
+               VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig, LeaderCommand, Order,
+               MissionItem)  # fmt: skip
     tables = {"home", "control", "estimation", "noise", "leader_path", "vehicles", "faults", "link", "segments",
-              "start", "source", "lost_leader", "formation", "transport", "commands"}  # fmt: skip
+              "start", "source", "lost_leader", "formation", "transport", "commands", "order"}  # fmt: skip
     # [transport] (deployment, not flight): commented out in paper.toml, the one listing of every field
     doc = scenario_module.__doc__ or ""
     assert "paper.toml" in doc and not re.search(r"^    \[control\]", doc, flags=re.M)  # points to it, no copy

@@ -52,7 +52,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -60,11 +60,13 @@ import numpy as np
 
 from sitl_formation.brain.vehicle import VehicleBrain, brain_config
 from sitl_formation.config.scenario import Scenario, commands_due, scenario_digest
+from sitl_formation.guidance.orders import order_problem
 from sitl_formation.host.procs import BusSpec, emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
+from sitl_formation.limits import POS_MAX_M
 from sitl_formation.messages.codec import PEER_IDS, Decoder, Encoder
 from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
-from sitl_formation.messages.sim import MAX_REFUSAL_KEYS, Ready, RejoinRequest, Tick, TickDone
+from sitl_formation.messages.sim import MAX_REFUSAL_KEYS, Ready, RejoinRequest, Tick, TickDone, TickOrder
 from sitl_formation.names import Mode
 from sitl_formation.sim.vehicle_sim import VehicleSim
 from sitl_formation.transport.bus import Bus
@@ -154,6 +156,8 @@ class VehicleProcess:
         self.faults = LinkFaults(cfg.sysid, sc.faults, radio, self.tick_ms)
         self.tlm_frames = b""  # the last tick's telemetry
         self.coasted = 0  # real time: ticks skipped, coasted (coast)
+        self.orders_taken = 0  # the leader: the id of the latest ground order taken (each is taken once)
+        self.bad_orders = 0  # the leader: ground orders refused (past this flight's bounds)
         self.bus: Bus | None = None
 
     # --- the sim plane: the gate's ------------------------------------------------------------
@@ -193,6 +197,8 @@ class VehicleProcess:
         out = self.link.refusals()
         if self.bad_ticks:
             out["sim: bad tick"] = self.bad_ticks
+        if self.bad_orders:
+            out["sim: bad order"] = self.bad_orders
         for key, n in (bus_refusals(self.bus) if self.bus is not None else {}).items():
             out[key] = out.get(key, 0) + n
         return out
@@ -207,7 +213,7 @@ class VehicleProcess:
         self.link.admit_previous(k, published, self.cfg.lockstep_wait_s, self.now, lambda: self.gate.stopped)
         self.faults.apply(k * self.tick_ms, tick.faults, self.link)
         self.link.retry(k)
-        self.take_orders(k)
+        self.take_orders(k, tick.orders)
         done, self.tlm_frames = fly_tick(tick, truth, self.brain, self.sim, self.encoder, self.link)
         return self.counted(done)
 
@@ -226,11 +232,25 @@ class VehicleProcess:
             if frames:
                 self.bus.publish("tlm", frames)
 
-    def take_orders(self, k: int) -> None:
-        """The leader takes the scenario's commands of tick ``k`` (as ``simulate`` does, before its step)."""
-        if self.sysid == self.cfg.scenario.leader.sysid:
-            for order in commands_due(self.cfg.scenario.commands, k, self.ts):
-                self.brain.order(order)
+    def take_orders(self, k: int, relayed: Sequence[TickOrder] = ()) -> None:
+        """The leader takes the scenario's commands of tick ``k`` (as ``simulate`` does, before its step), then
+        the orders the tick relays (a ground station's) that it has not taken yet, in the order given. One this
+        flight cannot fly (its bounds: :func:`~sitl_formation.guidance.orders.order_problem`) is refused and
+        counted (``sim: bad order``)."""
+        sc = self.cfg.scenario
+        if self.sysid != sc.leader.sysid:
+            return
+        for command in commands_due(sc.commands, k, self.ts):
+            self.brain.order(command.order)
+        for o in sorted(relayed, key=lambda o: o.id):
+            if o.sysid != self.sysid or o.id <= self.orders_taken:
+                continue
+            self.orders_taken = o.id
+            c = sc.control
+            if order_problem(o.order, c.v_bounds_mps[0], c.u_max_mps2[1], POS_MAX_M) is not None:
+                self.bad_orders += 1
+                continue
+            self.brain.order(o.order)
 
     def counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""

@@ -19,7 +19,7 @@ from sitl_formation.brain.vehicle import VehicleBrain
 from sitl_formation.messages.codec import Encoder
 from sitl_formation.messages.sim import Tick, TickDone, as_input, as_state
 from sitl_formation.messages.types import PeerReport
-from sitl_formation.names import MODE_CODES
+from sitl_formation.names import LEADER_MODE_CODES, MODE_CODES
 from sitl_formation.sim.vehicle_sim import VehicleSim
 from sitl_formation.state import IX, IY
 from vehicles.v2v import V2VLink
@@ -47,11 +47,13 @@ def fly_tick(
     pos = np.array([truth[p][IX : IY + 1] for p in others], dtype=float).reshape(-1, 2)
     res = brain.step(t_ms, body.readings(np.array(others, dtype=int), pos), inbox)
     frames = b"".join(encoder.report(rep) for rep in res.outbox)
-    if k % beat_ticks(ts) == 0:
-        frames += encoder.heartbeat(MODE_CODES.get(res.mode, 0))
+    beat = k % beat_ticks(ts) == 0
+    if beat:
+        frames += encoder.heartbeat(heartbeat_code(brain))
     for m in res.mode_changes:
         frames += encoder.statustext(m.text())
     sent = link.publish(frames)
+    frames += mission_frames(brain, encoder, res.reached, beat)  # for ground stations only: not on v2v
     x_before = body.x
     x_next = body.advance(res.command)
     done = TickDone(
@@ -98,7 +100,7 @@ def coast_tick(
     if plan is not None:
         frames = encoder.report(PeerReport.make(body.sysid, k * link.tick_ms, x_est, plan))
         if beat or k % beat_ticks(body.ts) == 0:
-            frames += encoder.heartbeat(MODE_CODES.get(brain.mode, 0))
+            frames += encoder.heartbeat(heartbeat_code(brain))
     sent = link.publish(frames) if frames else False
     x_before = body.x
     x_next = body.advance(command)
@@ -117,6 +119,27 @@ def coast_tick(
         coasted=True,
     )
     return done, frames
+
+
+def heartbeat_code(brain: VehicleBrain) -> int:
+    """The mode code of the vehicle's HEARTBEAT: a wingman's follow mode, the leader's flight mode
+    (:data:`~sitl_formation.names.MODE_CODES`, :data:`~sitl_formation.names.LEADER_MODE_CODES`)."""
+    flight = brain.flight_mode
+    return MODE_CODES.get(brain.mode, 0) if flight is None else LEADER_MODE_CODES[flight]
+
+
+def mission_frames(brain: VehicleBrain, encoder: Encoder, reached: tuple[int, ...], beat: bool) -> bytes:
+    """A leader on a mission tells ground stations where it is in it: MISSION_ITEM_REACHED of each item it
+    completed, and MISSION_CURRENT on the 1-Hz beat and with every item reached."""
+    leader = brain.leader
+    seq = leader.mission_seq if leader is not None else None
+    if seq is None:
+        return b""
+    out = b"".join(encoder.mission_item_reached(i) for i in reached)
+    if beat or reached:
+        assert leader is not None
+        out += encoder.mission_current(seq, len(leader.current.items))
+    return out
 
 
 def beat_ticks(ts_s: float) -> int:

@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 from sitl_formation.errors import MessageError
-from sitl_formation.messages.sim import LinkCommand, RejoinReply, Stop, Tick, decode_tick_plane
+from sitl_formation.messages.sim import LinkCommand, RejoinReply, Stop, Tick, TickOrder, decode_tick_plane
 
 SELF_PACE_GRACE_S = 0.05
 """Real time: how late past its time a tick may be before the vehicle flies it without the ground."""
@@ -82,6 +82,7 @@ class TickGate:
         self.t0: float | None = None  # real time: when tick 0 was due (monotonic s), set by the first tick
         self.live = [int(s) for s in sysids]  # the live vehicles of the latest tick
         self.late_faults: list[LinkCommand] = []  # real time: faults of ground ticks that came too late
+        self.late_orders: list[TickOrder] = []  # real time: and their orders (the leader takes each id once)
         self.self_paced = 0  # real time: ticks flown on the own clock, the ground's tick not (yet) here
 
     @property
@@ -157,7 +158,8 @@ class TickGate:
 
     def begin(self, tick: Tick) -> Tick:
         """Tick ``tick`` is the one to fly: the flight's clock starts with the first, the live set is the
-        tick's, the ticks up to it are forgotten, and faults of ground ticks that came too late join it."""
+        tick's, the ticks up to it are forgotten, and faults and orders of ground ticks that came too late
+        join it."""
         if self.t0 is None:
             self.t0 = self.now() - tick.k * self.ts
         self.live = list(tick.live)
@@ -165,6 +167,9 @@ class TickGate:
         if self.late_faults:
             tick = replace(tick, faults=(*self.late_faults, *tick.faults))
             self.late_faults = []
+        if self.late_orders:
+            tick = replace(tick, orders=(*self.late_orders, *tick.orders))
+            self.late_orders = []
         return tick
 
     def forget_before(self, k: int) -> None:
@@ -177,6 +182,7 @@ class TickGate:
             if not self.lockstep:
                 for j in sorted(j for j in self.inbox.ticks if j < k):
                     self.late_faults += self.inbox.ticks[j].faults
+                    self.late_orders += self.inbox.ticks[j].orders
             self.inbox.ticks = {j: t for j, t in self.inbox.ticks.items() if j > k}
 
     def await_rejoin(self, ask: Callable[[], None], timeout_s: float) -> tuple[int, list[float], int] | None:

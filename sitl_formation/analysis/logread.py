@@ -50,9 +50,10 @@ from sitl_formation.analysis.flightlog import (
     assemble_record,
 )
 from sitl_formation.config.load import scenario_from_dict
-from sitl_formation.config.scenario import Scenario
-from sitl_formation.errors import ScenarioError
+from sitl_formation.config.scenario import LeaderCommand, Scenario, with_commands
+from sitl_formation.errors import MessageError, ScenarioError
 from sitl_formation.messages.codec import Decoder, TruthDecoded
+from sitl_formation.messages.sim import TickOrder
 from sitl_formation.messages.tlog import read_tlog
 from sitl_formation.sim.record import FlightRecord, LinkEvent
 
@@ -216,12 +217,28 @@ def _lost(log: FlightLog) -> set[int]:
     return lost | gone
 
 
+def _orders(log: FlightLog) -> list[LeaderCommand]:
+    """The orders ground stations gave in flight (``order`` events), as the commands they were: at their ticks."""
+    out = []
+    for e in log.events:
+        if e.get("event") == "order":
+            try:
+                o = TickOrder.from_json(
+                    {k: v for k, v in e.items() if k not in ("event", "wall_time", "t_s", "source")}, ""
+                )
+            except MessageError as err:
+                raise ValueError(f"an order event: {err}") from None
+            out.append(LeaderCommand(float(e["t_s"]), o.order))
+    return out
+
+
 def record_of(log: FlightLog) -> FlightRecord:
     """GroundProcess.record, on the truth frames instead of the vehicles' tick-done messages (both go
     through :func:`~sitl_formation.analysis.flightlog.assemble_record`)."""
     sc = _scenario(log)
     try:
         lost = _lost(log)
+        sc = with_commands(sc, _orders(log))
         runtime_events = [
             LinkEvent(
                 int(round(float(e["t_s"]) * 1000)),
@@ -237,7 +254,7 @@ def record_of(log: FlightLog) -> FlightRecord:
         end = log.end
         v2v = {str(k): int(c) for k, c in ((end or {}).get("v2v") or {}).items()}  # logs of write_flight_log
     except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise LogError(log.run_dir / EVENTS, f"corrupt: a link, vehicle_lost/back or end event: {e!r}") from None
+        raise LogError(log.run_dir / EVENTS, f"corrupt: a link, order, vehicle_lost/back or end event: {e!r}") from None
     wall = 0.0
     if end is not None and isinstance(end.get("wall_time_s"), (int, float)):
         wall = float(end["wall_time_s"])

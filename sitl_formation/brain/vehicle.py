@@ -65,14 +65,16 @@ from typing import Any
 
 import numpy as np
 
-from sitl_formation.config.scenario import LeaderCommand, Scenario
+from sitl_formation.brain.leader import LeaderGuidance, LeaderLimits
+from sitl_formation.config.scenario import Scenario
 from sitl_formation.control.problem import NMPTCProblem, Solution, SolveInputs
 from sitl_formation.control.solver import shift_inputs, solve
 from sitl_formation.errors import SolverError
 from sitl_formation.estimation.ekf import OwnStateEKF, TrackerBank, predict_constant, process_noise_cov
 from sitl_formation.estimation.imm import DEFAULT_IMM_SWITCH, IMMTrackerBank
 from sitl_formation.estimation.turn import DEFAULT_TURN_Q_STD, TurnTrackerBank, predict_turn
-from sitl_formation.guidance.orbit import guided_motion, guided_positions, orbit_positions
+from sitl_formation.guidance.orbit import orbit_positions
+from sitl_formation.guidance.orders import Order
 from sitl_formation.guidance.path import (
     horizon_times,
     path_pose,
@@ -81,7 +83,7 @@ from sitl_formation.guidance.path import (
     slot_positions,
 )
 from sitl_formation.messages.types import ModeChange, PeerReport
-from sitl_formation.names import COMM, LOST, RADAR, Mode, TrackerModel
+from sitl_formation.names import COMM, LOST, RADAR, LeaderOrder, Mode, TrackerModel
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
 from sitl_formation.state import IPSI, IV, IX, IY, FloatArray
 
@@ -241,6 +243,7 @@ class StepResult:
     mode_changes: tuple[ModeChange, ...]
     desired: FloatArray  # (N+1, 2) the desired outputs y_d over the horizon the solver tracked
     solve_inputs: SolveInputs | None = None  # what the solver was given (a host may record it to replay)
+    reached: tuple[int, ...] = ()  # the leader's mission items completed at this step
 
 
 def _no_timer() -> float:
@@ -272,28 +275,26 @@ class VehicleBrain:
         self._lost_phase: str | None = None
         # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
         self._predicted: dict[int, tuple[Mode, FloatArray] | None] = {}
-        # the leader's guided target: centre, loiter radius, speed, turn rate bound (guidance.orbit.guided_motion)
-        self._guided: tuple[FloatArray, float, float, float] | None = None
+        # the leader's standing order (its scripted path until told otherwise)
+        self.leader: LeaderGuidance | None = None
+        if config.role == "leader":
+            p = config.problem
+            self.leader = LeaderGuidance(LeaderLimits(config.path_speed_mps, p.v_bounds_mps, p.u_max_mps2[1]))
 
-    def order(self, command: LeaderCommand) -> None:
-        """Take a leader's order (:class:`~sitl_formation.config.scenario.LeaderCommand`): from the next step on
-        the reference is the guided flight to its target and the orbit there, or (``path``) the scripted path
-        again. ``ValueError`` for a wingman: only the leader takes orders."""
-        cfg = self.config
-        if cfg.role != "leader":
-            raise ValueError(f"vehicle {cfg.sysid} is a wingman: only the leader takes a {command.command!r} order")
-        if command.command == "path":
-            self._guided = None
-            return
-        speed, rate = guided_motion(
-            cfg.path_speed_mps, cfg.problem.v_bounds_mps, cfg.problem.u_max_mps2[1], command.loiter_radius_m
-        )
-        self._guided = (np.array([command.x_m, command.y_m], dtype=np.float64), command.loiter_radius_m, speed, rate)
+    def order(self, order: Order) -> None:
+        """Take a leader's order (:class:`~sitl_formation.guidance.orders.Order`): from the next step on the
+        reference is the guided flight to its target and the orbit there, a loiter where it is, a mission, or
+        (``path``) the scripted path again. ``ValueError`` for a wingman: only the leader takes orders."""
+        if self.leader is None:
+            raise ValueError(
+                f"vehicle {self.config.sysid} is a wingman: only the leader takes a {order.command!r} order"
+            )
+        self.leader.order(order)
 
     @property
-    def guided(self) -> tuple[FloatArray, float, float] | None:
-        """The leader's guided target, ``(centre (2,), loiter radius, speed)``, or None (the scripted path)."""
-        return None if self._guided is None else (self._guided[0].copy(), self._guided[1], self._guided[2])
+    def flight_mode(self) -> LeaderOrder | None:
+        """The leader's order flown (``path``, ``guided``, ``loiter``, ``mission``); None for a wingman."""
+        return None if self.leader is None else self.leader.mode
 
     @property
     def mode(self) -> Mode | None:
@@ -365,9 +366,9 @@ class VehicleBrain:
         n = cfg.problem.horizon
         changes: list[ModeChange] = []
         mode: Mode | None = None
-        if cfg.role == "leader" and self._guided is not None:
-            centre, radius, speed, rate = self._guided
-            y_ref = guided_positions(centre, radius, x_hat[IX : IY + 1], float(x_hat[IPSI]), speed, rate, n, cfg.ts)
+        ordered, reached = self.leader.reference(t_s, x_hat, n, cfg.ts) if self.leader is not None else (None, ())
+        if ordered is not None:
+            y_ref = ordered
         elif cfg.role == "leader":
             y_ref, _ = path_pose(
                 horizon_times(t_s, n, cfg.ts),
@@ -408,7 +409,9 @@ class VehicleBrain:
         self._u_prev = command
         report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
         inputs = SolveInputs(problem, x_hat, y_ref, warm, others)
-        return StepResult(command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref, inputs)
+        return StepResult(
+            command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref, inputs, reached
+        )
 
     def _others(self, time_ms: int, x_hat: FloatArray) -> FloatArray | None:
         """Predicted positions (N+1, M, 2) of the M other vehicles within :data:`SEPARATION_RADIUS_M`.

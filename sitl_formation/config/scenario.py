@@ -99,8 +99,12 @@ import numpy as np
 from sitl_formation.control import defaults as D
 from sitl_formation.errors import ScenarioError
 from sitl_formation.estimation import defaults as ED
+from sitl_formation.guidance.orders import LOITER_RADIUS_M as LOITER_RADIUS_M
+from sitl_formation.guidance.orders import Order, order_problem
 from sitl_formation.guidance.path import slot_position
 from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S, POS_MAX_M
+from sitl_formation.names import LEADER_ORDERS as LEADER_ORDERS
+from sitl_formation.names import LeaderOrder as LeaderOrder
 from sitl_formation.names import Role, Solver, TrackerModel
 from sitl_formation.state import FloatArray, wrap_angle
 
@@ -109,16 +113,12 @@ FaultAction = Literal["kill", "restore", "degrade"]
 Pattern = Literal["vee", "echelon", "line", "grid"]
 Side = Literal["right", "left"]
 FollowRule = Literal["ahead", "leader"]
-LeaderOrder = Literal["guided", "path"]
 
 START_KINDS: tuple[StartKind, ...] = ("fixed", "random")
 FAULT_ACTIONS: tuple[FaultAction, ...] = ("kill", "restore", "degrade")
 PATTERNS: tuple[Pattern, ...] = ("vee", "echelon", "line", "grid")
 SIDES: tuple[Side, ...] = ("right", "left")
 FOLLOW_RULES: tuple[FollowRule, ...] = ("ahead", "leader")
-LEADER_ORDERS: tuple[LeaderOrder, ...] = ("guided", "path")
-LOITER_RADIUS_M = 200.0
-"""The radius of the orbit a guided leader flies about its target, unless the command says another."""
 
 
 def fmt_number(x: float) -> str:
@@ -460,19 +460,16 @@ class FormationConfig:
 
 @dataclass(frozen=True)
 class LeaderCommand:
-    """An order to the leader at sim time ``at_s`` (a scenario's ``[[commands]]``, as a ground station gives it):
-
-    * ``guided``: fly to ``(x_m, y_m)`` (north, east of home) and orbit it clockwise at ``loiter_radius_m``
-      (:func:`sitl_formation.guidance.orbit.guided_positions`), at the path's speed (less if the orbit's lateral
-      acceleration ``V^2 / R`` would pass the bound), until another order;
-    * ``path``: back to the scripted path, where it is at that time (``leader_path``; the default).
-    """
+    """An order to the leader at sim time ``at_s`` (a scenario's ``[[commands]]``, or one a ground station gave
+    in flight): the :class:`~sitl_formation.guidance.orders.Order` (``path``, ``guided``, ``loiter``, ``mission``),
+    taken by the leader before the step of the first tick at or after ``at_s``."""
 
     at_s: float
-    command: LeaderOrder
-    x_m: float = 0.0
-    y_m: float = 0.0
-    loiter_radius_m: float = LOITER_RADIUS_M
+    order: Order
+
+    @property
+    def command(self) -> LeaderOrder:
+        return self.order.command
 
     def problem(self, duration_s: float, control: ControlConfig) -> tuple[str, str] | None:
         """The first thing wrong with this command in a flight of ``duration_s`` under ``control``: (its key, the
@@ -481,21 +478,19 @@ class LeaderCommand:
             return "at_s", f"must be in [0, duration_s = {fmt_number(duration_s)}], got {fmt_number(self.at_s)}"
         if self.command not in LEADER_ORDERS:
             return "command", f"must be one of {' | '.join(repr(c) for c in LEADER_ORDERS)}, got {self.command!r}"
-        for key, value in (("x_m", self.x_m), ("y_m", self.y_m)):
-            if not (math.isfinite(value) and abs(value) <= POS_MAX_M):
-                return key, f"must be within +-{POS_MAX_M:g} m of home, got {fmt_number(value)}"
-        v_low = control.v_bounds_mps[0]
-        least = v_low * v_low / control.u_max_mps2[1]  # the slowest orbit still needs v_low^2 / R <= u2 max
-        if not (math.isfinite(self.loiter_radius_m) and self.loiter_radius_m >= least):
-            return "loiter_radius_m", (
-                f"must be at least v_bounds_mps[0]^2 / u_max_mps2[1] = {fmt_number(least)} m (an orbit at the "
-                f"lowest speed within the lateral bound), got {fmt_number(self.loiter_radius_m)}"
-            )
-        return None
+        return order_problem(self.order, control.v_bounds_mps[0], control.u_max_mps2[1], POS_MAX_M)
 
     def tick(self, ts_s: float) -> int:
         """The tick that carries it: the first whose time is at or after ``at_s`` (ticks in whole ms)."""
         return math.ceil(int(round(self.at_s * 1000.0)) / int(round(ts_s * 1000.0)))
+
+
+def with_commands(scenario: Scenario, extra: Sequence[LeaderCommand]) -> Scenario:
+    """``scenario`` with ``extra`` commands too (a ground station's, dated at their ticks), in time order (a
+    scenario's command first at the same time)."""
+    if not extra:
+        return scenario
+    return dataclasses.replace(scenario, commands=tuple(sorted((*scenario.commands, *extra), key=lambda c: c.at_s)))
 
 
 def commands_due(commands: Sequence[LeaderCommand], k: int, ts_s: float) -> list[LeaderCommand]:

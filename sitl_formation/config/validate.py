@@ -55,6 +55,7 @@ from sitl_formation.config.scenario import (
 )
 from sitl_formation.config.zenoh_files import zenoh_config_problem
 from sitl_formation.errors import ScenarioError
+from sitl_formation.guidance.orders import MissionItem, Order
 from sitl_formation.limits import (
     GROUND_SYSID,
     LOSS_MAX,
@@ -64,7 +65,7 @@ from sitl_formation.limits import (
     SYSID_MIN,
     TICK_MS_MIN,
 )
-from sitl_formation.names import ROLES, SOLVERS, TRACKER_MODELS, Role, Solver, TrackerModel
+from sitl_formation.names import MISSION_KINDS, ROLES, SOLVERS, TRACKER_MODELS, MissionKind, Role, Solver, TrackerModel
 
 # --------------------------------------------------------------------------- validation
 
@@ -279,7 +280,7 @@ _VEHICLE_KEYS = _field_names(VehicleSpec)
 _FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
 _RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
 _FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
-_COMMAND_KEYS = ("at_s", "command", "x_m", "y_m", "loiter_radius_m")
+_COMMAND_KEYS = ("at_s", "command", "x_m", "y_m", "loiter_radius_m", "items", "start")
 _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
@@ -660,30 +661,77 @@ def _faults(top: _Table, duration_s: float, sysids: set[int]) -> tuple[LinkFault
     return tuple(sorted(out, key=lambda f: f.at_s))
 
 
+_ORDER_KEYS: dict[str, tuple[str, ...]] = {
+    "path": (),
+    "guided": ("x_m", "y_m", "loiter_radius_m"),
+    "loiter": ("loiter_radius_m",),
+    "mission": ("items", "start"),
+}
+"""The keys each command takes besides ``at_s`` and ``command``."""
+_ITEM_KEYS: dict[str, tuple[str, ...]] = {
+    "waypoint": ("x_m", "y_m", "radius_m"),
+    "loiter_unlim": ("x_m", "y_m", "radius_m"),
+    "loiter_time": ("x_m", "y_m", "radius_m", "time_s"),
+    "jump": ("jump_to", "repeat"),
+}
+"""The keys each mission item takes besides ``kind``."""
+
+
 def _commands(top: _Table, duration_s: float, control: ControlConfig) -> tuple[LeaderCommand, ...]:
     out: list[LeaderCommand] = []
     for row in top.tables("commands", _COMMAND_KEYS):
-        order = cast(LeaderOrder, row.choice("command", LEADER_ORDERS))
-        if order == "guided":
+        command = cast(LeaderOrder, row.choice("command", LEADER_ORDERS))
+        for key in _COMMAND_KEYS[2:]:
+            if row.has(key) and key not in _ORDER_KEYS[command]:
+                raise row.error(key, f"not used with command = {command!r} (it takes: "
+                                f"{', '.join(_ORDER_KEYS[command]) or 'nothing more'})")  # fmt: skip
+        if command == "guided":
             for key in ("x_m", "y_m"):
                 if not row.has(key):
                     raise row.error(key, "a 'guided' command needs the target: x_m and y_m (north, east of home)")
-        else:
-            for key in ("x_m", "y_m", "loiter_radius_m"):
-                if row.has(key):
-                    raise row.error(key, f"only used with command = 'guided', not {order!r}")
-        cmd = LeaderCommand(
-            at_s=row.number("at_s"),
-            command=order,
+        items: tuple[MissionItem, ...] = ()
+        if command == "mission":
+            items = tuple(_item(t) for t in row.tables("items", _ITEM_ALL_KEYS, required=True))
+        order = Order(
+            command,
             x_m=row.number("x_m", 0.0),
             y_m=row.number("y_m", 0.0),
             loiter_radius_m=row.number("loiter_radius_m", LOITER_RADIUS_M),
+            items=items,
+            start=row.integer("start", 0),
         )
+        cmd = LeaderCommand(at_s=row.number("at_s"), order=order)
         problem = cmd.problem(duration_s, control)
         if problem is not None:
             raise ScenarioError(top.source, field_path(row.path, problem[0]), problem[1])
         out.append(cmd)
     return tuple(sorted(out, key=lambda c: c.at_s))
+
+
+_ITEM_ALL_KEYS = ("kind", "x_m", "y_m", "radius_m", "time_s", "jump_to", "repeat")
+
+
+def _item(t: _Table) -> MissionItem:
+    kind = cast(MissionKind, t.choice("kind", MISSION_KINDS))
+    for key in _ITEM_ALL_KEYS[1:]:
+        if t.has(key) and key not in _ITEM_KEYS[kind]:
+            raise t.error(key, f"not used by a {kind!r} item (it takes: {', '.join(_ITEM_KEYS[kind])})")
+    if kind == "jump":
+        if not t.has("jump_to"):
+            raise t.error("jump_to", "a 'jump' needs the item it jumps to")
+    else:
+        for key in ("x_m", "y_m"):
+            if not t.has(key):
+                raise t.error(key, f"a {kind!r} item needs its place: x_m and y_m (north, east of home)")
+    return MissionItem(
+        kind,
+        x_m=t.number("x_m", 0.0),
+        y_m=t.number("y_m", 0.0),
+        radius_m=t.number("radius_m", 0.0),
+        time_s=t.number("time_s", 0.0),
+        jump_to=t.integer("jump_to", 0),
+        repeat=t.integer("repeat", 0),
+    )
 
 
 def _check_fault(source: str, path: str, f: LinkFault, duration_s: float, sysids: set[int]) -> None:

@@ -13,6 +13,8 @@ It imports numpy and :mod:`sitl_formation.state`; nothing else of the package.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from sitl_formation.state import FloatArray, wrap_angle
@@ -127,14 +129,37 @@ def guided_positions(
     A pure function: the leader calls it every tick from its estimate.
     """
     c = np.asarray(centre_m, dtype=np.float64)
+    return fly_courses(
+        lambda k, p, chi: orbit_course(c, radius_m, p, chi, gain),
+        position_m,
+        course_rad,
+        speed_mps,
+        rate_max_rad_s,
+        horizon,
+        ts,
+    )
+
+
+def fly_courses(
+    want: Callable[[int, FloatArray, float], float],
+    position_m: FloatArray,
+    course_rad: float,
+    speed_mps: float,
+    rate_max_rad_s: float,
+    horizon: int,
+    ts: float,
+) -> FloatArray:
+    """Positions (N+1, 2) flown from ``position_m`` on ``course_rad`` at ``speed_mps``, the course turning each
+    step towards ``want(k, p, chi)`` (the course asked for at step ``k``, point ``p``, course ``chi``) by at
+    most ``rate_max_rad_s * ts``, the point moving along the mean of the old and new course. Row 0 is
+    ``position_m``."""
     out = np.empty((horizon + 1, 2))
     out[0] = np.asarray(position_m, dtype=np.float64)
     step, turn = speed_mps * ts, rate_max_rad_s * ts
     chi = float(course_rad)
     for k in range(horizon):
         p = out[k]
-        want = orbit_course(c, radius_m, p, chi, gain)
-        new = chi + min(turn, max(-turn, wrap_angle(want - chi)))
+        new = chi + min(turn, max(-turn, wrap_angle(want(k, p, chi) - chi)))
         mean = chi + 0.5 * (new - chi)
         out[k + 1, 0] = p[0] + step * np.cos(mean)
         out[k + 1, 1] = p[1] + step * np.sin(mean)

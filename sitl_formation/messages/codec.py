@@ -129,6 +129,9 @@ PLANE_AUTO, PLANE_LOITER, PLANE_GUIDED = 10, 12, 15
 """ArduPlane's custom-mode numbers that a HEARTBEAT here borrows (pymavlink's ``mode_mapping_apm``)."""
 _HB_FLAGS = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _HB_AUTO, _HB_GUIDED = mavlink2.MAV_MODE_FLAG_AUTO_ENABLED, mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+_HB_STABILIZE = mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+_HB_MEANING = _HB_AUTO | _HB_GUIDED | _HB_STABILIZE
+"""The base_mode flags that, with custom_mode, tell the mode codes apart."""
 HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
     0: (
         _HB_FLAGS | _HB_AUTO,
@@ -137,6 +140,8 @@ HEARTBEAT_MODES: dict[int, tuple[int, int]] = {
     1: (_HB_FLAGS | _HB_GUIDED, PLANE_GUIDED),  # "comm": steered by the plan its leader sends over the link
     2: (_HB_FLAGS | _HB_AUTO | _HB_GUIDED, PLANE_AUTO),  # "radar": on its own radar track of the leader
     3: (_HB_FLAGS | _HB_AUTO, PLANE_LOITER),  # "lost": holds the leader's last track, then orbits a point
+    4: (_HB_FLAGS | _HB_GUIDED | _HB_STABILIZE, PLANE_GUIDED),  # the leader, to a ground station's target
+    5: (_HB_FLAGS | _HB_GUIDED | _HB_STABILIZE, PLANE_LOITER),  # the leader, orbiting where it was told to
 }
 """(base_mode, custom_mode) of the HEARTBEAT of each mode code (:data:`~sitl_formation.analysis.flightlog.MODE_CODES`).
 
@@ -148,18 +153,21 @@ wingman's own track of its leader), GUIDED when its target comes over MAVLink
 from another system (a comm wingman flies its slot on the leader's shared
 plan), LOITER when it has lost its leader. The GUIDED flag tells a radar
 wingman (AUTO, guided by its track) from the leader (AUTO); the pair is what
-:class:`Decoder` reads back as :attr:`HeartbeatDecoded.mode_code`.
+:class:`Decoder` reads back as :attr:`HeartbeatDecoded.mode_code`. A leader
+under a ground station's order (codes 4 and 5,
+:data:`~sitl_formation.names.LEADER_MODE_CODES`) flies GUIDED or LOITER with
+ArduPlane's own flags for them (GUIDED and STABILIZE), which tell it from a
+comm wingman (GUIDED) and a lost one (AUTO, LOITER); on its path or a mission
+it is AUTO, code 0, as before.
 """
-_MODE_OF_HEARTBEAT = {
-    (base & (_HB_AUTO | _HB_GUIDED), custom): code for code, (base, custom) in HEARTBEAT_MODES.items()
-}
+_MODE_OF_HEARTBEAT = {(base & _HB_MEANING, custom): code for code, (base, custom) in HEARTBEAT_MODES.items()}
 MODE_CODE_UNKNOWN = -1
 """:attr:`HeartbeatDecoded.mode_code` of a HEARTBEAT that is none of :data:`HEARTBEAT_MODES` (a ground station's)."""
 
 
 def heartbeat_mode_code(base_mode: int, custom_mode: int) -> int:
     """The mode code of a HEARTBEAT's ``base_mode`` and ``custom_mode``; :data:`MODE_CODE_UNKNOWN` if none."""
-    return _MODE_OF_HEARTBEAT.get((int(base_mode) & (_HB_AUTO | _HB_GUIDED), int(custom_mode)), MODE_CODE_UNKNOWN)
+    return _MODE_OF_HEARTBEAT.get((int(base_mode) & _HB_MEANING, int(custom_mode)), MODE_CODE_UNKNOWN)
 
 
 PEER_IDS = frozenset((_ID_DFA, _ID_HEARTBEAT))
@@ -238,6 +246,17 @@ class Encoder:
         frame = bytes(msg.pack(mav))
         mav.seq = (mav.seq + 1) % 256
         return frame
+
+    def mission_current(self, seq: int, total: int) -> bytes:
+        """MISSION_CURRENT of a mission of ``total`` items at item ``seq`` (``total``: done, the last item
+        shown, state COMPLETE)."""
+        done = seq >= total
+        state = mavlink2.MISSION_STATE_COMPLETE if done else mavlink2.MISSION_STATE_ACTIVE
+        return self.encode(mavlink2.MAVLink_mission_current_message(min(seq, total - 1), total, state))
+
+    def mission_item_reached(self, seq: int) -> bytes:
+        """MISSION_ITEM_REACHED of item ``seq``."""
+        return self.encode(mavlink2.MAVLink_mission_item_reached_message(seq))
 
     def _encode_payload(self, cls: type[Any], payload: bytes) -> bytes:
         """What :meth:`encode` makes of a message of type ``cls`` whose full payload is ``payload``.

@@ -14,7 +14,7 @@ the scenario's, is this tick before the end) are the receiver's.
 =====================  ==============  ===========================================
 message                plane           who
 =====================  ==============  ===========================================
-:class:`Tick`          ``sim/tick``    ground -> vehicles: tick ``k``, live set, faults, truth
+:class:`Tick`          ``sim/tick``    ground -> vehicles: tick ``k``, live set, faults, truth, orders
 :class:`Stop`          ``sim/tick``    ground -> vehicles: the flight is over
 :class:`RejoinReply`   ``sim/tick``    ground -> a rejoining vehicle: its last tick, state after it
 :class:`TickDone`      ``sim/done``    vehicle -> ground: the tick's true states, figures, counters
@@ -26,7 +26,8 @@ message                plane           who
 
 :func:`decode_tick_plane` and :func:`decode_ready_plane` tell apart the messages
 that share a plane. This module imports only the standard library, the error
-types, :mod:`sitl_formation.limits` and :mod:`.types`: nothing of transports,
+types, :mod:`sitl_formation.limits`, :mod:`.types` and the leader's orders
+(:mod:`sitl_formation.guidance.orders`): nothing of transports,
 processes, numerics or analysis.
 """
 
@@ -40,6 +41,7 @@ from dataclasses import fields as dataclasses_fields
 from typing import Any, ClassVar, Literal, NoReturn, Self, SupportsFloat, cast
 
 from sitl_formation.errors import MessageError
+from sitl_formation.guidance.orders import LOITER_RADIUS_M, MAX_MISSION_ITEMS, MissionItem, Order
 from sitl_formation.limits import (
     COMMAND_ID_MAX_CHARS,
     LOSS_MAX,
@@ -51,12 +53,14 @@ from sitl_formation.limits import (
 )
 from sitl_formation.limits import SYSID_MAX as VEHICLE_SYSID_MAX
 from sitl_formation.messages.types import MODE_CODES, ModeChange
-from sitl_formation.names import Mode
+from sitl_formation.names import LEADER_ORDERS, MISSION_KINDS, LeaderOrder, MissionKind, Mode
 
 INT_MAX = 2**53
 """Integers beyond this do not survive a ``float()`` (and ``math.isfinite`` raises on them)."""
 SYSID_MAX = 255
 """MAVLink system ids are 1..255."""
+MAX_ORDERS_PER_TICK = 8
+"""The most leader orders one tick carries (the newest, repeated: :class:`TickOrder`)."""
 
 LinkAction = Literal["kill", "restore", "degrade", "stop"]
 LINK_ACTIONS: tuple[LinkAction, ...] = ("kill", "restore", "degrade", "stop")
@@ -274,6 +278,74 @@ class LinkCommand(SimMessage):
         return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
 
 
+# --- ground -> the leader, inside a tick: an order -------------------------------------------------------------------
+_ITEM_FIELDS = ("x_m", "y_m", "radius_m", "time_s")
+
+
+def _order_json(order: Order) -> dict[str, Any]:
+    out: dict[str, Any] = {"command": order.command}
+    if order.command == "guided":
+        out.update(x_m=order.x_m, y_m=order.y_m)
+    if order.command in ("guided", "loiter"):
+        out["loiter_radius_m"] = order.loiter_radius_m
+    if order.command == "mission":
+        out["start"] = order.start
+        out["items"] = [
+            {"kind": it.kind, "jump_to": it.jump_to, "repeat": it.repeat}
+            if it.kind == "jump"
+            else {"kind": it.kind, **{k: getattr(it, k) for k in _ITEM_FIELDS}}
+            for it in order.items
+        ]
+    return out
+
+
+def _order(name: str, where: str, obj: Any) -> Order:
+    """An order's wire form, its types and the bounds every scenario shares checked (the receiver checks it
+    against its scenario: :func:`~sitl_formation.guidance.orders.order_problem`)."""
+    msg = _object(name, obj, where.rstrip(".") or "(message)")
+    command = msg.get("command")
+    if command not in LEADER_ORDERS:
+        raise MessageError(name, where + "command", f"not one of {', '.join(LEADER_ORDERS)}: {_brief(command)}")
+    x = _number(name, where + "x_m", msg.get("x_m", 0.0), -POS_MAX_M, POS_MAX_M)
+    y = _number(name, where + "y_m", msg.get("y_m", 0.0), -POS_MAX_M, POS_MAX_M)
+    radius = _number(name, where + "loiter_radius_m", msg.get("loiter_radius_m", LOITER_RADIUS_M), 0.0, POS_MAX_M)
+    raw = _list(name, where + "items", msg.get("items", []), MAX_MISSION_ITEMS)
+    items = []
+    for i, it in enumerate(raw):
+        at = f"{where}items[{i}]."
+        row = _object(name, it, at.rstrip("."))
+        kind = row.get("kind")
+        if kind not in MISSION_KINDS:
+            raise MessageError(name, at + "kind", f"not one of {', '.join(MISSION_KINDS)}: {_brief(kind)}")
+        values = {k: _number(name, at + k, row.get(k, 0.0), -POS_MAX_M, POS_MAX_M) for k in _ITEM_FIELDS}
+        jump_to = _int(name, at + "jump_to", row.get("jump_to", 0), 0, MAX_MISSION_ITEMS)
+        repeat = _int(name, at + "repeat", row.get("repeat", 0), -1, INT_MAX)
+        items.append(MissionItem(cast(MissionKind, kind), **values, jump_to=jump_to, repeat=repeat))
+    start = _int(name, where + "start", msg.get("start", 0), 0, MAX_MISSION_ITEMS)
+    return Order(cast(LeaderOrder, command), x, y, radius, tuple(items), start)
+
+
+@dataclass(frozen=True)
+class TickOrder:
+    """An order to the leader ``sysid`` (a ground station's, through the ground), ``id`` counting the flight's
+    orders from 1: a tick repeats the orders of the ticks just before it (a real-time vehicle may miss a
+    tick), and the leader takes each id once, at the first tick that carries it."""
+
+    id: int
+    sysid: int
+    order: Order
+
+    def to_json(self) -> dict[str, Any]:
+        return {"id": self.id, "to": self.sysid, **_order_json(self.order)}
+
+    @classmethod
+    def from_json(cls, obj: Any, where: str) -> TickOrder:
+        n = Tick.NAME
+        msg = _object(n, obj, where.rstrip("."))
+        return cls(_int(n, where + "id", msg.get("id"), 1, INT_MAX), _vehicle(n, where + "to", msg.get("to")),
+                   _order(n, where, msg))  # fmt: skip
+
+
 @dataclass(frozen=True)
 class TruthRow:
     """One live vehicle's true state in a tick (what the radars see), and whether it sent v2v the tick before."""
@@ -308,17 +380,21 @@ class Tick(SimMessage):
     live: tuple[int, ...]
     faults: tuple[LinkCommand, ...] = ()
     truth: tuple[TruthRow, ...] = ()
+    orders: tuple[TickOrder, ...] = ()
 
     NAME: ClassVar[str] = "tick"
 
     def to_json(self) -> Any:
         head: dict[str, Any] = {"k": self.k} if self.t_ms is None else {"k": self.k, "t_ms": self.t_ms}
-        return {
+        out = {
             **head,
             "live": list(self.live),
             "faults": [f.to_json() for f in self.faults],
             "truth": [r.to_json() for r in self.truth],
         }
+        if self.orders:
+            out["orders"] = [o.to_json() for o in self.orders]
+        return out
 
     @classmethod
     def from_json(cls, obj: Any) -> Tick:
@@ -340,7 +416,9 @@ class Tick(SimMessage):
             if r.sysid in seen:
                 raise MessageError(n, f"truth[{i}][0]", f"a second row of vehicle {r.sysid}")
             seen.add(r.sysid)
-        return cls(k, t_ms, live, faults, truth)
+        raw = _list(n, "orders", msg.get("orders", []), MAX_ORDERS_PER_TICK)
+        orders = tuple(TickOrder.from_json(o, f"orders[{i}].") for i, o in enumerate(raw))
+        return cls(k, t_ms, live, faults, truth, orders)
 
 
 @dataclass(frozen=True)

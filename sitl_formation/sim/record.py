@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sitl_formation.brain.leader import LeaderLimits, ordered_flight
 from sitl_formation.config.scenario import Scenario
-from sitl_formation.guidance.orbit import guided_motion, guided_positions
 from sitl_formation.guidance.path import path_pose_many, slot_positions
 from sitl_formation.messages.types import ModeChange
 from sitl_formation.names import Mode
-from sitl_formation.state import IPSI, IX, IY, FloatArray
+from sitl_formation.state import IX, IY, FloatArray
 
 
 @dataclass
@@ -149,29 +149,46 @@ def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     return pos
 
 
+ORDER_LAG_STEPS = 100
+"""How far (ticks) a leader may fall behind the flight its order asks for and still be judged on that flight's
+path (:func:`leader_desired`)."""
+
+
 def leader_desired(record: FlightRecord) -> FloatArray:
-    """Where the leader should have been (n, 2): its reference path, except from each ``guided`` command of the
-    scenario to the next command, where it is the guided flight from the leader's true state at the command's
-    tick (:func:`~sitl_formation.guidance.orbit.guided_positions`, with the brain's speed and turn rate): what
-    it was ordered to fly, flown from where it was. (The leader's NMPTC plans from its estimate each tick, so
-    even a perfect flight keeps a few metres from it on the transit; on the orbit both are the same circle.)"""
+    """Where the leader should have been (n, 2): its reference path, except from each other order of the
+    scenario's commands (a ground station's among them) to the next command. There it is judged on the path that
+    order asks for, not on when: the flight the order plans from the leader's true state at the command's tick
+    (:func:`~sitl_formation.brain.leader.ordered_flight`: a guided target and its orbit, a loiter, a mission) is
+    a path, and the desired position at each tick is its point nearest the leader, searched forward from the
+    last one (at most :data:`ORDER_LAG_STEPS` ahead of it). A guided or mission leader has no timetable: a
+    leader that turns late onto a transit keeps a constant lag behind the flight planned at the order, and an
+    orbit flown a little slower drifts in phase, and neither is a tracking error."""
     sc = record.scenario
     t, ts = record.t_s, sc.ts_s
     out = leader_reference(sc, t)
     lead = record.vehicles[sc.leader.sysid]
+    limits = LeaderLimits(sc.leader_path.speed_mps, sc.control.v_bounds_mps, sc.control.u_max_mps2[1])
     for j, c in enumerate(sc.commands):
-        if c.command != "guided":
+        if c.command == "path":
             continue
         i0 = int(np.searchsorted(t, c.tick(ts) * ts - 1e-9))
         i1 = t.size if j + 1 == len(sc.commands) else int(np.searchsorted(t, sc.commands[j + 1].tick(ts) * ts - 1e-9))
         if i0 >= i1:
             continue
-        x = lead.x_true[i0]
-        speed, rate = guided_motion(sc.leader_path.speed_mps, sc.control.v_bounds_mps, sc.control.u_max_mps2[1],
-                                    c.loiter_radius_m)  # fmt: skip
-        centre = np.array([c.x_m, c.y_m], dtype=np.float64)
-        out[i0:i1] = guided_positions(centre, c.loiter_radius_m, x[IX : IY + 1], float(x[IPSI]), speed, rate,
-                                      i1 - i0 - 1, ts)  # fmt: skip
+        path = ordered_flight(limits, c.order, lead.x_true[i0], float(t[i0]), i1 - i0 - 1 + ORDER_LAG_STEPS, ts)
+        out[i0:i1] = nearest_along(path, lead.x_true[i0:i1, IX : IY + 1], ORDER_LAG_STEPS)
+    return out
+
+
+def nearest_along(path: FloatArray, positions: FloatArray, window: int) -> FloatArray:
+    """For each of ``positions`` (m, 2) in turn, the point of ``path`` (p, 2) nearest it among the ``window``
+    points from the last one chosen on (the first: from the path's start): a path followed forward, never back."""
+    out = np.empty_like(positions)
+    j = 0
+    for i, p in enumerate(positions):
+        seg = path[j : j + window + 1]
+        j += int(np.argmin(np.sum((seg - p) ** 2, axis=1)))
+        out[i] = path[j]
     return out
 
 

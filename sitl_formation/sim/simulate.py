@@ -112,7 +112,7 @@ def simulate(
             events.append(LinkEvent(t_ms, f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s))
             next_fault += 1
         for order in commands_due(scenario.commands, k, scenario.ts_s):  # the leader's, before its step
-            brains[scenario.leader.sysid].order(order)
+            brains[scenario.leader.sysid].order(order.order)
         inboxes = bus.deliver(t_ms)
         commands = np.empty((len(ids), 2))
         for i, s in enumerate(ids):

@@ -1,0 +1,237 @@
+"""Flying the formation from a ground station: pymavlink as the ground station (not the project's client code) on
+the GCS bridge of a lockstep flight sets the leader's mode, sends it to a guided target 2 km away, uploads a
+6-item mission with a DO_JUMP and starts it; the refusals are acknowledged and counted; the run folder holds the
+orders, and ``report`` flies them again."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from helpers import assert_same_flight
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_formation.analysis.logread import record_from_log
+from sitl_formation.analysis.metrics import summarize
+from sitl_formation.config.load import load_scenario
+from sitl_formation.guidance.path import slot_positions
+from sitl_formation.messages.geodesy import global_to_local, local_to_global
+
+pytestmark = pytest.mark.timeout(300)
+
+TARGET = (2000.0, 0.0)  # 2 km north of home: the leader starts at home, flying north
+RADIUS = 200.0
+MISSION = [  # (MAV_CMD name, x north, y east, param1, param2, param3)
+    ("NAV_WAYPOINT", 2350.0, 250.0, 0.0, 0.0, 0.0),
+    ("NAV_WAYPOINT", 2350.0, 600.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_TIME", 2050.0, 750.0, 5.0, 0.0, 150.0),  # 5 s on a 150 m circle
+    ("DO_JUMP", 0.0, 0.0, 1.0, 1.0, 0.0),  # to item 1, once more
+    ("NAV_WAYPOINT", 1750.0, 450.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_UNLIM", 1750.0, 150.0, 0.0, 0.0, 0.0),
+]
+REACHED = [0, 1, 2, 1, 2, 4]  # every item completed, the jump taken once
+
+
+class Station:
+    """A ground station on pymavlink: what it heard of each vehicle, read as it waits."""
+
+    def __init__(self, mavutil: Any) -> None:
+        self.mavutil = mavutil
+        self.mav2 = mavutil.mavlink
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
+        self.port = int(self.conn.port.getsockname()[1])
+        self.modes: dict[int, str] = {}
+        self.pos: dict[int, tuple[float, float, int]] = {}  # sysid -> (lat, lon, time_boot_ms)
+        self.reached: list[int] = []
+        self.texts: list[tuple[int, str]] = []
+        self.acks: list[Any] = []
+        self.other: list[Any] = []
+
+    def _take(self, m: Any) -> None:
+        kind, src = m.get_type(), m.get_srcSystem()
+        if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.modes[src] = self.mavutil.mode_string_v10(m)
+        elif kind == "GLOBAL_POSITION_INT":
+            self.pos[src] = (m.lat / 1e7, m.lon / 1e7, m.time_boot_ms)
+        elif kind == "MISSION_ITEM_REACHED":
+            self.reached.append(int(m.seq))
+        elif kind == "STATUSTEXT":
+            self.texts.append((src, m.text))
+        elif kind in ("COMMAND_ACK", "MISSION_ACK"):
+            self.acks.append(m)
+        elif kind.startswith("MISSION_"):
+            self.other.append(m)
+
+    def until(self, what: str, cond: Callable[[], Any], timeout_s: float = 120.0) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            got = cond()
+            if got:
+                return got
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the ground station waited {timeout_s:.0f} s for {what}")
+            m = self.conn.recv_match(blocking=True, timeout=0.2)
+            if m is not None:
+                self._take(m)
+
+    def ack(self, command: int, send: Callable[[], None]) -> Any:
+        self.acks.clear()
+        send()
+        return self.until(
+            f"the COMMAND_ACK of {command}",
+            lambda: next((a for a in self.acks if a.get_type() == "COMMAND_ACK" and a.command == command), None),
+            10.0,
+        )
+
+    def mission_ack(self) -> Any:
+        return self.until(
+            "a MISSION_ACK", lambda: next((a for a in self.acks if a.get_type() == "MISSION_ACK"), None), 10.0
+        )
+
+    def xy(self, sysid: int, home: Any) -> tuple[float, float]:
+        lat, lon, _ = self.pos[sysid]
+        return global_to_local(lat, lon, home.lat_deg, home.lon_deg)
+
+    def upload(self, sysid: int, items: list[Any]) -> Any:
+        """The mission protocol as a ground station speaks it: MISSION_COUNT, then each item asked for."""
+        self.acks.clear()
+        self.conn.mav.mission_count_send(sysid, 1, len(items), 0)
+        sent: set[int] = set()
+        while True:
+            req = self.until("a MISSION_REQUEST_INT or the MISSION_ACK", lambda: self.acks or next(
+                (m for m in self.other if m.get_type() == "MISSION_REQUEST_INT"), None), 10.0)  # fmt: skip
+            if self.acks:
+                return self.acks[0]
+            self.other = [m for m in self.other if m is not req]
+            self.conn.mav.send(items[req.seq])
+            sent.add(req.seq)
+
+
+def _items(mav: Any, home: Any) -> list[Any]:
+    """The mission's items, encoded by the ground station's own MAVLink (its dialect, as it speaks it now)."""
+    out = []
+    for seq, (name, x, y, p1, p2, p3) in enumerate(MISSION):
+        cmd = getattr(mavlink2, f"MAV_CMD_{name}")
+        if name == "DO_JUMP":
+            frame, lat, lon = mavlink2.MAV_FRAME_MISSION, 0, 0
+        else:
+            frame = mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            la, lo = local_to_global(x, y, home.lat_deg, home.lon_deg)
+            lat, lon = round(la * 1e7), round(lo * 1e7)
+        out.append(mav.mission_item_int_encode(1, 1, seq, frame, cmd, 0, 1, p1, p2, p3, 0.0, lat, lon, 100.0))
+    return out
+
+
+def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_formation_keeps(run_flight) -> None:
+    from pymavlink import mavutil
+
+    home = load_scenario("paper").home
+    gs = Station(mavutil)
+    port = gs.port
+    mav2 = mavlink2
+    try:
+        ln = run_flight("paper", "--duration", "600", "--set", "faults=[]", "--transport", "udp", "--no-twin",
+                        "--gcs", f"udp:127.0.0.1:{port}")  # fmt: skip
+        ln.wait_started()
+        gs.until("the leader's HEARTBEAT (AUTO) and position", lambda: gs.modes.get(1) == "AUTO" and 1 in gs.pos)
+
+        # refusals, each acknowledged as it should be
+        ack = gs.ack(
+            mav2.MAV_CMD_NAV_TAKEOFF, lambda: gs.conn.mav.command_long_send(1, 1, mav2.MAV_CMD_NAV_TAKEOFF, 0, *[0] * 7)
+        )
+        assert ack.result == mav2.MAV_RESULT_UNSUPPORTED
+        lat, lon = local_to_global(*TARGET, home.lat_deg, home.lon_deg)
+        reposition = lambda s: lambda: gs.conn.mav.command_int_send(s, 1, mav2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, math.nan, round(lat * 1e7), round(lon * 1e7), 100.0)  # noqa: E731  # fmt: skip
+        ack = gs.ack(mav2.MAV_CMD_DO_REPOSITION, reposition(2))
+        assert ack.result == mav2.MAV_RESULT_DENIED and ack.get_srcSystem() == 2
+        gs.until("the wingman's reason", lambda: any(s == 2 and "only the leader" in t for s, t in gs.texts), 5.0)
+        ack = gs.ack(11, lambda: gs.conn.mav.set_mode_send(1, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0))  # MANUAL
+        assert ack.result == mav2.MAV_RESULT_DENIED
+        assert gs.upload(2, _items(gs.conn.mav, home)).type == mav2.MAV_MISSION_DENIED  # a wingman flies no mission
+
+        # a mode: GUIDED (ArduPlane's 15), seen in the leader's HEARTBEAT
+        ack = gs.ack(11, lambda: gs.conn.mav.set_mode_send(1, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15))
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        gs.until("the leader in GUIDED", lambda: gs.modes.get(1) == "GUIDED")
+
+        # a guided target 2 km away, once the wingmen have joined up (20 s): reached, then orbited
+        gs.until("20 s of flight", lambda: gs.pos[1][2] >= 20000)
+        ack = gs.ack(mav2.MAV_CMD_DO_REPOSITION, reposition(1))
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        ordered_ms = gs.pos[1][2]
+        assert math.dist(gs.xy(1, home), TARGET) > 1900.0
+
+        def there() -> bool:
+            return 1 in gs.pos and math.dist(gs.xy(1, home), TARGET) < 1.1 * RADIUS
+
+        gs.until("the leader at its target", there)
+        transit_s = (gs.pos[1][2] - ordered_ms) / 1000.0
+        assert transit_s < 90.0, transit_s  # 1.8 km to its circle at 25 m/s, and the turns
+
+        # a mission: uploaded, read back, started, flown
+        ack = gs.upload(1, _items(gs.conn.mav, home))
+        assert ack.type == mav2.MAV_MISSION_ACCEPTED
+        gs.other.clear()
+        gs.conn.mav.mission_request_list_send(1, 1, 0)
+        count = gs.until(
+            "the MISSION_COUNT", lambda: next((m for m in gs.other if m.get_type() == "MISSION_COUNT"), None), 10.0
+        )
+        assert count.count == len(MISSION)
+        gs.conn.mav.mission_request_int_send(1, 1, 3, 0)
+        jump = gs.until("item 3", lambda: next((m for m in gs.other if m.get_type() == "MISSION_ITEM_INT"), None), 10.0)
+        assert jump.command == mav2.MAV_CMD_DO_JUMP and (jump.param1, jump.param2) == (1.0, 1.0)
+        ack = gs.ack(
+            mav2.MAV_CMD_MISSION_START,
+            lambda: gs.conn.mav.command_long_send(1, 1, mav2.MAV_CMD_MISSION_START, 0, *[0] * 7),
+        )
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        gs.until("the leader in AUTO", lambda: gs.modes.get(1) == "AUTO", 10.0)
+        gs.until(f"MISSION_ITEM_REACHED {REACHED}", lambda: len(gs.reached) >= len(REACHED))
+        reached_ms = gs.pos[1][2]
+        assert gs.reached[: len(REACHED)] == REACHED
+        gs.until("the orbit of the last item", lambda: gs.pos[1][2] >= reached_ms + 20000)
+        # the flight is long enough for a slow ground station: stopped once it has seen all (a partial summary)
+        stop = subprocess.run(
+            [sys.executable, "-m", "sitl_formation", "stop", ln.run_id], capture_output=True, text=True, timeout=60
+        )
+        assert stop.returncode == 0, stop.stderr
+        rc, out = ln.wait()
+        assert rc == 128 + signal.SIGTERM, out
+    finally:
+        gs.conn.close()
+
+    s = json.loads((ln.out / "summary.json").read_text())
+    g = s["gcs"]
+    assert g["orders_taken"] == {"DO_REPOSITION": 1, "MISSION_START": 1, "SET_MODE": 1}, g
+    assert g["orders_refused"] == {
+        "DO_REPOSITION: DENIED": 1,
+        "SET_MODE: DENIED": 1,
+        "MISSION_COUNT: MAV_MISSION_DENIED": 1,
+    }, g
+    events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
+    orders = [e for e in events if e["event"] == "order"]
+    assert [o["command"] for o in orders] == ["guided", "guided", "mission"] and [o["id"] for o in orders] == [1, 2, 3]
+    said = [e for e in events if e["event"] == "gcs_order"]
+    assert len(said) == 5 and {e["result"] for e in said} == {"ACCEPTED", "DENIED"}
+
+    # the formation kept its slots in comm mode through the transit
+    rec = record_from_log(ln.out)  # the run folder, as report reads it: the orders are commands of its scenario
+    assert [c.command for c in rec.scenario.commands] == ["guided", "guided", "mission"]
+    t, lead = rec.t_s, rec.vehicles[1].x_true[: rec.t_s.size]
+    transit = (t >= orders[1]["t_s"]) & (np.hypot(lead[:, 2] - TARGET[0], lead[:, 3] - TARGET[1]) > 1.1 * RADIUS)
+    transit &= t <= orders[2]["t_s"]
+    assert transit.sum() > 500
+    for sysid in (2, 3):
+        tr = rec.vehicles[sysid]
+        assert tr.slot_m is not None and set(np.asarray(tr.mode)[: t.size][transit]) == {"comm"}
+        err = np.hypot(*(tr.x_true[: t.size, 2:4] - slot_positions(lead, tr.slot_m)).T)
+        assert math.sqrt(float(np.mean(err[transit] ** 2))) <= 5.0, (sysid, float(np.sqrt(np.mean(err[transit] ** 2))))
+    assert_same_flight(s, summarize(rec))  # report flies the same flight from the log

@@ -1,0 +1,238 @@
+"""The leader's orders: the mission flown (a pure state machine and its rollout), the scenario's mission and loiter
+commands, their wire form in a tick, the ground's desk of orders, and a mission and a loiter flown in
+``simulate``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ground.orders import MAX_WAITING, REPEAT_TICKS, OrderDesk
+from sitl_formation.brain.leader import LeaderGuidance, LeaderLimits
+from sitl_formation.config.load import load_scenario
+from sitl_formation.config.scenario import LeaderCommand
+from sitl_formation.errors import MessageError, ScenarioError
+from sitl_formation.guidance.orders import (
+    LOITER_RADIUS_M,
+    WAYPOINT_RADIUS_M,
+    MissionItem,
+    Order,
+    Progress,
+    loiter_centre,
+    mission_advance,
+    mission_positions,
+    mission_start,
+    mission_target,
+    order_problem,
+)
+from sitl_formation.messages.sim import Tick, TickOrder
+from sitl_formation.sim.simulate import simulate
+from sitl_formation.state import wrap_angle
+
+TS = 0.1
+WP = MissionItem("waypoint", 1000.0, 0.0)
+ORIGIN = np.array([0.0, 0.0])
+
+
+def test_a_waypoint_is_reached_within_its_radius_or_once_past_the_line_across_its_leg() -> None:
+    items = (WP, MissionItem("waypoint", 1000.0, 1000.0, radius_m=10.0))
+    p = mission_start(items, 0, ORIGIN)
+    assert p == Progress(0, (0.0, 0.0), (0, 0))
+    same, done = mission_advance(items, p, np.array([900.0, 60.0]), 1.0)  # 100 m short, 60 m aside: not yet
+    assert same == p and done == ()
+    p1, done = mission_advance(items, p, np.array([1000.0 - WAYPOINT_RADIUS_M + 1.0, 0.0]), 2.0)
+    assert done == (0,) and p1.seq == 1 and p1.leg_from == (1000.0, 0.0)
+    # 50 m wide of the second (radius 10 m), but past the line across its leg: reached, and the mission done
+    p2, done = mission_advance(items, p1, np.array([1001.0, 1050.0]), 3.0)
+    assert done == (1,) and p2.done(items)
+    orbit, centre, radius = mission_target(items, p2)  # done: it orbits the last place it flew to
+    assert orbit and centre.tolist() == [1000.0, 1000.0] and radius == LOITER_RADIUS_M
+
+
+def test_a_loiter_time_counts_from_arrival_and_a_jump_repeats_its_count() -> None:
+    loiter = MissionItem("loiter_time", 0.0, 500.0, radius_m=150.0, time_s=20.0)
+    items = (WP, loiter, MissionItem("jump", jump_to=0, repeat=2), MissionItem("loiter_unlim", 0.0, 0.0))
+    p = mission_start(items, 0, ORIGIN)
+    flown: list[int] = []
+    for lap in range(3):  # the first time through, then twice again (repeat = 2)
+        p, done = mission_advance(items, p, np.array([1000.0, 0.0]), 100.0 * lap)
+        flown += done
+        p, done = mission_advance(items, p, np.array([0.0, 800.0]), 100.0 * lap + 1.0)  # 300 m off: not there
+        assert done == () and p.loiter_since_s is None
+        p, done = mission_advance(items, p, np.array([0.0, 660.0]), 100.0 * lap + 2.0)  # on the circle: timed
+        assert done == () and p.loiter_since_s == 100.0 * lap + 2.0
+        p, done = mission_advance(items, p, np.array([150.0, 500.0]), 100.0 * lap + 21.9)
+        assert done == ()
+        p, done = mission_advance(items, p, np.array([150.0, 500.0]), 100.0 * lap + 22.0)
+        flown += done
+    assert flown == [0, 1] * 3 and p.seq == 3 and p.jumps == (0, 0, 2, 0)
+    p, done = mission_advance(items, p, np.array([0.0, 200.0]), 400.0)  # loiter_unlim: never done
+    assert done == () and p.seq == 3 and mission_target(items, p)[0]
+
+
+def test_a_jump_for_ever_keeps_jumping() -> None:
+    items = (WP, MissionItem("waypoint", 0.0, 0.0), MissionItem("jump", jump_to=0, repeat=-1))
+    p = mission_start(items, 0, ORIGIN)
+    for i in range(50):
+        p, done = mission_advance(items, p, np.array([1000.0, 0.0]) if i % 2 == 0 else ORIGIN, float(i))
+        assert done == (i % 2,) and p.seq == (i + 1) % 2
+    assert p.jumps[2] == 25
+
+
+def test_the_mission_reference_flies_at_its_speed_turns_within_its_bound_and_takes_the_items_on_the_way() -> None:
+    items = (MissionItem("waypoint", 0.0, 300.0), MissionItem("waypoint", -300.0, 300.0))
+    p = mission_start(items, 0, ORIGIN)
+    speed, rate = 25.0, 0.2
+    ref = mission_positions(items, p, ORIGIN, 0.0, speed, rate, 1200, TS, 0.0)  # heading north, the first due east
+    assert ref.shape == (1201, 2) and np.array_equal(ref[0], ORIGIN)
+    d = np.diff(ref, axis=0)
+    assert np.allclose(np.hypot(*d.T), speed * TS, rtol=1e-12)
+    courses = np.arctan2(d[:, 1], d[:, 0])
+    turns = np.abs([wrap_angle(b - a) for a, b in zip(courses[:-1], courses[1:], strict=False)])
+    assert turns.max() <= rate * TS + 1e-12
+    near_first = np.hypot(*(ref - [0.0, 300.0]).T).min()
+    near_second = np.hypot(*(ref - [-300.0, 300.0]).T).min()
+    assert near_first < WAYPOINT_RADIUS_M and near_second < WAYPOINT_RADIUS_M  # it flies to one, then the next
+    end = np.hypot(*(ref[-300:] - [-300.0, 300.0]).T)  # then orbits the last
+    assert np.abs(end - LOITER_RADIUS_M).max() < 0.1 * LOITER_RADIUS_M
+
+
+def test_a_loiter_begins_on_its_circle_on_the_right() -> None:
+    c = loiter_centre(np.array([100.0, 0.0]), 0.0, 200.0)  # heading north: the centre is 200 m east
+    assert c == pytest.approx([100.0, 200.0])
+    c = loiter_centre(np.array([0.0, 0.0]), math.pi / 2, 150.0)  # heading east: 150 m south
+    assert c == pytest.approx([-150.0, 0.0])
+    g = LeaderGuidance(LeaderLimits(25.0, (15.0, 40.0), 10.0))
+    g.order(Order("loiter", loiter_radius_m=300.0))
+    ref, _ = g.reference(0.0, np.array([25.0, 0.0, 0.0, 0.0]), 600, TS)
+    assert ref is not None and g.mode == "loiter"
+    assert np.abs(np.hypot(*(ref - [0.0, 300.0]).T) - 300.0).max() < 3.0  # on its circle from the start
+
+
+@pytest.mark.parametrize(
+    ("order", "field"),
+    [
+        (Order("guided", 1e9, 0.0), "x_m"),
+        (Order("loiter", loiter_radius_m=5.0), "loiter_radius_m"),
+        (Order("mission"), "items"),
+        (Order("mission", items=(MissionItem("jump", jump_to=0),)), "items"),  # nothing to fly to
+        (Order("mission", items=(WP,), start=3), "start"),
+        (Order("mission", items=(WP, MissionItem("jump", jump_to=1))), "items[1].jump_to"),  # a jump to a jump
+        (Order("mission", items=(WP, MissionItem("jump", jump_to=7))), "items[1].jump_to"),
+        (Order("mission", items=(WP, MissionItem("jump", jump_to=0, repeat=-2))), "items[1].repeat"),
+        (Order("mission", items=(MissionItem("loiter_unlim", 0.0, 0.0, radius_m=10.0),)), "items[0].radius_m"),
+        (Order("mission", items=(MissionItem("loiter_time", 0.0, 0.0, time_s=-1.0),)), "items[0].time_s"),
+        (Order("mission", items=(MissionItem("waypoint", math.nan, 0.0),)), "items[0].x_m"),
+    ],
+)
+def test_an_order_a_leader_cannot_fly_names_what_is_wrong(order, field) -> None:
+    problem = order_problem(order, 15.0, 10.0, 1e7)
+    assert problem is not None and problem[0] == field, problem
+
+
+MISSION = {
+    "at_s": 5.0,
+    "command": "mission",
+    "items": [
+        {"kind": "waypoint", "x_m": 500.0, "y_m": 300.0},
+        {"kind": "loiter_time", "x_m": 900.0, "y_m": 300.0, "time_s": 10.0, "radius_m": 150.0},
+        {"kind": "jump", "jump_to": 0, "repeat": 1},
+        {"kind": "loiter_unlim", "x_m": 500.0, "y_m": 700.0},
+    ],
+}
+
+
+def test_the_scenario_takes_mission_and_loiter_commands_and_names_what_is_wrong() -> None:
+    sc = load_scenario("paper", overrides={"commands": [MISSION, {"at_s": 1.0, "command": "loiter"}]})
+    assert [c.command for c in sc.commands] == ["loiter", "mission"]
+    assert sc.commands[0] == LeaderCommand(1.0, Order("loiter"))
+    m = sc.commands[1].order
+    assert m.items[1] == MissionItem("loiter_time", 900.0, 300.0, radius_m=150.0, time_s=10.0)
+    assert m.items[2] == MissionItem("jump", jump_to=0, repeat=1) and m.start == 0
+    for bad, key in (
+        ({**MISSION, "items": []}, "commands[0].items"),
+        ({**MISSION, "items": [{"kind": "land", "x_m": 0.0, "y_m": 0.0}]}, "commands[0].items[0].kind"),
+        ({**MISSION, "items": [{"kind": "waypoint", "x_m": 1.0}]}, "commands[0].items[0].y_m"),
+        ({**MISSION, "items": [{"kind": "jump", "x_m": 1.0, "jump_to": 0}]}, "commands[0].items[0].x_m"),
+        (
+            {**MISSION, "items": [{"kind": "waypoint", "x_m": 1.0, "y_m": 1.0, "time_s": 3.0}]},
+            "commands[0].items[0].time_s",
+        ),
+        ({**MISSION, "start": 9}, "commands[0].start"),
+        ({"at_s": 1.0, "command": "loiter", "x_m": 3.0}, "commands[0].x_m"),
+        ({"at_s": 1.0, "command": "path", "items": []}, "commands[0].items"),
+        ({"at_s": 1.0, "command": "mission"}, "commands[0].items"),
+    ):
+        with pytest.raises(ScenarioError) as err:
+            load_scenario("paper", overrides={"commands": [bad]})
+        assert err.value.field == key, (bad, str(err.value))
+
+
+def test_a_tick_carries_orders_and_refuses_a_bad_one_by_its_field() -> None:
+    mission = load_scenario("paper", overrides={"commands": [MISSION]}).commands[0].order
+    tick = Tick(
+        7, 700, (1, 2, 3), orders=(TickOrder(1, 1, mission), TickOrder(2, 1, Order("guided", 5.0, -6.0, 300.0)))
+    )
+    assert Tick.decode(tick.encode()) == tick
+    assert "orders" not in Tick(1, 100, (1,)).to_json()  # a tick without orders says nothing of them
+    good = tick.to_json()
+    for path, value, field in (
+        (("orders", 0, "command"), "land", "orders[0].command"),
+        (("orders", 0, "id"), 0, "orders[0].id"),
+        (("orders", 0, "to"), 0, "orders[0].to"),
+        (("orders", 1, "x_m"), math.inf, "orders[1].x_m"),
+        (("orders", 0, "items", 2, "kind"), "takeoff", "orders[0].items[2].kind"),
+        (("orders", 0, "items", 2, "repeat"), -5, "orders[0].items[2].repeat"),
+        (("orders", 0, "items"), [{}] * 101, "orders[0].items"),
+    ):
+        bad = Tick.from_json(good).to_json()
+        node = bad
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        with pytest.raises(MessageError) as err:
+            Tick.from_json(bad)
+        assert err.value.field == field, (path, str(err.value))
+
+
+def test_the_desk_numbers_dates_repeats_and_refuses_orders() -> None:
+    sc = load_scenario("paper")
+    desk = OrderDesk(sc)
+    assert desk.offer(2, Order("loiter")) is not None and "only the leader" in (desk.offer(3, Order("loiter")) or "")
+    assert "loiter_radius_m" in (desk.offer(1, Order("loiter", loiter_radius_m=1.0)) or "")
+    assert desk.refused == 3
+    assert desk.offer(1, Order("guided", 100.0, 200.0)) is None
+    new, carried = desk.take(40)
+    assert [o.id for o in new] == [1] and carried == tuple(new)
+    assert desk.commands == [LeaderCommand(4.0, Order("guided", 100.0, 200.0))]  # dated at its tick
+    assert desk.take(40 + REPEAT_TICKS)[1] == carried  # repeated for REPEAT_TICKS ticks
+    assert desk.take(41 + REPEAT_TICKS) == ([], ())
+    for _ in range(MAX_WAITING):
+        assert desk.offer(1, Order("loiter")) is None
+    assert "wait" in (desk.offer(1, Order("loiter")) or "") and desk.refused == 4
+
+
+def test_a_mission_flown_in_simulate_reaches_every_item_and_the_wingmen_keep_their_slots() -> None:
+    sc = load_scenario("paper", overrides={"faults": [], "duration_s": 150.0, "commands": [MISSION]})
+    rec = simulate(sc)
+    t, lead = rec.t_s, rec.vehicles[1].x_true[: rec.t_s.size, 2:4]
+    g = LeaderGuidance(LeaderLimits(25.0, sc.control.v_bounds_mps, sc.control.u_max_mps2[1]))
+    g.order(sc.commands[0].order)
+    reached: list[tuple[float, int]] = []
+    for i in range(int(5.0 / TS), t.size):  # the items the true flight completes, judged as the leader judges
+        _, done = g.reference(float(t[i]), np.array([25.0, 0.0, *lead[i]]), 1, TS)
+        reached += [(float(t[i]), s) for s in done]
+    assert [s for _, s in reached] == [0, 1, 0, 1], reached  # the jump flew the first two items twice
+    wp = np.hypot(*(lead - [500.0, 300.0]).T)
+    assert wp.min() < 20.0  # it flies through the waypoint, not past it
+    last = np.hypot(*(lead[t > reached[-1][0] + 40.0] - [500.0, 700.0]).T)
+    assert last.size and np.abs(last - LOITER_RADIUS_M).max() < 15.0  # then orbits the last item for ever
+    for s in (2, 3):
+        e = rec.vehicles[s]
+        from sitl_formation.guidance.path import slot_positions
+
+        assert e.slot_m is not None
+        err = np.hypot(*(e.x_true[: t.size, 2:4] - slot_positions(rec.vehicles[1].x_true[: t.size], e.slot_m)).T)
+        assert math.sqrt(float(np.mean(err[t > 20.0] ** 2))) < 5.0
