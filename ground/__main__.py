@@ -34,6 +34,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "routes there; without this it answers on loopback only)",
     )
     p.add_argument(
+        "--gcs-per-vehicle",
+        type=int,
+        metavar="BASE",
+        help="give vehicle N its own MAVLink endpoint, a TCP server on 127.0.0.1:BASE + 10 (N - 1) "
+        "(sim_vehicle.py's rule from 5760)",
+    )
+    p.add_argument(
         "--attach",
         action="store_true",
         help="real time: join a flight already under way (a ground restarted after a crash); logs to "
@@ -66,11 +73,12 @@ def entry(argv: list[str] | None = None) -> int:
         overrides=overrides_from_args(args),
         gcs=args.gcs,
         gcs_remote=args.gcs_remote,
+        gcs_per_vehicle=args.gcs_per_vehicle,
         attach=args.attach,
     )
     try:
         return main(cfg)
-    except ValueError as e:  # a bad --gcs target
+    except (ValueError, OSError) as e:  # a bad --gcs target, an endpoint's port taken
         print(f"ground: {e}", file=sys.stderr)
         return 2
 

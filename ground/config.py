@@ -26,6 +26,7 @@ class GroundConfig:
     heartbeat_lost_s: float = 3.0  # sim time without a HEARTBEAT before a vehicle is marked lost
     gcs: str | None = None  # "udp:HOST:PORT": forward telemetry to a ground station (MAVProxy, QGroundControl)
     gcs_remote: bool = False  # the bridge may answer a ground station on another host (else: loopback only)
+    gcs_per_vehicle: int | None = None  # vehicle N's own TCP endpoint on this + 10 (N - 1) (ground.gcs_endpoint)
     lost_after_s: float = 10.0  # lockstep: wall time to wait for a vehicle before flying on without it
     twin: bool = True  # fly the communication-based twin in process for table1.md
     figures: bool = True  # write the figures into the run folder

@@ -42,7 +42,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -515,8 +515,9 @@ class GcsBridge:
         on_event: Callable[..., None] | None = None,
         leader_at: Callable[[int], tuple[float, float, float, float] | None] | None = None,
         log_frames: Callable[[list[bytes]], None] | None = None,
+        sysids: Collection[int] | None = None,
     ) -> None:
-        self.host, self.port = parse_target(target)
+        self.host, self.port = self._parse(target)
         self.orders = orders
         self._on_event = on_event
         self._leader_at = leader_at
@@ -534,7 +535,10 @@ class GcsBridge:
                 v.sysid, Encoder(v.sysid, COMPID), params_for(scenario, v.sysid), leader=v.role == "leader"
             )
             for v in scenario.vehicles
+            if sysids is None or v.sysid in sysids
         }
+        self._others = frozenset(v.sysid for v in scenario.vehicles) - set(self._vehicles)
+        """Vehicles of the flight this bridge does not speak for (a per-vehicle endpoint speaks for one)."""
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
@@ -564,6 +568,10 @@ class GcsBridge:
         self._stop = threading.Event()
         self._closed = False
         self._last_pump = -math.inf
+
+    def _parse(self, target: str) -> tuple[str, int]:
+        """(host, port) of the target (a UDP ground station here; an endpoint has its own)."""
+        return parse_target(target)
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else ("running" if self._sock is not None else "not started")
@@ -658,7 +666,8 @@ class GcsBridge:
         sysid: object = item.report.sysid if isinstance(item, ReportDecoded) else getattr(item, "sysid", None)
         v = self._vehicles.get(sysid) if isinstance(sysid, int) else None
         if v is None:
-            self.ignored["telemetry of a system not in the scenario"] += 1
+            if sysid not in self._others:
+                self.ignored["telemetry of a system not in the scenario"] += 1
             return
         v.heard = now
         if isinstance(item, ReportDecoded):
@@ -831,11 +840,15 @@ class GcsBridge:
             if self._log_frames is not None and _msg_id(frame) in LOGGED:
                 self._later.append(functools.partial(self._log_frames, [frame]))
 
+    def _feed(self, data: bytes, addr: Address) -> list[Decoded]:
+        """The frames of what ``addr`` sent (a whole datagram here: a stream endpoint keeps one decoder a client)."""
+        return self._decoder.feed(data)
+
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self.datagrams += 1  # the decoder and these counters are this thread's alone
         with self._lock:
             self._earn(tuple(addr), len(data))
-        items = self._decoder.feed(data)  # never raises; refusals counted in rejected
+        items = self._feed(data, addr)  # never raises; refusals counted in rejected
         for item in items:
             try:
                 with self._lock:
@@ -905,6 +918,10 @@ class GcsBridge:
         if not _same_on_the_wire(float(item.msg.param_value), float(value)):
             why = f"{name} is read-only: set it in the scenario"
             frames.append(self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING))
+            self.orders_refused["PARAM_SET: read-only"] += 1
+            if self._on_event is not None:
+                fields = {"sysid": v.sysid, "request": "PARAM_SET", "param": name, "value": float(item.msg.param_value)}
+                self._later.append(functools.partial(self._on_event, "gcs_order", **fields, result="DENIED", why=why))
         self._reply(frames, addr)
 
     def _command(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:

@@ -32,6 +32,7 @@ from typing import Any
 from ground.commands import CommandQueue
 from ground.config import GroundConfig
 from ground.gcs import GcsBridge
+from ground.gcs_endpoint import GcsEndpoint, endpoint_port, endpoint_problem
 from ground.orders import OrderDesk
 from ground.outputs import write_outputs
 from ground.recorder import FlightLog
@@ -45,6 +46,7 @@ from sitl_formation.host.procs import emit, ready_line
 from sitl_formation.host.procs import open_bus as _open_spec_bus
 from sitl_formation.host.tuning import freeze_heap
 from sitl_formation.limits import GROUND_SYSID
+from sitl_formation.messages.codec import Decoded
 from sitl_formation.messages.signing import PURPOSE_MAVLINK, PURPOSE_SIM, run_key
 from sitl_formation.messages.sim import (
     LinkCommand,
@@ -129,6 +131,7 @@ class GroundProcess:
         )
         self.commands = CommandQueue()
         self.orders = OrderDesk(sc)
+        self.issued_ms = 0  # the sim time of the latest tick issued
         self.log = FlightLog(self.ids, sc.home, mav_key, sim_stamps=cfg.clock == "lockstep")
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
         self.gcs = (
@@ -144,7 +147,24 @@ class GroundProcess:
             if cfg.gcs
             else None
         )
-        self.issued_ms = 0  # the sim time of the latest tick issued
+        self.endpoints: list[GcsEndpoint] = []
+        if cfg.gcs_per_vehicle is not None:
+            problem = endpoint_problem(self.ids, cfg.gcs_per_vehicle)
+            if problem is not None:
+                raise ValueError(problem)
+            self.endpoints = [
+                GcsEndpoint(
+                    "127.0.0.1",
+                    endpoint_port(s, cfg.gcs_per_vehicle),
+                    sc,
+                    s,
+                    orders=self.orders,
+                    on_event=self.event,
+                    leader_at=self.sup.estimate_of,
+                    log_frames=lambda f: self.log.frames(f, self.issued_ms),
+                )  # fmt: skip
+                for s in self.ids
+            ]
         self.issued: dict[int, Tick] = {}  # the ticks issued and not yet finished by every live vehicle
         self.issued_at: dict[int, float] = {}  # tick -> when it first went out (wall, ``now``)
         self.response_s: list[float] = []  # real time: per flown tick-done, how long after its tick went out
@@ -228,11 +248,18 @@ class GroundProcess:
             self.event("mode", t_s=m.time_ms / 1000.0, sysid=msg.sysid, peer=m.peer, mode=m.mode)
 
     def on_tlm(self, data: bytes) -> None:
-        items, rejected = self.log.telemetry(
-            data, self.issued_ms, self.gcs.on_telemetry if self.gcs is not None else None
-        )
+        items, rejected = self.log.telemetry(data, self.issued_ms, self._to_ground_stations)
         self.sup.on_telemetry(items, self.now())
         self.sup.on_rejected(rejected)
+
+    @property
+    def bridges(self) -> list[GcsBridge]:
+        """The fleet relay (``--gcs``) and each vehicle's own endpoint (``--gcs-per-vehicle``)."""
+        return ([self.gcs] if self.gcs is not None else []) + list(self.endpoints)
+
+    def _to_ground_stations(self, items: list[Decoded]) -> None:
+        for bridge in self.bridges:
+            bridge.on_telemetry(items)
 
     def on_ctl(self, data: bytes) -> None:
         self.commands.offer(data)  # the scenario's bounds (sitl_formation.limits), as every receiver
@@ -561,6 +588,9 @@ class GroundProcess:
             lockstep_timeouts=totals.lockstep_timeouts,
             supervisor=sup,
             gcs={"target": self.cfg.gcs, **self.gcs.stats()} if self.gcs is not None else None,
+            gcs_endpoints={str(e.sysid): {**e.stats(), "connections": e.connections} for e in self.endpoints}
+            if self.endpoints
+            else None,
             ticks=TickCounts(
                 clock.ticks_issued,
                 clock.overruns,
@@ -605,6 +635,13 @@ class GroundProcess:
                 self.gcs.start()  # before the bus: a ground station it cannot reach leaves nothing open
             except OSError as e:  # a host that does not resolve, no socket: a bad --gcs, one line
                 raise ValueError(f"--gcs {self.cfg.gcs!r}: {e.strerror or e}") from None
+        for endpoint in self.endpoints:
+            try:
+                endpoint.start()
+            except OSError as e:  # its port is taken
+                for bridge in self.bridges:
+                    bridge.close()
+                raise ValueError(f"--gcs-per-vehicle: {e.strerror or e}") from None
         bus = self.connect()
         emit(ready_line("ground", GROUND_SYSID))
         rc = 1
@@ -659,8 +696,8 @@ class GroundProcess:
             )
             self.write_outputs()
         finally:
-            if self.gcs is not None:
-                self.gcs.close()
+            for bridge in self.bridges:
+                bridge.close()
             bus.close()
             self.log.close()
         return rc

@@ -161,6 +161,7 @@ class GroundSummary:
     frames_logged: Mapping[int, int]  # telemetry frames in the tlog, by sysid
     sim_refused: Mapping[str, int]  # sim-plane messages the ground refused, by reason
     bad_ticks: Mapping[str, int]  # ticks each vehicle refused, by str(sysid)
+    gcs_endpoints: Mapping[str, Any] | None = None  # each vehicle's own endpoint's port and counts, by str(sysid)
 
     def to_json(self, metrics: Mapping[str, Any]) -> dict[str, Any]:
         """``summary.json``: the flight's ``metrics`` (:func:`~sitl_formation.analysis.metrics.summarize`)
@@ -189,6 +190,8 @@ class GroundSummary:
         out["supervisor"] = dict(self.supervisor)
         if self.gcs is not None:
             out["gcs"] = dict(self.gcs)
+        if self.gcs_endpoints is not None:
+            out["gcs_endpoints"] = dict(self.gcs_endpoints)
         out["ticks"] = self.ticks.to_json()
         out["refused"] = dict(self.refused)
         return out

@@ -353,6 +353,8 @@ EDGE_INPUTS = [
     (["run", "--gcs", "udp:host.invalid:14550"], "sitl-formation run: --gcs: host 'host.invalid' ", "not resolve"),
     (["run", "--gcs", " udp:127.0.0.1:14550"], "sitl-formation run: --gcs ' udp:127.0.0.1:14550': ", "a space"),
     (["run", "--gcs", "udp: 127.0.0.1:14550"], "sitl-formation run: --gcs 'udp: 127.0.0.1:14550': ", "a space"),
+    (["run", "--gcs-per-vehicle", "65530"], "sitl-formation run: --gcs-per-vehicle 65530: ", "within 1024..65535"),
+    (["run", "--gcs-per-vehicle", "80"], "sitl-formation run: --gcs-per-vehicle 80: ", "within 1024..65535"),
     (["run", "--zenoh-config", "{fifo}"], "sitl-formation run: --zenoh-config: {fifo}: ", "is a FIFO"),
     (["run", "--zenoh-config", "{zero}"], "sitl-formation run: --zenoh-config: /dev/zero: ", "a character device"),
     (["run", "--zenoh-config", "{bad}"], "sitl-formation run: --zenoh-config: {bad}: ", "not a valid Zenoh config"),

@@ -230,3 +230,22 @@ def test_a_mission_is_uploaded_read_back_and_started_and_a_bad_one_is_refused(or
     (new,), _ = desk.take(5)
     assert new.order == Order("path")
     assert bridge.errors == {}
+
+
+def test_a_taken_endpoint_port_is_one_line_naming_the_vehicle_and_exit_2(capsys) -> None:
+    import socket
+
+    from sitl_formation.launch import cli
+
+    squatter = socket.socket()
+    squatter.bind(("127.0.0.1", 0))
+    squatter.listen(1)
+    port = squatter.getsockname()[1]
+    try:
+        assert cli.main(["run", "--gcs-per-vehicle", str(port - 10), "--out", "/nonexistent/never-made"]) == 2
+    finally:
+        squatter.close()
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(
+        f"sitl-formation run: --gcs-per-vehicle {port - 10}: vehicle 2's port {port}"
+    )

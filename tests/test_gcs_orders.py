@@ -5,13 +5,19 @@ orders, and ``report`` flies them again."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import queue
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,6 +60,7 @@ class Station:
         self.texts: list[tuple[int, str]] = []
         self.acks: list[Any] = []
         self.other: list[Any] = []
+        self.params: dict[int, dict[int, float]] = {}  # sysid -> param_index -> value
 
     def _take(self, m: Any) -> None:
         kind, src = m.get_type(), m.get_srcSystem()
@@ -67,6 +74,8 @@ class Station:
             self.texts.append((src, m.text))
         elif kind in ("COMMAND_ACK", "MISSION_ACK"):
             self.acks.append(m)
+        elif kind == "PARAM_VALUE":
+            self.params.setdefault(src, {})[int(m.param_index)] = float(m.param_value)
         elif kind.startswith("MISSION_"):
             self.other.append(m)
 
@@ -235,3 +244,157 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
         err = np.hypot(*(tr.x_true[: t.size, 2:4] - slot_positions(lead, tr.slot_m)).T)
         assert math.sqrt(float(np.mean(err[transit] ** 2))) <= 5.0, (sysid, float(np.sqrt(np.mean(err[transit] ** 2))))
     assert_same_flight(s, summarize(rec))  # report flies the same flight from the log
+
+
+class MAVProxy:
+    """``mavproxy.py --master tcp:...`` as a user runs it, its console read line by line as it comes; commands
+    typed on its stdin."""
+
+    def __init__(self, master: str, cwd: Path) -> None:
+        exe = Path(sys.executable).parent / "mavproxy.py"
+        cmd = [sys.executable, str(exe)] if exe.exists() else ["mavproxy.py"]
+        self.proc = subprocess.Popen(
+            [*cmd, "--master", master, "--nowait", "--source-system", "255"],
+            cwd=cwd,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+        )
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip("\n"))
+
+    def type(self, command: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+
+    def expect(self, text: str, timeout_s: float = 30.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                line = self.lines.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.seen.append(line)
+            if text in line:
+                return line
+        raise AssertionError(f"MAVProxy did not say {text!r} in {timeout_s:.0f} s; it said: {self.seen[-20:]}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        for f in (self.proc.stdin, self.proc.stdout):
+            if f is not None:
+                with contextlib.suppress(OSError):
+                    f.close()
+
+
+def _free_endpoint_base(n: int) -> int:
+    """A base port whose n endpoints (5760's rule: base + 10 (N - 1)) are free on loopback now."""
+    for _ in range(50):
+        probe = socket.socket()
+        probe.bind(("127.0.0.1", 0))
+        base = probe.getsockname()[1]
+        probe.close()
+        if base + 10 * n > 65535:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", base + 10 * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise AssertionError("no free ports for the endpoints")
+
+
+def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_shows_every_vehicle(
+    run_flight, tmp_path
+) -> None:
+    """MAVProxy (the test extra's) on vehicle 1's own endpoint: ``mode guided``, a ``guided`` target, ``wp load``
+    of a mission file, ``param set``, each answered and said in events.jsonl; pymavlink on the fleet relay sees
+    every vehicle, its mode's name and its parameters meanwhile."""
+    from pymavlink import mavutil
+
+    home = load_scenario("paper").home
+    base = _free_endpoint_base(3)
+    relay = Station(mavutil)
+    wp = tmp_path / "mission.txt"  # QGroundControl's WPL format, as MAVProxy's wp save writes it
+    rows = [(16, 2000.0, 0.0, 0, 0), (16, 2000.0, 600.0, 0, 0), (177, 0.0, 0.0, 0, -1), (17, 1500.0, 300.0, 0, 0)]
+    lines = ["QGC WPL 110"]
+    for seq, (cmd, x, y, p1, p2) in enumerate(rows):
+        lat, lon = local_to_global(x, y, home.lat_deg, home.lon_deg) if cmd != 177 else (0.0, 0.0)
+        lines.append(f"{seq}\t0\t{3 if cmd != 177 else 2}\t{cmd}\t{p1}\t{p2}\t0\t0\t{lat:.7f}\t{lon:.7f}\t100\t1")
+    wp.write_text("\n".join(lines) + "\n")
+    mp = None
+    try:
+        ln = run_flight("paper", "--clock", "realtime", "--duration", "120", "--set", "faults=[]", "--no-twin",
+                        "--gcs", f"udp:127.0.0.1:{relay.port}", "--gcs-per-vehicle", str(base))  # fmt: skip
+        ln.wait_started()
+        # on the fleet relay: every vehicle, its mode's name, its parameters
+        relay.until(
+            "every vehicle's HEARTBEAT and position", lambda: len(relay.modes) == 3 and len(relay.pos) == 3, 20.0
+        )
+        assert relay.modes[1] == "AUTO" and {relay.modes[2], relay.modes[3]} <= {"GUIDED", "LOITER"}, relay.modes
+        assert all(
+            abs(lat - home.lat_deg) < 0.1 and abs(lon - home.lon_deg) < 0.1 for lat, lon, _ in relay.pos.values()
+        )
+        for sysid in (1, 2, 3):
+            relay.conn.mav.param_request_list_send(sysid, 1)
+            relay.until(f"vehicle {sysid}'s 15 parameters", lambda s=sysid: len(relay.params.get(s, {})) == 15, 10.0)
+        mp = MAVProxy(f"tcp:127.0.0.1:{base}", tmp_path)
+        mp.expect("Detected vehicle 1:1")  # vehicle 1 alone on its endpoint
+        mp.expect("Received 15 parameters")
+        mp.type("mode guided")
+        mp.expect("DO_SET_MODE: ACCEPTED")
+        mp.expect("Mode GUIDED")  # its HEARTBEAT, named by MAVProxy
+        lat, lon = local_to_global(1500.0, 1500.0, home.lat_deg, home.lon_deg)
+        mp.type(f"guided {lat:.7f} {lon:.7f} 100")
+        mp.expect("DO_REPOSITION: ACCEPTED")
+        mp.type(f"wp load {wp}")
+        mp.expect("MISSION_ACK: TYPE_MISSION: ACCEPTED")
+        mp.type("param set NMPC_HORIZON 20")  # read-only here: the value stays, and it says why
+        mp.expect("read-only")
+        mp.type("mode auto")
+        mp.expect("Mode AUTO")
+
+        mp.type("exit")
+        stop = subprocess.run(
+            [sys.executable, "-m", "sitl_formation", "stop", ln.run_id], capture_output=True, text=True, timeout=60
+        )
+        assert stop.returncode == 0, stop.stderr  # long enough for a slow ground station, stopped when done
+        rc, out = ln.wait()
+        assert rc == 128 + signal.SIGTERM, out
+    finally:
+        relay.conn.close()
+        if mp is not None:
+            mp.close()
+    events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
+    said = [(e["request"], e["result"]) for e in events if e["event"] == "gcs_order"]
+    denied = ("PARAM_SET", "DENIED")  # MAVProxy sends it again (up to 3 times) while the value it asked for is not seen
+    assert [x for i, x in enumerate(said) if x != denied or said.index(denied) == i] == [
+        ("DO_SET_MODE", "ACCEPTED"), ("DO_REPOSITION", "ACCEPTED"), denied, ("DO_SET_MODE", "ACCEPTED")], said  # fmt: skip
+    assert [e["items"] for e in events if e["event"] == "gcs_mission"] == [4]
+    orders = [e for e in events if e["event"] == "order"]
+    assert [o["command"] for o in orders] == ["guided", "guided", "mission"]
+    s = json.loads((ln.out / "summary.json").read_text())
+    ep = s["gcs_endpoints"]["1"]
+    assert ep["target"] == f"tcpin:127.0.0.1:{base}" and ep["connections"] == 1 and ep["errors"] == {}
+    assert ep["orders_taken"] == {"DO_SET_MODE": 2, "DO_REPOSITION": 1}
+    assert s["gcs_endpoints"]["2"]["connections"] == 0 and s["gcs"]["errors"] == {}
+    assert s["gcs"]["target"] == f"udp:127.0.0.1:{relay.port}" and s["gcs"]["received"]["PARAM_REQUEST_LIST"] == 3

@@ -267,6 +267,16 @@ def build_parser() -> argparse.ArgumentParser:
         "that routes there (default: loopback only, and a remote --gcs is refused)",
     )
     r.add_argument(
+        "--gcs-per-vehicle",
+        type=int,
+        nargs="?",
+        const=5760,
+        metavar="BASE",
+        help="give each vehicle its own MAVLink endpoint, a TCP server a ground station connects to: vehicle N "
+        "on 127.0.0.1:BASE + 10 (N - 1), as sim_vehicle.py -I N-1 (default BASE: 5760; "
+        "mavproxy.py --master tcp:127.0.0.1:5760 is vehicle 1)",
+    )
+    r.add_argument(
         "--zenoh-topology",
         choices=("auto", "mesh", "routed"),
         default="auto",
@@ -472,6 +482,30 @@ def _progress(enabled: bool, label: str) -> Iterator[Callable[[int, int], None]]
                 bar.update(task, completed=k / n)
 
         yield update
+
+
+def _endpoints_problem(sysids: list[int], base: int) -> str | None:
+    """Why the vehicles' endpoints cannot listen from ``base`` (ports out of range, one taken), or None."""
+    import socket
+
+    from ground.gcs_endpoint import endpoint_port, endpoint_problem
+
+    problem = endpoint_problem(sysids, base)
+    if problem is not None:
+        return problem
+    for sysid in sysids:
+        port = endpoint_port(sysid, base)
+        probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(("127.0.0.1", port))
+        except OSError as e:
+            return (
+                f"--gcs-per-vehicle {base}: vehicle {sysid}'s port {port} is not free ({e.strerror}): give another BASE"
+            )
+        finally:
+            probe.close()
+    return None
 
 
 def _kernels_ready(progress: bool) -> bool:
@@ -880,6 +914,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if problem is not None:
             print(f"sitl-formation run: {problem}", file=sys.stderr)
             return EXIT_USAGE
+    if args.gcs_per_vehicle is not None:
+        problem = _endpoints_problem([v.sysid for v in sc.vehicles], args.gcs_per_vehicle)
+        if problem is not None:
+            print(f"sitl-formation run: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     if not _kernels_ready(not args.no_progress):  # before anything starts: the ready timeout never counts it
         return EXIT_FAIL
     # The folder is the flight's: locked for its life; the default one's next free name if it holds a flight
@@ -905,6 +944,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         figures=not args.no_figures,
         gcs=args.gcs,
         gcs_remote=args.gcs_remote,
+        gcs_per_vehicle=args.gcs_per_vehicle,
         pin=not args.no_pin,
         zenoh_topology=args.zenoh_topology,
         overrides=tuple(args.set),

@@ -538,6 +538,7 @@ class LaunchConfig:
     figures: bool = True  # False: the ground writes no figures (``--no-figures``)
     gcs: str | None = None
     gcs_remote: bool = False  # the GCS bridge may answer a ground station on another host
+    gcs_per_vehicle: int | None = None  # each vehicle's own TCP endpoint from this port (ground.gcs_endpoint)
     pin: bool = True  # each process on one core (cpu_plan); False: where the OS puts them
     zenoh_topology: str = "auto"  # "mesh", "routed", or by the fleet's size (zenoh_routed)
     overrides: tuple[str, ...] = ()  # the command line's --set KEY=VALUE texts, handed to every process as given
@@ -737,6 +738,8 @@ class Launcher:
             ground_argv += ["--gcs", c.gcs]
             if c.gcs_remote:
                 ground_argv.append("--gcs-remote")
+        if c.gcs_per_vehicle is not None:
+            ground_argv += ["--gcs-per-vehicle", str(c.gcs_per_vehicle)]
         # Everything starts at once: a vehicle's imports and JIT warm-up take longer than the ground needs to
         # listen, and a vehicle that connects early retries until the ground answers (or its timeout).
         ground = self.start("ground", ground_argv)
