@@ -176,14 +176,16 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
         ack = gs.ack(mav2.MAV_CMD_DO_REPOSITION, reposition(1))
         assert ack.result == mav2.MAV_RESULT_ACCEPTED
         ordered_ms = gs.pos[1][2]
-        assert math.dist(gs.xy(1, home), TARGET) > 1900.0
+        d0 = math.dist(gs.xy(1, home), TARGET)
+        assert d0 > 1900.0
 
         def there() -> bool:
             return 1 in gs.pos and math.dist(gs.xy(1, home), TARGET) < 1.1 * RADIUS
 
         gs.until("the leader at its target", there)
         transit_s = (gs.pos[1][2] - ordered_ms) / 1000.0
-        assert transit_s < 90.0, transit_s  # 1.8 km to its circle at 25 m/s, and the turns
+        # the stated time: straight to its circle at 25 m/s after at most a half turn at the guided rate (0.2 rad/s)
+        assert transit_s < (d0 - 1.1 * RADIUS) / 25.0 + math.pi / 0.2 + 5.0, (transit_s, d0)
 
         # a mission: uploaded, read back, started, flown
         ack = gs.upload(1, _items(gs.conn.mav, home))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 
 import numpy as np
 import pytest
@@ -117,9 +118,13 @@ def test_a_guided_leader_reaches_its_target_and_the_wingmen_keep_their_slots() -
 
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
 def test_a_lockstep_run_with_commands_is_the_flight_simulate_flies(run_flight, transport) -> None:
-    orders = '[{at_s = 3.0, command = "guided", x_m = 600.0, y_m = -400.0}, {at_s = 12.0, command = "path"}]'
-    sc = load_scenario("paper", overrides={"duration_s": 16.0, "commands": [
-        {"at_s": 3.0, "command": "guided", "x_m": 600.0, "y_m": -400.0}, {"at_s": 12.0, "command": "path"}]})  # fmt: skip
+    mission = ('{at_s = 7.0, command = "mission", items = [{kind = "waypoint", x_m = 900.0, y_m = -300.0}, '
+               '{kind = "waypoint", x_m = 700.0, y_m = -500.0, radius_m = 40.0}, {kind = "jump", jump_to = 0, repeat = 1}, '
+               '{kind = "loiter_unlim", x_m = 500.0, y_m = -300.0}]}')  # fmt: skip
+    orders = (f'[{{at_s = 3.0, command = "guided", x_m = 600.0, y_m = -400.0}}, {mission}, '
+              '{at_s = 12.0, command = "loiter"}, {at_s = 14.0, command = "path"}]')  # fmt: skip
+    sc = load_scenario("paper", overrides={"duration_s": 16.0, "commands": tomllib.loads(f"c = {orders}")["c"]})
+    assert [c.command for c in sc.commands] == ["guided", "mission", "loiter", "path"]
     ln = run_flight("paper", "--duration", "16", "--set", f"commands={orders}", "--transport", transport, "--no-twin")
     rc, out = ln.wait()
     assert rc == 0, out

@@ -236,3 +236,19 @@ def test_a_mission_flown_in_simulate_reaches_every_item_and_the_wingmen_keep_the
         assert e.slot_m is not None
         err = np.hypot(*(e.x_true[: t.size, 2:4] - slot_positions(rec.vehicles[1].x_true[: t.size], e.slot_m)).T)
         assert math.sqrt(float(np.mean(err[t > 20.0] ** 2))) < 5.0
+
+
+def test_the_packaged_mission_scenario_is_a_mission_a_diversion_and_a_return_under_a_link_outage() -> None:
+    sc = load_scenario("mission")
+    assert [(c.at_s, c.command) for c in sc.commands] == [(15.0, "mission"), (140.0, "guided"), (185.0, "mission")]
+    first, _, back = (c.order for c in sc.commands)
+    assert [it.kind for it in first.items] == [
+        "waypoint",
+        "waypoint",
+        "loiter_time",
+        "waypoint",
+        "jump",
+        "loiter_unlim",
+    ]
+    assert back.items == first.items and back.start == 3
+    assert [(f.at_s, f.action) for f in sc.faults] == [(95.0, "kill"), (135.0, "restore")]

@@ -110,7 +110,7 @@ def edit(old: str, new: str, count: int = 1) -> str:
 
 
 def test_packaged_scenarios_lists_paper() -> None:
-    assert packaged_scenarios() == ["paper", "vee-10", "vee-50"]
+    assert packaged_scenarios() == ["mission", "paper", "vee-10", "vee-50"]
 
 
 def test_paper_has_what_the_paper_says() -> None:
@@ -434,7 +434,7 @@ def test_unknown_name_lists_packaged() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("papr")
     assert str(info.value) == (
-        "papr: scenario: neither a packaged scenario (paper, vee-10, vee-50) nor a file (did you mean 'paper'?)"
+        "papr: scenario: neither a packaged scenario (mission, paper, vee-10, vee-50) nor a file (did you mean 'paper'?)"
     )
 
 

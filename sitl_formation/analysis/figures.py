@@ -625,6 +625,7 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
             zorder=7,
         )
         ax.plot(lead_x[k, IY], lead_x[k, IX], "s", mfc="none", mec="k", ms=7, zorder=6)
+    ordered = _plot_orders(ax, record)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
@@ -650,6 +651,7 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
             )
         )
     extra.append(Line2D([], [], ls="none", marker="s", mfc="none", mec="k", label="snapshot"))
+    extra += ordered
     if many:
         box = ax.get_position()
         cax = fig.add_axes((box.x1 + 0.025, box.y0 + 0.05 * box.height, 0.015, 0.55 * box.height))
@@ -713,6 +715,37 @@ def _plan_view(record: FlightRecord, marks: list[EventMark], path: Path) -> Path
         frameon=False,
     )
     return _save(fig, path)
+
+
+ORDER_COLOUR = "tab:red"
+
+
+def _plot_orders(ax: Any, record: FlightRecord) -> list[Any]:
+    """The places the leader was ordered to (a guided target, a mission's items, numbered, joined in their
+    order), each labelled with its time; the legend's handles of what was drawn."""
+    from matplotlib.lines import Line2D
+
+    handles: list[Any] = []
+    for c in record.scenario.commands:
+        o = c.order
+        if o.command == "guided":
+            ax.plot(o.y_m, o.x_m, "*", color=ORDER_COLOUR, ms=13, mec="white", mew=0.6, zorder=7)
+            ax.annotate(f"guided, {c.at_s:.0f} s", (o.y_m, o.x_m), xytext=(8, 4), textcoords="offset points",
+                        fontsize=8, color=ORDER_COLOUR)  # fmt: skip
+            if not any(h.get_label() == "guided target" for h in handles):
+                handles.append(Line2D([], [], ls="none", marker="*", color=ORDER_COLOUR, ms=11, label="guided target"))
+        elif o.command == "mission":
+            places = [(i, it) for i, it in enumerate(o.items) if it.nav]
+            ax.plot([it.y_m for _, it in places], [it.x_m for _, it in places], ":", color=ORDER_COLOUR, lw=1.0,
+                    zorder=5)  # fmt: skip
+            for i, it in places:
+                ax.plot(it.y_m, it.x_m, "D", mfc="white", mec=ORDER_COLOUR, ms=6, zorder=7)
+                ax.annotate(str(i), (it.y_m, it.x_m), xytext=(5, 5), textcoords="offset points", fontsize=7,
+                            color=ORDER_COLOUR)  # fmt: skip
+            if not any(h.get_label().startswith("mission item") for h in handles):
+                handles.append(Line2D([], [], ls=":", marker="D", mfc="white", mec=ORDER_COLOUR, color=ORDER_COLOUR,
+                                      label=f"mission item ({c.at_s:.0f} s)"))  # fmt: skip
+    return handles
 
 
 def write_all(record: FlightRecord, out_dir: Path) -> list[Path]:
