@@ -105,6 +105,8 @@ POLL_S = 0.05
 """The thread's socket timeout: held items go out, and close() is noticed, within this."""
 STATUS_QUEUE = 32
 STATUS_BURST = 5
+STATUS_CHUNKS = 4
+"""A STATUSTEXT of the bridge's own (a refusal's reason) is at most this many chunks of 50 characters."""
 FTP_BURST = 5
 AMPLIFICATION = 3
 """Bytes of replies a source earns per byte it sends (the anti-amplification factor QUIC uses)."""
@@ -117,6 +119,12 @@ MAX_SOURCES = 64
 """Sources whose reply budget is remembered; the longest idle is forgotten first."""
 """FTP replies a vehicle may send at once; then one every MIN_INTERVAL_S."""
 
+WRITABLE = frozenset({"FORM_SLOT_FWD", "FORM_SLOT_RGT"})
+"""The parameters a ground station may write on a wingman: its slot (m, forward and right of the leader), which
+it then flies; the others are the scenario's."""
+LEADER_WRITABLE = frozenset({"FORM_PATTERN", "FORM_SPACING"})
+"""The parameters a ground station may write on the leader: the formation it gives its wingmen (a pattern,
+FORM_PATTERNS's index, and its spacing, m), broadcast with its reports as ``sitl-formation formation set``."""
 PARAM_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 PARAM_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
 PARAM_NAMES = (
@@ -135,8 +143,14 @@ PARAM_NAMES = (
     "EKF_P0_LAMBDA",
     "RADAR_STD",
     "GPS_STD",
+    "FORM_PATTERN",
+    "FORM_SPACING",
 )
 """The parameters every vehicle reports, in param_index order."""
+FORM_PATTERNS = ("vee", "echelon", "line")
+"""FORM_PATTERN's values, from 0 (-1: the scenario's own slots, no pattern)."""
+DEFAULT_SPACING_M = 50.0
+"""The spacing a FORM_PATTERN set on a formation without one takes (FORM_SPACING 0)."""
 
 CAPABILITIES = (
     mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -178,13 +192,17 @@ LOGGED = frozenset(
         mavlink2.MAVLINK_MSG_ID_PARAM_SET,
     }
 )
-"""The ground stations' frames (and the bridge's answers) the ground's tlog keeps: their orders."""
+"""The ground stations' frames the ground's tlog keeps: their orders, as they sent them (unsigned: ground stations
+hold no key), from their own sysids (a frame claiming a vehicle's is not logged: the tlog's frames of a vehicle's
+sysid are the vehicle's, signed). The answers are in ``events.jsonl``."""
 
 Address = tuple[Any, ...]
 
 
 class OrderTaker(Protocol):
     """Where the bridge passes the leader's orders (:class:`ground.orders.OrderDesk`)."""
+
+    slots: dict[int, tuple[float, float]]
 
     def offer(self, sysid: int, order: Order) -> str | None: ...
 
@@ -404,6 +422,10 @@ def params_for(scenario: Scenario, sysid: int) -> list[Param]:
     v = scenario.vehicle(sysid)
     c, e, n = scenario.control, scenario.estimation, scenario.noise
     slot = v.slot_m or (0.0, 0.0)
+    f = scenario.formation
+    known = f is not None and f.pattern in FORM_PATTERNS
+    pattern = FORM_PATTERNS.index(f.pattern) if known and f is not None else -1
+    spacing = float(f.spacing_m) if known and f is not None else 0.0
     values: list[Param] = [
         ("FORM_ROLE", 0 if v.role == "leader" else 1, PARAM_INT32),
         ("FORM_FOLLOWS", v.follows or 0, PARAM_INT32),
@@ -420,6 +442,8 @@ def params_for(scenario: Scenario, sysid: int) -> list[Param]:
         ("EKF_P0_LAMBDA", float(e.p0_lambda), PARAM_REAL32),
         ("RADAR_STD", float(n.radar_std_m), PARAM_REAL32),
         ("GPS_STD", float(n.gps_std_m), PARAM_REAL32),
+        ("FORM_PATTERN", pattern, PARAM_INT32),
+        ("FORM_SPACING", spacing, PARAM_REAL32),
     ]
     assert tuple(name for name, _, _ in values) == PARAM_NAMES
     return values
@@ -433,6 +457,10 @@ def _param_value_frame(enc: Encoder, params: Sequence[Param], index: int) -> byt
 
 def _msg_id(frame: bytes) -> int:
     return frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == 0xFD else frame[5]
+
+
+def _sender(frame: bytes) -> int:
+    return frame[5] if frame[0] == 0xFD else frame[3]
 
 
 def _msg_name(frame: bytes) -> str:
@@ -470,6 +498,7 @@ class _Vehicle:
     ftp_tokens: float = float(FTP_BURST)
     ftp_at: float = -math.inf
     leader: bool = False
+    text_id: int = 0  # the id of its last chunked STATUSTEXT
     mission: tuple[MissionItem, ...] = ()  # the mission uploaded (the leader's)
     mission_seq: int = 0  # the item it flies, as its MISSION_CURRENT says
     upload: _Upload | None = None
@@ -537,7 +566,8 @@ class GcsBridge:
             for v in scenario.vehicles
             if sysids is None or v.sysid in sysids
         }
-        self._others = frozenset(v.sysid for v in scenario.vehicles) - set(self._vehicles)
+        self._fleet = frozenset(v.sysid for v in scenario.vehicles)
+        self._others = self._fleet - set(self._vehicles)
         """Vehicles of the flight this bridge does not speak for (a per-vehicle endpoint speaks for one)."""
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
@@ -758,8 +788,17 @@ class GcsBridge:
 
     @staticmethod
     def _statustext(v: _Vehicle, text: str, severity: int) -> bytes:
-        raw = str(text).encode("ascii", errors="replace")[:50]
-        return v.enc.encode(mavlink2.MAVLink_statustext_message(int(severity) & 0xFF, raw, 0, 0))
+        """STATUSTEXT of ``text``: one frame of up to 50 characters, or (longer, a refusal's reason) MAVLink 2's
+        chunks of 50 with one id (ground stations join them), at most STATUS_CHUNKS, in one datagram."""
+        raw = str(text).encode("ascii", errors="replace")[: 50 * STATUS_CHUNKS]
+        sev = int(severity) & 0xFF
+        if len(raw) <= 50:
+            return v.enc.encode(mavlink2.MAVLink_statustext_message(sev, raw, 0, 0))
+        v.text_id = v.text_id % 65535 + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        return b"".join(
+            v.enc.encode(mavlink2.MAVLink_statustext_message(sev, c, v.text_id, i)) for i, c in enumerate(chunks)
+        )
 
     def _earn(self, addr: Address, nbytes: int) -> None:
         """A datagram of ``nbytes`` came from ``addr``: its budget grows (module doc). Lock held."""
@@ -804,8 +843,6 @@ class GcsBridge:
                 self._error(f"sendto: {type(e).__name__}")
                 continue
             self.sent[_msg_name(f)] += 1
-            if self._log_frames is not None and _msg_id(f) in LOGGED:
-                self._later.append(functools.partial(self._log_frames, [f]))
 
     # --- ground station in (the bridge's thread) ----------------------------------------------
 
@@ -837,7 +874,7 @@ class GcsBridge:
     def _count_received(self, frame: bytes) -> None:
         with self._lock:
             self.received[_msg_name(frame)] += 1
-            if self._log_frames is not None and _msg_id(frame) in LOGGED:
+            if self._log_frames is not None and _msg_id(frame) in LOGGED and _sender(frame) not in self._fleet:
                 self._later.append(functools.partial(self._log_frames, [frame]))
 
     def _feed(self, data: bytes, addr: Address) -> list[Decoded]:
@@ -913,16 +950,74 @@ class GcsBridge:
         if i is None:
             self.ignored["PARAM_SET: unknown parameter"] += 1
             return
-        name, value, _ = v.params[i]
-        frames = [_param_value_frame(v.enc, v.params, i)]  # the value stays: that is the refusal
-        if not _same_on_the_wire(float(item.msg.param_value), float(value)):
+        name, value, ptype = v.params[i]
+        sent = float(item.msg.param_value)
+        if _same_on_the_wire(sent, float(value)):
+            self._reply([_param_value_frame(v.enc, v.params, i)], addr)
+            return
+        if name in LEADER_WRITABLE and v.leader and self.orders is not None:
+            why = self._formation_param(v, i, name, sent, ptype)
+            if why is None:
+                self._reply([_param_value_frame(v.enc, v.params, i)], addr)  # the new value: the write took
+                return
+        elif name in WRITABLE and not v.leader and self.orders is not None:
+            slot = dict((n, float(x)) for n, x, _ in v.params)
+            slot[name] = sent
+            why = self.orders.offer(v.sysid, Order("slot", slot_m=(slot["FORM_SLOT_FWD"], slot["FORM_SLOT_RGT"])))
+            if why is None:
+                v.params[i] = (name, sent, ptype)
+                self.orders_taken["PARAM_SET"] += 1
+                self._say("gcs_order", sysid=v.sysid, request="PARAM_SET", param=name, value=sent, result="ACCEPTED")
+                self._reply([_param_value_frame(v.enc, v.params, i)], addr)  # the new value: the write took
+                return
+        elif name not in WRITABLE | LEADER_WRITABLE:
             why = f"{name} is read-only: set it in the scenario"
-            frames.append(self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING))
-            self.orders_refused["PARAM_SET: read-only"] += 1
-            if self._on_event is not None:
-                fields = {"sysid": v.sysid, "request": "PARAM_SET", "param": name, "value": float(item.msg.param_value)}
-                self._later.append(functools.partial(self._on_event, "gcs_order", **fields, result="DENIED", why=why))
-        self._reply(frames, addr)
+        elif self.orders is None:
+            why = f"{name}: this bridge relays no orders"
+        else:
+            why = f"{name}: the leader has no slot" if v.leader else f"{name}: the leader's (the formation) only"
+        writable = name in WRITABLE | LEADER_WRITABLE
+        self.orders_refused["PARAM_SET: " + ("DENIED" if writable else "read-only")] += 1
+        self._say("gcs_order", sysid=v.sysid, request="PARAM_SET", param=name, value=sent, result="DENIED", why=why)
+        frames = [_param_value_frame(v.enc, v.params, i), self._statustext(v, why, mavlink2.MAV_SEVERITY_WARNING)]
+        self._reply(frames, addr)  # the value stays: that is the refusal
+
+    def _formation_param(self, v: _Vehicle, i: int, name: str, sent: float, ptype: int) -> str | None:
+        """A write of the leader's FORM_PATTERN or FORM_SPACING: the formation it makes, ordered (None), or why
+        not. The pattern's slots go to the wingmen nearest them (:func:`~sitl_formation.guidance.orders.assign_slots`)."""
+        from sitl_formation.config.scenario import formation_slots
+        from sitl_formation.guidance.orders import assign_slots
+
+        assert self.orders is not None
+        have = {n: x for n, x, _ in v.params}
+        pattern, spacing = int(have["FORM_PATTERN"]), float(have["FORM_SPACING"])
+        if name == "FORM_PATTERN":
+            if not (sent == int(sent) and 0 <= int(sent) < len(FORM_PATTERNS)):
+                return f"FORM_PATTERN {sent:g}: 0 vee, 1 echelon, 2 line"
+            pattern = int(sent)
+        else:
+            if not (math.isfinite(sent) and sent > 0.0):
+                return f"FORM_SPACING {sent:g}: must be > 0 m"
+            spacing = sent
+        pattern = pattern if pattern >= 0 else 0
+        spacing = spacing if spacing > 0.0 else DEFAULT_SPACING_M
+        current = dict(self.orders.slots)
+        slots = assign_slots(current, formation_slots(FORM_PATTERNS[pattern], len(current), spacing))  # type: ignore[arg-type]
+        why = self.orders.offer(v.sysid, Order("formation", slots=slots))
+        if why is not None:
+            return why
+        v.params = [
+            (n, pattern if n == "FORM_PATTERN" else spacing if n == "FORM_SPACING" else x, t) for n, x, t in v.params
+        ]
+        self.orders_taken["PARAM_SET"] += 1
+        self._say("gcs_order", sysid=v.sysid, request="PARAM_SET", param=name, value=sent, result="ACCEPTED",
+                  command="formation", pattern=FORM_PATTERNS[pattern], spacing_m=spacing)  # fmt: skip
+        return None
+
+    def _say(self, kind: str, **fields: Any) -> None:
+        """An event for the ground's log, said once the lock is released."""
+        if self._on_event is not None:
+            self._later.append(functools.partial(self._on_event, kind, **fields))
 
     def _command(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
         msg = item.msg

@@ -15,14 +15,13 @@ without bound. Nothing a client sends, or how it closes, ends the thread.
 
 from __future__ import annotations
 
-import functools
 import select
 import socket
 import threading
 from collections.abc import Collection, Sequence
 from typing import Any
 
-from ground.gcs import LOGGED, POLL_S, Address, GcsBridge, _msg_id, _msg_name
+from ground.gcs import POLL_S, Address, GcsBridge, _msg_name
 from sitl_formation.messages.codec import Decoded, Decoder
 
 BASE_PORT = 5760
@@ -133,8 +132,6 @@ class GcsEndpoint(GcsBridge):
                 buf += f
             if to:
                 self.sent[_msg_name(f)] += 1
-                if self._log_frames is not None and _msg_id(f) in LOGGED:
-                    self._later.append(functools.partial(self._log_frames, [f]))
         for a in to:
             self._flush(a)
 

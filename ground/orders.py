@@ -11,6 +11,7 @@ the leader takes each id once. It imports the scenario, the orders and the sim m
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 
@@ -37,14 +38,61 @@ class OrderDesk:
         self.commands: list[LeaderCommand] = []
         """The orders relayed, as the scenario's commands they are (dated at their tick)."""
         self.refused = 0
+        self.slots: dict[int, tuple[float, float]] = {
+            v.sysid: v.slot_m for v in scenario.vehicles if v.slot_m is not None
+        }
+        """Each wingman's slot as ordered so far (the scenario's, then the slot orders taken)."""
 
     def problem(self, sysid: int, order: Order) -> str | None:
         """Why ``order`` to vehicle ``sysid`` cannot be taken (in words), or None."""
-        if sysid != self.scenario.leader.sysid:
-            return f"vehicle {sysid} is a wingman: only the leader (vehicle {self.scenario.leader.sysid}) takes orders"
+        leader = self.scenario.leader.sysid
+        if order.command == "slot":
+            if sysid not in self.slots:
+                return f"vehicle {sysid} is the leader: it has no slot" if sysid == leader else f"no wingman {sysid}"
+            return self.slot_problem(sysid, order.slot_m)
+        if sysid != leader:
+            return f"vehicle {sysid} is a wingman: only the leader (vehicle {leader}) takes orders"
         c = self.scenario.control
         found = order_problem(order, c.v_bounds_mps[0], c.u_max_mps2[1], POS_MAX_M)
-        return None if found is None else f"{found[0]} {found[1]}"
+        if found is not None:
+            return f"{found[0]} {found[1]}"
+        if order.command == "formation":
+            return self.formation_problem(order.slots)
+        return None
+
+    def formation_problem(self, slots: tuple[tuple[int, float, float], ...]) -> str | None:
+        """Why a formation of ``slots`` cannot be flown: not one slot for each wingman, or a slot that
+        :meth:`slot_problem` refuses against the leader and the formation's other slots."""
+        if sorted(s for s, _, _ in slots) != sorted(self.slots):
+            return f"a formation gives each wingman ({', '.join(map(str, sorted(self.slots)))}) one slot"
+        table = {s: (f, r) for s, f, r in slots}
+        for sysid, place in table.items():
+            why = self.slot_problem(sysid, place, table)
+            if why is not None:
+                return f"wingman {sysid}'s {why}"
+        return None
+
+    def slot_problem(
+        self, sysid: int, slot_m: tuple[float, float], table: dict[int, tuple[float, float]] | None = None
+    ) -> str | None:
+        """Why wingman ``sysid`` cannot fly ``slot_m``: out of the radar's range (its fallback could not see the
+        leader there), or nearer than 2 ``sep_min_m`` to the leader or another wingman's slot (of ``table``: the
+        slots as ordered so far, by default)."""
+        fwd, right = slot_m
+        if not (math.isfinite(fwd) and math.isfinite(right)):
+            return f"slot ({fwd:g}, {right:g}) is not a place"
+        reach = self.scenario.noise.radar_range_m
+        if math.hypot(fwd, right) >= reach:
+            return f"slot ({fwd:g}, {right:g}): {math.hypot(fwd, right):.0f} m out, beyond the radar's {reach:g} m"
+        near = 2.0 * self.scenario.control.sep_min_m
+        slots = self.slots if table is None else table
+        others = [(self.scenario.leader.sysid, (0.0, 0.0)), *((s, p) for s, p in slots.items() if s != sysid)]
+        for other, place in others:
+            d = math.dist(slot_m, place)
+            if d < near:
+                who = "the leader" if other == self.scenario.leader.sysid else f"wingman {other}'s slot"
+                return f"slot ({fwd:g}, {right:g}): {d:.0f} m from {who}, under 2 sep_min_m = {near:g} m"
+        return None
 
     def offer(self, sysid: int, order: Order) -> str | None:
         """Take ``order`` for vehicle ``sysid``: None, or why it is refused (counted in :attr:`refused`)."""
@@ -56,6 +104,10 @@ class OrderDesk:
                 self.refused += 1
                 return why
             self._waiting.append((sysid, order))
+            if order.command == "slot":
+                self.slots[sysid] = order.slot_m
+            elif order.command == "formation":
+                self.slots.update({s: (f, r) for s, f, r in order.slots})
         return None
 
     def take(self, k: int) -> tuple[list[TickOrder], tuple[TickOrder, ...]]:
@@ -70,7 +122,7 @@ class OrderDesk:
                 self._next_id += 1
         at_s = k * self.scenario.ts_s
         for o in new:
-            self.commands.append(LeaderCommand(at_s, o.order))
+            self.commands.append(LeaderCommand(at_s, o.order, o.sysid if o.order.command == "slot" else None))
             self._recent.append((k, o))
         while self._recent and self._recent[0][0] < k - REPEAT_TICKS:
             self._recent.popleft()

@@ -131,6 +131,8 @@ class GroundProcess:
         )
         self.commands = CommandQueue()
         self.orders = OrderDesk(sc)
+        self.slots: dict[int, tuple[float, float]] = {v.sysid: v.slot_m for v in sc.vehicles if v.slot_m is not None}
+        """Each wingman's slot as its latest tick-done says (a new one is said in events.jsonl)."""
         self.issued_ms = 0  # the sim time of the latest tick issued
         self.log = FlightLog(self.ids, sc.home, mav_key, sim_stamps=cfg.clock == "lockstep")
         self.sup = Supervisor(sc, lost_after_s=cfg.heartbeat_lost_s)
@@ -244,6 +246,10 @@ class GroundProcess:
         if event is not None:
             self._say(event)
         self.log.truth(msg, self.tick_ms)
+        if msg.slot is not None and self.slots.get(msg.sysid) != msg.slot:
+            if msg.sysid in self.slots:  # a slot it took in flight (the scenario's is not news)
+                self.event("slot", t_s=msg.k * self.sc.ts_s, sysid=msg.sysid, slot_m=list(msg.slot))
+            self.slots[msg.sysid] = msg.slot
         for m in msg.mode_changes:
             self.event("mode", t_s=m.time_ms / 1000.0, sysid=msg.sysid, peer=m.peer, mode=m.mode)
 
@@ -357,6 +363,8 @@ class GroundProcess:
         if msg.action == "stop":
             self.stop.set()
             return False
+        if msg.action == "formation":
+            return self._formation(t_ms, msg)
         loss, latency_s = msg.loss or 0.0, msg.latency_s or 0.0
         try:
             if msg.hard:
@@ -374,6 +382,24 @@ class GroundProcess:
             "link", t_s=t_ms / 1000.0, source="runtime", **{k: v for k, v in msg.to_json().items() if v is not None}
         )
         return True
+
+    def _formation(self, t_ms: int, msg: LinkCommand) -> bool:
+        """``sitl-formation formation set``: the pattern's slots, given to the wingmen nearest them, as an order to
+        the leader (relayed by this tick if taken: the command's acknowledgement)."""
+        from sitl_formation.config.scenario import formation_slots
+        from sitl_formation.guidance.orders import Order, assign_slots
+
+        assert msg.pattern is not None and msg.spacing_m is not None
+        current = dict(self.orders.slots)
+        try:
+            new = formation_slots(msg.pattern, len(current), msg.spacing_m, side=msg.side or "right")  # type: ignore[arg-type]
+        except ValueError as e:
+            why: str | None = str(e)
+        else:
+            why = self.orders.offer(self.sc.leader.sysid, Order("formation", slots=assign_slots(current, new)))
+        fields = {"pattern": msg.pattern, "spacing_m": msg.spacing_m, "result": "ACCEPTED" if why is None else "DENIED"}
+        self.event("formation_set", t_s=t_ms / 1000.0, **fields, **({"why": why} if why else {}))
+        return why is None
 
     def _wait_ready(self) -> bool:
         missing = self.ticks.wait_ready(self.now() + self.cfg.ready_timeout_s, self.stop)

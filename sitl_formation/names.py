@@ -35,17 +35,20 @@ TrackerModel = Literal["imm", "turn", "constant"]
 (an estimated turn rate), or the paper's constant speed and heading (``u = 0`` in the design model)."""
 TRACKER_MODELS: Final[tuple[TrackerModel, ...]] = ("imm", "turn", "constant")
 
-LeaderOrder = Literal["path", "guided", "loiter", "mission"]
-"""What a leader is told to fly (:class:`sitl_formation.guidance.orders.Order`): its scripted path, to a guided
-target and its orbit, an orbit where it is, or a mission."""
-LEADER_ORDERS: Final[tuple[LeaderOrder, ...]] = ("path", "guided", "loiter", "mission")
+OrderKind = Literal["path", "guided", "loiter", "mission", "formation", "slot"]
+"""What a vehicle is told (:class:`sitl_formation.guidance.orders.Order`): the leader to fly its scripted path,
+to a guided target and its orbit, an orbit where it is, or a mission, or to give its wingmen a new formation;
+a wingman to fly another slot."""
+ORDER_KINDS: Final[tuple[OrderKind, ...]] = ("path", "guided", "loiter", "mission", "formation", "slot")
+LEADER_ORDER_KINDS: Final[tuple[OrderKind, ...]] = ("path", "guided", "loiter", "mission", "formation")
+"""The orders only the leader takes (``slot`` is a wingman's)."""
 
 MissionKind = Literal["waypoint", "loiter_unlim", "loiter_time", "jump"]
 """A mission item (:class:`sitl_formation.guidance.orders.MissionItem`): MAVLink's NAV_WAYPOINT,
 NAV_LOITER_UNLIM, NAV_LOITER_TIME and DO_JUMP."""
 MISSION_KINDS: Final[tuple[MissionKind, ...]] = ("waypoint", "loiter_unlim", "loiter_time", "jump")
 
-LEADER_MODE_CODES: Final[dict[LeaderOrder, int]] = {"path": 0, "mission": 0, "guided": 4, "loiter": 5}
+LEADER_MODE_CODES: Final[dict[str, int]] = {"path": 0, "mission": 0, "guided": 4, "loiter": 5}
 """The leader's flight mode as HEARTBEAT.custom_mode's code (:data:`MODE_CODES` goes on with them): AUTO for the
 scripted path and a mission alike (a ground station's AUTO flies the stored mission, and the scenario's path is
 the mission a leader has until one is uploaded), GUIDED, LOITER."""

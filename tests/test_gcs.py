@@ -291,6 +291,8 @@ def expected_params(scenario, sysid):
         "EKF_P0_LAMBDA": e.p0_lambda,
         "RADAR_STD": n.radar_std_m,
         "GPS_STD": n.gps_std_m,
+        "FORM_PATTERN": -1,  # the paper lists its slots: no pattern (vee-10's [formation] says 0, vee)
+        "FORM_SPACING": 0.0,
     }
 
 
@@ -302,6 +304,8 @@ def test_params_for_are_the_scenarios(scenario, sysid):
     assert {name: value for name, value, _ in params} == expected_params(scenario, sysid)
     for name, value, ptype in params:
         assert ptype == (PARAM_INT32 if isinstance(value, int) else PARAM_REAL32), name
+    vee = dict((n, v) for n, v, _ in params_for(load_scenario("vee-10"), sysid))
+    assert (vee["FORM_PATTERN"], vee["FORM_SPACING"]) == (0, 50.0)
     assert dict((n, v) for n, v, _ in params)["FORM_ROLE"] == (0 if sysid == 1 else 1)
     with pytest.raises(KeyError):
         params_for(scenario, 9)
@@ -436,7 +440,7 @@ def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
     assert (m.get_srcSystem(), m.param_id, m.param_index, m.param_value) == (3, "NMPC_HORIZON", 5, 50.0)
     gcs.mav.param_request_read_send(1, 1, b"NMPC_TS", -1)
     (m,) = recv_until(gcs, lambda ms: len(ms) == 1, types="PARAM_VALUE")
-    assert (m.param_id, m.param_index, m.param_count, m.param_value) == ("NMPC_TS", 6, 15, f32(0.1))
+    assert (m.param_id, m.param_index, m.param_count, m.param_value) == ("NMPC_TS", 6, len(PARAM_NAMES), f32(0.1))
 
     # a write is refused: the current value comes back, with a STATUSTEXT that says why
     gcs.mav.param_set_send(2, 1, b"NMPC_HORIZON", 99.0, PARAM_INT32)
@@ -452,7 +456,7 @@ def test_parameters_are_listed_read_and_refused(gcs, bridge_for, scenario):
 
     # an unknown name or index, or another system: no answer (the next request's answer comes first)
     gcs.mav.param_request_read_send(2, 1, b"NO_SUCH_PARAM", -1)
-    gcs.mav.param_request_read_send(2, 1, b"", 15)
+    gcs.mav.param_request_read_send(2, 1, b"", len(PARAM_NAMES))
     gcs.mav.param_request_list_send(7, 1)
     gcs.mav.param_set_send(2, 1, b"NO_SUCH_PARAM", 1.0, PARAM_REAL32)
     gcs.mav.param_request_read_send(2, 1, b"GPS_STD", -1)
@@ -986,7 +990,7 @@ def test_the_bridge_does_not_import_mavutil():
 
 
 def test_replies_are_rate_limited_per_source_and_refusals_counted(listener, bridge_for, scenario):
-    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 15 parameters: a flood of them draws at most
+    """One 13-byte PARAM_REQUEST_LIST asks for every vehicle's 17 parameters: a flood of them draws at most
     AMPLIFICATION times its bytes (and one burst) back, the rest refused whole and counted, while a small
     request is still answered; another source has its own budget; the budget refills with the wall clock."""
     from ground.gcs import AMPLIFICATION, REFILL_BYTES_PER_S

@@ -8,6 +8,7 @@ import math
 from typing import Any
 
 import pytest
+from helpers import wait_for
 from pymavlink.dialects.v20 import common as mavlink2
 from test_gcs import Vehicles, gcs, mavutil, of, port_of, recv_until  # noqa: F401 - the fixtures too
 
@@ -127,9 +128,11 @@ def ordering(gcs) -> Any:  # noqa: F811 - test_gcs's fixture
         bridge.close()
 
 
-def _ack(gs: Any, send, kind: str = "COMMAND_ACK", *also: str) -> tuple[Any, list[Any]]:
+def _ack(gs: Any, send, kind: str = "COMMAND_ACK", text_from: int | None = None) -> tuple[Any, list[Any]]:
+    """Send, and what came until the answer ``kind`` (and, with ``text_from``, that vehicle's STATUSTEXT)."""
     send()
-    msgs = recv_until(gs, lambda ms: of(ms, kind) and all(of(ms, t) for t in also), types=[kind, *also, "STATUSTEXT"])
+    msgs = recv_until(gs, lambda ms: of(ms, kind) and (text_from is None or of(ms, "STATUSTEXT", text_from)),
+                      types=[kind, "STATUSTEXT"])  # fmt: skip
     return of(msgs, kind)[0], msgs
 
 
@@ -149,10 +152,10 @@ def test_modes_and_targets_become_the_leaders_orders_and_a_wingman_is_denied(ord
     )
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     mav.set_position_target_global_int_send(0, 1, 1, 6, 0b110111111000, lat, lon, 50.0, *[0.0] * 8)  # no ACK in it
-    ack, msgs = _ack(gs, lambda: mav.command_int_send(2, 1, 6, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0, lat, lon, 50.0), "COMMAND_ACK", "STATUSTEXT")  # fmt: skip
+    ack, msgs = _ack(gs, lambda: mav.command_int_send(2, 1, 6, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0, lat, lon, 50.0), text_from=2)  # fmt: skip
     assert ack.result == mavlink2.MAV_RESULT_DENIED and ack.get_srcSystem() == 2
     assert any("only the leader" in m.text for m in of(msgs, "STATUSTEXT", 2))
-    ack, msgs = _ack(gs, lambda: mav.set_mode_send(1, CUSTOM, 0), "COMMAND_ACK", "STATUSTEXT")  # MANUAL
+    ack, msgs = _ack(gs, lambda: mav.set_mode_send(1, CUSTOM, 0), text_from=1)  # MANUAL
     assert ack.result == mavlink2.MAV_RESULT_DENIED and "not flown here" in of(msgs, "STATUSTEXT", 1)[0].text
     ack, _ = _ack(gs, lambda: mav.command_long_send(1, 1, mavlink2.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0))
     assert ack.result == mavlink2.MAV_RESULT_DENIED  # no mission uploaded
@@ -166,6 +169,7 @@ def test_modes_and_targets_become_the_leaders_orders_and_a_wingman_is_denied(ord
         "SET_POSITION_TARGET_GLOBAL_INT": 1,
     }
     assert bridge.orders_refused == {"DO_REPOSITION: DENIED": 1, "SET_MODE: DENIED": 1, "MISSION_START: DENIED": 1}
+    wait_for("the bridge's events", lambda: len(said) >= 2, 5.0)
     kinds = [(k, f["request"], f["result"]) for k, f in said]
     assert kinds[:2] == [("gcs_order", "SET_MODE", "ACCEPTED"), ("gcs_order", "DO_SET_MODE", "ACCEPTED")]
     assert bridge.errors == {}
@@ -248,4 +252,71 @@ def test_a_taken_endpoint_port_is_one_line_naming_the_vehicle_and_exit_2(capsys)
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith(
         f"sitl-formation run: --gcs-per-vehicle {port - 10}: vehicle 2's port {port}"
+    )
+
+
+def test_a_wingmans_slot_is_written_by_param_set_and_a_bad_one_is_refused_with_the_value_kept(ordering) -> None:
+    gs, bridge, desk, said = ordering
+    mav = gs.mav
+
+    def param_set(sysid: int, name: str, value: float, refused: bool = True) -> tuple[Any, list[Any]]:
+        mav.param_set_send(sysid, 1, name.encode(), value, mavlink2.MAV_PARAM_TYPE_REAL32)
+
+        def done(ms: list[Any]) -> bool:  # a reason's last chunk is the one under 50 characters
+            return bool(of(ms, "PARAM_VALUE", sysid)) and (
+                not refused or any(len(m.text) < 50 for m in of(ms, "STATUSTEXT", sysid))
+            )
+
+        msgs = recv_until(gs, done, types=["PARAM_VALUE", "STATUSTEXT"])
+        return of(msgs, "PARAM_VALUE", sysid)[0], msgs
+
+    pv, msgs = param_set(2, "FORM_SLOT_RGT", 0.0, refused=False)  # from (-50, -50) to (-50, 0): behind the leader
+    assert pv.param_id == "FORM_SLOT_RGT" and pv.param_value == 0.0 and not of(msgs, "STATUSTEXT")
+    (o,), _ = desk.take(50)
+    assert (o.sysid, o.order.command, o.order.slot_m) == (2, "slot", (-50.0, 0.0))
+    mav.param_request_read_send(2, 1, b"FORM_SLOT_RGT", -1)
+    (back,) = recv_until(gs, lambda ms: bool(ms), types="PARAM_VALUE")
+    assert back.param_value == 0.0  # the parameter list says the slot it now flies
+    pv, msgs = param_set(3, "FORM_SLOT_RGT", 5.0)  # 5 m from 2's new slot: refused, the value kept
+    text = "".join(m.text for m in of(msgs, "STATUSTEXT", 3))  # chunks of 50 characters, one id
+    assert pv.param_value == 50.0 and "under 2 sep_min_m = 30 m" in text, text
+    pv, msgs = param_set(1, "FORM_SLOT_FWD", -30.0)  # the leader has no slot
+    assert pv.param_value == 0.0 and "no slot" in of(msgs, "STATUSTEXT", 1)[0].text
+    pv, _ = param_set(2, "NMPC_HORIZON", 20.0)  # read-only
+    assert pv.param_value == 50.0
+    assert desk.take(51)[0] == []
+    assert bridge.orders_taken["PARAM_SET"] == 1
+    assert bridge.orders_refused == {"PARAM_SET: DENIED": 2, "PARAM_SET: read-only": 1}
+
+    def results() -> list[str]:
+        return [f["result"] for k, f in said if f.get("request") == "PARAM_SET"]
+
+    wait_for("the bridge's events", lambda: len(results()) == 4, 5.0)  # said just after the reply goes out
+    assert results() == ["ACCEPTED", "DENIED", "DENIED", "DENIED"]
+
+
+def test_the_leaders_form_pattern_and_spacing_give_the_wingmen_a_formation(ordering) -> None:
+    gs, bridge, desk, said = ordering
+    mav = gs.mav
+
+    def param_set(sysid: int, name: str, value: float, ptype: int) -> list[Any]:
+        mav.param_set_send(sysid, 1, name.encode(), value, ptype)
+        return recv_until(gs, lambda ms: of(ms, "PARAM_VALUE", sysid), types=["PARAM_VALUE", "STATUSTEXT"])
+
+    msgs = param_set(1, "FORM_PATTERN", 2.0, mavlink2.MAV_PARAM_TYPE_INT32)  # line abreast, the default 50 m
+    (pv,) = of(msgs, "PARAM_VALUE", 1)
+    assert pv.param_id == "FORM_PATTERN" and pv.param_value == 2.0
+    (o,), _ = desk.take(70)
+    assert (o.sysid, o.order.command, o.order.slots) == (1, "formation", ((2, 0.0, -50.0), (3, 0.0, 50.0)))
+    msgs = param_set(1, "FORM_SPACING", 70.0, mavlink2.MAV_PARAM_TYPE_REAL32)  # the same line, wider
+    (o,), _ = desk.take(71)
+    assert o.order.slots == ((2, 0.0, -70.0), (3, 0.0, 70.0))
+    msgs = param_set(1, "FORM_SPACING", 10.0, mavlink2.MAV_PARAM_TYPE_REAL32)  # 10 m from the leader: refused
+    (pv,) = of(msgs, "PARAM_VALUE", 1)
+    assert pv.param_value == 70.0 and desk.take(72)[0] == []
+    msgs = param_set(2, "FORM_PATTERN", 0.0, mavlink2.MAV_PARAM_TYPE_INT32)  # the leader's, not a wingman's
+    (pv,) = of(msgs, "PARAM_VALUE", 2)
+    assert pv.param_value == -1.0  # the paper's slots are its own, no pattern
+    assert bridge.orders_taken["PARAM_SET"] == 2 and bridge.orders_refused["PARAM_SET: DENIED"] == 2, (
+        bridge.orders_refused
     )

@@ -301,6 +301,13 @@ class MAVProxy:
                     f.close()
 
 
+def json_events(out: Path, kind: str) -> list[dict[str, Any]]:
+    """The events of ``kind`` in a run folder's events.jsonl so far."""
+    path = out / "events.jsonl"
+    lines = path.read_text().splitlines() if path.exists() else []
+    return [e for e in (json.loads(x) for x in lines if x.strip()) if e.get("event") == kind]
+
+
 def _free_endpoint_base(n: int) -> int:
     """A base port whose n endpoints (5760's rule: base + 10 (N - 1)) are free on loopback now."""
     for _ in range(50):
@@ -358,10 +365,10 @@ def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_s
         )
         for sysid in (1, 2, 3):
             relay.conn.mav.param_request_list_send(sysid, 1)
-            relay.until(f"vehicle {sysid}'s 15 parameters", lambda s=sysid: len(relay.params.get(s, {})) == 15, 10.0)
+            relay.until(f"vehicle {sysid}'s 17 parameters", lambda s=sysid: len(relay.params.get(s, {})) == 17, 10.0)
         mp = MAVProxy(f"tcp:127.0.0.1:{base}", tmp_path)
         mp.expect("Detected vehicle 1:1")  # vehicle 1 alone on its endpoint
-        mp.expect("Received 15 parameters")
+        mp.expect("Received 17 parameters")
         mp.type("mode guided")
         mp.expect("DO_SET_MODE: ACCEPTED")
         mp.expect("Mode GUIDED")  # its HEARTBEAT, named by MAVProxy
@@ -374,6 +381,25 @@ def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_s
         mp.expect("read-only")
         mp.type("mode auto")
         mp.expect("Mode AUTO")
+
+        # the fleet command: a new formation, broadcast by the leader; and one the flight cannot fly
+        def formation_set(spacing: str) -> subprocess.CompletedProcess[str]:
+            argv = ["formation", "set", "line", "--spacing", spacing, "--run-id", ln.run_id]
+            return subprocess.run(
+                [sys.executable, "-m", "sitl_formation", *argv], capture_output=True, text=True, timeout=60
+            )
+
+        bad = formation_set("10")
+        assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
+        assert (
+            bad.stderr.startswith("sitl-formation formation: line at 10 m: wingman ")
+            and "under 2 sep_min_m" in bad.stderr
+        )
+        ok = formation_set("60")
+        assert ok.returncode == 0 and "formation line at 60 m applied at t = " in ok.stdout, (ok.stdout, ok.stderr)
+        relay.until(
+            "both wingmen in their new slots", lambda: {e["sysid"] for e in json_events(ln.out, "slot")} == {2, 3}, 20.0
+        )
 
         mp.type("exit")
         stop = subprocess.run(
@@ -393,7 +419,11 @@ def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_s
         ("DO_SET_MODE", "ACCEPTED"), ("DO_REPOSITION", "ACCEPTED"), denied, ("DO_SET_MODE", "ACCEPTED")], said  # fmt: skip
     assert [e["items"] for e in events if e["event"] == "gcs_mission"] == [4]
     orders = [e for e in events if e["event"] == "order"]
-    assert [o["command"] for o in orders] == ["guided", "guided", "mission"]
+    assert [o["command"] for o in orders] == ["guided", "guided", "mission", "formation"]
+    assert sorted((e["sysid"], tuple(e["slot_m"])) for e in events if e["event"] == "slot") == [
+        (2, (0.0, -60.0)),
+        (3, (0.0, 60.0)),
+    ]
     s = json.loads((ln.out / "summary.json").read_text())
     ep = s["gcs_endpoints"]["1"]
     assert ep["target"] == f"tcpin:127.0.0.1:{base}" and ep["connections"] == 1 and ep["errors"] == {}

@@ -122,9 +122,11 @@ def test_a_lockstep_run_with_commands_is_the_flight_simulate_flies(run_flight, t
                '{kind = "waypoint", x_m = 700.0, y_m = -500.0, radius_m = 40.0}, {kind = "jump", jump_to = 0, repeat = 1}, '
                '{kind = "loiter_unlim", x_m = 500.0, y_m = -300.0}]}')  # fmt: skip
     orders = (f'[{{at_s = 3.0, command = "guided", x_m = 600.0, y_m = -400.0}}, {mission}, '
+              '{at_s = 9.0, command = "formation", pattern = "vee", spacing_m = 40.0}, '
+              '{at_s = 10.0, command = "slot", sysid = 3, slot_m = [-60.0, 90.0]}, '
               '{at_s = 12.0, command = "loiter"}, {at_s = 14.0, command = "path"}]')  # fmt: skip
     sc = load_scenario("paper", overrides={"duration_s": 16.0, "commands": tomllib.loads(f"c = {orders}")["c"]})
-    assert [c.command for c in sc.commands] == ["guided", "mission", "loiter", "path"]
+    assert [c.command for c in sc.commands] == ["guided", "mission", "formation", "slot", "loiter", "path"]
     ln = run_flight("paper", "--duration", "16", "--set", f"commands={orders}", "--transport", transport, "--no-twin")
     rc, out = ln.wait()
     assert rc == 0, out

@@ -240,8 +240,10 @@ def test_a_mission_flown_in_simulate_reaches_every_item_and_the_wingmen_keep_the
 
 def test_the_packaged_mission_scenario_is_a_mission_a_diversion_and_a_return_under_a_link_outage() -> None:
     sc = load_scenario("mission")
-    assert [(c.at_s, c.command) for c in sc.commands] == [(15.0, "mission"), (140.0, "guided"), (185.0, "mission")]
-    first, _, back = (c.order for c in sc.commands)
+    assert [(c.at_s, c.command) for c in sc.commands] == [
+        (15.0, "mission"), (100.0, "formation"), (140.0, "guided"), (185.0, "mission")]  # fmt: skip
+    first, line, _, back = (c.order for c in sc.commands)
+    assert line.slots == ((2, 0.0, -60.0), (3, 0.0, 60.0))
     assert [it.kind for it in first.items] == [
         "waypoint",
         "waypoint",
@@ -252,3 +254,109 @@ def test_the_packaged_mission_scenario_is_a_mission_a_diversion_and_a_return_und
     ]
     assert back.items == first.items and back.start == 3
     assert [(f.at_s, f.action) for f in sc.faults] == [(95.0, "kill"), (135.0, "restore")]
+
+
+LINE_ASTERN = [  # the vee (-50, -50), (-50, 50) into a line behind the leader: 2 at (-50, 0), 3 at (-100, 0)
+    {"at_s": 30.0, "command": "slot", "sysid": 2, "slot_m": [-50.0, 0.0]},
+    {"at_s": 30.0, "command": "slot", "sysid": 3, "slot_m": [-100.0, 0.0]},
+]
+
+
+def test_wingmen_told_new_slots_move_there_and_keep_apart_on_the_way() -> None:
+    sc = load_scenario("paper", overrides={"faults": [], "duration_s": 90.0, "commands": LINE_ASTERN})
+    assert sc.commands[0] == LeaderCommand(30.0, Order("slot", slot_m=(-50.0, 0.0)), sysid=2)
+    rec = simulate(sc)
+    t = rec.t_s
+    x = {s: rec.vehicles[s].x_true[: t.size, 2:4] for s in (1, 2, 3)}
+    for s, new in ((2, (-50.0, 0.0)), (3, (-100.0, 0.0))):
+        slots = rec.vehicles[s].slots
+        assert slots is not None and tuple(slots[int(29.9 / TS)]) == rec.vehicles[s].slot_m
+        assert tuple(slots[int(30.0 / TS)]) == new  # flown from the tick of the order
+        from sitl_formation.analysis.metrics import formation_errors
+
+        err = formation_errors(rec, s)
+        assert err[t > 60.0].max() < 5.0, (s, float(err[t > 60.0].max()))  # in its new slot after 30 s
+    manoeuvre = t >= 30.0
+    closest = min(float(np.hypot(*(x[a] - x[b]).T)[manoeuvre].min()) for a, b in ((1, 2), (1, 3), (2, 3)))
+    assert closest >= sc.control.sep_min_m, closest  # the separation term keeps them apart on the way
+
+
+def test_a_slot_is_a_wingmans_order_and_the_desk_keeps_slots_apart() -> None:
+    from sitl_formation.brain.vehicle import VehicleBrain, brain_config
+
+    sc = load_scenario("paper")
+    wingman, leader = VehicleBrain(brain_config(sc, 2)), VehicleBrain(brain_config(sc, 1))
+    wingman.order(Order("slot", slot_m=(-80.0, -20.0)))
+    assert wingman.slot == (-80.0, -20.0) and leader.slot is None
+    with pytest.raises(ValueError, match="the leader: it has no slot"):
+        leader.order(Order("slot", slot_m=(-80.0, -20.0)))
+    with pytest.raises(ValueError, match="only the leader"):
+        wingman.order(Order("loiter"))
+    desk = OrderDesk(sc)
+    assert "2 sep_min_m" in (desk.offer(2, Order("slot", slot_m=(-50.0, 40.0))) or "")  # 10 m from 3's slot
+    assert "the leader" in (desk.offer(2, Order("slot", slot_m=(-10.0, 5.0))) or "")
+    assert "beyond the radar" in (desk.offer(2, Order("slot", slot_m=(-2000.0, 0.0))) or "")
+    assert "has no slot" in (desk.offer(1, Order("slot", slot_m=(-50.0, 0.0))) or "")
+    assert desk.offer(2, Order("slot", slot_m=(-50.0, 0.0))) is None
+    assert "wingman 2's slot" in (desk.offer(3, Order("slot", slot_m=(-55.0, 10.0))) or "")  # 2's new slot counts
+    (o,), _ = desk.take(100)
+    assert (o.sysid, o.order.slot_m) == (2, (-50.0, 0.0))
+    assert desk.commands == [LeaderCommand(10.0, Order("slot", slot_m=(-50.0, 0.0)), sysid=2)]
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("paper", overrides={"commands": [{**LINE_ASTERN[0], "sysid": 1}]})
+    assert err.value.field == "commands[0].sysid"
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("paper", overrides={"commands": [{"at_s": 3.0, "command": "slot", "sysid": 2}]})
+    assert err.value.field == "commands[0].slot_m"
+
+
+def test_a_formation_rides_with_the_leaders_report_through_the_codec_in_as_many_frames_as_it_takes() -> None:
+    from sitl_formation.messages.codec import Decoder, Encoder, ReportDecoded
+    from sitl_formation.messages.types import PeerReport
+    from vehicles.v2v import formations_of
+
+    slots = tuple((s, -10.0 * s, 5.0 * (s % 7) - 15.0) for s in range(2, 27))  # 25 wingmen: two "form" frames
+    rep = PeerReport.make(1, 4200, np.array([25.0, 0.1, 10.0, 20.0]), np.zeros((50, 2)), (3, slots))
+    items = Decoder().feed(Encoder(1).report(rep))
+    (got,) = [d.report for d in items if isinstance(d, ReportDecoded)]
+    assert got.formation is None  # the report itself, then its formation's frames
+    assert formations_of(items) == {(1, 4200): (3, slots)}
+    assert PeerReport.make(1, 0, np.zeros(4), np.zeros((1, 2))).formation is None
+
+
+RESTORED = [{"at_s": 30.0, "action": "kill"}, {"at_s": 60.0, "action": "restore"}]
+
+
+def test_a_formation_set_while_the_links_are_down_reaches_nobody_until_they_come_back() -> None:
+    line = {"at_s": 40.0, "command": "formation", "pattern": "line", "spacing_m": 60.0}
+    sc = load_scenario("paper", overrides={"faults": RESTORED, "duration_s": 100.0, "commands": [line]})
+    assert sc.commands[0].order.slots == ((2, 0.0, -60.0), (3, 0.0, 60.0))  # the nearest: 2 on the left
+    rec = simulate(sc)
+    t = rec.t_s
+    for s, new in ((2, (0.0, -60.0)), (3, (0.0, 60.0))):
+        slots = rec.vehicles[s].slots
+        assert slots is not None
+        taken = float(t[np.argmax((slots == new).all(axis=1))])
+        assert (slots[t < 60.0] == rec.vehicles[s].slot_m).all()  # ordered at 40 s: nobody heard the leader
+        assert 60.0 <= taken < 61.0, taken  # the first report after the restore
+    from sitl_formation.analysis.metrics import formation_errors
+
+    for s in (2, 3):
+        assert formation_errors(rec, s)[t > 85.0].max() < 5.0  # abreast of the leader 25 s later
+
+
+def test_the_least_cost_assignment_is_scipys() -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    from sitl_formation.guidance.orders import assign_slots, least_cost_assignment
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 7, 20, 49):
+        cost = rng.random((n, n)) * rng.choice([1.0, 100.0])
+        mine = least_cost_assignment(cost)
+        rows, cols = linear_sum_assignment(cost)
+        assert sorted(mine) == list(range(n))
+        assert cost[np.arange(n), mine].sum() == pytest.approx(cost[rows, cols].sum(), rel=1e-12)
+    # the paper's vee into a line abreast: each wingman to the side it is on, not across the leader
+    assert assign_slots({2: (-50.0, -50.0), 3: (-50.0, 50.0)}, [(0.0, 60.0), (0.0, -60.0)]) == (
+        (2, 0.0, -60.0), (3, 0.0, 60.0))  # fmt: skip

@@ -150,7 +150,7 @@ def test_paper_toml_shows_every_field() -> None:
     text = resources.files("sitl_formation.config.scenarios").joinpath("paper.toml").read_text(encoding="utf-8")
     keys = set(re.findall(r"^#?\s*([a-z_0-9]+)\s*=", text, flags=re.M))
     keys |= set(re.findall(r"\b([a-z_0-9]+)\s*=", text))  # keys of inline tables
-    toml_names = {"from_sysid": "from", "to_sysid": "to"}
+    toml_names = {"from_sysid": "from", "to_sysid": "to", "slots": "pattern"}  # a formation's slots: its pattern's
     classes = (Scenario, Home, ControlConfig, EstimationConfig, NoiseConfig, LeaderPath, PathSegment,
                VehicleSpec, StartSpec, LinkFault, LinkConfig, LostLeaderConfig, FormationConfig, LeaderCommand, Order,
                MissionItem)  # fmt: skip

@@ -1072,9 +1072,17 @@ def test_hostile_bytes_on_every_receive_path_are_refused_counted_and_harmless(ru
     assert g["errors"] == {}, g["errors"]
     assert sum(g["received"].values()) > 0 and sum(g["ignored"].values()) > 0
 
-    # the tlog holds only frames that passed every check: it reads back whole and clean
+    # the tlog holds only frames that passed every check: it reads back whole and clean; the only unsigned ones
+    # are the orders ground stations sent (the bridge's LOGGED kinds), from their own sysids, never a vehicle's
+    from ground.gcs import LOGGED
+
     dec = Decoder(key, max_age_s=3600.0)
     for _, frame in read_tlog(f.out / "flight.tlog"):
+        v2 = frame[0] == 0xFD
+        sender, msg_id = (frame[5], frame[7] | frame[8] << 8 | frame[9] << 16) if v2 else (frame[3], frame[5])
+        if sender not in SYSIDS and not (v2 and frame[2] & 1):  # unsigned, from a ground station
+            assert msg_id in LOGGED, frame[:12].hex()
+            continue
         for item in dec.feed(frame):
             if isinstance(item, OtherDecoded) and item.sysid in SYSIDS and item.msg.get_type() == "LOCAL_POSITION_NED":
                 assert math.hypot(item.msg.x, item.msg.y) < 5_000.0

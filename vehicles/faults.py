@@ -39,6 +39,8 @@ class LinkFaults:
             self.radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             self.next += 1
         for cmd in runtime:
+            if cmd.action == "formation":  # the leader's (an order in the same tick): nothing of the links
+                continue
             try:
                 if cmd.hard:
                     if cmd.sysids is None or self.sysid in cmd.sysids:

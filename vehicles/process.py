@@ -233,15 +233,14 @@ class VehicleProcess:
                 self.bus.publish("tlm", frames)
 
     def take_orders(self, k: int, relayed: Sequence[TickOrder] = ()) -> None:
-        """The leader takes the scenario's commands of tick ``k`` (as ``simulate`` does, before its step), then
-        the orders the tick relays (a ground station's) that it has not taken yet, in the order given. One this
-        flight cannot fly (its bounds: :func:`~sitl_formation.guidance.orders.order_problem`) is refused and
-        counted (``sim: bad order``)."""
+        """Take the scenario's commands of tick ``k`` addressed to this vehicle (as ``simulate`` does, before its
+        step), then the orders the tick relays to it (a ground station's) that it has not taken yet, in the
+        order given. One this flight cannot fly (its bounds: :func:`~sitl_formation.guidance.orders.order_problem`,
+        or an order this vehicle does not take) is refused and counted (``sim: bad order``)."""
         sc = self.cfg.scenario
-        if self.sysid != sc.leader.sysid:
-            return
         for command in commands_due(sc.commands, k, self.ts):
-            self.brain.order(command.order)
+            if command.to(sc.leader.sysid) == self.sysid:
+                self.brain.order(command.order)
         for o in sorted(relayed, key=lambda o: o.id):
             if o.sysid != self.sysid or o.id <= self.orders_taken:
                 continue
@@ -250,7 +249,10 @@ class VehicleProcess:
             if order_problem(o.order, c.v_bounds_mps[0], c.u_max_mps2[1], POS_MAX_M) is not None:
                 self.bad_orders += 1
                 continue
-            self.brain.order(o.order)
+            try:
+                self.brain.order(o.order)
+            except ValueError:  # a leader's order to a wingman, a slot to the leader
+                self.bad_orders += 1
 
     def counted(self, done: TickDone) -> TickDone:
         """``done`` with this process's counters so far."""

@@ -70,6 +70,7 @@ def fly_tick(
         mode_changes=tuple(res.mode_changes),
         published=sent,
         delivered=len(inbox),
+        slot=brain.slot,
     )
     return done, frames
 
@@ -117,6 +118,7 @@ def coast_tick(
         mode=brain.mode,
         published=sent,
         coasted=True,
+        slot=brain.slot,
     )
     return done, frames
 

@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable, Mapping
+from dataclasses import replace
 
-from sitl_formation.messages.codec import Decoder, HeartbeatDecoded, ReportDecoded
+from sitl_formation.messages.codec import Decoded, Decoder, FormationDecoded, HeartbeatDecoded, ReportDecoded
 from sitl_formation.messages.sim import V2VCounts
-from sitl_formation.messages.types import PeerReport
+from sitl_formation.messages.types import Formation, PeerReport
 from sitl_formation.transport.bus import Bus, Inlet
 from sitl_formation.transport.radio import RadioModel, RadioQueue
 from sitl_formation.transport.udp_bus import bus_refusals
@@ -49,6 +50,21 @@ def newest_of_each(batch: list[bytes]) -> tuple[list[bytes], int]:
             last[data[5]] = i
     keep = [data for i, data in enumerate(batch) if len(data) <= 5 or data[0] != 0xFD or last[data[5]] == i]
     return keep, len(batch) - len(keep)
+
+
+def formations_of(items: list[Decoded]) -> dict[tuple[int, int], Formation]:
+    """The formations that ride with the reports among ``items``, by (sender, sim time): each sender's newest
+    version, its slots joined from every "form" frame of that version (a large formation takes several)."""
+    out: dict[tuple[int, int], Formation] = {}
+    for d in items:
+        if isinstance(d, FormationDecoded):
+            key = (d.sysid, d.time_ms)
+            have = out.get(key)
+            if have is None or d.version > have[0]:
+                out[key] = (d.version, d.slots)
+            elif d.version == have[0]:
+                out[key] = (d.version, have[1] + d.slots)
+    return out
 
 
 class V2VLink:
@@ -150,11 +166,14 @@ class V2VLink:
             batch, superseded = newest_of_each(batch)
             self.superseded += superseded
         for data in batch:
-            for d in self.decoder.feed(data):
+            items = self.decoder.feed(data)
+            forms = formations_of(items)
+            for d in items:
                 if isinstance(d, ReportDecoded):
                     r = d.report
                     if r.sysid in peers:
-                        self.pending.append(r)
+                        form = forms.get((r.sysid, r.time_ms))
+                        self.pending.append(r if form is None else replace(r, formation=form))
                         self.seen.add((r.sysid, r.time_ms))
                 elif isinstance(d, HeartbeatDecoded) and d.sysid in peers:
                     self.heard.add(d.sysid)

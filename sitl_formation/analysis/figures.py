@@ -726,9 +726,18 @@ def _plot_orders(ax: Any, record: FlightRecord) -> list[Any]:
     from matplotlib.lines import Line2D
 
     handles: list[Any] = []
+    lead = record.vehicles[record.scenario.leader.sysid].x_true
+    t = record.t_s
     for c in record.scenario.commands:
         o = c.order
-        if o.command == "guided":
+        if o.command == "formation" and t.size:  # where the leader was when it was told
+            k = min(t.size - 1, max(0, int(np.searchsorted(t, c.at_s - 1e-9))))
+            ax.plot(lead[k, IY], lead[k, IX], "P", color=ORDER_COLOUR, ms=9, mec="white", mew=0.6, zorder=7)
+            ax.annotate(f"new formation, {c.at_s:.0f} s", (lead[k, IY], lead[k, IX]), xytext=(8, 6),
+                        textcoords="offset points", fontsize=8, color=ORDER_COLOUR)  # fmt: skip
+            if not any(h.get_label() == "new formation" for h in handles):
+                handles.append(Line2D([], [], ls="none", marker="P", color=ORDER_COLOUR, ms=8, label="new formation"))
+        elif o.command == "guided":
             ax.plot(o.y_m, o.x_m, "*", color=ORDER_COLOUR, ms=13, mec="white", mew=0.6, zorder=7)
             ax.annotate(f"guided, {c.at_s:.0f} s", (o.y_m, o.x_m), xytext=(8, 4), textcoords="offset points",
                         fontsize=8, color=ORDER_COLOUR)  # fmt: skip

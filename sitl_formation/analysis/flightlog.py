@@ -59,6 +59,8 @@ TRUTH_FIELDS = (
     "psi_est",
     "x_est",
     "y_est",  # the brain's own estimate
+    "slot_fwd",
+    "slot_rgt",  # a wingman's slot flown (forward, right of the leader, m; the leader: 0, 0)
     "solve_time_s",
     "iterations",
     "delivered",
@@ -101,6 +103,28 @@ def global_position_frame(encoder: Encoder, report: PeerReport, home: Home, rela
     )
 
 
+LEGACY_TRUTH_FIELDS = tuple(f for f in TRUTH_FIELDS if f not in ("slot_fwd", "slot_rgt"))
+"""The truth frames of logs written before a wingman's slot could change (it was the scenario's throughout)."""
+
+
+def from_legacy_truth(values: Sequence[float]) -> tuple[float, ...]:
+    """A truth frame of :data:`LEGACY_TRUTH_FIELDS` as :data:`TRUTH_FIELDS`: the slot unknown (NaN), read as
+    the scenario's."""
+    i = TRUTH_FIELDS.index("slot_fwd")
+    return (*values[:i], math.nan, math.nan, *values[i:])
+
+
+def _slots(cols: np.ndarray, slot_m: tuple[float, float] | None) -> np.ndarray | None:
+    """A wingman's slot at each tick; None for the leader. A tick that does not say it (a gap, an old log: NaN;
+    a tick-done without it: (0, 0), never a wingman's slot) has the scenario's."""
+    if slot_m is None:
+        return None
+    out = np.array(cols, dtype=float)
+    unknown = np.isnan(out).any(axis=1) | (out == 0.0).all(axis=1)
+    out[unknown] = slot_m
+    return out
+
+
 def truth_values(done: TickDone) -> list[float]:
     """The :data:`TRUTH_FIELDS` of one vehicle's tick-done message."""
     return [
@@ -110,6 +134,7 @@ def truth_values(done: TickDone) -> list[float]:
         *done.u,
         *done.u_solver,
         *done.x_est,
+        *(done.slot if done.slot is not None else (0.0, 0.0)),  # (0, 0): not said (the leader's, or the scenario's)
         COASTED if done.coasted else done.solve_time_s,
         float(done.iterations),
         float(done.delivered),
@@ -214,6 +239,7 @@ def assemble_record(
             mode=modes,
             delivered=np.rint(r[:, _F["delivered"]]).astype(int),
             mode_changes=changes,
+            slots=_slots(cols("slot_fwd", "slot_rgt"), v.slot_m),
         )
     events = [
         LinkEvent(int(round(f.at_s * 1000)), f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)

@@ -44,10 +44,12 @@ from typing import Any
 
 from sitl_formation.analysis.flightlog import (
     EVENTS,
+    LEGACY_TRUTH_FIELDS,
     SIM_COMPID,
     TLOG,
     TRUTH_FIELDS,
     assemble_record,
+    from_legacy_truth,
 )
 from sitl_formation.config.load import scenario_from_dict
 from sitl_formation.config.scenario import LeaderCommand, Scenario, with_commands
@@ -113,6 +115,16 @@ def read_flight_log(run_dir: Path) -> FlightLog:
     return FlightLog(run_dir, start, events, truth, tlm)
 
 
+def scenario_of_run(run_dir: Path) -> Scenario:
+    """The scenario a run flies (its overrides applied), from its ``events.jsonl``'s start event alone: what a
+    tool needs of a flight under way (its tlog is still being written); :class:`LogError` if unreadable."""
+    events = _read_events(Path(run_dir) / EVENTS)
+    start = next((e for e in events if e.get("event") == "start"), None)
+    if start is None or not isinstance(start.get("scenario_toml"), str):
+        raise LogError(Path(run_dir) / EVENTS, "no start event with the scenario (has the flight started?)")
+    return _scenario(FlightLog(Path(run_dir), start, events, {}, {}))
+
+
 def _read_events(path: Path) -> list[dict[str, Any]]:
     try:
         text = path.read_text(encoding="utf-8")
@@ -155,11 +167,13 @@ def read_truth(path: Path) -> tuple[dict[int, dict[int, tuple[float, ...]]], dic
                 tlm[sysid] = tlm.get(sysid, 0) + 1
                 continue
             got = [d for d in decoder.feed(frame) if isinstance(d, TruthDecoded)]
-            if len(got) != 1 or len(got[0].values) != len(TRUTH_FIELDS):
+            if len(got) != 1 or len(got[0].values) not in (len(TRUTH_FIELDS), len(LEGACY_TRUTH_FIELDS)):
                 bad += 1
                 first_bad = i if first_bad is None else first_bad
                 continue
             values = got[0].values
+            if len(values) == len(LEGACY_TRUTH_FIELDS):  # a log from before slots could change
+                values = from_legacy_truth(values)
             truth.setdefault(got[0].sysid, {})[int(round(values[_F["k"]]))] = values
     except FileNotFoundError:
         raise LogError(path, "missing") from None
@@ -228,7 +242,7 @@ def _orders(log: FlightLog) -> list[LeaderCommand]:
                 )
             except MessageError as err:
                 raise ValueError(f"an order event: {err}") from None
-            out.append(LeaderCommand(float(e["t_s"]), o.order))
+            out.append(LeaderCommand(float(e["t_s"]), o.order, o.sysid if o.order.command == "slot" else None))
     return out
 
 

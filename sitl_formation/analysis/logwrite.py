@@ -219,6 +219,7 @@ def write_flight_log(
                     iterations=int(tr.iterations[k]),
                     delivered=int(tr.delivered[k]),
                     mode=tr.mode[k],
+                    slot=None if tr.slots is None else (float(tr.slots[k, 0]), float(tr.slots[k, 1])),
                 )
                 frames.append(truth_enc[s].truth(t_ms, truth_values(done)))
                 report = PeerReport.make(s, t_ms, tr.x_est[k], tr.u_solver[k : k + 1])

@@ -24,7 +24,7 @@ from sitl_formation.guidance.orders import (
     mission_speed_radius,
     mission_start,
 )
-from sitl_formation.names import LeaderOrder
+from sitl_formation.names import OrderKind
 from sitl_formation.state import IPSI, IX, IY, FloatArray
 
 
@@ -48,7 +48,7 @@ class LeaderGuidance:
         self._motion = (limits.path_speed_mps, 0.0)
 
     @property
-    def mode(self) -> LeaderOrder:
+    def mode(self) -> OrderKind:
         """The order flown: ``path``, ``guided``, ``loiter`` or ``mission``."""
         return self._order.command
 
@@ -62,7 +62,10 @@ class LeaderGuidance:
         return None if self._order.command != "mission" or self._progress is None else self._progress.seq
 
     def order(self, order: Order) -> None:
-        """Take ``order``: from the next step on it is the reference."""
+        """Take ``order`` (one of the leader's own flight: path, guided, loiter, mission): from the next step on it
+        is the reference. ValueError for another (a formation is the brain's to broadcast, a slot a wingman's)."""
+        if order.command not in ("path", "guided", "loiter", "mission"):
+            raise ValueError(f"a {order.command!r} order sets no reference of the leader's")
         lim = self.limits
         self._order = order
         self._progress = None

@@ -82,8 +82,8 @@ from sitl_formation.guidance.path import (
     slot_position,
     slot_positions,
 )
-from sitl_formation.messages.types import ModeChange, PeerReport
-from sitl_formation.names import COMM, LOST, RADAR, LeaderOrder, Mode, TrackerModel
+from sitl_formation.messages.types import Formation, ModeChange, PeerReport, rounded
+from sitl_formation.names import COMM, LOST, RADAR, Mode, OrderKind, TrackerModel
 from sitl_formation.plant.sensors import OwnSensorNoise, own_measurement_cov
 from sitl_formation.state import IPSI, IV, IX, IY, FloatArray
 
@@ -275,6 +275,14 @@ class VehicleBrain:
         self._lost_phase: str | None = None
         # this tick's peer predictions (the leader's is needed twice: to follow it and to keep clear of it)
         self._predicted: dict[int, tuple[Mode, FloatArray] | None] = {}
+        # a wingman's slot (forward, right of the leader, m): the scenario's until a ground station moves it, and
+        # its chain's (module doc), from the leader's formation as last heard
+        self._slot: tuple[float, float] | None = config.slot_m
+        self._chain: tuple[tuple[int, tuple[float, float]], ...] = (
+            (config.chain or ((config.follows, (0.0, 0.0)),)) if config.follows is not None else ()
+        )
+        self.formation_version = 0  # a wingman: of the formation it flies; the leader: of the one it broadcasts
+        self._formation: Formation | None = None  # the leader's, once a ground station changed it
         # the leader's standing order (its scripted path until told otherwise)
         self.leader: LeaderGuidance | None = None
         if config.role == "leader":
@@ -282,17 +290,46 @@ class VehicleBrain:
             self.leader = LeaderGuidance(LeaderLimits(config.path_speed_mps, p.v_bounds_mps, p.u_max_mps2[1]))
 
     def order(self, order: Order) -> None:
-        """Take a leader's order (:class:`~sitl_formation.guidance.orders.Order`): from the next step on the
-        reference is the guided flight to its target and the orbit there, a loiter where it is, a mission, or
-        (``path``) the scripted path again. ``ValueError`` for a wingman: only the leader takes orders."""
+        """Take an order (:class:`~sitl_formation.guidance.orders.Order`). The leader's: from the next step on
+        the reference is the guided flight to its target and the orbit there, a loiter where it is, a mission, or
+        (``path``) the scripted path again. A wingman's (``slot``): from the next step on it flies that slot.
+        ``ValueError`` for an order the vehicle does not take (only the leader flies a path, only a wingman a
+        slot)."""
+        sysid = self.config.sysid
+        if order.command == "slot":
+            if self.leader is not None:
+                raise ValueError(f"vehicle {sysid} is the leader: it has no slot")
+            self._slot = (float(order.slot_m[0]), float(order.slot_m[1]))
+            return
+        if order.command == "formation" and self.leader is not None:  # broadcast from the next report on
+            self.formation_version += 1
+            self._formation = rounded((self.formation_version, order.slots))
+            return
         if self.leader is None:
-            raise ValueError(
-                f"vehicle {self.config.sysid} is a wingman: only the leader takes a {order.command!r} order"
-            )
+            raise ValueError(f"vehicle {sysid} is a wingman: only the leader takes a {order.command!r} order")
         self.leader.order(order)
 
     @property
-    def flight_mode(self) -> LeaderOrder | None:
+    def slot(self) -> tuple[float, float] | None:
+        """The slot a wingman flies (forward, right of the leader, m); None for the leader."""
+        return self._slot
+
+    def _take_formation(self, inbox: Sequence[PeerReport]) -> None:
+        """A wingman that hears a newer formation from the leader (with its report) flies its slot in it, and
+        builds its reference on its chain's slots in it."""
+        if not self._chain:
+            return
+        root = self._chain[-1][0]
+        for r in inbox:
+            if r.sysid != root or r.formation is None or r.formation[0] <= self.formation_version:
+                continue
+            self.formation_version = r.formation[0]
+            slots = {s: (f, right) for s, f, right in r.formation[1]}
+            self._slot = slots.get(self.config.sysid, self._slot)
+            self._chain = tuple((s, (0.0, 0.0) if s == root else slots.get(s, slot)) for s, slot in self._chain)
+
+    @property
+    def flight_mode(self) -> OrderKind | None:
         """The leader's order flown (``path``, ``guided``, ``loiter``, ``mission``); None for a wingman."""
         return None if self.leader is None else self.leader.mode
 
@@ -350,6 +387,7 @@ class VehicleBrain:
             old = self._reports.get(r.sysid)
             if r.sysid != cfg.sysid and (old is None or r.time_ms > old.time_ms):
                 self._reports[r.sysid] = r
+        self._take_formation(inbox)
 
         # Estimate: own state (eq. 7-9 start-up, then EKF), other vehicles from radar.
         if self._ekf.step(readings.own_z, self._u_prev):
@@ -378,7 +416,7 @@ class VehicleBrain:
                 cfg.path_segments,
             )
         else:
-            assert cfg.follows is not None and cfg.slot_m is not None
+            assert cfg.follows is not None and self._slot is not None
             mode, y_ref = self._follow(time_ms, x_hat)
             if mode != self._mode:
                 changes.append(ModeChange(time_ms, cfg.sysid, cfg.follows, mode))
@@ -407,7 +445,7 @@ class VehicleBrain:
         u0l, umax = u0.tolist(), self._umax_l
         clipped = abs(u0l[0]) > umax[0] or abs(u0l[1]) > umax[1]
         self._u_prev = command
-        report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u)
+        report = PeerReport.make(cfg.sysid, time_ms, x_hat, sol.u, self._formation)
         inputs = SolveInputs(problem, x_hat, y_ref, warm, others)
         return StepResult(
             command, clipped, sol, solve_time, x_hat, mode, (report,), tuple(changes), y_ref, inputs, reached
@@ -471,14 +509,15 @@ class VehicleBrain:
     def _follow(self, time_ms: int, x_hat: FloatArray) -> tuple[Mode, FloatArray]:
         """How to follow the leader now, and the desired outputs (N+1, 2) over the horizon."""
         cfg = self.config
-        assert cfg.follows is not None and cfg.slot_m is not None
+        slot = self._slot
+        assert cfg.follows is not None and slot is not None
         anchor = self._anchor(time_ms)
         if anchor is not None:
             mode, traj, (fwd, right) = anchor  # the leader itself: slot (0, 0), moved by nothing
             self._orbit = None
             self._lost_phase = None
             self._last_known = (time_ms, _moved_by_slot(traj[0], (-fwd, -right)))
-            return mode, slot_positions(traj, (cfg.slot_m[0] - fwd, cfg.slot_m[1] - right))
+            return mode, slot_positions(traj, (slot[0] - fwd, slot[1] - right))
         return LOST, self._lost_reference(time_ms, x_hat)
 
     def _anchor(self, time_ms: int) -> tuple[Mode, FloatArray, tuple[float, float]] | None:
@@ -486,7 +525,7 @@ class VehicleBrain:
         (N+1, 4) and its slot; None if none of the chain is known."""
         cfg = self.config
         assert cfg.follows is not None
-        chain = cfg.chain or ((cfg.follows, (0.0, 0.0)),)
+        chain = self._chain
         for sysid, slot in reversed(chain):  # a shared plan: the leader's first
             if self._fresh(sysid, time_ms) is not None:
                 known = self._predict_peer(sysid, time_ms)
@@ -501,7 +540,7 @@ class VehicleBrain:
     def _lost_reference(self, time_ms: int, x_hat: FloatArray) -> FloatArray:
         """Desired outputs (N+1, 2) with the leader lost: straight on, hold, or orbit (module doc)."""
         cfg = self.config
-        assert cfg.slot_m is not None
+        assert self._slot is not None
         n, ts = cfg.problem.horizon, cfg.ts
         if self._last_known is None:  # never knew the leader: fly on straight
             self._lost_phase = STRAIGHT
@@ -511,7 +550,7 @@ class VehicleBrain:
         if time_ms - known_ms < int(round(cfg.lost_hold_s * 1000.0)):
             self._lost_phase = HOLD
             now = dead_reckon(leader, (time_ms - known_ms) / 1000.0)
-            return slot_positions(predict_constant(now, n, ts), cfg.slot_m)
+            return slot_positions(predict_constant(now, n, ts), self._slot)
         if self._orbit is None:  # the hold ends here: orbit about this point at this speed
             lo, hi = cfg.problem.v_bounds_mps
             fastest = min(hi, float(np.sqrt(cfg.problem.u_max_mps2[1] * cfg.orbit_radius_m)))

@@ -103,8 +103,8 @@ from sitl_formation.guidance.orders import LOITER_RADIUS_M as LOITER_RADIUS_M
 from sitl_formation.guidance.orders import Order, order_problem
 from sitl_formation.guidance.path import slot_position
 from sitl_formation.limits import LOSS_MAX, MAX_LATENCY_S, POS_MAX_M
-from sitl_formation.names import LEADER_ORDERS as LEADER_ORDERS
-from sitl_formation.names import LeaderOrder as LeaderOrder
+from sitl_formation.names import ORDER_KINDS as ORDER_KINDS
+from sitl_formation.names import OrderKind as OrderKind
 from sitl_formation.names import Role, Solver, TrackerModel
 from sitl_formation.state import FloatArray, wrap_angle
 
@@ -460,24 +460,30 @@ class FormationConfig:
 
 @dataclass(frozen=True)
 class LeaderCommand:
-    """An order to the leader at sim time ``at_s`` (a scenario's ``[[commands]]``, or one a ground station gave
-    in flight): the :class:`~sitl_formation.guidance.orders.Order` (``path``, ``guided``, ``loiter``, ``mission``),
-    taken by the leader before the step of the first tick at or after ``at_s``."""
+    """An order at sim time ``at_s`` (a scenario's ``[[commands]]``, or one a ground station gave in flight): the
+    :class:`~sitl_formation.guidance.orders.Order` (``path``, ``guided``, ``loiter``, ``mission`` to the leader;
+    ``slot`` to the wingman ``sysid``), taken before the step of the first tick at or after ``at_s``."""
 
     at_s: float
     order: Order
+    sysid: int | None = None
+    """Who takes it: None for the leader (every order but ``slot``); a wingman's sysid for a ``slot``."""
 
     @property
-    def command(self) -> LeaderOrder:
+    def command(self) -> OrderKind:
         return self.order.command
+
+    def to(self, leader: int) -> int:
+        """The sysid that takes it."""
+        return leader if self.sysid is None else self.sysid
 
     def problem(self, duration_s: float, control: ControlConfig) -> tuple[str, str] | None:
         """The first thing wrong with this command in a flight of ``duration_s`` under ``control``: (its key, the
-        problem in words), or None."""
+        problem in words), or None. (Whether ``sysid`` is a wingman of the flight is the scenario's to check.)"""
         if not (0.0 <= self.at_s <= duration_s):
             return "at_s", f"must be in [0, duration_s = {fmt_number(duration_s)}], got {fmt_number(self.at_s)}"
-        if self.command not in LEADER_ORDERS:
-            return "command", f"must be one of {' | '.join(repr(c) for c in LEADER_ORDERS)}, got {self.command!r}"
+        if self.command not in ORDER_KINDS:
+            return "command", f"must be one of {' | '.join(repr(c) for c in ORDER_KINDS)}, got {self.command!r}"
         return order_problem(self.order, control.v_bounds_mps[0], control.u_max_mps2[1], POS_MAX_M)
 
     def tick(self, ts_s: float) -> int:
@@ -494,7 +500,8 @@ def with_commands(scenario: Scenario, extra: Sequence[LeaderCommand]) -> Scenari
 
 
 def commands_due(commands: Sequence[LeaderCommand], k: int, ts_s: float) -> list[LeaderCommand]:
-    """The commands of tick ``k``, in order (:meth:`LeaderCommand.tick`)."""
+    """The commands of tick ``k``, in order (:meth:`LeaderCommand.tick`); :meth:`LeaderCommand.to` says who takes
+    each."""
     return [c for c in commands if c.tick(ts_s) == k]
 
 

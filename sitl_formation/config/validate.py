@@ -25,8 +25,8 @@ from typing import cast
 from sitl_formation.config.scenario import (
     FAULT_ACTIONS,
     FOLLOW_RULES,
-    LEADER_ORDERS,
     LOITER_RADIUS_M,
+    ORDER_KINDS,
     PATTERNS,
     SIDES,
     START_KINDS,
@@ -37,12 +37,12 @@ from sitl_formation.config.scenario import (
     FormationConfig,
     Home,
     LeaderCommand,
-    LeaderOrder,
     LeaderPath,
     LinkConfig,
     LinkFault,
     LostLeaderConfig,
     NoiseConfig,
+    OrderKind,
     PathSegment,
     Pattern,
     Scenario,
@@ -52,10 +52,11 @@ from sitl_formation.config.scenario import (
     TransportConfig,
     VehicleSpec,
     fmt_number,
+    formation_slots,
 )
 from sitl_formation.config.zenoh_files import zenoh_config_problem
 from sitl_formation.errors import ScenarioError
-from sitl_formation.guidance.orders import MissionItem, Order
+from sitl_formation.guidance.orders import MissionItem, Order, assign_slots
 from sitl_formation.limits import (
     GROUND_SYSID,
     LOSS_MAX,
@@ -280,7 +281,8 @@ _VEHICLE_KEYS = _field_names(VehicleSpec)
 _FIXED_KEYS = ("x_m", "y_m", "speed_mps", "heading_deg")
 _RANDOM_KEYS = ("radius_m", "speed_range_mps", "heading_range_deg")
 _FAULT_KEYS = ("at_s", "action", "from", "to", "loss", "latency_s")
-_COMMAND_KEYS = ("at_s", "command", "x_m", "y_m", "loiter_radius_m", "items", "start")
+_COMMAND_KEYS = ("at_s", "command", "x_m", "y_m", "loiter_radius_m", "items", "start", "sysid", "slot_m", "pattern",
+                 "spacing_m", "side")  # fmt: skip
 _FORMATION_KEYS = _field_names(FormationConfig)
 _START_KEYS = ("kind", *_FIXED_KEYS, *_RANDOM_KEYS)
 
@@ -313,7 +315,7 @@ def build_scenario(
     horizon_s = max(duration_s, fault_horizon_s or 0.0)
     faults = tuple(f for f in _faults(top, horizon_s, {v.sysid for v in vehicles}) if f.at_s <= duration_s)
     transport = _transport(top.table("transport", _field_names(TransportConfig)), vehicles, base_dir)
-    commands = tuple(c for c in _commands(top, horizon_s, control) if c.at_s <= duration_s)
+    commands = tuple(c for c in _commands(top, horizon_s, control, vehicles) if c.at_s <= duration_s)
     return Scenario(
         name=name,
         description=description,
@@ -666,6 +668,8 @@ _ORDER_KEYS: dict[str, tuple[str, ...]] = {
     "guided": ("x_m", "y_m", "loiter_radius_m"),
     "loiter": ("loiter_radius_m",),
     "mission": ("items", "start"),
+    "slot": ("sysid", "slot_m"),
+    "formation": ("pattern", "spacing_m", "side"),
 }
 """The keys each command takes besides ``at_s`` and ``command``."""
 _ITEM_KEYS: dict[str, tuple[str, ...]] = {
@@ -677,10 +681,12 @@ _ITEM_KEYS: dict[str, tuple[str, ...]] = {
 """The keys each mission item takes besides ``kind``."""
 
 
-def _commands(top: _Table, duration_s: float, control: ControlConfig) -> tuple[LeaderCommand, ...]:
+def _commands(
+    top: _Table, duration_s: float, control: ControlConfig, vehicles: Sequence[VehicleSpec]
+) -> tuple[LeaderCommand, ...]:
     out: list[LeaderCommand] = []
     for row in top.tables("commands", _COMMAND_KEYS):
-        command = cast(LeaderOrder, row.choice("command", LEADER_ORDERS))
+        command = cast(OrderKind, row.choice("command", ORDER_KINDS))
         for key in _COMMAND_KEYS[2:]:
             if row.has(key) and key not in _ORDER_KEYS[command]:
                 raise row.error(key, f"not used with command = {command!r} (it takes: "
@@ -689,6 +695,15 @@ def _commands(top: _Table, duration_s: float, control: ControlConfig) -> tuple[L
             for key in ("x_m", "y_m"):
                 if not row.has(key):
                     raise row.error(key, "a 'guided' command needs the target: x_m and y_m (north, east of home)")
+        if command == "slot":
+            for key in ("sysid", "slot_m"):
+                if not row.has(key):
+                    raise row.error(
+                        key, "a 'slot' command needs the wingman (sysid) and its new slot_m = [forward, right]"
+                    )
+        slots: tuple[tuple[int, float, float], ...] = ()
+        if command == "formation":
+            slots = _formation_order(row, vehicles)
         items: tuple[MissionItem, ...] = ()
         if command == "mission":
             items = tuple(_item(t) for t in row.tables("items", _ITEM_ALL_KEYS, required=True))
@@ -699,13 +714,34 @@ def _commands(top: _Table, duration_s: float, control: ControlConfig) -> tuple[L
             loiter_radius_m=row.number("loiter_radius_m", LOITER_RADIUS_M),
             items=items,
             start=row.integer("start", 0),
+            slot_m=row.pair("slot_m") if row.has("slot_m") else (0.0, 0.0),
+            slots=slots,
         )
-        cmd = LeaderCommand(at_s=row.number("at_s"), order=order)
+        cmd = LeaderCommand(
+            at_s=row.number("at_s"), order=order, sysid=row.integer("sysid") if row.has("sysid") else None
+        )
         problem = cmd.problem(duration_s, control)
         if problem is not None:
             raise ScenarioError(top.source, field_path(row.path, problem[0]), problem[1])
+        if cmd.sysid is not None:
+            wingmen = [v.sysid for v in vehicles if v.role == "wingman"]
+            if cmd.sysid not in wingmen:
+                raise row.error("sysid", f"must be a wingman's ({', '.join(map(str, wingmen))}), got {cmd.sysid}")
         out.append(cmd)
     return tuple(sorted(out, key=lambda c: c.at_s))
+
+
+FORMATION_PATTERNS = ("vee", "echelon", "line")
+"""The patterns a formation command (and ``sitl-formation formation set``) takes (a grid needs its columns)."""
+
+
+def _formation_order(row: _Table, vehicles: Sequence[VehicleSpec]) -> tuple[tuple[int, float, float], ...]:
+    """The slots of a ``formation`` command: its pattern's, given to the wingmen nearest them."""
+    pattern = cast(Pattern, row.choice("pattern", FORMATION_PATTERNS))
+    spacing = row.number("spacing_m", gt=0.0)
+    side = cast(Side, row.choice("side", SIDES, "right"))
+    current = {v.sysid: v.slot_m for v in vehicles if v.slot_m is not None}
+    return assign_slots(current, formation_slots(pattern, len(current), spacing, side=side))
 
 
 _ITEM_ALL_KEYS = ("kind", "x_m", "y_m", "radius_m", "time_s", "jump_to", "repeat")

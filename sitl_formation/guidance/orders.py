@@ -8,7 +8,12 @@ An :class:`Order` is one of
   SET_POSITION_TARGET_GLOBAL_INT, MAV_CMD_DO_REPOSITION, mode GUIDED);
 * ``loiter``: orbit clockwise at ``loiter_radius_m`` where it is, the circle starting on its course (mode
   LOITER);
-* ``mission``: fly ``items`` from item ``start`` (the MAVLink mission protocol, mode AUTO).
+* ``mission``: fly ``items`` from item ``start`` (the MAVLink mission protocol, mode AUTO);
+* ``formation``: the leader broadcasts ``slots`` (each wingman's ``(sysid, forward, right)``) with its reports
+  from now on; a wingman that hears it flies its slot in it (``sitl-formation formation set``, PARAM_SET of the
+  leader's FORM_PATTERN / FORM_SPACING);
+* ``slot``: to a wingman, the one order it takes: fly ``slot_m`` (forward, right of the leader, m) from now on
+  (PARAM_SET of its FORM_SLOT_FWD / FORM_SLOT_RGT).
 
 A mission is a tuple of :class:`MissionItem`: ``waypoint`` (flown through: reached within ``radius_m``, or
 once past the line across the leg at the waypoint, as ArduPlane's), ``loiter_unlim`` (orbit for ever),
@@ -25,13 +30,13 @@ numpy, :mod:`sitl_formation.names`, :mod:`sitl_formation.state` and :mod:`.orbit
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from sitl_formation.guidance.orbit import fly_courses, orbit_course
-from sitl_formation.names import MISSION_KINDS, LeaderOrder, MissionKind
+from sitl_formation.names import MISSION_KINDS, MissionKind, OrderKind
 from sitl_formation.state import FloatArray
 
 LOITER_RADIUS_M = 200.0
@@ -72,15 +77,17 @@ class MissionItem:
 
 @dataclass(frozen=True)
 class Order:
-    """An order to the leader (module doc). ``loiter_radius_m`` serves ``guided`` and ``loiter``; ``items`` and
-    ``start`` a ``mission``."""
+    """An order to a vehicle (module doc). ``loiter_radius_m`` serves ``guided`` and ``loiter``; ``items`` and
+    ``start`` a ``mission``; ``slot_m`` a ``slot``; ``slots`` a ``formation``."""
 
-    command: LeaderOrder
+    command: OrderKind
     x_m: float = 0.0
     y_m: float = 0.0
     loiter_radius_m: float = LOITER_RADIUS_M
     items: tuple[MissionItem, ...] = ()
     start: int = 0
+    slot_m: tuple[float, float] = (0.0, 0.0)
+    slots: tuple[tuple[int, float, float], ...] = ()
 
 
 def least_radius(v_low_mps: float, u2_max_mps2: float) -> float:
@@ -92,6 +99,24 @@ def order_problem(order: Order, v_low_mps: float, u2_max_mps2: float, pos_max_m:
     """The first thing wrong with ``order`` for a leader of lowest speed ``v_low_mps`` and lateral bound
     ``u2_max_mps2``, positions within ``pos_max_m`` of home: (the field, the problem in words), or None."""
     least = least_radius(v_low_mps, u2_max_mps2)
+    if order.command == "slot":
+        fwd, right = order.slot_m
+        if not all(math.isfinite(v) and abs(v) <= pos_max_m for v in order.slot_m):
+            return "slot_m", f"must be finite and within +-{pos_max_m:g} m, got ({fwd:g}, {right:g})"
+        if (fwd, right) == (0.0, 0.0):
+            return "slot_m", "(0, 0) is the leader's own position"
+        return None
+    if order.command == "formation":
+        if not order.slots:
+            return "slots", "a formation gives each wingman its slot, got none"
+        seen: set[int] = set()
+        for i, (sysid, fwd, right) in enumerate(order.slots):
+            if sysid in seen:
+                return f"slots[{i}]", f"a second slot for wingman {sysid}"
+            seen.add(sysid)
+            if not all(math.isfinite(v) and abs(v) <= pos_max_m for v in (fwd, right)) or (fwd, right) == (0.0, 0.0):
+                return f"slots[{i}]", f"({fwd:g}, {right:g}) is no slot"
+        return None
     if order.command in ("guided", "loiter"):
         if order.command == "guided":
             for key, value in (("x_m", order.x_m), ("y_m", order.y_m)):
@@ -277,3 +302,62 @@ def loiter_centre(position_m: FloatArray, course_rad: float, radius_m: float) ->
     already (on its right)."""
     p = np.asarray(position_m, dtype=np.float64)
     return np.array([p[0] - radius_m * math.sin(course_rad), p[1] + radius_m * math.cos(course_rad)])
+
+
+def assign_slots(
+    current: Mapping[int, tuple[float, float]], slots: Sequence[tuple[float, float]]
+) -> tuple[tuple[int, float, float], ...]:
+    """The ``slots`` of a new formation given to the wingmen of ``current`` (sysid -> slot), each the one that
+    moves them least in all (the assignment of least summed squared distance, :func:`least_cost_assignment`): a
+    change of shape, not a reshuffle. In sysid order. ValueError if the numbers differ."""
+    ids = sorted(current)
+    if len(slots) != len(ids):
+        raise ValueError(f"{len(slots)} slots for {len(ids)} wingmen")
+    old = np.array([current[s] for s in ids], dtype=np.float64).reshape(-1, 2)
+    new = np.array(slots, dtype=np.float64).reshape(-1, 2)
+    cols = least_cost_assignment(((old[:, None, :] - new[None, :, :]) ** 2).sum(axis=2))
+    return tuple((ids[r], float(new[c, 0]), float(new[c, 1])) for r, c in enumerate(cols))
+
+
+def least_cost_assignment(cost: FloatArray) -> list[int]:
+    """The column of each row of the square ``cost`` (n, n) that makes the summed cost least: the Hungarian
+    method with potentials, O(n^3) (Kuhn-Munkres as Jonker and Volgenant write it; what scipy's
+    ``linear_sum_assignment`` returns, without scipy, which a vehicle process does not load)."""
+    c = np.asarray(cost, dtype=np.float64)
+    n = c.shape[0]
+    u, v = np.zeros(n + 1), np.zeros(n + 1)
+    p = [0] * (n + 1)  # p[j]: the row matched to column j (1-based; 0: none)
+    way = [0] * (n + 1)
+    for i in range(1, n + 1):
+        p[0], j0 = i, 0
+        minv = np.full(n + 1, np.inf)
+        used = np.zeros(n + 1, dtype=bool)
+        while True:
+            used[j0] = True
+            i0 = p[j0]
+            free = ~used[1:]
+            cur = c[i0 - 1] - u[i0] - v[1:]
+            better = free & (cur < minv[1:])
+            minv[1:][better] = cur[better]
+            for j in np.nonzero(better)[0].tolist():
+                way[j + 1] = j0
+            masked = np.where(free, minv[1:], np.inf)
+            j1 = int(np.argmin(masked)) + 1
+            delta = masked[j1 - 1]
+            for j in range(n + 1):
+                if used[j]:
+                    u[p[j]] += delta
+                    v[j] -= delta
+                else:
+                    minv[j] -= delta
+            j0 = j1
+            if p[j0] == 0:
+                break
+        while j0:
+            j1 = way[j0]
+            p[j0] = p[j1]
+            j0 = j1
+    out = [0] * n
+    for j in range(1, n + 1):
+        out[p[j] - 1] = j - 1
+    return out

@@ -122,6 +122,18 @@ def slot_positions(leader_traj: FloatArray, slot_m: tuple[float, float]) -> Floa
     return out
 
 
+def slots_positions(leader_traj: FloatArray, slots_m: FloatArray) -> FloatArray:
+    """Positions (n, 2) of slot ``slots_m[i]`` (forward, right) in the frame of ``leader_traj[i]`` (n, 4): the
+    slot of each instant (:func:`slot_positions` with one slot for all)."""
+    lead = np.asarray(leader_traj, dtype=np.float64)
+    s = np.asarray(slots_m, dtype=np.float64)
+    c, sn = np.cos(lead[:, IPSI]), np.sin(lead[:, IPSI])
+    out = np.empty((lead.shape[0], 2))
+    out[:, 0] = lead[:, IX] + s[:, 0] * c - s[:, 1] * sn
+    out[:, 1] = lead[:, IY] + s[:, 0] * sn + s[:, 1] * c
+    return out
+
+
 def slot_position(leader_state: FloatArray, slot_m: tuple[float, float]) -> FloatArray:
     """The slot (2,) around one leader state (4,)."""
     out: FloatArray = slot_positions(leader_state[None, :], slot_m)[0]

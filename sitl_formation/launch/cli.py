@@ -390,6 +390,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)",
     )
 
+    fm = command(
+        "formation",
+        "give a running flight's wingmen a new formation",
+        "The leader broadcasts it with its reports: each wingman takes its slot when it hears the leader, so "
+        "with the links down nobody does until they come back. The pattern's slots go to the wingmen nearest "
+        "them.",
+    )
+    fm.add_argument("action", choices=("set",), help="set: a new formation")
+    fm.add_argument("pattern", choices=("vee", "echelon", "line"), help="vee, echelon or line (abreast)")
+    fm.add_argument("--spacing", type=float, required=True, metavar="M", help="the pattern's spacing, m")
+    fm.add_argument("--side", choices=("right", "left"), default="right", help="echelon: its side (default right)")
+    fm.add_argument(
+        "--run-id", metavar="ID", help="the flight: its run id or run folder (default: the only one running)"
+    )
+    fm.add_argument("--timeout", type=float, default=5.0, metavar="S", help="s to wait for the ground (exit 1 after)")
+    fm.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="the zenoh configuration of a secured run, see docs/zenoh-security.md (default: none)",
+    )
+
     rp = command(
         "report",
         "rebuild a run's summary, Table I and figures from its logs, or compare two runs",
@@ -1193,6 +1214,25 @@ def cmd_link(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_formation(args: argparse.Namespace) -> int:
+    from sitl_formation.launch.link import send_formation_command
+    from sitl_formation.limits import CLI_SYSID
+
+    if args.zenoh_config is not None and _zenoh_config_refused(
+        "formation: --zenoh-config", args.zenoh_config, [CLI_SYSID]
+    ):
+        return EXIT_USAGE
+    try:
+        msg = send_formation_command(
+            args.run_id, args.pattern, args.spacing, args.side, args.timeout, args.zenoh_config
+        )
+    except (LookupError, TimeoutError, ValueError) as e:
+        print(f"sitl-formation formation: {e}", file=sys.stderr)
+        return EXIT_FAIL if isinstance(e, TimeoutError) else EXIT_USAGE
+    print(msg)
+    return EXIT_OK
+
+
 def format_runs(runs: Sequence[Mapping[str, Any]]) -> str:
     """The flights of ``runs`` (registry entries, see :func:`~sitl_formation.launch.launcher.list_runs`) as an aligned
     table: run id, scenario, clock, transport, sim time t / duration, state, folder, every process's pid."""
@@ -1411,6 +1451,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "join": cmd_join,
         "router": cmd_router,
         "link": cmd_link,
+        "formation": cmd_formation,
         "report": cmd_report,
         "monitor": cmd_monitor,
         "ps": cmd_ps,

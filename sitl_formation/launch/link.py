@@ -1,4 +1,5 @@
-"""``sitl-formation link``: send a link fault to a running flight over the sim plane.
+"""``sitl-formation link`` and ``formation set``: send a link fault, or a new formation, to a running flight over
+the sim plane.
 
 The flight is the one named (run id or run folder), or the only one alive: with
 several alive and none named it refuses, listing them (``launch.find_run``). The
@@ -10,7 +11,11 @@ that was still connecting; the ground ignores repeats by the command's id.
 The command is sealed with the run's sim key (:func:`~sitl_formation.host.keys.client_sim_key`);
 the ground refuses one that is not.
 
-It imports the sim messages, the limits and the host plumbing; never the brain, the simulator or analysis.
+A formation is checked first against the flight's own scenario (read from its ``events.jsonl``), as the ground
+checks it (:class:`ground.orders.OrderDesk`), so that a refusal is one line here and not a silent timeout.
+
+It imports the sim messages, the limits, the host plumbing and (for a formation) the flight's scenario from
+its log; never the brain or the simulator.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import math
 import secrets
 import threading
 import time
+from pathlib import Path
 from typing import cast
 
 from sitl_formation.errors import MessageError
@@ -26,7 +32,7 @@ from sitl_formation.host.keys import client_sim_key
 from sitl_formation.host.procs import bus_spec_from_registry, check_udp_port, open_sealed_bus
 from sitl_formation.launch.launcher import find_run, format_run_brief, runs_dir
 from sitl_formation.limits import CLI_SYSID, LOSS_MAX, MAX_LATENCY_S
-from sitl_formation.messages.sim import LinkAction, LinkCommand, Tick, decode_tick_plane
+from sitl_formation.messages.sim import FORMATION_PATTERNS, LinkAction, LinkCommand, Tick, decode_tick_plane
 from sitl_formation.transport.udp_bus import ground_ports
 
 
@@ -69,6 +75,50 @@ def send_link_command(
     zenoh_config: str | None = None,
 ) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
+    return send_control(run_id, msg, f"link {_what(msg)}", timeout_s, zenoh_config)
+
+
+def formation_command(run_dir: str, pattern: str, spacing_m: float, side: str) -> LinkCommand:
+    """The ``formation set`` message for the flight of ``run_dir``; ValueError (one line) if the flight's
+    scenario cannot fly it (a spacing that brings slots within 2 ``sep_min_m`` of each other or of the
+    leader, a slot beyond the radar's range), checked as the ground checks it."""
+    from ground.orders import OrderDesk
+    from sitl_formation.analysis.logread import LogError, scenario_of_run
+    from sitl_formation.config.scenario import formation_slots
+    from sitl_formation.guidance.orders import assign_slots
+
+    if pattern not in FORMATION_PATTERNS:
+        raise ValueError(f"pattern: unknown {pattern!r} ({', '.join(FORMATION_PATTERNS)})")
+    if not (math.isfinite(spacing_m) and spacing_m > 0.0):
+        raise ValueError(f"--spacing: must be > 0 m, got {spacing_m}")
+    try:
+        sc = scenario_of_run(Path(run_dir))
+    except LogError as e:
+        raise ValueError(str(e)) from None
+    desk = OrderDesk(sc)
+    slots = assign_slots(desk.slots, formation_slots(pattern, len(desk.slots), spacing_m, side=side))  # type: ignore[arg-type]
+    why = desk.formation_problem(slots)
+    if why is not None:
+        raise ValueError(f"{pattern} at {spacing_m:g} m: {why}")
+    return LinkCommand("formation", secrets.token_hex(6), pattern=pattern, spacing_m=spacing_m, side=side)
+
+
+def send_formation_command(
+    run_id: str | None, pattern: str, spacing_m: float, side: str, timeout_s: float = 5.0,
+    zenoh_config: str | None = None,
+) -> str:  # fmt: skip
+    info = find_run(run_id)
+    msg = formation_command(str(info["out"]), pattern, spacing_m, side)
+    what = f"formation {pattern} at {spacing_m:g} m"
+    return (
+        send_control(info["run_id"], msg, what, timeout_s, zenoh_config)
+        + " (a wingman takes it when it hears the leader)"
+    )
+
+
+def send_control(run_id: str | None, msg: LinkCommand, what: str, timeout_s: float, zenoh_config: str | None) -> str:
+    """Send ``msg`` to the ground of the flight ``run_id`` on ``sim/ctl`` until a tick carries it back (its
+    acknowledgement; over UDP, three times, unacknowledged): the line to print."""
     data = msg.encode()
     info = find_run(run_id)
     spec = bus_spec_from_registry(info, zenoh_config=zenoh_config)
@@ -95,7 +145,7 @@ def send_link_command(
                 time.sleep(0.05)
         finally:
             bus.close()
-        return f"run {format_run_brief(info)}: link {_what(msg)} sent to the ground (UDP: not acknowledged)"
+        return f"run {format_run_brief(info)}: {what} sent to the ground (UDP: not acknowledged)"
     try:
         bus.subscribe("sim/tick", on_tick)
         deadline = time.monotonic() + timeout_s
@@ -110,7 +160,7 @@ def send_link_command(
         bus.close()
     t_ms = applied[0]
     at = "?" if t_ms is None else f"{t_ms / 1000.0:.1f}"
-    return f"run {format_run_brief(info)}: link {_what(msg)} applied at t = {at} s"
+    return f"run {format_run_brief(info)}: {what} applied at t = {at} s"
 
 
 def _what(msg: LinkCommand) -> str:

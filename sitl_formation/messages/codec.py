@@ -90,12 +90,17 @@ from sitl_formation.messages.plan import (
     plan_parts,
 )
 from sitl_formation.messages.signing import IFLAG_SIGNED, KEY_LEN, MAGIC_V2, Verifier, signing_timestamp
-from sitl_formation.messages.types import PeerReport
+from sitl_formation.messages.types import Formation, PeerReport
 from sitl_formation.state import wrap_angle
 
 G_MPS2 = 9.81
 """Gravity used for the bank angle roll = atan(u2 / g) in ATTITUDE."""
 
+FORM_NAME = "form"
+"""A leader's formation (:attr:`~.types.PeerReport.formation`) rides with its report: DEBUG_FLOAT_ARRAY "form",
+time_usec = the report's sim time, array_id = the formation's version, data = [count, (sysid, forward, right)
+x count] of at most FORM_SLOTS_PER_FRAME wingmen (a larger formation takes several frames)."""
+FORM_SLOTS_PER_FRAME = 19
 TRUTH_NAME = "truth"
 TRUTH_MAX_VALUES = 29
 """A simulator's true-state frame: DEBUG_FLOAT_ARRAY "truth", time_usec = sim time, array_id = the
@@ -339,7 +344,23 @@ class Encoder:
         for p in range(parts):
             part = data[p * PLAN_FLOATS_PER_PART : (p + 1) * PLAN_FLOATS_PER_PART]
             out.append(self._encode_payload(dfa, dfa.unpacker.pack(time_ms * 1000, p | (parts << 8), name, *part)))
+        if r.formation is not None:
+            out += self._formation(time_ms, r.formation)
         return b"".join(out)
+
+    def _formation(self, time_ms: int, formation: Formation) -> list[bytes]:
+        """The "form" frames of a leader's formation (:data:`FORM_NAME`)."""
+        version, slots = formation
+        if not 1 <= version <= 0xFFFF:
+            raise ValueError(f"a formation's version must be in 1..65535, got {version}")
+        out = []
+        for i in range(0, max(1, len(slots)), FORM_SLOTS_PER_FRAME):
+            chunk = slots[i : i + FORM_SLOTS_PER_FRAME]
+            data = [float(len(chunk))] + [float(v) for entry in chunk for v in entry]
+            data += [0.0] * (PLAN_FLOATS_PER_PART - len(data))  # the array's 58 floats
+            msg = mavlink2.MAVLink_debug_float_array_message(time_ms * 1000, FORM_NAME.encode(), version, data)
+            out.append(self.encode(msg))
+        return out
 
     def truth(self, time_ms: int, values: Sequence[float]) -> bytes:
         """A true-state frame (see :data:`TRUTH_NAME`): float64 ``values`` at sim time ``time_ms``."""
@@ -462,6 +483,17 @@ class ReportDecoded:
 
 
 @dataclass(frozen=True)
+class FormationDecoded:
+    """Part of a leader's formation (one "form" frame, :data:`FORM_NAME`): its sender, the sim time of the report
+    it rides with, its version and the slots it carries."""
+
+    sysid: int
+    time_ms: int
+    version: int
+    slots: tuple[tuple[int, float, float], ...]
+
+
+@dataclass(frozen=True)
 class HeartbeatDecoded:
     sysid: int
     compid: int
@@ -521,7 +553,7 @@ class OtherDecoded:
             return msg
 
 
-Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | OtherDecoded
+Decoded = ReportDecoded | HeartbeatDecoded | StatusDecoded | TruthDecoded | FormationDecoded | OtherDecoded
 
 
 # --------------------------------------------------------------------------- decoder
@@ -693,6 +725,17 @@ class Decoder(Framer[Decoded]):
         """
         if name == PLAN_NAME:
             return self._plan_part(sysid, int(time_usec), int(array_id), data, raw)
+        if name == FORM_NAME:
+            count = int(data[0]) if data and math.isfinite(data[0]) and data[0] == int(data[0]) else -1
+            if not 1 <= count <= FORM_SLOTS_PER_FRAME or int(array_id) < 1:
+                return "bad_value"
+            entries = []
+            for j in range(count):
+                sid, fwd, right = (float(v) for v in data[1 + 3 * j : 4 + 3 * j])
+                if not (sid == int(sid) and 1 <= sid <= 255 and math.isfinite(fwd) and math.isfinite(right)):
+                    return "bad_value"
+                entries.append((int(sid), fwd, right))
+            return FormationDecoded(sysid, int(time_usec) // 1000, int(array_id), tuple(entries))
         if name == TRUTH_NAME:
             n = int(array_id)
             values = list(data) + [0.0] * (2 * TRUTH_MAX_VALUES - len(data))

@@ -53,7 +53,7 @@ from sitl_formation.limits import (
 )
 from sitl_formation.limits import SYSID_MAX as VEHICLE_SYSID_MAX
 from sitl_formation.messages.types import MODE_CODES, ModeChange
-from sitl_formation.names import LEADER_ORDERS, MISSION_KINDS, LeaderOrder, MissionKind, Mode
+from sitl_formation.names import MISSION_KINDS, ORDER_KINDS, MissionKind, Mode, OrderKind
 
 INT_MAX = 2**53
 """Integers beyond this do not survive a ``float()`` (and ``math.isfinite`` raises on them)."""
@@ -62,8 +62,10 @@ SYSID_MAX = 255
 MAX_ORDERS_PER_TICK = 8
 """The most leader orders one tick carries (the newest, repeated: :class:`TickOrder`)."""
 
-LinkAction = Literal["kill", "restore", "degrade", "stop"]
-LINK_ACTIONS: tuple[LinkAction, ...] = ("kill", "restore", "degrade", "stop")
+LinkAction = Literal["kill", "restore", "degrade", "stop", "formation"]
+LINK_ACTIONS: tuple[LinkAction, ...] = ("kill", "restore", "degrade", "stop", "formation")
+FORMATION_PATTERNS = ("vee", "echelon", "line")
+"""The patterns of a ``formation`` command (``sitl-formation formation set``)."""
 
 State = tuple[float, float, float, float]
 """A vehicle state ``[V m/s, psi rad, x north m, y east m]``."""
@@ -216,11 +218,14 @@ class SimMessage:
 # --- ground -> vehicles: sim/tick ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LinkCommand(SimMessage):
-    """A runtime link fault (or ``stop``) from ``sitl-formation link``; the ground relays it inside a tick.
+    """A runtime link fault (or ``stop``) from ``sitl-formation link``, or a new formation from ``sitl-formation
+    formation set``; the ground relays it inside a tick (the vehicles apply a fault; a formation is the leader's,
+    as an order: the tick carries the command only as its acknowledgement).
 
     ``src`` / ``dst`` (``from`` / ``to`` on the wire): the directed link's ends, None for all. ``loss`` in
     [0, 1] and ``latency_s`` >= 0 for ``degrade``; ``hard``: a real transport outage of the vehicles in
-    ``sysids`` (None: all) instead of the radio model's. ``id`` makes repeats recognisable.
+    ``sysids`` (None: all) instead of the radio model's. ``pattern``, ``spacing_m`` and ``side`` for
+    ``formation``. ``id`` makes repeats recognisable.
     """
 
     action: LinkAction
@@ -231,6 +236,9 @@ class LinkCommand(SimMessage):
     latency_s: float | None = None
     hard: bool = False
     sysids: tuple[int, ...] | None = None
+    pattern: str | None = None
+    spacing_m: float | None = None
+    side: str | None = None
 
     NAME: ClassVar[str] = "link command"
 
@@ -243,6 +251,8 @@ class LinkCommand(SimMessage):
         if self.hard:
             out["hard"] = True
             out["sysids"] = None if self.sysids is None else list(self.sysids)
+        if self.action == "formation":
+            out.update(pattern=self.pattern, spacing_m=self.spacing_m, side=self.side)
         return out
 
     @classmethod
@@ -275,7 +285,22 @@ class LinkCommand(SimMessage):
                 for i, s in enumerate(_list(n, where + "sysids", raw, VEHICLE_SYSID_MAX))
             )
         )
-        return cls(cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids)
+        pattern = spacing = side = None
+        if action == "formation":
+            pattern = msg.get("pattern")
+            if pattern not in FORMATION_PATTERNS:
+                raise MessageError(
+                    n, where + "pattern", f"not one of {', '.join(FORMATION_PATTERNS)}: {_brief(pattern)}"
+                )
+            spacing = _number(n, where + "spacing_m", msg.get("spacing_m"), 0.0, POS_MAX_M)
+            if spacing <= 0.0:
+                raise MessageError(n, where + "spacing_m", f"not > 0: {_brief(spacing)}")
+            side = msg.get("side") or "right"
+            if side not in ("right", "left"):
+                raise MessageError(n, where + "side", f"not right or left: {_brief(side)}")
+        return cls(
+            cast(LinkAction, action), ident, ends[0], ends[1], loss, latency, hard, sysids, pattern, spacing, side
+        )
 
 
 # --- ground -> the leader, inside a tick: an order -------------------------------------------------------------------
@@ -288,6 +313,10 @@ def _order_json(order: Order) -> dict[str, Any]:
         out.update(x_m=order.x_m, y_m=order.y_m)
     if order.command in ("guided", "loiter"):
         out["loiter_radius_m"] = order.loiter_radius_m
+    if order.command == "slot":
+        out["slot_m"] = list(order.slot_m)
+    if order.command == "formation":
+        out["slots"] = [list(e) for e in order.slots]
     if order.command == "mission":
         out["start"] = order.start
         out["items"] = [
@@ -304,8 +333,8 @@ def _order(name: str, where: str, obj: Any) -> Order:
     against its scenario: :func:`~sitl_formation.guidance.orders.order_problem`)."""
     msg = _object(name, obj, where.rstrip(".") or "(message)")
     command = msg.get("command")
-    if command not in LEADER_ORDERS:
-        raise MessageError(name, where + "command", f"not one of {', '.join(LEADER_ORDERS)}: {_brief(command)}")
+    if command not in ORDER_KINDS:
+        raise MessageError(name, where + "command", f"not one of {', '.join(ORDER_KINDS)}: {_brief(command)}")
     x = _number(name, where + "x_m", msg.get("x_m", 0.0), -POS_MAX_M, POS_MAX_M)
     y = _number(name, where + "y_m", msg.get("y_m", 0.0), -POS_MAX_M, POS_MAX_M)
     radius = _number(name, where + "loiter_radius_m", msg.get("loiter_radius_m", LOITER_RADIUS_M), 0.0, POS_MAX_M)
@@ -322,7 +351,15 @@ def _order(name: str, where: str, obj: Any) -> Order:
         repeat = _int(name, at + "repeat", row.get("repeat", 0), -1, INT_MAX)
         items.append(MissionItem(cast(MissionKind, kind), **values, jump_to=jump_to, repeat=repeat))
     start = _int(name, where + "start", msg.get("start", 0), 0, MAX_MISSION_ITEMS)
-    return Order(cast(LeaderOrder, command), x, y, radius, tuple(items), start)
+    slot = _slot(name, where + "slot_m", msg["slot_m"]) if "slot_m" in msg else (0.0, 0.0)
+    slots = []
+    for i, e in enumerate(_list(name, where + "slots", msg.get("slots", []), VEHICLE_SYSID_MAX)):
+        entry = _list(name, f"{where}slots[{i}]", e)
+        if len(entry) != 3:
+            raise MessageError(name, f"{where}slots[{i}]", f"{len(entry)} values, not 3 ([sysid, forward, right])")
+        fwd, right = _slot(name, f"{where}slots[{i}][1:3]", entry[1:])
+        slots.append((_vehicle(name, f"{where}slots[{i}][0]", entry[0]), fwd, right))
+    return Order(cast(OrderKind, command), x, y, radius, tuple(items), start, slot, tuple(slots))
 
 
 @dataclass(frozen=True)
@@ -515,7 +552,8 @@ class TickDone(SimMessage):
     refused, ``self_paced`` ticks flown on its own clock, ``coasted_ticks`` ticks coasted;
     ``refused`` every refusal of its receivers by ``"plane: reason"`` (at most :data:`MAX_REFUSAL_KEYS`).
     ``v2v_fault``: why its v2v transport is not open though it should be (a port taken during a hard
-    outage, say; it retries), None when all is well.
+    outage, say; it retries), None when all is well. ``slot``: the slot a wingman flew (forward, right, m; a
+    ground station may move it), None for the leader.
     """
 
     sysid: int
@@ -540,6 +578,7 @@ class TickDone(SimMessage):
     v2v_fault: str | None = None
     coasted: bool = False
     coasted_ticks: int = 0
+    slot: Pair | None = None
 
     NAME: ClassVar[str] = "tick-done"
 
@@ -572,6 +611,8 @@ class TickDone(SimMessage):
             out["coasted"] = True
         if self.coasted_ticks:
             out["coasted_ticks"] = self.coasted_ticks
+        if self.slot is not None:
+            out["slot"] = list(self.slot)
         return out
 
     @classmethod
@@ -617,6 +658,7 @@ class TickDone(SimMessage):
             v2v_fault=_text_or_none(n, "v2v_fault", msg.get("v2v_fault")),
             coasted=_bool(n, "coasted", msg.get("coasted", False)),
             coasted_ticks=_int(n, "coasted_ticks", msg.get("coasted_ticks", 0), 0),
+            slot=_opt(_slot, n, "slot", msg.get("slot")),
         )
 
 
@@ -718,6 +760,13 @@ Pair = tuple[float, float]
 
 def _opt(fn: Any, name: str, where: str, v: Any) -> Any:
     return None if v is None else fn(name, where, v)
+
+
+def _slot(name: str, where: str, v: Any) -> Pair:
+    a, b = _vector(name, where, v, 2)
+    if abs(a) > POS_MAX_M or abs(b) > POS_MAX_M:
+        raise MessageError(name, where, f"beyond +-{POS_MAX_M:g} m: {_brief(v)}")
+    return (a, b)
 
 
 def _pair(name: str, where: str, v: Any) -> Pair:

@@ -28,22 +28,45 @@ class PeerReport:
 
     ``x`` (4,) float32 is the sender's estimate [V, psi, x, y] at ``time_ms``;
     ``u_plan`` (N, 2) float32 the inputs it planned from then on (its first row
-    is the command it applied at ``time_ms``).
+    is the command it applied at ``time_ms``). ``formation``: the leader's, once a
+    ground station changed it: ``(version, ((sysid, forward, right), ...))``, every
+    wingman's slot (m, float32), broadcast with each report so that a wingman that
+    hears the leader takes it, and one that does not (the links down) keeps its slot.
     """
 
     sysid: int
     time_ms: int
     x: NDArray[np.float32]
     u_plan: NDArray[np.float32]
+    formation: Formation | None = None
 
     @staticmethod
-    def make(sysid: int, time_ms: int, x: NDArray[np.float64], u_plan: NDArray[np.float64]) -> PeerReport:
+    def make(
+        sysid: int,
+        time_ms: int,
+        x: NDArray[np.float64],
+        u_plan: NDArray[np.float64],
+        formation: Formation | None = None,
+    ) -> PeerReport:
         """A report with its values rounded to float32, read-only."""
         xf = np.array(x, dtype=np.float32)
         uf = np.array(u_plan, dtype=np.float32)
         xf.setflags(write=False)
         uf.setflags(write=False)
-        return PeerReport(sysid=int(sysid), time_ms=int(time_ms), x=xf, u_plan=uf)
+        return PeerReport(sysid=int(sysid), time_ms=int(time_ms), x=xf, u_plan=uf, formation=rounded(formation))
+
+
+Formation = tuple[int, tuple[tuple[int, float, float], ...]]
+"""A leader's formation as it broadcasts it: its version (1, 2, ... for each change) and each wingman's
+``(sysid, forward, right)`` slot, m in the leader's frame."""
+
+
+def rounded(formation: Formation | None) -> Formation | None:
+    """``formation`` with its slots as float32 carries them (what a wingman gets over the wire and in memory)."""
+    if formation is None:
+        return None
+    version, slots = formation
+    return int(version), tuple((int(s), float(np.float32(f)), float(np.float32(r))) for s, f, r in slots)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 
 from sitl_formation.brain.leader import LeaderLimits, ordered_flight
 from sitl_formation.config.scenario import Scenario
-from sitl_formation.guidance.path import path_pose_many, slot_positions
+from sitl_formation.guidance.path import path_pose_many, slot_positions, slots_positions
 from sitl_formation.messages.types import ModeChange
 from sitl_formation.names import Mode
 from sitl_formation.state import IX, IY, FloatArray
@@ -38,6 +38,7 @@ class VehicleTrace:
     mode: list[Mode | None]  # (n,) toward its leader
     delivered: np.ndarray  # (n,) int: v2v reports the radio delivered to the brain at each tick
     mode_changes: list[ModeChange] = field(default_factory=list)
+    slots: FloatArray | None = None  # (n, 2) a wingman's slot at each tick (None: slot_m throughout)
 
 
 @dataclass
@@ -149,6 +150,8 @@ def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     return pos
 
 
+FLIGHT_ORDERS = ("path", "guided", "loiter", "mission")
+"""The orders that set the leader's own flight (the others set the wingmen's slots)."""
 ORDER_LAG_STEPS = 100
 """How far (ticks) a leader may fall behind the flight its order asks for and still be judged on that flight's
 path (:func:`leader_desired`)."""
@@ -168,11 +171,12 @@ def leader_desired(record: FlightRecord) -> FloatArray:
     out = leader_reference(sc, t)
     lead = record.vehicles[sc.leader.sysid]
     limits = LeaderLimits(sc.leader_path.speed_mps, sc.control.v_bounds_mps, sc.control.u_max_mps2[1])
-    for j, c in enumerate(sc.commands):
+    flight = [c for c in sc.commands if c.command in FLIGHT_ORDERS]  # a formation or a slot: not the leader's path
+    for j, c in enumerate(flight):
         if c.command == "path":
             continue
         i0 = int(np.searchsorted(t, c.tick(ts) * ts - 1e-9))
-        i1 = t.size if j + 1 == len(sc.commands) else int(np.searchsorted(t, sc.commands[j + 1].tick(ts) * ts - 1e-9))
+        i1 = t.size if j + 1 == len(flight) else int(np.searchsorted(t, flight[j + 1].tick(ts) * ts - 1e-9))
         if i0 >= i1:
             continue
         path = ordered_flight(limits, c.order, lead.x_true[i0], float(t[i0]), i1 - i0 - 1 + ORDER_LAG_STEPS, ts)
@@ -195,15 +199,19 @@ def nearest_along(path: FloatArray, positions: FloatArray, window: int) -> Float
 def desired_positions(record: FlightRecord, sysid: int) -> FloatArray:
     """Where ``sysid`` should have been (n, 2), judged on true states.
 
-    The leader: its reference path, or its guided flight under a guided command (:func:`leader_desired`). A wingman: its slot around the true leader (whichever vehicle it
-    follows: the slots are in the leader's frame).
+    The leader: its reference path, or the flight its orders ask for (:func:`leader_desired`). A wingman: its
+    slot around the true leader (whichever vehicle it follows: the slots are in the leader's frame), the slot
+    it flew at each tick (a ground station may move it).
     """
     tr = record.vehicles[sysid]
     n = record.t_s.size
     if tr.role == "leader":
         return leader_desired(record)
     assert tr.slot_m is not None
-    return slot_positions(record.vehicles[record.scenario.leader.sysid].x_true[:n], tr.slot_m)
+    lead = record.vehicles[record.scenario.leader.sysid].x_true[:n]
+    if tr.slots is None:
+        return slot_positions(lead, tr.slot_m)
+    return slots_positions(lead, tr.slots[:n])
 
 
 def scenario_link_events(sc: Scenario, record: FlightRecord) -> list[int]:

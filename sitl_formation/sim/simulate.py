@@ -94,6 +94,7 @@ def simulate(
             iterations=np.empty(n, dtype=int),
             mode=[None] * n,
             delivered=np.zeros(n, dtype=int),
+            slots=np.tile(v.slot_m, (n, 1)) if v.slot_m is not None else None,
         )
         for v in specs
     }
@@ -111,8 +112,8 @@ def simulate(
             radio.apply(f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s)
             events.append(LinkEvent(t_ms, f.action, f.from_sysid, f.to_sysid, f.loss, f.latency_s))
             next_fault += 1
-        for order in commands_due(scenario.commands, k, scenario.ts_s):  # the leader's, before its step
-            brains[scenario.leader.sysid].order(order.order)
+        for c in commands_due(scenario.commands, k, scenario.ts_s):  # before the step
+            brains[c.to(scenario.leader.sysid)].order(c.order)
         inboxes = bus.deliver(t_ms)
         commands = np.empty((len(ids), 2))
         for i, s in enumerate(ids):
@@ -131,6 +132,9 @@ def simulate(
             tr.mode[k] = res.mode
             tr.delivered[k] = len(inboxes[sid])
             tr.mode_changes.extend(res.mode_changes)
+            slot = brains[sid].slot
+            if tr.slots is not None and slot is not None:
+                tr.slots[k] = slot
             if solve_calls is not None and res.solve_inputs is not None:
                 solve_calls.append(SolveCall(sid, k, res.solve_inputs, res.solution.iterations))
             commands[i] = res.command
