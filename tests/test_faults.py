@@ -423,7 +423,9 @@ def test_soak_loss_and_latency(case: str, link: dict[str, float]) -> None:
 
 # --------------------------------------------------------------------------- the soak, once more as processes
 
-MP_CASES = [("kill_restore_x20", {})] + SOAK_CASES
+MP_CASES = [("kill_restore_x20", {})] + [c for c in SOAK_CASES if c[0] in ("loss_30pct", "latency_0.5s")]
+"""As processes: the cycles, one loss rate and one latency (the radio model's drops and its delays; every rate of
+both is flown in process above, by the same radio model code the processes run)."""
 
 
 def _soak_toml(case: str, link: dict[str, float]) -> str:

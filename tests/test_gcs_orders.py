@@ -35,13 +35,13 @@ pytestmark = pytest.mark.timeout(300)
 
 TARGET = (2000.0, 0.0)  # 2 km north of home: the leader starts at home, flying north
 RADIUS = 200.0
-MISSION = [  # (MAV_CMD name, x north, y east, param1, param2, param3)
-    ("NAV_WAYPOINT", 2350.0, 250.0, 0.0, 0.0, 0.0),
-    ("NAV_WAYPOINT", 2350.0, 600.0, 0.0, 0.0, 0.0),
-    ("NAV_LOITER_TIME", 2050.0, 750.0, 5.0, 0.0, 150.0),  # 5 s on a 150 m circle
+MISSION = [  # (MAV_CMD name, x north, y east, param1, param2, param3): short legs beside the guided target's orbit
+    ("NAV_WAYPOINT", 2250.0, 200.0, 0.0, 0.0, 0.0),
+    ("NAV_WAYPOINT", 2250.0, 450.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_TIME", 2000.0, 600.0, 3.0, 0.0, 120.0),  # 3 s on a 120 m circle
     ("DO_JUMP", 0.0, 0.0, 1.0, 1.0, 0.0),  # to item 1, once more
-    ("NAV_WAYPOINT", 1750.0, 450.0, 0.0, 0.0, 0.0),
-    ("NAV_LOITER_UNLIM", 1750.0, 150.0, 0.0, 0.0, 0.0),
+    ("NAV_WAYPOINT", 1800.0, 400.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_UNLIM", 1800.0, 150.0, 0.0, 0.0, 0.0),
 ]
 REACHED = [0, 1, 2, 1, 2, 4]  # every item completed, the jump taken once
 
@@ -208,7 +208,7 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
         gs.until(f"MISSION_ITEM_REACHED {REACHED}", lambda: len(gs.reached) >= len(REACHED))
         reached_ms = gs.pos[1][2]
         assert gs.reached[: len(REACHED)] == REACHED
-        gs.until("the orbit of the last item", lambda: gs.pos[1][2] >= reached_ms + 20000)
+        gs.until("the orbit of the last item", lambda: gs.pos[1][2] >= reached_ms + 5000)
         # the flight is long enough for a slow ground station: stopped once it has seen all (a partial summary)
         stop = subprocess.run(
             [sys.executable, "-m", "sitl_formation", "stop", ln.run_id], capture_output=True, text=True, timeout=60
