@@ -3,7 +3,7 @@
 An order is taken from any thread (:meth:`OrderDesk.offer`, the bridge's), checked against the scenario
 (:func:`~sitl_formation.guidance.orders.order_problem`: a refusal is a reason in words, for the ground station's
 COMMAND_ACK), and at most :data:`MAX_WAITING` wait. Each tick (:meth:`OrderDesk.take`, the flight's thread)
-numbers the waiting ones from 1 and dates them at the tick's time, as a scenario's ``[[commands]]`` are, so
+numbers the waiting ones (:func:`order_id`) and dates them at the tick's time, as a scenario's ``[[commands]]`` are, so
 that the flight's record holds them as commands (:attr:`OrderDesk.commands`) and ``report`` flies them again;
 the tick carries every order of the last :data:`REPEAT_TICKS` ticks (a real-time vehicle may miss a tick) and
 the leader takes each id once. It imports the scenario, the orders and the sim messages; never a transport.
@@ -26,6 +26,13 @@ REPEAT_TICKS = 10
 """A tick carries the orders of this many ticks before it too (1 s at 10 Hz)."""
 
 
+def order_id(k: int, n: int) -> int:
+    """The id of the ``n``-th order new in tick ``k``: increasing through the flight, and through a ground that
+    attaches to it after a crash (its ticks come after its predecessor's), so that the leader, which takes each
+    id once and the newest last, never mistakes a new order for one it took."""
+    return (k + 1) * 64 + n
+
+
 class OrderDesk:
     """Orders to the leaders of ``scenario``, from ground stations to the ticks."""
 
@@ -34,7 +41,6 @@ class OrderDesk:
         self._lock = threading.Lock()
         self._waiting: deque[tuple[int, Order]] = deque()
         self._recent: deque[tuple[int, TickOrder]] = deque()  # (tick issued, order), the latest last
-        self._next_id = 1
         self.commands: list[LeaderCommand] = []
         """The orders relayed, as the scenario's commands they are (dated at their tick)."""
         self.refused = 0
@@ -118,8 +124,7 @@ class OrderDesk:
         with self._lock:
             while self._waiting and len(new) < MAX_ORDERS_PER_TICK:
                 sysid, order = self._waiting.popleft()
-                new.append(TickOrder(self._next_id, sysid, order))
-                self._next_id += 1
+                new.append(TickOrder(order_id(k, len(new)), sysid, order))
         at_s = k * self.scenario.ts_s
         for o in new:
             self.commands.append(LeaderCommand(at_s, o.order, o.sysid if o.order.command == "slot" else None))

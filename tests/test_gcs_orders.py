@@ -229,7 +229,8 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
     }, g
     events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
     orders = [e for e in events if e["event"] == "order"]
-    assert [o["command"] for o in orders] == ["guided", "guided", "mission"] and [o["id"] for o in orders] == [1, 2, 3]
+    assert [o["command"] for o in orders] == ["guided", "guided", "mission"]
+    assert [o["id"] for o in orders] == sorted({o["id"] for o in orders}) and len(orders) == 3  # new, increasing
     said = [e for e in events if e["event"] == "gcs_order"]
     assert len(said) == 5 and {e["result"] for e in said} == {"ACCEPTED", "DENIED"}
 
@@ -337,7 +338,8 @@ def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_s
 ) -> None:
     """MAVProxy (the test extra's) on vehicle 1's own endpoint: ``mode guided``, a ``guided`` target, ``wp load``
     of a mission file, ``param set``, each answered and said in events.jsonl; pymavlink on the fleet relay sees
-    every vehicle, its mode's name and its parameters meanwhile."""
+    every vehicle, its mode's name and its parameters meanwhile; ``formation set`` moves the wingmen; and the
+    monitor's ``--once --json`` snapshot of the same flight has every vehicle (one real-time flight for all)."""
     from pymavlink import mavutil
 
     home = load_scenario("paper").home
@@ -402,12 +404,26 @@ def test_mavproxy_flies_a_real_time_leader_on_its_own_endpoint_while_the_relay_s
         )
 
         mp.type("exit")
+        # the monitor's snapshot of the same flight, as a script reads it
+        r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", ln.run_id],
+                           capture_output=True, text=True, timeout=30)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        snap = json.loads(r.stdout)
+        assert (
+            snap["run_id"] == ln.run_id and snap["t_s"] >= 0.0 and [v["sysid"] for v in snap["vehicles"]] == [1, 2, 3]
+        )
+        keys = ("role", "alive", "mode", "position_m", "speed_mps", "heading_deg", "formation_error_m",
+                "solve_time_ms", "last_heard_s_ago", "links", "rejected")  # fmt: skip
+        assert all(key in v for v in snap["vehicles"] for key in keys), snap["vehicles"]
         stop = subprocess.run(
             [sys.executable, "-m", "sitl_formation", "stop", ln.run_id], capture_output=True, text=True, timeout=60
         )
         assert stop.returncode == 0, stop.stderr  # long enough for a slow ground station, stopped when done
         rc, out = ln.wait()
         assert rc == 128 + signal.SIGTERM, out
+        r = subprocess.run([sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", ln.run_id],
+                           capture_output=True, text=True, timeout=30)  # fmt: skip
+        assert r.returncode == 1 and "no flight is running" in r.stderr
     finally:
         relay.conn.close()
         if mp is not None:

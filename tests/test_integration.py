@@ -293,46 +293,6 @@ def test_a_wingman_restarted_mid_flight_rejoins(run_flight, monkeypatch):
     ln.assert_all_gone()
 
 
-def test_monitor_once_json_on_a_running_flight(run_flight):
-    ln = run_flight("paper", "--clock", "realtime", "--duration", "8", "--no-twin")
-    ln.wait_started()
-    run_id = json.loads((ln.out / "logs" / "launch.json").read_text())["run_id"]
-    r = subprocess.run(
-        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--json", "--run-id", run_id],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    assert r.returncode == 0, r.stderr
-    snap = json.loads(r.stdout)
-    assert snap["run_id"] == run_id and snap["t_s"] >= 0.0
-    assert [v["sysid"] for v in snap["vehicles"]] == [1, 2, 3]
-    for v in snap["vehicles"]:
-        for key in (
-            "role",
-            "alive",
-            "mode",
-            "position_m",
-            "speed_mps",
-            "heading_deg",
-            "formation_error_m",
-            "solve_time_ms",
-            "last_heard_s_ago",
-            "links",
-            "rejected",
-        ):
-            assert key in v, key
-    rc, out = ln.wait()
-    assert rc == 0, out
-    r = subprocess.run(
-        [sys.executable, "-m", "sitl_formation", "monitor", "--once", "--run-id", run_id],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    assert r.returncode == 1 and "no flight is running" in r.stderr
-
-
 def test_mavlogdump_reads_the_tlog(run_flight):
     ln = run_flight(str(SHORT), "--transport", "udp", "--no-twin", "--duration", "3")
     rc, out = ln.wait()

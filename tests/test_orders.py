@@ -205,7 +205,10 @@ def test_the_desk_numbers_dates_repeats_and_refuses_orders() -> None:
     assert desk.refused == 3
     assert desk.offer(1, Order("guided", 100.0, 200.0)) is None
     new, carried = desk.take(40)
-    assert [o.id for o in new] == [1] and carried == tuple(new)
+    assert [o.id for o in new] == [41 * 64] and carried == tuple(new)  # ids grow with the ticks
+    from ground.orders import order_id
+
+    assert order_id(100, 0) > order_id(99, MAX_WAITING - 1)  # a ground that attaches later never reuses one
     assert desk.commands == [LeaderCommand(4.0, Order("guided", 100.0, 200.0))]  # dated at its tick
     assert desk.take(40 + REPEAT_TICKS)[1] == carried  # repeated for REPEAT_TICKS ticks
     assert desk.take(41 + REPEAT_TICKS) == ([], ())

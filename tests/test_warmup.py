@@ -81,7 +81,7 @@ def test_a_cold_first_run_compiles_once_says_so_and_flies(tmp_path: Path, run_fl
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
     # the README's first command, every default (the ready timeout too) but the flight's length: the kill at
     # 30 s and a Table I stay in it (bench_cold_start times the whole 150 s flight)
-    cold = run_flight("--duration", "40", name="cold", env=env)
+    cold = run_flight("--duration", "32", name="cold", env=env)
     rc, text = cold.wait(400)
     assert rc == 0, text[-3000:]
     assert "compiling the numba kernels, first run only" in text
