@@ -671,9 +671,13 @@ class GcsBridge:
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
         with self._lock:
-            if self._sock is not None:
-                self._sock.close()
-            self._sock = None
+            self._close_sockets()
+
+    def _close_sockets(self) -> None:
+        """Close what the bridge listens and sends on (lock held; an endpoint has its clients too)."""
+        if self._sock is not None:
+            self._sock.close()
+        self._sock = None
 
     def _error(self, where: str) -> None:
         with self._lock:  # counters are bumped from the ground's threads and the bridge's

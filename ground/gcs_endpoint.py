@@ -100,19 +100,13 @@ class GcsEndpoint(GcsBridge):
         self._thread = threading.Thread(target=self._run, name=f"gcs-endpoint {self.sysid}", daemon=True)
         self._thread.start()
 
-    def close(self) -> None:
-        self._closed = True
-        self._stop.set()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        with self._lock:
-            for c in self._clients.values():
-                c.close()
-            self._clients.clear()
-            if self._server is not None:
-                self._server.close()
-            self._server = self._sock = None
+    def _close_sockets(self) -> None:
+        for c in self._clients.values():
+            c.close()
+        self._clients.clear()
+        if self._server is not None:
+            self._server.close()
+        self._server = self._sock = None
 
     # --- the transport ------------------------------------------------------------------------------
 

@@ -64,6 +64,7 @@ class TickExchange:
         self._done_count: dict[int, int] = {}  # k -> vehicles whose tick-done of k is here
         self._taken = 0  # tick-done messages taken
         self._ended = False  # the flight is over: no more tick-done messages are taken (end)
+        self.after_end = 0  # tick-done messages that came after the end (not taken, not refusals)
         self._latest: dict[int, int] = {}  # sysid -> its latest tick done
         self._refused: dict[str, int] = {}  # well-formed tick-done messages refused, by reason
         self._invalid = 0
@@ -99,7 +100,10 @@ class TickExchange:
             return False
         with self._cond:
             ticks = self._done.setdefault(sysid, {})
-            refusal = "duplicate" if k in ticks else "after_end" if self._ended else self._out_of_window(k)
+            if self._ended:  # an honest vehicle's, late: not a refusal of a bad message, and not recorded
+                self.after_end += 1
+                return False
+            refusal = "duplicate" if k in ticks else self._out_of_window(k)
             if refusal is not None:
                 self._refused[refusal] = self._refused.get(refusal, 0) + 1
                 return False
@@ -113,8 +117,9 @@ class TickExchange:
         return True
 
     def end(self) -> None:
-        """The flight is over (flown to its end, or stopped): a tick-done that comes now is refused
-        (``after_end``), so that the record the ground writes and the truth its tlog holds are of the same ticks."""
+        """The flight is over (flown to its end, or stopped): a tick-done that comes now is not taken (counted in
+        :attr:`after_end`), so that the record the ground writes and the truth its tlog holds are of the same
+        ticks."""
         with self._cond:
             self._ended = True
 
