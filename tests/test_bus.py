@@ -764,9 +764,18 @@ def test_zenoh_other_run_ids_are_not_heard(zworld: ZenohWorld) -> None:
         b.subscribe("v2v", r_b)
         settle(a, "v2v", [r_b])
         assert not r_other.probed.is_set()
-        a.publish("v2v", END)
-        assert r_b.until_end() == []
-        assert r_other.calls == 0
+        # END until b has it: on a loaded machine one END was seen never to arrive after the probes had (twice in
+        # about ten CI runs; the cause is not pinned down); what this test is about is that the other run hears
+        # nothing, however many are sent
+        deadline = time.monotonic() + TIMEOUT
+        while True:
+            a.publish("v2v", END)
+            try:
+                assert r_b.q.get(timeout=0.5) == END
+                break
+            except queue.Empty:
+                assert time.monotonic() < deadline, "END never reached the bus of the same run"
+        assert r_other.calls == 0 and r_other.q.empty()
     finally:
         other.close()
 

@@ -33,15 +33,15 @@ from sitl_formation.messages.geodesy import global_to_local, local_to_global
 
 pytestmark = pytest.mark.timeout(300)
 
-TARGET = (2000.0, 0.0)  # 2 km north of home: the leader starts at home, flying north
+TARGET = (2150.0, 0.0)  # 2 km ahead of the leader at 6 s: it starts at home, flying north at 25 m/s
 RADIUS = 200.0
 MISSION = [  # (MAV_CMD name, x north, y east, param1, param2, param3): short legs beside the guided target's orbit
-    ("NAV_WAYPOINT", 2250.0, 200.0, 0.0, 0.0, 0.0),
-    ("NAV_WAYPOINT", 2250.0, 450.0, 0.0, 0.0, 0.0),
-    ("NAV_LOITER_TIME", 2000.0, 600.0, 3.0, 0.0, 120.0),  # 3 s on a 120 m circle
+    ("NAV_WAYPOINT", 2400.0, 200.0, 0.0, 0.0, 0.0),
+    ("NAV_WAYPOINT", 2400.0, 450.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_TIME", 2150.0, 600.0, 3.0, 0.0, 120.0),  # 3 s on a 120 m circle
     ("DO_JUMP", 0.0, 0.0, 1.0, 1.0, 0.0),  # to item 1, once more
-    ("NAV_WAYPOINT", 1800.0, 400.0, 0.0, 0.0, 0.0),
-    ("NAV_LOITER_UNLIM", 1800.0, 150.0, 0.0, 0.0, 0.0),
+    ("NAV_WAYPOINT", 1950.0, 400.0, 0.0, 0.0, 0.0),
+    ("NAV_LOITER_UNLIM", 1950.0, 150.0, 0.0, 0.0, 0.0),
 ]
 REACHED = [0, 1, 2, 1, 2, 4]  # every item completed, the jump taken once
 
@@ -166,15 +166,11 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
         assert ack.result == mav2.MAV_RESULT_DENIED
         assert gs.upload(2, _items(gs.conn.mav, home)).type == mav2.MAV_MISSION_DENIED  # a wingman flies no mission
 
-        # a mode: GUIDED (ArduPlane's 15), seen in the leader's HEARTBEAT
-        ack = gs.ack(11, lambda: gs.conn.mav.set_mode_send(1, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15))
-        assert ack.result == mav2.MAV_RESULT_ACCEPTED
-        gs.until("the leader in GUIDED", lambda: gs.modes.get(1) == "GUIDED")
-
-        # a guided target 2 km away, once the wingmen have joined up (20 s): reached, then orbited
-        gs.until("20 s of flight", lambda: gs.pos[1][2] >= 20000)
+        # a guided target 2 km ahead, once the wingmen have joined up (by 4 s in this flight; 6 s): reached, orbited
+        gs.until("6 s of flight", lambda: gs.pos[1][2] >= 6000)
         ack = gs.ack(mav2.MAV_CMD_DO_REPOSITION, reposition(1))
         assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        gs.until("the leader in GUIDED", lambda: gs.modes.get(1) == "GUIDED", 10.0)  # its HEARTBEAT says so
         ordered_ms = gs.pos[1][2]
         d0 = math.dist(gs.xy(1, home), TARGET)
         assert d0 > 1900.0
@@ -209,6 +205,10 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
         reached_ms = gs.pos[1][2]
         assert gs.reached[: len(REACHED)] == REACHED
         gs.until("the orbit of the last item", lambda: gs.pos[1][2] >= reached_ms + 5000)
+        # a mode: LOITER (ArduPlane's 12), seen in the leader's HEARTBEAT
+        ack = gs.ack(11, lambda: gs.conn.mav.set_mode_send(1, mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12))
+        assert ack.result == mav2.MAV_RESULT_ACCEPTED
+        gs.until("the leader in LOITER", lambda: gs.modes.get(1) == "LOITER", 10.0)
         # the flight is long enough for a slow ground station: stopped once it has seen all (a partial summary)
         stop = subprocess.run(
             [sys.executable, "-m", "sitl_formation", "stop", ln.run_id], capture_output=True, text=True, timeout=60
@@ -229,17 +229,17 @@ def test_a_ground_station_flies_the_leader_to_a_target_and_a_mission_and_the_for
     }, g
     events = [json.loads(line) for line in (ln.out / "events.jsonl").read_text().splitlines()]
     orders = [e for e in events if e["event"] == "order"]
-    assert [o["command"] for o in orders] == ["guided", "guided", "mission"]
+    assert [o["command"] for o in orders] == ["guided", "mission", "loiter"]
     assert [o["id"] for o in orders] == sorted({o["id"] for o in orders}) and len(orders) == 3  # new, increasing
     said = [e for e in events if e["event"] == "gcs_order"]
     assert len(said) == 5 and {e["result"] for e in said} == {"ACCEPTED", "DENIED"}
 
     # the formation kept its slots in comm mode through the transit
     rec = record_from_log(ln.out)  # the run folder, as report reads it: the orders are commands of its scenario
-    assert [c.command for c in rec.scenario.commands] == ["guided", "guided", "mission"]
+    assert [c.command for c in rec.scenario.commands] == ["guided", "mission", "loiter"]
     t, lead = rec.t_s, rec.vehicles[1].x_true[: rec.t_s.size]
-    transit = (t >= orders[1]["t_s"]) & (np.hypot(lead[:, 2] - TARGET[0], lead[:, 3] - TARGET[1]) > 1.1 * RADIUS)
-    transit &= t <= orders[2]["t_s"]
+    transit = (t >= orders[0]["t_s"]) & (np.hypot(lead[:, 2] - TARGET[0], lead[:, 3] - TARGET[1]) > 1.1 * RADIUS)
+    transit &= t <= orders[1]["t_s"]
     assert transit.sum() > 500
     for sysid in (2, 3):
         tr = rec.vehicles[sysid]
