@@ -54,6 +54,7 @@ from ground.gcs_orders import (
     guided_order,
     item_message,
     item_of,
+    latlon_of,
     mode_order,
     position_target_order,
     reposition_order,
@@ -507,11 +508,9 @@ class _Vehicle:
 
 @dataclass
 class _Upload:
-    """A mission being uploaded: its count, the items so far, who sends it, when it last did (wall s)."""
+    """A mission being uploaded: its count and the items so far (a new MISSION_COUNT starts it again)."""
 
     count: int
-    source: Address
-    at: float
     items: list[MissionItem] = field(default_factory=list)
 
 
@@ -829,7 +828,7 @@ class GcsBridge:
         stations do not sign; ``malformed``, ...), and requests refused whole (``rate limit``)."""
         with self._lock:
             out: dict[str, int] = {}
-            for (why, _), n in dict(self._decoder.rejected).items():  # a copy: the bridge's thread counts on
+            for (why, _), n in dict(self.rejected).items():  # a copy: the bridge's thread counts on
                 out[str(why)] = out.get(str(why), 0) + n
             for what, n in self.refused.items():
                 out[what] = out.get(what, 0) + n
@@ -1144,7 +1143,7 @@ class GcsBridge:
             v.mission, v.upload = (), None
             self._reply([self._mission_ack(v, item, mavlink2.MAV_MISSION_ACCEPTED)], addr)
             return
-        v.upload = _Upload(count, addr, self._wall())
+        v.upload = _Upload(count)
         self._request_item(v, item, addr)
 
     def _request_item(self, v: _Vehicle, item: OtherDecoded, addr: Address) -> None:
@@ -1158,7 +1157,7 @@ class GcsBridge:
             if self.orders is None:
                 self.ignored["MISSION_ITEM: guided"] += 1
                 return
-            lat, lon = (int(msg.x) / 1e7, int(msg.y) / 1e7) if msg.get_type() == "MISSION_ITEM_INT" else (msg.x, msg.y)
+            lat, lon = latlon_of(msg)
             result, then = self._order(
                 v, guided_order(float(lat), float(lon), self.scenario.home), f"{msg.get_type()} (guided)"
             )
@@ -1181,7 +1180,6 @@ class GcsBridge:
             )
             return
         up.items.append(got)
-        up.at = self._wall()
         if len(up.items) < up.count:
             self._request_item(v, item, addr)
             return

@@ -66,12 +66,6 @@ class GcsEndpoint(GcsBridge):
         return self._listen_at
 
     @property
-    def address(self) -> Address:
-        if self._server is None:
-            raise RuntimeError("the endpoint is not started")
-        return tuple(self._server.getsockname())
-
-    @property
     def rejected(self) -> Any:
         out = dict(self._decoder.rejected)
         for d in list(self._decoders.values()):

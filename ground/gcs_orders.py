@@ -125,7 +125,8 @@ def position_target_order(msg: Any, home: Home) -> Order | Refusal | None:
     return guided_order(int(msg.lat_int) / 1e7, int(msg.lon_int) / 1e7, home)
 
 
-def _latlon(msg: Any) -> tuple[float, float]:
+def latlon_of(msg: Any) -> tuple[float, float]:
+    """The latitude and longitude (degrees) of a MISSION_ITEM_INT (1e-7 degrees) or a MISSION_ITEM."""
     if msg.get_type() == "MISSION_ITEM_INT":
         return int(msg.x) / 1e7, int(msg.y) / 1e7
     return float(msg.x), float(msg.y)
@@ -145,7 +146,7 @@ def item_of(msg: Any, home: Home) -> MissionItem | Refusal:
         return MissionItem("jump", jump_to=int(p1), repeat=int(p2))
     if int(msg.frame) not in GLOBAL_FRAMES:
         return mavlink2.MAV_MISSION_UNSUPPORTED_FRAME, f"item {int(msg.seq)}: frame {int(msg.frame)} is not global"
-    lat, lon = _latlon(msg)
+    lat, lon = latlon_of(msg)
     if _finite_latlon(lat, lon) is not None or (lat == 0.0 and lon == 0.0):
         return mavlink2.MAV_MISSION_INVALID_PARAM5_X, f"item {int(msg.seq)}: no position ({lat:g}, {lon:g})"
     radius = p2 if kind == "waypoint" else p3

@@ -40,8 +40,8 @@ OrderKind = Literal["path", "guided", "loiter", "mission", "formation", "slot"]
 to a guided target and its orbit, an orbit where it is, or a mission, or to give its wingmen a new formation;
 a wingman to fly another slot."""
 ORDER_KINDS: Final[tuple[OrderKind, ...]] = ("path", "guided", "loiter", "mission", "formation", "slot")
-LEADER_ORDER_KINDS: Final[tuple[OrderKind, ...]] = ("path", "guided", "loiter", "mission", "formation")
-"""The orders only the leader takes (``slot`` is a wingman's)."""
+FLIGHT_ORDER_KINDS: Final[tuple[OrderKind, ...]] = ("path", "guided", "loiter", "mission")
+"""The orders that set the leader's own flight (``formation`` it broadcasts; ``slot`` is a wingman's)."""
 
 MissionKind = Literal["waypoint", "loiter_unlim", "loiter_time", "jump"]
 """A mission item (:class:`sitl_formation.guidance.orders.MissionItem`): MAVLink's NAV_WAYPOINT,

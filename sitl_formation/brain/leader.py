@@ -24,7 +24,7 @@ from sitl_formation.guidance.orders import (
     mission_speed_radius,
     mission_start,
 )
-from sitl_formation.names import OrderKind
+from sitl_formation.names import FLIGHT_ORDER_KINDS, OrderKind
 from sitl_formation.state import IPSI, IX, IY, FloatArray
 
 
@@ -64,7 +64,7 @@ class LeaderGuidance:
     def order(self, order: Order) -> None:
         """Take ``order`` (one of the leader's own flight: path, guided, loiter, mission): from the next step on it
         is the reference. ValueError for another (a formation is the brain's to broadcast, a slot a wingman's)."""
-        if order.command not in ("path", "guided", "loiter", "mission"):
+        if order.command not in FLIGHT_ORDER_KINDS:
             raise ValueError(f"a {order.command!r} order sets no reference of the leader's")
         lim = self.limits
         self._order = order

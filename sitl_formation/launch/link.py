@@ -25,7 +25,7 @@ import secrets
 import threading
 import time
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 from sitl_formation.errors import MessageError
 from sitl_formation.host.keys import client_sim_key
@@ -75,7 +75,7 @@ def send_link_command(
     zenoh_config: str | None = None,
 ) -> str:
     msg = link_command(action, src, dst, loss, latency_s, hard)
-    return send_control(run_id, msg, f"link {_what(msg)}", timeout_s, zenoh_config)
+    return send_control(find_run(run_id), msg, f"link {_what(msg)}", timeout_s, zenoh_config)
 
 
 def formation_command(run_dir: str, pattern: str, spacing_m: float, side: str) -> LinkCommand:
@@ -110,17 +110,13 @@ def send_formation_command(
     info = find_run(run_id)
     msg = formation_command(str(info["out"]), pattern, spacing_m, side)
     what = f"formation {pattern} at {spacing_m:g} m"
-    return (
-        send_control(info["run_id"], msg, what, timeout_s, zenoh_config)
-        + " (a wingman takes it when it hears the leader)"
-    )
+    return send_control(info, msg, what, timeout_s, zenoh_config) + " (a wingman takes it when it hears the leader)"
 
 
-def send_control(run_id: str | None, msg: LinkCommand, what: str, timeout_s: float, zenoh_config: str | None) -> str:
-    """Send ``msg`` to the ground of the flight ``run_id`` on ``sim/ctl`` until a tick carries it back (its
-    acknowledgement; over UDP, three times, unacknowledged): the line to print."""
+def send_control(info: dict[str, Any], msg: LinkCommand, what: str, timeout_s: float, zenoh_config: str | None) -> str:
+    """Send ``msg`` to the ground of the flight ``info`` (its registry entry, :func:`find_run`) on ``sim/ctl``
+    until a tick carries it back (its acknowledgement; over UDP, three times, unacknowledged): the line to print."""
     data = msg.encode()
-    info = find_run(run_id)
     spec = bus_spec_from_registry(info, zenoh_config=zenoh_config)
     acked = threading.Event()
     applied: list[int | None] = []

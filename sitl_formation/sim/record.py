@@ -17,7 +17,7 @@ from sitl_formation.brain.leader import LeaderLimits, ordered_flight
 from sitl_formation.config.scenario import Scenario
 from sitl_formation.guidance.path import path_pose_many, slot_positions, slots_positions
 from sitl_formation.messages.types import ModeChange
-from sitl_formation.names import Mode
+from sitl_formation.names import FLIGHT_ORDER_KINDS, Mode
 from sitl_formation.state import IX, IY, FloatArray
 
 
@@ -150,8 +150,6 @@ def leader_reference(scenario: Scenario, t_s: FloatArray) -> FloatArray:
     return pos
 
 
-FLIGHT_ORDERS = ("path", "guided", "loiter", "mission")
-"""The orders that set the leader's own flight (the others set the wingmen's slots)."""
 ORDER_LAG_STEPS = 100
 """How far (ticks) a leader may fall behind the flight its order asks for and still be judged on that flight's
 path (:func:`leader_desired`)."""
@@ -171,7 +169,7 @@ def leader_desired(record: FlightRecord) -> FloatArray:
     out = leader_reference(sc, t)
     lead = record.vehicles[sc.leader.sysid]
     limits = LeaderLimits(sc.leader_path.speed_mps, sc.control.v_bounds_mps, sc.control.u_max_mps2[1])
-    flight = [c for c in sc.commands if c.command in FLIGHT_ORDERS]  # a formation or a slot: not the leader's path
+    flight = [c for c in sc.commands if c.command in FLIGHT_ORDER_KINDS]  # a formation or a slot: not the leader's path
     for j, c in enumerate(flight):
         if c.command == "path":
             continue
